@@ -1,0 +1,62 @@
+"""The ``facelight`` command line: sub-commands are loaded lazily from the module that owns them.
+
+Each owning module provides ``configure_parser(parser: argparse.ArgumentParser) -> None`` and
+``main(args: argparse.Namespace) -> int``. Expected errors (bad input, bad config) are raised as
+:class:`FacelightError` or :class:`~facelight_torch.config.ConfigError` and printed as one line, no traceback.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import os
+import sys
+
+__all__ = ["main", "COMMANDS", "FacelightError"]
+
+#: command name -> (module, one-line help)
+COMMANDS: dict[str, tuple[str, str]] = {
+    "demo": ("facelight_torch.demo", "run the whole loop on the bundled recording and print error and fps"),
+    "run": ("facelight_torch.video", "light virtual objects on a video, an image folder or a camera"),
+    "evaluate": ("facelight_torch.evaluate", "evaluate a model on a dataset (yale)"),
+    "train": ("facelight_torch.train.cli", "fit a model from a YAML config"),
+    "render-faces": ("facelight_torch.synthetic", "render a synthetic face dataset with pyrender"),
+    "export": ("facelight_torch.export.cli", "export a model to ONNX and check it in onnxruntime"),
+    "convert": ("facelight_torch.convert", "convert lighting.jsonl to engine layouts"),
+    "bench": ("facelight_torch.bench", "speed-vs-error report"),
+}
+
+
+from facelight_torch.errors import FacelightError  # noqa: E402
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the ``facelight`` console script."""
+    os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+    parser = argparse.ArgumentParser(prog="facelight", description="Estimate scene lighting from a face.")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    argv = sys.argv[1:] if argv is None else argv
+    name = next((a for a in argv if not a.startswith("-")), None)
+    for cmd, (mod, help_) in COMMANDS.items():
+        p = sub.add_parser(cmd, help=help_)
+        if cmd == name:
+            module = importlib.import_module(mod)
+            module.configure_parser(p)
+            p.set_defaults(_module=module)
+    args = parser.parse_args(argv)
+    if not getattr(args, "command", None):
+        parser.print_help()
+        return 2
+    from facelight_torch.config import ConfigError
+
+    try:
+        return int(args._module.main(args) or 0)
+    except (FacelightError, ConfigError) as e:
+        print(f"facelight {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"facelight {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
