@@ -1,0 +1,28 @@
+"""Shared fixtures. Data from ../shared is found through FACELIGHT_SHARED (default: ../shared beside the repo);
+tests that need it skip with a clear reason where it is absent."""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+
+from facelight_torch.config import shared_dir  # noqa: E402
+
+
+@pytest.fixture(scope="session")
+def yale_dir() -> Path:
+    d = shared_dir() / "data" / "CroppedYale"
+    if not d.is_dir():
+        pytest.skip(f"Cropped Yale B not found at {d} (set FACELIGHT_SHARED to the folder holding data/CroppedYale)")
+    return d
+
+
+@pytest.fixture(scope="session")
+def sfm_dir() -> Path:
+    d = shared_dir() / "facemodels" / "sfm"
+    if not (d / "sfm_shape_3448.bin").is_file():
+        pytest.skip(f"Surrey Face Model not found at {d} (set FACELIGHT_SHARED; get it from the eos project)")
+    return d
