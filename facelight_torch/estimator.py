@@ -1,0 +1,465 @@
+"""Online light estimation: solve ``T E = I`` for the light E from one face's J sample intensities.
+
+Every solver works in the metric of the (weighted) normal equations: with ``G = T^T W T``, ``b = T^T W I`` and
+``c = I^T W I`` the squared residual of any light E is ``E^T G E - 2 b^T E + c``, so a model with few
+parameters is fitted without touching the J rows again.
+
+Solvers (``solver=``):
+
+- ``"ls"``: plain least squares (the paper's online step).
+- ``"ridge"``: Tikhonov-regularised least squares, stronger on higher bands (``lambda * (1 + l (l + 1))``).
+- ``"nonneg"``: non-negative light: ambient plus a non-negative combination of directional lights on a cone
+  of directions (NNLS in the G metric).
+- ``"single"``: ambient plus one directional light (the LS solution projected onto single-light SH vectors),
+  global search over directions on the whole sphere plus local refinement; both amplitudes >= 0.
+- ``"double"``: ambient plus two directional lights.
+- ``"sh1"`` / ``"sh2"``: full SH of degree 1 / 2 (lightly regularised).
+- ``"auto"``: per-frame model choice among ambient, single, double, sh1 and sh2 by an information criterion
+  ``RSS / sigma^2 + penalty * k * log(J)`` with the noise level sigma^2 calibrated on training data:
+  model only what the scene needs.
+
+``robust=True`` adds iteratively reweighted least squares (Tukey biweight on residuals scaled by their MAD):
+positions that disagree (beard, hair, glasses, occlusion, specular highlights) are down-weighted.
+
+Intensities are normalised by their median before solving (the light is found up to the person's albedo);
+the returned ``sh`` is scaled back so that ``T @ sh`` reproduces the observed intensities. A face whose
+positions are nearly all black, or with too few valid positions, is flagged unusable and not estimated.
+
+Example:
+    >>> est = LightEstimator(T, solver="single")
+    >>> r = est.estimate(intensities)            # intensities (J,) or (J, 3)
+    >>> r.direction, r.confidence
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from facelight_torch.sh import degree_of, fibonacci_sphere, sh_basis
+
+__all__ = ["LightEstimator", "Estimate", "SOLVERS", "MODELS", "EstimatorSettings"]
+
+SOLVERS = ("ls", "ridge", "nonneg", "single", "double", "sh1", "sh2", "auto")
+MODELS = ("ambient", "single", "double", "sh1", "sh2")
+_C1 = math.sqrt(3.0 / (4.0 * math.pi))
+_LUMA = np.array([0.2126, 0.7152, 0.0722])
+
+
+@dataclass
+class EstimatorSettings:
+    """Numerical settings of :class:`LightEstimator` (stored with a model)."""
+
+    solver: str = "single"
+    robust: bool = False
+    ridge: float = 0.05
+    noise_sigma: float = 0.05  # residual RMS of a correct model, in median-normalised units
+    penalty: float = 1.0  # multiplier of the k log J term of the model choice
+    directions: int = 1024  # global search grid for directional models
+    cone_directions: int = 256  # NNLS cone
+    black_level: float = 0.035  # 98th percentile of the intensities (0..1) below this -> unusable
+    saturation: float = 0.985  # intensities at or above are treated as missing (clipped)
+    min_valid_fraction: float = 0.25
+    robust_iterations: int = 4
+
+    def validate(self) -> None:
+        if self.solver not in SOLVERS:
+            raise ValueError(f"solver must be one of {SOLVERS}, got {self.solver!r}")
+        for name in ("ridge", "noise_sigma", "penalty", "black_level", "min_valid_fraction"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
+        if self.noise_sigma <= 0:
+            raise ValueError(f"noise_sigma must be > 0, got {self.noise_sigma}")
+        if not 0 < self.saturation <= 1:
+            raise ValueError(f"saturation must be in (0, 1], got {self.saturation}")
+        if self.directions < 16 or self.cone_directions < 8:
+            raise ValueError("directions must be >= 16 and cone_directions >= 8")
+        if self.robust_iterations < 1:
+            raise ValueError("robust_iterations must be >= 1")
+
+
+@dataclass
+class Estimate:
+    """One frame's light.
+
+    Attributes:
+        sh: (C, K) light in the camera frame, rows R, G, B (C = 3) or grey (C = 1); ``T @ sh[c]`` reproduces
+            channel c's intensities.
+        direction: (3,) unit dominant light direction (camera frame); zeros when unusable.
+        intensity: strength of the dominant directional part (same units as ``sh``).
+        ambient: the ambient (band 0) part, luminance.
+        confidence: 0 (no information) .. 1.
+        usable: False when the face was too dark, too saturated or had too few valid positions.
+        reason: why it is unusable ("" otherwise).
+        model: the light model that produced the estimate.
+        rms: residual RMS in median-normalised units.
+        weights: (J,) final per-position weights (0 = rejected or missing).
+    """
+
+    sh: np.ndarray
+    direction: np.ndarray
+    intensity: float
+    ambient: float
+    confidence: float
+    usable: bool
+    reason: str = ""
+    model: str = ""
+    rms: float = float("nan")
+    weights: np.ndarray | None = field(default=None, repr=False)
+
+
+def _sph_offsets(n: int, radius: float) -> np.ndarray:
+    """Small rotations: n offset directions around +z within ``radius`` radians, (n, 3)."""
+    i = np.arange(n) + 0.5
+    r = radius * np.sqrt(i / n)
+    phi = i * math.pi * (3 - math.sqrt(5))
+    x, y = r * np.cos(phi), r * np.sin(phi)
+    z = np.sqrt(np.clip(1 - x * x - y * y, 0, 1))
+    return np.stack([x, y, z], -1)
+
+
+def _frame(d: np.ndarray) -> np.ndarray:
+    """Rotation (3, 3) whose third column is unit vector d."""
+    a = np.array([1.0, 0, 0]) if abs(d[0]) < 0.9 else np.array([0, 1.0, 0])
+    u = np.cross(d, a)
+    u /= np.linalg.norm(u)
+    v = np.cross(d, u)
+    return np.stack([u, v, d], 1)
+
+
+class LightEstimator:
+    """Solve ``T E = I`` per frame (see the module docstring for the solvers).
+
+    Args:
+        T: (J, K) RTF matrix (K = (L + 1)^2, L >= 1).
+        settings: :class:`EstimatorSettings`; keyword arguments override its fields.
+    """
+
+    def __init__(self, T: np.ndarray, settings: EstimatorSettings | None = None, **overrides) -> None:
+        T = np.asarray(T, np.float64)
+        if T.ndim != 2:
+            raise ValueError(f"T must be (J, K), got {T.shape}")
+        self.degree = degree_of(T.shape[1])
+        if self.degree < 1:
+            raise ValueError("T must have at least degree 1 (K >= 4) to estimate a direction")
+        if not np.isfinite(T).all():
+            raise ValueError("T must be finite")
+        s = settings or EstimatorSettings()
+        if overrides:
+            s = EstimatorSettings(**{**s.__dict__, **overrides})
+        s.validate()
+        self.settings = s
+        self.T = T
+        self.J, self.K = T.shape
+        L = self.degree
+        self.band = np.array([l for l in range(L + 1) for _ in range(2 * l + 1)])
+        self.ridge_diag = 1.0 + self.band * (self.band + 1.0)
+        import torch
+
+        dirs = fibonacci_sphere(s.directions, torch.float64).numpy()
+        self.dirs = dirs
+        self.Ydirs = sh_basis(torch.from_numpy(dirs), L).numpy()  # (D, K)
+        cone = fibonacci_sphere(s.cone_directions, torch.float64).numpy()
+        self.Ycone = sh_basis(torch.from_numpy(cone), L).numpy()
+        self.spacing = math.sqrt(4 * math.pi / s.directions)
+        self._offsets = [_sph_offsets(24, self.spacing * f) for f in (1.0, 0.4, 0.15)]
+        self.e0 = np.zeros(self.K)
+        self.e0[0] = 1.0
+        # cache for the all-valid, unweighted case
+        self._G_full = T.T @ T
+        self._YG_full = self.Ydirs @ self._G_full
+        self._yGy_full = np.einsum("dk,dk->d", self._YG_full, self.Ydirs)
+        self._lam_ref = self._info(self._G_full)
+
+    # ------------------------------------------------------------------ helpers
+    @staticmethod
+    def _info(G: np.ndarray) -> float:
+        # information about the first-order (direction) part: smallest eigenvalue of its Schur complement
+        A = G[1:4, 1:4]
+        return float(max(np.linalg.eigvalsh(A)[0], 0.0))
+
+    def _grid_terms(self, G: np.ndarray, full: bool) -> tuple[np.ndarray, np.ndarray]:
+        if full:
+            return self._YG_full, self._yGy_full
+        YG = self.Ydirs @ G
+        return YG, np.einsum("dk,dk->d", YG, self.Ydirs)
+
+    def _fit_single(self, G: np.ndarray, b: np.ndarray, full: bool) -> tuple[np.ndarray, float]:
+        """Ambient + one directional light, both >= 0. Returns (E, objective without c)."""
+        YG, yGy = self._grid_terms(G, full)
+        g00, b0 = G[0, 0], b[0]
+        g0y = YG[:, 0]
+        yb = self.Ydirs @ b
+        d, f, a, s = self._solve2(g00, g0y, yGy, b0, yb)
+        best = int(np.argmin(f))
+        dbest, abest, sbest, fbest = self.dirs[best], a[best], s[best], f[best]
+        if sbest > 0:
+            import torch
+
+            for off in self._offsets:
+                cand = off @ _frame(dbest).T
+                Yc = sh_basis(torch.from_numpy(cand), self.degree).numpy()
+                YGc = Yc @ G
+                _, fc, ac, sc = self._solve2(g00, YGc[:, 0], np.einsum("dk,dk->d", YGc, Yc), b0, Yc @ b)
+                i = int(np.argmin(fc))
+                if fc[i] < fbest:
+                    dbest, abest, sbest, fbest = cand[i], ac[i], sc[i], fc[i]
+        dbest = dbest / np.linalg.norm(dbest)
+        E = abest * self.e0 + sbest * sh_basis_np(dbest, self.degree)
+        return E, float(fbest)
+
+    @staticmethod
+    def _solve2(g00, g0y, yy, b0, yb):
+        """Vectorised min over (a, s) >= 0 of [a s] M [a s]^T - 2 [b0 yb].[a s]."""
+        det = g00 * yy - g0y * g0y
+        det_ok = det > 1e-12 * np.maximum(g00 * yy, 1e-300)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            a = np.where(det_ok, (yy * b0 - g0y * yb) / det, 0.0)
+            s = np.where(det_ok, (g00 * yb - g0y * b0) / det, 0.0)
+        # constrained alternatives
+        a_only = max(b0 / g00, 0.0) if g00 > 0 else 0.0
+        with np.errstate(divide="ignore", invalid="ignore"):
+            s_only = np.where(yy > 0, np.maximum(yb / np.where(yy > 0, yy, 1), 0.0), 0.0)
+        feas = det_ok & (a >= 0) & (s >= 0)
+        f_int = a * a * g00 + 2 * a * s * g0y + s * s * yy - 2 * (a * b0 + s * yb)
+        f_a = a_only * a_only * g00 - 2 * a_only * b0
+        f_s = s_only * s_only * yy - 2 * s_only * yb
+        f = np.where(feas, f_int, np.inf)
+        use_s = f_s < np.minimum(f, f_a)
+        use_a = (~use_s) & (f_a < f)
+        a_out = np.where(use_s, 0.0, np.where(use_a, a_only, a))
+        s_out = np.where(use_s, s_only, np.where(use_a, 0.0, s))
+        f_out = np.where(use_s, f_s, np.where(use_a, f_a, f))
+        return None, f_out, a_out, s_out
+
+    def _fit_double(self, G: np.ndarray, b: np.ndarray, full: bool, E1: np.ndarray) -> tuple[np.ndarray, float]:
+        """Ambient + two directional lights (greedy: the best second light given the first, then re-fit)."""
+        d1 = _ol_dir(E1)
+        if d1 is None:
+            return E1, float(E1 @ G @ E1 - 2 * b @ E1)
+        y1 = sh_basis_np(d1, self.degree)
+        YG, yGy = self._grid_terms(G, full)
+        # 3-parameter LS per candidate second direction: basis [e0, y1, y_d]
+        B2 = np.stack([self.e0, y1], 1)  # (K, 2)
+        M2 = B2.T @ G @ B2  # (2, 2)
+        r2 = B2.T @ b
+        cross = YG @ B2  # (D, 2)
+        yb = self.Ydirs @ b
+        D = len(self.dirs)
+        M = np.zeros((D, 3, 3))
+        M[:, :2, :2] = M2
+        M[:, :2, 2] = cross
+        M[:, 2, :2] = cross
+        M[:, 2, 2] = yGy
+        rhs = np.zeros((D, 3))
+        rhs[:, :2] = r2
+        rhs[:, 2] = yb
+        M += 1e-10 * np.eye(3) * max(np.trace(M2), 1e-12)
+        x = np.linalg.solve(M, rhs[..., None])[..., 0]
+        f = np.einsum("di,dij,dj->d", x, M, x) - 2 * np.einsum("di,di->d", x, rhs)
+        # far enough from the first light and all amplitudes >= 0
+        sep = self.dirs @ d1 < math.cos(math.radians(25))
+        ok = (x >= 0).all(1) & sep
+        if not ok.any():
+            return E1, float(E1 @ G @ E1 - 2 * b @ E1)
+        f = np.where(ok, f, np.inf)
+        i = int(np.argmin(f))
+        E = x[i, 0] * self.e0 + x[i, 1] * y1 + x[i, 2] * self.Ydirs[i]
+        return E, float(f[i])
+
+    def _fit_nonneg(self, G: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, float]:
+        from scipy.optimize import nnls
+
+        B = np.concatenate([self.e0[:, None], self.Ycone.T], 1)  # (K, 1 + D)
+        w, V = np.linalg.eigh(G)
+        w = np.maximum(w, 1e-12 * max(w[-1], 1e-300))
+        R = (V * np.sqrt(w)).T  # G = R^T R
+        target = (V / np.sqrt(w)).T @ b  # R^-T b
+        x, _ = nnls(R @ B, target, maxiter=50 * B.shape[1])
+        E = B @ x
+        return E, float(E @ G @ E - 2 * b @ E)
+
+    def _fit_linear(self, G: np.ndarray, b: np.ndarray, lam: float, kmax: int) -> tuple[np.ndarray, float]:
+        E = np.zeros(self.K)
+        Gs = G[:kmax, :kmax]
+        scale = max(np.trace(Gs) / kmax, 1e-300)
+        A = Gs + (lam * scale) * np.diag(self.ridge_diag[:kmax]) + 1e-12 * scale * np.eye(kmax)
+        E[:kmax] = np.linalg.solve(A, b[:kmax])
+        return E, float(E @ G @ E - 2 * b @ E)
+
+    def _fit(self, model: str, G: np.ndarray, b: np.ndarray, full: bool) -> tuple[np.ndarray, float]:
+        s = self.settings
+        if model == "ls":
+            return self._fit_linear(G, b, 0.0, self.K)
+        if model == "ridge":
+            return self._fit_linear(G, b, s.ridge, self.K)
+        if model == "sh1":
+            return self._fit_linear(G, b, 1e-3, 4)
+        if model == "sh2":
+            return self._fit_linear(G, b, 1e-3, min(9, self.K))
+        if model == "ambient":
+            a = max(b[0] / G[0, 0], 0.0) if G[0, 0] > 0 else 0.0
+            E = a * self.e0
+            return E, float(E @ G @ E - 2 * b @ E)
+        if model == "single":
+            return self._fit_single(G, b, full)
+        if model == "double":
+            E1, _ = self._fit_single(G, b, full)
+            return self._fit_double(G, b, full, E1)
+        if model == "nonneg":
+            return self._fit_nonneg(G, b)
+        raise ValueError(f"unknown model {model!r}")
+
+    _NPARAM = {"ambient": 1, "single": 4, "double": 7, "sh1": 4, "sh2": 9}
+
+    def _choose(self, G, b, c, full, n_valid):
+        s = self.settings
+        sig2 = s.noise_sigma ** 2
+        best = None
+        E1 = None
+        for m in MODELS:
+            if m == "sh2" and self.K < 9:
+                continue
+            if m == "double":
+                if E1 is None:
+                    E1, _ = self._fit_single(G, b, full)
+                E, f = self._fit_double(G, b, full, E1)
+            else:
+                E, f = self._fit(m, G, b, full)
+                if m == "single":
+                    E1 = E
+            rss = max(f + c, 0.0)
+            score = rss / sig2 + s.penalty * self._NPARAM[m] * math.log(max(n_valid, 2))
+            if best is None or score < best[0]:
+                best = (score, m, E, f)
+        return best[1], best[2], best[3]
+
+    # ------------------------------------------------------------------ public
+    def estimate(self, intensities: np.ndarray, valid: np.ndarray | None = None) -> Estimate:
+        """Estimate the light from one face.
+
+        Args:
+            intensities: (J,) grey or (J, C) colour intensities in [0, 1] (linear); NaN = missing.
+            valid: optional (J,) bool mask of positions to use.
+
+        Returns:
+            :class:`Estimate` (never raises for bad pixel values: NaN/inf are treated as missing).
+        """
+        I = np.asarray(intensities, np.float64)
+        if I.ndim == 1:
+            I = I[:, None]
+        if I.ndim != 2 or I.shape[0] != self.J:
+            raise ValueError(f"intensities must be (J,) or (J, C) with J = {self.J}, got {np.shape(intensities)}")
+        C = I.shape[1]
+        s = self.settings
+        lum = I[:, 0] if C == 1 else I[:, :3] @ _LUMA if C == 3 else I.mean(1)
+        ok = np.isfinite(I).all(1) & (I < s.saturation).all(1) & (I > -0.01).all(1)
+        if valid is not None:
+            ok &= np.asarray(valid, bool)
+        n_valid = int(ok.sum())
+        fail = self._unusable(C)
+        if n_valid < max(self.K + 2, s.min_valid_fraction * self.J):
+            return fail(f"too few valid positions ({n_valid} of {self.J})")
+        lv = lum[ok]
+        allfinite = np.isfinite(I).all(1)
+        if np.percentile(np.where(allfinite, lum, 0.0), 98) < s.black_level:
+            return fail("face too dark")
+        scale = float(np.median(lv))
+        if not scale > 1e-4:
+            scale = float(np.mean(lv))
+            if not scale > 1e-4:
+                return fail("face too dark")
+        y = np.where(ok, lum / scale, 0.0)
+        w = ok.astype(np.float64)
+        model = s.solver
+        full = bool(ok.all())
+        for it in range(s.robust_iterations if s.robust else 1):
+            Tw = self.T * w[:, None]
+            G = self.T.T @ Tw if not (full and it == 0) else self._G_full
+            b = Tw.T @ y
+            c = float((w * y * y).sum())
+            if s.solver == "auto":
+                model, E, f = self._choose(G, b, c, full and it == 0, int((w > 0).sum()))
+            else:
+                E, f = self._fit(s.solver, G, b, full and it == 0)
+            if s.robust and it < s.robust_iterations - 1:
+                r = (self.T @ E - y)
+                rv = r[ok]
+                sig = 1.4826 * np.median(np.abs(rv - np.median(rv))) + 1e-3
+                u = r / (4.685 * sig)
+                w = np.where(ok & (np.abs(u) < 1), (1 - u * u) ** 2, 0.0)
+                if (w > 0).sum() < max(self.K + 2, s.min_valid_fraction * self.J):
+                    w = ok.astype(np.float64)
+                    break
+        rss = max(f + c, 0.0)
+        wsum = max(float(w.sum()), 1e-12)
+        rms = math.sqrt(rss / wsum)
+        # colour: the same model per channel
+        sh = np.zeros((C, self.K))
+        if C == 1:
+            sh[0] = E * scale
+        else:
+            Tw = self.T * w[:, None]
+            Gc = self.T.T @ Tw
+            for ch in range(C):
+                yc = np.where(ok, I[:, ch] / scale, 0.0)
+                sh[ch] = self._refit_channel(model, Gc, Tw.T @ yc, E) * scale
+        d = _ol_dir(E)
+        direction = d if d is not None else np.zeros(3)
+        intensity = float(np.linalg.norm(E[1:4]) / _C1 * scale)
+        info = self._info(self.T.T @ (self.T * w[:, None]))
+        frac = float(w.sum()) / self.J
+        conf = frac * min(1.0, info / max(self._lam_ref, 1e-300)) ** 0.5 / (1.0 + (rms / (2 * s.noise_sigma)) ** 2)
+        if d is None:
+            conf = 0.0
+        conf = float(np.clip(conf, 0.0, 1.0))
+        if not np.isfinite(sh).all():
+            return fail("numerical failure")
+        return Estimate(sh, direction, intensity, float(E[0] * scale), conf, True, "", model, rms, w)
+
+    def _refit_channel(self, model: str, G: np.ndarray, b: np.ndarray, E_lum: np.ndarray) -> np.ndarray:
+        """Per-channel light with the luminance model's structure (same directions, own amplitudes)."""
+        if model in ("ls", "ridge", "sh1", "sh2", "nonneg"):
+            if model == "nonneg":
+                E, _ = self._fit_nonneg(G, b)
+                return E
+            return self._fit(model, G, b, False)[0]
+        # parametric: keep the directions, re-solve the non-negative amplitudes
+        parts = [self.e0]
+        if model in ("single", "double"):
+            d1 = _ol_dir(E_lum)
+            if d1 is not None:
+                parts.append(sh_basis_np(d1, self.degree))
+        B = np.stack(parts, 1)
+        from scipy.optimize import nnls
+
+        M = B.T @ G @ B
+        w, V = np.linalg.eigh(M)
+        w = np.maximum(w, 1e-12 * max(w[-1], 1e-300))
+        x, _ = nnls((V * np.sqrt(w)).T, (V / np.sqrt(w)).T @ (B.T @ b))
+        return B @ x
+
+    def _unusable(self, C: int):
+        K = self.K
+
+        def fail(reason: str) -> Estimate:
+            return Estimate(np.zeros((C, K)), np.zeros(3), 0.0, 0.0, 0.0, False, reason, "", float("nan"), None)
+
+        return fail
+
+
+def sh_basis_np(d: np.ndarray, degree: int) -> np.ndarray:
+    """numpy wrapper of :func:`sh_basis` for one direction, (K,)."""
+    import torch
+
+    return sh_basis(torch.from_numpy(np.asarray(d, np.float64)), degree).numpy()
+
+
+def _ol_dir(E: np.ndarray) -> np.ndarray | None:
+    v = np.array([E[3], E[1], E[2]])
+    n = np.linalg.norm(v)
+    if not (n > 1e-12 and np.isfinite(n)):
+        return None
+    return v / n

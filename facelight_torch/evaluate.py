@@ -1,0 +1,236 @@
+"""``facelight evaluate yale``: light-direction error of a model on the Cropped Extended Yale Face Database B.
+
+For every labelled image: landmarks (MediaPipe FaceMesh; by default the median over the subject's images, which
+share one pose, as a tracker would give on a still head; ``--landmarks image`` uses each image's own detection),
+sample intensities, estimate the light, compare the dominant direction with the true one. Black images and
+faces without landmarks are flagged unusable and excluded from the angles (but counted).
+
+Writes ``--json OUT`` (atomically) and a PNG beside it with estimated vs. true azimuth and elevation (the
+paper's Figure 6).
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from facelight_torch.atomic import atomic_path, ensure_writable_dir, write_json
+from facelight_torch.config import shared_dir
+from facelight_torch.errors import FacelightError, InputError
+
+__all__ = ["evaluate_yale", "configure_parser", "main", "AZIMUTH_BINS", "load_any_model", "summarise"]
+
+AZIMUTH_BINS = ((0, 25), (25, 60), (60, 95), (95, 130))
+
+
+def load_any_model(path: str | Path | None):
+    """A model from ``.npz`` (numpy/torch estimator) or ``.onnx`` (onnxruntime); None = the bundled default."""
+    from facelight_torch.model import FaceLightModel, default_model_path
+
+    p = Path(path) if path is not None else default_model_path()
+    if p.suffix == ".onnx":
+        from facelight_torch.export.runtime import OnnxLightModel
+
+        return OnnxLightModel.load(p)
+    return FaceLightModel.load(p)
+
+
+def _bin_of(az: float) -> str | None:
+    a = abs(az)
+    for lo, hi in AZIMUTH_BINS:
+        if (lo == 0 and a <= hi) or (lo < a <= hi):
+            return f"{lo}-{hi}"
+    return None
+
+
+def summarise(angles: np.ndarray) -> dict:
+    a = np.asarray(angles, np.float64)
+    if len(a) == 0:
+        return {"n": 0, "mean_deg": None, "median_deg": None, "std_deg": None}
+    return {"n": int(len(a)), "mean_deg": float(a.mean()), "median_deg": float(np.median(a)),
+            "std_deg": float(a.std())}
+
+
+def evaluate_yale(model, data: str | Path, subjects: list[str] | None = None, landmarks_mode: str = "subject",
+                  progress: bool = True, warn=None) -> dict:
+    """Evaluate ``model`` on Yale B; returns the result dict (see the module docstring for the fields)."""
+    from facelight_torch.sh import direction_to_azel
+    from facelight_torch.train.fit import angle_deg
+    from facelight_torch.yale import detect_landmarks, load_yale, subject_landmarks
+
+    warn = warn or (lambda msg: print(f"warning: {msg}", file=sys.stderr))
+    ds = load_yale(data, subjects)
+    for path, reason in ds.skipped:
+        warn(f"skipped {reason}")
+    t0 = time.perf_counter()
+    lm_img = detect_landmarks(ds, progress=progress)
+    t_lm = (time.perf_counter() - t0) / max(len(ds.images), 1)
+    lm = subject_landmarks(ds, lm_img) if landmarks_mode == "subject" else lm_img
+    per_image = []
+    est_dirs, true_dirs = [], []
+    t_est = 0.0
+    from tqdm import tqdm
+
+    for i, im in enumerate(tqdm(ds.images, desc="estimate", unit="img", disable=not progress)):
+        face = lm[i] if np.isfinite(lm[i, :, :2]).all() else None
+        t1 = time.perf_counter()
+        r = model.estimate_image(im.image, face)
+        t_est += time.perf_counter() - t1
+        rec = {"file": str(im.path.name), "subject": im.subject, "azimuth": im.azimuth, "elevation": im.elevation,
+               "flagged": not r.usable, "reason": r.reason, "angle_deg": None, "confidence": float(r.confidence),
+               "model": r.model}
+        if r.usable:
+            ang = float(angle_deg(r.direction, im.direction))
+            rec["angle_deg"] = ang
+            rec["estimated_direction"] = [float(x) for x in r.direction]
+            est_dirs.append(r.direction)
+            true_dirs.append(im.direction)
+        per_image.append(rec)
+    for path, reason in ds.skipped:
+        per_image.append({"file": path.name, "subject": path.parent.name, "flagged": True, "reason": reason,
+                          "angle_deg": None, "unreadable": True})
+    angles = np.array([r["angle_deg"] for r in per_image if r["angle_deg"] is not None])
+    s = summarise(angles)
+    out = {
+        "dataset": "yale",
+        "data": str(Path(data)),
+        "subjects": ds.subjects(),
+        "landmarks": landmarks_mode,
+        "n_images": ds.n_found,
+        "n_unreadable": len(ds.skipped),
+        "n_flagged": int(sum(r["flagged"] for r in per_image)),
+        "n_evaluated": int(len(angles)),
+        "mean_deg": s["mean_deg"],
+        "median_deg": s["median_deg"],
+        "std_deg": s["std_deg"],
+        "share_over_75": float((angles > 75).mean()) if len(angles) else None,
+    }
+    if est_dirs:
+        e_az, e_el = direction_to_azel(np.stack(est_dirs))
+        t_az, t_el = direction_to_azel(np.stack(true_dirs))
+        daz = (e_az.numpy() - t_az.numpy() + 180) % 360 - 180
+        out["azimuth_mae_deg"] = float(np.abs(daz).mean())
+        out["elevation_mae_deg"] = float(np.abs(e_el.numpy() - t_el.numpy()).mean())
+    else:
+        out["azimuth_mae_deg"] = out["elevation_mae_deg"] = None
+    bins = {}
+    for lo, hi in AZIMUTH_BINS:
+        key = f"{lo}-{hi}"
+        a = [r["angle_deg"] for r in per_image if r.get("angle_deg") is not None and _bin_of(r["azimuth"]) == key]
+        n_all = sum(1 for r in per_image if "azimuth" in r and _bin_of(r["azimuth"]) == key)
+        bins[key] = {**summarise(np.array(a)), "n_images": n_all}
+    out["by_abs_azimuth"] = bins
+    out["seconds_per_image"] = t_est / max(len(ds.images), 1)
+    out["landmark_seconds_per_image"] = t_lm
+    out["model"] = getattr(model, "meta", {}).get("name") if hasattr(model, "meta") else None
+    out["per_image"] = per_image
+    return out
+
+
+def plot_figure6(result: dict, path: Path) -> None:
+    """Estimated vs. true azimuth and elevation, like the paper's Figure 6."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from facelight_torch.sh import direction_to_azel
+
+    rows = [r for r in result["per_image"] if r.get("angle_deg") is not None]
+    fig, ax = plt.subplots(1, 2, figsize=(10, 4.6))
+    if rows:
+        est = np.array([r["estimated_direction"] for r in rows])
+        e_az, e_el = (t.numpy() for t in direction_to_azel(est))
+        t_az = np.array([r["azimuth"] for r in rows])
+        t_el = np.array([r["elevation"] for r in rows])
+        for a, t, e, name in ((ax[0], t_az, e_az, "azimuth"), (ax[1], t_el, e_el, "elevation")):
+            a.scatter(t + np.random.default_rng(0).uniform(-1.5, 1.5, len(t)), e, s=6, alpha=0.35)
+            lim = (-135, 135) if name == "azimuth" else (-45, 95)
+            a.plot(lim, lim, "k--", lw=1)
+            for tv in np.unique(t):
+                sel = t == tv
+                a.plot(tv, np.median(e[sel]), "r_", ms=10, mew=2)
+            a.set_xlim(*lim)
+            a.set_xlabel(f"true {name} (deg)")
+            a.set_ylabel(f"estimated {name} (deg)")
+            a.grid(alpha=0.3)
+    fig.suptitle(f"Yale B: {result['n_evaluated']} images, mean {result['mean_deg']:.1f} deg, median "
+                 f"{result['median_deg']:.1f} deg (red: median per true angle)" if rows else "no estimates")
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+
+
+def print_table(r: dict, file=sys.stdout) -> None:
+    def f(v):
+        return "-" if v is None else f"{v:.2f}"
+
+    print(f"Yale B ({len(r['subjects'])} subjects, landmarks per {r['landmarks']})", file=file)
+    print(f"  images found {r['n_images']}, flagged {r['n_flagged']} (unreadable {r['n_unreadable']}), "
+          f"evaluated {r['n_evaluated']}", file=file)
+    print(f"  angle error: mean {f(r['mean_deg'])}  median {f(r['median_deg'])}  std {f(r['std_deg'])}  "
+          f"over 75 deg {f(100 * r['share_over_75'] if r['share_over_75'] is not None else None)} %", file=file)
+    print(f"  azimuth MAE {f(r['azimuth_mae_deg'])}  elevation MAE {f(r['elevation_mae_deg'])}", file=file)
+    print("  |azimuth|   n    mean  median", file=file)
+    for k, b in r["by_abs_azimuth"].items():
+        print(f"  {k:>8s} {b['n']:4d}  {f(b['mean_deg']):>6s}  {f(b['median_deg']):>6s}", file=file)
+    print(f"  estimate {1e6 * r['seconds_per_image']:.0f} us/image (sampling + solve); landmarks "
+          f"{1e3 * r['landmark_seconds_per_image']:.1f} ms/image (0 when cached)", file=file)
+
+
+def configure_parser(p: argparse.ArgumentParser) -> None:
+    p.add_argument("dataset", choices=["yale"], help="which dataset")
+    p.add_argument("--data", default=None, help="the CroppedYale folder (default: $FACELIGHT_SHARED/data/CroppedYale)")
+    p.add_argument("--subjects", default=None, help="comma-separated subjects, e.g. yaleB01,yaleB02 (default all)")
+    p.add_argument("--model", default=None, help="model file (.npz or .onnx; default: the bundled model)")
+    p.add_argument("--json", default=None, help="write the result JSON here (and a PNG beside it)")
+    p.add_argument("--landmarks", choices=["subject", "image"], default="subject",
+                   help="landmarks per subject (median, default) or per image")
+    p.add_argument("--solver", default=None, help="override the model's solver (ls, ridge, nonneg, single, double, "
+                   "sh1, sh2, auto)")
+    p.add_argument("--robust", action="store_true", help="robust down-weighting of disagreeing positions")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+
+
+def main(args: argparse.Namespace) -> int:
+    data = Path(args.data) if args.data else shared_dir() / "data" / "CroppedYale"
+    json_path = Path(args.json) if args.json else None
+    if json_path is not None:
+        if json_path.is_dir():
+            raise InputError(f"--json {json_path}: is a folder, give a file name")
+        try:
+            ensure_writable_dir(json_path.parent if str(json_path.parent) else Path("."))
+        except OSError as e:
+            raise FacelightError(f"--json {json_path}: {e}") from None
+    subjects = [s.strip() for s in args.subjects.split(",") if s.strip()] if args.subjects else None
+    model = load_any_model(args.model)
+    if args.solver or args.robust:
+        kw = {}
+        if args.solver:
+            from facelight_torch.estimator import SOLVERS
+
+            if args.solver not in SOLVERS:
+                raise InputError(f"--solver {args.solver!r}: not one of {', '.join(SOLVERS)}")
+            kw["solver"] = args.solver
+        if args.robust:
+            kw["robust"] = True
+        if not hasattr(model, "with_settings"):
+            raise InputError("--solver/--robust need an .npz model (an ONNX model has its solver built in)")
+        model = model.with_settings(**kw)
+    result = evaluate_yale(model, data, subjects, args.landmarks, progress=not args.quiet)
+    result["model_path"] = str(args.model) if args.model else "bundled default"
+    print_table(result)
+    if result["n_evaluated"] == 0:
+        print(f"facelight evaluate: error: no usable image in {data}", file=sys.stderr)
+        return 1
+    if json_path is not None:
+        write_json(json_path, result)
+        png = json_path.with_suffix(".png")
+        plot_figure6(result, png)
+        print(f"wrote {json_path} and {png}")
+    return 0

@@ -1,0 +1,199 @@
+"""A trained facelight model: sample positions, RTF matrix, estimator settings and metadata; file I/O.
+
+File format (``.npz``, written atomically): arrays ``T`` (J, K) float32, the positions' arrays (see
+:meth:`SamplePositions.to_arrays`) and ``meta`` (a JSON string: format version, facelight version, J, L,
+solver settings, training data, camera gamma, sampling footprint). Loading checks every part and raises
+:class:`~facelight_torch.errors.ModelFileError` naming the file when it is unreadable, corrupted or
+inconsistent. ONNX models (``.onnx``) are loaded by :mod:`facelight_torch.export` (same interface).
+
+Example:
+    >>> m = FaceLightModel.load("models/default.npz")
+    >>> r = m.estimate_image(grey_or_bgr_uint8, landmarks)      # an Estimate
+"""
+from __future__ import annotations
+
+import io
+import json
+import math
+import zipfile
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from facelight_torch import __version__
+from facelight_torch.atomic import atomic_path
+from facelight_torch.errors import ModelFileError
+from facelight_torch.estimator import Estimate, EstimatorSettings, LightEstimator
+from facelight_torch.positions import SamplePositions, eye_centres
+from facelight_torch.sampling import sample_footprint
+from facelight_torch.sh import degree_of
+
+__all__ = ["FaceLightModel", "FORMAT_VERSION", "default_model_path", "image_to_float"]
+
+FORMAT_VERSION = 1
+_LUMA_BGR = np.array([0.0722, 0.7152, 0.2126], np.float32)
+
+
+def default_model_path() -> Path:
+    """The bundled default model (``models/default.npz`` in the repository, or inside the package)."""
+    here = Path(__file__).resolve().parent
+    for p in (here.parent / "models" / "default.npz", here / "data" / "default.npz"):
+        if p.is_file():
+            return p
+    return here.parent / "models" / "default.npz"
+
+
+def image_to_float(image: np.ndarray, gamma: float = 1.0) -> np.ndarray:
+    """uint8 (H, W) grey or (H, W, 3) BGR -> float32 in [0, 1], linearised by ``gamma`` (1 = linear camera)."""
+    if not isinstance(image, np.ndarray) or image.dtype != np.uint8:
+        raise TypeError(f"image must be a uint8 numpy array, got {getattr(image, 'dtype', type(image).__name__)}")
+    if image.ndim not in (2, 3) or (image.ndim == 3 and image.shape[2] not in (1, 3)):
+        raise ValueError(f"image must be (H, W) or (H, W, 3), got {image.shape}")
+    f = image.astype(np.float32) * (1.0 / 255.0)
+    if image.ndim == 3 and image.shape[2] == 1:
+        f = f[:, :, 0]
+    if gamma != 1.0:
+        f = f ** gamma
+    return f
+
+
+@dataclass
+class FaceLightModel:
+    """Positions + RTFs + estimator settings (+ metadata)."""
+
+    positions: SamplePositions
+    T: np.ndarray  # (J, K)
+    settings: EstimatorSettings = field(default_factory=EstimatorSettings)
+    gamma: float = 1.0
+    footprint: float = 0.03  # sampling footprint radius in eye distances
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.T = np.asarray(self.T, np.float64)
+        if self.T.ndim != 2 or self.T.shape[0] != len(self.positions):
+            raise ValueError(f"T {self.T.shape} does not match {len(self.positions)} positions")
+        degree_of(self.T.shape[1])
+        self._estimator: LightEstimator | None = None
+
+    @property
+    def num_points(self) -> int:
+        return int(self.T.shape[0])
+
+    @property
+    def degree(self) -> int:
+        return degree_of(self.T.shape[1])
+
+    @property
+    def estimator(self) -> LightEstimator:
+        if self._estimator is None or self._estimator.settings != self.settings:
+            self._estimator = LightEstimator(self.T, self.settings)
+        return self._estimator
+
+    def with_settings(self, **kw) -> "FaceLightModel":
+        s = EstimatorSettings(**{**asdict(self.settings), **kw})
+        s.validate()
+        return FaceLightModel(self.positions, self.T, s, self.gamma, self.footprint, dict(self.meta))
+
+    # ---------------------------------------------------------------- per frame
+    def points(self, landmarks: np.ndarray) -> np.ndarray:
+        """Pixel positions (J, 2) of the samples for one face's landmarks (468, >=2)."""
+        return self.positions.points(landmarks)
+
+    def sample(self, image_f: np.ndarray, landmarks: np.ndarray) -> np.ndarray:
+        """Intensities (J,) or (J, 3) from a float image (see :func:`image_to_float`) and landmarks."""
+        pts = self.points(landmarks)
+        r, l = eye_centres(np.asarray(landmarks)[:, :2])
+        eye = float(np.linalg.norm(l - r))
+        radius = self.footprint * eye if math.isfinite(eye) else 0.0
+        return sample_footprint(image_f, pts, radius)
+
+    def estimate_image(self, image: np.ndarray, landmarks: np.ndarray | None) -> Estimate:
+        """Light from one uint8 image (grey or BGR) and its face landmarks (None = no face -> unusable)."""
+        est = self.estimator
+        C = 1 if image.ndim == 2 else 3
+        if landmarks is None or not np.isfinite(np.asarray(landmarks)[:, :2]).all():
+            return est._unusable(C)("no face")
+        v = self.sample(image_to_float(image, self.gamma), landmarks)
+        if v.ndim == 2:
+            v = v[:, ::-1]  # BGR -> RGB rows
+        return est.estimate(v)
+
+    # ---------------------------------------------------------------- file I/O
+    def save(self, path: str | Path) -> Path:
+        """Write the model atomically (an earlier file at ``path`` survives a failure)."""
+        meta = {
+            "format_version": FORMAT_VERSION,
+            "facelight_version": __version__,
+            "num_points": self.num_points,
+            "sh_degree": self.degree,
+            "settings": asdict(self.settings),
+            "gamma": self.gamma,
+            "footprint": self.footprint,
+            **{k: v for k, v in self.meta.items() if k not in ("format_version", "facelight_version")},
+        }
+        arrays = {"T": self.T.astype(np.float32), **self.positions.to_arrays(),
+                  "meta": np.array(json.dumps(meta, allow_nan=False))}
+        with atomic_path(path) as tmp:
+            with open(tmp, "wb") as fh:
+                np.savez(fh, **arrays)
+        return Path(path)
+
+    @staticmethod
+    def load(path: str | Path) -> "FaceLightModel":
+        """Read a model file; raises :class:`ModelFileError` naming the file on any problem."""
+        p = Path(path)
+        if p.suffix == ".onnx":
+            raise ModelFileError(f"{p}: ONNX models are loaded with facelight_torch.export.OnnxLightModel")
+        try:
+            data = p.read_bytes()
+        except FileNotFoundError:
+            raise ModelFileError(f"{p}: model file not found") from None
+        except OSError as e:
+            raise ModelFileError(f"{p}: cannot read model file: {e.strerror or e}") from None
+        try:
+            with np.load(io.BytesIO(data), allow_pickle=False) as z:
+                arrays = {k: z[k] for k in z.files}
+        except (ValueError, OSError, zipfile.BadZipFile, EOFError) as e:
+            raise ModelFileError(f"{p}: not a facelight model file (corrupted or truncated: {e})") from None
+        need = ("T", "pos_triangles", "pos_barycentric", "pos_eye_uv", "pos_frame", "meta")
+        missing = [k for k in need if k not in arrays]
+        if missing:
+            raise ModelFileError(f"{p}: not a facelight model file (missing {', '.join(missing)})")
+        try:
+            meta = json.loads(str(arrays["meta"]))
+        except json.JSONDecodeError as e:
+            raise ModelFileError(f"{p}: corrupted metadata ({e})") from None
+        if meta.get("format_version") != FORMAT_VERSION:
+            raise ModelFileError(
+                f"{p}: model format version {meta.get('format_version')!r}, this facelight ({__version__}) reads "
+                f"version {FORMAT_VERSION}; re-train or re-export the model"
+            )
+        T = arrays["T"]
+        try:
+            positions = SamplePositions.from_arrays(arrays)
+        except (ValueError, KeyError) as e:
+            raise ModelFileError(f"{p}: inconsistent sample positions ({e})") from None
+        if T.ndim != 2 or T.shape[0] != len(positions) or T.shape[0] != meta.get("num_points"):
+            raise ModelFileError(
+                f"{p}: mismatched model: T is {T.shape}, {len(positions)} positions, metadata says "
+                f"num_points={meta.get('num_points')}"
+            )
+        try:
+            L = degree_of(T.shape[1])
+        except ValueError as e:
+            raise ModelFileError(f"{p}: {e}") from None
+        if L != meta.get("sh_degree"):
+            raise ModelFileError(f"{p}: T has degree {L}, metadata says {meta.get('sh_degree')}")
+        if not np.isfinite(T).all():
+            raise ModelFileError(f"{p}: T contains NaN or infinity")
+        try:
+            settings = EstimatorSettings(**meta["settings"])
+            settings.validate()
+        except (TypeError, ValueError, KeyError) as e:
+            raise ModelFileError(f"{p}: bad estimator settings ({e})") from None
+        extra = {k: v for k, v in meta.items()
+                 if k not in ("settings", "gamma", "footprint", "num_points", "sh_degree")}
+        return FaceLightModel(positions, T, settings, float(meta.get("gamma", 1.0)),
+                              float(meta.get("footprint", 0.03)), extra)

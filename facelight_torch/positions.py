@@ -1,0 +1,170 @@
+"""Sample positions on the face, registered across people by the 468 FaceMesh landmarks.
+
+A position is a point in a landmark triangle: three landmark indices and barycentric weights, so it follows
+the face's shape, expression and pose wherever the landmarks go. The paper's baseline registers positions by the
+two eyes alone (a similarity frame through the eye centres); both are available (``frame="landmarks"`` or
+``frame="eyes"``).
+
+The dense initial set is a regular grid over likely skin (forehead, nose, cheeks, chin; not the eyes, brows,
+lips or the face outline) in the canonical (mean) landmark layout; training then keeps the J most reliable
+positions (see :func:`facelight_torch.rtf.select_positions`).
+
+Example:
+    >>> pos = SamplePositions.dense(canonical_landmarks, spacing=0.04)
+    >>> pts = pos.points(landmarks)       # (J, 2) pixel x, y for this face
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+
+__all__ = [
+    "SamplePositions",
+    "EXCLUDED_LANDMARKS",
+    "RIGHT_EYE",
+    "LEFT_EYE",
+    "eye_centres",
+    "canonicalise",
+]
+
+# FaceMesh landmark sets (from mediapipe.solutions.face_mesh connection sets), hard-coded to keep the import light.
+RIGHT_EYE = (7, 33, 133, 144, 145, 153, 154, 155, 157, 158, 159, 160, 161, 163, 173, 246)  # subject's right
+LEFT_EYE = (249, 263, 362, 373, 374, 380, 381, 382, 384, 385, 386, 387, 388, 390, 398, 466)
+_BROWS = (46, 52, 53, 55, 63, 65, 66, 70, 105, 107, 276, 282, 283, 285, 293, 295, 296, 300, 334, 336)
+_LIPS = (0, 13, 14, 17, 37, 39, 40, 61, 78, 80, 81, 82, 84, 87, 88, 91, 95, 146, 178, 181, 185, 191, 267, 269,
+         270, 291, 308, 310, 311, 312, 314, 317, 318, 321, 324, 375, 402, 405, 409, 415)
+_OVAL = (10, 21, 54, 58, 67, 93, 103, 109, 127, 132, 136, 148, 149, 150, 152, 162, 172, 176, 234, 251, 284, 288,
+         297, 323, 332, 338, 356, 361, 365, 377, 378, 379, 389, 397, 400, 454)
+EXCLUDED_LANDMARKS = frozenset(RIGHT_EYE + LEFT_EYE + _BROWS + _LIPS + _OVAL)
+
+
+def eye_centres(landmarks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Centres of the subject's right eye (image left) and left eye (image right), each (2,) or (..., 2)."""
+    lm = np.asarray(landmarks)[..., :2]
+    return lm[..., list(RIGHT_EYE), :].mean(-2), lm[..., list(LEFT_EYE), :].mean(-2)
+
+
+def _eye_frame(landmarks: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    r, l = eye_centres(landmarks)
+    ex = l - r
+    ey = np.stack([-ex[..., 1], ex[..., 0]], axis=-1)  # perpendicular, pointing down the face in image coords
+    mid = (r + l) / 2
+    return mid, ex, ey
+
+
+def canonicalise(landmarks: np.ndarray) -> np.ndarray:
+    """Landmarks (..., 468, >=2) in the eye frame: origin between the eyes, unit = eye distance, y down the face."""
+    lm = np.asarray(landmarks, np.float64)[..., :2]
+    mid, ex, ey = _eye_frame(lm)
+    d = lm - mid[..., None, :]
+    n2 = (ex ** 2).sum(-1)[..., None]
+    u = (d * ex[..., None, :]).sum(-1) / n2
+    v = (d * ey[..., None, :]).sum(-1) / n2
+    return np.stack([u, v], axis=-1)
+
+
+@dataclass
+class SamplePositions:
+    """J face positions as (landmark triangle, barycentric weights) and, equivalently, eye-frame coordinates.
+
+    Attributes:
+        triangles: (J, 3) int landmark indices.
+        barycentric: (J, 3) float weights (sum 1).
+        eye_uv: (J, 2) the same positions in the canonical eye frame (for ``frame="eyes"``).
+        frame: which registration :meth:`points` uses.
+    """
+
+    triangles: np.ndarray
+    barycentric: np.ndarray
+    eye_uv: np.ndarray
+    frame: Literal["landmarks", "eyes"] = "landmarks"
+
+    def __post_init__(self) -> None:
+        self.triangles = np.ascontiguousarray(self.triangles, np.int64)
+        self.barycentric = np.ascontiguousarray(self.barycentric, np.float64)
+        self.eye_uv = np.ascontiguousarray(self.eye_uv, np.float64)
+        J = self.triangles.shape[0]
+        if self.triangles.shape != (J, 3) or self.barycentric.shape != (J, 3) or self.eye_uv.shape != (J, 2):
+            raise ValueError(
+                f"positions: triangles {self.triangles.shape}, barycentric {self.barycentric.shape} and eye_uv "
+                f"{self.eye_uv.shape} must be (J, 3), (J, 3), (J, 2)"
+            )
+        if J and (self.triangles.min() < 0 or self.triangles.max() >= 468):
+            raise ValueError("positions: landmark indices must be in 0..467")
+        if self.frame not in ("landmarks", "eyes"):
+            raise ValueError(f"positions: frame must be 'landmarks' or 'eyes', got {self.frame!r}")
+
+    def __len__(self) -> int:
+        return int(self.triangles.shape[0])
+
+    def subset(self, index: np.ndarray) -> "SamplePositions":
+        """The positions at ``index`` (indices or a boolean mask)."""
+        return SamplePositions(self.triangles[index], self.barycentric[index], self.eye_uv[index], self.frame)
+
+    def with_frame(self, frame: Literal["landmarks", "eyes"]) -> "SamplePositions":
+        """The same positions registered by another frame."""
+        return SamplePositions(self.triangles, self.barycentric, self.eye_uv, frame)
+
+    def points(self, landmarks: np.ndarray) -> np.ndarray:
+        """Pixel positions for one face (468, >=2) -> (J, 2), or a batch (N, 468, >=2) -> (N, J, 2)."""
+        lm = np.asarray(landmarks, np.float64)[..., :2]
+        if lm.shape[-2] != 468:
+            raise ValueError(f"landmarks must be (..., 468, 2), got {np.shape(landmarks)}")
+        if self.frame == "eyes":
+            mid, ex, ey = _eye_frame(lm)
+            u, v = self.eye_uv[:, 0], self.eye_uv[:, 1]
+            return mid[..., None, :] + u[:, None] * ex[..., None, :] + v[:, None] * ey[..., None, :]
+        tri = lm[..., self.triangles, :]  # (..., J, 3, 2)
+        return (tri * self.barycentric[:, :, None]).sum(-2)
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        """Arrays for a checkpoint (see :meth:`from_arrays`)."""
+        return {
+            "pos_triangles": self.triangles.astype(np.int32),
+            "pos_barycentric": self.barycentric.astype(np.float32),
+            "pos_eye_uv": self.eye_uv.astype(np.float32),
+            "pos_frame": np.array(self.frame),
+        }
+
+    @staticmethod
+    def from_arrays(d: dict) -> "SamplePositions":
+        return SamplePositions(d["pos_triangles"], d["pos_barycentric"], d["pos_eye_uv"], str(d["pos_frame"]))
+
+    @staticmethod
+    def dense(canonical: np.ndarray, spacing: float = 0.05, frame: Literal["landmarks", "eyes"] = "landmarks",
+              exclude: frozenset[int] = EXCLUDED_LANDMARKS) -> "SamplePositions":
+        """A regular grid of positions over likely skin.
+
+        Args:
+            canonical: (468, 2) mean landmarks in the eye frame (:func:`canonicalise` averaged over faces).
+            spacing: grid step in eye distances (0.05 gives about 600 positions).
+            exclude: landmarks whose triangles are not skin (eyes, brows, lips, face outline).
+        """
+        from scipy.spatial import Delaunay
+
+        c = np.asarray(canonical, np.float64)
+        if c.shape != (468, 2):
+            raise ValueError(f"canonical landmarks must be (468, 2), got {c.shape}")
+        tri = Delaunay(c)
+        simplices = tri.simplices
+        ex = np.array(sorted(exclude))
+        keep_tri = ~np.isin(simplices, ex).any(axis=1)
+        # also drop thin slivers of the triangulation (outside the convex face, e.g. across the mouth)
+        p = c[simplices]
+        area = 0.5 * np.abs(np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]))
+        longest = np.max(np.linalg.norm(p - np.roll(p, 1, axis=1), axis=-1), axis=1)
+        keep_tri &= area > 0.02 * longest ** 2
+        lo, hi = c.min(0), c.max(0)
+        gx = np.arange(lo[0], hi[0], spacing) + spacing / 2
+        gy = np.arange(lo[1], hi[1], spacing) + spacing / 2
+        g = np.stack(np.meshgrid(gx, gy), -1).reshape(-1, 2)
+        s = tri.find_simplex(g)
+        ok = s >= 0
+        ok[ok] = keep_tri[s[ok]]
+        g, s = g[ok], s[ok]
+        T = tri.transform[s]  # (n, 3, 2)
+        b01 = np.einsum("nij,nj->ni", T[:, :2], g - T[:, 2])
+        bary = np.concatenate([b01, 1 - b01.sum(1, keepdims=True)], axis=1)
+        return SamplePositions(simplices[s], bary, g, frame)

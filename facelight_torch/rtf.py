@@ -1,0 +1,165 @@
+"""Radiance transfer functions (RTFs) of face sample positions: a learnable linear layer.
+
+Position j's RTF ``T_j`` (K SH coefficients) maps the distant light E (K,) to the pixel intensity
+``I_j = T_j . E``; it folds in orientation, self-shadowing and (mean) skin reflectance. Stacked, T is (J, K) and
+the layer computes ``I = T E`` for grey or RGB light ((C, K) -> (J, C)).
+
+Fitting (Knorr & Kurz 2014, offline step): images of many people under known lights ``y_i`` (K,); intensities are
+divided by a per-person albedo factor (the median over the positions of that person's frontally lit image) and
+T is the least-squares (optionally ridge) solution of ``T y_i = I_i / a_p`` for every position at once, each
+position using only the images where it was observed (NaN = missing).
+
+Example:
+    >>> T_true = torch.randn(50, 9)
+    >>> Y = torch.randn(200, 9)
+    >>> T = fit_rtf(Y @ T_true.T, Y)          # recovers T_true
+    >>> layer = RTFLayer.from_matrix(T); I = layer(torch.randn(9))     # (50,)
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from facelight_torch.sh import degree_of
+
+__all__ = ["fit_rtf", "RTFLayer", "position_reliability", "select_positions", "person_albedo"]
+
+
+def fit_rtf(intensities: Tensor | np.ndarray, lights: Tensor | np.ndarray, ridge: float = 0.0,
+            weights: Tensor | np.ndarray | None = None) -> Tensor:
+    """Closed-form (ridge) least squares for all positions' RTFs.
+
+    Args:
+        intensities: (N, J) normalised intensities; NaN marks a missing observation.
+        lights: (N, K) SH of each image's light.
+        ridge: Tikhonov weight added to each position's Gram matrix (relative to the mean diagonal).
+        weights: optional (N,) per-image weights.
+
+    Returns:
+        T, (J, K) float64.
+
+    Raises:
+        ValueError: wrong shapes, or a position observed in fewer than K images.
+    """
+    I = torch.as_tensor(intensities, dtype=torch.float64)
+    Y = torch.as_tensor(lights, dtype=torch.float64)
+    if I.ndim != 2 or Y.ndim != 2 or I.shape[0] != Y.shape[0]:
+        raise ValueError(f"intensities (N, J) and lights (N, K) must share N, got {tuple(I.shape)} and {tuple(Y.shape)}")
+    degree_of(Y.shape[1])
+    if not torch.isfinite(Y).all():
+        raise ValueError("lights must be finite")
+    N, J = I.shape
+    K = Y.shape[1]
+    m = torch.isfinite(I).to(torch.float64)
+    if weights is not None:
+        w = torch.as_tensor(weights, dtype=torch.float64)
+        if w.shape != (N,):
+            raise ValueError(f"weights must be (N,) = ({N},), got {tuple(w.shape)}")
+        m = m * w[:, None]
+    counts = (torch.isfinite(I)).sum(0)
+    if int(counts.min()) < K:
+        bad = int((counts < K).sum())
+        raise ValueError(f"{bad} positions are observed in fewer than K={K} images; cannot fit their RTFs")
+    Iz = torch.nan_to_num(I, nan=0.0)
+    G = torch.einsum("nj,nk,nl->jkl", m, Y, Y)  # (J, K, K)
+    b = torch.einsum("nj,nk,nj->jk", m, Y, Iz)  # (J, K)
+    if ridge > 0:
+        scale = torch.diagonal(G, dim1=1, dim2=2).mean(-1)  # (J,)
+        G = G + ridge * scale[:, None, None] * torch.eye(K, dtype=G.dtype)
+    else:
+        G = G + 1e-12 * torch.eye(K, dtype=G.dtype)
+    return torch.linalg.solve(G, b.unsqueeze(-1)).squeeze(-1)
+
+
+def person_albedo(intensities: np.ndarray, frontal: np.ndarray | None) -> float:
+    """The paper's per-person albedo factor: median over positions of the frontally lit image's intensities.
+
+    Args:
+        intensities: (n, J) the person's raw intensities (NaN = missing), used when ``frontal`` is None.
+        frontal: (J,) intensities of the person's frontally lit image, or None.
+
+    Falls back to the median over the person's images of each image's 90th percentile when no frontal image
+    is available (documented in the model's metadata).
+    """
+    if frontal is not None and np.isfinite(frontal).sum() > 0:
+        v = float(np.nanmedian(frontal))
+        if v > 0:
+            return v
+    p = np.nanpercentile(intensities, 90, axis=1)
+    return float(np.nanmedian(p))
+
+
+def position_reliability(T: Tensor, intensities: Tensor | np.ndarray, lights: Tensor | np.ndarray) -> np.ndarray:
+    """Per-position relative RMS residual of the RTF fit, (J,): lower = the linear model explains it better."""
+    I = torch.as_tensor(intensities, dtype=torch.float64)
+    Y = torch.as_tensor(lights, dtype=torch.float64)
+    pred = Y @ T.T
+    r = (pred - I) ** 2
+    ok = torch.isfinite(r)
+    rms = torch.sqrt(torch.where(ok, r, 0).sum(0) / ok.sum(0).clamp_min(1))
+    scale = torch.sqrt(torch.where(torch.isfinite(I), I ** 2, 0).sum(0) / ok.sum(0).clamp_min(1))
+    return (rms / scale.clamp_min(1e-9)).numpy()
+
+
+def select_positions(score: np.ndarray, num: int) -> np.ndarray:
+    """Indices of the ``num`` positions with the lowest ``score`` (the paper's percentile rule), sorted."""
+    score = np.asarray(score)
+    if num <= 0:
+        raise ValueError(f"number of positions must be positive, got {num}")
+    if num >= len(score):
+        return np.arange(len(score))
+    return np.sort(np.argsort(score, kind="stable")[:num])
+
+
+class RTFLayer(nn.Module):
+    """The (J, K) RTF matrix as a learnable linear layer: light (..., K) or (..., C, K) -> intensities.
+
+    Args:
+        num_points: J.
+        degree: SH degree L (K = (L + 1)^2).
+
+    Shapes:
+        forward(sh (K,)) -> (J,); forward(sh (C, K)) -> (J, C); forward(sh (B, C, K)) -> (B, J, C).
+    """
+
+    def __init__(self, num_points: int, degree: int = 2) -> None:
+        super().__init__()
+        if num_points <= 0:
+            raise ValueError(f"num_points must be positive, got {num_points}")
+        self.degree = int(degree)
+        K = (self.degree + 1) ** 2
+        self.weight = nn.Parameter(torch.zeros(num_points, K))
+
+    @property
+    def num_points(self) -> int:
+        return int(self.weight.shape[0])
+
+    @staticmethod
+    def from_matrix(T: Tensor | np.ndarray) -> "RTFLayer":
+        T = torch.as_tensor(T, dtype=torch.float32)
+        layer = RTFLayer(T.shape[0], degree_of(T.shape[1]))
+        with torch.no_grad():
+            layer.weight.copy_(T)
+        return layer
+
+    @torch.no_grad()
+    def fit_(self, intensities: Tensor | np.ndarray, lights: Tensor | np.ndarray, ridge: float = 0.0) -> "RTFLayer":
+        """Set the weights to the closed-form fit (see :func:`fit_rtf`); returns self."""
+        T = fit_rtf(intensities, lights, ridge)
+        if T.shape != self.weight.shape:
+            raise ValueError(f"fit gives {tuple(T.shape)}, layer holds {tuple(self.weight.shape)}")
+        self.weight.copy_(T.to(self.weight.dtype))
+        return self
+
+    def forward(self, sh: Tensor) -> Tensor:  # noqa: D102
+        K = self.weight.shape[1]
+        if sh.shape[-1] != K:
+            raise ValueError(f"light must have {K} SH coefficients in its last dimension, got {tuple(sh.shape)}")
+        if sh.ndim == 1:
+            return self.weight @ sh
+        out = torch.einsum("jk,...ck->...jc", self.weight.to(sh.dtype), sh)
+        return out
+
+    def extra_repr(self) -> str:
+        return f"num_points={self.num_points}, degree={self.degree}"

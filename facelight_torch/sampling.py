@@ -1,0 +1,104 @@
+"""Reading pixel intensities at sample positions: bilinear sampling with a small footprint.
+
+Image values are floats in [0, 1] (uint8 / 255), linearised by the model's camera gamma where it has one.
+Points are pixel coordinates (x right, y down) with pixel centres at integer coordinates. Points outside the
+image, or non-finite, give NaN, which the estimator treats as missing.
+
+Example:
+    >>> img = np.zeros((192, 168), np.float32)
+    >>> sample_bilinear(img, np.array([[10.0, 20.5]]))
+    array([0.], dtype=float32)
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import Tensor
+
+__all__ = ["sample_bilinear", "sample_footprint", "sample_bilinear_torch", "FOOTPRINT"]
+
+#: offsets (in units of the footprint radius) of the taps averaged by :func:`sample_footprint`
+FOOTPRINT = np.array([[0.0, 0.0], [1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
+
+
+def sample_bilinear(image: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Bilinear samples of ``image`` at ``points``.
+
+    Args:
+        image: (H, W) or (H, W, C) float array.
+        points: (J, 2) pixel x, y.
+
+    Returns:
+        (J,) or (J, C) float32; NaN where a point is non-finite or outside [0, W-1] x [0, H-1].
+    """
+    img = np.asarray(image)
+    if img.ndim not in (2, 3):
+        raise ValueError(f"image must be (H, W) or (H, W, C), got {img.shape}")
+    pts = np.asarray(points, np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 2:
+        raise ValueError(f"points must be (J, 2), got {pts.shape}")
+    H, W = img.shape[:2]
+    x, y = pts[:, 0], pts[:, 1]
+    ok = np.isfinite(x) & np.isfinite(y) & (x >= 0) & (y >= 0) & (x <= W - 1) & (y <= H - 1)
+    xs = np.where(ok, x, 0.0)
+    ys = np.where(ok, y, 0.0)
+    x0 = np.minimum(xs.astype(np.int64), W - 2 if W > 1 else 0)
+    y0 = np.minimum(ys.astype(np.int64), H - 2 if H > 1 else 0)
+    fx, fy = xs - x0, ys - y0
+    x1 = np.minimum(x0 + 1, W - 1)
+    y1 = np.minimum(y0 + 1, H - 1)
+    if img.ndim == 3:
+        fx, fy = fx[:, None], fy[:, None]
+    v = (img[y0, x0] * (1 - fx) * (1 - fy) + img[y0, x1] * fx * (1 - fy)
+         + img[y1, x0] * (1 - fx) * fy + img[y1, x1] * fx * fy).astype(np.float32)
+    if not ok.all():
+        v[~ok] = np.nan
+    return v
+
+
+def sample_footprint(image: np.ndarray, points: np.ndarray, radius: float) -> np.ndarray:
+    """Mean of bilinear samples over a small cross-shaped footprint of ``radius`` pixels (noise reduction).
+
+    Same shapes as :func:`sample_bilinear`; a position is NaN if any of its taps is.
+    """
+    if radius <= 0:
+        return sample_bilinear(image, points)
+    pts = np.asarray(points, np.float64)
+    taps = (pts[None, :, :] + radius * FOOTPRINT[:, None, :]).reshape(-1, 2)
+    v = sample_bilinear(image, taps)
+    v = v.reshape((len(FOOTPRINT), pts.shape[0]) + v.shape[1:])
+    return v.mean(axis=0)
+
+
+def sample_bilinear_torch(image: Tensor, points: Tensor) -> tuple[Tensor, Tensor]:
+    """Differentiable, export-friendly bilinear sampling.
+
+    Args:
+        image: (C, H, W) float tensor.
+        points: (J, 2) pixel x, y.
+
+    Returns:
+        values (J, C) (zero where invalid) and valid (J,) bool (finite and inside the image).
+    """
+    if image.ndim != 3:
+        raise ValueError(f"image must be (C, H, W), got {tuple(image.shape)}")
+    if points.ndim != 2 or points.shape[-1] != 2:
+        raise ValueError(f"points must be (J, 2), got {tuple(points.shape)}")
+    C, H, W = image.shape
+    x, y = points[:, 0], points[:, 1]
+    valid = torch.isfinite(x) & torch.isfinite(y) & (x >= 0) & (y >= 0) & (x <= W - 1) & (y <= H - 1)
+    xs = torch.where(valid, x, torch.zeros_like(x))
+    ys = torch.where(valid, y, torch.zeros_like(y))
+    x0f = torch.clamp(torch.floor(xs), max=float(max(W - 2, 0)))
+    y0f = torch.clamp(torch.floor(ys), max=float(max(H - 2, 0)))
+    fx, fy = xs - x0f, ys - y0f
+    x0, y0 = x0f.long(), y0f.long()
+    x1 = torch.clamp(x0 + 1, max=W - 1)
+    y1 = torch.clamp(y0 + 1, max=H - 1)
+    flat = image.reshape(C, H * W)
+    def g(yy: Tensor, xx: Tensor) -> Tensor:
+        return flat[:, yy * W + xx].T  # (J, C)
+    v = (g(y0, x0) * ((1 - fx) * (1 - fy))[:, None] + g(y0, x1) * (fx * (1 - fy))[:, None]
+         + g(y1, x0) * ((1 - fx) * fy)[:, None] + g(y1, x1) * (fx * fy)[:, None])
+    v = torch.where(valid[:, None], v, torch.zeros_like(v))
+    return v, valid

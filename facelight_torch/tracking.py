@@ -1,0 +1,548 @@
+"""Head tracking: MediaPipe FaceMesh landmarks + 6-DoF head pose by PnP against a 468-point template in the SFM
+head frame (mm), so that the assets and the head proxy of :mod:`facelight_torch.assets` line up with the face.
+
+Frames and conventions
+----------------------
+* Head frame: the Surrey Face Model frame (mm; x = the face's left = image right for a frontal face, y = up,
+  z = out of the face).
+* Camera frame (as everywhere in facelight): x = image right, y = **up**, z = **toward the viewer**, so points in
+  front of the camera have z < 0 (the OpenGL / pyrender camera). OpenCV's camera (y down, z forward) is
+  ``F @ ours`` with ``F = diag(1, -1, -1)``; the PnP result ``(R_cv, t_cv)`` is converted as
+  ``R = F R_cv``, ``t = F t_cv`` (``F`` is its own inverse and a proper rotation, so ``R`` stays one).
+* ``TrackResult.rotation`` R and ``translation`` t map head to camera: ``X_cam = R @ X_head + t``.
+* Pinhole camera (:class:`Camera`): pixel ``u = cx + f * x / (-z)``, ``v = cy - f * y / (-z)`` (v = image row,
+  down), default ``f = max(W, H)`` and the principal point at the image centre.
+
+Template: ``facelight_torch/data/facemesh_template.npz`` holds ``points`` (468, 3) float32 (mm, head frame):
+the 468 FaceMesh landmarks projected onto the SFM mean face. It is made by :func:`build_template`
+(``python -m facelight_torch.tracking --build-template``): render the mean face with pyrender (EGL) from a few
+views, detect FaceMesh on each render, cast the ray through every landmark onto the mesh and take the per-landmark
+median of the hits over the views where the surface faces the camera.
+
+Example:
+    >>> tracker = HeadTracker()
+    >>> res = tracker.update(frame_bgr)             # TrackResult or None
+    >>> res.rotation, res.translation                # (3, 3) head -> camera, (3,) mm
+"""
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+
+from facelight_torch.errors import InputError, ModelFileError
+from facelight_torch.landmarks import NUM_LANDMARKS, FaceLandmarker, to_bgr
+
+__all__ = [
+    "Camera",
+    "TrackResult",
+    "HeadTracker",
+    "TEMPLATE_PATH",
+    "load_template",
+    "build_template",
+    "solve_pose",
+    "render_mean_face",
+    "pose_matrix",
+    "euler_angles",
+    "CV_FLIP",
+]
+
+TEMPLATE_PATH = Path(__file__).resolve().parent / "data" / "facemesh_template.npz"
+CV_FLIP = np.diag([1.0, -1.0, -1.0])  # ours <-> OpenCV camera axes
+
+
+@dataclass(frozen=True)
+class Camera:
+    """Pinhole camera in facelight's camera frame (see module doc).
+
+    Example:
+        >>> cam = Camera.for_frame(640, 480)         # f = 640, centre (320, 240)
+        >>> cam.project(np.array([[0., 0., -500.]]))  # -> [[320., 240.]]
+    """
+
+    width: int
+    height: int
+    focal: float
+    cx: float
+    cy: float
+
+    @staticmethod
+    def for_frame(width: int, height: int, focal: float | None = None) -> "Camera":
+        """Camera of a W x H frame, ``focal`` in pixels (default ``max(W, H)``), centred principal point."""
+        if width < 1 or height < 1:
+            raise InputError(f"frame size must be positive, got {width}x{height}")
+        f = float(max(width, height)) if focal is None else float(focal)
+        if not math.isfinite(f) or f <= 0:
+            raise InputError(f"focal length must be a positive number of pixels, got {focal!r}")
+        return Camera(int(width), int(height), f, width / 2.0, height / 2.0)
+
+    @property
+    def K(self) -> np.ndarray:
+        """(3, 3) OpenCV intrinsic matrix."""
+        return np.array([[self.focal, 0, self.cx], [0, self.focal, self.cy], [0, 0, 1.0]])
+
+    def project(self, points: np.ndarray) -> np.ndarray:
+        """Camera-frame points (N, 3) (z < 0 in front) -> pixels (N, 2)."""
+        p = np.asarray(points, np.float64)
+        zf = -p[:, 2]
+        return np.stack([self.cx + self.focal * p[:, 0] / zf, self.cy - self.focal * p[:, 1] / zf], axis=1)
+
+    def ray(self, pixels: np.ndarray) -> np.ndarray:
+        """Unit ray directions (N, 3) in the camera frame through pixels (N, 2)."""
+        px = np.asarray(pixels, np.float64)
+        d = np.stack([(px[:, 0] - self.cx) / self.focal, -(px[:, 1] - self.cy) / self.focal,
+                      -np.ones(len(px))], axis=1)
+        return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
+@dataclass
+class TrackResult:
+    """One tracked frame.
+
+    Attributes:
+        landmarks: (468, 2) float32 pixel x, y.
+        rotation: (3, 3) float64 head -> camera (camera frame y up, z toward the viewer).
+        translation: (3,) float64 mm, head origin in the camera frame.
+        reprojection_error_px: RMS distance between the landmarks and the projected template.
+        camera: the camera model used.
+    """
+
+    landmarks: np.ndarray
+    rotation: np.ndarray
+    translation: np.ndarray
+    reprojection_error_px: float
+    camera: Camera
+
+
+def pose_matrix(rotation: np.ndarray, translation: np.ndarray) -> np.ndarray:
+    """(4, 4) homogeneous head -> camera matrix."""
+    m = np.eye(4)
+    m[:3, :3] = rotation
+    m[:3, 3] = translation
+    return m
+
+
+def euler_angles(rotation: np.ndarray) -> np.ndarray:
+    """(yaw, pitch, roll) in degrees of a head -> camera rotation, ``R = Ry(yaw) @ Rx(pitch) @ Rz(roll)``.
+
+    Yaw > 0 turns the face toward image right (about camera y); pitch > 0 turns it down, chin toward the chest
+    (about camera x); roll about the viewing axis.
+    """
+    R = np.asarray(rotation, np.float64)
+    pitch = math.asin(float(np.clip(-R[1, 2], -1.0, 1.0)))
+    yaw = math.atan2(R[0, 2], R[2, 2])
+    roll = math.atan2(R[1, 0], R[1, 1])
+    return np.degrees([yaw, pitch, roll])
+
+
+def rotation_from_euler(yaw: float, pitch: float, roll: float = 0.0) -> np.ndarray:
+    """Inverse of :func:`euler_angles` (degrees) -> (3, 3)."""
+    y, p, r = np.radians([yaw, pitch, roll])
+    Ry = np.array([[math.cos(y), 0, math.sin(y)], [0, 1, 0], [-math.sin(y), 0, math.cos(y)]])
+    Rx = np.array([[1, 0, 0], [0, math.cos(p), -math.sin(p)], [0, math.sin(p), math.cos(p)]])
+    Rz = np.array([[math.cos(r), -math.sin(r), 0], [math.sin(r), math.cos(r), 0], [0, 0, 1]])
+    return Ry @ Rx @ Rz
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# template
+
+
+@lru_cache(maxsize=4)
+def _load_template_cached(path: str) -> np.ndarray:
+    p = Path(path)
+    if not p.is_file():
+        raise ModelFileError(f"{p}: FaceMesh template not found; regenerate it with "
+                             "`python -m facelight_torch.tracking --build-template` (needs the SFM)")
+    try:
+        with np.load(p, allow_pickle=False) as z:
+            pts = np.asarray(z["points"], np.float32)
+    except (OSError, ValueError, KeyError) as e:
+        raise ModelFileError(f"{p}: cannot read the FaceMesh template ({e}); regenerate it with "
+                             "`python -m facelight_torch.tracking --build-template`") from None
+    if pts.shape != (NUM_LANDMARKS, 3) or not np.all(np.isfinite(pts)):
+        raise ModelFileError(f"{p}: template must be ({NUM_LANDMARKS}, 3) finite points, got {pts.shape}")
+    pts.setflags(write=False)
+    return pts
+
+
+def load_template(path: str | os.PathLike | None = None) -> np.ndarray:
+    """The 468-point FaceMesh template (468, 3) float32 in the SFM head frame (mm), read-only."""
+    return _load_template_cached(str(Path(path) if path is not None else TEMPLATE_PATH))
+
+
+def render_mean_face(camera: Camera, rotation: np.ndarray, translation: np.ndarray,
+                     light_dir: np.ndarray = (0.3, 0.3, 1.0), vertices: np.ndarray | None = None,
+                     renderer=None) -> np.ndarray:
+    """Render the SFM mean face (skin-coloured, one directional light + ambient) at a pose; BGR uint8 (H, W, 3).
+
+    ``light_dir`` points toward the light in the camera frame. ``renderer`` may be a reused
+    ``pyrender.OffscreenRenderer`` of the camera's size. Needs EGL (set ``PYOPENGL_PLATFORM=egl``).
+
+    Example:
+        >>> img = render_mean_face(Camera.for_frame(480, 480), rotation_from_euler(20, 0), np.array([0, 0, -400.]))
+    """
+    os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+    import pyrender
+    import trimesh
+
+    from facelight_torch.facemodel import FaceModel
+
+    fm = FaceModel.load()
+    v = fm.mean if vertices is None else vertices
+    mesh = trimesh.Trimesh(v, fm.triangles, process=False)
+    mat = pyrender.MetallicRoughnessMaterial(baseColorFactor=[0.8, 0.62, 0.52, 1.0], metallicFactor=0.0,
+                                             roughnessFactor=0.9)
+    scene = pyrender.Scene(bg_color=[0.25, 0.25, 0.25, 1.0], ambient_light=[0.3, 0.3, 0.3])
+    scene.add(pyrender.Mesh.from_trimesh(mesh, material=mat, smooth=True), pose=pose_matrix(rotation, translation))
+    scene.add(pyrender.IntrinsicsCamera(camera.focal, camera.focal, camera.cx, camera.cy, znear=5.0, zfar=1e4))
+    ld = np.asarray(light_dir, np.float64)
+    ld = ld / np.linalg.norm(ld)
+    # a directional light shines along its node's -z: build a frame whose z axis is the light direction
+    z = ld
+    x = np.cross([0.0, 1.0, 0.0], z)
+    x = x / np.linalg.norm(x) if np.linalg.norm(x) > 1e-6 else np.array([1.0, 0.0, 0.0])
+    lp = np.eye(4)
+    lp[:3, :3] = np.stack([x, np.cross(z, x), z], axis=1)
+    scene.add(pyrender.DirectionalLight(color=np.ones(3), intensity=3.0), pose=lp)
+    own = renderer is None
+    r = pyrender.OffscreenRenderer(camera.width, camera.height) if own else renderer
+    try:
+        colour, _ = r.render(scene)
+    finally:
+        if own:
+            r.delete()
+    return np.ascontiguousarray(colour[:, :, ::-1])
+
+
+def build_template(out: str | os.PathLike | None = None, size: int = 720, distance: float = 420.0,
+                   views: tuple[tuple[float, float], ...] = ((0, 0), (-20, 0), (20, 0), (0, -12), (0, 12)),
+                   min_facing: float = 0.25, verbose: bool = True) -> np.ndarray:
+    """Make the FaceMesh template: (468, 3) float32 in the SFM head frame (mm); writes it atomically to ``out``
+    (default :data:`TEMPLATE_PATH`) as ``points`` plus metadata.
+
+    For each (yaw, pitch) view the mean face is rendered, FaceMesh (static mode) is run, and the camera ray
+    through every landmark is intersected with the mesh; a hit counts when the surface faces the camera
+    (``n . view >= min_facing``). The template point is the per-landmark median of the hits (in head
+    coordinates). Landmarks hit in no view (none so far) fall back to FaceMesh's own depth aligned to the hits
+    by a similarity transform.
+    """
+    import trimesh
+
+    from facelight_torch.atomic import atomic_path
+    from facelight_torch.facemodel import FaceModel
+
+    fm = FaceModel.load()
+    mesh = trimesh.Trimesh(fm.mean, fm.triangles, process=False)
+    cam = Camera.for_frame(size, size, focal=float(size) * 1.2)
+    hits = [[] for _ in range(NUM_LANDMARKS)]
+    mp_points = None
+    import pyrender
+
+    renderer = pyrender.OffscreenRenderer(size, size)
+    lm = FaceLandmarker(static_image_mode=True)
+    try:
+        for yaw, pitch in views:
+            R = rotation_from_euler(yaw, pitch)
+            t = np.array([0.0, 0.0, -distance]) - R @ np.array([0.0, 10.0, -40.0])  # look at the face's centre
+            img = render_mean_face(cam, R, t, light_dir=(0.0, 0.2, 1.0), renderer=renderer)
+            pts = lm.detect(img)
+            if pts is None:
+                if verbose:
+                    print(f"template: no face found in view yaw={yaw} pitch={pitch}")
+                continue
+            # rays in head coordinates: origin = camera centre, direction R^T d
+            d_cam = cam.ray(pts[:, :2])
+            origin = -R.T @ t
+            d_head = d_cam @ R  # (R^T d)^T
+            loc, ray_idx, tri_idx = mesh.ray.intersects_location(np.repeat(origin[None], len(d_head), 0), d_head,
+                                                                 multiple_hits=False)
+            n_face = mesh.face_normals[tri_idx]
+            facing = -(n_face * d_head[ray_idx]).sum(axis=1)
+            for p, i, fc in zip(loc, ray_idx, facing):
+                if fc >= min_facing:
+                    hits[i].append(p)
+            if yaw == 0 and pitch == 0:
+                mp_points = (pts.copy(), R, t)
+            if verbose:
+                print(f"template: view yaw={yaw:+.0f} pitch={pitch:+.0f}: {int((facing >= min_facing).sum())} "
+                      f"of {NUM_LANDMARKS} landmarks on the mesh")
+    finally:
+        lm.close()
+        renderer.delete()
+    have = np.array([len(h) > 0 for h in hits])
+    if have.sum() < 100:
+        raise ModelFileError(f"template: only {int(have.sum())} landmarks found on the mean face")
+    tpl = np.zeros((NUM_LANDMARKS, 3))
+    for i, h in enumerate(hits):
+        if h:
+            tpl[i] = np.median(np.asarray(h), axis=0)
+    if not have.all():
+        if mp_points is None:
+            raise ModelFileError("template: the frontal view found no face; cannot fill missing landmarks")
+        pts, R, t = mp_points
+        # FaceMesh's own 3D (x right, y down, z away in pixels) -> rough head coordinates by a similarity fit
+        src = np.stack([pts[:, 0], -pts[:, 1], -pts[:, 2]], axis=1).astype(np.float64)
+        s, Rs, ts = _similarity(src[have], tpl[have])
+        tpl[~have] = (s * src[~have] @ Rs.T) + ts
+    tpl = tpl.astype(np.float32)
+    target = Path(out) if out is not None else TEMPLATE_PATH
+    with atomic_path(target) as tmp:
+        np.savez_compressed(tmp, points=tpl, views=np.asarray(views, np.float32), hits=np.array(
+            [len(h) for h in hits], np.int16))
+    _load_template_cached.cache_clear()
+    if verbose:
+        print(f"template: wrote {target} ({int(have.sum())} ray-cast, {int((~have).sum())} filled)")
+    return tpl
+
+
+def _similarity(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+    """Umeyama: scale s, rotation R, translation t minimising |s R src + t - dst|^2 (points (N, 3))."""
+    ms, md = src.mean(0), dst.mean(0)
+    a, b = src - ms, dst - md
+    U, S, Vt = np.linalg.svd(b.T @ a / len(src))
+    D = np.eye(3)
+    D[2, 2] = np.sign(np.linalg.det(U @ Vt))
+    R = U @ D @ Vt
+    s = float(np.trace(np.diag(S) @ D) / (a ** 2).sum(axis=1).mean())
+    return s, R, md - s * R @ ms
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# pose
+
+
+def solve_pose(landmarks: np.ndarray, template: np.ndarray, camera: Camera,
+               guess: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray, float]:
+    """Head pose from 2D landmarks (N, 2) and template points (N, 3) (mm, head frame).
+
+    Uses ``cv2.SOLVEPNP_SQPNP`` (global, no guess needed) or, with ``guess`` = previous (rotation, translation)
+    in facelight's camera frame, ``SOLVEPNP_ITERATIVE`` refined from it (falls back to SQPNP if the result is
+    worse). Returns (rotation (3, 3), translation (3,), RMS reprojection error in pixels).
+    """
+    import cv2
+
+    obj = np.ascontiguousarray(template, np.float64).reshape(-1, 1, 3)
+    img = np.ascontiguousarray(landmarks[:, :2], np.float64).reshape(-1, 1, 2)
+    K = camera.K
+    dist = np.zeros(4)
+
+    def rms(rv, tv) -> float:
+        proj, _ = cv2.projectPoints(obj, rv, tv, K, dist)
+        return float(np.sqrt(((proj - img) ** 2).sum(axis=2).mean()))
+
+    best = None
+    if guess is not None:
+        Rg, tg = guess
+        rv0, _ = cv2.Rodrigues(CV_FLIP @ Rg)
+        tv0 = (CV_FLIP @ tg).reshape(3, 1)
+        ok, rv, tv = cv2.solvePnP(obj, img, K, dist, rvec=rv0.copy(), tvec=tv0.copy(), useExtrinsicGuess=True,
+                                  flags=cv2.SOLVEPNP_ITERATIVE)
+        if ok and tv[2, 0] > 0:
+            best = (rv, tv, rms(rv, tv))
+    if best is None or best[2] > 3.0 * max(1.0, 0.01 * max(camera.width, camera.height)):
+        ok, rv, tv = cv2.solvePnP(obj, img, K, dist, flags=cv2.SOLVEPNP_SQPNP)
+        if ok:
+            e = rms(rv, tv)
+            if best is None or e < best[2]:
+                best = (rv, tv, e)
+    if best is None:
+        raise InputError("solvePnP failed on the landmarks")
+    rv, tv, e = best
+    Rcv, _ = cv2.Rodrigues(rv)
+    return CV_FLIP @ Rcv, CV_FLIP @ tv.reshape(3), e
+
+
+def _slerp_rotation(R0: np.ndarray, R1: np.ndarray, alpha: float) -> np.ndarray:
+    """Rotation ``alpha`` of the way from R0 to R1 (geodesic)."""
+    import cv2
+
+    dR = R1 @ R0.T
+    rv, _ = cv2.Rodrigues(dR)
+    step, _ = cv2.Rodrigues(rv * alpha)
+    return step @ R0
+
+
+class HeadTracker:
+    """Track the head through a video: landmarks (FaceMesh in tracking mode) and pose (PnP with the previous pose).
+
+    Args:
+        focal: focal length in pixels (default ``max(W, H)`` of the first frame).
+        smoothing: 0 = none; in (0, 1) the weight of the previous pose in an exponential filter (rotation by
+            geodesic interpolation). Moves larger than ``snap_deg`` / ``snap_mm`` are taken at once (no lag).
+        min_detection_confidence, min_tracking_confidence: FaceMesh thresholds (low values keep side-lit faces).
+        template: (468, 3) template points (default :func:`load_template`).
+        landmarker: an existing :class:`FaceLandmarker` to use (its mode is then the caller's choice).
+
+    Example:
+        >>> with HeadTracker(smoothing=0.5) as tr:
+        ...     for frame in frames:
+        ...         res = tr.update(frame)
+    """
+
+    def __init__(self, focal: float | None = None, smoothing: float = 0.0, min_detection_confidence: float = 0.2,
+                 min_tracking_confidence: float = 0.01, template: np.ndarray | None = None,
+                 landmarker: FaceLandmarker | None = None, snap_deg: float = 8.0, snap_mm: float = 30.0) -> None:
+        if not 0.0 <= smoothing < 1.0:
+            raise InputError(f"smoothing must be in [0, 1), got {smoothing}")
+        self.focal = focal
+        self.smoothing = float(smoothing)
+        self.snap_deg, self.snap_mm = float(snap_deg), float(snap_mm)
+        self.template = np.asarray(template if template is not None else load_template(), np.float64)
+        if self.template.shape != (NUM_LANDMARKS, 3):
+            raise InputError(f"template must be ({NUM_LANDMARKS}, 3), got {self.template.shape}")
+        self._own_landmarker = landmarker is None
+        self.landmarker = landmarker or FaceLandmarker(static_image_mode=False,
+                                                       min_detection_confidence=min_detection_confidence,
+                                                       min_tracking_confidence=min_tracking_confidence)
+        self.camera: Camera | None = None
+        self._prev: tuple[np.ndarray, np.ndarray] | None = None
+        self._smooth: tuple[np.ndarray, np.ndarray] | None = None
+
+    def reset(self) -> None:
+        """Forget the previous pose (e.g. after a cut)."""
+        self._prev = None
+        self._smooth = None
+
+    def close(self) -> None:
+        if self._own_landmarker:
+            self.landmarker.close()
+
+    def __enter__(self) -> "HeadTracker":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def update(self, frame_bgr: np.ndarray) -> TrackResult | None:
+        """Track one frame (uint8 BGR or grey); ``None`` when no face is found (the filter is then reset)."""
+        img = to_bgr(frame_bgr)
+        h, w = img.shape[:2]
+        if self.camera is None or (self.camera.width, self.camera.height) != (w, h):
+            self.camera = Camera.for_frame(w, h, self.focal)
+            self.reset()
+        pts = self.landmarker.detect(img)
+        if pts is None:
+            self.reset()
+            return None
+        lm2 = pts[:, :2].astype(np.float32)
+        R, t, err = solve_pose(lm2, self.template, self.camera, guess=self._prev)
+        self._prev = (R, t)
+        if self.smoothing > 0 and self._smooth is not None:
+            R0, t0 = self._smooth
+            ang = math.degrees(math.acos(float(np.clip((np.trace(R @ R0.T) - 1) / 2, -1, 1))))
+            if ang < self.snap_deg and np.linalg.norm(t - t0) < self.snap_mm:
+                a = 1.0 - self.smoothing
+                R = _slerp_rotation(R0, R, a)
+                t = t0 + a * (t - t0)
+        self._smooth = (R, t)
+        return TrackResult(lm2, R, t, err, self.camera)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# command line: build the template, measure
+
+
+def _measure_yale(folder: Path, subjects: int = 3, verbose: bool = True) -> dict:
+    """Track every image of a few Yale B subjects (still head, changing light) as a video; jitter = std of the
+    pose angles per subject."""
+    import cv2
+
+    out = {}
+    subs = sorted(p for p in folder.glob("yaleB*") if p.is_dir())[:subjects]
+    for s in subs:
+        files = sorted(s.glob("*.pgm"))
+        angles, trans, errs, missed = [], [], [], 0
+        with HeadTracker() as tr:
+            for f in files:
+                img = cv2.imread(str(f), cv2.IMREAD_GRAYSCALE)
+                if img is None:
+                    continue
+                res = tr.update(img)
+                if res is None:
+                    missed += 1
+                    continue
+                angles.append(euler_angles(res.rotation))
+                trans.append(res.translation)
+                errs.append(res.reprojection_error_px)
+        a = np.asarray(angles)
+        out[s.name] = dict(frames=len(files), tracked=len(a), missed=missed,
+                           mean_angles=a.mean(0) if len(a) else None, std_angles=a.std(0) if len(a) else None,
+                           std_t=np.asarray(trans).std(0) if len(a) else None, rms=float(np.mean(errs)) if errs else None)
+        if verbose and len(a):
+            print(f"{s.name}: tracked {len(a)}/{len(files)}; mean yaw/pitch/roll {np.round(a.mean(0), 1)} deg; "
+                  f"std {np.round(a.std(0), 2)} deg; std t {np.round(np.asarray(trans).std(0), 1)} mm; "
+                  f"mean RMS reprojection {np.mean(errs):.2f} px")
+    return out
+
+
+def _measure_rendered(poses=((0, 0), (20, 0), (-20, 0), (0, 15), (0, -15), (30, 10), (-35, -5)),
+                      size: int = 480, repeats: int = 5, verbose: bool = True) -> np.ndarray:
+    """Track renders of the SFM mean face at known poses; returns (P, 3) angle errors (deg) and prints jitter
+    over ``repeats`` identical frames."""
+    os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+    import time
+
+    import pyrender
+
+    cam = Camera.for_frame(size, size)
+    r = pyrender.OffscreenRenderer(size, size)
+    errs = []
+    try:
+        for yaw, pitch in poses:
+            R = rotation_from_euler(yaw, pitch)
+            t = np.array([0.0, -10.0, -520.0])
+            img = render_mean_face(cam, R, t, renderer=r)
+            with HeadTracker() as tr:
+                got, ts = [], []
+                for _ in range(repeats):
+                    t0 = time.perf_counter()
+                    res = tr.update(img)
+                    ts.append(time.perf_counter() - t0)
+                    if res is not None:
+                        got.append((euler_angles(res.rotation), res.translation, res.reprojection_error_px))
+            if not got:
+                if verbose:
+                    print(f"render yaw={yaw:+} pitch={pitch:+}: no face")
+                errs.append([np.nan] * 3)
+                continue
+            ang = np.array([g[0] for g in got])
+            e = ang.mean(0) - np.array([yaw, pitch, 0.0])
+            errs.append(e)
+            if verbose:
+                print(f"render yaw={yaw:+3} pitch={pitch:+3}: est {np.round(ang.mean(0), 1)} err {np.round(e, 1)} deg, "
+                      f"t {np.round(got[-1][1], 0)} (true {t}), rms {got[-1][2]:.2f} px, jitter std "
+                      f"{np.round(ang.std(0), 3)} deg over {len(got)} frames, {1000 * np.median(ts[1:]):.1f} ms/frame")
+    finally:
+        r.delete()
+    return np.asarray(errs)
+
+
+def _main(argv: list[str] | None = None) -> int:
+    import argparse
+
+    from facelight_torch.config import shared_dir
+
+    p = argparse.ArgumentParser(prog="python -m facelight_torch.tracking", description=__doc__.splitlines()[0])
+    p.add_argument("--build-template", action="store_true", help=f"regenerate {TEMPLATE_PATH.name}")
+    p.add_argument("--measure", action="store_true", help="pose error on renders and jitter on Yale B stills")
+    p.add_argument("--subjects", type=int, default=3)
+    a = p.parse_args(argv)
+    if a.build_template:
+        build_template()
+    if a.measure:
+        _measure_rendered()
+        _measure_yale(shared_dir() / "data" / "CroppedYale", a.subjects)
+    if not (a.build_template or a.measure):
+        p.print_help()
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+    os.environ.setdefault("GLOG_minloglevel", "2")
+    raise SystemExit(_main())

@@ -1,0 +1,218 @@
+"""Loader for the Cropped Extended Yale Face Database B.
+
+Layout: ``ROOT/yaleBNN/yaleBNN_P00A+050E-20.pgm`` = light azimuth +50, elevation -20 degrees (positive azimuth:
+light on the subject's right = the image's left; positive elevation: above). Images are 168x192 grey, aligned by
+the eyes. The loader copes with the distribution's quirks: missing files, unreadable/truncated/empty files
+(skipped and reported by name), ``*_Ambient.pgm`` frames (not labelled with a light; some are 640x480 uncropped:
+skipped), images of another size (skipped). Black images (the flash did not fire) are loaded; the estimator flags
+them as unusable.
+
+Licence of the data: free for research use (Georghiades, Belhumeur, Kriegman, PAMI 2001; Lee, Ho, Kriegman,
+PAMI 2005).
+
+Example:
+    >>> ds = load_yale("../shared/data/CroppedYale", subjects=["yaleB01"])
+    >>> ds.images[0].direction        # camera-frame unit light direction, (3,)
+"""
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from facelight_torch.errors import InputError
+
+__all__ = ["YaleImage", "YaleSet", "load_yale", "read_grey", "yale_direction", "detect_landmarks", "subject_landmarks",
+           "YALE_SIZE", "NAME_RE"]
+
+YALE_SIZE = (192, 168)  # (H, W)
+NAME_RE = re.compile(r"^(yaleB\d\d)_P00A([+-]\d{3})E([+-]\d{2})\.pgm$")
+_SUBJECT_RE = re.compile(r"^yaleB\d\d$")
+
+
+def yale_direction(azimuth_deg: float, elevation_deg: float) -> np.ndarray:
+    """Camera-frame direction toward the light: ``(-sin A cos E, sin E, cos A cos E)``, (3,) float64."""
+    a, e = np.deg2rad(azimuth_deg), np.deg2rad(elevation_deg)
+    return np.array([-np.sin(a) * np.cos(e), np.sin(e), np.cos(a) * np.cos(e)])
+
+
+def read_grey(path: str | Path) -> np.ndarray:
+    """Read an image file as uint8 grey (H, W); raises :class:`InputError` naming the file if it is unusable."""
+    import cv2
+
+    p = Path(path)
+    try:
+        data = p.read_bytes()
+    except OSError as e:
+        raise InputError(f"{p}: cannot read: {e.strerror or e}") from None
+    if not data:
+        raise InputError(f"{p}: empty file")
+    # PGM: check the payload length ourselves, OpenCV decodes a truncated P5 file silently padded or not at all
+    if data[:2] == b"P5":
+        m = re.match(rb"P5\s+(?:#[^\n]*\n\s*)*(\d+)\s+(?:#[^\n]*\n\s*)*(\d+)\s+(?:#[^\n]*\n\s*)*(\d+)\s", data)
+        if not m:
+            raise InputError(f"{p}: corrupt PGM header")
+        w, h, maxval = int(m.group(1)), int(m.group(2)), int(m.group(3))
+        need = w * h * (2 if maxval > 255 else 1)
+        if len(data) - m.end() < need:
+            raise InputError(f"{p}: truncated PGM ({len(data) - m.end()} of {need} pixel bytes)")
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise InputError(f"{p}: not a readable image")
+    if img.dtype == np.uint16:
+        img = (img >> 8).astype(np.uint8)
+    if img.ndim == 3:
+        img = cv2.cvtColor(img[:, :, :3], cv2.COLOR_BGR2GRAY)
+    if img.dtype != np.uint8:
+        raise InputError(f"{p}: unsupported pixel type {img.dtype}")
+    return img
+
+
+@dataclass
+class YaleImage:
+    """One labelled image: subject, light angles and direction, pixels."""
+
+    path: Path
+    subject: str
+    azimuth: float
+    elevation: float
+    image: np.ndarray
+
+    @property
+    def direction(self) -> np.ndarray:
+        return yale_direction(self.azimuth, self.elevation)
+
+
+@dataclass
+class YaleSet:
+    """Images found and files skipped (path, reason)."""
+
+    root: Path
+    images: list[YaleImage] = field(default_factory=list)
+    skipped: list[tuple[Path, str]] = field(default_factory=list)
+    ignored: list[Path] = field(default_factory=list)  # ambient frames and other unlabelled files
+
+    @property
+    def n_found(self) -> int:
+        """All labelled image files found (usable or not)."""
+        return len(self.images) + len(self.skipped)
+
+    def subjects(self) -> list[str]:
+        return sorted({im.subject for im in self.images})
+
+    def by_subject(self) -> dict[str, list[YaleImage]]:
+        out: dict[str, list[YaleImage]] = {}
+        for im in self.images:
+            out.setdefault(im.subject, []).append(im)
+        return out
+
+
+def load_yale(root: str | Path, subjects: list[str] | None = None) -> YaleSet:
+    """Scan ``root`` (the ``CroppedYale`` folder) and read all labelled images.
+
+    Args:
+        root: folder with ``yaleBNN`` sub-folders.
+        subjects: names to keep (e.g. ``["yaleB01", "yaleB02"]``); ``None`` keeps all.
+
+    Raises:
+        InputError: ``root`` is not a folder, a requested subject is missing, or no labelled image was found.
+    """
+    r = Path(root)
+    if not r.is_dir():
+        raise InputError(f"{r}: Yale B folder not found")
+    folders = sorted(p for p in r.iterdir() if p.is_dir() and _SUBJECT_RE.match(p.name))
+    if subjects is not None:
+        bad = [s for s in subjects if not _SUBJECT_RE.match(s)]
+        if bad:
+            raise InputError(f"subject names must look like yaleB01, got {bad}")
+        have = {p.name for p in folders}
+        missing = [s for s in subjects if s not in have]
+        if missing:
+            raise InputError(f"{r}: subjects not found: {', '.join(missing)}")
+        folders = [p for p in folders if p.name in set(subjects)]
+    ds = YaleSet(r)
+    for folder in folders:
+        for f in sorted(folder.iterdir()):
+            m = NAME_RE.match(f.name)
+            if not m or m.group(1) != folder.name:
+                if f.suffix.lower() == ".pgm":
+                    ds.ignored.append(f)
+                continue
+            try:
+                img = read_grey(f)
+            except InputError as e:
+                ds.skipped.append((f, str(e)))
+                continue
+            if img.shape != YALE_SIZE:
+                ds.skipped.append((f, f"{f}: size {img.shape[1]}x{img.shape[0]}, expected 168x192"))
+                continue
+            ds.images.append(YaleImage(f, m.group(1), float(m.group(2)), float(m.group(3)), img))
+    if not ds.images:
+        raise InputError(f"{r}: no usable labelled Yale B image found ({len(ds.skipped)} unreadable)")
+    return ds
+
+
+def _cache_dir() -> Path:
+    import os
+
+    return Path(os.environ.get("FACELIGHT_CACHE", Path.home() / ".cache" / "facelight")) / "landmarks"
+
+
+def detect_landmarks(ds: YaleSet, cache: bool = True, progress: bool = False) -> np.ndarray:
+    """FaceMesh landmarks of every image in ``ds``, (N, 468, 3) float32, NaN rows where no face was found.
+
+    Results are cached on disk by image content (``$FACELIGHT_CACHE/landmarks``, default ``~/.cache/facelight``).
+    """
+    import hashlib
+
+    from facelight_torch.landmarks import FaceLandmarker
+
+    keys = [hashlib.sha1(im.image.tobytes()).hexdigest() for im in ds.images]
+    cdir = _cache_dir()
+    out = np.full((len(ds.images), 468, 3), np.nan, np.float32)
+    todo = []
+    for i, k in enumerate(keys):
+        f = cdir / f"{k}.npy"
+        if cache and f.is_file():
+            try:
+                out[i] = np.load(f)
+                continue
+            except (OSError, ValueError):
+                pass
+        todo.append(i)
+    if todo:
+        from tqdm import tqdm
+
+        with FaceLandmarker(static_image_mode=True) as lm:
+            for i in tqdm(todo, desc="landmarks", disable=not progress, unit="img"):
+                p = lm.detect(ds.images[i].image)
+                if p is not None:
+                    out[i] = p
+                if cache:
+                    from facelight_torch.atomic import atomic_path
+
+                    try:
+                        cdir.mkdir(parents=True, exist_ok=True)
+                        with atomic_path(cdir / f"{keys[i]}.npy") as tmp:
+                            np.save(tmp, out[i])
+                    except OSError:
+                        pass
+    return out
+
+
+def subject_landmarks(ds: YaleSet, per_image: np.ndarray) -> np.ndarray:
+    """Per-image landmarks replaced by the median over the same subject's detections, (N, 468, 3).
+
+    Yale B images of one subject share the pose (a tracked still head); the median is robust to the odd bad
+    detection under harsh light. Subjects without any detection keep NaN.
+    """
+    out = np.full_like(per_image, np.nan)
+    subj = np.array([im.subject for im in ds.images])
+    for s in np.unique(subj):
+        idx = np.flatnonzero(subj == s)
+        good = idx[np.isfinite(per_image[idx, 0, 0])]
+        if len(good):
+            out[idx] = np.median(per_image[good], axis=0)
+    return out

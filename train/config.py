@@ -1,0 +1,89 @@
+"""Typed training configuration (``facelight train --config configs/NAME.yaml``).
+
+Example (``configs/yale.yaml``)::
+
+    name: yale
+    data: {source: yale}
+    positions: {frame: landmarks, spacing: 0.05, num_points: 300, footprint: 0.03}
+    fit: {degree: 4, ridge: 0.001}
+    estimator: {solver: single}
+    cv: {folds: 4}
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal, Optional
+
+from facelight_torch.estimator import EstimatorSettings
+
+__all__ = ["TrainConfig", "DataConfig", "PositionsConfig", "FitConfig", "CVConfig", "RefineConfig"]
+
+
+@dataclass
+class DataConfig:
+    source: Literal["yale", "synthetic"] = "yale"
+    yale_dir: Optional[Path] = None  # default: $FACELIGHT_SHARED/data/CroppedYale
+    subjects: Optional[list[str]] = None  # default: all
+    synthetic_dir: Optional[Path] = None  # a render-faces output folder
+    landmarks: Literal["subject", "image"] = "subject"
+    synthetic_landmarks: Literal["detected", "projected"] = "projected"
+
+
+@dataclass
+class PositionsConfig:
+    frame: Literal["landmarks", "eyes"] = "landmarks"
+    spacing: float = 0.05  # dense grid step, eye distances
+    num_points: int = 300  # J kept by reliability
+    footprint: float = 0.03  # sampling radius, eye distances
+
+    def validate(self) -> None:
+        if not 0.005 <= self.spacing <= 0.5:
+            raise ValueError(f"positions.spacing must be in [0.005, 0.5], got {self.spacing}")
+        if self.num_points < 16:
+            raise ValueError(f"positions.num_points must be >= 16, got {self.num_points}")
+        if not 0 <= self.footprint <= 0.2:
+            raise ValueError(f"positions.footprint must be in [0, 0.2], got {self.footprint}")
+
+
+@dataclass
+class FitConfig:
+    degree: int = 4
+    ridge: float = 1e-3
+    black_level: float = 0.035
+
+    def validate(self) -> None:
+        if not 1 <= self.degree <= 4:
+            raise ValueError(f"fit.degree must be 1..4, got {self.degree}")
+        if self.ridge < 0:
+            raise ValueError(f"fit.ridge must be >= 0, got {self.ridge}")
+
+
+@dataclass
+class CVConfig:
+    folds: int = 0  # subject-disjoint folds; 0 = no cross-validation
+
+    def validate(self) -> None:
+        if self.folds < 0 or self.folds == 1:
+            raise ValueError(f"cv.folds must be 0 or >= 2, got {self.folds}")
+
+
+@dataclass
+class RefineConfig:
+    enabled: bool = False
+    steps: int = 200
+    lr: float = 1e-3
+    anchor: float = 1.0
+    unlabeled_weight: float = 0.0
+
+
+@dataclass
+class TrainConfig:
+    name: str = "model"
+    data: DataConfig = field(default_factory=DataConfig)
+    positions: PositionsConfig = field(default_factory=PositionsConfig)
+    fit: FitConfig = field(default_factory=FitConfig)
+    estimator: EstimatorSettings = field(default_factory=EstimatorSettings)
+    cv: CVConfig = field(default_factory=CVConfig)
+    refine: RefineConfig = field(default_factory=RefineConfig)
+    seed: int = 0

@@ -1,0 +1,203 @@
+"""Fitting a facelight model from observations: faces under known lights.
+
+An :class:`Observations` set holds, per image, the raw intensities at a dense set of candidate positions, the
+light's SH, the person and whether the image is the person's frontally lit one. :func:`fit_model` chooses
+the J most reliable positions, fits the RTF matrix in closed form and calibrates the estimator's noise level.
+The same code serves Yale B (real photographs) and the synthetic renders.
+
+Example:
+    >>> obs = yale_observations(ds, landmarks, dense_positions, footprint=0.03)
+    >>> model = fit_model(obs, dense_positions, FitOptions(num_points=300))
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from facelight_torch.estimator import EstimatorSettings, LightEstimator
+from facelight_torch.model import FaceLightModel, image_to_float
+from facelight_torch.positions import SamplePositions, canonicalise, eye_centres
+from facelight_torch.rtf import fit_rtf, person_albedo, position_reliability, select_positions
+from facelight_torch.sampling import sample_footprint
+from facelight_torch.sh import sh_basis
+
+__all__ = ["Observations", "FitOptions", "yale_observations", "fit_model", "canonical_landmarks",
+           "dense_positions", "angle_deg", "evaluate_observations", "usable_mask", "normalised"]
+
+
+@dataclass
+class Observations:
+    """Training/evaluation data at candidate positions.
+
+    Attributes:
+        intensities: (N, J) raw luminance in [0, 1] (NaN = missing).
+        lights: (N, K) light SH (luminance).
+        person: (N,) person labels.
+        frontal: (N,) bool, the person's frontally lit image.
+        directions: (N, 3) dominant true light direction (for evaluation).
+        names: (N,) file names or ids.
+    """
+
+    intensities: np.ndarray
+    lights: np.ndarray
+    person: np.ndarray
+    frontal: np.ndarray
+    directions: np.ndarray
+    names: list[str] = field(default_factory=list)
+
+    def subset(self, idx: np.ndarray) -> "Observations":
+        return Observations(self.intensities[idx], self.lights[idx], self.person[idx], self.frontal[idx],
+                            self.directions[idx], [self.names[i] for i in np.arange(len(self.person))[idx]])
+
+    def columns(self, cols: np.ndarray) -> "Observations":
+        return Observations(self.intensities[:, cols], self.lights, self.person, self.frontal, self.directions,
+                            self.names)
+
+
+@dataclass
+class FitOptions:
+    num_points: int = 300
+    degree: int = 2
+    ridge_fit: float = 1e-3
+    black_level: float = 0.035
+    settings: EstimatorSettings = field(default_factory=EstimatorSettings)
+    calibrate_noise: bool = True
+
+
+def angle_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Angle in degrees between unit vectors (..., 3)."""
+    c = np.clip((np.asarray(a) * np.asarray(b)).sum(-1), -1.0, 1.0)
+    return np.degrees(np.arccos(c))
+
+
+def canonical_landmarks(landmarks: np.ndarray) -> np.ndarray:
+    """Mean eye-frame landmark layout (468, 2) over faces (N, 468, >=2); NaN faces are ignored."""
+    lm = np.asarray(landmarks)
+    good = np.isfinite(lm[:, :, :2]).all((1, 2))
+    if not good.any():
+        raise ValueError("no face with landmarks to build the canonical layout from")
+    return canonicalise(lm[good]).mean(0)
+
+
+def dense_positions(landmarks: np.ndarray, spacing: float = 0.05, frame: str = "landmarks") -> SamplePositions:
+    """Dense candidate positions over skin from the mean layout of ``landmarks`` (N, 468, >=2)."""
+    return SamplePositions.dense(canonical_landmarks(landmarks), spacing=spacing, frame=frame)  # type: ignore[arg-type]
+
+
+def _sample_all(images, landmarks: np.ndarray, positions: SamplePositions, footprint: float,
+                gamma: float = 1.0) -> np.ndarray:
+    N = len(images)
+    out = np.full((N, len(positions)), np.nan, np.float32)
+    pts_all = positions.points(np.nan_to_num(landmarks[:, :, :2], nan=-1e6))
+    for i in range(N):
+        lm = landmarks[i]
+        if not np.isfinite(lm[:, :2]).all():
+            continue
+        r, l = eye_centres(lm[:, :2])
+        radius = footprint * float(np.linalg.norm(l - r))
+        img = image_to_float(images[i], gamma)
+        if img.ndim == 3:
+            img = img @ np.array([0.0722, 0.7152, 0.2126], np.float32)
+        out[i] = sample_footprint(img, pts_all[i], radius)
+    return out
+
+
+def yale_observations(ds, landmarks: np.ndarray, positions: SamplePositions, footprint: float = 0.03,
+                      degree: int = 2) -> Observations:
+    """Observations from a :class:`~facelight_torch.yale.YaleSet` with per-image landmarks (N, 468, 3)."""
+    import torch
+
+    I = _sample_all([im.image for im in ds.images], landmarks, positions, footprint)
+    dirs = np.stack([im.direction for im in ds.images])
+    Y = sh_basis(torch.from_numpy(dirs), degree).numpy()
+    person = np.array([im.subject for im in ds.images])
+    frontal = np.array([im.azimuth == 0 and im.elevation == 0 for im in ds.images])
+    return Observations(I, Y, person, frontal, dirs, [im.path.name for im in ds.images])
+
+
+def usable_mask(obs: Observations, black_level: float) -> np.ndarray:
+    """Images that are not black and have enough observed positions, (N,) bool."""
+    I = obs.intensities
+    finite = np.isfinite(I)
+    frac = finite.mean(1)
+    p98 = np.nanpercentile(np.where(finite, I, 0.0), 98, axis=1)
+    return (frac > 0.5) & (p98 >= black_level)
+
+
+def normalised(obs: Observations, black_level: float) -> tuple[np.ndarray, np.ndarray]:
+    """Intensities divided by the per-person albedo factor, and the usable-image mask."""
+    ok = usable_mask(obs, black_level)
+    In = np.full_like(obs.intensities, np.nan, dtype=np.float64)
+    for p in np.unique(obs.person):
+        idx = np.flatnonzero((obs.person == p) & ok)
+        if not len(idx):
+            continue
+        fr = idx[obs.frontal[idx]]
+        a = person_albedo(obs.intensities[idx], obs.intensities[fr[0]] if len(fr) else None)
+        if a > 0:
+            In[idx] = obs.intensities[idx] / a
+    ok &= np.isfinite(In).any(1)
+    return In, ok
+
+
+def fit_model(obs: Observations, positions: SamplePositions, opts: FitOptions,
+              meta: dict | None = None, footprint: float = 0.03, gamma: float = 1.0) -> FaceLightModel:
+    """Select positions, fit T in closed form, calibrate the estimator; returns a model.
+
+    ``obs`` must hold the dense ``positions``' intensities (same column order).
+    """
+    if obs.intensities.shape[1] != len(positions):
+        raise ValueError(f"observations have {obs.intensities.shape[1]} positions, candidates {len(positions)}")
+    K = (opts.degree + 1) ** 2
+    Y = obs.lights[:, :K]
+    In, ok = normalised(obs, opts.black_level)
+    # positions observed in too few images cannot be fitted: drop them first
+    seen = np.isfinite(In[ok]).sum(0) >= max(3 * K, 10)
+    cand = np.flatnonzero(seen)
+    T_dense = fit_rtf(In[ok][:, cand], Y[ok], ridge=opts.ridge_fit)
+    score = position_reliability(T_dense, In[ok][:, cand], Y[ok])
+    keep = cand[select_positions(score, opts.num_points)]
+    T = fit_rtf(In[ok][:, keep], Y[ok], ridge=opts.ridge_fit).numpy()
+    pos = positions.subset(keep)
+    settings = EstimatorSettings(**asdict(opts.settings))
+    settings.black_level = opts.black_level
+    if opts.calibrate_noise:
+        # noise level: residual RMS of the true light explaining each training image (median-normalised)
+        Ik = obs.intensities[ok][:, keep].astype(np.float64)
+        pred = Y[ok] @ T.T
+        rms = []
+        for i in range(len(Ik)):
+            v = np.isfinite(Ik[i])
+            if v.sum() < K:
+                continue
+            y = Ik[i, v] / np.median(Ik[i, v])
+            p = pred[i, v]
+            s = (p @ y) / max(p @ p, 1e-12)  # best scale: the image's unknown albedo/exposure
+            rms.append(math.sqrt(np.mean((s * p - y) ** 2)))
+        if rms:
+            settings.noise_sigma = float(max(np.median(rms), 1e-3))
+    settings.validate()
+    m = dict(meta or {})
+    m["columns"] = [int(k) for k in keep]
+    m.setdefault("training_images", int(ok.sum()))
+    m.setdefault("training_persons", sorted(map(str, np.unique(obs.person[ok]))))
+    return FaceLightModel(pos, T, settings, gamma, footprint, m)
+
+
+def evaluate_observations(model: FaceLightModel, obs: Observations, cols: np.ndarray | None = None) -> dict:
+    """Run ``model``'s estimator on pre-sampled observations (columns = the model's positions)."""
+    est = model.estimator
+    I = obs.intensities if cols is None else obs.intensities[:, cols]
+    ang = np.full(len(I), np.nan)
+    flagged = np.zeros(len(I), bool)
+    models = []
+    for i in range(len(I)):
+        r = est.estimate(I[i])
+        models.append(r.model)
+        if not r.usable:
+            flagged[i] = True
+            continue
+        ang[i] = float(angle_deg(r.direction, obs.directions[i]))
+    return {"angle": ang, "flagged": flagged, "models": models}
