@@ -49,10 +49,19 @@ __all__ = [
     "pose_matrix",
     "euler_angles",
     "CV_FLIP",
+    "FACE_OVAL",
+    "PNP_LANDMARKS",
+    "rotation_from_euler",
 ]
 
 TEMPLATE_PATH = Path(__file__).resolve().parent / "data" / "facemesh_template.npz"
 CV_FLIP = np.diag([1.0, -1.0, -1.0])  # ours <-> OpenCV camera axes
+# FaceMesh's face-oval landmarks (mediapipe FACEMESH_FACE_OVAL): they sit on the silhouette, which moves over
+# the face with the view, so they are left out of the PnP by default (on renders of the mean face they have
+# 7 px mean residual against 1.1 px for the rest).
+FACE_OVAL = (10, 21, 54, 58, 67, 93, 103, 109, 127, 132, 136, 148, 149, 150, 152, 162, 172, 176, 234, 251, 284,
+             288, 297, 323, 332, 338, 356, 361, 365, 377, 378, 379, 389, 397, 400, 454)
+PNP_LANDMARKS = np.setdiff1d(np.arange(NUM_LANDMARKS), FACE_OVAL)
 
 
 @dataclass(frozen=True)
@@ -294,6 +303,7 @@ def build_template(out: str | os.PathLike | None = None, size: int = 720, distan
     with atomic_path(target) as tmp:
         np.savez_compressed(tmp, points=tpl, views=np.asarray(views, np.float32), hits=np.array(
             [len(h) for h in hits], np.int16))
+        os.chmod(tmp, 0o644)  # mkstemp makes 0600 files; the template is package data
     _load_template_cached.cache_clear()
     if verbose:
         print(f"template: wrote {target} ({int(have.sum())} ray-cast, {int((~have).sum())} filled)")
@@ -377,6 +387,8 @@ class HeadTracker:
         min_detection_confidence, min_tracking_confidence: FaceMesh thresholds (low values keep side-lit faces).
         template: (468, 3) template points (default :func:`load_template`).
         landmarker: an existing :class:`FaceLandmarker` to use (its mode is then the caller's choice).
+        pnp_landmarks: indices of the landmarks used for the pose (default :data:`PNP_LANDMARKS`: all but the
+            face oval).
 
     Example:
         >>> with HeadTracker(smoothing=0.5) as tr:
@@ -386,7 +398,8 @@ class HeadTracker:
 
     def __init__(self, focal: float | None = None, smoothing: float = 0.0, min_detection_confidence: float = 0.2,
                  min_tracking_confidence: float = 0.01, template: np.ndarray | None = None,
-                 landmarker: FaceLandmarker | None = None, snap_deg: float = 8.0, snap_mm: float = 30.0) -> None:
+                 landmarker: FaceLandmarker | None = None, snap_deg: float = 8.0, snap_mm: float = 30.0,
+                 pnp_landmarks: np.ndarray | None = None) -> None:
         if not 0.0 <= smoothing < 1.0:
             raise InputError(f"smoothing must be in [0, 1), got {smoothing}")
         self.focal = focal
@@ -395,6 +408,11 @@ class HeadTracker:
         self.template = np.asarray(template if template is not None else load_template(), np.float64)
         if self.template.shape != (NUM_LANDMARKS, 3):
             raise InputError(f"template must be ({NUM_LANDMARKS}, 3), got {self.template.shape}")
+        idx = PNP_LANDMARKS if pnp_landmarks is None else np.asarray(pnp_landmarks, np.int64)
+        if idx.ndim != 1 or len(idx) < 6 or idx.min() < 0 or idx.max() >= NUM_LANDMARKS:
+            raise InputError(f"pnp_landmarks must be >= 6 indices in 0..{NUM_LANDMARKS - 1}")
+        self.pnp_landmarks = idx
+        self._obj = np.ascontiguousarray(self.template[idx])
         self._own_landmarker = landmarker is None
         self.landmarker = landmarker or FaceLandmarker(static_image_mode=False,
                                                        min_detection_confidence=min_detection_confidence,
@@ -430,7 +448,7 @@ class HeadTracker:
             self.reset()
             return None
         lm2 = pts[:, :2].astype(np.float32)
-        R, t, err = solve_pose(lm2, self.template, self.camera, guess=self._prev)
+        R, t, err = solve_pose(lm2[self.pnp_landmarks], self._obj, self.camera, guess=self._prev)
         self._prev = (R, t)
         if self.smoothing > 0 and self._smooth is not None:
             R0, t0 = self._smooth
@@ -447,9 +465,10 @@ class HeadTracker:
 # command line: build the template, measure
 
 
-def _measure_yale(folder: Path, subjects: int = 3, verbose: bool = True) -> dict:
+def _measure_yale(folder: Path, subjects: int = 3, focal: float = 1000.0, verbose: bool = True) -> dict:
     """Track every image of a few Yale B subjects (still head, changing light) as a video; jitter = std of the
-    pose angles per subject."""
+    pose angles per subject. The crops (168 x 192) come from 640 x 480 frames of a long lens, so the default
+    ``f = max(W, H)`` would be far too short: ``focal`` = 1000 px (RMS reprojection flattens out above ~800)."""
     import cv2
 
     out = {}
@@ -457,7 +476,7 @@ def _measure_yale(folder: Path, subjects: int = 3, verbose: bool = True) -> dict
     for s in subs:
         files = sorted(s.glob("*.pgm"))
         angles, trans, errs, missed = [], [], [], 0
-        with HeadTracker() as tr:
+        with HeadTracker(focal=focal) as tr:
             for f in files:
                 img = cv2.imread(str(f), cv2.IMREAD_GRAYSCALE)
                 if img is None:
@@ -481,7 +500,7 @@ def _measure_yale(folder: Path, subjects: int = 3, verbose: bool = True) -> dict
 
 
 def _measure_rendered(poses=((0, 0), (20, 0), (-20, 0), (0, 15), (0, -15), (30, 10), (-35, -5)),
-                      size: int = 480, repeats: int = 5, verbose: bool = True) -> np.ndarray:
+                      size: int = 480, repeats: int = 10, verbose: bool = True) -> np.ndarray:
     """Track renders of the SFM mean face at known poses; returns (P, 3) angle errors (deg) and prints jitter
     over ``repeats`` identical frames."""
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
@@ -511,12 +530,15 @@ def _measure_rendered(poses=((0, 0), (20, 0), (-20, 0), (0, 15), (0, -15), (30, 
                 errs.append([np.nan] * 3)
                 continue
             ang = np.array([g[0] for g in got])
-            e = ang.mean(0) - np.array([yaw, pitch, 0.0])
-            errs.append(e)
+            truth = np.array([yaw, pitch, 0.0])
+            settle = min(4, len(ang) - 1)  # FaceMesh's tracking ROI settles within ~4 frames of a detection
+            e0, es = ang[0] - truth, ang[settle:].mean(0) - truth
+            errs.append(es)
             if verbose:
-                print(f"render yaw={yaw:+3} pitch={pitch:+3}: est {np.round(ang.mean(0), 1)} err {np.round(e, 1)} deg, "
-                      f"t {np.round(got[-1][1], 0)} (true {t}), rms {got[-1][2]:.2f} px, jitter std "
-                      f"{np.round(ang.std(0), 3)} deg over {len(got)} frames, {1000 * np.median(ts[1:]):.1f} ms/frame")
+                print(f"render yaw={yaw:+3} pitch={pitch:+3}: error first frame {np.round(e0, 1)}, settled "
+                      f"{np.round(es, 1)} deg (yaw, pitch, roll); t {np.round(got[-1][1], 0)} (true {t}); "
+                      f"rms {got[-1][2]:.2f} px; jitter std over frames {settle}..{len(ang) - 1}: "
+                      f"{np.round(ang[settle:].std(0), 3)} deg; {1000 * np.median(ts[1:]):.1f} ms/frame")
     finally:
         r.delete()
     return np.asarray(errs)
