@@ -98,6 +98,7 @@ class FaceRegions:
     cheeks: np.ndarray
     eyelids: np.ndarray
     tzone: np.ndarray
+    lashes: np.ndarray  # eyelashes / lid margin around the eye opening
     face: np.ndarray  # 1 inside the face oval, falling off towards the mesh border
 
 
@@ -180,17 +181,21 @@ def face_regions(mean: np.ndarray) -> FaceRegions:
     for ids in ((18, 19, 20, 21, 22), (27, 26, 25, 24, 23)):
         pts = P(*ids) + np.array([0.0, -1.5])
         d, t = _polyline_dist(p, pts)
-        width = 3.0 + 3.5 * np.sin(np.pi * np.clip(t * 0.9 + 0.1, 0, 1))
+        width = 2.5 + 3.5 * np.sin(np.pi * np.clip(t * 0.85 + 0.1, 0, 1))
         brows = np.maximum(brows, 1.0 - _smoothstep((d - width * 0.5) / 2.5))
     lips = _soft_polygon(p, P(49, 50, 51, 52, 53, 54, 55, 56, 57, 58, 59, 60), 2.0)
     sclera = np.zeros(len(p))
     iris = np.zeros(len(p))
     eyelids = np.zeros(len(p))
+    lashes = np.zeros(len(p))
     for ids in ((37, 38, 39, 40, 41, 42), (43, 44, 45, 46, 47, 48)):
         poly = P(*ids)
         sclera = np.maximum(sclera, _soft_polygon(p, poly, 0.8))
         c = poly.mean(axis=0)
-        iris = np.maximum(iris, 1.0 - _smoothstep((np.linalg.norm(p - c, axis=1) - 4.5) / 1.2))
+        iris = np.maximum(iris, 1.0 - _smoothstep((np.linalg.norm(p - c, axis=1) - 5.0) / 1.2))
+        d, _ = _polyline_dist(p, np.vstack([poly, poly[:1]]))
+        upper = p[:, 1] > c[1] - 0.5
+        lashes = np.maximum(lashes, (1 - _smoothstep(d / np.where(upper, 1.6, 0.9))))
         up = poly[:, 1].max()
         eyelids = np.maximum(eyelids, (1 - _smoothstep(np.abs(p[:, 0] - c[0]) / 16.0))
                              * _smoothstep((p[:, 1] - up + 1.0) / 3.0) * (1 - _smoothstep((p[:, 1] - up - 4.0) / 6.0)))
@@ -215,7 +220,7 @@ def face_regions(mean: np.ndarray) -> FaceRegions:
     face = 1 - _smoothstep((oval - 0.9) / 0.25)
     f32 = lambda a: np.asarray(a, np.float32)  # noqa: E731
     return FaceRegions(f32(brows), f32(lips), f32(sclera), f32(iris), f32(beard), f32(cheeks), f32(eyelids),
-                       f32(tzone), f32(face))
+                       f32(tzone), f32(lashes), f32(face))
 
 
 _LIGHT = np.log(np.array([0.78, 0.55, 0.45]))  # linear RGB, very light skin
@@ -297,14 +302,15 @@ def sample_albedo(rng: np.random.Generator, mean: np.ndarray, regions: FaceRegio
         ks = rng.uniform(0.0, 0.6) * regions.eyelids
         a = a * (1 - ks[:, None]) + ks[:, None] * shadow_col
     # eyes: whitish sclera, dark iris (brown to blue-grey)
-    sclera_col = np.array([0.55, 0.5, 0.48]) * rng.uniform(0.8, 1.1)
+    sclera_col = np.array([0.42, 0.36, 0.34]) * rng.uniform(0.6, 1.1)
     a = a * (1 - regions.sclera[:, None]) + regions.sclera[:, None] * sclera_col
     iris_col = np.array([0.06, 0.035, 0.02]) if rng.random() < 0.7 else np.array([0.08, 0.11, 0.14])
     iris_col = iris_col * rng.uniform(0.6, 1.4)
     a = a * (1 - regions.iris[:, None]) + regions.iris[:, None] * iris_col
+    a = a * (1 - rng.uniform(0.6, 0.9) * regions.lashes[:, None])
     a = np.clip(a, 0.005, 0.95).astype(np.float32)
     spec = (rng.uniform(*cfg.specular_range) * (0.7 + 0.6 * regions.tzone) * (1 - 0.6 * regions.brows)
-            * (1 - 0.7 * regions.beard) + 2.0 * regions.sclera)
+            * (1 - 0.7 * regions.beard) + 1.5 * regions.sclera)
     spec = spec * np.exp(_smooth_noise(rng, pos, 8, (20.0, 60.0)) * 0.15)
     w = regions.face.astype(np.float64)
     mean_lum = float((luminance(a) * w).sum() / max(w.sum(), 1e-9))

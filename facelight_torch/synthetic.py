@@ -163,7 +163,7 @@ class CameraConfig:
     scale_jitter: float = 0.04
     colour: bool = False
     gamma_range: tuple[float, float] = (1.8, 2.4)
-    exposure_target_range: tuple[float, float] = (0.55, 0.95)  # 95th percentile of the lit face, linear
+    exposure_target_range: tuple[float, float] = (0.4, 0.9)  # 95th percentile of the lit face, linear
     exposure_jitter: float = 0.25  # std of log gain after auto exposure
     max_gain: float = 5.0  # relative to the gain under the main light from the front
     white_balance_jitter: float = 0.04  # colour mode only
@@ -698,3 +698,644 @@ class Rasterizer:
             self._scene.remove_node(node)
         c = c.astype(np.float32) / 255.0
         return c[..., :3], c[..., 3]
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# scenes: everything random about one image
+
+
+@dataclass
+class Scene:
+    """All random choices of one image (drawn by :meth:`FaceRenderer.sample_scene`, editable before rendering)."""
+
+    index: int
+    identity: int
+    expression: np.ndarray  # (6,)
+    pose: np.ndarray  # (3,) yaw, pitch, roll degrees
+    scale: float  # inter-ocular distance factor
+    eye_px: np.ndarray  # (2,) target pixel of the eye centre
+    light_dirs: np.ndarray  # (k, 3)
+    light_rgb: np.ndarray  # (k, 3) scene units
+    env_sh: np.ndarray  # (3, 25) scene units (bands 0-2 used)
+    exposure_target: float
+    exposure_jitter: float  # log gain
+    white_balance: np.ndarray  # (3,)
+    gamma: float
+    shot_noise: float
+    read_noise: float
+    jpeg_quality: int  # 0 = no JPEG
+    background: np.ndarray  # (3,) linear level
+    background_seed: int
+    noise_seed: int
+
+
+def _unit(rng: np.random.Generator, n: int) -> np.ndarray:
+    v = rng.standard_normal((n, 3))
+    return v / np.linalg.norm(v, axis=1, keepdims=True)
+
+
+def _tint(rng: np.random.Generator, amount: float) -> np.ndarray:
+    c = np.clip(1.0 + amount * rng.standard_normal(3), 0.2, None)
+    return c / float(c @ LUMA)
+
+
+def lobe_sh(direction: np.ndarray, degree: int = 2) -> np.ndarray:
+    """Radiance SH (K,) of ``max(w . u, 0)`` truncated to ``degree`` (its coefficients are ``A_l Y_lm(u)``)."""
+    return clamped_cosine_np(degree) * sh_basis_np(direction, degree)
+
+
+@dataclass
+class _Identity:
+    coeffs: np.ndarray
+    albedo: Any  # skin.Albedo
+    ao: np.ndarray | None  # (Vs,)
+
+
+class FaceRenderer:
+    """Renders synthetic faces of a :class:`SyntheticConfig` image by image (one EGL context per instance).
+
+    Args:
+        cfg: the dataset config.
+        model_dir: SFM folder (default ``shared_dir()/facemodels/sfm``).
+        correspondence: SFM <-> FaceMesh correspondence for projected landmarks; ``"auto"`` loads the bundled
+            ``facelight_torch/data/sfm_facemesh.npz`` (NaN projected landmarks if it is missing), None = none.
+
+    Example:
+        >>> r = FaceRenderer(SyntheticConfig())
+        >>> out = r.render(0)           # dict of per-image arrays, see the module docstring
+        >>> out["image"].shape           # (192, 168, 3) uint8 BGR
+    """
+
+    def __init__(self, cfg: SyntheticConfig, model_dir: str | os.PathLike | None = None,
+                 correspondence: Any = "auto") -> None:
+        from facelight_torch.facemodel import FaceModel
+
+        self.cfg = cfg
+        self.fm = FaceModel.load(model_dir)
+        if self.cfg.face.num_shape_coeffs > self.fm.num_shape_components:
+            raise ConfigError(f"face.num_shape_coeffs: {cfg.face.num_shape_coeffs} > the model's "
+                              f"{self.fm.num_shape_components} components")
+        self.topo = MeshTopology(self.fm.triangles, self.fm.num_vertices, cfg.render.subdivide)
+        self.mean_sub = self.topo.subdivide_vertices(self.fm.mean)
+        self.regions = face_regions(self.mean_sub)
+        c = cfg.camera
+        self.camera = PinholeCamera.centred(c.width, c.height, c.focal_px)
+        self.raster = Rasterizer(c.width, c.height)
+        self.landmarker = None
+        if cfg.detect_landmarks:
+            from facelight_torch.landmarks import FaceLandmarker
+
+            self.landmarker = FaceLandmarker(static_image_mode=True)
+        if isinstance(correspondence, str) and correspondence == "auto":
+            from facelight_torch.correspondence import default_path, load_correspondence
+
+            correspondence = load_correspondence() if default_path().is_file() else None
+        self.correspondence = correspondence
+        self._cache: dict[int, _Identity] = {}
+
+    def close(self) -> None:
+        """Release the GL context and MediaPipe."""
+        self.raster.close()
+        if self.landmarker is not None:
+            self.landmarker.close()
+
+    def __enter__(self) -> "FaceRenderer":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # -- randomness ------------------------------------------------------------------------------------------
+    def _rng(self, kind: int, index: int) -> np.random.Generator:
+        return np.random.default_rng(np.random.SeedSequence(self.cfg.seed, spawn_key=(kind, int(index))))
+
+    def identity(self, j: int) -> _Identity:
+        """Shape coefficients, albedo and ambient occlusion of identity ``j`` (cached, deterministic)."""
+        if j in self._cache:
+            return self._cache[j]
+        rng = self._rng(0, j)
+        f = self.cfg.face
+        coeffs = np.zeros(self.fm.num_shape_components, np.float32)
+        coeffs[: f.num_shape_coeffs] = rng.standard_normal(f.num_shape_coeffs) * f.shape_sigma
+        alb = sample_albedo(rng, self.mean_sub, self.regions, self.cfg.skin)
+        ao = None
+        if self.cfg.render.ambient_occlusion:
+            base = self.fm.shape(coeffs).astype(np.float64)
+            ao_base = ambient_occlusion(base, self.fm.triangles, self.topo.base_normals(base),
+                                        self.cfg.render.ao_directions)
+            ao = np.asarray(self.topo.S @ ao_base)
+        ident = _Identity(coeffs, alb, ao)
+        self._cache = {j: ident}  # identities come in runs: keep only the last
+        return ident
+
+    def sample_scene(self, index: int) -> Scene:
+        """Draw the random choices of image ``index`` (deterministic in seed and index)."""
+        cfg = self.cfg
+        rng = self._rng(1, index)
+        f, lc, cc = cfg.face, cfg.light, cfg.camera
+        expr = np.zeros(len(self.fm.blendshape_names))
+        if rng.random() < f.expression_prob and len(expr):
+            k = int(rng.integers(1, 3))
+            idx = rng.choice(len(expr), size=min(k, len(expr)), replace=False)
+            expr[idx] = rng.uniform(0, f.expression_max, len(idx))
+        pose = rng.uniform(-1, 1, 3) * np.array([f.yaw_deg, f.pitch_deg, f.roll_deg])
+        scale = float(np.exp(rng.normal(0, cc.scale_jitter)))
+        eye_px = np.asarray(cc.eye_center_px, np.float64) + rng.normal(0, cc.shift_jitter_px, 2)
+        probs = np.array([lc.yale_prob, lc.sphere_prob, lc.multi_prob], np.float64)
+        mode = int(rng.choice(3, p=probs / probs.sum()))
+        main = rng.uniform(*lc.intensity_range)
+        if mode == 0:
+            from facelight_torch.sh import azel_to_direction
+
+            az, el = YALE_AZEL[int(rng.integers(len(YALE_AZEL)))]
+            dirs = azel_to_direction(float(az), float(el)).numpy().reshape(1, 3)
+            ints = np.array([main])
+        elif mode == 1:
+            dirs = _unit(rng, 1)
+            ints = np.array([main])
+        else:
+            k = int(rng.integers(2, MAX_LIGHTS + 1))
+            dirs = _unit(rng, k)
+            ints = np.concatenate([[main], main * rng.uniform(*lc.secondary_range, k - 1)])
+        coloured = lc.coloured and cc.colour
+        cols = np.stack([_tint(rng, lc.tint) if coloured else np.ones(3) for _ in range(len(dirs))])
+        env = np.zeros((3, NUM_SH))
+        if rng.random() < lc.env_prob:
+            amb = rng.uniform(*lc.ambient_range) * main
+            c0 = amb / np.pi  # uniform radiance whose irradiance is amb
+            n_lobes = int(rng.integers(0, lc.env_lobes_max + 1))
+            for _ in range(n_lobes):
+                b = rng.uniform(*lc.lobe_range) * main / np.pi
+                col = _tint(rng, lc.tint) if coloured else np.ones(3)
+                env[:, :9] += b * col[:, None] * lobe_sh(_unit(rng, 1)[0])[None]
+                c0 += 0.04 * b  # keeps the truncated lobe's negative part (-0.04 b) covered
+            env[:, 0] += c0 * math.sqrt(4 * math.pi) * (_tint(rng, lc.tint * 0.5) if coloured else np.ones(3))
+        wb = np.ones(3)
+        if cc.colour:
+            wb = np.exp(rng.normal(0, cc.white_balance_jitter, 3))
+            wb /= float(wb @ LUMA)
+        jpeg = int(rng.integers(cc.jpeg_quality_range[0], cc.jpeg_quality_range[1] + 1)) if rng.random() < cc.jpeg_prob else 0
+        bg = rng.uniform(*cc.background_range) * (_tint(rng, 0.2) if cc.colour else np.ones(3))
+        return Scene(
+            index=int(index), identity=int(index) // cfg.images_per_identity, expression=expr, pose=pose,
+            scale=scale, eye_px=eye_px, light_dirs=dirs, light_rgb=ints[:, None] * cols, env_sh=env,
+            exposure_target=float(rng.uniform(*cc.exposure_target_range)),
+            exposure_jitter=float(rng.normal(0, cc.exposure_jitter)), white_balance=wb,
+            gamma=float(rng.uniform(*cc.gamma_range)), shot_noise=float(rng.uniform(*cc.shot_noise_range)),
+            read_noise=float(rng.uniform(*cc.read_noise_range)), jpeg_quality=jpeg, background=bg,
+            background_seed=int(rng.integers(2 ** 31)), noise_seed=int(rng.integers(2 ** 31)),
+        )
+
+    # -- geometry --------------------------------------------------------------------------------------------
+    def place(self, base: np.ndarray, scene: Scene) -> tuple[np.ndarray, np.ndarray]:
+        """Head vertices (V, 3) -> camera frame (V, 3) and the rotation (3, 3), Yale-like framing."""
+        R = rotation_matrix(*scene.pose)
+        eyes = [base[list(e)].mean(axis=0) for e in _EYE_VERTS]
+        centre = (eyes[0] + eyes[1]) / 2
+        c = self.cfg.camera
+        if c.distance_mm is not None:
+            dist = c.distance_mm
+        else:
+            dist = self.camera.fx * float(np.linalg.norm(eyes[1] - eyes[0])) / (c.interocular_px * scene.scale)
+        ray = self.camera.rays(scene.eye_px)
+        anchor = ray * (dist / -ray[2])
+        return (base - centre) @ R.T + anchor, R
+
+    def _blur(self, strength: float) -> Callable[[np.ndarray], np.ndarray]:
+        W = self.topo.smooth
+        steps = (4 * self.cfg.render.subdivide + 2, 2 * self.cfg.render.subdivide + 1, self.cfg.render.subdivide)
+        mix = np.array([1.0, 0.7, 0.4]) * strength
+
+        def blur(E: np.ndarray) -> np.ndarray:
+            out = E.copy()
+            for ch in range(3):
+                b = E[:, ch]
+                for _ in range(steps[ch]):
+                    b = W @ b
+                out[:, ch] = (1 - mix[ch]) * E[:, ch] + mix[ch] * b
+            return out
+
+        return blur
+
+    # -- rendering -------------------------------------------------------------------------------------------
+    def render(self, index_or_scene: int | Scene) -> dict[str, Any]:
+        """Render one image; returns the per-image arrays of the shard format (singular names, no batch axis):
+        ``image, sh, env_sh, landmarks, landmarks_proj, mask, identity, albedo, rotation, light_dirs,
+        light_intensity, light_rgb, exposure, gamma, expression, pose, index``."""
+        scene = index_or_scene if isinstance(index_or_scene, Scene) else self.sample_scene(index_or_scene)
+        cfg = self.cfg
+        rc, cc = cfg.render, cfg.camera
+        ident = self.identity(scene.identity)
+        base = self.fm.shape(ident.coeffs, scene.expression.astype(np.float32)).astype(np.float64)
+        verts, R = self.place(base, scene)
+        P = self.topo.subdivide_vertices(verts)
+        N = self.topo.normals(verts)
+        dirs, rgb = scene.light_dirs, scene.light_rgb
+        if rc.shadows and len(dirs):
+            vis = ray_visibility(verts, self.fm.triangles, P, N, dirs)
+        else:
+            vis = None
+        alb = ident.albedo
+        lin = shade_vertices(
+            P, N, alb.albedo, dirs, rgb, visibility=vis, env_sh=scene.env_sh[:, :9],
+            ao=ident.ao, specular=alb.specular if rc.specular else None, roughness=alb.roughness,
+            blur=self._blur(alb.subsurface) if rc.subsurface and alb.subsurface > 0 else None,
+        )
+        # automatic exposure on the visible face, bounded by the gain the main light alone would need
+        view = -P / np.linalg.norm(P, axis=1, keepdims=True)
+        front = (np.einsum("ij,ij->i", N, view) > 0.3) & (self.regions.face > 0.5)
+        if not front.any():
+            front = np.ones(len(P), bool)
+        lum = lin @ LUMA.astype(np.float64)
+        p95 = float(np.percentile(lum[front], 95))
+        main = float(rgb[0] @ LUMA) if len(rgb) else 1.0
+        ref = float(np.percentile(luminance(alb.albedo)[front], 95)) * main / np.pi
+        gain = min(scene.exposure_target / max(p95, 1e-9), cc.max_gain * scene.exposure_target / max(ref, 1e-9))
+        gain *= math.exp(scene.exposure_jitter)
+        cam_lin = lin * gain * scene.white_balance[None]
+        if cc.colour:
+            vcol = apply_response(cam_lin, scene.gamma)
+        else:
+            vcol = np.repeat(apply_response(cam_lin @ LUMA.astype(np.float64), scene.gamma)[:, None], 3, axis=1)
+        rgb_img, alpha = self.raster.render(self.camera, P, self.topo.faces, vcol)
+        img = self._finish(rgb_img, alpha, scene)
+        # ground truth
+        k = len(dirs)
+        sh = scene.env_sh.copy()
+        if k:
+            sh += rgb.T @ sh_basis_np(dirs, SH_DEGREE)
+        sh = sh * (gain * scene.white_balance)[:, None]
+        env = scene.env_sh * (gain * scene.white_balance)[:, None]
+        light_dirs = np.zeros((MAX_LIGHTS, 3), np.float32)
+        light_dirs[:k] = dirs
+        light_rgb = np.zeros((MAX_LIGHTS, 3), np.float32)
+        light_rgb[:k] = rgb * gain * scene.white_balance[None]
+        light_int = np.zeros(MAX_LIGHTS, np.float32)
+        light_int[:k] = light_rgb[:k] @ LUMA
+        lm = np.full((NUM_LANDMARKS, 2), np.nan, np.float32)
+        if self.landmarker is not None:
+            det = self.landmarker.detect(img)
+            if det is not None:
+                lm = det[:, :2].astype(np.float32)
+        lmp = np.full((NUM_LANDMARKS, 2), np.nan, np.float32)
+        if self.correspondence is not None:
+            lmp = self.camera.project(self.correspondence.points(verts, self.fm.triangles)).astype(np.float32)
+        return {
+            "image": img,
+            "sh": sh.astype(np.float32),
+            "env_sh": env.astype(np.float32),
+            "landmarks": lm,
+            "landmarks_proj": lmp,
+            "mask": (alpha >= 0.5).astype(np.uint8),
+            "identity": np.int32(scene.identity),
+            "albedo": np.float32(alb.mean),
+            "rotation": R.astype(np.float32),
+            "light_dirs": light_dirs,
+            "light_intensity": light_int,
+            "light_rgb": light_rgb,
+            "exposure": np.float32(gain),
+            "gamma": np.float32(scene.gamma),
+            "expression": scene.expression.astype(np.float32),
+            "pose": scene.pose.astype(np.float32),
+            "index": np.int64(scene.index),
+        }
+
+    def _finish(self, rgb: np.ndarray, alpha: np.ndarray, scene: Scene) -> np.ndarray:
+        """Background, sensor noise, quantisation and JPEG: premultiplied display RGB -> uint8 BGR."""
+        import cv2
+
+        cc = self.cfg.camera
+        H, W = alpha.shape
+        brng = np.random.default_rng(scene.background_seed)
+        grid = np.exp(0.35 * brng.standard_normal((4, 4, 1)))
+        bg = cv2.resize(grid.astype(np.float32), (W, H), interpolation=cv2.INTER_CUBIC)[..., None] * scene.background
+        if not cc.colour:
+            bg = np.repeat(bg @ LUMA[:, None], 3, axis=2)
+        disp = rgb + (1 - alpha)[..., None] * apply_response(bg, scene.gamma)
+        if not cc.colour:
+            disp = disp[..., :1]
+        lin = inverse_response(disp, scene.gamma)
+        nrng = np.random.default_rng(scene.noise_seed)
+        sigma = np.sqrt(scene.shot_noise * lin + scene.read_noise ** 2)
+        lin = lin + sigma * nrng.standard_normal(lin.shape).astype(np.float32)
+        out = np.clip(np.rint(apply_response(lin, scene.gamma) * 255.0), 0, 255).astype(np.uint8)
+        out = np.ascontiguousarray(out[..., ::-1] if cc.colour else out[..., 0])
+        if scene.jpeg_quality > 0:
+            ok, buf = cv2.imencode(".jpg", out, [cv2.IMWRITE_JPEG_QUALITY, scene.jpeg_quality])
+            if not ok:
+                raise FacelightError(f"JPEG encoding failed for image {scene.index}")
+            out = cv2.imdecode(buf, cv2.IMREAD_COLOR if cc.colour else cv2.IMREAD_GRAYSCALE)
+        if out.ndim == 2:
+            out = np.repeat(out[..., None], 3, axis=2)
+        return np.ascontiguousarray(out)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# dataset: shards, manifest, workers
+
+SHARD_ARRAYS: dict[str, str] = {  # per-image key -> shard array name
+    "image": "images", "sh": "sh", "env_sh": "env_sh", "landmarks": "landmarks", "landmarks_proj": "landmarks_proj",
+    "mask": "mask", "identity": "identity", "albedo": "albedo", "rotation": "rotation", "light_dirs": "light_dirs",
+    "light_intensity": "light_intensity", "light_rgb": "light_rgb", "exposure": "exposure", "gamma": "gamma",
+    "expression": "expression", "pose": "pose", "index": "index",
+}
+REQUIRED_ARRAYS = ("images", "sh", "landmarks", "landmarks_proj", "mask", "identity", "albedo", "rotation",
+                   "light_dirs", "light_intensity")
+
+
+def shard_name(i: int) -> str:
+    """File name of shard ``i``: ``shard_00000.npz``."""
+    return f"shard_{i:05d}.npz"
+
+
+def write_npz_deterministic(path: str | os.PathLike, arrays: dict[str, np.ndarray], compress: bool = True) -> None:
+    """``np.savez`` with fixed zip timestamps and sorted members, so equal arrays give equal bytes."""
+    method = zipfile.ZIP_DEFLATED if compress else zipfile.ZIP_STORED
+    with zipfile.ZipFile(path, "w", compression=method, allowZip64=True) as zf:
+        for name in sorted(arrays):
+            info = zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0))
+            info.compress_type = method
+            info.external_attr = 0o644 << 16
+            if compress:
+                info._compresslevel = 1  # fast; Python 3.11 reads this private field  # type: ignore[attr-defined]
+                info.compress_level = 1  # Python >= 3.13 name  # type: ignore[attr-defined]
+            with zf.open(info, "w", force_zip64=True) as f:
+                np.lib.format.write_array(f, np.ascontiguousarray(arrays[name]), allow_pickle=False)
+
+
+def sha256_file(path: str | os.PathLike) -> str:
+    """Hex sha256 of a file."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def render_shard(renderer: FaceRenderer, shard: int, first: int, count: int, out_dir: str | os.PathLike,
+                 progress: Callable[[int], None] | None = None) -> dict[str, Any]:
+    """Render images ``first .. first+count-1`` into ``out_dir/shard_XXXXX.npz`` (atomically).
+
+    Returns the manifest entry ``{file, index, first, count, sha256, seconds}``.
+    """
+    t0 = time.perf_counter()
+    items = []
+    for i in range(first, first + count):
+        items.append(renderer.render(i))
+        if progress is not None:
+            progress(1)
+    arrays = {SHARD_ARRAYS[k]: np.stack([it[k] for it in items]) for k in SHARD_ARRAYS}
+    target = Path(out_dir) / shard_name(shard)
+    with atomic_path(target) as tmp:
+        write_npz_deterministic(tmp, arrays, renderer.cfg.compress)
+        tmp.chmod(0o644)
+    return {"file": target.name, "index": shard, "first": first, "count": count, "sha256": sha256_file(target),
+            "seconds": round(time.perf_counter() - t0, 3)}
+
+
+# worker process state (one renderer per process)
+_W: dict[str, Any] = {}
+
+
+def _worker_init(cfg_dict: dict, model_dir: str | None, out_dir: str, queue: Any, single_thread: bool) -> None:
+    if single_thread:
+        for k in ("LP_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+            os.environ[k] = "1"
+    os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+    with contextlib.suppress(Exception):
+        import cv2
+
+        cv2.setNumThreads(1)
+    _W["cfg"] = from_dict(SyntheticConfig, cfg_dict)
+    _W["model_dir"] = model_dir
+    _W["out"] = out_dir
+    _W["queue"] = queue
+    _W["renderer"] = None
+
+
+def _worker_task(task: tuple[int, int, int]) -> dict[str, Any]:
+    if _W["renderer"] is None:
+        _W["renderer"] = FaceRenderer(_W["cfg"], _W["model_dir"])
+    q = _W["queue"]
+    return render_shard(_W["renderer"], *task, _W["out"], progress=(lambda n: q.put(n)) if q is not None else None)
+
+
+def _plan(total: int, shard_size: int) -> list[tuple[int, int, int]]:
+    return [(s, f, min(shard_size, total - f)) for s, f in enumerate(range(0, total, shard_size))]
+
+
+def _manifest_base(cfg: SyntheticConfig, total: int) -> dict[str, Any]:
+    return {"format": FORMAT, "version": VERSION, "seed": cfg.seed, "num_images": total,
+            "shard_size": cfg.shard_size, "config": json.loads(json.dumps(to_dict(cfg))), "complete": False,
+            "shards": []}
+
+
+def _read_manifest(path: Path) -> dict[str, Any]:
+    try:
+        m = json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        raise InputError(f"{path}: unreadable manifest ({e}); delete the folder's manifest.json to start over") from None
+    if not isinstance(m, dict) or m.get("format") != FORMAT:
+        raise InputError(f"{path}: not a render-faces manifest (format {m.get('format') if isinstance(m, dict) else None!r})")
+    if m.get("version") != VERSION:
+        raise InputError(f"{path}: dataset version {m.get('version')} but this code writes version {VERSION}")
+    return m
+
+
+def _diff_keys(a: Any, b: Any, where: str = "") -> list[str]:
+    if isinstance(a, dict) and isinstance(b, dict):
+        out = []
+        for k in sorted(set(a) | set(b)):
+            out += _diff_keys(a.get(k), b.get(k), f"{where}.{k}" if where else str(k))
+        return out
+    return [] if a == b else [where]
+
+
+def render_dataset(cfg: SyntheticConfig, out_dir: str | os.PathLike, workers: int = 1, limit: int | None = None,
+                   model_dir: str | os.PathLike | None = None, progress: bool = True) -> dict[str, Any]:
+    """Render (or resume) a dataset into ``out_dir``; returns the final manifest plus timing fields.
+
+    Shards already listed in ``manifest.json`` whose file exists with the recorded sha256 and count are kept;
+    every other shard is (re-)rendered. A manifest written by a different config or seed is an error naming
+    the differing keys. Stale temporary files of an interrupted run are removed.
+    """
+    out = ensure_writable_dir(out_dir)
+    total = cfg.num_images if limit is None else max(0, min(cfg.num_images, int(limit)))
+    if total < 1:
+        raise ConfigError(f"nothing to render: num_images={cfg.num_images}, limit={limit}")
+    plan = _plan(total, cfg.shard_size)
+    mpath = out / "manifest.json"
+    manifest = _manifest_base(cfg, total)
+    done: dict[int, dict] = {}
+    if mpath.exists():
+        old = _read_manifest(mpath)
+        diff = _diff_keys(old.get("config"), manifest["config"])
+        if diff or old.get("shard_size") != cfg.shard_size or old.get("seed") != cfg.seed:
+            raise FacelightError(f"{mpath}: the folder holds a dataset rendered with a different config "
+                                 f"(differs in {', '.join(diff) or 'seed/shard_size'}); use another --out folder")
+        by_index = {int(s["index"]): s for s in old.get("shards", []) if isinstance(s, dict) and "index" in s}
+        for s, f, c in plan:
+            e = by_index.get(s)
+            p = out / shard_name(s)
+            if e and e.get("first") == f and e.get("count") == c and p.is_file() and sha256_file(p) == e.get("sha256"):
+                done[s] = e
+    for stale in list(out.glob(".shard_*.npz.*.tmp.npz")) + list(out.glob(".manifest.json.*.tmp.json")):
+        with contextlib.suppress(OSError):
+            stale.unlink()
+
+    def save(complete: bool) -> None:
+        manifest["shards"] = [done[s] for s in sorted(done)]
+        manifest["complete"] = complete
+        write_json(mpath, manifest)
+
+    todo = [t for t in plan if t[0] not in done]
+    save(not todo)
+    n_todo = sum(c for _, _, c in todo)
+    t0 = time.perf_counter()
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=n_todo, unit="face", desc="render-faces", file=sys.stderr, dynamic_ncols=True)
+    first_tick: list[float] = []
+
+    def tick(n: int) -> None:
+        if not first_tick:
+            first_tick.append(time.perf_counter())
+        if bar is not None:
+            bar.update(n)
+
+    try:
+        if todo and workers <= 1:
+            with FaceRenderer(cfg, model_dir) as r:
+                for task in todo:
+                    done[task[0]] = render_shard(r, *task, out, progress=tick)
+                    save(len(done) == len(plan))
+        elif todo:
+            import multiprocessing as mp
+            import queue as queue_mod
+
+            ctx = mp.get_context("spawn")
+            q = ctx.Queue()
+            args = (to_dict(cfg), None if model_dir is None else str(model_dir), str(out), q, True)
+            with ctx.Pool(min(workers, len(todo)), initializer=_worker_init, initargs=args) as pool:
+                pending = pool.imap_unordered(_worker_task, todo)
+                remaining = len(todo)
+                while remaining:
+                    try:
+                        entry = pending.next(timeout=0.2)
+                    except mp.TimeoutError:
+                        entry = None
+                    while True:
+                        try:
+                            tick(q.get_nowait())
+                        except queue_mod.Empty:
+                            break
+                    if entry is not None:
+                        done[int(entry["index"])] = entry
+                        remaining -= 1
+                        save(len(done) == len(plan))
+                while True:  # late progress messages
+                    try:
+                        tick(q.get(timeout=0.05))
+                    except queue_mod.Empty:
+                        break
+    finally:
+        if bar is not None:
+            bar.close()
+    t1 = time.perf_counter()
+    save(len(done) == len(plan))
+    result = dict(manifest)
+    result["rendered"] = n_todo
+    result["seconds"] = t1 - t0
+    result["startup_seconds"] = (first_tick[0] - t0) if first_tick else 0.0
+    return result
+
+
+def load_dataset(path: str | os.PathLike, verify: bool = True, allow_incomplete: bool = False) -> dict[str, np.ndarray]:
+    """Load a rendered dataset: every shard's arrays concatenated in index order.
+
+    Args:
+        path: the folder written by ``facelight render-faces``.
+        verify: check every shard's sha256 against the manifest.
+        allow_incomplete: load the finished shards of an unfinished render instead of raising.
+
+    Raises:
+        InputError: missing/unreadable manifest, a missing, corrupt or mismatching shard (named), or an
+            unfinished dataset.
+
+    Example:
+        >>> d = load_dataset("/tmp/faces"); d["images"].shape
+        (512, 192, 168, 3)
+    """
+    folder = Path(path)
+    mpath = folder / "manifest.json"
+    if not mpath.is_file():
+        raise InputError(f"{mpath}: not found; {folder} is not a render-faces output folder")
+    m = _read_manifest(mpath)
+    if not m.get("complete") and not allow_incomplete:
+        raise InputError(f"{mpath}: the dataset is incomplete ({len(m.get('shards', []))} shards done); "
+                         f"resume with: facelight render-faces --config ... --out {folder}")
+    parts: dict[str, list[np.ndarray]] = {}
+    shards = sorted(m.get("shards", []), key=lambda s: int(s["index"]))
+    if not shards:
+        raise InputError(f"{mpath}: no finished shards")
+    for s in shards:
+        p = folder / str(s["file"])
+        if not p.is_file():
+            raise InputError(f"{p}: shard listed in the manifest is missing; re-run render-faces with --out {folder}")
+        if verify and sha256_file(p) != s.get("sha256"):
+            raise InputError(f"{p}: corrupt shard (sha256 differs from the manifest); delete it and re-run "
+                             f"render-faces with --out {folder} to re-render it")
+        try:
+            with np.load(p, allow_pickle=False) as z:
+                arrays = {k: z[k] for k in z.files}
+        except Exception as e:
+            raise InputError(f"{p}: unreadable shard ({e}); delete it and re-run render-faces") from None
+        missing = [k for k in REQUIRED_ARRAYS if k not in arrays]
+        if missing:
+            raise InputError(f"{p}: shard lacks arrays {missing}")
+        for k, a in arrays.items():
+            if len(a) != int(s["count"]):
+                raise InputError(f"{p}: array {k} has {len(a)} rows, the manifest says {s['count']}")
+            parts.setdefault(k, []).append(a)
+    return {k: np.concatenate(v) for k, v in parts.items()}
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# command line
+
+
+def configure_parser(parser: argparse.ArgumentParser) -> None:
+    """Options of ``facelight render-faces``."""
+    parser.add_argument("--config", required=True, help="YAML config (see configs/synthetic.yaml)")
+    parser.add_argument("--out", required=True, help="output folder (resumed if it holds a partial render)")
+    parser.add_argument("--workers", type=int, default=1, help="worker processes, each with its own EGL renderer")
+    parser.add_argument("--limit", type=int, default=None, help="render only the first N images")
+    parser.add_argument("--seed", type=int, default=None, help="override the config's seed")
+    parser.add_argument("--model-dir", default=None, help="SFM folder (default: shared_dir()/facemodels/sfm)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def main(args: argparse.Namespace) -> int:
+    """Run ``facelight render-faces``; prints one summary line with the throughput."""
+    cfg = load_config(SyntheticConfig, args.config)
+    if args.seed is not None:
+        if args.seed < 0:
+            raise ConfigError(f"--seed must be >= 0, got {args.seed}")
+        cfg.seed = int(args.seed)
+    if args.workers < 1:
+        raise ConfigError(f"--workers must be >= 1, got {args.workers}")
+    if args.limit is not None and args.limit < 1:
+        raise ConfigError(f"--limit must be >= 1, got {args.limit}")
+    res = render_dataset(cfg, args.out, workers=args.workers, limit=args.limit, model_dir=args.model_dir,
+                         progress=not args.no_progress)
+    n, secs, start = res["rendered"], res["seconds"], res["startup_seconds"]
+    kept = len(res["shards"])
+    rate = n / secs if secs > 0 else float("nan")
+    steady = n / (secs - start) if secs - start > 0 else float("nan")
+    state = "complete" if res["complete"] else "incomplete"
+    print(f"render-faces: {n} faces rendered in {secs:.1f} s = {rate:.1f} faces/s "
+          f"({steady:.1f} faces/s after {start:.1f} s start-up, {args.workers} worker(s)); "
+          f"{res['num_images']} images in {kept} shards, {state}: {Path(args.out) / 'manifest.json'}")
+    return 0
