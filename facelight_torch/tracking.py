@@ -218,14 +218,18 @@ def render_mean_face(camera: Camera, rotation: np.ndarray, translation: np.ndarr
     lp = np.eye(4)
     lp[:3, :3] = np.stack([x, np.cross(z, x), z], axis=1)
     scene.add(pyrender.DirectionalLight(color=np.ones(3), intensity=3.0), pose=lp)
-    own = renderer is None
-    r = pyrender.OffscreenRenderer(camera.width, camera.height) if own else renderer
-    try:
-        colour, _ = r.render(scene)
-    finally:
-        if own:
-            r.delete()
+    r = _offscreen(camera.width, camera.height) if renderer is None else renderer
+    colour, _ = r.render(scene)
     return np.ascontiguousarray(colour[:, :, ::-1])
+
+
+@lru_cache(maxsize=4)
+def _offscreen(width: int, height: int):
+    """A process-wide renderer per size, never deleted (pyrender's ``delete`` terminates the shared EGL display
+    and would break every other live renderer, see :func:`compositor.release_offscreen`)."""
+    import pyrender
+
+    return pyrender.OffscreenRenderer(width, height)
 
 
 def build_template(out: str | os.PathLike | None = None, size: int = 720, distance: float = 420.0,
@@ -250,9 +254,7 @@ def build_template(out: str | os.PathLike | None = None, size: int = 720, distan
     cam = Camera.for_frame(size, size, focal=float(size) * 1.2)
     hits = [[] for _ in range(NUM_LANDMARKS)]
     mp_points = None
-    import pyrender
-
-    renderer = pyrender.OffscreenRenderer(size, size)
+    renderer = _offscreen(size, size)
     lm = FaceLandmarker(static_image_mode=True)
     try:
         for yaw, pitch in views:
@@ -282,7 +284,6 @@ def build_template(out: str | os.PathLike | None = None, size: int = 720, distan
                       f"of {NUM_LANDMARKS} landmarks on the mesh")
     finally:
         lm.close()
-        renderer.delete()
     have = np.array([len(h) > 0 for h in hits])
     if have.sum() < 100:
         raise ModelFileError(f"template: only {int(have.sum())} landmarks found on the mean face")
@@ -506,41 +507,36 @@ def _measure_rendered(poses=((0, 0), (20, 0), (-20, 0), (0, 15), (0, -15), (30, 
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
     import time
 
-    import pyrender
-
     cam = Camera.for_frame(size, size)
-    r = pyrender.OffscreenRenderer(size, size)
+    r = _offscreen(size, size)
     errs = []
-    try:
-        for yaw, pitch in poses:
-            R = rotation_from_euler(yaw, pitch)
-            t = np.array([0.0, -10.0, -520.0])
-            img = render_mean_face(cam, R, t, renderer=r)
-            with HeadTracker() as tr:
-                got, ts = [], []
-                for _ in range(repeats):
-                    t0 = time.perf_counter()
-                    res = tr.update(img)
-                    ts.append(time.perf_counter() - t0)
-                    if res is not None:
-                        got.append((euler_angles(res.rotation), res.translation, res.reprojection_error_px))
-            if not got:
-                if verbose:
-                    print(f"render yaw={yaw:+} pitch={pitch:+}: no face")
-                errs.append([np.nan] * 3)
-                continue
-            ang = np.array([g[0] for g in got])
-            truth = np.array([yaw, pitch, 0.0])
-            settle = min(4, len(ang) - 1)  # FaceMesh's tracking ROI settles within ~4 frames of a detection
-            e0, es = ang[0] - truth, ang[settle:].mean(0) - truth
-            errs.append(es)
+    for yaw, pitch in poses:
+        R = rotation_from_euler(yaw, pitch)
+        t = np.array([0.0, -10.0, -520.0])
+        img = render_mean_face(cam, R, t, renderer=r)
+        with HeadTracker() as tr:
+            got, ts = [], []
+            for _ in range(repeats):
+                t0 = time.perf_counter()
+                res = tr.update(img)
+                ts.append(time.perf_counter() - t0)
+                if res is not None:
+                    got.append((euler_angles(res.rotation), res.translation, res.reprojection_error_px))
+        if not got:
             if verbose:
-                print(f"render yaw={yaw:+3} pitch={pitch:+3}: error first frame {np.round(e0, 1)}, settled "
-                      f"{np.round(es, 1)} deg (yaw, pitch, roll); t {np.round(got[-1][1], 0)} (true {t}); "
-                      f"rms {got[-1][2]:.2f} px; jitter std over frames {settle}..{len(ang) - 1}: "
-                      f"{np.round(ang[settle:].std(0), 3)} deg; {1000 * np.median(ts[1:]):.1f} ms/frame")
-    finally:
-        r.delete()
+                print(f"render yaw={yaw:+} pitch={pitch:+}: no face")
+            errs.append([np.nan] * 3)
+            continue
+        ang = np.array([g[0] for g in got])
+        truth = np.array([yaw, pitch, 0.0])
+        settle = min(4, len(ang) - 1)  # FaceMesh's tracking ROI settles within ~4 frames of a detection
+        e0, es = ang[0] - truth, ang[settle:].mean(0) - truth
+        errs.append(es)
+        if verbose:
+            print(f"render yaw={yaw:+3} pitch={pitch:+3}: error first frame {np.round(e0, 1)}, settled "
+                  f"{np.round(es, 1)} deg (yaw, pitch, roll); t {np.round(got[-1][1], 0)} (true {t}); "
+                  f"rms {got[-1][2]:.2f} px; jitter std over frames {settle}..{len(ang) - 1}: "
+                  f"{np.round(ang[settle:].std(0), 3)} deg; {1000 * np.median(ts[1:]):.1f} ms/frame")
     return np.asarray(errs)
 
 

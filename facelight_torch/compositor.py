@@ -1,0 +1,401 @@
+"""Render virtual objects lit by an SH light with PRT and composite them over the video frame.
+
+Per frame: the head pose (rotation R, translation t, head -> camera, camera frame x right / y up / z toward the
+viewer, see :mod:`facelight_torch.tracking`) places the asset and the head proxy; the light ``sh`` (3, K) is
+given in the **camera** frame and is rotated into the head frame (``E_head = rotate_sh(E_cam, R^T)``, i.e.
+``E_head(w) = E_cam(R w)``), where the asset's transfer ``T`` (V, K) was precomputed once (the transfer is not
+rotated). Vertex colour = ``albedo * (T @ E_head^T)`` per RGB channel (no 1/pi: see :mod:`facelight_torch.prt`),
+optionally gamma-encoded, in the units of the frame's pixel values / 255.
+
+Rendering: one pyrender offscreen (EGL) pass with ``FLAT | RGBA`` flags (vertex colours unlit, 4x MSAA from
+pyrender's framebuffer gives antialiased edges). The head proxy (SFM mean + skull) is drawn with vertex colour
+(0, 0, 0, 0): it writes depth but leaves alpha 0, i.e. it acts as a depth-only occluder, so the glasses' temples
+and the back of the cap vanish behind the head. The resolved colour is premultiplied by coverage, so the
+composite is ``out = frame * (1 - alpha) + colour``, done only inside the bounding box of the object.
+
+Reuse: the renderer, scene, camera and one pyrender mesh per asset are made once; per frame only the node poses
+change and the asset's vertex buffer is refreshed in place with ``glBufferSubData`` (no GL allocation).
+
+Example:
+    >>> comp = Compositor(640, 480, focal=640.0)
+    >>> out = comp.render(frame_bgr, res.rotation, res.translation, sh_rgb, get_asset("glasses"))
+    >>> out = draw_light_inset(out, sh_rgb)
+"""
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+import torch
+
+from facelight_torch.assets import Asset, head_proxy
+from facelight_torch.errors import InputError
+from facelight_torch.landmarks import to_bgr
+from facelight_torch.sh import band_of_index, clamped_cosine_bands, degree_of, latlong_image, rotate_sh, sh_basis
+
+__all__ = ["Compositor", "shade_vertices", "light_to_head", "draw_light_inset", "lit_sphere_image",
+           "release_offscreen"]
+
+
+def release_offscreen(renderer) -> None:
+    """Free a ``pyrender.OffscreenRenderer``'s GL objects and context **without** ``eglTerminate``.
+
+    pyrender's own ``delete()`` terminates the EGL display, which is shared by every renderer of the process
+    (EGL does not reference-count ``eglInitialize``), and so breaks all other live renderers (EGL_BAD_DISPLAY).
+    """
+    plat = getattr(renderer, "_platform", None)
+    if plat is None:
+        return
+    try:
+        plat.make_current()
+        renderer._renderer.delete()
+        if getattr(plat, "_egl_context", None) is not None:
+            from OpenGL.EGL import eglDestroyContext, eglMakeCurrent, EGL_NO_CONTEXT, EGL_NO_SURFACE
+
+            eglMakeCurrent(plat._egl_display, EGL_NO_SURFACE, EGL_NO_SURFACE, EGL_NO_CONTEXT)
+            eglDestroyContext(plat._egl_display, plat._egl_context)
+            plat._egl_context = None
+        else:  # non-EGL platforms (pyglet, osmesa) own their display
+            plat.delete_context()
+    finally:
+        renderer._renderer = None
+        renderer._platform = None
+
+
+def _as_sh(sh, K: int | None = None) -> torch.Tensor:
+    s = torch.as_tensor(np.asarray(sh, np.float64) if not isinstance(sh, torch.Tensor) else sh, dtype=torch.float64)
+    if s.ndim == 1:
+        s = s.unsqueeze(0).expand(3, -1)
+    if s.ndim != 2 or s.shape[0] != 3:
+        raise InputError(f"light sh must be (3, K) RGB (or (K,) grey), got {tuple(s.shape)}")
+    degree_of(s.shape[1])  # raises for a bad K
+    if K is not None and s.shape[1] < K:
+        raise InputError(f"light has {s.shape[1]} SH coefficients but the transfer needs {K}")
+    if not torch.isfinite(s).all():
+        raise InputError("light sh contains NaN or infinity")
+    return s[:, :K] if K is not None else s
+
+
+def light_to_head(sh, rotation: np.ndarray) -> np.ndarray:
+    """Camera-frame light (3, K) -> head-frame light (3, K) for a head -> camera rotation R: ``rotate_sh(sh, R^T)``."""
+    s = _as_sh(sh)
+    R = torch.as_tensor(np.asarray(rotation, np.float64))
+    return rotate_sh(s, R.T).numpy()
+
+
+def shade_vertices(transfer: np.ndarray, albedo: np.ndarray, sh_head: np.ndarray, gamma: float | None = None,
+                   out: np.ndarray | None = None) -> np.ndarray:
+    """Vertex colours (V, 3) float32 in [0, 1]: ``albedo * (T @ E^T)``, clipped, optionally ``** (1 / gamma)``.
+
+    Args:
+        transfer: (V, K) PRT; albedo: (V, 3); sh_head: (3, K') head-frame light with K' >= K.
+        out: optional (V, 3) float32 array to write into.
+    """
+    K = transfer.shape[1]
+    e = np.asarray(sh_head, np.float32)[:, :K]
+    res = np.matmul(transfer, e.T, out=out)
+    res *= albedo
+    np.clip(res, 0.0, 1.0, out=res)
+    if gamma is not None and gamma != 1.0:
+        np.power(res, 1.0 / gamma, out=res)
+    return res
+
+
+@dataclass
+class _AssetNode:
+    asset: Asset
+    node: object
+    mesh: object
+    primitive: object
+    transfer: np.ndarray  # (V, K)
+    vbo: np.ndarray  # (V, 7) float32 interleaved: position, RGBA
+    colours: np.ndarray  # (V, 3) float32 scratch
+    bbox: np.ndarray  # (8, 3) corners in the head frame
+
+
+class Compositor:
+    """Offscreen renderer of posed, PRT-lit assets composited over video frames (see module doc).
+
+    Args:
+        width, height: frame size in pixels.
+        focal: focal length in pixels (default ``max(W, H)``, as :class:`tracking.Camera`).
+        degree: SH degree of the transfer (the light may have more coefficients; extra ones are ignored).
+        rays: PRT rays per vertex (cached on disk, computed on the first use of an asset).
+        gamma: encode the shading with ``1 / gamma`` (None: the frame is taken as linear).
+        occlude: draw the head proxy as a depth-only occluder.
+
+    Example:
+        >>> comp = Compositor(640, 480)
+        >>> out = comp.render(frame, R, t, sh, get_asset("cap"))      # (480, 640, 3) uint8 BGR
+        >>> comp.close()
+    """
+
+    def __init__(self, width: int, height: int, focal: float | None = None, degree: int = 2, rays: int = 256,
+                 gamma: float | None = None, occlude: bool = True) -> None:
+        os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+        import pyrender
+
+        if width < 1 or height < 1:
+            raise InputError(f"frame size must be positive, got {width}x{height}")
+        self.width, self.height = int(width), int(height)
+        self.focal = float(max(width, height)) if focal is None else float(focal)
+        if not np.isfinite(self.focal) or self.focal <= 0:
+            raise InputError(f"focal must be a positive number of pixels, got {focal!r}")
+        self.degree, self.rays, self.gamma = int(degree), int(rays), gamma
+        self._pr = pyrender
+        self._renderer = pyrender.OffscreenRenderer(self.width, self.height)
+        self.scene = pyrender.Scene(bg_color=[0.0, 0.0, 0.0, 0.0], ambient_light=[0.0, 0.0, 0.0])
+        cam = pyrender.IntrinsicsCamera(self.focal, self.focal, self.width / 2.0, self.height / 2.0,
+                                        znear=10.0, zfar=1e4)
+        self.scene.add(cam, pose=np.eye(4))
+        hp = head_proxy()
+        mat = pyrender.MetallicRoughnessMaterial(baseColorFactor=[1.0, 1.0, 1.0, 1.0], doubleSided=True)
+        prim = pyrender.Primitive(positions=hp.vertices, indices=hp.faces,
+                                  color_0=np.zeros((len(hp.vertices), 4), np.float32), material=mat)
+        self._proxy_mesh = pyrender.Mesh([prim])
+        self._proxy_mesh.is_visible = bool(occlude)
+        self._proxy = self.scene.add(self._proxy_mesh, pose=np.eye(4))
+        self._assets: dict[str, _AssetNode] = {}
+        self._flags = pyrender.RenderFlags.FLAT | pyrender.RenderFlags.RGBA
+        self.last_ms: dict[str, float] = {}
+
+    # -- life cycle
+    def close(self) -> None:
+        """Free the GL context."""
+        if self._renderer is not None:
+            release_offscreen(self._renderer)
+            self._renderer = None
+
+    def __enter__(self) -> "Compositor":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    @property
+    def occlude(self) -> bool:
+        return bool(self._proxy_mesh.is_visible)
+
+    @occlude.setter
+    def occlude(self, value: bool) -> None:
+        self._proxy_mesh.is_visible = bool(value)
+
+    # -- assets
+    def _node_for(self, asset: Asset) -> _AssetNode:
+        an = self._assets.get(asset.name)
+        if an is not None and an.asset is asset:
+            return an
+        if an is not None:  # same name, new geometry: replace (rare; allocates)
+            self.scene.remove_node(an.node)
+        pr = self._pr
+        T = asset.transfer(degree=self.degree, rays=self.rays)
+        V = asset.num_vertices
+        vbo = np.zeros((V, 7), np.float32)
+        vbo[:, :3] = asset.vertices
+        vbo[:, 6] = 1.0
+        mat = pr.MetallicRoughnessMaterial(baseColorFactor=[1.0, 1.0, 1.0, 1.0], doubleSided=False)
+        prim = pr.Primitive(positions=asset.vertices, indices=asset.faces, color_0=vbo[:, 3:7].copy(), material=mat)
+        mesh = pr.Mesh([prim])
+        node = self.scene.add(mesh, pose=np.eye(4))
+        lo, hi = asset.vertices.min(0), asset.vertices.max(0)
+        corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+        an = _AssetNode(asset, node, mesh, prim, T, vbo, np.zeros((V, 3), np.float32), corners)
+        self._assets[asset.name] = an
+        return an
+
+    def _upload_colours(self, an: _AssetNode) -> None:
+        prim = an.primitive
+        if prim._vaid is None or not prim._buffers:  # not in the GL context yet: the first render uploads it
+            prim.color_0 = an.vbo[:, 3:7]
+            return
+        from OpenGL.GL import GL_ARRAY_BUFFER, glBindBuffer, glBufferSubData
+
+        # pyrender interleaves [position(3), colour(4)] per vertex for a primitive without normals/texcoords
+        glBindBuffer(GL_ARRAY_BUFFER, prim._buffers[0])
+        glBufferSubData(GL_ARRAY_BUFFER, 0, an.vbo.nbytes, an.vbo)
+        glBindBuffer(GL_ARRAY_BUFFER, 0)
+
+    # -- per frame
+    def render_layer(self, rotation: np.ndarray, translation: np.ndarray, sh, asset: Asset
+                     ) -> tuple[np.ndarray, tuple[slice, slice]]:
+        """Render only the object: premultiplied RGBA (H, W, 4) uint8 in **RGB** order, and the bounding box
+        slices (rows, cols) outside which alpha is 0."""
+        if self._renderer is None:
+            raise RuntimeError("Compositor is closed")
+        R = np.asarray(rotation, np.float64)
+        t = np.asarray(translation, np.float64).reshape(3)
+        if R.shape != (3, 3) or not np.all(np.isfinite(R)) or not np.all(np.isfinite(t)):
+            raise InputError(f"pose must be a finite (3, 3) rotation and (3,) translation, got {R.shape}, {t.shape}")
+        t0 = time.perf_counter()
+        an = self._node_for(asset)
+        for name, other in self._assets.items():
+            other.mesh.is_visible = name == asset.name
+        e_head = light_to_head(_as_sh(sh, an.transfer.shape[1]), R)
+        shade_vertices(an.transfer, asset.albedo, e_head, self.gamma, out=an.colours)
+        an.vbo[:, 3:6] = an.colours
+        M = np.eye(4)
+        M[:3, :3], M[:3, 3] = R, t
+        self.scene.set_pose(an.node, M)
+        self.scene.set_pose(self._proxy, M)
+        t1 = time.perf_counter()
+        self._renderer._platform.make_current()
+        self._upload_colours(an)
+        rgba, _ = self._renderer.render(self.scene, flags=self._flags)
+        t2 = time.perf_counter()
+        box = self._bbox(an, R, t)
+        self.last_ms = {"shade": 1e3 * (t1 - t0), "gl": 1e3 * (t2 - t1)}
+        return rgba, box
+
+    def _bbox(self, an: _AssetNode, R: np.ndarray, t: np.ndarray) -> tuple[slice, slice]:
+        p = an.bbox @ R.T + t
+        if np.any(p[:, 2] > -10.0):  # the object reaches behind the near plane: whole frame
+            return slice(0, self.height), slice(0, self.width)
+        u = self.width / 2.0 + self.focal * p[:, 0] / -p[:, 2]
+        v = self.height / 2.0 - self.focal * p[:, 1] / -p[:, 2]
+        c0, c1 = int(np.clip(np.floor(u.min()) - 2, 0, self.width)), int(np.clip(np.ceil(u.max()) + 2, 0, self.width))
+        r0, r1 = int(np.clip(np.floor(v.min()) - 2, 0, self.height)), int(np.clip(np.ceil(v.max()) + 2, 0, self.height))
+        return slice(r0, r1), slice(c0, c1)
+
+    def render(self, frame_bgr: np.ndarray, rotation: np.ndarray, translation: np.ndarray, sh, asset: Asset
+               ) -> np.ndarray:
+        """The frame (H, W, 3) uint8 BGR with the lit asset composited over it (a new array).
+
+        Args:
+            frame_bgr: (H, W, 3) or (H, W) uint8 of the compositor's size.
+            rotation, translation: head -> camera pose (3, 3), (3,) mm.
+            sh: (3, K) RGB light in the camera frame (numpy or torch); (K,) grey is accepted.
+            asset: from :func:`facelight_torch.assets.get_asset`.
+        """
+        frame = to_bgr(frame_bgr)
+        if frame.shape[:2] != (self.height, self.width):
+            raise InputError(f"frame is {frame.shape[1]}x{frame.shape[0]} but the compositor is "
+                             f"{self.width}x{self.height}")
+        rgba, (rs, cs) = self.render_layer(rotation, translation, sh, asset)
+        t0 = time.perf_counter()
+        out = frame.copy()
+        a = rgba[rs, cs, 3:4].astype(np.uint16)
+        if a.size and a.any():
+            f = out[rs, cs].astype(np.uint16)
+            col = rgba[rs, cs, 2::-1].astype(np.uint16)  # RGB -> BGR
+            out[rs, cs] = np.minimum((f * (255 - a) + 127) // 255 + col, 255).astype(np.uint8)
+        self.last_ms["composite"] = 1e3 * (time.perf_counter() - t0)
+        return out
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# inset: the light as a latitude-longitude map and a lit sphere
+
+
+@lru_cache(maxsize=8)
+def _sphere_basis(size: int, degree: int) -> tuple[np.ndarray, np.ndarray]:
+    c = (np.arange(size) + 0.5) / size * 2 - 1
+    x, y = np.meshgrid(c, -c)
+    r2 = x * x + y * y
+    inside = r2 < 1.0
+    n = np.stack([x, y, np.sqrt(np.clip(1 - r2, 0, None))], axis=-1)[inside]
+    a = clamped_cosine_bands(degree)[band_of_index(degree)].numpy()
+    Y = sh_basis(torch.from_numpy(n), degree).numpy() * a  # irradiance transfer of an unshadowed normal
+    return inside, Y.astype(np.float32)
+
+
+def lit_sphere_image(sh, size: int = 64, albedo: float = 0.8, background: int = 40) -> np.ndarray:
+    """A diffuse sphere (seen from the camera) lit by a camera-frame light (3, K): BGR uint8 (size, size, 3).
+
+    Pixel = albedo * irradiance (same convention as the objects), clipped to [0, 1].
+    """
+    s = _as_sh(sh).numpy().astype(np.float32)
+    inside, Y = _sphere_basis(int(size), degree_of(s.shape[1]))
+    img = np.full((size, size, 3), background, np.uint8)
+    col = np.clip(albedo * (Y @ s.T), 0, 1)  # (N, 3) RGB
+    img[inside] = (col[:, ::-1] * 255 + 0.5).astype(np.uint8)
+    return img
+
+
+def draw_light_inset(frame_bgr: np.ndarray, sh, height: int = 64, corner: str = "top-right",
+                     margin: int = 8) -> np.ndarray:
+    """Draw the light into a corner of the frame (in place, also returned): its latitude-longitude map
+    (``sh.latlong_image``, 2H x H) and a lit sphere (H x H) side by side with a 1 px frame.
+
+    Example:
+        >>> draw_light_inset(out, sh_rgb, height=64, corner="top-left")
+    """
+    if corner not in ("top-left", "top-right", "bottom-left", "bottom-right"):
+        raise InputError(f"corner must be top-left, top-right, bottom-left or bottom-right, got {corner!r}")
+    frame = frame_bgr if frame_bgr.ndim == 3 else to_bgr(frame_bgr)
+    s = _as_sh(sh)
+    ll = np.ascontiguousarray(latlong_image(s, height=height)[:, :, ::-1])
+    sp = lit_sphere_image(s, size=height)
+    inset = np.concatenate([ll, np.full((height, 2, 3), 255, np.uint8), sp], axis=1)
+    h, w = inset.shape[:2]
+    H, W = frame.shape[:2]
+    if h + 2 * margin > H or w + 2 * margin > W:
+        return frame  # frame too small for the inset: leave it untouched
+    r0 = margin if corner.startswith("top") else H - margin - h
+    c0 = margin if corner.endswith("left") else W - margin - w
+    frame[r0 - 1:r0 + h + 1, c0 - 1:c0 + w + 1] = 255
+    frame[r0:r0 + h, c0:c0 + w] = inset
+    return frame
+
+
+def _bench(width: int = 640, height: int = 480, frames: int = 60) -> None:
+    """Print per-frame milliseconds of :meth:`Compositor.render` for each asset on a rendered face."""
+    from facelight_torch.assets import get_asset
+    from facelight_torch.sh import project_directional
+    from facelight_torch.tracking import Camera, render_mean_face, rotation_from_euler
+
+    cam = Camera.for_frame(width, height)
+    R = rotation_from_euler(25, 5)
+    t = np.array([0.0, 0.0, -550.0])
+    frame = render_mean_face(cam, R, t)
+    d = torch.tensor([0.5, 0.5, 0.7], dtype=torch.float64)
+    sh = project_directional(d / d.norm(), 2).expand(3, -1).numpy() * 1.2
+    sh[:, 0] += 0.6
+    with Compositor(width, height) as comp:
+        for name in ("nose", "glasses", "cap"):
+            a = get_asset(name)
+            comp.render(frame, R, t, sh, a)  # first use: PRT (cached) and GL upload
+            ts, parts = [], []
+            for i in range(frames):
+                Ri = rotation_from_euler(25 + 5 * np.sin(i / 5), 5)
+                t0 = time.perf_counter()
+                comp.render(frame, Ri, t, sh, a)
+                ts.append(time.perf_counter() - t0)
+                parts.append(dict(comp.last_ms))
+            p = {k: np.median([q[k] for q in parts]) for k in parts[0]}
+            print(f"compositor {width}x{height} {name} ({a.num_vertices} vertices): median "
+                  f"{1e3 * np.median(ts):.2f} ms/frame (shade {p['shade']:.2f}, GL render+read {p['gl']:.2f}, "
+                  f"composite {p['composite']:.2f})")
+
+
+if __name__ == "__main__":  # pragma: no cover
+    import argparse
+
+    ap = argparse.ArgumentParser(prog="python -m facelight_torch.compositor", description=__doc__.splitlines()[0])
+    ap.add_argument("--bench", action="store_true")
+    ap.add_argument("--demo", metavar="PNG", help="write a demo composite (all assets) to this file")
+    args = ap.parse_args()
+    if args.bench:
+        _bench()
+    if args.demo:
+        import cv2
+
+        from facelight_torch.assets import get_asset
+        from facelight_torch.sh import project_directional
+        from facelight_torch.tracking import Camera, render_mean_face, rotation_from_euler
+
+        cam = Camera.for_frame(480, 480)
+        tiles = []
+        d = torch.tensor([0.6, 0.5, 0.6], dtype=torch.float64)
+        sh = project_directional(d / d.norm(), 2).expand(3, -1).numpy() * 1.5
+        sh[:, 0] += 0.5
+        with Compositor(480, 480) as comp:
+            for yaw in (0, 40, -60):
+                R, t = rotation_from_euler(yaw, 5), np.array([0.0, 10.0, -600.0])
+                fr = render_mean_face(cam, R, t)
+                row = [comp.render(fr, R, t, sh, get_asset(n)) for n in ("nose", "glasses", "cap")]
+                row[0] = draw_light_inset(row[0], sh, height=48)
+                tiles.append(np.concatenate(row, axis=1))
+        cv2.imwrite(args.demo, np.concatenate(tiles, axis=0))

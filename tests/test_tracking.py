@@ -1,0 +1,129 @@
+"""Head tracking: camera model and frame conversion, pose on renders of known pose, stills of Yale B."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from facelight_torch.errors import InputError
+
+
+def test_camera_project_ray_roundtrip() -> None:
+    from facelight_torch.tracking import Camera
+
+    cam = Camera.for_frame(640, 480)
+    assert cam.focal == 640 and (cam.cx, cam.cy) == (320, 240)
+    p = np.array([[0.0, 0.0, -500.0], [50.0, 20.0, -400.0]])
+    uv = cam.project(p)
+    np.testing.assert_allclose(uv[0], [320, 240])
+    assert uv[1, 0] > 320 and uv[1, 1] < 240  # x right, y up -> row decreases
+    d = cam.ray(uv)
+    np.testing.assert_allclose(d, p / np.linalg.norm(p, axis=1, keepdims=True), atol=1e-9)
+    with pytest.raises(InputError, match="focal"):
+        Camera.for_frame(10, 10, focal=-1)
+
+
+def test_euler_roundtrip() -> None:
+    from facelight_torch.tracking import euler_angles, rotation_from_euler
+
+    for ang in [(10, -5, 3), (-40, 20, -7), (0, 0, 0)]:
+        R = rotation_from_euler(*ang)
+        np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-12)
+        np.testing.assert_allclose(euler_angles(R), ang, atol=1e-9)
+    # yaw > 0 turns the face normal (+z of the head) toward image right (+x)
+    assert (rotation_from_euler(30, 0) @ [0, 0, 1])[0] > 0
+
+
+def test_solve_pose_synthetic_points(sfm_dir) -> None:
+    """Exact projections of the template recover the pose (checks the OpenCV <-> facelight conversion)."""
+    from facelight_torch.tracking import Camera, load_template, rotation_from_euler, solve_pose
+
+    tpl = load_template().astype(np.float64)
+    cam = Camera.for_frame(480, 480)
+    R = rotation_from_euler(25, -10, 5)
+    t = np.array([15.0, -20.0, -550.0])
+    uv = cam.project(tpl @ R.T + t)
+    R2, t2, err = solve_pose(uv, tpl, cam)
+    np.testing.assert_allclose(R2, R, atol=1e-6)
+    np.testing.assert_allclose(t2, t, atol=1e-3)
+    assert err < 1e-3
+    R3, t3, _ = solve_pose(uv + 0.3, tpl, cam, guess=(R2, t2))  # iterative refinement from a guess
+    assert np.abs(R3 - R).max() < 0.01
+
+
+def test_template_lies_on_the_mean_face(sfm_dir) -> None:
+    from facelight_torch.facemodel import FaceModel
+    from facelight_torch.tracking import load_template
+
+    fm = FaceModel.load(sfm_dir)
+    tpl = load_template()
+    assert tpl.shape == (468, 3) and tpl.dtype == np.float32
+    # distance to the nearest mesh vertex (an upper bound of the distance to the surface; edges are ~2-6 mm)
+    d = np.linalg.norm(tpl[:, None, :] - fm.mean[None, :, :], axis=2).min(axis=1)
+    # (per-coordinate medians of hits from several views sit slightly off the surface where it is curved)
+    assert np.median(d) < 2.5 and np.percentile(d, 95) < 5.0 and d.max() < 12.0, (np.median(d), d.max())
+    # FaceMesh landmark 1 is the nose tip, 33 / 263 the eye corners (subject's right / left)
+    assert abs(tpl[1, 0]) < 3 and tpl[1, 2] > -5
+    assert tpl[33, 0] < -35 and tpl[263, 0] > 35
+
+
+@pytest.mark.parametrize("yaw,pitch", [(0, 0), (25, 0), (-20, 8), (0, -12)])
+def test_pose_on_rendered_face(sfm_dir, yaw: float, pitch: float) -> None:
+    from facelight_torch.tracking import Camera, HeadTracker, euler_angles, render_mean_face, rotation_from_euler
+
+    cam = Camera.for_frame(480, 480)
+    R = rotation_from_euler(yaw, pitch)
+    t = np.array([0.0, -10.0, -520.0])
+    img = render_mean_face(cam, R, t)
+    with HeadTracker() as tr:
+        results = [tr.update(img) for _ in range(6)]
+    assert all(r is not None for r in results)
+    res = results[-1]
+    assert res.landmarks.shape == (468, 2) and res.rotation.shape == (3, 3) and res.translation.shape == (3,)
+    np.testing.assert_allclose(res.rotation @ res.rotation.T, np.eye(3), atol=1e-9)
+    assert np.linalg.det(res.rotation) > 0
+    err = euler_angles(res.rotation) - [yaw, pitch, 0.0]
+    assert np.all(np.abs(err) < 4.0), err
+    assert np.linalg.norm(res.translation - t) < 35.0  # mm, mostly depth at 0.5 m
+    assert res.reprojection_error_px < 3.0
+    # still frames after the tracker settles: almost no jitter
+    ang = np.array([euler_angles(r.rotation) for r in results[3:]])
+    assert ang.std(axis=0).max() < 0.5
+
+
+def test_smoothing_and_reset(sfm_dir) -> None:
+    from facelight_torch.tracking import Camera, HeadTracker, euler_angles, render_mean_face, rotation_from_euler
+
+    cam = Camera.for_frame(400, 400)
+    a = render_mean_face(cam, rotation_from_euler(0, 0), np.array([0.0, -10.0, -450.0]))
+    b = render_mean_face(cam, rotation_from_euler(5, 0), np.array([0.0, -10.0, -450.0]))
+    with HeadTracker(smoothing=0.5) as tr:
+        for _ in range(5):
+            ra = tr.update(a)
+        rb = tr.update(b)
+        yaw_a, yaw_b = euler_angles(ra.rotation)[0], euler_angles(rb.rotation)[0]
+        assert yaw_a < yaw_b < yaw_a + 4.0  # half way to the new ~5 degree pose
+        assert tr.update(np.full((400, 400, 3), 128, np.uint8)) is None  # no face: None and the filter resets
+    with pytest.raises(InputError, match="smoothing"):
+        HeadTracker(smoothing=1.0)
+
+
+def test_yale_still_face(yale_dir, sfm_dir) -> None:
+    """A still frontal Yale B face under changing light: tracked on most frames, near-frontal, bounded jitter."""
+    import cv2
+
+    from facelight_torch.tracking import HeadTracker, euler_angles
+
+    files = sorted((yale_dir / "yaleB01").glob("*.pgm"))[:16]
+    if not files:
+        pytest.skip(f"no images in {yale_dir / 'yaleB01'}")
+    angles = []
+    with HeadTracker(focal=1000.0) as tr:
+        for f in files:
+            img = cv2.imread(str(f), cv2.IMREAD_GRAYSCALE)
+            r = tr.update(img)
+            if r is not None:
+                angles.append(euler_angles(r.rotation))
+    a = np.array(angles)
+    assert len(a) >= 0.8 * len(files)
+    assert np.all(np.abs(a.mean(axis=0)) < 20.0)
+    assert np.all(a.std(axis=0) < 8.0)
