@@ -37,7 +37,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from facelight_torch.sh import degree_of, fibonacci_sphere, sh_basis
+from facelight_torch.sh import degree_of, fibonacci_sphere, sh_basis_np
 
 __all__ = ["LightEstimator", "Estimate", "SOLVERS", "MODELS", "EstimatorSettings"]
 
@@ -56,7 +56,7 @@ class EstimatorSettings:
     ridge: float = 0.05
     noise_sigma: float = 0.05  # residual RMS of a correct model, in median-normalised units
     penalty: float = 1.0  # multiplier of the k log J term of the model choice
-    directions: int = 1024  # global search grid for directional models
+    directions: int = 512  # global search grid for directional models (x16 finer for the refinement)
     cone_directions: int = 256  # NNLS cone
     black_level: float = 0.035  # 98th percentile of the intensities (0..1) below this -> unusable
     saturation: float = 0.985  # intensities at or above are treated as missing (clipped)
@@ -110,25 +110,6 @@ class Estimate:
     weights: np.ndarray | None = field(default=None, repr=False)
 
 
-def _sph_offsets(n: int, radius: float) -> np.ndarray:
-    """Small rotations: n offset directions around +z within ``radius`` radians, (n, 3)."""
-    i = np.arange(n) + 0.5
-    r = radius * np.sqrt(i / n)
-    phi = i * math.pi * (3 - math.sqrt(5))
-    x, y = r * np.cos(phi), r * np.sin(phi)
-    z = np.sqrt(np.clip(1 - x * x - y * y, 0, 1))
-    return np.stack([x, y, z], -1)
-
-
-def _frame(d: np.ndarray) -> np.ndarray:
-    """Rotation (3, 3) whose third column is unit vector d."""
-    a = np.array([1.0, 0, 0]) if abs(d[0]) < 0.9 else np.array([0, 1.0, 0])
-    u = np.cross(d, a)
-    u /= np.linalg.norm(u)
-    v = np.cross(d, u)
-    return np.stack([u, v, d], 1)
-
-
 class LightEstimator:
     """Solve ``T E = I`` per frame (see the module docstring for the solvers).
 
@@ -137,7 +118,8 @@ class LightEstimator:
         settings: :class:`EstimatorSettings`; keyword arguments override its fields.
     """
 
-    def __init__(self, T: np.ndarray, settings: EstimatorSettings | None = None, **overrides) -> None:
+    def __init__(self, T: np.ndarray, settings: EstimatorSettings | None = None,
+                 position_weights: np.ndarray | None = None, **overrides) -> None:
         T = np.asarray(T, np.float64)
         if T.ndim != 2:
             raise ValueError(f"T must be (J, K), got {T.shape}")
@@ -151,8 +133,18 @@ class LightEstimator:
             s = EstimatorSettings(**{**s.__dict__, **overrides})
         s.validate()
         self.settings = s
-        self.T = T
         self.J, self.K = T.shape
+        # per-position prior weights (inverse noise variance from training): whiten rows once here
+        if position_weights is None:
+            self.sqrt_p = np.ones(self.J)
+        else:
+            pw = np.asarray(position_weights, np.float64)
+            if pw.shape != (self.J,) or not np.isfinite(pw).all() or (pw < 0).any():
+                raise ValueError(f"position_weights must be (J,) = ({self.J},) finite and >= 0")
+            self.sqrt_p = np.sqrt(pw / max(pw.mean(), 1e-300))
+        self.T_raw = T
+        T = T * self.sqrt_p[:, None]
+        self.T = T
         L = self.degree
         self.band = np.array([l for l in range(L + 1) for _ in range(2 * l + 1)])
         self.ridge_diag = 1.0 + self.band * (self.band + 1.0)
@@ -160,11 +152,18 @@ class LightEstimator:
 
         dirs = fibonacci_sphere(s.directions, torch.float64).numpy()
         self.dirs = dirs
-        self.Ydirs = sh_basis(torch.from_numpy(dirs), L).numpy()  # (D, K)
+        self.Ydirs = sh_basis_np(dirs, L)  # (D, K)
         cone = fibonacci_sphere(s.cone_directions, torch.float64).numpy()
-        self.Ycone = sh_basis(torch.from_numpy(cone), L).numpy()
+        self.Ycone = sh_basis_np(cone, L)
         self.spacing = math.sqrt(4 * math.pi / s.directions)
-        self._offsets = [_sph_offsets(24, self.spacing * f) for f in (1.0, 0.4, 0.15)]
+        # fine grid for the local refinement: for every coarse direction, the fine directions around it
+        fine = fibonacci_sphere(16 * s.directions, torch.float64).numpy()
+        self.fine_dirs = fine
+        self.Yfine = sh_basis_np(fine, L)
+        cosr = math.cos(1.25 * self.spacing)
+        nb = [np.flatnonzero(fine @ d >= cosr) for d in dirs]
+        n_max = max(len(n) for n in nb)
+        self.fine_nb = np.stack([np.resize(n, n_max) for n in nb])  # (D, n_max), padded by repetition
         self.e0 = np.zeros(self.K)
         self.e0[0] = 1.0
         # cache for the all-valid, unweighted case
@@ -172,6 +171,8 @@ class LightEstimator:
         self._YG_full = self.Ydirs @ self._G_full
         self._yGy_full = np.einsum("dk,dk->d", self._YG_full, self.Ydirs)
         self._lam_ref = self._info(self._G_full)
+        self._linear_cache: dict = {}
+        self._Tt = np.ascontiguousarray(T.T)
 
     # ------------------------------------------------------------------ helpers
     @staticmethod
@@ -180,9 +181,19 @@ class LightEstimator:
         A = G[1:4, 1:4]
         return float(max(np.linalg.eigvalsh(A)[0], 0.0))
 
-    def _grid_terms(self, G: np.ndarray, full: bool) -> tuple[np.ndarray, np.ndarray]:
-        if full:
+    def _grid_terms(self, G: np.ndarray, full) -> tuple[np.ndarray, np.ndarray]:
+        """``Y G`` column 0 and ``diag(Y G Y^T)`` on the coarse grid.
+
+        ``full`` is True (all positions, cached), False (recompute) or the (n, K) rows removed from the full
+        set (a cheap low-rank downdate).
+        """
+        if full is True:
             return self._YG_full, self._yGy_full
+        if full is not False:
+            Tb = full
+            P = self.Ydirs @ Tb.T  # (D, n)
+            YG0 = self._YG_full[:, 0] - P @ Tb[:, 0]
+            return YG0[:, None], self._yGy_full - np.einsum("dn,dn->d", P, P)
         YG = self.Ydirs @ G
         return YG, np.einsum("dk,dk->d", YG, self.Ydirs)
 
@@ -192,23 +203,19 @@ class LightEstimator:
         g00, b0 = G[0, 0], b[0]
         g0y = YG[:, 0]
         yb = self.Ydirs @ b
-        d, f, a, s = self._solve2(g00, g0y, yGy, b0, yb)
+        _, f, a, s = self._solve2(g00, g0y, yGy, b0, yb)
         best = int(np.argmin(f))
-        dbest, abest, sbest, fbest = self.dirs[best], a[best], s[best], f[best]
-        if sbest > 0:
-            import torch
-
-            for off in self._offsets:
-                cand = off @ _frame(dbest).T
-                Yc = sh_basis(torch.from_numpy(cand), self.degree).numpy()
-                YGc = Yc @ G
-                _, fc, ac, sc = self._solve2(g00, YGc[:, 0], np.einsum("dk,dk->d", YGc, Yc), b0, Yc @ b)
-                i = int(np.argmin(fc))
-                if fc[i] < fbest:
-                    dbest, abest, sbest, fbest = cand[i], ac[i], sc[i], fc[i]
-        dbest = dbest / np.linalg.norm(dbest)
-        E = abest * self.e0 + sbest * sh_basis_np(dbest, self.degree)
-        return E, float(fbest)
+        if s[best] > 0:
+            idx = self.fine_nb[best]
+            Yc = self.Yfine[idx]
+            YGc = Yc @ G
+            _, fc, ac, sc = self._solve2(g00, YGc[:, 0], np.einsum("dk,dk->d", YGc, Yc), b0, Yc @ b)
+            i = int(np.argmin(fc))
+            if fc[i] < f[best]:
+                E = ac[i] * self.e0 + sc[i] * Yc[i]
+                return E, float(fc[i])
+        E = a[best] * self.e0 + s[best] * self.Ydirs[best]
+        return E, float(f[best])
 
     @staticmethod
     def _solve2(g00, g0y, yy, b0, yb):
@@ -240,7 +247,7 @@ class LightEstimator:
         if d1 is None:
             return E1, float(E1 @ G @ E1 - 2 * b @ E1)
         y1 = sh_basis_np(d1, self.degree)
-        YG, yGy = self._grid_terms(G, full)
+        YG, yGy = self._grid_terms(G, full if full is True else False)
         # 3-parameter LS per candidate second direction: basis [e0, y1, y_d]
         B2 = np.stack([self.e0, y1], 1)  # (K, 2)
         M2 = B2.T @ G @ B2  # (2, 2)
@@ -281,24 +288,35 @@ class LightEstimator:
         E = B @ x
         return E, float(E @ G @ E - 2 * b @ E)
 
-    def _fit_linear(self, G: np.ndarray, b: np.ndarray, lam: float, kmax: int) -> tuple[np.ndarray, float]:
+    def _fit_linear(self, G: np.ndarray, b: np.ndarray, lam: float, kmax: int,
+                    full: bool = False) -> tuple[np.ndarray, float]:
         E = np.zeros(self.K)
-        Gs = G[:kmax, :kmax]
-        scale = max(np.trace(Gs) / kmax, 1e-300)
-        A = Gs + (lam * scale) * np.diag(self.ridge_diag[:kmax]) + 1e-12 * scale * np.eye(kmax)
-        E[:kmax] = np.linalg.solve(A, b[:kmax])
+        key = (lam, kmax)
+        full = full is True
+        if full and key in self._linear_cache:
+            E[:kmax] = self._linear_cache[key] @ b[:kmax]
+        else:
+            Gs = G[:kmax, :kmax]
+            scale = max(np.trace(Gs) / kmax, 1e-300)
+            A = Gs + (lam * scale) * np.diag(self.ridge_diag[:kmax]) + 1e-12 * scale * np.eye(kmax)
+            if full:
+                Ainv = np.linalg.inv(A)
+                self._linear_cache[key] = Ainv
+                E[:kmax] = Ainv @ b[:kmax]
+            else:
+                E[:kmax] = np.linalg.solve(A, b[:kmax])
         return E, float(E @ G @ E - 2 * b @ E)
 
     def _fit(self, model: str, G: np.ndarray, b: np.ndarray, full: bool) -> tuple[np.ndarray, float]:
         s = self.settings
         if model == "ls":
-            return self._fit_linear(G, b, 0.0, self.K)
+            return self._fit_linear(G, b, 0.0, self.K, full)
         if model == "ridge":
-            return self._fit_linear(G, b, s.ridge, self.K)
+            return self._fit_linear(G, b, s.ridge, self.K, full)
         if model == "sh1":
-            return self._fit_linear(G, b, 1e-3, 4)
+            return self._fit_linear(G, b, 1e-3, 4, full)
         if model == "sh2":
-            return self._fit_linear(G, b, 1e-3, min(9, self.K))
+            return self._fit_linear(G, b, 1e-3, min(9, self.K), full)
         if model == "ambient":
             a = max(b[0] / G[0, 0], 0.0) if G[0, 0] > 0 else 0.0
             E = a * self.e0
@@ -354,40 +372,59 @@ class LightEstimator:
             raise ValueError(f"intensities must be (J,) or (J, C) with J = {self.J}, got {np.shape(intensities)}")
         C = I.shape[1]
         s = self.settings
-        lum = I[:, 0] if C == 1 else I[:, :3] @ _LUMA if C == 3 else I.mean(1)
-        ok = np.isfinite(I).all(1) & (I < s.saturation).all(1) & (I > -0.01).all(1)
+        if C == 1:
+            lum = I[:, 0]
+            with np.errstate(invalid="ignore"):
+                ok = (lum < s.saturation) & (lum > -0.01)  # False for NaN
+        else:
+            lum = I[:, :3] @ _LUMA if C == 3 else I.mean(1)
+            with np.errstate(invalid="ignore"):
+                ok = ((I < s.saturation) & (I > -0.01)).all(1)
         if valid is not None:
             ok &= np.asarray(valid, bool)
         n_valid = int(ok.sum())
         fail = self._unusable(C)
         if n_valid < max(self.K + 2, s.min_valid_fraction * self.J):
             return fail(f"too few valid positions ({n_valid} of {self.J})")
-        lv = lum[ok]
-        allfinite = np.isfinite(I).all(1)
-        if np.percentile(np.where(allfinite, lum, 0.0), 98) < s.black_level:
+        full = n_valid == self.J
+        lv = lum if full else lum[ok]
+        k98 = int(0.98 * (self.J - 1))
+        lum0 = lum if full else np.where(np.isfinite(lum), lum, 0.0)
+        if np.partition(lum0, k98)[k98] < s.black_level:
             return fail("face too dark")
-        scale = float(np.median(lv))
+        scale = _median(lv)
         if not scale > 1e-4:
             scale = float(np.mean(lv))
             if not scale > 1e-4:
                 return fail("face too dark")
-        y = np.where(ok, lum / scale, 0.0)
+        y = (lum if full else np.where(ok, lum, 0.0)) * (self.sqrt_p / scale)
         w = ok.astype(np.float64)
         model = s.solver
-        full = bool(ok.all())
+        n_bad = self.J - n_valid
         for it in range(s.robust_iterations if s.robust else 1):
-            Tw = self.T * w[:, None]
-            G = self.T.T @ Tw if not (full and it == 0) else self._G_full
-            b = Tw.T @ y
-            c = float((w * y * y).sum())
-            if s.solver == "auto":
-                model, E, f = self._choose(G, b, c, full and it == 0, int((w > 0).sum()))
+            if it == 0 and n_bad <= self.J // 8:
+                # all or nearly all positions valid: cached normal equations, downdated by the missing rows
+                b = self._Tt @ y  # y is 0 at missing positions
+                c = float(y @ y)
+                if full:
+                    G, fast = self._G_full, True
+                else:
+                    Tb = self.T[~ok]
+                    G, fast = self._G_full - Tb.T @ Tb, Tb
             else:
-                E, f = self._fit(s.solver, G, b, full and it == 0)
+                Tw = self.T * w[:, None]
+                G = self.T.T @ Tw
+                b = Tw.T @ y
+                c = float((w * y) @ y)
+                fast = False
+            if s.solver == "auto":
+                model, E, f = self._choose(G, b, c, fast, int((w > 0).sum()))
+            else:
+                E, f = self._fit(s.solver, G, b, fast)
             if s.robust and it < s.robust_iterations - 1:
                 r = (self.T @ E - y)
                 rv = r[ok]
-                sig = 1.4826 * np.median(np.abs(rv - np.median(rv))) + 1e-3
+                sig = 1.4826 * _median(np.abs(rv - _median(rv))) + 1e-3
                 u = r / (4.685 * sig)
                 w = np.where(ok & (np.abs(u) < 1), (1 - u * u) ** 2, 0.0)
                 if (w > 0).sum() < max(self.K + 2, s.min_valid_fraction * self.J):
@@ -404,12 +441,15 @@ class LightEstimator:
             Tw = self.T * w[:, None]
             Gc = self.T.T @ Tw
             for ch in range(C):
-                yc = np.where(ok, I[:, ch] / scale, 0.0)
+                yc = np.where(ok, I[:, ch] / scale, 0.0) * self.sqrt_p
                 sh[ch] = self._refit_channel(model, Gc, Tw.T @ yc, E) * scale
         d = _ol_dir(E)
         direction = d if d is not None else np.zeros(3)
         intensity = float(np.linalg.norm(E[1:4]) / _C1 * scale)
-        info = self._info(self.T.T @ (self.T * w[:, None]))
+        if full and not s.robust:
+            info = self._lam_ref
+        else:
+            info = self._info(self.T.T @ (self.T * w[:, None]))
         frac = float(w.sum()) / self.J
         conf = frac * min(1.0, info / max(self._lam_ref, 1e-300)) ** 0.5 / (1.0 + (rms / (2 * s.noise_sigma)) ** 2)
         if d is None:
@@ -450,11 +490,14 @@ class LightEstimator:
         return fail
 
 
-def sh_basis_np(d: np.ndarray, degree: int) -> np.ndarray:
-    """numpy wrapper of :func:`sh_basis` for one direction, (K,)."""
-    import torch
-
-    return sh_basis(torch.from_numpy(np.asarray(d, np.float64)), degree).numpy()
+def _median(v: np.ndarray) -> float:
+    """Median by partial sort (several times faster than np.median for a few hundred values)."""
+    n = len(v)
+    h = n // 2
+    if n % 2:
+        return float(np.partition(v, h)[h])
+    p = np.partition(v, (h - 1, h))
+    return 0.5 * float(p[h - 1] + p[h])
 
 
 def _ol_dir(E: np.ndarray) -> np.ndarray | None:

@@ -26,8 +26,8 @@ from facelight_torch import __version__
 from facelight_torch.atomic import atomic_path
 from facelight_torch.errors import ModelFileError
 from facelight_torch.estimator import Estimate, EstimatorSettings, LightEstimator
-from facelight_torch.positions import SamplePositions, eye_centres
-from facelight_torch.sampling import sample_footprint
+from facelight_torch.positions import SamplePositions
+from facelight_torch.sampling import footprint_radius, sample_footprint
 from facelight_torch.sh import degree_of
 
 __all__ = ["FaceLightModel", "FORMAT_VERSION", "default_model_path", "image_to_float"]
@@ -69,13 +69,23 @@ class FaceLightModel:
     gamma: float = 1.0
     footprint: float = 0.03  # sampling footprint radius in eye distances
     meta: dict[str, Any] = field(default_factory=dict)
+    position_weights: np.ndarray | None = None  # (J,) inverse noise variance per position (training residuals)
+    eye_per_spread: float = 0.0  # eye distance / RMS spread of the positions (0: computed from the positions)
 
     def __post_init__(self) -> None:
         self.T = np.asarray(self.T, np.float64)
+        if self.position_weights is not None:
+            self.position_weights = np.asarray(self.position_weights, np.float64)
+            if self.position_weights.shape != (self.T.shape[0],):
+                raise ValueError(f"position_weights {self.position_weights.shape} do not match J={self.T.shape[0]}")
         if self.T.ndim != 2 or self.T.shape[0] != len(self.positions):
             raise ValueError(f"T {self.T.shape} does not match {len(self.positions)} positions")
         degree_of(self.T.shape[1])
         self._estimator: LightEstimator | None = None
+        if not self.eye_per_spread > 0:
+            from facelight_torch.sampling import point_spread
+
+            self.eye_per_spread = 1.0 / max(point_spread(self.positions.eye_uv), 1e-6)
 
     @property
     def num_points(self) -> int:
@@ -88,13 +98,14 @@ class FaceLightModel:
     @property
     def estimator(self) -> LightEstimator:
         if self._estimator is None or self._estimator.settings != self.settings:
-            self._estimator = LightEstimator(self.T, self.settings)
+            self._estimator = LightEstimator(self.T, self.settings, self.position_weights)
         return self._estimator
 
     def with_settings(self, **kw) -> "FaceLightModel":
         s = EstimatorSettings(**{**asdict(self.settings), **kw})
         s.validate()
-        return FaceLightModel(self.positions, self.T, s, self.gamma, self.footprint, dict(self.meta))
+        return FaceLightModel(self.positions, self.T, s, self.gamma, self.footprint, dict(self.meta),
+                              self.position_weights, self.eye_per_spread)
 
     # ---------------------------------------------------------------- per frame
     def points(self, landmarks: np.ndarray) -> np.ndarray:
@@ -104,10 +115,7 @@ class FaceLightModel:
     def sample(self, image_f: np.ndarray, landmarks: np.ndarray) -> np.ndarray:
         """Intensities (J,) or (J, 3) from a float image (see :func:`image_to_float`) and landmarks."""
         pts = self.points(landmarks)
-        r, l = eye_centres(np.asarray(landmarks)[:, :2])
-        eye = float(np.linalg.norm(l - r))
-        radius = self.footprint * eye if math.isfinite(eye) else 0.0
-        return sample_footprint(image_f, pts, radius)
+        return sample_footprint(image_f, pts, footprint_radius(pts, self.footprint, self.eye_per_spread))
 
     def estimate_image(self, image: np.ndarray, landmarks: np.ndarray | None) -> Estimate:
         """Light from one uint8 image (grey or BGR) and its face landmarks (None = no face -> unusable)."""
@@ -131,9 +139,12 @@ class FaceLightModel:
             "settings": asdict(self.settings),
             "gamma": self.gamma,
             "footprint": self.footprint,
+            "eye_per_spread": self.eye_per_spread,
             **{k: v for k, v in self.meta.items() if k not in ("format_version", "facelight_version")},
         }
         arrays = {"T": self.T.astype(np.float32), **self.positions.to_arrays(),
+                  **({"position_weights": self.position_weights.astype(np.float32)}
+                     if self.position_weights is not None else {}),
                   "meta": np.array(json.dumps(meta, allow_nan=False))}
         with atomic_path(path) as tmp:
             with open(tmp, "wb") as fh:
@@ -194,6 +205,9 @@ class FaceLightModel:
         except (TypeError, ValueError, KeyError) as e:
             raise ModelFileError(f"{p}: bad estimator settings ({e})") from None
         extra = {k: v for k, v in meta.items()
-                 if k not in ("settings", "gamma", "footprint", "num_points", "sh_degree")}
+                 if k not in ("settings", "gamma", "footprint", "num_points", "sh_degree", "eye_per_spread")}
+        pw = arrays.get("position_weights")
+        if pw is not None and (pw.shape != (T.shape[0],) or not np.isfinite(pw).all() or (pw < 0).any()):
+            raise ModelFileError(f"{p}: position_weights {pw.shape} do not match J={T.shape[0]} or are invalid")
         return FaceLightModel(positions, T, settings, float(meta.get("gamma", 1.0)),
-                              float(meta.get("footprint", 0.03)), extra)
+                              float(meta.get("footprint", 0.03)), extra, pw, float(meta.get("eye_per_spread", 0.0)))

@@ -15,7 +15,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-__all__ = ["sample_bilinear", "sample_footprint", "sample_bilinear_torch", "FOOTPRINT"]
+__all__ = ["sample_bilinear", "sample_footprint", "sample_bilinear_torch", "FOOTPRINT", "point_spread",
+           "footprint_radius"]
 
 #: offsets (in units of the footprint radius) of the taps averaged by :func:`sample_footprint`
 FOOTPRINT = np.array([[0.0, 0.0], [1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
@@ -54,6 +55,23 @@ def sample_bilinear(image: np.ndarray, points: np.ndarray) -> np.ndarray:
     if not ok.all():
         v[~ok] = np.nan
     return v
+
+
+def point_spread(points: np.ndarray) -> float:
+    """RMS distance of the finite points from their centroid (pixels): the face's scale as seen by the points."""
+    p = np.asarray(points, np.float64)
+    p = p[np.isfinite(p).all(1)]
+    if len(p) < 2:
+        return 0.0
+    return float(np.sqrt(((p - p.mean(0)) ** 2).sum(1).mean()))
+
+
+def footprint_radius(points: np.ndarray, footprint: float, eye_per_spread: float) -> float:
+    """Sampling radius in pixels: ``footprint`` eye distances, the eye distance estimated from the points' spread.
+
+    Computing it from the points alone lets any client (and the ONNX model) reproduce it from ``points``.
+    """
+    return footprint * eye_per_spread * point_spread(points)
 
 
 def sample_footprint(image: np.ndarray, points: np.ndarray, radius: float) -> np.ndarray:

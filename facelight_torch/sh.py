@@ -26,6 +26,7 @@ __all__ = [
     "degree_of",
     "band_of_index",
     "sh_basis",
+    "sh_basis_np",
     "project_directional",
     "optimal_linear_direction",
     "sh_intensity",
@@ -107,10 +108,23 @@ def sh_basis(dirs: Tensor, degree: int) -> Tensor:
     """
     _check_degree(degree)
     _check_dirs(dirs)
-    x, y, z = dirs[..., 0], dirs[..., 1], dirs[..., 2]
+    return torch.stack(_sh_columns(dirs[..., 0], dirs[..., 1], dirs[..., 2], degree), dim=-1)
+
+
+def sh_basis_np(dirs: np.ndarray, degree: int) -> np.ndarray:
+    """numpy version of :func:`sh_basis` (the per-frame path uses it): (..., 3) -> (..., K) float64."""
+    _check_degree(degree)
+    d = np.asarray(dirs, np.float64)
+    if d.shape[-1] != 3:
+        raise ValueError(f"directions must have shape (..., 3), got {d.shape}")
+    return np.stack(_sh_columns(d[..., 0], d[..., 1], d[..., 2], degree), axis=-1)
+
+
+def _sh_columns(x, y, z, degree: int) -> list:
+    """The K basis columns as arrays (torch or numpy, by the inputs' type)."""
     # Associated Legendre polynomials divided by sin^m (a polynomial in z), no Condon-Shortley phase.
-    P: dict[tuple[int, int], Tensor] = {}
-    one = torch.ones_like(z)
+    P: dict = {}
+    one = z * 0 + 1
     for m in range(degree + 1):
         pmm = one * float(np.prod(np.arange(1, 2 * m, 2))) if m > 0 else one
         P[(m, m)] = pmm
@@ -120,7 +134,7 @@ def sh_basis(dirs: Tensor, degree: int) -> Tensor:
             P[(l, m)] = ((2 * l - 1) * z * P[(l - 1, m)] - (l + m - 1) * P[(l - 2, m)]) / (l - m)
     # Azimuthal parts: Re/Im of (x + i y)^m as polynomials.
     cs = [one]
-    sn = [torch.zeros_like(z)]
+    sn = [z * 0]
     for m in range(1, degree + 1):
         c_prev, s_prev = cs[-1], sn[-1]
         cs.append(c_prev * x - s_prev * y)
@@ -138,7 +152,7 @@ def sh_basis(dirs: Tensor, degree: int) -> Tensor:
                 v = P[(l, m)] * cs[m]
             cols.append(consts[i] * v)
             i += 1
-    return torch.stack(cols, dim=-1)
+    return cols
 
 
 def project_directional(dirs: Tensor, degree: int, intensity: Tensor | float = 1.0) -> Tensor:

@@ -82,7 +82,8 @@ def _fit(cfg: TrainConfig, lm, observations, person, train_mask, meta) -> tuple:
     pos = dense_positions(lm[train_mask], cfg.positions.spacing, cfg.positions.frame)
     obs = observations(pos)
     opts = FitOptions(num_points=cfg.positions.num_points, degree=cfg.fit.degree, ridge_fit=cfg.fit.ridge,
-                      black_level=cfg.fit.black_level, settings=cfg.estimator)
+                      black_level=cfg.fit.black_level, settings=cfg.estimator,
+                      weight_positions=cfg.fit.weight_positions)
     model = fit_model(obs.subset(train_mask), pos, opts, meta=meta, footprint=cfg.positions.footprint)
     return model, obs
 

@@ -34,8 +34,8 @@ class DataConfig:
 class PositionsConfig:
     frame: Literal["landmarks", "eyes"] = "landmarks"
     spacing: float = 0.05  # dense grid step, eye distances
-    num_points: int = 300  # J kept by reliability
-    footprint: float = 0.03  # sampling radius, eye distances
+    num_points: int = 600  # J kept by reliability
+    footprint: float = 0.06  # sampling radius, eye distances
 
     def validate(self) -> None:
         if not 0.005 <= self.spacing <= 0.5:
@@ -51,6 +51,7 @@ class FitConfig:
     degree: int = 4
     ridge: float = 1e-3
     black_level: float = 0.035
+    weight_positions: bool = False  # inverse-variance weights per position (measured: worse on Yale B)
 
     def validate(self) -> None:
         if not 1 <= self.degree <= 4:

@@ -64,6 +64,7 @@ class FitOptions:
     black_level: float = 0.035
     settings: EstimatorSettings = field(default_factory=EstimatorSettings)
     calibrate_noise: bool = True
+    weight_positions: bool = False  # inverse-variance weights per position from the training residuals
 
 
 def angle_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -88,15 +89,17 @@ def dense_positions(landmarks: np.ndarray, spacing: float = 0.05, frame: str = "
 
 def _sample_all(images, landmarks: np.ndarray, positions: SamplePositions, footprint: float,
                 gamma: float = 1.0) -> np.ndarray:
+    from facelight_torch.sampling import footprint_radius, point_spread
+
     N = len(images)
     out = np.full((N, len(positions)), np.nan, np.float32)
     pts_all = positions.points(np.nan_to_num(landmarks[:, :, :2], nan=-1e6))
+    eye_per_spread = 1.0 / max(point_spread(positions.eye_uv), 1e-6)
     for i in range(N):
         lm = landmarks[i]
         if not np.isfinite(lm[:, :2]).all():
             continue
-        r, l = eye_centres(lm[:, :2])
-        radius = footprint * float(np.linalg.norm(l - r))
+        radius = footprint_radius(pts_all[i], footprint, eye_per_spread)
         img = image_to_float(images[i], gamma)
         if img.ndim == 3:
             img = img @ np.array([0.0722, 0.7152, 0.2126], np.float32)
@@ -168,6 +171,7 @@ def fit_model(obs: Observations, positions: SamplePositions, opts: FitOptions,
         Ik = obs.intensities[ok][:, keep].astype(np.float64)
         pred = Y[ok] @ T.T
         rms = []
+        res = np.full(Ik.shape, np.nan)
         for i in range(len(Ik)):
             v = np.isfinite(Ik[i])
             if v.sum() < K:
@@ -176,14 +180,22 @@ def fit_model(obs: Observations, positions: SamplePositions, opts: FitOptions,
             p = pred[i, v]
             s = (p @ y) / max(p @ p, 1e-12)  # best scale: the image's unknown albedo/exposure
             rms.append(math.sqrt(np.mean((s * p - y) ** 2)))
+            res[i, v] = s * p - y
         if rms:
             settings.noise_sigma = float(max(np.median(rms), 1e-3))
+        if opts.weight_positions:
+            var = np.nanmean(res ** 2, axis=0)
+            var = np.maximum(var, np.nanmedian(var) * 0.1)
+            pw = 1.0 / var
+            position_weights = pw / pw.mean()
     settings.validate()
+    if not (opts.calibrate_noise and opts.weight_positions):
+        position_weights = None
     m = dict(meta or {})
     m["columns"] = [int(k) for k in keep]
     m.setdefault("training_images", int(ok.sum()))
     m.setdefault("training_persons", sorted(map(str, np.unique(obs.person[ok]))))
-    return FaceLightModel(pos, T, settings, gamma, footprint, m)
+    return FaceLightModel(pos, T, settings, gamma, footprint, m, position_weights)
 
 
 def evaluate_observations(model: FaceLightModel, obs: Observations, cols: np.ndarray | None = None) -> dict:
