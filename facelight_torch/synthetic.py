@@ -1056,9 +1056,10 @@ def write_npz_deterministic(path: str | os.PathLike, arrays: dict[str, np.ndarra
             info = zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0))
             info.compress_type = method
             info.external_attr = 0o644 << 16
-            if compress:
-                info._compresslevel = 1  # fast; Python 3.11 reads this private field  # type: ignore[attr-defined]
-                info.compress_level = 1  # Python >= 3.13 name  # type: ignore[attr-defined]
+            if compress:  # fast deflate level (the field is private: _compresslevel <= 3.12, compress_level 3.13)
+                for attr in ("compress_level", "_compresslevel"):
+                    with contextlib.suppress(AttributeError):
+                        setattr(info, attr, 1)
             with zf.open(info, "w", force_zip64=True) as f:
                 np.lib.format.write_array(f, np.ascontiguousarray(arrays[name]), allow_pickle=False)
 
