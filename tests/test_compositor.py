@@ -1,0 +1,230 @@
+"""Assets (anchoring, errors) and the compositor (overlay where the face is, temples hidden behind the head,
+light rotated into the head frame, buffers reused, inset)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from facelight_torch.sh import project_directional
+
+W = H = 320
+T_HEAD = np.array([0.0, 10.0, -420.0])
+
+
+@pytest.fixture(scope="module")
+def cache_env(tmp_path_factory):
+    """Keep the PRT cache of the test run out of the user's cache."""
+    import os
+
+    old = os.environ.get("FACELIGHT_CACHE")
+    os.environ["FACELIGHT_CACHE"] = str(tmp_path_factory.mktemp("cache"))
+    yield
+    if old is None:
+        os.environ.pop("FACELIGHT_CACHE", None)
+    else:
+        os.environ["FACELIGHT_CACHE"] = old
+
+
+@pytest.fixture(scope="module")
+def comp(sfm_dir, cache_env):
+    from facelight_torch.compositor import Compositor
+
+    c = Compositor(W, H)
+    yield c
+    c.close()
+
+
+def _light(d=(0.0, 0.0, 1.0), ambient: float = 0.3) -> np.ndarray:
+    v = torch.tensor(d, dtype=torch.float64)
+    sh = project_directional(v / v.norm(), 2).expand(3, -1).numpy().copy()
+    sh[:, 0] += ambient
+    return sh
+
+
+# ---------------------------------------------------------------------------------------------------- assets
+
+
+def test_unknown_asset_lists_names() -> None:
+    from facelight_torch.assets import get_asset
+
+    with pytest.raises(KeyError, match="nose, glasses, cap"):
+        get_asset("hat")
+
+
+def test_parse_ibug(sfm_dir, tmp_path) -> None:
+    from facelight_torch.assets import parse_ibug_to_sfm
+    from facelight_torch.errors import ModelFileError
+
+    m = parse_ibug_to_sfm(sfm_dir / "ibug_to_sfm.txt")
+    assert m[31] == 114 and m[9] == 33 and len(m) >= 40
+    with pytest.raises(ModelFileError, match="not found"):
+        parse_ibug_to_sfm(tmp_path / "missing.txt")
+    bad = tmp_path / "bad.txt"
+    bad.write_text("[landmark_mappings]\n9 = = 3\n")
+    with pytest.raises(ModelFileError, match="bad.txt"):
+        parse_ibug_to_sfm(bad)
+
+
+def test_assets_build_and_anchor(sfm_dir) -> None:
+    from facelight_torch.assets import ASSET_NAMES, face_anchors, get_asset, head_proxy
+
+    a = face_anchors()
+    for name in ASSET_NAMES:
+        s = get_asset(name)
+        assert s.name == name and s.vertices.dtype == np.float32 and s.faces.dtype == np.int32
+        assert s.albedo.shape == s.vertices.shape and s.normals.shape == s.vertices.shape
+        assert np.all((s.albedo >= 0) & (s.albedo <= 1))
+        np.testing.assert_allclose(np.linalg.norm(s.normals, axis=1), 1.0, atol=1e-4)
+        # faces are wound to agree with the vertex normals (outward)
+        v, f = s.vertices.astype(np.float64), s.faces
+        fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+        big = np.linalg.norm(fn, axis=1) > 1e-6
+        assert np.all((fn * s.normals[f].sum(axis=1)).sum(axis=1)[big] > 0)
+    nose = get_asset("nose")
+    c = nose.vertices.mean(axis=0)
+    assert np.linalg.norm(c[:2] - a.nose_tip[:2]) < 1.0 and 5.0 < c[2] - a.nose_tip[2] < 20.0
+    g = get_asset("glasses")
+    for side in ("right", "left"):
+        lens, eye = g.anchors[f"{side}_lens"], getattr(a, f"{side}_eye")
+        assert np.linalg.norm(lens[:2] - eye[:2]) < 3.0 and 10.0 < lens[2] - eye[2] < 25.0
+    # temples reach back over the ears (behind the face mask's front, outside the head)
+    assert g.vertices[:, 2].min() < -100.0
+    hp = head_proxy()
+    mask = hp.vertices[: hp.num_face_vertices]
+    back = g.vertices[(g.vertices[:, 2] < -40.0) & (g.vertices[:, 2] > -95.0)]
+    assert len(back) > 50
+    for p in back:  # outside the side of the face mask at the same height and depth
+        near = mask[(np.abs(mask[:, 1] - p[1]) < 6) & (np.abs(mask[:, 2] - p[2]) < 6)]
+        assert len(near) == 0 or np.abs(near[:, 0]).max() < abs(p[0]), p
+    cap = get_asset("cap")
+    assert cap.anchors["brim_tip"][2] > a.nose_tip[2] + 20.0  # the brim sticks out over the face
+    assert a.brow_mid[1] + 15 < cap.anchors["front_edge"][1] < a.brow_mid[1] + 45  # on the forehead
+    assert cap.vertices[:, 1].max() > hp.vertices[:, 1].max()  # the crown covers the top of the head
+    assert cap.vertices[:, 2].min() < hp.vertices[:, 2].min()  # ... and the back of it
+
+
+def test_asset_transfer_shadowed_by_head(sfm_dir, cache_env) -> None:
+    from facelight_torch.assets import get_asset
+
+    g = get_asset("glasses")
+    free = g.transfer(rays=64, with_head=False)
+    occ = g.transfer(rays=64)
+    assert free.shape == (g.num_vertices, 9)
+    # the head shadows the inner sides of the temples: ambient occlusion (DC term) drops there
+    inner = (g.vertices[:, 2] < -40) & (np.sign(g.vertices[:, 0]) * g.normals[:, 0] < -0.7)
+    assert inner.sum() > 20
+    assert occ[inner, 0].mean() < 0.6 * free[inner, 0].mean()
+
+
+# ---------------------------------------------------------------------------------------------------- compositor
+
+
+def _scene(yaw: float, pitch: float = 0.0):
+    from facelight_torch.tracking import Camera, render_mean_face, rotation_from_euler
+
+    R = rotation_from_euler(yaw, pitch)
+    return render_mean_face(Camera.for_frame(W, H), R, T_HEAD), R
+
+
+def test_overlay_drawn_on_the_face(comp) -> None:
+    from facelight_torch.assets import get_asset
+    from facelight_torch.tracking import Camera
+
+    frame, R = _scene(0)
+    nose = get_asset("nose")
+    out = comp.render(frame, R, T_HEAD, _light(), nose)
+    assert out.shape == frame.shape and out.dtype == np.uint8
+    u, v = Camera.for_frame(W, H).project((R @ nose.anchors["center"] + T_HEAD)[None])[0]
+    px = out[int(round(v)), int(round(u))].astype(int)  # BGR
+    assert px[2] > 120 and px[2] > 2 * px[1] and px[2] > 2 * px[0]  # a lit red ball at the nose tip
+    changed = np.any(out != frame, axis=2)
+    assert changed.sum() > 300
+    ys, xs = np.nonzero(changed)
+    assert np.hypot(xs.mean() - u, ys.mean() - v) < 4.0  # ... and nowhere else
+    assert not changed[:40].any() and not changed[:, :60].any()
+
+
+@pytest.mark.parametrize("name,yaw,pitch,min_hidden", [("glasses", 85, -20, 40), ("cap", 35, -30, 2000)])
+def test_parts_hidden_behind_head(comp, name: str, yaw: float, pitch: float, min_hidden: int) -> None:
+    """The far temple (near profile view) and the back of the cap (seen from below) are behind the head proxy:
+    not drawn over the head, while the rest of the object is."""
+    from facelight_torch.assets import get_asset
+
+    frame, R = _scene(yaw, pitch)
+    a = get_asset(name)
+    sh = _light()
+    comp.occlude = False
+    layer_all, _ = comp.render_layer(R, T_HEAD, sh, a)
+    comp.occlude = True
+    out = comp.render(frame, R, T_HEAD, sh, a)
+    layer, _ = comp.render_layer(R, T_HEAD, sh, a)
+    hidden = (layer_all[:, :, 3] > 128) & (layer[:, :, 3] == 0)
+    assert hidden.sum() > min_hidden
+    face = np.any(frame != frame[0, 0], axis=2)  # the rendered head (the background is uniform)
+    assert face[hidden].mean() > 0.9  # what is hidden is where the head is
+    np.testing.assert_array_equal(out[hidden], frame[hidden])  # and the head is not drawn over there
+    visible = layer[:, :, 3] == 255
+    assert visible.sum() > 100 and np.all(np.any(out[visible] != frame[visible], axis=1) | (layer[visible, :3] == frame[visible, ::-1]).all(axis=1))
+
+
+def test_light_rotated_into_head_frame(comp) -> None:
+    """A light from the camera's +x (image right) brightens the right side of the ball in the image for any
+    head pose: the light stays fixed in the camera frame while the head turns."""
+    from facelight_torch.assets import get_asset
+    from facelight_torch.tracking import Camera
+
+    nose = get_asset("nose")
+    cam = Camera.for_frame(W, H)
+    sh = _light((1.0, 0.0, 0.3), ambient=0.05)
+    for yaw in (-40, 0, 40):
+        frame, R = _scene(yaw)
+        comp.occlude = False
+        layer, _ = comp.render_layer(R, T_HEAD, sh, nose)
+        comp.occlude = True
+        u, v = cam.project((R @ nose.anchors["center"] + T_HEAD)[None])[0]
+        r_px = cam.focal * 16.0 / -(R @ nose.anchors["center"] + T_HEAD)[2]
+        row = int(round(v))
+        left = layer[row, int(round(u - 0.6 * r_px)), 0].astype(int)
+        right = layer[row, int(round(u + 0.6 * r_px)), 0].astype(int)
+        assert right > left + 40, (yaw, left, right)
+
+
+def test_buffers_reused_across_frames(comp) -> None:
+    from facelight_torch.assets import get_asset
+
+    frame, R = _scene(10)
+    cap = get_asset("cap")
+    a = comp.render(frame, R, T_HEAD, _light((0, 1, 0.2)), cap)
+    an = comp._assets["cap"]
+    buf, vaid, n_meshes = list(an.primitive._buffers), an.primitive._vaid, len(comp.scene.meshes)
+    b = comp.render(frame, R, T_HEAD, _light((0, -1, 0.2)), cap)
+    assert an.primitive._buffers == buf and an.primitive._vaid == vaid and len(comp.scene.meshes) == n_meshes
+    assert np.abs(a.astype(int) - b.astype(int)).sum() > 1000  # the new vertex colours were uploaded
+    assert comp.last_ms["gl"] > 0
+
+
+def test_bad_inputs(comp) -> None:
+    from facelight_torch.assets import get_asset
+    from facelight_torch.errors import InputError
+
+    frame, R = _scene(0)
+    with pytest.raises(InputError, match="compositor is"):
+        comp.render(frame[:10], R, T_HEAD, _light(), get_asset("nose"))
+    with pytest.raises(InputError, match="sh"):
+        comp.render(frame, R, T_HEAD, np.zeros((2, 9)), get_asset("nose"))
+
+
+def test_inset_and_lit_sphere() -> None:
+    from facelight_torch.compositor import draw_light_inset, lit_sphere_image
+
+    sh = _light((1.0, 0.0, 0.0), ambient=0.1)
+    sp = lit_sphere_image(sh, size=32)
+    assert sp.shape == (32, 32, 3)
+    assert sp[16, 28].mean() > sp[16, 3].mean() + 50  # lit from image right
+    frame = np.zeros((240, 320, 3), np.uint8)
+    out = draw_light_inset(frame.copy(), sh, height=32, corner="top-right")
+    drawn = np.any(out != 0, axis=2)
+    ys, xs = np.nonzero(drawn)
+    assert ys.max() < 60 and xs.min() > 320 - 120  # only in the corner
+    assert drawn.sum() > 32 * 90
