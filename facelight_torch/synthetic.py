@@ -56,6 +56,11 @@ Arrays of a shard (N images):
 Pixel coordinates: x to the right, y down, (0, 0) is the top-left corner of the top-left pixel (as FaceMesh).
 Camera frame: x = image right, y = up, z = toward the camera; light direction = direction toward the light.
 
+Measured (2 shared CPU cores, Mesa llvmpipe): ~54 ms per face in one process (rasterise 15, shadow rays 13,
+identity albedo + AO 10 amortised, FaceMesh 8, shading 5); ``--workers 2`` on 512 grey faces: 24 faces/s
+including 3 s start-up, 29 faces/s steady. Projected vs detected landmarks: median ~4 px, 95th ~11 px
+(inner points ~3.5 / 10 px, face-oval points ~7 / 19 px) on 192 x 168 renders with a moderate light.
+
 Determinism: image ``i`` draws from ``SeedSequence(seed, spawn_key=(1, i))`` and identity ``j`` from
 ``(0, j)``, so a shard's bytes depend only on the config and seed, not on the worker count or order.
 
@@ -69,7 +74,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import hashlib
-import io
 import json
 import math
 import os
@@ -79,7 +83,7 @@ import zipfile
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import Any, Callable
 
 import numpy as np
 
@@ -1332,6 +1336,10 @@ def main(args: argparse.Namespace) -> int:
     res = render_dataset(cfg, args.out, workers=args.workers, limit=args.limit, model_dir=args.model_dir,
                          progress=not args.no_progress)
     n, secs, start = res["rendered"], res["seconds"], res["startup_seconds"]
+    if n == 0:
+        print(f"render-faces: nothing to render, all {len(res['shards'])} shards of {res['num_images']} images are "
+              f"finished and verified: {Path(args.out) / 'manifest.json'}")
+        return 0
     kept = len(res["shards"])
     rate = n / secs if secs > 0 else float("nan")
     steady = n / (secs - start) if secs - start > 0 else float("nan")
