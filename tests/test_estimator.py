@@ -1,0 +1,122 @@
+"""The online estimator: known lights are recovered, bad frames are flagged, outputs are finite."""
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from facelight_torch.estimator import SOLVERS, EstimatorSettings, LightEstimator
+from facelight_torch.sh import clamped_cosine_bands, fibonacci_sphere, sh_basis, sh_basis_np
+
+
+def lambert_T(J=300, L=2, seed=0):
+    """RTFs of Lambertian points with normals over the front hemisphere (irradiance transfer A_l Y_lm(n))."""
+    n = fibonacci_sphere(2 * J, torch.float64, hemisphere=False).numpy()
+    n = n[n[:, 2] > 0.1][:J]
+    A = clamped_cosine_bands(L).numpy()
+    band = np.array([l for l in range(L + 1) for _ in range(2 * l + 1)])
+    return sh_basis_np(n, L) * A[band] * 0.3
+
+
+def light(d, L, s=1.0, ambient=0.3):
+    d = np.asarray(d, float) / np.linalg.norm(d)
+    e = s * sh_basis_np(d, L)
+    e[0] += ambient
+    return e, d
+
+
+def angle(a, b):
+    return math.degrees(math.acos(np.clip(np.dot(a, b), -1, 1)))
+
+
+@pytest.mark.parametrize("solver", ["single", "double", "nonneg", "ridge", "ls", "auto"])
+def test_recovers_known_directional_light(solver):
+    T = lambert_T(L=4)
+    est = LightEstimator(T, solver=solver, noise_sigma=0.01)
+    for d in ([0.3, 0.5, 0.8], [-0.7, 0.1, 0.7], [0.0, -0.4, 0.9]):
+        e, d = light(d, 4)
+        r = est.estimate(T @ e)
+        assert r.usable and np.isfinite(r.sh).all()
+        tol = 3.0 if solver in ("single", "double", "auto") else 12.0
+        assert angle(r.direction, d) < tol, (solver, d, r.direction)
+        # an exact model leaves no residual: high confidence; biased (regularised) solvers still report some
+        assert r.confidence > (0.5 if solver in ("single", "double", "auto") else 0.0)
+
+
+def test_single_light_amplitudes_and_scale():
+    T = lambert_T(L=2)
+    e, d = light([0.2, 0.3, 0.9], 2, s=2.0, ambient=0.5)
+    r = LightEstimator(T, solver="single").estimate(T @ e)
+    np.testing.assert_allclose(r.sh[0], e, atol=0.05)  # T @ sh reproduces the intensities
+    assert r.intensity == pytest.approx(2.0, rel=0.05)
+
+
+def test_rgb_light_colour():
+    T = lambert_T(L=2)
+    e, d = light([0.3, 0.2, 0.9], 2)
+    colour = np.array([1.0, 0.6, 0.2])
+    I = (T @ e)[:, None] * colour[None]
+    r = LightEstimator(T, solver="single").estimate(I)
+    assert r.sh.shape == (3, 9)
+    ratio = r.sh[:, 0] / r.sh[0, 0]
+    np.testing.assert_allclose(ratio, colour, atol=0.03)
+
+
+def test_black_face_and_too_few_positions_are_flagged():
+    T = lambert_T()
+    est = LightEstimator(T)
+    r = est.estimate(np.full(T.shape[0], 0.01))
+    assert not r.usable and r.reason == "face too dark" and r.confidence == 0.0
+    I = np.full(T.shape[0], np.nan)
+    I[:5] = 0.5
+    r = est.estimate(I)
+    assert not r.usable and "too few valid" in r.reason
+    assert np.isfinite(r.sh).all() and np.isfinite(r.direction).all()
+
+
+def test_nan_inf_and_saturated_positions_are_missing():
+    T = lambert_T(L=2)
+    e, d = light([0.5, 0.2, 0.8], 2)
+    I = T @ e
+    I[::7] = np.nan
+    I[1::11] = np.inf
+    I[2::13] = 1.0  # clipped
+    r = LightEstimator(T, solver="single").estimate(I)
+    assert r.usable and angle(r.direction, d) < 3
+    assert r.weights is not None and r.weights[::7].sum() == 0
+
+
+def test_confidence_drops_when_information_is_missing():
+    T = lambert_T(L=2)
+    e, d = light([0.5, 0.2, 0.8], 2)
+    I = T @ e
+    est = LightEstimator(T, solver="single")
+    full = est.estimate(I).confidence
+    half = I.copy()
+    half[T[:, 3] > 0] = np.nan  # one side of the face missing
+    part = est.estimate(half)
+    assert part.usable and part.confidence < full
+
+
+def test_robust_rejects_disagreeing_positions():
+    T = lambert_T(L=2)
+    e, d = light([0.6, 0.3, 0.7], 2)
+    I = T @ e
+    rng = np.random.default_rng(0)
+    bad = rng.choice(len(I), len(I) // 5, replace=False)
+    I[bad] = rng.uniform(0.0, 0.05, len(bad))  # dark occluder (hair, beard) over a fifth of the positions
+    plain = LightEstimator(T, solver="ridge").estimate(I)
+    robust = LightEstimator(T, solver="ridge", robust=True).estimate(I)
+    assert angle(robust.direction, d) < angle(plain.direction, d)
+    assert robust.weights[bad].mean() < 0.2 * robust.weights[np.setdiff1d(np.arange(len(I)), bad)].mean()
+
+
+def test_bad_construction_and_inputs():
+    with pytest.raises(ValueError):
+        LightEstimator(np.zeros((10, 5)))
+    with pytest.raises(ValueError):
+        LightEstimator(np.full((10, 9), np.nan))
+    with pytest.raises(ValueError, match="solver"):
+        LightEstimator(lambert_T(), solver="magic")
+    with pytest.raises(ValueError, match="J = "):
+        LightEstimator(lambert_T()).estimate(np.zeros(3))
