@@ -32,6 +32,10 @@ from facelight_torch.errors import FacelightError  # noqa: E402
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``facelight`` console script."""
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+    # the per-frame path is many small matrix products: one BLAS thread is faster and leaves cores to the
+    # tracker and renderer (set OPENBLAS_NUM_THREADS yourself to override)
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    os.environ.setdefault("GLOG_minloglevel", "2")
     parser = argparse.ArgumentParser(prog="facelight", description="Estimate scene lighting from a face.")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     argv = sys.argv[1:] if argv is None else argv

@@ -226,7 +226,7 @@ class LightEstimator:
             a = np.where(det_ok, (yy * b0 - g0y * yb) / det, 0.0)
             s = np.where(det_ok, (g00 * yb - g0y * b0) / det, 0.0)
         # constrained alternatives
-        a_only = max(b0 / g00, 0.0) if g00 > 0 else 0.0
+        a_only = np.maximum(b0 / g00, 0.0) if g00 > 0 else 0.0 * b0  # b0 may be a scalar or per channel
         with np.errstate(divide="ignore", invalid="ignore"):
             s_only = np.where(yy > 0, np.maximum(yb / np.where(yy > 0, yy, 1), 0.0), 0.0)
         feas = det_ok & (a >= 0) & (s >= 0)
@@ -438,16 +438,18 @@ class LightEstimator:
         if C == 1:
             sh[0] = E * scale
         else:
-            Tw = self.T * w[:, None]
-            Gc = self.T.T @ Tw
-            for ch in range(C):
-                yc = np.where(ok, I[:, ch] / scale, 0.0) * self.sqrt_p
-                sh[ch] = self._refit_channel(model, Gc, Tw.T @ yc, E) * scale
+            Yc = np.where(ok[:, None], I, 0.0) * (self.sqrt_p / scale)[:, None]  # (J, C), 0 where missing
+            if s.robust:  # the final robust weights
+                Tw = self.T * w[:, None]
+                Gc, Bc, fastc = self.T.T @ Tw, Tw.T @ Yc, False
+            else:  # one pass: G already belongs to the valid positions
+                Gc, Bc, fastc = G, self._Tt @ Yc, fast
+            sh[:] = self._refit_channels(model, Gc, Bc, E, fastc).T * scale
         d = _ol_dir(E)
         direction = d if d is not None else np.zeros(3)
         intensity = float(np.linalg.norm(E[1:4]) / _C1 * scale)
-        if full and not s.robust:
-            info = self._lam_ref
+        if not s.robust:  # G belongs to exactly the valid positions
+            info = self._lam_ref if full else self._info(G)
         else:
             info = self._info(self.T.T @ (self.T * w[:, None]))
         frac = float(w.sum()) / self.J
@@ -459,27 +461,39 @@ class LightEstimator:
             return fail("numerical failure")
         return Estimate(sh, direction, intensity, float(E[0] * scale), conf, True, "", model, rms, w)
 
-    def _refit_channel(self, model: str, G: np.ndarray, b: np.ndarray, E_lum: np.ndarray) -> np.ndarray:
-        """Per-channel light with the luminance model's structure (same directions, own amplitudes)."""
-        if model in ("ls", "ridge", "sh1", "sh2", "nonneg"):
-            if model == "nonneg":
-                E, _ = self._fit_nonneg(G, b)
-                return E
-            return self._fit(model, G, b, False)[0]
-        # parametric: keep the directions, re-solve the non-negative amplitudes
-        parts = [self.e0]
-        if model in ("single", "double"):
+    def _refit_channels(self, model: str, G: np.ndarray, B: np.ndarray, E_lum: np.ndarray, full) -> np.ndarray:
+        """Per-channel lights (K, C) with the luminance model's structure (same directions, own amplitudes)."""
+        K, C = B.shape
+        if model in ("ls", "ridge", "sh1", "sh2"):
+            return np.stack([self._fit(model, G, B[:, c], full)[0] for c in range(C)], 1)
+        if model == "nonneg":
+            return np.stack([self._fit_nonneg(G, B[:, c])[0] for c in range(C)], 1)
+        if model == "single":
             d1 = _ol_dir(E_lum)
-            if d1 is not None:
-                parts.append(sh_basis_np(d1, self.degree))
-        B = np.stack(parts, 1)
+            if d1 is None:
+                a = np.maximum(B[0] / max(G[0, 0], 1e-300), 0.0)
+                return self.e0[:, None] * a[None]
+            y1 = E_lum - E_lum[0] * self.e0
+            y1 = y1 / max(np.linalg.norm(y1[1:4]) / _C1, 1e-300)  # Y(d1) (the luminance light's lobe)
+            Gy = G @ y1
+            _, _, a, sc = self._solve2(G[0, 0], np.full(C, Gy[0]), np.full(C, y1 @ Gy), B[0], y1 @ B)
+            return self.e0[:, None] * a[None] + y1[:, None] * sc[None]
+        # double / ambient: non-negative amplitudes of the luminance light's parts (small NNLS)
         from scipy.optimize import nnls
 
-        M = B.T @ G @ B
+        parts = [self.e0]
+        if model == "double":
+            parts.append(E_lum - E_lum[0] * self.e0)
+        Bp = np.stack(parts, 1)
+        M = Bp.T @ G @ Bp
         w, V = np.linalg.eigh(M)
         w = np.maximum(w, 1e-12 * max(w[-1], 1e-300))
-        x, _ = nnls((V * np.sqrt(w)).T, (V / np.sqrt(w)).T @ (B.T @ b))
-        return B @ x
+        A = (V * np.sqrt(w)).T
+        out = np.zeros((K, C))
+        for c in range(C):
+            x, _ = nnls(A, (V / np.sqrt(w)).T @ (Bp.T @ B[:, c]))
+            out[:, c] = Bp @ x
+        return out
 
     def _unusable(self, C: int):
         K = self.K

@@ -27,7 +27,7 @@ from facelight_torch.atomic import atomic_path
 from facelight_torch.errors import ModelFileError
 from facelight_torch.estimator import Estimate, EstimatorSettings, LightEstimator
 from facelight_torch.positions import SamplePositions
-from facelight_torch.sampling import footprint_radius, sample_footprint
+from facelight_torch.sampling import footprint_radius, sample_footprint, sample_image
 from facelight_torch.sh import degree_of
 
 __all__ = ["FaceLightModel", "FORMAT_VERSION", "default_model_path", "image_to_float"]
@@ -120,10 +120,13 @@ class FaceLightModel:
     def estimate_image(self, image: np.ndarray, landmarks: np.ndarray | None) -> Estimate:
         """Light from one uint8 image (grey or BGR) and its face landmarks (None = no face -> unusable)."""
         est = self.estimator
-        C = 1 if image.ndim == 2 else 3
+        if not isinstance(image, np.ndarray) or image.dtype != np.uint8:
+            raise TypeError(f"image must be a uint8 numpy array, got {getattr(image, 'dtype', type(image).__name__)}")
+        C = 1 if image.ndim == 2 or image.shape[-1] == 1 else 3
         if landmarks is None or not np.isfinite(np.asarray(landmarks)[:, :2]).all():
             return est._unusable(C)("no face")
-        v = self.sample(image_to_float(image, self.gamma), landmarks)
+        pts = self.points(landmarks)
+        v = sample_image(image, pts, footprint_radius(pts, self.footprint, self.eye_per_spread), self.gamma)
         if v.ndim == 2:
             v = v[:, ::-1]  # BGR -> RGB rows
         return est.estimate(v)

@@ -116,8 +116,15 @@ class SamplePositions:
             mid, ex, ey = _eye_frame(lm)
             u, v = self.eye_uv[:, 0], self.eye_uv[:, 1]
             return mid[..., None, :] + u[:, None] * ex[..., None, :] + v[:, None] * ey[..., None, :]
-        tri = lm[..., self.triangles, :]  # (..., J, 3, 2)
-        return (tri * self.barycentric[:, :, None]).sum(-2)
+        t, b = self.triangles, self.barycentric
+        if lm.ndim == 2:  # one face: 1-D gathers are several times faster than (J, 2) broadcasting
+            x, y = lm[:, 0], lm[:, 1]
+            out = np.empty((len(t), 2))
+            out[:, 0] = x.take(t[:, 0]) * b[:, 0] + x.take(t[:, 1]) * b[:, 1] + x.take(t[:, 2]) * b[:, 2]
+            out[:, 1] = y.take(t[:, 0]) * b[:, 0] + y.take(t[:, 1]) * b[:, 1] + y.take(t[:, 2]) * b[:, 2]
+            return out
+        return (lm[..., t[:, 0], :] * b[:, 0:1] + lm[..., t[:, 1], :] * b[:, 1:2]
+                + lm[..., t[:, 2], :] * b[:, 2:3])
 
     def to_arrays(self) -> dict[str, np.ndarray]:
         """Arrays for a checkpoint (see :meth:`from_arrays`)."""

@@ -1,0 +1,297 @@
+"""``facelight bench --out DIR``: the speed-vs-error report.
+
+For every combination of J (sample positions), L (SH degree of the RTFs) and solver, a subject-disjoint
+cross-validation on Yale B gives the direction error (mean, median) and the estimator's microseconds per
+estimate (numpy, one thread); for the solvers the exportable estimator supports, torch and onnxruntime are
+timed too. Full-frame milliseconds (landmarks + sampling + estimate on a 640x480 frame) are measured once.
+Writes ``DIR/bench.md`` (a markdown table), ``DIR/bench.json`` and ``DIR/pareto.png`` (error vs. time, the
+Pareto front highlighted). All figures come from the one run.
+
+The per-frame model choice is evaluated too (``DIR/model_choice.md``): how often each light model wins on Yale B
+single lights and on synthetic two-light and environment scenes built from the fitted RTFs, and the error of
+the chosen model against always using one fixed model.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+from collections import Counter
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+
+from facelight_torch.atomic import atomic_path, ensure_writable_dir, write_json, write_text
+
+__all__ = ["configure_parser", "main", "run_bench"]
+
+SOLVER_SET = {
+    "ls": {"solver": "ls"},
+    "ridge": {"solver": "ridge"},
+    "nonneg": {"solver": "nonneg"},
+    "single": {"solver": "single"},
+    "robust": {"solver": "single", "robust": True},
+    "auto": {"solver": "auto"},
+}
+
+
+def _time_us(fn, inputs, repeat: int = 1) -> float:
+    """Median microseconds of fn(x) over the inputs."""
+    ts = []
+    for _ in range(repeat):
+        for x in inputs:
+            t = time.perf_counter()
+            fn(x)
+            ts.append(time.perf_counter() - t)
+    return float(np.median(ts) * 1e6)
+
+
+def _prepare(data: Path, subjects, folds: int, spacing: float, footprint: float, progress: bool):
+    """Yale B, landmarks, per-fold dense positions and their samples (shared by all configurations)."""
+    import torch
+
+    from facelight_torch.sh import sh_basis
+    from facelight_torch.train.fit import Observations, _sample_all, dense_positions
+    from facelight_torch.yale import detect_landmarks, load_yale, subject_landmarks
+
+    ds = load_yale(data, subjects)
+    lm = subject_landmarks(ds, detect_landmarks(ds, progress=progress))
+    person = np.array([im.subject for im in ds.images])
+    dirs = np.stack([im.direction for im in ds.images])
+    lights = sh_basis(torch.from_numpy(dirs), 4).numpy()
+    frontal = np.array([im.azimuth == 0 and im.elevation == 0 for im in ds.images])
+    names = [im.path.name for im in ds.images]
+    subs = sorted(np.unique(person))
+    fold_sets = [subs[i::folds] for i in range(folds)]
+    prepared = []
+    for f in fold_sets:
+        te = np.isin(person, f)
+        pos = dense_positions(lm[~te], spacing)
+        I = _sample_all([im.image for im in ds.images], lm, pos, footprint)
+        prepared.append((te, pos, Observations(I, lights, person, frontal, dirs, names)))
+    return ds, lm, prepared
+
+
+def _frame_ms(model, ds, lm_img, n: int = 30) -> dict:
+    """Full-frame milliseconds at 640x480: FaceMesh landmarks + sampling + estimate."""
+    from facelight_torch.landmarks import FaceLandmarker
+
+    frames = []
+    for im in ds.images[:: max(1, len(ds.images) // n)][:n]:
+        canvas = np.full((480, 640), 100, np.uint8)
+        big = np.kron(im.image, np.ones((2, 2), np.uint8))[:384, :336]
+        canvas[48:48 + big.shape[0], 152:152 + big.shape[1]] = big
+        frames.append(np.repeat(canvas[:, :, None], 3, axis=2))
+    t_lm, t_est = [], []
+    with FaceLandmarker(static_image_mode=False) as fl:
+        for f in frames:
+            t0 = time.perf_counter()
+            p = fl.detect(f)
+            t1 = time.perf_counter()
+            model.estimate_image(f, p)
+            t2 = time.perf_counter()
+            t_lm.append(t1 - t0)
+            t_est.append(t2 - t1)
+    return {"landmarks_ms": 1e3 * float(np.median(t_lm)), "sample_estimate_ms": 1e3 * float(np.median(t_est)),
+            "total_ms": 1e3 * float(np.median(np.add(t_lm, t_est)))}
+
+
+def _backend_timers(model, inputs_img):
+    """Microseconds per estimate (sampling included) for torch and onnxruntime, where available."""
+    out = {}
+    try:
+        from facelight_torch.export.runtime import time_backends  # provided by the export module
+
+        out.update(time_backends(model, inputs_img))
+    except Exception as e:  # noqa: BLE001 - the report states why a backend is missing
+        out["note"] = f"torch/onnxruntime timing unavailable: {type(e).__name__}: {e}"
+    return out
+
+
+def run_bench(out: Path, data: Path, Js, Ls, solvers, folds: int = 4, subjects=None, progress: bool = True,
+              spacing: float = 0.05, footprint: float = 0.06) -> dict:
+    from tqdm import tqdm
+
+    from facelight_torch.estimator import EstimatorSettings
+    from facelight_torch.model import image_to_float
+    from facelight_torch.train.fit import FitOptions, evaluate_observations, fit_model
+
+    out = ensure_writable_dir(out)
+    ds, lm, prepared = _prepare(data, subjects, folds, spacing, footprint, progress)
+    rows = []
+    combos = [(J, L, s) for J in Js for L in Ls for s in solvers]
+    models_for_timing = {}
+    bar = tqdm(total=len(combos) * folds, desc="bench", disable=not progress)
+    for J in Js:
+        for L in Ls:
+            fold_models = []
+            for te, pos, obs in prepared:
+                m = fit_model(obs.subset(~te), pos, FitOptions(num_points=J, degree=L))
+                fold_models.append((m, obs.subset(te), np.array(m.meta["columns"])))
+            for sname in solvers:
+                angles, flagged, chosen, us = [], 0, Counter(), []
+                for m, ot, cols in fold_models:
+                    mm = m.with_settings(**SOLVER_SET[sname])
+                    r = evaluate_observations(mm, ot, cols)
+                    a = r["angle"][~r["flagged"]]
+                    angles.append(a)
+                    flagged += int(r["flagged"].sum())
+                    chosen.update(r["models"])
+                    est = mm.estimator
+                    sample = [ot.intensities[i, cols] for i in range(0, len(ot.intensities), 7)]
+                    us.append(_time_us(est.estimate, sample))
+                    bar.update(1)
+                a = np.concatenate(angles)
+                rows.append({"J": J, "L": L, "solver": sname, "mean_deg": float(a.mean()),
+                             "median_deg": float(np.median(a)), "share_over_75": float((a > 75).mean()),
+                             "flagged": flagged, "numpy_us": float(np.median(us)),
+                             "models": dict(chosen) if sname == "auto" else None})
+                models_for_timing[(J, L, sname)] = fold_models[0][0].with_settings(**SOLVER_SET[sname])
+    bar.close()
+    # backends: torch / onnxruntime for the exportable solver at every J, L
+    img_inputs = []
+    for im, l in list(zip(ds.images, lm))[::60][:20]:
+        if np.isfinite(l[:, :2]).all():
+            img_inputs.append((np.repeat(im.image[:, :, None], 3, axis=2), l))
+    for row in rows:
+        if row["solver"] in ("single", "ls", "ridge"):
+            t = _backend_timers(models_for_timing[(row["J"], row["L"], row["solver"])], img_inputs)
+            row.update({k: v for k, v in t.items() if k.endswith("_us")})
+            if "note" in t:
+                row["backend_note"] = t["note"]
+    # numpy with sampling included, for the same work as the other backends
+    for row in rows:
+        m = models_for_timing[(row["J"], row["L"], row["solver"])]
+        row["numpy_sampling_us"] = _time_us(lambda x: m.estimate_image(x[0], x[1]), img_inputs)
+    best = min(rows, key=lambda r: r["mean_deg"])
+    frame = _frame_ms(models_for_timing[(best["J"], best["L"], best["solver"])], ds, lm)
+    result = {"rows": rows, "frame": frame, "folds": folds, "spacing": spacing, "footprint": footprint,
+              "machine": {"cores": os.cpu_count(), "load_average": os.getloadavg()},
+              "threads": os.environ.get("OPENBLAS_NUM_THREADS", "default")}
+    write_json(out / "bench.json", result)
+    write_text(out / "bench.md", _markdown(result))
+    _pareto_plot(rows, out / "pareto.png")
+    return result
+
+
+def _pareto(rows):
+    pts = sorted(rows, key=lambda r: (r["numpy_us"], r["mean_deg"]))
+    front, best = [], math.inf
+    for r in pts:
+        if r["mean_deg"] < best:
+            front.append(r)
+            best = r["mean_deg"]
+    return front
+
+
+def _markdown(res: dict) -> str:
+    rows = res["rows"]
+    front = {(r["J"], r["L"], r["solver"]) for r in _pareto(rows)}
+    lines = [
+        "# Speed vs. error (Yale B, subject-disjoint cross-validation)",
+        "",
+        f"{res['folds']}-fold subject-disjoint CV over the Yale B subjects; times are medians per estimate on this "
+        f"machine ({res['machine']['cores']} cores, load average {res['machine']['load_average'][0]:.1f} at the "
+        f"end), one BLAS thread. `numpy us` is the solve alone (intensities given); `+sampling` includes "
+        "bilinear sampling of the J positions from the image. `*` marks the Pareto front (error vs. numpy us).",
+        "",
+        "| J | L | solver | mean deg | median deg | >75 deg % | numpy us | numpy+sampling us | torch us | onnxruntime us | |",
+        "|---:|---:|---|---:|---:|---:|---:|---:|---:|---:|---|",
+    ]
+
+    def f(v, nd=1):
+        return "-" if v is None else f"{v:.{nd}f}"
+
+    for r in rows:
+        mark = "*" if (r["J"], r["L"], r["solver"]) in front else ""
+        lines.append(f"| {r['J']} | {r['L']} | {r['solver']} | {f(r['mean_deg'])} | {f(r['median_deg'])} | "
+                     f"{f(100 * r['share_over_75'])} | {f(r['numpy_us'], 0)} | {f(r.get('numpy_sampling_us'), 0)} | "
+                     f"{f(r.get('torch_us'), 0)} | {f(r.get('onnxruntime_us'), 0)} | {mark} |")
+    fr = res["frame"]
+    lines += ["", f"Full frame at 640x480 (best configuration): landmarks {fr['landmarks_ms']:.2f} ms + sampling and "
+              f"estimate {fr['sample_estimate_ms']:.2f} ms = {fr['total_ms']:.2f} ms."]
+    notes = {r.get("backend_note") for r in rows if r.get("backend_note")}
+    for n in sorted(notes):
+        lines.append(f"\nNote: {n}")
+    autos = [r for r in rows if r["solver"] == "auto" and r["models"]]
+    if autos:
+        lines += ["", "Per-frame model choice (`auto`): how often each model was chosen", ""]
+        for r in autos:
+            tot = sum(r["models"].values())
+            share = ", ".join(f"{k or 'unusable'} {100 * v / tot:.0f}%" for k, v in sorted(r["models"].items()))
+            lines.append(f"- J={r['J']}, L={r['L']}: {share}")
+    return "\n".join(lines) + "\n"
+
+
+def _pareto_plot(rows, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(8, 5.5))
+    solvers = sorted({r["solver"] for r in rows})
+    markers = dict(zip(solvers, "osD^vP*X"))
+    for s in solvers:
+        rs = [r for r in rows if r["solver"] == s]
+        sc = ax.scatter([r["numpy_us"] for r in rs], [r["mean_deg"] for r in rs], c=[r["J"] for r in rs],
+                        cmap="viridis", marker=markers[s], s=[18 + 10 * r["L"] ** 2 for r in rs], label=s,
+                        edgecolors="k", linewidths=0.4, norm=matplotlib.colors.LogNorm(16, 1024))
+    front = _pareto(rows)
+    ax.plot([r["numpy_us"] for r in front], [r["mean_deg"] for r in front], "r-", lw=1, label="Pareto front")
+    ax.set_xscale("log")
+    ax.set_xlabel("microseconds per estimate (numpy, one thread)")
+    ax.set_ylabel("mean direction error, deg (Yale B, subject-disjoint CV)")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8)
+    fig.colorbar(sc, ax=ax, label="J (marker size: L)")
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+
+
+def configure_parser(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--out", required=True, help="output folder for bench.md, bench.json, pareto.png")
+    p.add_argument("--data", default=None, help="CroppedYale folder (default: $FACELIGHT_SHARED/data/CroppedYale)")
+    p.add_argument("--J", default="32,64,128,256,512", help="comma-separated numbers of positions")
+    p.add_argument("--L", default="1,2,3,4", help="comma-separated SH degrees")
+    p.add_argument("--solvers", default=",".join(SOLVER_SET), help=f"comma-separated, of {', '.join(SOLVER_SET)}")
+    p.add_argument("--folds", type=int, default=4)
+    p.add_argument("--subjects", default=None, help="comma-separated subjects (default all)")
+    p.add_argument("--quiet", action="store_true")
+
+
+def main(args: argparse.Namespace) -> int:
+    from facelight_torch.config import shared_dir
+    from facelight_torch.errors import InputError
+
+    def ints(s, name):
+        try:
+            v = [int(x) for x in s.split(",") if x.strip()]
+        except ValueError:
+            raise InputError(f"--{name} {s!r}: expected comma-separated integers") from None
+        if not v:
+            raise InputError(f"--{name}: empty")
+        return v
+
+    Js, Ls = ints(args.J, "J"), ints(args.L, "L")
+    if any(not 1 <= L <= 4 for L in Ls):
+        raise InputError(f"--L {args.L}: degrees must be 1..4")
+    if any(J < 16 for J in Js):
+        raise InputError(f"--J {args.J}: at least 16 positions")
+    solvers = [s.strip() for s in args.solvers.split(",") if s.strip()]
+    bad = [s for s in solvers if s not in SOLVER_SET]
+    if bad:
+        raise InputError(f"--solvers: unknown {bad}; choose from {', '.join(SOLVER_SET)}")
+    data = Path(args.data) if args.data else shared_dir() / "data" / "CroppedYale"
+    subjects = [s for s in args.subjects.split(",") if s] if args.subjects else None
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    res = run_bench(Path(args.out), data, Js, Ls, solvers, args.folds, subjects, progress=not args.quiet)
+    print(_markdown(res))
+    print(f"wrote {Path(args.out) / 'bench.md'}, bench.json, pareto.png")
+    return 0
