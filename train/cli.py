@@ -21,59 +21,151 @@ from facelight_torch.config import load_config, shared_dir, to_dict
 from facelight_torch.errors import FacelightError
 
 from .config import TrainConfig
-from .fit import FitOptions, Observations, dense_positions, evaluate_observations, fit_model
+from .fit import FitOptions, Observations, _sample_all, dense_positions, evaluate_observations, fit_model
 
-__all__ = ["configure_parser", "main", "train", "load_training_data", "cross_validate"]
+__all__ = ["configure_parser", "main", "train", "load_training_data", "cross_validate", "debias_landmarks",
+           "ensure_rendered"]
 
 
 def load_training_data(cfg: TrainConfig, progress: bool = True):
-    """(landmarks (N, 468, >=2), a function positions -> Observations, description dict)."""
-    from facelight_torch.train.fit import _sample_all
-    from facelight_torch.sh import sh_basis
+    """(landmarks (N, 468, >=2), a function positions -> Observations, persons (N,), description dict)."""
+    if cfg.data.source == "yale":
+        return _yale_data(cfg, progress)
+    return _synthetic_data(cfg, progress)
+
+
+def _yale_data(cfg: TrainConfig, progress: bool):
+    """Cropped Yale B: per-subject median landmarks, unit directional lights, the frontal-image albedo rule."""
     import torch
 
-    if cfg.data.source == "yale":
-        from facelight_torch.yale import detect_landmarks, load_yale, subject_landmarks
+    from facelight_torch.sh import sh_basis
+    from facelight_torch.yale import detect_landmarks, load_yale, subject_landmarks
 
-        root = cfg.data.yale_dir or shared_dir() / "data" / "CroppedYale"
-        ds = load_yale(root, cfg.data.subjects)
-        for _, reason in ds.skipped:
-            print(f"warning: skipped {reason}", file=sys.stderr)
-        lm = detect_landmarks(ds, progress=progress)
-        if cfg.data.landmarks == "subject":
-            lm = subject_landmarks(ds, lm)
-        images = [im.image for im in ds.images]
-        dirs = np.stack([im.direction for im in ds.images])
-        lights = sh_basis(torch.from_numpy(dirs), 4).numpy()
-        person = np.array([im.subject for im in ds.images])
-        frontal = np.array([im.azimuth == 0 and im.elevation == 0 for im in ds.images])
-        names = [im.path.name for im in ds.images]
-        desc = {"source": "yale", "root": str(root), "subjects": ds.subjects(), "images": len(images),
-                "skipped": len(ds.skipped)}
-    else:
-        from facelight_torch.synthetic import load_dataset
-
-        if cfg.data.synthetic_dir is None:
-            raise FacelightError("data.synthetic_dir: required for data.source 'synthetic'")
-        d = load_dataset(cfg.data.synthetic_dir)
-        key = "landmarks_proj" if cfg.data.synthetic_landmarks == "projected" else "landmarks"
-        lm = d[key]
-        images = list(d["images"])
-        sh = d["sh"]  # (N, 3, 25) RGB
-        lights = (0.2126 * sh[:, 0] + 0.7152 * sh[:, 1] + 0.0722 * sh[:, 2])
-        from facelight_torch.sh import optimal_linear_direction
-
-        dirs = optimal_linear_direction(torch.from_numpy(lights.astype(np.float64))).numpy()
-        person = np.array([f"id{int(i)}" for i in d["identity"]])
-        # the renderer knows each identity's albedo: use it as the per-person factor (frontal=None path)
-        frontal = np.zeros(len(images), bool)
-        names = [f"synthetic_{i}" for i in range(len(images))]
-        desc = {"source": "synthetic", "root": str(cfg.data.synthetic_dir), "images": len(images),
-                "identities": int(len(np.unique(person)))}
+    root = cfg.data.yale_dir or shared_dir() / "data" / "CroppedYale"
+    ds = load_yale(root, cfg.data.subjects)
+    for _, reason in ds.skipped:
+        print(f"warning: skipped {reason}", file=sys.stderr)
+    lm = detect_landmarks(ds, progress=progress)
+    if cfg.data.landmarks == "subject":
+        lm = subject_landmarks(ds, lm)
+    images = [im.image for im in ds.images]
+    dirs = np.stack([im.direction for im in ds.images])
+    lights = sh_basis(torch.from_numpy(dirs), 4).numpy()
+    person = np.array([im.subject for im in ds.images])
+    frontal = np.array([im.azimuth == 0 and im.elevation == 0 for im in ds.images])
+    names = [im.path.name for im in ds.images]
+    desc = {"source": "yale", "root": str(root), "subjects": ds.subjects(), "images": len(images),
+            "skipped": len(ds.skipped)}
+    gamma = cfg.fit.runtime_gamma
 
     def observations(positions) -> Observations:
-        I = _sample_all(images, lm, positions, cfg.positions.footprint)
+        I = _sample_all(images, lm, positions, cfg.positions.footprint, gamma)
         return Observations(I, lights, person, frontal, dirs, names)
+
+    return lm, observations, person, desc
+
+
+def debias_landmarks(projected: np.ndarray, detected: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Projected landmarks plus FaceMesh's mean offset from them, measured in each face's eye frame.
+
+    The offset ``detected - projected`` of every landmark is expressed in the eye frame of the projected
+    landmarks (origin between the eyes, unit = eye distance) and averaged over the faces where FaceMesh found
+    one (a robust median); adding it back gives landmarks with FaceMesh's systematic placement (what real images
+    are registered by) but without its per-image noise under harsh light.
+
+    Args:
+        projected: (N, 468, 2) exact landmarks projected from the mesh.
+        detected: (N, 468, 2) FaceMesh detections, NaN rows where none.
+
+    Returns:
+        (N, 468, 2) debiased landmarks and the mean offset (468, 2) in eye-frame units.
+    """
+    from facelight_torch.positions import _eye_frame
+
+    P = np.asarray(projected, np.float64)[..., :2]
+    D = np.asarray(detected, np.float64)[..., :2]
+    if P.shape != D.shape or P.ndim != 3:
+        raise ValueError(f"projected {P.shape} and detected {D.shape} landmarks must both be (N, 468, 2)")
+    _, ex, ey = _eye_frame(P)
+    n2 = (ex ** 2).sum(-1)[:, None]
+    d = D - P
+    u = (d * ex[:, None]).sum(-1) / n2
+    v = (d * ey[:, None]).sum(-1) / n2
+    good = np.isfinite(u).all(1) & np.isfinite(v).all(1) & np.isfinite(P).all((1, 2))
+    if good.sum() < 10:
+        raise FacelightError(f"debiased landmarks need FaceMesh detections on >= 10 renders, found {int(good.sum())}")
+    off = np.stack([np.median(u[good], 0), np.median(v[good], 0)], -1)  # (468, 2)
+    out = P + off[None, :, 0:1] * ex[:, None] + off[None, :, 1:2] * ey[:, None]
+    return out.astype(np.float32), off
+
+
+def ensure_rendered(cfg: TrainConfig, progress: bool = True) -> Path:
+    """The synthetic data folder, rendered first from ``data.render_config`` when it is missing or unfinished."""
+    folder = Path(cfg.data.synthetic_dir)  # type: ignore[arg-type]
+    manifest = folder / "manifest.json"
+    complete = False
+    if manifest.is_file():
+        try:
+            complete = bool(json.loads(manifest.read_text()).get("complete"))
+        except (OSError, ValueError):
+            complete = False
+    if complete or cfg.data.render_config is None:
+        return folder
+    from facelight_torch.synthetic import SyntheticConfig, render_dataset
+
+    rcfg = load_config(SyntheticConfig, cfg.data.render_config)
+    print(f"rendering {rcfg.num_images} faces from {cfg.data.render_config} into {folder} "
+          f"({cfg.data.render_workers} workers)", file=sys.stderr)
+    render_dataset(rcfg, folder, workers=cfg.data.render_workers, progress=progress)
+    return folder
+
+
+def _synthetic_data(cfg: TrainConfig, progress: bool):
+    """Renders: per-image gamma linearisation, the known identity albedo, the light's luminance SH.
+
+    The stored ``sh`` is in linear camera units (exposure already applied), so a render's linear intensities
+    divided by its identity's mean albedo are ``T . luminance(sh)``: the albedo is the whole per-image factor
+    (equivalently: scene-unit light ``sh / exposure`` and the factor ``albedo x exposure``). Samples at or above
+    ``data.saturation`` (clipped) are missing, as the estimator treats them at run time.
+    """
+    import torch
+
+    from facelight_torch.sh import optimal_linear_direction
+    from facelight_torch.synthetic import load_dataset
+
+    folder = ensure_rendered(cfg, progress)
+    d = load_dataset(folder)
+    mode = cfg.data.synthetic_landmarks
+    if mode == "detected":
+        lm = d["landmarks"]
+    elif mode == "projected":
+        lm = d["landmarks_proj"]
+    else:
+        lm, _ = debias_landmarks(d["landmarks_proj"], d["landmarks"])
+    if not np.isfinite(lm[:, :, :2]).all((1, 2)).any():
+        raise FacelightError(f"{folder}: no render has {mode} landmarks (rendered without detection or without the "
+                             f"SFM-FaceMesh correspondence?)")
+    imgs = d["images"]
+    images = imgs[..., 1] if imgs.ndim == 4 and (imgs[..., 0] == imgs[..., 2]).all() else imgs  # grey renders
+    gamma = d["gamma"].astype(np.float64) if cfg.data.linearise else np.ones(len(d["gamma"]))
+    sh = d["sh"].astype(np.float64)  # (N, 3, 25) RGB, camera units
+    lights = 0.2126 * sh[:, 0] + 0.7152 * sh[:, 1] + 0.0722 * sh[:, 2]
+    dirs = optimal_linear_direction(torch.from_numpy(lights)).numpy()
+    albedo = d["albedo"].astype(np.float64)
+    person = np.array([f"id{int(i)}" for i in d["identity"]])
+    frontal = np.zeros(len(person), bool)
+    names = [f"render_{int(i)}" for i in d["index"]]
+    n_lm = int(np.isfinite(lm[:, :, :2]).all((1, 2)).sum())
+    desc = {"source": "synthetic", "root": str(folder), "images": int(len(person)),
+            "identities": int(len(np.unique(person))), "landmarks": mode, "images_with_landmarks": n_lm,
+            "real_faces": 0, "normalisation": "known identity albedo (light in camera units: exposure included)",
+            "linearisation": "per-image gamma" if cfg.data.linearise else "none", "saturation": cfg.data.saturation}
+    sat = cfg.data.saturation
+
+    def observations(positions) -> Observations:
+        I = _sample_all(images, lm, positions, cfg.positions.footprint, gamma)
+        I[I >= sat] = np.nan
+        return Observations(I, lights, person, frontal, dirs, names, albedo)
 
     return lm, observations, person, desc
 
@@ -84,7 +176,8 @@ def _fit(cfg: TrainConfig, lm, observations, person, train_mask, meta) -> tuple:
     opts = FitOptions(num_points=cfg.positions.num_points, degree=cfg.fit.degree, ridge_fit=cfg.fit.ridge,
                       black_level=cfg.fit.black_level, settings=cfg.estimator,
                       weight_positions=cfg.fit.weight_positions)
-    model = fit_model(obs.subset(train_mask), pos, opts, meta=meta, footprint=cfg.positions.footprint)
+    model = fit_model(obs.subset(train_mask), pos, opts, meta=meta, footprint=cfg.positions.footprint,
+                      gamma=cfg.fit.runtime_gamma)
     return model, obs
 
 

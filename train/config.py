@@ -8,6 +8,10 @@ Example (``configs/yale.yaml``)::
     fit: {degree: 4, ridge: 0.001}
     estimator: {solver: single}
     cv: {folds: 4}
+
+Synthetic-only (``configs/synthetic-only.yaml``): ``data: {source: synthetic, synthetic_dir: runs/synthetic-train,
+render_config: configs/synthetic-train.yaml}`` fits on renders only (rendered first when the folder is missing or
+unfinished). Relative paths are relative to the working directory (the repository root).
 """
 from __future__ import annotations
 
@@ -27,7 +31,21 @@ class DataConfig:
     subjects: Optional[list[str]] = None  # default: all
     synthetic_dir: Optional[Path] = None  # a render-faces output folder
     landmarks: Literal["subject", "image"] = "subject"
-    synthetic_landmarks: Literal["detected", "projected"] = "projected"
+    # renders: FaceMesh run on the image ("detected", the registration used on real images), the mesh points
+    # projected ("projected", exact), or projected plus FaceMesh's mean offset from them ("debiased")
+    synthetic_landmarks: Literal["detected", "projected", "debiased"] = "projected"
+    render_config: Optional[Path] = None  # render-faces config: render synthetic_dir first if missing/unfinished
+    render_workers: int = 2
+    linearise: bool = True  # renders: undo each image's gamma (False only to measure what it is worth)
+    saturation: float = 0.985  # renders: linear samples at or above are clipped data (missing), as at run time
+
+    def validate(self) -> None:
+        if self.source == "synthetic" and self.synthetic_dir is None:
+            raise ValueError("data.synthetic_dir is required for data.source 'synthetic'")
+        if self.render_workers < 1:
+            raise ValueError(f"data.render_workers must be >= 1, got {self.render_workers}")
+        if not 0 < self.saturation <= 1:
+            raise ValueError(f"data.saturation must be in (0, 1], got {self.saturation}")
 
 
 @dataclass
@@ -52,8 +70,13 @@ class FitConfig:
     ridge: float = 1e-3
     black_level: float = 0.035
     weight_positions: bool = False  # inverse-variance weights per position (measured: worse on Yale B)
+    # camera gamma stored in the model and applied to images at run time (1 = linear camera, e.g. Yale B);
+    # Yale training images are linearised with it too, renders with their own per-image gamma
+    runtime_gamma: float = 1.0
 
     def validate(self) -> None:
+        if not 0.5 <= self.runtime_gamma <= 4.0:
+            raise ValueError(f"fit.runtime_gamma must be in [0.5, 4], got {self.runtime_gamma}")
         if not 1 <= self.degree <= 4:
             raise ValueError(f"fit.degree must be 1..4, got {self.degree}")
         if self.ridge < 0:

@@ -38,6 +38,9 @@ class Observations:
         frontal: (N,) bool, the person's frontally lit image.
         directions: (N, 3) dominant true light direction (for evaluation).
         names: (N,) file names or ids.
+        albedo: optional (N,) known per-image albedo factor (renders: the identity's mean albedo, in the units
+            that make ``intensities / albedo = T . lights``); None = the per-person rule of
+            :func:`~facelight_torch.rtf.person_albedo` (frontally lit image, real photographs).
     """
 
     intensities: np.ndarray
@@ -46,14 +49,22 @@ class Observations:
     frontal: np.ndarray
     directions: np.ndarray
     names: list[str] = field(default_factory=list)
+    albedo: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        if self.albedo is not None:
+            self.albedo = np.asarray(self.albedo, np.float64)
+            if self.albedo.shape != (len(self.intensities),):
+                raise ValueError(f"albedo must be (N,) = ({len(self.intensities)},), got {self.albedo.shape}")
 
     def subset(self, idx: np.ndarray) -> "Observations":
         return Observations(self.intensities[idx], self.lights[idx], self.person[idx], self.frontal[idx],
-                            self.directions[idx], [self.names[i] for i in np.arange(len(self.person))[idx]])
+                            self.directions[idx], [self.names[i] for i in np.arange(len(self.person))[idx]],
+                            None if self.albedo is None else self.albedo[idx])
 
     def columns(self, cols: np.ndarray) -> "Observations":
         return Observations(self.intensities[:, cols], self.lights, self.person, self.frontal, self.directions,
-                            self.names)
+                            self.names, self.albedo)
 
 
 @dataclass
@@ -88,10 +99,15 @@ def dense_positions(landmarks: np.ndarray, spacing: float = 0.05, frame: str = "
 
 
 def _sample_all(images, landmarks: np.ndarray, positions: SamplePositions, footprint: float,
-                gamma: float = 1.0) -> np.ndarray:
+                gamma: float | np.ndarray = 1.0) -> np.ndarray:
+    """Linear luminance (N, J) at ``positions`` of every image; NaN rows where the landmarks are missing.
+
+    ``gamma`` is one camera gamma for all images or one per image (N,) (renders: each image's own response).
+    """
     from facelight_torch.sampling import footprint_radius, point_spread
 
     N = len(images)
+    gammas = np.broadcast_to(np.asarray(gamma, np.float64), (N,))
     out = np.full((N, len(positions)), np.nan, np.float32)
     pts_all = positions.points(np.nan_to_num(landmarks[:, :, :2], nan=-1e6))
     eye_per_spread = 1.0 / max(point_spread(positions.eye_uv), 1e-6)
@@ -100,7 +116,7 @@ def _sample_all(images, landmarks: np.ndarray, positions: SamplePositions, footp
         if not np.isfinite(lm[:, :2]).all():
             continue
         radius = footprint_radius(pts_all[i], footprint, eye_per_spread)
-        img = image_to_float(images[i], gamma)
+        img = image_to_float(images[i], float(gammas[i]))
         if img.ndim == 3:
             img = img @ np.array([0.0722, 0.7152, 0.2126], np.float32)
         out[i] = sample_footprint(img, pts_all[i], radius)
@@ -130,8 +146,18 @@ def usable_mask(obs: Observations, black_level: float) -> np.ndarray:
 
 
 def normalised(obs: Observations, black_level: float) -> tuple[np.ndarray, np.ndarray]:
-    """Intensities divided by the per-person albedo factor, and the usable-image mask."""
+    """Intensities divided by the albedo factor, and the usable-image mask.
+
+    The factor is the known per-image ``obs.albedo`` when given (renders), else the per-person rule
+    (median of the person's frontally lit image, :func:`~facelight_torch.rtf.person_albedo`).
+    """
     ok = usable_mask(obs, black_level)
+    if obs.albedo is not None:
+        a = obs.albedo
+        good = np.isfinite(a) & (a > 0)
+        In = np.where(good[:, None], obs.intensities / np.where(good, a, 1.0)[:, None], np.nan)
+        ok &= good & np.isfinite(In).any(1)
+        return In, ok
     In = np.full_like(obs.intensities, np.nan, dtype=np.float64)
     for p in np.unique(obs.person):
         idx = np.flatnonzero((obs.person == p) & ok)
