@@ -6,8 +6,8 @@ data:
   landmarks: subject      # median FaceMesh landmarks per subject (one still pose per subject)
 positions:
   frame: landmarks        # registered by the 468 FaceMesh landmarks (alternative: eyes, the paper's baseline)
-  spacing: 0.05           # dense candidate grid, in eye distances (about 850 candidates)
-  num_points: 600         # J kept by the reliability (percentile) rule
+  spacing: 0.05           # dense candidate grid, in eye distances
+  num_points: 800         # J kept by the reliability (percentile) rule (of about 1000 candidates)
   footprint: 0.06         # sampling radius, in eye distances
 fit:
   degree: 4               # RTFs to L=4: the parametric solvers are not hurt by the ill-conditioning of high L

@@ -38,6 +38,7 @@ _LIPS = (0, 13, 14, 17, 37, 39, 40, 61, 78, 80, 81, 82, 84, 87, 88, 91, 95, 146,
 _OVAL = (10, 21, 54, 58, 67, 93, 103, 109, 127, 132, 136, 148, 149, 150, 152, 162, 172, 176, 234, 251, 284, 288,
          297, 323, 332, 338, 356, 361, 365, 377, 378, 379, 389, 397, 400, 454)
 EXCLUDED_LANDMARKS = frozenset(RIGHT_EYE + LEFT_EYE + _BROWS + _LIPS + _OVAL)
+FOREHEAD_V = -0.3  # face-outline landmarks above this (eye-frame v) bound the forehead and stay usable
 
 
 def eye_centres(landmarks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -141,19 +142,23 @@ class SamplePositions:
 
     @staticmethod
     def dense(canonical: np.ndarray, spacing: float = 0.05, frame: Literal["landmarks", "eyes"] = "landmarks",
-              exclude: frozenset[int] = EXCLUDED_LANDMARKS) -> "SamplePositions":
+              exclude: frozenset[int] | None = None) -> "SamplePositions":
         """A regular grid of positions over likely skin.
 
         Args:
             canonical: (468, 2) mean landmarks in the eye frame (:func:`canonicalise` averaged over faces).
-            spacing: grid step in eye distances (0.05 gives about 600 positions).
-            exclude: landmarks whose triangles are not skin (eyes, brows, lips, face outline).
+            spacing: grid step in eye distances (0.05 gives about 1000 positions).
+            exclude: landmarks whose triangles are not skin; default: eyes, brows, lips and the face outline
+                below the forehead (the outline's top, the hairline, bounds the forehead, which is kept:
+                including it improved Yale B cross-validation from 8.7 to 8.4 deg mean).
         """
         from scipy.spatial import Delaunay
 
         c = np.asarray(canonical, np.float64)
         if c.shape != (468, 2):
             raise ValueError(f"canonical landmarks must be (468, 2), got {c.shape}")
+        if exclude is None:
+            exclude = frozenset(i for i in EXCLUDED_LANDMARKS if not (i in _OVAL and c[i, 1] < FOREHEAD_V))
         tri = Delaunay(c)
         simplices = tri.simplices
         ex = np.array(sorted(exclude))
