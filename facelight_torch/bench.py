@@ -27,7 +27,7 @@ import numpy as np
 
 from facelight_torch.atomic import atomic_path, ensure_writable_dir, write_json, write_text
 
-__all__ = ["configure_parser", "main", "run_bench"]
+__all__ = ["configure_parser", "main", "run_bench", "model_choice_scenes"]
 
 SOLVER_SET = {
     "ls": {"solver": "ls"},
@@ -112,6 +112,99 @@ def _backend_timers(model, inputs_img):
     return out
 
 
+MIXED_SOLVERS = ("single", "double", "sh2", "ridge", "nonneg", "auto")
+
+
+def model_choice_scenes(model, n: int = 300, seed: int = 0) -> dict:
+    """Per-frame model choice on synthetic scenes built from ``model``'s RTFs.
+
+    Scenes: ``single`` (ambient + one light), ``two`` (ambient + two lights 40+ deg apart, second 30-100 % of the
+    first) and ``environment`` (a smooth random degree-2 environment plus a weak light). Intensities are
+    ``T @ E`` plus Gaussian noise at the model's calibrated noise level. For every fixed model and ``auto``:
+    mean error of the dominant direction and the relative RMS error of the irradiance it predicts on a sphere
+    (what a virtual object would be lit with), and how often ``auto`` chose each model.
+    """
+    from facelight_torch.sh import clamped_cosine_bands, fibonacci_sphere, sh_basis_np
+    import torch
+
+    rng = np.random.default_rng(seed)
+    T, L = model.T, model.degree
+    K = T.shape[1]
+    normals = fibonacci_sphere(400, torch.float64).numpy()
+    Yn = sh_basis_np(normals, L)
+    A = clamped_cosine_bands(L).numpy()[[l for l in range(L + 1) for _ in range(2 * l + 1)]]
+
+    def rand_dir(front=True):
+        while True:
+            d = rng.normal(size=3)
+            d /= np.linalg.norm(d)
+            if not front or d[2] > 0.1:
+                return d
+
+    def scene(kind):
+        e = np.zeros(K)
+        e[0] = rng.uniform(0.1, 0.4)
+        if kind in ("single", "two"):
+            d1 = rand_dir()
+            e += sh_basis_np(d1, L)
+            if kind == "two":
+                while True:
+                    d2 = rand_dir()
+                    if d1 @ d2 < np.cos(np.radians(40)):
+                        break
+                e += rng.uniform(0.3, 1.0) * sh_basis_np(d2, L)
+        else:
+            env = rng.normal(size=9) * 0.25
+            env[0] = abs(env[0]) + 0.6
+            e[:9] += env
+            e += 0.3 * sh_basis_np(rand_dir(), L)
+        return e
+
+    out = {}
+    ests = {s: model.with_settings(solver=s).estimator for s in MIXED_SOLVERS}
+    for kind in ("single", "two", "environment"):
+        rows = {s: {"angle": [], "irr": []} for s in MIXED_SOLVERS}
+        chosen = Counter()
+        for _ in range(n):
+            e = scene(kind)
+            I = T @ e
+            I = I + rng.normal(0, model.settings.noise_sigma * np.median(np.abs(I)), I.shape)
+            v = e[[3, 1, 2]]
+            d_true = v / np.linalg.norm(v)
+            irr_true = Yn @ (A * e)
+            for s, est in ests.items():
+                r = est.estimate(np.clip(I, 0, None))
+                if not r.usable:
+                    continue
+                rows[s]["angle"].append(float(np.degrees(np.arccos(np.clip(r.direction @ d_true, -1, 1))))
+                if r.direction.any() else 90.0)
+                irr = Yn @ (A * r.sh[0])
+                rows[s]["irr"].append(float(np.sqrt(np.mean((irr - irr_true) ** 2)) / np.sqrt(np.mean(irr_true ** 2))))
+                if s == "auto":
+                    chosen[r.model] += 1
+        out[kind] = {s: {"mean_deg": float(np.mean(v["angle"])), "irradiance_rel_rms": float(np.mean(v["irr"]))}
+                     for s, v in rows.items()}
+        out[kind]["auto_chose"] = dict(chosen)
+    return out
+
+
+def _model_choice_md(mc: dict) -> str:
+    lines = ["# Per-frame model choice", "",
+             "Synthetic scenes from the bundled model's RTFs plus noise at its calibrated level (see "
+             "`facelight_torch.bench.model_choice_scenes`). Direction: mean error of the dominant direction, deg. "
+             "Irradiance: relative RMS error of the irradiance predicted on a sphere (what a virtual object is lit "
+             "with).", "",
+             "| scene | " + " | ".join(MIXED_SOLVERS) + " | auto chose |",
+             "|---|" + "---:|" * len(MIXED_SOLVERS) + "---|"]
+    for kind, r in mc.items():
+        cells = [f"{r[s]['mean_deg']:.1f} / {r[s]['irradiance_rel_rms']:.3f}" for s in MIXED_SOLVERS]
+        tot = max(sum(r["auto_chose"].values()), 1)
+        ch = ", ".join(f"{k} {100 * v / tot:.0f}%" for k, v in sorted(r["auto_chose"].items()))
+        lines.append(f"| {kind} | " + " | ".join(cells) + f" | {ch} |")
+    lines += ["", "Cells: direction deg / irradiance relative RMS."]
+    return "\n".join(lines) + "\n"
+
+
 def run_bench(out: Path, data: Path, Js, Ls, solvers, folds: int = 4, subjects=None, progress: bool = True,
               spacing: float = 0.05, footprint: float = 0.06) -> dict:
     from tqdm import tqdm
@@ -172,6 +265,11 @@ def run_bench(out: Path, data: Path, Js, Ls, solvers, folds: int = 4, subjects=N
     result = {"rows": rows, "frame": frame, "folds": folds, "spacing": spacing, "footprint": footprint,
               "machine": {"cores": os.cpu_count(), "load_average": os.getloadavg()},
               "threads": os.environ.get("OPENBLAS_NUM_THREADS", "default")}
+    from facelight_torch.model import FaceLightModel, default_model_path
+
+    mc = model_choice_scenes(FaceLightModel.load(default_model_path()))
+    result["model_choice_scenes"] = mc
+    write_text(out / "model_choice.md", _model_choice_md(mc))
     write_json(out / "bench.json", result)
     write_text(out / "bench.md", _markdown(result))
     _pareto_plot(rows, out / "pareto.png")

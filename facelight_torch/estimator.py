@@ -55,7 +55,7 @@ class EstimatorSettings:
     robust: bool = False
     ridge: float = 0.05
     noise_sigma: float = 0.05  # residual RMS of a correct model, in median-normalised units
-    penalty: float = 1.0  # multiplier of the k log J term of the model choice
+    penalty: float = 10.0  # multiplier of the k log J term (chosen by Yale B CV: 1 -> 10.2, 3 -> 9.4, 10 -> 9.1, 30 -> 11.3 deg)
     directions: int = 512  # global search grid for directional models (x16 finer for the refinement)
     cone_directions: int = 256  # NNLS cone
     black_level: float = 0.035  # 98th percentile of the intensities (0..1) below this -> unusable
