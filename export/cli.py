@@ -1,0 +1,208 @@
+"""``facelight export --model models/default.npz --out models/default.onnx [--opset N]``.
+
+Exports the estimator graph (``--out``) and the shading graph (``--shading-out``, default ``<out>_shading.onnx``
+beside it; see :mod:`facelight_torch.export.wrapper` for both interfaces), runs both in onnxruntime and compares
+them with PyTorch on fixed inputs (Yale B images when the data is present, synthetic faces, edge cases: NaN and
+out-of-image points, black and saturated images) and random inputs. Every output must agree within 1e-4
+relative (status exactly) before anything is written; the files are written to temporary names and renamed,
+so a failed check leaves no output and exits non-zero.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from facelight_torch.atomic import atomic_path
+from facelight_torch.errors import FacelightError
+
+__all__ = ["configure_parser", "main", "export_model", "check_estimator", "check_shading", "check_cases"]
+
+RTOL = 1e-4
+
+
+def _rel(a: np.ndarray, b: np.ndarray, floor: float = 1e-2) -> float:
+    a = np.asarray(a, np.float64)
+    b = np.asarray(b, np.float64)
+    if a.shape != b.shape:
+        return float("inf")
+    if not (np.isfinite(a).all() and np.isfinite(b).all()):
+        return float("inf")
+    return float(np.abs(a - b).max() / max(np.abs(b).max(), floor)) if a.size else 0.0
+
+
+def check_cases(model, rng: np.random.Generator, n_random: int = 6, yale: bool = True) -> list[tuple[str, np.ndarray, np.ndarray]]:
+    """(name, image uint8 (H, W, 3), points float32 (J, 2)) check inputs for a FaceLightModel."""
+    import cv2
+
+    J = model.num_points
+    cases: list[tuple[str, np.ndarray, np.ndarray]] = []
+    if yale:
+        try:
+            from facelight_torch.config import shared_dir
+            from facelight_torch.yale import detect_landmarks, load_yale, subject_landmarks
+
+            root = shared_dir() / "data" / "CroppedYale"
+            if root.is_dir():
+                ds = load_yale(root, ["yaleB01"])
+                lm = subject_landmarks(ds, detect_landmarks(ds, progress=False))
+                want = {(0, 0), (-50, 0), (70, 45), (110, -20), (-130, 20)}
+                for i, im in enumerate(ds.images):
+                    if (im.azimuth, im.elevation) in want and np.isfinite(lm[i]).all():
+                        img = np.repeat(im.image[:, :, None], 3, 2)
+                        cases.append((f"yale:{im.path.name}", img, model.points(lm[i]).astype(np.float32)))
+        except Exception as e:  # noqa: BLE001 - data problems must not block an export; said on stderr
+            print(f"warning: no Yale B check images ({e})", file=sys.stderr)
+    # synthetic faces: the model's own rendering T E of random single lights, painted at the points
+    from facelight_torch.sh import sh_basis
+    import torch
+
+    for k in range(3):
+        H, W = (192, 168) if k < 2 else (240, 320)
+        d = rng.standard_normal(3)
+        d[2] = abs(d[2]) + 0.3
+        d /= np.linalg.norm(d)
+        E = 0.3 * np.eye(1, model.T.shape[1])[0] + 0.8 * sh_basis(torch.from_numpy(d), model.degree).numpy()
+        I = np.clip(model.T @ E, 0, None)
+        I = I / max(np.median(I), 1e-6) * 0.35
+        u = rng.random((J, 2)) * 0.6 + 0.2
+        pts = (u * [W - 1, H - 1]).astype(np.float32)
+        img = np.full((H, W), 90, np.float32)
+        xi, yi = np.round(pts[:, 0]).astype(int), np.round(pts[:, 1]).astype(int)
+        img[yi, xi] = np.clip(I * 255, 0, 255)
+        img = cv2.GaussianBlur(img, (0, 0), 1.0)
+        col = np.stack([img * 0.8, img, img * 1.1], -1)
+        cases.append((f"synthetic:{k}", np.clip(col, 0, 255).astype(np.uint8), pts))
+    # random images and points (some outside, some NaN)
+    for k in range(n_random):
+        H, W = int(rng.integers(16, 300)), int(rng.integers(16, 300))
+        img = rng.integers(0, 256, (H, W, 3), dtype=np.uint8)
+        img = cv2.GaussianBlur(img, (0, 0), 3.0)
+        pts = (rng.random((J, 2)) * [W * 1.1, H * 1.1] - [0.05 * W, 0.05 * H]).astype(np.float32)
+        if k % 2:
+            pts[rng.random(J) < 0.1] = np.nan
+        cases.append((f"random:{k}", img, pts))
+    # edge cases
+    img = rng.integers(60, 200, (64, 64, 3), dtype=np.uint8)
+    cases.append(("edge:all-nan", img, np.full((J, 2), np.nan, np.float32)))
+    cases.append(("edge:outside", img, np.full((J, 2), 1e6, np.float32)))
+    cases.append(("edge:black", np.zeros((64, 64, 3), np.uint8), (rng.random((J, 2)) * 60).astype(np.float32)))
+    cases.append(("edge:saturated", np.full((64, 64, 3), 255, np.uint8), (rng.random((J, 2)) * 60).astype(np.float32)))
+    cases.append(("edge:tiny-image", rng.integers(0, 256, (1, 1, 3), dtype=np.uint8), np.zeros((J, 2), np.float32)))
+    return cases
+
+
+def check_estimator(onnx_bytes: bytes, model, cases, rtol: float = RTOL) -> dict:
+    """Compare the ONNX estimator with the PyTorch module on ``cases``; raises FacelightError on a mismatch."""
+    import onnxruntime as ort
+    import torch
+
+    from facelight_torch.torch_estimator import TorchLightEstimator
+
+    from .wrapper import ESTIMATOR_OUTPUTS
+
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = 1
+    so.log_severity_level = 3
+    sess = ort.InferenceSession(onnx_bytes, so, providers=["CPUExecutionProvider"])
+    est = TorchLightEstimator.from_model(model).eval()
+    worst = {k: 0.0 for k in ESTIMATOR_OUTPUTS}
+    bad = []
+    for name, img, pts in cases:
+        got = dict(zip([o.name for o in sess.get_outputs()], sess.run(None, {"image": img, "points": pts})))
+        with torch.inference_mode():
+            ref = {k: v.numpy() for k, v in est(torch.from_numpy(img), torch.from_numpy(pts)).items()}
+        for k in ESTIMATOR_OUTPUTS:
+            if k == "status":
+                if not np.array_equal(got[k], ref[k]):
+                    bad.append(f"{name}: status {got[k].tolist()} vs torch {ref[k].tolist()}")
+                continue
+            if not np.isfinite(got[k]).all():
+                bad.append(f"{name}: {k} not finite")
+                continue
+            e = _rel(got[k], ref[k])
+            worst[k] = max(worst[k], e)
+            if e > rtol:
+                bad.append(f"{name}: {k} differs by {e:.2e} relative")
+    if bad:
+        raise FacelightError("ONNX estimator does not match PyTorch: " + "; ".join(bad[:6]))
+    return worst
+
+
+def check_shading(onnx_bytes: bytes, degree: int, rng: np.random.Generator, rtol: float = RTOL) -> float:
+    """Compare the ONNX shading graph with :func:`sh_shading` on random inputs (V = 1, 7, 5000)."""
+    import onnxruntime as ort
+    import torch
+
+    from facelight_torch.shading import sh_shading
+
+    K = (degree + 1) ** 2
+    sess = ort.InferenceSession(onnx_bytes, providers=["CPUExecutionProvider"])
+    worst = 0.0
+    for V in (1, 7, 5000):
+        t = rng.standard_normal((V, K)).astype(np.float32)
+        e = rng.standard_normal((3, K)).astype(np.float32)
+        got = sess.run(None, {"transfer": t, "sh": e})[0]
+        ref = sh_shading(torch.from_numpy(t), torch.from_numpy(e)).numpy()
+        err = _rel(got, ref, 1.0)
+        worst = max(worst, err)
+        if err > rtol or got.shape != (V, 3):
+            raise FacelightError(f"ONNX shading does not match PyTorch for V={V}: {err:.2e} relative, shape "
+                                 f"{got.shape}")
+    return worst
+
+
+def export_model(model_path: str | Path | None, out: str | Path, opset: int = 17, shading_out: str | Path | None = None,
+                 yale: bool = True, seed: int = 0, quiet: bool = False) -> dict:
+    """Export, check, then write both files atomically; returns a summary dict."""
+    from facelight_torch.model import FaceLightModel, default_model_path
+
+    from .wrapper import export_estimator_bytes, export_shading_bytes
+
+    out = Path(out)
+    if out.suffix != ".onnx":
+        raise FacelightError(f"{out}: the output must end in .onnx")
+    shading_out = Path(shading_out) if shading_out else out.with_name(out.stem + "_shading.onnx")
+    if not 11 <= opset <= 21:
+        raise FacelightError(f"--opset must be in 11..21, got {opset}")
+    model = FaceLightModel.load(model_path or default_model_path())
+    try:
+        est_bytes = export_estimator_bytes(model, opset)
+        shade_bytes = export_shading_bytes(model.degree, opset)
+    except (RuntimeError, ValueError) as e:
+        raise FacelightError(f"export failed: {e}") from None
+    rng = np.random.default_rng(seed)
+    cases = check_cases(model, rng, yale=yale)
+    worst = check_estimator(est_bytes, model, cases)
+    worst_sh = check_shading(shade_bytes, model.degree, rng)
+    with atomic_path(out) as t1, atomic_path(shading_out) as t2:
+        t1.write_bytes(est_bytes)
+        t2.write_bytes(shade_bytes)
+    summary = {"out": str(out), "shading_out": str(shading_out), "bytes": len(est_bytes),
+               "shading_bytes": len(shade_bytes), "cases": len(cases),
+               "yale_cases": sum(c[0].startswith("yale:") for c in cases), "max_rel_error": worst,
+               "shading_max_rel_error": worst_sh, "opset": opset}
+    if not quiet:
+        errs = ", ".join(f"{k} {v:.1e}" for k, v in worst.items() if k != "status")
+        print(f"checked estimator on {len(cases)} inputs ({summary['yale_cases']} Yale B, synthetic, random, edge "
+              f"cases) vs PyTorch: max relative error {errs}; status identical")
+        print(f"checked shading graph: max relative error {worst_sh:.1e}")
+        print(f"wrote {out} ({len(est_bytes) / 1024:.0f} KiB, J={model.num_points}, L={model.degree}, opset {opset}) "
+              f"and {shading_out} ({len(shade_bytes)} bytes)")
+    return summary
+
+
+def configure_parser(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--model", default=None, help="the .npz model (default: the bundled models/default.npz)")
+    p.add_argument("--out", required=True, help="output .onnx estimator")
+    p.add_argument("--shading-out", default=None, help="output shading graph (default: <out>_shading.onnx)")
+    p.add_argument("--opset", type=int, default=17, help="ONNX opset (default 17)")
+    p.add_argument("--no-yale", action="store_true", help="do not use Yale B images in the check")
+    p.add_argument("--quiet", action="store_true")
+
+
+def main(args: argparse.Namespace) -> int:
+    export_model(args.model, args.out, args.opset, args.shading_out, yale=not args.no_yale, quiet=args.quiet)
+    return 0

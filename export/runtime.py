@@ -1,0 +1,302 @@
+"""onnxruntime inference of an exported facelight model (no torch needed at run time).
+
+:class:`OnnxLightModel` has the interface of :class:`facelight_torch.model.FaceLightModel` that the rest of
+facelight uses (``estimate_image``, ``points``, ``num_points``, ``degree``, ``meta``), so ``facelight evaluate
+yale --model models/default.onnx`` works unchanged. Loading checks the file and its metadata and raises
+:class:`~facelight_torch.errors.ModelFileError` naming the file when it is corrupted, truncated or mismatched.
+
+Benchmark (not a test): ``python -m facelight_torch.export.runtime --bench [--model models/default.onnx]``
+prints one estimate's median microseconds (sampling included, one thread) in onnxruntime, torch and numpy.
+
+Example:
+    >>> m = OnnxLightModel.load("models/default.onnx", threads=1)
+    >>> r = m.estimate_image(grey_or_bgr_uint8, landmarks)     # facelight_torch.estimator.Estimate
+    >>> r.direction, r.confidence
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from facelight_torch.errors import ModelFileError
+from facelight_torch.estimator import Estimate
+
+__all__ = ["OnnxLightModel", "OPTIMIZATION_LEVELS", "benchmark", "main"]
+
+OPTIMIZATION_LEVELS = ("disable", "basic", "extended", "all")
+_REQUIRED_META = ("num_points", "sh_degree", "facelight_version", "format_version", "onnx_interface", "positions",
+                  "settings", "gamma", "footprint", "eye_per_spread")
+_STATUS = {1: "too few valid positions", 2: "face too dark", 3: "numerical failure"}
+
+
+def _session(data: bytes, path: Path, threads: int, optimization: str):
+    import onnxruntime as ort
+
+    if optimization not in OPTIMIZATION_LEVELS:
+        raise ValueError(f"optimization must be one of {OPTIMIZATION_LEVELS}, got {optimization!r}")
+    if not (isinstance(threads, int) and threads >= 0):
+        raise ValueError(f"threads must be an int >= 0 (0 = onnxruntime's default), got {threads!r}")
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = threads
+    so.inter_op_num_threads = 1
+    so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    so.graph_optimization_level = {
+        "disable": ort.GraphOptimizationLevel.ORT_DISABLE_ALL,
+        "basic": ort.GraphOptimizationLevel.ORT_ENABLE_BASIC,
+        "extended": ort.GraphOptimizationLevel.ORT_ENABLE_EXTENDED,
+        "all": ort.GraphOptimizationLevel.ORT_ENABLE_ALL,
+    }[optimization]
+    so.log_severity_level = 3
+    try:
+        return ort.InferenceSession(data, so, providers=["CPUExecutionProvider"])
+    except Exception as e:  # onnxruntime raises its own exception types for bad graphs
+        msg = str(e).strip().splitlines()[0][:300] if str(e).strip() else type(e).__name__
+        raise ModelFileError(f"{path}: not a valid ONNX model (corrupted or truncated: {msg})") from None
+
+
+class OnnxLightModel:
+    """An exported estimator in onnxruntime (see :mod:`facelight_torch.export.wrapper` for the interface).
+
+    Attributes:
+        path: the file. meta: its metadata (strings parsed: ints, floats, JSON) incl. "name".
+        positions: the :class:`~facelight_torch.positions.SamplePositions` stored in the metadata.
+        session: the onnxruntime session.
+    """
+
+    def __init__(self, session, meta: dict[str, Any], positions, path: Path) -> None:
+        self.session = session
+        self.meta = meta
+        self.positions = positions
+        self.path = path
+        self._outputs = [o.name for o in session.get_outputs()]
+
+    # ---------------------------------------------------------------- loading
+    @staticmethod
+    def load(path: str | Path, threads: int = 1, optimization: str = "all") -> "OnnxLightModel":
+        """Open a ``.onnx`` estimator; raises :class:`ModelFileError` naming the file on any problem.
+
+        Args:
+            path: the file.
+            threads: onnxruntime intra-op threads (1 = single-threaded, the real-time setting; 0 = default).
+            optimization: graph optimisation level, one of :data:`OPTIMIZATION_LEVELS`.
+        """
+        from facelight_torch.model import FORMAT_VERSION
+        from facelight_torch.positions import SamplePositions
+
+        from .wrapper import ESTIMATOR_INPUTS, ESTIMATOR_OUTPUTS, ONNX_INTERFACE
+
+        p = Path(path)
+        try:
+            data = p.read_bytes()
+        except FileNotFoundError:
+            raise ModelFileError(f"{p}: model file not found") from None
+        except OSError as e:
+            raise ModelFileError(f"{p}: cannot read model file: {e.strerror or e}") from None
+        if not data:
+            raise ModelFileError(f"{p}: empty file (truncated?)")
+        sess = _session(data, p, threads, optimization)
+        raw = dict(sess.get_modelmeta().custom_metadata_map)
+        missing = [k for k in _REQUIRED_META if k not in raw]
+        if missing:
+            raise ModelFileError(f"{p}: not a facelight ONNX estimator (metadata lacks {', '.join(missing)})")
+        try:
+            fv = int(raw["format_version"])
+            iv = int(raw["onnx_interface"])
+            J = int(raw["num_points"])
+            L = int(raw["sh_degree"])
+            meta: dict[str, Any] = dict(raw)
+            meta.update(num_points=J, sh_degree=L, format_version=fv, onnx_interface=iv,
+                        gamma=float(raw["gamma"]), footprint=float(raw["footprint"]),
+                        eye_per_spread=float(raw["eye_per_spread"]), settings=json.loads(raw["settings"]))
+            pos = json.loads(raw["positions"])
+        except (ValueError, TypeError, json.JSONDecodeError) as e:
+            raise ModelFileError(f"{p}: corrupted metadata ({e})") from None
+        if fv != FORMAT_VERSION:
+            raise ModelFileError(f"{p}: model format version {fv}, this facelight reads version {FORMAT_VERSION}; "
+                                 "re-export the model")
+        if iv != ONNX_INTERFACE:
+            raise ModelFileError(f"{p}: ONNX interface version {iv}, this facelight reads {ONNX_INTERFACE}; "
+                                 "re-export the model")
+        try:
+            positions = SamplePositions(np.asarray(pos["triangles"]), np.asarray(pos["barycentric"]),
+                                        np.asarray(pos["eye_uv"]), pos["frame"])
+        except (KeyError, ValueError, TypeError) as e:
+            raise ModelFileError(f"{p}: inconsistent sample positions in the metadata ({e})") from None
+        if len(positions) != J:
+            raise ModelFileError(f"{p}: mismatched model: metadata says num_points={J}, positions hold "
+                                 f"{len(positions)}")
+        ins = {i.name: i for i in sess.get_inputs()}
+        outs = {o.name: o for o in sess.get_outputs()}
+        if tuple(ins) != ESTIMATOR_INPUTS or any(n not in outs for n in ESTIMATOR_OUTPUTS):
+            raise ModelFileError(f"{p}: wrong interface: inputs {list(ins)}, outputs {list(outs)} (expected "
+                                 f"{list(ESTIMATOR_INPUTS)} -> {list(ESTIMATOR_OUTPUTS)})")
+        if ins["image"].type != "tensor(uint8)" or ins["points"].type != "tensor(float)":
+            raise ModelFileError(f"{p}: wrong input types {ins['image'].type}, {ins['points'].type}")
+        pshape = ins["points"].shape
+        if len(pshape) != 2 or pshape[0] != J or pshape[1] != 2:
+            raise ModelFileError(f"{p}: mismatched model: points input is {pshape}, metadata says J={J}")
+        sshape = outs["sh"].shape
+        K = (L + 1) ** 2
+        if len(sshape) != 2 or sshape[1] != K:
+            raise ModelFileError(f"{p}: mismatched model: sh output is {sshape}, metadata says degree {L} (K={K})")
+        meta.setdefault("name", p.stem)
+        return OnnxLightModel(sess, meta, positions, p)
+
+    # ---------------------------------------------------------------- properties
+    @property
+    def num_points(self) -> int:
+        return int(self.meta["num_points"])
+
+    @property
+    def degree(self) -> int:
+        return int(self.meta["sh_degree"])
+
+    # ---------------------------------------------------------------- per frame
+    def points(self, landmarks: np.ndarray) -> np.ndarray:
+        """Pixel positions (J, 2) float32 of the samples for one face's landmarks (468, >=2)."""
+        return self.positions.points(landmarks).astype(np.float32)
+
+    def run(self, image: np.ndarray, points: np.ndarray) -> dict[str, np.ndarray]:
+        """Raw graph outputs for a uint8 (H, W, 3) BGR image (or (H, W) grey) and (J, 2) points."""
+        if not isinstance(image, np.ndarray) or image.dtype != np.uint8:
+            raise TypeError(f"image must be a uint8 numpy array, got {getattr(image, 'dtype', type(image).__name__)}")
+        if image.ndim == 2 or (image.ndim == 3 and image.shape[2] == 1):
+            g = image.reshape(image.shape[0], image.shape[1], 1)
+            image = np.repeat(g, 3, axis=2)
+        if image.ndim != 3 or image.shape[2] != 3:
+            raise ValueError(f"image must be (H, W) or (H, W, 3), got {image.shape}")
+        pts = np.ascontiguousarray(points, np.float32)
+        if pts.shape != (self.num_points, 2):
+            raise ValueError(f"points must be ({self.num_points}, 2), got {pts.shape}")
+        res = self.session.run(None, {"image": np.ascontiguousarray(image), "points": pts})
+        return dict(zip(self._outputs, res))
+
+    def estimate_image(self, image: np.ndarray, landmarks: np.ndarray | None) -> Estimate:
+        """Light from one uint8 image (grey or BGR) and its landmarks (None = no face -> unusable).
+
+        For a grey image ``sh`` is (1, K) (like the numpy model), else (3, K) rows R, G, B.
+        """
+        C = 1 if image.ndim == 2 or (image.ndim == 3 and image.shape[2] == 1) else 3
+        K = (self.degree + 1) ** 2
+        if landmarks is None or not np.isfinite(np.asarray(landmarks, np.float64)[:, :2]).all():
+            return Estimate(np.zeros((C, K)), np.zeros(3), 0.0, 0.0, 0.0, False, "no face", "", float("nan"), None)
+        o = self.run(image, self.points(landmarks))
+        status = int(o["status"][0])
+        sh = o["sh"].astype(np.float64)
+        if C == 1:
+            sh = sh[1:2]  # the three rows are equal for a grey image; keep the luminance-like row
+        if status != 0:
+            return Estimate(np.zeros((C, K)), np.zeros(3), 0.0, 0.0, 0.0, False, _STATUS.get(status, "failure"),
+                            "", float("nan"), None)
+        return Estimate(sh, o["direction"].astype(np.float64), float(o["intensity"][0]), float(o["ambient"][0]),
+                        float(o["confidence"][0]), True, "", str(self.meta.get("solver", "")), float(o["rms"][0]),
+                        None)
+
+
+# -------------------------------------------------------------------- benchmark
+def _bench_inputs(model_npz, landmarks_from_yale: bool = True):
+    """A Yale B image with its landmarks if available, else a synthetic shaded image and points."""
+    try:
+        from facelight_torch.config import shared_dir
+        from facelight_torch.yale import detect_landmarks, load_yale, subject_landmarks
+
+        root = shared_dir() / "data" / "CroppedYale"
+        if landmarks_from_yale and root.is_dir():
+            ds = load_yale(root, ["yaleB01"])
+            lm = subject_landmarks(ds, detect_landmarks(ds, progress=False))
+            i = next(i for i, im in enumerate(ds.images) if im.azimuth == 20 and im.elevation == 10)
+            return np.repeat(ds.images[i].image[:, :, None], 3, 2), lm[i], "Yale B yaleB01 A+020 E+10"
+    except Exception:  # noqa: BLE001 - the benchmark falls back to synthetic input
+        pass
+    rng = np.random.default_rng(0)
+    H, W = 192, 168
+    yy, xx = np.mgrid[0:H, 0:W]
+    img = np.clip(60 + 120 * (xx / W) + 20 * rng.standard_normal((H, W)), 0, 255).astype(np.uint8)
+    return np.repeat(img[:, :, None], 3, 2), None, "synthetic 192x168"
+
+
+def benchmark(onnx_path: str | Path, npz_path: str | Path | None = None, repeats: int = 500) -> dict[str, float]:
+    """Median microseconds of one estimate (sampling included) in onnxruntime (1 thread), torch and numpy."""
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    import torch
+
+    from facelight_torch.model import FaceLightModel, default_model_path, image_to_float
+    from facelight_torch.torch_estimator import TorchLightEstimator
+
+    torch.set_num_threads(1)
+    om = OnnxLightModel.load(onnx_path, threads=1)
+    nm = FaceLightModel.load(npz_path or default_model_path())
+    img, lm, what = _bench_inputs(nm)
+    if lm is None:
+        rng = np.random.default_rng(1)
+        pts = (rng.random((om.num_points, 2)) * [120, 140] + 20).astype(np.float32)
+    else:
+        pts = om.points(lm)
+    est = TorchLightEstimator.from_model(nm).eval()
+    ti, tp = torch.from_numpy(img), torch.from_numpy(pts)
+    feed = {"image": img, "points": pts}
+    grey = np.ascontiguousarray(img[:, :, 0])
+    pts64 = pts.astype(np.float64)
+
+    def numpy_once():
+        from facelight_torch.sampling import footprint_radius, sample_footprint
+
+        f = image_to_float(grey, nm.gamma)
+        v = sample_footprint(f, pts64, footprint_radius(pts64, nm.footprint, nm.eye_per_spread))
+        return nm.estimator.estimate(v)
+
+    def t(fn) -> float:
+        for _ in range(20):
+            fn()
+        ts = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            fn()
+            ts.append(time.perf_counter() - t0)
+        return float(np.median(ts) * 1e6)
+
+    with torch.inference_mode():
+        res = {"onnxruntime_us": t(lambda: om.session.run(None, feed)),
+               "torch_us": t(lambda: est(ti, tp)),
+               "numpy_us": t(numpy_once)}
+    res["input"] = what  # type: ignore[assignment]
+    res["num_points"] = om.num_points
+    return res
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m facelight_torch.export.runtime", description=__doc__.splitlines()[0])
+    ap.add_argument("--bench", action="store_true", help="print median microseconds per estimate")
+    ap.add_argument("--model", default="models/default.onnx")
+    ap.add_argument("--npz", default=None, help="the .npz model for the torch/numpy timings (default: bundled)")
+    ap.add_argument("--repeats", type=int, default=500)
+    a = ap.parse_args(argv)
+    if not a.bench:
+        ap.print_help()
+        return 2
+    try:
+        r = benchmark(a.model, a.npz, a.repeats)
+    except ModelFileError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    try:
+        load = os.getloadavg()[0]
+    except OSError:
+        load = float("nan")
+    print(f"one estimate, J={r['num_points']}, sampling included, 1 thread, input {r['input']}:")
+    print(f"  onnxruntime {r['onnxruntime_us']:8.1f} us (median of {a.repeats})")
+    print(f"  torch       {r['torch_us']:8.1f} us")
+    print(f"  numpy       {r['numpy_us']:8.1f} us")
+    print(f"  (machine load average {load:.2f}; the machine is shared, timings vary)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,162 @@
+"""ONNX export wrappers with a fixed tensor interface (like segment-anything's ``SamOnnxModel``).
+
+Estimator graph (``models/default.onnx``):
+
+==============  =========  ==============  ===========================================================
+name            dtype      shape           meaning
+==============  =========  ==============  ===========================================================
+``image``       uint8      [H, W, 3]       BGR image (H, W dynamic); grey images: repeat the channel
+``points``      float32    [J, 2]          pixel x, y of the model's J sample positions (NaN = missing)
+``sh``          float32    [3, K]          light, rows R, G, B, camera frame (zeros when unusable)
+``direction``   float32    [3]             unit dominant light direction (zeros when unusable)
+``intensity``   float32    [1]             strength of the directional part
+``confidence``  float32    [1]             0 .. 1 (0 when unusable)
+``status``      int32      [1]             0 usable, 1 too few valid positions, 2 face too dark,
+                                           3 numerical failure (extra output)
+``ambient``     float32    [1]             ambient (band 0) part of the luminance light (extra output)
+``rms``         float32    [1]             residual RMS in median-normalised units (extra output)
+==============  =========  ==============  ===========================================================
+
+Shading graph (``models/default_shading.onnx``, a separate small file): ``transfer`` float32 [V, K] and ``sh``
+float32 [3, K] -> ``rgb`` float32 [V, 3] (``rgb = transfer @ sh^T``; V dynamic).
+
+The estimator's ``metadata_props`` (all strings): ``num_points``, ``sh_degree``, ``facelight_version``,
+``format_version`` (the model format, :data:`facelight_torch.model.FORMAT_VERSION`), ``onnx_interface``
+(this interface's version), ``positions`` (JSON: ``triangles`` (J, 3) landmark indices, ``barycentric``
+(J, 3), ``eye_uv`` (J, 2), ``frame``) so any client can compute ``points`` from the 468 FaceMesh landmarks
+(``points_j = sum_i barycentric[j, i] * landmarks[triangles[j, i], :2]`` for frame "landmarks"),
+``settings`` (JSON), ``gamma``, ``footprint``, ``eye_per_spread``, ``name``, ``solver``, ``outputs``.
+
+Example:
+    >>> m = FaceLightModel.load("models/default.npz")
+    >>> est_bytes = export_estimator_bytes(m, opset=17)
+    >>> shade_bytes = export_shading_bytes(m.degree)
+"""
+from __future__ import annotations
+
+import io
+import json
+import warnings
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from facelight_torch import __version__
+from facelight_torch.shading import sh_shading
+from facelight_torch.torch_estimator import TorchLightEstimator
+
+__all__ = ["EstimatorOnnxModel", "ShadingOnnxModel", "export_estimator_bytes", "export_shading_bytes",
+           "model_metadata", "ESTIMATOR_INPUTS", "ESTIMATOR_OUTPUTS", "SHADING_INPUTS", "SHADING_OUTPUTS",
+           "ONNX_INTERFACE", "DEFAULT_OPSET"]
+
+ONNX_INTERFACE = 1
+DEFAULT_OPSET = 17
+ESTIMATOR_INPUTS = ("image", "points")
+ESTIMATOR_OUTPUTS = ("sh", "direction", "intensity", "confidence", "status", "ambient", "rms")
+SHADING_INPUTS = ("transfer", "sh")
+SHADING_OUTPUTS = ("rgb",)
+
+
+class EstimatorOnnxModel(nn.Module):
+    """Fixed-interface wrapper: ``forward(image uint8 (H, W, 3), points float32 (J, 2)) -> 7 tensors``
+    in the order of :data:`ESTIMATOR_OUTPUTS` (see the module docstring)."""
+
+    def __init__(self, estimator: TorchLightEstimator) -> None:
+        super().__init__()
+        self.estimator = estimator
+
+    def forward(self, image: Tensor, points: Tensor) -> tuple[Tensor, ...]:  # noqa: D102
+        o = self.estimator(image, points)
+        return tuple(o[k] for k in ESTIMATOR_OUTPUTS)
+
+
+class ShadingOnnxModel(nn.Module):
+    """``forward(transfer (V, K), sh (3, K)) -> rgb (V, 3)`` (see :func:`facelight_torch.shading.sh_shading`)."""
+
+    def forward(self, transfer: Tensor, sh: Tensor) -> Tensor:  # noqa: D102
+        return sh_shading(transfer, sh)
+
+
+def model_metadata(model) -> dict[str, str]:
+    """The estimator file's ``metadata_props`` for a :class:`~facelight_torch.model.FaceLightModel`."""
+    from dataclasses import asdict
+
+    from facelight_torch.model import FORMAT_VERSION
+
+    pos = model.positions
+    positions = {
+        "frame": pos.frame,
+        "triangles": pos.triangles.astype(int).tolist(),
+        "barycentric": [[float(np.float32(v)) for v in row] for row in pos.barycentric],
+        "eye_uv": [[float(np.float32(v)) for v in row] for row in pos.eye_uv],
+    }
+    return {
+        "num_points": str(model.num_points),
+        "sh_degree": str(model.degree),
+        "facelight_version": __version__,
+        "format_version": str(FORMAT_VERSION),
+        "onnx_interface": str(ONNX_INTERFACE),
+        "name": str(model.meta.get("name", "model")),
+        "solver": model.settings.solver,
+        "settings": json.dumps(asdict(model.settings)),
+        "gamma": repr(float(model.gamma)),
+        "footprint": repr(float(model.footprint)),
+        "eye_per_spread": repr(float(model.eye_per_spread)),
+        "positions": json.dumps(positions, separators=(",", ":")),
+        "inputs": "image uint8 [H, W, 3] BGR; points float32 [J, 2] pixel x, y",
+        "outputs": ", ".join(ESTIMATOR_OUTPUTS),
+    }
+
+
+def _to_onnx_bytes(module: nn.Module, args: tuple, input_names, output_names, dynamic_axes, opset: int) -> bytes:
+    buf = io.BytesIO()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        torch.onnx.export(module, args, buf, dynamo=False, input_names=list(input_names),
+                          output_names=list(output_names), dynamic_axes=dynamic_axes, opset_version=opset,
+                          do_constant_folding=True)
+    return buf.getvalue()
+
+
+def export_estimator_bytes(model, opset: int = DEFAULT_OPSET) -> bytes:
+    """The estimator ONNX graph of a FaceLightModel, with metadata, as bytes (checked by ``onnx.checker``)."""
+    import onnx
+
+    est = TorchLightEstimator.from_model(model).eval()
+    wrapper = EstimatorOnnxModel(est).eval()
+    J = model.num_points
+    image = torch.zeros(64, 48, 3, dtype=torch.uint8)
+    points = torch.rand(J, 2) * torch.tensor([47.0, 63.0])
+    with torch.no_grad():
+        raw = _to_onnx_bytes(wrapper, (image, points), ESTIMATOR_INPUTS, ESTIMATOR_OUTPUTS,
+                             {"image": {0: "H", 1: "W"}}, opset)
+    proto = onnx.load_from_string(raw)
+    proto.producer_name = "facelight"
+    proto.producer_version = __version__
+    proto.doc_string = "facelight light estimator: image uint8 [H,W,3] BGR + points [J,2] -> sh [3,K] etc."
+    del proto.metadata_props[:]
+    for k, v in model_metadata(model).items():
+        e = proto.metadata_props.add()
+        e.key, e.value = k, v
+    onnx.checker.check_model(proto)
+    return proto.SerializeToString()
+
+
+def export_shading_bytes(degree: int, opset: int = DEFAULT_OPSET) -> bytes:
+    """The shading ONNX graph ``(transfer [V, K], sh [3, K]) -> rgb [V, 3]`` as bytes."""
+    import onnx
+
+    K = (degree + 1) ** 2
+    with torch.no_grad():
+        raw = _to_onnx_bytes(ShadingOnnxModel().eval(), (torch.zeros(7, K), torch.zeros(3, K)), SHADING_INPUTS,
+                             SHADING_OUTPUTS, {"transfer": {0: "V"}, "rgb": {0: "V"}}, opset)
+    proto = onnx.load_from_string(raw)
+    proto.producer_name = "facelight"
+    proto.producer_version = __version__
+    for k, v in {"sh_degree": str(degree), "facelight_version": __version__, "graph": "shading",
+                 "onnx_interface": str(ONNX_INTERFACE)}.items():
+        e = proto.metadata_props.add()
+        e.key, e.value = k, v
+    onnx.checker.check_model(proto)
+    return proto.SerializeToString()
