@@ -8,13 +8,26 @@ rotated). Vertex colour = ``albedo * (T @ E_head^T)`` per RGB channel (no 1/pi: 
 optionally gamma-encoded, in the units of the frame's pixel values / 255.
 
 Rendering: one pyrender offscreen (EGL) pass with ``FLAT | RGBA`` flags (vertex colours unlit, 4x MSAA from
-pyrender's framebuffer gives antialiased edges). The head proxy (SFM mean + skull) is drawn with vertex colour
-(0, 0, 0, 0): it writes depth but leaves alpha 0, i.e. it acts as a depth-only occluder, so the glasses' temples
-and the back of the cap vanish behind the head. The resolved colour is premultiplied by coverage, so the
-composite is ``out = frame * (1 - alpha) + colour``, done only inside the bounding box of the object.
+pyrender's framebuffer gives antialiased edges) into a **small viewport** (``roi_size``, default 256 x 256): the
+object's 8 bounding-box corners are projected, and the camera's principal point is shifted (and its focal scaled
+down when the region is larger than the viewport) so that exactly that region of interest lands in the
+viewport's top-left corner. A scissor box limits clearing and rasterisation to it, and only that many pixels are
+resolved and read back (pyrender's own read of the full colour and depth buffers is replaced per instance).
+The head proxy (SFM mean + skull; without the SFM the bundled coarse proxy: FaceMesh template + skull) is drawn
+with vertex colour (0, 0, 0, 0): it writes depth but leaves alpha 0, i.e. it acts as a depth-only occluder, so
+the glasses' temples and the back of the cap vanish behind the head. The resolved colour is premultiplied by
+coverage, so the composite is ``out = frame * (1 - alpha) + colour`` inside the region.
 
 Reuse: the renderer, scene, camera and one pyrender mesh per asset are made once; per frame only the node poses
-change and the asset's vertex buffer is refreshed in place with ``glBufferSubData`` (no GL allocation).
+and the camera intrinsics change and the asset's vertex buffer is refreshed in place with ``glBufferSubData``
+(no GL allocation; the read-back buffer is reused).
+
+Measured (``python -m facelight_torch.compositor --bench``, 640 x 480, 2 shared cores, llvmpipe): see
+:func:`_bench`; before the region-of-interest path 13-23 ms per frame.
+
+Fresh machines: :func:`load_asset` returns the asset from :mod:`facelight_torch.assets` when the SFM is
+installed, else the copy baked into ``facelight_torch/data/demo/assets.npz`` (geometry, albedo and PRT made by
+``python -m facelight_torch.compositor --bake``).
 
 Example:
     >>> comp = Compositor(640, 480, focal=640.0)
@@ -23,10 +36,12 @@ Example:
 """
 from __future__ import annotations
 
+import math
 import os
 import time
 from dataclasses import dataclass
 from functools import lru_cache
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -37,7 +52,9 @@ from facelight_torch.landmarks import to_bgr
 from facelight_torch.sh import band_of_index, clamped_cosine_bands, degree_of, latlong_image, rotate_sh, sh_basis
 
 __all__ = ["Compositor", "shade_vertices", "light_to_head", "draw_light_inset", "lit_sphere_image",
-           "release_offscreen"]
+           "release_offscreen", "load_asset", "baked_occluder", "bake_assets", "BAKED_PATH"]
+
+BAKED_PATH = Path(__file__).resolve().parent / "data" / "demo" / "assets.npz"
 
 
 def release_offscreen(renderer) -> None:
@@ -116,6 +133,17 @@ class _AssetNode:
     bbox: np.ndarray  # (8, 3) corners in the head frame
 
 
+def _default_occluder() -> tuple[np.ndarray, np.ndarray]:
+    """The head proxy (SFM mean + skull) if the SFM is available, else the bundled coarse proxy."""
+    from facelight_torch.errors import FacelightError
+
+    try:
+        hp = head_proxy()
+        return hp.vertices, hp.faces
+    except (FacelightError, OSError):
+        return baked_occluder()
+
+
 class Compositor:
     """Offscreen renderer of posed, PRT-lit assets composited over video frames (see module doc).
 
@@ -126,15 +154,21 @@ class Compositor:
         rays: PRT rays per vertex (cached on disk, computed on the first use of an asset).
         gamma: encode the shading with ``1 / gamma`` (None: the frame is taken as linear).
         occlude: draw the head proxy as a depth-only occluder.
+        roi_size: side of the square GL viewport (pixels, capped at the frame size) into which the object's
+            region of interest is rendered; a larger region is rendered at reduced resolution and upscaled.
+        occluder: (vertices (V, 3), faces (F, 3)) of the head occluder in the head frame; default the head
+            proxy of :mod:`facelight_torch.assets`, or the bundled coarse proxy when the SFM is absent.
 
     Example:
         >>> comp = Compositor(640, 480)
         >>> out = comp.render(frame, R, t, sh, get_asset("cap"))      # (480, 640, 3) uint8 BGR
+        >>> comp.render_into(frame, R, t, sh, get_asset("cap"))       # in place, no frame copy
         >>> comp.close()
     """
 
     def __init__(self, width: int, height: int, focal: float | None = None, degree: int = 2, rays: int = 256,
-                 gamma: float | None = None, occlude: bool = True) -> None:
+                 gamma: float | None = None, occlude: bool = True, roi_size: int = 256,
+                 occluder: tuple[np.ndarray, np.ndarray] | None = None) -> None:
         os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
         import pyrender
 
@@ -144,27 +178,38 @@ class Compositor:
         self.focal = float(max(width, height)) if focal is None else float(focal)
         if not np.isfinite(self.focal) or self.focal <= 0:
             raise InputError(f"focal must be a positive number of pixels, got {focal!r}")
+        if int(roi_size) < 16:
+            raise InputError(f"roi_size must be >= 16 pixels, got {roi_size!r}")
         self.degree, self.rays, self.gamma = int(degree), int(rays), gamma
+        self.vw, self.vh = min(int(roi_size), self.width), min(int(roi_size), self.height)
         self._pr = pyrender
-        self._renderer = pyrender.OffscreenRenderer(self.width, self.height)
+        self._renderer = pyrender.OffscreenRenderer(self.vw, self.vh)
         self.scene = pyrender.Scene(bg_color=[0.0, 0.0, 0.0, 0.0], ambient_light=[0.0, 0.0, 0.0])
-        cam = pyrender.IntrinsicsCamera(self.focal, self.focal, self.width / 2.0, self.height / 2.0,
-                                        znear=10.0, zfar=1e4)
-        self.scene.add(cam, pose=np.eye(4))
-        hp = head_proxy()
+        self._cam = pyrender.IntrinsicsCamera(self.focal, self.focal, self.width / 2.0, self.height / 2.0,
+                                              znear=10.0, zfar=1e4)
+        self.scene.add(self._cam, pose=np.eye(4))
+        ov, of = occluder if occluder is not None else _default_occluder()
+        ov = np.asarray(ov, np.float32)
         mat = pyrender.MetallicRoughnessMaterial(baseColorFactor=[1.0, 1.0, 1.0, 1.0], doubleSided=True)
-        prim = pyrender.Primitive(positions=hp.vertices, indices=hp.faces,
-                                  color_0=np.zeros((len(hp.vertices), 4), np.float32), material=mat)
+        prim = pyrender.Primitive(positions=ov, indices=np.asarray(of, np.int32),
+                                  color_0=np.zeros((len(ov), 4), np.float32), material=mat)
         self._proxy_mesh = pyrender.Mesh([prim])
         self._proxy_mesh.is_visible = bool(occlude)
         self._proxy = self.scene.add(self._proxy_mesh, pose=np.eye(4))
         self._assets: dict[str, _AssetNode] = {}
         self._flags = pyrender.RenderFlags.FLAT | pyrender.RenderFlags.RGBA
+        self._read_wh = (self.vw, self.vh)
+        self._readbuf = np.zeros(self.vh * self.vw * 4, np.uint8)  # flat: (h, w, 4) views stay contiguous
+        self._pose = np.eye(4)
+        self._corners = np.zeros((8, 3))
+        # read back only the region of interest (pyrender reads, converts and flips the whole depth and colour
+        # buffers); bound per instance, so other renderers of the process are not affected
+        self._renderer._renderer._read_main_framebuffer = self._read_roi
         self.last_ms: dict[str, float] = {}
 
     # -- life cycle
     def close(self) -> None:
-        """Free the GL context."""
+        """Free the GL context (never ``eglTerminate``: other renderers of the process keep working)."""
         if self._renderer is not None:
             release_offscreen(self._renderer)
             self._renderer = None
@@ -206,6 +251,12 @@ class Compositor:
         self._assets[asset.name] = an
         return an
 
+    def prepare(self, asset: Asset) -> None:
+        """Build the asset's transfer and GL buffers now (the first frame is otherwise slower)."""
+        an = self._node_for(asset)
+        sh = np.zeros((3, an.transfer.shape[1]))
+        self._render_roi(np.eye(3), np.array([0.0, 0.0, -600.0]), sh, asset)
+
     def _upload_colours(self, an: _AssetNode) -> None:
         prim = an.primitive
         if prim._vaid is None or not prim._buffers:  # not in the GL context yet: the first render uploads it
@@ -218,11 +269,47 @@ class Compositor:
         glBufferSubData(GL_ARRAY_BUFFER, 0, an.vbo.nbytes, an.vbo)
         glBindBuffer(GL_ARRAY_BUFFER, 0)
 
+    def _read_roi(self, scene, flags):
+        """Replacement of pyrender's framebuffer read: resolve and read only the top-left ``_read_wh`` pixels of
+        the viewport as RGBA (no depth read, no conversion); returns (rgba (h, w, 4) view of a reused buffer,
+        None)."""
+        from OpenGL.GL import (GL_COLOR_BUFFER_BIT, GL_DRAW_FRAMEBUFFER, GL_NEAREST, GL_READ_FRAMEBUFFER, GL_RGBA,
+                               GL_UNSIGNED_BYTE, glBindFramebuffer, glBlitFramebuffer, glReadPixels)
+
+        r = self._renderer._renderer
+        W, H = r._main_fb_dims
+        w, h = self._read_wh
+        y0 = H - h  # GL rows count from the bottom
+        glBindFramebuffer(GL_READ_FRAMEBUFFER, r._main_fb_ms)
+        glBindFramebuffer(GL_DRAW_FRAMEBUFFER, r._main_fb)
+        glBlitFramebuffer(0, y0, w, H, 0, y0, w, H, GL_COLOR_BUFFER_BIT, GL_NEAREST)
+        glBindFramebuffer(GL_READ_FRAMEBUFFER, r._main_fb)
+        buf = self._readbuf[: h * w * 4].reshape(h, w, 4)
+        glReadPixels(0, y0, w, h, GL_RGBA, GL_UNSIGNED_BYTE, array=buf)
+        glBindFramebuffer(GL_READ_FRAMEBUFFER, 0)
+        glBindFramebuffer(GL_DRAW_FRAMEBUFFER, 0)
+        return buf[::-1], None
+
     # -- per frame
-    def render_layer(self, rotation: np.ndarray, translation: np.ndarray, sh, asset: Asset
-                     ) -> tuple[np.ndarray, tuple[slice, slice]]:
-        """Render only the object: premultiplied RGBA (H, W, 4) uint8 in **RGB** order, and the bounding box
-        slices (rows, cols) outside which alpha is 0."""
+    def _roi(self, an: _AssetNode, R: np.ndarray, t: np.ndarray) -> tuple[int, int, int, int] | None:
+        """Pixel box (r0, r1, c0, c1) of the projected object, clipped to the frame; None if it is off-screen."""
+        p = np.matmul(an.bbox, R.T, out=self._corners)
+        p += t
+        if np.any(p[:, 2] > -10.0):  # the object reaches behind the near plane: whole frame
+            return 0, self.height, 0, self.width
+        iz = self.focal / -p[:, 2]
+        u = self.width / 2.0 + p[:, 0] * iz
+        v = self.height / 2.0 - p[:, 1] * iz
+        c0, c1 = int(max(np.floor(u.min()) - 2, 0)), int(min(np.ceil(u.max()) + 2, self.width))
+        r0, r1 = int(max(np.floor(v.min()) - 2, 0)), int(min(np.ceil(v.max()) + 2, self.height))
+        if c1 <= c0 or r1 <= r0:
+            return None
+        return r0, r1, c0, c1
+
+    def _render_roi(self, rotation: np.ndarray, translation: np.ndarray, sh, asset: Asset
+                    ) -> tuple[np.ndarray | None, tuple[slice, slice]]:
+        """Render the object's region of interest: premultiplied RGBA (h, w, 4) uint8 **RGB** order at frame
+        resolution (a view of a reused buffer, or a resized copy) and the (rows, cols) slices of the frame."""
         if self._renderer is None:
             raise RuntimeError("Compositor is closed")
         R = np.asarray(rotation, np.float64)
@@ -233,31 +320,78 @@ class Compositor:
         an = self._node_for(asset)
         for name, other in self._assets.items():
             other.mesh.is_visible = name == asset.name
+        box = self._roi(an, R, t)
+        if box is None:
+            self.last_ms = {"shade": 1e3 * (time.perf_counter() - t0), "gl": 0.0}
+            return None, (slice(0, 0), slice(0, 0))
+        r0, r1, c0, c1 = box
+        h, w = r1 - r0, c1 - c0
+        s = min(1.0, self.vw / w, self.vh / h)  # > 1 region: render at reduced resolution
+        rw, rh = min(self.vw, int(math.ceil(w * s))), min(self.vh, int(math.ceil(h * s)))
+        cam = self._cam
+        cam.fx = cam.fy = self.focal * s
+        cam.cx, cam.cy = (self.width / 2.0 - c0) * s, (self.height / 2.0 - r0) * s
+        self._read_wh = (rw, rh)
         e_head = light_to_head(_as_sh(sh, an.transfer.shape[1]), R)
         shade_vertices(an.transfer, asset.albedo, e_head, self.gamma, out=an.colours)
         an.vbo[:, 3:6] = an.colours
-        M = np.eye(4)
+        M = self._pose
         M[:3, :3], M[:3, 3] = R, t
         self.scene.set_pose(an.node, M)
         self.scene.set_pose(self._proxy, M)
         t1 = time.perf_counter()
         self._renderer._platform.make_current()
         self._upload_colours(an)
-        rgba, _ = self._renderer.render(self.scene, flags=self._flags)
-        t2 = time.perf_counter()
-        box = self._bbox(an, R, t)
-        self.last_ms = {"shade": 1e3 * (t1 - t0), "gl": 1e3 * (t2 - t1)}
-        return rgba, box
+        from OpenGL.GL import GL_SCISSOR_TEST, glDisable, glEnable, glScissor
 
-    def _bbox(self, an: _AssetNode, R: np.ndarray, t: np.ndarray) -> tuple[slice, slice]:
-        p = an.bbox @ R.T + t
-        if np.any(p[:, 2] > -10.0):  # the object reaches behind the near plane: whole frame
-            return slice(0, self.height), slice(0, self.width)
-        u = self.width / 2.0 + self.focal * p[:, 0] / -p[:, 2]
-        v = self.height / 2.0 - self.focal * p[:, 1] / -p[:, 2]
-        c0, c1 = int(np.clip(np.floor(u.min()) - 2, 0, self.width)), int(np.clip(np.ceil(u.max()) + 2, 0, self.width))
-        r0, r1 = int(np.clip(np.floor(v.min()) - 2, 0, self.height)), int(np.clip(np.ceil(v.max()) + 2, 0, self.height))
-        return slice(r0, r1), slice(c0, c1)
+        glEnable(GL_SCISSOR_TEST)  # clear and rasterise only the region of interest of the viewport
+        glScissor(0, self.vh - rh, rw, rh)
+        try:
+            rgba, _ = self._renderer.render(self.scene, flags=self._flags)
+        finally:
+            glDisable(GL_SCISSOR_TEST)
+        if s < 1.0:
+            import cv2
+
+            rgba = cv2.resize(np.ascontiguousarray(rgba), (w, h), interpolation=cv2.INTER_LINEAR)
+        t2 = time.perf_counter()
+        self.last_ms = {"shade": 1e3 * (t1 - t0), "gl": 1e3 * (t2 - t1)}
+        return rgba, (slice(r0, r1), slice(c0, c1))
+
+    def render_layer(self, rotation: np.ndarray, translation: np.ndarray, sh, asset: Asset
+                     ) -> tuple[np.ndarray, tuple[slice, slice]]:
+        """Render only the object: premultiplied RGBA (H, W, 4) uint8 in **RGB** order (a new array), and the
+        bounding box slices (rows, cols) outside which alpha is 0."""
+        crop, (rs, cs) = self._render_roi(rotation, translation, sh, asset)
+        full = np.zeros((self.height, self.width, 4), np.uint8)
+        if crop is not None:
+            full[rs, cs] = crop
+        return full, (rs, cs)
+
+    def render_into(self, frame_bgr: np.ndarray, rotation: np.ndarray, translation: np.ndarray, sh,
+                    asset: Asset) -> np.ndarray:
+        """Composite the lit asset over ``frame_bgr`` (H, W, 3) uint8 **in place**; returns it."""
+        if (not isinstance(frame_bgr, np.ndarray) or frame_bgr.dtype != np.uint8 or frame_bgr.ndim != 3
+                or frame_bgr.shape[2] != 3):
+            raise InputError(f"frame must be (H, W, 3) uint8 BGR, got {getattr(frame_bgr, 'shape', None)}")
+        if frame_bgr.shape[:2] != (self.height, self.width):
+            raise InputError(f"frame is {frame_bgr.shape[1]}x{frame_bgr.shape[0]} but the compositor is "
+                             f"{self.width}x{self.height}")
+        crop, (rs, cs) = self._render_roi(rotation, translation, sh, asset)
+        t0 = time.perf_counter()
+        if crop is not None:
+            a = crop[:, :, 3:4]
+            if a.any():
+                f = frame_bgr[rs, cs].astype(np.uint16)
+                a16 = a.astype(np.uint16)
+                f *= 255 - a16
+                f += 127
+                f //= 255
+                f += crop[:, :, 2::-1]  # RGB -> BGR, premultiplied
+                np.minimum(f, 255, out=f)
+                frame_bgr[rs, cs] = f
+        self.last_ms["composite"] = 1e3 * (time.perf_counter() - t0)
+        return frame_bgr
 
     def render(self, frame_bgr: np.ndarray, rotation: np.ndarray, translation: np.ndarray, sh, asset: Asset
                ) -> np.ndarray:
@@ -267,22 +401,122 @@ class Compositor:
             frame_bgr: (H, W, 3) or (H, W) uint8 of the compositor's size.
             rotation, translation: head -> camera pose (3, 3), (3,) mm.
             sh: (3, K) RGB light in the camera frame (numpy or torch); (K,) grey is accepted.
-            asset: from :func:`facelight_torch.assets.get_asset`.
+            asset: from :func:`load_asset` (or :func:`facelight_torch.assets.get_asset`).
         """
         frame = to_bgr(frame_bgr)
         if frame.shape[:2] != (self.height, self.width):
             raise InputError(f"frame is {frame.shape[1]}x{frame.shape[0]} but the compositor is "
                              f"{self.width}x{self.height}")
-        rgba, (rs, cs) = self.render_layer(rotation, translation, sh, asset)
-        t0 = time.perf_counter()
-        out = frame.copy()
-        a = rgba[rs, cs, 3:4].astype(np.uint16)
-        if a.size and a.any():
-            f = out[rs, cs].astype(np.uint16)
-            col = rgba[rs, cs, 2::-1].astype(np.uint16)  # RGB -> BGR
-            out[rs, cs] = np.minimum((f * (255 - a) + 127) // 255 + col, 255).astype(np.uint8)
-        self.last_ms["composite"] = 1e3 * (time.perf_counter() - t0)
-        return out
+        return self.render_into(frame.copy(), rotation, translation, sh, asset)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# baked assets: the objects, their PRT and a coarse occluder, for machines without the SFM
+
+
+@dataclass
+class BakedAsset(Asset):
+    """An :class:`Asset` whose transfer was computed beforehand (``transfer_table`` (V, K))."""
+
+    transfer_table: np.ndarray | None = None
+
+    def transfer(self, degree: int = 2, rays: int = 256, seed: int = 0, with_head: bool = True,
+                 cache: bool = True) -> np.ndarray:
+        """The baked PRT truncated to ``degree`` (``rays``/``seed``/``cache`` are fixed at bake time)."""
+        K = (int(degree) + 1) ** 2
+        T = self.transfer_table
+        if T is None or T.shape[1] < K or not with_head:
+            have = None if T is None else degree_of(T.shape[1])
+            raise InputError(f"baked asset {self.name!r} has a degree-{have} transfer shadowed by the head; "
+                             f"degree {degree} (with_head={with_head}) needs the SFM to compute")
+        return T[:, :K]
+
+
+def _coarse_occluder() -> tuple[np.ndarray, np.ndarray]:
+    """FaceMesh template surface (Delaunay over x, y) + the skull ellipsoid of :mod:`facelight_torch.assets`."""
+    from scipy.spatial import Delaunay
+
+    from facelight_torch.assets import SKULL_CENTER, SKULL_RADII, _ellipsoid
+    from facelight_torch.tracking import load_template
+
+    p = load_template().astype(np.float64)
+    tri = Delaunay(p[:, :2]).simplices.astype(np.int64)
+    sv, sf, _ = _ellipsoid(SKULL_CENTER, SKULL_RADII, subdivisions=3)
+    return (np.concatenate([p, sv]).astype(np.float32),
+            np.concatenate([tri, np.asarray(sf) + len(p)]).astype(np.int32))
+
+
+def bake_assets(path: str | os.PathLike = BAKED_PATH, rays: int = 256) -> Path:
+    """Write every asset (vertices, faces, normals, albedo, anchors, degree-2 PRT shadowed by the head proxy)
+    and the coarse occluder to ``path`` (needs the SFM). Returns the path."""
+    from facelight_torch.assets import ASSET_NAMES, get_asset
+    from facelight_torch.atomic import atomic_path
+
+    arrays: dict[str, np.ndarray] = {}
+    for name in ASSET_NAMES:
+        a = get_asset(name)
+        arrays[f"{name}/vertices"] = a.vertices.astype(np.float32)
+        arrays[f"{name}/faces"] = a.faces.astype(np.int32)
+        arrays[f"{name}/normals"] = a.normals.astype(np.float32)
+        arrays[f"{name}/albedo"] = a.albedo.astype(np.float32)
+        arrays[f"{name}/transfer"] = a.transfer(degree=2, rays=rays).astype(np.float32)
+        for k, v in a.anchors.items():
+            arrays[f"{name}/anchor/{k}"] = np.asarray(v, np.float64)
+    ov, of = _coarse_occluder()
+    arrays["occluder/vertices"], arrays["occluder/faces"] = ov, of
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as fh:
+            np.savez_compressed(fh, **arrays)
+    return Path(path)
+
+
+@lru_cache(maxsize=1)
+def _baked() -> dict[str, np.ndarray]:
+    p = BAKED_PATH
+    if not p.is_file():
+        from facelight_torch.errors import ModelFileError
+
+        raise ModelFileError(f"{p}: baked assets not found and the SFM is not installed; regenerate them with "
+                             "`python -m facelight_torch.compositor --bake` (needs the SFM)")
+    with np.load(p, allow_pickle=False) as z:
+        return {k: z[k] for k in z.files}
+
+
+def baked_occluder() -> tuple[np.ndarray, np.ndarray]:
+    """The bundled coarse head occluder (vertices (V, 3) float32, faces (F, 3) int32), head frame, mm."""
+    b = _baked()
+    return b["occluder/vertices"], b["occluder/faces"]
+
+
+@lru_cache(maxsize=None)
+def _load_baked(name: str) -> BakedAsset:
+    b = _baked()
+    if f"{name}/vertices" not in b:
+        from facelight_torch.assets import AssetError
+
+        raise AssetError(f"asset {name!r} is not in {BAKED_PATH}")
+    anchors = {k.split("/", 2)[2]: v for k, v in b.items() if k.startswith(f"{name}/anchor/")}
+    return BakedAsset(name, b[f"{name}/vertices"], b[f"{name}/faces"], b[f"{name}/normals"], b[f"{name}/albedo"],
+                      anchors, transfer_table=b[f"{name}/transfer"])
+
+
+def load_asset(name: str, prefer_baked: bool = False) -> Asset:
+    """The asset ``name`` ("nose", "glasses", "cap"): built from the SFM when it is installed, else baked.
+
+    Example:
+        >>> load_asset("nose").transfer().shape       # (642, 9)
+    """
+    from facelight_torch.assets import ASSET_NAMES, AssetError, get_asset
+    from facelight_torch.errors import FacelightError
+
+    if not isinstance(name, str) or name.lower() not in ASSET_NAMES:
+        raise AssetError(f"unknown asset {name!r}: choose one of {', '.join(ASSET_NAMES)}")
+    if not prefer_baked:
+        try:
+            return get_asset(name)
+        except (FacelightError, OSError):
+            pass
+    return _load_baked(name.lower())
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -299,6 +533,27 @@ def _sphere_basis(size: int, degree: int) -> tuple[np.ndarray, np.ndarray]:
     a = clamped_cosine_bands(degree)[band_of_index(degree)].numpy()
     Y = sh_basis(torch.from_numpy(n), degree).numpy() * a  # irradiance transfer of an unshadowed normal
     return inside, Y.astype(np.float32)
+
+
+@lru_cache(maxsize=8)
+def _latlong_basis(height: int, degree: int) -> np.ndarray:
+    from facelight_torch.sh import latlong_directions
+
+    return sh_basis(latlong_directions(height, torch.float64), degree).numpy().reshape(-1, (degree + 1) ** 2
+                                                                                    ).astype(np.float32)
+
+
+def _latlong_bgr(sh: np.ndarray, height: int) -> np.ndarray:
+    """Same picture as :func:`facelight_torch.sh.latlong_image` (BGR), with a cached basis (no torch per call)."""
+    lum = np.array([0.2126, 0.7152, 0.0722], np.float32) @ np.asarray(sh, np.float32)
+    f = (_latlong_basis(height, degree_of(lum.shape[0])) @ lum).reshape(height, 2 * height)
+    v = np.clip(f / max(float(np.abs(f).max()), 1e-12), -1, 1)
+    pos, neg = np.clip(v, 0, 1), np.clip(-v, 0, 1)
+    img = np.empty(f.shape + (3,), np.float32)
+    img[..., 2] = pos
+    img[..., 1] = pos * pos * 0.85 + neg * 0.35
+    img[..., 0] = neg
+    return (np.clip(img, 0, 1) * 255 + 0.5).astype(np.uint8)
 
 
 def lit_sphere_image(sh, size: int = 64, albedo: float = 0.8, background: int = 40) -> np.ndarray:
@@ -326,7 +581,7 @@ def draw_light_inset(frame_bgr: np.ndarray, sh, height: int = 64, corner: str = 
         raise InputError(f"corner must be top-left, top-right, bottom-left or bottom-right, got {corner!r}")
     frame = frame_bgr if frame_bgr.ndim == 3 else to_bgr(frame_bgr)
     s = _as_sh(sh)
-    ll = np.ascontiguousarray(latlong_image(s, height=height)[:, :, ::-1])
+    ll = _latlong_bgr(s.numpy(), height)
     sp = lit_sphere_image(s, size=height)
     inset = np.concatenate([ll, np.full((height, 2, 3), 255, np.uint8), sp], axis=1)
     h, w = inset.shape[:2]
@@ -375,8 +630,11 @@ if __name__ == "__main__":  # pragma: no cover
 
     ap = argparse.ArgumentParser(prog="python -m facelight_torch.compositor", description=__doc__.splitlines()[0])
     ap.add_argument("--bench", action="store_true")
+    ap.add_argument("--bake", action="store_true", help=f"write the baked assets to {BAKED_PATH} (needs the SFM)")
     ap.add_argument("--demo", metavar="PNG", help="write a demo composite (all assets) to this file")
     args = ap.parse_args()
+    if args.bake:
+        print(f"wrote {bake_assets()}")
     if args.bench:
         _bench()
     if args.demo:

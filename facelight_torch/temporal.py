@@ -1,0 +1,331 @@
+"""Temporal filtering of the per-frame light: no flicker under a static light, a moving light is still followed.
+
+Method: a confidence-weighted **one-euro filter** (Casiez et al., CHI 2012) on the light's *shape* and a plain
+one-euro filter on its *scale*:
+
+* The light ``sh`` (C, K) (camera frame, rows R, G, B) is split into a scale ``s = |lum[0:4]|`` (the norm of the
+  luminance's bands 0 and 1, i.e. ambient + dominant directional part) and a shape ``z = sh / s``. Exposure or
+  intensity changes then change only ``s`` and do not look like a moving light; direction changes move ``z``.
+* ``z`` (C*K numbers) is filtered by one exponential smoother whose cutoff adapts to the speed of the light:
+  ``fc = min_cutoff + beta * |dz/dt|`` (``|dz/dt|`` itself smoothed with ``d_cutoff``), and
+  ``alpha = 1 / (1 + 1 / (2 pi fc dt))``. A still light gets a low cutoff (strong smoothing, no flicker), a
+  moving one a high cutoff (little lag). Each frame's step is scaled by its estimate's ``confidence`` (0..1,
+  floored at ``min_confidence``), so dubious frames move the state less; unusable frames do not move it at all.
+* ``log s`` is filtered the same way (its own ``min_cutoff`` / ``beta``), then ``sh_filtered = z_f * s_f``.
+* The state is dropped after ``reset_after_s`` seconds without a usable estimate (a cut, the user left);
+  the next usable frame then starts it afresh (no lag from a stale light).
+
+Figures (``python -m facelight_torch.temporal --measure``, fixed synthetic sequences, 30 fps, per-frame
+direction noise ~4 deg like the estimator on the demo recording; see :func:`measure`): static-light flicker
+raw ~4.2 deg RMS -> ~0.8 deg filtered; a 60 deg step is followed to within 10 deg in ~5 frames.
+
+Example:
+    >>> f = LightFilter()
+    >>> for t, est in enumerate(estimates):
+    ...     sh_f = f.update(est.sh, est.confidence if est.usable else 0.0, t / 30.0)   # (C, K) or None
+"""
+from __future__ import annotations
+
+import argparse
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from facelight_torch.errors import InputError
+
+__all__ = ["FilterSettings", "LightFilter", "filter_sequence", "direction_of", "angle_deg", "flicker_deg",
+           "lag_frames", "synthetic_sequence", "measure", "main"]
+
+_LUMA = np.array([0.2126, 0.7152, 0.0722])
+_C1 = math.sqrt(3.0 / (4.0 * math.pi))
+
+
+@dataclass
+class FilterSettings:
+    """Parameters of :class:`LightFilter` (cutoffs in Hz, speeds in shape units per second).
+
+    ``min_cutoff`` sets the smoothing of a still light (lower = less flicker, more lag for slow drifts),
+    ``beta`` how fast the cutoff grows with the light's speed (higher = less lag on fast moves).
+    """
+
+    min_cutoff: float = 0.2
+    beta: float = 5.0
+    d_cutoff: float = 1.0
+    speed_deadband: float = 1.0
+    scale_min_cutoff: float = 0.5
+    scale_beta: float = 0.5
+    min_confidence: float = 0.2
+    reset_after_s: float = 1.0
+
+    def validate(self) -> None:
+        """Raise InputError naming a bad field."""
+        for n in ("min_cutoff", "d_cutoff", "scale_min_cutoff"):
+            v = getattr(self, n)
+            if not (math.isfinite(v) and v > 0):
+                raise InputError(f"filter {n} must be > 0 Hz, got {v!r}")
+        for n in ("beta", "scale_beta", "reset_after_s", "speed_deadband"):
+            v = getattr(self, n)
+            if not (math.isfinite(v) and v >= 0):
+                raise InputError(f"filter {n} must be >= 0, got {v!r}")
+        if not 0.0 <= self.min_confidence <= 1.0:
+            raise InputError(f"filter min_confidence must be in [0, 1], got {self.min_confidence!r}")
+
+
+def _alpha(cutoff: float, dt: float) -> float:
+    tau = 1.0 / (2.0 * math.pi * cutoff)
+    return 1.0 / (1.0 + tau / dt)
+
+
+def _scale(sh: np.ndarray) -> float:
+    lum = _LUMA @ sh if sh.shape[0] == 3 else sh[0]
+    return float(np.linalg.norm(lum[:4]))
+
+
+class LightFilter:
+    """Stateful confidence-weighted one-euro filter of SH lights (see the module doc).
+
+    Args:
+        settings: :class:`FilterSettings` (default values are the measured defaults).
+
+    Example:
+        >>> f = LightFilter()
+        >>> f.update(sh, 0.9, 0.0)        # first usable frame: returned as is, (C, K) float64
+        >>> f.update(None, 0.0, 0.033)    # no estimate: the held light (or None if there never was one)
+    """
+
+    def __init__(self, settings: FilterSettings | None = None) -> None:
+        self.settings = settings or FilterSettings()
+        self.settings.validate()
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the state."""
+        self._z: np.ndarray | None = None  # (C, K) shape
+        self._dz: np.ndarray | None = None  # (C, K) smoothed derivative
+        self._logs = 0.0
+        self._dlogs = 0.0
+        self._t_last: float | None = None  # time of the last state update
+        self._t_seen: float | None = None  # time of the last usable frame
+        self._out: np.ndarray | None = None
+
+    @staticmethod
+    def _lum(x: np.ndarray) -> np.ndarray:
+        return _LUMA @ x if x.shape[0] == 3 else x[0]
+
+    @property
+    def value(self) -> np.ndarray | None:
+        """The current filtered light (C, K) or None."""
+        return None if self._out is None else self._out.copy()
+
+    def update(self, sh: np.ndarray | None, confidence: float, t: float) -> np.ndarray | None:
+        """Feed one frame at time ``t`` (seconds, increasing); returns the filtered light (C, K) or None.
+
+        ``sh`` None, non-finite, zero scale or ``confidence <= 0`` counts as no estimate: the state is held
+        (and dropped after ``reset_after_s``).
+        """
+        st = self.settings
+        ok = sh is not None and confidence is not None and math.isfinite(float(confidence)) and confidence > 0
+        if ok:
+            x = np.asarray(sh, np.float64)
+            if x.ndim == 1:
+                x = x[None]
+            ok = x.ndim == 2 and x.shape[1] >= 4 and bool(np.all(np.isfinite(x)))
+            s = _scale(x) if ok else 0.0
+            ok = ok and s > 1e-9
+        if not ok:
+            if self._t_seen is not None and t - self._t_seen > st.reset_after_s:
+                self.reset()
+            return self.value
+        if self._z is not None and self._z.shape != x.shape:
+            self.reset()
+        z, logs = x / s, math.log(s)
+        w = max(float(confidence), st.min_confidence) if confidence < 1 else 1.0
+        if self._z is None or self._t_last is None or t <= self._t_last:
+            if self._z is None:
+                self._z, self._dz, self._logs, self._dlogs = z, np.zeros_like(z), logs, 0.0
+                self._t_last = self._t_seen = float(t)
+                self._out = self._z * math.exp(self._logs)
+                return self.value
+            dt = 1.0 / 30.0  # repeated time stamp: assume a nominal frame period
+        else:
+            dt = float(t) - self._t_last
+        # shape
+        a_d = _alpha(st.d_cutoff, dt)
+        dz = (z - self._z) / dt
+        self._dz = self._dz + a_d * w * (dz - self._dz)
+        # speed of the dominant direction only (luminance band 1): the other coefficients' noise would
+        # otherwise read as motion and open the filter
+        speed = float(np.linalg.norm(self._lum(self._dz)[1:4]))
+        a = _alpha(st.min_cutoff + st.beta * max(0.0, speed - st.speed_deadband), dt) * w
+        self._z = self._z + a * (z - self._z)
+        # scale
+        dl = (logs - self._logs) / dt
+        self._dlogs += a_d * w * (dl - self._dlogs)
+        a_s = _alpha(st.scale_min_cutoff + st.scale_beta * abs(self._dlogs), dt) * w
+        self._logs += a_s * (logs - self._logs)
+        self._t_last = self._t_seen = float(t)
+        self._out = self._z * math.exp(self._logs)
+        return self.value
+
+
+def filter_sequence(sh: np.ndarray, confidence: np.ndarray | None = None, fps: float = 30.0,
+                    settings: FilterSettings | None = None) -> np.ndarray:
+    """Filter a whole sequence (T, C, K) (NaN rows = no estimate); returns (T, C, K), NaN before the first usable
+    frame.
+
+    Example:
+        >>> out = filter_sequence(noisy_sh, np.ones(len(noisy_sh)), fps=30)
+    """
+    x = np.asarray(sh, np.float64)
+    if x.ndim != 3:
+        raise InputError(f"sh sequence must be (T, C, K), got {x.shape}")
+    c = np.ones(len(x)) if confidence is None else np.asarray(confidence, np.float64)
+    if c.shape != (len(x),):
+        raise InputError(f"confidence must be ({len(x)},), got {c.shape}")
+    f = LightFilter(settings)
+    out = np.full_like(x, np.nan)
+    for i in range(len(x)):
+        usable = bool(np.all(np.isfinite(x[i])))
+        v = f.update(x[i] if usable else None, float(c[i]) if usable else 0.0, i / fps)
+        if v is not None:
+            out[i] = v
+    return out
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# measurements
+
+
+def direction_of(sh: np.ndarray) -> np.ndarray:
+    """Dominant directions (..., 3) of lights (..., C, K) (luminance of RGB) or (..., K); zero where undefined."""
+    x = np.asarray(sh, np.float64)
+    if x.ndim >= 2 and x.shape[-2] == 3:
+        x = np.einsum("c,...ck->...k", _LUMA, x)
+    elif x.ndim >= 2 and x.shape[-2] == 1:
+        x = x[..., 0, :]
+    v = np.stack([x[..., 3], x[..., 1], x[..., 2]], axis=-1)
+    n = np.linalg.norm(v, axis=-1, keepdims=True)
+    return np.where(n > 1e-12, v / np.maximum(n, 1e-12), 0.0)
+
+
+def angle_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Angles in degrees between unit vectors (..., 3)."""
+    d = np.clip(np.sum(np.asarray(a) * np.asarray(b), axis=-1), -1.0, 1.0)
+    return np.degrees(np.arccos(d))
+
+
+def flicker_deg(directions: np.ndarray) -> float:
+    """Flicker of a direction sequence (N, 3) under a static light: RMS angle (deg) to the mean direction.
+
+    (For white jitter this is the frame-to-frame std; rows of zeros are ignored.)
+    """
+    d = np.asarray(directions, np.float64)
+    d = d[np.linalg.norm(d, axis=1) > 0.5]
+    if len(d) < 2:
+        return float("nan")
+    m = d.mean(0)
+    m /= max(np.linalg.norm(m), 1e-12)
+    return float(np.sqrt(np.mean(angle_deg(d, m[None]) ** 2)))
+
+
+def lag_frames(directions: np.ndarray, target: np.ndarray, start: int, tol_deg: float = 10.0) -> int:
+    """Frames after ``start`` until ``directions`` (N, 3) come within ``tol_deg`` of ``target`` (3,) and stay
+    there for 3 frames; ``N - start`` if never."""
+    e = angle_deg(np.asarray(directions)[start:], np.asarray(target)[None])
+    inside = e <= tol_deg
+    for i in range(len(e)):
+        if inside[i:i + 3].all():
+            return i
+    return len(e)
+
+
+def _light(d: np.ndarray, intensity: float = 1.0, ambient: float = 0.3, degree: int = 2) -> np.ndarray:
+    from facelight_torch.sh import sh_basis_np
+
+    k = (degree + 1) ** 2
+    e = intensity * sh_basis_np(np.asarray(d, np.float64)[None], degree)[0]
+    e[0] += ambient
+    return np.repeat(e[None, :k], 3, axis=0)
+
+
+def synthetic_sequence(kind: str, frames: int = 150, noise_deg: float = 4.0, seed: int = 0, degree: int = 2
+                       ) -> tuple[np.ndarray, np.ndarray]:
+    """A fixed noisy light sequence: (sh (T, 3, K), true directions (T, 3)).
+
+    ``kind``: "static" (light fixed at azimuth 30, elevation 20 deg), "step" (a 60 deg azimuth step at frame
+    T/2), "sweep" (azimuth -60..60 deg over the sequence). Noise: Gaussian on the band-1 direction
+    (``noise_deg`` RMS angle), 3 % on the scale, 2 % on the other coefficients, so the raw estimate jitters like
+    the estimator's output.
+    """
+    from facelight_torch.sh import azel_to_direction
+
+    rng = np.random.default_rng(seed)
+    if kind == "static":
+        az = np.full(frames, 30.0)
+    elif kind == "step":
+        az = np.where(np.arange(frames) < frames // 2, -30.0, 30.0)
+    elif kind == "sweep":
+        az = np.linspace(-60.0, 60.0, frames)
+    else:
+        raise InputError(f"unknown sequence kind {kind!r}: static, step or sweep")
+    true = azel_to_direction(az, np.full(frames, 20.0)).numpy()
+    out = []
+    sig = math.radians(noise_deg) / math.sqrt(2.0)  # per tangent axis
+    for d in true:
+        noisy = d + sig * rng.standard_normal(3)
+        noisy -= (noisy @ d - 1.0) * d * 0  # keep it simple: renormalised below
+        noisy /= np.linalg.norm(noisy)
+        e = _light(noisy, intensity=1.0 + 0.03 * rng.standard_normal(), degree=degree)
+        e[:, 4:] += 0.02 * rng.standard_normal(e[:, 4:].shape)
+        out.append(e)
+    return np.asarray(out), true
+
+
+def measure(settings: FilterSettings | None = None, noise_deg: float = 4.0, seed: int = 0,
+            verbose: bool = True) -> dict:
+    """Flicker (static light) and lag (60 deg step) of raw vs filtered lights on fixed synthetic sequences.
+
+    Returns ``{"flicker_raw_deg", "flicker_deg", "lag_frames", "lag_raw_frames", "sweep_error_deg",
+    "sweep_raw_error_deg"}``.
+    """
+    sh, true = synthetic_sequence("static", 150, noise_deg, seed)
+    f = filter_sequence(sh, settings=settings)
+    warm = 15
+    res = {"flicker_raw_deg": flicker_deg(direction_of(sh)[warm:]),
+           "flicker_deg": flicker_deg(direction_of(f)[warm:])}
+    sh, true = synthetic_sequence("step", 120, noise_deg, seed + 1)
+    f = filter_sequence(sh, settings=settings)
+    res["lag_frames"] = lag_frames(direction_of(f), true[-1], 60)
+    res["lag_raw_frames"] = lag_frames(direction_of(sh), true[-1], 60)
+    sh, true = synthetic_sequence("sweep", 240, noise_deg, seed + 2)  # 120 deg in 8 s: 15 deg/s
+    f = filter_sequence(sh, settings=settings)
+    res["sweep_error_deg"] = float(np.mean(angle_deg(direction_of(f), true)[warm:]))
+    res["sweep_raw_error_deg"] = float(np.mean(angle_deg(direction_of(sh), true)[warm:]))
+    if verbose:
+        print(f"static light ({noise_deg:g} deg raw noise, 30 fps): flicker raw {res['flicker_raw_deg']:.2f} deg "
+              f"-> filtered {res['flicker_deg']:.2f} deg RMS")
+        print(f"60 deg step: filtered within 10 deg after {res['lag_frames']} frames "
+              f"(raw {res['lag_raw_frames']})")
+        print(f"sweep 15 deg/s: mean direction error raw {res['sweep_raw_error_deg']:.2f} deg, "
+              f"filtered {res['sweep_error_deg']:.2f} deg")
+    return res
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m facelight_torch.temporal --measure [--noise DEG]``."""
+    p = argparse.ArgumentParser(prog="python -m facelight_torch.temporal", description=__doc__.splitlines()[0])
+    p.add_argument("--measure", action="store_true", help="print flicker and lag on synthetic sequences")
+    p.add_argument("--noise", type=float, default=4.0, help="raw per-frame direction noise, deg RMS")
+    p.add_argument("--min-cutoff", type=float, default=FilterSettings.min_cutoff)
+    p.add_argument("--beta", type=float, default=FilterSettings.beta)
+    a = p.parse_args(argv)
+    if not a.measure:
+        p.print_help()
+        return 0
+    measure(FilterSettings(min_cutoff=a.min_cutoff, beta=a.beta), noise_deg=a.noise)
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    raise SystemExit(main())
