@@ -219,27 +219,26 @@ class LightEstimator:
 
     @staticmethod
     def _solve2(g00, g0y, yy, b0, yb):
-        """Vectorised min over (a, s) >= 0 of [a s] M [a s]^T - 2 [b0 yb].[a s]."""
-        det = g00 * yy - g0y * g0y
-        det_ok = det > 1e-12 * np.maximum(g00 * yy, 1e-300)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            a = np.where(det_ok, (yy * b0 - g0y * yb) / det, 0.0)
-            s = np.where(det_ok, (g00 * yb - g0y * b0) / det, 0.0)
-        # constrained alternatives
-        a_only = np.maximum(b0 / g00, 0.0) if g00 > 0 else 0.0 * b0  # b0 may be a scalar or per channel
-        with np.errstate(divide="ignore", invalid="ignore"):
-            s_only = np.where(yy > 0, np.maximum(yb / np.where(yy > 0, yy, 1), 0.0), 0.0)
-        feas = det_ok & (a >= 0) & (s >= 0)
-        f_int = a * a * g00 + 2 * a * s * g0y + s * s * yy - 2 * (a * b0 + s * yb)
-        f_a = a_only * a_only * g00 - 2 * a_only * b0
-        f_s = s_only * s_only * yy - 2 * s_only * yb
-        f = np.where(feas, f_int, np.inf)
-        use_s = f_s < np.minimum(f, f_a)
-        use_a = (~use_s) & (f_a < f)
-        a_out = np.where(use_s, 0.0, np.where(use_a, a_only, a))
-        s_out = np.where(use_s, s_only, np.where(use_a, 0.0, s))
-        f_out = np.where(use_s, f_s, np.where(use_a, f_a, f))
-        return None, f_out, a_out, s_out
+        """Vectorised min over (a, s) >= 0 of [a s] M [a s]^T - 2 [b0 yb].[a s], M = [[g00, g0y], [g0y, yy]].
+
+        At an optimum the objective equals ``-(rhs . x)``; returns (None, objective, a, s) per direction.
+        """
+        tiny = 1e-300
+        det = np.maximum(g00 * yy - g0y * g0y, tiny)
+        a = (yy * b0 - g0y * yb) / det
+        s = (g00 * yb - g0y * b0) / det
+        f = -(a * b0 + s * yb)
+        feas = (a >= 0) & (s >= 0)
+        # on the boundary: light only (a = 0) or ambient only (s = 0)
+        s_only = np.maximum(yb, 0.0) / np.maximum(yy, tiny)
+        f_s = -s_only * yb
+        a_only = np.maximum(b0, 0.0) / max(g00, tiny)
+        f_a = -a_only * b0
+        use_s = f_s <= f_a
+        f_b = np.where(use_s, f_s, f_a)
+        a_b = np.where(use_s, 0.0, a_only)
+        s_b = np.where(use_s, s_only, 0.0)
+        return None, np.where(feas, f, f_b), np.where(feas, a, a_b), np.where(feas, s, s_b)
 
     def _fit_double(self, G: np.ndarray, b: np.ndarray, full: bool, E1: np.ndarray) -> tuple[np.ndarray, float]:
         """Ambient + two directional lights (greedy: the best second light given the first, then re-fit)."""

@@ -64,9 +64,11 @@ def point_spread(points: np.ndarray) -> float:
     fin = np.isfinite(x) & np.isfinite(y)
     if not fin.all():
         x, y = x[fin], y[fin]
-    if len(x) < 2:
+    n = len(x)
+    if n < 2:
         return 0.0
-    return float(np.sqrt(x.var() + y.var()))
+    sx, sy = x.sum() / n, y.sum() / n
+    return float(np.sqrt(max((x @ x + y @ y) / n - sx * sx - sy * sy, 0.0)))
 
 
 def footprint_radius(points: np.ndarray, footprint: float, eye_per_spread: float) -> float:
