@@ -94,11 +94,31 @@ class CVConfig:
 
 @dataclass
 class RefineConfig:
+    """End-to-end refinement of the RTF layer after the closed-form fit (``train/refine.py``)."""
+
     enabled: bool = False
     steps: int = 200
     lr: float = 1e-3
-    anchor: float = 1.0
-    unlabeled_weight: float = 0.0
+    anchor: float = 1.0  # weight of ||T - T0||^2 / ||T0||^2 (relative: scale-free)
+    unlabeled_weight: float = 0.0  # photometric term on images whose labels are not used
+    photometric_weight: float = 1.0  # photometric term on labelled images
+    light_weight: float = 1.0  # 1 - cos(estimated direction, true direction) on labelled images
+    temperature: float = 0.05  # soft-argmin over directions: within ~(1 + t) of the best residual
+    batch_size: int = 128
+    unlabeled_subjects: Optional[list[str]] = None  # these persons' labels are withheld (photometric only)
+
+    def validate(self) -> None:
+        if self.steps < 0:
+            raise ValueError(f"refine.steps must be >= 0, got {self.steps}")
+        if not self.lr > 0:
+            raise ValueError(f"refine.lr must be > 0, got {self.lr}")
+        for name in ("anchor", "unlabeled_weight", "photometric_weight", "light_weight"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"refine.{name} must be >= 0, got {getattr(self, name)}")
+        if not 0 < self.temperature <= 10:
+            raise ValueError(f"refine.temperature must be in (0, 10], got {self.temperature}")
+        if self.batch_size < 1:
+            raise ValueError(f"refine.batch_size must be >= 1, got {self.batch_size}")
 
 
 @dataclass

@@ -1,0 +1,28 @@
+# End-to-end refinement of the RTF layer after the closed-form Yale B fit (train/refine.py).
+# Run: facelight train --config configs/refine.yaml --out runs/refine
+# Experiment (subject-disjoint before/after): python -m facelight_torch.train.refine --evaluate
+name: yale-refined
+data:
+  source: yale
+  landmarks: subject
+positions:
+  frame: landmarks
+  spacing: 0.05
+  num_points: 800
+  footprint: 0.06
+fit:
+  degree: 4
+  ridge: 0.001
+  black_level: 0.035
+estimator:
+  solver: single
+refine:
+  enabled: true
+  steps: 150
+  lr: 0.0005              # Adam on T (entries ~0.1-1)
+  anchor: 1.0             # ||T - T0||^2 / ||T0||^2
+  light_weight: 1.0       # 1 - cos(soft-argmin direction, true direction), labelled faces
+  photometric_weight: 0.1 # Charbonnier (kornia) of T E vs observed, in noise units, labelled faces
+  unlabeled_weight: 0.0   # the same on unlabeled faces (refine.unlabeled_subjects)
+  temperature: 0.05
+  batch_size: 128

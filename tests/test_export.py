@@ -1,0 +1,183 @@
+"""ONNX export: parity with PyTorch (fixed, random, edge inputs), bad files, the export command, runtime."""
+import warnings
+
+import numpy as np
+import onnx
+import pytest
+import torch
+
+from facelight_torch.errors import ModelFileError
+from facelight_torch.estimator import EstimatorSettings
+from facelight_torch.model import FaceLightModel, default_model_path
+
+warnings.filterwarnings("ignore", category=DeprecationWarning)
+
+
+@pytest.fixture(scope="module")
+def small_model():
+    base = FaceLightModel.load(default_model_path())
+    keep = np.arange(0, base.num_points, 10)  # J = 80
+    s = EstimatorSettings(**{**base.settings.__dict__, "directions": 128})
+    return FaceLightModel(base.positions.subset(keep), base.T[keep], s, base.gamma, base.footprint,
+                          {"name": "small"}, None, base.eye_per_spread)
+
+
+@pytest.fixture(scope="module")
+def small_onnx(small_model):
+    from facelight_torch.export.wrapper import export_estimator_bytes
+
+    return export_estimator_bytes(small_model)
+
+
+def _session(b):
+    import onnxruntime as ort
+
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = 1
+    return ort.InferenceSession(b, so, providers=["CPUExecutionProvider"])
+
+
+def test_parity_fixed_random_and_edge_inputs(small_model, small_onnx):
+    from facelight_torch.export.cli import check_cases, check_estimator
+
+    cases = check_cases(small_model, np.random.default_rng(3), n_random=8, yale=False)
+    worst = check_estimator(small_onnx, small_model, cases)  # raises on > 1e-4 relative or status mismatch
+    assert all(v <= 1e-4 for v in worst.values())
+
+
+def test_nan_and_outside_points_give_finite_zero_confidence(small_model, small_onnx):
+    from facelight_torch.torch_estimator import TorchLightEstimator
+
+    sess = _session(small_onnx)
+    est = TorchLightEstimator.from_model(small_model).eval()
+    J = small_model.num_points
+    img = np.random.default_rng(0).integers(50, 200, (50, 40, 3), dtype=np.uint8)
+    for pts in (np.full((J, 2), np.nan, np.float32), np.full((J, 2), -5.0, np.float32),
+                np.full((J, 2), np.inf, np.float32)):
+        o = sess.run(None, {"image": img, "points": pts})
+        with torch.inference_mode():
+            t = est(torch.from_numpy(img), torch.from_numpy(pts))
+        for v in o:
+            assert np.isfinite(v).all()
+        names = [x.name for x in sess.get_outputs()]
+        r = dict(zip(names, o))
+        assert r["confidence"][0] == 0 and r["status"][0] == 1 and not r["sh"].any()
+        assert float(t["confidence"][0]) == 0 and int(t["status"][0]) == 1
+    # partly NaN: still finite, still usable
+    pts = (np.random.default_rng(1).random((J, 2)) * [39, 49]).astype(np.float32)
+    pts[:5] = np.nan
+    r = dict(zip([x.name for x in sess.get_outputs()], sess.run(None, {"image": img, "points": pts})))
+    assert all(np.isfinite(v).all() for v in r.values()) and r["status"][0] == 0
+
+
+def test_bad_files_raise_model_file_error(tmp_path, small_model, small_onnx):
+    from facelight_torch.export.runtime import OnnxLightModel
+
+    good = tmp_path / "good.onnx"
+    good.write_bytes(small_onnx)
+    m = OnnxLightModel.load(good)
+    assert m.num_points == small_model.num_points and m.degree == 4 and m.meta["name"] == "small"
+    cases = {"corrupt.onnx": b"\x00garbage" * 100, "truncated.onnx": small_onnx[: len(small_onnx) // 2],
+             "empty.onnx": b""}
+    proto = onnx.load_from_string(small_onnx)
+    for key, value, fname in (("format_version", "99", "version.onnx"), ("num_points", "81", "wrong_j.onnx"),
+                              ("positions", "{not json", "meta.onnx")):
+        p2 = onnx.load_from_string(small_onnx)
+        for e in p2.metadata_props:
+            if e.key == key:
+                e.value = value
+        cases[fname] = p2.SerializeToString()
+    p3 = onnx.load_from_string(small_onnx)
+    del p3.metadata_props[:]
+    cases["no_meta.onnx"] = p3.SerializeToString()
+    for name, data in cases.items():
+        p = tmp_path / name
+        p.write_bytes(data)
+        with pytest.raises(ModelFileError, match=name):
+            OnnxLightModel.load(p)
+    with pytest.raises(ModelFileError, match="missing.onnx"):
+        OnnxLightModel.load(tmp_path / "missing.onnx")
+    assert proto.metadata_props  # the good file has metadata
+
+
+def test_runtime_estimate_image_matches_torch(small_model, small_onnx, tmp_path):
+    from facelight_torch.export.runtime import OnnxLightModel
+    from facelight_torch.torch_estimator import TorchLightEstimator
+
+    p = tmp_path / "m.onnx"
+    p.write_bytes(small_onnx)
+    m = OnnxLightModel.load(p, threads=1, optimization="basic")
+    lm = np.load("facelight_torch/data/facemesh_template.npz")
+    lm2 = None
+    for k in lm.files:
+        if lm[k].ndim == 2 and lm[k].shape[0] == 468:
+            lm2 = lm[k][:, :2].astype(np.float64)
+    if lm2 is None:
+        pytest.skip("no 468-landmark template")
+    lm2 = (lm2 - lm2.min(0)) / np.ptp(lm2, 0).max() * 120 + 20
+    grey = np.random.default_rng(2).integers(60, 200, (180, 170), dtype=np.uint8)
+    r = m.estimate_image(grey, lm2)
+    est = TorchLightEstimator.from_model(small_model).eval()
+    with torch.inference_mode():
+        t = est(torch.from_numpy(np.repeat(grey[:, :, None], 3, 2)), torch.from_numpy(m.points(lm2)))
+    assert r.usable == (int(t["status"][0]) == 0)
+    assert np.allclose(r.direction, t["direction"].numpy(), atol=1e-4)
+    assert r.sh.shape == (1, 25)
+    assert not m.estimate_image(grey, None).usable
+
+
+def test_export_command_writes_checked_file(tmp_path, small_model, monkeypatch):
+    from facelight_torch.cli import main
+    from facelight_torch.errors import FacelightError
+    from facelight_torch.export import cli as ecli
+    from facelight_torch.export.runtime import OnnxLightModel
+
+    src = tmp_path / "small.npz"
+    small_model.save(src)
+    out = tmp_path / "out" / "small.onnx"
+    assert main(["export", "--model", str(src), "--out", str(out), "--no-yale", "--quiet"]) == 0
+    assert out.is_file() and (tmp_path / "out" / "small_shading.onnx").is_file()
+    assert OnnxLightModel.load(out).num_points == small_model.num_points
+
+    def fail(*a, **k):
+        raise FacelightError("forced mismatch")
+
+    monkeypatch.setattr(ecli, "check_estimator", fail)
+    out2 = tmp_path / "out2" / "bad.onnx"
+    assert main(["export", "--model", str(src), "--out", str(out2), "--no-yale", "--quiet"]) == 2
+    assert not out2.exists()
+    left = list((tmp_path / "out2").glob("*")) if (tmp_path / "out2").exists() else []
+    assert left == []  # no temporary files either
+
+
+def test_shading_graph_parity():
+    from facelight_torch.export.cli import check_shading
+    from facelight_torch.export.wrapper import export_shading_bytes
+
+    assert check_shading(export_shading_bytes(2), 2, np.random.default_rng(0)) <= 1e-4
+
+
+def test_torch_matches_numpy_on_yale(yale_dir):
+    from facelight_torch.torch_estimator import TorchLightEstimator
+    from facelight_torch.train.fit import angle_deg
+    from facelight_torch.yale import detect_landmarks, load_yale, subject_landmarks
+
+    m = FaceLightModel.load(default_model_path())
+    est = TorchLightEstimator.from_model(m).eval()
+    ds = load_yale(yale_dir, ["yaleB02"])
+    lm = subject_landmarks(ds, detect_landmarks(ds, progress=False))
+    angles = []
+    for i, im in enumerate(ds.images[::4]):
+        j = i * 4
+        if not np.isfinite(lm[j]).all():
+            continue
+        r = m.estimate_image(im.image, lm[j])
+        with torch.inference_mode():
+            o = est(torch.from_numpy(np.repeat(im.image[:, :, None], 3, 2)),
+                    torch.from_numpy(m.points(lm[j]).astype(np.float32)))
+        assert r.usable == (int(o["status"][0]) == 0)
+        if r.usable:
+            angles.append(float(angle_deg(o["direction"].double().numpy(), r.direction)))
+            assert abs(float(o["confidence"][0]) - r.confidence) < 0.01
+    a = np.array(angles)
+    assert len(a) > 5 and np.median(a) < 0.1 and (a < 2).mean() >= 0.9

@@ -1,0 +1,247 @@
+"""End-to-end refinement of the RTF layer (after the closed-form fit), with kornia photometric losses.
+
+For every training face the pipeline is: sampled intensities -> :class:`TorchLightEstimator` (median
+normalisation, normal equations, direction search, 2x2 non-negative solve) -> light E(T) -> shading
+``T E`` (:func:`facelight_torch.shading.sh_shading`) -> re-rendered sample intensities, compared with the
+observed ones. The sampling does not depend on T, so faces are sampled once (the :class:`Observations` the
+closed-form fit uses) and the graph from there on is differentiable in T:
+
+- photometric loss (all faces; labelled ones weighted by ``photometric_weight``, unlabeled by
+  ``unlabeled_weight``): ``kornia.losses.charbonnier_loss`` of re-rendered vs observed normalised intensities,
+  in units of the model's noise level (robust to beards, hair, highlights); the light is the estimator's own
+  (ambient + one directional light at the chosen direction, amplitudes differentiable in T);
+- light loss (labelled faces): ``1 - cos`` between the true direction and the estimator's soft-argmin direction
+  over the direction grid (weights ``softmax(-(RSS_d - RSS_min) / (t RSS_min))``, differentiable in T);
+- anchor ``anchor * ||T - T0||^2 / ||T0||^2`` keeps T near the closed-form fit so the light keeps its meaning.
+
+``refine_model(model, cfg, obs)`` returns a new :class:`FaceLightModel` (same positions and settings, refined
+T, ``meta["refine"]`` with the losses before and after). ``python -m facelight_torch.train.refine --evaluate``
+runs the subject-disjoint before/after experiment on Yale B.
+
+Example:
+    >>> model2 = refine_model(model, cfg, observations(model.positions))
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from facelight_torch.errors import FacelightError
+
+__all__ = ["refine_model", "refine_T", "evaluate_refinement", "main"]
+
+
+def _losses(est, y4, ok, dirs, labeled, cfg, T0, noise):
+    """Total loss and its parts for one batch (tensors)."""
+    import kornia
+
+    from facelight_torch.shading import sh_shading
+
+    out = est.solve_normalised(y4, ok, soft_temperature=cfg.temperature)
+    Tw = est._Tw()
+    pred = sh_shading(Tw, out["E"][:, None, :])[..., 0]  # (B, J): re-rendered normalised intensities
+    y = y4[..., 0]
+    per = kornia.losses.charbonnier_loss(pred / noise, y / noise, reduction="none") * ok  # (B, J)
+    photo = per.sum(-1) / torch.clamp_min(ok.sum(-1), 1.0)  # (B,)
+    lab = labeled.to(photo.dtype)
+    unl = 1.0 - lab
+    n_l = torch.clamp_min(lab.sum(), 1.0)
+    n_u = torch.clamp_min(unl.sum(), 1.0)
+    photo_l = (photo * lab).sum() / n_l
+    photo_u = (photo * unl).sum() / n_u
+    if "soft_direction" in out:
+        cosang = (out["soft_direction"] * dirs).sum(-1)
+    else:
+        cosang = (out["direction"] * dirs).sum(-1)
+    light = ((1.0 - cosang) * lab).sum() / n_l
+    anchor = ((est.T - T0) ** 2).sum() / (T0 ** 2).sum()
+    total = (cfg.photometric_weight * photo_l + cfg.unlabeled_weight * photo_u + cfg.light_weight * light
+             + cfg.anchor * anchor)
+    parts = {"total": total, "photometric": photo_l, "photometric_unlabeled": photo_u, "light": light,
+             "anchor": anchor}
+    return total, {k: float(v.detach()) for k, v in parts.items()}
+
+
+def refine_T(est, I: np.ndarray, directions: np.ndarray, labeled: np.ndarray, cfg, seed: int = 0,
+             progress: bool = False) -> dict:
+    """Refine ``est.T`` (a :class:`TorchLightEstimator`) in place on raw intensities.
+
+    Args:
+        est: the estimator (its ``rtf.weight`` is trained).
+        I: (N, J) raw luminance (NaN = missing) or (N, J, 3) RGB.
+        directions: (N, 3) true light directions (rows of unlabeled faces are ignored).
+        labeled: (N,) bool, which faces' directions may be used.
+        cfg: a :class:`~facelight_torch.train.config.RefineConfig`.
+
+    Returns:
+        dict with ``before`` and ``after`` losses on all usable faces, ``n_labeled``, ``n_unlabeled``, ``steps``.
+    """
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    It = torch.as_tensor(np.asarray(I, np.float32))
+    if It.ndim == 2:
+        It = It[..., None]
+    with torch.no_grad():
+        nrm = est.normalise(It)
+    good = (nrm["status"] == 0).numpy()
+    if good.sum() == 0:
+        raise FacelightError("refinement: no usable training faces")
+    y4 = nrm["y4"][good][..., :1].detach()
+    ok = nrm["ok"][good].detach()
+    dirs = torch.as_tensor(np.asarray(directions, np.float64)[good], dtype=y4.dtype)
+    lab = torch.as_tensor(np.asarray(labeled, bool)[good])
+    T0 = est.T.detach().clone()
+    noise = float(est.settings.noise_sigma)
+    params = [est.rtf.weight]
+    opt = torch.optim.Adam(params, lr=cfg.lr)
+    N = y4.shape[0]
+
+    def full_loss() -> dict:
+        with torch.no_grad():
+            parts = []
+            for s in range(0, N, 512):
+                sl = slice(s, s + 512)
+                _, p = _losses(est, y4[sl], ok[sl], dirs[sl], lab[sl], cfg, T0, noise)
+                parts.append((min(512, N - s), p))
+        tot = {k: sum(n * p[k] for n, p in parts) / N for k in parts[0][1]}
+        return tot
+
+    before = full_loss()
+    from tqdm import tqdm
+
+    for step in tqdm(range(cfg.steps), desc="refine", disable=not progress):
+        idx = torch.from_numpy(rng.choice(N, size=min(cfg.batch_size, N), replace=False))
+        loss, _ = _losses(est, y4[idx], ok[idx], dirs[idx], lab[idx], cfg, T0, noise)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    after = full_loss()
+    return {"before": before, "after": after, "n_labeled": int(lab.sum()), "n_unlabeled": int((~lab).sum()),
+            "steps": cfg.steps}
+
+
+def refine_model(model, cfg, obs, labeled: np.ndarray | None = None, progress: bool = True):
+    """Refine a closed-form :class:`~facelight_torch.model.FaceLightModel` end to end; returns a new model.
+
+    Args:
+        model: the closed-form model (solver single, ls or ridge).
+        cfg: a :class:`~facelight_torch.train.config.TrainConfig` (its ``refine`` and ``seed``) or a RefineConfig.
+        obs: :class:`~facelight_torch.train.fit.Observations` sampled at ``model.positions`` (N, J).
+        labeled: (N,) bool; default: all faces except those of ``cfg.refine.unlabeled_subjects``.
+
+    Example:
+        >>> model = refine_model(model, cfg, observations(model.positions))
+    """
+    from facelight_torch.model import FaceLightModel
+    from facelight_torch.torch_estimator import TorchLightEstimator
+
+    rcfg = getattr(cfg, "refine", cfg)
+    seed = int(getattr(cfg, "seed", 0))
+    if obs.intensities.shape[1] != model.num_points:
+        raise FacelightError(f"refinement: observations have {obs.intensities.shape[1]} positions, the model "
+                             f"{model.num_points} (sample them at model.positions)")
+    if labeled is None:
+        labeled = np.ones(len(obs.person), bool)
+        if rcfg.unlabeled_subjects:
+            labeled &= ~np.isin(obs.person, list(rcfg.unlabeled_subjects))
+    est = TorchLightEstimator.from_model(model)
+    t0 = time.time()
+    r = refine_T(est, obs.intensities, obs.directions, labeled, rcfg, seed, progress)
+    T = est.T.detach().double().numpy()
+    meta = dict(model.meta)
+    meta["refine"] = {**r, "seconds": round(time.time() - t0, 1), "lr": rcfg.lr, "anchor": rcfg.anchor,
+                      "unlabeled_weight": rcfg.unlabeled_weight, "light_weight": rcfg.light_weight,
+                      "photometric_weight": rcfg.photometric_weight, "temperature": rcfg.temperature,
+                      "relative_change": float(np.linalg.norm(T - model.T) / np.linalg.norm(model.T))}
+    if progress:
+        b, a = r["before"], r["after"]
+        print(f"refine: {r['steps']} steps on {r['n_labeled']} labelled + {r['n_unlabeled']} unlabeled faces; "
+              f"loss {b['total']:.4f} -> {a['total']:.4f} (light {b['light']:.4f} -> {a['light']:.4f}, "
+              f"photometric {b['photometric']:.4f} -> {a['photometric']:.4f}), "
+              f"|T - T0| / |T0| = {meta['refine']['relative_change']:.4f}")
+    return FaceLightModel(model.positions, T, replace(model.settings), model.gamma, model.footprint, meta,
+                          model.position_weights, model.eye_per_spread)
+
+
+# -------------------------------------------------------------------- experiment
+def _angles(model, obs) -> np.ndarray:
+    from facelight_torch.train.fit import evaluate_observations
+
+    r = evaluate_observations(model, obs)
+    return r["angle"][~r["flagged"]]
+
+
+def evaluate_refinement(config: str | Path = "configs/refine.yaml", test_every: int = 4, unlabeled_every: int = 4,
+                        progress: bool = False) -> dict:
+    """Subject-disjoint before/after experiment on Yale B (numpy estimator on the held-out subjects).
+
+    Subjects sorted; every ``test_every``-th is held out for testing, of the rest every ``unlabeled_every``-th
+    gives unlabeled faces (photometric term only), the others are labelled (closed-form fit and refinement).
+    """
+    from facelight_torch.config import load_config
+
+    from .cli import _fit, load_training_data
+    from .config import TrainConfig
+
+    cfg = load_config(TrainConfig, config)
+    lm, observations, person, _ = load_training_data(cfg, progress)
+    subjects = sorted(np.unique(person))
+    test = subjects[::test_every]
+    rest = [s for s in subjects if s not in test]
+    unl = rest[::unlabeled_every]
+    lab = [s for s in rest if s not in unl]
+    fit_mask = np.isin(person, lab)
+    model, _ = _fit(cfg, lm, observations, person, fit_mask, {"name": "refine-eval"})
+    obs = observations(model.positions)
+    te = np.isin(person, test)
+    res = {"test_subjects": test, "unlabeled_subjects": unl, "labeled_subjects": lab}
+
+    def summary(m) -> dict:
+        a = _angles(m, obs.subset(te))
+        return {"n": int(len(a)), "mean_deg": float(a.mean()), "median_deg": float(np.median(a)),
+                "over_25_pct": float(100 * (a > 25).mean())}
+
+    res["closed_form"] = summary(model)
+    train_mask = np.isin(person, lab + unl)
+    sub = obs.subset(train_mask)
+    labeled = np.isin(sub.person, lab)
+    for name, w in (("refined_labeled_only", 0.0), ("refined_with_unlabeled", max(cfg.refine.unlabeled_weight, 1.0))):
+        rc = replace(cfg.refine, unlabeled_weight=w)
+        m2 = refine_model(model, replace(cfg, refine=rc), sub if w > 0 else obs.subset(fit_mask),
+                          labeled if w > 0 else None, progress)
+        res[name] = {**summary(m2), "refine": {k: v for k, v in m2.meta["refine"].items()}}
+    return res
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m facelight_torch.train.refine", description=__doc__.splitlines()[0])
+    ap.add_argument("--evaluate", action="store_true", help="subject-disjoint before/after experiment on Yale B")
+    ap.add_argument("--config", default="configs/refine.yaml")
+    ap.add_argument("--json", default=None, help="write the result here")
+    a = ap.parse_args(argv)
+    if not a.evaluate:
+        ap.print_help()
+        return 2
+    torch.set_num_threads(1)
+    r = evaluate_refinement(a.config, progress=False)
+    print(f"test subjects {r['test_subjects']}; unlabeled {r['unlabeled_subjects']}")
+    for k in ("closed_form", "refined_labeled_only", "refined_with_unlabeled"):
+        v = r[k]
+        print(f"  {k:24s} n={v['n']:4d}  mean {v['mean_deg']:.2f}  median {v['median_deg']:.2f}  "
+              f">25 deg {v['over_25_pct']:.2f} %")
+    if a.json:
+        from facelight_torch.atomic import write_json
+
+        write_json(a.json, r)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
