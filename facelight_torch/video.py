@@ -1,0 +1,603 @@
+"""``facelight run``: the video loop. Track the face, estimate the light, filter it, light a virtual object with it.
+
+Per frame: decode -> track (:class:`~facelight_torch.tracking.HeadTracker`) -> estimate
+(``model.estimate_image(frame, landmarks)``) -> temporal filter (:class:`~facelight_torch.temporal.LightFilter`)
+-> composite the object lit by the filtered light (:class:`~facelight_torch.compositor.Compositor`) and the
+light inset (lat-long map + lit sphere) -> encode.
+
+Inputs: a video file (anything PyAV/FFmpeg decodes), a folder of images (``.png .jpg .jpeg .bmp .pgm .ppm .tif
+.tiff``, sorted by name, all of one size) or a camera (``--camera N``, OpenCV). Missing, empty, non-video
+inputs, unreadable folders and cameras that cannot be opened raise :class:`InputError` naming them (exit 2).
+
+Outputs in ``--out DIR`` (written under temporary names and renamed only when the run completes, so a failed or
+interrupted run leaves earlier outputs untouched):
+
+* ``augmented.mp4``: the frames with the object and the inset; H.264 (PyAV ``libx264``, yuv420p, plays in
+  browsers); if that encoder is missing PyAV ``mpeg4``, then OpenCV ``mp4v`` (``summary.json`` says which).
+  Not written with ``--no-video``.
+* ``lighting.jsonl``: one JSON object per frame: ``frame`` (from 0), ``t`` (s), ``face`` (bool), ``usable``
+  (this frame's estimate was usable), ``held`` (the light shown is the filter's held state, not updated by this
+  frame), ``sh`` 3 x 9 (the **filtered** light, degree-2 part, rows R, G, B, camera frame x right / y up / z
+  toward the camera, linear image units), ``direction`` (3,) unit (dominant direction of the filtered
+  luminance), ``intensity`` (its directional strength, :func:`facelight_torch.sh.sh_intensity`),
+  ``confidence`` (this frame's raw estimate, 0..1), ``raw_direction`` (this frame's unfiltered estimate, null
+  when unusable), ``pose`` ``{"rotation": 3x3 head -> camera,
+  "translation": [mm]}``.
+  **Policy for frames without a face** (none found, black or noise frames): ``face: false``, ``usable: false``,
+  and ``sh``, ``direction``, ``intensity``, ``confidence``, ``pose`` are ``null`` (the filter keeps its state for
+  up to ``reset_after_s``, so a face found again resumes smoothly, but nothing is reported for the face-less
+  frame). A face whose estimate is unusable (too dark...) reports the held filtered light with ``held: true``
+  (or nulls if there was none yet).
+* ``summary.json``: ``frames``, ``frames_with_face``, ``frames_with_light``, ``fps`` (end to end: frames / loop
+  wall time, after start-up), ``stage_ms`` (mean per frame: decode, track, estimate, filter, render, encode,
+  other), ``stage_ms_median``, ``startup_s``, ``model``, ``model_path``, ``encoder``, ``input``, ``object``,
+  ``width``, ``height``, ``focal_px``, ``gamma``, ``no_face_policy``.
+
+No NaN or infinity is written (JSON with ``allow_nan=False``; a non-finite light is treated as no light).
+
+Camera response: the estimator works on linear intensities. ``--gamma G`` says the input is
+``display = linear ** (1 / G)`` (webcams ~2.2); frames are then re-encoded to the model's own gamma with a
+256-entry lookup table before estimation (works for ``.npz`` and ``.onnx`` models alike), and the objects'
+shading is encoded with ``1 / G``. Default: the model's gamma (Yale B models: 1, a linear camera).
+
+Example:
+    $ facelight run clip.mp4 --out runs/clip --object glasses
+    >>> summary = run_video("clip.mp4", "runs/clip", object_name="nose")
+"""
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import math
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterator
+
+import numpy as np
+
+from facelight_torch.errors import FacelightError, InputError, ModelFileError
+
+__all__ = ["IMAGE_SUFFIXES", "FrameSource", "open_source", "VideoWriter", "resolve_model", "gamma_lut",
+           "run_video", "configure_parser", "main"]
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".pgm", ".ppm", ".tif", ".tiff")
+STAGES = ("decode", "track", "estimate", "filter", "render", "encode", "other")
+NO_FACE_POLICY = "face false -> light fields null; unusable estimate with a face -> held filtered light (held: true)"
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# sources
+
+
+@dataclass
+class FrameSource:
+    """Frames of a video file, an image folder or a camera.
+
+    Attributes:
+        name: what was opened (path or "camera N"), for messages.
+        kind: "video", "folder" or "camera".
+        fps: nominal frame rate.
+        count: number of frames if known (None for cameras / unknown).
+        frames: iterator of (t seconds, BGR uint8 (H, W, 3)).
+    """
+
+    name: str
+    kind: str
+    fps: float
+    count: int | None
+    frames: Iterator[tuple[float, np.ndarray]]
+    _close: Any = field(default=None, repr=False)
+
+    def close(self) -> None:
+        if self._close is not None:
+            with contextlib.suppress(Exception):
+                self._close()
+            self._close = None
+
+
+def _open_video(path: Path) -> FrameSource:
+    import av
+
+    if not path.exists():
+        raise InputError(f"{path}: no such file")
+    if not path.is_file():
+        raise InputError(f"{path}: not a file")
+    try:
+        size = path.stat().st_size
+    except OSError as e:
+        raise InputError(f"{path}: cannot read ({e.strerror or e})") from None
+    if size == 0:
+        raise InputError(f"{path}: empty file")
+    try:
+        container = av.open(str(path))
+    except (av.error.FFmpegError, OSError, UnicodeDecodeError, ValueError) as e:
+        raise InputError(f"{path}: not a readable video file ({type(e).__name__}: {str(e)[:120]})") from None
+    if not container.streams.video:
+        container.close()
+        raise InputError(f"{path}: no video stream (not a video file)")
+    stream = container.streams.video[0]
+    stream.thread_type = "AUTO"
+    fps = float(stream.average_rate) if stream.average_rate else 30.0
+    count = int(stream.frames) if stream.frames else None
+    tb = float(stream.time_base) if stream.time_base else None
+
+    def gen() -> Iterator[tuple[float, np.ndarray]]:
+        i = 0
+        t_first = None
+        try:
+            for frame in container.decode(stream):
+                t = i / fps
+                if frame.pts is not None and tb:
+                    pts = frame.pts * tb
+                    t_first = pts if t_first is None else t_first
+                    t = pts - t_first
+                yield float(t), frame.to_ndarray(format="bgr24")
+                i += 1
+        except av.error.FFmpegError as e:
+            if i == 0:
+                raise InputError(f"{path}: cannot decode the video ({str(e)[:120]})") from None
+            print(f"facelight run: warning: {path}: decoding stopped after {i} frames ({str(e)[:120]})",
+                  file=sys.stderr)
+        if i == 0:
+            raise InputError(f"{path}: the video has no frames")
+
+    return FrameSource(str(path), "video", fps, count, gen(), container.close)
+
+
+def _open_folder(path: Path, fps: float) -> FrameSource:
+    import cv2
+
+    try:
+        names = sorted(p for p in path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file())
+    except OSError as e:
+        raise InputError(f"{path}: cannot read the folder ({e.strerror or e})") from None
+    if not names:
+        raise InputError(f"{path}: no images ({', '.join(IMAGE_SUFFIXES)}) in the folder")
+
+    def gen() -> Iterator[tuple[float, np.ndarray]]:
+        shape = None
+        for i, p in enumerate(names):
+            img = cv2.imread(str(p), cv2.IMREAD_COLOR)
+            if img is None:
+                raise InputError(f"{p}: cannot read the image (corrupt or not an image)")
+            if shape is None:
+                shape = img.shape
+            elif img.shape != shape:
+                raise InputError(f"{p}: image is {img.shape[1]}x{img.shape[0]}, the first one "
+                                 f"{shape[1]}x{shape[0]}; all images of a folder must have one size")
+            yield i / fps, img
+
+    return FrameSource(str(path), "folder", fps, len(names), gen())
+
+
+def _open_camera(index: int) -> FrameSource:
+    import cv2
+
+    cap = cv2.VideoCapture(int(index))
+    if not cap.isOpened():
+        cap.release()
+        raise InputError(f"camera {index} cannot be opened (no such device, or it is busy)")
+    ok, first = cap.read()
+    if not ok or first is None:
+        cap.release()
+        raise InputError(f"camera {index} opened but delivers no frames")
+    fps = float(cap.get(cv2.CAP_PROP_FPS)) or 30.0
+
+    def gen() -> Iterator[tuple[float, np.ndarray]]:
+        t0 = time.perf_counter()
+        yield 0.0, first
+        while True:
+            ok, img = cap.read()
+            if not ok or img is None:
+                return
+            yield time.perf_counter() - t0, img
+
+    return FrameSource(f"camera {index}", "camera", fps if math.isfinite(fps) and fps > 0 else 30.0, None, gen(),
+                       cap.release)
+
+
+def open_source(input_path: str | os.PathLike | None, camera: int | None = None, fps: float = 30.0) -> FrameSource:
+    """Open a video file, an image folder, or (``camera`` not None) a camera.
+
+    Example:
+        >>> src = open_source("clip.mp4"); t, frame = next(src.frames)
+    """
+    if camera is not None:
+        if input_path is not None:
+            raise InputError(f"give either INPUT ({input_path}) or --camera {camera}, not both")
+        if int(camera) < 0:
+            raise InputError(f"camera index must be >= 0, got {camera}")
+        return _open_camera(int(camera))
+    if input_path is None:
+        raise InputError("no input: give a video file, an image folder or --camera N")
+    p = Path(input_path)
+    if p.is_dir():
+        return _open_folder(p, fps)
+    return _open_video(p)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# writer
+
+
+class VideoWriter:
+    """MP4 writer: PyAV ``libx264`` yuv420p, else PyAV ``mpeg4``, else OpenCV ``mp4v``; ``encoder`` says which.
+
+    Odd frame sizes are padded by one pixel (yuv420p needs even sizes).
+
+    Example:
+        >>> with VideoWriter("out.mp4", 640, 480, 30) as w:
+        ...     w.write(frame_bgr)
+    """
+
+    def __init__(self, path: str | os.PathLike, width: int, height: int, fps: float, crf: int = 23,
+                 preset: str = "veryfast", codecs: tuple[str, ...] = ("libx264", "mpeg4", "opencv")) -> None:
+        self.path = str(path)
+        self.width, self.height = int(width), int(height)
+        self.w2, self.h2 = self.width + self.width % 2, self.height + self.height % 2
+        self.encoder = None
+        self._container = self._stream = self._cv = None
+        rate = max(1, int(round(fps))) if math.isfinite(fps) and fps > 0 else 30
+        errors = []
+        for codec in codecs:
+            try:
+                if codec == "opencv":
+                    import cv2
+
+                    w = cv2.VideoWriter(self.path, cv2.VideoWriter_fourcc(*"mp4v"), rate, (self.w2, self.h2))
+                    if not w.isOpened():
+                        raise RuntimeError("cv2.VideoWriter did not open")
+                    self._cv, self.encoder = w, "opencv mp4v"
+                else:
+                    import av
+
+                    c = av.open(self.path, mode="w", format="mp4")
+                    try:
+                        s = c.add_stream(codec, rate=rate)
+                        s.width, s.height, s.pix_fmt = self.w2, self.h2, "yuv420p"
+                        if codec == "libx264":
+                            s.options = {"crf": str(crf), "preset": preset}
+                        else:
+                            s.bit_rate = 4_000_000
+                        s.codec_context.open()  # fail here, not on the first frame
+                    except Exception:
+                        c.close()
+                        raise
+                    self._container, self._stream = c, s
+                    self.encoder = f"pyav {codec} yuv420p"
+                break
+            except Exception as e:  # noqa: BLE001 - try the next encoder
+                errors.append(f"{codec}: {str(e)[:80]}")
+        if self.encoder is None:
+            raise FacelightError(f"{self.path}: no video encoder available ({'; '.join(errors)})")
+        self._pad = None if (self.w2, self.h2) == (self.width, self.height) else np.zeros((self.h2, self.w2, 3),
+                                                                                          np.uint8)
+
+    def write(self, frame_bgr: np.ndarray) -> None:
+        """Encode one (H, W, 3) uint8 BGR frame."""
+        img = frame_bgr
+        if self._pad is not None:
+            self._pad[: self.height, : self.width] = img
+            self._pad[self.height:, : self.width] = img[-1:]
+            self._pad[:, self.width:] = self._pad[:, self.width - 1: self.width]
+            img = self._pad
+        if self._cv is not None:
+            self._cv.write(img)
+            return
+        import av
+
+        fr = av.VideoFrame.from_ndarray(img, format="bgr24")
+        for pkt in self._stream.encode(fr):
+            self._container.mux(pkt)
+
+    def close(self) -> None:
+        """Flush and close the file."""
+        if self._cv is not None:
+            self._cv.release()
+            self._cv = None
+        if self._container is not None:
+            for pkt in self._stream.encode():
+                self._container.mux(pkt)
+            self._container.close()
+            self._container = None
+
+    def __enter__(self) -> "VideoWriter":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# model, camera response
+
+
+def _default_candidates() -> list[Path]:
+    from facelight_torch.model import default_model_path
+
+    npz = default_model_path()
+    here = Path(__file__).resolve().parent
+    return [here.parent / "models" / "default.onnx", here / "data" / "default.onnx", npz]
+
+
+def resolve_model(path: str | os.PathLike | None) -> tuple[Any, Path, list[str]]:
+    """Load ``path``, or the default: ``default.onnx`` if it exists and loads, else ``default.npz``.
+
+    Returns (model, path, notes) where notes say why a default candidate was skipped.
+    """
+    from facelight_torch.evaluate import load_any_model
+
+    if path is not None:
+        p = Path(path)
+        if not p.is_file():
+            raise ModelFileError(f"{p}: model file not found")
+        return load_any_model(p), p, []
+    notes = []
+    for p in _default_candidates():
+        if not p.is_file():
+            continue
+        try:
+            return load_any_model(p), p, notes
+        except Exception as e:  # noqa: BLE001 - fall back to the next default
+            notes.append(f"{p.name} skipped: {str(e)[:120]}")
+    raise ModelFileError("no default model found (" + ", ".join(str(p) for p in _default_candidates()) + ")")
+
+
+def model_gamma(model: Any) -> float:
+    """The camera gamma a model expects (1 = linear)."""
+    g = getattr(model, "gamma", None)
+    if g is None:
+        g = getattr(model, "meta", {}).get("gamma", 1.0)
+    return float(g)
+
+
+def gamma_lut(camera_gamma: float, model_gamma_: float) -> np.ndarray | None:
+    """(256,) uint8 table re-encoding ``linear ** (1 / camera_gamma)`` pixels as ``linear ** (1 / model_gamma)``,
+    or None when they agree."""
+    if not (math.isfinite(camera_gamma) and camera_gamma > 0):
+        raise InputError(f"--gamma must be a positive number, got {camera_gamma!r}")
+    if abs(camera_gamma - model_gamma_) < 1e-6:
+        return None
+    x = np.arange(256) / 255.0
+    return np.clip(np.rint(255.0 * x ** (camera_gamma / model_gamma_)), 0, 255).astype(np.uint8)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# the loop
+
+
+def _r(x: float) -> float:
+    return float(f"{float(x):.6g}")
+
+
+def _finite(a: np.ndarray) -> bool:
+    return bool(np.all(np.isfinite(a)))
+
+
+def _light_fields(sh: np.ndarray) -> dict:
+    from facelight_torch.temporal import direction_of
+
+    s9 = np.zeros((3, 9))
+    k = min(9, sh.shape[1])
+    s9[:, :k] = sh[:, :k] if sh.shape[0] == 3 else np.repeat(sh[:1, :k], 3, axis=0)
+    d = direction_of(s9)
+    lum = np.array([0.2126, 0.7152, 0.0722]) @ s9
+    inten = float(np.linalg.norm(lum[1:4]) / math.sqrt(3.0 / (4.0 * math.pi)))
+    return {"sh": [[_r(v) for v in row] for row in s9], "direction": [_r(v) for v in d], "intensity": _r(inten)}
+
+
+def run_video(input_path: str | os.PathLike | None, out_dir: str | os.PathLike, model: str | os.PathLike | None = None,
+              object_name: str = "nose", camera: int | None = None, max_frames: int | None = None,
+              video: bool = True, gamma: float | None = None, focal: float | None = None, fps: float = 30.0,
+              progress: bool = True, filter_settings=None) -> dict:
+    """Run the loop (see the module doc); returns the summary dict (also written to ``DIR/summary.json``).
+
+    Example:
+        >>> s = run_video("clip.mp4", "runs/clip", object_name="glasses", max_frames=100)
+        >>> s["fps"], s["stage_ms"]["track"]
+    """
+    from facelight_torch.atomic import OutputError, atomic_path, ensure_writable_dir
+
+    t_start = time.perf_counter()
+    if max_frames is not None and max_frames < 1:
+        raise InputError(f"--max-frames must be >= 1, got {max_frames}")
+    try:
+        out = ensure_writable_dir(out_dir)
+    except OutputError as e:
+        raise InputError(str(e)) from None
+    src = open_source(input_path, camera, fps)
+    try:
+        first = next(src.frames)
+    except StopIteration:
+        src.close()
+        raise InputError(f"{src.name}: no frames") from None
+    try:
+        return _loop(src, first, out, model, object_name, max_frames, video, gamma, focal, progress,
+                     filter_settings, t_start)
+    except OutputError as e:
+        raise InputError(str(e)) from None
+    finally:
+        src.close()
+
+
+def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frames, video, gamma, focal, progress,
+          filter_settings, t_start) -> dict:
+    import cv2
+
+    from facelight_torch.atomic import atomic_path
+    from facelight_torch.temporal import LightFilter
+    from facelight_torch.tracking import HeadTracker
+
+    t0_frame, frame0 = first
+    H, W = frame0.shape[:2]
+    model, mpath, notes = resolve_model(model_path)
+    g_model = model_gamma(model)
+    g_cam = g_model if gamma is None else float(gamma)
+    lut = gamma_lut(g_cam, g_model)
+    comp = asset = None
+    if video:
+        from facelight_torch.compositor import Compositor, load_asset
+
+        asset = load_asset(object_name)
+        comp = Compositor(W, H, focal=focal, gamma=None if abs(g_cam - 1.0) < 1e-6 else g_cam)
+        comp.prepare(asset)
+    tracker = HeadTracker(focal=focal)
+    filt = LightFilter(filter_settings)
+    total = src.count if max_frames is None else (min(src.count, max_frames) if src.count else max_frames)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=total, unit="frame", desc="facelight run", file=sys.stderr, dynamic_ncols=True)
+    ms = {k: [] for k in STAGES}
+    n = n_face = n_light = 0
+    est_frame = np.empty_like(frame0) if lut is not None else None
+    try:
+        with contextlib.ExitStack() as stack:
+            p_json = stack.enter_context(atomic_path(out / "lighting.jsonl"))
+            p_sum = stack.enter_context(atomic_path(out / "summary.json"))
+            writer = None
+            if video:
+                p_mp4 = stack.enter_context(atomic_path(out / "augmented.mp4"))
+                writer = VideoWriter(p_mp4, W, H, src.fps)
+                stack.callback(writer.close)
+            jf = stack.enter_context(open(p_json, "w", encoding="utf-8"))
+            t_loop = time.perf_counter()
+            startup = t_loop - t_start
+            frames = _chain(first, src.frames)
+            while max_frames is None or n < max_frames:
+                a = time.perf_counter()
+                try:
+                    t, frame = next(frames)
+                except StopIteration:
+                    break
+                if frame.shape[:2] != (H, W):
+                    raise InputError(f"{src.name}: frame {n} is {frame.shape[1]}x{frame.shape[0]}, the first "
+                                     f"{W}x{H}")
+                b = time.perf_counter()
+                res = tracker.update(frame)
+                c = time.perf_counter()
+                est = None
+                if res is not None:
+                    img = frame
+                    if lut is not None:
+                        cv2.LUT(frame, lut, dst=est_frame)
+                        img = est_frame
+                    est = model.estimate_image(img, res.landmarks)
+                d = time.perf_counter()
+                usable = bool(est is not None and est.usable and _finite(est.sh) and math.isfinite(est.confidence))
+                sh_f = filt.update(est.sh if usable else None, float(est.confidence) if usable else 0.0, float(t))
+                if sh_f is not None and not _finite(sh_f):
+                    filt.reset()
+                    sh_f = None
+                e = time.perf_counter()
+                if video:
+                    if res is not None and sh_f is not None:
+                        from facelight_torch.compositor import draw_light_inset
+
+                        sh9 = sh_f[:, :9] if sh_f.shape[0] == 3 else np.repeat(sh_f[:1, :9], 3, axis=0)
+                        comp.render_into(frame, res.rotation, res.translation, sh9, asset)
+                        draw_light_inset(frame, sh9, height=48)
+                f = time.perf_counter()
+                if writer is not None:
+                    writer.write(frame)
+                g = time.perf_counter()
+                rec: dict[str, Any] = {"frame": n, "t": _r(t), "face": res is not None, "usable": usable,
+                                       "held": bool(res is not None and not usable and sh_f is not None)}
+                if res is not None and sh_f is not None:
+                    rec.update(_light_fields(sh_f))
+                    rec["confidence"] = _r(est.confidence) if usable else 0.0
+                    rec["raw_direction"] = ([_r(v) for v in _light_fields(est.sh)["direction"]] if usable
+                                            else None)
+                    n_light += 1
+                else:
+                    rec.update(sh=None, direction=None, intensity=None, confidence=None, raw_direction=None)
+                if res is not None and _finite(res.rotation) and _finite(res.translation):
+                    rec["pose"] = {"rotation": [[_r(v) for v in row] for row in res.rotation],
+                                   "translation": [_r(v) for v in res.translation]}
+                    n_face += 1
+                else:
+                    rec["face"] = False
+                    rec["pose"] = None
+                jf.write(json.dumps(rec, allow_nan=False) + "\n")
+                h = time.perf_counter()
+                for k, v in zip(STAGES, (b - a, c - b, d - c, e - d, f - e, g - f, h - g)):
+                    ms[k].append(1e3 * v)
+                n += 1
+                if bar is not None:
+                    bar.update(1)
+            wall = time.perf_counter() - t_loop
+            if writer is not None:
+                tw = time.perf_counter()
+                writer.close()  # flushing the encoder's delayed frames is part of encoding
+                ms["encode"].append(1e3 * (time.perf_counter() - tw))
+            summary = {
+                "frames": n, "frames_with_face": n_face, "frames_with_light": n_light,
+                "fps": _r(n / wall) if wall > 0 else 0.0,
+                "stage_ms": {k: _r(sum(v) / max(n, 1)) for k, v in ms.items()},
+                "stage_ms_median": {k: _r(float(np.median(v)) if v else 0.0) for k, v in ms.items()},
+                "wall_s": _r(wall), "startup_s": _r(startup),
+                "input": src.name, "input_kind": src.kind, "width": W, "height": H,
+                "focal_px": _r(tracker.camera.focal if tracker.camera else (focal or max(W, H))),
+                "model": type(model).__name__, "model_path": str(mpath), "model_notes": notes,
+                "gamma": _r(g_cam), "model_gamma": _r(g_model),
+                "object": object_name if video else None, "video": bool(video),
+                "encoder": writer.encoder if writer is not None else None,
+                "no_face_policy": NO_FACE_POLICY,
+                "outputs": ["augmented.mp4", "lighting.jsonl", "summary.json"] if video
+                else ["lighting.jsonl", "summary.json"],
+            }
+            jf.close()
+            p_sum.write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n")
+    finally:
+        if bar is not None:
+            bar.close()
+        tracker.close()
+        if comp is not None:
+            comp.close()
+    return summary
+
+
+def _chain(first, rest):
+    yield first
+    yield from rest
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# command line
+
+
+def configure_parser(parser: argparse.ArgumentParser) -> None:
+    """Arguments of ``facelight run``."""
+    parser.add_argument("input", nargs="?", help="video file or folder of images (or use --camera N)")
+    parser.add_argument("--out", required=True, help="output folder (augmented.mp4, lighting.jsonl, summary.json)")
+    parser.add_argument("--model", help="model file (.npz or .onnx; default: models/default.onnx, else .npz)")
+    parser.add_argument("--object", default="nose", choices=("nose", "glasses", "cap"), help="virtual object")
+    parser.add_argument("--camera", type=int, help="read from camera N instead of INPUT")
+    parser.add_argument("--max-frames", type=int, help="stop after N frames")
+    parser.add_argument("--no-video", action="store_true", help="write only lighting.jsonl and summary.json")
+    parser.add_argument("--gamma", type=float, help="camera response gamma of the input (default: the model's)")
+    parser.add_argument("--focal", type=float, help="focal length in pixels (default: max(W, H))")
+    parser.add_argument("--fps", type=float, default=30.0, help="frame rate of an image folder")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def _print_summary(s: dict, out: str | os.PathLike) -> None:
+    st = s["stage_ms"]
+    print(f"{s['frames']} frames ({s['frames_with_face']} with a face) from {s['input']}: {s['fps']:.1f} fps end "
+          f"to end; ms/frame " + ", ".join(f"{k} {v:.2f}" for k, v in st.items()))
+    print(f"model {s['model_path']}; encoder {s['encoder'] or 'none (--no-video)'}; outputs in {out}")
+
+
+def main(args: argparse.Namespace) -> int:
+    """``facelight run``."""
+    os.environ.setdefault("GLOG_minloglevel", "2")
+    s = run_video(args.input, args.out, model=args.model, object_name=args.object, camera=args.camera,
+                  max_frames=args.max_frames, video=not args.no_video, gamma=args.gamma, focal=args.focal,
+                  fps=args.fps, progress=not args.quiet)
+    _print_summary(s, args.out)
+    return 0
