@@ -15,10 +15,12 @@ import tempfile
 from pathlib import Path
 from typing import Any, Iterator
 
+from facelight_torch.errors import FacelightError
+
 __all__ = ["atomic_path", "write_json", "write_text", "ensure_writable_dir", "OutputError"]
 
 
-class OutputError(OSError):
+class OutputError(FacelightError, OSError):
     """An output path cannot be written; the message names it."""
 
 
