@@ -37,16 +37,6 @@ def test_evaluate_bad_inputs(tmp_path, yale_dir):
     (bad / "yaleB01_P00A+000E+00.pgm").write_bytes(b"")
     r = run("evaluate", "yale", "--data", str(bad.parent))
     assert r.returncode != 0 and "no usable" in r.stderr and "Traceback" not in r.stderr
-    ro = tmp_path / "ro"
-    ro.mkdir()
-    ro.chmod(0o500)
-    try:
-        if os.access(ro, os.W_OK):
-            pytest.skip("running as a user that can write anywhere")
-    finally:
-        pass
-    r = run("evaluate", "yale", "--data", str(yale_dir), "--subjects", "yaleB01", "--json", str(ro / "x.json"))
-    assert r.returncode != 0 and "x.json" in r.stderr and "Traceback" not in r.stderr
 
 
 def test_evaluate_unwritable_json_path(tmp_path, yale_dir):
