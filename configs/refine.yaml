@@ -18,11 +18,11 @@ estimator:
   solver: single
 refine:
   enabled: true
-  steps: 150
-  lr: 0.0005              # Adam on T (entries ~0.1-1)
+  steps: 300
+  lr: 0.001               # Adam on T (entries ~0.1-1)
   anchor: 1.0             # ||T - T0||^2 / ||T0||^2
   light_weight: 1.0       # 1 - cos(soft-argmin direction, true direction), labelled faces
-  photometric_weight: 0.1 # Charbonnier (kornia) of T E vs observed, in noise units, labelled faces
+  photometric_weight: 0.02 # Charbonnier (kornia) of T E vs observed, in noise units, labelled faces
   unlabeled_weight: 0.0   # the same on unlabeled faces (refine.unlabeled_subjects)
   temperature: 0.05
   batch_size: 128

@@ -272,28 +272,34 @@ class TorchLightEstimator(nn.Module):
         t = points.sum(-1, keepdim=True)
         fin = (t - t) == 0  # (J, 1)
         p = torch.where(fin, points, torch.full_like(points, -1e6))  # non-finite -> far outside
-        r = self.radius(points)
-        taps = (p[None] + r * self.taps).reshape(-1, 2)  # (5J, 2) x, y
-        hw = torch.stack([torch.as_tensor(image.shape[1]), torch.as_tensor(image.shape[0])]).to(torch.float32)
-        lim = hw - 1  # (2,) = (W - 1, H - 1)
-        inside = ((taps >= 0) & (taps <= lim)).all(-1)  # (5J,)
-        tc = torch.minimum(torch.clamp_min(taps, 0.0), lim)
-        t0 = torch.minimum(torch.floor(tc), torch.clamp_min(lim - 1, 0.0))  # (5J, 2)
-        fr = tc - t0
-        # 4 corners: (5J, 4, 2) integer pixel coordinates, clipped like the numpy sampler
-        cxy = torch.minimum(t0[:, None, :] + self.corner, lim)
-        idx = (cxy[..., 1] * hw[0] + cxy[..., 0]).to(torch.int64)  # (5J, 4)
-        vals = image.reshape(-1, C)[idx].to(torch.float32)  # (5J, 4, C)
+        r = self.radius(points)[0]  # (1,)
+        # x and y as separate (5, J) rows: broadcasts over a trailing axis of length 2 are slow in onnxruntime
+        tx = p[:, 0][None, :] + r * self.taps[:, 0, 0:1]  # (5, J)
+        ty = p[:, 1][None, :] + r * self.taps[:, 0, 1:2]
+        Wf = torch.as_tensor(image.shape[1]).to(torch.float32)
+        Hf = torch.as_tensor(image.shape[0]).to(torch.float32)
+        inside = (tx >= 0) & (ty >= 0) & (tx <= Wf - 1) & (ty <= Hf - 1)
+        txc = torch.minimum(torch.clamp_min(tx, 0.0), Wf - 1)
+        tyc = torch.minimum(torch.clamp_min(ty, 0.0), Hf - 1)
+        x0 = torch.minimum(torch.floor(txc), torch.clamp_min(Wf - 2, 0.0))
+        y0 = torch.minimum(torch.floor(tyc), torch.clamp_min(Hf - 2, 0.0))
+        fx, fy = txc - x0, tyc - y0
+        x1 = torch.minimum(x0 + 1, Wf - 1)
+        y1 = torch.minimum(y0 + 1, Hf - 1)
+        r0, r1 = y0 * Wf, y1 * Wf
+        idx = torch.stack([r0 + x0, r0 + x1, r1 + x0, r1 + x1]).to(torch.int64)  # (4, 5, J)
+        # flat uint8 indices per channel (C, 4, 5, J): keeps every broadcast on leading axes (fast in onnxruntime)
+        chan = torch.arange(C, dtype=torch.int64).reshape(-1, 1, 1, 1)
+        vals = image.reshape(-1)[idx[None] * C + chan].to(torch.float32)  # (C, 4, 5, J)
         if self.gamma != 1.0:
             vals = (vals * (1.0 / 255.0)) ** self.gamma
-            scale = 1.0
+            scale = 1.0 / 5.0
         else:
-            scale = 1.0 / 255.0
-        fx, fy = fr[:, 0:1], fr[:, 1:2]
-        w = torch.cat([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], dim=-1) * scale  # (5J, 4)
-        v = (w[:, None, :] @ vals)[:, 0, :]  # (5J, C)
-        v = v.reshape(5, J, C).mean(0)
-        ok = inside.reshape(5, J).all(0)
+            scale = 1.0 / (255.0 * 5.0)
+        gx, gy = 1 - fx, 1 - fy
+        w = torch.stack([gx * gy, fx * gy, gx * fy, fx * fy]) * scale  # (4, 5, J), includes the tap mean
+        v = (vals * w).sum((1, 2)).T  # (J, C)
+        ok = inside.all(0)
         return v, ok
 
     # ------------------------------------------------------------------ solving
