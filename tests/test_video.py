@@ -1,0 +1,182 @@
+"""`facelight run`: outputs on a short clip of the bundled recording, the overlay on the face, frames without a
+face, input errors (named, no traceback), atomic outputs. Needs nothing from ../shared."""
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from facelight_torch.recording import DEMO_DIR
+
+FRAMES = 20
+
+
+def _write_video(path: Path, frames: list[np.ndarray], fps: int = 30) -> Path:
+    from facelight_torch.video import VideoWriter
+
+    with VideoWriter(path, frames[0].shape[1], frames[0].shape[0], fps) as w:
+        for f in frames:
+            w.write(f)
+    return path
+
+
+def _decode(path: Path, n: int | None = None) -> list[np.ndarray]:
+    import av
+
+    out = []
+    with av.open(str(path)) as c:
+        for i, f in enumerate(c.decode(video=0)):
+            if n is not None and i >= n:
+                break
+            out.append(f.to_ndarray(format="bgr24"))
+    return out
+
+
+@pytest.fixture(scope="module")
+def demo_run(tmp_path_factory):
+    from facelight_torch.video import run_video
+
+    out = tmp_path_factory.mktemp("run")
+    s = run_video(DEMO_DIR / "demo.mp4", out, object_name="nose", max_frames=FRAMES, gamma=2.2, progress=False)
+    return out, s
+
+
+def _finite(x) -> bool:
+    if isinstance(x, dict):
+        return all(_finite(v) for v in x.values())
+    if isinstance(x, list):
+        return all(_finite(v) for v in x)
+    if isinstance(x, float):
+        return math.isfinite(x)
+    return True
+
+
+def test_outputs_and_fields(demo_run) -> None:
+    out, s = demo_run
+    for name in ("augmented.mp4", "lighting.jsonl", "summary.json"):
+        assert (out / name).is_file() and (out / name).stat().st_size > 0
+    assert not list(out.glob(".*tmp*"))  # no temporary files left
+    rows = [json.loads(x) for x in (out / "lighting.jsonl").read_text().splitlines()]
+    assert [r["frame"] for r in rows] == list(range(FRAMES))
+    assert all(r["face"] for r in rows)
+    for r in rows:
+        assert {"frame", "t", "face", "sh", "direction", "intensity", "confidence", "pose"} <= set(r)
+        assert np.asarray(r["sh"]).shape == (3, 9)
+        assert abs(np.linalg.norm(r["direction"]) - 1) < 1e-4
+        assert np.asarray(r["pose"]["rotation"]).shape == (3, 3) and len(r["pose"]["translation"]) == 3
+        assert _finite(r)
+    assert rows[1]["t"] == pytest.approx(1 / 30, abs=1e-3)
+    summ = json.loads((out / "summary.json").read_text())
+    assert summ["frames"] == FRAMES and summ["frames_with_face"] == FRAMES
+    assert set(summ["stage_ms"]) >= {"decode", "track", "estimate", "filter", "render", "encode"}
+    assert summ["fps"] > 0 and "libx264" in summ["encoder"] and summ["model_path"]
+    assert _finite(summ)
+    assert len(_decode(out / "augmented.mp4")) == FRAMES
+
+
+def test_light_direction_is_close_to_truth(demo_run) -> None:
+    from facelight_torch.recording import load_ground_truth
+    from facelight_torch.temporal import angle_deg
+
+    out, _ = demo_run
+    gt = load_ground_truth()
+    rows = [json.loads(x) for x in (out / "lighting.jsonl").read_text().splitlines()]
+    err = [float(angle_deg(np.asarray(r["direction"]), np.asarray(gt[r["frame"]]["light_direction"]))) for r in rows]
+    assert np.mean(err) < 20.0
+
+
+def test_overlay_drawn_on_the_face(demo_run) -> None:
+    """The object changes pixels inside the face box, nothing outside it but the light inset."""
+    out, _ = demo_run
+    src = _decode(DEMO_DIR / "demo.mp4", FRAMES)
+    aug = _decode(out / "augmented.mp4", FRAMES)
+    rows = [json.loads(x) for x in (out / "lighting.jsonl").read_text().splitlines()]
+    i = FRAMES // 2
+    diff = np.abs(aug[i].astype(int) - src[i].astype(int)).max(axis=2)
+    # face box from the tracked pose: the head origin +- 100 mm projected with f = 640
+    t = np.asarray(rows[i]["pose"]["translation"])
+    u, v = 320 + 640 * t[0] / -t[2], 240 - 640 * t[1] / -t[2]
+    r = 640 * 100 / -t[2]
+    box = np.zeros_like(diff, bool)
+    box[int(v - r):int(v + r), int(u - r):int(u + r)] = True
+    inset = np.zeros_like(diff, bool)
+    inset[:70, 640 - 170:] = True
+    assert (diff[box] > 40).sum() > 300  # the red ball
+    outside = ~box & ~inset
+    assert (diff[outside] > 40).sum() < 50  # only coding noise elsewhere
+    assert (diff[inset] > 40).sum() > 1000  # the inset is drawn
+
+
+@pytest.mark.parametrize("kind", ["black", "noise"])
+def test_frames_without_a_face(tmp_path, kind: str) -> None:
+    from facelight_torch.cli import main
+
+    rng = np.random.default_rng(0)
+    frames = [np.zeros((240, 320, 3), np.uint8) if kind == "black" else
+              rng.integers(0, 256, (240, 320, 3), dtype=np.uint8) for _ in range(6)]
+    src = _write_video(tmp_path / f"{kind}.mp4", frames)
+    assert main(["run", str(src), "--out", str(tmp_path / "out"), "--quiet"]) == 0
+    rows = [json.loads(x) for x in (tmp_path / "out" / "lighting.jsonl").read_text().splitlines()]
+    assert len(rows) == 6
+    for r in rows:
+        assert r["face"] is False and r["sh"] is None and r["direction"] is None and r["pose"] is None
+    s = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert s["frames_with_face"] == 0 and (tmp_path / "out" / "augmented.mp4").is_file()
+
+
+def test_bad_inputs_named_without_traceback(tmp_path, capsys) -> None:
+    from facelight_torch.cli import main
+
+    empty = tmp_path / "empty.mp4"
+    empty.write_bytes(b"")
+    text = tmp_path / "notes.mp4"
+    text.write_text("this is not a video\n" * 20)
+    nothing = tmp_path / "nothing"
+    nothing.mkdir()
+    cases = [(tmp_path / "missing.mp4", "missing.mp4"), (empty, "empty"), (text, "notes.mp4"),
+             (nothing, "no images")]
+    for path, needle in cases:
+        assert main(["run", str(path), "--out", str(tmp_path / "o"), "--quiet"]) == 2
+        err = capsys.readouterr().err
+        assert needle in err and "Traceback" not in err, err
+    assert main(["run", "--camera", "9", "--out", str(tmp_path / "o"), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "camera 9" in err and "Traceback" not in err
+
+
+def test_failed_run_keeps_earlier_outputs(tmp_path, capsys) -> None:
+    """A folder whose third image is corrupt fails mid-run: the earlier summary.json survives, no temp files."""
+    import cv2
+
+    from facelight_torch.cli import main
+
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "summary.json").write_text('{"earlier": true}\n')
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    src = _decode(DEMO_DIR / "demo.mp4", 3)
+    for i, f in enumerate(src):
+        cv2.imwrite(str(folder / f"{i:03d}.png"), f)
+    (folder / "002.png").write_bytes(b"broken")
+    assert main(["run", str(folder), "--out", str(out), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "002.png" in err and "Traceback" not in err
+    assert json.loads((out / "summary.json").read_text()) == {"earlier": True}
+    assert sorted(p.name for p in out.iterdir()) == ["summary.json"]
+    # the same folder without the broken image runs (folder input, --no-video)
+    (folder / "002.png").unlink()
+    assert main(["run", str(folder), "--out", str(out), "--quiet", "--no-video"]) == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert s["frames"] == 2 and s["encoder"] is None and not (out / "augmented.mp4").exists()
+
+
+def test_gamma_lut() -> None:
+    from facelight_torch.video import gamma_lut
+
+    assert gamma_lut(1.0, 1.0) is None
+    lut = gamma_lut(2.2, 1.0)
+    assert lut[0] == 0 and lut[255] == 255 and lut[128] == round(255 * (128 / 255) ** 2.2)
