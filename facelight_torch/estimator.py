@@ -472,8 +472,7 @@ class LightEstimator:
             if d1 is None:
                 a = np.maximum(B[0] / max(G[0, 0], 1e-300), 0.0)
                 return self.e0[:, None] * a[None]
-            y1 = E_lum - E_lum[0] * self.e0
-            y1 = y1 / max(np.linalg.norm(y1[1:4]) / _C1, 1e-300)  # Y(d1) (the luminance light's lobe)
+            y1 = sh_basis_np(d1, self.degree)  # the luminance light's direction, own amplitudes per channel
             Gy = G @ y1
             _, _, a, sc = self._solve2(G[0, 0], np.full(C, Gy[0]), np.full(C, y1 @ Gy), B[0], y1 @ B)
             return self.e0[:, None] * a[None] + y1[:, None] * sc[None]
@@ -482,7 +481,7 @@ class LightEstimator:
 
         parts = [self.e0]
         if model == "double":
-            parts.append(E_lum - E_lum[0] * self.e0)
+            parts.append(E_lum)  # per channel: the luminance light's shape plus extra ambient, both >= 0
         Bp = np.stack(parts, 1)
         M = Bp.T @ G @ Bp
         w, V = np.linalg.eigh(M)
