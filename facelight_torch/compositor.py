@@ -23,7 +23,8 @@ and the camera intrinsics change and the asset's vertex buffer is refreshed in p
 (no GL allocation; the read-back buffer is reused).
 
 Measured (``python -m facelight_torch.compositor --bench``, 640 x 480, 2 shared cores, llvmpipe): see
-:func:`_bench`; before the region-of-interest path 13-23 ms per frame.
+:func:`_bench`; median ms per frame nose 3.5, glasses 5.5, cap 7.9 (before the region-of-interest path
+13.4 / 15.0 / 17.0; GL render + read-back still dominates: pyrender's per-draw Python overhead and llvmpipe).
 
 Fresh machines: :func:`load_asset` returns the asset from :mod:`facelight_torch.assets` when the SFM is
 installed, else the copy baked into ``facelight_torch/data/demo/assets.npz`` (geometry, albedo and PRT made by

@@ -15,9 +15,11 @@ one-euro filter on its *scale*:
 * The state is dropped after ``reset_after_s`` seconds without a usable estimate (a cut, the user left);
   the next usable frame then starts it afresh (no lag from a stale light).
 
-Figures (``python -m facelight_torch.temporal --measure``, fixed synthetic sequences, 30 fps, per-frame
-direction noise ~4 deg like the estimator on the demo recording; see :func:`measure`): static-light flicker
-raw ~4.2 deg RMS -> ~0.8 deg filtered; a 60 deg step is followed to within 10 deg in ~5 frames.
+Figures (``python -m facelight_torch.temporal --measure``, fixed synthetic sequences, 30 fps, 4 deg RMS raw
+direction noise, see :func:`measure`): static-light flicker raw 3.88 -> 0.77 deg RMS; a 60 deg step is followed
+to within 10 deg after 1 frame; a 15 deg/s sweep: mean error raw 3.55, filtered 2.64 deg. On the bundled demo
+recording (``facelight demo``): static segment 1.90 -> 1.47 deg RMS about the mean (mostly the start-up
+transient and the estimator's pose-dependent bias while the head turns), 1.14 -> 0.24 deg RMS frame to frame.
 
 Example:
     >>> f = LightFilter()

@@ -29,8 +29,10 @@ interrupted run leaves earlier outputs untouched):
   frame). A face whose estimate is unusable (too dark...) reports the held filtered light with ``held: true``
   (or nulls if there was none yet).
 * ``summary.json``: ``frames``, ``frames_with_face``, ``frames_with_light``, ``fps`` (end to end: frames / loop
-  wall time, after start-up), ``stage_ms`` (mean per frame: decode, track, estimate, filter, render, encode,
-  other), ``stage_ms_median``, ``startup_s``, ``model``, ``model_path``, ``encoder``, ``input``, ``object``,
+  wall time, after start-up), ``stage_ms`` (mean per frame on the main thread: decode, track, estimate,
+  filter, render, encode = handing the frame to the encoder thread + the final flush, other = JSON lines),
+  ``encode_thread_ms`` (the encoder thread's own mean time per frame, overlapping the next frames),
+  ``stage_ms_median``, ``startup_s``, ``model``, ``model_path``, ``encoder``, ``input``, ``object``,
   ``width``, ``height``, ``focal_px``, ``gamma``, ``no_face_policy``.
 
 No NaN or infinity is written (JSON with ``allow_nan=False``; a non-finite light is treated as no light).
@@ -227,7 +229,9 @@ def open_source(input_path: str | os.PathLike | None, camera: int | None = None,
 class VideoWriter:
     """MP4 writer: PyAV ``libx264`` yuv420p, else PyAV ``mpeg4``, else OpenCV ``mp4v``; ``encoder`` says which.
 
-    Odd frame sizes are padded by one pixel (yuv420p needs even sizes).
+    Odd frame sizes are padded by one pixel (yuv420p needs even sizes). With ``threaded=True`` the frames are
+    encoded on a background thread (the caller hands the array over and must not modify it afterwards; at most
+    ``queue_size`` frames wait); ``busy_ms`` sums the encoder's own time, errors surface on ``write``/``close``.
 
     Example:
         >>> with VideoWriter("out.mp4", 640, 480, 30) as w:
@@ -235,7 +239,8 @@ class VideoWriter:
     """
 
     def __init__(self, path: str | os.PathLike, width: int, height: int, fps: float, crf: int = 23,
-                 preset: str = "veryfast", codecs: tuple[str, ...] = ("libx264", "mpeg4", "opencv")) -> None:
+                 preset: str = "ultrafast", codecs: tuple[str, ...] = ("libx264", "mpeg4", "opencv"),
+                 threaded: bool = False, queue_size: int = 4) -> None:
         self.path = str(path)
         self.width, self.height = int(width), int(height)
         self.w2, self.h2 = self.width + self.width % 2, self.height + self.height % 2
@@ -276,9 +281,43 @@ class VideoWriter:
             raise FacelightError(f"{self.path}: no video encoder available ({'; '.join(errors)})")
         self._pad = None if (self.w2, self.h2) == (self.width, self.height) else np.zeros((self.h2, self.w2, 3),
                                                                                           np.uint8)
+        self.busy_ms = 0.0
+        self._error: BaseException | None = None
+        self._queue = self._thread = None
+        if threaded:
+            import queue
+            import threading
+
+            self._queue = queue.Queue(maxsize=max(1, int(queue_size)))
+            self._thread = threading.Thread(target=self._worker, name="facelight-encoder", daemon=True)
+            self._thread.start()
+
+    def _worker(self) -> None:
+        while True:
+            img = self._queue.get()
+            if img is None:
+                return
+            if self._error is None:
+                try:
+                    self._encode(img)
+                except BaseException as e:  # noqa: BLE001 - reported on the caller's thread
+                    self._error = e
+
+    def _raise(self) -> None:
+        if self._error is not None:
+            e, self._error = self._error, None
+            raise FacelightError(f"{self.path}: encoding failed ({str(e)[:200]})") from None
 
     def write(self, frame_bgr: np.ndarray) -> None:
-        """Encode one (H, W, 3) uint8 BGR frame."""
+        """Encode one (H, W, 3) uint8 BGR frame (queued when threaded)."""
+        self._raise()
+        if self._queue is not None:
+            self._queue.put(frame_bgr)
+            return
+        self._encode(frame_bgr)
+
+    def _encode(self, frame_bgr: np.ndarray) -> None:
+        t0 = time.perf_counter()
         img = frame_bgr
         if self._pad is not None:
             self._pad[: self.height, : self.width] = img
@@ -287,15 +326,21 @@ class VideoWriter:
             img = self._pad
         if self._cv is not None:
             self._cv.write(img)
-            return
-        import av
+        else:
+            import av
 
-        fr = av.VideoFrame.from_ndarray(img, format="bgr24")
-        for pkt in self._stream.encode(fr):
-            self._container.mux(pkt)
+            fr = av.VideoFrame.from_ndarray(img, format="bgr24")
+            for pkt in self._stream.encode(fr):
+                self._container.mux(pkt)
+        self.busy_ms += 1e3 * (time.perf_counter() - t0)
 
     def close(self) -> None:
-        """Flush and close the file."""
+        """Wait for queued frames, flush and close the file."""
+        if self._thread is not None:
+            self._queue.put(None)
+            self._thread.join()
+            self._thread = None
+        self._raise()
         if self._cv is not None:
             self._cv.release()
             self._cv = None
@@ -463,7 +508,7 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
             writer = None
             if video:
                 p_mp4 = stack.enter_context(atomic_path(out / "augmented.mp4"))
-                writer = VideoWriter(p_mp4, W, H, src.fps)
+                writer = VideoWriter(p_mp4, W, H, src.fps, threaded=True)
                 stack.callback(writer.close)
             jf = stack.enter_context(open(p_json, "w", encoding="utf-8"))
             t_loop = time.perf_counter()
@@ -547,6 +592,7 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
                 "gamma": _r(g_cam), "model_gamma": _r(g_model),
                 "object": object_name if video else None, "video": bool(video),
                 "encoder": writer.encoder if writer is not None else None,
+                "encode_thread_ms": _r(writer.busy_ms / max(n, 1)) if writer is not None else 0.0,
                 "no_face_policy": NO_FACE_POLICY,
                 "outputs": ["augmented.mp4", "lighting.jsonl", "summary.json"] if video
                 else ["lighting.jsonl", "summary.json"],
