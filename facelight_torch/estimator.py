@@ -170,6 +170,7 @@ class LightEstimator:
         self._G_full = T.T @ T
         self._YG_full = self.Ydirs @ self._G_full
         self._yGy_full = np.einsum("dk,dk->d", self._YG_full, self.Ydirs)
+        self._YG0_full = np.ascontiguousarray(self._YG_full[:, 0])
         self._lam_ref = self._info(self._G_full)
         self._linear_cache: dict = {}
         self._Tt = np.ascontiguousarray(T.T)
@@ -197,25 +198,36 @@ class LightEstimator:
         YG = self.Ydirs @ G
         return YG, np.einsum("dk,dk->d", YG, self.Ydirs)
 
-    def _fit_single(self, G: np.ndarray, b: np.ndarray, full: bool) -> tuple[np.ndarray, float]:
-        """Ambient + one directional light, both >= 0. Returns (E, objective without c)."""
-        YG, yGy = self._grid_terms(G, full)
-        g00, b0 = G[0, 0], b[0]
-        g0y = YG[:, 0]
-        yb = self.Ydirs @ b
-        _, f, a, s = self._solve2(g00, g0y, yGy, b0, yb)
-        best = int(np.argmin(f))
-        if s[best] > 0:
-            idx = self.fine_nb[best]
-            Yc = self.Yfine[idx]
-            YGc = Yc @ G
-            _, fc, ac, sc = self._solve2(g00, YGc[:, 0], np.einsum("dk,dk->d", YGc, Yc), b0, Yc @ b)
-            i = int(np.argmin(fc))
-            if fc[i] < f[best]:
-                E = ac[i] * self.e0 + sc[i] * Yc[i]
-                return E, float(fc[i])
-        E = a[best] * self.e0 + s[best] * self.Ydirs[best]
-        return E, float(f[best])
+    def _fit_single(self, G: np.ndarray, b: np.ndarray, full) -> tuple[np.ndarray, float]:
+        """Ambient + one directional light, both >= 0 (compiled grid search). Returns (E, objective without c)."""
+        from facelight_torch import kernels
+
+        exact_coarse = full is True or full is False
+        b_coarse, g00_coarse = b, float(G[0, 0])
+        if full is True:
+            YG0, yGy = self._YG0_full, self._yGy_full
+        elif full is not False:
+            # nearly all (<= J/8 missing) positions valid: the coarse search uses the cached full metric with the
+            # missing rows imputed from a regularised linear fit (one EM step), to find the basin; the fine search
+            # around it uses the exact (downdated) metric G
+            Tb = full
+            E0 = np.linalg.solve(G + 1e-3 * np.trace(G) / self.K * np.diag(self.ridge_diag), b)
+            b_coarse = b + Tb.T @ (Tb @ E0)
+            YG0, yGy, g00_coarse = self._YG0_full, self._yGy_full, float(self._G_full[0, 0])
+        else:
+            YG = self.Ydirs @ G
+            YG0, yGy = np.ascontiguousarray(YG[:, 0]), np.einsum("dk,dk->d", YG, self.Ydirs)
+        G = np.ascontiguousarray(G)
+        b = np.ascontiguousarray(b, dtype=np.float64)
+        best, f, a, s = kernels.grid_single(self.Ydirs, YG0, yGy, np.ascontiguousarray(b_coarse), g00_coarse)
+        y = self.Ydirs[best]
+        if not exact_coarse:  # re-score the coarse winner in the exact metric
+            f, a, s = kernels.fine_single(self.Ydirs, np.array([best]), G, b)[1:]
+        if s > 0 or not exact_coarse:
+            n, fc, ac, sc = kernels.fine_single(self.Yfine, self.fine_nb[best], G, b)
+            if fc < f:
+                f, a, s, y = fc, ac, sc, self.Yfine[n]
+        return a * self.e0 + s * y, float(f)
 
     @staticmethod
     def _solve2(g00, g0y, yy, b0, yb):

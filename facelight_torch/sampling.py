@@ -93,61 +93,53 @@ def sample_footprint(image: np.ndarray, points: np.ndarray, radius: float) -> np
     return v.mean(axis=0)
 
 
-def sample_image(image: np.ndarray, points: np.ndarray, radius: float, gamma: float = 1.0) -> np.ndarray:
-    """The per-frame sampler: footprint means straight from a uint8 frame, converting only the face's box.
+def sample_image(image: np.ndarray, points: np.ndarray, radius: float, gamma: float = 1.0,
+                 out: np.ndarray | None = None) -> np.ndarray:
+    """The per-frame sampler: footprint means straight from a uint8 frame (compiled, exact bilinear).
 
     Args:
         image: uint8 (H, W) grey or (H, W, 3) BGR.
         points: (J, 2) pixel x, y.
         radius: footprint radius in pixels (see :func:`footprint_radius`).
-        gamma: camera gamma; values are ``(v / 255) ** gamma``.
+        gamma: camera gamma; values are ``(v / 255) ** gamma`` (applied before interpolation, by a table).
+        out: optional (J, C) float32 buffer to reuse.
 
     Returns:
         (J,) or (J, 3) float32 (channels in the image's order); NaN where a tap is outside or non-finite.
-        Uses ``cv2.remap`` (bilinear with 1/32-pixel sub-pixel steps), which matches :func:`sample_footprint`
-        to about 1e-3 of the local contrast.
+        Same values as :func:`sample_footprint` on ``image / 255``.
     """
-    import cv2
+    from facelight_torch.kernels import sample_u8
 
     if not isinstance(image, np.ndarray) or image.dtype != np.uint8:
         raise TypeError(f"image must be a uint8 numpy array, got {getattr(image, 'dtype', type(image).__name__)}")
-    if image.ndim == 3 and image.shape[2] == 1:
-        image = image[:, :, 0]
-    if image.ndim not in (2, 3) or (image.ndim == 3 and image.shape[2] != 3):
+    if image.ndim == 2:
+        img3 = image[:, :, None]
+    elif image.ndim == 3 and image.shape[2] in (1, 3):
+        img3 = image
+    else:
         raise ValueError(f"image must be (H, W) or (H, W, 3), got {image.shape}")
     pts = np.asarray(points, np.float64)
     if pts.ndim != 2 or pts.shape[1] != 2:
         raise ValueError(f"points must be (J, 2), got {pts.shape}")
-    H, W = image.shape[:2]
+    C = img3.shape[2]
     J = pts.shape[0]
-    r = radius if radius > 0 else 0.0
-    # separate x and y rows (5, J): numpy is slow on broadcasts whose last axis has length 2
-    tx = pts[:, 0][None, :] + (r * FOOTPRINT[:, 0])[:, None]
-    ty = pts[:, 1][None, :] + (r * FOOTPRINT[:, 1])[:, None]
-    with np.errstate(invalid="ignore"):
-        ok = ((tx >= 0) & (ty >= 0) & (tx <= W - 1) & (ty <= H - 1)).all(0)
-    shape = (J,) if image.ndim == 2 else (J, 3)
-    n_ok = int(ok.sum())
-    if n_ok == 0:
-        return np.full(shape, np.nan, np.float32)
-    if n_ok < J:
-        tx = np.where(ok[None], tx, pts[ok, 0][0])
-        ty = np.where(ok[None], ty, pts[ok, 1][0])
-    x0 = int(tx.min())
-    y0 = int(ty.min())
-    x1 = min(int(tx.max()) + 2, W - 1)
-    y1 = min(int(ty.max()) + 2, H - 1)
-    crop = image[y0:y1 + 1, x0:x1 + 1].astype(np.float32)
-    crop *= 1.0 / 255.0
-    if gamma != 1.0:
-        np.power(crop, gamma, out=crop)
-    mx = (tx - x0).astype(np.float32)
-    my = (ty - y0).astype(np.float32)
-    v = cv2.remap(crop, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    out = v.mean(axis=0)
-    if not ok.all():
-        out[~ok] = np.nan
-    return out.astype(np.float32, copy=False)
+    if out is None or out.shape != (J, C) or out.dtype != np.float32:
+        out = np.empty((J, C), np.float32)
+    sample_u8(img3, _lut(float(gamma)), np.ascontiguousarray(pts[:, 0]), np.ascontiguousarray(pts[:, 1]),
+              float(radius) if radius > 0 else 0.0, out)
+    return out[:, 0] if C == 1 else out
+
+
+_LUTS: dict[float, np.ndarray] = {}
+
+
+def _lut(gamma: float) -> np.ndarray:
+    t = _LUTS.get(gamma)
+    if t is None:
+        from facelight_torch.kernels import gamma_lut
+
+        t = _LUTS[gamma] = gamma_lut(gamma)
+    return t
 
 
 def sample_bilinear_torch(image: Tensor, points: Tensor) -> tuple[Tensor, Tensor]:
