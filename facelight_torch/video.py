@@ -40,7 +40,9 @@ No NaN or infinity is written (JSON with ``allow_nan=False``; a non-finite light
 Camera response: the estimator works on linear intensities. ``--gamma G`` says the input is
 ``display = linear ** (1 / G)`` (webcams ~2.2); frames are then re-encoded to the model's own gamma with a
 256-entry lookup table before estimation (works for ``.npz`` and ``.onnx`` models alike), and the objects'
-shading is encoded with ``1 / G``. Default: the model's gamma (Yale B models: 1, a linear camera).
+shading is encoded with ``1 / G``. The command's default is 2.2 (webcams and ordinary video files are
+sRGB-like; the bundled models were fitted on linear Yale B photographs, and without the conversion the demo's
+error doubles: 18.6 vs 7.9 deg); ``run_video(gamma=None)`` uses the model's own gamma.
 
 Example:
     $ facelight run clip.mp4 --out runs/clip --object glasses
@@ -626,7 +628,9 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--camera", type=int, help="read from camera N instead of INPUT")
     parser.add_argument("--max-frames", type=int, help="stop after N frames")
     parser.add_argument("--no-video", action="store_true", help="write only lighting.jsonl and summary.json")
-    parser.add_argument("--gamma", type=float, help="camera response gamma of the input (default: the model's)")
+    parser.add_argument("--gamma", type=float, default=2.2,
+                        help="camera response gamma of the input (default 2.2: webcams and video files are "
+                             "sRGB-like; 1 for a linear camera)")
     parser.add_argument("--focal", type=float, help="focal length in pixels (default: max(W, H))")
     parser.add_argument("--fps", type=float, default=30.0, help="frame rate of an image folder")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
