@@ -1,7 +1,7 @@
 # Ablations of the sim-to-real report (python -m facelight_torch.train.sim2real --out reports).
 # Every ablation re-renders a small set = render_base + render + the ablation's render overrides (same seed),
 # and re-fits it with configs/synthetic-only.yaml's training settings + train + the ablation's train overrides.
-render_base: configs/synthetic-train.yaml
+render_base: configs/synthetic-train-specular.yaml   # the default renderer (GGX specular on)
 render:
   seed: 200                 # new identities and scenes, disjoint from the 6000-image training set's seed
   num_images: 1500

@@ -143,3 +143,31 @@ def test_synthetic_config_errors(tmp_path):
     p.write_text("data: {source: synthetic, synthetic_dir: /nonexistent, synthetic_landmarks: exact}\n")
     with pytest.raises(ConfigError, match="synthetic_landmarks"):
         load_config(TrainConfig, p)
+
+
+def test_fit_tolerates_noise_free_black_renders():
+    """A noise-free render lit from the side is exactly 0 at most positions (median 0): the noise calibration
+    skips it instead of dividing by zero."""
+    import torch
+
+    from facelight_torch.positions import SamplePositions
+    from facelight_torch.sh import sh_basis
+    from facelight_torch.train.fit import FitOptions, fit_model
+
+    rng = np.random.default_rng(2)
+    J, N = 40, 120
+    normals = rng.normal(size=(J, 3))
+    normals[:, 2] = np.abs(normals[:, 2]) + 0.5
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    dirs = rng.normal(size=(N, 3))
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    I = np.clip(dirs @ normals.T, 0, None) / np.pi + 0.05
+    I[:10, :25] = 0.0  # grazing light, no ambient, no noise: most positions exactly black
+    I[:10, 25:] = 0.5
+    Y = sh_basis(torch.from_numpy(dirs), 2).numpy()
+    Y[:, 0] += 0.05 * np.sqrt(4 * np.pi) / np.pi
+    pos = SamplePositions(np.tile([0, 1, 2], (J, 1)), np.full((J, 3), 1 / 3), rng.uniform(-1, 1, (J, 2)))
+    obs = Observations(I, Y, np.array([f"id{i // 4}" for i in range(N)]), np.zeros(N, bool), dirs,
+                       [str(i) for i in range(N)], np.ones(N))
+    m = fit_model(obs, pos, FitOptions(num_points=30, degree=2))
+    assert np.isfinite(m.settings.noise_sigma) and m.settings.noise_sigma > 0

@@ -202,7 +202,10 @@ def fit_model(obs: Observations, positions: SamplePositions, opts: FitOptions,
             v = np.isfinite(Ik[i])
             if v.sum() < K:
                 continue
-            y = Ik[i, v] / np.median(Ik[i, v])
+            med = np.median(Ik[i, v])
+            if not med > 1e-6:  # mostly black face (noise-free render lit from behind): no scale to normalise by
+                continue
+            y = Ik[i, v] / med
             p = pred[i, v]
             s = (p @ y) / max(p @ p, 1e-12)  # best scale: the image's unknown albedo/exposure
             rms.append(math.sqrt(np.mean((s * p - y) ** 2)))

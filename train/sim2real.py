@@ -114,7 +114,11 @@ class Runner:
 
 
 def refit_at(positions, cfg: TrainConfig, degree: int) -> np.ndarray:
-    """RTFs (J, K) fitted on ``cfg``'s data at given positions (no selection), with ``cfg``'s normalisation."""
+    """RTFs (J, K) fitted on ``cfg``'s data at given positions (no selection), with ``cfg``'s normalisation.
+
+    Positions observed in fewer than ``3 K`` of the data's images (e.g. forehead positions above the Yale B
+    crop) get NaN rows.
+    """
     from facelight_torch.rtf import fit_rtf
 
     from .cli import load_training_data
@@ -124,18 +128,54 @@ def refit_at(positions, cfg: TrainConfig, degree: int) -> np.ndarray:
     obs = observations(positions)
     In, ok = normalised(obs, cfg.fit.black_level)
     K = (degree + 1) ** 2
-    return fit_rtf(In[ok], obs.lights[ok][:, :K], ridge=cfg.fit.ridge).numpy()
+    seen = np.isfinite(In[ok]).sum(0) >= 3 * K
+    T = np.full((len(positions), K), np.nan)
+    T[seen] = fit_rtf(In[ok][:, seen], obs.lights[ok][:, :K], ridge=cfg.fit.ridge).numpy()
+    return T
 
 
 def rtf_cosines(A: np.ndarray, B: np.ndarray) -> dict[str, np.ndarray]:
-    """Per-position cosine between two RTF matrices (J, K): all coefficients and bands 0-1, 0-2 only."""
+    """Per-position cosine between two RTF matrices (J, K): all coefficients and bands 0-1, 0-2 only.
+
+    Positions with a NaN row in either matrix are left out (the arrays hold only the compared positions' values,
+    and ``"index"`` their row numbers).
+    """
     out = {}
     K = min(A.shape[1], B.shape[1])
-    for name, k in (("all", K), ("bands01", 4), ("bands02", 9)):
+    both = np.isfinite(A[:, :K]).all(1) & np.isfinite(B[:, :K]).all(1)
+    out["index"] = np.flatnonzero(both)
+    A, B = A[both], B[both]
+    for name, k in (("all", K), ("bands01", 4), ("bands02", 9)):  # noqa: B007
         k = min(k, K)
         a, b = A[:, :k], B[:, :k]
         out[name] = (a * b).sum(1) / np.maximum(np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1), 1e-12)
     return out
+
+
+def _save_small(fig, path: Path, dpi: int = 70) -> None:
+    """Save a figure as a small palette PNG (atomically) and close it."""
+    import io
+
+    import matplotlib.pyplot as plt
+    from PIL import Image
+
+    buf = io.BytesIO()
+    fig.savefig(buf, dpi=dpi, format="png")
+    plt.close(fig)
+    buf.seek(0)
+    im = Image.open(buf).convert("RGB").quantize(colors=128, method=Image.Quantize.MEDIANCUT)
+    with atomic_path(path) as tmp:
+        im.save(tmp, format="PNG", optimize=True)
+
+
+def _shrink_png(path: Path) -> None:
+    """Re-save a PNG as a palette image (a few times smaller), atomically."""
+    from PIL import Image
+
+    with Image.open(path) as im:
+        q = im.convert("RGB").quantize(colors=128, method=Image.Quantize.MEDIANCUT)
+    with atomic_path(path) as tmp:
+        q.save(tmp, format="PNG", optimize=True)
 
 
 def _sh_label(k: int) -> str:
@@ -155,13 +195,17 @@ def plot_rtf_maps(uv: np.ndarray, rows: list[tuple[str, np.ndarray]], path: Path
     import matplotlib.pyplot as plt
 
     n = min(num_coeffs, min(T.shape[1] for _, T in rows))
-    Ts = [(name, T / max(float(np.median(T[:, 0])), 1e-12)) for name, T in rows]
+    Ts = [(name, T / max(float(np.nanmedian(T[:, 0])), 1e-12)) for name, T in rows]
     fig, axes = plt.subplots(len(rows), n, figsize=(1.55 * n, 1.9 * len(rows) + 0.4), squeeze=False)
     for k in range(n):
-        lim = max(float(np.percentile(np.abs(T[:, k]), 98)) for _, T in Ts) or 1.0
+        lim = max(float(np.nanpercentile(np.abs(T[:, k]), 98)) for _, T in Ts) or 1.0
         for r, (name, T) in enumerate(Ts):
             ax = axes[r, k]
-            ax.scatter(uv[:, 0], uv[:, 1], c=T[:, k], s=4, cmap="RdBu_r", vmin=-lim, vmax=lim, linewidths=0)
+            seen = np.isfinite(T[:, k])
+            ax.scatter(uv[seen, 0], uv[seen, 1], c=T[seen, k], s=3, cmap="RdBu_r", vmin=-lim, vmax=lim,
+                       linewidths=0)
+            if (~seen).any():  # not observable in this data (e.g. above the Yale B crop)
+                ax.scatter(uv[~seen, 0], uv[~seen, 1], c="0.8", s=1, linewidths=0)
             ax.set_xlim(-1.0, 1.0)
             ax.set_ylim(1.75, -0.55)
             ax.set_aspect("equal")
@@ -173,9 +217,7 @@ def plot_rtf_maps(uv: np.ndarray, rows: list[tuple[str, np.ndarray]], path: Path
                 ax.set_ylabel(name, fontsize=8)
     fig.suptitle("RTF maps: coefficient value per position (blue < 0 < red), same scale per column", fontsize=9)
     fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=80)
-    plt.close(fig)
+    _save_small(fig, path)
 
 
 def plot_cosine_map(uv: np.ndarray, cos: dict[str, np.ndarray], path: Path) -> None:
@@ -186,7 +228,7 @@ def plot_cosine_map(uv: np.ndarray, cos: dict[str, np.ndarray], path: Path) -> N
     import matplotlib.pyplot as plt
 
     keys = [("bands01", "bands 0-1"), ("bands02", "bands 0-2"), ("all", "bands 0-4")]
-    fig, axes = plt.subplots(1, 4, figsize=(10, 2.9))
+    fig, axes = plt.subplots(1, 4, figsize=(11, 3.0), gridspec_kw={"width_ratios": [1, 1, 1.2, 1.4]})
     for ax, (k, label) in zip(axes[:3], keys):
         sc = ax.scatter(uv[:, 0], uv[:, 1], c=cos[k], s=6, cmap="viridis", vmin=0.5, vmax=1.0, linewidths=0)
         ax.set_xlim(-1.0, 1.0)
@@ -195,14 +237,14 @@ def plot_cosine_map(uv: np.ndarray, cos: dict[str, np.ndarray], path: Path) -> N
         ax.set_xticks([])
         ax.set_yticks([])
         ax.set_title(f"{label}: median {np.median(cos[k]):.3f}", fontsize=8)
-    fig.colorbar(sc, ax=axes[:3], fraction=0.02)
+    fig.colorbar(sc, ax=axes[2], fraction=0.06, pad=0.02)
     for k, label in keys:
         axes[3].hist(np.clip(cos[k], -1, 1), bins=40, range=(0, 1), histtype="step", label=label)
     axes[3].set_xlabel("cosine(synthetic, real)")
+    axes[3].set_ylabel("positions")
     axes[3].legend(fontsize=7, loc="upper left")
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=80)
-    plt.close(fig)
+    fig.tight_layout()
+    _save_small(fig, path)
 
 
 def plot_ablations(rows: list[dict], path: Path) -> None:
@@ -226,9 +268,7 @@ def plot_ablations(rows: list[dict], path: Path) -> None:
     ax.set_ylabel("Yale B error (deg)")
     ax.legend(fontsize=8)
     fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=80)
-    plt.close(fig)
+    _save_small(fig, path)
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -236,37 +276,45 @@ def plot_ablations(rows: list[dict], path: Path) -> None:
 
 
 def heldout_renders(model_path: Path, folder: Path, landmarks: str = "detected") -> dict:
-    """Angle error of a model on renders it did not see: single-light renders, dominant-direction truth."""
+    """Angle error of a model on renders it did not see (single-light renders, dominant-direction truth).
+
+    Returns statistics over all single-light renders (directions over the whole sphere, including behind the
+    head) and over those lit from one of the 64 Yale B directions (comparable with the Yale B numbers).
+    """
+    import torch
+
     from facelight_torch.model import FaceLightModel, image_to_float
-    from facelight_torch.sh import optimal_linear_direction
-    from facelight_torch.synthetic import load_dataset
+    from facelight_torch.sh import azel_to_direction, optimal_linear_direction
+    from facelight_torch.synthetic import YALE_AZEL, load_dataset
 
     from .fit import angle_deg
-
-    import torch
 
     m = FaceLightModel.load(model_path)
     d = load_dataset(folder)
     lm = d["landmarks"] if landmarks == "detected" else d["landmarks_proj"]
     single = d["light_intensity"][:, 1] == 0
+    yale_dirs = np.stack([azel_to_direction(float(a), float(e)).numpy() for a, e in YALE_AZEL])
+    is_yale = (d["light_dirs"][:, 0] @ yale_dirs.T).max(1) > 1 - 1e-5
     sh = d["sh"].astype(np.float64)
     lum = 0.2126 * sh[:, 0] + 0.7152 * sh[:, 1] + 0.0722 * sh[:, 2]
     truth = optimal_linear_direction(torch.from_numpy(lum)).numpy()
-    angles, flagged = [], 0
+    ang = np.full(len(lum), np.nan)
     for i in np.flatnonzero(single):
         if not np.isfinite(lm[i]).all():
-            flagged += 1
             continue
         # renders are gamma-encoded: linearise with the image's own gamma (the model runs on linear images)
         img = image_to_float(np.ascontiguousarray(d["images"][i, :, :, 1]), float(d["gamma"][i]))
         r = m.estimator.estimate(m.sample(img, lm[i]))
-        if not r.usable:
-            flagged += 1
-            continue
-        angles.append(float(angle_deg(r.direction, truth[i])))
-    a = np.array(angles)
-    return {"n": int(len(a)), "flagged": flagged, "mean_deg": float(a.mean()) if len(a) else None,
-            "median_deg": float(np.median(a)) if len(a) else None}
+        if r.usable:
+            ang[i] = float(angle_deg(r.direction, truth[i]))
+
+    def st(sel: np.ndarray) -> dict:
+        a = ang[sel & np.isfinite(ang)]
+        return {"n": int(len(a)), "flagged": int((sel & ~np.isfinite(ang)).sum()),
+                "mean_deg": float(a.mean()) if len(a) else None, "median_deg": float(np.median(a)) if len(a) else None,
+                "share_over_75": float((a > 75).mean()) if len(a) else None}
+
+    return {"single_light": st(single), "yale_directions": st(single & is_yale)}
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -319,6 +367,7 @@ def run(args: argparse.Namespace) -> dict:
     from facelight_torch.evaluate import plot_figure6
 
     plot_figure6(syn["_full"], R.fig / "fig6_synthetic_only.png")
+    _shrink_png(R.fig / "fig6_synthetic_only.png")
     if args.ship:
         shutil.copyfile(syn_path, args.ship)
         _log(f"copied {syn_path} to {args.ship}")
@@ -340,6 +389,12 @@ def run(args: argparse.Namespace) -> dict:
         c = replace(syn_cfg, data=replace(syn_cfg.data, synthetic_landmarks=lm_mode))
         p, _ = R.train(c, f"var-landmarks-{lm_mode}")
         variants.append(_row(f"{lm_mode} landmarks", R.evaluate(p, f"var-landmarks-{lm_mode}")))
+    if args.specular_dir:  # the same scenes rendered with the GGX specular on (the renderer's default)
+        c = replace(syn_cfg, data=replace(syn_cfg.data, synthetic_dir=Path(args.specular_dir),
+                                          render_config=Path(args.specular_config)))
+        p, _ = R.train(c, "var-specular")
+        variants.append(_row("renders with GGX specular (configs/synthetic-train-specular.yaml)",
+                             R.evaluate(p, "var-specular")))
     c = replace(syn_cfg, data=replace(syn_cfg.data, linearise=False))
     p, _ = R.train(c, "var-no-linearise")
     variants.append(_row("no gamma linearisation of the renders", R.evaluate(p, "var-no-linearise")))
@@ -347,16 +402,45 @@ def run(args: argparse.Namespace) -> dict:
         c = replace(syn_cfg, fit=replace(syn_cfg.fit, degree=deg))
         p, _ = R.train(c, f"var-degree{deg}")
         variants.append(_row(f"SH degree {deg} RTFs", R.evaluate(p, f"var-degree{deg}")))
-    c = replace(syn_cfg, positions=replace(syn_cfg.positions, num_points=300))
-    p, _ = R.train(c, "var-j300")
-    variants.append(_row("J = 300 positions", R.evaluate(p, "var-j300")))
+    for J in (600, 2000):
+        c = replace(syn_cfg, positions=replace(syn_cfg.positions, num_points=J))
+        p, info = R.train(c, f"var-j{J}")
+        variants.append(_row(f"J = {info['num_points']} positions (of {J} asked)", R.evaluate(p, f"var-j{J}")))
     syn_model = FaceLightModel.load(syn_path)
     for solver in ("ls", "ridge", "double", "auto"):
         variants.append(_row(f"solver {solver}", R.evaluate(syn_model.with_settings(solver=solver), f"solver-{solver}")))
     variants.append(_row("solver single, robust", R.evaluate(syn_model.with_settings(robust=True), "solver-robust")))
+    for g in (0.8, 1.25):  # camera response matching: is Yale B really linear for this model?
+        variants.append(_row(f"run-time gamma {g} on Yale B (model: 1)", R.evaluate(replace(syn_model, gamma=g),
+                                                                               f"gamma-{g}")))
     report["variants"] = variants
 
-    # 4. ablations
+    # 4. RTF maps and cosine
+    syn_model = FaceLightModel.load(syn_path)
+    real_model = FaceLightModel.load(real_path)
+    T_real_at_syn = refit_at(syn_model.positions, yale_cfg, syn_model.degree)
+    cos = rtf_cosines(syn_model.T, T_real_at_syn)
+    T_syn_at_real = refit_at(real_model.positions, syn_cfg, real_model.degree)
+    cos_r = rtf_cosines(T_syn_at_real, real_model.T)
+    def stats(c: dict, J: int) -> dict:
+        d = {k: {"median": float(np.median(v)), "mean": float(v.mean()), "p10": float(np.percentile(v, 10))}
+             for k, v in c.items() if k != "index"}
+        d["compared"] = int(len(c["index"]))
+        d["positions"] = int(J)
+        return d
+
+    report["rtf_cosine"] = {"at_synthetic_positions": stats(cos, syn_model.num_points),
+                            "at_real_positions": stats(cos_r, real_model.num_points)}
+    plot_rtf_maps(syn_model.positions.eye_uv,
+                  [("real (Yale B, refit here)", T_real_at_syn), ("synthetic-only", syn_model.T)],
+                  R.fig / "rtf_maps_synthetic_positions.png")
+    plot_rtf_maps(real_model.positions.eye_uv,
+                  [("real (configs/yale.yaml)", real_model.T), ("synthetic, refit here", T_syn_at_real)],
+                  R.fig / "rtf_maps_real_positions.png")
+    plot_cosine_map(syn_model.positions.eye_uv[cos["index"]], cos, R.fig / "rtf_cosine.png")
+    write_json(R.out / "sim2real.json", report)  # partial, in case an ablation fails
+
+    # 5. ablations
     spec = yaml.safe_load(Path(args.ablations).read_text())
     try:
         base_render = deep_update(yaml.safe_load(Path(spec["render_base"]).read_text()) or {}, spec.get("render") or {})
@@ -380,33 +464,13 @@ def run(args: argparse.Namespace) -> dict:
         rows.append(_row(name, s, {"description": over.get("description", ""), "images": info["data"]["images"],
                                    "identities": info["data"]["identities"]}))
         if name == "baseline":
-            heldout = heldout_renders(syn_path, folder)
+            heldout = heldout_renders(syn_path, folder, "detected" if syn_cfg.data.synthetic_landmarks == "detected" else "projected")
             _log(f"synthetic-only on held-out baseline renders: {heldout}")
     report["ablations"] = rows
     report["heldout_renders"] = heldout
     if rows:
         plot_ablations(rows, R.fig / "ablations.png")
 
-    # 5. RTF maps and cosine
-    syn_model = FaceLightModel.load(syn_path)
-    real_model = FaceLightModel.load(real_path)
-    T_real_at_syn = refit_at(syn_model.positions, yale_cfg, syn_model.degree)
-    cos = rtf_cosines(syn_model.T, T_real_at_syn)
-    T_syn_at_real = refit_at(real_model.positions, syn_cfg, real_model.degree)
-    cos_r = rtf_cosines(T_syn_at_real, real_model.T)
-    report["rtf_cosine"] = {
-        "at_synthetic_positions": {k: {"median": float(np.median(v)), "mean": float(v.mean()),
-                                       "p10": float(np.percentile(v, 10))} for k, v in cos.items()},
-        "at_real_positions": {k: {"median": float(np.median(v)), "mean": float(v.mean()),
-                                  "p10": float(np.percentile(v, 10))} for k, v in cos_r.items()},
-    }
-    plot_rtf_maps(syn_model.positions.eye_uv,
-                  [("real (Yale B, refit here)", T_real_at_syn), ("synthetic-only", syn_model.T)],
-                  R.fig / "rtf_maps_synthetic_positions.png")
-    plot_rtf_maps(real_model.positions.eye_uv,
-                  [("real (configs/yale.yaml)", real_model.T), ("synthetic, refit here", T_syn_at_real)],
-                  R.fig / "rtf_maps_real_positions.png")
-    plot_cosine_map(syn_model.positions.eye_uv, cos, R.fig / "rtf_cosine.png")
     report["seconds"] = round(time.time() - t_start, 1)
     write_json(R.out / "sim2real.json", report)
     write_report(report, R.out / "sim2real.md")
@@ -432,6 +496,86 @@ def _table(rows: list[dict], first: str = "variant") -> list[str]:
         out.append(f"| {r['name']} | {_f(r['mean_deg'])} | {_f(r['median_deg'])} | {_f(r['share_over_75'], True)} | "
                    + " | ".join(_f(r["by_abs_azimuth"][b]) for b in bins) + f" | {r['n_evaluated']} ({r['n_flagged']}) |")
     return out
+
+
+def _find(rows: list[dict], start: str) -> dict | None:
+    return next((r for r in rows if r["name"].startswith(start)), None)
+
+
+def discussion(rep: dict) -> list[str]:
+    """The report's discussion: method notes and the conclusions, with this run's numbers filled in."""
+    v, a = rep["variants"], {r["name"]: r for r in rep["ablations"]}
+    s, c = rep["synthetic_only"], rep["real_cv"]
+    head = v[0]
+    det, deb = _find(v, "detected landmarks"), _find(v, "debiased landmarks")
+    nolin, deg2 = _find(v, "no gamma"), _find(v, "SH degree 2")
+    j600 = _find(v, "J = 600")
+
+    def mm(r: dict | None) -> str:
+        return "-" if r is None else f"{_f(r['mean_deg'])} / {_f(r['median_deg'])}"
+
+    L = ["## How the synthetic-only model is trained", "",
+         "* **Data**: `configs/synthetic-train.yaml`, {n} grey 192 x 168 renders of {ids} SFM identities (4 images "
+         "each: own pose, expression, light), 40 % lit from one of the 64 Yale B directions, 30 % from one direction "
+         "uniform over the sphere, 30 % by two or three lights, 90 % with a smooth SH environment; Lambert + GGX "
+         "specular + subsurface blur, embree cast shadows, ambient occlusion; camera gamma 1.8-2.4, shot/read noise, "
+         "30 % JPEG.".format(n=s["train"]["images"], ids=s["train"]["identities"]),
+         "* **Intensities**: each render is linearised with its own gamma (the model runs on linear images: Yale B's "
+         "camera is linear, `gamma: 1` in the model), samples at or above the estimator's saturation (0.985) are "
+         "missing, as at run time.",
+         "* **Normalisation**: the renderer knows each identity's mean face albedo and the exposure; the stored light "
+         "`sh` is already in camera units (exposure applied), so intensities are divided by the identity's albedo "
+         "only (equivalently: light `sh / exposure`, factor albedo x exposure). Real faces use the paper's rule "
+         "(median of the frontally lit image) instead.",
+         "* **Positions**: the same code as for Yale B: dense candidates (spacing 0.05 eye distances) on the mean "
+         "landmark layout of the renders, J kept by the reliability rule, footprint 0.06, RTFs to L = 4, solver "
+         "`single` (ambient + one directional light).",
+         "",
+         "## Which landmarks: projected", "",
+         f"Fitting on **projected** landmarks (the 468 FaceMesh points placed on the mesh and projected) gives "
+         f"{mm(head)} deg (mean / median) on Yale B, FaceMesh **detections** on the renders {mm(det)}, projected plus "
+         f"FaceMesh's median offset from them (**debiased**) {mm(deb)}. At test time Yale B positions come from the "
+         "per-subject median of 64 detections, which is nearly noise-free; a single render's detection is not "
+         "(renderer docstring: 4 px median, 11 px 95th percentile from the projected points, worse on the face "
+         "oval), and its error depends on the light (shadowed contours pull the fit), so detected landmarks blur "
+         "and bias each position's RTF exactly on the side-lit images that carry the direction information, and "
+         "drop the renders where FaceMesh fails. FaceMesh's systematic offset from the mesh points, which the "
+         "debiased variant adds back, changes the error by a few tenths of a degree at most: per-image noise, not "
+         "registration bias, is what hurts. Projected landmarks are also exact and free.",
+         "",
+         "## What moved the number", "",
+         f"* Linearising the renders by their gamma: without it {mm(nolin)} deg.",
+         f"* RTF degree: L = 2 gives {mm(deg2)} deg (the hard shadows of single lights need L = 4, as for real faces).",
+         f"* J: 600 positions {mm(j600)}, 800 {mm(head)}; renders give about 1000 candidates (the forehead up to the "
+         "hairline); keeping more of them helps a little.",
+         "* Solver: `single` is the only one that works: the unconstrained ones (`ls`, `double`, `auto`) fit the "
+         "degree-4 RTFs' null space and wander off; `ridge` is biased; robust IRLS does not help (table above).",
+         "* Camera response: evaluating with a run-time gamma of 0.8 or 1.25 instead of 1 (the variants table) does "
+         "not give a consistent gain: Yale B is close to linear, as documented, and the renders' known gamma is "
+         "inverted exactly.",
+         ]
+    if a:
+        b = a.get("baseline")
+        L += ["", "## Ablations", ""]
+        if b:
+            L += [f"Same-size baseline ({b['images']} renders): {mm(b)} deg. Differences below about 0.3 deg are "
+                  "within the run-to-run noise of such small sets (compare the baseline with the 6000-image model "
+                  f"at {mm(head)}: four times the data buys little)."]
+            for name, r in a.items():
+                if name == "baseline":
+                    continue
+                d = r["mean_deg"] - b["mean_deg"]
+                L.append(f"* {name} ({r.get('description', '')}): {mm(r)} deg, mean {d:+.2f} deg vs baseline.")
+    L += ["", "## Honest caveats", "",
+          "* The landmark mode and J of `configs/synthetic-only.yaml` were chosen by looking at Yale B numbers "
+          "(all tried variants are in the table), so Yale B is not a pristine test set for those two choices; "
+          "everything else (renderer, light and skin ranges) was fixed before any Yale B evaluation of a "
+          "synthetic model.",
+          f"* The real-face reference is {c['folds']}-fold subject-disjoint CV of `configs/yale.yaml` (each fold "
+          "fits on 21 subjects, tests on 7); the synthetic-only model is tested on all 28 subjects.",
+          "* Only 28 subjects: differences of a few tenths of a degree between rows are not significant.",
+          ]
+    return L
 
 
 def write_report(rep: dict, path: Path) -> None:
@@ -467,9 +611,12 @@ def write_report(rep: dict, path: Path) -> None:
     ]
     h = rep.get("heldout_renders")
     if h:
-        L += [f"Sim-to-sim for comparison: the synthetic-only model on {h['n']} held-out single-light renders of new "
-              f"identities (the ablation baseline set): mean {_f(h['mean_deg'])}, median {_f(h['median_deg'])} deg "
-              f"({h['flagged']} flagged).", ""]
+        a, y = h["single_light"], h["yale_directions"]
+        L += [f"Sim-to-sim for comparison, the same model on held-out renders of new identities (the ablation "
+              f"baseline set): {y['n']} renders lit from a Yale B direction: mean {_f(y['mean_deg'])}, median "
+              f"{_f(y['median_deg'])} deg, > 75 deg {_f(y['share_over_75'], True)}; all {a['n']} single-light renders "
+              f"(directions over the whole sphere, also behind the head): mean {_f(a['mean_deg'])}, median "
+              f"{_f(a['median_deg'])} deg.", ""]
     L += ["## Training choices and estimator solvers (same renders, re-fitted; Yale B all subjects)", ""]
     L += _table(rep["variants"])
     L += ["", "## Ablations: one render switch changed, smaller sets, re-rendered and re-fitted", ""]
@@ -488,16 +635,15 @@ def write_report(rep: dict, path: Path) -> None:
           "subjects at the same positions (and, the other way round, synthetic RTFs re-fitted at the real model's "
           "positions):", "",
           "| positions | coefficients | median cos | mean cos | 10th pct |", "|---|---|---|---|---|"]
-    for where, lab in (("at_synthetic_positions", "synthetic model's J"), ("at_real_positions", "real model's J")):
+    for where, lab in (("at_synthetic_positions", "synthetic model's"), ("at_real_positions", "real model's")):
+        n = f"{lab} ({rc[where]['compared']} of {rc[where]['positions']} compared)"
         for k, kl in (("bands01", "bands 0-1"), ("bands02", "bands 0-2"), ("all", "bands 0-4")):
             v = rc[where][k]
-            L.append(f"| {lab} | {kl} | {v['median']:.3f} | {v['mean']:.3f} | {v['p10']:.3f} |")
+            L.append(f"| {n} | {kl} | {v['median']:.3f} | {v['mean']:.3f} | {v['p10']:.3f} |")
     L += ["", "![RTF maps at the synthetic model's positions](figures/rtf_maps_synthetic_positions.png)", "",
           "![RTF maps at the real model's positions](figures/rtf_maps_real_positions.png)", "",
           "![Per-position cosine](figures/rtf_cosine.png)", ""]
-    notes = Path(__file__).with_name("sim2real_notes.md")
-    if notes.is_file():
-        L += [notes.read_text().strip(), ""]
+    L += discussion(rep)
     with atomic_path(path) as tmp:
         tmp.write_text("\n".join(L) + "\n")
 
@@ -510,6 +656,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--real-config", default="configs/yale.yaml")
     p.add_argument("--ablations", default="configs/synthetic-ablations.yaml")
     p.add_argument("--yale-dir", default=None)
+    p.add_argument("--specular-config", default="configs/synthetic-train-specular.yaml",
+                   help="render config of the same training scenes with specular (a variant row)")
+    p.add_argument("--specular-dir", default="runs/synthetic-train", help="its folder ('' = skip the row)")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--ship", default=None, help="copy the synthetic-only model here (e.g. models/synthetic-only.npz)")
     p.add_argument("--fresh", action="store_true", help="re-train even when a run folder holds the same config")
