@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from facelight_torch.errors import ModelFileError
+from facelight_torch.errors import ModelFileError, read_bytes
 from facelight_torch.estimator import Estimate
 
 __all__ = ["OnnxLightModel", "OPTIMIZATION_LEVELS", "benchmark", "main"]
@@ -93,14 +93,7 @@ class OnnxLightModel:
         from .wrapper import ESTIMATOR_INPUTS, ESTIMATOR_OUTPUTS, ONNX_INTERFACE
 
         p = Path(path)
-        try:
-            data = p.read_bytes()
-        except FileNotFoundError:
-            raise ModelFileError(f"{p}: model file not found") from None
-        except OSError as e:
-            raise ModelFileError(f"{p}: cannot read model file: {e.strerror or e}") from None
-        if not data:
-            raise ModelFileError(f"{p}: empty file (truncated?)")
+        data = read_bytes(p, "model file", ModelFileError)
         sess = _session(data, p, threads, optimization)
         raw = dict(sess.get_modelmeta().custom_metadata_map)
         missing = [k for k in _REQUIRED_META if k not in raw]

@@ -24,7 +24,7 @@ import numpy as np
 
 from facelight_torch import __version__
 from facelight_torch.atomic import atomic_path
-from facelight_torch.errors import ModelFileError
+from facelight_torch.errors import ModelFileError, read_bytes
 from facelight_torch.estimator import Estimate, EstimatorSettings, LightEstimator
 from facelight_torch.positions import SamplePositions
 from facelight_torch.sampling import footprint_radius, sample_footprint, sample_image
@@ -160,12 +160,7 @@ class FaceLightModel:
         p = Path(path)
         if p.suffix == ".onnx":
             raise ModelFileError(f"{p}: ONNX models are loaded with facelight_torch.export.OnnxLightModel")
-        try:
-            data = p.read_bytes()
-        except FileNotFoundError:
-            raise ModelFileError(f"{p}: model file not found") from None
-        except OSError as e:
-            raise ModelFileError(f"{p}: cannot read model file: {e.strerror or e}") from None
+        data = read_bytes(p, "model file", ModelFileError)
         try:
             with np.load(io.BytesIO(data), allow_pickle=False) as z:
                 arrays = {k: z[k] for k in z.files}

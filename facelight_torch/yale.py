@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from facelight_torch.errors import InputError
+from facelight_torch.errors import InputError, read_bytes
 
 __all__ = ["YaleImage", "YaleSet", "load_yale", "read_grey", "yale_direction", "detect_landmarks", "subject_landmarks",
            "YALE_SIZE", "NAME_RE"]
@@ -43,12 +43,7 @@ def read_grey(path: str | Path) -> np.ndarray:
     import cv2
 
     p = Path(path)
-    try:
-        data = p.read_bytes()
-    except OSError as e:
-        raise InputError(f"{p}: cannot read: {e.strerror or e}") from None
-    if not data:
-        raise InputError(f"{p}: empty file")
+    data = read_bytes(p, "image file", InputError)
     # PGM: check the payload length ourselves, OpenCV decodes a truncated P5 file silently padded or not at all
     if data[:2] == b"P5":
         m = re.match(rb"P5\s+(?:#[^\n]*\n\s*)*(\d+)\s+(?:#[^\n]*\n\s*)*(\d+)\s+(?:#[^\n]*\n\s*)*(\d+)\s", data)
