@@ -100,15 +100,41 @@ def _frame_ms(model, ds, lm_img, n: int = 30) -> dict:
             "total_ms": 1e3 * float(np.median(np.add(t_lm, t_est)))}
 
 
-def _backend_timers(model, inputs_img):
-    """Microseconds per estimate (sampling included) for torch and onnxruntime, where available."""
-    out = {}
-    try:
-        from facelight_torch.export.runtime import time_backends  # provided by the export module
+def _backend_timers(model, inputs_img) -> dict:
+    """Microseconds per estimate, sampling included, in torch and onnxruntime (one thread each).
 
-        out.update(time_backends(model, inputs_img))
+    The model is exported in memory with the project's export wrapper (the same graph ``facelight export``
+    writes); solvers the exportable estimator lacks are reported as missing.
+    """
+    import onnxruntime as ort
+    import torch
+
+    from facelight_torch.export.wrapper import export_estimator_bytes
+    from facelight_torch.torch_estimator import TorchLightEstimator
+
+    out: dict = {}
+    try:
+        est = TorchLightEstimator.from_model(model).eval()
+        opts = ort.SessionOptions()
+        opts.intra_op_num_threads = 1
+        opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        sess = ort.InferenceSession(export_estimator_bytes(model), opts, providers=["CPUExecutionProvider"])
     except Exception as e:  # noqa: BLE001 - the report states why a backend is missing
-        out["note"] = f"torch/onnxruntime timing unavailable: {type(e).__name__}: {e}"
+        return {"note": f"torch/onnxruntime not timed for solver {model.settings.solver!r}: {type(e).__name__}: {e}"}
+    feeds = [(img, model.points(lm).astype(np.float32)) for img, lm in inputs_img]
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        with torch.inference_mode():
+            tt = [(torch.from_numpy(img), torch.from_numpy(p)) for img, p in feeds]
+            for x in tt[:3]:
+                est(*x)
+            out["torch_us"] = _time_us(lambda x: est(*x), tt, repeat=3)
+        for img, p in feeds[:3]:
+            sess.run(None, {"image": img, "points": p})
+        out["onnxruntime_us"] = _time_us(lambda x: sess.run(None, {"image": x[0], "points": x[1]}), feeds, repeat=3)
+    finally:
+        torch.set_num_threads(threads)
     return out
 
 
@@ -250,8 +276,10 @@ def run_bench(out: Path, data: Path, Js, Ls, solvers, folds: int = 4, subjects=N
     for im, l in list(zip(ds.images, lm))[::60][:20]:
         if np.isfinite(l[:, :2]).all():
             img_inputs.append((np.repeat(im.image[:, :, None], 3, axis=2), l))
-    for row in rows:
-        if row["solver"] in ("single", "ls", "ridge"):
+    for row in tqdm(rows, desc="backends", disable=not progress):
+        # every (J, L) for the default solver; the linear solvers at two sizes (each needs an ONNX export)
+        if row["solver"] == "single" or (row["solver"] in ("ls", "ridge") and (row["J"], row["L"]) in
+                                         ((max(Js), 2), (max(Js), max(Ls)))):
             t = _backend_timers(models_for_timing[(row["J"], row["L"], row["solver"])], img_inputs)
             row.update({k: v for k, v in t.items() if k.endswith("_us")})
             if "note" in t:
@@ -259,7 +287,8 @@ def run_bench(out: Path, data: Path, Js, Ls, solvers, folds: int = 4, subjects=N
     # numpy with sampling included, for the same work as the other backends
     for row in rows:
         m = models_for_timing[(row["J"], row["L"], row["solver"])]
-        row["numpy_sampling_us"] = _time_us(lambda x: m.estimate_image(x[0], x[1]), img_inputs)
+        m.estimate_image(*img_inputs[0])
+        row["numpy_sampling_us"] = _time_us(lambda x: m.estimate_image(x[0], x[1]), img_inputs, repeat=3)
     best = min(rows, key=lambda r: r["mean_deg"])
     frame = _frame_ms(models_for_timing[(best["J"], best["L"], best["solver"])], ds, lm)
     result = {"rows": rows, "frame": frame, "folds": folds, "spacing": spacing, "footprint": footprint,

@@ -174,6 +174,8 @@ class LightEstimator:
         self._lam_ref = self._info(self._G_full)
         self._linear_cache: dict = {}
         self._Tt = np.ascontiguousarray(T.T)
+        #: the default solver runs as one compiled call; False runs the step-by-step numpy reference
+        self.use_kernel = True
 
     # ------------------------------------------------------------------ helpers
     @staticmethod
@@ -257,7 +259,7 @@ class LightEstimator:
         d1 = _ol_dir(E1)
         if d1 is None:
             return E1, float(E1 @ G @ E1 - 2 * b @ E1)
-        y1 = sh_basis_np(d1, self.degree)
+        y1 = _lobe_of(E1)
         YG, yGy = self._grid_terms(G, full if full is True else False)
         # 3-parameter LS per candidate second direction: basis [e0, y1, y_d]
         B2 = np.stack([self.e0, y1], 1)  # (K, 2)
@@ -383,6 +385,8 @@ class LightEstimator:
             raise ValueError(f"intensities must be (J,) or (J, C) with J = {self.J}, got {np.shape(intensities)}")
         C = I.shape[1]
         s = self.settings
+        if s.solver == "single" and not s.robust and C in (1, 3) and self.use_kernel:
+            return self._estimate_single_compiled(I, valid)
         if C == 1:
             lum = I[:, 0]
             with np.errstate(invalid="ignore"):
@@ -472,6 +476,26 @@ class LightEstimator:
             return fail("numerical failure")
         return Estimate(sh, direction, intensity, float(E[0] * scale), conf, True, "", model, rms, w)
 
+    def _estimate_single_compiled(self, I: np.ndarray, valid: np.ndarray | None) -> Estimate:
+        """The ``single`` solve in one compiled call (:func:`facelight_torch.kernels.estimate_single`)."""
+        from facelight_torch import kernels
+
+        C = I.shape[1]
+        sh = np.empty((C, self.K))
+        w = np.empty(self.J)
+        v = np.ones(self.J, np.bool_) if valid is None else np.ascontiguousarray(valid, np.bool_)
+        st = self.settings
+        status, dx, dy, dz, inten, amb, conf, rms = kernels.estimate_single(
+            np.ascontiguousarray(I), v, self.T, self._Tt, self.sqrt_p, self._G_full, self.Ydirs, self._YG0_full,
+            self._yGy_full, self.Yfine, self.fine_nb, self.ridge_diag, self._lam_ref, st.saturation,
+            st.black_level, st.min_valid_fraction, st.noise_sigma, _LUMA, sh, w)
+        if status != 0:
+            reason = {1: f"too few valid positions ({int(w.sum())} of {self.J})", 2: "face too dark"}.get(
+                status, "numerical failure")
+            return self._unusable(C)(reason)
+        return Estimate(sh, np.array([dx, dy, dz]), float(inten), float(amb), float(conf), True, "", "single",
+                        float(rms), w)
+
     def _refit_channels(self, model: str, G: np.ndarray, B: np.ndarray, E_lum: np.ndarray, full) -> np.ndarray:
         """Per-channel lights (K, C) with the luminance model's structure (same directions, own amplitudes)."""
         K, C = B.shape
@@ -484,7 +508,7 @@ class LightEstimator:
             if d1 is None:
                 a = np.maximum(B[0] / max(G[0, 0], 1e-300), 0.0)
                 return self.e0[:, None] * a[None]
-            y1 = sh_basis_np(d1, self.degree)  # the luminance light's direction, own amplitudes per channel
+            y1 = _lobe_of(E_lum)  # Y(d) of the luminance light's direction; own amplitudes per channel
             Gy = G @ y1
             _, _, a, sc = self._solve2(G[0, 0], np.full(C, Gy[0]), np.full(C, y1 @ Gy), B[0], y1 @ B)
             return self.e0[:, None] * a[None] + y1[:, None] * sc[None]
@@ -512,6 +536,21 @@ class LightEstimator:
             return Estimate(np.zeros((C, K)), np.zeros(3), 0.0, 0.0, 0.0, False, reason, "", float("nan"), None)
 
         return fail
+
+
+_Y00 = 0.5 / math.sqrt(math.pi)
+
+
+def _lobe_of(E: np.ndarray) -> np.ndarray:
+    """``Y(d)`` of a light ``a e0 + s Y(d)`` (ambient plus one delta light), from the light itself.
+
+    ``Y(d)`` has band 0 equal to Y00 and band-1 norm sqrt(3 / 4 pi), so ``s = |E_1| / c`` and
+    ``Y(d) = (E - E_0 e0) / s + Y00 e0``: no basis evaluation needed.
+    """
+    s = np.linalg.norm(E[1:4]) / _C1
+    y = E / s
+    y[0] = _Y00
+    return y
 
 
 def _median(v: np.ndarray) -> float:

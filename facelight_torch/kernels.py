@@ -16,7 +16,7 @@ import math
 import numpy as np
 from numba import njit
 
-__all__ = ["sample_u8", "grid_single", "fine_single", "gamma_lut"]
+__all__ = ["sample_u8", "grid_single", "fine_single", "estimate_single", "gamma_lut"]
 
 # the footprint: centre and four taps at +-radius along x and y (same as sampling.FOOTPRINT)
 _FX = np.array([0.0, 1.0, -1.0, 0.0, 0.0])
@@ -144,3 +144,170 @@ def fine_single(Yf, idx, G, b):
         if f < fbest:
             best, fbest, abest, sbest = n, f, a, s
     return best, fbest, abest, sbest
+
+
+@njit(cache=True, nogil=True)
+def estimate_single(I, valid, T, Tt, sqrt_p, G_full, Ydirs, YG0_full, yGy_full, Yfine, fine_nb, ridge_diag,
+                    lam_ref, saturation, black_level, min_valid_fraction, noise_sigma, luma, out_sh, out_w):
+    """The whole ``single`` solve (ambient + one directional light) for one face, in one compiled call.
+
+    Mirrors :meth:`facelight_torch.estimator.LightEstimator.estimate` for ``solver="single"`` without robust
+    weights, step for step (tests check they agree).
+
+    Args:
+        I: (J, C) float64 intensities (C = 1 grey, 3 RGB); valid: (J,) bool extra mask.
+        T, Tt: (J, K) whitened RTFs and their contiguous transpose; sqrt_p: (J,) whitening.
+        G_full, Ydirs, YG0_full, yGy_full, Yfine, fine_nb, ridge_diag, lam_ref: the estimator's caches.
+        out_sh: (C, K) written; out_w: (J,) written (1 = used, 0 = missing).
+
+    Returns:
+        (status, d_x, d_y, d_z, intensity, ambient, confidence, rms): status 0 = ok, 1 = too few valid
+        positions, 2 = too dark, 3 = numerical failure.
+    """
+    J, C = I.shape
+    K = T.shape[1]
+    lum = np.empty(J)
+    ok = np.empty(J, np.bool_)
+    n_valid = 0
+    for j in range(J):
+        good = valid[j]
+        if C == 3:
+            v = luma[0] * I[j, 0] + luma[1] * I[j, 1] + luma[2] * I[j, 2]
+        else:
+            v = I[j, 0]
+        for c in range(C):
+            x = I[j, c]
+            if not (x < saturation and x > -0.01):  # False for NaN
+                good = False
+        lum[j] = v
+        ok[j] = good
+        out_w[j] = 1.0 if good else 0.0
+        n_valid += 1 if good else 0
+    out_sh[:, :] = 0.0
+    if n_valid < max(K + 2, min_valid_fraction * J):
+        return 1, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, np.nan
+    lum0 = np.empty(J)
+    lv = np.empty(n_valid)
+    i = 0
+    for j in range(J):
+        lum0[j] = lum[j] if np.isfinite(lum[j]) else 0.0
+        if ok[j]:
+            lv[i] = lum[j]
+            i += 1
+    k98 = int(0.98 * (J - 1))
+    if np.sort(lum0)[k98] < black_level:
+        return 2, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, np.nan
+    scale = np.median(lv)
+    if not scale > 1e-4:
+        scale = lv.mean()
+        if not scale > 1e-4:
+            return 2, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, np.nan
+    y = np.zeros(J)
+    for j in range(J):
+        if ok[j]:
+            y[j] = lum[j] * sqrt_p[j] / scale
+    b = Tt @ y
+    c0 = y @ y
+    n_bad = J - n_valid
+    exact_coarse = True
+    if n_bad == 0:
+        G = G_full
+        best, f, a, s = grid_single(Ydirs, YG0_full, yGy_full, b, G[0, 0])
+    elif n_bad <= J // 8:
+        G = G_full.copy()
+        for j in range(J):
+            if not ok[j]:
+                for k in range(K):
+                    for l in range(K):
+                        G[k, l] -= T[j, k] * T[j, l]
+        tr = 0.0
+        for k in range(K):
+            tr += G[k, k]
+        A = G.copy()
+        for k in range(K):
+            A[k, k] += 1e-3 * tr / K * ridge_diag[k]
+        E0 = np.linalg.solve(A, b)
+        bc = b.copy()
+        for j in range(J):
+            if not ok[j]:
+                p = 0.0
+                for k in range(K):
+                    p += T[j, k] * E0[k]
+                for k in range(K):
+                    bc[k] += T[j, k] * p
+        best, f, a, s = grid_single(Ydirs, YG0_full, yGy_full, bc, G_full[0, 0])
+        exact_coarse = False
+    else:
+        G = np.zeros((K, K))
+        for j in range(J):
+            if ok[j]:
+                for k in range(K):
+                    tk = T[j, k]
+                    for l in range(K):
+                        G[k, l] += tk * T[j, l]
+        YG = Ydirs @ G
+        D = Ydirs.shape[0]
+        YG0 = np.empty(D)
+        yGy = np.empty(D)
+        for d in range(D):
+            YG0[d] = YG[d, 0]
+            q = 0.0
+            for k in range(K):
+                q += YG[d, k] * Ydirs[d, k]
+            yGy[d] = q
+        best, f, a, s = grid_single(Ydirs, YG0, yGy, b, G[0, 0])
+    ybest = Ydirs[best].copy()
+    if not exact_coarse:
+        one = np.empty(1, fine_nb.dtype)
+        one[0] = best
+        _, f, a, s = fine_single(Ydirs, one, G, b)
+    if s > 0 or not exact_coarse:
+        n, fc, ac, sc = fine_single(Yfine, fine_nb[best], G, b)
+        if fc < f:
+            f, a, s = fc, ac, sc
+            ybest = Yfine[n].copy()
+    E = s * ybest
+    E[0] += a
+    rss = max(f + c0, 0.0)
+    rms = np.sqrt(rss / max(float(n_valid), 1e-12))
+    if C == 1:
+        for k in range(K):
+            out_sh[0, k] = E[k] * scale
+    else:
+        Gy = G @ ybest
+        yGy1 = ybest @ Gy
+        for ch in range(C):
+            yc = np.zeros(J)
+            for j in range(J):
+                if ok[j]:
+                    yc[j] = I[j, ch] * sqrt_p[j] / scale
+            Bc = Tt @ yc
+            if s > 0:
+                yb = ybest @ Bc
+                _, ac, sc = _solve2(G[0, 0], Gy[0], yGy1, Bc[0], yb)
+            else:
+                ac, sc = max(Bc[0] / max(G[0, 0], 1e-300), 0.0), 0.0
+            for k in range(K):
+                out_sh[ch, k] = (sc * ybest[k] + (ac if k == 0 else 0.0)) * scale
+    vx, vy, vz = E[3], E[1], E[2]
+    nrm = np.sqrt(vx * vx + vy * vy + vz * vz)
+    c1 = np.sqrt(3.0 / (4.0 * np.pi))
+    intensity = nrm / c1 * scale
+    if n_bad == 0:
+        info = lam_ref
+    else:
+        info = max(np.linalg.eigvalsh(G[1:4, 1:4].copy())[0], 0.0)
+    frac = n_valid / J
+    conf = frac * min(1.0, info / max(lam_ref, 1e-300)) ** 0.5 / (1.0 + (rms / (2 * noise_sigma)) ** 2)
+    if not (nrm > 1e-12 and np.isfinite(nrm)):
+        conf = 0.0
+        dx, dy, dz = 0.0, 0.0, 0.0
+    else:
+        dx, dy, dz = vx / nrm, vy / nrm, vz / nrm
+    conf = min(max(conf, 0.0), 1.0)
+    for ch in range(C):
+        for k in range(K):
+            if not np.isfinite(out_sh[ch, k]):
+                out_sh[:, :] = 0.0
+                return 3, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, np.nan
+    return 0, dx, dy, dz, intensity, E[0] * scale, conf, rms

@@ -402,7 +402,7 @@ class TorchLightEstimator(nn.Module):
         lam = self.settings.ridge if self.solver == "ridge" else 0.0
         scale = torch.clamp_min(torch.diagonal(G, dim1=1, dim2=2).mean(-1), 1e-30)[:, None, None]  # (B, 1, 1)
         eye = torch.eye(self.K, dtype=G.dtype)
-        A = G + scale * ((lam * torch.diag(self.ridge_diag)) + 1e-12 * eye)
+        A = G + scale * ((lam * self.ridge_diag) * eye + 1e-12 * eye)  # diag() has no ONNX export
         return gauss_jordan_solve(A, b.transpose(1, 2)).transpose(1, 2)
 
     def solve_normalised(self, y4: Tensor, ok: Tensor, soft_temperature: float = 0.0) -> dict:

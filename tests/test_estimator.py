@@ -120,3 +120,26 @@ def test_bad_construction_and_inputs():
         LightEstimator(lambert_T(), solver="magic")
     with pytest.raises(ValueError, match="J = "):
         LightEstimator(lambert_T()).estimate(np.zeros(3))
+
+
+def test_compiled_single_matches_the_numpy_reference():
+    T = lambert_T(L=4)
+    fast = LightEstimator(T, solver="single")
+    ref = LightEstimator(T, solver="single")
+    ref.use_kernel = False
+    rng = np.random.default_rng(3)
+    for i in range(30):
+        e, d = light(rng.normal(size=3) + [0, 0, 1.5], 4, s=rng.uniform(0.2, 2), ambient=rng.uniform(0, 0.5))
+        I = (T @ e)[:, None] * rng.uniform(0.3, 1.0, 3)[None] + rng.normal(0, 0.01, (len(T), 3))
+        if i % 3 == 1:
+            I[rng.random(len(T)) < 0.05] = np.nan  # a few missing: the downdated path
+        if i % 3 == 2:
+            I[rng.random(len(T)) < 0.4] = np.nan  # many missing: the recomputed path
+        for x in (I, I @ [0.2126, 0.7152, 0.0722]):
+            a, b = fast.estimate(x), ref.estimate(x)
+            assert a.usable == b.usable and a.reason == b.reason
+            if a.usable:
+                np.testing.assert_allclose(a.direction, b.direction, atol=1e-9)
+                np.testing.assert_allclose(a.sh, b.sh, rtol=1e-9, atol=1e-12)
+                assert a.confidence == pytest.approx(b.confidence, abs=1e-12)
+                assert a.rms == pytest.approx(b.rms, rel=1e-9)
