@@ -26,3 +26,5 @@ refine:
   unlabeled_weight: 0.0   # the same on unlabeled faces (refine.unlabeled_subjects)
   temperature: 0.05
   batch_size: 128
+cv:
+  folds: 4                # subject-disjoint; compare with configs/yale.yaml (the same without refinement)

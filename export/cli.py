@@ -99,15 +99,13 @@ def check_estimator(onnx_bytes: bytes, model, cases, rtol: float = RTOL) -> dict
     import onnxruntime as ort
     import torch
 
-    from facelight_torch.torch_estimator import TorchLightEstimator
-
-    from .wrapper import ESTIMATOR_OUTPUTS
+    from .wrapper import ESTIMATOR_OUTPUTS, export_module
 
     so = ort.SessionOptions()
     so.intra_op_num_threads = 1
     so.log_severity_level = 3
     sess = ort.InferenceSession(onnx_bytes, so, providers=["CPUExecutionProvider"])
-    est = TorchLightEstimator.from_model(model).eval()
+    est = export_module(model)
     worst = {k: 0.0 for k in ESTIMATOR_OUTPUTS}
     bad = []
     for name, img, pts in cases:

@@ -220,7 +220,8 @@ def benchmark(onnx_path: str | Path, npz_path: str | Path | None = None, repeats
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     import torch
 
-    from facelight_torch.model import FaceLightModel, default_model_path, image_to_float
+    from facelight_torch.model import FaceLightModel, default_model_path
+    from facelight_torch.sampling import footprint_radius, sample_image
     from facelight_torch.torch_estimator import TorchLightEstimator
 
     torch.set_num_threads(1)
@@ -235,15 +236,11 @@ def benchmark(onnx_path: str | Path, npz_path: str | Path | None = None, repeats
     est = TorchLightEstimator.from_model(nm).eval()
     ti, tp = torch.from_numpy(img), torch.from_numpy(pts)
     feed = {"image": img, "points": pts}
-    grey = np.ascontiguousarray(img[:, :, 0])
     pts64 = pts.astype(np.float64)
 
-    def numpy_once():
-        from facelight_torch.sampling import footprint_radius, sample_footprint
-
-        f = image_to_float(grey, nm.gamma)
-        v = sample_footprint(f, pts64, footprint_radius(pts64, nm.footprint, nm.eye_per_spread))
-        return nm.estimator.estimate(v)
+    def numpy_once():  # the numpy per-frame path: compiled sampling and solve
+        return nm.estimate_image(img, lm) if lm is not None else nm.estimator.estimate(
+            sample_image(img, pts64, footprint_radius(pts64, nm.footprint, nm.eye_per_spread))[:, ::-1])
 
     def t(fn) -> float:
         for _ in range(20):

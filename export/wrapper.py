@@ -47,6 +47,7 @@ from facelight_torch.shading import sh_shading
 from facelight_torch.torch_estimator import TorchLightEstimator
 
 __all__ = ["EstimatorOnnxModel", "ShadingOnnxModel", "export_estimator_bytes", "export_shading_bytes",
+           "export_module", "EXPORT_DTYPE",
            "model_metadata", "ESTIMATOR_INPUTS", "ESTIMATOR_OUTPUTS", "SHADING_INPUTS", "SHADING_OUTPUTS",
            "ONNX_INTERFACE", "DEFAULT_OPSET"]
 
@@ -68,7 +69,18 @@ class EstimatorOnnxModel(nn.Module):
 
     def forward(self, image: Tensor, points: Tensor) -> tuple[Tensor, ...]:  # noqa: D102
         o = self.estimator(image, points)
-        return tuple(o[k] for k in ESTIMATOR_OUTPUTS)
+        return tuple(o[k].to(torch.float32) if o[k].is_floating_point() else o[k] for k in ESTIMATOR_OUTPUTS)
+
+
+#: dtype of the exported solve: float64 normal equations keep ONNX and PyTorch within 1e-4 even for RTF
+#: matrices with condition numbers in the hundreds (float32 drifted to 6e-4 on the synthetic-only model);
+#: the interface stays float32
+EXPORT_DTYPE = torch.float64
+
+
+def export_module(model) -> TorchLightEstimator:
+    """The torch estimator exactly as it is exported (the reference the export check compares against)."""
+    return TorchLightEstimator.from_model(model, EXPORT_DTYPE).eval()
 
 
 class ShadingOnnxModel(nn.Module):
@@ -123,7 +135,7 @@ def export_estimator_bytes(model, opset: int = DEFAULT_OPSET) -> bytes:
     """The estimator ONNX graph of a FaceLightModel, with metadata, as bytes (checked by ``onnx.checker``)."""
     import onnx
 
-    est = TorchLightEstimator.from_model(model).eval()
+    est = export_module(model)
     wrapper = EstimatorOnnxModel(est).eval()
     J = model.num_points
     image = torch.zeros(64, 48, 3, dtype=torch.uint8)

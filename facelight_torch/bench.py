@@ -110,7 +110,7 @@ def _backend_timers(model, inputs_img) -> dict:
     import torch
 
     from facelight_torch.export.wrapper import export_estimator_bytes
-    from facelight_torch.torch_estimator import TorchLightEstimator
+    from facelight_torch.torch_estimator import TorchLightEstimator  # timed in float32, its fast setting
 
     out: dict = {}
     try:

@@ -88,12 +88,18 @@ def sym3_min_eigenvalue(A: Tensor) -> Tensor:
     Trigonometric solution of the characteristic cubic (Smith 1961): with ``q = tr(A) / 3``, ``B = A - q I``,
     ``p = ||B||_F / sqrt(6)`` and ``r = det(B) / (2 p^3)``, ``lambda_min = q + 2 p cos(acos(r) / 3 + 2 pi / 3)``.
     """
+    out_dtype = A.dtype
+    A = A.to(torch.float32)  # onnxruntime has no float64 Acos/Cos kernels; 3x3 eigenvalues need no more
     eye = torch.eye(3, dtype=A.dtype)
     q = (A * eye).sum((-1, -2)) / 3
     Bq = A - q[..., None, None] * eye
     p = torch.sqrt((Bq * Bq).sum((-1, -2)) / 6)
-    r = torch.clamp(torch.linalg.det(Bq) / torch.clamp_min(2 * p * p * p, 1e-30), -1.0, 1.0)
-    return q + 2 * p * torch.cos(torch.acos(r) / 3 + 2 * math.pi / 3)
+    # det of a 3x3 by the rule of Sarrus (ONNX Det has no float64 kernel in onnxruntime)
+    det = (Bq[..., 0, 0] * (Bq[..., 1, 1] * Bq[..., 2, 2] - Bq[..., 1, 2] * Bq[..., 2, 1])
+           - Bq[..., 0, 1] * (Bq[..., 1, 0] * Bq[..., 2, 2] - Bq[..., 1, 2] * Bq[..., 2, 0])
+           + Bq[..., 0, 2] * (Bq[..., 1, 0] * Bq[..., 2, 1] - Bq[..., 1, 1] * Bq[..., 2, 0]))
+    r = torch.clamp(det / torch.clamp_min(2 * p * p * p, 1e-30), -1.0, 1.0)
+    return (q + 2 * p * torch.cos(torch.acos(r) / 3 + 2 * math.pi / 3)).to(out_dtype)
 
 
 def gauss_jordan_solve(A: Tensor, b: Tensor) -> Tensor:

@@ -46,10 +46,10 @@ def test_parity_fixed_random_and_edge_inputs(small_model, small_onnx):
 
 
 def test_nan_and_outside_points_give_finite_zero_confidence(small_model, small_onnx):
-    from facelight_torch.torch_estimator import TorchLightEstimator
+    from facelight_torch.export.wrapper import export_module
 
     sess = _session(small_onnx)
-    est = TorchLightEstimator.from_model(small_model).eval()
+    est = export_module(small_model)
     J = small_model.num_points
     img = np.random.default_rng(0).integers(50, 200, (50, 40, 3), dtype=np.uint8)
     for pts in (np.full((J, 2), np.nan, np.float32), np.full((J, 2), -5.0, np.float32),
@@ -102,7 +102,7 @@ def test_bad_files_raise_model_file_error(tmp_path, small_model, small_onnx):
 
 def test_runtime_estimate_image_matches_torch(small_model, small_onnx, tmp_path):
     from facelight_torch.export.runtime import OnnxLightModel
-    from facelight_torch.torch_estimator import TorchLightEstimator
+    from facelight_torch.export.wrapper import export_module
 
     p = tmp_path / "m.onnx"
     p.write_bytes(small_onnx)
@@ -117,7 +117,7 @@ def test_runtime_estimate_image_matches_torch(small_model, small_onnx, tmp_path)
     lm2 = (lm2 - lm2.min(0)) / np.ptp(lm2, 0).max() * 120 + 20
     grey = np.random.default_rng(2).integers(60, 200, (180, 170), dtype=np.uint8)
     r = m.estimate_image(grey, lm2)
-    est = TorchLightEstimator.from_model(small_model).eval()
+    est = export_module(small_model)
     with torch.inference_mode():
         t = est(torch.from_numpy(np.repeat(grey[:, :, None], 3, 2)), torch.from_numpy(m.points(lm2)))
     assert r.usable == (int(t["status"][0]) == 0)
@@ -158,12 +158,12 @@ def test_shading_graph_parity():
 
 
 def test_torch_matches_numpy_on_yale(yale_dir):
-    from facelight_torch.torch_estimator import TorchLightEstimator
+    from facelight_torch.export.wrapper import export_module
     from facelight_torch.train.fit import angle_deg
     from facelight_torch.yale import detect_landmarks, load_yale, subject_landmarks
 
     m = FaceLightModel.load(default_model_path())
-    est = TorchLightEstimator.from_model(m).eval()
+    est = export_module(m)
     ds = load_yale(yale_dir, ["yaleB02"])
     lm = subject_landmarks(ds, detect_landmarks(ds, progress=False))
     angles = []

@@ -178,6 +178,12 @@ def _fit(cfg: TrainConfig, lm, observations, person, train_mask, meta) -> tuple:
                       weight_positions=cfg.fit.weight_positions)
     model = fit_model(obs.subset(train_mask), pos, opts, meta=meta, footprint=cfg.positions.footprint,
                       gamma=cfg.fit.runtime_gamma)
+    if cfg.refine.enabled:
+        # end-to-end refinement from the closed-form fit, on the training faces only (every CV fold too)
+        from .refine import refine_model
+
+        model = refine_model(model, cfg, obs.subset(train_mask).columns(np.array(model.meta["columns"])),
+                             progress=False)
     return model, obs
 
 
