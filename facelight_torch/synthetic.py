@@ -81,7 +81,6 @@ import sys
 import time
 import zipfile
 from dataclasses import dataclass, field
-from functools import lru_cache
 from pathlib import Path
 from typing import Any, Callable
 
@@ -300,52 +299,20 @@ class SyntheticConfig:
 
 
 # ---------------------------------------------------------------------------------------------------------------
-# spherical harmonics in numpy (same convention as facelight_torch.sh, checked against it in the tests)
-
-
-@lru_cache(maxsize=None)
-def _sh_consts(degree: int) -> tuple[float, ...]:
-    out = []
-    for l in range(degree + 1):
-        for m in range(-l, l + 1):
-            am = abs(m)
-            k = math.sqrt((2 * l + 1) / (4 * math.pi) * math.factorial(l - am) / math.factorial(l + am))
-            out.append(k * (math.sqrt(2.0) if m != 0 else 1.0))
-    return tuple(out)
+# spherical harmonics in numpy: facelight_torch.sh's own numpy evaluation
 
 
 def sh_basis_np(dirs: np.ndarray, degree: int = SH_DEGREE) -> np.ndarray:
-    """Real orthonormal SH (index ``l(l+1)+m``) at unit directions (..., 3) -> (..., (L+1)^2) float64.
-
-    Numpy twin of :func:`facelight_torch.sh.sh_basis` (faster for per-vertex shading).
+    """Real orthonormal SH at unit directions (..., 3) -> (..., (L+1)^2): :func:`facelight_torch.sh.sh_basis_np`
+    with this module's default degree.
 
     Example:
         >>> sh_basis_np(np.array([0.0, 0.0, 1.0]), 1)     # [Y00, c*y, c*z, c*x]
         array([0.28209479, 0.        , 0.48860251, 0.        ])
     """
-    d = np.asarray(dirs, np.float64)
-    x, y, z = d[..., 0], d[..., 1], d[..., 2]
-    one = np.ones_like(z)
-    P: dict[tuple[int, int], np.ndarray] = {}
-    for m in range(degree + 1):
-        pmm = one * float(np.prod(np.arange(1, 2 * m, 2))) if m > 0 else one
-        P[(m, m)] = pmm
-        if m + 1 <= degree:
-            P[(m + 1, m)] = z * (2 * m + 1) * pmm
-        for l in range(m + 2, degree + 1):
-            P[(l, m)] = ((2 * l - 1) * z * P[(l - 1, m)] - (l + m - 1) * P[(l - 2, m)]) / (l - m)
-    cs, sn = [one], [np.zeros_like(z)]
-    for m in range(1, degree + 1):
-        cs.append(cs[-1] * x - sn[-1] * y)
-        sn.append(cs[-2] * y + sn[-1] * x)
-    consts = _sh_consts(degree)
-    cols, i = [], 0
-    for l in range(degree + 1):
-        for m in range(-l, l + 1):
-            v = P[(l, -m)] * sn[-m] if m < 0 else (P[(l, 0)] if m == 0 else P[(l, m)] * cs[m])
-            cols.append(consts[i] * v)
-            i += 1
-    return np.stack(cols, axis=-1)
+    from facelight_torch.sh import sh_basis_np as _basis
+
+    return _basis(dirs, degree)
 
 
 def clamped_cosine_np(degree: int) -> np.ndarray:
