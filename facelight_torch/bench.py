@@ -39,6 +39,12 @@ SOLVER_SET = {
 }
 
 
+def _num(v) -> float | None:
+    """A finite float, or None (JSON has no NaN)."""
+    v = float(v)
+    return v if np.isfinite(v) else None
+
+
 def _time_us(fn, inputs, repeat: int = 1) -> float:
     """Median microseconds of fn(x) over the inputs."""
     ts = []
@@ -141,12 +147,13 @@ def _backend_timers(model, inputs_img) -> dict:
 MIXED_SOLVERS = ("single", "double", "sh2", "ridge", "nonneg", "auto")
 
 
-def model_choice_scenes(model, n: int = 300, seed: int = 0) -> dict:
+def model_choice_scenes(model, n: int = 300, seed: int = 0, noise: float | None = None) -> dict:
     """Per-frame model choice on synthetic scenes built from ``model``'s RTFs.
 
     Scenes: ``single`` (ambient + one light), ``two`` (ambient + two lights 40+ deg apart, second 30-100 % of the
     first) and ``environment`` (a smooth random degree-2 environment plus a weak light). Intensities are
-    ``T @ E`` plus Gaussian noise at the model's calibrated noise level. For every fixed model and ``auto``:
+    ``T @ E`` plus Gaussian noise of ``noise`` x the median intensity (default: the model's calibrated
+    ``noise_sigma``, which on real faces is mostly model error, not pixel noise). For every fixed model and ``auto``:
     mean error of the dominant direction and the relative RMS error of the irradiance it predicts on a sphere
     (what a virtual object would be lit with), and how often ``auto`` chose each model.
     """
@@ -193,8 +200,10 @@ def model_choice_scenes(model, n: int = 300, seed: int = 0) -> dict:
         chosen = Counter()
         for _ in range(n):
             e = scene(kind)
+            e = e * (0.8 / max(float((T @ e).max()), 1e-9))  # exposure: the brightest position at 0.8, no clipping
             I = T @ e
-            I = I + rng.normal(0, model.settings.noise_sigma * np.median(np.abs(I)), I.shape)
+            sigma = model.settings.noise_sigma if noise is None else noise
+            I = I + rng.normal(0, sigma * np.median(np.abs(I)), I.shape)
             v = e[[3, 1, 2]]
             d_true = v / np.linalg.norm(v)
             irr_true = Yn @ (A * e)
@@ -214,21 +223,30 @@ def model_choice_scenes(model, n: int = 300, seed: int = 0) -> dict:
     return out
 
 
-def _model_choice_md(mc: dict) -> str:
+def _model_choice_md(mcs: dict) -> str:
     lines = ["# Per-frame model choice", "",
-             "Synthetic scenes from the bundled model's RTFs plus noise at its calibrated level (see "
-             "`facelight_torch.bench.model_choice_scenes`). Direction: mean error of the dominant direction, deg. "
-             "Irradiance: relative RMS error of the irradiance predicted on a sphere (what a virtual object is lit "
-             "with).", "",
-             "| scene | " + " | ".join(MIXED_SOLVERS) + " | auto chose |",
-             "|---|" + "---:|" * len(MIXED_SOLVERS) + "---|"]
+             "Synthetic scenes from the bundled model's RTFs plus Gaussian noise (see "
+             "`facelight_torch.bench.model_choice_scenes`), at two levels: sensor-like noise, and iid noise as "
+             "large as the model's calibrated residual (on real faces that residual is mostly model error). "
+             "Direction: mean error of the dominant direction, deg. Irradiance: relative RMS error of the "
+             "irradiance predicted on a sphere (what a virtual object is lit with). The Yale B rows of the `auto` "
+             "solver in bench.md give the real single-light case.", ""]
+    for label, mc in mcs.items():
+        lines += [f"## {label}", "", "| scene | " + " | ".join(MIXED_SOLVERS) + " | auto chose |",
+                  "|---|" + "---:|" * len(MIXED_SOLVERS) + "---|"]
+        lines += _model_choice_rows(mc) + [""]
+    lines += ["Cells: direction deg / irradiance relative RMS."]
+    return "\n".join(lines) + "\n"
+
+
+def _model_choice_rows(mc: dict) -> list[str]:
+    lines = []
     for kind, r in mc.items():
         cells = [f"{r[s]['mean_deg']:.1f} / {r[s]['irradiance_rel_rms']:.3f}" for s in MIXED_SOLVERS]
         tot = max(sum(r["auto_chose"].values()), 1)
         ch = ", ".join(f"{k} {100 * v / tot:.0f}%" for k, v in sorted(r["auto_chose"].items()))
         lines.append(f"| {kind} | " + " | ".join(cells) + f" | {ch} |")
-    lines += ["", "Cells: direction deg / irradiance relative RMS."]
-    return "\n".join(lines) + "\n"
+    return lines
 
 
 def run_bench(out: Path, data: Path, Js, Ls, solvers, folds: int = 4, subjects=None, progress: bool = True,
@@ -265,8 +283,10 @@ def run_bench(out: Path, data: Path, Js, Ls, solvers, folds: int = 4, subjects=N
                     us.append(_time_us(est.estimate, sample))
                     bar.update(1)
                 a = np.concatenate(angles)
-                rows.append({"J": J, "L": L, "solver": sname, "mean_deg": float(a.mean()),
-                             "median_deg": float(np.median(a)), "share_over_75": float((a > 75).mean()),
+                if len(a) == 0:  # every image flagged (e.g. fewer valid positions than the model needs)
+                    a = np.array([np.nan])
+                rows.append({"J": J, "L": L, "solver": sname, "mean_deg": _num(a.mean()),
+                             "median_deg": _num(np.median(a)), "share_over_75": _num((a > 75).mean()),
                              "flagged": flagged, "numpy_us": float(np.median(us)),
                              "models": dict(chosen) if sname == "auto" else None})
                 models_for_timing[(J, L, sname)] = fold_models[0][0].with_settings(**SOLVER_SET[sname])
@@ -289,14 +309,17 @@ def run_bench(out: Path, data: Path, Js, Ls, solvers, folds: int = 4, subjects=N
         m = models_for_timing[(row["J"], row["L"], row["solver"])]
         m.estimate_image(*img_inputs[0])
         row["numpy_sampling_us"] = _time_us(lambda x: m.estimate_image(x[0], x[1]), img_inputs, repeat=3)
-    best = min(rows, key=lambda r: r["mean_deg"])
+    best = min(rows, key=lambda r: r["mean_deg"] if r["mean_deg"] is not None else np.inf)
     frame = _frame_ms(models_for_timing[(best["J"], best["L"], best["solver"])], ds, lm)
     result = {"rows": rows, "frame": frame, "folds": folds, "spacing": spacing, "footprint": footprint,
               "machine": {"cores": os.cpu_count(), "load_average": os.getloadavg()},
               "threads": os.environ.get("OPENBLAS_NUM_THREADS", "default")}
     from facelight_torch.model import FaceLightModel, default_model_path
 
-    mc = model_choice_scenes(FaceLightModel.load(default_model_path()))
+    dm = FaceLightModel.load(default_model_path())
+    mc = {"sensor-like noise (3 % of the median intensity)": model_choice_scenes(dm, noise=0.03),
+          f"noise at the calibrated residual ({100 * dm.settings.noise_sigma:.0f} % of the median)":
+              model_choice_scenes(dm)}
     result["model_choice_scenes"] = mc
     write_text(out / "model_choice.md", _model_choice_md(mc))
     write_json(out / "bench.json", result)
@@ -306,7 +329,7 @@ def run_bench(out: Path, data: Path, Js, Ls, solvers, folds: int = 4, subjects=N
 
 
 def _pareto(rows):
-    pts = sorted(rows, key=lambda r: (r["numpy_us"], r["mean_deg"]))
+    pts = sorted((r for r in rows if r["mean_deg"] is not None), key=lambda r: (r["numpy_us"], r["mean_deg"]))
     front, best = [], math.inf
     for r in pts:
         if r["mean_deg"] < best:
@@ -335,8 +358,9 @@ def _markdown(res: dict) -> str:
 
     for r in rows:
         mark = "*" if (r["J"], r["L"], r["solver"]) in front else ""
+        over = None if r["share_over_75"] is None else 100 * r["share_over_75"]
         lines.append(f"| {r['J']} | {r['L']} | {r['solver']} | {f(r['mean_deg'])} | {f(r['median_deg'])} | "
-                     f"{f(100 * r['share_over_75'])} | {f(r['numpy_us'], 0)} | {f(r.get('numpy_sampling_us'), 0)} | "
+                     f"{f(over)} | {f(r['numpy_us'], 0)} | {f(r.get('numpy_sampling_us'), 0)} | "
                      f"{f(r.get('torch_us'), 0)} | {f(r.get('onnxruntime_us'), 0)} | {mark} |")
     fr = res["frame"]
     lines += ["", f"Full frame at 640x480 (best configuration): landmarks {fr['landmarks_ms']:.2f} ms + sampling and "
@@ -364,7 +388,7 @@ def _pareto_plot(rows, path: Path) -> None:
     solvers = sorted({r["solver"] for r in rows})
     markers = dict(zip(solvers, "osD^vP*X"))
     for s in solvers:
-        rs = [r for r in rows if r["solver"] == s]
+        rs = [r for r in rows if r["solver"] == s and r["mean_deg"] is not None]
         sc = ax.scatter([r["numpy_us"] for r in rs], [r["mean_deg"] for r in rs], c=[r["J"] for r in rs],
                         cmap="viridis", marker=markers[s], s=[18 + 10 * r["L"] ** 2 for r in rs], label=s,
                         edgecolors="k", linewidths=0.4, norm=matplotlib.colors.LogNorm(16, 1024))

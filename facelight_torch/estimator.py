@@ -55,13 +55,14 @@ class EstimatorSettings:
     robust: bool = False
     ridge: float = 0.05
     noise_sigma: float = 0.05  # residual RMS of a correct model, in median-normalised units
-    penalty: float = 10.0  # multiplier of the k log J term (chosen by Yale B CV: 1 -> 10.2, 3 -> 9.4, 10 -> 9.1, 30 -> 11.3 deg)
+    penalty: float = 10.0  # multiplier of the k log J term (Yale B CV, frame noise: 1 -> 10.7, 3 -> 10.1, 10 -> 8.9 deg)
     directions: int = 512  # global search grid for directional models (x16 finer for the refinement)
     cone_directions: int = 256  # NNLS cone
     black_level: float = 0.035  # 98th percentile of the intensities (0..1) below this -> unusable
     saturation: float = 0.985  # intensities at or above are treated as missing (clipped)
     min_valid_fraction: float = 0.25
     robust_iterations: int = 4
+    choice_noise: str = "frame"  # auto: the criterion's noise level, "frame" (its own residual) or "calibrated"
 
     def validate(self) -> None:
         if self.solver not in SOLVERS:
@@ -76,6 +77,8 @@ class EstimatorSettings:
             raise ValueError(f"saturation must be in (0, 1], got {self.saturation}")
         if self.directions < 16 or self.cone_directions < 8:
             raise ValueError("directions must be >= 16 and cone_directions >= 8")
+        if self.choice_noise not in ("calibrated", "frame"):
+            raise ValueError(f"choice_noise must be 'calibrated' or 'frame', got {self.choice_noise!r}")
         if self.robust_iterations < 1:
             raise ValueError("robust_iterations must be >= 1")
 
@@ -347,7 +350,12 @@ class LightEstimator:
 
     def _choose(self, G, b, c, full, n_valid):
         s = self.settings
-        sig2 = s.noise_sigma ** 2
+        if s.choice_noise == "frame":
+            # this frame's own noise level: what the most flexible linear model (all K coefficients) leaves
+            Ef, ff = self._fit_linear(G, b, 1e-6, self.K, full)
+            sig2 = max((ff + c) / max(n_valid - self.K, 1), 1e-4)
+        else:
+            sig2 = s.noise_sigma ** 2
         best = None
         E1 = None
         for m in MODELS:

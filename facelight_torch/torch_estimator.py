@@ -110,11 +110,11 @@ def gauss_jordan_solve(A: Tensor, b: Tensor) -> Tensor:
     """
     K = A.shape[-1]
     M = torch.cat([A, b], dim=-1)
+    eye = torch.eye(K, dtype=A.dtype, device=A.device)
     for k in range(K):
         piv = M[..., k:k + 1, :] / M[..., k:k + 1, k:k + 1]  # (..., 1, K + R)
         col = M[..., :, k:k + 1]  # (..., K, 1)
-        sel = torch.zeros(K, 1, dtype=A.dtype, device=A.device)
-        sel[k, 0] = 1.0
+        sel = eye[:, k:k + 1]  # (K, 1) unit column (no in-place writes: they export as If nodes)
         M = M - col * piv + sel * piv  # eliminate column k from every row, row k becomes the pivot row
     return M[..., :, K:]
 
@@ -406,8 +406,9 @@ class TorchLightEstimator(nn.Module):
     def _linear(self, G: Tensor, b: Tensor) -> Tensor:
         """ls / ridge solution (B, R, K) for G (B, K, K) and right-hand sides b (B, R, K)."""
         lam = self.settings.ridge if self.solver == "ridge" else 0.0
-        scale = torch.clamp_min(torch.diagonal(G, dim1=1, dim2=2).mean(-1), 1e-30)[:, None, None]  # (B, 1, 1)
         eye = torch.eye(self.K, dtype=G.dtype)
+        # mean of the diagonal, written without torch.diagonal (it exports as an If node with a float32 branch)
+        scale = torch.clamp_min((G * eye).sum((-1, -2)) / self.K, 1e-30)[:, None, None]  # (B, 1, 1)
         A = G + scale * ((lam * self.ridge_diag) * eye + 1e-12 * eye)  # diag() has no ONNX export
         return gauss_jordan_solve(A, b.transpose(1, 2)).transpose(1, 2)
 

@@ -187,6 +187,10 @@ def fit_model(obs: Observations, positions: SamplePositions, opts: FitOptions,
     cand = np.flatnonzero(seen)
     T_dense = fit_rtf(In[ok][:, cand], Y[ok], ridge=opts.ridge_fit)
     score = position_reliability(T_dense, In[ok][:, cand], Y[ok])
+    # positions seen in few training images (e.g. above most crops) look reliable only because little was
+    # asked of them, and will mostly be missing at run time too: rank them after the well-covered ones
+    coverage = np.isfinite(In[ok][:, cand]).mean(0)
+    score = np.where(coverage >= 0.8, score, score.max() + 1.0 + (1.0 - coverage))
     keep = cand[select_positions(score, opts.num_points)]
     T = fit_rtf(In[ok][:, keep], Y[ok], ridge=opts.ridge_fit).numpy()
     pos = positions.subset(keep)
