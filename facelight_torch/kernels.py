@@ -16,7 +16,7 @@ import math
 import numpy as np
 from numba import njit
 
-__all__ = ["sample_u8", "grid_single", "fine_single", "estimate_single", "gamma_lut"]
+__all__ = ["sample_u8", "sample_landmarks", "grid_single", "fine_single", "estimate_single", "gamma_lut"]
 
 # the footprint: centre and four taps at +-radius along x and y (same as sampling.FOOTPRINT)
 _FX = np.array([0.0, 1.0, -1.0, 0.0, 0.0])
@@ -311,3 +311,39 @@ def estimate_single(I, valid, T, Tt, sqrt_p, G_full, Ydirs, YG0_full, yGy_full, 
                 out_sh[:, :] = 0.0
                 return 3, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, np.nan
     return 0, dx, dy, dz, intensity, E[0] * scale, conf, rms
+
+
+@njit(cache=True, nogil=True)
+def sample_landmarks(img, lut, lm, tri, bary, radius_per_spread, out, pts):
+    """Points from landmarks, their spread, and footprint sampling, in one call.
+
+    Args:
+        img: (H, W, C) uint8; lut: (256,) float32; lm: (468, >=2) landmarks (float32 or float64).
+        tri: (J, 3) int64 landmark indices; bary: (J, 3) float64 weights.
+        radius_per_spread: footprint radius in units of the points' RMS spread (footprint x eye_per_spread).
+        out: (J, C) float32 written (see :func:`sample_u8`); pts: (J, 2) float64 written (the pixel points).
+
+    Returns:
+        number of valid positions.
+    """
+    J = tri.shape[0]
+    sx = 0.0
+    sy = 0.0
+    sxx = 0.0
+    n = 0
+    for j in range(J):
+        x = bary[j, 0] * lm[tri[j, 0], 0] + bary[j, 1] * lm[tri[j, 1], 0] + bary[j, 2] * lm[tri[j, 2], 0]
+        y = bary[j, 0] * lm[tri[j, 0], 1] + bary[j, 1] * lm[tri[j, 1], 1] + bary[j, 2] * lm[tri[j, 2], 1]
+        pts[j, 0] = x
+        pts[j, 1] = y
+        if np.isfinite(x) and np.isfinite(y):
+            sx += x
+            sy += y
+            sxx += x * x + y * y
+            n += 1
+    spread = 0.0
+    if n >= 2:
+        mx = sx / n
+        my = sy / n
+        spread = np.sqrt(max(sxx / n - mx * mx - my * my, 0.0))
+    return sample_u8(img, lut, pts[:, 0], pts[:, 1], radius_per_spread * spread, out)

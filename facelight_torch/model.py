@@ -125,11 +125,31 @@ class FaceLightModel:
         C = 1 if image.ndim == 2 or image.shape[-1] == 1 else 3
         if landmarks is None or not np.isfinite(np.asarray(landmarks)[:, :2]).all():
             return est._unusable(C)("no face")
-        pts = self.points(landmarks)
-        v = sample_image(image, pts, footprint_radius(pts, self.footprint, self.eye_per_spread), self.gamma)
+        v = self._sample_fast(image, landmarks)
         if v.ndim == 2:
             v = v[:, ::-1]  # BGR -> RGB rows
         return est.estimate(v)
+
+    def _sample_fast(self, image: np.ndarray, landmarks: np.ndarray) -> np.ndarray:
+        """Points, footprint radius and samples in one compiled call (same values as :meth:`sample`)."""
+        from facelight_torch.kernels import sample_landmarks
+        from facelight_torch.sampling import _lut
+
+        if image.ndim not in (2, 3) or (image.ndim == 3 and image.shape[2] not in (1, 3)):
+            raise ValueError(f"image must be (H, W) or (H, W, 3), got {image.shape}")
+        if self.positions.frame != "landmarks":  # the eye-frame baseline: points by the generic path
+            pts = self.points(landmarks)
+            return sample_image(image, pts, footprint_radius(pts, self.footprint, self.eye_per_spread), self.gamma)
+        img3 = image[:, :, None] if image.ndim == 2 else image
+        C = img3.shape[2]
+        out = np.empty((self.num_points, C), np.float32)
+        pts = np.empty((self.num_points, 2))
+        lm = np.asarray(landmarks)
+        if lm.dtype not in (np.float32, np.float64):
+            lm = lm.astype(np.float64)
+        sample_landmarks(img3, _lut(float(self.gamma)), lm, self.positions.triangles, self.positions.barycentric,
+                         self.footprint * self.eye_per_spread, out, pts)
+        return out[:, 0] if C == 1 else out
 
     # ---------------------------------------------------------------- file I/O
     def save(self, path: str | Path) -> Path:
