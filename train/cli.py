@@ -176,13 +176,18 @@ def _fit(cfg: TrainConfig, lm, observations, person, train_mask, meta) -> tuple:
     opts = FitOptions(num_points=cfg.positions.num_points, degree=cfg.fit.degree, ridge_fit=cfg.fit.ridge,
                       black_level=cfg.fit.black_level, settings=cfg.estimator,
                       weight_positions=cfg.fit.weight_positions)
-    model = fit_model(obs.subset(train_mask), pos, opts, meta=meta, footprint=cfg.positions.footprint,
+    labelled = train_mask
+    unlabelled = cfg.refine.enabled and bool(cfg.refine.unlabeled_subjects)
+    if unlabelled:  # those persons' light labels are withheld from the closed-form fit too
+        labelled = train_mask & ~np.isin(person, cfg.refine.unlabeled_subjects)
+    model = fit_model(obs.subset(labelled), pos, opts, meta=meta, footprint=cfg.positions.footprint,
                       gamma=cfg.fit.runtime_gamma)
     if cfg.refine.enabled:
         # end-to-end refinement from the closed-form fit, on the training faces only (every CV fold too)
         from .refine import refine_model
 
-        model = refine_model(model, cfg, obs.subset(train_mask).columns(np.array(model.meta["columns"])),
+        train_obs = obs.subset(train_mask).columns(np.array(model.meta["columns"]))
+        model = refine_model(model, cfg, train_obs, labeled=labelled[train_mask] if unlabelled else None,
                              progress=False)
     return model, obs
 

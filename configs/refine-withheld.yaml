@@ -1,0 +1,31 @@
+# Refinement with 7 subjects' light labels withheld (closed-form fit and light loss use the other subjects only);
+# refine-withheld.yaml ignores those 7 subjects' images, refine-unlabeled.yaml adds them through the photometric
+# term alone. Compare their CV: facelight train --config configs/refine-withheld.yaml --out runs/refine-withheld
+name: yale-refined-withheld
+data:
+  source: yale
+  landmarks: subject
+positions:
+  frame: landmarks
+  spacing: 0.05
+  num_points: 800
+  footprint: 0.06
+fit:
+  degree: 4
+  ridge: 0.001
+  black_level: 0.035
+estimator:
+  solver: single
+refine:
+  enabled: true
+  steps: 300
+  lr: 0.001               # Adam on T (entries ~0.1-1)
+  anchor: 1.0             # ||T - T0||^2 / ||T0||^2
+  light_weight: 1.0       # 1 - cos(soft-argmin direction, true direction), labelled faces
+  photometric_weight: 0.02 # Charbonnier (kornia) of T E vs observed, in noise units, labelled faces
+  unlabeled_weight: 0.0   # the same on unlabeled faces (refine.unlabeled_subjects)
+  unlabeled_subjects: [yaleB01, yaleB06, yaleB11, yaleB16, yaleB21, yaleB26, yaleB03]
+  temperature: 0.05
+  batch_size: 128
+cv:
+  folds: 4                # subject-disjoint; compare with configs/yale.yaml (the same without refinement)
