@@ -368,6 +368,19 @@ def _markdown(res: dict) -> str:
     notes = {r.get("backend_note") for r in rows if r.get("backend_note")}
     for n in sorted(notes):
         lines.append(f"\nNote: {n}")
+    lines += ["", "Per-frame model choice (`auto`) against the best fixed solver at the same J and L (mean deg; the "
+              "target is never more than 1 deg worse):", "", "| J | L | best fixed | its mean | auto mean | auto - best |",
+              "|---:|---:|---|---:|---:|---:|"]
+    for J, L in sorted({(r["J"], r["L"]) for r in rows}):
+        same = [r for r in rows if r["J"] == J and r["L"] == L]
+        fixed = [r for r in same if r["solver"] != "auto" and r["mean_deg"] is not None]
+        auto = next((r for r in same if r["solver"] == "auto"), None)
+        if not fixed or auto is None or auto["mean_deg"] is None:
+            continue
+        b = min(fixed, key=lambda r: r["mean_deg"])
+        d = auto["mean_deg"] - b["mean_deg"]
+        lines.append(f"| {J} | {L} | {b['solver']} | {b['mean_deg']:.1f} | {auto['mean_deg']:.1f} | {d:+.1f}"
+                     f"{' (fails)' if d > 1 else ''} |")
     autos = [r for r in rows if r["solver"] == "auto" and r["models"]]
     if autos:
         lines += ["", "Per-frame model choice (`auto`): how often each model was chosen", ""]

@@ -373,7 +373,8 @@ class LightEstimator:
             score = rss / sig2 + s.penalty * self._NPARAM[m] * math.log(max(n_valid, 2))
             if best is None or score < best[0]:
                 best = (score, m, E, f)
-        return best[1], best[2], best[3]
+        # an ambient-only choice has no direction of its own: the single light's is reported as the dominant one
+        return best[1], best[2], best[3], (E1 if best[1] == "ambient" else best[2])
 
     # ------------------------------------------------------------------ public
     def estimate(self, intensities: np.ndarray, valid: np.ndarray | None = None) -> Estimate:
@@ -424,6 +425,7 @@ class LightEstimator:
         w = ok.astype(np.float64)
         model = s.solver
         n_bad = self.J - n_valid
+        E_dir = None
         for it in range(s.robust_iterations if s.robust else 1):
             if it == 0 and n_bad <= self.J // 8:
                 # all or nearly all positions valid: cached normal equations, downdated by the missing rows
@@ -441,9 +443,10 @@ class LightEstimator:
                 c = float((w * y) @ y)
                 fast = False
             if s.solver == "auto":
-                model, E, f = self._choose(G, b, c, fast, int((w > 0).sum()))
+                model, E, f, E_dir = self._choose(G, b, c, fast, int((w > 0).sum()))
             else:
                 E, f = self._fit(s.solver, G, b, fast)
+                E_dir = E
             if s.robust and it < s.robust_iterations - 1:
                 r = (self.T @ E - y)
                 rv = r[ok]
@@ -468,7 +471,7 @@ class LightEstimator:
             else:  # one pass: G already belongs to the valid positions
                 Gc, Bc, fastc = G, self._Tt @ Yc, fast
             sh[:] = self._refit_channels(model, Gc, Bc, E, fastc).T * scale
-        d = _ol_dir(E)
+        d = _ol_dir(E_dir)
         direction = d if d is not None else np.zeros(3)
         intensity = float(np.linalg.norm(E[1:4]) / _C1 * scale)
         if not s.robust:  # G belongs to exactly the valid positions
