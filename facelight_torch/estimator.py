@@ -14,9 +14,10 @@ Solvers (``solver=``):
   global search over directions on the whole sphere plus local refinement; both amplitudes >= 0.
 - ``"double"``: ambient plus two directional lights.
 - ``"sh1"`` / ``"sh2"``: full SH of degree 1 / 2 (lightly regularised).
-- ``"auto"``: per-frame model choice among ambient, single, double, sh1 and sh2 by an information criterion
-  ``RSS / sigma^2 + penalty * k * log(J)`` with the noise level sigma^2 calibrated on training data:
-  model only what the scene needs.
+- ``"auto"``: per-frame model choice among ambient, single, double, sh1, sh2 and nonneg by an information
+  criterion ``RSS / sigma^2 + penalty * k * log(J)``, sigma^2 the frame's own noise level (the residual of the
+  full linear fit; ``choice_noise="calibrated"`` uses the training residual), k the model's parameters (nonneg:
+  1 + 3 per active light): model only what the scene needs.
 
 ``robust=True`` adds iteratively reweighted least squares (Tukey biweight on residuals scaled by their MAD):
 positions that disagree (beard, hair, glasses, occlusion, specular highlights) are down-weighted.
@@ -42,7 +43,7 @@ from facelight_torch.sh import degree_of, fibonacci_sphere, sh_basis_np
 __all__ = ["LightEstimator", "Estimate", "SOLVERS", "MODELS", "EstimatorSettings"]
 
 SOLVERS = ("ls", "ridge", "nonneg", "single", "double", "sh1", "sh2", "auto")
-MODELS = ("ambient", "single", "double", "sh1", "sh2")
+MODELS = ("ambient", "single", "double", "sh1", "sh2", "nonneg")
 _C1 = math.sqrt(3.0 / (4.0 * math.pi))
 _LUMA = np.array([0.2126, 0.7152, 0.0722])
 
@@ -293,6 +294,11 @@ class LightEstimator:
         return E, float(f[i])
 
     def _fit_nonneg(self, G: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, float]:
+        E, f, _ = self._nonneg_solution(G, b)
+        return E, f
+
+    def _nonneg_solution(self, G: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, float, int]:
+        """Ambient + non-negative cone of lights: (E, objective without c, number of active directions)."""
         from scipy.optimize import nnls
 
         B = np.concatenate([self.e0[:, None], self.Ycone.T], 1)  # (K, 1 + D)
@@ -302,7 +308,7 @@ class LightEstimator:
         target = (V / np.sqrt(w)).T @ b  # R^-T b
         x, _ = nnls(R @ B, target, maxiter=50 * B.shape[1])
         E = B @ x
-        return E, float(E @ G @ E - 2 * b @ E)
+        return E, float(E @ G @ E - 2 * b @ E), int((x[1:] > 0).sum())
 
     def _fit_linear(self, G: np.ndarray, b: np.ndarray, lam: float, kmax: int,
                     full: bool = False) -> tuple[np.ndarray, float]:
@@ -361,16 +367,21 @@ class LightEstimator:
         for m in MODELS:
             if m == "sh2" and self.K < 9:
                 continue
+            k = self._NPARAM.get(m, 0)
             if m == "double":
                 if E1 is None:
                     E1, _ = self._fit_single(G, b, full)
                 E, f = self._fit_double(G, b, full, E1)
+            elif m == "nonneg":
+                # ambient + a non-negative cone: 1 + 3 parameters (two angles, one amplitude) per active light
+                E, f, n_act = self._nonneg_solution(G, b)
+                k = min(1 + 3 * n_act, self.K)
             else:
                 E, f = self._fit(m, G, b, full)
                 if m == "single":
                     E1 = E
             rss = max(f + c, 0.0)
-            score = rss / sig2 + s.penalty * self._NPARAM[m] * math.log(max(n_valid, 2))
+            score = rss / sig2 + s.penalty * k * math.log(max(n_valid, 2))
             if best is None or score < best[0]:
                 best = (score, m, E, f)
         # an ambient-only choice has no direction of its own: the single light's is reported as the dominant one
