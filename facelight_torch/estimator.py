@@ -175,6 +175,9 @@ class LightEstimator:
         self._YG_full = self.Ydirs @ self._G_full
         self._yGy_full = np.einsum("dk,dk->d", self._YG_full, self.Ydirs)
         self._YG0_full = np.ascontiguousarray(self._YG_full[:, 0])
+        YGf = self.Yfine @ self._G_full  # the same terms on the fine grid, for all-valid frames
+        self._YG0_fine = np.ascontiguousarray(YGf[:, 0])
+        self._yGy_fine = np.einsum("dk,dk->d", YGf, self.Yfine)
         self._lam_ref = self._info(self._G_full)
         self._linear_cache: dict = {}
         self._Tt = np.ascontiguousarray(T.T)
@@ -510,7 +513,7 @@ class LightEstimator:
         status, dx, dy, dz, inten, amb, conf, rms = kernels.estimate_single(
             np.ascontiguousarray(I), v, self.T, self._Tt, self.sqrt_p, self._G_full, self.Ydirs, self._YG0_full,
             self._yGy_full, self.Yfine, self.fine_nb, self.ridge_diag, self._lam_ref, st.saturation,
-            st.black_level, st.min_valid_fraction, st.noise_sigma, _LUMA, sh, w)
+            st.black_level, st.min_valid_fraction, st.noise_sigma, _LUMA, sh, w, self._YG0_fine, self._yGy_fine)
         if status != 0:
             reason = {1: f"too few valid positions ({int(w.sum())} of {self.J})", 2: "face too dark"}.get(
                 status, "numerical failure")

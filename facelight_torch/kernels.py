@@ -16,7 +16,8 @@ import math
 import numpy as np
 from numba import njit
 
-__all__ = ["sample_u8", "sample_landmarks", "grid_single", "fine_single", "estimate_single", "gamma_lut"]
+__all__ = ["sample_u8", "sample_landmarks", "grid_single", "fine_single", "fine_single_cached", "estimate_single",
+           "gamma_lut"]
 
 # the footprint: centre and four taps at +-radius along x and y (same as sampling.FOOTPRINT)
 _FX = np.array([0.0, 1.0, -1.0, 0.0, 0.0])
@@ -147,8 +148,26 @@ def fine_single(Yf, idx, G, b):
 
 
 @njit(cache=True, nogil=True)
+def fine_single_cached(Yf, idx, YG0f, yGyf, b, g00):
+    """:func:`fine_single` with the metric's terms precomputed per fine direction (the all-valid case)."""
+    K = Yf.shape[1]
+    best, fbest, abest, sbest = -1, np.inf, 0.0, 0.0
+    b0 = b[0]
+    for i in range(idx.shape[0]):
+        n = idx[i]
+        yb = 0.0
+        for k in range(K):
+            yb += Yf[n, k] * b[k]
+        f, a, s = _solve2(g00, YG0f[n], yGyf[n], b0, yb)
+        if f < fbest:
+            best, fbest, abest, sbest = n, f, a, s
+    return best, fbest, abest, sbest
+
+
+@njit(cache=True, nogil=True)
 def estimate_single(I, valid, T, Tt, sqrt_p, G_full, Ydirs, YG0_full, yGy_full, Yfine, fine_nb, ridge_diag,
-                    lam_ref, saturation, black_level, min_valid_fraction, noise_sigma, luma, out_sh, out_w):
+                    lam_ref, saturation, black_level, min_valid_fraction, noise_sigma, luma, out_sh, out_w,
+                    YG0_fine, yGy_fine):
     """The whole ``single`` solve (ambient + one directional light) for one face, in one compiled call.
 
     Mirrors :meth:`facelight_torch.estimator.LightEstimator.estimate` for ``solver="single"`` without robust
@@ -159,6 +178,7 @@ def estimate_single(I, valid, T, Tt, sqrt_p, G_full, Ydirs, YG0_full, yGy_full, 
         T, Tt: (J, K) whitened RTFs and their contiguous transpose; sqrt_p: (J,) whitening.
         G_full, Ydirs, YG0_full, yGy_full, Yfine, fine_nb, ridge_diag, lam_ref: the estimator's caches.
         out_sh: (C, K) written; out_w: (J,) written (1 = used, 0 = missing).
+        YG0_fine, yGy_fine: (F,) the full metric's terms on the fine grid (used when every position is valid).
 
     Returns:
         (status, d_x, d_y, d_z, intensity, ambient, confidence, rms): status 0 = ok, 1 = too few valid
@@ -262,7 +282,10 @@ def estimate_single(I, valid, T, Tt, sqrt_p, G_full, Ydirs, YG0_full, yGy_full, 
         one[0] = best
         _, f, a, s = fine_single(Ydirs, one, G, b)
     if s > 0 or not exact_coarse:
-        n, fc, ac, sc = fine_single(Yfine, fine_nb[best], G, b)
+        if n_bad == 0:
+            n, fc, ac, sc = fine_single_cached(Yfine, fine_nb[best], YG0_fine, yGy_fine, b, G[0, 0])
+        else:
+            n, fc, ac, sc = fine_single(Yfine, fine_nb[best], G, b)
         if fc < f:
             f, a, s = fc, ac, sc
             ybest = Yfine[n].copy()
