@@ -16,7 +16,7 @@ import math
 import numpy as np
 from numba import njit
 
-__all__ = ["sample_u8", "sample_landmarks", "grid_single", "fine_single", "fine_single_cached", "estimate_single",
+__all__ = ["sample_u8", "sample_landmarks", "grid_single", "search_single", "fine_single", "estimate_single",
            "gamma_lut"]
 
 # the footprint: centre and four taps at +-radius along x and y (same as sampling.FOOTPRINT)
@@ -99,30 +99,6 @@ def _solve2(g00, g0y, yy, b0, yb):
 
 
 @njit(cache=True, nogil=True)
-def grid_single(Y, YG0, yGy, b, g00):
-    """Best (ambient, light) pair over grid directions.
-
-    Args:
-        Y: (D, K) SH of the grid directions; YG0: (D,) ``Y G e0``; yGy: (D,) ``diag(Y G Y^T)``.
-        b: (K,) ``T^T W y``; g00: ``G[0, 0]``.
-
-    Returns:
-        (index, objective, a, s) of the best direction.
-    """
-    D, K = Y.shape
-    best, fbest, abest, sbest = -1, np.inf, 0.0, 0.0
-    b0 = b[0]
-    for d in range(D):
-        yb = 0.0
-        for k in range(K):
-            yb += Y[d, k] * b[k]
-        f, a, s = _solve2(g00, YG0[d], yGy[d], b0, yb)
-        if f < fbest:
-            best, fbest, abest, sbest = d, f, a, s
-    return best, fbest, abest, sbest
-
-
-@njit(cache=True, nogil=True)
 def fine_single(Yf, idx, G, b):
     """The same search over the fine-grid candidates ``idx`` with the full metric G: (index into Yf, f, a, s)."""
     K = Yf.shape[1]
@@ -148,8 +124,16 @@ def fine_single(Yf, idx, G, b):
 
 
 @njit(cache=True, nogil=True)
-def fine_single_cached(Yf, idx, YG0f, yGyf, b, g00):
-    """:func:`fine_single` with the metric's terms precomputed per fine direction (the all-valid case)."""
+def search_single(Yf, idx, YG0f, yGyf, b, g00):
+    """Best (ambient, light) pair over the directions ``idx`` of ``Yf`` with precomputed metric terms.
+
+    Args:
+        Yf: (D, K) SH of the directions; idx: (n,) which of them to try; YG0f: (D,) ``Y G e0``;
+        yGyf: (D,) ``diag(Y G Y^T)``; b: (K,) ``T^T W y``; g00: ``G[0, 0]``.
+
+    Returns:
+        (index into Yf, objective, a, s) of the best direction.
+    """
     K = Yf.shape[1]
     best, fbest, abest, sbest = -1, np.inf, 0.0, 0.0
     b0 = b[0]
@@ -162,6 +146,12 @@ def fine_single_cached(Yf, idx, YG0f, yGyf, b, g00):
         if f < fbest:
             best, fbest, abest, sbest = n, f, a, s
     return best, fbest, abest, sbest
+
+
+@njit(cache=True, nogil=True)
+def grid_single(Y, YG0, yGy, b, g00):
+    """:func:`search_single` over every direction of the grid ``Y``."""
+    return search_single(Y, np.arange(Y.shape[0]), YG0, yGy, b, g00)
 
 
 @njit(cache=True, nogil=True)
@@ -283,7 +273,7 @@ def estimate_single(I, valid, T, Tt, sqrt_p, G_full, Ydirs, YG0_full, yGy_full, 
         _, f, a, s = fine_single(Ydirs, one, G, b)
     if s > 0 or not exact_coarse:
         if n_bad == 0:
-            n, fc, ac, sc = fine_single_cached(Yfine, fine_nb[best], YG0_fine, yGy_fine, b, G[0, 0])
+            n, fc, ac, sc = search_single(Yfine, fine_nb[best], YG0_fine, yGy_fine, b, G[0, 0])
         else:
             n, fc, ac, sc = fine_single(Yfine, fine_nb[best], G, b)
         if fc < f:
