@@ -76,6 +76,8 @@ def release_offscreen(renderer) -> None:
             eglMakeCurrent(plat._egl_display, EGL_NO_SURFACE, EGL_NO_SURFACE, EGL_NO_CONTEXT)
             eglDestroyContext(plat._egl_display, plat._egl_context)
             plat._egl_context = None
+            # and forget the display: the platform's __del__ would otherwise eglTerminate it when collected
+            plat._egl_display = None
         else:  # non-EGL platforms (pyglet, osmesa) own their display
             plat.delete_context()
     finally:

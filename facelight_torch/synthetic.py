@@ -621,7 +621,10 @@ class Rasterizer:
     def close(self) -> None:
         """Release the GL context."""
         if self._r is not None:
-            self._r.delete()
+            # not pyrender's delete(): it terminates the process-wide EGL display under every other renderer
+            from facelight_torch.compositor import release_offscreen
+
+            release_offscreen(self._r)
             self._r = None
 
     def __enter__(self) -> "Rasterizer":

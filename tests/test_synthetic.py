@@ -241,3 +241,21 @@ def test_bundled_configs_load():
     assert load_config(syn.SyntheticConfig, root / "synthetic.yaml") == syn.SyntheticConfig()
     small = load_config(syn.SyntheticConfig, root / "synthetic-small.yaml")
     assert small.camera.colour and small.num_images == 512
+
+
+def test_closing_a_rasterizer_leaves_other_renderers_working():
+    # pyrender's OffscreenRenderer.delete() terminates the process-wide EGL display; closing one rasterizer
+    # must not break another live one (the demo recorder and the compositor share a process)
+    import trimesh
+
+    sph = trimesh.creation.icosphere(subdivisions=2, radius=40.0)
+    P = np.asarray(sph.vertices, np.float32)
+    P[:, 2] -= 400.0
+    cam = syn.PinholeCamera(64, 64, 300.0, 300.0, 32.0, 32.0)
+    colours = np.full_like(P, 0.5)
+    with syn.Rasterizer(64, 64) as keep:
+        a = syn.Rasterizer(64, 64)
+        a.render(cam, P, sph.faces, colours)
+        a.close()
+        img, alpha = keep.render(cam, P, sph.faces, colours)
+    assert alpha.max() > 0.9 and np.isfinite(img).all()
