@@ -1,4 +1,4 @@
-# Ablations of the sim-to-real report (python -m facelight_torch.train.sim2real --out reports).
+# Ablations of the sim-to-real report (python -m train.sim2real --out reports).
 # Every ablation re-renders a small set = render_base + render + the ablation's render overrides (same seed),
 # and re-fits it with configs/synthetic-only.yaml's training settings + train + the ablation's train overrides.
 render_base: configs/synthetic-train-specular.yaml   # the default renderer (GGX specular on)

@@ -1,7 +1,7 @@
 """``facelight export --model models/default.npz --out models/default.onnx [--opset N]``.
 
 Exports the estimator graph (``--out``) and the shading graph (``--shading-out``, default ``<out>_shading.onnx``
-beside it; see :mod:`facelight_torch.export.wrapper` for both interfaces), runs both in onnxruntime and compares
+beside it; see :mod:`export.wrapper` for both interfaces), runs both in onnxruntime and compares
 them with PyTorch on fixed inputs (Yale B images when the data is present, synthetic faces, edge cases: NaN and
 out-of-image points, black and saturated images) and random inputs. Every output must agree within 1e-4
 relative (status exactly) before anything is written; the files are written to temporary names and renamed,
@@ -56,7 +56,7 @@ def check_cases(model, rng: np.random.Generator, n_random: int = 6, yale: bool =
         except Exception as e:  # noqa: BLE001 - data problems must not block an export; said on stderr
             print(f"warning: no Yale B check images ({e})", file=sys.stderr)
     # synthetic faces: the model's own rendering T E of random single lights, painted at the points
-    from facelight_torch.sh import sh_basis
+    from facelight_torch.light.sh import sh_basis
     import torch
 
     for k in range(3):
@@ -134,7 +134,7 @@ def check_shading(onnx_bytes: bytes, degree: int, rng: np.random.Generator, rtol
     import onnxruntime as ort
     import torch
 
-    from facelight_torch.shading import sh_shading
+    from facelight_torch.light.shading import sh_shading
 
     K = (degree + 1) ** 2
     sess = ort.InferenceSession(onnx_bytes, providers=["CPUExecutionProvider"])
@@ -155,7 +155,7 @@ def check_shading(onnx_bytes: bytes, degree: int, rng: np.random.Generator, rtol
 def export_model(model_path: str | Path | None, out: str | Path, opset: int = 17, shading_out: str | Path | None = None,
                  yale: bool = True, seed: int = 0, quiet: bool = False) -> dict:
     """Export, check, then write both files atomically; returns a summary dict."""
-    from facelight_torch.model import FaceLightModel, default_model_path
+    from facelight_torch.light.model import FaceLightModel, default_model_path
 
     from .wrapper import export_estimator_bytes, export_shading_bytes
 

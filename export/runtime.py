@@ -1,16 +1,16 @@
 """onnxruntime inference of an exported facelight model (no torch needed at run time).
 
-:class:`OnnxLightModel` has the interface of :class:`facelight_torch.model.FaceLightModel` that the rest of
+:class:`OnnxLightModel` has the interface of :class:`facelight_torch.light.model.FaceLightModel` that the rest of
 facelight uses (``estimate_image``, ``points``, ``num_points``, ``degree``, ``meta``), so ``facelight evaluate
 yale --model models/default.onnx`` works unchanged. Loading checks the file and its metadata and raises
 :class:`~facelight_torch.errors.ModelFileError` naming the file when it is corrupted, truncated or mismatched.
 
-Benchmark (not a test): ``python -m facelight_torch.export.runtime --bench [--model models/default.onnx]``
+Benchmark (not a test): ``python -m export.runtime --bench [--model models/default.onnx]``
 prints one estimate's median microseconds (sampling included, one thread) in onnxruntime, torch and numpy.
 
 Example:
     >>> m = OnnxLightModel.load("models/default.onnx", threads=1)
-    >>> r = m.estimate_image(grey_or_bgr_uint8, landmarks)     # facelight_torch.estimator.Estimate
+    >>> r = m.estimate_image(grey_or_bgr_uint8, landmarks)     # facelight_torch.light.estimator.Estimate
     >>> r.direction, r.confidence
 """
 from __future__ import annotations
@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 
 from facelight_torch.errors import ModelFileError, read_bytes
-from facelight_torch.estimator import Estimate
+from facelight_torch.light.estimator import Estimate
 
 __all__ = ["OnnxLightModel", "OPTIMIZATION_LEVELS", "benchmark", "main"]
 
@@ -62,11 +62,11 @@ def _session(data: bytes, path: Path, threads: int, optimization: str):
 
 
 class OnnxLightModel:
-    """An exported estimator in onnxruntime (see :mod:`facelight_torch.export.wrapper` for the interface).
+    """An exported estimator in onnxruntime (see :mod:`export.wrapper` for the interface).
 
     Attributes:
         path: the file. meta: its metadata (strings parsed: ints, floats, JSON) incl. "name".
-        positions: the :class:`~facelight_torch.positions.SamplePositions` stored in the metadata.
+        positions: the :class:`~facelight_torch.face.positions.SamplePositions` stored in the metadata.
         session: the onnxruntime session.
     """
 
@@ -87,8 +87,8 @@ class OnnxLightModel:
             threads: onnxruntime intra-op threads (1 = single-threaded, the real-time setting; 0 = default).
             optimization: graph optimisation level, one of :data:`OPTIMIZATION_LEVELS`.
         """
-        from facelight_torch.model import FORMAT_VERSION
-        from facelight_torch.positions import SamplePositions
+        from facelight_torch.light.model import FORMAT_VERSION
+        from facelight_torch.face.positions import SamplePositions
 
         from .wrapper import ESTIMATOR_INPUTS, ESTIMATOR_OUTPUTS, ONNX_INTERFACE
 
@@ -220,9 +220,9 @@ def benchmark(onnx_path: str | Path, npz_path: str | Path | None = None, repeats
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     import torch
 
-    from facelight_torch.model import FaceLightModel, default_model_path
-    from facelight_torch.sampling import footprint_radius, sample_image
-    from facelight_torch.torch_estimator import TorchLightEstimator
+    from facelight_torch.light.model import FaceLightModel, default_model_path
+    from facelight_torch.face.sampling import footprint_radius, sample_image
+    from facelight_torch.light.torch_estimator import TorchLightEstimator
 
     torch.set_num_threads(1)
     om = OnnxLightModel.load(onnx_path, threads=1)
@@ -262,7 +262,7 @@ def benchmark(onnx_path: str | Path, npz_path: str | Path | None = None, repeats
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m facelight_torch.export.runtime", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="python -m export.runtime", description=__doc__.splitlines()[0])
     ap.add_argument("--bench", action="store_true", help="print median microseconds per estimate")
     ap.add_argument("--model", default="models/default.onnx")
     ap.add_argument("--npz", default=None, help="the .npz model for the torch/numpy timings (default: bundled)")

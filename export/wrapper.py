@@ -21,7 +21,7 @@ Shading graph (``models/default_shading.onnx``, a separate small file): ``transf
 float32 [3, K] -> ``rgb`` float32 [V, 3] (``rgb = transfer @ sh^T``; V dynamic).
 
 The estimator's ``metadata_props`` (all strings): ``num_points``, ``sh_degree``, ``facelight_version``,
-``format_version`` (the model format, :data:`facelight_torch.model.FORMAT_VERSION`), ``onnx_interface``
+``format_version`` (the model format, :data:`facelight_torch.light.model.FORMAT_VERSION`), ``onnx_interface``
 (this interface's version), ``positions`` (JSON: ``triangles`` (J, 3) landmark indices, ``barycentric``
 (J, 3), ``eye_uv`` (J, 2), ``frame``) so any client can compute ``points`` from the 468 FaceMesh landmarks
 (``points_j = sum_i barycentric[j, i] * landmarks[triangles[j, i], :2]`` for frame "landmarks"),
@@ -43,8 +43,8 @@ import torch
 from torch import Tensor, nn
 
 from facelight_torch import __version__
-from facelight_torch.shading import sh_shading
-from facelight_torch.torch_estimator import TorchLightEstimator
+from facelight_torch.light.shading import sh_shading
+from facelight_torch.light.torch_estimator import TorchLightEstimator
 
 __all__ = ["EstimatorOnnxModel", "ShadingOnnxModel", "export_estimator_bytes", "export_shading_bytes",
            "export_module", "EXPORT_DTYPE",
@@ -84,17 +84,17 @@ def export_module(model) -> TorchLightEstimator:
 
 
 class ShadingOnnxModel(nn.Module):
-    """``forward(transfer (V, K), sh (3, K)) -> rgb (V, 3)`` (see :func:`facelight_torch.shading.sh_shading`)."""
+    """``forward(transfer (V, K), sh (3, K)) -> rgb (V, 3)`` (see :func:`facelight_torch.light.shading.sh_shading`)."""
 
     def forward(self, transfer: Tensor, sh: Tensor) -> Tensor:  # noqa: D102
         return sh_shading(transfer, sh)
 
 
 def model_metadata(model) -> dict[str, str]:
-    """The estimator file's ``metadata_props`` for a :class:`~facelight_torch.model.FaceLightModel`."""
+    """The estimator file's ``metadata_props`` for a :class:`~facelight_torch.light.model.FaceLightModel`."""
     from dataclasses import asdict
 
-    from facelight_torch.model import FORMAT_VERSION
+    from facelight_torch.light.model import FORMAT_VERSION
 
     pos = model.positions
     positions = {

@@ -15,14 +15,14 @@ __all__ = ["main", "COMMANDS", "FacelightError"]
 
 #: command name -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
-    "demo": ("facelight_torch.demo", "run the whole loop on the bundled recording and print error and fps"),
-    "run": ("facelight_torch.video", "light virtual objects on a video, an image folder or a camera"),
-    "evaluate": ("facelight_torch.evaluate", "evaluate a model on a dataset (yale)"),
-    "train": ("facelight_torch.train.cli", "fit a model from a YAML config"),
-    "render-faces": ("facelight_torch.synthetic", "render a synthetic face dataset with pyrender"),
-    "export": ("facelight_torch.export.cli", "export a model to ONNX and check it in onnxruntime"),
-    "convert": ("facelight_torch.convert", "convert lighting.jsonl to engine layouts"),
-    "bench": ("facelight_torch.bench", "speed-vs-error report"),
+    "demo": ("facelight_torch.apps.demo", "run the whole loop on the bundled recording and print error and fps"),
+    "run": ("facelight_torch.apps.video", "light virtual objects on a video, an image folder or a camera"),
+    "evaluate": ("facelight_torch.apps.evaluate", "evaluate a model on a dataset (yale)"),
+    "train": ("train.cli", "fit a model from a YAML config"),
+    "render-faces": ("facelight_torch.synth.synthetic", "render a synthetic face dataset with pyrender"),
+    "export": ("export.cli", "export a model to ONNX and check it in onnxruntime"),
+    "convert": ("facelight_torch.apps.convert", "convert lighting.jsonl to engine layouts"),
+    "bench": ("facelight_torch.apps.bench", "speed-vs-error report"),
 }
 
 

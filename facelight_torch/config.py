@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any, Literal, TypeVar, get_args, get_origin, get_type_hints
 
 import yaml
+from facelight_torch.paths import REPO_DIR
 
 __all__ = ["ConfigError", "from_dict", "load_config", "to_dict", "shared_dir", "dataclass"]
 
@@ -38,7 +39,7 @@ def shared_dir() -> Path:
     env = os.environ.get("FACELIGHT_SHARED")
     if env:
         return Path(env).expanduser()
-    return Path(__file__).resolve().parent.parent.parent / "shared"
+    return REPO_DIR.parent / "shared"
 
 
 def _type_name(tp: Any) -> str:

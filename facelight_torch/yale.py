@@ -162,7 +162,7 @@ def detect_landmarks(ds: YaleSet, cache: bool = True, progress: bool = False) ->
     """
     import hashlib
 
-    from facelight_torch.landmarks import FaceLandmarker
+    from facelight_torch.face.landmarks import FaceLandmarker
 
     keys = [hashlib.sha1(im.image.tobytes()).hexdigest() for im in ds.images]
     cdir = _cache_dir()

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from facelight_torch.sh import project_directional
+from facelight_torch.light.sh import project_directional
 
 W = H = 320
 T_HEAD = np.array([0.0, 10.0, -420.0])
@@ -28,7 +28,7 @@ def cache_env(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def comp(sfm_dir, cache_env):
-    from facelight_torch.compositor import Compositor
+    from facelight_torch.render.compositor import Compositor
 
     c = Compositor(W, H)
     yield c
@@ -46,14 +46,14 @@ def _light(d=(0.0, 0.0, 1.0), ambient: float = 0.3) -> np.ndarray:
 
 
 def test_unknown_asset_lists_names() -> None:
-    from facelight_torch.assets import get_asset
+    from facelight_torch.render.assets import get_asset
 
     with pytest.raises(KeyError, match="nose, glasses, cap"):
         get_asset("hat")
 
 
 def test_parse_ibug(sfm_dir, tmp_path) -> None:
-    from facelight_torch.assets import parse_ibug_to_sfm
+    from facelight_torch.render.assets import parse_ibug_to_sfm
     from facelight_torch.errors import ModelFileError
 
     m = parse_ibug_to_sfm(sfm_dir / "ibug_to_sfm.txt")
@@ -67,7 +67,7 @@ def test_parse_ibug(sfm_dir, tmp_path) -> None:
 
 
 def test_assets_build_and_anchor(sfm_dir) -> None:
-    from facelight_torch.assets import ASSET_NAMES, face_anchors, get_asset, head_proxy
+    from facelight_torch.render.assets import ASSET_NAMES, face_anchors, get_asset, head_proxy
 
     a = face_anchors()
     for name in ASSET_NAMES:
@@ -105,7 +105,7 @@ def test_assets_build_and_anchor(sfm_dir) -> None:
 
 
 def test_asset_transfer_shadowed_by_head(sfm_dir, cache_env) -> None:
-    from facelight_torch.assets import get_asset
+    from facelight_torch.render.assets import get_asset
 
     g = get_asset("glasses")
     free = g.transfer(rays=64, with_head=False)
@@ -121,15 +121,15 @@ def test_asset_transfer_shadowed_by_head(sfm_dir, cache_env) -> None:
 
 
 def _scene(yaw: float, pitch: float = 0.0):
-    from facelight_torch.tracking import Camera, render_mean_face, rotation_from_euler
+    from facelight_torch.face.tracking import Camera, render_mean_face, rotation_from_euler
 
     R = rotation_from_euler(yaw, pitch)
     return render_mean_face(Camera.for_frame(W, H), R, T_HEAD), R
 
 
 def test_overlay_drawn_on_the_face(comp) -> None:
-    from facelight_torch.assets import get_asset
-    from facelight_torch.tracking import Camera
+    from facelight_torch.render.assets import get_asset
+    from facelight_torch.face.tracking import Camera
 
     frame, R = _scene(0)
     nose = get_asset("nose")
@@ -149,7 +149,7 @@ def test_overlay_drawn_on_the_face(comp) -> None:
 def test_parts_hidden_behind_head(comp, name: str, yaw: float, pitch: float, min_hidden: int) -> None:
     """The far temple (near profile view) and the back of the cap (seen from below) are behind the head proxy:
     not drawn over the head, while the rest of the object is."""
-    from facelight_torch.assets import get_asset
+    from facelight_torch.render.assets import get_asset
 
     frame, R = _scene(yaw, pitch)
     a = get_asset(name)
@@ -171,8 +171,8 @@ def test_parts_hidden_behind_head(comp, name: str, yaw: float, pitch: float, min
 def test_light_rotated_into_head_frame(comp) -> None:
     """A light from the camera's +x (image right) brightens the right side of the ball in the image for any
     head pose: the light stays fixed in the camera frame while the head turns."""
-    from facelight_torch.assets import get_asset
-    from facelight_torch.tracking import Camera
+    from facelight_torch.render.assets import get_asset
+    from facelight_torch.face.tracking import Camera
 
     nose = get_asset("nose")
     cam = Camera.for_frame(W, H)
@@ -191,7 +191,7 @@ def test_light_rotated_into_head_frame(comp) -> None:
 
 
 def test_buffers_reused_across_frames(comp) -> None:
-    from facelight_torch.assets import get_asset
+    from facelight_torch.render.assets import get_asset
 
     frame, R = _scene(10)
     cap = get_asset("cap")
@@ -205,7 +205,7 @@ def test_buffers_reused_across_frames(comp) -> None:
 
 
 def test_bad_inputs(comp) -> None:
-    from facelight_torch.assets import get_asset
+    from facelight_torch.render.assets import get_asset
     from facelight_torch.errors import InputError
 
     frame, R = _scene(0)
@@ -216,7 +216,7 @@ def test_bad_inputs(comp) -> None:
 
 
 def test_inset_and_lit_sphere() -> None:
-    from facelight_torch.compositor import draw_light_inset, lit_sphere_image
+    from facelight_torch.render.compositor import draw_light_inset, lit_sphere_image
 
     sh = _light((1.0, 0.0, 0.0), ambient=0.1)
     sp = lit_sphere_image(sh, size=32)

@@ -2,7 +2,7 @@
 import pytest
 
 from facelight_torch.config import ConfigError, load_config
-from facelight_torch.train.config import TrainConfig
+from train.config import TrainConfig
 
 
 def test_shipped_configs_load():

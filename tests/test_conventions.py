@@ -1,8 +1,8 @@
 """CONVENTIONS.md on real data: the axes of Yale B lights, images and estimates agree."""
 import numpy as np
 
-from facelight_torch.model import FaceLightModel, default_model_path
-from facelight_torch.sampling import sample_bilinear
+from facelight_torch.light.model import FaceLightModel, default_model_path
+from facelight_torch.face.sampling import sample_bilinear
 from facelight_torch.yale import detect_landmarks, load_yale, subject_landmarks
 
 

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-from facelight_torch.convert import convert_file, convert_light
-from facelight_torch.sh import project_directional, sh_basis
+from facelight_torch.apps.convert import convert_file, convert_light
+from facelight_torch.light.sh import project_directional, sh_basis
 
 
 def _three_basis(d: np.ndarray) -> np.ndarray:

@@ -9,7 +9,7 @@ import sys
 
 import numpy as np
 
-from facelight_torch.recording import DEMO_DIR, FRAMES, STATIC_FRAMES, head_path, light_path, load_ground_truth
+from facelight_torch.synth.recording import DEMO_DIR, FRAMES, STATIC_FRAMES, head_path, light_path, load_ground_truth
 
 
 def test_bundled_files() -> None:
@@ -53,7 +53,7 @@ def test_demo_command_without_shared_data(tmp_path) -> None:
 
 
 def test_recording_regenerates_deterministically(sfm_dir, tmp_path) -> None:
-    from facelight_torch.recording import make_recording
+    from facelight_torch.synth.recording import make_recording
 
     make_recording(tmp_path, frames=3, progress=False)
     again = load_ground_truth(tmp_path)

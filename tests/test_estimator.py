@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 import torch
 
-from facelight_torch.estimator import SOLVERS, EstimatorSettings, LightEstimator
-from facelight_torch.sh import clamped_cosine_bands, fibonacci_sphere, sh_basis, sh_basis_np
+from facelight_torch.light.estimator import SOLVERS, EstimatorSettings, LightEstimator
+from facelight_torch.light.sh import clamped_cosine_bands, fibonacci_sphere, sh_basis, sh_basis_np
 
 
 def lambert_T(J=300, L=2, seed=0):

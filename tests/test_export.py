@@ -7,8 +7,8 @@ import pytest
 import torch
 
 from facelight_torch.errors import ModelFileError
-from facelight_torch.estimator import EstimatorSettings
-from facelight_torch.model import FaceLightModel, default_model_path
+from facelight_torch.light.estimator import EstimatorSettings
+from facelight_torch.light.model import FaceLightModel, default_model_path
 
 warnings.filterwarnings("ignore", category=DeprecationWarning)
 
@@ -24,7 +24,7 @@ def small_model():
 
 @pytest.fixture(scope="module")
 def small_onnx(small_model):
-    from facelight_torch.export.wrapper import export_estimator_bytes
+    from export.wrapper import export_estimator_bytes
 
     return export_estimator_bytes(small_model)
 
@@ -38,7 +38,7 @@ def _session(b):
 
 
 def test_parity_fixed_random_and_edge_inputs(small_model, small_onnx):
-    from facelight_torch.export.cli import check_cases, check_estimator
+    from export.cli import check_cases, check_estimator
 
     cases = check_cases(small_model, np.random.default_rng(3), n_random=8, yale=False)
     worst = check_estimator(small_onnx, small_model, cases)  # raises on > 1e-4 relative or status mismatch
@@ -46,7 +46,7 @@ def test_parity_fixed_random_and_edge_inputs(small_model, small_onnx):
 
 
 def test_nan_and_outside_points_give_finite_zero_confidence(small_model, small_onnx):
-    from facelight_torch.export.wrapper import export_module
+    from export.wrapper import export_module
 
     sess = _session(small_onnx)
     est = export_module(small_model)
@@ -71,7 +71,7 @@ def test_nan_and_outside_points_give_finite_zero_confidence(small_model, small_o
 
 
 def test_bad_files_raise_model_file_error(tmp_path, small_model, small_onnx):
-    from facelight_torch.export.runtime import OnnxLightModel
+    from export.runtime import OnnxLightModel
 
     good = tmp_path / "good.onnx"
     good.write_bytes(small_onnx)
@@ -101,8 +101,8 @@ def test_bad_files_raise_model_file_error(tmp_path, small_model, small_onnx):
 
 
 def test_runtime_estimate_image_matches_torch(small_model, small_onnx, tmp_path):
-    from facelight_torch.export.runtime import OnnxLightModel
-    from facelight_torch.export.wrapper import export_module
+    from export.runtime import OnnxLightModel
+    from export.wrapper import export_module
 
     p = tmp_path / "m.onnx"
     p.write_bytes(small_onnx)
@@ -129,8 +129,8 @@ def test_runtime_estimate_image_matches_torch(small_model, small_onnx, tmp_path)
 def test_export_command_writes_checked_file(tmp_path, small_model, monkeypatch):
     from facelight_torch.cli import main
     from facelight_torch.errors import FacelightError
-    from facelight_torch.export import cli as ecli
-    from facelight_torch.export.runtime import OnnxLightModel
+    from export import cli as ecli
+    from export.runtime import OnnxLightModel
 
     src = tmp_path / "small.npz"
     small_model.save(src)
@@ -151,15 +151,15 @@ def test_export_command_writes_checked_file(tmp_path, small_model, monkeypatch):
 
 
 def test_shading_graph_parity():
-    from facelight_torch.export.cli import check_shading
-    from facelight_torch.export.wrapper import export_shading_bytes
+    from export.cli import check_shading
+    from export.wrapper import export_shading_bytes
 
     assert check_shading(export_shading_bytes(2), 2, np.random.default_rng(0)) <= 1e-4
 
 
 def test_torch_matches_numpy_on_yale(yale_dir):
-    from facelight_torch.export.wrapper import export_module
-    from facelight_torch.train.fit import angle_deg
+    from export.wrapper import export_module
+    from train.fit import angle_deg
     from facelight_torch.yale import detect_landmarks, load_yale, subject_landmarks
 
     m = FaceLightModel.load(default_model_path())

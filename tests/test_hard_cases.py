@@ -6,9 +6,9 @@ import math
 import numpy as np
 import pytest
 
-from facelight_torch.estimator import LightEstimator
-from facelight_torch.model import FaceLightModel, default_model_path
-from facelight_torch.sh import sh_basis_np
+from facelight_torch.light.estimator import LightEstimator
+from facelight_torch.light.model import FaceLightModel, default_model_path
+from facelight_torch.light.sh import sh_basis_np
 from facelight_torch.yale import yale_direction
 
 MODEL = FaceLightModel.load(default_model_path())

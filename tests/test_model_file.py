@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from facelight_torch.errors import ModelFileError
-from facelight_torch.model import FaceLightModel, default_model_path
-from facelight_torch.positions import SamplePositions
+from facelight_torch.light.model import FaceLightModel, default_model_path
+from facelight_torch.face.positions import SamplePositions
 
 
 def small_model(J=40):

@@ -7,8 +7,8 @@ import torch
 import trimesh
 
 from facelight_torch.errors import InputError
-from facelight_torch.prt import compute_transfer, default_cache_dir, vertex_normals
-from facelight_torch.sh import band_of_index, clamped_cosine_bands, project_directional, sh_basis
+from facelight_torch.render.prt import compute_transfer, default_cache_dir, vertex_normals
+from facelight_torch.light.sh import band_of_index, clamped_cosine_bands, project_directional, sh_basis
 
 
 def _analytic(normals: np.ndarray, degree: int) -> np.ndarray:

@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 import torch
 
-from facelight_torch.estimator import EstimatorSettings
-from facelight_torch.sh import clamped_cosine_bands, band_of_index, sh_basis
-from facelight_torch.torch_estimator import TorchLightEstimator
+from facelight_torch.light.estimator import EstimatorSettings
+from facelight_torch.light.sh import clamped_cosine_bands, band_of_index, sh_basis
+from facelight_torch.light.torch_estimator import TorchLightEstimator
 
 
 def _problem(J=80, N=60, L=2, seed=0):
@@ -27,8 +27,8 @@ def _problem(J=80, N=60, L=2, seed=0):
 
 
 def test_refinement_does_not_increase_loss_and_stays_anchored():
-    from facelight_torch.train.config import RefineConfig
-    from facelight_torch.train.refine import refine_T
+    from train.config import RefineConfig
+    from train.refine import refine_T
 
     torch.set_num_threads(1)
     T0, I, d = _problem()
@@ -58,11 +58,11 @@ def test_gradients_reach_T(solver):
 
 def test_refine_model_and_config(tmp_path):
     from facelight_torch.config import ConfigError, load_config
-    from facelight_torch.model import FaceLightModel, default_model_path
-    from facelight_torch.positions import SamplePositions
-    from facelight_torch.train.config import RefineConfig, TrainConfig
-    from facelight_torch.train.fit import Observations
-    from facelight_torch.train.refine import refine_model
+    from facelight_torch.light.model import FaceLightModel, default_model_path
+    from facelight_torch.face.positions import SamplePositions
+    from train.config import RefineConfig, TrainConfig
+    from train.fit import Observations
+    from train.refine import refine_model
 
     base = FaceLightModel.load(default_model_path())
     T0, I, d = _problem(J=40, N=30, L=4)

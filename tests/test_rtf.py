@@ -3,8 +3,8 @@ import numpy as np
 import pytest
 import torch
 
-from facelight_torch.rtf import RTFLayer, fit_rtf, person_albedo, select_positions
-from facelight_torch.sh import fibonacci_sphere, sh_basis
+from facelight_torch.light.rtf import RTFLayer, fit_rtf, person_albedo, select_positions
+from facelight_torch.light.sh import fibonacci_sphere, sh_basis
 
 
 def test_fit_recovers_known_T_exactly():

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import torch
 
-from facelight_torch import sh
+from facelight_torch.light import sh
 
 
 def gauss_sphere(n_theta=40, n_phi=80):

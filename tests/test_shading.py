@@ -2,7 +2,7 @@
 import pytest
 import torch
 
-from facelight_torch.shading import SHShading, SHShadingImage, sh_shading, sh_shading_image
+from facelight_torch.light.shading import SHShading, SHShadingImage, sh_shading, sh_shading_image
 
 
 def test_matches_manual_dot_products():

@@ -11,7 +11,7 @@ import pytest
 
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
-from facelight_torch import synthetic as syn  # noqa: E402
+from facelight_torch.synth import synthetic as syn  # noqa: E402
 from facelight_torch.config import ConfigError, load_config  # noqa: E402
 from facelight_torch.errors import InputError  # noqa: E402
 
@@ -35,7 +35,7 @@ def tiny_dataset(sfm_dir, tmp_path_factory) -> tuple[syn.SyntheticConfig, Path]:
 def test_numpy_sh_matches_torch_sh():
     import torch
 
-    from facelight_torch.sh import sh_basis
+    from facelight_torch.light.sh import sh_basis
 
     d = np.random.default_rng(0).standard_normal((50, 3))
     d /= np.linalg.norm(d, axis=1, keepdims=True)
@@ -46,7 +46,7 @@ def test_sphere_matches_analytic_lambert():
     """A rendered unit-albedo sphere, linear response: pixel = E(n) / pi with E from the light's SH."""
     import trimesh
 
-    from facelight_torch.sh import clamped_cosine_bands
+    from facelight_torch.light.sh import clamped_cosine_bands
 
     W, H, f = 160, 160, 400.0
     cam = syn.PinholeCamera.centred(W, H, f)
@@ -180,7 +180,7 @@ def test_resume_renders_only_missing_shards(tiny_dataset, sfm_dir, tmp_path, mon
 
 def test_projected_and_detected_landmarks_agree(sfm_dir):
     """Renders with a moderate light (the detector is not the thing under test): median and 95th percentile."""
-    from facelight_torch.sh import azel_to_direction
+    from facelight_torch.light.sh import azel_to_direction
 
     cfg = syn.SyntheticConfig(seed=11, images_per_identity=1)
     errs, found = [], 0
@@ -208,7 +208,7 @@ def test_projected_and_detected_landmarks_agree(sfm_dir):
 
 def test_missing_face_model_names_the_path(tmp_path, capsys):
     from facelight_torch.cli import main
-    from facelight_torch.facemodel import FaceModelError
+    from facelight_torch.synth.facemodel import FaceModelError
 
     missing = tmp_path / "no-sfm"
     with pytest.raises(FaceModelError, match="no-sfm.*sfm_shape_3448.bin.*eos"):

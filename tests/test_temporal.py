@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from facelight_torch.temporal import (FilterSettings, LightFilter, angle_deg, direction_of, filter_sequence,
+from facelight_torch.light.temporal import (FilterSettings, LightFilter, angle_deg, direction_of, filter_sequence,
                                       flicker_deg, lag_frames, measure, synthetic_sequence)
 
 

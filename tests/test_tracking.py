@@ -8,7 +8,7 @@ from facelight_torch.errors import InputError
 
 
 def test_camera_project_ray_roundtrip() -> None:
-    from facelight_torch.tracking import Camera
+    from facelight_torch.face.tracking import Camera
 
     cam = Camera.for_frame(640, 480)
     assert cam.focal == 640 and (cam.cx, cam.cy) == (320, 240)
@@ -23,7 +23,7 @@ def test_camera_project_ray_roundtrip() -> None:
 
 
 def test_euler_roundtrip() -> None:
-    from facelight_torch.tracking import euler_angles, rotation_from_euler
+    from facelight_torch.face.tracking import euler_angles, rotation_from_euler
 
     for ang in [(10, -5, 3), (-40, 20, -7), (0, 0, 0)]:
         R = rotation_from_euler(*ang)
@@ -35,7 +35,7 @@ def test_euler_roundtrip() -> None:
 
 def test_solve_pose_synthetic_points(sfm_dir) -> None:
     """Exact projections of the template recover the pose (checks the OpenCV <-> facelight conversion)."""
-    from facelight_torch.tracking import Camera, load_template, rotation_from_euler, solve_pose
+    from facelight_torch.face.tracking import Camera, load_template, rotation_from_euler, solve_pose
 
     tpl = load_template().astype(np.float64)
     cam = Camera.for_frame(480, 480)
@@ -51,8 +51,8 @@ def test_solve_pose_synthetic_points(sfm_dir) -> None:
 
 
 def test_template_lies_on_the_mean_face(sfm_dir) -> None:
-    from facelight_torch.facemodel import FaceModel
-    from facelight_torch.tracking import load_template
+    from facelight_torch.synth.facemodel import FaceModel
+    from facelight_torch.face.tracking import load_template
 
     fm = FaceModel.load(sfm_dir)
     tpl = load_template()
@@ -68,7 +68,7 @@ def test_template_lies_on_the_mean_face(sfm_dir) -> None:
 
 @pytest.mark.parametrize("yaw,pitch", [(0, 0), (25, 0), (-20, 8), (0, -12)])
 def test_pose_on_rendered_face(sfm_dir, yaw: float, pitch: float) -> None:
-    from facelight_torch.tracking import Camera, HeadTracker, euler_angles, render_mean_face, rotation_from_euler
+    from facelight_torch.face.tracking import Camera, HeadTracker, euler_angles, render_mean_face, rotation_from_euler
 
     cam = Camera.for_frame(480, 480)
     R = rotation_from_euler(yaw, pitch)
@@ -91,7 +91,7 @@ def test_pose_on_rendered_face(sfm_dir, yaw: float, pitch: float) -> None:
 
 
 def test_smoothing_and_reset(sfm_dir) -> None:
-    from facelight_torch.tracking import Camera, HeadTracker, euler_angles, render_mean_face, rotation_from_euler
+    from facelight_torch.face.tracking import Camera, HeadTracker, euler_angles, render_mean_face, rotation_from_euler
 
     cam = Camera.for_frame(400, 400)
     a = render_mean_face(cam, rotation_from_euler(0, 0), np.array([0.0, -10.0, -450.0]))
@@ -111,7 +111,7 @@ def test_yale_still_face(yale_dir, sfm_dir) -> None:
     """A still frontal Yale B face under changing light: tracked on most frames, near-frontal, bounded jitter."""
     import cv2
 
-    from facelight_torch.tracking import HeadTracker, euler_angles
+    from facelight_torch.face.tracking import HeadTracker, euler_angles
 
     files = sorted((yale_dir / "yaleB01").glob("*.pgm"))[:16]
     if not files:

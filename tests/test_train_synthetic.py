@@ -13,8 +13,8 @@ import yaml
 
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
-from facelight_torch.train.cli import debias_landmarks  # noqa: E402
-from facelight_torch.train.fit import Observations, _sample_all, normalised  # noqa: E402
+from train.cli import debias_landmarks  # noqa: E402
+from train.fit import Observations, _sample_all, normalised  # noqa: E402
 
 
 # --- pieces (no face model needed) -------------------------------------------------------------------------------
@@ -37,7 +37,7 @@ def test_known_albedo_normalisation_is_per_image():
 
 
 def test_per_image_gamma_linearises_each_image():
-    from facelight_torch.positions import SamplePositions
+    from facelight_torch.face.positions import SamplePositions
 
     pos = SamplePositions(np.array([[0, 1, 2]]), np.array([[1 / 3, 1 / 3, 1 / 3]]), np.zeros((1, 2)))
     lm = np.full((2, 468, 2), 50.0)
@@ -48,7 +48,7 @@ def test_per_image_gamma_linearises_each_image():
 
 
 def test_debias_landmarks_recovers_a_constant_offset():
-    from facelight_torch.positions import LEFT_EYE, RIGHT_EYE
+    from facelight_torch.face.positions import LEFT_EYE, RIGHT_EYE
 
     rng = np.random.default_rng(1)
     base = rng.uniform(0, 1, (468, 2))
@@ -75,7 +75,7 @@ def test_debias_landmarks_recovers_a_constant_offset():
 
 
 def _tiny_render_cfg(seed: int, n: int):
-    from facelight_torch import synthetic as syn
+    from facelight_torch.synth import synthetic as syn
 
     cfg = syn.SyntheticConfig(seed=seed, num_images=n, images_per_identity=4, shard_size=n, detect_landmarks=False)
     return replace(cfg, render=replace(cfg.render, ao_directions=16),
@@ -84,7 +84,7 @@ def _tiny_render_cfg(seed: int, n: int):
 
 @pytest.fixture(scope="module")
 def tiny_sets(sfm_dir, tmp_path_factory) -> tuple[Path, Path]:
-    from facelight_torch import synthetic as syn
+    from facelight_torch.synth import synthetic as syn
 
     root = tmp_path_factory.mktemp("syn")
     syn.render_dataset(_tiny_render_cfg(11, 48), root / "train", model_dir=sfm_dir, progress=False)
@@ -94,10 +94,10 @@ def tiny_sets(sfm_dir, tmp_path_factory) -> tuple[Path, Path]:
 
 def test_train_on_renders_only(tiny_sets, tmp_path, monkeypatch, sfm_dir):
     from facelight_torch.cli import main as cli_main
-    from facelight_torch.model import FaceLightModel, image_to_float
-    from facelight_torch.sh import optimal_linear_direction
-    from facelight_torch.synthetic import load_dataset
-    from facelight_torch.train.fit import angle_deg
+    from facelight_torch.light.model import FaceLightModel, image_to_float
+    from facelight_torch.light.sh import optimal_linear_direction
+    from facelight_torch.synth.synthetic import load_dataset
+    from train.fit import angle_deg
 
     import torch
 
@@ -134,7 +134,7 @@ def test_train_on_renders_only(tiny_sets, tmp_path, monkeypatch, sfm_dir):
 
 def test_synthetic_config_errors(tmp_path):
     from facelight_torch.config import ConfigError, load_config
-    from facelight_torch.train.config import TrainConfig
+    from train.config import TrainConfig
 
     p = tmp_path / "bad.yaml"
     p.write_text("data: {source: synthetic}\n")
@@ -150,9 +150,9 @@ def test_fit_tolerates_noise_free_black_renders():
     skips it instead of dividing by zero."""
     import torch
 
-    from facelight_torch.positions import SamplePositions
-    from facelight_torch.sh import sh_basis
-    from facelight_torch.train.fit import FitOptions, fit_model
+    from facelight_torch.face.positions import SamplePositions
+    from facelight_torch.light.sh import sh_basis
+    from train.fit import FitOptions, fit_model
 
     rng = np.random.default_rng(2)
     J, N = 40, 120

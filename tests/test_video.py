@@ -9,13 +9,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from facelight_torch.recording import DEMO_DIR
+from facelight_torch.synth.recording import DEMO_DIR
 
 FRAMES = 20
 
 
 def _write_video(path: Path, frames: list[np.ndarray], fps: int = 30) -> Path:
-    from facelight_torch.video import VideoWriter
+    from facelight_torch.apps.video import VideoWriter
 
     with VideoWriter(path, frames[0].shape[1], frames[0].shape[0], fps) as w:
         for f in frames:
@@ -37,7 +37,7 @@ def _decode(path: Path, n: int | None = None) -> list[np.ndarray]:
 
 @pytest.fixture(scope="module")
 def demo_run(tmp_path_factory):
-    from facelight_torch.video import run_video
+    from facelight_torch.apps.video import run_video
 
     out = tmp_path_factory.mktemp("run")
     s = run_video(DEMO_DIR / "demo.mp4", out, object_name="nose", max_frames=FRAMES, gamma=2.2, progress=False)
@@ -78,8 +78,8 @@ def test_outputs_and_fields(demo_run) -> None:
 
 
 def test_light_direction_is_close_to_truth(demo_run) -> None:
-    from facelight_torch.recording import load_ground_truth
-    from facelight_torch.temporal import angle_deg
+    from facelight_torch.synth.recording import load_ground_truth
+    from facelight_torch.light.temporal import angle_deg
 
     out, _ = demo_run
     gt = load_ground_truth()
@@ -175,7 +175,7 @@ def test_failed_run_keeps_earlier_outputs(tmp_path, capsys) -> None:
 
 
 def test_gamma_lut() -> None:
-    from facelight_torch.video import gamma_lut
+    from facelight_torch.apps.video import gamma_lut
 
     assert gamma_lut(1.0, 1.0) is None
     lut = gamma_lut(2.2, 1.0)

@@ -38,7 +38,7 @@ def _yale_data(cfg: TrainConfig, progress: bool):
     """Cropped Yale B: per-subject median landmarks, unit directional lights, the frontal-image albedo rule."""
     import torch
 
-    from facelight_torch.sh import sh_basis
+    from facelight_torch.light.sh import sh_basis
     from facelight_torch.yale import detect_landmarks, load_yale, subject_landmarks
 
     root = cfg.data.yale_dir or shared_dir() / "data" / "CroppedYale"
@@ -80,7 +80,7 @@ def debias_landmarks(projected: np.ndarray, detected: np.ndarray) -> tuple[np.nd
     Returns:
         (N, 468, 2) debiased landmarks and the mean offset (468, 2) in eye-frame units.
     """
-    from facelight_torch.positions import _eye_frame
+    from facelight_torch.face.positions import _eye_frame
 
     P = np.asarray(projected, np.float64)[..., :2]
     D = np.asarray(detected, np.float64)[..., :2]
@@ -111,7 +111,7 @@ def ensure_rendered(cfg: TrainConfig, progress: bool = True) -> Path:
             complete = False
     if complete or cfg.data.render_config is None:
         return folder
-    from facelight_torch.synthetic import SyntheticConfig, render_dataset
+    from facelight_torch.synth.synthetic import SyntheticConfig, render_dataset
 
     rcfg = load_config(SyntheticConfig, cfg.data.render_config)
     print(f"rendering {rcfg.num_images} faces from {cfg.data.render_config} into {folder} "
@@ -130,8 +130,8 @@ def _synthetic_data(cfg: TrainConfig, progress: bool):
     """
     import torch
 
-    from facelight_torch.sh import optimal_linear_direction
-    from facelight_torch.synthetic import load_dataset
+    from facelight_torch.light.sh import optimal_linear_direction
+    from facelight_torch.synth.synthetic import load_dataset
 
     folder = ensure_rendered(cfg, progress)
     d = load_dataset(folder)

@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal, Optional
 
-from facelight_torch.estimator import EstimatorSettings
+from facelight_torch.light.estimator import EstimatorSettings
 
 __all__ = ["TrainConfig", "DataConfig", "PositionsConfig", "FitConfig", "CVConfig", "RefineConfig"]
 

@@ -16,12 +16,12 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from facelight_torch.estimator import EstimatorSettings, LightEstimator
-from facelight_torch.model import FaceLightModel, image_to_float
-from facelight_torch.positions import SamplePositions, canonicalise, eye_centres
-from facelight_torch.rtf import fit_rtf, person_albedo, position_reliability, select_positions
-from facelight_torch.sampling import sample_footprint
-from facelight_torch.sh import sh_basis
+from facelight_torch.light.estimator import EstimatorSettings, LightEstimator
+from facelight_torch.light.model import FaceLightModel, image_to_float
+from facelight_torch.face.positions import SamplePositions, canonicalise, eye_centres
+from facelight_torch.light.rtf import fit_rtf, person_albedo, position_reliability, select_positions
+from facelight_torch.face.sampling import sample_footprint
+from facelight_torch.light.sh import sh_basis
 
 __all__ = ["Observations", "FitOptions", "yale_observations", "fit_model", "canonical_landmarks",
            "dense_positions", "angle_deg", "evaluate_observations", "usable_mask", "normalised"]
@@ -40,7 +40,7 @@ class Observations:
         names: (N,) file names or ids.
         albedo: optional (N,) known per-image albedo factor (renders: the identity's mean albedo, in the units
             that make ``intensities / albedo = T . lights``); None = the per-person rule of
-            :func:`~facelight_torch.rtf.person_albedo` (frontally lit image, real photographs).
+            :func:`~facelight_torch.light.rtf.person_albedo` (frontally lit image, real photographs).
     """
 
     intensities: np.ndarray
@@ -104,7 +104,7 @@ def _sample_all(images, landmarks: np.ndarray, positions: SamplePositions, footp
 
     ``gamma`` is one camera gamma for all images or one per image (N,) (renders: each image's own response).
     """
-    from facelight_torch.sampling import footprint_radius, point_spread
+    from facelight_torch.face.sampling import footprint_radius, point_spread
 
     N = len(images)
     gammas = np.broadcast_to(np.asarray(gamma, np.float64), (N,))
@@ -149,7 +149,7 @@ def normalised(obs: Observations, black_level: float) -> tuple[np.ndarray, np.nd
     """Intensities divided by the albedo factor, and the usable-image mask.
 
     The factor is the known per-image ``obs.albedo`` when given (renders), else the per-person rule
-    (median of the person's frontally lit image, :func:`~facelight_torch.rtf.person_albedo`).
+    (median of the person's frontally lit image, :func:`~facelight_torch.light.rtf.person_albedo`).
     """
     ok = usable_mask(obs, black_level)
     if obs.albedo is not None:

@@ -2,7 +2,7 @@
 
 For every training face the pipeline is: sampled intensities -> :class:`TorchLightEstimator` (median
 normalisation, normal equations, direction search, 2x2 non-negative solve) -> light E(T) -> shading
-``T E`` (:func:`facelight_torch.shading.sh_shading`) -> re-rendered sample intensities, compared with the
+``T E`` (:func:`facelight_torch.light.shading.sh_shading`) -> re-rendered sample intensities, compared with the
 observed ones. The sampling does not depend on T, so faces are sampled once (the :class:`Observations` the
 closed-form fit uses) and the graph from there on is differentiable in T:
 
@@ -15,7 +15,7 @@ closed-form fit uses) and the graph from there on is differentiable in T:
 - anchor ``anchor * ||T - T0||^2 / ||T0||^2`` keeps T near the closed-form fit so the light keeps its meaning.
 
 ``refine_model(model, cfg, obs)`` returns a new :class:`FaceLightModel` (same positions and settings, refined
-T, ``meta["refine"]`` with the losses before and after). ``python -m facelight_torch.train.refine --evaluate``
+T, ``meta["refine"]`` with the losses before and after). ``python -m train.refine --evaluate``
 runs the subject-disjoint before/after experiment on Yale B.
 
 Example:
@@ -42,7 +42,7 @@ def _losses(est, y4, ok, dirs, labeled, cfg, T0, noise):
     """Total loss and its parts for one batch (tensors)."""
     import kornia
 
-    from facelight_torch.shading import sh_shading
+    from facelight_torch.light.shading import sh_shading
 
     out = est.solve_normalised(y4, ok, soft_temperature=cfg.temperature)
     Tw = est._Tw()
@@ -78,7 +78,7 @@ def refine_T(est, I: np.ndarray, directions: np.ndarray, labeled: np.ndarray, cf
         I: (N, J) raw luminance (NaN = missing) or (N, J, 3) RGB.
         directions: (N, 3) true light directions (rows of unlabeled faces are ignored).
         labeled: (N,) bool, which faces' directions may be used.
-        cfg: a :class:`~facelight_torch.train.config.RefineConfig`.
+        cfg: a :class:`~train.config.RefineConfig`.
 
     Returns:
         dict with ``before`` and ``after`` losses on all usable faces, ``n_labeled``, ``n_unlabeled``, ``steps``.
@@ -128,19 +128,19 @@ def refine_T(est, I: np.ndarray, directions: np.ndarray, labeled: np.ndarray, cf
 
 
 def refine_model(model, cfg, obs, labeled: np.ndarray | None = None, progress: bool = True):
-    """Refine a closed-form :class:`~facelight_torch.model.FaceLightModel` end to end; returns a new model.
+    """Refine a closed-form :class:`~facelight_torch.light.model.FaceLightModel` end to end; returns a new model.
 
     Args:
         model: the closed-form model (solver single, ls or ridge).
-        cfg: a :class:`~facelight_torch.train.config.TrainConfig` (its ``refine`` and ``seed``) or a RefineConfig.
-        obs: :class:`~facelight_torch.train.fit.Observations` sampled at ``model.positions`` (N, J).
+        cfg: a :class:`~train.config.TrainConfig` (its ``refine`` and ``seed``) or a RefineConfig.
+        obs: :class:`~train.fit.Observations` sampled at ``model.positions`` (N, J).
         labeled: (N,) bool; default: all faces except those of ``cfg.refine.unlabeled_subjects``.
 
     Example:
         >>> model = refine_model(model, cfg, observations(model.positions))
     """
-    from facelight_torch.model import FaceLightModel
-    from facelight_torch.torch_estimator import TorchLightEstimator
+    from facelight_torch.light.model import FaceLightModel
+    from facelight_torch.light.torch_estimator import TorchLightEstimator
 
     rcfg = getattr(cfg, "refine", cfg)
     seed = int(getattr(cfg, "seed", 0))
@@ -172,7 +172,7 @@ def refine_model(model, cfg, obs, labeled: np.ndarray | None = None, progress: b
 
 # -------------------------------------------------------------------- experiment
 def _angles(model, obs) -> np.ndarray:
-    from facelight_torch.train.fit import evaluate_observations
+    from train.fit import evaluate_observations
 
     r = evaluate_observations(model, obs)
     return r["angle"][~r["flagged"]]
@@ -221,7 +221,7 @@ def evaluate_refinement(config: str | Path = "configs/refine.yaml", test_every: 
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m facelight_torch.train.refine", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="python -m train.refine", description=__doc__.splitlines()[0])
     ap.add_argument("--evaluate", action="store_true", help="subject-disjoint before/after experiment on Yale B")
     ap.add_argument("--config", default="configs/refine.yaml")
     ap.add_argument("--json", default=None, help="write the result here")

@@ -1,6 +1,6 @@
 """Sim-to-real report: a model fitted on renders only, evaluated on real Yale B photographs, with ablations.
 
-``python -m facelight_torch.train.sim2real --out reports`` (about 35 min on 2 shared cores, most of it rendering)
+``python -m train.sim2real --out reports`` (about 35 min on 2 shared cores, most of it rendering)
 runs, in order, and writes ``reports/sim2real.md``, ``reports/sim2real.json`` and ``reports/figures/*.png``:
 
 1. the synthetic-only model: ``configs/synthetic-only.yaml`` on ``configs/synthetic-train.yaml``'s renders
@@ -56,7 +56,7 @@ def deep_update(base: dict, over: dict) -> dict:
 
 
 def yale_summary(res: dict) -> dict:
-    """The headline fields of an :func:`~facelight_torch.evaluate.evaluate_yale` result."""
+    """The headline fields of an :func:`~facelight_torch.apps.evaluate.evaluate_yale` result."""
     keys = ("n_images", "n_flagged", "n_evaluated", "mean_deg", "median_deg", "std_deg", "share_over_75",
             "azimuth_mae_deg", "elevation_mae_deg")
     out = {k: res.get(k) for k in keys}
@@ -97,7 +97,7 @@ class Runner:
 
     def evaluate(self, model_or_path: Any, name: str) -> dict:
         """Yale B (all subjects, per-subject median landmarks) of a model; the JSON goes to ``runs/yale-NAME.json``."""
-        from facelight_torch.evaluate import evaluate_yale, load_any_model
+        from facelight_torch.apps.evaluate import evaluate_yale, load_any_model
 
         model = load_any_model(model_or_path) if isinstance(model_or_path, (str, Path)) else model_or_path
         res = evaluate_yale(model, self.yale_dir, progress=False, warn=lambda m: None)
@@ -119,7 +119,7 @@ def refit_at(positions, cfg: TrainConfig, degree: int) -> np.ndarray:
     Positions observed in fewer than ``3 K`` of the data's images (e.g. forehead positions above the Yale B
     crop) get NaN rows.
     """
-    from facelight_torch.rtf import fit_rtf
+    from facelight_torch.light.rtf import fit_rtf
 
     from .cli import load_training_data
     from .fit import normalised
@@ -283,9 +283,9 @@ def heldout_renders(model_path: Path, folder: Path, landmarks: str = "detected")
     """
     import torch
 
-    from facelight_torch.model import FaceLightModel, image_to_float
-    from facelight_torch.sh import azel_to_direction, optimal_linear_direction
-    from facelight_torch.synthetic import YALE_AZEL, load_dataset
+    from facelight_torch.light.model import FaceLightModel, image_to_float
+    from facelight_torch.light.sh import azel_to_direction, optimal_linear_direction
+    from facelight_torch.synth.synthetic import YALE_AZEL, load_dataset
 
     from .fit import angle_deg
 
@@ -322,7 +322,7 @@ def heldout_renders(model_path: Path, folder: Path, landmarks: str = "detected")
 
 
 def _render(rcfg_dict: dict, folder: Path, workers: int) -> Path:
-    from facelight_torch.synthetic import SyntheticConfig, render_dataset
+    from facelight_torch.synth.synthetic import SyntheticConfig, render_dataset
 
     rcfg = from_dict(SyntheticConfig, rcfg_dict)
     m = folder / "manifest.json"
@@ -351,12 +351,12 @@ def _row(name: str, s: dict, extra: dict | None = None) -> dict:
 
 def run(args: argparse.Namespace) -> dict:
     """Everything in the module docstring; returns the report dict (also written as ``sim2real.json``)."""
-    from facelight_torch.model import FaceLightModel
+    from facelight_torch.light.model import FaceLightModel
 
     t_start = time.time()
     R = Runner(Path(args.out), Path(args.runs), args.workers, args.fresh,
                Path(args.yale_dir) if args.yale_dir else shared_dir() / "data" / "CroppedYale")
-    report: dict[str, Any] = {"command": " ".join(["python -m facelight_torch.train.sim2real"] + sys.argv[1:]),
+    report: dict[str, Any] = {"command": " ".join(["python -m train.sim2real"] + sys.argv[1:]),
                               "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
     syn_cfg = load_config(TrainConfig, args.config)
     yale_cfg = load_config(TrainConfig, args.real_config)
@@ -364,7 +364,7 @@ def run(args: argparse.Namespace) -> dict:
     # 1. synthetic-only
     syn_path, syn_info = R.train(syn_cfg, "synthetic-only")
     syn = R.evaluate(syn_path, "synthetic-only")
-    from facelight_torch.evaluate import plot_figure6
+    from facelight_torch.apps.evaluate import plot_figure6
 
     plot_figure6(syn["_full"], R.fig / "fig6_synthetic_only.png")
     _shrink_png(R.fig / "fig6_synthetic_only.png")
@@ -697,7 +697,7 @@ def write_report(rep: dict, path: Path) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m facelight_torch.train.sim2real", description=__doc__.split("\n")[0])
+    p = argparse.ArgumentParser(prog="python -m train.sim2real", description=__doc__.split("\n")[0])
     p.add_argument("--out", default="reports", help="report folder (sim2real.md, sim2real.json, figures/)")
     p.add_argument("--runs", default="runs/sim2real", help="renders and models (git-ignored)")
     p.add_argument("--config", default="configs/synthetic-only.yaml")

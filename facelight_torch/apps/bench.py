@@ -60,8 +60,8 @@ def _prepare(data: Path, subjects, folds: int, spacing: float, footprint: float,
     """Yale B, landmarks, per-fold dense positions and their samples (shared by all configurations)."""
     import torch
 
-    from facelight_torch.sh import sh_basis
-    from facelight_torch.train.fit import Observations, _sample_all, dense_positions
+    from facelight_torch.light.sh import sh_basis
+    from train.fit import Observations, _sample_all, dense_positions
     from facelight_torch.yale import detect_landmarks, load_yale, subject_landmarks
 
     ds = load_yale(data, subjects)
@@ -84,7 +84,7 @@ def _prepare(data: Path, subjects, folds: int, spacing: float, footprint: float,
 
 def _frame_ms(model, ds, lm_img, n: int = 30) -> dict:
     """Full-frame milliseconds at 640x480: FaceMesh landmarks + sampling + estimate."""
-    from facelight_torch.landmarks import FaceLandmarker
+    from facelight_torch.face.landmarks import FaceLandmarker
 
     frames = []
     for im in ds.images[:: max(1, len(ds.images) // n)][:n]:
@@ -115,8 +115,8 @@ def _backend_timers(model, inputs_img) -> dict:
     import onnxruntime as ort
     import torch
 
-    from facelight_torch.export.wrapper import export_estimator_bytes
-    from facelight_torch.torch_estimator import TorchLightEstimator  # timed in float32, its fast setting
+    from export.wrapper import export_estimator_bytes
+    from facelight_torch.light.torch_estimator import TorchLightEstimator  # timed in float32, its fast setting
 
     out: dict = {}
     try:
@@ -157,7 +157,7 @@ def model_choice_scenes(model, n: int = 300, seed: int = 0, noise: float | None 
     mean error of the dominant direction and the relative RMS error of the irradiance it predicts on a sphere
     (what a virtual object would be lit with), and how often ``auto`` chose each model.
     """
-    from facelight_torch.sh import clamped_cosine_bands, fibonacci_sphere, sh_basis_np
+    from facelight_torch.light.sh import clamped_cosine_bands, fibonacci_sphere, sh_basis_np
     import torch
 
     rng = np.random.default_rng(seed)
@@ -226,7 +226,7 @@ def model_choice_scenes(model, n: int = 300, seed: int = 0, noise: float | None 
 def _model_choice_md(mcs: dict) -> str:
     lines = ["# Per-frame model choice", "",
              "Synthetic scenes from the bundled model's RTFs plus Gaussian noise (see "
-             "`facelight_torch.bench.model_choice_scenes`), at two levels: sensor-like noise, and iid noise as "
+             "`facelight_torch.apps.bench.model_choice_scenes`), at two levels: sensor-like noise, and iid noise as "
              "large as the model's calibrated residual (on real faces that residual is mostly model error). "
              "Direction: mean error of the dominant direction, deg. Irradiance: relative RMS error of the "
              "irradiance predicted on a sphere (what a virtual object is lit with). The Yale B rows of the `auto` "
@@ -253,9 +253,9 @@ def run_bench(out: Path, data: Path, Js, Ls, solvers, folds: int = 4, subjects=N
               spacing: float = 0.05, footprint: float = 0.06) -> dict:
     from tqdm import tqdm
 
-    from facelight_torch.estimator import EstimatorSettings
-    from facelight_torch.model import image_to_float
-    from facelight_torch.train.fit import FitOptions, evaluate_observations, fit_model
+    from facelight_torch.light.estimator import EstimatorSettings
+    from facelight_torch.light.model import image_to_float
+    from train.fit import FitOptions, evaluate_observations, fit_model
 
     out = ensure_writable_dir(out)
     ds, lm, prepared = _prepare(data, subjects, folds, spacing, footprint, progress)
@@ -314,7 +314,7 @@ def run_bench(out: Path, data: Path, Js, Ls, solvers, folds: int = 4, subjects=N
     result = {"rows": rows, "frame": frame, "folds": folds, "spacing": spacing, "footprint": footprint,
               "machine": {"cores": os.cpu_count(), "load_average": os.getloadavg()},
               "threads": os.environ.get("OPENBLAS_NUM_THREADS", "default")}
-    from facelight_torch.model import FaceLightModel, default_model_path
+    from facelight_torch.light.model import FaceLightModel, default_model_path
 
     dm = FaceLightModel.load(default_model_path())
     mc = {"sensor-like noise (3 % of the median intensity)": model_choice_scenes(dm, noise=0.03),

@@ -160,7 +160,7 @@ def estimate_single(I, valid, T, Tt, sqrt_p, G_full, Ydirs, YG0_full, yGy_full, 
                     YG0_fine, yGy_fine):
     """The whole ``single`` solve (ambient + one directional light) for one face, in one compiled call.
 
-    Mirrors :meth:`facelight_torch.estimator.LightEstimator.estimate` for ``solver="single"`` without robust
+    Mirrors :meth:`facelight_torch.light.estimator.LightEstimator.estimate` for ``solver="single"`` without robust
     weights, step for step (tests check they agree).
 
     Args:

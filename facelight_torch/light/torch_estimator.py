@@ -1,10 +1,10 @@
 """Torch (ONNX-exportable) light estimator: the numpy ``LightEstimator``'s ``single``, ``ls`` and ``ridge`` solvers.
 
-:class:`TorchLightEstimator` holds the RTF matrix as an :class:`~facelight_torch.rtf.RTFLayer` and does one
+:class:`TorchLightEstimator` holds the RTF matrix as an :class:`~facelight_torch.light.rtf.RTFLayer` and does one
 frame's whole work with tensor ops only (no Python loops over data, no scipy, no data-dependent control flow):
 
 1. sampling a uint8 BGR image at the J sample points with the 5-tap cross footprint, the radius computed from
-   the points' RMS spread (:func:`facelight_torch.sampling.footprint_radius`);
+   the points' RMS spread (:func:`facelight_torch.face.sampling.footprint_radius`);
 2. luminance, validity (outside the image / non-finite point, ``>= saturation``, ``< -0.01``), the 98th
    percentile black test and the median normalisation (by ``torch.sort`` + gather);
 3. the weighted normal equations ``G = T^T W T``, ``b = T^T W y``, ``c = y^T W y``;
@@ -39,10 +39,10 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from facelight_torch.estimator import EstimatorSettings, LightEstimator
-from facelight_torch.rtf import RTFLayer
-from facelight_torch.sampling import FOOTPRINT
-from facelight_torch.sh import degree_of, fibonacci_sphere, sh_basis
+from facelight_torch.light.estimator import EstimatorSettings, LightEstimator
+from facelight_torch.light.rtf import RTFLayer
+from facelight_torch.face.sampling import FOOTPRINT
+from facelight_torch.light.sh import degree_of, fibonacci_sphere, sh_basis
 
 __all__ = ["TorchLightEstimator", "STATUS", "solve2_nonneg", "sym3_min_eigenvalue", "gauss_jordan_solve"]
 
@@ -229,7 +229,7 @@ class TorchLightEstimator(nn.Module):
     # ------------------------------------------------------------------ construction
     @staticmethod
     def from_model(model, dtype: torch.dtype = torch.float32) -> "TorchLightEstimator":
-        """From a :class:`~facelight_torch.model.FaceLightModel` (T, settings, gamma, footprint, weights)."""
+        """From a :class:`~facelight_torch.light.model.FaceLightModel` (T, settings, gamma, footprint, weights)."""
         return TorchLightEstimator(model.T, model.settings, model.position_weights, model.gamma, model.footprint,
                                    model.eye_per_spread, dtype)
 

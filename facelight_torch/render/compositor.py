@@ -1,10 +1,10 @@
 """Render virtual objects lit by an SH light with PRT and composite them over the video frame.
 
 Per frame: the head pose (rotation R, translation t, head -> camera, camera frame x right / y up / z toward the
-viewer, see :mod:`facelight_torch.tracking`) places the asset and the head proxy; the light ``sh`` (3, K) is
+viewer, see :mod:`facelight_torch.face.tracking`) places the asset and the head proxy; the light ``sh`` (3, K) is
 given in the **camera** frame and is rotated into the head frame (``E_head = rotate_sh(E_cam, R^T)``, i.e.
 ``E_head(w) = E_cam(R w)``), where the asset's transfer ``T`` (V, K) was precomputed once (the transfer is not
-rotated). Vertex colour = ``albedo * (T @ E_head^T)`` per RGB channel (no 1/pi: see :mod:`facelight_torch.prt`),
+rotated). Vertex colour = ``albedo * (T @ E_head^T)`` per RGB channel (no 1/pi: see :mod:`facelight_torch.render.prt`),
 optionally gamma-encoded, in the units of the frame's pixel values / 255.
 
 Rendering: one pyrender offscreen (EGL) pass with ``FLAT | RGBA`` flags (vertex colours unlit, 4x MSAA from
@@ -22,13 +22,13 @@ Reuse: the renderer, scene, camera and one pyrender mesh per asset are made once
 and the camera intrinsics change and the asset's vertex buffer is refreshed in place with ``glBufferSubData``
 (no GL allocation; the read-back buffer is reused).
 
-Measured (``python -m facelight_torch.compositor --bench``, 640 x 480, 2 shared cores, llvmpipe): see
+Measured (``python -m facelight_torch.render.compositor --bench``, 640 x 480, 2 shared cores, llvmpipe): see
 :func:`_bench`; median ms per frame nose 3.5, glasses 5.5, cap 7.9 (before the region-of-interest path
 13.4 / 15.0 / 17.0; GL render + read-back still dominates: pyrender's per-draw Python overhead and llvmpipe).
 
-Fresh machines: :func:`load_asset` returns the asset from :mod:`facelight_torch.assets` when the SFM is
+Fresh machines: :func:`load_asset` returns the asset from :mod:`facelight_torch.render.assets` when the SFM is
 installed, else the copy baked into ``facelight_torch/data/demo/assets.npz`` (geometry, albedo and PRT made by
-``python -m facelight_torch.compositor --bake``).
+``python -m facelight_torch.render.compositor --bake``).
 
 Example:
     >>> comp = Compositor(640, 480, focal=640.0)
@@ -47,15 +47,16 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from facelight_torch.assets import Asset, head_proxy
+from facelight_torch.render.assets import Asset, head_proxy
 from facelight_torch.errors import InputError
-from facelight_torch.landmarks import to_bgr
-from facelight_torch.sh import band_of_index, clamped_cosine_bands, degree_of, latlong_image, rotate_sh, sh_basis
+from facelight_torch.face.landmarks import to_bgr
+from facelight_torch.light.sh import band_of_index, clamped_cosine_bands, degree_of, latlong_image, rotate_sh, sh_basis
+from facelight_torch.paths import DEMO_DIR
 
 __all__ = ["Compositor", "shade_vertices", "light_to_head", "draw_light_inset", "lit_sphere_image",
            "release_offscreen", "load_asset", "baked_occluder", "bake_assets", "BAKED_PATH"]
 
-BAKED_PATH = Path(__file__).resolve().parent / "data" / "demo" / "assets.npz"
+BAKED_PATH = DEMO_DIR / "assets.npz"
 
 
 def release_offscreen(renderer) -> None:
@@ -160,7 +161,7 @@ class Compositor:
         roi_size: side of the square GL viewport (pixels, capped at the frame size) into which the object's
             region of interest is rendered; a larger region is rendered at reduced resolution and upscaled.
         occluder: (vertices (V, 3), faces (F, 3)) of the head occluder in the head frame; default the head
-            proxy of :mod:`facelight_torch.assets`, or the bundled coarse proxy when the SFM is absent.
+            proxy of :mod:`facelight_torch.render.assets`, or the bundled coarse proxy when the SFM is absent.
 
     Example:
         >>> comp = Compositor(640, 480)
@@ -404,7 +405,7 @@ class Compositor:
             frame_bgr: (H, W, 3) or (H, W) uint8 of the compositor's size.
             rotation, translation: head -> camera pose (3, 3), (3,) mm.
             sh: (3, K) RGB light in the camera frame (numpy or torch); (K,) grey is accepted.
-            asset: from :func:`load_asset` (or :func:`facelight_torch.assets.get_asset`).
+            asset: from :func:`load_asset` (or :func:`facelight_torch.render.assets.get_asset`).
         """
         frame = to_bgr(frame_bgr)
         if frame.shape[:2] != (self.height, self.width):
@@ -436,11 +437,11 @@ class BakedAsset(Asset):
 
 
 def _coarse_occluder() -> tuple[np.ndarray, np.ndarray]:
-    """FaceMesh template surface (Delaunay over x, y) + the skull ellipsoid of :mod:`facelight_torch.assets`."""
+    """FaceMesh template surface (Delaunay over x, y) + the skull ellipsoid of :mod:`facelight_torch.render.assets`."""
     from scipy.spatial import Delaunay
 
-    from facelight_torch.assets import SKULL_CENTER, SKULL_RADII, _ellipsoid
-    from facelight_torch.tracking import load_template
+    from facelight_torch.render.assets import SKULL_CENTER, SKULL_RADII, _ellipsoid
+    from facelight_torch.face.tracking import load_template
 
     p = load_template().astype(np.float64)
     tri = Delaunay(p[:, :2]).simplices.astype(np.int64)
@@ -452,7 +453,7 @@ def _coarse_occluder() -> tuple[np.ndarray, np.ndarray]:
 def bake_assets(path: str | os.PathLike = BAKED_PATH, rays: int = 256) -> Path:
     """Write every asset (vertices, faces, normals, albedo, anchors, degree-2 PRT shadowed by the head proxy)
     and the coarse occluder to ``path`` (needs the SFM). Returns the path."""
-    from facelight_torch.assets import ASSET_NAMES, get_asset
+    from facelight_torch.render.assets import ASSET_NAMES, get_asset
     from facelight_torch.atomic import atomic_path
 
     arrays: dict[str, np.ndarray] = {}
@@ -480,7 +481,7 @@ def _baked() -> dict[str, np.ndarray]:
         from facelight_torch.errors import ModelFileError
 
         raise ModelFileError(f"{p}: baked assets not found and the SFM is not installed; regenerate them with "
-                             "`python -m facelight_torch.compositor --bake` (needs the SFM)")
+                             "`python -m facelight_torch.render.compositor --bake` (needs the SFM)")
     with np.load(p, allow_pickle=False) as z:
         return {k: z[k] for k in z.files}
 
@@ -495,7 +496,7 @@ def baked_occluder() -> tuple[np.ndarray, np.ndarray]:
 def _load_baked(name: str) -> BakedAsset:
     b = _baked()
     if f"{name}/vertices" not in b:
-        from facelight_torch.assets import AssetError
+        from facelight_torch.render.assets import AssetError
 
         raise AssetError(f"asset {name!r} is not in {BAKED_PATH}")
     anchors = {k.split("/", 2)[2]: v for k, v in b.items() if k.startswith(f"{name}/anchor/")}
@@ -509,7 +510,7 @@ def load_asset(name: str, prefer_baked: bool = False) -> Asset:
     Example:
         >>> load_asset("nose").transfer().shape       # (642, 9)
     """
-    from facelight_torch.assets import ASSET_NAMES, AssetError, get_asset
+    from facelight_torch.render.assets import ASSET_NAMES, AssetError, get_asset
     from facelight_torch.errors import FacelightError
 
     if not isinstance(name, str) or name.lower() not in ASSET_NAMES:
@@ -540,14 +541,14 @@ def _sphere_basis(size: int, degree: int) -> tuple[np.ndarray, np.ndarray]:
 
 @lru_cache(maxsize=8)
 def _latlong_basis(height: int, degree: int) -> np.ndarray:
-    from facelight_torch.sh import latlong_directions
+    from facelight_torch.light.sh import latlong_directions
 
     return sh_basis(latlong_directions(height, torch.float64), degree).numpy().reshape(-1, (degree + 1) ** 2
                                                                                     ).astype(np.float32)
 
 
 def _latlong_bgr(sh: np.ndarray, height: int) -> np.ndarray:
-    """Same picture as :func:`facelight_torch.sh.latlong_image` (BGR), with a cached basis (no torch per call)."""
+    """Same picture as :func:`facelight_torch.light.sh.latlong_image` (BGR), with a cached basis (no torch per call)."""
     lum = np.array([0.2126, 0.7152, 0.0722], np.float32) @ np.asarray(sh, np.float32)
     f = (_latlong_basis(height, degree_of(lum.shape[0])) @ lum).reshape(height, 2 * height)
     v = np.clip(f / max(float(np.abs(f).max()), 1e-12), -1, 1)
@@ -600,9 +601,9 @@ def draw_light_inset(frame_bgr: np.ndarray, sh, height: int = 64, corner: str = 
 
 def _bench(width: int = 640, height: int = 480, frames: int = 60) -> None:
     """Print per-frame milliseconds of :meth:`Compositor.render` for each asset on a rendered face."""
-    from facelight_torch.assets import get_asset
-    from facelight_torch.sh import project_directional
-    from facelight_torch.tracking import Camera, render_mean_face, rotation_from_euler
+    from facelight_torch.render.assets import get_asset
+    from facelight_torch.light.sh import project_directional
+    from facelight_torch.face.tracking import Camera, render_mean_face, rotation_from_euler
 
     cam = Camera.for_frame(width, height)
     R = rotation_from_euler(25, 5)
@@ -631,7 +632,7 @@ def _bench(width: int = 640, height: int = 480, frames: int = 60) -> None:
 if __name__ == "__main__":  # pragma: no cover
     import argparse
 
-    ap = argparse.ArgumentParser(prog="python -m facelight_torch.compositor", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="python -m facelight_torch.render.compositor", description=__doc__.splitlines()[0])
     ap.add_argument("--bench", action="store_true")
     ap.add_argument("--bake", action="store_true", help=f"write the baked assets to {BAKED_PATH} (needs the SFM)")
     ap.add_argument("--demo", metavar="PNG", help="write a demo composite (all assets) to this file")
@@ -643,9 +644,9 @@ if __name__ == "__main__":  # pragma: no cover
     if args.demo:
         import cv2
 
-        from facelight_torch.assets import get_asset
-        from facelight_torch.sh import project_directional
-        from facelight_torch.tracking import Camera, render_mean_face, rotation_from_euler
+        from facelight_torch.render.assets import get_asset
+        from facelight_torch.light.sh import project_directional
+        from facelight_torch.face.tracking import Camera, render_mean_face, rotation_from_euler
 
         cam = Camera.for_frame(480, 480)
         tiles = []

@@ -70,7 +70,7 @@ def to_engine_frame(sh: np.ndarray, direction: np.ndarray, rotation: np.ndarray 
         return s, d
     import torch
 
-    from facelight_torch.sh import rotate_sh
+    from facelight_torch.light.sh import rotate_sh
 
     R = np.asarray(rotation, np.float64)
     if R.shape != (3, 3) or not np.allclose(R @ R.T, np.eye(3), atol=1e-4) or np.linalg.det(R) < 0:

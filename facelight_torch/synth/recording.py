@@ -1,6 +1,6 @@
-"""The bundled demo recording: a synthetic face rendered by :mod:`facelight_torch.synthetic` under a moving light.
+"""The bundled demo recording: a synthetic face rendered by :mod:`facelight_torch.synth.synthetic` under a moving light.
 
-One fixed SFM identity (colour skin model of :mod:`facelight_torch.skin`, specular, subsurface blur, cast shadows,
+One fixed SFM identity (colour skin model of :mod:`facelight_torch.synth.skin`, specular, subsurface blur, cast shadows,
 ambient occlusion) is rendered at 640 x 480, 30 fps, focal 640 px (the tracker's default ``f = max(W, H)``), the
 head about 540 mm away so the face fills ~40 % of the height. The head turns smoothly a few degrees (yaw +-6,
 pitch +-3, roll +-1.5) the whole time. The light (one directional light + a uniform ambient of 15 %):
@@ -24,7 +24,7 @@ Files written to ``--out DIR`` (default: the bundled ``facelight_torch/data/demo
   units: the renderer's ground truth), ``rotation`` 3 x 3 head -> camera, ``translation`` (3,) mm, ``pose_deg``
   (yaw, pitch, roll as rendered).
 
-Regenerate: ``python -m facelight_torch.recording --out DIR`` (needs the SFM in ``../shared``; ~1 minute).
+Regenerate: ``python -m facelight_torch.synth.recording --out DIR`` (needs the SFM in ``../shared``; ~1 minute).
 
 Example:
     >>> gt = load_ground_truth()                  # list of dicts, one per frame
@@ -44,11 +44,12 @@ import numpy as np
 
 from facelight_torch.atomic import atomic_path, ensure_writable_dir
 from facelight_torch.errors import FacelightError, InputError
+from facelight_torch.paths import DEMO_DIR as _DEMO_DIR
 
 __all__ = ["DEMO_DIR", "FPS", "FRAMES", "STATIC_FRAMES", "WIDTH", "HEIGHT", "FOCAL", "light_path", "head_path",
            "demo_video_path", "load_ground_truth", "load_recording_info", "GAMMA", "make_recording", "main"]
 
-DEMO_DIR = Path(__file__).resolve().parent / "data" / "demo"
+DEMO_DIR = _DEMO_DIR
 FPS = 30
 FRAMES = 240
 STATIC_FRAMES = 60
@@ -85,7 +86,7 @@ def demo_video_path(folder: str | os.PathLike | None = None) -> Path:
     p = Path(folder or DEMO_DIR) / "demo.mp4"
     if not p.is_file():
         raise FacelightError(f"{p}: demo recording not found (regenerate it with "
-                             "`python -m facelight_torch.recording --out DIR`, needs the SFM)")
+                             "`python -m facelight_torch.synth.recording --out DIR`, needs the SFM)")
     return p
 
 
@@ -108,7 +109,7 @@ def load_ground_truth(folder: str | os.PathLike | None = None) -> list[dict]:
 
 
 def _config(frames: int):
-    from facelight_torch.synthetic import CameraConfig, FaceConfig, RenderConfig, SyntheticConfig
+    from facelight_torch.synth.synthetic import CameraConfig, FaceConfig, RenderConfig, SyntheticConfig
 
     return SyntheticConfig(
         seed=SEED, num_images=frames, images_per_identity=frames, detect_landmarks=False,
@@ -144,9 +145,9 @@ def make_recording(out_dir: str | os.PathLike = DEMO_DIR, frames: int = FRAMES, 
     """
     import av
 
-    from facelight_torch.compositor import release_offscreen
-    from facelight_torch.sh import azel_to_direction
-    from facelight_torch.synthetic import FaceRenderer
+    from facelight_torch.render.compositor import release_offscreen
+    from facelight_torch.light.sh import azel_to_direction
+    from facelight_torch.synth.synthetic import FaceRenderer
 
     if frames < 1:
         raise InputError(f"frames must be >= 1, got {frames}")
@@ -218,14 +219,14 @@ def make_recording(out_dir: str | os.PathLike = DEMO_DIR, frames: int = FRAMES, 
         "width": WIDTH, "height": HEIGHT, "fps": FPS, "focal_px": FOCAL, "gamma": GAMMA, "frames": frames,
         "static_frames": min(STATIC_FRAMES, frames), "codec": "libx264 yuv420p", "crf": crf, "seed": SEED,
         "identity": IDENTITY, "distance_mm": DISTANCE_MM,
-        "light": "directional (intensity 1) + uniform ambient (irradiance 0.15); see facelight_torch.recording"})
+        "light": "directional (intensity 1) + uniform ambient (irradiance 0.15); see facelight_torch.synth.recording"})
     size = sum((out / n).stat().st_size for n in ("demo.mp4", "ground_truth.jsonl", "recording.json"))
     return {"frames": frames, "seconds": time.perf_counter() - t0, "bytes": size, "out": str(out)}
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m facelight_torch.recording [--out DIR] [--frames N] [--crf Q]``."""
-    p = argparse.ArgumentParser(prog="python -m facelight_torch.recording", description=__doc__.splitlines()[0])
+    """``python -m facelight_torch.synth.recording [--out DIR] [--frames N] [--crf Q]``."""
+    p = argparse.ArgumentParser(prog="python -m facelight_torch.synth.recording", description=__doc__.splitlines()[0])
     p.add_argument("--out", default=str(DEMO_DIR), help="output folder (default: the bundled demo folder)")
     p.add_argument("--frames", type=int, default=FRAMES)
     p.add_argument("--crf", type=int, default=20, help="x264 constant rate factor (higher = smaller)")

@@ -21,7 +21,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from facelight_torch.sh import degree_of
+from facelight_torch.light.sh import degree_of
 
 __all__ = ["fit_rtf", "RTFLayer", "position_reliability", "select_positions", "person_albedo"]
 

@@ -5,7 +5,7 @@ What is rendered (all ranges in :class:`SyntheticConfig`, see ``configs/syntheti
 * geometry: random SFM identities (shape coefficients ~ N(0, sigma^2) on the rescaled basis), random blend of
   the 6 expression blendshapes, a small head rotation (yaw/pitch/roll) and a face placed like a Cropped Yale B
   image (eyes at a fixed pixel position and inter-ocular distance, small jitter);
-* reflectance (:mod:`facelight_torch.skin`): skin tone, smooth variation, darker brows and lips, eyes, optional
+* reflectance (:mod:`facelight_torch.synth.skin`): skin tone, smooth variation, darker brows and lips, eyes, optional
   freckles, stubble and make-up; GGX specular with a per-identity roughness and an oiliness map; subsurface
   scattering approximated by blurring the irradiance over the surface (red more than green more than blue);
 * light: one of the 64 Yale B directions, a random direction over the whole sphere (including behind the head) or
@@ -89,7 +89,7 @@ import numpy as np
 from facelight_torch.atomic import atomic_path, ensure_writable_dir, write_json
 from facelight_torch.config import ConfigError, from_dict, load_config, to_dict
 from facelight_torch.errors import FacelightError, InputError
-from facelight_torch.skin import IBUG_TO_SFM, LUMA, SkinConfig, face_regions, luminance, sample_albedo
+from facelight_torch.synth.skin import IBUG_TO_SFM, LUMA, SkinConfig, face_regions, luminance, sample_albedo
 
 __all__ = [
     "CameraConfig",
@@ -299,25 +299,25 @@ class SyntheticConfig:
 
 
 # ---------------------------------------------------------------------------------------------------------------
-# spherical harmonics in numpy: facelight_torch.sh's own numpy evaluation
+# spherical harmonics in numpy: facelight_torch.light.sh's own numpy evaluation
 
 
 def sh_basis_np(dirs: np.ndarray, degree: int = SH_DEGREE) -> np.ndarray:
-    """Real orthonormal SH at unit directions (..., 3) -> (..., (L+1)^2): :func:`facelight_torch.sh.sh_basis_np`
+    """Real orthonormal SH at unit directions (..., 3) -> (..., (L+1)^2): :func:`facelight_torch.light.sh.sh_basis_np`
     with this module's default degree.
 
     Example:
         >>> sh_basis_np(np.array([0.0, 0.0, 1.0]), 1)     # [Y00, c*y, c*z, c*x]
         array([0.28209479, 0.        , 0.48860251, 0.        ])
     """
-    from facelight_torch.sh import sh_basis_np as _basis
+    from facelight_torch.light.sh import sh_basis_np as _basis
 
     return _basis(dirs, degree)
 
 
 def clamped_cosine_np(degree: int) -> np.ndarray:
     """``A_l`` per coefficient (K,) for irradiance ``E_lm = A_l L_lm`` (pi, 2pi/3, pi/4, 0, -pi/24, ...)."""
-    from facelight_torch.sh import band_of_index, clamped_cosine_bands
+    from facelight_torch.light.sh import band_of_index, clamped_cosine_bands
 
     return clamped_cosine_bands(degree).numpy()[band_of_index(degree).numpy()]
 
@@ -569,7 +569,7 @@ def ambient_occlusion(mesh_vertices: np.ndarray, mesh_faces: np.ndarray, normals
 
     ``n_dirs`` fixed well-spread directions; each vertex uses those in its upper hemisphere.
     """
-    from facelight_torch.sh import fibonacci_sphere
+    from facelight_torch.light.sh import fibonacci_sphere
 
     dirs = fibonacci_sphere(n_dirs, dtype=__import__("torch").float64).numpy()
     vis = ray_visibility(mesh_vertices, mesh_faces, mesh_vertices, normals, dirs, offset=offset)
@@ -622,7 +622,7 @@ class Rasterizer:
         """Release the GL context."""
         if self._r is not None:
             # not pyrender's delete(): it terminates the process-wide EGL display under every other renderer
-            from facelight_torch.compositor import release_offscreen
+            from facelight_torch.render.compositor import release_offscreen
 
             release_offscreen(self._r)
             self._r = None
@@ -742,7 +742,7 @@ class FaceRenderer:
 
     def __init__(self, cfg: SyntheticConfig, model_dir: str | os.PathLike | None = None,
                  correspondence: Any = "auto") -> None:
-        from facelight_torch.facemodel import FaceModel
+        from facelight_torch.synth.facemodel import FaceModel
 
         self.cfg = cfg
         self.fm = FaceModel.load(model_dir)
@@ -757,11 +757,11 @@ class FaceRenderer:
         self.raster = Rasterizer(c.width, c.height)
         self.landmarker = None
         if cfg.detect_landmarks:
-            from facelight_torch.landmarks import FaceLandmarker
+            from facelight_torch.face.landmarks import FaceLandmarker
 
             self.landmarker = FaceLandmarker(static_image_mode=True)
         if isinstance(correspondence, str) and correspondence == "auto":
-            from facelight_torch.correspondence import default_path, load_correspondence
+            from facelight_torch.synth.correspondence import default_path, load_correspondence
 
             correspondence = load_correspondence() if default_path().is_file() else None
         self.correspondence = correspondence
@@ -819,7 +819,7 @@ class FaceRenderer:
         mode = int(rng.choice(3, p=probs / probs.sum()))
         main = rng.uniform(*lc.intensity_range)
         if mode == 0:
-            from facelight_torch.sh import azel_to_direction
+            from facelight_torch.light.sh import azel_to_direction
 
             az, el = YALE_AZEL[int(rng.integers(len(YALE_AZEL)))]
             dirs = azel_to_direction(float(az), float(el)).numpy().reshape(1, 3)

@@ -29,11 +29,11 @@ AZIMUTH_BINS = ((0, 25), (25, 60), (60, 95), (95, 130))
 
 def load_any_model(path: str | Path | None):
     """A model from ``.npz`` (numpy/torch estimator) or ``.onnx`` (onnxruntime); None = the bundled default."""
-    from facelight_torch.model import FaceLightModel, default_model_path
+    from facelight_torch.light.model import FaceLightModel, default_model_path
 
     p = Path(path) if path is not None else default_model_path()
     if p.suffix == ".onnx":
-        from facelight_torch.export.runtime import OnnxLightModel
+        from export.runtime import OnnxLightModel
 
         return OnnxLightModel.load(p)
     return FaceLightModel.load(p)
@@ -58,8 +58,8 @@ def summarise(angles: np.ndarray) -> dict:
 def evaluate_yale(model, data: str | Path, subjects: list[str] | None = None, landmarks_mode: str = "subject",
                   progress: bool = True, warn=None) -> dict:
     """Evaluate ``model`` on Yale B; returns the result dict (see the module docstring for the fields)."""
-    from facelight_torch.sh import direction_to_azel
-    from facelight_torch.train.fit import angle_deg
+    from facelight_torch.light.sh import direction_to_azel
+    from train.fit import angle_deg
     from facelight_torch.yale import detect_landmarks, load_yale, subject_landmarks
 
     warn = warn or (lambda msg: print(f"warning: {msg}", file=sys.stderr))
@@ -138,7 +138,7 @@ def plot_figure6(result: dict, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from facelight_torch.sh import direction_to_azel
+    from facelight_torch.light.sh import direction_to_azel
 
     rows = [r for r in result["per_image"] if r.get("angle_deg") is not None]
     fig, ax = plt.subplots(1, 2, figsize=(10, 4.6))
@@ -212,7 +212,7 @@ def main(args: argparse.Namespace) -> int:
     if args.solver or args.robust:
         kw = {}
         if args.solver:
-            from facelight_torch.estimator import SOLVERS
+            from facelight_torch.light.estimator import SOLVERS
 
             if args.solver not in SOLVERS:
                 raise InputError(f"--solver {args.solver!r}: not one of {', '.join(SOLVERS)}")

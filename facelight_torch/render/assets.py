@@ -11,7 +11,7 @@ z = -210 mm: together they occlude the temples of the glasses and the back of th
 shadow the objects in the PRT (:meth:`Asset.transfer`).
 
 Every asset has per-vertex analytic normals (faces are wound to agree with them) and a per-vertex albedo in
-[0, 1] (shading = albedo * (T . E), see :mod:`facelight_torch.prt`).
+[0, 1] (shading = albedo * (T . E), see :mod:`facelight_torch.render.prt`).
 
 Example:
     >>> a = get_asset("glasses")
@@ -96,7 +96,7 @@ class Asset:
     def transfer(self, degree: int = 2, rays: int = 256, seed: int = 0, with_head: bool = True,
                  cache: bool = True) -> np.ndarray:
         """PRT (V, K) float32 of the asset, self-shadowed and (by default) shadowed by :func:`head_proxy`."""
-        from facelight_torch.prt import compute_transfer
+        from facelight_torch.render.prt import compute_transfer
 
         occ = [(head_proxy().vertices, head_proxy().faces)] if with_head else []
         return compute_transfer(self.vertices, self.faces, self.normals, occluders=occ, degree=degree, rays=rays,
@@ -164,7 +164,7 @@ def parse_ibug_to_sfm(path: str | os.PathLike) -> dict[int, int]:
 
 @lru_cache(maxsize=1)
 def _mean_face() -> tuple[np.ndarray, np.ndarray, dict[int, int]]:
-    from facelight_torch.facemodel import FaceModel
+    from facelight_torch.synth.facemodel import FaceModel
 
     fm = FaceModel.load()
     mapping = parse_ibug_to_sfm(fm.path / "ibug_to_sfm.txt")

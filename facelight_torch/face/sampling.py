@@ -108,7 +108,7 @@ def sample_image(image: np.ndarray, points: np.ndarray, radius: float, gamma: fl
         (J,) or (J, 3) float32 (channels in the image's order); NaN where a tap is outside or non-finite.
         Same values as :func:`sample_footprint` on ``image / 255``.
     """
-    from facelight_torch.kernels import sample_u8
+    from facelight_torch.light.kernels import sample_u8
 
     if not isinstance(image, np.ndarray) or image.dtype != np.uint8:
         raise TypeError(f"image must be a uint8 numpy array, got {getattr(image, 'dtype', type(image).__name__)}")
@@ -136,7 +136,7 @@ _LUTS: dict[float, np.ndarray] = {}
 def _lut(gamma: float) -> np.ndarray:
     t = _LUTS.get(gamma)
     if t is None:
-        from facelight_torch.kernels import gamma_lut
+        from facelight_torch.light.kernels import gamma_lut
 
         t = _LUTS[gamma] = gamma_lut(gamma)
     return t

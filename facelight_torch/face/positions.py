@@ -7,7 +7,7 @@ two eyes alone (a similarity frame through the eye centres); both are available 
 
 The dense initial set is a regular grid over likely skin (forehead, nose, cheeks, chin; not the eyes, brows,
 lips or the face outline) in the canonical (mean) landmark layout; training then keeps the J most reliable
-positions (see :func:`facelight_torch.rtf.select_positions`).
+positions (see :func:`facelight_torch.light.rtf.select_positions`).
 
 Example:
     >>> pos = SamplePositions.dense(canonical_landmarks, spacing=0.04)

@@ -38,7 +38,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from facelight_torch.sh import degree_of, fibonacci_sphere, sh_basis_np
+from facelight_torch.light.sh import degree_of, fibonacci_sphere, sh_basis_np
 
 __all__ = ["LightEstimator", "Estimate", "SOLVERS", "MODELS", "EstimatorSettings"]
 
@@ -209,7 +209,7 @@ class LightEstimator:
 
     def _fit_single(self, G: np.ndarray, b: np.ndarray, full) -> tuple[np.ndarray, float]:
         """Ambient + one directional light, both >= 0 (compiled grid search). Returns (E, objective without c)."""
-        from facelight_torch import kernels
+        from facelight_torch.light import kernels
 
         exact_coarse = full is True or full is False
         b_coarse, g00_coarse = b, float(G[0, 0])
@@ -502,8 +502,8 @@ class LightEstimator:
         return Estimate(sh, direction, intensity, float(E[0] * scale), conf, True, "", model, rms, w)
 
     def _estimate_single_compiled(self, I: np.ndarray, valid: np.ndarray | None) -> Estimate:
-        """The ``single`` solve in one compiled call (:func:`facelight_torch.kernels.estimate_single`)."""
-        from facelight_torch import kernels
+        """The ``single`` solve in one compiled call (:func:`facelight_torch.light.kernels.estimate_single`)."""
+        from facelight_torch.light import kernels
 
         C = I.shape[1]
         sh = np.empty((C, self.K))

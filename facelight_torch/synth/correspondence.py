@@ -1,9 +1,9 @@
 """SFM <-> MediaPipe FaceMesh correspondence: for each of the 468 FaceMesh landmarks, a point on the SFM surface
 (triangle id + barycentric coordinates), so that landmarks can be projected from any rendered SFM face.
 
-How it is derived (:func:`build_correspondence`, ``python -m facelight_torch.correspondence``): synthetic faces
+How it is derived (:func:`build_correspondence`, ``python -m facelight_torch.synth.correspondence``): synthetic faces
 (random identities, neutral expression, frontal pose, soft near-frontal light) are rendered with
-:class:`facelight_torch.synthetic.FaceRenderer`; FaceMesh is run on each render and the camera ray through every
+:class:`facelight_torch.synth.synthetic.FaceRenderer`; FaceMesh is run on each render and the camera ray through every
 detected landmark is cast onto the mesh (embree via ``trimesh.ray``). The hit points are carried to the mean
 shape through their triangle + barycentrics, averaged over the renders (median per coordinate), and snapped to
 the closest point of the mean surface. The result is stored in ``facelight_torch/data/sfm_facemesh.npz``:
@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from facelight_torch.errors import FacelightError
+from facelight_torch.paths import DATA_DIR
 
 __all__ = ["Correspondence", "default_path", "load_correspondence", "build_correspondence", "save_correspondence", "main"]
 
@@ -32,7 +33,7 @@ NUM_LANDMARKS = 468
 
 def default_path() -> Path:
     """``facelight_torch/data/sfm_facemesh.npz`` inside the package."""
-    return Path(__file__).resolve().parent / "data" / "sfm_facemesh.npz"
+    return DATA_DIR / "sfm_facemesh.npz"
 
 
 @dataclass
@@ -72,7 +73,7 @@ def save_correspondence(c: Correspondence, path: str | Path | None = None) -> Pa
 def load_correspondence(path: str | Path | None = None) -> Correspondence:
     """Read the correspondence; a missing or malformed file is a FacelightError naming it and how to rebuild it."""
     p = Path(path) if path is not None else default_path()
-    how = "rebuild it with: python -m facelight_torch.correspondence"
+    how = "rebuild it with: python -m facelight_torch.synth.correspondence"
     if not p.is_file():
         raise FacelightError(f"{p}: SFM<->FaceMesh correspondence not found; {how}")
     try:
@@ -137,7 +138,7 @@ def cast_landmarks(renderer, verts_cam: np.ndarray, uv: np.ndarray) -> tuple[np.
 def build_correspondence(model_dir: str | Path | None = None, views: int = 24, seed: int = 12345,
                          verbose: bool = True) -> Correspondence:
     """Derive the correspondence from ``views`` renders (see the module docstring). Takes ~1 s per 8 views."""
-    from facelight_torch.synthetic import FaceRenderer, SyntheticConfig
+    from facelight_torch.synth.synthetic import FaceRenderer, SyntheticConfig
 
     cfg = SyntheticConfig(seed=seed, images_per_identity=1)
     cfg = replace(
@@ -147,7 +148,7 @@ def build_correspondence(model_dir: str | Path | None = None, views: int = 24, s
                        shot_noise_range=(0.0, 0.0), exposure_jitter=0.0, exposure_target_range=(0.8, 0.8),
                        background_range=(0.15, 0.15)),
     )
-    from facelight_torch.sh import azel_to_direction
+    from facelight_torch.light.sh import azel_to_direction
 
     with FaceRenderer(cfg, model_dir, correspondence=None) as r:
         mean = r.fm.mean.astype(np.float64)
@@ -189,8 +190,8 @@ def build_correspondence(model_dir: str | Path | None = None, views: int = 24, s
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m facelight_torch.correspondence [--views N] [--out PATH]``: rebuild the bundled file."""
-    ap = argparse.ArgumentParser(prog="python -m facelight_torch.correspondence", description=__doc__.split("\n")[0])
+    """``python -m facelight_torch.synth.correspondence [--views N] [--out PATH]``: rebuild the bundled file."""
+    ap = argparse.ArgumentParser(prog="python -m facelight_torch.synth.correspondence", description=__doc__.split("\n")[0])
     ap.add_argument("--views", type=int, default=24, help="number of renders to average (default 24)")
     ap.add_argument("--seed", type=int, default=12345)
     ap.add_argument("--model-dir", default=None, help="SFM folder (default: shared_dir()/facemodels/sfm)")

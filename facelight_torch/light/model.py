@@ -4,7 +4,7 @@ File format (``.npz``, written atomically): arrays ``T`` (J, K) float32, the pos
 :meth:`SamplePositions.to_arrays`) and ``meta`` (a JSON string: format version, facelight version, J, L,
 solver settings, training data, camera gamma, sampling footprint). Loading checks every part and raises
 :class:`~facelight_torch.errors.ModelFileError` naming the file when it is unreadable, corrupted or
-inconsistent. ONNX models (``.onnx``) are loaded by :mod:`facelight_torch.export` (same interface).
+inconsistent. ONNX models (``.onnx``) are loaded by :mod:`export` (same interface).
 
 Example:
     >>> m = FaceLightModel.load("models/default.npz")
@@ -25,10 +25,11 @@ import numpy as np
 from facelight_torch import __version__
 from facelight_torch.atomic import atomic_path
 from facelight_torch.errors import ModelFileError, read_bytes
-from facelight_torch.estimator import Estimate, EstimatorSettings, LightEstimator
-from facelight_torch.positions import SamplePositions
-from facelight_torch.sampling import footprint_radius, sample_footprint, sample_image
-from facelight_torch.sh import degree_of
+from facelight_torch.light.estimator import Estimate, EstimatorSettings, LightEstimator
+from facelight_torch.face.positions import SamplePositions
+from facelight_torch.face.sampling import footprint_radius, sample_footprint, sample_image
+from facelight_torch.light.sh import degree_of
+from facelight_torch.paths import DATA_DIR, MODELS_DIR
 
 __all__ = ["FaceLightModel", "FORMAT_VERSION", "default_model_path", "image_to_float"]
 
@@ -38,11 +39,10 @@ _LUMA_BGR = np.array([0.0722, 0.7152, 0.2126], np.float32)
 
 def default_model_path() -> Path:
     """The bundled default model (``models/default.npz`` in the repository, or inside the package)."""
-    here = Path(__file__).resolve().parent
-    for p in (here.parent / "models" / "default.npz", here / "data" / "default.npz"):
+    for p in (MODELS_DIR / "default.npz", DATA_DIR / "default.npz"):
         if p.is_file():
             return p
-    return here.parent / "models" / "default.npz"
+    return MODELS_DIR / "default.npz"
 
 
 def image_to_float(image: np.ndarray, gamma: float = 1.0) -> np.ndarray:
@@ -83,7 +83,7 @@ class FaceLightModel:
         degree_of(self.T.shape[1])
         self._estimator: LightEstimator | None = None
         if not self.eye_per_spread > 0:
-            from facelight_torch.sampling import point_spread
+            from facelight_torch.face.sampling import point_spread
 
             self.eye_per_spread = 1.0 / max(point_spread(self.positions.eye_uv), 1e-6)
 
@@ -132,8 +132,8 @@ class FaceLightModel:
 
     def _sample_fast(self, image: np.ndarray, landmarks: np.ndarray) -> np.ndarray:
         """Points, footprint radius and samples in one compiled call (same values as :meth:`sample`)."""
-        from facelight_torch.kernels import sample_landmarks
-        from facelight_torch.sampling import _lut
+        from facelight_torch.light.kernels import sample_landmarks
+        from facelight_torch.face.sampling import _lut
 
         if image.ndim not in (2, 3) or (image.ndim == 3 and image.shape[2] not in (1, 3)):
             raise ValueError(f"image must be (H, W) or (H, W, 3), got {image.shape}")
@@ -179,7 +179,7 @@ class FaceLightModel:
         """Read a model file; raises :class:`ModelFileError` naming the file on any problem."""
         p = Path(path)
         if p.suffix == ".onnx":
-            raise ModelFileError(f"{p}: ONNX models are loaded with facelight_torch.export.OnnxLightModel")
+            raise ModelFileError(f"{p}: ONNX models are loaded with export.OnnxLightModel")
         data = read_bytes(p, "model file", ModelFileError)
         try:
             with np.load(io.BytesIO(data), allow_pickle=False) as z:

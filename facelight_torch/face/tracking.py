@@ -1,5 +1,5 @@
 """Head tracking: MediaPipe FaceMesh landmarks + 6-DoF head pose by PnP against a 468-point template in the SFM
-head frame (mm), so that the assets and the head proxy of :mod:`facelight_torch.assets` line up with the face.
+head frame (mm), so that the assets and the head proxy of :mod:`facelight_torch.render.assets` line up with the face.
 
 Frames and conventions
 ----------------------
@@ -15,7 +15,7 @@ Frames and conventions
 
 Template: ``facelight_torch/data/facemesh_template.npz`` holds ``points`` (468, 3) float32 (mm, head frame):
 the 468 FaceMesh landmarks projected onto the SFM mean face. It is made by :func:`build_template`
-(``python -m facelight_torch.tracking --build-template``): render the mean face with pyrender (EGL) from a few
+(``python -m facelight_torch.face.tracking --build-template``): render the mean face with pyrender (EGL) from a few
 views, detect FaceMesh on each render, cast the ray through every landmark onto the mesh and take the per-landmark
 median of the hits over the views where the surface faces the camera.
 
@@ -35,7 +35,8 @@ from pathlib import Path
 import numpy as np
 
 from facelight_torch.errors import InputError, ModelFileError
-from facelight_torch.landmarks import NUM_LANDMARKS, FaceLandmarker, to_bgr
+from facelight_torch.face.landmarks import NUM_LANDMARKS, FaceLandmarker, to_bgr
+from facelight_torch.paths import DATA_DIR
 
 __all__ = [
     "Camera",
@@ -54,7 +55,7 @@ __all__ = [
     "rotation_from_euler",
 ]
 
-TEMPLATE_PATH = Path(__file__).resolve().parent / "data" / "facemesh_template.npz"
+TEMPLATE_PATH = DATA_DIR / "facemesh_template.npz"
 CV_FLIP = np.diag([1.0, -1.0, -1.0])  # ours <-> OpenCV camera axes
 # FaceMesh's face-oval landmarks (mediapipe FACEMESH_FACE_OVAL): they sit on the silhouette, which moves over
 # the face with the view, so they are left out of the PnP by default (on renders of the mean face they have
@@ -166,13 +167,13 @@ def _load_template_cached(path: str) -> np.ndarray:
     p = Path(path)
     if not p.is_file():
         raise ModelFileError(f"{p}: FaceMesh template not found; regenerate it with "
-                             "`python -m facelight_torch.tracking --build-template` (needs the SFM)")
+                             "`python -m facelight_torch.face.tracking --build-template` (needs the SFM)")
     try:
         with np.load(p, allow_pickle=False) as z:
             pts = np.asarray(z["points"], np.float32)
     except (OSError, ValueError, KeyError) as e:
         raise ModelFileError(f"{p}: cannot read the FaceMesh template ({e}); regenerate it with "
-                             "`python -m facelight_torch.tracking --build-template`") from None
+                             "`python -m facelight_torch.face.tracking --build-template`") from None
     if pts.shape != (NUM_LANDMARKS, 3) or not np.all(np.isfinite(pts)):
         raise ModelFileError(f"{p}: template must be ({NUM_LANDMARKS}, 3) finite points, got {pts.shape}")
     pts.setflags(write=False)
@@ -199,7 +200,7 @@ def render_mean_face(camera: Camera, rotation: np.ndarray, translation: np.ndarr
     import pyrender
     import trimesh
 
-    from facelight_torch.facemodel import FaceModel
+    from facelight_torch.synth.facemodel import FaceModel
 
     fm = FaceModel.load()
     v = fm.mean if vertices is None else vertices
@@ -247,7 +248,7 @@ def build_template(out: str | os.PathLike | None = None, size: int = 720, distan
     import trimesh
 
     from facelight_torch.atomic import atomic_path
-    from facelight_torch.facemodel import FaceModel
+    from facelight_torch.synth.facemodel import FaceModel
 
     fm = FaceModel.load()
     mesh = trimesh.Trimesh(fm.mean, fm.triangles, process=False)
@@ -545,7 +546,7 @@ def _main(argv: list[str] | None = None) -> int:
 
     from facelight_torch.config import shared_dir
 
-    p = argparse.ArgumentParser(prog="python -m facelight_torch.tracking", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="python -m facelight_torch.face.tracking", description=__doc__.splitlines()[0])
     p.add_argument("--build-template", action="store_true", help=f"regenerate {TEMPLATE_PATH.name}")
     p.add_argument("--measure", action="store_true", help="pose error on renders and jitter on Yale B stills")
     p.add_argument("--subjects", type=int, default=3)

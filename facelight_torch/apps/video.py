@@ -1,8 +1,8 @@
 """``facelight run``: the video loop. Track the face, estimate the light, filter it, light a virtual object with it.
 
-Per frame: decode -> track (:class:`~facelight_torch.tracking.HeadTracker`) -> estimate
-(``model.estimate_image(frame, landmarks)``) -> temporal filter (:class:`~facelight_torch.temporal.LightFilter`)
--> composite the object lit by the filtered light (:class:`~facelight_torch.compositor.Compositor`) and the
+Per frame: decode -> track (:class:`~facelight_torch.face.tracking.HeadTracker`) -> estimate
+(``model.estimate_image(frame, landmarks)``) -> temporal filter (:class:`~facelight_torch.light.temporal.LightFilter`)
+-> composite the object lit by the filtered light (:class:`~facelight_torch.render.compositor.Compositor`) and the
 light inset (lat-long map + lit sphere) -> encode.
 
 Inputs: a video file (anything PyAV/FFmpeg decodes), a folder of images (``.png .jpg .jpeg .bmp .pgm .ppm .tif
@@ -19,7 +19,7 @@ interrupted run leaves earlier outputs untouched):
   (this frame's estimate was usable), ``held`` (the light shown is the filter's held state, not updated by this
   frame), ``sh`` 3 x 9 (the **filtered** light, degree-2 part, rows R, G, B, camera frame x right / y up / z
   toward the camera, linear image units), ``direction`` (3,) unit (dominant direction of the filtered
-  luminance), ``intensity`` (its directional strength, :func:`facelight_torch.sh.sh_intensity`),
+  luminance), ``intensity`` (its directional strength, :func:`facelight_torch.light.sh.sh_intensity`),
   ``confidence`` (this frame's raw estimate, 0..1), ``raw_direction`` (this frame's unfiltered estimate, null
   when unusable), ``pose`` ``{"rotation": 3x3 head -> camera,
   "translation": [mm]}``.
@@ -64,6 +64,7 @@ from typing import Any, Iterator
 import numpy as np
 
 from facelight_torch.errors import FacelightError, InputError, ModelFileError
+from facelight_torch.paths import DATA_DIR, MODELS_DIR
 
 __all__ = ["IMAGE_SUFFIXES", "FrameSource", "open_source", "VideoWriter", "resolve_model", "gamma_lut",
            "run_video", "configure_parser", "main"]
@@ -364,11 +365,10 @@ class VideoWriter:
 
 
 def _default_candidates() -> list[Path]:
-    from facelight_torch.model import default_model_path
+    from facelight_torch.light.model import default_model_path
 
     npz = default_model_path()
-    here = Path(__file__).resolve().parent
-    return [here.parent / "models" / "default.onnx", here / "data" / "default.onnx", npz]
+    return [MODELS_DIR / "default.onnx", DATA_DIR / "default.onnx", npz]
 
 
 def resolve_model(path: str | os.PathLike | None) -> tuple[Any, Path, list[str]]:
@@ -376,7 +376,7 @@ def resolve_model(path: str | os.PathLike | None) -> tuple[Any, Path, list[str]]
 
     Returns (model, path, notes) where notes say why a default candidate was skipped.
     """
-    from facelight_torch.evaluate import load_any_model
+    from facelight_torch.apps.evaluate import load_any_model
 
     if path is not None:
         p = Path(path)
@@ -426,7 +426,7 @@ def _finite(a: np.ndarray) -> bool:
 
 
 def _light_fields(sh: np.ndarray) -> dict:
-    from facelight_torch.temporal import direction_of
+    from facelight_torch.light.temporal import direction_of
 
     s9 = np.zeros((3, 9))
     k = min(9, sh.shape[1])
@@ -476,8 +476,8 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
     import cv2
 
     from facelight_torch.atomic import atomic_path
-    from facelight_torch.temporal import LightFilter
-    from facelight_torch.tracking import HeadTracker
+    from facelight_torch.light.temporal import LightFilter
+    from facelight_torch.face.tracking import HeadTracker
 
     t0_frame, frame0 = first
     H, W = frame0.shape[:2]
@@ -487,7 +487,7 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
     lut = gamma_lut(g_cam, g_model)
     comp = asset = None
     if video:
-        from facelight_torch.compositor import Compositor, load_asset
+        from facelight_torch.render.compositor import Compositor, load_asset
 
         asset = load_asset(object_name)
         comp = Compositor(W, H, focal=focal, gamma=None if abs(g_cam - 1.0) < 1e-6 else g_cam)
@@ -544,7 +544,7 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
                 e = time.perf_counter()
                 if video:
                     if res is not None and sh_f is not None:
-                        from facelight_torch.compositor import draw_light_inset
+                        from facelight_torch.render.compositor import draw_light_inset
 
                         sh9 = sh_f[:, :9] if sh_f.shape[0] == 3 else np.repeat(sh_f[:1, :9], 3, axis=0)
                         comp.render_into(frame, res.rotation, res.translation, sh9, asset)

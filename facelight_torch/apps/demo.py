@@ -1,7 +1,7 @@
 """``facelight demo``: the whole loop on the bundled recording with the bundled model, scored against its ground truth.
 
-Runs :func:`facelight_torch.video.run_video` on ``facelight_torch/data/demo/demo.mp4`` (a synthetic face under a
-moving light, :mod:`facelight_torch.recording`) with the recording's camera gamma (``recording.json``), writes the
+Runs :func:`facelight_torch.apps.video.run_video` on ``facelight_torch/data/demo/demo.mp4`` (a synthetic face under a
+moving light, :mod:`facelight_torch.synth.recording`) with the recording's camera gamma (``recording.json``), writes the
 run outputs (default ``./facelight-demo/``) and prints:
 
 * direction error (deg) of the filtered and of the raw per-frame light against the true light direction: mean and
@@ -44,7 +44,7 @@ def score_run(lighting: list[dict], truth: list[dict], static_frames: int) -> di
     Returns a dict: ``n``, ``mean_deg``, ``median_deg``, ``raw_mean_deg``, ``raw_median_deg``, ``flicker_deg``,
     ``flicker_raw_deg``, ``flicker_f2f_deg``, ``flicker_f2f_raw_deg`` (None where there is no data).
     """
-    from facelight_torch.temporal import angle_deg, flicker_deg
+    from facelight_torch.light.temporal import angle_deg, flicker_deg
 
     gt = {int(g["frame"]): np.asarray(g["light_direction"], np.float64) for g in truth}
     err, raw, stat, stat_raw = [], [], [], []
@@ -81,8 +81,8 @@ def run_demo(out: str | os.PathLike = "facelight-demo", model: str | None = None
              video: bool = True) -> dict:
     """Run the loop on the bundled (or given) recording and score it; returns {"summary", "metrics"}."""
     from facelight_torch.atomic import write_json
-    from facelight_torch.recording import demo_video_path, load_ground_truth, load_recording_info
-    from facelight_torch.video import run_video
+    from facelight_torch.synth.recording import demo_video_path, load_ground_truth, load_recording_info
+    from facelight_torch.apps.video import run_video
 
     src = demo_video_path(recording)
     info = load_recording_info(recording)

@@ -15,7 +15,7 @@ one-euro filter on its *scale*:
 * The state is dropped after ``reset_after_s`` seconds without a usable estimate (a cut, the user left);
   the next usable frame then starts it afresh (no lag from a stale light).
 
-Figures (``python -m facelight_torch.temporal --measure``, fixed synthetic sequences, 30 fps, 4 deg RMS raw
+Figures (``python -m facelight_torch.light.temporal --measure``, fixed synthetic sequences, 30 fps, 4 deg RMS raw
 direction noise, see :func:`measure`): static-light flicker raw 3.88 -> 0.77 deg RMS; a 60 deg step is followed
 to within 10 deg after 1 frame; a 15 deg/s sweep: mean error raw 3.55, filtered 2.64 deg. On the bundled demo
 recording (``facelight demo``): static segment 1.90 -> 1.47 deg RMS about the mean (mostly the start-up
@@ -243,7 +243,7 @@ def lag_frames(directions: np.ndarray, target: np.ndarray, start: int, tol_deg: 
 
 
 def _light(d: np.ndarray, intensity: float = 1.0, ambient: float = 0.3, degree: int = 2) -> np.ndarray:
-    from facelight_torch.sh import sh_basis_np
+    from facelight_torch.light.sh import sh_basis_np
 
     k = (degree + 1) ** 2
     e = intensity * sh_basis_np(np.asarray(d, np.float64)[None], degree)[0]
@@ -260,7 +260,7 @@ def synthetic_sequence(kind: str, frames: int = 150, noise_deg: float = 4.0, see
     (``noise_deg`` RMS angle), 3 % on the scale, 2 % on the other coefficients, so the raw estimate jitters like
     the estimator's output.
     """
-    from facelight_torch.sh import azel_to_direction
+    from facelight_torch.light.sh import azel_to_direction
 
     rng = np.random.default_rng(seed)
     if kind == "static":
@@ -315,8 +315,8 @@ def measure(settings: FilterSettings | None = None, noise_deg: float = 4.0, seed
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m facelight_torch.temporal --measure [--noise DEG]``."""
-    p = argparse.ArgumentParser(prog="python -m facelight_torch.temporal", description=__doc__.splitlines()[0])
+    """``python -m facelight_torch.light.temporal --measure [--noise DEG]``."""
+    p = argparse.ArgumentParser(prog="python -m facelight_torch.light.temporal", description=__doc__.splitlines()[0])
     p.add_argument("--measure", action="store_true", help="print flicker and lag on synthetic sequences")
     p.add_argument("--noise", type=float, default=4.0, help="raw per-frame direction noise, deg RMS")
     p.add_argument("--min-cutoff", type=float, default=FilterSettings.min_cutoff)

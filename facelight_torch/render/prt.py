@@ -6,7 +6,7 @@ Definition (diffuse, shadowed, no interreflections). For a vertex ``p`` with uni
 
 where ``V`` is 1 when the ray from ``p`` in direction ``w`` escapes (hits neither the object itself nor any of
 the extra occluder meshes, e.g. the head proxy) and 0 otherwise, and ``Y_k`` is the real SH basis of
-:mod:`facelight_torch.sh`. With a light given as radiance SH ``E`` (K,) the vector ``T . E`` is the **irradiance**
+:mod:`facelight_torch.light.sh`. With a light given as radiance SH ``E`` (K,) the vector ``T . E`` is the **irradiance**
 at the vertex. For an unoccluded vertex ``T_lm = A_l Y_lm(n)`` (``A_l`` = :func:`sh.clamped_cosine_bands`), so
 ``T . E`` equals ``sh.irradiance_from_radiance(E)`` evaluated at ``n``: the same convention.
 
@@ -34,7 +34,7 @@ Example:
     >>> E = project_directional(torch.tensor([0., 0., 1.]), 2).numpy()     # light from the camera
     >>> irradiance = T @ E                                                 # (642,)
 
-Benchmark: ``python -m facelight_torch.prt --bench`` (10k vertices x 256 rays, prints seconds).
+Benchmark: ``python -m facelight_torch.render.prt --bench`` (10k vertices x 256 rays, prints seconds).
 """
 from __future__ import annotations
 
@@ -51,7 +51,7 @@ import torch
 
 from facelight_torch.atomic import atomic_path
 from facelight_torch.errors import InputError
-from facelight_torch.sh import band_of_index, clamped_cosine_bands, num_coeffs, sh_basis
+from facelight_torch.light.sh import band_of_index, clamped_cosine_bands, num_coeffs, sh_basis
 
 __all__ = [
     "PRT_VERSION",
@@ -335,7 +335,7 @@ def bench(vertices: int = 10242, rays: int = 256, degree: int = 2, with_head: bo
     note = "no occluder"
     if with_head:
         try:
-            from facelight_torch.facemodel import FaceModel
+            from facelight_torch.synth.facemodel import FaceModel
 
             fm = FaceModel.load()
             occ = [(fm.mean, fm.triangles)]
@@ -356,7 +356,7 @@ def bench(vertices: int = 10242, rays: int = 256, degree: int = 2, with_head: bo
 def _main(argv: list[str] | None = None) -> int:
     import argparse
 
-    p = argparse.ArgumentParser(prog="python -m facelight_torch.prt", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="python -m facelight_torch.render.prt", description=__doc__.splitlines()[0])
     p.add_argument("--bench", action="store_true", help="time 10k vertices x 256 rays")
     p.add_argument("--rays", type=int, default=256)
     p.add_argument("--degree", type=int, default=2)

@@ -1,0 +1,1 @@
+"""Applications: the video loop, the demo, evaluations, the benchmark and engine converters."""
