@@ -181,7 +181,10 @@ class _Handler(http.server.SimpleHTTPRequestHandler):
 def make_server(folder: str | os.PathLike, port: int = 0) -> http.server.ThreadingHTTPServer:
     """An HTTP server for ``folder`` on 127.0.0.1 (``port`` 0 = a free one); call ``serve_forever()``."""
     handler = functools.partial(_Handler, directory=str(folder))
-    server = http.server.ThreadingHTTPServer(("127.0.0.1", port), handler)
+    try:
+        server = http.server.ThreadingHTTPServer(("127.0.0.1", port), handler)
+    except OSError as e:
+        raise FacelightError(f"cannot serve on 127.0.0.1:{port} ({e.strerror or e})") from None
     server.daemon_threads = True
     return server
 

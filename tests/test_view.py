@@ -1,0 +1,121 @@
+"""``facelight view``: the page folder, its errors, and (in headless Chromium) that the page follows the video time
+and lights its scene from the frame's light (a light from +x brightens the right of the white sphere)."""
+from __future__ import annotations
+
+import json
+import math
+import os
+
+import numpy as np
+import pytest
+import torch
+
+from facelight_torch.apps.view import build_view, screenshot
+from facelight_torch.apps.video import VideoWriter
+from facelight_torch.cli import main
+from facelight_torch.light.sh import project_directional
+from facelight_torch.render import web
+
+FPS = 10
+N = 30
+
+
+def _light(d) -> np.ndarray:
+    v = torch.tensor(d, dtype=torch.float64)
+    e = project_directional(v / v.norm(), 2).numpy().copy()
+    e[0] += 0.1
+    return np.repeat(e[None], 3, axis=0)
+
+
+@pytest.fixture()
+def fake_run(tmp_path):
+    """A run folder: frames 0-14 lit from +x (right), 15-29 from -x (left); a grey video with a frame counter."""
+    run = tmp_path / "run"
+    run.mkdir()
+    rows = []
+    for i in range(N):
+        d = (1.0, 0.2, 0.6) if i < N // 2 else (-1.0, 0.2, 0.6)
+        dn = (np.asarray(d) / np.linalg.norm(d)).tolist()
+        rows.append({"frame": i, "t": i / FPS, "face": True, "usable": True, "held": False,
+                     "sh": _light(d).tolist(), "direction": dn, "intensity": 1.0, "confidence": 0.5 + i / 100,
+                     "raw_direction": dn, "pose": {"rotation": np.eye(3).tolist(), "translation": [0, 0, -500]}})
+    (run / "lighting.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    (run / "summary.json").write_text(json.dumps({"object": "glasses", "frames": N}))
+    with VideoWriter(run / "augmented.mp4", 160, 120, FPS) as w:
+        for i in range(N):
+            f = np.full((120, 160, 3), 60, np.uint8)
+            f[:, : 5 * (i + 1)] = 200
+            w.write(f)
+    return run
+
+
+def test_page_folder_is_self_contained(fake_run, tmp_path) -> None:
+    if web.missing_parts(("r170",)) is not None:
+        pytest.skip(f"three.js not installed: {web.missing_parts(('r170',))}")
+    out = build_view(fake_run, tmp_path / "view")
+    names = {p.relative_to(out).as_posix() for p in out.rglob("*") if p.is_file()}
+    assert {"index.html", "viewer.js", "augmented.mp4", "light.json", "frames.json", "object.json",
+            "three/three.module.js"} <= names
+    html = (out / "index.html").read_text() + (out / "viewer.js").read_text()
+    assert "http://" not in html and "https://" not in html  # nothing fetched from the network at view time
+    light = json.loads((out / "light.json").read_text())
+    assert light["engine"] == "threejs" and len(light["frames"]) == N
+    np.testing.assert_allclose(np.asarray(light["frames"][0]["coefficients"]).T, math.pi * _light((1, .2, .6)),
+                               rtol=1e-6)
+    meta = json.loads((out / "frames.json").read_text())
+    assert meta["object"] == "glasses" and meta["fps"] == pytest.approx(FPS)
+    assert json.loads((out / "object.json").read_text())["name"] == "glasses"
+    # a second build replaces the first view folder; an unrelated folder is never replaced
+    build_view(fake_run, out, object_name="cap")
+    assert json.loads((out / "object.json").read_text())["name"] == "cap"
+    other = tmp_path / "precious"
+    other.mkdir()
+    (other / "data.txt").write_text("keep")
+    with pytest.raises(Exception, match="not a `facelight view` folder"):
+        build_view(fake_run, other)
+    assert (other / "data.txt").read_text() == "keep"
+
+
+def test_view_errors_name_the_file(tmp_path, capsys) -> None:
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert main(["view", str(empty), "--out", str(tmp_path / "v")]) == 2
+    err = capsys.readouterr().err
+    assert "lighting.jsonl" in err and "Traceback" not in err
+    (empty / "lighting.jsonl").write_text('{"frame": 0, "t": 0}\n')
+    assert main(["view", str(empty), "--out", str(tmp_path / "v")]) == 2
+    assert "augmented.mp4" in capsys.readouterr().err
+    assert main(["view", str(tmp_path / "nope"), "--out", str(tmp_path / "v")]) == 2
+    assert "nope" in capsys.readouterr().err
+    assert not (tmp_path / "v").exists()
+
+
+def test_page_follows_video_and_light(fake_run, tmp_path) -> None:
+    why = web.missing_parts(("r170",))
+    if why is not None:
+        if os.environ.get("CI"):
+            pytest.fail(f"CI must have the web engine (scripts/install): {why}")
+        pytest.skip(f"web engine not installed: {why}")
+    out = build_view(fake_run, tmp_path / "view")
+    with web.serve_folder(out) as url:
+        pages = web.run_pages([{"url": f"{url}index.html?t=0.5", "screenshot": str(tmp_path / "a.png")},
+                               {"url": f"{url}index.html?t=2.2", "screenshot": None},
+                               {"url": f"{url}index.html?t=2.2&probeOnly=1", "screenshot": None}],
+                              viewport=(900, 480))
+    for p in pages:
+        assert p["error"] is None and p["result"], p
+        assert not [c for c in p["console"] if c.startswith(("error", "pageerror"))], p["console"]
+    a, b, c = (p["result"] for p in pages)
+    assert a["videoOk"] and a["revision"] == "170"
+    assert a["frame"] == 5 and b["frame"] == 22 and c["frame"] == 22
+    assert a["confidence"] == pytest.approx(0.55) and b["confidence"] == pytest.approx(0.72)
+    assert a["directional"] and b["directional"] and not c["directional"]
+    assert a["direction"][0] > 0.8 and b["direction"][0] < -0.8
+    s = a["samples"]
+    assert s["right"] > s["left"] + 40, s  # lit from the right
+    for r in (b, c):
+        assert r["samples"]["left"] > r["samples"]["right"] + 40, r["samples"]  # lit from the left
+    assert (tmp_path / "a.png").stat().st_size > 10_000
+    # the --screenshot path of the command
+    state = screenshot(out, tmp_path / "shot.png", at=1.0)
+    assert state["frame"] == 10 and (tmp_path / "shot.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
