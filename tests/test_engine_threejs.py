@@ -92,20 +92,28 @@ def write_lighting(path: Path, lights: dict[str, np.ndarray]) -> None:
     path.write_text("".join(json.dumps(r) + "\n" for r in rows))
 
 
-def render_in_browser(tmp: Path, version: str, cases: list[dict], materials: list[str]) -> dict:
-    """Serve tests/engine/probe.* with the pinned three.js ``version`` and the cases; returns the page result."""
-    site = tmp / version
+def make_site(tmp: Path, name: str, version: str, cases: list[dict], materials: list[str]) -> None:
+    """A folder ``tmp/name`` with tests/engine/probe.*, the pinned three.js ``version`` and the cases."""
+    site = tmp / name
     site.mkdir()
     for f in ("probe.html", "probe.js"):
         shutil.copyfile(PAGE_DIR / f, site / f)
     web.copy_three(site, version)
     (site / "cases.json").write_text(json.dumps({"size": SIZE, "materials": materials, "cases": cases}))
-    with web.serve_folder(site) as url:
-        page = web.run_pages([{"url": url + "probe.html", "screenshot": None}], viewport=(SIZE, SIZE))[0]
-    assert page["error"] is None, f"{version}: {page['error']}; console: {page['console']}"
-    res = page["result"]
-    assert res is not None and "error" not in res, f"{version}: page failed: {res}; console: {page['console']}"
-    return res
+
+
+def render_in_browser(tmp: Path, sites: list[str]) -> dict[str, dict]:
+    """Open every site's probe.html in one chromium; returns site name -> the page result."""
+    with web.serve_folder(tmp) as url:
+        pages = web.run_pages([{"url": f"{url}{n}/probe.html", "screenshot": None} for n in sites],
+                              viewport=(SIZE, SIZE))
+    out = {}
+    for n, page in zip(sites, pages):
+        assert page["error"] is None, f"{n}: {page['error']}; console: {page['console']}"
+        res = page["result"]
+        assert res is not None and "error" not in res, f"{n}: page failed: {res}; console: {page['console']}"
+        out[n] = res
+    return out
 
 
 @pytest.fixture(scope="module")
@@ -136,10 +144,34 @@ def _page_cases(lights, converted, paths=("threejs", "webxr", "arkit")) -> list[
     return [{"name": name, **{e: converted[e][i] for e in paths}} for i, name in enumerate(lights)]
 
 
+R187_CASES = ["+z", "coloured", "ambient", "asymmetric"]
+
+
+def _broken_cases(lights) -> list[dict]:
+    """Negative controls: a dropped pi, a flipped x axis, a swapped band-2 pair (xy <-> yz)."""
+    sh = lights["asymmetric"]
+    good = convert_light(sh, _direction(sh), 1.0, "threejs")
+    no_pi = convert_light(sh, _direction(sh), 1.0, "threejs", scale=1.0)
+    flip = dict(good, coefficients=[[-v for v in c] if k in (3, 7, 4) else c
+                                    for k, c in enumerate(good["coefficients"])])  # x -> -x
+    swap = dict(good, coefficients=[good["coefficients"][{4: 5, 5: 4}.get(k, k)] for k in range(9)])
+    return [{"name": n, "threejs": f} for n, f in (("no_pi", no_pi), ("flip_x", flip), ("swap_xy_yz", swap))]
+
+
 @pytest.fixture(scope="module")
-def r170(engine_parts, tmp_path_factory, lights, converted) -> dict:
-    return render_in_browser(tmp_path_factory.mktemp("web"), "r170", _page_cases(lights, converted),
-                             ["standard", "lambert", "physical_spec0"])
+def pages(engine_parts, tmp_path_factory, lights, converted) -> dict[str, dict]:
+    """One chromium run: r170 (all lights, all paths), r170 negative controls, r187 (materials)."""
+    tmp = tmp_path_factory.mktemp("web")
+    make_site(tmp, "r170", "r170", _page_cases(lights, converted), ["standard", "lambert", "physical_spec0"])
+    make_site(tmp, "broken", "r170", _broken_cases(lights), ["standard"])
+    make_site(tmp, "r187", "r187", [c for c in _page_cases(lights, converted, ("threejs",))
+                                    if c["name"] in R187_CASES], ["standard", "lambert", "physical_spec0"])
+    return render_in_browser(tmp, ["r170", "broken", "r187"])
+
+
+@pytest.fixture(scope="module")
+def r170(pages) -> dict:
+    return pages["r170"]
 
 
 def _by(res: dict) -> tuple[np.ndarray, np.ndarray, dict]:
@@ -191,17 +223,11 @@ def test_xr_estimated_light_primary_light(r170, lights, converted) -> None:
         np.testing.assert_allclose(np.asarray(xr["color"]) * xr["intensity"], rgb, rtol=1e-5, atol=1e-6)
 
 
-def test_the_test_sees_a_broken_layout(r170, lights, engine_parts, tmp_path) -> None:
+def test_the_test_sees_a_broken_layout(pages, lights) -> None:
     """Negative controls through the same browser: a dropped pi gives exactly 1/pi; a flipped x axis and a swapped
     band-2 pair fail the tolerance by orders of magnitude."""
     sh = lights["asymmetric"]
-    good = convert_light(sh, _direction(sh), 1.0, "threejs")
-    no_pi = convert_light(sh, _direction(sh), 1.0, "threejs", scale=1.0)
-    flip = dict(good, coefficients=[[-v for v in c] if k in (3, 7, 4) else c
-                                    for k, c in enumerate(good["coefficients"])])  # x -> -x
-    swap = dict(good, coefficients=[good["coefficients"][{4: 5, 5: 4}.get(k, k)] for k in range(9)])  # xy <-> yz
-    cases = [{"name": n, "threejs": f} for n, f in (("no_pi", no_pi), ("flip_x", flip), ("swap_xy_yz", swap))]
-    res = render_in_browser(tmp_path, "r170", cases, ["standard"])
+    res = pages["broken"]
     _, normals, renders = _by(res)
     ref = _reference(normals, sh)
     lit = ref.sum(axis=1) > 0.1 * ref.sum(axis=1).max()
@@ -211,13 +237,12 @@ def test_the_test_sees_a_broken_layout(r170, lights, engine_parts, tmp_path) -> 
         assert float(_rel_error(renders[(n, "threejs", "standard")], ref).max()) > 100 * TOL, n
 
 
-def test_r187_materials(engine_parts, tmp_path, lights, converted) -> None:
+def test_r187_materials(pages, lights) -> None:
     """three r187: MeshLambertMaterial and MeshPhysicalMaterial(specularIntensity 0) still match exactly;
     MeshStandardMaterial is darker by a factor that depends only on the viewing angle (its default 4 %
     specular layer's energy is taken out of the probe's diffuse), 1.5-7 % here (documented in convert.py)."""
-    names = ["+z", "coloured", "ambient", "asymmetric"]
-    cases = [c for c in _page_cases(lights, converted, ("threejs",)) if c["name"] in names]
-    res = render_in_browser(tmp_path, "r187", cases, ["standard", "lambert", "physical_spec0"])
+    names = R187_CASES
+    res = pages["r187"]
     assert res["revision"] == "187"
     _, normals, renders = _by(res)
     ratios = []
@@ -236,3 +261,19 @@ def test_r187_materials(engine_parts, tmp_path, lights, converted) -> None:
     assert float(np.abs(rr - fit).max()) < 2e-3
     dark = 1 - rr
     assert 0.01 < dark.min() and dark.max() < 0.08, (dark.min(), dark.max())
+
+
+def test_arkit_layout_against_the_three_layout(lights, converted) -> None:
+    """No browser: the ARKit/SceneKit planes (r0..r8, g0..g8, b0..b8) are the three.js triplets de-interleaved
+    (the page renders them, test_r170_probe_matches_facelight_shading); primaryLightDirection is the direction the
+    light travels (minus the WebXR/three.js one); lumens = luminance-weighted WebXR intensity x 1000."""
+    lum = np.array([0.2126, 0.7152, 0.0722])
+    for i, name in enumerate(lights):
+        a, t, w = converted["arkit"][i], converted["threejs"][i], converted["webxr"][i]
+        planes = np.asarray(a["sphericalHarmonicsCoefficients"]).reshape(3, 9)
+        np.testing.assert_array_equal(planes.T, np.asarray(t["coefficients"]))
+        np.testing.assert_array_equal(np.asarray(w["sphericalHarmonicsCoefficients"]).reshape(9, 3),
+                                      np.asarray(t["coefficients"]))
+        np.testing.assert_allclose(a["primaryLightDirection"], -np.asarray(t["primaryLightDirection"]), atol=0)
+        rgb = np.array([w["primaryLightIntensity"][k] for k in "xyz"])
+        assert a["primaryLightIntensity"] == pytest.approx(float(lum @ rgb) * 1000.0, rel=1e-9)

@@ -16,10 +16,24 @@ Apple ARKit and SceneKit reference pages):
   identity pose looks down -z, so facelight's camera frame is three.js's frame of a camera at the origin with no
   rotation. Written as ``{"coefficients": [[r, g, b] x 9]}`` (``new SphericalHarmonics3().fromArray(flat)``
   takes the flattened list).
+  **Materials** (checked in a real three.js in headless Chromium by ``tests/test_engine_threejs.py``: a white
+  sphere lit only by this probe, float render target, linear output, no tone mapping, against facelight's
+  ``albedo * irradiance``): in **r170** ``MeshStandardMaterial`` (white, roughness 1, metalness 0),
+  ``MeshLambertMaterial`` and ``MeshPhysicalMaterial`` with ``specularIntensity: 0`` all match to 2e-4 relative
+  per pixel. In **r187** (the releases between were not checked) ``MeshStandardMaterial`` takes the energy of
+  its default 4 % specular layer out of the probe's diffuse: it is 1.5-7 % darker, by a factor that depends only
+  on the viewing angle (darkest at grazing angles); ``MeshLambertMaterial`` and ``MeshPhysicalMaterial`` with
+  ``specularIntensity: 0`` still match to 2e-4. Use one of those two for an exact diffuse match.
 * **WebXR** ``XRLightEstimate.sphericalHarmonicsCoefficients``: ``Float32Array`` of 27 = 9 RGB triplets
   interleaved (``[r0, g0, b0, r1, ...]``), same order as three.js (three.js's ``XREstimatedLight`` copies it
   with ``sh.fromArray``), in the probe space (y up, right-handed). ``primaryLightDirection``: the direction **to**
   the light, ``{x, y, z, w: 0}``; ``primaryLightIntensity``: RGB in ``{x, y, z, w: 1}``.
+  Checked (the same browser test) through three r170's own ``XREstimatedLight`` code fed a stand-in
+  ``XRFrame.getLightEstimate``: the ``LightProbe`` it fills renders the same sphere within 2e-4, its
+  ``DirectionalLight`` sits at ``primaryLightDirection`` with colour x intensity = ``primaryLightIntensity``.
+  Not checkable here: a real device's estimate (its reference space and scale). Note that three's
+  ``XREstimatedLight`` adds the directional light **on top of** the probe, which already holds it; for a
+  facelight light that counts the dominant light twice (``facelight view`` subtracts it from the probe instead).
 * **ARKit** ``ARDirectionalLightEstimate.sphericalHarmonicsCoefficients``: 27 32-bit floats in "separate red,
   green and blue data planes" (``[r0..r8, g0..g8, b0..b8]``), world space (y up, right-handed, -z forward of the
   camera at the session's origin). ``primaryLightDirection``: normalised, world space, "the orientation" of the
@@ -30,6 +44,16 @@ Apple ARKit and SceneKit reference pages):
   is the direction the light **travels** (from the light toward the scene, as a SceneKit light node's -z), i.e.
   minus facelight's direction; lumens = ``intensity * lumens_per_unit`` (default 1000, ARKit's "neutral"
   ambient intensity, since facelight's units are relative image units).
+  **SceneKit**: ``SCNLight.sphericalHarmonicsCoefficients`` (type ``.probe``) has the same layout (27 floats,
+  "three noninterleaved data sets", level 2) but is read-only (``ARSCNView`` fills it from ARKit), so the planes
+  are for your own shading (a shader modifier or Metal evaluating three.js's basis above, ``albedo / pi`` times the
+  irradiance). The primary light maps to a ``.directional`` ``SCNLight`` whose node's front (-z) is
+  ``primaryLightDirection`` (``node.simdLook(at: node.simdWorldPosition + primaryLightDirection)``), intensity in
+  lumens. **Tested**: the planes are exactly the three.js triplets de-interleaved and, read back that way, render
+  the same sphere in three.js within 2e-4; the direction is minus facelight's; lumens = luminance-weighted RGB
+  intensity x ``lumens_per_unit``. **Not testable here** (no Apple device, and Apple does not document it; a
+  developer-forum thread, 130050, asks the same): the basis order and normalisation inside a plane, ARKit's frame
+  of the coefficients and the sign convention of ``primaryLightDirection``.
 
 Normalisation: engines shade with ``albedo / pi`` and facelight with ``albedo``, so all coefficients (and the
 primary intensities) are multiplied by ``pi`` by default (``scale``), which makes a white diffuse object in the
@@ -42,7 +66,9 @@ Output: one JSON document ``{"format", "engine", "frames": [...]}`` with one ent
 
 Example:
     $ facelight convert runs/clip/lighting.jsonl --to webxr --out runs/clip/webxr.json
-    >>> convert_light(sh_3x9, direction, 1.0, "threejs")["coefficients"][3]   # the x-linear term, RGB
+    >>> sh = np.zeros((3, 9)); sh[:, 3] = 0.488603          # a white light from +x (band 1, x term)
+    >>> [round(v, 4) for v in convert_light(sh, np.array([1.0, 0, 0]), 1.0, "threejs")["coefficients"][3]]
+    [1.535, 1.535, 1.535]
 """
 from __future__ import annotations
 
@@ -92,7 +118,8 @@ def convert_light(sh: np.ndarray, direction: np.ndarray, intensity: float, engin
         lumens_per_unit: ARKit ``primaryLightIntensity`` per facelight intensity unit (after ``scale``).
 
     Example:
-        >>> convert_light(sh, d, 1.0, "webxr")["sphericalHarmonicsCoefficients"]      # 27 floats
+        >>> len(convert_light(np.zeros((3, 9)), np.array([0, 0, 1.0]), 1.0, "webxr")["sphericalHarmonicsCoefficients"])
+        27
     """
     s = np.asarray(sh, np.float64)
     if s.shape != (3, 9) or not np.all(np.isfinite(s)):
