@@ -26,3 +26,16 @@ def sfm_dir() -> Path:
     if not (d / "sfm_shape_3448.bin").is_file():
         pytest.skip(f"Surrey Face Model not found at {d} (set FACELIGHT_SHARED; get it from the eos project)")
     return d
+
+
+@pytest.fixture(scope="session")
+def web_engine() -> None:
+    """Debian's chromium, Node.js, playwright-core and the pinned three.js (r170, r187) from ``scripts/install``:
+    skip with the reason where they are absent, but fail in CI (``CI`` set), whose install step must have them."""
+    from facelight_torch.render import web
+
+    why = web.missing_parts(tuple(web.THREE_VERSIONS))
+    if why is not None:
+        if os.environ.get("CI"):
+            pytest.fail(f"CI must have the web engine (scripts/install): {why}")
+        pytest.skip(f"web engine not installed: {why}")

@@ -13,7 +13,6 @@ from __future__ import annotations
 import base64
 import json
 import math
-import os
 import shutil
 from pathlib import Path
 
@@ -117,15 +116,6 @@ def render_in_browser(tmp: Path, sites: list[str]) -> dict[str, dict]:
 
 
 @pytest.fixture(scope="module")
-def engine_parts() -> None:
-    why = web.missing_parts(tuple(web.THREE_VERSIONS))
-    if why is not None:
-        if os.environ.get("CI"):
-            pytest.fail(f"CI must have the web engine (scripts/install): {why}")
-        pytest.skip(f"web engine not installed: {why}")
-
-
-@pytest.fixture(scope="module")
 def lights() -> dict[str, np.ndarray]:
     return _cases()
 
@@ -159,7 +149,7 @@ def _broken_cases(lights) -> list[dict]:
 
 
 @pytest.fixture(scope="module")
-def pages(engine_parts, tmp_path_factory, lights, converted) -> dict[str, dict]:
+def pages(web_engine, tmp_path_factory, lights, converted) -> dict[str, dict]:
     """One chromium run: r170 (all lights, all paths), r170 negative controls, r187 (materials)."""
     tmp = tmp_path_factory.mktemp("web")
     make_site(tmp, "r170", "r170", _page_cases(lights, converted), ["standard", "lambert", "physical_spec0"])

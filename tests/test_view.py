@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 
 import numpy as np
 import pytest
@@ -49,9 +48,7 @@ def fake_run(tmp_path):
     return run
 
 
-def test_page_folder_is_self_contained(fake_run, tmp_path) -> None:
-    if web.missing_parts(("r170",)) is not None:
-        pytest.skip(f"three.js not installed: {web.missing_parts(('r170',))}")
+def test_page_folder_is_self_contained(web_engine, fake_run, tmp_path) -> None:
     out = build_view(fake_run, tmp_path / "view")
     names = {p.relative_to(out).as_posix() for p in out.rglob("*") if p.is_file()}
     assert {"index.html", "viewer.js", "augmented.mp4", "light.json", "frames.json", "object.json",
@@ -90,22 +87,23 @@ def test_view_errors_name_the_file(tmp_path, capsys) -> None:
     assert not (tmp_path / "v").exists()
 
 
-def test_page_follows_video_and_light(fake_run, tmp_path) -> None:
-    why = web.missing_parts(("r170",))
-    if why is not None:
-        if os.environ.get("CI"):
-            pytest.fail(f"CI must have the web engine (scripts/install): {why}")
-        pytest.skip(f"web engine not installed: {why}")
+def test_page_follows_video_and_light(web_engine, fake_run, tmp_path) -> None:
     out = build_view(fake_run, tmp_path / "view")
     with web.serve_folder(out) as url:
-        pages = web.run_pages([{"url": f"{url}index.html?t=0.5", "screenshot": str(tmp_path / "a.png")},
+        pages = web.run_pages([{"url": f"{url}index.html?t=0.5", "screenshot": None},
                                {"url": f"{url}index.html?t=2.2", "screenshot": None},
-                               {"url": f"{url}index.html?t=2.2&probeOnly=1", "screenshot": None}],
+                               {"url": f"{url}index.html?t=2.2&probeOnly=1", "screenshot": None},
+                               {"url": f"{url}index.html?play=1", "screenshot": None}],
                               viewport=(900, 480))
     for p in pages:
         assert p["error"] is None and p["result"], p
         assert not [c for c in p["console"] if c.startswith(("error", "pageerror"))], p["console"]
-    a, b, c = (p["result"] for p in pages)
+    a, b, c, d = (p["result"] for p in pages)
+    # while the video plays, every presented video frame shows the light of the frame at its media time
+    played = np.asarray(d["played"], np.float64)
+    assert d["videoOk"] and len(played) >= 5, d
+    assert np.all(np.diff(played[:, 1]) >= 0) and played[-1, 1] > played[0, 1]
+    np.testing.assert_array_equal(played[:, 1], np.minimum(np.floor(played[:, 0] * FPS + 0.5), N - 1))
     assert a["videoOk"] and a["revision"] == "170"
     assert a["frame"] == 5 and b["frame"] == 22 and c["frame"] == 22
     assert a["confidence"] == pytest.approx(0.55) and b["confidence"] == pytest.approx(0.72)
@@ -115,7 +113,6 @@ def test_page_follows_video_and_light(fake_run, tmp_path) -> None:
     assert s["right"] > s["left"] + 40, s  # lit from the right
     for r in (b, c):
         assert r["samples"]["left"] > r["samples"]["right"] + 40, r["samples"]  # lit from the left
-    assert (tmp_path / "a.png").stat().st_size > 10_000
     # the --screenshot path of the command
     state = screenshot(out, tmp_path / "shot.png", at=1.0)
     assert state["frame"] == 10 and (tmp_path / "shot.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

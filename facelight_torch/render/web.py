@@ -234,4 +234,7 @@ def run_pages(pages: list[dict], viewport: tuple[int, int] = (800, 600), timeout
     if proc.returncode != 0:
         tail = (proc.stderr or proc.stdout).strip().splitlines()[-5:]
         raise FacelightError(f"web/drive.mjs failed (exit {proc.returncode}): {' | '.join(tail)}")
-    return json.loads(proc.stdout.strip().splitlines()[-1])["pages"]
+    try:
+        return json.loads(proc.stdout.strip().splitlines()[-1])["pages"]
+    except (IndexError, json.JSONDecodeError, KeyError):
+        raise FacelightError(f"web/drive.mjs printed no result: {(proc.stderr or proc.stdout)[-300:]!r}") from None

@@ -129,8 +129,13 @@ function show(t) {
 
 const video = document.getElementById('video');
 useDirectional.addEventListener('change', () => { shown = -1; show(video.currentTime); });
+const played = []; // (media time, frame shown) while playing: read by the test (?play=S)
 if ('requestVideoFrameCallback' in video) {
-  const onFrame = (now, md) => { show(md.mediaTime); video.requestVideoFrameCallback(onFrame); };
+  const onFrame = (now, md) => {
+    show(md.mediaTime);
+    if (played.length < 1000) played.push([md.mediaTime, window.facelightState.frame]);
+    video.requestVideoFrameCallback(onFrame);
+  };
   video.requestVideoFrameCallback(onFrame);
 }
 video.addEventListener('seeked', () => show(video.currentTime));
@@ -166,7 +171,17 @@ function sphereSamples() {
 }
 
 const q = new URLSearchParams(location.search);
-if (q.has('t')) {
+if (q.has('play')) {
+  const ok = await window.facelightVideoReady;
+  if (ok) {
+    video.loop = false;
+    await video.play().catch(() => {});
+    await new Promise((r) => setTimeout(r, 1000 * parseFloat(q.get('play'))));
+    video.pause();
+  }
+  window.facelightResult = { played, videoOk: ok };
+  window.facelightDone = true;
+} else if (q.has('t')) {
   const ok = await window.facelightVideoReady;
   const state = ok ? await window.facelightSeek(parseFloat(q.get('t'))) : window.facelightState;
   await new Promise((r) => requestAnimationFrame(() => requestAnimationFrame(r))); // let the frame paint
