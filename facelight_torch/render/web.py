@@ -7,6 +7,10 @@ network: three.js comes from ``web/node_modules`` (installed by ``scripts/instal
 The driver is ``web/drive.mjs`` (Node.js + ``playwright-core``, launched with ``executablePath`` = Debian's
 chromium, so nothing downloads a browser): it opens each page, waits until the page sets
 ``window.facelightDone = true``, returns ``window.facelightResult`` and the console, and can take a screenshot.
+Why playwright-core: one npm package with no dependencies, pinned in the same lock file as three.js, that
+launches a given Chromium binary (no browser download) and gives waiting, evaluation, console capture and
+screenshots; chromedriver + selenium would add a Debian and a PyPI package for the same, and the raw DevTools
+protocol would need a WebSocket client and hand-written waiting.
 
 Example:
     >>> WEB_DIR.name
