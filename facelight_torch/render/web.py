@@ -34,8 +34,8 @@ from typing import Iterator
 from facelight_torch.errors import FacelightError
 from facelight_torch.paths import REPO_DIR
 
-__all__ = ["WEB_DIR", "THREE_VERSIONS", "WebEngineMissing", "three_files", "find_chromium", "find_node",
-           "missing_parts", "serve_folder", "run_pages"]
+__all__ = ["WEB_DIR", "THREE_VERSIONS", "WebEngineMissing", "three_files", "three_release", "copy_three",
+           "find_chromium", "find_node", "missing_parts", "make_server", "serve_folder", "run_pages"]
 
 #: the folder with package.json / package-lock.json (three, playwright-core) and drive.mjs
 WEB_DIR = REPO_DIR / "web"
