@@ -76,6 +76,20 @@ class OnnxLightModel:
         self.positions = positions
         self.path = path
         self._outputs = [o.name for o in session.get_outputs()]
+        self._io = None  # IO binding to preallocated outputs, made on the first run
+
+    def _bind(self) -> None:
+        """Bind every output to a preallocated array (the per-frame run then allocates no output memory)."""
+        K = (self.degree + 1) ** 2
+        shapes = {"sh": (3, K), "direction": (3,)}
+        types = {"tensor(float)": np.float32, "tensor(int32)": np.int32, "tensor(double)": np.float64}
+        io = self.session.io_binding()
+        self._out = {}
+        for o in self.session.get_outputs():
+            arr = np.zeros(shapes.get(o.name, (1,)), types[o.type])
+            io.bind_output(o.name, "cpu", 0, arr.dtype, list(arr.shape), arr.ctypes.data)
+            self._out[o.name] = arr
+        self._io = io
 
     # ---------------------------------------------------------------- loading
     @staticmethod
@@ -168,8 +182,13 @@ class OnnxLightModel:
         pts = np.ascontiguousarray(points, np.float32)
         if pts.shape != (self.num_points, 2):
             raise ValueError(f"points must be ({self.num_points}, 2), got {pts.shape}")
-        res = self.session.run(None, {"image": np.ascontiguousarray(image), "points": pts})
-        return dict(zip(self._outputs, res))
+        if self._io is None:
+            self._bind()
+        io = self._io
+        io.bind_cpu_input("image", np.ascontiguousarray(image))
+        io.bind_cpu_input("points", pts)
+        self.session.run_with_iobinding(io)
+        return {k: v.copy() for k, v in self._out.items()}
 
     def estimate_image(self, image: np.ndarray, landmarks: np.ndarray | None) -> Estimate:
         """Light from one uint8 image (grey or BGR) and its landmarks (None = no face -> unusable).
@@ -253,7 +272,7 @@ def benchmark(onnx_path: str | Path, npz_path: str | Path | None = None, repeats
         return float(np.median(ts) * 1e6)
 
     with torch.inference_mode():
-        res = {"onnxruntime_us": t(lambda: om.session.run(None, feed)),
+        res = {"onnxruntime_us": t(lambda: om.run(img, pts)),  # the loop's call: IO binding, 1 thread
                "torch_us": t(lambda: est(ti, tp)),
                "numpy_us": t(numpy_once)}
     res["input"] = what  # type: ignore[assignment]

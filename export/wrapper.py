@@ -44,6 +44,7 @@ from torch import Tensor, nn
 
 from facelight_torch import __version__
 from facelight_torch.light.shading import sh_shading
+from facelight_torch.light.fast_single import FastSingleEstimator
 from facelight_torch.light.torch_estimator import TorchLightEstimator
 
 __all__ = ["EstimatorOnnxModel", "ShadingOnnxModel", "export_estimator_bytes", "export_shading_bytes",
@@ -63,7 +64,7 @@ class EstimatorOnnxModel(nn.Module):
     """Fixed-interface wrapper: ``forward(image uint8 (H, W, 3), points float32 (J, 2)) -> 7 tensors``
     in the order of :data:`ESTIMATOR_OUTPUTS` (see the module docstring)."""
 
-    def __init__(self, estimator: TorchLightEstimator) -> None:
+    def __init__(self, estimator: nn.Module) -> None:
         super().__init__()
         self.estimator = estimator
 
@@ -78,8 +79,15 @@ class EstimatorOnnxModel(nn.Module):
 EXPORT_DTYPE = torch.float64
 
 
-def export_module(model) -> TorchLightEstimator:
-    """The torch estimator exactly as it is exported (the reference the export check compares against)."""
+def export_module(model) -> nn.Module:
+    """The torch estimator exactly as it is exported (the reference the export check compares against).
+
+    Solver ``single`` (the bundled models): :class:`~facelight_torch.light.fast_single.FastSingleEstimator`, the
+    short per-frame graph with the frame-independent terms precomputed; ``ls`` / ``ridge``:
+    :class:`~facelight_torch.light.torch_estimator.TorchLightEstimator`.
+    """
+    if model.settings.solver == "single" and not model.settings.robust:
+        return FastSingleEstimator.from_model(model, EXPORT_DTYPE).eval()
     return TorchLightEstimator.from_model(model, EXPORT_DTYPE).eval()
 
 
@@ -136,14 +144,19 @@ def export_estimator_bytes(model, opset: int = DEFAULT_OPSET) -> bytes:
     import onnx
 
     est = export_module(model)
-    wrapper = EstimatorOnnxModel(est).eval()
-    J = model.num_points
-    image = torch.zeros(64, 48, 3, dtype=torch.uint8)
-    points = torch.rand(J, 2) * torch.tensor([47.0, 63.0])
-    with torch.no_grad():
-        raw = _to_onnx_bytes(wrapper, (image, points), ESTIMATOR_INPUTS, ESTIMATOR_OUTPUTS,
-                             {"image": {0: "H", 1: "W"}}, opset)
-    proto = onnx.load_from_string(raw)
+    if isinstance(est, FastSingleEstimator):  # written node by node (export.fast_graph), not traced
+        from .fast_graph import single_graph
+
+        proto = single_graph(est, opset)
+    else:
+        wrapper = EstimatorOnnxModel(est).eval()
+        J = model.num_points
+        image = torch.zeros(64, 48, 3, dtype=torch.uint8)
+        points = torch.rand(J, 2) * torch.tensor([47.0, 63.0])
+        with torch.no_grad():
+            raw = _to_onnx_bytes(wrapper, (image, points), ESTIMATOR_INPUTS, ESTIMATOR_OUTPUTS,
+                                 {"image": {0: "H", 1: "W"}}, opset)
+        proto = onnx.load_from_string(raw)
     proto.producer_name = "facelight"
     proto.producer_version = __version__
     proto.doc_string = "facelight light estimator: image uint8 [H,W,3] BGR + points [J,2] -> sh [3,K] etc."
