@@ -10,7 +10,7 @@ prints one estimate's median microseconds (sampling included, one thread) in onn
 
 Example:
     >>> m = OnnxLightModel.load("models/default.onnx", threads=1)
-    >>> r = m.estimate_image(grey_or_bgr_uint8, landmarks)     # facelight_torch.light.estimator.Estimate
+    >>> r = m.estimate_image(grey_or_bgr_uint8, landmarks)     # facelight_torch.light.core.Estimate
     >>> r.direction, r.confidence
 """
 from __future__ import annotations
@@ -26,14 +26,13 @@ from typing import Any
 import numpy as np
 
 from facelight_torch.errors import ModelFileError, read_bytes
-from facelight_torch.light.estimator import Estimate
+from facelight_torch.light.core import NO_FACE, STATUS_OK, Estimate, status_reason
 
 __all__ = ["OnnxLightModel", "OPTIMIZATION_LEVELS", "benchmark", "main"]
 
 OPTIMIZATION_LEVELS = ("disable", "basic", "extended", "all")
 _REQUIRED_META = ("num_points", "sh_degree", "facelight_version", "format_version", "onnx_interface", "positions",
                   "settings", "gamma", "footprint", "eye_per_spread")
-_STATUS = {1: "too few valid positions", 2: "face too dark", 3: "numerical failure"}
 
 
 def _session(data: bytes, path: Path, threads: int, optimization: str):
@@ -179,15 +178,14 @@ class OnnxLightModel:
         C = 1 if image.ndim == 2 or (image.ndim == 3 and image.shape[2] == 1) else 3
         K = (self.degree + 1) ** 2
         if landmarks is None or not np.isfinite(np.asarray(landmarks, np.float64)[:, :2]).all():
-            return Estimate(np.zeros((C, K)), np.zeros(3), 0.0, 0.0, 0.0, False, "no face", "", float("nan"), None)
+            return Estimate.unusable(C, K, NO_FACE)
         o = self.run(image, self.points(landmarks))
         status = int(o["status"][0])
         sh = o["sh"].astype(np.float64)
         if C == 1:
             sh = sh[1:2]  # the three rows are equal for a grey image; keep the luminance-like row
-        if status != 0:
-            return Estimate(np.zeros((C, K)), np.zeros(3), 0.0, 0.0, 0.0, False, _STATUS.get(status, "failure"),
-                            "", float("nan"), None)
+        if status != STATUS_OK:
+            return Estimate.unusable(C, K, status_reason(status))
         return Estimate(sh, o["direction"].astype(np.float64), float(o["intensity"][0]), float(o["ambient"][0]),
                         float(o["confidence"][0]), True, "", str(self.meta.get("solver", "")), float(o["rms"][0]),
                         None)

@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 import torch
 
+from facelight_torch.light.core import LUMA
 from facelight_torch.light.estimator import SOLVERS, EstimatorSettings, LightEstimator
 from facelight_torch.light.sh import clamped_cosine_bands, fibonacci_sphere, sh_basis, sh_basis_np
 
@@ -135,7 +136,7 @@ def test_compiled_single_matches_the_numpy_reference():
             I[rng.random(len(T)) < 0.05] = np.nan  # a few missing: the downdated path
         if i % 3 == 2:
             I[rng.random(len(T)) < 0.4] = np.nan  # many missing: the recomputed path
-        for x in (I, I @ [0.2126, 0.7152, 0.0722]):
+        for x in (I, I @ LUMA):
             a, b = fast.estimate(x), ref.estimate(x)
             assert a.usable == b.usable and a.reason == b.reason
             if a.usable:

@@ -159,7 +159,7 @@ def test_shading_graph_parity():
 
 def test_torch_matches_numpy_on_yale(yale_dir):
     from export.wrapper import export_module
-    from train.fit import angle_deg
+    from facelight_torch.light.core import angle_deg
     from facelight_torch.yale import detect_landmarks, load_yale, subject_landmarks
 
     m = FaceLightModel.load(default_model_path())

@@ -4,8 +4,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from facelight_torch.light.temporal import (FilterSettings, LightFilter, angle_deg, direction_of, filter_sequence,
-                                      flicker_deg, lag_frames, measure, synthetic_sequence)
+from facelight_torch.light.core import angle_deg
+from facelight_torch.light.temporal import (FilterSettings, LightFilter, direction_of, filter_sequence,
+                                            flicker_deg, lag_frames, measure, synthetic_sequence)
 
 
 def test_measured_flicker_and_lag_bounds() -> None:

@@ -95,11 +95,8 @@ def tiny_sets(sfm_dir, tmp_path_factory) -> tuple[Path, Path]:
 def test_train_on_renders_only(tiny_sets, tmp_path, monkeypatch, sfm_dir):
     from facelight_torch.cli import main as cli_main
     from facelight_torch.light.model import FaceLightModel, image_to_float
-    from facelight_torch.light.sh import optimal_linear_direction
     from facelight_torch.synth.synthetic import load_dataset
-    from train.fit import angle_deg
-
-    import torch
+    from facelight_torch.light.core import angle_deg, dominant_direction, luminance
 
     train_dir, test_dir = tiny_sets
     cfg = {"name": "tiny-synthetic",
@@ -121,13 +118,13 @@ def test_train_on_renders_only(tiny_sets, tmp_path, monkeypatch, sfm_dir):
     # held-out renders (other seed: new identities), single lights: the dominant direction is recovered
     d = load_dataset(test_dir)
     sh = d["sh"].astype(np.float64)
-    truth = optimal_linear_direction(torch.from_numpy(0.2126 * sh[:, 0] + 0.7152 * sh[:, 1] + 0.0722 * sh[:, 2]))
+    truth = dominant_direction(luminance(sh))
     angles = []
     for i in np.flatnonzero(d["light_intensity"][:, 1] == 0):
         img = image_to_float(np.ascontiguousarray(d["images"][i, :, :, 1]), float(d["gamma"][i]))
         r = m.estimator.estimate(m.sample(img, d["landmarks_proj"][i]))
         if r.usable:
-            angles.append(float(angle_deg(r.direction, truth[i].numpy())))
+            angles.append(float(angle_deg(r.direction, truth[i])))
     assert len(angles) >= 4
     assert np.median(angles) < 30.0, angles
 

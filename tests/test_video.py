@@ -79,7 +79,7 @@ def test_outputs_and_fields(demo_run) -> None:
 
 def test_light_direction_is_close_to_truth(demo_run) -> None:
     from facelight_torch.synth.recording import load_ground_truth
-    from facelight_torch.light.temporal import angle_deg
+    from facelight_torch.light.core import angle_deg
 
     out, _ = demo_run
     gt = load_ground_truth()

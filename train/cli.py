@@ -128,9 +128,7 @@ def _synthetic_data(cfg: TrainConfig, progress: bool):
     (equivalently: scene-unit light ``sh / exposure`` and the factor ``albedo x exposure``). Samples at or above
     ``data.saturation`` (clipped) are missing, as the estimator treats them at run time.
     """
-    import torch
-
-    from facelight_torch.light.sh import optimal_linear_direction
+    from facelight_torch.light.core import dominant_direction, luminance
     from facelight_torch.synth.synthetic import load_dataset
 
     folder = ensure_rendered(cfg, progress)
@@ -149,8 +147,8 @@ def _synthetic_data(cfg: TrainConfig, progress: bool):
     images = imgs[..., 1] if imgs.ndim == 4 and (imgs[..., 0] == imgs[..., 2]).all() else imgs  # grey renders
     gamma = d["gamma"].astype(np.float64) if cfg.data.linearise else np.ones(len(d["gamma"]))
     sh = d["sh"].astype(np.float64)  # (N, 3, 25) RGB, camera units
-    lights = 0.2126 * sh[:, 0] + 0.7152 * sh[:, 1] + 0.0722 * sh[:, 2]
-    dirs = optimal_linear_direction(torch.from_numpy(lights)).numpy()
+    lights = luminance(sh)
+    dirs = dominant_direction(lights)
     albedo = d["albedo"].astype(np.float64)
     person = np.array([f"id{int(i)}" for i in d["identity"]])
     frontal = np.zeros(len(person), bool)

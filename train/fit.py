@@ -16,6 +16,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
+from facelight_torch.light.core import LUMA_BGR, angle_deg
 from facelight_torch.light.estimator import EstimatorSettings, LightEstimator
 from facelight_torch.light.model import FaceLightModel, image_to_float
 from facelight_torch.face.positions import SamplePositions, canonicalise, eye_centres
@@ -24,7 +25,7 @@ from facelight_torch.face.sampling import sample_footprint
 from facelight_torch.light.sh import sh_basis
 
 __all__ = ["Observations", "FitOptions", "yale_observations", "fit_model", "canonical_landmarks",
-           "dense_positions", "angle_deg", "evaluate_observations", "usable_mask", "normalised"]
+           "dense_positions", "evaluate_observations", "usable_mask", "normalised"]
 
 
 @dataclass
@@ -78,12 +79,6 @@ class FitOptions:
     weight_positions: bool = False  # inverse-variance weights per position from the training residuals
 
 
-def angle_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Angle in degrees between unit vectors (..., 3)."""
-    c = np.clip((np.asarray(a) * np.asarray(b)).sum(-1), -1.0, 1.0)
-    return np.degrees(np.arccos(c))
-
-
 def canonical_landmarks(landmarks: np.ndarray) -> np.ndarray:
     """Mean eye-frame landmark layout (468, 2) over faces (N, 468, >=2); NaN faces are ignored."""
     lm = np.asarray(landmarks)
@@ -118,7 +113,7 @@ def _sample_all(images, landmarks: np.ndarray, positions: SamplePositions, footp
         radius = footprint_radius(pts_all[i], footprint, eye_per_spread)
         img = image_to_float(images[i], float(gammas[i]))
         if img.ndim == 3:
-            img = img @ np.array([0.0722, 0.7152, 0.2126], np.float32)
+            img = img @ LUMA_BGR.astype(np.float32)
         out[i] = sample_footprint(img, pts_all[i], radius)
     return out
 

@@ -97,9 +97,10 @@ class Runner:
 
     def evaluate(self, model_or_path: Any, name: str) -> dict:
         """Yale B (all subjects, per-subject median landmarks) of a model; the JSON goes to ``runs/yale-NAME.json``."""
-        from facelight_torch.apps.evaluate import evaluate_yale, load_any_model
+        from facelight_torch.apps.evaluate import evaluate_yale
+        from facelight_torch.light.core import load_model
 
-        model = load_any_model(model_or_path) if isinstance(model_or_path, (str, Path)) else model_or_path
+        model = load_model(model_or_path) if isinstance(model_or_path, (str, Path)) else model_or_path
         res = evaluate_yale(model, self.yale_dir, progress=False, warn=lambda m: None)
         write_json(self.runs / f"yale-{name}.json", {k: v for k, v in res.items() if k != "per_image"})
         s = yale_summary(res)
@@ -281,13 +282,10 @@ def heldout_renders(model_path: Path, folder: Path, landmarks: str = "detected")
     Returns statistics over all single-light renders (directions over the whole sphere, including behind the
     head) and over those lit from one of the 64 Yale B directions (comparable with the Yale B numbers).
     """
-    import torch
-
     from facelight_torch.light.model import FaceLightModel, image_to_float
-    from facelight_torch.light.sh import azel_to_direction, optimal_linear_direction
+    from facelight_torch.light.core import angle_deg, dominant_direction, luminance
+    from facelight_torch.light.sh import azel_to_direction
     from facelight_torch.synth.synthetic import YALE_AZEL, load_dataset
-
-    from .fit import angle_deg
 
     m = FaceLightModel.load(model_path)
     d = load_dataset(folder)
@@ -296,8 +294,8 @@ def heldout_renders(model_path: Path, folder: Path, landmarks: str = "detected")
     yale_dirs = np.stack([azel_to_direction(float(a), float(e)).numpy() for a, e in YALE_AZEL])
     is_yale = (d["light_dirs"][:, 0] @ yale_dirs.T).max(1) > 1 - 1e-5
     sh = d["sh"].astype(np.float64)
-    lum = 0.2126 * sh[:, 0] + 0.7152 * sh[:, 1] + 0.0722 * sh[:, 2]
-    truth = optimal_linear_direction(torch.from_numpy(lum)).numpy()
+    lum = luminance(sh)
+    truth = dominant_direction(lum)
     ang = np.full(len(lum), np.nan)
     for i in np.flatnonzero(single):
         if not np.isfinite(lm[i]).all():

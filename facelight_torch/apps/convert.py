@@ -55,6 +55,7 @@ from pathlib import Path
 import numpy as np
 
 from facelight_torch.errors import InputError
+from facelight_torch.light.core import C1, LUMA
 
 __all__ = ["ENGINES", "convert_light", "convert_file", "to_engine_frame", "configure_parser", "main"]
 
@@ -100,9 +101,7 @@ def convert_light(sh: np.ndarray, direction: np.ndarray, intensity: float, engin
     s, d = to_engine_frame(s * scale, direction, rotation)
     n = np.linalg.norm(d)
     d = d / n if n > 0 else d
-    lum = np.array([0.2126, 0.7152, 0.0722])
-    c1 = math.sqrt(3.0 / (4.0 * math.pi))
-    rgb_int = np.linalg.norm(s[:, 1:4], axis=1) / c1  # per-channel directional strength
+    rgb_int = np.linalg.norm(s[:, 1:4], axis=1) / C1  # per-channel directional strength
     f = lambda a: [float(x) for x in np.asarray(a, np.float64).ravel()]  # noqa: E731
     if engine == "threejs":
         return {"coefficients": [f(s[:, k]) for k in range(9)], "intensity": 1.0,
@@ -115,7 +114,7 @@ def convert_light(sh: np.ndarray, direction: np.ndarray, intensity: float, engin
     if engine == "arkit":
         return {"sphericalHarmonicsCoefficients": f(s),  # (3, 9) planes: r0..r8 g0..g8 b0..b8
                 "primaryLightDirection": f(-d),  # the direction the light travels (assumption, module doc)
-                "primaryLightIntensity": float(lum @ rgb_int * lumens_per_unit)}
+                "primaryLightIntensity": float(LUMA @ rgb_int * lumens_per_unit)}
     raise InputError(f"unknown engine {engine!r}: choose one of {', '.join(ENGINES)}")
 
 

@@ -44,7 +44,8 @@ def score_run(lighting: list[dict], truth: list[dict], static_frames: int) -> di
     Returns a dict: ``n``, ``mean_deg``, ``median_deg``, ``raw_mean_deg``, ``raw_median_deg``, ``flicker_deg``,
     ``flicker_raw_deg``, ``flicker_f2f_deg``, ``flicker_f2f_raw_deg`` (None where there is no data).
     """
-    from facelight_torch.light.temporal import angle_deg, flicker_deg
+    from facelight_torch.light.core import angle_deg
+    from facelight_torch.light.temporal import flicker_deg
 
     gt = {int(g["frame"]): np.asarray(g["light_direction"], np.float64) for g in truth}
     err, raw, stat, stat_raw = [], [], [], []

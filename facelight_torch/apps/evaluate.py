@@ -21,22 +21,11 @@ import numpy as np
 from facelight_torch.atomic import atomic_path, ensure_writable_dir, write_json
 from facelight_torch.config import shared_dir
 from facelight_torch.errors import FacelightError, InputError
+from facelight_torch.light.core import load_model
 
-__all__ = ["evaluate_yale", "configure_parser", "main", "AZIMUTH_BINS", "load_any_model", "summarise"]
+__all__ = ["evaluate_yale", "configure_parser", "main", "AZIMUTH_BINS", "summarise"]
 
 AZIMUTH_BINS = ((0, 25), (25, 60), (60, 95), (95, 130))
-
-
-def load_any_model(path: str | Path | None):
-    """A model from ``.npz`` (numpy/torch estimator) or ``.onnx`` (onnxruntime); None = the bundled default."""
-    from facelight_torch.light.model import FaceLightModel, default_model_path
-
-    p = Path(path) if path is not None else default_model_path()
-    if p.suffix == ".onnx":
-        from export.runtime import OnnxLightModel
-
-        return OnnxLightModel.load(p)
-    return FaceLightModel.load(p)
 
 
 def _bin_of(az: float) -> str | None:
@@ -59,7 +48,7 @@ def evaluate_yale(model, data: str | Path, subjects: list[str] | None = None, la
                   progress: bool = True, warn=None) -> dict:
     """Evaluate ``model`` on Yale B; returns the result dict (see the module docstring for the fields)."""
     from facelight_torch.light.sh import direction_to_azel
-    from train.fit import angle_deg
+    from facelight_torch.light.core import angle_deg
     from facelight_torch.yale import detect_landmarks, load_yale, subject_landmarks
 
     warn = warn or (lambda msg: print(f"warning: {msg}", file=sys.stderr))
@@ -208,7 +197,7 @@ def main(args: argparse.Namespace) -> int:
         except OSError as e:
             raise FacelightError(f"--json {json_path}: {e}") from None
     subjects = [s.strip() for s in args.subjects.split(",") if s.strip()] if args.subjects else None
-    model = load_any_model(args.model)
+    model = load_model(args.model)
     if args.solver or args.robust:
         kw = {}
         if args.solver:

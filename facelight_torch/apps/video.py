@@ -376,19 +376,19 @@ def resolve_model(path: str | os.PathLike | None) -> tuple[Any, Path, list[str]]
 
     Returns (model, path, notes) where notes say why a default candidate was skipped.
     """
-    from facelight_torch.apps.evaluate import load_any_model
+    from facelight_torch.light.core import load_model
 
     if path is not None:
         p = Path(path)
         if not p.is_file():
             raise ModelFileError(f"{p}: model file not found")
-        return load_any_model(p), p, []
+        return load_model(p), p, []
     notes = []
     for p in _default_candidates():
         if not p.is_file():
             continue
         try:
-            return load_any_model(p), p, notes
+            return load_model(p), p, notes
         except Exception as e:  # noqa: BLE001 - fall back to the next default
             notes.append(f"{p.name} skipped: {str(e)[:120]}")
     raise ModelFileError("no default model found (" + ", ".join(str(p) for p in _default_candidates()) + ")")
@@ -426,14 +426,14 @@ def _finite(a: np.ndarray) -> bool:
 
 
 def _light_fields(sh: np.ndarray) -> dict:
-    from facelight_torch.light.temporal import direction_of
+    from facelight_torch.light.core import dominant_direction, dominant_intensity, luminance
 
     s9 = np.zeros((3, 9))
     k = min(9, sh.shape[1])
     s9[:, :k] = sh[:, :k] if sh.shape[0] == 3 else np.repeat(sh[:1, :k], 3, axis=0)
-    d = direction_of(s9)
-    lum = np.array([0.2126, 0.7152, 0.0722]) @ s9
-    inten = float(np.linalg.norm(lum[1:4]) / math.sqrt(3.0 / (4.0 * math.pi)))
+    lum = luminance(s9)
+    d = dominant_direction(lum)
+    inten = float(dominant_intensity(lum))
     return {"sh": [[_r(v) for v in row] for row in s9], "direction": [_r(v) for v in d], "intensity": _r(inten)}
 
 

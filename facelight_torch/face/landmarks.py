@@ -16,9 +16,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["FaceLandmarker", "NUM_LANDMARKS", "to_bgr"]
+__all__ = ["FaceLandmarker", "NUM_LANDMARKS", "FACE_OVAL", "to_bgr"]
 
 NUM_LANDMARKS = 468
+#: FaceMesh's face-oval landmarks (mediapipe ``FACEMESH_FACE_OVAL``), on the silhouette of the face
+FACE_OVAL = (10, 21, 54, 58, 67, 93, 103, 109, 127, 132, 136, 148, 149, 150, 152, 162, 172, 176, 234, 251, 284,
+             288, 297, 323, 332, 338, 356, 361, 365, 377, 378, 379, 389, 397, 400, 454)
 
 
 def to_bgr(image: np.ndarray) -> np.ndarray:

@@ -20,6 +20,8 @@ from typing import Literal
 
 import numpy as np
 
+from facelight_torch.face.landmarks import FACE_OVAL
+
 __all__ = [
     "SamplePositions",
     "EXCLUDED_LANDMARKS",
@@ -35,8 +37,7 @@ LEFT_EYE = (249, 263, 362, 373, 374, 380, 381, 382, 384, 385, 386, 387, 388, 390
 _BROWS = (46, 52, 53, 55, 63, 65, 66, 70, 105, 107, 276, 282, 283, 285, 293, 295, 296, 300, 334, 336)
 _LIPS = (0, 13, 14, 17, 37, 39, 40, 61, 78, 80, 81, 82, 84, 87, 88, 91, 95, 146, 178, 181, 185, 191, 267, 269,
          270, 291, 308, 310, 311, 312, 314, 317, 318, 321, 324, 375, 402, 405, 409, 415)
-_OVAL = (10, 21, 54, 58, 67, 93, 103, 109, 127, 132, 136, 148, 149, 150, 152, 162, 172, 176, 234, 251, 284, 288,
-         297, 323, 332, 338, 356, 361, 365, 377, 378, 379, 389, 397, 400, 454)
+_OVAL = FACE_OVAL
 EXCLUDED_LANDMARKS = frozenset(RIGHT_EYE + LEFT_EYE + _BROWS + _LIPS + _OVAL)
 FOREHEAD_V = -0.3  # face-outline landmarks above this (eye-frame v) bound the forehead and stay usable
 

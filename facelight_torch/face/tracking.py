@@ -35,7 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from facelight_torch.errors import InputError, ModelFileError
-from facelight_torch.face.landmarks import NUM_LANDMARKS, FaceLandmarker, to_bgr
+from facelight_torch.face.landmarks import FACE_OVAL, NUM_LANDMARKS, FaceLandmarker, to_bgr
 from facelight_torch.paths import DATA_DIR
 
 __all__ = [
@@ -57,11 +57,8 @@ __all__ = [
 
 TEMPLATE_PATH = DATA_DIR / "facemesh_template.npz"
 CV_FLIP = np.diag([1.0, -1.0, -1.0])  # ours <-> OpenCV camera axes
-# FaceMesh's face-oval landmarks (mediapipe FACEMESH_FACE_OVAL): they sit on the silhouette, which moves over
-# the face with the view, so they are left out of the PnP by default (on renders of the mean face they have
-# 7 px mean residual against 1.1 px for the rest).
-FACE_OVAL = (10, 21, 54, 58, 67, 93, 103, 109, 127, 132, 136, 148, 149, 150, 152, 162, 172, 176, 234, 251, 284,
-             288, 297, 323, 332, 338, 356, 361, 365, 377, 378, 379, 389, 397, 400, 454)
+# FaceMesh's face-oval landmarks sit on the silhouette, which moves over the face with the view, so they are left
+# out of the PnP by default (on renders of the mean face they have 7 px mean residual against 1.1 px for the rest).
 PNP_LANDMARKS = np.setdiff1d(np.arange(NUM_LANDMARKS), FACE_OVAL)
 
 

@@ -34,18 +34,18 @@ Example:
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
+from facelight_torch.light.core import (C1, LUMA, STATUS, STATUS_NUMERICAL, STATUS_OK, STATUS_TOO_DARK,
+                                        STATUS_TOO_FEW, Y00, Estimate, dominant_direction)
 from facelight_torch.light.sh import degree_of, fibonacci_sphere, sh_basis_np
 
 __all__ = ["LightEstimator", "Estimate", "SOLVERS", "MODELS", "EstimatorSettings"]
 
 SOLVERS = ("ls", "ridge", "nonneg", "single", "double", "sh1", "sh2", "auto")
 MODELS = ("ambient", "single", "double", "sh1", "sh2", "nonneg")
-_C1 = math.sqrt(3.0 / (4.0 * math.pi))
-_LUMA = np.array([0.2126, 0.7152, 0.0722])
 
 
 @dataclass
@@ -82,36 +82,6 @@ class EstimatorSettings:
             raise ValueError(f"choice_noise must be 'calibrated' or 'frame', got {self.choice_noise!r}")
         if self.robust_iterations < 1:
             raise ValueError("robust_iterations must be >= 1")
-
-
-@dataclass
-class Estimate:
-    """One frame's light.
-
-    Attributes:
-        sh: (C, K) light in the camera frame, rows R, G, B (C = 3) or grey (C = 1); ``T @ sh[c]`` reproduces
-            channel c's intensities.
-        direction: (3,) unit dominant light direction (camera frame); zeros when unusable.
-        intensity: strength of the dominant directional part (same units as ``sh``).
-        ambient: the ambient (band 0) part, luminance.
-        confidence: 0 (no information) .. 1.
-        usable: False when the face was too dark, too saturated or had too few valid positions.
-        reason: why it is unusable ("" otherwise).
-        model: the light model that produced the estimate.
-        rms: residual RMS in median-normalised units.
-        weights: (J,) final per-position weights (0 = rejected or missing).
-    """
-
-    sh: np.ndarray
-    direction: np.ndarray
-    intensity: float
-    ambient: float
-    confidence: float
-    usable: bool
-    reason: str = ""
-    model: str = ""
-    rms: float = float("nan")
-    weights: np.ndarray | None = field(default=None, repr=False)
 
 
 class LightEstimator:
@@ -415,7 +385,7 @@ class LightEstimator:
             with np.errstate(invalid="ignore"):
                 ok = (lum < s.saturation) & (lum > -0.01)  # False for NaN
         else:
-            lum = I[:, :3] @ _LUMA if C == 3 else I.mean(1)
+            lum = I[:, :3] @ LUMA if C == 3 else I.mean(1)
             with np.errstate(invalid="ignore"):
                 ok = ((I < s.saturation) & (I > -0.01)).all(1)
         if valid is not None:
@@ -423,18 +393,18 @@ class LightEstimator:
         n_valid = int(ok.sum())
         fail = self._unusable(C)
         if n_valid < max(self.K + 2, s.min_valid_fraction * self.J):
-            return fail(f"too few valid positions ({n_valid} of {self.J})")
+            return fail(f"{STATUS[STATUS_TOO_FEW]} ({n_valid} of {self.J})")
         full = n_valid == self.J
         lv = lum if full else lum[ok]
         k98 = int(0.98 * (self.J - 1))
         lum0 = lum if full else np.where(np.isfinite(lum), lum, 0.0)
         if np.partition(lum0, k98)[k98] < s.black_level:
-            return fail("face too dark")
+            return fail(STATUS[STATUS_TOO_DARK])
         scale = _median(lv)
         if not scale > 1e-4:
             scale = float(np.mean(lv))
             if not scale > 1e-4:
-                return fail("face too dark")
+                return fail(STATUS[STATUS_TOO_DARK])
         y = (lum if full else np.where(ok, lum, 0.0)) * (self.sqrt_p / scale)
         w = ok.astype(np.float64)
         model = s.solver
@@ -487,7 +457,7 @@ class LightEstimator:
             sh[:] = self._refit_channels(model, Gc, Bc, E, fastc).T * scale
         d = _ol_dir(E_dir)
         direction = d if d is not None else np.zeros(3)
-        intensity = float(np.linalg.norm(E[1:4]) / _C1 * scale)
+        intensity = float(np.linalg.norm(E[1:4]) / C1 * scale)
         if not s.robust:  # G belongs to exactly the valid positions
             info = self._lam_ref if full else self._info(G)
         else:
@@ -498,7 +468,7 @@ class LightEstimator:
             conf = 0.0
         conf = float(np.clip(conf, 0.0, 1.0))
         if not np.isfinite(sh).all():
-            return fail("numerical failure")
+            return fail(STATUS[STATUS_NUMERICAL])
         return Estimate(sh, direction, intensity, float(E[0] * scale), conf, True, "", model, rms, w)
 
     def _estimate_single_compiled(self, I: np.ndarray, valid: np.ndarray | None) -> Estimate:
@@ -513,10 +483,11 @@ class LightEstimator:
         status, dx, dy, dz, inten, amb, conf, rms = kernels.estimate_single(
             np.ascontiguousarray(I), v, self.T, self._Tt, self.sqrt_p, self._G_full, self.Ydirs, self._YG0_full,
             self._yGy_full, self.Yfine, self.fine_nb, self.ridge_diag, self._lam_ref, st.saturation,
-            st.black_level, st.min_valid_fraction, st.noise_sigma, _LUMA, sh, w, self._YG0_fine, self._yGy_fine)
-        if status != 0:
-            reason = {1: f"too few valid positions ({int(w.sum())} of {self.J})", 2: "face too dark"}.get(
-                status, "numerical failure")
+            st.black_level, st.min_valid_fraction, st.noise_sigma, LUMA, sh, w, self._YG0_fine, self._yGy_fine)
+        if status != STATUS_OK:
+            reason = STATUS.get(status, STATUS[STATUS_NUMERICAL])
+            if status == STATUS_TOO_FEW:
+                reason += f" ({int(w.sum())} of {self.J})"
             return self._unusable(C)(reason)
         return Estimate(sh, np.array([dx, dy, dz]), float(inten), float(amb), float(conf), True, "", "single",
                         float(rms), w)
@@ -558,12 +529,9 @@ class LightEstimator:
         K = self.K
 
         def fail(reason: str) -> Estimate:
-            return Estimate(np.zeros((C, K)), np.zeros(3), 0.0, 0.0, 0.0, False, reason, "", float("nan"), None)
+            return Estimate.unusable(C, K, reason)
 
         return fail
-
-
-_Y00 = 0.5 / math.sqrt(math.pi)
 
 
 def _lobe_of(E: np.ndarray) -> np.ndarray:
@@ -572,9 +540,9 @@ def _lobe_of(E: np.ndarray) -> np.ndarray:
     ``Y(d)`` has band 0 equal to Y00 and band-1 norm sqrt(3 / 4 pi), so ``s = |E_1| / c`` and
     ``Y(d) = (E - E_0 e0) / s + Y00 e0``: no basis evaluation needed.
     """
-    s = np.linalg.norm(E[1:4]) / _C1
+    s = np.linalg.norm(E[1:4]) / C1
     y = E / s
-    y[0] = _Y00
+    y[0] = Y00
     return y
 
 
@@ -589,8 +557,6 @@ def _median(v: np.ndarray) -> float:
 
 
 def _ol_dir(E: np.ndarray) -> np.ndarray | None:
-    v = np.array([E[3], E[1], E[2]])
-    n = np.linalg.norm(v)
-    if not (n > 1e-12 and np.isfinite(n)):
-        return None
-    return v / n
+    """:func:`~facelight_torch.light.core.dominant_direction`, None where it is undefined."""
+    d = dominant_direction(E)
+    return d if d.any() else None

@@ -16,6 +16,8 @@ import math
 import numpy as np
 from numba import njit
 
+from facelight_torch.light.core import C1, STATUS_NUMERICAL, STATUS_OK, STATUS_TOO_DARK, STATUS_TOO_FEW
+
 __all__ = ["sample_u8", "sample_landmarks", "grid_single", "search_single", "fine_single", "estimate_single",
            "gamma_lut"]
 
@@ -171,8 +173,8 @@ def estimate_single(I, valid, T, Tt, sqrt_p, G_full, Ydirs, YG0_full, yGy_full, 
         YG0_fine, yGy_fine: (F,) the full metric's terms on the fine grid (used when every position is valid).
 
     Returns:
-        (status, d_x, d_y, d_z, intensity, ambient, confidence, rms): status 0 = ok, 1 = too few valid
-        positions, 2 = too dark, 3 = numerical failure.
+        (status, d_x, d_y, d_z, intensity, ambient, confidence, rms): status one of
+        :data:`facelight_torch.light.core.STATUS` (0 = ok).
     """
     J, C = I.shape
     K = T.shape[1]
@@ -195,7 +197,7 @@ def estimate_single(I, valid, T, Tt, sqrt_p, G_full, Ydirs, YG0_full, yGy_full, 
         n_valid += 1 if good else 0
     out_sh[:, :] = 0.0
     if n_valid < max(K + 2, min_valid_fraction * J):
-        return 1, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, np.nan
+        return STATUS_TOO_FEW, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, np.nan
     lum0 = np.empty(J)
     lv = np.empty(n_valid)
     i = 0
@@ -206,12 +208,12 @@ def estimate_single(I, valid, T, Tt, sqrt_p, G_full, Ydirs, YG0_full, yGy_full, 
             i += 1
     k98 = int(0.98 * (J - 1))
     if np.sort(lum0)[k98] < black_level:
-        return 2, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, np.nan
+        return STATUS_TOO_DARK, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, np.nan
     scale = np.median(lv)
     if not scale > 1e-4:
         scale = lv.mean()
         if not scale > 1e-4:
-            return 2, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, np.nan
+            return STATUS_TOO_DARK, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, np.nan
     y = np.zeros(J)
     for j in range(J):
         if ok[j]:
@@ -304,8 +306,7 @@ def estimate_single(I, valid, T, Tt, sqrt_p, G_full, Ydirs, YG0_full, yGy_full, 
                 out_sh[ch, k] = (sc * ybest[k] + (ac if k == 0 else 0.0)) * scale
     vx, vy, vz = E[3], E[1], E[2]
     nrm = np.sqrt(vx * vx + vy * vy + vz * vz)
-    c1 = np.sqrt(3.0 / (4.0 * np.pi))
-    intensity = nrm / c1 * scale
+    intensity = nrm / C1 * scale
     if n_bad == 0:
         info = lam_ref
     else:
@@ -322,8 +323,8 @@ def estimate_single(I, valid, T, Tt, sqrt_p, G_full, Ydirs, YG0_full, yGy_full, 
         for k in range(K):
             if not np.isfinite(out_sh[ch, k]):
                 out_sh[:, :] = 0.0
-                return 3, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, np.nan
-    return 0, dx, dy, dz, intensity, E[0] * scale, conf, rms
+                return STATUS_NUMERICAL, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, np.nan
+    return STATUS_OK, dx, dy, dz, intensity, E[0] * scale, conf, rms
 
 
 @njit(cache=True, nogil=True)

@@ -25,7 +25,8 @@ import numpy as np
 from facelight_torch import __version__
 from facelight_torch.atomic import atomic_path
 from facelight_torch.errors import ModelFileError, read_bytes
-from facelight_torch.light.estimator import Estimate, EstimatorSettings, LightEstimator
+from facelight_torch.light.core import NO_FACE, Estimate
+from facelight_torch.light.estimator import EstimatorSettings, LightEstimator
 from facelight_torch.face.positions import SamplePositions
 from facelight_torch.face.sampling import footprint_radius, sample_footprint, sample_image
 from facelight_torch.light.sh import degree_of
@@ -34,7 +35,6 @@ from facelight_torch.paths import DATA_DIR, MODELS_DIR
 __all__ = ["FaceLightModel", "FORMAT_VERSION", "default_model_path", "image_to_float"]
 
 FORMAT_VERSION = 1
-_LUMA_BGR = np.array([0.0722, 0.7152, 0.2126], np.float32)
 
 
 def default_model_path() -> Path:
@@ -124,7 +124,7 @@ class FaceLightModel:
             raise TypeError(f"image must be a uint8 numpy array, got {getattr(image, 'dtype', type(image).__name__)}")
         C = 1 if image.ndim == 2 or image.shape[-1] == 1 else 3
         if landmarks is None or not np.isfinite(np.asarray(landmarks)[:, :2]).all():
-            return est._unusable(C)("no face")
+            return Estimate.unusable(C, self.T.shape[1], NO_FACE)
         v = self._sample_fast(image, landmarks)
         if v.ndim == 2:
             v = v[:, ::-1]  # BGR -> RGB rows

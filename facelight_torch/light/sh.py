@@ -21,6 +21,8 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from facelight_torch.light.core import C1, LUMA
+
 __all__ = [
     "num_coeffs",
     "degree_of",
@@ -43,7 +45,6 @@ __all__ = [
 ]
 
 MAX_DEGREE = 8
-_C1 = math.sqrt(3.0 / (4.0 * math.pi))
 
 
 def num_coeffs(degree: int) -> int:
@@ -195,7 +196,7 @@ def sh_intensity(sh: Tensor) -> Tensor:
     """
     if sh.shape[-1] < 4:
         raise ValueError(f"need at least 4 SH coefficients, got {sh.shape[-1]}")
-    return sh[..., 1:4].norm(dim=-1) / _C1
+    return sh[..., 1:4].norm(dim=-1) / C1
 
 
 def clamped_cosine_bands(degree: int) -> Tensor:
@@ -313,7 +314,7 @@ def latlong_image(sh: Tensor, height: int = 64, scale: float | None = None) -> n
     if sh.ndim == 2:
         if sh.shape[0] != 3:
             raise ValueError(f"RGB SH must be (3, K), got {tuple(sh.shape)}")
-        sh = 0.2126 * sh[0] + 0.7152 * sh[1] + 0.0722 * sh[2]
+        sh = torch.as_tensor(LUMA) @ sh
     if sh.ndim != 1:
         raise ValueError(f"sh must be (K,) or (3, K), got {tuple(sh.shape)}")
     L = degree_of(sh.shape[0])

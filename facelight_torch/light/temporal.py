@@ -35,12 +35,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from facelight_torch.errors import InputError
+from facelight_torch.light.core import angle_deg, dominant_direction, luminance
 
-__all__ = ["FilterSettings", "LightFilter", "filter_sequence", "direction_of", "angle_deg", "flicker_deg",
+__all__ = ["FilterSettings", "LightFilter", "filter_sequence", "direction_of", "flicker_deg",
            "lag_frames", "synthetic_sequence", "measure", "main"]
-
-_LUMA = np.array([0.2126, 0.7152, 0.0722])
-_C1 = math.sqrt(3.0 / (4.0 * math.pi))
 
 
 @dataclass
@@ -80,8 +78,7 @@ def _alpha(cutoff: float, dt: float) -> float:
 
 
 def _scale(sh: np.ndarray) -> float:
-    lum = _LUMA @ sh if sh.shape[0] == 3 else sh[0]
-    return float(np.linalg.norm(lum[:4]))
+    return float(np.linalg.norm(luminance(sh)[:4]))
 
 
 class LightFilter:
@@ -110,10 +107,6 @@ class LightFilter:
         self._t_last: float | None = None  # time of the last state update
         self._t_seen: float | None = None  # time of the last usable frame
         self._out: np.ndarray | None = None
-
-    @staticmethod
-    def _lum(x: np.ndarray) -> np.ndarray:
-        return _LUMA @ x if x.shape[0] == 3 else x[0]
 
     @property
     def value(self) -> np.ndarray | None:
@@ -158,7 +151,7 @@ class LightFilter:
         self._dz = self._dz + a_d * w * (dz - self._dz)
         # speed of the dominant direction only (luminance band 1): the other coefficients' noise would
         # otherwise read as motion and open the filter
-        speed = float(np.linalg.norm(self._lum(self._dz)[1:4]))
+        speed = float(np.linalg.norm(luminance(self._dz)[1:4]))
         a = _alpha(st.min_cutoff + st.beta * max(0.0, speed - st.speed_deadband), dt) * w
         self._z = self._z + a * (z - self._z)
         # scale
@@ -201,20 +194,7 @@ def filter_sequence(sh: np.ndarray, confidence: np.ndarray | None = None, fps: f
 
 def direction_of(sh: np.ndarray) -> np.ndarray:
     """Dominant directions (..., 3) of lights (..., C, K) (luminance of RGB) or (..., K); zero where undefined."""
-    x = np.asarray(sh, np.float64)
-    if x.ndim >= 2 and x.shape[-2] == 3:
-        x = np.einsum("c,...ck->...k", _LUMA, x)
-    elif x.ndim >= 2 and x.shape[-2] == 1:
-        x = x[..., 0, :]
-    v = np.stack([x[..., 3], x[..., 1], x[..., 2]], axis=-1)
-    n = np.linalg.norm(v, axis=-1, keepdims=True)
-    return np.where(n > 1e-12, v / np.maximum(n, 1e-12), 0.0)
-
-
-def angle_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Angles in degrees between unit vectors (..., 3)."""
-    d = np.clip(np.sum(np.asarray(a) * np.asarray(b), axis=-1), -1.0, 1.0)
-    return np.degrees(np.arccos(d))
+    return dominant_direction(luminance(sh))
 
 
 def flicker_deg(directions: np.ndarray) -> float:

@@ -39,16 +39,14 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from facelight_torch.light.core import C1, LUMA, STATUS, STATUS_NUMERICAL, STATUS_OK, STATUS_TOO_DARK, STATUS_TOO_FEW
 from facelight_torch.light.estimator import EstimatorSettings, LightEstimator
 from facelight_torch.light.rtf import RTFLayer
 from facelight_torch.face.sampling import FOOTPRINT
-from facelight_torch.light.sh import degree_of, fibonacci_sphere, sh_basis
+from facelight_torch.light.sh import degree_of, fibonacci_sphere, optimal_linear_direction, sh_basis
 
 __all__ = ["TorchLightEstimator", "STATUS", "solve2_nonneg", "sym3_min_eigenvalue", "gauss_jordan_solve"]
 
-#: status codes of :meth:`TorchLightEstimator.solve` (0 = usable)
-STATUS = {0: "", 1: "too few valid positions", 2: "face too dark", 3: "numerical failure"}
-_C1 = math.sqrt(3.0 / (4.0 * math.pi))
 TORCH_SOLVERS = ("single", "ls", "ridge")
 
 
@@ -212,7 +210,7 @@ class TorchLightEstimator(nn.Module):
         self.register_buffer("ridge_diag", torch.from_numpy(ref.ridge_diag).to(dtype))
         self.register_buffer("mono_C", monomial_coefficients(self.degree).to(dtype))
         self.register_buffer("taps", torch.from_numpy(FOOTPRINT).to(f32)[:, None, :])  # (5, 1, 2)
-        luma = [0.2126, 0.7152, 0.0722]
+        luma = LUMA.tolist()
         # (C, 4) maps channels to [luminance, R, G, B]: for RGB input and for BGR input (the image path)
         self.register_buffer("mix_rgb", torch.tensor([[luma[0], 1, 0, 0], [luma[1], 0, 1, 0], [luma[2], 0, 0, 1]],
                                                      dtype=f32))
@@ -343,8 +341,9 @@ class TorchLightEstimator(nn.Module):
         scale = torch.where(med > 1e-4, med, mean)
         few = n < self.min_valid
         dark = (p98 < s.black_level) | ~(scale > 1e-4)
-        status = torch.where(few, torch.ones_like(n), torch.where(dark, torch.full_like(n, 2.0), torch.zeros_like(n)))
-        scale = torch.where(status == 0, scale, torch.ones_like(scale))
+        status = torch.where(few, torch.full_like(n, float(STATUS_TOO_FEW)),
+                             torch.where(dark, torch.full_like(n, float(STATUS_TOO_DARK)), torch.zeros_like(n)))
+        scale = torch.where(status == STATUS_OK, scale, torch.ones_like(scale))
         y4 = I4 * (ok / scale[:, None])[..., None]
         if self.weighted:
             y4 = y4 * self.sqrt_p.to(self.cdtype)[None, :, None]
@@ -431,10 +430,7 @@ class TorchLightEstimator(nn.Module):
             Er = self._linear(G, B4)
             E = Er[:, 0]
             f = (E[:, None, :] @ G @ E[:, :, None])[:, 0, 0] - 2 * (B4[:, 0] * E).sum(-1)
-            v = torch.stack([E[:, 3], E[:, 1], E[:, 2]], -1)
-            vn = v.norm(dim=-1, keepdim=True)
-            d = v / torch.clamp_min(vn, 1e-12) * (vn > 1e-12).to(v.dtype)
-            out = {"E": E, "f": f, "Erows": Er, "direction": d}
+            out = {"E": E, "f": f, "Erows": Er, "direction": optimal_linear_direction(E)}
         out.update(G=G, B4=B4, c=c)
         return out
 
@@ -452,7 +448,7 @@ class TorchLightEstimator(nn.Module):
         sh = (Er[:, 1:] if Er.shape[1] > 1 else Er) * scale[:, None, None]
         direction = out["direction"]
         has = (direction * direction).sum(-1) > 0.5
-        intensity = E[:, 1:4].norm(dim=-1) * (scale / _C1)
+        intensity = E[:, 1:4].norm(dim=-1) * (scale / C1)
         rms = torch.sqrt(torch.clamp_min(f + c, 0.0) / torch.clamp_min(n, 1e-12))
         info = torch.clamp_min(sym3_min_eigenvalue(G[:, 1:4, 1:4].detach()), 0.0)
         rel = torch.clamp(info * (1.0 / max(self.lam_ref, 1e-300)), max=1.0)
@@ -460,8 +456,8 @@ class TorchLightEstimator(nn.Module):
         conf = torch.clamp(conf * has.to(conf.dtype), 0.0, 1.0)
         t = sh.sum((1, 2)) + conf + rms
         finite = (t - t) == 0
-        status = torch.where((status == 0) & ~finite, torch.full_like(status, 3), status)
-        good = status == 0
+        status = torch.where((status == STATUS_OK) & ~finite, torch.full_like(status, STATUS_NUMERICAL), status)
+        good = status == STATUS_OK
         z = torch.zeros_like(conf)
         return {
             "sh": torch.where(good[:, None, None], sh, torch.zeros_like(sh)),

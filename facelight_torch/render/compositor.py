@@ -50,6 +50,7 @@ import torch
 from facelight_torch.render.assets import Asset, head_proxy
 from facelight_torch.errors import InputError
 from facelight_torch.face.landmarks import to_bgr
+from facelight_torch.light.core import LUMA
 from facelight_torch.light.sh import band_of_index, clamped_cosine_bands, degree_of, latlong_image, rotate_sh, sh_basis
 from facelight_torch.paths import DEMO_DIR
 
@@ -549,7 +550,7 @@ def _latlong_basis(height: int, degree: int) -> np.ndarray:
 
 def _latlong_bgr(sh: np.ndarray, height: int) -> np.ndarray:
     """Same picture as :func:`facelight_torch.light.sh.latlong_image` (BGR), with a cached basis (no torch per call)."""
-    lum = np.array([0.2126, 0.7152, 0.0722], np.float32) @ np.asarray(sh, np.float32)
+    lum = LUMA.astype(np.float32) @ np.asarray(sh, np.float32)
     f = (_latlong_basis(height, degree_of(lum.shape[0])) @ lum).reshape(height, 2 * height)
     v = np.clip(f / max(float(np.abs(f).max()), 1e-12), -1, 1)
     pos, neg = np.clip(v, 0, 1), np.clip(-v, 0, 1)

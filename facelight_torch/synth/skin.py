@@ -16,6 +16,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from facelight_torch.light.core import LUMA as _LUMA64
+
 __all__ = [
     "IBUG_TO_SFM",
     "SkinConfig",
@@ -27,8 +29,8 @@ __all__ = [
     "LUMA",
 ]
 
-#: Rec. 709 luminance weights (linear RGB).
-LUMA = np.array([0.2126, 0.7152, 0.0722], np.float32)
+#: Rec. 709 luminance weights (linear RGB), float32 (:data:`facelight_torch.light.core.LUMA`).
+LUMA = _LUMA64.astype(np.float32)
 
 #: iBUG-68 landmark number (1-based) -> SFM vertex index (from the SFM's ``ibug_to_sfm.txt``; the contour points
 #: 1-17 except the chin are not defined on the mesh).

@@ -1,0 +1,180 @@
+"""The light facts, written once: luma weights, SH band constants, dominant direction and intensity, angles,
+the per-frame :class:`Estimate`, its status codes, and :func:`load_model` for ``.npz`` and ``.onnx`` models.
+
+numpy only (no torch, no numba): every other module, torch-free inference included, imports these instead of
+restating them. The conventions they implement are in CONVENTIONS.md (SH order, camera frame, luminance).
+
+Example:
+    >>> import numpy as np
+    >>> e = np.zeros(9); e[0], e[3] = Y00, 2.0 * C1        # ambient 1 plus a delta light of 2 from +x
+    >>> dominant_direction(e), float(dominant_intensity(e))
+    (array([1., 0., 0.]), 2.0)
+    >>> float(angle_deg(np.array([1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0])))
+    90.0
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+
+__all__ = ["LUMA", "LUMA_BGR", "Y00", "C1", "luminance", "dominant_direction", "dominant_intensity", "angle_deg",
+           "Estimate", "STATUS_OK", "STATUS_TOO_FEW", "STATUS_TOO_DARK", "STATUS_NUMERICAL", "STATUS",
+           "NO_FACE", "status_reason", "LightModel", "load_model"]
+
+#: Rec. 709 luma weights of linear R, G, B (the luminance every module uses), shape (3,)
+LUMA = np.array([0.2126, 0.7152, 0.0722])
+#: the same weights for B, G, R channel order (OpenCV images), shape (3,)
+LUMA_BGR = np.ascontiguousarray(LUMA[::-1])
+#: band-0 SH constant ``Y00 = 1 / (2 sqrt(pi))``
+Y00 = 0.5 / math.sqrt(math.pi)
+#: band-1 SH constant ``c = sqrt(3 / (4 pi))``: ``Y1-1 = c y``, ``Y10 = c z``, ``Y11 = c x``
+C1 = math.sqrt(3.0 / (4.0 * math.pi))
+
+#: status codes of one frame's estimate (compiled and exported paths return them; 0 = usable)
+STATUS_OK, STATUS_TOO_FEW, STATUS_TOO_DARK, STATUS_NUMERICAL = 0, 1, 2, 3
+#: the reason string of each status code
+STATUS = {STATUS_OK: "", STATUS_TOO_FEW: "too few valid positions", STATUS_TOO_DARK: "face too dark",
+          STATUS_NUMERICAL: "numerical failure"}
+#: the reason of an estimate for a frame without landmarks
+NO_FACE = "no face"
+
+
+def status_reason(status: int) -> str:
+    """The reason string of a status code (``"failure"`` for an unknown one).
+
+    Example:
+        >>> status_reason(STATUS_TOO_DARK)
+        'face too dark'
+    """
+    return STATUS.get(int(status), "failure")
+
+
+def luminance(sh: np.ndarray) -> np.ndarray:
+    """Luminance of lights: (..., 3, K) RGB rows -> (..., K) by :data:`LUMA`; (..., 1, K) -> (..., K); (K,) as is.
+
+    Example:
+        >>> luminance(np.ones((3, 4)))
+        array([1., 1., 1., 1.])
+    """
+    x = np.asarray(sh, np.float64)
+    if x.ndim == 2 and x.shape[0] == 3:
+        return LUMA @ x
+    if x.ndim >= 2 and x.shape[-2] == 3:
+        return np.einsum("c,...ck->...k", LUMA, x)
+    if x.ndim >= 2 and x.shape[-2] == 1:
+        return x[..., 0, :]
+    return x
+
+
+def dominant_direction(sh: np.ndarray, eps: float = 1e-12) -> np.ndarray:
+    """Dominant ("optimal linear") light direction ``normalise(E_11, E_1-1, E_10)`` of (..., K) -> (..., 3).
+
+    Zeros where band 1 is (near) zero or not finite. RGB lights: take :func:`luminance` first.
+
+    Example:
+        >>> dominant_direction(np.array([0.3, 0.0, 0.0, -2.0]))
+        array([-1.,  0.,  0.])
+    """
+    x = np.asarray(sh, np.float64)
+    if x.shape[-1] < 4:
+        raise ValueError(f"need at least 4 SH coefficients for a direction, got {x.shape[-1]}")
+    v = np.stack([x[..., 3], x[..., 1], x[..., 2]], axis=-1)
+    n = np.sqrt(np.sum(v * v, axis=-1, keepdims=True))
+    with np.errstate(invalid="ignore"):
+        ok = np.isfinite(n) & (n > eps)
+    return np.where(ok, v / np.where(ok, n, 1.0), 0.0)
+
+
+def dominant_intensity(sh: np.ndarray) -> np.ndarray:
+    """Intensity of the directional light with the same band-1 energy: ``|E_1| / c``, (..., K) -> (...,).
+
+    ``s * Y(d)`` (a delta light of intensity s) gives s.
+    """
+    x = np.asarray(sh, np.float64)
+    if x.shape[-1] < 4:
+        raise ValueError(f"need at least 4 SH coefficients, got {x.shape[-1]}")
+    return np.sqrt(np.sum(x[..., 1:4] ** 2, axis=-1)) / C1
+
+
+def angle_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Angles in degrees between unit vectors, (..., 3) and (..., 3) broadcast -> (...,)."""
+    d = np.clip(np.sum(np.asarray(a) * np.asarray(b), axis=-1), -1.0, 1.0)
+    return np.degrees(np.arccos(d))
+
+
+@dataclass
+class Estimate:
+    """One frame's light.
+
+    Attributes:
+        sh: (C, K) light in the camera frame, rows R, G, B (C = 3) or grey (C = 1); ``T @ sh[c]`` reproduces
+            channel c's intensities.
+        direction: (3,) unit dominant light direction (camera frame); zeros when unusable.
+        intensity: strength of the dominant directional part (same units as ``sh``).
+        ambient: the ambient (band 0) part, luminance.
+        confidence: 0 (no information) .. 1.
+        usable: False when the face was too dark, too saturated or had too few valid positions.
+        reason: why it is unusable ("" otherwise; one of :data:`STATUS` or :data:`NO_FACE`).
+        model: the light model that produced the estimate.
+        rms: residual RMS in median-normalised units.
+        weights: (J,) final per-position weights (0 = rejected or missing).
+
+    Example:
+        >>> Estimate.unusable(3, 9, NO_FACE).sh.shape
+        (3, 9)
+    """
+
+    sh: np.ndarray
+    direction: np.ndarray
+    intensity: float
+    ambient: float
+    confidence: float
+    usable: bool
+    reason: str = ""
+    model: str = ""
+    rms: float = float("nan")
+    weights: np.ndarray | None = field(default=None, repr=False)
+
+    @staticmethod
+    def unusable(C: int, K: int, reason: str) -> "Estimate":
+        """The estimate of a frame that could not be estimated: zero (C, K) light, zero direction, confidence 0."""
+        return Estimate(np.zeros((C, K)), np.zeros(3), 0.0, 0.0, 0.0, False, reason, "", float("nan"), None)
+
+
+class LightModel(Protocol):
+    """What every loaded model offers (:class:`~facelight_torch.light.model.FaceLightModel` for ``.npz``,
+    :class:`export.runtime.OnnxLightModel` for ``.onnx``)."""
+
+    meta: dict[str, Any]
+
+    @property
+    def num_points(self) -> int: ...  # J
+
+    @property
+    def degree(self) -> int: ...  # L, K = (L + 1) ** 2
+
+    def points(self, landmarks: np.ndarray) -> np.ndarray:
+        """(468, >=2) pixel landmarks -> (J, 2) pixel sample points."""
+
+    def estimate_image(self, image: np.ndarray, landmarks: np.ndarray | None) -> Estimate:
+        """uint8 (H, W) grey or (H, W, 3) BGR image and its (468, >=2) landmarks (None: no face) -> Estimate."""
+
+
+def load_model(path: str | Path | None = None) -> LightModel:
+    """A model from ``.npz`` (numpy estimator) or ``.onnx`` (onnxruntime); None = the bundled default ``.npz``.
+
+    Raises :class:`~facelight_torch.errors.ModelFileError` naming the file when it is missing, corrupted or
+    mismatched.
+    """
+    from facelight_torch.light.model import FaceLightModel, default_model_path
+
+    p = Path(path) if path is not None else default_model_path()
+    if p.suffix == ".onnx":
+        from export.runtime import OnnxLightModel
+
+        return OnnxLightModel.load(p)
+    return FaceLightModel.load(p)
