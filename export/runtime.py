@@ -103,7 +103,7 @@ class OnnxLightModel:
         from facelight_torch.light.model import FORMAT_VERSION
         from facelight_torch.face.positions import SamplePositions
 
-        from .wrapper import ESTIMATOR_INPUTS, ESTIMATOR_OUTPUTS, ONNX_INTERFACE
+        from .interface import ESTIMATOR_INPUTS, ESTIMATOR_OUTPUTS, ONNX_INTERFACE
 
         p = Path(path)
         data = read_bytes(p, "model file", ModelFileError)

@@ -52,12 +52,8 @@ __all__ = ["EstimatorOnnxModel", "ShadingOnnxModel", "export_estimator_bytes", "
            "model_metadata", "ESTIMATOR_INPUTS", "ESTIMATOR_OUTPUTS", "SHADING_INPUTS", "SHADING_OUTPUTS",
            "ONNX_INTERFACE", "DEFAULT_OPSET"]
 
-ONNX_INTERFACE = 1
-DEFAULT_OPSET = 17
-ESTIMATOR_INPUTS = ("image", "points")
-ESTIMATOR_OUTPUTS = ("sh", "direction", "intensity", "confidence", "status", "ambient", "rms")
-SHADING_INPUTS = ("transfer", "sh")
-SHADING_OUTPUTS = ("rgb",)
+from .interface import (DEFAULT_OPSET, ESTIMATOR_INPUTS, ESTIMATOR_OUTPUTS, ONNX_INTERFACE,  # noqa: E402
+                        SHADING_INPUTS, SHADING_OUTPUTS)
 
 
 class EstimatorOnnxModel(nn.Module):

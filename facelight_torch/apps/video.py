@@ -440,7 +440,7 @@ def _light_fields(sh: np.ndarray) -> dict:
 def run_video(input_path: str | os.PathLike | None, out_dir: str | os.PathLike, model: str | os.PathLike | None = None,
               object_name: str = "nose", camera: int | None = None, max_frames: int | None = None,
               video: bool = True, gamma: float | None = None, focal: float | None = None, fps: float = 30.0,
-              progress: bool = True, filter_settings=None) -> dict:
+              progress: bool = True, filter_settings=None, pipeline: bool = True, queue_size: int = 2) -> dict:
     """Run the loop (see the module doc); returns the summary dict (also written to ``DIR/summary.json``).
 
     Example:
@@ -464,7 +464,7 @@ def run_video(input_path: str | os.PathLike | None, out_dir: str | os.PathLike, 
         raise InputError(f"{src.name}: no frames") from None
     try:
         return _loop(src, first, out, model, object_name, max_frames, video, gamma, focal, progress,
-                     filter_settings, t_start)
+                     filter_settings, t_start, pipeline, queue_size)
     except OutputError as e:
         raise InputError(str(e)) from None
     finally:
@@ -472,7 +472,7 @@ def run_video(input_path: str | os.PathLike | None, out_dir: str | os.PathLike, 
 
 
 def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frames, video, gamma, focal, progress,
-          filter_settings, t_start) -> dict:
+          filter_settings, t_start, pipeline: bool = True, queue_size: int = 2) -> dict:
     import cv2
 
     from facelight_torch.atomic import atomic_path
@@ -515,19 +515,13 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
             jf = stack.enter_context(open(p_json, "w", encoding="utf-8"))
             t_loop = time.perf_counter()
             startup = t_loop - t_start
-            frames = _chain(first, src.frames)
-            while max_frames is None or n < max_frames:
-                a = time.perf_counter()
-                try:
-                    t, frame = next(frames)
-                except StopIteration:
-                    break
-                if frame.shape[:2] != (H, W):
-                    raise InputError(f"{src.name}: frame {n} is {frame.shape[1]}x{frame.shape[0]}, the first "
-                                     f"{W}x{H}")
-                b = time.perf_counter()
-                res = tracker.update(frame)
+            front = _tracked(_chain(first, src.frames), tracker, src.name, (H, W), max_frames)
+            if pipeline:
+                front = stack.enter_context(_Prefetch(front, queue_size))
+            for t, frame, res, ms_decode, ms_track in front:
                 c = time.perf_counter()
+                ms["decode"].append(ms_decode)
+                ms["track"].append(ms_track)
                 est = None
                 if res is not None:
                     img = frame
@@ -572,12 +566,14 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
                     rec["pose"] = None
                 jf.write(json.dumps(rec, allow_nan=False) + "\n")
                 h = time.perf_counter()
-                for k, v in zip(STAGES, (b - a, c - b, d - c, e - d, f - e, g - f, h - g)):
+                for k, v in zip(STAGES[2:], (d - c, e - d, f - e, g - f, h - g)):
                     ms[k].append(1e3 * v)
                 n += 1
                 if bar is not None:
                     bar.update(1)
             wall = time.perf_counter() - t_loop
+            ms_front = sum(ms["decode"]) + sum(ms["track"])
+            ms_back = sum(sum(ms[k]) for k in STAGES[2:])
             if writer is not None:
                 tw = time.perf_counter()
                 writer.close()  # flushing the encoder's delayed frames is part of encoding
@@ -587,7 +583,9 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
                 "fps": _r(n / wall) if wall > 0 else 0.0,
                 "stage_ms": {k: _r(sum(v) / max(n, 1)) for k, v in ms.items()},
                 "stage_ms_median": {k: _r(float(np.median(v)) if v else 0.0) for k, v in ms.items()},
-                "wall_s": _r(wall), "startup_s": _r(startup),
+                "wall_s": _r(wall), "startup_s": _r(startup), "peak_rss_mb": _r(_peak_rss_mb()),
+                "pipeline": _pipeline_summary(pipeline, queue_size, ms_front, ms_back, 1e3 * wall,
+                                              front.wait_ms if pipeline else 0.0, n),
                 "input": src.name, "input_kind": src.kind, "width": W, "height": H,
                 "focal_px": _r(tracker.camera.focal if tracker.camera else (focal or max(W, H))),
                 "model": type(model).__name__, "model_path": str(mpath), "model_notes": notes,
@@ -615,6 +613,108 @@ def _chain(first, rest):
     yield from rest
 
 
+def _tracked(frames, tracker, name: str, size: tuple[int, int], max_frames: int | None):
+    """The loop's front: (t, frame, landmarks result or None, decode ms, track ms) per frame, in order."""
+    n = 0
+    while max_frames is None or n < max_frames:
+        a = time.perf_counter()
+        try:
+            t, frame = next(frames)
+        except StopIteration:
+            return
+        if frame.shape[:2] != size:
+            raise InputError(f"{name}: frame {n} is {frame.shape[1]}x{frame.shape[0]}, the first "
+                             f"{size[1]}x{size[0]}")
+        b = time.perf_counter()
+        res = tracker.update(frame)
+        c = time.perf_counter()
+        n += 1
+        yield t, frame, res, 1e3 * (b - a), 1e3 * (c - b)
+
+
+class _Prefetch:
+    """Run an iterator on a background thread, ``queue_size`` items ahead, items in order (the pipelined loop:
+    decode + track of the next frames overlap estimate, shade, render and encode of this one).
+
+    An exception on the thread is raised on the consumer's side at the same position in the stream; leaving
+    the context stops the thread. ``wait_ms`` sums the consumer's time blocked on the queue.
+    """
+
+    _END = object()
+
+    def __init__(self, it, queue_size: int = 2) -> None:
+        import queue
+        import threading
+
+        self._it = it
+        self._q = queue.Queue(maxsize=max(1, int(queue_size)))
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="facelight-track", daemon=True)
+        self.wait_ms = 0.0
+
+    def _put(self, item) -> bool:
+        import queue
+
+        while not self._stop.is_set():
+            try:
+                self._q.put(item, timeout=0.1)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def _run(self) -> None:
+        try:
+            for item in self._it:
+                if not self._put(item):
+                    return
+            self._put(self._END)
+        except BaseException as e:  # noqa: BLE001 - re-raised on the consumer's thread
+            self._put(("error", e))
+
+    def __enter__(self) -> "_Prefetch":
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join()
+
+    def __iter__(self):
+        while True:
+            a = time.perf_counter()
+            item = self._q.get()
+            self.wait_ms += 1e3 * (time.perf_counter() - a)
+            if item is self._END:
+                return
+            if isinstance(item, tuple) and len(item) == 2 and item[0] == "error":
+                raise item[1]
+            yield item
+
+
+def _pipeline_summary(enabled: bool, queue_size: int, ms_front: float, ms_back: float, ms_wall: float,
+                      ms_wait: float, n: int) -> dict:
+    """``summary.json["pipeline"]``: busy time of the front (decode + track) and the back (estimate .. JSON),
+    the time they ran at once (``overlap_ms = front + back - wall``, >= 0) and the share of the shorter side that
+    was hidden (``overlap_fraction``: 0 = sequential, 1 = the shorter side fully overlapped)."""
+    ov = max(ms_front + ms_back - ms_wall, 0.0) if enabled else 0.0
+    short = min(ms_front, ms_back)
+    return {"enabled": bool(enabled), "queue_size": int(queue_size) if enabled else 0,
+            "front_ms_per_frame": _r(ms_front / max(n, 1)), "back_ms_per_frame": _r(ms_back / max(n, 1)),
+            "wait_ms_per_frame": _r(ms_wait / max(n, 1)), "overlap_ms_per_frame": _r(ov / max(n, 1)),
+            "overlap_fraction": _r(min(ov / short, 1.0)) if short > 0 else 0.0}
+
+
+def _peak_rss_mb() -> float:
+    """Peak resident memory of this process so far, MB (Linux ``ru_maxrss`` is in KiB)."""
+    try:
+        import resource
+
+        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    except (ImportError, OSError):
+        return 0.0
+
+
 # ---------------------------------------------------------------------------------------------------------------
 # command line
 
@@ -633,6 +733,9 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
                              "sRGB-like; 1 for a linear camera)")
     parser.add_argument("--focal", type=float, help="focal length in pixels (default: max(W, H))")
     parser.add_argument("--fps", type=float, default=30.0, help="frame rate of an image folder")
+    parser.add_argument("--no-pipeline", action="store_true",
+                        help="run decode + track and estimate .. encode one after another (default: decode + "
+                             "track of the next frame overlap the rest of this one, on a second thread)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -648,6 +751,6 @@ def main(args: argparse.Namespace) -> int:
     os.environ.setdefault("GLOG_minloglevel", "2")
     s = run_video(args.input, args.out, model=args.model, object_name=args.object, camera=args.camera,
                   max_frames=args.max_frames, video=not args.no_video, gamma=args.gamma, focal=args.focal,
-                  fps=args.fps, progress=not args.quiet)
+                  fps=args.fps, progress=not args.quiet, pipeline=not args.no_pipeline)
     _print_summary(s, args.out)
     return 0

@@ -12,8 +12,6 @@ Example:
 from __future__ import annotations
 
 import numpy as np
-import torch
-from torch import Tensor
 
 __all__ = ["sample_bilinear", "sample_footprint", "sample_image", "sample_bilinear_torch", "FOOTPRINT", "point_spread",
            "footprint_radius"]
@@ -142,7 +140,7 @@ def _lut(gamma: float) -> np.ndarray:
     return t
 
 
-def sample_bilinear_torch(image: Tensor, points: Tensor) -> tuple[Tensor, Tensor]:
+def sample_bilinear_torch(image: "Tensor", points: "Tensor") -> tuple["Tensor", "Tensor"]:
     """Differentiable, export-friendly bilinear sampling.
 
     Args:
@@ -152,6 +150,8 @@ def sample_bilinear_torch(image: Tensor, points: Tensor) -> tuple[Tensor, Tensor
     Returns:
         values (J, C) (zero where invalid) and valid (J,) bool (finite and inside the image).
     """
+    import torch  # only here: the numpy sampling (and torch-free inference) never imports torch
+
     if image.ndim != 3:
         raise ValueError(f"image must be (C, H, W), got {tuple(image.shape)}")
     if points.ndim != 2 or points.shape[-1] != 2:
@@ -168,7 +168,7 @@ def sample_bilinear_torch(image: Tensor, points: Tensor) -> tuple[Tensor, Tensor
     x1 = torch.clamp(x0 + 1, max=W - 1)
     y1 = torch.clamp(y0 + 1, max=H - 1)
     flat = image.reshape(C, H * W)
-    def g(yy: Tensor, xx: Tensor) -> Tensor:
+    def g(yy, xx):
         return flat[:, yy * W + xx].T  # (J, C)
     v = (g(y0, x0) * ((1 - fx) * (1 - fy))[:, None] + g(y0, x1) * (fx * (1 - fy))[:, None]
          + g(y1, x0) * ((1 - fx) * fy)[:, None] + g(y1, x1) * (fx * fy)[:, None])

@@ -40,7 +40,7 @@ import numpy as np
 
 from facelight_torch.light.core import (C1, LUMA, STATUS, STATUS_NUMERICAL, STATUS_OK, STATUS_TOO_DARK,
                                         STATUS_TOO_FEW, Y00, Estimate, dominant_direction)
-from facelight_torch.light.sh import degree_of, fibonacci_sphere, sh_basis_np
+from facelight_torch.light.sh_numpy import degree_of, fibonacci_sphere_np, sh_basis_np
 
 __all__ = ["LightEstimator", "Estimate", "SOLVERS", "MODELS", "EstimatorSettings"]
 
@@ -122,16 +122,14 @@ class LightEstimator:
         L = self.degree
         self.band = np.array([l for l in range(L + 1) for _ in range(2 * l + 1)])
         self.ridge_diag = 1.0 + self.band * (self.band + 1.0)
-        import torch
-
-        dirs = fibonacci_sphere(s.directions, torch.float64).numpy()
+        dirs = fibonacci_sphere_np(s.directions)
         self.dirs = dirs
         self.Ydirs = sh_basis_np(dirs, L)  # (D, K)
-        cone = fibonacci_sphere(s.cone_directions, torch.float64).numpy()
+        cone = fibonacci_sphere_np(s.cone_directions)
         self.Ycone = sh_basis_np(cone, L)
         self.spacing = math.sqrt(4 * math.pi / s.directions)
         # fine grid for the local refinement: for every coarse direction, the fine directions around it
-        fine = fibonacci_sphere(16 * s.directions, torch.float64).numpy()
+        fine = fibonacci_sphere_np(16 * s.directions)
         self.fine_dirs = fine
         self.Yfine = sh_basis_np(fine, L)
         cosr = math.cos(1.25 * self.spacing)

@@ -29,7 +29,7 @@ from facelight_torch.light.core import NO_FACE, Estimate
 from facelight_torch.light.estimator import EstimatorSettings, LightEstimator
 from facelight_torch.face.positions import SamplePositions
 from facelight_torch.face.sampling import footprint_radius, sample_footprint, sample_image
-from facelight_torch.light.sh import degree_of
+from facelight_torch.light.sh_numpy import degree_of
 from facelight_torch.paths import DATA_DIR, MODELS_DIR
 
 __all__ = ["FaceLightModel", "FORMAT_VERSION", "default_model_path", "image_to_float"]

@@ -22,6 +22,9 @@ import torch
 from torch import Tensor, nn
 
 from facelight_torch.light.core import C1, LUMA
+from facelight_torch.light.sh_numpy import (MAX_DEGREE, band_index, check_degree, clamped_cosine_values, degree_of,
+                                            fibonacci_sphere_np, latlong_directions_np, num_coeffs, rotation_samples,
+                                            sh_basis_np, sh_columns)
 
 __all__ = [
     "num_coeffs",
@@ -44,33 +47,9 @@ __all__ = [
     "MAX_DEGREE",
 ]
 
-MAX_DEGREE = 8
-
-
-def num_coeffs(degree: int) -> int:
-    """Number of SH coefficients ``(L + 1) ** 2`` up to degree ``L``."""
-    _check_degree(degree)
-    return (degree + 1) ** 2
-
-
-def degree_of(k: int) -> int:
-    """Degree L such that ``k == (L + 1) ** 2``; raises ValueError otherwise."""
-    L = int(round(math.sqrt(k))) - 1
-    if L < 0 or (L + 1) ** 2 != k:
-        raise ValueError(f"{k} is not a number of SH coefficients (must be (L+1)^2: 1, 4, 9, 16, 25, ...)")
-    return L
-
-
 def band_of_index(degree: int) -> Tensor:
     """Band ``l`` of every coefficient index, shape (K,)."""
-    return torch.tensor([l for l in range(degree + 1) for _ in range(2 * l + 1)], dtype=torch.long)
-
-
-def _check_degree(degree: int) -> None:
-    if not isinstance(degree, int) or isinstance(degree, bool):
-        raise TypeError(f"SH degree must be an int, got {type(degree).__name__}")
-    if degree < 0 or degree > MAX_DEGREE:
-        raise ValueError(f"SH degree must be in 0..{MAX_DEGREE}, got {degree}")
+    return torch.from_numpy(band_index(degree))
 
 
 def _check_dirs(dirs: Tensor) -> None:
@@ -80,17 +59,6 @@ def _check_dirs(dirs: Tensor) -> None:
         raise ValueError(f"directions must have shape (..., 3), got {tuple(dirs.shape)}")
     if not dirs.is_floating_point():
         raise TypeError(f"directions must be floating point, got {dirs.dtype}")
-
-
-@lru_cache(maxsize=None)
-def _norm_consts(degree: int) -> tuple[float, ...]:
-    out = []
-    for l in range(degree + 1):
-        for m in range(-l, l + 1):
-            am = abs(m)
-            k = math.sqrt((2 * l + 1) / (4 * math.pi) * math.factorial(l - am) / math.factorial(l + am))
-            out.append(k * (math.sqrt(2.0) if m != 0 else 1.0))
-    return tuple(out)
 
 
 def sh_basis(dirs: Tensor, degree: int) -> Tensor:
@@ -107,53 +75,9 @@ def sh_basis(dirs: Tensor, degree: int) -> Tensor:
         >>> sh_basis(torch.tensor([0.0, 1.0, 0.0]), 1)   # Y00, Y1-1 = c*y, Y10 = c*z, Y11 = c*x
         tensor([0.2821, 0.4886, 0.0000, 0.0000])
     """
-    _check_degree(degree)
+    check_degree(degree)
     _check_dirs(dirs)
-    return torch.stack(_sh_columns(dirs[..., 0], dirs[..., 1], dirs[..., 2], degree), dim=-1)
-
-
-def sh_basis_np(dirs: np.ndarray, degree: int) -> np.ndarray:
-    """numpy version of :func:`sh_basis` (the per-frame path uses it): (..., 3) -> (..., K) float64."""
-    _check_degree(degree)
-    d = np.asarray(dirs, np.float64)
-    if d.shape[-1] != 3:
-        raise ValueError(f"directions must have shape (..., 3), got {d.shape}")
-    return np.stack(_sh_columns(d[..., 0], d[..., 1], d[..., 2], degree), axis=-1)
-
-
-def _sh_columns(x, y, z, degree: int) -> list:
-    """The K basis columns as arrays (torch or numpy, by the inputs' type)."""
-    # Associated Legendre polynomials divided by sin^m (a polynomial in z), no Condon-Shortley phase.
-    P: dict = {}
-    one = z * 0 + 1
-    for m in range(degree + 1):
-        pmm = one * float(np.prod(np.arange(1, 2 * m, 2))) if m > 0 else one
-        P[(m, m)] = pmm
-        if m + 1 <= degree:
-            P[(m + 1, m)] = z * (2 * m + 1) * pmm
-        for l in range(m + 2, degree + 1):
-            P[(l, m)] = ((2 * l - 1) * z * P[(l - 1, m)] - (l + m - 1) * P[(l - 2, m)]) / (l - m)
-    # Azimuthal parts: Re/Im of (x + i y)^m as polynomials.
-    cs = [one]
-    sn = [z * 0]
-    for m in range(1, degree + 1):
-        c_prev, s_prev = cs[-1], sn[-1]
-        cs.append(c_prev * x - s_prev * y)
-        sn.append(c_prev * y + s_prev * x)
-    consts = _norm_consts(degree)
-    cols = []
-    i = 0
-    for l in range(degree + 1):
-        for m in range(-l, l + 1):
-            if m < 0:
-                v = P[(l, -m)] * sn[-m]
-            elif m == 0:
-                v = P[(l, 0)]
-            else:
-                v = P[(l, m)] * cs[m]
-            cols.append(consts[i] * v)
-            i += 1
-    return cols
+    return torch.stack(sh_columns(dirs[..., 0], dirs[..., 1], dirs[..., 2], degree), dim=-1)
 
 
 def project_directional(dirs: Tensor, degree: int, intensity: Tensor | float = 1.0) -> Tensor:
@@ -204,20 +128,7 @@ def clamped_cosine_bands(degree: int) -> Tensor:
 
     Irradiance is ``E_lm = A_l * L_lm``: A_0 = pi, A_1 = 2 pi / 3, A_2 = pi / 4, A_3 = 0, A_4 = -pi / 24.
     """
-    _check_degree(degree)
-    out = []
-    for l in range(degree + 1):
-        if l == 0:
-            a = math.pi
-        elif l == 1:
-            a = 2 * math.pi / 3
-        elif l % 2 == 1:
-            a = 0.0
-        else:
-            a = (2 * math.pi * (-1) ** (l // 2 - 1) / ((l + 2) * (l - 1))
-                 * math.factorial(l) / (2 ** l * math.factorial(l // 2) ** 2))
-        out.append(a)
-    return torch.tensor(out, dtype=torch.float64)
+    return torch.tensor(clamped_cosine_values(degree), dtype=torch.float64)
 
 
 def irradiance_from_radiance(sh: Tensor) -> Tensor:
@@ -225,19 +136,6 @@ def irradiance_from_radiance(sh: Tensor) -> Tensor:
     L = degree_of(sh.shape[-1])
     a = clamped_cosine_bands(L).to(sh)
     return sh * a[band_of_index(L)]
-
-
-@lru_cache(maxsize=None)
-def _rotation_samples(degree: int) -> tuple[np.ndarray, list[np.ndarray]]:
-    # Fixed well-spread sample directions and the pseudo-inverse of each band's basis matrix.
-    n = max(2 * (2 * degree + 1), 64)
-    w = fibonacci_sphere(n, dtype=torch.float64)
-    Y = sh_basis(w, degree).numpy()
-    pinvs = []
-    for l in range(degree + 1):
-        sl = slice(l * l, (l + 1) ** 2)
-        pinvs.append(np.linalg.pinv(Y[:, sl]))
-    return w.numpy(), pinvs
 
 
 def rotate_sh(sh: Tensor, R: Tensor) -> Tensor:
@@ -262,7 +160,7 @@ def rotate_sh(sh: Tensor, R: Tensor) -> Tensor:
     if not isinstance(R, Tensor) or R.shape[-2:] != (3, 3):
         raise ValueError(f"R must be a tensor of shape (..., 3, 3), got {getattr(R, 'shape', type(R))}")
     L = degree_of(sh.shape[-1])
-    w_np, pinvs = _rotation_samples(L)
+    w_np, pinvs = rotation_samples(L)
     w = torch.as_tensor(w_np, dtype=sh.dtype, device=sh.device)  # (N, 3)
     Rt = R.to(sh.dtype)
     # rotated sample directions R^T w, shape (..., N, 3)
@@ -279,13 +177,7 @@ def rotate_sh(sh: Tensor, R: Tensor) -> Tensor:
 
 def fibonacci_sphere(n: int, dtype: torch.dtype = torch.float32, hemisphere: bool = False) -> Tensor:
     """``n`` near-uniform unit directions (Fibonacci lattice), (n, 3). With ``hemisphere`` only z >= 0."""
-    if n < 1:
-        raise ValueError(f"n must be positive, got {n}")
-    i = torch.arange(n, dtype=torch.float64) + 0.5
-    z = 1 - i / n if hemisphere else 1 - 2 * i / n
-    r = torch.sqrt((1 - z * z).clamp_min(0))
-    phi = i * math.pi * (3 - math.sqrt(5))
-    return torch.stack([r * torch.cos(phi), r * torch.sin(phi), z], dim=-1).to(dtype)
+    return torch.from_numpy(fibonacci_sphere_np(n, hemisphere)).to(dtype)
 
 
 def latlong_directions(height: int, dtype: torch.dtype = torch.float32) -> Tensor:
@@ -294,13 +186,7 @@ def latlong_directions(height: int, dtype: torch.dtype = torch.float32) -> Tenso
     Column = longitude from -180 deg (left) to +180 deg (right), 0 = toward the camera (+z), -90 = image left
     (-x); row = latitude from +90 (top, +y) to -90 (bottom). Pixel centres.
     """
-    if height < 2:
-        raise ValueError(f"height must be >= 2, got {height}")
-    lat = (0.5 - (torch.arange(height, dtype=torch.float64) + 0.5) / height) * math.pi
-    lon = ((torch.arange(2 * height, dtype=torch.float64) + 0.5) / (2 * height) - 0.5) * 2 * math.pi
-    la, lo = torch.meshgrid(lat, lon, indexing="ij")
-    d = torch.stack([torch.sin(lo) * torch.cos(la), torch.sin(la), torch.cos(lo) * torch.cos(la)], dim=-1)
-    return d.to(dtype)
+    return torch.from_numpy(latlong_directions_np(height)).to(dtype)
 
 
 def latlong_image(sh: Tensor, height: int = 64, scale: float | None = None) -> np.ndarray:
@@ -355,7 +241,7 @@ class SHBasis(nn.Module):
 
     def __init__(self, degree: int = 2) -> None:
         super().__init__()
-        _check_degree(degree)
+        check_degree(degree)
         self.degree = degree
 
     def forward(self, dirs: Tensor) -> Tensor:  # noqa: D102

@@ -45,13 +45,13 @@ from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from facelight_torch.render.assets import Asset, head_proxy
 from facelight_torch.errors import InputError
 from facelight_torch.face.landmarks import to_bgr
 from facelight_torch.light.core import LUMA
-from facelight_torch.light.sh import band_of_index, clamped_cosine_bands, degree_of, latlong_image, rotate_sh, sh_basis
+from facelight_torch.light.sh_numpy import (band_index, clamped_cosine_values, degree_of, latlong_directions_np,
+                                            rotate_sh_np, sh_basis_np)
 from facelight_torch.paths import DEMO_DIR
 
 __all__ = ["Compositor", "shade_vertices", "light_to_head", "draw_light_inset", "lit_sphere_image",
@@ -87,25 +87,23 @@ def release_offscreen(renderer) -> None:
         renderer._platform = None
 
 
-def _as_sh(sh, K: int | None = None) -> torch.Tensor:
-    s = torch.as_tensor(np.asarray(sh, np.float64) if not isinstance(sh, torch.Tensor) else sh, dtype=torch.float64)
+def _as_sh(sh, K: int | None = None) -> np.ndarray:
+    s = np.asarray(sh, np.float64)  # numpy, or a CPU torch tensor (no torch import needed here)
     if s.ndim == 1:
-        s = s.unsqueeze(0).expand(3, -1)
+        s = np.broadcast_to(s, (3, s.shape[0]))
     if s.ndim != 2 or s.shape[0] != 3:
         raise InputError(f"light sh must be (3, K) RGB (or (K,) grey), got {tuple(s.shape)}")
     degree_of(s.shape[1])  # raises for a bad K
     if K is not None and s.shape[1] < K:
         raise InputError(f"light has {s.shape[1]} SH coefficients but the transfer needs {K}")
-    if not torch.isfinite(s).all():
+    if not np.isfinite(s).all():
         raise InputError("light sh contains NaN or infinity")
     return s[:, :K] if K is not None else s
 
 
 def light_to_head(sh, rotation: np.ndarray) -> np.ndarray:
     """Camera-frame light (3, K) -> head-frame light (3, K) for a head -> camera rotation R: ``rotate_sh(sh, R^T)``."""
-    s = _as_sh(sh)
-    R = torch.as_tensor(np.asarray(rotation, np.float64))
-    return rotate_sh(s, R.T).numpy()
+    return rotate_sh_np(_as_sh(sh), np.asarray(rotation, np.float64).T)
 
 
 def shade_vertices(transfer: np.ndarray, albedo: np.ndarray, sh_head: np.ndarray, gamma: float | None = None,
@@ -535,17 +533,14 @@ def _sphere_basis(size: int, degree: int) -> tuple[np.ndarray, np.ndarray]:
     r2 = x * x + y * y
     inside = r2 < 1.0
     n = np.stack([x, y, np.sqrt(np.clip(1 - r2, 0, None))], axis=-1)[inside]
-    a = clamped_cosine_bands(degree)[band_of_index(degree)].numpy()
-    Y = sh_basis(torch.from_numpy(n), degree).numpy() * a  # irradiance transfer of an unshadowed normal
+    a = np.asarray(clamped_cosine_values(degree))[band_index(degree)]
+    Y = sh_basis_np(n, degree) * a  # irradiance transfer of an unshadowed normal
     return inside, Y.astype(np.float32)
 
 
 @lru_cache(maxsize=8)
 def _latlong_basis(height: int, degree: int) -> np.ndarray:
-    from facelight_torch.light.sh import latlong_directions
-
-    return sh_basis(latlong_directions(height, torch.float64), degree).numpy().reshape(-1, (degree + 1) ** 2
-                                                                                    ).astype(np.float32)
+    return sh_basis_np(latlong_directions_np(height), degree).reshape(-1, (degree + 1) ** 2).astype(np.float32)
 
 
 def _latlong_bgr(sh: np.ndarray, height: int) -> np.ndarray:
@@ -566,7 +561,7 @@ def lit_sphere_image(sh, size: int = 64, albedo: float = 0.8, background: int = 
 
     Pixel = albedo * irradiance (same convention as the objects), clipped to [0, 1].
     """
-    s = _as_sh(sh).numpy().astype(np.float32)
+    s = _as_sh(sh).astype(np.float32)
     inside, Y = _sphere_basis(int(size), degree_of(s.shape[1]))
     img = np.full((size, size, 3), background, np.uint8)
     col = np.clip(albedo * (Y @ s.T), 0, 1)  # (N, 3) RGB
@@ -586,7 +581,7 @@ def draw_light_inset(frame_bgr: np.ndarray, sh, height: int = 64, corner: str = 
         raise InputError(f"corner must be top-left, top-right, bottom-left or bottom-right, got {corner!r}")
     frame = frame_bgr if frame_bgr.ndim == 3 else to_bgr(frame_bgr)
     s = _as_sh(sh)
-    ll = _latlong_bgr(s.numpy(), height)
+    ll = _latlong_bgr(s, height)
     sp = lit_sphere_image(s, size=height)
     inset = np.concatenate([ll, np.full((height, 2, 3), 255, np.uint8), sp], axis=1)
     h, w = inset.shape[:2]
@@ -602,6 +597,8 @@ def draw_light_inset(frame_bgr: np.ndarray, sh, height: int = 64, corner: str = 
 
 def _bench(width: int = 640, height: int = 480, frames: int = 60) -> None:
     """Print per-frame milliseconds of :meth:`Compositor.render` for each asset on a rendered face."""
+    import torch
+
     from facelight_torch.render.assets import get_asset
     from facelight_torch.light.sh import project_directional
     from facelight_torch.face.tracking import Camera, render_mean_face, rotation_from_euler
@@ -644,6 +641,8 @@ if __name__ == "__main__":  # pragma: no cover
         _bench()
     if args.demo:
         import cv2
+
+        import torch
 
         from facelight_torch.render.assets import get_asset
         from facelight_torch.light.sh import project_directional

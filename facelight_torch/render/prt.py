@@ -47,11 +47,10 @@ from pathlib import Path
 from typing import Iterable, Sequence
 
 import numpy as np
-import torch
 
 from facelight_torch.atomic import atomic_path
 from facelight_torch.errors import InputError
-from facelight_torch.light.sh import band_of_index, clamped_cosine_bands, num_coeffs, sh_basis
+from facelight_torch.light.sh_numpy import band_index, clamped_cosine_values, num_coeffs, sh_basis_np
 
 __all__ = [
     "PRT_VERSION",
@@ -291,8 +290,8 @@ def _transfer(v: np.ndarray, f: np.ndarray, n: np.ndarray, occ: list, degree: in
     nd = n.astype(np.float64)
     out = np.zeros((V, K), np.float64)
     if exact:
-        a = clamped_cosine_bands(degree)[band_of_index(degree)].numpy()
-        out[:] = sh_basis(torch.from_numpy(nd), degree).numpy() * a
+        a = np.asarray(clamped_cosine_values(degree))[band_index(degree)]
+        out[:] = sh_basis_np(nd, degree) * a
     cv = max(1, chunk_rays // rays)
     for s in range(0, V, cv):
         e = min(V, s + cv)
@@ -309,7 +308,7 @@ def _transfer(v: np.ndarray, f: np.ndarray, n: np.ndarray, occ: list, degree: in
         sel = blocked if exact else ~blocked
         idx = np.nonzero(sel)[0]
         if idx.size:
-            y = sh_basis(torch.from_numpy(dirs[idx]), degree).numpy()  # (M, K)
+            y = sh_basis_np(dirs[idx], degree)  # (M, K)
             rows = idx // rays + s
             acc = np.zeros((e - s, K), np.float64)
             _segment_sum(acc, rows - s, y)
@@ -348,7 +347,7 @@ def bench(vertices: int = 10242, rays: int = 256, degree: int = 2, with_head: bo
     T = compute_transfer(s.vertices, s.faces, occluders=occ, degree=degree, rays=rays, cache=False)
     dt = time.perf_counter() - t0
     print(f"PRT: {T.shape[0]} vertices x {rays} rays, degree {degree}, {note}, "
-          f"backend {RayCaster([(s.vertices, s.faces)]).backend}, torch threads {torch.get_num_threads()}: "
+          f"backend {RayCaster([(s.vertices, s.faces)]).backend}: "
           f"{dt:.2f} s")
     return dt
 

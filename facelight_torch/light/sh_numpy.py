@@ -1,0 +1,181 @@
+"""Real spherical harmonics in numpy (no torch): the basis, band constants, sample directions and rotation.
+
+The torch functions of :mod:`facelight_torch.light.sh` are built on these (one recurrence, one set of constants),
+and torch-free inference (an ONNX model in ``facelight run`` / ``facelight demo``: the estimator grids, the object
+shading, the light inset) uses them directly. Conventions: CONVENTIONS.md (order ``k = l (l + 1) + m``,
+orthonormal, no Condon-Shortley phase).
+
+Example:
+    >>> import numpy as np
+    >>> sh_basis_np(np.array([0.0, 1.0, 0.0]), 1).round(4)     # Y00, Y1-1 = c*y, Y10 = c*z, Y11 = c*x
+    array([0.2821, 0.4886, 0.    , 0.    ])
+    >>> R = np.array([[0., 0., 1.], [0., 1., 0.], [-1., 0., 0.]])   # +z -> +x
+    >>> e = sh_basis_np(np.array([0.0, 0.0, 1.0]), 2)
+    >>> rotate_sh_np(e, R)[[3, 1, 2]].round(4)                    # band 1 of a light from +x
+    array([0.4886, 0.    , 0.    ])
+"""
+from __future__ import annotations
+
+import math
+from functools import lru_cache
+
+import numpy as np
+
+__all__ = ["MAX_DEGREE", "num_coeffs", "degree_of", "check_degree", "band_index", "sh_basis_np", "sh_columns",
+           "clamped_cosine_values", "fibonacci_sphere_np", "latlong_directions_np", "rotation_samples",
+           "rotate_sh_np"]
+
+MAX_DEGREE = 8
+
+
+def check_degree(degree: int) -> None:
+    """Raise TypeError / ValueError unless ``degree`` is an int in 0..:data:`MAX_DEGREE`."""
+    if not isinstance(degree, (int, np.integer)) or isinstance(degree, bool):
+        raise TypeError(f"SH degree must be an int, got {type(degree).__name__}")
+    if degree < 0 or degree > MAX_DEGREE:
+        raise ValueError(f"SH degree must be in 0..{MAX_DEGREE}, got {degree}")
+
+
+def num_coeffs(degree: int) -> int:
+    """Number of SH coefficients ``(L + 1) ** 2`` up to degree ``L``."""
+    check_degree(degree)
+    return (degree + 1) ** 2
+
+
+def degree_of(k: int) -> int:
+    """Degree L such that ``k == (L + 1) ** 2``; raises ValueError otherwise."""
+    L = int(round(math.sqrt(k))) - 1
+    if L < 0 or (L + 1) ** 2 != k:
+        raise ValueError(f"{k} is not a number of SH coefficients (must be (L+1)^2: 1, 4, 9, 16, 25, ...)")
+    return L
+
+
+def band_index(degree: int) -> np.ndarray:
+    """Band ``l`` of every coefficient index, (K,) int64."""
+    return np.array([l for l in range(degree + 1) for _ in range(2 * l + 1)], np.int64)
+
+
+@lru_cache(maxsize=None)
+def _norm_consts(degree: int) -> tuple[float, ...]:
+    out = []
+    for l in range(degree + 1):
+        for m in range(-l, l + 1):
+            am = abs(m)
+            k = math.sqrt((2 * l + 1) / (4 * math.pi) * math.factorial(l - am) / math.factorial(l + am))
+            out.append(k * (math.sqrt(2.0) if m != 0 else 1.0))
+    return tuple(out)
+
+
+def sh_columns(x, y, z, degree: int) -> list:
+    """The K basis columns as arrays (torch or numpy, by the inputs' type)."""
+    # Associated Legendre polynomials divided by sin^m (a polynomial in z), no Condon-Shortley phase.
+    P: dict = {}
+    one = z * 0 + 1
+    for m in range(degree + 1):
+        pmm = one * float(np.prod(np.arange(1, 2 * m, 2))) if m > 0 else one
+        P[(m, m)] = pmm
+        if m + 1 <= degree:
+            P[(m + 1, m)] = z * (2 * m + 1) * pmm
+        for l in range(m + 2, degree + 1):
+            P[(l, m)] = ((2 * l - 1) * z * P[(l - 1, m)] - (l + m - 1) * P[(l - 2, m)]) / (l - m)
+    # Azimuthal parts: Re/Im of (x + i y)^m as polynomials.
+    cs = [one]
+    sn = [z * 0]
+    for m in range(1, degree + 1):
+        c_prev, s_prev = cs[-1], sn[-1]
+        cs.append(c_prev * x - s_prev * y)
+        sn.append(c_prev * y + s_prev * x)
+    consts = _norm_consts(degree)
+    cols = []
+    i = 0
+    for l in range(degree + 1):
+        for m in range(-l, l + 1):
+            if m < 0:
+                v = P[(l, -m)] * sn[-m]
+            elif m == 0:
+                v = P[(l, 0)]
+            else:
+                v = P[(l, m)] * cs[m]
+            cols.append(consts[i] * v)
+            i += 1
+    return cols
+
+
+def sh_basis_np(dirs: np.ndarray, degree: int) -> np.ndarray:
+    """The real orthonormal SH basis at unit directions: (..., 3) -> (..., K) float64."""
+    check_degree(degree)
+    d = np.asarray(dirs, np.float64)
+    if d.shape[-1] != 3:
+        raise ValueError(f"directions must have shape (..., 3), got {d.shape}")
+    return np.stack(sh_columns(d[..., 0], d[..., 1], d[..., 2], degree), axis=-1)
+
+
+def clamped_cosine_values(degree: int) -> list[float]:
+    """Zonal coefficients ``A_l`` of the clamped cosine (Ramamoorthi & Hanrahan 2001), l = 0..L.
+
+    A_0 = pi, A_1 = 2 pi / 3, A_2 = pi / 4, A_3 = 0, A_4 = -pi / 24.
+    """
+    check_degree(degree)
+    out = []
+    for l in range(degree + 1):
+        if l == 0:
+            a = math.pi
+        elif l == 1:
+            a = 2 * math.pi / 3
+        elif l % 2 == 1:
+            a = 0.0
+        else:
+            a = (2 * math.pi * (-1) ** (l // 2 - 1) / ((l + 2) * (l - 1))
+                 * math.factorial(l) / (2 ** l * math.factorial(l // 2) ** 2))
+        out.append(a)
+    return out
+
+
+def fibonacci_sphere_np(n: int, hemisphere: bool = False) -> np.ndarray:
+    """``n`` near-uniform unit directions (Fibonacci lattice), (n, 3) float64. With ``hemisphere`` only z >= 0."""
+    if n < 1:
+        raise ValueError(f"n must be positive, got {n}")
+    i = np.arange(n, dtype=np.float64) + 0.5
+    z = 1 - i / n if hemisphere else 1 - 2 * i / n
+    r = np.sqrt(np.clip(1 - z * z, 0, None))
+    phi = i * math.pi * (3 - math.sqrt(5))
+    return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=-1)
+
+
+def latlong_directions_np(height: int) -> np.ndarray:
+    """Directions of a latitude-longitude map (height, 2 height, 3) float64 (layout: CONVENTIONS.md)."""
+    if height < 2:
+        raise ValueError(f"height must be >= 2, got {height}")
+    lat = (0.5 - (np.arange(height, dtype=np.float64) + 0.5) / height) * math.pi
+    lon = ((np.arange(2 * height, dtype=np.float64) + 0.5) / (2 * height) - 0.5) * 2 * math.pi
+    la, lo = np.meshgrid(lat, lon, indexing="ij")
+    return np.stack([np.sin(lo) * np.cos(la), np.sin(la), np.cos(lo) * np.cos(la)], axis=-1)
+
+
+@lru_cache(maxsize=None)
+def rotation_samples(degree: int) -> tuple[np.ndarray, list[np.ndarray]]:
+    """Fixed well-spread sample directions (N, 3) and the pseudo-inverse of each band's basis on them."""
+    n = max(2 * (2 * degree + 1), 64)
+    w = fibonacci_sphere_np(n)
+    Y = sh_basis_np(w, degree)
+    return w, [np.linalg.pinv(Y[:, l * l:(l + 1) ** 2]) for l in range(degree + 1)]
+
+
+def rotate_sh_np(sh: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """Coefficients of ``E'(w) = E(R^T w)`` (the light turned by the rotation R): (..., K), (3, 3) -> (..., K).
+
+    Each band is rotated by its own (2l+1)^2 block, fitted on fixed samples (exact for band-limited lights);
+    the same scheme as :func:`facelight_torch.light.sh.rotate_sh`.
+    """
+    sh = np.asarray(sh, np.float64)
+    R = np.asarray(R, np.float64)
+    if R.shape != (3, 3):
+        raise ValueError(f"R must be (3, 3), got {R.shape}")
+    L = degree_of(sh.shape[-1])
+    w, pinvs = rotation_samples(L)
+    Yr = sh_basis_np(w @ R, L)  # rows (R^T w_n)^T = w_n^T R
+    out = np.empty_like(sh)
+    for l in range(L + 1):
+        sl = slice(l * l, (l + 1) ** 2)
+        out[..., sl] = sh[..., sl] @ (pinvs[l] @ Yr[:, sl]).T
+    return out
