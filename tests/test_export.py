@@ -181,3 +181,26 @@ def test_torch_matches_numpy_on_yale(yale_dir):
             assert abs(float(o["confidence"][0]) - r.confidence) < 0.01
     a = np.array(angles)
     assert len(a) > 5 and np.median(a) < 0.1 and (a < 2).mean() >= 0.9
+
+
+def test_fast_single_graph_matches_the_traced_estimator(small_model, small_onnx):
+    """The node-by-node graph (FastSingleEstimator's precomputed terms, exact downdate for missing rows) gives the
+    estimate of the general torch estimator (grids searched with the full metric G), an independent code path."""
+    import onnxruntime as ort
+
+    from export.cli import check_cases
+    from facelight_torch.light.torch_estimator import TorchLightEstimator
+
+    ref = TorchLightEstimator.from_model(small_model, torch.float64).eval()
+    sess = ort.InferenceSession(small_onnx, providers=["CPUExecutionProvider"])
+    assert len(onnx.load_from_string(small_onnx).graph.node) < 400
+    names = [o.name for o in sess.get_outputs()]
+    for name, img, pts in check_cases(small_model, np.random.default_rng(3), yale=False):
+        got = dict(zip(names, sess.run(None, {"image": img, "points": pts})))
+        with torch.inference_mode():
+            want = {k: v.numpy() for k, v in ref(torch.from_numpy(img), torch.from_numpy(pts)).items()}
+        assert np.array_equal(got["status"], want["status"]), name
+        scale = max(np.abs(want["sh"]).max(), 1e-2)
+        assert np.abs(got["sh"] - want["sh"]).max() <= 1e-4 * scale, name
+        assert np.allclose(got["direction"], want["direction"], atol=1e-5), name
+        assert abs(float(got["confidence"][0]) - float(want["confidence"][0])) < 1e-4, name

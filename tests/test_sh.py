@@ -119,3 +119,15 @@ def test_bad_inputs():
         sh.degree_of(10)
     with pytest.raises(ValueError):
         sh.rotate_sh(torch.zeros(9), torch.eye(2))
+
+
+def test_numpy_rotation_turns_a_delta_light():
+    """rotate_sh_np of a delta light's SH equals the SH of the rotated direction (an analytic reference)."""
+    from facelight_torch.light.sh_numpy import fibonacci_sphere_np, rotate_sh_np, sh_basis_np
+
+    rng = np.random.default_rng(0)
+    Q, _ = np.linalg.qr(rng.standard_normal((3, 3)))
+    R = Q * np.sign(np.linalg.det(Q))
+    for d in fibonacci_sphere_np(7):
+        for L in (2, 4):
+            assert np.allclose(rotate_sh_np(sh_basis_np(d, L), R), sh_basis_np(R @ d, L), atol=1e-10)

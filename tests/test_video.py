@@ -180,3 +180,46 @@ def test_gamma_lut() -> None:
     assert gamma_lut(1.0, 1.0) is None
     lut = gamma_lut(2.2, 1.0)
     assert lut[0] == 0 and lut[255] == 255 and lut[128] == round(255 * (128 / 255) ** 2.2)
+
+
+def test_pipelined_loop_matches_sequential(tmp_path) -> None:
+    """Decode + track on a second thread (the default) gives the same outputs, bit for bit, as --no-pipeline."""
+    import av
+
+    from facelight_torch.apps.video import run_video
+
+    runs = {}
+    for pipe in (True, False):
+        d = tmp_path / f"pipe-{pipe}"
+        s = run_video(DEMO_DIR / "demo.mp4", d, max_frames=12, gamma=2.2, progress=False, pipeline=pipe)
+        with av.open(str(d / "augmented.mp4")) as c:
+            frames = [f.to_ndarray(format="bgr24") for f in c.decode(video=0)]
+        runs[pipe] = ((d / "lighting.jsonl").read_text(), frames, s)
+    assert runs[True][0] == runs[False][0]
+    assert len(runs[True][1]) == len(runs[False][1]) == 12
+    assert all(np.array_equal(a, b) for a, b in zip(runs[True][1], runs[False][1]))
+    p, q = runs[True][2]["pipeline"], runs[False][2]["pipeline"]
+    assert p["enabled"] and not q["enabled"] and q["overlap_fraction"] == 0.0
+    assert 0.0 <= p["overlap_fraction"] <= 1.0 and runs[True][2]["peak_rss_mb"] > 0
+
+
+def test_onnx_inference_imports_neither_torch_nor_kornia(tmp_path) -> None:
+    """`facelight demo` / `run` with the ONNX model, in a fresh interpreter: torch and kornia never imported."""
+    import os
+    import subprocess
+    import sys
+
+    from facelight_torch.paths import MODELS_DIR
+
+    onnx_model = MODELS_DIR / "default.onnx"
+    if not onnx_model.is_file():
+        pytest.skip(f"{onnx_model} is not there")
+    code = ("import sys\n"
+            "from facelight_torch.apps.demo import run_demo\n"
+            f"run_demo({str(tmp_path / 'demo')!r}, model={str(onnx_model)!r}, max_frames=3, progress=False)\n"
+            "bad = sorted({m.split('.')[0] for m in sys.modules} & {'torch', 'kornia'})\n"
+            "print('IMPORTED', bad)\n")
+    env = dict(os.environ, PYOPENGL_PLATFORM=os.environ.get("PYOPENGL_PLATFORM", "egl"), GLOG_minloglevel="2")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "IMPORTED []" in r.stdout, r.stdout
