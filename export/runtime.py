@@ -211,8 +211,28 @@ class OnnxLightModel:
 
 
 # -------------------------------------------------------------------- benchmark
-def _bench_inputs(model_npz, landmarks_from_yale: bool = True):
-    """A Yale B image with its landmarks if available, else a synthetic shaded image and points."""
+def _demo_input():
+    """Frame 0 of the bundled demo recording (640 x 480 BGR) and its FaceMesh landmarks."""
+    import av
+
+    from facelight_torch.face.tracking import HeadTracker
+    from facelight_torch.synth.recording import demo_video_path
+
+    with av.open(str(demo_video_path(None))) as c:
+        frame = next(c.decode(video=0)).to_ndarray(format="bgr24")
+    tracker = HeadTracker()
+    try:
+        res = tracker.update(frame)
+    finally:
+        tracker.close()
+    return frame, res.landmarks, "demo recording frame 0, 640x480 BGR"
+
+
+def _bench_inputs(model_npz, landmarks_from_yale: bool = True, source: str = "demo"):
+    """The demo frame (``source="demo"``), or a Yale B image with its landmarks if available, else a synthetic
+    shaded image and points."""
+    if source == "demo":
+        return _demo_input()
     try:
         from facelight_torch.config import shared_dir
         from facelight_torch.yale import detect_landmarks, load_yale, subject_landmarks
@@ -232,8 +252,10 @@ def _bench_inputs(model_npz, landmarks_from_yale: bool = True):
     return np.repeat(img[:, :, None], 3, 2), None, "synthetic 192x168"
 
 
-def benchmark(onnx_path: str | Path, npz_path: str | Path | None = None, repeats: int = 500) -> dict[str, float]:
-    """Median microseconds of one estimate (sampling included) in onnxruntime (1 thread), torch and numpy."""
+def benchmark(onnx_path: str | Path, npz_path: str | Path | None = None, repeats: int = 500,
+              source: str = "demo", rounds: int = 5) -> dict[str, float]:
+    """Median microseconds of one estimate (sampling included) in onnxruntime (1 thread), torch and numpy:
+    the median over ``rounds`` interleaved rounds of each one's median over ``repeats`` calls."""
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     import torch
 
@@ -244,7 +266,7 @@ def benchmark(onnx_path: str | Path, npz_path: str | Path | None = None, repeats
     torch.set_num_threads(1)
     om = OnnxLightModel.load(onnx_path, threads=1)
     nm = FaceLightModel.load(npz_path or default_model_path())
-    img, lm, what = _bench_inputs(nm)
+    img, lm, what = _bench_inputs(nm, source=source)
     if lm is None:
         rng = np.random.default_rng(1)
         pts = (rng.random((om.num_points, 2)) * [120, 140] + 20).astype(np.float32)
@@ -269,10 +291,14 @@ def benchmark(onnx_path: str | Path, npz_path: str | Path | None = None, repeats
             ts.append(time.perf_counter() - t0)
         return float(np.median(ts) * 1e6)
 
+    fns = {"onnxruntime_us": lambda: om.run(img, pts),  # the loop's call: IO binding, 1 thread
+           "torch_us": lambda: est(ti, tp), "numpy_us": numpy_once}
+    runs: dict[str, list[float]] = {k: [] for k in fns}
     with torch.inference_mode():
-        res = {"onnxruntime_us": t(lambda: om.run(img, pts)),  # the loop's call: IO binding, 1 thread
-               "torch_us": t(lambda: est(ti, tp)),
-               "numpy_us": t(numpy_once)}
+        for _ in range(max(1, rounds)):
+            for k, fn in fns.items():
+                runs[k].append(t(fn))
+    res = {k: float(np.median(v)) for k, v in runs.items()}
     res["input"] = what  # type: ignore[assignment]
     res["num_points"] = om.num_points
     return res
@@ -284,12 +310,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--model", default="models/default.onnx")
     ap.add_argument("--npz", default=None, help="the .npz model for the torch/numpy timings (default: bundled)")
     ap.add_argument("--repeats", type=int, default=500)
+    ap.add_argument("--rounds", type=int, default=5, help="interleaved rounds (the median of their medians)")
+    ap.add_argument("--input", choices=("demo", "yale"), default="demo",
+                    help="the bundled demo frame (640x480) or a Yale B image")
     a = ap.parse_args(argv)
     if not a.bench:
         ap.print_help()
         return 2
     try:
-        r = benchmark(a.model, a.npz, a.repeats)
+        r = benchmark(a.model, a.npz, a.repeats, a.input, a.rounds)
     except ModelFileError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -298,7 +327,7 @@ def main(argv: list[str] | None = None) -> int:
     except OSError:
         load = float("nan")
     print(f"one estimate, J={r['num_points']}, sampling included, 1 thread, input {r['input']}:")
-    print(f"  onnxruntime {r['onnxruntime_us']:8.1f} us (median of {a.repeats})")
+    print(f"  onnxruntime {r['onnxruntime_us']:8.1f} us (median of {a.rounds} rounds x {a.repeats})")
     print(f"  torch       {r['torch_us']:8.1f} us")
     print(f"  numpy       {r['numpy_us']:8.1f} us")
     print(f"  (machine load average {load:.2f}; the machine is shared, timings vary)")

@@ -146,6 +146,10 @@ class LightEstimator:
         YGf = self.Yfine @ self._G_full  # the same terms on the fine grid, for all-valid frames
         self._YG0_fine = np.ascontiguousarray(YGf[:, 0])
         self._yGy_fine = np.einsum("dk,dk->d", YGf, self.Yfine)
+        # the coarse grid's 2x2 terms for the full metric (the compiled search divides by nothing per direction)
+        g00 = float(self._G_full[0, 0])
+        self._inv_det_full = 1.0 / np.maximum(g00 * self._yGy_full - self._YG0_full ** 2, 1e-300)
+        self._inv_yy_full = 1.0 / np.maximum(self._yGy_full, 1e-300)
         self._lam_ref = self._info(self._G_full)
         self._linear_cache: dict = {}
         self._Tt = np.ascontiguousarray(T.T)
@@ -481,7 +485,8 @@ class LightEstimator:
         status, dx, dy, dz, inten, amb, conf, rms = kernels.estimate_single(
             np.ascontiguousarray(I), v, self.T, self._Tt, self.sqrt_p, self._G_full, self.Ydirs, self._YG0_full,
             self._yGy_full, self.Yfine, self.fine_nb, self.ridge_diag, self._lam_ref, st.saturation,
-            st.black_level, st.min_valid_fraction, st.noise_sigma, LUMA, sh, w, self._YG0_fine, self._yGy_fine)
+            st.black_level, st.min_valid_fraction, st.noise_sigma, LUMA, sh, w, self._YG0_fine, self._yGy_fine,
+            self._inv_det_full, self._inv_yy_full)
         if status != STATUS_OK:
             reason = STATUS.get(status, STATUS[STATUS_NUMERICAL])
             if status == STATUS_TOO_FEW:

@@ -18,7 +18,7 @@ from numba import njit
 
 from facelight_torch.light.core import C1, STATUS_NUMERICAL, STATUS_OK, STATUS_TOO_DARK, STATUS_TOO_FEW
 
-__all__ = ["sample_u8", "sample_landmarks", "grid_single", "search_single", "fine_single", "estimate_single",
+__all__ = ["sample_u8", "sample_landmarks", "grid_single", "grid_single_pre", "search_single", "fine_single", "estimate_single",
            "gamma_lut"]
 
 # the footprint: centre and four taps at +-radius along x and y (same as sampling.FOOTPRINT)
@@ -29,6 +29,58 @@ _FY = np.array([0.0, 0.0, 0.0, 1.0, -1.0])
 def gamma_lut(gamma: float) -> np.ndarray:
     """(256,) float32 table ``(v / 255) ** gamma``."""
     return ((np.arange(256, dtype=np.float64) / 255.0) ** float(gamma)).astype(np.float32)
+
+
+@njit(cache=True, nogil=True)
+def _is_linear(lut):
+    """True when the table is exactly ``v / 255`` (gamma 1: the bundled models)."""
+    for v in range(256):
+        if lut[v] != np.float32(v / 255.0):
+            return False
+    return True
+
+
+@njit(cache=True, nogil=True)
+def _sample_bgr_linear(img, xs, ys, radius, out):
+    """:func:`sample_u8` for 3-channel images of at least 2 x 2 pixels and a linear table: the channels in one
+    pass, float32 weights, the bounds tested once per position (the taps lie at +-radius)."""
+    H, W, _ = img.shape
+    J = xs.shape[0]
+    sc = np.float32(0.2 / 255.0)
+    n_ok = 0
+    for j in range(J):
+        xj = xs[j]
+        yj = ys[j]
+        if not (xj - radius >= 0.0 and yj - radius >= 0.0 and xj + radius <= W - 1 and yj + radius <= H - 1):
+            out[j, 0] = np.nan
+            out[j, 1] = np.nan
+            out[j, 2] = np.nan
+            continue
+        n_ok += 1
+        a0 = np.float32(0.0)
+        a1 = np.float32(0.0)
+        a2 = np.float32(0.0)
+        for t in range(5):
+            x = xj + radius * _FX[t]
+            y = yj + radius * _FY[t]
+            x0 = min(int(x), W - 2)
+            y0 = min(int(y), H - 2)
+            fx = np.float32(x - x0)
+            fy = np.float32(y - y0)
+            w00 = (1 - fx) * (1 - fy)
+            w01 = fx * (1 - fy)
+            w10 = (1 - fx) * fy
+            w11 = fx * fy
+            a0 += (w00 * img[y0, x0, 0] + w01 * img[y0, x0 + 1, 0] + w10 * img[y0 + 1, x0, 0]
+                   + w11 * img[y0 + 1, x0 + 1, 0])
+            a1 += (w00 * img[y0, x0, 1] + w01 * img[y0, x0 + 1, 1] + w10 * img[y0 + 1, x0, 1]
+                   + w11 * img[y0 + 1, x0 + 1, 1])
+            a2 += (w00 * img[y0, x0, 2] + w01 * img[y0, x0 + 1, 2] + w10 * img[y0 + 1, x0, 2]
+                   + w11 * img[y0 + 1, x0 + 1, 2])
+        out[j, 0] = a0 * sc
+        out[j, 1] = a1 * sc
+        out[j, 2] = a2 * sc
+    return n_ok
 
 
 @njit(cache=True, nogil=True)
@@ -46,6 +98,8 @@ def sample_u8(img, lut, xs, ys, radius, out):
         number of valid positions.
     """
     H, W, C = img.shape
+    if C == 3 and H >= 2 and W >= 2 and _is_linear(lut):
+        return _sample_bgr_linear(img, xs, ys, radius, out)
     J = xs.shape[0]
     n_ok = 0
     for j in range(J):
@@ -152,14 +206,64 @@ def search_single(Yf, idx, YG0f, yGyf, b, g00):
 
 @njit(cache=True, nogil=True)
 def grid_single(Y, YG0, yGy, b, g00):
-    """:func:`search_single` over every direction of the grid ``Y``."""
-    return search_single(Y, np.arange(Y.shape[0]), YG0, yGy, b, g00)
+    """:func:`search_single` over every direction of the grid ``Y`` (the products ``Y b`` in one BLAS call)."""
+    yb_all = Y @ b
+    best, fbest, abest, sbest = -1, np.inf, 0.0, 0.0
+    b0 = b[0]
+    for n in range(Y.shape[0]):
+        f, a, s = _solve2(g00, YG0[n], yGy[n], b0, yb_all[n])
+        if f < fbest:
+            best, fbest, abest, sbest = n, f, a, s
+    return best, fbest, abest, sbest
+
+
+@njit(cache=True, nogil=True)
+def grid_single_pre(Y, b, g00, YG0, yGy, inv_det, inv_yy):
+    """:func:`grid_single` for the all-valid metric with its per-direction 2x2 terms precomputed
+    (``inv_det = 1 / max(g00 yGy - YG0^2, tiny)``, ``inv_yy = 1 / max(yGy, tiny)``): no division per direction.
+    The same case analysis and tie rule as :func:`_solve2`."""
+    yb_all = Y @ b
+    b0 = b[0]
+    a_only = max(b0, 0.0) / max(g00, 1e-300)
+    f_a = -a_only * b0
+    best, fbest, abest, sbest = -1, np.inf, 0.0, 0.0
+    for n in range(Y.shape[0]):
+        yb = yb_all[n]
+        g0y = YG0[n]
+        a = (yGy[n] * b0 - g0y * yb) * inv_det[n]
+        s = (g00 * yb - g0y * b0) * inv_det[n]
+        if a >= 0 and s >= 0:
+            f = -(a * b0 + s * yb)
+        else:
+            s_only = max(yb, 0.0) * inv_yy[n]
+            f_s = -s_only * yb
+            if f_s <= f_a:
+                f, a, s = f_s, 0.0, s_only
+            else:
+                f, a, s = f_a, a_only, 0.0
+        if f < fbest:
+            best, fbest, abest, sbest = n, f, a, s
+    return best, fbest, abest, sbest
+
+
+@njit(cache=True, nogil=True)
+def _kth_largest(a, k):
+    """The k-th largest value of ``a`` (k small: an insertion list of the k largest; no full sort)."""
+    top = np.full(k, -np.inf)  # ascending: top[0] is the k-th largest so far
+    for v in a:
+        if v > top[0]:
+            i = 0
+            while i + 1 < k and top[i + 1] < v:
+                top[i] = top[i + 1]
+                i += 1
+            top[i] = v
+    return top[0]
 
 
 @njit(cache=True, nogil=True)
 def estimate_single(I, valid, T, Tt, sqrt_p, G_full, Ydirs, YG0_full, yGy_full, Yfine, fine_nb, ridge_diag,
                     lam_ref, saturation, black_level, min_valid_fraction, noise_sigma, luma, out_sh, out_w,
-                    YG0_fine, yGy_fine):
+                    YG0_fine, yGy_fine, inv_det_full, inv_yy_full):
     """The whole ``single`` solve (ambient + one directional light) for one face, in one compiled call.
 
     Mirrors :meth:`facelight_torch.light.estimator.LightEstimator.estimate` for ``solver="single"`` without robust
@@ -171,6 +275,7 @@ def estimate_single(I, valid, T, Tt, sqrt_p, G_full, Ydirs, YG0_full, yGy_full, 
         G_full, Ydirs, YG0_full, yGy_full, Yfine, fine_nb, ridge_diag, lam_ref: the estimator's caches.
         out_sh: (C, K) written; out_w: (J,) written (1 = used, 0 = missing).
         YG0_fine, yGy_fine: (F,) the full metric's terms on the fine grid (used when every position is valid).
+        inv_det_full, inv_yy_full: (D,) the coarse grid's 2x2 terms for the full metric (:func:`grid_single_pre`).
 
     Returns:
         (status, d_x, d_y, d_z, intensity, ambient, confidence, rms): status one of
@@ -207,7 +312,7 @@ def estimate_single(I, valid, T, Tt, sqrt_p, G_full, Ydirs, YG0_full, yGy_full, 
             lv[i] = lum[j]
             i += 1
     k98 = int(0.98 * (J - 1))
-    if np.sort(lum0)[k98] < black_level:
+    if _kth_largest(lum0, J - k98) < black_level:  # = np.sort(lum0)[k98]
         return STATUS_TOO_DARK, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, np.nan
     scale = np.median(lv)
     if not scale > 1e-4:
@@ -215,16 +320,20 @@ def estimate_single(I, valid, T, Tt, sqrt_p, G_full, Ydirs, YG0_full, yGy_full, 
         if not scale > 1e-4:
             return STATUS_TOO_DARK, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, np.nan
     y = np.zeros(J)
+    Yc = np.zeros((J, C))
     for j in range(J):
         if ok[j]:
-            y[j] = lum[j] * sqrt_p[j] / scale
+            wj = sqrt_p[j] / scale
+            y[j] = lum[j] * wj
+            for ch in range(C):
+                Yc[j, ch] = I[j, ch] * wj
     b = Tt @ y
     c0 = y @ y
     n_bad = J - n_valid
     exact_coarse = True
     if n_bad == 0:
         G = G_full
-        best, f, a, s = grid_single(Ydirs, YG0_full, yGy_full, b, G[0, 0])
+        best, f, a, s = grid_single_pre(Ydirs, b, G[0, 0], YG0_full, yGy_full, inv_det_full, inv_yy_full)
     elif n_bad <= J // 8:
         G = G_full.copy()
         for j in range(J):
@@ -247,7 +356,7 @@ def estimate_single(I, valid, T, Tt, sqrt_p, G_full, Ydirs, YG0_full, yGy_full, 
                     p += T[j, k] * E0[k]
                 for k in range(K):
                     bc[k] += T[j, k] * p
-        best, f, a, s = grid_single(Ydirs, YG0_full, yGy_full, bc, G_full[0, 0])
+        best, f, a, s = grid_single_pre(Ydirs, bc, G_full[0, 0], YG0_full, yGy_full, inv_det_full, inv_yy_full)
         exact_coarse = False
     else:
         G = np.zeros((K, K))
@@ -291,12 +400,9 @@ def estimate_single(I, valid, T, Tt, sqrt_p, G_full, Ydirs, YG0_full, yGy_full, 
     else:
         Gy = G @ ybest
         yGy1 = ybest @ Gy
+        Ball = Tt @ Yc  # (K, C): the colour rows' right-hand sides in one product
         for ch in range(C):
-            yc = np.zeros(J)
-            for j in range(J):
-                if ok[j]:
-                    yc[j] = I[j, ch] * sqrt_p[j] / scale
-            Bc = Tt @ yc
+            Bc = np.ascontiguousarray(Ball[:, ch])
             if s > 0:
                 yb = ybest @ Bc
                 _, ac, sc = _solve2(G[0, 0], Gy[0], yGy1, Bc[0], yb)
