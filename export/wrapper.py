@@ -17,6 +17,10 @@ name            dtype      shape           meaning
 ``rms``         float32    [1]             residual RMS in median-normalised units (extra output)
 ==============  =========  ==============  ===========================================================
 
+For solver ``single`` (the bundled models) the graph is written node by node by :mod:`export.fast_graph` from
+:class:`~facelight_torch.light.fast_single.FastSingleEstimator` (the frame-independent terms precomputed; ~340
+nodes); ``ls`` / ``ridge`` are traced from :class:`~facelight_torch.light.torch_estimator.TorchLightEstimator`.
+
 Shading graph (``models/default_shading.onnx``, a separate small file): ``transfer`` float32 [V, K] and ``sh``
 float32 [3, K] -> ``rgb`` float32 [V, 3] (``rgb = transfer @ sh^T``; V dynamic).
 

@@ -32,8 +32,18 @@ interrupted run leaves earlier outputs untouched):
   wall time, after start-up), ``stage_ms`` (mean per frame on the main thread: decode, track, estimate,
   filter, render, encode = handing the frame to the encoder thread + the final flush, other = JSON lines),
   ``encode_thread_ms`` (the encoder thread's own mean time per frame, overlapping the next frames),
-  ``stage_ms_median``, ``startup_s``, ``model``, ``model_path``, ``encoder``, ``input``, ``object``,
-  ``width``, ``height``, ``focal_px``, ``gamma``, ``no_face_policy``.
+  ``stage_ms_median``, ``startup_s``, ``peak_rss_mb`` (the process's peak resident memory), ``pipeline``
+  (``enabled``, ``queue_size``, the per-frame busy ms of the front (decode + track) and of the back (estimate ..
+  JSON), ``wait_ms_per_frame`` the back spent waiting for the front, ``overlap_ms_per_frame`` = front + back -
+  wall, ``overlap_fraction`` = that over the shorter side: 0 sequential, 1 fully hidden), ``model``,
+  ``model_path``, ``encoder``, ``input``, ``object``, ``width``, ``height``, ``focal_px``, ``gamma``,
+  ``no_face_policy``.
+
+Pipelining (the default; ``--no-pipeline`` runs the stages one after another): decode + track of the next frames
+run on a second thread, at most ``queue_size`` (2) frames ahead, while the main thread estimates, filters,
+renders and encodes this one (the GL context stays on the main thread). Frames stay in order and the outputs are
+the same bit for bit as the sequential loop (tested). With an ONNX model the loop imports neither torch nor
+kornia (tested in a fresh interpreter).
 
 No NaN or infinity is written (JSON with ``allow_nan=False``; a non-finite light is treated as no light).
 
@@ -525,8 +535,9 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
                 est = None
                 if res is not None:
                     img = frame
-                    if lut is not None:
-                        cv2.LUT(frame, lut, dst=est_frame)
+                    if lut is not None:  # re-encode only the face's region: the estimator samples nothing else
+                        rr, cc = _face_region(res.landmarks, H, W)
+                        cv2.LUT(frame[rr, cc], lut, dst=est_frame[rr, cc])
                         img = est_frame
                     est = model.estimate_image(img, res.landmarks)
                 d = time.perf_counter()
@@ -611,6 +622,21 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
 def _chain(first, rest):
     yield first
     yield from rest
+
+
+def _face_region(landmarks: np.ndarray, H: int, W: int) -> tuple[slice, slice]:
+    """Rows and columns of the landmarks' bounding box grown by half its size on every side (clipped to the
+    image): it holds every sample position (inside the landmarks' hull) with its footprint taps (a few % of the
+    face) and their bilinear neighbours."""
+    lm = np.asarray(landmarks)[:, :2]
+    x0, y0 = np.nanmin(lm, 0)
+    x1, y1 = np.nanmax(lm, 0)
+    mx, my = 0.5 * (x1 - x0) + 2, 0.5 * (y1 - y0) + 2
+    c0, c1 = max(int(x0 - mx), 0), min(int(math.ceil(x1 + mx)) + 1, W)
+    r0, r1 = max(int(y0 - my), 0), min(int(math.ceil(y1 + my)) + 1, H)
+    if not (c1 > c0 and r1 > r0):
+        return slice(0, H), slice(0, W)
+    return slice(r0, r1), slice(c0, c1)
 
 
 def _tracked(frames, tracker, name: str, size: tuple[int, int], max_frames: int | None):
