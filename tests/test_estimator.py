@@ -124,10 +124,14 @@ def test_bad_construction_and_inputs():
 
 
 def test_compiled_single_matches_the_numpy_reference():
+    """The compiled solve against the brute-force reference (facelight_torch.light.reference) on the estimator's
+    own grids: the same optimum, amplitudes and confidence (tests/test_reference_solver.py adds adversarial inputs,
+    the torch graph and the ONNX file)."""
+    from facelight_torch.light.reference import reference_single
+
     T = lambert_T(L=4)
     fast = LightEstimator(T, solver="single")
-    ref = LightEstimator(T, solver="single")
-    ref.use_kernel = False
+    grid = np.concatenate([fast.dirs, fast.fine_dirs])
     rng = np.random.default_rng(3)
     for i in range(30):
         e, d = light(rng.normal(size=3) + [0, 0, 1.5], 4, s=rng.uniform(0.2, 2), ambient=rng.uniform(0, 0.5))
@@ -137,10 +141,10 @@ def test_compiled_single_matches_the_numpy_reference():
         if i % 3 == 2:
             I[rng.random(len(T)) < 0.4] = np.nan  # many missing: the recomputed path
         for x in (I, I @ LUMA):
-            a, b = fast.estimate(x), ref.estimate(x)
+            a, b = fast.estimate(x), reference_single(T, x, grid)
             assert a.usable == b.usable and a.reason == b.reason
             if a.usable:
-                np.testing.assert_allclose(a.direction, b.direction, atol=1e-9)
-                np.testing.assert_allclose(a.sh, b.sh, rtol=1e-9, atol=1e-12)
-                assert a.confidence == pytest.approx(b.confidence, abs=1e-12)
-                assert a.rms == pytest.approx(b.rms, rel=1e-9)
+                np.testing.assert_allclose(a.direction, b.direction, atol=1e-8)
+                np.testing.assert_allclose(a.sh, b.sh, rtol=1e-7, atol=1e-12)
+                assert a.confidence == pytest.approx(b.confidence, abs=1e-10)
+                assert a.rms == pytest.approx(b.rms, rel=1e-8)

@@ -151,7 +151,8 @@ class LightEstimator:
         self._lam_ref = self._info(self._G_full)
         self._linear_cache: dict = {}
         self._Tt = np.ascontiguousarray(T.T)
-        #: the default solver runs as one compiled call; False runs the step-by-step numpy reference
+        #: the default solver runs as one compiled call; False runs the generic path (the one robust=True uses);
+        #: both are checked against :func:`facelight_torch.light.reference.reference_single`
         self.use_kernel = True
 
     # ------------------------------------------------------------------ helpers
