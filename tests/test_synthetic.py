@@ -11,6 +11,7 @@ import pytest
 
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
+from facelight_torch.camera import Camera  # noqa: E402
 from facelight_torch.synth import synthetic as syn  # noqa: E402
 from facelight_torch.config import ConfigError, load_config  # noqa: E402
 from facelight_torch.errors import InputError  # noqa: E402
@@ -49,7 +50,7 @@ def test_sphere_matches_analytic_lambert():
     from facelight_torch.light.sh import clamped_cosine_bands
 
     W, H, f = 160, 160, 400.0
-    cam = syn.PinholeCamera.centred(W, H, f)
+    cam = Camera.for_frame(W, H, f)
     radius, dist = 1.0, 6.0
     sph = trimesh.creation.icosphere(subdivisions=5, radius=radius)
     V = np.asarray(sph.vertices, np.float64)
@@ -71,7 +72,7 @@ def test_sphere_matches_analytic_lambert():
         img, alpha = r.render(cam, P, sph.faces, syn.apply_response(lin, 1.0))
     # analytic normal per pixel from the ray-sphere intersection
     u, v = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
-    d = cam.rays(np.stack([u, v], -1))
+    d = cam.ray(np.stack([u, v], -1))
     c = np.array([0.0, 0.0, -dist])
     b = d @ c
     disc = b * b - (c @ c - radius ** 2)
@@ -251,7 +252,7 @@ def test_closing_a_rasterizer_leaves_other_renderers_working():
     sph = trimesh.creation.icosphere(subdivisions=2, radius=40.0)
     P = np.asarray(sph.vertices, np.float32)
     P[:, 2] -= 400.0
-    cam = syn.PinholeCamera(64, 64, 300.0, 300.0, 32.0, 32.0)
+    cam = Camera(64, 64, 300.0, 32.0, 32.0)
     colours = np.full_like(P, 0.5)
     with syn.Rasterizer(64, 64) as keep:
         a = syn.Rasterizer(64, 64)

@@ -10,8 +10,8 @@ Frames and conventions
   ``F @ ours`` with ``F = diag(1, -1, -1)``; the PnP result ``(R_cv, t_cv)`` is converted as
   ``R = F R_cv``, ``t = F t_cv`` (``F`` is its own inverse and a proper rotation, so ``R`` stays one).
 * ``TrackResult.rotation`` R and ``translation`` t map head to camera: ``X_cam = R @ X_head + t``.
-* Pinhole camera (:class:`Camera`): pixel ``u = cx + f * x / (-z)``, ``v = cy - f * y / (-z)`` (v = image row,
-  down), default ``f = max(W, H)`` and the principal point at the image centre.
+* Pinhole camera and head-pose angles: :mod:`facelight_torch.camera` (the one camera model; pixel origin at the
+  image's top-left corner; ``R = Rz(roll) Ry(yaw) Rx(pitch)``).
 
 Template: ``facelight_torch/data/facemesh_template.npz`` holds ``points`` (468, 3) float32 (mm, head frame):
 the 468 FaceMesh landmarks projected onto the SFM mean face. It is made by :func:`build_template`
@@ -34,6 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
+from facelight_torch.camera import Camera, euler_angles, rotation_from_euler
 from facelight_torch.errors import InputError, ModelFileError
 from facelight_torch.face.landmarks import FACE_OVAL, NUM_LANDMARKS, FaceLandmarker, to_bgr
 from facelight_torch.paths import DATA_DIR
@@ -62,50 +63,6 @@ CV_FLIP = np.diag([1.0, -1.0, -1.0])  # ours <-> OpenCV camera axes
 PNP_LANDMARKS = np.setdiff1d(np.arange(NUM_LANDMARKS), FACE_OVAL)
 
 
-@dataclass(frozen=True)
-class Camera:
-    """Pinhole camera in facelight's camera frame (see module doc).
-
-    Example:
-        >>> cam = Camera.for_frame(640, 480)         # f = 640, centre (320, 240)
-        >>> cam.project(np.array([[0., 0., -500.]]))  # -> [[320., 240.]]
-    """
-
-    width: int
-    height: int
-    focal: float
-    cx: float
-    cy: float
-
-    @staticmethod
-    def for_frame(width: int, height: int, focal: float | None = None) -> "Camera":
-        """Camera of a W x H frame, ``focal`` in pixels (default ``max(W, H)``), centred principal point."""
-        if width < 1 or height < 1:
-            raise InputError(f"frame size must be positive, got {width}x{height}")
-        f = float(max(width, height)) if focal is None else float(focal)
-        if not math.isfinite(f) or f <= 0:
-            raise InputError(f"focal length must be a positive number of pixels, got {focal!r}")
-        return Camera(int(width), int(height), f, width / 2.0, height / 2.0)
-
-    @property
-    def K(self) -> np.ndarray:
-        """(3, 3) OpenCV intrinsic matrix."""
-        return np.array([[self.focal, 0, self.cx], [0, self.focal, self.cy], [0, 0, 1.0]])
-
-    def project(self, points: np.ndarray) -> np.ndarray:
-        """Camera-frame points (N, 3) (z < 0 in front) -> pixels (N, 2)."""
-        p = np.asarray(points, np.float64)
-        zf = -p[:, 2]
-        return np.stack([self.cx + self.focal * p[:, 0] / zf, self.cy - self.focal * p[:, 1] / zf], axis=1)
-
-    def ray(self, pixels: np.ndarray) -> np.ndarray:
-        """Unit ray directions (N, 3) in the camera frame through pixels (N, 2)."""
-        px = np.asarray(pixels, np.float64)
-        d = np.stack([(px[:, 0] - self.cx) / self.focal, -(px[:, 1] - self.cy) / self.focal,
-                      -np.ones(len(px))], axis=1)
-        return d / np.linalg.norm(d, axis=1, keepdims=True)
-
-
 @dataclass
 class TrackResult:
     """One tracked frame.
@@ -131,28 +88,6 @@ def pose_matrix(rotation: np.ndarray, translation: np.ndarray) -> np.ndarray:
     m[:3, :3] = rotation
     m[:3, 3] = translation
     return m
-
-
-def euler_angles(rotation: np.ndarray) -> np.ndarray:
-    """(yaw, pitch, roll) in degrees of a head -> camera rotation, ``R = Ry(yaw) @ Rx(pitch) @ Rz(roll)``.
-
-    Yaw > 0 turns the face toward image right (about camera y); pitch > 0 turns it down, chin toward the chest
-    (about camera x); roll about the viewing axis.
-    """
-    R = np.asarray(rotation, np.float64)
-    pitch = math.asin(float(np.clip(-R[1, 2], -1.0, 1.0)))
-    yaw = math.atan2(R[0, 2], R[2, 2])
-    roll = math.atan2(R[1, 0], R[1, 1])
-    return np.degrees([yaw, pitch, roll])
-
-
-def rotation_from_euler(yaw: float, pitch: float, roll: float = 0.0) -> np.ndarray:
-    """Inverse of :func:`euler_angles` (degrees) -> (3, 3)."""
-    y, p, r = np.radians([yaw, pitch, roll])
-    Ry = np.array([[math.cos(y), 0, math.sin(y)], [0, 1, 0], [-math.sin(y), 0, math.cos(y)]])
-    Rx = np.array([[1, 0, 0], [0, math.cos(p), -math.sin(p)], [0, math.sin(p), math.cos(p)]])
-    Rz = np.array([[math.cos(r), -math.sin(r), 0], [math.sin(r), math.cos(r), 0], [0, 0, 1]])
-    return Ry @ Rx @ Rz
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -206,7 +141,7 @@ def render_mean_face(camera: Camera, rotation: np.ndarray, translation: np.ndarr
                                              roughnessFactor=0.9)
     scene = pyrender.Scene(bg_color=[0.25, 0.25, 0.25, 1.0], ambient_light=[0.3, 0.3, 0.3])
     scene.add(pyrender.Mesh.from_trimesh(mesh, material=mat, smooth=True), pose=pose_matrix(rotation, translation))
-    scene.add(pyrender.IntrinsicsCamera(camera.focal, camera.focal, camera.cx, camera.cy, znear=5.0, zfar=1e4))
+    scene.add(camera.pyrender_camera(znear=5.0, zfar=1e4))
     ld = np.asarray(light_dir, np.float64)
     ld = ld / np.linalg.norm(ld)
     # a directional light shines along its node's -z: build a frame whose z axis is the light direction

@@ -48,6 +48,7 @@ import numpy as np
 import torch
 
 from facelight_torch.render.assets import Asset, head_proxy
+from facelight_torch.camera import Camera
 from facelight_torch.errors import InputError
 from facelight_torch.face.landmarks import to_bgr
 from facelight_torch.light.core import LUMA
@@ -154,7 +155,7 @@ class Compositor:
 
     Args:
         width, height: frame size in pixels.
-        focal: focal length in pixels (default ``max(W, H)``, as :class:`tracking.Camera`).
+        focal: focal length in pixels (default ``max(W, H)``, as :class:`facelight_torch.camera.Camera`).
         degree: SH degree of the transfer (the light may have more coefficients; extra ones are ignored).
         rays: PRT rays per vertex (cached on disk, computed on the first use of an asset).
         gamma: encode the shading with ``1 / gamma`` (None: the frame is taken as linear).
@@ -190,8 +191,7 @@ class Compositor:
         self._pr = pyrender
         self._renderer = pyrender.OffscreenRenderer(self.vw, self.vh)
         self.scene = pyrender.Scene(bg_color=[0.0, 0.0, 0.0, 0.0], ambient_light=[0.0, 0.0, 0.0])
-        self._cam = pyrender.IntrinsicsCamera(self.focal, self.focal, self.width / 2.0, self.height / 2.0,
-                                              znear=10.0, zfar=1e4)
+        self._cam = Camera.for_frame(self.width, self.height, self.focal).pyrender_camera(znear=10.0, zfar=1e4)
         self.scene.add(self._cam, pose=np.eye(4))
         ov, of = occluder if occluder is not None else _default_occluder()
         ov = np.asarray(ov, np.float32)

@@ -122,7 +122,7 @@ def cast_landmarks(renderer, verts_cam: np.ndarray, uv: np.ndarray) -> tuple[np.
 
     faces = renderer.fm.triangles
     mesh = trimesh.Trimesh(verts_cam, faces, process=False)
-    d = renderer.camera.rays(uv)
+    d = renderer.camera.ray(uv)
     o = np.zeros_like(d)
     loc, idx_ray, idx_tri = RayMeshIntersector(mesh).intersects_location(o, d, multiple_hits=False)
     hit = np.zeros(len(uv), bool)

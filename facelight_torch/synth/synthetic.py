@@ -89,6 +89,7 @@ import numpy as np
 from facelight_torch.atomic import atomic_path, ensure_writable_dir, write_json
 from facelight_torch.config import ConfigError, from_dict, load_config, to_dict
 from facelight_torch.errors import FacelightError, InputError
+from facelight_torch.camera import Camera, rotation_from_euler
 from facelight_torch.synth.skin import IBUG_TO_SFM, LUMA, SkinConfig, face_regions, luminance, sample_albedo
 
 __all__ = [
@@ -105,7 +106,6 @@ __all__ = [
     "clamped_cosine_np",
     "shade_vertices",
     "Rasterizer",
-    "PinholeCamera",
     "MeshTopology",
     "FaceRenderer",
     "render_dataset",
@@ -413,44 +413,8 @@ class MeshTopology:
 
 
 def rotation_matrix(yaw_deg: float, pitch_deg: float, roll_deg: float) -> np.ndarray:
-    """Head -> camera rotation ``Rz(roll) @ Ry(yaw) @ Rx(pitch)`` (3, 3); yaw about the camera's y (up) axis."""
-    y, p, r = np.deg2rad([yaw_deg, pitch_deg, roll_deg])
-    Ry = np.array([[math.cos(y), 0, math.sin(y)], [0, 1, 0], [-math.sin(y), 0, math.cos(y)]])
-    Rx = np.array([[1, 0, 0], [0, math.cos(p), -math.sin(p)], [0, math.sin(p), math.cos(p)]])
-    Rz = np.array([[math.cos(r), -math.sin(r), 0], [math.sin(r), math.cos(r), 0], [0, 0, 1]])
-    return Rz @ Ry @ Rx
-
-
-@dataclass
-class PinholeCamera:
-    """A pinhole camera at the origin looking down -z (OpenGL), pixel coordinates with y down.
-
-    ``u = cx + fx * X / -Z``, ``v = cy - fy * Y / -Z``; (0, 0) is the top-left image corner.
-    """
-
-    width: int
-    height: int
-    fx: float
-    fy: float
-    cx: float
-    cy: float
-
-    @staticmethod
-    def centred(width: int, height: int, focal: float) -> "PinholeCamera":
-        """Principal point at the image centre."""
-        return PinholeCamera(width, height, focal, focal, width / 2.0, height / 2.0)
-
-    def project(self, points: np.ndarray) -> np.ndarray:
-        """(..., 3) camera-frame points -> (..., 2) pixel coordinates."""
-        p = np.asarray(points, np.float64)
-        z = -p[..., 2]
-        return np.stack([self.cx + self.fx * p[..., 0] / z, self.cy - self.fy * p[..., 1] / z], axis=-1)
-
-    def rays(self, uv: np.ndarray) -> np.ndarray:
-        """Unit ray directions (..., 3) through pixel coordinates (..., 2)."""
-        uv = np.asarray(uv, np.float64)
-        d = np.stack([(uv[..., 0] - self.cx) / self.fx, -(uv[..., 1] - self.cy) / self.fy, -np.ones(uv.shape[:-1])], -1)
-        return d / np.linalg.norm(d, axis=-1, keepdims=True)
+    """Head -> camera rotation (3, 3): :func:`facelight_torch.camera.rotation_from_euler` (the one convention)."""
+    return rotation_from_euler(yaw_deg, pitch_deg, roll_deg)
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -633,17 +597,17 @@ class Rasterizer:
     def __exit__(self, *exc) -> None:
         self.close()
 
-    def _set_camera(self, cam: PinholeCamera, znear: float, zfar: float) -> None:
-        key = (cam.fx, cam.fy, cam.cx, cam.cy, znear, zfar)
+    def _set_camera(self, cam: Camera, znear: float, zfar: float) -> None:
+        key = (cam.focal, cam.cx, cam.cy, znear, zfar)
         if key == self._cam_key:
             return
         if self._cam_node is not None:
             self._scene.remove_node(self._cam_node)
-        c = self._pr.IntrinsicsCamera(cam.fx, cam.fy, cam.cx, cam.cy, znear=znear, zfar=zfar)
+        c = cam.pyrender_camera(znear, zfar)
         self._cam_node = self._scene.add(c, pose=np.eye(4))
         self._cam_key = key
 
-    def render(self, cam: PinholeCamera, vertices: np.ndarray, faces: np.ndarray,
+    def render(self, cam: Camera, vertices: np.ndarray, faces: np.ndarray,
                colours: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Rasterise camera-frame ``vertices`` (V, 3) with ``faces`` (F, 3) and colours (V, 3) in [0, 1].
 
@@ -753,7 +717,7 @@ class FaceRenderer:
         self.mean_sub = self.topo.subdivide_vertices(self.fm.mean)
         self.regions = face_regions(self.mean_sub)
         c = cfg.camera
-        self.camera = PinholeCamera.centred(c.width, c.height, c.focal_px)
+        self.camera = Camera.for_frame(c.width, c.height, c.focal_px)
         self.raster = Rasterizer(c.width, c.height)
         self.landmarker = None
         if cfg.detect_landmarks:
@@ -870,8 +834,8 @@ class FaceRenderer:
         if c.distance_mm is not None:
             dist = c.distance_mm
         else:
-            dist = self.camera.fx * float(np.linalg.norm(eyes[1] - eyes[0])) / (c.interocular_px * scene.scale)
-        ray = self.camera.rays(scene.eye_px)
+            dist = self.camera.focal * float(np.linalg.norm(eyes[1] - eyes[0])) / (c.interocular_px * scene.scale)
+        ray = self.camera.ray(scene.eye_px)
         anchor = ray * (dist / -ray[2])
         return (base - centre) @ R.T + anchor, R
 

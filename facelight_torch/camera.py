@@ -1,0 +1,105 @@
+"""The one camera model and the one rotation convention (CONVENTIONS.md, "Camera and head pose").
+
+* Camera frame: x = image right, y = up, z = toward the viewer (OpenGL / pyrender); points in front have z < 0.
+* Pixel coordinates (x right, y down) have their origin at the **top-left corner** of the image: pixel (i, j)
+  (column i, row j) covers ``[i, i + 1) x [j, j + 1)`` and its centre is ``(i + 0.5, j + 0.5)``. This is what
+  MediaPipe (``x * W``), OpenGL / pyrender (window coordinates) and a principal point at ``(W / 2, H / 2)``
+  use; the samplers read pixel (i, j) at its centre.
+* Pinhole (:class:`Camera`): ``u = cx + f x / (-z)``, ``v = cy - f y / (-z)``; default ``f = max(W, H)``,
+  ``(cx, cy) = (W / 2, H / 2)``.
+* Head pose: ``X_cam = R X_head + t`` with ``R = Rz(roll) @ Ry(yaw) @ Rx(pitch)`` (:func:`rotation_from_euler`,
+  :func:`euler_angles`): pitch about x first, then yaw about y (up), then roll about z (the viewing axis), all
+  in the camera frame, degrees. Yaw > 0 turns the face toward image right, pitch > 0 turns it down.
+
+Example:
+    >>> cam = Camera.for_frame(640, 480)                  # f = 640, principal point (320, 240)
+    >>> cam.project(np.array([[0.0, 0.0, -500.0]]))       # on the optical axis: the image centre
+    array([[320., 240.]])
+    >>> np.round(euler_angles(rotation_from_euler(20, -5, 3)), 6)
+    array([20., -5.,  3.])
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from facelight_torch.errors import InputError
+
+__all__ = ["Camera", "rotation_from_euler", "euler_angles"]
+
+
+@dataclass(frozen=True)
+class Camera:
+    """Pinhole camera in facelight's camera frame, square pixels (see the module docstring).
+
+    Attributes:
+        width, height: image size in pixels; focal: focal length in pixels; cx, cy: principal point (pixel
+        coordinates, origin at the image's top-left corner).
+    """
+
+    width: int
+    height: int
+    focal: float
+    cx: float
+    cy: float
+
+    @staticmethod
+    def for_frame(width: int, height: int, focal: float | None = None) -> "Camera":
+        """Camera of a W x H frame, ``focal`` in pixels (default ``max(W, H)``), principal point at the centre."""
+        if width < 1 or height < 1:
+            raise InputError(f"frame size must be positive, got {width}x{height}")
+        f = float(max(width, height)) if focal is None else float(focal)
+        if not math.isfinite(f) or f <= 0:
+            raise InputError(f"focal length must be a positive number of pixels, got {focal!r}")
+        return Camera(int(width), int(height), f, width / 2.0, height / 2.0)
+
+    @property
+    def K(self) -> np.ndarray:
+        """(3, 3) OpenCV intrinsic matrix (for OpenCV's y-down, z-forward camera, see ``tracking.CV_FLIP``)."""
+        return np.array([[self.focal, 0, self.cx], [0, self.focal, self.cy], [0, 0, 1.0]])
+
+    def project(self, points: np.ndarray) -> np.ndarray:
+        """Camera-frame points (..., 3) (z < 0 in front) -> pixel coordinates (..., 2)."""
+        p = np.asarray(points, np.float64)
+        zf = -p[..., 2]
+        return np.stack([self.cx + self.focal * p[..., 0] / zf, self.cy - self.focal * p[..., 1] / zf], axis=-1)
+
+    def ray(self, pixels: np.ndarray) -> np.ndarray:
+        """Unit ray directions (..., 3) in the camera frame through pixel coordinates (..., 2)."""
+        px = np.asarray(pixels, np.float64)
+        d = np.stack([(px[..., 0] - self.cx) / self.focal, -(px[..., 1] - self.cy) / self.focal,
+                      -np.ones(px.shape[:-1])], axis=-1)
+        return d / np.linalg.norm(d, axis=-1, keepdims=True)
+
+    def pyrender_camera(self, znear: float, zfar: float):
+        """The same camera as a ``pyrender.IntrinsicsCamera`` (OpenGL window coordinates share the pixel origin)."""
+        import pyrender
+
+        return pyrender.IntrinsicsCamera(self.focal, self.focal, self.cx, self.cy, znear=znear, zfar=zfar)
+
+
+def rotation_from_euler(yaw: float, pitch: float, roll: float = 0.0) -> np.ndarray:
+    """Head -> camera rotation (3, 3) ``Rz(roll) @ Ry(yaw) @ Rx(pitch)`` from angles in degrees.
+
+    Example:
+        >>> np.round(rotation_from_euler(90, 0) @ [0.0, 0.0, 1.0], 6)     # the face's +z turns to image right
+        array([1., 0., 0.])
+    """
+    y, p, r = (math.radians(float(a)) for a in (yaw, pitch, roll))
+    Ry = np.array([[math.cos(y), 0, math.sin(y)], [0, 1, 0], [-math.sin(y), 0, math.cos(y)]])
+    Rx = np.array([[1, 0, 0], [0, math.cos(p), -math.sin(p)], [0, math.sin(p), math.cos(p)]])
+    Rz = np.array([[math.cos(r), -math.sin(r), 0], [math.sin(r), math.cos(r), 0], [0, 0, 1]])
+    return Rz @ Ry @ Rx
+
+
+def euler_angles(rotation: np.ndarray) -> np.ndarray:
+    """(yaw, pitch, roll) in degrees, shape (3,), of a head -> camera rotation (3, 3); inverse of
+    :func:`rotation_from_euler` for |yaw| < 90."""
+    R = np.asarray(rotation, np.float64)
+    # R = Rz Ry Rx: R[2] = (-sin y, cos y sin p, cos y cos p); R[1, 0] / R[0, 0] = tan r
+    yaw = math.asin(float(np.clip(-R[2, 0], -1.0, 1.0)))
+    pitch = math.atan2(R[2, 1], R[2, 2])
+    roll = math.atan2(R[1, 0], R[0, 0])
+    return np.degrees([yaw, pitch, roll])
