@@ -27,7 +27,10 @@ import numpy as np
 
 from facelight_torch.errors import InputError
 
-__all__ = ["Camera", "rotation_from_euler", "euler_angles"]
+__all__ = ["Camera", "rotation_from_euler", "euler_angles", "PIXEL_CENTRE"]
+
+#: pixel (i, j)'s centre is at pixel coordinates (i + PIXEL_CENTRE, j + PIXEL_CENTRE) (origin: the image's corner)
+PIXEL_CENTRE = 0.5
 
 
 @dataclass(frozen=True)

@@ -6,11 +6,62 @@ from facelight_torch.face.sampling import sample_bilinear
 from facelight_torch.yale import detect_landmarks, load_yale, subject_landmarks
 
 
-def test_pixel_centres_are_integer_coordinates():
-    img = np.arange(12, dtype=np.float32).reshape(3, 4)  # value = 4 y + x
-    v = sample_bilinear(img, np.array([[0.0, 0.0], [3.0, 2.0], [1.5, 0.5]]))
-    np.testing.assert_allclose(v, [0.0, 11.0, 3.5])
-    assert np.isnan(sample_bilinear(img, np.array([[3.01, 0.0]]))[0])
+def test_pixel_origin_is_the_top_left_corner_in_every_sampler():
+    """Pixel (i, j) is read exactly at (i + 0.5, j + 0.5) by the numpy, compiled, torch and exported samplers."""
+    import torch
+
+    from facelight_torch.face.sampling import sample_bilinear_torch, sample_image
+    from facelight_torch.light.torch_estimator import TorchLightEstimator
+
+    img = np.arange(12, dtype=np.float32).reshape(3, 4)  # value = 4 row + column
+    pts = np.array([[0.5, 0.5], [3.5, 2.5], [2.0, 1.0], [1.5, 0.5]])
+    want = [0.0, 11.0, (1 + 2 + 5 + 6) / 4, 1.0]  # centres of (0, 0) and (3, 2); the corner of four; (1, 0)
+    np.testing.assert_allclose(sample_bilinear(img, pts), want)
+    assert np.isnan(sample_bilinear(img, np.array([[0.49, 1.0], [3.51, 1.0]]))).all()  # beyond the outer centres
+    v, ok = sample_bilinear_torch(torch.from_numpy(img)[None], torch.from_numpy(pts))
+    np.testing.assert_allclose(v[:, 0].numpy(), want, rtol=1e-6)
+    assert bool(ok.all())
+    u8 = np.zeros((5, 6), np.uint8)
+    u8[3, 4] = 255  # one bright pixel: column 4, row 3
+    on = np.array([[4.5, 3.5], [4.0, 3.0]])
+    np.testing.assert_allclose(sample_image(u8, on, 0.0), [1.0, 0.25], atol=1e-6)
+    est = TorchLightEstimator(np.ones((2, 4)))
+    est.footprint = 0.0
+    vals, ok = est.sample(torch.from_numpy(np.repeat(u8[:, :, None], 3, 2)), torch.from_numpy(on).float())
+    np.testing.assert_allclose(vals[:, 0].numpy(), [1.0, 0.25], atol=1e-6)
+
+
+def test_a_projected_point_lands_on_its_pixel_in_a_plain_pyrender(tmp_path):
+    """Camera.project and a default-material pyrender agree on the pixel origin: a point projected to the centre of
+    pixel (column 20, row 10) is drawn centred on that pixel (a plain pyrender render, not the project's rasterizer)."""
+    import os
+
+    os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+    import pyrender
+    import trimesh
+
+    from facelight_torch.camera import Camera
+    from facelight_torch.render.compositor import release_offscreen
+
+    cam = Camera.for_frame(64, 48, focal=100.0)
+    z = -200.0
+    target = np.array([20.5, 10.5])
+    P = cam.ray(target) * (z / cam.ray(target)[2])  # the 3D point on that pixel's ray at depth 200
+    np.testing.assert_allclose(cam.project(P), target)
+    half = 1.3 * (-z) / cam.focal  # a square 2.6 px wide around the point: covers 3 x 3 pixel centres
+    quad = trimesh.Trimesh(P + np.array([[-half, -half, 0], [half, -half, 0], [half, half, 0], [-half, half, 0]]),
+                           [[0, 1, 2], [0, 2, 3]], process=False)
+    scene = pyrender.Scene(bg_color=[0, 0, 0, 1], ambient_light=[1.0, 1.0, 1.0])
+    scene.add(pyrender.Mesh.from_trimesh(quad, smooth=False))
+    scene.add(cam.pyrender_camera(znear=1.0, zfar=1e4))
+    r = pyrender.OffscreenRenderer(cam.width, cam.height)
+    try:
+        colour, _ = r.render(scene, flags=pyrender.RenderFlags.FLAT)
+    finally:
+        release_offscreen(r)
+    rows, cols = np.nonzero(colour[..., 0] > 0)
+    # with a half-pixel error the square would cover 2 x 2 or 2 x 3 centres around a pixel corner instead
+    assert len(rows) == 9 and rows.mean() == 10 and cols.mean() == 20
 
 
 def test_yale_light_on_subjects_right_is_image_left_and_minus_x(yale_dir):

@@ -1,19 +1,23 @@
 """Reading pixel intensities at sample positions: bilinear sampling with a small footprint.
 
 Image values are floats in [0, 1] (uint8 / 255), linearised by the model's camera gamma where it has one.
-Points are pixel coordinates (x right, y down) with pixel centres at integer coordinates. Points outside the
-image, or non-finite, give NaN, which the estimator treats as missing.
+Points are pixel coordinates (x right, y down) with the origin at the image's top-left corner, so pixel (i, j)
+is read exactly at (i + 0.5, j + 0.5) (:data:`facelight_torch.camera.PIXEL_CENTRE`). Points outside the span of
+pixel centres, or non-finite, give NaN, which the estimator treats as missing.
 
 Example:
     >>> img = np.zeros((192, 168), np.float32)
-    >>> sample_bilinear(img, np.array([[10.0, 20.5]]))
-    array([0.], dtype=float32)
+    >>> img[20, 10] = 1.0
+    >>> sample_bilinear(img, np.array([[10.5, 20.5], [10.0, 20.5]]))    # pixel (10, 20) at its centre; halfway
+    array([1. , 0.5], dtype=float32)
 """
 from __future__ import annotations
 
 import numpy as np
 import torch
 from torch import Tensor
+
+from facelight_torch.camera import PIXEL_CENTRE
 
 __all__ = ["sample_bilinear", "sample_footprint", "sample_image", "sample_bilinear_torch", "FOOTPRINT", "point_spread",
            "footprint_radius"]
@@ -30,7 +34,8 @@ def sample_bilinear(image: np.ndarray, points: np.ndarray) -> np.ndarray:
         points: (J, 2) pixel x, y.
 
     Returns:
-        (J,) or (J, C) float32; NaN where a point is non-finite or outside [0, W-1] x [0, H-1].
+        (J,) or (J, C) float32; NaN where a point is non-finite or outside [0.5, W - 0.5] x [0.5, H - 0.5]
+        (the pixel centres).
     """
     img = np.asarray(image)
     if img.ndim not in (2, 3):
@@ -39,7 +44,7 @@ def sample_bilinear(image: np.ndarray, points: np.ndarray) -> np.ndarray:
     if pts.ndim != 2 or pts.shape[1] != 2:
         raise ValueError(f"points must be (J, 2), got {pts.shape}")
     H, W = img.shape[:2]
-    x, y = pts[:, 0], pts[:, 1]
+    x, y = pts[:, 0] - PIXEL_CENTRE, pts[:, 1] - PIXEL_CENTRE  # pixel-index coordinates: centres at integers
     ok = np.isfinite(x) & np.isfinite(y) & (x >= 0) & (y >= 0) & (x <= W - 1) & (y <= H - 1)
     xs = np.where(ok, x, 0.0)
     ys = np.where(ok, y, 0.0)
@@ -157,7 +162,7 @@ def sample_bilinear_torch(image: Tensor, points: Tensor) -> tuple[Tensor, Tensor
     if points.ndim != 2 or points.shape[-1] != 2:
         raise ValueError(f"points must be (J, 2), got {tuple(points.shape)}")
     C, H, W = image.shape
-    x, y = points[:, 0], points[:, 1]
+    x, y = points[:, 0] - PIXEL_CENTRE, points[:, 1] - PIXEL_CENTRE  # pixel-index coordinates
     valid = torch.isfinite(x) & torch.isfinite(y) & (x >= 0) & (y >= 0) & (x <= W - 1) & (y <= H - 1)
     xs = torch.where(valid, x, torch.zeros_like(x))
     ys = torch.where(valid, y, torch.zeros_like(y))

@@ -16,6 +16,7 @@ import math
 import numpy as np
 from numba import njit
 
+from facelight_torch.camera import PIXEL_CENTRE
 from facelight_torch.light.core import C1, STATUS_NUMERICAL, STATUS_OK, STATUS_TOO_DARK, STATUS_TOO_FEW
 
 __all__ = ["sample_u8", "sample_landmarks", "grid_single", "search_single", "fine_single", "estimate_single",
@@ -38,7 +39,8 @@ def sample_u8(img, lut, xs, ys, radius, out):
     Args:
         img: (H, W, C) uint8 (C = 1 or 3).
         lut: (256,) float32 linearisation table.
-        xs, ys: (J,) float64 pixel coordinates (x right, y down, pixel centres at integers).
+        xs, ys: (J,) float64 pixel coordinates (x right, y down, origin at the image's corner: pixel (i, j)'s
+            centre at (i + 0.5, j + 0.5)).
         radius: footprint radius, pixels.
         out: (J, C) float32, written; a row is NaN when any tap is outside the image or non-finite.
 
@@ -51,8 +53,8 @@ def sample_u8(img, lut, xs, ys, radius, out):
     for j in range(J):
         ok = True
         for t in range(5):
-            x = xs[j] + radius * _FX[t]
-            y = ys[j] + radius * _FY[t]
+            x = xs[j] + radius * _FX[t] - PIXEL_CENTRE
+            y = ys[j] + radius * _FY[t] - PIXEL_CENTRE
             if not (x >= 0.0 and y >= 0.0 and x <= W - 1 and y <= H - 1):  # also False for NaN
                 ok = False
                 break
@@ -64,8 +66,8 @@ def sample_u8(img, lut, xs, ys, radius, out):
         for c in range(C):
             out[j, c] = 0.0
         for t in range(5):
-            x = xs[j] + radius * _FX[t]
-            y = ys[j] + radius * _FY[t]
+            x = xs[j] + radius * _FX[t] - PIXEL_CENTRE
+            y = ys[j] + radius * _FY[t] - PIXEL_CENTRE
             x0 = min(int(x), W - 2) if W > 1 else 0
             y0 = min(int(y), H - 2) if H > 1 else 0
             fx = x - x0

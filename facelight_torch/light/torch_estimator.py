@@ -39,6 +39,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from facelight_torch.camera import PIXEL_CENTRE
 from facelight_torch.light.core import C1, LUMA, STATUS, STATUS_NUMERICAL, STATUS_OK, STATUS_TOO_DARK, STATUS_TOO_FEW
 from facelight_torch.light.estimator import EstimatorSettings, LightEstimator
 from facelight_torch.light.rtf import RTFLayer
@@ -278,8 +279,8 @@ class TorchLightEstimator(nn.Module):
         p = torch.where(fin, points, torch.full_like(points, -1e6))  # non-finite -> far outside
         r = self.radius(points)[0]  # (1,)
         # x and y as separate (5, J) rows: broadcasts over a trailing axis of length 2 are slow in onnxruntime
-        tx = p[:, 0][None, :] + r * self.taps[:, 0, 0:1]  # (5, J)
-        ty = p[:, 1][None, :] + r * self.taps[:, 0, 1:2]
+        tx = p[:, 0][None, :] + (r * self.taps[:, 0, 0:1] - PIXEL_CENTRE)  # (5, J), pixel-index coordinates
+        ty = p[:, 1][None, :] + (r * self.taps[:, 0, 1:2] - PIXEL_CENTRE)
         Wf = torch.as_tensor(image.shape[1]).to(torch.float32)
         Hf = torch.as_tensor(image.shape[0]).to(torch.float32)
         inside = (tx >= 0) & (ty >= 0) & (tx <= Wf - 1) & (ty <= Hf - 1)
