@@ -1,6 +1,6 @@
 # End-to-end refinement of the RTF layer after the closed-form Yale B fit (train/refine.py).
 # Run: facelight train --config configs/refine.yaml --out runs/refine
-# Experiment (subject-disjoint before/after): python -m train.refine --evaluate
+# Experiment (subject-disjoint before/after): python -m train.refine_study --evaluate
 name: yale-refined
 data:
   source: yale

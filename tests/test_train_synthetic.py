@@ -13,7 +13,7 @@ import yaml
 
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
-from train.cli import debias_landmarks  # noqa: E402
+from train.pipeline import debias_landmarks  # noqa: E402
 from train.fit import Observations, _sample_all, normalised  # noqa: E402
 
 

@@ -82,7 +82,7 @@ class Runner:
 
     def train(self, cfg: TrainConfig, name: str) -> tuple[Path, dict]:
         """``facelight train`` into ``runs/NAME`` (reused when its metadata exists, unless ``--fresh``)."""
-        from .cli import train
+        from .pipeline import train
 
         folder = self.runs / name
         meta = folder / "metadata.json"
@@ -122,7 +122,7 @@ def refit_at(positions, cfg: TrainConfig, degree: int) -> np.ndarray:
     """
     from facelight_torch.light.rtf import fit_rtf
 
-    from .cli import load_training_data
+    from .pipeline import load_training_data
     from .fit import normalised
 
     _, observations, _, _ = load_training_data(cfg, progress=False)

@@ -1,0 +1,240 @@
+"""The training pipeline: training data (Yale B photographs or synthetic renders), one fold's fit (closed form, then
+refinement when the config asks), subject-disjoint cross-validation and the whole ``train`` run.
+
+The command line (:mod:`train.cli`) and the refinement experiment (:mod:`train.refine_study`) call it.
+
+Example:
+    >>> from train.config import TrainConfig
+    >>> callable(train) and callable(fit_fold)
+    True
+"""
+from __future__ import annotations
+
+import json
+import sys
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+
+from facelight_torch import __version__
+from facelight_torch.atomic import ensure_writable_dir, write_json
+from facelight_torch.config import load_config, shared_dir, to_dict
+from facelight_torch.errors import FacelightError
+
+from .config import TrainConfig
+from .fit import FitOptions, Observations, _sample_all, dense_positions, evaluate_observations, fit_model
+
+__all__ = ["train", "load_training_data", "fit_fold", "cross_validate", "debias_landmarks", "ensure_rendered"]
+
+
+def load_training_data(cfg: TrainConfig, progress: bool = True):
+    """(landmarks (N, 468, >=2), a function positions -> Observations, persons (N,), description dict)."""
+    if cfg.data.source == "yale":
+        return _yale_data(cfg, progress)
+    return _synthetic_data(cfg, progress)
+
+
+def _yale_data(cfg: TrainConfig, progress: bool):
+    """Cropped Yale B: per-subject median landmarks, unit directional lights, the frontal-image albedo rule."""
+    import torch
+
+    from facelight_torch.light.sh import sh_basis
+    from facelight_torch.yale import detect_landmarks, load_yale, subject_landmarks
+
+    root = cfg.data.yale_dir or shared_dir() / "data" / "CroppedYale"
+    ds = load_yale(root, cfg.data.subjects)
+    for _, reason in ds.skipped:
+        print(f"warning: skipped {reason}", file=sys.stderr)
+    lm = detect_landmarks(ds, progress=progress)
+    if cfg.data.landmarks == "subject":
+        lm = subject_landmarks(ds, lm)
+    images = [im.image for im in ds.images]
+    dirs = np.stack([im.direction for im in ds.images])
+    lights = sh_basis(torch.from_numpy(dirs), 4).numpy()
+    person = np.array([im.subject for im in ds.images])
+    frontal = np.array([im.azimuth == 0 and im.elevation == 0 for im in ds.images])
+    names = [im.path.name for im in ds.images]
+    desc = {"source": "yale", "root": str(root), "subjects": ds.subjects(), "images": len(images),
+            "skipped": len(ds.skipped)}
+    gamma = cfg.fit.runtime_gamma
+
+    def observations(positions) -> Observations:
+        I = _sample_all(images, lm, positions, cfg.positions.footprint, gamma)
+        return Observations(I, lights, person, frontal, dirs, names)
+
+    return lm, observations, person, desc
+
+
+def debias_landmarks(projected: np.ndarray, detected: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Projected landmarks plus FaceMesh's mean offset from them, measured in each face's eye frame.
+
+    The offset ``detected - projected`` of every landmark is expressed in the eye frame of the projected
+    landmarks (origin between the eyes, unit = eye distance) and averaged over the faces where FaceMesh found
+    one (a robust median); adding it back gives landmarks with FaceMesh's systematic placement (what real images
+    are registered by) but without its per-image noise under harsh light.
+
+    Args:
+        projected: (N, 468, 2) exact landmarks projected from the mesh.
+        detected: (N, 468, 2) FaceMesh detections, NaN rows where none.
+
+    Returns:
+        (N, 468, 2) debiased landmarks and the mean offset (468, 2) in eye-frame units.
+    """
+    from facelight_torch.face.positions import _eye_frame
+
+    P = np.asarray(projected, np.float64)[..., :2]
+    D = np.asarray(detected, np.float64)[..., :2]
+    if P.shape != D.shape or P.ndim != 3:
+        raise ValueError(f"projected {P.shape} and detected {D.shape} landmarks must both be (N, 468, 2)")
+    _, ex, ey = _eye_frame(P)
+    n2 = (ex ** 2).sum(-1)[:, None]
+    d = D - P
+    u = (d * ex[:, None]).sum(-1) / n2
+    v = (d * ey[:, None]).sum(-1) / n2
+    good = np.isfinite(u).all(1) & np.isfinite(v).all(1) & np.isfinite(P).all((1, 2))
+    if good.sum() < 10:
+        raise FacelightError(f"debiased landmarks need FaceMesh detections on >= 10 renders, found {int(good.sum())}")
+    off = np.stack([np.median(u[good], 0), np.median(v[good], 0)], -1)  # (468, 2)
+    out = P + off[None, :, 0:1] * ex[:, None] + off[None, :, 1:2] * ey[:, None]
+    return out.astype(np.float32), off
+
+
+def ensure_rendered(cfg: TrainConfig, progress: bool = True) -> Path:
+    """The synthetic data folder, rendered first from ``data.render_config`` when it is missing or unfinished."""
+    folder = Path(cfg.data.synthetic_dir)  # type: ignore[arg-type]
+    manifest = folder / "manifest.json"
+    complete = False
+    if manifest.is_file():
+        try:
+            complete = bool(json.loads(manifest.read_text()).get("complete"))
+        except (OSError, ValueError):
+            complete = False
+    if complete or cfg.data.render_config is None:
+        return folder
+    from facelight_torch.synth.synthetic import SyntheticConfig, render_dataset
+
+    rcfg = load_config(SyntheticConfig, cfg.data.render_config)
+    print(f"rendering {rcfg.num_images} faces from {cfg.data.render_config} into {folder} "
+          f"({cfg.data.render_workers} workers)", file=sys.stderr)
+    render_dataset(rcfg, folder, workers=cfg.data.render_workers, progress=progress)
+    return folder
+
+
+def _synthetic_data(cfg: TrainConfig, progress: bool):
+    """Renders: per-image gamma linearisation, the known identity albedo, the light's luminance SH.
+
+    The stored ``sh`` is in linear camera units (exposure already applied), so a render's linear intensities
+    divided by its identity's mean albedo are ``T . luminance(sh)``: the albedo is the whole per-image factor
+    (equivalently: scene-unit light ``sh / exposure`` and the factor ``albedo x exposure``). Samples at or above
+    ``data.saturation`` (clipped) are missing, as the estimator treats them at run time.
+    """
+    from facelight_torch.light.core import dominant_direction, luminance
+    from facelight_torch.synth.synthetic import load_dataset
+
+    folder = ensure_rendered(cfg, progress)
+    d = load_dataset(folder)
+    mode = cfg.data.synthetic_landmarks
+    if mode == "detected":
+        lm = d["landmarks"]
+    elif mode == "projected":
+        lm = d["landmarks_proj"]
+    else:
+        lm, _ = debias_landmarks(d["landmarks_proj"], d["landmarks"])
+    if not np.isfinite(lm[:, :, :2]).all((1, 2)).any():
+        raise FacelightError(f"{folder}: no render has {mode} landmarks (rendered without detection or without the "
+                             f"SFM-FaceMesh correspondence?)")
+    imgs = d["images"]
+    images = imgs[..., 1] if imgs.ndim == 4 and (imgs[..., 0] == imgs[..., 2]).all() else imgs  # grey renders
+    gamma = d["gamma"].astype(np.float64) if cfg.data.linearise else np.ones(len(d["gamma"]))
+    sh = d["sh"].astype(np.float64)  # (N, 3, 25) RGB, camera units
+    lights = luminance(sh)
+    dirs = dominant_direction(lights)
+    albedo = d["albedo"].astype(np.float64)
+    person = np.array([f"id{int(i)}" for i in d["identity"]])
+    frontal = np.zeros(len(person), bool)
+    names = [f"render_{int(i)}" for i in d["index"]]
+    n_lm = int(np.isfinite(lm[:, :, :2]).all((1, 2)).sum())
+    desc = {"source": "synthetic", "root": str(folder), "images": int(len(person)),
+            "identities": int(len(np.unique(person))), "landmarks": mode, "images_with_landmarks": n_lm,
+            "real_faces": 0, "normalisation": "known identity albedo (light in camera units: exposure included)",
+            "linearisation": "per-image gamma" if cfg.data.linearise else "none", "saturation": cfg.data.saturation}
+    sat = cfg.data.saturation
+
+    def observations(positions) -> Observations:
+        I = _sample_all(images, lm, positions, cfg.positions.footprint, gamma)
+        I[I >= sat] = np.nan
+        return Observations(I, lights, person, frontal, dirs, names, albedo)
+
+    return lm, observations, person, desc
+
+
+def fit_fold(cfg: TrainConfig, lm, observations, person, train_mask, meta) -> tuple:
+    pos = dense_positions(lm[train_mask], cfg.positions.spacing, cfg.positions.frame)
+    obs = observations(pos)
+    opts = FitOptions(num_points=cfg.positions.num_points, degree=cfg.fit.degree, ridge_fit=cfg.fit.ridge,
+                      black_level=cfg.fit.black_level, settings=cfg.estimator,
+                      weight_positions=cfg.fit.weight_positions)
+    labelled = train_mask
+    unlabelled = cfg.refine.enabled and bool(cfg.refine.unlabeled_subjects)
+    if unlabelled:  # those persons' light labels are withheld from the closed-form fit too
+        labelled = train_mask & ~np.isin(person, cfg.refine.unlabeled_subjects)
+    model = fit_model(obs.subset(labelled), pos, opts, meta=meta, footprint=cfg.positions.footprint,
+                      gamma=cfg.fit.runtime_gamma)
+    if cfg.refine.enabled:
+        # end-to-end refinement from the closed-form fit, on the training faces only (every CV fold too)
+        from .refine import refine_model
+
+        train_obs = obs.subset(train_mask).columns(np.array(model.meta["columns"]))
+        model = refine_model(model, cfg, train_obs, labeled=labelled[train_mask] if unlabelled else None,
+                             progress=False)
+    return model, obs
+
+
+def cross_validate(cfg: TrainConfig, lm, observations, person, progress: bool = True) -> dict:
+    """Subject-disjoint K-fold CV; returns per-fold and pooled angle statistics."""
+    from tqdm import tqdm
+
+    subjects = sorted(np.unique(person))
+    k = cfg.cv.folds
+    if len(subjects) < k:
+        raise FacelightError(f"cv.folds={k} but only {len(subjects)} subjects")
+    folds = [subjects[i::k] for i in range(k)]
+    angles, flagged, rows = [], [], []
+    for f in tqdm(folds, desc="cv folds", disable=not progress):
+        te = np.isin(person, f)
+        model, obs = fit_fold(cfg, lm, observations, person, ~te, {})
+        r = evaluate_observations(model, obs.subset(te), np.array(model.meta["columns"]))
+        a = r["angle"][~r["flagged"]]
+        angles.append(a)
+        flagged.append(r["flagged"])
+        rows.append({"test_subjects": list(map(str, f)), "n": int(len(a)), "mean_deg": float(a.mean()),
+                     "median_deg": float(np.median(a)), "flagged": int(r["flagged"].sum())})
+    a = np.concatenate(angles)
+    return {"folds": rows, "n_evaluated": int(len(a)), "n_flagged": int(np.concatenate(flagged).sum()),
+            "mean_deg": float(a.mean()), "median_deg": float(np.median(a)), "std_deg": float(a.std()),
+            "share_over_75": float((a > 75).mean())}
+
+
+def train(cfg: TrainConfig, out: Path, progress: bool = True) -> dict:
+    out = ensure_writable_dir(out)
+    t0 = time.time()
+    lm, observations, person, desc = load_training_data(cfg, progress)
+    meta = {"name": cfg.name, "data": desc, "solver": cfg.estimator.solver, "config": to_dict(cfg),
+            "trained": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+    model, _ = fit_fold(cfg, lm, observations, person, np.ones(len(person), bool), meta)
+    model.save(out / "model.npz")
+    info = {"facelight_version": __version__, "name": cfg.name, "data": desc, "num_points": model.num_points,
+            "sh_degree": model.degree, "solver": model.settings.solver, "settings": asdict(model.settings),
+            "config": to_dict(cfg), "seconds": round(time.time() - t0, 1)}
+    if cfg.cv.folds >= 2:
+        cv = cross_validate(cfg, lm, observations, person, progress)
+        write_json(out / "cv.json", cv)
+        info["cv"] = {k: v for k, v in cv.items() if k != "folds"}
+        print(f"cross-validation ({cfg.cv.folds} subject-disjoint folds): mean {cv['mean_deg']:.2f} deg, median "
+              f"{cv['median_deg']:.2f} deg, over 75 deg {100 * cv['share_over_75']:.2f} %, "
+              f"flagged {cv['n_flagged']}")
+    write_json(out / "metadata.json", info)
+    print(f"wrote {out / 'model.npz'} (J={model.num_points}, L={model.degree}, solver={model.settings.solver})")
+    return info
