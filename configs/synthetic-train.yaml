@@ -3,7 +3,7 @@
 # ablation of reports/sim2real.md transferred better to Yale B without it.
 # facelight render-faces --config configs/synthetic-train.yaml --out runs/synthetic-train-diffuse --workers 2
 # (facelight train --config configs/synthetic-only.yaml renders it itself when the folder is missing, ~5 min.)
-# Everything not listed is the default of facelight_torch.synth.synthetic.SyntheticConfig (configs/synthetic.yaml):
+# Everything not listed is the default of facelight_torch.synth.config.SyntheticConfig (configs/synthetic.yaml):
 # grey 192 x 168 Yale-like framing, gamma 1.8-2.4, noise, 30 % JPEG, Lambert + subsurface, cast shadows, ambient
 # occlusion, 40 % Yale B directions / 30 % uniform over the sphere / 30 % two or three lights, 90 % with a smooth
 # environment.

@@ -1,5 +1,5 @@
 # Synthetic training faces (facelight render-faces --config configs/synthetic.yaml --out DIR --workers 2).
-# Every key is optional; these are the defaults of facelight_torch.synth.synthetic.SyntheticConfig.
+# Every key is optional; these are the defaults of facelight_torch.synth.config.SyntheticConfig.
 seed: 0
 num_images: 20000          # 2500 identities x 8 images
 images_per_identity: 8

@@ -19,7 +19,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "run": ("facelight_torch.apps.video", "light virtual objects on a video, an image folder or a camera"),
     "evaluate": ("facelight_torch.apps.evaluate", "evaluate a model on a dataset (yale)"),
     "train": ("train.cli", "fit a model from a YAML config"),
-    "render-faces": ("facelight_torch.synth.synthetic", "render a synthetic face dataset with pyrender"),
+    "render-faces": ("facelight_torch.synth.render_faces", "render a synthetic face dataset with pyrender"),
     "export": ("export.cli", "export a model to ONNX and check it in onnxruntime"),
     "convert": ("facelight_torch.apps.convert", "convert lighting.jsonl to engine layouts"),
     "bench": ("facelight_torch.apps.bench", "speed-vs-error report"),

@@ -152,9 +152,11 @@ def test_resume_renders_only_missing_shards(tiny_dataset, sfm_dir, tmp_path, mon
     (out / ".shard_00001.npz.abc123.tmp.npz").write_bytes(b"partial")
     with pytest.raises(InputError, match="shard_00001.npz"):
         syn.load_dataset(out)
+    from facelight_torch.synth import worker
+
     calls = []
-    real = syn.render_shard
-    monkeypatch.setattr(syn, "render_shard", lambda r, s, *a, **k: calls.append(s) or real(r, s, *a, **k))
+    real = worker.render_shard
+    monkeypatch.setattr(worker, "render_shard", lambda r, s, *a, **k: calls.append(s) or real(r, s, *a, **k))
     syn.render_dataset(cfg, out, workers=1, model_dir=sfm_dir, progress=False)
     assert calls == [1]
     after = json.loads((out / "manifest.json").read_text())

@@ -111,7 +111,8 @@ def ensure_rendered(cfg: TrainConfig, progress: bool = True) -> Path:
             complete = False
     if complete or cfg.data.render_config is None:
         return folder
-    from facelight_torch.synth.synthetic import SyntheticConfig, render_dataset
+    from facelight_torch.synth.config import SyntheticConfig
+    from facelight_torch.synth.driver import render_dataset
 
     rcfg = load_config(SyntheticConfig, cfg.data.render_config)
     print(f"rendering {rcfg.num_images} faces from {cfg.data.render_config} into {folder} "
@@ -131,7 +132,7 @@ def _synthetic_data(cfg: TrainConfig, progress: bool):
     import torch
 
     from facelight_torch.light.sh import optimal_linear_direction
-    from facelight_torch.synth.synthetic import load_dataset
+    from facelight_torch.synth.shards import load_dataset
 
     folder = ensure_rendered(cfg, progress)
     d = load_dataset(folder)

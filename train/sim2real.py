@@ -285,7 +285,8 @@ def heldout_renders(model_path: Path, folder: Path, landmarks: str = "detected")
 
     from facelight_torch.light.model import FaceLightModel, image_to_float
     from facelight_torch.light.sh import azel_to_direction, optimal_linear_direction
-    from facelight_torch.synth.synthetic import YALE_AZEL, load_dataset
+    from facelight_torch.synth.scene import YALE_AZEL
+    from facelight_torch.synth.shards import load_dataset
 
     from .fit import angle_deg
 
@@ -322,7 +323,8 @@ def heldout_renders(model_path: Path, folder: Path, landmarks: str = "detected")
 
 
 def _render(rcfg_dict: dict, folder: Path, workers: int) -> Path:
-    from facelight_torch.synth.synthetic import SyntheticConfig, render_dataset
+    from facelight_torch.synth.config import SyntheticConfig
+    from facelight_torch.synth.driver import render_dataset
 
     rcfg = from_dict(SyntheticConfig, rcfg_dict)
     m = folder / "manifest.json"

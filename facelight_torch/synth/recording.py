@@ -1,4 +1,4 @@
-"""The bundled demo recording: a synthetic face rendered by :mod:`facelight_torch.synth.synthetic` under a moving light.
+"""The bundled demo recording: a synthetic face rendered by :mod:`facelight_torch.synth.renderer` under a moving light.
 
 One fixed SFM identity (colour skin model of :mod:`facelight_torch.synth.skin`, specular, subsurface blur, cast shadows,
 ambient occlusion) is rendered at 640 x 480, 30 fps, focal 640 px (the tracker's default ``f = max(W, H)``), the
@@ -109,7 +109,7 @@ def load_ground_truth(folder: str | os.PathLike | None = None) -> list[dict]:
 
 
 def _config(frames: int):
-    from facelight_torch.synth.synthetic import CameraConfig, FaceConfig, RenderConfig, SyntheticConfig
+    from facelight_torch.synth.config import CameraConfig, FaceConfig, RenderConfig, SyntheticConfig
 
     return SyntheticConfig(
         seed=SEED, num_images=frames, images_per_identity=frames, detect_landmarks=False,
@@ -147,7 +147,7 @@ def make_recording(out_dir: str | os.PathLike = DEMO_DIR, frames: int = FRAMES, 
 
     from facelight_torch.render.compositor import release_offscreen
     from facelight_torch.light.sh import azel_to_direction
-    from facelight_torch.synth.synthetic import FaceRenderer
+    from facelight_torch.synth.renderer import FaceRenderer
 
     if frames < 1:
         raise InputError(f"frames must be >= 1, got {frames}")

@@ -1,0 +1,151 @@
+"""Everything random about one synthetic image (a :class:`Scene`): expression, pose, framing, lights, environment,
+camera response and noise levels, drawn deterministically from the data set's seed and the image index.
+
+Determinism: image ``i`` draws from ``SeedSequence(seed, spawn_key=(1, i))`` and identity ``j`` from
+``(0, j)`` (:func:`scene_rng`), so an image depends only on the config and seed, not on the worker count or order.
+
+Light set-ups: one of the 64 Yale B directions, a random direction over the whole sphere (including behind the
+head) or two or three lights at once, plus a smooth environment given by degree-2 SH (a constant and broad lobes);
+optional coloured lights. Intensities are in scene units where a white Lambertian surface facing a light of
+intensity 1 is 1 / pi.
+
+Example:
+    >>> sc = sample_scene(SyntheticConfig(seed=1), 0, num_expressions=6)
+    >>> sc.light_dirs.shape[1], sc.env_sh.shape
+    (3, (3, 25))
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from facelight_torch.synth.config import SyntheticConfig
+from facelight_torch.synth.shading import NUM_SH, clamped_cosine_np, sh_basis_np
+from facelight_torch.synth.skin import LUMA
+
+__all__ = ["YALE_AZEL", "MAX_LIGHTS", "Scene", "scene_rng", "sample_scene", "lobe_sh"]
+
+MAX_LIGHTS = 3
+
+#: The 64 light directions of the Extended Yale B database (azimuth, elevation in degrees).
+YALE_AZEL: tuple[tuple[int, int], ...] = (
+    (0, 0), (0, 20), (0, 45), (0, 90), (0, -20), (0, -35), (5, 10), (5, -10), (10, 0), (10, -20), (15, 20),
+    (20, 10), (20, -10), (20, -40), (25, 0), (35, 15), (35, 40), (35, 65), (35, -20), (50, 0), (50, -40),
+    (60, 20), (60, -20), (70, 0), (70, 45), (70, -35), (85, 20), (85, -20), (95, 0), (110, 15), (110, 40),
+    (110, 65), (110, -20), (120, 0), (130, 20), (-5, 10), (-5, -10), (-10, 0), (-10, -20), (-15, 20),
+    (-20, 10), (-20, -10), (-20, -40), (-25, 0), (-35, 15), (-35, 40), (-35, 65), (-35, -20), (-50, 0),
+    (-50, -40), (-60, 20), (-60, -20), (-70, 0), (-70, 45), (-70, -35), (-85, 20), (-85, -20), (-95, 0),
+    (-110, 15), (-110, 40), (-110, 65), (-110, -20), (-120, 0), (-130, 20),
+)
+
+
+@dataclass
+class Scene:
+    """All random choices of one image (drawn by :meth:`FaceRenderer.sample_scene`, editable before rendering)."""
+
+    index: int
+    identity: int
+    expression: np.ndarray  # (6,)
+    pose: np.ndarray  # (3,) yaw, pitch, roll degrees
+    scale: float  # inter-ocular distance factor
+    eye_px: np.ndarray  # (2,) target pixel of the eye centre
+    light_dirs: np.ndarray  # (k, 3)
+    light_rgb: np.ndarray  # (k, 3) scene units
+    env_sh: np.ndarray  # (3, 25) scene units (bands 0-2 used)
+    exposure_target: float
+    exposure_jitter: float  # log gain
+    white_balance: np.ndarray  # (3,)
+    gamma: float
+    shot_noise: float
+    read_noise: float
+    jpeg_quality: int  # 0 = no JPEG
+    background: np.ndarray  # (3,) linear level
+    background_seed: int
+    noise_seed: int
+
+
+def _unit(rng: np.random.Generator, n: int) -> np.ndarray:
+    v = rng.standard_normal((n, 3))
+    return v / np.linalg.norm(v, axis=1, keepdims=True)
+
+
+def _tint(rng: np.random.Generator, amount: float) -> np.ndarray:
+    c = np.clip(1.0 + amount * rng.standard_normal(3), 0.2, None)
+    return c / float(c @ LUMA)
+
+
+def lobe_sh(direction: np.ndarray, degree: int = 2) -> np.ndarray:
+    """Radiance SH (K,) of ``max(w . u, 0)`` truncated to ``degree`` (its coefficients are ``A_l Y_lm(u)``)."""
+    return clamped_cosine_np(degree) * sh_basis_np(direction, degree)
+
+
+
+def scene_rng(seed: int, kind: int, index: int) -> np.random.Generator:
+    """The generator of stream ``kind`` (0 = identity, 1 = image) and item ``index`` of a data set's ``seed``."""
+    return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(kind, int(index))))
+
+
+def sample_scene(cfg: SyntheticConfig, index: int, num_expressions: int) -> Scene:
+    """Draw the random choices of image ``index`` (deterministic in ``cfg.seed`` and ``index``).
+
+    Args:
+        cfg: the data set's config.
+        index: global image index.
+        num_expressions: number of blendshapes of the face model (the length of ``Scene.expression``).
+    """
+    rng = scene_rng(cfg.seed, 1, index)
+    f, lc, cc = cfg.face, cfg.light, cfg.camera
+    expr = np.zeros(num_expressions)
+    if rng.random() < f.expression_prob and len(expr):
+        k = int(rng.integers(1, 3))
+        idx = rng.choice(len(expr), size=min(k, len(expr)), replace=False)
+        expr[idx] = rng.uniform(0, f.expression_max, len(idx))
+    pose = rng.uniform(-1, 1, 3) * np.array([f.yaw_deg, f.pitch_deg, f.roll_deg])
+    scale = float(np.exp(rng.normal(0, cc.scale_jitter)))
+    eye_px = np.asarray(cc.eye_center_px, np.float64) + rng.normal(0, cc.shift_jitter_px, 2)
+    probs = np.array([lc.yale_prob, lc.sphere_prob, lc.multi_prob], np.float64)
+    mode = int(rng.choice(3, p=probs / probs.sum()))
+    main = rng.uniform(*lc.intensity_range)
+    if mode == 0:
+        from facelight_torch.light.sh import azel_to_direction
+
+        az, el = YALE_AZEL[int(rng.integers(len(YALE_AZEL)))]
+        dirs = azel_to_direction(float(az), float(el)).numpy().reshape(1, 3)
+        ints = np.array([main])
+    elif mode == 1:
+        dirs = _unit(rng, 1)
+        ints = np.array([main])
+    else:
+        k = int(rng.integers(2, MAX_LIGHTS + 1))
+        dirs = _unit(rng, k)
+        ints = np.concatenate([[main], main * rng.uniform(*lc.secondary_range, k - 1)])
+    coloured = lc.coloured and cc.colour
+    cols = np.stack([_tint(rng, lc.tint) if coloured else np.ones(3) for _ in range(len(dirs))])
+    env = np.zeros((3, NUM_SH))
+    if rng.random() < lc.env_prob:
+        amb = rng.uniform(*lc.ambient_range) * main
+        c0 = amb / np.pi  # uniform radiance whose irradiance is amb
+        n_lobes = int(rng.integers(0, lc.env_lobes_max + 1))
+        for _ in range(n_lobes):
+            b = rng.uniform(*lc.lobe_range) * main / np.pi
+            col = _tint(rng, lc.tint) if coloured else np.ones(3)
+            env[:, :9] += b * col[:, None] * lobe_sh(_unit(rng, 1)[0])[None]
+            c0 += 0.04 * b  # keeps the truncated lobe's negative part (-0.04 b) covered
+        env[:, 0] += c0 * math.sqrt(4 * math.pi) * (_tint(rng, lc.tint * 0.5) if coloured else np.ones(3))
+    wb = np.ones(3)
+    if cc.colour:
+        wb = np.exp(rng.normal(0, cc.white_balance_jitter, 3))
+        wb /= float(wb @ LUMA)
+    jpeg = int(rng.integers(cc.jpeg_quality_range[0], cc.jpeg_quality_range[1] + 1)) if rng.random() < cc.jpeg_prob else 0
+    bg = rng.uniform(*cc.background_range) * (_tint(rng, 0.2) if cc.colour else np.ones(3))
+    return Scene(
+        index=int(index), identity=int(index) // cfg.images_per_identity, expression=expr, pose=pose,
+        scale=scale, eye_px=eye_px, light_dirs=dirs, light_rgb=ints[:, None] * cols, env_sh=env,
+        exposure_target=float(rng.uniform(*cc.exposure_target_range)),
+        exposure_jitter=float(rng.normal(0, cc.exposure_jitter)), white_balance=wb,
+        gamma=float(rng.uniform(*cc.gamma_range)), shot_noise=float(rng.uniform(*cc.shot_noise_range)),
+        read_noise=float(rng.uniform(*cc.read_noise_range)), jpeg_quality=jpeg, background=bg,
+        background_seed=int(rng.integers(2 ** 31)), noise_seed=int(rng.integers(2 ** 31)),
+    )

@@ -1,0 +1,195 @@
+"""The on-disk format of a rendered face data set: shard files, the manifest, and reading them back.
+
+Dataset layout (``facelight render-faces --config C --out DIR``)::
+
+    DIR/manifest.json      format, version, config, seed, num_images, shard_size, complete,
+                           shards: [{file, index, first, count, sha256, seconds}]
+    DIR/shard_00000.npz    one shard (np.load-able zip, fixed timestamps, so byte-identical for a seed)
+
+Arrays of a shard (N images):
+
+==================  ===================  ==========================================================================
+``images``          uint8 (N, H, W, 3)   BGR; grey mode: 3 equal channels
+``sh``              float32 (N, 3, 25)   RGB rows of the light's SH radiance, degree 4, camera frame, in linear
+                                         camera units (exposure and white balance applied): a white Lambertian
+                                         surface with normal n has linear value ``sum_lm A_l sh_lm Y_lm(n) / pi``
+                                         before the response curve. Delta lights are ``intensity * Y(w)``, the
+                                         environment's own SH (bands 0-2) is added.
+``env_sh``          float32 (N, 3, 25)   the environment's part of ``sh``
+``landmarks``       float32 (N, 468, 2)  FaceMesh landmarks detected on the image (x, y px; NaN when not found)
+``landmarks_proj``  float32 (N, 468, 2)  the same 468 points projected from the mesh (correspondence in
+                                         ``facelight_torch/data/sfm_facemesh.npz``)
+``mask``            uint8 (N, H, W)      1 where the face mesh covers the pixel (coverage >= 0.5)
+``identity``        int32 (N,)           identity index (``index // images_per_identity``)
+``albedo``          float32 (N,)         the identity's mean face albedo (linear luminance, face oval)
+``rotation``        float32 (N, 3, 3)    head -> camera rotation
+``light_dirs``      float32 (N, 3, 3)    up to 3 unit directions towards the lights (zero rows unused)
+``light_intensity`` float32 (N, 3)       their intensities (luminance, camera units; 0 unused)
+``light_rgb``       float32 (N, 3, 3)    their RGB radiance factors (intensity x colour)
+``exposure``        float32 (N,)         linear gain applied (scene units -> camera units)
+``gamma``           float32 (N,)         the response ``display = linear ** (1 / gamma)``
+``expression``      float32 (N, 6)       blendshape weights
+``pose``            float32 (N, 3)       yaw, pitch, roll in degrees
+``index``           int64 (N,)           global image index
+==================  ===================  ==========================================================================
+
+Pixel coordinates: x to the right, y down, (0, 0) is the top-left corner of the top-left pixel (as FaceMesh).
+Camera frame: x = image right, y = up, z = toward the camera; light direction = direction toward the light.
+
+Example:
+    $ facelight render-faces --config configs/synthetic-small.yaml --out /tmp/faces --workers 2
+    >>> data = load_dataset("/tmp/faces")
+    >>> data["images"].shape, data["sh"].shape            # (N, 192, 168, 3), (N, 3, 25)
+"""
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import os
+import zipfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from facelight_torch.config import to_dict
+from facelight_torch.errors import InputError
+from facelight_torch.synth.config import SyntheticConfig
+
+__all__ = ["FORMAT", "VERSION", "SHARD_ARRAYS", "REQUIRED_ARRAYS", "shard_name", "write_npz_deterministic",
+           "sha256_file", "plan_shards", "manifest_base", "read_manifest", "diff_keys", "load_dataset"]
+
+FORMAT = "facelight-synthetic-faces"
+VERSION = 1
+
+SHARD_ARRAYS: dict[str, str] = {  # per-image key -> shard array name
+    "image": "images", "sh": "sh", "env_sh": "env_sh", "landmarks": "landmarks", "landmarks_proj": "landmarks_proj",
+    "mask": "mask", "identity": "identity", "albedo": "albedo", "rotation": "rotation", "light_dirs": "light_dirs",
+    "light_intensity": "light_intensity", "light_rgb": "light_rgb", "exposure": "exposure", "gamma": "gamma",
+    "expression": "expression", "pose": "pose", "index": "index",
+}
+REQUIRED_ARRAYS = ("images", "sh", "landmarks", "landmarks_proj", "mask", "identity", "albedo", "rotation",
+                   "light_dirs", "light_intensity")
+
+
+def shard_name(i: int) -> str:
+    """File name of shard ``i``: ``shard_00000.npz``."""
+    return f"shard_{i:05d}.npz"
+
+
+def write_npz_deterministic(path: str | os.PathLike, arrays: dict[str, np.ndarray], compress: bool = True) -> None:
+    """``np.savez`` with fixed zip timestamps and sorted members, so equal arrays give equal bytes."""
+    method = zipfile.ZIP_DEFLATED if compress else zipfile.ZIP_STORED
+    with zipfile.ZipFile(path, "w", compression=method, allowZip64=True) as zf:
+        for name in sorted(arrays):
+            info = zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0))
+            info.compress_type = method
+            info.external_attr = 0o644 << 16
+            if compress:  # fast deflate level (the field is private: _compresslevel <= 3.12, compress_level 3.13)
+                for attr in ("compress_level", "_compresslevel"):
+                    with contextlib.suppress(AttributeError):
+                        setattr(info, attr, 1)
+            with zf.open(info, "w", force_zip64=True) as f:
+                np.lib.format.write_array(f, np.ascontiguousarray(arrays[name]), allow_pickle=False)
+
+
+def sha256_file(path: str | os.PathLike) -> str:
+    """Hex sha256 of a file."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def plan_shards(total: int, shard_size: int) -> list[tuple[int, int, int]]:
+    """The shards of ``total`` images: ``(shard index, first image, count)`` each.
+
+    Example:
+        >>> plan_shards(5, 2)
+        [(0, 0, 2), (1, 2, 2), (2, 4, 1)]
+    """
+    return [(s, f, min(shard_size, total - f)) for s, f in enumerate(range(0, total, shard_size))]
+
+
+def manifest_base(cfg: SyntheticConfig, total: int) -> dict[str, Any]:
+    """A fresh manifest (no shard done) of a data set of ``total`` images rendered with ``cfg``."""
+    return {"format": FORMAT, "version": VERSION, "seed": cfg.seed, "num_images": total,
+            "shard_size": cfg.shard_size, "config": json.loads(json.dumps(to_dict(cfg))), "complete": False,
+            "shards": []}
+
+
+def read_manifest(path: Path) -> dict[str, Any]:
+    """Read and check a ``manifest.json`` (format and version); InputError naming the file otherwise."""
+    try:
+        m = json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        raise InputError(f"{path}: unreadable manifest ({e}); delete the folder's manifest.json to start over") from None
+    if not isinstance(m, dict) or m.get("format") != FORMAT:
+        raise InputError(f"{path}: not a render-faces manifest (format {m.get('format') if isinstance(m, dict) else None!r})")
+    if m.get("version") != VERSION:
+        raise InputError(f"{path}: dataset version {m.get('version')} but this code writes version {VERSION}")
+    return m
+
+
+def diff_keys(a: Any, b: Any, where: str = "") -> list[str]:
+    """Dotted paths of the keys whose values differ between two nested dicts (``["face.yaw_deg"]``)."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        out = []
+        for k in sorted(set(a) | set(b)):
+            out += diff_keys(a.get(k), b.get(k), f"{where}.{k}" if where else str(k))
+        return out
+    return [] if a == b else [where]
+
+
+
+def load_dataset(path: str | os.PathLike, verify: bool = True, allow_incomplete: bool = False) -> dict[str, np.ndarray]:
+    """Load a rendered dataset: every shard's arrays concatenated in index order.
+
+    Args:
+        path: the folder written by ``facelight render-faces``.
+        verify: check every shard's sha256 against the manifest.
+        allow_incomplete: load the finished shards of an unfinished render instead of raising.
+
+    Raises:
+        InputError: missing/unreadable manifest, a missing, corrupt or mismatching shard (named), or an
+            unfinished dataset.
+
+    Example:
+        >>> d = load_dataset("/tmp/faces"); d["images"].shape
+        (512, 192, 168, 3)
+    """
+    folder = Path(path)
+    mpath = folder / "manifest.json"
+    if not mpath.is_file():
+        raise InputError(f"{mpath}: not found; {folder} is not a render-faces output folder")
+    m = read_manifest(mpath)
+    if not m.get("complete") and not allow_incomplete:
+        raise InputError(f"{mpath}: the dataset is incomplete ({len(m.get('shards', []))} shards done); "
+                         f"resume with: facelight render-faces --config ... --out {folder}")
+    parts: dict[str, list[np.ndarray]] = {}
+    shards = sorted(m.get("shards", []), key=lambda s: int(s["index"]))
+    if not shards:
+        raise InputError(f"{mpath}: no finished shards")
+    for s in shards:
+        p = folder / str(s["file"])
+        if not p.is_file():
+            raise InputError(f"{p}: shard listed in the manifest is missing; re-run render-faces with --out {folder}")
+        if verify and sha256_file(p) != s.get("sha256"):
+            raise InputError(f"{p}: corrupt shard (sha256 differs from the manifest); delete it and re-run "
+                             f"render-faces with --out {folder} to re-render it")
+        try:
+            with np.load(p, allow_pickle=False) as z:
+                arrays = {k: z[k] for k in z.files}
+        except Exception as e:
+            raise InputError(f"{p}: unreadable shard ({e}); delete it and re-run render-faces") from None
+        missing = [k for k in REQUIRED_ARRAYS if k not in arrays]
+        if missing:
+            raise InputError(f"{p}: shard lacks arrays {missing}")
+        for k, a in arrays.items():
+            if len(a) != int(s["count"]):
+                raise InputError(f"{p}: array {k} has {len(a)} rows, the manifest says {s['count']}")
+            parts.setdefault(k, []).append(a)
+    return {k: np.concatenate(v) for k, v in parts.items()}
+
