@@ -50,11 +50,9 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "command", None):
         parser.print_help()
         return 2
-    from facelight_torch.config import ConfigError
-
     try:
         return int(args._module.main(args) or 0)
-    except (FacelightError, ConfigError) as e:
+    except FacelightError as e:
         print(f"facelight {args.command}: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -23,15 +23,12 @@ from pathlib import Path
 from typing import Any, Literal, TypeVar, get_args, get_origin, get_type_hints
 
 import yaml
+from facelight_torch.errors import ConfigError
 from facelight_torch.paths import REPO_DIR
 
 __all__ = ["ConfigError", "from_dict", "load_config", "to_dict", "shared_dir", "dataclass"]
 
 T = TypeVar("T")
-
-
-class ConfigError(ValueError):
-    """A config value or key is wrong; the message names the file and the key."""
 
 
 def shared_dir() -> Path:

@@ -1,9 +1,15 @@
-"""The one exception type for expected failures that the command line prints without a traceback."""
+"""The project's errors: :class:`FacelightError` for expected failures that the command line prints as one line
+without a traceback, and its three kinds (input, config, model file).
+
+Example:
+    >>> issubclass(ConfigError, FacelightError) and issubclass(ConfigError, ValueError)
+    True
+"""
 from __future__ import annotations
 
 from pathlib import Path
 
-__all__ = ["FacelightError", "InputError", "ModelFileError", "read_bytes"]
+__all__ = ["FacelightError", "InputError", "ConfigError", "ModelFileError", "read_bytes"]
 
 
 class FacelightError(Exception):
@@ -14,13 +20,25 @@ class InputError(FacelightError, ValueError):
     """An input file or value is unusable (corrupt, truncated, wrong size, NaN...)."""
 
 
+class ConfigError(FacelightError, ValueError):
+    """A config file, key or setting is wrong (unknown key, wrong type, value out of range); the message names the
+    file and key or the setting."""
+
+
 class ModelFileError(FacelightError, ValueError):
     """A model file is unreadable, corrupted or does not match (version, J, K)."""
 
 
 def read_bytes(path: str | Path, what: str = "file", error: type[FacelightError] = InputError,
                allow_empty: bool = False) -> bytes:
-    """The bytes of an input file; a missing, unreadable or empty file raises ``error`` naming it and ``what``."""
+    """The bytes of an input file; a missing, unreadable or empty file raises ``error`` naming it and ``what``.
+
+    Example:
+        >>> read_bytes("/no/such/file", "model file")
+        Traceback (most recent call last):
+        ...
+        facelight_torch.errors.InputError: /no/such/file: model file not found
+    """
     p = Path(path)
     try:
         data = p.read_bytes()

@@ -57,13 +57,13 @@ def test_intensity_change_is_not_motion() -> None:
 
 
 def test_metric_helpers_and_errors() -> None:
-    from facelight_torch.errors import InputError
+    from facelight_torch.errors import ConfigError, InputError
 
     d = np.array([[1.0, 0, 0]] * 10)
     assert flicker_deg(d) == pytest.approx(0.0)
     assert lag_frames(d, np.array([1.0, 0, 0]), 0) == 0
     assert lag_frames(d, np.array([0.0, 1, 0]), 0) == 10
-    with pytest.raises(InputError, match="min_cutoff"):
+    with pytest.raises(ConfigError, match="min_cutoff"):
         LightFilter(FilterSettings(min_cutoff=0.0))
     with pytest.raises(InputError, match="T, C, K"):
         filter_sequence(np.zeros((3, 9)))

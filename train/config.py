@@ -19,6 +19,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal, Optional
 
+from facelight_torch.errors import ConfigError
+from facelight_torch.face.positions import DEFAULT_NUM_POINTS
+from facelight_torch.face.sampling import DEFAULT_FOOTPRINT
 from facelight_torch.light.estimator import EstimatorSettings
 
 __all__ = ["TrainConfig", "DataConfig", "PositionsConfig", "FitConfig", "CVConfig", "RefineConfig"]
@@ -41,27 +44,27 @@ class DataConfig:
 
     def validate(self) -> None:
         if self.source == "synthetic" and self.synthetic_dir is None:
-            raise ValueError("data.synthetic_dir is required for data.source 'synthetic'")
+            raise ConfigError("data.synthetic_dir is required for data.source 'synthetic'")
         if self.render_workers < 1:
-            raise ValueError(f"data.render_workers must be >= 1, got {self.render_workers}")
+            raise ConfigError(f"data.render_workers must be >= 1, got {self.render_workers}")
         if not 0 < self.saturation <= 1:
-            raise ValueError(f"data.saturation must be in (0, 1], got {self.saturation}")
+            raise ConfigError(f"data.saturation must be in (0, 1], got {self.saturation}")
 
 
 @dataclass
 class PositionsConfig:
     frame: Literal["landmarks", "eyes"] = "landmarks"
     spacing: float = 0.05  # dense grid step, eye distances
-    num_points: int = 600  # J kept by reliability
-    footprint: float = 0.06  # sampling radius, eye distances
+    num_points: int = DEFAULT_NUM_POINTS  # J kept by reliability
+    footprint: float = DEFAULT_FOOTPRINT  # sampling radius, eye distances
 
     def validate(self) -> None:
         if not 0.005 <= self.spacing <= 0.5:
-            raise ValueError(f"positions.spacing must be in [0.005, 0.5], got {self.spacing}")
+            raise ConfigError(f"positions.spacing must be in [0.005, 0.5], got {self.spacing}")
         if self.num_points < 16:
-            raise ValueError(f"positions.num_points must be >= 16, got {self.num_points}")
+            raise ConfigError(f"positions.num_points must be >= 16, got {self.num_points}")
         if not 0 <= self.footprint <= 0.2:
-            raise ValueError(f"positions.footprint must be in [0, 0.2], got {self.footprint}")
+            raise ConfigError(f"positions.footprint must be in [0, 0.2], got {self.footprint}")
 
 
 @dataclass
@@ -76,11 +79,11 @@ class FitConfig:
 
     def validate(self) -> None:
         if not 0.5 <= self.runtime_gamma <= 4.0:
-            raise ValueError(f"fit.runtime_gamma must be in [0.5, 4], got {self.runtime_gamma}")
+            raise ConfigError(f"fit.runtime_gamma must be in [0.5, 4], got {self.runtime_gamma}")
         if not 1 <= self.degree <= 4:
-            raise ValueError(f"fit.degree must be 1..4, got {self.degree}")
+            raise ConfigError(f"fit.degree must be 1..4, got {self.degree}")
         if self.ridge < 0:
-            raise ValueError(f"fit.ridge must be >= 0, got {self.ridge}")
+            raise ConfigError(f"fit.ridge must be >= 0, got {self.ridge}")
 
 
 @dataclass
@@ -89,7 +92,7 @@ class CVConfig:
 
     def validate(self) -> None:
         if self.folds < 0 or self.folds == 1:
-            raise ValueError(f"cv.folds must be 0 or >= 2, got {self.folds}")
+            raise ConfigError(f"cv.folds must be 0 or >= 2, got {self.folds}")
 
 
 @dataclass
@@ -109,16 +112,16 @@ class RefineConfig:
 
     def validate(self) -> None:
         if self.steps < 0:
-            raise ValueError(f"refine.steps must be >= 0, got {self.steps}")
+            raise ConfigError(f"refine.steps must be >= 0, got {self.steps}")
         if not self.lr > 0:
-            raise ValueError(f"refine.lr must be > 0, got {self.lr}")
+            raise ConfigError(f"refine.lr must be > 0, got {self.lr}")
         for name in ("anchor", "unlabeled_weight", "photometric_weight", "light_weight"):
             if not getattr(self, name) >= 0:
-                raise ValueError(f"refine.{name} must be >= 0, got {getattr(self, name)}")
+                raise ConfigError(f"refine.{name} must be >= 0, got {getattr(self, name)}")
         if not 0 < self.temperature <= 10:
-            raise ValueError(f"refine.temperature must be in (0, 10], got {self.temperature}")
+            raise ConfigError(f"refine.temperature must be in (0, 10], got {self.temperature}")
         if self.batch_size < 1:
-            raise ValueError(f"refine.batch_size must be >= 1, got {self.batch_size}")
+            raise ConfigError(f"refine.batch_size must be >= 1, got {self.batch_size}")
 
 
 @dataclass

@@ -21,7 +21,8 @@ from facelight_torch.light.estimator import EstimatorSettings, LightEstimator
 from facelight_torch.light.model import FaceLightModel, image_to_float
 from facelight_torch.face.positions import SamplePositions, canonicalise, eye_centres
 from facelight_torch.light.rtf import fit_rtf, person_albedo, position_reliability, select_positions
-from facelight_torch.face.sampling import sample_footprint
+from facelight_torch.face.positions import DEFAULT_NUM_POINTS
+from facelight_torch.face.sampling import DEFAULT_FOOTPRINT, sample_footprint
 from facelight_torch.light.sh import sh_basis
 
 __all__ = ["Observations", "FitOptions", "yale_observations", "fit_model", "canonical_landmarks",
@@ -70,7 +71,7 @@ class Observations:
 
 @dataclass
 class FitOptions:
-    num_points: int = 300
+    num_points: int = DEFAULT_NUM_POINTS
     degree: int = 2
     ridge_fit: float = 1e-3
     black_level: float = 0.035
@@ -118,7 +119,7 @@ def _sample_all(images, landmarks: np.ndarray, positions: SamplePositions, footp
     return out
 
 
-def yale_observations(ds, landmarks: np.ndarray, positions: SamplePositions, footprint: float = 0.03,
+def yale_observations(ds, landmarks: np.ndarray, positions: SamplePositions, footprint: float = DEFAULT_FOOTPRINT,
                       degree: int = 2) -> Observations:
     """Observations from a :class:`~facelight_torch.yale.YaleSet` with per-image landmarks (N, 468, 3)."""
     import torch
@@ -167,7 +168,7 @@ def normalised(obs: Observations, black_level: float) -> tuple[np.ndarray, np.nd
 
 
 def fit_model(obs: Observations, positions: SamplePositions, opts: FitOptions,
-              meta: dict | None = None, footprint: float = 0.03, gamma: float = 1.0) -> FaceLightModel:
+              meta: dict | None = None, footprint: float = DEFAULT_FOOTPRINT, gamma: float = 1.0) -> FaceLightModel:
     """Select positions, fit T in closed form, calibrate the estimator; returns a model.
 
     ``obs`` must hold the dense ``positions``' intensities (same column order).

@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from facelight_torch.face.sampling import DEFAULT_FOOTPRINT
 from facelight_torch.atomic import atomic_path, ensure_writable_dir, write_json, write_text
 
 __all__ = ["configure_parser", "main", "run_bench", "model_choice_scenes"]
@@ -250,7 +251,7 @@ def _model_choice_rows(mc: dict) -> list[str]:
 
 
 def run_bench(out: Path, data: Path, Js, Ls, solvers, folds: int = 4, subjects=None, progress: bool = True,
-              spacing: float = 0.05, footprint: float = 0.06) -> dict:
+              spacing: float = 0.05, footprint: float = DEFAULT_FOOTPRINT) -> dict:
     from tqdm import tqdm
 
     from facelight_torch.light.estimator import EstimatorSettings
@@ -267,7 +268,7 @@ def run_bench(out: Path, data: Path, Js, Ls, solvers, folds: int = 4, subjects=N
         for L in Ls:
             fold_models = []
             for te, pos, obs in prepared:
-                m = fit_model(obs.subset(~te), pos, FitOptions(num_points=J, degree=L))
+                m = fit_model(obs.subset(~te), pos, FitOptions(num_points=J, degree=L), footprint=footprint)
                 fold_models.append((m, obs.subset(te), np.array(m.meta["columns"])))
             for sname in solvers:
                 angles, flagged, chosen, us = [], 0, Counter(), []

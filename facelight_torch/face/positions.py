@@ -29,7 +29,11 @@ __all__ = [
     "LEFT_EYE",
     "eye_centres",
     "canonicalise",
+    "DEFAULT_NUM_POINTS",
 ]
+
+#: the default number J of sample positions kept (every shipped config and model uses it)
+DEFAULT_NUM_POINTS = 800
 
 # FaceMesh landmark sets (from mediapipe.solutions.face_mesh connection sets), hard-coded to keep the import light.
 RIGHT_EYE = (7, 33, 133, 144, 145, 153, 154, 155, 157, 158, 159, 160, 161, 163, 173, 246)  # subject's right

@@ -20,7 +20,10 @@ from torch import Tensor
 from facelight_torch.camera import PIXEL_CENTRE
 
 __all__ = ["sample_bilinear", "sample_footprint", "sample_image", "sample_bilinear_torch", "FOOTPRINT", "point_spread",
-           "footprint_radius"]
+           "footprint_radius", "DEFAULT_FOOTPRINT"]
+
+#: the default sampling radius, in eye distances (every shipped config and model uses it)
+DEFAULT_FOOTPRINT = 0.06
 
 #: offsets (in units of the footprint radius) of the taps averaged by :func:`sample_footprint`
 FOOTPRINT = np.array([[0.0, 0.0], [1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])

@@ -38,6 +38,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from facelight_torch.errors import ConfigError
 from facelight_torch.light.core import (C1, LUMA, STATUS, STATUS_NUMERICAL, STATUS_OK, STATUS_TOO_DARK,
                                         STATUS_TOO_FEW, Y00, Estimate, dominant_direction)
 from facelight_torch.light.sh import degree_of, fibonacci_sphere, sh_basis_np
@@ -67,21 +68,21 @@ class EstimatorSettings:
 
     def validate(self) -> None:
         if self.solver not in SOLVERS:
-            raise ValueError(f"solver must be one of {SOLVERS}, got {self.solver!r}")
+            raise ConfigError(f"solver must be one of {SOLVERS}, got {self.solver!r}")
         for name in ("ridge", "noise_sigma", "penalty", "black_level", "min_valid_fraction"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
-                raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
+                raise ConfigError(f"{name} must be a finite number >= 0, got {v!r}")
         if self.noise_sigma <= 0:
-            raise ValueError(f"noise_sigma must be > 0, got {self.noise_sigma}")
+            raise ConfigError(f"noise_sigma must be > 0, got {self.noise_sigma}")
         if not 0 < self.saturation <= 1:
-            raise ValueError(f"saturation must be in (0, 1], got {self.saturation}")
+            raise ConfigError(f"saturation must be in (0, 1], got {self.saturation}")
         if self.directions < 16 or self.cone_directions < 8:
-            raise ValueError("directions must be >= 16 and cone_directions >= 8")
+            raise ConfigError("directions must be >= 16 and cone_directions >= 8")
         if self.choice_noise not in ("calibrated", "frame"):
-            raise ValueError(f"choice_noise must be 'calibrated' or 'frame', got {self.choice_noise!r}")
+            raise ConfigError(f"choice_noise must be 'calibrated' or 'frame', got {self.choice_noise!r}")
         if self.robust_iterations < 1:
-            raise ValueError("robust_iterations must be >= 1")
+            raise ConfigError("robust_iterations must be >= 1")
 
 
 class LightEstimator:

@@ -28,7 +28,7 @@ from facelight_torch.errors import ModelFileError, read_bytes
 from facelight_torch.light.core import NO_FACE, Estimate
 from facelight_torch.light.estimator import EstimatorSettings, LightEstimator
 from facelight_torch.face.positions import SamplePositions
-from facelight_torch.face.sampling import footprint_radius, sample_footprint, sample_image
+from facelight_torch.face.sampling import DEFAULT_FOOTPRINT, footprint_radius, sample_footprint, sample_image
 from facelight_torch.light.sh import degree_of
 from facelight_torch.paths import DATA_DIR, MODELS_DIR
 
@@ -67,7 +67,7 @@ class FaceLightModel:
     T: np.ndarray  # (J, K)
     settings: EstimatorSettings = field(default_factory=EstimatorSettings)
     gamma: float = 1.0
-    footprint: float = 0.03  # sampling footprint radius in eye distances
+    footprint: float = DEFAULT_FOOTPRINT  # sampling footprint radius in eye distances
     meta: dict[str, Any] = field(default_factory=dict)
     position_weights: np.ndarray | None = None  # (J,) inverse noise variance per position (training residuals)
     eye_per_spread: float = 0.0  # eye distance / RMS spread of the positions (0: computed from the positions)
@@ -228,4 +228,4 @@ class FaceLightModel:
         if pw is not None and (pw.shape != (T.shape[0],) or not np.isfinite(pw).all() or (pw < 0).any()):
             raise ModelFileError(f"{p}: position_weights {pw.shape} do not match J={T.shape[0]} or are invalid")
         return FaceLightModel(positions, T, settings, float(meta.get("gamma", 1.0)),
-                              float(meta.get("footprint", 0.03)), extra, pw, float(meta.get("eye_per_spread", 0.0)))
+                              float(meta.get("footprint", DEFAULT_FOOTPRINT)), extra, pw, float(meta.get("eye_per_spread", 0.0)))

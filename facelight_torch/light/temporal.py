@@ -34,7 +34,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from facelight_torch.errors import InputError
+from facelight_torch.errors import ConfigError, InputError
 from facelight_torch.light.core import angle_deg, dominant_direction, luminance
 
 __all__ = ["FilterSettings", "LightFilter", "filter_sequence", "direction_of", "flicker_deg",
@@ -59,17 +59,17 @@ class FilterSettings:
     reset_after_s: float = 1.0
 
     def validate(self) -> None:
-        """Raise InputError naming a bad field."""
+        """Raise ConfigError naming a bad field."""
         for n in ("min_cutoff", "d_cutoff", "scale_min_cutoff"):
             v = getattr(self, n)
             if not (math.isfinite(v) and v > 0):
-                raise InputError(f"filter {n} must be > 0 Hz, got {v!r}")
+                raise ConfigError(f"filter {n} must be > 0 Hz, got {v!r}")
         for n in ("beta", "scale_beta", "reset_after_s", "speed_deadband"):
             v = getattr(self, n)
             if not (math.isfinite(v) and v >= 0):
-                raise InputError(f"filter {n} must be >= 0, got {v!r}")
+                raise ConfigError(f"filter {n} must be >= 0, got {v!r}")
         if not 0.0 <= self.min_confidence <= 1.0:
-            raise InputError(f"filter min_confidence must be in [0, 1], got {self.min_confidence!r}")
+            raise ConfigError(f"filter min_confidence must be in [0, 1], got {self.min_confidence!r}")
 
 
 def _alpha(cutoff: float, dt: float) -> float:

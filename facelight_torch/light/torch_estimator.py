@@ -43,7 +43,7 @@ from facelight_torch.camera import PIXEL_CENTRE
 from facelight_torch.light.core import C1, LUMA, STATUS, STATUS_NUMERICAL, STATUS_OK, STATUS_TOO_DARK, STATUS_TOO_FEW
 from facelight_torch.light.estimator import EstimatorSettings, LightEstimator
 from facelight_torch.light.rtf import RTFLayer
-from facelight_torch.face.sampling import FOOTPRINT
+from facelight_torch.face.sampling import DEFAULT_FOOTPRINT, FOOTPRINT
 from facelight_torch.light.sh import degree_of, fibonacci_sphere, optimal_linear_direction, sh_basis
 
 __all__ = ["TorchLightEstimator", "STATUS", "solve2_nonneg", "sym3_min_eigenvalue", "gauss_jordan_solve"]
@@ -174,7 +174,7 @@ class TorchLightEstimator(nn.Module):
     """
 
     def __init__(self, T: np.ndarray | Tensor, settings: EstimatorSettings | None = None,
-                 position_weights: np.ndarray | None = None, gamma: float = 1.0, footprint: float = 0.06,
+                 position_weights: np.ndarray | None = None, gamma: float = 1.0, footprint: float = DEFAULT_FOOTPRINT,
                  eye_per_spread: float = 1.0, dtype: torch.dtype = torch.float32) -> None:
         super().__init__()
         T64 = np.asarray(T.detach().cpu().numpy() if isinstance(T, Tensor) else T, np.float64)

@@ -13,6 +13,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+from facelight_torch.errors import ConfigError
 from facelight_torch.synth.skin import SkinConfig
 
 __all__ = ["CameraConfig", "FaceConfig", "LightConfig", "RenderConfig", "SyntheticConfig"]
@@ -56,13 +57,13 @@ class CameraConfig:
     def validate(self) -> None:
         """Range checks; raises ValueError naming the field."""
         if not (16 <= self.height <= 4096 and 16 <= self.width <= 4096):
-            raise ValueError(f"camera.height/width must be in 16..4096, got {self.height}x{self.width}")
+            raise ConfigError(f"camera.height/width must be in 16..4096, got {self.height}x{self.width}")
         if self.focal_px <= 0:
-            raise ValueError(f"camera.focal_px must be > 0, got {self.focal_px}")
+            raise ConfigError(f"camera.focal_px must be > 0, got {self.focal_px}")
         if self.distance_mm is not None and self.distance_mm <= 200:
-            raise ValueError(f"camera.distance_mm must be > 200 (the face model is ~200 mm deep), got {self.distance_mm}")
+            raise ConfigError(f"camera.distance_mm must be > 200 (the face model is ~200 mm deep), got {self.distance_mm}")
         if self.interocular_px <= 0:
-            raise ValueError(f"camera.interocular_px must be > 0, got {self.interocular_px}")
+            raise ConfigError(f"camera.interocular_px must be > 0, got {self.interocular_px}")
         _check_range("camera.gamma_range", self.gamma_range, 0.5, 4.0)
         _check_range("camera.exposure_target_range", self.exposure_target_range, 0.01, 4.0)
         _check_range("camera.shot_noise_range", self.shot_noise_range, 0.0)
@@ -70,9 +71,9 @@ class CameraConfig:
         _check_range("camera.jpeg_quality_range", self.jpeg_quality_range, 1, 100)
         _check_range("camera.background_range", self.background_range, 0.0, 1.0)
         if not 0 <= self.jpeg_prob <= 1:
-            raise ValueError(f"camera.jpeg_prob must be in [0, 1], got {self.jpeg_prob}")
+            raise ConfigError(f"camera.jpeg_prob must be in [0, 1], got {self.jpeg_prob}")
         if self.max_gain <= 0 or self.exposure_jitter < 0 or self.scale_jitter < 0 or self.shift_jitter_px < 0:
-            raise ValueError("camera.max_gain must be > 0 and the jitters >= 0")
+            raise ConfigError("camera.max_gain must be > 0 and the jitters >= 0")
 
 
 @dataclass
@@ -90,12 +91,12 @@ class FaceConfig:
     def validate(self) -> None:
         """Range checks; raises ValueError naming the field."""
         if self.shape_sigma < 0 or not 0 <= self.num_shape_coeffs <= 63:
-            raise ValueError("face.shape_sigma must be >= 0 and face.num_shape_coeffs in 0..63")
+            raise ConfigError("face.shape_sigma must be >= 0 and face.num_shape_coeffs in 0..63")
         if not 0 <= self.expression_prob <= 1 or self.expression_max < 0:
-            raise ValueError("face.expression_prob must be in [0, 1] and face.expression_max >= 0")
+            raise ConfigError("face.expression_prob must be in [0, 1] and face.expression_max >= 0")
         for n in ("yaw_deg", "pitch_deg", "roll_deg"):
             if not 0 <= getattr(self, n) <= 60:
-                raise ValueError(f"face.{n} must be in [0, 60], got {getattr(self, n)}")
+                raise ConfigError(f"face.{n} must be in [0, 60], got {getattr(self, n)}")
 
 
 @dataclass
@@ -121,15 +122,15 @@ class LightConfig:
         """Range checks; raises ValueError naming the field."""
         ps = (self.yale_prob, self.sphere_prob, self.multi_prob)
         if min(ps) < 0 or sum(ps) <= 0:
-            raise ValueError(f"light: yale_prob, sphere_prob, multi_prob must be >= 0 with a positive sum, got {ps}")
+            raise ConfigError(f"light: yale_prob, sphere_prob, multi_prob must be >= 0 with a positive sum, got {ps}")
         _check_range("light.intensity_range", self.intensity_range, 1e-6)
         _check_range("light.secondary_range", self.secondary_range, 0.0)
         _check_range("light.ambient_range", self.ambient_range, 0.0)
         _check_range("light.lobe_range", self.lobe_range, 0.0)
         if not 0 <= self.env_prob <= 1:
-            raise ValueError(f"light.env_prob must be in [0, 1], got {self.env_prob}")
+            raise ConfigError(f"light.env_prob must be in [0, 1], got {self.env_prob}")
         if not 0 <= self.env_lobes_max <= 8:
-            raise ValueError(f"light.env_lobes_max must be in 0..8, got {self.env_lobes_max}")
+            raise ConfigError(f"light.env_lobes_max must be in 0..8, got {self.env_lobes_max}")
 
 
 @dataclass
@@ -146,9 +147,9 @@ class RenderConfig:
     def validate(self) -> None:
         """Range checks; raises ValueError naming the field."""
         if not 0 <= self.subdivide <= 2:
-            raise ValueError(f"render.subdivide must be 0, 1 or 2, got {self.subdivide}")
+            raise ConfigError(f"render.subdivide must be 0, 1 or 2, got {self.subdivide}")
         if not 4 <= self.ao_directions <= 256:
-            raise ValueError(f"render.ao_directions must be in 4..256, got {self.ao_directions}")
+            raise ConfigError(f"render.ao_directions must be in 4..256, got {self.ao_directions}")
 
 
 @dataclass
@@ -170,7 +171,7 @@ class SyntheticConfig:
     def validate(self) -> None:
         """Range checks; raises ValueError naming the field."""
         if self.seed < 0:
-            raise ValueError(f"seed must be >= 0, got {self.seed}")
+            raise ConfigError(f"seed must be >= 0, got {self.seed}")
         if self.num_images < 1 or self.images_per_identity < 1 or self.shard_size < 1:
-            raise ValueError("num_images, images_per_identity and shard_size must be >= 1")
+            raise ConfigError("num_images, images_per_identity and shard_size must be >= 1")
 

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from facelight_torch.errors import ConfigError
 from facelight_torch.light.core import LUMA as _LUMA64
 
 __all__ = [
@@ -73,19 +74,19 @@ class SkinConfig:
         for name in ("tone_range", "brow_darkness_range", "lip_darkness_range", "subsurface_range"):
             lo, hi = getattr(self, name)
             if not (0.0 <= lo <= hi <= 1.0):
-                raise ValueError(f"skin.{name}: need 0 <= low <= high <= 1, got {[lo, hi]}")
+                raise ConfigError(f"skin.{name}: need 0 <= low <= high <= 1, got {[lo, hi]}")
         lo, hi = self.roughness_range
         if not (0.02 <= lo <= hi <= 1.0):
-            raise ValueError(f"skin.roughness_range: need 0.02 <= low <= high <= 1, got {[lo, hi]}")
+            raise ConfigError(f"skin.roughness_range: need 0.02 <= low <= high <= 1, got {[lo, hi]}")
         lo, hi = self.specular_range
         if not (0.0 <= lo <= hi):
-            raise ValueError(f"skin.specular_range: need 0 <= low <= high, got {[lo, hi]}")
+            raise ConfigError(f"skin.specular_range: need 0 <= low <= high, got {[lo, hi]}")
         for name in ("freckles_prob", "stubble_prob", "makeup_prob"):
             p = getattr(self, name)
             if not 0.0 <= p <= 1.0:
-                raise ValueError(f"skin.{name}: must be a probability in [0, 1], got {p}")
+                raise ConfigError(f"skin.{name}: must be a probability in [0, 1], got {p}")
         if self.variation < 0 or self.pore_noise < 0:
-            raise ValueError("skin.variation and skin.pore_noise must be >= 0")
+            raise ConfigError("skin.variation and skin.pore_noise must be >= 0")
 
 
 @dataclass
