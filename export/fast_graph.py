@@ -19,6 +19,8 @@ import math
 
 import numpy as np
 
+from facelight_torch.camera import PIXEL_CENTRE
+
 __all__ = ["single_graph"]
 
 
@@ -91,7 +93,8 @@ def single_graph(est, opset: int = 17):
     spread = op("Where", op("GreaterOrEqual", n_pts, fF(2.0)), spread, fF(0.0))
     r = op("Min", op("Max", op("Mul", spread, fF(est.radius_per_spread)), fF(0.0)), fF(1e6))
     Pf = op("Where", fin, P, fF(-1e6))
-    tp = op("Add", op("Unsqueeze", Pf, i64(1)), op("Mul", r, buf("taps", f32)))  # (2, 5, J)
+    taps = op("Sub", op("Mul", r, buf("taps", f32)), fF(PIXEL_CENTRE))  # pixel-index coordinates
+    tp = op("Add", op("Unsqueeze", Pf, i64(1)), taps)  # (2, 5, J)
     shape = op("Shape", "image")
     WH = op("Gather", shape, i64(1, 0))  # (2,) int64 W, H
     WHm1 = op("Sub", WH, i64(1))

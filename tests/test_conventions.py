@@ -80,3 +80,23 @@ def test_yale_light_on_subjects_right_is_image_left_and_minus_x(yale_dir):
     above = by_name["yaleB01_P00A+000E+45.pgm"]
     r = model.estimate_image(above.image, lm[ds.images.index(above)])
     assert r.usable and r.direction[1] > 0.5 and r.direction[2] > 0.4
+
+
+def test_compiled_bgr_sampling_matches_the_numpy_footprint():
+    """The compiled 3-channel path (linear table) against the plain numpy footprint on image / 255: same missing
+    positions (taps outside the span of pixel centres, NaN points), same values."""
+    from facelight_torch.face.sampling import sample_footprint, sample_image
+
+    rng = np.random.default_rng(0)
+    for H, W in ((48, 64), (5, 7), (2, 2)):
+        img = rng.integers(0, 256, (H, W, 3), dtype=np.uint8)
+        pts = np.stack([rng.uniform(-1, W + 1, 300), rng.uniform(-1, H + 1, 300)], 1)
+        pts[:5] = np.nan
+        pts[5], pts[6] = [0.5, 0.5], [W - 0.5, H - 0.5]
+        for r in (0.0, 0.3, 1.5):
+            got = sample_image(img, pts, r)
+            want = sample_footprint(img.astype(np.float64) / 255.0, pts, r)
+            assert np.array_equal(np.isnan(got).any(1), np.isnan(want).any(1)), (H, W, r)
+            ok = ~np.isnan(want).any(1)
+            assert ok.sum() > 10 or H == 2
+            np.testing.assert_allclose(got[ok], want[ok], atol=2e-6)

@@ -30,6 +30,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from facelight_torch.camera import PIXEL_CENTRE
 from facelight_torch.face.sampling import FOOTPRINT
 from facelight_torch.light.estimator import EstimatorSettings, LightEstimator
 
@@ -164,6 +165,12 @@ class FastSingleEstimator(nn.Module):
 
     # ------------------------------------------------------------------ sampling
     def sample(self, image: Tensor, points: Tensor) -> tuple[Tensor, Tensor]:
+        """Footprint samples (J, 3) float32 in the image's channel order and inside (J,) bool (as
+        :meth:`~facelight_torch.light.torch_estimator.TorchLightEstimator.sample`)."""
+        v, inside = self.sample_rows(image, points)
+        return v.T, inside
+
+    def sample_rows(self, image: Tensor, points: Tensor) -> tuple[Tensor, Tensor]:
         """Footprint samples (3, J) float32, rows in the image's channel order (the table's gamma, the tap mean
         included) and inside (J,) bool (the point is finite and every tap lies in the image)."""
         if image.ndim != 3 or image.shape[2] != 3:
@@ -180,7 +187,7 @@ class FastSingleEstimator(nn.Module):
         spread = torch.sqrt((d * d).sum() / ns) * (n >= 2).to(torch.float32)
         r = torch.clamp(self.radius_per_spread * spread, 0.0, 1e6)
         Pf = torch.where(finj, P, -1e6)  # non-finite -> far outside
-        tp = Pf[:, None, :] + r * self.taps  # (2, 5, J): x, y of every tap
+        tp = Pf[:, None, :] + (r * self.taps - PIXEL_CENTRE)  # (2, 5, J): every tap, pixel-index coordinates
         Hf = torch.as_tensor(image.shape[0]).to(torch.float32)
         Wf = torch.as_tensor(image.shape[1]).to(torch.float32)
         lim = torch.stack([Wf, Hf]).reshape(2, 1, 1) - 1  # (2, 1, 1)
@@ -211,7 +218,7 @@ class FastSingleEstimator(nn.Module):
         """One frame (see the class docstring)."""
         st = self.settings
         dt = self.cdtype
-        v32, inside = self.sample(image, points)
+        v32, inside = self.sample_rows(image, points)
         ok = inside & (v32.amax(0) < st.saturation)  # values from the table are finite and >= 0
         okf = ok.to(dt)
         I4 = self.mix @ v32.to(dt)  # (4, J): luminance, R, G, B

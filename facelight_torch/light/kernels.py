@@ -19,8 +19,8 @@ from numba import njit
 from facelight_torch.camera import PIXEL_CENTRE
 from facelight_torch.light.core import C1, STATUS_NUMERICAL, STATUS_OK, STATUS_TOO_DARK, STATUS_TOO_FEW
 
-__all__ = ["sample_u8", "sample_landmarks", "grid_single", "grid_single_pre", "search_single", "fine_single", "estimate_single",
-           "gamma_lut"]
+__all__ = ["sample_u8", "sample_landmarks", "grid_single", "grid_single_pre", "search_single", "fine_single",
+           "estimate_single", "gamma_lut"]
 
 # the footprint: centre and four taps at +-radius along x and y (same as sampling.FOOTPRINT)
 _FX = np.array([0.0, 1.0, -1.0, 0.0, 0.0])
@@ -52,7 +52,9 @@ def _sample_bgr_linear(img, xs, ys, radius, out):
     for j in range(J):
         xj = xs[j]
         yj = ys[j]
-        if not (xj - radius >= 0.0 and yj - radius >= 0.0 and xj + radius <= W - 1 and yj + radius <= H - 1):
+        # the extreme taps, written as the taps below (pixel-index coordinates: centres at integers)
+        if not (xj + radius * -1.0 - PIXEL_CENTRE >= 0.0 and yj + radius * -1.0 - PIXEL_CENTRE >= 0.0
+                and xj + radius - PIXEL_CENTRE <= W - 1 and yj + radius - PIXEL_CENTRE <= H - 1):
             out[j, 0] = np.nan
             out[j, 1] = np.nan
             out[j, 2] = np.nan
@@ -62,8 +64,8 @@ def _sample_bgr_linear(img, xs, ys, radius, out):
         a1 = np.float32(0.0)
         a2 = np.float32(0.0)
         for t in range(5):
-            x = xj + radius * _FX[t]
-            y = yj + radius * _FY[t]
+            x = xj + radius * _FX[t] - PIXEL_CENTRE
+            y = yj + radius * _FY[t] - PIXEL_CENTRE
             x0 = min(int(x), W - 2)
             y0 = min(int(y), H - 2)
             fx = np.float32(x - x0)
