@@ -14,9 +14,6 @@ Example:
 """
 from __future__ import annotations
 
-import math
-from functools import lru_cache
-
 import numpy as np
 import torch
 from torch import Tensor, nn
