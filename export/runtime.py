@@ -10,7 +10,7 @@ prints one estimate's median microseconds (sampling included, one thread) in onn
 
 Example:
     >>> m = OnnxLightModel.load("models/default.onnx", threads=1)
-    >>> r = m.estimate_image(grey_or_bgr_uint8, landmarks)     # facelight_torch.light.estimator.Estimate
+    >>> r = m.estimate_image(grey_or_bgr_uint8, landmarks)     # facelight_torch.light.core.Estimate
     >>> r.direction, r.confidence
 """
 from __future__ import annotations
@@ -26,14 +26,13 @@ from typing import Any
 import numpy as np
 
 from facelight_torch.errors import ModelFileError, read_bytes
-from facelight_torch.light.estimator import Estimate
+from facelight_torch.light.core import NO_FACE, STATUS_OK, Estimate, status_reason
 
 __all__ = ["OnnxLightModel", "OPTIMIZATION_LEVELS", "benchmark", "main"]
 
 OPTIMIZATION_LEVELS = ("disable", "basic", "extended", "all")
 _REQUIRED_META = ("num_points", "sh_degree", "facelight_version", "format_version", "onnx_interface", "positions",
                   "settings", "gamma", "footprint", "eye_per_spread")
-_STATUS = {1: "too few valid positions", 2: "face too dark", 3: "numerical failure"}
 
 
 def _session(data: bytes, path: Path, threads: int, optimization: str):
@@ -76,6 +75,20 @@ class OnnxLightModel:
         self.positions = positions
         self.path = path
         self._outputs = [o.name for o in session.get_outputs()]
+        self._io = None  # IO binding to preallocated outputs, made on the first run
+
+    def _bind(self) -> None:
+        """Bind every output to a preallocated array (the per-frame run then allocates no output memory)."""
+        K = (self.degree + 1) ** 2
+        shapes = {"sh": (3, K), "direction": (3,)}
+        types = {"tensor(float)": np.float32, "tensor(int32)": np.int32, "tensor(double)": np.float64}
+        io = self.session.io_binding()
+        self._out = {}
+        for o in self.session.get_outputs():
+            arr = np.zeros(shapes.get(o.name, (1,)), types[o.type])
+            io.bind_output(o.name, "cpu", 0, arr.dtype, list(arr.shape), arr.ctypes.data)
+            self._out[o.name] = arr
+        self._io = io
 
     # ---------------------------------------------------------------- loading
     @staticmethod
@@ -90,7 +103,7 @@ class OnnxLightModel:
         from facelight_torch.light.model import FORMAT_VERSION
         from facelight_torch.face.positions import SamplePositions
 
-        from .wrapper import ESTIMATOR_INPUTS, ESTIMATOR_OUTPUTS, ONNX_INTERFACE
+        from .interface import ESTIMATOR_INPUTS, ESTIMATOR_OUTPUTS, ONNX_INTERFACE
 
         p = Path(path)
         data = read_bytes(p, "model file", ModelFileError)
@@ -168,8 +181,13 @@ class OnnxLightModel:
         pts = np.ascontiguousarray(points, np.float32)
         if pts.shape != (self.num_points, 2):
             raise ValueError(f"points must be ({self.num_points}, 2), got {pts.shape}")
-        res = self.session.run(None, {"image": np.ascontiguousarray(image), "points": pts})
-        return dict(zip(self._outputs, res))
+        if self._io is None:
+            self._bind()
+        io = self._io
+        io.bind_cpu_input("image", np.ascontiguousarray(image))
+        io.bind_cpu_input("points", pts)
+        self.session.run_with_iobinding(io)
+        return {k: v.copy() for k, v in self._out.items()}
 
     def estimate_image(self, image: np.ndarray, landmarks: np.ndarray | None) -> Estimate:
         """Light from one uint8 image (grey or BGR) and its landmarks (None = no face -> unusable).
@@ -179,23 +197,42 @@ class OnnxLightModel:
         C = 1 if image.ndim == 2 or (image.ndim == 3 and image.shape[2] == 1) else 3
         K = (self.degree + 1) ** 2
         if landmarks is None or not np.isfinite(np.asarray(landmarks, np.float64)[:, :2]).all():
-            return Estimate(np.zeros((C, K)), np.zeros(3), 0.0, 0.0, 0.0, False, "no face", "", float("nan"), None)
+            return Estimate.unusable(C, K, NO_FACE)
         o = self.run(image, self.points(landmarks))
         status = int(o["status"][0])
         sh = o["sh"].astype(np.float64)
         if C == 1:
             sh = sh[1:2]  # the three rows are equal for a grey image; keep the luminance-like row
-        if status != 0:
-            return Estimate(np.zeros((C, K)), np.zeros(3), 0.0, 0.0, 0.0, False, _STATUS.get(status, "failure"),
-                            "", float("nan"), None)
+        if status != STATUS_OK:
+            return Estimate.unusable(C, K, status_reason(status))
         return Estimate(sh, o["direction"].astype(np.float64), float(o["intensity"][0]), float(o["ambient"][0]),
                         float(o["confidence"][0]), True, "", str(self.meta.get("solver", "")), float(o["rms"][0]),
                         None)
 
 
 # -------------------------------------------------------------------- benchmark
-def _bench_inputs(model_npz, landmarks_from_yale: bool = True):
-    """A Yale B image with its landmarks if available, else a synthetic shaded image and points."""
+def _demo_input():
+    """Frame 0 of the bundled demo recording (640 x 480 BGR) and its FaceMesh landmarks."""
+    import av
+
+    from facelight_torch.face.tracking import HeadTracker
+    from facelight_torch.synth.recording import demo_video_path
+
+    with av.open(str(demo_video_path(None))) as c:
+        frame = next(c.decode(video=0)).to_ndarray(format="bgr24")
+    tracker = HeadTracker()
+    try:
+        res = tracker.update(frame)
+    finally:
+        tracker.close()
+    return frame, res.landmarks, "demo recording frame 0, 640x480 BGR"
+
+
+def _bench_inputs(model_npz, landmarks_from_yale: bool = True, source: str = "demo"):
+    """The demo frame (``source="demo"``), or a Yale B image with its landmarks if available, else a synthetic
+    shaded image and points."""
+    if source == "demo":
+        return _demo_input()
     try:
         from facelight_torch.config import shared_dir
         from facelight_torch.yale import detect_landmarks, load_yale, subject_landmarks
@@ -215,8 +252,10 @@ def _bench_inputs(model_npz, landmarks_from_yale: bool = True):
     return np.repeat(img[:, :, None], 3, 2), None, "synthetic 192x168"
 
 
-def benchmark(onnx_path: str | Path, npz_path: str | Path | None = None, repeats: int = 500) -> dict[str, float]:
-    """Median microseconds of one estimate (sampling included) in onnxruntime (1 thread), torch and numpy."""
+def benchmark(onnx_path: str | Path, npz_path: str | Path | None = None, repeats: int = 500,
+              source: str = "demo", rounds: int = 5) -> dict[str, float]:
+    """Median microseconds of one estimate (sampling included) in onnxruntime (1 thread), torch and numpy:
+    the median over ``rounds`` interleaved rounds of each one's median over ``repeats`` calls."""
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     import torch
 
@@ -227,7 +266,7 @@ def benchmark(onnx_path: str | Path, npz_path: str | Path | None = None, repeats
     torch.set_num_threads(1)
     om = OnnxLightModel.load(onnx_path, threads=1)
     nm = FaceLightModel.load(npz_path or default_model_path())
-    img, lm, what = _bench_inputs(nm)
+    img, lm, what = _bench_inputs(nm, source=source)
     if lm is None:
         rng = np.random.default_rng(1)
         pts = (rng.random((om.num_points, 2)) * [120, 140] + 20).astype(np.float32)
@@ -252,10 +291,14 @@ def benchmark(onnx_path: str | Path, npz_path: str | Path | None = None, repeats
             ts.append(time.perf_counter() - t0)
         return float(np.median(ts) * 1e6)
 
+    fns = {"onnxruntime_us": lambda: om.run(img, pts),  # the loop's call: IO binding, 1 thread
+           "torch_us": lambda: est(ti, tp), "numpy_us": numpy_once}
+    runs: dict[str, list[float]] = {k: [] for k in fns}
     with torch.inference_mode():
-        res = {"onnxruntime_us": t(lambda: om.session.run(None, feed)),
-               "torch_us": t(lambda: est(ti, tp)),
-               "numpy_us": t(numpy_once)}
+        for _ in range(max(1, rounds)):
+            for k, fn in fns.items():
+                runs[k].append(t(fn))
+    res = {k: float(np.median(v)) for k, v in runs.items()}
     res["input"] = what  # type: ignore[assignment]
     res["num_points"] = om.num_points
     return res
@@ -267,12 +310,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--model", default="models/default.onnx")
     ap.add_argument("--npz", default=None, help="the .npz model for the torch/numpy timings (default: bundled)")
     ap.add_argument("--repeats", type=int, default=500)
+    ap.add_argument("--rounds", type=int, default=5, help="interleaved rounds (the median of their medians)")
+    ap.add_argument("--input", choices=("demo", "yale"), default="demo",
+                    help="the bundled demo frame (640x480) or a Yale B image")
     a = ap.parse_args(argv)
     if not a.bench:
         ap.print_help()
         return 2
     try:
-        r = benchmark(a.model, a.npz, a.repeats)
+        r = benchmark(a.model, a.npz, a.repeats, a.input, a.rounds)
     except ModelFileError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -281,7 +327,7 @@ def main(argv: list[str] | None = None) -> int:
     except OSError:
         load = float("nan")
     print(f"one estimate, J={r['num_points']}, sampling included, 1 thread, input {r['input']}:")
-    print(f"  onnxruntime {r['onnxruntime_us']:8.1f} us (median of {a.repeats})")
+    print(f"  onnxruntime {r['onnxruntime_us']:8.1f} us (median of {a.rounds} rounds x {a.repeats})")
     print(f"  torch       {r['torch_us']:8.1f} us")
     print(f"  numpy       {r['numpy_us']:8.1f} us")
     print(f"  (machine load average {load:.2f}; the machine is shared, timings vary)")

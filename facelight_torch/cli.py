@@ -19,7 +19,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "run": ("facelight_torch.apps.video", "light virtual objects on a video, an image folder or a camera"),
     "evaluate": ("facelight_torch.apps.evaluate", "evaluate a model on a dataset (yale)"),
     "train": ("train.cli", "fit a model from a YAML config"),
-    "render-faces": ("facelight_torch.synth.synthetic", "render a synthetic face dataset with pyrender"),
+    "render-faces": ("facelight_torch.synth.render_faces", "render a synthetic face dataset with pyrender"),
     "export": ("export.cli", "export a model to ONNX and check it in onnxruntime"),
     "convert": ("facelight_torch.apps.convert", "convert lighting.jsonl to engine layouts"),
     "view": ("facelight_torch.apps.view", "a self-contained three.js page: the video beside objects lit by its light"),
@@ -51,11 +51,9 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "command", None):
         parser.print_help()
         return 2
-    from facelight_torch.config import ConfigError
-
     try:
         return int(args._module.main(args) or 0)
-    except (FacelightError, ConfigError) as e:
+    except FacelightError as e:
         print(f"facelight {args.command}: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -16,15 +16,17 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
+from facelight_torch.light.core import LUMA_BGR, angle_deg
 from facelight_torch.light.estimator import EstimatorSettings, LightEstimator
 from facelight_torch.light.model import FaceLightModel, image_to_float
 from facelight_torch.face.positions import SamplePositions, canonicalise, eye_centres
 from facelight_torch.light.rtf import fit_rtf, person_albedo, position_reliability, select_positions
-from facelight_torch.face.sampling import sample_footprint
+from facelight_torch.face.positions import DEFAULT_NUM_POINTS
+from facelight_torch.face.sampling import DEFAULT_FOOTPRINT, sample_footprint
 from facelight_torch.light.sh import sh_basis
 
 __all__ = ["Observations", "FitOptions", "yale_observations", "fit_model", "canonical_landmarks",
-           "dense_positions", "angle_deg", "evaluate_observations", "usable_mask", "normalised"]
+           "dense_positions", "evaluate_observations", "usable_mask", "normalised"]
 
 
 @dataclass
@@ -69,19 +71,13 @@ class Observations:
 
 @dataclass
 class FitOptions:
-    num_points: int = 300
+    num_points: int = DEFAULT_NUM_POINTS
     degree: int = 2
     ridge_fit: float = 1e-3
     black_level: float = 0.035
     settings: EstimatorSettings = field(default_factory=EstimatorSettings)
     calibrate_noise: bool = True
     weight_positions: bool = False  # inverse-variance weights per position from the training residuals
-
-
-def angle_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Angle in degrees between unit vectors (..., 3)."""
-    c = np.clip((np.asarray(a) * np.asarray(b)).sum(-1), -1.0, 1.0)
-    return np.degrees(np.arccos(c))
 
 
 def canonical_landmarks(landmarks: np.ndarray) -> np.ndarray:
@@ -118,12 +114,12 @@ def _sample_all(images, landmarks: np.ndarray, positions: SamplePositions, footp
         radius = footprint_radius(pts_all[i], footprint, eye_per_spread)
         img = image_to_float(images[i], float(gammas[i]))
         if img.ndim == 3:
-            img = img @ np.array([0.0722, 0.7152, 0.2126], np.float32)
+            img = img @ LUMA_BGR.astype(np.float32)
         out[i] = sample_footprint(img, pts_all[i], radius)
     return out
 
 
-def yale_observations(ds, landmarks: np.ndarray, positions: SamplePositions, footprint: float = 0.03,
+def yale_observations(ds, landmarks: np.ndarray, positions: SamplePositions, footprint: float = DEFAULT_FOOTPRINT,
                       degree: int = 2) -> Observations:
     """Observations from a :class:`~facelight_torch.yale.YaleSet` with per-image landmarks (N, 468, 3)."""
     import torch
@@ -172,7 +168,7 @@ def normalised(obs: Observations, black_level: float) -> tuple[np.ndarray, np.nd
 
 
 def fit_model(obs: Observations, positions: SamplePositions, opts: FitOptions,
-              meta: dict | None = None, footprint: float = 0.03, gamma: float = 1.0) -> FaceLightModel:
+              meta: dict | None = None, footprint: float = DEFAULT_FOOTPRINT, gamma: float = 1.0) -> FaceLightModel:
     """Select positions, fit T in closed form, calibrate the estimator; returns a model.
 
     ``obs`` must hold the dense ``positions``' intensities (same column order).

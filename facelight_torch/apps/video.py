@@ -32,8 +32,18 @@ interrupted run leaves earlier outputs untouched):
   wall time, after start-up), ``stage_ms`` (mean per frame on the main thread: decode, track, estimate,
   filter, render, encode = handing the frame to the encoder thread + the final flush, other = JSON lines),
   ``encode_thread_ms`` (the encoder thread's own mean time per frame, overlapping the next frames),
-  ``stage_ms_median``, ``startup_s``, ``model``, ``model_path``, ``encoder``, ``input``, ``object``,
-  ``width``, ``height``, ``focal_px``, ``gamma``, ``no_face_policy``.
+  ``stage_ms_median``, ``startup_s``, ``peak_rss_mb`` (the process's peak resident memory), ``pipeline``
+  (``enabled``, ``queue_size``, the per-frame busy ms of the front (decode + track) and of the back (estimate ..
+  JSON), ``wait_ms_per_frame`` the back spent waiting for the front, ``overlap_ms_per_frame`` = front + back -
+  wall, ``overlap_fraction`` = that over the shorter side: 0 sequential, 1 fully hidden), ``model``,
+  ``model_path``, ``encoder``, ``input``, ``object``, ``width``, ``height``, ``focal_px``, ``gamma``,
+  ``no_face_policy``.
+
+Pipelining (the default; ``--no-pipeline`` runs the stages one after another): decode + track of the next frames
+run on a second thread, at most ``queue_size`` (2) frames ahead, while the main thread estimates, filters,
+renders and encodes this one (the GL context stays on the main thread). Frames stay in order and the outputs are
+the same bit for bit as the sequential loop (tested). With an ONNX model the loop imports neither torch nor
+kornia (tested in a fresh interpreter).
 
 No NaN or infinity is written (JSON with ``allow_nan=False``; a non-finite light is treated as no light).
 
@@ -376,19 +386,19 @@ def resolve_model(path: str | os.PathLike | None) -> tuple[Any, Path, list[str]]
 
     Returns (model, path, notes) where notes say why a default candidate was skipped.
     """
-    from facelight_torch.apps.evaluate import load_any_model
+    from facelight_torch.light.core import load_model
 
     if path is not None:
         p = Path(path)
         if not p.is_file():
             raise ModelFileError(f"{p}: model file not found")
-        return load_any_model(p), p, []
+        return load_model(p), p, []
     notes = []
     for p in _default_candidates():
         if not p.is_file():
             continue
         try:
-            return load_any_model(p), p, notes
+            return load_model(p), p, notes
         except Exception as e:  # noqa: BLE001 - fall back to the next default
             notes.append(f"{p.name} skipped: {str(e)[:120]}")
     raise ModelFileError("no default model found (" + ", ".join(str(p) for p in _default_candidates()) + ")")
@@ -426,21 +436,21 @@ def _finite(a: np.ndarray) -> bool:
 
 
 def _light_fields(sh: np.ndarray) -> dict:
-    from facelight_torch.light.temporal import direction_of
+    from facelight_torch.light.core import dominant_direction, dominant_intensity, luminance
 
     s9 = np.zeros((3, 9))
     k = min(9, sh.shape[1])
     s9[:, :k] = sh[:, :k] if sh.shape[0] == 3 else np.repeat(sh[:1, :k], 3, axis=0)
-    d = direction_of(s9)
-    lum = np.array([0.2126, 0.7152, 0.0722]) @ s9
-    inten = float(np.linalg.norm(lum[1:4]) / math.sqrt(3.0 / (4.0 * math.pi)))
+    lum = luminance(s9)
+    d = dominant_direction(lum)
+    inten = float(dominant_intensity(lum))
     return {"sh": [[_r(v) for v in row] for row in s9], "direction": [_r(v) for v in d], "intensity": _r(inten)}
 
 
 def run_video(input_path: str | os.PathLike | None, out_dir: str | os.PathLike, model: str | os.PathLike | None = None,
               object_name: str = "nose", camera: int | None = None, max_frames: int | None = None,
               video: bool = True, gamma: float | None = None, focal: float | None = None, fps: float = 30.0,
-              progress: bool = True, filter_settings=None) -> dict:
+              progress: bool = True, filter_settings=None, pipeline: bool = True, queue_size: int = 2) -> dict:
     """Run the loop (see the module doc); returns the summary dict (also written to ``DIR/summary.json``).
 
     Example:
@@ -464,7 +474,7 @@ def run_video(input_path: str | os.PathLike | None, out_dir: str | os.PathLike, 
         raise InputError(f"{src.name}: no frames") from None
     try:
         return _loop(src, first, out, model, object_name, max_frames, video, gamma, focal, progress,
-                     filter_settings, t_start)
+                     filter_settings, t_start, pipeline, queue_size)
     except OutputError as e:
         raise InputError(str(e)) from None
     finally:
@@ -472,7 +482,7 @@ def run_video(input_path: str | os.PathLike | None, out_dir: str | os.PathLike, 
 
 
 def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frames, video, gamma, focal, progress,
-          filter_settings, t_start) -> dict:
+          filter_settings, t_start, pipeline: bool = True, queue_size: int = 2) -> dict:
     import cv2
 
     from facelight_torch.atomic import atomic_path
@@ -515,24 +525,19 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
             jf = stack.enter_context(open(p_json, "w", encoding="utf-8"))
             t_loop = time.perf_counter()
             startup = t_loop - t_start
-            frames = _chain(first, src.frames)
-            while max_frames is None or n < max_frames:
-                a = time.perf_counter()
-                try:
-                    t, frame = next(frames)
-                except StopIteration:
-                    break
-                if frame.shape[:2] != (H, W):
-                    raise InputError(f"{src.name}: frame {n} is {frame.shape[1]}x{frame.shape[0]}, the first "
-                                     f"{W}x{H}")
-                b = time.perf_counter()
-                res = tracker.update(frame)
+            front = _tracked(_chain(first, src.frames), tracker, src.name, (H, W), max_frames)
+            if pipeline:
+                front = stack.enter_context(_Prefetch(front, queue_size))
+            for t, frame, res, ms_decode, ms_track in front:
                 c = time.perf_counter()
+                ms["decode"].append(ms_decode)
+                ms["track"].append(ms_track)
                 est = None
                 if res is not None:
                     img = frame
-                    if lut is not None:
-                        cv2.LUT(frame, lut, dst=est_frame)
+                    if lut is not None:  # re-encode only the face's region: the estimator samples nothing else
+                        rr, cc = _face_region(res.landmarks, H, W)
+                        cv2.LUT(frame[rr, cc], lut, dst=est_frame[rr, cc])
                         img = est_frame
                     est = model.estimate_image(img, res.landmarks)
                 d = time.perf_counter()
@@ -572,12 +577,14 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
                     rec["pose"] = None
                 jf.write(json.dumps(rec, allow_nan=False) + "\n")
                 h = time.perf_counter()
-                for k, v in zip(STAGES, (b - a, c - b, d - c, e - d, f - e, g - f, h - g)):
+                for k, v in zip(STAGES[2:], (d - c, e - d, f - e, g - f, h - g)):
                     ms[k].append(1e3 * v)
                 n += 1
                 if bar is not None:
                     bar.update(1)
             wall = time.perf_counter() - t_loop
+            ms_front = sum(ms["decode"]) + sum(ms["track"])
+            ms_back = sum(sum(ms[k]) for k in STAGES[2:])
             if writer is not None:
                 tw = time.perf_counter()
                 writer.close()  # flushing the encoder's delayed frames is part of encoding
@@ -587,7 +594,9 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
                 "fps": _r(n / wall) if wall > 0 else 0.0,
                 "stage_ms": {k: _r(sum(v) / max(n, 1)) for k, v in ms.items()},
                 "stage_ms_median": {k: _r(float(np.median(v)) if v else 0.0) for k, v in ms.items()},
-                "wall_s": _r(wall), "startup_s": _r(startup),
+                "wall_s": _r(wall), "startup_s": _r(startup), "peak_rss_mb": _r(_peak_rss_mb()),
+                "pipeline": _pipeline_summary(pipeline, queue_size, ms_front, ms_back, 1e3 * wall,
+                                              front.wait_ms if pipeline else 0.0, n),
                 "input": src.name, "input_kind": src.kind, "width": W, "height": H,
                 "focal_px": _r(tracker.camera.focal if tracker.camera else (focal or max(W, H))),
                 "model": type(model).__name__, "model_path": str(mpath), "model_notes": notes,
@@ -615,6 +624,123 @@ def _chain(first, rest):
     yield from rest
 
 
+def _face_region(landmarks: np.ndarray, H: int, W: int) -> tuple[slice, slice]:
+    """Rows and columns of the landmarks' bounding box grown by half its size on every side (clipped to the
+    image): it holds every sample position (inside the landmarks' hull) with its footprint taps (a few % of the
+    face) and their bilinear neighbours."""
+    lm = np.asarray(landmarks)[:, :2]
+    x0, y0 = np.nanmin(lm, 0)
+    x1, y1 = np.nanmax(lm, 0)
+    mx, my = 0.5 * (x1 - x0) + 2, 0.5 * (y1 - y0) + 2
+    c0, c1 = max(int(x0 - mx), 0), min(int(math.ceil(x1 + mx)) + 1, W)
+    r0, r1 = max(int(y0 - my), 0), min(int(math.ceil(y1 + my)) + 1, H)
+    if not (c1 > c0 and r1 > r0):
+        return slice(0, H), slice(0, W)
+    return slice(r0, r1), slice(c0, c1)
+
+
+def _tracked(frames, tracker, name: str, size: tuple[int, int], max_frames: int | None):
+    """The loop's front: (t, frame, landmarks result or None, decode ms, track ms) per frame, in order."""
+    n = 0
+    while max_frames is None or n < max_frames:
+        a = time.perf_counter()
+        try:
+            t, frame = next(frames)
+        except StopIteration:
+            return
+        if frame.shape[:2] != size:
+            raise InputError(f"{name}: frame {n} is {frame.shape[1]}x{frame.shape[0]}, the first "
+                             f"{size[1]}x{size[0]}")
+        b = time.perf_counter()
+        res = tracker.update(frame)
+        c = time.perf_counter()
+        n += 1
+        yield t, frame, res, 1e3 * (b - a), 1e3 * (c - b)
+
+
+class _Prefetch:
+    """Run an iterator on a background thread, ``queue_size`` items ahead, items in order (the pipelined loop:
+    decode + track of the next frames overlap estimate, shade, render and encode of this one).
+
+    An exception on the thread is raised on the consumer's side at the same position in the stream; leaving
+    the context stops the thread. ``wait_ms`` sums the consumer's time blocked on the queue.
+    """
+
+    _END = object()
+
+    def __init__(self, it, queue_size: int = 2) -> None:
+        import queue
+        import threading
+
+        self._it = it
+        self._q = queue.Queue(maxsize=max(1, int(queue_size)))
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="facelight-track", daemon=True)
+        self.wait_ms = 0.0
+
+    def _put(self, item) -> bool:
+        import queue
+
+        while not self._stop.is_set():
+            try:
+                self._q.put(item, timeout=0.1)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def _run(self) -> None:
+        try:
+            for item in self._it:
+                if not self._put(item):
+                    return
+            self._put(self._END)
+        except BaseException as e:  # noqa: BLE001 - re-raised on the consumer's thread
+            self._put(("error", e))
+
+    def __enter__(self) -> "_Prefetch":
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join()
+
+    def __iter__(self):
+        while True:
+            a = time.perf_counter()
+            item = self._q.get()
+            self.wait_ms += 1e3 * (time.perf_counter() - a)
+            if item is self._END:
+                return
+            if isinstance(item, tuple) and len(item) == 2 and item[0] == "error":
+                raise item[1]
+            yield item
+
+
+def _pipeline_summary(enabled: bool, queue_size: int, ms_front: float, ms_back: float, ms_wall: float,
+                      ms_wait: float, n: int) -> dict:
+    """``summary.json["pipeline"]``: busy time of the front (decode + track) and the back (estimate .. JSON),
+    the time they ran at once (``overlap_ms = front + back - wall``, >= 0) and the share of the shorter side that
+    was hidden (``overlap_fraction``: 0 = sequential, 1 = the shorter side fully overlapped)."""
+    ov = max(ms_front + ms_back - ms_wall, 0.0) if enabled else 0.0
+    short = min(ms_front, ms_back)
+    return {"enabled": bool(enabled), "queue_size": int(queue_size) if enabled else 0,
+            "front_ms_per_frame": _r(ms_front / max(n, 1)), "back_ms_per_frame": _r(ms_back / max(n, 1)),
+            "wait_ms_per_frame": _r(ms_wait / max(n, 1)), "overlap_ms_per_frame": _r(ov / max(n, 1)),
+            "overlap_fraction": _r(min(ov / short, 1.0)) if short > 0 else 0.0}
+
+
+def _peak_rss_mb() -> float:
+    """Peak resident memory of this process so far, MB (Linux ``ru_maxrss`` is in KiB)."""
+    try:
+        import resource
+
+        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    except (ImportError, OSError):
+        return 0.0
+
+
 # ---------------------------------------------------------------------------------------------------------------
 # command line
 
@@ -633,6 +759,9 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
                              "sRGB-like; 1 for a linear camera)")
     parser.add_argument("--focal", type=float, help="focal length in pixels (default: max(W, H))")
     parser.add_argument("--fps", type=float, default=30.0, help="frame rate of an image folder")
+    parser.add_argument("--no-pipeline", action="store_true",
+                        help="run decode + track and estimate .. encode one after another (default: decode + "
+                             "track of the next frame overlap the rest of this one, on a second thread)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -648,6 +777,6 @@ def main(args: argparse.Namespace) -> int:
     os.environ.setdefault("GLOG_minloglevel", "2")
     s = run_video(args.input, args.out, model=args.model, object_name=args.object, camera=args.camera,
                   max_frames=args.max_frames, video=not args.no_video, gamma=args.gamma, focal=args.focal,
-                  fps=args.fps, progress=not args.quiet)
+                  fps=args.fps, progress=not args.quiet, pipeline=not args.no_pipeline)
     _print_summary(s, args.out)
     return 0

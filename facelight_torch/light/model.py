@@ -25,16 +25,16 @@ import numpy as np
 from facelight_torch import __version__
 from facelight_torch.atomic import atomic_path
 from facelight_torch.errors import ModelFileError, read_bytes
-from facelight_torch.light.estimator import Estimate, EstimatorSettings, LightEstimator
+from facelight_torch.light.core import NO_FACE, Estimate
+from facelight_torch.light.estimator import EstimatorSettings, LightEstimator
 from facelight_torch.face.positions import SamplePositions
-from facelight_torch.face.sampling import footprint_radius, sample_footprint, sample_image
-from facelight_torch.light.sh import degree_of
+from facelight_torch.face.sampling import DEFAULT_FOOTPRINT, footprint_radius, sample_footprint, sample_image
+from facelight_torch.light.sh_numpy import degree_of
 from facelight_torch.paths import DATA_DIR, MODELS_DIR
 
 __all__ = ["FaceLightModel", "FORMAT_VERSION", "default_model_path", "image_to_float"]
 
 FORMAT_VERSION = 1
-_LUMA_BGR = np.array([0.0722, 0.7152, 0.2126], np.float32)
 
 
 def default_model_path() -> Path:
@@ -67,7 +67,7 @@ class FaceLightModel:
     T: np.ndarray  # (J, K)
     settings: EstimatorSettings = field(default_factory=EstimatorSettings)
     gamma: float = 1.0
-    footprint: float = 0.03  # sampling footprint radius in eye distances
+    footprint: float = DEFAULT_FOOTPRINT  # sampling footprint radius in eye distances
     meta: dict[str, Any] = field(default_factory=dict)
     position_weights: np.ndarray | None = None  # (J,) inverse noise variance per position (training residuals)
     eye_per_spread: float = 0.0  # eye distance / RMS spread of the positions (0: computed from the positions)
@@ -124,7 +124,7 @@ class FaceLightModel:
             raise TypeError(f"image must be a uint8 numpy array, got {getattr(image, 'dtype', type(image).__name__)}")
         C = 1 if image.ndim == 2 or image.shape[-1] == 1 else 3
         if landmarks is None or not np.isfinite(np.asarray(landmarks)[:, :2]).all():
-            return est._unusable(C)("no face")
+            return Estimate.unusable(C, self.T.shape[1], NO_FACE)
         v = self._sample_fast(image, landmarks)
         if v.ndim == 2:
             v = v[:, ::-1]  # BGR -> RGB rows
@@ -228,4 +228,4 @@ class FaceLightModel:
         if pw is not None and (pw.shape != (T.shape[0],) or not np.isfinite(pw).all() or (pw < 0).any()):
             raise ModelFileError(f"{p}: position_weights {pw.shape} do not match J={T.shape[0]} or are invalid")
         return FaceLightModel(positions, T, settings, float(meta.get("gamma", 1.0)),
-                              float(meta.get("footprint", 0.03)), extra, pw, float(meta.get("eye_per_spread", 0.0)))
+                              float(meta.get("footprint", DEFAULT_FOOTPRINT)), extra, pw, float(meta.get("eye_per_spread", 0.0)))

@@ -39,16 +39,15 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from facelight_torch.camera import PIXEL_CENTRE
+from facelight_torch.light.core import C1, LUMA, STATUS, STATUS_NUMERICAL, STATUS_OK, STATUS_TOO_DARK, STATUS_TOO_FEW
 from facelight_torch.light.estimator import EstimatorSettings, LightEstimator
 from facelight_torch.light.rtf import RTFLayer
-from facelight_torch.face.sampling import FOOTPRINT
-from facelight_torch.light.sh import degree_of, fibonacci_sphere, sh_basis
+from facelight_torch.face.sampling import DEFAULT_FOOTPRINT, FOOTPRINT
+from facelight_torch.light.sh import degree_of, fibonacci_sphere, optimal_linear_direction, sh_basis
 
 __all__ = ["TorchLightEstimator", "STATUS", "solve2_nonneg", "sym3_min_eigenvalue", "gauss_jordan_solve"]
 
-#: status codes of :meth:`TorchLightEstimator.solve` (0 = usable)
-STATUS = {0: "", 1: "too few valid positions", 2: "face too dark", 3: "numerical failure"}
-_C1 = math.sqrt(3.0 / (4.0 * math.pi))
 TORCH_SOLVERS = ("single", "ls", "ridge")
 
 
@@ -175,7 +174,7 @@ class TorchLightEstimator(nn.Module):
     """
 
     def __init__(self, T: np.ndarray | Tensor, settings: EstimatorSettings | None = None,
-                 position_weights: np.ndarray | None = None, gamma: float = 1.0, footprint: float = 0.06,
+                 position_weights: np.ndarray | None = None, gamma: float = 1.0, footprint: float = DEFAULT_FOOTPRINT,
                  eye_per_spread: float = 1.0, dtype: torch.dtype = torch.float32) -> None:
         super().__init__()
         T64 = np.asarray(T.detach().cpu().numpy() if isinstance(T, Tensor) else T, np.float64)
@@ -212,7 +211,7 @@ class TorchLightEstimator(nn.Module):
         self.register_buffer("ridge_diag", torch.from_numpy(ref.ridge_diag).to(dtype))
         self.register_buffer("mono_C", monomial_coefficients(self.degree).to(dtype))
         self.register_buffer("taps", torch.from_numpy(FOOTPRINT).to(f32)[:, None, :])  # (5, 1, 2)
-        luma = [0.2126, 0.7152, 0.0722]
+        luma = LUMA.tolist()
         # (C, 4) maps channels to [luminance, R, G, B]: for RGB input and for BGR input (the image path)
         self.register_buffer("mix_rgb", torch.tensor([[luma[0], 1, 0, 0], [luma[1], 0, 1, 0], [luma[2], 0, 0, 1]],
                                                      dtype=f32))
@@ -280,8 +279,8 @@ class TorchLightEstimator(nn.Module):
         p = torch.where(fin, points, torch.full_like(points, -1e6))  # non-finite -> far outside
         r = self.radius(points)[0]  # (1,)
         # x and y as separate (5, J) rows: broadcasts over a trailing axis of length 2 are slow in onnxruntime
-        tx = p[:, 0][None, :] + r * self.taps[:, 0, 0:1]  # (5, J)
-        ty = p[:, 1][None, :] + r * self.taps[:, 0, 1:2]
+        tx = p[:, 0][None, :] + (r * self.taps[:, 0, 0:1] - PIXEL_CENTRE)  # (5, J), pixel-index coordinates
+        ty = p[:, 1][None, :] + (r * self.taps[:, 0, 1:2] - PIXEL_CENTRE)
         Wf = torch.as_tensor(image.shape[1]).to(torch.float32)
         Hf = torch.as_tensor(image.shape[0]).to(torch.float32)
         inside = (tx >= 0) & (ty >= 0) & (tx <= Wf - 1) & (ty <= Hf - 1)
@@ -343,8 +342,9 @@ class TorchLightEstimator(nn.Module):
         scale = torch.where(med > 1e-4, med, mean)
         few = n < self.min_valid
         dark = (p98 < s.black_level) | ~(scale > 1e-4)
-        status = torch.where(few, torch.ones_like(n), torch.where(dark, torch.full_like(n, 2.0), torch.zeros_like(n)))
-        scale = torch.where(status == 0, scale, torch.ones_like(scale))
+        status = torch.where(few, torch.full_like(n, float(STATUS_TOO_FEW)),
+                             torch.where(dark, torch.full_like(n, float(STATUS_TOO_DARK)), torch.zeros_like(n)))
+        scale = torch.where(status == STATUS_OK, scale, torch.ones_like(scale))
         y4 = I4 * (ok / scale[:, None])[..., None]
         if self.weighted:
             y4 = y4 * self.sqrt_p.to(self.cdtype)[None, :, None]
@@ -431,10 +431,7 @@ class TorchLightEstimator(nn.Module):
             Er = self._linear(G, B4)
             E = Er[:, 0]
             f = (E[:, None, :] @ G @ E[:, :, None])[:, 0, 0] - 2 * (B4[:, 0] * E).sum(-1)
-            v = torch.stack([E[:, 3], E[:, 1], E[:, 2]], -1)
-            vn = v.norm(dim=-1, keepdim=True)
-            d = v / torch.clamp_min(vn, 1e-12) * (vn > 1e-12).to(v.dtype)
-            out = {"E": E, "f": f, "Erows": Er, "direction": d}
+            out = {"E": E, "f": f, "Erows": Er, "direction": optimal_linear_direction(E)}
         out.update(G=G, B4=B4, c=c)
         return out
 
@@ -452,7 +449,7 @@ class TorchLightEstimator(nn.Module):
         sh = (Er[:, 1:] if Er.shape[1] > 1 else Er) * scale[:, None, None]
         direction = out["direction"]
         has = (direction * direction).sum(-1) > 0.5
-        intensity = E[:, 1:4].norm(dim=-1) * (scale / _C1)
+        intensity = E[:, 1:4].norm(dim=-1) * (scale / C1)
         rms = torch.sqrt(torch.clamp_min(f + c, 0.0) / torch.clamp_min(n, 1e-12))
         info = torch.clamp_min(sym3_min_eigenvalue(G[:, 1:4, 1:4].detach()), 0.0)
         rel = torch.clamp(info * (1.0 / max(self.lam_ref, 1e-300)), max=1.0)
@@ -460,8 +457,8 @@ class TorchLightEstimator(nn.Module):
         conf = torch.clamp(conf * has.to(conf.dtype), 0.0, 1.0)
         t = sh.sum((1, 2)) + conf + rms
         finite = (t - t) == 0
-        status = torch.where((status == 0) & ~finite, torch.full_like(status, 3), status)
-        good = status == 0
+        status = torch.where((status == STATUS_OK) & ~finite, torch.full_like(status, STATUS_NUMERICAL), status)
+        good = status == STATUS_OK
         z = torch.zeros_like(conf)
         return {
             "sh": torch.where(good[:, None, None], sh, torch.zeros_like(sh)),
