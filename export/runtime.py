@@ -9,9 +9,11 @@ Benchmark (not a test): ``python -m export.runtime --bench [--model models/defau
 prints one estimate's median microseconds (sampling included, one thread) in onnxruntime, torch and numpy.
 
 Example:
-    >>> m = OnnxLightModel.load("models/default.onnx", threads=1)
+    >>> from facelight_torch.paths import MODELS_DIR
+    >>> m = OnnxLightModel.load(MODELS_DIR / "default.onnx", threads=1)
     >>> r = m.estimate_image(grey_or_bgr_uint8, landmarks)     # facelight_torch.light.core.Estimate
-    >>> r.direction, r.confidence
+    >>> r.sh.shape, r.direction.shape
+    ((3, 25), (3,))
 """
 from __future__ import annotations
 

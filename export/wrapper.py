@@ -28,9 +28,12 @@ The estimator's ``metadata_props`` (all strings): ``num_points``, ``sh_degree``,
 ``settings`` (JSON), ``gamma``, ``footprint``, ``eye_per_spread``, ``name``, ``solver``, ``outputs``.
 
 Example:
-    >>> m = FaceLightModel.load("models/default.npz")
+    >>> from facelight_torch.light.model import FaceLightModel, default_model_path
+    >>> m = FaceLightModel.load(default_model_path())
     >>> est_bytes = export_estimator_bytes(m, opset=17)
     >>> shade_bytes = export_shading_bytes(m.degree)
+    >>> est_bytes[:2] == shade_bytes[:2] == b"\x08\x08"        # ONNX protobuf, IR version 8
+    True
 """
 from __future__ import annotations
 

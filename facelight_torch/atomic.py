@@ -3,8 +3,10 @@
 A failed or interrupted write never leaves a half-written file and never destroys an earlier output.
 
 Example:
-    >>> with atomic_path("out/result.json") as tmp:
-    ...     tmp.write_text("{}")
+    >>> with atomic_path(tmp / "result.json") as part:      # written to a temporary name, renamed at the end
+    ...     _ = part.write_text("{}")
+    >>> (tmp / "result.json").read_text()
+    '{}'
 """
 from __future__ import annotations
 

@@ -11,8 +11,9 @@ Licence of the data: free for research use (Georghiades, Belhumeur, Kriegman, PA
 PAMI 2005).
 
 Example:
-    >>> ds = load_yale("../shared/data/CroppedYale", subjects=["yaleB01"])
-    >>> ds.images[0].direction        # camera-frame unit light direction, (3,)
+    >>> ds = load_yale(yale_root, subjects=["yaleB01"])          # e.g. $FACELIGHT_SHARED/data/CroppedYale
+    >>> ds.images[0].direction.shape        # camera-frame unit light direction
+    (3,)
 """
 from __future__ import annotations
 

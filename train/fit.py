@@ -6,8 +6,14 @@ the J most reliable positions, fits the RTF matrix in closed form and calibrates
 The same code serves Yale B (real photographs) and the synthetic renders.
 
 Example:
-    >>> obs = yale_observations(ds, landmarks, dense_positions, footprint=0.03)
-    >>> model = fit_model(obs, dense_positions, FitOptions(num_points=300))
+    >>> from facelight_torch.yale import detect_landmarks, load_yale, subject_landmarks
+    >>> ds = load_yale(yale_root, subjects=["yaleB01", "yaleB02"])
+    >>> lm = subject_landmarks(ds, detect_landmarks(ds, progress=False))          # (N, 468, 3)
+    >>> candidates = dense_positions(lm, spacing=0.08)
+    >>> obs = yale_observations(ds, lm, candidates)
+    >>> model = fit_model(obs, candidates, FitOptions(num_points=100, degree=2))
+    >>> model.T.shape
+    (100, 9)
 """
 from __future__ import annotations
 

@@ -18,8 +18,21 @@ closed-form fit uses) and the graph from there on is differentiable in T:
 T, ``meta["refine"]`` with the losses before and after). ``python -m train.refine_study --evaluate``
 runs the subject-disjoint before/after experiment on Yale B.
 
-Example:
-    >>> model2 = refine_model(model, cfg, observations(model.positions))
+Example (40 positions of the default model, 30 faces rendered from its own T under random lights):
+    >>> from train.config import RefineConfig
+    >>> from train.fit import Observations
+    >>> from facelight_torch.light.estimator import EstimatorSettings
+    >>> from facelight_torch.light.model import FaceLightModel
+    >>> from facelight_torch.light.sh import sh_basis_np
+    >>> rng = np.random.default_rng(0)
+    >>> d = rng.normal(size=(30, 3)) + [0, 0, 2]; d /= np.linalg.norm(d, axis=1, keepdims=True)
+    >>> small = FaceLightModel(model.positions.subset(np.arange(40)), model.T[:40],
+    ...                        EstimatorSettings(solver="single", directions=32))
+    >>> I = (sh_basis_np(d, 4) + 0.3 * np.eye(25)[0]) @ small.T.T                     # (30, 40) intensities
+    >>> obs = Observations(I, np.zeros((30, 25)), np.array(["p"] * 30), np.zeros(30, bool), d, [])
+    >>> refined = refine_model(small, RefineConfig(steps=3, batch_size=8), obs, progress=False)
+    >>> refined.T.shape, "refine" in refined.meta
+    ((40, 25), True)
 """
 from __future__ import annotations
 
@@ -133,8 +146,9 @@ def refine_model(model, cfg, obs, labeled: np.ndarray | None = None, progress: b
         obs: :class:`~train.fit.Observations` sampled at ``model.positions`` (N, J).
         labeled: (N,) bool; default: all faces except those of ``cfg.refine.unlabeled_subjects``.
 
-    Example:
-        >>> model = refine_model(model, cfg, observations(model.positions))
+    Returns:
+        a new FaceLightModel, T (J, K) refined, ``meta["refine"]`` the losses before and after (see the module
+        docstring for a runnable example).
     """
     from facelight_torch.light.model import FaceLightModel
     from facelight_torch.light.torch_estimator import TorchLightEstimator

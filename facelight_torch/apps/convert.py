@@ -42,7 +42,8 @@ Output: one JSON document ``{"format", "engine", "frames": [...]}`` with one ent
 
 Example:
     $ facelight convert runs/clip/lighting.jsonl --to webxr --out runs/clip/webxr.json
-    >>> convert_light(sh_3x9, direction, 1.0, "threejs")["coefficients"][3]   # the x-linear term, RGB
+    >>> len(convert_light(sh_3x9, direction, 1.0, "threejs")["coefficients"][3])   # the x-linear term, RGB
+    3
 """
 from __future__ import annotations
 
@@ -93,7 +94,8 @@ def convert_light(sh: np.ndarray, direction: np.ndarray, intensity: float, engin
         lumens_per_unit: ARKit ``primaryLightIntensity`` per facelight intensity unit (after ``scale``).
 
     Example:
-        >>> convert_light(sh, d, 1.0, "webxr")["sphericalHarmonicsCoefficients"]      # 27 floats
+        >>> len(convert_light(sh, direction, 1.0, "webxr")["sphericalHarmonicsCoefficients"])      # 27 floats
+        27
     """
     s = np.asarray(sh, np.float64)
     if s.shape != (3, 9) or not np.all(np.isfinite(s)):

@@ -46,7 +46,7 @@ error doubles: 18.6 vs 7.9 deg); ``run_video(gamma=None)`` uses the model's own 
 
 Example:
     $ facelight run clip.mp4 --out runs/clip --object glasses
-    >>> summary = run_video("clip.mp4", "runs/clip", object_name="nose")
+    >>> summary = run_video(demo_video, tmp / "clip", object_name="nose", max_frames=3, progress=False)
 """
 from __future__ import annotations
 
@@ -209,7 +209,7 @@ def open_source(input_path: str | os.PathLike | None, camera: int | None = None,
     """Open a video file, an image folder, or (``camera`` not None) a camera.
 
     Example:
-        >>> src = open_source("clip.mp4"); t, frame = next(src.frames)
+        >>> src = open_source(demo_video); t, frame = next(src.frames)
     """
     if camera is not None:
         if input_path is not None:
@@ -237,7 +237,7 @@ class VideoWriter:
     ``queue_size`` frames wait); ``busy_ms`` sums the encoder's own time, errors surface on ``write``/``close``.
 
     Example:
-        >>> with VideoWriter("out.mp4", 640, 480, 30) as w:
+        >>> with VideoWriter(tmp / "out.mp4", 640, 480, 30) as w:
         ...     w.write(frame_bgr)
     """
 
@@ -444,8 +444,9 @@ def run_video(input_path: str | os.PathLike | None, out_dir: str | os.PathLike, 
     """Run the loop (see the module doc); returns the summary dict (also written to ``DIR/summary.json``).
 
     Example:
-        >>> s = run_video("clip.mp4", "runs/clip", object_name="glasses", max_frames=100)
-        >>> s["fps"], s["stage_ms"]["track"]
+        >>> s = run_video(demo_video, tmp / "clip2", object_name="glasses", max_frames=3, progress=False)
+        >>> s["fps"] > 0 and "track" in s["stage_ms"]
+        True
     """
     from facelight_torch.atomic import OutputError, atomic_path, ensure_writable_dir
 

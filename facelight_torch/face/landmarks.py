@@ -8,6 +8,9 @@ landmarks are mapped back. Thresholds default to values that keep the face under
 Example:
     >>> lm = FaceLandmarker()
     >>> pts = lm.detect(grey_uint8_image)      # (468, 3) float32 (x px, y px, z px-scale) or None
+    >>> pts.shape, pts.dtype
+    ((468, 3), dtype('float32'))
+    >>> lm.close()
 """
 from __future__ import annotations
 

@@ -10,8 +10,10 @@ lips or the face outline) in the canonical (mean) landmark layout; training then
 positions (see :func:`facelight_torch.light.rtf.select_positions`).
 
 Example:
-    >>> pos = SamplePositions.dense(canonical_landmarks, spacing=0.04)
+    >>> pos = SamplePositions.dense(canonicalise(landmarks[None])[0], spacing=0.04)   # from a (468, 2) layout
     >>> pts = pos.points(landmarks)       # (J, 2) pixel x, y for this face
+    >>> pts.shape == (len(pos), 2)
+    True
 """
 from __future__ import annotations
 

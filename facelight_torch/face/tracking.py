@@ -22,7 +22,9 @@ median of the hits over the views where the surface faces the camera.
 Example:
     >>> tracker = HeadTracker()
     >>> res = tracker.update(frame_bgr)             # TrackResult or None
-    >>> res.rotation, res.translation                # (3, 3) head -> camera, (3,) mm
+    >>> res.rotation.shape, res.translation.shape    # (3, 3) head -> camera, (3,) mm
+    ((3, 3), (3,))
+    >>> tracker.close()
 """
 from __future__ import annotations
 
@@ -326,7 +328,7 @@ class HeadTracker:
 
     Example:
         >>> with HeadTracker(smoothing=0.5) as tr:
-        ...     for frame in frames:
+        ...     for frame in [frame_bgr, frame_bgr]:
         ...         res = tr.update(frame)
     """
 

@@ -27,9 +27,13 @@ the returned ``sh`` is scaled back so that ``T @ sh`` reproduces the observed in
 positions are nearly all black, or with too few valid positions, is flagged unusable and not estimated.
 
 Example:
+    >>> from facelight_torch.light.sh import sh_basis_np
+    >>> light = sh_basis_np(np.array([0.0, 0.0, 1.0]), 4); light[0] += 0.3     # ambient + a light from +z
     >>> est = LightEstimator(T, solver="single")
-    >>> r = est.estimate(intensities)            # intensities (J,) or (J, 3)
-    >>> r.direction, r.confidence
+    >>> I = T @ light; I *= 0.5 / np.median(I)                                # (J,) grey intensities
+    >>> r = est.estimate(I)            # intensities (J,) or (J, 3)
+    >>> bool(r.usable), bool(r.direction[2] > 0.999), r.sh.shape
+    (True, True, (1, 25))
 """
 from __future__ import annotations
 

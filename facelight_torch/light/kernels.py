@@ -6,8 +6,11 @@ sampler call (there is no second code path to keep in step). Compiled code is ca
 (numba ``cache=True``), so only the very first call on a machine pays the compilation (a few seconds).
 
 Example:
+    >>> pts = model.points(landmarks)                                          # (J, 2) pixel x, y
     >>> out = np.empty((J, 3), np.float32)
-    >>> sample_u8(frame.reshape(H, W, -1), lut, xs, ys, radius, out)    # NaN rows where a tap is outside
+    >>> n = sample_u8(frame, gamma_lut(2.2), pts[:, 0].copy(), pts[:, 1].copy(), 3.0, out)   # NaN where outside
+    >>> n == np.isfinite(out[:, 0]).sum()
+    True
 """
 from __future__ import annotations
 

@@ -7,8 +7,10 @@ solver settings, training data, camera gamma, sampling footprint). Loading check
 inconsistent. ONNX models (``.onnx``) are loaded by :mod:`export` (same interface).
 
 Example:
-    >>> m = FaceLightModel.load("models/default.npz")
+    >>> m = FaceLightModel.load(default_model_path())
     >>> r = m.estimate_image(grey_or_bgr_uint8, landmarks)      # an Estimate
+    >>> r.sh.shape, r.direction.shape
+    ((3, 25), (3,))
 """
 from __future__ import annotations
 

@@ -256,7 +256,7 @@ def rotate_sh(sh: Tensor, R: Tensor) -> Tensor:
     Example:
         >>> R = torch.tensor([[0., 0., 1.], [0., 1., 0.], [-1., 0., 0.]])   # +z -> +x
         >>> e = project_directional(torch.tensor([0., 0., 1.]), 2)
-        >>> optimal_linear_direction(rotate_sh(e, R))
+        >>> optimal_linear_direction(rotate_sh(e, R)).round(decimals=6)
         tensor([1., 0., 0.])
     """
     if not isinstance(R, Tensor) or R.shape[-2:] != (3, 3):

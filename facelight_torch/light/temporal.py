@@ -22,9 +22,12 @@ recording (``facelight demo``): static segment 1.90 -> 1.47 deg RMS about the me
 transient and the estimator's pose-dependent bias while the head turns), 1.14 -> 0.24 deg RMS frame to frame.
 
 Example:
+    >>> estimates = [model.estimate_image(frame, landmarks) for _ in range(3)]
     >>> f = LightFilter()
     >>> for t, est in enumerate(estimates):
     ...     sh_f = f.update(est.sh, est.confidence if est.usable else 0.0, t / 30.0)   # (C, K) or None
+    >>> sh_f.shape
+    (3, 25)
 """
 from __future__ import annotations
 
@@ -89,8 +92,10 @@ class LightFilter:
 
     Example:
         >>> f = LightFilter()
-        >>> f.update(sh, 0.9, 0.0)        # first usable frame: returned as is, (C, K) float64
-        >>> f.update(None, 0.0, 0.033)    # no estimate: the held light (or None if there never was one)
+        >>> np.allclose(f.update(sh, 0.9, 0.0), sh)        # first usable frame: returned as is, (C, K) float64
+        True
+        >>> np.allclose(f.update(None, 0.0, 0.033), sh)    # no estimate: the held light (None if there never was one)
+        True
     """
 
     def __init__(self, settings: FilterSettings | None = None) -> None:
@@ -170,7 +175,10 @@ def filter_sequence(sh: np.ndarray, confidence: np.ndarray | None = None, fps: f
     frame.
 
     Example:
+        >>> noisy_sh, _ = synthetic_sequence("static", frames=30)
         >>> out = filter_sequence(noisy_sh, np.ones(len(noisy_sh)), fps=30)
+        >>> out.shape
+        (30, 3, 9)
     """
     x = np.asarray(sh, np.float64)
     if x.ndim != 3:

@@ -25,10 +25,10 @@ the chosen direction is differentiable; the direction choice itself is an argmin
 soft-argmin direction over the coarse grid whose weights depend on T).
 
 Example:
-    >>> m = FaceLightModel.load("models/default.npz")
-    >>> est = TorchLightEstimator.from_model(m)
-    >>> out = est(torch.from_numpy(bgr_uint8), torch.from_numpy(m.points(landmarks)).float())
-    >>> out["direction"], out["confidence"]
+    >>> est = TorchLightEstimator.from_model(model)                     # a FaceLightModel
+    >>> out = est(torch.from_numpy(bgr_uint8), torch.from_numpy(model.points(landmarks)).float())
+    >>> out["sh"].shape, out["direction"].shape, int(out["status"][0])
+    (torch.Size([3, 25]), torch.Size([3]), 0)
 """
 from __future__ import annotations
 
@@ -171,6 +171,8 @@ class TorchLightEstimator(nn.Module):
     Example:
         >>> est = TorchLightEstimator(T, EstimatorSettings(solver="single"))
         >>> out = est.solve(torch.rand(4, T.shape[0], 3))       # 4 frames of RGB intensities
+        >>> out["sh"].shape
+        torch.Size([4, 3, 25])
     """
 
     def __init__(self, T: np.ndarray | Tensor, settings: EstimatorSettings | None = None,

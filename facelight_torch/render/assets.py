@@ -15,8 +15,11 @@ Every asset has per-vertex analytic normals (faces are wound to agree with them)
 
 Example:
     >>> a = get_asset("glasses")
-    >>> a.vertices.shape, a.albedo.shape          # (V, 3) mm, (V, 3) RGB
+    >>> a.vertices.shape[1], a.albedo.shape[1]     # (V, 3) mm, (V, 3) RGB
+    (3, 3)
     >>> T = a.transfer(degree=2, rays=256)         # (V, 9), shadowed by the head proxy, cached on disk
+    >>> T.shape == (len(a.vertices), 9)
+    True
 """
 from __future__ import annotations
 
@@ -139,7 +142,7 @@ def parse_ibug_to_sfm(path: str | os.PathLike) -> dict[int, int]:
     """ibug 68-landmark id (1-based) -> SFM vertex id, from eos' ``ibug_to_sfm.txt`` (TOML).
 
     Example:
-        >>> parse_ibug_to_sfm(".../ibug_to_sfm.txt")[31]        # nose tip
+        >>> parse_ibug_to_sfm(shared / "facemodels" / "sfm" / "ibug_to_sfm.txt")[31]        # nose tip
         114
     """
     p = Path(path)

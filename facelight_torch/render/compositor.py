@@ -31,9 +31,13 @@ installed, else the copy baked into ``facelight_torch/data/demo/assets.npz`` (ge
 ``python -m facelight_torch.render.compositor --bake``).
 
 Example:
+    >>> R, t = np.eye(3), np.array([0.0, 0.0, -540.0])           # head pose (a TrackResult's rotation, translation)
     >>> comp = Compositor(640, 480, focal=640.0)
-    >>> out = comp.render(frame_bgr, res.rotation, res.translation, sh_rgb, get_asset("glasses"))
+    >>> out = comp.render(frame_bgr, R, t, sh_rgb, load_asset("glasses"))
     >>> out = draw_light_inset(out, sh_rgb)
+    >>> out.shape, out.dtype
+    ((480, 640, 3), dtype('uint8'))
+    >>> comp.close()
 """
 from __future__ import annotations
 
@@ -166,9 +170,10 @@ class Compositor:
             proxy of :mod:`facelight_torch.render.assets`, or the bundled coarse proxy when the SFM is absent.
 
     Example:
+        >>> R, t = np.eye(3), np.array([0.0, 0.0, -540.0])
         >>> comp = Compositor(640, 480)
-        >>> out = comp.render(frame, R, t, sh, get_asset("cap"))      # (480, 640, 3) uint8 BGR
-        >>> comp.render_into(frame, R, t, sh, get_asset("cap"))       # in place, no frame copy
+        >>> out = comp.render(frame, R, t, sh, load_asset("cap"))      # (480, 640, 3) uint8 BGR
+        >>> _ = comp.render_into(frame.copy(), R, t, sh, load_asset("cap"))       # in place, no frame copy
         >>> comp.close()
     """
 
@@ -509,7 +514,8 @@ def load_asset(name: str, prefer_baked: bool = False) -> Asset:
     """The asset ``name`` ("nose", "glasses", "cap"): built from the SFM when it is installed, else baked.
 
     Example:
-        >>> load_asset("nose").transfer().shape       # (642, 9)
+        >>> load_asset("nose").transfer().shape[1]       # (V, 9)
+        9
     """
     from facelight_torch.render.assets import ASSET_NAMES, AssetError, get_asset
     from facelight_torch.errors import FacelightError
@@ -580,7 +586,9 @@ def draw_light_inset(frame_bgr: np.ndarray, sh, height: int = 64, corner: str = 
     (``sh.latlong_image``, 2H x H) and a lit sphere (H x H) side by side with a 1 px frame.
 
     Example:
-        >>> draw_light_inset(out, sh_rgb, height=64, corner="top-left")
+        >>> out = draw_light_inset(frame.copy(), sh_rgb, height=64, corner="top-left")
+        >>> out.shape
+        (480, 640, 3)
     """
     if corner not in ("top-left", "top-right", "bottom-left", "bottom-right"):
         raise InputError(f"corner must be top-left, top-right, bottom-left or bottom-right, got {corner!r}")

@@ -31,8 +31,11 @@ Example:
     >>> import trimesh
     >>> s = trimesh.creation.icosphere(3)
     >>> T = compute_transfer(s.vertices, s.faces, degree=2, rays=64)      # (642, 9) float32
+    >>> from facelight_torch.light.sh import project_directional
     >>> E = project_directional(torch.tensor([0., 0., 1.]), 2).numpy()     # light from the camera
     >>> irradiance = T @ E                                                 # (642,)
+    >>> irradiance.shape
+    (642,)
 
 Benchmark: ``python -m facelight_torch.render.prt --bench`` (10k vertices x 256 rays, prints seconds).
 """
@@ -106,7 +109,11 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """Area-weighted unit vertex normals (V, 3) float32 (zero-area or isolated vertices get +z).
 
     Example:
-        >>> n = vertex_normals(v, f)      # (V, 3)
+        >>> import trimesh
+        >>> s = trimesh.creation.icosphere(2)
+        >>> n = vertex_normals(s.vertices, s.faces)      # (V, 3): on a unit sphere, the positions
+        >>> bool(np.allclose(n, s.vertices, atol=0.05))
+        True
     """
     v = np.asarray(vertices, np.float64)
     f = np.asarray(faces, np.int64)
@@ -144,8 +151,11 @@ class RayCaster:
         meshes: sequence of (vertices (V, 3), faces (F, 3)) pairs; they are merged into one scene.
 
     Example:
-        >>> rc = RayCaster([(v, f)])
-        >>> blocked = rc.occluded(origins, directions)     # (N,) bool
+        >>> import trimesh
+        >>> s = trimesh.creation.icosphere(2)
+        >>> rc = RayCaster([(s.vertices, s.faces)])
+        >>> rc.occluded(np.array([[0.0, 0.0, 3.0], [0.0, 0.0, 3.0]]), np.array([[0.0, 0.0, -1.0], [0.0, 0.0, 1.0]]))
+        array([ True, False])
     """
 
     def __init__(self, meshes: Sequence[tuple[np.ndarray, np.ndarray]]) -> None:
@@ -234,7 +244,12 @@ def compute_transfer(
         (V, K) float32 transfer vectors.
 
     Example:
-        >>> T = compute_transfer(sphere.vertices, sphere.faces, occluders=[plane], rays=256)
+        >>> import trimesh
+        >>> sphere = trimesh.creation.icosphere(2)
+        >>> plane = (np.array([[-3, -3, 1.5], [3, -3, 1.5], [3, 3, 1.5], [-3, 3, 1.5]]), np.array([[0, 1, 2], [0, 2, 3]]))
+        >>> T = compute_transfer(sphere.vertices, sphere.faces, occluders=[plane], rays=256)   # shadowed from +z
+        >>> T.shape
+        (162, 9)
     """
     if not isinstance(degree, int) or not 0 <= degree <= MAX_PRT_DEGREE:
         raise InputError(f"PRT degree must be an int in 0..{MAX_PRT_DEGREE}, got {degree!r}")

@@ -9,7 +9,9 @@ mesh, ``spread_mm`` float32 (468,) median distance of the per-render points to t
 
 Example:
     >>> c = load_correspondence()
-    >>> pts = c.points(vertices, fm.triangles)     # (468, 3) surface points on any SFM-topology mesh
+    >>> pts = c.points(fm.mean, fm.triangles)     # (468, 3) surface points on any SFM-topology mesh
+    >>> pts.shape
+    (468, 3)
 """
 from __future__ import annotations
 

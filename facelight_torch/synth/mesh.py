@@ -20,7 +20,9 @@ class MeshTopology:
 
     Example:
         >>> topo = MeshTopology(fm.triangles, 3448, subdivide=1)
-        >>> vs = topo.S @ fm.mean                              # (13632, 3)
+        >>> vs = topo.S @ fm.mean                              # (Vs, 3) subdivided vertices
+        >>> vs.shape[0] > 3448
+        True
     """
 
     def __init__(self, triangles: np.ndarray, num_vertices: int, subdivide: int = 1) -> None:

@@ -18,8 +18,14 @@ class Rasterizer:
         width, height: image size.
 
     Example:
+        >>> from facelight_torch.camera import Camera
+        >>> cam = Camera.for_frame(168, 192, 400.0)
+        >>> verts = np.array([[-20.0, -20.0, -500.0], [20.0, -20.0, -500.0], [0.0, 20.0, -500.0]])
         >>> r = Rasterizer(168, 192)
-        >>> rgb, alpha = r.render(cam, verts, faces, colours)      # (H, W, 3) premultiplied, (H, W) coverage
+        >>> rgb, alpha = r.render(cam, verts, np.array([[0, 1, 2]]), np.ones((3, 3)))   # premultiplied, coverage
+        >>> rgb.shape, alpha.shape, float(alpha.max())
+        ((192, 168, 3), (192, 168), 1.0)
+        >>> r.close()
     """
 
     def __init__(self, width: int, height: int) -> None:

@@ -28,7 +28,8 @@ Regenerate: ``python -m facelight_torch.synth.recording --out DIR`` (needs the S
 
 Example:
     >>> gt = load_ground_truth()                  # list of dicts, one per frame
-    >>> demo_video_path()                          # .../facelight_torch/data/demo/demo.mp4
+    >>> len(gt), demo_video_path().name           # .../facelight_torch/data/demo/demo.mp4
+    (240, 'demo.mp4')
 """
 from __future__ import annotations
 

@@ -28,9 +28,10 @@ identity albedo + AO 10 amortised, FaceMesh 8, shading 5). Projected vs detected
 ~11 px (inner points ~3.5 / 10 px, face-oval points ~7 / 19 px) on 192 x 168 renders with a moderate light.
 
 Example:
-    >>> r = FaceRenderer(SyntheticConfig())
-    >>> out = r.render(0)           # dict of per-image arrays
-    >>> out["image"].shape           # (192, 168, 3) uint8 BGR
+    >>> with FaceRenderer(SyntheticConfig()) as r:
+    ...     out = r.render(0)           # dict of per-image arrays
+    >>> out["image"].shape           # uint8 BGR
+    (192, 168, 3)
 """
 from __future__ import annotations
 
@@ -76,9 +77,10 @@ class FaceRenderer:
             ``facelight_torch/data/sfm_facemesh.npz`` (NaN projected landmarks if it is missing), None = none.
 
     Example:
-        >>> r = FaceRenderer(SyntheticConfig())
-        >>> out = r.render(0)           # dict of per-image arrays, see the module docstring
-        >>> out["image"].shape           # (192, 168, 3) uint8 BGR
+        >>> with FaceRenderer(SyntheticConfig()) as r:
+        ...     out = r.render(0)           # dict of per-image arrays, see the module docstring
+        >>> out["image"].shape           # uint8 BGR
+        (192, 168, 3)
     """
 
     def __init__(self, cfg: SyntheticConfig, model_dir: str | os.PathLike | None = None,

@@ -38,8 +38,10 @@ Camera frame: x = image right, y = up, z = toward the camera; light direction = 
 
 Example:
     $ facelight render-faces --config configs/synthetic-small.yaml --out /tmp/faces --workers 2
-    >>> data = load_dataset("/tmp/faces")
-    >>> data["images"].shape, data["sh"].shape            # (N, 192, 168, 3), (N, 3, 25)
+    >>> data = load_dataset(tmp / "faces")     # images (N, 192, 168, 3), sh (N, 3, 25), ...; here no dataset:
+    Traceback (most recent call last):
+    ...
+    facelight_torch.errors.InputError: ...faces/manifest.json: not found; ... is not a render-faces output folder
 """
 from __future__ import annotations
 
@@ -157,8 +159,10 @@ def load_dataset(path: str | os.PathLike, verify: bool = True, allow_incomplete:
             unfinished dataset.
 
     Example:
-        >>> d = load_dataset("/tmp/faces"); d["images"].shape
-        (512, 192, 168, 3)
+        >>> load_dataset(tmp / "faces")         # a render-faces folder -> dict; not one here:
+        Traceback (most recent call last):
+        ...
+        facelight_torch.errors.InputError: ...manifest.json: not found; ...
     """
     folder = Path(path)
     mpath = folder / "manifest.json"

@@ -9,6 +9,7 @@ Example:
     >>> regions = face_regions(fm.mean)                            # (V,) weights per region, computed once
     >>> alb = sample_albedo(np.random.default_rng(0), fm.mean, regions, SkinConfig())
     >>> alb.albedo.shape, alb.specular.shape                      # (V, 3) linear RGB, (V,) specular weight
+    ((3448, 3), (3448,))
 """
 from __future__ import annotations
 
