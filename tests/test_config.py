@@ -5,14 +5,48 @@ from facelight_torch.config import ConfigError, load_config
 from train.config import TrainConfig
 
 
-def test_shipped_configs_load():
+def test_every_shipped_config_validates():
+    """Every file in configs/ is a valid training config or a valid render config (exactly one of the two)."""
     from pathlib import Path
 
-    for f in sorted(Path(__file__).resolve().parent.parent.glob("configs/*.yaml")):
-        if f.name.startswith(("synthetic", "refine")):
-            continue  # other config types (validated by their own tests)
-        cfg = load_config(TrainConfig, f)
-        assert cfg.positions.num_points >= 16
+    from facelight_torch.synth.config import SyntheticConfig
+
+    import yaml
+
+    from facelight_torch.config import from_dict, to_dict
+    from train.sim2real import deep_update
+
+    root = Path(__file__).resolve().parent.parent
+    files = sorted(root.glob("configs/*.yaml"))
+    assert {"refine.yaml", "synthetic.yaml", "yale.yaml"} <= {f.name for f in files}
+    kinds = {}
+    for f in files:
+        spec = yaml.safe_load(f.read_text())
+        if "ablations" in spec:  # the sim-to-real ablation spec: every ablation's render and training configs
+            base_render = deep_update(yaml.safe_load((root / spec["render_base"]).read_text()), spec["render"] or {})
+            base_train = deep_update(to_dict(load_config(TrainConfig, root / "configs/synthetic-only.yaml")),
+                                     spec.get("train") or {})
+            for name, over in spec["ablations"].items():
+                from_dict(SyntheticConfig, deep_update(base_render, (over or {}).get("render") or {}), name)
+                from_dict(TrainConfig, deep_update(base_train, (over or {}).get("train") or {}), name)
+            kinds[f.name] = "ablations"
+            continue
+        ok = []
+        for cls in (TrainConfig, SyntheticConfig):
+            try:
+                cfg = load_config(cls, f)
+            except ConfigError:
+                continue
+            ok.append(cls.__name__)
+            if cls is TrainConfig:
+                assert cfg.positions.num_points >= 16
+                if cfg.data.render_config is not None:  # a training config's render recipe is valid too
+                    load_config(SyntheticConfig, Path(cfg.data.render_config) if Path(cfg.data.render_config)
+                                .is_absolute() else f.parent.parent / cfg.data.render_config)
+        assert len(ok) == 1, (f.name, ok)
+        kinds[f.name] = ok[0]
+    assert kinds["synthetic-ablations.yaml"] == "ablations"
+    assert kinds["refine.yaml"] == "TrainConfig" and kinds["synthetic.yaml"] == "SyntheticConfig"
 
 
 def test_unknown_key_names_key_and_file(tmp_path):

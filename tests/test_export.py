@@ -97,7 +97,11 @@ def test_bad_files_raise_model_file_error(tmp_path, small_model, small_onnx):
             OnnxLightModel.load(p)
     with pytest.raises(ModelFileError, match="missing.onnx"):
         OnnxLightModel.load(tmp_path / "missing.onnx")
-    assert proto.metadata_props  # the good file has metadata
+    # the good file's metadata carries the model's sample positions exactly (the ONNX model samples where the npz does)
+    assert m.positions.frame == small_model.positions.frame
+    np.testing.assert_array_equal(m.positions.triangles, small_model.positions.triangles)
+    np.testing.assert_allclose(m.positions.barycentric, small_model.positions.barycentric, rtol=1e-6)
+    assert {e.key for e in proto.metadata_props} >= {"num_points", "sh_degree", "positions", "settings"}
 
 
 def test_runtime_estimate_image_matches_torch(small_model, small_onnx, tmp_path):
@@ -107,13 +111,10 @@ def test_runtime_estimate_image_matches_torch(small_model, small_onnx, tmp_path)
     p = tmp_path / "m.onnx"
     p.write_bytes(small_onnx)
     m = OnnxLightModel.load(p, threads=1, optimization="basic")
-    lm = np.load("facelight_torch/data/facemesh_template.npz")
-    lm2 = None
-    for k in lm.files:
-        if lm[k].ndim == 2 and lm[k].shape[0] == 468:
-            lm2 = lm[k][:, :2].astype(np.float64)
-    if lm2 is None:
-        pytest.skip("no 468-landmark template")
+    from facelight_torch.paths import DATA_DIR
+
+    lm2 = np.load(DATA_DIR / "facemesh_template.npz")["points"][:, :2].astype(np.float64)  # (468, 2) mm, head frame
+    lm2[:, 1] *= -1  # y up (head frame) -> image rows down
     lm2 = (lm2 - lm2.min(0)) / np.ptp(lm2, 0).max() * 120 + 20
     grey = np.random.default_rng(2).integers(60, 200, (180, 170), dtype=np.uint8)
     r = m.estimate_image(grey, lm2)

@@ -8,12 +8,19 @@ import trimesh
 
 from facelight_torch.errors import InputError
 from facelight_torch.render.prt import compute_transfer, default_cache_dir, vertex_normals
-from facelight_torch.light.sh import band_of_index, clamped_cosine_bands, project_directional, sh_basis
+from facelight_torch.light.sh import fibonacci_sphere, project_directional, sh_basis
 
 
 def _analytic(normals: np.ndarray, degree: int) -> np.ndarray:
-    a = clamped_cosine_bands(degree)[band_of_index(degree)].numpy()
-    return sh_basis(torch.from_numpy(normals.astype(np.float64)), degree).numpy() * a
+    """PRT of an unoccluded vertex by direct quadrature: T_k(n) = integral of Y_k(w) max(n . w, 0) dw over the sphere
+    (200k near-uniform directions; no clamped-cosine band constants involved)."""
+    w = fibonacci_sphere(200_000, torch.float64).numpy()
+    Y = sh_basis(torch.from_numpy(w), degree).numpy()  # (N, K)
+    out = np.empty((len(normals), Y.shape[1]))
+    for i in range(0, len(normals), 64):
+        cos = np.clip(normals[i:i + 64].astype(np.float64) @ w.T, 0.0, None)  # (b, N)
+        out[i:i + 64] = cos @ Y * (4 * np.pi / len(w))
+    return out
 
 
 @pytest.mark.parametrize("degree", [2, 4])

@@ -33,14 +33,20 @@ def tiny_dataset(sfm_dir, tmp_path_factory) -> tuple[syn.SyntheticConfig, Path]:
 # --- analytic shading (no face model needed) --------------------------------------------------------------------
 
 
-def test_numpy_sh_matches_torch_sh():
-    import torch
-
-    from facelight_torch.light.sh import sh_basis
+def test_numpy_sh_matches_scipy_spherical_harmonics():
+    """The renderer's SH against scipy's complex Y_l^m (an outside implementation, with the Condon-Shortley phase):
+    real Y_lm = sqrt(2) (-1)^m Re Y_l^m for m > 0, sqrt(2) (-1)^m Im Y_l^|m| for m < 0, Y_l^0 for m = 0."""
+    from scipy.special import sph_harm_y
 
     d = np.random.default_rng(0).standard_normal((50, 3))
     d /= np.linalg.norm(d, axis=1, keepdims=True)
-    assert np.allclose(syn.sh_basis_np(d, 4), sh_basis(torch.tensor(d), 4).numpy(), atol=1e-10)
+    azimuth, polar = np.arctan2(d[:, 1], d[:, 0]), np.arccos(np.clip(d[:, 2], -1, 1))
+    cols = []
+    for l in range(5):
+        for m in range(-l, l + 1):
+            y = sph_harm_y(l, abs(m), polar, azimuth)
+            cols.append(y.real if m == 0 else np.sqrt(2) * (-1) ** m * (y.real if m > 0 else y.imag))
+    np.testing.assert_allclose(syn.sh_basis_np(d, 4), np.stack(cols, 1), atol=1e-10)
 
 
 def test_sphere_matches_analytic_lambert():

@@ -179,4 +179,8 @@ def test_gamma_lut() -> None:
 
     assert gamma_lut(1.0, 1.0) is None
     lut = gamma_lut(2.2, 1.0)
-    assert lut[0] == 0 and lut[255] == 255 and lut[128] == round(255 * (128 / 255) ** 2.2)
+    # display value 128 of a gamma-2.2 camera is linear 0.2195 (worked by hand): level 56 for a linear model
+    assert lut[0] == 0 and lut[255] == 255 and lut[128] == 56 and lut[64] == 12 and lut[200] == 149
+    assert (np.diff(lut.astype(int)) >= 0).all()  # monotone
+    back = gamma_lut(1.0, 2.2)  # and back: within one level of the identity above the dark end
+    assert np.abs(back[lut[40:]].astype(int) - np.arange(40, 256)).max() <= 2
