@@ -1,5 +1,12 @@
-"""The render-faces driver: plans the shards of a data set, resumes a partial one, runs the shards on an engine
-(in-process, or a pool of worker processes each with its own EGL renderer) and keeps ``manifest.json`` current.
+"""The render-faces driver: plans the shards of a data set, resumes a partial one, runs them on an engine and
+keeps ``manifest.json`` current.
+
+Engines: in-process (one worker), a pool of worker processes each with its own EGL renderer
+(``workers > 1``), or Ray tasks (:mod:`facelight_torch.synth.ray_engine`, a local Ray or a cluster). The unit of
+work is a *piece*: a whole shard, whose worker returns the finished file's bytes, or, when there are fewer than two
+shards per worker to do (a short run, or the tail of one), a part of a shard whose images the driver joins and
+writes, so every core has work. A shard's bytes depend only on the config, the seed and its image range, never
+on the engine, the worker count or the pieces.
 
 Resume: shards already listed in the manifest whose file exists with the recorded sha256 and count are kept;
 every other shard is (re-)rendered; the manifest is rewritten (atomically) after every finished shard.
@@ -10,29 +17,154 @@ start-up, 29 faces/s steady.
 from __future__ import annotations
 
 import contextlib
+import math
 import os
 import sys
 import time
-from typing import Any
+from pathlib import Path
+from typing import Any, Callable, Iterator
 
-from facelight_torch.atomic import ensure_writable_dir, write_json
+import numpy as np
+
+from facelight_torch.atomic import atomic_path, ensure_writable_dir, write_json
 from facelight_torch.config import ConfigError, to_dict
 from facelight_torch.errors import FacelightError
 from facelight_torch.synth import worker
 from facelight_torch.synth.config import SyntheticConfig
 from facelight_torch.synth.renderer import FaceRenderer
-from facelight_torch.synth.shards import diff_keys, manifest_base, plan_shards, read_manifest, sha256_file, shard_name
+from facelight_torch.synth.shards import (
+    diff_keys,
+    manifest_base,
+    plan_shards,
+    read_manifest,
+    sha256_file,
+    shard_name,
+    write_npz_deterministic,
+)
 
-__all__ = ["render_dataset"]
+__all__ = ["render_dataset", "plan_pieces"]
+
+#: a piece of work: (shard index, first image, count, whole shard)
+Piece = tuple[int, int, int, bool]
+
+
+def plan_pieces(todo: list[tuple[int, int, int]], slots: int, images_per_identity: int = 1) -> list[Piece]:
+    """Split the shards to do into pieces so that ``slots`` parallel workers all have work.
+
+    With at least two shards per slot every shard is one piece; otherwise each shard is cut into
+    ``ceil(2 * slots / len(todo))`` parts (at multiples of ``images_per_identity`` where the parts are that long,
+    so a worker renders an identity's images together and computes its albedo and occlusion once).
+
+    Example:
+        >>> plan_pieces([(0, 0, 8)], slots=2, images_per_identity=2)
+        [(0, 0, 2, False), (0, 2, 2, False), (0, 4, 2, False), (0, 6, 2, False)]
+    """
+    if slots <= 1 or len(todo) >= 2 * slots:
+        return [(s, f, c, True) for s, f, c in todo]
+    parts = math.ceil(2 * slots / len(todo))
+    out: list[Piece] = []
+    for s, f, c in todo:
+        step = max(1, math.ceil(c / parts))
+        if step >= images_per_identity:
+            step = math.ceil(step / images_per_identity) * images_per_identity
+        if step >= c:
+            out.append((s, f, c, True))
+            continue
+        out += [(s, a, min(step, f + c - a), False) for a in range(f, f + c, step)]
+    return out
+
+
+class _ShardWriter:
+    """Stores finished pieces: writes a whole shard's bytes, or joins a shard's parts once all have arrived."""
+
+    def __init__(self, out: Path, pieces: list[Piece], compress: bool) -> None:
+        self.out, self.compress = out, compress
+        self.expected: dict[int, int] = {}
+        self.span: dict[int, tuple[int, int]] = {}
+        for s, f, c, _ in pieces:
+            self.expected[s] = self.expected.get(s, 0) + 1
+            lo, n = self.span.get(s, (f, 0))
+            self.span[s] = (min(lo, f), n + c)
+        self.parts: dict[int, dict[int, dict]] = {}
+
+    def add(self, piece: Piece, result: dict[str, Any]) -> dict[str, Any] | None:
+        """Returns the shard's manifest entry when ``piece`` completes it, else None."""
+        s, f, c, whole = piece
+        target = self.out / shard_name(s)
+        if whole:
+            with atomic_path(target) as tmp:
+                tmp.write_bytes(result["npz"])
+                tmp.chmod(0o644)
+            return {"file": target.name, "index": s, "first": f, "count": c, "sha256": result["sha256"],
+                    "seconds": result["seconds"]}
+        got = self.parts.setdefault(s, {})
+        got[f] = result
+        if len(got) < self.expected[s]:
+            return None
+        del self.parts[s]
+        order = [got[k] for k in sorted(got)]
+        arrays = {k: np.concatenate([r["arrays"][k] for r in order]) for k in order[0]["arrays"]}
+        with atomic_path(target) as tmp:
+            write_npz_deterministic(tmp, arrays, self.compress)
+            tmp.chmod(0o644)
+        first, count = self.span[s]
+        return {"file": target.name, "index": s, "first": first, "count": count, "sha256": sha256_file(target),
+                "seconds": round(sum(r["seconds"] for r in order), 3)}
+
+
+def _run_pool(cfg: SyntheticConfig, model_dir: str | None, pieces: list[Piece], workers: int,
+              tick: Callable[[int], None]) -> Iterator[tuple[Piece, dict[str, Any]]]:
+    """Pieces on a pool of spawned worker processes (one EGL renderer each); per-image progress via a queue."""
+    import multiprocessing as mp
+    import queue as queue_mod
+
+    ctx = mp.get_context("spawn")
+    q = ctx.Queue()
+    args = (to_dict(cfg), model_dir, q, True)
+
+    def drain(timeout: float | None = None) -> None:
+        while True:
+            try:
+                tick(q.get(timeout=timeout) if timeout else q.get_nowait())
+            except queue_mod.Empty:
+                return
+
+    with ctx.Pool(min(workers, len(pieces)), initializer=worker.pool_init, initargs=args) as pool:
+        pending = pool.imap_unordered(worker.pool_task, pieces)
+        for _ in range(len(pieces)):
+            while True:
+                try:
+                    item = pending.next(timeout=0.2)
+                    break
+                except mp.TimeoutError:
+                    drain()
+            drain()
+            yield item
+        drain(0.05)  # late progress messages
 
 
 def render_dataset(cfg: SyntheticConfig, out_dir: str | os.PathLike, workers: int = 1, limit: int | None = None,
-                   model_dir: str | os.PathLike | None = None, progress: bool = True) -> dict[str, Any]:
+                   model_dir: str | os.PathLike | None = None, progress: bool = True, ray: bool = False,
+                   ray_address: str | None = None) -> dict[str, Any]:
     """Render (or resume) a dataset into ``out_dir``; returns the final manifest plus timing fields.
+
+    Args:
+        cfg: the data set's config.
+        out_dir: output folder (created; resumed when it holds a partial render of the same config).
+        workers: worker processes (``ray=False``); with ``ray`` and no ``ray_address``, the CPUs of the local Ray
+            (``None``/0: all of the machine's cores).
+        limit: render only the first ``limit`` images.
+        model_dir: SFM folder (default ``shared_dir()/facemodels/sfm``; on a Ray cluster a path every node sees).
+        progress: tqdm progress bar on stderr.
+        ray: run the pieces as Ray tasks (needs ``pip install "facelight[cluster]"``).
+        ray_address: an existing Ray cluster (``ray.init(address=...)``, e.g. ``auto`` or ``ray://head:10001``);
+            None starts a local Ray.
 
     Shards already listed in ``manifest.json`` whose file exists with the recorded sha256 and count are kept;
     every other shard is (re-)rendered. A manifest written by a different config or seed is an error naming
-    the differing keys. Stale temporary files of an interrupted run are removed.
+    the differing keys. Stale temporary files of an interrupted run are removed. Besides the manifest's fields
+    the result holds ``rendered`` (images), ``seconds`` (wall), ``startup_seconds`` (to the first progress tick),
+    ``engine``, ``slots`` (parallel workers) and ``pieces``.
     """
     out = ensure_writable_dir(out_dir)
     total = cfg.num_images if limit is None else max(0, min(cfg.num_images, int(limit)))
@@ -66,6 +198,7 @@ def render_dataset(cfg: SyntheticConfig, out_dir: str | os.PathLike, workers: in
     todo = [t for t in plan if t[0] not in done]
     save(not todo)
     n_todo = sum(c for _, _, c in todo)
+    mdir = None if model_dir is None else str(model_dir)
     t0 = time.perf_counter()
     bar = None
     if progress:
@@ -80,42 +213,35 @@ def render_dataset(cfg: SyntheticConfig, out_dir: str | os.PathLike, workers: in
         if bar is not None:
             bar.update(n)
 
+    engine, slots, pieces = ("ray" if ray else "process" if workers > 1 else "in-process"), max(1, workers), []
+    ray_engine = None
     try:
-        if todo and workers <= 1:
+        if todo and ray:
+            from facelight_torch.synth.ray_engine import RayEngine
+
+            ray_engine = RayEngine(ray_address, num_cpus=workers or None)
+            slots = ray_engine.slots
+        if todo and (ray or workers > 1):
+            pieces = plan_pieces(todo, slots, cfg.images_per_identity)
+            writer = _ShardWriter(out, pieces, cfg.compress)
+            if ray_engine is not None:
+                results = ray_engine.run(to_dict(cfg), mdir, pieces, tick)
+            else:
+                results = _run_pool(cfg, mdir, pieces, workers, tick)
+            for piece, res in results:
+                entry = writer.add(piece, res)
+                if entry is not None:
+                    done[int(entry["index"])] = entry
+                    save(len(done) == len(plan))
+        elif todo:
+            pieces = [(s, f, c, True) for s, f, c in todo]
             with FaceRenderer(cfg, model_dir) as r:
                 for task in todo:
                     done[task[0]] = worker.render_shard(r, *task, out, progress=tick)
                     save(len(done) == len(plan))
-        elif todo:
-            import multiprocessing as mp
-            import queue as queue_mod
-
-            ctx = mp.get_context("spawn")
-            q = ctx.Queue()
-            args = (to_dict(cfg), None if model_dir is None else str(model_dir), str(out), q, True)
-            with ctx.Pool(min(workers, len(todo)), initializer=worker.pool_init, initargs=args) as pool:
-                pending = pool.imap_unordered(worker.pool_task, todo)
-                remaining = len(todo)
-                while remaining:
-                    try:
-                        entry = pending.next(timeout=0.2)
-                    except mp.TimeoutError:
-                        entry = None
-                    while True:
-                        try:
-                            tick(q.get_nowait())
-                        except queue_mod.Empty:
-                            break
-                    if entry is not None:
-                        done[int(entry["index"])] = entry
-                        remaining -= 1
-                        save(len(done) == len(plan))
-                while True:  # late progress messages
-                    try:
-                        tick(q.get(timeout=0.05))
-                    except queue_mod.Empty:
-                        break
     finally:
+        if ray_engine is not None:
+            ray_engine.close()
         if bar is not None:
             bar.close()
     t1 = time.perf_counter()
@@ -124,5 +250,5 @@ def render_dataset(cfg: SyntheticConfig, out_dir: str | os.PathLike, workers: in
     result["rendered"] = n_todo
     result["seconds"] = t1 - t0
     result["startup_seconds"] = (first_tick[0] - t0) if first_tick else 0.0
+    result["engine"], result["slots"], result["pieces"] = engine, slots, len(pieces)
     return result
-

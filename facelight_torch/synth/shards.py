@@ -49,7 +49,7 @@ import json
 import os
 import zipfile
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 import numpy as np
 
@@ -78,8 +78,9 @@ def shard_name(i: int) -> str:
     return f"shard_{i:05d}.npz"
 
 
-def write_npz_deterministic(path: str | os.PathLike, arrays: dict[str, np.ndarray], compress: bool = True) -> None:
-    """``np.savez`` with fixed zip timestamps and sorted members, so equal arrays give equal bytes."""
+def write_npz_deterministic(path: str | os.PathLike | BinaryIO, arrays: dict[str, np.ndarray], compress: bool = True) -> None:
+    """``np.savez`` with fixed zip timestamps and sorted members, so equal arrays give equal bytes (to a path or a
+    seekable binary file)."""
     method = zipfile.ZIP_DEFLATED if compress else zipfile.ZIP_STORED
     with zipfile.ZipFile(path, "w", compression=method, allowZip64=True) as zf:
         for name in sorted(arrays):

@@ -6,7 +6,11 @@ on the config, the seed and the shard's image range, so any engine and worker co
 from __future__ import annotations
 
 import contextlib
+import hashlib
+import io
+import json
 import os
+import sys
 import time
 from pathlib import Path
 from typing import Any, Callable
@@ -19,7 +23,7 @@ from facelight_torch.synth.config import SyntheticConfig
 from facelight_torch.synth.renderer import FaceRenderer
 from facelight_torch.synth.shards import SHARD_ARRAYS, sha256_file, shard_name, write_npz_deterministic
 
-__all__ = ["render_shard"]
+__all__ = ["render_shard", "render_piece", "configure_process", "process_renderer"]
 
 
 def render_shard(renderer: FaceRenderer, shard: int, first: int, count: int, out_dir: str | os.PathLike,
@@ -43,28 +47,88 @@ def render_shard(renderer: FaceRenderer, shard: int, first: int, count: int, out
             "seconds": round(time.perf_counter() - t0, 3)}
 
 
-# worker process state (one renderer per process)
+def render_piece(renderer: FaceRenderer, first: int, count: int, encode: bool,
+                 progress: Callable[[int], None] | None = None) -> dict[str, Any]:
+    """Render images ``first .. first+count-1`` and return them for the driver to store.
+
+    Args:
+        renderer: the process's renderer.
+        first, count: the image range (a whole shard or a piece of one).
+        encode: True: return the shard file's bytes (``npz``, what :func:`render_shard` would write, with its
+            ``sha256``); False: return the stacked per-image ``arrays`` (the driver joins the pieces of a shard).
+        progress: called with 1 after every image.
+
+    Returns:
+        ``{"seconds": render seconds, "npz": bytes, "sha256": hex}`` or ``{"seconds": ..., "arrays": {name: (n, ...)}}``.
+    """
+    t0 = time.perf_counter()
+    items = []
+    for i in range(first, first + count):
+        items.append(renderer.render(i))
+        if progress is not None:
+            progress(1)
+    arrays = {SHARD_ARRAYS[k]: np.stack([it[k] for it in items]) for k in SHARD_ARRAYS}
+    out: dict[str, Any] = {"seconds": round(time.perf_counter() - t0, 3)}
+    if encode:
+        buf = io.BytesIO()
+        write_npz_deterministic(buf, arrays, renderer.cfg.compress)
+        out["npz"] = buf.getvalue()
+        out["sha256"] = hashlib.sha256(out["npz"]).hexdigest()
+    else:
+        out["arrays"] = arrays
+    return out
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# the state of a worker process: one renderer, created on the first piece and reused
+
+
 _W: dict[str, Any] = {}
+#: thread pools that would oversubscribe the cores when every core runs its own render worker
+SINGLE_THREAD_ENV = ("LP_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS",
+                     "NUMBA_NUM_THREADS", "TBB_NUM_THREADS")
 
 
-def pool_init(cfg_dict: dict, model_dir: str | None, out_dir: str, queue: Any, single_thread: bool) -> None:
+def configure_process(single_thread: bool = True) -> None:
+    """Set up a render worker process before its renderer exists: EGL, and one thread per pool (llvmpipe, BLAS,
+    OpenMP, OpenCV, torch) when every core runs its own worker."""
     if single_thread:
-        for k in ("LP_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+        for k in SINGLE_THREAD_ENV:
             os.environ[k] = "1"
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
     with contextlib.suppress(Exception):
         import cv2
 
         cv2.setNumThreads(1)
-    _W["cfg"] = from_dict(SyntheticConfig, cfg_dict)
+    if single_thread and "torch" in sys.modules:
+        with contextlib.suppress(Exception):
+            sys.modules["torch"].set_num_threads(1)
+
+
+def process_renderer(cfg_dict: dict, model_dir: str | None) -> FaceRenderer:
+    """This process's renderer for a config (created once; a different config replaces it)."""
+    key = json.dumps([cfg_dict, model_dir], sort_keys=True)
+    if _W.get("key") != key:
+        old = _W.pop("renderer", None)
+        if old is not None:
+            old.close()
+        _W["renderer"] = FaceRenderer(from_dict(SyntheticConfig, cfg_dict), model_dir)
+        _W["key"] = key
+    return _W["renderer"]
+
+
+def pool_init(cfg_dict: dict, model_dir: str | None, queue: Any, single_thread: bool) -> None:
+    """Initializer of a multiprocessing pool worker."""
+    configure_process(single_thread)
+    _W["cfg_dict"] = cfg_dict
     _W["model_dir"] = model_dir
-    _W["out"] = out_dir
     _W["queue"] = queue
-    _W["renderer"] = None
 
 
-def pool_task(task: tuple[int, int, int]) -> dict[str, Any]:
-    if _W["renderer"] is None:
-        _W["renderer"] = FaceRenderer(_W["cfg"], _W["model_dir"])
+def pool_task(piece: tuple[int, int, int, bool]) -> tuple[tuple[int, int, int, bool], dict[str, Any]]:
+    """One piece ``(shard, first, count, encode)`` in a pool worker; returns the piece and :func:`render_piece`'s
+    result."""
+    r = process_renderer(_W["cfg_dict"], _W["model_dir"])
     q = _W["queue"]
-    return render_shard(_W["renderer"], *task, _W["out"], progress=(lambda n: q.put(n)) if q is not None else None)
+    _, first, count, encode = piece
+    return piece, render_piece(r, first, count, encode, progress=(lambda n: q.put(n)) if q is not None else None)

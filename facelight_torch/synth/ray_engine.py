@@ -1,0 +1,124 @@
+"""Render pieces of a face data set as Ray tasks: a local Ray with the machine's cores, or an existing cluster.
+
+Each task (one CPU) renders one piece (:func:`facelight_torch.synth.worker.render_piece`) in a Ray worker
+process that keeps its renderer between tasks, and returns the shard file's bytes (or a part's arrays) to the
+driver, which writes them: the output folder only has to exist where ``facelight render-faces`` runs (a local
+folder or a shared filesystem path). A task whose worker dies is retried by Ray (``max_retries``); since a shard's
+bytes depend only on the config, the seed and its image range, the retry gives the same file.
+
+Ray is an optional dependency: ``pip install "facelight[cluster]"``.
+
+Example:
+    >>> eng = RayEngine(None, num_cpus=2)                     # local Ray, 2 CPUs
+    >>> for piece, res in eng.run(cfg_dict, None, [(0, 0, 4, True)]): ...
+    >>> eng.close()
+"""
+from __future__ import annotations
+
+import os
+import time
+from typing import Any, Callable, Iterator
+
+from facelight_torch.errors import FacelightError
+
+__all__ = ["RAY_VERSION", "INSTALL_HINT", "import_ray", "RayEngine"]
+
+#: the Ray release the ``cluster`` extra pins (the driver and every node need the same one)
+RAY_VERSION = "2.60.0"
+INSTALL_HINT = f'pip install "facelight[cluster]"  (or: pip install "ray=={RAY_VERSION}")'
+#: test hook: a folder; a file ``kill_<shard>`` in it makes the worker rendering that shard exit after its first
+#: image (the file is removed first, so Ray's retry succeeds)
+KILL_DIR_ENV = "FACELIGHT_TEST_KILL_DIR"
+
+
+def import_ray() -> Any:
+    """The ``ray`` module, or a FacelightError saying how to install it."""
+    try:
+        import ray
+    except ImportError:
+        raise FacelightError(f"--ray needs Ray, which is not installed here: {INSTALL_HINT}") from None
+    return ray
+
+
+def _task(cfg_dict: dict, model_dir: str | None, piece: tuple[int, int, int, bool]) -> dict[str, Any]:
+    """The Ray task: render one piece in this worker process's renderer."""
+    from facelight_torch.synth import worker
+
+    t0 = time.perf_counter()
+    worker.configure_process(single_thread=True)
+    r = worker.process_renderer(cfg_dict, model_dir)
+    s, first, count, whole = piece
+    progress = None
+    kill_dir = os.environ.get(KILL_DIR_ENV)
+    if kill_dir:
+        marker = os.path.join(kill_dir, f"kill_{s}")
+
+        def progress(n: int) -> None:
+            if os.path.exists(marker):
+                os.remove(marker)
+                os._exit(1)  # a worker crash mid-shard
+
+    res = worker.render_piece(r, first, count, whole, progress=progress)
+    res["task_seconds"] = round(time.perf_counter() - t0, 3)
+    res["pid"] = os.getpid()
+    return res
+
+
+class RayEngine:
+    """Connects to (or starts) Ray and runs pieces as tasks of one CPU each.
+
+    Args:
+        address: a running cluster (``"auto"``, ``"ray://head:10001"``, ``"10.0.0.1:6379"``); None starts a local
+            Ray for this run (stopped by :meth:`close`).
+        num_cpus: CPUs of the local Ray (None: all cores); ignored with ``address``.
+        max_retries: retries of a task whose worker died.
+
+    Attributes:
+        slots: CPUs of the cluster (how many tasks run at once).
+    """
+
+    def __init__(self, address: str | None = None, num_cpus: int | None = None, max_retries: int = 3) -> None:
+        ray = import_ray()
+        self._ray = ray
+        self.max_retries = int(max_retries)
+        self._own = False
+        if not ray.is_initialized():
+            kw: dict[str, Any] = {"include_dashboard": False, "logging_level": "ERROR", "log_to_driver": False,
+                                  "configure_logging": True}
+            try:
+                if address:
+                    ray.init(address=address, **kw)
+                else:
+                    ray.init(num_cpus=int(num_cpus or os.cpu_count() or 1), **kw)
+            except Exception as e:
+                where = f"the Ray cluster at {address}" if address else "a local Ray"
+                raise FacelightError(f"cannot start or reach {where}: {type(e).__name__}: {e}") from None
+            self._own = True
+        self.slots = max(1, int(ray.cluster_resources().get("CPU", 1)))
+
+    def run(self, cfg_dict: dict, model_dir: str | None, pieces: list[tuple[int, int, int, bool]],
+            tick: Callable[[int], None] | None = None) -> Iterator[tuple[tuple[int, int, int, bool], dict[str, Any]]]:
+        """Submit every piece; yield ``(piece, result)`` as they finish (any order); ``tick(count)`` per piece."""
+        ray = self._ray
+        remote = ray.remote(num_cpus=1, max_retries=self.max_retries)(_task)
+        pending = {remote.remote(cfg_dict, model_dir, p): p for p in pieces}
+        while pending:
+            ready, _ = ray.wait(list(pending), num_returns=1)
+            for ref in ready:
+                piece = pending.pop(ref)
+                try:
+                    res = ray.get(ref)
+                except Exception as e:
+                    for other in pending:
+                        ray.cancel(other, force=True)
+                    raise FacelightError(f"shard {piece[0]} (images {piece[1]}..{piece[1] + piece[2] - 1}) failed "
+                                         f"on Ray: {type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}") from None
+                if tick is not None:
+                    tick(piece[2])
+                yield piece, res
+
+    def close(self) -> None:
+        """Stop the local Ray this engine started (a cluster it connected to is only disconnected)."""
+        if self._own and self._ray.is_initialized():
+            self._ray.shutdown()
+        self._own = False
