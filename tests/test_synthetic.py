@@ -261,3 +261,23 @@ def test_closing_a_rasterizer_leaves_other_renderers_working():
         a.close()
         img, alpha = keep.render(cam, P, sph.faces, colours)
     assert alpha.max() > 0.9 and np.isfinite(img).all()
+
+
+def test_streamed_dataset_equals_loaded(tiny_dataset):
+    from facelight_torch.synth.shards import ShardImages, iter_dataset
+
+    cfg, out = tiny_dataset
+    d = syn.load_dataset(out)
+    small = syn.load_dataset(out, exclude=("images", "mask"))
+    assert "images" not in small and "mask" not in small
+    assert all(np.array_equal(small[k], d[k], equal_nan=True) for k in small)
+    firsts = [e["first"] for e, a in iter_dataset(out, names=["index"])]
+    assert firsts == [0, 3]
+    bgr, grey = ShardImages(out), ShardImages(out, channel=1)
+    assert len(bgr) == len(grey) == 6
+    for i in range(6):
+        assert np.array_equal(bgr[i], d["images"][i]) and np.array_equal(grey[i], d["images"][i, :, :, 1])
+    assert grey._cur[1].shape[0] == 3  # one shard held, not the data set
+    assert np.array_equal(bgr[-1], d["images"][5])
+    with pytest.raises(IndexError):
+        bgr[6]

@@ -132,10 +132,13 @@ def _synthetic_data(cfg: TrainConfig, progress: bool):
     import torch
 
     from facelight_torch.light.sh import optimal_linear_direction
-    from facelight_torch.synth.shards import load_dataset
+    from facelight_torch.synth.shards import ShardImages, dataset_shards, load_dataset
 
     folder = ensure_rendered(cfg, progress)
-    d = load_dataset(folder)
+    # everything but the images and masks in memory; the images are streamed one shard at a time on every
+    # sampling pass, so memory does not grow with the images of the data set
+    manifest, _ = dataset_shards(folder)
+    d = load_dataset(folder, exclude=("images", "mask"))
     mode = cfg.data.synthetic_landmarks
     if mode == "detected":
         lm = d["landmarks"]
@@ -146,8 +149,8 @@ def _synthetic_data(cfg: TrainConfig, progress: bool):
     if not np.isfinite(lm[:, :, :2]).all((1, 2)).any():
         raise FacelightError(f"{folder}: no render has {mode} landmarks (rendered without detection or without the "
                              f"SFM-FaceMesh correspondence?)")
-    imgs = d["images"]
-    images = imgs[..., 1] if imgs.ndim == 4 and (imgs[..., 0] == imgs[..., 2]).all() else imgs  # grey renders
+    grey = not manifest.get("config", {}).get("camera", {}).get("colour", False)
+    images = ShardImages(folder, channel=1 if grey else None)  # grey renders store 3 equal channels
     gamma = d["gamma"].astype(np.float64) if cfg.data.linearise else np.ones(len(d["gamma"]))
     sh = d["sh"].astype(np.float64)  # (N, 3, 25) RGB, camera units
     lights = 0.2126 * sh[:, 0] + 0.7152 * sh[:, 1] + 0.0722 * sh[:, 2]

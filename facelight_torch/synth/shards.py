@@ -49,6 +49,7 @@ import json
 import os
 import zipfile
 from pathlib import Path
+from collections.abc import Iterator, Sequence
 from typing import Any, BinaryIO
 
 import numpy as np
@@ -58,7 +59,8 @@ from facelight_torch.errors import InputError
 from facelight_torch.synth.config import SyntheticConfig
 
 __all__ = ["FORMAT", "VERSION", "SHARD_ARRAYS", "REQUIRED_ARRAYS", "shard_name", "write_npz_deterministic",
-           "sha256_file", "plan_shards", "manifest_base", "read_manifest", "diff_keys", "load_dataset"]
+           "sha256_file", "plan_shards", "manifest_base", "read_manifest", "diff_keys", "dataset_shards", "read_shard",
+           "iter_dataset", "load_dataset", "ShardImages"]
 
 FORMAT = "facelight-synthetic-faces"
 VERSION = 1
@@ -145,21 +147,11 @@ def diff_keys(a: Any, b: Any, where: str = "") -> list[str]:
 
 
 
-def load_dataset(path: str | os.PathLike, verify: bool = True, allow_incomplete: bool = False) -> dict[str, np.ndarray]:
-    """Load a rendered dataset: every shard's arrays concatenated in index order.
-
-    Args:
-        path: the folder written by ``facelight render-faces``.
-        verify: check every shard's sha256 against the manifest.
-        allow_incomplete: load the finished shards of an unfinished render instead of raising.
+def dataset_shards(path: str | os.PathLike, allow_incomplete: bool = False) -> tuple[dict[str, Any], list[dict]]:
+    """The manifest of a rendered data set and its finished shards' entries in index order.
 
     Raises:
-        InputError: missing/unreadable manifest, a missing, corrupt or mismatching shard (named), or an
-            unfinished dataset.
-
-    Example:
-        >>> d = load_dataset("/tmp/faces"); d["images"].shape
-        (512, 192, 168, 3)
+        InputError: missing/unreadable manifest, an unfinished data set (unless ``allow_incomplete``), no shards.
     """
     folder = Path(path)
     mpath = folder / "manifest.json"
@@ -169,28 +161,125 @@ def load_dataset(path: str | os.PathLike, verify: bool = True, allow_incomplete:
     if not m.get("complete") and not allow_incomplete:
         raise InputError(f"{mpath}: the dataset is incomplete ({len(m.get('shards', []))} shards done); "
                          f"resume with: facelight render-faces --config ... --out {folder}")
-    parts: dict[str, list[np.ndarray]] = {}
     shards = sorted(m.get("shards", []), key=lambda s: int(s["index"]))
     if not shards:
         raise InputError(f"{mpath}: no finished shards")
-    for s in shards:
-        p = folder / str(s["file"])
-        if not p.is_file():
-            raise InputError(f"{p}: shard listed in the manifest is missing; re-run render-faces with --out {folder}")
-        if verify and sha256_file(p) != s.get("sha256"):
-            raise InputError(f"{p}: corrupt shard (sha256 differs from the manifest); delete it and re-run "
-                             f"render-faces with --out {folder} to re-render it")
-        try:
-            with np.load(p, allow_pickle=False) as z:
-                arrays = {k: z[k] for k in z.files}
-        except Exception as e:
-            raise InputError(f"{p}: unreadable shard ({e}); delete it and re-run render-faces") from None
-        missing = [k for k in REQUIRED_ARRAYS if k not in arrays]
-        if missing:
-            raise InputError(f"{p}: shard lacks arrays {missing}")
+    return m, shards
+
+
+def read_shard(folder: str | os.PathLike, entry: dict, names: tuple[str, ...] | list[str] | None = None,
+               verify: bool = True, exclude: tuple[str, ...] | list[str] = ()) -> dict[str, np.ndarray]:
+    """The arrays ``names`` (None: all but ``exclude``) of one shard of a manifest, checked against its entry.
+
+    Only the named members are decompressed, so reading the small arrays of a shard skips its images.
+
+    Raises:
+        InputError: the shard is missing, corrupt (sha256), unreadable, lacks a required or named array, or an
+            array's length differs from the manifest's count; the message names the file.
+    """
+    folder = Path(folder)
+    p = folder / str(entry["file"])
+    if not p.is_file():
+        raise InputError(f"{p}: shard listed in the manifest is missing; re-run render-faces with --out {folder}")
+    if verify and sha256_file(p) != entry.get("sha256"):
+        raise InputError(f"{p}: corrupt shard (sha256 differs from the manifest); delete it and re-run "
+                         f"render-faces with --out {folder} to re-render it")
+    try:
+        with np.load(p, allow_pickle=False) as z:
+            want = REQUIRED_ARRAYS if names is None else names
+            missing = [k for k in want if k not in z.files and k not in exclude]
+            if missing:
+                raise InputError(f"{p}: shard lacks arrays {missing}")
+            arrays = {k: z[k] for k in (z.files if names is None else names) if k not in exclude}
+    except InputError:
+        raise
+    except Exception as e:
+        raise InputError(f"{p}: unreadable shard ({e}); delete it and re-run render-faces") from None
+    for k, a in arrays.items():
+        if len(a) != int(entry["count"]):
+            raise InputError(f"{p}: array {k} has {len(a)} rows, the manifest says {entry['count']}")
+    return arrays
+
+
+def iter_dataset(path: str | os.PathLike, names: tuple[str, ...] | list[str] | None = None, verify: bool = True,
+                 allow_incomplete: bool = False,
+                 exclude: tuple[str, ...] | list[str] = ()) -> Iterator[tuple[dict, dict[str, np.ndarray]]]:
+    """Stream a rendered data set shard by shard: ``(manifest entry, arrays)`` in index order, one shard in memory.
+
+    Example:
+        >>> for entry, a in iter_dataset("/tmp/faces", names=["images", "gamma"]):
+        ...     print(entry["first"], a["images"].shape)      # 0 (256, 192, 168, 3) ...
+    """
+    _, shards = dataset_shards(path, allow_incomplete)
+    for e in shards:
+        yield e, read_shard(path, e, names, verify, exclude)
+
+
+def load_dataset(path: str | os.PathLike, verify: bool = True, allow_incomplete: bool = False,
+                 names: tuple[str, ...] | list[str] | None = None,
+                 exclude: tuple[str, ...] | list[str] = ()) -> dict[str, np.ndarray]:
+    """Load a rendered dataset: every shard's arrays (or only ``names``) concatenated in index order.
+
+    Args:
+        path: the folder written by ``facelight render-faces``.
+        verify: check every shard's sha256 against the manifest.
+        allow_incomplete: load the finished shards of an unfinished render instead of raising.
+        names: load only these arrays (None: all).
+        exclude: skip these arrays (``("images", "mask")`` keeps memory small; :class:`ShardImages` streams the
+            images).
+
+    Raises:
+        InputError: missing/unreadable manifest, a missing, corrupt or mismatching shard (named), or an
+            unfinished dataset.
+
+    Example:
+        >>> d = load_dataset("/tmp/faces"); d["images"].shape
+        (512, 192, 168, 3)
+    """
+    parts: dict[str, list[np.ndarray]] = {}
+    for _, arrays in iter_dataset(path, names, verify, allow_incomplete, exclude):
         for k, a in arrays.items():
-            if len(a) != int(s["count"]):
-                raise InputError(f"{p}: array {k} has {len(a)} rows, the manifest says {s['count']}")
             parts.setdefault(k, []).append(a)
     return {k: np.concatenate(v) for k, v in parts.items()}
 
+
+class ShardImages(Sequence):
+    """The images of a rendered data set as a read-only sequence that holds one shard in memory at a time.
+
+    ``images[i]`` decompresses image ``i``'s shard on first access (and drops the previous one), so reading in
+    index order costs one pass over the files and the memory of one shard, whatever the data set's size.
+
+    Args:
+        path: the data set folder.
+        channel: keep only this channel (grey renders store 3 equal ones: ``channel=1``), or None for BGR.
+        verify: check each shard's sha256 when it is read.
+        allow_incomplete: use the finished shards of an unfinished render.
+
+    Example:
+        >>> imgs = ShardImages("/tmp/faces", channel=1)
+        >>> len(imgs), imgs[0].shape                          # (512, (192, 168))
+    """
+
+    def __init__(self, path: str | os.PathLike, channel: int | None = None, verify: bool = False,
+                 allow_incomplete: bool = False) -> None:
+        self.path = Path(path)
+        self.channel, self.verify = channel, verify
+        _, self.shards = dataset_shards(path, allow_incomplete)
+        self._starts = np.cumsum([0] + [int(e["count"]) for e in self.shards])
+        self._cur: tuple[int, np.ndarray] | None = None
+
+    def __len__(self) -> int:
+        return int(self._starts[-1])
+
+    def __getitem__(self, i: int) -> np.ndarray:  # type: ignore[override]
+        i = int(i)
+        if i < 0:
+            i += len(self)
+        if not 0 <= i < len(self):
+            raise IndexError(f"image {i} of {len(self)}")
+        k = int(np.searchsorted(self._starts, i, side="right") - 1)
+        if self._cur is None or self._cur[0] != k:
+            self._cur = None  # free the previous shard before reading the next
+            imgs = read_shard(self.path, self.shards[k], ["images"], self.verify)["images"]
+            self._cur = (k, np.ascontiguousarray(imgs[..., self.channel]) if self.channel is not None else imgs)
+        return self._cur[1][i - int(self._starts[k])]
