@@ -109,17 +109,20 @@ def _sample_all(images, landmarks: np.ndarray, positions: SamplePositions, footp
     N = len(images)
     gammas = np.broadcast_to(np.asarray(gamma, np.float64), (N,))
     out = np.full((N, len(positions)), np.nan, np.float32)
-    pts_all = positions.points(np.nan_to_num(landmarks[:, :, :2], nan=-1e6))
     eye_per_spread = 1.0 / max(point_spread(positions.eye_uv), 1e-6)
+    chunk = 256  # sample positions of a few images at a time: (N, J, 2) float64 at once grows with the data set
     for i in range(N):
+        if i % chunk == 0:
+            pts_all = positions.points(np.nan_to_num(landmarks[i:i + chunk, :, :2], nan=-1e6))
         lm = landmarks[i]
         if not np.isfinite(lm[:, :2]).all():
             continue
-        radius = footprint_radius(pts_all[i], footprint, eye_per_spread)
+        pts = pts_all[i % chunk]
+        radius = footprint_radius(pts, footprint, eye_per_spread)
         img = image_to_float(images[i], float(gammas[i]))
         if img.ndim == 3:
             img = img @ np.array([0.0722, 0.7152, 0.2126], np.float32)
-        out[i] = sample_footprint(img, pts_all[i], radius)
+        out[i] = sample_footprint(img, pts, radius)
     return out
 
 

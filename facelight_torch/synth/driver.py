@@ -164,7 +164,7 @@ def render_dataset(cfg: SyntheticConfig, out_dir: str | os.PathLike, workers: in
     every other shard is (re-)rendered. A manifest written by a different config or seed is an error naming
     the differing keys. Stale temporary files of an interrupted run are removed. Besides the manifest's fields
     the result holds ``rendered`` (images), ``seconds`` (wall), ``startup_seconds`` (to the first progress tick),
-    ``engine``, ``slots`` (parallel workers) and ``pieces``.
+    ``engine``, ``slots`` (parallel workers), ``pieces`` and ``cpu_seconds`` (the workers' CPU time rendering).
     """
     out = ensure_writable_dir(out_dir)
     total = cfg.num_images if limit is None else max(0, min(cfg.num_images, int(limit)))
@@ -215,6 +215,7 @@ def render_dataset(cfg: SyntheticConfig, out_dir: str | os.PathLike, workers: in
 
     engine, slots, pieces = ("ray" if ray else "process" if workers > 1 else "in-process"), max(1, workers), []
     ray_engine = None
+    cpu = 0.0
     try:
         if todo and ray:
             from facelight_torch.synth.ray_engine import RayEngine
@@ -229,16 +230,19 @@ def render_dataset(cfg: SyntheticConfig, out_dir: str | os.PathLike, workers: in
             else:
                 results = _run_pool(cfg, mdir, pieces, workers, tick)
             for piece, res in results:
+                cpu += res.get("cpu_seconds", 0.0)
                 entry = writer.add(piece, res)
                 if entry is not None:
                     done[int(entry["index"])] = entry
                     save(len(done) == len(plan))
         elif todo:
             pieces = [(s, f, c, True) for s, f, c in todo]
+            c0 = time.process_time()
             with FaceRenderer(cfg, model_dir) as r:
                 for task in todo:
                     done[task[0]] = worker.render_shard(r, *task, out, progress=tick)
                     save(len(done) == len(plan))
+            cpu = time.process_time() - c0
     finally:
         if ray_engine is not None:
             ray_engine.close()
@@ -251,4 +255,5 @@ def render_dataset(cfg: SyntheticConfig, out_dir: str | os.PathLike, workers: in
     result["seconds"] = t1 - t0
     result["startup_seconds"] = (first_tick[0] - t0) if first_tick else 0.0
     result["engine"], result["slots"], result["pieces"] = engine, slots, len(pieces)
+    result["cpu_seconds"] = cpu  # CPU time of the render workers (in-process: incl. renderer set-up)
     return result

@@ -122,3 +122,52 @@ class RayEngine:
         if self._own and self._ray.is_initialized():
             self._ray.shutdown()
         self._own = False
+
+
+def _noop(payload_bytes: int) -> bytes:
+    return b"\0" * payload_bytes
+
+
+def bench_overhead(num_cpus: int | None = None, tasks: int = 200, payload_mb: float = 10.0) -> dict[str, float]:
+    """Ray's own cost per task on this machine, without rendering: start-up of a local Ray, the round trip of an
+    empty one-CPU task (submitted ``tasks`` at a time, as the driver does), and of one returning ``payload_mb`` MB
+    (about a compressed 256-image shard).
+
+    Example:
+        $ python -m facelight_torch.synth.ray_engine --bench
+    """
+    ray = import_ray()
+    t0 = time.perf_counter()
+    eng = RayEngine(None, num_cpus=num_cpus)
+    t1 = time.perf_counter()
+    try:
+        f = ray.remote(num_cpus=1)(_noop)
+        ray.get([f.remote(0) for _ in range(2 * eng.slots)])  # workers started
+        t2 = time.perf_counter()
+        ray.get([f.remote(0) for _ in range(tasks)])
+        t3 = time.perf_counter()
+        n = max(4, eng.slots * 2)
+        size = int(payload_mb * 1e6)
+        t4 = time.perf_counter()
+        for ref in [f.remote(size) for _ in range(n)]:
+            ray.get(ref)
+        t5 = time.perf_counter()
+    finally:
+        eng.close()
+    return {"slots": eng.slots, "init_s": t1 - t0, "noop_ms_per_task": 1e3 * (t3 - t2) / tasks,
+            "payload_mb": payload_mb, "payload_ms_per_task": 1e3 * (t5 - t4) / n, "shutdown_s": time.perf_counter() - t5}
+
+
+if __name__ == "__main__":
+    import argparse
+
+    ap = argparse.ArgumentParser(prog="python -m facelight_torch.synth.ray_engine",
+                                 description="Ray's per-task overhead for render-faces --ray (no rendering)")
+    ap.add_argument("--bench", action="store_true", required=True)
+    ap.add_argument("--cpus", type=int, default=None)
+    ap.add_argument("--tasks", type=int, default=200)
+    a = ap.parse_args()
+    r = bench_overhead(a.cpus, a.tasks)
+    print(f"local Ray with {r['slots']} CPUs: start-up {r['init_s']:.1f} s, empty task {r['noop_ms_per_task']:.2f} ms "
+          f"per task ({a.tasks} queued), task returning {r['payload_mb']:.0f} MB {r['payload_ms_per_task']:.1f} ms, "
+          f"shutdown {r['shutdown_s']:.1f} s")

@@ -58,6 +58,6 @@ def main(args: argparse.Namespace) -> int:
     state = "complete" if res["complete"] else "incomplete"
     print(f"render-faces: {n} faces rendered in {secs:.1f} s = {rate:.1f} faces/s "
           f"({steady:.1f} faces/s after {start:.1f} s start-up, {res['slots']} worker(s), {res['engine']}, "
-          f"{res['pieces']} pieces); "
+          f"{res['pieces']} pieces, worker CPU {1e3 * res['cpu_seconds'] / n:.0f} ms/face); "
           f"{res['num_images']} images in {kept} shards, {state}: {Path(args.out) / 'manifest.json'}")
     return 0

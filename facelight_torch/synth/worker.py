@@ -59,16 +59,17 @@ def render_piece(renderer: FaceRenderer, first: int, count: int, encode: bool,
         progress: called with 1 after every image.
 
     Returns:
-        ``{"seconds": render seconds, "npz": bytes, "sha256": hex}`` or ``{"seconds": ..., "arrays": {name: (n, ...)}}``.
+        ``{"npz": bytes, "sha256": hex}`` or ``{"arrays": {name: (n, ...)}}``, both with ``seconds`` (wall) and
+        ``cpu_seconds`` (the worker process's CPU time) of the piece.
     """
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     items = []
     for i in range(first, first + count):
         items.append(renderer.render(i))
         if progress is not None:
             progress(1)
     arrays = {SHARD_ARRAYS[k]: np.stack([it[k] for it in items]) for k in SHARD_ARRAYS}
-    out: dict[str, Any] = {"seconds": round(time.perf_counter() - t0, 3)}
+    out: dict[str, Any] = {}
     if encode:
         buf = io.BytesIO()
         write_npz_deterministic(buf, arrays, renderer.cfg.compress)
@@ -76,6 +77,8 @@ def render_piece(renderer: FaceRenderer, first: int, count: int, encode: bool,
         out["sha256"] = hashlib.sha256(out["npz"]).hexdigest()
     else:
         out["arrays"] = arrays
+    out["seconds"] = round(time.perf_counter() - t0, 3)
+    out["cpu_seconds"] = time.process_time() - c0  # this process's CPU (all its threads): load-independent cost
     return out
 
 
