@@ -157,7 +157,7 @@ def render_dataset(cfg: SyntheticConfig, out_dir: str | os.PathLike, workers: in
         model_dir: SFM folder (default ``shared_dir()/facemodels/sfm``; on a Ray cluster a path every node sees).
         progress: tqdm progress bar on stderr.
         ray: run the pieces as Ray tasks (needs ``pip install "facelight[cluster]"``).
-        ray_address: an existing Ray cluster (``ray.init(address=...)``, e.g. ``auto`` or ``ray://head:10001``);
+        ray_address: an existing Ray cluster (``ray.init(address=...)``, e.g. ``auto`` or ``HEAD_IP:6379``);
             None starts a local Ray.
 
     Shards already listed in ``manifest.json`` whose file exists with the recorded sha256 and count are kept;

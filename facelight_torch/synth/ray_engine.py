@@ -68,7 +68,7 @@ class RayEngine:
     """Connects to (or starts) Ray and runs pieces as tasks of one CPU each.
 
     Args:
-        address: a running cluster (``"auto"``, ``"ray://head:10001"``, ``"10.0.0.1:6379"``); None starts a local
+        address: a running cluster (``"auto"``, ``"10.0.0.1:6379"``); None starts a local
             Ray for this run (stopped by :meth:`close`).
         num_cpus: CPUs of the local Ray (None: all cores); ignored with ``address``.
         max_retries: retries of a task whose worker died.
