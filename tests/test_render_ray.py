@@ -62,3 +62,21 @@ def test_ray_flag_without_ray_says_how_to_install(tmp_path, monkeypatch, capsys)
     err = capsys.readouterr().err
     assert rc == 2 and INSTALL_HINT in err and "facelight[cluster]" in err
     assert not (tmp_path / "o").exists()  # nothing written
+
+
+@pytest.mark.parametrize("todo,slots,ipi", [([(0, 0, 256)], 2, 8), ([(3, 768, 256), (4, 1024, 100)], 2, 4),
+                                            ([(0, 0, 5)], 8, 1), ([(s, 10 * s, 10) for s in range(6)], 2, 8),
+                                            ([(0, 0, 3)], 1, 1)])
+def test_pieces_cover_each_shard_once_and_feed_every_slot(todo, slots, ipi):
+    from facelight_torch.synth.driver import plan_pieces
+
+    pieces = plan_pieces(todo, slots, ipi)
+    for s, f, c in todo:
+        mine = sorted((p for p in pieces if p[0] == s), key=lambda p: p[1])
+        covered = [i for _, a, n, _ in mine for i in range(a, a + n)]
+        assert covered == list(range(f, f + c)), (s, mine)
+        assert all(whole == (len(mine) == 1) for *_, whole in mine)
+    if slots == 1 or len(todo) >= 2 * slots:
+        assert pieces == [(s, f, c, True) for s, f, c in todo]  # nothing to gain from cutting shards
+    else:
+        assert len(pieces) >= min(2 * slots, sum(c for *_, c in todo))
