@@ -12,7 +12,8 @@ Resume: shards already listed in the manifest whose file exists with the recorde
 every other shard is (re-)rendered; the manifest is rewritten (atomically) after every finished shard.
 
 Measured (2 shared CPU cores, Mesa llvmpipe): ``--workers 2`` on 512 grey faces: 24 faces/s including 3 s
-start-up, 29 faces/s steady.
+start-up, 29 faces/s steady, when the 512 faces were two shards. Before pieces, ``--limit 256`` (one shard of the
+Yale preset) ran on one worker whatever ``--workers`` said (13.6 faces/s, user CPU = wall time).
 """
 from __future__ import annotations
 
