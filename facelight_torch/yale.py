@@ -28,6 +28,10 @@ __all__ = ["YaleImage", "YaleSet", "load_yale", "read_grey", "yale_direction", "
            "YALE_SIZE", "NAME_RE"]
 
 YALE_SIZE = (192, 168)  # (H, W)
+# the crops come from 640 x 480 frames of a long lens: f = max(W, H) would be far too short for the PnP check
+YALE_FOCAL_PX = 1000.0
+# changes when the landmark finder changes (part of the landmark cache key)
+LANDMARKS_VERSION = "finder-1"
 NAME_RE = re.compile(r"^(yaleB\d\d)_P00A([+-]\d{3})E([+-]\d{2})\.pgm$")
 _SUBJECT_RE = re.compile(r"^yaleB\d\d$")
 
@@ -158,13 +162,19 @@ def _cache_dir() -> Path:
 def detect_landmarks(ds: YaleSet, cache: bool = True, progress: bool = False) -> np.ndarray:
     """FaceMesh landmarks of every image in ``ds``, (N, 468, 3) float32, NaN rows where no face was found.
 
+    Found by :class:`~facelight_torch.face.finder.FaceFinder` for stills: FaceMesh on the canvas, retried on
+    tone-mapped copies and the detector's crop when it finds nothing or a set whose PnP residual against the
+    template is high; sets above :data:`~facelight_torch.face.finder.RESIDUAL_MAX` are rejected.
+
     Results are cached on disk by image content (``$FACELIGHT_CACHE/landmarks``, default ``~/.cache/facelight``).
     """
     import hashlib
 
-    from facelight_torch.face.landmarks import FaceLandmarker
+    from facelight_torch.face.finder import FaceFinder, pnp_check
+    from facelight_torch.face.tracking import PNP_LANDMARKS, Camera, load_template
 
-    keys = [hashlib.sha1(im.image.tobytes()).hexdigest() for im in ds.images]
+    # the key names the landmark finder's version, so a changed finder does not reuse old detections
+    keys = [hashlib.sha1(LANDMARKS_VERSION.encode() + im.image.tobytes()).hexdigest() for im in ds.images]
     cdir = _cache_dir()
     out = np.full((len(ds.images), 468, 3), np.nan, np.float32)
     todo = []
@@ -180,11 +190,13 @@ def detect_landmarks(ds: YaleSet, cache: bool = True, progress: bool = False) ->
     if todo:
         from tqdm import tqdm
 
-        with FaceLandmarker(static_image_mode=True) as lm:
+        h, w = YALE_SIZE
+        check = pnp_check(load_template(), Camera.for_frame(w, h, YALE_FOCAL_PX), PNP_LANDMARKS)
+        with FaceFinder(static_image_mode=True) as ff:
             for i in tqdm(todo, desc="landmarks", disable=not progress, unit="img"):
-                p = lm.detect(ds.images[i].image)
-                if p is not None:
-                    out[i] = p
+                f = ff.find(ds.images[i].image, check, score=lambda info: info[3])
+                if f is not None:
+                    out[i] = f.landmarks
                 if cache:
                     from facelight_torch.atomic import atomic_path
 

@@ -1,9 +1,18 @@
 """Face landmarks: MediaPipe FaceMesh (legacy ``solutions.face_mesh``, models bundled in the wheel).
 
-468 landmarks per face, returned in pixel coordinates of the input image. FaceMesh dislikes tight crops, so a
-small image (such as a 168x192 Yale B crop) is embedded in a larger mid-grey canvas before detection and the
-landmarks are mapped back. Thresholds default to values that keep the face under harsh side light
-(``min_detection_confidence=0.2``, ``min_tracking_confidence=0.01``).
+468 landmarks per face, returned in pixel coordinates of the input image. FaceMesh sees the image through a
+:class:`View`, a scale and shift whose inverse maps its landmarks back exactly:
+
+* **tight crops** (longer side <= ``canvas_max_side`` = 320 px, such as the 168x192 Yale B crops) are enlarged
+  1.5x and embedded in a mid-grey canvas (FaceMesh's detector needs context around a face that fills the image);
+* **ordinary frames** (640x360, 640x480, portrait 480x640, ...) go to FaceMesh as they are;
+* **large frames** (longer side > ``max_side`` = 640 px: 1280x720, 1920x1080, 4K) are tracked on a copy
+  downscaled to a longer side of 640 px, so a 1080p frame costs about what a 640x480 one does;
+* **crops around a face** (:meth:`View.crop`, used for small or distant faces found by
+  :class:`~facelight_torch.face.detector.FaceDetector`): a square around the face, scaled to ``size`` px.
+
+Thresholds default to values that keep the face under harsh side light (``min_detection_confidence=0.2``,
+``min_tracking_confidence=0.01``).
 
 Example:
     >>> lm = FaceLandmarker()
@@ -16,9 +25,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["FaceLandmarker", "NUM_LANDMARKS", "to_bgr"]
+__all__ = ["FaceLandmarker", "View", "NUM_LANDMARKS", "to_bgr", "check_image", "CANVAS_MAX_SIDE", "MAX_SIDE"]
 
 NUM_LANDMARKS = 468
+CANVAS_MAX_SIDE = 320  # images whose longer side is at most this are tight crops: embedded in a grey canvas
+MAX_SIDE = 640  # frames whose longer side is larger are tracked on a copy downscaled to this
+_GREY = 128
 
 
 def to_bgr(image: np.ndarray) -> np.ndarray:
@@ -38,22 +50,146 @@ def to_bgr(image: np.ndarray) -> np.ndarray:
     raise ValueError(f"image must be (H, W), (H, W, 1), (H, W, 3) or (H, W, 4), got {image.shape}")
 
 
-@dataclass
-class _Canvas:
-    scale: float
-    ox: int
-    oy: int
+def check_image(image: np.ndarray) -> None:
+    """Raise ``TypeError`` / ``ValueError`` unless ``image`` is a uint8 (H, W), (H, W, 1), (H, W, 3) or (H, W, 4)
+    array of at least 16 x 16 pixels."""
+    if not isinstance(image, np.ndarray):
+        raise TypeError(f"image must be a numpy array, got {type(image).__name__}")
+    if image.dtype != np.uint8:
+        raise TypeError(f"image must be uint8, got {image.dtype}")
+    if not (image.ndim == 2 or (image.ndim == 3 and image.shape[2] in (1, 3, 4))):
+        raise ValueError(f"image must be (H, W), (H, W, 1), (H, W, 3) or (H, W, 4), got {image.shape}")
+    if image.shape[0] < 16 or image.shape[1] < 16:
+        raise ValueError(f"image too small for face detection: {image.shape[:2]}")
+
+
+def _to_rgb(image: np.ndarray) -> np.ndarray:
+    """uint8 grey / BGR / BGRA -> contiguous (H, W, 3) RGB (one cv2 pass)."""
+    import cv2
+
+    if image.ndim == 2 or (image.ndim == 3 and image.shape[2] == 1):
+        return cv2.cvtColor(image.reshape(image.shape[:2]), cv2.COLOR_GRAY2RGB)
+    if image.ndim == 3 and image.shape[2] == 4:
+        return cv2.cvtColor(image, cv2.COLOR_BGRA2RGB)
+    return cv2.cvtColor(to_bgr(image), cv2.COLOR_BGR2RGB)
+
+
+@dataclass(frozen=True)
+class View:
+    """What FaceMesh is shown: a ``width`` x ``height`` picture whose pixel-edge coordinates (X, Y) map to the
+    image's as ``x = x0 + X / sx``, ``y = y0 + Y / sy`` (a scale and a shift; outside the image is mid-grey).
+
+    ``kind`` is "frame" (the image itself, possibly downscaled), "canvas" (a tight crop enlarged into a grey
+    canvas) or "crop" (a square around a face).
+
+    Example:
+        >>> v = View.for_image(1080, 1920)                  # 1080p -> a 640x360 copy
+        >>> (v.width, v.height, round(v.sx, 4))
+        (640, 360, 0.3333)
+        >>> v.to_image(np.array([[320.0, 180.0, 0.0]]))[0, :2].tolist()
+        [960.0, 540.0]
+    """
+
+    kind: str
+    x0: float
+    y0: float
+    sx: float
+    sy: float
+    width: int
+    height: int
+
+    @staticmethod
+    def for_image(height: int, width: int, canvas_max_side: int = CANVAS_MAX_SIDE, max_side: int = MAX_SIDE,
+                  min_canvas: int = 480) -> "View":
+        """The default view of an ``height`` x ``width`` image (see the module doc)."""
+        h, w = int(height), int(width)
+        if h < 16 or w < 16:
+            raise ValueError(f"image too small for face detection: {(h, w)}")
+        if max(h, w) <= canvas_max_side:
+            scale = 1.5
+            hh, ww = int(round(h * scale)), int(round(w * scale))
+            ch = max(min_canvas, hh + 2 * (hh // 2))
+            cw = max(int(min_canvas * 4 / 3), ww + 2 * (ww // 2))
+            oy, ox = (ch - hh) // 2, (cw - ww) // 2
+            sx, sy = ww / w, hh / h
+            return View("canvas", -ox / sx, -oy / sy, sx, sy, cw, ch)
+        if max(h, w) > max_side:
+            s = max_side / max(h, w)
+            ww, hh = max(16, int(round(w * s))), max(16, int(round(h * s)))
+            return View("frame", 0.0, 0.0, ww / w, hh / h, ww, hh)
+        return View("frame", 0.0, 0.0, 1.0, 1.0, w, h)
+
+    @staticmethod
+    def crop(cx: float, cy: float, side: float, size: int = 320) -> "View":
+        """A square of ``side`` image pixels centred at (cx, cy) (pixel-edge coordinates), shown at ``size`` px."""
+        if not (side > 0 and np.isfinite(side) and np.isfinite(cx) and np.isfinite(cy)):
+            raise ValueError(f"crop needs a finite centre and a positive side, got ({cx}, {cy}, {side})")
+        s = size / side
+        return View("crop", cx - side / 2.0, cy - side / 2.0, s, s, int(size), int(size))
+
+    def render(self, image: np.ndarray) -> np.ndarray:
+        """The view's picture of ``image`` (uint8 grey/BGR/BGRA) as contiguous RGB (height, width, 3)."""
+        import cv2
+
+        h, w = image.shape[:2]
+        if self.kind == "frame":
+            if (self.width, self.height) == (w, h):
+                return _to_rgb(image)
+            # downscale first (fewer pixels to convert). Bilinear down to 1/3 (1080p: 2 ms, against 6-12 ms for
+            # INTER_AREA; FaceMesh itself samples a full frame bilinearly), area averaging below (4K)
+            interp = cv2.INTER_LINEAR if self.sx >= 0.33 else cv2.INTER_AREA
+            return _to_rgb(cv2.resize(image, (self.width, self.height), interpolation=interp))
+        if self.kind == "canvas":
+            ww, hh = int(round(w * self.sx)), int(round(h * self.sy))
+            ox, oy = int(round(-self.x0 * self.sx)), int(round(-self.y0 * self.sy))
+            canvas = np.full((self.height, self.width, 3), _GREY, np.uint8)
+            canvas[oy:oy + hh, ox:ox + ww] = _to_rgb(cv2.resize(image, (ww, hh), interpolation=cv2.INTER_LINEAR))
+            return canvas
+        # crop: warpAffine works in pixel-centre coordinates: X_c = s (x_c + 0.5 - x0) - 0.5
+        M = np.array([[self.sx, 0.0, self.sx * (0.5 - self.x0) - 0.5],
+                      [0.0, self.sy, self.sy * (0.5 - self.y0) - 0.5]])
+        interp = cv2.INTER_LINEAR if self.sx >= 0.5 else cv2.INTER_AREA
+        src = image if image.ndim == 2 or image.shape[2] != 4 else image[:, :, :3]
+        out = cv2.warpAffine(src, M, (self.width, self.height), flags=interp, borderMode=cv2.BORDER_CONSTANT,
+                             borderValue=(_GREY, _GREY, _GREY))
+        return _to_rgb(out)
+
+    def to_image(self, pts: np.ndarray) -> np.ndarray:
+        """View landmarks (N, 3) (x, y in view pixels, z in view x-pixels) -> image pixels, in place; returns them."""
+        pts[:, 0] = self.x0 + pts[:, 0] / self.sx
+        pts[:, 1] = self.y0 + pts[:, 1] / self.sy
+        pts[:, 2] = pts[:, 2] / self.sx
+        return pts
+
+
+def _landmark_array(landmark_list) -> np.ndarray:
+    """(468, 3) float32 normalised x, y, z of a ``NormalizedLandmarkList``.
+
+    Parses the serialised protobuf with numpy when every landmark is the plain 17-byte record (x, y, z set,
+    no visibility / presence), which is what FaceMesh writes; otherwise reads the fields one by one."""
+    raw = landmark_list.SerializeToString()
+    if len(raw) == 17 * NUM_LANDMARKS:
+        a = np.frombuffer(raw, np.uint8).reshape(NUM_LANDMARKS, 17)
+        if (np.all(a[:, 0] == 0x0A) and np.all(a[:, 1] == 15) and np.all(a[:, 2] == 0x0D)
+                and np.all(a[:, 7] == 0x15) and np.all(a[:, 12] == 0x1D)):
+            return np.ascontiguousarray(a[:, [3, 4, 5, 6, 8, 9, 10, 11, 13, 14, 15, 16]]).view("<f4").astype(
+                np.float32)
+    return np.array([(p.x, p.y, p.z) for p in landmark_list.landmark], dtype=np.float32)
 
 
 class FaceLandmarker:
     """MediaPipe FaceMesh wrapper that returns pixel landmarks or ``None`` when no face is found.
 
+    In video mode (``static_image_mode=False``) FaceMesh tracks its own region of interest from frame to
+    frame, so one instance must keep seeing one kind of view (the caller passes the same ``view`` policy every
+    frame; :class:`~facelight_torch.face.finder.FaceFinder` keeps one instance for frames and one for crops).
+
     Args:
         static_image_mode: True for unrelated stills, False to track through a video.
         min_detection_confidence: face detector threshold (0.2 keeps side-lit faces).
         min_tracking_confidence: landmark tracking threshold in video mode.
-        min_canvas: images whose shorter side is below this are embedded in a canvas of this size
-            (FaceMesh needs context around the face).
+        canvas_max_side: images whose longer side is at most this are tight crops, shown in a grey canvas.
+        max_side: frames whose longer side is larger are shown downscaled to this.
     """
 
     def __init__(
@@ -61,7 +197,8 @@ class FaceLandmarker:
         static_image_mode: bool = True,
         min_detection_confidence: float = 0.2,
         min_tracking_confidence: float = 0.01,
-        min_canvas: int = 480,
+        canvas_max_side: int = CANVAS_MAX_SIDE,
+        max_side: int = MAX_SIDE,
     ) -> None:
         os.environ.setdefault("GLOG_minloglevel", "2")
         os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
@@ -74,7 +211,9 @@ class FaceLandmarker:
             min_detection_confidence=min_detection_confidence,
             min_tracking_confidence=min_tracking_confidence,
         )
-        self.min_canvas = int(min_canvas)
+        self.static_image_mode = bool(static_image_mode)
+        self.canvas_max_side = int(canvas_max_side)
+        self.max_side = int(max_side)
 
     def close(self) -> None:
         """Release MediaPipe's graph."""
@@ -82,33 +221,29 @@ class FaceLandmarker:
             self._mesh.close()
             self._mesh = None
 
+    def reset(self) -> None:
+        """Forget the face tracked in video mode (the next frame runs FaceMesh's detector)."""
+        if self._mesh is not None:
+            self._mesh.reset()
+
     def __enter__(self) -> "FaceLandmarker":
         return self
 
     def __exit__(self, *exc) -> None:
         self.close()
 
-    def _embed(self, bgr: np.ndarray) -> tuple[np.ndarray, _Canvas]:
-        h, w = bgr.shape[:2]
-        if min(h, w) >= self.min_canvas:
-            return bgr, _Canvas(1.0, 0, 0)
-        # upscale small crops a little (FaceMesh's detector wants faces of 100+ px) and pad with grey
-        scale = 1.5 if max(h, w) <= 320 else 1.0
-        import cv2
+    def view_for(self, image: np.ndarray) -> View:
+        """The default :class:`View` of ``image`` (canvas, as is, or downscaled)."""
+        return View.for_image(image.shape[0], image.shape[1], self.canvas_max_side, self.max_side)
 
-        img = cv2.resize(bgr, (int(round(w * scale)), int(round(h * scale))), interpolation=cv2.INTER_LINEAR)
-        hh, ww = img.shape[:2]
-        ch, cw = max(self.min_canvas, hh + 2 * (hh // 2)), max(int(self.min_canvas * 4 / 3), ww + 2 * (ww // 2))
-        canvas = np.full((ch, cw, 3), 128, np.uint8)
-        oy, ox = (ch - hh) // 2, (cw - ww) // 2
-        canvas[oy:oy + hh, ox:ox + ww] = img
-        return canvas, _Canvas(scale, ox, oy)
-
-    def detect(self, image: np.ndarray) -> np.ndarray | None:
+    def detect(self, image: np.ndarray, view: View | None = None, picture: np.ndarray | None = None
+               ) -> np.ndarray | None:
         """Landmarks of the most prominent face.
 
         Args:
             image: uint8 (H, W) grey or (H, W, 3) BGR.
+            view: how FaceMesh sees the image (default :meth:`view_for`).
+            picture: the view's RGB picture if the caller already has it (e.g. tone-mapped); else rendered.
 
         Returns:
             (468, 3) float32: x, y in pixels of ``image`` and z (relative depth, same scale as x, towards the
@@ -116,20 +251,17 @@ class FaceLandmarker:
         """
         if self._mesh is None:
             raise RuntimeError("FaceLandmarker is closed")
-        bgr = to_bgr(image)
-        if bgr.shape[0] < 16 or bgr.shape[1] < 16:
-            raise ValueError(f"image too small for face detection: {bgr.shape[:2]}")
-        canvas, c = self._embed(bgr)
-        rgb = np.ascontiguousarray(canvas[:, :, ::-1])
+        check_image(image)
+        v = self.view_for(image) if view is None else view
+        rgb = v.render(image) if picture is None else picture
         res = self._mesh.process(rgb)
         if not res.multi_face_landmarks:
             return None
-        lm = res.multi_face_landmarks[0].landmark
-        H, W = canvas.shape[:2]
-        pts = np.array([(p.x * W, p.y * H, p.z * W) for p in lm], dtype=np.float32)
-        pts[:, 0] = (pts[:, 0] - c.ox) / c.scale
-        pts[:, 1] = (pts[:, 1] - c.oy) / c.scale
-        pts[:, 2] = pts[:, 2] / c.scale
+        pts = _landmark_array(res.multi_face_landmarks[0])
+        pts[:, 0] *= v.width
+        pts[:, 1] *= v.height
+        pts[:, 2] *= v.width
+        v.to_image(pts)
         if not np.all(np.isfinite(pts)):
             return None
         return pts

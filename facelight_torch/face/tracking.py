@@ -35,7 +35,8 @@ from pathlib import Path
 import numpy as np
 
 from facelight_torch.errors import InputError, ModelFileError
-from facelight_torch.face.landmarks import NUM_LANDMARKS, FaceLandmarker, to_bgr
+from facelight_torch.face.finder import RESIDUAL_MAX, FaceFinder
+from facelight_torch.face.landmarks import NUM_LANDMARKS, FaceLandmarker, check_image
 from facelight_torch.paths import DATA_DIR
 
 __all__ = [
@@ -401,7 +402,8 @@ class HeadTracker:
     def __init__(self, focal: float | None = None, smoothing: float = 0.0, min_detection_confidence: float = 0.2,
                  min_tracking_confidence: float = 0.01, template: np.ndarray | None = None,
                  landmarker: FaceLandmarker | None = None, snap_deg: float = 8.0, snap_mm: float = 30.0,
-                 pnp_landmarks: np.ndarray | None = None) -> None:
+                 pnp_landmarks: np.ndarray | None = None, detector: bool = True, tone_map: bool = True,
+                 max_residual: float = RESIDUAL_MAX) -> None:
         if not 0.0 <= smoothing < 1.0:
             raise InputError(f"smoothing must be in [0, 1), got {smoothing}")
         self.focal = focal
@@ -415,13 +417,15 @@ class HeadTracker:
             raise InputError(f"pnp_landmarks must be >= 6 indices in 0..{NUM_LANDMARKS - 1}")
         self.pnp_landmarks = idx
         self._obj = np.ascontiguousarray(self.template[idx])
-        self._own_landmarker = landmarker is None
-        self.landmarker = landmarker or FaceLandmarker(static_image_mode=False,
-                                                       min_detection_confidence=min_detection_confidence,
-                                                       min_tracking_confidence=min_tracking_confidence)
+        self.finder = FaceFinder(static_image_mode=False, detector=detector, tone_map=tone_map,
+                                 min_detection_confidence=min_detection_confidence,
+                                 min_tracking_confidence=min_tracking_confidence, landmarker=landmarker)
+        self.landmarker = self.finder.frame_mesh
+        self.max_residual = float(max_residual)
         self.camera: Camera | None = None
         self._prev: tuple[np.ndarray, np.ndarray] | None = None
         self._smooth: tuple[np.ndarray, np.ndarray] | None = None
+        self.last_source: str | None = None
 
     def reset(self) -> None:
         """Forget the previous pose (e.g. after a cut)."""
@@ -429,8 +433,7 @@ class HeadTracker:
         self._smooth = None
 
     def close(self) -> None:
-        if self._own_landmarker:
-            self.landmarker.close()
+        self.finder.close()
 
     def __enter__(self) -> "HeadTracker":
         return self
@@ -438,19 +441,30 @@ class HeadTracker:
     def __exit__(self, *exc) -> None:
         self.close()
 
+    def _check(self, pts: np.ndarray):
+        """Pose of a proposed landmark set, or None when its PnP residual says it is not a face."""
+        lm = pts[self.pnp_landmarks, :2]
+        R, t, err = solve_pose(lm, self._obj, self.camera, guess=self._prev)
+        x, y = lm[:, 0], lm[:, 1]
+        size = max(float(x.max() - x.min()), float(y.max() - y.min()), 1.0)
+        return (R, t, err) if err / size <= self.max_residual else None
+
     def update(self, frame_bgr: np.ndarray) -> TrackResult | None:
         """Track one frame (uint8 BGR or grey); ``None`` when no face is found (the filter is then reset)."""
-        img = to_bgr(frame_bgr)
+        img = frame_bgr
+        check_image(img)
         h, w = img.shape[:2]
         if self.camera is None or (self.camera.width, self.camera.height) != (w, h):
             self.camera = Camera.for_frame(w, h, self.focal)
             self.reset()
-        pts = self.landmarker.detect(img)
-        if pts is None:
+        found = self.finder.find(img, self._check)
+        if found is None:
             self.reset()
+            self.last_source = None
             return None
-        lm2 = pts[:, :2].astype(np.float32)
-        R, t, err = solve_pose(lm2[self.pnp_landmarks], self._obj, self.camera, guess=self._prev)
+        self.last_source = found.source
+        lm2 = found.landmarks[:, :2].astype(np.float32)
+        R, t, err = found.info
         self._prev = (R, t)
         if self.smoothing > 0 and self._smooth is not None:
             R0, t0 = self._smooth
@@ -541,6 +555,168 @@ def _measure_rendered(poses=((0, 0), (20, 0), (-20, 0), (0, 15), (0, -15), (30, 
     return np.asarray(errs)
 
 
+# studio clip variants for the video measurement: name -> (frame size W x H, size of the clip inside, where)
+VIDEO_VARIANTS = {
+    "512x512 clip": ((512, 512), 512, "centre"),
+    "640x480 pillarbox": ((640, 480), 480, "centre"),
+    "640x360 letterbox": ((640, 360), 360, "centre"),
+    "640x360 small face": ((640, 360), 136, "offcentre"),
+    "640x360 60px face": ((640, 360), 112, "offcentre"),
+    "480x640 portrait": ((480, 640), 480, "centre"),
+    "1280x720 letterbox": ((1280, 720), 720, "centre"),
+    "1920x1080 letterbox": ((1920, 1080), 1080, "centre"),
+    "1920x1080 small face": ((1920, 1080), 200, "offcentre"),
+}
+
+
+def video_variant(frame: np.ndarray, name: str) -> np.ndarray:
+    """A studio-clip frame (square, BGR) as it would appear in the variant ``name`` of :data:`VIDEO_VARIANTS`:
+    scaled (INTER_AREA) and pasted into a dark grey (40) frame, centred or (small face) off-centre."""
+    import cv2
+
+    (W, H), side, where = VIDEO_VARIANTS[name]
+    out = np.full((H, W, 3), 40, np.uint8)
+    interp = cv2.INTER_AREA if side < frame.shape[0] else cv2.INTER_LINEAR
+    img = cv2.resize(frame, (side, side), interpolation=interp)
+    if where == "centre":
+        y, x = (H - side) // 2, (W - side) // 2
+    else:
+        y, x = int(0.3 * (H - side)), int(0.7 * (W - side))
+    out[y:y + side, x:x + side] = img
+    return out
+
+
+def _jitter(angles: list) -> float:
+    """Pose jitter (deg): median over frames and angles of |second difference| / sqrt(6) (white noise of std s
+    has a second difference of std s sqrt(6); smooth head motion contributes little at 25 fps)."""
+    a = np.asarray([x for x in angles if x is not None])
+    if len(a) < 3:
+        return float("nan")
+    d2 = a[2:] - 2 * a[1:-1] + a[:-2]
+    return float(np.median(np.abs(d2)) / math.sqrt(6.0) * 1.4826)
+
+
+def measure_video(clip: Path, variants: list[str] | None = None, verbose: bool = True) -> list[dict]:
+    """Face found, ms/frame and pose jitter of :class:`HeadTracker` next to bare FaceMesh (video mode, the same
+    thresholds, the whole frame as it is, BGR -> RGB included in its time) on the studio clip and its variants.
+
+    Columns: ``bare`` / ``ours`` frames with a face, ``ours_where_bare`` the share of bare FaceMesh's frames
+    where the tracker finds the face too, ms/frame (median), jitter (deg, :func:`_jitter`), ``lm_px`` the mean
+    distance of the tracker's landmarks to bare FaceMesh's on the frames both find (px of the variant frame),
+    ``extra_ms`` the median per-frame difference (the tracker's time includes its PnP pose; bare's does not),
+    ``face_px`` the median face width (landmark box).
+    """
+    import time
+
+    import av
+    import cv2
+    import mediapipe as mp
+
+    with av.open(str(clip)) as c:
+        frames = [f.to_ndarray(format="bgr24") for f in c.decode(c.streams.video[0])]
+    rows = []
+    for name in variants or list(VIDEO_VARIANTS):
+        vf = [video_variant(f, name) for f in frames]
+        H, W = vf[0].shape[:2]
+        cam = Camera.for_frame(W, H)
+        tpl = load_template().astype(np.float64)[PNP_LANDMARKS]
+        mesh = mp.solutions.face_mesh.FaceMesh(static_image_mode=False, max_num_faces=1, refine_landmarks=False,
+                                               min_detection_confidence=0.2, min_tracking_confidence=0.01)
+        bare, t_bare, a_bare = [], [], []
+        ours, t_ours, a_ours, sources = [], [], [], {}
+        # interleaved frame by frame, so that the load of a shared machine hits both alike
+        with HeadTracker() as tr:
+            for f in vf:
+                t0 = time.perf_counter()
+                r = mesh.process(cv2.cvtColor(f, cv2.COLOR_BGR2RGB))
+                t_bare.append(time.perf_counter() - t0)
+                if r.multi_face_landmarks:
+                    p = np.array([(q.x * W, q.y * H) for q in r.multi_face_landmarks[0].landmark], np.float64)
+                    bare.append(p)
+                    a_bare.append(euler_angles(solve_pose(p[PNP_LANDMARKS], tpl, cam)[0]))
+                else:
+                    bare.append(None)
+                    a_bare.append(None)
+                t0 = time.perf_counter()
+                res = tr.update(f)
+                t_ours.append(time.perf_counter() - t0)
+                ours.append(None if res is None else res.landmarks)
+                a_ours.append(None if res is None else euler_angles(res.rotation))
+                if res is not None:
+                    sources[tr.last_source] = sources.get(tr.last_source, 0) + 1
+        mesh.close()
+        nb = sum(b is not None for b in bare)
+        no = sum(o is not None for o in ours)
+        both = [(b, o) for b, o in zip(bare, ours) if b is not None and o is not None]
+        widths = [float(np.ptp(o[:, 0])) for o in ours if o is not None]
+        row = dict(variant=name, size=f"{W}x{H}", frames=len(vf), bare=nb, ours=no,
+                   ours_where_bare=len(both) / nb if nb else float("nan"),
+                   bare_ms=1e3 * float(np.median(t_bare[1:])), ours_ms=1e3 * float(np.median(t_ours[1:])),
+                   extra_ms=1e3 * float(np.median(np.subtract(t_ours[1:], t_bare[1:]))),
+                   bare_jitter=_jitter(a_bare), ours_jitter=_jitter(a_ours),
+                   lm_px=float(np.mean([np.linalg.norm(b - o, axis=1).mean() for b, o in both])) if both else
+                   float("nan"), face_px=float(np.median(widths)) if widths else float("nan"), sources=sources)
+        rows.append(row)
+        if verbose:
+            print(f"{name:22s} {row['size']:>9s}: face in {nb:3d} (bare) / {no:3d} (ours) of {len(vf)}; ours where "
+                  f"bare: {100 * row['ours_where_bare']:5.1f} %; ms/frame {row['bare_ms']:5.1f} / "
+                  f"{row['ours_ms']:5.1f} (ours - bare {row['extra_ms']:+.1f}); jitter {row['bare_jitter']:.2f} / {row['ours_jitter']:.2f} deg; "
+                  f"landmarks {row['lm_px']:.2f} px apart; face {row['face_px']:.0f} px; {sources}", flush=True)
+    return rows
+
+
+def measure_poses(folder: Path, verbose: bool = True) -> dict:
+    """Head pose on the real yaleB-poses frames (640x480, P00 frontal, P01..P04 camera ~12 deg off the axis):
+    the absolute (yaw, pitch, roll) of every P00 frame and the rotation angle between each P0k frame and the mean
+    P00 rotation (f = max(W, H), each frame a still, the current template)."""
+    import cv2
+
+    from facelight_torch.face.finder import FaceFinder
+
+    files = sorted(folder.glob("*.pgm"))
+    if not files:
+        raise InputError(f"{folder}: no yaleB-poses frames (*.pgm)")
+    tpl = load_template().astype(np.float64)[PNP_LANDMARKS]
+    rot = {}
+    with FaceFinder(static_image_mode=True) as ff:
+        for f in files:
+            img = cv2.imread(str(f), cv2.IMREAD_GRAYSCALE)
+            if img is None:
+                continue
+            found = ff.find(img)
+            if found is None:
+                if verbose:
+                    print(f"{f.name}: no face")
+                continue
+            cam = Camera.for_frame(img.shape[1], img.shape[0])
+            R, _, err = solve_pose(found.landmarks[PNP_LANDMARKS, :2], tpl, cam)
+            rot[f.stem] = (R, err)
+    p00 = {k: v for k, v in rot.items() if "_P00" in k}
+    if not p00:
+        raise InputError(f"{folder}: no P00 frame with a face")
+    # mean P00 rotation: the SVD projection of the mean matrix
+    U, _, Vt = np.linalg.svd(np.mean([v[0] for v in p00.values()], axis=0))
+    R0 = U @ np.diag([1, 1, np.linalg.det(U @ Vt)]) @ Vt
+    out = {"p00": {}, "relative": {}}
+    for k, (R, err) in sorted(p00.items()):
+        out["p00"][k] = euler_angles(R).tolist()
+        if verbose:
+            y, p, r = euler_angles(R)
+            print(f"{k}: yaw {y:+6.1f} pitch {p:+6.1f} roll {r:+6.1f} deg (rms {err:.2f} px)")
+    e0 = euler_angles(R0)
+    if verbose:
+        print(f"P00 mean: yaw {e0[0]:+.1f} pitch {e0[1]:+.1f} roll {e0[2]:+.1f} deg (target |yaw|, |pitch| <= 5)")
+    for pos in ("P01", "P02", "P03", "P04"):
+        angs = [math.degrees(math.acos(float(np.clip((np.trace(R @ R0.T) - 1) / 2, -1, 1))))
+                for k, (R, _) in rot.items() if f"_{pos}" in k]
+        if angs:
+            out["relative"][pos] = float(np.mean(angs))
+            if verbose:
+                print(f"{pos} vs P00: {np.mean(angs):5.1f} deg ({len(angs)} frames: "
+                      f"{', '.join(f'{a:.1f}' for a in angs)}; target 12 +- 4)")
+    return out
+
+
 def _main(argv: list[str] | None = None) -> int:
     import argparse
 
@@ -548,14 +724,30 @@ def _main(argv: list[str] | None = None) -> int:
 
     p = argparse.ArgumentParser(prog="python -m facelight_torch.face.tracking", description=__doc__.splitlines()[0])
     p.add_argument("--build-template", action="store_true", help=f"regenerate {TEMPLATE_PATH.name}")
-    p.add_argument("--measure", action="store_true", help="pose error on renders and jitter on Yale B stills")
+    p.add_argument("--measure", action="store_true",
+                   help="face found / ms / jitter against bare FaceMesh on the studio clip and its variants, and "
+                        "the head pose on yaleB-poses")
+    p.add_argument("--renders", action="store_true", help="with --measure: also pose error on renders and "
+                   "jitter on Yale B stills (needs the SFM and EGL)")
+    p.add_argument("--variants", help="comma-separated subset of: " + ", ".join(VIDEO_VARIANTS))
     p.add_argument("--subjects", type=int, default=3)
     a = p.parse_args(argv)
     if a.build_template:
         build_template()
     if a.measure:
-        _measure_rendered()
-        _measure_yale(shared_dir() / "data" / "CroppedYale", a.subjects)
+        clip = shared_dir() / "data" / "video" / "studio_talking_head.mp4"
+        poses = shared_dir() / "data" / "yaleB-poses"
+        if clip.is_file():
+            measure_video(clip, a.variants.split(",") if a.variants else None)
+        else:
+            print(f"skipped the video measurement: {clip} not found")
+        if poses.is_dir():
+            measure_poses(poses)
+        else:
+            print(f"skipped the pose measurement: {poses} not found")
+        if a.renders:
+            _measure_rendered()
+            _measure_yale(shared_dir() / "data" / "CroppedYale", a.subjects)
     if not (a.build_template or a.measure):
         p.print_help()
     return 0
