@@ -26,3 +26,20 @@ def sfm_dir() -> Path:
     if not (d / "sfm_shape_3448.bin").is_file():
         pytest.skip(f"Surrey Face Model not found at {d} (set FACELIGHT_SHARED; get it from the eos project)")
     return d
+
+
+@pytest.fixture(scope="session")
+def studio_frames():
+    """The first 12 frames of the real studio clip (512x512 BGR), or skip."""
+    p = shared_dir() / "data" / "video" / "studio_talking_head.mp4"
+    if not p.is_file():
+        pytest.skip(f"studio clip not found at {p} (set FACELIGHT_SHARED to the folder holding data/video)")
+    import av
+
+    with av.open(str(p)) as c:
+        out = []
+        for f in c.decode(c.streams.video[0]):
+            out.append(f.to_ndarray(format="bgr24"))
+            if len(out) == 12:
+                break
+    return out

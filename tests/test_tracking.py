@@ -127,3 +127,95 @@ def test_yale_still_face(yale_dir, sfm_dir) -> None:
     assert len(a) >= 0.8 * len(files)
     assert np.all(np.abs(a.mean(axis=0)) < 20.0)
     assert np.all(a.std(axis=0) < 8.0)
+
+
+def _paste(name: str):
+    """(scale, x offset, y offset) that video_variant applies to a 512-px clip frame (restated from the variant
+    table, not from the tracker)."""
+    from facelight_torch.face.tracking import VIDEO_VARIANTS
+
+    (W, H), side, where = VIDEO_VARIANTS[name]
+    if where == "centre":
+        y, x = (H - side) // 2, (W - side) // 2
+    else:
+        y, x = int(0.3 * (H - side)), int(0.7 * (W - side))
+    return side / 512.0, x, y
+
+
+@pytest.fixture(scope="module")
+def clip_reference(studio_frames):
+    """FaceMesh (static, on the clip frame itself) landmarks of the studio frames: the reference."""
+    import cv2
+    import mediapipe as mp
+
+    with mp.solutions.face_mesh.FaceMesh(static_image_mode=True, max_num_faces=1) as m:
+        ref = []
+        for f in studio_frames:
+            r = m.process(cv2.cvtColor(f, cv2.COLOR_BGR2RGB))
+            ref.append(np.array([(p.x * 512, p.y * 512) for p in r.multi_face_landmarks[0].landmark]))
+    return ref
+
+
+@pytest.mark.parametrize("name", ["640x480 pillarbox", "640x360 letterbox", "480x640 portrait", "1280x720 letterbox",
+                                  "1920x1080 letterbox", "640x360 60px face", "1920x1080 small face"])
+def test_every_frame_size_finds_the_face(studio_frames, clip_reference, name) -> None:
+    """Real frames at every size (and with a small face): the face is found in every frame, and the landmarks,
+    mapped through the known paste transform back to the clip, sit where FaceMesh puts them on the clip itself."""
+    from facelight_torch.face.tracking import HeadTracker, video_variant
+
+    s, ox, oy = _paste(name)
+    with HeadTracker() as tr:
+        res = [tr.update(video_variant(f, name)) for f in studio_frames]
+        assert all(r is not None for r in res), [r is None for r in res]
+        if "small" in name or "60px" in name:
+            assert tr.finder.identity[2] * tr.finder.frame_mesh.view_for(video_variant(studio_frames[0], name)).sx \
+                < tr.finder.small_face  # followed on a crop
+    for r, ref in zip(res[2:], clip_reference[2:]):
+        back = (r.landmarks - [ox, oy]) / s
+        err = np.linalg.norm(back - ref, axis=1).mean()
+        # on a 512 px clip with a ~260 px face: a few px where the face is small in the variant
+        assert err < (4.0 if s >= 0.3 else 12.0), (name, err)
+
+
+def test_detector_finds_a_small_face_in_1080p(studio_frames) -> None:
+    """A ~100 px face in a 1920x1080 frame is ~35 px in the downscaled view, too small for FaceMesh's own
+    detector: the full-range detector proposes it and FaceMesh runs on a crop."""
+    from facelight_torch.face.tracking import HeadTracker, video_variant
+
+    with HeadTracker() as tr:
+        r = tr.update(video_variant(studio_frames[0], "1920x1080 small face"))
+        assert r is not None and tr.last_source.startswith("detector")
+        r = tr.update(video_variant(studio_frames[1], "1920x1080 small face"))
+        assert r is not None and tr.last_source.startswith("crop")
+
+
+def test_follows_the_largest_of_two_faces(studio_frames) -> None:
+    """Two people: the tracker takes the larger face at the start and stays on it."""
+    import cv2
+
+    from facelight_torch.face.tracking import HeadTracker
+
+    with HeadTracker() as tr:
+        for f in studio_frames[:8]:
+            frame = np.full((480, 853, 3), 40, np.uint8)
+            frame[120:120 + 200, 40:240] = cv2.resize(f, (200, 200), interpolation=cv2.INTER_AREA)  # small, left
+            frame[20:20 + 440, 380:820] = cv2.resize(f, (440, 440), interpolation=cv2.INTER_AREA)  # large, right
+            r = tr.update(frame)
+            assert r is not None and r.landmarks[:, 0].mean() > 380, r.landmarks[:, 0].mean()
+
+
+def test_view_mapping_is_exact() -> None:
+    """View.to_image inverts the picture a view renders: a bright dot lands where the mapping says."""
+    from facelight_torch.face.landmarks import View
+
+    img = np.zeros((1080, 1920), np.uint8)
+    img[600:606, 900:906] = 255  # a 6x6 dot, centre (903, 603) in pixel-edge coordinates
+    for v in (View.for_image(1080, 1920), View.crop(950.0, 580.0, 200.0, 320)):
+        pic = v.render(img)[:, :, 0].astype(np.float64)
+        ys, xs = np.nonzero(pic > 0)
+        w = pic[ys, xs]
+        c = np.array([[np.sum(w * (xs + 0.5)) / w.sum(), np.sum(w * (ys + 0.5)) / w.sum(), 0.0]])
+        np.testing.assert_allclose(v.to_image(c)[0, :2], [903.0, 603.0], atol=0.25)
+    canvas = View.for_image(192, 168)
+    assert canvas.kind == "canvas" and (canvas.width, canvas.height) == (640, 576)  # 1.5x crop, half-size margins
+    assert View.for_image(360, 640).kind == "frame" and View.for_image(360, 640).sx == 1.0

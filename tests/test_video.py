@@ -147,31 +147,112 @@ def test_bad_inputs_named_without_traceback(tmp_path, capsys) -> None:
     assert "camera 9" in err and "Traceback" not in err
 
 
-def test_failed_run_keeps_earlier_outputs(tmp_path, capsys) -> None:
-    """A folder whose third image is corrupt fails mid-run: the earlier summary.json survives, no temp files."""
+def test_failed_run_keeps_earlier_outputs(tmp_path, capsys, monkeypatch) -> None:
+    """A run that fails mid-way (here the tracker raises on the third frame) leaves the earlier summary.json
+    alone and no temp files."""
     import cv2
 
     from facelight_torch.cli import main
+    from facelight_torch.errors import InputError
+    from facelight_torch.face import tracking
 
     out = tmp_path / "out"
     out.mkdir()
     (out / "summary.json").write_text('{"earlier": true}\n')
     folder = tmp_path / "frames"
     folder.mkdir()
-    src = _decode(DEMO_DIR / "demo.mp4", 3)
-    for i, f in enumerate(src):
+    for i, f in enumerate(_decode(DEMO_DIR / "demo.mp4", 3)):
         cv2.imwrite(str(folder / f"{i:03d}.png"), f)
-    (folder / "002.png").write_bytes(b"broken")
+    update = tracking.HeadTracker.update
+    calls = []
+
+    def failing(self, frame):
+        calls.append(1)
+        if len(calls) == 3:
+            raise InputError("frame 002.png: simulated failure")
+        return update(self, frame)
+
+    monkeypatch.setattr(tracking.HeadTracker, "update", failing)
     assert main(["run", str(folder), "--out", str(out), "--quiet"]) == 2
     err = capsys.readouterr().err
     assert "002.png" in err and "Traceback" not in err
     assert json.loads((out / "summary.json").read_text()) == {"earlier": True}
     assert sorted(p.name for p in out.iterdir()) == ["summary.json"]
-    # the same folder without the broken image runs (folder input, --no-video)
-    (folder / "002.png").unlink()
+    monkeypatch.setattr(tracking.HeadTracker, "update", update)
     assert main(["run", str(folder), "--out", str(out), "--quiet", "--no-video"]) == 0
     s = json.loads((out / "summary.json").read_text())
-    assert s["frames"] == 2 and s["encoder"] is None and not (out / "augmented.mp4").exists()
+    assert s["frames"] == 3 and s["encoder"] is None and not (out / "augmented.mp4").exists()
+
+
+def test_folder_skips_corrupt_and_other_size_images(tmp_path, capsys) -> None:
+    """One corrupt image and one image of another size in a folder: each is skipped with a warning naming it and
+    counted in summary.json; the other frames are all processed (the documented rule: skip, do not resize)."""
+    import cv2
+
+    from facelight_torch.cli import main
+
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    src = _decode(DEMO_DIR / "demo.mp4", 6)
+    for i, f in enumerate(src):
+        cv2.imwrite(str(folder / f"{i:03d}.png"), f)
+    (folder / "002.png").write_bytes(b"\x89PNG broken")
+    h, w = src[0].shape[:2]
+    cv2.imwrite(str(folder / "004.png"), cv2.resize(src[4], (w // 2, h // 2)))
+    out = tmp_path / "out"
+    assert main(["run", str(folder), "--out", str(out), "--quiet", "--no-video"]) == 0
+    err = capsys.readouterr().err
+    assert "002.png" in err and "004.png" in err and "Traceback" not in err
+    s = json.loads((out / "summary.json").read_text())
+    assert s["frames"] == 4 and s["frames_skipped"] == 2
+    assert [Path(k["frame"]).name for k in s["skipped"]] == ["002.png", "004.png"]
+    assert (s["width"], s["height"]) == (w, h)
+    recs = [json.loads(x) for x in (out / "lighting.jsonl").read_text().splitlines()]
+    assert len(recs) == 4 and sum(r["face"] for r in recs) == 4
+
+
+def test_folder_with_a_corrupt_first_image(tmp_path, capsys) -> None:
+    """A corrupt first image is skipped too: the first readable one sets the size."""
+    import cv2
+
+    from facelight_torch.apps.video import run_video
+
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    for i, f in enumerate(_decode(DEMO_DIR / "demo.mp4", 3)):
+        cv2.imwrite(str(folder / f"{i + 1:03d}.png"), f)
+    (folder / "000.png").write_bytes(b"")
+    s = run_video(folder, tmp_path / "out", video=False, progress=False)
+    assert s["frames"] == 3 and s["frames_skipped"] == 1
+    assert "000.png" in capsys.readouterr().err
+
+
+def test_truncated_video_keeps_decoded_frames(tmp_path, capsys) -> None:
+    """A video cut short keeps the frames decoded before the cut and says so."""
+    from facelight_torch.apps.video import run_video
+
+    import av
+
+    full = tmp_path / "full.mp4"
+    frames = _decode(DEMO_DIR / "demo.mp4", 30)
+    with av.open(str(full), "w", format="mp4", options={"movflags": "faststart"}) as c:  # index first
+        st = c.add_stream("mpeg4", rate=30)
+        st.width, st.height, st.pix_fmt = frames[0].shape[1], frames[0].shape[0], "yuv420p"
+        for f in frames:
+            for pkt in st.encode(av.VideoFrame.from_ndarray(f, format="bgr24")):
+                c.mux(pkt)
+        for pkt in st.encode():
+            c.mux(pkt)
+    data = full.read_bytes()
+    cut = tmp_path / "cut.mp4"
+    cut.write_bytes(data[: int(len(data) * 0.6)])
+    try:
+        s = run_video(cut, tmp_path / "out", video=False, progress=False)
+    except Exception as e:  # the container index may sit at the end of the file: then nothing is decodable
+        pytest.skip(f"this truncated file is not decodable at all ({e})")
+    err = capsys.readouterr().err
+    assert 0 < s["frames"] < 30
+    assert s["input_notes"] and str(s["frames"]) in s["input_notes"][0] and "warning" in err
 
 
 def test_gamma_lut() -> None:

@@ -6,8 +6,13 @@ Per frame: decode -> track (:class:`~facelight_torch.face.tracking.HeadTracker`)
 light inset (lat-long map + lit sphere) -> encode.
 
 Inputs: a video file (anything PyAV/FFmpeg decodes), a folder of images (``.png .jpg .jpeg .bmp .pgm .ppm .tif
-.tiff``, sorted by name, all of one size) or a camera (``--camera N``, OpenCV). Missing, empty, non-video
-inputs, unreadable folders and cameras that cannot be opened raise :class:`InputError` naming them (exit 2).
+.tiff``, sorted by name) or a camera (``--camera N``, OpenCV). Missing, empty, non-video inputs, unreadable
+folders, folders where no image can be read and cameras that cannot be opened raise :class:`InputError` naming
+them (exit 2). In a stream one bad frame is not fatal: an image that cannot be read and **a frame whose size
+differs from the first frame's are skipped** (not resized: a resized frame would distort the face and its pose),
+each with a warning on stderr naming it, and counted in ``summary.json`` (``frames_skipped``, ``skipped``). A
+video that ends early (a truncated file, or a decoding error after some frames) keeps the frames decoded before
+the cut and says so (a warning, and ``input_notes`` in ``summary.json``).
 
 Outputs in ``--out DIR`` (written under temporary names and renamed only when the run completes, so a failed or
 interrupted run leaves earlier outputs untouched):
@@ -28,7 +33,8 @@ interrupted run leaves earlier outputs untouched):
   up to ``reset_after_s``, so a face found again resumes smoothly, but nothing is reported for the face-less
   frame). A face whose estimate is unusable (too dark...) reports the held filtered light with ``held: true``
   (or nulls if there was none yet).
-* ``summary.json``: ``frames``, ``frames_with_face``, ``frames_with_light``, ``fps`` (end to end: frames / loop
+* ``summary.json``: ``frames``, ``frames_with_face``, ``frames_with_light``, ``frames_skipped`` (with ``skipped``:
+  name and reason of each, the first 100), ``input_notes``, ``fps`` (end to end: frames / loop
   wall time, after start-up), ``stage_ms`` (mean per frame on the main thread: decode, track, estimate,
   filter, render, encode = handing the frame to the encoder thread + the final flush, other = JSON lines),
   ``encode_thread_ms`` (the encoder thread's own mean time per frame, overlapping the next frames),
@@ -88,6 +94,9 @@ class FrameSource:
         fps: nominal frame rate.
         count: number of frames if known (None for cameras / unknown).
         frames: iterator of (t seconds, BGR uint8 (H, W, 3)).
+        skipped: (name, reason) of every input frame left out (unreadable image, another size), filled while
+            ``frames`` is consumed; each is also warned about on stderr.
+        notes: what else the source had to say (e.g. a video that ended before its stated frame count).
     """
 
     name: str
@@ -96,6 +105,17 @@ class FrameSource:
     count: int | None
     frames: Iterator[tuple[float, np.ndarray]]
     _close: Any = field(default=None, repr=False)
+    skipped: list = field(default_factory=list)
+    notes: list = field(default_factory=list)
+
+    def skip(self, name: str, reason: str) -> None:
+        """Record (and warn about) one input frame left out."""
+        self.skipped.append((name, reason))
+        print(f"facelight run: warning: skipped {name}: {reason}", file=sys.stderr)
+
+    def note(self, text: str) -> None:
+        self.notes.append(text)
+        print(f"facelight run: warning: {text}", file=sys.stderr)
 
     def close(self) -> None:
         if self._close is not None:
@@ -145,12 +165,16 @@ def _open_video(path: Path) -> FrameSource:
         except av.error.FFmpegError as e:
             if i == 0:
                 raise InputError(f"{path}: cannot decode the video ({str(e)[:120]})") from None
-            print(f"facelight run: warning: {path}: decoding stopped after {i} frames ({str(e)[:120]})",
-                  file=sys.stderr)
+            src.note(f"{path}: decoding stopped after {i} frames ({str(e)[:120]}); the frames before are kept")
+            return
         if i == 0:
             raise InputError(f"{path}: the video has no frames")
+        if count and i < count:
+            src.note(f"{path}: the video ended after {i} of its {count} frames (truncated file?); "
+                     f"the {i} decoded frames are kept")
 
-    return FrameSource(str(path), "video", fps, count, gen(), container.close)
+    src = FrameSource(str(path), "video", fps, count, gen(), container.close)
+    return src
 
 
 def _open_folder(path: Path, fps: float) -> FrameSource:
@@ -165,18 +189,28 @@ def _open_folder(path: Path, fps: float) -> FrameSource:
 
     def gen() -> Iterator[tuple[float, np.ndarray]]:
         shape = None
+        n = 0
         for i, p in enumerate(names):
-            img = cv2.imread(str(p), cv2.IMREAD_COLOR)
+            try:
+                img = cv2.imread(str(p), cv2.IMREAD_COLOR)
+            except cv2.error:
+                img = None
             if img is None:
-                raise InputError(f"{p}: cannot read the image (corrupt or not an image)")
+                src.skip(str(p), "cannot read the image (corrupt or not an image)")
+                continue
             if shape is None:
                 shape = img.shape
             elif img.shape != shape:
-                raise InputError(f"{p}: image is {img.shape[1]}x{img.shape[0]}, the first one "
-                                 f"{shape[1]}x{shape[0]}; all images of a folder must have one size")
+                src.skip(str(p), f"image is {img.shape[1]}x{img.shape[0]}, the first one {shape[1]}x{shape[0]} "
+                                 "(frames of another size are skipped)")
+                continue
+            n += 1
             yield i / fps, img
+        if n == 0:
+            raise InputError(f"{path}: none of the {len(names)} images can be read")
 
-    return FrameSource(str(path), "folder", fps, len(names), gen())
+    src = FrameSource(str(path), "folder", fps, len(names), gen())
+    return src
 
 
 def _open_camera(index: int) -> FrameSource:
@@ -523,8 +557,9 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
                 except StopIteration:
                     break
                 if frame.shape[:2] != (H, W):
-                    raise InputError(f"{src.name}: frame {n} is {frame.shape[1]}x{frame.shape[0]}, the first "
-                                     f"{W}x{H}")
+                    src.skip(f"{src.name} frame at t={t:.3f} s", f"{frame.shape[1]}x{frame.shape[0]}, the first "
+                             f"{W}x{H} (frames of another size are skipped)")
+                    continue
                 b = time.perf_counter()
                 res = tracker.update(frame)
                 c = time.perf_counter()
@@ -584,6 +619,9 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
                 ms["encode"].append(1e3 * (time.perf_counter() - tw))
             summary = {
                 "frames": n, "frames_with_face": n_face, "frames_with_light": n_light,
+                "frames_skipped": len(src.skipped),
+                "skipped": [{"frame": name, "reason": why} for name, why in src.skipped[:100]],
+                "input_notes": list(src.notes),
                 "fps": _r(n / wall) if wall > 0 else 0.0,
                 "stage_ms": {k: _r(sum(v) / max(n, 1)) for k, v in ms.items()},
                 "stage_ms_median": {k: _r(float(np.median(v)) if v else 0.0) for k, v in ms.items()},
