@@ -31,7 +31,7 @@ YALE_SIZE = (192, 168)  # (H, W)
 # the crops come from 640 x 480 frames of a long lens: f = max(W, H) would be far too short for the PnP check
 YALE_FOCAL_PX = 1000.0
 # changes when the landmark finder changes (part of the landmark cache key)
-LANDMARKS_VERSION = "finder-1"
+LANDMARKS_VERSION = "finder-2"
 NAME_RE = re.compile(r"^(yaleB\d\d)_P00A([+-]\d{3})E([+-]\d{2})\.pgm$")
 _SUBJECT_RE = re.compile(r"^yaleB\d\d$")
 
@@ -162,9 +162,9 @@ def _cache_dir() -> Path:
 def detect_landmarks(ds: YaleSet, cache: bool = True, progress: bool = False) -> np.ndarray:
     """FaceMesh landmarks of every image in ``ds``, (N, 468, 3) float32, NaN rows where no face was found.
 
-    Found by :class:`~facelight_torch.face.finder.FaceFinder` for stills: FaceMesh on the canvas, retried on
-    tone-mapped copies and the detector's crop when it finds nothing or a set whose PnP residual against the
-    template is high; sets above :data:`~facelight_torch.face.finder.RESIDUAL_MAX` are rejected.
+    Found by :class:`~facelight_torch.face.finder.FaceFinder` for stills: FaceMesh on the canvas, on two
+    tone-mapped copies and on the detector's crop; sets whose PnP residual against the template is above
+    :data:`~facelight_torch.face.finder.RESIDUAL_MAX` are rejected, and of the rest the medoid is kept.
 
     Results are cached on disk by image content (``$FACELIGHT_CACHE/landmarks``, default ``~/.cache/facelight``).
     """
@@ -194,7 +194,7 @@ def detect_landmarks(ds: YaleSet, cache: bool = True, progress: bool = False) ->
         check = pnp_check(load_template(), Camera.for_frame(w, h, YALE_FOCAL_PX), PNP_LANDMARKS)
         with FaceFinder(static_image_mode=True) as ff:
             for i in tqdm(todo, desc="landmarks", disable=not progress, unit="img"):
-                f = ff.find(ds.images[i].image, check, score=lambda info: info[3])
+                f = ff.find(ds.images[i].image, check)
                 if f is not None:
                     out[i] = f.landmarks
                 if cache:

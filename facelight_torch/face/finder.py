@@ -9,7 +9,8 @@ accepts (the head tracker's check is the PnP residual against the template, :fun
 2. the same picture tone-mapped (gamma 0.45 and CLAHE on the grey image) when the picture is dark or, for
    stills, always (half-lit faces: the dark side gets detail back; the estimator still samples the original
    pixels, only the landmarks come from the tone-mapped copy);
-3. the full-range :class:`~facelight_torch.face.detector.FaceDetector` on the frame: FaceMesh on an enlarged
+3. in video, when the face was there in the previous frame: FaceMesh on a crop around the previous landmarks;
+4. the full-range :class:`~facelight_torch.face.detector.FaceDetector` on the frame: FaceMesh on an enlarged
    crop (``crop_size`` px) around the box (also tone-mapped).
 
 In video mode (``static_image_mode=False``) it follows one face: after a face is accepted its box is the
@@ -43,7 +44,8 @@ RESIDUAL_MAX = 0.05
 @dataclass
 class Found:
     """An accepted landmark set: ``landmarks`` (468, 3) float32 in image pixels, ``info`` what the check
-    returned (e.g. the pose), ``source`` which proposal it came from (``frame``, ``crop``, ``detector``, with
+    returned (e.g. the pose), ``source`` which proposal it came from (``frame``, ``crop``, ``previous``,
+    ``detector``, with
     ``+tone`` when tone-mapped)."""
 
     landmarks: np.ndarray
@@ -178,7 +180,8 @@ class FaceFinder:
     def _crop_around(self, cx: float, cy: float, size: float, factor: float) -> View:
         return View.crop(cx, cy, max(factor * size, 16.0), self.crop_size)
 
-    def _proposals(self, image: np.ndarray) -> Iterator[tuple[str, np.ndarray]]:
+    def _proposals(self, image: np.ndarray) -> Iterator[tuple[str, np.ndarray, View | None]]:
+        """(source, landmarks, the crop view they came from or None for the frame view), cheapest first."""
         fv = self.frame_mesh.view_for(image)
         if self._crop is not None and not self.static:
             v, mesh, name = self._crop, self.crop_mesh, "crop"
@@ -186,12 +189,22 @@ class FaceFinder:
             v, mesh, name = fv, self.frame_mesh, "frame"
         pic = v.render(image)
         pts = mesh.detect(image, v, pic)
+        here = v if name == "crop" else None
         if pts is not None and self._same(face_box(pts)):
-            yield name, pts
+            yield name, pts, here
         for tm in self._tone(pic):
             pts = mesh.detect(image, v, tm)
             if pts is not None and self._same(face_box(pts)):
-                yield name + "+tone", pts
+                yield name + "+tone", pts, here
+        if not self.static and self._crop is None and self.identity is not None and self._missed == 0:
+            # lost just now: a crop around the previous frame's landmarks (FaceMesh's own detector sees the
+            # face larger there)
+            cv = self._crop_around(*self.identity, 2.0)
+            cpic = cv.render(image)
+            for p, suffix in [(cpic, "")] + [(t, "+tone") for t in self._tone(cpic)]:
+                pts = self.crop_mesh.detect(image, cv, p)
+                if pts is not None and self._same(face_box(pts)):
+                    yield "previous" + suffix, pts, cv
         if not self._use_detector:
             return
         det_pic = None
@@ -216,44 +229,47 @@ class FaceFinder:
             for p, suffix in [(cpic, tone)] + [(t, "+tone") for t in (tone_mapped(cpic) if self.tone_map else [])]:
                 pts = cm.detect(image, cv, p)
                 if pts is not None and self._same(face_box(pts)):
-                    self._crop = cv if not self.static else None
-                    yield "detector" + suffix, pts
+                    yield "detector" + suffix, pts, cv
             if self.static or self.identity is not None:
                 break  # stills: the largest face; video: the nearest acceptable box is the followed one
         del det_pic
 
     # -- the call -------------------------------------------------------------------------------------------
     def find(self, image: np.ndarray, check: Callable[[np.ndarray], Any] | None = None,
-             score: Callable[[Any], float] | None = None, good: float = 0.025) -> Found | None:
+             pool: bool | None = None) -> Found | None:
         """Landmarks of the (followed) face in ``image`` (uint8 grey / BGR), or ``None``.
 
         ``check(landmarks) -> info or None`` rejects a proposal (None) or accepts it (anything else, returned
-        as ``Found.info``); without it the first proposal is taken. For stills, with ``score(info)`` (lower is
-        better, e.g. the PnP residual), a first acceptable proposal scoring above ``good`` is not final: the
-        further proposals are tried as well and the best-scoring one is returned.
+        as ``Found.info``); without it every proposal is accepted. In video the first accepted proposal is
+        taken. With ``pool`` (default: True for stills) every proposal is tried and, of three or more accepted
+        ones, the *medoid* is returned: the set closest (mean absolute pixel distance) to the per-landmark median
+        of the accepted sets (on half-lit faces the plain and the tone-mapped detections err in different
+        directions; the medoid is the one that agrees with the others).
         """
         check_image(image)
         if self.static:
             self.reset()
-        found, best = None, None
-        for source, pts in self._proposals(image):
+        pool = self.static if pool is None else bool(pool)
+        found, crop, accepted = None, None, []
+        for source, pts, view in self._proposals(image):
             info = check(pts) if check is not None else True
             if info is None:
                 continue
-            cand = Found(pts, info, source)
-            if not (self.static and score is not None):
-                found = cand
+            if not pool:
+                found, crop = Found(pts, info, source), view
                 break
-            sc = float(score(info))
-            if best is None or sc < best:
-                found, best = cand, sc
-            if sc <= good:
-                break
+            accepted.append((Found(pts, info, source), view))
+        if accepted:
+            found, crop = accepted[0]
+            if len(accepted) >= 3:
+                med = np.median([f.landmarks[:, :2] for f, _ in accepted], axis=0)
+                found, crop = min(accepted, key=lambda fv: float(np.abs(fv[0].landmarks[:, :2] - med).mean()))
         if found is None:
             self._missed += 1
             if self._missed > self.memory:
                 self.reset()
             return None
+        self._crop = None if self.static else crop
         self._accept(image, found.landmarks)
         return found
 

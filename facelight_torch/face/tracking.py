@@ -671,7 +671,7 @@ def measure_poses(folder: Path, verbose: bool = True) -> dict:
     P00 rotation (f = max(W, H), each frame a still, the current template)."""
     import cv2
 
-    from facelight_torch.face.finder import FaceFinder
+    from facelight_torch.face.finder import FaceFinder, pnp_check
 
     files = sorted(folder.glob("*.pgm"))
     if not files:
@@ -683,12 +683,12 @@ def measure_poses(folder: Path, verbose: bool = True) -> dict:
             img = cv2.imread(str(f), cv2.IMREAD_GRAYSCALE)
             if img is None:
                 continue
-            found = ff.find(img)
+            cam = Camera.for_frame(img.shape[1], img.shape[0])
+            found = ff.find(img, pnp_check(load_template(), cam, PNP_LANDMARKS))
             if found is None:
                 if verbose:
                     print(f"{f.name}: no face")
                 continue
-            cam = Camera.for_frame(img.shape[1], img.shape[0])
             R, _, err = solve_pose(found.landmarks[PNP_LANDMARKS, :2], tpl, cam)
             rot[f.stem] = (R, err)
     p00 = {k: v for k, v in rot.items() if "_P00" in k}
