@@ -54,6 +54,11 @@ __all__ = [
     "FACE_OVAL",
     "PNP_LANDMARKS",
     "rotation_from_euler",
+    "tracker_template",
+    "measure_video",
+    "measure_poses",
+    "video_variant",
+    "VIDEO_VARIANTS",
 ]
 
 TEMPLATE_PATH = DATA_DIR / "facemesh_template.npz"
@@ -184,6 +189,11 @@ def _load_template_cached(path: str) -> np.ndarray:
 def load_template(path: str | os.PathLike | None = None) -> np.ndarray:
     """The 468-point FaceMesh template (468, 3) float32 in the SFM head frame (mm), read-only."""
     return _load_template_cached(str(Path(path) if path is not None else TEMPLATE_PATH))
+
+
+def tracker_template() -> np.ndarray:
+    """(468, 3) float64: the template points :class:`HeadTracker` fits by default (mm, head frame)."""
+    return np.asarray(load_template(), np.float64)
 
 
 def render_mean_face(camera: Camera, rotation: np.ndarray, translation: np.ndarray,
@@ -409,7 +419,7 @@ class HeadTracker:
         self.focal = focal
         self.smoothing = float(smoothing)
         self.snap_deg, self.snap_mm = float(snap_deg), float(snap_mm)
-        self.template = np.asarray(template if template is not None else load_template(), np.float64)
+        self.template = np.asarray(template if template is not None else tracker_template(), np.float64)
         if self.template.shape != (NUM_LANDMARKS, 3):
             raise InputError(f"template must be ({NUM_LANDMARKS}, 3), got {self.template.shape}")
         idx = PNP_LANDMARKS if pnp_landmarks is None else np.asarray(pnp_landmarks, np.int64)
@@ -619,7 +629,7 @@ def measure_video(clip: Path, variants: list[str] | None = None, verbose: bool =
         vf = [video_variant(f, name) for f in frames]
         H, W = vf[0].shape[:2]
         cam = Camera.for_frame(W, H)
-        tpl = load_template().astype(np.float64)[PNP_LANDMARKS]
+        tpl = tracker_template()[PNP_LANDMARKS]
         mesh = mp.solutions.face_mesh.FaceMesh(static_image_mode=False, max_num_faces=1, refine_landmarks=False,
                                                min_detection_confidence=0.2, min_tracking_confidence=0.01)
         bare, t_bare, a_bare = [], [], []
@@ -676,7 +686,7 @@ def measure_poses(folder: Path, verbose: bool = True) -> dict:
     files = sorted(folder.glob("*.pgm"))
     if not files:
         raise InputError(f"{folder}: no yaleB-poses frames (*.pgm)")
-    tpl = load_template().astype(np.float64)[PNP_LANDMARKS]
+    tpl = tracker_template()[PNP_LANDMARKS]
     rot = {}
     with FaceFinder(static_image_mode=True) as ff:
         for f in files:
@@ -684,7 +694,7 @@ def measure_poses(folder: Path, verbose: bool = True) -> dict:
             if img is None:
                 continue
             cam = Camera.for_frame(img.shape[1], img.shape[0])
-            found = ff.find(img, pnp_check(load_template(), cam, PNP_LANDMARKS))
+            found = ff.find(img, pnp_check(tracker_template(), cam, PNP_LANDMARKS))
             if found is None:
                 if verbose:
                     print(f"{f.name}: no face")
