@@ -135,7 +135,7 @@ def test_overlay_drawn_on_the_face(comp) -> None:
     nose = get_asset("nose")
     out = comp.render(frame, R, T_HEAD, _light(), nose)
     assert out.shape == frame.shape and out.dtype == np.uint8
-    u, v = Camera.for_frame(W, H).project((R @ nose.anchors["center"] + T_HEAD)[None])[0]
+    u, v = Camera.for_frame(W, H).project(_ball_centre(nose, R)[None])[0]
     px = out[int(round(v)), int(round(u))].astype(int)  # BGR
     assert px[2] > 120 and px[2] > 2 * px[1] and px[2] > 2 * px[0]  # a lit red ball at the nose tip
     changed = np.any(out != frame, axis=2)
@@ -168,26 +168,69 @@ def test_parts_hidden_behind_head(comp, name: str, yaw: float, pitch: float, min
     assert visible.sum() > 100 and np.all(np.any(out[visible] != frame[visible], axis=1) | (layer[visible, :3] == frame[visible, ::-1]).all(axis=1))
 
 
+def _to_head(sh_cam: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """The caller's job (see the compositor's doc): a camera-frame light into the head frame, E(R w)."""
+    from facelight_torch.light.sh import rotate_sh
+
+    return rotate_sh(torch.as_tensor(sh_cam), torch.as_tensor(R.T)).numpy()
+
+
+def _ball_centre(nose, R):
+    from facelight_torch.face.head_frame import sfm_pose
+
+    return sfm_pose(R) @ nose.anchors["center"] + T_HEAD  # the asset is built in the SFM frame
+
+
 def test_light_rotated_into_head_frame(comp) -> None:
     """A light from the camera's +x (image right) brightens the right side of the ball in the image for any
-    head pose: the light stays fixed in the camera frame while the head turns."""
+    head pose: the light stays fixed in the camera frame while the head turns (the caller passes it in the head
+    frame)."""
     from facelight_torch.render.assets import get_asset
     from facelight_torch.face.tracking import Camera
 
     nose = get_asset("nose")
     cam = Camera.for_frame(W, H)
-    sh = _light((1.0, 0.0, 0.3), ambient=0.05)
+    sh_cam = _light((1.0, 0.0, 0.3), ambient=0.05)
     for yaw in (-40, 0, 40):
         frame, R = _scene(yaw)
         comp.occlude = False
-        layer, _ = comp.render_layer(R, T_HEAD, sh, nose)
+        layer, _ = comp.render_layer(R, T_HEAD, _to_head(sh_cam, R), nose)
         comp.occlude = True
-        u, v = cam.project((R @ nose.anchors["center"] + T_HEAD)[None])[0]
-        r_px = cam.focal * 16.0 / -(R @ nose.anchors["center"] + T_HEAD)[2]
+        u, v = cam.project(_ball_centre(nose, R)[None])[0]
+        r_px = cam.focal * 16.0 / -_ball_centre(nose, R)[2]
         row = int(round(v))
         left = layer[row, int(round(u - 0.6 * r_px)), 0].astype(int)
         right = layer[row, int(round(u + 0.6 * r_px)), 0].astype(int)
         assert right > left + 40, (yaw, left, right)
+
+
+def test_yawed_head_lit_like_unyawed(comp) -> None:
+    """Under one light fixed in the camera frame, the ball on a yawed head looks like the ball on the unyawed head
+    (a sphere: the same camera-frame normals at the same offsets from its centre), up to the head's own shadow."""
+    from facelight_torch.render.assets import get_asset
+    from facelight_torch.face.tracking import Camera
+
+    nose = get_asset("nose")
+    cam = Camera.for_frame(W, H)
+    sh_cam = _light((0.5, 0.4, 1.0), ambient=0.1)
+
+    def samples(yaw, rotate=True):
+        frame, R = _scene(yaw)
+        comp.occlude = False
+        layer, _ = comp.render_layer(R, T_HEAD, _to_head(sh_cam, R if rotate else np.eye(3)), nose)
+        comp.occlude = True
+        c = _ball_centre(nose, R)
+        u, v = cam.project(c[None])[0]
+        r = cam.focal * 16.0 / -c[2]
+        offs = [(0, 0), (-0.5, 0), (0.5, 0), (0, -0.5), (0, 0.5)]
+        return np.array([layer[int(round(v + dy * r)), int(round(u + dx * r)), :3] for dx, dy in offs], float)
+
+    ref = samples(0)
+    assert ref.max() > 100  # lit
+    for yaw in (-30, 30):
+        np.testing.assert_allclose(samples(yaw), ref, atol=16, err_msg=f"yaw {yaw}")
+    # the light not put into the head frame turns with the head: the test sees it
+    assert np.abs(samples(30, rotate=False) - ref).max() > 30
 
 
 def test_buffers_reused_across_frames(comp) -> None:

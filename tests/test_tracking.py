@@ -70,8 +70,10 @@ def test_template_lies_on_the_mean_face(sfm_dir) -> None:
 def test_pose_on_rendered_face(sfm_dir, yaw: float, pitch: float) -> None:
     from facelight_torch.face.tracking import Camera, HeadTracker, euler_angles, render_mean_face, rotation_from_euler
 
+    from facelight_torch.face.head_frame import head_pose
+
     cam = Camera.for_frame(480, 480)
-    R = rotation_from_euler(yaw, pitch)
+    R = head_pose(rotation_from_euler(yaw, pitch))  # (yaw, pitch) of the SFM mask; the tracker reads head frame
     t = np.array([0.0, -10.0, -520.0])
     img = render_mean_face(cam, R, t)
     with HeadTracker() as tr:
@@ -81,7 +83,7 @@ def test_pose_on_rendered_face(sfm_dir, yaw: float, pitch: float) -> None:
     assert res.landmarks.shape == (468, 2) and res.rotation.shape == (3, 3) and res.translation.shape == (3,)
     np.testing.assert_allclose(res.rotation @ res.rotation.T, np.eye(3), atol=1e-9)
     assert np.linalg.det(res.rotation) > 0
-    err = euler_angles(res.rotation) - [yaw, pitch, 0.0]
+    err = euler_angles(res.rotation) - euler_angles(R)
     assert np.all(np.abs(err) < 4.0), err
     assert np.linalg.norm(res.translation - t) < 35.0  # mm, mostly depth at 0.5 m
     assert res.reprojection_error_px < 3.0

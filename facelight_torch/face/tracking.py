@@ -3,8 +3,10 @@ head frame (mm), so that the assets and the head proxy of :mod:`facelight_torch.
 
 Frames and conventions
 ----------------------
-* Head frame: the Surrey Face Model frame (mm; x = the face's left = image right for a frontal face, y = up,
-  z = out of the face).
+* Head frame: the calibrated head frame of :mod:`facelight_torch.face.head_frame` (the Surrey Face Model frame,
+  mm, x = the face's left, y = up, z = out of the face, pitched so that a real frontal face reads ``R = I``).
+  The template file is in the SFM frame; the tracker fits its head-frame copy, so ``rotation`` is head ->
+  camera; the SFM-frame pose of the same placement (for the assets) is ``head_frame.sfm_pose(rotation)``.
 * Camera frame (as everywhere in facelight): x = image right, y = **up**, z = **toward the viewer**, so points in
   front of the camera have z < 0 (the OpenGL / pyrender camera). OpenCV's camera (y down, z forward) is
   ``F @ ours`` with ``F = diag(1, -1, -1)``; the PnP result ``(R_cv, t_cv)`` is converted as
@@ -35,6 +37,7 @@ from pathlib import Path
 import numpy as np
 
 from facelight_torch.errors import InputError, ModelFileError
+from facelight_torch.face.head_frame import head_points, head_pose, sfm_pose
 from facelight_torch.face.landmarks import NUM_LANDMARKS, FaceLandmarker, to_bgr
 from facelight_torch.paths import DATA_DIR
 
@@ -188,7 +191,8 @@ def load_template(path: str | os.PathLike | None = None) -> np.ndarray:
 def render_mean_face(camera: Camera, rotation: np.ndarray, translation: np.ndarray,
                      light_dir: np.ndarray = (0.3, 0.3, 1.0), vertices: np.ndarray | None = None,
                      renderer=None) -> np.ndarray:
-    """Render the SFM mean face (skin-coloured, one directional light + ambient) at a pose; BGR uint8 (H, W, 3).
+    """Render the SFM mean face (skin-coloured, one directional light + ambient) at a head-frame pose (head ->
+    camera; the mesh is placed at ``head_frame.sfm_pose(rotation)``); BGR uint8 (H, W, 3).
 
     ``light_dir`` points toward the light in the camera frame. ``renderer`` may be a reused
     ``pyrender.OffscreenRenderer`` of the camera's size. Needs EGL (set ``PYOPENGL_PLATFORM=egl``).
@@ -208,7 +212,8 @@ def render_mean_face(camera: Camera, rotation: np.ndarray, translation: np.ndarr
     mat = pyrender.MetallicRoughnessMaterial(baseColorFactor=[0.8, 0.62, 0.52, 1.0], metallicFactor=0.0,
                                              roughnessFactor=0.9)
     scene = pyrender.Scene(bg_color=[0.25, 0.25, 0.25, 1.0], ambient_light=[0.3, 0.3, 0.3])
-    scene.add(pyrender.Mesh.from_trimesh(mesh, material=mat, smooth=True), pose=pose_matrix(rotation, translation))
+    scene.add(pyrender.Mesh.from_trimesh(mesh, material=mat, smooth=True),
+              pose=pose_matrix(sfm_pose(rotation), translation))
     scene.add(pyrender.IntrinsicsCamera(camera.focal, camera.focal, camera.cx, camera.cy, znear=5.0, zfar=1e4))
     ld = np.asarray(light_dir, np.float64)
     ld = ld / np.linalg.norm(ld)
@@ -261,7 +266,7 @@ def build_template(out: str | os.PathLike | None = None, size: int = 720, distan
         for yaw, pitch in views:
             R = rotation_from_euler(yaw, pitch)
             t = np.array([0.0, 0.0, -distance]) - R @ np.array([0.0, 10.0, -40.0])  # look at the face's centre
-            img = render_mean_face(cam, R, t, light_dir=(0.0, 0.2, 1.0), renderer=renderer)
+            img = render_mean_face(cam, head_pose(R), t, light_dir=(0.0, 0.2, 1.0), renderer=renderer)  # R: SFM
             pts = lm.detect(img)
             if pts is None:
                 if verbose:
@@ -387,7 +392,8 @@ class HeadTracker:
         smoothing: 0 = none; in (0, 1) the weight of the previous pose in an exponential filter (rotation by
             geodesic interpolation). Moves larger than ``snap_deg`` / ``snap_mm`` are taken at once (no lag).
         min_detection_confidence, min_tracking_confidence: FaceMesh thresholds (low values keep side-lit faces).
-        template: (468, 3) template points (default :func:`load_template`).
+        template: (468, 3) template points in the head frame (default: :func:`load_template` turned into the
+            head frame, :func:`facelight_torch.face.head_frame.head_points`).
         landmarker: an existing :class:`FaceLandmarker` to use (its mode is then the caller's choice).
         pnp_landmarks: indices of the landmarks used for the pose (default :data:`PNP_LANDMARKS`: all but the
             face oval).
@@ -407,7 +413,7 @@ class HeadTracker:
         self.focal = focal
         self.smoothing = float(smoothing)
         self.snap_deg, self.snap_mm = float(snap_deg), float(snap_mm)
-        self.template = np.asarray(template if template is not None else load_template(), np.float64)
+        self.template = np.asarray(template if template is not None else head_points(load_template()), np.float64)
         if self.template.shape != (NUM_LANDMARKS, 3):
             raise InputError(f"template must be ({NUM_LANDMARKS}, 3), got {self.template.shape}")
         idx = PNP_LANDMARKS if pnp_landmarks is None else np.asarray(pnp_landmarks, np.int64)

@@ -1,10 +1,12 @@
 """Render virtual objects lit by an SH light with PRT and composite them over the video frame.
 
-Per frame: the head pose (rotation R, translation t, head -> camera, camera frame x right / y up / z toward the
-viewer, see :mod:`facelight_torch.face.tracking`) places the asset and the head proxy; the light ``sh`` (3, K) is
-given in the **camera** frame and is rotated into the head frame (``E_head = rotate_sh(E_cam, R^T)``, i.e.
-``E_head(w) = E_cam(R w)``), where the asset's transfer ``T`` (V, K) was precomputed once (the transfer is not
-rotated). Vertex colour = ``albedo * (T @ E_head^T)`` per RGB channel (no 1/pi: see :mod:`facelight_torch.render.prt`),
+Per frame: the head pose (rotation R, translation t, head -> camera in the calibrated head frame of
+:mod:`facelight_torch.face.head_frame`, camera frame x right / y up / z toward the viewer) places the asset and
+the head proxy (built in the SFM frame, so they are placed at ``sfm_pose(R)``); the light ``sh`` (3, K) is given
+in the **head** frame (``sh_head`` of ``lighting.jsonl``; a camera-frame light is ``rotate_sh(E_cam, R^T)``
+first), used as it is up to the fixed head -> SFM turn of the calibration (``head_frame.sh_sfm_from_head``), where
+the asset's transfer ``T`` (V, K) was precomputed once (the transfer is not rotated). Vertex colour =
+``albedo * (T @ E_sfm^T)`` per RGB channel (no 1/pi: see :mod:`facelight_torch.render.prt`),
 optionally gamma-encoded, in the units of the frame's pixel values / 255.
 
 Rendering: one pyrender offscreen (EGL) pass with ``FLAT | RGBA`` flags (vertex colours unlit, 4x MSAA from
@@ -49,6 +51,7 @@ import torch
 
 from facelight_torch.render.assets import Asset, head_proxy
 from facelight_torch.errors import InputError
+from facelight_torch.face.head_frame import HEAD_FROM_SFM, sh_sfm_from_head
 from facelight_torch.face.landmarks import to_bgr
 from facelight_torch.light.sh import band_of_index, clamped_cosine_bands, degree_of, latlong_image, rotate_sh, sh_basis
 from facelight_torch.paths import DEMO_DIR
@@ -320,6 +323,7 @@ class Compositor:
         t = np.asarray(translation, np.float64).reshape(3)
         if R.shape != (3, 3) or not np.all(np.isfinite(R)) or not np.all(np.isfinite(t)):
             raise InputError(f"pose must be a finite (3, 3) rotation and (3,) translation, got {R.shape}, {t.shape}")
+        R = R @ HEAD_FROM_SFM  # the SFM-frame pose of the asset and the proxy
         t0 = time.perf_counter()
         an = self._node_for(asset)
         for name, other in self._assets.items():
@@ -336,8 +340,8 @@ class Compositor:
         cam.fx = cam.fy = self.focal * s
         cam.cx, cam.cy = (self.width / 2.0 - c0) * s, (self.height / 2.0 - r0) * s
         self._read_wh = (rw, rh)
-        e_head = light_to_head(_as_sh(sh, an.transfer.shape[1]), R)
-        shade_vertices(an.transfer, asset.albedo, e_head, self.gamma, out=an.colours)
+        e_sfm = sh_sfm_from_head(_as_sh(sh, an.transfer.shape[1]).numpy())
+        shade_vertices(an.transfer, asset.albedo, e_sfm, self.gamma, out=an.colours)
         an.vbo[:, 3:6] = an.colours
         M = self._pose
         M[:3, :3], M[:3, 3] = R, t
@@ -404,7 +408,7 @@ class Compositor:
         Args:
             frame_bgr: (H, W, 3) or (H, W) uint8 of the compositor's size.
             rotation, translation: head -> camera pose (3, 3), (3,) mm.
-            sh: (3, K) RGB light in the camera frame (numpy or torch); (K,) grey is accepted.
+            sh: (3, K) RGB light in the head frame (numpy or torch); (K,) grey is accepted.
             asset: from :func:`load_asset` (or :func:`facelight_torch.render.assets.get_asset`).
         """
         frame = to_bgr(frame_bgr)
