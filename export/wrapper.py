@@ -7,8 +7,8 @@ name            dtype      shape           meaning
 ==============  =========  ==============  ===========================================================
 ``image``       uint8      [H, W, 3]       BGR image (H, W dynamic); grey images: repeat the channel
 ``points``      float32    [J, 2]          pixel x, y of the model's J sample positions (NaN = missing)
-``sh``          float32    [3, K]          light, rows R, G, B, camera frame (zeros when unusable)
-``direction``   float32    [3]             unit dominant light direction (zeros when unusable)
+``sh``          float32    [3, K]          light, rows R, G, B, **head frame** (zeros when unusable)
+``direction``   float32    [3]             unit dominant light direction, head frame (zeros when unusable)
 ``intensity``   float32    [1]             strength of the directional part
 ``confidence``  float32    [1]             0 .. 1 (0 when unusable)
 ``status``      int32      [1]             0 usable, 1 too few valid positions, 2 face too dark,
@@ -16,6 +16,10 @@ name            dtype      shape           meaning
 ``ambient``     float32    [1]             ambient (band 0) part of the luminance light (extra output)
 ``rms``         float32    [1]             residual RMS in median-normalised units (extra output)
 ==============  =========  ==============  ===========================================================
+
+Frames: the graph takes no head pose; its light is in the head frame (:mod:`facelight_torch.face.head_frame`)
+and the caller turns it into the camera frame with the tracked rotation R, ``E_camera = rotate_sh(E_head, R)``
+(``facelight_torch.light.sh.rotate_sh_np``), as ``facelight run`` does (parity: ``tests/test_light_frame.py``).
 
 Shading graph (``models/default_shading.onnx``, a separate small file): ``transfer`` float32 [V, K] and ``sh``
 float32 [3, K] -> ``rgb`` float32 [V, 3] (``rgb = transfer @ sh^T``; V dynamic).

@@ -1,4 +1,4 @@
-"""``facelight evaluate yale``: light-direction error of a model on the Cropped Extended Yale Face Database B.
+"""``facelight evaluate yale|poses|video`` (poses and video: see their modules). ``yale``: light-direction error of a model on the Cropped Extended Yale Face Database B.
 
 For every labelled image: landmarks (MediaPipe FaceMesh; by default the median over the subject's images, which
 share one pose, as a tracker would give on a still head; ``--landmarks image`` uses each image's own detection),
@@ -184,7 +184,15 @@ def print_table(r: dict, file=sys.stdout) -> None:
 
 
 def configure_parser(p: argparse.ArgumentParser) -> None:
-    p.add_argument("dataset", choices=["yale"], help="which dataset")
+    p.add_argument("dataset", choices=["yale", "poses", "video"],
+                   help="yale: Yale B photographs; poses: an independent pose x light render grid "
+                   "(facelight_torch.apps.evaluate_poses); video: the light's spread on a static-light clip "
+                   "(facelight_torch.apps.evaluate_video)")
+    p.add_argument("input", nargs="?", default=None, help="video: the clip (or a lighting.jsonl of a run)")
+    p.add_argument("--out", default=None, help="poses / video: write the report into this folder")
+    p.add_argument("--identities", type=int, default=1, help="poses: the SFM mean + (n - 1) new identities")
+    p.add_argument("--static", action="store_true", help="video: the clip's light does not change")
+    p.add_argument("--gamma", type=float, default=2.2, help="video: camera gamma (default 2.2, as facelight run)")
     p.add_argument("--data", default=None, help="the CroppedYale folder (default: $FACELIGHT_SHARED/data/CroppedYale)")
     p.add_argument("--subjects", default=None, help="comma-separated subjects, e.g. yaleB01,yaleB02 (default all)")
     p.add_argument("--model", default=None, help="model file (.npz or .onnx; default: the bundled model)")
@@ -198,6 +206,14 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
+    if args.dataset == "poses":
+        from facelight_torch.apps.evaluate_poses import run
+
+        return run(args)
+    if args.dataset == "video":
+        from facelight_torch.apps.evaluate_video import run
+
+        return run(args)
     data = Path(args.data) if args.data else shared_dir() / "data" / "CroppedYale"
     json_path = Path(args.json) if args.json else None
     if json_path is not None:

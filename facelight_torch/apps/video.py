@@ -19,10 +19,14 @@ interrupted run leaves earlier outputs untouched):
   (this frame's estimate was usable), ``held`` (the light shown is the filter's held state, not updated by this
   frame), ``sh`` 3 x 9 (the **filtered** light, degree-2 part, rows R, G, B, camera frame x right / y up / z
   toward the camera, linear image units), ``direction`` (3,) unit (dominant direction of the filtered
-  luminance), ``intensity`` (its directional strength, :func:`facelight_torch.light.sh.sh_intensity`),
-  ``confidence`` (this frame's raw estimate, 0..1), ``raw_direction`` (this frame's unfiltered estimate, null
-  when unusable), ``pose`` ``{"rotation": 3x3 head -> camera,
-  "translation": [mm]}``.
+  luminance, camera frame), ``intensity`` (its directional strength, :func:`facelight_torch.light.sh.sh_intensity`),
+  ``sh_head`` 3 x 9 and ``direction_head`` (the same filtered light in the head frame of
+  :mod:`facelight_torch.face.head_frame`: ``rotate_sh(sh, R^T)``), ``confidence`` (this frame's raw estimate,
+  0..1), ``raw_direction`` (this frame's unfiltered estimate, camera frame, null when unusable), ``pose``
+  ``{"rotation": 3x3 head -> camera, "translation": [mm]}``.
+  Frames: the estimator returns the light in the head frame (T is defined there); the loop turns it into the
+  camera frame with the tracked pose (``E_camera = rotate_sh(E_head, R)``), filters it there (a lamp that stays
+  put stays put while the head turns) and gives the compositor the filtered light back in the head frame.
   **Policy for frames without a face** (none found, black or noise frames): ``face: false``, ``usable: false``,
   and ``sh``, ``direction``, ``intensity``, ``confidence``, ``pose`` are ``null`` (the filter keeps its state for
   up to ``reset_after_s``, so a face found again resumes smoothly, but nothing is reported for the face-less
@@ -478,6 +482,7 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
     from facelight_torch.atomic import atomic_path
     from facelight_torch.light.temporal import LightFilter
     from facelight_torch.face.tracking import HeadTracker
+    from facelight_torch.light.sh import rotate_sh_np
 
     t0_frame, frame0 = first
     H, W = frame0.shape[:2]
@@ -537,17 +542,21 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
                     est = model.estimate_image(img, res.landmarks)
                 d = time.perf_counter()
                 usable = bool(est is not None and est.usable and _finite(est.sh) and math.isfinite(est.confidence))
-                sh_f = filt.update(est.sh if usable else None, float(est.confidence) if usable else 0.0, float(t))
+                sh_cam = rotate_sh_np(est.sh, res.rotation) if usable else None  # head -> camera frame
+                sh_f = filt.update(sh_cam, float(est.confidence) if usable else 0.0, float(t))
                 if sh_f is not None and not _finite(sh_f):
                     filt.reset()
                     sh_f = None
+                sh_head = None
+                if res is not None and sh_f is not None:
+                    sh9 = sh_f[:, :9] if sh_f.shape[0] == 3 else np.repeat(sh_f[:1, :9], 3, axis=0)
+                    sh_head = rotate_sh_np(sh9, res.rotation.T)  # camera -> head frame, for the compositor
                 e = time.perf_counter()
                 if video:
-                    if res is not None and sh_f is not None:
+                    if sh_head is not None:
                         from facelight_torch.render.compositor import draw_light_inset
 
-                        sh9 = sh_f[:, :9] if sh_f.shape[0] == 3 else np.repeat(sh_f[:1, :9], 3, axis=0)
-                        comp.render_into(frame, res.rotation, res.translation, sh9, asset)
+                        comp.render_into(frame, res.rotation, res.translation, sh_head, asset)
                         draw_light_inset(frame, sh9, height=48)
                 f = time.perf_counter()
                 if writer is not None:
@@ -557,12 +566,15 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
                                        "held": bool(res is not None and not usable and sh_f is not None)}
                 if res is not None and sh_f is not None:
                     rec.update(_light_fields(sh_f))
+                    head = _light_fields(sh_head)
+                    rec["sh_head"], rec["direction_head"] = head["sh"], head["direction"]
                     rec["confidence"] = _r(est.confidence) if usable else 0.0
-                    rec["raw_direction"] = ([_r(v) for v in _light_fields(est.sh)["direction"]] if usable
+                    rec["raw_direction"] = ([_r(v) for v in _light_fields(sh_cam)["direction"]] if usable
                                             else None)
                     n_light += 1
                 else:
-                    rec.update(sh=None, direction=None, intensity=None, confidence=None, raw_direction=None)
+                    rec.update(sh=None, direction=None, intensity=None, confidence=None, raw_direction=None,
+                               sh_head=None, direction_head=None)
                 if res is not None and _finite(res.rotation) and _finite(res.translation):
                     rec["pose"] = {"rotation": [[_r(v) for v in row] for row in res.rotation],
                                    "translation": [_r(v) for v in res.translation]}

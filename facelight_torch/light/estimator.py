@@ -89,9 +89,11 @@ class Estimate:
     """One frame's light.
 
     Attributes:
-        sh: (C, K) light in the camera frame, rows R, G, B (C = 3) or grey (C = 1); ``T @ sh[c]`` reproduces
-            channel c's intensities.
-        direction: (3,) unit dominant light direction (camera frame); zeros when unusable.
+        sh: (C, K) light in the **head frame** (:mod:`facelight_torch.face.head_frame`: T is defined there), rows
+            R, G, B (C = 3) or grey (C = 1); ``T @ sh[c]`` reproduces channel c's intensities. The caller turns
+            it into the camera frame with the tracked head pose R: ``rotate_sh(sh, R)`` (``sh.rotate_sh_np`` on
+            the per-frame path, as ``facelight run`` does); the estimator (and its ONNX graph) never sees R.
+        direction: (3,) unit dominant light direction (head frame); zeros when unusable.
         intensity: strength of the dominant directional part (same units as ``sh``).
         ambient: the ambient (band 0) part, luminance.
         confidence: 0 (no information) .. 1.

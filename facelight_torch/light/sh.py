@@ -33,6 +33,7 @@ __all__ = [
     "clamped_cosine_bands",
     "irradiance_from_radiance",
     "rotate_sh",
+    "rotate_sh_np",
     "fibonacci_sphere",
     "latlong_directions",
     "latlong_image",
@@ -274,6 +275,37 @@ def rotate_sh(sh: Tensor, R: Tensor) -> Tensor:
         D = torch.einsum("an,...nb->...ab", pinv, Yr[..., sl])  # (..., 2l+1, 2l+1)
         out.append(torch.einsum("...ab,...b->...a", D, sh[..., sl]))
     return torch.cat(out, dim=-1)
+
+
+def rotate_sh_np(sh: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """numpy version of :func:`rotate_sh` for the per-frame path (one rotation): ``E'(w) = E(R^T w)``.
+
+    Args:
+        sh: (..., K) coefficients (e.g. (3, K) RGB).
+        R: (3, 3) rotation.
+
+    Returns:
+        (..., K) float64.
+
+    Example:
+        >>> R = np.array([[0., 0., 1.], [0., 1., 0.], [-1., 0., 0.]])   # +z -> +x
+        >>> e = sh_basis_np(np.array([0., 0., 1.]), 1)
+        >>> np.round(rotate_sh_np(e, R)[[3, 1, 2]] / e[2], 6)            # (x, y, z) part of band 1
+        array([ 1.,  0., -0.])
+    """
+    s = np.asarray(sh, np.float64)
+    R = np.asarray(R, np.float64)
+    if R.shape != (3, 3):
+        raise ValueError(f"R must have shape (3, 3), got {R.shape}")
+    L = degree_of(s.shape[-1])
+    w, pinvs = _rotation_samples(L)
+    Yr = sh_basis_np(w @ R, L)  # rows: Y(R^T w_n)
+    out = np.empty_like(s)
+    for l in range(L + 1):
+        sl = slice(l * l, (l + 1) ** 2)
+        D = pinvs[l] @ Yr[:, sl]  # (2l+1, 2l+1)
+        out[..., sl] = s[..., sl] @ D.T
+    return out
 
 
 def fibonacci_sphere(n: int, dtype: torch.dtype = torch.float32, hemisphere: bool = False) -> Tensor:
