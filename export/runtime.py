@@ -171,8 +171,10 @@ class OnnxLightModel:
         res = self.session.run(None, {"image": np.ascontiguousarray(image), "points": pts})
         return dict(zip(self._outputs, res))
 
-    def estimate_image(self, image: np.ndarray, landmarks: np.ndarray | None) -> Estimate:
-        """Light from one uint8 image (grey or BGR) and its landmarks (None = no face -> unusable).
+    def estimate_image(self, image: np.ndarray, landmarks: np.ndarray | None,
+                       visible: np.ndarray | None = None) -> Estimate:
+        """Light from one uint8 image (grey or BGR) and its landmarks (None = no face -> unusable), in the head
+        frame; ``visible`` (J,) bool drops the other positions (their points are passed as NaN = missing).
 
         For a grey image ``sh`` is (1, K) (like the numpy model), else (3, K) rows R, G, B.
         """
@@ -180,7 +182,13 @@ class OnnxLightModel:
         K = (self.degree + 1) ** 2
         if landmarks is None or not np.isfinite(np.asarray(landmarks, np.float64)[:, :2]).all():
             return Estimate(np.zeros((C, K)), np.zeros(3), 0.0, 0.0, 0.0, False, "no face", "", float("nan"), None)
-        o = self.run(image, self.points(landmarks))
+        pts = self.points(landmarks)
+        if visible is not None:
+            keep = np.asarray(visible, bool)
+            if keep.shape != (self.num_points,):
+                raise ValueError(f"visible must be ({self.num_points},) bool, got {keep.shape}")
+            pts[~keep] = np.nan
+        o = self.run(image, pts)
         status = int(o["status"][0])
         sh = o["sh"].astype(np.float64)
         if C == 1:

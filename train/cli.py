@@ -50,12 +50,20 @@ def _yale_data(cfg: TrainConfig, progress: bool):
         lm = subject_landmarks(ds, lm)
     images = [im.image for im in ds.images]
     dirs = np.stack([im.direction for im in ds.images])
-    lights = sh_basis(torch.from_numpy(dirs), 4).numpy()
     person = np.array([im.subject for im in ds.images])
+    desc_pose = None
+    if cfg.data.head_pose == "tracked":
+        from train.head_pose import yale_head_rotations
+
+        R, desc_pose = yale_head_rotations(lm, person)
+        dirs = np.einsum("nji,nj->ni", R, dirs)  # head frame: R^T d
+    lights = sh_basis(torch.from_numpy(dirs), 4).numpy()
     frontal = np.array([im.azimuth == 0 and im.elevation == 0 for im in ds.images])
     names = [im.path.name for im in ds.images]
     desc = {"source": "yale", "root": str(root), "subjects": ds.subjects(), "images": len(images),
-            "skipped": len(ds.skipped)}
+            "skipped": len(ds.skipped), "head_pose": cfg.data.head_pose}
+    if desc_pose is not None:
+        desc["head_pose_stats"] = desc_pose
     gamma = cfg.fit.runtime_gamma
 
     def observations(positions) -> Observations:

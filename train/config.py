@@ -38,6 +38,9 @@ class DataConfig:
     render_workers: int = 2
     linearise: bool = True  # renders: undo each image's gamma (False only to measure what it is worth)
     saturation: float = 0.985  # renders: linear samples at or above are clipped data (missing), as at run time
+    # Yale B: the light of each image put into the head frame with the subject's tracked pose relative to the
+    # mean pose of all subjects ("tracked", train/head_pose.py), or taken as it is ("none": all heads frontal)
+    head_pose: Literal["none", "tracked"] = "none"
 
     def validate(self) -> None:
         if self.source == "synthetic" and self.synthetic_dir is None:

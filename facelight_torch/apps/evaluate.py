@@ -192,6 +192,8 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default=None, help="poses / video: write the report into this folder")
     p.add_argument("--identities", type=int, default=1, help="poses: the SFM mean + (n - 1) new identities")
     p.add_argument("--static", action="store_true", help="video: the clip's light does not change")
+    p.add_argument("--visibility", action="store_true",
+                   help="poses / video: drop the positions the pose turns away (facelight_torch.face.visibility)")
     p.add_argument("--gamma", type=float, default=2.2, help="video: camera gamma (default 2.2, as facelight run)")
     p.add_argument("--data", default=None, help="the CroppedYale folder (default: $FACELIGHT_SHARED/data/CroppedYale)")
     p.add_argument("--subjects", default=None, help="comma-separated subjects, e.g. yaleB01,yaleB02 (default all)")

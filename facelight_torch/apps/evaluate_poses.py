@@ -97,7 +97,7 @@ def _rot_angle(R: np.ndarray) -> float:
 
 def evaluate_poses(model, identities: int = 1, yaws=POSE_YAWS, pitches=POSE_PITCHES, lights=POSE_LIGHTS,
                    size: tuple[int, int] = (640, 480), distance: float = 600.0, progress: bool = True,
-                   examples: list | None = None) -> dict:
+                   examples: list | None = None, visibility: bool = False, min_cos: float | None = None) -> dict:
     """Render the grid and estimate; returns ``{"rows": [...], "by_yaw": ..., "by_pitch": ..., ...}``.
 
     ``identities`` = 1: the SFM mean only; n > 1: the mean plus n - 1 identities drawn from
@@ -135,6 +135,12 @@ def evaluate_poses(model, identities: int = 1, yaws=POSE_YAWS, pitches=POSE_PITC
     rows = []
     scene, scene_id = None, -1
     tracker = HeadTracker()
+    vis = None
+    if visibility and getattr(getattr(model, "positions", None), "frame", None) == "landmarks":
+        from facelight_torch.face.visibility import PositionVisibility
+
+        vis = PositionVisibility(model.positions, tracker.template,
+                                 **({} if min_cos is None else {"min_cos": min_cos, "full_cos": min_cos + 0.2}))
     try:
         for i, yaw, pitch, (az, el) in grid:
             R_true = rotation_from_euler(yaw, pitch)
@@ -151,13 +157,16 @@ def evaluate_poses(model, identities: int = 1, yaws=POSE_YAWS, pitches=POSE_PITC
             if res is not None:
                 row["tracked"] = True
                 row["pose_err"] = _rot_angle(res.rotation @ R_true.T)
-                est = model.estimate_image(img, res.landmarks)
+                keep = vis.mask(res.rotation, res.translation, res.landmarks) if vis is not None else None
+                est = model.estimate_image(img, res.landmarks, visible=keep)
                 if est.usable:
                     sh_head = np.asarray(est.sh, np.float64)
                     d_head_est = direction_of(_rgb9(sh_head))
                     d_cam_est = direction_of(_rgb9(rotate_sh_np(sh_head, res.rotation)))
                     row.update(usable=True, err_cam=_angle(d_cam_est, d_cam), err_old=_angle(d_head_est, d_cam),
-                               err_head=_angle(d_head_est, R_true.T @ d_cam))
+                               err_head=_angle(d_head_est, R_true.T @ d_cam),
+                               elev_bias=_elevation(d_cam_est) - _elevation(d_cam),
+                               visible=int(keep.sum()) if keep is not None else None)
             rows.append(row)
             if examples is not None and len(examples) < 8 and az == lights[1][0] and pitch == 0.0 and i == 0:
                 examples.append(img)
@@ -171,6 +180,10 @@ def evaluate_poses(model, identities: int = 1, yaws=POSE_YAWS, pitches=POSE_PITC
 
         release_offscreen(renderer)
     return _summarise_rows(rows)
+
+
+def _elevation(d: np.ndarray) -> float:
+    return math.degrees(math.asin(float(np.clip(d[1] / max(np.linalg.norm(d), 1e-12), -1.0, 1.0))))
 
 
 def _rgb9(sh: np.ndarray) -> np.ndarray:
@@ -199,6 +212,7 @@ def _summarise_rows(rows: list[dict]) -> dict:
                              "err_cam": _stats([r["err_cam"] for r in ok]),
                              "err_old": _stats([r["err_old"] for r in ok]),
                              "err_head": _stats([r["err_head"] for r in ok]),
+                             "elev_bias": _stats([r["elev_bias"] for r in ok]),
                              "pose_err": _stats([r.get("pose_err") for r in sel if r["tracked"]])}
         return out
 
@@ -228,10 +242,12 @@ def print_poses(res: dict, file=sys.stdout) -> str:
     lines = []
     for key, name in (("by_yaw", "|yaw|"), ("by_pitch", "|pitch|")):
         lines += [f"| {name} deg | images | usable | camera-frame error mean / median deg | head-frame estimate "
-                  "taken as camera (old) | head-frame error | head-pose error deg |", "|---:|---:|---:|---|---|---|---|"]
+                  "taken as camera (old) | head-frame error | camera-frame elevation bias | head-pose error deg |",
+                  "|---:|---:|---:|---|---|---|---|---|"]
         for b, v in res[key].items():
+            eb = v["elev_bias"]["mean"]
             lines.append(f"| {b} | {v['images']} | {v['usable']} | {_fmt(v['err_cam'])} | {_fmt(v['err_old'])} | "
-                         f"{_fmt(v['err_head'])} | {_fmt(v['pose_err'])} |")
+                         f"{_fmt(v['err_head'])} | {'-' if eb is None else f'{eb:+.1f}'} | {_fmt(v['pose_err'])} |")
         lines.append("")
     a = res["all"]
     lines.append(f"all: {a['usable']} of {a['images']} usable; camera-frame error {_fmt(a['err_cam'])} deg "
@@ -255,7 +271,9 @@ def run(args) -> int:
     out = ensure_writable_dir(args.out)
     model = load_any_model(args.model)
     ex: list = []
-    res = evaluate_poses(model, identities=args.identities, progress=not args.quiet, examples=ex)
+    res = evaluate_poses(model, identities=args.identities, progress=not args.quiet, examples=ex,
+                         visibility=args.visibility)
+    res["visibility"] = args.visibility
     res["model_path"] = str(args.model) if args.model else "bundled default"
     text = print_poses(res)
     write_json(out / "poses.json", res)

@@ -169,7 +169,8 @@ def run(args) -> int:
 
         if out is None:
             raise InputError("evaluate video on a video needs --out DIR (the run's lighting.jsonl goes there)")
-        run_video(src, out, model=args.model, video=False, gamma=args.gamma, progress=not args.quiet)
+        run_video(src, out, model=args.model, video=False, gamma=args.gamma, progress=not args.quiet,
+                  visibility=args.visibility)
         jsonl = out / "lighting.jsonl"
     res = static_light_spread(read_lighting(jsonl))
     res["input"] = str(src)

@@ -444,7 +444,7 @@ def _light_fields(sh: np.ndarray) -> dict:
 def run_video(input_path: str | os.PathLike | None, out_dir: str | os.PathLike, model: str | os.PathLike | None = None,
               object_name: str = "nose", camera: int | None = None, max_frames: int | None = None,
               video: bool = True, gamma: float | None = None, focal: float | None = None, fps: float = 30.0,
-              progress: bool = True, filter_settings=None) -> dict:
+              progress: bool = True, filter_settings=None, visibility: bool = False) -> dict:
     """Run the loop (see the module doc); returns the summary dict (also written to ``DIR/summary.json``).
 
     Example:
@@ -468,7 +468,7 @@ def run_video(input_path: str | os.PathLike | None, out_dir: str | os.PathLike, 
         raise InputError(f"{src.name}: no frames") from None
     try:
         return _loop(src, first, out, model, object_name, max_frames, video, gamma, focal, progress,
-                     filter_settings, t_start)
+                     filter_settings, t_start, visibility)
     except OutputError as e:
         raise InputError(str(e)) from None
     finally:
@@ -476,7 +476,7 @@ def run_video(input_path: str | os.PathLike | None, out_dir: str | os.PathLike, 
 
 
 def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frames, video, gamma, focal, progress,
-          filter_settings, t_start) -> dict:
+          filter_settings, t_start, visibility: bool = False) -> dict:
     import cv2
 
     from facelight_torch.atomic import atomic_path
@@ -498,6 +498,11 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
         comp = Compositor(W, H, focal=focal, gamma=None if abs(g_cam - 1.0) < 1e-6 else g_cam)
         comp.prepare(asset)
     tracker = HeadTracker(focal=focal)
+    vis = None
+    if visibility and getattr(getattr(model, "positions", None), "frame", None) == "landmarks":
+        from facelight_torch.face.visibility import PositionVisibility
+
+        vis = PositionVisibility(model.positions, tracker.template)
     filt = LightFilter(filter_settings)
     total = src.count if max_frames is None else (min(src.count, max_frames) if src.count else max_frames)
     bar = None
@@ -539,7 +544,8 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
                     if lut is not None:
                         cv2.LUT(frame, lut, dst=est_frame)
                         img = est_frame
-                    est = model.estimate_image(img, res.landmarks)
+                    keep = vis.mask(res.rotation, res.translation, res.landmarks) if vis is not None else None
+                    est = model.estimate_image(img, res.landmarks, visible=keep)
                 d = time.perf_counter()
                 usable = bool(est is not None and est.usable and _finite(est.sh) and math.isfinite(est.confidence))
                 sh_cam = rotate_sh_np(est.sh, res.rotation) if usable else None  # head -> camera frame
@@ -603,7 +609,7 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
                 "input": src.name, "input_kind": src.kind, "width": W, "height": H,
                 "focal_px": _r(tracker.camera.focal if tracker.camera else (focal or max(W, H))),
                 "model": type(model).__name__, "model_path": str(mpath), "model_notes": notes,
-                "gamma": _r(g_cam), "model_gamma": _r(g_model),
+                "gamma": _r(g_cam), "model_gamma": _r(g_model), "visibility": vis is not None,
                 "object": object_name if video else None, "video": bool(video),
                 "encoder": writer.encoder if writer is not None else None,
                 "encode_thread_ms": _r(writer.busy_ms / max(n, 1)) if writer is not None else 0.0,
@@ -640,6 +646,9 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--camera", type=int, help="read from camera N instead of INPUT")
     parser.add_argument("--max-frames", type=int, help="stop after N frames")
     parser.add_argument("--no-video", action="store_true", help="write only lighting.jsonl and summary.json")
+    parser.add_argument("--visibility", action="store_true",
+                        help="drop the sample positions the pose turns away from the camera (face.visibility; off "
+                        "by default: on the evaluate-poses renders it raised the |yaw| 45 error 14.5 -> 20-21 deg)")
     parser.add_argument("--gamma", type=float, default=2.2,
                         help="camera response gamma of the input (default 2.2: webcams and video files are "
                              "sRGB-like; 1 for a linear camera)")
@@ -660,6 +669,6 @@ def main(args: argparse.Namespace) -> int:
     os.environ.setdefault("GLOG_minloglevel", "2")
     s = run_video(args.input, args.out, model=args.model, object_name=args.object, camera=args.camera,
                   max_frames=args.max_frames, video=not args.no_video, gamma=args.gamma, focal=args.focal,
-                  fps=args.fps, progress=not args.quiet)
+                  fps=args.fps, progress=not args.quiet, visibility=args.visibility)
     _print_summary(s, args.out)
     return 0

@@ -117,8 +117,11 @@ class FaceLightModel:
         pts = self.points(landmarks)
         return sample_footprint(image_f, pts, footprint_radius(pts, self.footprint, self.eye_per_spread))
 
-    def estimate_image(self, image: np.ndarray, landmarks: np.ndarray | None) -> Estimate:
-        """Light from one uint8 image (grey or BGR) and its face landmarks (None = no face -> unusable)."""
+    def estimate_image(self, image: np.ndarray, landmarks: np.ndarray | None,
+                       visible: np.ndarray | None = None) -> Estimate:
+        """Light from one uint8 image (grey or BGR) and its face landmarks (None = no face -> unusable), in the
+        head frame; ``visible`` (J,) bool drops the other positions (e.g.
+        :class:`facelight_torch.face.visibility.PositionVisibility`)."""
         est = self.estimator
         if not isinstance(image, np.ndarray) or image.dtype != np.uint8:
             raise TypeError(f"image must be a uint8 numpy array, got {getattr(image, 'dtype', type(image).__name__)}")
@@ -128,6 +131,12 @@ class FaceLightModel:
         v = self._sample_fast(image, landmarks)
         if v.ndim == 2:
             v = v[:, ::-1]  # BGR -> RGB rows
+        if visible is not None:
+            keep = np.asarray(visible, bool)
+            if keep.shape != (self.num_points,):
+                raise ValueError(f"visible must be ({self.num_points},) bool, got {keep.shape}")
+            v = np.array(v, np.float32)
+            v[~keep] = np.nan  # missing
         return est.estimate(v)
 
     def _sample_fast(self, image: np.ndarray, landmarks: np.ndarray) -> np.ndarray:
