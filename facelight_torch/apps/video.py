@@ -24,10 +24,14 @@ interrupted run leaves earlier outputs untouched):
   (this frame's estimate was usable), ``held`` (the light shown is the filter's held state, not updated by this
   frame), ``sh`` 3 x 9 (the **filtered** light, degree-2 part, rows R, G, B, camera frame x right / y up / z
   toward the camera, linear image units), ``direction`` (3,) unit (dominant direction of the filtered
-  luminance), ``intensity`` (its directional strength, :func:`facelight_torch.light.sh.sh_intensity`),
-  ``confidence`` (this frame's raw estimate, 0..1), ``raw_direction`` (this frame's unfiltered estimate, null
-  when unusable), ``pose`` ``{"rotation": 3x3 head -> camera,
-  "translation": [mm]}``.
+  luminance, camera frame), ``intensity`` (its directional strength, :func:`facelight_torch.light.sh.sh_intensity`),
+  ``sh_head`` 3 x 9 and ``direction_head`` (the same filtered light in the head frame of
+  :mod:`facelight_torch.face.head_frame`: ``rotate_sh(sh, R^T)``), ``confidence`` (this frame's raw estimate,
+  0..1), ``raw_direction`` (this frame's unfiltered estimate, camera frame, null when unusable), ``pose``
+  ``{"rotation": 3x3 head -> camera, "translation": [mm]}``.
+  Frames: the estimator returns the light in the head frame (T is defined there); the loop turns it into the
+  camera frame with the tracked pose (``E_camera = rotate_sh(E_head, R)``), filters it there (a lamp that stays
+  put stays put while the head turns) and gives the compositor the filtered light back in the head frame.
   **Policy for frames without a face** (none found, black or noise frames): ``face: false``, ``usable: false``,
   and ``sh``, ``direction``, ``intensity``, ``confidence``, ``pose`` are ``null`` (the filter keeps its state for
   up to ``reset_after_s``, so a face found again resumes smoothly, but nothing is reported for the face-less
@@ -474,7 +478,7 @@ def _light_fields(sh: np.ndarray) -> dict:
 def run_video(input_path: str | os.PathLike | None, out_dir: str | os.PathLike, model: str | os.PathLike | None = None,
               object_name: str = "nose", camera: int | None = None, max_frames: int | None = None,
               video: bool = True, gamma: float | None = None, focal: float | None = None, fps: float = 30.0,
-              progress: bool = True, filter_settings=None) -> dict:
+              progress: bool = True, filter_settings=None, visibility: bool = False) -> dict:
     """Run the loop (see the module doc); returns the summary dict (also written to ``DIR/summary.json``).
 
     Example:
@@ -498,7 +502,7 @@ def run_video(input_path: str | os.PathLike | None, out_dir: str | os.PathLike, 
         raise InputError(f"{src.name}: no frames") from None
     try:
         return _loop(src, first, out, model, object_name, max_frames, video, gamma, focal, progress,
-                     filter_settings, t_start)
+                     filter_settings, t_start, visibility)
     except OutputError as e:
         raise InputError(str(e)) from None
     finally:
@@ -506,12 +510,13 @@ def run_video(input_path: str | os.PathLike | None, out_dir: str | os.PathLike, 
 
 
 def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frames, video, gamma, focal, progress,
-          filter_settings, t_start) -> dict:
+          filter_settings, t_start, visibility: bool = False) -> dict:
     import cv2
 
     from facelight_torch.atomic import atomic_path
     from facelight_torch.light.temporal import LightFilter
     from facelight_torch.face.tracking import HeadTracker
+    from facelight_torch.light.sh import rotate_sh_np
 
     t0_frame, frame0 = first
     H, W = frame0.shape[:2]
@@ -527,6 +532,11 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
         comp = Compositor(W, H, focal=focal, gamma=None if abs(g_cam - 1.0) < 1e-6 else g_cam)
         comp.prepare(asset)
     tracker = HeadTracker(focal=focal)
+    vis = None
+    if visibility and getattr(getattr(model, "positions", None), "frame", None) == "landmarks":
+        from facelight_torch.face.visibility import PositionVisibility
+
+        vis = PositionVisibility(model.positions, tracker.template)
     filt = LightFilter(filter_settings)
     total = src.count if max_frames is None else (min(src.count, max_frames) if src.count else max_frames)
     bar = None
@@ -569,20 +579,25 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
                     if lut is not None:
                         cv2.LUT(frame, lut, dst=est_frame)
                         img = est_frame
-                    est = model.estimate_image(img, res.landmarks)
+                    keep = vis.mask(res.rotation, res.translation, res.landmarks) if vis is not None else None
+                    est = model.estimate_image(img, res.landmarks, visible=keep)
                 d = time.perf_counter()
                 usable = bool(est is not None and est.usable and _finite(est.sh) and math.isfinite(est.confidence))
-                sh_f = filt.update(est.sh if usable else None, float(est.confidence) if usable else 0.0, float(t))
+                sh_cam = rotate_sh_np(est.sh, res.rotation) if usable else None  # head -> camera frame
+                sh_f = filt.update(sh_cam, float(est.confidence) if usable else 0.0, float(t))
                 if sh_f is not None and not _finite(sh_f):
                     filt.reset()
                     sh_f = None
+                sh_head = None
+                if res is not None and sh_f is not None:
+                    sh9 = sh_f[:, :9] if sh_f.shape[0] == 3 else np.repeat(sh_f[:1, :9], 3, axis=0)
+                    sh_head = rotate_sh_np(sh9, res.rotation.T)  # camera -> head frame, for the compositor
                 e = time.perf_counter()
                 if video:
-                    if res is not None and sh_f is not None:
+                    if sh_head is not None:
                         from facelight_torch.render.compositor import draw_light_inset
 
-                        sh9 = sh_f[:, :9] if sh_f.shape[0] == 3 else np.repeat(sh_f[:1, :9], 3, axis=0)
-                        comp.render_into(frame, res.rotation, res.translation, sh9, asset)
+                        comp.render_into(frame, res.rotation, res.translation, sh_head, asset)
                         draw_light_inset(frame, sh9, height=48)
                 f = time.perf_counter()
                 if writer is not None:
@@ -592,12 +607,15 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
                                        "held": bool(res is not None and not usable and sh_f is not None)}
                 if res is not None and sh_f is not None:
                     rec.update(_light_fields(sh_f))
+                    head = _light_fields(sh_head)
+                    rec["sh_head"], rec["direction_head"] = head["sh"], head["direction"]
                     rec["confidence"] = _r(est.confidence) if usable else 0.0
-                    rec["raw_direction"] = ([_r(v) for v in _light_fields(est.sh)["direction"]] if usable
+                    rec["raw_direction"] = ([_r(v) for v in _light_fields(sh_cam)["direction"]] if usable
                                             else None)
                     n_light += 1
                 else:
-                    rec.update(sh=None, direction=None, intensity=None, confidence=None, raw_direction=None)
+                    rec.update(sh=None, direction=None, intensity=None, confidence=None, raw_direction=None,
+                               sh_head=None, direction_head=None)
                 if res is not None and _finite(res.rotation) and _finite(res.translation):
                     rec["pose"] = {"rotation": [[_r(v) for v in row] for row in res.rotation],
                                    "translation": [_r(v) for v in res.translation]}
@@ -629,7 +647,7 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
                 "input": src.name, "input_kind": src.kind, "width": W, "height": H,
                 "focal_px": _r(tracker.camera.focal if tracker.camera else (focal or max(W, H))),
                 "model": type(model).__name__, "model_path": str(mpath), "model_notes": notes,
-                "gamma": _r(g_cam), "model_gamma": _r(g_model),
+                "gamma": _r(g_cam), "model_gamma": _r(g_model), "visibility": vis is not None,
                 "object": object_name if video else None, "video": bool(video),
                 "encoder": writer.encoder if writer is not None else None,
                 "encode_thread_ms": _r(writer.busy_ms / max(n, 1)) if writer is not None else 0.0,
@@ -666,6 +684,9 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--camera", type=int, help="read from camera N instead of INPUT")
     parser.add_argument("--max-frames", type=int, help="stop after N frames")
     parser.add_argument("--no-video", action="store_true", help="write only lighting.jsonl and summary.json")
+    parser.add_argument("--visibility", action="store_true",
+                        help="drop the sample positions the pose turns away from the camera (face.visibility; off "
+                        "by default: on the evaluate-poses renders it raised the |yaw| 45 error 14.5 -> 20-21 deg)")
     parser.add_argument("--gamma", type=float, default=2.2,
                         help="camera response gamma of the input (default 2.2: webcams and video files are "
                              "sRGB-like; 1 for a linear camera)")
@@ -686,6 +707,6 @@ def main(args: argparse.Namespace) -> int:
     os.environ.setdefault("GLOG_minloglevel", "2")
     s = run_video(args.input, args.out, model=args.model, object_name=args.object, camera=args.camera,
                   max_frames=args.max_frames, video=not args.no_video, gamma=args.gamma, focal=args.focal,
-                  fps=args.fps, progress=not args.quiet)
+                  fps=args.fps, progress=not args.quiet, visibility=args.visibility)
     _print_summary(s, args.out)
     return 0
