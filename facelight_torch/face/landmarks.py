@@ -214,6 +214,7 @@ class FaceLandmarker:
         self.static_image_mode = bool(static_image_mode)
         self.canvas_max_side = int(canvas_max_side)
         self.max_side = int(max_side)
+        self._views: dict[tuple[int, int], View] = {}
 
     def close(self) -> None:
         """Release MediaPipe's graph."""
@@ -234,7 +235,11 @@ class FaceLandmarker:
 
     def view_for(self, image: np.ndarray) -> View:
         """The default :class:`View` of ``image`` (canvas, as is, or downscaled)."""
-        return View.for_image(image.shape[0], image.shape[1], self.canvas_max_side, self.max_side)
+        h, w = image.shape[:2]
+        v = self._views.get((h, w))
+        if v is None:
+            v = self._views[h, w] = View.for_image(h, w, self.canvas_max_side, self.max_side)
+        return v
 
     def detect(self, image: np.ndarray, view: View | None = None, picture: np.ndarray | None = None
                ) -> np.ndarray | None:
