@@ -207,7 +207,6 @@ class FaceFinder:
                     yield "previous" + suffix, pts, cv
         if not self._use_detector:
             return
-        det_pic = None
         boxes = self.detector.detect(image)
         tone = ""
         if len(boxes) == 0 and self.tone_map:
@@ -216,7 +215,7 @@ class FaceFinder:
             for tm in tone_mapped(det_view.render(image)):
                 boxes = self.detector.detect(image, picture=tm)
                 if len(boxes):
-                    det_pic, tone = tm, "+tone"
+                    tone = "+tone"
                     break
         for b in boxes:
             box = (float(b[0] + b[2] / 2), float(b[1] + b[3] / 2), float(max(b[2], b[3])))
@@ -232,7 +231,6 @@ class FaceFinder:
                     yield "detector" + suffix, pts, cv
             if self.static or self.identity is not None:
                 break  # stills: the largest face; video: the nearest acceptable box is the followed one
-        del det_pic
 
     # -- the call -------------------------------------------------------------------------------------------
     def find(self, image: np.ndarray, check: Callable[[np.ndarray], Any] | None = None,

@@ -21,6 +21,11 @@ the 468 FaceMesh landmarks projected onto the SFM mean face. It is made by :func
 views, detect FaceMesh on each render, cast the ray through every landmark onto the mesh and take the per-landmark
 median of the hits over the views where the surface faces the camera.
 
+Measurement (a benchmark command, not a test): ``python -m facelight_torch.face.tracking --measure`` runs the
+tracker beside bare FaceMesh on the real studio clip and on versions of it it makes (:data:`VIDEO_VARIANTS`:
+letterboxed, padded, downscaled, portrait, small faces at 640x360 and 1920x1080) and prints face found, ms/frame
+and pose jitter per variant (:func:`measure_video`), then the pose on ``yaleB-poses`` (:func:`measure_poses`).
+
 Example:
     >>> tracker = HeadTracker()
     >>> res = tracker.update(frame_bgr)             # TrackResult or None
@@ -397,7 +402,9 @@ def _slerp_rotation(R0: np.ndarray, R1: np.ndarray, alpha: float) -> np.ndarray:
 
 
 class HeadTracker:
-    """Track the head through a video: landmarks (FaceMesh in tracking mode) and pose (PnP with the previous pose).
+    """Track the head through a video: landmarks (:class:`~facelight_torch.face.finder.FaceFinder`: FaceMesh in
+    tracking mode on the frame's view, with the detector / crop / tone-map fallbacks, following one face) and pose
+    (PnP with the previous pose). ``last_source`` says where the last frame's landmarks came from.
 
     Args:
         focal: focal length in pixels (default ``max(W, H)`` of the first frame).
@@ -406,7 +413,11 @@ class HeadTracker:
         min_detection_confidence, min_tracking_confidence: FaceMesh thresholds (low values keep side-lit faces).
         template: (468, 3) template points in the head frame (default: :func:`load_template` turned into the
             head frame, :func:`facelight_torch.face.head_frame.head_points`).
-        landmarker: an existing :class:`FaceLandmarker` to use (its mode is then the caller's choice).
+        landmarker: an existing :class:`FaceLandmarker` for the frame view (its mode is then the caller's choice).
+        detector, tone_map: the :class:`~facelight_torch.face.finder.FaceFinder` fallbacks (full-range detector
+            and crops for small faces; tone-mapped retries on dark pictures).
+        max_residual: landmark sets whose RMS PnP reprojection error exceeds this share of the face size are
+            not a face (rejected; the finder tries its next proposal).
         pnp_landmarks: indices of the landmarks used for the pose (default :data:`PNP_LANDMARKS`: all but the
             face oval).
 
