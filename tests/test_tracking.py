@@ -221,3 +221,54 @@ def test_view_mapping_is_exact() -> None:
     canvas = View.for_image(192, 168)
     assert canvas.kind == "canvas" and (canvas.width, canvas.height) == (640, 576)  # 1.5x crop, half-size margins
     assert View.for_image(360, 640).kind == "frame" and View.for_image(360, 640).sx == 1.0
+
+
+def test_half_lit_yale_faces_found_where_plain_facemesh_is_not(yale_dir) -> None:
+    """Grazing-light Yale B images that FaceMesh alone misses: the finder (tone-mapped retries, detector crop,
+    PnP-residual check) finds them, and its landmarks sit where FaceMesh puts them on the same still head under
+    frontal light (the median over those images, an independent reference)."""
+    import cv2
+
+    from facelight_torch.face.finder import FaceFinder, face_box, pnp_check
+    from facelight_torch.face.landmarks import FaceLandmarker
+    from facelight_torch.face.tracking import PNP_LANDMARKS, Camera, tracker_template
+
+    d = yale_dir / "yaleB15"
+    hard = [d / f"yaleB15_P00A{a}.pgm" for a in ("+110E+15", "-110E+15", "+120E+00", "-120E+00")]
+    easy = sorted(d.glob("yaleB15_P00A+0[01]*.pgm"))[:8]
+    if not all(p.is_file() for p in hard) or len(easy) < 4:
+        pytest.skip(f"the yaleB15 images of this test are not in {d}")
+    read = lambda p: cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)  # noqa: E731
+    with FaceLandmarker(static_image_mode=True) as lm:
+        ref = np.median([p[:, :2] for p in (lm.detect(read(f)) for f in easy) if p is not None], axis=0)
+        plain_missed = [f for f in hard if lm.detect(read(f)) is None]
+    assert plain_missed, "plain FaceMesh now finds these faces; pick harder images"
+    check = pnp_check(tracker_template(), Camera.for_frame(168, 192, 1000.0), PNP_LANDMARKS)
+    size = face_box(ref)[2]
+    with FaceFinder(static_image_mode=True) as ff:
+        for f in plain_missed:
+            found = ff.find(read(f), check)
+            assert found is not None, f.name
+            err = np.linalg.norm(found.landmarks[:, :2] - ref, axis=1).mean() / size
+            assert err < 0.08, (f.name, found.source, err)
+
+
+def test_pnp_check_rejects_what_is_not_a_face() -> None:
+    """The template projected at a known pose passes the residual check with its pose; the same points with the
+    mouth moved onto the forehead (a face-shaped set that no head makes) are rejected."""
+    from facelight_torch.face.finder import pnp_check
+    from facelight_torch.face.tracking import PNP_LANDMARKS, Camera, rotation_from_euler, tracker_template
+
+    tpl = tracker_template()
+    cam = Camera.for_frame(640, 480)
+    R = rotation_from_euler(15, -5, 3)
+    t = np.array([10.0, -5.0, -600.0])
+    uv = cam.project(tpl @ R.T + t)
+    check = pnp_check(tpl, cam, PNP_LANDMARKS)
+    info = check(np.c_[uv, np.zeros(len(uv))])
+    assert info is not None
+    np.testing.assert_allclose(info[0], R, atol=1e-5)
+    bad = uv.copy()
+    low = bad[:, 1] > np.median(bad[:, 1])
+    bad[low, 1] -= 0.6 * np.ptp(bad[:, 1])  # lower half of the face folded up over the upper half
+    assert check(np.c_[bad, np.zeros(len(bad))]) is None
