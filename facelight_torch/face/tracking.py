@@ -626,7 +626,8 @@ def _jitter(angles: list) -> float:
 
 def measure_video(clip: Path, variants: list[str] | None = None, verbose: bool = True) -> list[dict]:
     """Face found, ms/frame and pose jitter of :class:`HeadTracker` next to bare FaceMesh (video mode, the same
-    thresholds, the whole frame as it is, BGR -> RGB included in its time) on the studio clip and its variants.
+    thresholds, the whole frame as it is; its time includes BGR -> RGB and reading the landmarks into an array)
+    on the studio clip and its variants.
 
     Columns: ``bare`` / ``ours`` frames with a face, ``ours_where_bare`` the share of bare FaceMesh's frames
     where the tracker finds the face too, ms/frame (median), jitter (deg, :func:`_jitter`), ``lm_px`` the mean
@@ -657,9 +658,10 @@ def measure_video(clip: Path, variants: list[str] | None = None, verbose: bool =
             for f in vf:
                 t0 = time.perf_counter()
                 r = mesh.process(cv2.cvtColor(f, cv2.COLOR_BGR2RGB))
+                p = (np.array([(q.x * W, q.y * H) for q in r.multi_face_landmarks[0].landmark], np.float64)
+                     if r.multi_face_landmarks else None)
                 t_bare.append(time.perf_counter() - t0)
-                if r.multi_face_landmarks:
-                    p = np.array([(q.x * W, q.y * H) for q in r.multi_face_landmarks[0].landmark], np.float64)
+                if p is not None:
                     bare.append(p)
                     a_bare.append(euler_angles(solve_pose(p[PNP_LANDMARKS], tpl, cam)[0]))
                 else:
