@@ -11,7 +11,10 @@ broadcast was 20x slower), mat-vecs are written as 2-D products (a 1-D MatMul op
 gather is one GatherElements on the flat image (3x faster than Gather), row gathers instead of column gathers.
 
 Example:
+    >>> from facelight_torch.light.fast_single import FastSingleEstimator
     >>> proto = single_graph(FastSingleEstimator.from_model(model))     # an onnx.ModelProto
+    >>> len(proto.graph.node) < 400
+    True
 """
 from __future__ import annotations
 

@@ -39,3 +39,20 @@ def web_engine() -> None:
         if os.environ.get("CI"):
             pytest.fail(f"CI must have the web engine (scripts/install): {why}")
         pytest.skip(f"web engine not installed: {why}")
+
+
+@pytest.fixture(scope="session")
+def studio_frames():
+    """The first 12 frames of the real studio clip (512x512 BGR), or skip."""
+    p = shared_dir() / "data" / "video" / "studio_talking_head.mp4"
+    if not p.is_file():
+        pytest.skip(f"studio clip not found at {p} (set FACELIGHT_SHARED to the folder holding data/video)")
+    import av
+
+    with av.open(str(p)) as c:
+        out = []
+        for f in c.decode(c.streams.video[0]):
+            out.append(f.to_ndarray(format="bgr24"))
+            if len(out) == 12:
+                break
+    return out

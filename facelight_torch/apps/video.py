@@ -6,8 +6,13 @@ Per frame: decode -> track (:class:`~facelight_torch.face.tracking.HeadTracker`)
 light inset (lat-long map + lit sphere) -> encode.
 
 Inputs: a video file (anything PyAV/FFmpeg decodes), a folder of images (``.png .jpg .jpeg .bmp .pgm .ppm .tif
-.tiff``, sorted by name, all of one size) or a camera (``--camera N``, OpenCV). Missing, empty, non-video
-inputs, unreadable folders and cameras that cannot be opened raise :class:`InputError` naming them (exit 2).
+.tiff``, sorted by name) or a camera (``--camera N``, OpenCV). Missing, empty, non-video inputs, unreadable
+folders, folders where no image can be read and cameras that cannot be opened raise :class:`InputError` naming
+them (exit 2). In a stream one bad frame is not fatal: an image that cannot be read and **a frame whose size
+differs from the first frame's are skipped** (not resized: a resized frame would distort the face and its pose),
+each with a warning on stderr naming it, and counted in ``summary.json`` (``frames_skipped``, ``skipped``). A
+video that ends early (a truncated file, or a decoding error after some frames) keeps the frames decoded before
+the cut and says so (a warning, and ``input_notes`` in ``summary.json``).
 
 Outputs in ``--out DIR`` (written under temporary names and renamed only when the run completes, so a failed or
 interrupted run leaves earlier outputs untouched):
@@ -19,16 +24,21 @@ interrupted run leaves earlier outputs untouched):
   (this frame's estimate was usable), ``held`` (the light shown is the filter's held state, not updated by this
   frame), ``sh`` 3 x 9 (the **filtered** light, degree-2 part, rows R, G, B, camera frame x right / y up / z
   toward the camera, linear image units), ``direction`` (3,) unit (dominant direction of the filtered
-  luminance), ``intensity`` (its directional strength, :func:`facelight_torch.light.sh.sh_intensity`),
-  ``confidence`` (this frame's raw estimate, 0..1), ``raw_direction`` (this frame's unfiltered estimate, null
-  when unusable), ``pose`` ``{"rotation": 3x3 head -> camera,
-  "translation": [mm]}``.
+  luminance, camera frame), ``intensity`` (its directional strength, :func:`facelight_torch.light.sh.sh_intensity`),
+  ``sh_head`` 3 x 9 and ``direction_head`` (the same filtered light in the head frame of
+  :mod:`facelight_torch.face.head_frame`: ``rotate_sh(sh, R^T)``), ``confidence`` (this frame's raw estimate,
+  0..1), ``raw_direction`` (this frame's unfiltered estimate, camera frame, null when unusable), ``pose``
+  ``{"rotation": 3x3 head -> camera, "translation": [mm]}``.
+  Frames: the estimator returns the light in the head frame (T is defined there); the loop turns it into the
+  camera frame with the tracked pose (``E_camera = rotate_sh(E_head, R)``), filters it there (a lamp that stays
+  put stays put while the head turns) and gives the compositor the filtered light back in the head frame.
   **Policy for frames without a face** (none found, black or noise frames): ``face: false``, ``usable: false``,
   and ``sh``, ``direction``, ``intensity``, ``confidence``, ``pose`` are ``null`` (the filter keeps its state for
   up to ``reset_after_s``, so a face found again resumes smoothly, but nothing is reported for the face-less
   frame). A face whose estimate is unusable (too dark...) reports the held filtered light with ``held: true``
   (or nulls if there was none yet).
-* ``summary.json``: ``frames``, ``frames_with_face``, ``frames_with_light``, ``fps`` (end to end: frames / loop
+* ``summary.json``: ``frames``, ``frames_with_face``, ``frames_with_light``, ``frames_skipped`` (with ``skipped``:
+  name and reason of each, the first 100), ``input_notes``, ``fps`` (end to end: frames / loop
   wall time, after start-up), ``stage_ms`` (mean per frame on the main thread: decode, track, estimate,
   filter, render, encode = handing the frame to the encoder thread + the final flush, other = JSON lines),
   ``encode_thread_ms`` (the encoder thread's own mean time per frame, overlapping the next frames),
@@ -98,6 +108,9 @@ class FrameSource:
         fps: nominal frame rate.
         count: number of frames if known (None for cameras / unknown).
         frames: iterator of (t seconds, BGR uint8 (H, W, 3)).
+        skipped: (name, reason) of every input frame left out (unreadable image, another size), filled while
+            ``frames`` is consumed; each is also warned about on stderr.
+        notes: what else the source had to say (e.g. a video that ended before its stated frame count).
     """
 
     name: str
@@ -106,6 +119,17 @@ class FrameSource:
     count: int | None
     frames: Iterator[tuple[float, np.ndarray]]
     _close: Any = field(default=None, repr=False)
+    skipped: list = field(default_factory=list)
+    notes: list = field(default_factory=list)
+
+    def skip(self, name: str, reason: str) -> None:
+        """Record (and warn about) one input frame left out."""
+        self.skipped.append((name, reason))
+        print(f"facelight run: warning: skipped {name}: {reason}", file=sys.stderr)
+
+    def note(self, text: str) -> None:
+        self.notes.append(text)
+        print(f"facelight run: warning: {text}", file=sys.stderr)
 
     def close(self) -> None:
         if self._close is not None:
@@ -155,12 +179,16 @@ def _open_video(path: Path) -> FrameSource:
         except av.error.FFmpegError as e:
             if i == 0:
                 raise InputError(f"{path}: cannot decode the video ({str(e)[:120]})") from None
-            print(f"facelight run: warning: {path}: decoding stopped after {i} frames ({str(e)[:120]})",
-                  file=sys.stderr)
+            src.note(f"{path}: decoding stopped after {i} frames ({str(e)[:120]}); the frames before are kept")
+            return
         if i == 0:
             raise InputError(f"{path}: the video has no frames")
+        if count and i < count:
+            src.note(f"{path}: the video ended after {i} of its {count} frames (truncated file?); "
+                     f"the {i} decoded frames are kept")
 
-    return FrameSource(str(path), "video", fps, count, gen(), container.close)
+    src = FrameSource(str(path), "video", fps, count, gen(), container.close)
+    return src
 
 
 def _open_folder(path: Path, fps: float) -> FrameSource:
@@ -175,18 +203,28 @@ def _open_folder(path: Path, fps: float) -> FrameSource:
 
     def gen() -> Iterator[tuple[float, np.ndarray]]:
         shape = None
+        n = 0
         for i, p in enumerate(names):
-            img = cv2.imread(str(p), cv2.IMREAD_COLOR)
+            try:
+                img = cv2.imread(str(p), cv2.IMREAD_COLOR)
+            except cv2.error:
+                img = None
             if img is None:
-                raise InputError(f"{p}: cannot read the image (corrupt or not an image)")
+                src.skip(str(p), "cannot read the image (corrupt or not an image)")
+                continue
             if shape is None:
                 shape = img.shape
             elif img.shape != shape:
-                raise InputError(f"{p}: image is {img.shape[1]}x{img.shape[0]}, the first one "
-                                 f"{shape[1]}x{shape[0]}; all images of a folder must have one size")
+                src.skip(str(p), f"image is {img.shape[1]}x{img.shape[0]}, the first one {shape[1]}x{shape[0]} "
+                                 "(frames of another size are skipped)")
+                continue
+            n += 1
             yield i / fps, img
+        if n == 0:
+            raise InputError(f"{path}: none of the {len(names)} images can be read")
 
-    return FrameSource(str(path), "folder", fps, len(names), gen())
+    src = FrameSource(str(path), "folder", fps, len(names), gen())
+    return src
 
 
 def _open_camera(index: int) -> FrameSource:
@@ -450,7 +488,8 @@ def _light_fields(sh: np.ndarray) -> dict:
 def run_video(input_path: str | os.PathLike | None, out_dir: str | os.PathLike, model: str | os.PathLike | None = None,
               object_name: str = "nose", camera: int | None = None, max_frames: int | None = None,
               video: bool = True, gamma: float | None = None, focal: float | None = None, fps: float = 30.0,
-              progress: bool = True, filter_settings=None, pipeline: bool = True, queue_size: int = 2) -> dict:
+              progress: bool = True, filter_settings=None, pipeline: bool = True, queue_size: int = 2,
+              visibility: bool = False) -> dict:
     """Run the loop (see the module doc); returns the summary dict (also written to ``DIR/summary.json``).
 
     Example:
@@ -475,7 +514,7 @@ def run_video(input_path: str | os.PathLike | None, out_dir: str | os.PathLike, 
         raise InputError(f"{src.name}: no frames") from None
     try:
         return _loop(src, first, out, model, object_name, max_frames, video, gamma, focal, progress,
-                     filter_settings, t_start, pipeline, queue_size)
+                     filter_settings, t_start, pipeline, queue_size, visibility)
     except OutputError as e:
         raise InputError(str(e)) from None
     finally:
@@ -483,12 +522,13 @@ def run_video(input_path: str | os.PathLike | None, out_dir: str | os.PathLike, 
 
 
 def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frames, video, gamma, focal, progress,
-          filter_settings, t_start, pipeline: bool = True, queue_size: int = 2) -> dict:
+          filter_settings, t_start, pipeline: bool = True, queue_size: int = 2, visibility: bool = False) -> dict:
     import cv2
 
     from facelight_torch.atomic import atomic_path
     from facelight_torch.light.temporal import LightFilter
     from facelight_torch.face.tracking import HeadTracker
+    from facelight_torch.light.sh_numpy import rotate_sh_np
 
     t0_frame, frame0 = first
     H, W = frame0.shape[:2]
@@ -504,6 +544,11 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
         comp = Compositor(W, H, focal=focal, gamma=None if abs(g_cam - 1.0) < 1e-6 else g_cam)
         comp.prepare(asset)
     tracker = HeadTracker(focal=focal)
+    vis = None
+    if visibility and getattr(getattr(model, "positions", None), "frame", None) == "landmarks":
+        from facelight_torch.face.visibility import PositionVisibility
+
+        vis = PositionVisibility(model.positions, tracker.template)
     filt = LightFilter(filter_settings)
     total = src.count if max_frames is None else (min(src.count, max_frames) if src.count else max_frames)
     bar = None
@@ -526,7 +571,7 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
             jf = stack.enter_context(open(p_json, "w", encoding="utf-8"))
             t_loop = time.perf_counter()
             startup = t_loop - t_start
-            front = _tracked(_chain(first, src.frames), tracker, src.name, (H, W), max_frames)
+            front = _tracked(_chain(first, src.frames), tracker, src, (H, W), max_frames)
             if pipeline:
                 front = stack.enter_context(_Prefetch(front, queue_size))
             for t, frame, res, ms_decode, ms_track in front:
@@ -540,20 +585,25 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
                         rr, cc = _face_region(res.landmarks, H, W)
                         cv2.LUT(frame[rr, cc], lut, dst=est_frame[rr, cc])
                         img = est_frame
-                    est = model.estimate_image(img, res.landmarks)
+                    keep = vis.mask(res.rotation, res.translation, res.landmarks) if vis is not None else None
+                    est = model.estimate_image(img, res.landmarks, visible=keep)
                 d = time.perf_counter()
                 usable = bool(est is not None and est.usable and _finite(est.sh) and math.isfinite(est.confidence))
-                sh_f = filt.update(est.sh if usable else None, float(est.confidence) if usable else 0.0, float(t))
+                sh_cam = rotate_sh_np(est.sh, res.rotation) if usable else None  # head -> camera frame
+                sh_f = filt.update(sh_cam, float(est.confidence) if usable else 0.0, float(t))
                 if sh_f is not None and not _finite(sh_f):
                     filt.reset()
                     sh_f = None
+                sh_head = None
+                if res is not None and sh_f is not None:
+                    sh9 = sh_f[:, :9] if sh_f.shape[0] == 3 else np.repeat(sh_f[:1, :9], 3, axis=0)
+                    sh_head = rotate_sh_np(sh9, res.rotation.T)  # camera -> head frame, for the compositor
                 e = time.perf_counter()
                 if video:
-                    if res is not None and sh_f is not None:
+                    if sh_head is not None:
                         from facelight_torch.render.compositor import draw_light_inset
 
-                        sh9 = sh_f[:, :9] if sh_f.shape[0] == 3 else np.repeat(sh_f[:1, :9], 3, axis=0)
-                        comp.render_into(frame, res.rotation, res.translation, sh9, asset)
+                        comp.render_into(frame, res.rotation, res.translation, sh_head, asset)
                         draw_light_inset(frame, sh9, height=48)
                 f = time.perf_counter()
                 if writer is not None:
@@ -563,12 +613,15 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
                                        "held": bool(res is not None and not usable and sh_f is not None)}
                 if res is not None and sh_f is not None:
                     rec.update(_light_fields(sh_f))
+                    head = _light_fields(sh_head)
+                    rec["sh_head"], rec["direction_head"] = head["sh"], head["direction"]
                     rec["confidence"] = _r(est.confidence) if usable else 0.0
-                    rec["raw_direction"] = ([_r(v) for v in _light_fields(est.sh)["direction"]] if usable
+                    rec["raw_direction"] = ([_r(v) for v in _light_fields(sh_cam)["direction"]] if usable
                                             else None)
                     n_light += 1
                 else:
-                    rec.update(sh=None, direction=None, intensity=None, confidence=None, raw_direction=None)
+                    rec.update(sh=None, direction=None, intensity=None, confidence=None, raw_direction=None,
+                               sh_head=None, direction_head=None)
                 if res is not None and _finite(res.rotation) and _finite(res.translation):
                     rec["pose"] = {"rotation": [[_r(v) for v in row] for row in res.rotation],
                                    "translation": [_r(v) for v in res.translation]}
@@ -592,6 +645,9 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
                 ms["encode"].append(1e3 * (time.perf_counter() - tw))
             summary = {
                 "frames": n, "frames_with_face": n_face, "frames_with_light": n_light,
+                "frames_skipped": len(src.skipped),
+                "skipped": [{"frame": name, "reason": why} for name, why in src.skipped[:100]],
+                "input_notes": list(src.notes),
                 "fps": _r(n / wall) if wall > 0 else 0.0,
                 "stage_ms": {k: _r(sum(v) / max(n, 1)) for k, v in ms.items()},
                 "stage_ms_median": {k: _r(float(np.median(v)) if v else 0.0) for k, v in ms.items()},
@@ -601,7 +657,7 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
                 "input": src.name, "input_kind": src.kind, "width": W, "height": H,
                 "focal_px": _r(tracker.camera.focal if tracker.camera else (focal or max(W, H))),
                 "model": type(model).__name__, "model_path": str(mpath), "model_notes": notes,
-                "gamma": _r(g_cam), "model_gamma": _r(g_model),
+                "gamma": _r(g_cam), "model_gamma": _r(g_model), "visibility": vis is not None,
                 "object": object_name if video else None, "video": bool(video),
                 "encoder": writer.encoder if writer is not None else None,
                 "encode_thread_ms": _r(writer.busy_ms / max(n, 1)) if writer is not None else 0.0,
@@ -640,8 +696,11 @@ def _face_region(landmarks: np.ndarray, H: int, W: int) -> tuple[slice, slice]:
     return slice(r0, r1), slice(c0, c1)
 
 
-def _tracked(frames, tracker, name: str, size: tuple[int, int], max_frames: int | None):
-    """The loop's front: (t, frame, landmarks result or None, decode ms, track ms) per frame, in order."""
+def _tracked(frames, tracker, src: FrameSource, size: tuple[int, int], max_frames: int | None):
+    """The loop's front: (t, frame, landmarks result or None, decode ms, track ms) per frame, in order.
+
+    A frame of another size than the first is skipped and counted (``src.skip``), not fatal.
+    """
     n = 0
     while max_frames is None or n < max_frames:
         a = time.perf_counter()
@@ -650,8 +709,9 @@ def _tracked(frames, tracker, name: str, size: tuple[int, int], max_frames: int 
         except StopIteration:
             return
         if frame.shape[:2] != size:
-            raise InputError(f"{name}: frame {n} is {frame.shape[1]}x{frame.shape[0]}, the first "
-                             f"{size[1]}x{size[0]}")
+            src.skip(f"{src.name} frame at t={t:.3f} s", f"{frame.shape[1]}x{frame.shape[0]}, the first "
+                     f"{size[1]}x{size[0]} (frames of another size are skipped)")
+            continue
         b = time.perf_counter()
         res = tracker.update(frame)
         c = time.perf_counter()
@@ -755,6 +815,9 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--camera", type=int, help="read from camera N instead of INPUT")
     parser.add_argument("--max-frames", type=int, help="stop after N frames")
     parser.add_argument("--no-video", action="store_true", help="write only lighting.jsonl and summary.json")
+    parser.add_argument("--visibility", action="store_true",
+                        help="drop the sample positions the pose turns away from the camera (face.visibility; off "
+                        "by default: on the evaluate-poses renders it raised the |yaw| 45 error 14.5 -> 20-21 deg)")
     parser.add_argument("--gamma", type=float, default=2.2,
                         help="camera response gamma of the input (default 2.2: webcams and video files are "
                              "sRGB-like; 1 for a linear camera)")
@@ -778,6 +841,7 @@ def main(args: argparse.Namespace) -> int:
     os.environ.setdefault("GLOG_minloglevel", "2")
     s = run_video(args.input, args.out, model=args.model, object_name=args.object, camera=args.camera,
                   max_frames=args.max_frames, video=not args.no_video, gamma=args.gamma, focal=args.focal,
-                  fps=args.fps, progress=not args.quiet, pipeline=not args.no_pipeline)
+                  fps=args.fps, progress=not args.quiet, pipeline=not args.no_pipeline,
+                  visibility=args.visibility)
     _print_summary(s, args.out)
     return 0

@@ -18,9 +18,10 @@ its J sample points, written so that the exported ONNX graph is about a hundred 
    the chosen direction, and the confidence (smallest eigenvalue of the band-1 block of G in closed form).
 
 Example:
-    >>> est = FastSingleEstimator.from_model(FaceLightModel.load("models/default.npz"))
-    >>> out = est(torch.from_numpy(bgr_uint8), torch.from_numpy(points_float32))
-    >>> out["direction"], out["status"]
+    >>> est = FastSingleEstimator.from_model(model)
+    >>> out = est(torch.from_numpy(bgr_uint8), torch.from_numpy(model.points(landmarks).astype(np.float32)))
+    >>> tuple(out["direction"].shape), int(out["status"][0])      # 0 = usable
+    ((3,), 0)
 """
 from __future__ import annotations
 

@@ -20,8 +20,8 @@ from torch import Tensor, nn
 
 from facelight_torch.light.core import C1, LUMA
 from facelight_torch.light.sh_numpy import (MAX_DEGREE, band_index, check_degree, clamped_cosine_values, degree_of,
-                                            fibonacci_sphere_np, latlong_directions_np, num_coeffs, rotation_samples,
-                                            sh_basis_np, sh_columns)
+                                            fibonacci_sphere_np, latlong_directions_np, num_coeffs, rotate_sh_np,
+                                            rotation_samples, sh_basis_np, sh_columns)
 
 __all__ = [
     "num_coeffs",
@@ -35,6 +35,7 @@ __all__ = [
     "clamped_cosine_bands",
     "irradiance_from_radiance",
     "rotate_sh",
+    "rotate_sh_np",
     "fibonacci_sphere",
     "latlong_directions",
     "latlong_image",

@@ -11,7 +11,7 @@ Example:
     array([0.2821, 0.4886, 0.    , 0.    ])
     >>> R = np.array([[0., 0., 1.], [0., 1., 0.], [-1., 0., 0.]])   # +z -> +x
     >>> e = sh_basis_np(np.array([0.0, 0.0, 1.0]), 2)
-    >>> rotate_sh_np(e, R)[[3, 1, 2]].round(4)                    # band 1 of a light from +x
+    >>> rotate_sh_np(e, R)[[3, 1, 2]].round(4) + 0.0              # band 1 of a light from +x
     array([0.4886, 0.    , 0.    ])
 """
 from __future__ import annotations
@@ -165,7 +165,14 @@ def rotate_sh_np(sh: np.ndarray, R: np.ndarray) -> np.ndarray:
     """Coefficients of ``E'(w) = E(R^T w)`` (the light turned by the rotation R): (..., K), (3, 3) -> (..., K).
 
     Each band is rotated by its own (2l+1)^2 block, fitted on fixed samples (exact for band-limited lights);
-    the same scheme as :func:`facelight_torch.light.sh.rotate_sh`.
+    the same scheme as :func:`facelight_torch.light.sh.rotate_sh`. The per-frame path uses it (head -> camera
+    frame of the estimate, head -> SFM frame of the object's light).
+
+    Example:
+        >>> R = np.array([[0., 0., 1.], [0., 1., 0.], [-1., 0., 0.]])   # +z -> +x
+        >>> e = sh_basis_np(np.array([0., 0., 1.]), 1)
+        >>> np.round(rotate_sh_np(e, R)[[3, 1, 2]] / e[2], 6) + 0.0      # (x, y, z) part of band 1
+        array([1., 0., 0.])
     """
     sh = np.asarray(sh, np.float64)
     R = np.asarray(R, np.float64)
