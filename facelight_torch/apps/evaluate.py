@@ -2,7 +2,8 @@
 
 For every labelled image: landmarks (MediaPipe FaceMesh; by default the median over the subject's images, which
 share one pose, as a tracker would give on a still head; ``--landmarks image`` uses each image's own detection),
-sample intensities, estimate the light, compare the dominant direction with the true one. Black images and
+sample intensities, estimate the light, compare the dominant direction with the true one (the estimate is in the
+head frame, the labels in the camera frame: the Yale B heads are frontal, see facelight_torch.face.head_frame). Black images and
 faces without landmarks are flagged unusable and excluded from the angles (but counted).
 
 Writes ``--json OUT`` (atomically) and a PNG beside it with estimated vs. true azimuth and elevation (the
