@@ -38,6 +38,9 @@ def _load_jsonl(path: Path) -> list[dict]:
         raise InputError(f"{path}: cannot read ({e})") from None
 
 
+YAW_BINS = ((0, 10), (10, 20), (20, 30), (30, 45), (45, 90))  # |yaw| deg of the true head pose
+
+
 def score_run(lighting: list[dict], truth: list[dict], static_frames: int) -> dict:
     """Direction error and static-segment flicker of a run's ``lighting.jsonl`` rows against ground truth rows.
 
@@ -69,7 +72,15 @@ def score_run(lighting: list[dict], truth: list[dict], static_frames: int) -> di
         return flicker_deg(np.asarray(d)) if len(d) > 2 else None
 
     m = lambda a, f: float(f(a)) if a else None  # noqa: E731
-    return {"n": len(err), "mean_deg": m(err, np.mean), "median_deg": m(err, np.median),
+    # error by |yaw| of the recording's true head pose (truth "pose_deg" = yaw, pitch, roll)
+    yaw = {int(g["frame"]): abs(float(g["pose_deg"][0])) for g in truth if g.get("pose_deg") is not None}
+    by_yaw = {}
+    for lo, hi in YAW_BINS:
+        e = [float(angle_deg(np.asarray(r["direction"]), gt[int(r["frame"])])) for r in lighting
+             if r.get("direction") is not None and int(r["frame"]) in gt and int(r["frame"]) in yaw
+             and lo <= yaw[int(r["frame"])] < hi]
+        by_yaw[f"{lo}-{hi}"] = {"n": len(e), "mean_deg": m(e, np.mean)}
+    return {"n": len(err), "by_abs_yaw": by_yaw, "mean_deg": m(err, np.mean), "median_deg": m(err, np.median),
             "raw_mean_deg": m(raw, np.mean), "raw_median_deg": m(raw, np.median),
             "flicker_deg": fl(stat), "flicker_raw_deg": fl(stat_raw),
             "flicker_f2f_deg": f2f(stat), "flicker_f2f_raw_deg": f2f(stat_raw),
@@ -118,6 +129,8 @@ def main(args: argparse.Namespace) -> int:
     print(f"direction error vs ground truth: filtered mean {_fmt(m['mean_deg'])} deg, median "
           f"{_fmt(m['median_deg'])} deg (raw per-frame mean {_fmt(m['raw_mean_deg'])}, median "
           f"{_fmt(m['raw_median_deg'])})")
+    print("direction error by |yaw| of the true head pose: " + ", ".join(
+        f"{k} deg {_fmt(v['mean_deg'], 1)} (n={v['n']})" for k, v in m["by_abs_yaw"].items() if v["n"]))
     lo, hi = m["static_frames"]
     print(f"flicker, static light (frames {lo}-{hi - 1}): filtered {_fmt(m['flicker_deg'])} deg RMS about the mean, "
           f"{_fmt(m['flicker_f2f_deg'])} deg RMS frame to frame (raw {_fmt(m['flicker_raw_deg'])} / "
