@@ -17,7 +17,7 @@ __all__ = ["main", "COMMANDS", "FacelightError"]
 COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("facelight_torch.apps.demo", "run the whole loop on the bundled recording and print error and fps"),
     "run": ("facelight_torch.apps.video", "light virtual objects on a video, an image folder or a camera"),
-    "evaluate": ("facelight_torch.apps.evaluate", "evaluate a model on a dataset (yale)"),
+    "evaluate": ("facelight_torch.apps.evaluate", "evaluate a model: yale (photographs), poses (pose x light renders), video (static-light spread)"),
     "train": ("train.cli", "fit a model from a YAML config"),
     "render-faces": ("facelight_torch.synth.synthetic", "render a synthetic face dataset with pyrender"),
     "export": ("export.cli", "export a model to ONNX and check it in onnxruntime"),
