@@ -1,0 +1,20 @@
+# configs/yale.yaml with every subject's light put into the head frame with its tracked pose (train/head_pose.py).
+# Run: facelight train --config configs/yale-headpose.yaml --out runs/yale-headpose (CV printed)
+name: yale-headpose
+data:
+  source: yale            # Cropped Extended Yale B from $FACELIGHT_SHARED/data/CroppedYale
+  landmarks: subject      # median FaceMesh landmarks per subject (one still pose per subject)
+  head_pose: tracked      # the subject's pose relative to the mean Yale pose (train/head_pose.py)
+positions:
+  frame: landmarks        # registered by the 468 FaceMesh landmarks (alternative: eyes, the paper's baseline)
+  spacing: 0.05           # dense candidate grid, in eye distances
+  num_points: 800         # J kept by the reliability (percentile) rule (of about 1000 candidates)
+  footprint: 0.06         # sampling radius, in eye distances
+fit:
+  degree: 4               # RTFs to L=4: the parametric solvers are not hurt by the ill-conditioning of high L
+  ridge: 0.001
+  black_level: 0.035
+estimator:
+  solver: single          # ambient + one directional light, global search over the sphere
+cv:
+  folds: 4                # subject-disjoint cross-validation, printed and written to cv.json
