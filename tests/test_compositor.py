@@ -191,16 +191,19 @@ def test_light_rotated_into_head_frame(comp) -> None:
 
 
 def test_buffers_reused_across_frames(comp) -> None:
+    """Per frame only uniforms change: the asset's vertex array and buffers (PRT as static attributes) stay the
+    same GL objects, and a new light still changes the picture."""
     from facelight_torch.render.assets import get_asset
 
     frame, R = _scene(10)
     cap = get_asset("cap")
     a = comp.render(frame, R, T_HEAD, _light((0, 1, 0.2)), cap)
     an = comp._assets["cap"]
-    buf, vaid, n_meshes = list(an.primitive._buffers), an.primitive._vaid, len(comp.scene.meshes)
+    ids = (an.mesh.vao, an.mesh.vbo, an.mesh.ebo, comp._proxy.mesh.vao, comp._fb.fb)
     b = comp.render(frame, R, T_HEAD, _light((0, -1, 0.2)), cap)
-    assert an.primitive._buffers == buf and an.primitive._vaid == vaid and len(comp.scene.meshes) == n_meshes
-    assert np.abs(a.astype(int) - b.astype(int)).sum() > 1000  # the new vertex colours were uploaded
+    assert (an.mesh.vao, an.mesh.vbo, an.mesh.ebo, comp._proxy.mesh.vao, comp._fb.fb) == ids
+    assert comp._assets["cap"] is an and len(comp._assets) <= 3
+    assert np.abs(a.astype(int) - b.astype(int)).sum() > 1000  # the new light reached the shader
     assert comp.last_ms["gl"] > 0
 
 
@@ -228,3 +231,93 @@ def test_inset_and_lit_sphere() -> None:
     ys, xs = np.nonzero(drawn)
     assert ys.max() < 60 and xs.min() > 320 - 120  # only in the corner
     assert drawn.sum() > 32 * 90
+
+
+def _pyrender_reference(R, t, sh, asset, gamma=None):
+    """The object as plain pyrender draws it (FLAT | RGBA, vertex colours from numpy, head proxy with alpha-0
+    colour as the occluder): premultiplied RGBA (H, W, 4) uint8 RGB order. Independent of the GL pass."""
+    import pyrender
+
+    from facelight_torch.render.assets import head_proxy
+    from facelight_torch.render.compositor import light_to_head, release_offscreen, shade_vertices
+
+    col = shade_vertices(asset.transfer(), asset.albedo, light_to_head(sh, R), gamma)
+    scene = pyrender.Scene(bg_color=[0.0, 0.0, 0.0, 0.0], ambient_light=[0.0, 0.0, 0.0])
+    scene.add(pyrender.IntrinsicsCamera(max(W, H), max(W, H), W / 2.0, H / 2.0, znear=10.0, zfar=1e4))
+    M = np.eye(4)
+    M[:3, :3], M[:3, 3] = R, t
+    mat = pyrender.MetallicRoughnessMaterial(baseColorFactor=[1.0, 1.0, 1.0, 1.0], doubleSided=False)
+    rgba = np.concatenate([col, np.ones((len(col), 1), np.float32)], axis=1)
+    scene.add(pyrender.Mesh([pyrender.Primitive(positions=asset.vertices, indices=asset.faces, color_0=rgba,
+                                                material=mat)]), pose=M)
+    hp = head_proxy()
+    pm = pyrender.MetallicRoughnessMaterial(baseColorFactor=[1.0, 1.0, 1.0, 1.0], doubleSided=True)
+    scene.add(pyrender.Mesh([pyrender.Primitive(positions=hp.vertices, indices=hp.faces,
+                                                color_0=np.zeros((len(hp.vertices), 4), np.float32),
+                                                material=pm)]), pose=M)
+    r = pyrender.OffscreenRenderer(W, H)
+    try:
+        img, _ = r.render(scene, flags=pyrender.RenderFlags.FLAT | pyrender.RenderFlags.RGBA)
+    finally:
+        release_offscreen(r)
+    return img
+
+
+@pytest.mark.parametrize("name,yaw,pitch", [("nose", 20, 5), ("glasses", -35, 0), ("cap", 30, -10)])
+def test_same_image_as_plain_pyrender(comp, name, yaw, pitch) -> None:
+    """The GL pass (PRT as vertex attributes, light as a uniform, region of interest) draws the picture plain
+    pyrender draws from numpy vertex colours: at most 0.5 % of the object's pixels differ by more than 2 levels
+    (a tie of depth with the proxy, sub-pixel rounding), and the median difference is 0."""
+    from facelight_torch.face.tracking import rotation_from_euler
+    from facelight_torch.render.assets import get_asset
+
+    a = get_asset(name)
+    R = rotation_from_euler(yaw, pitch)
+    sh = _light((0.4, 0.6, 0.7), ambient=0.4)
+    sh[0] *= 1.2
+    for gamma in (None, 2.2):
+        comp.gamma = gamma
+        try:
+            layer, _ = comp.render_layer(R, T_HEAD, sh, a)
+        finally:
+            comp.gamma = None
+        ref = _pyrender_reference(R, T_HEAD, sh, a, gamma)
+        obj = (ref[:, :, 3] > 0) | (layer[:, :, 3] > 0)
+        assert obj.sum() > 500
+        d = np.abs(layer.astype(int) - ref.astype(int)).max(axis=2)[obj]
+        assert np.median(d) == 0 and (d > 2).mean() < 0.005, (name, gamma, (d > 2).mean(), d.max())
+
+
+def test_vertex_colours_match_numpy_prt(comp) -> None:
+    """Pixels at visible vertices of the nose ball carry ``albedo * (T . E_head)`` computed in numpy (the
+    shader's dot product against an independent evaluation): median under 1.5 levels; the tail (95th percentile
+    under 10 levels, on the steep red slope of the small ball) is the 4x MSAA resolve, whose samples around a
+    vertex fall into the neighbouring triangles."""
+    from facelight_torch.face.tracking import Camera, rotation_from_euler
+    from facelight_torch.render.assets import get_asset
+    from facelight_torch.light.sh import rotate_sh
+
+    a = get_asset("nose")
+    R = rotation_from_euler(15, 0)
+    sh = _light((1.0, 0.3, 0.5), ambient=0.2)
+    comp.occlude = False
+    try:
+        layer, _ = comp.render_layer(R, T_HEAD, sh, a)
+    finally:
+        comp.occlude = True
+    e_head = rotate_sh(torch.from_numpy(sh), torch.from_numpy(R.T)).numpy()
+    expect = np.clip(a.albedo * np.einsum("vk,ck->vc", a.transfer().astype(np.float64), e_head), 0, 1) * 255
+    p = a.vertices @ R.T + T_HEAD
+    facing = (a.normals @ R.T * -p / np.linalg.norm(p, axis=1, keepdims=True)).sum(1) > 0.5
+    uv = Camera.for_frame(W, H).project(p)
+    ij = np.round(uv).astype(int)
+    centred = np.abs(uv - ij).max(axis=1) < 0.25 # the vertex lies at a pixel centre
+    ok = facing & centred & (ij[:, 0] > 0) & (ij[:, 0] < W) & (ij[:, 1] > 0) & (ij[:, 1] < H)
+    img = layer[:, :, :3].astype(float)
+    gy, gx = np.gradient(img, axis=(0, 1))  # the picture's own slope moves the pixel centre to the vertex
+    r, c = ij[ok, 1], ij[ok, 0]
+    off = uv[ok] - ij[ok]
+    px = img[r, c] + gx[r, c] * off[:, :1] + gy[r, c] * off[:, 1:]
+    assert ok.sum() > 10 and np.all(layer[ij[ok, 1], ij[ok, 0], 3] == 255)
+    err = np.abs(px - expect[ok])
+    assert np.median(err) < 1.5 and np.percentile(err, 95) < 10.0, (np.median(err), np.percentile(err, 95))

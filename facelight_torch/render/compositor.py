@@ -128,12 +128,8 @@ def shade_vertices(transfer: np.ndarray, albedo: np.ndarray, sh_head: np.ndarray
 @dataclass
 class _AssetNode:
     asset: Asset
-    node: object
-    mesh: object
-    primitive: object
+    mesh: object  # prt_gl.MeshBuffers: position, albedo, PRT blocks (static)
     transfer: np.ndarray  # (V, K)
-    vbo: np.ndarray  # (V, 7) float32 interleaved: position, RGBA
-    colours: np.ndarray  # (V, 3) float32 scratch
     bbox: np.ndarray  # (8, 3) corners in the head frame
 
 
@@ -170,11 +166,16 @@ class Compositor:
         >>> comp.close()
     """
 
+    ZNEAR, ZFAR = 10.0, 1e4
+
     def __init__(self, width: int, height: int, focal: float | None = None, degree: int = 2, rays: int = 256,
                  gamma: float | None = None, occlude: bool = True, roi_size: int = 256,
                  occluder: tuple[np.ndarray, np.ndarray] | None = None) -> None:
         os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
         import pyrender
+
+        from facelight_torch.render.prt_gl import (COLOUR_FRAGMENT_SHADER, PRT_VERTEX_SHADER, ClusteredMesh,
+                                                   Framebuffer, blocks_of, link_program)
 
         if width < 1 or height < 1:
             raise InputError(f"frame size must be positive, got {width}x{height}")
@@ -184,37 +185,42 @@ class Compositor:
             raise InputError(f"focal must be a positive number of pixels, got {focal!r}")
         if int(roi_size) < 16:
             raise InputError(f"roi_size must be >= 16 pixels, got {roi_size!r}")
+        if gamma is not None and not (np.isfinite(gamma) and gamma > 0):
+            raise InputError(f"gamma must be a positive number or None, got {gamma!r}")
         self.degree, self.rays, self.gamma = int(degree), int(rays), gamma
+        self.K = (self.degree + 1) ** 2
         self.vw, self.vh = min(int(roi_size), self.width), min(int(roi_size), self.height)
-        self._pr = pyrender
+        # pyrender is the offscreen layer (the EGL context); the drawing is raw GL (prt_gl)
         self._renderer = pyrender.OffscreenRenderer(self.vw, self.vh)
-        self.scene = pyrender.Scene(bg_color=[0.0, 0.0, 0.0, 0.0], ambient_light=[0.0, 0.0, 0.0])
-        self._cam = pyrender.IntrinsicsCamera(self.focal, self.focal, self.width / 2.0, self.height / 2.0,
-                                              znear=10.0, zfar=1e4)
-        self.scene.add(self._cam, pose=np.eye(4))
+        self._renderer._platform.make_current()
+        from OpenGL import GL
+
+        nt = blocks_of(self.K)
+        self._prog = link_program(PRT_VERTEX_SHADER.replace("NT", str(nt)), COLOUR_FRAGMENT_SHADER)
+        self._loc = {k: GL.glGetUniformLocation(self._prog, k) for k in ("mvp", "light", "inv_gamma")}
+        self._fb = Framebuffer(self.vw, self.vh, samples=4)  # 4x MSAA, as pyrender's offscreen framebuffer
         ov, of = occluder if occluder is not None else _default_occluder()
-        ov = np.asarray(ov, np.float32)
-        mat = pyrender.MetallicRoughnessMaterial(baseColorFactor=[1.0, 1.0, 1.0, 1.0], doubleSided=True)
-        prim = pyrender.Primitive(positions=ov, indices=np.asarray(of, np.int32),
-                                  color_0=np.zeros((len(ov), 4), np.float32), material=mat)
-        self._proxy_mesh = pyrender.Mesh([prim])
-        self._proxy_mesh.is_visible = bool(occlude)
-        self._proxy = self.scene.add(self._proxy_mesh, pose=np.eye(4))
+        self._occluder = (np.asarray(ov, np.float32), np.asarray(of, np.int32))
+        self._proxy = ClusteredMesh(*self._occluder)
+        self._occlude = bool(occlude)
         self._assets: dict[str, _AssetNode] = {}
-        self._flags = pyrender.RenderFlags.FLAT | pyrender.RenderFlags.RGBA
-        self._read_wh = (self.vw, self.vh)
-        self._readbuf = np.zeros(self.vh * self.vw * 4, np.uint8)  # flat: (h, w, 4) views stay contiguous
+        self._light = np.zeros((nt, 3, 3), np.float32)
         self._pose = np.eye(4)
         self._corners = np.zeros((8, 3))
-        # read back only the region of interest (pyrender reads, converts and flips the whole depth and colour
-        # buffers); bound per instance, so other renderers of the process are not affected
-        self._renderer._renderer._read_main_framebuffer = self._read_roi
         self.last_ms: dict[str, float] = {}
 
     # -- life cycle
     def close(self) -> None:
         """Free the GL context (never ``eglTerminate``: other renderers of the process keep working)."""
         if self._renderer is not None:
+            self._renderer._platform.make_current()
+            for an in self._assets.values():
+                an.mesh.delete()
+            self._proxy.delete()
+            self._fb.delete()
+            from OpenGL import GL
+
+            GL.glDeleteProgram(self._prog)
             release_offscreen(self._renderer)
             self._renderer = None
 
@@ -226,32 +232,32 @@ class Compositor:
 
     @property
     def occlude(self) -> bool:
-        return bool(self._proxy_mesh.is_visible)
+        return self._occlude
 
     @occlude.setter
     def occlude(self, value: bool) -> None:
-        self._proxy_mesh.is_visible = bool(value)
+        self._occlude = bool(value)
 
     # -- assets
     def _node_for(self, asset: Asset) -> _AssetNode:
         an = self._assets.get(asset.name)
         if an is not None and an.asset is asset:
             return an
+        from facelight_torch.render.prt_gl import MeshBuffers, blocks_of
+
+        self._renderer._platform.make_current()
         if an is not None:  # same name, new geometry: replace (rare; allocates)
-            self.scene.remove_node(an.node)
-        pr = self._pr
-        T = asset.transfer(degree=self.degree, rays=self.rays)
-        V = asset.num_vertices
-        vbo = np.zeros((V, 7), np.float32)
-        vbo[:, :3] = asset.vertices
-        vbo[:, 6] = 1.0
-        mat = pr.MetallicRoughnessMaterial(baseColorFactor=[1.0, 1.0, 1.0, 1.0], doubleSided=False)
-        prim = pr.Primitive(positions=asset.vertices, indices=asset.faces, color_0=vbo[:, 3:7].copy(), material=mat)
-        mesh = pr.Mesh([prim])
-        node = self.scene.add(mesh, pose=np.eye(4))
+            an.mesh.delete()
+        T = np.asarray(asset.transfer(degree=self.degree, rays=self.rays), np.float32)
+        if T.ndim != 2 or T.shape != (asset.num_vertices, self.K):
+            raise InputError(f"asset {asset.name!r}: transfer must be ({asset.num_vertices}, {self.K}), got {T.shape}")
+        nt = blocks_of(self.K)
+        blocks = np.zeros((T.shape[0], 3 * nt), np.float32)
+        blocks[:, : self.K] = T
+        mesh = MeshBuffers([(0, asset.vertices), (1, asset.albedo), (2, blocks.reshape(-1, nt, 3))], asset.faces)
         lo, hi = asset.vertices.min(0), asset.vertices.max(0)
         corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
-        an = _AssetNode(asset, node, mesh, prim, T, vbo, np.zeros((V, 3), np.float32), corners)
+        an = _AssetNode(asset, mesh, T, corners)
         self._assets[asset.name] = an
         return an
 
@@ -261,45 +267,12 @@ class Compositor:
         sh = np.zeros((3, an.transfer.shape[1]))
         self._render_roi(np.eye(3), np.array([0.0, 0.0, -600.0]), sh, asset)
 
-    def _upload_colours(self, an: _AssetNode) -> None:
-        prim = an.primitive
-        if prim._vaid is None or not prim._buffers:  # not in the GL context yet: the first render uploads it
-            prim.color_0 = an.vbo[:, 3:7]
-            return
-        from OpenGL.GL import GL_ARRAY_BUFFER, glBindBuffer, glBufferSubData
-
-        # pyrender interleaves [position(3), colour(4)] per vertex for a primitive without normals/texcoords
-        glBindBuffer(GL_ARRAY_BUFFER, prim._buffers[0])
-        glBufferSubData(GL_ARRAY_BUFFER, 0, an.vbo.nbytes, an.vbo)
-        glBindBuffer(GL_ARRAY_BUFFER, 0)
-
-    def _read_roi(self, scene, flags):
-        """Replacement of pyrender's framebuffer read: resolve and read only the top-left ``_read_wh`` pixels of
-        the viewport as RGBA (no depth read, no conversion); returns (rgba (h, w, 4) view of a reused buffer,
-        None)."""
-        from OpenGL.GL import (GL_COLOR_BUFFER_BIT, GL_DRAW_FRAMEBUFFER, GL_NEAREST, GL_READ_FRAMEBUFFER, GL_RGBA,
-                               GL_UNSIGNED_BYTE, glBindFramebuffer, glBlitFramebuffer, glReadPixels)
-
-        r = self._renderer._renderer
-        W, H = r._main_fb_dims
-        w, h = self._read_wh
-        y0 = H - h  # GL rows count from the bottom
-        glBindFramebuffer(GL_READ_FRAMEBUFFER, r._main_fb_ms)
-        glBindFramebuffer(GL_DRAW_FRAMEBUFFER, r._main_fb)
-        glBlitFramebuffer(0, y0, w, H, 0, y0, w, H, GL_COLOR_BUFFER_BIT, GL_NEAREST)
-        glBindFramebuffer(GL_READ_FRAMEBUFFER, r._main_fb)
-        buf = self._readbuf[: h * w * 4].reshape(h, w, 4)
-        glReadPixels(0, y0, w, h, GL_RGBA, GL_UNSIGNED_BYTE, array=buf)
-        glBindFramebuffer(GL_READ_FRAMEBUFFER, 0)
-        glBindFramebuffer(GL_DRAW_FRAMEBUFFER, 0)
-        return buf[::-1], None
-
     # -- per frame
     def _roi(self, an: _AssetNode, R: np.ndarray, t: np.ndarray) -> tuple[int, int, int, int] | None:
         """Pixel box (r0, r1, c0, c1) of the projected object, clipped to the frame; None if it is off-screen."""
         p = np.matmul(an.bbox, R.T, out=self._corners)
         p += t
-        if np.any(p[:, 2] > -10.0):  # the object reaches behind the near plane: whole frame
+        if np.any(p[:, 2] > -self.ZNEAR):  # the object reaches behind the near plane: whole frame
             return 0, self.height, 0, self.width
         iz = self.focal / -p[:, 2]
         u = self.width / 2.0 + p[:, 0] * iz
@@ -309,6 +282,22 @@ class Compositor:
         if c1 <= c0 or r1 <= r0:
             return None
         return r0, r1, c0, c1
+
+    def _mvp(self, R: np.ndarray, t: np.ndarray, box: tuple[int, int, int, int], vw: int, vh: int
+             ) -> tuple[np.ndarray, float, int, int]:
+        """Model-view-projection (4, 4) float32 that maps the frame box (r0, r1, c0, c1) onto a viewport of
+        rw x rh pixels (the box scaled down by s <= 1 when it is larger than vw x vh), and (s, rw, rh)."""
+        from facelight_torch.render.prt_gl import projection_matrix
+
+        r0, r1, c0, c1 = box
+        h, w = r1 - r0, c1 - c0
+        s = min(1.0, vw / w, vh / h)  # > 1 region: render at reduced resolution
+        rw, rh = min(vw, int(math.ceil(w * s))), min(vh, int(math.ceil(h * s)))
+        P = projection_matrix(self.focal * s, self.focal * s, (self.width / 2.0 - c0) * s,
+                              (self.height / 2.0 - r0) * s, rw, rh, self.ZNEAR, self.ZFAR)
+        M = self._pose
+        M[:3, :3], M[:3, 3] = R, t
+        return (P @ M).astype(np.float32), s, rw, rh
 
     def _render_roi(self, rotation: np.ndarray, translation: np.ndarray, sh, asset: Asset
                     ) -> tuple[np.ndarray | None, tuple[slice, slice]]:
@@ -322,42 +311,45 @@ class Compositor:
             raise InputError(f"pose must be a finite (3, 3) rotation and (3,) translation, got {R.shape}, {t.shape}")
         t0 = time.perf_counter()
         an = self._node_for(asset)
-        for name, other in self._assets.items():
-            other.mesh.is_visible = name == asset.name
+        s_cam = _as_sh(sh, self.K)
         box = self._roi(an, R, t)
         if box is None:
             self.last_ms = {"shade": 1e3 * (time.perf_counter() - t0), "gl": 0.0}
             return None, (slice(0, 0), slice(0, 0))
         r0, r1, c0, c1 = box
-        h, w = r1 - r0, c1 - c0
-        s = min(1.0, self.vw / w, self.vh / h)  # > 1 region: render at reduced resolution
-        rw, rh = min(self.vw, int(math.ceil(w * s))), min(self.vh, int(math.ceil(h * s)))
-        cam = self._cam
-        cam.fx = cam.fy = self.focal * s
-        cam.cx, cam.cy = (self.width / 2.0 - c0) * s, (self.height / 2.0 - r0) * s
-        self._read_wh = (rw, rh)
-        e_head = light_to_head(_as_sh(sh, an.transfer.shape[1]), R)
-        shade_vertices(an.transfer, asset.albedo, e_head, self.gamma, out=an.colours)
-        an.vbo[:, 3:6] = an.colours
-        M = self._pose
-        M[:3, :3], M[:3, 3] = R, t
-        self.scene.set_pose(an.node, M)
-        self.scene.set_pose(self._proxy, M)
-        t1 = time.perf_counter()
-        self._renderer._platform.make_current()
-        self._upload_colours(an)
-        from OpenGL.GL import GL_SCISSOR_TEST, glDisable, glEnable, glScissor
+        mvp, s, rw, rh = self._mvp(R, t, box, self.vw, self.vh)
+        from facelight_torch.render.prt_gl import pack_light
 
-        glEnable(GL_SCISSOR_TEST)  # clear and rasterise only the region of interest of the viewport
-        glScissor(0, self.vh - rh, rw, rh)
-        try:
-            rgba, _ = self._renderer.render(self.scene, flags=self._flags)
-        finally:
-            glDisable(GL_SCISSOR_TEST)
+        pack_light(light_to_head(s_cam, R), self.K, out=self._light)
+        t1 = time.perf_counter()
+        from OpenGL import GL
+
+        self._renderer._platform.make_current()
+        self._fb.begin(rw, rh)
+        GL.glEnable(GL.GL_DEPTH_TEST)
+        GL.glDepthMask(GL.GL_TRUE)
+        GL.glDepthFunc(GL.GL_LESS)
+        GL.glDisable(GL.GL_BLEND)
+        GL.glEnable(GL.GL_MULTISAMPLE)
+        GL.glUseProgram(self._prog)
+        GL.glUniformMatrix4fv(self._loc["mvp"], 1, GL.GL_TRUE, mvp)
+        GL.glUniformMatrix3fv(self._loc["light"], self._light.shape[0], GL.GL_TRUE, self._light)
+        GL.glUniform1f(self._loc["inv_gamma"], 1.0 if self.gamma is None else 1.0 / float(self.gamma))
+        if self._occlude:  # the head proxy: depth only (alpha stays 0, the object behind it vanishes)
+            GL.glColorMask(GL.GL_FALSE, GL.GL_FALSE, GL.GL_FALSE, GL.GL_FALSE)
+            GL.glDisable(GL.GL_CULL_FACE)
+            self._proxy.draw(self._proxy.select(mvp, R, t, float(self._corners[:, 2].min())))
+            GL.glColorMask(GL.GL_TRUE, GL.GL_TRUE, GL.GL_TRUE, GL.GL_TRUE)
+        GL.glEnable(GL.GL_CULL_FACE)
+        GL.glCullFace(GL.GL_BACK)
+        GL.glDepthFunc(GL.GL_LEQUAL)  # a tie with the proxy goes to the object (pyrender drew the proxy last)
+        an.mesh.draw()
+        GL.glUseProgram(0)
+        rgba = self._fb.read(rw, rh)
         if s < 1.0:
             import cv2
 
-            rgba = cv2.resize(np.ascontiguousarray(rgba), (w, h), interpolation=cv2.INTER_LINEAR)
+            rgba = cv2.resize(np.ascontiguousarray(rgba), (c1 - c0, r1 - r0), interpolation=cv2.INTER_LINEAR)
         t2 = time.perf_counter()
         self.last_ms = {"shade": 1e3 * (t1 - t0), "gl": 1e3 * (t2 - t1)}
         return rgba, (slice(r0, r1), slice(c0, c1))

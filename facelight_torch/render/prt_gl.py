@@ -1,0 +1,350 @@
+"""Raw OpenGL pieces of the compositor: PRT as static vertex attributes, the light as a shader uniform.
+
+The compositor used to refresh every vertex colour per frame (``albedo * T . E`` in numpy, ``glBufferSubData``)
+and to draw through pyrender's scene traversal, whose generic vertex shader inverts a 4 x 4 matrix per vertex.
+Measured (``python -m facelight_torch.render.compositor --bench``, 640 x 480 cap, llvmpipe, 2 shared cores,
+under load): 9.5 ms per frame, of which two draws 2.8 ms each. Here the transfer ``T`` (V, K) is uploaded once
+as vertex attributes (``ceil(K / 3)`` ``vec3`` per vertex), next to the position and albedo, and per frame only
+two uniforms change: the model-view-projection matrix and the head-frame light, packed as ``ceil(K / 3)``
+``mat3`` (row c of block i = ``E[c, 3 i : 3 i + 3]``). The vertex shader evaluates exactly what
+:func:`facelight_torch.render.compositor.shade_vertices` does (``clamp(albedo * T . E, 0, 1) ** (1 / gamma)``)
+per vertex, and the colour is interpolated (Gouraud), as pyrender's flat shader did with the vertex colours.
+
+pyrender stays the offscreen layer: its ``OffscreenRenderer`` owns the EGL context (and
+:func:`facelight_torch.render.compositor.release_offscreen` frees it); drawing, the multisampled framebuffer and
+the region-of-interest read-back are here.
+
+Example:
+    >>> prog = link_program(PRT_VERTEX_SHADER.replace("NT", "3"), COLOUR_FRAGMENT_SHADER)
+    >>> fb = Framebuffer(256, 256, samples=4)
+"""
+from __future__ import annotations
+
+import ctypes
+import math
+
+import numpy as np
+
+from facelight_torch.errors import FacelightError, InputError
+
+__all__ = ["GLError", "PRT_VERTEX_SHADER", "COLOUR_FRAGMENT_SHADER", "link_program", "Framebuffer", "MeshBuffers",
+           "ClusteredMesh", "pack_light", "projection_matrix", "blocks_of"]
+
+
+class GLError(FacelightError, RuntimeError):
+    """A shader that does not compile or link, or an incomplete framebuffer."""
+
+
+PRT_VERTEX_SHADER = """#version 330 core
+layout(location = 0) in vec3 position;
+layout(location = 1) in vec3 albedo;
+layout(location = 2) in vec3 transfer[NT];
+uniform mat4 mvp;
+uniform mat3 light[NT];
+uniform float inv_gamma;
+out vec4 colour;
+void main() {
+    gl_Position = mvp * vec4(position, 1.0);
+    vec3 e = vec3(0.0);
+    for (int i = 0; i < NT; ++i) e += light[i] * transfer[i];
+    vec3 c = clamp(albedo * e, 0.0, 1.0);
+    if (inv_gamma != 1.0) c = pow(c, vec3(inv_gamma));
+    colour = vec4(c, 1.0);
+}
+"""
+
+COLOUR_FRAGMENT_SHADER = """#version 330 core
+in vec4 colour;
+out vec4 frag_colour;
+void main() { frag_colour = colour; }
+"""
+
+
+def blocks_of(K: int) -> int:
+    """Number of ``vec3`` blocks that hold K SH coefficients: ``ceil(K / 3)``."""
+    return max(1, int(math.ceil(int(K) / 3)))
+
+
+def pack_light(sh_head: np.ndarray, K: int, out: np.ndarray | None = None) -> np.ndarray:
+    """(3, K') head-frame light -> (NT, 3, 3) float32 row-major ``mat3`` blocks for the ``light`` uniform.
+
+    Block i, row c = ``sh_head[c, 3 i : 3 i + 3]`` (zero-padded beyond K), so ``light[i] * transfer[i]`` summed
+    over i is ``T . E_c`` per channel c.
+
+    Example:
+        >>> pack_light(np.arange(27.).reshape(3, 9), 9)[1, 2]       # channel B, coefficients 3..5
+        array([21., 22., 23.], dtype=float32)
+    """
+    e = np.asarray(sh_head)
+    if e.ndim != 2 or e.shape[0] != 3 or e.shape[1] < K:
+        raise InputError(f"head-frame light must be (3, >= {K}), got {e.shape}")
+    nt = blocks_of(K)
+    if out is None:
+        out = np.zeros((nt, 3, 3), np.float32)
+    flat = out.reshape(nt, 3, 3)
+    pad = np.zeros((3, 3 * nt), np.float32)
+    pad[:, :K] = e[:, :K]
+    flat[:] = pad.reshape(3, nt, 3).transpose(1, 0, 2)
+    return out
+
+
+def projection_matrix(fx: float, fy: float, cx: float, cy: float, width: int, height: int, znear: float,
+                      zfar: float) -> np.ndarray:
+    """OpenGL projection (4, 4) of a pinhole camera with pixel intrinsics, for a viewport of width x height.
+
+    The matrix of ``pyrender.IntrinsicsCamera.get_projection_matrix`` (pyrender's principal point convention),
+    so an image rendered here matches one rendered by pyrender with the same intrinsics.
+    """
+    import pyrender
+
+    cam = pyrender.IntrinsicsCamera(fx, fy, cx, cy, znear=znear, zfar=zfar)
+    return cam.get_projection_matrix(width, height)
+
+
+def _compile(kind: int, src: str) -> int:
+    from OpenGL import GL
+
+    sh = GL.glCreateShader(kind)
+    GL.glShaderSource(sh, src)
+    GL.glCompileShader(sh)
+    if not GL.glGetShaderiv(sh, GL.GL_COMPILE_STATUS):
+        log = GL.glGetShaderInfoLog(sh)
+        GL.glDeleteShader(sh)
+        raise GLError(f"shader does not compile: {log.decode(errors='replace') if isinstance(log, bytes) else log}")
+    return sh
+
+
+def link_program(vertex_src: str, fragment_src: str) -> int:
+    """Compile and link a GLSL program (in the current context); returns its id. Raises :class:`GLError`."""
+    from OpenGL import GL
+
+    vs = _compile(GL.GL_VERTEX_SHADER, vertex_src)
+    fs = _compile(GL.GL_FRAGMENT_SHADER, fragment_src)
+    prog = GL.glCreateProgram()
+    GL.glAttachShader(prog, vs)
+    GL.glAttachShader(prog, fs)
+    GL.glLinkProgram(prog)
+    GL.glDeleteShader(vs)
+    GL.glDeleteShader(fs)
+    if not GL.glGetProgramiv(prog, GL.GL_LINK_STATUS):
+        log = GL.glGetProgramInfoLog(prog)
+        GL.glDeleteProgram(prog)
+        raise GLError(f"program does not link: {log.decode(errors='replace') if isinstance(log, bytes) else log}")
+    return int(prog)
+
+
+class Framebuffer:
+    """An offscreen framebuffer: RGBA8 colour + 24-bit depth renderbuffers, optionally multisampled, with a
+    single-sampled resolve target, and a reused read-back buffer.
+
+    Args:
+        width, height: size in pixels.
+        samples: MSAA samples (0 or 1: none). pyrender's offscreen framebuffer uses 4.
+    """
+
+    def __init__(self, width: int, height: int, samples: int = 4) -> None:
+        from OpenGL import GL
+
+        self.width, self.height, self.samples = int(width), int(height), int(samples)
+        self._rbs = []
+        self.fb = self._make(self.samples)
+        self.resolve = self._make(0, depth=False) if self.samples > 1 else self.fb
+        self._buf = np.zeros(self.width * self.height * 4, np.uint8)
+        GL.glBindFramebuffer(GL.GL_FRAMEBUFFER, 0)
+
+    def _make(self, samples: int, depth: bool = True) -> int:
+        from OpenGL import GL
+
+        fb = int(GL.glGenFramebuffers(1))
+        GL.glBindFramebuffer(GL.GL_FRAMEBUFFER, fb)
+        for fmt, att in ((GL.GL_RGBA8, GL.GL_COLOR_ATTACHMENT0),) + (
+                ((GL.GL_DEPTH_COMPONENT24, GL.GL_DEPTH_ATTACHMENT),) if depth else ()):
+            rb = int(GL.glGenRenderbuffers(1))
+            GL.glBindRenderbuffer(GL.GL_RENDERBUFFER, rb)
+            if samples > 1:
+                GL.glRenderbufferStorageMultisample(GL.GL_RENDERBUFFER, samples, fmt, self.width, self.height)
+            else:
+                GL.glRenderbufferStorage(GL.GL_RENDERBUFFER, fmt, self.width, self.height)
+            GL.glFramebufferRenderbuffer(GL.GL_FRAMEBUFFER, att, GL.GL_RENDERBUFFER, rb)
+            self._rbs.append(rb)
+        status = GL.glCheckFramebufferStatus(GL.GL_FRAMEBUFFER)
+        if status != GL.GL_FRAMEBUFFER_COMPLETE:
+            raise GLError(f"framebuffer {self.width}x{self.height} (samples {samples}) incomplete: {status}")
+        return fb
+
+    def begin(self, w: int, h: int) -> None:
+        """Bind for drawing into the top-left w x h box: viewport = that box (so that geometry outside it is
+        rejected by clipping, before triangle setup: llvmpipe sets up and bins every triangle inside the
+        viewport, scissored or not), clear it to (0, 0, 0, 0) and depth 1 (scissor)."""
+        from OpenGL import GL
+
+        GL.glBindFramebuffer(GL.GL_DRAW_FRAMEBUFFER, self.fb)
+        GL.glViewport(0, self.height - h, w, h)
+        GL.glEnable(GL.GL_SCISSOR_TEST)
+        GL.glScissor(0, self.height - h, w, h)
+        GL.glClearColor(0.0, 0.0, 0.0, 0.0)
+        GL.glClear(GL.GL_COLOR_BUFFER_BIT | GL.GL_DEPTH_BUFFER_BIT)
+
+    def read(self, w: int, h: int) -> np.ndarray:
+        """Resolve and read the top-left w x h pixels: (h, w, 4) uint8 RGBA, top row first (a view of a reused
+        buffer, valid until the next read)."""
+        from OpenGL import GL
+
+        GL.glDisable(GL.GL_SCISSOR_TEST)
+        y0 = self.height - h  # GL rows count from the bottom
+        if self.resolve != self.fb:
+            GL.glBindFramebuffer(GL.GL_READ_FRAMEBUFFER, self.fb)
+            GL.glBindFramebuffer(GL.GL_DRAW_FRAMEBUFFER, self.resolve)
+            GL.glBlitFramebuffer(0, y0, w, self.height, 0, y0, w, self.height, GL.GL_COLOR_BUFFER_BIT,
+                                 GL.GL_NEAREST)
+        GL.glBindFramebuffer(GL.GL_READ_FRAMEBUFFER, self.resolve)
+        buf = self._buf[: h * w * 4].reshape(h, w, 4)
+        GL.glReadPixels(0, y0, w, h, GL.GL_RGBA, GL.GL_UNSIGNED_BYTE, array=buf)
+        GL.glBindFramebuffer(GL.GL_READ_FRAMEBUFFER, 0)
+        GL.glBindFramebuffer(GL.GL_DRAW_FRAMEBUFFER, 0)
+        return buf[::-1]
+
+    def delete(self) -> None:
+        from OpenGL import GL
+
+        fbs = {self.fb, self.resolve}
+        GL.glDeleteFramebuffers(len(fbs), np.array(sorted(fbs), np.uint32))
+        GL.glDeleteRenderbuffers(len(self._rbs), np.array(self._rbs, np.uint32))
+        self._rbs = []
+
+
+class MeshBuffers:
+    """A vertex array: one interleaved float32 VBO of per-vertex attributes, uploaded once, and an index buffer.
+
+    Args:
+        attributes: list of (location, array (V, n) or (V, m, 3) for m consecutive ``vec3`` locations).
+        faces: (F, 3) triangle indices.
+
+    Example:
+        >>> mb = MeshBuffers([(0, vertices), (1, albedo), (2, transfer.reshape(V, 3, 3))], faces)
+        >>> mb.draw()
+    """
+
+    def __init__(self, attributes: list[tuple[int, np.ndarray]], faces: np.ndarray) -> None:
+        from OpenGL import GL
+
+        cols, layout = [], []
+        V = None
+        off = 0
+        for loc, a in attributes:
+            a = np.asarray(a, np.float32)
+            V = a.shape[0] if V is None else V
+            if a.shape[0] != V:
+                raise InputError(f"vertex attribute {loc} has {a.shape[0]} rows, the others {V}")
+            blocks = a.reshape(V, -1, 3) if a.ndim == 3 else a.reshape(V, 1, -1)
+            for j in range(blocks.shape[1]):
+                layout.append((loc + j, blocks.shape[2], off))
+                off += blocks.shape[2]
+            cols.append(blocks.reshape(V, -1))
+        data = np.ascontiguousarray(np.concatenate(cols, axis=1), np.float32)
+        idx = np.ascontiguousarray(np.asarray(faces, np.uint32).reshape(-1))
+        if idx.size and idx.max() >= V:
+            raise InputError(f"face index {int(idx.max())} out of range for {V} vertices")
+        self.count = int(idx.size)
+        self.vao = int(GL.glGenVertexArrays(1))
+        GL.glBindVertexArray(self.vao)
+        self.vbo, self.ebo = (int(b) for b in GL.glGenBuffers(2))
+        GL.glBindBuffer(GL.GL_ARRAY_BUFFER, self.vbo)
+        GL.glBufferData(GL.GL_ARRAY_BUFFER, data.nbytes, data, GL.GL_STATIC_DRAW)
+        stride = data.shape[1] * 4
+        for loc, n, o in layout:
+            GL.glEnableVertexAttribArray(loc)
+            GL.glVertexAttribPointer(loc, n, GL.GL_FLOAT, GL.GL_FALSE, stride, ctypes.c_void_p(4 * o))
+        GL.glBindBuffer(GL.GL_ELEMENT_ARRAY_BUFFER, self.ebo)
+        GL.glBufferData(GL.GL_ELEMENT_ARRAY_BUFFER, idx.nbytes, idx, GL.GL_STATIC_DRAW)
+        GL.glBindVertexArray(0)
+        GL.glBindBuffer(GL.GL_ARRAY_BUFFER, 0)
+
+    def draw(self) -> None:
+        from OpenGL import GL
+
+        GL.glBindVertexArray(self.vao)
+        GL.glDrawElements(GL.GL_TRIANGLES, self.count, GL.GL_UNSIGNED_INT, None)
+        GL.glBindVertexArray(0)
+
+    def delete(self) -> None:
+        from OpenGL import GL
+
+        GL.glDeleteVertexArrays(1, np.array([self.vao], np.uint32))
+        GL.glDeleteBuffers(2, np.array([self.vbo, self.ebo], np.uint32))
+
+
+class ClusteredMesh:
+    """A depth-only occluder whose triangles are grouped into spatial clusters, so that a frame draws only the
+    clusters that can matter (exact: a skipped cluster cannot change a pixel).
+
+    llvmpipe spends ~0.4 us per visible triangle at 4x MSAA; the SFM head proxy has 8016 small triangles, 2763
+    of them inside the nose's 57 x 47 pixel region (1.2 ms). A cluster is drawn only when its bounding sphere
+    (a) reaches into the viewport's frustum and (b) is nearer to the camera than the object's farthest point
+    (an occluder entirely behind the object hides nothing of it).
+
+    Args:
+        vertices: (V, 3) float32, faces: (F, 3), clusters: number of k-means clusters of the triangle centroids.
+    """
+
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray, clusters: int = 256, seed: int = 0) -> None:
+        from scipy.cluster.vq import kmeans2
+
+        v = np.asarray(vertices, np.float64)
+        f = np.asarray(faces, np.int64)
+        cen = v[f].mean(axis=1)
+        k = int(min(clusters, len(f)))
+        _, label = kmeans2(cen, k, minit="++", seed=seed)
+        order = np.argsort(label, kind="stable")
+        f, label = f[order], label[order]
+        self.starts = np.searchsorted(label, np.arange(k + 1)).astype(np.int64)  # triangle ranges per cluster
+        self.centers = np.zeros((k, 3))
+        self.radii = np.zeros(k)
+        for i in range(k):
+            tri = f[self.starts[i]:self.starts[i + 1]]
+            if len(tri) == 0:
+                continue
+            p = v[np.unique(tri)]
+            c = 0.5 * (p.min(0) + p.max(0))
+            self.centers[i] = c
+            self.radii[i] = float(np.sqrt(((p - c) ** 2).sum(1).max())) + 1e-3
+        self.mesh = MeshBuffers([(0, v.astype(np.float32))], f)
+        self.drawn = 0  # triangles drawn by the last call (for checks)
+
+    def select(self, mvp: np.ndarray, R: np.ndarray, t: np.ndarray, z_far: float) -> np.ndarray:
+        """(k,) bool: clusters that reach into the clip volume of ``mvp`` (head -> clip) and whose nearest point
+        (camera z, negative in front) is nearer than ``z_far``, the object's farthest camera z."""
+        c = self.centers @ R.T + t  # camera frame
+        near = (c[:, 2] + self.radii) > z_far
+        # sphere vs the 4 side planes of the frustum (w + x >= 0, w - x >= 0, w + y >= 0, w - y >= 0 in clip
+        # space = planes (row 3 +- row 0 or 1) . (x, 1) >= 0 in head coordinates): signed distance > -radius
+        rows = mvp.astype(np.float64)
+        ok = near.copy()
+        for sign, ax in ((1, 0), (-1, 0), (1, 1), (-1, 1)):
+            pl = rows[3] + sign * rows[ax]  # plane (a, b, c, d) in head coordinates: pl . (x, 1) >= 0 inside
+            nrm = np.linalg.norm(pl[:3])
+            d = (self.centers @ pl[:3] + pl[3]) / max(nrm, 1e-30)
+            ok &= d > -self.radii
+        return ok
+
+    def draw(self, selected: np.ndarray) -> None:
+        """Draw the triangles of the selected clusters: runs of consecutive clusters, one ``glMultiDrawElements``."""
+        from OpenGL.raw.GL.VERSION.GL_1_4 import glMultiDrawElements
+        from OpenGL import GL
+
+        sel = np.asarray(selected, bool)
+        edges = np.diff(np.concatenate([[0], sel.astype(np.int8), [0]]))
+        first, last = np.nonzero(edges == 1)[0], np.nonzero(edges == -1)[0]  # run i = clusters first..last-1
+        a, b = self.starts[first], self.starts[last]
+        self.drawn = int((b - a).sum())
+        if self.drawn == 0:
+            return
+        n = len(a)
+        counts = (ctypes.c_int * n)(*(3 * (b - a)).tolist())
+        offsets = (ctypes.c_void_p * n)(*(12 * a).tolist())
+        GL.glBindVertexArray(self.mesh.vao)
+        glMultiDrawElements(GL.GL_TRIANGLES, counts, GL.GL_UNSIGNED_INT, offsets, n)
+        GL.glBindVertexArray(0)
+
+    def delete(self) -> None:
+        self.mesh.delete()
