@@ -131,6 +131,7 @@ class _AssetNode:
     mesh: object  # prt_gl.MeshBuffers: position, albedo, PRT blocks (static)
     transfer: np.ndarray  # (V, K)
     bbox: np.ndarray  # (8, 3) corners in the head frame
+    shadow: object = None  # shadow.ShadowLayer, built on first use
 
 
 def _default_occluder() -> tuple[np.ndarray, np.ndarray]:
@@ -158,6 +159,8 @@ class Compositor:
             region of interest is rendered; a larger region is rendered at reduced resolution and upscaled.
         occluder: (vertices (V, 3), faces (F, 3)) of the head occluder in the head frame; default the head
             proxy of :mod:`facelight_torch.render.assets`, or the bundled coarse proxy when the SFM is absent.
+        shadow: darken the face where the object blocks the light (:mod:`facelight_torch.render.shadow`);
+            the attribute ``shadow`` switches it per frame.
 
     Example:
         >>> comp = Compositor(640, 480)
@@ -170,7 +173,7 @@ class Compositor:
 
     def __init__(self, width: int, height: int, focal: float | None = None, degree: int = 2, rays: int = 256,
                  gamma: float | None = None, occlude: bool = True, roi_size: int = 256,
-                 occluder: tuple[np.ndarray, np.ndarray] | None = None) -> None:
+                 occluder: tuple[np.ndarray, np.ndarray] | None = None, shadow: bool = True) -> None:
         os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
         import pyrender
 
@@ -203,6 +206,8 @@ class Compositor:
         self._occluder = (np.asarray(ov, np.float32), np.asarray(of, np.int32))
         self._proxy = ClusteredMesh(*self._occluder)
         self._occlude = bool(occlude)
+        self.shadow = bool(shadow)
+        self._e_head = np.zeros((3, self.K))
         self._assets: dict[str, _AssetNode] = {}
         self._light = np.zeros((nt, 3, 3), np.float32)
         self._pose = np.eye(4)
@@ -216,6 +221,8 @@ class Compositor:
             self._renderer._platform.make_current()
             for an in self._assets.values():
                 an.mesh.delete()
+                if an.shadow is not None:
+                    an.shadow.delete()
             self._proxy.delete()
             self._fb.delete()
             from OpenGL import GL
@@ -248,6 +255,8 @@ class Compositor:
         self._renderer._platform.make_current()
         if an is not None:  # same name, new geometry: replace (rare; allocates)
             an.mesh.delete()
+            if an.shadow is not None:
+                an.shadow.delete()
         T = np.asarray(asset.transfer(degree=self.degree, rays=self.rays), np.float32)
         if T.ndim != 2 or T.shape != (asset.num_vertices, self.K):
             raise InputError(f"asset {asset.name!r}: transfer must be ({asset.num_vertices}, {self.K}), got {T.shape}")
@@ -261,9 +270,23 @@ class Compositor:
         self._assets[asset.name] = an
         return an
 
+    def _shadow_for(self, an: _AssetNode):
+        """The asset's :class:`~facelight_torch.render.shadow.ShadowLayer` (precomputed PRT of the head proxy
+        with and without the object, cached on disk; GL buffers made once)."""
+        if an.shadow is None:
+            from facelight_torch.render.shadow import ShadowLayer, shadow_transfer
+
+            st = shadow_transfer(an.asset, degree=self.degree, rays=self.rays)
+            self._renderer._platform.make_current()
+            an.shadow = ShadowLayer(st, self.width, self.height, self.focal, znear=self.ZNEAR, zfar=self.ZFAR)
+        return an.shadow
+
     def prepare(self, asset: Asset) -> None:
-        """Build the asset's transfer and GL buffers now (the first frame is otherwise slower)."""
+        """Build the asset's transfer, its shadow transfer (when shadows are on) and GL buffers now (the first
+        frame is otherwise slower)."""
         an = self._node_for(asset)
+        if self.shadow:
+            self._shadow_for(an)
         sh = np.zeros((3, an.transfer.shape[1]))
         self._render_roi(np.eye(3), np.array([0.0, 0.0, -600.0]), sh, asset)
 
@@ -314,13 +337,15 @@ class Compositor:
         s_cam = _as_sh(sh, self.K)
         box = self._roi(an, R, t)
         if box is None:
+            self._e_head = light_to_head(s_cam, R)
             self.last_ms = {"shade": 1e3 * (time.perf_counter() - t0), "gl": 0.0}
             return None, (slice(0, 0), slice(0, 0))
         r0, r1, c0, c1 = box
         mvp, s, rw, rh = self._mvp(R, t, box, self.vw, self.vh)
         from facelight_torch.render.prt_gl import pack_light
 
-        pack_light(light_to_head(s_cam, R), self.K, out=self._light)
+        self._e_head = light_to_head(s_cam, R)
+        pack_light(self._e_head, self.K, out=self._light)
         t1 = time.perf_counter()
         from OpenGL import GL
 
@@ -375,6 +400,12 @@ class Compositor:
                              f"{self.width}x{self.height}")
         crop, (rs, cs) = self._render_roi(rotation, translation, sh, asset)
         t0 = time.perf_counter()
+        if self.shadow:  # darken the face first; the object is composited over its own shadow
+            self._shadow_for(self._assets[asset.name]).apply(
+                frame_bgr, np.asarray(rotation, np.float64), np.asarray(translation, np.float64).reshape(3),
+                self._e_head, self.gamma)
+        t1 = time.perf_counter()
+        self.last_ms["shadow"] = 1e3 * (t1 - t0) if self.shadow else 0.0
         if crop is not None:
             a = crop[:, :, 3:4]
             if a.any():
@@ -386,7 +417,7 @@ class Compositor:
                 f += crop[:, :, 2::-1]  # RGB -> BGR, premultiplied
                 np.minimum(f, 255, out=f)
                 frame_bgr[rs, cs] = f
-        self.last_ms["composite"] = 1e3 * (time.perf_counter() - t0)
+        self.last_ms["composite"] = 1e3 * (time.perf_counter() - t1)
         return frame_bgr
 
     def render(self, frame_bgr: np.ndarray, rotation: np.ndarray, translation: np.ndarray, sh, asset: Asset

@@ -1,0 +1,294 @@
+"""Coherent shadows: a virtual object darkens the real face where it blocks the estimated light.
+
+Differential rendering on the head proxy (the SFM mean face + skull, posed like the tracked head). For each
+asset, two transfers of the proxy's vertices are precomputed with :func:`facelight_torch.render.prt.compute_transfer`
+(same rays, same seed): ``T_without`` (shadowed by the head itself) and ``T_with`` (shadowed by the head and the
+object). Per frame, with the head-frame light E (3, K), the ratio per vertex and channel
+
+    r = clamp((T_with . E) / (T_without . E), 0, 1)         (1 where T_without . E <= eps: nothing to darken)
+
+is what the object takes away from the light reaching the face; the face's pixels are multiplied by
+``1 - w (1 - r ** (1 / gamma))`` (the frame is display-encoded with ``gamma``, so a linear factor r is
+``r ** (1 / gamma)`` on the pixel values). It never brightens (r <= 1). The weight w fades the layer out
+where the proxy is no longer a good stand-in for the real face: over the last ``fade_mm`` before the face mask's
+open boundary (static, per vertex) and at the proxy's silhouette seen from the camera (``smoothstep(0, 0.3,
+n . v)`` per vertex and frame). Only the face mask's triangles receive the shadow; the rest of the frame is
+unchanged.
+
+Rendering: one draw of the face mask (no MSAA; the layer is smooth) into a small viewport (``size``) that covers
+the projected box of the shadowed triangles, depth-tested (the nose hides the cheek behind it), ratio computed
+in the vertex shader from the PRT attributes and the light uniform, read back, upscaled (bilinear) to the box
+and multiplied into the frame.
+
+Example:
+    >>> st = shadow_transfer(get_asset("cap"))                 # cached on disk like every PRT
+    >>> layer = ShadowLayer(st, 640, 480, focal=640.0)         # in the compositor's GL context
+    >>> layer.apply(frame_bgr, R, t, e_head, gamma=2.2)        # in place
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from facelight_torch.errors import InputError
+from facelight_torch.render.assets import Asset
+
+__all__ = ["ShadowTransfer", "shadow_transfer", "receiver_mesh", "ShadowLayer", "SHADOW_VERTEX_SHADER",
+           "FADE_MM"]
+
+FADE_MM = 12.0  # the shadow fades out over this distance before the face mask's boundary
+RATIO_EPS = 1e-4  # irradiance (light units) below which a vertex has nothing to lose: ratio 1
+
+SHADOW_VERTEX_SHADER = """#version 330 core
+layout(location = 0) in vec3 position;
+layout(location = 1) in vec3 normal;
+layout(location = 2) in float weight;
+layout(location = 3) in vec3 t_with[NT];
+layout(location = LOC_WITHOUT) in vec3 t_without[NT];
+uniform mat4 mvp;
+uniform mat3 rot;
+uniform vec3 trans;
+uniform mat3 light[NT];
+uniform float inv_gamma;
+uniform float eps;
+out vec4 colour;
+void main() {
+    gl_Position = mvp * vec4(position, 1.0);
+    vec3 iw = vec3(0.0);
+    vec3 io = vec3(0.0);
+    for (int i = 0; i < NT; ++i) {
+        iw += light[i] * t_with[i];
+        io += light[i] * t_without[i];
+    }
+    vec3 r = mix(vec3(1.0), clamp(iw / max(io, vec3(eps)), 0.0, 1.0), step(vec3(eps), io));
+    if (inv_gamma != 1.0) r = pow(r, vec3(inv_gamma));
+    vec3 p = rot * position + trans;
+    float facing = dot(normalize(rot * normal), normalize(-p));
+    float w = weight * smoothstep(0.0, 0.3, facing);
+    colour = vec4(w * (1.0 - r), 1.0);
+}
+"""
+
+
+@dataclass
+class ShadowTransfer:
+    """The head proxy's transfer with and without one object (head frame, mm).
+
+    Attributes:
+        name: the asset's name.
+        vertices, normals: (V, 3) float32 of the receiver (head proxy); faces: (F, 3) int32, the face mask's
+            triangles that can receive the shadow (at least one vertex darkened by the object).
+        with_object, without_object: (V, K) float32 PRT of the receiver shadowed by head + object / head only.
+        weight: (V,) float32 static fade (0 at the face mask's boundary and on the skull, 1 inside).
+    """
+
+    name: str
+    vertices: np.ndarray
+    normals: np.ndarray
+    faces: np.ndarray
+    with_object: np.ndarray
+    without_object: np.ndarray
+    weight: np.ndarray
+
+
+def receiver_mesh() -> tuple[np.ndarray, np.ndarray, int]:
+    """The head proxy as shadow receiver: (vertices (V, 3) float32, faces (F, 3) int32, number of face-mask
+    vertices (the first ones)). The SFM mean + skull when the SFM is installed, else the bundled coarse proxy
+    (FaceMesh template (468 vertices) + skull)."""
+    from facelight_torch.errors import FacelightError
+    from facelight_torch.render.assets import head_proxy
+
+    try:
+        hp = head_proxy()
+        return hp.vertices, hp.faces, int(hp.num_face_vertices)
+    except (FacelightError, OSError):
+        from facelight_torch.face.tracking import load_template
+        from facelight_torch.render.compositor import baked_occluder
+
+        v, f = baked_occluder()
+        return v, f, int(len(load_template()))
+
+
+def _boundary_fade(v: np.ndarray, f_face: np.ndarray, n_face: int, fade_mm: float) -> np.ndarray:
+    """(V,) weight: smoothstep(0, fade_mm, distance to the nearest boundary vertex of the face mask); 0 off it."""
+    from scipy.spatial import cKDTree
+
+    e = np.sort(np.concatenate([f_face[:, [0, 1]], f_face[:, [1, 2]], f_face[:, [2, 0]]]), axis=1)
+    uniq, cnt = np.unique(e, axis=0, return_counts=True)
+    border = np.unique(uniq[cnt == 1])
+    w = np.zeros(len(v), np.float32)
+    if len(border) == 0:
+        w[:n_face] = 1.0
+        return w
+    d, _ = cKDTree(v[border]).query(v[:n_face])
+    x = np.clip(d / fade_mm, 0.0, 1.0)
+    w[:n_face] = x * x * (3.0 - 2.0 * x)
+    return w
+
+
+def shadow_transfer(asset: Asset, degree: int = 2, rays: int = 256, seed: int = 0,
+                    receiver: tuple[np.ndarray, np.ndarray, int] | None = None, fade_mm: float = FADE_MM,
+                    cache: bool = True) -> ShadowTransfer:
+    """Precompute the receiver's transfer with and without ``asset`` as occluder (both cached on disk).
+
+    Args:
+        asset: the object (its mesh casts the shadow).
+        degree, rays, seed: of :func:`facelight_torch.render.prt.compute_transfer` (one seed: the same rays
+            for both, so a vertex the object does not shadow has exactly ratio 1).
+        receiver: (vertices, faces, number of face-mask vertices); default :func:`receiver_mesh`.
+        fade_mm: width of the fade before the mask's boundary.
+
+    Returns:
+        :class:`ShadowTransfer` (faces: only the mask triangles the object darkens for some light).
+    """
+    from facelight_torch.render.prt import compute_transfer, vertex_normals
+
+    v, f, n_face = receiver if receiver is not None else receiver_mesh()
+    v = np.asarray(v, np.float32)
+    f = np.asarray(f, np.int32)
+    if not 0 < n_face <= len(v):
+        raise InputError(f"receiver: number of face vertices must be in 1..{len(v)}, got {n_face}")
+    n = vertex_normals(v, f)
+    kw = dict(degree=degree, rays=rays, seed=seed, cache=cache)
+    t_wo = compute_transfer(v, f, n, occluders=[], **kw)
+    t_w = compute_transfer(v, f, n, occluders=[(asset.vertices, asset.faces)], **kw)
+    f_face = f[(f < n_face).all(axis=1)]
+    weight = _boundary_fade(v.astype(np.float64), f_face, n_face, float(fade_mm))
+    # a vertex can be darkened iff the object blocked one of its rays (same rays: the transfers differ)
+    touched = np.abs(t_w - t_wo).max(axis=1) > 0
+    keep = (touched[f_face].any(axis=1)) & (weight[f_face].max(axis=1) > 0)
+    return ShadowTransfer(asset.name, v, n, f_face[keep], t_w, t_wo, weight)
+
+
+class ShadowLayer:
+    """Draws a :class:`ShadowTransfer` as a multiplicative layer into frames (needs a current GL context: the
+    :class:`~facelight_torch.render.compositor.Compositor` makes and owns it).
+
+    Args:
+        st: the precomputed transfers.
+        width, height, focal: the frame's size and focal length (pixels).
+        size: side of the square viewport (pixels) the layer is rendered at before upscaling.
+        znear, zfar: clip planes (mm).
+    """
+
+    def __init__(self, st: ShadowTransfer, width: int, height: int, focal: float, size: int = 128,
+                 znear: float = 10.0, zfar: float = 1e4) -> None:
+        from OpenGL import GL
+
+        from facelight_torch.render.prt_gl import (COLOUR_FRAGMENT_SHADER, Framebuffer, MeshBuffers, blocks_of,
+                                                   link_program)
+
+        self.st, self.width, self.height, self.focal = st, int(width), int(height), float(focal)
+        self.znear, self.zfar = float(znear), float(zfar)
+        self.K = st.with_object.shape[1]
+        nt = blocks_of(self.K)
+        src = SHADOW_VERTEX_SHADER.replace("LOC_WITHOUT", str(3 + nt)).replace("NT", str(nt))
+        self._prog = link_program(src, COLOUR_FRAGMENT_SHADER)
+        self._loc = {k: GL.glGetUniformLocation(self._prog, k)
+                     for k in ("mvp", "rot", "trans", "light", "inv_gamma", "eps")}
+
+        def blocks(T: np.ndarray) -> np.ndarray:
+            b = np.zeros((T.shape[0], 3 * nt), np.float32)
+            b[:, : self.K] = T
+            return b.reshape(-1, nt, 3)
+
+        self.empty = len(st.faces) == 0
+        used = np.unique(st.faces) if not self.empty else np.zeros(0, np.int64)
+        self._mesh = None
+        if not self.empty:
+            self._mesh = MeshBuffers([(0, st.vertices), (1, st.normals), (2, st.weight[:, None]),
+                                      (3, blocks(st.with_object)), (3 + nt, blocks(st.without_object))], st.faces)
+            p = st.vertices[used].astype(np.float64)
+            lo, hi = p.min(0), p.max(0)
+            self._bbox = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
+                                   for z in (lo[2], hi[2])])
+        self.size = int(size)
+        self._fb = Framebuffer(self.size, self.size, samples=0)
+        self._light = np.zeros((nt, 3, 3), np.float32)
+        self._pose = np.eye(4)
+        self.last_ms = 0.0
+
+    def _box(self, R: np.ndarray, t: np.ndarray) -> tuple[int, int, int, int] | None:
+        p = self._bbox @ R.T + t
+        if np.any(p[:, 2] > -self.znear):
+            return None  # the face reaches behind the near plane: no shadow (a degenerate frame)
+        iz = self.focal / -p[:, 2]
+        u = self.width / 2.0 + p[:, 0] * iz
+        v = self.height / 2.0 - p[:, 1] * iz
+        c0, c1 = int(max(np.floor(u.min()) - 1, 0)), int(min(np.ceil(u.max()) + 1, self.width))
+        r0, r1 = int(max(np.floor(v.min()) - 1, 0)), int(min(np.ceil(v.max()) + 1, self.height))
+        if c1 - c0 < 2 or r1 - r0 < 2:
+            return None
+        return r0, r1, c0, c1
+
+    def attenuation(self, R: np.ndarray, t: np.ndarray, e_head: np.ndarray, gamma: float | None = None
+                    ) -> tuple[np.ndarray | None, tuple[slice, slice]]:
+        """The layer ``a`` = w (1 - r^(1/gamma)) as (h, w, 3) uint8 **RGB** (255 = black) over the frame box
+        (rows, cols) it covers, or (None, empty slices) when nothing is shadowed in view."""
+        from OpenGL import GL
+
+        from facelight_torch.render.prt_gl import pack_light, projection_matrix
+
+        none = (None, (slice(0, 0), slice(0, 0)))
+        if self.empty:
+            return none
+        box = self._box(R, t)
+        if box is None:
+            return none
+        r0, r1, c0, c1 = box
+        h, w = r1 - r0, c1 - c0
+        s = min(1.0, self.size / w, self.size / h)
+        rw, rh = min(self.size, max(2, int(math.ceil(w * s)))), min(self.size, max(2, int(math.ceil(h * s))))
+        sx, sy = rw / w, rh / h  # exact fit of the box onto the viewport (the layer is resized back)
+        P = projection_matrix(self.focal * sx, self.focal * sy, (self.width / 2.0 - c0) * sx,
+                              (self.height / 2.0 - r0) * sy, rw, rh, self.znear, self.zfar)
+        M = self._pose
+        M[:3, :3], M[:3, 3] = R, t
+        mvp = (P @ M).astype(np.float32)
+        pack_light(e_head, self.K, out=self._light)
+        self._fb.begin(rw, rh)
+        GL.glEnable(GL.GL_DEPTH_TEST)
+        GL.glDepthMask(GL.GL_TRUE)
+        GL.glDepthFunc(GL.GL_LESS)
+        GL.glDisable(GL.GL_BLEND)
+        GL.glEnable(GL.GL_CULL_FACE)
+        GL.glCullFace(GL.GL_BACK)
+        GL.glUseProgram(self._prog)
+        GL.glUniformMatrix4fv(self._loc["mvp"], 1, GL.GL_TRUE, mvp)
+        GL.glUniformMatrix3fv(self._loc["rot"], 1, GL.GL_TRUE, np.asarray(R, np.float32))
+        GL.glUniform3f(self._loc["trans"], *map(float, t))
+        GL.glUniformMatrix3fv(self._loc["light"], self._light.shape[0], GL.GL_TRUE, self._light)
+        GL.glUniform1f(self._loc["inv_gamma"], 1.0 if gamma is None else 1.0 / float(gamma))
+        GL.glUniform1f(self._loc["eps"], RATIO_EPS)
+        self._mesh.draw()
+        GL.glUseProgram(0)
+        rgba = self._fb.read(rw, rh)
+        import cv2
+
+        a = cv2.resize(np.ascontiguousarray(rgba[:, :, :3]), (w, h), interpolation=cv2.INTER_LINEAR)
+        return a, (slice(r0, r1), slice(c0, c1))
+
+    def apply(self, frame_bgr: np.ndarray, R: np.ndarray, t: np.ndarray, e_head: np.ndarray,
+              gamma: float | None = None) -> np.ndarray:
+        """Darken ``frame_bgr`` (H, W, 3) uint8 in place by the object's shadow; returns it."""
+        t0 = time.perf_counter()
+        a, (rs, cs) = self.attenuation(R, t, e_head, gamma)
+        if a is not None and a.any():
+            f = frame_bgr[rs, cs].astype(np.uint16)
+            f *= 255 - a[:, :, ::-1].astype(np.uint16)  # RGB -> BGR
+            f += 127
+            f //= 255
+            frame_bgr[rs, cs] = f
+        self.last_ms = 1e3 * (time.perf_counter() - t0)
+        return frame_bgr
+
+    def delete(self) -> None:
+        from OpenGL import GL
+
+        if self._mesh is not None:
+            self._mesh.delete()
+        self._fb.delete()
+        GL.glDeleteProgram(self._prog)
