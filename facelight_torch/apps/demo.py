@@ -78,7 +78,7 @@ def score_run(lighting: list[dict], truth: list[dict], static_frames: int) -> di
 
 def run_demo(out: str | os.PathLike = "facelight-demo", model: str | None = None, object_name: str = "nose",
              recording: str | os.PathLike | None = None, max_frames: int | None = None, progress: bool = True,
-             video: bool = True) -> dict:
+             video: bool = True, shadow: bool = True) -> dict:
     """Run the loop on the bundled (or given) recording and score it; returns {"summary", "metrics"}."""
     from facelight_torch.atomic import write_json
     from facelight_torch.synth.recording import demo_video_path, load_ground_truth, load_recording_info
@@ -88,7 +88,8 @@ def run_demo(out: str | os.PathLike = "facelight-demo", model: str | None = None
     info = load_recording_info(recording)
     truth = load_ground_truth(recording)
     summary = run_video(src, out, model=model, object_name=object_name, max_frames=max_frames, video=video,
-                        gamma=float(info["gamma"]), focal=float(info["focal_px"]), progress=progress)
+                        gamma=float(info["gamma"]), focal=float(info["focal_px"]), progress=progress,
+                        shadow=shadow)
     metrics = score_run(_load_jsonl(Path(out) / "lighting.jsonl"), truth, int(info["static_frames"]))
     metrics.update(fps=summary["fps"], stage_ms=summary["stage_ms"], model_path=summary["model_path"],
                    encoder=summary["encoder"], frames=summary["frames"])
@@ -106,13 +107,15 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--model", help="model file (default: the bundled one)")
     parser.add_argument("--object", default="nose", choices=("nose", "glasses", "cap"))
     parser.add_argument("--max-frames", type=int, help="stop after N frames")
+    parser.add_argument("--no-shadow", action="store_true", help="no shadow of the object on the face")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
 def main(args: argparse.Namespace) -> int:
     """``facelight demo``."""
     os.environ.setdefault("GLOG_minloglevel", "2")
-    r = run_demo(args.out, args.model, args.object, max_frames=args.max_frames, progress=not args.quiet)
+    r = run_demo(args.out, args.model, args.object, max_frames=args.max_frames, progress=not args.quiet,
+                 shadow=not args.no_shadow)
     m, s = r["metrics"], r["summary"]
     print(f"demo: {s['frames']} frames, {s['frames_with_face']} with a face; model {s['model_path']}")
     print(f"direction error vs ground truth: filtered mean {_fmt(m['mean_deg'])} deg, median "

@@ -32,7 +32,10 @@ interrupted run leaves earlier outputs untouched):
   wall time, after start-up), ``stage_ms`` (mean per frame on the main thread: decode, track, estimate,
   filter, render, encode = handing the frame to the encoder thread + the final flush, other = JSON lines),
   ``encode_thread_ms`` (the encoder thread's own mean time per frame, overlapping the next frames),
-  ``stage_ms_median``, ``startup_s``, ``model``, ``model_path``, ``encoder``, ``input``, ``object``,
+  ``stage_ms_median``, ``startup_s``, ``shadow`` (bool), ``shadow_ms`` / ``shadow_ms_median`` (the object's
+  shadow on the face, part of ``render``; :mod:`facelight_torch.render.shadow`), ``render_parts_ms`` (median
+  ms of the render stage's parts: shade = light into the head frame, gl = draw + read back, shadow,
+  composite), ``model``, ``model_path``, ``encoder``, ``input``, ``object``,
   ``width``, ``height``, ``focal_px``, ``gamma``, ``no_face_policy``.
 
 No NaN or infinity is written (JSON with ``allow_nan=False``; a non-finite light is treated as no light).
@@ -440,7 +443,7 @@ def _light_fields(sh: np.ndarray) -> dict:
 def run_video(input_path: str | os.PathLike | None, out_dir: str | os.PathLike, model: str | os.PathLike | None = None,
               object_name: str = "nose", camera: int | None = None, max_frames: int | None = None,
               video: bool = True, gamma: float | None = None, focal: float | None = None, fps: float = 30.0,
-              progress: bool = True, filter_settings=None) -> dict:
+              progress: bool = True, filter_settings=None, shadow: bool = True) -> dict:
     """Run the loop (see the module doc); returns the summary dict (also written to ``DIR/summary.json``).
 
     Example:
@@ -464,7 +467,7 @@ def run_video(input_path: str | os.PathLike | None, out_dir: str | os.PathLike, 
         raise InputError(f"{src.name}: no frames") from None
     try:
         return _loop(src, first, out, model, object_name, max_frames, video, gamma, focal, progress,
-                     filter_settings, t_start)
+                     filter_settings, t_start, shadow)
     except OutputError as e:
         raise InputError(str(e)) from None
     finally:
@@ -472,7 +475,7 @@ def run_video(input_path: str | os.PathLike | None, out_dir: str | os.PathLike, 
 
 
 def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frames, video, gamma, focal, progress,
-          filter_settings, t_start) -> dict:
+          filter_settings, t_start, shadow: bool = True) -> dict:
     import cv2
 
     from facelight_torch.atomic import atomic_path
@@ -490,7 +493,7 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
         from facelight_torch.render.compositor import Compositor, load_asset
 
         asset = load_asset(object_name)
-        comp = Compositor(W, H, focal=focal, gamma=None if abs(g_cam - 1.0) < 1e-6 else g_cam)
+        comp = Compositor(W, H, focal=focal, gamma=None if abs(g_cam - 1.0) < 1e-6 else g_cam, shadow=shadow)
         comp.prepare(asset)
     tracker = HeadTracker(focal=focal)
     filt = LightFilter(filter_settings)
@@ -501,6 +504,7 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
 
         bar = tqdm(total=total, unit="frame", desc="facelight run", file=sys.stderr, dynamic_ncols=True)
     ms = {k: [] for k in STAGES}
+    render_parts: dict[str, list[float]] = {}
     n = n_face = n_light = 0
     est_frame = np.empty_like(frame0) if lut is not None else None
     try:
@@ -548,6 +552,8 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
 
                         sh9 = sh_f[:, :9] if sh_f.shape[0] == 3 else np.repeat(sh_f[:1, :9], 3, axis=0)
                         comp.render_into(frame, res.rotation, res.translation, sh9, asset)
+                        for k, v in comp.last_ms.items():
+                            render_parts.setdefault(k, []).append(v)
                         draw_light_inset(frame, sh9, height=48)
                 f = time.perf_counter()
                 if writer is not None:
@@ -596,6 +602,11 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
                 "encoder": writer.encoder if writer is not None else None,
                 "encode_thread_ms": _r(writer.busy_ms / max(n, 1)) if writer is not None else 0.0,
                 "no_face_policy": NO_FACE_POLICY,
+                "shadow": bool(video and shadow),
+                "shadow_ms": _r(sum(render_parts.get("shadow", [])) / max(n, 1)),
+                "shadow_ms_median": _r(float(np.median(render_parts["shadow"])) if render_parts.get("shadow")
+                                       else 0.0),
+                "render_parts_ms": {k: _r(float(np.median(v))) for k, v in render_parts.items()},
                 "outputs": ["augmented.mp4", "lighting.jsonl", "summary.json"] if video
                 else ["lighting.jsonl", "summary.json"],
             }
@@ -633,6 +644,8 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
                              "sRGB-like; 1 for a linear camera)")
     parser.add_argument("--focal", type=float, help="focal length in pixels (default: max(W, H))")
     parser.add_argument("--fps", type=float, default=30.0, help="frame rate of an image folder")
+    parser.add_argument("--no-shadow", action="store_true", help="do not darken the face where the object blocks "
+                        "the light")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -648,6 +661,6 @@ def main(args: argparse.Namespace) -> int:
     os.environ.setdefault("GLOG_minloglevel", "2")
     s = run_video(args.input, args.out, model=args.model, object_name=args.object, camera=args.camera,
                   max_frames=args.max_frames, video=not args.no_video, gamma=args.gamma, focal=args.focal,
-                  fps=args.fps, progress=not args.quiet)
+                  fps=args.fps, progress=not args.quiet, shadow=not args.no_shadow)
     _print_summary(s, args.out)
     return 0

@@ -5,10 +5,16 @@ asset, two transfers of the proxy's vertices are precomputed with :func:`facelig
 (same rays, same seed): ``T_without`` (shadowed by the head itself) and ``T_with`` (shadowed by the head and the
 object). Per frame, with the head-frame light E (3, K), the ratio per vertex and channel
 
-    r = clamp((T_with . E) / (T_without . E), 0, 1)         (1 where T_without . E <= eps: nothing to darken)
+    r = clamp((T_with . E + eps) / (T_without . E + eps), 0, 1),   eps = 2 % of the light's peak irradiance
 
-is what the object takes away from the light reaching the face; the face's pixels are multiplied by
-``1 - w (1 - r ** (1 / gamma))`` (the frame is display-encoded with ``gamma``, so a linear factor r is
+(eps keeps barely lit vertices, whose ratio would be a quotient of two small noisy numbers, from being
+darkened: a vertex that receives less than the eps cannot lose much of it in absolute terms)
+
+is what the object takes away from the light reaching the face. E is the estimate with a Hann window over the
+SH bands (:func:`shadow_light`): a band-limited single light rings, with a positive lobe opposite the light
+(degree 2: 3 / (4 pi) of the peak), so a light from below would otherwise "shine" from above and the brim would
+shade the forehead; the window makes the lobe vanish at the antipode. (The object itself is lit by the light
+as estimated.) The face's pixels are then multiplied by ``1 - w (1 - r ** (1 / gamma))`` (the frame is display-encoded with ``gamma``, so a linear factor r is
 ``r ** (1 / gamma)`` on the pixel values). It never brightens (r <= 1). The weight w fades the layer out
 where the proxy is no longer a good stand-in for the real face: over the last ``fade_mm`` before the face mask's
 open boundary (static, per vertex) and at the proxy's silhouette seen from the camera (``smoothstep(0, 0.3,
@@ -36,11 +42,12 @@ import numpy as np
 from facelight_torch.errors import InputError
 from facelight_torch.render.assets import Asset
 
-__all__ = ["ShadowTransfer", "shadow_transfer", "receiver_mesh", "ShadowLayer", "SHADOW_VERTEX_SHADER",
-           "FADE_MM"]
+__all__ = ["ShadowTransfer", "shadow_transfer", "receiver_mesh", "decimate_face", "shadow_light", "ShadowLayer",
+           "SHADOW_VERTEX_SHADER", "FADE_MM"]
 
 FADE_MM = 12.0  # the shadow fades out over this distance before the face mask's boundary
-RATIO_EPS = 1e-4  # irradiance (light units) below which a vertex has nothing to lose: ratio 1
+RECEIVER_FACES = 1500  # triangles of the decimated face mask that receives the shadow
+RATIO_EPS = 0.02  # of the light's peak irradiance, added to both sides of the ratio
 
 SHADOW_VERTEX_SHADER = """#version 330 core
 layout(location = 0) in vec3 position;
@@ -53,7 +60,7 @@ uniform mat3 rot;
 uniform vec3 trans;
 uniform mat3 light[NT];
 uniform float inv_gamma;
-uniform float eps;
+uniform vec3 eps;
 out vec4 colour;
 void main() {
     gl_Position = mvp * vec4(position, 1.0);
@@ -63,7 +70,7 @@ void main() {
         iw += light[i] * t_with[i];
         io += light[i] * t_without[i];
     }
-    vec3 r = mix(vec3(1.0), clamp(iw / max(io, vec3(eps)), 0.0, 1.0), step(vec3(eps), io));
+    vec3 r = clamp((iw + eps) / max(io + eps, vec3(1e-12)), 0.0, 1.0);
     if (inv_gamma != 1.0) r = pow(r, vec3(inv_gamma));
     vec3 p = rot * position + trans;
     float facing = dot(normalize(rot * normal), normalize(-p));
@@ -73,16 +80,48 @@ void main() {
 """
 
 
+def shadow_light(sh: np.ndarray) -> np.ndarray:
+    """The light the shadow uses: (3, K) SH with band l scaled by the Hann window ``(1 + cos(pi l / (L + 1))) / 2``
+    (L = the degree of K). For degree 2: bands x (1, 0.75, 0.25), which makes a delta light's band-limited
+    radiance 0 at the antipode (``1 - 3 w1 + 5 w2 = 0``).
+
+    Example:
+        >>> shadow_light(np.ones((3, 9)))[0]
+        array([1.  , 0.75, 0.75, 0.75, 0.25, 0.25, 0.25, 0.25, 0.25])
+    """
+    s = np.asarray(sh, np.float64)
+    K = s.shape[-1]
+    L = int(round(math.sqrt(K))) - 1
+    if (L + 1) ** 2 != K:
+        raise InputError(f"light must have (L + 1)^2 SH coefficients, got {K}")
+    band = np.floor(np.sqrt(np.arange(K))).astype(int)
+    return s * (0.5 * (1.0 + np.cos(math.pi * band / (L + 1))))
+
+
+def peak_irradiance(sh: np.ndarray) -> np.ndarray:
+    """(3,) upper estimate of the unshadowed irradiance of a light (3, K) over all normals, bands 0 and 1:
+    ``pi Y00 E_0 + (2 pi / 3) sqrt(3 / (4 pi)) |E_1|`` (the maximum of the clamped-cosine convolution of those
+    bands)."""
+    from facelight_torch.light.sh import clamped_cosine_bands
+
+    s = np.asarray(sh, np.float64)
+    a = clamped_cosine_bands(1).numpy()
+    y00, c1 = 0.5 / math.sqrt(math.pi), math.sqrt(3.0 / (4.0 * math.pi))
+    e1 = np.linalg.norm(s[:, 1:4], axis=1) if s.shape[1] >= 4 else 0.0
+    return a[0] * y00 * s[:, 0] + a[1] * c1 * e1
+
+
 @dataclass
 class ShadowTransfer:
     """The head proxy's transfer with and without one object (head frame, mm).
 
     Attributes:
         name: the asset's name.
-        vertices, normals: (V, 3) float32 of the receiver (head proxy); faces: (F, 3) int32, the face mask's
-            triangles that can receive the shadow (at least one vertex darkened by the object).
+        vertices, normals: (V, 3) float32 of the receiver (the head proxy's face mask, decimated by
+            :func:`decimate_face`); faces: (F, 3) int32, its triangles that can receive the shadow (at least one
+            vertex darkened by the object).
         with_object, without_object: (V, K) float32 PRT of the receiver shadowed by head + object / head only.
-        weight: (V,) float32 static fade (0 at the face mask's boundary and on the skull, 1 inside).
+        weight: (V,) float32 static fade (0 at the face mask's boundary, 1 inside).
     """
 
     name: str
@@ -110,6 +149,27 @@ def receiver_mesh() -> tuple[np.ndarray, np.ndarray, int]:
 
         v, f = baked_occluder()
         return v, f, int(len(load_template()))
+
+
+def decimate_face(vertices: np.ndarray, faces: np.ndarray, n_face: int, target: int = RECEIVER_FACES
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """The face mask of a receiver (its first ``n_face`` vertices and their triangles), decimated to about
+    ``target`` triangles by quadric edge collapse (``fast_simplification`` through trimesh): (vertices (V', 3)
+    float32, faces (F', 3) int32). The layer is smooth, and llvmpipe spends ~0.4 us per triangle: the SFM's 6736
+    mask triangles would cost ~2.5 ms, 1500 cost ~0.6 ms. Without ``fast_simplification`` the mask is returned
+    as it is (slower, same picture up to the decimation's ~1 mm)."""
+    import trimesh
+
+    v = np.asarray(vertices, np.float64)[:n_face]
+    f = np.asarray(faces, np.int64)
+    f = f[(f < n_face).all(axis=1)]
+    m = trimesh.Trimesh(v, f, process=False)
+    if len(f) > target:
+        try:
+            m = m.simplify_quadric_decimation(face_count=int(target))
+        except ImportError:  # pragma: no cover - fast-simplification is a dependency
+            pass
+    return np.asarray(m.vertices, np.float32), np.asarray(m.faces, np.int32)
 
 
 def _boundary_fade(v: np.ndarray, f_face: np.ndarray, n_face: int, fade_mm: float) -> np.ndarray:
@@ -146,21 +206,23 @@ def shadow_transfer(asset: Asset, degree: int = 2, rays: int = 256, seed: int = 
     """
     from facelight_torch.render.prt import compute_transfer, vertex_normals
 
-    v, f, n_face = receiver if receiver is not None else receiver_mesh()
-    v = np.asarray(v, np.float32)
-    f = np.asarray(f, np.int32)
-    if not 0 < n_face <= len(v):
-        raise InputError(f"receiver: number of face vertices must be in 1..{len(v)}, got {n_face}")
+    rv, rf, n_face = receiver if receiver is not None else receiver_mesh()
+    rv = np.asarray(rv, np.float32)
+    rf = np.asarray(rf, np.int64)
+    if not 0 < n_face <= len(rv):
+        raise InputError(f"receiver: number of face vertices must be in 1..{len(rv)}, got {n_face}")
+    v, f = decimate_face(rv, rf, n_face)
+    rest = rf[(rf >= n_face).all(axis=1)] - n_face  # the skull: an occluder, receives nothing
+    head_rest = [(rv[n_face:], rest)] if len(rest) else []
     n = vertex_normals(v, f)
     kw = dict(degree=degree, rays=rays, seed=seed, cache=cache)
-    t_wo = compute_transfer(v, f, n, occluders=[], **kw)
-    t_w = compute_transfer(v, f, n, occluders=[(asset.vertices, asset.faces)], **kw)
-    f_face = f[(f < n_face).all(axis=1)]
-    weight = _boundary_fade(v.astype(np.float64), f_face, n_face, float(fade_mm))
+    t_wo = compute_transfer(v, f, n, occluders=head_rest, **kw)
+    t_w = compute_transfer(v, f, n, occluders=head_rest + [(asset.vertices, asset.faces)], **kw)
+    weight = _boundary_fade(v.astype(np.float64), f, len(v), float(fade_mm))
     # a vertex can be darkened iff the object blocked one of its rays (same rays: the transfers differ)
     touched = np.abs(t_w - t_wo).max(axis=1) > 0
-    keep = (touched[f_face].any(axis=1)) & (weight[f_face].max(axis=1) > 0)
-    return ShadowTransfer(asset.name, v, n, f_face[keep], t_w, t_wo, weight)
+    keep = touched[f].any(axis=1) & (weight[f].max(axis=1) > 0)
+    return ShadowTransfer(asset.name, v, n, f[keep].astype(np.int32), t_w, t_wo, weight)
 
 
 class ShadowLayer:
@@ -226,7 +288,7 @@ class ShadowLayer:
 
     def attenuation(self, R: np.ndarray, t: np.ndarray, e_head: np.ndarray, gamma: float | None = None
                     ) -> tuple[np.ndarray | None, tuple[slice, slice]]:
-        """The layer ``a`` = w (1 - r^(1/gamma)) as (h, w, 3) uint8 **RGB** (255 = black) over the frame box
+        """The layer ``a`` = w (1 - r^(1/gamma)) as (h, w, 3) uint8 **BGR** (255 = black) over the frame box
         (rows, cols) it covers, or (None, empty slices) when nothing is shadowed in view."""
         from OpenGL import GL
 
@@ -248,7 +310,9 @@ class ShadowLayer:
         M = self._pose
         M[:3, :3], M[:3, 3] = R, t
         mvp = (P @ M).astype(np.float32)
-        pack_light(e_head, self.K, out=self._light)
+        e = shadow_light(np.asarray(e_head, np.float64)[:, : self.K])
+        pack_light(e, self.K, out=self._light)
+        eps = RATIO_EPS * np.maximum(peak_irradiance(e), 1e-9)
         self._fb.begin(rw, rh)
         GL.glEnable(GL.GL_DEPTH_TEST)
         GL.glDepthMask(GL.GL_TRUE)
@@ -262,13 +326,13 @@ class ShadowLayer:
         GL.glUniform3f(self._loc["trans"], *map(float, t))
         GL.glUniformMatrix3fv(self._loc["light"], self._light.shape[0], GL.GL_TRUE, self._light)
         GL.glUniform1f(self._loc["inv_gamma"], 1.0 if gamma is None else 1.0 / float(gamma))
-        GL.glUniform1f(self._loc["eps"], RATIO_EPS)
+        GL.glUniform3f(self._loc["eps"], *map(float, eps))
         self._mesh.draw()
         GL.glUseProgram(0)
         rgba = self._fb.read(rw, rh)
         import cv2
 
-        a = cv2.resize(np.ascontiguousarray(rgba[:, :, :3]), (w, h), interpolation=cv2.INTER_LINEAR)
+        a = cv2.resize(np.ascontiguousarray(rgba[:, :, 2::-1]), (w, h), interpolation=cv2.INTER_LINEAR)
         return a, (slice(r0, r1), slice(c0, c1))
 
     def apply(self, frame_bgr: np.ndarray, R: np.ndarray, t: np.ndarray, e_head: np.ndarray,
@@ -276,12 +340,12 @@ class ShadowLayer:
         """Darken ``frame_bgr`` (H, W, 3) uint8 in place by the object's shadow; returns it."""
         t0 = time.perf_counter()
         a, (rs, cs) = self.attenuation(R, t, e_head, gamma)
-        if a is not None and a.any():
-            f = frame_bgr[rs, cs].astype(np.uint16)
-            f *= 255 - a[:, :, ::-1].astype(np.uint16)  # RGB -> BGR
-            f += 127
-            f //= 255
-            frame_bgr[rs, cs] = f
+        if a is not None:
+            import cv2
+
+            region = frame_bgr[rs, cs]
+            keep = 255 - a  # 255 = unchanged
+            frame_bgr[rs, cs] = cv2.multiply(region, keep, scale=1.0 / 255.0)  # rounds to nearest
         self.last_ms = 1e3 * (time.perf_counter() - t0)
         return frame_bgr
 

@@ -1,0 +1,231 @@
+"""The object's shadow on the face (render/shadow.py) against an independent reference: for pixels of the rendered
+mean face, a ray from the camera finds the head proxy's surface, and the irradiance of the SH light there is
+integrated by brute force (uniform directions, trimesh ray casting against the full-resolution proxy with and
+without the cap; not prt.py's lattice, control variate or Embree wrapper, not the decimated receiver)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from facelight_torch.light.sh import project_directional
+
+W = H = 320
+T_HEAD = np.array([0.0, 10.0, -420.0])
+R_HEAD = np.eye(3)  # frontal: head frame = camera frame up to the translation, no light rotation involved
+
+
+@pytest.fixture(scope="module")
+def cache_env(tmp_path_factory):
+    import os
+
+    old = os.environ.get("FACELIGHT_CACHE")
+    os.environ["FACELIGHT_CACHE"] = str(tmp_path_factory.mktemp("cache"))
+    yield
+    if old is None:
+        os.environ.pop("FACELIGHT_CACHE", None)
+    else:
+        os.environ["FACELIGHT_CACHE"] = old
+
+
+@pytest.fixture(scope="module")
+def comp(sfm_dir, cache_env):
+    from facelight_torch.render.compositor import Compositor
+
+    c = Compositor(W, H, gamma=None)
+    yield c
+    c.close()
+
+
+@pytest.fixture(scope="module")
+def frame(sfm_dir):
+    from facelight_torch.face.tracking import Camera, render_mean_face
+
+    return render_mean_face(Camera.for_frame(W, H), R_HEAD, T_HEAD, light_dir=(0.0, 0.2, 1.0))
+
+
+def _light(d, strength: float = 1.0, ambient: float = 0.3) -> np.ndarray:
+    v = torch.tensor(d, dtype=torch.float64)
+    sh = project_directional(v / v.norm(), 2).expand(3, -1).numpy().copy() * strength
+    sh[:, 0] += ambient
+    return sh
+
+
+def _both(comp, frame, sh, asset):
+    comp.shadow = True
+    on = comp.render(frame, R_HEAD, T_HEAD, sh, asset)
+    comp.shadow = False
+    off = comp.render(frame, R_HEAD, T_HEAD, sh, asset)
+    comp.shadow = True
+    return on, off
+
+
+@pytest.fixture(scope="module")
+def probes(sfm_dir, frame):
+    """Forehead and upper-face pixels (row, col), their surface points and normals on the full head proxy (head
+    frame), well inside the face mask and facing the camera."""
+    import trimesh
+    from scipy.spatial import cKDTree
+
+    from facelight_torch.render.assets import face_anchors, head_proxy
+
+    hp = head_proxy()
+    mesh = trimesh.Trimesh(hp.vertices, hp.faces, process=False)
+    rows, cols = np.mgrid[40:200:6, 100:221:6]
+    rows, cols = rows.ravel(), cols.ravel()
+    d = np.stack([(cols - W / 2.0) / W, -(rows - H / 2.0) / W, -np.ones(len(rows))], axis=1)
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    org = np.repeat((-T_HEAD)[None], len(d), axis=0)  # the camera centre in the head frame
+    loc, ray, tri = mesh.ray.intersects_location(org, d, multiple_hits=False)
+    n = mesh.face_normals[tri]
+    on_face = np.all(hp.faces[tri] < hp.num_face_vertices, axis=1)
+    f = hp.faces[(hp.faces < hp.num_face_vertices).all(axis=1)]
+    e = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
+    u, c = np.unique(e, axis=0, return_counts=True)
+    border = hp.vertices[np.unique(u[c == 1])]
+    inner = cKDTree(border).query(loc)[0] > 20.0
+    facing = (n * -d[ray]).sum(1) > 0.5
+    above = loc[:, 1] > face_anchors().nose_tip[1]  # the upper face: where a cap's brim can shade
+    ok = on_face & inner & facing & above
+    return rows[ray[ok]], cols[ray[ok]], loc[ok], n[ok]
+
+
+def _reference_ratio(points, normals, sh, asset, n_dirs: int = 6000) -> np.ndarray:
+    """irradiance(with the object) / irradiance(without), grey light: brute-force integral over uniform
+    directions of V(w) max(n . w, 0) E(w), V from trimesh ray casts (full-resolution head proxy)."""
+    import trimesh
+
+    from facelight_torch.light.sh import fibonacci_sphere, sh_basis
+    from facelight_torch.render.assets import head_proxy
+    from facelight_torch.render.shadow import shadow_light
+
+    sh = shadow_light(sh)  # the light the shadow is defined with (deringed); the integral below is independent
+    hp = head_proxy()
+    head = trimesh.Trimesh(hp.vertices, hp.faces, process=False)
+    both = trimesh.util.concatenate([head, trimesh.Trimesh(asset.vertices, asset.faces, process=False)])
+    w = fibonacci_sphere(n_dirs, torch.float64).numpy()
+    Ew = sh_basis(torch.from_numpy(w), 2).numpy() @ sh[0]  # radiance of the light per direction (grey)
+    out = []
+    for p, n in zip(points, normals):
+        cos = w @ n
+        up = cos > 0
+        dirs = w[up]
+        org = np.repeat((p + 0.05 * n)[None], len(dirs), axis=0)
+        free_head = ~head.ray.intersects_any(org, dirs)
+        free_both = ~both.ray.intersects_any(org, dirs)
+        g = cos[up] * Ew[up]
+        out.append(float((g * free_both).sum() / (g * free_head).sum()))
+    return np.array(out)
+
+
+def test_cap_shadow_on_forehead_under_top_light(comp, frame, probes) -> None:
+    """A top light: the pixels under the brim get darker by the expected ratio; nothing is brightened; pixels
+    outside the face are unchanged."""
+    from facelight_torch.render.assets import get_asset
+
+    cap = get_asset("cap")
+    sh = _light((0.0, 1.0, 0.35))
+    on, off = _both(comp, frame, sh, cap)
+    drawn = np.any(off != frame, axis=2)  # the cap itself
+    import cv2
+
+    near_cap = cv2.dilate(drawn.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+    # never brightening; outside the face (background, hair) unchanged
+    assert np.all(on[~near_cap].astype(int) <= off[~near_cap].astype(int))
+    bg = np.all(frame == frame[0, 0], axis=2) & ~near_cap
+    assert bg.sum() > 30000 and np.array_equal(on[bg], off[bg])
+    r, c, p, n = probes
+    keep = ~near_cap[r, c] & (off[r, c].min(axis=1) > 40)
+    r, c, p, n = r[keep], c[keep], p[keep], n[keep]
+    expect = _reference_ratio(p, n, sh, cap)
+    shaded = expect < 0.85
+    assert shaded.sum() >= 10, shaded.sum()  # the brim does shade the upper face
+    got = on[r, c].astype(float).mean(axis=1) / off[r, c].astype(float).mean(axis=1)
+    err = got[shaded] - expect[shaded]
+    # tolerance: PRT noise (256 rays: ~0.03), the decimated receiver (~1 mm) and per-vertex interpolation of
+    # the ratio over ~6 mm triangles on the shadow's gradient, 8-bit rounding of the layer and the pixels
+    assert np.median(np.abs(err)) < 0.06 and np.abs(err).max() < 0.2, (np.median(np.abs(err)), np.abs(err).max())
+    lit = expect > 0.98
+    if lit.any():  # what the brim does not shade stays as it was
+        assert np.all(got[lit] > 0.93)
+
+
+def test_light_from_below_little_forehead_shadow(comp, frame, probes) -> None:
+    """A light from below: the brim does not block it, so the forehead keeps far more of its light than under a
+    top light. Not all of it: a degree-2 light is a broad lobe that still reaches the upper-front directions the
+    brim covers (the independent reference says ratio ~0.8 there, and the layer agrees with it)."""
+    from facelight_torch.face.tracking import Camera, render_mean_face
+    from facelight_torch.render.assets import get_asset
+
+    cap = get_asset("cap")
+    r, c, p, n = probes
+    below = _light((0.0, -1.0, 0.35), ambient=0.05)
+    top = _light((0.0, 1.0, 0.35), ambient=0.05)
+    fb = render_mean_face(Camera.for_frame(W, H), R_HEAD, T_HEAD, light_dir=(0.0, -1.0, 0.35))
+    on_b, off_b = _both(comp, fb, below, cap)
+    on_t, off_t = _both(comp, frame, top, cap)
+    k = ~np.any(off_b != fb, axis=2)[r, c] & (off_b[r, c].min(axis=1) > 40)
+    r, c, p, n = r[k], c[k], p[k], n[k]
+    got_b = on_b[r, c].astype(float).mean(1) / off_b[r, c].astype(float).mean(1)
+    got_t = on_t[r, c].astype(float).mean(1) / off_t[r, c].astype(float).mean(1)
+    assert k.sum() > 20
+    assert np.median(1 - got_b) < 0.5 * np.median(1 - got_t), (np.median(got_b), np.median(got_t))
+    expect = _reference_ratio(p, n, below, cap)
+    err = got_b - expect
+    assert np.median(np.abs(err)) < 0.06 and np.abs(err).max() < 0.25, (np.median(np.abs(err)), np.abs(err).max())
+
+
+def test_shadow_follows_the_light(comp, frame, probes) -> None:
+    """Light from the image's right (the face's left, +x): the shadow falls on the other side of the face
+    than with the light from the left; ambient only: only the soft occlusion under the brim (weaker than the
+    top light's shadow, but there)."""
+    from facelight_torch.render.assets import get_asset
+
+    cap = get_asset("cap")
+    r, c, _, _ = probes
+
+    def darkening(sh):
+        on, off = _both(comp, frame, sh, cap)
+        k = ~np.any(off != frame, axis=2)[r, c]
+        return (off[r, c].astype(float).mean(1) - on[r, c].astype(float).mean(1)) * k
+
+    right = darkening(_light((1.0, 0.6, 0.3), ambient=0.05))
+    left = darkening(_light((-1.0, 0.6, 0.3), ambient=0.05))
+    mid = W / 2.0
+    # light from +x (image right) lifts the brim's shadow toward the image's left side of the face
+    assert right[c < mid - 10].mean() > right[c > mid + 10].mean() + 1.0
+    assert left[c > mid + 10].mean() > left[c < mid - 10].mean() + 1.0
+    top = darkening(_light((0.0, 1.0, 0.35)))
+    amb = darkening(_light((0.0, 1.0, 0.0), strength=0.0, ambient=1.0))
+    assert 0.5 < amb.max() and amb.mean() < top.mean()
+
+
+def test_no_shadow_flag_and_other_objects(comp, frame) -> None:
+    """``shadow=False`` leaves the face as it was (only the object is drawn); the nose ball's shadow is small
+    and the glasses shade the eyes under a frontal light."""
+    from facelight_torch.render.assets import get_asset
+
+    sh = _light((0.0, 0.3, 1.0))
+    for name in ("nose", "glasses"):
+        on, off = _both(comp, frame, sh, get_asset(name))
+        drawn = np.any(off != frame, axis=2)
+        assert np.array_equal(off[~drawn], frame[~drawn])  # --no-shadow: nothing but the object changes
+        darker = (off.astype(int) - on.astype(int)).max(axis=2) > 3
+        assert darker.sum() > 20, (name, darker.sum())
+        assert np.all(on.astype(int) <= off.astype(int) + 1)
+
+
+def test_shadow_transfer_shapes_and_errors(sfm_dir, cache_env) -> None:
+    from facelight_torch.errors import InputError
+    from facelight_torch.render.assets import get_asset
+    from facelight_torch.render.shadow import shadow_transfer
+
+    st = shadow_transfer(get_asset("cap"))
+    V = len(st.vertices)
+    assert st.with_object.shape == st.without_object.shape == (V, 9) and st.weight.shape == (V,)
+    assert 0 < len(st.faces) <= 2000 and st.weight.min() == 0.0 and st.weight.max() == 1.0
+    # the object only takes light away from the unshadowed DC term (a uniform light sees more sky without it)
+    assert np.all(st.with_object[:, 0] <= st.without_object[:, 0] + 1e-6)
+    v, f = np.zeros((3, 3), np.float32), np.array([[0, 1, 2]])
+    with pytest.raises(InputError, match="face vertices"):
+        shadow_transfer(get_asset("cap"), receiver=(v, f, 7))
