@@ -30,7 +30,7 @@ def cache_env(tmp_path_factory):
 def comp(sfm_dir, cache_env):
     from facelight_torch.render.compositor import Compositor
 
-    c = Compositor(W, H)
+    c = Compositor(W, H, shadow=False)  # the object overlay alone; its shadow on the face: tests/test_shadow.py
     yield c
     c.close()
 
