@@ -276,6 +276,28 @@ def rotate_sh(sh: Tensor, R: Tensor) -> Tensor:
     return torch.cat(out, dim=-1)
 
 
+def rotate_sh_np(sh: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """numpy version of :func:`rotate_sh` for one rotation (the per-frame path of the compositor uses it):
+    sh (..., K), R (3, 3) -> (..., K) float64, the same fit on the same samples, without torch's per-call cost.
+
+    Example:
+        >>> rotate_sh_np(np.eye(9)[3], np.eye(3))[3]
+        1.0
+    """
+    s = np.asarray(sh, np.float64)
+    R = np.asarray(R, np.float64)
+    if R.shape != (3, 3):
+        raise ValueError(f"R must have shape (3, 3), got {R.shape}")
+    L = degree_of(s.shape[-1])
+    w, pinvs = _rotation_samples(L)
+    Yr = sh_basis_np(w @ R, L)  # rows: Y(R^T w_n)
+    out = np.empty_like(s)
+    for l in range(L + 1):
+        sl = slice(l * l, (l + 1) ** 2)
+        out[..., sl] = s[..., sl] @ (pinvs[l] @ Yr[:, sl]).T
+    return out
+
+
 def fibonacci_sphere(n: int, dtype: torch.dtype = torch.float32, hemisphere: bool = False) -> Tensor:
     """``n`` near-uniform unit directions (Fibonacci lattice), (n, 3). With ``hemisphere`` only z >= 0."""
     if n < 1:

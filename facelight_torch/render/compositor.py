@@ -50,7 +50,8 @@ import torch
 from facelight_torch.render.assets import Asset, head_proxy
 from facelight_torch.errors import InputError
 from facelight_torch.face.landmarks import to_bgr
-from facelight_torch.light.sh import band_of_index, clamped_cosine_bands, degree_of, latlong_image, rotate_sh, sh_basis
+from facelight_torch.light.sh import (band_of_index, clamped_cosine_bands, degree_of, latlong_image, rotate_sh,
+                                     rotate_sh_np, sh_basis)
 from facelight_torch.paths import DEMO_DIR
 
 __all__ = ["Compositor", "shade_vertices", "light_to_head", "draw_light_inset", "lit_sphere_image",
@@ -86,16 +87,19 @@ def release_offscreen(renderer) -> None:
         renderer._platform = None
 
 
-def _as_sh(sh, K: int | None = None) -> torch.Tensor:
-    s = torch.as_tensor(np.asarray(sh, np.float64) if not isinstance(sh, torch.Tensor) else sh, dtype=torch.float64)
+def _as_sh(sh, K: int | None = None) -> np.ndarray:
+    """A light as a (3, K) float64 numpy array (numpy or torch input, (K,) grey broadcast to RGB), checked."""
+    if isinstance(sh, torch.Tensor):
+        sh = sh.detach().cpu().numpy()
+    s = np.asarray(sh, np.float64)
     if s.ndim == 1:
-        s = s.unsqueeze(0).expand(3, -1)
+        s = np.broadcast_to(s, (3, s.shape[0]))
     if s.ndim != 2 or s.shape[0] != 3:
         raise InputError(f"light sh must be (3, K) RGB (or (K,) grey), got {tuple(s.shape)}")
     degree_of(s.shape[1])  # raises for a bad K
     if K is not None and s.shape[1] < K:
         raise InputError(f"light has {s.shape[1]} SH coefficients but the transfer needs {K}")
-    if not torch.isfinite(s).all():
+    if not np.isfinite(s).all():
         raise InputError("light sh contains NaN or infinity")
     return s[:, :K] if K is not None else s
 
@@ -103,8 +107,7 @@ def _as_sh(sh, K: int | None = None) -> torch.Tensor:
 def light_to_head(sh, rotation: np.ndarray) -> np.ndarray:
     """Camera-frame light (3, K) -> head-frame light (3, K) for a head -> camera rotation R: ``rotate_sh(sh, R^T)``."""
     s = _as_sh(sh)
-    R = torch.as_tensor(np.asarray(rotation, np.float64))
-    return rotate_sh(s, R.T).numpy()
+    return rotate_sh_np(s, np.asarray(rotation, np.float64).T)
 
 
 def shade_vertices(transfer: np.ndarray, albedo: np.ndarray, sh_head: np.ndarray, gamma: float | None = None,
@@ -276,7 +279,7 @@ class Compositor:
         if an.shadow is None:
             from facelight_torch.render.shadow import ShadowLayer, shadow_transfer
 
-            st = shadow_transfer(an.asset, degree=self.degree, rays=self.rays)
+            st = shadow_transfer(an.asset, degree=self.degree)
             self._renderer._platform.make_current()
             an.shadow = ShadowLayer(st, self.width, self.height, self.focal, znear=self.ZNEAR, zfar=self.ZFAR)
         return an.shadow
@@ -588,7 +591,7 @@ def lit_sphere_image(sh, size: int = 64, albedo: float = 0.8, background: int = 
 
     Pixel = albedo * irradiance (same convention as the objects), clipped to [0, 1].
     """
-    s = _as_sh(sh).numpy().astype(np.float32)
+    s = _as_sh(sh).astype(np.float32)
     inside, Y = _sphere_basis(int(size), degree_of(s.shape[1]))
     img = np.full((size, size, 3), background, np.uint8)
     col = np.clip(albedo * (Y @ s.T), 0, 1)  # (N, 3) RGB
@@ -608,7 +611,7 @@ def draw_light_inset(frame_bgr: np.ndarray, sh, height: int = 64, corner: str = 
         raise InputError(f"corner must be top-left, top-right, bottom-left or bottom-right, got {corner!r}")
     frame = frame_bgr if frame_bgr.ndim == 3 else to_bgr(frame_bgr)
     s = _as_sh(sh)
-    ll = _latlong_bgr(s.numpy(), height)
+    ll = _latlong_bgr(s, height)
     sp = lit_sphere_image(s, size=height)
     inset = np.concatenate([ll, np.full((height, 2, 3), 255, np.uint8), sp], axis=1)
     h, w = inset.shape[:2]

@@ -47,6 +47,7 @@ __all__ = ["ShadowTransfer", "shadow_transfer", "receiver_mesh", "decimate_face"
 
 FADE_MM = 12.0  # the shadow fades out over this distance before the face mask's boundary
 RECEIVER_FACES = 1500  # triangles of the decimated face mask that receives the shadow
+SHADOW_RAYS = 1024  # rays per receiver vertex (offline, cached; 256 leave visible Monte Carlo blotches)
 RATIO_EPS = 0.02  # of the light's peak irradiance, added to both sides of the ratio
 
 SHADOW_VERTEX_SHADER = """#version 330 core
@@ -189,7 +190,7 @@ def _boundary_fade(v: np.ndarray, f_face: np.ndarray, n_face: int, fade_mm: floa
     return w
 
 
-def shadow_transfer(asset: Asset, degree: int = 2, rays: int = 256, seed: int = 0,
+def shadow_transfer(asset: Asset, degree: int = 2, rays: int = SHADOW_RAYS, seed: int = 0,
                     receiver: tuple[np.ndarray, np.ndarray, int] | None = None, fade_mm: float = FADE_MM,
                     cache: bool = True) -> ShadowTransfer:
     """Precompute the receiver's transfer with and without ``asset`` as occluder (both cached on disk).
