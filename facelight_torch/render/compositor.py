@@ -7,24 +7,26 @@ given in the **camera** frame and is rotated into the head frame (``E_head = rot
 rotated). Vertex colour = ``albedo * (T @ E_head^T)`` per RGB channel (no 1/pi: see :mod:`facelight_torch.render.prt`),
 optionally gamma-encoded, in the units of the frame's pixel values / 255.
 
-Rendering: one pyrender offscreen (EGL) pass with ``FLAT | RGBA`` flags (vertex colours unlit, 4x MSAA from
-pyrender's framebuffer gives antialiased edges) into a **small viewport** (``roi_size``, default 256 x 256): the
-object's 8 bounding-box corners are projected, and the camera's principal point is shifted (and its focal scaled
-down when the region is larger than the viewport) so that exactly that region of interest lands in the
-viewport's top-left corner. A scissor box limits clearing and rasterisation to it, and only that many pixels are
-resolved and read back (pyrender's own read of the full colour and depth buffers is replaced per instance).
-The head proxy (SFM mean + skull; without the SFM the bundled coarse proxy: FaceMesh template + skull) is drawn
-with vertex colour (0, 0, 0, 0): it writes depth but leaves alpha 0, i.e. it acts as a depth-only occluder, so
-the glasses' temples and the back of the cap vanish behind the head. The resolved colour is premultiplied by
-coverage, so the composite is ``out = frame * (1 - alpha) + colour`` inside the region.
+Rendering (raw OpenGL in pyrender's EGL context, :mod:`facelight_torch.render.prt_gl`): the asset's PRT is a
+static vertex attribute and the head-frame light a shader uniform, so per frame only two uniforms change (no
+vertex upload, no pyrender scene traversal). The object's 8 bounding-box corners are projected and that region
+of interest is mapped onto the GL viewport (at most ``roi_size`` pixels a side, default 256; a larger region is
+rendered at reduced resolution and upscaled); 4x MSAA gives antialiased edges, and only the region is resolved
+and read back. The head proxy (SFM mean + skull; without the SFM the bundled coarse proxy: FaceMesh template +
+skull) is drawn first into depth only (colour writes off), as 256 k-means clusters of which only those that
+reach into the region and are nearer than the object's farthest point are drawn (exact: the others cannot hide
+any of it), so the glasses' temples and the back of the cap vanish behind the head. The resolved colour is
+premultiplied by coverage, so the composite is ``out = frame * (1 - alpha) + colour`` inside the region.
+Before that, with ``shadow=True`` (default), the face is darkened where the object blocks the light
+(:mod:`facelight_torch.render.shadow`).
 
-Reuse: the renderer, scene, camera and one pyrender mesh per asset are made once; per frame only the node poses
-and the camera intrinsics change and the asset's vertex buffer is refreshed in place with ``glBufferSubData``
-(no GL allocation; the read-back buffer is reused).
+Reuse: the GL context, programs, framebuffers and one vertex array per asset are made once; the read-back
+buffer is reused.
 
-Measured (``python -m facelight_torch.render.compositor --bench``, 640 x 480, 2 shared cores, llvmpipe): see
-:func:`_bench`; median ms per frame nose 3.5, glasses 5.5, cap 7.9 (before the region-of-interest path
-13.4 / 15.0 / 17.0; GL render + read-back still dominates: pyrender's per-draw Python overhead and llvmpipe).
+Measured: ``python -m facelight_torch.render.compositor --bench`` (640 x 480, llvmpipe) and the
+``render_parts_ms`` of ``summary.json``; figures in the README (the pyrender path this replaced spent its time in
+two draws through pyrender's generic shader, which inverts a 4 x 4 matrix per vertex, and in ~8000 head-proxy
+triangles that llvmpipe sets up even outside the region: ~0.4 us each).
 
 Fresh machines: :func:`load_asset` returns the asset from :mod:`facelight_torch.render.assets` when the SFM is
 installed, else the copy baked into ``facelight_torch/data/demo/assets.npz`` (geometry, albedo and PRT made by
@@ -642,17 +644,22 @@ def _bench(width: int = 640, height: int = 480, frames: int = 60) -> None:
         for name in ("nose", "glasses", "cap"):
             a = get_asset(name)
             comp.render(frame, R, t, sh, a)  # first use: PRT (cached) and GL upload
-            ts, parts = [], []
-            for i in range(frames):
-                Ri = rotation_from_euler(25 + 5 * np.sin(i / 5), 5)
-                t0 = time.perf_counter()
-                comp.render(frame, Ri, t, sh, a)
-                ts.append(time.perf_counter() - t0)
-                parts.append(dict(comp.last_ms))
-            p = {k: np.median([q[k] for q in parts]) for k in parts[0]}
-            print(f"compositor {width}x{height} {name} ({a.num_vertices} vertices): median "
-                  f"{1e3 * np.median(ts):.2f} ms/frame (shade {p['shade']:.2f}, GL render+read {p['gl']:.2f}, "
-                  f"composite {p['composite']:.2f})")
+            for shadow in (False, True):
+                comp.shadow = shadow
+                comp.render(frame, R, t, sh, a)  # first use: the shadow transfer (cached)
+                ts, cpu, parts = [], [], []
+                for i in range(frames):
+                    Ri = rotation_from_euler(25 + 5 * np.sin(i / 5), 5)
+                    t0, c0 = time.perf_counter(), time.process_time()
+                    comp.render(frame, Ri, t, sh, a)
+                    ts.append(time.perf_counter() - t0)
+                    cpu.append(time.process_time() - c0)
+                    parts.append(dict(comp.last_ms))
+                p = {k: np.median([q[k] for q in parts]) for k in parts[0]}
+                print(f"compositor {width}x{height} {name} ({a.num_vertices} vertices), shadow {'on ' if shadow else 'off'}:"
+                      f" median {1e3 * np.median(ts):.2f} ms/frame, CPU {1e3 * np.mean(cpu):.2f} ms (shade "
+                      f"{p['shade']:.2f}, GL draw+read {p['gl']:.2f}, shadow {p['shadow']:.2f}, composite "
+                      f"{p['composite']:.2f})")
 
 
 if __name__ == "__main__":  # pragma: no cover
