@@ -412,16 +412,15 @@ class Compositor:
         t1 = time.perf_counter()
         self.last_ms["shadow"] = 1e3 * (t1 - t0) if self.shadow else 0.0
         if crop is not None:
-            a = crop[:, :, 3:4]
-            if a.any():
-                f = frame_bgr[rs, cs].astype(np.uint16)
-                a16 = a.astype(np.uint16)
-                f *= 255 - a16
-                f += 127
-                f //= 255
-                f += crop[:, :, 2::-1]  # RGB -> BGR, premultiplied
-                np.minimum(f, 255, out=f)
-                frame_bgr[rs, cs] = f
+            import cv2
+
+            inv = 255 - crop[:, :, 3]
+            if inv.min() < 255:
+                # frame * (255 - alpha) / 255 rounded to nearest (= (x + 127) // 255 for integers x), plus the
+                # premultiplied colour, saturated: cv2 does it in two SIMD passes
+                region = frame_bgr[rs, cs]
+                keep = cv2.multiply(region, cv2.merge([inv, inv, inv]), scale=1.0 / 255.0)
+                frame_bgr[rs, cs] = cv2.add(keep, np.ascontiguousarray(crop[:, :, 2::-1]))  # RGB -> BGR
         self.last_ms["composite"] = 1e3 * (time.perf_counter() - t1)
         return frame_bgr
 
