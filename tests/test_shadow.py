@@ -153,7 +153,8 @@ def test_cap_shadow_on_forehead_under_top_light(comp, frame, probes) -> None:
 def test_light_from_below_little_forehead_shadow(comp, frame, probes) -> None:
     """A light from below: the brim does not block it, so the forehead keeps far more of its light than under a
     top light. Not all of it: a degree-2 light is a broad lobe that still reaches the upper-front directions the
-    brim covers (the independent reference says ratio ~0.8 there, and the layer agrees with it)."""
+    brim covers (the independent reference: median ratio 0.99 over the probes, 0.75 right under the brim; the
+    layer agrees with it)."""
     from facelight_torch.face.tracking import Camera, render_mean_face
     from facelight_torch.render.assets import get_asset
 
