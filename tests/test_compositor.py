@@ -321,3 +321,22 @@ def test_vertex_colours_match_numpy_prt(comp) -> None:
     assert ok.sum() > 10 and np.all(layer[ij[ok, 1], ij[ok, 0], 3] == 255)
     err = np.abs(px - expect[ok])
     assert np.median(err) < 1.5 and np.percentile(err, 95) < 10.0, (np.median(err), np.percentile(err, 95))
+
+
+def test_light_to_head_matches_torch_rotation() -> None:
+    """The per-frame numpy rotation (rotate_sh_np) equals light.sh.rotate_sh, and a light from the camera's
+    +x seen by a head turned 90 deg to its left is on the head's +z."""
+    from facelight_torch.face.tracking import rotation_from_euler
+    from facelight_torch.light.sh import optimal_linear_direction, rotate_sh
+    from facelight_torch.render.compositor import light_to_head
+
+    rng = np.random.default_rng(1)
+    for yaw, pitch, roll in ((30, -20, 10), (-80, 40, 0), (0, 0, 0)):
+        R = rotation_from_euler(yaw, pitch, roll)
+        s = rng.normal(size=(3, 9))
+        ref = rotate_sh(torch.from_numpy(s), torch.from_numpy(R.T)).numpy()
+        np.testing.assert_allclose(light_to_head(s, R), ref, atol=1e-12)
+    R = rotation_from_euler(90, 0)
+    e = light_to_head(_light((1.0, 0.0, 0.0), ambient=0.0), R)
+    d = optimal_linear_direction(torch.from_numpy(e[0])).numpy()
+    np.testing.assert_allclose(np.abs(d), [0.0, 0.0, 1.0], atol=1e-9)

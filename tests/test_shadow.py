@@ -230,3 +230,16 @@ def test_shadow_transfer_shapes_and_errors(sfm_dir, cache_env) -> None:
     v, f = np.zeros((3, 3), np.float32), np.array([[0, 1, 2]])
     with pytest.raises(InputError, match="face vertices"):
         shadow_transfer(get_asset("cap"), receiver=(v, f, 7))
+
+
+def test_shadow_light_window_removes_the_antipodal_lobe() -> None:
+    """The Hann-windowed delta light has zero radiance opposite the light (the unwindowed one 3 / (4 pi))."""
+    from facelight_torch.light.sh import sh_basis
+    from facelight_torch.render.shadow import shadow_light
+
+    d = torch.tensor([0.3, -0.8, 0.52], dtype=torch.float64)
+    d = d / d.norm()
+    e = project_directional(d, 2).numpy()[None].repeat(3, axis=0)
+    y = sh_basis(-d[None], 2).numpy()[0]
+    assert abs(float(e[0] @ y) - 3 / (4 * np.pi)) < 1e-9
+    assert abs(float(shadow_light(e)[0] @ y)) < 1e-12
