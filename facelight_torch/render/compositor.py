@@ -136,6 +136,7 @@ class _AssetNode:
     mesh: object  # prt_gl.MeshBuffers: position, albedo, PRT blocks (static)
     transfer: np.ndarray  # (V, K)
     bbox: np.ndarray  # (8, 3) corners in the head frame
+    spheres: object = None  # prt_gl.SphereSet: bounding spheres of parts of the asset (proxy culling)
     shadow: object = None  # shadow.ShadowLayer, built on first use
 
 
@@ -255,7 +256,7 @@ class Compositor:
         an = self._assets.get(asset.name)
         if an is not None and an.asset is asset:
             return an
-        from facelight_torch.render.prt_gl import MeshBuffers, blocks_of
+        from facelight_torch.render.prt_gl import MeshBuffers, SphereSet, blocks_of
 
         self._renderer._platform.make_current()
         if an is not None:  # same name, new geometry: replace (rare; allocates)
@@ -271,7 +272,7 @@ class Compositor:
         mesh = MeshBuffers([(0, asset.vertices), (1, asset.albedo), (2, blocks.reshape(-1, nt, 3))], asset.faces)
         lo, hi = asset.vertices.min(0), asset.vertices.max(0)
         corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
-        an = _AssetNode(asset, mesh, T, corners)
+        an = _AssetNode(asset, mesh, T, corners, SphereSet.of(asset.vertices, asset.faces))
         self._assets[asset.name] = an
         return an
 
@@ -368,7 +369,8 @@ class Compositor:
         if self._occlude:  # the head proxy: depth only (alpha stays 0, the object behind it vanishes)
             GL.glColorMask(GL.GL_FALSE, GL.GL_FALSE, GL.GL_FALSE, GL.GL_FALSE)
             GL.glDisable(GL.GL_CULL_FACE)
-            self._proxy.draw(self._proxy.select(mvp, R, t, float(self._corners[:, 2].min())))
+            self._proxy.draw(self._proxy.select(mvp, R, t, float(self._corners[:, 2].min()), an.spheres,
+                                                (self.focal, self.width / 2.0, self.height / 2.0)))
             GL.glColorMask(GL.GL_TRUE, GL.GL_TRUE, GL.GL_TRUE, GL.GL_TRUE)
         GL.glEnable(GL.GL_CULL_FACE)
         GL.glCullFace(GL.GL_BACK)

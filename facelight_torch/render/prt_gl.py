@@ -22,13 +22,14 @@ from __future__ import annotations
 
 import ctypes
 import math
+from dataclasses import dataclass
 
 import numpy as np
 
 from facelight_torch.errors import FacelightError, InputError
 
 __all__ = ["GLError", "PRT_VERTEX_SHADER", "COLOUR_FRAGMENT_SHADER", "link_program", "Framebuffer", "MeshBuffers",
-           "ClusteredMesh", "pack_light", "projection_matrix", "blocks_of"]
+           "ClusteredMesh", "SphereSet", "pack_light", "projection_matrix", "blocks_of"]
 
 
 class GLError(FacelightError, RuntimeError):
@@ -274,6 +275,50 @@ class MeshBuffers:
         GL.glDeleteBuffers(2, np.array([self.vbo, self.ebo], np.uint32))
 
 
+@dataclass
+class SphereSet:
+    """Bounding spheres of parts of a mesh (head frame): ``centers`` (n, 3), ``radii`` (n,)."""
+
+    centers: np.ndarray
+    radii: np.ndarray
+
+    @staticmethod
+    def of(vertices: np.ndarray, faces: np.ndarray, clusters: int = 32, seed: int = 0) -> "SphereSet":
+        """Spheres around k-means clusters of the triangles (each sphere holds its triangles' vertices)."""
+        from scipy.cluster.vq import kmeans2
+
+        v = np.asarray(vertices, np.float64)
+        f = np.asarray(faces, np.int64)
+        k = int(min(clusters, len(f)))
+        _, label = kmeans2(v[f].mean(axis=1), k, minit="++", seed=seed)
+        cs, rs = [], []
+        for i in range(k):
+            tri = f[label == i]
+            if len(tri) == 0:
+                continue
+            p = v[np.unique(tri)]
+            c = 0.5 * (p.min(0) + p.max(0))
+            cs.append(c)
+            rs.append(float(np.sqrt(((p - c) ** 2).sum(1).max())) + 1e-3)
+        return SphereSet(np.array(cs), np.array(rs))
+
+
+def _screen_boxes(c: np.ndarray, r: np.ndarray, focal: float, cx: float, cy: float) -> np.ndarray:
+    """(n, 4) pixel boxes (u0, u1, v0, v1) that contain the projections of camera-frame spheres (centres c (n, 3),
+    radii r (n,)): the projected corners of each sphere's bounding cube (a sphere reaching the camera plane gets an
+    unbounded box)."""
+    corners = c[:, None, :] + r[:, None, None] * np.array(
+        [[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], np.float64)[None]
+    d = -corners[..., 2]
+    front = (d > 1e-6).all(axis=1)
+    dd = np.where(d > 1e-6, d, 1.0)
+    u = cx + focal * corners[..., 0] / dd
+    v = cy - focal * corners[..., 1] / dd
+    box = np.stack([u.min(1), u.max(1), v.min(1), v.max(1)], axis=1)
+    box[~front] = (-np.inf, np.inf, -np.inf, np.inf)
+    return box
+
+
 class ClusteredMesh:
     """A depth-only occluder whose triangles are grouped into spatial clusters, so that a frame draws only the
     clusters that can matter (exact: a skipped cluster cannot change a pixel).
@@ -311,20 +356,30 @@ class ClusteredMesh:
         self.mesh = MeshBuffers([(0, v.astype(np.float32))], f)
         self.drawn = 0  # triangles drawn by the last call (for checks)
 
-    def select(self, mvp: np.ndarray, R: np.ndarray, t: np.ndarray, z_far: float) -> np.ndarray:
-        """(k,) bool: clusters that reach into the clip volume of ``mvp`` (head -> clip) and whose nearest point
-        (camera z, negative in front) is nearer than ``z_far``, the object's farthest camera z."""
+    def select(self, mvp: np.ndarray, R: np.ndarray, t: np.ndarray, z_far: float,
+               occludee: "SphereSet | None" = None, pixels: tuple[float, float, float] | None = None) -> np.ndarray:
+        """(k,) bool: clusters that reach into the clip volume of ``mvp`` (head -> clip) and can be in front of
+        the object: nearer than ``z_far`` (the object's farthest camera z, negative in front), and, with
+        ``occludee`` (the object's own bounding spheres) and ``pixels`` = (focal, cx, cy), nearer than the far
+        side of some object sphere whose screen box overlaps the cluster's."""
         c = self.centers @ R.T + t  # camera frame
-        near = (c[:, 2] + self.radii) > z_far
+        ok = (c[:, 2] + self.radii) > z_far
         # sphere vs the 4 side planes of the frustum (w + x >= 0, w - x >= 0, w + y >= 0, w - y >= 0 in clip
         # space = planes (row 3 +- row 0 or 1) . (x, 1) >= 0 in head coordinates): signed distance > -radius
         rows = mvp.astype(np.float64)
-        ok = near.copy()
         for sign, ax in ((1, 0), (-1, 0), (1, 1), (-1, 1)):
-            pl = rows[3] + sign * rows[ax]  # plane (a, b, c, d) in head coordinates: pl . (x, 1) >= 0 inside
+            pl = rows[3] + sign * rows[ax]
             nrm = np.linalg.norm(pl[:3])
             d = (self.centers @ pl[:3] + pl[3]) / max(nrm, 1e-30)
             ok &= d > -self.radii
+        if occludee is not None and pixels is not None and ok.any():
+            oc = occludee.centers @ R.T + t
+            bp = _screen_boxes(c, self.radii, *pixels)  # (k, 4) u0, u1, v0, v1
+            bo = _screen_boxes(oc, occludee.radii, *pixels)
+            overlap = ((bp[:, None, 0] <= bo[None, :, 1]) & (bo[None, :, 0] <= bp[:, None, 1])
+                       & (bp[:, None, 2] <= bo[None, :, 3]) & (bo[None, :, 2] <= bp[:, None, 3]))
+            in_front = (c[:, None, 2] + self.radii[:, None]) > (oc[None, :, 2] - occludee.radii[None, :])
+            ok &= (overlap & in_front).any(axis=1)
         return ok
 
     def draw(self, selected: np.ndarray) -> None:
