@@ -14,8 +14,8 @@ of interest is mapped onto the GL viewport (at most ``roi_size`` pixels a side, 
 rendered at reduced resolution and upscaled); 4x MSAA gives antialiased edges, and only the region is resolved
 and read back. The head proxy (SFM mean + skull; without the SFM the bundled coarse proxy: FaceMesh template +
 skull) is drawn first into depth only (colour writes off), as 256 k-means clusters of which only those that
-reach into the region and are nearer than the object's farthest point are drawn (exact: the others cannot hide
-any of it), so the glasses' temples and the back of the cap vanish behind the head. The resolved colour is
+reach into the region and are in front of a part of the object whose screen box they overlap are drawn (exact:
+the others cannot hide any of it), so the glasses' temples and the back of the cap vanish behind the head. The resolved colour is
 premultiplied by coverage, so the composite is ``out = frame * (1 - alpha) + colour`` inside the region.
 Before that, with ``shadow=True`` (default), the face is darkened where the object blocks the light
 (:mod:`facelight_torch.render.shadow`).
