@@ -45,7 +45,10 @@ interrupted run leaves earlier outputs untouched):
   ``stage_ms_median``, ``startup_s``, ``peak_rss_mb`` (the process's peak resident memory), ``pipeline``
   (``enabled``, ``queue_size``, the per-frame busy ms of the front (decode + track) and of the back (estimate ..
   JSON), ``wait_ms_per_frame`` the back spent waiting for the front, ``overlap_ms_per_frame`` = front + back -
-  wall, ``overlap_fraction`` = that over the shorter side: 0 sequential, 1 fully hidden), ``model``,
+  wall, ``overlap_fraction`` = that over the shorter side: 0 sequential, 1 fully hidden), ``shadow`` (bool),
+  ``shadow_ms`` / ``shadow_ms_median`` (the object's shadow on the face, part of ``render``;
+  :mod:`facelight_torch.render.shadow`), ``render_parts_ms`` (median ms of the render stage's parts: shade,
+  gl = draw + read back, shadow, composite), ``model``,
   ``model_path``, ``encoder``, ``input``, ``object``, ``width``, ``height``, ``focal_px``, ``gamma``,
   ``no_face_policy``.
 
@@ -489,7 +492,7 @@ def run_video(input_path: str | os.PathLike | None, out_dir: str | os.PathLike, 
               object_name: str = "nose", camera: int | None = None, max_frames: int | None = None,
               video: bool = True, gamma: float | None = None, focal: float | None = None, fps: float = 30.0,
               progress: bool = True, filter_settings=None, pipeline: bool = True, queue_size: int = 2,
-              visibility: bool = False) -> dict:
+              visibility: bool = False, shadow: bool = True) -> dict:
     """Run the loop (see the module doc); returns the summary dict (also written to ``DIR/summary.json``).
 
     Example:
@@ -514,7 +517,7 @@ def run_video(input_path: str | os.PathLike | None, out_dir: str | os.PathLike, 
         raise InputError(f"{src.name}: no frames") from None
     try:
         return _loop(src, first, out, model, object_name, max_frames, video, gamma, focal, progress,
-                     filter_settings, t_start, pipeline, queue_size, visibility)
+                     filter_settings, t_start, pipeline, queue_size, visibility, shadow)
     except OutputError as e:
         raise InputError(str(e)) from None
     finally:
@@ -522,7 +525,8 @@ def run_video(input_path: str | os.PathLike | None, out_dir: str | os.PathLike, 
 
 
 def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frames, video, gamma, focal, progress,
-          filter_settings, t_start, pipeline: bool = True, queue_size: int = 2, visibility: bool = False) -> dict:
+          filter_settings, t_start, pipeline: bool = True, queue_size: int = 2, visibility: bool = False,
+          shadow: bool = True) -> dict:
     import cv2
 
     from facelight_torch.atomic import atomic_path
@@ -541,7 +545,7 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
         from facelight_torch.render.compositor import Compositor, load_asset
 
         asset = load_asset(object_name)
-        comp = Compositor(W, H, focal=focal, gamma=None if abs(g_cam - 1.0) < 1e-6 else g_cam)
+        comp = Compositor(W, H, focal=focal, gamma=None if abs(g_cam - 1.0) < 1e-6 else g_cam, shadow=shadow)
         comp.prepare(asset)
     tracker = HeadTracker(focal=focal)
     vis = None
@@ -557,6 +561,7 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
 
         bar = tqdm(total=total, unit="frame", desc="facelight run", file=sys.stderr, dynamic_ncols=True)
     ms = {k: [] for k in STAGES}
+    render_parts: dict[str, list[float]] = {}
     n = n_face = n_light = 0
     est_frame = np.empty_like(frame0) if lut is not None else None
     try:
@@ -604,6 +609,8 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
                         from facelight_torch.render.compositor import draw_light_inset
 
                         comp.render_into(frame, res.rotation, res.translation, sh_head, asset)
+                        for k, v in comp.last_ms.items():
+                            render_parts.setdefault(k, []).append(v)
                         draw_light_inset(frame, sh9, height=48)
                 f = time.perf_counter()
                 if writer is not None:
@@ -662,6 +669,11 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
                 "encoder": writer.encoder if writer is not None else None,
                 "encode_thread_ms": _r(writer.busy_ms / max(n, 1)) if writer is not None else 0.0,
                 "no_face_policy": NO_FACE_POLICY,
+                "shadow": bool(video and shadow),
+                "shadow_ms": _r(sum(render_parts.get("shadow", [])) / max(n, 1)),
+                "shadow_ms_median": _r(float(np.median(render_parts["shadow"])) if render_parts.get("shadow")
+                                       else 0.0),
+                "render_parts_ms": {k: _r(float(np.median(v))) for k, v in render_parts.items()},
                 "outputs": ["augmented.mp4", "lighting.jsonl", "summary.json"] if video
                 else ["lighting.jsonl", "summary.json"],
             }
@@ -826,6 +838,8 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-pipeline", action="store_true",
                         help="run decode + track and estimate .. encode one after another (default: decode + "
                              "track of the next frame overlap the rest of this one, on a second thread)")
+    parser.add_argument("--no-shadow", action="store_true", help="do not darken the face where the object blocks "
+                        "the light")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -842,6 +856,6 @@ def main(args: argparse.Namespace) -> int:
     s = run_video(args.input, args.out, model=args.model, object_name=args.object, camera=args.camera,
                   max_frames=args.max_frames, video=not args.no_video, gamma=args.gamma, focal=args.focal,
                   fps=args.fps, progress=not args.quiet, pipeline=not args.no_pipeline,
-                  visibility=args.visibility)
+                  visibility=args.visibility, shadow=not args.no_shadow)
     _print_summary(s, args.out)
     return 0
