@@ -188,9 +188,13 @@ class OnnxLightModel:
         if status != 0:
             return Estimate(np.zeros((C, K)), np.zeros(3), 0.0, 0.0, 0.0, False, _STATUS.get(status, "failure"),
                             "", float("nan"), None)
-        return Estimate(sh, o["direction"].astype(np.float64), float(o["intensity"][0]), float(o["ambient"][0]),
-                        float(o["confidence"][0]), True, "", str(self.meta.get("solver", "")), float(o["rms"][0]),
-                        None)
+        r = Estimate(sh, o["direction"].astype(np.float64), float(o["intensity"][0]), float(o["ambient"][0]),
+                     float(o["confidence"][0]), True, "", str(self.meta.get("solver", "")), float(o["rms"][0]), None)
+        if self.meta.get("light_frame", "camera") == "head":  # as FaceLightModel.estimate_image
+            from facelight_torch.light.headframe import head_rotation, to_camera_frame
+
+            r = to_camera_frame(r, head_rotation(landmarks, image.shape[1], image.shape[0]))
+        return r
 
 
 # -------------------------------------------------------------------- benchmark

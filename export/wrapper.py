@@ -110,6 +110,7 @@ def model_metadata(model) -> dict[str, str]:
         "format_version": str(FORMAT_VERSION),
         "onnx_interface": str(ONNX_INTERFACE),
         "name": str(model.meta.get("name", "model")),
+        "light_frame": str(model.meta.get("light_frame", "camera")),  # "head": runtime turns the estimate by the pose
         "solver": model.settings.solver,
         "settings": json.dumps(asdict(model.settings)),
         "gamma": repr(float(model.gamma)),

@@ -50,6 +50,8 @@ def _yale_data(cfg: TrainConfig, progress: bool):
         lm = subject_landmarks(ds, lm)
     images = [im.image for im in ds.images]
     dirs = np.stack([im.direction for im in ds.images])
+    if cfg.fit.light_frame == "head":  # each light in its face's head frame (evaluation angles are unchanged)
+        dirs = _to_head_frame(dirs, lm, [im.image.shape for im in ds.images])
     lights = sh_basis(torch.from_numpy(dirs), 4).numpy()
     person = np.array([im.subject for im in ds.images])
     frontal = np.array([im.azimuth == 0 and im.elevation == 0 for im in ds.images])
@@ -63,6 +65,23 @@ def _yale_data(cfg: TrainConfig, progress: bool):
         return Observations(I, lights, person, frontal, dirs, names)
 
     return lm, observations, person, desc
+
+
+def _to_head_frame(dirs: np.ndarray, lm: np.ndarray, shapes) -> np.ndarray:
+    """Directions (N, 3) turned into each image's head frame (``R^T d``, R from its landmarks); images without
+    landmarks keep theirs (they are not used)."""
+    from facelight_torch.light.headframe import head_rotation
+
+    out = dirs.copy()
+    cache: dict = {}
+    for i, (d, l, sh) in enumerate(zip(dirs, lm, shapes)):
+        if not np.isfinite(l[:, :2]).all():
+            continue
+        key = (l[:, :2].tobytes(), sh[:2])
+        if key not in cache:  # pooled landmarks: one pose per subject
+            cache[key] = head_rotation(l, sh[1], sh[0])
+        out[i] = cache[key].T @ d
+    return out
 
 
 def debias_landmarks(projected: np.ndarray, detected: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -150,6 +169,13 @@ def _synthetic_data(cfg: TrainConfig, progress: bool):
     gamma = d["gamma"].astype(np.float64) if cfg.data.linearise else np.ones(len(d["gamma"]))
     sh = d["sh"].astype(np.float64)  # (N, 3, 25) RGB, camera units
     lights = 0.2126 * sh[:, 0] + 0.7152 * sh[:, 1] + 0.0722 * sh[:, 2]
+    if cfg.fit.light_frame == "head":  # each light in its face's head frame, pose by PnP as at run time
+        from facelight_torch.light.headframe import head_rotation, rotate_sh_np
+
+        H, W = imgs.shape[1:3]
+        for i in range(len(lights)):
+            if np.isfinite(lm[i][:, :2]).all():
+                lights[i] = rotate_sh_np(lights[i][None], head_rotation(lm[i], W, H).T)[0]
     dirs = optimal_linear_direction(torch.from_numpy(lights)).numpy()
     albedo = d["albedo"].astype(np.float64)
     person = np.array([f"id{int(i)}" for i in d["identity"]])
@@ -222,6 +248,7 @@ def train(cfg: TrainConfig, out: Path, progress: bool = True) -> dict:
     t0 = time.time()
     lm, observations, person, desc = load_training_data(cfg, progress)
     meta = {"name": cfg.name, "data": desc, "solver": cfg.estimator.solver, "config": to_dict(cfg),
+            "light_frame": cfg.fit.light_frame,
             "trained": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
     model, _ = _fit(cfg, lm, observations, person, np.ones(len(person), bool), meta)
     model.save(out / "model.npz")

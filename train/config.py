@@ -73,8 +73,13 @@ class FitConfig:
     # camera gamma stored in the model and applied to images at run time (1 = linear camera, e.g. Yale B);
     # Yale training images are linearised with it too, renders with their own per-image gamma
     runtime_gamma: float = 1.0
+    # frame of the training lights: "camera", or "head" (turned into each face's head frame by its PnP pose, and
+    # the estimate turned back at run time; facelight_torch/light/headframe.py)
+    light_frame: Literal["camera", "head"] = "camera"
 
     def validate(self) -> None:
+        if self.light_frame not in ("camera", "head"):
+            raise ValueError(f"fit.light_frame must be 'camera' or 'head', got {self.light_frame!r}")
         if not 0.5 <= self.runtime_gamma <= 4.0:
             raise ValueError(f"fit.runtime_gamma must be in [0.5, 4], got {self.runtime_gamma}")
         if not 1 <= self.degree <= 4:

@@ -117,8 +117,25 @@ class FaceLightModel:
         pts = self.points(landmarks)
         return sample_footprint(image_f, pts, footprint_radius(pts, self.footprint, self.eye_per_spread))
 
-    def estimate_image(self, image: np.ndarray, landmarks: np.ndarray | None) -> Estimate:
-        """Light from one uint8 image (grey or BGR) and its face landmarks (None = no face -> unusable)."""
+    @property
+    def light_frame(self) -> str:
+        """Frame the RTFs' lights are in: "camera" or "head" (see :mod:`facelight_torch.light.headframe`)."""
+        return str(self.meta.get("light_frame", "camera"))
+
+    def estimate_image(self, image: np.ndarray, landmarks: np.ndarray | None,
+                       rotation: np.ndarray | None = None) -> Estimate:
+        """Light from one uint8 image (grey or BGR) and its face landmarks (None = no face -> unusable), in the
+        camera frame. A head-frame model turns its estimate by the head pose: ``rotation`` (3, 3) head -> camera,
+        or found from the landmarks (:func:`~facelight_torch.light.headframe.head_rotation`)."""
+        r = self._estimate_image(image, landmarks)
+        if self.light_frame == "head" and r.usable:
+            from facelight_torch.light.headframe import head_rotation, to_camera_frame
+
+            R = head_rotation(landmarks, image.shape[1], image.shape[0]) if rotation is None else rotation
+            r = to_camera_frame(r, R)
+        return r
+
+    def _estimate_image(self, image: np.ndarray, landmarks: np.ndarray | None) -> Estimate:
         est = self.estimator
         if not isinstance(image, np.ndarray) or image.dtype != np.uint8:
             raise TypeError(f"image must be a uint8 numpy array, got {getattr(image, 'dtype', type(image).__name__)}")
