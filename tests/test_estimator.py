@@ -143,3 +143,30 @@ def test_compiled_single_matches_the_numpy_reference():
                 np.testing.assert_allclose(a.sh, b.sh, rtol=1e-9, atol=1e-12)
                 assert a.confidence == pytest.approx(b.confidence, abs=1e-12)
                 assert a.rms == pytest.approx(b.rms, rel=1e-9)
+
+
+def test_auto_ratio_rule_keeps_single_lights_and_switches_for_a_smooth_environment():
+    """Default auto: single lights stay ``single``; a smooth, light-from-everywhere environment is not one light and
+    is fitted by ``ridge``, whose irradiance on the visible normals is closer to the truth (Lambertian points:
+    irradiance = T row / albedo, an independent forward model)."""
+    T = lambert_T(L=2)
+    est = LightEstimator(T, solver="auto")
+    for d in ([0.3, 0.5, 0.8], [-0.7, 0.1, 0.7]):
+        e, _ = light(d, 2)
+        assert est.estimate(T @ e).model == "single"
+    env = np.array([1.2, 0.35, 0.25, -0.3, 0.15, -0.1, 0.12, 0.08, -0.05])
+    I = T @ env
+    r = est.estimate(I)
+    assert r.model == "ridge"
+    single = LightEstimator(T, solver="single").estimate(I)
+    err = lambda sh: np.linalg.norm(T @ sh[0] - I) / np.linalg.norm(I)
+    assert err(r.sh) < 0.5 * err(single.sh)
+
+
+def test_auto_settings_are_checked():
+    with pytest.raises(ValueError, match="choice_models"):
+        EstimatorSettings(solver="auto", choice_models="single,magic").validate()
+    with pytest.raises(ValueError, match="choice_ratio"):
+        EstimatorSettings(solver="auto", choice_ratio=0.5).validate()
+    with pytest.raises(ValueError, match="choice_rule"):
+        EstimatorSettings(solver="auto", choice_rule="vote").validate()

@@ -14,8 +14,11 @@ Solvers (``solver=``):
   global search over directions on the whole sphere plus local refinement; both amplitudes >= 0.
 - ``"double"``: ambient plus two directional lights.
 - ``"sh1"`` / ``"sh2"``: full SH of degree 1 / 2 (lightly regularised).
-- ``"auto"``: per-frame model choice among ambient, single, double, sh1, sh2 and nonneg by an information
-  criterion ``RSS / sigma^2 + penalty * k * log(J)``, sigma^2 the frame's own noise level (the residual of the
+- ``"auto"``: per-frame model choice. Default (``choice_rule="ratio"``): the single light, replaced by the
+  ridge fit when the single light's residual is more than ``choice_ratio`` (1.2) times the ridge residual (tuned on
+  the whole-light irradiance score of an independent render set, ``apps/lightscore.py``; costs one cached
+  linear solve more than ``single``). ``choice_rule="criterion"``: among ambient, single, double, sh1, sh2 and
+  nonneg by an information criterion ``RSS / sigma^2 + penalty * k * log(J)``, sigma^2 the frame's own noise level (the residual of the
   full linear fit; ``choice_noise="calibrated"`` uses the training residual), k the model's parameters (nonneg:
   1 + 3 per active light): model only what the scene needs.
 
@@ -64,6 +67,12 @@ class EstimatorSettings:
     min_valid_fraction: float = 0.25
     robust_iterations: int = 4
     choice_noise: str = "frame"  # auto: the criterion's noise level, "frame" (its own residual) or "calibrated"
+    # auto: "ratio" (default): walk choice_models from simple to rich, a richer model replaces the current one when
+    # the current residual is more than choice_ratio x its residual (tuned on the whole-light score of an
+    # independent render set, apps/lightscore.py); "criterion": the information criterion over MODELS
+    choice_rule: str = "ratio"
+    choice_models: str = "single,ridge"
+    choice_ratio: float = 1.2
 
     def validate(self) -> None:
         if self.solver not in SOLVERS:
@@ -82,6 +91,14 @@ class EstimatorSettings:
             raise ValueError(f"choice_noise must be 'calibrated' or 'frame', got {self.choice_noise!r}")
         if self.robust_iterations < 1:
             raise ValueError("robust_iterations must be >= 1")
+        if self.choice_rule not in ("ratio", "criterion"):
+            raise ValueError(f"choice_rule must be 'ratio' or 'criterion', got {self.choice_rule!r}")
+        cm = self.choice_models.split(",")
+        if not cm or any(m not in MODELS + ("ridge",) for m in cm):
+            raise ValueError(f"choice_models must be comma-separated of {MODELS + ('ridge',)}, got "
+                             f"{self.choice_models!r}")
+        if not (math.isfinite(self.choice_ratio) and self.choice_ratio >= 1):
+            raise ValueError(f"choice_ratio must be a finite number >= 1, got {self.choice_ratio!r}")
 
 
 @dataclass
@@ -359,6 +376,8 @@ class LightEstimator:
 
     def _choose(self, G, b, c, full, n_valid):
         s = self.settings
+        if s.choice_rule == "ratio":
+            return self._choose_ratio(G, b, c, full)
         if s.choice_noise == "frame":
             # this frame's own noise level: what the most flexible linear model (all K coefficients) leaves
             Ef, ff = self._fit_linear(G, b, 1e-6, self.K, full)
@@ -389,6 +408,24 @@ class LightEstimator:
                 best = (score, m, E, f)
         # an ambient-only choice has no direction of its own: the single light's is reported as the dominant one
         return best[1], best[2], best[3], (E1 if best[1] == "ambient" else best[2])
+
+    def _choose_ratio(self, G, b, c, full):
+        """``choice_rule="ratio"``: the first of ``choice_models`` unless a later one fits more than
+        ``choice_ratio`` times better (residual ratio, scale-free); the single light gives the dominant
+        direction of an ambient-only choice."""
+        s = self.settings
+        best_m, best_E, best_f, E1 = None, None, None, None
+        for m in s.choice_models.split(","):
+            if m == "sh2" and self.K < 9:
+                continue
+            E, f = self._fit(m, G, b, full)
+            if m == "single":
+                E1 = E
+            if best_m is None or max(best_f + c, 0.0) > s.choice_ratio * max(f + c, 1e-300):
+                best_m, best_E, best_f = m, E, f
+        if best_m == "ambient" and E1 is None:
+            E1, _ = self._fit_single(G, b, full)
+        return best_m, best_E, best_f, (E1 if best_m == "ambient" else best_E)
 
     # ------------------------------------------------------------------ public
     def estimate(self, intensities: np.ndarray, valid: np.ndarray | None = None) -> Estimate:
