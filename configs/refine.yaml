@@ -14,6 +14,7 @@ fit:
   degree: 4
   ridge: 0.001
   black_level: 0.035
+  light_frame: head       # lights in each face's head frame (PnP pose), estimate turned back at run time
 estimator:
   solver: single
 refine:

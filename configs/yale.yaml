@@ -13,6 +13,7 @@ fit:
   degree: 4               # RTFs to L=4: the parametric solvers are not hurt by the ill-conditioning of high L
   ridge: 0.001
   black_level: 0.035
+  light_frame: head       # lights in each face's head frame (PnP pose), estimate turned back at run time
 estimator:
   solver: single          # ambient + one directional light, global search over the sphere
 cv:

@@ -36,6 +36,7 @@ SOLVER_SET = {
     "single": {"solver": "single"},
     "robust": {"solver": "single", "robust": True},
     "auto": {"solver": "auto"},
+    "auto-criterion": {"solver": "auto", "choice_rule": "criterion"},  # the previous model choice
 }
 
 
@@ -56,8 +57,10 @@ def _time_us(fn, inputs, repeat: int = 1) -> float:
     return float(np.median(ts) * 1e6)
 
 
-def _prepare(data: Path, subjects, folds: int, spacing: float, footprint: float, progress: bool):
-    """Yale B, landmarks, per-fold dense positions and their samples (shared by all configurations)."""
+def _prepare(data: Path, subjects, folds: int, spacing: float, footprint: float, progress: bool,
+             light_frame: str = "head"):
+    """Yale B, landmarks, per-fold dense positions and their samples (shared by all configurations); lights in
+    the camera frame or in each face's head frame (``light_frame``, as ``fit.light_frame``)."""
     import torch
 
     from facelight_torch.light.sh import sh_basis
@@ -68,6 +71,8 @@ def _prepare(data: Path, subjects, folds: int, spacing: float, footprint: float,
     lm = subject_landmarks(ds, detect_landmarks(ds, progress=progress))
     person = np.array([im.subject for im in ds.images])
     dirs = np.stack([im.direction for im in ds.images])
+    if light_frame == "head":
+        dirs = np.einsum("nji,nj->ni", _head_rotations(ds, lm), dirs)
     lights = sh_basis(torch.from_numpy(dirs), 4).numpy()
     frontal = np.array([im.azimuth == 0 and im.elevation == 0 for im in ds.images])
     names = [im.path.name for im in ds.images]
@@ -80,6 +85,21 @@ def _prepare(data: Path, subjects, folds: int, spacing: float, footprint: float,
         I = _sample_all([im.image for im in ds.images], lm, pos, footprint)
         prepared.append((te, pos, Observations(I, lights, person, frontal, dirs, names)))
     return ds, lm, prepared
+
+
+def _head_rotations(ds, lm) -> np.ndarray:
+    """(N, 3, 3) head -> camera rotation of every image from its landmarks (identity where there are none)."""
+    from facelight_torch.light.headframe import head_rotation
+
+    R = np.repeat(np.eye(3)[None], len(ds.images), 0)
+    poses: dict = {}
+    for i, (im, l) in enumerate(zip(ds.images, lm)):
+        if np.isfinite(l[:, :2]).all():
+            key = l[:, :2].tobytes()
+            if key not in poses:
+                poses[key] = head_rotation(l, im.image.shape[1], im.image.shape[0])
+            R[i] = poses[key]
+    return R
 
 
 def _frame_ms(model, ds, lm_img, n: int = 30) -> dict:
@@ -144,7 +164,7 @@ def _backend_timers(model, inputs_img) -> dict:
     return out
 
 
-MIXED_SOLVERS = ("single", "double", "sh2", "ridge", "nonneg", "auto")
+MIXED_SOLVERS = ("single", "double", "sh2", "ridge", "nonneg", "auto", "auto-criterion")
 
 
 def model_choice_scenes(model, n: int = 300, seed: int = 0, noise: float | None = None) -> dict:
@@ -194,7 +214,7 @@ def model_choice_scenes(model, n: int = 300, seed: int = 0, noise: float | None 
         return e
 
     out = {}
-    ests = {s: model.with_settings(solver=s).estimator for s in MIXED_SOLVERS}
+    ests = {s: model.with_settings(**SOLVER_SET.get(s, {"solver": s})).estimator for s in MIXED_SOLVERS}
     for kind in ("single", "two", "environment"):
         rows = {s: {"angle": [], "irr": []} for s in MIXED_SOLVERS}
         chosen = Counter()
@@ -250,21 +270,12 @@ def grazing_ablation(ds, lm, prepared, J: int = 800, L: int = 4, progress: bool 
     import torch
     from tqdm import tqdm
 
-    from facelight_torch.light.headframe import head_rotation
     from facelight_torch.light.sh import sh_basis
     from train.fit import FitOptions, Observations, angle_deg, fit_model
 
     az = np.abs(np.array([im.azimuth for im in ds.images], np.float64))
     dirs_cam = np.stack([im.direction for im in ds.images])
-    R = np.repeat(np.eye(3)[None], len(az), 0)
-    poses: dict = {}
-    for i, (im, l) in enumerate(zip(ds.images, lm)):
-        if np.isfinite(l[:, :2]).all():
-            key = l[:, :2].tobytes()
-            if key not in poses:
-                poses[key] = head_rotation(l, im.image.shape[1], im.image.shape[0])
-            R[i] = poses[key]
-    dirs_head = np.einsum("nji,nj->ni", R, dirs_cam)
+    dirs_head = np.einsum("nji,nj->ni", _head_rotations(ds, lm), dirs_cam)
     variants = [("camera frame (previous default)", "camera", None),
                 ("head frame", "head", None),
                 ("head frame + attached shadow censored", "head", "censor"),
@@ -347,7 +358,8 @@ def _model_choice_rows(mc: dict) -> list[str]:
 
 
 def run_bench(out: Path, data: Path, Js, Ls, solvers, folds: int = 4, subjects=None, progress: bool = True,
-              spacing: float = 0.05, footprint: float = 0.06, lightscore: int = 30, ablation: bool = True) -> dict:
+              spacing: float = 0.05, footprint: float = 0.06, lightscore: int = 30, ablation: bool = True,
+              light_frame: str = "head") -> dict:
     from tqdm import tqdm
 
     from facelight_torch.light.estimator import EstimatorSettings
@@ -355,7 +367,7 @@ def run_bench(out: Path, data: Path, Js, Ls, solvers, folds: int = 4, subjects=N
     from train.fit import FitOptions, evaluate_observations, fit_model
 
     out = ensure_writable_dir(out)
-    ds, lm, prepared = _prepare(data, subjects, folds, spacing, footprint, progress)
+    ds, lm, prepared = _prepare(data, subjects, folds, spacing, footprint, progress, light_frame)
     rows = []
     combos = [(J, L, s) for J in Js for L in Ls for s in solvers]
     models_for_timing = {}
@@ -385,7 +397,7 @@ def run_bench(out: Path, data: Path, Js, Ls, solvers, folds: int = 4, subjects=N
                 rows.append({"J": J, "L": L, "solver": sname, "mean_deg": _num(a.mean()),
                              "median_deg": _num(np.median(a)), "share_over_75": _num((a > 75).mean()),
                              "flagged": flagged, "numpy_us": float(np.median(us)),
-                             "models": dict(chosen) if sname == "auto" else None})
+                             "models": dict(chosen) if sname.startswith("auto") else None})
                 models_for_timing[(J, L, sname)] = fold_models[0][0].with_settings(**SOLVER_SET[sname])
     bar.close()
     # backends: torch / onnxruntime for the exportable solver at every J, L
@@ -408,7 +420,8 @@ def run_bench(out: Path, data: Path, Js, Ls, solvers, folds: int = 4, subjects=N
         row["numpy_sampling_us"] = _time_us(lambda x: m.estimate_image(x[0], x[1]), img_inputs, repeat=3)
     best = min(rows, key=lambda r: r["mean_deg"] if r["mean_deg"] is not None else np.inf)
     frame = _frame_ms(models_for_timing[(best["J"], best["L"], best["solver"])], ds, lm)
-    result = {"rows": rows, "frame": frame, "folds": folds, "spacing": spacing, "footprint": footprint,
+    result = {"rows": rows, "frame": frame, "folds": folds, "light_frame": light_frame, "spacing": spacing,
+              "footprint": footprint,
               "machine": {"cores": os.cpu_count(), "load_average": os.getloadavg()},
               "threads": os.environ.get("OPENBLAS_NUM_THREADS", "default")}
     from facelight_torch.light.model import FaceLightModel, default_model_path
@@ -452,7 +465,8 @@ def _markdown(res: dict) -> str:
     lines = [
         "# Speed vs. error (Yale B, subject-disjoint cross-validation)",
         "",
-        f"{res['folds']}-fold subject-disjoint CV over the Yale B subjects; times are medians per estimate on this "
+        f"{res['folds']}-fold subject-disjoint CV over the Yale B subjects, lights in the "
+        f"{res.get('light_frame', 'camera')} frame, closed-form fits; times are medians per estimate on this "
         f"machine ({res['machine']['cores']} cores, load average {res['machine']['load_average'][0]:.1f} at the "
         f"end), one BLAS thread. `numpy us` is the solve alone (intensities given); `+sampling` includes "
         "bilinear sampling of the J positions from the image. `*` marks the Pareto front (error vs. numpy us).",
@@ -481,7 +495,7 @@ def _markdown(res: dict) -> str:
               "|---:|---:|---|---:|---:|---:|"]
     for J, L in sorted({(r["J"], r["L"]) for r in rows}):
         same = [r for r in rows if r["J"] == J and r["L"] == L]
-        fixed = [r for r in same if r["solver"] != "auto" and r["mean_deg"] is not None]
+        fixed = [r for r in same if not r["solver"].startswith("auto") and r["mean_deg"] is not None]
         auto = next((r for r in same if r["solver"] == "auto"), None)
         if not fixed or auto is None or auto["mean_deg"] is None:
             continue
@@ -495,13 +509,13 @@ def _markdown(res: dict) -> str:
         lines += ["", "## The whole light, not only its direction (lightscore.md)", "",
                   "Bundled model; the Yale B direction errors of the same solvers are in the table above."]
         lines += res["lightscore_md"].splitlines()[2:]
-    autos = [r for r in rows if r["solver"] == "auto" and r["models"]]
+    autos = [r for r in rows if r["solver"].startswith("auto") and r["models"]]
     if autos:
         lines += ["", "Per-frame model choice (`auto`): how often each model was chosen", ""]
         for r in autos:
             tot = sum(r["models"].values())
             share = ", ".join(f"{k or 'unusable'} {100 * v / tot:.0f}%" for k, v in sorted(r["models"].items()))
-            lines.append(f"- J={r['J']}, L={r['L']}: {share}")
+            lines.append(f"- {r['solver']}, J={r['J']}, L={r['L']}: {share}")
     return "\n".join(lines) + "\n"
 
 
@@ -544,6 +558,8 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--lightscore", type=int, default=30,
                    help="scenes per kind of the independent pyrender set for the whole-light scores (0: skip)")
     p.add_argument("--no-ablation", action="store_true", help="skip the grazing-light ablation")
+    p.add_argument("--light-frame", default="head", choices=("head", "camera"),
+                   help="frame of the training lights of the J x L x solver table (fit.light_frame)")
     p.add_argument("--quiet", action="store_true")
 
 
@@ -575,7 +591,7 @@ def main(args: argparse.Namespace) -> int:
     if args.lightscore < 0:
         raise InputError(f"--lightscore {args.lightscore}: must be >= 0")
     res = run_bench(Path(args.out), data, Js, Ls, solvers, args.folds, subjects, progress=not args.quiet,
-                    lightscore=args.lightscore, ablation=not args.no_ablation)
+                    lightscore=args.lightscore, ablation=not args.no_ablation, light_frame=args.light_frame)
     print(_markdown(res))
     print(f"wrote {Path(args.out) / 'bench.md'}, bench.json, pareto.png")
     return 0
