@@ -172,10 +172,13 @@ def _synthetic_data(cfg: TrainConfig, progress: bool):
     if cfg.fit.light_frame == "head":  # each light in its face's head frame, pose by PnP as at run time
         from facelight_torch.light.headframe import head_rotation, rotate_sh_np
 
+        # the pose from FaceMesh's own landmarks where it found the face (as at run time), else the sampling ones
         H, W = imgs.shape[1:3]
+        det = d["landmarks"]
         for i in range(len(lights)):
-            if np.isfinite(lm[i][:, :2]).all():
-                lights[i] = rotate_sh_np(lights[i][None], head_rotation(lm[i], W, H).T)[0]
+            src = det[i] if np.isfinite(det[i][:, :2]).all() else lm[i]
+            if np.isfinite(src[:, :2]).all():
+                lights[i] = rotate_sh_np(lights[i][None], head_rotation(src, W, H).T)[0]
     dirs = optimal_linear_direction(torch.from_numpy(lights)).numpy()
     albedo = d["albedo"].astype(np.float64)
     person = np.array([f"id{int(i)}" for i in d["identity"]])
