@@ -322,7 +322,7 @@ def _grazing_md(rows: list[dict], J: int, L: int) -> list[str]:
              "PnP (correlation 0.88): the RTFs were fitted with camera-frame lights and folded each person's head "
              "pose into the fit. Lights in the head frame remove it. Treating attached shadow as censored data or "
              "dropping dark positions changes nothing: the remaining grazing error is a few gross failures "
-             "(about 3 % over 40 deg) on faces lit almost from behind.", "",
+             "(about 3 % over 40 deg) on faces lit almost from behind or from above (|azimuth| 110-130 deg or elevation 65-90 deg): the direct light reaches only the silhouette, outside the sampled positions, and the face is lit by the room (all 9 images over 75 deg have a 98th-percentile intensity below 0.1).", "",
              "| variant | mean deg | median deg | >75 deg % | " + " | ".join(f"|az| {k}" for k in rows[0]["bins"]) + " |",
              "|---|---:|---:|---:|" + "---:|" * len(rows[0]["bins"])]
     for r in rows:
