@@ -32,13 +32,14 @@ import torch
 from torch import Tensor, nn
 
 from facelight_torch.camera import PIXEL_CENTRE
+from facelight_torch.light.core import LUMA
 from facelight_torch.face.sampling import FOOTPRINT
 from facelight_torch.light.estimator import EstimatorSettings, LightEstimator
 
 __all__ = ["FastSingleEstimator"]
 
 _C1 = math.sqrt(3.0 / (4.0 * math.pi))
-_LUMA = (0.2126, 0.7152, 0.0722)
+_LUMA = tuple(float(w) for w in LUMA)
 
 
 def _solve2(g00: Tensor, g0y: Tensor, yy: Tensor, b0: Tensor, yb: Tensor) -> tuple[Tensor, Tensor, Tensor]:
