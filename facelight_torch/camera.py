@@ -27,7 +27,7 @@ import numpy as np
 
 from facelight_torch.errors import InputError
 
-__all__ = ["Camera", "rotation_from_euler", "euler_angles", "PIXEL_CENTRE"]
+__all__ = ["Camera", "rotation_from_euler", "euler_angles", "PIXEL_CENTRE", "directional_light_pose"]
 
 #: pixel (i, j)'s centre is at pixel coordinates (i + PIXEL_CENTRE, j + PIXEL_CENTRE) (origin: the image's corner)
 PIXEL_CENTRE = 0.5
@@ -106,3 +106,21 @@ def euler_angles(rotation: np.ndarray) -> np.ndarray:
     pitch = math.atan2(R[2, 1], R[2, 2])
     roll = math.atan2(R[1, 0], R[0, 0])
     return np.degrees([yaw, pitch, roll])
+
+
+def directional_light_pose(direction) -> np.ndarray:
+    """(4, 4) pose of a pyrender/OpenGL directional light node that lights from ``direction`` (3,): such a light
+    shines along its node's -z axis, so the node's z axis is the unit direction toward the light.
+
+    Example:
+        >>> P = directional_light_pose([0.0, 0.0, 2.0])             # from the camera
+        >>> P[:3, 2].tolist(), bool(np.allclose(P[:3, :3] @ P[:3, :3].T, np.eye(3)))
+        ([0.0, 0.0, 1.0], True)
+    """
+    z = np.asarray(direction, np.float64)
+    z = z / np.linalg.norm(z)
+    x = np.cross([0.0, 1.0, 0.0], z)
+    x = x / np.linalg.norm(x) if np.linalg.norm(x) > 1e-6 else np.array([1.0, 0.0, 0.0])
+    P = np.eye(4)
+    P[:3, :3] = np.stack([x, np.cross(z, x), z], axis=1)
+    return P

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-__all__ = ["FacelightError", "InputError", "ConfigError", "ModelFileError", "read_bytes"]
+__all__ = ["FacelightError", "InputError", "ConfigError", "ModelFileError", "read_bytes", "read_jsonl"]
 
 
 class FacelightError(Exception):
@@ -51,3 +51,34 @@ def read_bytes(path: str | Path, what: str = "file", error: type[FacelightError]
     if not data and not allow_empty:
         raise error(f"{p}: empty {what} (truncated?)")
     return data
+
+
+def read_jsonl(path: str | Path, what: str = "JSON-lines file", error: type[FacelightError] = InputError,
+               allow_empty: bool = False) -> list[dict]:
+    """The rows of a JSON-lines file (one JSON object a line, blank lines skipped); a missing or unreadable file
+    or a line that is not JSON raises ``error`` naming the file and the line (1-based).
+
+    Example:
+        >>> p = tmp / "rows.jsonl"; _ = p.write_text('{"frame": 0}\n\n{"frame": 1}\n')
+        >>> [r["frame"] for r in read_jsonl(p)]
+        [0, 1]
+        >>> _ = p.write_text('{"frame": 0}\nnot json\n'); read_jsonl(p)
+        Traceback (most recent call last):
+        ...
+        facelight_torch.errors.InputError: ...rows.jsonl: line 2 is not JSON (...)
+    """
+    import json
+
+    p = Path(path)
+    text = read_bytes(p, what, error, allow_empty=True).decode("utf-8", errors="replace")
+    rows = []
+    for i, line in enumerate(text.splitlines(), 1):
+        if not line.strip():
+            continue
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError as e:
+            raise error(f"{p}: line {i} is not JSON ({e.msg})") from None
+    if not rows and not allow_empty:
+        raise error(f"{p}: empty {what} (expected one JSON object per line)")
+    return rows

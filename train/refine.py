@@ -28,8 +28,9 @@ Example (40 positions of the default model, 30 faces rendered from its own T und
     >>> d = rng.normal(size=(30, 3)) + [0, 0, 2]; d /= np.linalg.norm(d, axis=1, keepdims=True)
     >>> small = FaceLightModel(model.positions.subset(np.arange(40)), model.T[:40],
     ...                        EstimatorSettings(solver="single", directions=32))
-    >>> I = (sh_basis_np(d, 4) + 0.3 * np.eye(25)[0]) @ small.T.T                     # (30, 40) intensities
-    >>> obs = Observations(I, np.zeros((30, 25)), np.array(["p"] * 30), np.zeros(30, bool), d, [])
+    >>> lights = sh_basis_np(d, 4) + 0.3 * np.eye(25)[0]                            # (30, 25) known lights
+    >>> I = lights @ small.T.T; I *= 0.4 / np.median(I)                               # (30, 40) intensities
+    >>> obs = Observations(I, lights, np.array(["p"] * 30), np.zeros(30, bool), d, [])
     >>> refined = refine_model(small, RefineConfig(steps=3, batch_size=8), obs, progress=False)
     >>> refined.T.shape, "refine" in refined.meta
     ((40, 25), True)

@@ -18,24 +18,16 @@ Example:
 from __future__ import annotations
 
 import argparse
-import json
 import os
 from pathlib import Path
 
 import numpy as np
 
-from facelight_torch.errors import InputError
+from facelight_torch.errors import read_jsonl
 
 __all__ = ["score_run", "run_demo", "configure_parser", "main"]
 
 SETTLE_FRAMES = 10
-
-
-def _load_jsonl(path: Path) -> list[dict]:
-    try:
-        return [json.loads(x) for x in path.read_text().splitlines() if x.strip()]
-    except (OSError, json.JSONDecodeError) as e:
-        raise InputError(f"{path}: cannot read ({e})") from None
 
 
 YAW_BINS = ((0, 10), (10, 20), (20, 30), (30, 45), (45, 90))  # |yaw| deg of the true head pose
@@ -101,8 +93,9 @@ def run_demo(out: str | os.PathLike = "facelight-demo", model: str | None = None
     truth = load_ground_truth(recording)
     summary = run_video(src, out, model=model, object_name=object_name, max_frames=max_frames, video=video,
                         gamma=float(info["gamma"]), focal=float(info["focal_px"]), progress=progress,
-                        pipeline=pipeline, shadow=shadow)
-    metrics = score_run(_load_jsonl(Path(out) / "lighting.jsonl"), truth, int(info["static_frames"]))
+                        pipeline=pipeline, shadow=shadow, pose_frame=str(info.get("pose_frame", "real")))
+    metrics = score_run(read_jsonl(Path(out) / "lighting.jsonl", "lighting file"), truth,
+                        int(info["static_frames"]))
     metrics.update(fps=summary["fps"], stage_ms=summary["stage_ms"], model_path=summary["model_path"],
                    encoder=summary["encoder"], frames=summary["frames"])
     write_json(Path(out) / "demo_metrics.json", metrics)

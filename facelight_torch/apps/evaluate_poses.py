@@ -28,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
+from facelight_torch.camera import directional_light_pose
 from facelight_torch.errors import InputError
 
 __all__ = ["POSE_YAWS", "POSE_PITCHES", "POSE_LIGHTS", "PlainScene", "evaluate_poses", "print_poses"]
@@ -37,18 +38,8 @@ POSE_PITCHES = (-15.0, 0.0, 15.0)
 # (azimuth, elevation) deg in the Yale convention (sh.azel_to_direction), fixed in the camera frame; off the
 # Yale B grid (multiples of 5 / 10 deg)
 POSE_LIGHTS = ((0.0, 0.0), (23.0, 17.0), (-38.0, 8.0), (52.0, -7.0), (-14.0, 41.0))
-IDENTITY_SEED = 90210
-PYRENDER_GAMMA = 2.2  # pyrender's mesh shader writes pow(colour, 1 / 2.2)  # not a seed of any configs/synthetic*.yaml set (0, 1, 100, 200)
-
-
-def _light_pose(direction: np.ndarray) -> np.ndarray:
-    """pyrender node pose whose -z axis shines along -direction (the light comes from ``direction``)."""
-    z = np.asarray(direction, np.float64) / np.linalg.norm(direction)
-    x = np.cross([0.0, 1.0, 0.0], z)
-    x = x / np.linalg.norm(x) if np.linalg.norm(x) > 1e-6 else np.array([1.0, 0.0, 0.0])
-    m = np.eye(4)
-    m[:3, :3] = np.stack([x, np.cross(z, x), z], axis=1)
-    return m
+IDENTITY_SEED = 90210  # not a seed of any configs/synthetic*.yaml set (0, 1, 100, 200)
+PYRENDER_GAMMA = 2.2  # pyrender's mesh shader writes pow(colour, 1 / 2.2)
 
 
 class PlainScene:
@@ -84,7 +75,7 @@ class PlainScene:
         pose = np.eye(4)
         pose[:3, :3], pose[:3, 3] = rotation_sfm, translation
         self.scene.set_pose(self.mesh, pose)
-        self.scene.set_pose(self.light, _light_pose(light_dir))
+        self.scene.set_pose(self.light, directional_light_pose(light_dir))
         colour, _ = self.renderer.render(self.scene)
         return np.ascontiguousarray(colour[:, :, ::-1])
 

@@ -20,8 +20,6 @@ Example:
 """
 from __future__ import annotations
 
-import json
-import math
 from pathlib import Path
 
 import numpy as np
@@ -35,20 +33,9 @@ TARGETS = {"spread_deg": 4.0, "abs_corr_yaw": 0.3, "frame_to_frame_deg": 0.5}
 
 def read_lighting(path: str | Path) -> list[dict]:
     """The rows of a ``lighting.jsonl`` (one JSON object a line); a bad line is an error naming the line."""
-    p = Path(path)
-    rows = []
-    try:
-        text = p.read_text(encoding="utf-8")
-    except OSError as e:
-        raise InputError(f"{p}: cannot read ({e.strerror or e})") from None
-    for i, line in enumerate(text.splitlines(), 1):
-        if not line.strip():
-            continue
-        try:
-            rows.append(json.loads(line))
-        except json.JSONDecodeError as e:
-            raise InputError(f"{p}: line {i} is not JSON ({e.msg})") from None
-    return rows
+    from facelight_torch.errors import read_jsonl
+
+    return read_jsonl(path, "lighting file", allow_empty=True)
 
 
 def _unit(v) -> np.ndarray | None:

@@ -35,6 +35,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from facelight_torch.camera import directional_light_pose
 from facelight_torch.light.core import LUMA
 
 from facelight_torch.light.scoring import LightScorer, summarise
@@ -64,15 +65,6 @@ class SceneSet:
     seconds: float = 0.0
 
 
-def _light_pose(d: np.ndarray) -> np.ndarray:
-    z = d / np.linalg.norm(d)
-    x = np.cross([0.0, 1.0, 0.0], z)
-    x = x / np.linalg.norm(x) if np.linalg.norm(x) > 1e-6 else np.array([1.0, 0.0, 0.0])
-    P = np.eye(4)
-    P[:3, :3] = np.stack([x, np.cross(z, x), z], axis=1)
-    return P
-
-
 class _FaceRig:
     """pyrender scene of one face (default material) with one directional light node moved per pass."""
 
@@ -96,7 +88,7 @@ class _FaceRig:
         """Linear RGB (H, W, 3) float32 of a unit white light from ``d`` (decoded pyrender output / intensity)."""
         key = tuple(np.round(d, 9))
         if key not in self._cache:
-            self.scene.set_pose(self.light, _light_pose(np.asarray(d, np.float64)))
+            self.scene.set_pose(self.light, directional_light_pose(np.asarray(d, np.float64)))
             colour, _ = self.r.render(self.scene)
             self._cache[key] = ((colour.astype(np.float32) / 255.0) ** 2.2 / _PASS_INTENSITY).astype(np.float32)
         return self._cache[key]

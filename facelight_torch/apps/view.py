@@ -56,16 +56,9 @@ def _read_run(run_dir: Path) -> tuple[list[dict], dict]:
         raise InputError(f"{run_dir}: no such folder (expected a `facelight run` output folder)")
     if not lighting.is_file():
         raise InputError(f"{lighting}: no such file (DIR must be a `facelight run` output folder)")
-    rows = []
-    for i, line in enumerate(lighting.read_text(encoding="utf-8", errors="replace").splitlines()):
-        if not line.strip():
-            continue
-        try:
-            rows.append(json.loads(line))
-        except json.JSONDecodeError as e:
-            raise InputError(f"{lighting}: line {i + 1} is not JSON ({e})") from None
-    if not rows:
-        raise InputError(f"{lighting}: empty file (expected one JSON object per frame)")
+    from facelight_torch.errors import read_jsonl
+
+    rows = read_jsonl(lighting, "lighting file")
     summary: dict = {}
     sp = run_dir / "summary.json"
     if sp.is_file():

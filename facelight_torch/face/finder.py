@@ -23,7 +23,8 @@ until it grows past ``large_face`` px.
 Example:
     >>> with FaceFinder(static_image_mode=False) as ff:
     ...     found = ff.find(frame_bgr)           # Found or None
-    ...     found.landmarks, found.source        # (468, 3) pixels of frame_bgr, e.g. "frame" / "detector"
+    >>> found.landmarks.shape, found.source      # (468, 3) pixels of frame_bgr; "frame", "crop", "detector", ...
+    ((468, 3), 'frame')
 """
 from __future__ import annotations
 

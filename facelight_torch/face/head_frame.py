@@ -34,7 +34,7 @@ import numpy as np
 
 from facelight_torch.errors import InputError
 
-__all__ = ["FRONTAL_PITCH_DEG", "HEAD_FROM_SFM", "head_pose", "sfm_pose", "head_points", "sh_sfm_from_head",
+__all__ = ["FRONTAL_PITCH_DEG", "HEAD_FROM_SFM", "POSE_FRAMES", "head_from_sfm", "head_pose", "sfm_pose", "head_points", "sh_sfm_from_head",
            "measure_yale_poses"]
 
 # Mean SFM-frame pitch (deg) of real frontal faces: yaleB11 P00, 6 frames (see the module doc); re-measure with
@@ -49,6 +49,24 @@ def _pitch(deg: float) -> np.ndarray:
 
 HEAD_FROM_SFM = _pitch(FRONTAL_PITCH_DEG)
 HEAD_FROM_SFM.setflags(write=False)
+
+#: the face populations the calibration is known for: "real" faces (the calibration above) and "sfm", renders of
+#: the SFM mean itself (the project's synthetic recordings), on which the tracker reads the SFM pose, so their
+#: head frame is the SFM frame (``HEAD_FROM_SFM`` = I). ``facelight run --pose-frame``; a recording's
+#: ``recording.json`` names its own.
+POSE_FRAMES = ("real", "sfm")
+
+
+def head_from_sfm(pose_frame: str = "real") -> np.ndarray:
+    """(3, 3) rotation ``X_head = M @ X_sfm`` of a face population (:data:`POSE_FRAMES`).
+
+    Example:
+        >>> bool(np.allclose(head_from_sfm("sfm"), np.eye(3))), bool(np.allclose(head_from_sfm(), HEAD_FROM_SFM))
+        (True, True)
+    """
+    if pose_frame not in POSE_FRAMES:
+        raise InputError(f"pose frame must be one of {POSE_FRAMES}, got {pose_frame!r}")
+    return HEAD_FROM_SFM if pose_frame == "real" else np.eye(3)
 
 
 def _check_rotation(R: np.ndarray, name: str) -> np.ndarray:

@@ -43,10 +43,10 @@ from pathlib import Path
 
 import numpy as np
 
-from facelight_torch.camera import Camera, euler_angles, rotation_from_euler
+from facelight_torch.camera import Camera, directional_light_pose, euler_angles, rotation_from_euler
 from facelight_torch.errors import InputError, ModelFileError
 from facelight_torch.face.finder import RESIDUAL_MAX, FaceFinder
-from facelight_torch.face.head_frame import head_points, head_pose, sfm_pose
+from facelight_torch.face.head_frame import head_from_sfm, head_points, head_pose, sfm_pose
 from facelight_torch.face.landmarks import FACE_OVAL, NUM_LANDMARKS, FaceLandmarker, check_image
 from facelight_torch.paths import DATA_DIR
 
@@ -133,10 +133,13 @@ def load_template(path: str | os.PathLike | None = None) -> np.ndarray:
     return _load_template_cached(str(Path(path) if path is not None else TEMPLATE_PATH))
 
 
-def tracker_template() -> np.ndarray:
+def tracker_template(pose_frame: str = "real") -> np.ndarray:
     """(468, 3) float64: the template points :class:`HeadTracker` fits by default (mm, the calibrated head
-    frame: :func:`load_template` turned by :func:`facelight_torch.face.head_frame.head_points`)."""
-    return np.asarray(head_points(load_template()), np.float64)
+    frame: :func:`load_template` turned by :func:`facelight_torch.face.head_frame.head_points`); with
+    ``pose_frame="sfm"`` (renders of the SFM mean) the template's own SFM frame."""
+    if pose_frame == "real":
+        return np.asarray(head_points(load_template()), np.float64)
+    return np.asarray(load_template(), np.float64) @ head_from_sfm(pose_frame).T
 
 
 def render_mean_face(camera: Camera, rotation: np.ndarray, translation: np.ndarray,
@@ -166,15 +169,7 @@ def render_mean_face(camera: Camera, rotation: np.ndarray, translation: np.ndarr
     scene.add(pyrender.Mesh.from_trimesh(mesh, material=mat, smooth=True),
               pose=pose_matrix(sfm_pose(rotation), translation))
     scene.add(camera.pyrender_camera(znear=5.0, zfar=1e4))
-    ld = np.asarray(light_dir, np.float64)
-    ld = ld / np.linalg.norm(ld)
-    # a directional light shines along its node's -z: build a frame whose z axis is the light direction
-    z = ld
-    x = np.cross([0.0, 1.0, 0.0], z)
-    x = x / np.linalg.norm(x) if np.linalg.norm(x) > 1e-6 else np.array([1.0, 0.0, 0.0])
-    lp = np.eye(4)
-    lp[:3, :3] = np.stack([x, np.cross(z, x), z], axis=1)
-    scene.add(pyrender.DirectionalLight(color=np.ones(3), intensity=3.0), pose=lp)
+    scene.add(pyrender.DirectionalLight(color=np.ones(3), intensity=3.0), pose=directional_light_pose(light_dir))
     r = _offscreen(camera.width, camera.height) if renderer is None else renderer
     colour, _ = r.render(scene)
     return np.ascontiguousarray(colour[:, :, ::-1])

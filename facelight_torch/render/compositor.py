@@ -57,7 +57,7 @@ import numpy as np
 from facelight_torch.render.assets import Asset, head_proxy
 from facelight_torch.camera import Camera
 from facelight_torch.errors import InputError
-from facelight_torch.face.head_frame import HEAD_FROM_SFM, sh_sfm_from_head
+from facelight_torch.face.head_frame import head_from_sfm, sh_sfm_from_head
 from facelight_torch.face.landmarks import to_bgr
 from facelight_torch.light.core import LUMA
 from facelight_torch.light.sh_numpy import (band_index, clamped_cosine_values, degree_of, latlong_directions_np,
@@ -171,6 +171,8 @@ class Compositor:
             proxy of :mod:`facelight_torch.render.assets`, or the bundled coarse proxy when the SFM is absent.
         shadow: darken the face where the object blocks the light (:mod:`facelight_torch.render.shadow`);
             the attribute ``shadow`` switches it per frame.
+        pose_frame: the head frame of the poses and lights given (:data:`~facelight_torch.face.head_frame.POSE_FRAMES`:
+            "real" = the calibrated head frame, "sfm" for renders of the SFM mean), as the tracker's.
 
     Example:
         >>> R, t = np.eye(3), np.array([0.0, 0.0, -540.0])
@@ -184,7 +186,8 @@ class Compositor:
 
     def __init__(self, width: int, height: int, focal: float | None = None, degree: int = 2, rays: int = 256,
                  gamma: float | None = None, occlude: bool = True, roi_size: int = 256,
-                 occluder: tuple[np.ndarray, np.ndarray] | None = None, shadow: bool = True) -> None:
+                 occluder: tuple[np.ndarray, np.ndarray] | None = None, shadow: bool = True,
+                 pose_frame: str = "real") -> None:
         os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
         import pyrender
 
@@ -203,6 +206,9 @@ class Compositor:
             raise InputError(f"gamma must be a positive number or None, got {gamma!r}")
         self.degree, self.rays, self.gamma = int(degree), int(rays), gamma
         self.K = (self.degree + 1) ** 2
+        # the head frame of the tracked poses and lights (face/head_frame.py); the assets are in the SFM frame
+        self._hfs = head_from_sfm(pose_frame)
+        self._sfm_from_head = sh_sfm_from_head(np.eye(self.K)) if pose_frame == "real" else np.eye(self.K)
         self.vw, self.vh = min(int(roi_size), self.width), min(int(roi_size), self.height)
         # pyrender is the offscreen layer (the EGL context); the drawing is raw GL (prt_gl)
         self._renderer = pyrender.OffscreenRenderer(self.vw, self.vh)
@@ -343,11 +349,11 @@ class Compositor:
         t = np.asarray(translation, np.float64).reshape(3)
         if R.shape != (3, 3) or not np.all(np.isfinite(R)) or not np.all(np.isfinite(t)):
             raise InputError(f"pose must be a finite (3, 3) rotation and (3,) translation, got {R.shape}, {t.shape}")
-        R = R @ HEAD_FROM_SFM  # the SFM-frame pose of the asset and the proxy
+        R = R @ self._hfs  # the SFM-frame pose of the asset and the proxy
         t0 = time.perf_counter()
         an = self._node_for(asset)
         # the light in the frame of the asset and the proxy (SFM): the head-frame light turned once
-        self._e_sfm = sh_sfm_from_head(_as_sh(sh, self.K))
+        self._e_sfm = _as_sh(sh, self.K) @ self._sfm_from_head
         box = self._roi(an, R, t)
         if box is None:
             self.last_ms = {"shade": 1e3 * (time.perf_counter() - t0), "gl": 0.0}

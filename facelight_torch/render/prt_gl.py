@@ -15,8 +15,12 @@ pyrender stays the offscreen layer: its ``OffscreenRenderer`` owns the EGL conte
 the region-of-interest read-back are here.
 
 Example:
+    >>> import pyrender
+    >>> r = pyrender.OffscreenRenderer(64, 64); r._platform.make_current()      # a GL context (EGL)
     >>> prog = link_program(PRT_VERTEX_SHADER.replace("NT", "3"), COLOUR_FRAGMENT_SHADER)
-    >>> fb = Framebuffer(256, 256, samples=4)
+    >>> fb = Framebuffer(64, 64, samples=4)
+    >>> prog > 0
+    True
 """
 from __future__ import annotations
 
@@ -222,7 +226,13 @@ class MeshBuffers:
         faces: (F, 3) triangle indices.
 
     Example:
+        >>> import pyrender
+        >>> r = pyrender.OffscreenRenderer(64, 64); r._platform.make_current()   # a GL context (EGL)
+        >>> V = 3
+        >>> vertices, albedo = np.eye(3, dtype=np.float32), np.ones((V, 3), np.float32)
+        >>> transfer, faces = np.zeros((V, 9), np.float32), np.array([[0, 1, 2]])
         >>> mb = MeshBuffers([(0, vertices), (1, albedo), (2, transfer.reshape(V, 3, 3))], faces)
+        >>> fb = Framebuffer(64, 64); fb.begin(64, 64)                            # a target to draw into
         >>> mb.draw()
     """
 

@@ -27,9 +27,16 @@ in the vertex shader from the PRT attributes and the light uniform, read back, u
 and multiplied into the frame.
 
 Example:
-    >>> st = shadow_transfer(get_asset("cap"))                 # cached on disk like every PRT
-    >>> layer = ShadowLayer(st, 640, 480, focal=640.0)         # in the compositor's GL context
-    >>> layer.apply(frame_bgr, R, t, e_head, gamma=2.2)        # in place
+The compositor owns the layer (``Compositor(shadow=True)``, its GL context); standalone::
+
+    st = shadow_transfer(get_asset("cap"))                 # cached on disk like every PRT
+    layer = ShadowLayer(st, 640, 480, focal=640.0)         # in the compositor's GL context
+    layer.apply(frame_bgr, R, t, e_sfm, gamma=2.2)         # in place
+
+Example (the Hann window that keeps a degree-2 light's far lobe from casting shadows):
+    >>> w = shadow_light(np.ones((3, 9)))[0]
+    >>> w[[0, 1, 4]].round(3).tolist()                     # bands 0, 1, 2
+    [1.0, 0.75, 0.25]
 """
 from __future__ import annotations
 
@@ -40,6 +47,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from facelight_torch.errors import InputError
+from facelight_torch.light.core import C1, Y00
+from facelight_torch.light.sh_numpy import clamped_cosine_values
 from facelight_torch.render.assets import Asset
 
 __all__ = ["ShadowTransfer", "shadow_transfer", "receiver_mesh", "decimate_face", "shadow_light", "ShadowLayer",
@@ -103,13 +112,10 @@ def peak_irradiance(sh: np.ndarray) -> np.ndarray:
     """(3,) upper estimate of the unshadowed irradiance of a light (3, K) over all normals, bands 0 and 1:
     ``pi Y00 E_0 + (2 pi / 3) sqrt(3 / (4 pi)) |E_1|`` (the maximum of the clamped-cosine convolution of those
     bands)."""
-    from facelight_torch.light.sh import clamped_cosine_bands
-
     s = np.asarray(sh, np.float64)
-    a = clamped_cosine_bands(1).numpy()
-    y00, c1 = 0.5 / math.sqrt(math.pi), math.sqrt(3.0 / (4.0 * math.pi))
+    a = clamped_cosine_values(1)
     e1 = np.linalg.norm(s[:, 1:4], axis=1) if s.shape[1] >= 4 else 0.0
-    return a[0] * y00 * s[:, 0] + a[1] * c1 * e1
+    return a[0] * Y00 * s[:, 0] + a[1] * C1 * e1
 
 
 @dataclass

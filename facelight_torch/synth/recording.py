@@ -93,20 +93,9 @@ def demo_video_path(folder: str | os.PathLike | None = None) -> Path:
 
 def load_ground_truth(folder: str | os.PathLike | None = None) -> list[dict]:
     """The per-frame ground truth of a recording (``ground_truth.jsonl``), a list of dicts in frame order."""
-    p = Path(folder or DEMO_DIR) / "ground_truth.jsonl"
-    try:
-        lines = p.read_text().splitlines()
-    except OSError as e:
-        raise FacelightError(f"{p}: cannot read the demo ground truth ({e.strerror or e})") from None
-    out = []
-    for i, line in enumerate(lines):
-        if not line.strip():
-            continue
-        try:
-            out.append(json.loads(line))
-        except json.JSONDecodeError as e:
-            raise InputError(f"{p}: line {i + 1} is not JSON ({e})") from None
-    return out
+    from facelight_torch.errors import read_jsonl
+
+    return read_jsonl(Path(folder or DEMO_DIR) / "ground_truth.jsonl", "demo ground truth", FacelightError)
 
 
 def _config(frames: int):
@@ -128,7 +117,7 @@ def load_recording_info(folder: str | os.PathLike | None = None) -> dict:
     """``recording.json`` of a recording folder (camera, frames, static segment); defaults if it is absent."""
     p = Path(folder or DEMO_DIR) / "recording.json"
     info = {"width": WIDTH, "height": HEIGHT, "fps": FPS, "focal_px": FOCAL, "gamma": GAMMA, "frames": FRAMES,
-            "static_frames": STATIC_FRAMES}
+            "static_frames": STATIC_FRAMES, "pose_frame": "sfm"}
     if p.is_file():
         try:
             info.update(json.loads(p.read_text()))
@@ -219,7 +208,7 @@ def make_recording(out_dir: str | os.PathLike = DEMO_DIR, frames: int = FRAMES, 
     write_json(out / "recording.json", {
         "width": WIDTH, "height": HEIGHT, "fps": FPS, "focal_px": FOCAL, "gamma": GAMMA, "frames": frames,
         "static_frames": min(STATIC_FRAMES, frames), "codec": "libx264 yuv420p", "crf": crf, "seed": SEED,
-        "identity": IDENTITY, "distance_mm": DISTANCE_MM,
+        "identity": IDENTITY, "distance_mm": DISTANCE_MM, "pose_frame": "sfm",
         "light": "directional (intensity 1) + uniform ambient (irradiance 0.15); see facelight_torch.synth.recording"})
     size = sum((out / n).stat().st_size for n in ("demo.mp4", "ground_truth.jsonl", "recording.json"))
     return {"frames": frames, "seconds": time.perf_counter() - t0, "bytes": size, "out": str(out)}
