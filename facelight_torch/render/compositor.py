@@ -219,6 +219,7 @@ class Compositor:
         self._occlude = bool(occlude)
         self.shadow = bool(shadow)
         self._e_sfm = np.zeros((3, self.K))
+        self._r_sfm = HEAD_FROM_SFM.copy()
         self._assets: dict[str, _AssetNode] = {}
         self._light = np.zeros((nt, 3, 3), np.float32)
         self._pose = np.eye(4)
@@ -343,7 +344,8 @@ class Compositor:
         t = np.asarray(translation, np.float64).reshape(3)
         if R.shape != (3, 3) or not np.all(np.isfinite(R)) or not np.all(np.isfinite(t)):
             raise InputError(f"pose must be a finite (3, 3) rotation and (3,) translation, got {R.shape}, {t.shape}")
-        R = R @ HEAD_FROM_SFM  # the SFM-frame pose of the asset and the proxy
+        R = R @ HEAD_FROM_SFM  # the SFM-frame pose of the asset and the proxy (head_frame.sfm_pose)
+        self._r_sfm = R  # the shadow's receiver and transfer are in the SFM frame too (render_into)
         t0 = time.perf_counter()
         an = self._node_for(asset)
         # the light in the frame of the asset and the proxy (SFM): the head-frame light turned once
@@ -413,9 +415,10 @@ class Compositor:
         crop, (rs, cs) = self._render_roi(rotation, translation, sh, asset)
         t0 = time.perf_counter()
         if self.shadow:  # darken the face first; the object is composited over its own shadow
+            # the SFM-frame pose and light of this frame (_render_roi): the receiver, like the proxy, is an
+            # SFM-frame mesh, and its transfer is lit by the SFM-frame light
             self._shadow_for(self._assets[asset.name]).apply(
-                frame_bgr, np.asarray(rotation, np.float64), np.asarray(translation, np.float64).reshape(3),
-                self._e_sfm, self.gamma)
+                frame_bgr, self._r_sfm, np.asarray(translation, np.float64).reshape(3), self._e_sfm, self.gamma)
         t1 = time.perf_counter()
         self.last_ms["shadow"] = 1e3 * (t1 - t0) if self.shadow else 0.0
         if crop is not None:
