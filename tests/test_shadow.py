@@ -69,20 +69,24 @@ def _both(comp, frame, sh, asset):
 
 @pytest.fixture(scope="module")
 def probes(sfm_dir, frame):
-    """Forehead and upper-face pixels (row, col), their surface points and normals on the full head proxy (head
+    """Forehead and upper-face pixels (row, col), their surface points and normals on the full head proxy (SFM
     frame), well inside the face mask and facing the camera."""
     import trimesh
     from scipy.spatial import cKDTree
 
+    from facelight_torch.camera import PIXEL_CENTRE
     from facelight_torch.render.assets import face_anchors, head_proxy
 
     hp = head_proxy()
     mesh = trimesh.Trimesh(hp.vertices, hp.faces, process=False)
     rows, cols = np.mgrid[40:200:6, 100:221:6]
     rows, cols = rows.ravel(), cols.ravel()
-    d = np.stack([(cols - W / 2.0) / W, -(rows - H / 2.0) / W, -np.ones(len(rows))], axis=1)
+    # the ray through the centre of pixel (row, col): at (col + PIXEL_CENTRE, row + PIXEL_CENTRE) from the image's
+    # corner (CONVENTIONS.md), principal point (W/2, H/2), focal W
+    x, y = cols + PIXEL_CENTRE, rows + PIXEL_CENTRE
+    d = np.stack([(x - W / 2.0) / W, -(y - H / 2.0) / W, -np.ones(len(rows))], axis=1)
     d /= np.linalg.norm(d, axis=1, keepdims=True)
-    org = np.repeat((-T_HEAD)[None], len(d), axis=0)  # the camera centre in the head frame
+    org = np.repeat((-T_HEAD)[None], len(d), axis=0)  # the camera centre in the SFM frame (SFM pose = identity)
     loc, ray, tri = mesh.ray.intersects_location(org, d, multiple_hits=False)
     n = mesh.face_normals[tri]
     on_face = np.all(hp.faces[tri] < hp.num_face_vertices, axis=1)
@@ -160,7 +164,7 @@ def test_cap_shadow_on_forehead_under_top_light(comp, frame, probes) -> None:
 def test_light_from_below_little_forehead_shadow(comp, frame, probes) -> None:
     """A light from below: the brim does not block it, so the forehead keeps far more of its light than under a
     top light. Not all of it: a degree-2 light is a broad lobe that still reaches the upper-front directions the
-    brim covers (the independent reference: median ratio 0.99 over the probes, 0.75 right under the brim; the
+    brim covers (the independent reference: median ratio 0.99 over the probes, 0.71-0.82 right under the brim; the
     layer agrees with it)."""
     from facelight_torch.face.tracking import Camera, render_mean_face
     from facelight_torch.render.assets import get_asset

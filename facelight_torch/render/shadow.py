@@ -19,17 +19,20 @@ as estimated.) The face's pixels are then multiplied by ``1 - w (1 - r ** (1 / g
 where the proxy is no longer a good stand-in for the real face: over the last ``fade_mm`` before the face mask's
 open boundary (static, per vertex) and at the proxy's silhouette seen from the camera (``smoothstep(0, 0.3,
 n . v)`` per vertex and frame). Only the face mask's triangles receive the shadow; the rest of the frame is
-unchanged.
+unchanged. Receiver vertices enclosed by the object (under a cap's crown) take the transfers of the nearest
+vertex that is not (:func:`_fill_enclosed`), so no ratio ~0 is interpolated across the contact line.
 
 Rendering: one draw of the face mask (no MSAA; the layer is smooth) into a small viewport (``size``) that covers
 the projected box of the shadowed triangles, depth-tested (the nose hides the cheek behind it), ratio computed
 in the vertex shader from the PRT attributes and the light uniform, read back, upscaled (bilinear) to the box
 and multiplied into the frame.
 
-Example:
-    >>> st = shadow_transfer(get_asset("cap"))                 # cached on disk like every PRT
-    >>> layer = ShadowLayer(st, 640, 480, focal=640.0)         # in the compositor's GL context
-    >>> layer.apply(frame_bgr, R, t, e_head, gamma=2.2)        # in place
+Example (the layer itself, ``ShadowLayer(st, 640, 480, focal=640.0).apply(frame_bgr, R_sfm, t, e_sfm, gamma)``,
+needs the GL context the :class:`~facelight_torch.render.compositor.Compositor` owns; it draws it per frame):
+    >>> from facelight_torch.render.compositor import load_asset
+    >>> st = shadow_transfer(load_asset("cap"))                # cached on disk like every PRT
+    >>> st.with_object.shape == st.without_object.shape == (len(st.vertices), 9)
+    True
 """
 from __future__ import annotations
 
@@ -49,6 +52,7 @@ FADE_MM = 12.0  # the shadow fades out over this distance before the face mask's
 RECEIVER_FACES = 1500  # triangles of the decimated face mask that receives the shadow
 SHADOW_RAYS = 1024  # rays per receiver vertex (offline, cached; 256 leave visible Monte Carlo blotches)
 RATIO_EPS = 0.02  # of the light's peak irradiance, added to both sides of the ratio
+ENCLOSED_FRAC = 0.02  # a receiver vertex with less DC transfer than this fraction of the head-only one is enclosed
 
 SHADOW_VERTEX_SHADER = """#version 330 core
 layout(location = 0) in vec3 position;
@@ -114,7 +118,7 @@ def peak_irradiance(sh: np.ndarray) -> np.ndarray:
 
 @dataclass
 class ShadowTransfer:
-    """The head proxy's transfer with and without one object (head frame, mm).
+    """The head proxy's transfer with and without one object (the proxy's SFM frame, mm).
 
     Attributes:
         name: the asset's name.
@@ -190,6 +194,24 @@ def _boundary_fade(v: np.ndarray, f_face: np.ndarray, n_face: int, fade_mm: floa
     return w
 
 
+def _fill_enclosed(v: np.ndarray, t_w: np.ndarray, t_wo: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Receiver vertices enclosed by the object (under a cap's crown: unshadowed DC transfer below
+    ``ENCLOSED_FRAC`` of the head-only one) are never seen, but a triangle from one of them to a visible vertex
+    crosses the object's contact line, and its ratio (~0) would be interpolated into the visible face there (a
+    dark band under the brim for every light). They take both transfers of the nearest vertex that is not
+    enclosed, so the ratio at the contact line is the visible side's. Returns new (t_w, t_wo) (V, K)."""
+    from scipy.spatial import cKDTree
+
+    enclosed = t_w[:, 0] <= ENCLOSED_FRAC * np.maximum(t_wo[:, 0], 0.0)
+    if not enclosed.any() or enclosed.all():
+        return t_w, t_wo
+    free = np.nonzero(~enclosed)[0]
+    _, j = cKDTree(v[free]).query(v[enclosed])
+    t_w, t_wo = t_w.copy(), t_wo.copy()
+    t_w[enclosed], t_wo[enclosed] = t_w[free[j]], t_wo[free[j]]
+    return t_w, t_wo
+
+
 def shadow_transfer(asset: Asset, degree: int = 2, rays: int = SHADOW_RAYS, seed: int = 0,
                     receiver: tuple[np.ndarray, np.ndarray, int] | None = None, fade_mm: float = FADE_MM,
                     cache: bool = True) -> ShadowTransfer:
@@ -222,6 +244,7 @@ def shadow_transfer(asset: Asset, degree: int = 2, rays: int = SHADOW_RAYS, seed
     weight = _boundary_fade(v.astype(np.float64), f, len(v), float(fade_mm))
     # a vertex can be darkened iff the object blocked one of its rays (same rays: the transfers differ)
     touched = np.abs(t_w - t_wo).max(axis=1) > 0
+    t_w, t_wo = _fill_enclosed(v, t_w, t_wo)
     keep = touched[f].any(axis=1) & (weight[f].max(axis=1) > 0)
     return ShadowTransfer(asset.name, v, n, f[keep].astype(np.int32), t_w, t_wo, weight)
 
@@ -338,7 +361,9 @@ class ShadowLayer:
 
     def apply(self, frame_bgr: np.ndarray, R: np.ndarray, t: np.ndarray, e_head: np.ndarray,
               gamma: float | None = None) -> np.ndarray:
-        """Darken ``frame_bgr`` (H, W, 3) uint8 in place by the object's shadow; returns it."""
+        """Darken ``frame_bgr`` (H, W, 3) uint8 in place by the object's shadow; returns it. ``R``, ``t``: the
+        receiver's pose, i.e. the SFM-frame pose ``head_frame.sfm_pose(R_head)``; ``e_head``: the light (3, K)
+        in that same (SFM) frame, ``head_frame.sh_sfm_from_head(sh_head)``."""
         t0 = time.perf_counter()
         a, (rs, cs) = self.attenuation(R, t, e_head, gamma)
         if a is not None:
