@@ -55,7 +55,7 @@ def read_bytes(path: str | Path, what: str = "file", error: type[FacelightError]
 
 def read_jsonl(path: str | Path, what: str = "JSON-lines file", error: type[FacelightError] = InputError,
                allow_empty: bool = False) -> list[dict]:
-    """The rows of a JSON-lines file (one JSON object a line, blank lines skipped); a missing or unreadable file
+    r"""The rows of a JSON-lines file (one JSON object a line, blank lines skipped); a missing or unreadable file
     or a line that is not JSON raises ``error`` naming the file and the line (1-based).
 
     Example:
