@@ -53,7 +53,8 @@ class PlainScene:
         >>> bgr = sc.render(np.eye(3), np.array([0, 0, -600.]), light_dir=np.array([0, 0, 1.]))
         >>> bgr.shape
         (480, 640, 3)
-        >>> renderer.delete()
+        >>> from facelight_torch.render.compositor import release_offscreen
+        >>> release_offscreen(renderer)          # not renderer.delete(): that ends EGL for every renderer
     """
 
     def __init__(self, renderer, vertices: np.ndarray, triangles: np.ndarray, focal: float,

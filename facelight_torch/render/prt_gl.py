@@ -21,6 +21,8 @@ Example:
     >>> fb = Framebuffer(64, 64, samples=4)
     >>> prog > 0
     True
+    >>> from facelight_torch.render.compositor import release_offscreen
+    >>> release_offscreen(r)
 """
 from __future__ import annotations
 
@@ -234,6 +236,8 @@ class MeshBuffers:
         >>> mb = MeshBuffers([(0, vertices), (1, albedo), (2, transfer.reshape(V, 3, 3))], faces)
         >>> fb = Framebuffer(64, 64); fb.begin(64, 64)                            # a target to draw into
         >>> mb.draw()
+        >>> from facelight_torch.render.compositor import release_offscreen
+        >>> release_offscreen(r)
     """
 
     def __init__(self, attributes: list[tuple[int, np.ndarray]], faces: np.ndarray) -> None:
