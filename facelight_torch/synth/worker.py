@@ -26,6 +26,17 @@ from facelight_torch.synth.shards import SHARD_ARRAYS, sha256_file, shard_name, 
 __all__ = ["render_shard", "render_piece", "configure_process", "process_renderer"]
 
 
+def _render_arrays(renderer: FaceRenderer, first: int, count: int,
+                   progress: Callable[[int], None] | None) -> dict[str, np.ndarray]:
+    """Images ``first .. first+count-1`` rendered and stacked per shard array name."""
+    items = []
+    for i in range(first, first + count):
+        items.append(renderer.render(i))
+        if progress is not None:
+            progress(1)
+    return {SHARD_ARRAYS[k]: np.stack([it[k] for it in items]) for k in SHARD_ARRAYS}
+
+
 def render_shard(renderer: FaceRenderer, shard: int, first: int, count: int, out_dir: str | os.PathLike,
                  progress: Callable[[int], None] | None = None) -> dict[str, Any]:
     """Render images ``first .. first+count-1`` into ``out_dir/shard_XXXXX.npz`` (atomically).
@@ -33,12 +44,7 @@ def render_shard(renderer: FaceRenderer, shard: int, first: int, count: int, out
     Returns the manifest entry ``{file, index, first, count, sha256, seconds}``.
     """
     t0 = time.perf_counter()
-    items = []
-    for i in range(first, first + count):
-        items.append(renderer.render(i))
-        if progress is not None:
-            progress(1)
-    arrays = {SHARD_ARRAYS[k]: np.stack([it[k] for it in items]) for k in SHARD_ARRAYS}
+    arrays = _render_arrays(renderer, first, count, progress)
     target = Path(out_dir) / shard_name(shard)
     with atomic_path(target) as tmp:
         write_npz_deterministic(tmp, arrays, renderer.cfg.compress)
@@ -63,12 +69,7 @@ def render_piece(renderer: FaceRenderer, first: int, count: int, encode: bool,
         ``cpu_seconds`` (the worker process's CPU time) of the piece.
     """
     t0, c0 = time.perf_counter(), time.process_time()
-    items = []
-    for i in range(first, first + count):
-        items.append(renderer.render(i))
-        if progress is not None:
-            progress(1)
-    arrays = {SHARD_ARRAYS[k]: np.stack([it[k] for it in items]) for k in SHARD_ARRAYS}
+    arrays = _render_arrays(renderer, first, count, progress)
     out: dict[str, Any] = {}
     if encode:
         buf = io.BytesIO()
