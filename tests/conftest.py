@@ -56,3 +56,17 @@ def studio_frames():
             if len(out) == 12:
                 break
     return out
+
+
+@pytest.fixture(scope="module")
+def cache_env(tmp_path_factory):
+    """Keep the PRT cache of the test run out of the user's cache."""
+    import os
+
+    old = os.environ.get("FACELIGHT_CACHE")
+    os.environ["FACELIGHT_CACHE"] = str(tmp_path_factory.mktemp("cache"))
+    yield
+    if old is None:
+        os.environ.pop("FACELIGHT_CACHE", None)
+    else:
+        os.environ["FACELIGHT_CACHE"] = old

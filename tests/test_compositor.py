@@ -13,20 +13,6 @@ T_HEAD = np.array([0.0, 10.0, -420.0])
 
 
 @pytest.fixture(scope="module")
-def cache_env(tmp_path_factory):
-    """Keep the PRT cache of the test run out of the user's cache."""
-    import os
-
-    old = os.environ.get("FACELIGHT_CACHE")
-    os.environ["FACELIGHT_CACHE"] = str(tmp_path_factory.mktemp("cache"))
-    yield
-    if old is None:
-        os.environ.pop("FACELIGHT_CACHE", None)
-    else:
-        os.environ["FACELIGHT_CACHE"] = old
-
-
-@pytest.fixture(scope="module")
 def comp(sfm_dir, cache_env):
     from facelight_torch.render.compositor import Compositor
 

@@ -20,19 +20,6 @@ R_HEAD = HEAD_FROM_SFM.T
 
 
 @pytest.fixture(scope="module")
-def cache_env(tmp_path_factory):
-    import os
-
-    old = os.environ.get("FACELIGHT_CACHE")
-    os.environ["FACELIGHT_CACHE"] = str(tmp_path_factory.mktemp("cache"))
-    yield
-    if old is None:
-        os.environ.pop("FACELIGHT_CACHE", None)
-    else:
-        os.environ["FACELIGHT_CACHE"] = old
-
-
-@pytest.fixture(scope="module")
 def comp(sfm_dir, cache_env):
     from facelight_torch.render.compositor import Compositor
 
