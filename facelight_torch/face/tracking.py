@@ -46,7 +46,7 @@ import numpy as np
 from facelight_torch.camera import Camera, directional_light_pose, euler_angles, rotation_from_euler
 from facelight_torch.errors import InputError, ModelFileError
 from facelight_torch.face.finder import RESIDUAL_MAX, FaceFinder
-from facelight_torch.face.head_frame import head_from_sfm, head_points, head_pose, sfm_pose
+from facelight_torch.face.head_frame import head_from_sfm, head_pose, sfm_pose
 from facelight_torch.face.landmarks import FACE_OVAL, NUM_LANDMARKS, FaceLandmarker, check_image
 from facelight_torch.paths import DATA_DIR
 
@@ -137,8 +137,6 @@ def tracker_template(pose_frame: str = "real") -> np.ndarray:
     """(468, 3) float64: the template points :class:`HeadTracker` fits by default (mm, the calibrated head
     frame: :func:`load_template` turned by :func:`facelight_torch.face.head_frame.head_points`); with
     ``pose_frame="sfm"`` (renders of the SFM mean) the template's own SFM frame."""
-    if pose_frame == "real":
-        return np.asarray(head_points(load_template()), np.float64)
     return np.asarray(load_template(), np.float64) @ head_from_sfm(pose_frame).T
 
 

@@ -57,7 +57,7 @@ import numpy as np
 from facelight_torch.render.assets import Asset, head_proxy
 from facelight_torch.camera import Camera
 from facelight_torch.errors import InputError
-from facelight_torch.face.head_frame import head_from_sfm, sh_sfm_from_head
+from facelight_torch.face.head_frame import head_from_sfm
 from facelight_torch.face.landmarks import to_bgr
 from facelight_torch.light.core import LUMA
 from facelight_torch.light.sh_numpy import (band_index, clamped_cosine_values, degree_of, latlong_directions_np,
@@ -208,7 +208,7 @@ class Compositor:
         self.K = (self.degree + 1) ** 2
         # the head frame of the tracked poses and lights (face/head_frame.py); the assets are in the SFM frame
         self._hfs = head_from_sfm(pose_frame)
-        self._sfm_from_head = sh_sfm_from_head(np.eye(self.K)) if pose_frame == "real" else np.eye(self.K)
+        self._sfm_from_head = rotate_sh_np(np.eye(self.K), self._hfs.T)  # light: E_sfm = E_head @ this
         self.vw, self.vh = min(int(roi_size), self.width), min(int(roi_size), self.height)
         # pyrender is the offscreen layer (the EGL context); the drawing is raw GL (prt_gl)
         self._renderer = pyrender.OffscreenRenderer(self.vw, self.vh)
