@@ -23,7 +23,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "export": ("export.cli", "export a model to ONNX and check it in onnxruntime"),
     "convert": ("facelight_torch.apps.convert", "convert lighting.jsonl to engine layouts"),
     "view": ("facelight_torch.apps.view", "a self-contained three.js page: the video beside objects lit by its light"),
-    "bench": ("facelight_torch.apps.bench", "speed-vs-error report"),
+    "bench": ("train.bench", "speed-vs-error report (fits a model per fold)"),
 }
 
 

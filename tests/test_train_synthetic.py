@@ -14,7 +14,8 @@ import yaml
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
 from train.pipeline import debias_landmarks  # noqa: E402
-from train.fit import Observations, _sample_all, normalised  # noqa: E402
+from facelight_torch.light.model import sample_images  # noqa: E402
+from train.fit import Observations, normalised  # noqa: E402
 
 
 # --- pieces (no face model needed) -------------------------------------------------------------------------------
@@ -42,7 +43,7 @@ def test_per_image_gamma_linearises_each_image():
     pos = SamplePositions(np.array([[0, 1, 2]]), np.array([[1 / 3, 1 / 3, 1 / 3]]), np.zeros((1, 2)))
     lm = np.full((2, 468, 2), 50.0)
     imgs = np.full((2, 100, 100), 128, np.uint8)
-    out = _sample_all(imgs, lm, pos, 0.0, np.array([1.0, 2.0]))
+    out = sample_images(imgs, lm, pos, 0.0, np.array([1.0, 2.0]))
     v = 128 / 255
     assert np.allclose(out[:, 0], [v, v ** 2], atol=1e-6)
 

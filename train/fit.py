@@ -22,13 +22,13 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from facelight_torch.light.core import LUMA_BGR, angle_deg
+from facelight_torch.light.core import angle_deg
 from facelight_torch.light.estimator import EstimatorSettings, LightEstimator
-from facelight_torch.light.model import FaceLightModel, image_to_float
+from facelight_torch.light.model import FaceLightModel, sample_images
 from facelight_torch.face.positions import SamplePositions, canonicalise, eye_centres
 from facelight_torch.light.rtf import fit_rtf, person_albedo, position_reliability, select_positions
 from facelight_torch.face.positions import DEFAULT_NUM_POINTS
-from facelight_torch.face.sampling import DEFAULT_FOOTPRINT, sample_footprint
+from facelight_torch.face.sampling import DEFAULT_FOOTPRINT
 from facelight_torch.light.sh import sh_basis
 
 __all__ = ["Observations", "FitOptions", "yale_observations", "fit_model", "canonical_landmarks",
@@ -100,40 +100,12 @@ def dense_positions(landmarks: np.ndarray, spacing: float = 0.05, frame: str = "
     return SamplePositions.dense(canonical_landmarks(landmarks), spacing=spacing, frame=frame)  # type: ignore[arg-type]
 
 
-def _sample_all(images, landmarks: np.ndarray, positions: SamplePositions, footprint: float,
-                gamma: float | np.ndarray = 1.0) -> np.ndarray:
-    """Linear luminance (N, J) at ``positions`` of every image; NaN rows where the landmarks are missing.
-
-    ``gamma`` is one camera gamma for all images or one per image (N,) (renders: each image's own response).
-    """
-    from facelight_torch.face.sampling import footprint_radius, point_spread
-
-    N = len(images)
-    gammas = np.broadcast_to(np.asarray(gamma, np.float64), (N,))
-    out = np.full((N, len(positions)), np.nan, np.float32)
-    eye_per_spread = 1.0 / max(point_spread(positions.eye_uv), 1e-6)
-    chunk = 256  # sample positions of a few images at a time: (N, J, 2) float64 at once grows with the data set
-    for i in range(N):
-        if i % chunk == 0:
-            pts_all = positions.points(np.nan_to_num(landmarks[i:i + chunk, :, :2], nan=-1e6))
-        lm = landmarks[i]
-        if not np.isfinite(lm[:, :2]).all():
-            continue
-        pts = pts_all[i % chunk]
-        radius = footprint_radius(pts, footprint, eye_per_spread)
-        img = image_to_float(images[i], float(gammas[i]))
-        if img.ndim == 3:
-            img = img @ LUMA_BGR.astype(np.float32)
-        out[i] = sample_footprint(img, pts, radius)
-    return out
-
-
 def yale_observations(ds, landmarks: np.ndarray, positions: SamplePositions, footprint: float = DEFAULT_FOOTPRINT,
                       degree: int = 2) -> Observations:
     """Observations from a :class:`~facelight_torch.yale.YaleSet` with per-image landmarks (N, 468, 3)."""
     import torch
 
-    I = _sample_all([im.image for im in ds.images], landmarks, positions, footprint)
+    I = sample_images([im.image for im in ds.images], landmarks, positions, footprint)
     dirs = np.stack([im.direction for im in ds.images])
     Y = sh_basis(torch.from_numpy(dirs), degree).numpy()
     person = np.array([im.subject for im in ds.images])

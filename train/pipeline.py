@@ -22,9 +22,10 @@ from facelight_torch import __version__
 from facelight_torch.atomic import ensure_writable_dir, write_json
 from facelight_torch.config import load_config, shared_dir, to_dict
 from facelight_torch.errors import FacelightError
+from facelight_torch.light.model import sample_images
 
 from .config import TrainConfig
-from .fit import FitOptions, Observations, _sample_all, dense_positions, evaluate_observations, fit_model
+from .fit import FitOptions, Observations, dense_positions, evaluate_observations, fit_model
 
 __all__ = ["train", "load_training_data", "fit_fold", "cross_validate", "debias_landmarks", "ensure_rendered"]
 
@@ -69,7 +70,7 @@ def _yale_data(cfg: TrainConfig, progress: bool):
     gamma = cfg.fit.runtime_gamma
 
     def observations(positions) -> Observations:
-        I = _sample_all(images, lm, positions, cfg.positions.footprint, gamma)
+        I = sample_images(images, lm, positions, cfg.positions.footprint, gamma)
         return Observations(I, lights, person, frontal, dirs, names)
 
     return lm, observations, person, desc
@@ -175,7 +176,7 @@ def _synthetic_data(cfg: TrainConfig, progress: bool):
     sat = cfg.data.saturation
 
     def observations(positions) -> Observations:
-        I = _sample_all(images, lm, positions, cfg.positions.footprint, gamma)
+        I = sample_images(images, lm, positions, cfg.positions.footprint, gamma)
         I[I >= sat] = np.nan
         return Observations(I, lights, person, frontal, dirs, names, albedo)
 

@@ -27,14 +27,15 @@ import numpy as np
 from facelight_torch import __version__
 from facelight_torch.atomic import atomic_path
 from facelight_torch.errors import ModelFileError, read_bytes
-from facelight_torch.light.core import NO_FACE, Estimate
+from facelight_torch.light.core import LUMA_BGR, NO_FACE, Estimate
 from facelight_torch.light.estimator import EstimatorSettings, LightEstimator
 from facelight_torch.face.positions import SamplePositions
-from facelight_torch.face.sampling import DEFAULT_FOOTPRINT, footprint_radius, sample_footprint, sample_image
+from facelight_torch.face.sampling import (DEFAULT_FOOTPRINT, footprint_radius, point_spread, sample_footprint,
+                                           sample_image)
 from facelight_torch.light.sh_numpy import degree_of
 from facelight_torch.paths import DATA_DIR, MODELS_DIR
 
-__all__ = ["FaceLightModel", "FORMAT_VERSION", "default_model_path", "image_to_float"]
+__all__ = ["FaceLightModel", "FORMAT_VERSION", "default_model_path", "image_to_float", "sample_images"]
 
 FORMAT_VERSION = 1
 
@@ -59,6 +60,41 @@ def image_to_float(image: np.ndarray, gamma: float = 1.0) -> np.ndarray:
     if gamma != 1.0:
         f = f ** gamma
     return f
+
+
+def sample_images(images, landmarks: np.ndarray, positions: SamplePositions, footprint: float = DEFAULT_FOOTPRINT,
+                  gamma: float | np.ndarray = 1.0) -> np.ndarray:
+    """Linear luminance at ``positions`` of every image of a set (training and evaluation data).
+
+    Args:
+        images: N uint8 images, each (H, W) grey or (H, W, 3) BGR (sizes may differ).
+        landmarks: (N, 468, >=2) pixel landmarks per image; a face with any non-finite landmark is skipped.
+        positions: the sample positions (J of them).
+        footprint: sampling radius in eye distances (:func:`~facelight_torch.face.sampling.footprint_radius`).
+        gamma: one camera gamma for all images, or one per image (N,) (renders: each image's own response).
+
+    Returns:
+        (N, J) float32 luminance in [0, 1] (``LUMA_BGR`` of the linearised BGR); NaN rows where the landmarks
+        are missing, NaN entries where a tap falls outside the image.
+    """
+    N = len(images)
+    gammas = np.broadcast_to(np.asarray(gamma, np.float64), (N,))
+    out = np.full((N, len(positions)), np.nan, np.float32)
+    eye_per_spread = 1.0 / max(point_spread(positions.eye_uv), 1e-6)
+    chunk = 256  # sample positions of a few images at a time: (N, J, 2) float64 at once grows with the data set
+    for i in range(N):
+        if i % chunk == 0:
+            pts_all = positions.points(np.nan_to_num(landmarks[i:i + chunk, :, :2], nan=-1e6))
+        lm = landmarks[i]
+        if not np.isfinite(lm[:, :2]).all():
+            continue
+        pts = pts_all[i % chunk]
+        radius = footprint_radius(pts, footprint, eye_per_spread)
+        img = image_to_float(images[i], float(gammas[i]))
+        if img.ndim == 3:
+            img = img @ LUMA_BGR.astype(np.float32)
+        out[i] = sample_footprint(img, pts, radius)
+    return out
 
 
 @dataclass

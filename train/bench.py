@@ -65,7 +65,8 @@ def _prepare(data: Path, subjects, folds: int, spacing: float, footprint: float,
     import torch
 
     from facelight_torch.light.sh import sh_basis
-    from train.fit import Observations, _sample_all, dense_positions
+    from facelight_torch.light.model import sample_images
+    from train.fit import Observations, dense_positions
     from facelight_torch.yale import detect_landmarks, load_yale, subject_landmarks
 
     ds = load_yale(data, subjects)
@@ -83,7 +84,7 @@ def _prepare(data: Path, subjects, folds: int, spacing: float, footprint: float,
     for f in fold_sets:
         te = np.isin(person, f)
         pos = dense_positions(lm[~te], spacing)
-        I = _sample_all([im.image for im in ds.images], lm, pos, footprint)
+        I = sample_images([im.image for im in ds.images], lm, pos, footprint)
         prepared.append((te, pos, Observations(I, lights, person, frontal, dirs, names)))
     return ds, lm, prepared
 
@@ -329,7 +330,7 @@ def _grazing_md(rows: list[dict], J: int, L: int) -> list[str]:
 def _model_choice_md(mcs: dict) -> str:
     lines = ["# Per-frame model choice", "",
              "Synthetic scenes from the bundled model's RTFs plus Gaussian noise (see "
-             "`facelight_torch.apps.bench.model_choice_scenes`), at two levels: sensor-like noise, and iid noise as "
+             "`train.bench.model_choice_scenes`), at two levels: sensor-like noise, and iid noise as "
              "large as the model's calibrated residual (on real faces that residual is mostly model error). "
              "Direction: mean error of the dominant direction, deg. Irradiance: relative RMS error of the "
              "irradiance predicted on a sphere (what a virtual object is lit with). The Yale B rows of the `auto` "
