@@ -63,6 +63,7 @@ from facelight_torch.light.core import LUMA
 from facelight_torch.light.sh_numpy import (band_index, clamped_cosine_values, degree_of, latlong_directions_np,
                                             rotate_sh_np, sh_basis_np)
 from facelight_torch.paths import DEMO_DIR
+from facelight_torch.render.prt_gl import begin_draw, box_projection, pack_light, pixel_box
 
 __all__ = ["Compositor", "shade_vertices", "light_to_head", "draw_light_inset", "lit_sphere_image",
            "release_offscreen", "load_asset", "baked_occluder", "bake_assets", "BAKED_PATH"]
@@ -315,11 +316,7 @@ class Compositor:
         p += t
         if np.any(p[:, 2] > -self.ZNEAR):  # the object reaches behind the near plane: whole frame
             return 0, self.height, 0, self.width
-        iz = self.focal / -p[:, 2]
-        u = self.width / 2.0 + p[:, 0] * iz
-        v = self.height / 2.0 - p[:, 1] * iz
-        c0, c1 = int(max(np.floor(u.min()) - 2, 0)), int(min(np.ceil(u.max()) + 2, self.width))
-        r0, r1 = int(max(np.floor(v.min()) - 2, 0)), int(min(np.ceil(v.max()) + 2, self.height))
+        r0, r1, c0, c1 = pixel_box(p, self.focal, self.width, self.height, margin=2)
         if c1 <= c0 or r1 <= r0:
             return None
         return r0, r1, c0, c1
@@ -328,14 +325,11 @@ class Compositor:
              ) -> tuple[np.ndarray, float, int, int]:
         """Model-view-projection (4, 4) float32 that maps the frame box (r0, r1, c0, c1) onto a viewport of
         rw x rh pixels (the box scaled down by s <= 1 when it is larger than vw x vh), and (s, rw, rh)."""
-        from facelight_torch.render.prt_gl import projection_matrix
-
         r0, r1, c0, c1 = box
         h, w = r1 - r0, c1 - c0
         s = min(1.0, vw / w, vh / h)  # > 1 region: render at reduced resolution
         rw, rh = min(vw, int(math.ceil(w * s))), min(vh, int(math.ceil(h * s)))
-        P = projection_matrix(self.focal * s, self.focal * s, (self.width / 2.0 - c0) * s,
-                              (self.height / 2.0 - r0) * s, rw, rh, self.ZNEAR, self.ZFAR)
+        P = box_projection(self.focal, self.width, self.height, box, s, s, rw, rh, self.ZNEAR, self.ZFAR)
         M = self._pose
         M[:3, :3], M[:3, 3] = R, t
         return (P @ M).astype(np.float32), s, rw, rh
@@ -362,23 +356,13 @@ class Compositor:
             return None, (slice(0, 0), slice(0, 0))
         r0, r1, c0, c1 = box
         mvp, s, rw, rh = self._mvp(R, t, box, self.vw, self.vh)
-        from facelight_torch.render.prt_gl import pack_light
-
         pack_light(self._e_sfm, self.K, out=self._light)
         t1 = time.perf_counter()
         from OpenGL import GL
 
         self._renderer._platform.make_current()
-        self._fb.begin(rw, rh)
-        GL.glEnable(GL.GL_DEPTH_TEST)
-        GL.glDepthMask(GL.GL_TRUE)
-        GL.glDepthFunc(GL.GL_LESS)
-        GL.glDisable(GL.GL_BLEND)
+        begin_draw(self._fb, rw, rh, self._prog, self._loc, mvp, self._light, self.gamma)
         GL.glEnable(GL.GL_MULTISAMPLE)
-        GL.glUseProgram(self._prog)
-        GL.glUniformMatrix4fv(self._loc["mvp"], 1, GL.GL_TRUE, mvp)
-        GL.glUniformMatrix3fv(self._loc["light"], self._light.shape[0], GL.GL_TRUE, self._light)
-        GL.glUniform1f(self._loc["inv_gamma"], 1.0 if self.gamma is None else 1.0 / float(self.gamma))
         if self._occlude:  # the head proxy: depth only (alpha stays 0, the object behind it vanishes)
             GL.glColorMask(GL.GL_FALSE, GL.GL_FALSE, GL.GL_FALSE, GL.GL_FALSE)
             GL.glDisable(GL.GL_CULL_FACE)

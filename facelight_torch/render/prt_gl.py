@@ -35,7 +35,8 @@ import numpy as np
 from facelight_torch.errors import FacelightError, InputError
 
 __all__ = ["GLError", "PRT_VERTEX_SHADER", "COLOUR_FRAGMENT_SHADER", "link_program", "Framebuffer", "MeshBuffers",
-           "ClusteredMesh", "SphereSet", "pack_light", "projection_matrix", "blocks_of"]
+           "ClusteredMesh", "SphereSet", "pack_light", "projection_matrix", "blocks_of", "pixel_box", "box_projection",
+           "begin_draw"]
 
 
 class GLError(FacelightError, RuntimeError):
@@ -106,6 +107,63 @@ def projection_matrix(fx: float, fy: float, cx: float, cy: float, width: int, he
 
     cam = pyrender.IntrinsicsCamera(fx, fy, cx, cy, znear=znear, zfar=zfar)
     return cam.get_projection_matrix(width, height)
+
+
+def pixel_box(corners: np.ndarray, focal: float, width: int, height: int, margin: int
+              ) -> tuple[int, int, int, int]:
+    """Pixel box (r0, r1, c0, c1) around the projections of camera-frame points, widened by ``margin`` pixels
+    and clipped to the width x height frame (principal point at the frame's centre).
+
+    Args:
+        corners: (n, 3) camera-frame points in mm, all in front of the camera (z < 0).
+        focal: focal length in pixels.
+        width, height: frame size in pixels.
+        margin: pixels added on every side before clipping.
+
+    Returns:
+        rows r0:r1, columns c0:c1 (may be empty, r1 <= r0 or c1 <= c0, when the points are off-screen).
+
+    Example:
+        >>> pixel_box(np.array([[0.0, 0.0, -100.0], [10.0, 10.0, -100.0]]), 100.0, 64, 48, 1)
+        (13, 25, 31, 43)
+    """
+    iz = focal / -corners[:, 2]
+    u = width / 2.0 + corners[:, 0] * iz
+    v = height / 2.0 - corners[:, 1] * iz
+    c0, c1 = int(max(np.floor(u.min()) - margin, 0)), int(min(np.ceil(u.max()) + margin, width))
+    r0, r1 = int(max(np.floor(v.min()) - margin, 0)), int(min(np.ceil(v.max()) + margin, height))
+    return r0, r1, c0, c1
+
+
+def box_projection(focal: float, width: int, height: int, box: tuple[int, int, int, int], sx: float, sy: float,
+                   rw: int, rh: int, znear: float, zfar: float) -> np.ndarray:
+    """OpenGL projection (4, 4) float64 that maps the frame box (r0, r1, c0, c1) of a width x height frame
+    (focal length in pixels, principal point at the centre) onto an rw x rh viewport, scaled by (sx, sy)."""
+    r0, _, c0, _ = box
+    return projection_matrix(focal * sx, focal * sy, (width / 2.0 - c0) * sx, (height / 2.0 - r0) * sy, rw, rh,
+                             znear, zfar)
+
+
+def begin_draw(fb: "Framebuffer", w: int, h: int, program: int, loc: dict, mvp: np.ndarray, light: np.ndarray,
+               gamma: float | None) -> None:
+    """Start an opaque, depth-tested draw of a PRT program into the top-left w x h box of ``fb``.
+
+    Binds and clears the box (:meth:`Framebuffer.begin`), sets the state both layers (object and shadow) draw
+    with (depth test ``GL_LESS`` with depth writes, no blending), and sets the program's common uniforms:
+    ``mvp`` (4, 4) float32, ``light`` (NT, 3, 3) float32 (:func:`pack_light`) and ``inv_gamma`` (1 for
+    ``gamma`` None). ``loc`` maps those uniform names to their locations. Needs a current GL context.
+    """
+    from OpenGL import GL
+
+    fb.begin(w, h)
+    GL.glEnable(GL.GL_DEPTH_TEST)
+    GL.glDepthMask(GL.GL_TRUE)
+    GL.glDepthFunc(GL.GL_LESS)
+    GL.glDisable(GL.GL_BLEND)
+    GL.glUseProgram(program)
+    GL.glUniformMatrix4fv(loc["mvp"], 1, GL.GL_TRUE, mvp)
+    GL.glUniformMatrix3fv(loc["light"], light.shape[0], GL.GL_TRUE, light)
+    GL.glUniform1f(loc["inv_gamma"], 1.0 if gamma is None else 1.0 / float(gamma))
 
 
 def _compile(kind: int, src: str) -> int:

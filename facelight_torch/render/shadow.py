@@ -300,11 +300,9 @@ class ShadowLayer:
         p = self._bbox @ R.T + t
         if np.any(p[:, 2] > -self.znear):
             return None  # the face reaches behind the near plane: no shadow (a degenerate frame)
-        iz = self.focal / -p[:, 2]
-        u = self.width / 2.0 + p[:, 0] * iz
-        v = self.height / 2.0 - p[:, 1] * iz
-        c0, c1 = int(max(np.floor(u.min()) - 1, 0)), int(min(np.ceil(u.max()) + 1, self.width))
-        r0, r1 = int(max(np.floor(v.min()) - 1, 0)), int(min(np.ceil(v.max()) + 1, self.height))
+        from facelight_torch.render.prt_gl import pixel_box
+
+        r0, r1, c0, c1 = pixel_box(p, self.focal, self.width, self.height, margin=1)
         if c1 - c0 < 2 or r1 - r0 < 2:
             return None
         return r0, r1, c0, c1
@@ -315,7 +313,7 @@ class ShadowLayer:
         (rows, cols) it covers, or (None, empty slices) when nothing is shadowed in view."""
         from OpenGL import GL
 
-        from facelight_torch.render.prt_gl import pack_light, projection_matrix
+        from facelight_torch.render.prt_gl import begin_draw, box_projection, pack_light
 
         none = (None, (slice(0, 0), slice(0, 0)))
         if self.empty:
@@ -328,27 +326,18 @@ class ShadowLayer:
         s = min(1.0, self.size / w, self.size / h)
         rw, rh = min(self.size, max(2, int(math.ceil(w * s)))), min(self.size, max(2, int(math.ceil(h * s))))
         sx, sy = rw / w, rh / h  # exact fit of the box onto the viewport (the layer is resized back)
-        P = projection_matrix(self.focal * sx, self.focal * sy, (self.width / 2.0 - c0) * sx,
-                              (self.height / 2.0 - r0) * sy, rw, rh, self.znear, self.zfar)
+        P = box_projection(self.focal, self.width, self.height, box, sx, sy, rw, rh, self.znear, self.zfar)
         M = self._pose
         M[:3, :3], M[:3, 3] = R, t
         mvp = (P @ M).astype(np.float32)
         e = shadow_light(np.asarray(e_head, np.float64)[:, : self.K])
         pack_light(e, self.K, out=self._light)
         eps = RATIO_EPS * np.maximum(peak_irradiance(e), 1e-9)
-        self._fb.begin(rw, rh)
-        GL.glEnable(GL.GL_DEPTH_TEST)
-        GL.glDepthMask(GL.GL_TRUE)
-        GL.glDepthFunc(GL.GL_LESS)
-        GL.glDisable(GL.GL_BLEND)
+        begin_draw(self._fb, rw, rh, self._prog, self._loc, mvp, self._light, gamma)
         GL.glEnable(GL.GL_CULL_FACE)
         GL.glCullFace(GL.GL_BACK)
-        GL.glUseProgram(self._prog)
-        GL.glUniformMatrix4fv(self._loc["mvp"], 1, GL.GL_TRUE, mvp)
         GL.glUniformMatrix3fv(self._loc["rot"], 1, GL.GL_TRUE, np.asarray(R, np.float32))
         GL.glUniform3f(self._loc["trans"], *map(float, t))
-        GL.glUniformMatrix3fv(self._loc["light"], self._light.shape[0], GL.GL_TRUE, self._light)
-        GL.glUniform1f(self._loc["inv_gamma"], 1.0 if gamma is None else 1.0 / float(gamma))
         GL.glUniform3f(self._loc["eps"], *map(float, eps))
         self._mesh.draw()
         GL.glUseProgram(0)
