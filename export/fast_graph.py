@@ -23,6 +23,7 @@ import math
 import numpy as np
 
 from facelight_torch.camera import PIXEL_CENTRE
+from facelight_torch.light.core import C1, STATUS_NUMERICAL, STATUS_OK, STATUS_TOO_DARK, STATUS_TOO_FEW
 
 __all__ = ["single_graph"]
 
@@ -146,8 +147,9 @@ def single_graph(est, opset: int = 17):
     mean = op("Div", op("ReduceSum", lum_ok, keepdims=0), op("Max", n, fD(1.0)))
     scale = op("Where", op("Greater", med, fD(1e-4)), med, mean)
     dark = op("Or", op("Less", p98, fD(st.black_level)), op("Not", op("Greater", scale, fD(1e-4))))
-    status = op("Where", op("Less", n, fD(est.min_valid)), fD(1.0), op("Where", dark, fD(2.0), fD(0.0)))
-    scl = op("Where", op("Equal", status, fD(0.0)), scale, fD(1.0))
+    status = op("Where", op("Less", n, fD(est.min_valid)), fD(STATUS_TOO_FEW),
+                op("Where", dark, fD(STATUS_TOO_DARK), fD(STATUS_OK)))
+    scl = op("Where", op("Equal", status, fD(STATUS_OK)), scale, fD(1.0))
     inv = op("Reciprocal", scl)
     B4 = op("Mul", op("MatMul", I4ok, buf("Tp")), inv)  # (4, K)
     cc = op("Mul", op("ReduceSum", op("Mul", op("Mul", lum_ok, lum), buf("p")), keepdims=0), op("Mul", inv, inv))
@@ -217,7 +219,7 @@ def single_graph(est, opset: int = 17):
     direction = op("Mul", op("Reshape", op("Gather", buf("dirs_all", f32), op("Gather", ci, i), axis=0), i64(-1)),
                    op("Cast", has, to=TP.FLOAT))
     intensity = op("Mul", op("Mul", s0, op("ReduceL2", op("Slice", Y, i64(1), i64(4)), keepdims=0)),
-                   op("Mul", scl, fD(1.0 / math.sqrt(3.0 / (4.0 * math.pi)))))
+                   op("Mul", scl, fD(1.0 / C1)))
     ambient = op("Mul", op("Reshape", op("Slice", a4, i64(0), i64(1)), i64()), scl)
     rms = op("Sqrt", op("Div", op("Max", op("Add", f_i, cc), fD(0.0)), op("Max", n, fD(1e-12))))
     # confidence: the smallest eigenvalue of G's band-1 block (closed form; float32 trigonometry)
@@ -241,9 +243,9 @@ def single_graph(est, opset: int = 17):
     conf = op("Mul", op("Div", op("Mul", op("Mul", n, fD(1.0 / J)), op("Sqrt", rel)), den), hasD)
     conf = op("Clip", conf, fD(0.0), fD(1.0))
     tot = op("Add", op("Add", op("ReduceSum", sh, keepdims=0), conf), rms)
-    bad_num = op("And", op("Equal", status, fD(0.0)), op("Not", op("Equal", op("Sub", tot, tot), fD(0.0))))
-    status = op("Where", bad_num, fD(3.0), status)
-    good = op("Equal", status, fD(0.0))
+    bad_num = op("And", op("Equal", status, fD(STATUS_OK)), op("Not", op("Equal", op("Sub", tot, tot), fD(0.0))))
+    status = op("Where", bad_num, fD(STATUS_NUMERICAL), status)
+    good = op("Equal", status, fD(STATUS_OK))
     g.named("sh", "Where", good, op("Cast", sh, to=TP.FLOAT) if TD != TP.FLOAT else sh, fF(0.0))
     g.named("direction", "Where", good, direction, fF(0.0))
     scal = op("Concat", *[op("Reshape", x, i64(1)) for x in (intensity, conf, ambient, rms)], axis=0)

@@ -22,7 +22,7 @@ from typing import Any, Protocol
 import numpy as np
 
 __all__ = ["LUMA", "LUMA_BGR", "Y00", "C1", "luminance", "dominant_direction", "dominant_intensity", "angle_deg",
-           "Estimate", "STATUS_OK", "STATUS_TOO_FEW", "STATUS_TOO_DARK", "STATUS_NUMERICAL", "STATUS",
+           "UNIFORM_SH0", "Estimate", "STATUS_OK", "STATUS_TOO_FEW", "STATUS_TOO_DARK", "STATUS_NUMERICAL", "STATUS",
            "NO_FACE", "status_reason", "LightModel", "load_model"]
 
 #: Rec. 709 luma weights of linear R, G, B (the luminance every module uses), shape (3,)
@@ -33,6 +33,8 @@ LUMA_BGR = np.ascontiguousarray(LUMA[::-1])
 Y00 = 0.5 / math.sqrt(math.pi)
 #: band-1 SH constant ``c = sqrt(3 / (4 pi))``: ``Y1-1 = c y``, ``Y10 = c z``, ``Y11 = c x``
 C1 = math.sqrt(3.0 / (4.0 * math.pi))
+#: ``sqrt(4 pi) = 1 / Y00``: the band-0 coefficient of a uniform radiance of 1
+UNIFORM_SH0 = math.sqrt(4.0 * math.pi)
 
 #: status codes of one frame's estimate (compiled and exported paths return them; 0 = usable)
 STATUS_OK, STATUS_TOO_FEW, STATUS_TOO_DARK, STATUS_NUMERICAL = 0, 1, 2, 3

@@ -32,13 +32,12 @@ import torch
 from torch import Tensor, nn
 
 from facelight_torch.camera import PIXEL_CENTRE
-from facelight_torch.light.core import LUMA
+from facelight_torch.light.core import C1, LUMA, STATUS_NUMERICAL, STATUS_OK, STATUS_TOO_DARK, STATUS_TOO_FEW
 from facelight_torch.face.sampling import FOOTPRINT
 from facelight_torch.light.estimator import EstimatorSettings, LightEstimator
 
 __all__ = ["FastSingleEstimator"]
 
-_C1 = math.sqrt(3.0 / (4.0 * math.pi))
 _LUMA = tuple(float(w) for w in LUMA)
 
 
@@ -234,8 +233,9 @@ class FastSingleEstimator(nn.Module):
         mean = (lum * okf).sum() / torch.clamp_min(n, 1.0)
         scale = torch.where(med > 1e-4, med, mean)
         dark = (p98 < st.black_level) | ~(scale > 1e-4)
-        status = torch.where(n < self.min_valid, 1.0, torch.where(dark, 2.0, 0.0))
-        inv_scale = 1.0 / torch.where(status == 0, scale, 1.0)
+        status = torch.where(n < self.min_valid, float(STATUS_TOO_FEW),
+                             torch.where(dark, float(STATUS_TOO_DARK), float(STATUS_OK)))
+        inv_scale = 1.0 / torch.where(status == STATUS_OK, scale, 1.0)
         # right-hand sides of luminance and R, G, B in one MatMul; c = y^T W y of the luminance
         B4 = ((I4 * okf) @ self.Tp) * inv_scale  # (4, K)
         c = (okf * lum * lum * self.p).sum() * (inv_scale * inv_scale)
@@ -269,15 +269,15 @@ class FastSingleEstimator(nn.Module):
         sc_ = 1.0 / inv_scale
         sh = (a[1:, None] * self.e0 + s[1:, None] * Y) * sc_  # (3, K) rows R, G, B
         direction = self.dirs_all[self.cand[best][i]] * has.to(torch.float32)
-        intensity = s[0] * Y[1:4].norm() * (sc_ / _C1)
+        intensity = s[0] * Y[1:4].norm() * (sc_ / C1)
         rms = torch.sqrt(torch.clamp_min(fc[i, 0] + c, 0.0) / torch.clamp_min(n, 1e-12))
         info = torch.clamp_min(_sym3_min_eigenvalue(G[1:4, 1:4]), 0.0).to(dt)
         rel = torch.clamp(info * (1.0 / max(self.lam_ref, 1e-300)), max=1.0)
         conf = (n / self.J) * torch.sqrt(rel) / (1.0 + (rms * (0.5 / st.noise_sigma)) ** 2)
         conf = torch.clamp(conf * hasf, 0.0, 1.0)
         tot = sh.sum() + conf + rms
-        status = torch.where((status == 0) & ~((tot - tot) == 0), 3.0, status)
-        good = status == 0
+        status = torch.where((status == STATUS_OK) & ~((tot - tot) == 0), float(STATUS_NUMERICAL), status)
+        good = status == STATUS_OK
         f32 = torch.float32
         z = torch.zeros((), dtype=f32)
         return {"sh": torch.where(good, sh.to(f32), z), "direction": torch.where(good, direction, z),

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from facelight_torch.errors import FacelightError
+from facelight_torch.light.core import UNIFORM_SH0
 from facelight_torch.synth.correspondence import NUM_LANDMARKS, Correspondence, default_path, save_correspondence
 
 __all__ = ["cast_landmarks", "build_correspondence", "main"]
@@ -98,7 +99,7 @@ def build_correspondence(model_dir: str | Path | None = None, views: int = 24, s
             sc.light_dirs = azel_to_direction(float(az), float(el)).numpy().reshape(1, 3)
             sc.light_rgb = np.full((1, 3), 1.0)
             sc.env_sh = np.zeros_like(sc.env_sh)
-            sc.env_sh[:, 0] = 0.5 / np.pi * np.sqrt(4 * np.pi)
+            sc.env_sh[:, 0] = 0.5 / np.pi * UNIFORM_SH0
             out = r.render(sc)
             if not np.isfinite(out["landmarks"]).all():
                 continue

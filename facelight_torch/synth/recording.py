@@ -45,6 +45,7 @@ import numpy as np
 
 from facelight_torch.atomic import atomic_path, ensure_writable_dir
 from facelight_torch.errors import FacelightError, InputError
+from facelight_torch.light.core import UNIFORM_SH0
 from facelight_torch.paths import DEMO_DIR as _DEMO_DIR
 
 __all__ = ["DEMO_DIR", "FPS", "FRAMES", "STATIC_FRAMES", "WIDTH", "HEIGHT", "FOCAL", "light_path", "head_path",
@@ -167,7 +168,7 @@ def make_recording(out_dir: str | os.PathLike = DEMO_DIR, frames: int = FRAMES, 
                 sc.light_dirs = d.reshape(1, 3)
                 sc.light_rgb = np.full((1, 3), 1.0)
                 env = np.zeros((3, 25))
-                env[:, 0] = 0.15 / np.pi * math.sqrt(4 * math.pi)  # uniform radiance with irradiance 0.15
+                env[:, 0] = 0.15 / np.pi * UNIFORM_SH0  # uniform radiance with irradiance 0.15
                 sc.env_sh = env
                 sc.exposure_target, sc.exposure_jitter = 0.75, 0.0
                 sc.white_balance = np.ones(3)

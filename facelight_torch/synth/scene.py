@@ -16,11 +16,11 @@ Example:
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
 
+from facelight_torch.light.core import UNIFORM_SH0
 from facelight_torch.synth.config import SyntheticConfig
 from facelight_torch.synth.shading import NUM_SH, clamped_cosine_np, sh_basis_np
 from facelight_torch.synth.skin import LUMA
@@ -133,7 +133,7 @@ def sample_scene(cfg: SyntheticConfig, index: int, num_expressions: int) -> Scen
             col = _tint(rng, lc.tint) if coloured else np.ones(3)
             env[:, :9] += b * col[:, None] * lobe_sh(_unit(rng, 1)[0])[None]
             c0 += 0.04 * b  # keeps the truncated lobe's negative part (-0.04 b) covered
-        env[:, 0] += c0 * math.sqrt(4 * math.pi) * (_tint(rng, lc.tint * 0.5) if coloured else np.ones(3))
+        env[:, 0] += c0 * UNIFORM_SH0 * (_tint(rng, lc.tint * 0.5) if coloured else np.ones(3))
     wb = np.ones(3)
     if cc.colour:
         wb = np.exp(rng.normal(0, cc.white_balance_jitter, 3))
