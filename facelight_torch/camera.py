@@ -27,7 +27,8 @@ import numpy as np
 
 from facelight_torch.errors import InputError
 
-__all__ = ["Camera", "rotation_from_euler", "euler_angles", "PIXEL_CENTRE", "directional_light_pose"]
+__all__ = ["Camera", "rotation_from_euler", "euler_angles", "rotation_angle_deg", "PIXEL_CENTRE",
+           "directional_light_pose"]
 
 #: pixel (i, j)'s centre is at pixel coordinates (i + PIXEL_CENTRE, j + PIXEL_CENTRE) (origin: the image's corner)
 PIXEL_CENTRE = 0.5
@@ -106,6 +107,17 @@ def euler_angles(rotation: np.ndarray) -> np.ndarray:
     pitch = math.atan2(R[2, 1], R[2, 2])
     roll = math.atan2(R[1, 0], R[0, 0])
     return np.degrees([yaw, pitch, roll])
+
+
+def rotation_angle_deg(rotation: np.ndarray) -> float:
+    """The angle in degrees of a rotation (3, 3) about its axis, in [0, 180]; for the angle between two poses
+    pass ``R @ R0.T``.
+
+    Example:
+        >>> round(rotation_angle_deg(rotation_from_euler(30.0, 0.0)), 6)
+        30.0
+    """
+    return math.degrees(math.acos(float(np.clip((np.trace(rotation) - 1) / 2, -1, 1))))
 
 
 def directional_light_pose(direction) -> np.ndarray:

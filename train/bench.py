@@ -173,6 +173,7 @@ def model_choice_scenes(model, n: int = 300, seed: int = 0, noise: float | None 
     mean error of the dominant direction and the relative RMS error of the irradiance it predicts on a sphere
     (what a virtual object would be lit with), and how often ``auto`` chose each model.
     """
+    from facelight_torch.light.core import angle_deg
     from facelight_torch.light.sh import clamped_cosine_bands, fibonacci_sphere, sh_basis_np
     import torch
 
@@ -227,8 +228,7 @@ def model_choice_scenes(model, n: int = 300, seed: int = 0, noise: float | None 
                 r = est.estimate(np.clip(I, 0, None))
                 if not r.usable:
                     continue
-                rows[s]["angle"].append(float(np.degrees(np.arccos(np.clip(r.direction @ d_true, -1, 1))))
-                if r.direction.any() else 90.0)
+                rows[s]["angle"].append(float(angle_deg(r.direction, d_true)) if r.direction.any() else 90.0)
                 irr = Yn @ (A * r.sh[0])
                 rows[s]["irr"].append(float(np.sqrt(np.mean((irr - irr_true) ** 2)) / np.sqrt(np.mean(irr_true ** 2))))
                 if s == "auto":

@@ -28,8 +28,9 @@ from pathlib import Path
 
 import numpy as np
 
-from facelight_torch.camera import directional_light_pose
+from facelight_torch.camera import directional_light_pose, rotation_angle_deg
 from facelight_torch.errors import InputError
+from facelight_torch.light.core import angle_deg
 
 __all__ = ["POSE_YAWS", "POSE_PITCHES", "POSE_LIGHTS", "PlainScene", "evaluate_poses", "print_poses"]
 
@@ -85,11 +86,7 @@ def _angle(a: np.ndarray, b: np.ndarray) -> float:
     na, nb = np.linalg.norm(a), np.linalg.norm(b)
     if na < 1e-12 or nb < 1e-12:
         return float("nan")
-    return math.degrees(math.acos(float(np.clip(np.dot(a, b) / (na * nb), -1.0, 1.0))))
-
-
-def _rot_angle(R: np.ndarray) -> float:
-    return math.degrees(math.acos(float(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
+    return float(angle_deg(a / na, b / nb))
 
 
 def evaluate_poses(model, identities: int = 1, yaws=POSE_YAWS, pitches=POSE_PITCHES, lights=POSE_LIGHTS,
@@ -153,7 +150,7 @@ def evaluate_poses(model, identities: int = 1, yaws=POSE_YAWS, pitches=POSE_PITC
                 res = tracker.update(img)
             if res is not None:
                 row["tracked"] = True
-                row["pose_err"] = _rot_angle(res.rotation @ R_true.T)
+                row["pose_err"] = rotation_angle_deg(res.rotation @ R_true.T)
                 keep = vis.mask(res.rotation, res.translation, res.landmarks) if vis is not None else None
                 est = model.estimate_image(img, res.landmarks, visible=keep)
                 if est.usable:

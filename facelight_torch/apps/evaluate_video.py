@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from facelight_torch.errors import InputError
+from facelight_torch.light.core import angle_deg
 
 __all__ = ["static_light_spread", "read_lighting", "run"]
 
@@ -46,10 +47,6 @@ def _unit(v) -> np.ndarray | None:
     return a / n if a.shape == (3,) and n > 1e-9 else None
 
 
-def _ang(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    return np.degrees(np.arccos(np.clip((a * b).sum(-1), -1.0, 1.0)))
-
-
 def _corr(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.corrcoef(a, b)[0, 1]) if np.std(a) > 1e-9 and np.std(b) > 1e-9 else 0.0
 
@@ -62,8 +59,8 @@ def _series_stats(d: np.ndarray, yaw: np.ndarray, pitch: np.ndarray) -> dict:
     m /= np.linalg.norm(m)
     az = np.degrees(np.arctan2(d[:, 0], d[:, 2]))
     el = np.degrees(np.arcsin(np.clip(d[:, 1], -1.0, 1.0)))
-    return {"frames": int(len(d)), "spread_deg": float(_ang(d, m[None]).mean()),
-            "frame_to_frame_deg": float(np.sqrt((_ang(d[1:], d[:-1]) ** 2).mean())), "corr_yaw": _corr(az, yaw),
+    return {"frames": int(len(d)), "spread_deg": float(angle_deg(d, m[None]).mean()),
+            "frame_to_frame_deg": float(np.sqrt((angle_deg(d[1:], d[:-1]) ** 2).mean())), "corr_yaw": _corr(az, yaw),
             "corr_elevation_pitch": _corr(el, pitch),
             "mean_direction": m.tolist(), "azimuth_range_deg": [float(az.min()), float(az.max())]}
 

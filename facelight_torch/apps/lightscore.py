@@ -36,7 +36,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from facelight_torch.camera import directional_light_pose
-from facelight_torch.light.core import LUMA
+from facelight_torch.light.core import LUMA, angle_deg
 
 from facelight_torch.light.scoring import LightScorer, summarise
 
@@ -230,7 +230,7 @@ def _angle(d: np.ndarray, dirs: np.ndarray, rgb: np.ndarray) -> float:
     E = (rgb @ LUMA) @ sh_basis_np(dirs, 1)
     v = E[[3, 1, 2]]
     v = v / np.linalg.norm(v)
-    return float(np.degrees(np.arccos(np.clip(d @ v, -1, 1)))) if d.any() else 90.0
+    return float(angle_deg(d, v)) if d.any() else 90.0
 
 
 def score_solvers(model, scenes: SceneSet, solvers: dict[str, dict], time_it: bool = True) -> dict:

@@ -128,6 +128,7 @@ def measure_yale_poses(folder=None, verbose: bool = True) -> dict:
 
     from facelight_torch.config import shared_dir
     from facelight_torch.face.landmarks import FaceLandmarker
+    from facelight_torch.camera import rotation_angle_deg
     from facelight_torch.face.tracking import PNP_LANDMARKS, Camera, euler_angles, load_template, solve_pose
 
     from pathlib import Path
@@ -162,7 +163,7 @@ def measure_yale_poses(folder=None, verbose: bool = True) -> dict:
         if pose == "P00" or light not in p00:
             continue
         d = head_pose(R) @ head_pose(p00[light]).T
-        ang = math.degrees(math.acos(float(np.clip((np.trace(d) - 1) / 2, -1, 1))))
+        ang = rotation_angle_deg(d)
         rel[f"{pose} {light}"] = dict(angle_deg=ang, euler_deg=euler_angles(d).tolist())
     out = dict(sfm_p00_pitch_deg=sfm_pitch, head_p00_euler_deg=head00.tolist(),
                head_p00_mean_deg=head00.mean(0).tolist(), relative=rel)

@@ -43,7 +43,8 @@ from pathlib import Path
 
 import numpy as np
 
-from facelight_torch.camera import Camera, directional_light_pose, euler_angles, rotation_from_euler
+from facelight_torch.camera import (Camera, directional_light_pose, euler_angles, rotation_angle_deg,
+                                    rotation_from_euler)
 from facelight_torch.errors import InputError, ModelFileError
 from facelight_torch.face.finder import RESIDUAL_MAX, FaceFinder
 from facelight_torch.face.head_frame import head_from_sfm, head_pose, sfm_pose
@@ -423,7 +424,7 @@ class HeadTracker:
         self._prev = (R, t)
         if self.smoothing > 0 and self._smooth is not None:
             R0, t0 = self._smooth
-            ang = math.degrees(math.acos(float(np.clip((np.trace(R @ R0.T) - 1) / 2, -1, 1))))
+            ang = rotation_angle_deg(R @ R0.T)
             if ang < self.snap_deg and np.linalg.norm(t - t0) < self.snap_mm:
                 a = 1.0 - self.smoothing
                 R = _slerp_rotation(R0, R, a)
@@ -664,8 +665,7 @@ def measure_poses(folder: Path, verbose: bool = True) -> dict:
     if verbose:
         print(f"P00 mean: yaw {e0[0]:+.1f} pitch {e0[1]:+.1f} roll {e0[2]:+.1f} deg (target |yaw|, |pitch| <= 5)")
     for pos in ("P01", "P02", "P03", "P04"):
-        angs = [math.degrees(math.acos(float(np.clip((np.trace(R @ R0.T) - 1) / 2, -1, 1))))
-                for k, (R, _) in rot.items() if f"_{pos}" in k]
+        angs = [rotation_angle_deg(R @ R0.T) for k, (R, _) in rot.items() if f"_{pos}" in k]
         if angs:
             out["relative"][pos] = float(np.mean(angs))
             if verbose:
