@@ -47,6 +47,9 @@ def test_every_shipped_config_validates():
         kinds[f.name] = ok[0]
     assert kinds["synthetic-ablations.yaml"] == "ablations"
     assert kinds["refine.yaml"] == "TrainConfig" and kinds["synthetic.yaml"] == "SyntheticConfig"
+    # every shipped file was validated, the refine* and yale* recipes (the default model's) as training configs
+    assert sorted(kinds) == [f.name for f in files]
+    assert all(k == "TrainConfig" for n, k in kinds.items() if n.startswith(("refine", "yale"))), kinds
 
 
 def test_unknown_key_names_key_and_file(tmp_path):
