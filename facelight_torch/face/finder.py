@@ -236,7 +236,8 @@ class FaceFinder:
     # -- the call -------------------------------------------------------------------------------------------
     def find(self, image: np.ndarray, check: Callable[[np.ndarray], Any] | None = None,
              pool: bool | None = None) -> Found | None:
-        """Landmarks of the (followed) face in ``image`` (uint8 grey / BGR), or ``None``.
+        """Landmarks of the (followed) face in ``image`` (uint8 (H, W) grey or (H, W, 3) BGR), or ``None``; the
+        :class:`Found` landmarks are (468, 3) float32 pixels.
 
         ``check(landmarks) -> info or None`` rejects a proposal (None) or accepts it (anything else, returned
         as ``Found.info``); without it every proposal is accepted. In video the first accepted proposal is

@@ -241,7 +241,7 @@ class FaceLandmarker:
         self.close()
 
     def view_for(self, image: np.ndarray) -> View:
-        """The default :class:`View` of ``image`` (canvas, as is, or downscaled)."""
+        """The default :class:`View` of ``image`` (H, W) or (H, W, 3) uint8 (canvas, as is, or downscaled)."""
         h, w = image.shape[:2]
         v = self._views.get((h, w))
         if v is None:

@@ -108,7 +108,7 @@ class SamplePositions:
         return int(self.triangles.shape[0])
 
     def subset(self, index: np.ndarray) -> "SamplePositions":
-        """The positions at ``index`` (indices or a boolean mask)."""
+        """The positions at ``index``: (J',) int indices or a (J,) boolean mask."""
         return SamplePositions(self.triangles[index], self.barycentric[index], self.eye_uv[index], self.frame)
 
     def with_frame(self, frame: Literal["landmarks", "eyes"]) -> "SamplePositions":
@@ -135,7 +135,8 @@ class SamplePositions:
                 + lm[..., t[:, 2], :] * b[:, 2:3])
 
     def to_arrays(self) -> dict[str, np.ndarray]:
-        """Arrays for a checkpoint (see :meth:`from_arrays`)."""
+        """Arrays for a checkpoint (see :meth:`from_arrays`): ``pos_triangles`` (J, 3) int32, ``pos_barycentric``
+        (J, 3) float32, ``pos_eye_uv`` (J, 2) float32, ``pos_frame`` a 0-d string array."""
         return {
             "pos_triangles": self.triangles.astype(np.int32),
             "pos_barycentric": self.barycentric.astype(np.float32),

@@ -64,7 +64,13 @@ def sample_bilinear(image: np.ndarray, points: np.ndarray) -> np.ndarray:
 
 
 def point_spread(points: np.ndarray) -> float:
-    """RMS distance of the finite points from their centroid (pixels): the face's scale as seen by the points."""
+    """RMS distance of the finite points (J, 2) from their centroid (pixels): the face's scale as seen by the
+    points.
+
+    Example:
+        >>> point_spread(np.array([[0.0, 0.0], [2.0, 0.0], [np.nan, 1.0]]))
+        1.0
+    """
     p = np.asarray(points, np.float64)
     x, y = p[:, 0], p[:, 1]
     fin = np.isfinite(x) & np.isfinite(y)
@@ -78,7 +84,8 @@ def point_spread(points: np.ndarray) -> float:
 
 
 def footprint_radius(points: np.ndarray, footprint: float, eye_per_spread: float) -> float:
-    """Sampling radius in pixels: ``footprint`` eye distances, the eye distance estimated from the points' spread.
+    """Sampling radius in pixels: ``footprint`` eye distances, the eye distance estimated from the spread of the
+    points (J, 2) (``eye_per_spread`` = eye distance / :func:`point_spread`).
 
     Computing it from the points alone lets any client (and the ONNX model) reproduce it from ``points``.
     """
@@ -88,7 +95,13 @@ def footprint_radius(points: np.ndarray, footprint: float, eye_per_spread: float
 def sample_footprint(image: np.ndarray, points: np.ndarray, radius: float) -> np.ndarray:
     """Mean of bilinear samples over a small cross-shaped footprint of ``radius`` pixels (noise reduction).
 
-    Same shapes as :func:`sample_bilinear`; a position is NaN if any of its taps is.
+    Args:
+        image: float (H, W) or (H, W, C).
+        points: (J, 2) pixel x, y.
+        radius: footprint radius in pixels.
+
+    Returns:
+        (J,) or (J, C), the image's dtype; a position is NaN if any of its taps is.
     """
     if radius <= 0:
         return sample_bilinear(image, points)

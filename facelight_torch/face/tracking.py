@@ -406,7 +406,8 @@ class HeadTracker:
         return (R, t, err) if err / size <= self.max_residual else None
 
     def update(self, frame_bgr: np.ndarray) -> TrackResult | None:
-        """Track one frame (uint8 BGR or grey); ``None`` when no face is found (the filter is then reset)."""
+        """Track one frame, uint8 (H, W, 3) BGR or (H, W) grey; ``None`` when no face is found (the filter is
+        then reset). The :class:`TrackResult` has landmarks (468, 2) px, rotation (3, 3), translation (3,) mm."""
         img = frame_bgr
         check_image(img)
         h, w = img.shape[:2]
