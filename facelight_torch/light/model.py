@@ -99,7 +99,18 @@ def sample_images(images, landmarks: np.ndarray, positions: SamplePositions, foo
 
 @dataclass
 class FaceLightModel:
-    """Positions + RTFs + estimator settings (+ metadata)."""
+    """Positions + RTFs + estimator settings (+ metadata).
+
+    Attributes:
+        positions: the J sample positions.
+        T: (J, K) float64 radiance transfer functions (K = (L + 1)^2).
+        settings: the estimator's settings.
+        gamma: camera gamma (1 = linear).
+        footprint: sampling footprint radius in eye distances.
+        meta: free-form metadata (training recipe, figures).
+        position_weights: optional (J,) inverse noise variance per position (training residuals).
+        eye_per_spread: eye distance / RMS spread of the positions (0: computed from the positions).
+    """
 
     positions: SamplePositions
     T: np.ndarray  # (J, K)

@@ -103,7 +103,13 @@ def position_reliability(T: Tensor, intensities: Tensor | np.ndarray, lights: Te
 
 
 def select_positions(score: np.ndarray, num: int) -> np.ndarray:
-    """Indices of the ``num`` positions with the lowest ``score`` (the paper's percentile rule), sorted."""
+    """Indices (num,) int of the ``num`` positions with the lowest ``score`` (J,) (the paper's percentile rule),
+    sorted.
+
+    Example:
+        >>> select_positions(np.array([0.3, 0.1, 0.2, 0.9]), 2)
+        array([1, 2])
+    """
     score = np.asarray(score)
     if num <= 0:
         raise ValueError(f"number of positions must be positive, got {num}")
@@ -137,6 +143,7 @@ class RTFLayer(nn.Module):
 
     @staticmethod
     def from_matrix(T: Tensor | np.ndarray) -> "RTFLayer":
+        """A layer holding ``T`` (J, K) (stored as float32)."""
         T = torch.as_tensor(T, dtype=torch.float32)
         layer = RTFLayer(T.shape[0], degree_of(T.shape[1]))
         with torch.no_grad():
@@ -145,7 +152,8 @@ class RTFLayer(nn.Module):
 
     @torch.no_grad()
     def fit_(self, intensities: Tensor | np.ndarray, lights: Tensor | np.ndarray, ridge: float = 0.0) -> "RTFLayer":
-        """Set the weights to the closed-form fit (see :func:`fit_rtf`); returns self."""
+        """Set the weights to the closed-form fit of intensities (N, J) under lights (N, K) (see :func:`fit_rtf`);
+        returns self."""
         T = fit_rtf(intensities, lights, ridge)
         if T.shape != self.weight.shape:
             raise ValueError(f"fit gives {tuple(T.shape)}, layer holds {tuple(self.weight.shape)}")

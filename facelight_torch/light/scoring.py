@@ -97,13 +97,25 @@ def sh_irradiance(normals: np.ndarray, sh: np.ndarray) -> np.ndarray:
 
 
 def best_scale(est: np.ndarray, true: np.ndarray) -> float:
-    """The scale s >= 0 minimising ``||s est - true||`` (0 when ``est`` is all zero)."""
+    """The scale s >= 0 minimising ``||s est - true||`` over arrays of one shape (...) (0 when ``est`` is all
+    zero).
+
+    Example:
+        >>> best_scale(np.array([1.0, 2.0]), np.array([2.0, 4.0]))
+        2.0
+    """
     den = float(np.sum(est * est))
     return max(float(np.sum(est * true)) / den, 0.0) if den > 0 else 0.0
 
 
 def relative_rms(est: np.ndarray, true: np.ndarray) -> float:
-    """``||est - true|| / ||true||`` over all entries (nan when the truth is all zero)."""
+    """``||est - true|| / ||true||`` over all entries of two arrays of one shape (...) (nan when the truth is all
+    zero).
+
+    Example:
+        >>> relative_rms(np.array([3.0, 0.0]), np.array([0.0, 4.0]))
+        1.25
+    """
     den = float(np.sqrt(np.sum(true * true)))
     return float(np.sqrt(np.sum((est - true) ** 2)) / den) if den > 0 else float("nan")
 
