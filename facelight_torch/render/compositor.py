@@ -453,7 +453,8 @@ class BakedAsset(Asset):
 
     def transfer(self, degree: int = 2, rays: int = 256, seed: int = 0, with_head: bool = True,
                  cache: bool = True) -> np.ndarray:
-        """The baked PRT truncated to ``degree`` (``rays``/``seed``/``cache`` are fixed at bake time)."""
+        """The baked PRT (V, K) float32 truncated to ``degree`` (K = (degree + 1)^2; ``rays``/``seed``/``cache`` are
+        fixed at bake time)."""
         K = (int(degree) + 1) ** 2
         T = self.transfer_table
         if T is None or T.shape[1] < K or not with_head:

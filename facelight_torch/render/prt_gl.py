@@ -356,7 +356,8 @@ class SphereSet:
 
     @staticmethod
     def of(vertices: np.ndarray, faces: np.ndarray, clusters: int = 32, seed: int = 0) -> "SphereSet":
-        """Spheres around k-means clusters of the triangles (each sphere holds its triangles' vertices)."""
+        """Spheres around k-means clusters of the triangles of a mesh, vertices (V, 3) and faces (F, 3) int (each
+        sphere holds its triangles' vertices); at most ``clusters`` spheres."""
         from scipy.cluster.vq import kmeans2
 
         v = np.asarray(vertices, np.float64)
@@ -455,7 +456,8 @@ class ClusteredMesh:
         return ok
 
     def draw(self, selected: np.ndarray) -> None:
-        """Draw the triangles of the selected clusters: runs of consecutive clusters, one ``glMultiDrawElements``."""
+        """Draw the triangles of the selected clusters, ``selected`` (k,) bool (:meth:`select`): runs of
+        consecutive clusters, one ``glMultiDrawElements``."""
         from OpenGL.raw.GL.VERSION.GL_1_4 import glMultiDrawElements
         from OpenGL import GL
 

@@ -220,7 +220,8 @@ def shadow_transfer(asset: Asset, degree: int = 2, rays: int = SHADOW_RAYS, seed
         asset: the object (its mesh casts the shadow).
         degree, rays, seed: of :func:`facelight_torch.render.prt.compute_transfer` (one seed: the same rays
             for both, so a vertex the object does not shadow has exactly ratio 1).
-        receiver: (vertices, faces, number of face-mask vertices); default :func:`receiver_mesh`.
+        receiver: (vertices (V, 3) mm, faces (F, 3) int, number of face-mask vertices); default
+            :func:`receiver_mesh`.
         fade_mm: width of the fade before the mask's boundary.
 
     Returns:
