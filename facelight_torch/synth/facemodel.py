@@ -86,7 +86,8 @@ class FaceModel:
         return out.astype(np.float32)
 
     def sample(self, rng: np.random.Generator, sigma: float = 1.0, expression_scale: float = 0.0) -> np.ndarray:
-        """A random identity: coefficients ~ N(0, sigma^2 * eigenvalues), optional random expression."""
+        """A random identity's vertices (V, 3) float32 mm: coefficients ~ N(0, sigma^2 * eigenvalues), optional
+        random expression."""
         c = rng.standard_normal(self.num_shape_components).astype(np.float32) * sigma
         e = None
         if expression_scale > 0:

@@ -43,7 +43,13 @@ YALE_AZEL: tuple[tuple[int, int], ...] = (
 
 @dataclass
 class Scene:
-    """All random choices of one image (drawn by :meth:`FaceRenderer.sample_scene`, editable before rendering)."""
+    """All random choices of one image (drawn by :meth:`FaceRenderer.sample_scene`, editable before rendering).
+
+    Array attributes: ``expression`` (6,) blendshape weights, ``pose`` (3,) yaw, pitch, roll in degrees,
+    ``eye_px`` (2,) target pixel of the eye centre, ``light_dirs`` (k, 3) unit directions toward the lights and
+    ``light_rgb`` (k, 3) their intensities (scene units), ``env_sh`` (3, 25) environment radiance SH (bands 0-2
+    used), ``white_balance`` (3,) RGB gains, ``background`` (3,) linear level.
+    """
 
     index: int
     identity: int

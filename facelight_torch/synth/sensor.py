@@ -21,7 +21,12 @@ def apply_response(linear: np.ndarray, gamma: float) -> np.ndarray:
 
 
 def inverse_response(display: np.ndarray, gamma: float) -> np.ndarray:
-    """Inverse of :func:`apply_response` on [0, 1]."""
+    """Inverse of :func:`apply_response` on [0, 1]: ``clip(x, 0, 1) ** gamma``, same shape (...) as ``display``.
+
+    Example:
+        >>> round(float(inverse_response(apply_response(np.array(0.25), 2.2), 2.2)), 12)
+        0.25
+    """
     return np.clip(display, 0.0, 1.0) ** gamma
 
 

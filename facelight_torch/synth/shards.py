@@ -84,7 +84,7 @@ def shard_name(i: int) -> str:
 
 def write_npz_deterministic(path: str | os.PathLike | BinaryIO, arrays: dict[str, np.ndarray], compress: bool = True) -> None:
     """``np.savez`` with fixed zip timestamps and sorted members, so equal arrays give equal bytes (to a path or a
-    seekable binary file)."""
+    seekable binary file). ``arrays``: name -> array of any shape and dtype."""
     method = zipfile.ZIP_DEFLATED if compress else zipfile.ZIP_STORED
     with zipfile.ZipFile(path, "w", compression=method, allowZip64=True) as zf:
         for name in sorted(arrays):
@@ -177,7 +177,8 @@ def dataset_shards(path: str | os.PathLike, allow_incomplete: bool = False) -> t
 
 def read_shard(folder: str | os.PathLike, entry: dict, names: tuple[str, ...] | list[str] | None = None,
                verify: bool = True, exclude: tuple[str, ...] | list[str] = ()) -> dict[str, np.ndarray]:
-    """The arrays ``names`` (None: all but ``exclude``) of one shard of a manifest, checked against its entry.
+    """The arrays ``names`` (None: all but ``exclude``) of one shard of a manifest, checked against its entry:
+    name -> array (n, ...), n = the shard's image count.
 
     Only the named members are decompressed, so reading the small arrays of a shard skips its images.
 
@@ -228,7 +229,8 @@ def iter_dataset(path: str | os.PathLike, names: tuple[str, ...] | list[str] | N
 def load_dataset(path: str | os.PathLike, verify: bool = True, allow_incomplete: bool = False,
                  names: tuple[str, ...] | list[str] | None = None,
                  exclude: tuple[str, ...] | list[str] = ()) -> dict[str, np.ndarray]:
-    """Load a rendered dataset: every shard's arrays (or only ``names``) concatenated in index order.
+    """Load a rendered dataset: every shard's arrays (or only ``names``) concatenated in index order, name ->
+    array (N, ...) over all N images (e.g. ``images`` (N, H, W, 3) uint8, ``landmarks`` (N, 468, 3)).
 
     Args:
         path: the folder written by ``facelight render-faces``.
