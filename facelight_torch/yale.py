@@ -72,7 +72,13 @@ def read_grey(path: str | Path) -> np.ndarray:
 
 @dataclass
 class YaleImage:
-    """One labelled image: subject, light angles and direction, pixels."""
+    """One labelled image: subject, light angles and direction, pixels.
+
+    Attributes:
+        path: the image file; subject: e.g. ``yaleB01``.
+        azimuth, elevation: the light's angles in degrees (CONVENTIONS.md, "Yale B angles").
+        image: (H, W) uint8 grey (192 x 168 in the cropped set).
+    """
 
     path: Path
     subject: str
@@ -82,6 +88,7 @@ class YaleImage:
 
     @property
     def direction(self) -> np.ndarray:
+        """(3,) unit direction toward the light, camera frame (:func:`yale_direction`)."""
         return yale_direction(self.azimuth, self.elevation)
 
 

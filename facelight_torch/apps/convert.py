@@ -147,7 +147,8 @@ def convert_light(sh: np.ndarray, direction: np.ndarray, intensity: float, engin
 
 def convert_file(path: str | os.PathLike, engine: str, out: str | os.PathLike | None = None,
                  scale: float = math.pi, rotation: np.ndarray | None = None) -> Path:
-    """Convert a ``lighting.jsonl`` file; writes ``out`` (default ``<path stem>.<engine>.json`` beside it)."""
+    """Convert a ``lighting.jsonl`` file; writes ``out`` (default ``<path stem>.<engine>.json`` beside it).
+    ``rotation``: optional camera -> world rotation (3, 3) applied to every light (:func:`convert_light`)."""
     from facelight_torch.atomic import write_json
 
     if engine not in ENGINES:

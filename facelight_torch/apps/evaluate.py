@@ -38,6 +38,12 @@ def _bin_of(az: float) -> str | None:
 
 
 def summarise(angles: np.ndarray) -> dict:
+    """Count, mean, median and standard deviation (deg; None when empty) of errors ``angles`` (N,) in degrees.
+
+    Example:
+        >>> summarise(np.array([1.0, 2.0, 6.0]))["median_deg"]
+        2.0
+    """
     a = np.asarray(angles, np.float64)
     if len(a) == 0:
         return {"n": 0, "mean_deg": None, "median_deg": None, "std_deg": None}

@@ -50,7 +50,12 @@ _SIZE = 256
 
 @dataclass
 class RenderedScene:
-    """One scene: a linear 8-bit grey-or-colour BGR image, its identity's landmarks and its true lights."""
+    """One scene: a linear 8-bit grey-or-colour BGR image, its identity's landmarks and its true lights.
+
+    Attributes:
+        kind: the scene's light set-up; image: (H, W, 3) uint8 BGR, linear; landmarks: (468, 3) pixels;
+        dirs: (M, 3) unit directions toward the lights, camera frame; rgb: (M, 3) their linear intensities.
+    """
 
     kind: str
     image: np.ndarray  # (H, W, 3) uint8 BGR, linear
