@@ -66,11 +66,13 @@ class Observations:
                 raise ValueError(f"albedo must be (N,) = ({len(self.intensities)},), got {self.albedo.shape}")
 
     def subset(self, idx: np.ndarray) -> "Observations":
+        """The images at ``idx``: (N',) int indices or an (N,) boolean mask."""
         return Observations(self.intensities[idx], self.lights[idx], self.person[idx], self.frontal[idx],
                             self.directions[idx], [self.names[i] for i in np.arange(len(self.person))[idx]],
                             None if self.albedo is None else self.albedo[idx])
 
     def columns(self, cols: np.ndarray) -> "Observations":
+        """The same images at the candidate positions ``cols`` (J',) int (intensities (N, J'))."""
         return Observations(self.intensities[:, cols], self.lights, self.person, self.frontal, self.directions,
                             self.names, self.albedo)
 
@@ -123,7 +125,7 @@ def usable_mask(obs: Observations, black_level: float) -> np.ndarray:
 
 
 def normalised(obs: Observations, black_level: float) -> tuple[np.ndarray, np.ndarray]:
-    """Intensities divided by the albedo factor, and the usable-image mask.
+    """Intensities (N, J) divided by the albedo factor, and the usable-image mask (N,) bool.
 
     The factor is the known per-image ``obs.albedo`` when given (renders), else the per-person rule
     (median of the person's frontally lit image, :func:`~facelight_torch.light.rtf.person_albedo`).
@@ -209,7 +211,9 @@ def fit_model(obs: Observations, positions: SamplePositions, opts: FitOptions,
 
 
 def evaluate_observations(model: FaceLightModel, obs: Observations, cols: np.ndarray | None = None) -> dict:
-    """Run ``model``'s estimator on pre-sampled observations (columns = the model's positions)."""
+    """Run ``model``'s estimator on pre-sampled observations (columns = the model's positions, ``cols`` (J,) int
+    picks them from the candidates). Returns ``angle`` (N,) direction error in degrees (NaN where flagged),
+    ``flagged`` (N,) bool and ``models`` (N,) the light model each estimate chose."""
     est = model.estimator
     I = obs.intensities if cols is None else obs.intensities[:, cols]
     ang = np.full(len(I), np.nan)

@@ -187,6 +187,8 @@ def _sh_label(k: int) -> str:
 def plot_rtf_maps(uv: np.ndarray, rows: list[tuple[str, np.ndarray]], path: Path, num_coeffs: int = 9) -> None:
     """Each SH coefficient of each position's RTF as a dot at the position's canonical (eye-frame) location.
 
+    ``uv``: (J, 2) eye-frame positions; ``rows``: (label, T (J, K)) per model; writes a PNG to ``path``.
+
     Every model's T is scaled by the median of its band-0 column, so that the rows share one colour scale per
     coefficient (the paper's Figure 1(d)).
     """
@@ -222,7 +224,8 @@ def plot_rtf_maps(uv: np.ndarray, rows: list[tuple[str, np.ndarray]], path: Path
 
 
 def plot_cosine_map(uv: np.ndarray, cos: dict[str, np.ndarray], path: Path) -> None:
-    """Per-position cosine between synthetic and real RTFs: maps for three coefficient sets and a histogram."""
+    """Per-position cosine between synthetic and real RTFs: maps for three coefficient sets and a histogram.
+    ``uv``: (J, 2) eye-frame positions; ``cos``: coefficient set -> (J,) cosines; writes a PNG to ``path``."""
     import matplotlib
 
     matplotlib.use("Agg")
