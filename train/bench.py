@@ -262,7 +262,8 @@ def grazing_ablation(ds, lm, prepared, J: int = 800, L: int = 4, progress: bool 
     """Why grazing light (|azimuth| 95-130 deg) is worse, by ablation (subject-disjoint CV, pooled landmarks,
     closed-form fit, solver ``single``): lights in the camera frame (the old default) or in each face's head frame
     (:mod:`train.head_pose`), attached shadow treated as censored data, dark positions dropped.
-    Returns one row per variant with mean / median / share over 75 deg and the mean per azimuth bin."""
+    ``ds``, ``lm`` (N, 468, 3), ``prepared``: from :func:`_prepare`. Returns one row per variant with mean /
+    median / share over 75 deg and the mean per azimuth bin."""
     import torch
     from tqdm import tqdm
 

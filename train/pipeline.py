@@ -184,6 +184,8 @@ def _synthetic_data(cfg: TrainConfig, progress: bool):
 
 
 def fit_fold(cfg: TrainConfig, lm, observations, person, train_mask, meta) -> tuple:
+    """Fit one model on the images of ``train_mask`` (N,) bool: dense positions from their landmarks ``lm``
+    (N, 468, >=2), ``observations(positions) -> Observations``, ``person`` (N,) labels; returns (model, obs)."""
     pos = dense_positions(lm[train_mask], cfg.positions.spacing, cfg.positions.frame)
     obs = observations(pos)
     opts = FitOptions(num_points=cfg.positions.num_points, degree=cfg.fit.degree, ridge_fit=cfg.fit.ridge,
@@ -206,7 +208,8 @@ def fit_fold(cfg: TrainConfig, lm, observations, person, train_mask, meta) -> tu
 
 
 def cross_validate(cfg: TrainConfig, lm, observations, person, progress: bool = True) -> dict:
-    """Subject-disjoint K-fold CV; returns per-fold and pooled angle statistics."""
+    """Subject-disjoint K-fold CV over landmarks ``lm`` (N, 468, >=2) and ``person`` (N,) labels (see
+    :func:`fit_fold`); returns per-fold and pooled angle statistics."""
     from tqdm import tqdm
 
     subjects = sorted(np.unique(person))

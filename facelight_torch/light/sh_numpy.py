@@ -67,7 +67,8 @@ def _norm_consts(degree: int) -> tuple[float, ...]:
 
 
 def sh_columns(x, y, z, degree: int) -> list:
-    """The K basis columns as arrays (torch or numpy, by the inputs' type)."""
+    """The K basis columns, each of the inputs' shape (...), from direction components x, y, z (...) (torch or
+    numpy, by the inputs' type)."""
     # Associated Legendre polynomials divided by sin^m (a polynomial in z), no Condon-Shortley phase.
     P: dict = {}
     one = z * 0 + 1
