@@ -94,7 +94,8 @@ def evaluate_poses(model, identities: int = 1, yaws=POSE_YAWS, pitches=POSE_PITC
                    examples: list | None = None, visibility: bool = False, min_cos: float | None = None) -> dict:
     """Render the grid and estimate; returns ``{"rows": [...], "by_yaw": ..., "by_pitch": ..., ...}``.
 
-    ``yaws``, ``pitches``: head angles in degrees; ``lights``: (M, 2) light (azimuth, elevation) in degrees (Yale convention, camera frame).
+    ``yaws``, ``pitches``: head angles in degrees; ``lights``: (M, 2) light (azimuth, elevation) in degrees
+    (Yale convention, camera frame).
 
     ``identities`` = 1: the SFM mean only; n > 1: the mean plus n - 1 identities drawn from
     :data:`IDENTITY_SEED`. Each row: yaw, pitch, light, identity, tracked (bool), ``err_cam`` (camera-frame
