@@ -43,7 +43,8 @@ FACTS = {
     "status reasons": (r"too few valid positions|face too dark", "facelight_torch/light/core.py"),
     "status code values": (r"STATUS_OK\s*,\s*STATUS_TOO_FEW\s*,[^=\n]*=", "facelight_torch/light/core.py"),
     "angle between directions (a dot product clipped to [-1, 1])": (
-        r"clip\s*\(\s*(np\s*\.\s*)?(sum|dot)\s*\(.*,\s*-\s*1|clip\s*\([^,()]*@[^,()]*,\s*-\s*1", "facelight_torch/light/core.py"),
+        r"clip\s*\(\s*(np\s*\.\s*)?(sum|dot)\s*\(.*,\s*-\s*1|clip\s*\([^,()]*@[^,()]*,\s*-\s*1",
+        "facelight_torch/light/core.py"),
     "angle of a rotation": (r"(arccos|acos)\s*\(.*trace", "facelight_torch/camera.py"),
     "FACE_OVAL indices": (r"10\s*,\s*21\s*,\s*54\s*,\s*58", "facelight_torch/face/landmarks.py"),
     "pixel centre": (r"PIXEL_CENTRE\s*=", "facelight_torch/camera.py"),
