@@ -95,6 +95,10 @@ def dominant_intensity(sh: np.ndarray) -> np.ndarray:
     """Intensity of the directional light with the same band-1 energy: ``|E_1| / c``, (..., K) -> (...,).
 
     ``s * Y(d)`` (a delta light of intensity s) gives s.
+
+    Example:
+        >>> float(dominant_intensity(np.array([0.3, 0.0, 2.0 * C1, 0.0])))     # band 1 = 2 Y_1(+z)
+        2.0
     """
     x = np.asarray(sh, np.float64)
     if x.shape[-1] < 4:
@@ -103,7 +107,12 @@ def dominant_intensity(sh: np.ndarray) -> np.ndarray:
 
 
 def angle_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Angles in degrees between unit vectors, (..., 3) and (..., 3) broadcast -> (...,)."""
+    """Angles in degrees between unit vectors, (..., 3) and (..., 3) broadcast -> (...,).
+
+    Example:
+        >>> angle_deg(np.array([1.0, 0.0, 0.0]), np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0]]))
+        array([90.,  0.])
+    """
     d = np.clip(np.sum(np.asarray(a) * np.asarray(b), axis=-1), -1.0, 1.0)
     return np.degrees(np.arccos(d))
 

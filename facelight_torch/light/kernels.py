@@ -31,7 +31,13 @@ _FY = np.array([0.0, 0.0, 0.0, 1.0, -1.0])
 
 
 def gamma_lut(gamma: float) -> np.ndarray:
-    """(256,) float32 table ``(v / 255) ** gamma``."""
+    """(256,) float32 table ``(v / 255) ** gamma``.
+
+    Example:
+        >>> t = gamma_lut(2.0)
+        >>> t.shape, float(t[255])
+        ((256,), 1.0)
+    """
     return ((np.arange(256, dtype=np.float64) / 255.0) ** float(gamma)).astype(np.float32)
 
 

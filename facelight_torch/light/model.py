@@ -49,7 +49,12 @@ def default_model_path() -> Path:
 
 
 def image_to_float(image: np.ndarray, gamma: float = 1.0) -> np.ndarray:
-    """uint8 (H, W) grey or (H, W, 3) BGR -> float32 in [0, 1], linearised by ``gamma`` (1 = linear camera)."""
+    """uint8 (H, W) grey or (H, W, 3) BGR -> float32 in [0, 1], linearised by ``gamma`` (1 = linear camera).
+
+    Example:
+        >>> image_to_float(np.array([[0, 51, 255]], np.uint8), 2.0)       # (51 / 255) ** 2 = 0.04
+        array([[0.        , 0.04000001, 1.        ]], dtype=float32)
+    """
     if not isinstance(image, np.ndarray) or image.dtype != np.uint8:
         raise TypeError(f"image must be a uint8 numpy array, got {getattr(image, 'dtype', type(image).__name__)}")
     if image.ndim not in (2, 3) or (image.ndim == 3 and image.shape[2] not in (1, 3)):

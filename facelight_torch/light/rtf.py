@@ -41,6 +41,13 @@ def fit_rtf(intensities: Tensor | np.ndarray, lights: Tensor | np.ndarray, ridge
 
     Raises:
         ValueError: wrong shapes, or a position observed in fewer than K images.
+
+    Example:
+        >>> rng = np.random.default_rng(0)
+        >>> lights, T_true = rng.normal(size=(20, 4)), rng.normal(size=(3, 4))
+        >>> T = fit_rtf(lights @ T_true.T, lights)
+        >>> tuple(T.shape), bool(np.allclose(T.numpy(), T_true))
+        ((3, 4), True)
     """
     I = torch.as_tensor(intensities, dtype=torch.float64)
     Y = torch.as_tensor(lights, dtype=torch.float64)
@@ -81,6 +88,10 @@ def person_albedo(intensities: np.ndarray, frontal: np.ndarray | None) -> float:
 
     Falls back to the median over the person's images of each image's 90th percentile when no frontal image
     is available (documented in the model's metadata).
+
+    Example:
+        >>> person_albedo(np.zeros((0, 3)), np.array([0.2, 0.4, 0.3]))
+        0.3
     """
     if frontal is not None and np.isfinite(frontal).sum() > 0:
         v = float(np.nanmedian(frontal))

@@ -56,7 +56,12 @@ def _check(a, name: str, ndim: int, last: int | None = None) -> np.ndarray:
 
 def sphere_normals(n: int = 400, facing_camera: bool = True) -> np.ndarray:
     """(n', 3) unit normals on a Fibonacci sphere; ``facing_camera`` keeps the half with z > 0 (the visible
-    half of a sphere in front of the camera)."""
+    half of a sphere in front of the camera).
+
+    Example:
+        >>> sphere_normals(400).shape
+        (200, 3)
+    """
     import torch
 
     p = fibonacci_sphere(n, torch.float64).numpy()
@@ -88,7 +93,13 @@ def directional_irradiance(normals: np.ndarray, dirs: np.ndarray, rgb: np.ndarra
 
 def sh_irradiance(normals: np.ndarray, sh: np.ndarray) -> np.ndarray:
     """Irradiance of an SH radiance ``sh`` (C, K) on unit ``normals`` (N, 3): (N, C)
-    (``sum_lm A_l E_lm Y_lm(n)``, the clamped-cosine convolution of CONVENTIONS.md)."""
+    (``sum_lm A_l E_lm Y_lm(n)``, the clamped-cosine convolution of CONVENTIONS.md).
+
+    Example:
+        >>> uniform = np.array([[math.sqrt(4 * math.pi), 0.0, 0.0, 0.0]])     # radiance 1 from everywhere
+        >>> sh_irradiance(np.array([[0.0, 0.0, 1.0]]), uniform)              # irradiance pi
+        array([[3.14159265]])
+    """
     n = _check(normals, "normals", 2, 3)
     E = _check(sh, "sh", 2)
     L = degree_of(E.shape[1])

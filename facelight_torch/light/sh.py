@@ -46,7 +46,12 @@ __all__ = [
 ]
 
 def band_of_index(degree: int) -> Tensor:
-    """Band ``l`` of every coefficient index, shape (K,)."""
+    """Band ``l`` of every coefficient index, shape (K,).
+
+    Example:
+        >>> band_of_index(2)
+        tensor([0, 1, 1, 1, 2, 2, 2, 2, 2])
+    """
     return torch.from_numpy(band_index(degree))
 
 
@@ -88,6 +93,10 @@ def project_directional(dirs: Tensor, degree: int, intensity: Tensor | float = 1
 
     Returns:
         (..., K) coefficients.
+
+    Example:
+        >>> project_directional(torch.tensor([0.0, 0.0, 1.0]), 1)      # [Y00, c y, c z, c x] at +z
+        tensor([0.2821, 0.0000, 0.4886, 0.0000])
     """
     basis = sh_basis(dirs, degree)
     if isinstance(intensity, Tensor):
@@ -103,6 +112,10 @@ def optimal_linear_direction(sh: Tensor, eps: float = 1e-12) -> Tensor:
 
     Returns:
         (..., 3) unit direction (x, y, z) = normalise(c_{1,1}, c_{1,-1}, c_{1,0}); zero where band 1 is zero.
+
+    Example:
+        >>> optimal_linear_direction(project_directional(torch.tensor([0.6, 0.0, 0.8]), 2))
+        tensor([0.6000, 0.0000, 0.8000])
     """
     if sh.shape[-1] < 4:
         raise ValueError(f"need at least 4 SH coefficients for a direction, got {sh.shape[-1]}")
@@ -115,6 +128,10 @@ def sh_intensity(sh: Tensor) -> Tensor:
     """Intensity of the directional light that has the same band-1 energy: ``|c_1| / sqrt(3 / 4 pi)``.
 
     For ``project_directional(d, L, s)`` this returns ``s``. Shape (..., K) -> (...,).
+
+    Example:
+        >>> sh_intensity(project_directional(torch.tensor([0.0, 1.0, 0.0]), 2, 3.0))
+        tensor(3.)
     """
     if sh.shape[-1] < 4:
         raise ValueError(f"need at least 4 SH coefficients, got {sh.shape[-1]}")
@@ -125,12 +142,21 @@ def clamped_cosine_bands(degree: int) -> Tensor:
     """Zonal coefficients ``A_l`` of the clamped cosine ``max(cos, 0)`` (Ramamoorthi & Hanrahan 2001), (L+1,).
 
     Irradiance is ``E_lm = A_l * L_lm``: A_0 = pi, A_1 = 2 pi / 3, A_2 = pi / 4, A_3 = 0, A_4 = -pi / 24.
+
+    Example:
+        >>> clamped_cosine_bands(2)                      # pi, 2 pi / 3, pi / 4
+        tensor([3.1416, 2.0944, 0.7854], dtype=torch.float64)
     """
     return torch.tensor(clamped_cosine_values(degree), dtype=torch.float64)
 
 
 def irradiance_from_radiance(sh: Tensor) -> Tensor:
-    """Convolve radiance SH (..., K) with the clamped cosine: the irradiance SH (..., K)."""
+    """Convolve radiance SH (..., K) with the clamped cosine: the irradiance SH (..., K).
+
+    Example:
+        >>> irradiance_from_radiance(torch.tensor([1.0, 0.0, 1.0, 0.0]))
+        tensor([3.1416, 0.0000, 2.0944, 0.0000])
+    """
     L = degree_of(sh.shape[-1])
     a = clamped_cosine_bands(L).to(sh)
     return sh * a[band_of_index(L)]
@@ -174,7 +200,12 @@ def rotate_sh(sh: Tensor, R: Tensor) -> Tensor:
 
 
 def fibonacci_sphere(n: int, dtype: torch.dtype = torch.float32, hemisphere: bool = False) -> Tensor:
-    """``n`` near-uniform unit directions (Fibonacci lattice), (n, 3). With ``hemisphere`` only z >= 0."""
+    """``n`` near-uniform unit directions (Fibonacci lattice), (n, 3). With ``hemisphere`` only z >= 0.
+
+    Example:
+        >>> fibonacci_sphere(100).shape
+        torch.Size([100, 3])
+    """
     return torch.from_numpy(fibonacci_sphere_np(n, hemisphere)).to(dtype)
 
 
@@ -226,7 +257,12 @@ def azel_to_direction(azimuth_deg: Tensor | float, elevation_deg: Tensor | float
 
 
 def direction_to_azel(d: Tensor) -> tuple[Tensor, Tensor]:
-    """Inverse of :func:`azel_to_direction`: (azimuth, elevation) in degrees, each (...,)."""
+    """Inverse of :func:`azel_to_direction`: (azimuth, elevation) in degrees, each (...,).
+
+    Example:
+        >>> direction_to_azel(azel_to_direction(torch.tensor(30.0), torch.tensor(-20.0)))
+        (tensor(30.0000, dtype=torch.float64), tensor(-20., dtype=torch.float64))
+    """
     d = torch.as_tensor(d, dtype=torch.float64)
     d = d / d.norm(dim=-1, keepdim=True).clamp_min(1e-12)
     el = torch.rad2deg(torch.asin(d[..., 1].clamp(-1, 1)))

@@ -51,7 +51,12 @@ def degree_of(k: int) -> int:
 
 
 def band_index(degree: int) -> np.ndarray:
-    """Band ``l`` of every coefficient index, (K,) int64."""
+    """Band ``l`` of every coefficient index, (K,) int64.
+
+    Example:
+        >>> band_index(1)
+        array([0, 1, 1, 1])
+    """
     return np.array([l for l in range(degree + 1) for _ in range(2 * l + 1)], np.int64)
 
 
@@ -133,7 +138,13 @@ def clamped_cosine_values(degree: int) -> list[float]:
 
 
 def fibonacci_sphere_np(n: int, hemisphere: bool = False) -> np.ndarray:
-    """``n`` near-uniform unit directions (Fibonacci lattice), (n, 3) float64. With ``hemisphere`` only z >= 0."""
+    """``n`` near-uniform unit directions (Fibonacci lattice), (n, 3) float64. With ``hemisphere`` only z >= 0.
+
+    Example:
+        >>> d = fibonacci_sphere_np(10, hemisphere=True)
+        >>> d.shape, bool((d[:, 2] >= 0).all())
+        ((10, 3), True)
+    """
     if n < 1:
         raise ValueError(f"n must be positive, got {n}")
     i = np.arange(n, dtype=np.float64) + 0.5
@@ -144,7 +155,12 @@ def fibonacci_sphere_np(n: int, hemisphere: bool = False) -> np.ndarray:
 
 
 def latlong_directions_np(height: int) -> np.ndarray:
-    """Directions of a latitude-longitude map (height, 2 height, 3) float64 (layout: CONVENTIONS.md)."""
+    """Directions of a latitude-longitude map (height, 2 height, 3) float64 (layout: CONVENTIONS.md).
+
+    Example:
+        >>> latlong_directions_np(4).shape
+        (4, 8, 3)
+    """
     if height < 2:
         raise ValueError(f"height must be >= 2, got {height}")
     lat = (0.5 - (np.arange(height, dtype=np.float64) + 0.5) / height) * math.pi

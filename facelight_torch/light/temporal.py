@@ -201,7 +201,12 @@ def filter_sequence(sh: np.ndarray, confidence: np.ndarray | None = None, fps: f
 
 
 def direction_of(sh: np.ndarray) -> np.ndarray:
-    """Dominant directions (..., 3) of lights (..., C, K) (luminance of RGB) or (..., K); zero where undefined."""
+    """Dominant directions (..., 3) of lights (..., C, K) (luminance of RGB) or (..., K); zero where undefined.
+
+    Example:
+        >>> direction_of(np.array([0.0, 0.0, 0.0, 1.0]))      # band 1 along x
+        array([1., 0., 0.])
+    """
     return dominant_direction(luminance(sh))
 
 
@@ -209,6 +214,10 @@ def flicker_deg(directions: np.ndarray) -> float:
     """Flicker of a direction sequence (N, 3) under a static light: RMS angle (deg) to the mean direction.
 
     (For white jitter this is the frame-to-frame std; rows of zeros are ignored.)
+
+    Example:
+        >>> flicker_deg(np.array([[0.0, 0.0, 1.0]] * 3))
+        0.0
     """
     d = np.asarray(directions, np.float64)
     d = d[np.linalg.norm(d, axis=1) > 0.5]

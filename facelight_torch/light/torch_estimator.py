@@ -86,6 +86,10 @@ def sym3_min_eigenvalue(A: Tensor) -> Tensor:
 
     Trigonometric solution of the characteristic cubic (Smith 1961): with ``q = tr(A) / 3``, ``B = A - q I``,
     ``p = ||B||_F / sqrt(6)`` and ``r = det(B) / (2 p^3)``, ``lambda_min = q + 2 p cos(acos(r) / 3 + 2 pi / 3)``.
+
+    Example:
+        >>> sym3_min_eigenvalue(torch.diag(torch.tensor([3.0, 1.0, 2.0])))
+        tensor(1.)
     """
     out_dtype = A.dtype
     A = A.to(torch.float32)  # onnxruntime has no float64 Acos/Cos kernels; 3x3 eigenvalues need no more
@@ -106,6 +110,11 @@ def gauss_jordan_solve(A: Tensor, b: Tensor) -> Tensor:
 
     Gauss-Jordan elimination without pivoting, unrolled over the (constant) K: exportable to ONNX (which has no
     linear solver) and differentiable. Meant for the small, regularised normal equations of ls/ridge.
+
+    Example:
+        >>> gauss_jordan_solve(torch.tensor([[2.0, 0.0], [0.0, 4.0]]), torch.tensor([[2.0], [2.0]]))
+        tensor([[1.0000],
+                [0.5000]])
     """
     K = A.shape[-1]
     M = torch.cat([A, b], dim=-1)
