@@ -100,7 +100,12 @@ def rotation_from_euler(yaw: float, pitch: float, roll: float = 0.0) -> np.ndarr
 
 def euler_angles(rotation: np.ndarray) -> np.ndarray:
     """(yaw, pitch, roll) in degrees, shape (3,), of a head -> camera rotation (3, 3); inverse of
-    :func:`rotation_from_euler` for |yaw| < 90."""
+    :func:`rotation_from_euler` for |yaw| < 90.
+
+    Example:
+        >>> euler_angles(rotation_from_euler(20.0, -10.0, 5.0)).round(6)
+        array([ 20., -10.,   5.])
+    """
     R = np.asarray(rotation, np.float64)
     # R = Rz Ry Rx: R[2] = (-sin y, cos y sin p, cos y cos p); R[1, 0] / R[0, 0] = tan r
     yaw = math.asin(float(np.clip(-R[2, 0], -1.0, 1.0)))

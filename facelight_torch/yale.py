@@ -38,7 +38,12 @@ _SUBJECT_RE = re.compile(r"^yaleB\d\d$")
 
 
 def yale_direction(azimuth_deg: float, elevation_deg: float) -> np.ndarray:
-    """Camera-frame direction toward the light: ``(-sin A cos E, sin E, cos A cos E)``, (3,) float64."""
+    """Camera-frame direction toward the light: ``(-sin A cos E, sin E, cos A cos E)``, (3,) float64.
+
+    Example:
+        >>> yale_direction(90.0, 0.0).round(6)        # light on the subject's right = the image's left
+        array([-1.,  0.,  0.])
+    """
     a, e = np.deg2rad(azimuth_deg), np.deg2rad(elevation_deg)
     return np.array([-np.sin(a) * np.cos(e), np.sin(e), np.cos(a) * np.cos(e)])
 
