@@ -41,7 +41,12 @@ _GREY = 128
 
 
 def to_bgr(image: np.ndarray) -> np.ndarray:
-    """A uint8 image as (H, W, 3) BGR: grey (H, W) or (H, W, 1) is replicated, BGRA drops alpha."""
+    """A uint8 image as (H, W, 3) BGR: grey (H, W) or (H, W, 1) is replicated, BGRA drops alpha.
+
+    Example:
+        >>> to_bgr(np.zeros((4, 5), np.uint8)).shape
+        (4, 5, 3)
+    """
     if not isinstance(image, np.ndarray):
         raise TypeError(f"image must be a numpy array, got {type(image).__name__}")
     if image.dtype != np.uint8:
