@@ -16,7 +16,12 @@ __all__ = ["apply_response", "inverse_response", "finish_image"]
 
 
 def apply_response(linear: np.ndarray, gamma: float) -> np.ndarray:
-    """Camera response ``clip(x, 0, 1) ** (1 / gamma)``."""
+    """Camera response ``clip(x, 0, 1) ** (1 / gamma)``.
+
+    Example:
+        >>> apply_response(np.array([0.25, 2.0]), 2.0)
+        array([0.5, 1. ])
+    """
     return np.clip(linear, 0.0, 1.0) ** (1.0 / gamma)
 
 

@@ -32,7 +32,12 @@ def sh_basis_np(dirs: np.ndarray, degree: int = SH_DEGREE) -> np.ndarray:
 
 
 def clamped_cosine_np(degree: int) -> np.ndarray:
-    """``A_l`` per coefficient (K,) for irradiance ``E_lm = A_l L_lm`` (pi, 2pi/3, pi/4, 0, -pi/24, ...)."""
+    """``A_l`` per coefficient (K,) for irradiance ``E_lm = A_l L_lm`` (pi, 2pi/3, pi/4, 0, -pi/24, ...).
+
+    Example:
+        >>> clamped_cosine_np(1)
+        array([3.14159265, 2.0943951 , 2.0943951 , 2.0943951 ])
+    """
     from facelight_torch.light.sh import band_of_index, clamped_cosine_bands
 
     return clamped_cosine_bands(degree).numpy()[band_of_index(degree).numpy()]

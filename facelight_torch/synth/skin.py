@@ -46,7 +46,12 @@ IBUG_TO_SFM: dict[int, int] = {
 
 
 def luminance(rgb: np.ndarray) -> np.ndarray:
-    """Linear luminance of (..., 3) RGB, shape (...,)."""
+    """Linear luminance of (..., 3) RGB, shape (...,).
+
+    Example:
+        >>> float(luminance(np.array([1.0, 1.0, 1.0])))
+        1.0
+    """
     return np.asarray(rgb, np.float32) @ LUMA
 
 
