@@ -119,11 +119,17 @@ def light_to_head(sh, rotation: np.ndarray) -> np.ndarray:
 
 def shade_vertices(transfer: np.ndarray, albedo: np.ndarray, sh_head: np.ndarray, gamma: float | None = None,
                    out: np.ndarray | None = None) -> np.ndarray:
-    """Vertex colours (V, 3) float32 in [0, 1]: ``albedo * (T @ E^T)``, clipped, optionally ``** (1 / gamma)``.
+    """Vertex colours (V, 3) in [0, 1] (float32 for the assets' float32 transfers): ``albedo * (T @ E^T)``,
+    clipped, optionally ``** (1 / gamma)``.
 
     Args:
         transfer: (V, K) PRT; albedo: (V, 3); sh_head: (3, K') head-frame light with K' >= K.
         out: optional (V, 3) float32 array to write into.
+
+    Example:
+        >>> T = np.full((1, 1), np.pi, np.float32)                  # a vertex seeing the whole sky
+        >>> shade_vertices(T, np.full((1, 3), 0.5, np.float32), np.full((3, 1), 1 / np.pi))
+        array([[0.5, 0.5, 0.5]], dtype=float32)
     """
     K = transfer.shape[1]
     e = np.asarray(sh_head, np.float32)[:, :K]

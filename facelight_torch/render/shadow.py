@@ -108,7 +108,12 @@ def shadow_light(sh: np.ndarray) -> np.ndarray:
 def peak_irradiance(sh: np.ndarray) -> np.ndarray:
     """(3,) upper estimate of the unshadowed irradiance of a light (3, K) over all normals, bands 0 and 1:
     ``pi Y00 E_0 + (2 pi / 3) sqrt(3 / (4 pi)) |E_1|`` (the maximum of the clamped-cosine convolution of those
-    bands)."""
+    bands).
+
+    Example:
+        >>> peak_irradiance(np.array([[np.sqrt(4 * np.pi), 0.0, 0.0, 0.0]] * 3))     # uniform radiance 1: pi
+        array([3.14159265, 3.14159265, 3.14159265])
+    """
     s = np.asarray(sh, np.float64)
     a = clamped_cosine_values(1)
     e1 = np.linalg.norm(s[:, 1:4], axis=1) if s.shape[1] >= 4 else 0.0
