@@ -27,7 +27,15 @@ CROP_FOCAL = 1000.0
 
 
 def mean_rotation(Rs: np.ndarray) -> np.ndarray:
-    """Chordal mean (3, 3) of rotations (M, 3, 3): the rotation nearest to their arithmetic mean."""
+    """Chordal mean (3, 3) of rotations (M, 3, 3): the rotation nearest to their arithmetic mean.
+
+    Example:
+        >>> from facelight_torch.camera import rotation_from_euler
+        >>> mean_rotation(np.stack([rotation_from_euler(10.0, 0.0), rotation_from_euler(-10.0, 0.0)])).round(6)
+        array([[1., 0., 0.],
+               [0., 1., 0.],
+               [0., 0., 1.]])
+    """
     Rs = np.asarray(Rs, np.float64)
     if Rs.ndim != 3 or Rs.shape[1:] != (3, 3) or len(Rs) == 0:
         raise InputError(f"rotations must be (M, 3, 3) with M >= 1, got {Rs.shape}")
