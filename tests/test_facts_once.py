@@ -5,6 +5,7 @@ from __future__ import annotations
 import io
 import re
 import tokenize
+from functools import lru_cache
 from pathlib import Path
 
 import pytest
@@ -13,6 +14,7 @@ REPO = Path(__file__).resolve().parents[1]
 PACKAGES = ("facelight_torch", "train", "export")
 
 
+@lru_cache(maxsize=None)
 def _code(path: Path) -> str:
     """The file's tokens without docstrings and comments (other string literals stay: they can be facts)."""
     out, prev = [], tokenize.NEWLINE
