@@ -67,6 +67,11 @@ def image_to_float(image: np.ndarray, gamma: float = 1.0) -> np.ndarray:
     return f
 
 
+def _eye_per_spread(positions: SamplePositions) -> float:
+    """Eye distance / RMS spread of the positions (their eye-frame layout ``eye_uv`` is in eye distances)."""
+    return 1.0 / max(point_spread(positions.eye_uv), 1e-6)
+
+
 def sample_images(images, landmarks: np.ndarray, positions: SamplePositions, footprint: float = DEFAULT_FOOTPRINT,
                   gamma: float | np.ndarray = 1.0) -> np.ndarray:
     """Linear luminance at ``positions`` of every image of a set (training and evaluation data).
@@ -85,7 +90,7 @@ def sample_images(images, landmarks: np.ndarray, positions: SamplePositions, foo
     N = len(images)
     gammas = np.broadcast_to(np.asarray(gamma, np.float64), (N,))
     out = np.full((N, len(positions)), np.nan, np.float32)
-    eye_per_spread = 1.0 / max(point_spread(positions.eye_uv), 1e-6)
+    eye_per_spread = _eye_per_spread(positions)
     chunk = 256  # sample positions of a few images at a time: (N, J, 2) float64 at once grows with the data set
     for i in range(N):
         if i % chunk == 0:
@@ -137,9 +142,7 @@ class FaceLightModel:
         degree_of(self.T.shape[1])
         self._estimator: LightEstimator | None = None
         if not self.eye_per_spread > 0:
-            from facelight_torch.face.sampling import point_spread
-
-            self.eye_per_spread = 1.0 / max(point_spread(self.positions.eye_uv), 1e-6)
+            self.eye_per_spread = _eye_per_spread(self.positions)
 
     @property
     def num_points(self) -> int:
