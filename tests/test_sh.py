@@ -131,3 +131,24 @@ def test_numpy_rotation_turns_a_delta_light():
     for d in fibonacci_sphere_np(7):
         for L in (2, 4):
             assert np.allclose(rotate_sh_np(sh_basis_np(d, L), R), sh_basis_np(R @ d, L), atol=1e-10)
+
+
+@pytest.mark.parametrize("L", [2, 4, 8])
+def test_closed_form_rotation_equals_quadrature_of_the_turned_radiance(L):
+    """rotate_sh_np / sh_rotation_np / rotate_sh against an independent reference: sample the turned radiance
+    E(R^T w) on a Gauss quadrature and project it back onto the basis (exact for band-limited lights)."""
+    from facelight_torch.light.sh_numpy import rotate_sh_np, sh_basis_np, sh_rotation_np
+
+    rng = np.random.default_rng(L)
+    d, wt = (a.numpy() for a in gauss_sphere(L + 2, 2 * L + 4))
+    for _ in range(5):
+        Q, _ = np.linalg.qr(rng.standard_normal((3, 3)))
+        R = Q * np.sign(np.linalg.det(Q))
+        E = rng.standard_normal((3, (L + 1) ** 2))
+        turned = sh_basis_np(d @ R, L) @ E.T  # (N, 3): E(R^T w_n)
+        ref = (sh_basis_np(d, L) * wt[:, None]).T @ turned  # (K, 3) projection
+        assert np.allclose(rotate_sh_np(E, R), ref.T, atol=1e-10)
+        assert np.allclose(E @ sh_rotation_np(R, L), ref.T, atol=1e-10)
+        assert np.allclose(sh.rotate_sh(torch.from_numpy(E), torch.from_numpy(R)).numpy(), ref.T, atol=1e-10)
+        D = sh_rotation_np(R, L)
+        assert np.allclose(D.T, sh_rotation_np(R.T, L), atol=1e-12)  # the inverse turn is the transpose

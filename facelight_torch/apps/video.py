@@ -532,7 +532,7 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
     from facelight_torch.atomic import atomic_path
     from facelight_torch.light.temporal import LightFilter
     from facelight_torch.face.tracking import HeadTracker, tracker_template
-    from facelight_torch.light.sh_numpy import rotate_sh_np
+    from facelight_torch.light.sh_numpy import sh_rotation_np
 
     t0_frame, frame0 = first
     H, W = frame0.shape[:2]
@@ -595,7 +595,9 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
                     est = model.estimate_image(img, res.landmarks, visible=keep)
                 d = time.perf_counter()
                 usable = bool(est is not None and est.usable and _finite(est.sh) and math.isfinite(est.confidence))
-                sh_cam = rotate_sh_np(est.sh, res.rotation) if usable else None  # head -> camera frame
+                # head -> camera frame: sh @ D = rotate_sh(sh, R); the way back (camera -> head) is D's transpose
+                D = sh_rotation_np(res.rotation, model.degree) if res is not None else None
+                sh_cam = est.sh @ D if usable else None
                 sh_f = filt.update(sh_cam, float(est.confidence) if usable else 0.0, float(t))
                 if sh_f is not None and not _finite(sh_f):
                     filt.reset()
@@ -603,7 +605,7 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
                 sh_head = None
                 if res is not None and sh_f is not None:
                     sh9 = sh_f[:, :9] if sh_f.shape[0] == 3 else np.repeat(sh_f[:1, :9], 3, axis=0)
-                    sh_head = rotate_sh_np(sh9, res.rotation.T)  # camera -> head frame, for the compositor
+                    sh_head = sh9 @ D[:9, :9].T  # camera -> head frame (rotate_sh(sh9, R^T)), for the compositor
                 e = time.perf_counter()
                 if video:
                     if sh_head is not None:

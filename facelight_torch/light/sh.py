@@ -21,7 +21,7 @@ from torch import Tensor, nn
 from facelight_torch.light.core import C1, LUMA
 from facelight_torch.light.sh_numpy import (MAX_DEGREE, band_index, check_degree, clamped_cosine_values, degree_of,
                                             fibonacci_sphere_np, latlong_directions_np, num_coeffs, rotate_sh_np,
-                                            rotation_samples, sh_basis_np, sh_columns)
+                                            rotation_constants, sh_basis_np, sh_columns)
 
 __all__ = [
     "num_coeffs",
@@ -139,8 +139,9 @@ def irradiance_from_radiance(sh: Tensor) -> Tensor:
 def rotate_sh(sh: Tensor, R: Tensor) -> Tensor:
     """Rotate a light: coefficients of ``E'(w) = E(R^T w)``, i.e. the light turned by R.
 
-    Exact for band-limited functions (each band is rotated by its own (2l+1)^2 block, fitted on fixed samples).
-    Differentiable in both arguments.
+    Closed form, the same fact as :func:`~facelight_torch.light.sh_numpy.rotate_sh_np` (band 1 is a permutation
+    of R, band l >= 2 the fixed factors of :func:`~facelight_torch.light.sh_numpy.rotation_constants` around the
+    l-fold Kronecker power of R^T, applied axis by axis). Differentiable in both arguments.
 
     Args:
         sh: (..., K) coefficients.
@@ -158,18 +159,21 @@ def rotate_sh(sh: Tensor, R: Tensor) -> Tensor:
     if not isinstance(R, Tensor) or R.shape[-2:] != (3, 3):
         raise ValueError(f"R must be a tensor of shape (..., 3, 3), got {getattr(R, 'shape', type(R))}")
     L = degree_of(sh.shape[-1])
-    w_np, pinvs = rotation_samples(L)
-    w = torch.as_tensor(w_np, dtype=sh.dtype, device=sh.device)  # (N, 3)
-    Rt = R.to(sh.dtype)
-    # rotated sample directions R^T w, shape (..., N, 3)
-    wr = torch.einsum("...ji,nj->...ni", Rt, w)
-    Yr = sh_basis(wr, L)  # (..., N, K)
-    out = []
-    for l in range(L + 1):
-        sl = slice(l * l, (l + 1) ** 2)
-        pinv = torch.as_tensor(pinvs[l], dtype=sh.dtype, device=sh.device)  # (2l+1, N)
-        D = torch.einsum("an,...nb->...ab", pinv, Yr[..., sl])  # (..., 2l+1, 2l+1)
-        out.append(torch.einsum("...ab,...b->...a", D, sh[..., sl]))
+    Rc = R.to(sh.dtype)
+    batch = torch.broadcast_shapes(sh.shape[:-1], Rc.shape[:-2])
+    s = sh.expand(*batch, sh.shape[-1])
+    Rb = Rc.expand(*batch, 3, 3)
+    out = [s[..., :1]]
+    if L >= 1:
+        perm = [1, 2, 0]  # band 1 = c (y, z, x)
+        out.append(torch.einsum("...b,...ab->...a", s[..., 1:4], Rb[..., perm, :][..., :, perm]))
+    for l, (M_np, B_np) in enumerate(rotation_constants(L), start=2):
+        M = torch.as_tensor(M_np, dtype=sh.dtype, device=sh.device)
+        B = torch.as_tensor(B_np, dtype=sh.dtype, device=sh.device)
+        v = s[..., l * l:(l + 1) ** 2] @ M  # (..., 3^l)
+        for _ in range(l):  # v @ (R^T)^(x)l: contract the leading axis with R^T, put the result last
+            v = torch.einsum("...ir,...ai->...ra", v.reshape(*batch, 3, -1), Rb).reshape(*batch, -1)
+        out.append(v @ B)
     return torch.cat(out, dim=-1)
 
 

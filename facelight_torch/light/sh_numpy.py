@@ -22,8 +22,8 @@ from functools import lru_cache
 import numpy as np
 
 __all__ = ["MAX_DEGREE", "num_coeffs", "degree_of", "check_degree", "band_index", "sh_basis_np", "sh_columns",
-           "clamped_cosine_values", "fibonacci_sphere_np", "latlong_directions_np", "rotation_samples",
-           "rotate_sh_np"]
+           "clamped_cosine_values", "fibonacci_sphere_np", "latlong_directions_np", "rotation_constants",
+           "sh_rotation_np", "rotate_sh_np"]
 
 MAX_DEGREE = 8
 
@@ -153,20 +153,86 @@ def latlong_directions_np(height: int) -> np.ndarray:
 
 
 @lru_cache(maxsize=None)
-def rotation_samples(degree: int) -> tuple[np.ndarray, list[np.ndarray]]:
-    """Fixed well-spread sample directions (N, 3) and the pseudo-inverse of each band's basis on them."""
-    n = max(2 * (2 * degree + 1), 64)
-    w = fibonacci_sphere_np(n)
+def rotation_constants(degree: int) -> tuple[tuple[np.ndarray, np.ndarray], ...]:
+    """Per band l = 2..L, the fixed factors ``(M_l, B_l)`` of the closed-form rotation (:func:`sh_rotation_np`).
+
+    Band l of the basis is a homogeneous polynomial of degree l on the unit sphere, ``Y_l(w) = M_l w^(x)l``
+    (``w^(x)l`` the l-fold Kronecker power, (3^l,)); ``M_l`` (2l+1, 3^l) is fitted once on sample directions
+    (exact: residual ~1e-14) and ``B_l`` (3^l, 2l+1) = ``(pinv(Y_l(W)) W^(x)l)^T`` on the same samples, so that the
+    band's rotation block is ``D_l = M_l (R^T)^(x)l B_l``.
+    """
+    check_degree(degree)
+    w = fibonacci_sphere_np(max(4 * (degree + 1) ** 2, 64))
     Y = sh_basis_np(w, degree)
-    return w, [np.linalg.pinv(Y[:, l * l:(l + 1) ** 2]) for l in range(degree + 1)]
+    out = []
+    for l in range(2, degree + 1):
+        Yl = Y[:, l * l:(l + 1) ** 2]
+        V = _kron_power_rows(w, l)  # (N, 3^l)
+        M = np.linalg.lstsq(V, Yl, rcond=None)[0].T
+        B = (np.linalg.pinv(Yl) @ V).T
+        out.append((np.ascontiguousarray(M), np.ascontiguousarray(B)))
+    return tuple(out)
+
+
+def _kron_power_rows(w: np.ndarray, l: int) -> np.ndarray:
+    """Rows ``w_n^(x)l``: (N, 3) -> (N, 3^l)."""
+    V = w
+    for _ in range(l - 1):
+        V = (V[:, :, None] * w[:, None, :]).reshape(len(w), -1)
+    return V
+
+
+def _times_kron_power(V: np.ndarray, A: np.ndarray, l: int, cache: dict) -> np.ndarray:
+    """``V @ A^(x)l`` for (C, 3^l) rows V and a (3, 3) matrix A: the Kronecker power is built for l <= 4
+    (81 x 81, kept in ``cache`` across bands), applied axis by axis above."""
+    if l <= 4:
+        if l not in cache:
+            P = cache.get(l - 1, A) if l > 2 else A
+            cache[l] = (P[:, None, :, None] * A[None, :, None, :]).reshape(3 ** l, 3 ** l)
+        return V @ cache[l]
+    C = V.shape[0]
+    for _ in range(l):  # contract the leading tensor axis with A, put the result last: axes cycle back in l steps
+        V = (V.reshape(C, 3, -1).transpose(0, 2, 1) @ A).reshape(C, -1)
+    return V
+
+
+_BAND1 = np.array([1, 2, 0])  # band 1 = c (y, z, x)
+
+
+def sh_rotation_np(R: np.ndarray, degree: int) -> np.ndarray:
+    """The (K, K) block-diagonal matrix D with ``rotate_sh_np(sh, R) == sh @ D`` (closed form, no sampling).
+
+    Band 0 is unchanged, band 1 is R with its axes in the basis order (y, z, x), band l >= 2 is
+    ``M_l (R^T)^(x)l B_l`` (:func:`rotation_constants`). Blocks of ``R^T`` are the transposes (``D(R^T) = D(R)^T``).
+
+    Example:
+        >>> R = np.array([[0., -1., 0.], [1., 0., 0.], [0., 0., 1.]])  # 90 deg about z
+        >>> D = sh_rotation_np(R, 2)
+        >>> bool(np.allclose(D @ D.T, np.eye(9)))
+        True
+    """
+    R = np.asarray(R, np.float64)
+    if R.shape != (3, 3):
+        raise ValueError(f"R must be (3, 3), got {R.shape}")
+    K = num_coeffs(degree)
+    D = np.zeros((K, K))
+    D[0, 0] = 1.0
+    if degree >= 1:
+        D[1:4, 1:4] = R[np.ix_(_BAND1, _BAND1)].T
+    Rt = R.T
+    cache: dict = {}
+    for l, (M, B) in enumerate(rotation_constants(degree), start=2):
+        sl = slice(l * l, (l + 1) ** 2)
+        D[sl, sl] = _times_kron_power(M, Rt, l, cache) @ B
+    return D
 
 
 def rotate_sh_np(sh: np.ndarray, R: np.ndarray) -> np.ndarray:
     """Coefficients of ``E'(w) = E(R^T w)`` (the light turned by the rotation R): (..., K), (3, 3) -> (..., K).
 
-    Each band is rotated by its own (2l+1)^2 block, fitted on fixed samples (exact for band-limited lights);
-    the same scheme as :func:`facelight_torch.light.sh.rotate_sh`. The per-frame path uses it (head -> camera
-    frame of the estimate, head -> SFM frame of the object's light).
+    Closed form per band (:func:`sh_rotation_np`: band 1 is a permutation of R, band l >= 2 a fixed linear map
+    of the l-fold Kronecker power of R^T); the same fact as :func:`facelight_torch.light.sh.rotate_sh`. The
+    per-frame path uses it (head -> camera frame of the estimate, head -> SFM frame of the object's light).
 
     Example:
         >>> R = np.array([[0., 0., 1.], [0., 1., 0.], [-1., 0., 0.]])   # +z -> +x
@@ -179,10 +245,15 @@ def rotate_sh_np(sh: np.ndarray, R: np.ndarray) -> np.ndarray:
     if R.shape != (3, 3):
         raise ValueError(f"R must be (3, 3), got {R.shape}")
     L = degree_of(sh.shape[-1])
-    w, pinvs = rotation_samples(L)
-    Yr = sh_basis_np(w @ R, L)  # rows (R^T w_n)^T = w_n^T R
-    out = np.empty_like(sh)
-    for l in range(L + 1):
+    lead = sh.shape[:-1]
+    s = sh.reshape(-1, sh.shape[-1])
+    out = np.empty_like(s)
+    out[:, 0] = s[:, 0]
+    if L >= 1:
+        out[:, 1:4] = s[:, 1:4] @ R[np.ix_(_BAND1, _BAND1)].T
+    Rt = R.T
+    cache: dict = {}
+    for l, (M, B) in enumerate(rotation_constants(L), start=2):
         sl = slice(l * l, (l + 1) ** 2)
-        out[..., sl] = sh[..., sl] @ (pinvs[l] @ Yr[:, sl]).T
-    return out
+        out[:, sl] = _times_kron_power(s[:, sl] @ M, Rt, l, cache) @ B
+    return out.reshape(*lead, sh.shape[-1])
