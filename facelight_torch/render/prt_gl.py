@@ -35,7 +35,7 @@ import numpy as np
 from facelight_torch.errors import FacelightError, InputError
 
 __all__ = ["GLError", "PRT_VERTEX_SHADER", "COLOUR_FRAGMENT_SHADER", "link_program", "Framebuffer", "MeshBuffers",
-           "ClusteredMesh", "SphereSet", "pack_light", "projection_matrix", "blocks_of"]
+           "ClusteredMesh", "SphereSet", "spatial_clusters", "pack_light", "projection_matrix", "blocks_of"]
 
 
 class GLError(FacelightError, RuntimeError):
@@ -289,6 +289,42 @@ class MeshBuffers:
         GL.glDeleteBuffers(2, np.array([self.vbo, self.ebo], np.uint32))
 
 
+def spatial_clusters(points: np.ndarray, k: int) -> np.ndarray:
+    """(N,) int labels 0..k-1 of ``points`` (N, 3) in k compact groups of (nearly) equal size: median splits
+    along the longest side of the bounding box, recursively (a k-d tree; deterministic, no iterations).
+
+    Replaces k-means++ (``scipy.cluster.vq.kmeans2``), whose seeding took about 1 s of the video loop's start-up
+    for the 8016-triangle head proxy; any grouping gives the same pixels (a cluster is only skipped when none
+    of its triangles can matter).
+
+    Example:
+        >>> p = np.array([[0., 0, 0], [1, 0, 0], [10, 0, 0], [11, 0, 0]])
+        >>> spatial_clusters(p, 2).tolist()
+        [0, 0, 1, 1]
+    """
+    p = np.asarray(points, np.float64)
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise InputError(f"points must be (N, 3), got {p.shape}")
+    k = int(k)
+    if not 1 <= k <= max(len(p), 1):
+        raise InputError(f"number of clusters must be in 1..{len(p)}, got {k}")
+    label = np.zeros(len(p), np.int64)
+    todo = [(np.arange(len(p)), k, 0)]
+    while todo:
+        idx, kk, first = todo.pop()
+        if kk == 1:
+            label[idx] = first
+            continue
+        q = p[idx]
+        ax = int(np.argmax(q.max(0) - q.min(0)))
+        order = idx[np.argsort(q[:, ax], kind="stable")]
+        k1 = kk // 2
+        n1 = int(round(len(idx) * k1 / kk))
+        todo.append((order[:n1], k1, first))
+        todo.append((order[n1:], kk - k1, first + k1))
+    return label
+
+
 @dataclass
 class SphereSet:
     """Bounding spheres of parts of a mesh (head frame): ``centers`` (n, 3), ``radii`` (n,)."""
@@ -297,14 +333,12 @@ class SphereSet:
     radii: np.ndarray
 
     @staticmethod
-    def of(vertices: np.ndarray, faces: np.ndarray, clusters: int = 32, seed: int = 0) -> "SphereSet":
-        """Spheres around k-means clusters of the triangles (each sphere holds its triangles' vertices)."""
-        from scipy.cluster.vq import kmeans2
-
+    def of(vertices: np.ndarray, faces: np.ndarray, clusters: int = 32) -> "SphereSet":
+        """Spheres around :func:`spatial_clusters` of the triangles (each sphere holds its triangles' vertices)."""
         v = np.asarray(vertices, np.float64)
         f = np.asarray(faces, np.int64)
         k = int(min(clusters, len(f)))
-        _, label = kmeans2(v[f].mean(axis=1), k, minit="++", seed=seed)
+        label = spatial_clusters(v[f].mean(axis=1), k)
         cs, rs = [], []
         for i in range(k):
             tri = f[label == i]
@@ -343,17 +377,15 @@ class ClusteredMesh:
     (an occluder entirely behind the object hides nothing of it).
 
     Args:
-        vertices: (V, 3) float32, faces: (F, 3), clusters: number of k-means clusters of the triangle centroids.
+        vertices: (V, 3) float32, faces: (F, 3), clusters: number of :func:`spatial_clusters` of the triangle
+            centroids.
     """
 
-    def __init__(self, vertices: np.ndarray, faces: np.ndarray, clusters: int = 256, seed: int = 0) -> None:
-        from scipy.cluster.vq import kmeans2
-
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray, clusters: int = 512) -> None:
         v = np.asarray(vertices, np.float64)
         f = np.asarray(faces, np.int64)
-        cen = v[f].mean(axis=1)
         k = int(min(clusters, len(f)))
-        _, label = kmeans2(cen, k, minit="++", seed=seed)
+        label = spatial_clusters(v[f].mean(axis=1), k)
         order = np.argsort(label, kind="stable")
         f, label = f[order], label[order]
         self.starts = np.searchsorted(label, np.arange(k + 1)).astype(np.int64)  # triangle ranges per cluster
