@@ -28,10 +28,10 @@ class FaceDetector:
 
     def __init__(self, min_detection_confidence: float = 0.3, max_side: int = 640) -> None:
         os.environ.setdefault("GLOG_minloglevel", "2")
-        import mediapipe as mp
+        from facelight_torch.face.landmarks import mediapipe_solution
 
-        self._det = mp.solutions.face_detection.FaceDetection(model_selection=1,
-                                                              min_detection_confidence=min_detection_confidence)
+        self._det = mediapipe_solution("face_detection").FaceDetection(
+            model_selection=1, min_detection_confidence=min_detection_confidence)
         self.max_side = int(max_side)
 
     def close(self) -> None:

@@ -29,7 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 
 __all__ = ["FaceLandmarker", "View", "NUM_LANDMARKS", "FACE_OVAL", "to_bgr", "check_image", "CANVAS_MAX_SIDE",
-           "MAX_SIDE"]
+           "MAX_SIDE", "mediapipe_solution"]
 
 NUM_LANDMARKS = 468
 #: FaceMesh's face-oval landmarks (mediapipe ``FACEMESH_FACE_OVAL``), on the silhouette of the face
@@ -38,6 +38,53 @@ FACE_OVAL = (10, 21, 54, 58, 67, 93, 103, 109, 127, 132, 136, 148, 149, 150, 152
 CANVAS_MAX_SIDE = 320  # images whose longer side is at most this are tight crops: embedded in a grey canvas
 MAX_SIDE = 640  # frames whose longer side is larger are tracked on a copy downscaled to this
 _GREY = 128
+
+
+def mediapipe_solution(name: str):
+    """The module ``mediapipe.python.solutions.<name>`` (``face_mesh``, ``face_detection``), imported without
+    running the ``__init__`` of ``mediapipe`` and of ``mediapipe.python.solutions``.
+
+    Those import every solution, the drawing utilities (which import ``matplotlib.pyplot``) and the Tasks API:
+    about 1.3 s and 55 MB that the video loop never uses. Here the two packages are registered as empty
+    package modules (their ``__path__`` only) and the one solution is imported; anything else asked of them
+    later is imported on first use (module ``__getattr__``: ``mediapipe.<x>`` runs the real package
+    ``__init__`` then, ``mediapipe.solutions.<x>`` / ``mediapipe.python.solutions.<x>`` imports that solution).
+    When ``mediapipe`` is already imported the ordinary module is used.
+
+    Example:
+        >>> mediapipe_solution("face_mesh").FaceMesh.__name__
+        'FaceMesh'
+    """
+    import importlib
+    import importlib.util
+    import sys
+
+    if "mediapipe" not in sys.modules:
+        spec = importlib.util.find_spec("mediapipe")
+        if spec is None:
+            raise ImportError("mediapipe is not installed (pip install mediapipe)")
+        top = importlib.util.module_from_spec(spec)
+        state = {"full": False}
+
+        def _top_getattr(attr: str):
+            if attr == "solutions":
+                return importlib.import_module("mediapipe.python.solutions")
+            if not state["full"]:  # something else of mediapipe: run its real __init__ now
+                state["full"] = True
+                spec.loader.exec_module(top)
+                if attr in top.__dict__:
+                    return top.__dict__[attr]
+            raise AttributeError(f"module 'mediapipe' has no attribute {attr!r}")
+
+        top.__getattr__ = _top_getattr
+        sys.modules["mediapipe"] = top
+        importlib.import_module("mediapipe.python")
+        sspec = importlib.util.find_spec("mediapipe.python.solutions")
+        sol = importlib.util.module_from_spec(sspec)
+        sol.__getattr__ = lambda attr: importlib.import_module(f"mediapipe.python.solutions.{attr}")
+        sys.modules["mediapipe.python.solutions"] = sol
+        sys.modules["mediapipe.python"].solutions = sol
+    return importlib.import_module(f"mediapipe.python.solutions.{name}")
 
 
 def to_bgr(image: np.ndarray) -> np.ndarray:
@@ -209,9 +256,7 @@ class FaceLandmarker:
     ) -> None:
         os.environ.setdefault("GLOG_minloglevel", "2")
         os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
-        import mediapipe as mp  # imported lazily: it is slow to import
-
-        self._mesh = mp.solutions.face_mesh.FaceMesh(
+        self._mesh = mediapipe_solution("face_mesh").FaceMesh(  # imported lazily and lean: mediapipe_solution
             static_image_mode=static_image_mode,
             max_num_faces=1,
             refine_landmarks=False,
