@@ -380,3 +380,14 @@ def test_light_to_head_matches_torch_rotation() -> None:
     e = light_to_head(_light((1.0, 0.0, 0.0), ambient=0.0), R)
     d = optimal_linear_direction(torch.from_numpy(e[0])).numpy()
     np.testing.assert_allclose(np.abs(d), [0.0, 0.0, 1.0], atol=1e-9)
+
+
+def test_projection_matrix_is_pyrenders():
+    """prt_gl.projection_matrix (no pyrender import) equals pyrender's IntrinsicsCamera matrix (the reference)."""
+    import pyrender
+
+    from facelight_torch.render.prt_gl import projection_matrix
+
+    for fx, fy, cx, cy, w, h in ((640.0, 640.0, 320.0, 240.0, 640, 480), (500.0, 480.0, 100.5, 37.25, 256, 200)):
+        ref = pyrender.IntrinsicsCamera(fx, fy, cx, cy, znear=10.0, zfar=1e4).get_projection_matrix(w, h)
+        assert np.array_equal(projection_matrix(fx, fy, cx, cy, w, h, 10.0, 1e4), ref)

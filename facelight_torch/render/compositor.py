@@ -9,13 +9,14 @@ the asset's transfer ``T`` (V, K) was precomputed once (the transfer is not rota
 ``albedo * (T @ E_sfm^T)`` per RGB channel (no 1/pi: see :mod:`facelight_torch.render.prt`),
 optionally gamma-encoded, in the units of the frame's pixel values / 255.
 
-Rendering (raw OpenGL in pyrender's EGL context, :mod:`facelight_torch.render.prt_gl`): the asset's PRT is a
+Rendering (raw OpenGL in an EGL context made as pyrender's ``OffscreenRenderer`` makes it, without importing
+pyrender: :class:`~facelight_torch.render.prt_gl.EGLContext`): the asset's PRT is a
 static vertex attribute and the head-frame light a shader uniform, so per frame only two uniforms change (no
 vertex upload, no pyrender scene traversal). The object's 8 bounding-box corners are projected and that region
 of interest is mapped onto the GL viewport (at most ``roi_size`` pixels a side, default 256; a larger region is
 rendered at reduced resolution and upscaled); 4x MSAA gives antialiased edges, and only the region is resolved
 and read back. The head proxy (SFM mean + skull; without the SFM the bundled coarse proxy: FaceMesh template +
-skull) is drawn first into depth only (colour writes off), as 256 k-means clusters of which only those that
+skull) is drawn first into depth only (colour writes off), as 512 k-d clusters of which only those that
 reach into the region and are in front of a part of the object whose screen box they overlap are drawn (exact:
 the others cannot hide any of it), so the glasses' temples and the back of the cap vanish behind the head. The resolved colour is
 premultiplied by coverage, so the composite is ``out = frame * (1 - alpha) + colour`` inside the region.
@@ -189,10 +190,8 @@ class Compositor:
                  occluder: tuple[np.ndarray, np.ndarray] | None = None, shadow: bool = True,
                  pose_frame: str = "real") -> None:
         os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
-        import pyrender
-
         from facelight_torch.render.prt_gl import (COLOUR_FRAGMENT_SHADER, PRT_VERTEX_SHADER, ClusteredMesh,
-                                                   Framebuffer, blocks_of, link_program)
+                                                   EGLContext, Framebuffer, blocks_of, link_program)
 
         if width < 1 or height < 1:
             raise InputError(f"frame size must be positive, got {width}x{height}")
@@ -210,9 +209,8 @@ class Compositor:
         self._hfs = head_from_sfm(pose_frame)
         self._sfm_from_head = rotate_sh_np(np.eye(self.K), self._hfs.T)  # light: E_sfm = E_head @ this
         self.vw, self.vh = min(int(roi_size), self.width), min(int(roi_size), self.height)
-        # pyrender is the offscreen layer (the EGL context); the drawing is raw GL (prt_gl)
-        self._renderer = pyrender.OffscreenRenderer(self.vw, self.vh)
-        self._renderer._platform.make_current()
+        # the EGL context pyrender's OffscreenRenderer would create, without pyrender; the drawing is raw GL
+        self._renderer = EGLContext()
         from OpenGL import GL
 
         nt = blocks_of(self.K)
@@ -236,7 +234,7 @@ class Compositor:
     def close(self) -> None:
         """Free the GL context (never ``eglTerminate``: other renderers of the process keep working)."""
         if self._renderer is not None:
-            self._renderer._platform.make_current()
+            self._renderer.make_current()
             for an in self._assets.values():
                 an.mesh.delete()
                 if an.shadow is not None:
@@ -246,7 +244,7 @@ class Compositor:
             from OpenGL import GL
 
             GL.glDeleteProgram(self._prog)
-            release_offscreen(self._renderer)
+            self._renderer.release()
             self._renderer = None
 
     def __enter__(self) -> "Compositor":
@@ -270,7 +268,7 @@ class Compositor:
             return an
         from facelight_torch.render.prt_gl import MeshBuffers, SphereSet, blocks_of
 
-        self._renderer._platform.make_current()
+        self._renderer.make_current()
         if an is not None:  # same name, new geometry: replace (rare; allocates)
             an.mesh.delete()
             if an.shadow is not None:
@@ -295,7 +293,7 @@ class Compositor:
             from facelight_torch.render.shadow import ShadowLayer, shadow_transfer
 
             st = shadow_transfer(an.asset, degree=self.degree)
-            self._renderer._platform.make_current()
+            self._renderer.make_current()
             an.shadow = ShadowLayer(st, self.width, self.height, self.focal, znear=self.ZNEAR, zfar=self.ZFAR)
         return an.shadow
 
@@ -368,7 +366,7 @@ class Compositor:
         t1 = time.perf_counter()
         from OpenGL import GL
 
-        self._renderer._platform.make_current()
+        self._renderer.make_current()
         self._fb.begin(rw, rh)
         GL.glEnable(GL.GL_DEPTH_TEST)
         GL.glDepthMask(GL.GL_TRUE)

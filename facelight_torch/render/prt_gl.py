@@ -10,19 +10,17 @@ two uniforms change: the model-view-projection matrix and the head-frame light, 
 :func:`facelight_torch.render.compositor.shade_vertices` does (``clamp(albedo * T . E, 0, 1) ** (1 / gamma)``)
 per vertex, and the colour is interpolated (Gouraud), as pyrender's flat shader did with the vertex colours.
 
-pyrender stays the offscreen layer: its ``OffscreenRenderer`` owns the EGL context (and
-:func:`facelight_torch.render.compositor.release_offscreen` frees it); drawing, the multisampled framebuffer and
-the region-of-interest read-back are here.
+The EGL context is :class:`EGLContext`: the one pyrender's ``OffscreenRenderer`` creates (same display,
+config, OpenGL 4.1 core), made without importing pyrender; drawing, the multisampled framebuffer and the
+region-of-interest read-back are here.
 
 Example:
-    >>> import pyrender
-    >>> r = pyrender.OffscreenRenderer(64, 64); r._platform.make_current()      # a GL context (EGL)
+    >>> ctx = EGLContext()                                                       # a GL context (EGL)
     >>> prog = link_program(PRT_VERTEX_SHADER.replace("NT", "3"), COLOUR_FRAGMENT_SHADER)
     >>> fb = Framebuffer(64, 64, samples=4)
     >>> prog > 0
     True
-    >>> from facelight_torch.render.compositor import release_offscreen
-    >>> release_offscreen(r)
+    >>> ctx.release()
 """
 from __future__ import annotations
 
@@ -35,7 +33,8 @@ import numpy as np
 from facelight_torch.errors import FacelightError, InputError
 
 __all__ = ["GLError", "PRT_VERTEX_SHADER", "COLOUR_FRAGMENT_SHADER", "link_program", "Framebuffer", "MeshBuffers",
-           "ClusteredMesh", "SphereSet", "spatial_clusters", "pack_light", "projection_matrix", "blocks_of"]
+           "ClusteredMesh", "SphereSet", "spatial_clusters", "pack_light", "projection_matrix", "blocks_of",
+           "EGLContext"]
 
 
 class GLError(FacelightError, RuntimeError):
@@ -99,13 +98,118 @@ def projection_matrix(fx: float, fy: float, cx: float, cy: float, width: int, he
                       zfar: float) -> np.ndarray:
     """OpenGL projection (4, 4) of a pinhole camera with pixel intrinsics, for a viewport of width x height.
 
-    The matrix of ``pyrender.IntrinsicsCamera.get_projection_matrix`` (pyrender's principal point convention),
-    so an image rendered here matches one rendered by pyrender with the same intrinsics.
-    """
-    import pyrender
+    The matrix of ``pyrender.IntrinsicsCamera.get_projection_matrix`` (pyrender's principal point convention;
+    ``tests/test_compositor.py`` checks them equal), so an image rendered here matches one rendered by pyrender
+    with the same intrinsics.
 
-    cam = pyrender.IntrinsicsCamera(fx, fy, cx, cy, znear=znear, zfar=zfar)
-    return cam.get_projection_matrix(width, height)
+    Example:
+        >>> projection_matrix(100, 100, 32, 32, 64, 64, 1.0, 10.0)[[0, 1, 3], [0, 1, 2]].tolist()
+        [3.125, 3.125, -1.0]
+    """
+    w, h, n, f = float(width), float(height), float(znear), float(zfar)
+    P = np.zeros((4, 4))
+    P[0, 0] = 2.0 * fx / w
+    P[1, 1] = 2.0 * fy / h
+    P[0, 2] = 1.0 - 2.0 * cx / w
+    P[1, 2] = 2.0 * cy / h - 1.0
+    P[3, 2] = -1.0
+    P[2, 2] = (f + n) / (n - f)
+    P[2, 3] = (2 * f * n) / (n - f)
+    return P
+
+
+class EGLContext:
+    """A headless OpenGL 4.1 core context (EGL, first EGL device: llvmpipe here), made current on creation.
+
+    The context pyrender's ``OffscreenRenderer`` creates (same display, config and attributes), without
+    importing pyrender (and trimesh, scipy, PIL, networkx with it: ~0.8 s and ~25 MB of the video loop's
+    start-up). Drawing goes to :class:`Framebuffer` objects, so there is no surface. :meth:`release` destroys the
+    context but never calls ``eglTerminate``: the display is shared by every renderer of the process (see
+    :func:`facelight_torch.render.compositor.release_offscreen`).
+
+    Example:
+        >>> ctx = EGLContext(); ctx.make_current(); ctx.release()
+    """
+
+    def __init__(self) -> None:
+        import os
+
+        os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+        import OpenGL.platform
+
+        plugin = OpenGL.platform.PlatformPlugin.by_name("egl")  # as pyrender does: EGL's GL entry points
+        if plugin is None:
+            raise GLError("PyOpenGL has no EGL platform plugin")
+        if not plugin.loaded:
+            cls = plugin.load()
+            plugin.loaded = True
+            cls().install(vars(OpenGL.platform))
+        from OpenGL import EGL, arrays
+
+        display = None
+        query = _egl_proc("eglQueryDevicesEXT", EGL.EGLBoolean)
+        platform_display = _egl_proc("eglGetPlatformDisplayEXT", EGL.EGLDisplay)
+        if query is not None and platform_display is not None:
+            from OpenGL._opaque import opaque_pointer_cls
+
+            device_t = opaque_pointer_cls("EGLDeviceEXT")
+            n = EGL.EGLint()
+            if query(0, None, ctypes.pointer(n)) and n.value > 0:
+                devices = (device_t * n.value)()
+                if query(n.value, devices, ctypes.pointer(n)) and n.value > 0:
+                    display = platform_display(0x313F, devices[0], None)  # EGL_PLATFORM_DEVICE_EXT
+        if display is None:
+            display = EGL.eglGetDisplay(EGL.EGL_DEFAULT_DISPLAY)
+        major, minor = ctypes.c_long(), ctypes.c_long()
+        if not EGL.eglInitialize(display, major, minor):
+            raise GLError("eglInitialize failed (no EGL device: set PYOPENGL_PLATFORM=egl, install Mesa's EGL)")
+        config_attributes = arrays.GLintArray.asArray([
+            EGL.EGL_SURFACE_TYPE, EGL.EGL_PBUFFER_BIT, EGL.EGL_BLUE_SIZE, 8, EGL.EGL_RED_SIZE, 8,
+            EGL.EGL_GREEN_SIZE, 8, EGL.EGL_DEPTH_SIZE, 24, EGL.EGL_COLOR_BUFFER_TYPE, EGL.EGL_RGB_BUFFER,
+            EGL.EGL_RENDERABLE_TYPE, EGL.EGL_OPENGL_BIT, EGL.EGL_CONFORMANT, EGL.EGL_OPENGL_BIT, EGL.EGL_NONE])
+        context_attributes = arrays.GLintArray.asArray([
+            EGL.EGL_CONTEXT_MAJOR_VERSION, 4, EGL.EGL_CONTEXT_MINOR_VERSION, 1,
+            EGL.EGL_CONTEXT_OPENGL_PROFILE_MASK, EGL.EGL_CONTEXT_OPENGL_CORE_PROFILE_BIT, EGL.EGL_NONE])
+        configs = (EGL.EGLConfig * 1)()
+        num = ctypes.c_long()
+        if not (EGL.eglChooseConfig(display, config_attributes, configs, 1, num) and num.value > 0):
+            raise GLError("eglChooseConfig found no RGB8 / depth-24 OpenGL config")
+        if not EGL.eglBindAPI(EGL.EGL_OPENGL_API):
+            raise GLError("eglBindAPI(EGL_OPENGL_API) failed")
+        ctx = EGL.eglCreateContext(display, configs[0], EGL.EGL_NO_CONTEXT, context_attributes)
+        if not ctx:
+            raise GLError("eglCreateContext failed (OpenGL 4.1 core)")
+        self._display, self._context = display, ctx
+        self.make_current()
+
+    def make_current(self) -> None:
+        """Make this context current on the calling thread."""
+        from OpenGL import EGL
+
+        if self._context is None:
+            raise GLError("the EGL context was released")
+        if not EGL.eglMakeCurrent(self._display, EGL.EGL_NO_SURFACE, EGL.EGL_NO_SURFACE, self._context):
+            raise GLError("eglMakeCurrent failed")
+
+    def release(self) -> None:
+        """Destroy the context (not the display). Idempotent."""
+        if self._context is None:
+            return
+        from OpenGL import EGL
+
+        EGL.eglMakeCurrent(self._display, EGL.EGL_NO_SURFACE, EGL.EGL_NO_SURFACE, EGL.EGL_NO_CONTEXT)
+        EGL.eglDestroyContext(self._display, self._context)
+        self._context = None
+
+
+def _egl_proc(name: str, restype):
+    """An EGL extension function by name (ctypes), or None."""
+    from OpenGL import EGL
+
+    address = EGL.eglGetProcAddress(name)
+    if not address:
+        return None
+    return ctypes.CFUNCTYPE(restype)(address)
 
 
 def _compile(kind: int, src: str) -> int:
@@ -228,16 +332,14 @@ class MeshBuffers:
         faces: (F, 3) triangle indices.
 
     Example:
-        >>> import pyrender
-        >>> r = pyrender.OffscreenRenderer(64, 64); r._platform.make_current()   # a GL context (EGL)
+        >>> ctx = EGLContext()                                                    # a GL context (EGL)
         >>> V = 3
         >>> vertices, albedo = np.eye(3, dtype=np.float32), np.ones((V, 3), np.float32)
         >>> transfer, faces = np.zeros((V, 9), np.float32), np.array([[0, 1, 2]])
         >>> mb = MeshBuffers([(0, vertices), (1, albedo), (2, transfer.reshape(V, 3, 3))], faces)
         >>> fb = Framebuffer(64, 64); fb.begin(64, 64)                            # a target to draw into
         >>> mb.draw()
-        >>> from facelight_torch.render.compositor import release_offscreen
-        >>> release_offscreen(r)
+        >>> ctx.release()
     """
 
     def __init__(self, attributes: list[tuple[int, np.ndarray]], faces: np.ndarray) -> None:
