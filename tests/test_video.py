@@ -289,7 +289,8 @@ def test_pipelined_loop_matches_sequential(tmp_path) -> None:
 
 
 def test_onnx_inference_imports_neither_torch_nor_kornia(tmp_path) -> None:
-    """`facelight demo` / `run` with the ONNX model, in a fresh interpreter: torch and kornia never imported."""
+    """`facelight demo` / `run` with the ONNX model, in a fresh interpreter: torch and kornia never imported;
+    once the disk cache holds the geometry, neither matplotlib, pyrender, trimesh nor scipy."""
     import os
     import subprocess
     import sys
@@ -304,7 +305,13 @@ def test_onnx_inference_imports_neither_torch_nor_kornia(tmp_path) -> None:
             f"run_demo({str(tmp_path / 'demo')!r}, model={str(onnx_model)!r}, max_frames=3, progress=False)\n"
             "bad = sorted({m.split('.')[0] for m in sys.modules} & {'torch', 'kornia'})\n"
             "print('IMPORTED', bad)\n")
-    env = dict(os.environ, PYOPENGL_PLATFORM=os.environ.get("PYOPENGL_PLATFORM", "egl"), GLOG_minloglevel="2")
+    env = dict(os.environ, PYOPENGL_PLATFORM=os.environ.get("PYOPENGL_PLATFORM", "egl"), GLOG_minloglevel="2",
+               FACELIGHT_CACHE=str(tmp_path / "cache"))
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "IMPORTED []" in r.stdout, r.stdout
+    # with the geometry cache filled by that run: none of the heavy libraries the loop does not need either
+    lean = code.replace("{'torch', 'kornia'}", "{'torch', 'kornia', 'matplotlib', 'pyrender', 'trimesh', 'scipy'}")
+    r = subprocess.run([sys.executable, "-c", lean], capture_output=True, text=True, env=env, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
     assert "IMPORTED []" in r.stdout, r.stdout

@@ -232,14 +232,24 @@ def _unit(a: np.ndarray) -> np.ndarray:
     return a / np.maximum(np.linalg.norm(a, axis=-1, keepdims=True), 1e-12)
 
 
-def _ellipsoid(center, radii, subdivisions: int = 3):
-    import trimesh
+def _unit_icosphere(subdivisions: int) -> tuple[np.ndarray, np.ndarray]:
+    """trimesh's unit icosphere (vertices (V, 3) float64, faces (F, 3) int64), kept in the disk cache so that
+    later runs do not import trimesh (:func:`facelight_torch.render.prt.cached_arrays`)."""
+    from facelight_torch.render.prt import cached_arrays, library_version
 
-    s = trimesh.creation.icosphere(subdivisions=subdivisions, radius=1.0)
-    u = np.asarray(s.vertices, np.float64)
+    def build():
+        import trimesh
+
+        s = trimesh.creation.icosphere(subdivisions=subdivisions, radius=1.0)
+        return np.asarray(s.vertices, np.float64), np.asarray(s.faces, np.int64)
+
+    return cached_arrays("icosphere", (int(subdivisions), library_version("trimesh")), build)
+
+
+def _ellipsoid(center, radii, subdivisions: int = 3):
+    u, f = _unit_icosphere(subdivisions)
     v = u * radii + center
     n = _unit(u / radii)  # normal of an ellipsoid: gradient (x / a^2, ...)
-    f = np.asarray(s.faces, np.int64)
     return v, _orient(v, f, n), n
 
 

@@ -60,6 +60,8 @@ __all__ = [
     "compute_transfer",
     "cosine_lattice",
     "default_cache_dir",
+    "cached_arrays",
+    "library_version",
     "RayCaster",
     "vertex_normals",
     "bench",
@@ -206,6 +208,55 @@ def _cache_key(v: np.ndarray, f: np.ndarray, n: np.ndarray, occ: list[tuple[np.n
         h.update(str(of.shape).encode())
         h.update(of.tobytes())
     return h.hexdigest()
+
+
+def cached_arrays(tag: str, key: Sequence, build, cache_dir: str | os.PathLike | None = None
+                  ) -> tuple[np.ndarray, ...]:
+    """The arrays ``build()`` returns, kept in the disk cache (next to the PRT entries) under a hash of ``tag``
+    and ``key`` (arrays by dtype, shape and bytes; anything else by ``repr``, e.g. library versions).
+
+    For geometry that the video loop's start-up would otherwise import trimesh and scipy for (~1 s, ~60 MB):
+    the assets' unit icosphere and the decimated shadow receiver. A missing or unreadable entry is rebuilt; an
+    unwritable cache only warns.
+
+    Example:
+        >>> cached_arrays("demo", (np.arange(3), "v1"), lambda: (np.ones(2),), cache_dir=tmp)[0]
+        array([1., 1.])
+    """
+    h = hashlib.sha256(f"facelight-arrays {tag}".encode())
+    for k in key:
+        if isinstance(k, np.ndarray):
+            h.update(f"{k.dtype}{k.shape}".encode())
+            h.update(np.ascontiguousarray(k).tobytes())
+        else:
+            h.update(repr(k).encode())
+    folder = Path(cache_dir) if cache_dir is not None else default_cache_dir()
+    path = folder / f"{tag}-{h.hexdigest()[:32]}.npz"
+    if path.is_file():
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                return tuple(z[f"a{i}"] for i in range(len(z.files)))
+        except (OSError, ValueError, KeyError) as e:
+            warnings.warn(f"{path}: unreadable cache entry ({e}); rebuilding")
+    out = tuple(np.asarray(a) for a in build())
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        with atomic_path(path) as tmp:
+            with open(tmp, "wb") as fh:
+                np.savez(fh, **{f"a{i}": a for i, a in enumerate(out)})
+    except OSError as e:
+        warnings.warn(f"{path}: cannot write the cache ({e}); continuing without it")
+    return out
+
+
+def library_version(name: str) -> str:
+    """Installed version of a distribution (for cache keys) without importing it; "" when unknown."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version(name)
+    except PackageNotFoundError:
+        return ""
 
 
 def compute_transfer(

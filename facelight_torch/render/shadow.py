@@ -155,25 +155,36 @@ def receiver_mesh() -> tuple[np.ndarray, np.ndarray, int]:
         return v, f, int(len(load_template()))
 
 
-def decimate_face(vertices: np.ndarray, faces: np.ndarray, n_face: int, target: int = RECEIVER_FACES
-                  ) -> tuple[np.ndarray, np.ndarray]:
+def decimate_face(vertices: np.ndarray, faces: np.ndarray, n_face: int, target: int = RECEIVER_FACES,
+                  cache: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """The face mask of a receiver (its first ``n_face`` vertices and their triangles), decimated to about
     ``target`` triangles by quadric edge collapse (``fast_simplification`` through trimesh): (vertices (V', 3)
     float32, faces (F', 3) int32). The layer is smooth, and llvmpipe spends ~0.4 us per triangle: the SFM's 6736
     mask triangles would cost ~2.5 ms, 1500 cost ~0.6 ms. Without ``fast_simplification`` the mask is returned
-    as it is (slower, same picture up to the decimation's ~1 mm)."""
-    import trimesh
+    as it is (slower, same picture up to the decimation's ~1 mm). The result is kept in the disk cache
+    (:func:`facelight_torch.render.prt.cached_arrays`; ``cache=False`` recomputes), so later runs import
+    neither trimesh nor scipy."""
+    from facelight_torch.render.prt import cached_arrays, library_version
 
     v = np.asarray(vertices, np.float64)[:n_face]
     f = np.asarray(faces, np.int64)
     f = f[(f < n_face).all(axis=1)]
-    m = trimesh.Trimesh(v, f, process=False)
-    if len(f) > target:
-        try:
-            m = m.simplify_quadric_decimation(face_count=int(target))
-        except ImportError:  # pragma: no cover - fast-simplification is a dependency
-            pass
-    return np.asarray(m.vertices, np.float32), np.asarray(m.faces, np.int32)
+
+    def build():
+        import trimesh
+
+        m = trimesh.Trimesh(v, f, process=False)
+        if len(f) > target:
+            try:
+                m = m.simplify_quadric_decimation(face_count=int(target))
+            except ImportError:  # pragma: no cover - fast-simplification is a dependency
+                pass
+        return np.asarray(m.vertices, np.float32), np.asarray(m.faces, np.int32)
+
+    if not cache:
+        return build()
+    key = (v, f, int(target), library_version("trimesh"), library_version("fast-simplification"))
+    return cached_arrays("decimated-face", key, build)
 
 
 def _boundary_fade(v: np.ndarray, f_face: np.ndarray, n_face: int, fade_mm: float) -> np.ndarray:
@@ -226,24 +237,32 @@ def shadow_transfer(asset: Asset, degree: int = 2, rays: int = SHADOW_RAYS, seed
     Returns:
         :class:`ShadowTransfer` (faces: only the mask triangles the object darkens for some light).
     """
-    from facelight_torch.render.prt import compute_transfer, vertex_normals
+    from facelight_torch.render.prt import cached_arrays, compute_transfer, library_version, vertex_normals
 
     rv, rf, n_face = receiver if receiver is not None else receiver_mesh()
     rv = np.asarray(rv, np.float32)
     rf = np.asarray(rf, np.int64)
     if not 0 < n_face <= len(rv):
         raise InputError(f"receiver: number of face vertices must be in 1..{len(rv)}, got {n_face}")
-    v, f = decimate_face(rv, rf, n_face)
+    v, f = decimate_face(rv, rf, n_face, cache=cache)
     rest = rf[(rf >= n_face).all(axis=1)] - n_face  # the skull: an occluder, receives nothing
     head_rest = [(rv[n_face:], rest)] if len(rest) else []
     n = vertex_normals(v, f)
     kw = dict(degree=degree, rays=rays, seed=seed, cache=cache)
     t_wo = compute_transfer(v, f, n, occluders=head_rest, **kw)
     t_w = compute_transfer(v, f, n, occluders=head_rest + [(asset.vertices, asset.faces)], **kw)
-    weight = _boundary_fade(v.astype(np.float64), f, len(v), float(fade_mm))
+    # the two nearest-neighbour steps (scipy cKDTree) are cached too: later runs do not import scipy
+    def fade():
+        return (_boundary_fade(v.astype(np.float64), f, len(v), float(fade_mm)),)
+
+    def fill():
+        return _fill_enclosed(v, t_w, t_wo)
+
+    scipy_v = library_version("scipy")
+    weight = cached_arrays("boundary-fade", (v, f, float(fade_mm), scipy_v), fade)[0] if cache else fade()[0]
     # a vertex can be darkened iff the object blocked one of its rays (same rays: the transfers differ)
     touched = np.abs(t_w - t_wo).max(axis=1) > 0
-    t_w, t_wo = _fill_enclosed(v, t_w, t_wo)
+    t_w, t_wo = cached_arrays("fill-enclosed", (v, t_w, t_wo, scipy_v), fill) if cache else fill()
     keep = touched[f].any(axis=1) & (weight[f].max(axis=1) > 0)
     return ShadowTransfer(asset.name, v, n, f[keep].astype(np.int32), t_w, t_wo, weight)
 
