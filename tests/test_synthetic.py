@@ -288,3 +288,35 @@ def test_streamed_dataset_equals_loaded(tiny_dataset):
     assert np.array_equal(bgr[-1], d["images"][5])
     with pytest.raises(IndexError):
         bgr[6]
+
+
+def test_rasterizer_picture_equals_plain_pyrender():
+    """The raw-GL rasteriser against the reference it replaced: pyrender FLAT | RGBA with the default material
+    (vertex colours, 4x MSAA, back faces culled), bit for bit, on a coloured sphere seen partly from behind."""
+    import pyrender
+    import trimesh
+
+    from facelight_torch.render.compositor import release_offscreen
+
+    sph = trimesh.creation.icosphere(subdivisions=3, radius=40.0)
+    P = np.asarray(sph.vertices, np.float32) @ np.array([[1, 0, 0], [0, 0.8, -0.6], [0, 0.6, 0.8]], np.float32)
+    P[:, 2] -= 300.0
+    rng = np.random.default_rng(0)
+    colours = rng.uniform(0.0, 1.0, P.shape).astype(np.float32)
+    cam = Camera(96, 80, 300.0, 45.5, 41.0)
+    faces = np.asarray(sph.faces)[: 3 * len(sph.faces) // 4]  # an open mesh: some back faces show (culled)
+    with syn.Rasterizer(96, 80) as r:
+        rgb, alpha = r.render(cam, P, faces, colours)
+    zmin, zmax = float(-P[:, 2].max()), float(-P[:, 2].min())
+    scene = pyrender.Scene(bg_color=[0.0, 0.0, 0.0, 0.0], ambient_light=[0.0, 0.0, 0.0])
+    scene.add(pyrender.IntrinsicsCamera(300.0, 300.0, 45.5, 41.0, znear=zmin * 0.5, zfar=zmax * 2.0), pose=np.eye(4))
+    col = np.concatenate([colours, np.ones((len(P), 1), np.float32)], axis=1)
+    scene.add(pyrender.Mesh([pyrender.Primitive(positions=P, indices=faces.astype(np.int32), color_0=col, mode=4)]))
+    ren = pyrender.OffscreenRenderer(96, 80)
+    try:
+        c, _ = ren.render(scene, flags=pyrender.RenderFlags.FLAT | pyrender.RenderFlags.RGBA)
+    finally:
+        release_offscreen(ren)
+    ref = c.astype(np.float32) / 255.0
+    assert alpha.max() == 1.0 and 0.0 < (alpha > 0).mean() < 1.0
+    assert np.array_equal(rgb, ref[..., :3]) and np.array_equal(alpha, ref[..., 3])

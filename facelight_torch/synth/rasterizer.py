@@ -1,4 +1,4 @@
-"""pyrender (EGL) rasteriser of per-vertex colours for the synthetic renders."""
+"""Rasteriser of per-vertex colours for the synthetic renders (raw OpenGL in an EGL context, 4x MSAA)."""
 from __future__ import annotations
 
 import os
@@ -10,9 +10,25 @@ from facelight_torch.camera import Camera
 
 __all__ = ["Rasterizer"]
 
+_VERTEX_SHADER = """#version 330 core
+layout(location = 0) in vec3 position;
+layout(location = 1) in vec4 colour_in;
+uniform mat4 P;
+out vec4 colour;
+void main() {
+    gl_Position = P * vec4(position, 1.0);
+    colour = colour_in;
+}
+"""
+
 
 class Rasterizer:
-    """pyrender (EGL) rasteriser of per-vertex colours: no lighting, no gamma, 4x MSAA.
+    """Rasteriser of per-vertex colours: no lighting, no gamma, 4x MSAA; the picture of pyrender's
+    ``OffscreenRenderer`` with ``RenderFlags.FLAT | RGBA`` and a default material (back faces culled, depth
+    ``LESS``, clear to 0), which it used to be, drawn with raw OpenGL
+    (:class:`~facelight_torch.render.prt_gl.EGLContext`, :class:`~facelight_torch.render.prt_gl.Framebuffer`):
+    one persistent vertex buffer re-filled per image instead of a new pyrender mesh, scene traversal and
+    pyrender's generic shader per image. ``tests/test_synth_modules.py`` checks the pictures equal pyrender's.
 
     Args:
         width, height: image size.
@@ -30,44 +46,50 @@ class Rasterizer:
 
     def __init__(self, width: int, height: int) -> None:
         os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
-        try:
-            import pyrender
-        except Exception as e:  # pragma: no cover - depends on the system's OpenGL
-            raise FacelightError(f"cannot import pyrender with PYOPENGL_PLATFORM={os.environ['PYOPENGL_PLATFORM']}: {e}") from None
-        self._pr = pyrender
+        from facelight_torch.render.prt_gl import COLOUR_FRAGMENT_SHADER, EGLContext, Framebuffer, link_program
+
         self.width, self.height = int(width), int(height)
         try:
-            self._r = pyrender.OffscreenRenderer(self.width, self.height)
-        except Exception as e:  # pragma: no cover
-            raise FacelightError(f"cannot create an offscreen EGL renderer ({e}); headless Mesa (libegl1-mesa) is needed") from None
-        self._scene = pyrender.Scene(bg_color=[0.0, 0.0, 0.0, 0.0], ambient_light=[0.0, 0.0, 0.0])
-        self._cam_node = None
-        self._cam_key: tuple | None = None
+            self._ctx = EGLContext()
+        except Exception as e:  # pragma: no cover - depends on the system's OpenGL
+            raise FacelightError(f"cannot create an offscreen EGL context ({e}); headless Mesa (libegl1-mesa) is "
+                                 "needed") from None
+        from OpenGL import GL
+
+        self._prog = link_program(_VERTEX_SHADER, COLOUR_FRAGMENT_SHADER)
+        self._loc_p = GL.glGetUniformLocation(self._prog, "P")
+        self._fb = Framebuffer(self.width, self.height, samples=4)
+        self._vao = int(GL.glGenVertexArrays(1))
+        GL.glBindVertexArray(self._vao)
+        self._vbo, self._ebo = (int(b) for b in GL.glGenBuffers(2))
+        GL.glBindBuffer(GL.GL_ARRAY_BUFFER, self._vbo)
+        GL.glEnableVertexAttribArray(0)
+        GL.glVertexAttribPointer(0, 3, GL.GL_FLOAT, GL.GL_FALSE, 28, GL.ctypes.c_void_p(0))
+        GL.glEnableVertexAttribArray(1)
+        GL.glVertexAttribPointer(1, 4, GL.GL_FLOAT, GL.GL_FALSE, 28, GL.ctypes.c_void_p(12))
+        GL.glBindBuffer(GL.GL_ELEMENT_ARRAY_BUFFER, self._ebo)
+        GL.glBindVertexArray(0)
+        self._faces: np.ndarray | None = None  # the index buffer's content
+        self._data = np.zeros((0, 7), np.float32)
 
     def close(self) -> None:
-        """Release the GL context."""
-        if self._r is not None:
-            # not pyrender's delete(): it terminates the process-wide EGL display under every other renderer
-            from facelight_torch.render.compositor import release_offscreen
+        """Release the GL objects and the context (not the process-wide EGL display)."""
+        if self._ctx is not None:
+            from OpenGL import GL
 
-            release_offscreen(self._r)
-            self._r = None
+            self._ctx.make_current()
+            GL.glDeleteVertexArrays(1, np.array([self._vao], np.uint32))
+            GL.glDeleteBuffers(2, np.array([self._vbo, self._ebo], np.uint32))
+            GL.glDeleteProgram(self._prog)
+            self._fb.delete()
+            self._ctx.release()
+            self._ctx = None
 
     def __enter__(self) -> "Rasterizer":
         return self
 
     def __exit__(self, *exc) -> None:
         self.close()
-
-    def _set_camera(self, cam: Camera, znear: float, zfar: float) -> None:
-        key = (cam.focal, cam.cx, cam.cy, znear, zfar)
-        if key == self._cam_key:
-            return
-        if self._cam_node is not None:
-            self._scene.remove_node(self._cam_node)
-        c = cam.pyrender_camera(znear, zfar)
-        self._cam_node = self._scene.add(c, pose=np.eye(4))
-        self._cam_key = key
 
     def render(self, cam: Camera, vertices: np.ndarray, faces: np.ndarray,
                colours: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -76,26 +98,47 @@ class Rasterizer:
         Returns:
             ``rgb`` (H, W, 3) float32 premultiplied by coverage, ``alpha`` (H, W) float32 coverage in [0, 1].
         """
-        if self._r is None:
+        if self._ctx is None:
             raise RuntimeError("Rasterizer is closed")
         if (cam.width, cam.height) != (self.width, self.height):
             raise ValueError(f"camera is {cam.width}x{cam.height}, renderer {self.width}x{self.height}")
+        from OpenGL import GL
+
+        from facelight_torch.render.prt_gl import projection_matrix
+
         v = np.asarray(vertices, np.float32)
         zmin = float(-v[:, 2].max())
         zmax = float(-v[:, 2].min())
         if zmin <= 0:
             raise ValueError("the mesh must lie in front of the camera (z < 0)")
-        self._set_camera(cam, max(zmin * 0.5, 1e-3), zmax * 2.0)
-        col = np.empty((len(v), 4), np.float32)
-        col[:, :3] = np.clip(colours, 0.0, 1.0)
-        col[:, 3] = 1.0
-        prim = self._pr.Primitive(positions=v, indices=np.asarray(faces, np.int32), color_0=col, mode=4)
-        node = self._scene.add(self._pr.Mesh([prim]))
-        try:
-            flags = self._pr.RenderFlags.FLAT | self._pr.RenderFlags.RGBA
-            c, _ = self._r.render(self._scene, flags=flags)
-        finally:
-            self._scene.remove_node(node)
-        c = c.astype(np.float32) / 255.0
+        P = projection_matrix(cam.focal, cam.focal, cam.cx, cam.cy, self.width, self.height,
+                              max(zmin * 0.5, 1e-3), zmax * 2.0)
+        if self._data.shape[0] != len(v):
+            self._data = np.zeros((len(v), 7), np.float32)
+        self._data[:, :3] = v
+        self._data[:, 3:6] = np.clip(colours, 0.0, 1.0)
+        self._data[:, 6] = 1.0
+        f = np.asarray(faces)
+        self._ctx.make_current()
+        GL.glBindVertexArray(self._vao)
+        GL.glBindBuffer(GL.GL_ARRAY_BUFFER, self._vbo)
+        GL.glBufferData(GL.GL_ARRAY_BUFFER, self._data.nbytes, self._data, GL.GL_STREAM_DRAW)
+        if self._faces is None or self._faces.shape != f.shape or not np.array_equal(self._faces, f):
+            self._faces = f.copy()
+            idx = np.ascontiguousarray(f.astype(np.uint32).reshape(-1))
+            GL.glBufferData(GL.GL_ELEMENT_ARRAY_BUFFER, idx.nbytes, idx, GL.GL_STATIC_DRAW)
+        self._fb.begin(self.width, self.height)
+        GL.glEnable(GL.GL_DEPTH_TEST)
+        GL.glDepthMask(GL.GL_TRUE)
+        GL.glDepthFunc(GL.GL_LESS)
+        GL.glDisable(GL.GL_BLEND)
+        GL.glEnable(GL.GL_MULTISAMPLE)
+        GL.glEnable(GL.GL_CULL_FACE)
+        GL.glCullFace(GL.GL_BACK)
+        GL.glUseProgram(self._prog)
+        GL.glUniformMatrix4fv(self._loc_p, 1, GL.GL_TRUE, P.astype(np.float32))
+        GL.glDrawElements(GL.GL_TRIANGLES, int(f.size), GL.GL_UNSIGNED_INT, None)
+        GL.glUseProgram(0)
+        GL.glBindVertexArray(0)
+        c = self._fb.read(self.width, self.height).astype(np.float32) / 255.0
         return c[..., :3], c[..., 3]
-
