@@ -38,9 +38,9 @@ def ambient_occlusion(mesh_vertices: np.ndarray, mesh_faces: np.ndarray, normals
 
     ``n_dirs`` fixed well-spread directions; each vertex uses those in its upper hemisphere.
     """
-    from facelight_torch.light.sh import fibonacci_sphere
+    from facelight_torch.light.sh_numpy import fibonacci_sphere_np
 
-    dirs = fibonacci_sphere(n_dirs, dtype=__import__("torch").float64).numpy()
+    dirs = fibonacci_sphere_np(n_dirs)
     vis = ray_visibility(mesh_vertices, mesh_faces, mesh_vertices, normals, dirs, offset=offset)
     w = np.clip(normals @ dirs.T, 0, None)
     return (vis * w).sum(1) / np.maximum(w.sum(1), 1e-9)
