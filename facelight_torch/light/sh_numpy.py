@@ -257,3 +257,42 @@ def rotate_sh_np(sh: np.ndarray, R: np.ndarray) -> np.ndarray:
         sl = slice(l * l, (l + 1) ** 2)
         out[:, sl] = _times_kron_power(s[:, sl] @ M, Rt, l, cache) @ B
     return out.reshape(*lead, sh.shape[-1])
+
+
+def _bench(rounds: int = 5, n: int = 2000) -> None:
+    """Print the per-frame cost of turning a light (``python -m facelight_torch.light.sh_numpy --bench``):
+    ``sh_rotation_np`` for L = 2 and 4 and the video loop's use (one 25 x 25 matrix, the (3, 25) estimate turned
+    by it and the (3, 9) light turned back by its transpose); median over rounds, wall and thread CPU us."""
+    import os
+    import time
+
+    rng = np.random.default_rng(0)
+    Q, _ = np.linalg.qr(rng.standard_normal((3, 3)))
+    R = Q * np.sign(np.linalg.det(Q))
+    e25, e9 = rng.standard_normal((3, 25)), rng.standard_normal((3, 9))
+
+    def loop_use():
+        D = sh_rotation_np(R, 4)
+        return e25 @ D, e9 @ D[:9, :9].T
+
+    cases = {"sh_rotation_np L=2": lambda: sh_rotation_np(R, 2), "sh_rotation_np L=4": lambda: sh_rotation_np(R, 4),
+             "rotate_sh_np (3, 25)": lambda: rotate_sh_np(e25, R), "video loop per frame": loop_use}
+    res: dict[str, list[tuple[float, float]]] = {k: [] for k in cases}
+    for _ in range(rounds):
+        for k, f in cases.items():
+            f()
+            t, c = time.perf_counter(), time.thread_time()
+            for _ in range(n):
+                f()
+            res[k].append((1e6 * (time.perf_counter() - t) / n, 1e6 * (time.thread_time() - c) / n))
+    for k, v in res.items():
+        w, c = np.median(np.array(v), axis=0)
+        print(f"  {k:24s} {w:7.1f} us wall {c:7.1f} us CPU (median of {rounds} x {n})")
+    print(f"  (machine load average {os.getloadavg()[0]:.2f})")
+
+
+if __name__ == "__main__":
+    import sys
+
+    if "--bench" in sys.argv[1:]:
+        _bench()
