@@ -476,16 +476,25 @@ def _finite(a: np.ndarray) -> bool:
     return bool(np.all(np.isfinite(a)))
 
 
-def _light_fields(sh: np.ndarray) -> dict:
-    from facelight_torch.light.core import dominant_direction, dominant_intensity, luminance
-
+def _sh9(sh: np.ndarray) -> np.ndarray:
     s9 = np.zeros((3, 9))
     k = min(9, sh.shape[1])
     s9[:, :k] = sh[:, :k] if sh.shape[0] == 3 else np.repeat(sh[:1, :k], 3, axis=0)
+    return s9
+
+
+def _light_fields(sh: np.ndarray, direction_only: bool = False) -> dict:
+    """``sh`` (degree-2 part, RGB), ``direction`` and ``intensity`` of a light as rounded JSON lists / numbers
+    (``direction_only``: just the direction)."""
+    from facelight_torch.light.core import dominant_direction, dominant_intensity, luminance
+
+    s9 = _sh9(sh)
     lum = luminance(s9)
-    d = dominant_direction(lum)
+    d = [_r(v) for v in dominant_direction(lum).tolist()]
+    if direction_only:
+        return {"direction": d}
     inten = float(dominant_intensity(lum))
-    return {"sh": [[_r(v) for v in row] for row in s9], "direction": [_r(v) for v in d], "intensity": _r(inten)}
+    return {"sh": [[_r(v) for v in row] for row in s9.tolist()], "direction": d, "intensity": _r(inten)}
 
 
 def run_video(input_path: str | os.PathLike | None, out_dir: str | os.PathLike, model: str | os.PathLike | None = None,
@@ -626,15 +635,15 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
                     head = _light_fields(sh_head)
                     rec["sh_head"], rec["direction_head"] = head["sh"], head["direction"]
                     rec["confidence"] = _r(est.confidence) if usable else 0.0
-                    rec["raw_direction"] = ([_r(v) for v in _light_fields(sh_cam)["direction"]] if usable
+                    rec["raw_direction"] = (_light_fields(sh_cam, direction_only=True)["direction"] if usable
                                             else None)
                     n_light += 1
                 else:
                     rec.update(sh=None, direction=None, intensity=None, confidence=None, raw_direction=None,
                                sh_head=None, direction_head=None)
                 if res is not None and _finite(res.rotation) and _finite(res.translation):
-                    rec["pose"] = {"rotation": [[_r(v) for v in row] for row in res.rotation],
-                                   "translation": [_r(v) for v in res.translation]}
+                    rec["pose"] = {"rotation": [[_r(v) for v in row] for row in np.asarray(res.rotation).tolist()],
+                                   "translation": [_r(v) for v in np.asarray(res.translation).tolist()]}
                     n_face += 1
                 else:
                     rec["face"] = False
