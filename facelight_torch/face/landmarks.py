@@ -44,12 +44,16 @@ def mediapipe_solution(name: str):
     """The module ``mediapipe.python.solutions.<name>`` (``face_mesh``, ``face_detection``), imported without
     running the ``__init__`` of ``mediapipe`` and of ``mediapipe.python.solutions``.
 
-    Those import every solution, the drawing utilities (which import ``matplotlib.pyplot``) and the Tasks API:
-    about 1.3 s and 55 MB that the video loop never uses. Here the two packages are registered as empty
-    package modules (their ``__path__`` only) and the one solution is imported; anything else asked of them
-    later is imported on first use (module ``__getattr__``: ``mediapipe.<x>`` runs the real package
-    ``__init__`` then, ``mediapipe.solutions.<x>`` / ``mediapipe.python.solutions.<x>`` imports that solution).
-    When ``mediapipe`` is already imported the ordinary module is used.
+    Those import the drawing utilities, which import ``matplotlib.pyplot`` (about 1.2 s and 50 MB that the video
+    loop never uses). Here the two packages are registered as package modules that have not run their
+    ``__init__`` (their ``__path__`` only), and then everything that ``__init__`` would import is imported except
+    the two drawing modules (whose own protobuf formats are imported instead): every solution and the Tasks
+    API. That matters: the solutions' graphs read calculator options whose protobuf types other solutions'
+    modules register; with face_mesh alone FaceMesh silently misses faces (6 of 128 Yale-preset renders). Anything
+    else asked of the packages later is imported on first use (module ``__getattr__``: ``mediapipe.<x>`` runs
+    the real package ``__init__`` then, ``mediapipe.solutions.<x>`` imports that solution). When ``mediapipe``
+    is already imported the ordinary module is used. ``tests/test_tracking.py`` checks the landmarks equal those
+    after a plain ``import mediapipe``.
 
     Example:
         >>> mediapipe_solution("face_mesh").FaceMesh.__name__
@@ -84,7 +88,18 @@ def mediapipe_solution(name: str):
         sol.__getattr__ = lambda attr: importlib.import_module(f"mediapipe.python.solutions.{attr}")
         sys.modules["mediapipe.python.solutions"] = sol
         sys.modules["mediapipe.python"].solutions = sol
+        for mod in _MEDIAPIPE_EAGER:  # what the two __init__ import, minus the drawing modules (matplotlib)
+            importlib.import_module(mod)
+        # and the names the package __init__ binds: mediapipe.python's (Image, ...), solutions, tasks
+        top.__dict__.update({k: v for k, v in vars(sys.modules["mediapipe.python"]).items() if not k.startswith("_")})
+        top.solutions, top.tasks = sol, sys.modules["mediapipe.tasks.python"]
     return importlib.import_module(f"mediapipe.python.solutions.{name}")
+
+
+_MEDIAPIPE_EAGER = tuple(f"mediapipe.python.solutions.{m}" for m in (
+    "face_detection", "face_mesh", "face_mesh_connections", "hands", "hands_connections", "holistic", "objectron",
+    "pose", "selfie_segmentation")) + tuple(f"mediapipe.framework.formats.{m}" for m in (
+        "detection_pb2", "landmark_pb2", "location_data_pb2")) + ("mediapipe.tasks.python",)
 
 
 def to_bgr(image: np.ndarray) -> np.ndarray:
