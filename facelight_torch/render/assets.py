@@ -167,14 +167,31 @@ def parse_ibug_to_sfm(path: str | os.PathLike) -> dict[int, int]:
 
 @lru_cache(maxsize=1)
 def _mean_face() -> tuple[np.ndarray, np.ndarray, dict[int, int]]:
-    from facelight_torch.synth.facemodel import FaceModel
+    """SFM mean (V, 3) float64, triangles (F, 3) int64 and the ibug -> SFM vertex map; kept in the disk cache
+    (keyed by the model files' size and modification time) so that the video loop's start-up loads neither
+    eos nor the PCA basis."""
+    from facelight_torch.render.prt import cached_arrays
+    from facelight_torch.synth.facemodel import FaceModel, default_model_dir
 
-    fm = FaceModel.load()
-    mapping = parse_ibug_to_sfm(fm.path / "ibug_to_sfm.txt")
-    bad = [v for v in mapping.values() if not 0 <= v < fm.num_vertices]
-    if bad:
-        raise ModelFileError(f"{fm.path / 'ibug_to_sfm.txt'}: vertex ids {bad[:5]} out of range 0..{fm.num_vertices - 1}")
-    return fm.mean.astype(np.float64), fm.triangles.astype(np.int64), mapping
+    def build():
+        fm = FaceModel.load()
+        mapping = parse_ibug_to_sfm(fm.path / "ibug_to_sfm.txt")
+        bad = [v for v in mapping.values() if not 0 <= v < fm.num_vertices]
+        if bad:
+            raise ModelFileError(f"{fm.path / 'ibug_to_sfm.txt'}: vertex ids {bad[:5]} out of range "
+                                 f"0..{fm.num_vertices - 1}")
+        ids = np.array(sorted(mapping), np.int64)
+        return (fm.mean.astype(np.float64), fm.triangles.astype(np.int64), ids,
+                np.array([mapping[i] for i in ids], np.int64))
+
+    d = default_model_dir()
+    try:
+        key = tuple((n, st.st_size, st.st_mtime_ns) for n in ("sfm_shape_3448.bin", "ibug_to_sfm.txt")
+                    for st in [(d / n).stat()])
+    except OSError:
+        key = None
+    mean, tris, ids, verts = build() if key is None else cached_arrays("sfm-mean-face", (str(d.resolve()), key), build)
+    return mean, tris, dict(zip(ids.tolist(), verts.tolist()))
 
 
 @lru_cache(maxsize=1)
