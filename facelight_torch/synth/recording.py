@@ -135,7 +135,6 @@ def make_recording(out_dir: str | os.PathLike = DEMO_DIR, frames: int = FRAMES, 
     """
     import av
 
-    from facelight_torch.render.compositor import release_offscreen
     from facelight_torch.light.sh import azel_to_direction
     from facelight_torch.synth.renderer import FaceRenderer
 
@@ -198,9 +197,7 @@ def make_recording(out_dir: str | os.PathLike = DEMO_DIR, frames: int = FRAMES, 
             container.close()
             tmp_gt.write_text("".join(json.dumps(x, allow_nan=False) + "\n" for x in rows))
     finally:
-        # never pyrender's delete(): it terminates EGL for the whole process
-        release_offscreen(r.raster._r)
-        r.raster._r = None
+        r.raster.close()  # frees its context only, never the process-wide EGL display
     if progress:
         print(file=sys.stderr)
     from facelight_torch.atomic import write_json
