@@ -212,8 +212,9 @@ def _cache_key(v: np.ndarray, f: np.ndarray, n: np.ndarray, occ: list[tuple[np.n
 
 def cached_arrays(tag: str, key: Sequence, build, cache_dir: str | os.PathLike | None = None
                   ) -> tuple[np.ndarray, ...]:
-    """The arrays ``build()`` returns, kept in the disk cache (next to the PRT entries) under a hash of ``tag``
-    and ``key`` (arrays by dtype, shape and bytes; anything else by ``repr``, e.g. library versions).
+    """The arrays ``build()`` returns (any shape and dtype, as a tuple), kept in the disk cache (next to the PRT
+    entries) under a hash of ``tag`` and ``key`` (arrays by dtype, shape and bytes; anything else by ``repr``,
+    e.g. library versions).
 
     For geometry that the video loop's start-up would otherwise import trimesh and scipy for (~1 s, ~60 MB):
     the assets' unit icosphere and the decimated shadow receiver. A missing or unreadable entry is rebuilt; an
