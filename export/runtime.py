@@ -37,7 +37,7 @@ _REQUIRED_META = ("num_points", "sh_degree", "facelight_version", "format_versio
                   "settings", "gamma", "footprint", "eye_per_spread")
 
 
-def _session(data: bytes, path: Path, threads: int, optimization: str):
+def _session(data: bytes | str, path: Path, threads: int, optimization: str):
     import onnxruntime as ort
 
     if optimization not in OPTIMIZATION_LEVELS:
@@ -108,8 +108,9 @@ class OnnxLightModel:
         from .interface import ESTIMATOR_INPUTS, ESTIMATOR_OUTPUTS, ONNX_INTERFACE
 
         p = Path(path)
-        data = read_bytes(p, "model file", ModelFileError)
-        sess = _session(data, p, threads, optimization)
+        read_bytes(p, "model file", ModelFileError)  # missing / unreadable / empty: the clear error
+        # from the path, not the bytes: onnxruntime keeps a session's model bytes alive (6 MB for the default)
+        sess = _session(str(p), p, threads, optimization)
         raw = dict(sess.get_modelmeta().custom_metadata_map)
         missing = [k for k in _REQUIRED_META if k not in raw]
         if missing:
