@@ -52,8 +52,8 @@ def mediapipe_solution(name: str):
     modules register; with face_mesh alone FaceMesh silently misses faces (6 of 128 Yale-preset renders). Anything
     else asked of the packages later is imported on first use (module ``__getattr__``: ``mediapipe.<x>`` runs
     the real package ``__init__`` then, ``mediapipe.solutions.<x>`` imports that solution). When ``mediapipe``
-    is already imported the ordinary module is used. ``tests/test_tracking.py`` checks the landmarks equal those
-    after a plain ``import mediapipe``.
+    is already imported the ordinary module is used. ``tests/test_landmarks_import.py`` checks the landmarks equal
+    those after a plain ``import mediapipe``.
 
     Example:
         >>> mediapipe_solution("face_mesh").FaceMesh.__name__
