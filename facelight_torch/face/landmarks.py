@@ -47,11 +47,12 @@ def mediapipe_solution(name: str):
     Those import the drawing utilities, which import ``matplotlib.pyplot`` (about 1.2 s and 50 MB that the video
     loop never uses). Here the two packages are registered as package modules that have not run their
     ``__init__`` (their ``__path__`` only), and then everything that ``__init__`` would import is imported except
-    the two drawing modules (whose own protobuf formats are imported instead): every solution and the Tasks
-    API. That matters: the solutions' graphs read calculator options whose protobuf types other solutions'
-    modules register; with face_mesh alone FaceMesh silently misses faces (6 of 128 Yale-preset renders). Anything
-    else asked of the packages later is imported on first use (module ``__getattr__``: ``mediapipe.<x>`` runs
-    the real package ``__init__`` then, ``mediapipe.solutions.<x>`` imports that solution). When ``mediapipe``
+    the two drawing modules (whose own protobuf formats are imported instead) and the Tasks API (0.3-0.6 s; it
+    is imported on first use of ``mediapipe.tasks``): every solution. That matters: the solutions' graphs read
+    calculator options whose protobuf types other solutions' modules register; with face_mesh alone FaceMesh
+    silently misses faces (6 of 128 Yale-preset renders). Anything else asked of the packages later is imported
+    on first use (module ``__getattr__``: ``mediapipe.<x>`` runs the real package ``__init__`` then,
+    ``mediapipe.solutions.<x>`` imports that solution). When ``mediapipe``
     is already imported the ordinary module is used. ``tests/test_landmarks_import.py`` checks the landmarks equal
     those after a plain ``import mediapipe``.
 
@@ -90,16 +91,16 @@ def mediapipe_solution(name: str):
         sys.modules["mediapipe.python"].solutions = sol
         for mod in _MEDIAPIPE_EAGER:  # what the two __init__ import, minus the drawing modules (matplotlib)
             importlib.import_module(mod)
-        # and the names the package __init__ binds: mediapipe.python's (Image, ...), solutions, tasks
+        # and the names the package __init__ binds: mediapipe.python's (Image, ...) and solutions (tasks: on use)
         top.__dict__.update({k: v for k, v in vars(sys.modules["mediapipe.python"]).items() if not k.startswith("_")})
-        top.solutions, top.tasks = sol, sys.modules["mediapipe.tasks.python"]
+        top.solutions = sol
     return importlib.import_module(f"mediapipe.python.solutions.{name}")
 
 
 _MEDIAPIPE_EAGER = tuple(f"mediapipe.python.solutions.{m}" for m in (
     "face_detection", "face_mesh", "face_mesh_connections", "hands", "hands_connections", "holistic", "objectron",
     "pose", "selfie_segmentation")) + tuple(f"mediapipe.framework.formats.{m}" for m in (
-        "detection_pb2", "landmark_pb2", "location_data_pb2")) + ("mediapipe.tasks.python",)
+        "detection_pb2", "landmark_pb2", "location_data_pb2"))
 
 
 def to_bgr(image: np.ndarray) -> np.ndarray:

@@ -251,13 +251,26 @@ def cached_arrays(tag: str, key: Sequence, build, cache_dir: str | os.PathLike |
 
 
 def library_version(name: str) -> str:
-    """Installed version of a distribution (for cache keys) without importing it; "" when unknown."""
-    from importlib.metadata import PackageNotFoundError, version
+    """An installed package's identity for cache keys, without importing it: the path and modification time of
+    its ``__init__`` (a re-install changes them; ``importlib.metadata`` would scan every installed distribution,
+    ~40 ms a call); "" when it is not installed.
+
+    Example:
+        >>> library_version("numpy") != "" and library_version("no_such_package_x") == ""
+        True
+    """
+    import importlib.util
 
     try:
-        return version(name)
-    except PackageNotFoundError:
+        spec = importlib.util.find_spec(name)
+    except (ImportError, ValueError):
         return ""
+    if spec is None or not spec.origin:
+        return ""
+    try:
+        return f"{spec.origin}:{os.stat(spec.origin).st_mtime_ns}"
+    except OSError:
+        return spec.origin
 
 
 def compute_transfer(

@@ -183,7 +183,7 @@ def decimate_face(vertices: np.ndarray, faces: np.ndarray, n_face: int, target: 
 
     if not cache:
         return build()
-    key = (v, f, int(target), library_version("trimesh"), library_version("fast-simplification"))
+    key = (v, f, int(target), library_version("trimesh"), library_version("fast_simplification"))
     return cached_arrays("decimated-face", key, build)
 
 
