@@ -29,7 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 
 __all__ = ["FaceLandmarker", "View", "NUM_LANDMARKS", "FACE_OVAL", "to_bgr", "check_image", "CANVAS_MAX_SIDE",
-           "MAX_SIDE"]
+           "MAX_SIDE", "mediapipe_solution"]
 
 NUM_LANDMARKS = 468
 #: FaceMesh's face-oval landmarks (mediapipe ``FACEMESH_FACE_OVAL``), on the silhouette of the face
@@ -38,6 +38,69 @@ FACE_OVAL = (10, 21, 54, 58, 67, 93, 103, 109, 127, 132, 136, 148, 149, 150, 152
 CANVAS_MAX_SIDE = 320  # images whose longer side is at most this are tight crops: embedded in a grey canvas
 MAX_SIDE = 640  # frames whose longer side is larger are tracked on a copy downscaled to this
 _GREY = 128
+
+
+def mediapipe_solution(name: str):
+    """The module ``mediapipe.python.solutions.<name>`` (``face_mesh``, ``face_detection``), imported without
+    running the ``__init__`` of ``mediapipe`` and of ``mediapipe.python.solutions``.
+
+    Those import the drawing utilities, which import ``matplotlib.pyplot`` (about 1.2 s and 50 MB that the video
+    loop never uses). Here the two packages are registered as package modules that have not run their
+    ``__init__`` (their ``__path__`` only), and then everything that ``__init__`` would import is imported except
+    the two drawing modules (whose own protobuf formats are imported instead) and the Tasks API (0.3-0.6 s; it
+    is imported on first use of ``mediapipe.tasks``): every solution. That matters: the solutions' graphs read
+    calculator options whose protobuf types other solutions' modules register; with face_mesh alone FaceMesh
+    silently misses faces (6 of 128 Yale-preset renders). Anything else asked of the packages later is imported
+    on first use (module ``__getattr__``: ``mediapipe.<x>`` runs the real package ``__init__`` then,
+    ``mediapipe.solutions.<x>`` imports that solution). When ``mediapipe``
+    is already imported the ordinary module is used. ``tests/test_landmarks_import.py`` checks the landmarks equal
+    those after a plain ``import mediapipe``.
+
+    Example:
+        >>> mediapipe_solution("face_mesh").FaceMesh.__name__
+        'FaceMesh'
+    """
+    import importlib
+    import importlib.util
+    import sys
+
+    if "mediapipe" not in sys.modules:
+        spec = importlib.util.find_spec("mediapipe")
+        if spec is None:
+            raise ImportError("mediapipe is not installed (pip install mediapipe)")
+        top = importlib.util.module_from_spec(spec)
+        state = {"full": False}
+
+        def _top_getattr(attr: str):
+            if attr == "solutions":
+                return importlib.import_module("mediapipe.python.solutions")
+            if not state["full"]:  # something else of mediapipe: run its real __init__ now
+                state["full"] = True
+                spec.loader.exec_module(top)
+                if attr in top.__dict__:
+                    return top.__dict__[attr]
+            raise AttributeError(f"module 'mediapipe' has no attribute {attr!r}")
+
+        top.__getattr__ = _top_getattr
+        sys.modules["mediapipe"] = top
+        importlib.import_module("mediapipe.python")
+        sspec = importlib.util.find_spec("mediapipe.python.solutions")
+        sol = importlib.util.module_from_spec(sspec)
+        sol.__getattr__ = lambda attr: importlib.import_module(f"mediapipe.python.solutions.{attr}")
+        sys.modules["mediapipe.python.solutions"] = sol
+        sys.modules["mediapipe.python"].solutions = sol
+        for mod in _MEDIAPIPE_EAGER:  # what the two __init__ import, minus the drawing modules (matplotlib)
+            importlib.import_module(mod)
+        # and the names the package __init__ binds: mediapipe.python's (Image, ...) and solutions (tasks: on use)
+        top.__dict__.update({k: v for k, v in vars(sys.modules["mediapipe.python"]).items() if not k.startswith("_")})
+        top.solutions = sol
+    return importlib.import_module(f"mediapipe.python.solutions.{name}")
+
+
+_MEDIAPIPE_EAGER = tuple(f"mediapipe.python.solutions.{m}" for m in (
+    "face_detection", "face_mesh", "face_mesh_connections", "hands", "hands_connections", "holistic", "objectron",
+    "pose", "selfie_segmentation")) + tuple(f"mediapipe.framework.formats.{m}" for m in (
+        "detection_pb2", "landmark_pb2", "location_data_pb2"))
 
 
 def to_bgr(image: np.ndarray) -> np.ndarray:
@@ -214,9 +277,7 @@ class FaceLandmarker:
     ) -> None:
         os.environ.setdefault("GLOG_minloglevel", "2")
         os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
-        import mediapipe as mp  # imported lazily: it is slow to import
-
-        self._mesh = mp.solutions.face_mesh.FaceMesh(
+        self._mesh = mediapipe_solution("face_mesh").FaceMesh(  # imported lazily and lean: mediapipe_solution
             static_image_mode=static_image_mode,
             max_num_faces=1,
             refine_landmarks=False,
