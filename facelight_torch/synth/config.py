@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 from facelight_torch.errors import ConfigError
 from facelight_torch.synth.skin import SkinConfig
 
-__all__ = ["CameraConfig", "FaceConfig", "LightConfig", "RenderConfig", "SyntheticConfig"]
+__all__ = ["CameraConfig", "FaceConfig", "LightConfig", "OccluderConfig", "RenderConfig", "SyntheticConfig"]
 
 
 def _check_range(name: str, r: tuple[float, float], lo: float = -math.inf, hi: float = math.inf) -> None:
@@ -53,9 +53,17 @@ class CameraConfig:
     jpeg_prob: float = 0.3
     jpeg_quality_range: tuple[int, int] = (60, 95)
     background_range: tuple[float, float] = (0.0, 0.35)  # linear background level
+    # full frames: the face's width (px, log-uniform) and its centre anywhere in the frame that keeps the face
+    # inside; None = the Yale-like framing above (interocular_px, eye_center_px)
+    face_width_px_range: tuple[float, float] | None = None
+    textured_background_prob: float = 0.0  # a textured background (room-like) instead of the smooth one
 
     def validate(self) -> None:
         """Range checks; raises ValueError naming the field."""
+        if self.face_width_px_range is not None:
+            _check_range("camera.face_width_px_range", self.face_width_px_range, 16.0, float(min(self.width, self.height)))
+        if not 0 <= self.textured_background_prob <= 1:
+            raise ConfigError(f"camera.textured_background_prob must be in [0, 1], got {self.textured_background_prob}")
         if not (16 <= self.height <= 4096 and 16 <= self.width <= 4096):
             raise ConfigError(f"camera.height/width must be in 16..4096, got {self.height}x{self.width}")
         if self.focal_px <= 0:
@@ -117,12 +125,18 @@ class LightConfig:
     lobe_range: tuple[float, float] = (0.0, 0.3)  # broad lobes, relative to the main light
     coloured: bool = False  # tinted lights and environment (colour mode only)
     tint: float = 0.15
+    # a fourth mode: environment light only (no delta light): a bright broad lobe (a window, the sky) plus
+    # weaker lobes and the ambient part, degree-2 SH, occluded by the face's ambient occlusion
+    environment_prob: float = 0.0
+    environment_lobes_range: tuple[int, int] = (1, 4)  # lobes besides the main one
 
     def validate(self) -> None:
         """Range checks; raises ValueError naming the field."""
-        ps = (self.yale_prob, self.sphere_prob, self.multi_prob)
+        ps = (self.yale_prob, self.sphere_prob, self.multi_prob, self.environment_prob)
         if min(ps) < 0 or sum(ps) <= 0:
-            raise ConfigError(f"light: yale_prob, sphere_prob, multi_prob must be >= 0 with a positive sum, got {ps}")
+            raise ConfigError(f"light: yale_prob, sphere_prob, multi_prob, environment_prob must be >= 0 with a "
+                              f"positive sum, got {ps}")
+        _check_range("light.environment_lobes_range", self.environment_lobes_range, 0, 8)
         _check_range("light.intensity_range", self.intensity_range, 1e-6)
         _check_range("light.secondary_range", self.secondary_range, 0.0)
         _check_range("light.ambient_range", self.ambient_range, 0.0)
@@ -131,6 +145,26 @@ class LightConfig:
             raise ConfigError(f"light.env_prob must be in [0, 1], got {self.env_prob}")
         if not 0 <= self.env_lobes_max <= 8:
             raise ConfigError(f"light.env_lobes_max must be in 0..8, got {self.env_lobes_max}")
+
+
+@dataclass
+class OccluderConfig:
+    """Things in front of the face (drawn over face and background, lit by the scene's light): hair falling over
+    the forehead and temples, a hand, a microphone. Probabilities per image; 0 = never (the default)."""
+
+    hair_prob: float = 0.0
+    hand_prob: float = 0.0
+    microphone_prob: float = 0.0
+
+    def validate(self) -> None:
+        """Range checks; raises ConfigError naming the field."""
+        for n in ("hair_prob", "hand_prob", "microphone_prob"):
+            if not 0 <= getattr(self, n) <= 1:
+                raise ConfigError(f"occluders.{n} must be in [0, 1], got {getattr(self, n)}")
+
+    @property
+    def enabled(self) -> bool:
+        return max(self.hair_prob, self.hand_prob, self.microphone_prob) > 0
 
 
 @dataclass
@@ -166,6 +200,7 @@ class SyntheticConfig:
     face: FaceConfig = field(default_factory=FaceConfig)
     skin: SkinConfig = field(default_factory=SkinConfig)
     light: LightConfig = field(default_factory=LightConfig)
+    occluders: OccluderConfig = field(default_factory=OccluderConfig)
     render: RenderConfig = field(default_factory=RenderConfig)
 
     def validate(self) -> None:

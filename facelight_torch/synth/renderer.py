@@ -146,12 +146,15 @@ class FaceRenderer:
 
     # -- geometry --------------------------------------------------------------------------------------------
     def place(self, base: np.ndarray, scene: Scene) -> tuple[np.ndarray, np.ndarray]:
-        """Head vertices (V, 3) -> camera frame (V, 3) and the rotation (3, 3), Yale-like framing."""
+        """Head vertices (V, 3) -> camera frame (V, 3) and the rotation (3, 3): the Yale-like framing, or the
+        full-frame one (``scene.face_width_px``)."""
         R = rotation_from_euler(*scene.pose)
         eyes = [base[list(e)].mean(axis=0) for e in _EYE_VERTS]
         centre = (eyes[0] + eyes[1]) / 2
         c = self.cfg.camera
-        if c.distance_mm is not None:
+        if scene.face_width_px > 0:  # full frames: the face mask's width (ear to ear, ~150 mm) in px
+            dist = self.camera.focal * float(np.ptp(base[:, 0])) / scene.face_width_px
+        elif c.distance_mm is not None:
             dist = c.distance_mm
         else:
             dist = self.camera.focal * float(np.linalg.norm(eyes[1] - eyes[0])) / (c.interocular_px * scene.scale)
@@ -174,6 +177,30 @@ class FaceRenderer:
             return out
 
         return blur
+
+    def _occluders(self, scene: Scene, verts: np.ndarray, dirs: np.ndarray, rgb: np.ndarray,
+                   gain: float) -> tuple[np.ndarray, np.ndarray]:
+        """The occluder layer (:mod:`facelight_torch.synth.occluders`) placed from the posed face, lit by the
+        scene's light (unshadowed) with the image's exposure and white balance."""
+        from facelight_torch.synth.occluders import FaceBox, draw_occluders
+        from facelight_torch.synth.shading import irradiance_sh
+
+        uv = self.camera.project(verts)
+        eyes = self.camera.project(np.stack([verts[list(e)].mean(axis=0) for e in _EYE_VERTS]))
+        mouth = self.camera.project(verts[[IBUG_TO_SFM[49], IBUG_TO_SFM[55]]]).mean(axis=0)
+        chin = self.camera.project(verts[IBUG_TO_SFM[9]][None])[0]
+        box = FaceBox(float(uv[:, 0].min()), float(uv[:, 0].max()), float(uv[:, 1].min()), float(chin[1]),
+                      float(eyes[:, 1].mean()), (float(mouth[0]), float(mouth[1])))
+        wb = scene.white_balance
+
+        def light_at(n: np.ndarray) -> np.ndarray:
+            E = np.clip(dirs @ n, 0, None) @ rgb if len(dirs) else np.zeros(3)
+            E = E + np.clip(irradiance_sh(scene.env_sh[:, :9], n[None])[0], 0, None)
+            return E / np.pi * gain * wb
+
+        c = self.cfg.camera
+        return draw_occluders(c.height, c.width, scene.occluders, scene.occluder_seed, box, light_at, scene.gamma,
+                              grey=not c.colour)
 
     # -- rendering -------------------------------------------------------------------------------------------
     def render(self, index_or_scene: int | Scene) -> dict[str, Any]:
@@ -216,7 +243,8 @@ class FaceRenderer:
         else:
             vcol = np.repeat(apply_response(cam_lin @ LUMA.astype(np.float64), scene.gamma)[:, None], 3, axis=1)
         rgb_img, alpha = self.raster.render(self.camera, P, self.topo.faces, vcol)
-        img = finish_image(rgb_img, alpha, scene, cc)
+        overlay = self._occluders(scene, verts, dirs, rgb, gain) if scene.occluders else None
+        img = finish_image(rgb_img, alpha, scene, cc, overlay)
         # ground truth
         k = len(dirs)
         sh = scene.env_sh.copy()
@@ -244,7 +272,7 @@ class FaceRenderer:
             "env_sh": env.astype(np.float32),
             "landmarks": lm,
             "landmarks_proj": lmp,
-            "mask": (alpha >= 0.5).astype(np.uint8),
+            "mask": ((alpha >= 0.5) & (overlay is None or overlay[1] < 0.5)).astype(np.uint8),
             "identity": np.int32(scene.identity),
             "albedo": np.float32(alb.mean),
             "rotation": R.astype(np.float32),

@@ -25,7 +25,7 @@ from facelight_torch.synth.config import SyntheticConfig
 from facelight_torch.synth.shading import NUM_SH, clamped_cosine_np, sh_basis_np
 from facelight_torch.synth.skin import LUMA
 
-__all__ = ["YALE_AZEL", "MAX_LIGHTS", "Scene", "scene_rng", "sample_scene", "lobe_sh"]
+__all__ = ["YALE_AZEL", "MAX_LIGHTS", "Scene", "scene_rng", "sample_scene", "lobe_sh", "environment_sh"]
 
 MAX_LIGHTS = 3
 
@@ -64,6 +64,10 @@ class Scene:
     background: np.ndarray  # (3,) linear level
     background_seed: int
     noise_seed: int
+    face_width_px: float = 0.0  # full-frame framing: the face's width in px (0 = the Yale-like framing)
+    textured_background: bool = False
+    occluder_seed: int = 0
+    occluders: tuple[str, ...] = ()  # of "hair", "hand", "microphone" (drawn in this order)
 
 
 def _unit(rng: np.random.Generator, n: int) -> np.ndarray:
@@ -83,7 +87,9 @@ def lobe_sh(direction: np.ndarray, degree: int = 2) -> np.ndarray:
 
 
 def scene_rng(seed: int, kind: int, index: int) -> np.random.Generator:
-    """The generator of stream ``kind`` (0 = identity, 1 = image) and item ``index`` of a data set's ``seed``."""
+    """The generator of stream ``kind`` (0 = identity, 1 = image, 2 = the image's full-frame extras: framing,
+    textured background, occluders) and item ``index`` of a data set's ``seed``. The extras have their own stream
+    so that configs without them draw exactly what they drew before they existed."""
     return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(kind, int(index))))
 
 
@@ -106,9 +112,14 @@ def sample_scene(cfg: SyntheticConfig, index: int, num_expressions: int) -> Scen
     scale = float(np.exp(rng.normal(0, cc.scale_jitter)))
     eye_px = np.asarray(cc.eye_center_px, np.float64) + rng.normal(0, cc.shift_jitter_px, 2)
     probs = np.array([lc.yale_prob, lc.sphere_prob, lc.multi_prob], np.float64)
-    mode = int(rng.choice(3, p=probs / probs.sum()))
+    if lc.environment_prob > 0:
+        probs = np.append(probs, lc.environment_prob)
+    mode = int(rng.choice(len(probs), p=probs / probs.sum()))
     main = rng.uniform(*lc.intensity_range)
-    if mode == 0:
+    if mode == 3:
+        dirs = np.zeros((0, 3))
+        ints = np.zeros(0)
+    elif mode == 0:
         from facelight_torch.light.sh import azel_to_direction
 
         az, el = YALE_AZEL[int(rng.integers(len(YALE_AZEL)))]
@@ -122,9 +133,12 @@ def sample_scene(cfg: SyntheticConfig, index: int, num_expressions: int) -> Scen
         dirs = _unit(rng, k)
         ints = np.concatenate([[main], main * rng.uniform(*lc.secondary_range, k - 1)])
     coloured = lc.coloured and cc.colour
-    cols = np.stack([_tint(rng, lc.tint) if coloured else np.ones(3) for _ in range(len(dirs))])
+    cols = np.stack([_tint(rng, lc.tint) if coloured else np.ones(3) for _ in range(len(dirs))]) if len(dirs) \
+        else np.zeros((0, 3))
     env = np.zeros((3, NUM_SH))
-    if rng.random() < lc.env_prob:
+    if mode == 3:
+        env = environment_sh(rng, lc, main, coloured)
+    elif rng.random() < lc.env_prob:
         amb = rng.uniform(*lc.ambient_range) * main
         c0 = amb / np.pi  # uniform radiance whose irradiance is amb
         n_lobes = int(rng.integers(0, lc.env_lobes_max + 1))
@@ -140,6 +154,7 @@ def sample_scene(cfg: SyntheticConfig, index: int, num_expressions: int) -> Scen
         wb /= float(wb @ LUMA)
     jpeg = int(rng.integers(cc.jpeg_quality_range[0], cc.jpeg_quality_range[1] + 1)) if rng.random() < cc.jpeg_prob else 0
     bg = rng.uniform(*cc.background_range) * (_tint(rng, 0.2) if cc.colour else np.ones(3))
+    extras = _frame_extras(cfg, index, pose, eye_px) if _has_extras(cfg) else {}
     return Scene(
         index=int(index), identity=int(index) // cfg.images_per_identity, expression=expr, pose=pose,
         scale=scale, eye_px=eye_px, light_dirs=dirs, light_rgb=ints[:, None] * cols, env_sh=env,
@@ -147,5 +162,54 @@ def sample_scene(cfg: SyntheticConfig, index: int, num_expressions: int) -> Scen
         exposure_jitter=float(rng.normal(0, cc.exposure_jitter)), white_balance=wb,
         gamma=float(rng.uniform(*cc.gamma_range)), shot_noise=float(rng.uniform(*cc.shot_noise_range)),
         read_noise=float(rng.uniform(*cc.read_noise_range)), jpeg_quality=jpeg, background=bg,
-        background_seed=int(rng.integers(2 ** 31)), noise_seed=int(rng.integers(2 ** 31)),
+        background_seed=int(rng.integers(2 ** 31)), noise_seed=int(rng.integers(2 ** 31)), **extras,
     )
+
+
+def environment_sh(rng: np.random.Generator, lc, main: float, coloured: bool) -> np.ndarray:
+    """An environment-only light (3, NUM_SH): a main broad lobe of irradiance ``main`` (a window, the sky),
+    ``lc.environment_lobes_range`` weaker lobes (``lc.secondary_range`` of it) and the ambient part
+    (``lc.ambient_range``), degree-2 SH."""
+    env = np.zeros((3, NUM_SH))
+    c0 = rng.uniform(*lc.ambient_range) * main / np.pi
+    lo, hi = lc.environment_lobes_range
+    k = int(rng.integers(lo, hi + 1))
+    strengths = np.concatenate([[main], main * rng.uniform(*lc.secondary_range, k)])
+    for b in strengths:
+        col = _tint(rng, lc.tint) if coloured else np.ones(3)
+        # lobe_sh(u) gives irradiance 2 pi / 3 at its centre: b / pi gives ~ 2 b / 3 there
+        env[:, :9] += (b / np.pi) * col[:, None] * lobe_sh(_unit(rng, 1)[0])[None]
+        c0 += 0.04 * b / np.pi  # keeps the truncated lobe's negative part covered
+    env[:, 0] += c0 * math.sqrt(4 * math.pi)
+    return env
+
+
+def _has_extras(cfg: SyntheticConfig) -> bool:
+    c = cfg.camera
+    return c.face_width_px_range is not None or c.textured_background_prob > 0 or cfg.occluders.enabled
+
+
+def _frame_extras(cfg: SyntheticConfig, index: int, pose: np.ndarray, eye_px: np.ndarray) -> dict:
+    """Full-frame framing (face width, eye centre anywhere that keeps the face in the frame), textured
+    background and occluders of image ``index``, from its own stream (``scene_rng(seed, 2, index)``)."""
+    rng = scene_rng(cfg.seed, 2, index)
+    c, oc = cfg.camera, cfg.occluders
+    out: dict = {}
+    if c.face_width_px_range is not None:
+        lo, hi = c.face_width_px_range
+        w = float(np.exp(rng.uniform(math.log(lo), math.log(hi))))
+        # the eye centre sits ~0.5 w from the face's sides, ~0.45 w below its top and ~0.75 w above its chin
+        x0, x1 = 0.5 * w, c.width - 0.5 * w
+        y0, y1 = 0.45 * w, c.height - 0.75 * w
+        ex = rng.uniform(x0, x1) if x1 > x0 else c.width / 2
+        ey = rng.uniform(y0, y1) if y1 > y0 else c.height / 2
+        out["face_width_px"] = w
+        eye_px[:] = (ex, ey)
+    out["textured_background"] = bool(rng.random() < c.textured_background_prob)
+    occ = []
+    for name, p in (("hair", oc.hair_prob), ("hand", oc.hand_prob), ("microphone", oc.microphone_prob)):
+        if rng.random() < p:
+            occ.append(name)
+    out["occluders"] = tuple(occ)
+    out["occluder_seed"] = int(rng.integers(2 ** 31))
+    return out

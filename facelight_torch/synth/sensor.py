@@ -6,6 +6,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from facelight_torch.errors import FacelightError
+from facelight_torch.synth.background import background_linear
 from facelight_torch.synth.skin import LUMA
 
 if TYPE_CHECKING:
@@ -26,14 +27,17 @@ def inverse_response(display: np.ndarray, gamma: float) -> np.ndarray:
 
 
 
-def finish_image(rgb: np.ndarray, alpha: np.ndarray, scene: "Scene", camera: "CameraConfig") -> np.ndarray:
-    """Background, sensor noise, quantisation and JPEG: premultiplied display RGB -> uint8 BGR.
+def finish_image(rgb: np.ndarray, alpha: np.ndarray, scene: "Scene", camera: "CameraConfig",
+                 overlay: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+    """Background, occluders, sensor noise, quantisation and JPEG: premultiplied display RGB -> uint8 BGR.
 
     Args:
         rgb: (H, W, 3) float32 display values premultiplied by coverage (from the rasteriser).
         alpha: (H, W) float32 coverage.
         scene: the image's random choices (background level and seed, gamma, noise levels and seed, JPEG quality).
         camera: the camera section (``colour`` selects colour or grey output).
+        overlay: optional occluder layer (display RGB (H, W, 3) premultiplied by its coverage, coverage (H, W)),
+            composited over face and background (:mod:`facelight_torch.synth.occluders`).
 
     Returns:
         (H, W, 3) uint8 BGR; grey mode: 3 equal channels.
@@ -42,12 +46,13 @@ def finish_image(rgb: np.ndarray, alpha: np.ndarray, scene: "Scene", camera: "Ca
 
     cc = camera
     H, W = alpha.shape
-    brng = np.random.default_rng(scene.background_seed)
-    grid = np.exp(0.35 * brng.standard_normal((4, 4, 1)))
-    bg = cv2.resize(grid.astype(np.float32), (W, H), interpolation=cv2.INTER_CUBIC)[..., None] * scene.background
+    bg = background_linear(H, W, scene.background, scene.background_seed, scene.textured_background)
     if not cc.colour:
         bg = np.repeat(bg @ LUMA[:, None], 3, axis=2)
     disp = rgb + (1 - alpha)[..., None] * apply_response(bg, scene.gamma)
+    if overlay is not None:  # occluders in front of face and background (display values, premultiplied)
+        o_rgb, o_alpha = overlay
+        disp = o_rgb + (1 - o_alpha)[..., None] * disp
     if not cc.colour:
         disp = disp[..., :1]
     lin = inverse_response(disp, scene.gamma)
