@@ -26,6 +26,8 @@ camera:
   jpeg_prob: 0.3
   jpeg_quality_range: [60, 95]
   background_range: [0.0, 0.35]
+  face_width_px_range: null  # full frames: face width in px [lo, hi] and its centre anywhere (configs/synthetic-video.yaml)
+  textured_background_prob: 0.0
 face:
   shape_sigma: 1.0
   num_shape_coeffs: 63
@@ -59,6 +61,12 @@ light:
   lobe_range: [0.0, 0.3]
   coloured: false          # tinted lights (needs camera.colour)
   tint: 0.15
+  environment_prob: 0.0    # a fourth mode: environment light only (a broad main lobe + weaker ones, no delta light)
+  environment_lobes_range: [1, 4]
+occluders:                 # drawn over face and background, lit by the scene's light, removed from the mask
+  hair_prob: 0.0
+  hand_prob: 0.0
+  microphone_prob: 0.0
 render:
   subdivide: 1
   shadows: true

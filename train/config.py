@@ -43,13 +43,25 @@ class DataConfig:
     saturation: float = 0.985  # renders: linear samples at or above are clipped data (missing), as at run time
     # Yale B: the light of each image put into the head frame with the subject's tracked pose relative to the
     # mean pose of all subjects ("tracked", train/head_pose.py), or taken as it is ("none": all heads frontal)
-    head_pose: Literal["none", "tracked"] = "none"
+    # renders: "known" puts each render's light into the head frame with its known pose (the shard's SFM-frame
+    # rotation through face/head_frame.head_pose, what the tracker reads on it); "none" keeps the camera frame
+    head_pose: Literal["none", "tracked", "known"] = "none"
+    # renders: drop the sample positions whose footprint leaves the visible-face mask (background, occluders)
+    use_mask: bool = False
+    # renders: tracker-like landmark noise, std in eye distances (per image one shift + per landmark)
+    synthetic_landmark_noise: float = 0.0
 
     def validate(self) -> None:
         if self.source == "synthetic" and self.synthetic_dir is None:
             raise ConfigError("data.synthetic_dir is required for data.source 'synthetic'")
         if self.render_workers < 1:
             raise ConfigError(f"data.render_workers must be >= 1, got {self.render_workers}")
+        if self.head_pose == "tracked" and self.source != "yale":
+            raise ConfigError("data.head_pose 'tracked' is for Yale B; renders use 'known' (their own pose)")
+        if self.head_pose == "known" and self.source != "synthetic":
+            raise ConfigError("data.head_pose 'known' is for renders (data.source 'synthetic'); Yale B uses 'tracked'")
+        if not 0 <= self.synthetic_landmark_noise <= 0.2:
+            raise ConfigError(f"data.synthetic_landmark_noise must be in [0, 0.2], got {self.synthetic_landmark_noise}")
         if not 0 < self.saturation <= 1:
             raise ConfigError(f"data.saturation must be in (0, 1], got {self.saturation}")
 

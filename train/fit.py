@@ -101,10 +101,12 @@ def dense_positions(landmarks: np.ndarray, spacing: float = 0.05, frame: str = "
 
 
 def _sample_all(images, landmarks: np.ndarray, positions: SamplePositions, footprint: float,
-                gamma: float | np.ndarray = 1.0) -> np.ndarray:
+                gamma: float | np.ndarray = 1.0, masks=None) -> np.ndarray:
     """Linear luminance (N, J) at ``positions`` of every image; NaN rows where the landmarks are missing.
 
     ``gamma`` is one camera gamma for all images or one per image (N,) (renders: each image's own response).
+    ``masks``: optional per-image (H, W) visible-face masks (renders: 0 on background and occluders); a position
+    whose footprint is not wholly on the mask is NaN (missing).
     """
     from facelight_torch.face.sampling import footprint_radius, point_spread
 
@@ -125,6 +127,9 @@ def _sample_all(images, landmarks: np.ndarray, positions: SamplePositions, footp
         if img.ndim == 3:
             img = img @ LUMA_BGR.astype(np.float32)
         out[i] = sample_footprint(img, pts, radius)
+        if masks is not None:
+            vis = sample_footprint(np.asarray(masks[i], np.float32), pts, radius)
+            out[i][~(vis > 0.999)] = np.nan
     return out
 
 

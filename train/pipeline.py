@@ -26,7 +26,8 @@ from facelight_torch.errors import FacelightError
 from .config import TrainConfig
 from .fit import FitOptions, Observations, _sample_all, dense_positions, evaluate_observations, fit_model
 
-__all__ = ["train", "load_training_data", "fit_fold", "cross_validate", "debias_landmarks", "ensure_rendered"]
+__all__ = ["train", "load_training_data", "fit_fold", "cross_validate", "debias_landmarks", "ensure_rendered",
+           "known_head_frame", "landmark_noise"]
 
 
 def load_training_data(cfg: TrainConfig, progress: bool = True):
@@ -131,6 +132,56 @@ def ensure_rendered(cfg: TrainConfig, progress: bool = True) -> Path:
     return folder
 
 
+def known_head_frame(lights: np.ndarray, rotations: np.ndarray) -> tuple[np.ndarray, dict]:
+    """Renders' lights (N, K) turned from the camera frame into each face's head frame with its known pose.
+
+    ``rotations`` (N, 3, 3) are the shards' SFM-frame poses (SFM -> camera); the head-frame pose is
+    :func:`facelight_torch.face.head_frame.head_pose` of it (the pose the tracker reads on the render), and the
+    light is ``E_head(w) = E_cam(R_head w)``, the inverse of the run-time ``E_cam = rotate_sh(E_head, R_head)``.
+
+    Example:
+        >>> from facelight_torch.light.sh_numpy import sh_basis_np
+        >>> from facelight_torch.face.head_frame import sfm_pose
+        >>> d = np.array([0.0, 0.0, 1.0]); R = sfm_pose(np.eye(3))[None]   # a frontal head, light from the camera
+        >>> out, _ = known_head_frame(sh_basis_np(d, 2)[None], R)
+        >>> bool(np.allclose(out, sh_basis_np(d, 2)[None]))                  # head frame = camera frame
+        True
+    """
+    from facelight_torch.camera import euler_angles
+    from facelight_torch.face.head_frame import head_pose
+    from facelight_torch.light.sh_numpy import rotate_sh_np
+
+    lights = np.asarray(lights, np.float64)
+    Rs = np.asarray(rotations, np.float64)
+    if Rs.shape != (len(lights), 3, 3):
+        raise FacelightError(f"rotations must be (N, 3, 3) with N = {len(lights)}, got {Rs.shape}")
+    out = np.empty_like(lights)
+    eul = np.empty((len(Rs), 3))
+    for i, R in enumerate(Rs):
+        Rh = head_pose(R)
+        out[i] = rotate_sh_np(lights[i], Rh.T)
+        eul[i] = euler_angles(Rh)
+    stats = {"frame": "known render pose through face/head_frame.head_pose",
+             "yaw_pitch_roll_abs_max_deg": np.abs(eul).max(0).round(1).tolist(),
+             "yaw_pitch_roll_mean_deg": eul.mean(0).round(2).tolist()}
+    return out, stats
+
+
+def landmark_noise(landmarks: np.ndarray, sigma: float, seed: int) -> np.ndarray:
+    """Landmarks (N, 468, >=2) plus tracker-like noise: per image one shift and per landmark an offset, both
+    Gaussian with std ``sigma`` eye distances (deterministic in ``seed``)."""
+    from facelight_torch.face.positions import eye_centres
+
+    lm = np.array(landmarks, np.float32, copy=True)
+    a, b = eye_centres(lm)
+    eye = np.linalg.norm(b - a, axis=-1)[:, None, None]  # (N, 1, 1)
+    rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(7,)))
+    N = len(lm)
+    noise = rng.standard_normal((N, 1, 2)) + rng.standard_normal((N, lm.shape[1], 2))
+    lm[..., :2] += (sigma * eye * noise).astype(np.float32)
+    return lm
+
+
 def _synthetic_data(cfg: TrainConfig, progress: bool):
     """Renders: per-image gamma linearisation, the known identity albedo, the light's luminance SH.
 
@@ -162,20 +213,30 @@ def _synthetic_data(cfg: TrainConfig, progress: bool):
     gamma = d["gamma"].astype(np.float64) if cfg.data.linearise else np.ones(len(d["gamma"]))
     sh = d["sh"].astype(np.float64)  # (N, 3, 25) RGB, camera units
     lights = luminance(sh)
+    pose_desc = None
+    if cfg.data.head_pose == "known":
+        lights, pose_desc = known_head_frame(lights, d["rotation"])
     dirs = dominant_direction(lights)
     albedo = d["albedo"].astype(np.float64)
     person = np.array([f"id{int(i)}" for i in d["identity"]])
     frontal = np.zeros(len(person), bool)
     names = [f"render_{int(i)}" for i in d["index"]]
+    if cfg.data.synthetic_landmark_noise > 0:
+        lm = landmark_noise(lm, cfg.data.synthetic_landmark_noise, cfg.seed)
+    masks = ShardImages(folder, array="mask") if cfg.data.use_mask else None
     n_lm = int(np.isfinite(lm[:, :, :2]).all((1, 2)).sum())
     desc = {"source": "synthetic", "root": str(folder), "images": int(len(person)),
             "identities": int(len(np.unique(person))), "landmarks": mode, "images_with_landmarks": n_lm,
             "real_faces": 0, "normalisation": "known identity albedo (light in camera units: exposure included)",
-            "linearisation": "per-image gamma" if cfg.data.linearise else "none", "saturation": cfg.data.saturation}
+            "linearisation": "per-image gamma" if cfg.data.linearise else "none", "saturation": cfg.data.saturation,
+            "head_pose": cfg.data.head_pose, "use_mask": cfg.data.use_mask,
+            "landmark_noise": cfg.data.synthetic_landmark_noise}
+    if pose_desc is not None:
+        desc["head_pose_stats"] = pose_desc
     sat = cfg.data.saturation
 
     def observations(positions) -> Observations:
-        I = _sample_all(images, lm, positions, cfg.positions.footprint, gamma)
+        I = _sample_all(images, lm, positions, cfg.positions.footprint, gamma, masks)
         I[I >= sat] = np.nan
         return Observations(I, lights, person, frontal, dirs, names, albedo)
 

@@ -266,6 +266,7 @@ class ShardImages(Sequence):
         channel: keep only this channel (grey renders store 3 equal ones: ``channel=1``), or None for BGR.
         verify: check each shard's sha256 when it is read.
         allow_incomplete: use the finished shards of an unfinished render.
+        array: ``"images"`` or ``"mask"`` (the visible-face masks (H, W) uint8).
 
     Example (on a render-faces folder ``len(imgs), imgs[0].shape`` is e.g. ``(512, (192, 168))``; not one here):
         >>> imgs = ShardImages(tmp / "no-faces", channel=1)
@@ -275,9 +276,11 @@ class ShardImages(Sequence):
     """
 
     def __init__(self, path: str | os.PathLike, channel: int | None = None, verify: bool = False,
-                 allow_incomplete: bool = False) -> None:
+                 allow_incomplete: bool = False, array: str = "images") -> None:
+        if array not in ("images", "mask"):
+            raise InputError(f"ShardImages reads 'images' or 'mask', got {array!r}")
         self.path = Path(path)
-        self.channel, self.verify = channel, verify
+        self.channel, self.verify, self.array = channel, verify, array
         _, self.shards = dataset_shards(path, allow_incomplete)
         self._starts = np.cumsum([0] + [int(e["count"]) for e in self.shards])
         self._cur: tuple[int, np.ndarray] | None = None
@@ -294,6 +297,6 @@ class ShardImages(Sequence):
         k = int(np.searchsorted(self._starts, i, side="right") - 1)
         if self._cur is None or self._cur[0] != k:
             self._cur = None  # free the previous shard before reading the next
-            imgs = read_shard(self.path, self.shards[k], ["images"], self.verify)["images"]
+            imgs = read_shard(self.path, self.shards[k], [self.array], self.verify)[self.array]
             self._cur = (k, np.ascontiguousarray(imgs[..., self.channel]) if self.channel is not None else imgs)
         return self._cur[1][i - int(self._starts[k])]
