@@ -27,6 +27,7 @@ face:
   yaw_deg: 60.0
   pitch_deg: 30.0
   roll_deg: 20.0
+  pose_frame: head           # about the tracker's frontal (the head frame), not the SFM mesh's
 light:
   yale_prob: 0.3             # the current presets' lights ...
   sphere_prob: 0.25

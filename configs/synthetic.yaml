@@ -36,6 +36,7 @@ face:
   yaw_deg: 8.0
   pitch_deg: 6.0
   roll_deg: 4.0
+  pose_frame: sfm          # or head: about the head frame's frontal (face/head_frame.py)
 skin:
   tone_range: [0.0, 1.0]
   redness_range: [-0.08, 0.12]

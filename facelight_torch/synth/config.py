@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Literal
 
 from facelight_torch.errors import ConfigError
 from facelight_torch.synth.skin import SkinConfig
@@ -95,6 +96,10 @@ class FaceConfig:
     yaw_deg: float = 8.0
     pitch_deg: float = 6.0
     roll_deg: float = 4.0
+    # the frame the pose is drawn in: "sfm" (about the SFM mesh's own frontal) or "head" (about the head frame's
+    # frontal, face/head_frame.py: what the tracker calls frontal on a real face; the SFM mesh is then pitched
+    # by FRONTAL_PITCH_DEG on top of the drawn pose)
+    pose_frame: Literal["sfm", "head"] = "sfm"
 
     def validate(self) -> None:
         """Range checks; raises ValueError naming the field."""

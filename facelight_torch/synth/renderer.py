@@ -149,6 +149,10 @@ class FaceRenderer:
         """Head vertices (V, 3) -> camera frame (V, 3) and the rotation (3, 3): the Yale-like framing, or the
         full-frame one (``scene.face_width_px``)."""
         R = rotation_from_euler(*scene.pose)
+        if self.cfg.face.pose_frame == "head":
+            from facelight_torch.face.head_frame import sfm_pose
+
+            R = sfm_pose(R)  # the mesh's (SFM-frame) rotation of a head-frame pose
         eyes = [base[list(e)].mean(axis=0) for e in _EYE_VERTS]
         centre = (eyes[0] + eyes[1]) / 2
         c = self.cfg.camera

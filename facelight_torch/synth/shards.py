@@ -22,14 +22,14 @@ Arrays of a shard (N images):
 ``mask``            uint8 (N, H, W)      1 where the face mesh covers the pixel (coverage >= 0.5)
 ``identity``        int32 (N,)           identity index (``index // images_per_identity``)
 ``albedo``          float32 (N,)         the identity's mean face albedo (linear luminance, face oval)
-``rotation``        float32 (N, 3, 3)    head -> camera rotation
+``rotation``        float32 (N, 3, 3)    head -> camera rotation of the SFM mesh (SFM frame)
 ``light_dirs``      float32 (N, 3, 3)    up to 3 unit directions towards the lights (zero rows unused)
 ``light_intensity`` float32 (N, 3)       their intensities (luminance, camera units; 0 unused)
 ``light_rgb``       float32 (N, 3, 3)    their RGB radiance factors (intensity x colour)
 ``exposure``        float32 (N,)         linear gain applied (scene units -> camera units)
 ``gamma``           float32 (N,)         the response ``display = linear ** (1 / gamma)``
 ``expression``      float32 (N, 6)       blendshape weights
-``pose``            float32 (N, 3)       yaw, pitch, roll in degrees
+``pose``            float32 (N, 3)       yaw, pitch, roll in degrees as drawn (in ``face.pose_frame``)
 ``index``           int64 (N,)           global image index
 ==================  ===================  ==========================================================================
 
