@@ -11,7 +11,9 @@ data:
   render_config: configs/synthetic-video.yaml
   synthetic_landmarks: projected   # the mesh's own points (FaceMesh misses 19 % of these frames, see README)
   synthetic_landmark_noise: 0.01   # tracker-like jitter, eye distances
-  head_pose: known                 # each render's light in the head frame with its known pose
+  head_pose: known                 # each render's light in the head frame with its known pose ...
+  render_pose_frame: sfm           # ... the mesh's own (real faces are shaded like it: Yale B elevation bias
+                                   #     +14 deg with the tracker's "real" frame, +4 with this; README)
   use_mask: true                   # drop positions on background, hair, hands, microphones
 positions:
   frame: landmarks

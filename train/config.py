@@ -29,7 +29,10 @@ __all__ = ["TrainConfig", "DataConfig", "PositionsConfig", "FitConfig", "CVConfi
 
 @dataclass
 class DataConfig:
-    source: Literal["yale", "synthetic"] = "yale"
+    # "mixed": the renders of synthetic_dir plus the Yale B photographs (yale_dir, subjects, landmarks); with
+    # head_pose "known" the renders' lights go into the head frame by their known pose and Yale B's by the
+    # tracked subject poses; cross-validation folds are then over the Yale B subjects (renders always train)
+    source: Literal["yale", "synthetic", "mixed"] = "yale"
     yale_dir: Optional[Path] = None  # default: $FACELIGHT_SHARED/data/CroppedYale
     subjects: Optional[list[str]] = None  # default: all
     synthetic_dir: Optional[Path] = None  # a render-faces output folder
@@ -46,20 +49,25 @@ class DataConfig:
     # renders: "known" puts each render's light into the head frame with its known pose (the shard's SFM-frame
     # rotation through face/head_frame.head_pose, what the tracker reads on it); "none" keeps the camera frame
     head_pose: Literal["none", "tracked", "known"] = "none"
+    # renders with head_pose "known": the pose frame (face/head_frame.POSE_FRAMES) whose head frame the lights
+    # are put in: "real" (the tracker's calibration for real faces: what it reads on the render) or "sfm" (the
+    # mesh's own frame; a real frontal face is shaded like the SFM mesh at SFM pose 0, see README)
+    render_pose_frame: Literal["real", "sfm"] = "real"
     # renders: drop the sample positions whose footprint leaves the visible-face mask (background, occluders)
     use_mask: bool = False
     # renders: tracker-like landmark noise, std in eye distances (per image one shift + per landmark)
     synthetic_landmark_noise: float = 0.0
 
     def validate(self) -> None:
-        if self.source == "synthetic" and self.synthetic_dir is None:
-            raise ConfigError("data.synthetic_dir is required for data.source 'synthetic'")
+        if self.source in ("synthetic", "mixed") and self.synthetic_dir is None:
+            raise ConfigError(f"data.synthetic_dir is required for data.source {self.source!r}")
         if self.render_workers < 1:
             raise ConfigError(f"data.render_workers must be >= 1, got {self.render_workers}")
         if self.head_pose == "tracked" and self.source != "yale":
             raise ConfigError("data.head_pose 'tracked' is for Yale B; renders use 'known' (their own pose)")
-        if self.head_pose == "known" and self.source != "synthetic":
-            raise ConfigError("data.head_pose 'known' is for renders (data.source 'synthetic'); Yale B uses 'tracked'")
+        if self.head_pose == "known" and self.source == "yale":
+            raise ConfigError("data.head_pose 'known' is for renders (data.source synthetic or mixed); Yale B uses "
+                              "'tracked'")
         if not 0 <= self.synthetic_landmark_noise <= 0.2:
             raise ConfigError(f"data.synthetic_landmark_noise must be in [0, 0.2], got {self.synthetic_landmark_noise}")
         if not 0 < self.saturation <= 1:

@@ -34,6 +34,8 @@ def load_training_data(cfg: TrainConfig, progress: bool = True):
     """(landmarks (N, 468, >=2), a function positions -> Observations, persons (N,), description dict)."""
     if cfg.data.source == "yale":
         return _yale_data(cfg, progress)
+    if cfg.data.source == "mixed":
+        return _mixed_data(cfg, progress)
     return _synthetic_data(cfg, progress)
 
 
@@ -132,12 +134,13 @@ def ensure_rendered(cfg: TrainConfig, progress: bool = True) -> Path:
     return folder
 
 
-def known_head_frame(lights: np.ndarray, rotations: np.ndarray) -> tuple[np.ndarray, dict]:
+def known_head_frame(lights: np.ndarray, rotations: np.ndarray, pose_frame: str = "real") -> tuple[np.ndarray, dict]:
     """Renders' lights (N, K) turned from the camera frame into each face's head frame with its known pose.
 
     ``rotations`` (N, 3, 3) are the shards' SFM-frame poses (SFM -> camera); the head-frame pose is
-    :func:`facelight_torch.face.head_frame.head_pose` of it (the pose the tracker reads on the render), and the
-    light is ``E_head(w) = E_cam(R_head w)``, the inverse of the run-time ``E_cam = rotate_sh(E_head, R_head)``.
+    ``R_sfm @ head_from_sfm(pose_frame)^T`` (:mod:`facelight_torch.face.head_frame`; "real": the pose the
+    tracker reads on the render, "sfm": the mesh's own frame), and the light is ``E_head(w) = E_cam(R_head w)``,
+    the inverse of the run-time ``E_cam = rotate_sh(E_head, R_head)``.
 
     Example:
         >>> from facelight_torch.light.sh_numpy import sh_basis_np
@@ -148,20 +151,21 @@ def known_head_frame(lights: np.ndarray, rotations: np.ndarray) -> tuple[np.ndar
         True
     """
     from facelight_torch.camera import euler_angles
-    from facelight_torch.face.head_frame import head_pose
+    from facelight_torch.face.head_frame import head_from_sfm
     from facelight_torch.light.sh_numpy import rotate_sh_np
 
     lights = np.asarray(lights, np.float64)
     Rs = np.asarray(rotations, np.float64)
     if Rs.shape != (len(lights), 3, 3):
         raise FacelightError(f"rotations must be (N, 3, 3) with N = {len(lights)}, got {Rs.shape}")
+    M = head_from_sfm(pose_frame)
     out = np.empty_like(lights)
     eul = np.empty((len(Rs), 3))
     for i, R in enumerate(Rs):
-        Rh = head_pose(R)
+        Rh = R @ M.T
         out[i] = rotate_sh_np(lights[i], Rh.T)
         eul[i] = euler_angles(Rh)
-    stats = {"frame": "known render pose through face/head_frame.head_pose",
+    stats = {"frame": f"known render pose, head frame of pose frame {pose_frame!r}",
              "yaw_pitch_roll_abs_max_deg": np.abs(eul).max(0).round(1).tolist(),
              "yaw_pitch_roll_mean_deg": eul.mean(0).round(2).tolist()}
     return out, stats
@@ -215,7 +219,7 @@ def _synthetic_data(cfg: TrainConfig, progress: bool):
     lights = luminance(sh)
     pose_desc = None
     if cfg.data.head_pose == "known":
-        lights, pose_desc = known_head_frame(lights, d["rotation"])
+        lights, pose_desc = known_head_frame(lights, d["rotation"], cfg.data.render_pose_frame)
     dirs = dominant_direction(lights)
     albedo = d["albedo"].astype(np.float64)
     person = np.array([f"id{int(i)}" for i in d["identity"]])
@@ -243,6 +247,55 @@ def _synthetic_data(cfg: TrainConfig, progress: bool):
     return lm, observations, person, desc
 
 
+def _mixed_data(cfg: TrainConfig, progress: bool):
+    """Renders plus Yale B photographs in one fit, the photographs put on the renders' intensity scale.
+
+    Renders are normalised by their known albedo with lights in camera units, Yale B by each subject's frontally
+    lit image with unit lights; the two differ by one factor, the median over positions of ``T . Y(frontal)``
+    of a fit on the renders alone (so a unit frontal light gives the same normalised intensities in both).
+    """
+    from dataclasses import replace
+
+    from facelight_torch.light.rtf import fit_rtf, person_albedo
+
+    from .fit import normalised
+
+    yale_pose = "tracked" if cfg.data.head_pose == "known" else "none"
+    lm_y, obs_y, person_y, desc_y = _yale_data(replace(cfg, data=replace(cfg.data, source="yale", head_pose=yale_pose)),
+                                               progress)
+    lm_s, obs_s, person_s, desc_s = _synthetic_data(replace(cfg, data=replace(cfg.data, source="synthetic")), progress)
+    lm = np.concatenate([np.asarray(lm_y, np.float32)[..., :2], np.asarray(lm_s, np.float32)[..., :2]])
+    person = np.concatenate([person_y, person_s])
+    black, ridge = cfg.fit.black_level, cfg.fit.ridge
+    K = (cfg.fit.degree + 1) ** 2
+    scale_log: list[float] = []
+
+    def observations(positions) -> Observations:
+        oy, os_ = obs_y(positions), obs_s(positions)
+        In_s, ok_s = normalised(os_, black)
+        T_s = fit_rtf(In_s[ok_s], os_.lights[ok_s][:, :K], ridge=ridge).numpy()
+        from facelight_torch.light.sh_numpy import sh_basis_np
+
+        m = float(np.median(T_s @ sh_basis_np(np.array([0.0, 0.0, 1.0]), cfg.fit.degree)))
+        scale_log.append(m)
+        albedo_y = np.full(len(oy.person), np.nan)
+        ok_y = np.isfinite(oy.intensities).any(1)
+        for p in np.unique(oy.person):
+            idx = np.flatnonzero(oy.person == p)
+            fr = idx[oy.frontal[idx]]
+            a = person_albedo(oy.intensities[idx], oy.intensities[fr[0]] if len(fr) else None)
+            albedo_y[idx] = a / m if a > 0 and m > 0 else np.nan
+        albedo_y[~ok_y] = np.nan
+        return Observations(np.concatenate([oy.intensities, os_.intensities]),
+                            np.concatenate([oy.lights, os_.lights]), person,
+                            np.concatenate([oy.frontal, os_.frontal]), np.concatenate([oy.directions, os_.directions]),
+                            list(oy.names) + list(os_.names), np.concatenate([albedo_y, os_.albedo]))
+
+    desc = {"source": "mixed", "yale": desc_y, "synthetic": desc_s, "images": int(len(person)),
+            "cv_persons": sorted(map(str, np.unique(person_y))), "yale_scale": scale_log}
+    return lm, observations, person, desc
+
+
 def fit_fold(cfg: TrainConfig, lm, observations, person, train_mask, meta) -> tuple:
     pos = dense_positions(lm[train_mask], cfg.positions.spacing, cfg.positions.frame)
     obs = observations(pos)
@@ -265,11 +318,16 @@ def fit_fold(cfg: TrainConfig, lm, observations, person, train_mask, meta) -> tu
     return model, obs
 
 
-def cross_validate(cfg: TrainConfig, lm, observations, person, progress: bool = True) -> dict:
-    """Subject-disjoint K-fold CV; returns per-fold and pooled angle statistics."""
+def cross_validate(cfg: TrainConfig, lm, observations, person, progress: bool = True,
+                   cv_persons: list[str] | None = None) -> dict:
+    """Subject-disjoint K-fold CV; returns per-fold and pooled angle statistics.
+
+    ``cv_persons``: the persons the folds are made of (default all); the others are always trained on (mixed
+    data: the folds are over the Yale B subjects, the renders are in every fold's training set).
+    """
     from tqdm import tqdm
 
-    subjects = sorted(np.unique(person))
+    subjects = sorted(np.unique(person)) if cv_persons is None else sorted(cv_persons)
     k = cfg.cv.folds
     if len(subjects) < k:
         raise FacelightError(f"cv.folds={k} but only {len(subjects)} subjects")
@@ -302,7 +360,7 @@ def train(cfg: TrainConfig, out: Path, progress: bool = True) -> dict:
             "sh_degree": model.degree, "solver": model.settings.solver, "settings": asdict(model.settings),
             "config": to_dict(cfg), "seconds": round(time.time() - t0, 1)}
     if cfg.cv.folds >= 2:
-        cv = cross_validate(cfg, lm, observations, person, progress)
+        cv = cross_validate(cfg, lm, observations, person, progress, desc.get("cv_persons"))
         write_json(out / "cv.json", cv)
         info["cv"] = {k: v for k, v in cv.items() if k != "folds"}
         print(f"cross-validation ({cfg.cv.folds} subject-disjoint folds): mean {cv['mean_deg']:.2f} deg, median "
