@@ -19,7 +19,8 @@ Arrays of a shard (N images):
 ``landmarks``       float32 (N, 468, 2)  FaceMesh landmarks detected on the image (x, y px; NaN when not found)
 ``landmarks_proj``  float32 (N, 468, 2)  the same 468 points projected from the mesh (correspondence in
                                          ``facelight_torch/data/sfm_facemesh.npz``)
-``mask``            uint8 (N, H, W)      1 where the face mesh covers the pixel (coverage >= 0.5)
+``mask``            uint8 (N, H, W)      1 where the face mesh covers the pixel (coverage >= 0.5) and no occluder
+                                         (hair, hand, microphone) does (coverage < 0.5)
 ``identity``        int32 (N,)           identity index (``index // images_per_identity``)
 ``albedo``          float32 (N,)         the identity's mean face albedo (linear luminance, face oval)
 ``rotation``        float32 (N, 3, 3)    head -> camera rotation of the SFM mesh (SFM frame)
