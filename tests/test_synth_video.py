@@ -132,3 +132,22 @@ def test_landmark_noise_is_deterministic_and_scaled():
     np.testing.assert_array_equal(n1, n2)
     rel = (n1 - lm) / eye[:, None, None]
     assert 0.02 < rel.std() < 0.036  # shift + per-landmark: sqrt(2) x 0.02
+
+
+def test_training_config_errors_for_render_poses():
+    from train.config import TrainConfig
+
+    with pytest.raises(ConfigError, match="'known' is for renders"):
+        from_dict(TrainConfig, {"data": {"source": "yale", "head_pose": "known"}})
+    with pytest.raises(ConfigError, match="'tracked' is for Yale B"):
+        from_dict(TrainConfig, {"data": {"source": "synthetic", "synthetic_dir": "x", "head_pose": "tracked"}})
+    with pytest.raises(ConfigError, match="synthetic_dir is required for data.source 'mixed'"):
+        from_dict(TrainConfig, {"data": {"source": "mixed"}})
+    with pytest.raises(ConfigError, match="yale_weight"):
+        from_dict(TrainConfig, {"data": {"source": "mixed", "synthetic_dir": "x", "yale_weight": 0}})
+    with pytest.raises(ConfigError, match="render_pose_frame"):
+        from_dict(TrainConfig, {"data": {"source": "synthetic", "synthetic_dir": "x", "render_pose_frame": "cam"}})
+    for name in ("video.yaml", "video-yale.yaml"):
+        from pathlib import Path
+
+        load_config(TrainConfig, Path(__file__).resolve().parent.parent / "configs" / name)

@@ -55,6 +55,8 @@ class DataConfig:
     render_pose_frame: Literal["real", "sfm"] = "real"
     # renders: drop the sample positions whose footprint leaves the visible-face mask (background, occluders)
     use_mask: bool = False
+    # mixed: every Yale B image enters the fit this many times (its weight against the renders)
+    yale_weight: int = 1
     # renders: tracker-like landmark noise, std in eye distances (per image one shift + per landmark)
     synthetic_landmark_noise: float = 0.0
 
@@ -68,6 +70,8 @@ class DataConfig:
         if self.head_pose == "known" and self.source == "yale":
             raise ConfigError("data.head_pose 'known' is for renders (data.source synthetic or mixed); Yale B uses "
                               "'tracked'")
+        if not 1 <= self.yale_weight <= 100:
+            raise ConfigError(f"data.yale_weight must be in 1..100, got {self.yale_weight}")
         if not 0 <= self.synthetic_landmark_noise <= 0.2:
             raise ConfigError(f"data.synthetic_landmark_noise must be in [0, 0.2], got {self.synthetic_landmark_noise}")
         if not 0 < self.saturation <= 1:

@@ -264,8 +264,9 @@ def _mixed_data(cfg: TrainConfig, progress: bool):
     lm_y, obs_y, person_y, desc_y = _yale_data(replace(cfg, data=replace(cfg.data, source="yale", head_pose=yale_pose)),
                                                progress)
     lm_s, obs_s, person_s, desc_s = _synthetic_data(replace(cfg, data=replace(cfg.data, source="synthetic")), progress)
-    lm = np.concatenate([np.asarray(lm_y, np.float32)[..., :2], np.asarray(lm_s, np.float32)[..., :2]])
-    person = np.concatenate([person_y, person_s])
+    w = cfg.data.yale_weight
+    lm = np.concatenate([np.repeat(np.asarray(lm_y, np.float32)[..., :2], w, axis=0), np.asarray(lm_s, np.float32)[..., :2]])
+    person = np.concatenate([np.repeat(person_y, w), person_s])
     black, ridge = cfg.fit.black_level, cfg.fit.ridge
     K = (cfg.fit.degree + 1) ** 2
     scale_log: list[float] = []
@@ -286,10 +287,13 @@ def _mixed_data(cfg: TrainConfig, progress: bool):
             a = person_albedo(oy.intensities[idx], oy.intensities[fr[0]] if len(fr) else None)
             albedo_y[idx] = a / m if a > 0 and m > 0 else np.nan
         albedo_y[~ok_y] = np.nan
-        return Observations(np.concatenate([oy.intensities, os_.intensities]),
-                            np.concatenate([oy.lights, os_.lights]), person,
-                            np.concatenate([oy.frontal, os_.frontal]), np.concatenate([oy.directions, os_.directions]),
-                            list(oy.names) + list(os_.names), np.concatenate([albedo_y, os_.albedo]))
+        rep = lambda a: np.repeat(a, w, axis=0)  # noqa: E731  (the Yale rows' weight)
+        return Observations(np.concatenate([rep(oy.intensities), os_.intensities]),
+                            np.concatenate([rep(oy.lights), os_.lights]), person,
+                            np.concatenate([rep(oy.frontal), os_.frontal]),
+                            np.concatenate([rep(oy.directions), os_.directions]),
+                            [n for n in oy.names for _ in range(w)] + list(os_.names),
+                            np.concatenate([rep(albedo_y), os_.albedo]))
 
     desc = {"source": "mixed", "yale": desc_y, "synthetic": desc_s, "images": int(len(person)),
             "cv_persons": sorted(map(str, np.unique(person_y))), "yale_scale": scale_log}
