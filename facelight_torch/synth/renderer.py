@@ -4,8 +4,11 @@ What is rendered (all ranges in :class:`~facelight_torch.synth.config.SyntheticC
 ``configs/synthetic.yaml``):
 
 * geometry: random SFM identities (shape coefficients ~ N(0, sigma^2) on the rescaled basis), random blend of
-  the 6 expression blendshapes, a small head rotation (yaw/pitch/roll) and a face placed like a Cropped Yale B
-  image (eyes at a fixed pixel position and inter-ocular distance, small jitter);
+  the 6 expression blendshapes, a head rotation (yaw/pitch/roll, about the SFM or the head frame's frontal) and
+  a face placed like a Cropped Yale B image (eyes at a fixed pixel position and inter-ocular distance, small
+  jitter) or, for full frames, of a given width anywhere in the frame (``camera.face_width_px_range``);
+* background (:mod:`facelight_torch.synth.background`, smooth or textured) and occluders in front of the face
+  (:mod:`facelight_torch.synth.occluders`: hair, hand, microphone; removed from the ``mask``);
 * reflectance (:mod:`facelight_torch.synth.skin`): skin tone, smooth variation, darker brows and lips, eyes, optional
   freckles, stubble and make-up; GGX specular with a per-identity roughness and an oiliness map; subsurface
   scattering approximated by blurring the irradiance over the surface (red more than green more than blue);
