@@ -27,13 +27,16 @@ from facelight_torch.light.model import sample_images
 from .config import TrainConfig
 from .fit import FitOptions, Observations, dense_positions, evaluate_observations, fit_model
 
-__all__ = ["train", "load_training_data", "fit_fold", "cross_validate", "debias_landmarks", "ensure_rendered"]
+__all__ = ["train", "load_training_data", "fit_fold", "cross_validate", "debias_landmarks", "ensure_rendered",
+           "known_head_frame", "landmark_noise"]
 
 
 def load_training_data(cfg: TrainConfig, progress: bool = True):
     """(landmarks (N, 468, >=2), a function positions -> Observations, persons (N,), description dict)."""
     if cfg.data.source == "yale":
         return _yale_data(cfg, progress)
+    if cfg.data.source == "mixed":
+        return _mixed_data(cfg, progress)
     return _synthetic_data(cfg, progress)
 
 
@@ -132,6 +135,58 @@ def ensure_rendered(cfg: TrainConfig, progress: bool = True) -> Path:
     return folder
 
 
+def known_head_frame(lights: np.ndarray, rotations: np.ndarray, pose_frame: str = "real") -> tuple[np.ndarray, dict]:
+    """Renders' lights (N, K) turned from the camera frame into each face's head frame with its known pose.
+
+    ``rotations`` (N, 3, 3) are the shards' SFM-frame poses (SFM -> camera); the head-frame pose is
+    ``R_sfm @ head_from_sfm(pose_frame)^T`` (:mod:`facelight_torch.face.head_frame`; "real": the pose the
+    tracker reads on the render, "sfm": the mesh's own frame), and the light is ``E_head(w) = E_cam(R_head w)``,
+    the inverse of the run-time ``E_cam = rotate_sh(E_head, R_head)``.
+
+    Example:
+        >>> from facelight_torch.light.sh_numpy import sh_basis_np
+        >>> from facelight_torch.face.head_frame import sfm_pose
+        >>> d = np.array([0.0, 0.0, 1.0]); R = sfm_pose(np.eye(3))[None]   # a frontal head, light from the camera
+        >>> out, _ = known_head_frame(sh_basis_np(d, 2)[None], R)
+        >>> bool(np.allclose(out, sh_basis_np(d, 2)[None]))                  # head frame = camera frame
+        True
+    """
+    from facelight_torch.camera import euler_angles
+    from facelight_torch.face.head_frame import head_from_sfm
+    from facelight_torch.light.sh_numpy import rotate_sh_np
+
+    lights = np.asarray(lights, np.float64)
+    Rs = np.asarray(rotations, np.float64)
+    if Rs.shape != (len(lights), 3, 3):
+        raise FacelightError(f"rotations must be (N, 3, 3) with N = {len(lights)}, got {Rs.shape}")
+    M = head_from_sfm(pose_frame)
+    out = np.empty_like(lights)
+    eul = np.empty((len(Rs), 3))
+    for i, R in enumerate(Rs):
+        Rh = R @ M.T
+        out[i] = rotate_sh_np(lights[i], Rh.T)
+        eul[i] = euler_angles(Rh)
+    stats = {"frame": f"known render pose, head frame of pose frame {pose_frame!r}",
+             "yaw_pitch_roll_abs_max_deg": np.abs(eul).max(0).round(1).tolist(),
+             "yaw_pitch_roll_mean_deg": eul.mean(0).round(2).tolist()}
+    return out, stats
+
+
+def landmark_noise(landmarks: np.ndarray, sigma: float, seed: int) -> np.ndarray:
+    """Landmarks (N, 468, >=2) plus tracker-like noise: per image one shift and per landmark an offset, both
+    Gaussian with std ``sigma`` eye distances (deterministic in ``seed``)."""
+    from facelight_torch.face.positions import eye_centres
+
+    lm = np.array(landmarks, np.float32, copy=True)
+    a, b = eye_centres(lm)
+    eye = np.linalg.norm(b - a, axis=-1)[:, None, None]  # (N, 1, 1)
+    rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(7,)))
+    N = len(lm)
+    noise = rng.standard_normal((N, 1, 2)) + rng.standard_normal((N, lm.shape[1], 2))
+    lm[..., :2] += (sigma * eye * noise).astype(np.float32)
+    return lm
+
+
 def _synthetic_data(cfg: TrainConfig, progress: bool):
     """Renders: per-image gamma linearisation, the known identity albedo, the light's luminance SH.
 
@@ -163,23 +218,86 @@ def _synthetic_data(cfg: TrainConfig, progress: bool):
     gamma = d["gamma"].astype(np.float64) if cfg.data.linearise else np.ones(len(d["gamma"]))
     sh = d["sh"].astype(np.float64)  # (N, 3, 25) RGB, camera units
     lights = luminance(sh)
+    pose_desc = None
+    if cfg.data.head_pose == "known":
+        lights, pose_desc = known_head_frame(lights, d["rotation"], cfg.data.render_pose_frame)
     dirs = dominant_direction(lights)
     albedo = d["albedo"].astype(np.float64)
     person = np.array([f"id{int(i)}" for i in d["identity"]])
     frontal = np.zeros(len(person), bool)
     names = [f"render_{int(i)}" for i in d["index"]]
+    if cfg.data.synthetic_landmark_noise > 0:
+        lm = landmark_noise(lm, cfg.data.synthetic_landmark_noise, cfg.seed)
+    masks = ShardImages(folder, array="mask") if cfg.data.use_mask else None
     n_lm = int(np.isfinite(lm[:, :, :2]).all((1, 2)).sum())
     desc = {"source": "synthetic", "root": str(folder), "images": int(len(person)),
             "identities": int(len(np.unique(person))), "landmarks": mode, "images_with_landmarks": n_lm,
             "real_faces": 0, "normalisation": "known identity albedo (light in camera units: exposure included)",
-            "linearisation": "per-image gamma" if cfg.data.linearise else "none", "saturation": cfg.data.saturation}
+            "linearisation": "per-image gamma" if cfg.data.linearise else "none", "saturation": cfg.data.saturation,
+            "head_pose": cfg.data.head_pose, "use_mask": cfg.data.use_mask,
+            "landmark_noise": cfg.data.synthetic_landmark_noise}
+    if pose_desc is not None:
+        desc["head_pose_stats"] = pose_desc
     sat = cfg.data.saturation
 
     def observations(positions) -> Observations:
-        I = sample_images(images, lm, positions, cfg.positions.footprint, gamma)
+        I = sample_images(images, lm, positions, cfg.positions.footprint, gamma, masks)
         I[I >= sat] = np.nan
         return Observations(I, lights, person, frontal, dirs, names, albedo)
 
+    return lm, observations, person, desc
+
+
+def _mixed_data(cfg: TrainConfig, progress: bool):
+    """Renders plus Yale B photographs in one fit, the photographs put on the renders' intensity scale.
+
+    Renders are normalised by their known albedo with lights in camera units, Yale B by each subject's frontally
+    lit image with unit lights; the two differ by one factor, the median over positions of ``T . Y(frontal)``
+    of a fit on the renders alone (so a unit frontal light gives the same normalised intensities in both).
+    """
+    from dataclasses import replace
+
+    from facelight_torch.light.rtf import fit_rtf, person_albedo
+
+    from .fit import normalised
+
+    yale_pose = "tracked" if cfg.data.head_pose == "known" else "none"
+    lm_y, obs_y, person_y, desc_y = _yale_data(replace(cfg, data=replace(cfg.data, source="yale", head_pose=yale_pose)),
+                                               progress)
+    lm_s, obs_s, person_s, desc_s = _synthetic_data(replace(cfg, data=replace(cfg.data, source="synthetic")), progress)
+    w = cfg.data.yale_weight
+    lm = np.concatenate([np.repeat(np.asarray(lm_y, np.float32)[..., :2], w, axis=0), np.asarray(lm_s, np.float32)[..., :2]])
+    person = np.concatenate([np.repeat(person_y, w), person_s])
+    black, ridge = cfg.fit.black_level, cfg.fit.ridge
+    K = (cfg.fit.degree + 1) ** 2
+    scale_log: list[float] = []
+
+    def observations(positions) -> Observations:
+        oy, os_ = obs_y(positions), obs_s(positions)
+        In_s, ok_s = normalised(os_, black)
+        T_s = fit_rtf(In_s[ok_s], os_.lights[ok_s][:, :K], ridge=ridge).numpy()
+        from facelight_torch.light.sh_numpy import sh_basis_np
+
+        m = float(np.median(T_s @ sh_basis_np(np.array([0.0, 0.0, 1.0]), cfg.fit.degree)))
+        scale_log.append(m)
+        albedo_y = np.full(len(oy.person), np.nan)
+        ok_y = np.isfinite(oy.intensities).any(1)
+        for p in np.unique(oy.person):
+            idx = np.flatnonzero(oy.person == p)
+            fr = idx[oy.frontal[idx]]
+            a = person_albedo(oy.intensities[idx], oy.intensities[fr[0]] if len(fr) else None)
+            albedo_y[idx] = a / m if a > 0 and m > 0 else np.nan
+        albedo_y[~ok_y] = np.nan
+        rep = lambda a: np.repeat(a, w, axis=0)  # noqa: E731  (the Yale rows' weight)
+        return Observations(np.concatenate([rep(oy.intensities), os_.intensities]),
+                            np.concatenate([rep(oy.lights), os_.lights]), person,
+                            np.concatenate([rep(oy.frontal), os_.frontal]),
+                            np.concatenate([rep(oy.directions), os_.directions]),
+                            [n for n in oy.names for _ in range(w)] + list(os_.names),
+                            np.concatenate([rep(albedo_y), os_.albedo]))
+
+    desc = {"source": "mixed", "yale": desc_y, "synthetic": desc_s, "images": int(len(person)),
+            "cv_persons": sorted(map(str, np.unique(person_y))), "yale_scale": scale_log}
     return lm, observations, person, desc
 
 
@@ -207,12 +325,17 @@ def fit_fold(cfg: TrainConfig, lm, observations, person, train_mask, meta) -> tu
     return model, obs
 
 
-def cross_validate(cfg: TrainConfig, lm, observations, person, progress: bool = True) -> dict:
+def cross_validate(cfg: TrainConfig, lm, observations, person, progress: bool = True,
+                   cv_persons: list[str] | None = None) -> dict:
     """Subject-disjoint K-fold CV over landmarks ``lm`` (N, 468, >=2) and ``person`` (N,) labels (see
-    :func:`fit_fold`); returns per-fold and pooled angle statistics."""
+    :func:`fit_fold`); returns per-fold and pooled angle statistics.
+
+    ``cv_persons``: the persons the folds are made of (default all); the others are always trained on (mixed
+    data: the folds are over the Yale B subjects, the renders are in every fold's training set).
+    """
     from tqdm import tqdm
 
-    subjects = sorted(np.unique(person))
+    subjects = sorted(np.unique(person)) if cv_persons is None else sorted(cv_persons)
     k = cfg.cv.folds
     if len(subjects) < k:
         raise FacelightError(f"cv.folds={k} but only {len(subjects)} subjects")
@@ -245,7 +368,7 @@ def train(cfg: TrainConfig, out: Path, progress: bool = True) -> dict:
             "sh_degree": model.degree, "solver": model.settings.solver, "settings": asdict(model.settings),
             "config": to_dict(cfg), "seconds": round(time.time() - t0, 1)}
     if cfg.cv.folds >= 2:
-        cv = cross_validate(cfg, lm, observations, person, progress)
+        cv = cross_validate(cfg, lm, observations, person, progress, desc.get("cv_persons"))
         write_json(out / "cv.json", cv)
         info["cv"] = {k: v for k, v in cv.items() if k != "folds"}
         print(f"cross-validation ({cfg.cv.folds} subject-disjoint folds): mean {cv['mean_deg']:.2f} deg, median "

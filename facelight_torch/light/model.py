@@ -73,7 +73,7 @@ def _eye_per_spread(positions: SamplePositions) -> float:
 
 
 def sample_images(images, landmarks: np.ndarray, positions: SamplePositions, footprint: float = DEFAULT_FOOTPRINT,
-                  gamma: float | np.ndarray = 1.0) -> np.ndarray:
+                  gamma: float | np.ndarray = 1.0, masks=None) -> np.ndarray:
     """Linear luminance at ``positions`` of every image of a set (training and evaluation data).
 
     Args:
@@ -82,6 +82,8 @@ def sample_images(images, landmarks: np.ndarray, positions: SamplePositions, foo
         positions: the sample positions (J of them).
         footprint: sampling radius in eye distances (:func:`~facelight_torch.face.sampling.footprint_radius`).
         gamma: one camera gamma for all images, or one per image (N,) (renders: each image's own response).
+        masks: optional N visible-face masks, each (H, W) (renders: 0 on background and occluders); a position
+            whose footprint is not wholly on the mask is NaN (missing).
 
     Returns:
         (N, J) float32 luminance in [0, 1] (``LUMA_BGR`` of the linearised BGR); NaN rows where the landmarks
@@ -104,6 +106,9 @@ def sample_images(images, landmarks: np.ndarray, positions: SamplePositions, foo
         if img.ndim == 3:
             img = img @ LUMA_BGR.astype(np.float32)
         out[i] = sample_footprint(img, pts, radius)
+        if masks is not None:
+            vis = sample_footprint(np.asarray(masks[i], np.float32), pts, radius)
+            out[i][~(vis > 0.999)] = np.nan
     return out
 
 

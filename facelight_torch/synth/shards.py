@@ -19,17 +19,18 @@ Arrays of a shard (N images):
 ``landmarks``       float32 (N, 468, 2)  FaceMesh landmarks detected on the image (x, y px; NaN when not found)
 ``landmarks_proj``  float32 (N, 468, 2)  the same 468 points projected from the mesh (correspondence in
                                          ``facelight_torch/data/sfm_facemesh.npz``)
-``mask``            uint8 (N, H, W)      1 where the face mesh covers the pixel (coverage >= 0.5)
+``mask``            uint8 (N, H, W)      1 where the face mesh covers the pixel (coverage >= 0.5) and no occluder
+                                         (hair, hand, microphone) does (coverage < 0.5)
 ``identity``        int32 (N,)           identity index (``index // images_per_identity``)
 ``albedo``          float32 (N,)         the identity's mean face albedo (linear luminance, face oval)
-``rotation``        float32 (N, 3, 3)    head -> camera rotation
+``rotation``        float32 (N, 3, 3)    head -> camera rotation of the SFM mesh (SFM frame)
 ``light_dirs``      float32 (N, 3, 3)    up to 3 unit directions towards the lights (zero rows unused)
 ``light_intensity`` float32 (N, 3)       their intensities (luminance, camera units; 0 unused)
 ``light_rgb``       float32 (N, 3, 3)    their RGB radiance factors (intensity x colour)
 ``exposure``        float32 (N,)         linear gain applied (scene units -> camera units)
 ``gamma``           float32 (N,)         the response ``display = linear ** (1 / gamma)``
 ``expression``      float32 (N, 6)       blendshape weights
-``pose``            float32 (N, 3)       yaw, pitch, roll in degrees
+``pose``            float32 (N, 3)       yaw, pitch, roll in degrees as drawn (in ``face.pose_frame``)
 ``index``           int64 (N,)           global image index
 ==================  ===================  ==========================================================================
 
@@ -268,6 +269,7 @@ class ShardImages(Sequence):
         channel: keep only this channel (grey renders store 3 equal ones: ``channel=1``), or None for BGR.
         verify: check each shard's sha256 when it is read.
         allow_incomplete: use the finished shards of an unfinished render.
+        array: ``"images"`` or ``"mask"`` (the visible-face masks (H, W) uint8).
 
     Example (on a render-faces folder ``len(imgs), imgs[0].shape`` is e.g. ``(512, (192, 168))``; not one here):
         >>> imgs = ShardImages(tmp / "no-faces", channel=1)
@@ -277,9 +279,11 @@ class ShardImages(Sequence):
     """
 
     def __init__(self, path: str | os.PathLike, channel: int | None = None, verify: bool = False,
-                 allow_incomplete: bool = False) -> None:
+                 allow_incomplete: bool = False, array: str = "images") -> None:
+        if array not in ("images", "mask"):
+            raise InputError(f"ShardImages reads 'images' or 'mask', got {array!r}")
         self.path = Path(path)
-        self.channel, self.verify = channel, verify
+        self.channel, self.verify, self.array = channel, verify, array
         _, self.shards = dataset_shards(path, allow_incomplete)
         self._starts = np.cumsum([0] + [int(e["count"]) for e in self.shards])
         self._cur: tuple[int, np.ndarray] | None = None
@@ -296,6 +300,6 @@ class ShardImages(Sequence):
         k = int(np.searchsorted(self._starts, i, side="right") - 1)
         if self._cur is None or self._cur[0] != k:
             self._cur = None  # free the previous shard before reading the next
-            imgs = read_shard(self.path, self.shards[k], ["images"], self.verify)["images"]
+            imgs = read_shard(self.path, self.shards[k], [self.array], self.verify)[self.array]
             self._cur = (k, np.ascontiguousarray(imgs[..., self.channel]) if self.channel is not None else imgs)
         return self._cur[1][i - int(self._starts[k])]
