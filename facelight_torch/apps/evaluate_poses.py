@@ -260,13 +260,13 @@ def print_poses(res: dict, file=sys.stdout) -> str:
 
 def run(args) -> int:
     """``facelight evaluate poses`` (called from :mod:`facelight_torch.apps.evaluate`)."""
-    from facelight_torch.apps.evaluate import load_any_model
+    from facelight_torch.light.core import load_model
     from facelight_torch.atomic import atomic_path, ensure_writable_dir, write_json
 
     if not args.out:
         raise InputError("evaluate poses needs --out DIR")
     out = ensure_writable_dir(args.out)
-    model = load_any_model(args.model)
+    model = load_model(args.model)
     ex: list = []
     res = evaluate_poses(model, identities=args.identities, progress=not args.quiet, examples=ex,
                          visibility=args.visibility)

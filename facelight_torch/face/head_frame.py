@@ -37,9 +37,10 @@ from facelight_torch.errors import InputError
 __all__ = ["FRONTAL_PITCH_DEG", "HEAD_FROM_SFM", "POSE_FRAMES", "head_from_sfm", "head_pose", "sfm_pose", "head_points", "sh_sfm_from_head",
            "measure_yale_poses"]
 
-# Mean SFM-frame pitch (deg) of real frontal faces: yaleB11 P00, 6 frames (see the module doc); re-measure with
-# `python -m facelight_torch.face.head_frame`.
-FRONTAL_PITCH_DEG = -15.4
+# Mean SFM-frame pitch (deg) of real frontal faces against the tracker's template (the canonical face placed on the
+# SFM mean, face/tracking.py): yaleB11 P00, 6 frames (see the module doc); re-measure with
+# `python -m facelight_torch.face.head_frame`. (With the SFM-mean template it was -15.4.)
+FRONTAL_PITCH_DEG = -6.3
 
 
 def _pitch(deg: float) -> np.ndarray:

@@ -15,11 +15,18 @@ Frames and conventions
 * Pinhole camera and head-pose angles: :mod:`facelight_torch.camera` (the one camera model; pixel origin at the
   image's top-left corner; ``R = Rz(roll) Ry(yaw) Rx(pitch)``).
 
-Template: ``facelight_torch/data/facemesh_template.npz`` holds ``points`` (468, 3) float32 (mm, head frame):
-the 468 FaceMesh landmarks projected onto the SFM mean face. It is made by :func:`build_template`
-(``python -m facelight_torch.face.tracking --build-template``): render the mean face with pyrender (EGL) from a few
-views, detect FaceMesh on each render, cast the ray through every landmark onto the mesh and take the per-landmark
-median of the hits over the views where the surface faces the camera.
+Template: ``facelight_torch/data/facemesh_template.npz`` holds ``points`` (468, 3) float32 (mm, SFM frame), the
+points the tracker fits: **MediaPipe's canonical face model** (``data/mediapipe_canonical_face_model.obj``, the
+468 vertices in FaceMesh order, a face built from real faces; Apache-2.0, ``data/LICENSE-mediapipe.txt``)
+placed on the SFM mean by a similarity fit (Umeyama, scale + rotation + translation, over :data:`PNP_LANDMARKS`)
+to ``mean_face`` (468, 3): the FaceMesh landmarks ray-cast onto the SFM mean face (render the mean face with
+pyrender (EGL) from a few views, detect FaceMesh on each render, cast the ray through every landmark onto the mesh
+and take the per-landmark median of the hits over the views where the surface faces the camera). Both are made by
+:func:`build_template` (``python -m facelight_torch.face.tracking --build-template``). Why the canonical shape:
+the SFM-mean template read real frontal faces (``yaleB-poses`` P00) at pitch -15.4 deg but SFM renders at their
+true pose, so no one head frame fitted both; the canonical shape reads P00 at -6.3 deg, and after the head-frame
+calibration (:mod:`facelight_torch.face.head_frame`) the plain-pyrender SFM renders of ``facelight evaluate
+poses`` at a few degrees (see the README, "Light in the right frame").
 
 Measurement (a benchmark command, not a test): ``python -m facelight_torch.face.tracking --measure`` runs the
 tracker beside bare FaceMesh on the real studio clip and on versions of it it makes (:data:`VIDEO_VARIANTS`:
@@ -56,6 +63,8 @@ __all__ = [
     "HeadTracker",
     "TEMPLATE_PATH",
     "load_template",
+    "load_canonical_face",
+    "fit_canonical_template",
     "build_template",
     "solve_pose",
     "render_mean_face",
@@ -73,6 +82,7 @@ __all__ = [
 ]
 
 TEMPLATE_PATH = DATA_DIR / "facemesh_template.npz"
+CANONICAL_PATH = DATA_DIR / "mediapipe_canonical_face_model.obj"  # MediaPipe's canonical face model (Apache-2.0)
 CV_FLIP = np.diag([1.0, -1.0, -1.0])  # ours <-> OpenCV camera axes
 # FaceMesh's face-oval landmarks sit on the silhouette, which moves over the face with the view, so they are left
 # out of the PnP by default (on renders of the mean face they have 7 px mean residual against 1.1 px for the rest).
@@ -110,15 +120,15 @@ def pose_matrix(rotation: np.ndarray, translation: np.ndarray) -> np.ndarray:
 # template
 
 
-@lru_cache(maxsize=4)
-def _load_template_cached(path: str) -> np.ndarray:
+@lru_cache(maxsize=8)
+def _load_template_cached(path: str, key: str = "points") -> np.ndarray:
     p = Path(path)
     if not p.is_file():
         raise ModelFileError(f"{p}: FaceMesh template not found; regenerate it with "
                              "`python -m facelight_torch.face.tracking --build-template` (needs the SFM)")
     try:
         with np.load(p, allow_pickle=False) as z:
-            pts = np.asarray(z["points"], np.float32)
+            pts = np.asarray(z[key], np.float32)
     except (OSError, ValueError, KeyError) as e:
         raise ModelFileError(f"{p}: cannot read the FaceMesh template ({e}); regenerate it with "
                              "`python -m facelight_torch.face.tracking --build-template`") from None
@@ -128,9 +138,50 @@ def _load_template_cached(path: str) -> np.ndarray:
     return pts
 
 
-def load_template(path: str | os.PathLike | None = None) -> np.ndarray:
-    """The 468-point FaceMesh template (468, 3) float32 in the SFM head frame (mm), read-only."""
-    return _load_template_cached(str(Path(path) if path is not None else TEMPLATE_PATH))
+def load_template(path: str | os.PathLike | None = None, key: str = "points") -> np.ndarray:
+    """The 468-point FaceMesh template (468, 3) float32 in the SFM frame (mm), read-only: ``key="points"`` the
+    tracker's (the canonical face placed on the SFM mean), ``key="mean_face"`` the landmarks ray-cast onto the
+    SFM mean face (the coarse occluder of the compositor)."""
+    if key not in ("points", "mean_face"):
+        raise InputError(f"template key must be 'points' or 'mean_face', got {key!r}")
+    return _load_template_cached(str(Path(path) if path is not None else TEMPLATE_PATH), key)
+
+
+def load_canonical_face(path: str | os.PathLike | None = None) -> np.ndarray:
+    """MediaPipe's canonical face model (468, 3) float64 in mm (the OBJ is in cm; x = the face's left, y = up,
+    z = out of the face, FaceMesh landmark order).
+
+    Example:
+        >>> p = load_canonical_face()
+        >>> p.shape, bool(abs(p[1, 0]) < 1e-9 and p[33, 0] < 0 < p[263, 0])   # nose tip on the midline
+        ((468, 3), True)
+    """
+    p = Path(path) if path is not None else CANONICAL_PATH
+    try:
+        rows = [line.split()[1:4] for line in p.read_text().splitlines() if line.startswith("v ")]
+        pts = 10.0 * np.asarray(rows, np.float64)
+    except (OSError, ValueError) as e:
+        raise ModelFileError(f"{p}: cannot read the canonical face model ({e})") from None
+    if pts.shape != (NUM_LANDMARKS, 3) or not np.all(np.isfinite(pts)):
+        raise ModelFileError(f"{p}: canonical face model must have {NUM_LANDMARKS} vertices, got {pts.shape}")
+    return pts
+
+
+def fit_canonical_template(mean_face: np.ndarray, canonical: np.ndarray | None = None,
+                           landmarks: np.ndarray | None = None) -> tuple[np.ndarray, dict]:
+    """The canonical face (468, 3) placed on the SFM mean: the similarity (scale, rotation, translation) that
+    best maps ``canonical[landmarks]`` onto ``mean_face[landmarks]`` (least squares, Umeyama), applied to all 468
+    points. Returns (points (468, 3) float64 mm, SFM frame; info dict: ``scale``, ``euler_deg`` of the rotation,
+    ``rms_mm`` residual over ``landmarks``). Default landmarks: :data:`PNP_LANDMARKS`."""
+    src = load_canonical_face() if canonical is None else np.asarray(canonical, np.float64)
+    dst = np.asarray(mean_face, np.float64)
+    if src.shape != (NUM_LANDMARKS, 3) or dst.shape != (NUM_LANDMARKS, 3):
+        raise InputError(f"canonical and mean_face must be ({NUM_LANDMARKS}, 3), got {src.shape}, {dst.shape}")
+    idx = PNP_LANDMARKS if landmarks is None else np.asarray(landmarks, np.int64)
+    s, R, t = _similarity(src[idx], dst[idx])
+    out = s * src @ R.T + t
+    rms = float(np.sqrt(((out - dst)[idx] ** 2).sum(axis=1).mean()))
+    return out, {"scale": s, "euler_deg": euler_angles(R).tolist(), "rms_mm": rms}
 
 
 def tracker_template(pose_frame: str = "real") -> np.ndarray:
@@ -184,19 +235,23 @@ def _offscreen(width: int, height: int):
 
 def build_template(out: str | os.PathLike | None = None, size: int = 720, distance: float = 420.0,
                    views: tuple[tuple[float, float], ...] = ((0, 0), (-20, 0), (20, 0), (0, -12), (0, 12)),
-                   min_facing: float = 0.25, verbose: bool = True) -> np.ndarray:
-    """Make the FaceMesh template: (468, 3) float32 in the SFM head frame (mm); writes it atomically to ``out``
-    (default :data:`TEMPLATE_PATH`) as ``points`` plus metadata.
+                   min_facing: float = 0.25, verbose: bool = True, mean_face: np.ndarray | None = None
+                   ) -> np.ndarray:
+    """Make the FaceMesh template: (468, 3) float32 in the SFM frame (mm), the canonical face placed on the SFM
+    mean (:func:`fit_canonical_template`); writes it atomically to ``out`` (default :data:`TEMPLATE_PATH`) as
+    ``points``, beside ``mean_face`` (the ray-cast landmarks) and metadata.
 
-    For each (yaw, pitch) view the mean face is rendered, FaceMesh (static mode) is run, and the camera ray
-    through every landmark is intersected with the mesh; a hit counts when the surface faces the camera
-    (``n . view >= min_facing``). The template point is the per-landmark median of the hits (in head
-    coordinates). Landmarks hit in no view (none so far) fall back to FaceMesh's own depth aligned to the hits
-    by a similarity transform.
+    ``mean_face``: for each (yaw, pitch) view the mean face is rendered, FaceMesh (static mode) is run, and the
+    camera ray through every landmark is intersected with the mesh; a hit counts when the surface faces the
+    camera (``n . view >= min_facing``). The point is the per-landmark median of the hits (in SFM coordinates).
+    Landmarks hit in no view (none so far) fall back to FaceMesh's own depth aligned to the hits by a similarity
+    transform. Give ``mean_face`` (468, 3) to skip the ray casting (no SFM needed).
     """
+    if mean_face is not None:
+        return _write_template(np.asarray(mean_face, np.float64), out, views, np.zeros(NUM_LANDMARKS, np.int16),
+                               verbose)
     import trimesh
 
-    from facelight_torch.atomic import atomic_path
     from facelight_torch.synth.facemodel import FaceModel
 
     fm = FaceModel.load()
@@ -249,16 +304,29 @@ def build_template(out: str | os.PathLike | None = None, size: int = 720, distan
         src = np.stack([pts[:, 0], -pts[:, 1], -pts[:, 2]], axis=1).astype(np.float64)
         s, Rs, ts = _similarity(src[have], tpl[have])
         tpl[~have] = (s * src[~have] @ Rs.T) + ts
-    tpl = tpl.astype(np.float32)
+    if verbose:
+        print(f"template: {int(have.sum())} landmarks ray-cast, {int((~have).sum())} filled")
+    return _write_template(tpl, out, views, np.array([len(h) for h in hits], np.int16), verbose)
+
+
+def _write_template(mean_face: np.ndarray, out, views, hits: np.ndarray, verbose: bool) -> np.ndarray:
+    from facelight_torch.atomic import atomic_path
+
+    pts, info = fit_canonical_template(mean_face)
+    pts = pts.astype(np.float32)
     target = Path(out) if out is not None else TEMPLATE_PATH
     with atomic_path(target) as tmp:
-        np.savez_compressed(tmp, points=tpl, views=np.asarray(views, np.float32), hits=np.array(
-            [len(h) for h in hits], np.int16))
+        np.savez_compressed(tmp, points=pts, mean_face=np.asarray(mean_face, np.float32),
+                            views=np.asarray(views, np.float32), hits=hits,
+                            canonical_scale=np.float64(info["scale"]),
+                            canonical_euler_deg=np.asarray(info["euler_deg"], np.float64))
         os.chmod(tmp, 0o644)  # mkstemp makes 0600 files; the template is package data
     _load_template_cached.cache_clear()
     if verbose:
-        print(f"template: wrote {target} ({int(have.sum())} ray-cast, {int((~have).sum())} filled)")
-    return tpl
+        e = info["euler_deg"]
+        print(f"template: wrote {target}: canonical face on the SFM mean, scale {info['scale']:.3f}, rotation yaw "
+              f"{e[0]:+.1f} pitch {e[1]:+.1f} roll {e[2]:+.1f} deg, residual {info['rms_mm']:.1f} mm RMS")
+    return pts
 
 
 def _similarity(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:

@@ -480,13 +480,13 @@ class BakedAsset(Asset):
 
 
 def _coarse_occluder() -> tuple[np.ndarray, np.ndarray]:
-    """FaceMesh template surface (Delaunay over x, y) + the skull ellipsoid of :mod:`facelight_torch.render.assets`."""
+    """FaceMesh landmarks on the SFM mean face (Delaunay over x, y) + the skull ellipsoid of :mod:`facelight_torch.render.assets`."""
     from scipy.spatial import Delaunay
 
     from facelight_torch.render.assets import SKULL_CENTER, SKULL_RADII, _ellipsoid
     from facelight_torch.face.tracking import load_template
 
-    p = load_template().astype(np.float64)
+    p = load_template(key="mean_face").astype(np.float64)  # the SFM mean's own surface
     tri = Delaunay(p[:, :2]).simplices.astype(np.int64)
     sv, sf, _ = _ellipsoid(SKULL_CENTER, SKULL_RADII, subdivisions=3)
     return (np.concatenate([p, sv]).astype(np.float32),

@@ -2,11 +2,14 @@
 
 One fixed SFM identity (colour skin model of :mod:`facelight_torch.synth.skin`, specular, subsurface blur, cast shadows,
 ambient occlusion) is rendered at 640 x 480, 30 fps, focal 640 px (the tracker's default ``f = max(W, H)``), the
-head about 540 mm away so the face fills ~40 % of the height. The head turns smoothly a few degrees (yaw +-6,
-pitch +-3, roll +-1.5) the whole time. The light (one directional light + a uniform ambient of 15 %):
+head about 540 mm away so the face fills ~40 % of the height. The head turns the whole time (:func:`head_path`:
+yaw +-40 deg, period 5 s; pitch +-20 deg, period 3.5 s; roll +-5 deg), so the light must be turned into the
+camera frame with the tracked pose. The light (one directional light + a uniform ambient of 15 %), fixed in the
+camera frame:
 
-* frames 0 .. ``STATIC_FRAMES - 1`` (2 s): **static** at azimuth -45, elevation 15 deg (Yale convention:
-  positive azimuth = the subject's right = image left), for flicker;
+* frames 0 .. ``STATIC_FRAMES - 1`` (4 s, in which the head sweeps its whole yaw and pitch range):
+  **static** at azimuth -45, elevation 15 deg (Yale convention: positive azimuth = the subject's right = image
+  left), for flicker and for the camera-frame light under a turning head;
 * then 6 s moving smoothly: azimuth -45 -> +60 -> -60 (eased), elevation 15 +- 20 deg.
 
 Camera: fixed gamma 2.2, fixed white balance, light sensor noise, automatic exposure (as a webcam), no JPEG. The
@@ -29,7 +32,7 @@ Regenerate: ``python -m facelight_torch.synth.recording --out DIR`` (needs the S
 Example:
     >>> gt = load_ground_truth()                  # list of dicts, one per frame
     >>> len(gt), demo_video_path().name           # .../facelight_torch/data/demo/demo.mp4
-    (240, 'demo.mp4')
+    (300, 'demo.mp4')
 """
 from __future__ import annotations
 
@@ -52,11 +55,12 @@ __all__ = ["DEMO_DIR", "FPS", "FRAMES", "STATIC_FRAMES", "WIDTH", "HEIGHT", "FOC
 
 DEMO_DIR = _DEMO_DIR
 FPS = 30
-FRAMES = 240
-STATIC_FRAMES = 60
+FRAMES = 300
+STATIC_FRAMES = 120
 WIDTH, HEIGHT, FOCAL = 640, 480, 640.0
 DISTANCE_MM = 540.0
 SEED = 11
+YAW_AMPLITUDE, PITCH_AMPLITUDE = 40.0, 20.0  # deg, the head's turn (issue 10: +-40 and +-20)
 IDENTITY = 5
 
 
@@ -76,10 +80,11 @@ def light_path(frame: int) -> tuple[float, float]:
 
 
 def head_path(frame: int) -> tuple[float, float, float]:
-    """(yaw, pitch, roll) in degrees of the head at ``frame`` (smooth, a few degrees)."""
+    """(yaw, pitch, roll) in degrees of the head at ``frame``: yaw +-40 (period 5 s), pitch +-20 (3.5 s), roll
+    +-5 (7 s), smooth (at most 1.7 deg per frame)."""
     t = frame / FPS
-    return (6.0 * math.sin(2 * math.pi * t / 4.0), 3.0 * math.sin(2 * math.pi * t / 3.0 + 1.0),
-            1.5 * math.sin(2 * math.pi * t / 5.0 + 2.0))
+    return (YAW_AMPLITUDE * math.sin(2 * math.pi * t / 5.0), PITCH_AMPLITUDE * math.sin(2 * math.pi * t / 3.5 + 1.0),
+            5.0 * math.sin(2 * math.pi * t / 7.0 + 2.0))
 
 
 def demo_video_path(folder: str | os.PathLike | None = None) -> Path:
