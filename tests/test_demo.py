@@ -33,8 +33,12 @@ def test_paths_are_smooth_and_static_first() -> None:
     assert np.all(az[:STATIC_FRAMES] == az[0])
     assert az.min() <= -59 and az.max() >= 59
     assert np.abs(np.diff(az)).max() < 2.5  # smooth: < 2.5 deg per frame (75 deg/s at the fastest)
-    yaw = np.array([head_path(i)[0] for i in range(FRAMES)])
-    assert 3 < np.abs(yaw).max() < 10 and np.abs(np.diff(yaw)).max() < 0.5
+    # the head turns (issue 10): yaw +-40, pitch +-20 deg, both ranges swept inside the static-light segment too
+    pose = np.array([head_path(i) for i in range(FRAMES)])
+    yaw, pitch = pose[:, 0], pose[:, 1]
+    assert 39 < np.abs(yaw).max() <= 40 and 19 < np.abs(pitch).max() <= 20
+    assert yaw[:STATIC_FRAMES].min() < -35 and yaw[:STATIC_FRAMES].max() > 35
+    assert np.abs(np.diff(pose, axis=0)).max() < 2.0  # smooth: < 2 deg per frame (60 deg/s)
 
 
 def test_demo_command_without_shared_data(tmp_path) -> None:
@@ -42,12 +46,13 @@ def test_demo_command_without_shared_data(tmp_path) -> None:
     env = dict(os.environ, FACELIGHT_SHARED=str(tmp_path / "no-shared"), FACELIGHT_CACHE=str(tmp_path / "cache"),
                PYOPENGL_PLATFORM="egl")
     out = tmp_path / "demo"
-    p = subprocess.run([sys.executable, "-m", "facelight_torch.cli", "demo", "--out", str(out), "--max-frames", "40",
-                        "--quiet"], env=env, capture_output=True, text=True, timeout=120)
+    # 120 frames: the static-light segment, in which the head sweeps its whole yaw / pitch range
+    p = subprocess.run([sys.executable, "-m", "facelight_torch.cli", "demo", "--out", str(out), "--max-frames", "120",
+                        "--quiet"], env=env, capture_output=True, text=True, timeout=300)
     assert p.returncode == 0, p.stderr[-2000:]
     assert "direction error" in p.stdout and "flicker" in p.stdout and "fps" in p.stdout
     m = json.loads((out / "demo_metrics.json").read_text())
-    assert m["frames"] == 40 and m["n"] == 40
+    assert m["frames"] == 120 and m["n"] == 120
     assert m["mean_deg"] < 20.0 and m["flicker_deg"] is not None
     assert (out / "augmented.mp4").is_file()
 

@@ -70,7 +70,8 @@ def test_camera_fixed_light_same_estimate_at_yaw_0_and_30(sfm_dir) -> None:
     """Plain pyrender (default material), the SFM mean, a light fixed in the camera frame: the camera-frame
     estimate at yaw -30 and +30 is within TOL of the yaw-0 one, while the head-frame estimate (what the loop
     reported before) turns with the head. TOL from the measured noise: camera-frame changes of 4-11 deg for these
-    lights and 5-14 deg over four lights (``-s`` prints them), head-frame changes 25-35 deg."""
+    lights and 5-14 deg over four lights with the SFM-mean template, 1.8-7.9 deg with the canonical one
+    (``-s`` prints them), head-frame changes 24-35 deg."""
     import pyrender
 
     from facelight_torch.apps.evaluate_poses import PlainScene

@@ -72,11 +72,15 @@ def test_pose_on_rendered_face(sfm_dir, yaw: float, pitch: float) -> None:
 
     from facelight_torch.face.head_frame import head_pose
 
+    from facelight_torch.face.head_frame import head_points
+    from facelight_torch.face.tracking import load_template
+
     cam = Camera.for_frame(480, 480)
     R = head_pose(rotation_from_euler(yaw, pitch))  # (yaw, pitch) of the SFM mask; the tracker reads head frame
     t = np.array([0.0, -10.0, -520.0])
     img = render_mean_face(cam, R, t)
-    with HeadTracker() as tr:
+    # the landmarks and PnP, with the template of the rendered face itself (the SFM mean's ray-cast landmarks)
+    with HeadTracker(template=head_points(load_template(key="mean_face"))) as tr:
         results = [tr.update(img) for _ in range(6)]
     assert all(r is not None for r in results)
     res = results[-1]
@@ -90,6 +94,13 @@ def test_pose_on_rendered_face(sfm_dir, yaw: float, pitch: float) -> None:
     # still frames after the tracker settles: almost no jitter
     ang = np.array([euler_angles(r.rotation) for r in results[3:]])
     assert ang.std(axis=0).max() < 0.5
+    # the default tracker fits the canonical face (another face than the SFM mean): yaw and roll as above, the
+    # pitch with the shape's bias (measured +1.9..+7.4 deg at these poses)
+    with HeadTracker() as tr:
+        res = [tr.update(img) for _ in range(6)][-1]
+    err = euler_angles(res.rotation) - euler_angles(R)
+    assert abs(err[0]) < 4.0 and abs(err[2]) < 4.0 and -2.0 < err[1] < 9.0, err
+    assert np.linalg.norm(res.translation - t) < 35.0 and res.reprojection_error_px < 3.0
 
 
 def test_smoothing_and_reset(sfm_dir) -> None:

@@ -11,7 +11,7 @@ import pytest
 
 from facelight_torch.synth.recording import DEMO_DIR
 
-FRAMES = 20
+FRAMES = 120  # the demo's static-light segment: the head sweeps its whole yaw / pitch range in it
 
 
 def _write_video(path: Path, frames: list[np.ndarray], fps: int = 30) -> Path:

@@ -93,7 +93,7 @@ def run_demo(out: str | os.PathLike = "facelight-demo", model: str | None = None
     truth = load_ground_truth(recording)
     summary = run_video(src, out, model=model, object_name=object_name, max_frames=max_frames, video=video,
                         gamma=float(info["gamma"]), focal=float(info["focal_px"]), progress=progress,
-                        pipeline=pipeline, shadow=shadow, pose_frame=str(info.get("pose_frame", "real")))
+                        pipeline=pipeline, shadow=shadow)
     metrics = score_run(read_jsonl(Path(out) / "lighting.jsonl", "lighting file"), truth,
                         int(info["static_frames"]))
     metrics.update(fps=summary["fps"], stage_ms=summary["stage_ms"], model_path=summary["model_path"],

@@ -492,7 +492,7 @@ def run_video(input_path: str | os.PathLike | None, out_dir: str | os.PathLike, 
               object_name: str = "nose", camera: int | None = None, max_frames: int | None = None,
               video: bool = True, gamma: float | None = None, focal: float | None = None, fps: float = 30.0,
               progress: bool = True, filter_settings=None, pipeline: bool = True, queue_size: int = 2,
-              visibility: bool = False, shadow: bool = True, pose_frame: str = "real") -> dict:
+              visibility: bool = False, shadow: bool = True) -> dict:
     """Run the loop (see the module doc); returns the summary dict (also written to ``DIR/summary.json``).
 
     Example:
@@ -517,7 +517,7 @@ def run_video(input_path: str | os.PathLike | None, out_dir: str | os.PathLike, 
         raise InputError(f"{src.name}: no frames") from None
     try:
         return _loop(src, first, out, model, object_name, max_frames, video, gamma, focal, progress,
-                     filter_settings, t_start, pipeline, queue_size, visibility, shadow, pose_frame)
+                     filter_settings, t_start, pipeline, queue_size, visibility, shadow)
     except OutputError as e:
         raise InputError(str(e)) from None
     finally:
@@ -526,7 +526,7 @@ def run_video(input_path: str | os.PathLike | None, out_dir: str | os.PathLike, 
 
 def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frames, video, gamma, focal, progress,
           filter_settings, t_start, pipeline: bool = True, queue_size: int = 2, visibility: bool = False,
-          shadow: bool = True, pose_frame: str = "real") -> dict:
+          shadow: bool = True) -> dict:
     import cv2
 
     from facelight_torch.atomic import atomic_path
@@ -545,10 +545,9 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
         from facelight_torch.render.compositor import Compositor, load_asset
 
         asset = load_asset(object_name)
-        comp = Compositor(W, H, focal=focal, gamma=None if abs(g_cam - 1.0) < 1e-6 else g_cam, shadow=shadow,
-                          pose_frame=pose_frame)
+        comp = Compositor(W, H, focal=focal, gamma=None if abs(g_cam - 1.0) < 1e-6 else g_cam, shadow=shadow)
         comp.prepare(asset)
-    tracker = HeadTracker(focal=focal, template=tracker_template(pose_frame))
+    tracker = HeadTracker(focal=focal, template=tracker_template())
     vis = None
     if visibility and getattr(getattr(model, "positions", None), "frame", None) == "landmarks":
         from facelight_torch.face.visibility import PositionVisibility
@@ -670,7 +669,7 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
                 "encoder": writer.encoder if writer is not None else None,
                 "encode_thread_ms": _r(writer.busy_ms / max(n, 1)) if writer is not None else 0.0,
                 "no_face_policy": NO_FACE_POLICY,
-                "shadow": bool(video and shadow), "pose_frame": pose_frame,
+                "shadow": bool(video and shadow),
                 "shadow_ms": _r(sum(render_parts.get("shadow", [])) / max(n, 1)),
                 "shadow_ms_median": _r(float(np.median(render_parts["shadow"])) if render_parts.get("shadow")
                                        else 0.0),
@@ -839,9 +838,6 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-pipeline", action="store_true",
                         help="run decode + track and estimate .. encode one after another (default: decode + "
                              "track of the next frame overlap the rest of this one, on a second thread)")
-    parser.add_argument("--pose-frame", default="real", choices=("real", "sfm"),
-                        help="head frame of the tracked pose: real faces (the calibrated one, default) or renders of "
-                             "the SFM mean face (the project's own synthetic recordings); face/head_frame.py")
     parser.add_argument("--no-shadow", action="store_true", help="do not darken the face where the object blocks "
                         "the light")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -860,6 +856,6 @@ def main(args: argparse.Namespace) -> int:
     s = run_video(args.input, args.out, model=args.model, object_name=args.object, camera=args.camera,
                   max_frames=args.max_frames, video=not args.no_video, gamma=args.gamma, focal=args.focal,
                   fps=args.fps, progress=not args.quiet, pipeline=not args.no_pipeline,
-                  visibility=args.visibility, shadow=not args.no_shadow, pose_frame=args.pose_frame)
+                  visibility=args.visibility, shadow=not args.no_shadow)
     _print_summary(s, args.out)
     return 0

@@ -10,10 +10,12 @@ Two frames are attached to the head (see CONVENTIONS.md, "Axes and frames"):
   ``X_head = HEAD_FROM_SFM @ X_sfm``; a head pose ``R_head`` (head -> camera) and the SFM pose of the same
   placement are ``R_sfm = R_head @ HEAD_FROM_SFM``.
 
-Why a calibration: FaceMesh landmarks of real frontal faces fitted to the SFM-mean template read a pitch of
-about -15 deg (the SFM mask sits tilted on a real face), although on renders of the SFM mean itself the tracker
-is right to ~3 deg. Only a pitch can come from the (left-right symmetric) template, so only the pitch is
-calibrated; the yaw and roll of a real subject are the subject's own.
+Why a calibration: FaceMesh landmarks of real frontal faces fitted to the tracker's template (MediaPipe's
+canonical face placed on the SFM mean, :mod:`facelight_torch.face.tracking`) read a pitch of about -6 deg. Only a
+pitch can come from the (left-right symmetric) template, so only the pitch is calibrated; the yaw and roll of a
+real subject are the subject's own. The one frame serves real faces and renders of SFM faces alike: with the
+former SFM-mean template real faces read -15.4 deg and SFM renders their true pose, so a single frame was 15 deg
+off on one of them; with the canonical face the gap is about 6 deg (README, "Light in the right frame").
 
 The value is measured by ``python -m facelight_torch.face.head_frame`` on the six P00 (frontal camera) frames of
 ``$FACELIGHT_SHARED/data/yaleB-poses`` (640 x 480, the tracker's default focal ``max(W, H)``): the mean SFM-frame
@@ -34,7 +36,7 @@ import numpy as np
 
 from facelight_torch.errors import InputError
 
-__all__ = ["FRONTAL_PITCH_DEG", "HEAD_FROM_SFM", "POSE_FRAMES", "head_from_sfm", "head_pose", "sfm_pose", "head_points", "sh_sfm_from_head",
+__all__ = ["FRONTAL_PITCH_DEG", "HEAD_FROM_SFM", "head_from_sfm", "head_pose", "sfm_pose", "head_points", "sh_sfm_from_head",
            "measure_yale_poses"]
 
 # Mean SFM-frame pitch (deg) of real frontal faces against the tracker's template (the canonical face placed on the
@@ -51,23 +53,15 @@ def _pitch(deg: float) -> np.ndarray:
 HEAD_FROM_SFM = _pitch(FRONTAL_PITCH_DEG)
 HEAD_FROM_SFM.setflags(write=False)
 
-#: the face populations the calibration is known for: "real" faces (the calibration above) and "sfm", renders of
-#: the SFM mean itself (the project's synthetic recordings), on which the tracker reads the SFM pose, so their
-#: head frame is the SFM frame (``HEAD_FROM_SFM`` = I). ``facelight run --pose-frame``; a recording's
-#: ``recording.json`` names its own.
-POSE_FRAMES = ("real", "sfm")
-
-
-def head_from_sfm(pose_frame: str = "real") -> np.ndarray:
-    """(3, 3) rotation ``X_head = M @ X_sfm`` of a face population (:data:`POSE_FRAMES`).
+def head_from_sfm() -> np.ndarray:
+    """(3, 3) rotation ``X_head = M @ X_sfm`` (read-only): the one head frame, for real faces and renders of SFM
+    faces alike (the tracker's template, the compositor's assets and light turn all come from it).
 
     Example:
-        >>> bool(np.allclose(head_from_sfm("sfm"), np.eye(3))), bool(np.allclose(head_from_sfm(), HEAD_FROM_SFM))
-        (True, True)
+        >>> bool(np.allclose(head_from_sfm() @ head_from_sfm().T, np.eye(3)))
+        True
     """
-    if pose_frame not in POSE_FRAMES:
-        raise InputError(f"pose frame must be one of {POSE_FRAMES}, got {pose_frame!r}")
-    return HEAD_FROM_SFM if pose_frame == "real" else np.eye(3)
+    return HEAD_FROM_SFM
 
 
 def _check_rotation(R: np.ndarray, name: str) -> np.ndarray:

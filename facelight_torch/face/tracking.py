@@ -184,11 +184,10 @@ def fit_canonical_template(mean_face: np.ndarray, canonical: np.ndarray | None =
     return out, {"scale": s, "euler_deg": euler_angles(R).tolist(), "rms_mm": rms}
 
 
-def tracker_template(pose_frame: str = "real") -> np.ndarray:
+def tracker_template() -> np.ndarray:
     """(468, 3) float64: the template points :class:`HeadTracker` fits by default (mm, the calibrated head
-    frame: :func:`load_template` turned by :func:`facelight_torch.face.head_frame.head_points`); with
-    ``pose_frame="sfm"`` (renders of the SFM mean) the template's own SFM frame."""
-    return np.asarray(load_template(), np.float64) @ head_from_sfm(pose_frame).T
+    frame: :func:`load_template` turned by :func:`facelight_torch.face.head_frame.head_from_sfm`)."""
+    return np.asarray(load_template(), np.float64) @ head_from_sfm().T
 
 
 def render_mean_face(camera: Camera, rotation: np.ndarray, translation: np.ndarray,

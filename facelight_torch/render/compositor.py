@@ -171,8 +171,6 @@ class Compositor:
             proxy of :mod:`facelight_torch.render.assets`, or the bundled coarse proxy when the SFM is absent.
         shadow: darken the face where the object blocks the light (:mod:`facelight_torch.render.shadow`);
             the attribute ``shadow`` switches it per frame.
-        pose_frame: the head frame of the poses and lights given (:data:`~facelight_torch.face.head_frame.POSE_FRAMES`:
-            "real" = the calibrated head frame, "sfm" for renders of the SFM mean), as the tracker's.
 
     Example:
         >>> R, t = np.eye(3), np.array([0.0, 0.0, -540.0])
@@ -186,8 +184,7 @@ class Compositor:
 
     def __init__(self, width: int, height: int, focal: float | None = None, degree: int = 2, rays: int = 256,
                  gamma: float | None = None, occlude: bool = True, roi_size: int = 256,
-                 occluder: tuple[np.ndarray, np.ndarray] | None = None, shadow: bool = True,
-                 pose_frame: str = "real") -> None:
+                 occluder: tuple[np.ndarray, np.ndarray] | None = None, shadow: bool = True) -> None:
         os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
         import pyrender
 
@@ -207,7 +204,7 @@ class Compositor:
         self.degree, self.rays, self.gamma = int(degree), int(rays), gamma
         self.K = (self.degree + 1) ** 2
         # the head frame of the tracked poses and lights (face/head_frame.py); the assets are in the SFM frame
-        self._hfs = head_from_sfm(pose_frame)
+        self._hfs = head_from_sfm()
         self._sfm_from_head = rotate_sh_np(np.eye(self.K), self._hfs.T)  # light: E_sfm = E_head @ this
         self.vw, self.vh = min(int(roi_size), self.width), min(int(roi_size), self.height)
         # pyrender is the offscreen layer (the EGL context); the drawing is raw GL (prt_gl)

@@ -80,11 +80,11 @@ def light_path(frame: int) -> tuple[float, float]:
 
 
 def head_path(frame: int) -> tuple[float, float, float]:
-    """(yaw, pitch, roll) in degrees of the head at ``frame``: yaw +-40 (period 5 s), pitch +-20 (3.5 s), roll
-    +-5 (7 s), smooth (at most 1.7 deg per frame)."""
+    """(yaw, pitch, roll) in degrees of the head at ``frame``: frontal at frame 0, then yaw +-40 (period 5 s),
+    pitch +-20 (3.5 s), roll +-5 (7 s), smooth (at most 1.7 deg per frame)."""
     t = frame / FPS
-    return (YAW_AMPLITUDE * math.sin(2 * math.pi * t / 5.0), PITCH_AMPLITUDE * math.sin(2 * math.pi * t / 3.5 + 1.0),
-            5.0 * math.sin(2 * math.pi * t / 7.0 + 2.0))
+    return (YAW_AMPLITUDE * math.sin(2 * math.pi * t / 5.0), PITCH_AMPLITUDE * math.sin(2 * math.pi * t / 3.5),
+            5.0 * math.sin(2 * math.pi * t / 7.0))
 
 
 def demo_video_path(folder: str | os.PathLike | None = None) -> Path:
@@ -122,7 +122,7 @@ def load_recording_info(folder: str | os.PathLike | None = None) -> dict:
     """``recording.json`` of a recording folder (camera, frames, static segment); defaults if it is absent."""
     p = Path(folder or DEMO_DIR) / "recording.json"
     info = {"width": WIDTH, "height": HEIGHT, "fps": FPS, "focal_px": FOCAL, "gamma": GAMMA, "frames": FRAMES,
-            "static_frames": STATIC_FRAMES, "pose_frame": "sfm"}
+            "static_frames": STATIC_FRAMES}
     if p.is_file():
         try:
             info.update(json.loads(p.read_text()))
@@ -213,7 +213,7 @@ def make_recording(out_dir: str | os.PathLike = DEMO_DIR, frames: int = FRAMES, 
     write_json(out / "recording.json", {
         "width": WIDTH, "height": HEIGHT, "fps": FPS, "focal_px": FOCAL, "gamma": GAMMA, "frames": frames,
         "static_frames": min(STATIC_FRAMES, frames), "codec": "libx264 yuv420p", "crf": crf, "seed": SEED,
-        "identity": IDENTITY, "distance_mm": DISTANCE_MM, "pose_frame": "sfm",
+        "identity": IDENTITY, "distance_mm": DISTANCE_MM,
         "light": "directional (intensity 1) + uniform ambient (irradiance 0.15); see facelight_torch.synth.recording"})
     size = sum((out / n).stat().st_size for n in ("demo.mp4", "ground_truth.jsonl", "recording.json"))
     return {"frames": frames, "seconds": time.perf_counter() - t0, "bytes": size, "out": str(out)}
