@@ -117,3 +117,20 @@ def test_camera_fixed_light_same_estimate_at_yaw_0_and_30(sfm_dir) -> None:
     finally:
         tr.close()
         release_offscreen(r)
+
+
+def test_evaluate_poses_command_writes_its_outputs(sfm_dir, tmp_path, monkeypatch) -> None:
+    """``facelight evaluate poses`` end to end on a 1 x 1 x 1 grid (the command's own code path: model loading,
+    the plain-pyrender render, tracking, the tables and files; the full grid is a benchmark)."""
+    import argparse
+    import json
+
+    import facelight_torch.apps.evaluate_poses as ep
+
+    full = ep.evaluate_poses
+    monkeypatch.setattr(ep, "evaluate_poses", lambda model, **kw: full(model, yaws=(0.0,), pitches=(0.0,),
+                                                                       lights=((23.0, 17.0),), **kw))
+    args = argparse.Namespace(out=str(tmp_path / "poses"), model=None, identities=1, quiet=True, visibility=False)
+    assert ep.run(args) == 0
+    res = json.loads((tmp_path / "poses" / "poses.json").read_text())
+    assert res["all"]["images"] == 1 and (tmp_path / "poses" / "poses.md").is_file()

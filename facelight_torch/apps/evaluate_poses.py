@@ -165,7 +165,8 @@ def evaluate_poses(model, identities: int = 1, yaws=POSE_YAWS, pitches=POSE_PITC
                                elev_bias=_elevation(d_cam_est) - _elevation(d_cam),
                                visible=int(keep.sum()) if keep is not None else None)
             rows.append(row)
-            if examples is not None and len(examples) < 8 and az == lights[1][0] and pitch == 0.0 and i == 0:
+            ex_az = lights[min(1, len(lights) - 1)][0]  # the examples: the second light (the only one of a 1-light grid)
+            if examples is not None and len(examples) < 8 and az == ex_az and pitch == 0.0 and i == 0:
                 examples.append(img)
             if bar is not None:
                 bar.update(1)
