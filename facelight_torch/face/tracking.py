@@ -172,7 +172,14 @@ def fit_canonical_template(mean_face: np.ndarray, canonical: np.ndarray | None =
     """The canonical face (468, 3) placed on the SFM mean: the similarity (scale, rotation, translation) that
     best maps ``canonical[landmarks]`` onto ``mean_face[landmarks]`` (least squares, Umeyama), applied to all 468
     points. Returns (points (468, 3) float64 mm, SFM frame; info dict: ``scale``, ``euler_deg`` of the rotation,
-    ``rms_mm`` residual over ``landmarks``). Default landmarks: :data:`PNP_LANDMARKS`."""
+    ``rms_mm`` residual over ``landmarks``). Default landmarks: :data:`PNP_LANDMARKS`.
+
+    Example:
+        >>> c = load_canonical_face()
+        >>> pts, info = fit_canonical_template(0.5 * c + [0.0, 0.0, -60.0])     # a smaller, shifted copy
+        >>> round(info["scale"], 6), info["rms_mm"] < 1e-9, bool(np.allclose(pts, 0.5 * c + [0, 0, -60]))
+        (0.5, True, True)
+    """
     src = load_canonical_face() if canonical is None else np.asarray(canonical, np.float64)
     dst = np.asarray(mean_face, np.float64)
     if src.shape != (NUM_LANDMARKS, 3) or dst.shape != (NUM_LANDMARKS, 3):
