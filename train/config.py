@@ -49,10 +49,10 @@ class DataConfig:
     # renders: "known" puts each render's light into the head frame with its known pose (the shard's SFM-frame
     # rotation through face/head_frame.head_pose, what the tracker reads on it); "none" keeps the camera frame
     head_pose: Literal["none", "tracked", "known"] = "none"
-    # renders with head_pose "known": the pose frame (face/head_frame.POSE_FRAMES) whose head frame the lights
-    # are put in: "real" (the tracker's calibration for real faces: what it reads on the render) or "sfm" (the
-    # mesh's own frame; a real frontal face is shaded like the SFM mesh at SFM pose 0, see README)
-    render_pose_frame: Literal["real", "sfm"] = "real"
+    # renders with head_pose "known": the frame the lights are put in: "head" (the one head frame,
+    # face/head_frame.head_from_sfm: what the tracker reads on the render) or "sfm" (the mesh's own frame taken as
+    # the head frame: an ablation, real faces are not tracked in it; see README)
+    render_pose_frame: Literal["head", "sfm"] = "head"
     # renders: drop the sample positions whose footprint leaves the visible-face mask (background, occluders)
     use_mask: bool = False
     # mixed: every Yale B image enters the fit this many times (its weight against the renders)

@@ -135,12 +135,12 @@ def ensure_rendered(cfg: TrainConfig, progress: bool = True) -> Path:
     return folder
 
 
-def known_head_frame(lights: np.ndarray, rotations: np.ndarray, pose_frame: str = "real") -> tuple[np.ndarray, dict]:
+def known_head_frame(lights: np.ndarray, rotations: np.ndarray, pose_frame: str = "head") -> tuple[np.ndarray, dict]:
     """Renders' lights (N, K) turned from the camera frame into each face's head frame with its known pose.
 
     ``rotations`` (N, 3, 3) are the shards' SFM-frame poses (SFM -> camera); the head-frame pose is
-    ``R_sfm @ head_from_sfm(pose_frame)^T`` (:mod:`facelight_torch.face.head_frame`; "real": the pose the
-    tracker reads on the render, "sfm": the mesh's own frame), and the light is ``E_head(w) = E_cam(R_head w)``,
+    ``R_sfm @ head_from_sfm()^T`` (:mod:`facelight_torch.face.head_frame`; ``pose_frame`` "head": the pose the
+    tracker reads on the render, "sfm": the mesh's own frame as the head frame, an ablation), and the light is ``E_head(w) = E_cam(R_head w)``,
     the inverse of the run-time ``E_cam = rotate_sh(E_head, R_head)``.
 
     Example:
@@ -159,7 +159,9 @@ def known_head_frame(lights: np.ndarray, rotations: np.ndarray, pose_frame: str 
     Rs = np.asarray(rotations, np.float64)
     if Rs.shape != (len(lights), 3, 3):
         raise FacelightError(f"rotations must be (N, 3, 3) with N = {len(lights)}, got {Rs.shape}")
-    M = head_from_sfm(pose_frame)
+    if pose_frame not in ("head", "sfm"):
+        raise FacelightError(f"pose_frame must be 'head' or 'sfm', got {pose_frame!r}")
+    M = head_from_sfm() if pose_frame == "head" else np.eye(3)
     out = np.empty_like(lights)
     eul = np.empty((len(Rs), 3))
     for i, R in enumerate(Rs):

@@ -179,8 +179,6 @@ class Compositor:
             proxy of :mod:`facelight_torch.render.assets`, or the bundled coarse proxy when the SFM is absent.
         shadow: darken the face where the object blocks the light (:mod:`facelight_torch.render.shadow`);
             the attribute ``shadow`` switches it per frame.
-        pose_frame: the head frame of the poses and lights given (:data:`~facelight_torch.face.head_frame.POSE_FRAMES`:
-            "real" = the calibrated head frame, "sfm" for renders of the SFM mean), as the tracker's.
 
     Example:
         >>> R, t = np.eye(3), np.array([0.0, 0.0, -540.0])
@@ -194,8 +192,7 @@ class Compositor:
 
     def __init__(self, width: int, height: int, focal: float | None = None, degree: int = 2, rays: int = 256,
                  gamma: float | None = None, occlude: bool = True, roi_size: int = 256,
-                 occluder: tuple[np.ndarray, np.ndarray] | None = None, shadow: bool = True,
-                 pose_frame: str = "real") -> None:
+                 occluder: tuple[np.ndarray, np.ndarray] | None = None, shadow: bool = True) -> None:
         os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
         from facelight_torch.render.prt_gl import (COLOUR_FRAGMENT_SHADER, PRT_VERTEX_SHADER, ClusteredMesh,
                                                    EGLContext, Framebuffer, blocks_of, link_program)
@@ -213,7 +210,7 @@ class Compositor:
         self.degree, self.rays, self.gamma = int(degree), int(rays), gamma
         self.K = (self.degree + 1) ** 2
         # the head frame of the tracked poses and lights (face/head_frame.py); the assets are in the SFM frame
-        self._hfs = head_from_sfm(pose_frame)
+        self._hfs = head_from_sfm()
         self._sfm_from_head = rotate_sh_np(np.eye(self.K), self._hfs.T)  # light: E_sfm = E_head @ this
         self.vw, self.vh = min(int(roi_size), self.width), min(int(roi_size), self.height)
         # the EGL context pyrender's OffscreenRenderer would create, without pyrender; the drawing is raw GL
@@ -469,13 +466,13 @@ class BakedAsset(Asset):
 
 
 def _coarse_occluder() -> tuple[np.ndarray, np.ndarray]:
-    """FaceMesh template surface (Delaunay over x, y) + the skull ellipsoid of :mod:`facelight_torch.render.assets`."""
+    """FaceMesh landmarks on the SFM mean face (Delaunay over x, y) + the skull ellipsoid of :mod:`facelight_torch.render.assets`."""
     from scipy.spatial import Delaunay
 
     from facelight_torch.render.assets import SKULL_CENTER, SKULL_RADII, _ellipsoid
     from facelight_torch.face.tracking import load_template
 
-    p = load_template().astype(np.float64)
+    p = load_template(key="mean_face").astype(np.float64)  # the SFM mean's own surface
     tri = Delaunay(p[:, :2]).simplices.astype(np.int64)
     sv, sf, _ = _ellipsoid(SKULL_CENTER, SKULL_RADII, subdivisions=3)
     return (np.concatenate([p, sv]).astype(np.float32),
