@@ -168,6 +168,33 @@ def test_auto_ratio_rule_keeps_single_lights_and_switches_for_a_smooth_environme
     assert err(r.sh) < 0.5 * err(single.sh)
 
 
+def test_auto_diffuse_rule_takes_the_smooth_light_only_for_light_from_all_around():
+    """``choice_rule="diffuse"``: a strong directional light stays ``single``; a broad environment (a sky plus a
+    soft lobe, summed from 400 delta lights) has a mostly ambient single-light fit, so the smooth light replaces
+    it when it fits within ``choice_ratio`` (on these exact Lambertian RTFs the single light fits it to 2 %, the
+    smooth one about 50x worse in RSS: kept at 1.32, replaced at 60)."""
+    T = lambert_T(L=2)
+    est = LightEstimator(T, solver="auto", choice_rule="diffuse", choice_ratio=1.32)
+    for d in ([0.3, 0.5, 0.8], [-0.7, 0.1, 0.7]):
+        e, _ = light(d, 2, ambient=0.1)
+        I = T @ e
+        I *= 0.4 / np.median(I)
+        assert est.estimate(I).model == "single"
+        assert LightEstimator(T, solver="auto", choice_rule="diffuse", choice_ratio=60.0).estimate(I).model == "single"
+    sky = fibonacci_sphere(400, torch.float64, hemisphere=False).numpy()
+    w = 1.0 + 1.5 * np.exp(2.0 * (sky @ np.array([0.6, 0.5, 0.62]) - 1.0))
+    env = (w[:, None] * sh_basis_np(sky, 2)).sum(0) * (4 * math.pi / len(sky))
+    I = T @ env
+    I *= 0.4 / np.median(I)
+    assert est.estimate(I).model == "single"
+    loose = LightEstimator(T, solver="auto", choice_rule="diffuse", choice_ratio=60.0).estimate(I)
+    smooth = LightEstimator(T, solver="smooth").estimate(I)
+    assert loose.model == "smooth"
+    np.testing.assert_allclose(loose.sh, smooth.sh, rtol=1e-10, atol=1e-12)
+    with pytest.raises(ValueError, match="choice_diffuse"):
+        EstimatorSettings(solver="auto", choice_rule="diffuse", choice_diffuse=1.5).validate()
+
+
 def test_auto_settings_are_checked():
     with pytest.raises(ValueError, match="choice_models"):
         EstimatorSettings(solver="auto", choice_models="single,magic").validate()

@@ -52,7 +52,7 @@ from facelight_torch.light.sh_numpy import degree_of, fibonacci_sphere_np, sh_ba
 
 __all__ = ["LightEstimator", "Estimate", "SOLVERS", "MODELS", "EstimatorSettings"]
 
-SOLVERS = ("ls", "ridge", "nonneg", "single", "double", "sh1", "sh2", "auto")
+SOLVERS = ("ls", "ridge", "nonneg", "single", "double", "sh1", "sh2", "smooth", "auto")
 MODELS = ("ambient", "single", "double", "sh1", "sh2", "nonneg")
 
 
@@ -74,15 +74,21 @@ class EstimatorSettings:
     choice_noise: str = "frame"  # auto: the criterion's noise level, "frame" (its own residual) or "calibrated"
     # auto: "ratio" (default): walk choice_models from simple to rich, a richer model replaces the current one when
     # the current residual is more than choice_ratio x its residual (tuned on the whole-light score of an
-    # independent render set, apps/lightscore.py); "criterion": the information criterion over MODELS
+    # independent render set, apps/lightscore.py); "criterion": the information criterion over MODELS;
+    # "diffuse": the smooth light when the single light's fit is mostly ambient (ambient share >= choice_diffuse)
+    # and the smooth light's residual is at most choice_ratio x the single light's, else the single light
     choice_rule: str = "ratio"
     choice_models: str = "single,ridge"
     choice_ratio: float = 1.2
+    choice_diffuse: float = 0.53
+    # the "smooth" model (an environment: every coefficient, strongly ridge-regularised, lambda * (1 + l (l + 1))
+    # relative to the metric's mean diagonal); auto can choose it (choice_models, choice_rule "diffuse")
+    smooth_ridge: float = 0.5
 
     def validate(self) -> None:
         if self.solver not in SOLVERS:
             raise ConfigError(f"solver must be one of {SOLVERS}, got {self.solver!r}")
-        for name in ("ridge", "noise_sigma", "penalty", "black_level", "min_valid_fraction"):
+        for name in ("ridge", "noise_sigma", "penalty", "black_level", "min_valid_fraction", "smooth_ridge"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ConfigError(f"{name} must be a finite number >= 0, got {v!r}")
@@ -96,11 +102,13 @@ class EstimatorSettings:
             raise ConfigError(f"choice_noise must be 'calibrated' or 'frame', got {self.choice_noise!r}")
         if self.robust_iterations < 1:
             raise ConfigError("robust_iterations must be >= 1")
-        if self.choice_rule not in ("ratio", "criterion"):
-            raise ConfigError(f"choice_rule must be 'ratio' or 'criterion', got {self.choice_rule!r}")
+        if self.choice_rule not in ("ratio", "criterion", "diffuse"):
+            raise ConfigError(f"choice_rule must be 'ratio', 'criterion' or 'diffuse', got {self.choice_rule!r}")
+        if not 0 <= self.choice_diffuse <= 1:
+            raise ConfigError(f"choice_diffuse must be in [0, 1], got {self.choice_diffuse!r}")
         cm = self.choice_models.split(",")
-        if not cm or any(m not in MODELS + ("ridge",) for m in cm):
-            raise ConfigError(f"choice_models must be comma-separated of {MODELS + ('ridge',)}, got "
+        if not cm or any(m not in MODELS + ("ridge", "smooth") for m in cm):
+            raise ConfigError(f"choice_models must be comma-separated of {MODELS + ('ridge', 'smooth')}, got "
                              f"{self.choice_models!r}")
         if not (math.isfinite(self.choice_ratio) and self.choice_ratio >= 1):
             raise ConfigError(f"choice_ratio must be a finite number >= 1, got {self.choice_ratio!r}")
@@ -333,6 +341,8 @@ class LightEstimator:
             return self._fit_linear(G, b, 0.0, self.K, full)
         if model == "ridge":
             return self._fit_linear(G, b, s.ridge, self.K, full)
+        if model == "smooth":
+            return self._fit_linear(G, b, s.smooth_ridge, self.K, full)
         if model == "sh1":
             return self._fit_linear(G, b, 1e-3, 4, full)
         if model == "sh2":
@@ -356,6 +366,8 @@ class LightEstimator:
         s = self.settings
         if s.choice_rule == "ratio":
             return self._choose_ratio(G, b, c, full)
+        if s.choice_rule == "diffuse":
+            return self._choose_diffuse(G, b, c, full)
         if s.choice_noise == "frame":
             # this frame's own noise level: what the most flexible linear model (all K coefficients) leaves
             Ef, ff = self._fit_linear(G, b, 1e-6, self.K, full)
@@ -404,6 +416,20 @@ class LightEstimator:
         if best_m == "ambient" and E1 is None:
             E1, _ = self._fit_single(G, b, full)
         return best_m, best_E, best_f, (E1 if best_m == "ambient" else best_E)
+
+    def _choose_diffuse(self, G, b, c, full):
+        """``choice_rule="diffuse"``: the single light ``a e0 + s Y(d)``, replaced by the smooth light when its
+        ambient share ``a / (a + s Y00)`` is at least ``choice_diffuse`` (a light that is mostly all around: an
+        environment) and the smooth light fits at most ``choice_ratio`` times worse."""
+        s = self.settings
+        E1, f1 = self._fit_single(G, b, full)
+        amp = float(np.linalg.norm(E1[1:4])) / C1  # s
+        share = 1.0 - Y00 * amp / E1[0] if E1[0] > 0 else 0.0
+        if share >= s.choice_diffuse:
+            E2, f2 = self._fit("smooth", G, b, full)
+            if max(f2 + c, 0.0) <= s.choice_ratio * max(f1 + c, 1e-300):
+                return "smooth", E2, f2, E2
+        return "single", E1, f1, E1
 
     # ------------------------------------------------------------------ public
     def estimate(self, intensities: np.ndarray, valid: np.ndarray | None = None) -> Estimate:
@@ -541,7 +567,7 @@ class LightEstimator:
     def _refit_channels(self, model: str, G: np.ndarray, B: np.ndarray, E_lum: np.ndarray, full) -> np.ndarray:
         """Per-channel lights (K, C) with the luminance model's structure (same directions, own amplitudes)."""
         K, C = B.shape
-        if model in ("ls", "ridge", "sh1", "sh2"):
+        if model in ("ls", "ridge", "smooth", "sh1", "sh2"):
             return np.stack([self._fit(model, G, B[:, c], full)[0] for c in range(C)], 1)
         if model == "nonneg":
             return np.stack([self._fit_nonneg(G, B[:, c])[0] for c in range(C)], 1)
