@@ -23,6 +23,10 @@ def test_evaluate_yale_two_subjects(yale_dir, tmp_path):
                 "elevation_mae_deg", "by_abs_azimuth", "seconds_per_image", "per_image"):
         assert key in res
     assert res["n_images"] == 128 and set(res["by_abs_azimuth"]) == {"0-25", "25-60", "60-95", "95-130"}
+    # nearly all-ambient estimates are counted and left out only of the "with_direction" summary
+    assert res["with_direction"]["n"] + res["n_directionless"] == res["n_evaluated"]
+    assert res["n_directionless"] == sum(1 for p in res["per_image"] if p.get("angle_deg") is not None
+                                         and not p["has_direction"])
     # error bound on fixed data with the bundled model (these subjects were in its training set)
     assert res["mean_deg"] < 12 and res["median_deg"] < 10
     assert (tmp_path / "res" / "yale.png").stat().st_size > 1000

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from facelight_torch.light.core import LUMA
-from facelight_torch.light.estimator import SOLVERS, EstimatorSettings, LightEstimator
+from facelight_torch.light.estimator import SOLVERS, Estimate, EstimatorSettings, LightEstimator
 from facelight_torch.light.sh import clamped_cosine_bands, fibonacci_sphere, sh_basis, sh_basis_np
 
 
@@ -193,6 +193,21 @@ def test_auto_diffuse_rule_takes_the_smooth_light_only_for_light_from_all_around
     np.testing.assert_allclose(loose.sh, smooth.sh, rtol=1e-10, atol=1e-12)
     with pytest.raises(ValueError, match="choice_diffuse"):
         EstimatorSettings(solver="auto", choice_rule="diffuse", choice_diffuse=1.5).validate()
+
+
+def test_ambient_share_separates_a_lamp_from_light_all_around():
+    """A delta light alone has ambient share 0 and a direction; a uniform light (the same from every direction,
+    summed from 400 delta lights) has share 1 and no direction (light.core.DIRECTIONLESS_SHARE)."""
+    T = lambert_T(L=2)
+    e, _ = light([0.3, 0.2, 0.9], 2, ambient=0.0)
+    I = T @ e
+    r = LightEstimator(T, solver="single").estimate(I * 0.4 / np.median(I))
+    assert r.ambient_share < 0.1 and r.has_direction  # 0 up to the direction grid
+    sky = fibonacci_sphere(400, torch.float64, hemisphere=False).numpy()
+    I = T @ sh_basis_np(sky, 2).sum(0)
+    r = LightEstimator(T, solver="single").estimate(I * 0.4 / np.median(I))
+    assert r.usable and r.ambient_share > 0.95 and not r.has_direction
+    assert Estimate.unusable(1, 9, "no face").ambient_share == 1.0
 
 
 def test_auto_settings_are_checked():

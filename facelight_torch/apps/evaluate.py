@@ -72,7 +72,7 @@ def evaluate_yale(model, data: str | Path, subjects: list[str] | None = None, la
         t_est += time.perf_counter() - t1
         rec = {"file": str(im.path.name), "subject": im.subject, "azimuth": im.azimuth, "elevation": im.elevation,
                "flagged": not r.usable, "reason": r.reason, "angle_deg": None, "confidence": float(r.confidence),
-               "model": r.model}
+               "model": r.model, "ambient_share": float(r.ambient_share), "has_direction": bool(r.has_direction)}
         if r.usable:
             ang = float(angle_deg(r.direction, im.direction))
             rec["angle_deg"] = ang
@@ -99,6 +99,12 @@ def evaluate_yale(model, data: str | Path, subjects: list[str] | None = None, la
         "std_deg": s["std_deg"],
         "share_over_75": float((angles > 75).mean()) if len(angles) else None,
     }
+    # estimates whose light is nearly all ambient (light.core.DIRECTIONLESS_SHARE) report a direction that means
+    # little: counted, and the angles also summarised without them (the figures above include them)
+    a_dir = np.array([r["angle_deg"] for r in per_image if r["angle_deg"] is not None and r["has_direction"]])
+    out["n_directionless"] = int(len(angles) - len(a_dir))
+    out["with_direction"] = {**summarise(a_dir),
+                             "share_over_75": float((a_dir > 75).mean()) if len(a_dir) else None}
     if est_dirs:
         e_az, e_el = direction_to_azel(np.stack(est_dirs))
         t_az, t_el = direction_to_azel(np.stack(true_dirs))
@@ -165,6 +171,10 @@ def print_table(r: dict, file=sys.stdout) -> None:
           f"evaluated {r['n_evaluated']}", file=file)
     print(f"  angle error: mean {f(r['mean_deg'])}  median {f(r['median_deg'])}  std {f(r['std_deg'])}  "
           f"over 75 deg {f(100 * r['share_over_75'] if r['share_over_75'] is not None else None)} %", file=file)
+    wd = r["with_direction"]
+    print(f"  without the {r['n_directionless']} nearly all-ambient estimates (no direction): mean {f(wd['mean_deg'])}  "
+          f"median {f(wd['median_deg'])}  over 75 deg "
+          f"{f(100 * wd['share_over_75'] if wd['share_over_75'] is not None else None)} %", file=file)
     print(f"  azimuth MAE {f(r['azimuth_mae_deg'])}  elevation MAE {f(r['elevation_mae_deg'])}", file=file)
     print("  |azimuth|   n    mean  median", file=file)
     for k, b in r["by_abs_azimuth"].items():

@@ -23,7 +23,7 @@ import numpy as np
 
 __all__ = ["LUMA", "LUMA_BGR", "Y00", "C1", "luminance", "dominant_direction", "dominant_intensity", "angle_deg",
            "Estimate", "STATUS_OK", "STATUS_TOO_FEW", "STATUS_TOO_DARK", "STATUS_NUMERICAL", "STATUS",
-           "NO_FACE", "status_reason", "LightModel", "load_model"]
+           "NO_FACE", "status_reason", "LightModel", "load_model", "ambient_share", "DIRECTIONLESS_SHARE"]
 
 #: Rec. 709 luma weights of linear R, G, B (the luminance every module uses), shape (3,)
 LUMA = np.array([0.2126, 0.7152, 0.0722])
@@ -106,6 +106,27 @@ def angle_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.degrees(np.arccos(d))
 
 
+#: an estimate whose :func:`ambient_share` is at least this has no dominant direction worth reporting: the light on
+#: the sampled positions is nearly all ambient (on Yale B: faces lit from behind or straight above, whose flash
+#: reaches only the silhouette; the room light decides the fitted direction, 7 of the 9 such images are > 75 deg off)
+DIRECTIONLESS_SHARE = 0.7
+
+
+def ambient_share(ambient: float, intensity: float) -> float:
+    """How much of a light's band 0 is not its dominant directional part: ``1 - Y00 s / E_0`` for band 0 ``E_0``
+    (:attr:`Estimate.ambient`) and dominant intensity ``s`` (:attr:`Estimate.intensity`, ``|E_1| / C1``).
+
+    0 for a delta light alone (``E_0 = Y00 s``), 1 for a uniform light; scale-free, the same for every solver.
+
+    Example:
+        >>> round(ambient_share(Y00 * 2.0, 2.0), 12), ambient_share(1.0, 0.0)
+        (0.0, 1.0)
+    """
+    if not ambient > 0:
+        return 0.0 if intensity > 0 else 1.0
+    return float(min(max(1.0 - Y00 * intensity / ambient, 0.0), 1.0))
+
+
 @dataclass
 class Estimate:
     """One frame's light.
@@ -140,6 +161,16 @@ class Estimate:
     model: str = ""
     rms: float = float("nan")
     weights: np.ndarray | None = field(default=None, repr=False)
+
+    @property
+    def ambient_share(self) -> float:
+        """:func:`ambient_share` of this estimate (1 when unusable)."""
+        return ambient_share(self.ambient, self.intensity) if self.usable else 1.0
+
+    @property
+    def has_direction(self) -> bool:
+        """Usable and not nearly all ambient (:data:`DIRECTIONLESS_SHARE`): ``direction`` means something."""
+        return self.usable and self.ambient_share < DIRECTIONLESS_SHARE
 
     @staticmethod
     def unusable(C: int, K: int, reason: str) -> "Estimate":
