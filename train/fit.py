@@ -243,11 +243,13 @@ def evaluate_observations(model: FaceLightModel, obs: Observations, cols: np.nda
     ang = np.full(len(I), np.nan)
     flagged = np.zeros(len(I), bool)
     models = []
+    share = np.ones(len(I))
     for i in range(len(I)):
         r = est.estimate(I[i])
         models.append(r.model)
+        share[i] = r.ambient_share
         if not r.usable:
             flagged[i] = True
             continue
         ang[i] = float(angle_deg(r.direction, obs.directions[i]))
-    return {"angle": ang, "flagged": flagged, "models": models}
+    return {"angle": ang, "flagged": flagged, "models": models, "ambient_share": share}

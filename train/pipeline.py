@@ -213,20 +213,28 @@ def cross_validate(cfg: TrainConfig, lm, observations, person, progress: bool = 
     if len(subjects) < k:
         raise FacelightError(f"cv.folds={k} but only {len(subjects)} subjects")
     folds = [subjects[i::k] for i in range(k)]
-    angles, flagged, rows = [], [], []
+    from facelight_torch.light.core import DIRECTIONLESS_SHARE
+
+    angles, flagged, rows, directional = [], [], [], []
     for f in tqdm(folds, desc="cv folds", disable=not progress):
         te = np.isin(person, f)
         model, obs = fit_fold(cfg, lm, observations, person, ~te, {})
         r = evaluate_observations(model, obs.subset(te), np.array(model.meta["columns"]))
         a = r["angle"][~r["flagged"]]
         angles.append(a)
+        directional.append(r["ambient_share"][~r["flagged"]] < DIRECTIONLESS_SHARE)
         flagged.append(r["flagged"])
         rows.append({"test_subjects": list(map(str, f)), "n": int(len(a)), "mean_deg": float(a.mean()),
                      "median_deg": float(np.median(a)), "flagged": int(r["flagged"].sum())})
     a = np.concatenate(angles)
+    d = a[np.concatenate(directional)]
+    # the figures include the nearly all-ambient estimates (light.core.DIRECTIONLESS_SHARE); "with_direction"
+    # leaves them out (counted in n_directionless)
     return {"folds": rows, "n_evaluated": int(len(a)), "n_flagged": int(np.concatenate(flagged).sum()),
             "mean_deg": float(a.mean()), "median_deg": float(np.median(a)), "std_deg": float(a.std()),
-            "share_over_75": float((a > 75).mean())}
+            "share_over_75": float((a > 75).mean()), "n_directionless": int(len(a) - len(d)),
+            "with_direction": {"n": int(len(d)), "mean_deg": float(d.mean()), "median_deg": float(np.median(d)),
+                               "share_over_75": float((d > 75).mean())}}
 
 
 def train(cfg: TrainConfig, out: Path, progress: bool = True) -> dict:
@@ -246,7 +254,9 @@ def train(cfg: TrainConfig, out: Path, progress: bool = True) -> dict:
         info["cv"] = {k: v for k, v in cv.items() if k != "folds"}
         print(f"cross-validation ({cfg.cv.folds} subject-disjoint folds): mean {cv['mean_deg']:.2f} deg, median "
               f"{cv['median_deg']:.2f} deg, over 75 deg {100 * cv['share_over_75']:.2f} %, "
-              f"flagged {cv['n_flagged']}")
+              f"flagged {cv['n_flagged']}; without the {cv['n_directionless']} nearly all-ambient estimates: mean "
+              f"{cv['with_direction']['mean_deg']:.2f}, median {cv['with_direction']['median_deg']:.2f}, over 75 deg "
+              f"{100 * cv['with_direction']['share_over_75']:.2f} %")
     write_json(out / "metadata.json", info)
     print(f"wrote {out / 'model.npz'} (J={model.num_points}, L={model.degree}, solver={model.settings.solver})")
     return info
