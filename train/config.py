@@ -112,6 +112,9 @@ class RefineConfig:
     temperature: float = 0.05  # soft-argmin over directions: within ~(1 + t) of the best residual
     batch_size: int = 128
     unlabeled_subjects: Optional[list[str]] = None  # these persons' labels are withheld (photometric only)
+    # the samples the refinement sees: those of data.landmarks ("data") or every image's own landmarks ("image",
+    # Yale B: the landmark jitter between lights that a tracker gives at run time)
+    landmarks: Literal["data", "image"] = "data"
 
     def validate(self) -> None:
         if self.steps < 0:

@@ -47,7 +47,7 @@ def _yale_data(cfg: TrainConfig, progress: bool):
     ds = load_yale(root, cfg.data.subjects)
     for _, reason in ds.skipped:
         print(f"warning: skipped {reason}", file=sys.stderr)
-    lm = detect_landmarks(ds, progress=progress)
+    lm = lm_image = detect_landmarks(ds, progress=progress)
     if cfg.data.landmarks == "subject":
         lm = subject_landmarks(ds, lm)
     images = [im.image for im in ds.images]
@@ -68,8 +68,10 @@ def _yale_data(cfg: TrainConfig, progress: bool):
         desc["head_pose_stats"] = desc_pose
     gamma = cfg.fit.runtime_gamma
 
-    def observations(positions) -> Observations:
-        I = _sample_all(images, lm, positions, cfg.positions.footprint, gamma)
+    def observations(positions, per_image: bool = False) -> Observations:
+        """Samples at ``positions``; ``per_image``: with every image's own landmarks (what a tracker gives when
+        the light changes), whatever ``data.landmarks`` says."""
+        I = _sample_all(images, lm_image if per_image else lm, positions, cfg.positions.footprint, gamma)
         return Observations(I, lights, person, frontal, dirs, names)
 
     return lm, observations, person, desc
@@ -174,7 +176,9 @@ def _synthetic_data(cfg: TrainConfig, progress: bool):
             "linearisation": "per-image gamma" if cfg.data.linearise else "none", "saturation": cfg.data.saturation}
     sat = cfg.data.saturation
 
-    def observations(positions) -> Observations:
+    def observations(positions, per_image: bool = False) -> Observations:
+        if per_image:
+            raise FacelightError("refine.landmarks: image needs Yale B data (renders have one landmark set each)")
         I = _sample_all(images, lm, positions, cfg.positions.footprint, gamma)
         I[I >= sat] = np.nan
         return Observations(I, lights, person, frontal, dirs, names, albedo)
@@ -198,14 +202,35 @@ def fit_fold(cfg: TrainConfig, lm, observations, person, train_mask, meta) -> tu
         # end-to-end refinement from the closed-form fit, on the training faces only (every CV fold too)
         from .refine import refine_model
 
-        train_obs = obs.subset(train_mask).columns(np.array(model.meta["columns"]))
+        # the refinement sees the samples of every image's own landmarks when refine.landmarks is "image": T learns
+        # what landmark jitter between lights does to the samples (the closed form keeps data.landmarks)
+        src = observations(pos, per_image=True) if cfg.refine.landmarks == "image" else obs
+        train_obs = src.subset(train_mask).columns(np.array(model.meta["columns"]))
         model = refine_model(model, cfg, train_obs, labeled=labelled[train_mask] if unlabelled else None,
                              progress=False)
     return model, obs
 
 
+def _angle_stats(results: list[dict]) -> dict:
+    """Pooled statistics of :func:`evaluate_observations` results; ``with_direction`` leaves out the nearly
+    all-ambient estimates (light.core.DIRECTIONLESS_SHARE, counted in ``n_directionless``), the rest includes them."""
+    from facelight_torch.light.core import DIRECTIONLESS_SHARE
+
+    a = np.concatenate([r["angle"][~r["flagged"]] for r in results])
+    d = a[np.concatenate([r["ambient_share"][~r["flagged"]] < DIRECTIONLESS_SHARE for r in results])]
+    return {"n_evaluated": int(len(a)), "n_flagged": int(sum(int(r["flagged"].sum()) for r in results)),
+            "mean_deg": float(a.mean()), "median_deg": float(np.median(a)), "std_deg": float(a.std()),
+            "share_over_75": float((a > 75).mean()), "n_directionless": int(len(a) - len(d)),
+            "with_direction": {"n": int(len(d)), "mean_deg": float(d.mean()), "median_deg": float(np.median(d)),
+                               "share_over_75": float((d > 75).mean())}}
+
+
 def cross_validate(cfg: TrainConfig, lm, observations, person, progress: bool = True) -> dict:
-    """Subject-disjoint K-fold CV; returns per-fold and pooled angle statistics."""
+    """Subject-disjoint K-fold CV; returns per-fold and pooled angle statistics.
+
+    Yale B: also ``per_image``, the same held-out models evaluated on samples from every image's own landmarks
+    (what a tracker gives when the light changes between frames), whatever ``data.landmarks`` is.
+    """
     from tqdm import tqdm
 
     subjects = sorted(np.unique(person))
@@ -213,28 +238,21 @@ def cross_validate(cfg: TrainConfig, lm, observations, person, progress: bool = 
     if len(subjects) < k:
         raise FacelightError(f"cv.folds={k} but only {len(subjects)} subjects")
     folds = [subjects[i::k] for i in range(k)]
-    from facelight_torch.light.core import DIRECTIONLESS_SHARE
-
-    angles, flagged, rows, directional = [], [], [], []
+    results, results_image, rows = [], [], []
     for f in tqdm(folds, desc="cv folds", disable=not progress):
         te = np.isin(person, f)
         model, obs = fit_fold(cfg, lm, observations, person, ~te, {})
         r = evaluate_observations(model, obs.subset(te), np.array(model.meta["columns"]))
+        results.append(r)
+        if cfg.data.source == "yale":
+            results_image.append(evaluate_observations(model, observations(model.positions, per_image=True).subset(te)))
         a = r["angle"][~r["flagged"]]
-        angles.append(a)
-        directional.append(r["ambient_share"][~r["flagged"]] < DIRECTIONLESS_SHARE)
-        flagged.append(r["flagged"])
         rows.append({"test_subjects": list(map(str, f)), "n": int(len(a)), "mean_deg": float(a.mean()),
                      "median_deg": float(np.median(a)), "flagged": int(r["flagged"].sum())})
-    a = np.concatenate(angles)
-    d = a[np.concatenate(directional)]
-    # the figures include the nearly all-ambient estimates (light.core.DIRECTIONLESS_SHARE); "with_direction"
-    # leaves them out (counted in n_directionless)
-    return {"folds": rows, "n_evaluated": int(len(a)), "n_flagged": int(np.concatenate(flagged).sum()),
-            "mean_deg": float(a.mean()), "median_deg": float(np.median(a)), "std_deg": float(a.std()),
-            "share_over_75": float((a > 75).mean()), "n_directionless": int(len(a) - len(d)),
-            "with_direction": {"n": int(len(d)), "mean_deg": float(d.mean()), "median_deg": float(np.median(d)),
-                               "share_over_75": float((d > 75).mean())}}
+    out = {"folds": rows, **_angle_stats(results)}
+    if results_image:
+        out["per_image"] = _angle_stats(results_image)
+    return out
 
 
 def train(cfg: TrainConfig, out: Path, progress: bool = True) -> dict:
@@ -257,6 +275,11 @@ def train(cfg: TrainConfig, out: Path, progress: bool = True) -> dict:
               f"flagged {cv['n_flagged']}; without the {cv['n_directionless']} nearly all-ambient estimates: mean "
               f"{cv['with_direction']['mean_deg']:.2f}, median {cv['with_direction']['median_deg']:.2f}, over 75 deg "
               f"{100 * cv['with_direction']['share_over_75']:.2f} %")
+        if "per_image" in cv:
+            pi = cv["per_image"]
+            print(f"  with every image's own landmarks: mean {pi['mean_deg']:.2f}, median {pi['median_deg']:.2f} deg, "
+                  f"over 75 deg {100 * pi['share_over_75']:.2f} %, flagged {pi['n_flagged']}; without the "
+                  f"{pi['n_directionless']} nearly all-ambient: mean {pi['with_direction']['mean_deg']:.2f}")
     write_json(out / "metadata.json", info)
     print(f"wrote {out / 'model.npz'} (J={model.num_points}, L={model.degree}, solver={model.settings.solver})")
     return info
