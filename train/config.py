@@ -60,6 +60,7 @@ class PositionsConfig:
     spacing: float = 0.05  # dense grid step, eye distances
     num_points: int = DEFAULT_NUM_POINTS  # J kept by reliability
     footprint: float = DEFAULT_FOOTPRINT  # sampling radius, eye distances
+    outline: bool = False  # candidates also in the face outline's triangles (cheek and jaw edges)
 
     def validate(self) -> None:
         if not 0.005 <= self.spacing <= 0.5:

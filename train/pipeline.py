@@ -187,7 +187,16 @@ def _synthetic_data(cfg: TrainConfig, progress: bool):
 
 
 def fit_fold(cfg: TrainConfig, lm, observations, person, train_mask, meta) -> tuple:
-    pos = dense_positions(lm[train_mask], cfg.positions.spacing, cfg.positions.frame)
+    if cfg.positions.outline:  # the outline's triangles too (cheek and jaw edges, where rim light lands)
+        from facelight_torch.face.landmarks import FACE_OVAL
+        from facelight_torch.face.positions import EXCLUDED_LANDMARKS, SamplePositions
+
+        from .fit import canonical_landmarks
+
+        pos = SamplePositions.dense(canonical_landmarks(lm[train_mask]), cfg.positions.spacing, cfg.positions.frame,
+                                    exclude=EXCLUDED_LANDMARKS - frozenset(FACE_OVAL))
+    else:
+        pos = dense_positions(lm[train_mask], cfg.positions.spacing, cfg.positions.frame)
     obs = observations(pos)
     opts = FitOptions(num_points=cfg.positions.num_points, degree=cfg.fit.degree, ridge_fit=cfg.fit.ridge,
                       black_level=cfg.fit.black_level, settings=cfg.estimator,
