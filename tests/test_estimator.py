@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from facelight_torch.light.core import LUMA
-from facelight_torch.light.estimator import SOLVERS, EstimatorSettings, LightEstimator
+from facelight_torch.light.estimator import SOLVERS, Estimate, EstimatorSettings, LightEstimator
 from facelight_torch.light.sh import clamped_cosine_bands, fibonacci_sphere, sh_basis, sh_basis_np
 
 
@@ -166,6 +166,48 @@ def test_auto_ratio_rule_keeps_single_lights_and_switches_for_a_smooth_environme
     single = LightEstimator(T, solver="single").estimate(I)
     err = lambda sh: np.linalg.norm(T @ sh[0] - I) / np.linalg.norm(I)
     assert err(r.sh) < 0.5 * err(single.sh)
+
+
+def test_auto_diffuse_rule_takes_the_smooth_light_only_for_light_from_all_around():
+    """``choice_rule="diffuse"``: a strong directional light stays ``single``; a broad environment (a sky plus a
+    soft lobe, summed from 400 delta lights) has a mostly ambient single-light fit, so the smooth light replaces
+    it when it fits within ``choice_ratio`` (on these exact Lambertian RTFs the single light fits it to 2 %, the
+    smooth one about 50x worse in RSS: kept at 1.32, replaced at 60)."""
+    T = lambert_T(L=2)
+    est = LightEstimator(T, solver="auto", choice_rule="diffuse", choice_ratio=1.32)
+    for d in ([0.3, 0.5, 0.8], [-0.7, 0.1, 0.7]):
+        e, _ = light(d, 2, ambient=0.1)
+        I = T @ e
+        I *= 0.4 / np.median(I)
+        assert est.estimate(I).model == "single"
+        assert LightEstimator(T, solver="auto", choice_rule="diffuse", choice_ratio=60.0).estimate(I).model == "single"
+    sky = fibonacci_sphere(400, torch.float64, hemisphere=False).numpy()
+    w = 1.0 + 1.5 * np.exp(2.0 * (sky @ np.array([0.6, 0.5, 0.62]) - 1.0))
+    env = (w[:, None] * sh_basis_np(sky, 2)).sum(0) * (4 * math.pi / len(sky))
+    I = T @ env
+    I *= 0.4 / np.median(I)
+    assert est.estimate(I).model == "single"
+    loose = LightEstimator(T, solver="auto", choice_rule="diffuse", choice_ratio=60.0).estimate(I)
+    smooth = LightEstimator(T, solver="smooth").estimate(I)
+    assert loose.model == "smooth"
+    np.testing.assert_allclose(loose.sh, smooth.sh, rtol=1e-10, atol=1e-12)
+    with pytest.raises(ValueError, match="choice_diffuse"):
+        EstimatorSettings(solver="auto", choice_rule="diffuse", choice_diffuse=1.5).validate()
+
+
+def test_ambient_share_separates_a_lamp_from_light_all_around():
+    """A delta light alone has ambient share 0 and a direction; a uniform light (the same from every direction,
+    summed from 400 delta lights) has share 1 and no direction (light.core.DIRECTIONLESS_SHARE)."""
+    T = lambert_T(L=2)
+    e, _ = light([0.3, 0.2, 0.9], 2, ambient=0.0)
+    I = T @ e
+    r = LightEstimator(T, solver="single").estimate(I * 0.4 / np.median(I))
+    assert r.ambient_share < 0.1 and r.has_direction  # 0 up to the direction grid
+    sky = fibonacci_sphere(400, torch.float64, hemisphere=False).numpy()
+    I = T @ sh_basis_np(sky, 2).sum(0)
+    r = LightEstimator(T, solver="single").estimate(I * 0.4 / np.median(I))
+    assert r.usable and r.ambient_share > 0.95 and not r.has_direction
+    assert Estimate.unusable(1, 9, "no face").ambient_share == 1.0
 
 
 def test_auto_settings_are_checked():

@@ -84,6 +84,7 @@ class PositionsConfig:
     spacing: float = 0.05  # dense grid step, eye distances
     num_points: int = DEFAULT_NUM_POINTS  # J kept by reliability
     footprint: float = DEFAULT_FOOTPRINT  # sampling radius, eye distances
+    outline: bool = False  # candidates also in the face outline's triangles (cheek and jaw edges)
 
     def validate(self) -> None:
         if not 0.005 <= self.spacing <= 0.5:
@@ -136,6 +137,9 @@ class RefineConfig:
     temperature: float = 0.05  # soft-argmin over directions: within ~(1 + t) of the best residual
     batch_size: int = 128
     unlabeled_subjects: Optional[list[str]] = None  # these persons' labels are withheld (photometric only)
+    # the samples the refinement sees: those of data.landmarks ("data") or every image's own landmarks ("image",
+    # Yale B: the landmark jitter between lights that a tracker gives at run time)
+    landmarks: Literal["data", "image"] = "data"
 
     def validate(self) -> None:
         if self.steps < 0:
