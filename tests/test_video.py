@@ -68,6 +68,9 @@ def test_outputs_and_fields(demo_run) -> None:
         assert abs(np.linalg.norm(r["direction"]) - 1) < 1e-4
         assert np.asarray(r["pose"]["rotation"]).shape == (3, 3) and len(r["pose"]["translation"]) == 3
         assert _finite(r)
+        assert 0.0 <= r["ambient_share"] <= 1.0
+    # the recording is lit by one lamp (plus a weak ambient): every frame's light has a direction to report
+    assert all(r["has_direction"] for r in rows)
     assert rows[1]["t"] == pytest.approx(1 / 30, abs=1e-3)
     summ = json.loads((out / "summary.json").read_text())
     assert summ["frames"] == FRAMES and summ["frames_with_face"] == FRAMES
@@ -123,6 +126,7 @@ def test_frames_without_a_face(tmp_path, kind: str) -> None:
     assert len(rows) == 6
     for r in rows:
         assert r["face"] is False and r["sh"] is None and r["direction"] is None and r["pose"] is None
+        assert r["has_direction"] is False and r["ambient_share"] is None
     s = json.loads((tmp_path / "out" / "summary.json").read_text())
     assert s["frames_with_face"] == 0 and (tmp_path / "out" / "augmented.mp4").is_file()
 

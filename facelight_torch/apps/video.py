@@ -27,7 +27,10 @@ interrupted run leaves earlier outputs untouched):
   luminance, camera frame), ``intensity`` (its directional strength, :func:`facelight_torch.light.sh.sh_intensity`),
   ``sh_head`` 3 x 9 and ``direction_head`` (the same filtered light in the head frame of
   :mod:`facelight_torch.face.head_frame`: ``rotate_sh(sh, R^T)``), ``confidence`` (this frame's raw estimate,
-  0..1), ``raw_direction`` (this frame's unfiltered estimate, camera frame, null when unusable), ``pose``
+  0..1), ``raw_direction`` (this frame's unfiltered estimate, camera frame, null when unusable),
+  ``ambient_share`` and ``has_direction`` (this frame's raw estimate: the share of its light that is ambient,
+  :func:`facelight_torch.light.core.ambient_share`, and whether that leaves a dominant direction worth reporting,
+  ``ambient_share < DIRECTIONLESS_SHARE``; null / false when unusable), ``pose``
   ``{"rotation": 3x3 head -> camera, "translation": [mm]}``.
   Frames: the estimator returns the light in the head frame (T is defined there); the loop turns it into the
   camera frame with the tracked pose (``E_camera = rotate_sh(E_head, R)``), filters it there (a lamp that stays
@@ -636,10 +639,12 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
                     rec["confidence"] = _r(est.confidence) if usable else 0.0
                     rec["raw_direction"] = (_light_fields(sh_cam, direction_only=True)["direction"] if usable
                                             else None)
+                    rec["ambient_share"] = _r(est.ambient_share) if usable else None
+                    rec["has_direction"] = bool(est.has_direction) if usable else False
                     n_light += 1
                 else:
                     rec.update(sh=None, direction=None, intensity=None, confidence=None, raw_direction=None,
-                               sh_head=None, direction_head=None)
+                               sh_head=None, direction_head=None, ambient_share=None, has_direction=False)
                 if res is not None and _finite(res.rotation) and _finite(res.translation):
                     rec["pose"] = {"rotation": [[_r(v) for v in row] for row in np.asarray(res.rotation).tolist()],
                                    "translation": [_r(v) for v in np.asarray(res.translation).tolist()]}
