@@ -165,7 +165,9 @@ def render_dataset(cfg: SyntheticConfig, out_dir: str | os.PathLike, workers: in
     every other shard is (re-)rendered. A manifest written by a different config or seed is an error naming
     the differing keys. Stale temporary files of an interrupted run are removed. Besides the manifest's fields
     the result holds ``rendered`` (images), ``seconds`` (wall), ``startup_seconds`` (to the first progress tick),
-    ``engine``, ``slots`` (parallel workers), ``pieces`` and ``cpu_seconds`` (the workers' CPU time rendering).
+    ``engine``, ``slots`` (parallel workers), ``pieces``, ``cpu_seconds`` (the workers' CPU time rendering),
+    ``engine_seconds`` (starting or reaching Ray) and ``busy_seconds`` (the pieces' render time in the workers, so
+    ``slots x (seconds - engine_seconds) - busy_seconds`` is the workers' idle time: start-up, scheduling, transfer).
     """
     out = ensure_writable_dir(out_dir)
     total = cfg.num_images if limit is None else max(0, min(cfg.num_images, int(limit)))
@@ -216,13 +218,14 @@ def render_dataset(cfg: SyntheticConfig, out_dir: str | os.PathLike, workers: in
 
     engine, slots, pieces = ("ray" if ray else "process" if workers > 1 else "in-process"), max(1, workers), []
     ray_engine = None
-    cpu = 0.0
+    cpu = busy = engine_s = 0.0
     try:
         if todo and ray:
             from facelight_torch.synth.ray_engine import RayEngine
 
             ray_engine = RayEngine(ray_address, num_cpus=workers or None)
             slots = ray_engine.slots
+            engine_s = time.perf_counter() - t0
         if todo and (ray or workers > 1):
             pieces = plan_pieces(todo, slots, cfg.images_per_identity)
             writer = _ShardWriter(out, pieces, cfg.compress)
@@ -232,6 +235,7 @@ def render_dataset(cfg: SyntheticConfig, out_dir: str | os.PathLike, workers: in
                 results = _run_pool(cfg, mdir, pieces, workers, tick)
             for piece, res in results:
                 cpu += res.get("cpu_seconds", 0.0)
+                busy += res.get("seconds", 0.0)
                 entry = writer.add(piece, res)
                 if entry is not None:
                     done[int(entry["index"])] = entry
@@ -257,4 +261,6 @@ def render_dataset(cfg: SyntheticConfig, out_dir: str | os.PathLike, workers: in
     result["startup_seconds"] = (first_tick[0] - t0) if first_tick else 0.0
     result["engine"], result["slots"], result["pieces"] = engine, slots, len(pieces)
     result["cpu_seconds"] = cpu  # CPU time of the render workers (in-process: incl. renderer set-up)
+    result["engine_seconds"] = engine_s  # starting (or connecting to) Ray
+    result["busy_seconds"] = busy  # the pieces' render wall time in the workers (pool and Ray)
     return result
