@@ -18,7 +18,12 @@ Example:
 from __future__ import annotations
 
 import math
+import shutil
+import tempfile
+import weakref
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Iterator
 
 import numpy as np
 
@@ -26,12 +31,12 @@ from facelight_torch.light.core import LUMA_BGR, angle_deg
 from facelight_torch.light.estimator import EstimatorSettings, LightEstimator
 from facelight_torch.light.model import FaceLightModel, image_to_float
 from facelight_torch.face.positions import SamplePositions, canonicalise, eye_centres
-from facelight_torch.light.rtf import fit_rtf, person_albedo, position_reliability, select_positions
+from facelight_torch.light.rtf import RTFNormalEquations, person_albedo, select_positions
 from facelight_torch.face.positions import DEFAULT_NUM_POINTS
 from facelight_torch.face.sampling import DEFAULT_FOOTPRINT, sample_footprint
 from facelight_torch.light.sh import sh_basis
 
-__all__ = ["Observations", "FitOptions", "yale_observations", "fit_model", "canonical_landmarks",
+__all__ = ["Observations", "ObservationBlocks", "FitOptions", "yale_observations", "fit_model", "canonical_landmarks",
            "dense_positions", "evaluate_observations", "usable_mask", "normalised"]
 
 
@@ -73,6 +78,137 @@ class Observations:
     def columns(self, cols: np.ndarray) -> "Observations":
         return Observations(self.intensities[:, cols], self.lights, self.person, self.frontal, self.directions,
                             self.names, self.albedo)
+
+
+class ObservationBlocks:
+    """Observations too many to hold at once: the intensities in blocks (one per shard of renders) in temporary
+    files, the per-image lights, persons, directions and albedo factors in memory (about 300 bytes per image).
+
+    It answers what :class:`Observations` answers, one block at a time: :meth:`blocks` yields an
+    :class:`Observations` per block (the selected rows and columns), :meth:`subset` and :meth:`columns` select
+    without reading, :meth:`to_memory` concatenates the selection.
+    The temporary folder is removed when the last view of it is gone. The albedo factor must be known per image
+    (renders); the per-person rule needs all of a person's images at once.
+
+    Example:
+        >>> I = np.arange(12, dtype=np.float32).reshape(4, 3)
+        >>> ob = ObservationBlocks.from_blocks([I[:3], I[3:]], np.zeros((4, 9)), np.array(list("aabb")),
+        ...                                    np.zeros(4, bool), np.zeros((4, 3)), albedo=np.ones(4))
+        >>> [b.intensities.shape for b in ob.subset(np.array([0, 1, 3])).columns(np.array([2])).blocks()]
+        [(2, 1), (1, 1)]
+    """
+
+    def __init__(self, files: list[Path], starts: np.ndarray, lights: np.ndarray, person: np.ndarray,
+                 frontal: np.ndarray, directions: np.ndarray, names: list[str], albedo: np.ndarray,
+                 num_columns: int, rows: np.ndarray | None = None, cols: np.ndarray | None = None,
+                 owner: object = None) -> None:
+        if albedo is None:
+            raise ValueError("ObservationBlocks need the per-image albedo factor (the per-person rule needs all of "
+                             "a person's images at once)")
+        self._files, self._starts = files, np.asarray(starts)
+        self._lights, self._person, self._frontal = lights, np.asarray(person), np.asarray(frontal, bool)
+        self._dirs, self._names, self._albedo = directions, names, np.asarray(albedo, np.float64)
+        self._ncols = int(num_columns)
+        self.rows = np.arange(int(self._starts[-1])) if rows is None else np.asarray(rows, np.int64)
+        self.cols = cols
+        self._owner = owner
+
+    @classmethod
+    def from_blocks(cls, blocks, lights, person, frontal, directions, names=None, albedo=None,
+                    folder: str | None = None) -> "ObservationBlocks":
+        """Write the intensity blocks (each (n_b, J)) to a temporary folder (under ``folder``) and wrap them."""
+        tmp = Path(tempfile.mkdtemp(prefix="facelight-samples-", dir=folder))
+
+        class _Owner:  # removes the folder when the last view holding it is gone
+            pass
+
+        owner = _Owner()
+        weakref.finalize(owner, shutil.rmtree, str(tmp), True)
+        files, starts, J = [], [0], None
+        for k, b in enumerate(blocks):
+            b = np.asarray(b, np.float32)
+            J = b.shape[1] if J is None else J
+            if b.ndim != 2 or b.shape[1] != J:
+                raise ValueError(f"block {k} is {b.shape}, expected (n, {J})")
+            f = tmp / f"block_{k:05d}.npy"
+            np.save(f, b)
+            files.append(f)
+            starts.append(starts[-1] + len(b))
+        if J is None:
+            raise ValueError("no blocks")
+        n = starts[-1]
+        names = list(names) if names else [f"image_{i}" for i in range(n)]
+        return cls(files, np.array(starts), np.asarray(lights, np.float64), person, frontal,
+                   np.asarray(directions, np.float64), names, albedo, J, owner=owner)
+
+    def _view(self, rows: np.ndarray, cols: np.ndarray | None) -> "ObservationBlocks":
+        return ObservationBlocks(self._files, self._starts, self._lights, self._person, self._frontal, self._dirs,
+                                 self._names, self._albedo, self._ncols, rows, cols, self._owner)
+
+    def __len__(self) -> int:
+        return len(self.rows)
+
+    @property
+    def num_columns(self) -> int:
+        return self._ncols if self.cols is None else len(self.cols)
+
+    @property
+    def person(self) -> np.ndarray:
+        return self._person[self.rows]
+
+    @property
+    def directions(self) -> np.ndarray:
+        return self._dirs[self.rows]
+
+    def subset(self, idx: np.ndarray) -> "ObservationBlocks":
+        """The selected images (a boolean mask or indices over this view's images)."""
+        return self._view(self.rows[np.asarray(idx)], self.cols)
+
+    def columns(self, cols: np.ndarray) -> "ObservationBlocks":
+        cols = np.asarray(cols)
+        return self._view(self.rows, cols if self.cols is None else self.cols[cols])
+
+    def blocks(self, rows: np.ndarray | None = None) -> Iterator[Observations]:
+        """One :class:`Observations` per block that holds selected images (of ``rows``: sorted global indices,
+        default this view's), in index order."""
+        rows = self.rows if rows is None else rows
+        order = np.argsort(rows, kind="stable")
+        rows = rows[order]
+        if not np.array_equal(order, np.arange(len(order))):
+            raise ValueError("ObservationBlocks: images must be selected in index order")
+        cut = np.searchsorted(rows, self._starts)
+        for k, f in enumerate(self._files):
+            r = rows[cut[k]:cut[k + 1]]
+            if not len(r):
+                continue
+            I = np.load(f)[r - self._starts[k]]
+            if self.cols is not None:
+                I = I[:, self.cols]
+            yield Observations(I, self._lights[r], self._person[r], self._frontal[r], self._dirs[r],
+                               [self._names[i] for i in r], self._albedo[r])
+
+    def to_memory(self) -> Observations:
+        """All selected images as one in-memory :class:`Observations`."""
+        parts = list(self.blocks())
+        if not parts:
+            return Observations(np.zeros((0, self.num_columns), np.float32), self._lights[:0], self._person[:0],
+                                self._frontal[:0], self._dirs[:0], [], self._albedo[:0])
+        return Observations(np.concatenate([p.intensities for p in parts]),
+                            np.concatenate([p.lights for p in parts]), np.concatenate([p.person for p in parts]),
+                            np.concatenate([p.frontal for p in parts]), np.concatenate([p.directions for p in parts]),
+                            [n for p in parts for n in p.names], np.concatenate([p.albedo for p in parts]))
+
+
+def iter_blocks(obs: "Observations | ObservationBlocks") -> Iterator[Observations]:
+    """The blocks of ``obs``: itself when it is in memory."""
+    if isinstance(obs, ObservationBlocks):
+        yield from obs.blocks()
+    else:
+        yield obs
+
+
+def num_columns(obs: "Observations | ObservationBlocks") -> int:
+    return obs.num_columns if isinstance(obs, ObservationBlocks) else obs.intensities.shape[1]
 
 
 @dataclass
@@ -180,49 +316,68 @@ def fit_model(obs: Observations, positions: SamplePositions, opts: FitOptions,
               meta: dict | None = None, footprint: float = DEFAULT_FOOTPRINT, gamma: float = 1.0) -> FaceLightModel:
     """Select positions, fit T in closed form, calibrate the estimator; returns a model.
 
-    ``obs`` must hold the dense ``positions``' intensities (same column order).
+    ``obs`` must hold the dense ``positions``' intensities (same column order): in memory, or
+    :class:`ObservationBlocks` read one block at a time (three passes: the normal equations of every candidate,
+    their fit residuals for the selection, the noise level), so memory does not grow with the number of images.
     """
-    if obs.intensities.shape[1] != len(positions):
-        raise ValueError(f"observations have {obs.intensities.shape[1]} positions, candidates {len(positions)}")
+    if num_columns(obs) != len(positions):
+        raise ValueError(f"observations have {num_columns(obs)} positions, candidates {len(positions)}")
     K = (opts.degree + 1) ** 2
-    Y = obs.lights[:, :K]
-    In, ok = normalised(obs, opts.black_level)
+    # pass 1, block by block (one block when obs is in memory): the normal equations of every candidate's RTF
+    ne = RTFNormalEquations(len(positions), K)
+    n_ok, persons = 0, set()
+    for blk in iter_blocks(obs):
+        In, ok = normalised(blk, opts.black_level)
+        ne.add(In[ok], blk.lights[ok][:, :K])
+        n_ok += int(ok.sum())
+        persons.update(map(str, np.unique(blk.person[ok])))
     # positions observed in too few images cannot be fitted: drop them first
-    seen = np.isfinite(In[ok]).sum(0) >= max(3 * K, 10)
+    seen = ne.count >= max(3 * K, 10)
     cand = np.flatnonzero(seen)
-    T_dense = fit_rtf(In[ok][:, cand], Y[ok], ridge=opts.ridge_fit)
-    score = position_reliability(T_dense, In[ok][:, cand], Y[ok])
+    T_dense = ne.solve(opts.ridge_fit, cand)
+    # pass 2: each candidate's relative RMS fit residual (light.rtf.position_reliability, block by block)
+    rss = np.zeros(len(cand))
+    for blk in iter_blocks(obs):
+        In, ok = normalised(blk, opts.black_level)
+        r = (blk.lights[ok][:, :K] @ T_dense.T - In[ok][:, cand]) ** 2
+        rss += np.where(np.isfinite(r), r, 0.0).sum(0)
+    n_obs = np.maximum(ne.count[cand], 1)
+    score = np.sqrt(rss / n_obs) / np.maximum(np.sqrt(ne.sum_sq[cand] / n_obs), 1e-9)
     # positions seen in few training images (e.g. above most crops) look reliable only because little was
     # asked of them, and will mostly be missing at run time too: rank them after the well-covered ones
-    coverage = np.isfinite(In[ok][:, cand]).mean(0)
+    coverage = ne.count[cand] / max(n_ok, 1)
     score = np.where(coverage >= 0.8, score, score.max() + 1.0 + (1.0 - coverage))
-    keep = cand[select_positions(score, opts.num_points)]
-    T = fit_rtf(In[ok][:, keep], Y[ok], ridge=opts.ridge_fit).numpy()
+    sel = select_positions(score, opts.num_points)
+    keep = cand[sel]
+    T = T_dense[sel]  # each position's fit uses only its own observations: the rows of the dense fit
     pos = positions.subset(keep)
     settings = EstimatorSettings(**asdict(opts.settings))
     settings.black_level = opts.black_level
     if opts.calibrate_noise:
-        # noise level: residual RMS of the true light explaining each training image (median-normalised)
-        Ik = obs.intensities[ok][:, keep].astype(np.float64)
-        pred = Y[ok] @ T.T
+        # pass 3, noise level: residual RMS of the true light explaining each training image (median-normalised)
         rms = []
-        res = np.full(Ik.shape, np.nan)
-        for i in range(len(Ik)):
-            v = np.isfinite(Ik[i])
-            if v.sum() < K:
-                continue
-            med = np.median(Ik[i, v])
-            if not med > 1e-6:  # mostly black face (noise-free render lit from behind): no scale to normalise by
-                continue
-            y = Ik[i, v] / med
-            p = pred[i, v]
-            s = (p @ y) / max(p @ p, 1e-12)  # best scale: the image's unknown albedo/exposure
-            rms.append(math.sqrt(np.mean((s * p - y) ** 2)))
-            res[i, v] = s * p - y
+        res_sq, res_n = np.zeros(len(keep)), np.zeros(len(keep))
+        for blk in iter_blocks(obs):
+            _, ok = normalised(blk, opts.black_level)
+            Ik = blk.intensities[ok][:, keep].astype(np.float64)
+            pred = blk.lights[ok][:, :K] @ T.T
+            for i in range(len(Ik)):
+                v = np.isfinite(Ik[i])
+                if v.sum() < K:
+                    continue
+                med = np.median(Ik[i, v])
+                if not med > 1e-6:  # mostly black face (noise-free render lit from behind): no scale to normalise by
+                    continue
+                y = Ik[i, v] / med
+                p = pred[i, v]
+                s = (p @ y) / max(p @ p, 1e-12)  # best scale: the image's unknown albedo/exposure
+                rms.append(math.sqrt(np.mean((s * p - y) ** 2)))
+                res_sq[v] += (s * p - y) ** 2
+                res_n[v] += 1
         if rms:
             settings.noise_sigma = float(max(np.median(rms), 1e-3))
         if opts.weight_positions:
-            var = np.nanmean(res ** 2, axis=0)
+            var = np.where(res_n > 0, res_sq / np.maximum(res_n, 1), np.nan)
             var = np.maximum(var, np.nanmedian(var) * 0.1)
             pw = 1.0 / var
             position_weights = pw / pw.mean()
@@ -231,23 +386,21 @@ def fit_model(obs: Observations, positions: SamplePositions, opts: FitOptions,
         position_weights = None
     m = dict(meta or {})
     m["columns"] = [int(k) for k in keep]
-    m.setdefault("training_images", int(ok.sum()))
-    m.setdefault("training_persons", sorted(map(str, np.unique(obs.person[ok]))))
+    m.setdefault("training_images", n_ok)
+    m.setdefault("training_persons", sorted(persons))
     return FaceLightModel(pos, T, settings, gamma, footprint, m, position_weights)
 
 
-def evaluate_observations(model: FaceLightModel, obs: Observations, cols: np.ndarray | None = None) -> dict:
-    """Run ``model``'s estimator on pre-sampled observations (columns = the model's positions)."""
+def evaluate_observations(model: FaceLightModel, obs: "Observations | ObservationBlocks",
+                          cols: np.ndarray | None = None) -> dict:
+    """Run ``model``'s estimator on pre-sampled observations (columns = the model's positions), block by block."""
     est = model.estimator
-    I = obs.intensities if cols is None else obs.intensities[:, cols]
-    ang = np.full(len(I), np.nan)
-    flagged = np.zeros(len(I), bool)
-    models = []
-    for i in range(len(I)):
-        r = est.estimate(I[i])
-        models.append(r.model)
-        if not r.usable:
-            flagged[i] = True
-            continue
-        ang[i] = float(angle_deg(r.direction, obs.directions[i]))
-    return {"angle": ang, "flagged": flagged, "models": models}
+    ang, flagged, models = [], [], []
+    for blk in iter_blocks(obs):
+        I = blk.intensities if cols is None else blk.intensities[:, cols]
+        for i in range(len(I)):
+            r = est.estimate(I[i])
+            models.append(r.model)
+            flagged.append(not r.usable)
+            ang.append(float(angle_deg(r.direction, blk.directions[i])) if r.usable else np.nan)
+    return {"angle": np.array(ang, np.float64), "flagged": np.array(flagged, bool), "models": models}

@@ -23,7 +23,7 @@ from torch import Tensor, nn
 
 from facelight_torch.light.sh import degree_of
 
-__all__ = ["fit_rtf", "RTFLayer", "position_reliability", "select_positions", "person_albedo"]
+__all__ = ["fit_rtf", "RTFNormalEquations", "RTFLayer", "position_reliability", "select_positions", "person_albedo"]
 
 
 def fit_rtf(intensities: Tensor | np.ndarray, lights: Tensor | np.ndarray, ridge: float = 0.0,
@@ -70,6 +70,74 @@ def fit_rtf(intensities: Tensor | np.ndarray, lights: Tensor | np.ndarray, ridge
     else:
         G = G + 1e-12 * torch.eye(K, dtype=G.dtype)
     return torch.linalg.solve(G, b.unsqueeze(-1)).squeeze(-1)
+
+
+class RTFNormalEquations:
+    """The least-squares statistics of :func:`fit_rtf`, accumulated block by block (e.g. one shard of images at a
+    time), so that a fit over more images than fit in memory holds only (J, K, K) numbers.
+
+    Per position j: ``G_j = sum_n m_nj y_n y_n^T`` and ``b_j = sum_n m_nj I_nj y_n`` (m_nj = 1 where the
+    position is observed in image n, NaN = missing), the count of observations and ``sum_n m_nj I_nj^2``.
+    :meth:`solve` gives the same T as :func:`fit_rtf` on the concatenated blocks (the same ridge rule).
+
+    Args:
+        num_positions: J.
+        num_coeffs: K.
+
+    Example:
+        >>> rng = np.random.default_rng(0)
+        >>> T_true, Y = rng.normal(size=(5, 9)), rng.normal(size=(60, 9))
+        >>> I = Y @ T_true.T; I[3, 2] = np.nan                     # (60, 5), one missing observation
+        >>> ne = RTFNormalEquations(5, 9)
+        >>> for rows in (slice(0, 25), slice(25, 60)):              # two blocks
+        ...     ne.add(I[rows], Y[rows])
+        >>> bool(np.allclose(ne.solve(), T_true)), ne.count.tolist()
+        (True, [60.0, 60.0, 59.0, 60.0, 60.0])
+    """
+
+    def __init__(self, num_positions: int, num_coeffs: int) -> None:
+        degree_of(int(num_coeffs))
+        J, K = int(num_positions), int(num_coeffs)
+        self.G = np.zeros((J, K, K))
+        self.b = np.zeros((J, K))
+        self.count = np.zeros(J)
+        self.sum_sq = np.zeros(J)
+
+    def add(self, intensities: np.ndarray, lights: np.ndarray) -> None:
+        """Add a block: intensities (n, J) (NaN = missing) under lights (n, K)."""
+        I = np.asarray(intensities, np.float64)
+        Y = np.asarray(lights, np.float64)
+        J, K = self.b.shape
+        if I.ndim != 2 or Y.ndim != 2 or I.shape[0] != Y.shape[0] or I.shape[1] != J or Y.shape[1] != K:
+            raise ValueError(f"intensities (n, {J}) and lights (n, {K}) must share n, got {I.shape} and {Y.shape}")
+        if not np.isfinite(Y).all():
+            raise ValueError("lights must be finite")
+        m = np.isfinite(I)
+        Iz = np.where(m, I, 0.0)
+        mf = m.astype(np.float64)
+        self.G += (mf.T @ (Y[:, :, None] * Y[:, None, :]).reshape(len(Y), K * K)).reshape(J, K, K)
+        self.b += Iz.T @ Y
+        self.count += mf.sum(0)
+        self.sum_sq += (Iz ** 2).sum(0)
+
+    def solve(self, ridge: float = 0.0, positions: np.ndarray | None = None) -> np.ndarray:
+        """T (J', K) float64 of ``positions`` (default all), with :func:`fit_rtf`'s ridge rule.
+
+        Raises:
+            ValueError: a position observed in fewer than K images.
+        """
+        idx = np.arange(len(self.b)) if positions is None else np.asarray(positions)
+        G, b = self.G[idx], self.b[idx]
+        K = b.shape[1]
+        if len(idx) and self.count[idx].min() < K:
+            bad = int((self.count[idx] < K).sum())
+            raise ValueError(f"{bad} positions are observed in fewer than K={K} images; cannot fit their RTFs")
+        if ridge > 0:
+            scale = np.diagonal(G, axis1=1, axis2=2).mean(-1)
+            G = G + ridge * scale[:, None, None] * np.eye(K)
+        else:
+            G = G + 1e-12 * np.eye(K)
+        return np.linalg.solve(G, b[..., None])[..., 0]
 
 
 def person_albedo(intensities: np.ndarray, frontal: np.ndarray | None) -> float:
