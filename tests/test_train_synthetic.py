@@ -168,3 +168,57 @@ def test_fit_tolerates_noise_free_black_renders():
                        [str(i) for i in range(N)], np.ones(N))
     m = fit_model(obs, pos, FitOptions(num_points=30, degree=2))
     assert np.isfinite(m.settings.noise_sigma) and m.settings.noise_sigma > 0
+
+
+def _split_into_shards(src: Path, dst: Path, size: int) -> None:
+    """The render set ``src`` rewritten as shards of ``size`` images (same images, new manifest)."""
+    from facelight_torch.synth.shards import load_dataset, sha256_file, shard_name, write_npz_deterministic
+
+    d = load_dataset(src)
+    m = json.loads((src / "manifest.json").read_text())
+    n = len(d["index"])
+    dst.mkdir()
+    m["shard_size"], m["shards"] = size, []
+    for k, first in enumerate(range(0, n, size)):
+        p = dst / shard_name(k)
+        write_npz_deterministic(p, {a: v[first:first + size] for a, v in d.items()})
+        m["shards"].append({"file": p.name, "index": k, "first": first, "count": min(size, n - first),
+                            "sha256": sha256_file(p), "seconds": 0.0})
+    (dst / "manifest.json").write_text(json.dumps(m))
+
+
+def test_training_streams_shards_like_memory(tiny_sets, tmp_path):
+    """Sampled shard by shard into blocks (5 shards), the observations, candidate positions and fitted model are
+    those of sampling the whole data set in memory (load_dataset + _sample_all)."""
+    from facelight_torch.light.core import luminance
+    from facelight_torch.synth.shards import load_dataset
+    from train.config import TrainConfig
+    from train.fit import ObservationBlocks, dense_positions
+    from train.pipeline import candidate_positions, fit_fold, load_training_data
+
+    train_dir, _ = tiny_sets
+    split = tmp_path / "split"
+    _split_into_shards(train_dir, split, 10)
+    cfg = TrainConfig()
+    cfg.data = replace(cfg.data, source="synthetic", synthetic_dir=split, synthetic_landmarks="projected")
+    cfg.positions = replace(cfg.positions, spacing=0.08, num_points=80, footprint=0.06)
+    cfg.fit = replace(cfg.fit, degree=2)
+    lm, observations, person, desc = load_training_data(cfg, progress=False)
+    everyone = np.ones(len(person), bool)
+    pos = candidate_positions(cfg, lm, everyone)
+    d = load_dataset(train_dir)
+    ref_pos = dense_positions(d["landmarks_proj"], 0.08)
+    np.testing.assert_allclose(pos.eye_uv, ref_pos.eye_uv, atol=1e-12)
+    np.testing.assert_array_equal(pos.triangles, ref_pos.triangles)
+    obs = observations(pos)
+    assert isinstance(obs, ObservationBlocks) and len(obs) == 48 and len(list(obs.blocks())) == 5
+    mem = obs.to_memory()
+    ref = _sample_all(np.ascontiguousarray(d["images"][..., 1]), d["landmarks_proj"], pos, 0.06,
+                      d["gamma"].astype(np.float64))
+    ref[ref >= cfg.data.saturation] = np.nan
+    np.testing.assert_array_equal(mem.intensities, ref)
+    np.testing.assert_allclose(mem.lights, luminance(d["sh"].astype(np.float64)))
+    model, _ = fit_fold(cfg, lm, observations, person, everyone, {})
+    ref_model, _ = fit_fold(cfg, lm, lambda p: observations(p).to_memory(), person, everyone, {})
+    assert model.meta["columns"] == ref_model.meta["columns"]
+    np.testing.assert_allclose(model.T, ref_model.T, rtol=0, atol=1e-10 * np.abs(ref_model.T).max())

@@ -112,6 +112,9 @@ class RefineConfig:
     temperature: float = 0.05  # soft-argmin over directions: within ~(1 + t) of the best residual
     batch_size: int = 128
     unlabeled_subjects: Optional[list[str]] = None  # these persons' labels are withheld (photometric only)
+    # the refinement holds its faces in memory: at most this many, a uniform seeded sample of the training faces
+    # (steps x batch_size = 25600 draws by default, so a larger sample would mostly go unseen; ~20 kB per face)
+    max_faces: int = 10000
 
     def validate(self) -> None:
         if self.steps < 0:
@@ -125,6 +128,8 @@ class RefineConfig:
             raise ConfigError(f"refine.temperature must be in (0, 10], got {self.temperature}")
         if self.batch_size < 1:
             raise ConfigError(f"refine.batch_size must be >= 1, got {self.batch_size}")
+        if self.max_faces < 1:
+            raise ConfigError(f"refine.max_faces must be >= 1, got {self.max_faces}")
 
 
 @dataclass

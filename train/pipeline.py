@@ -24,9 +24,10 @@ from facelight_torch.config import load_config, shared_dir, to_dict
 from facelight_torch.errors import FacelightError
 
 from .config import TrainConfig
-from .fit import FitOptions, Observations, _sample_all, dense_positions, evaluate_observations, fit_model
+from .fit import FitOptions, ObservationBlocks, Observations, _sample_all, dense_positions, evaluate_observations, fit_model
 
-__all__ = ["train", "load_training_data", "fit_fold", "cross_validate", "debias_landmarks", "ensure_rendered"]
+__all__ = ["train", "load_training_data", "fit_fold", "cross_validate", "debias_landmarks", "ensure_rendered",
+           "ShardLandmarks", "candidate_positions"]
 
 
 def load_training_data(cfg: TrainConfig, progress: bool = True):
@@ -131,6 +132,50 @@ def ensure_rendered(cfg: TrainConfig, progress: bool = True) -> Path:
     return folder
 
 
+class ShardLandmarks:
+    """The landmarks of a rendered data set (one shard array, e.g. ``landmarks_proj``) read one shard at a time.
+
+    ``blocks()`` yields ``(first image, (n, 468, 2) landmarks)`` per shard; :meth:`canonical` is
+    :func:`~train.fit.canonical_landmarks` of the selected images, as a running mean.
+    """
+
+    def __init__(self, folder: Path, name: str, shards: list[dict]) -> None:
+        self.folder, self.name, self.shards = folder, name, shards
+        self._starts = np.cumsum([0] + [int(e["count"]) for e in shards])
+
+    def __len__(self) -> int:
+        return int(self._starts[-1])
+
+    def blocks(self):
+        from facelight_torch.synth.shards import read_shard
+
+        for k, e in enumerate(self.shards):
+            yield int(self._starts[k]), read_shard(self.folder, e, [self.name], verify=False)[self.name]
+
+    def canonical(self, mask: np.ndarray) -> np.ndarray:
+        from facelight_torch.face.positions import canonicalise
+
+        total, n = np.zeros((468, 2)), 0
+        for first, lm in self.blocks():
+            lm = lm[mask[first:first + len(lm)]]
+            lm = lm[np.isfinite(lm[:, :, :2]).all((1, 2))]
+            if len(lm):
+                total += canonicalise(lm).sum(0)
+                n += len(lm)
+        if not n:
+            raise FacelightError(f"{self.folder}: no render with {self.name} to build the canonical layout from")
+        return total / n
+
+
+def candidate_positions(cfg: TrainConfig, lm, mask: np.ndarray):
+    """The dense candidate positions of the images in ``mask`` (landmarks in memory or :class:`ShardLandmarks`)."""
+    if isinstance(lm, ShardLandmarks):
+        from facelight_torch.face.positions import SamplePositions
+
+        return SamplePositions.dense(lm.canonical(mask), spacing=cfg.positions.spacing, frame=cfg.positions.frame)
+    return dense_positions(lm[mask], cfg.positions.spacing, cfg.positions.frame)
+
+
 def _synthetic_data(cfg: TrainConfig, progress: bool):
     """Renders: per-image gamma linearisation, the known identity albedo, the light's luminance SH.
 
@@ -138,52 +183,76 @@ def _synthetic_data(cfg: TrainConfig, progress: bool):
     divided by its identity's mean albedo are ``T . luminance(sh)``: the albedo is the whole per-image factor
     (equivalently: scene-unit light ``sh / exposure`` and the factor ``albedo x exposure``). Samples at or above
     ``data.saturation`` (clipped) are missing, as the estimator treats them at run time.
+
+    Memory does not grow with the images: in memory are the per-image lights, albedo, gamma and persons (about
+    300 bytes per render); images and landmarks are read one shard at a time, and the sampled intensities go to
+    :class:`~train.fit.ObservationBlocks` (temporary files, one block per shard). ``synthetic_landmarks:
+    debiased`` holds all landmarks (its offset is a median over all renders).
     """
     from facelight_torch.light.core import dominant_direction, luminance
-    from facelight_torch.synth.shards import ShardImages, dataset_shards, load_dataset
+    from facelight_torch.synth.shards import dataset_shards, iter_dataset, load_dataset
 
     folder = ensure_rendered(cfg, progress)
-    # everything but the images and masks in memory; the images are streamed one shard at a time on every
-    # sampling pass, so memory does not grow with the images of the data set
-    manifest, _ = dataset_shards(folder)
-    d = load_dataset(folder, exclude=("images", "mask"))
+    manifest, shards = dataset_shards(folder)
+    small = ("sh", "albedo", "identity", "index", "gamma")
+    parts: dict[str, list] = {k: [] for k in ("lights", "albedo", "identity", "index", "gamma")}
+    for _, a in iter_dataset(folder, names=small):  # checks every shard's sha256
+        parts["lights"].append(luminance(a.pop("sh").astype(np.float64)))  # (n, 25): luminance of RGB, camera units
+        for k, v in a.items():
+            parts[k].append(v)
+    d = {k: np.concatenate(v) for k, v in parts.items()}
+    del parts
     mode = cfg.data.synthetic_landmarks
-    if mode == "detected":
-        lm = d["landmarks"]
-    elif mode == "projected":
-        lm = d["landmarks_proj"]
+    array = {"detected": "landmarks", "projected": "landmarks_proj"}.get(mode)
+    if array is None:
+        both = load_dataset(folder, names=("landmarks", "landmarks_proj"), verify=False)
+        lm, _ = debias_landmarks(both["landmarks_proj"], both["landmarks"])
+        del both
+        have = np.isfinite(lm[:, :, :2]).all((1, 2))
     else:
-        lm, _ = debias_landmarks(d["landmarks_proj"], d["landmarks"])
-    if not np.isfinite(lm[:, :, :2]).all((1, 2)).any():
+        lm = ShardLandmarks(folder, array, shards)
+        have = np.concatenate([np.isfinite(b[:, :, :2]).all((1, 2)) for _, b in lm.blocks()])
+    if not have.any():
         raise FacelightError(f"{folder}: no render has {mode} landmarks (rendered without detection or without the "
                              f"SFM-FaceMesh correspondence?)")
     grey = not manifest.get("config", {}).get("camera", {}).get("colour", False)
-    images = ShardImages(folder, channel=1 if grey else None)  # grey renders store 3 equal channels
     gamma = d["gamma"].astype(np.float64) if cfg.data.linearise else np.ones(len(d["gamma"]))
-    sh = d["sh"].astype(np.float64)  # (N, 3, 25) RGB, camera units
-    lights = luminance(sh)
+    lights = d.pop("lights")
     dirs = dominant_direction(lights)
     albedo = d["albedo"].astype(np.float64)
     person = np.array([f"id{int(i)}" for i in d["identity"]])
     frontal = np.zeros(len(person), bool)
     names = [f"render_{int(i)}" for i in d["index"]]
-    n_lm = int(np.isfinite(lm[:, :, :2]).all((1, 2)).sum())
     desc = {"source": "synthetic", "root": str(folder), "images": int(len(person)),
-            "identities": int(len(np.unique(person))), "landmarks": mode, "images_with_landmarks": n_lm,
+            "identities": int(len(np.unique(person))), "landmarks": mode, "images_with_landmarks": int(have.sum()),
             "real_faces": 0, "normalisation": "known identity albedo (light in camera units: exposure included)",
             "linearisation": "per-image gamma" if cfg.data.linearise else "none", "saturation": cfg.data.saturation}
     sat = cfg.data.saturation
+    from tqdm import tqdm
 
-    def observations(positions) -> Observations:
-        I = _sample_all(images, lm, positions, cfg.positions.footprint, gamma)
-        I[I >= sat] = np.nan
-        return Observations(I, lights, person, frontal, dirs, names, albedo)
+    def observations(positions) -> ObservationBlocks:
+        def blocks():
+            first = 0
+            want = ["images"] + ([array] if array else [])
+            for _, arrays in tqdm(iter_dataset(folder, names=want, verify=False), total=len(shards),
+                                  desc="sampling shards", disable=not progress, leave=False):
+                imgs = arrays.pop("images")
+                if grey:  # grey renders store 3 equal channels
+                    imgs = np.ascontiguousarray(imgs[..., 1])
+                n = len(imgs)
+                lm_b = arrays[array] if array else lm[first:first + n]
+                I = _sample_all(imgs, lm_b, positions, cfg.positions.footprint, gamma[first:first + n])
+                I[I >= sat] = np.nan
+                first += n
+                yield I
+
+        return ObservationBlocks.from_blocks(blocks(), lights, person, frontal, dirs, names, albedo)
 
     return lm, observations, person, desc
 
 
 def fit_fold(cfg: TrainConfig, lm, observations, person, train_mask, meta) -> tuple:
-    pos = dense_positions(lm[train_mask], cfg.positions.spacing, cfg.positions.frame)
+    pos = candidate_positions(cfg, lm, train_mask)
     obs = observations(pos)
     opts = FitOptions(num_points=cfg.positions.num_points, degree=cfg.fit.degree, ridge_fit=cfg.fit.ridge,
                       black_level=cfg.fit.black_level, settings=cfg.estimator,
@@ -199,8 +268,15 @@ def fit_fold(cfg: TrainConfig, lm, observations, person, train_mask, meta) -> tu
         from .refine import refine_model
 
         train_obs = obs.subset(train_mask).columns(np.array(model.meta["columns"]))
-        model = refine_model(model, cfg, train_obs, labeled=labelled[train_mask] if unlabelled else None,
-                             progress=False)
+        lab = labelled[train_mask] if unlabelled else None
+        n = int(train_mask.sum())
+        if n > cfg.refine.max_faces:  # a bounded uniform sample of the training faces, in memory
+            pick = np.sort(np.random.default_rng(cfg.seed).choice(n, size=cfg.refine.max_faces, replace=False))
+            train_obs = train_obs.subset(pick)
+            lab = None if lab is None else lab[pick]
+        if isinstance(train_obs, ObservationBlocks):
+            train_obs = train_obs.to_memory()
+        model = refine_model(model, cfg, train_obs, labeled=lab, progress=False)
     return model, obs
 
 

@@ -127,6 +127,8 @@ def refit_at(positions, cfg: TrainConfig, degree: int) -> np.ndarray:
 
     _, observations, _, _ = load_training_data(cfg, progress=False)
     obs = observations(positions)
+    if hasattr(obs, "to_memory"):  # renders come as blocks (ObservationBlocks); this study holds them all
+        obs = obs.to_memory()
     In, ok = normalised(obs, cfg.fit.black_level)
     K = (degree + 1) ** 2
     seen = np.isfinite(In[ok]).sum(0) >= 3 * K
