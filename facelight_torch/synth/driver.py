@@ -113,6 +113,14 @@ class _ShardWriter:
                 "seconds": round(sum(r["seconds"] for r in order), 3)}
 
 
+def _timed_pool_task(piece: Piece) -> tuple[Piece, dict[str, Any]]:
+    """:func:`worker.pool_task` plus the worker's pid and the piece's start and end (epoch seconds)."""
+    t0 = time.time()
+    piece, res = worker.pool_task(piece)
+    res.update(pid=os.getpid(), t_start=t0, t_end=time.time())
+    return piece, res
+
+
 def _run_pool(cfg: SyntheticConfig, model_dir: str | None, pieces: list[Piece], workers: int,
               tick: Callable[[int], None]) -> Iterator[tuple[Piece, dict[str, Any]]]:
     """Pieces on a pool of spawned worker processes (one EGL renderer each); per-image progress via a queue."""
@@ -131,7 +139,7 @@ def _run_pool(cfg: SyntheticConfig, model_dir: str | None, pieces: list[Piece], 
                 return
 
     with ctx.Pool(min(workers, len(pieces)), initializer=worker.pool_init, initargs=args) as pool:
-        pending = pool.imap_unordered(worker.pool_task, pieces)
+        pending = pool.imap_unordered(_timed_pool_task, pieces)
         for _ in range(len(pieces)):
             while True:
                 try:
@@ -166,7 +174,7 @@ def render_dataset(cfg: SyntheticConfig, out_dir: str | os.PathLike, workers: in
     the differing keys. Stale temporary files of an interrupted run are removed. Besides the manifest's fields
     the result holds ``rendered`` (images), ``seconds`` (wall), ``startup_seconds`` (to the first progress tick),
     ``engine``, ``slots`` (parallel workers), ``pieces``, ``cpu_seconds`` (the workers' CPU time rendering),
-    ``engine_seconds`` (starting or reaching Ray) and ``busy_seconds`` (the pieces' render time in the workers, so
+    ``engine_seconds`` (starting or reaching Ray), ``timeline`` (worker pid, start and end of every piece) and ``busy_seconds`` (the pieces' render time in the workers, so
     ``slots x (seconds - engine_seconds) - busy_seconds`` is the workers' idle time: start-up, scheduling, transfer).
     """
     out = ensure_writable_dir(out_dir)
@@ -219,6 +227,7 @@ def render_dataset(cfg: SyntheticConfig, out_dir: str | os.PathLike, workers: in
     engine, slots, pieces = ("ray" if ray else "process" if workers > 1 else "in-process"), max(1, workers), []
     ray_engine = None
     cpu = busy = engine_s = 0.0
+    timeline: list[tuple[Any, float, float]] = []
     try:
         if todo and ray:
             from facelight_torch.synth.ray_engine import RayEngine
@@ -236,6 +245,8 @@ def render_dataset(cfg: SyntheticConfig, out_dir: str | os.PathLike, workers: in
             for piece, res in results:
                 cpu += res.get("cpu_seconds", 0.0)
                 busy += res.get("seconds", 0.0)
+                if "t_start" in res:
+                    timeline.append((res.get("pid"), res["t_start"], res["t_end"]))
                 entry = writer.add(piece, res)
                 if entry is not None:
                     done[int(entry["index"])] = entry
@@ -263,4 +274,5 @@ def render_dataset(cfg: SyntheticConfig, out_dir: str | os.PathLike, workers: in
     result["cpu_seconds"] = cpu  # CPU time of the render workers (in-process: incl. renderer set-up)
     result["engine_seconds"] = engine_s  # starting (or connecting to) Ray
     result["busy_seconds"] = busy  # the pieces' render wall time in the workers (pool and Ray)
+    result["timeline"] = timeline  # (worker pid, start, end) per piece (pool and Ray; epoch seconds)
     return result

@@ -49,7 +49,7 @@ def _task(cfg_dict: dict, model_dir: str | None, piece: tuple[int, int, int, boo
     """The Ray task: render one piece in this worker process's renderer."""
     from facelight_torch.synth import worker
 
-    t0 = time.perf_counter()
+    t0, t_start = time.perf_counter(), time.time()
     worker.configure_process(single_thread=True)
     r = worker.process_renderer(cfg_dict, model_dir)
     s, first, count, whole = piece
@@ -65,7 +65,7 @@ def _task(cfg_dict: dict, model_dir: str | None, piece: tuple[int, int, int, boo
 
     res = worker.render_piece(r, first, count, whole, progress=progress)
     res["task_seconds"] = round(time.perf_counter() - t0, 3)
-    res["pid"] = os.getpid()
+    res.update(pid=os.getpid(), t_start=t_start, t_end=time.time())
     return res
 
 
@@ -210,20 +210,23 @@ class _TreeCPU:
         return self._sample() - self._base
 
 
-def compare_engines(config: str, limit: int, rounds: int = 3, cpus: int = 2, out_root: str | None = None
-                    ) -> list[dict[str, Any]]:
+def compare_engines(config: str, limit: int, rounds: int = 3, cpus: int = 2, out_root: str | None = None,
+                    shard_size: int | None = None) -> list[dict[str, Any]]:
     """Interleaved A/B runs of the same render: a pool of ``cpus`` worker processes, then a local Ray with
     ``cpus`` CPUs (the order alternates each round), each into a fresh folder; per run: wall time, Ray's start-up,
     faces/s without it, the CPU of every process involved (driver, workers, Ray's daemons) per face, the workers'
     render CPU per face, and the workers' idle time per piece (``slots x (wall - Ray start-up) - render time``,
-    over the pieces: start-up of the renderers, scheduling, moving the result, the driver's writes, the tail).
-    Checks that both engines wrote the same shard files.
+    over the pieces: start-up of the renderers, scheduling, moving the result, the driver's writes, the tail) and
+    the per-shard scheduling overhead: the median gap between the end of one piece and the start of the next on
+    the same worker. ``shard_size`` overrides the config's (more, smaller shards: more gaps). Checks that both engines wrote the same shard files.
 
     Example:
-        $ python -m facelight_torch.synth.ray_engine --compare configs/synthetic.yaml --limit 512 --rounds 3
+        $ python -m facelight_torch.synth.ray_engine --compare configs/synthetic.yaml --limit 512 --shard-size 32
     """
     import shutil
     import tempfile
+
+    import numpy as np
 
     from facelight_torch.config import load_config
     from facelight_torch.synth.config import SyntheticConfig
@@ -232,6 +235,8 @@ def compare_engines(config: str, limit: int, rounds: int = 3, cpus: int = 2, out
     import_ray()
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
     cfg = load_config(SyntheticConfig, config)
+    if shard_size:
+        cfg.shard_size = int(shard_size)
     root = tempfile.mkdtemp(prefix="facelight-compare-", dir=out_root)
     rows: list[dict[str, Any]] = []
     try:
@@ -247,7 +252,11 @@ def compare_engines(config: str, limit: int, rounds: int = 3, cpus: int = 2, out
                 n = res["rendered"]
                 run = wall - res["engine_seconds"]
                 idle = res["slots"] * run - res["busy_seconds"]
-                rows.append({"round": r, "engine": mode, "faces": n, "wall_s": wall, "ray_start_s": res["engine_seconds"],
+                by_worker: dict[Any, list[tuple[float, float]]] = {}
+                for pid, a, b in res["timeline"]:
+                    by_worker.setdefault(pid, []).append((a, b))
+                gaps = [nxt[0] - cur[1] for w in by_worker.values() for cur, nxt in zip(sorted(w), sorted(w)[1:])]
+                rows.append({"gap_ms": 1e3 * float(np.median(gaps)) if gaps else float("nan"), "round": r, "engine": mode, "faces": n, "wall_s": wall, "ray_start_s": res["engine_seconds"],
                              "faces_per_s": n / run, "cpu_ms_per_face": 1e3 * cpu_all / n,
                              "render_cpu_ms_per_face": 1e3 * res["cpu_seconds"] / n, "pieces": res["pieces"],
                              "idle_s_per_piece": idle / max(res["pieces"], 1),
@@ -257,12 +266,17 @@ def compare_engines(config: str, limit: int, rounds: int = 3, cpus: int = 2, out
                 print(f"round {r} {mode:7s}: {n} faces, wall {wall:6.1f} s (Ray start-up {row['ray_start_s']:4.1f} s), "
                       f"{row['faces_per_s']:5.2f} faces/s without it, CPU {row['cpu_ms_per_face']:4.0f} ms/face all "
                       f"processes ({row['render_cpu_ms_per_face']:4.0f} rendering), {row['pieces']} pieces, idle "
-                      f"{row['idle_s_per_piece']:.2f} s/piece, load {row['load']:.1f}", flush=True)
+                      f"{row['idle_s_per_piece']:.2f} s/piece, gap between a worker's pieces {row['gap_ms']:.0f} ms "
+                      f"(median), load {row['load']:.1f}", flush=True)
                 shutil.rmtree(out, ignore_errors=True)
     finally:
         shutil.rmtree(root, ignore_errors=True)
-    if len({tuple(x["sha"]) for x in rows}) != 1:
-        raise FacelightError("the engines wrote different shard files")
+    ref = rows[0]["sha"]
+    differ = sorted({k for x in rows for k, (a, b) in enumerate(zip(x["sha"], ref)) if a != b})
+    for x in rows:
+        x["same_bytes"] = not differ
+    if differ:
+        print(f"warning: the runs wrote different bytes for shards {differ}", flush=True)
     return rows
 
 
@@ -281,18 +295,21 @@ if __name__ == "__main__":
     ap.add_argument("--tasks", type=int, default=200)
     ap.add_argument("--limit", type=int, default=512, help="--compare: faces per run")
     ap.add_argument("--rounds", type=int, default=3, help="--compare: A/B rounds")
+    ap.add_argument("--shard-size", type=int, default=None, help="--compare: override the config's shard_size")
     a = ap.parse_args()
     if a.compare:
-        rows = compare_engines(a.compare, a.limit, a.rounds, a.cpus or 2)
+        rows = compare_engines(a.compare, a.limit, a.rounds, a.cpus or 2, shard_size=a.shard_size)
         med = {m: {k: float(np.median([x[k] for x in rows if x["engine"] == m]))
-                   for k in ("faces_per_s", "cpu_ms_per_face", "render_cpu_ms_per_face", "idle_s_per_piece", "wall_s")}
+                   for k in ("faces_per_s", "cpu_ms_per_face", "render_cpu_ms_per_face", "idle_s_per_piece", "wall_s",
+                           "gap_ms", "load")}
                for m in ("process", "ray")}
         p, q = med["process"], med["ray"]
         print(f"median of {a.rounds}: process {p['faces_per_s']:.2f} faces/s, {p['cpu_ms_per_face']:.0f} ms CPU/face, "
-              f"idle {p['idle_s_per_piece']:.2f} s/piece; ray {q['faces_per_s']:.2f} faces/s "
+              f"idle {p['idle_s_per_piece']:.2f} s/piece, gap {p['gap_ms']:.0f} ms; ray {q['faces_per_s']:.2f} faces/s "
               f"({100 * (q['faces_per_s'] / p['faces_per_s'] - 1):+.1f} %), {q['cpu_ms_per_face']:.0f} ms CPU/face "
               f"({100 * (q['cpu_ms_per_face'] / p['cpu_ms_per_face'] - 1):+.1f} %), idle {q['idle_s_per_piece']:.2f} "
-              f"s/piece; wall incl. Ray start-up {q['wall_s']:.1f} s vs {p['wall_s']:.1f} s; same shard bytes")
+              f"s/piece, gap {q['gap_ms']:.0f} ms; wall incl. Ray start-up {q['wall_s']:.1f} s vs {p['wall_s']:.1f} s; "
+              f"load {p['load']:.1f}; same shard bytes: {rows[0]['same_bytes']}")
     else:
         r = bench_overhead(a.cpus, a.tasks)
         print(f"local Ray with {r['slots']} CPUs: start-up {r['init_s']:.1f} s, empty task {r['noop_ms_per_task']:.2f} ms "

@@ -62,7 +62,7 @@ from facelight_torch.synth.config import SyntheticConfig
 
 __all__ = ["FORMAT", "VERSION", "SHARD_ARRAYS", "REQUIRED_ARRAYS", "shard_name", "write_npz_deterministic",
            "sha256_file", "plan_shards", "manifest_base", "read_manifest", "diff_keys", "dataset_shards", "read_shard",
-           "iter_dataset", "load_dataset", "ShardImages"]
+           "iter_dataset", "load_dataset", "ShardImages", "replicate_dataset"]
 
 FORMAT = "facelight-synthetic-faces"
 VERSION = 1
@@ -297,3 +297,36 @@ class ShardImages(Sequence):
             imgs = read_shard(self.path, self.shards[k], ["images"], self.verify)["images"]
             self._cur = (k, np.ascontiguousarray(imgs[..., self.channel]) if self.channel is not None else imgs)
         return self._cur[1][i - int(self._starts[k])]
+
+
+def replicate_dataset(src: str | os.PathLike, out: str | os.PathLike, shards: int) -> Path:
+    """A data set of ``shards`` copies of ``src``'s first shard (symbolic links and a manifest), to measure what
+    training costs per shard without rendering (the copies hold the same faces).
+
+    Example:
+        $ python -m facelight_torch.synth.shards --replicate runs/faces --shards 391 --out /tmp/faces-100k
+    """
+    m, entries = dataset_shards(src)
+    first = entries[0]
+    base = (Path(src) / str(first["file"])).resolve()
+    folder = Path(out)
+    folder.mkdir(parents=True, exist_ok=False)
+    count = int(first["count"])
+    m = dict(m, num_images=shards * count, shard_size=count, complete=True, shards=[])
+    for k in range(shards):
+        (folder / shard_name(k)).symlink_to(base)
+        m["shards"].append(dict(first, file=shard_name(k), index=k, first=k * count))
+    (folder / "manifest.json").write_text(json.dumps(m))
+    return folder
+
+
+if __name__ == "__main__":
+    import argparse
+
+    ap = argparse.ArgumentParser(prog="python -m facelight_torch.synth.shards",
+                                 description="a data set of N copies of a render-faces folder's first shard")
+    ap.add_argument("--replicate", required=True, metavar="SRC", help="a render-faces output folder")
+    ap.add_argument("--shards", type=int, required=True)
+    ap.add_argument("--out", required=True, help="new folder")
+    a = ap.parse_args()
+    print(replicate_dataset(a.replicate, a.out, a.shards))
