@@ -24,7 +24,8 @@ from facelight_torch.config import load_config, shared_dir, to_dict
 from facelight_torch.errors import FacelightError
 
 from .config import TrainConfig
-from .fit import FitOptions, ObservationBlocks, Observations, _sample_all, dense_positions, evaluate_observations, fit_model
+from .fit import (FitOptions, ObservationBlocks, Observations, _sample_all, dense_positions, evaluate_observations,
+                  fit_model)
 
 __all__ = ["train", "load_training_data", "fit_fold", "cross_validate", "debias_landmarks", "ensure_rendered",
            "ShardLandmarks", "candidate_positions"]
