@@ -140,6 +140,9 @@ class RefineConfig:
     # the samples the refinement sees: those of data.landmarks ("data") or every image's own landmarks ("image",
     # Yale B: the landmark jitter between lights that a tracker gives at run time)
     landmarks: Literal["data", "image"] = "data"
+    # the refinement holds its faces in memory: at most this many, a uniform seeded sample of the training faces
+    # (steps x batch_size = 25600 draws by default, so a larger sample would mostly go unseen; ~20 kB per face)
+    max_faces: int = 10000
 
     def validate(self) -> None:
         if self.steps < 0:
@@ -153,6 +156,8 @@ class RefineConfig:
             raise ConfigError(f"refine.temperature must be in (0, 10], got {self.temperature}")
         if self.batch_size < 1:
             raise ConfigError(f"refine.batch_size must be >= 1, got {self.batch_size}")
+        if self.max_faces < 1:
+            raise ConfigError(f"refine.max_faces must be >= 1, got {self.max_faces}")
 
 
 @dataclass

@@ -25,10 +25,10 @@ from facelight_torch.errors import FacelightError
 from facelight_torch.light.model import sample_images
 
 from .config import TrainConfig
-from .fit import FitOptions, Observations, dense_positions, evaluate_observations, fit_model
+from .fit import FitOptions, ObservationBlocks, Observations, dense_positions, evaluate_observations, fit_model
 
 __all__ = ["train", "load_training_data", "fit_fold", "cross_validate", "debias_landmarks", "ensure_rendered",
-           "known_head_frame", "landmark_noise"]
+           "known_head_frame", "landmark_noise", "ShardLandmarks", "candidate_positions"]
 
 
 def load_training_data(cfg: TrainConfig, progress: bool = True):
@@ -176,19 +176,73 @@ def known_head_frame(lights: np.ndarray, rotations: np.ndarray, pose_frame: str 
     return out, stats
 
 
-def landmark_noise(landmarks: np.ndarray, sigma: float, seed: int) -> np.ndarray:
+def landmark_noise(landmarks: np.ndarray, sigma: float, seed: int, first: int = 0) -> np.ndarray:
     """Landmarks (N, 468, >=2) plus tracker-like noise: per image one shift and per landmark an offset, both
-    Gaussian with std ``sigma`` eye distances (deterministic in ``seed``)."""
+    Gaussian with std ``sigma`` eye distances (deterministic in ``seed`` and ``first``, the index of the first
+    image: training adds it one shard at a time)."""
     from facelight_torch.face.positions import eye_centres
 
     lm = np.array(landmarks, np.float32, copy=True)
     a, b = eye_centres(lm)
     eye = np.linalg.norm(b - a, axis=-1)[:, None, None]  # (N, 1, 1)
-    rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(7,)))
+    rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(7, int(first))))
     N = len(lm)
     noise = rng.standard_normal((N, 1, 2)) + rng.standard_normal((N, lm.shape[1], 2))
     lm[..., :2] += (sigma * eye * noise).astype(np.float32)
     return lm
+
+
+class ShardLandmarks:
+    """The landmarks of a rendered data set (one shard array, e.g. ``landmarks_proj``) read one shard at a time.
+
+    ``blocks()`` yields ``(first image, (n, 468, 2) landmarks)`` per shard; :meth:`canonical` is
+    :func:`~train.fit.canonical_landmarks` of the selected images, as a running mean.
+    """
+
+    def __init__(self, folder: Path, name: str, shards: list[dict]) -> None:
+        self.folder, self.name, self.shards = folder, name, shards
+        self._starts = np.cumsum([0] + [int(e["count"]) for e in shards])
+
+    def __len__(self) -> int:
+        return int(self._starts[-1])
+
+    def blocks(self):
+        from facelight_torch.synth.shards import read_shard
+
+        for k, e in enumerate(self.shards):
+            yield int(self._starts[k]), read_shard(self.folder, e, [self.name], verify=False)[self.name]
+
+    def canonical(self, mask: np.ndarray) -> np.ndarray:
+        """(468, 2) canonical landmark layout (running mean) of the images selected by ``mask`` (N,) bool."""
+        from facelight_torch.face.positions import canonicalise
+
+        total, n = np.zeros((468, 2)), 0
+        for first, lm in self.blocks():
+            lm = lm[mask[first:first + len(lm)]]
+            lm = lm[np.isfinite(lm[:, :, :2]).all((1, 2))]
+            if len(lm):
+                total += canonicalise(lm).sum(0)
+                n += len(lm)
+        if not n:
+            raise FacelightError(f"{self.folder}: no render with {self.name} to build the canonical layout from")
+        return total / n
+
+
+def candidate_positions(cfg: TrainConfig, lm, mask: np.ndarray):
+    """The dense candidate positions of the images in ``mask`` (N,) bool (landmarks (N, 468, >=2) in memory or
+    :class:`ShardLandmarks`); with ``positions.outline`` the face outline's triangles too (cheek and jaw edges,
+    where rim light lands)."""
+    from facelight_torch.face.positions import EXCLUDED_LANDMARKS, SamplePositions
+
+    from .fit import canonical_landmarks
+
+    canon = lm.canonical(mask) if isinstance(lm, ShardLandmarks) else canonical_landmarks(lm[mask])
+    if cfg.positions.outline:
+        from facelight_torch.face.landmarks import FACE_OVAL
+
+        return SamplePositions.dense(canon, cfg.positions.spacing, cfg.positions.frame,
+                                     exclude=EXCLUDED_LANDMARKS - frozenset(FACE_OVAL))
+    return SamplePositions.dense(canon, spacing=cfg.positions.spacing, frame=cfg.positions.frame)
 
 
 def _synthetic_data(cfg: TrainConfig, progress: bool):
@@ -198,44 +252,54 @@ def _synthetic_data(cfg: TrainConfig, progress: bool):
     divided by its identity's mean albedo are ``T . luminance(sh)``: the albedo is the whole per-image factor
     (equivalently: scene-unit light ``sh / exposure`` and the factor ``albedo x exposure``). Samples at or above
     ``data.saturation`` (clipped) are missing, as the estimator treats them at run time.
+
+    Memory does not grow with the images: in memory are the per-image lights, albedo, gamma and persons (about
+    300 bytes per render); images and landmarks are read one shard at a time, and the sampled intensities go to
+    :class:`~train.fit.ObservationBlocks` (temporary files, one block per shard). ``synthetic_landmarks:
+    debiased`` holds all landmarks (its offset is a median over all renders).
     """
     from facelight_torch.light.core import dominant_direction, luminance
-    from facelight_torch.synth.shards import ShardImages, dataset_shards, load_dataset
+    from facelight_torch.synth.shards import dataset_shards, iter_dataset, load_dataset
 
     folder = ensure_rendered(cfg, progress)
-    # everything but the images and masks in memory; the images are streamed one shard at a time on every
-    # sampling pass, so memory does not grow with the images of the data set
-    manifest, _ = dataset_shards(folder)
-    d = load_dataset(folder, exclude=("images", "mask"))
+    manifest, shards = dataset_shards(folder)
+    small = ("sh", "albedo", "identity", "index", "gamma") + (("rotation",) if cfg.data.head_pose == "known" else ())
+    parts: dict[str, list] = {k: [] for k in ("lights",) + small[1:]}
+    for _, a in iter_dataset(folder, names=small):  # checks every shard's sha256
+        parts["lights"].append(luminance(a.pop("sh").astype(np.float64)))  # (n, 25): luminance of RGB, camera units
+        for k, v in a.items():
+            parts[k].append(v)
+    d = {k: np.concatenate(v) for k, v in parts.items()}
+    del parts
     mode = cfg.data.synthetic_landmarks
-    if mode == "detected":
-        lm = d["landmarks"]
-    elif mode == "projected":
-        lm = d["landmarks_proj"]
+    array = {"detected": "landmarks", "projected": "landmarks_proj"}.get(mode)
+    if array is None:
+        both = load_dataset(folder, names=("landmarks", "landmarks_proj"), verify=False)
+        lm, _ = debias_landmarks(both["landmarks_proj"], both["landmarks"])
+        del both
+        have = np.isfinite(lm[:, :, :2]).all((1, 2))
     else:
-        lm, _ = debias_landmarks(d["landmarks_proj"], d["landmarks"])
-    if not np.isfinite(lm[:, :, :2]).all((1, 2)).any():
+        lm = ShardLandmarks(folder, array, shards)
+        have = np.concatenate([np.isfinite(b[:, :, :2]).all((1, 2)) for _, b in lm.blocks()])
+    if not have.any():
         raise FacelightError(f"{folder}: no render has {mode} landmarks (rendered without detection or without the "
                              f"SFM-FaceMesh correspondence?)")
     grey = not manifest.get("config", {}).get("camera", {}).get("colour", False)
-    images = ShardImages(folder, channel=1 if grey else None)  # grey renders store 3 equal channels
     gamma = d["gamma"].astype(np.float64) if cfg.data.linearise else np.ones(len(d["gamma"]))
-    sh = d["sh"].astype(np.float64)  # (N, 3, 25) RGB, camera units
-    lights = luminance(sh)
+    lights = d.pop("lights")
     pose_desc = None
     if cfg.data.head_pose == "known":
-        lights, pose_desc = known_head_frame(lights, d["rotation"], cfg.data.render_pose_frame)
+        lights, pose_desc = known_head_frame(lights, d.pop("rotation"), cfg.data.render_pose_frame)
     dirs = dominant_direction(lights)
     albedo = d["albedo"].astype(np.float64)
     person = np.array([f"id{int(i)}" for i in d["identity"]])
     frontal = np.zeros(len(person), bool)
     names = [f"render_{int(i)}" for i in d["index"]]
-    if cfg.data.synthetic_landmark_noise > 0:
-        lm = landmark_noise(lm, cfg.data.synthetic_landmark_noise, cfg.seed)
-    masks = ShardImages(folder, array="mask") if cfg.data.use_mask else None
-    n_lm = int(np.isfinite(lm[:, :, :2]).all((1, 2)).sum())
+    noise = cfg.data.synthetic_landmark_noise
+    if noise > 0 and not isinstance(lm, ShardLandmarks):
+        lm = landmark_noise(lm, noise, cfg.seed)
     desc = {"source": "synthetic", "root": str(folder), "images": int(len(person)),
-            "identities": int(len(np.unique(person))), "landmarks": mode, "images_with_landmarks": n_lm,
+            "identities": int(len(np.unique(person))), "landmarks": mode, "images_with_landmarks": int(have.sum()),
             "real_faces": 0, "normalisation": "known identity albedo (light in camera units: exposure included)",
             "linearisation": "per-image gamma" if cfg.data.linearise else "none", "saturation": cfg.data.saturation,
             "head_pose": cfg.data.head_pose, "use_mask": cfg.data.use_mask,
@@ -243,13 +307,32 @@ def _synthetic_data(cfg: TrainConfig, progress: bool):
     if pose_desc is not None:
         desc["head_pose_stats"] = pose_desc
     sat = cfg.data.saturation
+    from tqdm import tqdm
 
-    def observations(positions, per_image: bool = False) -> Observations:
+    def observations(positions, per_image: bool = False) -> ObservationBlocks:
         if per_image:
             raise FacelightError("refine.landmarks: image needs Yale B data (renders have one landmark set each)")
-        I = sample_images(images, lm, positions, cfg.positions.footprint, gamma, masks)
-        I[I >= sat] = np.nan
-        return Observations(I, lights, person, frontal, dirs, names, albedo)
+
+        def blocks():
+            first = 0
+            want = ["images"] + ([array] if array else []) + (["mask"] if cfg.data.use_mask else [])
+            for _, arrays in tqdm(iter_dataset(folder, names=want, verify=False), total=len(shards),
+                                  desc="sampling shards", disable=not progress, leave=False):
+                imgs = arrays.pop("images")
+                if grey:  # grey renders store 3 equal channels
+                    imgs = np.ascontiguousarray(imgs[..., 1])
+                n = len(imgs)
+                if array:  # this shard's landmarks (+ its tracker-like noise)
+                    lm_b = arrays[array] if noise <= 0 else landmark_noise(arrays[array], noise, cfg.seed, first)
+                else:
+                    lm_b = lm[first:first + n]
+                I = sample_images(imgs, lm_b, positions, cfg.positions.footprint, gamma[first:first + n],
+                                  arrays.get("mask"))
+                I[I >= sat] = np.nan
+                first += n
+                yield I
+
+        return ObservationBlocks.from_blocks(blocks(), lights, person, frontal, dirs, names, albedo)
 
     return lm, observations, person, desc
 
@@ -271,6 +354,8 @@ def _mixed_data(cfg: TrainConfig, progress: bool):
     lm_y, obs_y, person_y, desc_y = _yale_data(replace(cfg, data=replace(cfg.data, source="yale", head_pose=yale_pose)),
                                                progress)
     lm_s, obs_s, person_s, desc_s = _synthetic_data(replace(cfg, data=replace(cfg.data, source="synthetic")), progress)
+    if isinstance(lm_s, ShardLandmarks):  # mixed data holds the renders' landmarks and samples in memory
+        lm_s = np.concatenate([b for _, b in lm_s.blocks()])
     w = cfg.data.yale_weight
     lm = np.concatenate([np.repeat(np.asarray(lm_y, np.float32)[..., :2], w, axis=0), np.asarray(lm_s, np.float32)[..., :2]])
     person = np.concatenate([np.repeat(person_y, w), person_s])
@@ -282,6 +367,8 @@ def _mixed_data(cfg: TrainConfig, progress: bool):
         if per_image:
             raise FacelightError("refine.landmarks: image needs Yale B data alone (data.source: yale)")
         oy, os_ = obs_y(positions), obs_s(positions)
+        if isinstance(os_, ObservationBlocks):
+            os_ = os_.to_memory()
         In_s, ok_s = normalised(os_, black)
         T_s = fit_rtf(In_s[ok_s], os_.lights[ok_s][:, :K], ridge=ridge).numpy()
         from facelight_torch.light.sh_numpy import sh_basis_np
@@ -310,18 +397,10 @@ def _mixed_data(cfg: TrainConfig, progress: bool):
 
 
 def fit_fold(cfg: TrainConfig, lm, observations, person, train_mask, meta) -> tuple:
-    """Fit one model on the images of ``train_mask`` (N,) bool: dense positions from their landmarks ``lm``
-    (N, 468, >=2), ``observations(positions) -> Observations``, ``person`` (N,) labels; returns (model, obs)."""
-    if cfg.positions.outline:  # the outline's triangles too (cheek and jaw edges, where rim light lands)
-        from facelight_torch.face.landmarks import FACE_OVAL
-        from facelight_torch.face.positions import EXCLUDED_LANDMARKS, SamplePositions
-
-        from .fit import canonical_landmarks
-
-        pos = SamplePositions.dense(canonical_landmarks(lm[train_mask]), cfg.positions.spacing, cfg.positions.frame,
-                                    exclude=EXCLUDED_LANDMARKS - frozenset(FACE_OVAL))
-    else:
-        pos = dense_positions(lm[train_mask], cfg.positions.spacing, cfg.positions.frame)
+    """Fit one model on the images of ``train_mask`` (N,) bool: candidate positions from their landmarks ``lm``
+    (N, 468, >=2, or :class:`ShardLandmarks`), ``observations(positions) -> Observations`` (or
+    :class:`~train.fit.ObservationBlocks`), ``person`` (N,) labels; returns (model, obs)."""
+    pos = candidate_positions(cfg, lm, train_mask)
     obs = observations(pos)
     opts = FitOptions(num_points=cfg.positions.num_points, degree=cfg.fit.degree, ridge_fit=cfg.fit.ridge,
                       black_level=cfg.fit.black_level, settings=cfg.estimator,
@@ -340,8 +419,15 @@ def fit_fold(cfg: TrainConfig, lm, observations, person, train_mask, meta) -> tu
         # what landmark jitter between lights does to the samples (the closed form keeps data.landmarks)
         src = observations(pos, per_image=True) if cfg.refine.landmarks == "image" else obs
         train_obs = src.subset(train_mask).columns(np.array(model.meta["columns"]))
-        model = refine_model(model, cfg, train_obs, labeled=labelled[train_mask] if unlabelled else None,
-                             progress=False)
+        lab = labelled[train_mask] if unlabelled else None
+        n = int(train_mask.sum())
+        if n > cfg.refine.max_faces:  # a bounded uniform sample of the training faces, in memory
+            pick = np.sort(np.random.default_rng(cfg.seed).choice(n, size=cfg.refine.max_faces, replace=False))
+            train_obs = train_obs.subset(pick)
+            lab = None if lab is None else lab[pick]
+        if isinstance(train_obs, ObservationBlocks):
+            train_obs = train_obs.to_memory()
+        model = refine_model(model, cfg, train_obs, labeled=lab, progress=False)
     return model, obs
 
 

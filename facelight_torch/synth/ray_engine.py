@@ -26,7 +26,7 @@ from typing import Any, Callable, Iterator
 
 from facelight_torch.errors import FacelightError
 
-__all__ = ["RAY_VERSION", "INSTALL_HINT", "import_ray", "RayEngine"]
+__all__ = ["RAY_VERSION", "INSTALL_HINT", "import_ray", "RayEngine", "bench_overhead"]
 
 #: the Ray release the ``cluster`` extra pins (the driver and every node need the same one)
 RAY_VERSION = "2.60.0"
@@ -49,7 +49,7 @@ def _task(cfg_dict: dict, model_dir: str | None, piece: tuple[int, int, int, boo
     """The Ray task: render one piece in this worker process's renderer."""
     from facelight_torch.synth import worker
 
-    t0 = time.perf_counter()
+    t0, t_start = time.perf_counter(), time.time()
     worker.configure_process(single_thread=True)
     r = worker.process_renderer(cfg_dict, model_dir)
     s, first, count, whole = piece
@@ -65,7 +65,7 @@ def _task(cfg_dict: dict, model_dir: str | None, piece: tuple[int, int, int, boo
 
     res = worker.render_piece(r, first, count, whole, progress=progress)
     res["task_seconds"] = round(time.perf_counter() - t0, 3)
-    res["pid"] = os.getpid()
+    res.update(pid=os.getpid(), t_start=t_start, t_end=time.time())
     return res
 
 
@@ -97,7 +97,11 @@ class RayEngine:
                     ray.init(num_cpus=int(num_cpus or os.cpu_count() or 1), **kw)
             except Exception as e:
                 where = f"the Ray cluster at {address}" if address else "a local Ray"
-                raise FacelightError(f"cannot start or reach {where}: {type(e).__name__}: {e}") from None
+                hint = ""
+                if address and not os.environ.get("RAY_AUTH_MODE"):
+                    hint = ("; a cluster from `ray start --head` uses token authentication by default: copy the head's "
+                            "~/.ray/auth_token to this machine and set RAY_AUTH_MODE=token")
+                raise FacelightError(f"cannot start or reach {where}: {type(e).__name__}: {e}{hint}") from None
             self._own = True
         self.slots = max(1, int(ray.cluster_resources().get("CPU", 1)))
 
@@ -167,7 +171,8 @@ if __name__ == "__main__":
     import argparse
 
     ap = argparse.ArgumentParser(prog="python -m facelight_torch.synth.ray_engine",
-                                 description="Ray's per-task overhead for render-faces --ray (no rendering)")
+                                 description="Ray's per-task overhead for render-faces --ray (no rendering); the "
+                                             "A/B against the process pool: python -m facelight_torch.synth.engine_compare")
     ap.add_argument("--bench", action="store_true", required=True)
     ap.add_argument("--cpus", type=int, default=None)
     ap.add_argument("--tasks", type=int, default=200)
