@@ -12,8 +12,7 @@ data:
   synthetic_landmarks: projected   # the mesh's own points (FaceMesh misses 19 % of these frames, see README)
   synthetic_landmark_noise: 0.01   # tracker-like jitter, eye distances
   head_pose: known                 # each render's light in the head frame with its known pose ...
-  render_pose_frame: sfm           # ... the mesh's own frame taken as the head frame (the Yale B elevation bias was
-                                   #     smaller with it than with "head" under the old template; README)
+  render_pose_frame: head          # ... the one head frame (sfm, the mesh's own frame, is the ablation: README)
   use_mask: true                   # drop positions on background, hair, hands, microphones
 positions:
   frame: landmarks
