@@ -285,7 +285,6 @@ def benchmark(onnx_path: str | Path, npz_path: str | Path | None = None, repeats
         pts = om.points(lm)
     est = TorchLightEstimator.from_model(nm).eval()
     ti, tp = torch.from_numpy(img), torch.from_numpy(pts)
-    feed = {"image": img, "points": pts}
     pts64 = pts.astype(np.float64)
 
     def numpy_once():  # the numpy per-frame path: compiled sampling and solve

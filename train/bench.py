@@ -14,13 +14,10 @@ the chosen model against always using one fixed model.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
-import sys
 import time
 from collections import Counter
-from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -359,8 +356,6 @@ def run_bench(out: Path, data: Path, Js, Ls, solvers, folds: int = 4, subjects=N
               ablation: bool = True, light_frame: str = "head") -> dict:
     from tqdm import tqdm
 
-    from facelight_torch.light.estimator import EstimatorSettings
-    from facelight_torch.light.model import image_to_float
     from train.fit import FitOptions, evaluate_observations, fit_model
 
     out = ensure_writable_dir(out)

@@ -28,9 +28,9 @@ from typing import Iterator
 import numpy as np
 
 from facelight_torch.light.core import angle_deg
-from facelight_torch.light.estimator import EstimatorSettings, LightEstimator
+from facelight_torch.light.estimator import EstimatorSettings
 from facelight_torch.light.model import FaceLightModel, sample_images
-from facelight_torch.face.positions import SamplePositions, canonicalise, eye_centres
+from facelight_torch.face.positions import SamplePositions, canonicalise
 from facelight_torch.light.rtf import RTFNormalEquations, person_albedo, select_positions
 from facelight_torch.face.positions import DEFAULT_NUM_POINTS
 from facelight_torch.face.sampling import DEFAULT_FOOTPRINT

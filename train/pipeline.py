@@ -25,7 +25,7 @@ from facelight_torch.errors import FacelightError
 from facelight_torch.light.model import sample_images
 
 from .config import TrainConfig
-from .fit import FitOptions, ObservationBlocks, Observations, dense_positions, evaluate_observations, fit_model
+from .fit import FitOptions, ObservationBlocks, Observations, evaluate_observations, fit_model
 
 __all__ = ["train", "load_training_data", "fit_fold", "cross_validate", "debias_landmarks", "ensure_rendered",
            "known_head_frame", "landmark_noise", "ShardLandmarks", "candidate_positions"]

@@ -37,7 +37,6 @@ Example (40 positions of the default model, 30 faces rendered from its own T und
 """
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import replace
 

@@ -512,7 +512,7 @@ def run_video(input_path: str | os.PathLike | None, out_dir: str | os.PathLike, 
         >>> s["fps"] > 0 and "track" in s["stage_ms"]
         True
     """
-    from facelight_torch.atomic import OutputError, atomic_path, ensure_writable_dir
+    from facelight_torch.atomic import OutputError, ensure_writable_dir
 
     t_start = time.perf_counter()
     if max_frames is not None and max_frames < 1:

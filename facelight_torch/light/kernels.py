@@ -14,7 +14,6 @@ Example:
 """
 from __future__ import annotations
 
-import math
 
 import numpy as np
 from numba import njit

@@ -284,7 +284,6 @@ class TorchLightEstimator(nn.Module):
             raise ValueError(f"points must be (J, 2), got {tuple(points.shape)}")
         points = points.to(torch.float32)
         C = image.shape[2]
-        J = points.shape[0]
         t = points.sum(-1, keepdim=True)
         fin = (t - t) == 0  # (J, 1)
         p = torch.where(fin, points, torch.full_like(points, -1e6))  # non-finite -> far outside
