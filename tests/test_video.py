@@ -151,9 +151,11 @@ def test_bad_inputs_named_without_traceback(tmp_path, capsys) -> None:
     assert "camera 9" in err and "Traceback" not in err
 
 
-def test_failed_run_keeps_earlier_outputs(tmp_path, capsys, monkeypatch) -> None:
-    """A run that fails mid-way (here the tracker raises on the third frame) leaves the earlier summary.json
-    alone and no temp files."""
+@pytest.mark.parametrize("where", ["tracker", "source"])
+def test_failed_run_keeps_earlier_outputs(tmp_path, capsys, monkeypatch, where) -> None:
+    """A run that fails mid-way leaves the earlier summary.json alone and no temp files: the tracker raises on the
+    third frame (sequential loop: the tracker runs in this process), or reading the third image raises (the
+    pipelined loop: on its decode thread, passed on through the tracker process in stream order)."""
     import cv2
 
     from facelight_torch.cli import main
@@ -167,22 +169,36 @@ def test_failed_run_keeps_earlier_outputs(tmp_path, capsys, monkeypatch) -> None
     folder.mkdir()
     for i, f in enumerate(_decode(DEMO_DIR / "demo.mp4", 3)):
         cv2.imwrite(str(folder / f"{i:03d}.png"), f)
-    update = tracking.HeadTracker.update
     calls = []
+    if where == "tracker":
+        update = tracking.HeadTracker.update
 
-    def failing(self, frame):
-        calls.append(1)
-        if len(calls) == 3:
-            raise InputError("frame 002.png: simulated failure")
-        return update(self, frame)
+        def failing(self, frame):
+            calls.append(1)
+            if len(calls) == 3:
+                raise InputError("frame 002.png: simulated failure")
+            return update(self, frame)
 
-    monkeypatch.setattr(tracking.HeadTracker, "update", failing)
-    assert main(["run", str(folder), "--out", str(out), "--quiet"]) == 2
+        monkeypatch.setattr(tracking.HeadTracker, "update", failing)
+        args = ["--no-pipeline"]
+    else:
+        imread = cv2.imread
+
+        def failing_read(path, *a):
+            calls.append(1)
+            if path.endswith("002.png"):
+                raise InputError("frame 002.png: simulated failure")
+            return imread(path, *a)
+
+        monkeypatch.setattr(cv2, "imread", failing_read)
+        args = []
+    assert main(["run", str(folder), "--out", str(out), "--quiet", *args]) == 2
+    assert len(calls) == 3
     err = capsys.readouterr().err
     assert "002.png" in err and "Traceback" not in err
     assert json.loads((out / "summary.json").read_text()) == {"earlier": True}
     assert sorted(p.name for p in out.iterdir()) == ["summary.json"]
-    monkeypatch.setattr(tracking.HeadTracker, "update", update)
+    monkeypatch.undo()
     assert main(["run", str(folder), "--out", str(out), "--quiet", "--no-video"]) == 0
     s = json.loads((out / "summary.json").read_text())
     assert s["frames"] == 3 and s["encoder"] is None and not (out / "augmented.mp4").exists()

@@ -78,6 +78,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import functools
 import json
 import math
 import os
@@ -97,6 +98,7 @@ __all__ = ["IMAGE_SUFFIXES", "FrameSource", "open_source", "VideoWriter", "resol
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".pgm", ".ppm", ".tif", ".tiff")
 STAGES = ("decode", "track", "estimate", "filter", "render", "encode", "other")
+DEFAULT_FRONT = "process"  # where the pipelined loop's tracker runs: "process" (apps/front.py) or "thread"
 NO_FACE_POLICY = "face false -> light fields null; unusable estimate with a face -> held filtered light (held: true)"
 
 
@@ -350,28 +352,35 @@ class VideoWriter:
             self._thread.start()
 
     def _worker(self) -> None:
+        _name_thread("facelight-enc")
         while True:
-            img = self._queue.get()
-            if img is None:
+            item = self._queue.get()
+            if item is None:
                 return
+            img, done = item
             if self._error is None:
                 try:
                     self._encode(img)
                 except BaseException as e:  # noqa: BLE001 - reported on the caller's thread
                     self._error = e
+            if done is not None:
+                done()
 
     def _raise(self) -> None:
         if self._error is not None:
             e, self._error = self._error, None
             raise FacelightError(f"{self.path}: encoding failed ({str(e)[:200]})") from None
 
-    def write(self, frame_bgr: np.ndarray) -> None:
-        """Encode one (H, W, 3) uint8 BGR frame (queued when threaded)."""
+    def write(self, frame_bgr: np.ndarray, done=None) -> None:
+        """Encode one (H, W, 3) uint8 BGR frame (queued when threaded); ``done()``, if given, is called once the
+        frame has been read (on the encoder thread when threaded), so its buffer can be reused."""
         self._raise()
         if self._queue is not None:
-            self._queue.put(frame_bgr)
+            self._queue.put((frame_bgr, done))
             return
         self._encode(frame_bgr)
+        if done is not None:
+            done()
 
     def _encode(self, frame_bgr: np.ndarray) -> None:
         t0 = time.perf_counter()
@@ -503,7 +512,7 @@ def _light_fields(sh: np.ndarray, direction_only: bool = False) -> dict:
 def run_video(input_path: str | os.PathLike | None, out_dir: str | os.PathLike, model: str | os.PathLike | None = None,
               object_name: str = "nose", camera: int | None = None, max_frames: int | None = None,
               video: bool = True, gamma: float | None = None, focal: float | None = None, fps: float = 30.0,
-              progress: bool = True, filter_settings=None, pipeline: bool = True, queue_size: int = 2,
+              progress: bool = True, filter_settings=None, pipeline: bool | str = True, queue_size: int = 2,
               visibility: bool = False, shadow: bool = True) -> dict:
     """Run the loop (see the module doc); returns the summary dict (also written to ``DIR/summary.json``).
 
@@ -515,6 +524,10 @@ def run_video(input_path: str | os.PathLike | None, out_dir: str | os.PathLike, 
     from facelight_torch.atomic import OutputError, ensure_writable_dir
 
     t_start = time.perf_counter()
+    if pipeline is True:
+        pipeline = DEFAULT_FRONT
+    if pipeline not in (False, None, "process", "thread"):
+        raise InputError(f"pipeline must be True, False, 'process' or 'thread', got {pipeline!r}")
     if max_frames is not None and max_frames < 1:
         raise InputError(f"--max-frames must be >= 1, got {max_frames}")
     try:
@@ -537,8 +550,26 @@ def run_video(input_path: str | os.PathLike | None, out_dir: str | os.PathLike, 
 
 
 def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frames, video, gamma, focal, progress,
-          filter_settings, t_start, pipeline: bool = True, queue_size: int = 2, visibility: bool = False,
+          filter_settings, t_start, pipeline: bool | str = True, queue_size: int = 2, visibility: bool = False,
           shadow: bool = True) -> dict:
+    H, W = first[1].shape[:2]
+    front = None
+    if pipeline == "process":  # the tracker process starts now and gets ready while the model and renderer load
+        from facelight_torch.apps.front import ProcessFront
+
+        front = ProcessFront(_chain(first, src.frames), src, (H, W), max_frames, focal=focal,
+                             queue_size=queue_size).launch()
+    try:
+        return _run_loop(src, first, front, out, model_path, object_name, max_frames, video, gamma, focal,
+                         progress, filter_settings, t_start, pipeline, queue_size, visibility, shadow)
+    finally:
+        if front is not None:
+            front.close()
+
+
+def _run_loop(src: FrameSource, first, front, out: Path, model_path, object_name, max_frames, video, gamma, focal,
+              progress, filter_settings, t_start, pipeline: bool, queue_size: int, visibility: bool,
+              shadow: bool) -> dict:
     import cv2
 
     from facelight_torch.atomic import atomic_path
@@ -554,17 +585,18 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
     lut = gamma_lut(g_cam, g_model)
     comp = asset = None
     if video:
-        from facelight_torch.render.compositor import Compositor, load_asset
+        from facelight_torch.render.compositor import Compositor, light_inset, load_asset, place_inset
 
         asset = load_asset(object_name)
         comp = Compositor(W, H, focal=focal, gamma=None if abs(g_cam - 1.0) < 1e-6 else g_cam, shadow=shadow)
         comp.prepare(asset)
-    tracker = HeadTracker(focal=focal, template=tracker_template())
+    # "process": the tracker runs on the front's own process (apps/front.py); "thread" and sequential: here
+    tracker = None if pipeline == "process" else HeadTracker(focal=focal, template=tracker_template())
     vis = None
     if visibility and getattr(getattr(model, "positions", None), "frame", None) == "landmarks":
         from facelight_torch.face.visibility import PositionVisibility
 
-        vis = PositionVisibility(model.positions, tracker.template)
+        vis = PositionVisibility(model.positions, np.asarray(tracker_template(), np.float64))
     filt = LightFilter(filter_settings)
     total = src.count if max_frames is None else (min(src.count, max_frames) if src.count else max_frames)
     bar = None
@@ -573,6 +605,7 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
 
         bar = tqdm(total=total, unit="frame", desc="facelight run", file=sys.stderr, dynamic_ncols=True)
     ms = {k: [] for k in STAGES}
+    cpu = dict.fromkeys(STAGES, 0.0)  # thread CPU ms per stage, summed, on the thread that runs it
     render_parts: dict[str, list[float]] = {}
     n = n_face = n_light = 0
     est_frame = np.empty_like(frame0) if lut is not None else None
@@ -580,6 +613,13 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
         with contextlib.ExitStack() as stack:
             p_json = stack.enter_context(atomic_path(out / "lighting.jsonl"))
             p_sum = stack.enter_context(atomic_path(out / "summary.json"))
+            if pipeline == "process":  # entered before the writer, so left after it: its frames live in the
+                stack.enter_context(front)  # front's shared memory
+                release = front.release
+            else:
+                front = _tracked(_chain(first, src.frames), tracker, src, (H, W), max_frames)
+                if pipeline == "thread":
+                    front = stack.enter_context(_Prefetch(front, queue_size))
             writer = None
             if video:
                 p_mp4 = stack.enter_context(atomic_path(out / "augmented.mp4"))
@@ -588,13 +628,13 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
             jf = stack.enter_context(open(p_json, "w", encoding="utf-8"))
             t_loop = time.perf_counter()
             startup = t_loop - t_start
-            front = _tracked(_chain(first, src.frames), tracker, src, (H, W), max_frames)
-            if pipeline:
-                front = stack.enter_context(_Prefetch(front, queue_size))
-            for t, frame, res, ms_decode, ms_track in front:
-                c = time.perf_counter()
+            cpu0, threads0 = _process_cpu_ms(), _thread_cpu_ms()
+            for t, frame, res, ms_decode, ms_track, cpu_decode, cpu_track, slot in front:
+                c, kc = time.perf_counter(), time.thread_time_ns()
                 ms["decode"].append(ms_decode)
                 ms["track"].append(ms_track)
+                cpu["decode"] += cpu_decode
+                cpu["track"] += cpu_track
                 est = None
                 if res is not None:
                     img = frame
@@ -604,7 +644,7 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
                         img = est_frame
                     keep = vis.mask(res.rotation, res.translation, res.landmarks) if vis is not None else None
                     est = model.estimate_image(img, res.landmarks, visible=keep)
-                d = time.perf_counter()
+                d, kd = time.perf_counter(), time.thread_time_ns()
                 usable = bool(est is not None and est.usable and _finite(est.sh) and math.isfinite(est.confidence))
                 # head -> camera frame: sh @ D = rotate_sh(sh, R); the way back (camera -> head) is D's transpose
                 D = sh_rotation_np(res.rotation, model.degree) if res is not None else None
@@ -617,19 +657,12 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
                 if res is not None and sh_f is not None:
                     sh9 = sh_f[:, :9] if sh_f.shape[0] == 3 else np.repeat(sh_f[:1, :9], 3, axis=0)
                     sh_head = sh9 @ D[:9, :9].T  # camera -> head frame (rotate_sh(sh9, R^T)), for the compositor
-                e = time.perf_counter()
-                if video:
-                    if sh_head is not None:
-                        from facelight_torch.render.compositor import draw_light_inset
-
-                        comp.render_into(frame, res.rotation, res.translation, sh_head, asset)
-                        for k, v in comp.last_ms.items():
-                            render_parts.setdefault(k, []).append(v)
-                        draw_light_inset(frame, sh9, height=48)
-                f = time.perf_counter()
-                if writer is not None:
-                    writer.write(frame)
-                g = time.perf_counter()
+                e, ke = time.perf_counter(), time.thread_time_ns()
+                drawn = video and sh_head is not None
+                if drawn:  # queue the GL work; the inset and the JSON line are made while llvmpipe draws
+                    comp.submit(res.rotation, res.translation, sh_head, asset)
+                    inset = light_inset(sh9, height=48)
+                e2, ke2 = time.perf_counter(), time.thread_time_ns()
                 rec: dict[str, Any] = {"frame": n, "t": _r(t), "face": res is not None, "usable": usable,
                                        "held": bool(res is not None and not usable and sh_f is not None)}
                 if res is not None and sh_f is not None:
@@ -653,19 +686,40 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
                     rec["face"] = False
                     rec["pose"] = None
                 jf.write(json.dumps(rec, allow_nan=False) + "\n")
-                h = time.perf_counter()
-                for k, v in zip(STAGES[2:], (d - c, e - d, f - e, g - f, h - g)):
+                f0, kf0 = time.perf_counter(), time.thread_time_ns()
+                if drawn:
+                    comp.finish_into(frame)
+                    for k, v in comp.last_ms.items():
+                        render_parts.setdefault(k, []).append(v)
+                    place_inset(frame, inset)
+                f, kf = time.perf_counter(), time.thread_time_ns()
+                if writer is not None:
+                    writer.write(frame, None if slot is None else functools.partial(release, slot))
+                elif slot is not None:
+                    release(slot)
+                g, kg = time.perf_counter(), time.thread_time_ns()
+                # stages: render = submit + inset + finish, other = the JSON line (made in between)
+                for k, v, u in zip(STAGES[2:], (d - c, e - d, (e2 - e) + (f - f0), g - f, f0 - e2),
+                                   (kd - kc, ke - kd, (ke2 - ke) + (kf - kf0), kg - kf, kf0 - ke2)):
                     ms[k].append(1e3 * v)
+                    cpu[k] += 1e-6 * u
                 n += 1
                 if bar is not None:
                     bar.update(1)
             wall = time.perf_counter() - t_loop
             ms_front = sum(ms["decode"]) + sum(ms["track"])
             ms_back = sum(sum(ms[k]) for k in STAGES[2:])
+            threads1 = _thread_cpu_ms()
             if writer is not None:
-                tw = time.perf_counter()
+                tw, cw = time.perf_counter(), time.thread_time_ns()
                 writer.close()  # flushing the encoder's delayed frames is part of encoding
                 ms["encode"].append(1e3 * (time.perf_counter() - tw))
+                cpu["encode"] += 1e-6 * (time.thread_time_ns() - cw)
+            cpu_loop = _process_cpu_ms() - cpu0
+            thread_cpu = _thread_cpu_per_frame(threads0, threads1, n)
+            if pipeline == "process":  # the tracker process's CPU: part of the loop's cost
+                cpu_loop += front.child_cpu_ms
+                thread_cpu["tracker process"] = _r(front.child_cpu_ms / max(n, 1))
             summary = {
                 "frames": n, "frames_with_face": n_face, "frames_with_light": n_light,
                 "frames_skipped": len(src.skipped),
@@ -674,11 +728,15 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
                 "fps": _r(n / wall) if wall > 0 else 0.0,
                 "stage_ms": {k: _r(sum(v) / max(n, 1)) for k, v in ms.items()},
                 "stage_ms_median": {k: _r(float(np.median(v)) if v else 0.0) for k, v in ms.items()},
+                "stage_cpu_ms": {k: _r(v / max(n, 1)) for k, v in cpu.items()},
+                "cpu_ms_per_frame": _r(cpu_loop / max(n, 1)),
+                "thread_cpu_ms": thread_cpu,
                 "wall_s": _r(wall), "startup_s": _r(startup), "peak_rss_mb": _r(_peak_rss_mb()),
+                "tracker_process_peak_rss_mb": _r(front.child_peak_rss_mb) if pipeline == "process" else None,
                 "pipeline": _pipeline_summary(pipeline, queue_size, ms_front, ms_back, 1e3 * wall,
                                               front.wait_ms if pipeline else 0.0, n),
                 "input": src.name, "input_kind": src.kind, "width": W, "height": H,
-                "focal_px": _r(tracker.camera.focal if tracker.camera else (focal or max(W, H))),
+                "focal_px": _r(focal or max(W, H)),  # the tracker's Camera.for_frame(W, H, focal)
                 "model": type(model).__name__, "model_path": str(mpath), "model_notes": notes,
                 "gamma": _r(g_cam), "model_gamma": _r(g_model), "visibility": vis is not None,
                 "object": object_name if video else None, "video": bool(video),
@@ -698,7 +756,8 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
     finally:
         if bar is not None:
             bar.close()
-        tracker.close()
+        if tracker is not None:
+            tracker.close()
         if comp is not None:
             comp.close()
     return summary
@@ -731,7 +790,7 @@ def _tracked(frames, tracker, src: FrameSource, size: tuple[int, int], max_frame
     """
     n = 0
     while max_frames is None or n < max_frames:
-        a = time.perf_counter()
+        a, ca = time.perf_counter(), time.thread_time_ns()
         try:
             t, frame = next(frames)
         except StopIteration:
@@ -740,11 +799,11 @@ def _tracked(frames, tracker, src: FrameSource, size: tuple[int, int], max_frame
             src.skip(f"{src.name} frame at t={t:.3f} s", f"{frame.shape[1]}x{frame.shape[0]}, the first "
                      f"{size[1]}x{size[0]} (frames of another size are skipped)")
             continue
-        b = time.perf_counter()
+        b, cb = time.perf_counter(), time.thread_time_ns()
         res = tracker.update(frame)
-        c = time.perf_counter()
+        c, cc = time.perf_counter(), time.thread_time_ns()
         n += 1
-        yield t, frame, res, 1e3 * (b - a), 1e3 * (c - b)
+        yield t, frame, res, 1e3 * (b - a), 1e3 * (c - b), 1e-6 * (cb - ca), 1e-6 * (cc - cb), None
 
 
 class _Prefetch:
@@ -779,6 +838,7 @@ class _Prefetch:
         return False
 
     def _run(self) -> None:
+        _name_thread("facelight-track")
         try:
             for item in self._it:
                 if not self._put(item):
@@ -807,17 +867,73 @@ class _Prefetch:
             yield item
 
 
-def _pipeline_summary(enabled: bool, queue_size: int, ms_front: float, ms_back: float, ms_wall: float,
+def _pipeline_summary(enabled, queue_size: int, ms_front: float, ms_back: float, ms_wall: float,
                       ms_wait: float, n: int) -> dict:
     """``summary.json["pipeline"]``: busy time of the front (decode + track) and the back (estimate .. JSON),
     the time they ran at once (``overlap_ms = front + back - wall``, >= 0) and the share of the shorter side that
     was hidden (``overlap_fraction``: 0 = sequential, 1 = the shorter side fully overlapped)."""
     ov = max(ms_front + ms_back - ms_wall, 0.0) if enabled else 0.0
     short = min(ms_front, ms_back)
-    return {"enabled": bool(enabled), "queue_size": int(queue_size) if enabled else 0,
+    return {"enabled": bool(enabled), "front": enabled if enabled else None,
+            "queue_size": int(queue_size) if enabled else 0,
             "front_ms_per_frame": _r(ms_front / max(n, 1)), "back_ms_per_frame": _r(ms_back / max(n, 1)),
             "wait_ms_per_frame": _r(ms_wait / max(n, 1)), "overlap_ms_per_frame": _r(ov / max(n, 1)),
             "overlap_fraction": _r(min(ov / short, 1.0)) if short > 0 else 0.0}
+
+
+def _name_thread(name: str) -> None:
+    """Give the calling thread an OS name (Linux ``prctl(PR_SET_NAME)``, 15 bytes), so that ``top -H``, py-spy
+    and ``thread_cpu_ms`` tell the loop's threads apart; a no-op elsewhere."""
+    try:
+        import ctypes
+
+        ctypes.CDLL(None).prctl(15, name.encode()[:15], 0, 0, 0)
+    except (OSError, AttributeError):
+        pass
+
+
+def _process_cpu_ms() -> float:
+    """CPU time (user + system) of the whole process so far, ms: every thread (the loop's, MediaPipe's,
+    llvmpipe's rasteriser threads, the codec threads)."""
+    t = os.times()
+    return 1e3 * (t.user + t.system)
+
+
+def _thread_cpu_ms() -> dict[int, tuple[str, float]]:
+    """{thread id: (name, CPU ms so far)} of this process's live threads (Linux ``/proc/self/task``: ns from
+    ``schedstat``, else clock ticks from ``stat``); {} where there is no ``/proc``. The main thread is "main"."""
+    out: dict[int, tuple[str, float]] = {}
+    base = Path("/proc/self/task")
+    if not base.is_dir():
+        return out
+    tick = 1e3 / os.sysconf("SC_CLK_TCK")
+    for d in base.iterdir():
+        try:
+            tid = int(d.name)
+            name = "main" if tid == os.getpid() else (d / "comm").read_text().strip()
+            try:
+                ms = 1e-6 * int((d / "schedstat").read_text().split()[0])
+            except (OSError, ValueError, IndexError):
+                f = (d / "stat").read_text().rsplit(")", 1)[1].split()
+                ms = tick * (int(f[11]) + int(f[12]))
+        except (OSError, ValueError, IndexError):
+            continue  # the thread ended meanwhile
+        out[tid] = (name, ms)
+    return out
+
+
+def _thread_cpu_per_frame(before: dict, after: dict, n: int) -> dict[str, float]:
+    """CPU ms per frame of each thread name (threads of one name summed, digits after a trailing "-" or "/"
+    dropped: llvmpipe-0 and llvmpipe-1 are "llvmpipe") between two :func:`_thread_cpu_ms` snapshots,
+    largest first; threads that ran for less than 0.01 ms per frame are left out."""
+    import re
+
+    acc: dict[str, float] = {}
+    for tid, (name, ms) in after.items():
+        key = re.sub(r"[-/:]?\d+$", "", name) or name
+        acc[key] = acc.get(key, 0.0) + ms - before.get(tid, (name, 0.0))[1]
+    per = {k: v / max(n, 1) for k, v in acc.items()}
+    return {k: _r(v) for k, v in sorted(per.items(), key=lambda kv: -kv[1]) if v >= 0.01}
 
 
 def _peak_rss_mb() -> float:
@@ -851,6 +967,9 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
                              "sRGB-like; 1 for a linear camera)")
     parser.add_argument("--focal", type=float, help="focal length in pixels (default: max(W, H))")
     parser.add_argument("--fps", type=float, default=30.0, help="frame rate of an image folder")
+    parser.add_argument("--front", choices=("process", "thread"), default=DEFAULT_FRONT,
+                        help=f"where the pipelined loop tracks (default {DEFAULT_FRONT}): its own process (no GIL "
+                        "shared with the renderer) or a thread of this one (less memory, faster start-up)")
     parser.add_argument("--no-pipeline", action="store_true",
                         help="run decode + track and estimate .. encode one after another (default: decode + "
                              "track of the next frame overlap the rest of this one, on a second thread)")
@@ -871,7 +990,7 @@ def main(args: argparse.Namespace) -> int:
     os.environ.setdefault("GLOG_minloglevel", "2")
     s = run_video(args.input, args.out, model=args.model, object_name=args.object, camera=args.camera,
                   max_frames=args.max_frames, video=not args.no_video, gamma=args.gamma, focal=args.focal,
-                  fps=args.fps, progress=not args.quiet, pipeline=not args.no_pipeline,
+                  fps=args.fps, progress=not args.quiet, pipeline=False if args.no_pipeline else args.front,
                   visibility=args.visibility, shadow=not args.no_shadow)
     _print_summary(s, args.out)
     return 0

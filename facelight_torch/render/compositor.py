@@ -66,7 +66,8 @@ from facelight_torch.light.sh_numpy import (band_index, clamped_cosine_values, d
 from facelight_torch.paths import DEMO_DIR
 from facelight_torch.render.prt_gl import begin_draw, box_projection, pack_light, pixel_box
 
-__all__ = ["Compositor", "shade_vertices", "light_to_head", "draw_light_inset", "lit_sphere_image",
+__all__ = ["Compositor", "shade_vertices", "light_to_head", "draw_light_inset", "light_inset", "place_inset",
+           "lit_sphere_image",
            "release_offscreen", "load_asset", "baked_occluder", "bake_assets", "BAKED_PATH"]
 
 BAKED_PATH = DEMO_DIR / "assets.npz"
@@ -194,7 +195,8 @@ class Compositor:
                  gamma: float | None = None, occlude: bool = True, roi_size: int = 256,
                  occluder: tuple[np.ndarray, np.ndarray] | None = None, shadow: bool = True) -> None:
         os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
-        from facelight_torch.render.prt_gl import (COLOUR_FRAGMENT_SHADER, PRT_VERTEX_SHADER, ClusteredMesh,
+        from facelight_torch.render.prt_gl import (COLOUR_FRAGMENT_SHADER, DEPTH_FRAGMENT_SHADER,
+                                                   DEPTH_VERTEX_SHADER, PRT_VERTEX_SHADER, ClusteredMesh,
                                                    EGLContext, Framebuffer, blocks_of, link_program)
 
         if width < 1 or height < 1:
@@ -220,6 +222,9 @@ class Compositor:
         nt = blocks_of(self.K)
         self._prog = link_program(PRT_VERTEX_SHADER.replace("NT", str(nt)), COLOUR_FRAGMENT_SHADER)
         self._loc = {k: GL.glGetUniformLocation(self._prog, k) for k in ("mvp", "light", "inv_gamma")}
+        # the head proxy writes depth only: a program without the light, the gamma and the colour varying
+        self._depth_prog = link_program(DEPTH_VERTEX_SHADER, DEPTH_FRAGMENT_SHADER)
+        self._depth_mvp = GL.glGetUniformLocation(self._depth_prog, "mvp")
         self._fb = Framebuffer(self.vw, self.vh, samples=4)  # 4x MSAA, as pyrender's offscreen framebuffer
         ov, of = occluder if occluder is not None else _default_occluder()
         self._occluder = (np.asarray(ov, np.float32), np.asarray(of, np.int32))
@@ -233,6 +238,9 @@ class Compositor:
         self._pose = np.eye(4)
         self._corners = np.zeros((8, 3))
         self.last_ms: dict[str, float] = {}
+        self._roi_pending: tuple | None = None  # submit -> finish_into: the object's queued region
+        self._shadow_pending = None  # and the shadow layer that has a queued draw
+        self._shadow_ms = 0.0
 
     # -- life cycle
     def close(self) -> None:
@@ -248,6 +256,7 @@ class Compositor:
             from OpenGL import GL
 
             GL.glDeleteProgram(self._prog)
+            GL.glDeleteProgram(self._depth_prog)
             self._renderer.release()
             self._renderer = None
 
@@ -339,6 +348,12 @@ class Compositor:
                     ) -> tuple[np.ndarray | None, tuple[slice, slice]]:
         """Render the object's region of interest: premultiplied RGBA (h, w, 4) uint8 **RGB** order at frame
         resolution (a view of a reused buffer, or a resized copy) and the (rows, cols) slices of the frame."""
+        self._submit_roi(rotation, translation, sh, asset)
+        return self._read_roi()
+
+    def _submit_roi(self, rotation: np.ndarray, translation: np.ndarray, sh, asset: Asset) -> None:
+        """Queue the drawing of the object's region (no wait); :meth:`_read_roi` reads it back."""
+        self._roi_pending = None
         if self._renderer is None:
             raise RuntimeError("Compositor is closed")
         R = np.asarray(rotation, np.float64)
@@ -354,7 +369,7 @@ class Compositor:
         box = self._roi(an, R, t)
         if box is None:
             self.last_ms = {"shade": 1e3 * (time.perf_counter() - t0), "gl": 0.0}
-            return None, (slice(0, 0), slice(0, 0))
+            return
         r0, r1, c0, c1 = box
         mvp, s, rw, rh = self._mvp(R, t, box, self.vw, self.vh)
         pack_light(self._e_sfm, self.K, out=self._light)
@@ -367,21 +382,36 @@ class Compositor:
         if self._occlude:  # the head proxy: depth only (alpha stays 0, the object behind it vanishes)
             GL.glColorMask(GL.GL_FALSE, GL.GL_FALSE, GL.GL_FALSE, GL.GL_FALSE)
             GL.glDisable(GL.GL_CULL_FACE)
+            GL.glUseProgram(self._depth_prog)
+            GL.glUniformMatrix4fv(self._depth_mvp, 1, GL.GL_TRUE, mvp)
             self._proxy.draw(self._proxy.select(mvp, R, t, float(self._corners[:, 2].min()), an.spheres,
                                                 (self.focal, self.width / 2.0, self.height / 2.0)))
             GL.glColorMask(GL.GL_TRUE, GL.GL_TRUE, GL.GL_TRUE, GL.GL_TRUE)
+            GL.glUseProgram(self._prog)
         GL.glEnable(GL.GL_CULL_FACE)
         GL.glCullFace(GL.GL_BACK)
         GL.glDepthFunc(GL.GL_LEQUAL)  # a tie with the proxy goes to the object (pyrender drew the proxy last)
         an.mesh.draw()
         GL.glUseProgram(0)
-        rgba = self._fb.read(rw, rh)
+        self._fb.resolve_box(rw, rh)
+        t2 = time.perf_counter()
+        self.last_ms = {"shade": 1e3 * (t1 - t0), "gl": 1e3 * (t2 - t1)}
+        self._roi_pending = (rw, rh, s, box)
+
+    def _read_roi(self) -> tuple[np.ndarray | None, tuple[slice, slice]]:
+        """Read back the region queued by :meth:`_submit_roi` (waits for the drawing): as :meth:`_render_roi`."""
+        if self._roi_pending is None:
+            return None, (slice(0, 0), slice(0, 0))
+        t0 = time.perf_counter()
+        rw, rh, s, (r0, r1, c0, c1) = self._roi_pending
+        self._roi_pending = None
+        self._renderer.make_current()
+        rgba = self._fb.read(rw, rh, resolved=True)
         if s < 1.0:
             import cv2
 
             rgba = cv2.resize(np.ascontiguousarray(rgba), (c1 - c0, r1 - r0), interpolation=cv2.INTER_LINEAR)
-        t2 = time.perf_counter()
-        self.last_ms = {"shade": 1e3 * (t1 - t0), "gl": 1e3 * (t2 - t1)}
+        self.last_ms["gl"] = self.last_ms.get("gl", 0.0) + 1e3 * (time.perf_counter() - t0)
         return rgba, (slice(r0, r1), slice(c0, c1))
 
     def render_layer(self, rotation: np.ndarray, translation: np.ndarray, sh, asset: Asset
@@ -396,22 +426,42 @@ class Compositor:
 
     def render_into(self, frame_bgr: np.ndarray, rotation: np.ndarray, translation: np.ndarray, sh,
                     asset: Asset) -> np.ndarray:
-        """Composite the lit asset over ``frame_bgr`` (H, W, 3) uint8 **in place**; returns it."""
-        if (not isinstance(frame_bgr, np.ndarray) or frame_bgr.dtype != np.uint8 or frame_bgr.ndim != 3
-                or frame_bgr.shape[2] != 3):
-            raise InputError(f"frame must be (H, W, 3) uint8 BGR, got {getattr(frame_bgr, 'shape', None)}")
-        if frame_bgr.shape[:2] != (self.height, self.width):
-            raise InputError(f"frame is {frame_bgr.shape[1]}x{frame_bgr.shape[0]} but the compositor is "
-                             f"{self.width}x{self.height}")
-        crop, (rs, cs) = self._render_roi(rotation, translation, sh, asset)
+        """Composite the lit asset over ``frame_bgr`` (H, W, 3) uint8 **in place**; returns it
+        (:meth:`submit` + :meth:`finish_into`)."""
+        self._check_frame(frame_bgr)
+        self.submit(rotation, translation, sh, asset)
+        return self.finish_into(frame_bgr)
+
+    def submit(self, rotation: np.ndarray, translation: np.ndarray, sh, asset: Asset) -> None:
+        """Queue this frame's drawing (the object's region and, with ``shadow``, the shadow layer) and return
+        without waiting for it: llvmpipe rasterises on its own threads while the caller does other work (the
+        light inset, the JSON line); :meth:`finish_into` reads both back and composites. Same pixels as
+        :meth:`render_into`, which is the two calls in a row."""
+        self._submit_roi(rotation, translation, sh, asset)
         t0 = time.perf_counter()
-        if self.shadow:  # darken the face first; the object is composited over its own shadow
-            # the SFM-frame pose and light of this frame (_render_roi): the receiver, like the proxy, is an
-            # SFM-frame mesh, and its transfer is lit by the SFM-frame light
-            self._shadow_for(self._assets[asset.name]).apply(
-                frame_bgr, self._r_sfm, np.asarray(translation, np.float64).reshape(3), self._e_sfm, self.gamma)
+        self._shadow_pending = None
+        if self.shadow:  # the SFM-frame pose and light of this frame (_submit_roi): the receiver, like the
+            # proxy, is an SFM-frame mesh, and its transfer is lit by the SFM-frame light
+            layer = self._shadow_for(self._assets[asset.name])
+            layer.submit(self._r_sfm, np.asarray(translation, np.float64).reshape(3), self._e_sfm, self.gamma)
+            self._shadow_pending = layer
+        from OpenGL import GL
+
+        GL.glFlush()  # start the rasteriser threads now
+        self._shadow_ms = 1e3 * (time.perf_counter() - t0)
+
+    def finish_into(self, frame_bgr: np.ndarray) -> np.ndarray:
+        """Darken ``frame_bgr`` by the shadow and composite the object queued by :meth:`submit`, in place;
+        returns it."""
+        self._check_frame(frame_bgr)
+        t0 = time.perf_counter()
+        layer, self._shadow_pending = self._shadow_pending, None
+        if layer is not None:  # darken the face first; the object is composited over its own shadow
+            layer.apply_pending(frame_bgr)
         t1 = time.perf_counter()
-        self.last_ms["shadow"] = 1e3 * (t1 - t0) if self.shadow else 0.0
+        self.last_ms["shadow"] = self._shadow_ms + 1e3 * (t1 - t0) if self.shadow else 0.0
+        crop, (rs, cs) = self._read_roi()
+        t2 = time.perf_counter()
         if crop is not None:
             import cv2
 
@@ -422,8 +472,16 @@ class Compositor:
                 region = frame_bgr[rs, cs]
                 keep = cv2.multiply(region, cv2.merge([inv, inv, inv]), scale=1.0 / 255.0)
                 frame_bgr[rs, cs] = cv2.add(keep, np.ascontiguousarray(crop[:, :, 2::-1]))  # RGB -> BGR
-        self.last_ms["composite"] = 1e3 * (time.perf_counter() - t1)
+        self.last_ms["composite"] = 1e3 * (time.perf_counter() - t2)
         return frame_bgr
+
+    def _check_frame(self, frame_bgr: np.ndarray) -> None:
+        if (not isinstance(frame_bgr, np.ndarray) or frame_bgr.dtype != np.uint8 or frame_bgr.ndim != 3
+                or frame_bgr.shape[2] != 3):
+            raise InputError(f"frame must be (H, W, 3) uint8 BGR, got {getattr(frame_bgr, 'shape', None)}")
+        if frame_bgr.shape[:2] != (self.height, self.width):
+            raise InputError(f"frame is {frame_bgr.shape[1]}x{frame_bgr.shape[0]} but the compositor is "
+                             f"{self.width}x{self.height}")
 
     def render(self, frame_bgr: np.ndarray, rotation: np.ndarray, translation: np.ndarray, sh, asset: Asset
                ) -> np.ndarray:
@@ -612,11 +670,30 @@ def draw_light_inset(frame_bgr: np.ndarray, sh, height: int = 64, corner: str = 
     """
     if corner not in ("top-left", "top-right", "bottom-left", "bottom-right"):
         raise InputError(f"corner must be top-left, top-right, bottom-left or bottom-right, got {corner!r}")
-    frame = frame_bgr if frame_bgr.ndim == 3 else to_bgr(frame_bgr)
+    return place_inset(frame_bgr, light_inset(sh, height), corner, margin)
+
+
+def light_inset(sh, height: int = 64) -> np.ndarray:
+    """The inset of :func:`draw_light_inset` as a picture: the light's latitude-longitude map (2H x H), a white
+    2-pixel gap and the lit sphere (H x H): (H, 3 H + 2, 3) uint8 BGR."""
     s = _as_sh(sh)
     ll = _latlong_bgr(s, height)
     sp = lit_sphere_image(s, size=height)
-    inset = np.concatenate([ll, np.full((height, 2, 3), 255, np.uint8), sp], axis=1)
+    return np.concatenate([ll, np.full((height, 2, 3), 255, np.uint8), sp], axis=1)
+
+
+def place_inset(frame_bgr: np.ndarray, inset: np.ndarray, corner: str = "top-right", margin: int = 8
+                ) -> np.ndarray:
+    """Write ``inset`` (:func:`light_inset`) with a 1 px white frame into a corner of the frame, in place (also
+    returned); a frame too small for it is left untouched.
+
+    Args:
+        frame_bgr: (H, W, 3) uint8 (or (H, W) grey: a BGR copy is written and returned).
+        inset: (h, w, 3) uint8 BGR.
+    """
+    if corner not in ("top-left", "top-right", "bottom-left", "bottom-right"):
+        raise InputError(f"corner must be top-left, top-right, bottom-left or bottom-right, got {corner!r}")
+    frame = frame_bgr if frame_bgr.ndim == 3 else to_bgr(frame_bgr)
     h, w = inset.shape[:2]
     H, W = frame.shape[:2]
     if h + 2 * margin > H or w + 2 * margin > W:

@@ -32,7 +32,7 @@ import numpy as np
 
 from facelight_torch.errors import FacelightError, InputError
 
-__all__ = ["GLError", "PRT_VERTEX_SHADER", "COLOUR_FRAGMENT_SHADER", "link_program", "Framebuffer", "MeshBuffers",
+__all__ = ["GLError", "PRT_VERTEX_SHADER", "COLOUR_FRAGMENT_SHADER", "DEPTH_VERTEX_SHADER", "DEPTH_FRAGMENT_SHADER", "link_program", "Framebuffer", "MeshBuffers",
            "ClusteredMesh", "SphereSet", "spatial_clusters", "pack_light", "projection_matrix", "blocks_of",
            "EGLContext", "pixel_box", "box_projection", "begin_draw"]
 
@@ -57,6 +57,16 @@ void main() {
     if (inv_gamma != 1.0) c = pow(c, vec3(inv_gamma));
     colour = vec4(c, 1.0);
 }
+"""
+
+DEPTH_VERTEX_SHADER = """#version 330 core
+layout(location = 0) in vec3 position;
+uniform mat4 mvp;
+void main() { gl_Position = mvp * vec4(position, 1.0); }
+"""
+
+DEPTH_FRAGMENT_SHADER = """#version 330 core
+void main() { }
 """
 
 COLOUR_FRAGMENT_SHADER = """#version 330 core
@@ -353,18 +363,30 @@ class Framebuffer:
         GL.glClearColor(0.0, 0.0, 0.0, 0.0)
         GL.glClear(GL.GL_COLOR_BUFFER_BIT | GL.GL_DEPTH_BUFFER_BIT)
 
-    def read(self, w: int, h: int) -> np.ndarray:
-        """Resolve and read the top-left w x h pixels: (h, w, 4) uint8 RGBA, top row first (a view of a reused
-        buffer, valid until the next read)."""
+    def resolve_box(self, w: int, h: int) -> None:
+        """Queue the resolve of the top-left w x h pixels (multisampled -> single-sampled; nothing without MSAA)
+        without waiting for it: :meth:`read` with ``resolved=True`` then only reads."""
         from OpenGL import GL
 
         GL.glDisable(GL.GL_SCISSOR_TEST)
-        y0 = self.height - h  # GL rows count from the bottom
         if self.resolve != self.fb:
+            y0 = self.height - h  # GL rows count from the bottom
             GL.glBindFramebuffer(GL.GL_READ_FRAMEBUFFER, self.fb)
             GL.glBindFramebuffer(GL.GL_DRAW_FRAMEBUFFER, self.resolve)
             GL.glBlitFramebuffer(0, y0, w, self.height, 0, y0, w, self.height, GL.GL_COLOR_BUFFER_BIT,
                                  GL.GL_NEAREST)
+            GL.glBindFramebuffer(GL.GL_READ_FRAMEBUFFER, 0)
+            GL.glBindFramebuffer(GL.GL_DRAW_FRAMEBUFFER, 0)
+
+    def read(self, w: int, h: int, resolved: bool = False) -> np.ndarray:
+        """Resolve (unless ``resolved``: :meth:`resolve_box` was called after the draw) and read the top-left
+        w x h pixels: (h, w, 4) uint8 RGBA, top row first (a view of a reused buffer, valid until the next
+        read). Waits for the drawing to finish."""
+        from OpenGL import GL
+
+        if not resolved:
+            self.resolve_box(w, h)
+        y0 = self.height - h
         GL.glBindFramebuffer(GL.GL_READ_FRAMEBUFFER, self.resolve)
         buf = self._buf[: h * w * 4].reshape(h, w, 4)
         GL.glReadPixels(0, y0, w, h, GL.GL_RGBA, GL.GL_UNSIGNED_BYTE, array=buf)

@@ -319,6 +319,7 @@ class ShadowLayer:
         self._fb = Framebuffer(self.size, self.size, samples=0)
         self._light = np.zeros((nt, 3, 3), np.float32)
         self._pose = np.eye(4)
+        self._pending: tuple | None = None  # the queued draw's viewport and frame box (submit -> collect)
         self.last_ms = 0.0
 
     def _box(self, R: np.ndarray, t: np.ndarray) -> tuple[int, int, int, int] | None:
@@ -336,16 +337,22 @@ class ShadowLayer:
                     ) -> tuple[np.ndarray | None, tuple[slice, slice]]:
         """The layer ``a`` = w (1 - r^(1/gamma)) as (h, w, 3) uint8 **BGR** (255 = black) over the frame box
         (rows, cols) it covers, or (None, empty slices) when nothing is shadowed in view."""
+        self.submit(R, t, e_head, gamma)
+        return self.collect()
+
+    def submit(self, R: np.ndarray, t: np.ndarray, e_head: np.ndarray, gamma: float | None = None) -> None:
+        """Queue the layer's drawing (see :meth:`attenuation`) without waiting for it; :meth:`collect` reads it
+        back. The caller may do other work in between while the GL driver's threads rasterise."""
+        self._pending = None
+        if self.empty:
+            return
+        box = self._box(R, t)
+        if box is None:
+            return
         from OpenGL import GL
 
         from facelight_torch.render.prt_gl import begin_draw, box_projection, pack_light
 
-        none = (None, (slice(0, 0), slice(0, 0)))
-        if self.empty:
-            return none
-        box = self._box(R, t)
-        if box is None:
-            return none
         r0, r1, c0, c1 = box
         h, w = r1 - r0, c1 - c0
         s = min(1.0, self.size / w, self.size / h)
@@ -366,9 +373,18 @@ class ShadowLayer:
         GL.glUniform3f(self._loc["eps"], *map(float, eps))
         self._mesh.draw()
         GL.glUseProgram(0)
-        rgba = self._fb.read(rw, rh)
+        self._fb.resolve_box(rw, rh)
+        self._pending = (rw, rh, w, h, r0, r1, c0, c1)
+
+    def collect(self) -> tuple[np.ndarray | None, tuple[slice, slice]]:
+        """Read back the layer queued by :meth:`submit`: as :meth:`attenuation` returns it."""
+        if self._pending is None:
+            return None, (slice(0, 0), slice(0, 0))
         import cv2
 
+        rw, rh, w, h, r0, r1, c0, c1 = self._pending
+        self._pending = None
+        rgba = self._fb.read(rw, rh, resolved=True)
         a = cv2.resize(np.ascontiguousarray(rgba[:, :, 2::-1]), (w, h), interpolation=cv2.INTER_LINEAR)
         return a, (slice(r0, r1), slice(c0, c1))
 
@@ -378,14 +394,20 @@ class ShadowLayer:
         receiver's pose, i.e. the SFM-frame pose ``head_frame.sfm_pose(R_head)``; ``e_head``: the light (3, K)
         in that same (SFM) frame, ``head_frame.sh_sfm_from_head(sh_head)``."""
         t0 = time.perf_counter()
-        a, (rs, cs) = self.attenuation(R, t, e_head, gamma)
+        self.submit(R, t, e_head, gamma)
+        self.apply_pending(frame_bgr)
+        self.last_ms = 1e3 * (time.perf_counter() - t0)
+        return frame_bgr
+
+    def apply_pending(self, frame_bgr: np.ndarray) -> np.ndarray:
+        """Darken ``frame_bgr`` in place by the layer queued by :meth:`submit` (nothing if none); returns it."""
+        a, (rs, cs) = self.collect()
         if a is not None:
             import cv2
 
             region = frame_bgr[rs, cs]
             keep = 255 - a  # 255 = unchanged
             frame_bgr[rs, cs] = cv2.multiply(region, keep, scale=1.0 / 255.0)  # rounds to nearest
-        self.last_ms = 1e3 * (time.perf_counter() - t0)
         return frame_bgr
 
     def delete(self) -> None:
