@@ -288,24 +288,52 @@ def test_gamma_lut() -> None:
 
 
 def test_pipelined_loop_matches_sequential(tmp_path) -> None:
-    """Decode + track on a second thread (the default) gives the same outputs, bit for bit, as --no-pipeline."""
+    """Decode + track ahead of the rest (the default: the tracker on its own process; and on a thread) give the
+    same outputs, bit for bit, as the sequential loop (--no-pipeline, the reference)."""
     import av
 
     from facelight_torch.apps.video import run_video
 
     runs = {}
-    for pipe in (True, False):
+    for pipe in ("process", "thread", False):
         d = tmp_path / f"pipe-{pipe}"
         s = run_video(DEMO_DIR / "demo.mp4", d, max_frames=12, gamma=2.2, progress=False, pipeline=pipe)
         with av.open(str(d / "augmented.mp4")) as c:
             frames = [f.to_ndarray(format="bgr24") for f in c.decode(video=0)]
-        runs[pipe] = ((d / "lighting.jsonl").read_text(), frames, s)
-    assert runs[True][0] == runs[False][0]
-    assert len(runs[True][1]) == len(runs[False][1]) == 12
-    assert all(np.array_equal(a, b) for a, b in zip(runs[True][1], runs[False][1]))
-    p, q = runs[True][2]["pipeline"], runs[False][2]["pipeline"]
-    assert p["enabled"] and not q["enabled"] and q["overlap_fraction"] == 0.0
-    assert 0.0 <= p["overlap_fraction"] <= 1.0 and runs[True][2]["peak_rss_mb"] > 0
+        runs[pipe] = ((d / "lighting.jsonl").read_text(), frames, s, (d / "augmented.mp4").read_bytes())
+    for pipe in ("process", "thread"):
+        assert runs[pipe][0] == runs[False][0]
+        assert len(runs[pipe][1]) == len(runs[False][1]) == 12
+        assert all(np.array_equal(a, b) for a, b in zip(runs[pipe][1], runs[False][1]))
+        assert runs[pipe][3] == runs[False][3]  # the encoded file too
+        p = runs[pipe][2]["pipeline"]
+        assert p["enabled"] and p["front"] == pipe and 0.0 <= p["overlap_fraction"] <= 1.0
+    q = runs[False][2]["pipeline"]
+    assert not q["enabled"] and q["overlap_fraction"] == 0.0 and runs["process"][2]["peak_rss_mb"] > 0
+    s = runs["process"][2]
+    assert s["tracker_process_peak_rss_mb"] > 0 and s["thread_cpu_ms"]["tracker process"] > 0
+    assert set(s["stage_cpu_ms"]) == set(s["stage_ms"]) and s["cpu_ms_per_frame"] > 0
+
+
+def test_tracker_process_that_dies_is_a_clear_error() -> None:
+    """A tracker process killed mid-stream ends the stream with an error naming its exit code (no hang)."""
+    from facelight_torch.apps.front import ProcessFront
+    from facelight_torch.apps.video import open_source
+    from facelight_torch.errors import FacelightError
+
+    src = open_source(DEMO_DIR / "demo.mp4")
+    try:
+        with ProcessFront(src.frames, src, (480, 640), 20, focal=640.0) as front:
+            it = iter(front)
+            t, frame, res, *_ms, slot = next(it)
+            assert frame.shape == (480, 640, 3) and res is not None
+            front.release(slot)
+            front._proc.kill()  # noqa: SLF001 - the failure under test
+            with pytest.raises(FacelightError, match="tracker process ended unexpectedly"):
+                for *_x, slot in it:
+                    front.release(slot)
+    finally:
+        src.close()
 
 
 def test_onnx_inference_imports_neither_torch_nor_kornia(tmp_path) -> None:

@@ -436,7 +436,11 @@ class Compositor:
         """Queue this frame's drawing (the object's region and, with ``shadow``, the shadow layer) and return
         without waiting for it: llvmpipe rasterises on its own threads while the caller does other work (the
         light inset, the JSON line); :meth:`finish_into` reads both back and composites. Same pixels as
-        :meth:`render_into`, which is the two calls in a row."""
+        :meth:`render_into`, which is the two calls in a row.
+
+        Args:
+            rotation, translation: head -> camera pose (3, 3), (3,) mm; sh: (3, K) RGB head-frame light.
+        """
         self._submit_roi(rotation, translation, sh, asset)
         t0 = time.perf_counter()
         self._shadow_pending = None
@@ -451,8 +455,8 @@ class Compositor:
         self._shadow_ms = 1e3 * (time.perf_counter() - t0)
 
     def finish_into(self, frame_bgr: np.ndarray) -> np.ndarray:
-        """Darken ``frame_bgr`` by the shadow and composite the object queued by :meth:`submit`, in place;
-        returns it."""
+        """Darken ``frame_bgr`` (H, W, 3) uint8 BGR by the shadow and composite the object queued by
+        :meth:`submit`, in place; returns it."""
         self._check_frame(frame_bgr)
         t0 = time.perf_counter()
         layer, self._shadow_pending = self._shadow_pending, None

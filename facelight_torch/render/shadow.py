@@ -341,8 +341,9 @@ class ShadowLayer:
         return self.collect()
 
     def submit(self, R: np.ndarray, t: np.ndarray, e_head: np.ndarray, gamma: float | None = None) -> None:
-        """Queue the layer's drawing (see :meth:`attenuation`) without waiting for it; :meth:`collect` reads it
-        back. The caller may do other work in between while the GL driver's threads rasterise."""
+        """Queue the layer's drawing (see :meth:`attenuation`; ``R`` (3, 3), ``t`` (3,), ``e_head`` (3, K)) without
+        waiting for it; :meth:`collect` reads it back. The caller may do other work in between while the GL
+        driver's threads rasterise."""
         self._pending = None
         if self.empty:
             return
@@ -377,7 +378,8 @@ class ShadowLayer:
         self._pending = (rw, rh, w, h, r0, r1, c0, c1)
 
     def collect(self) -> tuple[np.ndarray | None, tuple[slice, slice]]:
-        """Read back the layer queued by :meth:`submit`: as :meth:`attenuation` returns it."""
+        """Read back the layer queued by :meth:`submit`: (h, w, 3) uint8 BGR over the frame box (rows, cols), as
+        :meth:`attenuation` returns it, or (None, empty slices)."""
         if self._pending is None:
             return None, (slice(0, 0), slice(0, 0))
         import cv2
@@ -400,7 +402,8 @@ class ShadowLayer:
         return frame_bgr
 
     def apply_pending(self, frame_bgr: np.ndarray) -> np.ndarray:
-        """Darken ``frame_bgr`` in place by the layer queued by :meth:`submit` (nothing if none); returns it."""
+        """Darken ``frame_bgr`` (H, W, 3) uint8 in place by the layer queued by :meth:`submit` (nothing if none);
+        returns it."""
         a, (rs, cs) = self.collect()
         if a is not None:
             import cv2
