@@ -42,24 +42,37 @@ interrupted run leaves earlier outputs untouched):
   (or nulls if there was none yet).
 * ``summary.json``: ``frames``, ``frames_with_face``, ``frames_with_light``, ``frames_skipped`` (with ``skipped``:
   name and reason of each, the first 100), ``input_notes``, ``fps`` (end to end: frames / loop
-  wall time, after start-up), ``stage_ms`` (mean per frame on the main thread: decode, track, estimate,
-  filter, render, encode = handing the frame to the encoder thread + the final flush, other = JSON lines),
-  ``encode_thread_ms`` (the encoder thread's own mean time per frame, overlapping the next frames),
-  ``stage_ms_median``, ``startup_s``, ``peak_rss_mb`` (the process's peak resident memory), ``pipeline``
-  (``enabled``, ``queue_size``, the per-frame busy ms of the front (decode + track) and of the back (estimate ..
-  JSON), ``wait_ms_per_frame`` the back spent waiting for the front, ``overlap_ms_per_frame`` = front + back -
-  wall, ``overlap_fraction`` = that over the shorter side: 0 sequential, 1 fully hidden), ``shadow`` (bool),
+  wall time, after start-up), ``stage_ms`` (mean wall ms per frame of each stage on the thread that runs it:
+  decode, track, estimate, filter, render, encode = handing the frame to the encoder thread + the final flush,
+  other = JSON lines), ``stage_cpu_ms`` (the same stages' thread CPU time per frame, ``time.thread_time_ns``: what
+  decides the fps on an idle machine; wall time above CPU time is waiting: for the GIL, for llvmpipe's threads, or
+  for a core on a loaded machine), ``cpu_ms_per_frame`` (CPU time of every thread of the loop per frame, the
+  tracker process's included: 2 cores give at most ``2000 / cpu_ms_per_frame`` fps), ``thread_cpu_ms`` (that CPU
+  time by thread name per frame: main, facelight-enc and the codec's threads (``python``), llvmpipe,
+  ``av:h264:df`` (decoder), ``tracker process``; Linux ``/proc``), ``encode_thread_ms`` (the encoder thread's own
+  mean time per frame, overlapping the next frames), ``stage_ms_median``, ``startup_s``, ``peak_rss_mb`` (this
+  process's peak resident memory) and ``tracker_process_peak_rss_mb`` (the tracker process's, ``--front process``),
+  ``pipeline`` (``enabled``, ``front`` ("process", "thread" or null), ``queue_size``, the per-frame busy ms of the
+  front (decode + track) and of the back (estimate .. JSON), ``wait_ms_per_frame`` the back spent waiting for the
+  front, ``overlap_ms_per_frame`` = front + back - wall, ``overlap_fraction`` = that over the shorter side: 0
+  sequential, 1 fully hidden), ``shadow`` (bool),
   ``shadow_ms`` / ``shadow_ms_median`` (the object's shadow on the face, part of ``render``;
   :mod:`facelight_torch.render.shadow`), ``render_parts_ms`` (median ms of the render stage's parts: shade,
   gl = draw + read back, shadow, composite), ``model``,
   ``model_path``, ``encoder``, ``input``, ``object``, ``width``, ``height``, ``focal_px``, ``gamma``,
   ``no_face_policy``.
 
-Pipelining (the default; ``--no-pipeline`` runs the stages one after another): decode + track of the next frames
-run on a second thread, at most ``queue_size`` (2) frames ahead, while the main thread estimates, filters,
-renders and encodes this one (the GL context stays on the main thread). Frames stay in order and the outputs are
-the same bit for bit as the sequential loop (tested). With an ONNX model the loop imports neither torch nor
-kornia (tested in a fresh interpreter).
+Pipelining (the default; ``--no-pipeline`` runs the stages one after another and is the reference): decode +
+track of the next frames run ahead, at most ``queue_size`` (2) frames, while the main thread estimates, filters,
+renders and hands this one to the encoder thread (the GL context stays on the main thread). With ``--front
+process`` (the default, :mod:`facelight_torch.apps.front`) frames are decoded on a thread into shared memory and
+tracked on a second process, which has its own GIL (on a thread the tracker and the renderer kept waiting for
+each other's GIL: tracking took 20 ms a frame instead of 5 next to a busy Python thread); ``--front thread``
+tracks on a thread of this process (one process: less memory and start-up). Per frame the GL work (the object and
+the shadow layer) is queued and flushed first, the light inset and the JSON line are made while llvmpipe's
+threads rasterise, then both layers are read back and composited. Frames stay in order and the outputs are the
+same bit for bit as the sequential loop (tested, both fronts). With an ONNX model the loop imports neither torch
+nor kornia (tested in a fresh interpreter; the tracker process imports neither either).
 
 No NaN or infinity is written (JSON with ``allow_nan=False``; a non-finite light is treated as no light).
 

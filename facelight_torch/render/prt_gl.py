@@ -601,13 +601,15 @@ class ClusteredMesh:
             d = (self.centers @ pl[:3] + pl[3]) / max(nrm, 1e-30)
             ok &= d > -self.radii
         if occludee is not None and pixels is not None and ok.any():
+            idx = np.flatnonzero(ok)  # the finer test only for the clusters still in (a few of the k)
+            ci, ri = c[idx], self.radii[idx]
             oc = occludee.centers @ R.T + t
-            bp = _screen_boxes(c, self.radii, *pixels)  # (k, 4) u0, u1, v0, v1
+            bp = _screen_boxes(ci, ri, *pixels)  # (n, 4) u0, u1, v0, v1
             bo = _screen_boxes(oc, occludee.radii, *pixels)
             overlap = ((bp[:, None, 0] <= bo[None, :, 1]) & (bo[None, :, 0] <= bp[:, None, 1])
                        & (bp[:, None, 2] <= bo[None, :, 3]) & (bo[None, :, 2] <= bp[:, None, 3]))
-            in_front = (c[:, None, 2] + self.radii[:, None]) > (oc[None, :, 2] - occludee.radii[None, :])
-            ok &= (overlap & in_front).any(axis=1)
+            in_front = (ci[:, None, 2] + ri[:, None]) > (oc[None, :, 2] - occludee.radii[None, :])
+            ok[idx] = (overlap & in_front).any(axis=1)
         return ok
 
     def draw(self, selected: np.ndarray) -> None:
