@@ -5,7 +5,9 @@ GIL several times a frame (colour conversion, the MediaPipe graph, PnP), and so 
 (estimate, ~30 ctypes GL calls, numpy). On a thread next to a busy back each re-take waited for the other
 thread's switch interval: tracking took 20 ms a frame instead of 5 next to a Python thread that keeps the GIL
 busy, and the back's pure-Python stages ran at a third of their CPU speed (``facelight run`` stage wall vs
-``stage_cpu_ms``). A process has its own GIL.
+``stage_cpu_ms``). A process has its own GIL. Opt-in (``facelight run --front process``): in interleaved ``facelight demo`` runs
+on the shared 2-core machine it was not faster than the thread front (the decode thread it adds shares this
+process's GIL with the back), and it costs a second process (~116 MB peak RSS) and 0.2-0.6 s of start-up.
 
 Flow (``queue_size`` bounds what is in flight; every hand-off is in frame order):
 
@@ -23,9 +25,12 @@ An error on the decode thread or in the tracker process is raised on the consume
 the stream; a tracker process that dies is an error naming its exit code.
 
 Example:
-    >>> with ProcessFront(frames, src, (480, 640), None, focal=640.0) as front:
+    >>> from facelight_torch.apps.video import open_source
+    >>> src = open_source(demo_video)
+    >>> with ProcessFront(src.frames, src, (480, 640), 3, focal=640.0) as front:
     ...     for t, frame, res, *_ms, slot in front:
-    ...         front.release(slot)
+    ...         front.release(slot)                   # frame: (480, 640, 3) uint8, a view of the shared ring
+    >>> src.close()
 """
 from __future__ import annotations
 

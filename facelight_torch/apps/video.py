@@ -64,11 +64,12 @@ interrupted run leaves earlier outputs untouched):
 
 Pipelining (the default; ``--no-pipeline`` runs the stages one after another and is the reference): decode +
 track of the next frames run ahead, at most ``queue_size`` (2) frames, while the main thread estimates, filters,
-renders and hands this one to the encoder thread (the GL context stays on the main thread). With ``--front
-process`` (the default, :mod:`facelight_torch.apps.front`) frames are decoded on a thread into shared memory and
-tracked on a second process, which has its own GIL (on a thread the tracker and the renderer kept waiting for
-each other's GIL: tracking took 20 ms a frame instead of 5 next to a busy Python thread); ``--front thread``
-tracks on a thread of this process (one process: less memory and start-up). Per frame the GL work (the object and
+renders and hands this one to the encoder thread (the GL context stays on the main thread). ``--front thread``
+(the default) tracks on a second thread of this process; ``--front process`` (:mod:`facelight_torch.apps.front`)
+decodes on a thread into shared memory and tracks on a second process, which has its own GIL (next to a thread
+that keeps the GIL busy, tracking on a thread took 20 ms a frame instead of 5), at the cost of a second process
+(~116 MB) and 0.2-0.6 s more start-up; on the demo it was not faster in interleaved runs here (README), so it
+is opt-in. Per frame the GL work (the object and
 the shadow layer) is queued and flushed first, the light inset and the JSON line are made while llvmpipe's
 threads rasterise, then both layers are read back and composited. Frames stay in order and the outputs are the
 same bit for bit as the sequential loop (tested, both fronts). With an ONNX model the loop imports neither torch
@@ -111,7 +112,8 @@ __all__ = ["IMAGE_SUFFIXES", "FrameSource", "open_source", "VideoWriter", "resol
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".pgm", ".ppm", ".tif", ".tiff")
 STAGES = ("decode", "track", "estimate", "filter", "render", "encode", "other")
-DEFAULT_FRONT = "process"  # where the pipelined loop's tracker runs: "process" (apps/front.py) or "thread"
+DEFAULT_FRONT = "thread"  # where the pipelined loop's tracker runs: "thread" or "process" (apps/front.py;
+# measured no faster here, +0.2-0.6 s start-up and a second ~116 MB process: README, issue 12)
 NO_FACE_POLICY = "face false -> light fields null; unusable estimate with a face -> held filtered light (held: true)"
 
 
