@@ -48,8 +48,9 @@ interrupted run leaves earlier outputs untouched):
   decides the fps on an idle machine; wall time above CPU time is waiting: for the GIL, for llvmpipe's threads, or
   for a core on a loaded machine), ``cpu_ms_per_frame`` (CPU time of every thread of the loop per frame, the
   tracker process's included: 2 cores give at most ``2000 / cpu_ms_per_frame`` fps), ``thread_cpu_ms`` (that CPU
-  time by thread name per frame: main, facelight-enc and the codec's threads (``python``), llvmpipe,
-  ``av:h264:df`` (decoder), ``tracker process``; Linux ``/proc``), ``encode_thread_ms`` (the encoder thread's own
+  time by thread name per frame: main, facelight-track (the thread front: decode + track), facelight-decode and
+  ``tracker process`` (the process front), mediapipe, facelight-enc and libx264's threads (``python``),
+  llvmpipe, ``av:h264:df`` (the decoder's threads); Linux ``/proc``), ``encode_thread_ms`` (the encoder thread's own
   mean time per frame, overlapping the next frames), ``stage_ms_median``, ``startup_s``, ``peak_rss_mb`` (this
   process's peak resident memory) and ``tracker_process_peak_rss_mb`` (the tracker process's, ``--front process``),
   ``pipeline`` (``enabled``, ``front`` ("process", "thread" or null), ``queue_size``, the per-frame busy ms of the
@@ -731,9 +732,15 @@ def _run_loop(src: FrameSource, first, front, out: Path, model_path, object_name
                 ms["encode"].append(1e3 * (time.perf_counter() - tw))
                 cpu["encode"] += 1e-6 * (time.thread_time_ns() - cw)
             cpu_loop = _process_cpu_ms() - cpu0
-            thread_cpu = _thread_cpu_per_frame(threads0, threads1, n)
-            if pipeline == "process":  # the tracker process's CPU: part of the loop's cost
+            # the front's own thread (decode + track, or decode) has ended by now: its CPU is the stages' it ran
+            own = getattr(getattr(front, "_thread", None), "native_id", None)
+            thread_cpu = _thread_cpu_per_frame(threads0, {k: v for k, v in threads1.items() if k != own}, n)
+            if pipeline == "thread":
+                thread_cpu["facelight-track"] = _r(thread_cpu.get("facelight-track", 0.0)
+                                                   + (cpu["decode"] + cpu["track"]) / max(n, 1))
+            elif pipeline == "process":  # the tracker process's CPU: part of the loop's cost
                 cpu_loop += front.child_cpu_ms
+                thread_cpu["facelight-decode"] = _r(thread_cpu.get("facelight-decode", 0.0) + cpu["decode"] / max(n, 1))
                 thread_cpu["tracker process"] = _r(front.child_cpu_ms / max(n, 1))
             summary = {
                 "frames": n, "frames_with_face": n_face, "frames_with_light": n_light,
