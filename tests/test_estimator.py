@@ -151,11 +151,11 @@ def test_compiled_single_matches_the_numpy_reference():
 
 
 def test_auto_ratio_rule_keeps_single_lights_and_switches_for_a_smooth_environment():
-    """Default auto: single lights stay ``single``; a smooth, light-from-everywhere environment is not one light and
-    is fitted by ``ridge``, whose irradiance on the visible normals is closer to the truth (Lambertian points:
-    irradiance = T row / albedo, an independent forward model)."""
+    """``choice_rule="ratio"``: single lights stay ``single``; a smooth, light-from-everywhere environment is not
+    one light and is fitted by ``ridge``, whose irradiance on the visible normals is closer to the truth (Lambertian
+    points: irradiance = T row / albedo, an independent forward model)."""
     T = lambert_T(L=2)
-    est = LightEstimator(T, solver="auto")
+    est = LightEstimator(T, solver="auto", choice_rule="ratio")
     for d in ([0.3, 0.5, 0.8], [-0.7, 0.1, 0.7]):
         e, _ = light(d, 2)
         assert est.estimate(T @ e).model == "single"
@@ -193,6 +193,47 @@ def test_auto_diffuse_rule_takes_the_smooth_light_only_for_light_from_all_around
     np.testing.assert_allclose(loose.sh, smooth.sh, rtol=1e-10, atol=1e-12)
     with pytest.raises(ValueError, match="choice_diffuse"):
         EstimatorSettings(solver="auto", choice_rule="diffuse", choice_diffuse=1.5).validate()
+
+
+def _sky_env(lobe_dir, strength=1.5):
+    sky = fibonacci_sphere(400, torch.float64, hemisphere=False).numpy()
+    w = 1.0 + strength * np.exp(2.0 * (sky @ (np.asarray(lobe_dir) / np.linalg.norm(lobe_dir)) - 1.0))
+    return (w[:, None] * sh_basis_np(sky, 2)).sum(0) * (4 * math.pi / len(sky))
+
+
+def test_auto_broad_rule_needs_agreement_and_a_small_residual():
+    """Default ``choice_rule="broad"``: a strong lamp (little ambient) stays ``single``; a broad environment (a sky
+    plus a soft lobe, 400 delta lights) has a partly ambient single light whose direction the smooth light
+    shares, so the smooth light replaces it when its RSS is within ``choice_broad_ratio`` (on exact Lambertian
+    RTFs the single light fits it to 2 %, so only a loose ratio lets it through); a residual above
+    ``choice_broad_max_rms`` or an agreement cone narrower than the two directions' angle keeps the single light.
+    The compiled fast path gives the generic path's estimate."""
+    T = lambert_T(L=2)
+    assert EstimatorSettings().choice_rule == "broad"
+    e, _ = light([0.3, 0.5, 0.8], 2, ambient=0.1)
+    I = T @ e
+    I *= 0.4 / np.median(I)
+    assert LightEstimator(T, solver="auto", choice_broad_ratio=60.0).estimate(I).model == "single"
+    I = T @ _sky_env([0.6, 0.5, 0.62])
+    I *= 0.4 / np.median(I)
+    assert LightEstimator(T, solver="auto").estimate(I).model == "single"  # the single light fits it best
+    loose = LightEstimator(T, solver="auto", choice_broad_ratio=60.0)
+    r = loose.estimate(I)
+    assert r.model == "smooth"
+    np.testing.assert_allclose(r.sh, LightEstimator(T, solver="smooth").estimate(I).sh, rtol=1e-9, atol=1e-12)
+    generic = LightEstimator(T, solver="auto", choice_broad_ratio=60.0)
+    generic.use_kernel = False
+    for J3 in (I, np.stack([I, 0.9 * I, 1.1 * I], 1)):  # grey and colour
+        a, b = loose.estimate(J3), generic.estimate(J3)
+        assert a.model == b.model == "smooth"
+        np.testing.assert_allclose(a.sh, b.sh, rtol=1e-6, atol=1e-9)
+        assert a.confidence == pytest.approx(b.confidence, rel=1e-6)
+    assert LightEstimator(T, solver="auto", choice_broad_ratio=60.0,
+                          choice_broad_max_rms=1e-6).estimate(I).model == "single"
+    assert LightEstimator(T, solver="auto", choice_broad_ratio=60.0,
+                          choice_broad_agree_deg=1e-4).estimate(I).model == "single"
+    with pytest.raises(ValueError, match="choice_broad_agree_deg"):
+        EstimatorSettings(solver="auto", choice_broad_agree_deg=0.0).validate()
 
 
 def test_ambient_share_separates_a_lamp_from_light_all_around():

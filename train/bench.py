@@ -33,8 +33,10 @@ SOLVER_SET = {
     "nonneg": {"solver": "nonneg"},
     "single": {"solver": "single"},
     "robust": {"solver": "single", "robust": True},
-    "auto": {"solver": "auto"},
-    "auto-criterion": {"solver": "auto", "choice_rule": "criterion"},  # the previous model choice
+    "auto": {"solver": "auto"},  # choice_rule "broad" (the default)
+    "auto-ratio": {"solver": "auto", "choice_rule": "ratio"},  # the previous default
+    "auto-criterion": {"solver": "auto", "choice_rule": "criterion"},  # the one before
+    "smooth": {"solver": "smooth"},
 }
 
 
@@ -360,6 +362,11 @@ def run_bench(out: Path, data: Path, Js, Ls, solvers, folds: int = 4, subjects=N
 
     out = ensure_writable_dir(out)
     ds, lm, prepared = _prepare(data, subjects, folds, spacing, footprint, progress, light_frame)
+    scenes = None
+    if lightscore > 0:
+        from facelight_torch.apps.lightscore import render_scene_set, score_solvers, scores_markdown
+
+        scenes = render_scene_set(lightscore, progress=progress)
     rows = []
     combos = [(J, L, s) for J in Js for L in Ls for s in solvers]
     models_for_timing = {}
@@ -391,6 +398,14 @@ def run_bench(out: Path, data: Path, Js, Ls, solvers, folds: int = 4, subjects=N
                              "flagged": flagged, "numpy_us": float(np.median(us)),
                              "models": dict(chosen) if sname.startswith("auto") else None})
                 models_for_timing[(J, L, sname)] = fold_models[0][0].with_settings(**SOLVER_SET[sname])
+            if scenes is not None:
+                # the whole light beside the angle: the first fold's model on the independent pyrender scenes
+                ls_jl = score_solvers(fold_models[0][0], scenes, {n: SOLVER_SET[n] for n in solvers}, time_it=False)
+                for row in rows[-len(solvers):]:
+                    r = ls_jl[row["solver"]]
+                    row["irradiance"] = {k: _num(r[k]["sphere_rel_rms"]) for k in ("single", "multi", "environment")}
+                    row["lightscore_direction_deg"] = {k: _num(r[k]["direction_deg"])
+                                                       for k in ("single", "multi", "environment")}
     bar.close()
     # backends: torch / onnxruntime for the exportable solver at every J, L
     img_inputs = []
@@ -426,10 +441,7 @@ def run_bench(out: Path, data: Path, Js, Ls, solvers, folds: int = 4, subjects=N
     write_text(out / "model_choice.md", _model_choice_md(mc))
     if ablation:
         result["grazing"] = {"J": 800, "L": 4, "rows": grazing_ablation(ds, lm, prepared, 800, 4, progress)}
-    if lightscore > 0:
-        from facelight_torch.apps.lightscore import render_scene_set, score_solvers, scores_markdown
-
-        scenes = render_scene_set(lightscore, progress=progress)
+    if scenes is not None:
         names = list(SOLVER_SET) + [n for n in ("double", "sh1", "sh2") if n not in SOLVER_SET]
         ls = score_solvers(dm, scenes, {n: SOLVER_SET.get(n, {"solver": n}) for n in names})
         result["lightscore"] = ls
@@ -463,8 +475,13 @@ def _markdown(res: dict) -> str:
         f"end), one BLAS thread. `numpy us` is the solve alone (intensities given); `+sampling` includes "
         "bilinear sampling of the J positions from the image. `*` marks the Pareto front (error vs. numpy us).",
         "",
-        "| J | L | solver | mean deg | median deg | >75 deg % | numpy us | numpy+sampling us | torch us | onnxruntime us | |",
-        "|---:|---:|---|---:|---:|---:|---:|---:|---:|---:|---|",
+        "`irradiance` (when the bench renders the lightscore set): the whole light of the same fold model on the "
+        "independent plain-pyrender scenes (`apps/lightscore.py`), relative RMS irradiance error on the camera-facing "
+        "half sphere after the best scale, single / multi / environment scenes.",
+        "",
+        "| J | L | solver | mean deg | median deg | >75 deg % | irradiance single / multi / env | numpy us | "
+        "numpy+sampling us | torch us | onnxruntime us | |",
+        "|---:|---:|---|---:|---:|---:|---|---:|---:|---:|---:|---|",
     ]
 
     def f(v, nd=1):
@@ -473,8 +490,10 @@ def _markdown(res: dict) -> str:
     for r in rows:
         mark = "*" if (r["J"], r["L"], r["solver"]) in front else ""
         over = None if r["share_over_75"] is None else 100 * r["share_over_75"]
+        irr = r.get("irradiance")
+        irr_s = " / ".join(f(irr[k], 3) for k in ("single", "multi", "environment")) if irr else "-"
         lines.append(f"| {r['J']} | {r['L']} | {r['solver']} | {f(r['mean_deg'])} | {f(r['median_deg'])} | "
-                     f"{f(over)} | {f(r['numpy_us'], 0)} | {f(r.get('numpy_sampling_us'), 0)} | "
+                     f"{f(over)} | {irr_s} | {f(r['numpy_us'], 0)} | {f(r.get('numpy_sampling_us'), 0)} | "
                      f"{f(r.get('torch_us'), 0)} | {f(r.get('onnxruntime_us'), 0)} | {mark} |")
     fr = res["frame"]
     lines += ["", f"Full frame at 640x480 (best configuration): landmarks {fr['landmarks_ms']:.2f} ms + sampling and "

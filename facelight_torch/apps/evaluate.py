@@ -2,9 +2,13 @@
 
 For every labelled image: landmarks (MediaPipe FaceMesh; by default the median over the subject's images, which
 share one pose, as a tracker would give on a still head; ``--landmarks image`` uses each image's own detection),
-sample intensities, estimate the light, compare the dominant direction with the true one (the estimate is in the
-head frame, the labels in the camera frame: the Yale B heads are frontal, see facelight_torch.face.head_frame). Black images and
-faces without landmarks are flagged unusable and excluded from the angles (but counted).
+sample intensities, estimate the light, compare the dominant direction with the true one. The estimate is in the
+head frame and the labels in the camera frame; ``--labels head`` (the default) turns each label into the
+subject's head frame with the subject's tracked pose relative to the mean subject pose
+(:func:`facelight_torch.yale.yale_head_rotations`; the P00 calibration of face/head_frame.py makes the mean Yale
+head frontal), ``--labels camera`` takes every head as exactly frontal (the head frame = the camera frame). Both
+figures are printed and written (``camera_labels``, ``head_labels``). Black images and faces without landmarks
+are flagged unusable and excluded from the angles (but counted).
 
 Writes ``--json OUT`` (atomically) and a PNG beside it with estimated vs. true azimuth and elevation (the
 paper's Figure 6).
@@ -51,12 +55,15 @@ def summarise(angles: np.ndarray) -> dict:
 
 
 def evaluate_yale(model, data: str | Path, subjects: list[str] | None = None, landmarks_mode: str = "subject",
-                  progress: bool = True, warn=None) -> dict:
-    """Evaluate ``model`` on Yale B; returns the result dict (see the module docstring for the fields)."""
+                  progress: bool = True, warn=None, labels: str = "head") -> dict:
+    """Evaluate ``model`` on Yale B; returns the result dict (see the module docstring for the fields).
+    ``labels``: "head" (each label in its subject's head frame) or "camera" (every head frontal)."""
     from facelight_torch.light.sh import direction_to_azel
     from facelight_torch.light.core import angle_deg
-    from facelight_torch.yale import detect_landmarks, load_yale, subject_landmarks
+    from facelight_torch.yale import detect_landmarks, load_yale, subject_landmarks, yale_head_rotations
 
+    if labels not in ("head", "camera"):
+        raise InputError(f"labels must be 'head' or 'camera', got {labels!r}")
     warn = warn or (lambda msg: print(f"warning: {msg}", file=sys.stderr))
     ds = load_yale(data, subjects)
     for path, reason in ds.skipped:
@@ -65,6 +72,11 @@ def evaluate_yale(model, data: str | Path, subjects: list[str] | None = None, la
     lm_img = detect_landmarks(ds, progress=progress)
     t_lm = (time.perf_counter() - t0) / max(len(ds.images), 1)
     lm = subject_landmarks(ds, lm_img) if landmarks_mode == "subject" else lm_img
+    person = np.array([im.subject for im in ds.images])
+    # head -> camera rotation of each image's subject (median landmarks of the subject, relative to the mean pose)
+    R_head, pose_stats = yale_head_rotations(lm_img, person)
+    alt = "camera" if labels == "head" else "head"
+    alt_angles = []
     per_image = []
     est_dirs, true_dirs = [], []
     t_est = 0.0
@@ -79,11 +91,15 @@ def evaluate_yale(model, data: str | Path, subjects: list[str] | None = None, la
                "flagged": not r.usable, "reason": r.reason, "angle_deg": None, "confidence": float(r.confidence),
                "model": r.model, "ambient_share": float(r.ambient_share), "has_direction": bool(r.has_direction)}
         if r.usable:
-            ang = float(angle_deg(r.direction, im.direction))
+            d_head = R_head[i].T @ im.direction  # the label in the subject's head frame
+            a_cam, a_head = float(angle_deg(r.direction, im.direction)), float(angle_deg(r.direction, d_head))
+            ang = a_head if labels == "head" else a_cam
+            alt_angles.append(a_cam if labels == "head" else a_head)
             rec["angle_deg"] = ang
+            rec[f"angle_{alt}_labels_deg"] = alt_angles[-1]
             rec["estimated_direction"] = [float(x) for x in r.direction]
             est_dirs.append(r.direction)
-            true_dirs.append(im.direction)
+            true_dirs.append(d_head if labels == "head" else im.direction)
         per_image.append(rec)
     for path, reason in ds.skipped:
         per_image.append({"file": path.name, "subject": path.parent.name, "flagged": True, "reason": reason,
@@ -95,6 +111,8 @@ def evaluate_yale(model, data: str | Path, subjects: list[str] | None = None, la
         "data": str(Path(data)),
         "subjects": ds.subjects(),
         "landmarks": landmarks_mode,
+        "labels": labels,
+        "subject_pose_stats": pose_stats,
         "n_images": ds.n_found,
         "n_unreadable": len(ds.skipped),
         "n_flagged": int(sum(r["flagged"] for r in per_image)),
@@ -107,6 +125,9 @@ def evaluate_yale(model, data: str | Path, subjects: list[str] | None = None, la
     # estimates whose light is nearly all ambient (light.core.DIRECTIONLESS_SHARE) report a direction that means
     # little: counted, and the angles also summarised without them (the figures above include them)
     a_dir = np.array([r["angle_deg"] for r in per_image if r["angle_deg"] is not None and r["has_direction"]])
+    out[f"{labels}_labels"] = {**s, "share_over_75": out["share_over_75"]}
+    aa = np.array(alt_angles)
+    out[f"{alt}_labels"] = {**summarise(aa), "share_over_75": float((aa > 75).mean()) if len(aa) else None}
     out["n_directionless"] = int(len(angles) - len(a_dir))
     out["with_direction"] = {**summarise(a_dir),
                              "share_over_75": float((a_dir > 75).mean()) if len(a_dir) else None}
@@ -171,11 +192,15 @@ def print_table(r: dict, file=sys.stdout) -> None:
     def f(v):
         return "-" if v is None else f"{v:.2f}"
 
-    print(f"Yale B ({len(r['subjects'])} subjects, landmarks per {r['landmarks']})", file=file)
+    print(f"Yale B ({len(r['subjects'])} subjects, landmarks per {r['landmarks']}, labels in the "
+          f"{r['labels']} frame)", file=file)
     print(f"  images found {r['n_images']}, flagged {r['n_flagged']} (unreadable {r['n_unreadable']}), "
           f"evaluated {r['n_evaluated']}", file=file)
     print(f"  angle error: mean {f(r['mean_deg'])}  median {f(r['median_deg'])}  std {f(r['std_deg'])}  "
           f"over 75 deg {f(100 * r['share_over_75'] if r['share_over_75'] is not None else None)} %", file=file)
+    alt = "camera" if r["labels"] == "head" else "head"
+    a = r[f"{alt}_labels"]
+    print(f"  against {alt}-frame labels: mean {f(a['mean_deg'])}  median {f(a['median_deg'])}", file=file)
     wd = r["with_direction"]
     print(f"  without the {r['n_directionless']} nearly all-ambient estimates (no direction): mean {f(wd['mean_deg'])}  "
           f"median {f(wd['median_deg'])}  over 75 deg "
@@ -204,6 +229,9 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--subjects", default=None, help="comma-separated subjects, e.g. yaleB01,yaleB02 (default all)")
     p.add_argument("--model", default=None, help="model file (.npz or .onnx; default: the bundled model)")
     p.add_argument("--json", default=None, help="write the result JSON here (and a PNG beside it)")
+    p.add_argument("--labels", choices=["head", "camera"], default="head",
+                   help="yale: compare with each label turned into its subject's head frame (default) or with the "
+                        "camera-frame label (every head frontal)")
     p.add_argument("--landmarks", choices=["subject", "image"], default="subject",
                    help="landmarks per subject (median, default) or per image")
     p.add_argument("--solver", default=None, help="override the model's solver (ls, ridge, nonneg, single, double, "
@@ -245,7 +273,7 @@ def main(args: argparse.Namespace) -> int:
         if not hasattr(model, "with_settings"):
             raise InputError("--solver/--robust need an .npz model (an ONNX model has its solver built in)")
         model = model.with_settings(**kw)
-    result = evaluate_yale(model, data, subjects, args.landmarks, progress=not args.quiet)
+    result = evaluate_yale(model, data, subjects, args.landmarks, progress=not args.quiet, labels=args.labels)
     result["model_path"] = str(args.model) if args.model else "bundled default"
     print_table(result)
     if result["n_evaluated"] == 0:

@@ -14,13 +14,21 @@ Solvers (``solver=``):
   global search over directions on the whole sphere plus local refinement; both amplitudes >= 0.
 - ``"double"``: ambient plus two directional lights.
 - ``"sh1"`` / ``"sh2"``: full SH of degree 1 / 2 (lightly regularised).
-- ``"auto"``: per-frame model choice. Default (``choice_rule="ratio"``): the single light, replaced by the
-  ridge fit when the single light's residual is more than ``choice_ratio`` (1.2) times the ridge residual (tuned on
-  the whole-light irradiance score of an independent render set, ``apps/lightscore.py``; costs one cached
-  linear solve more than ``single``). ``choice_rule="criterion"``: among ambient, single, double, sh1, sh2 and
-  nonneg by an information criterion ``RSS / sigma^2 + penalty * k * log(J)``, sigma^2 the frame's own noise level (the residual of the
-  full linear fit; ``choice_noise="calibrated"`` uses the training residual), k the model's parameters (nonneg:
-  1 + 3 per active light): model only what the scene needs.
+- ``"auto"``: per-frame model choice. Default (``choice_rule="broad"``): the single light, replaced by the broad
+  ``smooth`` light (every coefficient, strongly ridge-regularised) when the single light is partly ambient
+  (ambient share >= ``choice_broad_share``), the two lights agree on the direction (within
+  ``choice_broad_agree_deg``), the single light's residual RMS is at most ``choice_broad_max_rms`` and the smooth
+  light's RSS is at most ``choice_broad_ratio`` times the single light's: one broad lobe, an environment, whose spread the smooth light renders better. Where the two
+  disagree the light is a lamp from the side or behind (its strength is what the smooth light smears), and a
+  large residual is a hard light whose shading the RTFs miss. A residual alone cannot choose: on faces the
+  RTFs were not fitted on, the true light fits the samples worse than the single light (reports/bench/
+  hard_cases.md). Costs the compiled single light, plus one cached linear solve on mostly-ambient frames.
+  ``choice_rule="ratio"``: the single light, replaced by the ridge fit when the single light's residual is more
+  than ``choice_ratio`` times the ridge residual. ``choice_rule="criterion"``: among ambient, single, double, sh1,
+  sh2 and nonneg by an information criterion ``RSS / sigma^2 + penalty * k * log(J)``, sigma^2 the frame's own
+  noise level (the residual of the full linear fit; ``choice_noise="calibrated"`` uses the training residual), k
+  the model's parameters (nonneg: 1 + 3 per active light): model only what the scene needs.
+  ``choice_rule="diffuse"``: the broad rule without the direction and residual tests.
 
 ``robust=True`` adds iteratively reweighted least squares (Tukey biweight on residuals scaled by their MAD):
 positions that disagree (beard, hair, glasses, occlusion, specular highlights) are down-weighted.
@@ -77,10 +85,19 @@ class EstimatorSettings:
     # independent render set, apps/lightscore.py); "criterion": the information criterion over MODELS;
     # "diffuse": the smooth light when the single light's fit is mostly ambient (ambient share >= choice_diffuse)
     # and the smooth light's residual is at most choice_ratio x the single light's, else the single light
-    choice_rule: str = "ratio"
+    # "broad" (default): the smooth light when the single light's ambient share is >= choice_broad_share, the two
+    # agree on the direction (choice_broad_agree_deg), the single light's residual RMS (median-normalised units)
+    # is <= choice_broad_max_rms and the smooth light's RSS is <= choice_broad_ratio x the single light's (tuned on
+    # the whole-light score of independent render sets, apps/lightscore.py seeds 1 and 2, 80 scenes per kind;
+    # tested on seeds 0 and 3: reports/bench/hard_cases.md)
+    choice_rule: str = "broad"
     choice_models: str = "single,ridge"
     choice_ratio: float = 1.2
     choice_diffuse: float = 0.53
+    choice_broad_share: float = 0.3
+    choice_broad_agree_deg: float = 15.0
+    choice_broad_max_rms: float = 0.35
+    choice_broad_ratio: float = 1.44
     # the "smooth" model (an environment: every coefficient, strongly ridge-regularised, lambda * (1 + l (l + 1))
     # relative to the metric's mean diagonal); auto can choose it (choice_models, choice_rule "diffuse")
     smooth_ridge: float = 0.5
@@ -102,8 +119,13 @@ class EstimatorSettings:
             raise ConfigError(f"choice_noise must be 'calibrated' or 'frame', got {self.choice_noise!r}")
         if self.robust_iterations < 1:
             raise ConfigError("robust_iterations must be >= 1")
-        if self.choice_rule not in ("ratio", "criterion", "diffuse"):
-            raise ConfigError(f"choice_rule must be 'ratio', 'criterion' or 'diffuse', got {self.choice_rule!r}")
+        if self.choice_rule not in ("broad", "ratio", "criterion", "diffuse"):
+            raise ConfigError(f"choice_rule must be 'broad', 'ratio', 'criterion' or 'diffuse', got "
+                              f"{self.choice_rule!r}")
+        for name in ("choice_broad_agree_deg", "choice_broad_max_rms", "choice_broad_ratio", "choice_broad_share"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ConfigError(f"{name} must be a finite number > 0, got {v!r}")
         if not 0 <= self.choice_diffuse <= 1:
             raise ConfigError(f"choice_diffuse must be in [0, 1], got {self.choice_diffuse!r}")
         cm = self.choice_models.split(",")
@@ -316,23 +338,24 @@ class LightEstimator:
         E = B @ x
         return E, float(E @ G @ E - 2 * b @ E), int((x[1:] > 0).sum())
 
+    def _linear_solve(self, G: np.ndarray, R: np.ndarray, lam: float, kmax: int, full: bool = False) -> np.ndarray:
+        """``(G_k + lam s diag(1 + l (l + 1)))^-1 R_k`` for the first ``kmax`` coefficients (s = the mean diagonal
+        of G_k), R (K,) or (K, M); the inverse is cached for the all-valid metric (``full`` True)."""
+        key = (lam, kmax)
+        if full is True and key in self._linear_cache:
+            return self._linear_cache[key] @ R[:kmax]
+        Gs = G[:kmax, :kmax]
+        scale = max(np.trace(Gs) / kmax, 1e-300)
+        A = Gs + (lam * scale) * np.diag(self.ridge_diag[:kmax]) + 1e-12 * scale * np.eye(kmax)
+        if full is True:
+            self._linear_cache[key] = np.linalg.inv(A)
+            return self._linear_cache[key] @ R[:kmax]
+        return np.linalg.solve(A, R[:kmax])
+
     def _fit_linear(self, G: np.ndarray, b: np.ndarray, lam: float, kmax: int,
                     full: bool = False) -> tuple[np.ndarray, float]:
         E = np.zeros(self.K)
-        key = (lam, kmax)
-        full = full is True
-        if full and key in self._linear_cache:
-            E[:kmax] = self._linear_cache[key] @ b[:kmax]
-        else:
-            Gs = G[:kmax, :kmax]
-            scale = max(np.trace(Gs) / kmax, 1e-300)
-            A = Gs + (lam * scale) * np.diag(self.ridge_diag[:kmax]) + 1e-12 * scale * np.eye(kmax)
-            if full:
-                Ainv = np.linalg.inv(A)
-                self._linear_cache[key] = Ainv
-                E[:kmax] = Ainv @ b[:kmax]
-            else:
-                E[:kmax] = np.linalg.solve(A, b[:kmax])
+        E[:kmax] = self._linear_solve(G, b, lam, kmax, full is True)
         return E, float(E @ G @ E - 2 * b @ E)
 
     def _fit(self, model: str, G: np.ndarray, b: np.ndarray, full: bool) -> tuple[np.ndarray, float]:
@@ -366,8 +389,8 @@ class LightEstimator:
         s = self.settings
         if s.choice_rule == "ratio":
             return self._choose_ratio(G, b, c, full)
-        if s.choice_rule == "diffuse":
-            return self._choose_diffuse(G, b, c, full)
+        if s.choice_rule in ("diffuse", "broad"):
+            return self._choose_diffuse(G, b, c, full, n_valid)
         if s.choice_noise == "frame":
             # this frame's own noise level: what the most flexible linear model (all K coefficients) leaves
             Ef, ff = self._fit_linear(G, b, 1e-6, self.K, full)
@@ -417,19 +440,45 @@ class LightEstimator:
             E1, _ = self._fit_single(G, b, full)
         return best_m, best_E, best_f, (E1 if best_m == "ambient" else best_E)
 
-    def _choose_diffuse(self, G, b, c, full):
-        """``choice_rule="diffuse"``: the single light ``a e0 + s Y(d)``, replaced by the smooth light when its
-        ambient share ``a / (a + s Y00)`` is at least ``choice_diffuse`` (a light that is mostly all around: an
-        environment) and the smooth light fits at most ``choice_ratio`` times worse."""
+    def _choose_diffuse(self, G, b, c, full, n_valid):
+        """``choice_rule="broad"`` / ``"diffuse"``: the single light ``a e0 + s Y(d)``, replaced by the smooth
+        light when its ambient share ``1 - Y00 s / a`` is at least ``choice_diffuse`` ("broad":
+        ``choice_broad_share``) and the smooth light fits at most ``choice_ratio`` (``choice_broad_ratio``) times
+        worse; "broad" also needs the two lights' directions within ``choice_broad_agree_deg`` and the single
+        light's residual RMS at most ``choice_broad_max_rms``."""
         s = self.settings
         E1, f1 = self._fit_single(G, b, full)
-        amp = float(np.linalg.norm(E1[1:4])) / C1  # s
-        share = 1.0 - Y00 * amp / E1[0] if E1[0] > 0 else 0.0
-        if share >= s.choice_diffuse:
-            E2, f2 = self._fit("smooth", G, b, full)
-            if max(f2 + c, 0.0) <= s.choice_ratio * max(f1 + c, 1e-300):
-                return "smooth", E2, f2, E2
+        if self._broad_share(E1) < self._share_threshold():
+            return "single", E1, f1, E1
+        E2, f2 = self._fit("smooth", G, b, full)
+        if self._prefer_broad(E1, f1, E2, f2, c, n_valid):
+            return "smooth", E2, f2, E2
         return "single", E1, f1, E1
+
+    def _share_threshold(self) -> float:
+        s = self.settings
+        return s.choice_broad_share if s.choice_rule == "broad" else s.choice_diffuse
+
+    @staticmethod
+    def _broad_share(E1: np.ndarray) -> float:
+        amp = float(np.linalg.norm(E1[1:4])) / C1  # s
+        return 1.0 - Y00 * amp / E1[0] if E1[0] > 0 else 0.0
+
+    def _prefer_broad(self, E1, f1, E2, f2, c, n_valid) -> bool:
+        """The tests of the broad rule after the ambient share (residuals ``f + c`` in the normalised units)."""
+        s = self.settings
+        rss1, rss2 = max(f1 + c, 0.0), max(f2 + c, 0.0)
+        if s.choice_rule == "diffuse":
+            return rss2 <= s.choice_ratio * max(rss1, 1e-300)
+        if rss2 > s.choice_broad_ratio * max(rss1, 1e-300):
+            return False
+        if math.sqrt(rss1 / max(n_valid, 1)) > s.choice_broad_max_rms:
+            return False
+        u1, u2 = E1[1:4], E2[1:4]  # band 1: the dominant directions (in the basis order y, z, x)
+        n1, n2 = math.sqrt(float(u1 @ u1)), math.sqrt(float(u2 @ u2))
+        if n1 == 0 or n2 == 0:
+            return n1 == 0
+        return float(u1 @ u2) >= math.cos(math.radians(s.choice_broad_agree_deg)) * n1 * n2
 
     # ------------------------------------------------------------------ public
     def estimate(self, intensities: np.ndarray, valid: np.ndarray | None = None) -> Estimate:
@@ -451,6 +500,13 @@ class LightEstimator:
         s = self.settings
         if s.solver == "single" and not s.robust and C in (1, 3) and self.use_kernel:
             return self._estimate_single_compiled(I, valid)
+        if (s.solver == "auto" and s.choice_rule in ("broad", "diffuse") and not s.robust and C in (1, 3)
+                and self.use_kernel):
+            # the broad rule keeps the single light unless it is mostly ambient: then the generic path decides
+            r1 = self._estimate_single_compiled(I, valid)
+            if not r1.usable or r1.ambient_share < self._share_threshold():
+                return r1
+            return self._estimate_broad(I, r1)
         if C == 1:
             lum = I[:, 0]
             with np.errstate(invalid="ignore"):
@@ -563,6 +619,49 @@ class LightEstimator:
             return self._unusable(C)(reason)
         return Estimate(sh, np.array([dx, dy, dz]), float(inten), float(amb), float(conf), True, "", "single",
                         float(rms), w)
+
+    def _estimate_broad(self, I: np.ndarray, r1: Estimate) -> Estimate:
+        """The broad rule's second step after the compiled single light ``r1`` (mostly ambient): the smooth light
+        from the same positions (one cached linear solve when all are valid), kept when :meth:`_prefer_broad`."""
+        s = self.settings
+        C = I.shape[1]
+        w = r1.weights
+        ok = w > 0
+        n_valid = int(ok.sum())
+        lum = I[:, 0] if C == 1 else I[:, :3] @ LUMA
+        scale = _median(lum[ok])
+        y = np.where(ok, lum, 0.0) * (self.sqrt_p / scale)
+        full = n_valid == self.J
+        if full:
+            G = self._G_full
+        else:
+            Tb = self.T[~ok]
+            G = self._G_full - Tb.T @ Tb
+        c = float(y @ y)
+        if C == 1:
+            R = (self._Tt @ y)[:, None]
+        else:  # luminance and the channels in one solve
+            Yc = np.where(ok[:, None], I, 0.0) * (self.sqrt_p / scale)[:, None]
+            R = self._Tt @ np.column_stack([y, Yc])
+        b = R[:, 0]
+        E1 = (r1.sh[0] if C == 1 else LUMA @ r1.sh) / scale  # the single light in the normalised units
+        f1 = float(E1 @ G @ E1 - 2 * b @ E1)
+        X = self._linear_solve(G, R, s.smooth_ridge, self.K, full)
+        E2 = X[:, 0]
+        f2 = float(E2 @ G @ E2 - 2 * b @ E2)
+        if not self._prefer_broad(E1, f1, E2, f2, c, n_valid):
+            return r1
+        sh = (X[:, :1] if C == 1 else X[:, 1:]).T * scale
+        d = _ol_dir(E2)
+        rms = math.sqrt(max(f2 + c, 0.0) / max(float(w.sum()), 1e-12))
+        info = self._lam_ref if full else self._info(G)
+        conf = float(w.sum()) / self.J * min(1.0, info / max(self._lam_ref, 1e-300)) ** 0.5 \
+            / (1.0 + (rms / (2 * s.noise_sigma)) ** 2)
+        conf = float(np.clip(conf, 0.0, 1.0)) if d is not None else 0.0
+        if not np.isfinite(sh).all():
+            return self._unusable(C)(STATUS[STATUS_NUMERICAL])
+        return Estimate(sh, d if d is not None else np.zeros(3), float(np.linalg.norm(E2[1:4]) / C1 * scale),
+                        float(E2[0] * scale), conf, True, "", "smooth", rms, w)
 
     def _refit_channels(self, model: str, G: np.ndarray, B: np.ndarray, E_lum: np.ndarray, full) -> np.ndarray:
         """Per-channel lights (K, C) with the luminance model's structure (same directions, own amplitudes)."""
