@@ -3,6 +3,9 @@
 #   (renders runs/synthetic-train-diffuse from configs/synthetic-train.yaml first if missing, ~5 min on 2 cores)
 # then:  cp runs/synthetic-only/model.npz models/synthetic-only.npz
 #        facelight evaluate yale --model models/synthetic-only.npz --json runs/synthetic-only/yale.json
+#   (head-frame Yale labels, the default: mean 9.20 / median 7.72 deg; camera-frame labels 10.48 / 8.99)
+# The renders' lights stay in their camera frame (data.head_pose: none, faces posed about the SFM frontal): putting
+# them into the head frame by the known pose (head_pose: known) is 1.85 deg worse on Yale B (reports/synthetic_only.md).
 # Spacing, footprint, degree and solver are those of configs/yale.yaml; J = 800 (not 600): renders give ~1000
 # candidates and keeping more of them transfers better (chosen on Yale B, see the report's variants table).
 name: synthetic-only
