@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 
 from facelight_torch.errors import ModelFileError, read_bytes
-from facelight_torch.light.core import NO_FACE, STATUS_OK, Estimate, status_reason
+from facelight_torch.light.core import NO_FACE, STATUS_OK, Estimate, status_reason, with_directionless_prior
 
 __all__ = ["OnnxLightModel", "OPTIMIZATION_LEVELS", "benchmark", "main"]
 
@@ -216,9 +216,11 @@ class OnnxLightModel:
             sh = sh[1:2]  # the three rows are equal for a grey image; keep the luminance-like row
         if status != STATUS_OK:
             return Estimate.unusable(C, K, status_reason(status))
-        return Estimate(sh, o["direction"].astype(np.float64), float(o["intensity"][0]), float(o["ambient"][0]),
-                        float(o["confidence"][0]), True, "", str(self.meta.get("solver", "")), float(o["rms"][0]),
-                        None)
+        est = Estimate(sh, o["direction"].astype(np.float64), float(o["intensity"][0]), float(o["ambient"][0]),
+                       float(o["confidence"][0]), True, "", str(self.meta.get("solver", "")), float(o["rms"][0]),
+                       None)
+        # the model's direction for nearly all-ambient estimates (as the numpy estimator reports it)
+        return with_directionless_prior(est, self.meta["settings"].get("directionless_direction"))
 
 
 # -------------------------------------------------------------------- benchmark

@@ -217,3 +217,48 @@ def test_auto_settings_are_checked():
         EstimatorSettings(solver="auto", choice_ratio=0.5).validate()
     with pytest.raises(ValueError, match="choice_rule"):
         EstimatorSettings(solver="auto", choice_rule="vote").validate()
+
+
+@pytest.mark.parametrize("use_kernel", [True, False])
+def test_directionless_estimates_report_the_models_prior_direction(use_kernel):
+    """With ``directionless_direction`` set, a nearly all-ambient face (a uniform light summed from 400 delta
+    lights) reports that direction; a lamp keeps its own; ``sh`` (what lights the object) is the same either way."""
+    T = lambert_T(L=2)
+    prior = [0.0, 3.0, -4.0]  # normalised on the way: (0, 0.6, -0.8)
+    plain = LightEstimator(T, solver="single")
+    withp = LightEstimator(T, solver="single", directionless_direction=prior)
+    plain.use_kernel = withp.use_kernel = use_kernel
+    sky = fibonacci_sphere(400, torch.float64, hemisphere=False).numpy()
+    I = T @ sh_basis_np(sky, 2).sum(0)
+    I = I * 0.4 / np.median(I)
+    a, b = plain.estimate(I), withp.estimate(I)
+    assert not b.has_direction and np.allclose(b.direction, [0.0, 0.6, -0.8])
+    assert np.allclose(a.sh, b.sh) and a.ambient_share == b.ambient_share
+    e, d = light([0.3, 0.2, 0.9], 2, ambient=0.1)
+    r = withp.estimate(T @ e)
+    assert r.has_direction and angle(r.direction, d) < 3
+    with pytest.raises(ValueError, match="directionless_direction"):
+        EstimatorSettings(directionless_direction=[0.0, 0.0, 0.0]).validate()
+    with pytest.raises(ValueError, match="directionless_direction"):
+        EstimatorSettings(directionless_direction=[1.0, 0.0]).validate()
+
+
+def test_directionless_direction_is_the_mean_true_direction_of_the_ambient_training_faces():
+    """train.fit.directionless_direction: of 6 training faces, the 3 lit all around count (their labelled
+    directions averaged by hand), the 3 lamp-lit ones do not."""
+    from facelight_torch.face.positions import SamplePositions
+    from facelight_torch.light.model import FaceLightModel
+    from train.fit import Observations, directionless_direction
+
+    T = lambert_T(L=2)
+    sky = fibonacci_sphere(400, torch.float64, hemisphere=False).numpy()
+    amb = T @ sh_basis_np(sky, 2).sum(0)
+    lamps = [T @ light(d, 2, ambient=0.05)[0] for d in ([0.3, 0.2, 0.9], [-0.5, 0.1, 0.8], [0.1, 0.6, 0.7])]
+    I = np.stack([amb * 0.4 / np.median(amb)] * 3 + [x * 0.4 / np.median(x) for x in lamps])
+    labels = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0], [0, 0, 1.0], [0, 0, 1.0], [0, 0, 1.0]])
+    obs = Observations(I, np.zeros((6, 9)), np.array(["p"] * 6), np.zeros(6, bool), labels, [])
+    pos = SamplePositions(np.zeros((len(T), 3), np.int64), np.full((len(T), 3), 1 / 3), np.zeros((len(T), 2)))
+    model = FaceLightModel(pos, T, EstimatorSettings(solver="single"))
+    expect = np.array([1.0, 1.0, -1.0]) / math.sqrt(3.0)
+    assert np.allclose(directionless_direction(model, obs), expect)
+    assert directionless_direction(model, obs, min_images=4) is None

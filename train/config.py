@@ -101,6 +101,10 @@ class FitConfig:
     ridge: float = 1e-3
     black_level: float = 0.035
     weight_positions: bool = False  # inverse-variance weights per position (measured: worse on Yale B)
+    # report the mean true direction of the training images whose estimate is nearly all ambient for such
+    # estimates (train.fit.directionless_direction, light.core.with_directionless_prior; Yale B CV: reports/bench/
+    # hard_cases.md); False = the fitted light's own direction
+    directionless_prior: bool = True
     # camera gamma stored in the model and applied to images at run time (1 = linear camera, e.g. Yale B);
     # Yale training images are linearised with it too, renders with their own per-image gamma
     runtime_gamma: float = 1.0

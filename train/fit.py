@@ -37,7 +37,7 @@ from facelight_torch.face.sampling import DEFAULT_FOOTPRINT
 from facelight_torch.light.sh import sh_basis
 
 __all__ = ["Observations", "ObservationBlocks", "FitOptions", "yale_observations", "fit_model", "canonical_landmarks",
-           "dense_positions", "evaluate_observations", "usable_mask", "normalised"]
+           "dense_positions", "evaluate_observations", "usable_mask", "normalised", "directionless_direction"]
 
 
 @dataclass
@@ -386,3 +386,29 @@ def evaluate_observations(model: FaceLightModel, obs: "Observations | Observatio
             ang.append(float(angle_deg(r.direction, blk.directions[i])) if r.usable else np.nan)
     return {"angle": np.array(ang, np.float64), "flagged": np.array(flagged, bool), "models": models,
             "ambient_share": np.array(share, np.float64)}
+
+
+def directionless_direction(model: FaceLightModel, obs: "Observations | ObservationBlocks",
+                            cols: np.ndarray | None = None, min_images: int = 3) -> list[float] | None:
+    """The direction a model reports for a face that is nearly all ambient: the mean true light direction (N, 3)
+    of the training images ``obs`` whose estimate by ``model`` has ``ambient_share >= DIRECTIONLESS_SHARE``
+    (``cols`` picks the model's positions from the candidates, as in :func:`evaluate_observations`).
+
+    Such a face shows that the light does not reach the sampled positions: on Yale B it is lit from behind or
+    straight above (the mean is up and behind, about (0.1, 0.75, -0.65) in the head frame), and the fitted
+    light's own direction is 84-157 deg off. Returns the unit (3,) direction as a list, or None when fewer than
+    ``min_images`` training images are nearly all ambient (the model then reports the fitted direction).
+    ``model`` must not have the setting yet (its estimates would report it).
+    """
+    from facelight_torch.light.core import DIRECTIONLESS_SHARE
+
+    if model.settings.directionless_direction is not None:
+        raise ValueError("directionless_direction: the model already has one (fit it from the plain estimates)")
+    r = evaluate_observations(model, obs, cols)
+    sel = ~r["flagged"] & (r["ambient_share"] >= DIRECTIONLESS_SHARE)
+    if int(sel.sum()) < min_images:
+        return None
+    dirs = np.concatenate([b.directions for b in iter_blocks(obs)])[sel]
+    m = dirs.mean(0)
+    n = float(np.linalg.norm(m))
+    return [float(v) for v in m / n] if n > 1e-6 else None

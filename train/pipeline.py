@@ -428,6 +428,13 @@ def fit_fold(cfg: TrainConfig, lm, observations, person, train_mask, meta) -> tu
         if isinstance(train_obs, ObservationBlocks):
             train_obs = train_obs.to_memory()
         model = refine_model(model, cfg, train_obs, labeled=lab, progress=False)
+    if cfg.fit.directionless_prior:
+        # the direction reported for nearly all-ambient faces, from the labelled training images only
+        from .fit import directionless_direction
+
+        d = directionless_direction(model, obs.subset(labelled), np.array(model.meta["columns"]))
+        model = model.with_settings(directionless_direction=d)
+        model.meta["directionless_direction"] = d
     return model, obs
 
 

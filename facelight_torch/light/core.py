@@ -23,7 +23,8 @@ import numpy as np
 
 __all__ = ["LUMA", "LUMA_BGR", "Y00", "C1", "luminance", "dominant_direction", "dominant_intensity", "angle_deg",
            "UNIFORM_SH0", "Estimate", "STATUS_OK", "STATUS_TOO_FEW", "STATUS_TOO_DARK", "STATUS_NUMERICAL", "STATUS",
-           "NO_FACE", "status_reason", "LightModel", "load_model", "ambient_share", "DIRECTIONLESS_SHARE"]
+           "NO_FACE", "status_reason", "LightModel", "load_model", "ambient_share", "DIRECTIONLESS_SHARE",
+           "with_directionless_prior"]
 
 #: Rec. 709 luma weights of linear R, G, B (the luminance every module uses), shape (3,)
 LUMA = np.array([0.2126, 0.7152, 0.0722])
@@ -187,6 +188,29 @@ class Estimate:
     def unusable(C: int, K: int, reason: str) -> "Estimate":
         """The estimate of a frame that could not be estimated: zero (C, K) light, zero direction, confidence 0."""
         return Estimate(np.zeros((C, K)), np.zeros(3), 0.0, 0.0, 0.0, False, reason, "", float("nan"), None)
+
+
+def with_directionless_prior(est: Estimate, prior: "np.ndarray | list[float] | None") -> Estimate:
+    """The estimate with ``direction`` replaced by ``prior`` (3,) (head frame) when it has no direction of its own.
+
+    An estimate whose light is nearly all ambient (``ambient_share >= DIRECTIONLESS_SHARE``) says that the light
+    does not reach the sampled positions; its fitted "direction" is then the room light's or noise (on Yale B:
+    faces lit from behind or straight above, 84-157 deg off). The direction a model was trained to report for
+    such faces is the mean true direction of its training images that were nearly all ambient
+    (``EstimatorSettings.directionless_direction``, set by ``train.fit.directionless_direction``). Only
+    ``direction`` changes: ``sh`` (what lights the object), ``ambient_share`` and ``has_direction`` (False) stay.
+    ``prior`` None, or an unusable / directional estimate: returned as it is.
+
+    Example:
+        >>> e = Estimate(np.array([[1.0, 0.0, 0.0, 0.1 * C1]]), np.array([1.0, 0.0, 0.0]), 0.1, 1.0, 0.5, True)
+        >>> e.has_direction, with_directionless_prior(e, [0.0, 0.6, -0.8]).direction
+        (False, array([ 0. ,  0.6, -0.8]))
+    """
+    if prior is None or not est.usable or est.ambient_share < DIRECTIONLESS_SHARE:
+        return est
+    p = np.asarray(prior, np.float64)
+    est.direction = p / np.linalg.norm(p)
+    return est
 
 
 class LightModel(Protocol):

@@ -42,12 +42,14 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Optional
 
 import numpy as np
 
 from facelight_torch.errors import ConfigError
 from facelight_torch.light.core import (C1, LUMA, STATUS, STATUS_NUMERICAL, STATUS_OK, STATUS_TOO_DARK,
-                                        STATUS_TOO_FEW, Y00, Estimate, dominant_direction)
+                                        STATUS_TOO_FEW, Y00, Estimate, dominant_direction,
+                                        with_directionless_prior)
 from facelight_torch.light.sh_numpy import degree_of, fibonacci_sphere_np, sh_basis_np
 
 __all__ = ["LightEstimator", "Estimate", "SOLVERS", "MODELS", "EstimatorSettings"]
@@ -84,6 +86,10 @@ class EstimatorSettings:
     # the "smooth" model (an environment: every coefficient, strongly ridge-regularised, lambda * (1 + l (l + 1))
     # relative to the metric's mean diagonal); auto can choose it (choice_models, choice_rule "diffuse")
     smooth_ridge: float = 0.5
+    # the (3,) head-frame direction reported for an estimate that is nearly all ambient (light.core.
+    # with_directionless_prior; fitted by train.fit.directionless_direction from the training lights); None = the
+    # fitted light's own direction
+    directionless_direction: Optional[list[float]] = None
 
     def validate(self) -> None:
         if self.solver not in SOLVERS:
@@ -106,6 +112,11 @@ class EstimatorSettings:
             raise ConfigError(f"choice_rule must be 'ratio', 'criterion' or 'diffuse', got {self.choice_rule!r}")
         if not 0 <= self.choice_diffuse <= 1:
             raise ConfigError(f"choice_diffuse must be in [0, 1], got {self.choice_diffuse!r}")
+        dd = self.directionless_direction
+        if dd is not None:
+            v = np.asarray(dd, np.float64)
+            if v.shape != (3,) or not np.isfinite(v).all() or not np.linalg.norm(v) > 0:
+                raise ConfigError(f"directionless_direction must be None or 3 finite numbers, not all 0, got {dd!r}")
         cm = self.choice_models.split(",")
         if not cm or any(m not in MODELS + ("ridge", "smooth") for m in cm):
             raise ConfigError(f"choice_models must be comma-separated of {MODELS + ('ridge', 'smooth')}, got "
@@ -450,7 +461,7 @@ class LightEstimator:
         C = I.shape[1]
         s = self.settings
         if s.solver == "single" and not s.robust and C in (1, 3) and self.use_kernel:
-            return self._estimate_single_compiled(I, valid)
+            return with_directionless_prior(self._estimate_single_compiled(I, valid), s.directionless_direction)
         if C == 1:
             lum = I[:, 0]
             with np.errstate(invalid="ignore"):
@@ -540,7 +551,8 @@ class LightEstimator:
         conf = float(np.clip(conf, 0.0, 1.0))
         if not np.isfinite(sh).all():
             return fail(STATUS[STATUS_NUMERICAL])
-        return Estimate(sh, direction, intensity, float(E[0] * scale), conf, True, "", model, rms, w)
+        return with_directionless_prior(Estimate(sh, direction, intensity, float(E[0] * scale), conf, True, "", model,
+                                                 rms, w), s.directionless_direction)
 
     def _estimate_single_compiled(self, I: np.ndarray, valid: np.ndarray | None) -> Estimate:
         """The ``single`` solve in one compiled call (:func:`facelight_torch.light.kernels.estimate_single`)."""
