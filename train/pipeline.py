@@ -515,3 +515,39 @@ def train(cfg: TrainConfig, out: Path, progress: bool = True) -> dict:
     write_json(out / "metadata.json", info)
     print(f"wrote {out / 'model.npz'} (J={model.num_points}, L={model.degree}, solver={model.settings.solver})")
     return info
+
+
+def add_directionless_prior(model_path: Path, config: Path, out: Path) -> list[float] | None:
+    """Give an existing model the direction it reports for nearly all-ambient faces
+    (:func:`train.fit.directionless_direction`), fitted on the training data of ``config`` sampled at the model's
+    positions (its own training data: the model's T is unchanged); writes the model to ``out``.
+
+    ``python -m train.pipeline --add-directionless-prior MODEL --config C --out OUT`` (the bundled default got its
+    prior this way, from ``configs/refine-headpose.yaml``).
+    """
+    from facelight_torch.light.model import FaceLightModel
+
+    from .fit import directionless_direction
+
+    cfg = load_config(TrainConfig, config)
+    model = FaceLightModel.load(model_path)
+    if model.settings.directionless_direction is not None:
+        model = model.with_settings(directionless_direction=None)
+    lm, observations, person, _ = load_training_data(cfg, progress=True)
+    d = directionless_direction(model, observations(model.positions))
+    model = model.with_settings(directionless_direction=d)
+    model.meta["directionless_direction"] = d
+    model.save(out)
+    print(f"directionless direction {d}; wrote {out}")
+    return d
+
+
+if __name__ == "__main__":
+    import argparse
+
+    ap = argparse.ArgumentParser(prog="python -m train.pipeline")
+    ap.add_argument("--add-directionless-prior", metavar="MODEL", type=Path, required=True)
+    ap.add_argument("--config", type=Path, required=True)
+    ap.add_argument("--out", type=Path, required=True)
+    a = ap.parse_args()
+    add_directionless_prior(a.add_directionless_prior, a.config, a.out)
