@@ -122,7 +122,16 @@ def test_runtime_estimate_image_matches_torch(small_model, small_onnx, tmp_path)
     with torch.inference_mode():
         t = est(torch.from_numpy(np.repeat(grey[:, :, None], 3, 2)), torch.from_numpy(m.points(lm2)))
     assert r.usable == (int(t["status"][0]) == 0)
-    assert np.allclose(r.direction, t["direction"].numpy(), atol=1e-4)
+    # the graph's direction, or the model's directionless direction where the graph's light is nearly all ambient
+    # (this random-noise face is: light.core.with_directionless_prior; the numpy model reports the same)
+    from facelight_torch.light.core import DIRECTIONLESS_SHARE, ambient_share
+
+    want = t["direction"].numpy()
+    prior = small_model.settings.directionless_direction
+    if prior is not None and ambient_share(float(t["ambient"][0]), float(t["intensity"][0])) >= DIRECTIONLESS_SHARE:
+        want = np.asarray(prior) / np.linalg.norm(prior)
+    assert np.allclose(r.direction, want, atol=1e-4)
+    assert np.allclose(r.direction, small_model.estimate_image(grey, lm2).direction, atol=1e-3)
     assert r.sh.shape == (1, 25)
     assert not m.estimate_image(grey, None).usable
 
