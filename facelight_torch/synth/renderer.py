@@ -213,7 +213,18 @@ class FaceRenderer:
     def render(self, index_or_scene: int | Scene) -> dict[str, Any]:
         """Render one image; returns the per-image arrays of the shard format (singular names, no batch axis):
         ``image, sh, env_sh, landmarks, landmarks_proj, mask, identity, albedo, rotation, light_dirs,
-        light_intensity, light_rgb, exposure, gamma, expression, pose, index``."""
+        light_intensity, light_rgb, exposure, gamma, expression, pose, index``.
+
+        The BLAS and OpenMP pools run one thread while it renders (threadpoolctl; restored afterwards): a
+        multi-threaded OpenBLAS splits a product's sums differently, which moved ``landmarks_proj`` by a float32
+        step between a Ray worker (``OMP_NUM_THREADS=1``) and a pool worker (two threads), so the bytes would
+        depend on the engine and the machine's core count (``tests/test_render_threads.py``)."""
+        from threadpoolctl import threadpool_limits
+
+        with threadpool_limits(limits=1):
+            return self._render(index_or_scene)
+
+    def _render(self, index_or_scene: int | Scene) -> dict[str, Any]:
         scene = index_or_scene if isinstance(index_or_scene, Scene) else self.sample_scene(index_or_scene)
         cfg = self.cfg
         rc, cc = cfg.render, cfg.camera

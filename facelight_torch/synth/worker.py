@@ -95,10 +95,17 @@ SINGLE_THREAD_ENV = ("LP_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "OP
 
 def configure_process(single_thread: bool = True) -> None:
     """Set up a render worker process before its renderer exists: EGL, and one thread per pool (llvmpipe, BLAS,
-    OpenMP, OpenCV, torch) when every core runs its own worker."""
+    OpenMP, OpenCV, torch) when every core runs its own worker.
+
+    The variables only reach libraries loaded after this call; numpy's OpenBLAS is loaded already (a spawned pool
+    worker imports this module to run it), so the pools that are loaded are set to one thread with threadpoolctl.
+    (The renders' bytes do not depend on this: :meth:`FaceRenderer.render` pins BLAS and OpenMP itself.)"""
     if single_thread:
         for k in SINGLE_THREAD_ENV:
             os.environ[k] = "1"
+        from threadpoolctl import threadpool_limits
+
+        threadpool_limits(limits=1)  # process-wide, for the libraries loaded so far
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
     with contextlib.suppress(Exception):
         import cv2
