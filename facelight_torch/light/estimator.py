@@ -84,6 +84,11 @@ class EstimatorSettings:
     # the "smooth" model (an environment: every coefficient, strongly ridge-regularised, lambda * (1 + l (l + 1))
     # relative to the metric's mean diagonal); auto can choose it (choice_models, choice_rule "diffuse")
     smooth_ridge: float = 0.5
+    # directional models search only light directions the face responds to: the RMS over the positions of the
+    # model's intensities T Y(d) under a unit light from d must be at least this fraction of the largest over the
+    # sphere (a light the transfer says reaches no position, e.g. from behind the head, cannot be told from
+    # ambient light); 0 (default): the whole sphere
+    min_light_response: float = 0.0
 
     def validate(self) -> None:
         if self.solver not in SOLVERS:
@@ -110,6 +115,8 @@ class EstimatorSettings:
         if not cm or any(m not in MODELS + ("ridge", "smooth") for m in cm):
             raise ConfigError(f"choice_models must be comma-separated of {MODELS + ('ridge', 'smooth')}, got "
                              f"{self.choice_models!r}")
+        if not (math.isfinite(self.min_light_response) and 0 <= self.min_light_response < 1):
+            raise ConfigError(f"min_light_response must be in [0, 1), got {self.min_light_response!r}")
         if not (math.isfinite(self.choice_ratio) and self.choice_ratio >= 1):
             raise ConfigError(f"choice_ratio must be a finite number >= 1, got {self.choice_ratio!r}")
 
@@ -153,13 +160,15 @@ class LightEstimator:
         self.band = np.array([l for l in range(L + 1) for _ in range(2 * l + 1)])
         self.ridge_diag = 1.0 + self.band * (self.band + 1.0)
         dirs = fibonacci_sphere_np(s.directions)
+        fine = fibonacci_sphere_np(16 * s.directions)
+        if s.min_light_response > 0:
+            dirs, fine = self._seen_directions(dirs, fine, s.min_light_response)
         self.dirs = dirs
         self.Ydirs = sh_basis_np(dirs, L)  # (D, K)
         cone = fibonacci_sphere_np(s.cone_directions)
         self.Ycone = sh_basis_np(cone, L)
         self.spacing = math.sqrt(4 * math.pi / s.directions)
         # fine grid for the local refinement: for every coarse direction, the fine directions around it
-        fine = fibonacci_sphere_np(16 * s.directions)
         self.fine_dirs = fine
         self.Yfine = sh_basis_np(fine, L)
         cosr = math.cos(1.25 * self.spacing)
@@ -188,6 +197,24 @@ class LightEstimator:
         self.use_kernel = True
 
     # ------------------------------------------------------------------ helpers
+    def _seen_directions(self, dirs: np.ndarray, fine: np.ndarray, min_response: float
+                         ) -> tuple[np.ndarray, np.ndarray]:
+        """The coarse (D, 3) and fine (F, 3) candidate directions whose response (RMS over the positions of
+        ``T_raw Y(d)``) is at least ``min_response`` x the largest on the fine grid
+        (``EstimatorSettings.min_light_response``); every kept coarse direction keeps its nearest fine one."""
+        def response(d: np.ndarray) -> np.ndarray:
+            return np.sqrt(np.mean((sh_basis_np(d, self.degree) @ self.T_raw.T) ** 2, axis=1))
+
+        r_fine = response(fine)
+        cut = min_response * float(r_fine.max())
+        keep = response(dirs) >= cut
+        if keep.sum() < 2:
+            raise ConfigError(f"min_light_response={min_response}: only {int(keep.sum())} of {len(dirs)} light "
+                              f"directions left; lower it")
+        keep_fine = r_fine >= cut
+        keep_fine[np.argmax(dirs[keep] @ fine.T, axis=1)] = True  # the refinement around every kept direction
+        return dirs[keep], fine[keep_fine]
+
     @staticmethod
     def _info(G: np.ndarray) -> float:
         # information about the first-order (direction) part: smallest eigenvalue of its Schur complement
