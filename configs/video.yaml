@@ -26,3 +26,4 @@ fit:
   runtime_gamma: 1.0               # linear model; facelight run linearises webcam frames with --gamma 2.2
 estimator:
   solver: single
+  min_light_response: 0.1          # search only lights the fitted transfer responds to (README: pose set 11.8 -> 9.6 mean)
