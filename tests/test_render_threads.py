@@ -36,11 +36,15 @@ _SCRIPT = textwrap.dedent("""
 _POOLS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
 
-def _render(model_dir, out, order: str, threads: int) -> dict[str, np.ndarray]:
+def _start(model_dir, out, order: str, threads: int) -> subprocess.Popen:
     env = dict(os.environ, PYOPENGL_PLATFORM="egl", **{k: str(threads) for k in _POOLS})
-    r = subprocess.run([sys.executable, "-c", _SCRIPT, str(model_dir), str(out), order], env=env,
-                       capture_output=True, text=True, timeout=300)
-    assert r.returncode == 0, r.stderr[-2000:]
+    return subprocess.Popen([sys.executable, "-c", _SCRIPT, str(model_dir), str(out), order], env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+
+
+def _result(proc: subprocess.Popen, out) -> dict[str, np.ndarray]:
+    _, err = proc.communicate(timeout=300)
+    assert proc.returncode == 0, err[-2000:]
     with np.load(out) as z:
         return {k: z[k] for k in z.files}
 
@@ -48,8 +52,9 @@ def _render(model_dir, out, order: str, threads: int) -> dict[str, np.ndarray]:
 def test_render_bytes_do_not_depend_on_thread_count_or_warmth(sfm_dir, tmp_path):
     if len(os.sched_getaffinity(0)) < 2:
         pytest.skip("one core: OpenBLAS caps its threads at the core count, so 1 and 2 threads cannot be told apart")
-    one = _render(sfm_dir, tmp_path / "one.npz", "0,1", threads=1)   # image 0 cold, one thread per pool
-    two = _render(sfm_dir, tmp_path / "two.npz", "1,0", threads=2)   # image 0 warm, two threads per pool
+    p1 = _start(sfm_dir, tmp_path / "one.npz", "0,1", threads=1)   # image 0 cold, one thread per pool
+    p2 = _start(sfm_dir, tmp_path / "two.npz", "1,0", threads=2)   # image 0 warm, two threads per pool
+    one, two = _result(p1, tmp_path / "one.npz"), _result(p2, tmp_path / "two.npz")
     assert sorted(one) == sorted(two)
     assert np.isfinite(one["0/landmarks_proj"]).all() and np.isfinite(one["0/landmarks"]).all()  # FaceMesh ran
     differ = [k for k in one if one[k].dtype != two[k].dtype or one[k].tobytes() != two[k].tobytes()]
