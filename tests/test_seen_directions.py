@@ -41,10 +41,9 @@ def _light(d, s=1.0, ambient=0.3):
     return e
 
 
-def test_off_by_default_searches_the_whole_sphere(face):
+def test_off_searches_the_whole_sphere(face):
     T, _ = face
-    est = LightEstimator(T, solver="single")
-    assert est.settings.min_light_response == 0.0
+    est = LightEstimator(T, solver="single", min_light_response=0.0)
     assert len(est.dirs) == 512 and len(est.fine_dirs) == 16 * 512
 
 
@@ -54,7 +53,8 @@ def test_candidates_are_the_directions_some_position_sees(face):
     every = np.concatenate([est.dirs, est.fine_dirs])
     assert 100 < len(est.dirs) < 512
     assert _seen(every, n).min() > 0.25  # nothing that no position faces (nothing from behind the head)
-    whole = np.concatenate([LightEstimator(T, solver="single").dirs, LightEstimator(T, solver="single").fine_dirs])
+    off = LightEstimator(T, solver="single", min_light_response=0.0)
+    whole = np.concatenate([off.dirs, off.fine_dirs])
     kept = {tuple(d) for d in every}
     dropped = np.array([d for d in whole if tuple(d) not in kept])
     assert _seen(dropped, n).max() < 0.5  # nothing that a position sees within 60 degrees of its normal
@@ -68,7 +68,7 @@ def test_flat_face_is_not_explained_by_a_light_from_behind(face):
     flips = 0
     for _ in range(4):
         I = 0.5 + rng.normal(0, 0.02, len(T))
-        off = LightEstimator(T, solver="single").estimate(I)
+        off = LightEstimator(T, solver="single", min_light_response=0.0).estimate(I)
         on = LightEstimator(T, solver="single", min_light_response=0.1).estimate(I)
         flips += _seen(off.direction, n)[0] < 0.25
         assert on.usable and _seen(on.direction, n)[0] > 0.25
