@@ -16,10 +16,13 @@ from __future__ import annotations
 
 
 import numpy as np
-from numba import njit
+from llvmlite import ir
+from numba import njit, types
+from numba.extending import intrinsic
+from numba.np.arraymath import _median_inner  # np.median's own selection, callable in place
 
 from facelight_torch.camera import PIXEL_CENTRE
-from facelight_torch.light.core import C1, STATUS_NUMERICAL, STATUS_OK, STATUS_TOO_DARK, STATUS_TOO_FEW
+from facelight_torch.light.core import C1, LUMA, STATUS_NUMERICAL, STATUS_OK, STATUS_TOO_DARK, STATUS_TOO_FEW
 
 __all__ = ["sample_u8", "sample_landmarks", "grid_single", "grid_single_pre", "search_single", "fine_single",
            "estimate_single", "gamma_lut"]
@@ -479,3 +482,684 @@ def sample_landmarks(img, lut, lm, tri, bary, radius_per_spread, out, pts):
         my = sy / n
         spread = np.sqrt(max(sxx / n - mx * mx - my * my, 0.0))
     return sample_u8(img, lut, pts[:, 0], pts[:, 1], radius_per_spread * spread, out)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The fused per-frame kernel: landmarks -> points -> footprint samples -> the ``single`` estimate, in one call.
+#
+# It computes what :func:`sample_landmarks` followed by :func:`estimate_single` compute (the same samples bit for
+# bit, the same case analysis, grids and tie rules), written for speed: the sampling in three passes (tap weights
+# and pixel offsets, the pixel bytes, the weighted sums) so that two of them vectorise, every product as a loop
+# over a contiguous axis, the fine candidates without their padding repeats, no allocation (all buffers are
+# slices of preallocated work arrays), and every constant packed into a few flat arrays (a compiled call costs
+# about 0.1 us per array argument). :class:`FusedSingle` owns the packing and the buffers.
+
+_NO_FACE_CODE = -1  # the status the fused kernel returns for non-finite landmarks (the caller says "no face")
+
+# dims[]: sizes, then offsets into the float64 constants cf, the int64 constants ci and the float64 work wf
+(_J, _K, _D, _F, _NB, _KTOP, _oT, _oTt, _oSP, _oG, _oY, _oYT, _oCO, _oYF, _oFI, _oRD, _oBA, _oPA, _oTRI, _oNB,
+ _oCNT, _wSH, _wW, _wRES, _wPTS, _wLUM, _wLV, _wL0, _wI, _wB4, _wG, _wA, _wE, _wYB, _wTOP, _wV1, _wV2,
+ _wV3, _wACC, _wWTS, _NDIMS) = range(41)
+# params (cf[_oPA:]): saturation, black level, min valid fraction, noise sigma, lam_ref, radius per spread, luma
+_PAR = 9
+
+
+@intrinsic
+def _load_u64(typingctx, arr, idx):
+    """The 8 bytes of a 1-D uint8 array from byte ``idx`` on, as one little-endian uint64 (an unaligned load;
+    the caller keeps ``idx + 8 <= len(arr)``)."""
+    sig = types.uint64(arr, idx)
+
+    def codegen(context, builder, signature, args):
+        ary = context.make_array(signature.args[0])(context, builder, args[0])
+        ptr = builder.gep(ary.data, [args[1]])
+        return builder.load(builder.bitcast(ptr, ir.IntType(64).as_pointer()), align=1)
+
+    return sig, codegen
+
+
+@njit(cache=True, nogil=True)
+def _kth_largest_buf(a, k, top):
+    """:func:`_kth_largest` with the insertion list in ``top`` (k,)."""
+    for i in range(k):
+        top[i] = -np.inf
+    for v in a:
+        if v > top[0]:
+            i = 0
+            while i + 1 < k and top[i + 1] < v:
+                top[i] = top[i + 1]
+                i += 1
+            top[i] = v
+    return top[0]
+
+
+@njit(cache=True, nogil=True)
+def _sym3_min_eig(A):
+    """Smallest eigenvalue of a symmetric 3x3 matrix (cyclic Jacobi rotations, to rounding; A is not changed)."""
+    a00, a01, a02, a11, a12, a22 = A[0, 0], A[0, 1], A[0, 2], A[1, 1], A[1, 2], A[2, 2]
+    for _ in range(60):
+        off = a01 * a01 + a02 * a02 + a12 * a12
+        if off <= 1e-34 * (a00 * a00 + a11 * a11 + a22 * a22) or off == 0.0:
+            break
+        # rotation in the (0, 1) plane
+        if a01 != 0.0:
+            th = (a11 - a00) / (2.0 * a01)
+            t = (1.0 if th >= 0 else -1.0) / (abs(th) + np.sqrt(th * th + 1.0))
+            c = 1.0 / np.sqrt(t * t + 1.0)
+            s = t * c
+            a00, a11 = a00 - t * a01, a11 + t * a01
+            a02, a12 = c * a02 - s * a12, s * a02 + c * a12
+            a01 = 0.0
+        if a02 != 0.0:  # (0, 2)
+            th = (a22 - a00) / (2.0 * a02)
+            t = (1.0 if th >= 0 else -1.0) / (abs(th) + np.sqrt(th * th + 1.0))
+            c = 1.0 / np.sqrt(t * t + 1.0)
+            s = t * c
+            a00, a22 = a00 - t * a02, a22 + t * a02
+            a01, a12 = c * a01 - s * a12, s * a01 + c * a12
+            a02 = 0.0
+        if a12 != 0.0:  # (1, 2)
+            th = (a22 - a11) / (2.0 * a12)
+            t = (1.0 if th >= 0 else -1.0) / (abs(th) + np.sqrt(th * th + 1.0))
+            c = 1.0 / np.sqrt(t * t + 1.0)
+            s = t * c
+            a11, a22 = a11 - t * a12, a22 + t * a12
+            a01, a02 = c * a01 - s * a02, s * a01 + c * a02
+            a12 = 0.0
+    return min(a00, min(a11, a22))
+
+
+@njit(cache=True, nogil=True)
+def _solve_spd(A, b, x):
+    """x = A^-1 b for a small symmetric positive definite A (Cholesky, in place on A's lower triangle; b is not
+    changed). Returns False (x undefined) if A is not numerically positive definite."""
+    n = A.shape[0]
+    for k in range(n):
+        d = A[k, k]
+        for l in range(k):
+            d -= A[k, l] * A[k, l]
+        if not d > 0.0:
+            return False
+        d = np.sqrt(d)
+        A[k, k] = d
+        for i in range(k + 1, n):
+            v = A[i, k]
+            for l in range(k):
+                v -= A[i, l] * A[k, l]
+            A[i, k] = v / d
+    for i in range(n):  # L z = b
+        v = b[i]
+        for l in range(i):
+            v -= A[i, l] * x[l]
+        x[i] = v / A[i, i]
+    for i in range(n - 1, -1, -1):  # L^T x = z
+        v = x[i]
+        for l in range(i + 1, n):
+            v -= A[l, i] * x[l]
+        x[i] = v / A[i, i]
+    return True
+
+
+@njit(cache=True, nogil=True)
+def _solve_lu(A, b, x):
+    """x = A^-1 b (LU with partial pivoting, in place on A; b is not changed)."""
+    n = A.shape[0]
+    for i in range(n):
+        x[i] = b[i]
+    for k in range(n):
+        p = k
+        big = abs(A[k, k])
+        for i in range(k + 1, n):
+            if abs(A[i, k]) > big:
+                big = abs(A[i, k])
+                p = i
+        if p != k:
+            for l in range(n):
+                A[k, l], A[p, l] = A[p, l], A[k, l]
+            x[k], x[p] = x[p], x[k]
+        piv = A[k, k]
+        for i in range(k + 1, n):
+            m = A[i, k] / piv
+            if m != 0.0:
+                for l in range(k + 1, n):
+                    A[i, l] -= m * A[k, l]
+                x[i] -= m * x[k]
+    for k in range(n - 1, -1, -1):
+        acc = x[k]
+        for l in range(k + 1, n):
+            acc -= A[k, l] * x[l]
+        x[k] = acc / A[k, k]
+
+
+@njit(cache=True, nogil=True)
+def _score_exact(Y, n, G, b, gy):
+    """(f, a, s) of direction row ``n`` of ``Y`` in the metric G (:func:`fine_single`'s terms; ``Y G`` as a row
+    product into the scratch ``gy`` (K,))."""
+    K = Y.shape[1]
+    for l in range(K):
+        gy[l] = 0.0
+    yb = 0.0
+    for k in range(K):
+        yk = Y[n, k]
+        yb += yk * b[k]
+        for l in range(K):
+            gy[l] += yk * G[k, l]
+    yy = 0.0
+    for l in range(K):
+        yy += gy[l] * Y[n, l]
+    return _solve2(G[0, 0], gy[0], yy, b[0], yb)
+
+
+@njit(cache=True, nogil=True)
+def _fine_exact(Yf, nb, cnt, G, b, gy):
+    """:func:`fine_single` over the first ``cnt`` entries of ``nb`` (the rest repeat them)."""
+    best, fbest, abest, sbest = -1, np.inf, 0.0, 0.0
+    for i in range(cnt):
+        n = nb[i]
+        f, a, s = _score_exact(Yf, n, G, b, gy)
+        if f < fbest:
+            best, fbest, abest, sbest = n, f, a, s
+    return best, fbest, abest, sbest
+
+
+@njit(cache=True, nogil=True)
+def _coarse_pre(YT, b, g00, YG0, yGy, inv_det, inv_yy, yb_all):
+    """:func:`grid_single_pre` with ``Y b`` as K row updates into ``yb_all`` (D,)."""
+    K, D = YT.shape
+    for d in range(D):
+        yb_all[d] = 0.0
+    for k in range(K):
+        bk = b[k]
+        for d in range(D):
+            yb_all[d] += YT[k, d] * bk
+    b0 = b[0]
+    a_only = max(b0, 0.0) / max(g00, 1e-300)
+    f_a = -a_only * b0
+    for n in range(D):  # the objective of every direction (no branches: the loop vectorises)
+        yb = yb_all[n]
+        g0y = YG0[n]
+        a = (yGy[n] * b0 - g0y * yb) * inv_det[n]
+        s = (g00 * yb - g0y * b0) * inv_det[n]
+        s_only = max(yb, 0.0) * inv_yy[n]
+        f_s = -s_only * yb
+        f_b = f_s if f_s <= f_a else f_a
+        yb_all[n] = -(a * b0 + s * yb) if (a >= 0 and s >= 0) else f_b
+    best, fbest = -1, np.inf
+    for n in range(D):  # the first minimum (grid_single_pre's strict <)
+        if yb_all[n] < fbest:
+            best, fbest = n, yb_all[n]
+    if best < 0:
+        return best, fbest, 0.0, 0.0
+    # the winner's amplitudes, as grid_single_pre computes them
+    yb = 0.0
+    for k in range(K):
+        yb += YT[k, best] * b[k]
+    g0y = YG0[best]
+    a = (yGy[best] * b0 - g0y * yb) * inv_det[best]
+    s = (g00 * yb - g0y * b0) * inv_det[best]
+    if a >= 0 and s >= 0:
+        return best, fbest, a, s
+    s_only = max(yb, 0.0) * inv_yy[best]
+    if -s_only * yb <= f_a:
+        return best, fbest, 0.0, s_only
+    return best, fbest, a_only, 0.0
+
+
+@njit(cache=True, nogil=True)
+def estimate_frame(img, lm, keep, use_keep, cf, ci, dims, wf, wu8, wq):
+    """One BGR uint8 frame and its landmarks -> the ``single`` estimate (see the block comment above).
+
+    Args:
+        img: (H, W, 3) uint8 C-contiguous, H, W >= 2 (the linear table: the model's gamma is 1).
+        lm: (468, >=2) landmarks, float32 or float64. keep: (J,) bool, used when ``use_keep`` (False positions
+            are missing, as NaN samples).
+        cf, ci, dims: the packed constants (:class:`FusedSingle`). wf, wu8, wq: work arrays.
+
+    Returns:
+        the status (:data:`facelight_torch.light.core.STATUS`, or -1 for non-finite landmarks); the results are
+        in ``wf``: sh (3, K) rows R, G, B, weights (J,), [status, d_x, d_y, d_z, intensity, ambient, confidence,
+        rms], the points (J, 2).
+    """
+    J, K, D, F, NB = dims[_J], dims[_K], dims[_D], dims[_F], dims[_NB]
+    T = cf[dims[_oT]:dims[_oT] + J * K].reshape((J, K))
+    sqrt_p = cf[dims[_oSP]:dims[_oSP] + J]
+    G_full = cf[dims[_oG]:dims[_oG] + K * K].reshape((K, K))
+    Ydirs = cf[dims[_oY]:dims[_oY] + D * K].reshape((D, K))
+    YT = cf[dims[_oYT]:dims[_oYT] + K * D].reshape((K, D))
+    co = cf[dims[_oCO]:dims[_oCO] + 4 * D].reshape((4, D))
+    Yfine = cf[dims[_oYF]:dims[_oYF] + F * K].reshape((F, K))
+    fi = cf[dims[_oFI]:dims[_oFI] + 2 * F].reshape((2, F))
+    ridge_diag = cf[dims[_oRD]:dims[_oRD] + K]
+    bary = cf[dims[_oBA]:dims[_oBA] + 3 * J].reshape((J, 3))
+    par = cf[dims[_oPA]:dims[_oPA] + _PAR]
+    tri = ci[dims[_oTRI]:dims[_oTRI] + 3 * J].reshape((J, 3))
+    fine_nb = ci[dims[_oNB]:dims[_oNB] + D * NB].reshape((D, NB))
+    fine_cnt = ci[dims[_oCNT]:dims[_oCNT] + D]
+    out_sh = wf[dims[_wSH]:dims[_wSH] + 3 * K].reshape((3, K))
+    out_w = wf[dims[_wW]:dims[_wW] + J]
+    res = wf[dims[_wRES]:dims[_wRES] + 8]
+    pts = wf[dims[_wPTS]:dims[_wPTS] + 2 * J].reshape((J, 2))
+    lum = wf[dims[_wLUM]:dims[_wLUM] + J]
+    lv = wf[dims[_wLV]:dims[_wLV] + J]
+    I = wf[dims[_wI]:dims[_wI] + 3 * J].reshape((J, 3))
+    B4 = wf[dims[_wB4]:dims[_wB4] + 4 * K].reshape((4, K))
+    G = wf[dims[_wG]:dims[_wG] + K * K].reshape((K, K))
+    A = wf[dims[_wA]:dims[_wA] + K * K].reshape((K, K))
+    E = wf[dims[_wE]:dims[_wE] + K]
+    yb_all = wf[dims[_wYB]:dims[_wYB] + D]
+    top = wf[dims[_wTOP]:dims[_wTOP] + dims[_KTOP]]
+    v1 = wf[dims[_wV1]:dims[_wV1] + K]
+    v2 = wf[dims[_wV2]:dims[_wV2] + K]
+    v3 = wf[dims[_wV3]:dims[_wV3] + K]
+    lum0 = wf[dims[_wL0]:dims[_wL0] + J]
+    saturation, black_level, min_valid_fraction, noise_sigma, lam_ref = par[0], par[1], par[2], par[3], par[4]
+    for i in range(8):
+        res[i] = 0.0
+    res[7] = np.nan
+    for i in range(lm.shape[0]):
+        if not (np.isfinite(lm[i, 0]) and np.isfinite(lm[i, 1])):
+            res[0] = _NO_FACE_CODE
+            return _NO_FACE_CODE
+
+    # ---- points and their spread (as sample_landmarks)
+    sx = 0.0
+    sy = 0.0
+    sxx = 0.0
+    n = 0
+    for j in range(J):
+        x = bary[j, 0] * lm[tri[j, 0], 0] + bary[j, 1] * lm[tri[j, 1], 0] + bary[j, 2] * lm[tri[j, 2], 0]
+        y = bary[j, 0] * lm[tri[j, 0], 1] + bary[j, 1] * lm[tri[j, 1], 1] + bary[j, 2] * lm[tri[j, 2], 1]
+        pts[j, 0] = x
+        pts[j, 1] = y
+        if np.isfinite(x) and np.isfinite(y):
+            sx += x
+            sy += y
+            sxx += x * x + y * y
+            n += 1
+    spread = 0.0
+    if n >= 2:
+        mx = sx / n
+        my = sy / n
+        spread = np.sqrt(max(sxx / n - mx * mx - my * my, 0.0))
+    radius = par[5] * spread
+
+    # ---- footprint samples (the arithmetic of _sample_bgr_linear, in three passes)
+    H, W, _ = img.shape
+    flat = img.reshape(-1)
+    size = flat.shape[0]
+    W3 = 3 * W
+    inb = wu8[0:J]
+    cx = lum  # (scratch until the samples are done) the points, or (PIXEL_CENTRE, radius 0) for a point with a
+    cy = lv  # tap outside: every tap's offset lies in the image
+    rj = lum0
+    rows = wq[0:10 * J].reshape((5, 2, J))  # 8 bytes from each tap's top-left and bottom-left corner pixel
+    wts = wf[dims[_wWTS]:dims[_wWTS] + 20 * J].reshape((5, 4, J))  # the tap weights (float64, as numba types them)
+    acc = wf[dims[_wACC]:dims[_wACC] + 3 * J].reshape((3, J))  # float64 sums of float32 tap values, as
+    for j in range(J):
+        xj = pts[j, 0]
+        yj = pts[j, 1]
+        ok_j = (xj + radius * -1.0 - PIXEL_CENTRE >= 0.0 and yj + radius * -1.0 - PIXEL_CENTRE >= 0.0
+                and xj + radius - PIXEL_CENTRE <= W - 1 and yj + radius - PIXEL_CENTRE <= H - 1)
+        inb[j] = ok_j
+        cx[j] = xj if ok_j else PIXEL_CENTRE
+        cy[j] = yj if ok_j else PIXEL_CENTRE
+        rj[j] = radius if ok_j else 0.0
+    for t in range(5):
+        fxt = _FX[t]
+        fyt = _FY[t]
+        for j in range(J):
+            x = cx[j] + rj[j] * fxt - PIXEL_CENTRE
+            y = cy[j] + rj[j] * fyt - PIXEL_CENTRE
+            x0 = min(int(x), W - 2)
+            y0 = min(int(y), H - 2)
+            fx = np.float32(x - x0)
+            fy = np.float32(y - y0)
+            wts[t, 0, j] = (1 - fx) * (1 - fy)
+            wts[t, 1, j] = fx * (1 - fy)
+            wts[t, 2, j] = (1 - fx) * fy
+            wts[t, 3, j] = fx * fy
+            rows[t, 0, j] = y0 * W3 + 3 * x0  # the byte offset, replaced by the bytes below
+    for t in range(5):
+        for j in range(J):
+            p = np.int64(rows[t, 0, j])
+            q = p + W3
+            if q + 8 <= size:
+                rows[t, 0, j] = _load_u64(flat, p)
+                rows[t, 1, j] = _load_u64(flat, q)
+            else:  # the image's last bytes: one at a time
+                u = np.uint64(0)
+                v = np.uint64(0)
+                for b in range(6):
+                    u |= np.uint64(flat[p + b]) << np.uint64(8 * b)
+                    v |= np.uint64(flat[q + b]) << np.uint64(8 * b)
+                rows[t, 0, j] = u
+                rows[t, 1, j] = v
+    m8 = np.uint64(255)
+    for c in range(3):
+        for j in range(J):
+            acc[c, j] = 0.0
+    for t in range(5):
+        for c in range(3):
+            s0 = np.uint64(8 * c)
+            s1 = np.uint64(8 * c + 24)
+            for j in range(J):
+                u = rows[t, 0, j]
+                v = rows[t, 1, j]
+                acc[c, j] += (wts[t, 0, j] * np.uint8((u >> s0) & m8) + wts[t, 1, j] * np.uint8((u >> s1) & m8)
+                              + wts[t, 2, j] * np.uint8((v >> s0) & m8) + wts[t, 3, j] * np.uint8((v >> s1) & m8))
+    sc = np.float32(0.2 / 255.0)
+    for j in range(J):
+        if inb[j] != 0 and not (use_keep and not keep[j]):
+            for c in range(3):  # I is RGB: the samples' BGR reversed, float32 values in float64
+                I[j, 2 - c] = np.float64(np.float32(acc[c, j] * sc))  # stored as float32, as the sampler does
+        else:
+            I[j, 0] = np.nan
+            I[j, 1] = np.nan
+            I[j, 2] = np.nan
+
+    # ---- validity, the black test, the median (as estimate_single)
+    n_valid = 0
+    for j in range(J):
+        v = par[6] * I[j, 0] + par[7] * I[j, 1] + par[8] * I[j, 2]
+        good = True
+        for c in range(3):
+            x = I[j, c]
+            if not (x < saturation and x > -0.01):  # False for NaN
+                good = False
+        lum[j] = v
+        out_w[j] = 1.0 if good else 0.0
+        n_valid += 1 if good else 0
+    for c in range(3):
+        for k in range(K):
+            out_sh[c, k] = 0.0
+    if n_valid < max(K + 2, min_valid_fraction * J):
+        res[0] = STATUS_TOO_FEW
+        return STATUS_TOO_FEW
+    i = 0
+    for j in range(J):
+        lum0[j] = lum[j] if np.isfinite(lum[j]) else 0.0
+        if out_w[j] > 0:
+            lv[i] = lum[j]
+            i += 1
+    k98 = int(0.98 * (J - 1))
+    if _kth_largest_buf(lum0, J - k98, top) < black_level:  # = np.sort(lum0)[k98]
+        res[0] = STATUS_TOO_DARK
+        return STATUS_TOO_DARK
+    scale = _median_inner(lv[:n_valid], n_valid)  # np.median's own selection (lv is scratch)
+    if not scale > 1e-4:
+        tot = 0.0
+        for j in range(J):  # lv was reordered: the mean in the valid positions' order, as lv.mean()
+            if out_w[j] > 0:
+                tot += lum[j]
+        scale = tot / n_valid
+        if not scale > 1e-4:
+            res[0] = STATUS_TOO_DARK
+            return STATUS_TOO_DARK
+
+    # ---- right-hand side of the luminance, c = y^T y (the colour rows are needed at one direction only: below)
+    b = B4[0]
+    for k in range(K):
+        b[k] = 0.0
+    c0 = 0.0
+    for j in range(J):
+        if out_w[j] > 0:
+            yj = lum[j] * (sqrt_p[j] / scale)
+            c0 += yj * yj
+            for k in range(K):
+                b[k] += T[j, k] * yj
+    n_bad = J - n_valid
+    exact_coarse = True
+    if n_bad == 0:
+        Gm = G_full
+        best, f, a, s = _coarse_pre(YT, b, G_full[0, 0], co[0], co[1], co[2], co[3], yb_all)
+    elif n_bad <= J // 8:
+        # nearly all valid: the coarse search with the missing rows imputed (one EM step), exact fine search
+        for k in range(K):
+            for l in range(K):
+                G[k, l] = G_full[k, l]
+        for j in range(J):
+            if out_w[j] == 0:
+                for k in range(K):
+                    tk = T[j, k]
+                    for l in range(K):
+                        G[k, l] -= tk * T[j, l]
+        tr = 0.0
+        for k in range(K):
+            tr += G[k, k]
+        for k in range(K):
+            for l in range(K):
+                A[k, l] = G[k, l]
+            A[k, k] += 1e-3 * tr / K * ridge_diag[k]
+        if not _solve_spd(A, b, E):  # (not positive definite: LU)
+            for k in range(K):
+                for l in range(K):
+                    A[k, l] = G[k, l]
+                A[k, k] += 1e-3 * tr / K * ridge_diag[k]
+            _solve_lu(A, b, E)
+        for k in range(K):
+            v1[k] = b[k]
+        for j in range(J):
+            if out_w[j] == 0:
+                p = 0.0
+                for k in range(K):
+                    p += T[j, k] * E[k]
+                for k in range(K):
+                    v1[k] += T[j, k] * p
+        best, f, a, s = _coarse_pre(YT, v1, G_full[0, 0], co[0], co[1], co[2], co[3], yb_all)
+        exact_coarse = False
+        Gm = G
+    else:
+        for k in range(K):
+            for l in range(K):
+                G[k, l] = 0.0
+        for j in range(J):
+            if out_w[j] > 0:
+                for k in range(K):
+                    tk = T[j, k]
+                    for l in range(K):
+                        G[k, l] += tk * T[j, l]
+        # Y G row by row; the grid search with this metric
+        g00 = G[0, 0]
+        b0 = b[0]
+        best, f, a, s = -1, np.inf, 0.0, 0.0
+        for d in range(D):
+            for l in range(K):
+                v2[l] = 0.0
+            yb = 0.0
+            for k in range(K):
+                yk = Ydirs[d, k]
+                yb += yk * b[k]
+                for l in range(K):
+                    v2[l] += yk * G[k, l]
+            q = 0.0
+            for l in range(K):
+                q += v2[l] * Ydirs[d, l]
+            fd, ad, sd = _solve2(g00, v2[0], q, b0, yb)
+            if fd < f:
+                best, f, a, s = d, fd, ad, sd
+        Gm = G
+    for k in range(K):
+        v3[k] = Ydirs[best, k]  # ybest
+    if not exact_coarse:  # re-score the coarse winner in the exact metric
+        f, a, s = _score_exact(Ydirs, best, Gm, b, v2)
+    if s > 0 or not exact_coarse:
+        nb = fine_nb[best]
+        cnt = fine_cnt[best]
+        if n_bad == 0:
+            nf, fc, ac, scf = -1, np.inf, 0.0, 0.0
+            g00 = Gm[0, 0]
+            b0 = b[0]
+            for ii in range(cnt):
+                m = nb[ii]
+                yb = 0.0
+                for k in range(K):
+                    yb += Yfine[m, k] * b[k]
+                fm, am, sm = _solve2(g00, fi[0, m], fi[1, m], b0, yb)
+                if fm < fc:
+                    nf, fc, ac, scf = m, fm, am, sm
+        else:
+            nf, fc, ac, scf = _fine_exact(Yfine, nb, cnt, Gm, b, v2)
+        if fc < f:
+            f, a, s = fc, ac, scf
+            for k in range(K):
+                v3[k] = Yfine[nf, k]
+    ybest = v3
+    for k in range(K):
+        E[k] = s * ybest[k]
+    E[0] += a
+    rss = max(f + c0, 0.0)
+    rms = np.sqrt(rss / max(float(n_valid), 1e-12))
+    # colour: each channel's own amplitudes at the chosen direction
+    for l in range(K):
+        v2[l] = 0.0
+    for k in range(K):
+        yk = ybest[k]
+        for l in range(K):
+            v2[l] += Gm[l, k] * yk  # G y
+    yGy1 = 0.0
+    for k in range(K):
+        yGy1 += ybest[k] * v2[k]
+    g00 = Gm[0, 0]
+    # the colour rows at the chosen direction only: Bc[0] = sum_j T_j0 I_jc w_j and ybest . Bc = sum_j
+    # (T_j . ybest) I_jc w_j (the products T^T (W I) of every channel, taken at e0 and ybest)
+    for r in range(1, 4):
+        B4[r, 0] = 0.0
+        B4[r, 1] = 0.0
+    for j in range(J):
+        if out_w[j] > 0:
+            wj = sqrt_p[j] / scale
+            u = 0.0
+            for k in range(K):
+                u += T[j, k] * ybest[k]
+            t0 = T[j, 0]
+            for ch in range(3):
+                x = I[j, ch] * wj
+                B4[ch + 1, 0] += t0 * x
+                B4[ch + 1, 1] += u * x
+    for ch in range(3):
+        bc0 = B4[ch + 1, 0]
+        if s > 0:
+            _, ac, scc = _solve2(g00, v2[0], yGy1, bc0, B4[ch + 1, 1])
+        else:
+            ac, scc = max(bc0 / max(g00, 1e-300), 0.0), 0.0
+        for k in range(K):
+            out_sh[ch, k] = (scc * ybest[k] + (ac if k == 0 else 0.0)) * scale
+    vx, vy, vz = E[3], E[1], E[2]
+    nrm = np.sqrt(vx * vx + vy * vy + vz * vz)
+    intensity = nrm / C1 * scale
+    if n_bad == 0:
+        info = lam_ref
+    else:
+        info = max(_sym3_min_eig(Gm[1:4, 1:4]), 0.0)
+    frac = n_valid / J
+    conf = frac * min(1.0, info / max(lam_ref, 1e-300)) ** 0.5 / (1.0 + (rms / (2 * noise_sigma)) ** 2)
+    if not (nrm > 1e-12 and np.isfinite(nrm)):
+        conf = 0.0
+        dx, dy, dz = 0.0, 0.0, 0.0
+    else:
+        dx, dy, dz = vx / nrm, vy / nrm, vz / nrm
+    conf = min(max(conf, 0.0), 1.0)
+    for ch in range(3):
+        for k in range(K):
+            if not np.isfinite(out_sh[ch, k]):
+                for c2 in range(3):
+                    for k2 in range(K):
+                        out_sh[c2, k2] = 0.0
+                res[0] = STATUS_NUMERICAL
+                return STATUS_NUMERICAL
+    res[0] = STATUS_OK
+    res[1] = dx
+    res[2] = dy
+    res[3] = dz
+    res[4] = intensity
+    res[5] = E[0] * scale
+    res[6] = conf
+    res[7] = rms
+    return STATUS_OK
+
+
+class FusedSingle:
+    """The packed constants and the preallocated buffers of :func:`estimate_frame` for one estimator.
+
+    Args:
+        est: a :class:`~facelight_torch.light.estimator.LightEstimator` (solver ``single``, not robust).
+        triangles: (J, 3) int landmark indices; barycentric: (J, 3) weights (the sample positions).
+        radius_per_spread: footprint radius in units of the points' RMS spread (footprint x eye_per_spread).
+
+    ``run(image, landmarks, keep)`` returns the status; the results are views into the work buffer
+    (``sh`` (3, K), ``weights`` (J,), ``res`` (8,), ``points`` (J, 2)), overwritten by the next call.
+
+    Example:
+        >>> f = FusedSingle(model.estimator, model.positions.triangles, model.positions.barycentric, 0.06)
+        >>> f.run(bgr_uint8, landmarks, None) in (0, 1, 2, 3, -1)
+        True
+    """
+
+    def __init__(self, est, triangles: np.ndarray, barycentric: np.ndarray, radius_per_spread: float) -> None:
+        J, K = est.J, est.K
+        D, F, NB = len(est.dirs), len(est.fine_dirs), est.fine_nb.shape[1]
+        nb = np.ascontiguousarray(est.fine_nb, np.int64)
+        # the padded neighbour lists repeat their first entries: the search stops at the first repeat
+        cnt = np.array([next((i for i in range(1, NB) if r[i] == r[0]), NB) for r in nb], np.int64)
+        s = est.settings
+        par = np.array([s.saturation, s.black_level, s.min_valid_fraction, s.noise_sigma, est._lam_ref,
+                        float(radius_per_spread), *LUMA], np.float64)
+        assert len(par) == _PAR
+        dims = np.zeros(_NDIMS, np.int64)
+        dims[[_J, _K, _D, _F, _NB]] = J, K, D, F, NB
+        dims[_KTOP] = J - int(0.98 * (J - 1))
+
+        def pack(parts, dtype):
+            out, off = [], 0
+            for slot, a in parts:
+                a = np.ascontiguousarray(a, dtype).reshape(-1)
+                dims[slot] = off
+                out.append(a)
+                off += a.size
+            return np.concatenate(out) if out else np.zeros(0, dtype)
+
+        self.cf = pack([(_oT, est.T), (_oTt, est._Tt), (_oSP, est.sqrt_p), (_oG, est._G_full), (_oY, est.Ydirs),
+                        (_oYT, est.Ydirs.T), (_oCO, np.stack([est._YG0_full, est._yGy_full, est._inv_det_full,
+                                                               est._inv_yy_full])),
+                        (_oYF, est.Yfine), (_oFI, np.stack([est._YG0_fine, est._yGy_fine])),
+                        (_oRD, est.ridge_diag), (_oBA, barycentric), (_oPA, par)], np.float64)
+        self.ci = pack([(_oTRI, triangles), (_oNB, nb), (_oCNT, cnt)], np.int64)
+        sizes = [(_wSH, 3 * K), (_wW, J), (_wRES, 8), (_wPTS, 2 * J), (_wLUM, J), (_wLV, J), (_wL0, J),
+                 (_wI, 3 * J), (_wB4, 4 * K), (_wG, K * K), (_wA, K * K), (_wE, K), (_wYB, D),
+                 (_wTOP, int(dims[_KTOP])), (_wV1, K), (_wV2, K), (_wV3, K), (_wACC, 3 * J), (_wWTS, 20 * J)]
+        self.wf = pack([(slot, np.zeros(n)) for slot, n in sizes], np.float64)
+        self.dims = dims
+        self.wu8 = np.zeros(J, np.uint8)
+        self.wq = np.zeros(10 * J, np.uint64)
+        self.no_keep = np.ones(J, np.bool_)
+        self.est = est
+        self.J, self.K = J, K
+        wf = self.wf
+        self.sh = wf[dims[_wSH]:dims[_wSH] + 3 * K].reshape(3, K)
+        self.weights = wf[dims[_wW]:dims[_wW] + J]
+        self.res = wf[dims[_wRES]:dims[_wRES] + 8]
+        self.points = wf[dims[_wPTS]:dims[_wPTS] + 2 * J].reshape(J, 2)
+
+    def estimate(self, status: int):
+        """The :class:`~facelight_torch.light.core.Estimate` of the last :meth:`run` (its arrays copied)."""
+        from facelight_torch.light.core import NO_FACE, STATUS, Estimate
+
+        if status == STATUS_OK:
+            r = self.res
+            return Estimate(self.sh.copy(), r[1:4].copy(), float(r[4]), float(r[5]), float(r[6]), True, "",
+                            "single", float(r[7]), self.weights.copy())
+        if status == _NO_FACE_CODE:
+            return Estimate.unusable(3, self.K, NO_FACE)
+        reason = STATUS.get(status, STATUS[STATUS_NUMERICAL])
+        if status == STATUS_TOO_FEW:
+            reason += f" ({int(self.weights.sum())} of {self.J})"
+        return Estimate.unusable(3, self.K, reason)
+
+    def run(self, image: np.ndarray, landmarks: np.ndarray, keep: np.ndarray | None) -> int:
+        """One frame: (H, W, 3) uint8 C-contiguous BGR (H, W >= 2), (468, >=2) float32/float64 landmarks,
+        optional (J,) bool positions to use. Returns the status (-1: non-finite landmarks)."""
+        if keep is None:
+            return int(estimate_frame(image, landmarks, self.no_keep, False, self.cf, self.ci, self.dims, self.wf,
+                                      self.wu8, self.wq))
+        return int(estimate_frame(image, landmarks, keep, True, self.cf, self.ci, self.dims, self.wf, self.wu8,
+                                  self.wq))

@@ -145,6 +145,7 @@ class FaceLightModel:
             raise ValueError(f"T {self.T.shape} does not match {len(self.positions)} positions")
         degree_of(self.T.shape[1])
         self._estimator: LightEstimator | None = None
+        self._fused = None  # the compiled per-frame path's constants and buffers (made on first use)
         if not self.eye_per_spread > 0:
             self.eye_per_spread = _eye_per_spread(self.positions)
 
@@ -182,10 +183,22 @@ class FaceLightModel:
                        visible: np.ndarray | None = None) -> Estimate:
         """Light from one uint8 image (grey or BGR) and its face landmarks (None = no face -> unusable), in the
         head frame; ``visible`` (J,) bool drops the other positions (e.g.
-        :class:`facelight_torch.face.visibility.PositionVisibility`)."""
+        :class:`facelight_torch.face.visibility.PositionVisibility`).
+
+        A BGR frame with the default solver (``single``, not robust), landmark positions and a linear camera
+        (gamma 1) runs as one compiled call (:class:`facelight_torch.light.kernels.FusedSingle`: sampling and
+        solve, no per-call allocation but the returned arrays); anything else samples, then solves."""
         est = self.estimator
         if not isinstance(image, np.ndarray) or image.dtype != np.uint8:
             raise TypeError(f"image must be a uint8 numpy array, got {getattr(image, 'dtype', type(image).__name__)}")
+        fused = self._fused_for(est, image, landmarks)
+        if fused is not None:
+            keep = None
+            if visible is not None:
+                keep = np.asarray(visible, np.bool_)
+                if keep.shape != (self.num_points,):
+                    raise ValueError(f"visible must be ({self.num_points},) bool, got {keep.shape}")
+            return fused.estimate(fused.run(image, landmarks, keep))
         C = 1 if image.ndim == 2 or image.shape[-1] == 1 else 3
         if landmarks is None or not np.isfinite(np.asarray(landmarks)[:, :2]).all():
             return Estimate.unusable(C, self.T.shape[1], NO_FACE)
@@ -199,6 +212,23 @@ class FaceLightModel:
             v = np.array(v, np.float32)
             v[~keep] = np.nan  # missing
         return est.estimate(v)
+
+    def _fused_for(self, est: LightEstimator, image: np.ndarray, landmarks):
+        """The compiled one-call path for this frame, or None when it does not apply (see :meth:`estimate_image`)."""
+        s = est.settings
+        if not (s.solver == "single" and not s.robust and est.use_kernel and self.gamma == 1.0
+                and self.positions.frame == "landmarks" and image.ndim == 3 and image.shape[2] == 3
+                and image.shape[0] >= 2 and image.shape[1] >= 2 and image.flags.c_contiguous
+                and isinstance(landmarks, np.ndarray) and landmarks.dtype in (np.float32, np.float64)
+                and landmarks.ndim == 2 and landmarks.shape[0] == 468 and landmarks.shape[1] >= 2):
+            return None
+        f = self._fused
+        if f is None or f.est is not est:
+            from facelight_torch.light.kernels import FusedSingle
+
+            f = self._fused = FusedSingle(est, self.positions.triangles, self.positions.barycentric,
+                                          self.footprint * self.eye_per_spread)
+        return f
 
     def _sample_fast(self, image: np.ndarray, landmarks: np.ndarray) -> np.ndarray:
         """Points, footprint radius and samples in one compiled call (same values as :meth:`sample`)."""
