@@ -1,0 +1,131 @@
+"""The fused per-frame kernel (light/kernels.py ``estimate_frame``, used by ``FaceLightModel.estimate_image`` for
+BGR frames) against the two-call compiled path it replaces (``sample_landmarks`` then ``estimate_single``) and
+against the torch estimator (an independent implementation of sampling and solve).
+
+The two-call path is the semantics: the same status and reason, the same per-position weights, ``sh`` within
+1e-6 relative (measured: 1.2e-8 on 900 demo-frame cases and 316 Yale B images), on inputs that reach every
+branch (all valid, a few missing (the imputed coarse search), many missing (the recomputed metric), too few,
+black, saturated, no face, a visibility mask).
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from facelight_torch.light.model import FaceLightModel, default_model_path
+from facelight_torch.paths import DATA_DIR
+
+MODEL = FaceLightModel.load(default_model_path())
+
+
+def _two_call(model, img, lm, visible=None):
+    """The previous per-frame path: compiled sampling, then the compiled solve."""
+    if lm is None or not np.isfinite(np.asarray(lm)[:, :2]).all():
+        from facelight_torch.light.core import NO_FACE, Estimate
+
+        return Estimate.unusable(3, model.T.shape[1], NO_FACE)
+    v = model._sample_fast(img, lm)[:, ::-1]
+    if visible is not None:
+        v = np.array(v, np.float32)
+        v[~visible] = np.nan
+    return model.estimator.estimate(v)
+
+
+def _face(H=480, W=640, width=220.0, shift=(0.0, 0.0)):
+    """The FaceMesh template's landmarks as a frontal face of ``width`` px in an H x W frame (468, 2) px."""
+    lm = np.load(DATA_DIR / "facemesh_template.npz")["points"][:, :2].astype(np.float64)
+    lm[:, 1] *= -1  # y up -> rows down
+    lm = (lm - lm.mean(0)) / np.ptp(lm[:, 0]) * width + [W / 2 + shift[0], H / 2 + shift[1]]
+    return lm
+
+
+def _shaded(H=480, W=640, seed=0, gain=1.0):
+    """A smooth lit-from-one-side BGR frame with noise (uint8)."""
+    rng = np.random.default_rng(seed)
+    yy, xx = np.mgrid[0:H, 0:W]
+    g = 60 + 150 * (0.5 + 0.5 * np.cos(xx / W * rng.uniform(1, 4) + rng.uniform(0, 6)))
+    g = g * (0.7 + 0.3 * np.sin(yy / H * 3))
+    img = g[..., None] * rng.uniform(0.6, 1.0, 3) * gain + rng.normal(0, 3, (H, W, 3))
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
+def _cases():
+    rng = np.random.default_rng(4)
+    lm = _face()
+    yield "plain", _shaded(seed=1), lm, None
+    yield "visibility mask", _shaded(seed=2), lm, rng.random(MODEL.num_points) > 0.3
+    img = _shaded(seed=3)
+    img[225:240, 300:330] = 255  # a clipped highlight: a few positions missing (imputed coarse search)
+    yield "few saturated", img, lm, None
+    img = _shaded(seed=4)
+    img[:240] = 255  # the upper half clipped: many missing (recomputed metric)
+    yield "many saturated", img, lm, None
+    yield "partly outside", _shaded(seed=5), _face(shift=(0, 205)), None
+    yield "mostly outside", _shaded(seed=6), _face(shift=(330, 120)), None
+    yield "black", np.full((480, 640, 3), 3, np.uint8), lm, None
+    yield "white", np.full((480, 640, 3), 255, np.uint8), lm, None
+    bad = lm.copy()
+    bad[10, 0] = np.nan
+    yield "non-finite landmark", _shaded(seed=7), bad, None
+    yield "float32 landmarks, small frame", _shaded(200, 180, seed=8), _face(200, 180, 90).astype(np.float32), None
+    yield "dim", _shaded(seed=9, gain=0.15), lm, None
+    yield "tiny face", _shaded(seed=10), _face(width=40), None
+
+
+@pytest.mark.parametrize("name,img,lm,vis", list(_cases()), ids=[c[0] for c in _cases()])
+def test_fused_matches_the_two_call_path(name, img, lm, vis):
+    assert MODEL._fused_for(MODEL.estimator, img, lm) is not None  # the fused path applies to these frames
+    a = MODEL.estimate_image(img, lm, vis)
+    b = _two_call(MODEL, img, lm, vis)
+    assert (a.usable, a.reason) == (b.usable, b.reason), name
+    if b.usable:
+        assert np.abs(a.sh - b.sh).max() <= 1e-6 * np.abs(b.sh).max(), name
+        np.testing.assert_allclose(a.direction, b.direction, atol=1e-7)
+        assert np.array_equal(a.weights, b.weights), name
+        assert a.confidence == pytest.approx(b.confidence, abs=1e-7)
+        assert a.rms == pytest.approx(b.rms, rel=1e-6)
+        assert a.intensity == pytest.approx(b.intensity, rel=1e-6)
+        assert a.ambient == pytest.approx(b.ambient, rel=1e-6)
+
+
+def test_fused_returns_own_arrays_and_checks_visible():
+    img, lm = _shaded(seed=1), _face()
+    a = MODEL.estimate_image(img, lm)
+    sh = a.sh.copy()
+    MODEL.estimate_image(_shaded(seed=2), lm)  # the next call reuses the buffers, not the returned arrays
+    assert np.array_equal(a.sh, sh)
+    with pytest.raises(ValueError, match="visible"):
+        MODEL.estimate_image(img, lm, np.ones(3, bool))
+
+
+def test_fused_matches_torch_on_demo_frames():
+    """Against the torch estimator (float64 solve, its own float32 sampling) on the bundled recording."""
+    av = pytest.importorskip("av")
+    from facelight_torch.face.tracking import HeadTracker
+    from facelight_torch.light.torch_estimator import TorchLightEstimator
+    from facelight_torch.synth.recording import demo_video_path
+
+    ref = TorchLightEstimator.from_model(MODEL, torch.float64).eval()
+    tracker = HeadTracker()
+    n = 0
+    try:
+        with av.open(str(demo_video_path(None))) as c:
+            for i, fr in enumerate(c.decode(video=0)):
+                if i >= 24:
+                    break
+                img = fr.to_ndarray(format="bgr24")
+                res = tracker.update(img)
+                if res.landmarks is None:
+                    continue
+                a = MODEL.estimate_image(img, res.landmarks)
+                with torch.inference_mode():
+                    t = ref(torch.from_numpy(img), torch.from_numpy(MODEL.points(res.landmarks).astype(np.float32)))
+                assert a.usable == (int(t["status"][0]) == 0), i
+                if a.usable:
+                    want = t["sh"].numpy()
+                    assert np.abs(a.sh - want).max() <= 1e-4 * np.abs(want).max(), i
+                    n += 1
+    finally:
+        tracker.close()
+    assert n >= 10
