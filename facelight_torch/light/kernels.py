@@ -518,6 +518,15 @@ def _load_u64(typingctx, arr, idx):
     return sig, codegen
 
 
+@njit(cache=True, nogil=True, fastmath={"reassoc", "nsz", "contract"})
+def _dot(a, b, n):
+    """sum_i a[i] b[i] for i < n, reassociated (vectorised partial sums, as a BLAS dot product orders them)."""
+    acc = 0.0
+    for i in range(n):
+        acc += a[i] * b[i]
+    return acc
+
+
 @njit(cache=True, nogil=True)
 def _kth_largest_buf(a, k, top):
     """:func:`_kth_largest` with the insertion list in ``top`` (k,)."""
@@ -575,18 +584,13 @@ def _solve_spd(A, b, x):
     changed). Returns False (x undefined) if A is not numerically positive definite."""
     n = A.shape[0]
     for k in range(n):
-        d = A[k, k]
-        for l in range(k):
-            d -= A[k, l] * A[k, l]
+        d = A[k, k] - _dot(A[k], A[k], k)
         if not d > 0.0:
             return False
         d = np.sqrt(d)
         A[k, k] = d
         for i in range(k + 1, n):
-            v = A[i, k]
-            for l in range(k):
-                v -= A[i, l] * A[k, l]
-            A[i, k] = v / d
+            A[i, k] = (A[i, k] - _dot(A[i], A[k], k)) / d
     for i in range(n):  # L z = b
         v = b[i]
         for l in range(i):
@@ -845,8 +849,10 @@ def estimate_frame(img, lm, keep, use_keep, cf, ci, dims, wf, wu8, wq):
             for j in range(J):
                 u = rows[t, 0, j]
                 v = rows[t, 1, j]
-                acc[c, j] += (wts[t, 0, j] * np.uint8((u >> s0) & m8) + wts[t, 1, j] * np.uint8((u >> s1) & m8)
-                              + wts[t, 2, j] * np.uint8((v >> s0) & m8) + wts[t, 3, j] * np.uint8((v >> s1) & m8))
+                acc[c, j] += (wts[t, 0, j] * np.float64(np.int64((u >> s0) & m8))
+                              + wts[t, 1, j] * np.float64(np.int64((u >> s1) & m8))
+                              + wts[t, 2, j] * np.float64(np.int64((v >> s0) & m8))
+                              + wts[t, 3, j] * np.float64(np.int64((v >> s1) & m8)))
     sc = np.float32(0.2 / 255.0)
     for j in range(J):
         if inb[j] != 0 and not (use_keep and not keep[j]):
@@ -898,15 +904,13 @@ def estimate_frame(img, lm, keep, use_keep, cf, ci, dims, wf, wu8, wq):
 
     # ---- right-hand side of the luminance, c = y^T y (the colour rows are needed at one direction only: below)
     b = B4[0]
-    for k in range(K):
-        b[k] = 0.0
-    c0 = 0.0
+    Tt = cf[dims[_oTt]:dims[_oTt] + K * J].reshape((K, J))
+    yv = lum0  # (the black test is done) y = W^(1/2) lum / scale, 0 where missing
     for j in range(J):
-        if out_w[j] > 0:
-            yj = lum[j] * (sqrt_p[j] / scale)
-            c0 += yj * yj
-            for k in range(K):
-                b[k] += T[j, k] * yj
+        yv[j] = lum[j] * (sqrt_p[j] / scale) if out_w[j] > 0 else 0.0
+    for k in range(K):
+        b[k] = _dot(Tt[k], yv, J)
+    c0 = _dot(yv, yv, J)
     n_bad = J - n_valid
     exact_coarse = True
     if n_bad == 0:
@@ -940,9 +944,7 @@ def estimate_frame(img, lm, keep, use_keep, cf, ci, dims, wf, wu8, wq):
             v1[k] = b[k]
         for j in range(J):
             if out_w[j] == 0:
-                p = 0.0
-                for k in range(K):
-                    p += T[j, k] * E[k]
+                p = _dot(T[j], E, K)
                 for k in range(K):
                     v1[k] += T[j, k] * p
         best, f, a, s = _coarse_pre(YT, v1, G_full[0, 0], co[0], co[1], co[2], co[3], yb_all)
@@ -1022,20 +1024,21 @@ def estimate_frame(img, lm, keep, use_keep, cf, ci, dims, wf, wu8, wq):
     g00 = Gm[0, 0]
     # the colour rows at the chosen direction only: Bc[0] = sum_j T_j0 I_jc w_j and ybest . Bc = sum_j
     # (T_j . ybest) I_jc w_j (the products T^T (W I) of every channel, taken at e0 and ybest)
-    for r in range(1, 4):
-        B4[r, 0] = 0.0
-        B4[r, 1] = 0.0
+    u = lum0  # T ybest (J,), as K row updates
     for j in range(J):
-        if out_w[j] > 0:
-            wj = sqrt_p[j] / scale
-            u = 0.0
-            for k in range(K):
-                u += T[j, k] * ybest[k]
-            t0 = T[j, 0]
-            for ch in range(3):
-                x = I[j, ch] * wj
-                B4[ch + 1, 0] += t0 * x
-                B4[ch + 1, 1] += u * x
+        u[j] = 0.0
+    for k in range(K):
+        yk = ybest[k]
+        for j in range(J):
+            u[j] += Tt[k, j] * yk
+    X = acc  # (the sampling is done) the colour rows W^(1/2) I / scale, 0 where missing
+    for j in range(J):
+        wj = sqrt_p[j] / scale if out_w[j] > 0 else 0.0
+        for ch in range(3):
+            X[ch, j] = I[j, ch] * wj if out_w[j] > 0 else 0.0
+    for ch in range(3):
+        B4[ch + 1, 0] = _dot(Tt[0], X[ch], J)
+        B4[ch + 1, 1] = _dot(u, X[ch], J)
     for ch in range(3):
         bc0 = B4[ch + 1, 0]
         if s > 0:
