@@ -6,7 +6,8 @@ yale --model models/default.onnx`` works unchanged. Loading checks the file and 
 :class:`~facelight_torch.errors.ModelFileError` naming the file when it is corrupted, truncated or mismatched.
 
 Benchmark (not a test): ``python -m export.runtime --bench [--model models/default.onnx]``
-prints one estimate's median microseconds (sampling included, one thread) in onnxruntime, torch and numpy.
+prints one estimate's median microseconds (sampling included, one thread) in onnxruntime, torch and numpy;
+``--floors`` prints what any graph or compiled call costs here (a 1-node graph, each added node, a numba call).
 
 Example:
     >>> from facelight_torch.paths import MODELS_DIR
@@ -30,7 +31,7 @@ import numpy as np
 from facelight_torch.errors import ModelFileError, read_bytes
 from facelight_torch.light.core import NO_FACE, STATUS_OK, Estimate, status_reason
 
-__all__ = ["OnnxLightModel", "OPTIMIZATION_LEVELS", "benchmark", "main"]
+__all__ = ["OnnxLightModel", "OPTIMIZATION_LEVELS", "benchmark", "floors", "main"]
 
 OPTIMIZATION_LEVELS = ("disable", "basic", "extended", "all")
 _REQUIRED_META = ("num_points", "sh_degree", "facelight_version", "format_version", "onnx_interface", "positions",
@@ -314,9 +315,93 @@ def benchmark(onnx_path: str | Path, npz_path: str | Path | None = None, repeats
     return res
 
 
+def _time_cpu(fn, repeats: int) -> tuple[float, float]:
+    """(median wall us, median CPU us of the calling thread) of ``fn()`` over ``repeats`` calls."""
+    for _ in range(50):
+        fn()
+    w, c = [], []
+    for _ in range(repeats):
+        t0, c0 = time.perf_counter_ns(), time.thread_time_ns()
+        fn()
+        c.append(time.thread_time_ns() - c0)
+        w.append(time.perf_counter_ns() - t0)
+    return float(np.median(w)) / 1e3, float(np.median(c)) / 1e3
+
+
+def floors(repeats: int = 3000) -> dict[str, tuple[float, float]]:
+    """What the per-frame call costs before any work, on this machine: (wall us, CPU us) medians.
+
+    onnxruntime (1 thread, ``ORT_ENABLE_ALL``) with the estimator's inputs (a 640x480x3 uint8 image, (800, 2)
+    points): a 2-node graph (ReduceSum, Identity) by ``session.run`` and by ``run_with_iobinding`` (output bound to a preallocated
+    array; inputs re-bound per call as the video loop does, and bound once); chains of 120 cheap nodes (scalar
+    Adds; Muls on (2, 800)) give the cost per added node. numba: a compiled call with the fused kernel's 11
+    arguments doing nothing; an empty Python call.
+    """
+    import onnx
+    import onnxruntime as ort
+    from numba import njit
+    from onnx import TensorProto as TP
+    from onnx import helper as h
+
+    img = np.random.default_rng(0).integers(0, 255, (480, 640, 3), dtype=np.uint8)
+    pts = (np.random.default_rng(1).random((800, 2)) * 300).astype(np.float32)
+    feeds = {"image": img, "points": pts}
+
+    def session(n_nodes: int, vector: bool):
+        first = h.make_node("Transpose", ["points"], ["x0"], perm=[1, 0]) if vector else \
+            h.make_node("ReduceSum", ["points"], ["x0"], keepdims=0)
+        nodes = [first] + [h.make_node("Mul" if vector else "Add", [f"x{i}", "one"], [f"x{i + 1}"])
+                           for i in range(n_nodes)]
+        nodes.append(h.make_node("ReduceSum", [f"x{n_nodes}"], ["y"], keepdims=0) if vector else
+                     h.make_node("Identity", [f"x{n_nodes}"], ["y"]))
+        init = [onnx.numpy_helper.from_array(np.array(1.0001 if vector else 1.0, np.float32), "one")]
+        g = h.make_graph(nodes, "floor", [h.make_tensor_value_info("image", TP.UINT8, ["H", "W", 3]),
+                                          h.make_tensor_value_info("points", TP.FLOAT, [800, 2])],
+                         [h.make_tensor_value_info("y", TP.FLOAT, [])], initializer=init if n_nodes else [])
+        m = h.make_model(g, opset_imports=[h.make_opsetid("", 17)])
+        m.ir_version = 8
+        so = ort.SessionOptions()
+        so.intra_op_num_threads = so.inter_op_num_threads = 1
+        so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        so.log_severity_level = 3
+        return ort.InferenceSession(m.SerializeToString(), so, providers=["CPUExecutionProvider"])
+
+    out: dict[str, tuple[float, float]] = {}
+    y = np.zeros((), np.float32)
+    for n, vec in ((0, False), (120, False), (120, True)):
+        s = session(n, vec)
+        io = s.io_binding()
+        io.bind_output("y", "cpu", 0, np.float32, [], y.ctypes.data)
+
+        def rebind(s=s, io=io):
+            io.bind_cpu_input("image", img)
+            io.bind_cpu_input("points", pts)
+            s.run_with_iobinding(io)
+
+        key = "2 nodes" if n == 0 else f"{n + 2} nodes ({'(2, 800) Mul' if vec else 'scalar Add'} chain)"
+        out[f"onnxruntime session.run, {key}"] = _time_cpu(lambda s=s: s.run(["y"], feeds), repeats)
+        out[f"onnxruntime run_with_iobinding (inputs re-bound), {key}"] = _time_cpu(rebind, repeats)
+        if n == 0:
+            rebind()
+            out[f"onnxruntime run_with_iobinding (bound once), {key}"] = _time_cpu(
+                lambda s=s, io=io: s.run_with_iobinding(io), repeats)
+
+    @njit(nogil=True)
+    def nothing(a, b, c, d, e, f, g, h_, i, j, k):  # noqa: ARG001 - the fused kernel's argument count
+        return 0
+
+    arrs = (img, pts, np.ones(800, np.bool_), False, np.zeros(10), np.zeros(10, np.int64), np.zeros(4, np.int64),
+            np.zeros(10), np.zeros(10, np.uint8), np.zeros(10, np.uint64), 0)
+    out["numba call with 11 arguments, no work"] = _time_cpu(lambda: nothing(*arrs), repeats)
+    out["empty Python call"] = _time_cpu(lambda: None, repeats)
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m export.runtime", description=__doc__.splitlines()[0])
     ap.add_argument("--bench", action="store_true", help="print median microseconds per estimate")
+    ap.add_argument("--floors", action="store_true", help="print the cost of an empty graph, of each added node "
+                    "and of a compiled call (what bounds --bench)")
     ap.add_argument("--model", default="models/default.onnx")
     ap.add_argument("--npz", default=None, help="the .npz model for the torch/numpy timings (default: bundled)")
     ap.add_argument("--repeats", type=int, default=500)
@@ -324,6 +409,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--input", choices=("demo", "yale"), default="demo",
                     help="the bundled demo frame (640x480) or a Yale B image")
     a = ap.parse_args(argv)
+    if a.floors:
+        for k, (w, c) in floors().items():
+            print(f"  {k:80s} {w:7.1f} us wall, {c:7.1f} us CPU")
+        print(f"  (machine load average {os.getloadavg()[0]:.2f}; medians of 3000 calls)")
+        return 0
     if not a.bench:
         ap.print_help()
         return 2
