@@ -267,7 +267,8 @@ def _bench_inputs(model_npz, landmarks_from_yale: bool = True, source: str = "de
 def benchmark(onnx_path: str | Path, npz_path: str | Path | None = None, repeats: int = 500,
               source: str = "demo", rounds: int = 5) -> dict[str, float]:
     """Median microseconds of one estimate (sampling included) in onnxruntime (1 thread), torch and numpy:
-    the median over ``rounds`` interleaved rounds of each one's median over ``repeats`` calls."""
+    the median over ``rounds`` interleaved rounds of each one's median over ``repeats`` calls (wall clock;
+    ``*_cpu_us``: the calling thread's CPU time, less sensitive to other jobs)."""
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     import torch
 
@@ -292,24 +293,28 @@ def benchmark(onnx_path: str | Path, npz_path: str | Path | None = None, repeats
         return nm.estimate_image(img, lm) if lm is not None else nm.estimator.estimate(
             sample_image(img, pts64, footprint_radius(pts64, nm.footprint, nm.eye_per_spread))[:, ::-1])
 
-    def t(fn) -> float:
+    def t(fn) -> tuple[float, float]:
         for _ in range(20):
             fn()
-        ts = []
+        ts, cs = [], []
         for _ in range(repeats):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter_ns(), time.thread_time_ns()
             fn()
-            ts.append(time.perf_counter() - t0)
-        return float(np.median(ts) * 1e6)
+            cs.append(time.thread_time_ns() - c0)
+            ts.append(time.perf_counter_ns() - t0)
+        return float(np.median(ts)) / 1e3, float(np.median(cs)) / 1e3
 
     fns = {"onnxruntime_us": lambda: om.run(img, pts),  # the loop's call: IO binding, 1 thread
            "torch_us": lambda: est(ti, tp), "numpy_us": numpy_once}
-    runs: dict[str, list[float]] = {k: [] for k in fns}
+    if lm is not None:  # the previous numpy path for comparison: compiled sampling, then the compiled solve
+        fns["numpy_two_call_us"] = lambda: nm.estimator.estimate(nm._sample_fast(img, lm)[:, ::-1])
+    runs: dict[str, list[tuple[float, float]]] = {k: [] for k in fns}
     with torch.inference_mode():
         for _ in range(max(1, rounds)):
             for k, fn in fns.items():
                 runs[k].append(t(fn))
-    res = {k: float(np.median(v)) for k, v in runs.items()}
+    res = {k: float(np.median([w for w, _ in v])) for k, v in runs.items()}
+    res.update({k.replace("_us", "_cpu_us"): float(np.median([c for _, c in v])) for k, v in runs.items()})
     res["input"] = what  # type: ignore[assignment]
     res["num_points"] = om.num_points
     return res
@@ -427,9 +432,13 @@ def main(argv: list[str] | None = None) -> int:
     except OSError:
         load = float("nan")
     print(f"one estimate, J={r['num_points']}, sampling included, 1 thread, input {r['input']}:")
-    print(f"  onnxruntime {r['onnxruntime_us']:8.1f} us (median of {a.rounds} rounds x {a.repeats})")
-    print(f"  torch       {r['torch_us']:8.1f} us")
-    print(f"  numpy       {r['numpy_us']:8.1f} us")
+    print(f"  onnxruntime {r['onnxruntime_us']:8.1f} us ({r['onnxruntime_cpu_us']:.1f} us CPU; median of {a.rounds} "
+          f"rounds x {a.repeats})")
+    print(f"  torch       {r['torch_us']:8.1f} us ({r['torch_cpu_us']:.1f} us CPU)")
+    print(f"  numpy       {r['numpy_us']:8.1f} us ({r['numpy_cpu_us']:.1f} us CPU; one compiled call)")
+    if "numpy_two_call_us" in r:
+        print(f"  numpy, two calls (sampling, then solve: the previous path) {r['numpy_two_call_us']:8.1f} us "
+              f"({r['numpy_two_call_cpu_us']:.1f} us CPU)")
     print(f"  (machine load average {load:.2f}; the machine is shared, timings vary)")
     return 0
 
