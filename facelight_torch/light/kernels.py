@@ -1000,7 +1000,25 @@ def estimate_frame(img, lm, keep, use_keep, cf, ci, dims, wf, wu8, wq):
                 if fm < fc:
                     nf, fc, ac, scf = m, fm, am, sm
         else:
-            nf, fc, ac, scf = _fine_exact(Yfine, nb, cnt, Gm, b, v2)
+            # the candidates' Y G in one matrix product (BLAS), then the 2x2 solves as _fine_exact does
+            Yc = wts.reshape(-1)[:cnt * K].reshape((cnt, K))  # (the tap weights are spent)
+            GYc = wts.reshape(-1)[cnt * K:2 * cnt * K].reshape((cnt, K))
+            for ii in range(cnt):
+                for k in range(K):
+                    Yc[ii, k] = Yfine[nb[ii], k]
+            np.dot(Yc, Gm, GYc)
+            nf, fc, ac, scf = -1, np.inf, 0.0, 0.0
+            g00 = Gm[0, 0]
+            b0 = b[0]
+            for ii in range(cnt):
+                yb = 0.0
+                yy = 0.0
+                for k in range(K):
+                    yb += Yc[ii, k] * b[k]
+                    yy += GYc[ii, k] * Yc[ii, k]
+                fm, am, sm = _solve2(g00, GYc[ii, 0], yy, b0, yb)
+                if fm < fc:
+                    nf, fc, ac, scf = nb[ii], fm, am, sm
         if fc < f:
             f, a, s = fc, ac, scf
             for k in range(K):
