@@ -960,23 +960,19 @@ def estimate_frame(img, lm, keep, use_keep, cf, ci, dims, wf, wu8, wq):
                     tk = T[j, k]
                     for l in range(K):
                         G[k, l] += tk * T[j, l]
-        # Y G row by row; the grid search with this metric
+        # the grid search with this metric
         g00 = G[0, 0]
         b0 = b[0]
         best, f, a, s = -1, np.inf, 0.0, 0.0
+        YG = wts.reshape(-1)[:D * K].reshape((D, K))  # (the tap weights are spent) Y G in one BLAS product
+        np.dot(Ydirs, G, YG)
         for d in range(D):
-            for l in range(K):
-                v2[l] = 0.0
             yb = 0.0
-            for k in range(K):
-                yk = Ydirs[d, k]
-                yb += yk * b[k]
-                for l in range(K):
-                    v2[l] += yk * G[k, l]
             q = 0.0
-            for l in range(K):
-                q += v2[l] * Ydirs[d, l]
-            fd, ad, sd = _solve2(g00, v2[0], q, b0, yb)
+            for k in range(K):
+                yb += Ydirs[d, k] * b[k]
+                q += YG[d, k] * Ydirs[d, k]
+            fd, ad, sd = _solve2(g00, YG[d, 0], q, b0, yb)
             if fd < f:
                 best, f, a, s = d, fd, ad, sd
         Gm = G
