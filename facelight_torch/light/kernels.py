@@ -918,15 +918,21 @@ def estimate_frame(img, lm, keep, use_keep, cf, ci, dims, wf, wu8, wq):
         best, f, a, s = _coarse_pre(YT, b, G_full[0, 0], co[0], co[1], co[2], co[3], yb_all)
     elif n_bad <= J // 8:
         # nearly all valid: the coarse search with the missing rows imputed (one EM step), exact fine search
-        for k in range(K):
-            for l in range(K):
-                G[k, l] = G_full[k, l]
+        # G = G_full - Tb^T Tb: the missing rows gathered, their Gram matrix as one BLAS product
+        scratch = wts.reshape(-1)  # (the tap weights are spent)
+        Tb = scratch[:n_bad * K].reshape((n_bad, K))
+        TbT = scratch[n_bad * K:2 * n_bad * K].reshape((K, n_bad))
+        i = 0
         for j in range(J):
             if out_w[j] == 0:
                 for k in range(K):
-                    tk = T[j, k]
-                    for l in range(K):
-                        G[k, l] -= tk * T[j, l]
+                    Tb[i, k] = T[j, k]
+                    TbT[k, i] = T[j, k]
+                i += 1
+        np.dot(TbT, Tb, A)
+        for k in range(K):
+            for l in range(K):
+                G[k, l] = G_full[k, l] - A[k, l]
         tr = 0.0
         for k in range(K):
             tr += G[k, k]
