@@ -129,3 +129,21 @@ def test_fused_matches_torch_on_demo_frames():
     finally:
         tracker.close()
     assert n >= 10
+
+
+def test_fused_path_reports_the_directionless_prior_like_the_solver():
+    """A flat-lit face (nearly all ambient): the one-call path reports the model's directionless direction, as
+    the solver does (``LightEstimator.estimate``), and keeps the fitted ``sh``."""
+    prior = MODEL.settings.directionless_direction
+    if prior is None:
+        pytest.skip("the bundled model has no directionless_direction")
+    rng = np.random.default_rng(7)
+    img = np.clip(140 + rng.normal(0, 2, (480, 640, 3)), 0, 255).astype(np.uint8)
+    lm = _face()
+    fused = MODEL.estimate_image(img, lm)
+    ref = _two_call(MODEL, img, lm)
+    assert fused.usable and ref.usable and not fused.has_direction
+    p = np.asarray(prior, np.float64)
+    np.testing.assert_allclose(fused.direction, p / np.linalg.norm(p), atol=1e-9)
+    np.testing.assert_allclose(fused.direction, ref.direction, atol=1e-9)
+    np.testing.assert_allclose(fused.sh, ref.sh, rtol=1e-6, atol=1e-9)

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import io
 import json
+import threading
 import zipfile
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -26,7 +27,7 @@ import numpy as np
 from facelight_torch import __version__
 from facelight_torch.atomic import atomic_path
 from facelight_torch.errors import ModelFileError, read_bytes
-from facelight_torch.light.core import LUMA_BGR, NO_FACE, Estimate
+from facelight_torch.light.core import LUMA_BGR, NO_FACE, Estimate, with_directionless_prior
 from facelight_torch.light.estimator import EstimatorSettings, LightEstimator
 from facelight_torch.face.positions import SamplePositions
 from facelight_torch.face.sampling import (DEFAULT_FOOTPRINT, footprint_radius, point_spread, sample_footprint,
@@ -146,8 +147,18 @@ class FaceLightModel:
         degree_of(self.T.shape[1])
         self._estimator: LightEstimator | None = None
         self._fused = None  # the compiled per-frame path's constants and buffers (made on first use)
+        self._fused_lock = threading.Lock()
         if not self.eye_per_spread > 0:
             self.eye_per_spread = _eye_per_spread(self.positions)
+
+    def __getstate__(self) -> dict:  # a pickled model (worker processes) leaves its per-process buffers and lock
+        d = dict(self.__dict__)
+        d["_fused"], d["_fused_lock"] = None, None
+        return d
+
+    def __setstate__(self, d: dict) -> None:
+        self.__dict__.update(d)
+        self._fused_lock = threading.Lock()
 
     @property
     def num_points(self) -> int:
@@ -198,7 +209,9 @@ class FaceLightModel:
                 keep = np.asarray(visible, np.bool_)
                 if keep.shape != (self.num_points,):
                     raise ValueError(f"visible must be ({self.num_points},) bool, got {keep.shape}")
-            return fused.estimate(fused.run(image, landmarks, keep))
+            with self._fused_lock:  # the buffers are shared and the compiled call releases the GIL
+                e = fused.estimate(fused.run(image, landmarks, keep))
+            return with_directionless_prior(e, est.settings.directionless_direction)
         C = 1 if image.ndim == 2 or image.shape[-1] == 1 else 3
         if landmarks is None or not np.isfinite(np.asarray(landmarks)[:, :2]).all():
             return Estimate.unusable(C, self.T.shape[1], NO_FACE)
