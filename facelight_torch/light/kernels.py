@@ -449,18 +449,9 @@ def estimate_single(I, valid, T, Tt, sqrt_p, G_full, Ydirs, YG0_full, yGy_full, 
 
 
 @njit(cache=True, nogil=True)
-def sample_landmarks(img, lut, lm, tri, bary, radius_per_spread, out, pts):
-    """Points from landmarks, their spread, and footprint sampling, in one call.
-
-    Args:
-        img: (H, W, C) uint8; lut: (256,) float32; lm: (468, >=2) landmarks (float32 or float64).
-        tri: (J, 3) int64 landmark indices; bary: (J, 3) float64 weights.
-        radius_per_spread: footprint radius in units of the points' RMS spread (footprint x eye_per_spread).
-        out: (J, C) float32 written (see :func:`sample_u8`); pts: (J, 2) float64 written (the pixel points).
-
-    Returns:
-        number of valid positions.
-    """
+def _points_spread(lm, tri, bary, pts) -> float:
+    """Write the J sample points ``pts`` (J, 2) from landmarks (468, >=2), triangles (J, 3) and barycentric
+    weights (J, 3); return the RMS spread of the finite ones (0 when fewer than 2)."""
     J = tri.shape[0]
     sx = 0.0
     sy = 0.0
@@ -481,6 +472,23 @@ def sample_landmarks(img, lut, lm, tri, bary, radius_per_spread, out, pts):
         mx = sx / n
         my = sy / n
         spread = np.sqrt(max(sxx / n - mx * mx - my * my, 0.0))
+    return spread
+
+
+@njit(cache=True, nogil=True)
+def sample_landmarks(img, lut, lm, tri, bary, radius_per_spread, out, pts):
+    """Points from landmarks, their spread, and footprint sampling, in one call.
+
+    Args:
+        img: (H, W, C) uint8; lut: (256,) float32; lm: (468, >=2) landmarks (float32 or float64).
+        tri: (J, 3) int64 landmark indices; bary: (J, 3) float64 weights.
+        radius_per_spread: footprint radius in units of the points' RMS spread (footprint x eye_per_spread).
+        out: (J, C) float32 written (see :func:`sample_u8`); pts: (J, 2) float64 written (the pixel points).
+
+    Returns:
+        number of valid positions.
+    """
+    spread = _points_spread(lm, tri, bary, pts)
     return sample_u8(img, lut, pts[:, 0], pts[:, 1], radius_per_spread * spread, out)
 
 
@@ -766,25 +774,7 @@ def estimate_frame(img, lm, keep, use_keep, cf, ci, dims, wf, wu8, wq):
             return _NO_FACE_CODE
 
     # ---- points and their spread (as sample_landmarks)
-    sx = 0.0
-    sy = 0.0
-    sxx = 0.0
-    n = 0
-    for j in range(J):
-        x = bary[j, 0] * lm[tri[j, 0], 0] + bary[j, 1] * lm[tri[j, 1], 0] + bary[j, 2] * lm[tri[j, 2], 0]
-        y = bary[j, 0] * lm[tri[j, 0], 1] + bary[j, 1] * lm[tri[j, 1], 1] + bary[j, 2] * lm[tri[j, 2], 1]
-        pts[j, 0] = x
-        pts[j, 1] = y
-        if np.isfinite(x) and np.isfinite(y):
-            sx += x
-            sy += y
-            sxx += x * x + y * y
-            n += 1
-    spread = 0.0
-    if n >= 2:
-        mx = sx / n
-        my = sy / n
-        spread = np.sqrt(max(sxx / n - mx * mx - my * my, 0.0))
+    spread = _points_spread(lm, tri, bary, pts)
     radius = par[5] * spread
 
     # ---- footprint samples (the arithmetic of _sample_bgr_linear, in three passes)
