@@ -147,3 +147,16 @@ def test_fused_path_reports_the_directionless_prior_like_the_solver():
     np.testing.assert_allclose(fused.direction, p / np.linalg.norm(p), atol=1e-9)
     np.testing.assert_allclose(fused.direction, ref.direction, atol=1e-9)
     np.testing.assert_allclose(fused.sh, ref.sh, rtol=1e-6, atol=1e-9)
+
+
+def test_sym3_min_eig_matches_lapack():
+    """The fused kernel's confidence uses the smallest eigenvalue of a symmetric 3x3 block (Jacobi rotations):
+    against LAPACK's ``eigvalsh`` on random SPD matrices over six decades and on diagonal ones."""
+    from facelight_torch.light.kernels import _sym3_min_eig
+
+    rng = np.random.default_rng(0)
+    for i in range(500):
+        B = rng.normal(size=(3, 3)) * 10.0 ** rng.uniform(-3, 3)
+        A = np.diag(rng.uniform(0, 1, 3)) if i % 7 == 0 else B @ B.T
+        ev = np.linalg.eigvalsh(A)
+        assert abs(_sym3_min_eig(A) - ev[0]) <= 1e-12 * abs(ev).max()

@@ -551,6 +551,16 @@ def _kth_largest_buf(a, k, top):
 
 
 @njit(cache=True, nogil=True)
+def _jacobi_rotation(app, aqq, apq):
+    """(t, c, s) of the Jacobi rotation that zeroes the off-diagonal ``apq`` (apq != 0) of a symmetric matrix with
+    diagonal entries ``app``, ``aqq``: t = tan, c = cos, s = sin of the angle."""
+    th = (aqq - app) / (2.0 * apq)
+    t = (1.0 if th >= 0 else -1.0) / (abs(th) + np.sqrt(th * th + 1.0))
+    c = 1.0 / np.sqrt(t * t + 1.0)
+    return t, c, t * c
+
+
+@njit(cache=True, nogil=True)
 def _sym3_min_eig(A):
     """Smallest eigenvalue of a symmetric 3x3 matrix (cyclic Jacobi rotations, to rounding; A is not changed)."""
     a00, a01, a02, a11, a12, a22 = A[0, 0], A[0, 1], A[0, 2], A[1, 1], A[1, 2], A[2, 2]
@@ -560,26 +570,17 @@ def _sym3_min_eig(A):
             break
         # rotation in the (0, 1) plane
         if a01 != 0.0:
-            th = (a11 - a00) / (2.0 * a01)
-            t = (1.0 if th >= 0 else -1.0) / (abs(th) + np.sqrt(th * th + 1.0))
-            c = 1.0 / np.sqrt(t * t + 1.0)
-            s = t * c
+            t, c, s = _jacobi_rotation(a00, a11, a01)
             a00, a11 = a00 - t * a01, a11 + t * a01
             a02, a12 = c * a02 - s * a12, s * a02 + c * a12
             a01 = 0.0
         if a02 != 0.0:  # (0, 2)
-            th = (a22 - a00) / (2.0 * a02)
-            t = (1.0 if th >= 0 else -1.0) / (abs(th) + np.sqrt(th * th + 1.0))
-            c = 1.0 / np.sqrt(t * t + 1.0)
-            s = t * c
+            t, c, s = _jacobi_rotation(a00, a22, a02)
             a00, a22 = a00 - t * a02, a22 + t * a02
             a01, a12 = c * a01 - s * a12, s * a01 + c * a12
             a02 = 0.0
         if a12 != 0.0:  # (1, 2)
-            th = (a22 - a11) / (2.0 * a12)
-            t = (1.0 if th >= 0 else -1.0) / (abs(th) + np.sqrt(th * th + 1.0))
-            c = 1.0 / np.sqrt(t * t + 1.0)
-            s = t * c
+            t, c, s = _jacobi_rotation(a11, a22, a12)
             a11, a22 = a11 - t * a12, a22 + t * a12
             a01, a02 = c * a01 - s * a02, s * a01 + c * a02
             a12 = 0.0
