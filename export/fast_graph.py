@@ -1,4 +1,4 @@
-"""The ``single`` estimator's ONNX graph written node by node (about 250 nodes instead of ~450 traced ones).
+"""The ``single`` estimator's ONNX graph written node by node (about 290 nodes; ~570 traced).
 
 :func:`single_graph` builds the per-frame graph of :class:`~facelight_torch.light.fast_single.FastSingleEstimator`
 directly with ``onnx.helper`` from the module's precomputed buffers, so that every node is one the estimate
@@ -6,14 +6,29 @@ needs: no shape bookkeeping, casts or constant tensors that torch tracing adds f
 stays the reference: the export command runs both on the same inputs in onnxruntime and PyTorch (two independent
 implementations of the same estimate) and refuses to write a file that differs by more than 1e-4.
 
-Layout choices that matter in onnxruntime (measured): every broadcast runs over leading axes (a trailing
-broadcast was 20x slower), mat-vecs are written as 2-D products (a 1-D MatMul operand was 15x slower), the pixel
-gather is one GatherElements on the flat image (3x faster than Gather), row gathers instead of column gathers.
+Per frame: the footprint taps of all points, int32 flat byte indices of their bilinear corners, one
+GatherElements of the 48 000 pixel bytes, one weighted sum; validity, the black test and the median (TopK);
+``B = (W I)^T T`` for the luminance and the colour rows in one MatMul; the missing rows (NonZero) removed from the
+all-valid metric by an exact downdate ``G = G_full - T_b^T T_b``; the coarse scores of all directions from one
+float32 MatMul ``G Y^T`` and the closed-form 2x2 non-negative solve, ArgMax; the fine grid around the winner
+(candidate 0 = the coarse winner) in float64 for the four rows; the confidence (smallest eigenvalue of G's band-1
+block in closed form); every output from one vector (finiteness test, cast, zeroing, Split).
+
+Layout choices that matter in onnxruntime 1.32 (measured, ``python -m export.runtime --floors`` and micro
+benchmarks): every vector lies along the last axis; broadcasting a (512, 1) tensor against a scalar cost 6.5 us a
+node against 0.4 for (1, 512), (84, 4) against (84, 1) or (1, 4) 1.25 us against 0.5 for (4, 84) against (4, 1);
+mat-vecs are 2-D products (a 1-D MatMul operand was 15x slower); the pixel gather is one GatherElements on the
+flat image (Reshape of the input aliases it: no copy; Gather of 3-byte rows was 2x, of single bytes 5x slower);
+int32 indices; the tap's flat offset ``3 x0 + 3 W y0`` as Split + Mul + Add (an int32 ReduceSum was about 2x
+slower); float64 MatMuls cost 3-7x their float32 form (MLAS), so only the coarse search (a ranking of 512
+directions, 4 of the 5 products) is float32: parity held on both bundled models (export check cases, and 1050
+video frames with NaN and saturated variants, max 6e-7 relative on ``sh``), while float32 for ``B`` broke it on
+the synthetic-only model (3e-4).
 
 Example:
     >>> from facelight_torch.light.fast_single import FastSingleEstimator
     >>> proto = single_graph(FastSingleEstimator.from_model(model))     # an onnx.ModelProto
-    >>> len(proto.graph.node) < 400
+    >>> len(proto.graph.node) < 300
     True
 """
 from __future__ import annotations
@@ -71,189 +86,201 @@ def single_graph(est, opset: int = 17):
     import onnx
     from onnx import TensorProto as TP
 
-    J, K = est.J, est.K
+    J, K, D = est.J, est.K, est.D
     st = est.settings
     npd = np.float64 if est.cdtype.is_floating_point and est.cdtype.itemsize == 8 else np.float32
     TD = TP.DOUBLE if npd is np.float64 else TP.FLOAT
-    f32 = np.float32
+    f32, i32 = np.float32, np.int32
     g = _Builder(onnx)
     op, c = g.op, g.const
-    buf = lambda name, dt=None: c(getattr(est, name).detach().cpu().numpy().astype(dt or npd), name=name)  # noqa: E731
+    arr = lambda name: getattr(est, name).detach().cpu().numpy()  # noqa: E731
     i64 = lambda *v: c(np.array(v, np.int64))  # noqa: E731
     fD = lambda v: c(np.array(v, npd))  # noqa: E731
     fF = lambda v: c(np.array(v, f32))  # noqa: E731
 
-    # ---------------------------------------------------------------- sampling
-    P = op("Transpose", "points", perm=[1, 0])  # (2, J)
-    ps = op("ReduceSum", P, i64(0), keepdims=1)  # (1, J): NaN / inf if either coordinate is
+    # ---------------------------------------------------------------- sampling (float32)
+    P = op("Transpose", op("Unsqueeze", "points", i64(1)), perm=[2, 1, 0])  # (2, 1, J)
+    ps = op("ReduceSum", P, i64(0), keepdims=1)  # (1, 1, J): NaN / inf if either coordinate is
     fin = op("Equal", op("Sub", ps, ps), fF(0.0))
     finf = op("Cast", fin, to=TP.FLOAT)
     Pz = op("Where", fin, P, fF(0.0))
-    n_pts = op("ReduceSum", finf, keepdims=0)
-    ns = op("Max", n_pts, fF(1.0))
-    mu = op("Div", op("ReduceSum", Pz, i64(1), keepdims=1), ns)
-    dd = op("Mul", op("Sub", Pz, mu), finf)
+    ns = op("Max", op("ReduceSum", finf, keepdims=0), fF(1.0))
+    mu = op("Div", op("ReduceSum", Pz, i64(2), keepdims=1), ns)  # (2, 1, 1)
+    dd = op("Mul", op("Sub", Pz, mu), finf)  # 0 for one point or none: the spread is then 0
     spread = op("Sqrt", op("Div", op("ReduceSumSquare", dd, keepdims=0), ns))
-    spread = op("Where", op("GreaterOrEqual", n_pts, fF(2.0)), spread, fF(0.0))
-    r = op("Min", op("Max", op("Mul", spread, fF(est.radius_per_spread)), fF(0.0)), fF(1e6))
-    Pf = op("Where", fin, P, fF(-1e6))
-    taps = op("Sub", op("Mul", r, buf("taps", f32)), fF(PIXEL_CENTRE))  # pixel-index coordinates
-    tp = op("Add", op("Unsqueeze", Pf, i64(1)), taps)  # (2, 5, J)
-    shape = op("Shape", "image")
-    WH = op("Gather", shape, i64(1, 0))  # (2,) int64 W, H
-    WHm1 = op("Sub", WH, i64(1))
-    lim = op("Reshape", op("Cast", WHm1, to=TP.FLOAT), i64(2, 1, 1))
-    lim1 = op("Max", op("Sub", lim, fF(1.0)), fF(0.0))
-    inside = op("And", op("GreaterOrEqual", tp, fF(0.0)), op("LessOrEqual", tp, lim))
-    insf = op("ReduceMin", op("Cast", inside, to=TP.FLOAT), axes=[0, 1], keepdims=0)  # (J,) 1 / 0
+    r = op("Clip", op("Mul", spread, fF(est.radius_per_spread)), fF(0.0), fF(1e6))
+    taps = op("Sub", op("Mul", r, c(arr("taps").astype(f32))), fF(PIXEL_CENTRE))  # (2, 5, 1)
+    tp = op("Add", op("Where", fin, P, fF(-1e6)), taps)  # (2, 5, J) every tap, pixel-index coordinates
+    shape = op("Shape", "image")  # [H, W, 3]
+    WHm1 = op("Sub", op("Gather", shape, c(np.array([1, 0], np.int64).reshape(2, 1, 1))), i64(1))  # (2, 1, 1)
+    lim = op("Cast", WHm1, to=TP.FLOAT)  # W - 1, H - 1
     tc = op("Min", op("Max", tp, fF(0.0)), lim)
-    t0 = op("Min", op("Floor", tc), lim1)
+    inside = op("Equal", op("ReduceL1", op("Sub", tp, tc), axes=[0, 1], keepdims=0), fF(0.0))  # (J,)
+    t0 = op("Min", op("Floor", tc), op("Max", op("Sub", lim, fF(1.0)), fF(0.0)))
     fr = op("Sub", tc, t0)
     gg = op("Concat", op("Sub", fF(1.0), fr), fr, axis=0)  # (4, 5, J): 1 - fx, 1 - fy, fx, fy
-    w = op("Mul", op("Gather", gg, i64(0, 2, 0, 2), axis=0), op("Gather", gg, i64(1, 1, 3, 3), axis=0))
-    w = op("Reshape", w, i64(20, J))
-    stride = op("Concat", i64(3), op("Mul", op("Gather", WH, i64(0)), i64(3)), axis=0)  # (2,) [3, 3 W]
-    base = op("ReduceSum", op("Mul", op("Cast", t0, to=TP.INT64), op("Reshape", stride, i64(2, 1, 1))), i64(0),
-              keepdims=0)  # (5, J) flat byte index of (x0, y0), channel 0
-    dxy = op("Mul", op("Min", WHm1, i64(1)), stride)  # x1 - x0 and y1 - y0 in bytes
-    corners = np.array([[0, 0], [1, 0], [0, 1], [1, 1]], np.int64)
-    off4 = op("ReduceSum", op("Mul", c(corners), dxy), i64(1), keepdims=0)  # (4,)
-    off = op("Add", op("Reshape", off4, i64(1, 4, 1, 1)), c(np.arange(3, dtype=np.int64).reshape(3, 1, 1, 1)))
+    w = op("Mul", op("Gather", gg, i64(0, 2, 0, 2), axis=0), op("Gather", gg, i64(1, 1, 3, 3), axis=0))  # (4, 5, J)
+    # int32 flat byte indices: (x0, y0) of every tap, the 4 corners and 3 channels as fixed offsets
+    stride = op("Cast", op("Mul", op("Gather", shape, c(np.array([2, 1], np.int64).reshape(2, 1, 1))),
+                           c(np.array([1, 3], np.int64).reshape(2, 1, 1))), to=TP.INT32)  # (2, 1, 1) [3, 3 W]
+    x0, y0 = op("Split", op("Cast", t0, to=TP.INT32), i64(1, 1), axis=0, n_out=2)  # (1, 5, J) each
+    base = op("Add", op("Mul", x0, c(np.array(3, i32))), op("Mul", y0, op("Gather", stride, i64(1), axis=0)))
+    dxy = op("Mul", stride, op("Cast", op("Min", WHm1, i64(1)), to=TP.INT32))  # x1 - x0, y1 - y0 in bytes
+    corners = np.array([[0, 0], [1, 0], [0, 1], [1, 1]], i32).reshape(4, 2, 1, 1)
+    off = op("Add", op("ReduceSum", op("Mul", c(corners), dxy), i64(1), keepdims=0),
+             c(np.arange(3, dtype=i32).reshape(3, 1, 1, 1)))  # (3, 4, 1, 1)
     idx = op("Reshape", op("Add", base, off), i64(-1))  # (3 * 4 * 5 * J,) channel-major
     pix = op("GatherElements", op("Reshape", "image", i64(-1)), idx, axis=0)
-    if est.linear:
+    if est.linear:  # the scale 1 / (255 * 5) is applied in float64 below
         vals, wscale = op("Cast", pix, to=TP.FLOAT), est.wscale
     else:
-        vals, wscale = op("GatherElements", buf("lut", f32), op("Cast", pix, to=TP.INT64), axis=0), 1.0
-    v = op("ReduceSum", op("Mul", op("Reshape", vals, i64(3, 20, J)), w), i64(1), keepdims=0)  # (3, J) B, G, R
-    if wscale != 1.0:
-        v = op("Mul", v, fF(wscale))
+        vals, wscale = op("Gather", c(arr("lut").astype(f32)), op("Cast", pix, to=TP.INT32), axis=0), 1.0
+    v = op("ReduceSum", op("Mul", op("Reshape", vals, i64(3, 4, 5, J)), w), i64(1, 2), keepdims=0)  # (3, J) B, G, R
 
     # ---------------------------------------------------------------- validity, black test, median
-    ok = op("And", op("Greater", insf, fF(0.0)), op("Less", op("ReduceMax", v, axes=[0], keepdims=0),
-                                                       fF(st.saturation)))
+    ok = op("And", inside, op("Less", op("ReduceMax", v, axes=[0], keepdims=0), fF(st.saturation / wscale)))
     okf = op("Cast", ok, to=TD)
-    I4 = op("MatMul", buf("mix"), op("Cast", v, to=TD) if TD != TP.FLOAT else v)  # (4, J) lum, R, G, B
+    I4 = op("MatMul", c(arr("mix").astype(npd) * wscale), op("Cast", v, to=TD))  # (4, J) lum, R, G, B
     lum = op("Gather", I4, c(np.array(0, np.int64)), axis=0)  # (J,)
-    top = op("TopK", op("Mul", lum, op("Cast", insf, to=TD)), i64(est.k_top), n_out=2)[0]
-    p98 = op("ReduceMin", top, keepdims=0)
+    p98 = op("ReduceMin", op("TopK", op("Where", inside, lum, fD(0.0)), i64(est.k_top), n_out=2)[0], keepdims=0)
     low = op("TopK", op("Where", ok, lum, fD(1e30)), i64(est.k_med), largest=0, n_out=2)[0]
     n = op("ReduceSum", okf, keepdims=0)
-    ni = op("Cast", n, to=TP.INT64)
-    mid = op("Clip", op("Div", op("Add", ni, i64(-1, 0)), i64(2)), i64(0), i64(est.k_med - 1))
+    mid = op("Clip", op("Div", op("Add", op("Cast", n, to=TP.INT64), i64(-1, 0)), i64(2)), i64(0), i64(est.k_med - 1))
     med = op("ReduceMean", op("Gather", low, mid), keepdims=0)
-    I4ok = op("Mul", I4, okf)
-    lum_ok = op("Gather", I4ok, c(np.array(0, np.int64)), axis=0)
-    mean = op("Div", op("ReduceSum", lum_ok, keepdims=0), op("Max", n, fD(1.0)))
+    mean = op("Div", op("ReduceSum", op("Mul", lum, okf), keepdims=0), op("Max", n, fD(1.0)))
     scale = op("Where", op("Greater", med, fD(1e-4)), med, mean)
     dark = op("Or", op("Less", p98, fD(st.black_level)), op("Not", op("Greater", scale, fD(1e-4))))
     status = op("Where", op("Less", n, fD(est.min_valid)), fD(STATUS_TOO_FEW),
                 op("Where", dark, fD(STATUS_TOO_DARK), fD(STATUS_OK)))
     scl = op("Where", op("Equal", status, fD(STATUS_OK)), scale, fD(1.0))
     inv = op("Reciprocal", scl)
-    B4 = op("Mul", op("MatMul", I4ok, buf("Tp")), inv)  # (4, K)
-    cc = op("Mul", op("ReduceSum", op("Mul", op("Mul", lum_ok, lum), buf("p")), keepdims=0), op("Mul", inv, inv))
+    # W^(1/2) I: the prior weights' square roots, 0 where missing; B = (W I)^T T, c = y^T W y of the luminance
+    okp = op("Mul", okf, c(arr("p").astype(npd) ** 0.5))
+    B4 = op("Mul", op("MatMul", op("Mul", I4, okp), c(arr("Tw").astype(npd))), inv)  # (4, K)
+    cc = op("Mul", op("ReduceSumSquare", op("Mul", lum, okp), keepdims=0), op("Mul", inv, inv))
 
     # ---------------------------------------------------------------- missing rows: exact downdate
     bad = op("Reshape", op("NonZero", op("Not", ok)), i64(-1))  # (m,)
-    Tb = op("Gather", buf("Tw"), bad, axis=0)  # (m, K)
-    TbT = op("Transpose", Tb, perm=[1, 0])
-    G = op("Sub", buf("G_full"), op("MatMul", TbT, Tb))
-    Tb0 = op("Slice", Tb, i64(0), i64(1), i64(1))  # (m, 1)
-    g00 = op("Sub", fD(float(est.G_full[0, 0])), op("ReduceSumSquare", Tb0, keepdims=0))
-    Pb = op("Gather", buf("TY"), bad, axis=0)  # (m, D)
-    YG0 = op("Sub", op("Reshape", buf("YG0_coarse"), i64(1, -1)), op("MatMul", op("Transpose", Tb0, perm=[1, 0]), Pb))
-    yGy = op("Sub", op("Reshape", buf("yGy_coarse"), i64(1, -1)), op("ReduceSumSquare", Pb, axes=[0], keepdims=1))
+    Tb = op("Gather", c(arr("Tw").astype(npd), name="Tw"), bad, axis=0)  # (m, K)
+    G = op("Sub", c(arr("G_full").astype(npd)), op("MatMul", op("Transpose", Tb, perm=[1, 0]), Tb))
+    g00 = op("Gather", op("Reshape", G, i64(-1)), c(np.array(0, np.int64)))
+    # the coarse search in float32 (a ranking; the winner is candidate 0 of the float64 fine search): per
+    # direction h = Y G e0 and q = Y G Y^T from the metric, G Y^T (K, D), its first row and column sums
+    YdT = c(arr("YdirsT").astype(f32))
+    G32 = op("Cast", G, to=TP.FLOAT) if TD != TP.FLOAT else G
+    GY = op("MatMul", G32, YdT)
+    h = op("Slice", GY, i64(0), i64(1), i64(0))  # (1, D)
+    q = op("ReduceSum", op("Mul", GY, YdT), i64(0), keepdims=1)
 
-    # ---------------------------------------------------------------- the 2x2 solves
-    def solve2(g0y, yy, b0, yb, need_a: bool):
-        gy = op("Mul", g00, yy)
-        det = op("Sub", gy, op("Mul", g0y, g0y))
-        det_ok = op("Greater", det, op("Mul", gy, fD(1e-12)))
-        invd = op("Reciprocal", op("Where", det_ok, det, fD(1.0)))
-        a = op("Mul", op("Sub", op("Mul", yy, b0), op("Mul", g0y, yb)), invd)
-        s = op("Mul", op("Sub", op("Mul", g00, yb), op("Mul", g0y, b0)), invd)
-        f_int = op("Neg", op("Add", op("Mul", a, b0), op("Mul", s, yb)))
-        a_only = op("Div", op("Relu", b0), g00)
-        s_only = op("Div", op("Relu", yb), yy)
-        f_a = op("Neg", op("Mul", a_only, b0))
-        f_s = op("Neg", op("Mul", s_only, yb))
-        feas = op("And", det_ok, op("And", op("GreaterOrEqual", a, fD(0.0)), op("GreaterOrEqual", s, fD(0.0))))
-        use_s = op("LessOrEqual", f_s, f_a)
-        f = op("Where", feas, f_int, op("Min", f_s, f_a))
-        s_out = op("Where", feas, s, op("Where", use_s, s_only, fD(0.0)))
-        a_out = op("Where", feas, a, op("Where", use_s, fD(0.0), a_only)) if need_a else None
-        return f, a_out, s_out, a_only
+    # ---------------------------------------------------------------- the 2x2 solves (objective negated: F = -f)
+    def solve2(hh, qq, b0, yb, amplitudes: bool, g00=g00, fD=fD):
+        """-min over a, s >= 0 (the numpy tie rules) for h, q (1, n), b0 (rows, 1) or scalar, yb (rows, n);
+        returns (F, a, s, a_only)."""
+        g1 = op("Mul", g00, fD(1.0 - 1e-12))  # det > 1e-12 g00 q  <=>  (1 - 1e-12) g00 q - h^2 > 0
+        det = op("Sub", op("Mul", qq, g1), op("Mul", hh, hh))
+        anum = op("Sub", op("Mul", qq, b0), op("Mul", hh, yb))
+        snum = op("Sub", op("Mul", yb, g00), op("Mul", hh, b0))
+        feas = op("GreaterOrEqual", op("Min", anum, snum, det), fD(0.0))
+        ryb = op("Relu", yb)
+        rb0 = op("Relu", b0)
+        if not amplitudes:
+            F_int = op("Div", op("Add", op("Mul", anum, b0), op("Mul", snum, yb)), det)
+            F_s = op("Div", op("Mul", ryb, ryb), qq)
+            F_a = op("Div", op("Mul", rb0, rb0), g00)
+            return op("Where", feas, F_int, op("Max", F_s, F_a)), None, None, None
+        rdet = op("Reciprocal", det)
+        a = op("Mul", anum, rdet)
+        s = op("Mul", snum, rdet)
+        F_int = op("Add", op("Mul", a, b0), op("Mul", s, yb))
+        s_only = op("Div", ryb, qq)
+        a_only = op("Div", rb0, g00)
+        F_s = op("Mul", s_only, yb)
+        F_a = op("Mul", a_only, b0)
+        use_s = op("GreaterOrEqual", F_s, F_a)
+        F = op("Where", feas, F_int, op("Max", F_s, F_a))
+        s = op("Where", feas, s, op("Where", use_s, s_only, fD(0.0)))
+        a = op("Where", feas, a, op("Where", use_s, fD(0.0), a_only))
+        return F, a, s, a_only
 
     b = op("Slice", B4, i64(0), i64(1), i64(0))  # (1, K) luminance
-    B4T = op("Transpose", B4, perm=[1, 0])  # (K, 4)
-    b0row = op("Slice", B4T, i64(0), i64(1), i64(0))  # (1, 4)
-    b0 = op("Slice", b0row, i64(0), i64(1), i64(1))  # (1, 1)
-    fco, _, sco, _ = solve2(YG0, yGy, b0, op("MatMul", b, buf("YdirsT")), False)  # (1, D)
-    best = op("ArgMin", fco, axis=1, keepdims=0)  # (1,)
-    s_best = op("Gather", op("Reshape", sco, i64(-1)), best)
-    ci = op("Reshape", op("Gather", buf("cand", np.int64), best, axis=0), i64(-1))  # (1 + n,)
-    Yc = op("Gather", buf("Yall"), ci, axis=0)  # (1 + n, K)
-    Pc = op("MatMul", Yc, TbT)  # (1 + n, m)
-    YG0c = op("Sub", op("Gather", op("Reshape", buf("YG0_all"), i64(-1, 1)), ci, axis=0), op("MatMul", Pc, Tb0))
-    yGyc = op("Sub", op("Gather", op("Reshape", buf("yGy_all"), i64(-1, 1)), ci, axis=0),
-              op("ReduceSumSquare", Pc, axes=[1], keepdims=1))
-    fc, ac, sc, a_only = solve2(YG0c, yGyc, b0row, op("MatMul", Yc, B4T), True)  # (1 + n, 4)
-    pen = op("Mul", buf("pen_fine"), op("Cast", op("LessOrEqual", s_best, fD(0.0)), to=TD))
-    fc0 = op("Add", op("Reshape", op("Slice", fc, i64(0), i64(1), i64(1)), i64(-1)), op("Mul", pen, fD(1e30)))
-    i = op("ArgMin", fc0, axis=0, keepdims=1)  # (1,)
-    a4 = op("Reshape", op("Gather", ac, i, axis=0), i64(-1))  # (4,)
-    s4 = op("Reshape", op("Gather", sc, i, axis=0), i64(-1))
-    Y = op("Reshape", op("Gather", Yc, i, axis=0), i64(-1))  # (K,)
-    f_i = op("Reshape", op("Gather", fc0, i), i64())
-    s0 = op("Reshape", op("Slice", s4, i64(0), i64(1)), i64())
+    b0 = op("Gather", op("Reshape", B4, i64(-1)), c(np.array(0, np.int64)))  # scalar
+    f32c = (lambda x: op("Cast", x, to=TP.FLOAT)) if TD != TP.FLOAT else (lambda x: x)  # noqa: E731
+    Fco = solve2(h, q, f32c(b0), op("MatMul", f32c(b), YdT), False, f32c(g00), fF)[0]  # (1, D)
+    best = op("ArgMax", Fco, axis=1, keepdims=0)  # (1,) the first maximum = the numpy solver's first minimum
+    # the fine grid around the winner (candidate 0 = the winner), all four rows, in the exact metric G; every
+    # vector along the last axis (onnxruntime broadcasts a trailing axis of 1 or 4 several times slower)
+    ci = op("Reshape", op("Gather", c(arr("cand").astype(np.int64)), best, axis=0), i64(-1))  # (1 + n,)
+    Yc = op("Gather", c(arr("Yall").astype(npd)), ci, axis=0)  # (1 + n, K)
+    YcT = op("Transpose", Yc, perm=[1, 0])
+    GYc = op("MatMul", G, YcT)  # (K, 1 + n)
+    hc = op("Slice", GYc, i64(0), i64(1), i64(0))  # (1, 1 + n)
+    qc = op("ReduceSum", op("Mul", GYc, YcT), i64(0), keepdims=1)
+    b0col = op("Slice", B4, i64(0), i64(1), i64(1))  # (4, 1)
+    Fc, ac, sc, a_only = solve2(hc, qc, b0col, op("MatMul", B4, YcT), True)  # (4, 1 + n)
+    # the fine candidates only count when the coarse winner has a directional part (the numpy rule)
+    s_win = op("Gather", op("Reshape", sc, i64(-1)), c(np.array(0, np.int64)))
+    pen = op("Mul", c((np.r_[0.0, np.ones(arr("cand").shape[1] - 1)] * 1e30).astype(npd)),
+             op("Cast", op("LessOrEqual", s_win, fD(0.0)), to=TD))
+    Fc0 = op("Sub", op("Reshape", op("Slice", Fc, i64(0), i64(1), i64(0)), i64(-1)), pen)
+    i = op("ArgMax", Fc0, axis=0, keepdims=1)  # (1,)
+    a4 = op("Gather", ac, i, axis=1)  # (4, 1)
+    s4 = op("Gather", sc, i, axis=1)
+    Y = op("Gather", Yc, i, axis=0)  # (1, K)
+    F_i = op("Reshape", op("Gather", Fc0, i), i64())
+    s0 = op("Gather", op("Reshape", s4, i64(-1)), c(np.array(0, np.int64)))
     has = op("Greater", s0, fD(0.0))
-    hasD = op("Cast", has, to=TD)
-    a4 = op("Where", has, a4, op("Reshape", a_only, i64(-1)))
-    s4 = op("Mul", s4, hasD)
-    a3 = op("Reshape", op("Slice", a4, i64(1), i64(4)), i64(3, 1))
-    s3 = op("Reshape", op("Slice", s4, i64(1), i64(4)), i64(3, 1))
+    a4 = op("Where", has, a4, a_only)  # no light: ambient only per row
+    s4 = op("Where", has, s4, fD(0.0))
     e0 = np.zeros((1, K), npd)
     e0[0, 0] = 1.0
-    sh = op("Mul", op("Add", op("Mul", a3, c(e0)), op("Mul", s3, op("Reshape", Y, i64(1, K)))), scl)  # (3, K)
-    direction = op("Mul", op("Reshape", op("Gather", buf("dirs_all", f32), op("Gather", ci, i), axis=0), i64(-1)),
-                   op("Cast", has, to=TP.FLOAT))
-    intensity = op("Mul", op("Mul", s0, op("ReduceL2", op("Slice", Y, i64(1), i64(4)), keepdims=0)),
-                   op("Mul", scl, fD(1.0 / C1)))
-    ambient = op("Mul", op("Reshape", op("Slice", a4, i64(0), i64(1)), i64()), scl)
-    rms = op("Sqrt", op("Div", op("Max", op("Add", f_i, cc), fD(0.0)), op("Max", n, fD(1e-12))))
+    sh4 = op("MatMul", op("Concat", a4, s4, axis=1), op("Concat", c(e0), Y, axis=0))  # (4, K)
+    sh = op("Mul", op("Slice", sh4, i64(1), i64(4), i64(0)), scl)  # (3, K) rows R, G, B
+    # direction and |Y band 1| / C1 of the chosen candidate in one table row
+    Yall = arr("Yall").astype(np.float64)
+    dirs4 = np.concatenate([arr("dirs_all").astype(np.float64), np.linalg.norm(Yall[:, 1:4], axis=1,
+                                                                                keepdims=True) / C1], 1)
+    d4 = op("Reshape", op("Gather", c(dirs4.astype(npd)), op("Gather", ci, i), axis=0), i64(-1))  # (4,)
+    hasD = op("Cast", has, to=TD)
+    # [intensity, ambient] = [s0 |Y_1| / C1, a0] * scale
+    ia = op("Mul", op("Concat", op("Mul", op("Reshape", s0, i64(1)), op("Slice", d4, i64(3), i64(4))),
+                      op("Slice", op("Reshape", a4, i64(-1)), i64(0), i64(1)), axis=0), scl)  # (2,)
+    rms = op("Sqrt", op("Div", op("Max", op("Sub", cc, F_i), fD(0.0)), op("Max", n, fD(1e-12))))
     # confidence: the smallest eigenvalue of G's band-1 block (closed form; float32 trigonometry)
     A = op("Slice", G, i64(1, 1), i64(4, 4), i64(0, 1))
     if TD != TP.FLOAT:
         A = op("Cast", A, to=TP.FLOAT)
     eye = np.eye(3, dtype=f32)
-    q = op("Div", op("ReduceSum", op("Mul", A, c(eye)), keepdims=0), fF(3.0))
-    Bq = op("Sub", A, op("Mul", q, c(eye)))
-    p2 = op("Div", op("ReduceSumSquare", Bq, keepdims=0), fF(6.0))
+    qA = op("ReduceSum", op("Mul", A, c(eye / 3)), keepdims=0)
+    Bq = op("Sub", A, op("Mul", qA, c(eye)))
+    p2 = op("Mul", op("ReduceSumSquare", Bq, keepdims=0), fF(1.0 / 6.0))
     pp = op("Sqrt", p2)
-    detB = op("Div", op("ReduceSum", op("Mul", Bq, op("MatMul", Bq, Bq)), keepdims=0), fF(3.0))
-    rr = op("Clip", op("Div", detB, op("Max", op("Mul", op("Mul", p2, pp), fF(2.0)), fF(1e-30))), fF(-1.0), fF(1.0))
-    lam = op("Add", q, op("Mul", op("Mul", pp, fF(2.0)),
-                          op("Cos", op("Add", op("Div", op("Acos", rr), fF(3.0)), fF(2 * math.pi / 3)))))
-    info = op("Max", lam, fF(0.0))
+    detB = op("ReduceSum", op("Mul", Bq, op("MatMul", Bq, Bq)), keepdims=0)  # 3 det B
+    rr = op("Clip", op("Div", detB, op("Max", op("Mul", op("Mul", p2, pp), fF(6.0)), fF(3e-30))), fF(-1.0), fF(1.0))
+    lam = op("Add", qA, op("Mul", op("Mul", pp, fF(2.0)),
+                           op("Cos", op("Add", op("Mul", op("Acos", rr), fF(1.0 / 3.0)), fF(2 * math.pi / 3)))))
+    info = op("Relu", lam)
     if TD != TP.FLOAT:
         info = op("Cast", info, to=TD)
     rel = op("Min", op("Mul", info, fD(1.0 / max(est.lam_ref, 1e-300))), fD(1.0))
     den = op("Add", fD(1.0), op("Mul", *[op("Mul", rms, fD(0.5 / st.noise_sigma))] * 2))
     conf = op("Mul", op("Div", op("Mul", op("Mul", n, fD(1.0 / J)), op("Sqrt", rel)), den), hasD)
     conf = op("Clip", conf, fD(0.0), fD(1.0))
-    tot = op("Add", op("Add", op("ReduceSum", sh, keepdims=0), conf), rms)
+    # every output in one vector: the finiteness test (status 3), the cast, the zeroing of unusable frames
+    vec = op("Concat", op("Reshape", sh, i64(-1)), ia, op("Reshape", conf, i64(1)), op("Reshape", rms, i64(1)),
+             axis=0)  # (3 K + 4,) [sh, intensity, ambient, confidence, rms]
+    tot = op("ReduceSum", vec, keepdims=0)
     bad_num = op("And", op("Equal", status, fD(STATUS_OK)), op("Not", op("Equal", op("Sub", tot, tot), fD(0.0))))
     status = op("Where", bad_num, fD(STATUS_NUMERICAL), status)
     good = op("Equal", status, fD(STATUS_OK))
-    g.named("sh", "Where", good, op("Cast", sh, to=TP.FLOAT) if TD != TP.FLOAT else sh, fF(0.0))
-    g.named("direction", "Where", good, direction, fF(0.0))
-    scal = op("Concat", *[op("Reshape", x, i64(1)) for x in (intensity, conf, ambient, rms)], axis=0)
+    direction = op("Mul", op("Slice", d4, i64(0), i64(3)), hasD)
+    allv = op("Concat", vec, direction, axis=0)
     if TD != TP.FLOAT:
-        scal = op("Cast", scal, to=TP.FLOAT)
-    scal = op("Where", good, scal, fF(0.0))
-    g.nodes.append(onnx.helper.make_node("Split", [scal, i64(1, 1, 1, 1)], ["intensity", "confidence", "ambient",
-                                                                            "rms"], axis=0))
+        allv = op("Cast", allv, to=TP.FLOAT)
+    allv = op("Where", good, allv, fF(0.0))
+    sh_flat = g._name("sh_flat")
+    g.nodes.append(onnx.helper.make_node("Split", [allv, i64(3 * K, 1, 1, 1, 1, 3)],
+                                         [sh_flat, "intensity", "ambient", "confidence", "rms", "direction"], axis=0))
+    g.named("sh", "Reshape", sh_flat, i64(3, K))
     g.named("status", "Reshape", op("Cast", status, to=TP.INT32), i64(1))
 
     vi = onnx.helper.make_tensor_value_info

@@ -203,7 +203,7 @@ def test_fast_single_graph_matches_the_traced_estimator(small_model, small_onnx)
 
     ref = TorchLightEstimator.from_model(small_model, torch.float64).eval()
     sess = ort.InferenceSession(small_onnx, providers=["CPUExecutionProvider"])
-    assert len(onnx.load_from_string(small_onnx).graph.node) < 400
+    assert len(onnx.load_from_string(small_onnx).graph.node) < 300
     names = [o.name for o in sess.get_outputs()]
     for name, img, pts in check_cases(small_model, np.random.default_rng(3), yale=False):
         got = dict(zip(names, sess.run(None, {"image": img, "points": pts})))

@@ -2,7 +2,8 @@
 
 :class:`FastSingleEstimator` computes the same estimate as :class:`~facelight_torch.light.torch_estimator.
 TorchLightEstimator` (solver ``"single"``: ambient + one directional light, both >= 0) for one uint8 BGR frame and
-its J sample points, written so that the exported ONNX graph is about a hundred cheap nodes instead of ~450:
+its J sample points, written so that the exported ONNX graph (:mod:`export.fast_graph`, about 290 nodes) needs
+no traced bookkeeping:
 
 1. sampling: the 5 footprint taps of all points as one (2, 5, J) tensor, flat pixel indices of the 4 bilinear
    corners plus their weights, one Gather of (4, 5, J) BGR pixels, one weighted sum;
