@@ -81,7 +81,8 @@ class OnnxLightModel:
         self._io = None  # IO binding to preallocated outputs, made on the first run
 
     def _bind(self) -> None:
-        """Bind every output to a preallocated array (the per-frame run then allocates no output memory)."""
+        """Bind every output to a preallocated array and ``points`` to a preallocated (J, 2) buffer (the per-frame
+        run then allocates no output memory and re-binds only a new image array)."""
         K = (self.degree + 1) ** 2
         shapes = {"sh": (3, K), "direction": (3,)}
         types = {"tensor(float)": np.float32, "tensor(int32)": np.int32, "tensor(double)": np.float64}
@@ -91,6 +92,9 @@ class OnnxLightModel:
             arr = np.zeros(shapes.get(o.name, (1,)), types[o.type])
             io.bind_output(o.name, "cpu", 0, arr.dtype, list(arr.shape), arr.ctypes.data)
             self._out[o.name] = arr
+        self._pts = np.zeros((self.num_points, 2), np.float32)
+        io.bind_cpu_input("points", self._pts)  # onnxruntime reads the bound arrays' memory at run time
+        self._image = None  # the C-contiguous image array bound last (kept alive here)
         self._io = io
 
     # ---------------------------------------------------------------- loading
@@ -173,8 +177,13 @@ class OnnxLightModel:
         """Pixel positions (J, 2) float32 of the samples for one face's landmarks (468, >=2)."""
         return self.positions.points(landmarks).astype(np.float32)
 
-    def run(self, image: np.ndarray, points: np.ndarray) -> dict[str, np.ndarray]:
-        """Raw graph outputs for a uint8 (H, W, 3) BGR image (or (H, W) grey) and (J, 2) points."""
+    def run(self, image: np.ndarray, points: np.ndarray, copy: bool = True) -> dict[str, np.ndarray]:
+        """Raw graph outputs for a uint8 (H, W, 3) BGR image (or (H, W) grey) and (J, 2) points.
+
+        ``copy=False`` returns the preallocated output arrays themselves (overwritten by the next call). The image is
+        re-bound only when it is another array than the last call's (the same array changed in place is read as
+        it is at this call: onnxruntime reads bound memory when it runs).
+        """
         if not isinstance(image, np.ndarray) or image.dtype != np.uint8:
             raise TypeError(f"image must be a uint8 numpy array, got {getattr(image, 'dtype', type(image).__name__)}")
         if image.ndim == 2 or (image.ndim == 3 and image.shape[2] == 1):
@@ -182,16 +191,21 @@ class OnnxLightModel:
             image = np.repeat(g, 3, axis=2)
         if image.ndim != 3 or image.shape[2] != 3:
             raise ValueError(f"image must be (H, W) or (H, W, 3), got {image.shape}")
-        pts = np.ascontiguousarray(points, np.float32)
-        if pts.shape != (self.num_points, 2):
-            raise ValueError(f"points must be ({self.num_points}, 2), got {pts.shape}")
+        if np.shape(points) != (self.num_points, 2):
+            raise ValueError(f"points must be ({self.num_points}, 2), got {np.shape(points)}")
         if self._io is None:
             self._bind()
         io = self._io
-        io.bind_cpu_input("image", np.ascontiguousarray(image))
-        io.bind_cpu_input("points", pts)
+        np.copyto(self._pts, points, casting="same_kind")
+        if image is not self._image:
+            if image.flags.c_contiguous:
+                io.bind_cpu_input("image", image)
+                self._image = image
+            else:  # a contiguous copy is bound for this call only
+                io.bind_cpu_input("image", np.ascontiguousarray(image))
+                self._image = None
         self.session.run_with_iobinding(io)
-        return {k: v.copy() for k, v in self._out.items()}
+        return {k: v.copy() for k, v in self._out.items()} if copy else self._out
 
     def estimate_image(self, image: np.ndarray, landmarks: np.ndarray | None,
                        visible: np.ndarray | None = None) -> Estimate:
@@ -210,7 +224,7 @@ class OnnxLightModel:
             if keep.shape != (self.num_points,):
                 raise ValueError(f"visible must be ({self.num_points},) bool, got {keep.shape}")
             pts[~keep] = np.nan
-        o = self.run(image, pts)
+        o = self.run(image, pts, copy=False)
         status = int(o["status"][0])
         sh = o["sh"].astype(np.float64)
         if C == 1:
