@@ -7,7 +7,8 @@ yale --model models/default.onnx`` works unchanged. Loading checks the file and 
 
 Benchmark (not a test): ``python -m export.runtime --bench [--model models/default.onnx]``
 prints one estimate's median microseconds (sampling included, one thread) in onnxruntime, torch and numpy;
-``--floors`` prints what any graph or compiled call costs here (a 1-node graph, each added node, a numba call).
+``--floors`` prints what any graph or compiled call costs here (a 1-node graph, each added node, a numba call);
+``--profile`` onnxruntime's own per-node profile of the bench input.
 
 Example:
     >>> from facelight_torch.paths import MODELS_DIR
@@ -31,7 +32,7 @@ import numpy as np
 from facelight_torch.errors import ModelFileError, read_bytes
 from facelight_torch.light.core import NO_FACE, STATUS_OK, Estimate, status_reason, with_directionless_prior
 
-__all__ = ["OnnxLightModel", "OPTIMIZATION_LEVELS", "benchmark", "floors", "main"]
+__all__ = ["OnnxLightModel", "OPTIMIZATION_LEVELS", "benchmark", "floors", "profile", "main"]
 
 OPTIMIZATION_LEVELS = ("disable", "basic", "extended", "all")
 _REQUIRED_META = ("num_points", "sh_degree", "facelight_version", "format_version", "onnx_interface", "positions",
@@ -418,11 +419,57 @@ def floors(repeats: int = 3000) -> dict[str, tuple[float, float]]:
     return out
 
 
+def profile(onnx_path: str | Path, runs: int = 1000, source: str = "demo") -> dict[str, Any]:
+    """onnxruntime's own per-node profile (``SessionOptions.enable_profiling``, one thread) of ``runs`` estimates
+    on the bench input: per op type the node count and the sum of the nodes' median kernel microseconds, and the
+    nodes by median. The profiler's bookkeeping between kernels inflates small nodes (a whole run takes several
+    times its unprofiled time): read it for where the time goes, ``--bench`` for how much."""
+    import tempfile
+
+    import onnxruntime as ort
+
+    from facelight_torch.light.model import FaceLightModel, default_model_path
+
+    om = OnnxLightModel.load(onnx_path, threads=1)
+    img, lm, what = _bench_inputs(FaceLightModel.load(default_model_path()), source=source)
+    pts = om.points(lm) if lm is not None else (np.random.default_rng(1).random((om.num_points, 2)) * [120, 140]
+                                                  + 20).astype(np.float32)
+    with tempfile.TemporaryDirectory() as tmp:
+        so = ort.SessionOptions()
+        so.intra_op_num_threads = so.inter_op_num_threads = 1
+        so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        so.log_severity_level = 3
+        so.enable_profiling = True
+        so.profile_file_prefix = str(Path(tmp) / "facelight")
+        sess = ort.InferenceSession(str(onnx_path), so, providers=["CPUExecutionProvider"])
+        feeds = {"image": np.ascontiguousarray(img), "points": pts}
+        for _ in range(runs):
+            sess.run(None, feeds)
+        events = json.loads(Path(sess.end_profiling()).read_text())
+    skip = min(runs // 5, 200)  # the first runs allocate
+    per: dict[str, list[float]] = {}
+    ops: dict[str, str] = {}
+    for e in events:
+        if e.get("cat") == "Node" and e["name"].endswith("_kernel_time"):
+            per.setdefault(e["name"][:-12], []).append(e["dur"])
+            ops[e["name"][:-12]] = e["args"].get("op_name", "?")
+    med = {k: float(np.median(v[skip:] if len(v) > skip else v)) for k, v in per.items()}
+    by_op: dict[str, list[float]] = {}
+    for k, v in med.items():
+        by_op.setdefault(ops[k], []).append(v)
+    runs_us = [e["dur"] for e in events if e.get("cat") == "Session" and e["name"] == "model_run"][skip:]
+    return {"input": what, "nodes": len(med), "run_us": float(np.median(runs_us)) if runs_us else float("nan"),
+            "by_op": sorted(((o, len(v), float(sum(v))) for o, v in by_op.items()), key=lambda r: -r[2]),
+            "top": sorted(((k, ops[k], v) for k, v in med.items()), key=lambda r: -r[2])}
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m export.runtime", description=__doc__.splitlines()[0])
     ap.add_argument("--bench", action="store_true", help="print median microseconds per estimate")
     ap.add_argument("--floors", action="store_true", help="print the cost of an empty graph, of each added node "
                     "and of a compiled call (what bounds --bench)")
+    ap.add_argument("--profile", action="store_true", help="print onnxruntime's per-node profile (op types, top "
+                    "nodes) of the bench input")
     ap.add_argument("--model", default="models/default.onnx")
     ap.add_argument("--npz", default=None, help="the .npz model for the torch/numpy timings (default: bundled)")
     ap.add_argument("--repeats", type=int, default=500)
@@ -434,6 +481,18 @@ def main(argv: list[str] | None = None) -> int:
         for k, (w, c) in floors().items():
             print(f"  {k:80s} {w:7.1f} us wall, {c:7.1f} us CPU")
         print(f"  (machine load average {os.getloadavg()[0]:.2f}; medians of 3000 calls)")
+        return 0
+    if a.profile:
+        r = profile(a.model, source=a.input)
+        print(f"onnxruntime profile of {a.model}, input {r['input']}: {r['nodes']} nodes after optimisation, "
+              f"{r['run_us']:.0f} us per profiled run (profiling inflates small nodes)")
+        print("  op type              nodes  sum of node medians us")
+        for o, n, t in r["by_op"][:15]:
+            print(f"  {o:20s} {n:5d} {t:10.1f}")
+        print("  top nodes (median us):")
+        for k, o, t in r["top"][:12]:
+            print(f"  {k:40s} {o:16s} {t:8.1f}")
+        print(f"  (machine load average {os.getloadavg()[0]:.2f})")
         return 0
     if not a.bench:
         ap.print_help()

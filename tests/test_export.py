@@ -136,6 +136,36 @@ def test_runtime_estimate_image_matches_torch(small_model, small_onnx, tmp_path)
     assert not m.estimate_image(grey, None).usable
 
 
+def test_runtime_reads_each_call_s_image_and_points(small_model, small_onnx, tmp_path):
+    """OnnxLightModel.run binds the image once per array and the points to its own buffer: a frame changed in
+    place, another array and new points all give the fresh session.run result of that call's inputs."""
+    from export.runtime import OnnxLightModel
+
+    p = tmp_path / "m.onnx"
+    p.write_bytes(small_onnx)
+    m = OnnxLightModel.load(p, threads=1)
+    sess = _session(small_onnx)
+    rng = np.random.default_rng(5)
+    img = rng.integers(40, 220, (120, 100, 3), dtype=np.uint8)
+    pts = (rng.random((small_model.num_points, 2)) * [90, 110] + 5).astype(np.float32)
+
+    def want(im, pp):
+        return dict(zip([o.name for o in sess.get_outputs()], sess.run(None, {"image": im, "points": pp})))
+
+    first = m.run(img, pts)
+    img[:] = np.clip(img.astype(np.int16) // 2 + 3, 0, 255).astype(np.uint8)  # the same array, changed in place
+    pts2 = pts + np.float32(1.5)
+    calls = ((img, pts), (img, pts2), (img.copy(), pts), (img.copy()[:, ::-1], pts), (img[:, :, ::-1], pts2),
+             (img, pts))
+    for im, pp in calls:
+        got, ref = m.run(im, pp), want(np.ascontiguousarray(im), pp)
+        for k in ref:
+            assert np.array_equal(got[k], ref[k]), k
+    assert not np.array_equal(first["sh"], m.run(img, pts)["sh"])
+    out = m.run(img, pts, copy=False)
+    assert out["sh"] is m.run(img, pts2, copy=False)["sh"]  # the preallocated buffers
+
+
 def test_export_command_writes_checked_file(tmp_path, small_model, monkeypatch):
     from facelight_torch.cli import main
     from facelight_torch.errors import FacelightError
