@@ -136,6 +136,18 @@ def test_runtime_estimate_image_matches_torch(small_model, small_onnx, tmp_path)
     assert not m.estimate_image(grey, None).usable
 
 
+def test_fast_graph_with_a_gamma_table_matches_torch(small_model):
+    """A model with gamma != 1 samples through the 256-entry table (a Gather in the graph, not a Cast): the
+    export check (ONNX against the PyTorch module on fixed, random and edge inputs) passes."""
+    from export.cli import check_cases, check_estimator
+    from export.wrapper import export_estimator_bytes
+
+    m = FaceLightModel(small_model.positions, small_model.T, small_model.settings, 2.2, small_model.footprint,
+                       {"name": "gamma"}, None, small_model.eye_per_spread)
+    worst = check_estimator(export_estimator_bytes(m), m, check_cases(m, np.random.default_rng(4), yale=False))
+    assert worst["sh"] < 1e-4
+
+
 def test_runtime_reads_each_call_s_image_and_points(small_model, small_onnx, tmp_path):
     """OnnxLightModel.run binds the image once per array and the points to its own buffer: a frame changed in
     place, another array and new points all give the fresh session.run result of that call's inputs."""
