@@ -303,3 +303,64 @@ def test_directionless_direction_is_the_mean_true_direction_of_the_ambient_train
     expect = np.array([1.0, 1.0, -1.0]) / math.sqrt(3.0)
     assert np.allclose(directionless_direction(model, obs), expect)
     assert directionless_direction(model, obs, min_images=4) is None
+
+
+def test_finer_refinement_grid_finds_the_optimum_closer():
+    """``fine_factor``: an exact Lambertian model puts the optimum at the true direction; a finer refinement grid
+    lands nearer to it (grid spacing sqrt(4 pi / (factor x 512)): 2.2 deg at 16, 1.1 deg at 64), and the compiled
+    and generic paths and the torch estimator search the same grid."""
+    from facelight_torch.light.torch_estimator import TorchLightEstimator
+
+    T = lambert_T(L=4)
+    rng = np.random.default_rng(3)
+    d = rng.normal(size=(20, 3)) + [0.0, 0.0, 2.0]
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    err = {}
+    for factor in (16, 64):
+        est = LightEstimator(T, solver="single", fine_factor=factor)
+        assert len(est.fine_dirs) == factor * 512
+        gen = LightEstimator(T, solver="single", fine_factor=factor)
+        gen.use_kernel = False
+        err[factor] = []
+        for di in d:
+            I = T @ light(di, 4)[0]
+            r = est.estimate(I)
+            assert np.allclose(r.direction, gen.estimate(I).direction, atol=1e-9)
+            err[factor].append(angle(r.direction, di))
+        err[factor] = np.array(err[factor])
+    spacing16 = math.degrees(math.sqrt(4 * math.pi / (16 * 512)))
+    assert err[16].max() < spacing16  # the optimum is found to within one grid step
+    assert err[64].max() < 0.5 * spacing16 + 0.1
+    assert err[64].mean() < 0.6 * err[16].mean()
+    tor = TorchLightEstimator(T, EstimatorSettings(solver="single", fine_factor=64), dtype=torch.float64)
+    assert tor.fine_dirs.shape == (64 * 512, 3)
+    with pytest.raises(ValueError, match="fine_factor"):
+        LightEstimator(T, fine_factor=2)
+
+
+
+def test_polish_finds_the_direction_between_grid_points():
+    """``polish``: an exact Lambertian model has its optimum at the true light direction; the quadratic sub-grid
+    step lands closer to it than the refinement grid's winner (spacing 2.2 deg), and the light it returns still
+    reproduces the intensities (``T @ sh``) at least as well as the grid's."""
+    T = lambert_T(L=4)
+    rng = np.random.default_rng(5)
+    d = rng.normal(size=(20, 3)) + [0.0, 0.0, 2.0]
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    grid, pol = LightEstimator(T, solver="single"), LightEstimator(T, solver="single", polish=True)
+    e_grid, e_pol = [], []
+    for di in d:
+        I = T @ light(di, 4)[0]
+        r0, r1 = grid.estimate(I), pol.estimate(I)
+        e_grid.append(angle(r0.direction, di))
+        e_pol.append(angle(r1.direction, di))
+        assert r1.usable and r1.rms <= r0.rms + 1e-12
+        assert r1.ambient_share == pytest.approx(r0.ambient_share, abs=0.02)  # the light's shape: the same
+        assert np.abs(T @ r1.sh[0] - I).max() <= np.abs(T @ r0.sh[0] - I).max() + 1e-9
+    e_grid, e_pol = np.array(e_grid), np.array(e_pol)
+    assert e_pol.mean() < 0.3 * e_grid.mean() and e_pol.max() < 0.3, (e_grid.mean(), e_pol.mean(), e_pol.max())
+    # colour: the same direction, own amplitudes per channel
+    I3 = (T @ light(d[0], 4)[0])[:, None] * np.array([1.0, 0.7, 0.4])[None]
+    r3 = pol.estimate(I3)
+    assert angle(r3.direction, d[0]) < 0.3
+    np.testing.assert_allclose(r3.sh[1] / r3.sh[0], 0.7, rtol=1e-3)

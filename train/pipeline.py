@@ -28,7 +28,7 @@ from .config import TrainConfig
 from .fit import FitOptions, ObservationBlocks, Observations, evaluate_observations, fit_model
 
 __all__ = ["train", "load_training_data", "fit_fold", "cross_validate", "debias_landmarks", "ensure_rendered",
-           "known_head_frame", "landmark_noise", "ShardLandmarks", "candidate_positions"]
+           "known_head_frame", "landmark_noise", "ShardLandmarks", "candidate_positions", "rescore_cv", "format_cv", "cv_folds"]
 
 
 def load_training_data(cfg: TrainConfig, progress: bool = True):
@@ -438,22 +438,72 @@ def fit_fold(cfg: TrainConfig, lm, observations, person, train_mask, meta) -> tu
     return model, obs
 
 
-def _angle_stats(results: list[dict]) -> dict:
+def _angle_stats(results: list[dict], names: list[str] | None = None) -> dict:
     """Pooled statistics of :func:`evaluate_observations` results; ``with_direction`` leaves out the nearly
-    all-ambient estimates (light.core.DIRECTIONLESS_SHARE, counted in ``n_directionless``), the rest includes them."""
+    all-ambient estimates (light.core.DIRECTIONLESS_SHARE, counted in ``n_directionless``), the rest includes them.
+
+    ``names``: the images' file names in the results' order; Yale B names (``yaleB01_P00A+010E+00.pgm``) add
+    ``by_abs_azimuth``, the mean and median per bin of the light's |azimuth| (``apps.evaluate.AZIMUTH_BINS``)."""
     from facelight_torch.light.core import DIRECTIONLESS_SHARE
 
     a = np.concatenate([r["angle"][~r["flagged"]] for r in results])
     d = a[np.concatenate([r["ambient_share"][~r["flagged"]] < DIRECTIONLESS_SHARE for r in results])]
-    return {"n_evaluated": int(len(a)), "n_flagged": int(sum(int(r["flagged"].sum()) for r in results)),
-            "mean_deg": float(a.mean()), "median_deg": float(np.median(a)), "std_deg": float(a.std()),
-            "share_over_75": float((a > 75).mean()), "n_directionless": int(len(a) - len(d)),
-            "with_direction": {"n": int(len(d)), "mean_deg": float(d.mean()), "median_deg": float(np.median(d)),
-                               "share_over_75": float((d > 75).mean())}}
+    out = {"n_evaluated": int(len(a)), "n_flagged": int(sum(int(r["flagged"].sum()) for r in results)),
+           "mean_deg": float(a.mean()), "median_deg": float(np.median(a)), "std_deg": float(a.std()),
+           "share_over_75": float((a > 75).mean()), "n_directionless": int(len(a) - len(d)),
+           "with_direction": {"n": int(len(d)), "mean_deg": float(d.mean()), "median_deg": float(np.median(d)),
+                              "share_over_75": float((d > 75).mean())}}
+    if names is not None:
+        from facelight_torch.apps.evaluate import AZIMUTH_BINS, azimuth_bin, summarise
+        from facelight_torch.yale import NAME_RE
+
+        m = [NAME_RE.match(str(n)) for n in names]
+        if m and all(m):
+            az = np.array([float(x.group(2)) for x in m])
+            ang = np.concatenate([r["angle"] for r in results])
+            keys = np.array([azimuth_bin(v) for v in az], dtype=object)
+            out["by_abs_azimuth"] = {}
+            for lo, hi in AZIMUTH_BINS:
+                sel = keys == f"{lo}-{hi}"
+                v = ang[sel]
+                out["by_abs_azimuth"][f"{lo}-{hi}"] = {**summarise(v[np.isfinite(v)]), "n_images": int(sel.sum())}
+    return out
+
+
+def format_cv(cv: dict) -> str:
+    """The lines ``facelight train`` prints for a cross-validation result of :func:`cross_validate`."""
+    lines = [f"cross-validation ({len(cv['folds'])} subject-disjoint folds): mean {cv['mean_deg']:.2f} deg, median "
+             f"{cv['median_deg']:.2f} deg, over 75 deg {100 * cv['share_over_75']:.2f} %, flagged {cv['n_flagged']}; "
+             f"without the {cv['n_directionless']} nearly all-ambient estimates: mean "
+             f"{cv['with_direction']['mean_deg']:.2f}, median {cv['with_direction']['median_deg']:.2f}, over 75 deg "
+             f"{100 * cv['with_direction']['share_over_75']:.2f} %"]
+    if "per_image" in cv:
+        pi = cv["per_image"]
+        lines.append(f"  with every image's own landmarks: mean {pi['mean_deg']:.2f}, median {pi['median_deg']:.2f} "
+                     f"deg, over 75 deg {100 * pi['share_over_75']:.2f} %, flagged {pi['n_flagged']} of "
+                     f"{pi['n_evaluated'] + pi['n_flagged']}; without the {pi['n_directionless']} nearly all-ambient: "
+                     f"mean {pi['with_direction']['mean_deg']:.2f}")
+    for label, r in (("pooled landmarks", cv), ("per-image landmarks", cv.get("per_image") or {})):
+        bins = r.get("by_abs_azimuth")
+        if bins:
+            cells = " / ".join(f"{k} {b['mean_deg']:.2f} ({b['median_deg']:.2f}, n {b['n']})"
+                               if b["n"] else f"{k} -" for k, b in bins.items())
+            lines.append(f"  {label}, mean (median) deg by |azimuth|: {cells}")
+    return "\n".join(lines)
+
+
+def cv_folds(cfg: TrainConfig, person: np.ndarray, cv_persons: list[str] | None = None) -> list[list[str]]:
+    """The subject-disjoint folds of ``cfg.cv.folds``: fold i holds every k-th of the sorted subjects from i on."""
+    subjects = sorted(np.unique(person)) if cv_persons is None else sorted(cv_persons)
+    k = cfg.cv.folds
+    if len(subjects) < k:
+        raise FacelightError(f"cv.folds={k} but only {len(subjects)} subjects")
+    return [subjects[i::k] for i in range(k)]
 
 
 def cross_validate(cfg: TrainConfig, lm, observations, person, progress: bool = True,
-                   cv_persons: list[str] | None = None) -> dict:
+                   cv_persons: list[str] | None = None, save_dir: Path | None = None,
+                   only: int | None = None) -> dict:
     """Subject-disjoint K-fold CV over landmarks ``lm`` (N, 468, >=2) and ``person`` (N,) labels (see
     :func:`fit_fold`); returns per-fold and pooled angle statistics.
 
@@ -461,29 +511,78 @@ def cross_validate(cfg: TrainConfig, lm, observations, person, progress: bool = 
     data: the folds are over the Yale B subjects, the renders are in every fold's training set).
 
     Yale B: also ``per_image``, the same held-out models evaluated on samples from every image's own landmarks
-    (what a tracker gives when the light changes between frames), whatever ``data.landmarks`` is.
+    (what a tracker gives when the light changes between frames), whatever ``data.landmarks`` is, and both
+    results by |azimuth| (``by_abs_azimuth``).
+
+    ``save_dir``: each fold's model is written there as ``fold_K.npz`` (its test subjects in ``meta["cv_test"]``),
+    so that :func:`rescore_cv` can re-run the estimator on them without fitting again. ``only``: fit and score
+    fold ``only`` alone (``python -m train.pipeline --cv-fold K``: folds on separate processes; :func:`rescore_cv`
+    without overrides then gives the whole CV from the saved folds, the figures ``facelight train`` prints).
     """
     from tqdm import tqdm
 
-    subjects = sorted(np.unique(person)) if cv_persons is None else sorted(cv_persons)
-    k = cfg.cv.folds
-    if len(subjects) < k:
-        raise FacelightError(f"cv.folds={k} but only {len(subjects)} subjects")
-    folds = [subjects[i::k] for i in range(k)]
-    results, results_image, rows = [], [], []
-    for f in tqdm(folds, desc="cv folds", disable=not progress):
+    folds = cv_folds(cfg, person, cv_persons)
+    results, results_image, rows, names = [], [], [], []
+    todo = range(len(folds)) if only is None else [only]
+    for k_fold in tqdm(todo, desc="cv folds", disable=not progress):
+        f = folds[k_fold]
         te = np.isin(person, f)
         model, obs = fit_fold(cfg, lm, observations, person, ~te, {})
-        r = evaluate_observations(model, obs.subset(te), np.array(model.meta["columns"]))
+        if save_dir is not None:
+            model.meta["cv_test"] = list(map(str, f))
+            model.save(ensure_writable_dir(Path(save_dir)) / f"fold_{k_fold}.npz")
+        test = obs.subset(te)
+        r = evaluate_observations(model, test, np.array(model.meta["columns"]))
         results.append(r)
+        names.extend(test.names if isinstance(test, Observations) else [])
         if cfg.data.source == "yale":
             results_image.append(evaluate_observations(model, observations(model.positions, per_image=True).subset(te)))
         a = r["angle"][~r["flagged"]]
         rows.append({"test_subjects": list(map(str, f)), "n": int(len(a)), "mean_deg": float(a.mean()),
                      "median_deg": float(np.median(a)), "flagged": int(r["flagged"].sum())})
-    out = {"folds": rows, **_angle_stats(results)}
+    nm = names if cfg.data.source == "yale" else None
+    out = {"folds": rows, **_angle_stats(results, nm)}
     if results_image:
-        out["per_image"] = _angle_stats(results_image)
+        out["per_image"] = _angle_stats(results_image, nm)
+    return out
+
+
+def rescore_cv(cfg: TrainConfig, fold_dir: Path, overrides: dict | None = None, progress: bool = True) -> dict:
+    """Re-run the estimator of saved fold models (``fold_dir/fold_K.npz`` of :func:`cross_validate`) on their
+    held-out subjects, with ``overrides`` of :class:`~facelight_torch.light.estimator.EstimatorSettings`; no
+    fitting. Returns what :func:`cross_validate` returns (Yale B: ``per_image`` and ``by_abs_azimuth`` too).
+
+    ``python -m train.pipeline --rescore RUN/folds --config C [--set robust=true ...]`` (the run of ``facelight
+    train --config C --out RUN``): the cheap way to measure a run-time estimator change in the same CV.
+    """
+    from facelight_torch.light.model import FaceLightModel
+
+    files = sorted(Path(fold_dir).glob("fold_*.npz"), key=lambda p: int(p.stem.split("_")[1]))
+    if not files:
+        raise FacelightError(f"{fold_dir}: no fold_K.npz (run facelight train with cv.folds >= 2 first)")
+    lm, observations, person, _ = load_training_data(cfg, progress)
+    results, results_image, rows, names = [], [], [], []
+    for f in files:
+        model = FaceLightModel.load(f)
+        if overrides:
+            model = model.with_settings(**overrides)
+        subj = model.meta.get("cv_test")
+        if not subj:
+            raise FacelightError(f"{f}: no meta['cv_test'] (not written by cross_validate)")
+        te = np.isin(person, subj)
+        test = observations(model.positions).subset(te)
+        r = evaluate_observations(model, test)
+        results.append(r)
+        names.extend(test.names if isinstance(test, Observations) else [])
+        if cfg.data.source == "yale":
+            results_image.append(evaluate_observations(model, observations(model.positions, per_image=True).subset(te)))
+        a = r["angle"][~r["flagged"]]
+        rows.append({"test_subjects": list(map(str, subj)), "n": int(len(a)), "mean_deg": float(a.mean()),
+                     "median_deg": float(np.median(a)), "flagged": int(r["flagged"].sum())})
+    nm = names if cfg.data.source == "yale" else None
+    out = {"folds": rows, **_angle_stats(results, nm)}
+    if results_image:
+        out["per_image"] = _angle_stats(results_image, nm)
     return out
 
 
@@ -499,19 +598,10 @@ def train(cfg: TrainConfig, out: Path, progress: bool = True) -> dict:
             "sh_degree": model.degree, "solver": model.settings.solver, "settings": asdict(model.settings),
             "config": to_dict(cfg), "seconds": round(time.time() - t0, 1)}
     if cfg.cv.folds >= 2:
-        cv = cross_validate(cfg, lm, observations, person, progress, desc.get("cv_persons"))
+        cv = cross_validate(cfg, lm, observations, person, progress, desc.get("cv_persons"), save_dir=out / "folds")
         write_json(out / "cv.json", cv)
         info["cv"] = {k: v for k, v in cv.items() if k != "folds"}
-        print(f"cross-validation ({cfg.cv.folds} subject-disjoint folds): mean {cv['mean_deg']:.2f} deg, median "
-              f"{cv['median_deg']:.2f} deg, over 75 deg {100 * cv['share_over_75']:.2f} %, "
-              f"flagged {cv['n_flagged']}; without the {cv['n_directionless']} nearly all-ambient estimates: mean "
-              f"{cv['with_direction']['mean_deg']:.2f}, median {cv['with_direction']['median_deg']:.2f}, over 75 deg "
-              f"{100 * cv['with_direction']['share_over_75']:.2f} %")
-        if "per_image" in cv:
-            pi = cv["per_image"]
-            print(f"  with every image's own landmarks: mean {pi['mean_deg']:.2f}, median {pi['median_deg']:.2f} deg, "
-                  f"over 75 deg {100 * pi['share_over_75']:.2f} %, flagged {pi['n_flagged']}; without the "
-                  f"{pi['n_directionless']} nearly all-ambient: mean {pi['with_direction']['mean_deg']:.2f}")
+        print(format_cv(cv))
     write_json(out / "metadata.json", info)
     print(f"wrote {out / 'model.npz'} (J={model.num_points}, L={model.degree}, solver={model.settings.solver})")
     return info
@@ -542,12 +632,52 @@ def add_directionless_prior(model_path: Path, config: Path, out: Path) -> list[f
     return d
 
 
+def _parse_overrides(items: list[str]) -> dict:
+    """``KEY=VALUE`` strings -> EstimatorSettings overrides (values parsed as YAML: numbers, true/false, lists)."""
+    import yaml
+
+    from facelight_torch.errors import ConfigError
+    from facelight_torch.light.estimator import EstimatorSettings
+
+    fields = set(EstimatorSettings.__dataclass_fields__)
+    out = {}
+    for it in items:
+        k, sep, v = it.partition("=")
+        if not sep or k not in fields:
+            raise ConfigError(f"--set {it!r}: expected KEY=VALUE with KEY an EstimatorSettings field")
+        out[k] = yaml.safe_load(v)
+    return out
+
+
 if __name__ == "__main__":
     import argparse
 
     ap = argparse.ArgumentParser(prog="python -m train.pipeline")
-    ap.add_argument("--add-directionless-prior", metavar="MODEL", type=Path, required=True)
+    g = ap.add_mutually_exclusive_group(required=True)
+    g.add_argument("--add-directionless-prior", metavar="MODEL", type=Path)
+    g.add_argument("--cv-fold", metavar="K", type=int,
+                   help="fit CV fold K of the config alone and save it as OUT/fold_K.npz (then --rescore OUT)")
+    g.add_argument("--rescore", metavar="FOLD_DIR", type=Path,
+                   help="re-run the estimator of the fold models of a `facelight train` run (RUN/folds) on their "
+                        "held-out subjects, no fitting")
     ap.add_argument("--config", type=Path, required=True)
-    ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--out", type=Path, help="model file (--add-directionless-prior) or cv JSON (--rescore)")
+    ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="--rescore: estimator settings")
     a = ap.parse_args()
-    add_directionless_prior(a.add_directionless_prior, a.config, a.out)
+    if a.add_directionless_prior is not None:
+        if a.out is None:
+            ap.error("--add-directionless-prior needs --out")
+        add_directionless_prior(a.add_directionless_prior, a.config, a.out)
+    elif a.cv_fold is not None:
+        if a.out is None:
+            ap.error("--cv-fold needs --out (the folder of the fold models)")
+        cfg = load_config(TrainConfig, a.config)
+        lm, observations, person, desc = load_training_data(cfg, progress=True)
+        cv = cross_validate(cfg, lm, observations, person, True, desc.get("cv_persons"), save_dir=a.out,
+                            only=a.cv_fold)
+        print(format_cv(cv))
+    else:
+        cv = rescore_cv(load_config(TrainConfig, a.config), a.rescore, _parse_overrides(a.set))
+        print(format_cv(cv))
+        if a.out is not None:
+            write_json(a.out, cv)

@@ -162,7 +162,8 @@ def refine_model(model, cfg, obs, labeled: np.ndarray | None = None, progress: b
         labeled = np.ones(len(obs.person), bool)
         if rcfg.unlabeled_subjects:
             labeled &= ~np.isin(obs.person, list(rcfg.unlabeled_subjects))
-    est = TorchLightEstimator.from_model(model)
+    # the numpy-only sub-grid step (settings.polish) is a run-time option: the refinement's soft-argmin has its own
+    est = TorchLightEstimator.from_model(model.with_settings(polish=False) if model.settings.polish else model)
     t0 = time.time()
     r = refine_T(est, obs.intensities, obs.directions, labeled, rcfg, seed, progress)
     T = est.T.detach().double().numpy()

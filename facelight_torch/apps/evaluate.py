@@ -27,12 +27,18 @@ from facelight_torch.config import shared_dir
 from facelight_torch.errors import FacelightError, InputError
 from facelight_torch.light.core import load_model
 
-__all__ = ["evaluate_yale", "configure_parser", "main", "AZIMUTH_BINS", "summarise"]
+__all__ = ["evaluate_yale", "configure_parser", "main", "AZIMUTH_BINS", "azimuth_bin", "summarise"]
 
 AZIMUTH_BINS = ((0, 25), (25, 60), (60, 95), (95, 130))
 
 
-def _bin_of(az: float) -> str | None:
+def azimuth_bin(az: float) -> str | None:
+    """The |azimuth| bin (``"lo-hi"`` of :data:`AZIMUTH_BINS`, the first includes 0) of a Yale B azimuth in degrees.
+
+    Example:
+        >>> azimuth_bin(-110.0), azimuth_bin(0.0), azimuth_bin(25.0), azimuth_bin(140.0)
+        ('95-130', '0-25', '0-25', None)
+    """
     a = abs(az)
     for lo, hi in AZIMUTH_BINS:
         if (lo == 0 and a <= hi) or (lo < a <= hi):
@@ -142,8 +148,8 @@ def evaluate_yale(model, data: str | Path, subjects: list[str] | None = None, la
     bins = {}
     for lo, hi in AZIMUTH_BINS:
         key = f"{lo}-{hi}"
-        a = [r["angle_deg"] for r in per_image if r.get("angle_deg") is not None and _bin_of(r["azimuth"]) == key]
-        n_all = sum(1 for r in per_image if "azimuth" in r and _bin_of(r["azimuth"]) == key)
+        a = [r["angle_deg"] for r in per_image if r.get("angle_deg") is not None and azimuth_bin(r["azimuth"]) == key]
+        n_all = sum(1 for r in per_image if "azimuth" in r and azimuth_bin(r["azimuth"]) == key)
         bins[key] = {**summarise(np.array(a)), "n_images": n_all}
     out["by_abs_azimuth"] = bins
     out["seconds_per_image"] = t_est / max(len(ds.images), 1)

@@ -75,7 +75,7 @@ class EstimatorSettings:
     ridge: float = 0.05
     noise_sigma: float = 0.05  # residual RMS of a correct model, in median-normalised units
     penalty: float = 10.0  # multiplier of the k log J term (Yale B CV, frame noise: 1 -> 10.7, 3 -> 10.1, 10 -> 8.9 deg)
-    directions: int = 512  # global search grid for directional models (x16 finer for the refinement)
+    directions: int = 512  # global search grid for directional models (x fine_factor finer for the refinement)
     cone_directions: int = 256  # NNLS cone
     black_level: float = 0.035  # 98th percentile of the intensities (0..1) below this -> unusable
     saturation: float = 0.985  # intensities at or above are treated as missing (clipped)
@@ -112,6 +112,14 @@ class EstimatorSettings:
     # sphere (a light the transfer says reaches no position, e.g. from behind the head, cannot be told from
     # ambient light); 0 (default): the whole sphere
     min_light_response: float = 0.0
+    # the local refinement's grid has fine_factor x directions directions (spacing sqrt(4 pi / (16 x 512)) = 2.2 deg
+    # by default); the refinement searches those within 1.25 coarse spacings of the coarse winner, so its cost
+    # grows with the factor; every path (compiled, torch, ONNX) takes the grid from LightEstimator
+    fine_factor: int = 16
+    # single light, numpy path only (the fused frame kernel then falls back to sampling + solve; torch and ONNX
+    # refuse it): after the grid search, the objective of the refinement grid's directions near the winner is fitted
+    # by a quadratic on the tangent plane and the light is solved at its minimum (sub-grid direction); False = off
+    polish: bool = False
 
     def validate(self) -> None:
         if self.solver not in SOLVERS:
@@ -126,6 +134,8 @@ class EstimatorSettings:
             raise ConfigError(f"saturation must be in (0, 1], got {self.saturation}")
         if self.directions < 16 or self.cone_directions < 8:
             raise ConfigError("directions must be >= 16 and cone_directions >= 8")
+        if not 4 <= self.fine_factor <= 1024:
+            raise ConfigError(f"fine_factor must be in 4..1024, got {self.fine_factor!r}")
         if self.choice_noise not in ("calibrated", "frame"):
             raise ConfigError(f"choice_noise must be 'calibrated' or 'frame', got {self.choice_noise!r}")
         if self.robust_iterations < 1:
@@ -193,7 +203,7 @@ class LightEstimator:
         self.band = np.array([l for l in range(L + 1) for _ in range(2 * l + 1)])
         self.ridge_diag = 1.0 + self.band * (self.band + 1.0)
         dirs = fibonacci_sphere_np(s.directions)
-        fine = fibonacci_sphere_np(16 * s.directions)
+        fine = fibonacci_sphere_np(s.fine_factor * s.directions)
         if s.min_light_response > 0:
             dirs, fine = self._seen_directions(dirs, fine, s.min_light_response)
         self.dirs = dirs
@@ -537,7 +547,10 @@ class LightEstimator:
         C = I.shape[1]
         s = self.settings
         if s.solver == "single" and not s.robust and C in (1, 3) and self.use_kernel:
-            return with_directionless_prior(self._estimate_single_compiled(I, valid), s.directionless_direction)
+            r = self._estimate_single_compiled(I, valid)
+            if s.polish and r.usable:
+                r = self._polished(I, r)
+            return with_directionless_prior(r, s.directionless_direction)
         if (s.solver == "auto" and s.choice_rule in ("broad", "diffuse") and not s.robust and C in (1, 3)
                 and self.use_kernel):
             # the broad rule keeps the single light unless it is mostly ambient: then the generic path decides
@@ -658,6 +671,71 @@ class LightEstimator:
             return self._unusable(C)(reason)
         return Estimate(sh, np.array([dx, dy, dz]), float(inten), float(amb), float(conf), True, "", "single",
                         float(rms), w)
+
+    def _polished(self, I: np.ndarray, r1: Estimate) -> Estimate:
+        """``polish``: the single light ``r1`` at a sub-grid direction. The objective ``f(d)`` (the exact 2 x 2
+        non-negative solve per direction) of the refinement grid's directions within 2.5 of its spacings of the
+        winner is fitted by a quadratic in tangent-plane coordinates; at its minimum (when the quadratic is convex
+        and the minimum within 1.5 spacings) the light is solved again and kept when ``f`` is lower there."""
+        C = I.shape[1]
+        ok = r1.weights > 0
+        d0 = r1.direction
+        if not ok.any() or not np.any(d0):
+            return r1
+        lum = I[:, 0] if C == 1 else I[:, :3] @ LUMA
+        scale = _median(lum[ok])
+        if not scale > 1e-4:
+            return r1
+        y = np.where(ok, lum, 0.0) * (self.sqrt_p / scale)
+        if ok.all():
+            G = self._G_full
+        else:
+            Tb = self.T[~ok]
+            G = self._G_full - Tb.T @ Tb
+        b = self._Tt @ y
+        h = math.sqrt(4 * math.pi / len(self.fine_dirs))  # the refinement grid's spacing (rad)
+        near = np.flatnonzero(self.fine_dirs @ d0 >= math.cos(2.5 * h))
+        if len(near) < 6:
+            return r1
+
+        def objective(Yc: np.ndarray):
+            YG = Yc @ G
+            return self._solve2(G[0, 0], YG[:, 0], np.einsum("dk,dk->d", YG, Yc), b[0], Yc @ b)[1:]
+
+        f, a, sc = objective(self.Yfine[near])
+        if not (sc[np.argmin(f)] > 0):
+            return r1
+        e1 = np.cross(d0, [1.0, 0.0, 0.0] if abs(d0[0]) < 0.9 else [0.0, 1.0, 0.0])
+        e1 /= np.linalg.norm(e1)
+        e2 = np.cross(d0, e1)
+        D = self.fine_dirs[near]
+        u, v = (D @ e1) / h, (D @ e2) / h  # tangent coordinates in grid spacings
+        A = np.stack([np.ones_like(u), u, v, u * u, u * v, v * v], 1)
+        c = np.linalg.lstsq(A, f, rcond=None)[0]
+        H = np.array([[2 * c[3], c[4]], [c[4], 2 * c[5]]])
+        if not (H[0, 0] > 0 and np.linalg.det(H) > 0):
+            return r1
+        uv = np.linalg.solve(H, -c[1:3])
+        if not np.hypot(*uv) <= 1.5:
+            return r1
+        d = d0 + h * (uv[0] * e1 + uv[1] * e2)
+        d /= np.linalg.norm(d)
+        yd = sh_basis_np(d, self.degree)
+        fd, ad, sd = (x[0] for x in objective(yd[None]))
+        if not (fd < float(np.min(f)) and sd > 0):
+            return r1
+        E = ad * self.e0 + sd * yd
+        if C == 1:
+            sh = E[None] * scale
+        else:
+            Yc = np.where(ok[:, None], I, 0.0) * (self.sqrt_p / scale)[:, None]
+            sh = self._refit_channels("single", G, self._Tt @ Yc, E, False).T * scale
+        if not np.isfinite(sh).all():
+            return r1
+        c_ = float(y @ y)
+        rms = math.sqrt(max(fd + c_, 0.0) / max(float(ok.sum()), 1e-12))
+        return Estimate(sh, d, float(np.linalg.norm(E[1:4]) / C1 * scale), float(E[0] * scale), r1.confidence, True,
+                        "", "single", rms, r1.weights)
 
     def _estimate_broad(self, I: np.ndarray, r1: Estimate) -> Estimate:
         """The broad rule's second step after the compiled single light ``r1`` (mostly ambient): the smooth light

@@ -109,9 +109,9 @@ class FastSingleEstimator(nn.Module):
         super().__init__()
         s = settings or EstimatorSettings()
         s.validate()
-        if s.solver != "single" or s.robust:
-            raise ValueError(f"FastSingleEstimator implements solver 'single' without robust weights, got "
-                             f"solver={s.solver!r} robust={s.robust}")
+        if s.solver != "single" or s.robust or s.polish:
+            raise ValueError(f"FastSingleEstimator implements solver 'single' without robust weights or polish, got "
+                             f"solver={s.solver!r} robust={s.robust} polish={s.polish}")
         if not (math.isfinite(gamma) and gamma > 0):
             raise ValueError(f"gamma must be a finite number > 0, got {gamma!r}")
         ref = LightEstimator(np.asarray(T, np.float64), s, position_weights)  # grids, whitening, caches

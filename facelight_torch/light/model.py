@@ -196,7 +196,7 @@ class FaceLightModel:
         head frame; ``visible`` (J,) bool drops the other positions (e.g.
         :class:`facelight_torch.face.visibility.PositionVisibility`).
 
-        A BGR frame with the default solver (``single``, not robust), landmark positions and a linear camera
+        A BGR frame with the default solver (``single``, not robust, not polish), landmark positions and a linear camera
         (gamma 1) runs as one compiled call (:class:`facelight_torch.light.kernels.FusedSingle`: sampling and
         solve, no per-call allocation but the returned arrays); anything else samples, then solves."""
         est = self.estimator
@@ -229,7 +229,7 @@ class FaceLightModel:
     def _fused_for(self, est: LightEstimator, image: np.ndarray, landmarks):
         """The compiled one-call path for this frame, or None when it does not apply (see :meth:`estimate_image`)."""
         s = est.settings
-        if not (s.solver == "single" and not s.robust and est.use_kernel and self.gamma == 1.0
+        if not (s.solver == "single" and not s.robust and not s.polish and est.use_kernel and self.gamma == 1.0
                 and self.positions.frame == "landmarks" and image.ndim == 3 and image.shape[2] == 3
                 and image.shape[0] >= 2 and image.shape[1] >= 2 and image.flags.c_contiguous
                 and isinstance(landmarks, np.ndarray) and landmarks.dtype in (np.float32, np.float64)

@@ -196,6 +196,9 @@ class TorchLightEstimator(nn.Module):
                              "(use the numpy LightEstimator for the others)")
         if s.robust:
             raise ValueError("TorchLightEstimator does not implement robust=True (use the numpy LightEstimator)")
+        if s.polish:
+            raise ValueError("TorchLightEstimator does not implement polish=True (numpy only: use the numpy "
+                             "LightEstimator, or the model with_settings(polish=False))")
         if not (math.isfinite(gamma) and gamma > 0):
             raise ValueError(f"gamma must be a finite number > 0, got {gamma!r}")
         if T64.ndim != 2 or degree_of(T64.shape[1]) > 4:
