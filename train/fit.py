@@ -372,10 +372,11 @@ def evaluate_observations(model: FaceLightModel, obs: "Observations | Observatio
                           cols: np.ndarray | None = None) -> dict:
     """Run ``model``'s estimator on pre-sampled observations (columns = the model's positions, ``cols`` (J,) int
     picks them from the candidates), block by block. Returns ``angle`` (N,) direction error in degrees (NaN where
-    flagged), ``flagged`` (N,) bool, ``models`` (N,) the light model each estimate chose and ``ambient_share``
-    (N,) (:func:`facelight_torch.light.core.ambient_share`, 1 where flagged)."""
+    flagged), ``flagged`` (N,) bool, ``models`` (N,) the light model each estimate chose, ``ambient_share``
+    (N,) (:func:`facelight_torch.light.core.ambient_share`, 1 where flagged) and ``direction`` (N, 3) the
+    reported directions."""
     est = model.estimator
-    ang, flagged, models, share = [], [], [], []
+    ang, flagged, models, share, dirs = [], [], [], [], []
     for blk in iter_blocks(obs):
         I = blk.intensities if cols is None else blk.intensities[:, cols]
         for i in range(len(I)):
@@ -383,9 +384,10 @@ def evaluate_observations(model: FaceLightModel, obs: "Observations | Observatio
             models.append(r.model)
             flagged.append(not r.usable)
             share.append(r.ambient_share)
+            dirs.append(r.direction)
             ang.append(float(angle_deg(r.direction, blk.directions[i])) if r.usable else np.nan)
     return {"angle": np.array(ang, np.float64), "flagged": np.array(flagged, bool), "models": models,
-            "ambient_share": np.array(share, np.float64)}
+            "ambient_share": np.array(share, np.float64), "direction": np.array(dirs, np.float64).reshape(-1, 3)}
 
 
 def directionless_direction(model: FaceLightModel, obs: "Observations | ObservationBlocks",

@@ -72,12 +72,21 @@ def _yale_data(cfg: TrainConfig, progress: bool):
         desc["head_pose_stats"] = desc_pose
     gamma = cfg.fit.runtime_gamma
 
-    def observations(positions, per_image: bool = False) -> Observations:
+    def observations(positions, per_image: bool = False, landmarks: np.ndarray | None = None,
+                     select: np.ndarray | None = None) -> Observations:
         """Samples at ``positions``; ``per_image``: with every image's own landmarks (what a tracker gives when
-        the light changes), whatever ``data.landmarks`` says."""
-        I = sample_images(images, lm_image if per_image else lm, positions, cfg.positions.footprint, gamma)
-        return Observations(I, lights, person, frontal, dirs, names)
+        the light changes), whatever ``data.landmarks`` says; ``landmarks`` (n, 468, >=2): these, for the images
+        of ``select`` (N,) bool (default all)."""
+        sel = np.ones(len(images), bool) if select is None else np.asarray(select, bool)
+        src = landmarks if landmarks is not None else (lm_image if per_image else lm)[sel]
+        I = sample_images([im for im, k in zip(images, sel) if k], src, positions, cfg.positions.footprint, gamma)
+        return Observations(I, lights[sel], person[sel], frontal[sel], dirs[sel], [n for n, k in zip(names, sel) if k])
 
+    # for the landmark pull (face/landmark_pull.py, cross_validate's per_image_pull): both landmark sets, the lights
+    observations.image_landmarks = lm_image
+    observations.pooled_landmarks = lm if cfg.data.landmarks == "subject" else subject_landmarks(ds, lm_image)
+    observations.light_keys = np.array([f"{im.azimuth:+04.0f}_{im.elevation:+03.0f}" for im in ds.images])
+    observations.directions = dirs
     return lm, observations, person, desc
 
 
@@ -483,7 +492,13 @@ def format_cv(cv: dict) -> str:
                      f"deg, over 75 deg {100 * pi['share_over_75']:.2f} %, flagged {pi['n_flagged']} of "
                      f"{pi['n_evaluated'] + pi['n_flagged']}; without the {pi['n_directionless']} nearly all-ambient: "
                      f"mean {pi['with_direction']['mean_deg']:.2f}")
-    for label, r in (("pooled landmarks", cv), ("per-image landmarks", cv.get("per_image") or {})):
+    if "per_image_pull" in cv:
+        pp = cv["per_image_pull"]
+        lines.append(f"  per-image, the light's landmark pull removed (two passes, face/landmark_pull.py, fitted on the "
+                     f"training folds): mean {pp['mean_deg']:.2f}, median {pp['median_deg']:.2f} deg, over 75 deg "
+                     f"{100 * pp['share_over_75']:.2f} %, flagged {pp['n_flagged']}")
+    for label, r in (("pooled landmarks", cv), ("per-image landmarks", cv.get("per_image") or {}),
+                     ("per-image, pull removed", cv.get("per_image_pull") or {})):
         bins = r.get("by_abs_azimuth")
         if bins:
             cells = " / ".join(f"{k} {b['mean_deg']:.2f} ({b['median_deg']:.2f}, n {b['n']})"
@@ -522,7 +537,7 @@ def cross_validate(cfg: TrainConfig, lm, observations, person, progress: bool = 
     from tqdm import tqdm
 
     folds = cv_folds(cfg, person, cv_persons)
-    results, results_image, rows, names = [], [], [], []
+    results, results_image, results_pull, rows, names = [], [], [], [], []
     todo = range(len(folds)) if only is None else [only]
     for k_fold in tqdm(todo, desc="cv folds", disable=not progress):
         f = folds[k_fold]
@@ -536,7 +551,9 @@ def cross_validate(cfg: TrainConfig, lm, observations, person, progress: bool = 
         results.append(r)
         names.extend(test.names if isinstance(test, Observations) else [])
         if cfg.data.source == "yale":
-            results_image.append(evaluate_observations(model, observations(model.positions, per_image=True).subset(te)))
+            ri = evaluate_observations(model, observations(model.positions, per_image=True).subset(te))
+            results_image.append(ri)
+            results_pull.append(_pull_pass(model, observations, te, ri))
         a = r["angle"][~r["flagged"]]
         rows.append({"test_subjects": list(map(str, f)), "n": int(len(a)), "mean_deg": float(a.mean()),
                      "median_deg": float(np.median(a)), "flagged": int(r["flagged"].sum())})
@@ -544,7 +561,29 @@ def cross_validate(cfg: TrainConfig, lm, observations, person, progress: bool = 
     out = {"folds": rows, **_angle_stats(results, nm)}
     if results_image:
         out["per_image"] = _angle_stats(results_image, nm)
+        out["per_image_pull"] = _angle_stats(results_pull, nm)
     return out
+
+
+def _pull_pass(model, observations, te: np.ndarray, first: dict) -> dict:
+    """Per-image landmarks, second pass: the landmark pull (:class:`~facelight_torch.face.landmark_pull.
+    LandmarkPull`) fitted on the images outside ``te`` (N,) bool (the training subjects) is removed from each test
+    image's own landmarks for the light estimated from them (``first``: :func:`evaluate_observations` of the
+    first pass; estimates without a direction keep their landmarks), then sampled and estimated again."""
+    from facelight_torch.face.landmark_pull import LandmarkPull
+
+    lm_i, lm_p = observations.image_landmarks, observations.pooled_landmarks
+    pull = LandmarkPull.fit(lm_i[~te], lm_p[~te], observations.directions[~te], observations.light_keys[~te])
+    from facelight_torch.light.core import DIRECTIONLESS_SHARE
+
+    corr = np.array(lm_i[te], np.float64)
+    idx = np.flatnonzero(te)
+    for j in range(len(idx)):
+        d = first["direction"][j]
+        if first["flagged"][j] or first["ambient_share"][j] >= DIRECTIONLESS_SHARE or not np.isfinite(corr[j]).all():
+            continue
+        corr[j] = pull.remove(corr[j], d)
+    return evaluate_observations(model, observations(model.positions, landmarks=corr, select=te))
 
 
 def rescore_cv(cfg: TrainConfig, fold_dir: Path, overrides: dict | None = None, progress: bool = True) -> dict:
@@ -561,7 +600,7 @@ def rescore_cv(cfg: TrainConfig, fold_dir: Path, overrides: dict | None = None, 
     if not files:
         raise FacelightError(f"{fold_dir}: no fold_K.npz (run facelight train with cv.folds >= 2 first)")
     lm, observations, person, _ = load_training_data(cfg, progress)
-    results, results_image, rows, names = [], [], [], []
+    results, results_image, results_pull, rows, names = [], [], [], [], []
     for f in files:
         model = FaceLightModel.load(f)
         if overrides:
@@ -575,7 +614,9 @@ def rescore_cv(cfg: TrainConfig, fold_dir: Path, overrides: dict | None = None, 
         results.append(r)
         names.extend(test.names if isinstance(test, Observations) else [])
         if cfg.data.source == "yale":
-            results_image.append(evaluate_observations(model, observations(model.positions, per_image=True).subset(te)))
+            ri = evaluate_observations(model, observations(model.positions, per_image=True).subset(te))
+            results_image.append(ri)
+            results_pull.append(_pull_pass(model, observations, te, ri))
         a = r["angle"][~r["flagged"]]
         rows.append({"test_subjects": list(map(str, subj)), "n": int(len(a)), "mean_deg": float(a.mean()),
                      "median_deg": float(np.median(a)), "flagged": int(r["flagged"].sum())})
@@ -583,6 +624,7 @@ def rescore_cv(cfg: TrainConfig, fold_dir: Path, overrides: dict | None = None, 
     out = {"folds": rows, **_angle_stats(results, nm)}
     if results_image:
         out["per_image"] = _angle_stats(results_image, nm)
+        out["per_image_pull"] = _angle_stats(results_pull, nm)
     return out
 
 
