@@ -3,7 +3,8 @@
 #   (renders runs/synthetic-train-diffuse from configs/synthetic-train.yaml first if missing, ~5 min on 2 cores)
 # then:  cp runs/synthetic-only/model.npz models/synthetic-only.npz
 #        facelight evaluate yale --model models/synthetic-only.npz --json runs/synthetic-only/yale.json
-#   (head-frame Yale labels, the default: mean 9.20 / median 7.72 deg; camera-frame labels 10.48 / 8.99)
+#   (head-frame Yale labels, the default: mean 8.88 / median 7.57 deg with debiased landmarks, camera-frame labels
+#   10.13 / 8.73; the bundled file is the earlier projected-landmark fit, 9.20 / 7.72)
 # The renders' lights stay in their camera frame (data.head_pose: none, faces posed about the SFM frontal): putting
 # them into the head frame by the known pose (head_pose: known) is 1.85 deg worse on Yale B (reports/synthetic_only.md).
 # Spacing, footprint, degree and solver are those of configs/yale.yaml; J = 800 (not 600): renders give ~1000
@@ -13,7 +14,10 @@ data:
   source: synthetic
   synthetic_dir: runs/synthetic-train-diffuse
   render_config: configs/synthetic-train.yaml
-  synthetic_landmarks: projected  # exact mesh points; detected (FaceMesh per render) transfers worse: reports/sim2real.md
+  # projected mesh points plus FaceMesh's median offset from them on the renders (what real images are registered
+  # by, without FaceMesh's per-render noise): held-out renders (seed 200) scored with FaceMesh landmarks 18.75 / 9.53
+  # deg against 20.28 / 9.89 with projected; Yale B 8.88 / 7.57 against 9.24 / 7.73 (reports/synthetic_only.md)
+  synthetic_landmarks: debiased
 positions:
   frame: landmarks
   spacing: 0.05
