@@ -508,7 +508,8 @@ def format_cv(cv: dict) -> str:
 
 
 def cv_folds(cfg: TrainConfig, person: np.ndarray, cv_persons: list[str] | None = None) -> list[list[str]]:
-    """The subject-disjoint folds of ``cfg.cv.folds``: fold i holds every k-th of the sorted subjects from i on."""
+    """The subject-disjoint folds of ``cfg.cv.folds`` over the labels ``person`` (N,): fold i holds every k-th of
+    the sorted subjects (or ``cv_persons``) from i on."""
     subjects = sorted(np.unique(person)) if cv_persons is None else sorted(cv_persons)
     k = cfg.cv.folds
     if len(subjects) < k:
@@ -561,7 +562,8 @@ def cross_validate(cfg: TrainConfig, lm, observations, person, progress: bool = 
     out = {"folds": rows, **_angle_stats(results, nm)}
     if results_image:
         out["per_image"] = _angle_stats(results_image, nm)
-        out["per_image_pull"] = _angle_stats(results_pull, nm)
+        if all(r is not None for r in results_pull):
+            out["per_image_pull"] = _angle_stats(results_pull, nm)
     return out
 
 
@@ -569,11 +571,15 @@ def _pull_pass(model, observations, te: np.ndarray, first: dict) -> dict:
     """Per-image landmarks, second pass: the landmark pull (:class:`~facelight_torch.face.landmark_pull.
     LandmarkPull`) fitted on the images outside ``te`` (N,) bool (the training subjects) is removed from each test
     image's own landmarks for the light estimated from them (``first``: :func:`evaluate_observations` of the
-    first pass; estimates without a direction keep their landmarks), then sampled and estimated again."""
+    first pass; estimates without a direction keep their landmarks), then sampled and estimated again. None when
+    the training faces are too few per light (fewer than 3) to fit the pull."""
     from facelight_torch.face.landmark_pull import LandmarkPull
 
     lm_i, lm_p = observations.image_landmarks, observations.pooled_landmarks
-    pull = LandmarkPull.fit(lm_i[~te], lm_p[~te], observations.directions[~te], observations.light_keys[~te])
+    try:
+        pull = LandmarkPull.fit(lm_i[~te], lm_p[~te], observations.directions[~te], observations.light_keys[~te])
+    except FacelightError:  # too few training faces per light (tiny subject sets): no second pass
+        return None
     from facelight_torch.light.core import DIRECTIONLESS_SHARE
 
     corr = np.array(lm_i[te], np.float64)
@@ -624,7 +630,8 @@ def rescore_cv(cfg: TrainConfig, fold_dir: Path, overrides: dict | None = None, 
     out = {"folds": rows, **_angle_stats(results, nm)}
     if results_image:
         out["per_image"] = _angle_stats(results_image, nm)
-        out["per_image_pull"] = _angle_stats(results_pull, nm)
+        if all(r is not None for r in results_pull):
+            out["per_image_pull"] = _angle_stats(results_pull, nm)
     return out
 
 
