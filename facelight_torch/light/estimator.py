@@ -62,7 +62,7 @@ from facelight_torch.light.sh_numpy import degree_of, fibonacci_sphere_np, sh_ba
 
 __all__ = ["LightEstimator", "Estimate", "SOLVERS", "MODELS", "EstimatorSettings"]
 
-SOLVERS = ("ls", "ridge", "nonneg", "single", "double", "sh1", "sh2", "smooth", "auto")
+SOLVERS = ("ls", "ridge", "nonneg", "single", "double", "sh1", "sh2", "smooth", "lobes", "auto")
 MODELS = ("ambient", "single", "double", "sh1", "sh2", "nonneg")
 
 
@@ -96,13 +96,28 @@ class EstimatorSettings:
     choice_models: str = "single,ridge"
     choice_ratio: float = 1.2
     choice_diffuse: float = 0.53
-    choice_broad_share: float = 0.3
-    choice_broad_agree_deg: float = 15.0
-    choice_broad_max_rms: float = 0.35
-    choice_broad_ratio: float = 1.44
+    # (h16e, issue 13: re-tuned with the lobes model on apps/lightscore.py seeds 1 + 2, tested on 0, 3, 4; the
+    # earlier rule with the smooth model was share 0.3, agree 15 deg, rms 0.35, ratio 1.44)
+    choice_broad_share: float = 0.2
+    choice_broad_agree_deg: float = 30.0
+    choice_broad_max_rms: float = 0.4
+    choice_broad_ratio: float = 1.25
+    # the broad light the broad rule switches to: "lobes" (default) or "smooth" (the earlier rule's)
+    choice_broad_model: str = "lobes"
+    # the direction, intensity and ambient an estimate of the broad rule reports: "single" (default: the single
+    # light's, which auto always fits and whose ambient share DIRECTIONLESS_SHARE was calibrated on; only sh is the
+    # broad light) or "model" (the broad light's own dominant direction, as before)
+    choice_broad_direction: str = "single"
     # the "smooth" model (an environment: every coefficient, strongly ridge-regularised, lambda * (1 + l (l + 1))
     # relative to the metric's mean diagonal); auto can choose it (choice_models, choice_rule "diffuse")
     smooth_ridge: float = 0.5
+    # the "lobes" model: every coefficient, ridge-regularised by the inverse covariance of a light made of broad
+    # von Mises-Fisher lobes exp(kappa (w . mu - 1)) spread evenly over the sphere: band l weighted by
+    # (i_0(kappa) / i_l(kappa))^2 (modified spherical Bessel functions; the lobes' Funk-Hecke coefficients), lambda
+    # relative to the metric's mean diagonal. Nearly no penalty on bands 0 and 1, strong on 2, bands >= 3 off:
+    # the linear (cached) form of a non-negative fit of broad lobes (tuned on lightscore seeds 1 + 2, environments)
+    lobe_kappa: float = 0.75
+    lobe_ridge: float = 0.04
     # the (3,) head-frame direction reported for an estimate that is nearly all ambient (light.core.
     # with_directionless_prior; fitted by train.fit.directionless_direction from the training lights); None = the
     # fitted light's own direction
@@ -116,7 +131,8 @@ class EstimatorSettings:
     def validate(self) -> None:
         if self.solver not in SOLVERS:
             raise ConfigError(f"solver must be one of {SOLVERS}, got {self.solver!r}")
-        for name in ("ridge", "noise_sigma", "penalty", "black_level", "min_valid_fraction", "smooth_ridge"):
+        for name in ("ridge", "noise_sigma", "penalty", "black_level", "min_valid_fraction", "smooth_ridge",
+                     "lobe_ridge"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ConfigError(f"{name} must be a finite number >= 0, got {v!r}")
@@ -137,6 +153,13 @@ class EstimatorSettings:
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ConfigError(f"{name} must be a finite number > 0, got {v!r}")
+        if self.choice_broad_model not in ("lobes", "smooth"):
+            raise ConfigError(f"choice_broad_model must be 'lobes' or 'smooth', got {self.choice_broad_model!r}")
+        if self.choice_broad_direction not in ("single", "model"):
+            raise ConfigError(f"choice_broad_direction must be 'single' or 'model', got "
+                              f"{self.choice_broad_direction!r}")
+        if not (math.isfinite(self.lobe_kappa) and 0 < self.lobe_kappa <= 50):
+            raise ConfigError(f"lobe_kappa must be in (0, 50], got {self.lobe_kappa!r}")
         if not 0 <= self.choice_diffuse <= 1:
             raise ConfigError(f"choice_diffuse must be in [0, 1], got {self.choice_diffuse!r}")
         dd = self.directionless_direction
@@ -145,8 +168,8 @@ class EstimatorSettings:
             if v.shape != (3,) or not np.isfinite(v).all() or not np.linalg.norm(v) > 0:
                 raise ConfigError(f"directionless_direction must be None or 3 finite numbers, not all 0, got {dd!r}")
         cm = self.choice_models.split(",")
-        if not cm or any(m not in MODELS + ("ridge", "smooth") for m in cm):
-            raise ConfigError(f"choice_models must be comma-separated of {MODELS + ('ridge', 'smooth')}, got "
+        if not cm or any(m not in MODELS + ("ridge", "smooth", "lobes") for m in cm):
+            raise ConfigError(f"choice_models must be comma-separated of {MODELS + ('ridge', 'smooth', 'lobes')}, got "
                              f"{self.choice_models!r}")
         if not (math.isfinite(self.min_light_response) and 0 <= self.min_light_response < 1):
             raise ConfigError(f"min_light_response must be in [0, 1), got {self.min_light_response!r}")
@@ -192,6 +215,7 @@ class LightEstimator:
         L = self.degree
         self.band = np.array([l for l in range(L + 1) for _ in range(2 * l + 1)])
         self.ridge_diag = 1.0 + self.band * (self.band + 1.0)
+        self.lobe_diag = lobe_band_weights(s.lobe_kappa, L)[self.band]
         dirs = fibonacci_sphere_np(s.directions)
         fine = fibonacci_sphere_np(16 * s.directions)
         if s.min_light_response > 0:
@@ -376,24 +400,27 @@ class LightEstimator:
         E = B @ x
         return E, float(E @ G @ E - 2 * b @ E), int((x[1:] > 0).sum())
 
-    def _linear_solve(self, G: np.ndarray, R: np.ndarray, lam: float, kmax: int, full: bool = False) -> np.ndarray:
-        """``(G_k + lam s diag(1 + l (l + 1)))^-1 R_k`` for the first ``kmax`` coefficients (s = the mean diagonal
-        of G_k), R (K,) or (K, M); the inverse is cached for the all-valid metric (``full`` True)."""
-        key = (lam, kmax)
+    def _linear_solve(self, G: np.ndarray, R: np.ndarray, lam: float, kmax: int, full: bool = False,
+                      lobes: bool = False) -> np.ndarray:
+        """``(G_k + lam s diag(w))^-1 R_k`` for the first ``kmax`` coefficients (s = the mean diagonal of G_k, w =
+        ``1 + l (l + 1)``, or the lobe weights when ``lobes``), R (K,) or (K, M); the inverse is cached for the
+        all-valid metric (``full`` True)."""
+        key = (lam, kmax, lobes)
         if full is True and key in self._linear_cache:
             return self._linear_cache[key] @ R[:kmax]
         Gs = G[:kmax, :kmax]
         scale = max(np.trace(Gs) / kmax, 1e-300)
-        A = Gs + (lam * scale) * np.diag(self.ridge_diag[:kmax]) + 1e-12 * scale * np.eye(kmax)
+        w = self.lobe_diag if lobes else self.ridge_diag
+        A = Gs + (lam * scale) * np.diag(w[:kmax]) + 1e-12 * scale * np.eye(kmax)
         if full is True:
             self._linear_cache[key] = np.linalg.inv(A)
             return self._linear_cache[key] @ R[:kmax]
         return np.linalg.solve(A, R[:kmax])
 
     def _fit_linear(self, G: np.ndarray, b: np.ndarray, lam: float, kmax: int,
-                    full: bool = False) -> tuple[np.ndarray, float]:
+                    full: bool = False, lobes: bool = False) -> tuple[np.ndarray, float]:
         E = np.zeros(self.K)
-        E[:kmax] = self._linear_solve(G, b, lam, kmax, full is True)
+        E[:kmax] = self._linear_solve(G, b, lam, kmax, full is True, lobes)
         return E, float(E @ G @ E - 2 * b @ E)
 
     def _fit(self, model: str, G: np.ndarray, b: np.ndarray, full: bool) -> tuple[np.ndarray, float]:
@@ -404,6 +431,8 @@ class LightEstimator:
             return self._fit_linear(G, b, s.ridge, self.K, full)
         if model == "smooth":
             return self._fit_linear(G, b, s.smooth_ridge, self.K, full)
+        if model == "lobes":
+            return self._fit_linear(G, b, s.lobe_ridge, self.K, full, lobes=True)
         if model == "sh1":
             return self._fit_linear(G, b, 1e-3, 4, full)
         if model == "sh2":
@@ -488,10 +517,19 @@ class LightEstimator:
         E1, f1 = self._fit_single(G, b, full)
         if self._broad_share(E1) < self._share_threshold():
             return "single", E1, f1, E1
-        E2, f2 = self._fit("smooth", G, b, full)
+        m2 = self._broad_model()
+        E2, f2 = self._fit(m2, G, b, full)
         if self._prefer_broad(E1, f1, E2, f2, c, n_valid):
-            return "smooth", E2, f2, E2
+            return m2, E2, f2, (E1 if self._broad_keeps_single_direction() else E2)
         return "single", E1, f1, E1
+
+    def _broad_model(self) -> str:
+        s = self.settings
+        return s.choice_broad_model if s.choice_rule == "broad" else "smooth"
+
+    def _broad_keeps_single_direction(self) -> bool:
+        s = self.settings
+        return s.choice_rule == "broad" and s.choice_broad_direction == "single"
 
     def _share_threshold(self) -> float:
         s = self.settings
@@ -622,7 +660,9 @@ class LightEstimator:
             sh[:] = self._refit_channels(model, Gc, Bc, E, fastc).T * scale
         d = _ol_dir(E_dir)
         direction = d if d is not None else np.zeros(3)
-        intensity = float(np.linalg.norm(E[1:4]) / C1 * scale)
+        E_sum = E_dir if (model in ("lobes", "smooth") and s.solver == "auto"
+                          and self._broad_keeps_single_direction()) else E  # the light the summary describes
+        intensity = float(np.linalg.norm(E_sum[1:4]) / C1 * scale)
         if not s.robust:  # G belongs to exactly the valid positions
             info = self._lam_ref if full else self._info(G)
         else:
@@ -634,7 +674,7 @@ class LightEstimator:
         conf = float(np.clip(conf, 0.0, 1.0))
         if not np.isfinite(sh).all():
             return fail(STATUS[STATUS_NUMERICAL])
-        return with_directionless_prior(Estimate(sh, direction, intensity, float(E[0] * scale), conf, True, "", model,
+        return with_directionless_prior(Estimate(sh, direction, intensity, float(E_sum[0] * scale), conf, True, "", model,
                                                  rms, w), s.directionless_direction)
 
     def _estimate_single_compiled(self, I: np.ndarray, valid: np.ndarray | None) -> Estimate:
@@ -685,12 +725,21 @@ class LightEstimator:
         b = R[:, 0]
         E1 = (r1.sh[0] if C == 1 else LUMA @ r1.sh) / scale  # the single light in the normalised units
         f1 = float(E1 @ G @ E1 - 2 * b @ E1)
-        X = self._linear_solve(G, R, s.smooth_ridge, self.K, full)
+        m2 = self._broad_model()
+        if m2 == "lobes":
+            X = self._linear_solve(G, R, s.lobe_ridge, self.K, full, lobes=True)
+        else:
+            X = self._linear_solve(G, R, s.smooth_ridge, self.K, full)
         E2 = X[:, 0]
         f2 = float(E2 @ G @ E2 - 2 * b @ E2)
         if not self._prefer_broad(E1, f1, E2, f2, c, n_valid):
             return r1
         sh = (X[:, :1] if C == 1 else X[:, 1:]).T * scale
+        if self._broad_keeps_single_direction():  # the single light's summary, the broad light's sh
+            if not np.isfinite(sh).all():
+                return self._unusable(C)(STATUS[STATUS_NUMERICAL])
+            rms = math.sqrt(max(f2 + c, 0.0) / max(float(w.sum()), 1e-12))
+            return Estimate(sh, r1.direction, r1.intensity, r1.ambient, r1.confidence, True, "", m2, rms, w)
         d = _ol_dir(E2)
         rms = math.sqrt(max(f2 + c, 0.0) / max(float(w.sum()), 1e-12))
         info = self._lam_ref if full else self._info(G)
@@ -700,12 +749,12 @@ class LightEstimator:
         if not np.isfinite(sh).all():
             return self._unusable(C)(STATUS[STATUS_NUMERICAL])
         return Estimate(sh, d if d is not None else np.zeros(3), float(np.linalg.norm(E2[1:4]) / C1 * scale),
-                        float(E2[0] * scale), conf, True, "", "smooth", rms, w)
+                        float(E2[0] * scale), conf, True, "", m2, rms, w)
 
     def _refit_channels(self, model: str, G: np.ndarray, B: np.ndarray, E_lum: np.ndarray, full) -> np.ndarray:
         """Per-channel lights (K, C) with the luminance model's structure (same directions, own amplitudes)."""
         K, C = B.shape
-        if model in ("ls", "ridge", "smooth", "sh1", "sh2"):
+        if model in ("ls", "ridge", "smooth", "lobes", "sh1", "sh2"):
             return np.stack([self._fit(model, G, B[:, c], full)[0] for c in range(C)], 1)
         if model == "nonneg":
             return np.stack([self._fit_nonneg(G, B[:, c])[0] for c in range(C)], 1)
@@ -754,6 +803,25 @@ def _lobe_of(E: np.ndarray) -> np.ndarray:
     y = E / s
     y[0] = Y00
     return y
+
+
+def lobe_band_weights(kappa: float, L: int) -> np.ndarray:
+    """Per-band ridge weights (L + 1,) of the ``lobes`` model: ``(i_0(kappa) / i_l(kappa))^2``.
+
+    A von Mises-Fisher lobe ``exp(kappa (w . mu - 1))`` has the SH coefficients ``z_l Y_lm(mu)`` with
+    ``z_l = 4 pi exp(-kappa) i_l(kappa)`` (Funk-Hecke; ``i_l`` the modified spherical Bessel function), so a light
+    made of such lobes at random directions has the per-coefficient variance ``z_l^2 / (4 pi)``: the weights are its
+    inverse, relative to band 0.
+
+    Example:
+        >>> w = lobe_band_weights(0.75, 4)
+        >>> float(w[0]), bool(w[1] < w[2] < w[3] < w[4])
+        (1.0, True)
+    """
+    from scipy.special import spherical_in
+
+    z = spherical_in(np.arange(L + 1), float(kappa))
+    return (z[0] / np.maximum(z, 1e-300)) ** 2
 
 
 def _median(v: np.ndarray) -> float:
