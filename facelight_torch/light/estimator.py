@@ -209,6 +209,7 @@ class LightEstimator:
             if pw.shape != (self.J,) or not np.isfinite(pw).all() or (pw < 0).any():
                 raise ValueError(f"position_weights must be (J,) = ({self.J},) finite and >= 0")
             self.sqrt_p = np.sqrt(pw / max(pw.mean(), 1e-300))
+        self._unit_weights = bool((self.sqrt_p == 1.0).all())
         self.T_raw = T
         T = T * self.sqrt_p[:, None]
         self.T = T
@@ -540,15 +541,16 @@ class LightEstimator:
         amp = float(np.linalg.norm(E1[1:4])) / C1  # s
         return 1.0 - Y00 * amp / E1[0] if E1[0] > 0 else 0.0
 
-    def _prefer_broad(self, E1, f1, E2, f2, c, n_valid) -> bool:
-        """The tests of the broad rule after the ambient share (residuals ``f + c`` in the normalised units)."""
+    def _prefer_broad(self, E1, f1, E2, f2, c, n_valid, rms1: float | None = None) -> bool:
+        """The tests of the broad rule after the ambient share (residuals ``f + c``; ``rms1``: the single light's
+        residual RMS in the median-normalised units, default ``sqrt((f1 + c) / n_valid)``, residuals in them)."""
         s = self.settings
         rss1, rss2 = max(f1 + c, 0.0), max(f2 + c, 0.0)
         if s.choice_rule == "diffuse":
             return rss2 <= s.choice_ratio * max(rss1, 1e-300)
         if rss2 > s.choice_broad_ratio * max(rss1, 1e-300):
             return False
-        if math.sqrt(rss1 / max(n_valid, 1)) > s.choice_broad_max_rms:
+        if (math.sqrt(rss1 / max(n_valid, 1)) if rms1 is None else rms1) > s.choice_broad_max_rms:
             return False
         u1, u2 = E1[1:4], E2[1:4]  # band 1: the dominant directions (in the basis order y, z, x)
         n1, n2 = math.sqrt(float(u1 @ u1)), math.sqrt(float(u2 @ u2))
@@ -576,13 +578,9 @@ class LightEstimator:
         s = self.settings
         if s.solver == "single" and not s.robust and C in (1, 3) and self.use_kernel:
             return with_directionless_prior(self._estimate_single_compiled(I, valid), s.directionless_direction)
-        if (s.solver == "auto" and s.choice_rule in ("broad", "diffuse") and not s.robust and C in (1, 3)
-                and self.use_kernel):
-            # the broad rule keeps the single light unless it is mostly ambient: then the generic path decides
-            r1 = self._estimate_single_compiled(I, valid)
-            if not r1.usable or r1.ambient_share < self._share_threshold():
-                return with_directionless_prior(r1, s.directionless_direction)
-            return with_directionless_prior(self._estimate_broad(I, r1), s.directionless_direction)
+        if self.compiled_auto and C in (1, 3):
+            # the broad rule keeps the single light unless it is partly ambient: then one cached linear solve decides
+            return self.auto_from_single(I, self._estimate_single_compiled(I, valid))
         if C == 1:
             lum = I[:, 0]
             with np.errstate(invalid="ignore"):
@@ -677,6 +675,24 @@ class LightEstimator:
         return with_directionless_prior(Estimate(sh, direction, intensity, float(E_sum[0] * scale), conf, True, "", model,
                                                  rms, w), s.directionless_direction)
 
+    @property
+    def compiled_auto(self) -> bool:
+        """True when ``auto`` runs as the compiled single light plus :meth:`auto_from_single` (the broad and
+        diffuse rules, not robust)."""
+        s = self.settings
+        return s.solver == "auto" and s.choice_rule in ("broad", "diffuse") and not s.robust and self.use_kernel
+
+    def auto_from_single(self, I: np.ndarray, r1: Estimate) -> Estimate:
+        """``auto`` (broad / diffuse rule) from the ``single`` estimate ``r1`` of the same intensities I (J, C),
+        C = 1 or 3 (NaN = missing; ``r1.weights`` says which positions were used): ``r1`` unless it is partly
+        ambient and the broad light passes the rule's tests; with the directionless prior applied.
+
+        The per-frame path calls it after the fused sampling + single-light kernel (``FaceLightModel``)."""
+        s = self.settings
+        if r1.usable and r1.ambient_share >= self._share_threshold():
+            r1 = self._estimate_broad(I, r1)
+        return with_directionless_prior(r1, s.directionless_direction)
+
     def _estimate_single_compiled(self, I: np.ndarray, valid: np.ndarray | None) -> Estimate:
         """The ``single`` solve in one compiled call (:func:`facelight_torch.light.kernels.estimate_single`)."""
         from facelight_torch.light import kernels
@@ -700,56 +716,54 @@ class LightEstimator:
                         float(rms), w)
 
     def _estimate_broad(self, I: np.ndarray, r1: Estimate) -> Estimate:
-        """The broad rule's second step after the compiled single light ``r1`` (mostly ambient): the smooth light
-        from the same positions (one cached linear solve when all are valid), kept when :meth:`_prefer_broad`."""
+        """The broad rule's second step after the compiled single light ``r1`` (partly ambient): the broad light
+        (``choice_broad_model``) from the same positions (one cached linear solve when all are valid), kept when
+        :meth:`_prefer_broad`.
+
+        Solved in the intensities' own units (every test is scale-free but the single light's residual RMS, which
+        ``r1.rms`` gives in the median-normalised units), so the median is not taken again."""
         s = self.settings
         C = I.shape[1]
         w = r1.weights
-        ok = w > 0
-        n_valid = int(ok.sum())
-        lum = I[:, 0] if C == 1 else I[:, :3] @ LUMA
-        scale = _median(lum[ok])
-        y = np.where(ok, lum, 0.0) * (self.sqrt_p / scale)
+        n_valid = int(r1.weights.sum())
         full = n_valid == self.J
         if full:
             G = self._G_full
+            Yc = I if self._unit_weights else I * self.sqrt_p[:, None]
         else:
+            ok = w > 0
             Tb = self.T[~ok]
             G = self._G_full - Tb.T @ Tb
+            Yc = np.where(ok[:, None], I, 0.0) * self.sqrt_p[:, None]
+        Rc = self._Tt @ Yc  # (K, C)
+        b = Rc[:, 0] if C == 1 else Rc @ LUMA
+        y = Yc[:, 0] if C == 1 else Yc @ LUMA
         c = float(y @ y)
-        if C == 1:
-            R = (self._Tt @ y)[:, None]
-        else:  # luminance and the channels in one solve
-            Yc = np.where(ok[:, None], I, 0.0) * (self.sqrt_p / scale)[:, None]
-            R = self._Tt @ np.column_stack([y, Yc])
-        b = R[:, 0]
-        E1 = (r1.sh[0] if C == 1 else LUMA @ r1.sh) / scale  # the single light in the normalised units
+        E1 = r1.sh[0] if C == 1 else LUMA @ r1.sh
         f1 = float(E1 @ G @ E1 - 2 * b @ E1)
         m2 = self._broad_model()
         if m2 == "lobes":
-            X = self._linear_solve(G, R, s.lobe_ridge, self.K, full, lobes=True)
+            X = self._linear_solve(G, Rc, s.lobe_ridge, self.K, full, lobes=True)
         else:
-            X = self._linear_solve(G, R, s.smooth_ridge, self.K, full)
-        E2 = X[:, 0]
+            X = self._linear_solve(G, Rc, s.smooth_ridge, self.K, full)
+        E2 = X[:, 0] if C == 1 else X @ LUMA
         f2 = float(E2 @ G @ E2 - 2 * b @ E2)
-        if not self._prefer_broad(E1, f1, E2, f2, c, n_valid):
+        if not self._prefer_broad(E1, f1, E2, f2, c, n_valid, rms1=r1.rms):
             return r1
-        sh = (X[:, :1] if C == 1 else X[:, 1:]).T * scale
-        if self._broad_keeps_single_direction():  # the single light's summary, the broad light's sh
-            if not np.isfinite(sh).all():
-                return self._unusable(C)(STATUS[STATUS_NUMERICAL])
-            rms = math.sqrt(max(f2 + c, 0.0) / max(float(w.sum()), 1e-12))
-            return Estimate(sh, r1.direction, r1.intensity, r1.ambient, r1.confidence, True, "", m2, rms, w)
-        d = _ol_dir(E2)
-        rms = math.sqrt(max(f2 + c, 0.0) / max(float(w.sum()), 1e-12))
-        info = self._lam_ref if full else self._info(G)
-        conf = float(w.sum()) / self.J * min(1.0, info / max(self._lam_ref, 1e-300)) ** 0.5 \
-            / (1.0 + (rms / (2 * s.noise_sigma)) ** 2)
-        conf = float(np.clip(conf, 0.0, 1.0)) if d is not None else 0.0
+        sh = np.ascontiguousarray(X.T)
         if not np.isfinite(sh).all():
             return self._unusable(C)(STATUS[STATUS_NUMERICAL])
-        return Estimate(sh, d if d is not None else np.zeros(3), float(np.linalg.norm(E2[1:4]) / C1 * scale),
-                        float(E2[0] * scale), conf, True, "", m2, rms, w)
+        rss1, rss2 = max(f1 + c, 0.0), max(f2 + c, 0.0)
+        rms = r1.rms * math.sqrt(rss2 / rss1) if rss1 > 0 else r1.rms  # normalised units, as r1.rms
+        if self._broad_keeps_single_direction():  # the single light's summary, the broad light's sh
+            return Estimate(sh, r1.direction, r1.intensity, r1.ambient, r1.confidence, True, "", m2, rms, w)
+        d = _ol_dir(E2)
+        info = self._lam_ref if full else self._info(G)
+        conf = n_valid / self.J * min(1.0, info / max(self._lam_ref, 1e-300)) ** 0.5 \
+            / (1.0 + (rms / (2 * s.noise_sigma)) ** 2)
+        conf = float(np.clip(conf, 0.0, 1.0)) if d is not None else 0.0
+        return Estimate(sh, d if d is not None else np.zeros(3), float(np.linalg.norm(E2[1:4]) / C1),
+                        float(E2[0]), conf, True, "", m2, rms, w)
 
     def _refit_channels(self, model: str, G: np.ndarray, B: np.ndarray, E_lum: np.ndarray, full) -> np.ndarray:
         """Per-channel lights (K, C) with the luminance model's structure (same directions, own amplitudes)."""

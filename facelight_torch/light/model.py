@@ -211,6 +211,8 @@ class FaceLightModel:
                     raise ValueError(f"visible must be ({self.num_points},) bool, got {keep.shape}")
             with self._fused_lock:  # the buffers are shared and the compiled call releases the GIL
                 e = fused.estimate(fused.run(image, landmarks, keep))
+                if est.settings.solver == "auto":  # the broad rule's step, on the fused call's samples
+                    return est.auto_from_single(_fused_samples(fused), e)
             return with_directionless_prior(e, est.settings.directionless_direction)
         C = 1 if image.ndim == 2 or image.shape[-1] == 1 else 3
         if landmarks is None or not np.isfinite(np.asarray(landmarks)[:, :2]).all():
@@ -229,7 +231,7 @@ class FaceLightModel:
     def _fused_for(self, est: LightEstimator, image: np.ndarray, landmarks):
         """The compiled one-call path for this frame, or None when it does not apply (see :meth:`estimate_image`)."""
         s = est.settings
-        if not (s.solver == "single" and not s.robust and est.use_kernel and self.gamma == 1.0
+        if not ((s.solver == "single" and not s.robust and est.use_kernel or est.compiled_auto) and self.gamma == 1.0
                 and self.positions.frame == "landmarks" and image.ndim == 3 and image.shape[2] == 3
                 and image.shape[0] >= 2 and image.shape[1] >= 2 and image.flags.c_contiguous
                 and isinstance(landmarks, np.ndarray) and landmarks.dtype in (np.float32, np.float64)
@@ -342,3 +344,12 @@ class FaceLightModel:
             raise ModelFileError(f"{p}: position_weights {pw.shape} do not match J={T.shape[0]} or are invalid")
         return FaceLightModel(positions, T, settings, float(meta.get("gamma", 1.0)),
                               float(meta.get("footprint", DEFAULT_FOOTPRINT)), extra, pw, float(meta.get("eye_per_spread", 0.0)))
+
+
+def _fused_samples(fused) -> np.ndarray:
+    """The (J, 3) RGB samples of the last :meth:`~facelight_torch.light.kernels.FusedSingle.run` (a view into its
+    work buffer, NaN where missing; valid until the next run)."""
+    from facelight_torch.light.kernels import _wI
+
+    o = int(fused.dims[_wI])
+    return fused.wf[o:o + 3 * fused.J].reshape(fused.J, 3)
