@@ -217,23 +217,76 @@ def test_auto_broad_rule_needs_agreement_and_a_small_residual():
     I = T @ _sky_env([0.6, 0.5, 0.62])
     I *= 0.4 / np.median(I)
     assert LightEstimator(T, solver="auto").estimate(I).model == "single"  # the single light fits it best
-    loose = LightEstimator(T, solver="auto", choice_broad_ratio=60.0)
-    r = loose.estimate(I)
-    assert r.model == "smooth"
-    np.testing.assert_allclose(r.sh, LightEstimator(T, solver="smooth").estimate(I).sh, rtol=1e-9, atol=1e-12)
-    generic = LightEstimator(T, solver="auto", choice_broad_ratio=60.0)
-    generic.use_kernel = False
-    for J3 in (I, np.stack([I, 0.9 * I, 1.1 * I], 1)):  # grey and colour
-        a, b = loose.estimate(J3), generic.estimate(J3)
-        assert a.model == b.model == "smooth"
-        np.testing.assert_allclose(a.sh, b.sh, rtol=1e-6, atol=1e-9)
-        assert a.confidence == pytest.approx(b.confidence, rel=1e-6)
+    for broad in ("lobes", "smooth"):  # the default broad light and the earlier rule's
+        for summary in ("single", "model"):
+            kw = dict(solver="auto", choice_broad_ratio=60.0, choice_broad_model=broad,
+                      choice_broad_direction=summary)
+            loose = LightEstimator(T, **kw)
+            r = loose.estimate(I)
+            assert r.model == broad
+            np.testing.assert_allclose(r.sh, LightEstimator(T, solver=broad).estimate(I).sh, rtol=1e-9, atol=1e-12)
+            generic = LightEstimator(T, **kw)
+            generic.use_kernel = False
+            missing = I.copy()
+            missing[::9] = np.nan
+            for J3 in (I, np.stack([I, 0.9 * I, 1.1 * I], 1), missing):  # grey, colour, missing positions
+                a, b = loose.estimate(J3), generic.estimate(J3)
+                assert a.model == b.model == broad
+                np.testing.assert_allclose(a.sh, b.sh, rtol=1e-6, atol=1e-9)
+                np.testing.assert_allclose(a.direction, b.direction, atol=1e-9)
+                assert a.confidence == pytest.approx(b.confidence, rel=1e-6)
+                assert a.ambient_share == pytest.approx(b.ambient_share, abs=1e-9)
+            # "single": the single light's direction, intensity and ambient with the broad light's sh; "model": the
+            # broad light's own (what that solver reports on its own)
+            ref = LightEstimator(T, solver="single" if summary == "single" else broad).estimate(I)
+            np.testing.assert_allclose(r.direction, ref.direction, atol=1e-9)
+            assert r.ambient_share == pytest.approx(ref.ambient_share, abs=1e-9)
     assert LightEstimator(T, solver="auto", choice_broad_ratio=60.0,
                           choice_broad_max_rms=1e-6).estimate(I).model == "single"
     assert LightEstimator(T, solver="auto", choice_broad_ratio=60.0,
                           choice_broad_agree_deg=1e-4).estimate(I).model == "single"
     with pytest.raises(ValueError, match="choice_broad_agree_deg"):
         EstimatorSettings(solver="auto", choice_broad_agree_deg=0.0).validate()
+    with pytest.raises(ValueError, match="choice_broad_model"):
+        EstimatorSettings(solver="auto", choice_broad_model="nonneg").validate()
+    with pytest.raises(ValueError, match="choice_broad_direction"):
+        EstimatorSettings(solver="auto", choice_broad_direction="mean").validate()
+    with pytest.raises(ValueError, match="lobe_kappa"):
+        EstimatorSettings(lobe_kappa=0.0).validate()
+
+
+def test_lobes_model_is_ridge_regression_over_explicit_broad_lobes():
+    """The ``lobes`` light (every coefficient, band-weighted ridge) is the ridge fit of the intensities by a light
+    made of many von Mises-Fisher lobes ``exp(kappa (w . mu - 1))`` at evenly spread directions: built here
+    independently, each lobe projected onto the SH basis by quadrature on a dense sphere grid, and the ridge
+    problem solved in the lobes' weights (``min |T B^T x - I|^2 + mu |x|^2``, then ``E = B^T x``). The two agree
+    when ``mu`` is matched to the lobes' density; the lobe weights' closed form (Bessel functions) is not used."""
+    L, kappa = 2, 0.75
+    T = lambert_T(L=L)
+    I = T @ _sky_env([0.2, 0.6, 0.77])
+    I *= 0.4 / np.median(I)
+    K = T.shape[1]
+    # explicit lobes: n directions, SH coefficients by quadrature on q points
+    mus = fibonacci_sphere(500, torch.float64, hemisphere=False).numpy()
+    q = fibonacci_sphere(3000, torch.float64, hemisphere=False).numpy()
+    Yq = sh_basis_np(q, L)
+    B = np.exp(kappa * (mus @ q.T - 1.0)) @ Yq * (4 * math.pi / len(q))  # (n, K) each lobe's coefficients
+    G = T.T @ T
+    lam = 0.04
+    est = LightEstimator(T, solver="lobes", lobe_kappa=kappa, lobe_ridge=lam)
+    E = est.estimate(I).sh[0]
+    # the estimator's ridge is lam * mean(diag G) * w_l with w_0 = 1; a dense set of n lobes has the coefficient
+    # covariance B^T B ~ n z_0^2 / (4 pi) / w_l, so mu = lam * mean(diag G) * n z_0^2 / (4 pi)
+    z0 = B[:, 0].mean() / sh_basis_np(mus, L)[:, 0].mean()
+    mu = lam * np.trace(G) / K * len(mus) * z0 ** 2 / (4 * math.pi)
+    TB = T @ B.T  # (J, n)
+    scale = np.median(I)
+    x = np.linalg.solve(TB.T @ TB + mu * np.eye(len(mus)), TB.T @ (I / scale))
+    E_ref = (B.T @ x) * scale
+    # agree to 3e-5 of the largest coefficient (500 lobes); another kappa is 8 % off, the smooth light 17 %
+    np.testing.assert_allclose(E, E_ref, rtol=0, atol=1e-3 * np.abs(E_ref).max())
+    other = LightEstimator(T, solver="lobes", lobe_kappa=1.5, lobe_ridge=lam).estimate(I).sh[0]
+    assert np.abs(other - E_ref).max() > 0.03 * np.abs(E_ref).max()
 
 
 def test_ambient_share_separates_a_lamp_from_light_all_around():

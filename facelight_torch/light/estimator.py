@@ -755,12 +755,13 @@ class LightEstimator:
             return self._unusable(C)(STATUS[STATUS_NUMERICAL])
         rss1, rss2 = max(f1 + c, 0.0), max(f2 + c, 0.0)
         rms = r1.rms * math.sqrt(rss2 / rss1) if rss1 > 0 else r1.rms  # normalised units, as r1.rms
-        if self._broad_keeps_single_direction():  # the single light's summary, the broad light's sh
-            return Estimate(sh, r1.direction, r1.intensity, r1.ambient, r1.confidence, True, "", m2, rms, w)
-        d = _ol_dir(E2)
         info = self._lam_ref if full else self._info(G)
         conf = n_valid / self.J * min(1.0, info / max(self._lam_ref, 1e-300)) ** 0.5 \
             / (1.0 + (rms / (2 * s.noise_sigma)) ** 2)
+        if self._broad_keeps_single_direction():  # the single light's summary, the broad light's sh
+            conf = float(np.clip(conf, 0.0, 1.0)) if r1.direction.any() else 0.0
+            return Estimate(sh, r1.direction, r1.intensity, r1.ambient, conf, True, "", m2, rms, w)
+        d = _ol_dir(E2)
         conf = float(np.clip(conf, 0.0, 1.0)) if d is not None else 0.0
         return Estimate(sh, d if d is not None else np.zeros(3), float(np.linalg.norm(E2[1:4]) / C1),
                         float(E2[0]), conf, True, "", m2, rms, w)
