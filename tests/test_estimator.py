@@ -245,6 +245,12 @@ def test_auto_broad_rule_needs_agreement_and_a_small_residual():
                           choice_broad_max_rms=1e-6).estimate(I).model == "single"
     assert LightEstimator(T, solver="auto", choice_broad_ratio=60.0,
                           choice_broad_agree_deg=1e-4).estimate(I).model == "single"
+    # the second set of thresholds alone lets it through, and each of its tests can stop it
+    second = dict(solver="auto", choice_broad_max_rms=1e-6, choice_broad2_share=0.3, choice_broad2_ratio=60.0)
+    assert LightEstimator(T, **second).estimate(I).model == "lobes"
+    for k, v in (("choice_broad2_share", 1.01), ("choice_broad2_max_rms", 1e-6), ("choice_broad2_ratio", 1.0),
+                 ("choice_broad2_agree_deg", 1e-4)):
+        assert LightEstimator(T, **{**second, k: v}).estimate(I).model == "single", k
     with pytest.raises(ValueError, match="choice_broad_agree_deg"):
         EstimatorSettings(solver="auto", choice_broad_agree_deg=0.0).validate()
     with pytest.raises(ValueError, match="choice_broad_model"):

@@ -102,6 +102,14 @@ class EstimatorSettings:
     choice_broad_agree_deg: float = 30.0
     choice_broad_max_rms: float = 0.4
     choice_broad_ratio: float = 1.25
+    # a second, looser test for frames the single light fits closely: switched also when the share is >=
+    # choice_broad2_share, the single light's residual RMS <= choice_broad2_max_rms, the lobes light's RSS <=
+    # choice_broad2_ratio x the single light's and the directions agree within choice_broad2_agree_deg (an
+    # environment the RTFs explain well; tuned on lightscore seeds 1 + 2 like the first test)
+    choice_broad2_share: float = 0.5
+    choice_broad2_max_rms: float = 0.2
+    choice_broad2_ratio: float = 1.4
+    choice_broad2_agree_deg: float = 20.0
     # the broad light the broad rule switches to: "lobes" (default) or "smooth" (the earlier rule's)
     choice_broad_model: str = "lobes"
     # the direction, intensity and ambient an estimate of the broad rule reports: "single" (default: the single
@@ -149,7 +157,8 @@ class EstimatorSettings:
         if self.choice_rule not in ("broad", "ratio", "criterion", "diffuse"):
             raise ConfigError(f"choice_rule must be 'broad', 'ratio', 'criterion' or 'diffuse', got "
                               f"{self.choice_rule!r}")
-        for name in ("choice_broad_agree_deg", "choice_broad_max_rms", "choice_broad_ratio", "choice_broad_share"):
+        for name in ("choice_broad_agree_deg", "choice_broad_max_rms", "choice_broad_ratio", "choice_broad_share",
+                     "choice_broad2_agree_deg", "choice_broad2_max_rms", "choice_broad2_ratio", "choice_broad2_share"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ConfigError(f"{name} must be a finite number > 0, got {v!r}")
@@ -509,11 +518,12 @@ class LightEstimator:
         return best_m, best_E, best_f, (E1 if best_m == "ambient" else best_E)
 
     def _choose_diffuse(self, G, b, c, full, n_valid):
-        """``choice_rule="broad"`` / ``"diffuse"``: the single light ``a e0 + s Y(d)``, replaced by the smooth
-        light when its ambient share ``1 - Y00 s / a`` is at least ``choice_diffuse`` ("broad":
-        ``choice_broad_share``) and the smooth light fits at most ``choice_ratio`` (``choice_broad_ratio``) times
-        worse; "broad" also needs the two lights' directions within ``choice_broad_agree_deg`` and the single
-        light's residual RMS at most ``choice_broad_max_rms``."""
+        """``choice_rule="broad"`` / ``"diffuse"``: the single light ``a e0 + s Y(d)``, replaced by the broad light
+        (``choice_broad_model``; "diffuse": smooth) when its ambient share ``1 - Y00 s / a`` is at least
+        ``choice_diffuse`` ("broad": ``choice_broad_share``) and the broad light fits at most ``choice_ratio``
+        (``choice_broad_ratio``) times worse; "broad" also needs the two lights' directions within
+        ``choice_broad_agree_deg`` and the single light's residual RMS at most ``choice_broad_max_rms``, or the
+        second set of thresholds ``choice_broad2_*`` (:meth:`_prefer_broad`)."""
         s = self.settings
         E1, f1 = self._fit_single(G, b, full)
         if self._broad_share(E1) < self._share_threshold():
@@ -534,7 +544,7 @@ class LightEstimator:
 
     def _share_threshold(self) -> float:
         s = self.settings
-        return s.choice_broad_share if s.choice_rule == "broad" else s.choice_diffuse
+        return min(s.choice_broad_share, s.choice_broad2_share) if s.choice_rule == "broad" else s.choice_diffuse
 
     @staticmethod
     def _broad_share(E1: np.ndarray) -> float:
@@ -543,20 +553,27 @@ class LightEstimator:
 
     def _prefer_broad(self, E1, f1, E2, f2, c, n_valid, rms1: float | None = None) -> bool:
         """The tests of the broad rule after the ambient share (residuals ``f + c``; ``rms1``: the single light's
-        residual RMS in the median-normalised units, default ``sqrt((f1 + c) / n_valid)``, residuals in them)."""
+        residual RMS in the median-normalised units, default ``sqrt((f1 + c) / n_valid)``, residuals in them):
+        either set of thresholds (``choice_broad_*``, ``choice_broad2_*``) passes."""
         s = self.settings
         rss1, rss2 = max(f1 + c, 0.0), max(f2 + c, 0.0)
         if s.choice_rule == "diffuse":
             return rss2 <= s.choice_ratio * max(rss1, 1e-300)
-        if rss2 > s.choice_broad_ratio * max(rss1, 1e-300):
-            return False
-        if (math.sqrt(rss1 / max(n_valid, 1)) if rms1 is None else rms1) > s.choice_broad_max_rms:
-            return False
+        rms = math.sqrt(rss1 / max(n_valid, 1)) if rms1 is None else rms1
+        share = self._broad_share(E1)
         u1, u2 = E1[1:4], E2[1:4]  # band 1: the dominant directions (in the basis order y, z, x)
         n1, n2 = math.sqrt(float(u1 @ u1)), math.sqrt(float(u2 @ u2))
         if n1 == 0 or n2 == 0:
-            return n1 == 0
-        return float(u1 @ u2) >= math.cos(math.radians(s.choice_broad_agree_deg)) * n1 * n2
+            cos = 1.0 if n1 == 0 else -1.0
+        else:
+            cos = float(u1 @ u2) / (n1 * n2)
+        for min_share, max_rms, ratio, agree in (
+                (s.choice_broad_share, s.choice_broad_max_rms, s.choice_broad_ratio, s.choice_broad_agree_deg),
+                (s.choice_broad2_share, s.choice_broad2_max_rms, s.choice_broad2_ratio, s.choice_broad2_agree_deg)):
+            if (share >= min_share and rms <= max_rms and rss2 <= ratio * max(rss1, 1e-300)
+                    and cos >= math.cos(math.radians(agree))):
+                return True
+        return False
 
     # ------------------------------------------------------------------ public
     def estimate(self, intensities: np.ndarray, valid: np.ndarray | None = None) -> Estimate:
