@@ -33,10 +33,15 @@ SOLVER_SET = {
     "nonneg": {"solver": "nonneg"},
     "single": {"solver": "single"},
     "robust": {"solver": "single", "robust": True},
-    "auto": {"solver": "auto"},  # choice_rule "broad" (the default)
+    "auto": {"solver": "auto"},  # choice_rule "broad" (the default; the lobes light, two sets of thresholds)
+    # round 2's broad rule: the smooth light, one set of thresholds, the smooth light's own direction
+    "auto-smooth": {"solver": "auto", "choice_broad_model": "smooth", "choice_broad_share": 0.3,
+                    "choice_broad_agree_deg": 15.0, "choice_broad_max_rms": 0.35, "choice_broad_ratio": 1.44,
+                    "choice_broad2_share": 1.01, "choice_broad_direction": "model"},
     "auto-ratio": {"solver": "auto", "choice_rule": "ratio"},  # the previous default
     "auto-criterion": {"solver": "auto", "choice_rule": "criterion"},  # the one before
     "smooth": {"solver": "smooth"},
+    "lobes": {"solver": "lobes"},
 }
 
 
