@@ -62,7 +62,7 @@ from facelight_torch.light.sh_numpy import degree_of, fibonacci_sphere_np, sh_ba
 
 __all__ = ["LightEstimator", "Estimate", "SOLVERS", "MODELS", "EstimatorSettings"]
 
-SOLVERS = ("ls", "ridge", "nonneg", "single", "double", "sh1", "sh2", "smooth", "auto")
+SOLVERS = ("ls", "ridge", "nonneg", "single", "double", "sh1", "sh2", "smooth", "lobes", "auto")
 MODELS = ("ambient", "single", "double", "sh1", "sh2", "nonneg")
 
 
@@ -96,13 +96,36 @@ class EstimatorSettings:
     choice_models: str = "single,ridge"
     choice_ratio: float = 1.2
     choice_diffuse: float = 0.53
-    choice_broad_share: float = 0.3
-    choice_broad_agree_deg: float = 15.0
-    choice_broad_max_rms: float = 0.35
-    choice_broad_ratio: float = 1.44
+    # (h16e, issue 13: re-tuned with the lobes model on apps/lightscore.py seeds 1 + 2, tested on 0, 3, 4; the
+    # earlier rule with the smooth model was share 0.3, agree 15 deg, rms 0.35, ratio 1.44)
+    choice_broad_share: float = 0.2
+    choice_broad_agree_deg: float = 30.0
+    choice_broad_max_rms: float = 0.4
+    choice_broad_ratio: float = 1.25
+    # a second, looser test for frames the single light fits closely: switched also when the share is >=
+    # choice_broad2_share, the single light's residual RMS <= choice_broad2_max_rms, the lobes light's RSS <=
+    # choice_broad2_ratio x the single light's and the directions agree within choice_broad2_agree_deg (an
+    # environment the RTFs explain well; tuned on lightscore seeds 1 + 2 like the first test)
+    choice_broad2_share: float = 0.5
+    choice_broad2_max_rms: float = 0.2
+    choice_broad2_ratio: float = 1.4
+    choice_broad2_agree_deg: float = 20.0
+    # the broad light the broad rule switches to: "lobes" (default) or "smooth" (the earlier rule's)
+    choice_broad_model: str = "lobes"
+    # the direction, intensity and ambient an estimate of the broad rule reports: "single" (default: the single
+    # light's, which auto always fits and whose ambient share DIRECTIONLESS_SHARE was calibrated on; only sh is the
+    # broad light) or "model" (the broad light's own dominant direction, as before)
+    choice_broad_direction: str = "single"
     # the "smooth" model (an environment: every coefficient, strongly ridge-regularised, lambda * (1 + l (l + 1))
     # relative to the metric's mean diagonal); auto can choose it (choice_models, choice_rule "diffuse")
     smooth_ridge: float = 0.5
+    # the "lobes" model: every coefficient, ridge-regularised by the inverse covariance of a light made of broad
+    # von Mises-Fisher lobes exp(kappa (w . mu - 1)) spread evenly over the sphere: band l weighted by
+    # (i_0(kappa) / i_l(kappa))^2 (modified spherical Bessel functions; the lobes' Funk-Hecke coefficients), lambda
+    # relative to the metric's mean diagonal. Nearly no penalty on bands 0 and 1, strong on 2, bands >= 3 off:
+    # the linear (cached) form of a non-negative fit of broad lobes (tuned on lightscore seeds 1 + 2, environments)
+    lobe_kappa: float = 0.75
+    lobe_ridge: float = 0.04
     # the (3,) head-frame direction reported for an estimate that is nearly all ambient (light.core.
     # with_directionless_prior; fitted by train.fit.directionless_direction from the training lights); None = the
     # fitted light's own direction
@@ -124,7 +147,8 @@ class EstimatorSettings:
     def validate(self) -> None:
         if self.solver not in SOLVERS:
             raise ConfigError(f"solver must be one of {SOLVERS}, got {self.solver!r}")
-        for name in ("ridge", "noise_sigma", "penalty", "black_level", "min_valid_fraction", "smooth_ridge"):
+        for name in ("ridge", "noise_sigma", "penalty", "black_level", "min_valid_fraction", "smooth_ridge",
+                     "lobe_ridge"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ConfigError(f"{name} must be a finite number >= 0, got {v!r}")
@@ -143,10 +167,18 @@ class EstimatorSettings:
         if self.choice_rule not in ("broad", "ratio", "criterion", "diffuse"):
             raise ConfigError(f"choice_rule must be 'broad', 'ratio', 'criterion' or 'diffuse', got "
                               f"{self.choice_rule!r}")
-        for name in ("choice_broad_agree_deg", "choice_broad_max_rms", "choice_broad_ratio", "choice_broad_share"):
+        for name in ("choice_broad_agree_deg", "choice_broad_max_rms", "choice_broad_ratio", "choice_broad_share",
+                     "choice_broad2_agree_deg", "choice_broad2_max_rms", "choice_broad2_ratio", "choice_broad2_share"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ConfigError(f"{name} must be a finite number > 0, got {v!r}")
+        if self.choice_broad_model not in ("lobes", "smooth"):
+            raise ConfigError(f"choice_broad_model must be 'lobes' or 'smooth', got {self.choice_broad_model!r}")
+        if self.choice_broad_direction not in ("single", "model"):
+            raise ConfigError(f"choice_broad_direction must be 'single' or 'model', got "
+                              f"{self.choice_broad_direction!r}")
+        if not (math.isfinite(self.lobe_kappa) and 0 < self.lobe_kappa <= 50):
+            raise ConfigError(f"lobe_kappa must be in (0, 50], got {self.lobe_kappa!r}")
         if not 0 <= self.choice_diffuse <= 1:
             raise ConfigError(f"choice_diffuse must be in [0, 1], got {self.choice_diffuse!r}")
         dd = self.directionless_direction
@@ -155,8 +187,8 @@ class EstimatorSettings:
             if v.shape != (3,) or not np.isfinite(v).all() or not np.linalg.norm(v) > 0:
                 raise ConfigError(f"directionless_direction must be None or 3 finite numbers, not all 0, got {dd!r}")
         cm = self.choice_models.split(",")
-        if not cm or any(m not in MODELS + ("ridge", "smooth") for m in cm):
-            raise ConfigError(f"choice_models must be comma-separated of {MODELS + ('ridge', 'smooth')}, got "
+        if not cm or any(m not in MODELS + ("ridge", "smooth", "lobes") for m in cm):
+            raise ConfigError(f"choice_models must be comma-separated of {MODELS + ('ridge', 'smooth', 'lobes')}, got "
                              f"{self.choice_models!r}")
         if not (math.isfinite(self.min_light_response) and 0 <= self.min_light_response < 1):
             raise ConfigError(f"min_light_response must be in [0, 1), got {self.min_light_response!r}")
@@ -196,12 +228,14 @@ class LightEstimator:
             if pw.shape != (self.J,) or not np.isfinite(pw).all() or (pw < 0).any():
                 raise ValueError(f"position_weights must be (J,) = ({self.J},) finite and >= 0")
             self.sqrt_p = np.sqrt(pw / max(pw.mean(), 1e-300))
+        self._unit_weights = bool((self.sqrt_p == 1.0).all())
         self.T_raw = T
         T = T * self.sqrt_p[:, None]
         self.T = T
         L = self.degree
         self.band = np.array([l for l in range(L + 1) for _ in range(2 * l + 1)])
         self.ridge_diag = 1.0 + self.band * (self.band + 1.0)
+        self.lobe_diag = lobe_band_weights(s.lobe_kappa, L)[self.band]
         dirs = fibonacci_sphere_np(s.directions)
         fine = fibonacci_sphere_np(s.fine_factor * s.directions)
         if s.min_light_response > 0:
@@ -386,24 +420,27 @@ class LightEstimator:
         E = B @ x
         return E, float(E @ G @ E - 2 * b @ E), int((x[1:] > 0).sum())
 
-    def _linear_solve(self, G: np.ndarray, R: np.ndarray, lam: float, kmax: int, full: bool = False) -> np.ndarray:
-        """``(G_k + lam s diag(1 + l (l + 1)))^-1 R_k`` for the first ``kmax`` coefficients (s = the mean diagonal
-        of G_k), R (K,) or (K, M); the inverse is cached for the all-valid metric (``full`` True)."""
-        key = (lam, kmax)
+    def _linear_solve(self, G: np.ndarray, R: np.ndarray, lam: float, kmax: int, full: bool = False,
+                      lobes: bool = False) -> np.ndarray:
+        """``(G_k + lam s diag(w))^-1 R_k`` for the first ``kmax`` coefficients (s = the mean diagonal of G_k, w =
+        ``1 + l (l + 1)``, or the lobe weights when ``lobes``), R (K,) or (K, M); the inverse is cached for the
+        all-valid metric (``full`` True)."""
+        key = (lam, kmax, lobes)
         if full is True and key in self._linear_cache:
             return self._linear_cache[key] @ R[:kmax]
         Gs = G[:kmax, :kmax]
         scale = max(np.trace(Gs) / kmax, 1e-300)
-        A = Gs + (lam * scale) * np.diag(self.ridge_diag[:kmax]) + 1e-12 * scale * np.eye(kmax)
+        w = self.lobe_diag if lobes else self.ridge_diag
+        A = Gs + (lam * scale) * np.diag(w[:kmax]) + 1e-12 * scale * np.eye(kmax)
         if full is True:
             self._linear_cache[key] = np.linalg.inv(A)
             return self._linear_cache[key] @ R[:kmax]
         return np.linalg.solve(A, R[:kmax])
 
     def _fit_linear(self, G: np.ndarray, b: np.ndarray, lam: float, kmax: int,
-                    full: bool = False) -> tuple[np.ndarray, float]:
+                    full: bool = False, lobes: bool = False) -> tuple[np.ndarray, float]:
         E = np.zeros(self.K)
-        E[:kmax] = self._linear_solve(G, b, lam, kmax, full is True)
+        E[:kmax] = self._linear_solve(G, b, lam, kmax, full is True, lobes)
         return E, float(E @ G @ E - 2 * b @ E)
 
     def _fit(self, model: str, G: np.ndarray, b: np.ndarray, full: bool) -> tuple[np.ndarray, float]:
@@ -414,6 +451,8 @@ class LightEstimator:
             return self._fit_linear(G, b, s.ridge, self.K, full)
         if model == "smooth":
             return self._fit_linear(G, b, s.smooth_ridge, self.K, full)
+        if model == "lobes":
+            return self._fit_linear(G, b, s.lobe_ridge, self.K, full, lobes=True)
         if model == "sh1":
             return self._fit_linear(G, b, 1e-3, 4, full)
         if model == "sh2":
@@ -489,44 +528,62 @@ class LightEstimator:
         return best_m, best_E, best_f, (E1 if best_m == "ambient" else best_E)
 
     def _choose_diffuse(self, G, b, c, full, n_valid):
-        """``choice_rule="broad"`` / ``"diffuse"``: the single light ``a e0 + s Y(d)``, replaced by the smooth
-        light when its ambient share ``1 - Y00 s / a`` is at least ``choice_diffuse`` ("broad":
-        ``choice_broad_share``) and the smooth light fits at most ``choice_ratio`` (``choice_broad_ratio``) times
-        worse; "broad" also needs the two lights' directions within ``choice_broad_agree_deg`` and the single
-        light's residual RMS at most ``choice_broad_max_rms``."""
+        """``choice_rule="broad"`` / ``"diffuse"``: the single light ``a e0 + s Y(d)``, replaced by the broad light
+        (``choice_broad_model``; "diffuse": smooth) when its ambient share ``1 - Y00 s / a`` is at least
+        ``choice_diffuse`` ("broad": ``choice_broad_share``) and the broad light fits at most ``choice_ratio``
+        (``choice_broad_ratio``) times worse; "broad" also needs the two lights' directions within
+        ``choice_broad_agree_deg`` and the single light's residual RMS at most ``choice_broad_max_rms``, or the
+        second set of thresholds ``choice_broad2_*`` (:meth:`_prefer_broad`)."""
         s = self.settings
         E1, f1 = self._fit_single(G, b, full)
         if self._broad_share(E1) < self._share_threshold():
             return "single", E1, f1, E1
-        E2, f2 = self._fit("smooth", G, b, full)
+        m2 = self._broad_model()
+        E2, f2 = self._fit(m2, G, b, full)
         if self._prefer_broad(E1, f1, E2, f2, c, n_valid):
-            return "smooth", E2, f2, E2
+            return m2, E2, f2, (E1 if self._broad_keeps_single_direction() else E2)
         return "single", E1, f1, E1
+
+    def _broad_model(self) -> str:
+        s = self.settings
+        return s.choice_broad_model if s.choice_rule == "broad" else "smooth"
+
+    def _broad_keeps_single_direction(self) -> bool:
+        s = self.settings
+        return s.choice_rule == "broad" and s.choice_broad_direction == "single"
 
     def _share_threshold(self) -> float:
         s = self.settings
-        return s.choice_broad_share if s.choice_rule == "broad" else s.choice_diffuse
+        return min(s.choice_broad_share, s.choice_broad2_share) if s.choice_rule == "broad" else s.choice_diffuse
 
     @staticmethod
     def _broad_share(E1: np.ndarray) -> float:
         amp = float(np.linalg.norm(E1[1:4])) / C1  # s
         return 1.0 - Y00 * amp / E1[0] if E1[0] > 0 else 0.0
 
-    def _prefer_broad(self, E1, f1, E2, f2, c, n_valid) -> bool:
-        """The tests of the broad rule after the ambient share (residuals ``f + c`` in the normalised units)."""
+    def _prefer_broad(self, E1, f1, E2, f2, c, n_valid, rms1: float | None = None) -> bool:
+        """The tests of the broad rule after the ambient share (residuals ``f + c``; ``rms1``: the single light's
+        residual RMS in the median-normalised units, default ``sqrt((f1 + c) / n_valid)``, residuals in them):
+        either set of thresholds (``choice_broad_*``, ``choice_broad2_*``) passes."""
         s = self.settings
         rss1, rss2 = max(f1 + c, 0.0), max(f2 + c, 0.0)
         if s.choice_rule == "diffuse":
             return rss2 <= s.choice_ratio * max(rss1, 1e-300)
-        if rss2 > s.choice_broad_ratio * max(rss1, 1e-300):
-            return False
-        if math.sqrt(rss1 / max(n_valid, 1)) > s.choice_broad_max_rms:
-            return False
+        rms = math.sqrt(rss1 / max(n_valid, 1)) if rms1 is None else rms1
+        share = self._broad_share(E1)
         u1, u2 = E1[1:4], E2[1:4]  # band 1: the dominant directions (in the basis order y, z, x)
         n1, n2 = math.sqrt(float(u1 @ u1)), math.sqrt(float(u2 @ u2))
         if n1 == 0 or n2 == 0:
-            return n1 == 0
-        return float(u1 @ u2) >= math.cos(math.radians(s.choice_broad_agree_deg)) * n1 * n2
+            cos = 1.0 if n1 == 0 else -1.0
+        else:
+            cos = float(u1 @ u2) / (n1 * n2)
+        for min_share, max_rms, ratio, agree in (
+                (s.choice_broad_share, s.choice_broad_max_rms, s.choice_broad_ratio, s.choice_broad_agree_deg),
+                (s.choice_broad2_share, s.choice_broad2_max_rms, s.choice_broad2_ratio, s.choice_broad2_agree_deg)):
+            if (share >= min_share and rms <= max_rms and rss2 <= ratio * max(rss1, 1e-300)
+                    and cos >= math.cos(math.radians(agree))):
+                return True
+        return False
 
     # ------------------------------------------------------------------ public
     def estimate(self, intensities: np.ndarray, valid: np.ndarray | None = None) -> Estimate:
@@ -551,13 +608,9 @@ class LightEstimator:
             if s.polish and r.usable:
                 r = self._polished(I, r)
             return with_directionless_prior(r, s.directionless_direction)
-        if (s.solver == "auto" and s.choice_rule in ("broad", "diffuse") and not s.robust and C in (1, 3)
-                and self.use_kernel):
-            # the broad rule keeps the single light unless it is mostly ambient: then the generic path decides
-            r1 = self._estimate_single_compiled(I, valid)
-            if not r1.usable or r1.ambient_share < self._share_threshold():
-                return with_directionless_prior(r1, s.directionless_direction)
-            return with_directionless_prior(self._estimate_broad(I, r1), s.directionless_direction)
+        if self.compiled_auto and C in (1, 3):
+            # the broad rule keeps the single light unless it is partly ambient: then one cached linear solve decides
+            return self.auto_from_single(I, self._estimate_single_compiled(I, valid))
         if C == 1:
             lum = I[:, 0]
             with np.errstate(invalid="ignore"):
@@ -635,7 +688,9 @@ class LightEstimator:
             sh[:] = self._refit_channels(model, Gc, Bc, E, fastc).T * scale
         d = _ol_dir(E_dir)
         direction = d if d is not None else np.zeros(3)
-        intensity = float(np.linalg.norm(E[1:4]) / C1 * scale)
+        E_sum = E_dir if (model in ("lobes", "smooth") and s.solver == "auto"
+                          and self._broad_keeps_single_direction()) else E  # the light the summary describes
+        intensity = float(np.linalg.norm(E_sum[1:4]) / C1 * scale)
         if not s.robust:  # G belongs to exactly the valid positions
             info = self._lam_ref if full else self._info(G)
         else:
@@ -647,8 +702,26 @@ class LightEstimator:
         conf = float(np.clip(conf, 0.0, 1.0))
         if not np.isfinite(sh).all():
             return fail(STATUS[STATUS_NUMERICAL])
-        return with_directionless_prior(Estimate(sh, direction, intensity, float(E[0] * scale), conf, True, "", model,
+        return with_directionless_prior(Estimate(sh, direction, intensity, float(E_sum[0] * scale), conf, True, "", model,
                                                  rms, w), s.directionless_direction)
+
+    @property
+    def compiled_auto(self) -> bool:
+        """True when ``auto`` runs as the compiled single light plus :meth:`auto_from_single` (the broad and
+        diffuse rules, not robust)."""
+        s = self.settings
+        return s.solver == "auto" and s.choice_rule in ("broad", "diffuse") and not s.robust and self.use_kernel
+
+    def auto_from_single(self, I: np.ndarray, r1: Estimate) -> Estimate:
+        """``auto`` (broad / diffuse rule) from the ``single`` estimate ``r1`` of the same intensities I (J, C),
+        C = 1 or 3 (NaN = missing; ``r1.weights`` says which positions were used): ``r1`` unless it is partly
+        ambient and the broad light passes the rule's tests; with the directionless prior applied.
+
+        The per-frame path calls it after the fused sampling + single-light kernel (``FaceLightModel``)."""
+        s = self.settings
+        if r1.usable and r1.ambient_share >= self._share_threshold():
+            r1 = self._estimate_broad(I, r1)
+        return with_directionless_prior(r1, s.directionless_direction)
 
     def _estimate_single_compiled(self, I: np.ndarray, valid: np.ndarray | None) -> Estimate:
         """The ``single`` solve in one compiled call (:func:`facelight_torch.light.kernels.estimate_single`)."""
@@ -738,52 +811,60 @@ class LightEstimator:
                         "", "single", rms, r1.weights)
 
     def _estimate_broad(self, I: np.ndarray, r1: Estimate) -> Estimate:
-        """The broad rule's second step after the compiled single light ``r1`` (mostly ambient): the smooth light
-        from the same positions (one cached linear solve when all are valid), kept when :meth:`_prefer_broad`."""
+        """The broad rule's second step after the compiled single light ``r1`` (partly ambient): the broad light
+        (``choice_broad_model``) from the same positions (one cached linear solve when all are valid), kept when
+        :meth:`_prefer_broad`.
+
+        Solved in the intensities' own units (every test is scale-free but the single light's residual RMS, which
+        ``r1.rms`` gives in the median-normalised units), so the median is not taken again."""
         s = self.settings
         C = I.shape[1]
         w = r1.weights
-        ok = w > 0
-        n_valid = int(ok.sum())
-        lum = I[:, 0] if C == 1 else I[:, :3] @ LUMA
-        scale = _median(lum[ok])
-        y = np.where(ok, lum, 0.0) * (self.sqrt_p / scale)
+        n_valid = int(r1.weights.sum())
         full = n_valid == self.J
         if full:
             G = self._G_full
+            Yc = I if self._unit_weights else I * self.sqrt_p[:, None]
         else:
+            ok = w > 0
             Tb = self.T[~ok]
             G = self._G_full - Tb.T @ Tb
+            Yc = np.where(ok[:, None], I, 0.0) * self.sqrt_p[:, None]
+        Rc = self._Tt @ Yc  # (K, C)
+        b = Rc[:, 0] if C == 1 else Rc @ LUMA
+        y = Yc[:, 0] if C == 1 else Yc @ LUMA
         c = float(y @ y)
-        if C == 1:
-            R = (self._Tt @ y)[:, None]
-        else:  # luminance and the channels in one solve
-            Yc = np.where(ok[:, None], I, 0.0) * (self.sqrt_p / scale)[:, None]
-            R = self._Tt @ np.column_stack([y, Yc])
-        b = R[:, 0]
-        E1 = (r1.sh[0] if C == 1 else LUMA @ r1.sh) / scale  # the single light in the normalised units
+        E1 = r1.sh[0] if C == 1 else LUMA @ r1.sh
         f1 = float(E1 @ G @ E1 - 2 * b @ E1)
-        X = self._linear_solve(G, R, s.smooth_ridge, self.K, full)
-        E2 = X[:, 0]
+        m2 = self._broad_model()
+        if m2 == "lobes":
+            X = self._linear_solve(G, Rc, s.lobe_ridge, self.K, full, lobes=True)
+        else:
+            X = self._linear_solve(G, Rc, s.smooth_ridge, self.K, full)
+        E2 = X[:, 0] if C == 1 else X @ LUMA
         f2 = float(E2 @ G @ E2 - 2 * b @ E2)
-        if not self._prefer_broad(E1, f1, E2, f2, c, n_valid):
+        if not self._prefer_broad(E1, f1, E2, f2, c, n_valid, rms1=r1.rms):
             return r1
-        sh = (X[:, :1] if C == 1 else X[:, 1:]).T * scale
-        d = _ol_dir(E2)
-        rms = math.sqrt(max(f2 + c, 0.0) / max(float(w.sum()), 1e-12))
-        info = self._lam_ref if full else self._info(G)
-        conf = float(w.sum()) / self.J * min(1.0, info / max(self._lam_ref, 1e-300)) ** 0.5 \
-            / (1.0 + (rms / (2 * s.noise_sigma)) ** 2)
-        conf = float(np.clip(conf, 0.0, 1.0)) if d is not None else 0.0
+        sh = np.ascontiguousarray(X.T)
         if not np.isfinite(sh).all():
             return self._unusable(C)(STATUS[STATUS_NUMERICAL])
-        return Estimate(sh, d if d is not None else np.zeros(3), float(np.linalg.norm(E2[1:4]) / C1 * scale),
-                        float(E2[0] * scale), conf, True, "", "smooth", rms, w)
+        rss1, rss2 = max(f1 + c, 0.0), max(f2 + c, 0.0)
+        rms = r1.rms * math.sqrt(rss2 / rss1) if rss1 > 0 else r1.rms  # normalised units, as r1.rms
+        info = self._lam_ref if full else self._info(G)
+        conf = n_valid / self.J * min(1.0, info / max(self._lam_ref, 1e-300)) ** 0.5 \
+            / (1.0 + (rms / (2 * s.noise_sigma)) ** 2)
+        if self._broad_keeps_single_direction():  # the single light's summary, the broad light's sh
+            conf = float(np.clip(conf, 0.0, 1.0)) if r1.direction.any() else 0.0
+            return Estimate(sh, r1.direction, r1.intensity, r1.ambient, conf, True, "", m2, rms, w)
+        d = _ol_dir(E2)
+        conf = float(np.clip(conf, 0.0, 1.0)) if d is not None else 0.0
+        return Estimate(sh, d if d is not None else np.zeros(3), float(np.linalg.norm(E2[1:4]) / C1),
+                        float(E2[0]), conf, True, "", m2, rms, w)
 
     def _refit_channels(self, model: str, G: np.ndarray, B: np.ndarray, E_lum: np.ndarray, full) -> np.ndarray:
         """Per-channel lights (K, C) with the luminance model's structure (same directions, own amplitudes)."""
         K, C = B.shape
-        if model in ("ls", "ridge", "smooth", "sh1", "sh2"):
+        if model in ("ls", "ridge", "smooth", "lobes", "sh1", "sh2"):
             return np.stack([self._fit(model, G, B[:, c], full)[0] for c in range(C)], 1)
         if model == "nonneg":
             return np.stack([self._fit_nonneg(G, B[:, c])[0] for c in range(C)], 1)
@@ -832,6 +913,25 @@ def _lobe_of(E: np.ndarray) -> np.ndarray:
     y = E / s
     y[0] = Y00
     return y
+
+
+def lobe_band_weights(kappa: float, L: int) -> np.ndarray:
+    """Per-band ridge weights (L + 1,) of the ``lobes`` model: ``(i_0(kappa) / i_l(kappa))^2``.
+
+    A von Mises-Fisher lobe ``exp(kappa (w . mu - 1))`` has the SH coefficients ``z_l Y_lm(mu)`` with
+    ``z_l = 4 pi exp(-kappa) i_l(kappa)`` (Funk-Hecke; ``i_l`` the modified spherical Bessel function), so a light
+    made of such lobes at random directions has the per-coefficient variance ``z_l^2 / (4 pi)``: the weights are its
+    inverse, relative to band 0.
+
+    Example:
+        >>> w = lobe_band_weights(0.75, 4)
+        >>> float(w[0]), bool(w[1] < w[2] < w[3] < w[4])
+        (1.0, True)
+    """
+    from scipy.special import spherical_in
+
+    z = spherical_in(np.arange(L + 1), float(kappa))
+    return (z[0] / np.maximum(z, 1e-300)) ** 2
 
 
 def _median(v: np.ndarray) -> float:
