@@ -241,3 +241,37 @@ def test_shadow_light_window_removes_the_antipodal_lobe() -> None:
     y = sh_basis(-d[None], 2).numpy()[0]
     assert abs(float(e[0] @ y) - 3 / (4 * np.pi)) < 1e-9
     assert abs(float(shadow_light(e)[0] @ y)) < 1e-12
+
+
+def test_coarse_receiver_shadow_matches_the_full_head(sfm_dir, cache_env) -> None:
+    """The bundled coarse proxy (for machines without the SFM) as shadow receiver: its per-vertex ratio under the
+    cap agrees with the brute-force ratio at the same places on the full-resolution head (nearest SFM vertex,
+    its normal; trimesh ray casts, :func:`_reference_ratio`). The former Delaunay-over-x, y triangulation folded
+    beside the eye: a vertex whose normal pointed into the head got ratio 0.32 against 0.76 (a dark streak on the
+    cheek at large yaw)."""
+    from scipy.spatial import cKDTree
+
+    from facelight_torch.face.tracking import load_template
+    from facelight_torch.render.assets import get_asset, head_proxy
+    from facelight_torch.render.compositor import baked_occluder
+    from facelight_torch.render.prt import vertex_normals
+    from facelight_torch.render.shadow import RATIO_EPS, peak_irradiance, shadow_light, shadow_transfer
+
+    cap = get_asset("cap")
+    v, f = baked_occluder()
+    st = shadow_transfer(cap, receiver=(v, f, len(load_template())))
+    sh = _light((0.0, 1.0, 0.35))
+    e = shadow_light(sh)
+    eps = RATIO_EPS * np.maximum(peak_irradiance(e), 1e-9)
+    ratio = np.clip((st.with_object @ e.T + eps) / (st.without_object @ e.T + eps), 0, 1)[:, 0]
+    idx = np.flatnonzero(st.weight >= 1.0)  # inside the mask (the layer fades out towards its rim)
+    hp = head_proxy()
+    nf = hp.num_face_vertices
+    sv = hp.vertices[:nf].astype(np.float64)
+    sn = vertex_normals(sv, hp.faces[(hp.faces < nf).all(axis=1)])
+    _, j = cKDTree(sv).query(st.vertices[idx].astype(np.float64))
+    expect = _reference_ratio(sv[j], sn[j], sh, cap, n_dirs=3000)
+    err = np.abs(ratio[idx] - expect)
+    assert len(idx) > 300 and (expect < 0.85).sum() > 20
+    # measured: median 0.012, max 0.125 (the coarse mesh against the full one under the brim); before: max 0.435
+    assert np.median(err) < 0.04 and err.max() < 0.2, (np.median(err), err.max(), idx[np.argmax(err)])

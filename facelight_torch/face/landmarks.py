@@ -29,7 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 
 __all__ = ["FaceLandmarker", "View", "NUM_LANDMARKS", "FACE_OVAL", "to_bgr", "check_image", "CANVAS_MAX_SIDE",
-           "MAX_SIDE", "mediapipe_solution"]
+           "MAX_SIDE", "mediapipe_solution", "facemesh_triangles"]
 
 NUM_LANDMARKS = 468
 #: FaceMesh's face-oval landmarks (mediapipe ``FACEMESH_FACE_OVAL``), on the silhouette of the face
@@ -95,6 +95,38 @@ def mediapipe_solution(name: str):
         top.__dict__.update({k: v for k, v in vars(sys.modules["mediapipe.python"]).items() if not k.startswith("_")})
         top.solutions = sol
     return importlib.import_module(f"mediapipe.python.solutions.{name}")
+
+
+def facemesh_triangles() -> np.ndarray:
+    """FaceMesh's own triangles over its 468 landmarks: (F, 3) int64, F = 852, unoriented.
+
+    mediapipe ships the tessellation as edges (``FACEMESH_TESSELATION``, 1322 undirected); its triangles are the
+    3-cycles of that edge graph, except the 2 cycles that enclose no face (all three of their edges also border
+    two real triangles). The surface is a disc with three holes (the eyes and the mouth: 88 boundary edges) and
+    no folds, unlike a Delaunay triangulation of the landmarks' x, y, which folds where the face turns away
+    (the sides, the eye corners). Raises ``ImportError`` without mediapipe.
+
+    Example:
+        >>> f = facemesh_triangles()
+        >>> f.shape, int(f.max())
+        ((852, 3), 467)
+    """
+    edges = {tuple(sorted(e)) for e in mediapipe_solution("face_mesh_connections").FACEMESH_TESSELATION}
+    nbr: dict[int, set[int]] = {}
+    for a, b in edges:
+        nbr.setdefault(a, set()).add(b)
+        nbr.setdefault(b, set()).add(a)
+    tris = sorted({tuple(sorted((a, b, c))) for a, b in edges for c in nbr[a] & nbr[b]})
+    count: dict[tuple[int, int], int] = {}
+    for a, b, c in tris:
+        for e in ((a, b), (a, c), (b, c)):
+            count[e] = count.get(e, 0) + 1
+    keep = [t for t in tris if min(count[(t[0], t[1])], count[(t[0], t[2])], count[(t[1], t[2])]) < 3]
+    f = np.asarray(keep, np.int64)
+    e = np.sort(np.concatenate([f[:, [0, 1]], f[:, [0, 2]], f[:, [1, 2]]]), axis=1)
+    if np.unique(e, axis=0, return_counts=True)[1].max() > 2:  # pragma: no cover - a changed mediapipe table
+        raise ValueError("mediapipe's FACEMESH_TESSELATION does not give a manifold triangulation")
+    return f
 
 
 _MEDIAPIPE_EAGER = tuple(f"mediapipe.python.solutions.{m}" for m in (

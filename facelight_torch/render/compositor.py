@@ -15,8 +15,8 @@ static vertex attribute and the head-frame light a shader uniform, so per frame 
 vertex upload, no pyrender scene traversal). The object's 8 bounding-box corners are projected and that region
 of interest is mapped onto the GL viewport (at most ``roi_size`` pixels a side, default 256; a larger region is
 rendered at reduced resolution and upscaled); 4x MSAA gives antialiased edges, and only the region is resolved
-and read back. The head proxy (SFM mean + skull; without the SFM the bundled coarse proxy: FaceMesh template +
-skull) is drawn first into depth only (colour writes off), as 512 k-d clusters of which only those that
+and read back. The head proxy (SFM mean + skull; without the SFM the bundled coarse proxy: the FaceMesh template on the SFM
+mean, FaceMesh's own triangles, + skull) is drawn first into depth only (colour writes off), as 512 k-d clusters of which only those that
 reach into the region and are in front of a part of the object whose screen box they overlap are drawn (exact:
 the others cannot hide any of it), so the glasses' temples and the back of the cap vanish behind the head. The resolved colour is
 premultiplied by coverage, so the composite is ``out = frame * (1 - alpha) + colour`` inside the region.
@@ -528,17 +528,94 @@ class BakedAsset(Asset):
 
 
 def _coarse_occluder() -> tuple[np.ndarray, np.ndarray]:
-    """FaceMesh landmarks on the SFM mean face (Delaunay over x, y) + the skull ellipsoid of :mod:`facelight_torch.render.assets`."""
+    """The bundled coarse head proxy (needs the SFM to build): the tracker's FaceMesh template (MediaPipe's
+    canonical face placed on the SFM mean) moved onto the SFM mean's surface, triangulated by FaceMesh's own
+    tessellation (:func:`facelight_torch.face.landmarks.facemesh_triangles`, eye and mouth holes closed), each
+    triangle wound to face the way the SFM mean's surface faces there, + the skull ellipsoid of
+    :mod:`facelight_torch.render.assets`.
+
+    (Before: the landmarks ray-cast onto the SFM mean, ``load_template(key="mean_face")``, triangulated by
+    Delaunay over x, y. That folded at the sides of the face, where the surface turns away: a cheek vertex beside
+    the eye got a normal pointing up into the head, 77 deg off the SFM's, and the cap drew a dark streak there at
+    large yaw. The ray-cast landmarks themselves fold against FaceMesh's topology in 56 triangles, 9.5 mm off the
+    surface at the silhouette; the canonical face moved onto the surface folds only in 10 triangles of the inner
+    lips, which the winding rule turns to face outward.)"""
+    from scipy.spatial import cKDTree
+
+    from facelight_torch.render.assets import SKULL_CENTER, SKULL_RADII, _ellipsoid, head_proxy
+    from facelight_torch.face.landmarks import FACE_OVAL, facemesh_triangles
+    from facelight_torch.face.tracking import load_template
+    from facelight_torch.render.prt import vertex_normals
+
+    hp = head_proxy()
+    nf = int(hp.num_face_vertices)
+    sv = np.asarray(hp.vertices[:nf], np.float64)
+    sn = vertex_normals(sv, np.asarray(hp.faces)[(np.asarray(hp.faces) < nf).all(axis=1)])
+    tree = cKDTree(sv)
+    p = load_template(key="points").astype(np.float64)
+    for _ in range(3):  # onto the tangent plane of the nearest SFM vertex (the SFM mesh is dense: ~2 mm)
+        _, j = tree.query(p)
+        p = p + ((sv[j] - p) * sn[j]).sum(axis=1, keepdims=True) * sn[j]
+    tri = _close_holes(p, facemesh_triangles(), keep=FACE_OVAL)
+    fn = np.cross(p[tri[:, 1]] - p[tri[:, 0]], p[tri[:, 2]] - p[tri[:, 0]])
+    _, j = tree.query(p[tri].mean(axis=1))
+    flip = (fn * sn[j]).sum(axis=1) < 0
+    tri[flip] = tri[flip][:, ::-1]
+    sv2, sf, _ = _ellipsoid(SKULL_CENTER, SKULL_RADII, subdivisions=3)
+    return (np.concatenate([p, sv2]).astype(np.float32),
+            np.concatenate([tri, np.asarray(sf) + len(p)]).astype(np.int32))
+
+
+def _boundary_loops(faces: np.ndarray) -> list[list[int]]:
+    """The boundary loops of a manifold triangle mesh (F, 3): vertex cycles along the edges of one triangle."""
+    e = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
+    uniq, cnt = np.unique(e, axis=0, return_counts=True)
+    nxt: dict[int, list[int]] = {}
+    for a, b in uniq[cnt == 1].tolist():
+        nxt.setdefault(a, []).append(b)
+        nxt.setdefault(b, []).append(a)
+    loops, seen = [], set()
+    for start in sorted(nxt):
+        if start in seen:
+            continue
+        loop, prev, cur = [start], None, start
+        seen.add(start)
+        while True:
+            step = [q for q in nxt[cur] if q != prev]
+            if not step or step[0] == start:
+                break
+            prev, cur = cur, step[0]
+            if cur in seen:
+                break
+            loop.append(cur)
+            seen.add(cur)
+        loops.append(loop)
+    return loops
+
+
+def _close_holes(p: np.ndarray, faces: np.ndarray, keep=()) -> np.ndarray:
+    """``faces`` (F, 3) plus triangles that close every boundary loop except those through a vertex of ``keep``
+    (the outer rim): each loop is triangulated in its best-fit plane (Delaunay of its vertices, the triangles
+    whose centroid lies inside the loop's polygon)."""
     from scipy.spatial import Delaunay
 
-    from facelight_torch.render.assets import SKULL_CENTER, SKULL_RADII, _ellipsoid
-    from facelight_torch.face.tracking import load_template
-
-    p = load_template(key="mean_face").astype(np.float64)  # the SFM mean's own surface
-    tri = Delaunay(p[:, :2]).simplices.astype(np.int64)
-    sv, sf, _ = _ellipsoid(SKULL_CENTER, SKULL_RADII, subdivisions=3)
-    return (np.concatenate([p, sv]).astype(np.float32),
-            np.concatenate([tri, np.asarray(sf) + len(p)]).astype(np.int32))
+    extra = []
+    keep = set(int(k) for k in keep)
+    for loop in _boundary_loops(faces):
+        if keep & set(loop) or len(loop) < 3:
+            continue
+        q = p[loop]
+        c = q.mean(0)
+        _, _, vt = np.linalg.svd(q - c)
+        uv = (q - c) @ vt[:2].T  # the loop in its best-fit plane
+        for t in Delaunay(uv).simplices:
+            x, y = uv[t].mean(0)
+            a, b = uv, np.roll(uv, -1, axis=0)  # point in polygon: crossings of a ray towards +x
+            cross = ((a[:, 1] > y) != (b[:, 1] > y)) & (
+                x < a[:, 0] + (y - a[:, 1]) * (b[:, 0] - a[:, 0]) / np.where(b[:, 1] == a[:, 1], 1e-30, b[:, 1] - a[:, 1]))
+            if cross.sum() % 2 == 1:
+                extra.append([loop[i] for i in t])
+    return np.concatenate([faces, np.asarray(extra, np.int64).reshape(-1, 3)])
 
 
 def bake_assets(path: str | os.PathLike = BAKED_PATH, rays: int = 256) -> Path:

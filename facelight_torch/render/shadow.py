@@ -145,7 +145,7 @@ class ShadowTransfer:
 def receiver_mesh() -> tuple[np.ndarray, np.ndarray, int]:
     """The head proxy as shadow receiver: (vertices (V, 3) float32, faces (F, 3) int32, number of face-mask
     vertices (the first ones)). The SFM mean + skull when the SFM is installed, else the bundled coarse proxy
-    (FaceMesh template (468 vertices) + skull)."""
+    (FaceMesh template (468 vertices) on the SFM mean, FaceMesh's tessellation, + skull: ``compositor._coarse_occluder``)."""
     from facelight_torch.errors import FacelightError
     from facelight_torch.render.assets import head_proxy
 
