@@ -391,3 +391,59 @@ def test_projection_matrix_is_pyrenders():
     for fx, fy, cx, cy, w, h in ((640.0, 640.0, 320.0, 240.0, 640, 480), (500.0, 480.0, 100.5, 37.25, 256, 200)):
         ref = pyrender.IntrinsicsCamera(fx, fy, cx, cy, znear=10.0, zfar=1e4).get_projection_matrix(w, h)
         assert np.array_equal(projection_matrix(fx, fy, cx, cy, w, h, 10.0, 1e4), ref)
+
+
+@pytest.mark.parametrize("name", ["nose", "glasses", "cap"])
+def test_proxy_culling_changes_no_pixel(comp, name) -> None:
+    """The head proxy drawn whole (every cluster; the depth test decides) and culled (frustum, screen boxes,
+    separating planes: prt_gl.SeparatingPlanes) give the same pixels, over random poses far beyond the demo's;
+    the planes never add proxy triangles, and cut the glasses' (frontal head) to under half."""
+    from facelight_torch.face.tracking import Camera, render_mean_face, rotation_from_euler
+    from facelight_torch.render.assets import get_asset
+
+    a = get_asset(name)
+    px = comp._proxy
+    culled_select = px.select
+    rng = np.random.default_rng(7)
+    cam = Camera.for_frame(W, H)
+    try:
+        for i in range(16):
+            R = rotation_from_euler(*rng.uniform([-80, -40, -20], [80, 40, 20]))
+            t = np.array([*rng.uniform(-40, 40, 2), -rng.uniform(330, 700)])
+            frame = render_mean_face(cam, R, t)
+            sh = _light(rng.normal(size=3))
+            px.select = culled_select
+            culled = comp.render(frame, R, t, sh, a)
+            px.select = lambda *args, **kw: np.ones(len(px.radii), bool)
+            whole = comp.render(frame, R, t, sh, a)
+            assert np.array_equal(culled, whole), (name, i)
+        px.select = culled_select
+        frame, R = _scene(0)
+        comp.render(frame, R, T_HEAD, _light(), a)
+        with_planes = px.drawn
+        an = comp._assets[name]
+        planes, an.planes = an.planes, None
+        comp.render(frame, R, T_HEAD, _light(), a)
+        an.planes = planes
+        assert with_planes <= px.drawn and (name != "glasses" or with_planes < 0.5 * px.drawn), (with_planes, px.drawn)
+    finally:
+        px.select = culled_select
+
+
+def test_separating_planes_two_squares() -> None:
+    """A square at z = 0 (the occluder, one cluster) and one at z = 10 (the object): from a camera in front
+    (z > 10) the back square cannot hide the front one; from behind it can."""
+    from facelight_torch.render.prt_gl import ClusteredMesh, EGLContext, SeparatingPlanes
+
+    sq = np.array([[-5, -5, 0], [5, -5, 0], [5, 5, 0], [-5, 5, 0]], np.float64)
+    f = np.array([[0, 1, 2], [0, 2, 3]])
+    ctx = EGLContext()
+    try:
+        mesh = ClusteredMesh(sq, f, clusters=1)
+        pl = SeparatingPlanes.build(mesh, sq + [0, 0, 10], f, np.zeros(2, np.int64))
+        assert pl.separated(np.array([0.0, 0.0, 500.0]), np.array([0])).all()
+        assert pl.separated(np.array([300.0, 0.0, 100.0]), np.array([0])).all()
+        assert not pl.separated(np.array([0.0, 0.0, -500.0]), np.array([0])).any()
+        mesh.delete()
+    finally:
+        ctx.release()

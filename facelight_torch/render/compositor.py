@@ -17,8 +17,9 @@ of interest is mapped onto the GL viewport (at most ``roi_size`` pixels a side, 
 rendered at reduced resolution and upscaled); 4x MSAA gives antialiased edges, and only the region is resolved
 and read back. The head proxy (SFM mean + skull; without the SFM the bundled coarse proxy: the FaceMesh template on the SFM
 mean, FaceMesh's own triangles, + skull) is drawn first into depth only (colour writes off), as 512 k-d clusters of which only those that
-reach into the region and are in front of a part of the object whose screen box they overlap are drawn (exact:
-the others cannot hide any of it), so the glasses' temples and the back of the cap vanish behind the head. The resolved colour is
+reach into the region and are in front of a part of the object whose screen box they overlap, without a plane
+between them that has the camera on the part's side (:class:`~facelight_torch.render.prt_gl.SeparatingPlanes`,
+cached per asset), are drawn (exact: the others cannot hide any of it; the same pixels as the whole proxy), so the glasses' temples and the back of the cap vanish behind the head. The resolved colour is
 premultiplied by coverage, so the composite is ``out = frame * (1 - alpha) + colour`` inside the region.
 Before that, with ``shadow=True`` (default), the face is darkened where the object blocks the light
 (:mod:`facelight_torch.render.shadow`).
@@ -150,6 +151,7 @@ class _AssetNode:
     transfer: np.ndarray  # (V, K)
     bbox: np.ndarray  # (8, 3) corners in the head frame
     spheres: object = None  # prt_gl.SphereSet: bounding spheres of parts of the asset (proxy culling)
+    planes: object = None  # prt_gl.SeparatingPlanes between the proxy's clusters and those parts
     shadow: object = None  # shadow.ShadowLayer, built on first use
 
 
@@ -295,9 +297,22 @@ class Compositor:
         mesh = MeshBuffers([(0, asset.vertices), (1, asset.albedo), (2, blocks.reshape(-1, nt, 3))], asset.faces)
         lo, hi = asset.vertices.min(0), asset.vertices.max(0)
         corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
-        an = _AssetNode(asset, mesh, T, corners, SphereSet.of(asset.vertices, asset.faces))
+        spheres = SphereSet.of(asset.vertices, asset.faces)
+        an = _AssetNode(asset, mesh, T, corners, spheres, self._planes_for(asset, spheres))
         self._assets[asset.name] = an
         return an
+
+    def _planes_for(self, asset: Asset, spheres):
+        """The :class:`~facelight_torch.render.prt_gl.SeparatingPlanes` between the head proxy's clusters and the
+        asset's parts (``spheres``), from the disk cache or built (about 1-3 s, once per proxy and asset)."""
+        from facelight_torch.render.prt import cached_arrays
+        from facelight_torch.render.prt_gl import SeparatingPlanes
+
+        px = self._proxy
+        v, f = np.asarray(asset.vertices, np.float64), np.asarray(asset.faces, np.int64)
+        key = ("separating-planes v1", px.vertices, px.faces, px.starts, v, f, spheres.labels)
+        return SeparatingPlanes.from_arrays(cached_arrays(
+            "separating-planes", key, lambda: SeparatingPlanes.build(px, v, f, spheres.labels).arrays()))
 
     def _shadow_for(self, an: _AssetNode):
         """The asset's :class:`~facelight_torch.render.shadow.ShadowLayer` (precomputed PRT of the head proxy
@@ -385,7 +400,7 @@ class Compositor:
             GL.glUseProgram(self._depth_prog)
             GL.glUniformMatrix4fv(self._depth_mvp, 1, GL.GL_TRUE, mvp)
             self._proxy.draw(self._proxy.select(mvp, R, t, float(self._corners[:, 2].min()), an.spheres,
-                                                (self.focal, self.width / 2.0, self.height / 2.0)))
+                                                (self.focal, self.width / 2.0, self.height / 2.0), an.planes))
             GL.glColorMask(GL.GL_TRUE, GL.GL_TRUE, GL.GL_TRUE, GL.GL_TRUE)
             GL.glUseProgram(self._prog)
         GL.glEnable(GL.GL_CULL_FACE)

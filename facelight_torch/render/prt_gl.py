@@ -33,7 +33,7 @@ import numpy as np
 from facelight_torch.errors import FacelightError, InputError
 
 __all__ = ["GLError", "PRT_VERTEX_SHADER", "COLOUR_FRAGMENT_SHADER", "DEPTH_VERTEX_SHADER", "DEPTH_FRAGMENT_SHADER", "link_program", "Framebuffer", "MeshBuffers",
-           "ClusteredMesh", "SphereSet", "spatial_clusters", "pack_light", "projection_matrix", "blocks_of",
+           "ClusteredMesh", "SphereSet", "SeparatingPlanes", "spatial_clusters", "pack_light", "projection_matrix", "blocks_of",
            "EGLContext", "pixel_box", "box_projection", "begin_draw"]
 
 
@@ -508,10 +508,12 @@ def spatial_clusters(points: np.ndarray, k: int) -> np.ndarray:
 
 @dataclass
 class SphereSet:
-    """Bounding spheres of parts of a mesh (head frame): ``centers`` (n, 3), ``radii`` (n,)."""
+    """Bounding spheres of parts of a mesh (head frame): ``centers`` (n, 3), ``radii`` (n,); ``labels`` (F,) int:
+    the part (sphere) of each of the mesh's triangles (None if unknown)."""
 
     centers: np.ndarray
     radii: np.ndarray
+    labels: np.ndarray | None = None
 
     @staticmethod
     def of(vertices: np.ndarray, faces: np.ndarray, clusters: int = 32) -> "SphereSet":
@@ -522,29 +524,35 @@ class SphereSet:
         k = int(min(clusters, len(f)))
         label = spatial_clusters(v[f].mean(axis=1), k)
         cs, rs = [], []
+        part = np.full(k, -1, np.int64)
         for i in range(k):
             tri = f[label == i]
             if len(tri) == 0:
                 continue
             p = v[np.unique(tri)]
             c = 0.5 * (p.min(0) + p.max(0))
+            part[i] = len(cs)
             cs.append(c)
             rs.append(float(np.sqrt(((p - c) ** 2).sum(1).max())) + 1e-3)
-        return SphereSet(np.array(cs), np.array(rs))
+        return SphereSet(np.array(cs), np.array(rs), part[label])
 
 
 def _screen_boxes(c: np.ndarray, r: np.ndarray, focal: float, cx: float, cy: float) -> np.ndarray:
     """(n, 4) pixel boxes (u0, u1, v0, v1) that contain the projections of camera-frame spheres (centres c (n, 3),
     radii r (n,)): the projected corners of each sphere's bounding cube (a sphere reaching the camera plane gets an
-    unbounded box)."""
-    corners = c[:, None, :] + r[:, None, None] * np.array(
-        [[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], np.float64)[None]
-    d = -corners[..., 2]
-    front = (d > 1e-6).all(axis=1)
-    dd = np.where(d > 1e-6, d, 1.0)
-    u = cx + focal * corners[..., 0] / dd
-    v = cy - focal * corners[..., 1] / dd
-    box = np.stack([u.min(1), u.max(1), v.min(1), v.max(1)], axis=1)
+    unbounded box). The cube's corners are (x +- r, y +- r) at distance -z -+ r, so the extremes are the four
+    (x +- r) / (-z -+ r) (and the same for y), without the 8 corners."""
+    x, y, z = c[:, 0], c[:, 1], c[:, 2]
+    near, far = -(z + r), -(z - r)  # distances of the cube's front and back faces
+    front = near > 1e-6
+    dn, df = np.where(front, near, 1.0), np.where(front, far, 1.0)
+    box = np.empty((len(c), 4))
+    lo, hi = focal * (x - r), focal * (x + r)
+    box[:, 0] = cx + np.minimum(lo / dn, lo / df)
+    box[:, 1] = cx + np.maximum(hi / dn, hi / df)
+    lo, hi = focal * (y + r), focal * (y - r)  # v grows downwards
+    box[:, 2] = cy - np.maximum(lo / dn, lo / df)
+    box[:, 3] = cy - np.minimum(hi / dn, hi / df)
     box[~front] = (-np.inf, np.inf, -np.inf, np.inf)
     return box
 
@@ -582,14 +590,18 @@ class ClusteredMesh:
             self.centers[i] = c
             self.radii[i] = float(np.sqrt(((p - c) ** 2).sum(1).max())) + 1e-3
         self.mesh = MeshBuffers([(0, v.astype(np.float32))], f)
+        self.vertices, self.faces = v, f  # the triangles in cluster order (SeparatingPlanes.build)
         self.drawn = 0  # triangles drawn by the last call (for checks)
 
     def select(self, mvp: np.ndarray, R: np.ndarray, t: np.ndarray, z_far: float,
-               occludee: "SphereSet | None" = None, pixels: tuple[float, float, float] | None = None) -> np.ndarray:
+               occludee: "SphereSet | None" = None, pixels: tuple[float, float, float] | None = None,
+               planes: "SeparatingPlanes | None" = None) -> np.ndarray:
         """(k,) bool: clusters that reach into the clip volume of ``mvp`` (head -> clip) and can be in front of
         the object: nearer than ``z_far`` (the object's farthest camera z, negative in front), and, with
-        ``occludee`` (the object's own bounding spheres) and ``pixels`` = (focal, cx, cy), nearer than the far
-        side of some object sphere whose screen box overlaps the cluster's."""
+        ``occludee`` (the object's own bounding spheres) and ``pixels`` = (focal, cx, cy), in front of the far
+        side of some object part whose screen box overlaps the cluster's and, with ``planes`` (built for this
+        mesh and ``occludee``), not separated from that part by a plane with the camera on the part's side
+        (:class:`SeparatingPlanes`)."""
         c = self.centers @ R.T + t  # camera frame
         ok = (c[:, 2] + self.radii) > z_far
         # sphere vs the 4 side planes of the frustum (w + x >= 0, w - x >= 0, w + y >= 0, w - y >= 0 in clip
@@ -606,10 +618,12 @@ class ClusteredMesh:
             oc = occludee.centers @ R.T + t
             bp = _screen_boxes(ci, ri, *pixels)  # (n, 4) u0, u1, v0, v1
             bo = _screen_boxes(oc, occludee.radii, *pixels)
-            overlap = ((bp[:, None, 0] <= bo[None, :, 1]) & (bo[None, :, 0] <= bp[:, None, 1])
-                       & (bp[:, None, 2] <= bo[None, :, 3]) & (bo[None, :, 2] <= bp[:, None, 3]))
-            in_front = (ci[:, None, 2] + ri[:, None]) > (oc[None, :, 2] - occludee.radii[None, :])
-            ok[idx] = (overlap & in_front).any(axis=1)
+            pair = ((bp[:, None, 0] <= bo[None, :, 1]) & (bo[None, :, 0] <= bp[:, None, 1])
+                    & (bp[:, None, 2] <= bo[None, :, 3]) & (bo[None, :, 2] <= bp[:, None, 3]))
+            pair &= (ci[:, None, 2] + ri[:, None]) > (oc[None, :, 2] - occludee.radii[None, :])  # in front
+            if planes is not None:
+                pair &= ~planes.separated(-(R.T @ t), idx)  # the camera centre in the head frame
+            ok[idx] = pair.any(axis=1)
         return ok
 
     def draw(self, selected: np.ndarray) -> None:
@@ -634,3 +648,120 @@ class ClusteredMesh:
 
     def delete(self) -> None:
         self.mesh.delete()
+
+
+class SeparatingPlanes:
+    """Planes that separate the clusters of an occluder (:class:`ClusteredMesh`) from the parts of an object
+    (:class:`SphereSet` with ``labels``), both rigid in one frame, for an exact per-frame cull.
+
+    If a plane has a cluster P on one side (``d . x <= h`` for all of P's vertices) and an object part O strictly
+    on the other (``d . x > h``), a ray from a camera centre c with ``d . c > h`` can only move from O's side to
+    P's side once: it cannot meet P and then O, so P hides none of O from c (on any pixel, any sample, at any
+    resolution). Per (P, O) pair that some plane separates, up to ``per_pair`` planes are kept, normals from a
+    fixed set of ``directions`` (Fibonacci sphere) and ``h`` = the largest ``d . x`` over P; which ones is steered
+    by sample cameras in front of the meshes (+z, 300-1500 mm: the head frame's front), chosen greedily to cover
+    most of them. The samples only decide which exact planes are kept, never whether a cull is exact.
+
+    Measured on the demo recording (``facelight demo --object O``, SFM head proxy, 512 clusters): the proxy
+    triangles drawn per frame, glasses 3181 -> about 750, cap 4437 -> about 2900, nose 770 -> about 310, same
+    pixels. Built once per (proxy, object) and kept in the disk cache (:func:`facelight_torch.render.prt.cached_arrays`).
+
+    Attributes:
+        directions: (n, 3) unit normals; direction, offset, owner, bits: (Q,) per plane: index into
+            ``directions``, h, the occluder cluster, the object parts it separates (bit j = part j; at most 64).
+    """
+
+    MAX_PARTS = 64
+
+    def __init__(self, directions: np.ndarray, direction: np.ndarray, offset: np.ndarray, owner: np.ndarray,
+                 bits: np.ndarray, clusters: int, parts: int) -> None:
+        self.directions = np.asarray(directions, np.float64)
+        order = np.argsort(np.asarray(owner), kind="stable")
+        self.direction = np.asarray(direction, np.int64)[order]
+        self.offset = np.asarray(offset, np.float64)[order]
+        self.owner = np.asarray(owner, np.int64)[order]
+        self.bits = np.asarray(bits, np.uint64)[order]
+        self.clusters, self.parts = int(clusters), int(parts)
+        self._first = np.flatnonzero(np.r_[True, self.owner[1:] != self.owner[:-1]]) if len(self.owner) else \
+            np.zeros(0, np.int64)
+        self._owners = self.owner[self._first]
+        self._part_bits = np.uint64(1) << np.arange(self.parts, dtype=np.uint64)
+
+    @classmethod
+    def build(cls, mesh: "ClusteredMesh", vertices: np.ndarray, faces: np.ndarray, labels: np.ndarray,
+              directions: int = 256, per_pair: int = 4, cameras: int = 256, seed: int = 0
+              ) -> "SeparatingPlanes":
+        """Planes between the clusters of ``mesh`` and the parts (``labels`` (F,) of ``faces``, as
+        :attr:`SphereSet.labels`) of the object ``vertices`` (V, 3), ``faces`` (F, 3)."""
+        from facelight_torch.light.sh_numpy import fibonacci_sphere_np
+
+        lab = np.asarray(labels, np.int64)
+        m = int(lab.max()) + 1
+        if m > cls.MAX_PARTS:
+            raise InputError(f"at most {cls.MAX_PARTS} object parts, got {m}")
+        D = fibonacci_sphere_np(int(directions)).astype(np.float64)
+        n = len(D)
+        k = len(mesh.starts) - 1
+        proj_p = (mesh.vertices @ D.T)[mesh.faces].max(axis=1)  # (F, n) per triangle
+        pmax = np.full((k, n), np.inf)
+        full = np.flatnonzero(np.diff(mesh.starts) > 0)
+        pmax[full] = np.maximum.reduceat(proj_p, mesh.starts[full], axis=0)
+        f = np.asarray(faces, np.int64)
+        proj_o = (np.asarray(vertices, np.float64) @ D.T)[f].min(axis=1)
+        omin = np.full((m, n), -np.inf)
+        for j in range(m):
+            if (lab == j).any():
+                omin[j] = proj_o[lab == j].min(axis=0)
+        rng = np.random.default_rng(seed)
+        cam = rng.normal(size=(int(cameras), 3))
+        cam[:, 2] = np.abs(cam[:, 2])
+        cam *= rng.uniform(300.0, 1500.0, (len(cam), 1)) / np.linalg.norm(cam, axis=1, keepdims=True)
+        proj_c = cam @ D.T  # (S, n)
+        cols = np.arange(m)
+        q_dir, q_off, q_own, q_bits = [], [], [], []
+        for p in range(k):
+            sep = pmax[p][:, None] < omin.T  # (n, m): direction d separates cluster p below part j
+            if not sep.any():
+                continue
+            cover = (proj_c > pmax[p][None, :]).astype(np.float32)  # (S, n): cameras each plane culls for
+            left = np.ones((len(cam), m), np.float32)
+            chosen = np.zeros((n, m), bool)
+            for _ in range(int(per_pair)):
+                gain = cover.T @ left
+                gain[~sep | chosen] = -1.0
+                j = gain.argmax(axis=0)
+                good = gain[j, cols] > 0
+                if not good.any():
+                    break
+                chosen[j[good], cols[good]] = True
+                left[:, good] *= 1.0 - cover[:, j[good]]
+            for d in np.flatnonzero(chosen.any(axis=1)):
+                q_dir.append(d)
+                q_off.append(pmax[p, d])
+                q_own.append(p)
+                q_bits.append(int((chosen[d].astype(np.uint64) << np.arange(m, dtype=np.uint64)).sum()))
+        return cls(D, np.array(q_dir, np.int64), np.array(q_off), np.array(q_own, np.int64),
+                   np.array(q_bits, np.uint64), k, m)
+
+    def arrays(self) -> tuple[np.ndarray, ...]:
+        """(directions, direction, offset, owner, bits, [clusters, parts]) for the disk cache."""
+        return (self.directions, self.direction, self.offset, self.owner, self.bits,
+                np.array([self.clusters, self.parts], np.int64))
+
+    @classmethod
+    def from_arrays(cls, a: tuple[np.ndarray, ...]) -> "SeparatingPlanes":
+        return cls(*a[:5], int(a[5][0]), int(a[5][1]))
+
+    def culled(self, camera: np.ndarray) -> np.ndarray:
+        """(k,) uint64: per occluder cluster, the object parts (bits) it cannot hide from the camera centre
+        ``camera`` (3,) (in the meshes' frame)."""
+        out = np.zeros(self.clusters, np.uint64)
+        if len(self.owner):
+            hit = (self.directions @ np.asarray(camera, np.float64))[self.direction] > self.offset
+            out[self._owners] = np.bitwise_or.reduceat(np.where(hit, self.bits, np.uint64(0)), self._first)
+        return out
+
+    def separated(self, camera: np.ndarray, clusters: np.ndarray) -> np.ndarray:
+        """(len(clusters), parts) bool: True where the cluster cannot hide the part from ``camera`` (3,)."""
+        c = self.culled(camera)[np.asarray(clusters)]
+        return (c[:, None] & self._part_bits[None, :]) != 0
