@@ -289,7 +289,8 @@ def test_gamma_lut() -> None:
 
 def test_pipelined_loop_matches_sequential(tmp_path) -> None:
     """Decode + track ahead of the rest (the default: the tracker on its own process; and on a thread) give the
-    same outputs, bit for bit, as the sequential loop (--no-pipeline, the reference)."""
+    same outputs, bit for bit, as the sequential loop (--no-pipeline, the reference); so does drawing frame n
+    (compositor slot n % 2) before frame n - 1 is read back, which the pipelined loops do."""
     import av
 
     from facelight_torch.apps.video import run_video

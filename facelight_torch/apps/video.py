@@ -624,6 +624,10 @@ def _run_loop(src: FrameSource, first, front, out: Path, model_path, object_name
     cpu = dict.fromkeys(STAGES, 0.0)  # thread CPU ms per stage, summed, on the thread that runs it
     render_parts: dict[str, list[float]] = {}
     n = n_face = n_light = 0
+    # pipelined: frame n's drawing is queued (compositor slot n % 2) before frame n - 1 is read back, so llvmpipe
+    # rasterises n - 1 while this thread estimates n; the frames reach the encoder in order, the same pixels
+    defer = bool(pipeline)
+    pending = None  # (frame, inset, slot) of the frame whose drawing is queued
     est_frame = np.empty_like(frame0) if lut is not None else None
     try:
         with contextlib.ExitStack() as stack:
@@ -703,16 +707,20 @@ def _run_loop(src: FrameSource, first, front, out: Path, model_path, object_name
                     rec["pose"] = None
                 jf.write(json.dumps(rec, allow_nan=False) + "\n")
                 f0, kf0 = time.perf_counter(), time.thread_time_ns()
-                if drawn:
-                    comp.finish_into(frame)
-                    for k, v in comp.last_ms.items():
-                        render_parts.setdefault(k, []).append(v)
-                    place_inset(frame, inset)
+                done = []  # frames for the encoder, in order
+                if pending is not None:  # the previous frame, rasterised while this one was estimated
+                    done.append(_finish(comp, *pending, render_parts))
+                    pending = None
+                if drawn and defer:
+                    pending = (frame, inset, slot)
+                else:
+                    done.append(_finish(comp, frame, inset, slot, render_parts) if drawn else (frame, slot))
                 f, kf = time.perf_counter(), time.thread_time_ns()
-                if writer is not None:
-                    writer.write(frame, None if slot is None else functools.partial(release, slot))
-                elif slot is not None:
-                    release(slot)
+                for fr, sl in done:
+                    if writer is not None:
+                        writer.write(fr, None if sl is None else functools.partial(release, sl))
+                    elif sl is not None:
+                        release(sl)
                 g, kg = time.perf_counter(), time.thread_time_ns()
                 # stages: render = submit + inset + finish, other = the JSON line (made in between)
                 for k, v, u in zip(STAGES[2:], (d - c, e - d, (e2 - e) + (f - f0), g - f, f0 - e2),
@@ -722,6 +730,19 @@ def _run_loop(src: FrameSource, first, front, out: Path, model_path, object_name
                 n += 1
                 if bar is not None:
                     bar.update(1)
+            if pending is not None:  # the last frame
+                f0, kf0 = time.perf_counter(), time.thread_time_ns()
+                fr, sl = _finish(comp, *pending, render_parts)
+                pending = None
+                f, kf = time.perf_counter(), time.thread_time_ns()
+                if writer is not None:
+                    writer.write(fr, None if sl is None else functools.partial(release, sl))
+                elif sl is not None:
+                    release(sl)
+                ms["render"][-1] += 1e3 * (f - f0)
+                cpu["render"] += 1e-6 * (kf - kf0)
+                ms["encode"][-1] += 1e3 * (time.perf_counter() - f)
+                cpu["encode"] += 1e-6 * (time.thread_time_ns() - kf)
             wall = time.perf_counter() - t_loop
             ms_front = sum(ms["decode"]) + sum(ms["track"])
             ms_back = sum(sum(ms[k]) for k in STAGES[2:])
@@ -783,6 +804,18 @@ def _run_loop(src: FrameSource, first, front, out: Path, model_path, object_name
         if comp is not None:
             comp.close()
     return summary
+
+
+def _finish(comp, frame: np.ndarray, inset: np.ndarray, slot, render_parts: dict) -> tuple:
+    """Composite the oldest frame queued on ``comp`` into ``frame`` (shadow, object; waits for its drawing),
+    add the light inset, note the render parts' ms; returns (frame, slot) for the encoder."""
+    from facelight_torch.render.compositor import place_inset
+
+    comp.finish_into(frame)
+    for k, v in comp.last_ms.items():
+        render_parts.setdefault(k, []).append(v)
+    place_inset(frame, inset)
+    return frame, slot
 
 
 def _chain(first, rest):

@@ -240,9 +240,13 @@ class Compositor:
         self._pose = np.eye(4)
         self._corners = np.zeros((8, 3))
         self.last_ms: dict[str, float] = {}
-        self._roi_pending: tuple | None = None  # submit -> finish_into: the object's queued region
-        self._shadow_pending = None  # and the shadow layer that has a queued draw
-        self._shadow_ms = 0.0
+        # two slots (framebuffers, queued state), so that a frame can be queued before the previous one is read
+        self._fbs = [self._fb, None]
+        self._roi_pending: list[tuple | None] = [None, None]  # submit -> finish_into: the object's queued region
+        self._shadow_pending: list = [None, None]  # and the shadow layer that has a queued draw
+        self._shadow_ms = [0.0, 0.0]
+        self._slot_ms: list[dict[str, float]] = [{}, {}]
+        self._queue: list[int] = []  # slots submitted and not finished, oldest first
 
     # -- life cycle
     def close(self) -> None:
@@ -254,7 +258,9 @@ class Compositor:
                 if an.shadow is not None:
                     an.shadow.delete()
             self._proxy.delete()
-            self._fb.delete()
+            for fb in self._fbs:
+                if fb is not None:
+                    fb.delete()
             from OpenGL import GL
 
             GL.glDeleteProgram(self._prog)
@@ -363,12 +369,20 @@ class Compositor:
                     ) -> tuple[np.ndarray | None, tuple[slice, slice]]:
         """Render the object's region of interest: premultiplied RGBA (h, w, 4) uint8 **RGB** order at frame
         resolution (a view of a reused buffer, or a resized copy) and the (rows, cols) slices of the frame."""
-        self._submit_roi(rotation, translation, sh, asset)
-        return self._read_roi()
+        slot = self._free_slot()
+        self._submit_roi(rotation, translation, sh, asset, slot)
+        return self._read_roi(slot)
 
-    def _submit_roi(self, rotation: np.ndarray, translation: np.ndarray, sh, asset: Asset) -> None:
-        """Queue the drawing of the object's region (no wait); :meth:`_read_roi` reads it back."""
-        self._roi_pending = None
+    def _free_slot(self) -> int:
+        for slot in (0, 1):
+            if slot not in self._queue:
+                return slot
+        raise RuntimeError("two frames are already queued: finish_into one before the next submit")
+
+    def _submit_roi(self, rotation: np.ndarray, translation: np.ndarray, sh, asset: Asset, slot: int = 0) -> None:
+        """Queue the drawing of the object's region into ``slot``'s framebuffer (no wait); :meth:`_read_roi`
+        reads it back."""
+        self._roi_pending[slot] = None
         if self._renderer is None:
             raise RuntimeError("Compositor is closed")
         R = np.asarray(rotation, np.float64)
@@ -383,7 +397,7 @@ class Compositor:
         self._e_sfm = _as_sh(sh, self.K) @ self._sfm_from_head
         box = self._roi(an, R, t)
         if box is None:
-            self.last_ms = {"shade": 1e3 * (time.perf_counter() - t0), "gl": 0.0}
+            self.last_ms = self._slot_ms[slot] = {"shade": 1e3 * (time.perf_counter() - t0), "gl": 0.0}
             return
         r0, r1, c0, c1 = box
         mvp, s, rw, rh = self._mvp(R, t, box, self.vw, self.vh)
@@ -392,7 +406,12 @@ class Compositor:
         from OpenGL import GL
 
         self._renderer.make_current()
-        begin_draw(self._fb, rw, rh, self._prog, self._loc, mvp, self._light, self.gamma)
+        if self._fbs[slot] is None:
+            from facelight_torch.render.prt_gl import Framebuffer
+
+            self._fbs[slot] = Framebuffer(self.vw, self.vh, samples=4)
+        fb = self._fbs[slot]
+        begin_draw(fb, rw, rh, self._prog, self._loc, mvp, self._light, self.gamma)
         GL.glEnable(GL.GL_MULTISAMPLE)
         if self._occlude:  # the head proxy: depth only (alpha stays 0, the object behind it vanishes)
             GL.glColorMask(GL.GL_FALSE, GL.GL_FALSE, GL.GL_FALSE, GL.GL_FALSE)
@@ -408,25 +427,27 @@ class Compositor:
         GL.glDepthFunc(GL.GL_LEQUAL)  # a tie with the proxy goes to the object (pyrender drew the proxy last)
         an.mesh.draw()
         GL.glUseProgram(0)
-        self._fb.resolve_box(rw, rh)
+        fb.resolve_box(rw, rh)
         t2 = time.perf_counter()
-        self.last_ms = {"shade": 1e3 * (t1 - t0), "gl": 1e3 * (t2 - t1)}
-        self._roi_pending = (rw, rh, s, box)
+        self.last_ms = self._slot_ms[slot] = {"shade": 1e3 * (t1 - t0), "gl": 1e3 * (t2 - t1)}
+        self._roi_pending[slot] = (rw, rh, s, box)
 
-    def _read_roi(self) -> tuple[np.ndarray | None, tuple[slice, slice]]:
-        """Read back the region queued by :meth:`_submit_roi` (waits for the drawing): as :meth:`_render_roi`."""
-        if self._roi_pending is None:
+    def _read_roi(self, slot: int = 0) -> tuple[np.ndarray | None, tuple[slice, slice]]:
+        """Read back the region queued by :meth:`_submit_roi` into ``slot`` (waits for the drawing): as
+        :meth:`_render_roi`."""
+        if self._roi_pending[slot] is None:
             return None, (slice(0, 0), slice(0, 0))
         t0 = time.perf_counter()
-        rw, rh, s, (r0, r1, c0, c1) = self._roi_pending
-        self._roi_pending = None
+        rw, rh, s, (r0, r1, c0, c1) = self._roi_pending[slot]
+        self._roi_pending[slot] = None
         self._renderer.make_current()
-        rgba = self._fb.read(rw, rh, resolved=True)
+        rgba = self._fbs[slot].read(rw, rh, resolved=True)
         if s < 1.0:
             import cv2
 
             rgba = cv2.resize(np.ascontiguousarray(rgba), (c1 - c0, r1 - r0), interpolation=cv2.INTER_LINEAR)
-        self.last_ms["gl"] = self.last_ms.get("gl", 0.0) + 1e3 * (time.perf_counter() - t0)
+        ms = self._slot_ms[slot]
+        ms["gl"] = ms.get("gl", 0.0) + 1e3 * (time.perf_counter() - t0)
         return rgba, (slice(r0, r1), slice(c0, c1))
 
     def render_layer(self, rotation: np.ndarray, translation: np.ndarray, sh, asset: Asset
@@ -450,36 +471,44 @@ class Compositor:
     def submit(self, rotation: np.ndarray, translation: np.ndarray, sh, asset: Asset) -> None:
         """Queue this frame's drawing (the object's region and, with ``shadow``, the shadow layer) and return
         without waiting for it: llvmpipe rasterises on its own threads while the caller does other work (the
-        light inset, the JSON line); :meth:`finish_into` reads both back and composites. Same pixels as
-        :meth:`render_into`, which is the two calls in a row.
+        light inset, the JSON line, the next frame's estimate); :meth:`finish_into` reads both back and
+        composites. Same pixels as :meth:`render_into`, which is the two calls in a row. Up to two frames can be
+        queued (each has its own framebuffers); :meth:`finish_into` takes the oldest.
 
         Args:
             rotation, translation: head -> camera pose (3, 3), (3,) mm; sh: (3, K) RGB head-frame light.
         """
-        self._submit_roi(rotation, translation, sh, asset)
+        slot = self._free_slot()
+        self._submit_roi(rotation, translation, sh, asset, slot)
         t0 = time.perf_counter()
-        self._shadow_pending = None
+        self._shadow_pending[slot] = None
         if self.shadow:  # the SFM-frame pose and light of this frame (_submit_roi): the receiver, like the
             # proxy, is an SFM-frame mesh, and its transfer is lit by the SFM-frame light
             layer = self._shadow_for(self._assets[asset.name])
-            layer.submit(self._r_sfm, np.asarray(translation, np.float64).reshape(3), self._e_sfm, self.gamma)
-            self._shadow_pending = layer
+            layer.submit(self._r_sfm, np.asarray(translation, np.float64).reshape(3), self._e_sfm, self.gamma, slot)
+            self._shadow_pending[slot] = layer
         from OpenGL import GL
 
         GL.glFlush()  # start the rasteriser threads now
-        self._shadow_ms = 1e3 * (time.perf_counter() - t0)
+        self._shadow_ms[slot] = 1e3 * (time.perf_counter() - t0)
+        self._queue.append(slot)
 
     def finish_into(self, frame_bgr: np.ndarray) -> np.ndarray:
-        """Darken ``frame_bgr`` (H, W, 3) uint8 BGR by the shadow and composite the object queued by
-        :meth:`submit`, in place; returns it."""
+        """Darken ``frame_bgr`` (H, W, 3) uint8 BGR by the shadow and composite the object of the oldest frame
+        queued by :meth:`submit`, in place; returns it."""
         self._check_frame(frame_bgr)
+        if not self._queue:
+            return frame_bgr
+        slot = self._queue.pop(0)
         t0 = time.perf_counter()
-        layer, self._shadow_pending = self._shadow_pending, None
+        layer, self._shadow_pending[slot] = self._shadow_pending[slot], None
         if layer is not None:  # darken the face first; the object is composited over its own shadow
-            layer.apply_pending(frame_bgr)
+            self._renderer.make_current()
+            layer.apply_pending(frame_bgr, slot)
         t1 = time.perf_counter()
-        self.last_ms["shadow"] = self._shadow_ms + 1e3 * (t1 - t0) if self.shadow else 0.0
-        crop, (rs, cs) = self._read_roi()
+        self.last_ms = ms = self._slot_ms[slot]
+        ms["shadow"] = self._shadow_ms[slot] + 1e3 * (t1 - t0) if layer is not None else 0.0
+        crop, (rs, cs) = self._read_roi(slot)
         t2 = time.perf_counter()
         if crop is not None:
             import cv2
@@ -491,7 +520,7 @@ class Compositor:
                 region = frame_bgr[rs, cs]
                 keep = cv2.multiply(region, cv2.merge([inv, inv, inv]), scale=1.0 / 255.0)
                 frame_bgr[rs, cs] = cv2.add(keep, np.ascontiguousarray(crop[:, :, 2::-1]))  # RGB -> BGR
-        self.last_ms["composite"] = 1e3 * (time.perf_counter() - t2)
+        ms["composite"] = 1e3 * (time.perf_counter() - t2)
         return frame_bgr
 
     def _check_frame(self, frame_bgr: np.ndarray) -> None:

@@ -744,12 +744,14 @@ class SeparatingPlanes:
                    np.array(q_bits, np.uint64), k, m)
 
     def arrays(self) -> tuple[np.ndarray, ...]:
-        """(directions, direction, offset, owner, bits, [clusters, parts]) for the disk cache."""
+        """For the disk cache: directions (n, 3), direction (Q,), offset (Q,), owner (Q,), bits (Q,) uint64 and
+        (2,) [clusters, parts]."""
         return (self.directions, self.direction, self.offset, self.owner, self.bits,
                 np.array([self.clusters, self.parts], np.int64))
 
     @classmethod
     def from_arrays(cls, a: tuple[np.ndarray, ...]) -> "SeparatingPlanes":
+        """The planes from :meth:`arrays`' six arrays ((n, 3), four (Q,), (2,))."""
         return cls(*a[:5], int(a[5][0]), int(a[5][1]))
 
     def culled(self, camera: np.ndarray) -> np.ndarray:

@@ -317,9 +317,10 @@ class ShadowLayer:
                                    for z in (lo[2], hi[2])])
         self.size = int(size)
         self._fb = Framebuffer(self.size, self.size, samples=0)
+        self._fbs = [self._fb, None]  # slot 1: a second frame queued before the first is collected
         self._light = np.zeros((nt, 3, 3), np.float32)
         self._pose = np.eye(4)
-        self._pending: tuple | None = None  # the queued draw's viewport and frame box (submit -> collect)
+        self._pending: list[tuple | None] = [None, None]  # per slot: the queued draw's viewport and frame box
         self.last_ms = 0.0
 
     def _box(self, R: np.ndarray, t: np.ndarray) -> tuple[int, int, int, int] | None:
@@ -340,11 +341,12 @@ class ShadowLayer:
         self.submit(R, t, e_head, gamma)
         return self.collect()
 
-    def submit(self, R: np.ndarray, t: np.ndarray, e_head: np.ndarray, gamma: float | None = None) -> None:
-        """Queue the layer's drawing (see :meth:`attenuation`; ``R`` (3, 3), ``t`` (3,), ``e_head`` (3, K)) without
-        waiting for it; :meth:`collect` reads it back. The caller may do other work in between while the GL
-        driver's threads rasterise."""
-        self._pending = None
+    def submit(self, R: np.ndarray, t: np.ndarray, e_head: np.ndarray, gamma: float | None = None,
+               slot: int = 0) -> None:
+        """Queue the layer's drawing (see :meth:`attenuation`; ``R`` (3, 3), ``t`` (3,), ``e_head`` (3, K)) into
+        ``slot``'s framebuffer (0 or 1) without waiting for it; :meth:`collect` reads it back. The caller may do
+        other work in between while the GL driver's threads rasterise."""
+        self._pending[slot] = None
         if self.empty:
             return
         box = self._box(R, t)
@@ -366,7 +368,12 @@ class ShadowLayer:
         e = shadow_light(np.asarray(e_head, np.float64)[:, : self.K])
         pack_light(e, self.K, out=self._light)
         eps = RATIO_EPS * np.maximum(peak_irradiance(e), 1e-9)
-        begin_draw(self._fb, rw, rh, self._prog, self._loc, mvp, self._light, gamma)
+        if self._fbs[slot] is None:
+            from facelight_torch.render.prt_gl import Framebuffer
+
+            self._fbs[slot] = Framebuffer(self.size, self.size, samples=0)
+        fb = self._fbs[slot]
+        begin_draw(fb, rw, rh, self._prog, self._loc, mvp, self._light, gamma)
         GL.glEnable(GL.GL_CULL_FACE)
         GL.glCullFace(GL.GL_BACK)
         GL.glUniformMatrix3fv(self._loc["rot"], 1, GL.GL_TRUE, np.asarray(R, np.float32))
@@ -374,19 +381,19 @@ class ShadowLayer:
         GL.glUniform3f(self._loc["eps"], *map(float, eps))
         self._mesh.draw()
         GL.glUseProgram(0)
-        self._fb.resolve_box(rw, rh)
-        self._pending = (rw, rh, w, h, r0, r1, c0, c1)
+        fb.resolve_box(rw, rh)
+        self._pending[slot] = (rw, rh, w, h, r0, r1, c0, c1)
 
-    def collect(self) -> tuple[np.ndarray | None, tuple[slice, slice]]:
-        """Read back the layer queued by :meth:`submit`: (h, w, 3) uint8 BGR over the frame box (rows, cols), as
-        :meth:`attenuation` returns it, or (None, empty slices)."""
-        if self._pending is None:
+    def collect(self, slot: int = 0) -> tuple[np.ndarray | None, tuple[slice, slice]]:
+        """Read back the layer queued by :meth:`submit` into ``slot``: (h, w, 3) uint8 BGR over the frame box
+        (rows, cols), as :meth:`attenuation` returns it, or (None, empty slices)."""
+        if self._pending[slot] is None:
             return None, (slice(0, 0), slice(0, 0))
         import cv2
 
-        rw, rh, w, h, r0, r1, c0, c1 = self._pending
-        self._pending = None
-        rgba = self._fb.read(rw, rh, resolved=True)
+        rw, rh, w, h, r0, r1, c0, c1 = self._pending[slot]
+        self._pending[slot] = None
+        rgba = self._fbs[slot].read(rw, rh, resolved=True)
         a = cv2.resize(np.ascontiguousarray(rgba[:, :, 2::-1]), (w, h), interpolation=cv2.INTER_LINEAR)
         return a, (slice(r0, r1), slice(c0, c1))
 
@@ -401,10 +408,10 @@ class ShadowLayer:
         self.last_ms = 1e3 * (time.perf_counter() - t0)
         return frame_bgr
 
-    def apply_pending(self, frame_bgr: np.ndarray) -> np.ndarray:
-        """Darken ``frame_bgr`` (H, W, 3) uint8 in place by the layer queued by :meth:`submit` (nothing if none);
-        returns it."""
-        a, (rs, cs) = self.collect()
+    def apply_pending(self, frame_bgr: np.ndarray, slot: int = 0) -> np.ndarray:
+        """Darken ``frame_bgr`` (H, W, 3) uint8 in place by the layer queued by :meth:`submit` into ``slot``
+        (nothing if none); returns it."""
+        a, (rs, cs) = self.collect(slot)
         if a is not None:
             import cv2
 
@@ -418,5 +425,7 @@ class ShadowLayer:
 
         if self._mesh is not None:
             self._mesh.delete()
-        self._fb.delete()
+        for fb in self._fbs:
+            if fb is not None:
+                fb.delete()
         GL.glDeleteProgram(self._prog)
