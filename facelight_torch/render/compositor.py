@@ -240,8 +240,8 @@ class Compositor:
         self._pose = np.eye(4)
         self._corners = np.zeros((8, 3))
         self.last_ms: dict[str, float] = {}
-        # two slots (framebuffers, queued state), so that a frame can be queued before the previous one is read
-        self._fbs = [self._fb, None]
+        # two slots (resolve targets of the one multisampled framebuffer, queued state), so that a frame can be
+        # queued before the previous one is read
         self._roi_pending: list[tuple | None] = [None, None]  # submit -> finish_into: the object's queued region
         self._shadow_pending: list = [None, None]  # and the shadow layer that has a queued draw
         self._shadow_ms = [0.0, 0.0]
@@ -258,9 +258,7 @@ class Compositor:
                 if an.shadow is not None:
                     an.shadow.delete()
             self._proxy.delete()
-            for fb in self._fbs:
-                if fb is not None:
-                    fb.delete()
+            self._fb.delete()
             from OpenGL import GL
 
             GL.glDeleteProgram(self._prog)
@@ -406,12 +404,7 @@ class Compositor:
         from OpenGL import GL
 
         self._renderer.make_current()
-        if self._fbs[slot] is None:
-            from facelight_torch.render.prt_gl import Framebuffer
-
-            self._fbs[slot] = Framebuffer(self.vw, self.vh, samples=4)
-        fb = self._fbs[slot]
-        begin_draw(fb, rw, rh, self._prog, self._loc, mvp, self._light, self.gamma)
+        begin_draw(self._fb, rw, rh, self._prog, self._loc, mvp, self._light, self.gamma)
         GL.glEnable(GL.GL_MULTISAMPLE)
         if self._occlude:  # the head proxy: depth only (alpha stays 0, the object behind it vanishes)
             GL.glColorMask(GL.GL_FALSE, GL.GL_FALSE, GL.GL_FALSE, GL.GL_FALSE)
@@ -427,7 +420,7 @@ class Compositor:
         GL.glDepthFunc(GL.GL_LEQUAL)  # a tie with the proxy goes to the object (pyrender drew the proxy last)
         an.mesh.draw()
         GL.glUseProgram(0)
-        fb.resolve_box(rw, rh)
+        self._fb.resolve_box(rw, rh, slot)
         t2 = time.perf_counter()
         self.last_ms = self._slot_ms[slot] = {"shade": 1e3 * (t1 - t0), "gl": 1e3 * (t2 - t1)}
         self._roi_pending[slot] = (rw, rh, s, box)
@@ -441,7 +434,7 @@ class Compositor:
         rw, rh, s, (r0, r1, c0, c1) = self._roi_pending[slot]
         self._roi_pending[slot] = None
         self._renderer.make_current()
-        rgba = self._fbs[slot].read(rw, rh, resolved=True)
+        rgba = self._fb.read(rw, rh, resolved=True, target=slot)
         if s < 1.0:
             import cv2
 

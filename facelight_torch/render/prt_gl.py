@@ -327,6 +327,7 @@ class Framebuffer:
         self._rbs = []
         self.fb = self._make(self.samples)
         self.resolve = self._make(0, depth=False) if self.samples > 1 else self.fb
+        self._resolves = [self.resolve]  # resolve targets (more than one: a frame read while the next is drawn)
         self._buf = np.zeros(self.width * self.height * 4, np.uint8)
         GL.glBindFramebuffer(GL.GL_FRAMEBUFFER, 0)
 
@@ -363,31 +364,44 @@ class Framebuffer:
         GL.glClearColor(0.0, 0.0, 0.0, 0.0)
         GL.glClear(GL.GL_COLOR_BUFFER_BIT | GL.GL_DEPTH_BUFFER_BIT)
 
-    def resolve_box(self, w: int, h: int) -> None:
-        """Queue the resolve of the top-left w x h pixels (multisampled -> single-sampled; nothing without MSAA)
-        without waiting for it: :meth:`read` with ``resolved=True`` then only reads."""
+    def _target(self, i: int) -> int:
+        """Resolve target i (made on first use; multisampled framebuffers only, else only 0)."""
+        while len(self._resolves) <= i:
+            if self.samples <= 1:
+                raise InputError("a framebuffer without MSAA has one target (use a second framebuffer)")
+            from OpenGL import GL
+
+            self._resolves.append(self._make(0, depth=False))
+            GL.glBindFramebuffer(GL.GL_FRAMEBUFFER, 0)
+        return self._resolves[i]
+
+    def resolve_box(self, w: int, h: int, target: int = 0) -> None:
+        """Queue the resolve of the top-left w x h pixels (multisampled -> single-sampled into resolve target
+        ``target``; nothing without MSAA) without waiting for it: :meth:`read` with ``resolved=True`` then only
+        reads. With two targets, the next frame can be drawn while the previous one waits to be read."""
         from OpenGL import GL
 
         GL.glDisable(GL.GL_SCISSOR_TEST)
-        if self.resolve != self.fb:
+        dst = self._target(target)
+        if dst != self.fb:
             y0 = self.height - h  # GL rows count from the bottom
             GL.glBindFramebuffer(GL.GL_READ_FRAMEBUFFER, self.fb)
-            GL.glBindFramebuffer(GL.GL_DRAW_FRAMEBUFFER, self.resolve)
+            GL.glBindFramebuffer(GL.GL_DRAW_FRAMEBUFFER, dst)
             GL.glBlitFramebuffer(0, y0, w, self.height, 0, y0, w, self.height, GL.GL_COLOR_BUFFER_BIT,
                                  GL.GL_NEAREST)
             GL.glBindFramebuffer(GL.GL_READ_FRAMEBUFFER, 0)
             GL.glBindFramebuffer(GL.GL_DRAW_FRAMEBUFFER, 0)
 
-    def read(self, w: int, h: int, resolved: bool = False) -> np.ndarray:
+    def read(self, w: int, h: int, resolved: bool = False, target: int = 0) -> np.ndarray:
         """Resolve (unless ``resolved``: :meth:`resolve_box` was called after the draw) and read the top-left
         w x h pixels: (h, w, 4) uint8 RGBA, top row first (a view of a reused buffer, valid until the next
         read). Waits for the drawing to finish."""
         from OpenGL import GL
 
         if not resolved:
-            self.resolve_box(w, h)
+            self.resolve_box(w, h, target)
         y0 = self.height - h
-        GL.glBindFramebuffer(GL.GL_READ_FRAMEBUFFER, self.resolve)
+        GL.glBindFramebuffer(GL.GL_READ_FRAMEBUFFER, self._target(target))
         buf = self._buf[: h * w * 4].reshape(h, w, 4)
         GL.glReadPixels(0, y0, w, h, GL.GL_RGBA, GL.GL_UNSIGNED_BYTE, array=buf)
         GL.glBindFramebuffer(GL.GL_READ_FRAMEBUFFER, 0)
@@ -397,7 +411,7 @@ class Framebuffer:
     def delete(self) -> None:
         from OpenGL import GL
 
-        fbs = {self.fb, self.resolve}
+        fbs = {self.fb, *self._resolves}
         GL.glDeleteFramebuffers(len(fbs), np.array(sorted(fbs), np.uint32))
         GL.glDeleteRenderbuffers(len(self._rbs), np.array(self._rbs, np.uint32))
         self._rbs = []
