@@ -860,6 +860,47 @@ def _bench(width: int = 640, height: int = 480, frames: int = 60) -> None:
                       f"{p['composite']:.2f})")
 
 
+def _replay(run_dir: str, objects: list[str]) -> None:
+    """Replay a ``facelight demo`` run's poses and lights (``RUN/lighting.jsonl``) over the bundled recording's
+    frames through :meth:`Compositor.render_into`: per object, wall and process CPU ms per frame (llvmpipe's
+    threads included), proxy triangles drawn, and a hash of the composited frames (same pixels = same hash)."""
+    import hashlib
+
+    import cv2
+
+    from facelight_torch.errors import read_jsonl
+    from facelight_torch.synth.recording import demo_video_path, load_recording_info
+
+    info = load_recording_info()
+    rows = read_jsonl(Path(run_dir) / "lighting.jsonl", "lighting file")
+    cap = cv2.VideoCapture(str(demo_video_path()))
+    frames = []
+    while True:
+        ok, f = cap.read()
+        if not ok:
+            break
+        frames.append(f)
+    todo = [(r, f) for r, f in zip(rows, frames) if r.get("pose") and r.get("sh_head")]
+    H, W = frames[0].shape[:2]
+    with Compositor(W, H, focal=float(info["focal_px"]), gamma=float(info["gamma"])) as comp:
+        for name in objects:
+            a = load_asset(name)
+            comp.prepare(a)
+            wall, cpu, tris, h = [], [], [], hashlib.sha1()
+            for r, f in todo:
+                fr = f.copy()
+                t0, c0 = time.perf_counter(), time.process_time()
+                comp.render_into(fr, np.array(r["pose"]["rotation"]), np.array(r["pose"]["translation"]),
+                                 np.array(r["sh_head"]), a)
+                wall.append(time.perf_counter() - t0)
+                cpu.append(time.process_time() - c0)
+                tris.append(comp._proxy.drawn)
+                h.update(fr.tobytes())
+            print(f"replay {name}: {len(todo)} frames, wall median {1e3 * np.median(wall):.2f} ms, CPU mean "
+                  f"{1e3 * np.mean(cpu):.2f} ms per frame, proxy triangles mean {np.mean(tris):.0f}, "
+                  f"frames sha1 {h.hexdigest()[:12]}")
+
+
 if __name__ == "__main__":  # pragma: no cover
     import argparse
 
@@ -867,7 +908,12 @@ if __name__ == "__main__":  # pragma: no cover
     ap.add_argument("--bench", action="store_true")
     ap.add_argument("--bake", action="store_true", help=f"write the baked assets to {BAKED_PATH} (needs the SFM)")
     ap.add_argument("--demo", metavar="PNG", help="write a demo composite (all assets) to this file")
+    ap.add_argument("--replay", metavar="RUN", help="replay a `facelight demo` run's poses and lights (RUN/lighting.jsonl) "
+                    "over the bundled recording: ms per frame, proxy triangles, a hash of the frames")
+    ap.add_argument("--objects", default="glasses,cap,nose", help="objects for --replay (comma separated)")
     args = ap.parse_args()
+    if args.replay:
+        _replay(args.replay, args.objects.split(","))
     if args.bake:
         print(f"wrote {bake_assets()}")
     if args.bench:
