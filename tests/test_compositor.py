@@ -395,15 +395,17 @@ def test_projection_matrix_is_pyrenders():
 
 @pytest.mark.parametrize("name", ["nose", "glasses", "cap"])
 def test_proxy_culling_changes_no_pixel(comp, name) -> None:
-    """The head proxy drawn whole (every cluster; the depth test decides) and culled (frustum, screen boxes,
-    separating planes: prt_gl.SeparatingPlanes) give the same pixels, over random poses far beyond the demo's;
+    """The head proxy drawn whole (every cluster, no face culled; the depth test decides) and culled (frustum,
+    screen boxes, separating planes: prt_gl.SeparatingPlanes; the closed skull's back faces) give the same
+    pixels, over random poses far beyond the demo's;
     the planes never add proxy triangles, and cut the glasses' (frontal head) to under half."""
     from facelight_torch.face.tracking import Camera, render_mean_face, rotation_from_euler
     from facelight_torch.render.assets import get_asset
 
     a = get_asset(name)
     px = comp._proxy
-    culled_select = px.select
+    culled_select, first_closed = px.select, px.first_closed
+    assert 0 < first_closed < len(px.radii)  # the skull's clusters come last
     rng = np.random.default_rng(7)
     cam = Camera.for_frame(W, H)
     try:
@@ -412,12 +414,13 @@ def test_proxy_culling_changes_no_pixel(comp, name) -> None:
             t = np.array([*rng.uniform(-40, 40, 2), -rng.uniform(330, 700)])
             frame = render_mean_face(cam, R, t)
             sh = _light(rng.normal(size=3))
-            px.select = culled_select
+            px.select, px.first_closed = culled_select, first_closed
             culled = comp.render(frame, R, t, sh, a)
             px.select = lambda *args, **kw: np.ones(len(px.radii), bool)
+            px.first_closed = len(px.radii)  # nothing drawn with back faces culled
             whole = comp.render(frame, R, t, sh, a)
             assert np.array_equal(culled, whole), (name, i)
-        px.select = culled_select
+        px.select, px.first_closed = culled_select, first_closed
         frame, R = _scene(0)
         comp.render(frame, R, T_HEAD, _light(), a)
         with_planes = px.drawn
@@ -427,7 +430,7 @@ def test_proxy_culling_changes_no_pixel(comp, name) -> None:
         an.planes = planes
         assert with_planes <= px.drawn and (name != "glasses" or with_planes < 0.5 * px.drawn), (with_planes, px.drawn)
     finally:
-        px.select = culled_select
+        px.select, px.first_closed = culled_select, first_closed
 
 
 def test_separating_planes_two_squares() -> None:

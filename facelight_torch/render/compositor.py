@@ -155,15 +155,18 @@ class _AssetNode:
     shadow: object = None  # shadow.ShadowLayer, built on first use
 
 
-def _default_occluder() -> tuple[np.ndarray, np.ndarray]:
-    """The head proxy (SFM mean + skull) if the SFM is available, else the bundled coarse proxy."""
+def _default_occluder() -> tuple[np.ndarray, np.ndarray, int]:
+    """The head proxy (SFM mean + skull) if the SFM is available, else the bundled coarse proxy: vertices, faces
+    and the number of face-mask vertices (the first ones; the rest is the closed skull ellipsoid)."""
     from facelight_torch.errors import FacelightError
 
     try:
         hp = head_proxy()
-        return hp.vertices, hp.faces
+        return hp.vertices, hp.faces, int(hp.num_face_vertices)
     except (FacelightError, OSError):
-        return baked_occluder()
+        from facelight_torch.face.tracking import load_template
+
+        return (*baked_occluder(), len(load_template()))
 
 
 class Compositor:
@@ -228,9 +231,14 @@ class Compositor:
         self._depth_prog = link_program(DEPTH_VERTEX_SHADER, DEPTH_FRAGMENT_SHADER)
         self._depth_mvp = GL.glGetUniformLocation(self._depth_prog, "mvp")
         self._fb = Framebuffer(self.vw, self.vh, samples=4)  # 4x MSAA, as pyrender's offscreen framebuffer
-        ov, of = occluder if occluder is not None else _default_occluder()
+        if occluder is not None:
+            ov, of = occluder
+            closed = None
+        else:  # the skull ellipsoid is closed: its back faces are culled (ClusteredMesh)
+            ov, of, n_face = _default_occluder()
+            closed = (np.asarray(of) >= n_face).all(axis=1)
         self._occluder = (np.asarray(ov, np.float32), np.asarray(of, np.int32))
-        self._proxy = ClusteredMesh(*self._occluder)
+        self._proxy = ClusteredMesh(*self._occluder, closed=closed)
         self._occlude = bool(occlude)
         self.shadow = bool(shadow)
         self._e_sfm = np.zeros((3, self.K))

@@ -583,15 +583,28 @@ class ClusteredMesh:
     Args:
         vertices: (V, 3) float32, faces: (F, 3), clusters: number of :func:`spatial_clusters` of the triangle
             centroids.
+        closed: (F,) bool, optional: triangles of a closed (watertight), outward-wound surface the camera is
+            always outside of (the skull ellipsoid): clustered apart and drawn with back faces culled (exact:
+            a ray meets that surface first through a front face, so its back faces are never the nearest).
     """
 
-    def __init__(self, vertices: np.ndarray, faces: np.ndarray, clusters: int = 512) -> None:
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray, clusters: int = 512,
+                 closed: np.ndarray | None = None) -> None:
         v = np.asarray(vertices, np.float64)
         f = np.asarray(faces, np.int64)
         k = int(min(clusters, len(f)))
-        label = spatial_clusters(v[f].mean(axis=1), k)
+        cl = np.zeros(len(f), bool) if closed is None else np.asarray(closed, bool)
+        if cl.shape != (len(f),):
+            raise InputError(f"closed must be one bool per face ({len(f)}), got shape {cl.shape}")
+        # the open part's clusters first, then the closed part's (k split by their triangle counts)
+        k_closed = 0 if not cl.any() else (k if cl.all() else min(max(1, round(k * cl.mean())), k - 1))
+        label = np.empty(len(f), np.int64)
+        for part, kk, first in ((~cl, k - k_closed, 0), (cl, k_closed, k - k_closed)):
+            if kk:
+                label[part] = first + spatial_clusters(v[f[part]].mean(axis=1), kk)
         order = np.argsort(label, kind="stable")
         f, label = f[order], label[order]
+        self.first_closed = k - k_closed  # clusters from here on are of the closed part: back faces culled
         self.starts = np.searchsorted(label, np.arange(k + 1)).astype(np.int64)  # triangle ranges per cluster
         self.centers = np.zeros((k, 3))
         self.radii = np.zeros(k)
@@ -647,17 +660,24 @@ class ClusteredMesh:
         from OpenGL import GL
 
         sel = np.asarray(selected, bool)
-        edges = np.diff(np.concatenate([[0], sel.astype(np.int8), [0]]))
-        first, last = np.nonzero(edges == 1)[0], np.nonzero(edges == -1)[0]  # run i = clusters first..last-1
-        a, b = self.starts[first], self.starts[last]
-        self.drawn = int((b - a).sum())
-        if self.drawn == 0:
-            return
-        n = len(a)
-        counts = (ctypes.c_int * n)(*(3 * (b - a)).tolist())
-        offsets = (ctypes.c_void_p * n)(*(12 * a).tolist())
+        self.drawn = 0
         GL.glBindVertexArray(self.mesh.vao)
-        glMultiDrawElements(GL.GL_TRIANGLES, counts, GL.GL_UNSIGNED_INT, offsets, n)
+        for lo, hi, cull in ((0, self.first_closed, False), (self.first_closed, len(sel), True)):
+            edges = np.diff(np.concatenate([[0], sel[lo:hi].astype(np.int8), [0]]))
+            first, last = np.nonzero(edges == 1)[0] + lo, np.nonzero(edges == -1)[0] + lo  # runs first..last-1
+            a, b = self.starts[first], self.starts[last]
+            if len(a) == 0:
+                continue
+            self.drawn += int((b - a).sum())
+            n = len(a)
+            counts = (ctypes.c_int * n)(*(3 * (b - a)).tolist())
+            offsets = (ctypes.c_void_p * n)(*(12 * a).tolist())
+            if cull:  # a closed surface seen from outside: every ray meets a front face of it first
+                GL.glEnable(GL.GL_CULL_FACE)
+                GL.glCullFace(GL.GL_BACK)
+            glMultiDrawElements(GL.GL_TRIANGLES, counts, GL.GL_UNSIGNED_INT, offsets, n)
+            if cull:
+                GL.glDisable(GL.GL_CULL_FACE)
         GL.glBindVertexArray(0)
 
     def delete(self) -> None:
