@@ -15,10 +15,11 @@ static vertex attribute and the head-frame light a shader uniform, so per frame 
 vertex upload, no pyrender scene traversal). The object's 8 bounding-box corners are projected and that region
 of interest is mapped onto the GL viewport (at most ``roi_size`` pixels a side, default 256; a larger region is
 rendered at reduced resolution and upscaled); 4x MSAA gives antialiased edges, and only the region is resolved
-and read back. The head proxy (SFM mean + skull; without the SFM the bundled coarse proxy: FaceMesh template +
-skull) is drawn first into depth only (colour writes off), as 512 k-d clusters of which only those that
-reach into the region and are in front of a part of the object whose screen box they overlap are drawn (exact:
-the others cannot hide any of it), so the glasses' temples and the back of the cap vanish behind the head. The resolved colour is
+and read back. The head proxy (SFM mean + skull; without the SFM the bundled coarse proxy: the FaceMesh template on the SFM
+mean, FaceMesh's own triangles, + skull) is drawn first into depth only (colour writes off), as 512 k-d clusters of which only those that
+reach into the region and are in front of a part of the object whose screen box they overlap, without a plane
+between them that has the camera on the part's side (:class:`~facelight_torch.render.prt_gl.SeparatingPlanes`,
+cached per asset), are drawn (exact: the others cannot hide any of it; the same pixels as the whole proxy), so the glasses' temples and the back of the cap vanish behind the head. The resolved colour is
 premultiplied by coverage, so the composite is ``out = frame * (1 - alpha) + colour`` inside the region.
 Before that, with ``shadow=True`` (default), the face is darkened where the object blocks the light
 (:mod:`facelight_torch.render.shadow`).
@@ -150,18 +151,22 @@ class _AssetNode:
     transfer: np.ndarray  # (V, K)
     bbox: np.ndarray  # (8, 3) corners in the head frame
     spheres: object = None  # prt_gl.SphereSet: bounding spheres of parts of the asset (proxy culling)
+    planes: object = None  # prt_gl.SeparatingPlanes between the proxy's clusters and those parts
     shadow: object = None  # shadow.ShadowLayer, built on first use
 
 
-def _default_occluder() -> tuple[np.ndarray, np.ndarray]:
-    """The head proxy (SFM mean + skull) if the SFM is available, else the bundled coarse proxy."""
+def _default_occluder() -> tuple[np.ndarray, np.ndarray, int]:
+    """The head proxy (SFM mean + skull) if the SFM is available, else the bundled coarse proxy: vertices, faces
+    and the number of face-mask vertices (the first ones; the rest is the closed skull ellipsoid)."""
     from facelight_torch.errors import FacelightError
 
     try:
         hp = head_proxy()
-        return hp.vertices, hp.faces
+        return hp.vertices, hp.faces, int(hp.num_face_vertices)
     except (FacelightError, OSError):
-        return baked_occluder()
+        from facelight_torch.face.tracking import load_template
+
+        return (*baked_occluder(), len(load_template()))
 
 
 class Compositor:
@@ -226,9 +231,14 @@ class Compositor:
         self._depth_prog = link_program(DEPTH_VERTEX_SHADER, DEPTH_FRAGMENT_SHADER)
         self._depth_mvp = GL.glGetUniformLocation(self._depth_prog, "mvp")
         self._fb = Framebuffer(self.vw, self.vh, samples=4)  # 4x MSAA, as pyrender's offscreen framebuffer
-        ov, of = occluder if occluder is not None else _default_occluder()
+        if occluder is not None:
+            ov, of = occluder
+            closed = None
+        else:  # the skull ellipsoid is closed: its back faces are culled (ClusteredMesh)
+            ov, of, n_face = _default_occluder()
+            closed = (np.asarray(of) >= n_face).all(axis=1)
         self._occluder = (np.asarray(ov, np.float32), np.asarray(of, np.int32))
-        self._proxy = ClusteredMesh(*self._occluder)
+        self._proxy = ClusteredMesh(*self._occluder, closed=closed)
         self._occlude = bool(occlude)
         self.shadow = bool(shadow)
         self._e_sfm = np.zeros((3, self.K))
@@ -238,9 +248,13 @@ class Compositor:
         self._pose = np.eye(4)
         self._corners = np.zeros((8, 3))
         self.last_ms: dict[str, float] = {}
-        self._roi_pending: tuple | None = None  # submit -> finish_into: the object's queued region
-        self._shadow_pending = None  # and the shadow layer that has a queued draw
-        self._shadow_ms = 0.0
+        # two slots (resolve targets of the one multisampled framebuffer, queued state), so that a frame can be
+        # queued before the previous one is read
+        self._roi_pending: list[tuple | None] = [None, None]  # submit -> finish_into: the object's queued region
+        self._shadow_pending: list = [None, None]  # and the shadow layer that has a queued draw
+        self._shadow_ms = [0.0, 0.0]
+        self._slot_ms: list[dict[str, float]] = [{}, {}]
+        self._queue: list[int] = []  # slots submitted and not finished, oldest first
 
     # -- life cycle
     def close(self) -> None:
@@ -295,9 +309,22 @@ class Compositor:
         mesh = MeshBuffers([(0, asset.vertices), (1, asset.albedo), (2, blocks.reshape(-1, nt, 3))], asset.faces)
         lo, hi = asset.vertices.min(0), asset.vertices.max(0)
         corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
-        an = _AssetNode(asset, mesh, T, corners, SphereSet.of(asset.vertices, asset.faces))
+        spheres = SphereSet.of(asset.vertices, asset.faces)
+        an = _AssetNode(asset, mesh, T, corners, spheres, self._planes_for(asset, spheres))
         self._assets[asset.name] = an
         return an
+
+    def _planes_for(self, asset: Asset, spheres):
+        """The :class:`~facelight_torch.render.prt_gl.SeparatingPlanes` between the head proxy's clusters and the
+        asset's parts (``spheres``), from the disk cache or built (about 1-3 s, once per proxy and asset)."""
+        from facelight_torch.render.prt import cached_arrays
+        from facelight_torch.render.prt_gl import SeparatingPlanes
+
+        px = self._proxy
+        v, f = np.asarray(asset.vertices, np.float64), np.asarray(asset.faces, np.int64)
+        key = ("separating-planes v1", px.vertices, px.faces, px.starts, v, f, spheres.labels)
+        return SeparatingPlanes.from_arrays(cached_arrays(
+            "separating-planes", key, lambda: SeparatingPlanes.build(px, v, f, spheres.labels).arrays()))
 
     def _shadow_for(self, an: _AssetNode):
         """The asset's :class:`~facelight_torch.render.shadow.ShadowLayer` (precomputed PRT of the head proxy
@@ -348,12 +375,20 @@ class Compositor:
                     ) -> tuple[np.ndarray | None, tuple[slice, slice]]:
         """Render the object's region of interest: premultiplied RGBA (h, w, 4) uint8 **RGB** order at frame
         resolution (a view of a reused buffer, or a resized copy) and the (rows, cols) slices of the frame."""
-        self._submit_roi(rotation, translation, sh, asset)
-        return self._read_roi()
+        slot = self._free_slot()
+        self._submit_roi(rotation, translation, sh, asset, slot)
+        return self._read_roi(slot)
 
-    def _submit_roi(self, rotation: np.ndarray, translation: np.ndarray, sh, asset: Asset) -> None:
-        """Queue the drawing of the object's region (no wait); :meth:`_read_roi` reads it back."""
-        self._roi_pending = None
+    def _free_slot(self) -> int:
+        for slot in (0, 1):
+            if slot not in self._queue:
+                return slot
+        raise RuntimeError("two frames are already queued: finish_into one before the next submit")
+
+    def _submit_roi(self, rotation: np.ndarray, translation: np.ndarray, sh, asset: Asset, slot: int = 0) -> None:
+        """Queue the drawing of the object's region into ``slot``'s framebuffer (no wait); :meth:`_read_roi`
+        reads it back."""
+        self._roi_pending[slot] = None
         if self._renderer is None:
             raise RuntimeError("Compositor is closed")
         R = np.asarray(rotation, np.float64)
@@ -368,7 +403,7 @@ class Compositor:
         self._e_sfm = _as_sh(sh, self.K) @ self._sfm_from_head
         box = self._roi(an, R, t)
         if box is None:
-            self.last_ms = {"shade": 1e3 * (time.perf_counter() - t0), "gl": 0.0}
+            self.last_ms = self._slot_ms[slot] = {"shade": 1e3 * (time.perf_counter() - t0), "gl": 0.0}
             return
         r0, r1, c0, c1 = box
         mvp, s, rw, rh = self._mvp(R, t, box, self.vw, self.vh)
@@ -385,7 +420,7 @@ class Compositor:
             GL.glUseProgram(self._depth_prog)
             GL.glUniformMatrix4fv(self._depth_mvp, 1, GL.GL_TRUE, mvp)
             self._proxy.draw(self._proxy.select(mvp, R, t, float(self._corners[:, 2].min()), an.spheres,
-                                                (self.focal, self.width / 2.0, self.height / 2.0)))
+                                                (self.focal, self.width / 2.0, self.height / 2.0), an.planes))
             GL.glColorMask(GL.GL_TRUE, GL.GL_TRUE, GL.GL_TRUE, GL.GL_TRUE)
             GL.glUseProgram(self._prog)
         GL.glEnable(GL.GL_CULL_FACE)
@@ -393,25 +428,27 @@ class Compositor:
         GL.glDepthFunc(GL.GL_LEQUAL)  # a tie with the proxy goes to the object (pyrender drew the proxy last)
         an.mesh.draw()
         GL.glUseProgram(0)
-        self._fb.resolve_box(rw, rh)
+        self._fb.resolve_box(rw, rh, slot)
         t2 = time.perf_counter()
-        self.last_ms = {"shade": 1e3 * (t1 - t0), "gl": 1e3 * (t2 - t1)}
-        self._roi_pending = (rw, rh, s, box)
+        self.last_ms = self._slot_ms[slot] = {"shade": 1e3 * (t1 - t0), "gl": 1e3 * (t2 - t1)}
+        self._roi_pending[slot] = (rw, rh, s, box)
 
-    def _read_roi(self) -> tuple[np.ndarray | None, tuple[slice, slice]]:
-        """Read back the region queued by :meth:`_submit_roi` (waits for the drawing): as :meth:`_render_roi`."""
-        if self._roi_pending is None:
+    def _read_roi(self, slot: int = 0) -> tuple[np.ndarray | None, tuple[slice, slice]]:
+        """Read back the region queued by :meth:`_submit_roi` into ``slot`` (waits for the drawing): as
+        :meth:`_render_roi`."""
+        if self._roi_pending[slot] is None:
             return None, (slice(0, 0), slice(0, 0))
         t0 = time.perf_counter()
-        rw, rh, s, (r0, r1, c0, c1) = self._roi_pending
-        self._roi_pending = None
+        rw, rh, s, (r0, r1, c0, c1) = self._roi_pending[slot]
+        self._roi_pending[slot] = None
         self._renderer.make_current()
-        rgba = self._fb.read(rw, rh, resolved=True)
+        rgba = self._fb.read(rw, rh, resolved=True, target=slot)
         if s < 1.0:
             import cv2
 
             rgba = cv2.resize(np.ascontiguousarray(rgba), (c1 - c0, r1 - r0), interpolation=cv2.INTER_LINEAR)
-        self.last_ms["gl"] = self.last_ms.get("gl", 0.0) + 1e3 * (time.perf_counter() - t0)
+        ms = self._slot_ms[slot]
+        ms["gl"] = ms.get("gl", 0.0) + 1e3 * (time.perf_counter() - t0)
         return rgba, (slice(r0, r1), slice(c0, c1))
 
     def render_layer(self, rotation: np.ndarray, translation: np.ndarray, sh, asset: Asset
@@ -435,36 +472,44 @@ class Compositor:
     def submit(self, rotation: np.ndarray, translation: np.ndarray, sh, asset: Asset) -> None:
         """Queue this frame's drawing (the object's region and, with ``shadow``, the shadow layer) and return
         without waiting for it: llvmpipe rasterises on its own threads while the caller does other work (the
-        light inset, the JSON line); :meth:`finish_into` reads both back and composites. Same pixels as
-        :meth:`render_into`, which is the two calls in a row.
+        light inset, the JSON line, the next frame's estimate); :meth:`finish_into` reads both back and
+        composites. Same pixels as :meth:`render_into`, which is the two calls in a row. Up to two frames can be
+        queued (each has its own framebuffers); :meth:`finish_into` takes the oldest.
 
         Args:
             rotation, translation: head -> camera pose (3, 3), (3,) mm; sh: (3, K) RGB head-frame light.
         """
-        self._submit_roi(rotation, translation, sh, asset)
+        slot = self._free_slot()
+        self._submit_roi(rotation, translation, sh, asset, slot)
         t0 = time.perf_counter()
-        self._shadow_pending = None
+        self._shadow_pending[slot] = None
         if self.shadow:  # the SFM-frame pose and light of this frame (_submit_roi): the receiver, like the
             # proxy, is an SFM-frame mesh, and its transfer is lit by the SFM-frame light
             layer = self._shadow_for(self._assets[asset.name])
-            layer.submit(self._r_sfm, np.asarray(translation, np.float64).reshape(3), self._e_sfm, self.gamma)
-            self._shadow_pending = layer
+            layer.submit(self._r_sfm, np.asarray(translation, np.float64).reshape(3), self._e_sfm, self.gamma, slot)
+            self._shadow_pending[slot] = layer
         from OpenGL import GL
 
         GL.glFlush()  # start the rasteriser threads now
-        self._shadow_ms = 1e3 * (time.perf_counter() - t0)
+        self._shadow_ms[slot] = 1e3 * (time.perf_counter() - t0)
+        self._queue.append(slot)
 
     def finish_into(self, frame_bgr: np.ndarray) -> np.ndarray:
-        """Darken ``frame_bgr`` (H, W, 3) uint8 BGR by the shadow and composite the object queued by
-        :meth:`submit`, in place; returns it."""
+        """Darken ``frame_bgr`` (H, W, 3) uint8 BGR by the shadow and composite the object of the oldest frame
+        queued by :meth:`submit`, in place; returns it."""
         self._check_frame(frame_bgr)
+        if not self._queue:
+            return frame_bgr
+        slot = self._queue.pop(0)
         t0 = time.perf_counter()
-        layer, self._shadow_pending = self._shadow_pending, None
+        layer, self._shadow_pending[slot] = self._shadow_pending[slot], None
         if layer is not None:  # darken the face first; the object is composited over its own shadow
-            layer.apply_pending(frame_bgr)
+            self._renderer.make_current()
+            layer.apply_pending(frame_bgr, slot)
         t1 = time.perf_counter()
-        self.last_ms["shadow"] = self._shadow_ms + 1e3 * (t1 - t0) if self.shadow else 0.0
-        crop, (rs, cs) = self._read_roi()
+        self.last_ms = ms = self._slot_ms[slot]
+        ms["shadow"] = self._shadow_ms[slot] + 1e3 * (t1 - t0) if layer is not None else 0.0
+        crop, (rs, cs) = self._read_roi(slot)
         t2 = time.perf_counter()
         if crop is not None:
             import cv2
@@ -476,7 +521,7 @@ class Compositor:
                 region = frame_bgr[rs, cs]
                 keep = cv2.multiply(region, cv2.merge([inv, inv, inv]), scale=1.0 / 255.0)
                 frame_bgr[rs, cs] = cv2.add(keep, np.ascontiguousarray(crop[:, :, 2::-1]))  # RGB -> BGR
-        self.last_ms["composite"] = 1e3 * (time.perf_counter() - t2)
+        ms["composite"] = 1e3 * (time.perf_counter() - t2)
         return frame_bgr
 
     def _check_frame(self, frame_bgr: np.ndarray) -> None:
@@ -528,17 +573,94 @@ class BakedAsset(Asset):
 
 
 def _coarse_occluder() -> tuple[np.ndarray, np.ndarray]:
-    """FaceMesh landmarks on the SFM mean face (Delaunay over x, y) + the skull ellipsoid of :mod:`facelight_torch.render.assets`."""
+    """The bundled coarse head proxy (needs the SFM to build): the tracker's FaceMesh template (MediaPipe's
+    canonical face placed on the SFM mean) moved onto the SFM mean's surface, triangulated by FaceMesh's own
+    tessellation (:func:`facelight_torch.face.landmarks.facemesh_triangles`, eye and mouth holes closed), each
+    triangle wound to face the way the SFM mean's surface faces there, + the skull ellipsoid of
+    :mod:`facelight_torch.render.assets`.
+
+    (Before: the landmarks ray-cast onto the SFM mean, ``load_template(key="mean_face")``, triangulated by
+    Delaunay over x, y. That folded at the sides of the face, where the surface turns away: a cheek vertex beside
+    the eye got a normal pointing up into the head, 77 deg off the SFM's, and the cap drew a dark streak there at
+    large yaw. The ray-cast landmarks themselves fold against FaceMesh's topology in 56 triangles, 9.5 mm off the
+    surface at the silhouette; the canonical face moved onto the surface folds only in 10 triangles of the inner
+    lips, which the winding rule turns to face outward.)"""
+    from scipy.spatial import cKDTree
+
+    from facelight_torch.render.assets import SKULL_CENTER, SKULL_RADII, _ellipsoid, head_proxy
+    from facelight_torch.face.landmarks import FACE_OVAL, facemesh_triangles
+    from facelight_torch.face.tracking import load_template
+    from facelight_torch.render.prt import vertex_normals
+
+    hp = head_proxy()
+    nf = int(hp.num_face_vertices)
+    sv = np.asarray(hp.vertices[:nf], np.float64)
+    sn = vertex_normals(sv, np.asarray(hp.faces)[(np.asarray(hp.faces) < nf).all(axis=1)])
+    tree = cKDTree(sv)
+    p = load_template(key="points").astype(np.float64)
+    for _ in range(3):  # onto the tangent plane of the nearest SFM vertex (the SFM mesh is dense: ~2 mm)
+        _, j = tree.query(p)
+        p = p + ((sv[j] - p) * sn[j]).sum(axis=1, keepdims=True) * sn[j]
+    tri = _close_holes(p, facemesh_triangles(), keep=FACE_OVAL)
+    fn = np.cross(p[tri[:, 1]] - p[tri[:, 0]], p[tri[:, 2]] - p[tri[:, 0]])
+    _, j = tree.query(p[tri].mean(axis=1))
+    flip = (fn * sn[j]).sum(axis=1) < 0
+    tri[flip] = tri[flip][:, ::-1]
+    sv2, sf, _ = _ellipsoid(SKULL_CENTER, SKULL_RADII, subdivisions=3)
+    return (np.concatenate([p, sv2]).astype(np.float32),
+            np.concatenate([tri, np.asarray(sf) + len(p)]).astype(np.int32))
+
+
+def _boundary_loops(faces: np.ndarray) -> list[list[int]]:
+    """The boundary loops of a manifold triangle mesh (F, 3): vertex cycles along the edges of one triangle."""
+    e = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
+    uniq, cnt = np.unique(e, axis=0, return_counts=True)
+    nxt: dict[int, list[int]] = {}
+    for a, b in uniq[cnt == 1].tolist():
+        nxt.setdefault(a, []).append(b)
+        nxt.setdefault(b, []).append(a)
+    loops, seen = [], set()
+    for start in sorted(nxt):
+        if start in seen:
+            continue
+        loop, prev, cur = [start], None, start
+        seen.add(start)
+        while True:
+            step = [q for q in nxt[cur] if q != prev]
+            if not step or step[0] == start:
+                break
+            prev, cur = cur, step[0]
+            if cur in seen:
+                break
+            loop.append(cur)
+            seen.add(cur)
+        loops.append(loop)
+    return loops
+
+
+def _close_holes(p: np.ndarray, faces: np.ndarray, keep=()) -> np.ndarray:
+    """``faces`` (F, 3) plus triangles that close every boundary loop except those through a vertex of ``keep``
+    (the outer rim): each loop is triangulated in its best-fit plane (Delaunay of its vertices, the triangles
+    whose centroid lies inside the loop's polygon)."""
     from scipy.spatial import Delaunay
 
-    from facelight_torch.render.assets import SKULL_CENTER, SKULL_RADII, _ellipsoid
-    from facelight_torch.face.tracking import load_template
-
-    p = load_template(key="mean_face").astype(np.float64)  # the SFM mean's own surface
-    tri = Delaunay(p[:, :2]).simplices.astype(np.int64)
-    sv, sf, _ = _ellipsoid(SKULL_CENTER, SKULL_RADII, subdivisions=3)
-    return (np.concatenate([p, sv]).astype(np.float32),
-            np.concatenate([tri, np.asarray(sf) + len(p)]).astype(np.int32))
+    extra = []
+    keep = set(int(k) for k in keep)
+    for loop in _boundary_loops(faces):
+        if keep & set(loop) or len(loop) < 3:
+            continue
+        q = p[loop]
+        c = q.mean(0)
+        _, _, vt = np.linalg.svd(q - c)
+        uv = (q - c) @ vt[:2].T  # the loop in its best-fit plane
+        for t in Delaunay(uv).simplices:
+            x, y = uv[t].mean(0)
+            a, b = uv, np.roll(uv, -1, axis=0)  # point in polygon: crossings of a ray towards +x
+            cross = ((a[:, 1] > y) != (b[:, 1] > y)) & (
+                x < a[:, 0] + (y - a[:, 1]) * (b[:, 0] - a[:, 0]) / np.where(b[:, 1] == a[:, 1], 1e-30, b[:, 1] - a[:, 1]))
+            if cross.sum() % 2 == 1:
+                extra.append([loop[i] for i in t])
+    return np.concatenate([faces, np.asarray(extra, np.int64).reshape(-1, 3)])
 
 
 def bake_assets(path: str | os.PathLike = BAKED_PATH, rays: int = 256) -> Path:
@@ -746,6 +868,47 @@ def _bench(width: int = 640, height: int = 480, frames: int = 60) -> None:
                       f"{p['composite']:.2f})")
 
 
+def _replay(run_dir: str, objects: list[str]) -> None:
+    """Replay a ``facelight demo`` run's poses and lights (``RUN/lighting.jsonl``) over the bundled recording's
+    frames through :meth:`Compositor.render_into`: per object, wall and process CPU ms per frame (llvmpipe's
+    threads included), proxy triangles drawn, and a hash of the composited frames (same pixels = same hash)."""
+    import hashlib
+
+    import cv2
+
+    from facelight_torch.errors import read_jsonl
+    from facelight_torch.synth.recording import demo_video_path, load_recording_info
+
+    info = load_recording_info()
+    rows = read_jsonl(Path(run_dir) / "lighting.jsonl", "lighting file")
+    cap = cv2.VideoCapture(str(demo_video_path()))
+    frames = []
+    while True:
+        ok, f = cap.read()
+        if not ok:
+            break
+        frames.append(f)
+    todo = [(r, f) for r, f in zip(rows, frames) if r.get("pose") and r.get("sh_head")]
+    H, W = frames[0].shape[:2]
+    with Compositor(W, H, focal=float(info["focal_px"]), gamma=float(info["gamma"])) as comp:
+        for name in objects:
+            a = load_asset(name)
+            comp.prepare(a)
+            wall, cpu, tris, h = [], [], [], hashlib.sha1()
+            for r, f in todo:
+                fr = f.copy()
+                t0, c0 = time.perf_counter(), time.process_time()
+                comp.render_into(fr, np.array(r["pose"]["rotation"]), np.array(r["pose"]["translation"]),
+                                 np.array(r["sh_head"]), a)
+                wall.append(time.perf_counter() - t0)
+                cpu.append(time.process_time() - c0)
+                tris.append(comp._proxy.drawn)
+                h.update(fr.tobytes())
+            print(f"replay {name}: {len(todo)} frames, wall median {1e3 * np.median(wall):.2f} ms, CPU mean "
+                  f"{1e3 * np.mean(cpu):.2f} ms per frame, proxy triangles mean {np.mean(tris):.0f}, "
+                  f"frames sha1 {h.hexdigest()[:12]}")
+
+
 if __name__ == "__main__":  # pragma: no cover
     import argparse
 
@@ -753,7 +916,12 @@ if __name__ == "__main__":  # pragma: no cover
     ap.add_argument("--bench", action="store_true")
     ap.add_argument("--bake", action="store_true", help=f"write the baked assets to {BAKED_PATH} (needs the SFM)")
     ap.add_argument("--demo", metavar="PNG", help="write a demo composite (all assets) to this file")
+    ap.add_argument("--replay", metavar="RUN", help="replay a `facelight demo` run's poses and lights (RUN/lighting.jsonl) "
+                    "over the bundled recording: ms per frame, proxy triangles, a hash of the frames")
+    ap.add_argument("--objects", default="glasses,cap,nose", help="objects for --replay (comma separated)")
     args = ap.parse_args()
+    if args.replay:
+        _replay(args.replay, args.objects.split(","))
     if args.bake:
         print(f"wrote {bake_assets()}")
     if args.bench:
