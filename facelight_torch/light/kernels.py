@@ -535,6 +535,23 @@ def _dot(a, b, n):
     return acc
 
 
+@njit(cache=True, nogil=True, fastmath={"reassoc", "nsz", "contract"})
+def _dot3(a, X, n, out, k):
+    """out[1 + c, k] = sum_i a[i] X[c, i] for c < 3, i < n: three dot products in one pass over ``a``
+    (reassociated, as :func:`_dot`)."""
+    s0 = 0.0
+    s1 = 0.0
+    s2 = 0.0
+    for i in range(n):
+        t = a[i]
+        s0 += t * X[0, i]
+        s1 += t * X[1, i]
+        s2 += t * X[2, i]
+    out[1, k] = s0
+    out[2, k] = s1
+    out[3, k] = s2
+
+
 @njit(cache=True, nogil=True)
 def _kth_largest_buf(a, k, top):
     """:func:`_kth_largest` with the insertion list in ``top`` (k,)."""
@@ -893,14 +910,28 @@ def estimate_frame(img, lm, keep, use_keep, cf, ci, dims, wf, wu8, wq):
             res[0] = STATUS_TOO_DARK
             return STATUS_TOO_DARK
 
-    # ---- right-hand side of the luminance, c = y^T y (the colour rows are needed at one direction only: below)
+    # ---- the right-hand sides in one pass over T: P = T^T X (K, 3) for the colour rows X = W^(1/2) I / scale (0
+    # where missing), kept in B4[1:4] (B4[1 + c, k] = P[k, c]); the luminance's b = T^T y = P luma (y = X^T luma);
+    # c = y^T y. The colour rows are needed at the chosen direction only (below): ybest . P[:, c].
     b = B4[0]
     Tt = cf[dims[_oTt]:dims[_oTt] + K * J].reshape((K, J))
+    X = acc  # (the sampling is done)
     yv = lum0  # (the black test is done) y = W^(1/2) lum / scale, 0 where missing
     for j in range(J):
-        yv[j] = lum[j] * (sqrt_p[j] / scale) if out_w[j] > 0 else 0.0
+        if out_w[j] > 0:
+            wj = sqrt_p[j] / scale
+            yv[j] = lum[j] * wj
+            X[0, j] = I[j, 0] * wj
+            X[1, j] = I[j, 1] * wj
+            X[2, j] = I[j, 2] * wj
+        else:
+            yv[j] = 0.0
+            X[0, j] = 0.0
+            X[1, j] = 0.0
+            X[2, j] = 0.0
     for k in range(K):
-        b[k] = _dot(Tt[k], yv, J)
+        _dot3(Tt[k], X, J, B4, k)
+        b[k] = par[6] * B4[1, k] + par[7] * B4[2, k] + par[8] * B4[3, k]
     c0 = _dot(yv, yv, J)
     n_bad = J - n_valid
     exact_coarse = True
@@ -1033,23 +1064,9 @@ def estimate_frame(img, lm, keep, use_keep, cf, ci, dims, wf, wu8, wq):
     for k in range(K):
         yGy1 += ybest[k] * v2[k]
     g00 = Gm[0, 0]
-    # the colour rows at the chosen direction only: Bc[0] = sum_j T_j0 I_jc w_j and ybest . Bc = sum_j
-    # (T_j . ybest) I_jc w_j (the products T^T (W I) of every channel, taken at e0 and ybest)
-    u = lum0  # T ybest (J,), as K row updates
-    for j in range(J):
-        u[j] = 0.0
-    for k in range(K):
-        yk = ybest[k]
-        for j in range(J):
-            u[j] += Tt[k, j] * yk
-    X = acc  # (the sampling is done) the colour rows W^(1/2) I / scale, 0 where missing
-    for j in range(J):
-        wj = sqrt_p[j] / scale if out_w[j] > 0 else 0.0
-        for ch in range(3):
-            X[ch, j] = I[j, ch] * wj if out_w[j] > 0 else 0.0
+    # the colour rows at the chosen direction only: Bc[0] = P[0, c], ybest . Bc = ybest . P[:, c]
     for ch in range(3):
-        B4[ch + 1, 0] = _dot(Tt[0], X[ch], J)
-        B4[ch + 1, 1] = _dot(u, X[ch], J)
+        B4[ch + 1, 1] = _dot(ybest, B4[ch + 1], K)  # (B4[c + 1, 0] = P[0, c] stays)
     for ch in range(3):
         bc0 = B4[ch + 1, 0]
         if s > 0:
