@@ -535,6 +535,30 @@ def _dot(a, b, n):
     return acc
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _tap_bgr(u, v, fx, fy, a0, a1, a2):
+    """One footprint tap: the bilinear weights of _sample_bgr_linear from the fractions (fx, fy: float32 values in
+    float64), applied
+    to the tap's top (``u``) and bottom (``v``) rows of 8 bytes (two BGR pixels each); returns the sums
+    (a0, a1, a2) (B, G, R) plus the tap's values."""
+    w00 = (1.0 - fx) * (1.0 - fy)  # (exact in float64: fx, fy are float32 values)
+    w01 = fx * (1.0 - fy)
+    w10 = (1.0 - fx) * fy
+    w11 = np.float64(np.float32(fx * fy))  # rounded to float32, as _sample_bgr_linear's float32 product
+    m8 = np.uint64(255)
+    a0 += (w00 * np.float64(np.int64(u & m8)) + w01 * np.float64(np.int64((u >> np.uint64(24)) & m8))
+           + w10 * np.float64(np.int64(v & m8)) + w11 * np.float64(np.int64((v >> np.uint64(24)) & m8)))
+    a1 += (w00 * np.float64(np.int64((u >> np.uint64(8)) & m8))
+           + w01 * np.float64(np.int64((u >> np.uint64(32)) & m8))
+           + w10 * np.float64(np.int64((v >> np.uint64(8)) & m8))
+           + w11 * np.float64(np.int64((v >> np.uint64(32)) & m8)))
+    a2 += (w00 * np.float64(np.int64((u >> np.uint64(16)) & m8))
+           + w01 * np.float64(np.int64((u >> np.uint64(40)) & m8))
+           + w10 * np.float64(np.int64((v >> np.uint64(16)) & m8))
+           + w11 * np.float64(np.int64((v >> np.uint64(40)) & m8)))
+    return a0, a1, a2
+
+
 @njit(cache=True, nogil=True, fastmath={"reassoc", "nsz", "contract"})
 def _dot3(a, X, n, out, k):
     """out[1 + c, k] = sum_i a[i] X[c, i] for c < 3, i < n: three dot products in one pass over ``a``
@@ -795,18 +819,20 @@ def estimate_frame(img, lm, keep, use_keep, cf, ci, dims, wf, wu8, wq):
     spread = _points_spread(lm, tri, bary, pts)
     radius = par[5] * spread
 
-    # ---- footprint samples (the arithmetic of _sample_bgr_linear, in three passes)
+    # ---- footprint samples (the arithmetic of _sample_bgr_linear, in passes: the taps' byte offsets and
+    # fractions, the pixel bytes, the weighted sums, the validity test; the second and third vectorise over the
+    # positions)
     H, W, _ = img.shape
     flat = img.reshape(-1)
     size = flat.shape[0]
     W3 = 3 * W
     inb = wu8[0:J]
+    rows = wq[0:10 * J].reshape((5, 2, J))  # each tap's byte offset, replaced by 8 bytes from its two rows
+    wts = wf[dims[_wWTS]:dims[_wWTS] + 20 * J].reshape((5, 4, J))  # scratch (below: the fractions, then others)
+    frac = wts.reshape(-1)[:10 * J].reshape((5, 2, J))  # each tap's fx, fy (float32 values)
     cx = lum  # (scratch until the samples are done) the points, or (PIXEL_CENTRE, radius 0) for a point with a
     cy = lv  # tap outside: every tap's offset lies in the image
     rj = lum0
-    rows = wq[0:10 * J].reshape((5, 2, J))  # 8 bytes from each tap's top-left and bottom-left corner pixel
-    wts = wf[dims[_wWTS]:dims[_wWTS] + 20 * J].reshape((5, 4, J))  # the tap weights (float64, as numba types them)
-    acc = wf[dims[_wACC]:dims[_wACC] + 3 * J].reshape((3, J))  # float64 sums of float32 tap values, as
     for j in range(J):
         xj = pts[j, 0]
         yj = pts[j, 1]
@@ -824,12 +850,8 @@ def estimate_frame(img, lm, keep, use_keep, cf, ci, dims, wf, wu8, wq):
             y = cy[j] + rj[j] * fyt - PIXEL_CENTRE
             x0 = min(int(x), W - 2)
             y0 = min(int(y), H - 2)
-            fx = np.float32(x - x0)
-            fy = np.float32(y - y0)
-            wts[t, 0, j] = (1 - fx) * (1 - fy)
-            wts[t, 1, j] = fx * (1 - fy)
-            wts[t, 2, j] = (1 - fx) * fy
-            wts[t, 3, j] = fx * fy
+            frac[t, 0, j] = np.float32(x - x0)
+            frac[t, 1, j] = np.float32(y - y0)
             rows[t, 0, j] = y0 * W3 + 3 * x0  # the byte offset, replaced by the bytes below
     for t in range(5):
         for j in range(J):
@@ -846,43 +868,37 @@ def estimate_frame(img, lm, keep, use_keep, cf, ci, dims, wf, wu8, wq):
                     v |= np.uint64(flat[q + b]) << np.uint64(8 * b)
                 rows[t, 0, j] = u
                 rows[t, 1, j] = v
-    m8 = np.uint64(255)
-    for c in range(3):
-        for j in range(J):
-            acc[c, j] = 0.0
-    for t in range(5):
-        for c in range(3):
-            s0 = np.uint64(8 * c)
-            s1 = np.uint64(8 * c + 24)
-            for j in range(J):
-                u = rows[t, 0, j]
-                v = rows[t, 1, j]
-                acc[c, j] += (wts[t, 0, j] * np.float64(np.int64((u >> s0) & m8))
-                              + wts[t, 1, j] * np.float64(np.int64((u >> s1) & m8))
-                              + wts[t, 2, j] * np.float64(np.int64((v >> s0) & m8))
-                              + wts[t, 3, j] * np.float64(np.int64((v >> s1) & m8)))
-    sc = np.float32(0.2 / 255.0)
+    # the weighted sums (float64 sums of float64 weights, the tap order of _sample_bgr_linear)
+    acc = wf[dims[_wACC]:dims[_wACC] + 3 * J].reshape((3, J))  # B, G, R sums
     for j in range(J):
-        if inb[j] != 0 and not (use_keep and not keep[j]):
-            for c in range(3):  # I is RGB: the samples' BGR reversed, float32 values in float64
-                I[j, 2 - c] = np.float64(np.float32(acc[c, j] * sc))  # stored as float32, as the sampler does
-        else:
-            I[j, 0] = np.nan
-            I[j, 1] = np.nan
-            I[j, 2] = np.nan
-
-    # ---- validity, the black test, the median (as estimate_single)
+        b0, g0, r0 = 0.0, 0.0, 0.0  # the five taps written out (a loop over them does not vectorise)
+        b0, g0, r0 = _tap_bgr(rows[0, 0, j], rows[0, 1, j], frac[0, 0, j], frac[0, 1, j], b0, g0, r0)
+        b0, g0, r0 = _tap_bgr(rows[1, 0, j], rows[1, 1, j], frac[1, 0, j], frac[1, 1, j], b0, g0, r0)
+        b0, g0, r0 = _tap_bgr(rows[2, 0, j], rows[2, 1, j], frac[2, 0, j], frac[2, 1, j], b0, g0, r0)
+        b0, g0, r0 = _tap_bgr(rows[3, 0, j], rows[3, 1, j], frac[3, 0, j], frac[3, 1, j], b0, g0, r0)
+        b0, g0, r0 = _tap_bgr(rows[4, 0, j], rows[4, 1, j], frac[4, 0, j], frac[4, 1, j], b0, g0, r0)
+        acc[0, j] = b0
+        acc[1, j] = g0
+        acc[2, j] = r0
+    # the samples as float32 values (I is RGB: the bytes' BGR reversed; NaN where missing) and the validity test
+    # of estimate_single (no branches)
+    sc = np.float32(0.2 / 255.0)
     n_valid = 0
     for j in range(J):
-        v = par[6] * I[j, 0] + par[7] * I[j, 1] + par[8] * I[j, 2]
-        good = True
-        for c in range(3):
-            x = I[j, c]
-            if not (x < saturation and x > -0.01):  # False for NaN
-                good = False
-        lum[j] = v
+        use = (inb[j] != 0) & (keep[j] | (not use_keep))
+        i0 = np.float64(np.float32(acc[2, j] * sc)) if use else np.nan
+        i1 = np.float64(np.float32(acc[1, j] * sc)) if use else np.nan
+        i2 = np.float64(np.float32(acc[0, j] * sc)) if use else np.nan
+        good = ((i0 < saturation) & (i0 > -0.01) & (i1 < saturation) & (i1 > -0.01) & (i2 < saturation)
+                & (i2 > -0.01))  # False for NaN
+        I[j, 0] = i0
+        I[j, 1] = i1
+        I[j, 2] = i2
+        lum[j] = par[6] * i0 + par[7] * i1 + par[8] * i2
         out_w[j] = 1.0 if good else 0.0
         n_valid += 1 if good else 0
+
+    # ---- the black test, the median (as estimate_single)
     for c in range(3):
         for k in range(K):
             out_sh[c, k] = 0.0
@@ -915,7 +931,7 @@ def estimate_frame(img, lm, keep, use_keep, cf, ci, dims, wf, wu8, wq):
     # c = y^T y. The colour rows are needed at the chosen direction only (below): ybest . P[:, c].
     b = B4[0]
     Tt = cf[dims[_oTt]:dims[_oTt] + K * J].reshape((K, J))
-    X = acc  # (the sampling is done)
+    X = wf[dims[_wACC]:dims[_wACC] + 3 * J].reshape((3, J))  # the colour rows (3, J)
     yv = lum0  # (the black test is done) y = W^(1/2) lum / scale, 0 where missing
     for j in range(J):
         if out_w[j] > 0:
@@ -943,15 +959,13 @@ def estimate_frame(img, lm, keep, use_keep, cf, ci, dims, wf, wu8, wq):
         # G = G_full - Tb^T Tb: the missing rows gathered, their Gram matrix as one BLAS product
         scratch = wts.reshape(-1)  # (the tap weights are spent)
         Tb = scratch[:n_bad * K].reshape((n_bad, K))
-        TbT = scratch[n_bad * K:2 * n_bad * K].reshape((K, n_bad))
         i = 0
         for j in range(J):
             if out_w[j] == 0:
                 for k in range(K):
                     Tb[i, k] = T[j, k]
-                    TbT[k, i] = T[j, k]
                 i += 1
-        np.dot(TbT, Tb, A)
+        np.dot(Tb.T, Tb, A)
         for k in range(K):
             for l in range(K):
                 G[k, l] = G_full[k, l] - A[k, l]
@@ -970,11 +984,10 @@ def estimate_frame(img, lm, keep, use_keep, cf, ci, dims, wf, wu8, wq):
             _solve_lu(A, b, E)
         for k in range(K):
             v1[k] = b[k]
-        for j in range(J):
-            if out_w[j] == 0:
-                p = _dot(T[j], E, K)
-                for k in range(K):
-                    v1[k] += T[j, k] * p
+        for i in range(n_bad):  # the missing rows, in order
+            p = _dot(Tb[i], E, K)
+            for k in range(K):
+                v1[k] += Tb[i, k] * p
         best, f, a, s = _coarse_pre(YT, v1, G_full[0, 0], co[0], co[1], co[2], co[3], yb_all)
         exact_coarse = False
         Gm = G
