@@ -22,7 +22,8 @@ from numba.extending import intrinsic
 from numba.np.arraymath import _median_inner  # np.median's own selection, callable in place
 
 from facelight_torch.camera import PIXEL_CENTRE
-from facelight_torch.light.core import C1, LUMA, STATUS_NUMERICAL, STATUS_OK, STATUS_TOO_DARK, STATUS_TOO_FEW
+from facelight_torch.light.core import (C1, LUMA, NO_FACE, STATUS, STATUS_NUMERICAL, STATUS_OK, STATUS_TOO_DARK,
+                                       STATUS_TOO_FEW, Estimate)
 
 __all__ = ["sample_u8", "sample_landmarks", "grid_single", "grid_single_pre", "search_single", "fine_single",
            "estimate_single", "gamma_lut"]
@@ -506,8 +507,8 @@ _NO_FACE_CODE = -1  # the status the fused kernel returns for non-finite landmar
 
 # dims[]: sizes, then offsets into the float64 constants cf, the int64 constants ci and the float64 work wf
 (_J, _K, _D, _F, _NB, _KTOP, _oT, _oTt, _oSP, _oG, _oY, _oYT, _oCO, _oYF, _oFI, _oRD, _oBA, _oPA, _oTRI, _oNB,
- _oCNT, _wSH, _wW, _wRES, _wPTS, _wLUM, _wLV, _wL0, _wI, _wB4, _wG, _wA, _wE, _wYB, _wTOP, _wV1, _wV2,
- _wV3, _wACC, _wWTS, _NDIMS) = range(41)
+ _oCNT, _wSH, _wW, _wRES, _wPTS, _wLUM, _wLV, _wL0, _wI, _wB4, _wG, _wA, _wE, _wYB, _wV1, _wV2,
+ _wV3, _wACC, _wWTS, _NDIMS) = range(40)
 # params (cf[_oPA:]): saturation, black level, min valid fraction, noise sigma, lam_ref, radius per spread, luma
 _PAR = 9
 
@@ -574,21 +575,6 @@ def _dot3(a, X, n, out, k):
     out[1, k] = s0
     out[2, k] = s1
     out[3, k] = s2
-
-
-@njit(cache=True, nogil=True)
-def _kth_largest_buf(a, k, top):
-    """:func:`_kth_largest` with the insertion list in ``top`` (k,)."""
-    for i in range(k):
-        top[i] = -np.inf
-    for v in a:
-        if v > top[0]:
-            i = 0
-            while i + 1 < k and top[i + 1] < v:
-                top[i] = top[i + 1]
-                i += 1
-            top[i] = v
-    return top[0]
 
 
 @njit(cache=True, nogil=True)
@@ -801,7 +787,6 @@ def estimate_frame(img, lm, keep, use_keep, cf, ci, dims, wf, wu8, wq):
     A = wf[dims[_wA]:dims[_wA] + K * K].reshape((K, K))
     E = wf[dims[_wE]:dims[_wE] + K]
     yb_all = wf[dims[_wYB]:dims[_wYB] + D]
-    top = wf[dims[_wTOP]:dims[_wTOP] + dims[_KTOP]]
     v1 = wf[dims[_wV1]:dims[_wV1] + K]
     v2 = wf[dims[_wV2]:dims[_wV2] + K]
     v3 = wf[dims[_wV3]:dims[_wV3] + K]
@@ -906,13 +891,16 @@ def estimate_frame(img, lm, keep, use_keep, cf, ci, dims, wf, wu8, wq):
         res[0] = STATUS_TOO_FEW
         return STATUS_TOO_FEW
     i = 0
+    n_lit = 0
     for j in range(J):
         lum0[j] = lum[j] if np.isfinite(lum[j]) else 0.0
+        n_lit += 1 if lum0[j] >= black_level else 0
         if out_w[j] > 0:
             lv[i] = lum[j]
             i += 1
-    k98 = int(0.98 * (J - 1))
-    if _kth_largest_buf(lum0, J - k98, top) < black_level:  # = np.sort(lum0)[k98]
+    # np.sort(lum0)[k98] < black level (k98 = int(0.98 (J - 1))): the (J - k98)-th largest value is below it, i.e.
+    # fewer than J - k98 values reach it
+    if n_lit < dims[_KTOP]:
         res[0] = STATUS_TOO_DARK
         return STATUS_TOO_DARK
     scale = _median_inner(lv[:n_valid], n_valid)  # np.median's own selection (lv is scratch)
@@ -1170,7 +1158,7 @@ class FusedSingle:
         self.ci = pack([(_oTRI, triangles), (_oNB, nb), (_oCNT, cnt)], np.int64)
         sizes = [(_wSH, 3 * K), (_wW, J), (_wRES, 8), (_wPTS, 2 * J), (_wLUM, J), (_wLV, J), (_wL0, J),
                  (_wI, 3 * J), (_wB4, 4 * K), (_wG, K * K), (_wA, K * K), (_wE, K), (_wYB, D),
-                 (_wTOP, int(dims[_KTOP])), (_wV1, K), (_wV2, K), (_wV3, K), (_wACC, 3 * J), (_wWTS, 20 * J)]
+                 (_wV1, K), (_wV2, K), (_wV3, K), (_wACC, 3 * J), (_wWTS, 20 * J)]
         self.wf = pack([(slot, np.zeros(n)) for slot, n in sizes], np.float64)
         self.dims = dims
         self.wu8 = np.zeros(J, np.uint8)
@@ -1183,15 +1171,18 @@ class FusedSingle:
         self.weights = wf[dims[_wW]:dims[_wW] + J]
         self.res = wf[dims[_wRES]:dims[_wRES] + 8]
         self.points = wf[dims[_wPTS]:dims[_wPTS] + 2 * J].reshape(J, 2)
+        assert dims[_wW] == dims[_wSH] + 3 * K and dims[_wRES] == dims[_wW] + J
+        self._out = wf[dims[_wSH]:dims[_wRES] + 8]
 
     def estimate(self, status: int):
-        """The :class:`~facelight_torch.light.core.Estimate` of the last :meth:`run` (its arrays copied)."""
-        from facelight_torch.light.core import NO_FACE, STATUS, Estimate
-
+        """The :class:`~facelight_torch.light.core.Estimate` of the last :meth:`run` (its arrays copied: ``sh``,
+        ``weights`` and ``direction`` are views into one copy of the results)."""
         if status == STATUS_OK:
-            r = self.res
-            return Estimate(self.sh.copy(), r[1:4].copy(), float(r[4]), float(r[5]), float(r[6]), True, "",
-                            "single", float(r[7]), self.weights.copy())
+            J, K = self.J, self.K
+            c = self._out.copy()  # sh (3 K), weights (J), res (8): adjacent in the work buffer
+            r = c[3 * K + J:].tolist()
+            return Estimate(c[:3 * K].reshape(3, K), c[3 * K + J + 1:3 * K + J + 4], r[4], r[5], r[6], True, "",
+                            "single", r[7], c[3 * K:3 * K + J])
         if status == _NO_FACE_CODE:
             return Estimate.unusable(3, self.K, NO_FACE)
         reason = STATUS.get(status, STATUS[STATUS_NUMERICAL])
