@@ -160,3 +160,37 @@ def test_sym3_min_eig_matches_lapack():
         A = np.diag(rng.uniform(0, 1, 3)) if i % 7 == 0 else B @ B.T
         ev = np.linalg.eigvalsh(A)
         assert abs(_sym3_min_eig(A) - ev[0]) <= 1e-12 * abs(ev).max()
+
+
+def test_fused_black_test_against_numpy_sort():
+    """The fused kernel decides "too dark" by counting the positions that reach the black level: against numpy's
+    own sort (``np.sort(lum)[int(0.98 (J - 1))] < black_level``, the estimator's definition) of the sampler's
+    luminances, for frames dimmed so that the 98th percentile falls on both sides of the black level (the usable
+    ones also against the two-call path)."""
+    from facelight_torch.light.core import LUMA, STATUS, STATUS_TOO_DARK
+
+    s = MODEL.estimator.settings
+    lm = _face()
+    base = _shaded(seed=11)
+    J = MODEL.num_points
+    k98 = int(0.98 * (J - 1))
+
+    def lum_of(img):
+        v = np.asarray(MODEL._sample_fast(img, lm), np.float64)[:, ::-1]  # RGB
+        return v @ np.asarray(LUMA, np.float64), v
+
+    p98 = np.sort(np.nan_to_num(lum_of(base)[0], nan=0.0))[k98]
+    outcomes = set()
+    for g in s.black_level / p98 * np.array([0.8, 0.95, 0.99, 1.0, 1.01, 1.05, 1.3, 3.0]):
+        img = np.clip(np.round(base * g), 0, 255).astype(np.uint8)
+        lum, v = lum_of(img)
+        valid = np.isfinite(lum) & (v < s.saturation).all(1) & (v > -0.01).all(1)
+        dark = np.sort(np.nan_to_num(lum, nan=0.0))[k98] < s.black_level
+        e = MODEL.estimate_image(img, lm)
+        assert (e.reason == STATUS[STATUS_TOO_DARK]) == dark, g
+        outcomes.add(dark)
+        if not dark:
+            assert e.usable
+            ref = _two_call(MODEL, img, lm)
+            np.testing.assert_allclose(e.sh, ref.sh, rtol=1e-6, atol=1e-9 * np.median(lum[valid]))
+    assert outcomes == {True, False}  # the sweep crossed the black level
