@@ -497,9 +497,11 @@ def sample_landmarks(img, lut, lm, tri, bary, radius_per_spread, out, pts):
 # The fused per-frame kernel: landmarks -> points -> footprint samples -> the ``single`` estimate, in one call.
 #
 # It computes what :func:`sample_landmarks` followed by :func:`estimate_single` compute (the same samples bit for
-# bit, the same case analysis, grids and tie rules), written for speed: the sampling in three passes (tap weights
-# and pixel offsets, the pixel bytes, the weighted sums) so that two of them vectorise, every product as a loop
-# over a contiguous axis, the fine candidates without their padding repeats, no allocation (all buffers are
+# bit, the same case analysis, grids and tie rules), written for speed: the sampling in passes (tap fractions
+# and pixel offsets, the pixel bytes, the weighted sums in registers, the validity test) so that most of them
+# vectorise, the right-hand sides of the luminance and the colour rows in one pass over T, the black test as a
+# count, every product as a loop over a contiguous axis, the fine candidates without their padding repeats, the
+# missing rows' Gram matrix from one gathered copy, no allocation (all buffers are
 # slices of preallocated work arrays), and every constant packed into a few flat arrays (a compiled call costs
 # about 0.1 us per array argument). :class:`FusedSingle` owns the packing and the buffers.
 
