@@ -541,9 +541,8 @@ def _dot(a, b, n):
 @njit(cache=True, nogil=True, inline="always")
 def _tap_bgr(u, v, fx, fy, a0, a1, a2):
     """One footprint tap: the bilinear weights of _sample_bgr_linear from the fractions (fx, fy: float32 values in
-    float64), applied
-    to the tap's top (``u``) and bottom (``v``) rows of 8 bytes (two BGR pixels each); returns the sums
-    (a0, a1, a2) (B, G, R) plus the tap's values."""
+    float64), applied to the tap's top (``u``) and bottom (``v``) rows of 8 bytes (two BGR pixels each); returns
+    the sums (a0, a1, a2) (B, G, R) plus the tap's values."""
     w00 = (1.0 - fx) * (1.0 - fy)  # (exact in float64: fx, fy are float32 values)
     w01 = fx * (1.0 - fy)
     w10 = (1.0 - fx) * fy
