@@ -22,7 +22,8 @@ from numba.extending import intrinsic
 from numba.np.arraymath import _median_inner  # np.median's own selection, callable in place
 
 from facelight_torch.camera import PIXEL_CENTRE
-from facelight_torch.light.core import C1, LUMA, STATUS_NUMERICAL, STATUS_OK, STATUS_TOO_DARK, STATUS_TOO_FEW
+from facelight_torch.light.core import (C1, LUMA, NO_FACE, STATUS, STATUS_NUMERICAL, STATUS_OK, STATUS_TOO_DARK,
+                                       STATUS_TOO_FEW, Estimate)
 
 __all__ = ["sample_u8", "sample_landmarks", "grid_single", "grid_single_pre", "search_single", "fine_single",
            "estimate_single", "gamma_lut"]
@@ -496,9 +497,11 @@ def sample_landmarks(img, lut, lm, tri, bary, radius_per_spread, out, pts):
 # The fused per-frame kernel: landmarks -> points -> footprint samples -> the ``single`` estimate, in one call.
 #
 # It computes what :func:`sample_landmarks` followed by :func:`estimate_single` compute (the same samples bit for
-# bit, the same case analysis, grids and tie rules), written for speed: the sampling in three passes (tap weights
-# and pixel offsets, the pixel bytes, the weighted sums) so that two of them vectorise, every product as a loop
-# over a contiguous axis, the fine candidates without their padding repeats, no allocation (all buffers are
+# bit, the same case analysis, grids and tie rules), written for speed: the sampling in passes (tap fractions
+# and pixel offsets, the pixel bytes, the weighted sums in registers, the validity test) so that most of them
+# vectorise, the right-hand sides of the luminance and the colour rows in one pass over T, the black test as a
+# count, every product as a loop over a contiguous axis, the fine candidates without their padding repeats, the
+# missing rows' Gram matrix from one gathered copy, no allocation (all buffers are
 # slices of preallocated work arrays), and every constant packed into a few flat arrays (a compiled call costs
 # about 0.1 us per array argument). :class:`FusedSingle` owns the packing and the buffers.
 
@@ -506,8 +509,8 @@ _NO_FACE_CODE = -1  # the status the fused kernel returns for non-finite landmar
 
 # dims[]: sizes, then offsets into the float64 constants cf, the int64 constants ci and the float64 work wf
 (_J, _K, _D, _F, _NB, _KTOP, _oT, _oTt, _oSP, _oG, _oY, _oYT, _oCO, _oYF, _oFI, _oRD, _oBA, _oPA, _oTRI, _oNB,
- _oCNT, _wSH, _wW, _wRES, _wPTS, _wLUM, _wLV, _wL0, _wI, _wB4, _wG, _wA, _wE, _wYB, _wTOP, _wV1, _wV2,
- _wV3, _wACC, _wWTS, _NDIMS) = range(41)
+ _oCNT, _wSH, _wW, _wRES, _wPTS, _wLUM, _wLV, _wL0, _wI, _wB4, _wG, _wA, _wE, _wYB, _wV1, _wV2,
+ _wV3, _wACC, _wWTS, _NDIMS) = range(40)
 # params (cf[_oPA:]): saturation, black level, min valid fraction, noise sigma, lam_ref, radius per spread, luma
 _PAR = 9
 
@@ -535,19 +538,44 @@ def _dot(a, b, n):
     return acc
 
 
-@njit(cache=True, nogil=True)
-def _kth_largest_buf(a, k, top):
-    """:func:`_kth_largest` with the insertion list in ``top`` (k,)."""
-    for i in range(k):
-        top[i] = -np.inf
-    for v in a:
-        if v > top[0]:
-            i = 0
-            while i + 1 < k and top[i + 1] < v:
-                top[i] = top[i + 1]
-                i += 1
-            top[i] = v
-    return top[0]
+@njit(cache=True, nogil=True, inline="always")
+def _tap_bgr(u, v, fx, fy, a0, a1, a2):
+    """One footprint tap: the bilinear weights of _sample_bgr_linear from the fractions (fx, fy: float32 values in
+    float64), applied to the tap's top (``u``) and bottom (``v``) rows of 8 bytes (two BGR pixels each); returns
+    the sums (a0, a1, a2) (B, G, R) plus the tap's values."""
+    w00 = (1.0 - fx) * (1.0 - fy)  # (exact in float64: fx, fy are float32 values)
+    w01 = fx * (1.0 - fy)
+    w10 = (1.0 - fx) * fy
+    w11 = np.float64(np.float32(fx * fy))  # rounded to float32, as _sample_bgr_linear's float32 product
+    m8 = np.uint64(255)
+    a0 += (w00 * np.float64(np.int64(u & m8)) + w01 * np.float64(np.int64((u >> np.uint64(24)) & m8))
+           + w10 * np.float64(np.int64(v & m8)) + w11 * np.float64(np.int64((v >> np.uint64(24)) & m8)))
+    a1 += (w00 * np.float64(np.int64((u >> np.uint64(8)) & m8))
+           + w01 * np.float64(np.int64((u >> np.uint64(32)) & m8))
+           + w10 * np.float64(np.int64((v >> np.uint64(8)) & m8))
+           + w11 * np.float64(np.int64((v >> np.uint64(32)) & m8)))
+    a2 += (w00 * np.float64(np.int64((u >> np.uint64(16)) & m8))
+           + w01 * np.float64(np.int64((u >> np.uint64(40)) & m8))
+           + w10 * np.float64(np.int64((v >> np.uint64(16)) & m8))
+           + w11 * np.float64(np.int64((v >> np.uint64(40)) & m8)))
+    return a0, a1, a2
+
+
+@njit(cache=True, nogil=True, fastmath={"reassoc", "nsz", "contract"})
+def _dot3(a, X, n, out, k):
+    """out[1 + c, k] = sum_i a[i] X[c, i] for c < 3, i < n: three dot products in one pass over ``a``
+    (reassociated, as :func:`_dot`)."""
+    s0 = 0.0
+    s1 = 0.0
+    s2 = 0.0
+    for i in range(n):
+        t = a[i]
+        s0 += t * X[0, i]
+        s1 += t * X[1, i]
+        s2 += t * X[2, i]
+    out[1, k] = s0
+    out[2, k] = s1
+    out[3, k] = s2
 
 
 @njit(cache=True, nogil=True)
@@ -760,7 +788,6 @@ def estimate_frame(img, lm, keep, use_keep, cf, ci, dims, wf, wu8, wq):
     A = wf[dims[_wA]:dims[_wA] + K * K].reshape((K, K))
     E = wf[dims[_wE]:dims[_wE] + K]
     yb_all = wf[dims[_wYB]:dims[_wYB] + D]
-    top = wf[dims[_wTOP]:dims[_wTOP] + dims[_KTOP]]
     v1 = wf[dims[_wV1]:dims[_wV1] + K]
     v2 = wf[dims[_wV2]:dims[_wV2] + K]
     v3 = wf[dims[_wV3]:dims[_wV3] + K]
@@ -778,18 +805,20 @@ def estimate_frame(img, lm, keep, use_keep, cf, ci, dims, wf, wu8, wq):
     spread = _points_spread(lm, tri, bary, pts)
     radius = par[5] * spread
 
-    # ---- footprint samples (the arithmetic of _sample_bgr_linear, in three passes)
+    # ---- footprint samples (the arithmetic of _sample_bgr_linear, in passes: the taps' byte offsets and
+    # fractions, the pixel bytes, the weighted sums, the validity test; the second and third vectorise over the
+    # positions)
     H, W, _ = img.shape
     flat = img.reshape(-1)
     size = flat.shape[0]
     W3 = 3 * W
     inb = wu8[0:J]
+    rows = wq[0:10 * J].reshape((5, 2, J))  # each tap's byte offset, replaced by 8 bytes from its two rows
+    wts = wf[dims[_wWTS]:dims[_wWTS] + 20 * J].reshape((5, 4, J))  # scratch (below: the fractions, then others)
+    frac = wts.reshape(-1)[:10 * J].reshape((5, 2, J))  # each tap's fx, fy (float32 values)
     cx = lum  # (scratch until the samples are done) the points, or (PIXEL_CENTRE, radius 0) for a point with a
     cy = lv  # tap outside: every tap's offset lies in the image
     rj = lum0
-    rows = wq[0:10 * J].reshape((5, 2, J))  # 8 bytes from each tap's top-left and bottom-left corner pixel
-    wts = wf[dims[_wWTS]:dims[_wWTS] + 20 * J].reshape((5, 4, J))  # the tap weights (float64, as numba types them)
-    acc = wf[dims[_wACC]:dims[_wACC] + 3 * J].reshape((3, J))  # float64 sums of float32 tap values, as
     for j in range(J):
         xj = pts[j, 0]
         yj = pts[j, 1]
@@ -807,12 +836,8 @@ def estimate_frame(img, lm, keep, use_keep, cf, ci, dims, wf, wu8, wq):
             y = cy[j] + rj[j] * fyt - PIXEL_CENTRE
             x0 = min(int(x), W - 2)
             y0 = min(int(y), H - 2)
-            fx = np.float32(x - x0)
-            fy = np.float32(y - y0)
-            wts[t, 0, j] = (1 - fx) * (1 - fy)
-            wts[t, 1, j] = fx * (1 - fy)
-            wts[t, 2, j] = (1 - fx) * fy
-            wts[t, 3, j] = fx * fy
+            frac[t, 0, j] = np.float32(x - x0)
+            frac[t, 1, j] = np.float32(y - y0)
             rows[t, 0, j] = y0 * W3 + 3 * x0  # the byte offset, replaced by the bytes below
     for t in range(5):
         for j in range(J):
@@ -829,43 +854,37 @@ def estimate_frame(img, lm, keep, use_keep, cf, ci, dims, wf, wu8, wq):
                     v |= np.uint64(flat[q + b]) << np.uint64(8 * b)
                 rows[t, 0, j] = u
                 rows[t, 1, j] = v
-    m8 = np.uint64(255)
-    for c in range(3):
-        for j in range(J):
-            acc[c, j] = 0.0
-    for t in range(5):
-        for c in range(3):
-            s0 = np.uint64(8 * c)
-            s1 = np.uint64(8 * c + 24)
-            for j in range(J):
-                u = rows[t, 0, j]
-                v = rows[t, 1, j]
-                acc[c, j] += (wts[t, 0, j] * np.float64(np.int64((u >> s0) & m8))
-                              + wts[t, 1, j] * np.float64(np.int64((u >> s1) & m8))
-                              + wts[t, 2, j] * np.float64(np.int64((v >> s0) & m8))
-                              + wts[t, 3, j] * np.float64(np.int64((v >> s1) & m8)))
-    sc = np.float32(0.2 / 255.0)
+    # the weighted sums (float64 sums of float64 weights, the tap order of _sample_bgr_linear)
+    acc = wf[dims[_wACC]:dims[_wACC] + 3 * J].reshape((3, J))  # B, G, R sums
     for j in range(J):
-        if inb[j] != 0 and not (use_keep and not keep[j]):
-            for c in range(3):  # I is RGB: the samples' BGR reversed, float32 values in float64
-                I[j, 2 - c] = np.float64(np.float32(acc[c, j] * sc))  # stored as float32, as the sampler does
-        else:
-            I[j, 0] = np.nan
-            I[j, 1] = np.nan
-            I[j, 2] = np.nan
-
-    # ---- validity, the black test, the median (as estimate_single)
+        b0, g0, r0 = 0.0, 0.0, 0.0  # the five taps written out (a loop over them does not vectorise)
+        b0, g0, r0 = _tap_bgr(rows[0, 0, j], rows[0, 1, j], frac[0, 0, j], frac[0, 1, j], b0, g0, r0)
+        b0, g0, r0 = _tap_bgr(rows[1, 0, j], rows[1, 1, j], frac[1, 0, j], frac[1, 1, j], b0, g0, r0)
+        b0, g0, r0 = _tap_bgr(rows[2, 0, j], rows[2, 1, j], frac[2, 0, j], frac[2, 1, j], b0, g0, r0)
+        b0, g0, r0 = _tap_bgr(rows[3, 0, j], rows[3, 1, j], frac[3, 0, j], frac[3, 1, j], b0, g0, r0)
+        b0, g0, r0 = _tap_bgr(rows[4, 0, j], rows[4, 1, j], frac[4, 0, j], frac[4, 1, j], b0, g0, r0)
+        acc[0, j] = b0
+        acc[1, j] = g0
+        acc[2, j] = r0
+    # the samples as float32 values (I is RGB: the bytes' BGR reversed; NaN where missing) and the validity test
+    # of estimate_single (no branches)
+    sc = np.float32(0.2 / 255.0)
     n_valid = 0
     for j in range(J):
-        v = par[6] * I[j, 0] + par[7] * I[j, 1] + par[8] * I[j, 2]
-        good = True
-        for c in range(3):
-            x = I[j, c]
-            if not (x < saturation and x > -0.01):  # False for NaN
-                good = False
-        lum[j] = v
+        use = (inb[j] != 0) & (keep[j] | (not use_keep))
+        i0 = np.float64(np.float32(acc[2, j] * sc)) if use else np.nan
+        i1 = np.float64(np.float32(acc[1, j] * sc)) if use else np.nan
+        i2 = np.float64(np.float32(acc[0, j] * sc)) if use else np.nan
+        good = ((i0 < saturation) & (i0 > -0.01) & (i1 < saturation) & (i1 > -0.01) & (i2 < saturation)
+                & (i2 > -0.01))  # False for NaN
+        I[j, 0] = i0
+        I[j, 1] = i1
+        I[j, 2] = i2
+        lum[j] = par[6] * i0 + par[7] * i1 + par[8] * i2
         out_w[j] = 1.0 if good else 0.0
         n_valid += 1 if good else 0
+
+    # ---- the black test, the median (as estimate_single)
     for c in range(3):
         for k in range(K):
             out_sh[c, k] = 0.0
@@ -873,13 +892,16 @@ def estimate_frame(img, lm, keep, use_keep, cf, ci, dims, wf, wu8, wq):
         res[0] = STATUS_TOO_FEW
         return STATUS_TOO_FEW
     i = 0
+    n_lit = 0
     for j in range(J):
         lum0[j] = lum[j] if np.isfinite(lum[j]) else 0.0
+        n_lit += 1 if lum0[j] >= black_level else 0
         if out_w[j] > 0:
             lv[i] = lum[j]
             i += 1
-    k98 = int(0.98 * (J - 1))
-    if _kth_largest_buf(lum0, J - k98, top) < black_level:  # = np.sort(lum0)[k98]
+    # np.sort(lum0)[k98] < black level (k98 = int(0.98 (J - 1))): the (J - k98)-th largest value is below it, i.e.
+    # fewer than J - k98 values reach it
+    if n_lit < dims[_KTOP]:
         res[0] = STATUS_TOO_DARK
         return STATUS_TOO_DARK
     scale = _median_inner(lv[:n_valid], n_valid)  # np.median's own selection (lv is scratch)
@@ -893,14 +915,28 @@ def estimate_frame(img, lm, keep, use_keep, cf, ci, dims, wf, wu8, wq):
             res[0] = STATUS_TOO_DARK
             return STATUS_TOO_DARK
 
-    # ---- right-hand side of the luminance, c = y^T y (the colour rows are needed at one direction only: below)
+    # ---- the right-hand sides in one pass over T: P = T^T X (K, 3) for the colour rows X = W^(1/2) I / scale (0
+    # where missing), kept in B4[1:4] (B4[1 + c, k] = P[k, c]); the luminance's b = T^T y = P luma (y = X^T luma);
+    # c = y^T y. The colour rows are needed at the chosen direction only (below): ybest . P[:, c].
     b = B4[0]
     Tt = cf[dims[_oTt]:dims[_oTt] + K * J].reshape((K, J))
+    X = wf[dims[_wACC]:dims[_wACC] + 3 * J].reshape((3, J))  # the colour rows (3, J)
     yv = lum0  # (the black test is done) y = W^(1/2) lum / scale, 0 where missing
     for j in range(J):
-        yv[j] = lum[j] * (sqrt_p[j] / scale) if out_w[j] > 0 else 0.0
+        if out_w[j] > 0:
+            wj = sqrt_p[j] / scale
+            yv[j] = lum[j] * wj
+            X[0, j] = I[j, 0] * wj
+            X[1, j] = I[j, 1] * wj
+            X[2, j] = I[j, 2] * wj
+        else:
+            yv[j] = 0.0
+            X[0, j] = 0.0
+            X[1, j] = 0.0
+            X[2, j] = 0.0
     for k in range(K):
-        b[k] = _dot(Tt[k], yv, J)
+        _dot3(Tt[k], X, J, B4, k)
+        b[k] = par[6] * B4[1, k] + par[7] * B4[2, k] + par[8] * B4[3, k]
     c0 = _dot(yv, yv, J)
     n_bad = J - n_valid
     exact_coarse = True
@@ -912,15 +948,13 @@ def estimate_frame(img, lm, keep, use_keep, cf, ci, dims, wf, wu8, wq):
         # G = G_full - Tb^T Tb: the missing rows gathered, their Gram matrix as one BLAS product
         scratch = wts.reshape(-1)  # (the tap weights are spent)
         Tb = scratch[:n_bad * K].reshape((n_bad, K))
-        TbT = scratch[n_bad * K:2 * n_bad * K].reshape((K, n_bad))
         i = 0
         for j in range(J):
             if out_w[j] == 0:
                 for k in range(K):
                     Tb[i, k] = T[j, k]
-                    TbT[k, i] = T[j, k]
                 i += 1
-        np.dot(TbT, Tb, A)
+        np.dot(Tb.T, Tb, A)
         for k in range(K):
             for l in range(K):
                 G[k, l] = G_full[k, l] - A[k, l]
@@ -939,11 +973,10 @@ def estimate_frame(img, lm, keep, use_keep, cf, ci, dims, wf, wu8, wq):
             _solve_lu(A, b, E)
         for k in range(K):
             v1[k] = b[k]
-        for j in range(J):
-            if out_w[j] == 0:
-                p = _dot(T[j], E, K)
-                for k in range(K):
-                    v1[k] += T[j, k] * p
+        for i in range(n_bad):  # the missing rows, in order
+            p = _dot(Tb[i], E, K)
+            for k in range(K):
+                v1[k] += Tb[i, k] * p
         best, f, a, s = _coarse_pre(YT, v1, G_full[0, 0], co[0], co[1], co[2], co[3], yb_all)
         exact_coarse = False
         Gm = G
@@ -1033,23 +1066,9 @@ def estimate_frame(img, lm, keep, use_keep, cf, ci, dims, wf, wu8, wq):
     for k in range(K):
         yGy1 += ybest[k] * v2[k]
     g00 = Gm[0, 0]
-    # the colour rows at the chosen direction only: Bc[0] = sum_j T_j0 I_jc w_j and ybest . Bc = sum_j
-    # (T_j . ybest) I_jc w_j (the products T^T (W I) of every channel, taken at e0 and ybest)
-    u = lum0  # T ybest (J,), as K row updates
-    for j in range(J):
-        u[j] = 0.0
-    for k in range(K):
-        yk = ybest[k]
-        for j in range(J):
-            u[j] += Tt[k, j] * yk
-    X = acc  # (the sampling is done) the colour rows W^(1/2) I / scale, 0 where missing
-    for j in range(J):
-        wj = sqrt_p[j] / scale if out_w[j] > 0 else 0.0
-        for ch in range(3):
-            X[ch, j] = I[j, ch] * wj if out_w[j] > 0 else 0.0
+    # the colour rows at the chosen direction only: Bc[0] = P[0, c], ybest . Bc = ybest . P[:, c]
     for ch in range(3):
-        B4[ch + 1, 0] = _dot(Tt[0], X[ch], J)
-        B4[ch + 1, 1] = _dot(u, X[ch], J)
+        B4[ch + 1, 1] = _dot(ybest, B4[ch + 1], K)  # (B4[c + 1, 0] = P[0, c] stays)
     for ch in range(3):
         bc0 = B4[ch + 1, 0]
         if s > 0:
@@ -1140,7 +1159,7 @@ class FusedSingle:
         self.ci = pack([(_oTRI, triangles), (_oNB, nb), (_oCNT, cnt)], np.int64)
         sizes = [(_wSH, 3 * K), (_wW, J), (_wRES, 8), (_wPTS, 2 * J), (_wLUM, J), (_wLV, J), (_wL0, J),
                  (_wI, 3 * J), (_wB4, 4 * K), (_wG, K * K), (_wA, K * K), (_wE, K), (_wYB, D),
-                 (_wTOP, int(dims[_KTOP])), (_wV1, K), (_wV2, K), (_wV3, K), (_wACC, 3 * J), (_wWTS, 20 * J)]
+                 (_wV1, K), (_wV2, K), (_wV3, K), (_wACC, 3 * J), (_wWTS, 20 * J)]
         self.wf = pack([(slot, np.zeros(n)) for slot, n in sizes], np.float64)
         self.dims = dims
         self.wu8 = np.zeros(J, np.uint8)
@@ -1153,15 +1172,18 @@ class FusedSingle:
         self.weights = wf[dims[_wW]:dims[_wW] + J]
         self.res = wf[dims[_wRES]:dims[_wRES] + 8]
         self.points = wf[dims[_wPTS]:dims[_wPTS] + 2 * J].reshape(J, 2)
+        assert dims[_wW] == dims[_wSH] + 3 * K and dims[_wRES] == dims[_wW] + J
+        self._out = wf[dims[_wSH]:dims[_wRES] + 8]
 
     def estimate(self, status: int):
-        """The :class:`~facelight_torch.light.core.Estimate` of the last :meth:`run` (its arrays copied)."""
-        from facelight_torch.light.core import NO_FACE, STATUS, Estimate
-
+        """The :class:`~facelight_torch.light.core.Estimate` of the last :meth:`run` (its arrays copied: ``sh``,
+        ``weights`` and ``direction`` are views into one copy of the results)."""
         if status == STATUS_OK:
-            r = self.res
-            return Estimate(self.sh.copy(), r[1:4].copy(), float(r[4]), float(r[5]), float(r[6]), True, "",
-                            "single", float(r[7]), self.weights.copy())
+            J, K = self.J, self.K
+            c = self._out.copy()  # sh (3 K), weights (J), res (8): adjacent in the work buffer
+            r = c[3 * K + J:].tolist()
+            return Estimate(c[:3 * K].reshape(3, K), c[3 * K + J + 1:3 * K + J + 4], r[4], r[5], r[6], True, "",
+                            "single", r[7], c[3 * K:3 * K + J])
         if status == _NO_FACE_CODE:
             return Estimate.unusable(3, self.K, NO_FACE)
         reason = STATUS.get(status, STATUS[STATUS_NUMERICAL])
