@@ -173,7 +173,7 @@ def render_dataset(cfg: SyntheticConfig, out_dir: str | os.PathLike, workers: in
     every other shard is (re-)rendered. A manifest written by a different config or seed is an error naming
     the differing keys. Stale temporary files of an interrupted run are removed. Besides the manifest's fields
     the result holds ``rendered`` (images), ``seconds`` (wall), ``startup_seconds`` (to the first progress tick),
-    ``engine``, ``slots`` (parallel workers), ``pieces``, ``cpu_seconds`` (the workers' CPU time rendering),
+    ``engine``, ``slots`` (parallel workers), ``pieces``, ``cpu_seconds`` (the workers' CPU time rendering; ``thread_cpu_seconds``: of it their rendering threads'),
     ``engine_seconds`` (starting or reaching Ray), ``timeline`` (worker pid, start and end of every piece) and ``busy_seconds`` (the pieces' render time in the workers, so
     ``slots x (seconds - engine_seconds) - busy_seconds`` is the workers' idle time: start-up, scheduling, transfer).
     """
@@ -226,7 +226,7 @@ def render_dataset(cfg: SyntheticConfig, out_dir: str | os.PathLike, workers: in
 
     engine, slots, pieces = ("ray" if ray else "process" if workers > 1 else "in-process"), max(1, workers), []
     ray_engine = None
-    cpu = busy = engine_s = 0.0
+    cpu = busy = engine_s = thread_cpu = 0.0
     timeline: list[tuple[Any, float, float]] = []
     try:
         if todo and ray:
@@ -244,6 +244,7 @@ def render_dataset(cfg: SyntheticConfig, out_dir: str | os.PathLike, workers: in
                 results = _run_pool(cfg, mdir, pieces, workers, tick)
             for piece, res in results:
                 cpu += res.get("cpu_seconds", 0.0)
+                thread_cpu += res.get("thread_cpu_seconds", 0.0)
                 busy += res.get("seconds", 0.0)
                 if "t_start" in res:
                     timeline.append((res.get("pid"), res["t_start"], res["t_end"]))
@@ -272,6 +273,7 @@ def render_dataset(cfg: SyntheticConfig, out_dir: str | os.PathLike, workers: in
     result["startup_seconds"] = (first_tick[0] - t0) if first_tick else 0.0
     result["engine"], result["slots"], result["pieces"] = engine, slots, len(pieces)
     result["cpu_seconds"] = cpu  # CPU time of the render workers (in-process: incl. renderer set-up)
+    result["thread_cpu_seconds"] = thread_cpu  # of it, the workers' rendering threads (pool and Ray)
     result["engine_seconds"] = engine_s  # starting (or connecting to) Ray
     result["busy_seconds"] = busy  # the pieces' render wall time in the workers (pool and Ray)
     result["timeline"] = timeline  # (worker pid, start, end) per piece (pool and Ray; epoch seconds)

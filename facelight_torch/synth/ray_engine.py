@@ -1,10 +1,11 @@
 """Render pieces of a face data set as Ray tasks: a local Ray with the machine's cores, or an existing cluster.
 
-Each task (one CPU) renders one piece (:func:`facelight_torch.synth.worker.render_piece`) in a Ray worker
-process that keeps its renderer between tasks, and returns the shard file's bytes (or a part's arrays) to the
-driver, which writes them: the output folder only has to exist where ``facelight render-faces`` runs (a local
-folder or a shared filesystem path). A task whose worker dies is retried by Ray (``max_retries``); since a shard's
-bytes depend only on the config, the seed and its image range, the retry gives the same file.
+One long-lived actor per CPU (:class:`RayEngine`) keeps its renderer and renders the pieces the driver hands it,
+one at a time (:func:`facelight_torch.synth.worker.render_piece`), returning the shard file's bytes (or a part's
+arrays) to the driver, which writes them: the output folder only has to exist where ``facelight render-faces``
+runs (a local folder or a shared filesystem path). An actor whose process dies is restarted by Ray and its piece
+redone (``max_restarts``, ``max_task_retries``); since a shard's bytes depend only on the config, the seed and
+its image range, the redone piece gives the same file.
 
 Ray is an optional dependency: ``pip install "facelight[cluster]"``.
 
@@ -45,12 +46,11 @@ def import_ray() -> Any:
     return ray
 
 
-def _task(cfg_dict: dict, model_dir: str | None, piece: tuple[int, int, int, bool]) -> dict[str, Any]:
-    """The Ray task: render one piece in this worker process's renderer."""
+def _render_piece(piece: tuple[int, int, int, bool], cfg_dict: dict, model_dir: str | None) -> dict[str, Any]:
+    """Render one piece in this Ray worker process's renderer (made on the first piece, kept after)."""
     from facelight_torch.synth import worker
 
     t0, t_start = time.perf_counter(), time.time()
-    worker.configure_process(single_thread=True)
     r = worker.process_renderer(cfg_dict, model_dir)
     s, first, count, whole = piece
     progress = None
@@ -69,17 +69,47 @@ def _task(cfg_dict: dict, model_dir: str | None, piece: tuple[int, int, int, boo
     return res
 
 
+class _RenderActor:
+    """A long-lived Ray worker (one CPU): set up once (one thread per pool, EGL), keeps its renderer (GL
+    context, face model, FaceMesh, the identity cache) and renders the pieces the driver hands it one by one."""
+
+    def __init__(self) -> None:
+        from facelight_torch.synth import worker
+
+        worker.configure_process(single_thread=True)
+
+    def render(self, piece: tuple[int, int, int, bool], cfg_dict: dict, model_dir: str | None) -> dict[str, Any]:
+        return _render_piece(piece, cfg_dict, model_dir)
+
+
+#: Ray's per-node services that a render does not use, off for a local Ray started here (measured in the README:
+#: with them on, an idle local Ray took ~44 ms CPU per second on this machine, the render workers' share of it
+#: included). Environment variables are read by the processes ``ray.init`` starts; set only while it runs.
+LOCAL_RAY_ENV = {"RAY_USAGE_STATS_ENABLED": "0", "RAY_enable_metrics_collection": "0", "RAY_enable_timeline": "0",
+                 "RAY_event_stats": "0"}
+LOCAL_RAY_SYSTEM_CONFIG = {"metrics_report_interval_ms": 3_600_000, "task_events_report_interval_ms": 0,
+                           "enable_timeline": False}
+
+
 class RayEngine:
-    """Connects to (or starts) Ray and runs pieces as tasks of one CPU each.
+    """Connects to (or starts) Ray and runs pieces on long-lived render actors, one per CPU.
+
+    Each actor (``num_cpus=1``) keeps its renderer between pieces and pulls the next piece when it has returned
+    one (the driver keeps one piece in flight per actor, so a slow or restarted actor holds back no other work).
+    An actor whose process dies is restarted by Ray (``max_restarts``) and the piece it was rendering is redone
+    (``max_task_retries``); a piece's bytes depend only on the config, the seed and its image range, so the redone
+    piece is the same.
 
     Args:
         address: a running cluster (``"auto"``, ``"10.0.0.1:6379"``); None starts a local
-            Ray for this run (stopped by :meth:`close`).
+            Ray for this run (stopped by :meth:`close`), without the dashboard, usage stats, metrics and task
+            events (:data:`LOCAL_RAY_ENV`, :data:`LOCAL_RAY_SYSTEM_CONFIG`) and without forwarding the workers'
+            output (failures still reach the driver as exceptions).
         num_cpus: CPUs of the local Ray (None: all cores); ignored with ``address``.
-        max_retries: retries of a task whose worker died.
+        max_retries: restarts of a dead actor, and retries of the piece it was rendering.
 
     Attributes:
-        slots: CPUs of the cluster (how many tasks run at once).
+        slots: CPUs of the cluster (how many actors render at once).
     """
 
     def __init__(self, address: str | None = None, num_cpus: int | None = None, max_retries: int = 3) -> None:
@@ -87,14 +117,18 @@ class RayEngine:
         self._ray = ray
         self.max_retries = int(max_retries)
         self._own = False
+        self._actors: list[Any] = []
         if not ray.is_initialized():
             kw: dict[str, Any] = {"include_dashboard": False, "logging_level": "ERROR", "log_to_driver": False,
                                   "configure_logging": True}
+            saved = {k: os.environ.get(k) for k in LOCAL_RAY_ENV}
             try:
                 if address:
                     ray.init(address=address, **kw)
                 else:
-                    ray.init(num_cpus=int(num_cpus or os.cpu_count() or 1), **kw)
+                    os.environ.update({k: v for k, v in LOCAL_RAY_ENV.items() if k not in os.environ})
+                    ray.init(num_cpus=int(num_cpus or os.cpu_count() or 1), _system_config=LOCAL_RAY_SYSTEM_CONFIG,
+                             **kw)
             except Exception as e:
                 where = f"the Ray cluster at {address}" if address else "a local Ray"
                 hint = ""
@@ -102,32 +136,63 @@ class RayEngine:
                     hint = ("; a cluster from `ray start --head` uses token authentication by default: copy the head's "
                             "~/.ray/auth_token to this machine and set RAY_AUTH_MODE=token")
                 raise FacelightError(f"cannot start or reach {where}: {type(e).__name__}: {e}{hint}") from None
+            finally:
+                for k, v in saved.items():
+                    if v is None:
+                        os.environ.pop(k, None)
+                    else:
+                        os.environ[k] = v
             self._own = True
         self.slots = max(1, int(ray.cluster_resources().get("CPU", 1)))
 
     def run(self, cfg_dict: dict, model_dir: str | None, pieces: list[tuple[int, int, int, bool]],
             tick: Callable[[int], None] | None = None) -> Iterator[tuple[tuple[int, int, int, bool], dict[str, Any]]]:
-        """Submit every piece; yield ``(piece, result)`` as they finish (any order); ``tick(count)`` per piece."""
+        """Render every piece on ``min(slots, len(pieces))`` actors; yield ``(piece, result)`` as they finish (any
+        order); ``tick(count)`` per finished piece."""
         ray = self._ray
-        remote = ray.remote(num_cpus=1, max_retries=self.max_retries)(_task)
-        pending = {remote.remote(cfg_dict, model_dir, p): p for p in pieces}
-        while pending:
-            ready, _ = ray.wait(list(pending), num_returns=1)
-            for ref in ready:
-                piece = pending.pop(ref)
-                try:
-                    res = ray.get(ref)
-                except Exception as e:
-                    for other in pending:
-                        ray.cancel(other, force=True)
-                    raise FacelightError(f"shard {piece[0]} (images {piece[1]}..{piece[1] + piece[2] - 1}) failed "
-                                         f"on Ray: {type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}") from None
-                if tick is not None:
-                    tick(piece[2])
-                yield piece, res
+        if not pieces:
+            return
+        cls = ray.remote(num_cpus=1, max_restarts=self.max_retries, max_task_retries=self.max_retries)(_RenderActor)
+        self._actors = [cls.remote() for _ in range(min(self.slots, len(pieces)))]
+        cfg_ref = ray.put(cfg_dict)
+        queue = list(reversed(pieces))
+        pending: dict[Any, tuple[Any, tuple[int, int, int, bool]]] = {}
+
+        def feed(actor: Any) -> None:
+            if queue:
+                p = queue.pop()
+                pending[actor.render.remote(p, cfg_ref, model_dir)] = (actor, p)
+
+        try:
+            for a in self._actors:
+                feed(a)
+            while pending:
+                ready, _ = ray.wait(list(pending), num_returns=1)
+                for ref in ready:
+                    actor, piece = pending.pop(ref)
+                    try:
+                        res = ray.get(ref)
+                    except Exception as e:
+                        raise FacelightError(f"shard {piece[0]} (images {piece[1]}..{piece[1] + piece[2] - 1}) failed "
+                                             f"on Ray: {type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}") from None
+                    feed(actor)
+                    if tick is not None:
+                        tick(piece[2])
+                    yield piece, res
+        finally:
+            self._release()
+
+    def _release(self) -> None:
+        for a in self._actors:
+            try:
+                self._ray.kill(a)
+            except Exception:  # already dead or Ray gone
+                pass
+        self._actors = []
 
     def close(self) -> None:
         """Stop the local Ray this engine started (a cluster it connected to is only disconnected)."""
+        self._release()
         if self._own and self._ray.is_initialized():
             self._ray.shutdown()
         self._own = False

@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import math
 import os
+import sys
 from dataclasses import dataclass
 from typing import Any, Callable
 
@@ -58,6 +59,22 @@ from facelight_torch.synth.shadows import ambient_occlusion, ray_visibility
 from facelight_torch.synth.skin import IBUG_TO_SFM, LUMA, face_regions, luminance, sample_albedo
 
 __all__ = ["FaceRenderer"]
+
+#: this process's threadpoolctl controller and ``len(sys.modules)`` when it was made (see :func:`_single_thread_pools`)
+_POOLS: dict[str, Any] = {}
+
+
+def _single_thread_pools() -> Any:
+    """A context that runs every loaded BLAS and OpenMP pool with one thread and restores them afterwards:
+    ``threadpool_limits(limits=1)``, but the scan of the loaded libraries (about 1.3 ms CPU, 2 % of a face) is
+    kept and redone only when modules were imported since, the way a new pool library gets loaded."""
+    from threadpoolctl import ThreadpoolController
+
+    if _POOLS.get("modules") != len(sys.modules):
+        _POOLS["controller"] = ThreadpoolController()
+        _POOLS["modules"] = len(sys.modules)
+    return _POOLS["controller"].limit(limits=1)
+
 
 # SFM vertices of the eye corners (iBUG 37, 40, 43, 46): the eye centres anchor the Yale-like framing.
 _EYE_VERTS = ((IBUG_TO_SFM[37], IBUG_TO_SFM[40]), (IBUG_TO_SFM[43], IBUG_TO_SFM[46]))
@@ -215,13 +232,12 @@ class FaceRenderer:
         ``image, sh, env_sh, landmarks, landmarks_proj, mask, identity, albedo, rotation, light_dirs,
         light_intensity, light_rgb, exposure, gamma, expression, pose, index``.
 
-        The BLAS and OpenMP pools run one thread while it renders (threadpoolctl; restored afterwards): a
+        The BLAS and OpenMP pools run one thread while it renders (threadpoolctl, :func:`_single_thread_pools`;
+        restored afterwards): a
         multi-threaded OpenBLAS splits a product's sums differently, which moved ``landmarks_proj`` by a float32
         step between a Ray worker (``OMP_NUM_THREADS=1``) and a pool worker (two threads), so the bytes would
         depend on the engine and the machine's core count (``tests/test_render_threads.py``)."""
-        from threadpoolctl import threadpool_limits
-
-        with threadpool_limits(limits=1):
+        with _single_thread_pools():
             return self._render(index_or_scene)
 
     def _render(self, index_or_scene: int | Scene) -> dict[str, Any]:

@@ -127,10 +127,10 @@ def sample_scene(cfg: SyntheticConfig, index: int, num_expressions: int) -> Scen
         dirs = np.zeros((0, 3))
         ints = np.zeros(0)
     elif mode == 0:
-        from facelight_torch.light.sh import azel_to_direction
+        from facelight_torch.yale import yale_direction  # numpy (light.sh's azel_to_direction would import torch)
 
         az, el = YALE_AZEL[int(rng.integers(len(YALE_AZEL)))]
-        dirs = azel_to_direction(float(az), float(el)).numpy().reshape(1, 3)
+        dirs = yale_direction(float(az), float(el)).reshape(1, 3)
         ints = np.array([main])
     elif mode == 1:
         dirs = _unit(rng, 1)

@@ -1,6 +1,6 @@
 """Per-vertex shading of the synthetic faces in numpy: SH irradiance, Lambert, GGX specular, SH environment.
 
-The SH helpers are :mod:`facelight_torch.light.sh`'s own numpy evaluation with this package's default degree
+The SH helpers are :mod:`facelight_torch.light.sh_numpy`'s evaluation with this package's default degree
 (:data:`SH_DEGREE` = 4, the degree of the ground-truth ``sh`` arrays).
 """
 from __future__ import annotations
@@ -19,14 +19,14 @@ F0_SKIN = 0.028
 
 
 def sh_basis_np(dirs: np.ndarray, degree: int = SH_DEGREE) -> np.ndarray:
-    """Real orthonormal SH at unit directions (..., 3) -> (..., (L+1)^2): :func:`facelight_torch.light.sh.sh_basis_np`
-    with this module's default degree.
+    """Real orthonormal SH at unit directions (..., 3) -> (..., (L+1)^2): :func:`facelight_torch.light.sh_numpy.sh_basis_np`
+    with this module's default degree (the numpy module, so a render worker does not import torch).
 
     Example:
         >>> sh_basis_np(np.array([0.0, 0.0, 1.0]), 1)     # [Y00, c*y, c*z, c*x]
         array([0.28209479, 0.        , 0.48860251, 0.        ])
     """
-    from facelight_torch.light.sh import sh_basis_np as _basis
+    from facelight_torch.light.sh_numpy import sh_basis_np as _basis
 
     return _basis(dirs, degree)
 
@@ -38,9 +38,9 @@ def clamped_cosine_np(degree: int) -> np.ndarray:
         >>> clamped_cosine_np(1)
         array([3.14159265, 2.0943951 , 2.0943951 , 2.0943951 ])
     """
-    from facelight_torch.light.sh import band_of_index, clamped_cosine_bands
+    from facelight_torch.light.sh_numpy import band_index, clamped_cosine_values
 
-    return clamped_cosine_bands(degree).numpy()[band_of_index(degree).numpy()]
+    return np.asarray(clamped_cosine_values(degree), np.float64)[band_index(degree)]
 
 
 def irradiance_sh(sh: np.ndarray, normals: np.ndarray) -> np.ndarray:

@@ -66,9 +66,11 @@ def render_piece(renderer: FaceRenderer, first: int, count: int, encode: bool,
 
     Returns:
         ``{"npz": bytes, "sha256": hex}`` or ``{"arrays": {name: (n, ...)}}``, both with ``seconds`` (wall) and
-        ``cpu_seconds`` (the worker process's CPU time) of the piece.
+        ``cpu_seconds`` (the worker process's CPU time, all its threads) and ``thread_cpu_seconds`` (the rendering
+        thread's alone; the rest is llvmpipe's and MediaPipe's threads and, on Ray, the worker's own service
+        threads) of the piece.
     """
-    t0, c0 = time.perf_counter(), time.process_time()
+    t0, c0, h0 = time.perf_counter(), time.process_time(), time.thread_time()
     arrays = _render_arrays(renderer, first, count, progress)
     out: dict[str, Any] = {}
     if encode:
@@ -80,6 +82,7 @@ def render_piece(renderer: FaceRenderer, first: int, count: int, encode: bool,
         out["arrays"] = arrays
     out["seconds"] = round(time.perf_counter() - t0, 3)
     out["cpu_seconds"] = time.process_time() - c0  # this process's CPU (all its threads): load-independent cost
+    out["thread_cpu_seconds"] = time.thread_time() - h0
     return out
 
 
