@@ -2,7 +2,7 @@
 keeps ``manifest.json`` current.
 
 Engines: in-process (one worker), a pool of worker processes each with its own EGL renderer
-(``workers > 1``), or Ray tasks (:mod:`facelight_torch.synth.ray_engine`, a local Ray or a cluster). The unit of
+(``workers > 1``), or Ray actors, one per CPU (:mod:`facelight_torch.synth.ray_engine`, a local Ray or a cluster). The unit of
 work is a *piece*: a whole shard, whose worker returns the finished file's bytes, or, when there are fewer than two
 shards per worker to do (a short run, or the tail of one), a part of a shard whose images the driver joins and
 writes, so every core has work. A shard's bytes depend only on the config, the seed and its image range, never
@@ -165,7 +165,7 @@ def render_dataset(cfg: SyntheticConfig, out_dir: str | os.PathLike, workers: in
         limit: render only the first ``limit`` images.
         model_dir: SFM folder (default ``shared_dir()/facemodels/sfm``; on a Ray cluster a path every node sees).
         progress: tqdm progress bar on stderr.
-        ray: run the pieces as Ray tasks (needs ``pip install "facelight[cluster]"``).
+        ray: run the pieces on Ray actors, one per CPU (needs ``pip install "facelight[cluster]"``).
         ray_address: an existing Ray cluster (``ray.init(address=...)``, e.g. ``auto`` or ``HEAD_IP:6379``);
             None starts a local Ray.
 

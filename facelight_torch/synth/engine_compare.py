@@ -68,7 +68,7 @@ def compare_engines(config: str, limit: int, rounds: int = 3, cpus: int = 2, out
     """Interleaved A/B runs of the same render: a pool of ``cpus`` worker processes, then a local Ray with
     ``cpus`` CPUs (the order alternates each round), each into a fresh folder; per run: wall time, Ray's start-up,
     faces/s without it, the CPU of every process involved (driver, workers, Ray's daemons) per face, the workers'
-    render CPU per face, and the workers' idle time per piece (``slots x (wall - Ray start-up) - render time``,
+    render CPU per face (and of it their rendering threads'), and the workers' idle time per piece (``slots x (wall - Ray start-up) - render time``,
     over the pieces: start-up of the renderers, scheduling, moving the result, the driver's writes, the tail) and
     the per-shard scheduling overhead: the median gap between the end of one piece and the start of the next on
     the same worker. ``shard_size`` overrides the config's (more, smaller shards: more gaps). Says whether all runs
@@ -114,13 +114,15 @@ def compare_engines(config: str, limit: int, rounds: int = 3, cpus: int = 2, out
                              "ray_start_s": res["engine_seconds"], "faces_per_s": n / run,
                              "cpu_ms_per_face": 1e3 * cpu_all / n,
                              "render_cpu_ms_per_face": 1e3 * res["cpu_seconds"] / n,
+                             "thread_cpu_ms_per_face": 1e3 * res.get("thread_cpu_seconds", 0.0) / n,
                              "pieces": res["pieces"], "idle_s_per_piece": idle / max(res["pieces"], 1),
                              "gap_ms": 1e3 * float(np.median(gaps)) if gaps else float("nan"),
                              "load": (load0 + os.getloadavg()[0]) / 2, "sha": [s["sha256"] for s in res["shards"]]})
                 row = rows[-1]
                 print(f"round {r} {mode:7s}: {n} faces, wall {wall:6.1f} s (Ray start-up {row['ray_start_s']:4.1f} s), "
                       f"{row['faces_per_s']:5.2f} faces/s without it, CPU {row['cpu_ms_per_face']:4.0f} ms/face all "
-                      f"processes ({row['render_cpu_ms_per_face']:4.0f} rendering), {row['pieces']} pieces, idle "
+                      f"processes ({row['render_cpu_ms_per_face']:4.0f} rendering, {row['thread_cpu_ms_per_face']:4.0f} in the rendering "
+                      f"threads), {row['pieces']} pieces, idle "
                       f"{row['idle_s_per_piece']:.2f} s/piece, gap between a worker's pieces {row['gap_ms']:.0f} ms "
                       f"(median), load {row['load']:.1f}", flush=True)
                 shutil.rmtree(out, ignore_errors=True)

@@ -19,7 +19,7 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
                         help="worker processes, each with its own EGL renderer (default 1; with --ray and no "
                              "ADDRESS: the local Ray's CPUs, default all cores)")
     parser.add_argument("--ray", nargs="?", const="", default=None, metavar="ADDRESS",
-                        help="run the shards as Ray tasks: on the cluster at ADDRESS (e.g. auto, HEAD_IP:6379), "
+                        help="run the shards on Ray (one render actor per CPU): on the cluster at ADDRESS (e.g. auto, HEAD_IP:6379), "
                              "or on a local Ray with the machine's cores when ADDRESS is omitted "
                              '(needs pip install "facelight[cluster]")')
     parser.add_argument("--limit", type=int, default=None, help="render only the first N images")

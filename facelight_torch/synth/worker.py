@@ -91,21 +91,22 @@ def render_piece(renderer: FaceRenderer, first: int, count: int, encode: bool,
 
 
 _W: dict[str, Any] = {}
-#: thread pools that would oversubscribe the cores when every core runs its own render worker
-SINGLE_THREAD_ENV = ("LP_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS",
-                     "NUMBA_NUM_THREADS", "TBB_NUM_THREADS")
+#: thread pools that would oversubscribe the cores when every core runs its own render worker. llvmpipe gets 0:
+#: it rasterises in the calling thread instead of handing every draw to one raster thread and waiting for it (the
+#: same pixels; 6-9 ms less CPU per face, 62-68 against 71-74 ms in one process, 2 interleaved runs at load 13-16)
+SINGLE_THREAD_ENV = {"LP_NUM_THREADS": "0", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
+                     "OPENBLAS_NUM_THREADS": "1", "NUMBA_NUM_THREADS": "1", "TBB_NUM_THREADS": "1"}
 
 
 def configure_process(single_thread: bool = True) -> None:
-    """Set up a render worker process before its renderer exists: EGL, and one thread per pool (llvmpipe, BLAS,
-    OpenMP, OpenCV, torch) when every core runs its own worker.
+    """Set up a render worker process before its renderer exists: EGL, and one thread per pool (BLAS, OpenMP,
+    OpenCV, torch; llvmpipe rasterises in the rendering thread) when every core runs its own worker.
 
     The variables only reach libraries loaded after this call; numpy's OpenBLAS is loaded already (a spawned pool
     worker imports this module to run it), so the pools that are loaded are set to one thread with threadpoolctl.
     (The renders' bytes do not depend on this: :meth:`FaceRenderer.render` pins BLAS and OpenMP itself.)"""
     if single_thread:
-        for k in SINGLE_THREAD_ENV:
-            os.environ[k] = "1"
+        os.environ.update(SINGLE_THREAD_ENV)
         from threadpoolctl import threadpool_limits
 
         threadpool_limits(limits=1)  # process-wide, for the libraries loaded so far
