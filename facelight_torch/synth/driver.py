@@ -131,12 +131,16 @@ def _run_pool(cfg: SyntheticConfig, model_dir: str | None, pieces: list[Piece], 
     q = ctx.Queue()
     args = (to_dict(cfg), model_dir, q, True)
 
+    ticks = [0]
+
     def drain(timeout: float | None = None) -> None:
         while True:
             try:
-                tick(q.get(timeout=timeout) if timeout else q.get_nowait())
+                n = q.get(timeout=timeout) if timeout else q.get_nowait()
             except queue_mod.Empty:
                 return
+            ticks[0] += n
+            tick(n)
 
     with ctx.Pool(min(workers, len(pieces)), initializer=worker.pool_init, initargs=args) as pool:
         pending = pool.imap_unordered(_timed_pool_task, pieces)
@@ -149,7 +153,16 @@ def _run_pool(cfg: SyntheticConfig, model_dir: str | None, pieces: list[Piece], 
                     drain()
             drain()
             yield item
-        drain(0.05)  # late progress messages
+        # the workers' last progress messages may still be in the queue's pipe: wait for exactly those (one per
+        # image), not for a fixed time
+        expected, t_end = sum(c for _, _, c, _ in pieces), time.perf_counter() + 5.0
+        while ticks[0] < expected and time.perf_counter() < t_end:
+            try:
+                n = q.get(timeout=0.05)
+            except queue_mod.Empty:
+                continue
+            ticks[0] += n
+            tick(n)
 
 
 def render_dataset(cfg: SyntheticConfig, out_dir: str | os.PathLike, workers: int = 1, limit: int | None = None,
