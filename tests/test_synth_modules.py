@@ -60,3 +60,29 @@ def test_only_the_facade_imports_the_modules_it_reexports():
     users = sorted(n for n, deps in g.items() if "synthetic" in deps)
     assert users == [], f"synth modules importing the re-export module synthetic.py: {users}"
     assert {"renderer", "driver", "shards", "config"} <= g["synthetic"]
+
+
+def test_render_worker_modules_do_not_import_torch():
+    """A render worker's Python side (driver, worker, renderer, scene drawing with Yale lights, shading) runs
+    without torch: importing it costs a worker seconds of start-up and ~100 MB."""
+    import subprocess
+    import sys
+    import textwrap
+
+    code = textwrap.dedent("""
+        import sys
+        import numpy as np
+        from facelight_torch.synth import driver, worker, renderer, ray_engine, engine_compare
+        from facelight_torch.synth.config import SyntheticConfig
+        from facelight_torch.synth.scene import sample_scene
+        from facelight_torch.synth.shading import clamped_cosine_np, irradiance_sh, sh_basis_np
+        cfg = SyntheticConfig()
+        scenes = [sample_scene(cfg, i, 6) for i in range(40)]
+        assert sum(len(s.light_dirs) == 1 for s in scenes) > 5
+        irradiance_sh(np.ones((3, 9)), np.array([[0.0, 0.0, 1.0]])); sh_basis_np(np.array([0.0, 1.0, 0.0]), 4)
+        clamped_cosine_np(4)
+        print("torch" in sys.modules)
+    """)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip() == "False", "a render worker module imports torch"
