@@ -92,12 +92,20 @@ class _ShardWriter:
         """Returns the shard's manifest entry when ``piece`` completes it, else None."""
         s, f, c, whole = piece
         target = self.out / shard_name(s)
+        spooled = result.pop("file", None)  # a pool worker's temporary file in this folder (worker.render_piece)
         if whole:
-            with atomic_path(target) as tmp:
-                tmp.write_bytes(result["npz"])
-                tmp.chmod(0o644)
+            if spooled is not None:
+                os.replace(spooled, target)
+            else:
+                with atomic_path(target) as tmp:
+                    tmp.write_bytes(result["npz"])
+                    tmp.chmod(0o644)
             return {"file": target.name, "index": s, "first": f, "count": c, "sha256": result["sha256"],
                     "seconds": result["seconds"]}
+        if spooled is not None:
+            with np.load(spooled) as z:
+                result["arrays"] = {k: z[k] for k in z.files}
+            Path(spooled).unlink()
         got = self.parts.setdefault(s, {})
         got[f] = result
         if len(got) < self.expected[s]:
@@ -122,14 +130,17 @@ def _timed_pool_task(piece: Piece) -> tuple[Piece, dict[str, Any]]:
 
 
 def _run_pool(cfg: SyntheticConfig, model_dir: str | None, pieces: list[Piece], workers: int,
-              tick: Callable[[int], None]) -> Iterator[tuple[Piece, dict[str, Any]]]:
-    """Pieces on a pool of spawned worker processes (one EGL renderer each); per-image progress via a queue."""
+              tick: Callable[[int], None], spool_dir: Path) -> Iterator[tuple[Piece, dict[str, Any]]]:
+    """Pieces on a pool of spawned worker processes (one EGL renderer each); per-image progress via a queue; the
+    workers hand over their results as temporary files in ``spool_dir`` (the data set's folder), not through the
+    result pipe, which made a worker wait for the driver to read a piece (the gap between a worker's pieces was
+    165-337 ms with 128-face pieces on the nearly idle machine)."""
     import multiprocessing as mp
     import queue as queue_mod
 
     ctx = mp.get_context("spawn")
     q = ctx.Queue()
-    args = (to_dict(cfg), model_dir, q, True)
+    args = (to_dict(cfg), model_dir, q, True, str(spool_dir))
 
     ticks = [0]
 
@@ -254,7 +265,7 @@ def render_dataset(cfg: SyntheticConfig, out_dir: str | os.PathLike, workers: in
             if ray_engine is not None:
                 results = ray_engine.run(to_dict(cfg), mdir, pieces, tick)
             else:
-                results = _run_pool(cfg, mdir, pieces, workers, tick)
+                results = _run_pool(cfg, mdir, pieces, workers, tick, out)
             for piece, res in results:
                 cpu += res.get("cpu_seconds", 0.0)
                 thread_cpu += res.get("thread_cpu_seconds", 0.0)

@@ -11,6 +11,7 @@ import io
 import json
 import os
 import sys
+import tempfile
 import time
 from pathlib import Path
 from typing import Any, Callable
@@ -53,8 +54,17 @@ def render_shard(renderer: FaceRenderer, shard: int, first: int, count: int, out
             "seconds": round(time.perf_counter() - t0, 3)}
 
 
+def _spool_file(spool_dir: str, shard: int, first: int) -> Path:
+    """A new temporary file in the data set's folder, named so that the driver's start-up clean-up of an
+    interrupted run's temporary files (``.shard_*.npz.*.tmp.npz``) removes it."""
+    fd, name = tempfile.mkstemp(prefix=f".{shard_name(shard)}.{first:08d}.", suffix=".tmp.npz", dir=spool_dir)
+    os.close(fd)
+    return Path(name)
+
+
 def render_piece(renderer: FaceRenderer, first: int, count: int, encode: bool,
-                 progress: Callable[[int], None] | None = None) -> dict[str, Any]:
+                 progress: Callable[[int], None] | None = None, shard: int = 0,
+                 spool_dir: str | None = None) -> dict[str, Any]:
     """Render images ``first .. first+count-1`` and return them for the driver to store.
 
     Args:
@@ -63,9 +73,14 @@ def render_piece(renderer: FaceRenderer, first: int, count: int, encode: bool,
         encode: True: return the shard file's bytes (``npz``, what :func:`render_shard` would write, with its
             ``sha256``); False: return the stacked per-image ``arrays`` (the driver joins the pieces of a shard).
         progress: called with 1 after every image.
+        shard: the shard's index (names the spool file).
+        spool_dir: a folder the driver reads too (the data set's folder, pool workers): the shard file or the
+            piece's arrays (an uncompressed npz) are written to a temporary file there and only its name is
+            returned (``file``), so the worker does not wait for the driver to read megabytes through a pipe.
 
     Returns:
-        ``{"npz": bytes, "sha256": hex}`` or ``{"arrays": {name: (n, ...)}}``, both with ``seconds`` (wall) and
+        ``{"npz": bytes, "sha256": hex}`` or ``{"arrays": {name: (n, ...)}}`` (with ``spool_dir``: ``{"file": path,
+        "sha256": hex}`` or ``{"file": path}``), all with ``seconds`` (wall) and
         ``cpu_seconds`` (the worker process's CPU time, all its threads) and ``thread_cpu_seconds`` (the rendering
         thread's alone; the rest is llvmpipe's and MediaPipe's threads and, on Ray, the worker's own service
         threads) of the piece.
@@ -80,6 +95,14 @@ def render_piece(renderer: FaceRenderer, first: int, count: int, encode: bool,
         out["sha256"] = hashlib.sha256(out["npz"]).hexdigest()
     else:
         out["arrays"] = arrays
+    if spool_dir is not None:
+        path = _spool_file(spool_dir, shard, first)
+        if encode:
+            path.write_bytes(out.pop("npz"))
+        else:
+            write_npz_deterministic(path, out.pop("arrays"), compress=False)
+        path.chmod(0o644)
+        out["file"] = str(path)
     out["seconds"] = round(time.perf_counter() - t0, 3)
     out["cpu_seconds"] = time.process_time() - c0  # this process's CPU (all its threads): load-independent cost
     out["thread_cpu_seconds"] = time.thread_time() - h0
@@ -132,12 +155,14 @@ def process_renderer(cfg_dict: dict, model_dir: str | None) -> FaceRenderer:
     return _W["renderer"]
 
 
-def pool_init(cfg_dict: dict, model_dir: str | None, queue: Any, single_thread: bool) -> None:
-    """Initializer of a multiprocessing pool worker."""
+def pool_init(cfg_dict: dict, model_dir: str | None, queue: Any, single_thread: bool,
+              spool_dir: str | None = None) -> None:
+    """Initializer of a multiprocessing pool worker (``spool_dir``: see :func:`render_piece`)."""
     configure_process(single_thread)
     _W["cfg_dict"] = cfg_dict
     _W["model_dir"] = model_dir
     _W["queue"] = queue
+    _W["spool_dir"] = spool_dir
 
 
 def pool_task(piece: tuple[int, int, int, bool]) -> tuple[tuple[int, int, int, bool], dict[str, Any]]:
@@ -145,5 +170,6 @@ def pool_task(piece: tuple[int, int, int, bool]) -> tuple[tuple[int, int, int, b
     result."""
     r = process_renderer(_W["cfg_dict"], _W["model_dir"])
     q = _W["queue"]
-    _, first, count, encode = piece
-    return piece, render_piece(r, first, count, encode, progress=(lambda n: q.put(n)) if q is not None else None)
+    shard, first, count, encode = piece
+    return piece, render_piece(r, first, count, encode, progress=(lambda n: q.put(n)) if q is not None else None,
+                               shard=shard, spool_dir=_W.get("spool_dir"))
