@@ -198,7 +198,7 @@ def render_dataset(cfg: SyntheticConfig, out_dir: str | os.PathLike, workers: in
     the differing keys. Stale temporary files of an interrupted run are removed. Besides the manifest's fields
     the result holds ``rendered`` (images), ``seconds`` (wall), ``startup_seconds`` (to the first progress tick),
     ``engine``, ``slots`` (parallel workers), ``pieces``, ``cpu_seconds`` (the workers' CPU time rendering; ``thread_cpu_seconds``: of it their rendering threads'),
-    ``engine_seconds`` (starting or reaching Ray), ``timeline`` (worker pid, start and end of every piece) and ``busy_seconds`` (the pieces' render time in the workers, so
+    ``engine_seconds`` (starting or reaching Ray), ``timeline`` (worker pid, start and end of every piece, its image count) and ``busy_seconds`` (the pieces' render time in the workers, so
     ``slots x (seconds - engine_seconds) - busy_seconds`` is the workers' idle time: start-up, scheduling, transfer).
     """
     out = ensure_writable_dir(out_dir)
@@ -251,7 +251,7 @@ def render_dataset(cfg: SyntheticConfig, out_dir: str | os.PathLike, workers: in
     engine, slots, pieces = ("ray" if ray else "process" if workers > 1 else "in-process"), max(1, workers), []
     ray_engine = None
     cpu = busy = engine_s = thread_cpu = 0.0
-    timeline: list[tuple[Any, float, float]] = []
+    timeline: list[tuple[Any, float, float, int]] = []
     try:
         if todo and ray:
             from facelight_torch.synth.ray_engine import RayEngine
@@ -271,7 +271,7 @@ def render_dataset(cfg: SyntheticConfig, out_dir: str | os.PathLike, workers: in
                 thread_cpu += res.get("thread_cpu_seconds", 0.0)
                 busy += res.get("seconds", 0.0)
                 if "t_start" in res:
-                    timeline.append((res.get("pid"), res["t_start"], res["t_end"]))
+                    timeline.append((res.get("pid"), res["t_start"], res["t_end"], piece[2]))
                 entry = writer.add(piece, res)
                 if entry is not None:
                     done[int(entry["index"])] = entry
@@ -300,5 +300,5 @@ def render_dataset(cfg: SyntheticConfig, out_dir: str | os.PathLike, workers: in
     result["thread_cpu_seconds"] = thread_cpu  # of it, the workers' rendering threads (pool and Ray)
     result["engine_seconds"] = engine_s  # starting (or connecting to) Ray
     result["busy_seconds"] = busy  # the pieces' render wall time in the workers (pool and Ray)
-    result["timeline"] = timeline  # (worker pid, start, end) per piece (pool and Ray; epoch seconds)
+    result["timeline"] = timeline  # (worker pid, start, end, images) per piece (pool and Ray; epoch seconds)
     return result

@@ -68,7 +68,8 @@ def compare_engines(config: str, limit: int, rounds: int = 3, cpus: int = 2, out
     """Interleaved A/B runs of the same render: a pool of ``cpus`` worker processes, then a local Ray with
     ``cpus`` CPUs (the order alternates each round), each into a fresh folder; per run: wall time, Ray's start-up,
     faces/s without it, the CPU of every process involved (driver, workers, Ray's daemons) per face, the workers'
-    render CPU per face (and of it their rendering threads'), and the workers' idle time per piece (``slots x (wall - Ray start-up) - render time``,
+    render CPU per face (and of it their rendering threads'), the steady-state rate (each worker's pieces after its
+    first, so without the start-up of workers and renderers: what a long render runs at), and the workers' idle time per piece (``slots x (wall - Ray start-up) - render time``,
     over the pieces: start-up of the renderers, scheduling, moving the result, the driver's writes, the tail) and
     the per-shard scheduling overhead: the median gap between the end of one piece and the start of the next on
     the same worker. ``shard_size`` overrides the config's (more, smaller shards: more gaps). Says whether all runs
@@ -106,12 +107,18 @@ def compare_engines(config: str, limit: int, rounds: int = 3, cpus: int = 2, out
                 n = res["rendered"]
                 run = wall - res["engine_seconds"]
                 idle = res["slots"] * run - res["busy_seconds"]
-                by_worker: dict[Any, list[tuple[float, float]]] = {}
-                for pid, a, b in res["timeline"]:
-                    by_worker.setdefault(pid, []).append((a, b))
+                by_worker: dict[Any, list[tuple[float, float, int]]] = {}
+                for pid, a, b, k in res["timeline"]:
+                    by_worker.setdefault(pid, []).append((a, b, k))
                 gaps = [nxt[0] - cur[1] for w in by_worker.values() for cur, nxt in zip(sorted(w), sorted(w)[1:])]
+                # steady state: every worker's pieces after its first (renderer made, caches warm), their images
+                # over their span from the end of the first piece; summed over the workers
+                later = [(sorted(w)[0][1], sorted(w)[-1][1], sum(k for *_, k in sorted(w)[1:]))
+                         for w in by_worker.values() if len(w) > 1]
+                steady = sum(k / (b - a) for a, b, k in later if b > a) if later else float("nan")
                 rows.append({"round": r, "engine": mode, "faces": n, "wall_s": wall,
                              "ray_start_s": res["engine_seconds"], "faces_per_s": n / run,
+                             "steady_faces_per_s": steady,
                              "cpu_ms_per_face": 1e3 * cpu_all / n,
                              "render_cpu_ms_per_face": 1e3 * res["cpu_seconds"] / n,
                              "thread_cpu_ms_per_face": 1e3 * res.get("thread_cpu_seconds", 0.0) / n,
@@ -120,7 +127,8 @@ def compare_engines(config: str, limit: int, rounds: int = 3, cpus: int = 2, out
                              "load": (load0 + os.getloadavg()[0]) / 2, "sha": [s["sha256"] for s in res["shards"]]})
                 row = rows[-1]
                 print(f"round {r} {mode:7s}: {n} faces, wall {wall:6.1f} s (Ray start-up {row['ray_start_s']:4.1f} s), "
-                      f"{row['faces_per_s']:5.2f} faces/s without it, CPU {row['cpu_ms_per_face']:4.0f} ms/face all "
+                      f"{row['faces_per_s']:5.2f} faces/s without it ({row['steady_faces_per_s']:5.2f} steady), "
+                      f"CPU {row['cpu_ms_per_face']:4.0f} ms/face all "
                       f"processes ({row['render_cpu_ms_per_face']:4.0f} rendering, {row['thread_cpu_ms_per_face']:4.0f} in the rendering "
                       f"threads), {row['pieces']} pieces, idle "
                       f"{row['idle_s_per_piece']:.2f} s/piece, gap between a worker's pieces {row['gap_ms']:.0f} ms "
@@ -152,10 +160,13 @@ if __name__ == "__main__":
     a = ap.parse_args()
     rows = compare_engines(a.config, a.limit, a.rounds, a.cpus, shard_size=a.shard_size)
     med = {m: {k: float(np.median([x[k] for x in rows if x["engine"] == m]))
-               for k in ("faces_per_s", "cpu_ms_per_face", "render_cpu_ms_per_face", "idle_s_per_piece", "wall_s",
+               for k in ("faces_per_s", "steady_faces_per_s", "cpu_ms_per_face", "render_cpu_ms_per_face", "idle_s_per_piece", "wall_s",
                          "gap_ms", "load")}
            for m in ("process", "ray")}
     p, q = med["process"], med["ray"]
+    print(f"median of {a.rounds}: steady state (each worker's pieces after its first) process "
+          f"{p['steady_faces_per_s']:.2f} faces/s, ray {q['steady_faces_per_s']:.2f} "
+          f"({100 * (q['steady_faces_per_s'] / p['steady_faces_per_s'] - 1):+.1f} %)")
     print(f"median of {a.rounds}: process {p['faces_per_s']:.2f} faces/s, {p['cpu_ms_per_face']:.0f} ms CPU/face, "
           f"idle {p['idle_s_per_piece']:.2f} s/piece, gap {p['gap_ms']:.0f} ms; ray {q['faces_per_s']:.2f} faces/s "
           f"({100 * (q['faces_per_s'] / p['faces_per_s'] - 1):+.1f} %), {q['cpu_ms_per_face']:.0f} ms CPU/face "
