@@ -94,8 +94,10 @@ LOCAL_RAY_SYSTEM_CONFIG = {"metrics_report_interval_ms": 3_600_000, "task_events
 class RayEngine:
     """Connects to (or starts) Ray and runs pieces on long-lived render actors, one per CPU.
 
-    Each actor (``num_cpus=1``) keeps its renderer between pieces and pulls the next piece when it has returned
-    one (the driver keeps one piece in flight per actor, so a slow or restarted actor holds back no other work).
+    Each actor (``num_cpus=1``) keeps its renderer between pieces; the driver keeps two pieces queued on every
+    actor and gives it the next when it returns one, so an actor starts its next piece without waiting for the
+    driver (the gap between pieces was 90-120 ms with one in flight, load 17-21), and a slow or restarted actor
+    holds back at most one piece that another could have taken.
     An actor whose process dies is restarted by Ray (``max_restarts``) and the piece it was rendering is redone
     (``max_task_retries``); a piece's bytes depend only on the config, the seed and its image range, so the redone
     piece is the same.
@@ -164,8 +166,9 @@ class RayEngine:
                 pending[actor.render.remote(p, cfg_ref, model_dir)] = (actor, p)
 
         try:
-            for a in self._actors:
-                feed(a)
+            for _ in range(2):
+                for a in self._actors:
+                    feed(a)
             while pending:
                 ready, _ = ray.wait(list(pending), num_returns=1)
                 for ref in ready:
