@@ -1,7 +1,7 @@
-"""Render pieces of a face data set as Ray tasks: a local Ray with the machine's cores, or an existing cluster.
+"""Render pieces of a face data set on Ray actors: a local Ray with the machine's cores, or an existing cluster.
 
 One long-lived actor per CPU (:class:`RayEngine`) keeps its renderer and renders the pieces the driver hands it,
-one at a time (:func:`facelight_torch.synth.worker.render_piece`), returning the shard file's bytes (or a part's
+one after another (two queued; :func:`facelight_torch.synth.worker.render_piece`), returning the shard file's bytes (or a part's
 arrays) to the driver, which writes them: the output folder only has to exist where ``facelight render-faces``
 runs (a local folder or a shared filesystem path). An actor whose process dies is restarted by Ray and its piece
 redone (``max_restarts``, ``max_task_retries``); since a shard's bytes depend only on the config, the seed and
