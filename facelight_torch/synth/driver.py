@@ -2,7 +2,7 @@
 keeps ``manifest.json`` current.
 
 Engines: in-process (one worker), a pool of worker processes each with its own EGL renderer
-(``workers > 1``), or Ray tasks (:mod:`facelight_torch.synth.ray_engine`, a local Ray or a cluster). The unit of
+(``workers > 1``), or Ray actors, one per CPU (:mod:`facelight_torch.synth.ray_engine`, a local Ray or a cluster). The unit of
 work is a *piece*: a whole shard, whose worker returns the finished file's bytes, or, when there are fewer than two
 shards per worker to do (a short run, or the tail of one), a part of a shard whose images the driver joins and
 writes, so every core has work. A shard's bytes depend only on the config, the seed and its image range, never
@@ -92,12 +92,20 @@ class _ShardWriter:
         """Returns the shard's manifest entry when ``piece`` completes it, else None."""
         s, f, c, whole = piece
         target = self.out / shard_name(s)
+        spooled = result.pop("file", None)  # a pool worker's temporary file in this folder (worker.render_piece)
         if whole:
-            with atomic_path(target) as tmp:
-                tmp.write_bytes(result["npz"])
-                tmp.chmod(0o644)
+            if spooled is not None:
+                os.replace(spooled, target)
+            else:
+                with atomic_path(target) as tmp:
+                    tmp.write_bytes(result["npz"])
+                    tmp.chmod(0o644)
             return {"file": target.name, "index": s, "first": f, "count": c, "sha256": result["sha256"],
                     "seconds": result["seconds"]}
+        if spooled is not None:
+            with np.load(spooled) as z:
+                result["arrays"] = {k: z[k] for k in z.files}
+            Path(spooled).unlink()
         got = self.parts.setdefault(s, {})
         got[f] = result
         if len(got) < self.expected[s]:
@@ -122,21 +130,28 @@ def _timed_pool_task(piece: Piece) -> tuple[Piece, dict[str, Any]]:
 
 
 def _run_pool(cfg: SyntheticConfig, model_dir: str | None, pieces: list[Piece], workers: int,
-              tick: Callable[[int], None]) -> Iterator[tuple[Piece, dict[str, Any]]]:
-    """Pieces on a pool of spawned worker processes (one EGL renderer each); per-image progress via a queue."""
+              tick: Callable[[int], None], spool_dir: Path) -> Iterator[tuple[Piece, dict[str, Any]]]:
+    """Pieces on a pool of spawned worker processes (one EGL renderer each); per-image progress via a queue; the
+    workers hand over their results as temporary files in ``spool_dir`` (the data set's folder), not through the
+    result pipe, which made a worker wait for the driver to read a piece (the gap between a worker's pieces was
+    165-337 ms with 128-face pieces on the nearly idle machine)."""
     import multiprocessing as mp
     import queue as queue_mod
 
     ctx = mp.get_context("spawn")
     q = ctx.Queue()
-    args = (to_dict(cfg), model_dir, q, True)
+    args = (to_dict(cfg), model_dir, q, True, str(spool_dir))
+
+    ticks = [0]
 
     def drain(timeout: float | None = None) -> None:
         while True:
             try:
-                tick(q.get(timeout=timeout) if timeout else q.get_nowait())
+                n = q.get(timeout=timeout) if timeout else q.get_nowait()
             except queue_mod.Empty:
                 return
+            ticks[0] += n
+            tick(n)
 
     with ctx.Pool(min(workers, len(pieces)), initializer=worker.pool_init, initargs=args) as pool:
         pending = pool.imap_unordered(_timed_pool_task, pieces)
@@ -149,7 +164,16 @@ def _run_pool(cfg: SyntheticConfig, model_dir: str | None, pieces: list[Piece], 
                     drain()
             drain()
             yield item
-        drain(0.05)  # late progress messages
+        # the workers' last progress messages may still be in the queue's pipe: wait for exactly those (one per
+        # image), not for a fixed time
+        expected, t_end = sum(c for _, _, c, _ in pieces), time.perf_counter() + 5.0
+        while ticks[0] < expected and time.perf_counter() < t_end:
+            try:
+                n = q.get(timeout=0.05)
+            except queue_mod.Empty:
+                continue
+            ticks[0] += n
+            tick(n)
 
 
 def render_dataset(cfg: SyntheticConfig, out_dir: str | os.PathLike, workers: int = 1, limit: int | None = None,
@@ -165,7 +189,7 @@ def render_dataset(cfg: SyntheticConfig, out_dir: str | os.PathLike, workers: in
         limit: render only the first ``limit`` images.
         model_dir: SFM folder (default ``shared_dir()/facemodels/sfm``; on a Ray cluster a path every node sees).
         progress: tqdm progress bar on stderr.
-        ray: run the pieces as Ray tasks (needs ``pip install "facelight[cluster]"``).
+        ray: run the pieces on Ray actors, one per CPU (needs ``pip install "facelight[cluster]"``).
         ray_address: an existing Ray cluster (``ray.init(address=...)``, e.g. ``auto`` or ``HEAD_IP:6379``);
             None starts a local Ray.
 
@@ -173,8 +197,8 @@ def render_dataset(cfg: SyntheticConfig, out_dir: str | os.PathLike, workers: in
     every other shard is (re-)rendered. A manifest written by a different config or seed is an error naming
     the differing keys. Stale temporary files of an interrupted run are removed. Besides the manifest's fields
     the result holds ``rendered`` (images), ``seconds`` (wall), ``startup_seconds`` (to the first progress tick),
-    ``engine``, ``slots`` (parallel workers), ``pieces``, ``cpu_seconds`` (the workers' CPU time rendering),
-    ``engine_seconds`` (starting or reaching Ray), ``timeline`` (worker pid, start and end of every piece) and ``busy_seconds`` (the pieces' render time in the workers, so
+    ``engine``, ``slots`` (parallel workers), ``pieces``, ``cpu_seconds`` (the workers' CPU time rendering; ``thread_cpu_seconds``: of it their rendering threads'),
+    ``engine_seconds`` (starting or reaching Ray), ``timeline`` (worker pid, start and end of every piece, its image count) and ``busy_seconds`` (the pieces' render time in the workers, so
     ``slots x (seconds - engine_seconds) - busy_seconds`` is the workers' idle time: start-up, scheduling, transfer).
     """
     out = ensure_writable_dir(out_dir)
@@ -226,8 +250,8 @@ def render_dataset(cfg: SyntheticConfig, out_dir: str | os.PathLike, workers: in
 
     engine, slots, pieces = ("ray" if ray else "process" if workers > 1 else "in-process"), max(1, workers), []
     ray_engine = None
-    cpu = busy = engine_s = 0.0
-    timeline: list[tuple[Any, float, float]] = []
+    cpu = busy = engine_s = thread_cpu = 0.0
+    timeline: list[tuple[Any, float, float, int]] = []
     try:
         if todo and ray:
             from facelight_torch.synth.ray_engine import RayEngine
@@ -241,12 +265,13 @@ def render_dataset(cfg: SyntheticConfig, out_dir: str | os.PathLike, workers: in
             if ray_engine is not None:
                 results = ray_engine.run(to_dict(cfg), mdir, pieces, tick)
             else:
-                results = _run_pool(cfg, mdir, pieces, workers, tick)
+                results = _run_pool(cfg, mdir, pieces, workers, tick, out)
             for piece, res in results:
                 cpu += res.get("cpu_seconds", 0.0)
+                thread_cpu += res.get("thread_cpu_seconds", 0.0)
                 busy += res.get("seconds", 0.0)
                 if "t_start" in res:
-                    timeline.append((res.get("pid"), res["t_start"], res["t_end"]))
+                    timeline.append((res.get("pid"), res["t_start"], res["t_end"], piece[2]))
                 entry = writer.add(piece, res)
                 if entry is not None:
                     done[int(entry["index"])] = entry
@@ -272,7 +297,8 @@ def render_dataset(cfg: SyntheticConfig, out_dir: str | os.PathLike, workers: in
     result["startup_seconds"] = (first_tick[0] - t0) if first_tick else 0.0
     result["engine"], result["slots"], result["pieces"] = engine, slots, len(pieces)
     result["cpu_seconds"] = cpu  # CPU time of the render workers (in-process: incl. renderer set-up)
+    result["thread_cpu_seconds"] = thread_cpu  # of it, the workers' rendering threads (pool and Ray)
     result["engine_seconds"] = engine_s  # starting (or connecting to) Ray
     result["busy_seconds"] = busy  # the pieces' render wall time in the workers (pool and Ray)
-    result["timeline"] = timeline  # (worker pid, start, end) per piece (pool and Ray; epoch seconds)
+    result["timeline"] = timeline  # (worker pid, start, end, images) per piece (pool and Ray; epoch seconds)
     return result
