@@ -33,8 +33,10 @@ def _rel(a: np.ndarray, b: np.ndarray, floor: float = 1e-2) -> float:
     return float(np.abs(a - b).max() / max(np.abs(b).max(), floor)) if a.size else 0.0
 
 
-def check_cases(model, rng: np.random.Generator, n_random: int = 6, yale: bool = True) -> list[tuple[str, np.ndarray, np.ndarray]]:
-    """(name, image uint8 (H, W, 3), points float32 (J, 2)) check inputs for a FaceLightModel."""
+def check_cases(model, rng: np.random.Generator, n_random: int = 6, yale: bool = True,
+                n_broad: int = 0) -> list[tuple[str, np.ndarray, np.ndarray]]:
+    """(name, image uint8 (H, W, 3), points float32 (J, 2)) check inputs for a FaceLightModel (``n_broad``:
+    that many :func:`broad_cases` at the end)."""
     import cv2
 
     J = model.num_points
@@ -91,7 +93,49 @@ def check_cases(model, rng: np.random.Generator, n_random: int = 6, yale: bool =
     cases.append(("edge:black", np.zeros((64, 64, 3), np.uint8), (rng.random((J, 2)) * 60).astype(np.float32)))
     cases.append(("edge:saturated", np.full((64, 64, 3), 255, np.uint8), (rng.random((J, 2)) * 60).astype(np.float32)))
     cases.append(("edge:tiny-image", rng.integers(0, 256, (1, 1, 3), dtype=np.uint8), np.zeros((J, 2), np.float32)))
+    if n_broad:
+        cases += broad_cases(model, rng, n_broad)
     return cases
+
+
+def broad_cases(model, rng: np.random.Generator, n: int = 8) -> list[tuple[str, np.ndarray, np.ndarray]]:
+    """Broad lights (environments: some ambient plus one to three wide von Mises-Fisher lobes ``T E``), where
+    ``auto``'s broad step can replace the single light; the last two with 5 % and 20 % of the points missing.
+
+    Each point gets its own 8 x 8 cell, the cells in the order of the values (a snake), so the footprint's taps
+    read the point's value or its neighbours' nearly equal ones: the samples are the rendering ``T E``."""
+    from scipy.special import spherical_in
+    import torch
+
+    from facelight_torch.light.sh import sh_basis
+
+    J, L, cell = model.num_points, model.degree, 8
+    band = np.array([l for l in range(L + 1) for _ in range(2 * l + 1)])
+    side = int(np.ceil(np.sqrt(J)))
+    ij = np.array([(r, cc if r % 2 == 0 else side - 1 - cc) for r in range(side) for cc in range(side)])[:J]
+    out = []
+    for k in range(n):
+        E = 0.2 * rng.random() * np.eye(1, model.T.shape[1])[0]
+        for _ in range(int(rng.integers(1, 4))):
+            mu = rng.standard_normal(3)
+            mu[2] = abs(mu[2]) + 0.2
+            mu /= np.linalg.norm(mu)
+            kap = rng.uniform(0.5, 4.0)
+            z = 4 * np.pi * np.exp(-kap) * spherical_in(np.arange(L + 1), kap)
+            E = E + rng.uniform(0.3, 1.0) * z[band] * sh_basis(torch.from_numpy(mu), L).numpy()
+        I = np.clip(model.T @ E, 0, None)
+        I = I / max(np.median(I), 1e-6) * 0.35
+        order = np.argsort(I)
+        grid = np.full((side, side), float(I[order[-1]]))
+        grid[ij[:, 0], ij[:, 1]] = I[order]
+        img = np.kron(grid, np.ones((cell, cell)))
+        pts = np.empty((J, 2), np.float32)
+        pts[order] = (ij[:, ::-1] * cell + cell / 2).astype(np.float32)  # x, y of each point's cell centre
+        if k >= n - 2:
+            pts[rng.random(J) < (0.05 if k == n - 2 else 0.2)] = np.nan
+        g = np.clip(img * 255, 0, 255)
+        out.append((f"broad:{k}", np.stack([g * 0.9, g, g * 1.05], -1).clip(0, 255).astype(np.uint8), pts))
+    return out
 
 
 def check_estimator(onnx_bytes: bytes, model, cases, rtol: float = RTOL) -> dict:
@@ -99,8 +143,10 @@ def check_estimator(onnx_bytes: bytes, model, cases, rtol: float = RTOL) -> dict
     import onnxruntime as ort
     import torch
 
-    from .wrapper import ESTIMATOR_OUTPUTS, export_module
+    from .wrapper import ESTIMATOR_OUTPUTS, broad_auto, export_module
 
+    if broad_auto(model.settings):
+        return check_auto(onnx_bytes, model, cases, rtol)
     so = ort.SessionOptions()
     so.intra_op_num_threads = 1
     so.log_severity_level = 3
@@ -126,6 +172,62 @@ def check_estimator(onnx_bytes: bytes, model, cases, rtol: float = RTOL) -> dict
                 bad.append(f"{name}: {k} differs by {e:.2e} relative")
     if bad:
         raise FacelightError("ONNX estimator does not match PyTorch: " + "; ".join(bad[:6]))
+    return worst
+
+
+def check_auto(onnx_bytes: bytes, model, cases, rtol: float = RTOL) -> dict:
+    """The ``auto`` (broad rule) graph against numpy: ``sh``, ``rms``, ``confidence``, the status and the choice
+    (``choice`` output vs ``Estimate.model``) against :class:`~facelight_torch.light.estimator.LightEstimator`'s
+    auto on the same footprint samples (the PyTorch module's), the single light's direction, intensity and
+    ambient (which ``auto`` reports) against the PyTorch single-light module. Returns the worst relative errors
+    and ``switched``: how many cases took the broad light (a check set without one raises)."""
+    import onnxruntime as ort
+    import torch
+
+    from facelight_torch.light.core import STATUS_OK
+
+    from .wrapper import ESTIMATOR_OUTPUTS, export_module
+
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = 1
+    so.log_severity_level = 3
+    sess = ort.InferenceSession(onnx_bytes, so, providers=["CPUExecutionProvider"])
+    single = export_module(model)  # the single light of auto (torch)
+    est = model.estimator  # numpy, solver auto
+    worst = {k: 0.0 for k in ESTIMATOR_OUTPUTS if k != "status"}
+    bad, switched, choices = [], 0, 0
+    for name, img, pts in cases:
+        got = dict(zip([o.name for o in sess.get_outputs()], sess.run(None, {"image": img, "points": pts})))
+        with torch.inference_mode():
+            ref = {k: v.numpy() for k, v in single(torch.from_numpy(img), torch.from_numpy(pts)).items()}
+            v, inside = single.sample(torch.from_numpy(img), torch.from_numpy(pts))
+        I = v.numpy()[:, ::-1].astype(np.float64)  # BGR -> RGB
+        I[~inside.numpy()] = np.nan
+        r = est.estimate(I)
+        st = int(got["status"][0])
+        if (st == STATUS_OK) != r.usable or st != int(ref["status"][0]):
+            bad.append(f"{name}: status {st} vs numpy usable {r.usable}, torch {int(ref['status'][0])}")
+            continue
+        ch = int(got["choice"][0])
+        if ch != int(r.usable and r.model != "single"):
+            bad.append(f"{name}: choice {ch} vs numpy {r.model}")
+            continue
+        switched += ch
+        choices += 1
+        if not r.usable:
+            continue
+        for k, want in (("sh", r.sh), ("rms", [r.rms]), ("confidence", [r.confidence]),
+                        ("direction", ref["direction"]), ("intensity", ref["intensity"]),
+                        ("ambient", ref["ambient"])):
+            e = _rel(got[k], np.asarray(want, np.float64).reshape(np.shape(got[k])))
+            worst[k] = max(worst[k], e)
+            if e > rtol:
+                bad.append(f"{name}: {k} differs by {e:.2e} relative")
+    if bad:
+        raise FacelightError("ONNX auto estimator does not match numpy: " + "; ".join(bad[:6]))
+    if not switched:
+        raise FacelightError("the auto check set has no case where the broad light wins: the check is incomplete")
+    worst["switched"] = switched
     return worst
 
 
@@ -172,7 +274,9 @@ def export_model(model_path: str | Path | None, out: str | Path, opset: int = 17
     except (RuntimeError, ValueError) as e:
         raise FacelightError(f"export failed: {e}") from None
     rng = np.random.default_rng(seed)
-    cases = check_cases(model, rng, yale=yale)
+    from .wrapper import broad_auto
+
+    cases = check_cases(model, rng, yale=yale, n_broad=8 if broad_auto(model.settings) else 0)
     worst = check_estimator(est_bytes, model, cases)
     worst_sh = check_shading(shade_bytes, model.degree, rng)
     with atomic_path(out) as t1, atomic_path(shading_out) as t2:
@@ -183,7 +287,9 @@ def export_model(model_path: str | Path | None, out: str | Path, opset: int = 17
                "yale_cases": sum(c[0].startswith("yale:") for c in cases), "max_rel_error": worst,
                "shading_max_rel_error": worst_sh, "opset": opset}
     if not quiet:
-        errs = ", ".join(f"{k} {v:.1e}" for k, v in worst.items() if k != "status")
+        errs = ", ".join(f"{k} {v:.1e}" for k, v in worst.items() if k not in ("status", "switched"))
+        if "switched" in worst:
+            errs += f" (auto vs numpy; the broad light on {worst['switched']} inputs, the choice identical)"
         print(f"checked estimator on {len(cases)} inputs ({summary['yale_cases']} Yale B, synthetic, random, edge "
               f"cases) vs PyTorch: max relative error {errs}; status identical")
         print(f"checked shading graph: max relative error {worst_sh:.1e}")

@@ -80,9 +80,13 @@ class _Builder:
         return name
 
 
-def single_graph(est, opset: int = 17):
+def single_graph(est, opset: int = 17, broad=None):
     """The ONNX ModelProto of a :class:`~facelight_torch.light.fast_single.FastSingleEstimator` (inputs ``image``
-    uint8 [H, W, 3], ``points`` float32 [J, 2]; outputs as :data:`export.wrapper.ESTIMATOR_OUTPUTS`)."""
+    uint8 [H, W, 3], ``points`` float32 [J, 2]; outputs as :data:`export.wrapper.ESTIMATOR_OUTPUTS`).
+
+    ``broad``: a :class:`~facelight_torch.light.estimator.LightEstimator` with solver ``auto`` and choice rule
+    ``broad`` (same T, weights and settings as ``est`` but the solver): the graph then adds the broad rule's step
+    (:func:`_broad_step`) and an output ``choice`` int32 [1] (1 = the broad light's ``sh``)."""
     import onnx
     from onnx import TensorProto as TP
 
@@ -265,6 +269,12 @@ def single_graph(est, opset: int = 17):
     den = op("Add", fD(1.0), op("Mul", *[op("Mul", rms, fD(0.5 / st.noise_sigma))] * 2))
     conf = op("Mul", op("Div", op("Mul", op("Mul", n, fD(1.0 / J)), op("Sqrt", rel)), den), hasD)
     conf = op("Clip", conf, fD(0.0), fD(1.0))
+    choice = None
+    if broad is not None:  # auto, broad rule: the broad light's step, run only for a partly ambient single light
+        sh, rms, conf, choice = _broad_step(g, broad, est, dict(
+            G=G, B4=B4, sh4=sh4, cc=cc, rms=rms, conf=conf, sh=sh, scl=scl, n=n, rel=rel, hasD=hasD, status=status,
+            s0=s0, a0=op("Reshape", op("Slice", op("Reshape", a4, i64(-1)), i64(0), i64(1)), i64()),
+            d1=op("Reshape", op("Slice", d4, i64(3), i64(4)), i64())), npd, TD)
     # every output in one vector: the finiteness test (status 3), the cast, the zeroing of unusable frames
     vec = op("Concat", op("Reshape", sh, i64(-1)), ia, op("Reshape", conf, i64(1)), op("Reshape", rms, i64(1)),
              axis=0)  # (3 K + 4,) [sh, intensity, ambient, confidence, rms]
@@ -282,6 +292,10 @@ def single_graph(est, opset: int = 17):
                                          [sh_flat, "intensity", "ambient", "confidence", "rms", "direction"], axis=0))
     g.named("sh", "Reshape", sh_flat, i64(3, K))
     g.named("status", "Reshape", op("Cast", status, to=TP.INT32), i64(1))
+    outs_extra = []
+    if choice is not None:  # 1 where the broad light replaced the single light (on a usable frame)
+        g.named("choice", "Reshape", op("Cast", op("And", choice, good), to=TP.INT32), i64(1))
+        outs_extra = [onnx.helper.make_tensor_value_info("choice", TP.INT32, [1])]
 
     vi = onnx.helper.make_tensor_value_info
     graph = onnx.helper.make_graph(
@@ -289,8 +303,122 @@ def single_graph(est, opset: int = 17):
         [vi("image", TP.UINT8, ["H", "W", 3]), vi("points", TP.FLOAT, [J, 2])],
         [vi("sh", TP.FLOAT, [3, K]), vi("direction", TP.FLOAT, [3]), vi("intensity", TP.FLOAT, [1]),
          vi("confidence", TP.FLOAT, [1]), vi("status", TP.INT32, [1]), vi("ambient", TP.FLOAT, [1]),
-         vi("rms", TP.FLOAT, [1])],
+         vi("rms", TP.FLOAT, [1])] + outs_extra,
         initializer=g.inits)
     model = onnx.helper.make_model(graph, opset_imports=[onnx.helper.make_opsetid("", opset)])
     model.ir_version = min(model.ir_version, 8)
     return model
+
+
+#: Newton-Schulz steps of the broad light's inverse for frames with missing positions (exact to rounding when
+#: the downdated metric keeps at least (1 - rho) of the full one's information in every direction, rho^(2^N) < 1e-9)
+NS_STEPS = 12
+NS_TOL = 1e-9
+
+
+def _broad_step(g: _Builder, ref, est, V: dict, npd, TD):
+    """The broad rule's step of ``auto`` (:meth:`LightEstimator._estimate_broad` and :meth:`_prefer_broad`) on the
+    single light's terms ``V`` (normalised units: ``B4`` (4, K), ``sh4`` (4, K), ``cc``, ``G`` the frame's metric),
+    inside an ``If`` that runs only when the frame is usable and the single light's ambient share reaches the
+    rule's lower threshold (the video loop's frames mostly skip it).
+
+    The broad light ``X = (G + lam tr(G) / K diag(w))^-1 B`` uses the inverse of the all-valid metric (a
+    constant, as the numpy solver's cache) refined by Newton-Schulz steps ``X <- X (2 - A X)`` for the frame's own
+    metric: the residual ``1 - A X`` squares every step and starts as ``(A_full - A) A_full^-1``, whose
+    eigenvalues lie in [0, 1) (the missing rows only remove information), so the steps converge; a frame whose
+    residual stays above :data:`NS_TOL` after :data:`NS_STEPS` keeps the single light (``choice`` 0).
+
+    Returns (sh (3, K), rms, confidence, choice bool) as graph names."""
+    onnx = g.onnx
+    from onnx import TensorProto as TP
+
+    from facelight_torch.light.core import C1, LUMA, Y00
+
+    s = ref.settings
+    K, J = ref.K, ref.J
+    op, c = g.op, g.const
+    fD = lambda v: c(np.array(v, npd))  # noqa: E731
+    i64 = lambda *v: c(np.array(v, np.int64))  # noqa: E731
+    # the gate: usable and the single light's ambient share >= the lower of the two share thresholds
+    inten = op("Mul", V["s0"], V["d1"])
+    amb = V["a0"]
+    share1 = op("Where", op("Greater", amb, fD(0.0)),
+                op("Clip", op("Sub", fD(1.0), op("Div", op("Mul", inten, fD(Y00)), op("Max", amb, fD(1e-300)))),
+                   fD(0.0), fD(1.0)),
+                op("Where", op("Greater", inten, fD(0.0)), fD(0.0), fD(1.0)))
+    gate = op("And", op("Equal", V["status"], fD(STATUS_OK)),
+              op("GreaterOrEqual", share1, fD(ref._share_threshold())))
+
+    # ---- then: the broad light, the tests, the replaced outputs (a sub-builder: its own names and constants)
+    b = _Builder(onnx)
+    b._n = 1_000_000
+    bo, bc = b.op, b.const
+    bD = lambda v: bc(np.array(v, npd))  # noqa: E731
+    b64 = lambda *v: bc(np.array(v, np.int64))  # noqa: E731
+    lobes = ref._broad_model() == "lobes"
+    lam = s.lobe_ridge if lobes else s.smooth_ridge
+    wd = ref.lobe_diag if lobes else ref.ridge_diag
+    X0 = ref._linear_solve(ref._G_full, np.eye(K), lam, K, True, lobes)  # the numpy solver's cached inverse
+    eye = np.eye(K)
+    G = V["G"]
+    trG = bo("ReduceSum", bo("Mul", G, bc(eye.astype(npd))), keepdims=0)
+    A = bo("Add", G, bo("Mul", trG, bc((np.diag(lam * wd + 1e-12) / K).astype(npd))))
+    X = bc(X0.astype(npd))
+    two = bc((2.0 * eye).astype(npd))
+    for _ in range(NS_STEPS):
+        X = bo("MatMul", X, bo("Sub", two, bo("MatMul", A, X)))
+    res = bo("ReduceMax", bo("Abs", bo("Sub", bc(eye.astype(npd)), bo("MatMul", A, X))), keepdims=0)
+    conv = bo("Less", res, bD(NS_TOL))
+    B3 = bo("Slice", V["B4"], b64(1), b64(4), b64(0))  # (3, K) R, G, B
+    XT = bo("MatMul", B3, X)  # (3, K): the broad light per channel (A symmetric)
+    luma = bc(LUMA.reshape(1, 3).astype(npd))
+    E1 = bo("MatMul", luma, bo("Slice", V["sh4"], b64(1), b64(4), b64(0)))  # (1, K) as LUMA @ r1.sh
+    E2 = bo("MatMul", luma, XT)
+    bl2 = bo("Mul", bo("MatMul", luma, B3), bD(2.0))  # 2 b
+
+    def rss(E):
+        f = bo("ReduceSum", bo("Mul", E, bo("Sub", bo("MatMul", E, G), bl2)), keepdims=0)
+        return bo("Max", bo("Add", f, V["cc"]), bD(0.0))
+
+    rss1, rss2 = rss(E1), rss(E2)
+    e10 = bo("Reshape", bo("Slice", E1, b64(0), b64(1), b64(1)), b64())
+    u1 = bo("Slice", E1, b64(1), b64(4), b64(1))
+    u2 = bo("Slice", E2, b64(1), b64(4), b64(1))
+    n1 = bo("Sqrt", bo("ReduceSumSquare", u1, keepdims=0))
+    n2 = bo("Sqrt", bo("ReduceSumSquare", u2, keepdims=0))
+    share = bo("Where", bo("Greater", e10, bD(0.0)),
+               bo("Sub", bD(1.0), bo("Div", bo("Mul", n1, bD(Y00 / C1)), bo("Max", e10, bD(1e-300)))), bD(0.0))
+    cos = bo("Where", bo("Equal", n1, bD(0.0)), bD(1.0),
+             bo("Where", bo("Equal", n2, bD(0.0)), bD(-1.0),
+                bo("Div", bo("ReduceSum", bo("Mul", u1, u2), keepdims=0),
+                   bo("Max", bo("Mul", n1, n2), bD(1e-300)))))
+    rss1f = bo("Max", rss1, bD(1e-300))
+    passes = []
+    for min_share, max_rms, ratio, agree in (
+            (s.choice_broad_share, s.choice_broad_max_rms, s.choice_broad_ratio, s.choice_broad_agree_deg),
+            (s.choice_broad2_share, s.choice_broad2_max_rms, s.choice_broad2_ratio, s.choice_broad2_agree_deg)):
+        t = bo("And", bo("GreaterOrEqual", share, bD(min_share)), bo("LessOrEqual", V["rms"], bD(max_rms)))
+        t = bo("And", t, bo("LessOrEqual", rss2, bo("Mul", rss1f, bD(ratio))))
+        passes.append(bo("And", t, bo("GreaterOrEqual", cos, bD(math.cos(math.radians(agree))))))
+    switch = bo("And", bo("Or", *passes), conv)
+    rms2 = bo("Where", bo("Greater", rss1, bD(0.0)),
+              bo("Mul", V["rms"], bo("Sqrt", bo("Div", rss2, rss1f))), V["rms"])
+    den = bo("Add", bD(1.0), bo("Mul", *[bo("Mul", rms2, bD(0.5 / s.noise_sigma))] * 2))
+    conf2 = bo("Clip", bo("Mul", bo("Div", bo("Mul", bo("Mul", V["n"], bD(1.0 / J)), bo("Sqrt", V["rel"])), den),
+                          V["hasD"]), bD(0.0), bD(1.0))
+    outs = [b.named("then_sh", "Where", switch, bo("Mul", XT, V["scl"]), V["sh"]),
+            b.named("then_rms", "Where", switch, rms2, V["rms"]),
+            b.named("then_conf", "Where", switch, conf2, V["conf"]),
+            b.named("then_choice", "Identity", switch)]
+    vi = onnx.helper.make_tensor_value_info
+    types = [TD, TD, TD, TP.BOOL]
+    then_g = onnx.helper.make_graph(b.nodes, "broad_then", [], [vi(o, t, None) for o, t in zip(outs, types)],
+                                    initializer=b.inits)
+    e = _Builder(onnx)
+    e._n = 2_000_000
+    eouts = [e.named("else_sh", "Identity", V["sh"]), e.named("else_rms", "Identity", V["rms"]),
+             e.named("else_conf", "Identity", V["conf"]),
+             e.named("else_choice", "Identity", e.const(np.array(False)))]
+    else_g = onnx.helper.make_graph(e.nodes, "broad_else", [], [vi(o, t, None) for o, t in zip(eouts, types)],
+                                    initializer=e.inits)
+    return tuple(op("If", gate, n_out=4, then_branch=then_g, else_branch=else_g))

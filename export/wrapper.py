@@ -85,6 +85,14 @@ class EstimatorOnnxModel(nn.Module):
 EXPORT_DTYPE = torch.float64
 
 
+def broad_auto(settings) -> bool:
+    """True for solver ``auto`` with the broad rule as the ONNX graph writes it (not robust, the single light's
+    direction reported): the single light's graph plus the broad step (:func:`export.fast_graph.single_graph`)."""
+    s = settings
+    return (s.solver == "auto" and s.choice_rule == "broad" and not s.robust
+            and s.choice_broad_direction == "single")
+
+
 def export_module(model) -> nn.Module:
     """The torch estimator exactly as it is exported (the reference the export check compares against).
 
@@ -94,6 +102,8 @@ def export_module(model) -> nn.Module:
     """
     if model.settings.solver == "single" and not model.settings.robust:
         return FastSingleEstimator.from_model(model, EXPORT_DTYPE).eval()
+    if broad_auto(model.settings):  # the single light of auto; the broad step is written by export.fast_graph
+        return FastSingleEstimator.from_model(model.with_settings(solver="single", polish=False), EXPORT_DTYPE).eval()
     return TorchLightEstimator.from_model(model, EXPORT_DTYPE).eval()
 
 
@@ -153,7 +163,7 @@ def export_estimator_bytes(model, opset: int = DEFAULT_OPSET) -> bytes:
     if isinstance(est, FastSingleEstimator):  # written node by node (export.fast_graph), not traced
         from .fast_graph import single_graph
 
-        proto = single_graph(est, opset)
+        proto = single_graph(est, opset, model.estimator if broad_auto(model.settings) else None)
     else:
         wrapper = EstimatorOnnxModel(est).eval()
         J = model.num_points
