@@ -208,6 +208,16 @@ class OnnxLightModel:
         self.session.run_with_iobinding(io)
         return {k: v.copy() for k, v in self._out.items()} if copy else self._out
 
+    def _model_name(self, o: dict) -> str:
+        """``Estimate.model`` of a run: an ``auto`` graph's ``choice`` output names the light it took (the numpy
+        estimator's names: ``single`` or the broad model), else the file's solver."""
+        solver = str(self.meta.get("solver", ""))
+        if "choice" not in o:
+            return solver
+        if not o["choice"][0]:
+            return "single"
+        return str(self.meta["settings"].get("choice_broad_model", "lobes"))
+
     def estimate_image(self, image: np.ndarray, landmarks: np.ndarray | None,
                        visible: np.ndarray | None = None) -> Estimate:
         """Light from one uint8 image (grey or BGR) and its landmarks (None = no face -> unusable), in the head
@@ -233,8 +243,7 @@ class OnnxLightModel:
         if status != STATUS_OK:
             return Estimate.unusable(C, K, status_reason(status))
         est = Estimate(sh, o["direction"].astype(np.float64), float(o["intensity"][0]), float(o["ambient"][0]),
-                       float(o["confidence"][0]), True, "", str(self.meta.get("solver", "")), float(o["rms"][0]),
-                       None)
+                       float(o["confidence"][0]), True, "", self._model_name(o), float(o["rms"][0]), None)
         # the model's direction for nearly all-ambient estimates (as the numpy estimator reports it)
         return with_directionless_prior(est, self.meta["settings"].get("directionless_direction"))
 

@@ -256,3 +256,32 @@ def test_fast_single_graph_matches_the_traced_estimator(small_model, small_onnx)
         assert np.abs(got["sh"] - want["sh"]).max() <= 1e-4 * scale, name
         assert np.allclose(got["direction"], want["direction"], atol=1e-5), name
         assert abs(float(got["confidence"][0]) - float(want["confidence"][0])) < 1e-4, name
+
+
+def test_auto_graph_matches_numpy_auto_including_switches_and_missing_points(small_model, small_onnx):
+    """solver auto (broad rule): the graph's broad step (an If after the single light, Newton-Schulz for the
+    downdated metric) against the numpy LightEstimator's auto on the same samples: sh, rms, confidence, status and
+    the choice; the check set holds frames where the broad light wins, with and without missing points."""
+    import onnxruntime as ort
+
+    from export.cli import check_auto, check_cases
+    from export.wrapper import export_estimator_bytes
+
+    auto = small_model.with_settings(solver="auto")
+    b = export_estimator_bytes(auto)
+    sess = ort.InferenceSession(b, providers=["CPUExecutionProvider"])
+    assert "choice" in [o.name for o in sess.get_outputs()]
+    assert "choice" not in [o.name for o in _session(small_onnx).get_outputs()]  # single: the graph as before
+    rng = np.random.default_rng(4)
+    cases = check_cases(auto, rng, n_random=8, yale=False, n_broad=8)
+    for name, img, pts in list(cases):  # every usable case again with 10 % and 60 % of its points missing
+        for frac in (0.1, 0.6):
+            p = pts.copy()
+            p[rng.random(len(p)) < frac] = np.nan
+            cases.append((f"{name}-missing{frac}", img, p))
+    worst = check_auto(b, auto, cases)  # raises on > 1e-4 relative, a status or a choice mismatch
+    assert worst["switched"] >= 3
+    assert all(v <= 1e-4 for k, v in worst.items() if k != "switched")
+    switched_missing = [n for n, img, p in cases if np.isnan(p).any()
+                        and sess.run(["choice"], {"image": img, "points": p})[0][0] == 1]
+    assert switched_missing, "no frame with missing points took the broad light"
