@@ -325,7 +325,8 @@ def _broad_step(g: _Builder, ref, est, V: dict, npd, TD):
     The broad light ``X = (G + lam tr(G) / K diag(w))^-1 B`` uses the inverse of the all-valid metric (a
     constant, as the numpy solver's cache) refined by Newton-Schulz steps ``X <- X (2 - A X)`` for the frame's own
     metric: the residual ``1 - A X`` squares every step and starts as ``(A_full - A) A_full^-1``, whose
-    eigenvalues lie in [0, 1) (the missing rows only remove information), so the steps converge; a frame whose
+    eigenvalues lie in [0, 1) (the missing rows only remove information), so the steps converge (a nested ``If``
+    skips them when every position is valid); a frame whose
     residual stays above :data:`NS_TOL` after :data:`NS_STEPS` keeps the single light (``choice`` 0).
 
     Returns (sh (3, K), rms, confidence, choice bool) as graph names."""
@@ -340,8 +341,10 @@ def _broad_step(g: _Builder, ref, est, V: dict, npd, TD):
     fD = lambda v: c(np.array(v, npd))  # noqa: E731
     i64 = lambda *v: c(np.array(v, np.int64))  # noqa: E731
     # the gate: usable and the single light's ambient share >= the lower of the two share thresholds
+    # (the luminance light's band 0 a + Y00 s, as the numpy estimator's Estimate.ambient; the graph's own
+    # ``ambient`` output is the amplitude a)
     inten = op("Mul", V["s0"], V["d1"])
-    amb = V["a0"]
+    amb = op("Add", V["a0"], op("Mul", V["s0"], fD(Y00)))
     share1 = op("Where", op("Greater", amb, fD(0.0)),
                 op("Clip", op("Sub", fD(1.0), op("Div", op("Mul", inten, fD(Y00)), op("Max", amb, fD(1e-300)))),
                    fD(0.0), fD(1.0)),
@@ -363,12 +366,26 @@ def _broad_step(g: _Builder, ref, est, V: dict, npd, TD):
     G = V["G"]
     trG = bo("ReduceSum", bo("Mul", G, bc(eye.astype(npd))), keepdims=0)
     A = bo("Add", G, bo("Mul", trG, bc((np.diag(lam * wd + 1e-12) / K).astype(npd))))
-    X = bc(X0.astype(npd))
-    two = bc((2.0 * eye).astype(npd))
+    X0n = bc(X0.astype(npd))
+    # frames with every position valid use the constant inverse as it is (a nested If); the others refine it
+    ns = _Builder(onnx)
+    ns._n = 3_000_000
+    X = X0n
+    two = ns.const((2.0 * eye).astype(npd))
     for _ in range(NS_STEPS):
-        X = bo("MatMul", X, bo("Sub", two, bo("MatMul", A, X)))
-    res = bo("ReduceMax", bo("Abs", bo("Sub", bc(eye.astype(npd)), bo("MatMul", A, X))), keepdims=0)
-    conv = bo("Less", res, bD(NS_TOL))
+        X = ns.op("MatMul", X, ns.op("Sub", two, ns.op("MatMul", A, X)))
+    res = ns.op("ReduceMax", ns.op("Abs", ns.op("Sub", ns.const(eye.astype(npd)), ns.op("MatMul", A, X))),
+                keepdims=0)
+    ns_outs = [ns.named("ns_X", "Identity", X), ns.named("ns_conv", "Less", res, ns.const(np.array(NS_TOL, npd)))]
+    full = _Builder(onnx)
+    full._n = 4_000_000
+    full_outs = [full.named("full_X", "Identity", X0n), full.named("full_conv", "Identity", full.const(np.array(True)))]
+    vi = onnx.helper.make_tensor_value_info
+    X, conv = bo("If", bo("Equal", V["n"], bD(float(J))), n_out=2,
+                 then_branch=onnx.helper.make_graph(full.nodes, "broad_full", [], [vi(full_outs[0], TD, None),
+                                                    vi(full_outs[1], TP.BOOL, None)], initializer=full.inits),
+                 else_branch=onnx.helper.make_graph(ns.nodes, "broad_missing", [], [vi(ns_outs[0], TD, None),
+                                                    vi(ns_outs[1], TP.BOOL, None)], initializer=ns.inits))
     B3 = bo("Slice", V["B4"], b64(1), b64(4), b64(0))  # (3, K) R, G, B
     XT = bo("MatMul", B3, X)  # (3, K): the broad light per channel (A symmetric)
     luma = bc(LUMA.reshape(1, 3).astype(npd))
@@ -410,7 +427,6 @@ def _broad_step(g: _Builder, ref, est, V: dict, npd, TD):
             b.named("then_rms", "Where", switch, rms2, V["rms"]),
             b.named("then_conf", "Where", switch, conf2, V["conf"]),
             b.named("then_choice", "Identity", switch)]
-    vi = onnx.helper.make_tensor_value_info
     types = [TD, TD, TD, TP.BOOL]
     then_g = onnx.helper.make_graph(b.nodes, "broad_then", [], [vi(o, t, None) for o, t in zip(outs, types)],
                                     initializer=b.inits)
