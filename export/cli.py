@@ -99,7 +99,8 @@ def check_cases(model, rng: np.random.Generator, n_random: int = 6, yale: bool =
 
 
 def broad_cases(model, rng: np.random.Generator, n: int = 8) -> list[tuple[str, np.ndarray, np.ndarray]]:
-    """Broad lights (environments: some ambient plus one to three wide von Mises-Fisher lobes ``T E``), where
+    """Broad lights (environments: some ambient plus one to three wide von Mises-Fisher lobes ``T E``, every
+    other one with a key light; a random albedo per position, 15 %), where
     ``auto``'s broad step can replace the single light; the last two with 5 % and 20 % of the points missing.
 
     Each point gets its own 8 x 8 cell, the cells in the order of the values (a snake), so the footprint's taps
@@ -116,6 +117,10 @@ def broad_cases(model, rng: np.random.Generator, n: int = 8) -> list[tuple[str, 
     out = []
     for k in range(n):
         E = 0.2 * rng.random() * np.eye(1, model.T.shape[1])[0]
+        if k % 2:  # a key light too (ambient shares 0.2-0.5, where the share's definition matters)
+            mu = rng.standard_normal(3)
+            mu[2] = abs(mu[2]) + 0.5
+            E = E + rng.uniform(1.5, 3.0) * sh_basis(torch.from_numpy(mu / np.linalg.norm(mu)), L).numpy()
         for _ in range(int(rng.integers(1, 4))):
             mu = rng.standard_normal(3)
             mu[2] = abs(mu[2]) + 0.2
@@ -123,7 +128,7 @@ def broad_cases(model, rng: np.random.Generator, n: int = 8) -> list[tuple[str, 
             kap = rng.uniform(0.5, 4.0)
             z = 4 * np.pi * np.exp(-kap) * spherical_in(np.arange(L + 1), kap)
             E = E + rng.uniform(0.3, 1.0) * z[band] * sh_basis(torch.from_numpy(mu), L).numpy()
-        I = np.clip(model.T @ E, 0, None)
+        I = np.clip(model.T @ E, 0, None) * (1.0 + 0.15 * rng.standard_normal(J)).clip(0.5, 1.5)  # skin albedo
         I = I / max(np.median(I), 1e-6) * 0.35
         order = np.argsort(I)
         grid = np.full((side, side), float(I[order[-1]]))

@@ -285,3 +285,25 @@ def test_auto_graph_matches_numpy_auto_including_switches_and_missing_points(sma
     switched_missing = [n for n, img, p in cases if np.isnan(p).any()
                         and sess.run(["choice"], {"image": img, "points": p})[0][0] == 1]
     assert switched_missing, "no frame with missing points took the broad light"
+
+
+def test_auto_graph_gate_uses_the_band0_ambient_share(small_model):
+    """The If's gate is numpy's ambient share 1 - Y00 s / E_0 (E_0 = a + Y00 s, band 0 of the luminance light):
+    with both share thresholds raised to 0.78, frames just above it must switch in the graph as in numpy (a share
+    from the amplitude a alone, 1 - Y00 s / a, is lower and would keep them single)."""
+    from export.cli import check_auto, check_cases
+    from export.wrapper import export_estimator_bytes
+    from facelight_torch.light.core import Y00
+
+    auto = small_model.with_settings(solver="auto", choice_broad_share=0.78, choice_broad2_share=0.78)
+    b = export_estimator_bytes(auto)
+    cases = check_cases(auto, np.random.default_rng(4), n_random=8, yale=False, n_broad=8)
+    check_auto(b, auto, cases)
+    sess = _session(b)
+    window = []
+    for name, img, pts in cases:
+        o = dict(zip([x.name for x in sess.get_outputs()], sess.run(None, {"image": img, "points": pts})))
+        a, s = float(o["ambient"][0]), float(o["intensity"][0])
+        if o["choice"][0] and a > 0 and 1 - Y00 * s / a < 0.78:
+            window.append(name)
+    assert window, "no switched frame between the two share definitions: the gate is not tested"
