@@ -102,6 +102,7 @@ def broad_cases(model, rng: np.random.Generator, n: int = 8) -> list[tuple[str, 
     """Broad lights (environments: some ambient plus one to three wide von Mises-Fisher lobes ``T E``, every
     other one with a key light; a random albedo per position, 15 %), where
     ``auto``'s broad step can replace the single light; the last two with 5 % and 20 % of the points missing.
+    Returns ``n`` (name, image uint8 (H, W, 3), points float32 (J, 2)), NaN rows = missing.
 
     Each point gets its own 8 x 8 cell, the cells in the order of the values (a snake), so the footprint's taps
     read the point's value or its neighbours' nearly equal ones: the samples are the rendering ``T E``."""
@@ -184,12 +185,15 @@ def check_auto(onnx_bytes: bytes, model, cases, rtol: float = RTOL) -> dict:
     """The ``auto`` (broad rule) graph against numpy: ``sh``, ``rms``, ``confidence``, the status and the choice
     (``choice`` output vs ``Estimate.model``) against :class:`~facelight_torch.light.estimator.LightEstimator`'s
     auto on the same footprint samples (the PyTorch module's), the single light's direction, intensity and
-    ambient (which ``auto`` reports) against the PyTorch single-light module. Returns the worst relative errors
-    and ``switched``: how many cases took the broad light (a check set without one raises)."""
+    ambient (which ``auto`` reports) against the PyTorch single-light module. The numpy broad step
+    (:meth:`LightEstimator.auto_from_single`) runs on the PyTorch module's single light, the reference of the single
+    light as for solver ``single``; numpy's own single light (numba) can differ on near-ties of a mostly ambient
+    frame. Returns the worst relative errors, ``switched`` (cases that took the broad light; a check set without
+    one raises) and ``numpy_single_differs`` (cases whose choice numpy's own single light would change)."""
     import onnxruntime as ort
     import torch
 
-    from facelight_torch.light.core import STATUS_OK
+    from facelight_torch.light.core import STATUS_OK, Y00, Estimate
 
     from .wrapper import ESTIMATOR_OUTPUTS, export_module
 
@@ -200,7 +204,7 @@ def check_auto(onnx_bytes: bytes, model, cases, rtol: float = RTOL) -> dict:
     single = export_module(model)  # the single light of auto (torch)
     est = model.estimator  # numpy, solver auto
     worst = {k: 0.0 for k in ESTIMATOR_OUTPUTS if k != "status"}
-    bad, switched, choices = [], 0, 0
+    bad, switched, choices, single_differs = [], 0, 0, 0
     for name, img, pts in cases:
         got = dict(zip([o.name for o in sess.get_outputs()], sess.run(None, {"image": img, "points": pts})))
         with torch.inference_mode():
@@ -208,7 +212,19 @@ def check_auto(onnx_bytes: bytes, model, cases, rtol: float = RTOL) -> dict:
             v, inside = single.sample(torch.from_numpy(img), torch.from_numpy(pts))
         I = v.numpy()[:, ::-1].astype(np.float64)  # BGR -> RGB
         I[~inside.numpy()] = np.nan
-        r = est.estimate(I)
+        r = est.estimate(I)  # numpy end to end (its own single light, numba)
+        if int(ref["status"][0]) == STATUS_OK:
+            # the broad step of numpy on the PyTorch module's single light (the single light's reference, as for
+            # solver single): a near-tie of the single light's search between numba and torch is not the graph's
+            ok = inside.numpy() & (v.numpy().max(1) < est.settings.saturation)
+            inten = float(ref["intensity"][0])
+            r1 = Estimate(ref["sh"].astype(np.float64), ref["direction"].astype(np.float64), inten,
+                          float(ref["ambient"][0]) + Y00 * inten, float(ref["confidence"][0]), True, "", "single",
+                          float(ref["rms"][0]), ok.astype(np.float64))
+            r_np = r
+            r = est.auto_from_single(I, r1)
+            if r_np.usable and (r_np.model != r.model):
+                single_differs += 1
         st = int(got["status"][0])
         if (st == STATUS_OK) != r.usable or st != int(ref["status"][0]):
             bad.append(f"{name}: status {st} vs numpy usable {r.usable}, torch {int(ref['status'][0])}")
@@ -233,6 +249,7 @@ def check_auto(onnx_bytes: bytes, model, cases, rtol: float = RTOL) -> dict:
     if not switched:
         raise FacelightError("the auto check set has no case where the broad light wins: the check is incomplete")
     worst["switched"] = switched
+    worst["numpy_single_differs"] = single_differs  # choices numpy's own (numba) single light would change
     return worst
 
 
@@ -292,9 +309,11 @@ def export_model(model_path: str | Path | None, out: str | Path, opset: int = 17
                "yale_cases": sum(c[0].startswith("yale:") for c in cases), "max_rel_error": worst,
                "shading_max_rel_error": worst_sh, "opset": opset}
     if not quiet:
-        errs = ", ".join(f"{k} {v:.1e}" for k, v in worst.items() if k not in ("status", "switched"))
+        errs = ", ".join(f"{k} {v:.1e}" for k, v in worst.items()
+                         if k not in ("status", "switched", "numpy_single_differs"))
         if "switched" in worst:
-            errs += f" (auto vs numpy; the broad light on {worst['switched']} inputs, the choice identical)"
+            errs += (f" (auto vs numpy's broad step; the broad light on {worst['switched']} inputs, the choice "
+                     f"identical; numpy's own single light would change {worst['numpy_single_differs']})")
         print(f"checked estimator on {len(cases)} inputs ({summary['yale_cases']} Yale B, synthetic, random, edge "
               f"cases) vs PyTorch: max relative error {errs}; status identical")
         print(f"checked shading graph: max relative error {worst_sh:.1e}")

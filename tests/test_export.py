@@ -281,7 +281,7 @@ def test_auto_graph_matches_numpy_auto_including_switches_and_missing_points(sma
             cases.append((f"{name}-missing{frac}", img, p))
     worst = check_auto(b, auto, cases)  # raises on > 1e-4 relative, a status or a choice mismatch
     assert worst["switched"] >= 3
-    assert all(v <= 1e-4 for k, v in worst.items() if k != "switched")
+    assert all(v <= 1e-4 for k, v in worst.items() if k not in ("switched", "numpy_single_differs"))
     switched_missing = [n for n, img, p in cases if np.isnan(p).any()
                         and sess.run(["choice"], {"image": img, "points": p})[0][0] == 1]
     assert switched_missing, "no frame with missing points took the broad light"
