@@ -14,6 +14,11 @@ float32 MatMul ``G Y^T`` and the closed-form 2x2 non-negative solve, ArgMax; the
 (candidate 0 = the coarse winner) in float64 for the four rows; the confidence (smallest eigenvalue of G's band-1
 block in closed form); every output from one vector (finiteness test, cast, zeroing, Split).
 
+With a ``broad`` estimator (solver ``auto``, choice rule ``broad``) the graph adds the rule's step after the single
+light, inside an ``If`` on the single light's ambient share (:func:`_broad_step`: the cached inverse of the
+all-valid ridge metric, Newton-Schulz steps for frames with missing positions, the two threshold sets) and an
+output ``choice``; the export check compares it with numpy's broad step (``export.cli.check_auto``).
+
 Layout choices that matter in onnxruntime 1.32 (measured, ``python -m export.runtime --floors`` and micro
 benchmarks): every vector lies along the last axis; broadcasting a (512, 1) tensor against a scalar cost 6.5 us a
 node against 0.4 for (1, 512), (84, 4) against (84, 1) or (1, 4) 1.25 us against 0.5 for (4, 84) against (4, 1);
