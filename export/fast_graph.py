@@ -250,9 +250,9 @@ def single_graph(est, opset: int = 17, broad=None):
                                                                                 keepdims=True) / C1], 1)
     d4 = op("Reshape", op("Gather", c(dirs4.astype(npd)), op("Gather", ci, i), axis=0), i64(-1))  # (4,)
     hasD = op("Cast", has, to=TD)
-    # [intensity, ambient] = [s0 |Y_1| / C1, a0] * scale
+    # [intensity, ambient] = [s0 |Y_1| / C1, the luminance light's band 0 a0 + Y00 s0] * scale (Estimate.ambient)
     ia = op("Mul", op("Concat", op("Mul", op("Reshape", s0, i64(1)), op("Slice", d4, i64(3), i64(4))),
-                      op("Slice", op("Reshape", a4, i64(-1)), i64(0), i64(1)), axis=0), scl)  # (2,)
+                      op("Slice", op("Reshape", sh4, i64(-1)), i64(0), i64(1)), axis=0), scl)  # (2,)
     rms = op("Sqrt", op("Div", op("Max", op("Sub", cc, F_i), fD(0.0)), op("Max", n, fD(1e-12))))
     # confidence: the smallest eigenvalue of G's band-1 block (closed form; float32 trigonometry)
     A = op("Slice", G, i64(1, 1), i64(4, 4), i64(0, 1))
@@ -346,8 +346,7 @@ def _broad_step(g: _Builder, ref, est, V: dict, npd, TD):
     fD = lambda v: c(np.array(v, npd))  # noqa: E731
     i64 = lambda *v: c(np.array(v, np.int64))  # noqa: E731
     # the gate: usable and the single light's ambient share >= the lower of the two share thresholds
-    # (the luminance light's band 0 a + Y00 s, as the numpy estimator's Estimate.ambient; the graph's own
-    # ``ambient`` output is the amplitude a)
+    # (the luminance light's band 0 a + Y00 s, as the numpy estimator's Estimate.ambient and the ``ambient`` output)
     inten = op("Mul", V["s0"], V["d1"])
     amb = op("Add", V["a0"], op("Mul", V["s0"], fD(Y00)))
     share1 = op("Where", op("Greater", amb, fD(0.0)),

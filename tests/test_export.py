@@ -131,7 +131,11 @@ def test_runtime_estimate_image_matches_torch(small_model, small_onnx, tmp_path)
     if prior is not None and ambient_share(float(t["ambient"][0]), float(t["intensity"][0])) >= DIRECTIONLESS_SHARE:
         want = np.asarray(prior) / np.linalg.norm(prior)
     assert np.allclose(r.direction, want, atol=1e-4)
-    assert np.allclose(r.direction, small_model.estimate_image(grey, lm2).direction, atol=1e-3)
+    ref = small_model.estimate_image(grey, lm2)  # the numpy estimator
+    assert np.allclose(r.direction, ref.direction, atol=1e-3)
+    # ``ambient`` means the same in both: band 0 of the luminance light (so the share and has_direction agree)
+    assert np.isclose(r.ambient, ref.ambient, rtol=1e-3, atol=1e-6), (r.ambient, ref.ambient)
+    assert abs(r.ambient_share - ref.ambient_share) < 1e-3 and r.has_direction == ref.has_direction
     assert r.sh.shape == (1, 25)
     assert not m.estimate_image(grey, None).usable
 
@@ -303,7 +307,8 @@ def test_auto_graph_gate_uses_the_band0_ambient_share(small_model):
     window = []
     for name, img, pts in cases:
         o = dict(zip([x.name for x in sess.get_outputs()], sess.run(None, {"image": img, "points": pts})))
-        a, s = float(o["ambient"][0]), float(o["intensity"][0])
+        s = float(o["intensity"][0])
+        a = float(o["ambient"][0]) - Y00 * s  # the output is band 0, E_0 = a + Y00 s: the amplitude a alone
         if o["choice"][0] and a > 0 and 1 - Y00 * s / a < 0.78:
             window.append(name)
     assert window, "no switched frame between the two share definitions: the gate is not tested"

@@ -285,5 +285,5 @@ class FastSingleEstimator(nn.Module):
                 "intensity": torch.where(good, intensity.to(f32), z).reshape(1),
                 "confidence": torch.where(good, conf.to(f32), z).reshape(1),
                 "status": status.to(torch.int32).reshape(1),
-                "ambient": torch.where(good, (a[0] * sc_).to(f32), z).reshape(1),
+                "ambient": torch.where(good, ((a[0] + s[0] * Y[0]) * sc_).to(f32), z).reshape(1),  # band 0
                 "rms": torch.where(good, rms.to(f32), z).reshape(1)}
