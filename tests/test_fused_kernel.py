@@ -194,3 +194,27 @@ def test_fused_black_test_against_numpy_sort():
             ref = _two_call(MODEL, img, lm)
             np.testing.assert_allclose(e.sh, ref.sh, rtol=1e-6, atol=1e-9 * np.median(lum[valid]))
     assert outcomes == {True, False}  # the sweep crossed the black level
+
+
+@pytest.mark.parametrize("J", [60, 200])
+def test_fused_small_model_with_many_missing_positions(J):
+    """A model with few positions (J * 20 < directions * K) on frames with a few and with many positions missing:
+    the kernel reuses its tap-weight scratch for the coarse search's Y G (D x K) and must size it for that
+    (it raised numba's "total size of new array must be unchanged" in ``facelight bench`` at J < 640);
+    the result equals the two-call path."""
+    idx = np.linspace(0, MODEL.num_points - 1, J).astype(int)
+    small = FaceLightModel(MODEL.positions.subset(idx), MODEL.T[idx], MODEL.settings, MODEL.gamma, MODEL.footprint,
+                           dict(MODEL.meta), None if MODEL.position_weights is None else MODEL.position_weights[idx],
+                           MODEL.eye_per_spread)
+    lm = _face()
+    rng = np.random.default_rng(J)
+    for frac in (0.1, 0.5):
+        img = _shaded(seed=5)
+        vis = rng.random(J) > frac
+        assert small._fused_for(small.estimator, img, lm) is not None
+        a = small.estimate_image(img, lm, vis)
+        b = _two_call(small, img, lm, vis)
+        assert (a.usable, a.reason) == (b.usable, b.reason)
+        if b.usable:
+            assert np.abs(a.sh - b.sh).max() <= 1e-6 * np.abs(b.sh).max()
+            assert np.array_equal(a.weights, b.weights)

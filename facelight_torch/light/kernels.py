@@ -815,6 +815,7 @@ def estimate_frame(img, lm, keep, use_keep, cf, ci, dims, wf, wu8, wq):
     inb = wu8[0:J]
     rows = wq[0:10 * J].reshape((5, 2, J))  # each tap's byte offset, replaced by 8 bytes from its two rows
     wts = wf[dims[_wWTS]:dims[_wWTS] + 20 * J].reshape((5, 4, J))  # scratch (below: the fractions, then others)
+    spare = wf[dims[_wWTS]:]  # the whole scratch slot (the last one), reused once the tap weights are spent
     frac = wts.reshape(-1)[:10 * J].reshape((5, 2, J))  # each tap's fx, fy (float32 values)
     cx = lum  # (scratch until the samples are done) the points, or (PIXEL_CENTRE, radius 0) for a point with a
     cy = lv  # tap outside: every tap's offset lies in the image
@@ -946,7 +947,7 @@ def estimate_frame(img, lm, keep, use_keep, cf, ci, dims, wf, wu8, wq):
     elif n_bad <= J // 8:
         # nearly all valid: the coarse search with the missing rows imputed (one EM step), exact fine search
         # G = G_full - Tb^T Tb: the missing rows gathered, their Gram matrix as one BLAS product
-        scratch = wts.reshape(-1)  # (the tap weights are spent)
+        scratch = spare  # (the tap weights are spent)
         Tb = scratch[:n_bad * K].reshape((n_bad, K))
         i = 0
         for j in range(J):
@@ -994,7 +995,7 @@ def estimate_frame(img, lm, keep, use_keep, cf, ci, dims, wf, wu8, wq):
         g00 = G[0, 0]
         b0 = b[0]
         best, f, a, s = -1, np.inf, 0.0, 0.0
-        YG = wts.reshape(-1)[:D * K].reshape((D, K))  # (the tap weights are spent) Y G in one BLAS product
+        YG = spare[:D * K].reshape((D, K))  # (the tap weights are spent) Y G in one BLAS product
         np.dot(Ydirs, G, YG)
         for d in range(D):
             yb = 0.0
@@ -1027,8 +1028,8 @@ def estimate_frame(img, lm, keep, use_keep, cf, ci, dims, wf, wu8, wq):
                     nf, fc, ac, scf = m, fm, am, sm
         else:
             # the candidates' Y G in one matrix product (BLAS), then the 2x2 solves as _fine_exact does
-            Yc = wts.reshape(-1)[:cnt * K].reshape((cnt, K))  # (the tap weights are spent)
-            GYc = wts.reshape(-1)[cnt * K:2 * cnt * K].reshape((cnt, K))
+            Yc = spare[:cnt * K].reshape((cnt, K))  # (the tap weights are spent)
+            GYc = spare[cnt * K:2 * cnt * K].reshape((cnt, K))
             for ii in range(cnt):
                 for k in range(K):
                     Yc[ii, k] = Yfine[nb[ii], k]
@@ -1157,9 +1158,12 @@ class FusedSingle:
                         (_oYF, est.Yfine), (_oFI, np.stack([est._YG0_fine, est._yGy_fine])),
                         (_oRD, est.ridge_diag), (_oBA, barycentric), (_oPA, par)], np.float64)
         self.ci = pack([(_oTRI, triangles), (_oNB, nb), (_oCNT, cnt)], np.int64)
+        # the tap weights' slot is reused once they are spent: the missing rows (n_bad K), the coarse Y G (D K),
+        # the fine candidates' Y and G Y (2 NB K); so it holds the largest of these, not only the 20 J tap weights
+        scratch = max(20 * J, J * K, D * K, 2 * NB * K)
         sizes = [(_wSH, 3 * K), (_wW, J), (_wRES, 8), (_wPTS, 2 * J), (_wLUM, J), (_wLV, J), (_wL0, J),
                  (_wI, 3 * J), (_wB4, 4 * K), (_wG, K * K), (_wA, K * K), (_wE, K), (_wYB, D),
-                 (_wV1, K), (_wV2, K), (_wV3, K), (_wACC, 3 * J), (_wWTS, 20 * J)]
+                 (_wV1, K), (_wV2, K), (_wV3, K), (_wACC, 3 * J), (_wWTS, scratch)]
         self.wf = pack([(slot, np.zeros(n)) for slot, n in sizes], np.float64)
         self.dims = dims
         self.wu8 = np.zeros(J, np.uint8)
