@@ -543,7 +543,7 @@ def _pareto_plot(rows, path: Path) -> None:
 
     fig, ax = plt.subplots(figsize=(8, 5.5))
     solvers = sorted({r["solver"] for r in rows})
-    markers = dict(zip(solvers, "osD^vP*X"))
+    markers = {s: "osD^vP*Xhp<>"[i % 12] for i, s in enumerate(solvers)}  # more solvers than shapes: reused
     for s in solvers:
         rs = [r for r in rows if r["solver"] == s and r["mean_deg"] is not None]
         sc = ax.scatter([r["numpy_us"] for r in rs], [r["mean_deg"] for r in rs], c=[r["J"] for r in rs],
