@@ -517,6 +517,35 @@ def cv_folds(cfg: TrainConfig, person: np.ndarray, cv_persons: list[str] | None 
     return [subjects[i::k] for i in range(k)]
 
 
+class _CvScores:
+    """What :func:`cross_validate` and :func:`rescore_cv` collect per fold (Yale B: also every image's own
+    landmarks and the light's landmark pull removed) and the statistics they return."""
+
+    def __init__(self, yale: bool) -> None:
+        self.yale = yale
+        self.results, self.image, self.pull, self.rows, self.names = [], [], [], [], []
+
+    def add(self, model, test, r: dict, observations, te: np.ndarray, subjects) -> None:
+        self.results.append(r)
+        self.names.extend(test.names if isinstance(test, Observations) else [])
+        if self.yale:
+            ri = evaluate_observations(model, observations(model.positions, per_image=True).subset(te))
+            self.image.append(ri)
+            self.pull.append(_pull_pass(model, observations, te, ri))
+        a = r["angle"][~r["flagged"]]
+        self.rows.append({"test_subjects": list(map(str, subjects)), "n": int(len(a)), "mean_deg": float(a.mean()),
+                          "median_deg": float(np.median(a)), "flagged": int(r["flagged"].sum())})
+
+    def summary(self) -> dict:
+        nm = self.names if self.yale else None
+        out = {"folds": self.rows, **_angle_stats(self.results, nm)}
+        if self.image:
+            out["per_image"] = _angle_stats(self.image, nm)
+            if all(r is not None for r in self.pull):
+                out["per_image_pull"] = _angle_stats(self.pull, nm)
+        return out
+
+
 def cross_validate(cfg: TrainConfig, lm, observations, person, progress: bool = True,
                    cv_persons: list[str] | None = None, save_dir: Path | None = None,
                    only: int | None = None) -> dict:
@@ -538,7 +567,7 @@ def cross_validate(cfg: TrainConfig, lm, observations, person, progress: bool = 
     from tqdm import tqdm
 
     folds = cv_folds(cfg, person, cv_persons)
-    results, results_image, results_pull, rows, names = [], [], [], [], []
+    scores = _CvScores(cfg.data.source == "yale")
     todo = range(len(folds)) if only is None else [only]
     for k_fold in tqdm(todo, desc="cv folds", disable=not progress):
         f = folds[k_fold]
@@ -549,22 +578,8 @@ def cross_validate(cfg: TrainConfig, lm, observations, person, progress: bool = 
             model.save(ensure_writable_dir(Path(save_dir)) / f"fold_{k_fold}.npz")
         test = obs.subset(te)
         r = evaluate_observations(model, test, np.array(model.meta["columns"]))
-        results.append(r)
-        names.extend(test.names if isinstance(test, Observations) else [])
-        if cfg.data.source == "yale":
-            ri = evaluate_observations(model, observations(model.positions, per_image=True).subset(te))
-            results_image.append(ri)
-            results_pull.append(_pull_pass(model, observations, te, ri))
-        a = r["angle"][~r["flagged"]]
-        rows.append({"test_subjects": list(map(str, f)), "n": int(len(a)), "mean_deg": float(a.mean()),
-                     "median_deg": float(np.median(a)), "flagged": int(r["flagged"].sum())})
-    nm = names if cfg.data.source == "yale" else None
-    out = {"folds": rows, **_angle_stats(results, nm)}
-    if results_image:
-        out["per_image"] = _angle_stats(results_image, nm)
-        if all(r is not None for r in results_pull):
-            out["per_image_pull"] = _angle_stats(results_pull, nm)
-    return out
+        scores.add(model, test, r, observations, te, f)
+    return scores.summary()
 
 
 def _pull_pass(model, observations, te: np.ndarray, first: dict) -> dict:
@@ -606,7 +621,7 @@ def rescore_cv(cfg: TrainConfig, fold_dir: Path, overrides: dict | None = None, 
     if not files:
         raise FacelightError(f"{fold_dir}: no fold_K.npz (run facelight train with cv.folds >= 2 first)")
     lm, observations, person, _ = load_training_data(cfg, progress)
-    results, results_image, results_pull, rows, names = [], [], [], [], []
+    scores = _CvScores(cfg.data.source == "yale")
     for f in files:
         model = FaceLightModel.load(f)
         if overrides:
@@ -617,22 +632,8 @@ def rescore_cv(cfg: TrainConfig, fold_dir: Path, overrides: dict | None = None, 
         te = np.isin(person, subj)
         test = observations(model.positions).subset(te)
         r = evaluate_observations(model, test)
-        results.append(r)
-        names.extend(test.names if isinstance(test, Observations) else [])
-        if cfg.data.source == "yale":
-            ri = evaluate_observations(model, observations(model.positions, per_image=True).subset(te))
-            results_image.append(ri)
-            results_pull.append(_pull_pass(model, observations, te, ri))
-        a = r["angle"][~r["flagged"]]
-        rows.append({"test_subjects": list(map(str, subj)), "n": int(len(a)), "mean_deg": float(a.mean()),
-                     "median_deg": float(np.median(a)), "flagged": int(r["flagged"].sum())})
-    nm = names if cfg.data.source == "yale" else None
-    out = {"folds": rows, **_angle_stats(results, nm)}
-    if results_image:
-        out["per_image"] = _angle_stats(results_image, nm)
-        if all(r is not None for r in results_pull):
-            out["per_image_pull"] = _angle_stats(results_pull, nm)
-    return out
+        scores.add(model, test, r, observations, te, subj)
+    return scores.summary()
 
 
 def train(cfg: TrainConfig, out: Path, progress: bool = True) -> dict:
