@@ -704,6 +704,25 @@ def _fine_exact(Yf, nb, cnt, G, b, gy):
 
 
 @njit(cache=True, nogil=True)
+def _best_of_rows(Y, GY, n, b, g00):
+    """The best of the first ``n`` candidate rows of ``Y`` (n, K) in the metric G, given ``GY = Y G``: the exact
+    non-negative 2 x 2 solve (:func:`_solve2`) per row; returns (row, f, a, s), row -1 when none is finite."""
+    K = Y.shape[1]
+    b0 = b[0]
+    best, f, a, s = -1, np.inf, 0.0, 0.0
+    for i in range(n):
+        yb = 0.0
+        q = 0.0
+        for k in range(K):
+            yb += Y[i, k] * b[k]
+            q += GY[i, k] * Y[i, k]
+        fi, ai, si = _solve2(g00, GY[i, 0], q, b0, yb)
+        if fi < f:
+            best, f, a, s = i, fi, ai, si
+    return best, f, a, s
+
+
+@njit(cache=True, nogil=True)
 def _coarse_pre(YT, b, g00, YG0, yGy, inv_det, inv_yy, yb_all):
     """:func:`grid_single_pre` with ``Y b`` as K row updates into ``yb_all`` (D,)."""
     K, D = YT.shape
@@ -992,20 +1011,9 @@ def estimate_frame(img, lm, keep, use_keep, cf, ci, dims, wf, wu8, wq):
                     for l in range(K):
                         G[k, l] += tk * T[j, l]
         # the grid search with this metric
-        g00 = G[0, 0]
-        b0 = b[0]
-        best, f, a, s = -1, np.inf, 0.0, 0.0
         YG = spare[:D * K].reshape((D, K))  # (the tap weights are spent) Y G in one BLAS product
         np.dot(Ydirs, G, YG)
-        for d in range(D):
-            yb = 0.0
-            q = 0.0
-            for k in range(K):
-                yb += Ydirs[d, k] * b[k]
-                q += YG[d, k] * Ydirs[d, k]
-            fd, ad, sd = _solve2(g00, YG[d, 0], q, b0, yb)
-            if fd < f:
-                best, f, a, s = d, fd, ad, sd
+        best, f, a, s = _best_of_rows(Ydirs, YG, D, b, G[0, 0])
         Gm = G
     for k in range(K):
         v3[k] = Ydirs[best, k]  # ybest
@@ -1034,18 +1042,8 @@ def estimate_frame(img, lm, keep, use_keep, cf, ci, dims, wf, wu8, wq):
                 for k in range(K):
                     Yc[ii, k] = Yfine[nb[ii], k]
             np.dot(Yc, Gm, GYc)
-            nf, fc, ac, scf = -1, np.inf, 0.0, 0.0
-            g00 = Gm[0, 0]
-            b0 = b[0]
-            for ii in range(cnt):
-                yb = 0.0
-                yy = 0.0
-                for k in range(K):
-                    yb += Yc[ii, k] * b[k]
-                    yy += GYc[ii, k] * Yc[ii, k]
-                fm, am, sm = _solve2(g00, GYc[ii, 0], yy, b0, yb)
-                if fm < fc:
-                    nf, fc, ac, scf = nb[ii], fm, am, sm
+            ii, fc, ac, scf = _best_of_rows(Yc, GYc, cnt, b, Gm[0, 0])
+            nf = nb[ii] if ii >= 0 else -1
         if fc < f:
             f, a, s = fc, ac, scf
             for k in range(K):
