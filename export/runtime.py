@@ -319,17 +319,6 @@ def benchmark(onnx_path: str | Path, npz_path: str | Path | None = None, repeats
         return nm.estimate_image(img, lm) if lm is not None else nm.estimator.estimate(
             sample_image(img, pts64, footprint_radius(pts64, nm.footprint, nm.eye_per_spread))[:, ::-1])
 
-    def t(fn) -> tuple[float, float]:
-        for _ in range(20):
-            fn()
-        ts, cs = [], []
-        for _ in range(repeats):
-            t0, c0 = time.perf_counter_ns(), time.thread_time_ns()
-            fn()
-            cs.append(time.thread_time_ns() - c0)
-            ts.append(time.perf_counter_ns() - t0)
-        return float(np.median(ts)) / 1e3, float(np.median(cs)) / 1e3
-
     fns = {"onnxruntime_us": lambda: om.run(img, pts),  # the loop's call: IO binding, 1 thread
            "torch_us": lambda: est(ti, tp), "numpy_us": numpy_once}
     if lm is not None:  # the previous numpy path for comparison: compiled sampling, then the compiled solve
@@ -338,7 +327,7 @@ def benchmark(onnx_path: str | Path, npz_path: str | Path | None = None, repeats
     with torch.inference_mode():
         for _ in range(max(1, rounds)):
             for k, fn in fns.items():
-                runs[k].append(t(fn))
+                runs[k].append(_time_cpu(fn, repeats))
     res = {k: float(np.median([w for w, _ in v])) for k, v in runs.items()}
     res.update({k.replace("_us", "_cpu_us"): float(np.median([c for _, c in v])) for k, v in runs.items()})
     res["input"] = what  # type: ignore[assignment]
