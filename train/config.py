@@ -24,7 +24,7 @@ from facelight_torch.face.positions import DEFAULT_NUM_POINTS
 from facelight_torch.face.sampling import DEFAULT_FOOTPRINT
 from facelight_torch.light.estimator import EstimatorSettings
 
-__all__ = ["TrainConfig", "DataConfig", "PositionsConfig", "FitConfig", "CVConfig", "RefineConfig"]
+__all__ = ["TrainConfig", "DataConfig", "PositionsConfig", "FitConfig", "CVConfig", "RefineConfig", "PullConfig"]
 
 
 @dataclass
@@ -165,6 +165,28 @@ class RefineConfig:
 
 
 @dataclass
+class PullConfig:
+    """The light's pull on per-image landmarks (``face/landmark_pull.py``), fitted on the training subjects and
+    stored in the model (Yale B data only: it needs each image's own and its subject's median landmarks; other
+    sources fit none). CV: fitted inside each fold."""
+
+    enabled: bool = True
+    degree: int = 2  # SH bands of the head-frame light direction (1 or 2)
+    ridge: float = 0.01  # relative to the normal matrix's mean diagonal (CV: 0.001 -> 6.999, 0.01 -> 6.992 deg)
+    min_images: int = 3  # training lights seen in fewer faces (with landmarks) are left out
+
+    def validate(self) -> None:
+        from facelight_torch.face.landmark_pull import PULL_DEGREES
+
+        if self.degree not in PULL_DEGREES:
+            raise ConfigError(f"landmark_pull.degree must be one of {PULL_DEGREES}, got {self.degree}")
+        if not self.ridge >= 0:
+            raise ConfigError(f"landmark_pull.ridge must be >= 0, got {self.ridge}")
+        if self.min_images < 1:
+            raise ConfigError(f"landmark_pull.min_images must be >= 1, got {self.min_images}")
+
+
+@dataclass
 class TrainConfig:
     name: str = "model"
     data: DataConfig = field(default_factory=DataConfig)
@@ -173,4 +195,5 @@ class TrainConfig:
     estimator: EstimatorSettings = field(default_factory=EstimatorSettings)
     cv: CVConfig = field(default_factory=CVConfig)
     refine: RefineConfig = field(default_factory=RefineConfig)
+    landmark_pull: PullConfig = field(default_factory=PullConfig)
     seed: int = 0

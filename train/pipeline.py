@@ -28,7 +28,8 @@ from .config import TrainConfig
 from .fit import FitOptions, ObservationBlocks, Observations, evaluate_observations, fit_model
 
 __all__ = ["train", "load_training_data", "fit_fold", "cross_validate", "debias_landmarks", "ensure_rendered",
-           "known_head_frame", "landmark_noise", "ShardLandmarks", "candidate_positions", "rescore_cv", "format_cv", "cv_folds"]
+           "known_head_frame", "landmark_noise", "ShardLandmarks", "candidate_positions", "rescore_cv", "format_cv", "cv_folds",
+           "fit_landmark_pull", "evaluate_images", "add_landmark_pull"]
 
 
 def load_training_data(cfg: TrainConfig, progress: bool = True):
@@ -82,7 +83,9 @@ def _yale_data(cfg: TrainConfig, progress: bool):
         I = sample_images([im for im, k in zip(images, sel) if k], src, positions, cfg.positions.footprint, gamma)
         return Observations(I, lights[sel], person[sel], frontal[sel], dirs[sel], [n for n, k in zip(names, sel) if k])
 
-    # for the landmark pull (face/landmark_pull.py, cross_validate's per_image_pull): both landmark sets, the lights
+    # for the landmark pull (face/landmark_pull.py, fit_landmark_pull, cross_validate's per_image_pull): both
+    # landmark sets, the lights, the images (the second pass runs the product's FaceLightModel.estimate_image)
+    observations.images = images
     observations.image_landmarks = lm_image
     observations.pooled_landmarks = lm if cfg.data.landmarks == "subject" else subject_landmarks(ds, lm_image)
     observations.light_keys = np.array([f"{im.azimuth:+04.0f}_{im.elevation:+03.0f}" for im in ds.images])
@@ -444,7 +447,32 @@ def fit_fold(cfg: TrainConfig, lm, observations, person, train_mask, meta) -> tu
         d = directionless_direction(model, obs.subset(labelled), np.array(model.meta["columns"]))
         model = model.with_settings(directionless_direction=d)
         model.meta["directionless_direction"] = d
+    pull = fit_landmark_pull(cfg, observations, labelled)
+    if pull is not None:
+        model = model.with_pull(pull)
+        model.meta["landmark_pull"] = {"degree": pull.degree, "ridge": cfg.landmark_pull.ridge,
+                                       "min_images": cfg.landmark_pull.min_images}
     return model, obs
+
+
+def fit_landmark_pull(cfg: TrainConfig, observations, train_mask: np.ndarray):
+    """The light's pull on per-image landmarks (:class:`~facelight_torch.face.landmark_pull.LandmarkPull`, config
+    ``landmark_pull``) fitted on the images of ``train_mask`` (N,) bool: each image's own landmarks against its
+    subject's median, the head-frame true light, medians per Yale B light. None when disabled, when the data have
+    no per-image landmarks (renders) or when too few training lights have faces (tiny subject sets)."""
+    from facelight_torch.face.landmark_pull import LandmarkPull
+
+    pc = cfg.landmark_pull
+    if not pc.enabled or getattr(observations, "image_landmarks", None) is None:
+        return None
+    m = np.asarray(train_mask, bool)
+    try:
+        return LandmarkPull.fit(observations.image_landmarks[m], observations.pooled_landmarks[m],
+                                observations.directions[m], observations.light_keys[m], degree=pc.degree,
+                                ridge=pc.ridge, min_images=pc.min_images)
+    except FacelightError as e:
+        print(f"warning: no landmark pull fitted ({e})", file=sys.stderr)
+        return None
 
 
 def _angle_stats(results: list[dict], names: list[str] | None = None) -> dict:
@@ -494,8 +522,8 @@ def format_cv(cv: dict) -> str:
                      f"mean {pi['with_direction']['mean_deg']:.2f}")
     if "per_image_pull" in cv:
         pp = cv["per_image_pull"]
-        lines.append(f"  per-image, the light's landmark pull removed (two passes, face/landmark_pull.py, fitted on the "
-                     f"training folds): mean {pp['mean_deg']:.2f}, median {pp['median_deg']:.2f} deg, over 75 deg "
+        lines.append(f"  per-image, the light's landmark pull removed (FaceLightModel.estimate_image's two passes, "
+                     f"face/landmark_pull.py, fitted on the training folds): mean {pp['mean_deg']:.2f}, median {pp['median_deg']:.2f} deg, over 75 deg "
                      f"{100 * pp['share_over_75']:.2f} %, flagged {pp['n_flagged']}")
     for label, r in (("pooled landmarks", cv), ("per-image landmarks", cv.get("per_image") or {}),
                      ("per-image, pull removed", cv.get("per_image_pull") or {})):
@@ -521,8 +549,8 @@ class _CvScores:
     """What :func:`cross_validate` and :func:`rescore_cv` collect per fold (Yale B: also every image's own
     landmarks and the light's landmark pull removed) and the statistics they return."""
 
-    def __init__(self, yale: bool) -> None:
-        self.yale = yale
+    def __init__(self, yale: bool, cfg: TrainConfig) -> None:
+        self.yale, self.cfg = yale, cfg
         self.results, self.image, self.pull, self.rows, self.names = [], [], [], [], []
 
     def add(self, model, test, r: dict, observations, te: np.ndarray, subjects) -> None:
@@ -531,7 +559,7 @@ class _CvScores:
         if self.yale:
             ri = evaluate_observations(model, observations(model.positions, per_image=True).subset(te))
             self.image.append(ri)
-            self.pull.append(_pull_pass(model, observations, te, ri))
+            self.pull.append(_pull_pass(self.cfg, model, observations, te))
         a = r["angle"][~r["flagged"]]
         self.rows.append({"test_subjects": list(map(str, subjects)), "n": int(len(a)), "mean_deg": float(a.mean()),
                           "median_deg": float(np.median(a)), "flagged": int(r["flagged"].sum())})
@@ -567,7 +595,7 @@ def cross_validate(cfg: TrainConfig, lm, observations, person, progress: bool = 
     from tqdm import tqdm
 
     folds = cv_folds(cfg, person, cv_persons)
-    scores = _CvScores(cfg.data.source == "yale")
+    scores = _CvScores(cfg.data.source == "yale", cfg)
     todo = range(len(folds)) if only is None else [only]
     for k_fold in tqdm(todo, desc="cv folds", disable=not progress):
         f = folds[k_fold]
@@ -582,29 +610,37 @@ def cross_validate(cfg: TrainConfig, lm, observations, person, progress: bool = 
     return scores.summary()
 
 
-def _pull_pass(model, observations, te: np.ndarray, first: dict) -> dict:
-    """Per-image landmarks, second pass: the landmark pull (:class:`~facelight_torch.face.landmark_pull.
-    LandmarkPull`) fitted on the images outside ``te`` (N,) bool (the training subjects) is removed from each test
-    image's own landmarks for the light estimated from them (``first``: :func:`evaluate_observations` of the
-    first pass; estimates without a direction keep their landmarks), then sampled and estimated again. None when
-    the training faces are too few per light (fewer than 3) to fit the pull."""
-    from facelight_torch.face.landmark_pull import LandmarkPull
-
-    lm_i, lm_p = observations.image_landmarks, observations.pooled_landmarks
-    try:
-        pull = LandmarkPull.fit(lm_i[~te], lm_p[~te], observations.directions[~te], observations.light_keys[~te])
-    except FacelightError:  # too few training faces per light (tiny subject sets): no second pass
+def _pull_pass(cfg: TrainConfig, model, observations, te: np.ndarray) -> dict | None:
+    """Per-image landmarks through the product's two-pass path: every test image (``te`` (N,) bool) estimated by
+    :meth:`~facelight_torch.light.model.FaceLightModel.estimate_image` from its own landmarks with the light's
+    landmark pull removed in a second pass. The pull is the model's own (fitted on its training subjects by
+    :func:`fit_fold`) or, for a fold model without one (saved before the pull was stored), fitted here by
+    :func:`fit_landmark_pull` on the images outside ``te`` (the fold's training subjects). Returns what
+    :func:`evaluate_observations` returns; None when no pull can be fitted."""
+    pull = model.pull if model.pull is not None else fit_landmark_pull(cfg, observations, ~te)
+    if pull is None:
         return None
-    from facelight_torch.light.core import DIRECTIONLESS_SHARE
+    return evaluate_images(model.with_pull(pull).with_settings(landmark_pull=True), observations, te)
 
-    corr = np.array(lm_i[te], np.float64)
-    idx = np.flatnonzero(te)
-    for j in range(len(idx)):
-        d = first["direction"][j]
-        if first["flagged"][j] or first["ambient_share"][j] >= DIRECTIONLESS_SHARE or not np.isfinite(corr[j]).all():
-            continue
-        corr[j] = pull.remove(corr[j], d)
-    return evaluate_observations(model, observations(model.positions, landmarks=corr, select=te))
+
+def evaluate_images(model, observations, select: np.ndarray) -> dict:
+    """Run ``model.estimate_image`` (the product's per-image path: sampling, estimate, the landmark pull's second
+    pass when the model has one and its setting is on) on the images of ``select`` (N,) bool with their own
+    landmarks; returns what :func:`evaluate_observations` returns (angles against the head-frame labels)."""
+    from facelight_torch.light.core import angle_deg
+
+    ang, flagged, models, share, dirs = [], [], [], [], []
+    lm = observations.image_landmarks
+    for i in np.flatnonzero(select):
+        face = lm[i] if np.isfinite(lm[i, :, :2]).all() else None
+        r = model.estimate_image(observations.images[i], face)
+        models.append(r.model)
+        flagged.append(not r.usable)
+        share.append(r.ambient_share)
+        dirs.append(r.direction)
+        ang.append(float(angle_deg(r.direction, observations.directions[i])) if r.usable else np.nan)
+    return {"angle": np.array(ang, np.float64), "flagged": np.array(flagged, bool), "models": models,
+            "ambient_share": np.array(share, np.float64), "direction": np.array(dirs, np.float64).reshape(-1, 3)}
 
 
 def rescore_cv(cfg: TrainConfig, fold_dir: Path, overrides: dict | None = None, progress: bool = True) -> dict:
@@ -621,7 +657,7 @@ def rescore_cv(cfg: TrainConfig, fold_dir: Path, overrides: dict | None = None, 
     if not files:
         raise FacelightError(f"{fold_dir}: no fold_K.npz (run facelight train with cv.folds >= 2 first)")
     lm, observations, person, _ = load_training_data(cfg, progress)
-    scores = _CvScores(cfg.data.source == "yale")
+    scores = _CvScores(cfg.data.source == "yale", cfg)
     for f in files:
         model = FaceLightModel.load(f)
         if overrides:
@@ -682,6 +718,29 @@ def add_directionless_prior(model_path: Path, config: Path, out: Path) -> list[f
     return d
 
 
+def add_landmark_pull(model_path: Path, config: Path, out: Path) -> None:
+    """Give an existing model the light's landmark pull (:func:`fit_landmark_pull`, config ``landmark_pull``)
+    fitted on the training data of ``config`` (every subject: the model's own training data; T and settings
+    unchanged); writes the model to ``out``.
+
+    ``python -m train.pipeline --add-landmark-pull MODEL --config C --out OUT`` (the bundled default got its pull
+    this way, from ``configs/refine-headpose.yaml``).
+    """
+    from facelight_torch.light.model import FaceLightModel
+
+    cfg = load_config(TrainConfig, config)
+    model = FaceLightModel.load(model_path)
+    lm, observations, person, _ = load_training_data(cfg, progress=True)
+    pull = fit_landmark_pull(cfg, observations, np.ones(len(person), bool))
+    if pull is None:
+        raise FacelightError(f"{config}: no landmark pull could be fitted (landmark_pull.enabled, Yale B data)")
+    model = model.with_pull(pull)
+    model.meta["landmark_pull"] = {"degree": pull.degree, "ridge": cfg.landmark_pull.ridge,
+                                   "min_images": cfg.landmark_pull.min_images, "config": str(config)}
+    model.save(out)
+    print(f"landmark pull of degree {pull.degree} (largest limit {pull.limit.max():.3f} eye distances); wrote {out}")
+
+
 def _parse_overrides(items: list[str]) -> dict:
     """``KEY=VALUE`` strings -> EstimatorSettings overrides (values parsed as YAML: numbers, true/false, lists)."""
     import yaml
@@ -705,6 +764,8 @@ if __name__ == "__main__":
     ap = argparse.ArgumentParser(prog="python -m train.pipeline")
     g = ap.add_mutually_exclusive_group(required=True)
     g.add_argument("--add-directionless-prior", metavar="MODEL", type=Path)
+    g.add_argument("--add-landmark-pull", metavar="MODEL", type=Path,
+                   help="fit the light's landmark pull on the config's data and write MODEL with it to OUT")
     g.add_argument("--cv-fold", metavar="K", type=int,
                    help="fit CV fold K of the config alone and save it as OUT/fold_K.npz (then --rescore OUT)")
     g.add_argument("--rescore", metavar="FOLD_DIR", type=Path,
@@ -718,6 +779,10 @@ if __name__ == "__main__":
         if a.out is None:
             ap.error("--add-directionless-prior needs --out")
         add_directionless_prior(a.add_directionless_prior, a.config, a.out)
+    elif a.add_landmark_pull is not None:
+        if a.out is None:
+            ap.error("--add-landmark-pull needs --out")
+        add_landmark_pull(a.add_landmark_pull, a.config, a.out)
     elif a.cv_fold is not None:
         if a.out is None:
             ap.error("--cv-fold needs --out (the folder of the fold models)")

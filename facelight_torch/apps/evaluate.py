@@ -78,6 +78,10 @@ def evaluate_yale(model, data: str | Path, subjects: list[str] | None = None, la
     lm_img = detect_landmarks(ds, progress=progress)
     t_lm = (time.perf_counter() - t0) / max(len(ds.images), 1)
     lm = subject_landmarks(ds, lm_img) if landmarks_mode == "subject" else lm_img
+    # the light's landmark pull (a model's second pass) is for each image's own landmarks, not a subject's median
+    pull_used = bool(getattr(model, "pull", None) is not None and model.settings.landmark_pull)
+    if landmarks_mode == "subject" and pull_used:
+        model, pull_used = model.with_settings(landmark_pull=False), False
     person = np.array([im.subject for im in ds.images])
     # head -> camera rotation of each image's subject (median landmarks of the subject, relative to the mean pose)
     R_head, pose_stats = yale_head_rotations(lm_img, person)
@@ -117,6 +121,7 @@ def evaluate_yale(model, data: str | Path, subjects: list[str] | None = None, la
         "data": str(Path(data)),
         "subjects": ds.subjects(),
         "landmarks": landmarks_mode,
+        "landmark_pull": pull_used,
         "labels": labels,
         "subject_pose_stats": pose_stats,
         "n_images": ds.n_found,
@@ -198,7 +203,8 @@ def print_table(r: dict, file=sys.stdout) -> None:
     def f(v):
         return "-" if v is None else f"{v:.2f}"
 
-    print(f"Yale B ({len(r['subjects'])} subjects, landmarks per {r['landmarks']}, labels in the "
+    pull = ", the light's landmark pull removed (second pass)" if r.get("landmark_pull") else ""
+    print(f"Yale B ({len(r['subjects'])} subjects, landmarks per {r['landmarks']}{pull}, labels in the "
           f"{r['labels']} frame)", file=file)
     print(f"  images found {r['n_images']}, flagged {r['n_flagged']} (unreadable {r['n_unreadable']}), "
           f"evaluated {r['n_evaluated']}", file=file)
@@ -243,6 +249,9 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--solver", default=None, help="override the model's solver (ls, ridge, nonneg, single, double, "
                    "sh1, sh2, auto)")
     p.add_argument("--robust", action="store_true", help="robust down-weighting of disagreeing positions")
+    p.add_argument("--no-pull", action="store_true",
+                   help="yale --landmarks image: one pass, without removing the light's landmark pull (a model "
+                        "with a pull removes it by default; --landmarks subject never does)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
@@ -279,6 +288,8 @@ def main(args: argparse.Namespace) -> int:
         if not hasattr(model, "with_settings"):
             raise InputError("--solver/--robust need an .npz model (an ONNX model has its solver built in)")
         model = model.with_settings(**kw)
+    if getattr(args, "no_pull", False) and getattr(model, "pull", None) is not None:
+        model = model.with_settings(landmark_pull=False)
     result = evaluate_yale(model, data, subjects, args.landmarks, progress=not args.quiet, labels=args.labels)
     result["model_path"] = str(args.model) if args.model else "bundled default"
     print_table(result)

@@ -1,27 +1,40 @@
-"""The light's pull on detected landmarks, and its removal given an estimated light.
+"""The light's pull on detected landmarks as a function of the light direction, and its removal for an estimated light.
 
 FaceMesh places its landmarks a little differently under different lights (the shading of a side light pulls the
 contours and the nose toward it): on Cropped Yale B each image's own landmarks sit a median 0.027 eye distances
 from its subject's median over the 64 lights, and the sampled positions move with them across steep shading. Part
-of that displacement is systematic: the same light pulls every face's landmarks about the same way. A
-:class:`LandmarkPull` holds, per training light direction, the median displacement of the landmarks from the
-subject's median landmarks, in the eye frame of the median landmarks (origin between the eyes, unit = eye
-distance, ``face.positions.canonicalise``'s frame); :meth:`LandmarkPull.remove` subtracts the displacement of the
-training direction nearest a given (estimated) light from a face's landmarks.
+of that displacement is systematic: the same light pulls every face's landmarks about the same way.
 
-Used in two passes (``train.pipeline.cross_validate``'s ``per_image_pull``): estimate the light from the image's
-own landmarks, remove that light's pull, sample and estimate again. Numpy only; not in the run-time path
-(``facelight run``) yet.
+A :class:`LandmarkPull` models the displacement of every landmark as a low-order function of the light direction
+``d`` in the **head frame** (the frame of the estimator's light): real spherical harmonics up to band ``degree``
+(1 or 2; 4 or 9 functions), ``offset(d) = sum_k Y_k(d) C_k`` with ``C`` (K, 468, 2), in **eye-frame units** (the
+eye frame of the face's own landmarks: x along the right-eye -> left-eye line, y perpendicular, down the face; unit =
+the eye distance, ``face.positions.canonicalise``'s frame), so it applies at any image scale, face size, camera
+and in-plane roll, and (approximately) at moderate yaw and pitch. Each landmark's predicted displacement is clipped
+to the largest the training faces showed (``limit``), so that a light from where no training light was (behind the
+head) cannot push the landmarks further than seen.
+
+:meth:`LandmarkPull.fit` fits it from training faces (each image's own landmarks, its subject's median landmarks,
+the true head-frame light): the displacements are medians per training light (robust to FaceMesh's failures on
+half-lit faces) and the coefficients a ridge-regularised least-squares fit over the lights, weighted by the number
+of faces. :meth:`LandmarkPull.remove` subtracts the predicted displacement for a given (estimated) light.
+
+Used in two passes by :meth:`facelight_torch.light.model.FaceLightModel.estimate_image` when the model has one and
+``EstimatorSettings.landmark_pull`` is on: estimate the light from the image's own landmarks, remove that light's
+pull, sample and estimate again. ``facelight train`` fits it on the training subjects (``landmark_pull`` section of
+the config; CV: inside the folds) and stores it in the model file (arrays ``pull_coefficients``, ``pull_limit``).
 
 Example:
     >>> from facelight_torch.face.positions import LEFT_EYE, RIGHT_EYE
-    >>> lm = np.zeros((3, 468, 2)); lm[:, list(LEFT_EYE)] = [10.0, 0.0]                 # eye centres 10 px apart
-    >>> img = lm.copy(); img[:, 1, 0] += 1.0                                            # landmark 1: +0.1 eye distances
-    >>> pull = LandmarkPull.fit(img, lm, np.array([[0.0, 0.0, 1.0]] * 3), np.array(["front"] * 3))
-    >>> pull.offsets.shape, float(pull.offsets[0, 1, 0])
-    ((1, 468, 2), 0.1)
-    >>> float(pull.remove(img[0], np.array([0.1, 0.0, 1.0]))[1, 0])                     # back where it was
-    0.0
+    >>> lm = np.zeros((12, 468, 2)); lm[:, list(LEFT_EYE)] = [10.0, 0.0]              # eye centres 10 px apart
+    >>> a, e = np.meshgrid(np.linspace(-1.2, 1.2, 4), [-0.3, 0.6, 1.0])              # 12 lights
+    >>> dirs = np.stack([np.sin(a) * np.cos(e), np.sin(e), np.cos(a) * np.cos(e)], -1).reshape(12, 3)
+    >>> img = lm.copy(); img[:, 1, 0] += 10.0 * 0.05 * dirs[:, 0]                       # landmark 1: 0.05 x_light
+    >>> pull = LandmarkPull.fit(img, lm, dirs, degree=1, ridge=0.0)
+    >>> pull.coefficients.shape, round(float(pull.offsets(np.array([0.6, 0.0, 0.8]))[1, 0]), 6)
+    ((4, 468, 2), 0.03)
+    >>> abs(float(pull.remove(img[0], dirs[0])[1, 0])) < 1e-9                           # back where it was
+    True
 """
 from __future__ import annotations
 
@@ -29,69 +42,172 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from facelight_torch.errors import FacelightError
+from facelight_torch.errors import FacelightError, ModelFileError
 
-__all__ = ["LandmarkPull"]
+__all__ = ["LandmarkPull", "PULL_DEGREES", "eye_frame_offsets"]
+
+PULL_DEGREES = (1, 2)  # the SH bands of the light direction a pull may use
+N_LANDMARKS = 468
+
+
+def eye_frame_offsets(landmarks: np.ndarray, reference: np.ndarray) -> np.ndarray:
+    """Displacement of ``landmarks`` from ``reference`` (both (N, 468, >=2) px) in the reference's eye frame
+    (x: right eye -> left eye, y: perpendicular, down the face; unit = eye distance): (N, 468, 2).
+
+    Example:
+        >>> from facelight_torch.face.positions import LEFT_EYE
+        >>> ref = np.zeros((1, 468, 2)); ref[:, list(LEFT_EYE)] = [0.0, 20.0]    # eye line along image y, 20 px
+        >>> lm = ref.copy(); lm[0, 5] += [-2.0, 0.0]                              # 2 px to image left
+        >>> eye_frame_offsets(lm, ref)[0, 5].round(6)                             # = 0.1 eye distances along y
+        array([0. , 0.1])
+    """
+    from facelight_torch.face.positions import _eye_frame
+
+    P = np.asarray(reference, np.float64)[..., :2]
+    D = np.asarray(landmarks, np.float64)[..., :2]
+    if P.shape != D.shape or P.ndim != 3 or P.shape[1] != N_LANDMARKS:
+        raise FacelightError(f"landmark pull: landmarks {D.shape} and reference {P.shape} must both be (N, 468, 2)")
+    _, ex, ey = _eye_frame(P)
+    n2 = (ex ** 2).sum(-1)[:, None]
+    d = D - P
+    return np.stack([(d * ex[:, None]).sum(-1) / n2, (d * ey[:, None]).sum(-1) / n2], -1)
 
 
 @dataclass
 class LandmarkPull:
-    """Per light direction, the landmarks' median displacement from the subject's median landmarks.
+    """The landmarks' displacement under a light, as SH of the head-frame light direction, in eye-frame units.
 
     Attributes:
-        directions: (M, 3) unit light directions (the mean of each training light's labels, head frame).
-        offsets: (M, 468, 2) median displacement (u, v) in eye-frame units (eye distances; v down the face).
+        coefficients: (K, 468, 2) float64, K = (degree + 1)^2: ``offset(d) = sum_k Y_k(d) coefficients[k]``
+            (eye distances; y down the face).
+        limit: (468,) float64 the largest displacement (eye distances) of each landmark over the training lights;
+            predictions are clipped to it.
     """
 
-    directions: np.ndarray
-    offsets: np.ndarray
+    coefficients: np.ndarray
+    limit: np.ndarray
+
+    def __post_init__(self) -> None:
+        C = np.asarray(self.coefficients, np.float64)
+        lim = np.asarray(self.limit, np.float64)
+        K = C.shape[0] if C.ndim == 3 else -1
+        if C.ndim != 3 or C.shape[1:] != (N_LANDMARKS, 2) or K not in [(L + 1) ** 2 for L in PULL_DEGREES]:
+            raise FacelightError(f"landmark pull: coefficients must be (K, 468, 2) with K in "
+                                 f"{[(L + 1) ** 2 for L in PULL_DEGREES]}, got {C.shape}")
+        if lim.shape != (N_LANDMARKS,):
+            raise FacelightError(f"landmark pull: limit must be (468,), got {lim.shape}")
+        if not (np.isfinite(C).all() and np.isfinite(lim).all() and (lim >= 0).all()):
+            raise FacelightError("landmark pull: coefficients and limit must be finite (limit >= 0)")
+        self.coefficients = np.ascontiguousarray(C)
+        self.limit = np.ascontiguousarray(lim)
+        self._flat = self.coefficients.reshape(K, -1)  # (K, 936): one matrix-vector product per call
+
+    @property
+    def degree(self) -> int:
+        return int(round(np.sqrt(self.coefficients.shape[0]))) - 1
 
     @classmethod
     def fit(cls, image_landmarks: np.ndarray, pooled_landmarks: np.ndarray, directions: np.ndarray,
-            keys: np.ndarray, min_images: int = 3) -> "LandmarkPull":
+            keys: np.ndarray | None = None, degree: int = 2, ridge: float = 1e-3, min_images: int = 3
+            ) -> "LandmarkPull":
         """Fit from training faces.
 
         Args:
-            image_landmarks: (N, 468, >=2) each image's own landmarks (NaN rows: none found).
-            pooled_landmarks: (N, 468, >=2) the image's subject's median landmarks.
+            image_landmarks: (N, 468, >=2) each image's own landmarks, px (NaN rows: none found).
+            pooled_landmarks: (N, 468, >=2) the image's subject's median landmarks (the light-free placement).
             directions: (N, 3) unit true light directions (head frame).
-            keys: (N,) the light each image was taken under (e.g. ``"+010_-20"``): the offsets are per key.
-            min_images: keys seen in fewer images are left out.
-        """
-        from facelight_torch.face.positions import _eye_frame
+            keys: (N,) the light each image was taken under (e.g. ``"+010_-20"``): the displacement is the median
+                over each light's faces, at their mean direction, weighted by their number; None: every image is
+                its own light.
+            degree: SH bands of the direction (1: 4 functions, 2: 9).
+            ridge: Tikhonov weight relative to the mean diagonal of the normal matrix.
+            min_images: lights seen in fewer faces are left out (``keys`` only).
 
-        P = np.asarray(pooled_landmarks, np.float64)[..., :2]
-        D = np.asarray(image_landmarks, np.float64)[..., :2]
-        if P.shape != D.shape or P.ndim != 3 or P.shape[1] != 468:
-            raise FacelightError(f"landmark pull: image {D.shape} and pooled {P.shape} landmarks must be (N, 468, 2)")
-        _, ex, ey = _eye_frame(P)
-        n2 = (ex ** 2).sum(-1)[:, None]
-        d = D - P
-        u, v = (d * ex[:, None]).sum(-1) / n2, (d * ey[:, None]).sum(-1) / n2
-        good = np.isfinite(u).all(1) & np.isfinite(v).all(1)
-        keys = np.asarray(keys)
-        dirs, offs = [], []
-        for k in np.unique(keys[good]):
-            sel = good & (keys == k)
-            if sel.sum() < min_images:
-                continue
-            m = np.asarray(directions, np.float64)[sel].mean(0)
-            dirs.append(m / np.linalg.norm(m))
-            offs.append(np.stack([np.median(u[sel], 0), np.median(v[sel], 0)], -1))
-        if not dirs:
-            raise FacelightError(f"landmark pull: no light with >= {min_images} faces with landmarks")
-        return cls(np.stack(dirs), np.stack(offs))
+        Raises:
+            FacelightError: bad shapes, a degree not in :data:`PULL_DEGREES`, or fewer usable lights than the
+                fit has coefficients.
+        """
+        from facelight_torch.light.sh_numpy import sh_basis_np
+
+        if degree not in PULL_DEGREES:
+            raise FacelightError(f"landmark pull: degree must be one of {PULL_DEGREES}, got {degree!r}")
+        if not (np.isfinite(ridge) and ridge >= 0):
+            raise FacelightError(f"landmark pull: ridge must be a finite number >= 0, got {ridge!r}")
+        off = eye_frame_offsets(image_landmarks, pooled_landmarks)  # (N, 468, 2)
+        dirs = np.asarray(directions, np.float64)
+        if dirs.shape != (len(off), 3):
+            raise FacelightError(f"landmark pull: directions must be ({len(off)}, 3), got {dirs.shape}")
+        good = np.isfinite(off).all((1, 2)) & np.isfinite(dirs).all(1)
+        if keys is None:
+            groups = [np.flatnonzero(good)[i:i + 1] for i in range(int(good.sum()))]
+        else:
+            keys = np.asarray(keys)
+            if keys.shape != (len(off),):
+                raise FacelightError(f"landmark pull: keys must be ({len(off)},), got {keys.shape}")
+            groups = [g for g in (np.flatnonzero(good & (keys == k)) for k in np.unique(keys[good]))
+                      if len(g) >= min_images]
+        K = (degree + 1) ** 2
+        if len(groups) < K:
+            raise FacelightError(f"landmark pull: {len(groups)} lights with >= {min_images if keys is not None else 1}"
+                                 f" faces with landmarks; a degree-{degree} fit needs >= {K}")
+        O = np.stack([np.median(off[g], 0) for g in groups]).reshape(len(groups), -1)  # (M, 936)
+        m = np.stack([dirs[g].mean(0) for g in groups])
+        m /= np.linalg.norm(m, axis=1, keepdims=True)
+        w = np.array([len(g) for g in groups], np.float64)
+        Y = sh_basis_np(m, degree)  # (M, K)
+        A = (Y * w[:, None]).T @ Y
+        A += ridge * np.trace(A) / K * np.eye(K)
+        C = np.linalg.solve(A, (Y * w[:, None]).T @ O)
+        limit = np.linalg.norm(O.reshape(len(groups), N_LANDMARKS, 2), axis=-1).max(0)
+        return cls(C.reshape(K, N_LANDMARKS, 2), limit)
+
+    def offsets(self, direction: np.ndarray) -> np.ndarray:
+        """The predicted displacement (468, 2) in eye-frame units for a unit light direction (3,) (head frame),
+        each landmark's clipped to its ``limit``."""
+        from facelight_torch.light.sh_numpy import sh_basis_np
+
+        d = np.asarray(direction, np.float64)
+        if d.shape != (3,) or not np.isfinite(d).all():
+            raise FacelightError(f"landmark pull: direction must be a finite (3,) vector, got {d.shape}")
+        n = float(np.linalg.norm(d))
+        if n < 1e-9:
+            raise FacelightError("landmark pull: direction is zero")
+        o = (sh_basis_np(d / n, self.degree) @ self._flat).reshape(N_LANDMARKS, 2)
+        norm = np.sqrt((o * o).sum(1))
+        over = norm > self.limit
+        if over.any():
+            o[over] *= (self.limit[over] / norm[over])[:, None]
+        return o
 
     def remove(self, landmarks: np.ndarray, direction: np.ndarray) -> np.ndarray:
-        """Landmarks (468, >=2) px minus the pull of the training light nearest ``direction`` (3,) (a copy; the
-        eye frame is the landmarks' own)."""
+        """Landmarks (468, >=2) px minus the predicted pull of the light ``direction`` (3,) (head frame), in the
+        landmarks' own eye frame; a float64 copy (extra columns, e.g. z, unchanged)."""
         from facelight_torch.face.positions import _eye_frame
 
         lm = np.array(landmarks, np.float64, copy=True)
-        if lm.ndim != 2 or lm.shape[0] != 468 or lm.shape[1] < 2:
+        if lm.ndim != 2 or lm.shape[0] != N_LANDMARKS or lm.shape[1] < 2:
             raise FacelightError(f"landmark pull: landmarks must be (468, >=2), got {lm.shape}")
-        k = int(np.argmax(self.directions @ np.asarray(direction, np.float64)))
+        off = self.offsets(direction)
         _, ex, ey = _eye_frame(lm[:, :2])
-        off = self.offsets[k]
         lm[:, :2] -= off[:, :1] * ex[None] + off[:, 1:2] * ey[None]
         return lm
+
+    # ---------------------------------------------------------------- model file
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        """The arrays a model file stores (``pull_coefficients`` (K, 468, 2), ``pull_limit`` (468,), float32)."""
+        return {"pull_coefficients": self.coefficients.astype(np.float32),
+                "pull_limit": self.limit.astype(np.float32)}
+
+    @classmethod
+    def from_arrays(cls, arrays: dict, source: str = "model file") -> "LandmarkPull | None":
+        """The pull stored in a model file's ``arrays`` (see :meth:`to_arrays`); None when the file has none (older
+        files: no pull). Raises :class:`ModelFileError` naming ``source`` when it is malformed."""
+        has = [k for k in ("pull_coefficients", "pull_limit") if k in arrays]
+        if not has:
+            return None
+        if len(has) != 2:
+            raise ModelFileError(f"{source}: malformed landmark pull (has {has[0]} but not the other array)")
+        try:
+            return cls(np.asarray(arrays["pull_coefficients"]), np.asarray(arrays["pull_limit"]))
+        except FacelightError as e:
+            raise ModelFileError(f"{source}: malformed {e}") from None

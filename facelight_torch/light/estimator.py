@@ -143,6 +143,11 @@ class EstimatorSettings:
     # refuse it): after the grid search, the objective of the refinement grid's directions near the winner is fitted
     # by a quadratic on the tangent plane and the light is solved at its minimum (sub-grid direction); False = off
     polish: bool = False
+    # FaceLightModel.estimate_image only (per-image landmarks): when the model has a landmark pull
+    # (face/landmark_pull.py, fitted by facelight train), estimate, remove the estimated light's pull on the
+    # landmarks and estimate again from the corrected landmarks; False (or a model without a pull): one pass. The
+    # solvers themselves ignore it (they see intensities, not landmarks)
+    landmark_pull: bool = True
 
     def validate(self) -> None:
         if self.solver not in SOLVERS:

@@ -1,7 +1,9 @@
 """A trained facelight model: sample positions, RTF matrix, estimator settings and metadata; file I/O.
 
 File format (``.npz``, written atomically): arrays ``T`` (J, K) float32, the positions' arrays (see
-:meth:`SamplePositions.to_arrays`) and ``meta`` (a JSON string: format version, facelight version, J, L,
+:meth:`SamplePositions.to_arrays`), optionally ``position_weights`` (J,) and the landmark pull
+(``pull_coefficients``, ``pull_limit``: :class:`~facelight_torch.face.landmark_pull.LandmarkPull`; absent = no pull,
+as in files written before it) and ``meta`` (a JSON string: format version, facelight version, J, L,
 solver settings, training data, camera gamma, sampling footprint). Loading checks every part and raises
 :class:`~facelight_torch.errors.ModelFileError` naming the file when it is unreadable, corrupted or
 inconsistent. ONNX models (``.onnx``) are loaded by :mod:`export` (same interface).
@@ -29,6 +31,7 @@ from facelight_torch.atomic import atomic_path
 from facelight_torch.errors import ModelFileError, read_bytes
 from facelight_torch.light.core import LUMA_BGR, NO_FACE, Estimate, with_directionless_prior
 from facelight_torch.light.estimator import EstimatorSettings, LightEstimator
+from facelight_torch.face.landmark_pull import LandmarkPull
 from facelight_torch.face.positions import SamplePositions
 from facelight_torch.face.sampling import (DEFAULT_FOOTPRINT, footprint_radius, point_spread, sample_footprint,
                                            sample_image)
@@ -125,6 +128,8 @@ class FaceLightModel:
         meta: free-form metadata (training recipe, figures).
         position_weights: optional (J,) inverse noise variance per position (training residuals).
         eye_per_spread: eye distance / RMS spread of the positions (0: computed from the positions).
+        pull: optional :class:`~facelight_torch.face.landmark_pull.LandmarkPull`, the light's pull on per-image
+            landmarks, removed in a second pass by :meth:`estimate_image` (``settings.landmark_pull``).
     """
 
     positions: SamplePositions
@@ -135,6 +140,7 @@ class FaceLightModel:
     meta: dict[str, Any] = field(default_factory=dict)
     position_weights: np.ndarray | None = None  # (J,) inverse noise variance per position (training residuals)
     eye_per_spread: float = 0.0  # eye distance / RMS spread of the positions (0: computed from the positions)
+    pull: LandmarkPull | None = None  # the light's pull on per-image landmarks (None: no second pass)
 
     def __post_init__(self) -> None:
         self.T = np.asarray(self.T, np.float64)
@@ -150,6 +156,8 @@ class FaceLightModel:
         self._fused_lock = threading.Lock()
         if not self.eye_per_spread > 0:
             self.eye_per_spread = _eye_per_spread(self.positions)
+        if self.pull is not None and not isinstance(self.pull, LandmarkPull):
+            raise TypeError(f"pull must be a LandmarkPull or None, got {type(self.pull).__name__}")
 
     def __getstate__(self) -> dict:  # a pickled model (worker processes) leaves its per-process buffers and lock
         d = dict(self.__dict__)
@@ -178,7 +186,12 @@ class FaceLightModel:
         s = EstimatorSettings(**{**asdict(self.settings), **kw})
         s.validate()
         return FaceLightModel(self.positions, self.T, s, self.gamma, self.footprint, dict(self.meta),
-                              self.position_weights, self.eye_per_spread)
+                              self.position_weights, self.eye_per_spread, self.pull)
+
+    def with_pull(self, pull: LandmarkPull | None) -> "FaceLightModel":
+        """The same model with landmark pull ``pull`` (None: without one)."""
+        return FaceLightModel(self.positions, self.T, self.settings, self.gamma, self.footprint, dict(self.meta),
+                              self.position_weights, self.eye_per_spread, pull)
 
     # ---------------------------------------------------------------- per frame
     def points(self, landmarks: np.ndarray) -> np.ndarray:
@@ -196,12 +209,27 @@ class FaceLightModel:
         head frame; ``visible`` (J,) bool drops the other positions (e.g.
         :class:`facelight_torch.face.visibility.PositionVisibility`).
 
+        ``landmarks`` are taken as this image's own detection: when the model has a landmark pull and
+        ``settings.landmark_pull`` is on, a usable estimate with a direction is followed by a second pass on the
+        landmarks minus that light's pull (:meth:`LandmarkPull.remove`), whose estimate is returned (the first one
+        when the second is unusable). Landmarks that are not the image's own (e.g. a subject's median over many
+        lights) should be estimated with ``with_settings(landmark_pull=False)``.
+
         A BGR frame with the default solver (``single``, not robust, not polish), landmark positions and a linear camera
         (gamma 1) runs as one compiled call (:class:`facelight_torch.light.kernels.FusedSingle`: sampling and
         solve, no per-call allocation but the returned arrays); anything else samples, then solves."""
-        est = self.estimator
         if not isinstance(image, np.ndarray) or image.dtype != np.uint8:
             raise TypeError(f"image must be a uint8 numpy array, got {getattr(image, 'dtype', type(image).__name__)}")
+        e = self._estimate_once(image, landmarks, visible)
+        if self.pull is None or not self.settings.landmark_pull or not e.usable or not e.has_direction:
+            return e
+        e2 = self._estimate_once(image, self.pull.remove(landmarks, e.direction), visible)
+        return e2 if e2.usable else e
+
+    def _estimate_once(self, image: np.ndarray, landmarks: np.ndarray | None,
+                       visible: np.ndarray | None) -> Estimate:
+        """One pass of :meth:`estimate_image` (no landmark pull)."""
+        est = self.estimator
         fused = self._fused_for(est, image, landmarks)
         if fused is not None:
             keep = None
@@ -284,6 +312,7 @@ class FaceLightModel:
         arrays = {"T": self.T.astype(np.float32), **self.positions.to_arrays(),
                   **({"position_weights": self.position_weights.astype(np.float32)}
                      if self.position_weights is not None else {}),
+                  **(self.pull.to_arrays() if self.pull is not None else {}),
                   "meta": np.array(json.dumps(meta, allow_nan=False))}
         with atomic_path(path) as tmp:
             with open(tmp, "wb") as fh:
@@ -343,8 +372,10 @@ class FaceLightModel:
         pw = arrays.get("position_weights")
         if pw is not None and (pw.shape != (T.shape[0],) or not np.isfinite(pw).all() or (pw < 0).any()):
             raise ModelFileError(f"{p}: position_weights {pw.shape} do not match J={T.shape[0]} or are invalid")
+        pull = LandmarkPull.from_arrays(arrays, str(p))  # None in files without one (older files)
         return FaceLightModel(positions, T, settings, float(meta.get("gamma", 1.0)),
-                              float(meta.get("footprint", DEFAULT_FOOTPRINT)), extra, pw, float(meta.get("eye_per_spread", 0.0)))
+                              float(meta.get("footprint", DEFAULT_FOOTPRINT)), extra, pw,
+                              float(meta.get("eye_per_spread", 0.0)), pull)
 
 
 def _fused_samples(fused) -> np.ndarray:
