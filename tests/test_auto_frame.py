@@ -10,7 +10,8 @@ import pytest
 from facelight_torch.light.model import FaceLightModel, default_model_path
 from facelight_torch.paths import DATA_DIR
 
-MODEL = FaceLightModel.load(default_model_path()).with_settings(solver="auto")
+# one pass (the landmark pull's second pass: tests/test_landmark_pull.py)
+MODEL = FaceLightModel.load(default_model_path()).with_settings(solver="auto", landmark_pull=False)
 
 
 def _face(H=480, W=640, width=220.0):

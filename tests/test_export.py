@@ -218,7 +218,7 @@ def test_torch_matches_numpy_on_yale(yale_dir):
     from facelight_torch.light.core import angle_deg
     from facelight_torch.yale import detect_landmarks, load_yale, subject_landmarks
 
-    m = FaceLightModel.load(default_model_path())
+    m = FaceLightModel.load(default_model_path()).with_settings(landmark_pull=False)  # one pass, as the graph
     est = export_module(m)
     ds = load_yale(yale_dir, ["yaleB02"])
     lm = subject_landmarks(ds, detect_landmarks(ds, progress=False))

@@ -16,7 +16,8 @@ import torch
 from facelight_torch.light.model import FaceLightModel, default_model_path
 from facelight_torch.paths import DATA_DIR
 
-MODEL = FaceLightModel.load(default_model_path())
+# one pass: the kernel against the two-call path (the landmark pull's second pass: tests/test_landmark_pull.py)
+MODEL = FaceLightModel.load(default_model_path()).with_settings(landmark_pull=False)
 
 
 def _two_call(model, img, lm, visible=None):

@@ -181,14 +181,16 @@ class LandmarkPull:
 
     def remove(self, landmarks: np.ndarray, direction: np.ndarray) -> np.ndarray:
         """Landmarks (468, >=2) px minus the predicted pull of the light ``direction`` (3,) (head frame), in the
-        landmarks' own eye frame; a float64 copy (extra columns, e.g. z, unchanged)."""
+        landmarks' own eye frame; a copy of the same float dtype (float32 stays float32: the compiled per-frame
+        path keeps one signature; other dtypes give float64), extra columns (e.g. z) unchanged."""
         from facelight_torch.face.positions import _eye_frame
 
-        lm = np.array(landmarks, np.float64, copy=True)
+        src = np.asarray(landmarks)
+        lm = np.array(src, src.dtype if src.dtype in (np.float32, np.float64) else np.float64, copy=True)
         if lm.ndim != 2 or lm.shape[0] != N_LANDMARKS or lm.shape[1] < 2:
             raise FacelightError(f"landmark pull: landmarks must be (468, >=2), got {lm.shape}")
         off = self.offsets(direction)
-        _, ex, ey = _eye_frame(lm[:, :2])
+        _, ex, ey = _eye_frame(lm[:, :2].astype(np.float64))
         lm[:, :2] -= off[:, :1] * ex[None] + off[:, 1:2] * ey[None]
         return lm
 
