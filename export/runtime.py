@@ -80,6 +80,7 @@ class OnnxLightModel:
         self.path = path
         self._outputs = [o.name for o in session.get_outputs()]
         self._io = None  # IO binding to preallocated outputs, made on the first run
+        self.pull = None  # the light's pull on per-image landmarks (metadata landmark_pull), removed in a second pass
 
     def _bind(self) -> None:
         """Bind every output to a preallocated array and ``points`` to a preallocated (J, 2) buffer (the per-frame
@@ -162,7 +163,13 @@ class OnnxLightModel:
         if len(sshape) != 2 or sshape[1] != K:
             raise ModelFileError(f"{p}: mismatched model: sh output is {sshape}, metadata says degree {L} (K={K})")
         meta.setdefault("name", p.stem)
-        return OnnxLightModel(sess, meta, positions, p)
+        model = OnnxLightModel(sess, meta, positions, p)
+        if "landmark_pull" in raw:  # absent (files exported before it, or a model without one): one pass
+            from facelight_torch.face.landmark_pull import LandmarkPull
+
+            model.pull = LandmarkPull.from_json(raw["landmark_pull"], str(p))
+            meta.pop("landmark_pull")
+        return model
 
     # ---------------------------------------------------------------- properties
     @property
@@ -218,13 +225,33 @@ class OnnxLightModel:
             return "single"
         return str(self.meta["settings"].get("choice_broad_model", "lobes"))
 
+    @property
+    def use_pull(self) -> bool:
+        """Whether :meth:`estimate_image` removes the landmark pull (the file has one and its settings'
+        ``landmark_pull`` is on)."""
+        return self.pull is not None and bool(self.meta["settings"].get("landmark_pull", True))
+
+    def one_pass(self) -> "OnnxLightModel":
+        """This model (the same session) with one-pass :meth:`estimate_image` (no landmark pull)."""
+        return OnnxLightModel(self.session, self.meta, self.positions, self.path)
+
     def estimate_image(self, image: np.ndarray, landmarks: np.ndarray | None,
                        visible: np.ndarray | None = None) -> Estimate:
         """Light from one uint8 image (grey or BGR) and its landmarks (None = no face -> unusable), in the head
         frame; ``visible`` (J,) bool drops the other positions (their points are passed as NaN = missing).
 
-        For a grey image ``sh`` is (1, K) (like the numpy model), else (3, K) rows R, G, B.
+        For a grey image ``sh`` is (1, K) (like the numpy model), else (3, K) rows R, G, B. With a landmark pull
+        (:attr:`use_pull`), a second pass as :meth:`facelight_torch.light.model.FaceLightModel.estimate_image`.
         """
+        e = self._estimate_once(image, landmarks, visible)
+        if not self.use_pull or not e.usable or not e.has_direction:
+            return e
+        e2 = self._estimate_once(image, self.pull.remove(landmarks, e.direction), visible)
+        return e2 if e2.usable else e
+
+    def _estimate_once(self, image: np.ndarray, landmarks: np.ndarray | None,
+                       visible: np.ndarray | None) -> Estimate:
+        """One pass of :meth:`estimate_image` (one graph run)."""
         C = 1 if image.ndim == 2 or (image.ndim == 3 and image.shape[2] == 1) else 3
         K = (self.degree + 1) ** 2
         if landmarks is None or not np.isfinite(np.asarray(landmarks, np.float64)[:, :2]).all():

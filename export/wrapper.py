@@ -32,7 +32,9 @@ The estimator's ``metadata_props`` (all strings): ``num_points``, ``sh_degree``,
 (this interface's version), ``positions`` (JSON: ``triangles`` (J, 3) landmark indices, ``barycentric``
 (J, 3), ``eye_uv`` (J, 2), ``frame``) so any client can compute ``points`` from the 468 FaceMesh landmarks
 (``points_j = sum_i barycentric[j, i] * landmarks[triangles[j, i], :2]`` for frame "landmarks"),
-``settings`` (JSON), ``gamma``, ``footprint``, ``eye_per_spread``, ``name``, ``solver``, ``outputs``.
+``settings`` (JSON), ``gamma``, ``footprint``, ``eye_per_spread``, ``name``, ``solver``, ``outputs``, and, when the
+model has one, ``landmark_pull`` (JSON: the light's pull on per-image landmarks,
+:meth:`facelight_torch.face.landmark_pull.LandmarkPull.to_json`; the runtime's second pass, outside the graph).
 
 Example:
     >>> from facelight_torch.light.model import FaceLightModel, default_model_path
@@ -142,6 +144,7 @@ def model_metadata(model) -> dict[str, str]:
         "positions": json.dumps(positions, separators=(",", ":")),
         "inputs": "image uint8 [H, W, 3] BGR; points float32 [J, 2] pixel x, y",
         "outputs": ", ".join(ESTIMATOR_OUTPUTS),
+        **({"landmark_pull": model.pull.to_json()} if getattr(model, "pull", None) is not None else {}),
     }
 
 

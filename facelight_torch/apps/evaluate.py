@@ -79,9 +79,9 @@ def evaluate_yale(model, data: str | Path, subjects: list[str] | None = None, la
     t_lm = (time.perf_counter() - t0) / max(len(ds.images), 1)
     lm = subject_landmarks(ds, lm_img) if landmarks_mode == "subject" else lm_img
     # the light's landmark pull (a model's second pass) is for each image's own landmarks, not a subject's median
-    pull_used = bool(getattr(model, "pull", None) is not None and model.settings.landmark_pull)
+    pull_used = bool(getattr(model, "use_pull", False))
     if landmarks_mode == "subject" and pull_used:
-        model, pull_used = model.with_settings(landmark_pull=False), False
+        model, pull_used = model.one_pass(), False
     person = np.array([im.subject for im in ds.images])
     # head -> camera rotation of each image's subject (median landmarks of the subject, relative to the mean pose)
     R_head, pose_stats = yale_head_rotations(lm_img, person)
@@ -288,8 +288,8 @@ def main(args: argparse.Namespace) -> int:
         if not hasattr(model, "with_settings"):
             raise InputError("--solver/--robust need an .npz model (an ONNX model has its solver built in)")
         model = model.with_settings(**kw)
-    if getattr(args, "no_pull", False) and getattr(model, "pull", None) is not None:
-        model = model.with_settings(landmark_pull=False)
+    if getattr(args, "no_pull", False):
+        model = model.one_pass()
     result = evaluate_yale(model, data, subjects, args.landmarks, progress=not args.quiet, labels=args.labels)
     result["model_path"] = str(args.model) if args.model else "bundled default"
     print_table(result)

@@ -450,6 +450,9 @@ def _default_candidates() -> list[Path]:
     return [MODELS_DIR / "default.onnx", DATA_DIR / "default.onnx", npz]
 
 
+PULL_MODES = ("previous", "two-pass", "off")  # facelight run --landmark-pull
+DEFAULT_PULL = "previous"
+
 def resolve_model(path: str | os.PathLike | None) -> tuple[Any, Path, list[str]]:
     """Load ``path``, or the default: ``default.onnx`` if it exists and loads, else ``default.npz``.
 
@@ -529,8 +532,13 @@ def run_video(input_path: str | os.PathLike | None, out_dir: str | os.PathLike, 
               object_name: str = "nose", camera: int | None = None, max_frames: int | None = None,
               video: bool = True, gamma: float | None = None, focal: float | None = None, fps: float = 30.0,
               progress: bool = True, filter_settings=None, pipeline: bool | str = True, queue_size: int = 2,
-              visibility: bool = False, shadow: bool = True) -> dict:
+              visibility: bool = False, shadow: bool = True, landmark_pull: str = DEFAULT_PULL) -> dict:
     """Run the loop (see the module doc); returns the summary dict (also written to ``DIR/summary.json``).
+
+    ``landmark_pull`` (a model with a landmark pull, ``face/landmark_pull.py``): "previous" (default) removes from
+    each frame's landmarks the pull of the previous frame's filtered light (turned into this frame's head frame),
+    one estimate per frame; "two-pass": the model's own second pass (estimate, remove that light's pull, estimate
+    again: twice the estimator's cost); "off": the landmarks as tracked.
 
     Example:
         >>> s = run_video(demo_video, tmp / "clip2", object_name="glasses", max_frames=3, progress=False)
@@ -546,6 +554,8 @@ def run_video(input_path: str | os.PathLike | None, out_dir: str | os.PathLike, 
         raise InputError(f"pipeline must be True, False, 'process' or 'thread', got {pipeline!r}")
     if max_frames is not None and max_frames < 1:
         raise InputError(f"--max-frames must be >= 1, got {max_frames}")
+    if landmark_pull not in PULL_MODES:
+        raise InputError(f"landmark_pull must be one of {', '.join(PULL_MODES)}, got {landmark_pull!r}")
     try:
         out = ensure_writable_dir(out_dir)
     except OutputError as e:
@@ -558,7 +568,7 @@ def run_video(input_path: str | os.PathLike | None, out_dir: str | os.PathLike, 
         raise InputError(f"{src.name}: no frames") from None
     try:
         return _loop(src, first, out, model, object_name, max_frames, video, gamma, focal, progress,
-                     filter_settings, t_start, pipeline, queue_size, visibility, shadow)
+                     filter_settings, t_start, pipeline, queue_size, visibility, shadow, landmark_pull)
     except OutputError as e:
         raise InputError(str(e)) from None
     finally:
@@ -567,7 +577,7 @@ def run_video(input_path: str | os.PathLike | None, out_dir: str | os.PathLike, 
 
 def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frames, video, gamma, focal, progress,
           filter_settings, t_start, pipeline: bool | str = True, queue_size: int = 2, visibility: bool = False,
-          shadow: bool = True) -> dict:
+          shadow: bool = True, landmark_pull: str = "previous") -> dict:
     H, W = first[1].shape[:2]
     front = None
     if pipeline == "process":  # the tracker process starts now and gets ready while the model and renderer load
@@ -577,7 +587,8 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
                              queue_size=queue_size).launch()
     try:
         return _run_loop(src, first, front, out, model_path, object_name, max_frames, video, gamma, focal,
-                         progress, filter_settings, t_start, pipeline, queue_size, visibility, shadow)
+                         progress, filter_settings, t_start, pipeline, queue_size, visibility, shadow,
+                         landmark_pull)
     finally:
         if front is not None:
             front.close()
@@ -585,7 +596,7 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
 
 def _run_loop(src: FrameSource, first, front, out: Path, model_path, object_name, max_frames, video, gamma, focal,
               progress, filter_settings, t_start, pipeline: bool, queue_size: int, visibility: bool,
-              shadow: bool) -> dict:
+              shadow: bool, landmark_pull: str = "previous") -> dict:
     import cv2
 
     from facelight_torch.atomic import atomic_path
@@ -614,6 +625,14 @@ def _run_loop(src: FrameSource, first, front, out: Path, model_path, object_name
 
         vis = PositionVisibility(model.positions, np.asarray(tracker_template(), np.float64))
     filt = LightFilter(filter_settings)
+    # the light's pull on the tracked landmarks (face/landmark_pull.py): "previous" removes the pull of the last
+    # frame's filtered light (camera frame, turned into this frame's head frame) before the one estimate
+    pull = getattr(model, "pull", None) if getattr(model, "use_pull", False) else None
+    if pull is not None and landmark_pull != "two-pass":
+        model = model.one_pass()
+    if landmark_pull == "off":
+        pull = None
+    prev_dir = None  # the last filtered light's camera-frame direction (while it has one), for "previous"
     total = src.count if max_frames is None else (min(src.count, max_frames) if src.count else max_frames)
     bar = None
     if progress:
@@ -663,7 +682,10 @@ def _run_loop(src: FrameSource, first, front, out: Path, model_path, object_name
                         cv2.LUT(frame[rr, cc], lut, dst=est_frame[rr, cc])
                         img = est_frame
                     keep = vis.mask(res.rotation, res.translation, res.landmarks) if vis is not None else None
-                    est = model.estimate_image(img, res.landmarks, visible=keep)
+                    lm = res.landmarks
+                    if pull is not None and prev_dir is not None and landmark_pull == "previous":
+                        lm = pull.remove(lm, res.rotation.T @ prev_dir)  # camera -> head frame: R^T d
+                    est = model.estimate_image(img, lm, visible=keep)
                 d, kd = time.perf_counter(), time.thread_time_ns()
                 usable = bool(est is not None and est.usable and _finite(est.sh) and math.isfinite(est.confidence))
                 # head -> camera frame: sh @ D = rotate_sh(sh, R); the way back (camera -> head) is D's transpose
@@ -695,6 +717,8 @@ def _run_loop(src: FrameSource, first, front, out: Path, model_path, object_name
                     rec["ambient_share"] = _r(est.ambient_share) if usable else None
                     rec["has_direction"] = bool(est.has_direction) if usable else False
                     n_light += 1
+                    if usable:  # the next frame's landmark pull: this filtered light, while the raw one has a direction
+                        prev_dir = np.asarray(rec["direction"], np.float64) if est.has_direction else None
                 else:
                     rec.update(sh=None, direction=None, intensity=None, confidence=None, raw_direction=None,
                                sh_head=None, direction_head=None, ambient_share=None, has_direction=False)
@@ -782,6 +806,7 @@ def _run_loop(src: FrameSource, first, front, out: Path, model_path, object_name
                 "focal_px": _r(focal or max(W, H)),  # the tracker's Camera.for_frame(W, H, focal)
                 "model": type(model).__name__, "model_path": str(mpath), "model_notes": notes,
                 "gamma": _r(g_cam), "model_gamma": _r(g_model), "visibility": vis is not None,
+                "landmark_pull": landmark_pull if pull is not None else "none",
                 "object": object_name if video else None, "video": bool(video),
                 "encoder": writer.encoder if writer is not None else None,
                 "encode_thread_ms": _r(writer.busy_ms / max(n, 1)) if writer is not None else 0.0,
@@ -1030,6 +1055,10 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
                              "track of the next frame overlap the rest of this one, on a second thread)")
     parser.add_argument("--no-shadow", action="store_true", help="do not darken the face where the object blocks "
                         "the light")
+    parser.add_argument("--landmark-pull", choices=PULL_MODES, default=DEFAULT_PULL,
+                        help="a model with a landmark pull (face/landmark_pull.py): remove the pull of the previous "
+                             "frame's light from the tracked landmarks (previous, default; one estimate per frame), "
+                             "the model's own second pass (two-pass: two estimates per frame) or neither (off)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -1046,6 +1075,6 @@ def main(args: argparse.Namespace) -> int:
     s = run_video(args.input, args.out, model=args.model, object_name=args.object, camera=args.camera,
                   max_frames=args.max_frames, video=not args.no_video, gamma=args.gamma, focal=args.focal,
                   fps=args.fps, progress=not args.quiet, pipeline=False if args.no_pipeline else args.front,
-                  visibility=args.visibility, shadow=not args.no_shadow)
+                  visibility=args.visibility, shadow=not args.no_shadow, landmark_pull=args.landmark_pull)
     _print_summary(s, args.out)
     return 0

@@ -100,7 +100,9 @@ class LandmarkPull:
             raise FacelightError("landmark pull: coefficients and limit must be finite (limit >= 0)")
         self.coefficients = np.ascontiguousarray(C)
         self.limit = np.ascontiguousarray(lim)
-        self._flat = self.coefficients.reshape(K, -1)  # (K, 936): one matrix-vector product per call
+        # per call: one (K,) @ (K, 936) product and the clip
+        self._flat = self.coefficients.reshape(K, -1)
+        self._limit2 = self.limit ** 2
 
     @property
     def degree(self) -> int:
@@ -164,33 +166,35 @@ class LandmarkPull:
     def offsets(self, direction: np.ndarray) -> np.ndarray:
         """The predicted displacement (468, 2) in eye-frame units for a unit light direction (3,) (head frame),
         each landmark's clipped to its ``limit``."""
-        from facelight_torch.light.sh_numpy import sh_basis_np
+        from facelight_torch.light.sh_numpy import sh_columns
 
         d = np.asarray(direction, np.float64)
         if d.shape != (3,) or not np.isfinite(d).all():
             raise FacelightError(f"landmark pull: direction must be a finite (3,) vector, got {d.shape}")
-        n = float(np.linalg.norm(d))
+        x, y, z = float(d[0]), float(d[1]), float(d[2])
+        n = (x * x + y * y + z * z) ** 0.5
         if n < 1e-9:
             raise FacelightError("landmark pull: direction is zero")
-        o = (sh_basis_np(d / n, self.degree) @ self._flat).reshape(N_LANDMARKS, 2)
-        norm = np.sqrt((o * o).sum(1))
-        over = norm > self.limit
+        Y = np.array(sh_columns(x / n, y / n, z / n, self.degree))  # (K,) the one SH basis, at one direction
+        o = (Y @ self._flat).reshape(N_LANDMARKS, 2)
+        n2 = o[:, 0] * o[:, 0] + o[:, 1] * o[:, 1]
+        over = n2 > self._limit2
         if over.any():
-            o[over] *= (self.limit[over] / norm[over])[:, None]
+            o[over] *= np.sqrt(self._limit2[over] / n2[over])[:, None]
         return o
 
     def remove(self, landmarks: np.ndarray, direction: np.ndarray) -> np.ndarray:
         """Landmarks (468, >=2) px minus the predicted pull of the light ``direction`` (3,) (head frame), in the
         landmarks' own eye frame; a copy of the same float dtype (float32 stays float32: the compiled per-frame
         path keeps one signature; other dtypes give float64), extra columns (e.g. z) unchanged."""
-        from facelight_torch.face.positions import _eye_frame
-
         src = np.asarray(landmarks)
         lm = np.array(src, src.dtype if src.dtype in (np.float32, np.float64) else np.float64, copy=True)
         if lm.ndim != 2 or lm.shape[0] != N_LANDMARKS or lm.shape[1] < 2:
             raise FacelightError(f"landmark pull: landmarks must be (468, >=2), got {lm.shape}")
+        from facelight_torch.face.positions import _eye_frame
+
         off = self.offsets(direction)
-        _, ex, ey = _eye_frame(lm[:, :2].astype(np.float64))
+        _, ex, ey = _eye_frame(lm)
         lm[:, :2] -= off[:, :1] * ex[None] + off[:, 1:2] * ey[None]
         return lm
 
@@ -199,6 +203,28 @@ class LandmarkPull:
         """The arrays a model file stores (``pull_coefficients`` (K, 468, 2), ``pull_limit`` (468,), float32)."""
         return {"pull_coefficients": self.coefficients.astype(np.float32),
                 "pull_limit": self.limit.astype(np.float32)}
+
+    def to_json(self) -> str:
+        """The pull as JSON (``{"coefficients": (K, 468, 2), "limit": (468,)}``, the float32 values of
+        :meth:`to_arrays`; the ONNX file's ``landmark_pull`` metadata)."""
+        import json
+
+        a = self.to_arrays()
+        return json.dumps({"coefficients": a["pull_coefficients"].tolist(), "limit": a["pull_limit"].tolist()},
+                          separators=(",", ":"))
+
+    @classmethod
+    def from_json(cls, text: str, source: str = "model file") -> "LandmarkPull":
+        """The pull of :meth:`to_json`; raises :class:`ModelFileError` naming ``source`` when it is malformed."""
+        import json
+
+        try:
+            d = json.loads(text)
+            arrays = {"pull_coefficients": np.asarray(d["coefficients"], np.float64),
+                      "pull_limit": np.asarray(d["limit"], np.float64)}
+        except (ValueError, TypeError, KeyError) as e:
+            raise ModelFileError(f"{source}: malformed landmark pull ({type(e).__name__}: {e})") from None
+        return cls.from_arrays(arrays, source)
 
     @classmethod
     def from_arrays(cls, arrays: dict, source: str = "model file") -> "LandmarkPull | None":
@@ -211,5 +237,5 @@ class LandmarkPull:
             raise ModelFileError(f"{source}: malformed landmark pull (has {has[0]} but not the other array)")
         try:
             return cls(np.asarray(arrays["pull_coefficients"]), np.asarray(arrays["pull_limit"]))
-        except FacelightError as e:
+        except (FacelightError, ValueError, TypeError) as e:
             raise ModelFileError(f"{source}: malformed {e}") from None

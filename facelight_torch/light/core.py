@@ -229,7 +229,11 @@ class LightModel(Protocol):
         """(468, >=2) pixel landmarks -> (J, 2) pixel sample points."""
 
     def estimate_image(self, image: np.ndarray, landmarks: np.ndarray | None) -> Estimate:
-        """uint8 (H, W) grey or (H, W, 3) BGR image and its (468, >=2) landmarks (None: no face) -> Estimate."""
+        """uint8 (H, W) grey or (H, W, 3) BGR image and its (468, >=2) landmarks (None: no face) -> Estimate
+        (with the model's landmark pull, ``use_pull``: two passes, see ``face/landmark_pull.py``)."""
+
+    def one_pass(self) -> "LightModel":
+        """The same model without the landmark pull's second pass."""
 
 
 def load_model(path: str | Path | None = None) -> LightModel:

@@ -188,6 +188,16 @@ class FaceLightModel:
         return FaceLightModel(self.positions, self.T, s, self.gamma, self.footprint, dict(self.meta),
                               self.position_weights, self.eye_per_spread, self.pull)
 
+    @property
+    def use_pull(self) -> bool:
+        """Whether :meth:`estimate_image` removes the landmark pull (the model has one and
+        ``settings.landmark_pull`` is on)."""
+        return self.pull is not None and self.settings.landmark_pull
+
+    def one_pass(self) -> "FaceLightModel":
+        """This model with one-pass :meth:`estimate_image` (``landmark_pull`` off; the pull is kept)."""
+        return self.with_settings(landmark_pull=False) if self.settings.landmark_pull else self
+
     def with_pull(self, pull: LandmarkPull | None) -> "FaceLightModel":
         """The same model with landmark pull ``pull`` (None: without one)."""
         return FaceLightModel(self.positions, self.T, self.settings, self.gamma, self.footprint, dict(self.meta),
@@ -221,7 +231,7 @@ class FaceLightModel:
         if not isinstance(image, np.ndarray) or image.dtype != np.uint8:
             raise TypeError(f"image must be a uint8 numpy array, got {getattr(image, 'dtype', type(image).__name__)}")
         e = self._estimate_once(image, landmarks, visible)
-        if self.pull is None or not self.settings.landmark_pull or not e.usable or not e.has_direction:
+        if not self.use_pull or not e.usable or not e.has_direction:
             return e
         e2 = self._estimate_once(image, self.pull.remove(landmarks, e.direction), visible)
         return e2 if e2.usable else e
