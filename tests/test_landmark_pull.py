@@ -226,3 +226,38 @@ def test_second_pass_undoes_a_known_pull_on_a_painted_face():
     ref = one.estimate_image(img, pulled - (pull.offsets(e_one.direction)[:, :1] * _frame(pulled)[0]
                                              + pull.offsets(e_one.direction)[:, 1:] * _frame(pulled)[1]))
     np.testing.assert_allclose(e_two.sh, ref.sh, atol=1e-9)
+
+
+def test_video_loop_modes(tmp_path):
+    """``facelight run --landmark-pull``: "off" is the loop without a pull (the same lights as a model file without
+    one), "previous" changes the landmarks from the second face frame on; a bad mode is a clear error."""
+    from facelight_torch.apps.video import run_video
+    from facelight_torch.errors import InputError
+    from facelight_torch.synth.recording import DEMO_DIR
+
+    clip = DEMO_DIR / "demo.mp4"
+    if not clip.is_file():
+        pytest.skip(f"demo recording not found at {clip}")
+    model = FaceLightModel.load(default_model_path())
+    if model.pull is None:
+        pytest.skip("the bundled model has no landmark pull")
+    with_pull = model.save(tmp_path / "with.npz")
+    without = model.with_pull(None).save(tmp_path / "without.npz")
+
+    def lights(out):
+        return [json.loads(line).get("raw_direction") for line in (out / "lighting.jsonl").read_text().splitlines()]
+
+    runs = {}
+    for name, path, mode in (("off", with_pull, "off"), ("none", without, "previous"), ("previous", with_pull,
+                                                                                        "previous")):
+        s = run_video(clip, tmp_path / name, model=path, max_frames=6, video=False, progress=False,
+                      landmark_pull=mode)
+        runs[name] = (s, lights(tmp_path / name))
+    assert runs["off"][0]["landmark_pull"] == "off" and runs["none"][0]["landmark_pull"] == "none"
+    assert runs["previous"][0]["landmark_pull"] == "previous"
+    assert runs["off"][1] == runs["none"][1]
+    assert runs["previous"][1][0] == runs["off"][1][0]  # the first frame has no previous light
+    assert runs["previous"][1][1:] != runs["off"][1][1:]
+    with pytest.raises(InputError, match="landmark_pull"):
+        run_video(clip, tmp_path / "bad", model=with_pull, max_frames=2, video=False, progress=False,
+                  landmark_pull="sometimes")

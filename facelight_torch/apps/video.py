@@ -628,6 +628,7 @@ def _run_loop(src: FrameSource, first, front, out: Path, model_path, object_name
     # the light's pull on the tracked landmarks (face/landmark_pull.py): "previous" removes the pull of the last
     # frame's filtered light (camera frame, turned into this frame's head frame) before the one estimate
     pull = getattr(model, "pull", None) if getattr(model, "use_pull", False) else None
+    pull_mode = landmark_pull if pull is not None else "none"  # summary.json: "none" for a model without one
     if pull is not None and landmark_pull != "two-pass":
         model = model.one_pass()
     if landmark_pull == "off":
@@ -806,7 +807,7 @@ def _run_loop(src: FrameSource, first, front, out: Path, model_path, object_name
                 "focal_px": _r(focal or max(W, H)),  # the tracker's Camera.for_frame(W, H, focal)
                 "model": type(model).__name__, "model_path": str(mpath), "model_notes": notes,
                 "gamma": _r(g_cam), "model_gamma": _r(g_model), "visibility": vis is not None,
-                "landmark_pull": landmark_pull if pull is not None else "none",
+                "landmark_pull": pull_mode,
                 "object": object_name if video else None, "video": bool(video),
                 "encoder": writer.encoder if writer is not None else None,
                 "encode_thread_ms": _r(writer.busy_ms / max(n, 1)) if writer is not None else 0.0,
