@@ -195,7 +195,7 @@ class LandmarkPull:
 
         off = self.offsets(direction)
         _, ex, ey = _eye_frame(lm)
-        lm[:, :2] -= off[:, :1] * ex[None] + off[:, 1:2] * ey[None]
+        lm[:, :2] -= off @ np.stack([ex, ey]).astype(np.float64)  # u ex + v ey, one (468, 2) @ (2, 2) product
         return lm
 
     # ---------------------------------------------------------------- model file

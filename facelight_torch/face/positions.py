@@ -40,6 +40,7 @@ DEFAULT_NUM_POINTS = 800
 # FaceMesh landmark sets (from mediapipe.solutions.face_mesh connection sets), hard-coded to keep the import light.
 RIGHT_EYE = (7, 33, 133, 144, 145, 153, 154, 155, 157, 158, 159, 160, 161, 163, 173, 246)  # subject's right
 LEFT_EYE = (249, 263, 362, 373, 374, 380, 381, 382, 384, 385, 386, 387, 388, 390, 398, 466)
+_RIGHT_EYE_IDX, _LEFT_EYE_IDX = np.array(RIGHT_EYE), np.array(LEFT_EYE)  # index arrays (no per-call conversion)
 _BROWS = (46, 52, 53, 55, 63, 65, 66, 70, 105, 107, 276, 282, 283, 285, 293, 295, 296, 300, 334, 336)
 _LIPS = (0, 13, 14, 17, 37, 39, 40, 61, 78, 80, 81, 82, 84, 87, 88, 91, 95, 146, 178, 181, 185, 191, 267, 269,
          270, 291, 308, 310, 311, 312, 314, 317, 318, 321, 324, 375, 402, 405, 409, 415)
@@ -51,7 +52,7 @@ FOREHEAD_V = -0.3  # face-outline landmarks above this (eye-frame v) bound the f
 def eye_centres(landmarks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Centres of the subject's right eye (image left) and left eye (image right), each (2,) or (..., 2)."""
     lm = np.asarray(landmarks)[..., :2]
-    return lm[..., list(RIGHT_EYE), :].mean(-2), lm[..., list(LEFT_EYE), :].mean(-2)
+    return lm[..., _RIGHT_EYE_IDX, :].mean(-2), lm[..., _LEFT_EYE_IDX, :].mean(-2)
 
 
 def _eye_frame(landmarks: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
