@@ -108,6 +108,7 @@ def debias_landmarks(projected: np.ndarray, detected: np.ndarray) -> tuple[np.nd
     Returns:
         (N, 468, 2) debiased landmarks and the mean offset (468, 2) in eye-frame units.
     """
+    from facelight_torch.face.landmark_pull import eye_frame_offsets
     from facelight_torch.face.positions import _eye_frame
 
     P = np.asarray(projected, np.float64)[..., :2]
@@ -115,10 +116,8 @@ def debias_landmarks(projected: np.ndarray, detected: np.ndarray) -> tuple[np.nd
     if P.shape != D.shape or P.ndim != 3:
         raise ValueError(f"projected {P.shape} and detected {D.shape} landmarks must both be (N, 468, 2)")
     _, ex, ey = _eye_frame(P)
-    n2 = (ex ** 2).sum(-1)[:, None]
-    d = D - P
-    u = (d * ex[:, None]).sum(-1) / n2
-    v = (d * ey[:, None]).sum(-1) / n2
+    uv = eye_frame_offsets(D, P)  # (N, 468, 2) in the projected landmarks' eye frame
+    u, v = uv[..., 0], uv[..., 1]
     good = np.isfinite(u).all(1) & np.isfinite(v).all(1) & np.isfinite(P).all((1, 2))
     if good.sum() < 10:
         raise FacelightError(f"debiased landmarks need FaceMesh detections on >= 10 renders, found {int(good.sum())}")
