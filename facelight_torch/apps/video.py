@@ -30,7 +30,9 @@ interrupted run leaves earlier outputs untouched):
   0..1), ``raw_direction`` (this frame's unfiltered estimate, camera frame, null when unusable),
   ``ambient_share`` and ``has_direction`` (this frame's raw estimate: the share of its light that is ambient,
   :func:`facelight_torch.light.core.ambient_share`, and whether that leaves a dominant direction worth reporting,
-  ``ambient_share < DIRECTIONLESS_SHARE``; null / false when unusable), ``pose``
+  ``ambient_share < DIRECTIONLESS_SHARE``; null / false when unusable), ``model`` (the light model this frame's
+  estimate used: ``single``, or with an ``auto`` model its broad light once the broad rule has chosen it for
+  ``broad_hold_s``, :class:`~facelight_torch.light.temporal.BroadGate`), ``pose``
   ``{"rotation": 3x3 head -> camera, "translation": [mm]}``.
   Frames: the estimator returns the light in the head frame (T is defined there); the loop turns it into the
   camera frame with the tracked pose (``E_camera = rotate_sh(E_head, R)``), filters it there (a lamp that stays
@@ -589,7 +591,7 @@ def _run_loop(src: FrameSource, first, front, out: Path, model_path, object_name
     import cv2
 
     from facelight_torch.atomic import atomic_path
-    from facelight_torch.light.temporal import LightFilter
+    from facelight_torch.light.temporal import BroadGate, LightFilter
     from facelight_torch.face.tracking import HeadTracker, tracker_template
     from facelight_torch.light.sh_numpy import sh_rotation_np
 
@@ -614,6 +616,7 @@ def _run_loop(src: FrameSource, first, front, out: Path, model_path, object_name
 
         vis = PositionVisibility(model.positions, np.asarray(tracker_template(), np.float64))
     filt = LightFilter(filter_settings)
+    gate = BroadGate(filt.settings.broad_hold_s)  # auto: the broad light only once it has persisted
     total = src.count if max_frames is None else (min(src.count, max_frames) if src.count else max_frames)
     bar = None
     if progress:
@@ -663,7 +666,7 @@ def _run_loop(src: FrameSource, first, front, out: Path, model_path, object_name
                         cv2.LUT(frame[rr, cc], lut, dst=est_frame[rr, cc])
                         img = est_frame
                     keep = vis.mask(res.rotation, res.translation, res.landmarks) if vis is not None else None
-                    est = model.estimate_image(img, res.landmarks, visible=keep)
+                    est = gate.select(model.estimate_image(img, res.landmarks, visible=keep), float(t))
                 d, kd = time.perf_counter(), time.thread_time_ns()
                 usable = bool(est is not None and est.usable and _finite(est.sh) and math.isfinite(est.confidence))
                 # head -> camera frame: sh @ D = rotate_sh(sh, R); the way back (camera -> head) is D's transpose
@@ -694,10 +697,12 @@ def _run_loop(src: FrameSource, first, front, out: Path, model_path, object_name
                                             else None)
                     rec["ambient_share"] = _r(est.ambient_share) if usable else None
                     rec["has_direction"] = bool(est.has_direction) if usable else False
+                    rec["model"] = est.model if usable else None  # auto: the light used (after BroadGate)
                     n_light += 1
                 else:
                     rec.update(sh=None, direction=None, intensity=None, confidence=None, raw_direction=None,
-                               sh_head=None, direction_head=None, ambient_share=None, has_direction=False)
+                               sh_head=None, direction_head=None, ambient_share=None, has_direction=False,
+                               model=None)
                 if res is not None and _finite(res.rotation) and _finite(res.translation):
                     rec["pose"] = {"rotation": [[_r(v) for v in row] for row in np.asarray(res.rotation).tolist()],
                                    "translation": [_r(v) for v in np.asarray(res.translation).tolist()]}

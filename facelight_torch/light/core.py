@@ -157,6 +157,9 @@ class Estimate:
         model: the light model that produced the estimate.
         rms: residual RMS in median-normalised units.
         weights: (J,) final per-position weights (0 = rejected or missing).
+        single: the single light's estimate of the same frame when ``auto`` replaced it by its broad light
+            (``model`` is then the broad model's name), else None: the video loop's
+            :class:`~facelight_torch.light.temporal.BroadGate` falls back to it until the broad light has persisted.
 
     Example:
         >>> Estimate.unusable(3, 9, NO_FACE).sh.shape
@@ -173,6 +176,7 @@ class Estimate:
     model: str = ""
     rms: float = float("nan")
     weights: np.ndarray | None = field(default=None, repr=False)
+    single: "Estimate | None" = field(default=None, repr=False)
 
     @property
     def ambient_share(self) -> float:

@@ -855,11 +855,12 @@ class LightEstimator:
             / (1.0 + (rms / (2 * s.noise_sigma)) ** 2)
         if self._broad_keeps_single_direction():  # the single light's summary, the broad light's sh
             conf = float(np.clip(conf, 0.0, 1.0)) if r1.direction.any() else 0.0
-            return Estimate(sh, r1.direction, r1.intensity, r1.ambient, conf, True, "", m2, rms, w)
+            return Estimate(sh, r1.direction, r1.intensity, r1.ambient, conf, True, "", m2, rms, w,
+                            _detached(r1))
         d = _ol_dir(E2)
         conf = float(np.clip(conf, 0.0, 1.0)) if d is not None else 0.0
         return Estimate(sh, d if d is not None else np.zeros(3), float(np.linalg.norm(E2[1:4]) / C1),
-                        float(E2[0]), conf, True, "", m2, rms, w)
+                        float(E2[0]), conf, True, "", m2, rms, w, _detached(r1))
 
     def _refit_channels(self, model: str, G: np.ndarray, B: np.ndarray, E_lum: np.ndarray, full) -> np.ndarray:
         """Per-channel lights (K, C) with the luminance model's structure (same directions, own amplitudes)."""
@@ -901,6 +902,13 @@ class LightEstimator:
             return Estimate.unusable(C, K, reason)
 
         return fail
+
+
+def _detached(r: Estimate) -> Estimate:
+    """A copy of the estimate ``r`` that shares no array with it (the fused kernel's outputs are views of buffers
+    the next frame overwrites)."""
+    return Estimate(np.array(r.sh, np.float64), np.array(r.direction, np.float64), r.intensity, r.ambient,
+                    r.confidence, r.usable, r.reason, r.model, r.rms, None if r.weights is None else r.weights.copy())
 
 
 def _lobe_of(E: np.ndarray) -> np.ndarray:

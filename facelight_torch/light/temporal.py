@@ -40,7 +40,7 @@ import numpy as np
 from facelight_torch.errors import ConfigError, InputError
 from facelight_torch.light.core import angle_deg, dominant_direction, luminance
 
-__all__ = ["FilterSettings", "LightFilter", "filter_sequence", "direction_of", "flicker_deg",
+__all__ = ["FilterSettings", "LightFilter", "BroadGate", "filter_sequence", "direction_of", "flicker_deg",
            "lag_frames", "synthetic_sequence", "measure", "main"]
 
 
@@ -60,6 +60,9 @@ class FilterSettings:
     scale_beta: float = 0.5
     min_confidence: float = 0.2
     reset_after_s: float = 1.0
+    # ``auto``'s broad light is taken only after the broad rule has chosen it on every usable frame for this many
+    # seconds (BroadGate; until then the frame's single light, Estimate.single); 0 = every frame's own choice
+    broad_hold_s: float = 0.2
 
     def validate(self) -> None:
         """Raise ConfigError naming a bad field."""
@@ -67,7 +70,7 @@ class FilterSettings:
             v = getattr(self, n)
             if not (math.isfinite(v) and v > 0):
                 raise ConfigError(f"filter {n} must be > 0 Hz, got {v!r}")
-        for n in ("beta", "scale_beta", "reset_after_s", "speed_deadband"):
+        for n in ("beta", "scale_beta", "reset_after_s", "speed_deadband", "broad_hold_s"):
             v = getattr(self, n)
             if not (math.isfinite(v) and v >= 0):
                 raise ConfigError(f"filter {n} must be >= 0, got {v!r}")
@@ -167,6 +170,46 @@ class LightFilter:
         self._t_last = self._t_seen = float(t)
         self._out = self._z * math.exp(self._logs)
         return self.value
+
+
+class BroadGate:
+    """Temporal evidence for ``auto``'s model switch in a stream: a frame's broad light is used only when the broad
+    rule has chosen it on every usable frame of at least the last ``hold_s`` seconds; before that the frame's single
+    light (:attr:`Estimate.single`) is used. A single-light frame ends the run; frames without a usable estimate
+    neither extend nor end it. A per-frame rule switches on isolated frames of a single light (noise near its
+    thresholds); an environment keeps its broad light for as long as it lasts.
+
+    Example:
+        >>> from facelight_torch.light.core import Estimate
+        >>> one = Estimate(np.ones((3, 9)), np.array([0.0, 0.0, 1.0]), 1.0, 1.0, 0.9, True, model="single")
+        >>> broad = Estimate(2 * np.ones((3, 9)), one.direction, 1.0, 1.0, 0.8, True, model="lobes", single=one)
+        >>> g = BroadGate(hold_s=0.05)
+        >>> [g.select(e, t / 30).model for t, e in enumerate([broad, broad, broad, one, broad])]
+        ['single', 'single', 'lobes', 'single', 'single']
+    """
+
+    def __init__(self, hold_s: float = 0.2) -> None:
+        if not (math.isfinite(hold_s) and hold_s >= 0):
+            raise ConfigError(f"broad_hold_s must be a finite number >= 0, got {hold_s!r}")
+        self.hold_s = float(hold_s)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the run."""
+        self._since: float | None = None  # time of the first frame of the current run of broad choices
+
+    def select(self, est, t: float):
+        """The estimate to use for the frame at time ``t`` (seconds): ``est`` or its single light ``est.single``."""
+        if est is None or not est.usable:
+            return est
+        single = getattr(est, "single", None)
+        if single is None:  # the single light chosen (or no fallback known): the run ends
+            if est.model in ("single", ""):
+                self._since = None
+            return est
+        if self._since is None:
+            self._since = float(t)
+        return est if float(t) - self._since >= self.hold_s - 1e-9 else single
 
 
 def filter_sequence(sh: np.ndarray, confidence: np.ndarray | None = None, fps: float = 30.0,
