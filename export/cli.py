@@ -185,7 +185,8 @@ def check_auto(onnx_bytes: bytes, model, cases, rtol: float = RTOL) -> dict:
     """The ``auto`` (broad rule) graph against numpy: ``sh``, ``rms``, ``confidence``, the status and the choice
     (``choice`` output vs ``Estimate.model``) against :class:`~facelight_torch.light.estimator.LightEstimator`'s
     auto on the same footprint samples (the PyTorch module's), the single light's direction, intensity and
-    ambient (which ``auto`` reports) against the PyTorch single-light module. The numpy broad step
+    ambient (which ``auto`` reports) and, where the broad light won, ``sh_single`` / ``confidence_single`` against the
+    PyTorch single-light module. The numpy broad step
     (:meth:`LightEstimator.auto_from_single`) runs on the PyTorch module's single light, the reference of the single
     light as for solver ``single``; numpy's own single light (numba) can differ on near-ties of a mostly ambient
     frame. Returns the worst relative errors, ``switched`` (cases that took the broad light; a check set without
@@ -244,6 +245,12 @@ def check_auto(onnx_bytes: bytes, model, cases, rtol: float = RTOL) -> dict:
             worst[k] = max(worst[k], e)
             if e > rtol:
                 bad.append(f"{name}: {k} differs by {e:.2e} relative")
+        if ch and "sh_single" in got:  # the single light beside the broad one (the video loop's BroadGate)
+            for k, want in (("sh_single", ref["sh"]), ("confidence_single", ref["confidence"])):
+                e = _rel(got[k], np.asarray(want, np.float64).reshape(np.shape(got[k])))
+                worst[k] = max(worst.get(k, 0.0), e)
+                if e > rtol:
+                    bad.append(f"{name}: {k} differs by {e:.2e} relative")
     if bad:
         raise FacelightError("ONNX auto estimator does not match numpy: " + "; ".join(bad[:6]))
     if not switched:

@@ -276,6 +276,7 @@ def single_graph(est, opset: int = 17, broad=None):
     conf = op("Clip", conf, fD(0.0), fD(1.0))
     choice = None
     if broad is not None:  # auto, broad rule: the broad light's step, run only for a partly ambient single light
+        single_sh_conf = (sh, conf)  # the single light's, kept as outputs for the video loop's BroadGate
         sh, rms, conf, choice = _broad_step(g, broad, est, dict(
             G=G, B4=B4, sh4=sh4, cc=cc, rms=rms, conf=conf, sh=sh, scl=scl, n=n, rel=rel, hasD=hasD, status=status,
             s0=s0, a0=op("Reshape", op("Slice", op("Reshape", a4, i64(-1)), i64(0), i64(1)), i64()),
@@ -301,6 +302,7 @@ def single_graph(est, opset: int = 17, broad=None):
     if choice is not None:  # 1 where the broad light replaced the single light (on a usable frame)
         g.named("choice", "Reshape", op("Cast", op("And", choice, good), to=TP.INT32), i64(1))
         outs_extra = [onnx.helper.make_tensor_value_info("choice", TP.INT32, [1])]
+        outs_extra += _single_outputs(g, *single_sh_conf, good, TD, K)
 
     vi = onnx.helper.make_tensor_value_info
     graph = onnx.helper.make_graph(
@@ -313,6 +315,22 @@ def single_graph(est, opset: int = 17, broad=None):
     model = onnx.helper.make_model(graph, opset_imports=[onnx.helper.make_opsetid("", opset)])
     model.ir_version = min(model.ir_version, 8)
     return model
+
+
+def _single_outputs(g: _Builder, sh: str, conf: str, good: str, TD, K: int) -> list:
+    """``auto``: the single light's ``sh_single`` (3, K) and ``confidence_single`` [1] (float32, 0 on an unusable
+    frame) beside the chosen light's outputs (``Estimate.single`` in ``export/runtime.py``, for the video loop's
+    :class:`~facelight_torch.light.temporal.BroadGate`). Returns their value infos."""
+    from onnx import TensorProto as TP
+
+    op = g.op
+    i64 = lambda *v: g.const(np.array(v, np.int64))  # noqa: E731
+    cast = (lambda x: x) if TD == TP.FLOAT else (lambda x: op("Cast", x, to=TP.FLOAT))  # noqa: E731
+    zero = g.const(np.array(0.0, np.float32))
+    g.named("sh_single", "Where", good, cast(sh), zero)
+    g.named("confidence_single", "Reshape", op("Where", good, cast(conf), zero), i64(1))
+    vi = g.onnx.helper.make_tensor_value_info
+    return [vi("sh_single", TP.FLOAT, [3, K]), vi("confidence_single", TP.FLOAT, [1])]
 
 
 #: Newton-Schulz steps of the broad light's inverse for frames with missing positions (exact to rounding when

@@ -85,7 +85,7 @@ class OnnxLightModel:
         """Bind every output to a preallocated array and ``points`` to a preallocated (J, 2) buffer (the per-frame
         run then allocates no output memory and re-binds only a new image array)."""
         K = (self.degree + 1) ** 2
-        shapes = {"sh": (3, K), "direction": (3,)}
+        shapes = {"sh": (3, K), "direction": (3,), "sh_single": (3, K)}
         types = {"tensor(float)": np.float32, "tensor(int32)": np.int32, "tensor(double)": np.float64}
         io = self.session.io_binding()
         self._out = {}
@@ -244,6 +244,10 @@ class OnnxLightModel:
             return Estimate.unusable(C, K, status_reason(status))
         est = Estimate(sh, o["direction"].astype(np.float64), float(o["intensity"][0]), float(o["ambient"][0]),
                        float(o["confidence"][0]), True, "", self._model_name(o), float(o["rms"][0]), None)
+        if "sh_single" in o and o["choice"][0]:  # auto took its broad light: the single light beside it
+            s1 = o["sh_single"].astype(np.float64)
+            est.single = Estimate(s1[1:2] if C == 1 else s1, est.direction.copy(), est.intensity, est.ambient,
+                                  float(o["confidence_single"][0]), True, "", "single", float("nan"), None)
         # the model's direction for nearly all-ambient estimates (as the numpy estimator reports it)
         return with_directionless_prior(est, self.meta["settings"].get("directionless_direction"))
 
