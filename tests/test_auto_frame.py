@@ -56,3 +56,45 @@ def test_auto_frame_path_takes_both_models():
     lm = _face()
     assert MODEL.estimate_image(_frame(0.1, 0.0, 1), lm).model == MODEL.settings.choice_broad_model
     assert MODEL.estimate_image(_frame(0.0, 6.0, 2), lm).model == "single"
+
+
+def test_broad_estimate_carries_the_single_light_of_its_frame():
+    """A frame that takes the broad light carries the single light of the same samples (``Estimate.single``), equal
+    to what solver ``single`` returns on them (the fallback of the video loop's BroadGate); a single-light frame
+    carries none."""
+    lm = _face()
+    img = _frame(0.1, 0.0, 1)
+    a = MODEL.estimate_image(img, lm)
+    assert a.model == MODEL.settings.choice_broad_model and a.single is not None
+    one = MODEL.with_settings(solver="single").estimate_image(img, lm)
+    assert a.single.model == "single" and not np.shares_memory(a.single.sh, one.sh)
+    np.testing.assert_allclose(a.single.sh, one.sh, rtol=1e-9, atol=1e-12)
+    assert a.single.confidence == pytest.approx(one.confidence, abs=1e-12)
+    assert not np.allclose(a.single.sh, a.sh)  # the broad light is another light
+    b = MODEL.estimate_image(_frame(0.0, 6.0, 2), lm)
+    assert b.model == "single" and b.single is None
+
+
+def test_broad_gate_in_a_stream():
+    """BroadGate: the broad light is used only after the rule chose it on every usable frame for hold_s; a single
+    frame ends the run, an unusable frame does not; frames before that get their own single light."""
+    from facelight_torch.errors import ConfigError
+    from facelight_torch.light.core import Estimate
+    from facelight_torch.light.temporal import BroadGate
+
+    lm = _face()
+    broad = MODEL.estimate_image(_frame(0.1, 0.0, 1), lm)
+    one = MODEL.estimate_image(_frame(0.0, 6.0, 2), lm)
+    bad = Estimate.unusable(3, MODEL.estimator.K, "no face")
+    seq = [broad, broad, broad, bad, broad, one, broad, broad, broad, broad]
+    g = BroadGate(hold_s=0.1)  # 3 frames at 30 fps: frames 0, 1, 2 (0.0 .. 0.067 s) are not enough
+    used = [g.select(e, i / 30.0) for i, e in enumerate(seq)]
+    want = ["single", "single", "single", "", "lobes", "single", "single", "single", "single", "lobes"]
+    assert [u.model for u in used] == want
+    assert used[0] is broad.single and used[4] is broad and used[5] is one and used[3] is bad
+    assert [BroadGate(0.0).select(e, 0.0).model for e in (broad, one)] == ["lobes", "single"]  # 0: per frame
+    g = BroadGate(hold_s=0.1)  # a gap longer than hold_s without a usable frame starts the run again
+    assert [g.select(e, t).model for e, t in ((broad, 0.0), (broad, 0.05), (broad, 0.5), (broad, 0.6))] == \
+        ["single", "single", "single", "lobes"]
+    with pytest.raises(ConfigError, match="broad_hold_s"):
+        BroadGate(-1.0)

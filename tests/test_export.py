@@ -285,6 +285,7 @@ def test_auto_graph_matches_numpy_auto_including_switches_and_missing_points(sma
             cases.append((f"{name}-missing{frac}", img, p))
     worst = check_auto(b, auto, cases)  # raises on > 1e-4 relative, a status or a choice mismatch
     assert worst["switched"] >= 3
+    assert "sh_single" in worst and "confidence_single" in worst  # compared on the switched cases
     assert all(v <= 1e-4 for k, v in worst.items() if k not in ("switched", "numpy_single_differs"))
     switched_missing = [n for n, img, p in cases if np.isnan(p).any()
                         and sess.run(["choice"], {"image": img, "points": p})[0][0] == 1]
@@ -312,3 +313,40 @@ def test_auto_graph_gate_uses_the_band0_ambient_share(small_model):
         if o["choice"][0] and a > 0 and 1 - Y00 * s / a < 0.78:
             window.append(name)
     assert window, "no switched frame between the two share definitions: the gate is not tested"
+
+
+def test_auto_runtime_carries_the_single_light(small_model, small_onnx, tmp_path):
+    """An auto graph's ``sh_single`` / ``confidence_single`` (the single light beside the broad one) equal the single
+    graph's ``sh`` / ``confidence`` on the same input; the runtime puts them in ``Estimate.single`` where the broad
+    light was taken (the video loop's BroadGate falls back to it), and None elsewhere."""
+    from export.cli import check_cases
+    from export.runtime import OnnxLightModel
+    from export.wrapper import export_estimator_bytes
+
+    auto = small_model.with_settings(solver="auto")
+    p = tmp_path / "auto.onnx"
+    p.write_bytes(export_estimator_bytes(auto))
+    m = OnnxLightModel.load(p, threads=1)
+    one = _session(small_onnx)
+    names = [o.name for o in one.get_outputs()]
+    lm = np.zeros((468, 2))
+    seen = {0: 0, 1: 0}
+    for name, img, pts in check_cases(auto, np.random.default_rng(4), n_random=8, yale=False, n_broad=8):
+        o = m.run(img, pts)
+        want = dict(zip(names, one.run(None, {"image": img, "points": pts})))
+        if int(o["status"][0]) != 0:
+            continue
+        m.points = lambda _lm, pts=pts: pts.copy()  # the case's own points for estimate_image
+        e = m.estimate_image(img, lm)
+        ch = int(o["choice"][0])
+        seen[ch] += 1
+        if not ch:
+            assert e.single is None and e.model == "single", name
+            continue
+        scale = max(np.abs(want["sh"]).max(), 1e-2)
+        assert np.abs(o["sh_single"] - want["sh"]).max() <= 1e-4 * scale, name
+        assert abs(float(o["confidence_single"][0]) - float(want["confidence"][0])) < 1e-4, name
+        assert e.model != "single" and e.single is not None and e.single.model == "single", name
+        np.testing.assert_allclose(e.single.sh, o["sh_single"].astype(np.float64), rtol=0, atol=0)
+        assert not np.allclose(e.single.sh, e.sh), name
+    assert seen[0] and seen[1], seen

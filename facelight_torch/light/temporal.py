@@ -176,7 +176,7 @@ class BroadGate:
     """Temporal evidence for ``auto``'s model switch in a stream: a frame's broad light is used only when the broad
     rule has chosen it on every usable frame of at least the last ``hold_s`` seconds; before that the frame's single
     light (:attr:`Estimate.single`) is used. A single-light frame ends the run; frames without a usable estimate
-    neither extend nor end it. A per-frame rule switches on isolated frames of a single light (noise near its
+    neither extend nor end it, unless they last longer than ``hold_s`` (the run starts again). A per-frame rule switches on isolated frames of a single light (noise near its
     thresholds); an environment keeps its broad light for as long as it lasts.
 
     Example:
@@ -197,19 +197,24 @@ class BroadGate:
     def reset(self) -> None:
         """Forget the run."""
         self._since: float | None = None  # time of the first frame of the current run of broad choices
+        self._last: float | None = None  # time of the last usable frame
 
     def select(self, est, t: float):
         """The estimate to use for the frame at time ``t`` (seconds): ``est`` or its single light ``est.single``."""
         if est is None or not est.usable:
             return est
+        t = float(t)
+        if self._last is not None and t - self._last > self.hold_s + 1e-9:
+            self._since = None  # a gap without estimates: the run starts again
+        self._last = t
         single = getattr(est, "single", None)
         if single is None:  # the single light chosen (or no fallback known): the run ends
             if est.model in ("single", ""):
                 self._since = None
             return est
         if self._since is None:
-            self._since = float(t)
-        return est if float(t) - self._since >= self.hold_s - 1e-9 else single
+            self._since = t
+        return est if t - self._since >= self.hold_s - 1e-9 else single
 
 
 def filter_sequence(sh: np.ndarray, confidence: np.ndarray | None = None, fps: float = 30.0,
