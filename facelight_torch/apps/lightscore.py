@@ -40,7 +40,8 @@ from facelight_torch.light.core import LUMA, angle_deg
 
 from facelight_torch.light.scoring import LightScorer, summarise
 
-__all__ = ["SceneSet", "RenderedScene", "render_scene_set", "score_solvers", "scores_markdown", "KINDS"]
+__all__ = ["SceneSet", "RenderedScene", "render_scene_set", "score_solvers", "scores_markdown", "auto_confusion",
+           "confusion_markdown", "KINDS"]
 
 KINDS = ("single", "multi", "environment")
 _PASS_INTENSITY = 8.0  # one light's pyrender intensity per pass (no clipping at base colour 0.3)
@@ -301,6 +302,59 @@ def scores_markdown(res: dict, scenes: SceneSet, model_name: str = "") -> str:
     return "\n".join(lines) + "\n"
 
 
+def auto_confusion(model, scenes: SceneSet) -> dict:
+    """Where ``auto`` wins and loses against ``single``, per scene kind: for every usable scene the sphere
+    irradiance error of the single light (``e1``), of the broad light alone (``eb``, the model's
+    ``choice_broad_model`` as a solver) and of ``auto``, and whether ``auto`` switched. A switch *helps* when the
+    broad light's error is below the single light's; an unswitched scene is *missed* when it would have helped.
+
+    Returns ``{kind: {n, single, auto, broad, oracle (the better of the two per scene), switched_helps,
+    switched_hurts, hurts_cost, missed, missed_cost, kept}}`` (errors: means over the kind's scenes; costs: the
+    mean error they add, over all the kind's scenes)."""
+    scorer = LightScorer()
+    m1 = model.with_settings(solver="single")
+    mb = model.with_settings(solver=model.settings.choice_broad_model)
+    ma = model.with_settings(solver="auto")
+    out: dict = {}
+    for kind in KINDS:
+        rows = []
+        for sc in scenes.scenes:
+            if sc.kind != kind:
+                continue
+            v = m1._sample_fast(sc.image, sc.landmarks)[:, ::-1].astype(np.float64)
+            r1, rb, ra = m1.estimator.estimate(v), mb.estimator.estimate(v), ma.estimator.estimate(v)
+            if not (r1.usable and rb.usable and ra.usable):
+                continue
+            rows.append([scorer.score(r.sh, sc.dirs, sc.rgb)["sphere_rel_rms"] for r in (r1, rb, ra)]
+                        + [ra.model != "single"])
+        if not rows:
+            continue
+        a = np.array(rows, np.float64)
+        e1, eb, ea, sw = a[:, 0], a[:, 1], a[:, 2], a[:, 3] > 0
+        helps = eb < e1
+        n = len(a)
+        out[kind] = {"n": n, "single": float(e1.mean()), "auto": float(ea.mean()), "broad": float(eb.mean()),
+                     "oracle": float(np.minimum(e1, eb).mean()),
+                     "switched_helps": int((sw & helps).sum()), "switched_hurts": int((sw & ~helps).sum()),
+                     "hurts_cost": float(np.sum((eb - e1)[sw & ~helps]) / n), "missed": int((~sw & helps).sum()),
+                     "missed_cost": float(np.sum((e1 - eb)[~sw & helps]) / n), "kept": int((~sw & ~helps).sum())}
+    return out
+
+
+def confusion_markdown(conf: dict, seed: int | None = None) -> str:
+    """One table row per scene kind of :func:`auto_confusion` (changes relative to ``single``, %)."""
+    pc = lambda x, b: f"{100 * (x / b - 1):+.1f} %"  # noqa: E731
+    lines = ["| seed | kind | n | single | auto | broad light alone | oracle | switched: helps / hurts (cost) | "
+             "not switched: missed (cost) / right |", "|---|---|---:|---:|---:|---:|---:|---|---|"]
+    for kind, c in conf.items():
+        b = c["single"]
+        lines.append(f"| {'' if seed is None else seed} | {kind} | {c['n']} | {b:.3f} | {pc(c['auto'], b)} | "
+                     f"{pc(c['broad'], b)} | {pc(c['oracle'], b)} | {c['switched_helps']} / {c['switched_hurts']} "
+                     f"({100 * c['hurts_cost'] / b:+.1f} pts) | {c['missed']} ({100 * c['missed_cost'] / b:+.1f} pts) "
+                     f"/ {c['kept']} |")
+    return "\n".join(lines) + "\n"
+
+
 def main(argv: list[str] | None = None) -> int:
     from facelight_torch.light.model import FaceLightModel, default_model_path
 
@@ -310,10 +364,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--identities", type=int, default=4)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--solvers", default="single,double,sh2,ridge,nonneg,auto")
+    p.add_argument("--confusion", action="store_true",
+                   help="also print where auto wins and loses against single per scene kind (auto_confusion)")
     a = p.parse_args(argv)
     path = a.model or default_model_path()
     model = FaceLightModel.load(path)
     scenes = render_scene_set(a.scenes, a.identities, a.seed)
+    if a.confusion:
+        print(confusion_markdown(auto_confusion(model, scenes), a.seed))
     solvers = {s: {"solver": s} for s in a.solvers.split(",")}
     res = score_solvers(model, scenes, solvers)
     print(scores_markdown(res, scenes, str(path)))
