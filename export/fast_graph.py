@@ -445,6 +445,8 @@ def _broad_step(g: _Builder, ref, est, V: dict, npd, TD):
     den = bo("Add", bD(1.0), bo("Mul", *[bo("Mul", rms2, bD(0.5 / s.noise_sigma))] * 2))
     conf2 = bo("Clip", bo("Mul", bo("Div", bo("Mul", bo("Mul", V["n"], bD(1.0 / J)), bo("Sqrt", V["rel"])), den),
                           V["hasD"]), bD(0.0), bD(1.0))
+    if lobes and s.lobe_offset is not None:  # the lobes light's known bias removed
+        XT = bo("MatMul", XT, bc(ref.lobe_correction.astype(npd)))  # (LightEstimator._estimate_broad)
     outs = [b.named("then_sh", "Where", switch, bo("Mul", XT, V["scl"]), V["sh"]),
             b.named("then_rms", "Where", switch, rms2, V["rms"]),
             b.named("then_conf", "Where", switch, conf2, V["conf"]),

@@ -126,6 +126,11 @@ class EstimatorSettings:
     # the linear (cached) form of a non-negative fit of broad lobes (tuned on lightscore seeds 1 + 2, environments)
     lobe_kappa: float = 0.75
     lobe_ridge: float = 0.04
+    # the lobes light's known bias on environment-lit faces, subtracted from its output: per channel
+    # E[1:4] -= lobe_offset * E[0] (band 1 over band 0, basis order y, z, x); fitted on the training renderer's
+    # environment-only faces by train/broad_offset.py (the mean of estimate minus truth); None = no correction.
+    # The broad rule's tests use the uncorrected fit (they compare residuals)
+    lobe_offset: Optional[list[float]] = None
     # the (3,) head-frame direction reported for an estimate that is nearly all ambient (light.core.
     # with_directionless_prior; fitted by train.fit.directionless_direction from the training lights); None = the
     # fitted light's own direction
@@ -181,6 +186,11 @@ class EstimatorSettings:
             raise ConfigError(f"lobe_kappa must be in (0, 50], got {self.lobe_kappa!r}")
         if not 0 <= self.choice_diffuse <= 1:
             raise ConfigError(f"choice_diffuse must be in [0, 1], got {self.choice_diffuse!r}")
+        lo = self.lobe_offset
+        if lo is not None:
+            v = np.asarray(lo, np.float64)
+            if v.shape != (3,) or not np.isfinite(v).all() or not np.abs(v).max() < 2:
+                raise ConfigError(f"lobe_offset must be None or 3 finite numbers in (-2, 2), got {lo!r}")
         dd = self.directionless_direction
         if dd is not None:
             v = np.asarray(dd, np.float64)
@@ -236,6 +246,11 @@ class LightEstimator:
         self.band = np.array([l for l in range(L + 1) for _ in range(2 * l + 1)])
         self.ridge_diag = 1.0 + self.band * (self.band + 1.0)
         self.lobe_diag = lobe_band_weights(s.lobe_kappa, L)[self.band]
+        #: (K, K) the lobes light's output correction ``E' = E @ lobe_correction`` (rows = lights), identity when
+        #: ``lobe_offset`` is None
+        self.lobe_correction = np.eye(self.K)
+        if s.lobe_offset is not None:
+            self.lobe_correction[0, 1:4] = -np.asarray(s.lobe_offset, np.float64)
         dirs = fibonacci_sphere_np(s.directions)
         fine = fibonacci_sphere_np(s.fine_factor * s.directions)
         if s.min_light_response > 0:
@@ -671,9 +686,16 @@ class LightEstimator:
                 if (w > 0).sum() < max(self.K + 2, s.min_valid_fraction * self.J):
                     w = ok.astype(np.float64)
                     break
-        rss = max(f + c, 0.0)
+        rss = max(f + c, 0.0)  # the fit's own residual (before the lobes light's output correction)
         wsum = max(float(w.sum()), 1e-12)
         rms = math.sqrt(rss / wsum)
+        calibrate = model == "lobes" and s.lobe_offset is not None
+        if calibrate:  # the lobes light's known bias (lobe_offset), removed from what it reports
+            E_cal = E @ self.lobe_correction
+            E_dir = E_cal if E_dir is E else E_dir
+            E_lum, E = E, E_cal
+        else:
+            E_lum = E
         # colour: the same model per channel
         sh = np.zeros((C, self.K))
         if C == 1:
@@ -685,7 +707,9 @@ class LightEstimator:
                 Gc, Bc, fastc = self.T.T @ Tw, Tw.T @ Yc, False
             else:  # one pass: G already belongs to the valid positions
                 Gc, Bc, fastc = G, self._Tt @ Yc, fast
-            sh[:] = self._refit_channels(model, Gc, Bc, E, fastc).T * scale
+            sh[:] = self._refit_channels(model, Gc, Bc, E_lum, fastc).T * scale
+            if calibrate:
+                sh[:] = sh @ self.lobe_correction
         d = _ol_dir(E_dir)
         direction = d if d is not None else np.zeros(3)
         E_sum = E_dir if (model in ("lobes", "smooth") and s.solver == "auto"
@@ -845,6 +869,9 @@ class LightEstimator:
         f2 = float(E2 @ G @ E2 - 2 * b @ E2)
         if not self._prefer_broad(E1, f1, E2, f2, c, n_valid, rms1=r1.rms):
             return r1
+        if m2 == "lobes" and s.lobe_offset is not None:  # its known bias removed from what it reports
+            X = self.lobe_correction.T @ X
+            E2 = E2 @ self.lobe_correction
         sh = np.ascontiguousarray(X.T)
         if not np.isfinite(sh).all():
             return self._unusable(C)(STATUS[STATUS_NUMERICAL])
