@@ -423,3 +423,37 @@ def test_polish_finds_the_direction_between_grid_points():
     r3 = pol.estimate(I3)
     assert angle(r3.direction, d[0]) < 0.3
     np.testing.assert_allclose(r3.sh[1] / r3.sh[0], 0.7, rtol=1e-3)
+
+
+def test_lobe_offset_removes_a_known_band1_bias():
+    """``lobe_offset``: the lobes light's band-1-over-band-0 bias, removed from what it reports. On exact Lambertian
+    RTFs of the front half (which cannot see the light from behind), an environment's lobes light has a band-1 error
+    relative to the truth; with that error as the offset the reported light's band 1 / band 0 equals the truth's
+    (grey and colour, solver lobes and auto's broad step, fast and generic path), its other coefficients are
+    unchanged, and the choice (made on the uncorrected fit) is the same."""
+    T = lambert_T(L=2)
+    E = _sky_env([0.6, 0.5, 0.62])
+    I = T @ E
+    I *= 0.4 / np.median(I)
+    plain = LightEstimator(T, solver="lobes").estimate(I).sh[0]
+    off = plain[1:4] / plain[0] - E[1:4] / E[0]
+    assert np.abs(off).max() > 0.01  # a bias to remove
+    kw = dict(lobe_offset=off.tolist())
+    auto = dict(solver="auto", choice_broad_ratio=60.0)
+    for J3 in (I, np.stack([I, 0.8 * I, 1.2 * I], 1)):
+        for settings, fast in ((dict(solver="lobes"), True), (auto, True), (auto, False)):
+            est0, est1 = LightEstimator(T, **settings), LightEstimator(T, **settings, **kw)
+            est0.use_kernel = est1.use_kernel = fast
+            r0, r1 = est0.estimate(J3), est1.estimate(J3)
+            assert r0.model == r1.model == "lobes"
+            for c in range(len(r1.sh)):
+                np.testing.assert_allclose(r1.sh[c, 1:4] / r1.sh[c, 0], E[1:4] / E[0], rtol=0, atol=1e-9)
+                np.testing.assert_allclose(r1.sh[c, [0] + list(range(4, 9))], r0.sh[c, [0] + list(range(4, 9))],
+                                           rtol=1e-12, atol=1e-15)
+            assert r1.rms == pytest.approx(r0.rms, rel=1e-12)  # the fit's own residual
+    one = LightEstimator(T, solver="single").estimate(I)
+    np.testing.assert_allclose(LightEstimator(T, solver="single", **kw).estimate(I).sh, one.sh)  # lobes only
+    with pytest.raises(ValueError, match="lobe_offset"):
+        EstimatorSettings(lobe_offset=[0.1, 0.2]).validate()
+    with pytest.raises(ValueError, match="lobe_offset"):
+        EstimatorSettings(lobe_offset=[0.1, float("nan"), 0.0]).validate()

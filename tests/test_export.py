@@ -350,3 +350,28 @@ def test_auto_runtime_carries_the_single_light(small_model, small_onnx, tmp_path
         np.testing.assert_allclose(e.single.sh, o["sh_single"].astype(np.float64), rtol=0, atol=0)
         assert not np.allclose(e.single.sh, e.sh), name
     assert seen[0] and seen[1], seen
+
+
+def test_auto_graph_removes_the_lobe_offset(small_model):
+    """With ``lobe_offset`` the auto graph's broad light is the numpy estimator's corrected one (check_auto: sh within
+    1e-4 on the switched cases) and differs from the graph without it exactly there, by the offset's band-1 term."""
+    from export.cli import check_auto, check_cases
+    from export.wrapper import export_estimator_bytes
+
+    off = [-0.07, 0.17, -0.07]
+    auto0 = small_model.with_settings(solver="auto")
+    auto1 = small_model.with_settings(solver="auto", lobe_offset=off)
+    b0, b1 = export_estimator_bytes(auto0), export_estimator_bytes(auto1)
+    cases = check_cases(auto1, np.random.default_rng(4), n_random=8, yale=False, n_broad=8)
+    assert check_auto(b1, auto1, cases)["switched"] >= 3
+    s0, s1 = _session(b0), _session(b1)
+    for name, img, pts in cases:
+        o0 = dict(zip([x.name for x in s0.get_outputs()], s0.run(None, {"image": img, "points": pts})))
+        o1 = dict(zip([x.name for x in s1.get_outputs()], s1.run(None, {"image": img, "points": pts})))
+        assert o0["choice"][0] == o1["choice"][0], name  # the rule runs on the uncorrected fit
+        if o1["choice"][0]:
+            want = o0["sh"].astype(np.float64).copy()
+            want[:, 1:4] -= want[:, :1] * np.asarray(off)
+            assert np.abs(o1["sh"] - want).max() <= 1e-5 * np.abs(want).max(), name
+        else:
+            np.testing.assert_array_equal(o1["sh"], o0["sh"])
