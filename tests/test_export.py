@@ -359,7 +359,7 @@ def test_auto_graph_removes_the_lobe_offset(small_model):
     from export.wrapper import export_estimator_bytes
 
     off = [-0.07, 0.17, -0.07]
-    auto0 = small_model.with_settings(solver="auto")
+    auto0 = small_model.with_settings(solver="auto", lobe_offset=None)  # the bundled model may carry one
     auto1 = small_model.with_settings(solver="auto", lobe_offset=off)
     b0, b1 = export_estimator_bytes(auto0), export_estimator_bytes(auto1)
     cases = check_cases(auto1, np.random.default_rng(4), n_random=8, yale=False, n_broad=8)
