@@ -22,7 +22,9 @@ Each estimate is scored by :class:`facelight_torch.light.scoring.LightScorer` on
 shipped objects (nose, glasses, cap; head frame = camera frame for the frontal face), plus the angle between the
 dominant directions (estimated and true band-1 direction).
 
-Run: ``python -m facelight_torch.apps.lightscore [--model M] [--scenes N]``; ``facelight bench`` includes it.
+Run: ``python -m facelight_torch.apps.lightscore [--model M] [--scenes N] [--seed S] [--confusion]``
+(``--confusion``: where ``auto`` wins and loses against ``single``, :func:`auto_confusion`); ``facelight bench``
+includes it.
 """
 from __future__ import annotations
 
