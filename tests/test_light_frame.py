@@ -134,3 +134,22 @@ def test_evaluate_poses_command_writes_its_outputs(sfm_dir, tmp_path, monkeypatc
     assert ep.run(args) == 0
     res = json.loads((tmp_path / "poses" / "poses.json").read_text())
     assert res["all"]["images"] == 1 and (tmp_path / "poses" / "poses.md").is_file()
+
+
+def test_lightscore_scores_in_the_camera_frame_of_its_unrotated_sfm_faces() -> None:
+    """lightscore's renders place the SFM mesh unrotated, so the camera frame is the SFM frame and a light at
+    camera direction d has head-frame direction HEAD_FROM_SFM @ d (CONVENTIONS.md); the estimate (head frame) must
+    come back as the camera-frame light, sh and direction, before it is compared with the scene's lights."""
+    from facelight_torch.apps.lightscore import camera_frame_estimate
+    from facelight_torch.face.head_frame import head_from_sfm
+    from facelight_torch.light.core import Estimate
+    from facelight_torch.light.sh import sh_basis_np
+
+    d_cam = np.array([0.5, 0.4, 0.7]) / np.linalg.norm([0.5, 0.4, 0.7])
+    d_head = head_from_sfm() @ d_cam
+    assert np.degrees(np.arccos(np.clip(d_head @ d_cam, -1, 1))) > 5.0  # the two frames differ: the test can fail
+    sh_head = np.repeat(sh_basis_np(d_head[None], 2), 3, 0)
+    est = Estimate(sh_head, d_head, 1.0, 0.0, 0.9, True, model="single")
+    sh_cam, direction = camera_frame_estimate(est)
+    np.testing.assert_allclose(sh_cam, np.repeat(sh_basis_np(d_cam[None], 2), 3, 0), atol=1e-12)
+    np.testing.assert_allclose(direction, d_cam, atol=1e-12)

@@ -19,8 +19,11 @@ Scene kinds (every light is a delta light; the truth is the list of lights, in t
 
 Landmarks come from FaceMesh run once per identity on a frontally lit render of it (pooled, as for Yale B).
 Each estimate is scored by :class:`facelight_torch.light.scoring.LightScorer` on a sphere and on the PRT of the
-shipped objects (nose, glasses, cap; head frame = camera frame for the frontal face), plus the angle between the
-dominant directions (estimated and true band-1 direction).
+shipped objects (nose, glasses, cap), plus the angle between the dominant directions (estimated and true band-1
+direction). The faces are placed with the SFM frame's axes on the camera's (``R_sfm = I``), so their head pose is
+``R_head = head_pose(I)`` (CONVENTIONS.md, "Axes and frames": the head frame is the SFM frame pitched by
+``FRONTAL_PITCH_DEG``); every estimate (head frame) is turned into the camera frame with it before it is scored
+(:func:`camera_frame_estimate`), and the objects' PRT (SFM frame = camera frame here) is lit with that light.
 
 Run: ``python -m facelight_torch.apps.lightscore [--model M] [--scenes N] [--seed S] [--confusion]``
 (``--confusion``: where ``auto`` wins and loses against ``single``, :func:`auto_confusion`); ``facelight bench``
@@ -43,7 +46,7 @@ from facelight_torch.light.core import LUMA, angle_deg
 from facelight_torch.light.scoring import LightScorer, summarise
 
 __all__ = ["SceneSet", "RenderedScene", "render_scene_set", "score_solvers", "scores_markdown", "auto_confusion",
-           "confusion_markdown", "KINDS"]
+           "confusion_markdown", "camera_frame_estimate", "KINDS"]
 
 KINDS = ("single", "multi", "environment")
 _PASS_INTENSITY = 8.0  # one light's pyrender intensity per pass (no clipping at base colour 0.3)
@@ -232,6 +235,17 @@ def _objects() -> dict[str, tuple[np.ndarray, np.ndarray]]:
     return objs
 
 
+def camera_frame_estimate(est) -> tuple[np.ndarray, np.ndarray]:
+    """``(sh (C, K), direction (3,))`` of an estimate (head frame) turned into the camera frame of the renders
+    (head pose ``head_pose(I)``: the SFM mesh is placed unrotated): ``sh @ D(R_head)``, ``R_head @ direction``."""
+    from facelight_torch.face.head_frame import head_pose
+    from facelight_torch.light.sh_numpy import degree_of, sh_rotation_np
+
+    R = head_pose(np.eye(3))
+    sh = np.asarray(est.sh, np.float64)
+    return sh @ sh_rotation_np(R, degree_of(sh.shape[-1])), R @ np.asarray(est.direction, np.float64)
+
+
 def _angle(d: np.ndarray, dirs: np.ndarray, rgb: np.ndarray) -> float:
     from facelight_torch.light.sh import sh_basis_np
 
@@ -264,8 +278,9 @@ def score_solvers(model, scenes: SceneSet, solvers: dict[str, dict], time_it: bo
                 if not r.usable:
                     flagged += 1
                     continue
-                rows.append(scorer.score(r.sh, sc.dirs, sc.rgb))
-                angles.append(_angle(r.direction, sc.dirs, sc.rgb))
+                sh, d = camera_frame_estimate(r)
+                rows.append(scorer.score(sh, sc.dirs, sc.rgb))
+                angles.append(_angle(d, sc.dirs, sc.rgb))
                 chosen[r.model] += 1
             s = summarise(rows)
             s.pop("scale", None)
@@ -327,7 +342,8 @@ def auto_confusion(model, scenes: SceneSet) -> dict:
             r1, rb, ra = m1.estimator.estimate(v), mb.estimator.estimate(v), ma.estimator.estimate(v)
             if not (r1.usable and rb.usable and ra.usable):
                 continue
-            rows.append([scorer.score(r.sh, sc.dirs, sc.rgb)["sphere_rel_rms"] for r in (r1, rb, ra)]
+            rows.append([scorer.score(camera_frame_estimate(r)[0], sc.dirs, sc.rgb)["sphere_rel_rms"]
+                         for r in (r1, rb, ra)]
                         + [ra.model != "single"])
         if not rows:
             continue
