@@ -308,6 +308,12 @@ class VideoWriter:
     encoded on a background thread (the caller hands the array over and must not modify it afterwards; at most
     ``queue_size`` frames wait); ``busy_ms`` sums the encoder's own time, errors surface on ``write``/``close``.
 
+    CPU per frame (640 x 480, issue 12): the BGR frame is turned into yuv420p by OpenCV (``COLOR_BGR2YUV_I420``,
+    BT.601 limited range as FFmpeg's default, 2 x 2 chroma means) instead of PyAV's swscale ``bgr24`` path
+    (0.6 ms of swscale per frame; the decoded round trip is also closer to the source: 43.6 against 41.6 dB PSNR
+    on the demo), and libx264 runs ``threads`` (default 1) threads: with the default (auto: 2 slice threads
+    here) its threads cost 0.2-0.3 ms more CPU per frame for nothing, the writer already has its own thread.
+
     Example:
         >>> with VideoWriter(tmp / "out.mp4", 640, 480, 30) as w:
         ...     w.write(frame_bgr)
@@ -315,7 +321,7 @@ class VideoWriter:
 
     def __init__(self, path: str | os.PathLike, width: int, height: int, fps: float, crf: int = 23,
                  preset: str = "ultrafast", codecs: tuple[str, ...] = ("libx264", "mpeg4", "opencv"),
-                 threaded: bool = False, queue_size: int = 4) -> None:
+                 threaded: bool = False, queue_size: int = 4, threads: int = 1) -> None:
         self.path = str(path)
         self.width, self.height = int(width), int(height)
         self.w2, self.h2 = self.width + self.width % 2, self.height + self.height % 2
@@ -343,6 +349,7 @@ class VideoWriter:
                             s.options = {"crf": str(crf), "preset": preset}
                         else:
                             s.bit_rate = 4_000_000
+                        s.codec_context.thread_count = max(0, int(threads))  # 0: the codec's own choice
                         s.codec_context.open()  # fail here, not on the first frame
                     except Exception:
                         c.close()
@@ -356,6 +363,7 @@ class VideoWriter:
             raise FacelightError(f"{self.path}: no video encoder available ({'; '.join(errors)})")
         self._pad = None if (self.w2, self.h2) == (self.width, self.height) else np.zeros((self.h2, self.w2, 3),
                                                                                           np.uint8)
+        self._yuv = np.empty((self.h2 * 3 // 2, self.w2), np.uint8)  # the yuv420p picture, reused
         self.busy_ms = 0.0
         self._error: BaseException | None = None
         self._queue = self._thread = None
@@ -410,8 +418,10 @@ class VideoWriter:
             self._cv.write(img)
         else:
             import av
+            import cv2
 
-            fr = av.VideoFrame.from_ndarray(img, format="bgr24")
+            cv2.cvtColor(img, cv2.COLOR_BGR2YUV_I420, dst=self._yuv)  # (3 H / 2, W): Y, then U and V planes
+            fr = av.VideoFrame.from_ndarray(self._yuv, format="yuv420p")
             for pkt in self._stream.encode(fr):
                 self._container.mux(pkt)
         self.busy_ms += 1e3 * (time.perf_counter() - t0)
