@@ -255,6 +255,11 @@ class Compositor:
         self._shadow_ms = [0.0, 0.0]
         self._slot_ms: list[dict[str, float]] = [{}, {}]
         self._queue: list[int] = []  # slots submitted and not finished, oldest first
+        # the slot whose multisampled drawing has not been resolved yet, with its viewport: the resolve (a blit
+        # that waits until llvmpipe has rasterised the drawing) is queued only when the one MSAA framebuffer is
+        # needed again (the next submit) or the slot is read, not right after the draw: waiting there blocked
+        # the main thread 1.5 (nose) - 3.3 (cap) ms a frame while llvmpipe's threads drew (issue 12)
+        self._unresolved: tuple[int, int, int] | None = None
 
     # -- life cycle
     def close(self) -> None:
@@ -412,6 +417,7 @@ class Compositor:
         from OpenGL import GL
 
         self._renderer.make_current()
+        self._resolve()  # the previous frame's drawing leaves the MSAA framebuffer for its resolve target
         begin_draw(self._fb, rw, rh, self._prog, self._loc, mvp, self._light, self.gamma)
         GL.glEnable(GL.GL_MULTISAMPLE)
         if self._occlude:  # the head proxy: depth only (alpha stays 0, the object behind it vanishes)
@@ -428,10 +434,17 @@ class Compositor:
         GL.glDepthFunc(GL.GL_LEQUAL)  # a tie with the proxy goes to the object (pyrender drew the proxy last)
         an.mesh.draw()
         GL.glUseProgram(0)
-        self._fb.resolve_box(rw, rh, slot)
+        self._unresolved = (slot, rw, rh)  # resolved by the next _submit_roi or by _read_roi(slot)
         t2 = time.perf_counter()
         self.last_ms = self._slot_ms[slot] = {"shade": 1e3 * (t1 - t0), "gl": 1e3 * (t2 - t1)}
         self._roi_pending[slot] = (rw, rh, s, box)
+
+    def _resolve(self) -> None:
+        """Queue the resolve of the multisampled drawing not resolved yet (if any) into its slot's target."""
+        if self._unresolved is not None:
+            slot, rw, rh = self._unresolved
+            self._unresolved = None
+            self._fb.resolve_box(rw, rh, slot)
 
     def _read_roi(self, slot: int = 0) -> tuple[np.ndarray | None, tuple[slice, slice]]:
         """Read back the region queued by :meth:`_submit_roi` into ``slot`` (waits for the drawing): as
@@ -442,6 +455,8 @@ class Compositor:
         rw, rh, s, (r0, r1, c0, c1) = self._roi_pending[slot]
         self._roi_pending[slot] = None
         self._renderer.make_current()
+        if self._unresolved is not None and self._unresolved[0] == slot:
+            self._resolve()
         rgba = self._fb.read(rw, rh, resolved=True, target=slot)
         if s < 1.0:
             import cv2
