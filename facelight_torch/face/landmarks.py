@@ -135,6 +135,34 @@ _MEDIAPIPE_EAGER = tuple(f"mediapipe.python.solutions.{m}" for m in (
         "detection_pb2", "landmark_pb2", "location_data_pb2"))
 
 
+_FACE_MESH_CLASS = None
+
+
+def _single_thread_face_mesh():
+    """mediapipe's ``FaceMesh`` whose graph runs on one executor thread instead of one per core.
+
+    The graph is a chain (image -> ROI -> tensor -> landmark model -> landmarks): with two threads its
+    calculators only hand each frame from one thread to the other. One thread: the same landmarks bit for bit,
+    about 0.15 ms less CPU per frame (2.56 -> 2.42 ms, 300 frames of the demo recording in tracking mode;
+    issue 12). The TFLite model itself already runs on one XNNPACK thread (mediapipe's default on Linux).
+    """
+    global _FACE_MESH_CLASS
+    if _FACE_MESH_CLASS is None:
+        base = mediapipe_solution("face_mesh").FaceMesh
+        from mediapipe.framework import thread_pool_executor_pb2
+
+        class _FaceMesh(base):
+            def _modify_calculator_options(self, config, calculator_params) -> None:
+                super()._modify_calculator_options(config, calculator_params)
+                ex = next((e for e in config.executor if not e.name), None) or config.executor.add()
+                ex.type = "ThreadPoolExecutor"
+                opts = ex.options.Extensions[thread_pool_executor_pb2.ThreadPoolExecutorOptions.ext]
+                opts.num_threads = 1
+
+        _FACE_MESH_CLASS = _FaceMesh
+    return _FACE_MESH_CLASS
+
+
 def to_bgr(image: np.ndarray) -> np.ndarray:
     """A uint8 image as (H, W, 3) BGR: grey (H, W) or (H, W, 1) is replicated, BGRA drops alpha.
 
@@ -309,7 +337,7 @@ class FaceLandmarker:
     ) -> None:
         os.environ.setdefault("GLOG_minloglevel", "2")
         os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
-        self._mesh = mediapipe_solution("face_mesh").FaceMesh(  # imported lazily and lean: mediapipe_solution
+        self._mesh = _single_thread_face_mesh()(  # imported lazily and lean: mediapipe_solution
             static_image_mode=static_image_mode,
             max_num_faces=1,
             refine_landmarks=False,
