@@ -154,8 +154,8 @@ def test_bad_inputs_named_without_traceback(tmp_path, capsys) -> None:
 @pytest.mark.parametrize("where", ["tracker", "source"])
 def test_failed_run_keeps_earlier_outputs(tmp_path, capsys, monkeypatch, where) -> None:
     """A run that fails mid-way leaves the earlier summary.json alone and no temp files: the tracker raises on the
-    third frame (sequential loop: the tracker runs in this process), or reading the third image raises (the
-    pipelined loop: on its decode thread, passed on through the tracker process in stream order)."""
+    third frame (sequential loop), or reading the third image raises (the pipelined loop: on its decode + track
+    thread, passed on in stream order)."""
     import cv2
 
     from facelight_torch.cli import main
@@ -288,53 +288,35 @@ def test_gamma_lut() -> None:
 
 
 def test_pipelined_loop_matches_sequential(tmp_path) -> None:
-    """Decode + track ahead of the rest (the default: the tracker on its own process; and on a thread) give the
-    same outputs, bit for bit, as the sequential loop (--no-pipeline, the reference); so does drawing frame n
-    (compositor slot n % 2) before frame n - 1 is read back, which the pipelined loops do."""
+    """Decode + track ahead of the rest on a second thread (the default) give the same outputs, bit for bit, as
+    the sequential loop (--no-pipeline, the reference); so does drawing frame n (compositor slot n % 2) before
+    frame n - 1 is read back and resolving frame n's MSAA drawing only when frame n + 1 is drawn, which the
+    pipelined loop does."""
     import av
 
     from facelight_torch.apps.video import run_video
+    from facelight_torch.errors import InputError
 
     runs = {}
-    for pipe in ("process", "thread", False):
+    for pipe in (True, False):
         d = tmp_path / f"pipe-{pipe}"
         s = run_video(DEMO_DIR / "demo.mp4", d, max_frames=12, gamma=2.2, progress=False, pipeline=pipe)
         with av.open(str(d / "augmented.mp4")) as c:
             frames = [f.to_ndarray(format="bgr24") for f in c.decode(video=0)]
         runs[pipe] = ((d / "lighting.jsonl").read_text(), frames, s, (d / "augmented.mp4").read_bytes())
-    for pipe in ("process", "thread"):
-        assert runs[pipe][0] == runs[False][0]
-        assert len(runs[pipe][1]) == len(runs[False][1]) == 12
-        assert all(np.array_equal(a, b) for a, b in zip(runs[pipe][1], runs[False][1]))
-        assert runs[pipe][3] == runs[False][3]  # the encoded file too
-        p = runs[pipe][2]["pipeline"]
-        assert p["enabled"] and p["front"] == pipe and 0.0 <= p["overlap_fraction"] <= 1.0
+    assert runs[True][0] == runs[False][0]
+    assert len(runs[True][1]) == len(runs[False][1]) == 12
+    assert all(np.array_equal(a, b) for a, b in zip(runs[True][1], runs[False][1]))
+    assert runs[True][3] == runs[False][3]  # the encoded file too
+    p = runs[True][2]["pipeline"]
+    assert p["enabled"] and p["front"] == "thread" and 0.0 <= p["overlap_fraction"] <= 1.0
     q = runs[False][2]["pipeline"]
-    assert not q["enabled"] and q["overlap_fraction"] == 0.0 and runs["process"][2]["peak_rss_mb"] > 0
-    s = runs["process"][2]
-    assert s["tracker_process_peak_rss_mb"] > 0 and s["thread_cpu_ms"]["tracker process"] > 0
+    assert not q["enabled"] and q["overlap_fraction"] == 0.0 and runs[True][2]["peak_rss_mb"] > 0
+    s = runs[True][2]
+    assert s["thread_cpu_ms"]["facelight-track"] > 0 and s["thread_cpu_ms"]["main"] > 0
     assert set(s["stage_cpu_ms"]) == set(s["stage_ms"]) and s["cpu_ms_per_frame"] > 0
-
-
-def test_tracker_process_that_dies_is_a_clear_error() -> None:
-    """A tracker process killed mid-stream ends the stream with an error naming its exit code (no hang)."""
-    from facelight_torch.apps.front import ProcessFront
-    from facelight_torch.apps.video import open_source
-    from facelight_torch.errors import FacelightError
-
-    src = open_source(DEMO_DIR / "demo.mp4")
-    try:
-        with ProcessFront(src.frames, src, (480, 640), 20, focal=640.0) as front:
-            it = iter(front)
-            t, frame, res, *_ms, slot = next(it)
-            assert frame.shape == (480, 640, 3) and res is not None
-            front.release(slot)
-            front._proc.kill()  # noqa: SLF001 - the failure under test
-            with pytest.raises(FacelightError, match="tracker process ended unexpectedly"):
-                for *_x, slot in it:
-                    front.release(slot)
-    finally:
-        src.close()
+    with pytest.raises(InputError, match="pipeline must be True or False"):
+        run_video(DEMO_DIR / "demo.mp4", tmp_path / "bad", max_frames=1, progress=False, pipeline="process")
 
 
 def test_onnx_inference_imports_neither_torch_nor_kornia(tmp_path) -> None:

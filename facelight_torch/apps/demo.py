@@ -82,7 +82,7 @@ def score_run(lighting: list[dict], truth: list[dict], static_frames: int) -> di
 
 def run_demo(out: str | os.PathLike = "facelight-demo", model: str | None = None, object_name: str = "nose",
              recording: str | os.PathLike | None = None, max_frames: int | None = None, progress: bool = True,
-             video: bool = True, pipeline: bool | str = True, shadow: bool = True) -> dict:
+             video: bool = True, pipeline: bool = True, shadow: bool = True) -> dict:
     """Run the loop on the bundled (or given) recording and score it; returns {"summary", "metrics"}."""
     from facelight_torch.atomic import write_json
     from facelight_torch.synth.recording import demo_video_path, load_ground_truth, load_recording_info
@@ -113,8 +113,6 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--object", default="nose", choices=("nose", "glasses", "cap"))
     parser.add_argument("--max-frames", type=int, help="stop after N frames")
     parser.add_argument("--no-pipeline", action="store_true", help="the sequential loop (see facelight run)")
-    parser.add_argument("--front", choices=("process", "thread"), default=None,
-                        help="where the pipelined loop tracks (see facelight run)")
     parser.add_argument("--no-shadow", action="store_true", help="no shadow of the object on the face")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
@@ -123,7 +121,7 @@ def main(args: argparse.Namespace) -> int:
     """``facelight demo``."""
     os.environ.setdefault("GLOG_minloglevel", "2")
     r = run_demo(args.out, args.model, args.object, max_frames=args.max_frames, progress=not args.quiet,
-                 pipeline=False if args.no_pipeline else (args.front or True), shadow=not args.no_shadow)
+                 pipeline=not args.no_pipeline, shadow=not args.no_shadow)
     m, s = r["metrics"], r["summary"]
     print(f"demo: {s['frames']} frames, {s['frames_with_face']} with a face; model {s['model_path']}")
     print(f"direction error vs ground truth: filtered mean {_fmt(m['mean_deg'])} deg, median "

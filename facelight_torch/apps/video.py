@@ -46,14 +46,13 @@ interrupted run leaves earlier outputs untouched):
   decode, track, estimate, filter, render, encode = handing the frame to the encoder thread + the final flush,
   other = JSON lines), ``stage_cpu_ms`` (the same stages' thread CPU time per frame, ``time.thread_time_ns``: what
   decides the fps on an idle machine; wall time above CPU time is waiting: for the GIL, for llvmpipe's threads, or
-  for a core on a loaded machine), ``cpu_ms_per_frame`` (CPU time of every thread of the loop per frame, the
-  tracker process's included: 2 cores give at most ``2000 / cpu_ms_per_frame`` fps), ``thread_cpu_ms`` (that CPU
-  time by thread name per frame: main, facelight-track (the thread front: decode + track), facelight-decode and
-  ``tracker process`` (the process front), mediapipe, facelight-enc and libx264's threads (``python``),
+  for a core on a loaded machine), ``cpu_ms_per_frame`` (CPU time of every thread of the loop per frame: 2 cores
+  give at most ``2000 / cpu_ms_per_frame`` fps), ``thread_cpu_ms`` (that CPU time by thread name per frame: main,
+  facelight-track (decode + track), mediapipe, facelight-enc (the encoder thread: colour conversion and libx264),
   llvmpipe, ``av:h264:df`` (the decoder's threads); Linux ``/proc``), ``encode_thread_ms`` (the encoder thread's own
   mean time per frame, overlapping the next frames), ``stage_ms_median``, ``startup_s``, ``peak_rss_mb`` (this
-  process's peak resident memory) and ``tracker_process_peak_rss_mb`` (the tracker process's, ``--front process``),
-  ``pipeline`` (``enabled``, ``front`` ("process", "thread" or null), ``queue_size``, the per-frame busy ms of the
+  process's peak resident memory),
+  ``pipeline`` (``enabled``, ``front`` ("thread" or null), ``queue_size``, the per-frame busy ms of the
   front (decode + track) and of the back (estimate .. JSON), ``wait_ms_per_frame`` the back spent waiting for the
   front, ``overlap_ms_per_frame`` = front + back - wall, ``overlap_fraction`` = that over the shorter side: 0
   sequential, 1 fully hidden), ``shadow`` (bool),
@@ -65,16 +64,14 @@ interrupted run leaves earlier outputs untouched):
 
 Pipelining (the default; ``--no-pipeline`` runs the stages one after another and is the reference): decode +
 track of the next frames run ahead, at most ``queue_size`` (2) frames, while the main thread estimates, filters,
-renders and hands this one to the encoder thread (the GL context stays on the main thread). ``--front thread``
-(the default) tracks on a second thread of this process; ``--front process`` (:mod:`facelight_torch.apps.front`)
-decodes on a thread into shared memory and tracks on a second process, which has its own GIL (next to a thread
-that keeps the GIL busy, tracking on a thread took 20 ms a frame instead of 5), at the cost of a second process
-(~116 MB) and 0.2-0.6 s more start-up; on the demo it was not faster in interleaved runs here (README), so it
-is opt-in. Per frame the GL work (the object and
+renders and hands this one to the encoder thread (the GL context stays on the main thread); decode + track run
+on a second thread of this process (a tracker process with its own GIL, the former ``--front process``, cost
+0.1-1.5 ms more CPU per frame than this thread in interleaved demo runs and a second ~116 MB process, and was
+removed: README, issue 12). Per frame the GL work (the object and
 the shadow layer) is queued and flushed first, the light inset and the JSON line are made while llvmpipe's
 threads rasterise, then both layers are read back and composited. Frames stay in order and the outputs are the
-same bit for bit as the sequential loop (tested, both fronts). With an ONNX model the loop imports neither torch
-nor kornia (tested in a fresh interpreter; the tracker process imports neither either).
+same bit for bit as the sequential loop (tested). With an ONNX model the loop imports neither torch
+nor kornia (tested in a fresh interpreter).
 
 No NaN or infinity is written (JSON with ``allow_nan=False``; a non-finite light is treated as no light).
 
@@ -93,7 +90,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import functools
 import json
 import math
 import os
@@ -113,8 +109,6 @@ __all__ = ["IMAGE_SUFFIXES", "FrameSource", "open_source", "VideoWriter", "resol
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".pgm", ".ppm", ".tif", ".tiff")
 STAGES = ("decode", "track", "estimate", "filter", "render", "encode", "other")
-DEFAULT_FRONT = "thread"  # where the pipelined loop's tracker runs: "thread" or "process" (apps/front.py;
-# measured no faster here, +0.2-0.6 s start-up and a second ~116 MB process: README, issue 12)
 NO_FACE_POLICY = "face false -> light fields null; unusable estimate with a face -> held filtered light (held: true)"
 
 
@@ -381,30 +375,24 @@ class VideoWriter:
             item = self._queue.get()
             if item is None:
                 return
-            img, done = item
             if self._error is None:
                 try:
-                    self._encode(img)
+                    self._encode(item)
                 except BaseException as e:  # noqa: BLE001 - reported on the caller's thread
                     self._error = e
-            if done is not None:
-                done()
 
     def _raise(self) -> None:
         if self._error is not None:
             e, self._error = self._error, None
             raise FacelightError(f"{self.path}: encoding failed ({str(e)[:200]})") from None
 
-    def write(self, frame_bgr: np.ndarray, done=None) -> None:
-        """Encode one (H, W, 3) uint8 BGR frame (queued when threaded); ``done()``, if given, is called once the
-        frame has been read (on the encoder thread when threaded), so its buffer can be reused."""
+    def write(self, frame_bgr: np.ndarray) -> None:
+        """Encode one (H, W, 3) uint8 BGR frame (queued when threaded)."""
         self._raise()
         if self._queue is not None:
-            self._queue.put((frame_bgr, done))
+            self._queue.put(frame_bgr)
             return
         self._encode(frame_bgr)
-        if done is not None:
-            done()
 
     def _encode(self, frame_bgr: np.ndarray) -> None:
         t0 = time.perf_counter()
@@ -538,7 +526,7 @@ def _light_fields(sh: np.ndarray, direction_only: bool = False) -> dict:
 def run_video(input_path: str | os.PathLike | None, out_dir: str | os.PathLike, model: str | os.PathLike | None = None,
               object_name: str = "nose", camera: int | None = None, max_frames: int | None = None,
               video: bool = True, gamma: float | None = None, focal: float | None = None, fps: float = 30.0,
-              progress: bool = True, filter_settings=None, pipeline: bool | str = True, queue_size: int = 2,
+              progress: bool = True, filter_settings=None, pipeline: bool = True, queue_size: int = 2,
               visibility: bool = False, shadow: bool = True) -> dict:
     """Run the loop (see the module doc); returns the summary dict (also written to ``DIR/summary.json``).
 
@@ -550,10 +538,8 @@ def run_video(input_path: str | os.PathLike | None, out_dir: str | os.PathLike, 
     from facelight_torch.atomic import OutputError, ensure_writable_dir
 
     t_start = time.perf_counter()
-    if pipeline is True:
-        pipeline = DEFAULT_FRONT
-    if pipeline not in (False, None, "process", "thread"):
-        raise InputError(f"pipeline must be True, False, 'process' or 'thread', got {pipeline!r}")
+    if not isinstance(pipeline, bool):
+        raise InputError(f"pipeline must be True or False, got {pipeline!r}")
     if max_frames is not None and max_frames < 1:
         raise InputError(f"--max-frames must be >= 1, got {max_frames}")
     try:
@@ -576,26 +562,8 @@ def run_video(input_path: str | os.PathLike | None, out_dir: str | os.PathLike, 
 
 
 def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frames, video, gamma, focal, progress,
-          filter_settings, t_start, pipeline: bool | str = True, queue_size: int = 2, visibility: bool = False,
+          filter_settings, t_start, pipeline: bool = True, queue_size: int = 2, visibility: bool = False,
           shadow: bool = True) -> dict:
-    H, W = first[1].shape[:2]
-    front = None
-    if pipeline == "process":  # the tracker process starts now and gets ready while the model and renderer load
-        from facelight_torch.apps.front import ProcessFront
-
-        front = ProcessFront(_chain(first, src.frames), src, (H, W), max_frames, focal=focal,
-                             queue_size=queue_size).launch()
-    try:
-        return _run_loop(src, first, front, out, model_path, object_name, max_frames, video, gamma, focal,
-                         progress, filter_settings, t_start, pipeline, queue_size, visibility, shadow)
-    finally:
-        if front is not None:
-            front.close()
-
-
-def _run_loop(src: FrameSource, first, front, out: Path, model_path, object_name, max_frames, video, gamma, focal,
-              progress, filter_settings, t_start, pipeline: bool, queue_size: int, visibility: bool,
-              shadow: bool) -> dict:
     import cv2
 
     from facelight_torch.atomic import atomic_path
@@ -616,8 +584,7 @@ def _run_loop(src: FrameSource, first, front, out: Path, model_path, object_name
         asset = load_asset(object_name)
         comp = Compositor(W, H, focal=focal, gamma=None if abs(g_cam - 1.0) < 1e-6 else g_cam, shadow=shadow)
         comp.prepare(asset)
-    # "process": the tracker runs on the front's own process (apps/front.py); "thread" and sequential: here
-    tracker = None if pipeline == "process" else HeadTracker(focal=focal, template=tracker_template())
+    tracker = HeadTracker(focal=focal, template=tracker_template())
     vis = None
     if visibility and getattr(getattr(model, "positions", None), "frame", None) == "landmarks":
         from facelight_torch.face.visibility import PositionVisibility
@@ -637,19 +604,15 @@ def _run_loop(src: FrameSource, first, front, out: Path, model_path, object_name
     # pipelined: frame n's drawing is queued (compositor slot n % 2) before frame n - 1 is read back, so llvmpipe
     # rasterises n - 1 while this thread estimates n; the frames reach the encoder in order, the same pixels
     defer = bool(pipeline)
-    pending = None  # (frame, inset, slot) of the frame whose drawing is queued
+    pending = None  # (frame, inset) of the frame whose drawing is queued
     est_frame = np.empty_like(frame0) if lut is not None else None
     try:
         with contextlib.ExitStack() as stack:
             p_json = stack.enter_context(atomic_path(out / "lighting.jsonl"))
             p_sum = stack.enter_context(atomic_path(out / "summary.json"))
-            if pipeline == "process":  # entered before the writer, so left after it: its frames live in the
-                stack.enter_context(front)  # front's shared memory
-                release = front.release
-            else:
-                front = _tracked(_chain(first, src.frames), tracker, src, (H, W), max_frames)
-                if pipeline == "thread":
-                    front = stack.enter_context(_Prefetch(front, queue_size))
+            front = _tracked(_chain(first, src.frames), tracker, src, (H, W), max_frames)
+            if pipeline:
+                front = stack.enter_context(_Prefetch(front, queue_size))
             writer = None
             if video:
                 p_mp4 = stack.enter_context(atomic_path(out / "augmented.mp4"))
@@ -659,7 +622,7 @@ def _run_loop(src: FrameSource, first, front, out: Path, model_path, object_name
             t_loop = time.perf_counter()
             startup = t_loop - t_start
             cpu0, threads0 = _process_cpu_ms(), _thread_cpu_ms()
-            for t, frame, res, ms_decode, ms_track, cpu_decode, cpu_track, slot in front:
+            for t, frame, res, ms_decode, ms_track, cpu_decode, cpu_track in front:
                 c, kc = time.perf_counter(), time.thread_time_ns()
                 ms["decode"].append(ms_decode)
                 ms["track"].append(ms_track)
@@ -722,15 +685,13 @@ def _run_loop(src: FrameSource, first, front, out: Path, model_path, object_name
                     done.append(_finish(comp, *pending, render_parts))
                     pending = None
                 if drawn and defer:
-                    pending = (frame, inset, slot)
+                    pending = (frame, inset)
                 else:
-                    done.append(_finish(comp, frame, inset, slot, render_parts) if drawn else (frame, slot))
+                    done.append(_finish(comp, frame, inset, render_parts) if drawn else frame)
                 f, kf = time.perf_counter(), time.thread_time_ns()
-                for fr, sl in done:
-                    if writer is not None:
-                        writer.write(fr, None if sl is None else functools.partial(release, sl))
-                    elif sl is not None:
-                        release(sl)
+                if writer is not None:
+                    for fr in done:
+                        writer.write(fr)
                 g, kg = time.perf_counter(), time.thread_time_ns()
                 # stages: render = submit + inset + finish, other = the JSON line (made in between)
                 for k, v, u in zip(STAGES[2:], (d - c, e - d, (e2 - e) + (f - f0), g - f, f0 - e2),
@@ -742,13 +703,11 @@ def _run_loop(src: FrameSource, first, front, out: Path, model_path, object_name
                     bar.update(1)
             if pending is not None:  # the last frame
                 f0, kf0 = time.perf_counter(), time.thread_time_ns()
-                fr, sl = _finish(comp, *pending, render_parts)
+                fr = _finish(comp, *pending, render_parts)
                 pending = None
                 f, kf = time.perf_counter(), time.thread_time_ns()
                 if writer is not None:
-                    writer.write(fr, None if sl is None else functools.partial(release, sl))
-                elif sl is not None:
-                    release(sl)
+                    writer.write(fr)
                 ms["render"][-1] += 1e3 * (f - f0)
                 cpu["render"] += 1e-6 * (kf - kf0)
                 ms["encode"][-1] += 1e3 * (time.perf_counter() - f)
@@ -763,16 +722,12 @@ def _run_loop(src: FrameSource, first, front, out: Path, model_path, object_name
                 ms["encode"].append(1e3 * (time.perf_counter() - tw))
                 cpu["encode"] += 1e-6 * (time.thread_time_ns() - cw)
             cpu_loop = _process_cpu_ms() - cpu0
-            # the front's own thread (decode + track, or decode) has ended by now: its CPU is the stages' it ran
+            # the front's own thread (decode + track) has ended by now: its CPU is the stages' it ran
             own = getattr(getattr(front, "_thread", None), "native_id", None)
             thread_cpu = _thread_cpu_per_frame(threads0, {k: v for k, v in threads1.items() if k != own}, n)
-            if pipeline == "thread":
+            if pipeline:
                 thread_cpu["facelight-track"] = _r(thread_cpu.get("facelight-track", 0.0)
                                                    + (cpu["decode"] + cpu["track"]) / max(n, 1))
-            elif pipeline == "process":  # the tracker process's CPU: part of the loop's cost
-                cpu_loop += front.child_cpu_ms
-                thread_cpu["facelight-decode"] = _r(thread_cpu.get("facelight-decode", 0.0) + cpu["decode"] / max(n, 1))
-                thread_cpu["tracker process"] = _r(front.child_cpu_ms / max(n, 1))
             summary = {
                 "frames": n, "frames_with_face": n_face, "frames_with_light": n_light,
                 "frames_skipped": len(src.skipped),
@@ -785,7 +740,6 @@ def _run_loop(src: FrameSource, first, front, out: Path, model_path, object_name
                 "cpu_ms_per_frame": _r(cpu_loop / max(n, 1)),
                 "thread_cpu_ms": thread_cpu,
                 "wall_s": _r(wall), "startup_s": _r(startup), "peak_rss_mb": _r(_peak_rss_mb()),
-                "tracker_process_peak_rss_mb": _r(front.child_peak_rss_mb) if pipeline == "process" else None,
                 "pipeline": _pipeline_summary(pipeline, queue_size, ms_front, ms_back, 1e3 * wall,
                                               front.wait_ms if pipeline else 0.0, n),
                 "input": src.name, "input_kind": src.kind, "width": W, "height": H,
@@ -816,16 +770,16 @@ def _run_loop(src: FrameSource, first, front, out: Path, model_path, object_name
     return summary
 
 
-def _finish(comp, frame: np.ndarray, inset: np.ndarray, slot, render_parts: dict) -> tuple:
+def _finish(comp, frame: np.ndarray, inset: np.ndarray, render_parts: dict) -> np.ndarray:
     """Composite the oldest frame queued on ``comp`` into ``frame`` (shadow, object; waits for its drawing),
-    add the light inset, note the render parts' ms; returns (frame, slot) for the encoder."""
+    add the light inset, note the render parts' ms; returns the frame for the encoder."""
     from facelight_torch.render.compositor import place_inset
 
     comp.finish_into(frame)
     for k, v in comp.last_ms.items():
         render_parts.setdefault(k, []).append(v)
     place_inset(frame, inset)
-    return frame, slot
+    return frame
 
 
 def _chain(first, rest):
@@ -868,7 +822,7 @@ def _tracked(frames, tracker, src: FrameSource, size: tuple[int, int], max_frame
         res = tracker.update(frame)
         c, cc = time.perf_counter(), time.thread_time_ns()
         n += 1
-        yield t, frame, res, 1e3 * (b - a), 1e3 * (c - b), 1e-6 * (cb - ca), 1e-6 * (cc - cb), None
+        yield t, frame, res, 1e3 * (b - a), 1e3 * (c - b), 1e-6 * (cb - ca), 1e-6 * (cc - cb)
 
 
 class _Prefetch:
@@ -939,7 +893,7 @@ def _pipeline_summary(enabled, queue_size: int, ms_front: float, ms_back: float,
     was hidden (``overlap_fraction``: 0 = sequential, 1 = the shorter side fully overlapped)."""
     ov = max(ms_front + ms_back - ms_wall, 0.0) if enabled else 0.0
     short = min(ms_front, ms_back)
-    return {"enabled": bool(enabled), "front": enabled if enabled else None,
+    return {"enabled": bool(enabled), "front": "thread" if enabled else None,
             "queue_size": int(queue_size) if enabled else 0,
             "front_ms_per_frame": _r(ms_front / max(n, 1)), "back_ms_per_frame": _r(ms_back / max(n, 1)),
             "wait_ms_per_frame": _r(ms_wait / max(n, 1)), "overlap_ms_per_frame": _r(ov / max(n, 1)),
@@ -1032,9 +986,6 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
                              "sRGB-like; 1 for a linear camera)")
     parser.add_argument("--focal", type=float, help="focal length in pixels (default: max(W, H))")
     parser.add_argument("--fps", type=float, default=30.0, help="frame rate of an image folder")
-    parser.add_argument("--front", choices=("process", "thread"), default=DEFAULT_FRONT,
-                        help=f"where the pipelined loop tracks (default {DEFAULT_FRONT}): its own process (no GIL "
-                        "shared with the renderer) or a thread of this one (less memory, faster start-up)")
     parser.add_argument("--no-pipeline", action="store_true",
                         help="run decode + track and estimate .. encode one after another (default: decode + "
                              "track of the next frame overlap the rest of this one, on a second thread)")
@@ -1055,7 +1006,7 @@ def main(args: argparse.Namespace) -> int:
     os.environ.setdefault("GLOG_minloglevel", "2")
     s = run_video(args.input, args.out, model=args.model, object_name=args.object, camera=args.camera,
                   max_frames=args.max_frames, video=not args.no_video, gamma=args.gamma, focal=args.focal,
-                  fps=args.fps, progress=not args.quiet, pipeline=False if args.no_pipeline else args.front,
+                  fps=args.fps, progress=not args.quiet, pipeline=not args.no_pipeline,
                   visibility=args.visibility, shadow=not args.no_shadow)
     _print_summary(s, args.out)
     return 0
