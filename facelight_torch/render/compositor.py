@@ -883,10 +883,23 @@ def _bench(width: int = 640, height: int = 480, frames: int = 60) -> None:
                       f"{p['composite']:.2f})")
 
 
-def _replay(run_dir: str, objects: list[str]) -> None:
+def _sleeps() -> int:
+    """Voluntary context switches of the calling thread so far (Linux; 0 elsewhere): how often it blocked."""
+    try:
+        with open("/proc/thread-self/status") as f:
+            return next(int(line.split()[1]) for line in f if line.startswith("voluntary_ctxt_switches"))
+    except (OSError, StopIteration, ValueError):
+        return 0
+
+
+def _replay(run_dir: str, objects: list[str], pipelined: bool = False) -> None:
     """Replay a ``facelight demo`` run's poses and lights (``RUN/lighting.jsonl``) over the bundled recording's
     frames through :meth:`Compositor.render_into`: per object, wall and process CPU ms per frame (llvmpipe's
-    threads included), proxy triangles drawn, and a hash of the composited frames (same pixels = same hash)."""
+    threads included), proxy triangles drawn, and a hash of the composited frames (same pixels = same hash).
+
+    ``pipelined``: in the video loop's order instead (:meth:`Compositor.submit` of frame n, then
+    :meth:`Compositor.finish_into` of frame n - 1), and how often per frame the main thread blocked in ``submit``
+    (voluntary context switches: waiting for llvmpipe); the hash is the same as the sequential replay's."""
     import hashlib
 
     import cv2
@@ -910,18 +923,31 @@ def _replay(run_dir: str, objects: list[str]) -> None:
             a = load_asset(name)
             comp.prepare(a)
             wall, cpu, tris, h = [], [], [], hashlib.sha1()
-            for r, f in todo:
-                fr = f.copy()
+            pending, blocked = None, 0
+            for r, f in todo + [(None, None)]:
                 t0, c0 = time.perf_counter(), time.process_time()
-                comp.render_into(fr, np.array(r["pose"]["rotation"]), np.array(r["pose"]["translation"]),
-                                 np.array(r["sh_head"]), a)
-                wall.append(time.perf_counter() - t0)
-                cpu.append(time.process_time() - c0)
-                tris.append(comp._proxy.drawn)
-                h.update(fr.tobytes())
-            print(f"replay {name}: {len(todo)} frames, wall median {1e3 * np.median(wall):.2f} ms, CPU mean "
-                  f"{1e3 * np.mean(cpu):.2f} ms per frame, proxy triangles mean {np.mean(tris):.0f}, "
-                  f"frames sha1 {h.hexdigest()[:12]}")
+                if r is not None:
+                    fr = f.copy()
+                    pose = np.array(r["pose"]["rotation"]), np.array(r["pose"]["translation"])
+                    if pipelined:
+                        b0 = _sleeps()
+                        comp.submit(*pose, np.array(r["sh_head"]), a)
+                        blocked += _sleeps() - b0
+                    else:
+                        comp.render_into(fr, *pose, np.array(r["sh_head"]), a)
+                        h.update(fr.tobytes())
+                    tris.append(comp._proxy.drawn)
+                if pipelined and pending is not None:
+                    h.update(comp.finish_into(pending).tobytes())
+                pending = fr if r is not None else None
+                if r is not None or pipelined:
+                    wall.append(time.perf_counter() - t0)
+                    cpu.append(time.process_time() - c0)
+            n = len(todo)
+            print(f"replay {name}{' (pipelined)' if pipelined else ''}: {n} frames, wall median "
+                  f"{1e3 * np.median(wall):.2f} ms, CPU mean {1e3 * np.sum(cpu) / n:.2f} ms per frame, proxy "
+                  f"triangles mean {np.mean(tris):.0f}, " + (f"blocked in submit {blocked / n:.2f} times per frame, "
+                                                            if pipelined else "") + f"frames sha1 {h.hexdigest()[:12]}")
 
 
 if __name__ == "__main__":  # pragma: no cover
@@ -934,9 +960,11 @@ if __name__ == "__main__":  # pragma: no cover
     ap.add_argument("--replay", metavar="RUN", help="replay a `facelight demo` run's poses and lights (RUN/lighting.jsonl) "
                     "over the bundled recording: ms per frame, proxy triangles, a hash of the frames")
     ap.add_argument("--objects", default="glasses,cap,nose", help="objects for --replay (comma separated)")
+    ap.add_argument("--pipelined", action="store_true", help="--replay in the video loop's order (submit frame n, "
+                    "then finish frame n - 1) and count how often submit blocked")
     args = ap.parse_args()
     if args.replay:
-        _replay(args.replay, args.objects.split(","))
+        _replay(args.replay, args.objects.split(","), pipelined=args.pipelined)
     if args.bake:
         print(f"wrote {bake_assets()}")
     if args.bench:
