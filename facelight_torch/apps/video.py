@@ -408,8 +408,8 @@ class VideoWriter:
             import av
             import cv2
 
-            cv2.cvtColor(img, cv2.COLOR_BGR2YUV_I420, dst=self._yuv)  # (3 H / 2, W): Y, then U and V planes
-            fr = av.VideoFrame.from_ndarray(self._yuv, format="yuv420p")
+            yuv = cv2.cvtColor(img, cv2.COLOR_BGR2YUV_I420, dst=self._yuv)  # (3 H / 2, W): Y, then U, V planes
+            fr = av.VideoFrame.from_ndarray(yuv, format="yuv420p")
             for pkt in self._stream.encode(fr):
                 self._container.mux(pkt)
         self.busy_ms += 1e3 * (time.perf_counter() - t0)
