@@ -89,65 +89,32 @@ def single_graph(est, opset: int = 17, broad=None):
     """The ONNX ModelProto of a :class:`~facelight_torch.light.fast_single.FastSingleEstimator` (inputs ``image``
     uint8 [H, W, 3], ``points`` float32 [J, 2]; outputs as :data:`export.wrapper.ESTIMATOR_OUTPUTS`).
 
+    The solve runs in an ``If`` on "every position valid" (most video frames): that branch
+    (:func:`_all_valid_solve`) uses the all-valid metric's terms as constants; the other
+    (:func:`_general_solve`) downdates them for the missing rows.
+
     ``broad``: a :class:`~facelight_torch.light.estimator.LightEstimator` with solver ``auto`` and choice rule
     ``broad`` (same T, weights and settings as ``est`` but the solver): the graph then adds the broad rule's step
-    (:func:`_broad_step`) and an output ``choice`` int32 [1] (1 = the broad light's ``sh``)."""
+    (:func:`_broad_step`) and an output ``choice`` int32 [1] (1 = the broad light's ``sh``); the solve is then the
+    general one for every frame (no all-valid branch)."""
     import onnx
     from onnx import TensorProto as TP
 
-    J, K, D = est.J, est.K, est.D
+    J, K = est.J, est.K
     st = est.settings
     npd = np.float64 if est.cdtype.is_floating_point and est.cdtype.itemsize == 8 else np.float32
     TD = TP.DOUBLE if npd is np.float64 else TP.FLOAT
-    f32, i32 = np.float32, np.int32
+    f32 = np.float32
     g = _Builder(onnx)
     op, c = g.op, g.const
     arr = lambda name: getattr(est, name).detach().cpu().numpy()  # noqa: E731
     i64 = lambda *v: c(np.array(v, np.int64))  # noqa: E731
     fD = lambda v: c(np.array(v, npd))  # noqa: E731
-    fF = lambda v: c(np.array(v, f32))  # noqa: E731
 
-    # ---------------------------------------------------------------- sampling (float32)
-    P = op("Transpose", op("Unsqueeze", "points", i64(1)), perm=[2, 1, 0])  # (2, 1, J)
-    ps = op("ReduceSum", P, i64(0), keepdims=1)  # (1, 1, J): NaN / inf if either coordinate is
-    fin = op("Equal", op("Sub", ps, ps), fF(0.0))
-    finf = op("Cast", fin, to=TP.FLOAT)
-    Pz = op("Where", fin, P, fF(0.0))
-    ns = op("Max", op("ReduceSum", finf, keepdims=0), fF(1.0))
-    mu = op("Div", op("ReduceSum", Pz, i64(2), keepdims=1), ns)  # (2, 1, 1)
-    dd = op("Mul", op("Sub", Pz, mu), finf)  # 0 for one point or none: the spread is then 0
-    spread = op("Sqrt", op("Div", op("ReduceSumSquare", dd, keepdims=0), ns))
-    r = op("Clip", op("Mul", spread, fF(est.radius_per_spread)), fF(0.0), fF(1e6))
-    taps = op("Sub", op("Mul", r, c(arr("taps").astype(f32))), fF(PIXEL_CENTRE))  # (2, 5, 1)
-    tp = op("Add", op("Where", fin, P, fF(-1e6)), taps)  # (2, 5, J) every tap, pixel-index coordinates
-    shape = op("Shape", "image")  # [H, W, 3]
-    WHm1 = op("Sub", op("Gather", shape, c(np.array([1, 0], np.int64).reshape(2, 1, 1))), i64(1))  # (2, 1, 1)
-    lim = op("Cast", WHm1, to=TP.FLOAT)  # W - 1, H - 1
-    tc = op("Min", op("Max", tp, fF(0.0)), lim)
-    inside = op("Equal", op("ReduceL1", op("Sub", tp, tc), axes=[0, 1], keepdims=0), fF(0.0))  # (J,)
-    t0 = op("Min", op("Floor", tc), op("Max", op("Sub", lim, fF(1.0)), fF(0.0)))
-    fr = op("Sub", tc, t0)
-    gg = op("Concat", op("Sub", fF(1.0), fr), fr, axis=0)  # (4, 5, J): 1 - fx, 1 - fy, fx, fy
-    w = op("Mul", op("Gather", gg, i64(0, 2, 0, 2), axis=0), op("Gather", gg, i64(1, 1, 3, 3), axis=0))  # (4, 5, J)
-    # int32 flat byte indices: (x0, y0) of every tap, the 4 corners and 3 channels as fixed offsets
-    stride = op("Cast", op("Mul", op("Gather", shape, c(np.array([2, 1], np.int64).reshape(2, 1, 1))),
-                           c(np.array([1, 3], np.int64).reshape(2, 1, 1))), to=TP.INT32)  # (2, 1, 1) [3, 3 W]
-    x0, y0 = op("Split", op("Cast", t0, to=TP.INT32), i64(1, 1), axis=0, n_out=2)  # (1, 5, J) each
-    base = op("Add", op("Mul", x0, c(np.array(3, i32))), op("Mul", y0, op("Gather", stride, i64(1), axis=0)))
-    dxy = op("Mul", stride, op("Cast", op("Min", WHm1, i64(1)), to=TP.INT32))  # x1 - x0, y1 - y0 in bytes
-    corners = np.array([[0, 0], [1, 0], [0, 1], [1, 1]], i32).reshape(4, 2, 1, 1)
-    off = op("Add", op("ReduceSum", op("Mul", c(corners), dxy), i64(1), keepdims=0),
-             c(np.arange(3, dtype=i32).reshape(3, 1, 1, 1)))  # (3, 4, 1, 1)
-    idx = op("Reshape", op("Add", base, off), i64(-1))  # (3 * 4 * 5 * J,) channel-major
-    pix = op("GatherElements", op("Reshape", "image", i64(-1)), idx, axis=0)
-    if est.linear:  # the scale 1 / (255 * 5) is applied in float64 below
-        vals, wscale = op("Cast", pix, to=TP.FLOAT), est.wscale
-    else:
-        vals, wscale = op("Gather", c(arr("lut").astype(f32)), op("Cast", pix, to=TP.INT32), axis=0), 1.0
-    v = op("ReduceSum", op("Mul", op("Reshape", vals, i64(3, 4, 5, J)), w), i64(1, 2), keepdims=0)  # (3, J) B, G, R
-
+    v, inside, wscale = _sampling(g, est)  # (3, J) float32 B, G, R rows; (J,) bool
     # ---------------------------------------------------------------- validity, black test, median
-    ok = op("And", inside, op("Less", op("ReduceMax", v, axes=[0], keepdims=0), fF(st.saturation / wscale)))
+    ok = op("And", inside, op("Less", op("ReduceMax", v, axes=[0], keepdims=0), c(np.array(st.saturation / wscale,
+                                                                                              f32))))
     okf = op("Cast", ok, to=TD)
     I4 = op("MatMul", c(arr("mix").astype(npd) * wscale), op("Cast", v, to=TD))  # (4, J) lum, R, G, B
     lum = op("Gather", I4, c(np.array(0, np.int64)), axis=0)  # (J,)
@@ -163,135 +130,35 @@ def single_graph(est, opset: int = 17, broad=None):
                 op("Where", dark, fD(STATUS_TOO_DARK), fD(STATUS_OK)))
     scl = op("Where", op("Equal", status, fD(STATUS_OK)), scale, fD(1.0))
     inv = op("Reciprocal", scl)
-    # W^(1/2) I: the prior weights' square roots, 0 where missing; B = (W I)^T T, c = y^T W y of the luminance
-    okp = op("Mul", okf, c(arr("p").astype(npd) ** 0.5))
-    B4 = op("Mul", op("MatMul", op("Mul", I4, okp), c(arr("Tw").astype(npd))), inv)  # (4, K)
-    cc = op("Mul", op("ReduceSumSquare", op("Mul", lum, okp), keepdims=0), op("Mul", inv, inv))
+    V = dict(ok=ok, okf=okf, I4=I4, lum=lum, n=n, scl=scl, inv=inv, status=status)
 
-    # ---------------------------------------------------------------- missing rows: exact downdate
-    bad = op("Reshape", op("NonZero", op("Not", ok)), i64(-1))  # (m,)
-    Tb = op("Gather", c(arr("Tw").astype(npd), name="Tw"), bad, axis=0)  # (m, K)
-    G = op("Sub", c(arr("G_full").astype(npd)), op("MatMul", op("Transpose", Tb, perm=[1, 0]), Tb))
-    g00 = op("Gather", op("Reshape", G, i64(-1)), c(np.array(0, np.int64)))
-    # the coarse search in float32 (a ranking; the winner is candidate 0 of the float64 fine search): per
-    # direction h = Y G e0 and q = Y G Y^T from the metric, G Y^T (K, D), its first row and column sums
-    YdT = c(arr("YdirsT").astype(f32))
-    G32 = op("Cast", G, to=TP.FLOAT) if TD != TP.FLOAT else G
-    GY = op("MatMul", G32, YdT)
-    h = op("Slice", GY, i64(0), i64(1), i64(0))  # (1, D)
-    q = op("ReduceSum", op("Mul", GY, YdT), i64(0), keepdims=1)
-
-    # ---------------------------------------------------------------- the 2x2 solves (objective negated: F = -f)
-    def solve2(hh, qq, b0, yb, amplitudes: bool, g00=g00, fD=fD):
-        """-min over a, s >= 0 (the numpy tie rules) for h, q (1, n), b0 (rows, 1) or scalar, yb (rows, n);
-        returns (F, a, s, a_only)."""
-        g1 = op("Mul", g00, fD(1.0 - 1e-12))  # det > 1e-12 g00 q  <=>  (1 - 1e-12) g00 q - h^2 > 0
-        det = op("Sub", op("Mul", qq, g1), op("Mul", hh, hh))
-        anum = op("Sub", op("Mul", qq, b0), op("Mul", hh, yb))
-        snum = op("Sub", op("Mul", yb, g00), op("Mul", hh, b0))
-        feas = op("GreaterOrEqual", op("Min", anum, snum, det), fD(0.0))
-        ryb = op("Relu", yb)
-        rb0 = op("Relu", b0)
-        if not amplitudes:
-            F_int = op("Div", op("Add", op("Mul", anum, b0), op("Mul", snum, yb)), det)
-            F_s = op("Div", op("Mul", ryb, ryb), qq)
-            F_a = op("Div", op("Mul", rb0, rb0), g00)
-            return op("Where", feas, F_int, op("Max", F_s, F_a)), None, None, None
-        rdet = op("Reciprocal", det)
-        a = op("Mul", anum, rdet)
-        s = op("Mul", snum, rdet)
-        F_int = op("Add", op("Mul", a, b0), op("Mul", s, yb))
-        s_only = op("Div", ryb, qq)
-        a_only = op("Div", rb0, g00)
-        F_s = op("Mul", s_only, yb)
-        F_a = op("Mul", a_only, b0)
-        use_s = op("GreaterOrEqual", F_s, F_a)
-        F = op("Where", feas, F_int, op("Max", F_s, F_a))
-        s = op("Where", feas, s, op("Where", use_s, s_only, fD(0.0)))
-        a = op("Where", feas, a, op("Where", use_s, fD(0.0), a_only))
-        return F, a, s, a_only
-
-    b = op("Slice", B4, i64(0), i64(1), i64(0))  # (1, K) luminance
-    b0 = op("Gather", op("Reshape", B4, i64(-1)), c(np.array(0, np.int64)))  # scalar
-    f32c = (lambda x: op("Cast", x, to=TP.FLOAT)) if TD != TP.FLOAT else (lambda x: x)  # noqa: E731
-    Fco = solve2(h, q, f32c(b0), op("MatMul", f32c(b), YdT), False, f32c(g00), fF)[0]  # (1, D)
-    best = op("ArgMax", Fco, axis=1, keepdims=0)  # (1,) the first maximum = the numpy solver's first minimum
-    # the fine grid around the winner (candidate 0 = the winner), all four rows, in the exact metric G; every
-    # vector along the last axis (onnxruntime broadcasts a trailing axis of 1 or 4 several times slower)
-    ci = op("Reshape", op("Gather", c(arr("cand").astype(np.int64)), best, axis=0), i64(-1))  # (1 + n,)
-    Yc = op("Gather", c(arr("Yall").astype(npd)), ci, axis=0)  # (1 + n, K)
-    YcT = op("Transpose", Yc, perm=[1, 0])
-    GYc = op("MatMul", G, YcT)  # (K, 1 + n)
-    hc = op("Slice", GYc, i64(0), i64(1), i64(0))  # (1, 1 + n)
-    qc = op("ReduceSum", op("Mul", GYc, YcT), i64(0), keepdims=1)
-    b0col = op("Slice", B4, i64(0), i64(1), i64(1))  # (4, 1)
-    Fc, ac, sc, a_only = solve2(hc, qc, b0col, op("MatMul", B4, YcT), True)  # (4, 1 + n)
-    # the fine candidates only count when the coarse winner has a directional part (the numpy rule)
-    s_win = op("Gather", op("Reshape", sc, i64(-1)), c(np.array(0, np.int64)))
-    pen = op("Mul", c((np.r_[0.0, np.ones(arr("cand").shape[1] - 1)] * 1e30).astype(npd)),
-             op("Cast", op("LessOrEqual", s_win, fD(0.0)), to=TD))
-    Fc0 = op("Sub", op("Reshape", op("Slice", Fc, i64(0), i64(1), i64(0)), i64(-1)), pen)
-    i = op("ArgMax", Fc0, axis=0, keepdims=1)  # (1,)
-    a4 = op("Gather", ac, i, axis=1)  # (4, 1)
-    s4 = op("Gather", sc, i, axis=1)
-    Y = op("Gather", Yc, i, axis=0)  # (1, K)
-    F_i = op("Reshape", op("Gather", Fc0, i), i64())
-    s0 = op("Gather", op("Reshape", s4, i64(-1)), c(np.array(0, np.int64)))
-    has = op("Greater", s0, fD(0.0))
-    a4 = op("Where", has, a4, a_only)  # no light: ambient only per row
-    s4 = op("Where", has, s4, fD(0.0))
-    e0 = np.zeros((1, K), npd)
-    e0[0, 0] = 1.0
-    sh4 = op("MatMul", op("Concat", a4, s4, axis=1), op("Concat", c(e0), Y, axis=0))  # (4, K)
-    sh = op("Mul", op("Slice", sh4, i64(1), i64(4), i64(0)), scl)  # (3, K) rows R, G, B
-    # direction and |Y band 1| / C1 of the chosen candidate in one table row
-    Yall = arr("Yall").astype(np.float64)
-    dirs4 = np.concatenate([arr("dirs_all").astype(np.float64), np.linalg.norm(Yall[:, 1:4], axis=1,
-                                                                                keepdims=True) / C1], 1)
-    d4 = op("Reshape", op("Gather", c(dirs4.astype(npd)), op("Gather", ci, i), axis=0), i64(-1))  # (4,)
-    hasD = op("Cast", has, to=TD)
-    # [intensity, ambient] = [s0 |Y_1| / C1, the luminance light's band 0 a0 + Y00 s0] * scale (Estimate.ambient)
-    ia = op("Mul", op("Concat", op("Mul", op("Reshape", s0, i64(1)), op("Slice", d4, i64(3), i64(4))),
-                      op("Slice", op("Reshape", sh4, i64(-1)), i64(0), i64(1)), axis=0), scl)  # (2,)
-    rms = op("Sqrt", op("Div", op("Max", op("Sub", cc, F_i), fD(0.0)), op("Max", n, fD(1e-12))))
-    # confidence: the smallest eigenvalue of G's band-1 block (closed form; float32 trigonometry)
-    A = op("Slice", G, i64(1, 1), i64(4, 4), i64(0, 1))
-    if TD != TP.FLOAT:
-        A = op("Cast", A, to=TP.FLOAT)
-    eye = np.eye(3, dtype=f32)
-    qA = op("ReduceSum", op("Mul", A, c(eye / 3)), keepdims=0)
-    Bq = op("Sub", A, op("Mul", qA, c(eye)))
-    p2 = op("Mul", op("ReduceSumSquare", Bq, keepdims=0), fF(1.0 / 6.0))
-    pp = op("Sqrt", p2)
-    detB = op("ReduceSum", op("Mul", Bq, op("MatMul", Bq, Bq)), keepdims=0)  # 3 det B
-    rr = op("Clip", op("Div", detB, op("Max", op("Mul", op("Mul", p2, pp), fF(6.0)), fF(3e-30))), fF(-1.0), fF(1.0))
-    lam = op("Add", qA, op("Mul", op("Mul", pp, fF(2.0)),
-                           op("Cos", op("Add", op("Mul", op("Acos", rr), fF(1.0 / 3.0)), fF(2 * math.pi / 3)))))
-    info = op("Relu", lam)
-    if TD != TP.FLOAT:
-        info = op("Cast", info, to=TD)
-    rel = op("Min", op("Mul", info, fD(1.0 / max(est.lam_ref, 1e-300))), fD(1.0))
-    den = op("Add", fD(1.0), op("Mul", *[op("Mul", rms, fD(0.5 / st.noise_sigma))] * 2))
-    conf = op("Mul", op("Div", op("Mul", op("Mul", n, fD(1.0 / J)), op("Sqrt", rel)), den), hasD)
-    conf = op("Clip", conf, fD(0.0), fD(1.0))
     choice = None
-    if broad is not None:  # auto, broad rule: the broad light's step, run only for a partly ambient single light
-        sh, rms, conf, choice = _broad_step(g, broad, est, dict(
-            G=G, B4=B4, sh4=sh4, cc=cc, rms=rms, conf=conf, sh=sh, scl=scl, n=n, rel=rel, hasD=hasD, status=status,
-            s0=s0, a0=op("Reshape", op("Slice", op("Reshape", a4, i64(-1)), i64(0), i64(1)), i64()),
-            d1=op("Reshape", op("Slice", d4, i64(3), i64(4)), i64())), npd, TD)
+    if broad is not None:  # auto, broad rule: the general solve for every frame, then the broad light's step
+        vec, direction, W = _general_solve(g, est, V, npd, TD)
+        sh, rms, conf, choice = _broad_step(g, broad, est, dict(W, status=status, scl=scl, n=n), npd, TD)
+        vec = op("Concat", op("Reshape", sh, i64(-1)), W["ia"], op("Reshape", conf, i64(1)),
+                 op("Reshape", rms, i64(1)), axis=0)
+    else:  # the frequent frame (every position valid) in its own short branch
+        vi = onnx.helper.make_tensor_value_info
+        branches = []
+        for k, (fn, label) in enumerate(((_all_valid_solve, "all_valid"), (_general_solve, "missing"))):
+            b = _Builder(onnx)
+            b._n = (k + 1) * 1_000_000
+            bvec, bdir = fn(b, est, V, npd, TD)[:2]
+            outs = [b.named(f"{label}_vec", "Identity", bvec), b.named(f"{label}_dir", "Identity", bdir)]
+            branches.append(onnx.helper.make_graph(b.nodes, label, [], [vi(o, TD, None) for o in outs],
+                                                   initializer=b.inits))
+        vec, direction = op("If", op("Equal", n, fD(float(J))), n_out=2, then_branch=branches[0],
+                            else_branch=branches[1])
     # every output in one vector: the finiteness test (status 3), the cast, the zeroing of unusable frames
-    vec = op("Concat", op("Reshape", sh, i64(-1)), ia, op("Reshape", conf, i64(1)), op("Reshape", rms, i64(1)),
-             axis=0)  # (3 K + 4,) [sh, intensity, ambient, confidence, rms]
     tot = op("ReduceSum", vec, keepdims=0)
     bad_num = op("And", op("Equal", status, fD(STATUS_OK)), op("Not", op("Equal", op("Sub", tot, tot), fD(0.0))))
     status = op("Where", bad_num, fD(STATUS_NUMERICAL), status)
     good = op("Equal", status, fD(STATUS_OK))
-    direction = op("Mul", op("Slice", d4, i64(0), i64(3)), hasD)
-    allv = op("Concat", vec, direction, axis=0)
+    allv = op("Concat", vec, direction, axis=0)  # (3 K + 7,) [sh, intensity, ambient, confidence, rms, direction]
     if TD != TP.FLOAT:
         allv = op("Cast", allv, to=TP.FLOAT)
-    allv = op("Where", good, allv, fF(0.0))
+    allv = op("Where", good, allv, c(np.array(0.0, f32)))
     sh_flat = g._name("sh_flat")
     g.nodes.append(onnx.helper.make_node("Split", [allv, i64(3 * K, 1, 1, 1, 1, 3)],
                                          [sh_flat, "intensity", "ambient", "confidence", "rms", "direction"], axis=0))
@@ -313,6 +180,288 @@ def single_graph(est, opset: int = 17, broad=None):
     model = onnx.helper.make_model(graph, opset_imports=[onnx.helper.make_opsetid("", opset)])
     model.ir_version = min(model.ir_version, 8)
     return model
+
+
+def _sampling(g: _Builder, est):
+    """The footprint samples: returns (v (3, J) float32 channel rows B, G, R (the tap mean included, times
+    ``1 / wscale`` for a linear model), inside (J,) bool, wscale).
+
+    The 5 taps (centre, +-r in x, +-r in y) use 3 distinct x and 3 distinct y coordinates per point: clamping,
+    floors, fractions and the inside test run on those (2, 3, J); two Gathers spread them to the 4 corners x 5 taps."""
+    from onnx import TensorProto as TP
+
+    J = est.J
+    op, c = g.op, g.const
+    f32, i32 = np.float32, np.int32
+    i64 = lambda *v: c(np.array(v, np.int64))  # noqa: E731
+    fF = lambda v: c(np.array(v, f32))  # noqa: E731
+    taps = est.taps.detach().cpu().numpy()[:, :, 0]  # (2, 5): x, y offsets per tap
+    ux, uy = np.unique(taps[0]), np.unique(taps[1])
+    if len(ux) != 3 or len(uy) != 3 or not np.array_equal(ux, uy):
+        raise ValueError(f"the graph's sampler expects 3 distinct tap offsets per axis, got {taps.tolist()}")
+    ix = np.array([int(np.flatnonzero(ux == t)[0]) for t in taps[0]])  # (5,) tap -> x coordinate slot
+    iy = np.array([int(np.flatnonzero(uy == t)[0]) for t in taps[1]])
+    P = op("Transpose", op("Unsqueeze", "points", i64(1)), perm=[2, 1, 0])  # (2, 1, J)
+    ps = op("ReduceSum", P, i64(0), keepdims=1)  # (1, 1, J): NaN / inf if either coordinate is
+    fin = op("Equal", op("Sub", ps, ps), fF(0.0))
+    finf = op("Cast", fin, to=TP.FLOAT)
+    Pz = op("Where", fin, P, fF(0.0))
+    ns = op("Max", op("ReduceSum", finf, keepdims=0), fF(1.0))
+    mu = op("Div", op("ReduceSum", Pz, i64(2), keepdims=1), ns)  # (2, 1, 1)
+    dd = op("Mul", op("Sub", Pz, mu), finf)  # 0 for one point or none: the spread is then 0
+    spread = op("Sqrt", op("Div", op("ReduceSumSquare", dd, keepdims=0), ns))
+    r = op("Clip", op("Mul", spread, fF(est.radius_per_spread)), fF(0.0), fF(1e6))
+    offs = op("Sub", op("Mul", r, c(ux.reshape(1, 3, 1).astype(f32))), fF(PIXEL_CENTRE))  # (1, 3, 1)
+    tp = op("Add", op("Where", fin, P, fF(-1e6)), offs)  # (2, 3, J) x and y of the taps, pixel-index coordinates
+    shape = op("Shape", "image")  # [H, W, 3]
+    WHm1 = op("Sub", op("Gather", shape, c(np.array([1, 0], np.int64).reshape(2, 1, 1))), i64(1))  # (2, 1, 1)
+    lim = op("Cast", WHm1, to=TP.FLOAT)  # W - 1, H - 1
+    tc = op("Min", op("Max", tp, fF(0.0)), lim)
+    inside = op("Equal", op("ReduceL1", op("Sub", tp, tc), axes=[0, 1], keepdims=0), fF(0.0))  # (J,)
+    t0 = op("Min", op("Floor", tc), op("Max", op("Sub", lim, fF(1.0)), fF(0.0)))
+    fr = op("Sub", tc, t0)
+    gg = op("Reshape", op("Concat", op("Sub", fF(1.0), fr), fr, axis=0), i64(12, J))  # rows (1-fx, 1-fy, fx, fy) x 3
+    corners = [(0, 0), (1, 0), (0, 1), (1, 1)]  # x0y0, x1y0, x0y1, x1y1
+    wx_rows = np.array([(2 * cx) * 3 + ix[t] for cx, _ in corners for t in range(5)], np.int64)
+    wy_rows = np.array([(1 + 2 * cy) * 3 + iy[t] for _, cy in corners for t in range(5)], np.int64)
+    w = op("Mul", op("Gather", gg, c(wx_rows), axis=0), op("Gather", gg, c(wy_rows), axis=0))  # (20, J)
+    # int32 flat byte indices: 3 x0 and 3 W y0 of every coordinate, the corners and channels as fixed offsets
+    stride = op("Cast", op("Mul", op("Gather", shape, c(np.array([2, 1], np.int64).reshape(2, 1, 1))),
+                           c(np.array([1, 3], np.int64).reshape(2, 1, 1))), to=TP.INT32)  # (2, 1, 1) [3, 3 W]
+    bxy = op("Reshape", op("Mul", op("Cast", t0, to=TP.INT32), stride), i64(6, J))  # rows 3 x0 (3), 3 W y0 (3)
+    base = op("Add", op("Gather", bxy, c(ix.astype(np.int64)), axis=0),
+              op("Gather", bxy, c(3 + iy.astype(np.int64)), axis=0))  # (5, J)
+    dxy = op("Mul", stride, op("Cast", op("Min", WHm1, i64(1)), to=TP.INT32))  # x1 - x0, y1 - y0 in bytes
+    cxy = np.array(corners, i32).reshape(4, 2, 1, 1)
+    off = op("Add", op("ReduceSum", op("Mul", c(cxy), dxy), i64(1), keepdims=0),
+             c(np.arange(3, dtype=i32).reshape(3, 1, 1, 1)))  # (3, 4, 1, 1)
+    idx = op("Reshape", op("Add", base, off), i64(-1))  # (3 * 4 * 5 * J,) channel-major
+    pix = op("GatherElements", op("Reshape", "image", i64(-1)), idx, axis=0)
+    if est.linear:  # the scale 1 / (255 * 5) is applied in the solve's precision below
+        vals, wscale = op("Cast", pix, to=TP.FLOAT), est.wscale
+    else:
+        vals, wscale = op("Gather", c(est.lut.detach().cpu().numpy().astype(f32)), op("Cast", pix, to=TP.INT32),
+                          axis=0), 1.0
+    v = op("ReduceSum", op("Mul", op("Reshape", vals, i64(3, 20, J)), w), i64(1), keepdims=0)  # (3, J) B, G, R
+    return v, inside, wscale
+
+
+def _solve2(g: _Builder, hh, qq, b0, yb, amplitudes: bool, g00, cst, det=None):
+    """-min over a, s >= 0 (the numpy tie rules) for h, q (1, n), b0 (rows, 1) or scalar, yb (rows, n) (objective
+    negated: F = -f); ``det`` (1, n): ``q g00 (1 - 1e-12) - h^2`` when it is a constant (else computed). ``cst``
+    makes a constant of the working dtype. Returns (F, a, s, a_only)."""
+    op = g.op
+    if det is None:
+        g1 = op("Mul", g00, cst(1.0 - 1e-12))  # det > 1e-12 g00 q  <=>  (1 - 1e-12) g00 q - h^2 > 0
+        det = op("Sub", op("Mul", qq, g1), op("Mul", hh, hh))
+    anum = op("Sub", op("Mul", qq, b0), op("Mul", hh, yb))
+    snum = op("Sub", op("Mul", yb, g00), op("Mul", hh, b0))
+    feas = op("GreaterOrEqual", op("Min", anum, snum, det), cst(0.0))
+    ryb = op("Relu", yb)
+    rb0 = op("Relu", b0)
+    if not amplitudes:
+        F_int = op("Div", op("Add", op("Mul", anum, b0), op("Mul", snum, yb)), det)
+        F_s = op("Div", op("Mul", ryb, ryb), qq)
+        F_a = op("Div", op("Mul", rb0, rb0), g00)
+        return op("Where", feas, F_int, op("Max", F_s, F_a)), None, None, None
+    rdet = op("Reciprocal", det)
+    a = op("Mul", anum, rdet)
+    s = op("Mul", snum, rdet)
+    F_int = op("Add", op("Mul", a, b0), op("Mul", s, yb))
+    s_only = op("Div", ryb, qq)
+    a_only = op("Div", rb0, g00)
+    F_s = op("Mul", s_only, yb)
+    F_a = op("Mul", a_only, b0)
+    use_s = op("GreaterOrEqual", F_s, F_a)
+    F = op("Where", feas, F_int, op("Max", F_s, F_a))
+    s = op("Where", feas, s, op("Where", use_s, s_only, cst(0.0)))
+    a = op("Where", feas, a, op("Where", use_s, cst(0.0), a_only))
+    return F, a, s, a_only
+
+
+def _pick_fine(g: _Builder, est, B4, Yc, YcT, ci, hc, qc, g00, npd, TD, det=None):
+    """The fine grid around the coarse winner (candidate 0 = the winner), all four rows, and the chosen light.
+    Returns a dict of graph names: sh4 (4, K) normalised light per row, sh (3, K), s0, a4 (4, 1), d4 (4,)
+    [direction, |Y_1| / C1], F_i, hasD, has."""
+    from onnx import TensorProto as TP
+
+    op, c = g.op, g.const
+    K = est.K
+    arr = lambda name: getattr(est, name).detach().cpu().numpy()  # noqa: E731
+    i64 = lambda *v: c(np.array(v, np.int64))  # noqa: E731
+    fD = lambda v: c(np.array(v, npd))  # noqa: E731
+    b0col = op("Slice", B4, i64(0), i64(1), i64(1))  # (4, 1)
+    Fc, ac, sc, a_only = _solve2(g, hc, qc, b0col, op("MatMul", B4, YcT), True, g00, fD, det)  # (4, 1 + n)
+    # the fine candidates only count when the coarse winner has a directional part (the numpy rule)
+    s_win = op("Gather", op("Reshape", sc, i64(-1)), c(np.array(0, np.int64)))
+    pen = op("Mul", c((np.r_[0.0, np.ones(arr("cand").shape[1] - 1)] * 1e30).astype(npd)),
+             op("Cast", op("LessOrEqual", s_win, fD(0.0)), to=TD))
+    Fc0 = op("Sub", op("Reshape", op("Slice", Fc, i64(0), i64(1), i64(0)), i64(-1)), pen)
+    i = op("ArgMax", Fc0, axis=0, keepdims=1)  # (1,)
+    a4 = op("Gather", ac, i, axis=1)  # (4, 1)
+    s4 = op("Gather", sc, i, axis=1)
+    Y = op("Gather", Yc, i, axis=0)  # (1, K)
+    F_i = op("Reshape", op("Gather", Fc0, i), i64())
+    s0 = op("Gather", op("Reshape", s4, i64(-1)), c(np.array(0, np.int64)))
+    has = op("Greater", s0, fD(0.0))
+    a4 = op("Where", has, a4, a_only)  # no light: ambient only per row
+    s4 = op("Where", has, s4, fD(0.0))
+    e0 = np.zeros((1, K), npd)
+    e0[0, 0] = 1.0
+    sh4 = op("MatMul", op("Concat", a4, s4, axis=1), op("Concat", c(e0), Y, axis=0))  # (4, K)
+    # direction and |Y band 1| / C1 of the chosen candidate in one table row
+    Yall = arr("Yall").astype(np.float64)
+    dirs4 = np.concatenate([arr("dirs_all").astype(np.float64), np.linalg.norm(Yall[:, 1:4], axis=1,
+                                                                                keepdims=True) / C1], 1)
+    d4 = op("Reshape", op("Gather", c(dirs4.astype(npd)), op("Gather", ci, i), axis=0), i64(-1))  # (4,)
+    hasD = op("Cast", has, to=TD)
+    return dict(sh4=sh4, s0=s0, a4=a4, d4=d4, F_i=F_i, hasD=hasD)
+
+
+def _outputs(g: _Builder, est, P: dict, scl, rms, conf, npd):
+    """(vec (3 K + 4,) [sh, intensity, ambient, confidence, rms], direction (3,)) from the chosen light ``P``;
+    ``scl`` turns the normalised light into image units (None: it is in image units)."""
+    op, c = g.op, g.const
+    K = est.K
+    i64 = lambda *v: c(np.array(v, np.int64))  # noqa: E731
+    sh3 = op("Slice", P["sh4"], i64(1), i64(4), i64(0))  # (3, K) rows R, G, B
+    # [intensity, ambient] = [s0 |Y_1| / C1, the luminance light's band 0 a0 + Y00 s0] (Estimate.ambient)
+    ia = op("Concat", op("Mul", op("Reshape", P["s0"], i64(1)), op("Slice", P["d4"], i64(3), i64(4))),
+            op("Slice", op("Reshape", P["sh4"], i64(-1)), i64(0), i64(1)), axis=0)  # (2,)
+    if scl is not None:
+        sh3, ia = op("Mul", sh3, scl), op("Mul", ia, scl)
+    vec = op("Concat", op("Reshape", sh3, i64(-1)), ia, op("Reshape", conf, i64(1)), op("Reshape", rms, i64(1)),
+             axis=0)
+    direction = op("Mul", op("Slice", P["d4"], i64(0), i64(3)), P["hasD"])
+    return vec, direction, sh3, ia
+
+
+def _all_valid_solve(g: _Builder, est, V: dict, npd, TD):
+    """The solve of a frame whose J positions are all valid: the metric is the all-valid one, so the coarse and
+    fine grids' terms (``Y G e0``, ``diag(Y G Y^T)`` and the 2x2 determinants) and the confidence's information
+    term are constants. The light is solved in image units (the normalisation only scales ``rms``).
+    Returns (vec, direction)."""
+    import torch
+    from onnx import TensorProto as TP
+
+    from facelight_torch.light.fast_single import _sym3_min_eigenvalue
+
+    op, c = g.op, g.const
+    st = est.settings
+    J = est.J
+    f32 = np.float32
+    arr = lambda name: getattr(est, name).detach().cpu().numpy()  # noqa: E731
+    i64 = lambda *v: c(np.array(v, np.int64))  # noqa: E731
+    fD = lambda v: c(np.array(v, npd))  # noqa: E731
+    fF = lambda v: c(np.array(v, f32))  # noqa: E731
+    G = arr("G_full").astype(np.float64)
+    g00 = float(G[0, 0])
+    B4 = op("MatMul", V["I4"], c(arr("Tp").astype(npd)))  # (4, K) (W I)^T T, image units
+    cc = op("ReduceSumSquare", op("Mul", V["lum"], c(arr("p").astype(npd) ** 0.5)), keepdims=0)
+    # coarse: F of every direction in float32 from the constant terms (a ranking; the winner is candidate 0 below)
+    YdT = arr("YdirsT").astype(np.float64)
+    GY = G @ YdT
+    h, q = GY[:1], (GY * YdT).sum(0, keepdims=True)  # (1, D)
+    det = q * (g00 * (1.0 - 1e-12)) - h * h
+    b = op("Cast", op("Slice", B4, i64(0), i64(1), i64(0)), to=TP.FLOAT) if TD != TP.FLOAT else \
+        op("Slice", B4, i64(0), i64(1), i64(0))  # (1, K)
+    b0 = op("Gather", op("Reshape", b, i64(-1)), c(np.array(0, np.int64)))
+    Fco = _solve2(g, c(h.astype(f32)), c(q.astype(f32)), b0, op("MatMul", b, c(YdT.astype(f32))), False,
+                  fF(g00), fF, c(det.astype(f32)))[0]
+    best = op("ArgMax", Fco, axis=1, keepdims=0)  # (1,)
+    # fine: the candidates' rows of constant tables, per coarse winner
+    cand = arr("cand").astype(np.int64)  # (D, 1 + n)
+    Yall = arr("Yall").astype(np.float64)
+    ci = op("Reshape", op("Gather", c(cand), best, axis=0), i64(-1))  # (1 + n,)
+    Yc = op("Gather", c(Yall.astype(npd)), ci, axis=0)  # (1 + n, K)
+    YcT = op("Transpose", Yc, perm=[1, 0])
+    hall = arr("YG0_all").astype(np.float64)
+    qall = arr("yGy_all").astype(np.float64)
+    hc_t, qc_t = hall[cand], qall[cand]  # (D, 1 + n)
+    detc = qc_t * (g00 * (1.0 - 1e-12)) - hc_t * hc_t
+    hc, qc, dc = (op("Gather", c(t.astype(npd)), best, axis=0) for t in (hc_t, qc_t, detc))  # (1, 1 + n)
+    P = _pick_fine(g, est, B4, Yc, YcT, ci, hc, qc, fD(g00), npd, TD, dc)
+    rms = op("Mul", op("Sqrt", op("Mul", op("Max", op("Sub", cc, P["F_i"]), fD(0.0)), fD(1.0 / J))), V["inv"])
+    # confidence: n = J and the information term of the all-valid metric (the float32 closed form, as torch)
+    info = max(float(_sym3_min_eigenvalue(torch.from_numpy(G[1:4, 1:4]))), 0.0)
+    rel = min(float(npd(info) * npd(1.0 / max(est.lam_ref, 1e-300))), 1.0)
+    den = op("Add", fD(1.0), op("Mul", *[op("Mul", rms, fD(0.5 / st.noise_sigma))] * 2))
+    conf = op("Clip", op("Mul", op("Div", fD(math.sqrt(rel)), den), P["hasD"]), fD(0.0), fD(1.0))
+    vec, direction, _, _ = _outputs(g, est, P, None, rms, conf, npd)
+    return vec, direction
+
+
+def _general_solve(g: _Builder, est, V: dict, npd, TD):
+    """The solve of any frame: the m missing rows (NonZero) removed from the all-valid metric by an exact
+    downdate ``G = G_full - T_b^T T_b``, the coarse terms from one float32 MatMul ``G Y^T``, the fine grid in
+    float64, the confidence from the smallest eigenvalue of G's band-1 block (closed form).
+    Returns (vec, direction, terms for the broad step)."""
+    from onnx import TensorProto as TP
+
+    op, c = g.op, g.const
+    st = est.settings
+    J = est.J
+    f32 = np.float32
+    arr = lambda name: getattr(est, name).detach().cpu().numpy()  # noqa: E731
+    i64 = lambda *v: c(np.array(v, np.int64))  # noqa: E731
+    fD = lambda v: c(np.array(v, npd))  # noqa: E731
+    fF = lambda v: c(np.array(v, f32))  # noqa: E731
+    ok, okf, I4, lum, n, inv, scl = (V[k] for k in ("ok", "okf", "I4", "lum", "n", "inv", "scl"))
+    # W^(1/2) I: the prior weights' square roots, 0 where missing; B = (W I)^T T, c = y^T W y of the luminance
+    okp = op("Mul", okf, c(arr("p").astype(npd) ** 0.5))
+    B4 = op("Mul", op("MatMul", op("Mul", I4, okp), c(arr("Tw").astype(npd))), inv)  # (4, K)
+    cc = op("Mul", op("ReduceSumSquare", op("Mul", lum, okp), keepdims=0), op("Mul", inv, inv))
+    bad = op("Reshape", op("NonZero", op("Not", ok)), i64(-1))  # (m,)
+    Tb = op("Gather", c(arr("Tw").astype(npd)), bad, axis=0)  # (m, K)
+    G = op("Sub", c(arr("G_full").astype(npd)), op("MatMul", op("Transpose", Tb, perm=[1, 0]), Tb))
+    g00 = op("Gather", op("Reshape", G, i64(-1)), c(np.array(0, np.int64)))
+    # the coarse search in float32 (a ranking; the winner is candidate 0 of the float64 fine search): per
+    # direction h = Y G e0 and q = Y G Y^T from the metric, G Y^T (K, D), its first row and column sums
+    YdT = c(arr("YdirsT").astype(f32))
+    G32 = op("Cast", G, to=TP.FLOAT) if TD != TP.FLOAT else G
+    GY = op("MatMul", G32, YdT)
+    h = op("Slice", GY, i64(0), i64(1), i64(0))  # (1, D)
+    q = op("ReduceSum", op("Mul", GY, YdT), i64(0), keepdims=1)
+    b = op("Slice", B4, i64(0), i64(1), i64(0))  # (1, K) luminance
+    b0 = op("Gather", op("Reshape", B4, i64(-1)), c(np.array(0, np.int64)))  # scalar
+    f32c = (lambda x: op("Cast", x, to=TP.FLOAT)) if TD != TP.FLOAT else (lambda x: x)  # noqa: E731
+    Fco = _solve2(g, h, q, f32c(b0), op("MatMul", f32c(b), YdT), False, f32c(g00), fF)[0]  # (1, D)
+    best = op("ArgMax", Fco, axis=1, keepdims=0)  # (1,) the first maximum = the numpy solver's first minimum
+    # the fine grid around the winner, in the exact metric G; every vector along the last axis (onnxruntime
+    # broadcasts a trailing axis of 1 or 4 several times slower)
+    ci = op("Reshape", op("Gather", c(arr("cand").astype(np.int64)), best, axis=0), i64(-1))  # (1 + n,)
+    Yc = op("Gather", c(arr("Yall").astype(npd)), ci, axis=0)  # (1 + n, K)
+    YcT = op("Transpose", Yc, perm=[1, 0])
+    GYc = op("MatMul", G, YcT)  # (K, 1 + n)
+    hc = op("Slice", GYc, i64(0), i64(1), i64(0))  # (1, 1 + n)
+    qc = op("ReduceSum", op("Mul", GYc, YcT), i64(0), keepdims=1)
+    P = _pick_fine(g, est, B4, Yc, YcT, ci, hc, qc, g00, npd, TD)
+    rms = op("Sqrt", op("Div", op("Max", op("Sub", cc, P["F_i"]), fD(0.0)), op("Max", n, fD(1e-12))))
+    # confidence: the smallest eigenvalue of G's band-1 block (closed form; float32 trigonometry)
+    A = op("Slice", G, i64(1, 1), i64(4, 4), i64(0, 1))
+    if TD != TP.FLOAT:
+        A = op("Cast", A, to=TP.FLOAT)
+    eye = np.eye(3, dtype=f32)
+    qA = op("ReduceSum", op("Mul", A, c(eye / 3)), keepdims=0)
+    Bq = op("Sub", A, op("Mul", qA, c(eye)))
+    p2 = op("Mul", op("ReduceSumSquare", Bq, keepdims=0), fF(1.0 / 6.0))
+    pp = op("Sqrt", p2)
+    detB = op("ReduceSum", op("Mul", Bq, op("MatMul", Bq, Bq)), keepdims=0)  # 3 det B
+    rr = op("Clip", op("Div", detB, op("Max", op("Mul", op("Mul", p2, pp), fF(6.0)), fF(3e-30))), fF(-1.0), fF(1.0))
+    lam = op("Add", qA, op("Mul", op("Mul", pp, fF(2.0)),
+                           op("Cos", op("Add", op("Mul", op("Acos", rr), fF(1.0 / 3.0)), fF(2 * math.pi / 3)))))
+    info = op("Relu", lam)
+    if TD != TP.FLOAT:
+        info = op("Cast", info, to=TD)
+    rel = op("Min", op("Mul", info, fD(1.0 / max(est.lam_ref, 1e-300))), fD(1.0))
+    den = op("Add", fD(1.0), op("Mul", *[op("Mul", rms, fD(0.5 / st.noise_sigma))] * 2))
+    conf = op("Mul", op("Div", op("Mul", op("Mul", n, fD(1.0 / J)), op("Sqrt", rel)), den), P["hasD"])
+    conf = op("Clip", conf, fD(0.0), fD(1.0))
+    vec, direction, sh3, ia = _outputs(g, est, P, scl, rms, conf, npd)
+    W = dict(G=G, B4=B4, sh4=P["sh4"], cc=cc, rms=rms, conf=conf, sh=sh3, rel=rel, hasD=P["hasD"], s0=P["s0"],
+             a0=op("Reshape", op("Slice", op("Reshape", P["a4"], i64(-1)), i64(0), i64(1)), i64()),
+             d1=op("Reshape", op("Slice", P["d4"], i64(3), i64(4)), i64()), ia=ia)
+    return vec, direction, W
 
 
 #: Newton-Schulz steps of the broad light's inverse for frames with missing positions (exact to rounding when
