@@ -145,9 +145,15 @@ def broad_cases(model, rng: np.random.Generator, n: int = 8) -> list[tuple[str, 
 
 
 def check_estimator(onnx_bytes: bytes, model, cases, rtol: float = RTOL) -> dict:
-    """Compare the ONNX estimator with the PyTorch module on ``cases``; raises FacelightError on a mismatch."""
+    """Compare the ONNX estimator with the PyTorch module on ``cases``; raises FacelightError on a mismatch.
+
+    Returns the worst relative error per output and, for the ``single`` graph, ``all_valid`` and ``missing``: the
+    usable cases that take each branch of its If (every position valid, or some missing); a check set without
+    both raises."""
     import onnxruntime as ort
     import torch
+
+    from facelight_torch.light.fast_single import FastSingleEstimator
 
     from .wrapper import ESTIMATOR_OUTPUTS, broad_auto, export_module
 
@@ -160,10 +166,15 @@ def check_estimator(onnx_bytes: bytes, model, cases, rtol: float = RTOL) -> dict
     est = export_module(model)
     worst = {k: 0.0 for k in ESTIMATOR_OUTPUTS}
     bad = []
+    branches = {"all_valid": 0, "missing": 0}  # usable cases per branch of the single graph's If
     for name, img, pts in cases:
         got = dict(zip([o.name for o in sess.get_outputs()], sess.run(None, {"image": img, "points": pts})))
         with torch.inference_mode():
             ref = {k: v.numpy() for k, v in est(torch.from_numpy(img), torch.from_numpy(pts)).items()}
+            if hasattr(est, "sample") and int(ref["status"][0]) == 0:
+                v, inside = est.sample(torch.from_numpy(img), torch.from_numpy(pts))
+                ok = inside.numpy() & (v.numpy().max(1) < model.settings.saturation)
+                branches["all_valid" if ok.all() else "missing"] += 1
         for k in ESTIMATOR_OUTPUTS:
             if k == "status":
                 if not np.array_equal(got[k], ref[k]):
@@ -178,6 +189,10 @@ def check_estimator(onnx_bytes: bytes, model, cases, rtol: float = RTOL) -> dict
                 bad.append(f"{name}: {k} differs by {e:.2e} relative")
     if bad:
         raise FacelightError("ONNX estimator does not match PyTorch: " + "; ".join(bad[:6]))
+    if isinstance(est, FastSingleEstimator) and not all(branches.values()):
+        raise FacelightError(f"the check set has no usable case for each branch of the graph's If ({branches}): "
+                             "the check is incomplete")
+    worst.update(branches)
     return worst
 
 
@@ -310,7 +325,10 @@ def export_model(model_path: str | Path | None, out: str | Path, opset: int = 17
                "shading_max_rel_error": worst_sh, "opset": opset}
     if not quiet:
         errs = ", ".join(f"{k} {v:.1e}" for k, v in worst.items()
-                         if k not in ("status", "switched", "numpy_single_differs"))
+                         if k not in ("status", "switched", "numpy_single_differs", "all_valid", "missing"))
+        if "all_valid" in worst:
+            errs += (f" (usable inputs with every position valid {worst['all_valid']}, with missing positions "
+                     f"{worst['missing']}: both branches of the graph's If)")
         if "switched" in worst:
             errs += (f" (auto vs numpy's broad step; the broad light on {worst['switched']} inputs, the choice "
                      f"identical; numpy's own single light would change {worst['numpy_single_differs']})")

@@ -38,6 +38,7 @@ Example:
 """
 from __future__ import annotations
 
+import hashlib
 import math
 
 import numpy as np
@@ -51,22 +52,25 @@ __all__ = ["single_graph"]
 class _Builder:
     """Nodes and initializers of one graph; every op returns its output name."""
 
-    def __init__(self, onnx_mod) -> None:
+    def __init__(self, onnx_mod, consts: "_Builder | None" = None) -> None:
         self.onnx = onnx_mod
         self.nodes: list = []
         self.inits: list = []
         self._n = 0
         self._consts: dict = {}
+        self._owner = consts  # a subgraph's constants live in this (outer) builder: one copy for both branches
 
     def _name(self, base: str) -> str:
         self._n += 1
         return f"{base}_{self._n}"
 
     def const(self, value, dtype=None, name: str | None = None) -> str:
+        if self._owner is not None:
+            return self._owner.const(value, dtype, name)
         a = np.asarray(value, dtype=dtype)
         key = None
-        if a.size <= 16 and name is None:
-            key = (a.dtype.str, a.shape, a.tobytes())
+        if name is None:  # equal constants are stored once
+            key = (a.dtype.str, a.shape, a.tobytes() if a.size <= 16 else hashlib.sha1(a.tobytes()).hexdigest())
             if key in self._consts:
                 return self._consts[key]
         nm = name or self._name("c")
@@ -142,7 +146,7 @@ def single_graph(est, opset: int = 17, broad=None):
         vi = onnx.helper.make_tensor_value_info
         branches = []
         for k, (fn, label) in enumerate(((_all_valid_solve, "all_valid"), (_general_solve, "missing"))):
-            b = _Builder(onnx)
+            b = _Builder(onnx, consts=g)
             b._n = (k + 1) * 1_000_000
             bvec, bdir = fn(b, est, V, npd, TD)[:2]
             outs = [b.named(f"{label}_vec", "Identity", bvec), b.named(f"{label}_dir", "Identity", bdir)]

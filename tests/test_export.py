@@ -42,6 +42,8 @@ def test_parity_fixed_random_and_edge_inputs(small_model, small_onnx):
 
     cases = check_cases(small_model, np.random.default_rng(3), n_random=8, yale=False)
     worst = check_estimator(small_onnx, small_model, cases)  # raises on > 1e-4 relative or status mismatch
+    # usable frames through both branches of the graph's If (every position valid / some missing)
+    assert worst.pop("all_valid") >= 1 and worst.pop("missing") >= 1
     assert all(v <= 1e-4 for v in worst.values())
 
 
