@@ -48,6 +48,11 @@ from facelight_torch.light.core import C1, STATUS_NUMERICAL, STATUS_OK, STATUS_T
 
 __all__ = ["single_graph"]
 
+#: where the graph's If on "every position valid" sits: around the metric's terms ("metric": the rest of the
+#: solve is shared) or around the whole solve ("solve": a short all-valid solve; measured slower on frames with
+#: missing positions, whose nodes then run inside a subgraph)
+IF_MODE = "metric"
+
 
 class _Builder:
     """Nodes and initializers of one graph; every op returns its output name."""
@@ -142,7 +147,7 @@ def single_graph(est, opset: int = 17, broad=None):
         sh, rms, conf, choice = _broad_step(g, broad, est, dict(W, status=status, scl=scl, n=n), npd, TD)
         vec = op("Concat", op("Reshape", sh, i64(-1)), W["ia"], op("Reshape", conf, i64(1)),
                  op("Reshape", rms, i64(1)), axis=0)
-    else:  # the frequent frame (every position valid) in its own short branch
+    elif IF_MODE == "solve":  # the frequent frame (every position valid) in its own short branch
         vi = onnx.helper.make_tensor_value_info
         branches = []
         for k, (fn, label) in enumerate(((_all_valid_solve, "all_valid"), (_general_solve, "missing"))):
@@ -154,6 +159,20 @@ def single_graph(est, opset: int = 17, broad=None):
                                                    initializer=b.inits))
         vec, direction = op("If", op("Equal", n, fD(float(J))), n_out=2, then_branch=branches[0],
                             else_branch=branches[1])
+    else:  # the metric's terms in an If: constants when every position is valid, else the downdate
+        vi = onnx.helper.make_tensor_value_info
+        keys = ("G", "g00", "h", "q", "det", "rel")
+        types = (TD, TD, TP.FLOAT, TP.FLOAT, TP.FLOAT, TD)
+        branches = []
+        for k, label in enumerate(("all_valid", "missing")):
+            b = _Builder(onnx, consts=g)
+            b._n = (k + 1) * 1_000_000
+            M = _metric_terms_full(b, est, npd) if k == 0 else _metric_terms(b, est, ok, npd, TD)
+            outs = [b.named(f"{label}_{key}", "Identity", M[key]) for key in keys]
+            branches.append(onnx.helper.make_graph(b.nodes, label, [], [vi(o, t, None) for o, t in zip(outs, types)]))
+        M = dict(zip(keys, op("If", op("Equal", n, fD(float(J))), n_out=len(keys), then_branch=branches[0],
+                              else_branch=branches[1])))
+        vec, direction = _general_solve(g, est, V, npd, TD, M)[:2]
     # every output in one vector: the finiteness test (status 3), the cast, the zeroing of unusable frames
     tot = op("ReduceSum", vec, keepdims=0)
     bad_num = op("And", op("Equal", status, fD(STATUS_OK)), op("Not", op("Equal", op("Sub", tot, tot), fD(0.0))))
@@ -395,7 +414,7 @@ def _all_valid_solve(g: _Builder, est, V: dict, npd, TD):
     return vec, direction
 
 
-def _general_solve(g: _Builder, est, V: dict, npd, TD):
+def _general_solve(g: _Builder, est, V: dict, npd, TD, M: dict | None = None):
     """The solve of any frame: the m missing rows (NonZero) removed from the all-valid metric by an exact
     downdate ``G = G_full - T_b^T T_b``, the coarse terms from one float32 MatMul ``G Y^T``, the fine grid in
     float64, the confidence from the smallest eigenvalue of G's band-1 block (closed form).
@@ -415,21 +434,14 @@ def _general_solve(g: _Builder, est, V: dict, npd, TD):
     okp = op("Mul", okf, c(arr("p").astype(npd) ** 0.5))
     B4 = op("Mul", op("MatMul", op("Mul", I4, okp), c(arr("Tw").astype(npd))), inv)  # (4, K)
     cc = op("Mul", op("ReduceSumSquare", op("Mul", lum, okp), keepdims=0), op("Mul", inv, inv))
-    bad = op("Reshape", op("NonZero", op("Not", ok)), i64(-1))  # (m,)
-    Tb = op("Gather", c(arr("Tw").astype(npd)), bad, axis=0)  # (m, K)
-    G = op("Sub", c(arr("G_full").astype(npd)), op("MatMul", op("Transpose", Tb, perm=[1, 0]), Tb))
-    g00 = op("Gather", op("Reshape", G, i64(-1)), c(np.array(0, np.int64)))
-    # the coarse search in float32 (a ranking; the winner is candidate 0 of the float64 fine search): per
-    # direction h = Y G e0 and q = Y G Y^T from the metric, G Y^T (K, D), its first row and column sums
+    if M is None:
+        M = _metric_terms(g, est, ok, npd, TD)
+    G, g00, h, q, det, rel = (M[k] for k in ("G", "g00", "h", "q", "det", "rel"))
     YdT = c(arr("YdirsT").astype(f32))
-    G32 = op("Cast", G, to=TP.FLOAT) if TD != TP.FLOAT else G
-    GY = op("MatMul", G32, YdT)
-    h = op("Slice", GY, i64(0), i64(1), i64(0))  # (1, D)
-    q = op("ReduceSum", op("Mul", GY, YdT), i64(0), keepdims=1)
     b = op("Slice", B4, i64(0), i64(1), i64(0))  # (1, K) luminance
     b0 = op("Gather", op("Reshape", B4, i64(-1)), c(np.array(0, np.int64)))  # scalar
     f32c = (lambda x: op("Cast", x, to=TP.FLOAT)) if TD != TP.FLOAT else (lambda x: x)  # noqa: E731
-    Fco = _solve2(g, h, q, f32c(b0), op("MatMul", f32c(b), YdT), False, f32c(g00), fF)[0]  # (1, D)
+    Fco = _solve2(g, h, q, f32c(b0), op("MatMul", f32c(b), YdT), False, f32c(g00), fF, det)[0]  # (1, D)
     best = op("ArgMax", Fco, axis=1, keepdims=0)  # (1,) the first maximum = the numpy solver's first minimum
     # the fine grid around the winner, in the exact metric G; every vector along the last axis (onnxruntime
     # broadcasts a trailing axis of 1 or 4 several times slower)
@@ -441,6 +453,42 @@ def _general_solve(g: _Builder, est, V: dict, npd, TD):
     qc = op("ReduceSum", op("Mul", GYc, YcT), i64(0), keepdims=1)
     P = _pick_fine(g, est, B4, Yc, YcT, ci, hc, qc, g00, npd, TD)
     rms = op("Sqrt", op("Div", op("Max", op("Sub", cc, P["F_i"]), fD(0.0)), op("Max", n, fD(1e-12))))
+    den = op("Add", fD(1.0), op("Mul", *[op("Mul", rms, fD(0.5 / st.noise_sigma))] * 2))
+    conf = op("Mul", op("Div", op("Mul", op("Mul", n, fD(1.0 / J)), op("Sqrt", rel)), den), P["hasD"])
+    conf = op("Clip", conf, fD(0.0), fD(1.0))
+    vec, direction, sh3, ia = _outputs(g, est, P, scl, rms, conf, npd)
+    W = dict(G=G, B4=B4, sh4=P["sh4"], cc=cc, rms=rms, conf=conf, sh=sh3, rel=rel, hasD=P["hasD"], s0=P["s0"],
+             a0=op("Reshape", op("Slice", op("Reshape", P["a4"], i64(-1)), i64(0), i64(1)), i64()),
+             d1=op("Reshape", op("Slice", P["d4"], i64(3), i64(4)), i64()), ia=ia)
+    return vec, direction, W
+
+
+def _metric_terms(g: _Builder, est, ok, npd, TD) -> dict:
+    """The frame's metric and its search terms: the m missing rows (NonZero) removed from the all-valid metric
+    by an exact downdate ``G = G_full - T_b^T T_b``; the coarse terms ``h = Y G e0``, ``q = diag(Y G Y^T)`` from
+    one float32 MatMul ``G Y^T`` and the 2x2 determinants; the confidence's information term (smallest
+    eigenvalue of G's band-1 block, closed form). Returns graph names G, g00, h, q, det, rel."""
+    from onnx import TensorProto as TP
+
+    op, c = g.op, g.const
+    f32 = np.float32
+    arr = lambda name: getattr(est, name).detach().cpu().numpy()  # noqa: E731
+    i64 = lambda *v: c(np.array(v, np.int64))  # noqa: E731
+    fD = lambda v: c(np.array(v, npd))  # noqa: E731
+    fF = lambda v: c(np.array(v, f32))  # noqa: E731
+    bad = op("Reshape", op("NonZero", op("Not", ok)), i64(-1))  # (m,)
+    Tb = op("Gather", c(arr("Tw").astype(npd)), bad, axis=0)  # (m, K)
+    G = op("Sub", c(arr("G_full").astype(npd)), op("MatMul", op("Transpose", Tb, perm=[1, 0]), Tb))
+    g00 = op("Gather", op("Reshape", G, i64(-1)), c(np.array(0, np.int64)))
+    # the coarse search in float32 (a ranking; the winner is candidate 0 of the float64 fine search): per
+    # direction h = Y G e0 and q = Y G Y^T from the metric, G Y^T (K, D), its first row and column sums
+    YdT = c(arr("YdirsT").astype(f32))
+    G32 = op("Cast", G, to=TP.FLOAT) if TD != TP.FLOAT else G
+    GY = op("MatMul", G32, YdT)
+    h = op("Slice", GY, i64(0), i64(1), i64(0))  # (1, D)
+    q = op("ReduceSum", op("Mul", GY, YdT), i64(0), keepdims=1)
+    g32 = op("Cast", g00, to=TP.FLOAT) if TD != TP.FLOAT else g00
+    det = op("Sub", op("Mul", q, op("Mul", g32, fF(1.0 - 1e-12))), op("Mul", h, h))
     # confidence: the smallest eigenvalue of G's band-1 block (closed form; float32 trigonometry)
     A = op("Slice", G, i64(1, 1), i64(4, 4), i64(0, 1))
     if TD != TP.FLOAT:
@@ -458,14 +506,27 @@ def _general_solve(g: _Builder, est, V: dict, npd, TD):
     if TD != TP.FLOAT:
         info = op("Cast", info, to=TD)
     rel = op("Min", op("Mul", info, fD(1.0 / max(est.lam_ref, 1e-300))), fD(1.0))
-    den = op("Add", fD(1.0), op("Mul", *[op("Mul", rms, fD(0.5 / st.noise_sigma))] * 2))
-    conf = op("Mul", op("Div", op("Mul", op("Mul", n, fD(1.0 / J)), op("Sqrt", rel)), den), P["hasD"])
-    conf = op("Clip", conf, fD(0.0), fD(1.0))
-    vec, direction, sh3, ia = _outputs(g, est, P, scl, rms, conf, npd)
-    W = dict(G=G, B4=B4, sh4=P["sh4"], cc=cc, rms=rms, conf=conf, sh=sh3, rel=rel, hasD=P["hasD"], s0=P["s0"],
-             a0=op("Reshape", op("Slice", op("Reshape", P["a4"], i64(-1)), i64(0), i64(1)), i64()),
-             d1=op("Reshape", op("Slice", P["d4"], i64(3), i64(4)), i64()), ia=ia)
-    return vec, direction, W
+    return dict(G=G, g00=g00, h=h, q=q, det=det, rel=rel)
+
+
+def _metric_terms_full(g: _Builder, est, npd) -> dict:
+    """:func:`_metric_terms` of a frame with every position valid: constants (the same float32 and float64
+    arithmetic done offline; the information term by the PyTorch module's closed form)."""
+    import torch
+
+    from facelight_torch.light.fast_single import _sym3_min_eigenvalue
+
+    c = g.const
+    f32 = np.float32
+    G = est.G_full.detach().cpu().numpy().astype(npd)
+    YdT = est.YdirsT.detach().cpu().numpy().astype(f32)
+    GY = G.astype(f32) @ YdT
+    h, q = GY[:1], (GY * YdT).sum(0, keepdims=True, dtype=f32)
+    det = q * (f32(G[0, 0]) * f32(1.0 - 1e-12)) - h * h
+    info = max(float(_sym3_min_eigenvalue(torch.from_numpy(G[1:4, 1:4].astype(np.float64)))), 0.0)
+    rel = min(float(npd(info) * npd(1.0 / max(est.lam_ref, 1e-300))), 1.0)
+    return dict(G=c(G), g00=c(np.array(G[0, 0], npd)), h=c(h.astype(f32)), q=c(q.astype(f32)),
+                det=c(det.astype(f32)), rel=c(np.array(rel, npd)))
 
 
 #: Newton-Schulz steps of the broad light's inverse for frames with missing positions (exact to rounding when
