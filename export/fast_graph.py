@@ -1,4 +1,4 @@
-"""The ``single`` estimator's ONNX graph written node by node (about 290 nodes; ~570 traced).
+"""The ``single`` estimator's ONNX graph written node by node (254 nodes + an If of 6 / 53; ~570 traced).
 
 :func:`single_graph` builds the per-frame graph of :class:`~facelight_torch.light.fast_single.FastSingleEstimator`
 directly with ``onnx.helper`` from the module's precomputed buffers, so that every node is one the estimate
@@ -12,7 +12,19 @@ GatherElements of the 48 000 pixel bytes, one weighted sum; validity, the black 
 all-valid metric by an exact downdate ``G = G_full - T_b^T T_b``; the coarse scores of all directions from one
 float32 MatMul ``G Y^T`` and the closed-form 2x2 non-negative solve, ArgMax; the fine grid around the winner
 (candidate 0 = the coarse winner) in float64 for the four rows; the confidence (smallest eigenvalue of G's band-1
-block in closed form); every output from one vector (finiteness test, cast, zeroing, Split).
+block in closed form); every output from one vector (finiteness test, cast, zeroing, Split). The sampler works
+on the 3 distinct x and 3 distinct y tap coordinates (2, 3, J) and spreads them to the 20 corner-taps with two
+Gathers.
+
+The metric's terms (G, ``h = Y G e0``, ``q = diag(Y G Y^T)``, the 2x2 determinants, the information term) come
+from an ``If`` on "every position valid" (:data:`IF_MODE` ``"metric"``): constants then (6 Identity nodes), else
+the downdate, the float32 ``G Y^T`` and the closed-form eigenvalue (53 nodes). Measured under load 6-8 from other
+jobs, interleaved with the previous graph: all-valid frames (the studio clip: 20 of 20 sampled frames) 290 ->
+250 us; the demo recording's frames (0 of 30 all valid: a median of 32 clipped positions) unchanged (~360 us). An
+``If`` around the whole solve (``"solve"``, the all-valid solve with every grid term a constant table) was no
+faster there (247 us) and ran the missing-position frames' 185 nodes inside a subgraph. The floor of any graph of
+this estimate here: the 48 000-byte GatherElements with given indices, its Cast, weighted sum and one float64
+MatMul take 65-70 us (8 nodes; the gather alone ~35 us), the sampler from ``points`` 104 us (65 nodes).
 
 With a ``broad`` estimator (solver ``auto``, choice rule ``broad``) the graph adds the rule's step after the single
 light, inside an ``If`` on the single light's ambient share (:func:`_broad_step`: the cached inverse of the
@@ -33,7 +45,7 @@ the synthetic-only model (3e-4).
 Example:
     >>> from facelight_torch.light.fast_single import FastSingleEstimator
     >>> proto = single_graph(FastSingleEstimator.from_model(model))     # an onnx.ModelProto
-    >>> len(proto.graph.node) < 300
+    >>> len(proto.graph.node) < 260
     True
 """
 from __future__ import annotations

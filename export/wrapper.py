@@ -18,8 +18,8 @@ name            dtype      shape           meaning
 ==============  =========  ==============  ===========================================================
 
 For solver ``single`` (the bundled models) the graph is written node by node by :mod:`export.fast_graph` from
-:class:`~facelight_torch.light.fast_single.FastSingleEstimator` (the frame-independent terms precomputed; ~290
-nodes); ``ls`` / ``ridge`` are traced from :class:`~facelight_torch.light.torch_estimator.TorchLightEstimator`.
+:class:`~facelight_torch.light.fast_single.FastSingleEstimator` (the frame-independent terms precomputed; ~260-310
+nodes run); ``ls`` / ``ridge`` are traced from :class:`~facelight_torch.light.torch_estimator.TorchLightEstimator`.
 Frames: the graph takes no head pose; its light is in the head frame (:mod:`facelight_torch.face.head_frame`)
 and the caller turns it into the camera frame with the tracked rotation R, ``E_camera = rotate_sh(E_head, R)``
 (``facelight_torch.light.sh.rotate_sh_np``), as ``facelight run`` does (parity: ``tests/test_light_frame.py``).

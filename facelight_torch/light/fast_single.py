@@ -2,7 +2,7 @@
 
 :class:`FastSingleEstimator` computes the same estimate as :class:`~facelight_torch.light.torch_estimator.
 TorchLightEstimator` (solver ``"single"``: ambient + one directional light, both >= 0) for one uint8 BGR frame and
-its J sample points, written so that the exported ONNX graph (:mod:`export.fast_graph`, about 290 nodes) needs
+its J sample points, written so that the exported ONNX graph (:mod:`export.fast_graph`, about 260-310 nodes run) needs
 no traced bookkeeping:
 
 1. sampling: the 5 footprint taps of all points as one (2, 5, J) tensor, flat pixel indices of the 4 bilinear
