@@ -314,3 +314,18 @@ def test_auto_graph_gate_uses_the_band0_ambient_share(small_model):
         if o["choice"][0] and a > 0 and 1 - Y00 * s / a < 0.78:
             window.append(name)
     assert window, "no switched frame between the two share definitions: the gate is not tested"
+
+
+def test_whole_solve_if_variant_matches_torch(small_model, monkeypatch):
+    """The alternative layout of the graph's If (``IF_MODE = "solve"``: the whole solve per branch, the all-valid
+    one from constant tables; kept for re-measurement, not shipped) passes the same export check, both branches."""
+    from export import fast_graph
+    from export.cli import check_cases, check_estimator
+    from export.wrapper import export_estimator_bytes
+
+    monkeypatch.setattr(fast_graph, "IF_MODE", "solve")
+    b = export_estimator_bytes(small_model)
+    assert [a.name for n in onnx.load_from_string(b).graph.node if n.op_type == "If" for a in n.attribute]
+    worst = check_estimator(b, small_model, check_cases(small_model, np.random.default_rng(3), n_random=8, yale=False))
+    assert worst.pop("all_valid") >= 1 and worst.pop("missing") >= 1
+    assert all(v <= 1e-4 for v in worst.values())
