@@ -60,9 +60,9 @@ from facelight_torch.light.core import C1, STATUS_NUMERICAL, STATUS_OK, STATUS_T
 
 __all__ = ["single_graph"]
 
-#: where the graph's If on "every position valid" sits: around the metric's terms ("metric": the rest of the
-#: solve is shared) or around the whole solve ("solve": a short all-valid solve; measured slower on frames with
-#: missing positions, whose nodes then run inside a subgraph)
+#: where the graph's If on "every position valid" sits: around the metric's terms ("metric", shipped: the rest of
+#: the solve is shared), around the whole solve ("solve": a short all-valid solve; slower on frames with missing
+#: positions, whose nodes then run inside a subgraph) or nowhere ("none": the downdate for every frame)
 IF_MODE = "metric"
 
 
@@ -154,7 +154,9 @@ def single_graph(est, opset: int = 17, broad=None):
     V = dict(ok=ok, okf=okf, I4=I4, lum=lum, n=n, scl=scl, inv=inv, status=status)
 
     choice = None
-    if broad is not None:  # auto, broad rule: the general solve for every frame, then the broad light's step
+    if broad is None and IF_MODE == "none":  # no If: the general solve (downdate) for every frame
+        vec, direction = _general_solve(g, est, V, npd, TD)[:2]
+    elif broad is not None:  # auto, broad rule: the general solve for every frame, then the broad light's step
         vec, direction, W = _general_solve(g, est, V, npd, TD)
         sh, rms, conf, choice = _broad_step(g, broad, est, dict(W, status=status, scl=scl, n=n), npd, TD)
         vec = op("Concat", op("Reshape", sh, i64(-1)), W["ia"], op("Reshape", conf, i64(1)),
@@ -175,13 +177,16 @@ def single_graph(est, opset: int = 17, broad=None):
         vi = onnx.helper.make_tensor_value_info
         keys = ("G", "g00", "h", "q", "det", "rel")
         types = (TD, TD, TP.FLOAT, TP.FLOAT, TP.FLOAT, TD)
+        shapes = ([K, K], [], [1, est.D], [1, est.D], [1, est.D], [])
         branches = []
         for k, label in enumerate(("all_valid", "missing")):
             b = _Builder(onnx, consts=g)
             b._n = (k + 1) * 1_000_000
             M = _metric_terms_full(b, est, npd) if k == 0 else _metric_terms(b, est, ok, npd, TD)
             outs = [b.named(f"{label}_{key}", "Identity", M[key]) for key in keys]
-            branches.append(onnx.helper.make_graph(b.nodes, label, [], [vi(o, t, None) for o, t in zip(outs, types)]))
+            branches.append(onnx.helper.make_graph(b.nodes, label, [], [vi(o, t, sh) for o, t, sh in
+                                                                        zip(outs, types, shapes)],
+                                                   initializer=b.inits))
         M = dict(zip(keys, op("If", op("Equal", n, fD(float(J))), n_out=len(keys), then_branch=branches[0],
                               else_branch=branches[1])))
         vec, direction = _general_solve(g, est, V, npd, TD, M)[:2]

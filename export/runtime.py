@@ -8,7 +8,8 @@ yale --model models/default.onnx`` works unchanged. Loading checks the file and 
 Benchmark (not a test): ``python -m export.runtime --bench [--model models/default.onnx]``
 prints one estimate's median microseconds (sampling included, one thread) in onnxruntime, torch and numpy;
 ``--floors`` prints what any graph or compiled call costs here (a 1-node graph, each added node, a numba call);
-``--profile`` onnxruntime's own per-node profile of the bench input.
+``--profile`` onnxruntime's own per-node profile of the bench input; ``--input studio`` times frame 0 of the real
+studio clip (every position valid: the graph's all-valid branch) instead of the demo frame (66 clipped positions).
 
 Example:
     >>> from facelight_torch.paths import MODELS_DIR
@@ -249,21 +250,22 @@ class OnnxLightModel:
 
 
 # -------------------------------------------------------------------- benchmark
-def _demo_input():
-    """Frame 0 of the bundled demo recording (640 x 480 BGR) and its FaceMesh landmarks."""
+def _demo_input(video: str | Path | None = None, what: str = "demo recording frame 0"):
+    """Frame 0 of the bundled demo recording (640 x 480 BGR; 66 of its positions are clipped highlights, so the
+    graph's metric is downdated) or of ``video``, and its FaceMesh landmarks."""
     import av
 
     from facelight_torch.face.tracking import HeadTracker
     from facelight_torch.synth.recording import demo_video_path
 
-    with av.open(str(demo_video_path(None))) as c:
+    with av.open(str(video or demo_video_path(None))) as c:
         frame = next(c.decode(video=0)).to_ndarray(format="bgr24")
     tracker = HeadTracker()
     try:
         res = tracker.update(frame)
     finally:
         tracker.close()
-    return frame, res.landmarks, "demo recording frame 0, 640x480 BGR"
+    return frame, res.landmarks, f"{what}, {frame.shape[1]}x{frame.shape[0]} BGR"
 
 
 def _bench_inputs(model_npz, landmarks_from_yale: bool = True, source: str = "demo"):
@@ -271,6 +273,13 @@ def _bench_inputs(model_npz, landmarks_from_yale: bool = True, source: str = "de
     shaded image and points."""
     if source == "demo":
         return _demo_input()
+    if source == "studio":  # a real frame whose positions are all valid (the graph's all-valid branch)
+        from facelight_torch.config import shared_dir
+
+        clip = shared_dir() / "data" / "video" / "studio_talking_head.mp4"
+        if not clip.is_file():
+            raise ModelFileError(f"{clip}: the studio clip is not there (set FACELIGHT_SHARED)")
+        return _demo_input(clip, "studio clip frame 0")
     try:
         from facelight_torch.config import shared_dir
         from facelight_torch.yale import detect_landmarks, load_yale, subject_landmarks
@@ -472,8 +481,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--npz", default=None, help="the .npz model for the torch/numpy timings (default: bundled)")
     ap.add_argument("--repeats", type=int, default=500)
     ap.add_argument("--rounds", type=int, default=5, help="interleaved rounds (the median of their medians)")
-    ap.add_argument("--input", choices=("demo", "yale"), default="demo",
-                    help="the bundled demo frame (640x480) or a Yale B image")
+    ap.add_argument("--input", choices=("demo", "studio", "yale"), default="demo",
+                    help="the bundled demo frame (640x480, clipped highlights: missing positions), frame 0 of the "
+                    "real studio clip (every position valid) or a Yale B image")
     a = ap.parse_args(argv)
     if a.floors:
         for k, (w, c) in floors().items():
