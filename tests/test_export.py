@@ -316,16 +316,19 @@ def test_auto_graph_gate_uses_the_band0_ambient_share(small_model):
     assert window, "no switched frame between the two share definitions: the gate is not tested"
 
 
-def test_whole_solve_if_variant_matches_torch(small_model, monkeypatch):
-    """The alternative layout of the graph's If (``IF_MODE = "solve"``: the whole solve per branch, the all-valid
-    one from constant tables; kept for re-measurement, not shipped) passes the same export check, both branches."""
+@pytest.mark.parametrize("mode", ["solve", "none"])
+def test_if_layout_variants_match_torch(small_model, monkeypatch, mode):
+    """The alternative layouts of the graph's If (``IF_MODE = "solve"``: the whole solve per branch, the all-valid
+    one from constant tables; ``"none"``: no If, the downdate for every frame; kept for re-measurement, not
+    shipped) pass the same export check on frames of both kinds."""
     from export import fast_graph
     from export.cli import check_cases, check_estimator
     from export.wrapper import export_estimator_bytes
 
-    monkeypatch.setattr(fast_graph, "IF_MODE", "solve")
+    monkeypatch.setattr(fast_graph, "IF_MODE", mode)
     b = export_estimator_bytes(small_model)
-    assert [a.name for n in onnx.load_from_string(b).graph.node if n.op_type == "If" for a in n.attribute]
+    has_if = any(n.op_type == "If" for n in onnx.load_from_string(b).graph.node)
+    assert has_if == (mode == "solve")
     worst = check_estimator(b, small_model, check_cases(small_model, np.random.default_rng(3), n_random=8, yale=False))
     assert worst.pop("all_valid") >= 1 and worst.pop("missing") >= 1
     assert all(v <= 1e-4 for v in worst.values())
