@@ -42,6 +42,8 @@ def test_parity_fixed_random_and_edge_inputs(small_model, small_onnx):
 
     cases = check_cases(small_model, np.random.default_rng(3), n_random=8, yale=False)
     worst = check_estimator(small_onnx, small_model, cases)  # raises on > 1e-4 relative or status mismatch
+    # usable frames through both branches of the graph's If (every position valid / some missing)
+    assert worst.pop("all_valid") >= 1 and worst.pop("missing") >= 1
     assert all(v <= 1e-4 for v in worst.values())
 
 
@@ -375,3 +377,19 @@ def test_auto_graph_removes_the_lobe_offset(small_model):
             assert np.abs(o1["sh"] - want).max() <= 1e-5 * np.abs(want).max(), name
         else:
             np.testing.assert_array_equal(o1["sh"], o0["sh"])
+@pytest.mark.parametrize("mode", ["solve", "none"])
+def test_if_layout_variants_match_torch(small_model, monkeypatch, mode):
+    """The alternative layouts of the graph's If (``IF_MODE = "solve"``: the whole solve per branch, the all-valid
+    one from constant tables; ``"none"``: no If, the downdate for every frame; kept for re-measurement, not
+    shipped) pass the same export check on frames of both kinds."""
+    from export import fast_graph
+    from export.cli import check_cases, check_estimator
+    from export.wrapper import export_estimator_bytes
+
+    monkeypatch.setattr(fast_graph, "IF_MODE", mode)
+    b = export_estimator_bytes(small_model)
+    has_if = any(n.op_type == "If" for n in onnx.load_from_string(b).graph.node)
+    assert has_if == (mode == "solve")
+    worst = check_estimator(b, small_model, check_cases(small_model, np.random.default_rng(3), n_random=8, yale=False))
+    assert worst.pop("all_valid") >= 1 and worst.pop("missing") >= 1
+    assert all(v <= 1e-4 for v in worst.values())
