@@ -22,8 +22,9 @@ from numba.extending import intrinsic
 from numba.np.arraymath import _median_inner  # np.median's own selection, callable in place
 
 from facelight_torch.camera import PIXEL_CENTRE
-from facelight_torch.light.core import (C1, LUMA, NO_FACE, STATUS, STATUS_NUMERICAL, STATUS_OK, STATUS_TOO_DARK,
-                                       STATUS_TOO_FEW, Estimate)
+from facelight_torch.light.core import (C1, DIRECTIONLESS_SHARE, LUMA, NO_FACE, STATUS, STATUS_NUMERICAL, STATUS_OK,
+                                       STATUS_TOO_DARK, STATUS_TOO_FEW, Estimate, ambient_share,
+                                       with_directionless_prior)
 
 __all__ = ["sample_u8", "sample_landmarks", "grid_single", "grid_single_pre", "search_single", "fine_single",
            "estimate_single", "gamma_lut"]
@@ -1168,6 +1169,7 @@ class FusedSingle:
         self.wq = np.zeros(10 * J, np.uint64)
         self.no_keep = np.ones(J, np.bool_)
         self.est = est
+        self.frame_key = None  # (image shape, landmarks shape, landmarks dtype) of the last accepted frame
         self.J, self.K = J, K
         wf = self.wf
         self.sh = wf[dims[_wSH]:dims[_wSH] + 3 * K].reshape(3, K)
@@ -1177,15 +1179,20 @@ class FusedSingle:
         assert dims[_wW] == dims[_wSH] + 3 * K and dims[_wRES] == dims[_wW] + J
         self._out = wf[dims[_wSH]:dims[_wRES] + 8]
 
-    def estimate(self, status: int):
+    def estimate(self, status: int, prior=None):
         """The :class:`~facelight_torch.light.core.Estimate` of the last :meth:`run` (its arrays copied: ``sh``,
-        ``weights`` and ``direction`` are views into one copy of the results)."""
+        ``weights`` and ``direction`` are views into one copy of the results); with ``prior`` (3,) (the model's
+        ``directionless_direction``) applied as :func:`~facelight_torch.light.core.with_directionless_prior`
+        does."""
         if status == STATUS_OK:
             J, K = self.J, self.K
             c = self._out.copy()  # sh (3 K), weights (J), res (8): adjacent in the work buffer
             r = c[3 * K + J:].tolist()
-            return Estimate(c[:3 * K].reshape(3, K), c[3 * K + J + 1:3 * K + J + 4], r[4], r[5], r[6], True, "",
-                            "single", r[7], c[3 * K:3 * K + J])
+            e = Estimate(c[:3 * K].reshape(3, K), c[3 * K + J + 1:3 * K + J + 4], r[4], r[5], r[6], True, "",
+                         "single", r[7], c[3 * K:3 * K + J])
+            if prior is not None and ambient_share(r[5], r[4]) >= DIRECTIONLESS_SHARE:
+                return with_directionless_prior(e, prior)
+            return e
         if status == _NO_FACE_CODE:
             return Estimate.unusable(3, self.K, NO_FACE)
         reason = STATUS.get(status, STATUS[STATUS_NUMERICAL])

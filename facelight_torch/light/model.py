@@ -27,7 +27,7 @@ import numpy as np
 from facelight_torch import __version__
 from facelight_torch.atomic import atomic_path
 from facelight_torch.errors import ModelFileError, read_bytes
-from facelight_torch.light.core import LUMA_BGR, NO_FACE, Estimate, with_directionless_prior
+from facelight_torch.light.core import LUMA_BGR, NO_FACE, Estimate
 from facelight_torch.light.estimator import EstimatorSettings, LightEstimator
 from facelight_torch.face.positions import SamplePositions
 from facelight_torch.face.sampling import (DEFAULT_FOOTPRINT, footprint_radius, point_spread, sample_footprint,
@@ -170,7 +170,8 @@ class FaceLightModel:
 
     @property
     def estimator(self) -> LightEstimator:
-        if self._estimator is None or self._estimator.settings != self.settings:
+        e = self._estimator  # (identity first: comparing the 33 settings fields costs 2 us a frame)
+        if e is None or (e.settings is not self.settings and e.settings != self.settings):
             self._estimator = LightEstimator(self.T, self.settings, self.position_weights)
         return self._estimator
 
@@ -209,11 +210,13 @@ class FaceLightModel:
                 keep = np.asarray(visible, np.bool_)
                 if keep.shape != (self.num_points,):
                     raise ValueError(f"visible must be ({self.num_points},) bool, got {keep.shape}")
+            s = est.settings
             with self._fused_lock:  # the buffers are shared and the compiled call releases the GIL
-                e = fused.estimate(fused.run(image, landmarks, keep))
-                if est.settings.solver == "auto":  # the broad rule's step, on the fused call's samples
+                if s.solver == "auto":  # the broad rule's step, on the fused call's samples
+                    e = fused.estimate(fused.run(image, landmarks, keep))
                     return est.auto_from_single(_fused_samples(fused), e)
-            return with_directionless_prior(e, est.settings.directionless_direction)
+                # with the directionless prior applied (as with_directionless_prior)
+                return fused.estimate(fused.run(image, landmarks, keep), s.directionless_direction)
         C = 1 if image.ndim == 2 or image.shape[-1] == 1 else 3
         if landmarks is None or not np.isfinite(np.asarray(landmarks)[:, :2]).all():
             return Estimate.unusable(C, self.T.shape[1], NO_FACE)
@@ -232,18 +235,25 @@ class FaceLightModel:
         """The compiled one-call path for this frame, or None when it does not apply (see :meth:`estimate_image`)."""
         s = est.settings
         if not ((s.solver == "single" and not s.robust and not s.polish and est.use_kernel or est.compiled_auto)
-                and self.gamma == 1.0
-                and self.positions.frame == "landmarks" and image.ndim == 3 and image.shape[2] == 3
+                and self.gamma == 1.0 and self.positions.frame == "landmarks"):
+            return None
+        f = self._fused
+        # the frame's shapes and dtypes as the last accepted frame's: only the layout is left to test (the full
+        # test below costs about 1 us a frame)
+        key = (image.shape, landmarks.shape, landmarks.dtype) if isinstance(landmarks, np.ndarray) else None
+        if key is not None and f is not None and f.est is est and key == f.frame_key and image.flags.c_contiguous:
+            return f
+        if not (image.ndim == 3 and image.shape[2] == 3
                 and image.shape[0] >= 2 and image.shape[1] >= 2 and image.flags.c_contiguous
                 and isinstance(landmarks, np.ndarray) and landmarks.dtype in (np.float32, np.float64)
                 and landmarks.ndim == 2 and landmarks.shape[0] == 468 and landmarks.shape[1] >= 2):
             return None
-        f = self._fused
         if f is None or f.est is not est:
             from facelight_torch.light.kernels import FusedSingle
 
             f = self._fused = FusedSingle(est, self.positions.triangles, self.positions.barycentric,
                                           self.footprint * self.eye_per_spread)
+        f.frame_key = key
         return f
 
     def _sample_fast(self, image: np.ndarray, landmarks: np.ndarray) -> np.ndarray:
