@@ -455,15 +455,18 @@ def _points_spread(lm, tri, bary, pts) -> float:
     """Write the J sample points ``pts`` (J, 2) from landmarks (468, >=2), triangles (J, 3) and barycentric
     weights (J, 3); return the RMS spread of the finite ones (0 when fewer than 2)."""
     J = tri.shape[0]
+    for j in range(J):  # the points (gathers), then the sums in order (a separate loop: the first vectorises)
+        x = bary[j, 0] * lm[tri[j, 0], 0] + bary[j, 1] * lm[tri[j, 1], 0] + bary[j, 2] * lm[tri[j, 2], 0]
+        y = bary[j, 0] * lm[tri[j, 0], 1] + bary[j, 1] * lm[tri[j, 1], 1] + bary[j, 2] * lm[tri[j, 2], 1]
+        pts[j, 0] = x
+        pts[j, 1] = y
     sx = 0.0
     sy = 0.0
     sxx = 0.0
     n = 0
     for j in range(J):
-        x = bary[j, 0] * lm[tri[j, 0], 0] + bary[j, 1] * lm[tri[j, 1], 0] + bary[j, 2] * lm[tri[j, 2], 0]
-        y = bary[j, 0] * lm[tri[j, 0], 1] + bary[j, 1] * lm[tri[j, 1], 1] + bary[j, 2] * lm[tri[j, 2], 1]
-        pts[j, 0] = x
-        pts[j, 1] = y
+        x = pts[j, 0]
+        y = pts[j, 1]
         if np.isfinite(x) and np.isfinite(y):
             sx += x
             sy += y
@@ -892,6 +895,8 @@ def estimate_frame(img, lm, keep, cf, tq, ci, wf, wq):
     # the samples as float32 values (I is RGB: the bytes' BGR reversed; NaN where missing) and the validity test
     # of estimate_single (no branches)
     sc = np.float32(0.2 / 255.0)
+    l0, l1, l2 = par[6], par[7], par[8]  # (scalars: the stores below cannot alias them)
+    missing = wq[11 * J:12 * J]  # the missing positions, in order
     n_valid = 0
     for j in range(J):
         use = (inb[j] != 0) & keep[j]
@@ -903,8 +908,9 @@ def estimate_frame(img, lm, keep, cf, tq, ci, wf, wq):
         I[j, 0] = i0
         I[j, 1] = i1
         I[j, 2] = i2
-        lum[j] = par[6] * i0 + par[7] * i1 + par[8] * i2
+        lum[j] = l0 * i0 + l1 * i1 + l2 * i2
         out_w[j] = 1.0 if good else 0.0
+        missing[j - n_valid] = j  # (overwritten by the next position when this one is valid)
         n_valid += 1 if good else 0
 
     # ---- the black test, the median (as estimate_single)
@@ -971,12 +977,10 @@ def estimate_frame(img, lm, keep, cf, tq, ci, wf, wq):
         # G = G_full - Tb^T Tb: the missing rows gathered, their Gram matrix as one BLAS product
         scratch = spare  # (the tap weights are spent)
         Tb = scratch[:n_bad * K].reshape((n_bad, K))
-        i = 0
-        for j in range(J):
-            if out_w[j] == 0:
-                for k in range(K):
-                    Tb[i, k] = np.float64(T[j, k])
-                i += 1
+        for i in range(n_bad):
+            j = missing[i]
+            for k in range(K):
+                Tb[i, k] = np.float64(T[j, k])
         np.dot(Tb.T, Tb, A)
         for k in range(K):
             for l in range(K):
@@ -1175,7 +1179,7 @@ class FusedSingle:
         self.ci = np.concatenate([dims, ci])
         self.dims = self.ci[:_NDIMS]
         dims = self.dims
-        self.wq = np.zeros(11 * J, np.uint64)  # the taps' bytes (10 J), the in-image flags (J)
+        self.wq = np.zeros(12 * J, np.uint64)  # the taps' bytes (10 J), the in-image flags (J), missing (J)
         self.no_keep = np.ones(J, np.bool_)
         self.est = est
         self.frame_key = None  # (image shape, landmarks shape, landmarks dtype) of the last accepted frame
