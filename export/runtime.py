@@ -294,7 +294,8 @@ def benchmark(onnx_path: str | Path, npz_path: str | Path | None = None, repeats
               source: str = "demo", rounds: int = 5) -> dict[str, float]:
     """Median microseconds of one estimate (sampling included) in onnxruntime (1 thread), torch and numpy:
     the median over ``rounds`` interleaved rounds of each one's median over ``repeats`` calls (wall clock;
-    ``*_cpu_us``: the calling thread's CPU time, less sensitive to other jobs)."""
+    ``*_cpu_us``: the calling thread's CPU time, less sensitive to other jobs). ``numpy_kernel_us``: the numpy
+    path's compiled call alone (``numpy_us`` less it is the Python side around it)."""
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     import torch
 
@@ -323,6 +324,9 @@ def benchmark(onnx_path: str | Path, npz_path: str | Path | None = None, repeats
            "torch_us": lambda: est(ti, tp), "numpy_us": numpy_once}
     if lm is not None:  # the previous numpy path for comparison: compiled sampling, then the compiled solve
         fns["numpy_two_call_us"] = lambda: nm.estimator.estimate(nm._sample_fast(img, lm)[:, ::-1])
+        fused = nm._fused_for(nm.estimator, img, lm)
+        if fused is not None:  # the numpy path's compiled call alone (the rest of numpy_us is the Python side)
+            fns["numpy_kernel_us"] = lambda: fused.run(img, lm, None)
     runs: dict[str, list[tuple[float, float]]] = {k: [] for k in fns}
     with torch.inference_mode():
         for _ in range(max(1, rounds)):
@@ -509,6 +513,9 @@ def main(argv: list[str] | None = None) -> int:
           f"rounds x {a.repeats})")
     print(f"  torch       {r['torch_us']:8.1f} us ({r['torch_cpu_us']:.1f} us CPU)")
     print(f"  numpy       {r['numpy_us']:8.1f} us ({r['numpy_cpu_us']:.1f} us CPU; one compiled call)")
+    if "numpy_kernel_us" in r:
+        print(f"    of which the compiled call {r['numpy_kernel_us']:8.1f} us ({r['numpy_kernel_cpu_us']:.1f} us CPU), "
+              f"the Python side about {r['numpy_us'] - r['numpy_kernel_us']:.1f} us")
     if "numpy_two_call_us" in r:
         print(f"  numpy, two calls (sampling, then solve: the previous path) {r['numpy_two_call_us']:8.1f} us "
               f"({r['numpy_two_call_cpu_us']:.1f} us CPU)")

@@ -455,18 +455,15 @@ def _points_spread(lm, tri, bary, pts) -> float:
     """Write the J sample points ``pts`` (J, 2) from landmarks (468, >=2), triangles (J, 3) and barycentric
     weights (J, 3); return the RMS spread of the finite ones (0 when fewer than 2)."""
     J = tri.shape[0]
-    for j in range(J):  # the points (gathers), then the sums in order (a separate loop: the first vectorises)
-        x = bary[j, 0] * lm[tri[j, 0], 0] + bary[j, 1] * lm[tri[j, 1], 0] + bary[j, 2] * lm[tri[j, 2], 0]
-        y = bary[j, 0] * lm[tri[j, 0], 1] + bary[j, 1] * lm[tri[j, 1], 1] + bary[j, 2] * lm[tri[j, 2], 1]
-        pts[j, 0] = x
-        pts[j, 1] = y
     sx = 0.0
     sy = 0.0
     sxx = 0.0
     n = 0
     for j in range(J):
-        x = pts[j, 0]
-        y = pts[j, 1]
+        x = bary[j, 0] * lm[tri[j, 0], 0] + bary[j, 1] * lm[tri[j, 1], 0] + bary[j, 2] * lm[tri[j, 2], 0]
+        y = bary[j, 0] * lm[tri[j, 0], 1] + bary[j, 1] * lm[tri[j, 1], 1] + bary[j, 2] * lm[tri[j, 2], 1]
+        pts[j, 0] = x
+        pts[j, 1] = y
         if np.isfinite(x) and np.isfinite(y):
             sx += x
             sy += y
@@ -573,7 +570,7 @@ def _dot3(a, X, n, out, k):
     s1 = 0.0
     s2 = 0.0
     for i in range(n):
-        t = np.float64(a[i])  # (a may be float32)
+        t = a[i]
         s0 += t * X[0, i]
         s1 += t * X[1, i]
         s2 += t * X[2, i]
@@ -770,24 +767,22 @@ def _coarse_pre(YT, b, g00, YG0, yGy, inv_det, inv_yy, yb_all):
 
 
 @njit(cache=True, nogil=True)
-def estimate_frame(img, lm, keep, cf, tq, ci, wf, wq):
+def estimate_frame(img, lm, keep, use_keep, cf, ci, dims, wf, wu8, wq):
     """One BGR uint8 frame and its landmarks -> the ``single`` estimate (see the block comment above).
 
     Args:
         img: (H, W, 3) uint8 C-contiguous, H, W >= 2 (the linear table: the model's gamma is 1).
-        lm: (468, >=2) landmarks, float32 or float64. keep: (J,) bool (False positions are missing, as NaN
-            samples).
-        cf, tq, ci: the packed constants (:class:`FusedSingle`; ci starts with the sizes and offsets, tq holds T
-            and T^T, float32 when that holds them exactly). wf, wq: work arrays.
+        lm: (468, >=2) landmarks, float32 or float64. keep: (J,) bool, used when ``use_keep`` (False positions
+            are missing, as NaN samples).
+        cf, ci, dims: the packed constants (:class:`FusedSingle`). wf, wu8, wq: work arrays.
 
     Returns:
         the status (:data:`facelight_torch.light.core.STATUS`, or -1 for non-finite landmarks); the results are
         in ``wf``: sh (3, K) rows R, G, B, weights (J,), [status, d_x, d_y, d_z, intensity, ambient, confidence,
         rms], the points (J, 2).
     """
-    dims = ci
     J, K, D, F, NB = dims[_J], dims[_K], dims[_D], dims[_F], dims[_NB]
-    T = tq[dims[_oT]:dims[_oT] + J * K].reshape((J, K))
+    T = cf[dims[_oT]:dims[_oT] + J * K].reshape((J, K))
     sqrt_p = cf[dims[_oSP]:dims[_oSP] + J]
     G_full = cf[dims[_oG]:dims[_oG] + K * K].reshape((K, K))
     Ydirs = cf[dims[_oY]:dims[_oY] + D * K].reshape((D, K))
@@ -837,7 +832,7 @@ def estimate_frame(img, lm, keep, cf, tq, ci, wf, wq):
     flat = img.reshape(-1)
     size = flat.shape[0]
     W3 = 3 * W
-    inb = wq[10 * J:11 * J]
+    inb = wu8[0:J]
     rows = wq[0:10 * J].reshape((5, 2, J))  # each tap's byte offset, replaced by 8 bytes from its two rows
     wts = wf[dims[_wWTS]:dims[_wWTS] + 20 * J].reshape((5, 4, J))  # scratch (below: the fractions, then others)
     spare = wf[dims[_wWTS]:]  # the whole scratch slot (the last one), reused once the tap weights are spent
@@ -895,11 +890,9 @@ def estimate_frame(img, lm, keep, cf, tq, ci, wf, wq):
     # the samples as float32 values (I is RGB: the bytes' BGR reversed; NaN where missing) and the validity test
     # of estimate_single (no branches)
     sc = np.float32(0.2 / 255.0)
-    l0, l1, l2 = par[6], par[7], par[8]  # (scalars: the stores below cannot alias them)
-    missing = wq[11 * J:12 * J]  # the missing positions, in order
     n_valid = 0
     for j in range(J):
-        use = (inb[j] != 0) & keep[j]
+        use = (inb[j] != 0) & (keep[j] | (not use_keep))
         i0 = np.float64(np.float32(acc[2, j] * sc)) if use else np.nan
         i1 = np.float64(np.float32(acc[1, j] * sc)) if use else np.nan
         i2 = np.float64(np.float32(acc[0, j] * sc)) if use else np.nan
@@ -908,9 +901,8 @@ def estimate_frame(img, lm, keep, cf, tq, ci, wf, wq):
         I[j, 0] = i0
         I[j, 1] = i1
         I[j, 2] = i2
-        lum[j] = l0 * i0 + l1 * i1 + l2 * i2
+        lum[j] = par[6] * i0 + par[7] * i1 + par[8] * i2
         out_w[j] = 1.0 if good else 0.0
-        missing[j - n_valid] = j  # (overwritten by the next position when this one is valid)
         n_valid += 1 if good else 0
 
     # ---- the black test, the median (as estimate_single)
@@ -948,7 +940,7 @@ def estimate_frame(img, lm, keep, cf, tq, ci, wf, wq):
     # where missing), kept in B4[1:4] (B4[1 + c, k] = P[k, c]); the luminance's b = T^T y = P luma (y = X^T luma);
     # c = y^T y. The colour rows are needed at the chosen direction only (below): ybest . P[:, c].
     b = B4[0]
-    Tt = tq[dims[_oTt]:dims[_oTt] + K * J].reshape((K, J))
+    Tt = cf[dims[_oTt]:dims[_oTt] + K * J].reshape((K, J))
     X = wf[dims[_wACC]:dims[_wACC] + 3 * J].reshape((3, J))  # the colour rows (3, J)
     yv = lum0  # (the black test is done) y = W^(1/2) lum / scale, 0 where missing
     for j in range(J):
@@ -977,10 +969,12 @@ def estimate_frame(img, lm, keep, cf, tq, ci, wf, wq):
         # G = G_full - Tb^T Tb: the missing rows gathered, their Gram matrix as one BLAS product
         scratch = spare  # (the tap weights are spent)
         Tb = scratch[:n_bad * K].reshape((n_bad, K))
-        for i in range(n_bad):
-            j = missing[i]
-            for k in range(K):
-                Tb[i, k] = np.float64(T[j, k])
+        i = 0
+        for j in range(J):
+            if out_w[j] == 0:
+                for k in range(K):
+                    Tb[i, k] = T[j, k]
+                i += 1
         np.dot(Tb.T, Tb, A)
         for k in range(K):
             for l in range(K):
@@ -1014,9 +1008,9 @@ def estimate_frame(img, lm, keep, cf, tq, ci, wf, wq):
         for j in range(J):
             if out_w[j] > 0:
                 for k in range(K):
-                    tk = np.float64(T[j, k])
+                    tk = T[j, k]
                     for l in range(K):
-                        G[k, l] += tk * np.float64(T[j, l])
+                        G[k, l] += tk * T[j, l]
         # the grid search with this metric
         YG = spare[:D * K].reshape((D, K))  # (the tap weights are spent) Y G in one BLAS product
         np.dot(Ydirs, G, YG)
@@ -1157,18 +1151,12 @@ class FusedSingle:
                 off += a.size
             return np.concatenate(out) if out else np.zeros(0, dtype)
 
-        # T and T^T in float32 when that holds them exactly (the bundled models store T as float32): half the
-        # memory traffic, the same float64 arithmetic (the kernel widens every value it reads)
-        tq = pack([(_oT, est.T), (_oTt, est._Tt)], np.float64)
-        t32 = tq.astype(np.float32)
-        self.tq = t32 if np.array_equal(t32.astype(np.float64), tq) else tq
-        self.cf = pack([(_oSP, est.sqrt_p), (_oG, est._G_full), (_oY, est.Ydirs),
+        self.cf = pack([(_oT, est.T), (_oTt, est._Tt), (_oSP, est.sqrt_p), (_oG, est._G_full), (_oY, est.Ydirs),
                         (_oYT, est.Ydirs.T), (_oCO, np.stack([est._YG0_full, est._yGy_full, est._inv_det_full,
                                                                est._inv_yy_full])),
                         (_oYF, est.Yfine), (_oFI, np.stack([est._YG0_fine, est._yGy_fine])),
                         (_oRD, est.ridge_diag), (_oBA, barycentric), (_oPA, par)], np.float64)
-        ci = pack([(_oTRI, triangles), (_oNB, nb), (_oCNT, cnt)], np.int64)  # after the sizes and offsets:
-        dims[[_oTRI, _oNB, _oCNT]] += _NDIMS
+        self.ci = pack([(_oTRI, triangles), (_oNB, nb), (_oCNT, cnt)], np.int64)
         # the tap weights' slot is reused once they are spent: the missing rows (n_bad K), the coarse Y G (D K),
         # the fine candidates' Y and G Y (2 NB K); so it holds the largest of these, not only the 20 J tap weights
         scratch = max(20 * J, J * K, D * K, 2 * NB * K)
@@ -1176,10 +1164,9 @@ class FusedSingle:
                  (_wI, 3 * J), (_wB4, 4 * K), (_wG, K * K), (_wA, K * K), (_wE, K), (_wYB, D),
                  (_wV1, K), (_wV2, K), (_wV3, K), (_wACC, 3 * J), (_wWTS, scratch)]
         self.wf = pack([(slot, np.zeros(n)) for slot, n in sizes], np.float64)
-        self.ci = np.concatenate([dims, ci])
-        self.dims = self.ci[:_NDIMS]
-        dims = self.dims
-        self.wq = np.zeros(12 * J, np.uint64)  # the taps' bytes (10 J), the in-image flags (J), missing (J)
+        self.dims = dims
+        self.wu8 = np.zeros(J, np.uint8)
+        self.wq = np.zeros(10 * J, np.uint64)
         self.no_keep = np.ones(J, np.bool_)
         self.est = est
         self.frame_key = None  # (image shape, landmarks shape, landmarks dtype) of the last accepted frame
@@ -1216,5 +1203,8 @@ class FusedSingle:
     def run(self, image: np.ndarray, landmarks: np.ndarray, keep: np.ndarray | None) -> int:
         """One frame: (H, W, 3) uint8 C-contiguous BGR (H, W >= 2), (468, >=2) float32/float64 landmarks,
         optional (J,) bool positions to use. Returns the status (-1: non-finite landmarks)."""
-        return int(estimate_frame(image, landmarks, self.no_keep if keep is None else keep, self.cf, self.tq,
-                                  self.ci, self.wf, self.wq))
+        if keep is None:
+            return int(estimate_frame(image, landmarks, self.no_keep, False, self.cf, self.ci, self.dims, self.wf,
+                                      self.wu8, self.wq))
+        return int(estimate_frame(image, landmarks, keep, True, self.cf, self.ci, self.dims, self.wf, self.wu8,
+                                  self.wq))
