@@ -99,6 +99,39 @@ def test_fused_returns_own_arrays_and_checks_visible():
         MODEL.estimate_image(img, lm, np.ones(3, bool))
 
 
+def test_frames_after_an_accepted_one_are_still_checked():
+    """The per-frame check is short once a frame of the same shapes was accepted (``FusedSingle.frame_key``):
+    frames that differ only in what the short check skips still take the path the full check gives them."""
+    m = FaceLightModel.load(default_model_path())
+    img, lm = _shaded(seed=11), _face()
+    first = m.estimate_image(img, lm)
+    assert m._fused.frame_key is not None and first.usable
+    for name, im, l in [("Fortran-order image", np.asfortranarray(img), lm),
+                        ("non-contiguous image", np.ascontiguousarray(img[:, ::-1])[:, ::-1], lm),
+                        ("no landmarks", img, None),
+                        ("non-finite landmark", img, np.where(np.arange(468)[:, None] == 3, np.nan, lm)),
+                        ("float32 landmarks", img, lm.astype(np.float32)), ("three columns", img, np.c_[lm, np.zeros(468)])]:
+        a, b = m.estimate_image(im, l), _two_call(m, np.ascontiguousarray(im), l)
+        assert (a.usable, a.reason) == (b.usable, b.reason), name
+        if b.usable:
+            assert np.abs(a.sh - b.sh).max() <= 1e-6 * np.abs(b.sh).max(), name
+    assert np.array_equal(m.estimate_image(img, lm).sh, first.sh)
+
+
+def test_estimator_follows_the_settings():
+    """``FaceLightModel.estimator`` is rebuilt when the settings are replaced by different ones, kept when they
+    are the same object or equal."""
+    import dataclasses
+
+    m = FaceLightModel.load(default_model_path())
+    e = m.estimator
+    assert m.estimator is e
+    m.settings = dataclasses.replace(m.settings)  # equal, another object
+    assert m.estimator is e
+    m.settings = dataclasses.replace(m.settings, black_level=m.settings.black_level + 0.01)
+    assert m.estimator is not e and m.estimator.settings.black_level == m.settings.black_level
+
+
 def test_fused_matches_torch_on_demo_frames():
     """Against the torch estimator (float64 solve, its own float32 sampling) on the bundled recording."""
     av = pytest.importorskip("av")
