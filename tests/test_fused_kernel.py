@@ -110,7 +110,8 @@ def test_frames_after_an_accepted_one_are_still_checked():
                         ("non-contiguous image", np.ascontiguousarray(img[:, ::-1])[:, ::-1], lm),
                         ("no landmarks", img, None),
                         ("non-finite landmark", img, np.where(np.arange(468)[:, None] == 3, np.nan, lm)),
-                        ("float32 landmarks", img, lm.astype(np.float32)), ("three columns", img, np.c_[lm, np.zeros(468)])]:
+                        ("float32 landmarks", img, lm.astype(np.float32)),
+                        ("three columns", img, np.c_[lm, np.zeros(468)])]:
         a, b = m.estimate_image(im, l), _two_call(m, np.ascontiguousarray(im), l)
         assert (a.usable, a.reason) == (b.usable, b.reason), name
         if b.usable:
