@@ -334,8 +334,11 @@ def benchmark(onnx_path: str | Path, npz_path: str | Path | None = None, repeats
               source: str = "demo", rounds: int = 5) -> dict[str, float]:
     """Median microseconds of one estimate (sampling included) in onnxruntime (1 thread), torch and numpy:
     the median over ``rounds`` interleaved rounds of each one's median over ``repeats`` calls (wall clock;
-    ``*_cpu_us``: the calling thread's CPU time, less sensitive to other jobs). ``numpy_kernel_us``: the numpy
-    path's compiled call alone (``numpy_us`` less it is the Python side around it)."""
+    ``*_cpu_us``: the calling thread's CPU time, less sensitive to other jobs). ``numpy_us`` is one pass (the
+    model's landmark pull off: the video loop's call); ``numpy_kernel_us``: its compiled call alone (``numpy_us``
+    less it is the Python side around it). With a model that has a landmark pull, also ``pull_remove_us`` (the
+    video loop's per-frame removal of the previous light's pull) and ``numpy_two_pass_us`` (``estimate_image``
+    with the pull's second pass, as ``facelight evaluate yale --landmarks image``)."""
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     import torch
 
@@ -345,7 +348,8 @@ def benchmark(onnx_path: str | Path, npz_path: str | Path | None = None, repeats
 
     torch.set_num_threads(1)
     om = OnnxLightModel.load(onnx_path, threads=1)
-    nm = FaceLightModel.load(npz_path or default_model_path())
+    nm_file = FaceLightModel.load(npz_path or default_model_path())
+    nm = nm_file.one_pass()  # one estimate per frame (the loop's); the pull's two passes are timed on their own
     img, lm, what = _bench_inputs(nm, source=source)
     if lm is None:
         rng = np.random.default_rng(1)
@@ -367,6 +371,10 @@ def benchmark(onnx_path: str | Path, npz_path: str | Path | None = None, repeats
         fused = nm._fused_for(nm.estimator, img, lm)
         if fused is not None:  # the numpy path's compiled call alone (the rest of numpy_us is the Python side)
             fns["numpy_kernel_us"] = lambda: fused.run(img, lm, None)
+        if nm_file.use_pull:
+            d_head = np.array([0.3, 0.2, 0.93])
+            fns["pull_remove_us"] = lambda: nm_file.pull.remove(lm, d_head)
+            fns["numpy_two_pass_us"] = lambda: nm_file.estimate_image(img, lm)
     runs: dict[str, list[tuple[float, float]]] = {k: [] for k in fns}
     with torch.inference_mode():
         for _ in range(max(1, rounds)):
@@ -557,6 +565,10 @@ def main(argv: list[str] | None = None) -> int:
     if "numpy_kernel_us" in r:
         print(f"    of which the compiled call {r['numpy_kernel_us']:8.1f} us ({r['numpy_kernel_cpu_us']:.1f} us CPU), "
               f"the Python side about {r['numpy_us'] - r['numpy_kernel_us']:.1f} us")
+    if "numpy_two_pass_us" in r:
+        print(f"  landmark pull: removal {r['pull_remove_us']:8.1f} us ({r['pull_remove_cpu_us']:.1f} us CPU; the video "
+              f"loop's, per frame); numpy with the second pass {r['numpy_two_pass_us']:8.1f} us "
+              f"({r['numpy_two_pass_cpu_us']:.1f} us CPU; facelight evaluate yale --landmarks image)")
     if "numpy_two_call_us" in r:
         print(f"  numpy, two calls (sampling, then solve: the previous path) {r['numpy_two_call_us']:8.1f} us "
               f"({r['numpy_two_call_cpu_us']:.1f} us CPU)")
