@@ -376,18 +376,24 @@ def evaluate_observations(model: FaceLightModel, obs: "Observations | Observatio
     (N,) (:func:`facelight_torch.light.core.ambient_share`, 1 where flagged) and ``direction`` (N, 3) the
     reported directions."""
     est = model.estimator
-    ang, flagged, models, share, dirs = [], [], [], [], []
+    parts = []  # scored block by block: no block's estimates outlive it
     for blk in iter_blocks(obs):
         I = blk.intensities if cols is None else blk.intensities[:, cols]
-        for i in range(len(I)):
-            r = est.estimate(I[i])
-            models.append(r.model)
-            flagged.append(not r.usable)
-            share.append(r.ambient_share)
-            dirs.append(r.direction)
-            ang.append(float(angle_deg(r.direction, blk.directions[i])) if r.usable else np.nan)
-    return {"angle": np.array(ang, np.float64), "flagged": np.array(flagged, bool), "models": models,
-            "ambient_share": np.array(share, np.float64), "direction": np.array(dirs, np.float64).reshape(-1, 3)}
+        parts.append(score_estimates([est.estimate(I[i]) for i in range(len(I))], blk.directions))
+    if not parts:
+        return score_estimates([], np.zeros((0, 3)))
+    return {k: sum((p[k] for p in parts), []) if k == "models" else np.concatenate([p[k] for p in parts])
+            for k in parts[0]}
+
+
+def score_estimates(results: list, directions: np.ndarray) -> dict:
+    """The fields of :func:`evaluate_observations` for estimates ``results`` (N,) against true directions
+    ``directions`` (N, 3) (NaN angle where an estimate is unusable)."""
+    return {"angle": np.array([float(angle_deg(r.direction, d)) if r.usable else np.nan
+                               for r, d in zip(results, directions)], np.float64),
+            "flagged": np.array([not r.usable for r in results], bool), "models": [r.model for r in results],
+            "ambient_share": np.array([r.ambient_share for r in results], np.float64),
+            "direction": np.array([r.direction for r in results], np.float64).reshape(-1, 3)}
 
 
 def directionless_direction(model: FaceLightModel, obs: "Observations | ObservationBlocks",

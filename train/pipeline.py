@@ -25,7 +25,7 @@ from facelight_torch.errors import FacelightError
 from facelight_torch.light.model import sample_images
 
 from .config import TrainConfig
-from .fit import FitOptions, ObservationBlocks, Observations, evaluate_observations, fit_model
+from .fit import FitOptions, ObservationBlocks, Observations, evaluate_observations, fit_model, score_estimates
 
 __all__ = ["train", "load_training_data", "fit_fold", "cross_validate", "debias_landmarks", "ensure_rendered",
            "known_head_frame", "landmark_noise", "ShardLandmarks", "candidate_positions", "rescore_cv", "format_cv", "cv_folds",
@@ -626,20 +626,11 @@ def evaluate_images(model, observations, select: np.ndarray) -> dict:
     """Run ``model.estimate_image`` (the product's per-image path: sampling, estimate, the landmark pull's second
     pass when the model has one and its setting is on) on the images of ``select`` (N,) bool with their own
     landmarks; returns what :func:`evaluate_observations` returns (angles against the head-frame labels)."""
-    from facelight_torch.light.core import angle_deg
-
-    ang, flagged, models, share, dirs = [], [], [], [], []
     lm = observations.image_landmarks
-    for i in np.flatnonzero(select):
-        face = lm[i] if np.isfinite(lm[i, :, :2]).all() else None
-        r = model.estimate_image(observations.images[i], face)
-        models.append(r.model)
-        flagged.append(not r.usable)
-        share.append(r.ambient_share)
-        dirs.append(r.direction)
-        ang.append(float(angle_deg(r.direction, observations.directions[i])) if r.usable else np.nan)
-    return {"angle": np.array(ang, np.float64), "flagged": np.array(flagged, bool), "models": models,
-            "ambient_share": np.array(share, np.float64), "direction": np.array(dirs, np.float64).reshape(-1, 3)}
+    idx = np.flatnonzero(select)
+    results = [model.estimate_image(observations.images[i], lm[i] if np.isfinite(lm[i, :, :2]).all() else None)
+               for i in idx]
+    return score_estimates(results, observations.directions[idx])
 
 
 def rescore_cv(cfg: TrainConfig, fold_dir: Path, overrides: dict | None = None, progress: bool = True) -> dict:
