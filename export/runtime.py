@@ -244,11 +244,10 @@ class OnnxLightModel:
         For a grey image ``sh`` is (1, K) (like the numpy model), else (3, K) rows R, G, B. With a landmark pull
         (:attr:`use_pull`), a second pass as :meth:`facelight_torch.light.model.FaceLightModel.estimate_image`.
         """
-        e = self._estimate_once(image, landmarks, visible)
-        if not self.use_pull or not e.usable or not e.has_direction:
-            return e
-        e2 = self._estimate_once(image, self.pull.remove(landmarks, e.direction), visible)
-        return e2 if e2.usable else e
+        from facelight_torch.face.landmark_pull import estimate_without_pull
+
+        return estimate_without_pull(self._estimate_once, self.pull if self.use_pull else None, image, landmarks,
+                                     visible)
 
     def _estimate_once(self, image: np.ndarray, landmarks: np.ndarray | None,
                        visible: np.ndarray | None) -> Estimate:

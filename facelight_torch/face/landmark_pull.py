@@ -44,7 +44,7 @@ import numpy as np
 
 from facelight_torch.errors import FacelightError, ModelFileError
 
-__all__ = ["LandmarkPull", "PULL_DEGREES", "eye_frame_offsets"]
+__all__ = ["LandmarkPull", "PULL_DEGREES", "eye_frame_offsets", "estimate_without_pull"]
 
 PULL_DEGREES = (1, 2)  # the SH bands of the light direction a pull may use
 N_LANDMARKS = 468
@@ -239,3 +239,23 @@ class LandmarkPull:
             return cls(np.asarray(arrays["pull_coefficients"]), np.asarray(arrays["pull_limit"]))
         except (FacelightError, ValueError, TypeError) as e:
             raise ModelFileError(f"{source}: malformed {e}") from None
+
+
+def estimate_without_pull(estimate_once, pull: "LandmarkPull | None", image: np.ndarray, landmarks,
+                          visible=None):
+    """The landmark pull's two passes around one-pass estimator ``estimate_once(image, landmarks, visible)``:
+    estimate, then (with a ``pull``, for a usable estimate with a direction) estimate again on the landmarks minus
+    that light's pull (:meth:`LandmarkPull.remove`); the second estimate, or the first when the second is
+    unusable. ``pull`` None: one pass. Used by ``FaceLightModel`` and ``OnnxLightModel.estimate_image``.
+
+    Example:
+        >>> from types import SimpleNamespace as E
+        >>> once = lambda img, lm, vis: E(usable=True, has_direction=True, direction=np.array([0.0, 0.0, 1.0]), lm=lm)
+        >>> estimate_without_pull(once, None, None, "landmarks").lm     # no pull: the one pass
+        'landmarks'
+    """
+    e = estimate_once(image, landmarks, visible)
+    if pull is None or not e.usable or not e.has_direction:
+        return e
+    e2 = estimate_once(image, pull.remove(landmarks, e.direction), visible)
+    return e2 if e2.usable else e

@@ -31,7 +31,7 @@ from facelight_torch.atomic import atomic_path
 from facelight_torch.errors import ModelFileError, read_bytes
 from facelight_torch.light.core import LUMA_BGR, NO_FACE, Estimate
 from facelight_torch.light.estimator import EstimatorSettings, LightEstimator
-from facelight_torch.face.landmark_pull import LandmarkPull
+from facelight_torch.face.landmark_pull import LandmarkPull, estimate_without_pull
 from facelight_torch.face.positions import SamplePositions
 from facelight_torch.face.sampling import (DEFAULT_FOOTPRINT, footprint_radius, point_spread, sample_footprint,
                                            sample_image)
@@ -231,11 +231,8 @@ class FaceLightModel:
         solve, no per-call allocation but the returned arrays); anything else samples, then solves."""
         if not isinstance(image, np.ndarray) or image.dtype != np.uint8:
             raise TypeError(f"image must be a uint8 numpy array, got {getattr(image, 'dtype', type(image).__name__)}")
-        e = self._estimate_once(image, landmarks, visible)
-        if not self.use_pull or not e.usable or not e.has_direction:
-            return e
-        e2 = self._estimate_once(image, self.pull.remove(landmarks, e.direction), visible)
-        return e2 if e2.usable else e
+        return estimate_without_pull(self._estimate_once, self.pull if self.use_pull else None, image, landmarks,
+                                     visible)
 
     def _estimate_once(self, image: np.ndarray, landmarks: np.ndarray | None,
                        visible: np.ndarray | None) -> Estimate:
