@@ -21,7 +21,7 @@ from an ``If`` on "every position valid" (:data:`IF_MODE` ``"metric"``): constan
 the downdate, the float32 ``G Y^T`` and the closed-form eigenvalue (53 nodes). Measured under load 6-8 from other
 jobs, interleaved with the previous graph: all-valid frames (the studio clip: 20 of 20 sampled frames) 290 ->
 250 us; the demo recording's frames (0 of 30 all valid: a median of 32 clipped positions) unchanged (~360 us). An
-``If`` around the whole solve (``"solve"``, the all-valid solve with every grid term a constant table) was no
+``If`` around the whole solve (the all-valid solve with every grid term a constant table; removed) was no
 faster there (247 us) and ran the missing-position frames' 185 nodes inside a subgraph. The floor of any graph of
 this estimate here: the 48 000-byte GatherElements with given indices, its Cast, weighted sum and one float64
 MatMul take 65-70 us (8 nodes; the gather alone ~35 us), the sampler from ``points`` 104 us (65 nodes).
@@ -61,8 +61,8 @@ from facelight_torch.light.core import C1, STATUS_NUMERICAL, STATUS_OK, STATUS_T
 __all__ = ["single_graph"]
 
 #: where the graph's If on "every position valid" sits: around the metric's terms ("metric", shipped: the rest of
-#: the solve is shared), around the whole solve ("solve": a short all-valid solve; slower on frames with missing
-#: positions, whose nodes then run inside a subgraph) or nowhere ("none": the downdate for every frame)
+#: the solve is shared) or nowhere ("none": the downdate for every frame; ~8 % faster on frames with missing
+#: positions, kept for re-measurement). An If around the whole solve was slower on those frames and was removed
 IF_MODE = "metric"
 
 
@@ -110,9 +110,9 @@ def single_graph(est, opset: int = 17, broad=None):
     """The ONNX ModelProto of a :class:`~facelight_torch.light.fast_single.FastSingleEstimator` (inputs ``image``
     uint8 [H, W, 3], ``points`` float32 [J, 2]; outputs as :data:`export.wrapper.ESTIMATOR_OUTPUTS`).
 
-    The solve runs in an ``If`` on "every position valid" (most video frames): that branch
-    (:func:`_all_valid_solve`) uses the all-valid metric's terms as constants; the other
-    (:func:`_general_solve`) downdates them for the missing rows.
+    The metric's terms come from an ``If`` on "every position valid" (:data:`IF_MODE`): constants of the all-valid
+    metric (:func:`_metric_terms_full`) in that branch, the downdate for the missing rows (:func:`_metric_terms`)
+    in the other; the rest of the solve (:func:`_general_solve`) is shared.
 
     ``broad``: a :class:`~facelight_torch.light.estimator.LightEstimator` with solver ``auto`` and choice rule
     ``broad`` (same T, weights and settings as ``est`` but the solver): the graph then adds the broad rule's step
@@ -162,18 +162,6 @@ def single_graph(est, opset: int = 17, broad=None):
         sh, rms, conf, choice = _broad_step(g, broad, est, dict(W, status=status, scl=scl, n=n), npd, TD)
         vec = op("Concat", op("Reshape", sh, i64(-1)), W["ia"], op("Reshape", conf, i64(1)),
                  op("Reshape", rms, i64(1)), axis=0)
-    elif IF_MODE == "solve":  # the frequent frame (every position valid) in its own short branch
-        vi = onnx.helper.make_tensor_value_info
-        branches = []
-        for k, (fn, label) in enumerate(((_all_valid_solve, "all_valid"), (_general_solve, "missing"))):
-            b = _Builder(onnx, consts=g)
-            b._n = (k + 1) * 1_000_000
-            bvec, bdir = fn(b, est, V, npd, TD)[:2]
-            outs = [b.named(f"{label}_vec", "Identity", bvec), b.named(f"{label}_dir", "Identity", bdir)]
-            branches.append(onnx.helper.make_graph(b.nodes, label, [], [vi(o, TD, None) for o in outs],
-                                                   initializer=b.inits))
-        vec, direction = op("If", op("Equal", n, fD(float(J))), n_out=2, then_branch=branches[0],
-                            else_branch=branches[1])
     else:  # the metric's terms in an If: constants when every position is valid, else the downdate
         vi = onnx.helper.make_tensor_value_info
         keys = ("G", "g00", "h", "q", "det", "rel")
@@ -376,61 +364,6 @@ def _outputs(g: _Builder, est, P: dict, scl, rms, conf, npd):
              axis=0)
     direction = op("Mul", op("Slice", P["d4"], i64(0), i64(3)), P["hasD"])
     return vec, direction, sh3, ia
-
-
-def _all_valid_solve(g: _Builder, est, V: dict, npd, TD):
-    """The solve of a frame whose J positions are all valid: the metric is the all-valid one, so the coarse and
-    fine grids' terms (``Y G e0``, ``diag(Y G Y^T)`` and the 2x2 determinants) and the confidence's information
-    term are constants. The light is solved in image units (the normalisation only scales ``rms``).
-    Returns (vec, direction)."""
-    import torch
-    from onnx import TensorProto as TP
-
-    from facelight_torch.light.fast_single import _sym3_min_eigenvalue
-
-    op, c = g.op, g.const
-    st = est.settings
-    J = est.J
-    f32 = np.float32
-    arr = lambda name: getattr(est, name).detach().cpu().numpy()  # noqa: E731
-    i64 = lambda *v: c(np.array(v, np.int64))  # noqa: E731
-    fD = lambda v: c(np.array(v, npd))  # noqa: E731
-    fF = lambda v: c(np.array(v, f32))  # noqa: E731
-    G = arr("G_full").astype(np.float64)
-    g00 = float(G[0, 0])
-    B4 = op("MatMul", V["I4"], c(arr("Tp").astype(npd)))  # (4, K) (W I)^T T, image units
-    cc = op("ReduceSumSquare", op("Mul", V["lum"], c(arr("p").astype(npd) ** 0.5)), keepdims=0)
-    # coarse: F of every direction in float32 from the constant terms (a ranking; the winner is candidate 0 below)
-    YdT = arr("YdirsT").astype(np.float64)
-    GY = G @ YdT
-    h, q = GY[:1], (GY * YdT).sum(0, keepdims=True)  # (1, D)
-    det = q * (g00 * (1.0 - 1e-12)) - h * h
-    b = op("Cast", op("Slice", B4, i64(0), i64(1), i64(0)), to=TP.FLOAT) if TD != TP.FLOAT else \
-        op("Slice", B4, i64(0), i64(1), i64(0))  # (1, K)
-    b0 = op("Gather", op("Reshape", b, i64(-1)), c(np.array(0, np.int64)))
-    Fco = _solve2(g, c(h.astype(f32)), c(q.astype(f32)), b0, op("MatMul", b, c(YdT.astype(f32))), False,
-                  fF(g00), fF, c(det.astype(f32)))[0]
-    best = op("ArgMax", Fco, axis=1, keepdims=0)  # (1,)
-    # fine: the candidates' rows of constant tables, per coarse winner
-    cand = arr("cand").astype(np.int64)  # (D, 1 + n)
-    Yall = arr("Yall").astype(np.float64)
-    ci = op("Reshape", op("Gather", c(cand), best, axis=0), i64(-1))  # (1 + n,)
-    Yc = op("Gather", c(Yall.astype(npd)), ci, axis=0)  # (1 + n, K)
-    YcT = op("Transpose", Yc, perm=[1, 0])
-    hall = arr("YG0_all").astype(np.float64)
-    qall = arr("yGy_all").astype(np.float64)
-    hc_t, qc_t = hall[cand], qall[cand]  # (D, 1 + n)
-    detc = qc_t * (g00 * (1.0 - 1e-12)) - hc_t * hc_t
-    hc, qc, dc = (op("Gather", c(t.astype(npd)), best, axis=0) for t in (hc_t, qc_t, detc))  # (1, 1 + n)
-    P = _pick_fine(g, est, B4, Yc, YcT, ci, hc, qc, fD(g00), npd, TD, dc)
-    rms = op("Mul", op("Sqrt", op("Mul", op("Max", op("Sub", cc, P["F_i"]), fD(0.0)), fD(1.0 / J))), V["inv"])
-    # confidence: n = J and the information term of the all-valid metric (the float32 closed form, as torch)
-    info = max(float(_sym3_min_eigenvalue(torch.from_numpy(G[1:4, 1:4]))), 0.0)
-    rel = min(float(npd(info) * npd(1.0 / max(est.lam_ref, 1e-300))), 1.0)
-    den = op("Add", fD(1.0), op("Mul", *[op("Mul", rms, fD(0.5 / st.noise_sigma))] * 2))
-    conf = op("Clip", op("Mul", op("Div", fD(math.sqrt(rel)), den), P["hasD"]), fD(0.0), fD(1.0))
-    vec, direction, _, _ = _outputs(g, est, P, None, rms, conf, npd)
-    return vec, direction
 
 
 def _general_solve(g: _Builder, est, V: dict, npd, TD, M: dict | None = None):

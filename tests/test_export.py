@@ -377,11 +377,10 @@ def test_auto_graph_removes_the_lobe_offset(small_model):
             assert np.abs(o1["sh"] - want).max() <= 1e-5 * np.abs(want).max(), name
         else:
             np.testing.assert_array_equal(o1["sh"], o0["sh"])
-@pytest.mark.parametrize("mode", ["solve", "none"])
+@pytest.mark.parametrize("mode", ["none"])
 def test_if_layout_variants_match_torch(small_model, monkeypatch, mode):
-    """The alternative layouts of the graph's If (``IF_MODE = "solve"``: the whole solve per branch, the all-valid
-    one from constant tables; ``"none"``: no If, the downdate for every frame; kept for re-measurement, not
-    shipped) pass the same export check on frames of both kinds."""
+    """The alternative layout of the graph's If (``IF_MODE = "none"``: no If, the downdate for every frame; kept
+    for re-measurement, not shipped) passes the same export check on frames of both kinds."""
     from export import fast_graph
     from export.cli import check_cases, check_estimator
     from export.wrapper import export_estimator_bytes
@@ -389,7 +388,7 @@ def test_if_layout_variants_match_torch(small_model, monkeypatch, mode):
     monkeypatch.setattr(fast_graph, "IF_MODE", mode)
     b = export_estimator_bytes(small_model)
     has_if = any(n.op_type == "If" for n in onnx.load_from_string(b).graph.node)
-    assert has_if == (mode == "solve")
+    assert not has_if
     worst = check_estimator(b, small_model, check_cases(small_model, np.random.default_rng(3), n_random=8, yale=False))
     assert worst.pop("all_valid") >= 1 and worst.pop("missing") >= 1
     assert all(v <= 1e-4 for v in worst.values())
