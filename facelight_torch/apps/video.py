@@ -528,6 +528,79 @@ def _light_fields(sh: np.ndarray, direction_only: bool = False) -> dict:
     return {"sh": [[_r(v) for v in row] for row in s9.tolist()], "direction": d, "intensity": _r(inten)}
 
 
+class LightPath:
+    """The loop's per-frame light path, one per stream: remove the landmark pull of the previous frame's light,
+    estimate once, :class:`~facelight_torch.light.temporal.BroadGate`, head -> camera frame, the temporal filter,
+    camera -> head frame for the compositor. ``facelight run`` calls it per frame and ``python -m export.runtime
+    --bench`` times it (hot and with cold caches, as in the loop).
+
+    Only the degree-2 part of the light leaves the loop (``lighting.jsonl``'s ``sh`` 3 x 9, the compositor's
+    light): the filter works coefficient by coefficient (its scale and speed read bands 0 and 1), so the estimate's
+    degree-2 part is turned (:class:`~facelight_torch.light.sh_numpy.Degree2Rotation`, one (9, 9) matrix per frame,
+    its transpose for the way back) and filtered, not its bands 3 and 4 (the same numbers, less work).
+
+    Args:
+        model: a loaded model (``estimate_image``, ``degree``). pull: its landmark pull or None.
+        pull_mode: "previous" (remove the previous frame's light's pull), "two-pass" or "off" (``model`` does the
+            rest). filter_settings: :class:`~facelight_torch.light.temporal.FilterSettings` or None.
+
+    Example:
+        >>> lp = LightPath(model.one_pass())
+        >>> est = lp.estimate(frame, landmarks, np.eye(3), 0.0)          # head pose R = I
+        >>> usable, sh_cam, sh_f, sh_head = lp.filter(est, np.eye(3), 0.0)
+        >>> usable, sh_f.shape, sh_head.shape
+        (True, (3, 9), (3, 9))
+    """
+
+    def __init__(self, model, pull=None, pull_mode: str = DEFAULT_PULL, filter_settings=None) -> None:
+        from facelight_torch.light.sh_numpy import Degree2Rotation
+        from facelight_torch.light.temporal import BroadGate, LightFilter
+
+        self.model, self.pull, self.pull_mode = model, pull, pull_mode
+        self.filt = LightFilter(filter_settings)
+        self.gate = BroadGate(self.filt.settings.broad_hold_s)  # auto: the broad light only once it has persisted
+        self.prev_dir = None  # the last filtered light's camera-frame direction (while it has one), for "previous"
+        self.degree = min(int(model.degree), 2)  # the part turned and filtered (degree 2, or the model's if lower)
+        self._rot = Degree2Rotation() if self.degree == 2 else None
+        self.D = None  # this frame's (k, k) head -> camera matrix, k = (degree + 1)^2 (None without a face)
+
+    def estimate(self, image: np.ndarray, landmarks: np.ndarray, rotation: np.ndarray, t: float,
+                 visible: np.ndarray | None = None):
+        """This frame's estimate (head frame), after the gate: landmarks (468, 2), head pose ``rotation`` (3, 3)."""
+        lm = landmarks
+        if self.pull is not None and self.prev_dir is not None and self.pull_mode == "previous":
+            lm = self.pull.remove(lm, rotation.T @ self.prev_dir)  # camera -> head frame: R^T d
+        return self.gate.select(self.model.estimate_image(image, lm, visible=visible), t)
+
+    def filter(self, est, rotation: np.ndarray | None, t: float):
+        """(usable, sh_cam (C, 9) this frame's light in the camera frame or None, sh_f (C, 9) the filtered light
+        (camera frame) or None, sh_head (3, 9) the filtered light in the head frame for the compositor or None);
+        ``rotation`` None: no face this frame. (C, k) with k = 4 for a degree-1 model.)"""
+        from facelight_torch.light.sh_numpy import sh_rotation_np
+
+        usable = bool(est is not None and est.usable and _finite(est.sh) and math.isfinite(est.confidence))
+        # head -> camera frame: sh @ D = rotate_sh(sh, R); the way back (camera -> head) is D's transpose
+        D = None
+        if rotation is not None:
+            D = self._rot(rotation) if self._rot is not None else sh_rotation_np(rotation, self.degree)
+        self.D = D
+        sh_cam = est.sh[:, :(self.degree + 1) ** 2] @ D if usable else None
+        sh_f = self.filt.update(sh_cam, float(est.confidence) if usable else 0.0, t)
+        if sh_f is not None and not _finite(sh_f):
+            self.filt.reset()
+            sh_f = None
+        sh_head = None
+        if rotation is not None and sh_f is not None:
+            sh9 = sh_f if sh_f.shape[0] == 3 else np.repeat(sh_f[:1], 3, axis=0)
+            sh_head = sh9 @ D.T  # camera -> head frame (rotate_sh(sh9, R^T)), for the compositor
+        return usable, sh_cam, sh_f, sh_head
+
+    def remember(self, direction, est) -> None:
+        """After a usable frame: its filtered light's camera-frame ``direction`` (3,) is the next frame's pull,
+        while the raw estimate has a direction."""
+        self.prev_dir = np.asarray(direction, np.float64) if est.has_direction else None
+
+
 def run_video(input_path: str | os.PathLike | None, out_dir: str | os.PathLike, model: str | os.PathLike | None = None,
               object_name: str = "nose", camera: int | None = None, max_frames: int | None = None,
               video: bool = True, gamma: float | None = None, focal: float | None = None, fps: float = 30.0,
@@ -579,9 +652,7 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
     import cv2
 
     from facelight_torch.atomic import atomic_path
-    from facelight_torch.light.temporal import BroadGate, LightFilter
     from facelight_torch.face.tracking import HeadTracker, tracker_template
-    from facelight_torch.light.sh_numpy import sh_rotation_np
 
     t0_frame, frame0 = first
     H, W = frame0.shape[:2]
@@ -602,7 +673,6 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
         from facelight_torch.face.visibility import PositionVisibility
 
         vis = PositionVisibility(model.positions, np.asarray(tracker_template(), np.float64))
-    filt = LightFilter(filter_settings)
     # the light's pull on the tracked landmarks (face/landmark_pull.py): "previous" removes the pull of the last
     # frame's filtered light (camera frame, turned into this frame's head frame) before the one estimate
     pull = getattr(model, "pull", None) if getattr(model, "use_pull", False) else None
@@ -611,8 +681,7 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
         model = model.one_pass()
     if landmark_pull == "off":
         pull = None
-    prev_dir = None  # the last filtered light's camera-frame direction (while it has one), for "previous"
-    gate = BroadGate(filt.settings.broad_hold_s)  # auto: the broad light only once it has persisted
+    light = LightPath(model, pull, landmark_pull, filter_settings)
     total = src.count if max_frames is None else (min(src.count, max_frames) if src.count else max_frames)
     bar = None
     if progress:
@@ -658,28 +727,14 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
                         cv2.LUT(frame[rr, cc], lut, dst=est_frame[rr, cc])
                         img = est_frame
                     keep = vis.mask(res.rotation, res.translation, res.landmarks) if vis is not None else None
-                    lm = res.landmarks
-                    if pull is not None and prev_dir is not None and landmark_pull == "previous":
-                        lm = pull.remove(lm, res.rotation.T @ prev_dir)  # camera -> head frame: R^T d
-                    est = gate.select(model.estimate_image(img, lm, visible=keep), float(t))
+                    est = light.estimate(img, res.landmarks, res.rotation, float(t), keep)
                 d, kd = time.perf_counter(), time.thread_time_ns()
-                usable = bool(est is not None and est.usable and _finite(est.sh) and math.isfinite(est.confidence))
-                # head -> camera frame: sh @ D = rotate_sh(sh, R); the way back (camera -> head) is D's transpose
-                D = sh_rotation_np(res.rotation, model.degree) if res is not None else None
-                sh_cam = est.sh @ D if usable else None
-                sh_f = filt.update(sh_cam, float(est.confidence) if usable else 0.0, float(t))
-                if sh_f is not None and not _finite(sh_f):
-                    filt.reset()
-                    sh_f = None
-                sh_head = None
-                if res is not None and sh_f is not None:
-                    sh9 = sh_f[:, :9] if sh_f.shape[0] == 3 else np.repeat(sh_f[:1, :9], 3, axis=0)
-                    sh_head = sh9 @ D[:9, :9].T  # camera -> head frame (rotate_sh(sh9, R^T)), for the compositor
+                usable, sh_cam, sh_f, sh_head = light.filter(est, res.rotation if res is not None else None, float(t))
                 e, ke = time.perf_counter(), time.thread_time_ns()
                 drawn = video and sh_head is not None
                 if drawn:  # queue the GL work; the inset and the JSON line are made while llvmpipe draws
                     comp.submit(res.rotation, res.translation, sh_head, asset)
-                    inset = light_inset(sh9, height=48)
+                    inset = light_inset(sh_f if sh_f.shape[0] == 3 else np.repeat(sh_f[:1], 3, axis=0), height=48)
                 e2, ke2 = time.perf_counter(), time.thread_time_ns()
                 rec: dict[str, Any] = {"frame": n, "t": _r(t), "face": res is not None, "usable": usable,
                                        "held": bool(res is not None and not usable and sh_f is not None)}
@@ -695,7 +750,7 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
                     rec["model"] = est.model if usable else None  # auto: the light used (after BroadGate)
                     n_light += 1
                     if usable:  # the next frame's landmark pull: this filtered light, while the raw one has a direction
-                        prev_dir = np.asarray(rec["direction"], np.float64) if est.has_direction else None
+                        light.remember(rec["direction"], est)
                 else:
                     rec.update(sh=None, direction=None, intensity=None, confidence=None, raw_direction=None,
                                sh_head=None, direction_head=None, ambient_share=None, has_direction=False,

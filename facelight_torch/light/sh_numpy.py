@@ -23,7 +23,7 @@ import numpy as np
 
 __all__ = ["MAX_DEGREE", "num_coeffs", "degree_of", "check_degree", "band_index", "sh_basis_np", "sh_columns",
            "clamped_cosine_values", "fibonacci_sphere_np", "latlong_directions_np", "rotation_constants",
-           "sh_rotation_np", "rotate_sh_np"]
+           "sh_rotation_np", "Degree2Rotation", "rotate_sh_np"]
 
 MAX_DEGREE = 8
 
@@ -242,6 +242,49 @@ def sh_rotation_np(R: np.ndarray, degree: int) -> np.ndarray:
         sl = slice(l * l, (l + 1) ** 2)
         D[sl, sl] = _times_kron_power(M, Rt, l, cache) @ B
     return D
+
+
+class Degree2Rotation:
+    """:func:`sh_rotation_np` for degree 2 (the (9, 9) block matrix) in a few numpy calls: the per-frame rotation
+    of the video loop, whose outputs (``lighting.jsonl``'s ``sh``, the compositor's light) are the degree-2 part.
+
+    The same closed form re-associated once: band 2 is ``M_2 (R^T)^(x)2 B_2`` (:func:`rotation_constants`),
+    linear in the 81 products ``a_p a_q`` of ``a = R^T`` flattened, so its 25 entries are one (25, 81) matrix
+    times ``a (x) a``; band 1 is R with its axes in the basis order (y, z, x). Each call writes a reused
+    (9, 9) array (about 5 numpy calls instead of ~15: cheaper when the caches are cold, as in the video loop).
+
+    Example:
+        >>> R = np.array([[0., -1., 0.], [1., 0., 0.], [0., 0., 1.]])  # 90 deg about z
+        >>> bool(np.allclose(Degree2Rotation()(R), sh_rotation_np(R, 2)))
+        True
+    """
+
+    def __init__(self) -> None:
+        (M, B), = rotation_constants(2)  # (5, 9), (9, 5)
+        # D2[r, c] = sum_{i1 i2 j1 j2} M[r, 3 i1 + i2] B[3 j1 + j2, c] a[3 i1 + j1] a[3 i2 + j2]
+        W = np.einsum("rik,jlc->rcijkl", M.reshape(5, 3, 3), B.reshape(3, 3, 5))  # (r, c, i1, j1, i2, j2)
+        self._W = np.ascontiguousarray(W.reshape(25, 81))
+        self._aa = np.empty((9, 9))
+        self._D = np.zeros((9, 9))
+        self._D[0, 0] = 1.0
+        rows = np.arange(4, 9)
+        self._band2 = (rows[:, None] * 9 + rows[None, :]).ravel()  # flat indices of the (5, 5) block
+        b = _BAND1
+        self._band1 = ((1 + np.arange(3))[:, None] * 9 + 1 + np.arange(3)[None, :]).ravel()
+        self._band1_src = (b[None, :] * 3 + b[:, None]).ravel()  # D[1 + i, 1 + j] = R[b[j], b[i]]
+
+    def __call__(self, R: np.ndarray) -> np.ndarray:
+        """The (9, 9) matrix D with ``sh @ D == rotate_sh_np(sh, R)`` for (..., 9) lights; a reused array
+        (overwritten by the next call)."""
+        R = np.asarray(R, np.float64)
+        if R.shape != (3, 3):
+            raise ValueError(f"R must be (3, 3), got {R.shape}")
+        a = R.T.ravel()
+        np.multiply(a[:, None], a[None, :], out=self._aa)
+        D = self._D
+        D.flat[self._band1] = R.flat[self._band1_src]
+        D.flat[self._band2] = self._W @ self._aa.ravel()
+        return D
 
 
 def rotate_sh_np(sh: np.ndarray, R: np.ndarray) -> np.ndarray:
