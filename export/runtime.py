@@ -33,7 +33,7 @@ import numpy as np
 from facelight_torch.errors import ModelFileError, read_bytes
 from facelight_torch.light.core import NO_FACE, STATUS_OK, Estimate, status_reason, with_directionless_prior
 
-__all__ = ["OnnxLightModel", "OPTIMIZATION_LEVELS", "benchmark", "floors", "profile", "main"]
+__all__ = ["OnnxLightModel", "OPTIMIZATION_LEVELS", "benchmark", "evict_caches", "floors", "profile", "main"]
 
 OPTIMIZATION_LEVELS = ("disable", "basic", "extended", "all")
 _REQUIRED_META = ("num_points", "sh_degree", "facelight_version", "format_version", "onnx_interface", "positions",
@@ -254,9 +254,10 @@ class OnnxLightModel:
         """One pass of :meth:`estimate_image` (one graph run)."""
         C = 1 if image.ndim == 2 or (image.ndim == 3 and image.shape[2] == 1) else 3
         K = (self.degree + 1) ** 2
-        if landmarks is None or not np.isfinite(np.asarray(landmarks, np.float64)[:, :2]).all():
+        lm = None if landmarks is None else np.asarray(landmarks, np.float64)
+        if lm is None or not np.isfinite(lm[:, :2]).all():
             return Estimate.unusable(C, K, NO_FACE)
-        pts = self.points(landmarks)
+        pts = self.positions.points(lm)  # float64; cast into the bound float32 buffer by run (as points() does)
         if visible is not None:
             keep = np.asarray(visible, bool)
             if keep.shape != (self.num_points,):
@@ -282,7 +283,8 @@ class OnnxLightModel:
 # -------------------------------------------------------------------- benchmark
 def _demo_input(video: str | Path | None = None, what: str = "demo recording frame 0"):
     """Frame 0 of the bundled demo recording (640 x 480 BGR; 66 of its positions are clipped highlights, so the
-    graph's metric is downdated) or of ``video``, and its FaceMesh landmarks."""
+    graph's metric is downdated) or of ``video``, and its FaceMesh landmarks (the tracked head pose is kept in
+    ``_DEMO_POSE`` for the loop's light path)."""
     import av
 
     from facelight_torch.face.tracking import HeadTracker
@@ -295,7 +297,23 @@ def _demo_input(video: str | Path | None = None, what: str = "demo recording fra
         res = tracker.update(frame)
     finally:
         tracker.close()
+    _DEMO_POSE[0] = np.asarray(res.rotation, np.float64)
     return frame, res.landmarks, f"{what}, {frame.shape[1]}x{frame.shape[0]} BGR"
+
+
+_DEMO_POSE = [np.eye(3)]  # the head pose of the last _demo_input frame
+EVICT_MB = 64  # --cold: MB written between two timed calls
+_EVICT: list[np.ndarray] = []
+
+
+def evict_caches() -> None:
+    """Write :data:`EVICT_MB` MB (an add over a float64 buffer): what the video loop's other work does to the
+    caches between two frames' light paths (FaceMesh's TFLite graph, llvmpipe's rasteriser and libx264 run in
+    between; a core's L2 here is 4 MB, so 64 MB leaves none of the light path's code or data in L1 / L2 and
+    its pages out of the TLB). The benchmark's cold rows time each call right after it."""
+    if not _EVICT:
+        _EVICT.append(np.ones((EVICT_MB << 20) // 8))
+    _EVICT[0] += 1.0
 
 
 def _bench_inputs(model_npz, landmarks_from_yale: bool = True, source: str = "demo"):
@@ -330,14 +348,20 @@ def _bench_inputs(model_npz, landmarks_from_yale: bool = True, source: str = "de
 
 
 def benchmark(onnx_path: str | Path, npz_path: str | Path | None = None, repeats: int = 500,
-              source: str = "demo", rounds: int = 5) -> dict[str, float]:
+              source: str = "demo", rounds: int = 5, cold: int = 0) -> dict[str, float]:
     """Median microseconds of one estimate (sampling included) in onnxruntime (1 thread), torch and numpy:
     the median over ``rounds`` interleaved rounds of each one's median over ``repeats`` calls (wall clock;
     ``*_cpu_us``: the calling thread's CPU time, less sensitive to other jobs). ``numpy_us`` is one pass (the
     model's landmark pull off: the video loop's call); ``numpy_kernel_us``: its compiled call alone (``numpy_us``
     less it is the Python side around it). With a model that has a landmark pull, also ``pull_remove_us`` (the
     video loop's per-frame removal of the previous light's pull) and ``numpy_two_pass_us`` (``estimate_image``
-    with the pull's second pass, as ``facelight evaluate yale --landmarks image``)."""
+    with the pull's second pass, as ``facelight evaluate yale --landmarks image``). ``loop_onnx_us`` /
+    ``loop_numpy_us``: the video loop's whole per-frame light path (:class:`facelight_torch.apps.video.LightPath`:
+    the previous light's pull removed, points, one estimate, the gate, head -> camera frame, the filter, camera ->
+    head frame) with each model, and its parts ``rotation_us`` (the (9, 9) matrix and the two products) and
+    ``filter_us``. ``cold`` > 0: also ``*_cold_us`` / ``*_cold_cpu_us``, the median of ``cold`` calls per round
+    each right after :func:`evict_caches` (the loop's caches; the hot figures time a call right after the same
+    call)."""
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     import torch
 
@@ -374,24 +398,73 @@ def benchmark(onnx_path: str | Path, npz_path: str | Path | None = None, repeats
             d_head = np.array([0.3, 0.2, 0.93])
             fns["pull_remove_us"] = lambda: nm_file.pull.remove(lm, d_head)
             fns["numpy_two_pass_us"] = lambda: nm_file.estimate_image(img, lm)
+        fns.update(_loop_light_fns(om, nm_file, img, lm, _DEMO_POSE[0] if source != "yale" else np.eye(3)))
     runs: dict[str, list[tuple[float, float]]] = {k: [] for k in fns}
+    cold_runs: dict[str, list[tuple[float, float]]] = {k: [] for k in fns if k != "torch_us"}
     with torch.inference_mode():
         for _ in range(max(1, rounds)):
             for k, fn in fns.items():
                 runs[k].append(_time_cpu(fn, repeats))
+                if cold > 0 and k in cold_runs:
+                    cold_runs[k].append(_time_cpu(fn, cold, evict_caches))
     res = {k: float(np.median([w for w, _ in v])) for k, v in runs.items()}
     res.update({k.replace("_us", "_cpu_us"): float(np.median([c for _, c in v])) for k, v in runs.items()})
+    for k, v in cold_runs.items():
+        if v:
+            res[k.replace("_us", "_cold_us")] = float(np.median([w for w, _ in v]))
+            res[k.replace("_us", "_cold_cpu_us")] = float(np.median([c for _, c in v]))
     res["input"] = what  # type: ignore[assignment]
     res["num_points"] = om.num_points
     return res
 
 
-def _time_cpu(fn, repeats: int) -> tuple[float, float]:
-    """(median wall us, median CPU us of the calling thread) of ``fn()`` over ``repeats`` calls."""
-    for _ in range(50):
+def _loop_light_fns(onnx_model, npz_model, img: np.ndarray, lm: np.ndarray, R: np.ndarray) -> dict:
+    """The video loop's per-frame light path (:class:`facelight_torch.apps.video.LightPath`, pull mode
+    "previous" with a fixed previous light) with the ONNX and the numpy model, and two of its parts."""
+    from facelight_torch.apps.video import LightPath
+
+    d_cam = R @ np.array([0.3, 0.2, 0.93]) / np.linalg.norm([0.3, 0.2, 0.93])
+    out = {}
+    for key, m in (("loop_onnx_us", onnx_model), ("loop_numpy_us", npz_model)):
+        pull = m.pull if m.use_pull else None
+        lp = LightPath(m.one_pass() if pull is not None else m, pull)
+        lp.prev_dir = d_cam
+        clock = [0.0]
+
+        def step(lp=lp, clock=clock):
+            clock[0] += 1.0 / 30.0
+            est = lp.estimate(img, lm, R, clock[0])
+            return lp.filter(est, R, clock[0])
+
+        out[key] = step
+    lp = LightPath(onnx_model.one_pass())
+    est = lp.model.estimate_image(img, lm)
+    sh9 = est.sh[:, :9].copy()
+    rot = lp._rot
+
+    def rotation():
+        D = rot(R)
+        return sh9 @ D, sh9 @ D.T
+
+    clock = [0.0]
+
+    def filt():
+        clock[0] += 1.0 / 30.0
+        return lp.filt.update(sh9, 0.8, clock[0])
+
+    out["rotation_us"], out["filter_us"] = rotation, filt
+    return out
+
+
+def _time_cpu(fn, repeats: int, before=None) -> tuple[float, float]:
+    """(median wall us, median CPU us of the calling thread) of ``fn()`` over ``repeats`` calls (``before()``, if
+    given, runs untimed before each: e.g. :func:`evict_caches`)."""
+    for _ in range(50 if before is None else 5):
         fn()
     w, c = [], []
     for _ in range(repeats):
+        if before is not None:
+            before()
         t0, c0 = time.perf_counter_ns(), time.thread_time_ns()
         fn()
         c.append(time.thread_time_ns() - c0)
@@ -523,6 +596,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--npz", default=None, help="the .npz model for the torch/numpy timings (default: bundled)")
     ap.add_argument("--repeats", type=int, default=500)
     ap.add_argument("--rounds", type=int, default=5, help="interleaved rounds (the median of their medians)")
+    ap.add_argument("--cold", type=int, nargs="?", const=100, default=0, metavar="N",
+                    help=f"also time N calls per round (default 100) each right after writing {EVICT_MB} MB "
+                    "(evict_caches: the video loop's caches, where FaceMesh, llvmpipe and x264 run between two "
+                    "frames), printed beside the hot figures")
     ap.add_argument("--input", choices=("demo", "studio", "yale"), default="demo",
                     help="the bundled demo frame (640x480, clipped highlights: missing positions), frame 0 of the "
                     "real studio clip (every position valid) or a Yale B image")
@@ -548,7 +625,7 @@ def main(argv: list[str] | None = None) -> int:
         ap.print_help()
         return 2
     try:
-        r = benchmark(a.model, a.npz, a.repeats, a.input, a.rounds)
+        r = benchmark(a.model, a.npz, a.repeats, a.input, a.rounds, a.cold)
     except ModelFileError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -571,6 +648,21 @@ def main(argv: list[str] | None = None) -> int:
     if "numpy_two_call_us" in r:
         print(f"  numpy, two calls (sampling, then solve: the previous path) {r['numpy_two_call_us']:8.1f} us "
               f"({r['numpy_two_call_cpu_us']:.1f} us CPU)")
+    if "loop_onnx_us" in r:
+        print("  the video loop's light path per frame (apps.video.LightPath: pull removal, points, estimate, gate, "
+              "head -> camera, filter, camera -> head):")
+        for k, name in (("loop_onnx_us", "with the .onnx model"), ("loop_numpy_us", "with the .npz model"),
+                        ("rotation_us", "of it the rotation (9 x 9 matrix, two products)"),
+                        ("filter_us", "of it the filter update")):
+            print(f"    {name:48s} {r[k]:8.1f} us ({r[k.replace('_us', '_cpu_us')]:.1f} us CPU)")
+    if a.cold:
+        print(f"cold (each call right after writing {EVICT_MB} MB, as the video loop's caches are; median of "
+              f"{a.rounds} rounds x {a.cold}), CPU us hot -> cold:")
+        for k in r:
+            if k.endswith("_cold_cpu_us"):
+                hot = k.replace("_cold_cpu_us", "_cpu_us")
+                print(f"  {hot.replace('_cpu_us', ''):24s} {r[hot]:8.1f} -> {r[k]:8.1f} us CPU "
+                      f"({r[k] / max(r[hot], 1e-9):.1f}x)")
     print(f"  (machine load average {load:.2f}; the machine is shared, timings vary)")
     return 0
 

@@ -516,15 +516,18 @@ def _sh9(sh: np.ndarray) -> np.ndarray:
 
 def _light_fields(sh: np.ndarray, direction_only: bool = False) -> dict:
     """``sh`` (degree-2 part, RGB), ``direction`` and ``intensity`` of a light as rounded JSON lists / numbers
-    (``direction_only``: just the direction)."""
-    from facelight_torch.light.core import dominant_direction, dominant_intensity, luminance
+    (``direction_only``: just the direction). The numbers of :func:`~facelight_torch.light.core.dominant_direction`
+    and :func:`~facelight_torch.light.core.dominant_intensity` of its :func:`~facelight_torch.light.core.luminance`,
+    bit for bit, from Python floats (one numpy product per light: the loop writes three per frame)."""
+    from facelight_torch.light.core import C1, LUMA
 
-    s9 = _sh9(sh)
-    lum = luminance(s9)
-    d = [_r(v) for v in dominant_direction(lum).tolist()]
+    s9 = sh if sh.shape == (3, 9) else _sh9(sh)
+    _, y, z, x = (LUMA @ s9).tolist()[:4]  # luminance: bands 0 and 1 (basis order y, z, x)
+    n = math.sqrt((x * x + y * y) + z * z)
+    d = [_r(x / n), _r(y / n), _r(z / n)] if math.isfinite(n) and n > 1e-12 else [0.0, 0.0, 0.0]
     if direction_only:
         return {"direction": d}
-    inten = float(dominant_intensity(lum))
+    inten = math.sqrt((y * y + z * z) + x * x) / C1
     return {"sh": [[_r(v) for v in row] for row in s9.tolist()], "direction": d, "intensity": _r(inten)}
 
 

@@ -38,6 +38,7 @@ Example:
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -48,6 +49,16 @@ __all__ = ["LandmarkPull", "PULL_DEGREES", "eye_frame_offsets", "estimate_withou
 
 PULL_DEGREES = (1, 2)  # the SH bands of the light direction a pull may use
 N_LANDMARKS = 468
+
+
+def _eye_rows() -> tuple[np.ndarray, int]:
+    from facelight_torch.face.positions import LEFT_EYE, RIGHT_EYE
+
+    assert len(LEFT_EYE) == len(RIGHT_EYE)
+    return np.array(RIGHT_EYE + LEFT_EYE), len(RIGHT_EYE)
+
+
+_EYES, _N_EYE = _eye_rows()  # the eye frame's landmark rows (positions.RIGHT_EYE, then LEFT_EYE)
 
 
 def eye_frame_offsets(landmarks: np.ndarray, reference: np.ndarray) -> np.ndarray:
@@ -169,15 +180,17 @@ class LandmarkPull:
         from facelight_torch.light.sh_numpy import sh_columns
 
         d = np.asarray(direction, np.float64)
-        if d.shape != (3,) or not np.isfinite(d).all():
+        if d.shape != (3,):
             raise FacelightError(f"landmark pull: direction must be a finite (3,) vector, got {d.shape}")
-        x, y, z = float(d[0]), float(d[1]), float(d[2])
+        x, y, z = d.tolist()  # the per-frame path: Python floats, a few numpy calls (cheap with cold caches)
+        if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
+            raise FacelightError(f"landmark pull: direction must be a finite (3,) vector, got {d.shape}")
         n = (x * x + y * y + z * z) ** 0.5
         if n < 1e-9:
             raise FacelightError("landmark pull: direction is zero")
         Y = np.array(sh_columns(x / n, y / n, z / n, self.degree))  # (K,) the one SH basis, at one direction
         o = (Y @ self._flat).reshape(N_LANDMARKS, 2)
-        n2 = o[:, 0] * o[:, 0] + o[:, 1] * o[:, 1]
+        n2 = (o * o).sum(1)  # u^2 + v^2 per landmark
         over = n2 > self._limit2
         if over.any():
             o[over] *= np.sqrt(self._limit2[over] / n2[over])[:, None]
@@ -191,11 +204,11 @@ class LandmarkPull:
         lm = np.array(src, src.dtype if src.dtype in (np.float32, np.float64) else np.float64, copy=True)
         if lm.ndim != 2 or lm.shape[0] != N_LANDMARKS or lm.shape[1] < 2:
             raise FacelightError(f"landmark pull: landmarks must be (468, >=2), got {lm.shape}")
-        from facelight_torch.face.positions import _eye_frame
-
         off = self.offsets(direction)
-        _, ex, ey = _eye_frame(lm)
-        lm[:, :2] -= off @ np.stack([ex, ey]).astype(np.float64)  # u ex + v ey, one (468, 2) @ (2, 2) product
+        xy = lm[:, :2]
+        eyes = xy[_EYES]  # the eye frame (positions._eye_frame) from one gather: right eye rows, then left
+        a, b = (eyes[_N_EYE:].mean(0) - eyes[:_N_EYE].mean(0)).tolist()  # ex = left - right centre
+        xy -= off @ np.array([[a, b], [-b, a]])  # u ex + v ey (ey = (-ex_y, ex_x)), one (468, 2) @ (2, 2) product
         return lm
 
     # ---------------------------------------------------------------- model file

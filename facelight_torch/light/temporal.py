@@ -83,8 +83,13 @@ def _alpha(cutoff: float, dt: float) -> float:
     return 1.0 / (1.0 + tau / dt)
 
 
+def _norm(v: np.ndarray) -> float:
+    """``np.linalg.norm`` of a short vector (its own ``sqrt(v . v)``) without its Python-side checks."""
+    return math.sqrt(float(v.dot(v)))
+
+
 def _scale(sh: np.ndarray) -> float:
-    return float(np.linalg.norm(luminance(sh)[:4]))
+    return _norm(luminance(sh)[:4])
 
 
 class LightFilter:
@@ -159,7 +164,7 @@ class LightFilter:
         self._dz = self._dz + a_d * w * (dz - self._dz)
         # speed of the dominant direction only (luminance band 1): the other coefficients' noise would
         # otherwise read as motion and open the filter
-        speed = float(np.linalg.norm(luminance(self._dz)[1:4]))
+        speed = _norm(luminance(self._dz)[1:4])
         a = _alpha(st.min_cutoff + st.beta * max(0.0, speed - st.speed_deadband), dt) * w
         self._z = self._z + a * (z - self._z)
         # scale
