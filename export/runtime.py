@@ -254,10 +254,9 @@ class OnnxLightModel:
         """One pass of :meth:`estimate_image` (one graph run)."""
         C = 1 if image.ndim == 2 or (image.ndim == 3 and image.shape[2] == 1) else 3
         K = (self.degree + 1) ** 2
-        lm = None if landmarks is None else np.asarray(landmarks, np.float64)
-        if lm is None or not np.isfinite(lm[:, :2]).all():
+        if landmarks is None or not np.isfinite(np.asarray(landmarks, np.float64)[:, :2]).all():
             return Estimate.unusable(C, K, NO_FACE)
-        pts = self.positions.points(lm)  # float64; cast into the bound float32 buffer by run (as points() does)
+        pts = self.points(landmarks)
         if visible is not None:
             keep = np.asarray(visible, bool)
             if keep.shape != (self.num_points,):

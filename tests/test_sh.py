@@ -152,3 +152,25 @@ def test_closed_form_rotation_equals_quadrature_of_the_turned_radiance(L):
         assert np.allclose(sh.rotate_sh(torch.from_numpy(E), torch.from_numpy(R)).numpy(), ref.T, atol=1e-10)
         D = sh_rotation_np(R, L)
         assert np.allclose(D.T, sh_rotation_np(R.T, L), atol=1e-12)  # the inverse turn is the transpose
+
+
+def test_degree2_rotation_equals_quadrature_of_the_turned_radiance():
+    """Degree2Rotation (the video loop's per-frame (9, 9) matrix) against the same independent reference as the
+    closed form above (the turned radiance sampled on a Gauss quadrature and projected back), and its transpose
+    turns back; the reused output array does not keep an earlier frame's entries."""
+    from facelight_torch.light.sh_numpy import Degree2Rotation, sh_basis_np
+
+    rot = Degree2Rotation()
+    rng = np.random.default_rng(7)
+    d, wt = (a.numpy() for a in gauss_sphere(4, 8))
+    for _ in range(10):
+        Q, _ = np.linalg.qr(rng.standard_normal((3, 3)))
+        R = Q * np.sign(np.linalg.det(Q))
+        E = rng.standard_normal((3, 9))
+        ref = ((sh_basis_np(d, 2) * wt[:, None]).T @ (sh_basis_np(d @ R, 2) @ E.T)).T
+        D = rot(R)
+        assert np.allclose(E @ D, ref, atol=1e-10)
+        assert np.allclose((E @ D) @ D.T, E, atol=1e-12)
+    assert np.allclose(rot(np.eye(3)), np.eye(9), atol=1e-15)
+    with pytest.raises(ValueError, match="R must be"):
+        rot(np.eye(4))

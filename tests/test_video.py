@@ -346,3 +346,38 @@ def test_onnx_inference_imports_neither_torch_nor_kornia(tmp_path) -> None:
     r = subprocess.run([sys.executable, "-c", lean], capture_output=True, text=True, env=env, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
     assert "IMPORTED []" in r.stdout, r.stdout
+
+
+def test_light_path_filters_the_degree_two_part_as_the_full_light() -> None:
+    """LightPath turns and filters only the degree-2 part of a degree-4 estimate: the same filtered light and
+    head-frame light as turning the whole (3, 25) estimate with the closed form (sh_rotation_np) and filtering
+    all 25 coefficients (the filter works per coefficient; its scale and speed read bands 0 and 1), over a
+    sequence with turning poses, an unusable frame and a frame without a face."""
+    from types import SimpleNamespace
+
+    from facelight_torch.apps.video import LightPath
+    from facelight_torch.camera import rotation_from_euler
+    from facelight_torch.light.core import Estimate
+    from facelight_torch.light.sh_numpy import sh_rotation_np
+    from facelight_torch.light.temporal import LightFilter
+
+    rng = np.random.default_rng(3)
+    model = SimpleNamespace(degree=4)
+    lp, ref = LightPath(model), LightFilter()
+    for i in range(40):
+        t = i / 30.0
+        R = rotation_from_euler(*(rng.uniform(-30, 30, 3)))
+        sh = rng.standard_normal((3, 25)) * 0.1
+        sh[:, 0] += 1.0
+        sh[:, 3] += 0.8 + 0.1 * i / 40
+        est = Estimate(sh, np.array([1.0, 0.0, 0.0]), 1.0, 1.0, 0.7, i != 17)
+        face = i != 25  # the loop has no estimate for a frame without a face
+        usable, sh_cam, sh_f, sh_head = lp.filter(est if face else None, R if face else None, t)
+        D = sh_rotation_np(R, 4)
+        want = ref.update(sh @ D if usable else None, 0.7 if usable else 0.0, t)
+        assert usable == (i not in (17, 25))
+        assert np.allclose(sh_f, want[:, :9], rtol=0, atol=1e-12)
+        if face:
+            assert np.allclose(sh_head, want[:, :9] @ D[:9, :9].T, rtol=0, atol=1e-12)
+        else:
+            assert sh_head is None

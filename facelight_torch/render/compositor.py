@@ -757,7 +757,9 @@ def load_asset(name: str, prefer_baked: bool = False) -> Asset:
 
 
 @lru_cache(maxsize=8)
-def _sphere_basis(size: int, degree: int) -> tuple[np.ndarray, np.ndarray]:
+def _sphere_basis(size: int, degree: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(inside (size, size) bool, Y (N, K) float32 irradiance transfer of the N pixels inside the disc, their
+    flat pixel indices (N,))."""
     c = (np.arange(size) + 0.5) / size * 2 - 1
     x, y = np.meshgrid(c, -c)
     r2 = x * x + y * y
@@ -765,7 +767,7 @@ def _sphere_basis(size: int, degree: int) -> tuple[np.ndarray, np.ndarray]:
     n = np.stack([x, y, np.sqrt(np.clip(1 - r2, 0, None))], axis=-1)[inside]
     a = np.asarray(clamped_cosine_values(degree))[band_index(degree)]
     Y = sh_basis_np(n, degree) * a  # irradiance transfer of an unshadowed normal
-    return inside, Y.astype(np.float32)
+    return inside, Y.astype(np.float32), np.flatnonzero(inside)
 
 
 @lru_cache(maxsize=8)
@@ -773,17 +775,35 @@ def _latlong_basis(height: int, degree: int) -> np.ndarray:
     return sh_basis_np(latlong_directions_np(height), degree).reshape(-1, (degree + 1) ** 2).astype(np.float32)
 
 
+_LUMA32 = LUMA.astype(np.float32)
+
+
+def _unit_clip(x: np.ndarray) -> np.ndarray:
+    """``np.clip(x, 0, 1)`` in place (``minimum(maximum(x, 0), 1)``: the same values, without np.clip's Python
+    wrapper: the inset runs every frame with cold caches)."""
+    np.maximum(x, 0.0, out=x)
+    return np.minimum(x, 1.0, out=x)
+
+
 def _latlong_bgr(sh: np.ndarray, height: int) -> np.ndarray:
     """Same picture as :func:`facelight_torch.light.sh.latlong_image` (BGR), with a cached basis (no torch per call)."""
-    lum = LUMA.astype(np.float32) @ np.asarray(sh, np.float32)
+    lum = _LUMA32 @ np.asarray(sh, np.float32)
     f = (_latlong_basis(height, degree_of(lum.shape[0])) @ lum).reshape(height, 2 * height)
-    v = np.clip(f / max(float(np.abs(f).max()), 1e-12), -1, 1)
-    pos, neg = np.clip(v, 0, 1), np.clip(-v, 0, 1)
+    m = max(float(np.abs(f).max()), 1e-12)
+    v = np.divide(f, m, out=f)
+    np.maximum(v, -1.0, out=v)
+    np.minimum(v, 1.0, out=v)  # v = clip(f / m, -1, 1)
     img = np.empty(f.shape + (3,), np.float32)
-    img[..., 2] = pos
+    pos, neg = img[..., 2], img[..., 0]
+    np.copyto(pos, v)
+    _unit_clip(pos)
+    np.negative(v, out=neg)
+    _unit_clip(neg)
     img[..., 1] = pos * pos * 0.85 + neg * 0.35
-    img[..., 0] = neg
-    return (np.clip(img, 0, 1) * 255 + 0.5).astype(np.uint8)
+    img = _unit_clip(img)
+    img *= 255
+    img += 0.5
+    return img.astype(np.uint8)
 
 
 def lit_sphere_image(sh, size: int = 64, albedo: float = 0.8, background: int = 40) -> np.ndarray:
@@ -792,10 +812,12 @@ def lit_sphere_image(sh, size: int = 64, albedo: float = 0.8, background: int = 
     Pixel = albedo * irradiance (same convention as the objects), clipped to [0, 1].
     """
     s = _as_sh(sh).astype(np.float32)
-    inside, Y = _sphere_basis(int(size), degree_of(s.shape[1]))
+    _, Y, flat = _sphere_basis(int(size), degree_of(s.shape[1]))
     img = np.full((size, size, 3), background, np.uint8)
-    col = np.clip(albedo * (Y @ s.T), 0, 1)  # (N, 3) RGB
-    img[inside] = (col[:, ::-1] * 255 + 0.5).astype(np.uint8)
+    col = _unit_clip(albedo * (Y @ s.T))  # (N, 3) RGB
+    col *= 255
+    col += 0.5
+    img.reshape(-1, 3)[flat] = col[:, ::-1].astype(np.uint8)
     return img
 
 
