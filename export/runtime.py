@@ -10,6 +10,8 @@ prints one estimate's median microseconds (sampling included, one thread) in onn
 ``--floors`` prints what any graph or compiled call costs here (a 1-node graph, each added node, a numba call);
 ``--profile`` onnxruntime's own per-node profile of the bench input; ``--input studio`` times frame 0 of the real
 studio clip (every position valid: the graph's all-valid branch) instead of the demo frame (66 clipped positions).
+``--cold`` adds cold rows (each call right after :func:`evict_caches`, as in the video loop) to ``--bench`` and
+a hot / cold node-by-node comparison to ``--profile``.
 
 Example:
     >>> from facelight_torch.paths import MODELS_DIR
@@ -540,11 +542,12 @@ def floors(repeats: int = 3000) -> dict[str, tuple[float, float]]:
     return out
 
 
-def profile(onnx_path: str | Path, runs: int = 1000, source: str = "demo") -> dict[str, Any]:
+def profile(onnx_path: str | Path, runs: int = 1000, source: str = "demo", cold: bool = False) -> dict[str, Any]:
     """onnxruntime's own per-node profile (``SessionOptions.enable_profiling``, one thread) of ``runs`` estimates
     on the bench input: per op type the node count and the sum of the nodes' median kernel microseconds, and the
     nodes by median. The profiler's bookkeeping between kernels inflates small nodes (a whole run takes several
-    times its unprofiled time): read it for where the time goes, ``--bench`` for how much."""
+    times its unprofiled time): read it for where the time goes, ``--bench`` for how much. ``cold``: each run
+    right after :func:`evict_caches` (``"median"`` holds every node's median, for a hot / cold comparison)."""
     import tempfile
 
     import onnxruntime as ort
@@ -565,6 +568,8 @@ def profile(onnx_path: str | Path, runs: int = 1000, source: str = "demo") -> di
         sess = ort.InferenceSession(str(onnx_path), so, providers=["CPUExecutionProvider"])
         feeds = {"image": np.ascontiguousarray(img), "points": pts}
         for _ in range(runs):
+            if cold:
+                evict_caches()
             sess.run(None, feeds)
         events = json.loads(Path(sess.end_profiling()).read_text())
     skip = min(runs // 5, 200)  # the first runs allocate
@@ -581,7 +586,7 @@ def profile(onnx_path: str | Path, runs: int = 1000, source: str = "demo") -> di
     runs_us = [e["dur"] for e in events if e.get("cat") == "Session" and e["name"] == "model_run"][skip:]
     return {"input": what, "nodes": len(med), "run_us": float(np.median(runs_us)) if runs_us else float("nan"),
             "by_op": sorted(((o, len(v), float(sum(v))) for o, v in by_op.items()), key=lambda r: -r[2]),
-            "top": sorted(((k, ops[k], v) for k, v in med.items()), key=lambda r: -r[2])}
+            "top": sorted(((k, ops[k], v) for k, v in med.items()), key=lambda r: -r[2]), "median": med, "ops": ops}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -607,6 +612,20 @@ def main(argv: list[str] | None = None) -> int:
         for k, (w, c) in floors().items():
             print(f"  {k:80s} {w:7.1f} us wall, {c:7.1f} us CPU")
         print(f"  (machine load average {os.getloadavg()[0]:.2f}; medians of 3000 calls)")
+        return 0
+    if a.profile and a.cold:  # where a cold run's extra time goes: node by node, hot against cold
+        hot, cold = profile(a.model, 400, a.input), profile(a.model, 400, a.input, cold=True)
+        inc = {k: cold["median"][k] - v for k, v in hot["median"].items() if k in cold["median"]}
+        tot = sum(inc.values())
+        print(f"onnxruntime profile of {a.model}, hot against cold (each run after writing {EVICT_MB} MB): run "
+              f"{hot['run_us']:.0f} -> {cold['run_us']:.0f} us; node medians summed "
+              f"{sum(hot['median'].values()):.0f} -> {sum(cold['median'].values()):.0f} us (+{tot:.0f}), "
+              f"{sum(v >= 1 for v in inc.values())} of {len(inc)} nodes +1 us or more")
+        big = sorted(inc.items(), key=lambda kv: -kv[1])
+        print(f"  the 10 largest increases hold {sum(v for _, v in big[:10]):.0f} us of the +{tot:.0f}:")
+        for k, v in big[:10]:
+            print(f"  {k:40s} {hot['ops'][k]:16s} {hot['median'][k]:7.1f} -> {cold['median'][k]:7.1f} us")
+        print(f"  (machine load average {os.getloadavg()[0]:.2f}; profiling inflates small nodes)")
         return 0
     if a.profile:
         r = profile(a.model, source=a.input)
