@@ -786,24 +786,27 @@ def _unit_clip(x: np.ndarray) -> np.ndarray:
 
 
 def _latlong_bgr(sh: np.ndarray, height: int) -> np.ndarray:
-    """Same picture as :func:`facelight_torch.light.sh.latlong_image` (BGR), with a cached basis (no torch per call)."""
+    """Same picture as :func:`facelight_torch.light.sh.latlong_image` (BGR), with a cached basis (no torch per call).
+
+    Each channel is made as a contiguous plane and the three are interleaved once (``cv2.merge``): per-pixel
+    arithmetic on strided channel views cost several times more (the loop draws the inset every frame)."""
+    import cv2
+
     lum = _LUMA32 @ np.asarray(sh, np.float32)
     f = (_latlong_basis(height, degree_of(lum.shape[0])) @ lum).reshape(height, 2 * height)
     m = max(float(np.abs(f).max()), 1e-12)
     v = np.divide(f, m, out=f)
     np.maximum(v, -1.0, out=v)
     np.minimum(v, 1.0, out=v)  # v = clip(f / m, -1, 1)
-    img = np.empty(f.shape + (3,), np.float32)
-    pos, neg = img[..., 2], img[..., 0]
-    np.copyto(pos, v)
-    _unit_clip(pos)
-    np.negative(v, out=neg)
-    _unit_clip(neg)
-    img[..., 1] = pos * pos * 0.85 + neg * 0.35
-    img = _unit_clip(img)
-    img *= 255
-    img += 0.5
-    return img.astype(np.uint8)
+    neg = _unit_clip(-v)  # blue
+    pos = _unit_clip(v)  # red (v in place: it is not needed any more)
+    green = _unit_clip(pos * pos * 0.85 + neg * 0.35)
+    planes = []
+    for c in (neg, green, pos):  # B, G, R; pos and neg are already in [0, 1] (clipping again changes nothing)
+        c *= 255
+        c += 0.5
+        planes.append(c.astype(np.uint8))
+    return cv2.merge(planes)
 
 
 def lit_sphere_image(sh, size: int = 64, albedo: float = 0.8, background: int = 40) -> np.ndarray:
