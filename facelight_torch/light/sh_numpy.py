@@ -321,8 +321,9 @@ def rotate_sh_np(sh: np.ndarray, R: np.ndarray) -> np.ndarray:
 
 def _bench(rounds: int = 5, n: int = 2000) -> None:
     """Print the per-frame cost of turning a light (``python -m facelight_torch.light.sh_numpy --bench``):
-    ``sh_rotation_np`` for L = 2 and 4 and the video loop's use (one 25 x 25 matrix, the (3, 25) estimate turned
-    by it and the (3, 9) light turned back by its transpose); median over rounds, wall and thread CPU us."""
+    ``sh_rotation_np`` for L = 2 and 4, :class:`Degree2Rotation` and the video loop's use (one 9 x 9 matrix, the
+    estimate's degree-2 part turned by it and the (3, 9) light turned back by its transpose; before: the 25 x 25
+    matrix); median over rounds, wall and thread CPU us (hot: the same call again and again)."""
     import os
     import time
 
@@ -331,12 +332,19 @@ def _bench(rounds: int = 5, n: int = 2000) -> None:
     R = Q * np.sign(np.linalg.det(Q))
     e25, e9 = rng.standard_normal((3, 25)), rng.standard_normal((3, 9))
 
-    def loop_use():
+    def previous_loop_use():
         D = sh_rotation_np(R, 4)
         return e25 @ D, e9 @ D[:9, :9].T
 
+    rot2 = Degree2Rotation()
+
+    def loop_use():  # apps.video.LightPath: the degree-2 part only (what leaves the loop)
+        D = rot2(R)
+        return e25[:, :9] @ D, e9 @ D.T
+
     cases = {"sh_rotation_np L=2": lambda: sh_rotation_np(R, 2), "sh_rotation_np L=4": lambda: sh_rotation_np(R, 4),
-             "rotate_sh_np (3, 25)": lambda: rotate_sh_np(e25, R), "video loop per frame": loop_use}
+             "Degree2Rotation": lambda: rot2(R), "rotate_sh_np (3, 25)": lambda: rotate_sh_np(e25, R),
+             "video loop, L=4 (before)": previous_loop_use, "video loop per frame": loop_use}
     res: dict[str, list[tuple[float, float]]] = {k: [] for k in cases}
     for _ in range(rounds):
         for k, f in cases.items():
