@@ -315,6 +315,9 @@ def test_pipelined_loop_matches_sequential(tmp_path) -> None:
     s = runs[True][2]
     assert s["thread_cpu_ms"]["facelight-track"] > 0 and s["thread_cpu_ms"]["main"] > 0
     assert set(s["stage_cpu_ms"]) == set(s["stage_ms"]) and s["cpu_ms_per_frame"] > 0
+    if Path("/proc/thread-self/schedstat").is_file():  # Linux: the front thread's run-queue wait is reported
+        assert "facelight-track" in s["thread_runqueue_ms"]
+        assert all(v >= 0 for v in s["thread_runqueue_ms"].values())
     with pytest.raises(InputError, match="pipeline must be True or False"):
         run_video(DEMO_DIR / "demo.mp4", tmp_path / "bad", max_frames=1, progress=False, pipeline="process")
 

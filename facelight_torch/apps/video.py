@@ -51,7 +51,9 @@ interrupted run leaves earlier outputs untouched):
   for a core on a loaded machine), ``cpu_ms_per_frame`` (CPU time of every thread of the loop per frame: 2 cores
   give at most ``2000 / cpu_ms_per_frame`` fps), ``thread_cpu_ms`` (that CPU time by thread name per frame: main,
   facelight-track (decode + track), mediapipe, facelight-enc (the encoder thread: colour conversion and libx264),
-  llvmpipe, ``av:h264:df`` (the decoder's threads); Linux ``/proc``), ``encode_thread_ms`` (the encoder thread's own
+  llvmpipe, ``av:h264:df`` (the decoder's threads); Linux ``/proc``), ``thread_runqueue_ms`` (per thread name and
+  frame, the time it was runnable but waited for a core, Linux ``schedstat``: a thread's wall time minus its CPU
+  and this is the time it slept, e.g. on the GIL or another thread's result), ``encode_thread_ms`` (the encoder thread's own
   mean time per frame, overlapping the next frames), ``stage_ms_median``, ``startup_s``, ``peak_rss_mb`` (this
   process's peak resident memory),
   ``pipeline`` (``enabled``, ``front`` ("thread" or null), ``queue_size``, the per-frame busy ms of the
@@ -715,7 +717,7 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
             jf = stack.enter_context(open(p_json, "w", encoding="utf-8"))
             t_loop = time.perf_counter()
             startup = t_loop - t_start
-            cpu0, threads0 = _process_cpu_ms(), _thread_cpu_ms()
+            cpu0, threads0, rq0 = _process_cpu_ms(), _thread_cpu_ms(), _thread_runqueue_ms()
             for t, frame, res, ms_decode, ms_track, cpu_decode, cpu_track in front:
                 c, kc = time.perf_counter(), time.thread_time_ns()
                 ms["decode"].append(ms_decode)
@@ -802,7 +804,7 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
             wall = time.perf_counter() - t_loop
             ms_front = sum(ms["decode"]) + sum(ms["track"])
             ms_back = sum(sum(ms[k]) for k in STAGES[2:])
-            threads1 = _thread_cpu_ms()
+            threads1, rq1 = _thread_cpu_ms(), _thread_runqueue_ms()
             if writer is not None:
                 tw, cw = time.perf_counter(), time.thread_time_ns()
                 writer.close()  # flushing the encoder's delayed frames is part of encoding
@@ -812,9 +814,12 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
             # the front's own thread (decode + track) has ended by now: its CPU is the stages' it ran
             own = getattr(getattr(front, "_thread", None), "native_id", None)
             thread_cpu = _thread_cpu_per_frame(threads0, {k: v for k, v in threads1.items() if k != own}, n)
+            runqueue = _thread_runqueue_ms_per_frame(rq0, {k: v for k, v in rq1.items() if k != own}, n)
             if pipeline:
                 thread_cpu["facelight-track"] = _r(thread_cpu.get("facelight-track", 0.0)
                                                    + (cpu["decode"] + cpu["track"]) / max(n, 1))
+                if rq1:
+                    runqueue["facelight-track"] = _r(front.runqueue_ms / max(n, 1))
             summary = {
                 "frames": n, "frames_with_face": n_face, "frames_with_light": n_light,
                 "frames_skipped": len(src.skipped),
@@ -826,6 +831,7 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
                 "stage_cpu_ms": {k: _r(v / max(n, 1)) for k, v in cpu.items()},
                 "cpu_ms_per_frame": _r(cpu_loop / max(n, 1)),
                 "thread_cpu_ms": thread_cpu,
+                "thread_runqueue_ms": runqueue,
                 "wall_s": _r(wall), "startup_s": _r(startup), "peak_rss_mb": _r(_peak_rss_mb()),
                 "pipeline": _pipeline_summary(pipeline, queue_size, ms_front, ms_back, 1e3 * wall,
                                               front.wait_ms if pipeline else 0.0, n),
@@ -932,6 +938,7 @@ class _Prefetch:
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="facelight-track", daemon=True)
         self.wait_ms = 0.0
+        self.runqueue_ms = 0.0  # the thread's own time runnable but waiting for a core (Linux schedstat)
 
     def _put(self, item) -> bool:
         import queue
@@ -946,10 +953,14 @@ class _Prefetch:
 
     def _run(self) -> None:
         _name_thread("facelight-track")
+        s0 = _own_schedstat_ms()
         try:
             for item in self._it:
                 if not self._put(item):
                     return
+            s1 = _own_schedstat_ms()
+            if s0 is not None and s1 is not None:
+                self.runqueue_ms = s1[1] - s0[1]
             self._put(self._END)
         except BaseException as e:  # noqa: BLE001 - re-raised on the consumer's thread
             self._put(("error", e))
@@ -1029,6 +1040,33 @@ def _thread_cpu_ms() -> dict[int, tuple[str, float]]:
     return out
 
 
+def _thread_runqueue_ms() -> dict[int, tuple[str, float]]:
+    """{thread id: (name, ms so far spent runnable but waiting for a core)} of this process's live threads (the
+    second field of Linux ``/proc/self/task/*/schedstat``); {} where there is none. Time a thread neither ran nor
+    waited in the run queue it slept: on a lock (the GIL), a queue, another thread's result."""
+    out: dict[int, tuple[str, float]] = {}
+    base = Path("/proc/self/task")
+    if not base.is_dir():
+        return out
+    for d in base.iterdir():
+        try:
+            tid = int(d.name)
+            name = "main" if tid == os.getpid() else (d / "comm").read_text().strip()
+            out[tid] = (name, 1e-6 * int((d / "schedstat").read_text().split()[1]))
+        except (OSError, ValueError, IndexError):
+            continue  # the thread ended meanwhile, or no schedstat
+    return out
+
+
+def _own_schedstat_ms() -> tuple[float, float] | None:
+    """(CPU ms, run-queue wait ms) of the calling thread so far (Linux ``/proc/thread-self/schedstat``), or None."""
+    try:
+        f = Path("/proc/thread-self/schedstat").read_text().split()
+        return 1e-6 * int(f[0]), 1e-6 * int(f[1])
+    except (OSError, ValueError, IndexError):
+        return None
+
+
 def _thread_cpu_per_frame(before: dict, after: dict, n: int) -> dict[str, float]:
     """CPU ms per frame of each thread name (threads of one name summed, digits after a trailing "-" or "/"
     dropped: llvmpipe-0 and llvmpipe-1 are "llvmpipe") between two :func:`_thread_cpu_ms` snapshots,
@@ -1041,6 +1079,11 @@ def _thread_cpu_per_frame(before: dict, after: dict, n: int) -> dict[str, float]
         acc[key] = acc.get(key, 0.0) + ms - before.get(tid, (name, 0.0))[1]
     per = {k: v / max(n, 1) for k, v in acc.items()}
     return {k: _r(v) for k, v in sorted(per.items(), key=lambda kv: -kv[1]) if v >= 0.01}
+
+
+def _thread_runqueue_ms_per_frame(before: dict, after: dict, n: int) -> dict[str, float]:
+    """:func:`_thread_cpu_per_frame` of two :func:`_thread_runqueue_ms` snapshots (ms per frame by thread name)."""
+    return _thread_cpu_per_frame(before, after, n)
 
 
 def _peak_rss_mb() -> float:
