@@ -51,7 +51,9 @@ interrupted run leaves earlier outputs untouched):
   for a core on a loaded machine), ``cpu_ms_per_frame`` (CPU time of every thread of the loop per frame: 2 cores
   give at most ``2000 / cpu_ms_per_frame`` fps), ``thread_cpu_ms`` (that CPU time by thread name per frame: main,
   facelight-track (decode + track), mediapipe, facelight-enc (the encoder thread: colour conversion and libx264),
-  llvmpipe, ``av:h264:df`` (the decoder's threads); Linux ``/proc``), ``encode_thread_ms`` (the encoder thread's own
+  llvmpipe, ``av:h264:df`` (the decoder's threads); Linux ``/proc``), ``thread_runqueue_ms`` (per thread name and
+  frame, the time it was runnable but waited for a core, Linux ``schedstat``: a thread's wall time minus its CPU
+  and this is the time it slept, e.g. on the GIL or another thread's result), ``encode_thread_ms`` (the encoder thread's own
   mean time per frame, overlapping the next frames), ``stage_ms_median``, ``startup_s``, ``peak_rss_mb`` (this
   process's peak resident memory),
   ``pipeline`` (``enabled``, ``front`` ("thread" or null), ``queue_size``, the per-frame busy ms of the
@@ -516,16 +518,92 @@ def _sh9(sh: np.ndarray) -> np.ndarray:
 
 def _light_fields(sh: np.ndarray, direction_only: bool = False) -> dict:
     """``sh`` (degree-2 part, RGB), ``direction`` and ``intensity`` of a light as rounded JSON lists / numbers
-    (``direction_only``: just the direction)."""
-    from facelight_torch.light.core import dominant_direction, dominant_intensity, luminance
+    (``direction_only``: just the direction). The numbers of :func:`~facelight_torch.light.core.dominant_direction`
+    and :func:`~facelight_torch.light.core.dominant_intensity` of its :func:`~facelight_torch.light.core.luminance`,
+    bit for bit, from Python floats (one numpy product per light: the loop writes three per frame)."""
+    from facelight_torch.light.core import C1, LUMA
 
-    s9 = _sh9(sh)
-    lum = luminance(s9)
-    d = [_r(v) for v in dominant_direction(lum).tolist()]
+    s9 = sh if sh.shape == (3, 9) else _sh9(sh)
+    _, y, z, x = (LUMA @ s9).tolist()[:4]  # luminance: bands 0 and 1 (basis order y, z, x)
+    n = math.sqrt((x * x + y * y) + z * z)
+    d = [_r(x / n), _r(y / n), _r(z / n)] if math.isfinite(n) and n > 1e-12 else [0.0, 0.0, 0.0]
     if direction_only:
         return {"direction": d}
-    inten = float(dominant_intensity(lum))
+    inten = math.sqrt((y * y + z * z) + x * x) / C1
     return {"sh": [[_r(v) for v in row] for row in s9.tolist()], "direction": d, "intensity": _r(inten)}
+
+
+class LightPath:
+    """The loop's per-frame light path, one per stream: remove the landmark pull of the previous frame's light,
+    estimate once, :class:`~facelight_torch.light.temporal.BroadGate`, head -> camera frame, the temporal filter,
+    camera -> head frame for the compositor. ``facelight run`` calls it per frame and ``python -m export.runtime
+    --bench`` times it (hot and with cold caches, as in the loop).
+
+    Only the degree-2 part of the light leaves the loop (``lighting.jsonl``'s ``sh`` 3 x 9, the compositor's
+    light): the filter works coefficient by coefficient (its scale and speed read bands 0 and 1), so the estimate's
+    degree-2 part is turned (:class:`~facelight_torch.light.sh_numpy.Degree2Rotation`, one (9, 9) matrix per frame,
+    its transpose for the way back) and filtered, not its bands 3 and 4 (the same numbers, less work).
+
+    Args:
+        model: a loaded model (``estimate_image``, ``degree``). pull: its landmark pull or None.
+        pull_mode: "previous" (remove the previous frame's light's pull), "two-pass" or "off" (``model`` does the
+            rest). filter_settings: :class:`~facelight_torch.light.temporal.FilterSettings` or None.
+
+    Example:
+        >>> lp = LightPath(model.one_pass())
+        >>> est = lp.estimate(frame, landmarks, np.eye(3), 0.0)          # head pose R = I
+        >>> usable, sh_cam, sh_f, sh_head = lp.filter(est, np.eye(3), 0.0)
+        >>> usable, sh_f.shape, sh_head.shape
+        (True, (3, 9), (3, 9))
+    """
+
+    def __init__(self, model, pull=None, pull_mode: str = DEFAULT_PULL, filter_settings=None) -> None:
+        from facelight_torch.light.sh_numpy import Degree2Rotation
+        from facelight_torch.light.temporal import BroadGate, LightFilter
+
+        self.model, self.pull, self.pull_mode = model, pull, pull_mode
+        self.filt = LightFilter(filter_settings)
+        self.gate = BroadGate(self.filt.settings.broad_hold_s)  # auto: the broad light only once it has persisted
+        self.prev_dir = None  # the last filtered light's camera-frame direction (while it has one), for "previous"
+        self.degree = min(int(model.degree), 2)  # the part turned and filtered (degree 2, or the model's if lower)
+        self._rot = Degree2Rotation() if self.degree == 2 else None
+        self.D = None  # this frame's (k, k) head -> camera matrix, k = (degree + 1)^2 (None without a face)
+
+    def estimate(self, image: np.ndarray, landmarks: np.ndarray, rotation: np.ndarray, t: float,
+                 visible: np.ndarray | None = None):
+        """This frame's estimate (head frame), after the gate: landmarks (468, 2), head pose ``rotation`` (3, 3)."""
+        lm = landmarks
+        if self.pull is not None and self.prev_dir is not None and self.pull_mode == "previous":
+            lm = self.pull.remove(lm, rotation.T @ self.prev_dir)  # camera -> head frame: R^T d
+        return self.gate.select(self.model.estimate_image(image, lm, visible=visible), t)
+
+    def filter(self, est, rotation: np.ndarray | None, t: float):
+        """(usable, sh_cam (C, 9) this frame's light in the camera frame or None, sh_f (C, 9) the filtered light
+        (camera frame) or None, sh_head (3, 9) the filtered light in the head frame for the compositor or None);
+        ``rotation`` None: no face this frame. (C, k) with k = 4 for a degree-1 model.)"""
+        from facelight_torch.light.sh_numpy import sh_rotation_np
+
+        usable = bool(est is not None and est.usable and _finite(est.sh) and math.isfinite(est.confidence))
+        # head -> camera frame: sh @ D = rotate_sh(sh, R); the way back (camera -> head) is D's transpose
+        D = None
+        if rotation is not None:
+            D = self._rot(rotation) if self._rot is not None else sh_rotation_np(rotation, self.degree)
+        self.D = D
+        sh_cam = est.sh[:, :(self.degree + 1) ** 2] @ D if usable else None
+        sh_f = self.filt.update(sh_cam, float(est.confidence) if usable else 0.0, t)
+        if sh_f is not None and not _finite(sh_f):
+            self.filt.reset()
+            sh_f = None
+        sh_head = None
+        if rotation is not None and sh_f is not None:
+            sh9 = sh_f if sh_f.shape[0] == 3 else np.repeat(sh_f[:1], 3, axis=0)
+            sh_head = sh9 @ D.T  # camera -> head frame (rotate_sh(sh9, R^T)), for the compositor
+        return usable, sh_cam, sh_f, sh_head
+
+    def remember(self, direction, est) -> None:
+        """After a usable frame: its filtered light's camera-frame ``direction`` (3,) is the next frame's pull,
+        while the raw estimate has a direction."""
+        self.prev_dir = np.asarray(direction, np.float64) if est.has_direction else None
 
 
 def run_video(input_path: str | os.PathLike | None, out_dir: str | os.PathLike, model: str | os.PathLike | None = None,
@@ -579,9 +657,7 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
     import cv2
 
     from facelight_torch.atomic import atomic_path
-    from facelight_torch.light.temporal import BroadGate, LightFilter
     from facelight_torch.face.tracking import HeadTracker, tracker_template
-    from facelight_torch.light.sh_numpy import sh_rotation_np
 
     t0_frame, frame0 = first
     H, W = frame0.shape[:2]
@@ -602,7 +678,6 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
         from facelight_torch.face.visibility import PositionVisibility
 
         vis = PositionVisibility(model.positions, np.asarray(tracker_template(), np.float64))
-    filt = LightFilter(filter_settings)
     # the light's pull on the tracked landmarks (face/landmark_pull.py): "previous" removes the pull of the last
     # frame's filtered light (camera frame, turned into this frame's head frame) before the one estimate
     pull = getattr(model, "pull", None) if getattr(model, "use_pull", False) else None
@@ -611,8 +686,7 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
         model = model.one_pass()
     if landmark_pull == "off":
         pull = None
-    prev_dir = None  # the last filtered light's camera-frame direction (while it has one), for "previous"
-    gate = BroadGate(filt.settings.broad_hold_s)  # auto: the broad light only once it has persisted
+    light = LightPath(model, pull, landmark_pull, filter_settings)
     total = src.count if max_frames is None else (min(src.count, max_frames) if src.count else max_frames)
     bar = None
     if progress:
@@ -643,7 +717,7 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
             jf = stack.enter_context(open(p_json, "w", encoding="utf-8"))
             t_loop = time.perf_counter()
             startup = t_loop - t_start
-            cpu0, threads0 = _process_cpu_ms(), _thread_cpu_ms()
+            cpu0, threads0, rq0 = _process_cpu_ms(), _thread_cpu_ms(), _thread_runqueue_ms()
             for t, frame, res, ms_decode, ms_track, cpu_decode, cpu_track in front:
                 c, kc = time.perf_counter(), time.thread_time_ns()
                 ms["decode"].append(ms_decode)
@@ -658,28 +732,14 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
                         cv2.LUT(frame[rr, cc], lut, dst=est_frame[rr, cc])
                         img = est_frame
                     keep = vis.mask(res.rotation, res.translation, res.landmarks) if vis is not None else None
-                    lm = res.landmarks
-                    if pull is not None and prev_dir is not None and landmark_pull == "previous":
-                        lm = pull.remove(lm, res.rotation.T @ prev_dir)  # camera -> head frame: R^T d
-                    est = gate.select(model.estimate_image(img, lm, visible=keep), float(t))
+                    est = light.estimate(img, res.landmarks, res.rotation, float(t), keep)
                 d, kd = time.perf_counter(), time.thread_time_ns()
-                usable = bool(est is not None and est.usable and _finite(est.sh) and math.isfinite(est.confidence))
-                # head -> camera frame: sh @ D = rotate_sh(sh, R); the way back (camera -> head) is D's transpose
-                D = sh_rotation_np(res.rotation, model.degree) if res is not None else None
-                sh_cam = est.sh @ D if usable else None
-                sh_f = filt.update(sh_cam, float(est.confidence) if usable else 0.0, float(t))
-                if sh_f is not None and not _finite(sh_f):
-                    filt.reset()
-                    sh_f = None
-                sh_head = None
-                if res is not None and sh_f is not None:
-                    sh9 = sh_f[:, :9] if sh_f.shape[0] == 3 else np.repeat(sh_f[:1, :9], 3, axis=0)
-                    sh_head = sh9 @ D[:9, :9].T  # camera -> head frame (rotate_sh(sh9, R^T)), for the compositor
+                usable, sh_cam, sh_f, sh_head = light.filter(est, res.rotation if res is not None else None, float(t))
                 e, ke = time.perf_counter(), time.thread_time_ns()
                 drawn = video and sh_head is not None
                 if drawn:  # queue the GL work; the inset and the JSON line are made while llvmpipe draws
                     comp.submit(res.rotation, res.translation, sh_head, asset)
-                    inset = light_inset(sh9, height=48)
+                    inset = light_inset(sh_f if sh_f.shape[0] == 3 else np.repeat(sh_f[:1], 3, axis=0), height=48)
                 e2, ke2 = time.perf_counter(), time.thread_time_ns()
                 rec: dict[str, Any] = {"frame": n, "t": _r(t), "face": res is not None, "usable": usable,
                                        "held": bool(res is not None and not usable and sh_f is not None)}
@@ -695,7 +755,7 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
                     rec["model"] = est.model if usable else None  # auto: the light used (after BroadGate)
                     n_light += 1
                     if usable:  # the next frame's landmark pull: this filtered light, while the raw one has a direction
-                        prev_dir = np.asarray(rec["direction"], np.float64) if est.has_direction else None
+                        light.remember(rec["direction"], est)
                 else:
                     rec.update(sh=None, direction=None, intensity=None, confidence=None, raw_direction=None,
                                sh_head=None, direction_head=None, ambient_share=None, has_direction=False,
@@ -744,7 +804,7 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
             wall = time.perf_counter() - t_loop
             ms_front = sum(ms["decode"]) + sum(ms["track"])
             ms_back = sum(sum(ms[k]) for k in STAGES[2:])
-            threads1 = _thread_cpu_ms()
+            threads1, rq1 = _thread_cpu_ms(), _thread_runqueue_ms()
             if writer is not None:
                 tw, cw = time.perf_counter(), time.thread_time_ns()
                 writer.close()  # flushing the encoder's delayed frames is part of encoding
@@ -754,9 +814,12 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
             # the front's own thread (decode + track) has ended by now: its CPU is the stages' it ran
             own = getattr(getattr(front, "_thread", None), "native_id", None)
             thread_cpu = _thread_cpu_per_frame(threads0, {k: v for k, v in threads1.items() if k != own}, n)
+            runqueue = _thread_runqueue_ms_per_frame(rq0, {k: v for k, v in rq1.items() if k != own}, n)
             if pipeline:
                 thread_cpu["facelight-track"] = _r(thread_cpu.get("facelight-track", 0.0)
                                                    + (cpu["decode"] + cpu["track"]) / max(n, 1))
+                if rq1:
+                    runqueue["facelight-track"] = _r(front.runqueue_ms / max(n, 1))
             summary = {
                 "frames": n, "frames_with_face": n_face, "frames_with_light": n_light,
                 "frames_skipped": len(src.skipped),
@@ -768,6 +831,7 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
                 "stage_cpu_ms": {k: _r(v / max(n, 1)) for k, v in cpu.items()},
                 "cpu_ms_per_frame": _r(cpu_loop / max(n, 1)),
                 "thread_cpu_ms": thread_cpu,
+                "thread_runqueue_ms": runqueue,
                 "wall_s": _r(wall), "startup_s": _r(startup), "peak_rss_mb": _r(_peak_rss_mb()),
                 "pipeline": _pipeline_summary(pipeline, queue_size, ms_front, ms_back, 1e3 * wall,
                                               front.wait_ms if pipeline else 0.0, n),
@@ -874,6 +938,7 @@ class _Prefetch:
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="facelight-track", daemon=True)
         self.wait_ms = 0.0
+        self.runqueue_ms = 0.0  # the thread's own time runnable but waiting for a core (Linux schedstat)
 
     def _put(self, item) -> bool:
         import queue
@@ -888,10 +953,14 @@ class _Prefetch:
 
     def _run(self) -> None:
         _name_thread("facelight-track")
+        s0 = _own_schedstat_ms()
         try:
             for item in self._it:
                 if not self._put(item):
                     return
+            s1 = _own_schedstat_ms()
+            if s0 is not None and s1 is not None:
+                self.runqueue_ms = s1[1] - s0[1]
             self._put(self._END)
         except BaseException as e:  # noqa: BLE001 - re-raised on the consumer's thread
             self._put(("error", e))
@@ -971,6 +1040,33 @@ def _thread_cpu_ms() -> dict[int, tuple[str, float]]:
     return out
 
 
+def _thread_runqueue_ms() -> dict[int, tuple[str, float]]:
+    """{thread id: (name, ms so far spent runnable but waiting for a core)} of this process's live threads (the
+    second field of Linux ``/proc/self/task/*/schedstat``); {} where there is none. Time a thread neither ran nor
+    waited in the run queue it slept: on a lock (the GIL), a queue, another thread's result."""
+    out: dict[int, tuple[str, float]] = {}
+    base = Path("/proc/self/task")
+    if not base.is_dir():
+        return out
+    for d in base.iterdir():
+        try:
+            tid = int(d.name)
+            name = "main" if tid == os.getpid() else (d / "comm").read_text().strip()
+            out[tid] = (name, 1e-6 * int((d / "schedstat").read_text().split()[1]))
+        except (OSError, ValueError, IndexError):
+            continue  # the thread ended meanwhile, or no schedstat
+    return out
+
+
+def _own_schedstat_ms() -> tuple[float, float] | None:
+    """(CPU ms, run-queue wait ms) of the calling thread so far (Linux ``/proc/thread-self/schedstat``), or None."""
+    try:
+        f = Path("/proc/thread-self/schedstat").read_text().split()
+        return 1e-6 * int(f[0]), 1e-6 * int(f[1])
+    except (OSError, ValueError, IndexError):
+        return None
+
+
 def _thread_cpu_per_frame(before: dict, after: dict, n: int) -> dict[str, float]:
     """CPU ms per frame of each thread name (threads of one name summed, digits after a trailing "-" or "/"
     dropped: llvmpipe-0 and llvmpipe-1 are "llvmpipe") between two :func:`_thread_cpu_ms` snapshots,
@@ -983,6 +1079,11 @@ def _thread_cpu_per_frame(before: dict, after: dict, n: int) -> dict[str, float]
         acc[key] = acc.get(key, 0.0) + ms - before.get(tid, (name, 0.0))[1]
     per = {k: v / max(n, 1) for k, v in acc.items()}
     return {k: _r(v) for k, v in sorted(per.items(), key=lambda kv: -kv[1]) if v >= 0.01}
+
+
+def _thread_runqueue_ms_per_frame(before: dict, after: dict, n: int) -> dict[str, float]:
+    """:func:`_thread_cpu_per_frame` of two :func:`_thread_runqueue_ms` snapshots (ms per frame by thread name)."""
+    return _thread_cpu_per_frame(before, after, n)
 
 
 def _peak_rss_mb() -> float:
