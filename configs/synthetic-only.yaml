@@ -30,3 +30,4 @@ fit:
   runtime_gamma: 1.0              # the model runs on linear images (Yale B); renders are linearised by their own gamma
 estimator:
   solver: single
+  fine_factor: 64                 # the refinement grid 4x denser (1.1 deg spacing; issue 13 round 5, reports/synthetic_only.md)

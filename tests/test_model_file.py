@@ -32,6 +32,28 @@ def test_bundled_default_model_loads():
     assert m.num_points >= 100 and m.degree >= 2
 
 
+@pytest.mark.parametrize("name, config", [("default", "refine-headpose.yaml"),
+                                          ("synthetic-only", "synthetic-only.yaml")])
+def test_bundled_models_search_their_recipes_grid(name, config):
+    """The bundled .npz and .onnx files solve with the estimator settings their recipe's ``facelight train``
+    writes: the refinement grid (``fine_factor``) and the solver of the config, in both files."""
+    from pathlib import Path
+
+    from facelight_torch.config import load_config
+    from facelight_torch.light.core import load_model
+    from train.config import TrainConfig
+
+    root = Path(__file__).resolve().parent.parent
+    cfg = load_config(TrainConfig, root / "configs" / config)
+    npz = FaceLightModel.load(root / "models" / f"{name}.npz")
+    assert (npz.settings.fine_factor, npz.settings.solver) == (cfg.estimator.fine_factor, cfg.estimator.solver)
+    onnx_file = root / "models" / f"{name}.onnx"
+    if onnx_file.is_file():
+        pytest.importorskip("onnxruntime")
+        st = load_model(onnx_file).meta["settings"]
+        assert (st["fine_factor"], st["solver"]) == (cfg.estimator.fine_factor, cfg.estimator.solver)
+
+
 def test_truncated_and_garbage_files(tmp_path):
     p = small_model().save(tmp_path / "m.npz")
     data = p.read_bytes()

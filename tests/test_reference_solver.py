@@ -173,8 +173,10 @@ def test_torch_single_matches_the_reference(setup):
         _check(name, got, ref, None, tol=1e-7, atol=1e-6)
 
 
-def test_onnx_single_matches_the_reference():
-    """The exported file in onnxruntime: the solve of the sampled values is the reference's (float32 sampling)."""
+@pytest.mark.parametrize("fine_factor", [16, 64])
+def test_onnx_single_matches_the_reference(fine_factor):
+    """The exported file in onnxruntime: the solve of the sampled values is the reference's (float32 sampling),
+    with the default refinement grid and the 4x denser one the bundled models use (``fine_factor`` 64)."""
     pytest.importorskip("onnxruntime")
     import onnxruntime as ort
 
@@ -184,7 +186,7 @@ def test_onnx_single_matches_the_reference():
 
     base = FaceLightModel.load(default_model_path())
     keep = np.arange(0, base.num_points, 8)  # J = 100
-    st = EstimatorSettings(**{**base.settings.__dict__, "directions": 128})
+    st = EstimatorSettings(**{**base.settings.__dict__, "directions": 128, "fine_factor": fine_factor})
     m = FaceLightModel(base.positions.subset(keep), base.T[keep], st, base.gamma, base.footprint, {"name": "s"},
                        None, base.eye_per_spread)
     sess = ort.InferenceSession(export_estimator_bytes(m), providers=["CPUExecutionProvider"])
