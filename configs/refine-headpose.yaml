@@ -17,7 +17,6 @@ fit:
   black_level: 0.035
 estimator:
   solver: single
-  fine_factor: 64         # the refinement grid 4x denser (1.1 deg spacing; issue 13 round 5, reports/bench/hard_cases.md)
 refine:
   enabled: true
   steps: 300
