@@ -1,5 +1,7 @@
-"""Cast shadows and ambient occlusion by ray casting against the face mesh (embree through ``trimesh.ray``)."""
+"""Cast shadows and ambient occlusion by ray casting against the face mesh (Embree, :mod:`facelight_torch.synth.embree`)."""
 from __future__ import annotations
+
+from typing import Any
 
 import numpy as np
 
@@ -11,13 +13,20 @@ def ray_visibility(mesh_vertices: np.ndarray, mesh_faces: np.ndarray, points: np
     """Shadow-ray visibility of directions ``dirs`` (k, 3) from ``points`` (V, 3) against a mesh, (V, k) float.
 
     Rays start ``offset`` (mesh units) off the surface along the normal and the ray; points whose normal faces
-    away (``n.l <= min_cos``) get visibility 0 without a ray. Uses embree through ``trimesh.ray``.
+    away (``n.l <= min_cos``) get visibility 0 without a ray. Cast with Embree
+    (:class:`facelight_torch.synth.embree.MeshRayCaster`: trimesh's embree ray cast, the same hits, without its
+    per-call set-up), or with ``trimesh.ray`` when Embree's library cannot be loaded.
     """
-    import trimesh
-    from trimesh.ray.ray_pyembree import RayMeshIntersector
+    from facelight_torch.synth import embree
 
-    mesh = trimesh.Trimesh(np.asarray(mesh_vertices, np.float64), np.asarray(mesh_faces), process=False)
-    inter = RayMeshIntersector(mesh)
+    if embree.available():
+        inter: Any = embree.MeshRayCaster(mesh_vertices, mesh_faces)
+    else:
+        import trimesh
+        from trimesh.ray.ray_pyembree import RayMeshIntersector
+
+        inter = RayMeshIntersector(trimesh.Trimesh(np.asarray(mesh_vertices, np.float64), np.asarray(mesh_faces),
+                                                   process=False))
     P = np.asarray(points, np.float64)
     N = np.asarray(normals, np.float64)
     D = np.asarray(dirs, np.float64).reshape(-1, 3)
@@ -29,6 +38,8 @@ def ray_visibility(mesh_vertices: np.ndarray, mesh_faces: np.ndarray, points: np
         o = P[front] + offset * (N[front] + d[None])
         hit = inter.intersects_any(o, np.repeat(d[None], len(o), axis=0))
         vis[front, i] = 1.0 - hit
+    if isinstance(inter, embree.MeshRayCaster):
+        inter.close()
     return vis
 
 

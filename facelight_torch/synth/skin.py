@@ -246,20 +246,34 @@ def _smooth_noise(rng: np.random.Generator, pos: np.ndarray, n: int, wavelength:
     return (f.sum(axis=1) * np.sqrt(2.0 / n)).astype(np.float32)
 
 
+#: a spot's reach in radii: beyond it ``exp(-(d / r)^2) < e^-100 = 3.7e-44``, which changes no bit of the albedo
+#: it is added to (a log albedo would have to lie within 1e-28 of 0)
+SPOT_REACH = 10.0
+
+
 def _spots(rng: np.random.Generator, pos: np.ndarray, weight: np.ndarray, n: int, radius: tuple[float, float]) -> np.ndarray:
-    """``n`` random round spots on vertices chosen with probability ``weight``; (V,) in [0, 1]."""
+    """``n`` random round spots on vertices chosen with probability ``weight``; (V,) in [0, 1] (float32 zeros
+    without spots, else float64): per vertex the largest ``amp * exp(-(d / r)^2)`` over the spots, taken over the
+    vertices within :data:`SPOT_REACH` radii of a spot (a k-d tree; 0 farther away). The same values as every
+    vertex against every spot, bit for bit where it matters (``tests/test_synth_modules.py``), at a fraction of
+    the cost (40-200 spots x 13 700 vertices took 60-160 ms)."""
     out = np.zeros(len(pos), np.float32)
     w = np.clip(weight, 0, None).astype(np.float64)
     if n <= 0 or w.sum() <= 0:
         return out
+    from scipy.spatial import cKDTree
+
     centres = pos[rng.choice(len(pos), size=n, p=w / w.sum())]
     radii = rng.uniform(*radius, n)
     amp = rng.uniform(0.4, 1.0, n)
-    # nearest spot only (cheap): distances in chunks to bound memory
-    for i in range(0, n, 64):
-        d = np.linalg.norm(pos[:, None, :] - centres[None, i:i + 64], axis=2)
-        v = np.exp(-(d / radii[None, i:i + 64]) ** 2) * amp[None, i:i + 64]
-        out = np.maximum(out, v.max(axis=1))
+    near = cKDTree(pos).query_ball_point(centres, SPOT_REACH * radii)
+    out = out.astype(np.float64)
+    for c, r, a, idx in zip(centres, radii, amp, near):
+        if not idx:
+            continue
+        idx = np.asarray(idx)
+        d = np.linalg.norm(pos[idx] - c[None], axis=1)
+        out[idx] = np.maximum(out[idx], np.exp(-(d / r) ** 2) * a)
     return out
 
 
