@@ -6,9 +6,9 @@ CPU for the 6736-triangle SFM mesh, more than Embree's own BVH build) and trimes
 object, hashes and unit-vector passes. Here the library that the embreex wheel ships (``embreex.libs/libembree4*``)
 is called directly with ctypes: the buffers are filled with one ``memmove`` each, the scene is built with
 embreex's settings (robust flag, default build quality: ``RTC_BUILD_QUALITY_LOW`` moved hits in a test, so it is
-not used), and the rays are cast in one compiled loop (numba calling ``rtcOccluded1``; embreex's loop calls
-``rtcIntersect1`` and reports a hit when a triangle was found: for a shadow ray both say whether anything lies on
-the ray in ``[0, 1e37]``). :class:`MeshRayCaster` maps the mesh and the rays exactly as trimesh does (shifted to the
+not used), and the rays are cast 16 at a time (``rtcOccluded16`` on packets filled by numpy; embreex's loop calls
+``rtcIntersect1`` per ray and reports a hit when a triangle was found: both say whether anything lies on the ray
+in ``[0, 1e37]``, and 311 302 shadow rays of 32 renders gave the same answers with packets of 4, 8 and 16). :class:`MeshRayCaster` maps the mesh and the rays exactly as trimesh does (shifted to the
 mesh's minimum corner, scaled to a 100-unit box diagonal, rounded to float32, directions unitised by
 ``trimesh.util.unitize``), so :meth:`MeshRayCaster.intersects_any` returns trimesh's
 ``RayMeshIntersector.intersects_any`` bit for bit (``tests/test_synth_embree.py``). When the library cannot be
@@ -32,7 +32,7 @@ import numpy as np
 
 from facelight_torch.errors import FacelightError
 
-__all__ = ["available", "MeshRayCaster"]
+__all__ = ["available", "warm_up", "MeshRayCaster"]
 
 _RTC_SCENE_FLAG_ROBUST = 1 << 2
 _RTC_GEOMETRY_TYPE_TRIANGLE = 0
@@ -82,6 +82,7 @@ def _load() -> dict[str, Any] | None:
             "release_geometry": fn("rtcReleaseGeometry", None, vp),
             "commit_scene": fn("rtcCommitScene", None, vp),
             "release_scene": fn("rtcReleaseScene", None, vp),
+            "occluded16": fn("rtcOccluded16", None, vp, vp, vp, vp),
         }
         device = funcs["new_device"](None)
         if not device:
@@ -90,21 +91,8 @@ def _load() -> dict[str, Any] | None:
         return None
     _LIB.update(funcs)
     _LIB["device"] = device
-    import llvmlite.binding as llvm
-
-    llvm.load_library_permanently(path)  # the compiled loop links rtcOccluded1 by name (so numba can cache it)
     _LIB["ok"] = True
     return _LIB
-
-
-def _occluded_loop_fn() -> Any:
-    """The compiled ray loop (numba, cached on disk), defined on first use so that importing this module does
-    not import numba."""
-    if "loop" not in _LIB:
-        from facelight_torch.synth import embree_loop
-
-        _LIB["loop"] = embree_loop.occluded_loop
-    return _LIB["loop"]
 
 
 def available() -> bool:
@@ -112,11 +100,24 @@ def available() -> bool:
     return _load() is not None
 
 
-def _aligned_ray() -> np.ndarray:
-    """A 16-byte aligned (12,) uint32 view for one RTCRay."""
-    raw = np.zeros(16 + 12, np.uint32)
-    skip = (-raw.ctypes.data % 16) // 4
-    return raw[skip: skip + 12]
+def warm_up() -> bool:
+    """Load the library and make this process's Embree device now (a renderer does it while it is set up, not in
+    its first shadow ray). Returns :func:`available`."""
+    return available()
+
+
+#: rays per ``rtcOccluded16`` call; an RTCRay16 is 12 fields x 16 lanes of 4 bytes (origin xyz, tnear, direction
+#: xyz, time, tfar, mask, id, flags), 64-byte aligned
+_LANES = 16
+_FIELDS = 12
+
+
+def _aligned(n: int, dtype: Any) -> np.ndarray:
+    """A 64-byte aligned (n,) array of zeros."""
+    item = np.dtype(dtype).itemsize
+    raw = np.zeros(n + 64 // item, dtype)
+    skip = (-raw.ctypes.data % 64) // item
+    return raw[skip: skip + n]
 
 
 class MeshRayCaster:
@@ -164,7 +165,8 @@ class MeshRayCaster:
         lib["attach_geometry"](self._scene, geom)
         lib["release_geometry"](geom)
         lib["commit_scene"](self._scene)
-        self._ray = _aligned_ray()
+        self._rays = np.zeros((0, _FIELDS, _LANES), np.float32)  # packets, grown on demand
+        self._valid = np.zeros((0, _LANES), np.int32)
 
     def close(self) -> None:
         """Release the scene."""
@@ -201,6 +203,33 @@ class MeshRayCaster:
             raise ValueError(f"origins and directions must both be (n, 3), got {o.shape} and {d.shape}")
         d = np.ascontiguousarray(unitize(d).astype(np.float32))
         o = np.ascontiguousarray(((np.array(o, dtype=np.float64) - self.origin) * self.scale).astype(np.float32))
-        out = np.zeros(len(o), np.bool_)
-        _occluded_loop_fn()(int(self._scene), o, d, self._ray, out)
-        return out
+        return self._occluded(o, d)
+
+    def _occluded(self, o: np.ndarray, d: np.ndarray) -> np.ndarray:
+        """``rtcOccluded16`` over packets of the scene-space float32 rays o, d (n, 3): (n,) bool."""
+        n = len(o)
+        npk = -(-n // _LANES)
+        if len(self._rays) < npk:  # grow the packet buffers (aligned: Embree's packet loads need it)
+            self._rays = _aligned(npk * _FIELDS * _LANES, np.float32).reshape(npk, _FIELDS, _LANES)
+            u = self._rays.view(np.uint32)
+            u[:, 9] = 0xFFFFFFFF  # mask; tnear, time, id and flags stay 0 (a query only writes tfar)
+            self._valid = _aligned(2 * _LANES, np.int32).reshape(2, _LANES)  # a full packet, the last one
+            self._valid[0] = -1
+        rays, valid = self._rays, self._valid
+        full, rem = divmod(n, _LANES)
+        m = full * _LANES
+        rays[:full, 0:3] = o[:m].reshape(full, _LANES, 3).transpose(0, 2, 1)  # lanes last
+        rays[:full, 4:7] = d[:m].reshape(full, _LANES, 3).transpose(0, 2, 1)
+        if rem:
+            rays[full, 0:3, :rem] = o[m:].T
+            rays[full, 4:7, :rem] = d[m:].T
+            valid[1] = 0
+            valid[1, :rem] = -1
+        rays[:npk, 8] = _TFAR
+        call, scene = self._lib["occluded16"], self._scene
+        r0, step, v_full = rays.ctypes.data, _FIELDS * _LANES * 4, valid.ctypes.data
+        for k in range(full):
+            call(v_full, scene, r0 + k * step, None)
+        if rem:
+            call(v_full + _LANES * 4, scene, r0 + full * step, None)
+        return rays[:npk, 8].reshape(-1)[:n] < 0  # Embree 4 sets tfar to -inf on a hit

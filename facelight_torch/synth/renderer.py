@@ -118,6 +118,10 @@ class FaceRenderer:
         c = cfg.camera
         self.camera = Camera.for_frame(c.width, c.height, c.focal_px)
         self.raster = Rasterizer(c.width, c.height)
+        if cfg.render.shadows or cfg.render.ambient_occlusion:
+            from facelight_torch.synth import embree
+
+            embree.warm_up()  # the ray caster's library and compiled loop are part of the set-up, not of image 0
         self.landmarker = None
         if cfg.detect_landmarks:
             from facelight_torch.face.landmarks import FaceLandmarker
