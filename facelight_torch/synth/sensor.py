@@ -57,14 +57,13 @@ def finish_image(rgb: np.ndarray, alpha: np.ndarray, scene: "Scene", camera: "Ca
     cc = camera
     H, W = alpha.shape
     bg = background_linear(H, W, scene.background, scene.background_seed, scene.textured_background)
-    if not cc.colour:
-        bg = np.repeat(bg @ LUMA[:, None], 3, axis=2)
+    if not cc.colour:  # grey: the picture's one channel (channel 0 of the inputs; the output repeats it)
+        bg = bg @ LUMA[:, None]
+        rgb = rgb[..., :1]
     disp = rgb + (1 - alpha)[..., None] * apply_response(bg, scene.gamma)
     if overlay is not None:  # occluders in front of face and background (display values, premultiplied)
         o_rgb, o_alpha = overlay
-        disp = o_rgb + (1 - o_alpha)[..., None] * disp
-    if not cc.colour:
-        disp = disp[..., :1]
+        disp = (o_rgb if cc.colour else o_rgb[..., :1]) + (1 - o_alpha)[..., None] * disp
     lin = inverse_response(disp, scene.gamma)
     nrng = np.random.default_rng(scene.noise_seed)
     sigma = np.sqrt(scene.shot_noise * lin + scene.read_noise ** 2)
