@@ -101,9 +101,13 @@ def available() -> bool:
 
 
 def warm_up() -> bool:
-    """Load the library and make this process's Embree device now (a renderer does it while it is set up, not in
-    its first shadow ray). Returns :func:`available`."""
-    return available()
+    """Load the library, make this process's Embree device and cast a first ray now (a renderer does it while it
+    is set up, not in its first shadow ray). Returns :func:`available`."""
+    if not available():
+        return False
+    with MeshRayCaster(np.eye(3), np.array([[0, 1, 2]])) as caster:
+        caster.intersects_any(np.zeros((1, 3)), np.ones((1, 3)))
+    return True
 
 
 #: rays per ``rtcOccluded16`` call; an RTCRay16 is 12 fields x 16 lanes of 4 bytes (origin xyz, tnear, direction

@@ -259,13 +259,13 @@ class FaceRenderer:
         else:
             vis = None
         alb = ident.albedo
+        view = -P / np.linalg.norm(P, axis=1, keepdims=True)  # toward the camera (the mesh lies at z < 0)
         lin = shade_vertices(
             P, N, alb.albedo, dirs, rgb, visibility=vis, env_sh=scene.env_sh[:, :9],
             ao=ident.ao, specular=alb.specular if rc.specular else None, roughness=alb.roughness,
-            blur=self._blur(alb.subsurface) if rc.subsurface and alb.subsurface > 0 else None,
+            blur=self._blur(alb.subsurface) if rc.subsurface and alb.subsurface > 0 else None, view=view,
         )
         # automatic exposure on the visible face, bounded by the gain the main light alone would need
-        view = -P / np.linalg.norm(P, axis=1, keepdims=True)
         front = (np.einsum("ij,ij->i", N, view) > 0.3) & (self.regions.face > 0.5)
         if not front.any():
             front = np.ones(len(P), bool)

@@ -51,14 +51,17 @@ def irradiance_sh(sh: np.ndarray, normals: np.ndarray) -> np.ndarray:
     return Y @ (sh * clamped_cosine_np(L)[None]).T
 
 
-def ggx_specular(normals: np.ndarray, view: np.ndarray, light: np.ndarray, roughness: float, f0: float) -> np.ndarray:
+def ggx_specular(normals: np.ndarray, view: np.ndarray, light: np.ndarray, roughness: float, f0: float,
+                 nv: np.ndarray | None = None) -> np.ndarray:
     """Cook-Torrance GGX BRDF times the cosine, ``f_s(l, v) * max(n.l, 0)``, for unit vectors (V, 3) and one
-    light direction (3,). Returns (V,)."""
+    light direction (3,). ``nv``: ``clip(n.v, 1e-4)`` (V,) if the caller has it (the same for every light).
+    Returns (V,)."""
     a = max(float(roughness), 0.02) ** 2
     h = view + light[None]
     h /= np.maximum(np.linalg.norm(h, axis=1, keepdims=True), 1e-12)
     nl = np.clip(normals @ light, 0, None)
-    nv = np.clip(np.einsum("ij,ij->i", normals, view), 1e-4, None)
+    if nv is None:
+        nv = np.clip(np.einsum("ij,ij->i", normals, view), 1e-4, None)
     nh = np.clip(np.einsum("ij,ij->i", normals, h), 0, None)
     vh = np.clip(np.einsum("ij,ij->i", view, h), 0, None)
     D = a * a / (np.pi * (nh * nh * (a * a - 1) + 1) ** 2)
@@ -80,6 +83,7 @@ def shade_vertices(
     specular: np.ndarray | None = None,
     roughness: float = 0.4,
     blur: Callable[[np.ndarray], np.ndarray] | None = None,
+    view: np.ndarray | None = None,
 ) -> np.ndarray:
     """Outgoing radiance toward a camera at the origin, per vertex: Lambert + GGX + SH environment.
 
@@ -97,6 +101,7 @@ def shade_vertices(
         specular: (V,) multiplier of F0 = 0.028 or None (no specular).
         roughness: GGX roughness.
         blur: maps (V, 3) irradiance to blurred irradiance (subsurface), or None.
+        view: (V, 3) unit directions toward the camera, ``-points / |points|``, if the caller has them.
 
     Returns:
         (V, 3) float64 linear radiance.
@@ -121,10 +126,12 @@ def shade_vertices(
         E = blur(E)
     out = np.asarray(albedo, np.float64) / np.pi * E
     if specular is not None and len(Ldir):
-        view = -P / np.maximum(np.linalg.norm(P, axis=1, keepdims=True), 1e-12)
+        if view is None:
+            view = -P / np.maximum(np.linalg.norm(P, axis=1, keepdims=True), 1e-12)
         s = np.asarray(specular, np.float64) * F0_SKIN
+        nv = np.clip(np.einsum("ij,ij->i", N, view), 1e-4, None)
         for i in range(len(Ldir)):
-            f = ggx_specular(N, view, Ldir[i], roughness, 1.0) * s
+            f = ggx_specular(N, view, Ldir[i], roughness, 1.0, nv) * s
             if visibility is not None:
                 f = f * visibility[:, i]
             out += f[:, None] * Lrgb[i][None]
