@@ -118,6 +118,11 @@ class FaceRenderer:
         c = cfg.camera
         self.camera = Camera.for_frame(c.width, c.height, c.focal_px)
         self.raster = Rasterizer(c.width, c.height)
+        # a first draw compiles llvmpipe's shaders for this state (about 50 ms CPU): part of the set-up, not of image
+        # 0 (every draw clears the framebuffer, so it changes no picture)
+        z = -10.0 * self.camera.focal
+        self.raster.render(self.camera, np.array([[-1.0, -1.0, z], [1.0, -1.0, z], [0.0, 1.0, z]]),
+                           np.array([[0, 1, 2]]), np.ones((3, 3)))
         if cfg.render.shadows or cfg.render.ambient_occlusion:
             from facelight_torch.synth import embree
 
