@@ -26,8 +26,9 @@ MSAA). This is faster than pyrender's shadow-mapped PBR path and exact for the g
 blur and occlusion a pixel is ``albedo / pi * E(n)``. The per-image arrays are those of the shard format
 (:mod:`facelight_torch.synth.shards`).
 
-Measured (2 shared CPU cores, Mesa llvmpipe): ~54 ms per face in one process (rasterise 15, shadow rays 13,
-identity albedo + AO 10 amortised, FaceMesh 8, shading 5). Projected vs detected landmarks: median ~4 px, 95th
+Measured (2 shared CPU cores, Mesa llvmpipe, ``python -m facelight_torch.synth.render_profile``): ~45 ms CPU per
+face in a worker process (rasterise 13, FaceMesh 7 with its thread, shadow rays 6, shading 5, identity albedo + AO
+5 amortised, camera model 3). Projected vs detected landmarks: median ~4 px, 95th
 ~11 px (inner points ~3.5 / 10 px, face-oval points ~7 / 19 px) on 192 x 168 renders with a moderate light.
 
 Example:
