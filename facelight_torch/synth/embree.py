@@ -45,13 +45,18 @@ _LIB: dict[str, Any] = {}
 
 
 def _library_path() -> str | None:
-    """The Embree 4 library of the installed embreex wheel (``embreex.libs/libembree4*``), or None."""
+    """The Embree 4 library embreex uses: the wheel's own (``embreex.libs/libembree4*``), else a system
+    ``libembree4`` (embreex built against it), or None."""
     try:
         import embreex
     except ImportError:
         return None
     hits = sorted(glob.glob(os.path.join(os.path.dirname(embreex.__file__) + ".libs", "libembree4*")))
-    return hits[0] if hits else None
+    if hits:
+        return hits[0]
+    import ctypes.util
+
+    return ctypes.util.find_library("embree4")
 
 
 def _load() -> dict[str, Any] | None:
@@ -83,6 +88,7 @@ def _load() -> dict[str, Any] | None:
             "commit_scene": fn("rtcCommitScene", None, vp),
             "release_scene": fn("rtcReleaseScene", None, vp),
             "occluded16": fn("rtcOccluded16", None, vp, vp, vp, vp),
+            "device_error": fn("rtcGetDeviceError", i32, vp),
         }
         device = funcs["new_device"](None)
         if not device:
@@ -169,6 +175,11 @@ class MeshRayCaster:
         lib["attach_geometry"](self._scene, geom)
         lib["release_geometry"](geom)
         lib["commit_scene"](self._scene)
+        err = lib["device_error"](dev)
+        if err:
+            self.close()
+            raise FacelightError(f"Embree could not build the scene of {len(v)} vertices, {len(f)} triangles "
+                                 f"(RTCError {err})")
         self._rays = np.zeros((0, _FIELDS, _LANES), np.float32)  # packets, grown on demand
         self._valid = np.zeros((0, _LANES), np.int32)
 
@@ -236,4 +247,7 @@ class MeshRayCaster:
             call(v_full, scene, r0 + k * step, None)
         if rem:
             call(v_full + _LANES * 4, scene, r0 + full * step, None)
+        err = self._lib["device_error"](self._lib["device"])
+        if err:
+            raise FacelightError(f"Embree's ray query failed (RTCError {err})")
         return rays[:npk, 8].reshape(-1)[:n] < 0  # Embree 4 sets tfar to -inf on a hit
