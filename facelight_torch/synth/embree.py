@@ -6,13 +6,14 @@ CPU for the 6736-triangle SFM mesh, more than Embree's own BVH build) and trimes
 object, hashes and unit-vector passes. Here the library that the embreex wheel ships (``embreex.libs/libembree4*``)
 is called directly with ctypes: the buffers are filled with one ``memmove`` each, the scene is built with
 embreex's settings (robust flag, default build quality: ``RTC_BUILD_QUALITY_LOW`` moved hits in a test, so it is
-not used), and the rays are cast 16 at a time (``rtcOccluded16`` on packets filled by numpy; embreex's loop calls
-``rtcIntersect1`` per ray and reports a hit when a triangle was found: both say whether anything lies on the ray
-in ``[0, 1e37]``, and 311 302 shadow rays of 32 renders gave the same answers with packets of 4, 8 and 16). :class:`MeshRayCaster` maps the mesh and the rays exactly as trimesh does (shifted to the
-mesh's minimum corner, scaled to a 100-unit box diagonal, rounded to float32, directions unitised by
-``trimesh.util.unitize``), so :meth:`MeshRayCaster.intersects_any` returns trimesh's
-``RayMeshIntersector.intersects_any`` bit for bit (``tests/test_synth_embree.py``). When the library cannot be
-loaded, :func:`available` is False and the callers use trimesh.
+not used), and the rays are cast 16 at a time (``rtcOccluded16`` on packets filled by numpy). embreex's loop calls
+``rtcIntersect1`` per ray and reports a hit when a triangle was found; both say whether anything lies on the ray in
+``[0, 1e37]``, and 311 302 shadow rays of 32 renders gave the same answers with packets of 4, 8 and 16.
+:class:`MeshRayCaster` maps the mesh and the rays exactly as trimesh does (shifted to the mesh's minimum corner,
+scaled to a 100-unit box diagonal, rounded to float32, directions unitised by ``trimesh.util.unitize``), so
+:meth:`MeshRayCaster.intersects_any` gives trimesh's ``RayMeshIntersector.intersects_any`` ray for ray
+(``tests/test_synth_embree.py``; it is the same library, so the same CPU-specific kernels). When the library
+cannot be loaded, :func:`available` is False and the callers use trimesh.
 
 Example:
     >>> import trimesh
