@@ -115,3 +115,13 @@ def test_spots_equal_every_vertex_against_every_spot():
         assert np.abs(got[~near] - ref[~near]).max(initial=0) <= np.exp(-SPOT_REACH ** 2)
         assert near.sum() > n  # the spots cover vertices
     assert not _spots(np.random.default_rng(0), pos, np.zeros(6000), 10, (0.6, 1.8)).any()
+
+
+def test_trimesh_fallback_gives_the_same_visibility(monkeypatch):
+    """Without Embree's library, ray_visibility casts with trimesh, as before: the same answers."""
+    mesh = _bumpy_sphere(7)
+    N = np.asarray(mesh.vertex_normals)
+    D = np.array([[0.0, 0.6, 0.8], [0.8, 0.0, 0.6]])
+    direct = shadows.ray_visibility(mesh.vertices, mesh.faces, mesh.vertices, N, D)
+    monkeypatch.setattr(embree, "available", lambda: False)
+    np.testing.assert_array_equal(shadows.ray_visibility(mesh.vertices, mesh.faces, mesh.vertices, N, D), direct)
