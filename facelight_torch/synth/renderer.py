@@ -26,8 +26,9 @@ MSAA). This is faster than pyrender's shadow-mapped PBR path and exact for the g
 blur and occlusion a pixel is ``albedo / pi * E(n)``. The per-image arrays are those of the shard format
 (:mod:`facelight_torch.synth.shards`).
 
-Measured (2 shared CPU cores, Mesa llvmpipe): ~54 ms per face in one process (rasterise 15, shadow rays 13,
-identity albedo + AO 10 amortised, FaceMesh 8, shading 5). Projected vs detected landmarks: median ~4 px, 95th
+Measured (2 shared CPU cores, Mesa llvmpipe, ``python -m facelight_torch.synth.render_profile``): ~45 ms CPU per
+face in a worker process (rasterise 13, FaceMesh 7 with its thread, shadow rays 6, shading 5, identity albedo + AO
+5 amortised, camera model 3). Projected vs detected landmarks: median ~4 px, 95th
 ~11 px (inner points ~3.5 / 10 px, face-oval points ~7 / 19 px) on 192 x 168 renders with a moderate light.
 
 Example:
@@ -118,6 +119,15 @@ class FaceRenderer:
         c = cfg.camera
         self.camera = Camera.for_frame(c.width, c.height, c.focal_px)
         self.raster = Rasterizer(c.width, c.height)
+        # a first draw compiles llvmpipe's shaders for this state (about 50 ms CPU): part of the set-up, not of image
+        # 0 (every draw clears the framebuffer, so it changes no picture)
+        z = -10.0 * self.camera.focal
+        self.raster.render(self.camera, np.array([[-1.0, -1.0, z], [1.0, -1.0, z], [0.0, 1.0, z]]),
+                           np.array([[0, 1, 2]]), np.ones((3, 3)))
+        if cfg.render.shadows or cfg.render.ambient_occlusion:
+            from facelight_torch.synth import embree
+
+            embree.warm_up()  # the ray caster's library and compiled loop are part of the set-up, not of image 0
         self.landmarker = None
         if cfg.detect_landmarks:
             from facelight_torch.face.landmarks import FaceLandmarker
@@ -255,13 +265,13 @@ class FaceRenderer:
         else:
             vis = None
         alb = ident.albedo
+        view = -P / np.linalg.norm(P, axis=1, keepdims=True)  # toward the camera (the mesh lies at z < 0)
         lin = shade_vertices(
             P, N, alb.albedo, dirs, rgb, visibility=vis, env_sh=scene.env_sh[:, :9],
             ao=ident.ao, specular=alb.specular if rc.specular else None, roughness=alb.roughness,
-            blur=self._blur(alb.subsurface) if rc.subsurface and alb.subsurface > 0 else None,
+            blur=self._blur(alb.subsurface) if rc.subsurface and alb.subsurface > 0 else None, view=view,
         )
         # automatic exposure on the visible face, bounded by the gain the main light alone would need
-        view = -P / np.linalg.norm(P, axis=1, keepdims=True)
         front = (np.einsum("ij,ij->i", N, view) > 0.3) & (self.regions.face > 0.5)
         if not front.any():
             front = np.ones(len(P), bool)
