@@ -52,6 +52,8 @@ KINDS = ("single", "multi", "environment")
 _PASS_INTENSITY = 8.0  # one light's pyrender intensity per pass (no clipping at base colour 0.3)
 _SKY = 96
 _SIZE = 256
+FOCAL_PX = 1.6 * _SIZE  # the renders' pinhole focal length (pixels), principal point at the image centre
+FACE_TRANSLATION = np.array([0.0, -10.0, -460.0])  # the SFM origin in the camera frame (mm)
 
 
 @dataclass
@@ -88,12 +90,18 @@ class _FaceRig:
         self.r = renderer
         self.scene = pyrender.Scene(bg_color=[0.0, 0.0, 0.0, 1.0], ambient_light=[0.0, 0.0, 0.0])
         mesh = trimesh.Trimesh(vertices, triangles, process=False)
-        self.scene.add(pyrender.Mesh.from_trimesh(mesh, smooth=True),  # no material: pyrender's default
-                       pose=pose_matrix(np.eye(3), np.array([0.0, -10.0, -460.0])))
-        f = 1.6 * _SIZE
-        self.scene.add(pyrender.IntrinsicsCamera(f, f, _SIZE / 2, _SIZE / 2, znear=5.0, zfar=1e4))
+        self._pose_matrix = pose_matrix
+        self.face = self.scene.add(pyrender.Mesh.from_trimesh(mesh, smooth=True),  # no material: pyrender's default
+                                   pose=pose_matrix(np.eye(3), FACE_TRANSLATION))
+        self.scene.add(pyrender.IntrinsicsCamera(FOCAL_PX, FOCAL_PX, _SIZE / 2, _SIZE / 2, znear=5.0, zfar=1e4))
         self.light = self.scene.add(pyrender.DirectionalLight(color=np.ones(3), intensity=_PASS_INTENSITY))
         self._cache: dict[tuple, np.ndarray] = {}
+
+    def set_rotation(self, rotation_sfm: np.ndarray) -> None:
+        """Turn the face (SFM frame -> camera, (3, 3)) about the SFM origin, kept at :data:`FACE_TRANSLATION`;
+        forgets the cached passes."""
+        self.scene.set_pose(self.face, self._pose_matrix(np.asarray(rotation_sfm, np.float64), FACE_TRANSLATION))
+        self._cache.clear()
 
     def pass_linear(self, d: np.ndarray) -> np.ndarray:
         """Linear RGB (H, W, 3) float32 of a unit white light from ``d`` (decoded pyrender output / intensity)."""

@@ -612,7 +612,7 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
     if landmark_pull == "off":
         pull = None
     prev_dir = None  # the last filtered light's camera-frame direction (while it has one), for "previous"
-    gate = BroadGate(filt.settings.broad_hold_s)  # auto: the broad light only once it has persisted
+    gate = BroadGate.from_settings(filt.settings)  # auto: the broad light only once it has persisted
     total = src.count if max_frames is None else (min(src.count, max_frames) if src.count else max_frames)
     bar = None
     if progress:

@@ -60,9 +60,14 @@ class FilterSettings:
     scale_beta: float = 0.5
     min_confidence: float = 0.2
     reset_after_s: float = 1.0
-    # ``auto``'s broad light is taken only after the broad rule has chosen it on every usable frame for this many
-    # seconds (BroadGate; until then the frame's single light, Estimate.single); 0 = every frame's own choice
+    # ``auto``'s broad light in a stream (BroadGate): entered only after the broad rule has chosen it on every
+    # usable frame for broad_hold_s seconds (until then the frame's single light, Estimate.single; 0 = every
+    # frame's own choice), left only after the rule has chosen the single light on every usable frame for
+    # broad_release_s (meanwhile the last broad light's difference to the single light is kept), and crossfaded
+    # in SH space over broad_fade_s (0 = a jump)
     broad_hold_s: float = 0.2
+    broad_release_s: float = 0.0
+    broad_fade_s: float = 0.0
 
     def validate(self) -> None:
         """Raise ConfigError naming a bad field."""
@@ -70,7 +75,8 @@ class FilterSettings:
             v = getattr(self, n)
             if not (math.isfinite(v) and v > 0):
                 raise ConfigError(f"filter {n} must be > 0 Hz, got {v!r}")
-        for n in ("beta", "scale_beta", "reset_after_s", "speed_deadband", "broad_hold_s"):
+        for n in ("beta", "scale_beta", "reset_after_s", "speed_deadband", "broad_hold_s", "broad_release_s",
+                  "broad_fade_s"):
             v = getattr(self, n)
             if not (math.isfinite(v) and v >= 0):
                 raise ConfigError(f"filter {n} must be >= 0, got {v!r}")
@@ -173,11 +179,20 @@ class LightFilter:
 
 
 class BroadGate:
-    """Temporal evidence for ``auto``'s model switch in a stream: a frame's broad light is used only when the broad
-    rule has chosen it on every usable frame of at least the last ``hold_s`` seconds; before that the frame's single
-    light (:attr:`Estimate.single`) is used. A single-light frame ends the run; frames without a usable estimate
-    neither extend nor end it, unless they last longer than ``hold_s`` (the run starts again). A per-frame rule switches on isolated frames of a single light (noise near its
-    thresholds); an environment keeps its broad light for as long as it lasts.
+    """Temporal evidence for ``auto``'s model switch in a stream, with hysteresis and a crossfade.
+
+    Per usable frame the broad rule has chosen the broad light (the estimate carries its single light,
+    :attr:`Estimate.single`) or the single light. The gate is *off* (the frame's single light is used) until the
+    rule has chosen the broad light on every usable frame of at least the last ``hold_s`` seconds; it is then *on*
+    until the rule has chosen the single light on every usable frame of at least the last ``release_s`` seconds.
+    What is used moves between the two over ``fade_s`` seconds: ``sh = single.sh + w (broad.sh - single.sh)``,
+    the weight ``w`` stepping toward 1 (on) or 0 (off) by ``dt / fade_s`` per frame (``fade_s = 0``: a jump). On a
+    frame without a broad light (the rule chose the single light while the gate is on or fading out) the difference
+    ``broad.sh - single.sh`` of the last broad frame is kept (head frame: a few frames of head turn at most).
+    Frames without a usable estimate change nothing; a gap longer than ``max(hold_s, release_s)`` without one
+    starts afresh (off, ``w = 0``). A per-frame rule switches on runs of single-light frames (noise near its
+    thresholds); an environment keeps its broad light for as long as it lasts. A crossfaded estimate's ``model``
+    is ``"<single>+<broad>"`` (e.g. ``single+lobes``), its ``confidence`` the blend of the two.
 
     Example:
         >>> from facelight_torch.light.core import Estimate
@@ -186,35 +201,85 @@ class BroadGate:
         >>> g = BroadGate(hold_s=0.05)
         >>> [g.select(e, t / 30).model for t, e in enumerate([broad, broad, broad, one, broad])]
         ['single', 'single', 'lobes', 'single', 'single']
+        >>> g = BroadGate(hold_s=0.05, release_s=0.05, fade_s=0.1)     # 3 frames each way
+        >>> [round(float(g.select(e, t / 30).sh[0, 0]), 2) for t, e in enumerate([broad] * 5 + [one] * 5)]
+        [1.0, 1.0, 1.33, 1.67, 2.0, 2.0, 2.0, 1.67, 1.33, 1.0]
     """
 
-    def __init__(self, hold_s: float = 0.2) -> None:
-        if not (math.isfinite(hold_s) and hold_s >= 0):
-            raise ConfigError(f"broad_hold_s must be a finite number >= 0, got {hold_s!r}")
-        self.hold_s = float(hold_s)
+    def __init__(self, hold_s: float = 0.2, release_s: float = 0.0, fade_s: float = 0.0) -> None:
+        for name, v in (("broad_hold_s", hold_s), ("broad_release_s", release_s), ("broad_fade_s", fade_s)):
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise ConfigError(f"{name} must be a finite number >= 0, got {v!r}")
+        self.hold_s, self.release_s, self.fade_s = float(hold_s), float(release_s), float(fade_s)
         self.reset()
 
+    @classmethod
+    def from_settings(cls, settings: FilterSettings) -> "BroadGate":
+        """The gate of a :class:`FilterSettings` (``broad_hold_s``, ``broad_release_s``, ``broad_fade_s``)."""
+        return cls(settings.broad_hold_s, settings.broad_release_s, settings.broad_fade_s)
+
     def reset(self) -> None:
-        """Forget the run."""
+        """Forget the state (off, no weight, no kept difference)."""
         self._since: float | None = None  # time of the first frame of the current run of broad choices
+        self._single_since: float | None = None  # ... of the current run of single choices
         self._last: float | None = None  # time of the last usable frame
+        self._on = False
+        self._w = 0.0
+        self._delta: np.ndarray | None = None  # (C, K) broad - single of the last broad frame, head frame
+        self._broad_model = ""
+
+    @property
+    def weight(self) -> float:
+        """The broad light's current weight ``w`` (0 = the single light, 1 = the broad light)."""
+        return self._w
 
     def select(self, est, t: float):
-        """The estimate to use for the frame at time ``t`` (seconds): ``est`` or its single light ``est.single``."""
+        """The estimate to use for the frame at time ``t`` (seconds): ``est``, its single light ``est.single``, or
+        (while crossfading or releasing) a blend of the two."""
         if est is None or not est.usable:
             return est
         t = float(t)
-        if self._last is not None and t - self._last > self.hold_s + 1e-9:
-            self._since = None  # a gap without estimates: the run starts again
+        dt = 0.0 if self._last is None else t - self._last
+        if self._last is not None and dt > max(self.hold_s, self.release_s) + 1e-9:
+            self.reset()  # a gap without estimates: start again
+            dt = 0.0
         self._last = t
         single = getattr(est, "single", None)
-        if single is None:  # the single light chosen (or no fallback known): the run ends
-            if est.model in ("single", ""):
-                self._since = None
+        broad = single is not None
+        if not broad and est.model not in ("single", ""):
+            return est  # another model's estimate without a fallback (not the broad rule's): used as is
+        if broad:
+            self._single_since = None
+            if self._since is None:
+                self._since = t
+            self._delta = np.asarray(est.sh, np.float64) - np.asarray(single.sh, np.float64)
+            self._broad_model = est.model
+            if not self._on and t - self._since >= self.hold_s - 1e-9:
+                self._on = True
+        else:
+            single = est
+            self._since = None
+            if self._single_since is None:
+                self._single_since = t
+            if self._on and t - self._single_since >= self.release_s - 1e-9:
+                self._on = False
+        if self.fade_s <= 0:
+            self._w = 1.0 if self._on else 0.0
+        else:  # one step per frame (a nominal 1/30 s on the first frame or a repeated time stamp)
+            step = (dt if dt > 0 else 1.0 / 30.0) / self.fade_s
+            w = self._w + step if self._on else self._w - step
+            self._w = 1.0 if w > 1.0 - 1e-9 else 0.0 if w < 1e-9 else w
+        if self._w <= 0.0 or self._delta is None:
+            return single
+        if self._w >= 1.0 and broad:
             return est
-        if self._since is None:
-            self._since = t
-        return est if t - self._since >= self.hold_s - 1e-9 else single
+        from dataclasses import replace
+
+        w = self._w
+        conf = float(single.confidence) + (w * (float(est.confidence) - float(single.confidence)) if broad else 0.0)
+        name = f"{single.model or 'single'}+{self._broad_model}" if w < 1.0 else self._broad_model
+        return replace(single, sh=np.asarray(single.sh, np.float64) + w * self._delta, confidence=conf, model=name,
+                       single=single)
 
 
 def filter_sequence(sh: np.ndarray, confidence: np.ndarray | None = None, fps: float = 30.0,
