@@ -99,3 +99,42 @@ def test_broad_gate_in_a_stream():
         ["single", "single", "single", "lobes"]
     with pytest.raises(ConfigError, match="broad_hold_s"):
         BroadGate(-1.0)
+
+
+def test_broad_gate_crossfade_and_release():
+    """With a crossfade the light used moves linearly from the frame's single light to its broad light over fade_s
+    (one step of dt / fade_s per frame), and back; while released (release_s) or fading out, single-light frames
+    keep the last broad frame's difference; a broad frame while fading out turns back at once (no new hold)."""
+    from facelight_torch.light.temporal import BroadGate, FilterSettings
+
+    lm = _face()
+    broad = MODEL.estimate_image(_frame(0.1, 0.0, 1), lm)
+    one = MODEL.estimate_image(_frame(0.0, 6.0, 2), lm)
+    s1, d = broad.single.sh, broad.sh - broad.single.sh
+
+    def weights(g, seq):
+        out = []
+        for i, e in enumerate(seq):
+            u = g.select(e, i / 30.0)
+            base = s1 if e is broad else one.sh  # the frame's own single light
+            k = np.flatnonzero(np.abs(d) > 1e-6 * np.abs(d).max())
+            out.append(float(np.median((u.sh - base).ravel()[k] / d.ravel()[k])))
+        return pytest.approx(out, abs=1e-6)
+
+    g = BroadGate(hold_s=0.05, release_s=0.0, fade_s=0.1)  # on at the third broad frame, 3 frames to fade
+    assert [0, 0, 1 / 3, 2 / 3, 1, 1, 2 / 3, 1 / 3, 0, 0] == weights(g, [broad] * 6 + [one] * 4)
+    g = BroadGate(hold_s=0.05, release_s=0.05, fade_s=0.1)  # two single frames before it lets go
+    assert [0, 0, 1 / 3, 2 / 3, 1, 1, 1, 2 / 3, 1 / 3, 0] == weights(g, [broad] * 5 + [one] * 5)
+    g = BroadGate(hold_s=0.1, fade_s=0.1)  # fading out, a broad frame turns back without waiting hold_s
+    assert [0, 0, 0, 1 / 3, 2 / 3, 1, 2 / 3, 1, 1] == weights(g, [broad] * 6 + [one, broad, broad])
+    u = BroadGate(hold_s=0.05, fade_s=0.1)
+    used = [u.select(e, i / 30.0) for i, e in enumerate([broad] * 5)]
+    assert [x.model for x in used] == ["single", "single", "single+lobes", "single+lobes", "lobes"]
+    assert used[4] is broad and used[0] is broad.single
+    assert min(broad.single.confidence, broad.confidence) <= used[2].confidence <= max(broad.single.confidence,
+                                                                                      broad.confidence)
+    g = BroadGate.from_settings(FilterSettings())
+    assert (g.hold_s, g.release_s, g.fade_s) == (FilterSettings.broad_hold_s, FilterSettings.broad_release_s,
+                                                 FilterSettings.broad_fade_s)
+    with pytest.raises(Exception, match="broad_fade_s"):
+        BroadGate(fade_s=float("nan"))

@@ -234,8 +234,9 @@ def render_clip_set(out: str | os.PathLike, seed: int = 0, clips_per_kind: int =
 def score_lighting(rows: list[dict], truth: ClipTruth, scorer=None) -> dict:
     """Per-frame scores of a run's ``lighting.jsonl`` rows against a clip's truth.
 
-    Returns ``{"frames": [{"frame", "setup_kind", "irradiance", "colour_deg", "direction_deg", "model",
-    <object>_rel_rms...} or with None scores where the frame had no light], "missing": n}``.
+    Returns ``{"frames": [{"frame", "setup_kind", "since" (frames since its light began), "irradiance",
+    "colour_deg", "direction_deg", "model", <object>_rel_rms...} or with None scores where the frame had no
+    light], "missing": n}``.
     ``irradiance`` is the relative RMS irradiance error on the camera-facing half sphere (after the best scale),
     ``direction_deg`` the angle between ``direction`` and the true lights' band-1 direction.
 
@@ -251,18 +252,21 @@ def score_lighting(rows: list[dict], truth: ClipTruth, scorer=None) -> dict:
     scorer = scorer or LightScorer()
     out, missing = [], 0
     by_frame = {int(r["frame"]): r for r in rows}
+    since = 0
     for f in range(len(truth.setup)):
+        since = 0 if f == 0 or truth.setup[f] != truth.setup[f - 1] else since + 1
         kind = truth.kinds[int(truth.setup[f])]
         r = by_frame.get(f)
         if r is None or r.get("sh") is None or r.get("direction") is None:
             missing += 1
-            out.append({"frame": f, "setup_kind": kind, "irradiance": None, "direction_deg": None, "model": None})
+            out.append({"frame": f, "setup_kind": kind, "since": since, "irradiance": None, "direction_deg": None,
+                        "model": None})
             continue
         dirs, rgb = truth.lights(f)
         s = scorer.score(np.asarray(r["sh"], np.float64), dirs, rgb)
         s.pop("scale", None)
         d = np.asarray(r["direction"], np.float64)
-        out.append({"frame": f, "setup_kind": kind, "irradiance": s.pop("sphere_rel_rms"),
+        out.append({"frame": f, "setup_kind": kind, "since": since, "irradiance": s.pop("sphere_rel_rms"),
                     "direction_deg": _angle(d, dirs, rgb), "model": r.get("model"), **s})
     return {"frames": out, "missing": missing}
 
@@ -272,10 +276,16 @@ def _mean(xs) -> float:
     return float(np.mean(xs)) if xs else float("nan")
 
 
+SETTLED_FRAMES = 15  # "settled": frames at least 0.5 s after their light began (a switch has had time)
+
+
 def _summary(frames: list[dict]) -> dict:
     sc = [f for f in frames if f["irradiance"] is not None]
+    late = [f for f in sc if f["since"] >= SETTLED_FRAMES]
     return {"n": len(sc), "irradiance": _mean(f["irradiance"] for f in sc),
             "direction_deg": _mean(f["direction_deg"] for f in sc),
+            "settled_irradiance": _mean(f["irradiance"] for f in late),
+            "settled_direction_deg": _mean(f["direction_deg"] for f in late),
             "broad_frames": sum(1 for f in sc if f["model"] not in (None, "single"))}
 
 
@@ -326,12 +336,17 @@ def scores_markdown(res: dict) -> str:
         lines.append(f"| {c} | " + " | ".join(cell(res[n]["clips"][c]) for n in names) + " |")
     for k in ("environment", "single"):
         lines.append(f"| all {k} frames | " + " | ".join(cell(res[n]["by_light"][k]) for n in names) + " |")
-    base = res[names[0]]["by_light"]["environment"]["irradiance"] if names else float("nan")
+        lines.append(f"| {k} frames >= {SETTLED_FRAMES} after their light began | " + " | ".join(
+            f"{res[n]['by_light'][k]['settled_irradiance']:.3f} / {res[n]['by_light'][k]['settled_direction_deg']:.1f}"
+            for n in names) + " |")
+    b = res[names[0]]["by_light"] if names else {}
     for n in names[1:]:
-        e = res[n]["by_light"]["environment"]["irradiance"]
-        d = res[n]["by_light"]["single"]["direction_deg"] - res[names[0]]["by_light"]["single"]["direction_deg"]
-        lines.append(f"\n{n} against {names[0]}: environment frames' irradiance {100 * (e / base - 1):+.1f} %, "
-                     f"single-light frames' direction {d:+.2f} deg")
+        r = res[n]["by_light"]
+        pc = lambda key: 100 * (r["environment"][key] / b["environment"][key] - 1)  # noqa: E731
+        lines.append(f"\n{n} against {names[0]}: environment frames' irradiance {pc('irradiance'):+.1f} % "
+                     f"(settled {pc('settled_irradiance'):+.1f} %), single-light frames' irradiance "
+                     f"{100 * (r['single']['irradiance'] / b['single']['irradiance'] - 1):+.1f} %, direction "
+                     f"{r['single']['direction_deg'] - b['single']['direction_deg']:+.2f} deg")
     return "\n".join(lines) + "\n"
 
 
@@ -367,7 +382,7 @@ def main(argv: list[str] | None = None) -> int:
     if a.json:
         from facelight_torch.atomic import write_json
 
-        write_json(a.json, res)
+        write_json(a.json, json.loads(json.dumps(res).replace("NaN", "null")))
     return 0
 
 

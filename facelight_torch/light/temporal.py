@@ -67,7 +67,7 @@ class FilterSettings:
     # in SH space over broad_fade_s (0 = a jump)
     broad_hold_s: float = 0.2
     broad_release_s: float = 0.0
-    broad_fade_s: float = 0.0
+    broad_fade_s: float = 0.2
 
     def validate(self) -> None:
         """Raise ConfigError naming a bad field."""
@@ -183,13 +183,14 @@ class BroadGate:
 
     Per usable frame the broad rule has chosen the broad light (the estimate carries its single light,
     :attr:`Estimate.single`) or the single light. The gate is *off* (the frame's single light is used) until the
-    rule has chosen the broad light on every usable frame of at least the last ``hold_s`` seconds; it is then *on*
-    until the rule has chosen the single light on every usable frame of at least the last ``release_s`` seconds.
+    rule has chosen the broad light on every usable frame of at least the last ``hold_s`` seconds (or at once while
+    the broad light still has a weight, fading out); it is then *on* until the rule has chosen the single light on
+    every usable frame of at least the last ``release_s`` seconds.
     What is used moves between the two over ``fade_s`` seconds: ``sh = single.sh + w (broad.sh - single.sh)``,
     the weight ``w`` stepping toward 1 (on) or 0 (off) by ``dt / fade_s`` per frame (``fade_s = 0``: a jump). On a
     frame without a broad light (the rule chose the single light while the gate is on or fading out) the difference
     ``broad.sh - single.sh`` of the last broad frame is kept (head frame: a few frames of head turn at most).
-    Frames without a usable estimate change nothing; a gap longer than ``max(hold_s, release_s)`` without one
+    Frames without a usable estimate change nothing; a gap longer than ``max(hold_s, release_s, fade_s)`` without one
     starts afresh (off, ``w = 0``). A per-frame rule switches on runs of single-light frames (noise near its
     thresholds); an environment keeps its broad light for as long as it lasts. A crossfaded estimate's ``model``
     is ``"<single>+<broad>"`` (e.g. ``single+lobes``), its ``confidence`` the blend of the two.
@@ -240,7 +241,7 @@ class BroadGate:
             return est
         t = float(t)
         dt = 0.0 if self._last is None else t - self._last
-        if self._last is not None and dt > max(self.hold_s, self.release_s) + 1e-9:
+        if self._last is not None and dt > max(self.hold_s, self.release_s, self.fade_s) + 1e-9:
             self.reset()  # a gap without estimates: start again
             dt = 0.0
         self._last = t
@@ -254,7 +255,7 @@ class BroadGate:
                 self._since = t
             self._delta = np.asarray(est.sh, np.float64) - np.asarray(single.sh, np.float64)
             self._broad_model = est.model
-            if not self._on and t - self._since >= self.hold_s - 1e-9:
+            if not self._on and (t - self._since >= self.hold_s - 1e-9 or self._w > 0.0):  # fading out: back at once
                 self._on = True
         else:
             single = est
