@@ -51,7 +51,14 @@ _PEAK = 0.85
 
 @dataclass
 class ClipTruth:
-    """Ground truth of one clip (see the module doc for the fields' shapes)."""
+    """Ground truth of one clip.
+
+    Attributes:
+        dirs: (S, M, 3) unit directions toward the lights of the S light set-ups, camera frame (zero-padded);
+        rgb: (S, M, 3) their linear intensities (padding: zero rows); kinds: (S,) "environment" or "single";
+        setup: (T,) the set-up of every frame; pose_deg: (T, 3) the true head pose (yaw, pitch, roll, deg);
+        switch_frame: the first frame of the second set-up (-1: none); fps; focal_px: the renders' focal length.
+    """
 
     dirs: np.ndarray  # (S, M, 3)
     rgb: np.ndarray  # (S, M, 3)
