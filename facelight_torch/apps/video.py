@@ -32,7 +32,8 @@ interrupted run leaves earlier outputs untouched):
   :func:`facelight_torch.light.core.ambient_share`, and whether that leaves a dominant direction worth reporting,
   ``ambient_share < DIRECTIONLESS_SHARE``; null / false when unusable), ``model`` (the light model this frame's
   estimate used: ``single``, or with an ``auto`` model its broad light once the broad rule has chosen it for
-  ``broad_hold_s``, :class:`~facelight_torch.light.temporal.BroadGate`), ``pose``
+  ``broad_hold_s``, crossfaded over ``broad_fade_s`` (``single+lobes`` while fading),
+  :class:`~facelight_torch.light.temporal.BroadGate`), ``pose``
   ``{"rotation": 3x3 head -> camera, "translation": [mm]}``.
   Frames: the estimator returns the light in the head frame (T is defined there); the loop turns it into the
   camera frame with the tracked pose (``E_camera = rotate_sh(E_head, R)``), filters it there (a lamp that stays
