@@ -24,9 +24,11 @@ its ``direction`` to the true lights' dominant (band-1) direction. The camera-fr
 own tracked head pose (lightscore's still images use the known pose, :func:`lightscore.camera_frame_estimate`).
 Frames without a light count in ``missing``.
 
-Run: ``python -m facelight_torch.apps.videoscore --models models/default.onnx,runs/default-auto.onnx [--seed S]
-[--clips N] [--frames F] [--out DIR]`` (renders the set into ``DIR/clips-seedS`` once, about 1 s of CPU per
-environment frame, then runs ``facelight run --no-video`` per clip and model and prints a table).
+Run: ``facelight export --model models/default.npz --out runs/default-single.onnx`` (the single light's graph;
+``models/default.onnx`` is ``auto``), then ``python -m facelight_torch.apps.videoscore --models
+single=runs/default-single.onnx,auto=models/default.onnx [--seed S]
+[--clips N] [--frames F] [--out DIR]`` (renders the set into ``DIR/clips-seedS`` once, about 1 s of CPU per frame (the
+96-light sky), then runs ``facelight run --no-video`` per clip and model and prints a table).
 """
 from __future__ import annotations
 
