@@ -32,11 +32,13 @@ def test_bundled_default_model_loads():
     assert m.num_points >= 100 and m.degree >= 2
 
 
-@pytest.mark.parametrize("name, config", [("default", "refine-headpose.yaml"),
-                                          ("synthetic-only", "synthetic-only.yaml")])
-def test_bundled_models_search_their_recipes_grid(name, config):
+@pytest.mark.parametrize("name, config, onnx_solver", [("default", "refine-headpose.yaml", "auto"),
+                                                       ("synthetic-only", "synthetic-only.yaml", None)])
+def test_bundled_models_search_their_recipes_grid(name, config, onnx_solver):
     """The bundled .npz and .onnx files solve with the estimator settings their recipe's ``facelight train``
-    writes: the refinement grid (``fine_factor``) and the solver of the config, in both files."""
+    writes: the refinement grid (``fine_factor``) in both files and the config's solver in the .npz; the .onnx has
+    the config's solver too, except the bundled ``default.onnx``: the video loop's default, the .npz exported with
+    ``solver: auto`` (README, "Issue 13 item 4, video")."""
     from pathlib import Path
 
     from facelight_torch.config import load_config
@@ -51,7 +53,7 @@ def test_bundled_models_search_their_recipes_grid(name, config):
     if onnx_file.is_file():
         pytest.importorskip("onnxruntime")
         st = load_model(onnx_file).meta["settings"]
-        assert (st["fine_factor"], st["solver"]) == (cfg.estimator.fine_factor, cfg.estimator.solver)
+        assert (st["fine_factor"], st["solver"]) == (cfg.estimator.fine_factor, onnx_solver or cfg.estimator.solver)
 
 
 def test_truncated_and_garbage_files(tmp_path):
