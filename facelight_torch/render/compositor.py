@@ -529,13 +529,17 @@ class Compositor:
         if crop is not None:
             import cv2
 
-            inv = 255 - crop[:, :, 3]
-            if inv.min() < 255:
+            if crop.strides[0] < 0:
+                crop = np.ascontiguousarray(crop)  # the read-back's top-row-first view: a copy row by row
+            alpha = cv2.extractChannel(crop, 3)
+            if alpha.max() > 0:
                 # frame * (255 - alpha) / 255 rounded to nearest (= (x + 127) // 255 for integers x), plus the
-                # premultiplied colour, saturated: cv2 does it in two SIMD passes
-                region = frame_bgr[rs, cs]
-                keep = cv2.multiply(region, cv2.merge([inv, inv, inv]), scale=1.0 / 255.0)
-                frame_bgr[rs, cs] = cv2.add(keep, np.ascontiguousarray(crop[:, :, 2::-1]))  # RGB -> BGR
+                # premultiplied colour, saturated, written into the frame: each step one cv2 SIMD pass (numpy's
+                # RGB -> BGR channel reversal cost ~7x cv2's)
+                region = frame_bgr[rs, cs]  # a view: cv2 writes into the frame
+                inv = cv2.cvtColor(cv2.bitwise_not(alpha, dst=alpha), cv2.COLOR_GRAY2BGR)
+                cv2.multiply(region, inv, dst=region, scale=1.0 / 255.0)
+                cv2.add(region, cv2.cvtColor(crop, cv2.COLOR_RGBA2BGR), dst=region)
         ms["composite"] = 1e3 * (time.perf_counter() - t2)
         return frame_bgr
 

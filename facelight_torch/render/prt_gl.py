@@ -392,10 +392,11 @@ class Framebuffer:
             GL.glBindFramebuffer(GL.GL_READ_FRAMEBUFFER, 0)
             GL.glBindFramebuffer(GL.GL_DRAW_FRAMEBUFFER, 0)
 
-    def read(self, w: int, h: int, resolved: bool = False, target: int = 0) -> np.ndarray:
+    def read(self, w: int, h: int, resolved: bool = False, target: int = 0, flip: bool = True) -> np.ndarray:
         """Resolve (unless ``resolved``: :meth:`resolve_box` was called after the draw) and read the top-left
         w x h pixels: (h, w, 4) uint8 RGBA, top row first (a view of a reused buffer, valid until the next
-        read). Waits for the drawing to finish."""
+        read; ``flip=False``: the contiguous buffer itself, bottom row first, as GL stores it). Waits for the
+        drawing to finish."""
         from OpenGL import GL
 
         if not resolved:
@@ -406,7 +407,7 @@ class Framebuffer:
         GL.glReadPixels(0, y0, w, h, GL.GL_RGBA, GL.GL_UNSIGNED_BYTE, array=buf)
         GL.glBindFramebuffer(GL.GL_READ_FRAMEBUFFER, 0)
         GL.glBindFramebuffer(GL.GL_DRAW_FRAMEBUFFER, 0)
-        return buf[::-1]
+        return buf[::-1] if flip else buf
 
     def delete(self) -> None:
         from OpenGL import GL

@@ -393,8 +393,10 @@ class ShadowLayer:
 
         rw, rh, w, h, r0, r1, c0, c1 = self._pending[slot]
         self._pending[slot] = None
-        rgba = self._fbs[slot].read(rw, rh, resolved=True)
-        a = cv2.resize(np.ascontiguousarray(rgba[:, :, 2::-1]), (w, h), interpolation=cv2.INTER_LINEAR)
+        rgba = self._fbs[slot].read(rw, rh, resolved=True, flip=False)  # bottom row first
+        bgr = cv2.cvtColor(rgba, cv2.COLOR_RGBA2BGR)  # one SIMD pass (numpy's channel reversal cost ~8x more)
+        cv2.flip(bgr, 0, dst=bgr)  # top row first
+        a = cv2.resize(bgr, (w, h), interpolation=cv2.INTER_LINEAR)
         return a, (slice(r0, r1), slice(c0, c1))
 
     def apply(self, frame_bgr: np.ndarray, R: np.ndarray, t: np.ndarray, e_head: np.ndarray,
@@ -415,9 +417,9 @@ class ShadowLayer:
         if a is not None:
             import cv2
 
-            region = frame_bgr[rs, cs]
-            keep = 255 - a  # 255 = unchanged
-            frame_bgr[rs, cs] = cv2.multiply(region, keep, scale=1.0 / 255.0)  # rounds to nearest
+            region = frame_bgr[rs, cs]  # a view: cv2 writes into the frame
+            keep = cv2.bitwise_not(a, dst=a)  # 255 - a (255 = unchanged), in place
+            cv2.multiply(region, keep, dst=region, scale=1.0 / 255.0)  # rounds to nearest
         return frame_bgr
 
     def delete(self) -> None:
