@@ -319,6 +319,7 @@ class ShadowLayer:
         self._fb = Framebuffer(self.size, self.size, samples=0)
         self._fbs = [self._fb, None]  # slot 1: a second frame queued before the first is collected
         self._light = np.zeros((nt, 3, 3), np.float32)
+        self._window = shadow_light(np.ones((1, self.K)))[0]  # (K,) the Hann window of :func:`shadow_light`
         self._pose = np.eye(4)
         self._pending: list[tuple | None] = [None, None]  # per slot: the queued draw's viewport and frame box
         self.last_ms = 0.0
@@ -365,7 +366,7 @@ class ShadowLayer:
         M = self._pose
         M[:3, :3], M[:3, 3] = R, t
         mvp = (P @ M).astype(np.float32)
-        e = shadow_light(np.asarray(e_head, np.float64)[:, : self.K])
+        e = np.asarray(e_head, np.float64)[:, : self.K] * self._window  # = shadow_light(e_head), window kept
         pack_light(e, self.K, out=self._light)
         eps = RATIO_EPS * np.maximum(peak_irradiance(e), 1e-9)
         if self._fbs[slot] is None:
