@@ -275,3 +275,35 @@ def test_coarse_receiver_shadow_matches_the_full_head(sfm_dir, cache_env) -> Non
     assert len(idx) > 300 and (expect < 0.85).sum() > 20
     # measured: median 0.012, max 0.125 (the coarse mesh against the full one under the brim); before: max 0.435
     assert np.median(err) < 0.04 and err.max() < 0.2, (np.median(err), err.max(), idx[np.argmax(err)])
+
+
+@pytest.mark.parametrize("name", ["cap", "nose"])
+def test_composite_is_the_layers_over_the_frame(comp, frame, name) -> None:
+    """``render`` = the frame darkened by the shadow layer, then the object's premultiplied layer over it, here
+    in integer arithmetic (``round(x k / 255) = (x k + 127) // 255``: 255 is odd, so there are no ties), and the
+    shadow layer the GL read-back with its channels reversed by numpy (the previous read-back path)."""
+    import cv2
+
+    from facelight_torch.render.assets import get_asset
+    from facelight_torch.render.compositor import light_to_head, to_bgr
+
+    asset = get_asset(name)
+    sh = light_to_head(_light((0.3, 0.8, 0.5)), R_HEAD)
+    comp.shadow = True
+    out = comp.render(frame, R_HEAD, T_HEAD, sh, asset)  # also leaves the frame's SFM-frame pose and light
+    layer = comp._shadow_for(comp._assets[name])
+    comp._renderer.make_current()
+    layer.submit(comp._r_sfm, T_HEAD, comp._e_sfm, comp.gamma)
+    rw, rh, w, h = layer._pending[0][:4]
+    rgba = layer._fbs[0].read(rw, rh, resolved=True)  # top row first (a view), RGBA
+    a_ref = cv2.resize(np.ascontiguousarray(rgba[:, :, 2::-1]), (w, h), interpolation=cv2.INTER_LINEAR)
+    a, (rs, cs) = layer.collect()
+    assert a.shape == (h, w, 3) and np.array_equal(a, a_ref)
+    assert (a > 0).sum() > 100  # the shadow darkens something
+    obj, _ = comp.render_layer(R_HEAD, T_HEAD, sh, asset)  # (H, W, 4) premultiplied RGB + alpha
+    alpha = obj[:, :, 3:4].astype(np.int64)
+    assert (alpha > 0).sum() > 100
+    expect = to_bgr(frame).astype(np.int64)
+    expect[rs, cs] = (expect[rs, cs] * (255 - a) + 127) // 255
+    expect = np.minimum((expect * (255 - alpha) + 127) // 255 + obj[:, :, 2::-1], 255)
+    assert np.array_equal(out, expect.astype(np.uint8))

@@ -34,7 +34,7 @@ from facelight_torch.errors import FacelightError, InputError
 
 __all__ = ["GLError", "PRT_VERTEX_SHADER", "COLOUR_FRAGMENT_SHADER", "DEPTH_VERTEX_SHADER", "DEPTH_FRAGMENT_SHADER", "link_program", "Framebuffer", "MeshBuffers",
            "ClusteredMesh", "SphereSet", "SeparatingPlanes", "spatial_clusters", "pack_light", "projection_matrix", "blocks_of",
-           "EGLContext", "pixel_box", "box_projection", "begin_draw"]
+           "EGLContext", "pixel_box", "box_projection", "begin_draw", "vertex_cache_order"]
 
 
 class GLError(FacelightError, RuntimeError):
@@ -416,6 +416,48 @@ class Framebuffer:
         GL.glDeleteFramebuffers(len(fbs), np.array(sorted(fbs), np.uint32))
         GL.glDeleteRenderbuffers(len(self._rbs), np.array(self._rbs, np.uint32))
         self._rbs = []
+
+
+def vertex_cache_order(vertices: np.ndarray, faces: np.ndarray, bands: int = 12) -> tuple[np.ndarray, np.ndarray]:
+    """A drawing order of a (roughly height-field, x-y spread) mesh for llvmpipe's vertex cache: the triangles in
+    ``bands`` horizontal bands of their centroids' y, alternately left to right and right to left, and the
+    vertices renumbered in the order the triangles first use them (unused ones dropped).
+
+    llvmpipe's draw module shades a vertex again when its index has left its small direct-mapped cache of recent
+    indices (256 entries; measured, see the README), so a mesh whose triangles and vertex numbers jump around
+    shades each vertex about twice. The picture is the same (the same triangles; only equal-depth ties between
+    overlapping triangles could go the other way).
+
+    Args:
+        vertices: (V, 3) positions (only x and y are used).
+        faces: (F, 3) int triangle indices into ``vertices``.
+        bands: number of bands.
+
+    Returns:
+        (used (V',) int64: the old index of each new vertex, new faces (F, 3) int32 into ``vertices[used]``).
+
+    Example:
+        >>> v = np.array([[0., 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0], [5, 5, 0]])
+        >>> used, f = vertex_cache_order(v, np.array([[3, 2, 1], [0, 1, 2]]), bands=2)
+        >>> used.tolist(), f.tolist()
+        ([0, 1, 2, 3], [[0, 1, 2], [3, 2, 1]])
+    """
+    v = np.asarray(vertices, np.float64)
+    f = np.asarray(faces, np.int64).reshape(-1, 3)
+    if v.ndim != 2 or v.shape[1] < 2 or (f.size and (f.min() < 0 or f.max() >= len(v))):
+        raise InputError(f"vertex_cache_order: need (V, 3) vertices and faces in 0..V-1, got {v.shape}, {f.shape}")
+    if not len(f):
+        return np.zeros(0, np.int64), np.zeros((0, 3), np.int32)
+    c = v[f].mean(axis=1)
+    y0, dy = c[:, 1].min(), float(np.ptp(c[:, 1])) + 1e-9
+    band = np.minimum(((c[:, 1] - y0) / dy * bands).astype(np.int64), bands - 1)
+    order = np.lexsort((np.where(band % 2 == 0, c[:, 0], -c[:, 0]), band))
+    idx = f[order].reshape(-1)
+    uniq, first = np.unique(idx, return_index=True)
+    used = uniq[np.argsort(first, kind="stable")]
+    new = np.empty(len(v), np.int64)
+    new[used] = np.arange(len(used))
+    return used, new[f[order]].astype(np.int32)
 
 
 class MeshBuffers:

@@ -289,7 +289,7 @@ class ShadowLayer:
         from OpenGL import GL
 
         from facelight_torch.render.prt_gl import (COLOUR_FRAGMENT_SHADER, Framebuffer, MeshBuffers, blocks_of,
-                                                   link_program)
+                                                   link_program, vertex_cache_order)
 
         self.st, self.width, self.height, self.focal = st, int(width), int(height), float(focal)
         self.znear, self.zfar = float(znear), float(zfar)
@@ -309,8 +309,10 @@ class ShadowLayer:
         used = np.unique(st.faces) if not self.empty else np.zeros(0, np.int64)
         self._mesh = None
         if not self.empty:
-            self._mesh = MeshBuffers([(0, st.vertices), (1, st.normals), (2, st.weight[:, None]),
-                                      (3, blocks(st.with_object)), (3 + nt, blocks(st.without_object))], st.faces)
+            # drawn in an order kind to llvmpipe's vertex cache (vertex_cache_order: each vertex shaded ~once)
+            u, faces = vertex_cache_order(st.vertices, st.faces)
+            self._mesh = MeshBuffers([(0, st.vertices[u]), (1, st.normals[u]), (2, st.weight[u, None]),
+                                      (3, blocks(st.with_object[u])), (3 + nt, blocks(st.without_object[u]))], faces)
             p = st.vertices[used].astype(np.float64)
             lo, hi = p.min(0), p.max(0)
             self._bbox = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
