@@ -354,13 +354,17 @@ class Framebuffer:
     def begin(self, w: int, h: int) -> None:
         """Bind for drawing into the top-left w x h box: viewport = that box (so that geometry outside it is
         rejected by clipping, before triangle setup: llvmpipe sets up and bins every triangle inside the
-        viewport, scissored or not), clear it to (0, 0, 0, 0) and depth 1 (scissor)."""
+        viewport, scissored or not), clear it to (0, 0, 0, 0) and depth 1 (multisampled: the box, scissored;
+        else the whole buffer, which llvmpipe clears without drawing)."""
         from OpenGL import GL
 
         GL.glBindFramebuffer(GL.GL_DRAW_FRAMEBUFFER, self.fb)
         GL.glViewport(0, self.height - h, w, h)
-        GL.glEnable(GL.GL_SCISSOR_TEST)
-        GL.glScissor(0, self.height - h, w, h)
+        if self.samples > 1:  # the box only: clearing all samples of the whole buffer costs the rasteriser more
+            GL.glEnable(GL.GL_SCISSOR_TEST)
+            GL.glScissor(0, self.height - h, w, h)
+        else:  # the whole buffer: a scissored clear is drawn as a quad (mesa), a whole one is llvmpipe's fast clear
+            GL.glDisable(GL.GL_SCISSOR_TEST)
         GL.glClearColor(0.0, 0.0, 0.0, 0.0)
         GL.glClear(GL.GL_COLOR_BUFFER_BIT | GL.GL_DEPTH_BUFFER_BIT)
 
