@@ -65,7 +65,7 @@ from facelight_torch.light.core import LUMA
 from facelight_torch.light.sh_numpy import (band_index, clamped_cosine_values, degree_of, latlong_directions_np,
                                             rotate_sh_np, sh_basis_np)
 from facelight_torch.paths import DEMO_DIR
-from facelight_torch.render.prt_gl import begin_draw, box_projection, pack_light, pixel_box
+from facelight_torch.render.prt_gl import begin_draw, box_projection, pack_light, pixel_box, uniform_matrix
 
 __all__ = ["Compositor", "shade_vertices", "light_to_head", "draw_light_inset", "light_inset", "place_inset",
            "lit_sphere_image",
@@ -424,7 +424,7 @@ class Compositor:
             GL.glColorMask(GL.GL_FALSE, GL.GL_FALSE, GL.GL_FALSE, GL.GL_FALSE)
             GL.glDisable(GL.GL_CULL_FACE)
             GL.glUseProgram(self._depth_prog)
-            GL.glUniformMatrix4fv(self._depth_mvp, 1, GL.GL_TRUE, mvp)
+            uniform_matrix(self._depth_mvp, mvp)
             self._proxy.draw(self._proxy.select(mvp, R, t, float(self._corners[:, 2].min()), an.spheres,
                                                 (self.focal, self.width / 2.0, self.height / 2.0), an.planes))
             GL.glColorMask(GL.GL_TRUE, GL.GL_TRUE, GL.GL_TRUE, GL.GL_TRUE)

@@ -34,7 +34,8 @@ from facelight_torch.errors import FacelightError, InputError
 
 __all__ = ["GLError", "PRT_VERTEX_SHADER", "COLOUR_FRAGMENT_SHADER", "DEPTH_VERTEX_SHADER", "DEPTH_FRAGMENT_SHADER", "link_program", "Framebuffer", "MeshBuffers",
            "ClusteredMesh", "SphereSet", "SeparatingPlanes", "spatial_clusters", "pack_light", "projection_matrix", "blocks_of",
-           "EGLContext", "pixel_box", "box_projection", "begin_draw", "vertex_cache_order"]
+           "EGLContext", "pixel_box", "box_projection", "begin_draw", "vertex_cache_order",
+           "uniform_matrix"]
 
 
 class GLError(FacelightError, RuntimeError):
@@ -257,6 +258,40 @@ def box_projection(focal: float, width: int, height: int, box: tuple[int, int, i
                              znear, zfar)
 
 
+_RAW_UNIFORMS: dict = {}
+
+
+def uniform_matrix(loc: int, m: np.ndarray) -> None:
+    """``glUniformMatrix{3,4}fv(loc, n, GL_TRUE, m)`` for a row-major float32 matrix (k, k) or stack (n, k, k),
+    k = 3 or 4, called through ctypes straight from the GL library PyOpenGL loaded (PyOpenGL's array conversion
+    and error check cost 4.8 against 1.7 us per call hot, and about 30-60 us in the video loop, where its code is
+    cold). Needs a current GL context and the program in use.
+
+    Example:
+        >>> ctx = EGLContext()
+        >>> prog = link_program(PRT_VERTEX_SHADER.replace("NT", "3"), COLOUR_FRAGMENT_SHADER)
+        >>> from OpenGL import GL
+        >>> GL.glUseProgram(prog)
+        >>> loc = GL.glGetUniformLocation(prog, "mvp")
+        >>> uniform_matrix(loc, np.arange(16, dtype=np.float32).reshape(4, 4))
+        >>> out = np.zeros(16, np.float32); GL.glGetUniformfv(prog, loc, out)
+        >>> out.reshape(4, 4).T[1].tolist()                                      # row 1 of the matrix
+        [4.0, 5.0, 6.0, 7.0]
+        >>> ctx.release()
+    """
+    a = np.ascontiguousarray(m, np.float32)
+    k = a.shape[-1]
+    if k not in (3, 4) or a.ndim not in (2, 3) or a.shape[-2] != k:
+        raise InputError(f"uniform matrix must be (k, k) or (n, k, k) with k = 3 or 4, got {a.shape}")
+    fn = _RAW_UNIFORMS.get(k)
+    if fn is None:
+        import OpenGL.platform
+
+        proto = ctypes.CFUNCTYPE(None, ctypes.c_int, ctypes.c_int, ctypes.c_ubyte, ctypes.c_void_p)
+        fn = _RAW_UNIFORMS[k] = proto((f"glUniformMatrix{k}fv", OpenGL.platform.PLATFORM.GL))
+    fn(int(loc), a.size // (k * k), 1, a.ctypes.data)
+
+
 def begin_draw(fb: "Framebuffer", w: int, h: int, program: int, loc: dict, mvp: np.ndarray, light: np.ndarray,
                gamma: float | None) -> None:
     """Start an opaque, depth-tested draw of a PRT program into the top-left w x h box of ``fb``.
@@ -274,8 +309,8 @@ def begin_draw(fb: "Framebuffer", w: int, h: int, program: int, loc: dict, mvp: 
     GL.glDepthFunc(GL.GL_LESS)
     GL.glDisable(GL.GL_BLEND)
     GL.glUseProgram(program)
-    GL.glUniformMatrix4fv(loc["mvp"], 1, GL.GL_TRUE, mvp)
-    GL.glUniformMatrix3fv(loc["light"], light.shape[0], GL.GL_TRUE, light)
+    uniform_matrix(loc["mvp"], mvp)
+    uniform_matrix(loc["light"], light)
     GL.glUniform1f(loc["inv_gamma"], 1.0 if gamma is None else 1.0 / float(gamma))
 
 

@@ -357,7 +357,7 @@ class ShadowLayer:
             return
         from OpenGL import GL
 
-        from facelight_torch.render.prt_gl import begin_draw, box_projection, pack_light
+        from facelight_torch.render.prt_gl import begin_draw, box_projection, pack_light, uniform_matrix
 
         r0, r1, c0, c1 = box
         h, w = r1 - r0, c1 - c0
@@ -379,7 +379,7 @@ class ShadowLayer:
         begin_draw(fb, rw, rh, self._prog, self._loc, mvp, self._light, gamma)
         GL.glEnable(GL.GL_CULL_FACE)
         GL.glCullFace(GL.GL_BACK)
-        GL.glUniformMatrix3fv(self._loc["rot"], 1, GL.GL_TRUE, np.asarray(R, np.float32))
+        uniform_matrix(self._loc["rot"], R)
         GL.glUniform3f(self._loc["trans"], *map(float, t))
         GL.glUniform3f(self._loc["eps"], *map(float, eps))
         self._mesh.draw()
