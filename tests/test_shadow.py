@@ -307,3 +307,42 @@ def test_composite_is_the_layers_over_the_frame(comp, frame, name) -> None:
     expect[rs, cs] = (expect[rs, cs] * (255 - a) + 127) // 255
     expect = np.minimum((expect * (255 - alpha) + 127) // 255 + obj[:, :, 2::-1], 255)
     assert np.array_equal(out, expect.astype(np.uint8))
+
+
+def _cache_fetches(faces: np.ndarray, size: int = 256, segment: int = 4096) -> int:
+    """Vertices fetched (shaded) by a direct-mapped cache of ``size`` recent indices, reset every ``segment``
+    indices: the model of llvmpipe's vertex fetch that ``vertex_cache_order`` is for."""
+    idx, n = np.asarray(faces).reshape(-1), 0
+    for s in range(0, len(idx), segment):
+        cache: dict = {}
+        for i in idx[s:s + segment].tolist():
+            if cache.get(i % size) != i:
+                cache[i % size], n = i, n + 1
+    return n
+
+
+def test_receiver_draw_order_same_picture_fewer_fetches(comp, frame, monkeypatch) -> None:
+    """The receiver drawn in ``vertex_cache_order`` gives the same layer as the mesh in its stored order (the
+    previous path), same triangles, and each vertex is fetched about once (it was about twice)."""
+    from facelight_torch.render import prt_gl, shadow
+    from facelight_torch.render.assets import get_asset
+    from facelight_torch.render.compositor import light_to_head
+
+    cap = get_asset("cap")
+    comp.shadow = True
+    comp.render(frame, R_HEAD, T_HEAD, light_to_head(_light((0.2, 0.9, 0.4)), R_HEAD), cap)
+    new = comp._shadow_for(comp._assets["cap"])
+    st = new.st
+    used, faces = prt_gl.vertex_cache_order(st.vertices, st.faces)
+    tri = lambda v, f: {tuple(map(tuple, np.round(v[t], 4))) for t in f}
+    assert tri(st.vertices[used], faces) == tri(st.vertices, st.faces)
+    assert _cache_fetches(faces) <= 1.05 * len(used) < 0.6 * _cache_fetches(st.faces)
+    monkeypatch.setattr(prt_gl, "vertex_cache_order", lambda v, f: (np.arange(len(v)), np.asarray(f, np.int32)))
+    comp._renderer.make_current()
+    old = shadow.ShadowLayer(st, W, H, focal=comp.focal, znear=comp.ZNEAR, zfar=comp.ZFAR)
+    try:
+        a_new, box_new = new.attenuation(comp._r_sfm, T_HEAD, comp._e_sfm, comp.gamma)
+        a_old, box_old = old.attenuation(comp._r_sfm, T_HEAD, comp._e_sfm, comp.gamma)
+    finally:
+        old.delete()
+    assert box_new == box_old and (a_old > 0).sum() > 100 and np.array_equal(a_new, a_old)
