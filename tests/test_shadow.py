@@ -275,3 +275,74 @@ def test_coarse_receiver_shadow_matches_the_full_head(sfm_dir, cache_env) -> Non
     assert len(idx) > 300 and (expect < 0.85).sum() > 20
     # measured: median 0.012, max 0.125 (the coarse mesh against the full one under the brim); before: max 0.435
     assert np.median(err) < 0.04 and err.max() < 0.2, (np.median(err), err.max(), idx[np.argmax(err)])
+
+
+@pytest.mark.parametrize("name", ["cap", "nose"])
+def test_composite_is_the_layers_over_the_frame(comp, frame, name) -> None:
+    """``render`` = the frame darkened by the shadow layer, then the object's premultiplied layer over it, here
+    in integer arithmetic (``round(x k / 255) = (x k + 127) // 255``: 255 is odd, so there are no ties), and the
+    shadow layer the GL read-back with its channels reversed by numpy (the previous read-back path)."""
+    import cv2
+
+    from facelight_torch.render.assets import get_asset
+    from facelight_torch.render.compositor import light_to_head, to_bgr
+
+    asset = get_asset(name)
+    sh = light_to_head(_light((0.3, 0.8, 0.5)), R_HEAD)
+    comp.shadow = True
+    out = comp.render(frame, R_HEAD, T_HEAD, sh, asset)  # also leaves the frame's SFM-frame pose and light
+    layer = comp._shadow_for(comp._assets[name])
+    comp._renderer.make_current()
+    layer.submit(comp._r_sfm, T_HEAD, comp._e_sfm, comp.gamma)
+    rw, rh, w, h = layer._pending[0][:4]
+    rgba = layer._fbs[0].read(rw, rh, resolved=True)  # top row first (a view), RGBA
+    a_ref = cv2.resize(np.ascontiguousarray(rgba[:, :, 2::-1]), (w, h), interpolation=cv2.INTER_LINEAR)
+    a, (rs, cs) = layer.collect()
+    assert a.shape == (h, w, 3) and np.array_equal(a, a_ref)
+    assert (a > 0).sum() > 100  # the shadow darkens something
+    obj, _ = comp.render_layer(R_HEAD, T_HEAD, sh, asset)  # (H, W, 4) premultiplied RGB + alpha
+    alpha = obj[:, :, 3:4].astype(np.int64)
+    assert (alpha > 0).sum() > 100
+    expect = to_bgr(frame).astype(np.int64)
+    expect[rs, cs] = (expect[rs, cs] * (255 - a) + 127) // 255
+    expect = np.minimum((expect * (255 - alpha) + 127) // 255 + obj[:, :, 2::-1], 255)
+    assert np.array_equal(out, expect.astype(np.uint8))
+
+
+def _cache_fetches(faces: np.ndarray, size: int = 256, segment: int = 4096) -> int:
+    """Vertices fetched (shaded) by a direct-mapped cache of ``size`` recent indices, reset every ``segment``
+    indices: the model of llvmpipe's vertex fetch that ``vertex_cache_order`` is for."""
+    idx, n = np.asarray(faces).reshape(-1), 0
+    for s in range(0, len(idx), segment):
+        cache: dict = {}
+        for i in idx[s:s + segment].tolist():
+            if cache.get(i % size) != i:
+                cache[i % size], n = i, n + 1
+    return n
+
+
+def test_receiver_draw_order_same_picture_fewer_fetches(comp, frame, monkeypatch) -> None:
+    """The receiver drawn in ``vertex_cache_order`` gives the same layer as the mesh in its stored order (the
+    previous path), same triangles, and each vertex is fetched about once (it was about twice)."""
+    from facelight_torch.render import prt_gl, shadow
+    from facelight_torch.render.assets import get_asset
+    from facelight_torch.render.compositor import light_to_head
+
+    cap = get_asset("cap")
+    comp.shadow = True
+    comp.render(frame, R_HEAD, T_HEAD, light_to_head(_light((0.2, 0.9, 0.4)), R_HEAD), cap)
+    new = comp._shadow_for(comp._assets["cap"])
+    st = new.st
+    used, faces = prt_gl.vertex_cache_order(st.vertices, st.faces)
+    tri = lambda v, f: {tuple(map(tuple, np.round(v[t], 4))) for t in f}
+    assert tri(st.vertices[used], faces) == tri(st.vertices, st.faces)
+    assert _cache_fetches(faces) <= 1.05 * len(used) < 0.6 * _cache_fetches(st.faces)
+    monkeypatch.setattr(prt_gl, "vertex_cache_order", lambda v, f: (np.arange(len(v)), np.asarray(f, np.int32)))
+    comp._renderer.make_current()
+    old = shadow.ShadowLayer(st, W, H, focal=comp.focal, znear=comp.ZNEAR, zfar=comp.ZFAR)
+    try:
+        a_new, box_new = new.attenuation(comp._r_sfm, T_HEAD, comp._e_sfm, comp.gamma)
+        a_old, box_old = old.attenuation(comp._r_sfm, T_HEAD, comp._e_sfm, comp.gamma)
+    finally:
+        old.delete()
+    assert box_new == box_old and (a_old > 0).sum() > 100 and np.array_equal(a_new, a_old)

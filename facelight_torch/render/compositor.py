@@ -65,7 +65,7 @@ from facelight_torch.light.core import LUMA
 from facelight_torch.light.sh_numpy import (band_index, clamped_cosine_values, degree_of, latlong_directions_np,
                                             rotate_sh_np, sh_basis_np)
 from facelight_torch.paths import DEMO_DIR
-from facelight_torch.render.prt_gl import begin_draw, box_projection, pack_light, pixel_box
+from facelight_torch.render.prt_gl import begin_draw, box_projection, pack_light, pixel_box, uniform_matrix
 
 __all__ = ["Compositor", "shade_vertices", "light_to_head", "draw_light_inset", "light_inset", "place_inset",
            "lit_sphere_image",
@@ -424,7 +424,7 @@ class Compositor:
             GL.glColorMask(GL.GL_FALSE, GL.GL_FALSE, GL.GL_FALSE, GL.GL_FALSE)
             GL.glDisable(GL.GL_CULL_FACE)
             GL.glUseProgram(self._depth_prog)
-            GL.glUniformMatrix4fv(self._depth_mvp, 1, GL.GL_TRUE, mvp)
+            uniform_matrix(self._depth_mvp, mvp)
             self._proxy.draw(self._proxy.select(mvp, R, t, float(self._corners[:, 2].min()), an.spheres,
                                                 (self.focal, self.width / 2.0, self.height / 2.0), an.planes))
             GL.glColorMask(GL.GL_TRUE, GL.GL_TRUE, GL.GL_TRUE, GL.GL_TRUE)
@@ -529,13 +529,17 @@ class Compositor:
         if crop is not None:
             import cv2
 
-            inv = 255 - crop[:, :, 3]
-            if inv.min() < 255:
+            if crop.strides[0] < 0:
+                crop = np.ascontiguousarray(crop)  # the read-back's top-row-first view: a copy row by row
+            alpha = cv2.extractChannel(crop, 3)
+            if alpha.max() > 0:
                 # frame * (255 - alpha) / 255 rounded to nearest (= (x + 127) // 255 for integers x), plus the
-                # premultiplied colour, saturated: cv2 does it in two SIMD passes
-                region = frame_bgr[rs, cs]
-                keep = cv2.multiply(region, cv2.merge([inv, inv, inv]), scale=1.0 / 255.0)
-                frame_bgr[rs, cs] = cv2.add(keep, np.ascontiguousarray(crop[:, :, 2::-1]))  # RGB -> BGR
+                # premultiplied colour, saturated, written into the frame: each step one cv2 SIMD pass (numpy's
+                # RGB -> BGR channel reversal cost ~7x cv2's)
+                region = frame_bgr[rs, cs]  # a view: cv2 writes into the frame
+                inv = cv2.cvtColor(cv2.bitwise_not(alpha, dst=alpha), cv2.COLOR_GRAY2BGR)
+                cv2.multiply(region, inv, dst=region, scale=1.0 / 255.0)
+                cv2.add(region, cv2.cvtColor(crop, cv2.COLOR_RGBA2BGR), dst=region)
         ms["composite"] = 1e3 * (time.perf_counter() - t2)
         return frame_bgr
 

@@ -34,7 +34,8 @@ from facelight_torch.errors import FacelightError, InputError
 
 __all__ = ["GLError", "PRT_VERTEX_SHADER", "COLOUR_FRAGMENT_SHADER", "DEPTH_VERTEX_SHADER", "DEPTH_FRAGMENT_SHADER", "link_program", "Framebuffer", "MeshBuffers",
            "ClusteredMesh", "SphereSet", "SeparatingPlanes", "spatial_clusters", "pack_light", "projection_matrix", "blocks_of",
-           "EGLContext", "pixel_box", "box_projection", "begin_draw"]
+           "EGLContext", "pixel_box", "box_projection", "begin_draw", "vertex_cache_order",
+           "uniform_matrix"]
 
 
 class GLError(FacelightError, RuntimeError):
@@ -257,6 +258,40 @@ def box_projection(focal: float, width: int, height: int, box: tuple[int, int, i
                              znear, zfar)
 
 
+_RAW_UNIFORMS: dict = {}
+
+
+def uniform_matrix(loc: int, m: np.ndarray) -> None:
+    """``glUniformMatrix{3,4}fv(loc, n, GL_TRUE, m)`` for a row-major float32 matrix (k, k) or stack (n, k, k),
+    k = 3 or 4, called through ctypes straight from the GL library PyOpenGL loaded (PyOpenGL's array conversion
+    and error check cost 4.8 against 1.7 us per call hot, and about 30-60 us in the video loop, where its code is
+    cold). Needs a current GL context and the program in use.
+
+    Example:
+        >>> ctx = EGLContext()
+        >>> prog = link_program(PRT_VERTEX_SHADER.replace("NT", "3"), COLOUR_FRAGMENT_SHADER)
+        >>> from OpenGL import GL
+        >>> GL.glUseProgram(prog)
+        >>> loc = GL.glGetUniformLocation(prog, "mvp")
+        >>> uniform_matrix(loc, np.arange(16, dtype=np.float32).reshape(4, 4))
+        >>> out = np.zeros(16, np.float32); GL.glGetUniformfv(prog, loc, out)
+        >>> out.reshape(4, 4).T[1].tolist()                                      # row 1 of the matrix
+        [4.0, 5.0, 6.0, 7.0]
+        >>> ctx.release()
+    """
+    a = np.ascontiguousarray(m, np.float32)
+    k = a.shape[-1]
+    if k not in (3, 4) or a.ndim not in (2, 3) or a.shape[-2] != k:
+        raise InputError(f"uniform matrix must be (k, k) or (n, k, k) with k = 3 or 4, got {a.shape}")
+    fn = _RAW_UNIFORMS.get(k)
+    if fn is None:
+        import OpenGL.platform
+
+        proto = ctypes.CFUNCTYPE(None, ctypes.c_int, ctypes.c_int, ctypes.c_ubyte, ctypes.c_void_p)
+        fn = _RAW_UNIFORMS[k] = proto((f"glUniformMatrix{k}fv", OpenGL.platform.PLATFORM.GL))
+    fn(int(loc), a.size // (k * k), 1, a.ctypes.data)
+
+
 def begin_draw(fb: "Framebuffer", w: int, h: int, program: int, loc: dict, mvp: np.ndarray, light: np.ndarray,
                gamma: float | None) -> None:
     """Start an opaque, depth-tested draw of a PRT program into the top-left w x h box of ``fb``.
@@ -274,8 +309,8 @@ def begin_draw(fb: "Framebuffer", w: int, h: int, program: int, loc: dict, mvp: 
     GL.glDepthFunc(GL.GL_LESS)
     GL.glDisable(GL.GL_BLEND)
     GL.glUseProgram(program)
-    GL.glUniformMatrix4fv(loc["mvp"], 1, GL.GL_TRUE, mvp)
-    GL.glUniformMatrix3fv(loc["light"], light.shape[0], GL.GL_TRUE, light)
+    uniform_matrix(loc["mvp"], mvp)
+    uniform_matrix(loc["light"], light)
     GL.glUniform1f(loc["inv_gamma"], 1.0 if gamma is None else 1.0 / float(gamma))
 
 
@@ -354,13 +389,17 @@ class Framebuffer:
     def begin(self, w: int, h: int) -> None:
         """Bind for drawing into the top-left w x h box: viewport = that box (so that geometry outside it is
         rejected by clipping, before triangle setup: llvmpipe sets up and bins every triangle inside the
-        viewport, scissored or not), clear it to (0, 0, 0, 0) and depth 1 (scissor)."""
+        viewport, scissored or not), clear it to (0, 0, 0, 0) and depth 1 (multisampled: the box, scissored;
+        else the whole buffer, which llvmpipe clears without drawing)."""
         from OpenGL import GL
 
         GL.glBindFramebuffer(GL.GL_DRAW_FRAMEBUFFER, self.fb)
         GL.glViewport(0, self.height - h, w, h)
-        GL.glEnable(GL.GL_SCISSOR_TEST)
-        GL.glScissor(0, self.height - h, w, h)
+        if self.samples > 1:  # the box only: clearing all samples of the whole buffer costs the rasteriser more
+            GL.glEnable(GL.GL_SCISSOR_TEST)
+            GL.glScissor(0, self.height - h, w, h)
+        else:  # the whole buffer: a scissored clear is drawn as a quad (mesa), a whole one is llvmpipe's fast clear
+            GL.glDisable(GL.GL_SCISSOR_TEST)
         GL.glClearColor(0.0, 0.0, 0.0, 0.0)
         GL.glClear(GL.GL_COLOR_BUFFER_BIT | GL.GL_DEPTH_BUFFER_BIT)
 
@@ -392,10 +431,11 @@ class Framebuffer:
             GL.glBindFramebuffer(GL.GL_READ_FRAMEBUFFER, 0)
             GL.glBindFramebuffer(GL.GL_DRAW_FRAMEBUFFER, 0)
 
-    def read(self, w: int, h: int, resolved: bool = False, target: int = 0) -> np.ndarray:
+    def read(self, w: int, h: int, resolved: bool = False, target: int = 0, flip: bool = True) -> np.ndarray:
         """Resolve (unless ``resolved``: :meth:`resolve_box` was called after the draw) and read the top-left
         w x h pixels: (h, w, 4) uint8 RGBA, top row first (a view of a reused buffer, valid until the next
-        read). Waits for the drawing to finish."""
+        read; ``flip=False``: the contiguous buffer itself, bottom row first, as GL stores it). Waits for the
+        drawing to finish."""
         from OpenGL import GL
 
         if not resolved:
@@ -406,7 +446,7 @@ class Framebuffer:
         GL.glReadPixels(0, y0, w, h, GL.GL_RGBA, GL.GL_UNSIGNED_BYTE, array=buf)
         GL.glBindFramebuffer(GL.GL_READ_FRAMEBUFFER, 0)
         GL.glBindFramebuffer(GL.GL_DRAW_FRAMEBUFFER, 0)
-        return buf[::-1]
+        return buf[::-1] if flip else buf
 
     def delete(self) -> None:
         from OpenGL import GL
@@ -415,6 +455,48 @@ class Framebuffer:
         GL.glDeleteFramebuffers(len(fbs), np.array(sorted(fbs), np.uint32))
         GL.glDeleteRenderbuffers(len(self._rbs), np.array(self._rbs, np.uint32))
         self._rbs = []
+
+
+def vertex_cache_order(vertices: np.ndarray, faces: np.ndarray, bands: int = 12) -> tuple[np.ndarray, np.ndarray]:
+    """A drawing order of a (roughly height-field, x-y spread) mesh for llvmpipe's vertex cache: the triangles in
+    ``bands`` horizontal bands of their centroids' y, alternately left to right and right to left, and the
+    vertices renumbered in the order the triangles first use them (unused ones dropped).
+
+    llvmpipe's draw module shades a vertex again when its index has left its small direct-mapped cache of recent
+    indices (256 entries; measured, see the README), so a mesh whose triangles and vertex numbers jump around
+    shades each vertex about twice. The picture is the same (the same triangles; only equal-depth ties between
+    overlapping triangles could go the other way).
+
+    Args:
+        vertices: (V, 3) positions (only x and y are used).
+        faces: (F, 3) int triangle indices into ``vertices``.
+        bands: number of bands.
+
+    Returns:
+        (used (V',) int64: the old index of each new vertex, new faces (F, 3) int32 into ``vertices[used]``).
+
+    Example:
+        >>> v = np.array([[0., 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0], [5, 5, 0]])
+        >>> used, f = vertex_cache_order(v, np.array([[3, 2, 1], [0, 1, 2]]), bands=2)
+        >>> used.tolist(), f.tolist()
+        ([0, 1, 2, 3], [[0, 1, 2], [3, 2, 1]])
+    """
+    v = np.asarray(vertices, np.float64)
+    f = np.asarray(faces, np.int64).reshape(-1, 3)
+    if v.ndim != 2 or v.shape[1] < 2 or (f.size and (f.min() < 0 or f.max() >= len(v))):
+        raise InputError(f"vertex_cache_order: need (V, 3) vertices and faces in 0..V-1, got {v.shape}, {f.shape}")
+    if not len(f):
+        return np.zeros(0, np.int64), np.zeros((0, 3), np.int32)
+    c = v[f].mean(axis=1)
+    y0, dy = c[:, 1].min(), float(np.ptp(c[:, 1])) + 1e-9
+    band = np.minimum(((c[:, 1] - y0) / dy * bands).astype(np.int64), bands - 1)
+    order = np.lexsort((np.where(band % 2 == 0, c[:, 0], -c[:, 0]), band))
+    idx = f[order].reshape(-1)
+    uniq, first = np.unique(idx, return_index=True)
+    used = uniq[np.argsort(first, kind="stable")]
+    new = np.empty(len(v), np.int64)
+    new[used] = np.arange(len(used))
+    return used, new[f[order]].astype(np.int32)
 
 
 class MeshBuffers:

@@ -289,7 +289,7 @@ class ShadowLayer:
         from OpenGL import GL
 
         from facelight_torch.render.prt_gl import (COLOUR_FRAGMENT_SHADER, Framebuffer, MeshBuffers, blocks_of,
-                                                   link_program)
+                                                   link_program, vertex_cache_order)
 
         self.st, self.width, self.height, self.focal = st, int(width), int(height), float(focal)
         self.znear, self.zfar = float(znear), float(zfar)
@@ -309,8 +309,10 @@ class ShadowLayer:
         used = np.unique(st.faces) if not self.empty else np.zeros(0, np.int64)
         self._mesh = None
         if not self.empty:
-            self._mesh = MeshBuffers([(0, st.vertices), (1, st.normals), (2, st.weight[:, None]),
-                                      (3, blocks(st.with_object)), (3 + nt, blocks(st.without_object))], st.faces)
+            # drawn in an order kind to llvmpipe's vertex cache (vertex_cache_order: each vertex shaded ~once)
+            u, faces = vertex_cache_order(st.vertices, st.faces)
+            self._mesh = MeshBuffers([(0, st.vertices[u]), (1, st.normals[u]), (2, st.weight[u, None]),
+                                      (3, blocks(st.with_object[u])), (3 + nt, blocks(st.without_object[u]))], faces)
             p = st.vertices[used].astype(np.float64)
             lo, hi = p.min(0), p.max(0)
             self._bbox = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
@@ -319,6 +321,7 @@ class ShadowLayer:
         self._fb = Framebuffer(self.size, self.size, samples=0)
         self._fbs = [self._fb, None]  # slot 1: a second frame queued before the first is collected
         self._light = np.zeros((nt, 3, 3), np.float32)
+        self._window = shadow_light(np.ones((1, self.K)))[0]  # (K,) the Hann window of :func:`shadow_light`
         self._pose = np.eye(4)
         self._pending: list[tuple | None] = [None, None]  # per slot: the queued draw's viewport and frame box
         self.last_ms = 0.0
@@ -354,7 +357,7 @@ class ShadowLayer:
             return
         from OpenGL import GL
 
-        from facelight_torch.render.prt_gl import begin_draw, box_projection, pack_light
+        from facelight_torch.render.prt_gl import begin_draw, box_projection, pack_light, uniform_matrix
 
         r0, r1, c0, c1 = box
         h, w = r1 - r0, c1 - c0
@@ -365,7 +368,7 @@ class ShadowLayer:
         M = self._pose
         M[:3, :3], M[:3, 3] = R, t
         mvp = (P @ M).astype(np.float32)
-        e = shadow_light(np.asarray(e_head, np.float64)[:, : self.K])
+        e = np.asarray(e_head, np.float64)[:, : self.K] * self._window  # = shadow_light(e_head), window kept
         pack_light(e, self.K, out=self._light)
         eps = RATIO_EPS * np.maximum(peak_irradiance(e), 1e-9)
         if self._fbs[slot] is None:
@@ -376,7 +379,7 @@ class ShadowLayer:
         begin_draw(fb, rw, rh, self._prog, self._loc, mvp, self._light, gamma)
         GL.glEnable(GL.GL_CULL_FACE)
         GL.glCullFace(GL.GL_BACK)
-        GL.glUniformMatrix3fv(self._loc["rot"], 1, GL.GL_TRUE, np.asarray(R, np.float32))
+        uniform_matrix(self._loc["rot"], R)
         GL.glUniform3f(self._loc["trans"], *map(float, t))
         GL.glUniform3f(self._loc["eps"], *map(float, eps))
         self._mesh.draw()
@@ -393,8 +396,10 @@ class ShadowLayer:
 
         rw, rh, w, h, r0, r1, c0, c1 = self._pending[slot]
         self._pending[slot] = None
-        rgba = self._fbs[slot].read(rw, rh, resolved=True)
-        a = cv2.resize(np.ascontiguousarray(rgba[:, :, 2::-1]), (w, h), interpolation=cv2.INTER_LINEAR)
+        rgba = self._fbs[slot].read(rw, rh, resolved=True, flip=False)  # bottom row first
+        bgr = cv2.cvtColor(rgba, cv2.COLOR_RGBA2BGR)  # one SIMD pass (numpy's channel reversal cost ~8x more)
+        cv2.flip(bgr, 0, dst=bgr)  # top row first
+        a = cv2.resize(bgr, (w, h), interpolation=cv2.INTER_LINEAR)
         return a, (slice(r0, r1), slice(c0, c1))
 
     def apply(self, frame_bgr: np.ndarray, R: np.ndarray, t: np.ndarray, e_head: np.ndarray,
@@ -415,9 +420,9 @@ class ShadowLayer:
         if a is not None:
             import cv2
 
-            region = frame_bgr[rs, cs]
-            keep = 255 - a  # 255 = unchanged
-            frame_bgr[rs, cs] = cv2.multiply(region, keep, scale=1.0 / 255.0)  # rounds to nearest
+            region = frame_bgr[rs, cs]  # a view: cv2 writes into the frame
+            keep = cv2.bitwise_not(a, dst=a)  # 255 - a (255 = unchanged), in place
+            cv2.multiply(region, keep, dst=region, scale=1.0 / 255.0)  # rounds to nearest
         return frame_bgr
 
     def delete(self) -> None:
