@@ -3,9 +3,8 @@
 #   (renders runs/synthetic-train-diffuse from configs/synthetic-train.yaml first if missing, ~5 min on 2 cores)
 # then:  cp runs/synthetic-only/model.npz models/synthetic-only.npz
 #        facelight evaluate yale --model models/synthetic-only.npz --json runs/synthetic-only/yale.json
-#   (head-frame Yale labels, the default: mean 8.76 / median 7.40 deg with debiased landmarks and fine_factor 64,
-#   camera-frame labels 9.99 / 8.68; with the 2.2 deg grid (fine_factor 16) 8.88 / 7.57; the bundled file is this
-#   fit; the earlier projected-landmark fit was 9.20 / 7.72)
+#   (head-frame Yale labels, the default: mean 8.88 / median 7.57 deg with debiased landmarks, camera-frame labels
+#   10.13 / 8.73; the bundled file is this fit; the earlier projected-landmark fit was 9.20 / 7.72)
 # The renders' lights stay in their camera frame (data.head_pose: none, faces posed about the SFM frontal): putting
 # them into the head frame by the known pose (head_pose: known) is 1.85 deg worse on Yale B (reports/synthetic_only.md).
 # Spacing, footprint, degree and solver are those of configs/yale.yaml; J = 800 (not 600): renders give ~1000
@@ -31,4 +30,3 @@ fit:
   runtime_gamma: 1.0              # the model runs on linear images (Yale B); renders are linearised by their own gamma
 estimator:
   solver: single
-  fine_factor: 64                 # the refinement grid 4x denser (1.1 deg spacing; issue 13 round 5, reports/synthetic_only.md)
