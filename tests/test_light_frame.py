@@ -153,3 +153,12 @@ def test_lightscore_scores_in_the_camera_frame_of_its_unrotated_sfm_faces() -> N
     sh_cam, direction = camera_frame_estimate(est)
     np.testing.assert_allclose(sh_cam, np.repeat(sh_basis_np(d_cam[None], 2), 3, 0), atol=1e-12)
     np.testing.assert_allclose(direction, d_cam, atol=1e-12)
+
+
+def test_lightscore_reports_a_missing_model_file_in_one_line(tmp_path, capsys):
+    from facelight_torch.apps.lightscore import main
+
+    missing = tmp_path / "nope.npz"
+    assert main(["--model", str(missing), "--scenes", "1"]) == 2
+    err = capsys.readouterr().err
+    assert "lightscore: error:" in err and str(missing) in err and "Traceback" not in err

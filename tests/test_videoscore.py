@@ -56,3 +56,13 @@ def test_truth_file_round_trip_and_errors(tmp_path):
     np.savez(tmp_path / "bad.npz", dirs=np.zeros(3))
     with pytest.raises(InputError, match="bad.npz"):
         load_truth(tmp_path / "bad.npz")
+
+
+def test_main_reports_a_missing_model_file_in_one_line_before_rendering(tmp_path, capsys):
+    from facelight_torch.apps.videoscore import main
+
+    missing = tmp_path / "nope.onnx"
+    assert main(["--models", f"single={missing}", "--out", str(tmp_path / "vs")]) == 2
+    err = capsys.readouterr().err
+    assert "videoscore: error:" in err and str(missing) in err and "Traceback" not in err
+    assert not (tmp_path / "vs").exists()  # nothing rendered or written

@@ -34,6 +34,7 @@ from __future__ import annotations
 import argparse
 import math
 import os
+import sys
 import time
 from collections import Counter
 from dataclasses import dataclass, field
@@ -393,13 +394,19 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--confusion", action="store_true",
                    help="also print where auto wins and loses against single per scene kind (auto_confusion)")
     a = p.parse_args(argv)
+    from facelight_torch.errors import FacelightError
+
     path = a.model or default_model_path()
-    model = FaceLightModel.load(path)
-    scenes = render_scene_set(a.scenes, a.identities, a.seed)
-    if a.confusion:
-        print(confusion_markdown(auto_confusion(model, scenes), a.seed))
-    solvers = {s: {"solver": s} for s in a.solvers.split(",")}
-    res = score_solvers(model, scenes, solvers)
+    try:  # a bad model file is reported before anything is rendered, in one line
+        model = FaceLightModel.load(path)
+        scenes = render_scene_set(a.scenes, a.identities, a.seed)
+        if a.confusion:
+            print(confusion_markdown(auto_confusion(model, scenes), a.seed))
+        solvers = {s: {"solver": s} for s in a.solvers.split(",")}
+        res = score_solvers(model, scenes, solvers)
+    except FacelightError as e:
+        print(f"lightscore: error: {e}", file=sys.stderr)
+        return 2
     print(scores_markdown(res, scenes, str(path)))
     return 0
 

@@ -36,6 +36,7 @@ import argparse
 import json
 import math
 import os
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -383,9 +384,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--json", help="also write the scores to this JSON file")
     a = p.parse_args(argv)
     os.environ.setdefault("GLOG_minloglevel", "2")
-    models = _model_names(a.models)
-    folders = render_clip_set(Path(a.out) / f"clips-seed{a.seed}", a.seed, a.clips, a.frames)
-    res = score_models(folders, models, Path(a.out) / f"runs-seed{a.seed}")
+    from facelight_torch.errors import FacelightError
+
+    try:  # a bad model name or file is reported before anything is rendered, in one line
+        models = _model_names(a.models)
+        folders = render_clip_set(Path(a.out) / f"clips-seed{a.seed}", a.seed, a.clips, a.frames)
+        res = score_models(folders, models, Path(a.out) / f"runs-seed{a.seed}")
+    except FacelightError as e:
+        print(f"videoscore: error: {e}", file=sys.stderr)
+        return 2
     print(f"videoscore seed {a.seed}: {len(folders)} clips, plain pyrender faces (not the training renderer)")
     print(scores_markdown(res))
     if a.json:
