@@ -51,16 +51,6 @@ PULL_DEGREES = (1, 2)  # the SH bands of the light direction a pull may use
 N_LANDMARKS = 468
 
 
-def _eye_rows() -> tuple[np.ndarray, int]:
-    from facelight_torch.face.positions import LEFT_EYE, RIGHT_EYE
-
-    assert len(LEFT_EYE) == len(RIGHT_EYE)
-    return np.array(RIGHT_EYE + LEFT_EYE), len(RIGHT_EYE)
-
-
-_EYES, _N_EYE = _eye_rows()  # the eye frame's landmark rows (positions.RIGHT_EYE, then LEFT_EYE)
-
-
 def eye_frame_offsets(landmarks: np.ndarray, reference: np.ndarray) -> np.ndarray:
     """Displacement of ``landmarks`` from ``reference`` (both (N, 468, >=2) px) in the reference's eye frame
     (x: right eye -> left eye, y: perpendicular, down the face; unit = eye distance): (N, 468, 2).
@@ -205,10 +195,10 @@ class LandmarkPull:
         if lm.ndim != 2 or lm.shape[0] != N_LANDMARKS or lm.shape[1] < 2:
             raise FacelightError(f"landmark pull: landmarks must be (468, >=2), got {lm.shape}")
         off = self.offsets(direction)
-        xy = lm[:, :2]
-        eyes = xy[_EYES]  # the eye frame (positions._eye_frame) from one gather: right eye rows, then left
-        a, b = (eyes[_N_EYE:].mean(0) - eyes[:_N_EYE].mean(0)).tolist()  # ex = left - right centre
-        xy -= off @ np.array([[a, b], [-b, a]])  # u ex + v ey (ey = (-ex_y, ex_x)), one (468, 2) @ (2, 2) product
+        from facelight_torch.face.positions import eye_axis
+
+        a, b = eye_axis(lm)  # ex = (a, b), ey = (-b, a)
+        lm[:, :2] -= off @ np.array([[a, b], [-b, a]])  # u ex + v ey, one (468, 2) @ (2, 2) product
         return lm
 
     # ---------------------------------------------------------------- model file

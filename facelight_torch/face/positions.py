@@ -55,6 +55,25 @@ def eye_centres(landmarks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return lm[..., _RIGHT_EYE_IDX, :].mean(-2), lm[..., _LEFT_EYE_IDX, :].mean(-2)
 
 
+_EYE_ROWS = np.array(RIGHT_EYE + LEFT_EYE)  # both eyes' rows in one gather (eye_axis): the right eye's, then the left's
+
+
+def eye_axis(landmarks: np.ndarray) -> tuple[float, float]:
+    """The eye frame's x axis ``ex = (a, b)`` (left-eye centre - right-eye centre, px) of one landmark set
+    (468, >=2) as Python floats; its y axis is ``(-b, a)``. The per-frame form of :func:`_eye_frame` (the same
+    means, from one gather).
+
+    Example:
+        >>> lm = np.zeros((468, 2)); lm[list(LEFT_EYE), 0] = 10.0
+        >>> eye_axis(lm)
+        (10.0, 0.0)
+    """
+    eyes = np.asarray(landmarks)[_EYE_ROWS, :2]
+    n = len(RIGHT_EYE)
+    a, b = (eyes[n:].mean(0) - eyes[:n].mean(0)).tolist()
+    return a, b
+
+
 def _eye_frame(landmarks: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     r, l = eye_centres(landmarks)
     ex = l - r

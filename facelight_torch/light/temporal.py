@@ -33,7 +33,7 @@ from __future__ import annotations
 
 import argparse
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -279,8 +279,6 @@ class BroadGate:
             return single
         if self._w >= 1.0 and broad:
             return est
-        from dataclasses import replace
-
         w = self._w
         conf = float(single.confidence) + (w * (float(est.confidence) - float(single.confidence)) if broad else 0.0)
         name = f"{single.model or 'single'}+{self._broad_model}" if w < 1.0 else self._broad_model
