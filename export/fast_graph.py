@@ -60,6 +60,25 @@ from facelight_torch.light.core import C1, STATUS_NUMERICAL, STATUS_OK, STATUS_T
 
 __all__ = ["single_graph"]
 
+#: the fine grid's SH table in the graph: float32 (cast to the solve's float64 after the Gather of the 1 + n
+#: candidate rows; 4 bytes a coefficient instead of 8, what makes fine_factor 64 fit: see the module docstring)
+YTAB_DTYPE = np.float32
+
+
+def _cand_table(est) -> np.ndarray:
+    """The candidate table (D, 1 + n): row d = [d, D + the fine neighbours of d] as int32 or, when that
+    would exceed 256 KiB and the indices fit, uint16 (cast after the row's Gather: :func:`ci_needs_cast`)."""
+    cand = est.cand.detach().cpu().numpy()
+    if cand.size * 4 > 256 * 1024 and cand.max() < 65536:
+        return cand.astype(np.uint16)
+    return cand.astype(np.int32)
+
+
+def ci_needs_cast(est) -> bool:
+    """Whether :func:`_cand_table` is uint16 (its gathered row is cast to int32 indices)."""
+    return _cand_table(est).dtype == np.uint16
+
+
 #: where the graph's If on "every position valid" sits: around the metric's terms ("metric", shipped: the rest of
 #: the solve is shared) or nowhere ("none": the downdate for every frame; ~8 % faster on frames with missing
 #: positions, kept for re-measurement). An If around the whole solve was slower on those frames and was removed
@@ -141,7 +160,7 @@ def single_graph(est, opset: int = 17, broad=None):
     lum = op("Gather", I4, c(np.array(0, np.int64)), axis=0)  # (J,)
     p98 = op("ReduceMin", op("TopK", op("Where", inside, lum, fD(0.0)), i64(est.k_top), n_out=2)[0], keepdims=0)
     low = op("TopK", op("Where", ok, lum, fD(1e30)), i64(est.k_med), largest=0, n_out=2)[0]
-    n = op("ReduceSum", okf, keepdims=0)
+    n = op("ReduceSum", okf, keepdims=1)  # (1,): the scalars that follow (status, scale, rms, ...) are (1,)
     mid = op("Clip", op("Div", op("Add", op("Cast", n, to=TP.INT64), i64(-1, 0)), i64(2)), i64(0), i64(est.k_med - 1))
     med = op("ReduceMean", op("Gather", low, mid), keepdims=0)
     mean = op("Div", op("ReduceSum", op("Mul", lum, okf), keepdims=0), op("Max", n, fD(1.0)))
@@ -155,13 +174,9 @@ def single_graph(est, opset: int = 17, broad=None):
 
     choice = None
     if broad is None and IF_MODE == "none":  # no If: the general solve (downdate) for every frame
-        vec, direction = _general_solve(g, est, V, npd, TD)[:2]
+        W = _general_solve(g, est, V, npd, TD)
     elif broad is not None:  # auto, broad rule: the general solve for every frame, then the broad light's step
-        vec, direction, W = _general_solve(g, est, V, npd, TD)
-        single_sh_conf = (W["sh"], W["conf"])  # the single light's, kept as outputs for the video loop's BroadGate
-        sh, rms, conf, choice = _broad_step(g, broad, est, dict(W, status=status, scl=scl, n=n), npd, TD)
-        vec = op("Concat", op("Reshape", sh, i64(-1)), W["ia"], op("Reshape", conf, i64(1)),
-                 op("Reshape", rms, i64(1)), axis=0)
+        W = _general_solve(g, est, V, npd, TD)
     else:  # the metric's terms in an If: constants when every position is valid, else the downdate
         vi = onnx.helper.make_tensor_value_info
         keys = ("G", "g00", "h", "q", "det", "rel")
@@ -178,26 +193,27 @@ def single_graph(est, opset: int = 17, broad=None):
                                                    initializer=b.inits))
         M = dict(zip(keys, op("If", op("Equal", n, fD(float(J))), n_out=len(keys), then_branch=branches[0],
                               else_branch=branches[1])))
-        vec, direction = _general_solve(g, est, V, npd, TD, M)[:2]
-    # every output in one vector: the finiteness test (status 3), the cast, the zeroing of unusable frames
-    tot = op("ReduceSum", vec, keepdims=0)
-    bad_num = op("And", op("Equal", status, fD(STATUS_OK)), op("Not", op("Equal", op("Sub", tot, tot), fD(0.0))))
-    status = op("Where", bad_num, fD(STATUS_NUMERICAL), status)
-    good = op("Equal", status, fD(STATUS_OK))
-    allv = op("Concat", vec, direction, axis=0)  # (3 K + 7,) [sh, intensity, ambient, confidence, rms, direction]
-    if TD != TP.FLOAT:
-        allv = op("Cast", allv, to=TP.FLOAT)
-    allv = op("Where", good, allv, c(np.array(0.0, f32)))
-    sh_flat = g._name("sh_flat")
-    g.nodes.append(onnx.helper.make_node("Split", [allv, i64(3 * K, 1, 1, 1, 1, 3)],
-                                         [sh_flat, "intensity", "ambient", "confidence", "rms", "direction"], axis=0))
-    g.named("sh", "Reshape", sh_flat, i64(3, K))
-    g.named("status", "Reshape", op("Cast", status, to=TP.INT32), i64(1))
+        W = _general_solve(g, est, V, npd, TD, M)
+    O, ASs = W["O"], W["ASs"]
+    flat = lambda x: op("Reshape", x, i64(-1))  # noqa: E731
+    idx = _out_index(K)
+    pieces = [flat(O), flat(ASs)]
+    if broad is None:
+        pieces += [W["conf"], W["rms"]]
+        sh_idx, tail = idx["sh"], [idx["next"], idx["next"] + 1]
+    else:  # the broad step's If gives sh, rms, confidence (the single light's when it keeps it)
+        W["sh"] = op("Slice", O, i64(1, 0), i64(4, K), i64(0, 1))  # (3, K) the single light, image units
+        sh, rms, conf, choice = _broad_step(g, broad, est, dict(W, status=status, scl=scl, n=n, inv=inv), npd, TD)
+        pieces += [flat(sh), conf, rms]
+        nx = idx["next"]
+        sh_idx, tail = list(range(nx, nx + 3 * K)), [nx + 3 * K, nx + 3 * K + 1]
+    want = sh_idx + idx["intensity"] + idx["ambient"] + tail + idx["direction"]
+    status, good = _pack(g, est, pieces, want, status, npd, TD)
     outs_extra = []
     if choice is not None:  # 1 where the broad light replaced the single light (on a usable frame)
-        g.named("choice", "Reshape", op("Cast", op("And", choice, good), to=TP.INT32), i64(1))
+        g.named("choice", "Cast", op("And", choice, good), to=TP.INT32)
         outs_extra = [onnx.helper.make_tensor_value_info("choice", TP.INT32, [1])]
-        outs_extra += _single_outputs(g, *single_sh_conf, good, TD, K)
+        outs_extra += _single_outputs(g, W, good, TD, K)
 
     vi = onnx.helper.make_tensor_value_info
     graph = onnx.helper.make_graph(
@@ -309,68 +325,89 @@ def _solve2(g: _Builder, hh, qq, b0, yb, amplitudes: bool, g00, cst, det=None):
     return F, a, s, a_only
 
 
-def _pick_fine(g: _Builder, est, B4, Yc, YcT, ci, hc, qc, g00, npd, TD, det=None):
+def _pick_fine(g: _Builder, est, B4, Yc, YcT, hc, qc, g00, npd, TD, det=None):
     """The fine grid around the coarse winner (candidate 0 = the winner), all four rows, and the chosen light.
-    Returns a dict of graph names: sh4 (4, K) normalised light per row, sh (3, K), s0, a4 (4, 1), d4 (4,)
-    [direction, |Y_1| / C1], F_i, hasD, has."""
+    Returns a dict of graph names: AS (4, 2) the normalised ambient and light amplitude per row [a, s] (rows
+    luminance, R, G, B), Y (1, K) the chosen direction's SH row, s0, a0 (the luminance row's), F_i, has,
+    hasD."""
     from onnx import TensorProto as TP
 
     op, c = g.op, g.const
-    K = est.K
-    arr = lambda name: getattr(est, name).detach().cpu().numpy()  # noqa: E731
     i64 = lambda *v: c(np.array(v, np.int64))  # noqa: E731
     fD = lambda v: c(np.array(v, npd))  # noqa: E731
     b0col = op("Slice", B4, i64(0), i64(1), i64(1))  # (4, 1)
     Fc, ac, sc, a_only = _solve2(g, hc, qc, b0col, op("MatMul", B4, YcT), True, g00, fD, det)  # (4, 1 + n)
-    # the fine candidates only count when the coarse winner has a directional part (the numpy rule)
-    s_win = op("Gather", op("Reshape", sc, i64(-1)), c(np.array(0, np.int64)))
-    pen = op("Mul", c((np.r_[0.0, np.ones(arr("cand").shape[1] - 1)] * 1e30).astype(npd)),
-             op("Cast", op("LessOrEqual", s_win, fD(0.0)), to=TD))
-    Fc0 = op("Sub", op("Reshape", op("Slice", Fc, i64(0), i64(1), i64(0)), i64(-1)), pen)
-    i = op("ArgMax", Fc0, axis=0, keepdims=1)  # (1,)
-    a4 = op("Gather", ac, i, axis=1)  # (4, 1)
-    s4 = op("Gather", sc, i, axis=1)
-    Y = op("Gather", Yc, i, axis=0)  # (1, K)
-    F_i = op("Reshape", op("Gather", Fc0, i), i64())
-    s0 = op("Gather", op("Reshape", s4, i64(-1)), c(np.array(0, np.int64)))
+    # the fine candidates only count when the coarse winner (candidate 0) has a directional part (the numpy rule)
+    F0 = op("Reshape", op("Slice", Fc, i64(0), i64(1), i64(0)), i64(-1))  # (1 + n,) luminance
+    nolight = op("LessOrEqual", op("Slice", op("Reshape", sc, i64(-1)), i64(0), i64(1)), fD(0.0))  # (1,)
+    i = op("Where", nolight, i64(0), op("ArgMax", F0, axis=0, keepdims=1))  # (1,)
+    AS = op("Concat", op("Gather", ac, i, axis=1), op("Gather", sc, i, axis=1), axis=1)  # (4, 2)
+    F_i = op("Gather", F0, i)  # (1,)
+    s0 = op("Slice", op("Reshape", AS, i64(-1)), i64(1), i64(2))  # (1,)
     has = op("Greater", s0, fD(0.0))
-    a4 = op("Where", has, a4, a_only)  # no light: ambient only per row
-    s4 = op("Where", has, s4, fD(0.0))
-    e0 = np.zeros((1, K), npd)
-    e0[0, 0] = 1.0
-    sh4 = op("MatMul", op("Concat", a4, s4, axis=1), op("Concat", c(e0), Y, axis=0))  # (4, K)
-    # direction and |Y band 1| / C1 of the chosen candidate in one table row
-    Yall = arr("Yall").astype(np.float64)
-    dirs4 = np.concatenate([arr("dirs_all").astype(np.float64), np.linalg.norm(Yall[:, 1:4], axis=1,
-                                                                                keepdims=True) / C1], 1)
-    d4 = op("Reshape", op("Gather", c(dirs4.astype(npd)), op("Gather", ci, i), axis=0), i64(-1))  # (4,)
-    hasD = op("Cast", has, to=TD)
-    return dict(sh4=sh4, s0=s0, a4=a4, d4=d4, F_i=F_i, hasD=hasD)
+    AS = op("Where", has, AS, op("Concat", a_only, c(np.zeros((4, 1), npd)), axis=1))  # no light: ambient only
+    return dict(AS=AS, Y=op("Gather", Yc, i, axis=0), F_i=F_i, has=has, hasD=op("Cast", has, to=TD))
 
 
-def _outputs(g: _Builder, est, P: dict, scl, rms, conf, npd):
-    """(vec (3 K + 4,) [sh, intensity, ambient, confidence, rms], direction (3,)) from the chosen light ``P``;
-    ``scl`` turns the normalised light into image units (None: it is in image units)."""
+def _pack(g: _Builder, est, pieces: list, want: list, status, npd, TD):
+    """Every output from one vector: ``pieces`` (1-D graph names) concatenated, the finiteness
+    test (status 3) on their sum, one Gather of the ``want`` entries (flat offsets into the pieces, in the order
+    of :data:`OUT_ORDER`), the cast, the zeroing of unusable frames, one Split. Returns (status, good)."""
+    from onnx import TensorProto as TP
+
     op, c = g.op, g.const
     K = est.K
+    fD = lambda v: c(np.array(v, npd))  # noqa: E731
     i64 = lambda *v: c(np.array(v, np.int64))  # noqa: E731
-    sh3 = op("Slice", P["sh4"], i64(1), i64(4), i64(0))  # (3, K) rows R, G, B
-    # [intensity, ambient] = [s0 |Y_1| / C1, the luminance light's band 0 a0 + Y00 s0] (Estimate.ambient)
-    ia = op("Concat", op("Mul", op("Reshape", P["s0"], i64(1)), op("Slice", P["d4"], i64(3), i64(4))),
-            op("Slice", op("Reshape", P["sh4"], i64(-1)), i64(0), i64(1)), axis=0)  # (2,)
-    if scl is not None:
-        sh3, ia = op("Mul", sh3, scl), op("Mul", ia, scl)
-    vec = op("Concat", op("Reshape", sh3, i64(-1)), ia, op("Reshape", conf, i64(1)), op("Reshape", rms, i64(1)),
-             axis=0)
-    direction = op("Mul", op("Slice", P["d4"], i64(0), i64(3)), P["hasD"])
-    return vec, direction, sh3, ia
+    v = op("Concat", *pieces, axis=0)
+    tot = op("ReduceSum", v, keepdims=0)
+    bad_num = op("And", op("Equal", status, fD(STATUS_OK)), op("Not", op("Equal", op("Sub", tot, tot), fD(0.0))))
+    status = op("Where", bad_num, fD(STATUS_NUMERICAL), status)
+    good = op("Equal", status, fD(STATUS_OK))
+    allv = op("Gather", v, c(np.asarray(want, np.int64)), axis=0)  # (3 K + 7,) [sh, i, a, conf, rms, dir]
+    if TD != TP.FLOAT:
+        allv = op("Cast", allv, to=TP.FLOAT)
+    allv = op("Where", good, allv, c(np.array(0.0, np.float32)))
+    sh_flat = g._name("sh_flat")
+    g.nodes.append(g.onnx.helper.make_node("Split", [allv, i64(3 * K, 1, 1, 1, 1, 3)],
+                                           [sh_flat, "intensity", "ambient", "confidence", "rms", "direction"],
+                                           axis=0))
+    g.named("sh", "Reshape", sh_flat, i64(3, K))
+    g.named("status", "Cast", status, to=TP.INT32)
+    return status, good
+
+
+def _light_rows(g: _Builder, est, P: dict, scl, npd):
+    """The chosen light in image units and its direction from one MatMul: ``[AS scl; 0 has] [e0; Y] [I | Pd]``
+    (5, K + 3), rows luminance, R, G, B (the SH rows, then ``s`` times the direction) and the direction row
+    (``has`` times the unit direction, read from the SH row's band 1: (x, y, z) = (Y_3, Y_1, Y_2) / C1).
+    Returns (O (5, K + 3), ASs (4, 2) = AS scl)."""
+    op, c = g.op, g.const
+    K = est.K
+    e0 = np.zeros((1, K), npd)
+    e0[0, 0] = 1.0
+    pext = np.zeros((K, K + 3), npd)
+    pext[:, :K] = np.eye(K)
+    pext[3, K], pext[1, K + 1], pext[2, K + 2] = 1.0 / C1, 1.0 / C1, 1.0 / C1
+    ASs = op("Mul", P["AS"], scl)
+    Cm = op("Concat", ASs, op("Mul", c(np.array([[0.0, 1.0]], npd)), P["hasD"]), axis=0)  # (5, 2)
+    O = op("MatMul", Cm, op("MatMul", op("Concat", c(e0), P["Y"], axis=0), c(pext)))
+    return O, ASs
+
+
+def _out_index(K: int) -> dict:
+    """Flat offsets of the outputs in ``[O (5, K + 3) flat, ASs (4, 2) flat, ...]`` (:func:`_light_rows`)."""
+    W = K + 3
+    return dict(sh=[r * W + k for r in (1, 2, 3) for k in range(K)], ambient=[0], intensity=[5 * W + 1],
+                direction=[4 * W + K + j for j in range(3)], next=5 * W + 8)
 
 
 def _general_solve(g: _Builder, est, V: dict, npd, TD, M: dict | None = None):
     """The solve of any frame: the m missing rows (NonZero) removed from the all-valid metric by an exact
-    downdate ``G = G_full - T_b^T T_b``, the coarse terms from one float32 MatMul ``G Y^T``, the fine grid in
-    float64, the confidence from the smallest eigenvalue of G's band-1 block (closed form).
-    Returns (vec, direction, terms for the broad step)."""
+    downdate ``G = G_full - T_b^T T_b`` (or the terms ``M`` of the metric If), the coarse terms from one float32
+    MatMul ``G Y^T``, the fine grid in float64, the confidence from the smallest eigenvalue of G's band-1 block
+    (closed form). Returns the terms (G, B4, AS, cc, rms (1,), conf (1,), rel, hasD, O and ASs of
+    :func:`_light_rows`)."""
     from onnx import TensorProto as TP
 
     op, c = g.op, g.const
@@ -397,22 +434,24 @@ def _general_solve(g: _Builder, est, V: dict, npd, TD, M: dict | None = None):
     best = op("ArgMax", Fco, axis=1, keepdims=0)  # (1,) the first maximum = the numpy solver's first minimum
     # the fine grid around the winner, in the exact metric G; every vector along the last axis (onnxruntime
     # broadcasts a trailing axis of 1 or 4 several times slower)
-    ci = op("Reshape", op("Gather", c(arr("cand").astype(np.int64)), best, axis=0), i64(-1))  # (1 + n,)
-    Yc = op("Gather", c(arr("Yall").astype(npd)), ci, axis=0)  # (1 + n, K)
+    ci = op("Reshape", op("Gather", c(_cand_table(est)), best, axis=0), i64(-1))  # (1 + n,)
+    if ci_needs_cast(est):
+        ci = op("Cast", ci, to=TP.INT32)
+    Yc = op("Gather", c(arr("Yall").astype(YTAB_DTYPE)), ci, axis=0)  # (1 + n, K)
+    if np.dtype(YTAB_DTYPE) != np.dtype(npd):
+        Yc = op("Cast", Yc, to=TD)
     YcT = op("Transpose", Yc, perm=[1, 0])
     GYc = op("MatMul", G, YcT)  # (K, 1 + n)
     hc = op("Slice", GYc, i64(0), i64(1), i64(0))  # (1, 1 + n)
     qc = op("ReduceSum", op("Mul", GYc, YcT), i64(0), keepdims=1)
-    P = _pick_fine(g, est, B4, Yc, YcT, ci, hc, qc, g00, npd, TD)
-    rms = op("Sqrt", op("Div", op("Max", op("Sub", cc, P["F_i"]), fD(0.0)), op("Max", n, fD(1e-12))))
+    P = _pick_fine(g, est, B4, Yc, YcT, hc, qc, g00, npd, TD)
+    rms = op("Sqrt", op("Div", op("Max", op("Sub", cc, P["F_i"]), fD(0.0)), op("Max", n, fD(1e-12))))  # (1,)
     den = op("Add", fD(1.0), op("Mul", *[op("Mul", rms, fD(0.5 / st.noise_sigma))] * 2))
     conf = op("Mul", op("Div", op("Mul", op("Mul", n, fD(1.0 / J)), op("Sqrt", rel)), den), P["hasD"])
-    conf = op("Clip", conf, fD(0.0), fD(1.0))
-    vec, direction, sh3, ia = _outputs(g, est, P, scl, rms, conf, npd)
-    W = dict(G=G, B4=B4, sh4=P["sh4"], cc=cc, rms=rms, conf=conf, sh=sh3, rel=rel, hasD=P["hasD"], s0=P["s0"],
-             a0=op("Reshape", op("Slice", op("Reshape", P["a4"], i64(-1)), i64(0), i64(1)), i64()),
-             d1=op("Reshape", op("Slice", P["d4"], i64(3), i64(4)), i64()), ia=ia)
-    return vec, direction, W
+    conf = op("Clip", conf, fD(0.0), fD(1.0))  # (1,)
+    O, ASs = _light_rows(g, est, P, scl, npd)
+    W = dict(G=G, B4=B4, AS=P["AS"], cc=cc, rms=rms, conf=conf, rel=rel, hasD=P["hasD"], O=O, ASs=ASs)
+    return W
 
 
 def _metric_terms(g: _Builder, est, ok, npd, TD) -> dict:
@@ -481,18 +520,17 @@ def _metric_terms_full(g: _Builder, est, npd) -> dict:
                 det=c(det.astype(f32)), rel=c(np.array(rel, npd)))
 
 
-def _single_outputs(g: _Builder, sh: str, conf: str, good: str, TD, K: int) -> list:
+def _single_outputs(g: _Builder, W: dict, good: str, TD, K: int) -> list:
     """``auto``: the single light's ``sh_single`` (3, K) and ``confidence_single`` [1] (float32, 0 on an unusable
     frame) beside the chosen light's outputs (``Estimate.single`` in ``export/runtime.py``, for the video loop's
     :class:`~facelight_torch.light.temporal.BroadGate`). Returns their value infos."""
     from onnx import TensorProto as TP
 
     op = g.op
-    i64 = lambda *v: g.const(np.array(v, np.int64))  # noqa: E731
     cast = (lambda x: x) if TD == TP.FLOAT else (lambda x: op("Cast", x, to=TP.FLOAT))  # noqa: E731
     zero = g.const(np.array(0.0, np.float32))
-    g.named("sh_single", "Where", good, cast(sh), zero)
-    g.named("confidence_single", "Reshape", op("Where", good, cast(conf), zero), i64(1))
+    g.named("sh_single", "Where", good, cast(W["sh"]), zero)
+    g.named("confidence_single", "Where", good, cast(W["conf"]), zero)
     vi = g.onnx.helper.make_tensor_value_info
     return [vi("sh_single", TP.FLOAT, [3, K]), vi("confidence_single", TP.FLOAT, [1])]
 
@@ -529,14 +567,13 @@ def _broad_step(g: _Builder, ref, est, V: dict, npd, TD):
     i64 = lambda *v: c(np.array(v, np.int64))  # noqa: E731
     # the gate: usable and the single light's ambient share >= the lower of the two share thresholds
     # (the luminance light's band 0 a + Y00 s, as the numpy estimator's Estimate.ambient and the ``ambient`` output)
-    inten = op("Mul", V["s0"], V["d1"])
-    amb = op("Add", V["a0"], op("Mul", V["s0"], fD(Y00)))
-    share1 = op("Where", op("Greater", amb, fD(0.0)),
-                op("Clip", op("Sub", fD(1.0), op("Div", op("Mul", inten, fD(Y00)), op("Max", amb, fD(1e-300)))),
-                   fD(0.0), fD(1.0)),
-                op("Where", op("Greater", inten, fD(0.0)), fD(0.0), fD(1.0)))
+    # share1 >= thr  <=>  inten Y00 <= (1 - thr) amb with inten = s0 (|Y_1| / C1 = 1), amb = a0 + Y00 s0 >= 0
+    # (amb = 0: share1 is 1 for no light, else 0), i.e. -(1 - thr) a0 + thr Y00 s0 <= 0 on the normalised [a0, s0]
+    thr = ref._share_threshold()
+    as2 = op("Slice", op("Reshape", V["AS"], i64(-1)), i64(0), i64(2))  # [a0, s0] of the luminance row
     gate = op("And", op("Equal", V["status"], fD(STATUS_OK)),
-              op("GreaterOrEqual", share1, fD(ref._share_threshold())))
+              op("LessOrEqual", op("ReduceSum", op("Mul", as2, c(np.array([thr - 1.0, thr * Y00], npd))),
+                                   keepdims=1), fD(0.0)))
 
     # ---- then: the broad light, the tests, the replaced outputs (a sub-builder: its own names and constants)
     b = _Builder(onnx)
@@ -575,7 +612,7 @@ def _broad_step(g: _Builder, ref, est, V: dict, npd, TD):
     B3 = bo("Slice", V["B4"], b64(1), b64(4), b64(0))  # (3, K) R, G, B
     XT = bo("MatMul", B3, X)  # (3, K): the broad light per channel (A symmetric)
     luma = bc(LUMA.reshape(1, 3).astype(npd))
-    E1 = bo("MatMul", luma, bo("Slice", V["sh4"], b64(1), b64(4), b64(0)))  # (1, K) as LUMA @ r1.sh
+    E1 = bo("Mul", bo("MatMul", luma, V["sh"]), V["inv"])  # (1, K) as LUMA @ r1.sh (normalised)
     E2 = bo("MatMul", luma, XT)
     bl2 = bo("Mul", bo("MatMul", luma, B3), bD(2.0))  # 2 b
 

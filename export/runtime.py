@@ -419,6 +419,38 @@ def benchmark(onnx_path: str | Path, npz_path: str | Path | None = None, repeats
     return res
 
 
+def compare(onnx_paths: list[str | Path], source: str = "demo", repeats: int = 300, rounds: int = 7,
+            cold: int = 100) -> dict[str, dict[str, float]]:
+    """onnxruntime alone for several ``.onnx`` estimators on the same bench input, interleaved round by round (the
+    machine's timings swing: an A/B comparison must alternate): per file the node count, the median over
+    ``rounds`` of each round's median wall and CPU microseconds, hot and (``cold`` > 0) cold."""
+    import onnx
+
+    from facelight_torch.light.model import FaceLightModel, default_model_path
+
+    models = [OnnxLightModel.load(p, threads=1) for p in onnx_paths]
+    img, lm, _ = _bench_inputs(FaceLightModel.load(default_model_path()), source=source)
+    pts = models[0].points(lm)
+    runs: dict[int, dict[str, list[float]]] = {i: {"hot": [], "hot_cpu": [], "cold": [], "cold_cpu": []}
+                                               for i in range(len(models))}
+    for _ in range(max(1, rounds)):
+        for i, m in enumerate(models):
+            w, c = _time_cpu(lambda m=m: m.run(img, pts, copy=False), repeats)
+            runs[i]["hot"].append(w)
+            runs[i]["hot_cpu"].append(c)
+            if cold > 0:
+                w, c = _time_cpu(lambda m=m: m.run(img, pts, copy=False), cold, evict_caches)
+                runs[i]["cold"].append(w)
+                runs[i]["cold_cpu"].append(c)
+    out = {}
+    for i, p in enumerate(onnx_paths):
+        r = {k: float(np.median(v)) for k, v in runs[i].items() if v}
+        r["nodes"] = len(onnx.load(str(p)).graph.node)
+        r["bytes"] = Path(p).stat().st_size
+        out[str(p)] = r
+    return out
+
+
 def _loop_light_fns(onnx_model, npz_model, img: np.ndarray, lm: np.ndarray, R: np.ndarray) -> dict:
     """The video loop's per-frame light path (:class:`facelight_torch.apps.video.LightPath`, pull mode
     "previous" with a fixed previous light) with the ONNX and the numpy model, and two of its parts."""
@@ -607,7 +639,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--input", choices=("demo", "studio", "yale"), default="demo",
                     help="the bundled demo frame (640x480, clipped highlights: missing positions), frame 0 of the "
                     "real studio clip (every position valid) or a Yale B image")
+    ap.add_argument("--compare", nargs="+", default=None, metavar="ONNX",
+                    help="onnxruntime alone for these estimators, interleaved (hot, and cold with --cold)")
     a = ap.parse_args(argv)
+    if a.compare:
+        r = compare(a.compare, a.input, a.repeats, a.rounds, a.cold)
+        print(f"onnxruntime, one estimate, 1 thread, IO binding, input {a.input}; median of {a.rounds} interleaved "
+              f"rounds x {a.repeats} hot" + (f" / {a.cold} cold calls" if a.cold else "") + ":")
+        for p, v in r.items():
+            cold = (f"; cold {v['cold']:7.1f} us ({v['cold_cpu']:.1f} CPU)" if "cold" in v else "")
+            print(f"  {p:44s} {v['nodes']:4d} nodes {v['bytes'] / 2**20:5.2f} MiB: hot {v['hot']:6.1f} us "
+                  f"({v['hot_cpu']:.1f} CPU){cold}")
+        print(f"  (machine load average {os.getloadavg()[0]:.2f}; the machine is shared, timings vary)")
+        return 0
     if a.floors:
         for k, (w, c) in floors().items():
             print(f"  {k:80s} {w:7.1f} us wall, {c:7.1f} us CPU")
