@@ -161,16 +161,19 @@ def single_graph(est, opset: int = 17, broad=None):
     p98 = op("ReduceMin", op("TopK", op("Where", inside, lum, fD(0.0)), i64(est.k_top), n_out=2)[0], keepdims=0)
     low = op("TopK", op("Where", ok, lum, fD(1e30)), i64(est.k_med), largest=0, n_out=2)[0]
     n = op("ReduceSum", okf, keepdims=1)  # (1,): the scalars that follow (status, scale, rms, ...) are (1,)
-    mid = op("Clip", op("Div", op("Add", op("Cast", n, to=TP.INT64), i64(-1, 0)), i64(2)), i64(0), i64(est.k_med - 1))
+    # the two middle positions (n - 1) // 2 and n // 2 (the Cast truncates: the floor of a value >= 0)
+    mid = op("Cast", op("Clip", op("Mul", op("Add", n, fD([-1.0, 0.0])), fD(0.5)), fD(0.0), fD(est.k_med - 1)),
+             to=TP.INT64)
     med = op("ReduceMean", op("Gather", low, mid), keepdims=0)
     mean = op("Div", op("ReduceSum", op("Mul", lum, okf), keepdims=0), op("Max", n, fD(1.0)))
     scale = op("Where", op("Greater", med, fD(1e-4)), med, mean)
-    dark = op("Or", op("Less", p98, fD(st.black_level)), op("Not", op("Greater", scale, fD(1e-4))))
+    dark = op("Or", op("Less", p98, fD(st.black_level)), op("LessOrEqual", scale, fD(1e-4)))  # finite samples
     status = op("Where", op("Less", n, fD(est.min_valid)), fD(STATUS_TOO_FEW),
                 op("Where", dark, fD(STATUS_TOO_DARK), fD(STATUS_OK)))
-    scl = op("Where", op("Equal", status, fD(STATUS_OK)), scale, fD(1.0))
+    good0 = op("Equal", status, fD(STATUS_OK))
+    scl = op("Where", good0, scale, fD(1.0))
     inv = op("Reciprocal", scl)
-    V = dict(ok=ok, okf=okf, I4=I4, lum=lum, n=n, scl=scl, inv=inv, status=status)
+    V = dict(ok=ok, okf=okf, I4=I4, lum=lum, n=n, scl=scl, inv=inv, status=status, good0=good0)
 
     choice = None
     if broad is None and IF_MODE == "none":  # no If: the general solve (downdate) for every frame
@@ -182,15 +185,17 @@ def single_graph(est, opset: int = 17, broad=None):
         keys = ("G", "g00", "h", "q", "det", "rel")
         types = (TD, TD, TP.FLOAT, TP.FLOAT, TP.FLOAT, TD)
         shapes = ([K, K], [], [1, est.D], [1, est.D], [1, est.D], [])
-        branches = []
-        for k, label in enumerate(("all_valid", "missing")):
-            b = _Builder(onnx, consts=g)
-            b._n = (k + 1) * 1_000_000
-            M = _metric_terms_full(b, est, npd) if k == 0 else _metric_terms(b, est, ok, npd, TD)
-            outs = [b.named(f"{label}_{key}", "Identity", M[key]) for key in keys]
-            branches.append(onnx.helper.make_graph(b.nodes, label, [], [vi(o, t, sh) for o, t, sh in
-                                                                        zip(outs, types, shapes)],
-                                                   initializer=b.inits))
+        # all valid: the branch's outputs are its own initializers (no nodes); missing: the nodes' outputs
+        full = _metric_terms_full(est, npd)
+        then_init = [onnx.numpy_helper.from_array(np.asarray(full[key]), f"all_valid_{key}") for key in keys]
+        then_g = onnx.helper.make_graph([], "all_valid", [], [vi(f"all_valid_{key}", t, sh) for key, t, sh in
+                                                              zip(keys, types, shapes)], initializer=then_init)
+        b = _Builder(onnx, consts=g)
+        b._n = 2_000_000
+        Mm = _metric_terms(b, est, ok, npd, TD)
+        else_g = onnx.helper.make_graph(b.nodes, "missing", [], [vi(Mm[key], t, sh) for key, t, sh in
+                                                                 zip(keys, types, shapes)], initializer=b.inits)
+        branches = [then_g, else_g]
         M = dict(zip(keys, op("If", op("Equal", n, fD(float(J))), n_out=len(keys), then_branch=branches[0],
                               else_branch=branches[1])))
         W = _general_solve(g, est, V, npd, TD, M)
@@ -198,22 +203,25 @@ def single_graph(est, opset: int = 17, broad=None):
     flat = lambda x: op("Reshape", x, i64(-1))  # noqa: E731
     idx = _out_index(K)
     pieces = [flat(O), flat(ASs)]
-    if broad is None:
-        pieces += [W["conf"], W["rms"]]
-        sh_idx, tail = idx["sh"], [idx["next"], idx["next"] + 1]
-    else:  # the broad step's If gives sh, rms, confidence (the single light's when it keeps it)
+    pieces += [W["conf"], W["rms"]]
+    nx = idx["next"]
+    want = idx["sh"] + idx["intensity"] + idx["ambient"] + [nx, nx + 1] + idx["direction"]
+    alt = None
+    if broad is not None:  # the broad step's light, rms and confidence where it replaces the single light
         W["sh"] = op("Slice", O, i64(1, 0), i64(4, K), i64(0, 1))  # (3, K) the single light, image units
         sh, rms, conf, choice = _broad_step(g, broad, est, dict(W, status=status, scl=scl, n=n, inv=inv), npd, TD)
         pieces += [flat(sh), conf, rms]
-        nx = idx["next"]
-        sh_idx, tail = list(range(nx, nx + 3 * K)), [nx + 3 * K, nx + 3 * K + 1]
-    want = sh_idx + idx["intensity"] + idx["ambient"] + tail + idx["direction"]
-    status, good = _pack(g, est, pieces, want, status, npd, TD)
+        nb = nx + 2
+        alt = (choice, list(range(nb, nb + 3 * K)) + want[3 * K:3 * K + 2] + [nb + 3 * K, nb + 3 * K + 1]
+               + want[3 * K + 4:])
+        want, alt = want + idx["sh"] + [nx], (choice, alt[1] + idx["sh"] + [nx])  # + sh_single, conf_single
+    status, good = _pack(g, est, pieces, want, status, V["good0"], npd, TD, alt)
     outs_extra = []
     if choice is not None:  # 1 where the broad light replaced the single light (on a usable frame)
         g.named("choice", "Cast", op("And", choice, good), to=TP.INT32)
-        outs_extra = [onnx.helper.make_tensor_value_info("choice", TP.INT32, [1])]
-        outs_extra += _single_outputs(g, W, good, TD, K)
+        vi = onnx.helper.make_tensor_value_info
+        outs_extra = [vi("choice", TP.INT32, [1]), vi("sh_single", TP.FLOAT, [3, K]),
+                      vi("confidence_single", TP.FLOAT, [1])]
 
     vi = onnx.helper.make_tensor_value_info
     graph = onnx.helper.make_graph(
@@ -338,18 +346,20 @@ def _pick_fine(g: _Builder, est, B4, Yc, YcT, hc, qc, g00, npd, TD, det=None):
     b0col = op("Slice", B4, i64(0), i64(1), i64(1))  # (4, 1)
     Fc, ac, sc, a_only = _solve2(g, hc, qc, b0col, op("MatMul", B4, YcT), True, g00, fD, det)  # (4, 1 + n)
     # the fine candidates only count when the coarse winner (candidate 0) has a directional part (the numpy rule)
-    F0 = op("Reshape", op("Slice", Fc, i64(0), i64(1), i64(0)), i64(-1))  # (1 + n,) luminance
-    nolight = op("LessOrEqual", op("Slice", op("Reshape", sc, i64(-1)), i64(0), i64(1)), fD(0.0))  # (1,)
+    row0 = c(np.array(0, np.int64))
+    F0 = op("Gather", Fc, row0, axis=0)  # (1 + n,) luminance
+    s_0 = op("Gather", sc, row0, axis=0)
+    nolight = op("LessOrEqual", op("Slice", s_0, i64(0), i64(1)), fD(0.0))  # (1,)
     i = op("Where", nolight, i64(0), op("ArgMax", F0, axis=0, keepdims=1))  # (1,)
     AS = op("Concat", op("Gather", ac, i, axis=1), op("Gather", sc, i, axis=1), axis=1)  # (4, 2)
     F_i = op("Gather", F0, i)  # (1,)
-    s0 = op("Slice", op("Reshape", AS, i64(-1)), i64(1), i64(2))  # (1,)
+    s0 = op("Gather", s_0, i)  # (1,)
     has = op("Greater", s0, fD(0.0))
     AS = op("Where", has, AS, op("Concat", a_only, c(np.zeros((4, 1), npd)), axis=1))  # no light: ambient only
     return dict(AS=AS, Y=op("Gather", Yc, i, axis=0), F_i=F_i, has=has, hasD=op("Cast", has, to=TD))
 
 
-def _pack(g: _Builder, est, pieces: list, want: list, status, npd, TD):
+def _pack(g: _Builder, est, pieces: list, want: list, status, good0, npd, TD, alt=None):
     """Every output from one vector: ``pieces`` (1-D graph names) concatenated, the finiteness
     test (status 3) on their sum, one Gather of the ``want`` entries (flat offsets into the pieces, in the order
     of :data:`OUT_ORDER`), the cast, the zeroing of unusable frames, one Split. Returns (status, good)."""
@@ -361,18 +371,23 @@ def _pack(g: _Builder, est, pieces: list, want: list, status, npd, TD):
     i64 = lambda *v: c(np.array(v, np.int64))  # noqa: E731
     v = op("Concat", *pieces, axis=0)
     tot = op("ReduceSum", v, keepdims=0)
-    bad_num = op("And", op("Equal", status, fD(STATUS_OK)), op("Not", op("Equal", op("Sub", tot, tot), fD(0.0))))
+    bad_num = op("And", good0, op("Not", op("Equal", op("Sub", tot, tot), fD(0.0))))
     status = op("Where", bad_num, fD(STATUS_NUMERICAL), status)
     good = op("Equal", status, fD(STATUS_OK))
     allv = op("Gather", v, c(np.asarray(want, np.int64)), axis=0)  # (3 K + 7,) [sh, i, a, conf, rms, dir]
+    if alt is not None:  # (condition, offsets): the other selection where the condition holds
+        allv = op("Where", alt[0], op("Gather", v, c(np.asarray(alt[1], np.int64)), axis=0), allv)
     if TD != TP.FLOAT:
         allv = op("Cast", allv, to=TP.FLOAT)
     allv = op("Where", good, allv, c(np.array(0.0, np.float32)))
     sh_flat = g._name("sh_flat")
-    g.nodes.append(g.onnx.helper.make_node("Split", [allv, i64(3 * K, 1, 1, 1, 1, 3)],
-                                           [sh_flat, "intensity", "ambient", "confidence", "rms", "direction"],
-                                           axis=0))
+    names, sizes = [sh_flat, "intensity", "ambient", "confidence", "rms", "direction"], [3 * K, 1, 1, 1, 1, 3]
+    if len(want) > 3 * K + 7:  # auto: the single light's sh and confidence beside the chosen light's
+        names, sizes = names + [g._name("sh_single_flat"), "confidence_single"], sizes + [3 * K, 1]
+    g.nodes.append(g.onnx.helper.make_node("Split", [allv, i64(*sizes)], names, axis=0))
     g.named("sh", "Reshape", sh_flat, i64(3, K))
+    if len(names) > 6:
+        g.named("sh_single", "Reshape", names[6], i64(3, K))
     g.named("status", "Cast", status, to=TP.INT32)
     return status, good
 
@@ -420,17 +435,17 @@ def _general_solve(g: _Builder, est, V: dict, npd, TD, M: dict | None = None):
     fF = lambda v: c(np.array(v, f32))  # noqa: E731
     ok, okf, I4, lum, n, inv, scl = (V[k] for k in ("ok", "okf", "I4", "lum", "n", "inv", "scl"))
     # W^(1/2) I: the prior weights' square roots, 0 where missing; B = (W I)^T T, c = y^T W y of the luminance
-    okp = op("Mul", okf, c(arr("p").astype(npd) ** 0.5))
-    B4 = op("Mul", op("MatMul", op("Mul", I4, okp), c(arr("Tw").astype(npd))), inv)  # (4, K)
-    cc = op("Mul", op("ReduceSumSquare", op("Mul", lum, okp), keepdims=0), op("Mul", inv, inv))
+    I4w = op("Mul", I4, op("Mul", op("Mul", okf, c(arr("p").astype(npd) ** 0.5)), inv))  # (4, J) normalised
+    B4 = op("MatMul", I4w, c(arr("Tw").astype(npd)))  # (4, K)
+    cc = op("ReduceSumSquare", op("Gather", I4w, c(np.array(0, np.int64)), axis=0), keepdims=0)
     if M is None:
         M = _metric_terms(g, est, ok, npd, TD)
     G, g00, h, q, det, rel = (M[k] for k in ("G", "g00", "h", "q", "det", "rel"))
     YdT = c(arr("YdirsT").astype(f32))
-    b = op("Slice", B4, i64(0), i64(1), i64(0))  # (1, K) luminance
-    b0 = op("Gather", op("Reshape", B4, i64(-1)), c(np.array(0, np.int64)))  # scalar
     f32c = (lambda x: op("Cast", x, to=TP.FLOAT)) if TD != TP.FLOAT else (lambda x: x)  # noqa: E731
-    Fco = _solve2(g, h, q, f32c(b0), op("MatMul", f32c(b), YdT), False, f32c(g00), fF, det)[0]  # (1, D)
+    b = op("Slice", f32c(B4), i64(0), i64(1), i64(0))  # (1, K) luminance, float32
+    b0 = op("Slice", b, i64(0), i64(1), i64(1))  # (1, 1)
+    Fco = _solve2(g, h, q, b0, op("MatMul", b, YdT), False, f32c(g00), fF, det)[0]  # (1, D)
     best = op("ArgMax", Fco, axis=1, keepdims=0)  # (1,) the first maximum = the numpy solver's first minimum
     # the fine grid around the winner, in the exact metric G; every vector along the last axis (onnxruntime
     # broadcasts a trailing axis of 1 or 4 several times slower)
@@ -487,10 +502,10 @@ def _metric_terms(g: _Builder, est, ok, npd, TD) -> dict:
     eye = np.eye(3, dtype=f32)
     qA = op("ReduceSum", op("Mul", A, c(eye / 3)), keepdims=0)
     Bq = op("Sub", A, op("Mul", qA, c(eye)))
-    p2 = op("Mul", op("ReduceSumSquare", Bq, keepdims=0), fF(1.0 / 6.0))
-    pp = op("Sqrt", p2)
+    ss = op("ReduceSumSquare", Bq, keepdims=0)  # 6 p^2
+    pp = op("Sqrt", op("Mul", ss, fF(1.0 / 6.0)))  # p
     detB = op("ReduceSum", op("Mul", Bq, op("MatMul", Bq, Bq)), keepdims=0)  # 3 det B
-    rr = op("Clip", op("Div", detB, op("Max", op("Mul", op("Mul", p2, pp), fF(6.0)), fF(3e-30))), fF(-1.0), fF(1.0))
+    rr = op("Clip", op("Div", detB, op("Max", op("Mul", ss, pp), fF(3e-30))), fF(-1.0), fF(1.0))  # det B / (2 p^3)
     lam = op("Add", qA, op("Mul", op("Mul", pp, fF(2.0)),
                            op("Cos", op("Add", op("Mul", op("Acos", rr), fF(1.0 / 3.0)), fF(2 * math.pi / 3)))))
     info = op("Relu", lam)
@@ -500,14 +515,13 @@ def _metric_terms(g: _Builder, est, ok, npd, TD) -> dict:
     return dict(G=G, g00=g00, h=h, q=q, det=det, rel=rel)
 
 
-def _metric_terms_full(g: _Builder, est, npd) -> dict:
-    """:func:`_metric_terms` of a frame with every position valid: constants (the same float32 and float64
+def _metric_terms_full(est, npd) -> dict:
+    """:func:`_metric_terms` of a frame with every position valid, as arrays (the same float32 and float64
     arithmetic done offline; the information term by the PyTorch module's closed form)."""
     import torch
 
     from facelight_torch.light.fast_single import _sym3_min_eigenvalue
 
-    c = g.const
     f32 = np.float32
     G = est.G_full.detach().cpu().numpy().astype(npd)
     YdT = est.YdirsT.detach().cpu().numpy().astype(f32)
@@ -516,23 +530,8 @@ def _metric_terms_full(g: _Builder, est, npd) -> dict:
     det = q * (f32(G[0, 0]) * f32(1.0 - 1e-12)) - h * h
     info = max(float(_sym3_min_eigenvalue(torch.from_numpy(G[1:4, 1:4].astype(np.float64)))), 0.0)
     rel = min(float(npd(info) * npd(1.0 / max(est.lam_ref, 1e-300))), 1.0)
-    return dict(G=c(G), g00=c(np.array(G[0, 0], npd)), h=c(h.astype(f32)), q=c(q.astype(f32)),
-                det=c(det.astype(f32)), rel=c(np.array(rel, npd)))
-
-
-def _single_outputs(g: _Builder, W: dict, good: str, TD, K: int) -> list:
-    """``auto``: the single light's ``sh_single`` (3, K) and ``confidence_single`` [1] (float32, 0 on an unusable
-    frame) beside the chosen light's outputs (``Estimate.single`` in ``export/runtime.py``, for the video loop's
-    :class:`~facelight_torch.light.temporal.BroadGate`). Returns their value infos."""
-    from onnx import TensorProto as TP
-
-    op = g.op
-    cast = (lambda x: x) if TD == TP.FLOAT else (lambda x: op("Cast", x, to=TP.FLOAT))  # noqa: E731
-    zero = g.const(np.array(0.0, np.float32))
-    g.named("sh_single", "Where", good, cast(W["sh"]), zero)
-    g.named("confidence_single", "Where", good, cast(W["conf"]), zero)
-    vi = g.onnx.helper.make_tensor_value_info
-    return [vi("sh_single", TP.FLOAT, [3, K]), vi("confidence_single", TP.FLOAT, [1])]
+    return dict(G=G, g00=np.array(G[0, 0], npd), h=h.astype(f32), q=q.astype(f32), det=det.astype(f32),
+                rel=np.array(rel, npd))
 
 
 #: Newton-Schulz steps of the broad light's inverse for frames with missing positions (exact to rounding when
@@ -554,7 +553,8 @@ def _broad_step(g: _Builder, ref, est, V: dict, npd, TD):
     skips them when every position is valid); a frame whose
     residual stays above :data:`NS_TOL` after :data:`NS_STEPS` keeps the single light (``choice`` 0).
 
-    Returns (sh (3, K), rms, confidence, choice bool) as graph names."""
+    Returns the broad light's (sh (3, K), rms (1,), confidence (1,)) and choice (1,) bool as graph names (zeros and
+    False where the gate skips the step: the caller keeps the single light's outputs then)."""
     onnx = g.onnx
     from onnx import TensorProto as TP
 
@@ -648,18 +648,13 @@ def _broad_step(g: _Builder, ref, est, V: dict, npd, TD):
                           V["hasD"]), bD(0.0), bD(1.0))
     if lobes and s.lobe_offset is not None:  # the lobes light's known bias removed
         XT = bo("MatMul", XT, bc(ref.lobe_correction.astype(npd)))  # (LightEstimator._estimate_broad)
-    outs = [b.named("then_sh", "Where", switch, bo("Mul", XT, V["scl"]), V["sh"]),
-            b.named("then_rms", "Where", switch, rms2, V["rms"]),
-            b.named("then_conf", "Where", switch, conf2, V["conf"]),
-            b.named("then_choice", "Identity", switch)]
+    outs = [bo("Mul", XT, V["scl"]), rms2, conf2, switch]  # the broad light (image units), its rms, confidence
     types = [TD, TD, TD, TP.BOOL]
     then_g = onnx.helper.make_graph(b.nodes, "broad_then", [], [vi(o, t, None) for o, t in zip(outs, types)],
                                     initializer=b.inits)
-    e = _Builder(onnx)
-    e._n = 2_000_000
-    eouts = [e.named("else_sh", "Identity", V["sh"]), e.named("else_rms", "Identity", V["rms"]),
-             e.named("else_conf", "Identity", V["conf"]),
-             e.named("else_choice", "Identity", e.const(np.array(False)))]
-    else_g = onnx.helper.make_graph(e.nodes, "broad_else", [], [vi(o, t, None) for o, t in zip(eouts, types)],
-                                    initializer=e.inits)
+    # the frames the gate skips: no nodes, the branch's outputs are its own initializers (choice False)
+    skip = [np.zeros((3, K), npd), np.zeros(1, npd), np.zeros(1, npd), np.zeros(1, bool)]
+    e_init = [onnx.numpy_helper.from_array(a, f"broad_skip_{k}") for k, a in enumerate(skip)]
+    else_g = onnx.helper.make_graph([], "broad_else", [], [vi(f"broad_skip_{k}", t, None) for k, t in enumerate(types)],
+                                    initializer=e_init)
     return tuple(op("If", gate, n_out=4, then_branch=then_g, else_branch=else_g))
