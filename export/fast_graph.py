@@ -56,7 +56,7 @@ import math
 import numpy as np
 
 from facelight_torch.camera import PIXEL_CENTRE
-from facelight_torch.light.core import C1, STATUS_NUMERICAL, STATUS_OK, STATUS_TOO_DARK, STATUS_TOO_FEW
+from facelight_torch.light.core import C1, STATUS_NUMERICAL, STATUS_OK, STATUS_TOO_DARK, STATUS_TOO_FEW, Y00
 
 __all__ = ["single_graph"]
 
@@ -165,7 +165,8 @@ def single_graph(est, opset: int = 17, broad=None):
     mid = op("Cast", op("Clip", op("Mul", op("Add", n, fD([-1.0, 0.0])), fD(0.5)), fD(0.0), fD(est.k_med - 1)),
              to=TP.INT64)
     med = op("ReduceMean", op("Gather", low, mid), keepdims=0)
-    mean = op("Div", op("ReduceSum", op("Mul", lum, okf), keepdims=0), op("Max", n, fD(1.0)))
+    nmax = op("Max", n, fD(1.0))
+    mean = op("Div", op("ReduceSum", op("Mul", lum, okf), keepdims=0), nmax)
     scale = op("Where", op("Greater", med, fD(1e-4)), med, mean)
     dark = op("Or", op("Less", p98, fD(st.black_level)), op("LessOrEqual", scale, fD(1e-4)))  # finite samples
     status = op("Where", op("Less", n, fD(est.min_valid)), fD(STATUS_TOO_FEW),
@@ -173,7 +174,7 @@ def single_graph(est, opset: int = 17, broad=None):
     good0 = op("Equal", status, fD(STATUS_OK))
     scl = op("Where", good0, scale, fD(1.0))
     inv = op("Reciprocal", scl)
-    V = dict(ok=ok, okf=okf, I4=I4, lum=lum, n=n, scl=scl, inv=inv, status=status, good0=good0)
+    V = dict(ok=ok, okf=okf, I4=I4, lum=lum, n=n, nmax=nmax, scl=scl, inv=inv, status=status, good0=good0)
 
     choice = None
     if broad is None and IF_MODE == "none":  # no If: the general solve (downdate) for every frame
@@ -182,7 +183,7 @@ def single_graph(est, opset: int = 17, broad=None):
         W = _general_solve(g, est, V, npd, TD)
     else:  # the metric's terms in an If: constants when every position is valid, else the downdate
         vi = onnx.helper.make_tensor_value_info
-        keys = ("G", "g00", "h", "q", "det", "rel")
+        keys = ("G", "g00", "h", "q", "det", "relJ")
         types = (TD, TD, TP.FLOAT, TP.FLOAT, TP.FLOAT, TD)
         shapes = ([K, K], [], [1, est.D], [1, est.D], [1, est.D], [])
         # all valid: the branch's outputs are its own initializers (no nodes); missing: the nodes' outputs
@@ -199,10 +200,10 @@ def single_graph(est, opset: int = 17, broad=None):
         M = dict(zip(keys, op("If", op("Equal", n, fD(float(J))), n_out=len(keys), then_branch=branches[0],
                               else_branch=branches[1])))
         W = _general_solve(g, est, V, npd, TD, M)
-    O, ASs = W["O"], W["ASs"]
+    O = W["O"]
     flat = lambda x: op("Reshape", x, i64(-1))  # noqa: E731
     idx = _out_index(K)
-    pieces = [flat(O), flat(ASs)]
+    pieces = [flat(O)]
     pieces += [W["conf"], W["rms"]]
     nx = idx["next"]
     want = idx["sh"] + idx["intensity"] + idx["ambient"] + [nx, nx + 1] + idx["direction"]
@@ -264,8 +265,10 @@ def _sampling(g: _Builder, est):
     mu = op("Div", op("ReduceSum", Pz, i64(2), keepdims=1), ns)  # (2, 1, 1)
     dd = op("Mul", op("Sub", Pz, mu), finf)  # 0 for one point or none: the spread is then 0
     spread = op("Sqrt", op("Div", op("ReduceSumSquare", dd, keepdims=0), ns))
-    r = op("Clip", op("Mul", spread, fF(est.radius_per_spread)), fF(0.0), fF(1e6))
-    offs = op("Sub", op("Mul", r, c(ux.reshape(1, 3, 1).astype(f32))), fF(PIXEL_CENTRE))  # (1, 3, 1)
+    # the radius r = clip(k spread, 0, 1e6), k = radius_per_spread, folded into the tap offsets
+    k = float(est.radius_per_spread)
+    r = op("Clip", spread, fF(0.0), fF(1e6 / k if k > 0 else 1e6))
+    offs = op("Sub", op("Mul", r, c((k * ux).reshape(1, 3, 1).astype(f32))), fF(PIXEL_CENTRE))  # (1, 3, 1)
     tp = op("Add", op("Where", fin, P, fF(-1e6)), offs)  # (2, 3, J) x and y of the taps, pixel-index coordinates
     shape = op("Shape", "image")  # [H, W, 3]
     WHm1 = op("Sub", op("Gather", shape, c(np.array([1, 0], np.int64).reshape(2, 1, 1))), i64(1))  # (2, 1, 1)
@@ -371,7 +374,7 @@ def _pack(g: _Builder, est, pieces: list, want: list, status, good0, npd, TD, al
     i64 = lambda *v: c(np.array(v, np.int64))  # noqa: E731
     v = op("Concat", *pieces, axis=0)
     tot = op("ReduceSum", v, keepdims=0)
-    bad_num = op("And", good0, op("Not", op("Equal", op("Sub", tot, tot), fD(0.0))))
+    bad_num = op("And", good0, op("IsNaN", op("Sub", tot, tot)))  # NaN or infinite somewhere
     status = op("Where", bad_num, fD(STATUS_NUMERICAL), status)
     good = op("Equal", status, fD(STATUS_OK))
     allv = op("Gather", v, c(np.asarray(want, np.int64)), axis=0)  # (3 K + 7,) [sh, i, a, conf, rms, dir]
@@ -401,20 +404,23 @@ def _light_rows(g: _Builder, est, P: dict, scl, npd):
     K = est.K
     e0 = np.zeros((1, K), npd)
     e0[0, 0] = 1.0
-    pext = np.zeros((K, K + 3), npd)
+    pext = np.zeros((K, K + 4), npd)
     pext[:, :K] = np.eye(K)
     pext[3, K], pext[1, K + 1], pext[2, K + 2] = 1.0 / C1, 1.0 / C1, 1.0 / C1
+    pext[0, K + 3] = 1.0 / Y00  # every direction's Y_0 is Y00: the column holds s, the intensity (|Y_1| / C1 = 1)
+    e0ext = np.zeros((1, K + 4), npd)
+    e0ext[0, 0] = 1.0
     ASs = op("Mul", P["AS"], scl)
     Cm = op("Concat", ASs, op("Mul", c(np.array([[0.0, 1.0]], npd)), P["hasD"]), axis=0)  # (5, 2)
-    O = op("MatMul", Cm, op("MatMul", op("Concat", c(e0), P["Y"], axis=0), c(pext)))
-    return O, ASs
+    O = op("MatMul", Cm, op("Concat", c(e0ext), op("MatMul", P["Y"], c(pext)), axis=0))  # (5, K + 4)
+    return O
 
 
 def _out_index(K: int) -> dict:
-    """Flat offsets of the outputs in ``[O (5, K + 3) flat, ASs (4, 2) flat, ...]`` (:func:`_light_rows`)."""
-    W = K + 3
-    return dict(sh=[r * W + k for r in (1, 2, 3) for k in range(K)], ambient=[0], intensity=[5 * W + 1],
-                direction=[4 * W + K + j for j in range(3)], next=5 * W + 8)
+    """Flat offsets of the outputs in ``[O (5, K + 4) flat, ...]`` (:func:`_light_rows`)."""
+    W = K + 4
+    return dict(sh=[r * W + k for r in (1, 2, 3) for k in range(K)], ambient=[0], intensity=[K + 3],
+                direction=[4 * W + K + j for j in range(3)], next=5 * W)
 
 
 def _general_solve(g: _Builder, est, V: dict, npd, TD, M: dict | None = None):
@@ -440,7 +446,7 @@ def _general_solve(g: _Builder, est, V: dict, npd, TD, M: dict | None = None):
     cc = op("ReduceSumSquare", op("Gather", I4w, c(np.array(0, np.int64)), axis=0), keepdims=0)
     if M is None:
         M = _metric_terms(g, est, ok, npd, TD)
-    G, g00, h, q, det, rel = (M[k] for k in ("G", "g00", "h", "q", "det", "rel"))
+    G, g00, h, q, det, relJ = (M[k] for k in ("G", "g00", "h", "q", "det", "relJ"))
     YdT = c(arr("YdirsT").astype(f32))
     f32c = (lambda x: op("Cast", x, to=TP.FLOAT)) if TD != TP.FLOAT else (lambda x: x)  # noqa: E731
     b = op("Slice", f32c(B4), i64(0), i64(1), i64(0))  # (1, K) luminance, float32
@@ -460,12 +466,14 @@ def _general_solve(g: _Builder, est, V: dict, npd, TD, M: dict | None = None):
     hc = op("Slice", GYc, i64(0), i64(1), i64(0))  # (1, 1 + n)
     qc = op("ReduceSum", op("Mul", GYc, YcT), i64(0), keepdims=1)
     P = _pick_fine(g, est, B4, Yc, YcT, hc, qc, g00, npd, TD)
-    rms = op("Sqrt", op("Div", op("Max", op("Sub", cc, P["F_i"]), fD(0.0)), op("Max", n, fD(1e-12))))  # (1,)
-    den = op("Add", fD(1.0), op("Mul", *[op("Mul", rms, fD(0.5 / st.noise_sigma))] * 2))
-    conf = op("Mul", op("Div", op("Mul", op("Mul", n, fD(1.0 / J)), op("Sqrt", rel)), den), P["hasD"])
-    conf = op("Clip", conf, fD(0.0), fD(1.0))  # (1,)
-    O, ASs = _light_rows(g, est, P, scl, npd)
-    W = dict(G=G, B4=B4, AS=P["AS"], cc=cc, rms=rms, conf=conf, rel=rel, hasD=P["hasD"], O=O, ASs=ASs)
+    # rms^2 (n = 0 is unusable: its outputs are zeroed); conf = n sqrt(rel) / J / (1 + (rms / (2 sigma))^2) has
+    # D, in [0, 1] by construction (n <= J, rel <= 1)
+    rms2 = op("Div", op("Max", op("Sub", cc, P["F_i"]), fD(0.0)), V["nmax"])
+    rms = op("Sqrt", rms2)  # (1,)
+    den = op("Add", fD(1.0), op("Mul", rms2, fD((0.5 / st.noise_sigma) ** 2)))
+    conf = op("Mul", op("Div", op("Mul", n, relJ), den), P["hasD"])  # (1,)
+    O = _light_rows(g, est, P, scl, npd)
+    W = dict(G=G, B4=B4, AS=P["AS"], cc=cc, rms=rms, conf=conf, relJ=relJ, hasD=P["hasD"], O=O)
     return W
 
 
@@ -511,8 +519,10 @@ def _metric_terms(g: _Builder, est, ok, npd, TD) -> dict:
     info = op("Relu", lam)
     if TD != TP.FLOAT:
         info = op("Cast", info, to=TD)
-    rel = op("Min", op("Mul", info, fD(1.0 / max(est.lam_ref, 1e-300))), fD(1.0))
-    return dict(G=G, g00=g00, h=h, q=q, det=det, rel=rel)
+    # sqrt(rel) / J, rel = min(info / lam_ref, 1)
+    relJ = op("Min", op("Mul", op("Sqrt", info), fD(1.0 / (est.J * math.sqrt(max(est.lam_ref, 1e-300))))),
+              fD(1.0 / est.J))
+    return dict(G=G, g00=g00, h=h, q=q, det=det, relJ=relJ)
 
 
 def _metric_terms_full(est, npd) -> dict:
@@ -531,7 +541,7 @@ def _metric_terms_full(est, npd) -> dict:
     info = max(float(_sym3_min_eigenvalue(torch.from_numpy(G[1:4, 1:4].astype(np.float64)))), 0.0)
     rel = min(float(npd(info) * npd(1.0 / max(est.lam_ref, 1e-300))), 1.0)
     return dict(G=G, g00=np.array(G[0, 0], npd), h=h.astype(f32), q=q.astype(f32), det=det.astype(f32),
-                rel=np.array(rel, npd))
+                relJ=np.array(math.sqrt(rel) / est.J, npd))
 
 
 #: Newton-Schulz steps of the broad light's inverse for frames with missing positions (exact to rounding when
@@ -644,7 +654,7 @@ def _broad_step(g: _Builder, ref, est, V: dict, npd, TD):
     rms2 = bo("Where", bo("Greater", rss1, bD(0.0)),
               bo("Mul", V["rms"], bo("Sqrt", bo("Div", rss2, rss1f))), V["rms"])
     den = bo("Add", bD(1.0), bo("Mul", *[bo("Mul", rms2, bD(0.5 / s.noise_sigma))] * 2))
-    conf2 = bo("Clip", bo("Mul", bo("Div", bo("Mul", bo("Mul", V["n"], bD(1.0 / J)), bo("Sqrt", V["rel"])), den),
+    conf2 = bo("Clip", bo("Mul", bo("Div", bo("Mul", V["n"], V["relJ"]), den),
                           V["hasD"]), bD(0.0), bD(1.0))
     if lobes and s.lobe_offset is not None:  # the lobes light's known bias removed
         XT = bo("MatMul", XT, bc(ref.lobe_correction.astype(npd)))  # (LightEstimator._estimate_broad)
