@@ -597,30 +597,36 @@ def _broad_step(g: _Builder, ref, est, V: dict, npd, TD):
     X0 = ref._linear_solve(ref._G_full, np.eye(K), lam, K, True, lobes)  # the numpy solver's cached inverse
     eye = np.eye(K)
     G = V["G"]
-    trG = bo("ReduceSum", bo("Mul", G, bc(eye.astype(npd))), keepdims=0)
-    A = bo("Add", G, bo("Mul", trG, bc((np.diag(lam * wd + 1e-12) / K).astype(npd))))
     X0n = bc(X0.astype(npd))
-    # frames with every position valid use the constant inverse as it is (a nested If); the others refine it
+    B3 = bo("Slice", V["B4"], b64(1), b64(4), b64(0))  # (3, K) R, G, B
+    # frames with every position valid use the constant inverse as it is (a nested If); the others refine it by
+    # Newton-Schulz X <- X (2 - A X): with R = I - A X0, X_N = X0 (I + R + ... + R^(2^N - 1)), and the block
+    # matrix S = [[R, 0], [B X0, I]] has S^(2^N) = [[R^(2^N), 0], [B X_N, I]]: N squarings of one
+    # (K + 3, K + 3) matrix give the broad light B X_N and the residual I - A X_N = R^(2^N)
     ns = _Builder(onnx)
     ns._n = 3_000_000
-    X = X0n
-    two = ns.const((2.0 * eye).astype(npd))
+    trG = ns.op("ReduceSum", ns.op("Mul", G, ns.const(eye.astype(npd))), keepdims=0)
+    negA = ns.op("Sub", ns.op("Mul", trG, ns.const((-np.diag(lam * wd + 1e-12) / K).astype(npd))), G)  # -A
+    Xp = np.zeros((K, K + 3), npd)
+    Xp[:, :K] = X0
+    S = ns.op("Add", ns.op("MatMul", ns.op("Concat", negA, B3, axis=0), ns.const(Xp)),
+              ns.const(np.eye(K + 3, dtype=npd)))
     for _ in range(NS_STEPS):
-        X = ns.op("MatMul", X, ns.op("Sub", two, ns.op("MatMul", A, X)))
-    res = ns.op("ReduceMax", ns.op("Abs", ns.op("Sub", ns.const(eye.astype(npd)), ns.op("MatMul", A, X))),
-                keepdims=0)
-    ns_outs = [ns.named("ns_X", "Identity", X), ns.named("ns_conv", "Less", res, ns.const(np.array(NS_TOL, npd)))]
+        S = ns.op("MatMul", S, S)
+    res = ns.op("ReduceMax", ns.op("Abs", ns.op("Slice", S, ns.const(np.array([0, 0], np.int64)),
+                                                 ns.const(np.array([K, K], np.int64)))), keepdims=0)
+    ns_outs = [ns.op("Slice", S, ns.const(np.array([K, 0], np.int64)), ns.const(np.array([K + 3, K], np.int64))),
+               ns.op("Less", res, ns.const(np.array(NS_TOL, npd)))]
     full = _Builder(onnx)
     full._n = 4_000_000
-    full_outs = [full.named("full_X", "Identity", X0n), full.named("full_conv", "Identity", full.const(np.array(True)))]
+    full_init = [onnx.numpy_helper.from_array(np.array(True), "broad_full_conv")]
+    full_outs = [full.op("MatMul", B3, X0n), "broad_full_conv"]  # (3, K): the broad light (A symmetric)
     vi = onnx.helper.make_tensor_value_info
-    X, conv = bo("If", bo("Equal", V["n"], bD(float(J))), n_out=2,
-                 then_branch=onnx.helper.make_graph(full.nodes, "broad_full", [], [vi(full_outs[0], TD, None),
-                                                    vi(full_outs[1], TP.BOOL, None)], initializer=full.inits),
-                 else_branch=onnx.helper.make_graph(ns.nodes, "broad_missing", [], [vi(ns_outs[0], TD, None),
-                                                    vi(ns_outs[1], TP.BOOL, None)], initializer=ns.inits))
-    B3 = bo("Slice", V["B4"], b64(1), b64(4), b64(0))  # (3, K) R, G, B
-    XT = bo("MatMul", B3, X)  # (3, K): the broad light per channel (A symmetric)
+    XT, conv = bo("If", bo("Equal", V["n"], bD(float(J))), n_out=2,
+                  then_branch=onnx.helper.make_graph(full.nodes, "broad_full", [], [vi(full_outs[0], TD, None),
+                                                     vi(full_outs[1], TP.BOOL, None)], initializer=full_init),
+                  else_branch=onnx.helper.make_graph(ns.nodes, "broad_missing", [], [vi(ns_outs[0], TD, None),
+                                                     vi(ns_outs[1], TP.BOOL, None)], initializer=ns.inits))
     luma = bc(LUMA.reshape(1, 3).astype(npd))
     E1 = bo("Mul", bo("MatMul", luma, V["sh"]), V["inv"])  # (1, K) as LUMA @ r1.sh (normalised)
     E2 = bo("MatMul", luma, XT)
