@@ -473,7 +473,7 @@ def _general_solve(g: _Builder, est, V: dict, npd, TD, M: dict | None = None):
     den = op("Add", fD(1.0), op("Mul", rms2, fD((0.5 / st.noise_sigma) ** 2)))
     conf = op("Mul", op("Div", op("Mul", n, relJ), den), P["hasD"])  # (1,)
     O = _light_rows(g, est, P, scl, npd)
-    W = dict(G=G, B4=B4, AS=P["AS"], cc=cc, rms=rms, conf=conf, relJ=relJ, hasD=P["hasD"], O=O)
+    W = dict(G=G, B4=B4, AS=P["AS"], cc=cc, rms=rms, conf=conf, den=den, relJ=relJ, hasD=P["hasD"], O=O)
     return W
 
 
@@ -627,41 +627,37 @@ def _broad_step(g: _Builder, ref, est, V: dict, npd, TD):
                                                      vi(full_outs[1], TP.BOOL, None)], initializer=full_init),
                   else_branch=onnx.helper.make_graph(ns.nodes, "broad_missing", [], [vi(ns_outs[0], TD, None),
                                                      vi(ns_outs[1], TP.BOOL, None)], initializer=ns.inits))
-    luma = bc(LUMA.reshape(1, 3).astype(npd))
-    E1 = bo("Mul", bo("MatMul", luma, V["sh"]), V["inv"])  # (1, K) as LUMA @ r1.sh (normalised)
-    E2 = bo("MatMul", luma, XT)
-    bl2 = bo("Mul", bo("MatMul", luma, B3), bD(2.0))  # 2 b
-
-    def rss(E):
-        f = bo("ReduceSum", bo("Mul", E, bo("Sub", bo("MatMul", E, G), bl2)), keepdims=0)
-        return bo("Max", bo("Add", f, V["cc"]), bD(0.0))
-
-    rss1, rss2 = rss(E1), rss(E2)
-    e10 = bo("Reshape", bo("Slice", E1, b64(0), b64(1), b64(1)), b64())
-    u1 = bo("Slice", E1, b64(1), b64(4), b64(1))
-    u2 = bo("Slice", E2, b64(1), b64(4), b64(1))
-    n1 = bo("Sqrt", bo("ReduceSumSquare", u1, keepdims=0))
-    n2 = bo("Sqrt", bo("ReduceSumSquare", u2, keepdims=0))
+    luma = LUMA.reshape(1, 3).astype(npd)
+    # the single (normalised) and the broad light's luminance rows E = LUMA @ sh, their rss E G E^T - 2 b E + c
+    E12 = bo("Concat", bo("Mul", bo("MatMul", bc(luma), V["sh"]), V["inv"]), bo("MatMul", bc(luma), XT), axis=0)
+    f = bo("ReduceSum", bo("Mul", E12, bo("Sub", bo("MatMul", E12, G), bo("MatMul", bc(2.0 * luma), B3))),
+           b64(1), keepdims=0)
+    rss1, rss2 = bo("Split", bo("Max", bo("Add", f, V["cc"]), bD(0.0)), b64(1, 1), n_out=2, axis=0)  # (1,) each
+    e10 = bo("Slice", bo("Gather", E12, bc(np.array(0, np.int64)), axis=0), b64(0), b64(1))  # (1,)
+    u12 = bo("Slice", E12, b64(1), b64(4), b64(1))  # (2, 3) band 1
+    n12 = bo("Sqrt", bo("ReduceSumSquare", u12, axes=[1], keepdims=0))
+    n1, n2 = bo("Split", n12, b64(1, 1), n_out=2, axis=0)
     share = bo("Where", bo("Greater", e10, bD(0.0)),
                bo("Sub", bD(1.0), bo("Div", bo("Mul", n1, bD(Y00 / C1)), bo("Max", e10, bD(1e-300)))), bD(0.0))
     cos = bo("Where", bo("Equal", n1, bD(0.0)), bD(1.0),
              bo("Where", bo("Equal", n2, bD(0.0)), bD(-1.0),
-                bo("Div", bo("ReduceSum", bo("Mul", u1, u2), keepdims=0),
-                   bo("Max", bo("Mul", n1, n2), bD(1e-300)))))
+                bo("Div", bo("ReduceSum", bo("ReduceProd", u12, axes=[0], keepdims=0), keepdims=1),
+                   bo("Max", bo("ReduceProd", n12, keepdims=1), bD(1e-300)))))
     rss1f = bo("Max", rss1, bD(1e-300))
-    passes = []
-    for min_share, max_rms, ratio, agree in (
-            (s.choice_broad_share, s.choice_broad_max_rms, s.choice_broad_ratio, s.choice_broad_agree_deg),
-            (s.choice_broad2_share, s.choice_broad2_max_rms, s.choice_broad2_ratio, s.choice_broad2_agree_deg)):
-        t = bo("And", bo("GreaterOrEqual", share, bD(min_share)), bo("LessOrEqual", V["rms"], bD(max_rms)))
-        t = bo("And", t, bo("LessOrEqual", rss2, bo("Mul", rss1f, bD(ratio))))
-        passes.append(bo("And", t, bo("GreaterOrEqual", cos, bD(math.cos(math.radians(agree))))))
-    switch = bo("And", bo("Or", *passes), conv)
+    # the two threshold sets at once: set k passes when share >= s_k, rms <= r_k, rss2 <= q_k rss1 and
+    # cos >= c_k, i.e. when the smallest of the four margins (exact signs of IEEE differences) is >= 0
+    sets = ((s.choice_broad_share, s.choice_broad_max_rms, s.choice_broad_ratio, s.choice_broad_agree_deg),
+            (s.choice_broad2_share, s.choice_broad2_max_rms, s.choice_broad2_ratio, s.choice_broad2_agree_deg))
+    col = lambda j, fn=float: bc(np.array([fn(t[j]) for t in sets], npd))  # noqa: E731
+    margin = bo("Min", bo("Sub", share, col(0)), bo("Sub", col(1), V["rms"]),
+                bo("Sub", bo("Mul", rss1f, col(2)), rss2),
+                bo("Sub", cos, col(3, lambda d: math.cos(math.radians(d)))))  # (2,)
+    switch = bo("And", bo("GreaterOrEqual", bo("ReduceMax", margin, keepdims=1), bD(0.0)), conv)  # (1,)
     rms2 = bo("Where", bo("Greater", rss1, bD(0.0)),
               bo("Mul", V["rms"], bo("Sqrt", bo("Div", rss2, rss1f))), V["rms"])
-    den = bo("Add", bD(1.0), bo("Mul", *[bo("Mul", rms2, bD(0.5 / s.noise_sigma))] * 2))
-    conf2 = bo("Clip", bo("Mul", bo("Div", bo("Mul", V["n"], V["relJ"]), den),
-                          V["hasD"]), bD(0.0), bD(1.0))
+    # the confidence with rms2: the single light's times its denominator over the new one (n sqrt(rel) has D)
+    conf2 = bo("Mul", V["conf"], bo("Div", V["den"], bo("Add", bD(1.0), bo("Mul", bo("Mul", rms2, rms2),
+                                                                           bD((0.5 / s.noise_sigma) ** 2)))))
     if lobes and s.lobe_offset is not None:  # the lobes light's known bias removed
         XT = bo("MatMul", XT, bc(ref.lobe_correction.astype(npd)))  # (LightEstimator._estimate_broad)
     outs = [bo("Mul", XT, V["scl"]), rms2, conf2, switch]  # the broad light (image units), its rms, confidence
