@@ -65,6 +65,24 @@ __all__ = ["single_graph"]
 YTAB_DTYPE = np.float32
 
 
+def _sh_table(est) -> tuple[np.ndarray, np.ndarray | None]:
+    """The SH rows of the coarse and fine directions (N, K) as the graph stores them, and the column scale that
+    restores them (or None). With :data:`YTAB_DTYPE` float32, band 1 holds the directions' components themselves
+    (float32, as the PyTorch module's ``dirs_all``) and the scale is C1 there: the graph's ``direction`` output is then
+    bit for bit the module's, and the other columns are the SH values rounded to float32."""
+    Y = est.Yall.detach().cpu().numpy().astype(np.float64)
+    if np.dtype(YTAB_DTYPE) == np.float64:
+        return Y, None
+    dirs = est.dirs_all.detach().cpu().numpy().astype(np.float64)
+    if np.abs(Y[:, 1:4] - C1 * dirs[:, [1, 2, 0]]).max() > 1e-6:
+        raise ValueError("the SH table's band 1 is not C1 (y, z, x) of its directions")
+    T = Y.astype(YTAB_DTYPE)
+    T[:, 1:4] = est.dirs_all.detach().cpu().numpy()[:, [1, 2, 0]].astype(YTAB_DTYPE)
+    scale = np.ones((1, Y.shape[1]))
+    scale[0, 1:4] = C1
+    return T, scale
+
+
 def _cand_table(est) -> np.ndarray:
     """The candidate table (D, 1 + n): row d = [d, D + the fine neighbours of d] as int32 or, when that
     would exceed 256 KiB and the indices fit, uint16 (cast after the row's Gather: :func:`ci_needs_cast`)."""
@@ -458,9 +476,12 @@ def _general_solve(g: _Builder, est, V: dict, npd, TD, M: dict | None = None):
     ci = op("Reshape", op("Gather", c(_cand_table(est)), best, axis=0), i64(-1))  # (1 + n,)
     if ci_needs_cast(est):
         ci = op("Cast", ci, to=TP.INT32)
-    Yc = op("Gather", c(arr("Yall").astype(YTAB_DTYPE)), ci, axis=0)  # (1 + n, K)
-    if np.dtype(YTAB_DTYPE) != np.dtype(npd):
+    table, colscale = _sh_table(est)
+    Yc = op("Gather", c(table), ci, axis=0)  # (1 + n, K)
+    if table.dtype != np.dtype(npd):
         Yc = op("Cast", Yc, to=TD)
+    if colscale is not None:  # band 1 stored as the unit direction (x, y, z) -> (Y_1, Y_2, Y_3) = C1 (y, z, x)
+        Yc = op("Mul", Yc, c(colscale.astype(npd)))
     YcT = op("Transpose", Yc, perm=[1, 0])
     GYc = op("MatMul", G, YcT)  # (K, 1 + n)
     hc = op("Slice", GYc, i64(0), i64(1), i64(0))  # (1, 1 + n)
