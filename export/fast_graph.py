@@ -1,4 +1,4 @@
-"""The ``single`` estimator's ONNX graph written node by node (254 nodes + an If of 6 / 53; ~570 traced).
+"""The ``single`` estimator's ONNX graph written node by node (220 nodes + an If of 0 / 47; ~570 traced).
 
 :func:`single_graph` builds the per-frame graph of :class:`~facelight_torch.light.fast_single.FastSingleEstimator`
 directly with ``onnx.helper`` from the module's precomputed buffers, so that every node is one the estimate
@@ -8,28 +8,46 @@ implementations of the same estimate) and refuses to write a file that differs b
 
 Per frame: the footprint taps of all points, int32 flat byte indices of their bilinear corners, one
 GatherElements of the 48 000 pixel bytes, one weighted sum; validity, the black test and the median (TopK);
-``B = (W I)^T T`` for the luminance and the colour rows in one MatMul; the missing rows (NonZero) removed from the
-all-valid metric by an exact downdate ``G = G_full - T_b^T T_b``; the coarse scores of all directions from one
-float32 MatMul ``G Y^T`` and the closed-form 2x2 non-negative solve, ArgMax; the fine grid around the winner
-(candidate 0 = the coarse winner) in float64 for the four rows; the confidence (smallest eigenvalue of G's band-1
-block in closed form); every output from one vector (finiteness test, cast, zeroing, Split). The sampler works
-on the 3 distinct x and 3 distinct y tap coordinates (2, 3, J) and spreads them to the 20 corner-taps with two
-Gathers.
+``B = (W I)^T T`` for the luminance and the colour rows in one MatMul (the weights and ``1 / scale`` applied to
+the rows first, so ``c = y^T W y`` is the ReduceSumSquare of its first row); the missing rows (NonZero) removed
+from the all-valid metric by an exact downdate ``G = G_full - T_b^T T_b``; the coarse scores of all directions
+from one float32 MatMul ``G Y^T`` and the closed-form 2x2 non-negative solve, ArgMax; the fine grid around the
+winner (candidate 0 = the coarse winner) in float64 for the four rows; the confidence (smallest eigenvalue of
+G's band-1 block in closed form, as ``sqrt(rel) / J``). The chosen light, its direction and intensity come from
+one MatMul ``[[a s] scl; [0 has]] [e0; Y [I | P_d | e0 / Y00]]`` (5, K + 4): the SH rows in image units, the
+direction read from band 1 of the chosen SH row, the intensity ``s`` (every row's ``Y_0`` is Y00). Every output
+is one Gather of a packed vector (finiteness test by IsNaN of its sum, cast, zeroing, one Split). The sampler
+works on the 3 distinct x and 3 distinct y tap coordinates (2, 3, J) and spreads them to the 20 corner-taps
+with two Gathers.
 
-The metric's terms (G, ``h = Y G e0``, ``q = diag(Y G Y^T)``, the 2x2 determinants, the information term) come
-from an ``If`` on "every position valid" (:data:`IF_MODE` ``"metric"``): constants then (6 Identity nodes), else
-the downdate, the float32 ``G Y^T`` and the closed-form eigenvalue (53 nodes). Measured under load 6-8 from other
-jobs, interleaved with the previous graph: all-valid frames (the studio clip: 20 of 20 sampled frames) 290 ->
-250 us; the demo recording's frames (0 of 30 all valid: a median of 32 clipped positions) unchanged (~360 us). An
-``If`` around the whole solve (the all-valid solve with every grid term a constant table; removed) was no
-faster there (247 us) and ran the missing-position frames' 185 nodes inside a subgraph. The floor of any graph of
-this estimate here: the 48 000-byte GatherElements with given indices, its Cast, weighted sum and one float64
-MatMul take 65-70 us (8 nodes; the gather alone ~35 us), the sampler from ``points`` 104 us (65 nodes).
+Tables: the SH rows of the 512 coarse and ``fine_factor x 512`` fine directions are float32 (:data:`YTAB_DTYPE`;
+cast to float64 after the Gather of the 1 + n candidate rows), band 1 stored as the directions' own float32
+components (scaled by C1 after the Gather, so the ``direction`` output is bit for bit the module's); the
+candidate lists int32, or uint16 when they would exceed 256 KiB. With the default grid (``fine_factor`` 16) the
+file is 1.5 MB (was 2.9: float64 SH rows and a separate direction table); with ``fine_factor`` 64, 4.0 MiB (was
+9.3). Parity held on both bundled models: export check cases, and 1050 video frames (200 studio, 150 demo, each
+also with 15 % of the points NaN and 1.3x brighter) against the module: default model max 5.6e-7 relative on
+``sh``, status and direction identical; the synthetic-only model has one near-tie direction flip in the 1050
+(input 386: 8.6e-2 on ``sh``), the same input and figure with main's float64-table graph, so not from the table.
+
+The metric's terms (G, ``h = Y G e0``, ``q = diag(Y G Y^T)``, the 2x2 determinants, ``sqrt(rel) / J``) come
+from an ``If`` on "every position valid" (:data:`IF_MODE` ``"metric"``): the all-valid branch has no nodes (its
+outputs are its own initializers), the other runs the downdate, the float32 ``G Y^T`` and the closed-form
+eigenvalue (47 nodes; subgraph outputs are the nodes' own, no Identity). Measured (CPU us, 10th percentile of
+1200 interleaved hot calls, load 3-5 from other jobs): on the demo frame (missing positions) ``IF_MODE = "none"``
+is ~7 % faster (281 against 303), on the studio frame (all valid) the If is ~9 % faster; kept as shipped. The
+floor of any graph of this estimate here: the 48 000-byte GatherElements with given indices, its Cast, weighted
+sum and one float64 MatMul take 65-70 us (8 nodes; the gather alone ~35 us), the sampler from ``points`` 104 us
+(65 nodes).
 
 With a ``broad`` estimator (solver ``auto``, choice rule ``broad``) the graph adds the rule's step after the single
 light, inside an ``If`` on the single light's ambient share (:func:`_broad_step`: the cached inverse of the
-all-valid ridge metric, Newton-Schulz steps for frames with missing positions, the two threshold sets) and an
-output ``choice``; the export check compares it with numpy's broad step (``export.cli.check_auto``).
+all-valid ridge metric, refined for frames with missing positions by Newton-Schulz as 12 squarings of one block
+matrix, the two threshold sets as one margin vector); the frames it skips run no node in it (the branch's
+outputs are initializers) and the choice between the two lights is one Where on the packed vector; outputs
+``choice``, ``sh_single`` and ``confidence_single`` (from the same Split). The export check compares it with
+numpy's broad step (``export.cli.check_auto``). On the demo recording the gate passes on about 70 % of the frames
+(ambient share >= 0.2 in 211 of 300 rows of ``facelight demo``'s ``lighting.jsonl``).
 
 Layout choices that matter in onnxruntime 1.32 (measured, ``python -m export.runtime --floors`` and micro
 benchmarks): every vector lies along the last axis; broadcasting a (512, 1) tensor against a scalar cost 6.5 us a
@@ -40,12 +58,17 @@ int32 indices; the tap's flat offset ``3 x0 + 3 W y0`` as Split + Mul + Add (an 
 slower); float64 MatMuls cost 3-7x their float32 form (MLAS), so only the coarse search (a ranking of 512
 directions, 4 of the 5 products) is float32: parity held on both bundled models (export check cases, and 1050
 video frames with NaN and saturated variants, max 6e-7 relative on ``sh``), while float32 for ``B`` broke it on
-the synthetic-only model (3e-4).
+the synthetic-only model (3e-4). Also measured: an int32 MatMul (60 x 12 by 12 x 800, to build the flat indices
+in one product) took 227 us against 57 for float64 and 30 for float32, so the indices stay elementwise; nodes
+inside an If's branch cost more than the same nodes inline (the metric If above); the session options
+``enable_cpu_mem_arena``, ``enable_mem_pattern`` and the optimisation level (basic / extended / all) changed
+neither the hot nor the cold time beyond the machine's noise; the broad step's refinement without its nested If
+(for every frame) was no faster on the demo frame.
 
 Example:
     >>> from facelight_torch.light.fast_single import FastSingleEstimator
     >>> proto = single_graph(FastSingleEstimator.from_model(model))     # an onnx.ModelProto
-    >>> len(proto.graph.node) < 260
+    >>> len(proto.graph.node) < 230
     True
 """
 from __future__ import annotations
@@ -153,8 +176,8 @@ def single_graph(est, opset: int = 17, broad=None):
 
     ``broad``: a :class:`~facelight_torch.light.estimator.LightEstimator` with solver ``auto`` and choice rule
     ``broad`` (same T, weights and settings as ``est`` but the solver): the graph then adds the broad rule's step
-    (:func:`_broad_step`) and an output ``choice`` int32 [1] (1 = the broad light's ``sh``); the solve is then the
-    general one for every frame (no all-valid branch)."""
+    (:func:`_broad_step`) and outputs ``choice`` int32 [1] (1 = the broad light's ``sh``), ``sh_single`` and
+    ``confidence_single``; the solve is then the general one for every frame (no all-valid branch)."""
     import onnx
     from onnx import TensorProto as TP
 
@@ -381,9 +404,11 @@ def _pick_fine(g: _Builder, est, B4, Yc, YcT, hc, qc, g00, npd, TD, det=None):
 
 
 def _pack(g: _Builder, est, pieces: list, want: list, status, good0, npd, TD, alt=None):
-    """Every output from one vector: ``pieces`` (1-D graph names) concatenated, the finiteness
-    test (status 3) on their sum, one Gather of the ``want`` entries (flat offsets into the pieces, in the order
-    of :data:`OUT_ORDER`), the cast, the zeroing of unusable frames, one Split. Returns (status, good)."""
+    """Every output from one vector: ``pieces`` (1-D graph names) concatenated, the finiteness test (status 3) on
+    their sum, one Gather of the ``want`` entries (flat offsets into the pieces: sh (3 K), intensity, ambient,
+    confidence, rms, direction (3), and for ``auto`` sh_single (3 K), confidence_single), ``alt`` = (condition,
+    offsets) another selection where the condition holds (the broad light), the cast, the zeroing of unusable
+    frames, one Split. Returns (status, good)."""
     from onnx import TensorProto as TP
 
     op, c = g.op, g.const
@@ -414,10 +439,11 @@ def _pack(g: _Builder, est, pieces: list, want: list, status, good0, npd, TD, al
 
 
 def _light_rows(g: _Builder, est, P: dict, scl, npd):
-    """The chosen light in image units and its direction from one MatMul: ``[AS scl; 0 has] [e0; Y] [I | Pd]``
-    (5, K + 3), rows luminance, R, G, B (the SH rows, then ``s`` times the direction) and the direction row
-    (``has`` times the unit direction, read from the SH row's band 1: (x, y, z) = (Y_3, Y_1, Y_2) / C1).
-    Returns (O (5, K + 3), ASs (4, 2) = AS scl)."""
+    """The chosen light in image units, its direction and intensity from one MatMul
+    ``[AS scl; 0 has] [e0 | 0; Y [I | Pd | e0 / Y00]]`` (5, K + 4): rows luminance, R, G, B (the SH row, ``s``
+    times the direction, ``s``: the intensity, as every row's Y_0 is Y00 and |Y_1| / C1 = 1) and the direction
+    row (``has`` times the unit direction, read from the SH row's band 1: (x, y, z) = (Y_3, Y_1, Y_2) / C1).
+    Returns O (5, K + 4)."""
     op, c = g.op, g.const
     K = est.K
     e0 = np.zeros((1, K), npd)
@@ -502,7 +528,8 @@ def _metric_terms(g: _Builder, est, ok, npd, TD) -> dict:
     """The frame's metric and its search terms: the m missing rows (NonZero) removed from the all-valid metric
     by an exact downdate ``G = G_full - T_b^T T_b``; the coarse terms ``h = Y G e0``, ``q = diag(Y G Y^T)`` from
     one float32 MatMul ``G Y^T`` and the 2x2 determinants; the confidence's information term (smallest
-    eigenvalue of G's band-1 block, closed form). Returns graph names G, g00, h, q, det, rel."""
+    eigenvalue of G's band-1 block, closed form, as ``sqrt(rel) / J``). Returns graph names G, g00, h, q, det,
+    relJ."""
     from onnx import TensorProto as TP
 
     op, c = g.op, g.const
@@ -565,6 +592,9 @@ def _metric_terms_full(est, npd) -> dict:
                 relJ=np.array(math.sqrt(rel) / est.J, npd))
 
 
+#: the broad step's refinement inside a nested If on "every position valid" (True) or for every frame (False)
+BROAD_NESTED_IF = True
+
 #: Newton-Schulz steps of the broad light's inverse for frames with missing positions (exact to rounding when
 #: the downdated metric keeps at least (1 - rho) of the full one's information in every direction, rho^(2^N) < 1e-9)
 NS_STEPS = 12
@@ -573,16 +603,16 @@ NS_TOL = 1e-9
 
 def _broad_step(g: _Builder, ref, est, V: dict, npd, TD):
     """The broad rule's step of ``auto`` (:meth:`LightEstimator._estimate_broad` and :meth:`_prefer_broad`) on the
-    single light's terms ``V`` (normalised units: ``B4`` (4, K), ``sh4`` (4, K), ``cc``, ``G`` the frame's metric),
-    inside an ``If`` that runs only when the frame is usable and the single light's ambient share reaches the
-    rule's lower threshold (the video loop's frames mostly skip it).
+    single light's terms ``V`` (``B4`` (4, K) and ``cc`` normalised, ``sh`` (3, K) in image units, ``AS``, ``G`` the
+    frame's metric), inside an ``If`` that runs only when the frame is usable and the single light's ambient share
+    reaches the rule's lower threshold (on the demo recording about 70 % of the frames pass).
 
     The broad light ``X = (G + lam tr(G) / K diag(w))^-1 B`` uses the inverse of the all-valid metric (a
     constant, as the numpy solver's cache) refined by Newton-Schulz steps ``X <- X (2 - A X)`` for the frame's own
-    metric: the residual ``1 - A X`` squares every step and starts as ``(A_full - A) A_full^-1``, whose
-    eigenvalues lie in [0, 1) (the missing rows only remove information), so the steps converge (a nested ``If``
-    skips them when every position is valid); a frame whose
-    residual stays above :data:`NS_TOL` after :data:`NS_STEPS` keeps the single light (``choice`` 0).
+    metric: the residual ``R = 1 - A X`` squares every step and starts as ``(A_full - A) A_full^-1``, whose
+    eigenvalues lie in [0, 1) (the missing rows only remove information), so the steps converge; the graph runs
+    them as :data:`NS_STEPS` squarings of ``[[R, 0], [B X0, I]]`` (a nested ``If`` skips them when every position
+    is valid); a frame whose residual stays above :data:`NS_TOL` keeps the single light (``choice`` 0).
 
     Returns the broad light's (sh (3, K), rms (1,), confidence (1,)) and choice (1,) bool as graph names (zeros and
     False where the gate skips the step: the caller keeps the single light's outputs then)."""
@@ -624,8 +654,9 @@ def _broad_step(g: _Builder, ref, est, V: dict, npd, TD):
     # Newton-Schulz X <- X (2 - A X): with R = I - A X0, X_N = X0 (I + R + ... + R^(2^N - 1)), and the block
     # matrix S = [[R, 0], [B X0, I]] has S^(2^N) = [[R^(2^N), 0], [B X_N, I]]: N squarings of one
     # (K + 3, K + 3) matrix give the broad light B X_N and the residual I - A X_N = R^(2^N)
-    ns = _Builder(onnx)
-    ns._n = 3_000_000
+    ns = _Builder(onnx) if BROAD_NESTED_IF else b
+    if BROAD_NESTED_IF:
+        ns._n = 3_000_000
     trG = ns.op("ReduceSum", ns.op("Mul", G, ns.const(eye.astype(npd))), keepdims=0)
     negA = ns.op("Sub", ns.op("Mul", trG, ns.const((-np.diag(lam * wd + 1e-12) / K).astype(npd))), G)  # -A
     Xp = np.zeros((K, K + 3), npd)
@@ -643,11 +674,14 @@ def _broad_step(g: _Builder, ref, est, V: dict, npd, TD):
     full_init = [onnx.numpy_helper.from_array(np.array(True), "broad_full_conv")]
     full_outs = [full.op("MatMul", B3, X0n), "broad_full_conv"]  # (3, K): the broad light (A symmetric)
     vi = onnx.helper.make_tensor_value_info
-    XT, conv = bo("If", bo("Equal", V["n"], bD(float(J))), n_out=2,
-                  then_branch=onnx.helper.make_graph(full.nodes, "broad_full", [], [vi(full_outs[0], TD, None),
-                                                     vi(full_outs[1], TP.BOOL, None)], initializer=full_init),
-                  else_branch=onnx.helper.make_graph(ns.nodes, "broad_missing", [], [vi(ns_outs[0], TD, None),
-                                                     vi(ns_outs[1], TP.BOOL, None)], initializer=ns.inits))
+    if not BROAD_NESTED_IF:  # the refinement for every frame (all valid: R is ~1e-16, the squarings change nothing)
+        XT, conv = ns_outs
+    else:
+        XT, conv = bo("If", bo("Equal", V["n"], bD(float(J))), n_out=2,
+                      then_branch=onnx.helper.make_graph(full.nodes, "broad_full", [], [vi(full_outs[0], TD, None),
+                                                         vi(full_outs[1], TP.BOOL, None)], initializer=full_init),
+                      else_branch=onnx.helper.make_graph(ns.nodes, "broad_missing", [], [vi(ns_outs[0], TD, None),
+                                                         vi(ns_outs[1], TP.BOOL, None)], initializer=ns.inits))
     luma = LUMA.reshape(1, 3).astype(npd)
     # the single (normalised) and the broad light's luminance rows E = LUMA @ sh, their rss E G E^T - 2 b E + c
     E12 = bo("Concat", bo("Mul", bo("MatMul", bc(luma), V["sh"]), V["inv"]), bo("MatMul", bc(luma), XT), axis=0)

@@ -392,3 +392,29 @@ def test_if_layout_variants_match_torch(small_model, monkeypatch, mode):
     worst = check_estimator(b, small_model, check_cases(small_model, np.random.default_rng(3), n_random=8, yale=False))
     assert worst.pop("all_valid") >= 1 and worst.pop("missing") >= 1
     assert all(v <= 1e-4 for v in worst.values())
+
+
+def test_fine_factor_64_graph_is_compact_and_matches_numpy_auto(small_model):
+    """The 4x denser refinement grid (``fine_factor`` 64) in the auto graph: float32 SH rows (band 1 the
+    directions themselves) and uint16 candidate lists keep the bundled model's file near 4 MiB (float64 rows: 9.3),
+    and the graph's estimate is numpy's auto (:class:`LightEstimator`, an independent implementation) on broad,
+    check and missing-point frames: sh, rms, confidence, status and the choice."""
+    from export.cli import check_auto, check_cases
+    from export.wrapper import export_estimator_bytes
+
+    full = FaceLightModel.load(default_model_path()).with_settings(solver="auto", fine_factor=64)
+    proto = onnx.load_from_string(export_estimator_bytes(full))
+    assert proto.ByteSize() < 4.5 * 2 ** 20
+    big = max(proto.graph.initializer, key=lambda t: int(np.prod(t.dims)))
+    assert big.data_type == onnx.TensorProto.FLOAT and tuple(big.dims) == (512 * 65, full.T.shape[1])
+    auto = small_model.with_settings(solver="auto", fine_factor=64)
+    b = export_estimator_bytes(auto)
+    rng = np.random.default_rng(8)
+    cases = check_cases(auto, rng, n_random=4, yale=False, n_broad=8)
+    for name, img, pts in list(cases):
+        p = pts.copy()
+        p[rng.random(len(p)) < 0.1] = np.nan
+        cases.append((f"{name}-missing", img, p))
+    worst = check_auto(b, auto, cases)  # raises on > 1e-4 relative, a status or a choice mismatch
+    assert worst["switched"] >= 3
+    assert all(v <= 1e-4 for k, v in worst.items() if k not in ("switched", "numpy_single_differs"))
