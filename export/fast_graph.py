@@ -108,14 +108,14 @@ def _sh_table(est) -> tuple[np.ndarray, np.ndarray | None]:
 
 def _cand_table(est) -> np.ndarray:
     """The candidate table (D, 1 + n): row d = [d, D + the fine neighbours of d] as int32 or, when that
-    would exceed 256 KiB and the indices fit, uint16 (cast after the row's Gather: :func:`ci_needs_cast`)."""
+    would exceed 256 KiB and the indices fit, uint16 (cast after the row's Gather: :func:`_ci_needs_cast`)."""
     cand = est.cand.detach().cpu().numpy()
     if cand.size * 4 > 256 * 1024 and cand.max() < 65536:
         return cand.astype(np.uint16)
     return cand.astype(np.int32)
 
 
-def ci_needs_cast(est) -> bool:
+def _ci_needs_cast(est) -> bool:
     """Whether :func:`_cand_table` is uint16 (its gathered row is cast to int32 indices)."""
     return _cand_table(est).dtype == np.uint16
 
@@ -471,7 +471,7 @@ def _general_solve(g: _Builder, est, V: dict, npd, TD, M: dict | None = None):
     """The solve of any frame: the m missing rows (NonZero) removed from the all-valid metric by an exact
     downdate ``G = G_full - T_b^T T_b`` (or the terms ``M`` of the metric If), the coarse terms from one float32
     MatMul ``G Y^T``, the fine grid in float64, the confidence from the smallest eigenvalue of G's band-1 block
-    (closed form). Returns the terms (G, B4, AS, cc, rms (1,), conf (1,), rel, hasD, O and ASs of
+    (closed form). Returns the terms (G, B4, AS, cc, rms (1,), conf (1,), den, relJ, hasD, and O of
     :func:`_light_rows`)."""
     from onnx import TensorProto as TP
 
@@ -500,7 +500,7 @@ def _general_solve(g: _Builder, est, V: dict, npd, TD, M: dict | None = None):
     # the fine grid around the winner, in the exact metric G; every vector along the last axis (onnxruntime
     # broadcasts a trailing axis of 1 or 4 several times slower)
     ci = op("Reshape", op("Gather", c(_cand_table(est)), best, axis=0), i64(-1))  # (1 + n,)
-    if ci_needs_cast(est):
+    if _ci_needs_cast(est):
         ci = op("Cast", ci, to=TP.INT32)
     table, colscale = _sh_table(est)
     Yc = op("Gather", c(table), ci, axis=0)  # (1 + n, K)
