@@ -12,6 +12,9 @@ prints one estimate's median microseconds (sampling included, one thread) in onn
 studio clip (every position valid: the graph's all-valid branch) instead of the demo frame (66 clipped positions).
 ``--cold`` adds cold rows (each call right after :func:`evict_caches`, as in the video loop) to ``--bench`` and
 a hot / cold node-by-node comparison to ``--profile``.
+``--compare A.onnx B.onnx ...`` times onnxruntime alone for several files on the same input, interleaved round by
+round (hot, and cold with ``--cold``; node count and file size beside): the A/B form for a graph change, as the
+machine's timings swing between runs.
 
 Example:
     >>> from facelight_torch.paths import MODELS_DIR
@@ -35,7 +38,8 @@ import numpy as np
 from facelight_torch.errors import ModelFileError, read_bytes
 from facelight_torch.light.core import NO_FACE, STATUS_OK, Estimate, status_reason, with_directionless_prior
 
-__all__ = ["OnnxLightModel", "OPTIMIZATION_LEVELS", "benchmark", "evict_caches", "floors", "profile", "main"]
+__all__ = ["OnnxLightModel", "OPTIMIZATION_LEVELS", "benchmark", "compare", "evict_caches", "floors", "profile",
+           "main"]
 
 OPTIMIZATION_LEVELS = ("disable", "basic", "extended", "all")
 _REQUIRED_META = ("num_points", "sh_degree", "facelight_version", "format_version", "onnx_interface", "positions",
