@@ -24,8 +24,8 @@ Tables: the SH rows of the 512 coarse and ``fine_factor x 512`` fine directions 
 cast to float64 after the Gather of the 1 + n candidate rows), band 1 stored as the directions' own float32
 components (scaled by C1 after the Gather, so the ``direction`` output is bit for bit the module's); the
 candidate lists int32, or uint16 when they would exceed 256 KiB. With the default grid (``fine_factor`` 16) the
-file is 1.5 MB (was 2.9: float64 SH rows and a separate direction table); with ``fine_factor`` 64, 4.0 MiB (was
-9.3). Parity held on both bundled models: export check cases, and 1050 video frames (200 studio, 150 demo, each
+file is 1.6 MB (was 2.9: float64 SH rows and a separate direction table); with ``fine_factor`` 64, 4.2 MB (was
+9.6). Parity held on both bundled models: export check cases, and 1050 video frames (200 studio, 150 demo, each
 also with 15 % of the points NaN and 1.3x brighter) against the module: default model max 5.6e-7 relative on
 ``sh``, status and direction identical; the synthetic-only model has one near-tie direction flip in the 1050
 (input 386: 8.6e-2 on ``sh``), the same input and figure with main's float64-table graph, so not from the table.
