@@ -63,7 +63,7 @@ in one product) took 227 us against 57 for float64 and 30 for float32, so the in
 inside an If's branch cost more than the same nodes inline (the metric If above); the session options
 ``enable_cpu_mem_arena``, ``enable_mem_pattern`` and the optimisation level (basic / extended / all) changed
 neither the hot nor the cold time beyond the machine's noise; the broad step's refinement without its nested If
-(for every frame) was no faster on the demo frame.
+(for every frame; tried and removed) was no faster on the demo frame.
 
 Example:
     >>> from facelight_torch.light.fast_single import FastSingleEstimator
@@ -592,9 +592,6 @@ def _metric_terms_full(est, npd) -> dict:
                 relJ=np.array(math.sqrt(rel) / est.J, npd))
 
 
-#: the broad step's refinement inside a nested If on "every position valid" (True) or for every frame (False)
-BROAD_NESTED_IF = True
-
 #: Newton-Schulz steps of the broad light's inverse for frames with missing positions (exact to rounding when
 #: the downdated metric keeps at least (1 - rho) of the full one's information in every direction, rho^(2^N) < 1e-9)
 NS_STEPS = 12
@@ -654,9 +651,8 @@ def _broad_step(g: _Builder, ref, est, V: dict, npd, TD):
     # Newton-Schulz X <- X (2 - A X): with R = I - A X0, X_N = X0 (I + R + ... + R^(2^N - 1)), and the block
     # matrix S = [[R, 0], [B X0, I]] has S^(2^N) = [[R^(2^N), 0], [B X_N, I]]: N squarings of one
     # (K + 3, K + 3) matrix give the broad light B X_N and the residual I - A X_N = R^(2^N)
-    ns = _Builder(onnx) if BROAD_NESTED_IF else b
-    if BROAD_NESTED_IF:
-        ns._n = 3_000_000
+    ns = _Builder(onnx)
+    ns._n = 3_000_000
     trG = ns.op("ReduceSum", ns.op("Mul", G, ns.const(eye.astype(npd))), keepdims=0)
     negA = ns.op("Sub", ns.op("Mul", trG, ns.const((-np.diag(lam * wd + 1e-12) / K).astype(npd))), G)  # -A
     Xp = np.zeros((K, K + 3), npd)
@@ -674,14 +670,11 @@ def _broad_step(g: _Builder, ref, est, V: dict, npd, TD):
     full_init = [onnx.numpy_helper.from_array(np.array(True), "broad_full_conv")]
     full_outs = [full.op("MatMul", B3, X0n), "broad_full_conv"]  # (3, K): the broad light (A symmetric)
     vi = onnx.helper.make_tensor_value_info
-    if not BROAD_NESTED_IF:  # the refinement for every frame (all valid: R is ~1e-16, the squarings change nothing)
-        XT, conv = ns_outs
-    else:
-        XT, conv = bo("If", bo("Equal", V["n"], bD(float(J))), n_out=2,
-                      then_branch=onnx.helper.make_graph(full.nodes, "broad_full", [], [vi(full_outs[0], TD, None),
-                                                         vi(full_outs[1], TP.BOOL, None)], initializer=full_init),
-                      else_branch=onnx.helper.make_graph(ns.nodes, "broad_missing", [], [vi(ns_outs[0], TD, None),
-                                                         vi(ns_outs[1], TP.BOOL, None)], initializer=ns.inits))
+    XT, conv = bo("If", bo("Equal", V["n"], bD(float(J))), n_out=2,
+                  then_branch=onnx.helper.make_graph(full.nodes, "broad_full", [], [vi(full_outs[0], TD, None),
+                                                     vi(full_outs[1], TP.BOOL, None)], initializer=full_init),
+                  else_branch=onnx.helper.make_graph(ns.nodes, "broad_missing", [], [vi(ns_outs[0], TD, None),
+                                                     vi(ns_outs[1], TP.BOOL, None)], initializer=ns.inits))
     luma = LUMA.reshape(1, 3).astype(npd)
     # the single (normalised) and the broad light's luminance rows E = LUMA @ sh, their rss E G E^T - 2 b E + c
     E12 = bo("Concat", bo("Mul", bo("MatMul", bc(luma), V["sh"]), V["inv"]), bo("MatMul", bc(luma), XT), axis=0)
