@@ -558,11 +558,16 @@ class LightPath:
         (True, (3, 9), (3, 9))
     """
 
-    def __init__(self, model, pull=None, pull_mode: str = DEFAULT_PULL, filter_settings=None) -> None:
+    def __init__(self, model, pull=None, pull_mode: str = DEFAULT_PULL, filter_settings=None,
+                 lut: np.ndarray | None = None) -> None:
         from facelight_torch.light.sh_numpy import Degree2Rotation
         from facelight_torch.light.temporal import BroadGate, LightFilter
 
         self.model, self.pull, self.pull_mode = model, pull, pull_mode
+        # the camera -> model gamma table (:func:`gamma_lut`) or None; with it :meth:`estimate` re-encodes only the
+        # pixels the estimator can read (:func:`_sampled_region`), into a frame buffer of its own
+        self.lut, self._lut_frame = lut, None
+        self._reach = _sampling_reach(model)
         self.filt = LightFilter(filter_settings)
         self.gate = BroadGate.from_settings(self.filt.settings)  # auto: the broad light only once it has persisted
         self.prev_dir = None  # the last filtered light's camera-frame direction (while it has one), for "previous"
@@ -576,7 +581,24 @@ class LightPath:
         lm = landmarks
         if self.pull is not None and self.prev_dir is not None and self.pull_mode == "previous":
             lm = self.pull.remove(lm, rotation.T @ self.prev_dir)  # camera -> head frame: R^T d
-        return self.gate.select(self.model.estimate_image(image, lm, visible=visible), t)
+        img = image if self.lut is None else self._reencode(image, landmarks, lm)
+        return self.gate.select(self.model.estimate_image(img, lm, visible=visible), t)
+
+    def _reencode(self, image: np.ndarray, tracked: np.ndarray, landmarks: np.ndarray) -> np.ndarray:
+        """``image`` through :attr:`lut` where the estimator reads it (the rest of the returned buffer is stale)."""
+        import cv2
+
+        if self._lut_frame is None or self._lut_frame.shape != image.shape:
+            self._lut_frame = np.empty_like(image)
+        H, W = image.shape[:2]
+        if self._reach is None or getattr(self.model, "use_pull", False):
+            # a second pass (two-pass pull) samples at landmarks not known here: the tracked face's box grown
+            # by half its size on every side, which holds them
+            rr, cc = _face_region(tracked, H, W)
+        else:
+            rr, cc = _sampled_region(self.model.positions.points(landmarks), self._reach, H, W)
+        cv2.LUT(image[rr, cc], self.lut, dst=self._lut_frame[rr, cc])
+        return self._lut_frame
 
     def filter(self, est, rotation: np.ndarray | None, t: float):
         """(usable, sh_cam (C, 9) this frame's light in the camera frame or None, sh_f (C, 9) the filtered light
@@ -687,7 +709,7 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
         model = model.one_pass()
     if landmark_pull == "off":
         pull = None
-    light = LightPath(model, pull, landmark_pull, filter_settings)
+    light = LightPath(model, pull, landmark_pull, filter_settings, lut=lut)
     total = src.count if max_frames is None else (min(src.count, max_frames) if src.count else max_frames)
     bar = None
     if progress:
@@ -702,7 +724,6 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
     # rasterises n - 1 while this thread estimates n; the frames reach the encoder in order, the same pixels
     defer = bool(pipeline)
     pending = None  # (frame, inset) of the frame whose drawing is queued
-    est_frame = np.empty_like(frame0) if lut is not None else None
     try:
         with contextlib.ExitStack() as stack:
             p_json = stack.enter_context(atomic_path(out / "lighting.jsonl"))
@@ -726,14 +747,9 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
                 cpu["decode"] += cpu_decode
                 cpu["track"] += cpu_track
                 est = None
-                if res is not None:
-                    img = frame
-                    if lut is not None:  # re-encode only the face's region: the estimator samples nothing else
-                        rr, cc = _face_region(res.landmarks, H, W)
-                        cv2.LUT(frame[rr, cc], lut, dst=est_frame[rr, cc])
-                        img = est_frame
+                if res is not None:  # (with a gamma table, LightPath re-encodes the pixels it samples)
                     keep = vis.mask(res.rotation, res.translation, res.landmarks) if vis is not None else None
-                    est = light.estimate(img, res.landmarks, res.rotation, float(t), keep)
+                    est = light.estimate(frame, res.landmarks, res.rotation, float(t), keep)
                 d, kd = time.perf_counter(), time.thread_time_ns()
                 usable, sh_cam, sh_f, sh_head = light.filter(est, res.rotation if res is not None else None, float(t))
                 e, ke = time.perf_counter(), time.thread_time_ns()
@@ -894,6 +910,41 @@ def _face_region(landmarks: np.ndarray, H: int, W: int) -> tuple[slice, slice]:
     r0, r1 = max(int(y0 - my), 0), min(int(math.ceil(y1 + my)) + 1, H)
     if not (c1 > c0 and r1 > r0):
         return slice(0, H), slice(0, W)
+    return slice(r0, r1), slice(c0, c1)
+
+
+def _sampling_reach(model) -> float | None:
+    """The model's sampling radius per pixel of :func:`~facelight_torch.face.sampling.point_spread` (``footprint
+    * eye_per_spread``: :func:`~facelight_torch.face.sampling.footprint_radius`), or None when the model does
+    not say (its reads then bounded by :func:`_face_region`)."""
+    meta = getattr(model, "meta", None)
+    fp = getattr(model, "footprint", None)
+    eps = getattr(model, "eye_per_spread", None)
+    if (fp is None or eps is None) and isinstance(meta, dict):
+        fp, eps = meta.get("footprint"), meta.get("eye_per_spread")
+    if fp is None or eps is None or not hasattr(getattr(model, "positions", None), "points"):
+        return None
+    reach = float(fp) * float(eps)
+    return reach if math.isfinite(reach) and reach >= 0 else None
+
+
+def _sampled_region(points: np.ndarray, reach: float, H: int, W: int) -> tuple[slice, slice]:
+    """Rows and columns of every pixel the estimator can read for the sample ``points`` (J, 2): their box grown by
+    the footprint radius ``reach * point_spread(points)`` (the taps) and 2 px (bilinear neighbours, float32
+    rounding of the points), clipped to the image; empty when no point is finite (nothing is read)."""
+    from facelight_torch.face.sampling import point_spread
+
+    p = np.asarray(points, np.float64)
+    fin = np.isfinite(p).all(axis=1)
+    if not fin.all():
+        p = p[fin]
+    if len(p) == 0:
+        return slice(0, 0), slice(0, 0)
+    m = reach * point_spread(p) + 2.0
+    x0, y0 = p.min(axis=0) - m
+    x1, y1 = p.max(axis=0) + m
+    c0, c1 = min(max(int(math.floor(x0)), 0), W), min(max(int(math.ceil(x1)) + 1, 0), W)
+    r0, r1 = min(max(int(math.floor(y0)), 0), H), min(max(int(math.ceil(y1)) + 1, 0), H)
     return slice(r0, r1), slice(c0, c1)
 
 

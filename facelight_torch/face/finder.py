@@ -72,6 +72,13 @@ def tone_mapped(rgb: np.ndarray) -> list[np.ndarray]:
     return [cv2.LUT(rgb, lut), cv2.cvtColor(clahe, cv2.COLOR_GRAY2RGB)]
 
 
+def _frozen(picture: np.ndarray) -> np.ndarray:
+    """``picture`` (a view's RGB picture this module made) made read-only, so that FaceMesh shares it instead of
+    copying it (:meth:`~facelight_torch.face.landmarks.FaceLandmarker.detect`); returned."""
+    picture.flags.writeable = False
+    return picture
+
+
 def pnp_check(template: np.ndarray, camera, indices: np.ndarray, guess=None,
               max_residual: float = RESIDUAL_MAX) -> Callable[[np.ndarray], Any]:
     """A ``check`` for :meth:`FaceFinder.find`: solve the head pose of the landmarks ``indices`` against the
@@ -188,22 +195,22 @@ class FaceFinder:
             v, mesh, name = self._crop, self.crop_mesh, "crop"
         else:
             v, mesh, name = fv, self.frame_mesh, "frame"
-        pic = v.render(image)
+        pic = _frozen(v.render(image))
         pts = mesh.detect(image, v, pic)
         here = v if name == "crop" else None
         if pts is not None and self._same(face_box(pts)):
             yield name, pts, here
         for tm in self._tone(pic):
-            pts = mesh.detect(image, v, tm)
+            pts = mesh.detect(image, v, _frozen(tm))
             if pts is not None and self._same(face_box(pts)):
                 yield name + "+tone", pts, here
         if not self.static and self._crop is None and self.identity is not None and self._missed == 0:
             # lost just now: a crop around the previous frame's landmarks (FaceMesh's own detector sees the
             # face larger there)
             cv = self._crop_around(*self.identity, 2.0)
-            cpic = cv.render(image)
+            cpic = _frozen(cv.render(image))
             for p, suffix in [(cpic, "")] + [(t, "+tone") for t in self._tone(cpic)]:
-                pts = self.crop_mesh.detect(image, cv, p)
+                pts = self.crop_mesh.detect(image, cv, _frozen(p))
                 if pts is not None and self._same(face_box(pts)):
                     yield "previous" + suffix, pts, cv
         if not self._use_detector:
@@ -224,10 +231,10 @@ class FaceFinder:
             if not self._same((box[0], box[1], 1.3 * box[2])):
                 continue
             cv = self._crop_around(box[0], box[1], box[2], 2.6)
-            cpic = cv.render(image)
+            cpic = _frozen(cv.render(image))
             cm = self.crop_mesh
             for p, suffix in [(cpic, tone)] + [(t, "+tone") for t in (tone_mapped(cpic) if self.tone_map else [])]:
-                pts = cm.detect(image, cv, p)
+                pts = cm.detect(image, cv, _frozen(p))
                 if pts is not None and self._same(face_box(pts)):
                     yield "detector" + suffix, pts, cv
             if self.static or self.identity is not None:

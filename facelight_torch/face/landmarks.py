@@ -151,6 +151,11 @@ def _single_thread_face_mesh():
         base = mediapipe_solution("face_mesh").FaceMesh
         from mediapipe.framework import thread_pool_executor_pb2
 
+        from mediapipe.python import packet_creator
+        from mediapipe.python._framework_bindings import _packet_getter, image_frame
+
+        srgb = image_frame.ImageFormat.SRGB
+
         class _FaceMesh(base):
             def _modify_calculator_options(self, config, calculator_params) -> None:
                 super()._modify_calculator_options(config, calculator_params)
@@ -158,6 +163,28 @@ def _single_thread_face_mesh():
                 ex.type = "ThreadPoolExecutor"
                 opts = ex.options.Extensions[thread_pool_executor_pb2.ThreadPoolExecutorOptions.ext]
                 opts.num_threads = 1
+
+            def __init__(self, *args, **kwargs) -> None:
+                super().__init__(*args, **kwargs)
+                self._stream = next(iter(self._input_stream_type_info))  # "image"
+
+            def first_face(self, rgb: np.ndarray) -> bytes | None:
+                """The first face's serialised ``NormalizedLandmarkList`` for one RGB (H, W, 3) uint8 picture,
+                or None: what ``process(rgb).multi_face_landmarks[0]`` holds, without ``process``'s per-call
+                namedtuple class, protobuf parse and pixel copy (a read-only C-contiguous picture is shared with
+                the graph, which is idle again before this returns)."""
+                self._graph_outputs.clear()
+                self._simulated_timestamp += 33333  # process()'s simulated 30 fps clock
+                pkt = packet_creator.create_image(
+                    rgb, image_format=srgb, copy=bool(rgb.flags.writeable or not rgb.flags.c_contiguous)
+                ).at(self._simulated_timestamp)
+                self._graph.add_packet_to_input_stream(stream=self._stream, packet=pkt)
+                self._graph.wait_until_idle()
+                del pkt  # a shared picture is let go here, on this thread, not on the graph's
+                out = self._graph_outputs.get("multi_face_landmarks")
+                if out is None or out.is_empty() or _packet_getter._get_proto_vector_size(out) == 0:
+                    return None
+                return _packet_getter._get_serialized_proto_list(out)[0]
 
         _FACE_MESH_CLASS = _FaceMesh
     return _FACE_MESH_CLASS
@@ -297,19 +324,40 @@ class View:
         return pts
 
 
-def _landmark_array(landmark_list) -> np.ndarray:
-    """(468, 3) float32 normalised x, y, z of a ``NormalizedLandmarkList``.
+# one landmark of FaceMesh's serialised NormalizedLandmarkList: field 1 (tag 0x0A, 15 bytes) holding x, y, z as
+# fixed32 fields 1-3 (tags 0x0D, 0x15, 0x1D), 17 bytes; the header bytes and where the three floats start
+_RECORD_HEADER = np.array([0x0A, 15, 0x0D, 0x15, 0x1D], np.uint8)
+_RECORD_HEADER_AT = [0, 1, 2, 7, 12]
+_RECORD = np.dtype({"names": ["x", "y", "z"], "formats": ["<f4"] * 3, "offsets": [3, 8, 13], "itemsize": 17})
 
-    Parses the serialised protobuf with numpy when every landmark is the plain 17-byte record (x, y, z set,
-    no visibility / presence), which is what FaceMesh writes; otherwise reads the fields one by one."""
-    raw = landmark_list.SerializeToString()
+
+def _landmark_array(raw: bytes) -> np.ndarray:
+    """(468, 3) float32 normalised x, y, z of a serialised ``NormalizedLandmarkList`` (468 landmarks).
+
+    Read with numpy when every landmark is the plain 17-byte record (x, y, z set, no visibility / presence),
+    which is what FaceMesh writes; otherwise parsed by protobuf and read field by field.
+
+    Example:
+        >>> from mediapipe.framework.formats import landmark_pb2
+        >>> m = landmark_pb2.NormalizedLandmarkList()
+        >>> for i in range(NUM_LANDMARKS):
+        ...     _ = m.landmark.add(x=i / 1000, y=0.5, z=-0.25)
+        >>> a = _landmark_array(m.SerializeToString())
+        >>> a.shape, a.dtype, a[3].tolist()
+        ((468, 3), dtype('float32'), [0.003000000026077032, 0.5, -0.25])
+    """
     if len(raw) == 17 * NUM_LANDMARKS:
-        a = np.frombuffer(raw, np.uint8).reshape(NUM_LANDMARKS, 17)
-        if (np.all(a[:, 0] == 0x0A) and np.all(a[:, 1] == 15) and np.all(a[:, 2] == 0x0D)
-                and np.all(a[:, 7] == 0x15) and np.all(a[:, 12] == 0x1D)):
-            return np.ascontiguousarray(a[:, [3, 4, 5, 6, 8, 9, 10, 11, 13, 14, 15, 16]]).view("<f4").astype(
-                np.float32)
-    return np.array([(p.x, p.y, p.z) for p in landmark_list.landmark], dtype=np.float32)
+        b = np.frombuffer(raw, np.uint8).reshape(NUM_LANDMARKS, 17)
+        if np.array_equal(b[:, _RECORD_HEADER_AT], np.broadcast_to(_RECORD_HEADER, (NUM_LANDMARKS, 5))):
+            r = np.frombuffer(raw, _RECORD)
+            out = np.empty((NUM_LANDMARKS, 3), np.float32)
+            out[:, 0], out[:, 1], out[:, 2] = r["x"], r["y"], r["z"]
+            return out
+    from mediapipe.framework.formats import landmark_pb2
+
+    m = landmark_pb2.NormalizedLandmarkList()
+    m.ParseFromString(raw)
+    return np.array([(p.x, p.y, p.z) for p in m.landmark], dtype=np.float32)
 
 
 class FaceLandmarker:
@@ -391,11 +439,15 @@ class FaceLandmarker:
             raise RuntimeError("FaceLandmarker is closed")
         check_image(image)
         v = self.view_for(image) if view is None else view
-        rgb = v.render(image) if picture is None else picture
-        res = self._mesh.process(rgb)
-        if not res.multi_face_landmarks:
+        if picture is None:
+            rgb = v.render(image)
+            rgb.flags.writeable = False  # ours: shared with FaceMesh's graph, not copied
+        else:
+            rgb = picture  # shared when the caller made it read-only, else copied
+        raw = self._mesh.first_face(rgb)
+        if raw is None:
             return None
-        pts = _landmark_array(res.multi_face_landmarks[0])
+        pts = _landmark_array(raw)
         pts[:, 0] *= v.width
         pts[:, 1] *= v.height
         pts[:, 2] *= v.width

@@ -367,9 +367,11 @@ def solve_pose(landmarks: np.ndarray, template: np.ndarray, camera: Camera,
     K = camera.K
     dist = np.zeros(4)
 
-    def rms(rv, tv) -> float:
-        proj, _ = cv2.projectPoints(obj, rv, tv, K, dist)
-        return float(np.sqrt(((proj - img) ** 2).sum(axis=2).mean()))
+    def rms(rv, tv) -> float:  # what cv2.projectPoints gives (no distortion), without its Jacobian
+        Rcv, _ = cv2.Rodrigues(rv)
+        x = obj[:, 0] @ Rcv.T + tv.reshape(3)  # OpenCV camera frame (N, 3), z forward
+        d = x[:, :2] / x[:, 2:] * (K[0, 0], K[1, 1]) + (K[0, 2], K[1, 2]) - img[:, 0]
+        return float(np.sqrt((d * d).sum(axis=1).mean()))
 
     best = None
     if guess is not None:
