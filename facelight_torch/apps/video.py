@@ -113,6 +113,7 @@ __all__ = ["IMAGE_SUFFIXES", "FrameSource", "open_source", "VideoWriter", "resol
            "run_video", "configure_parser", "main"]
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".pgm", ".ppm", ".tif", ".tiff")
+DECODE_AHEAD = 3  # frames the pipelined loop's decode thread runs ahead of the tracker
 STAGES = ("decode", "track", "estimate", "filter", "render", "encode", "other")
 NO_FACE_POLICY = "face false -> light fields null; unusable estimate with a face -> held filtered light (held: true)"
 
@@ -363,6 +364,18 @@ class VideoWriter:
         self._pad = None if (self.w2, self.h2) == (self.width, self.height) else np.zeros((self.h2, self.w2, 3),
                                                                                           np.uint8)
         self._yuv = np.empty((self.h2 * 3 // 2, self.w2), np.uint8)  # the yuv420p picture, reused
+        # one PyAV frame reused (its planes filled from _yuv; the encoder copies the picture within encode())
+        # when the codec runs on one thread; else a new frame per picture
+        self._frame = self._planes = None
+        if self._stream is not None and int(threads) == 1:
+            import av
+
+            self._frame = av.VideoFrame(self.w2, self.h2, "yuv420p")
+            h, w = self.h2, self.w2
+            views = [np.frombuffer(p, np.uint8).reshape(-1, p.line_size) for p in self._frame.planes]
+            self._planes = [(views[0][:h, :w], self._yuv[:h]),
+                            (views[1][:h // 2, :w // 2], self._yuv[h:h + h // 4].reshape(h // 2, w // 2)),
+                            (views[2][:h // 2, :w // 2], self._yuv[h + h // 4:].reshape(h // 2, w // 2))]
         self.busy_ms = 0.0
         self._error: BaseException | None = None
         self._queue = self._thread = None
@@ -414,7 +427,13 @@ class VideoWriter:
             import cv2
 
             yuv = cv2.cvtColor(img, cv2.COLOR_BGR2YUV_I420, dst=self._yuv)  # (3 H / 2, W): Y, then U, V planes
-            fr = av.VideoFrame.from_ndarray(yuv, format="yuv420p")
+            if self._frame is not None:
+                for dst, src in self._planes:
+                    np.copyto(dst, src)
+                fr = self._frame
+                fr.pts = None  # encode() numbers it (it set the last picture's)
+            else:
+                fr = av.VideoFrame.from_ndarray(yuv, format="yuv420p")
             for pkt in self._stream.encode(fr):
                 self._container.mux(pkt)
         self.busy_ms += 1e3 * (time.perf_counter() - t0)
@@ -728,7 +747,10 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
         with contextlib.ExitStack() as stack:
             p_json = stack.enter_context(atomic_path(out / "lighting.jsonl"))
             p_sum = stack.enter_context(atomic_path(out / "summary.json"))
-            front = _tracked(_chain(first, src.frames), tracker, src, (H, W), max_frames)
+            decoded = _decoded(_chain(first, src.frames))
+            if pipeline:  # decoding runs ahead on a thread of its own, so the tracker never waits for it
+                decoded = stack.enter_context(_Prefetch(decoded, DECODE_AHEAD, name="facelight-dec"))
+            front = _tracked(iter(decoded), tracker, src, (H, W), max_frames)
             if pipeline:
                 front = stack.enter_context(_Prefetch(front, queue_size))
             writer = None
@@ -740,10 +762,12 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
             t_loop = time.perf_counter()
             startup = t_loop - t_start
             cpu0, threads0, rq0 = _process_cpu_ms(), _thread_cpu_ms(), _thread_runqueue_ms()
-            for t, frame, res, ms_decode, ms_track, cpu_decode, cpu_track in front:
+            ms_front = 0.0
+            for t, frame, res, ms_decode, ms_track, cpu_decode, cpu_track, ms_wait in front:
                 c, kc = time.perf_counter(), time.thread_time_ns()
                 ms["decode"].append(ms_decode)
                 ms["track"].append(ms_track)
+                ms_front += ms_wait + ms_track  # the front's (tracker thread's) busy time
                 cpu["decode"] += cpu_decode
                 cpu["track"] += cpu_track
                 est = None
@@ -819,7 +843,6 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
                 ms["encode"][-1] += 1e3 * (time.perf_counter() - f)
                 cpu["encode"] += 1e-6 * (time.thread_time_ns() - kf)
             wall = time.perf_counter() - t_loop
-            ms_front = sum(ms["decode"]) + sum(ms["track"])
             ms_back = sum(sum(ms[k]) for k in STAGES[2:])
             threads1, rq1 = _thread_cpu_ms(), _thread_runqueue_ms()
             if writer is not None:
@@ -828,15 +851,16 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
                 ms["encode"].append(1e3 * (time.perf_counter() - tw))
                 cpu["encode"] += 1e-6 * (time.thread_time_ns() - cw)
             cpu_loop = _process_cpu_ms() - cpu0
-            # the front's own thread (decode + track) has ended by now: its CPU is the stages' it ran
-            own = getattr(getattr(front, "_thread", None), "native_id", None)
-            thread_cpu = _thread_cpu_per_frame(threads0, {k: v for k, v in threads1.items() if k != own}, n)
-            runqueue = _thread_runqueue_ms_per_frame(rq0, {k: v for k, v in rq1.items() if k != own}, n)
+            # the front's own threads (decode, track) have ended by now: their CPU is the stages' they ran
+            own = {getattr(getattr(x, "_thread", None), "native_id", None) for x in (front, decoded)}
+            thread_cpu = _thread_cpu_per_frame(threads0, {k: v for k, v in threads1.items() if k not in own}, n)
+            runqueue = _thread_runqueue_ms_per_frame(rq0, {k: v for k, v in rq1.items() if k not in own}, n)
             if pipeline:
-                thread_cpu["facelight-track"] = _r(thread_cpu.get("facelight-track", 0.0)
-                                                   + (cpu["decode"] + cpu["track"]) / max(n, 1))
+                thread_cpu["facelight-track"] = _r(thread_cpu.get("facelight-track", 0.0) + cpu["track"] / max(n, 1))
+                thread_cpu["facelight-dec"] = _r(thread_cpu.get("facelight-dec", 0.0) + cpu["decode"] / max(n, 1))
                 if rq1:
                     runqueue["facelight-track"] = _r(front.runqueue_ms / max(n, 1))
+                    runqueue["facelight-dec"] = _r(decoded.runqueue_ms / max(n, 1))
             summary = {
                 "frames": n, "frames_with_face": n_face, "frames_with_light": n_light,
                 "frames_skipped": len(src.skipped),
@@ -948,16 +972,29 @@ def _sampled_region(points: np.ndarray, reach: float, H: int, W: int) -> tuple[s
     return slice(r0, r1), slice(c0, c1)
 
 
+def _decoded(frames):
+    """(t, frame, decode ms, decode CPU ms) per frame of a source's ``frames``, timed on the thread that
+    decodes (the pipelined loop's decode thread, or the loop's front)."""
+    while True:
+        a, ca = time.perf_counter(), time.thread_time_ns()
+        try:
+            t, frame = next(frames)
+        except StopIteration:
+            return
+        yield t, frame, 1e3 * (time.perf_counter() - a), 1e-6 * (time.thread_time_ns() - ca)
+
+
 def _tracked(frames, tracker, src: FrameSource, size: tuple[int, int], max_frames: int | None):
-    """The loop's front: (t, frame, landmarks result or None, decode ms, track ms) per frame, in order.
+    """The loop's front: (t, frame, landmarks result or None, decode ms, track ms, decode CPU ms, track CPU ms,
+    ms waited for the decoded frame) per frame, in order; ``frames`` yields what :func:`_decoded` does.
 
     A frame of another size than the first is skipped and counted (``src.skip``), not fatal.
     """
     n = 0
     while max_frames is None or n < max_frames:
-        a, ca = time.perf_counter(), time.thread_time_ns()
+        a = time.perf_counter()
         try:
-            t, frame = next(frames)
+            t, frame, ms_decode, cpu_decode = next(frames)
         except StopIteration:
             return
         if frame.shape[:2] != size:
@@ -968,7 +1005,7 @@ def _tracked(frames, tracker, src: FrameSource, size: tuple[int, int], max_frame
         res = tracker.update(frame)
         c, cc = time.perf_counter(), time.thread_time_ns()
         n += 1
-        yield t, frame, res, 1e3 * (b - a), 1e3 * (c - b), 1e-6 * (cb - ca), 1e-6 * (cc - cb)
+        yield t, frame, res, ms_decode, 1e3 * (c - b), cpu_decode, 1e-6 * (cc - cb), 1e3 * (b - a)
 
 
 class _Prefetch:
@@ -981,14 +1018,15 @@ class _Prefetch:
 
     _END = object()
 
-    def __init__(self, it, queue_size: int = 2) -> None:
+    def __init__(self, it, queue_size: int = 2, name: str = "facelight-track") -> None:
         import queue
         import threading
 
         self._it = it
+        self._name = name
         self._q = queue.Queue(maxsize=max(1, int(queue_size)))
         self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="facelight-track", daemon=True)
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
         self.wait_ms = 0.0
         self.runqueue_ms = 0.0  # the thread's own time runnable but waiting for a core (Linux schedstat)
 
@@ -1004,7 +1042,7 @@ class _Prefetch:
         return False
 
     def _run(self) -> None:
-        _name_thread("facelight-track")
+        _name_thread(self._name)
         s0 = _own_schedstat_ms()
         try:
             for item in self._it:
