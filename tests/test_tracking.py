@@ -283,3 +283,72 @@ def test_pnp_check_rejects_what_is_not_a_face() -> None:
     low = bad[:, 1] > np.median(bad[:, 1])
     bad[low, 1] -= 0.6 * np.ptp(bad[:, 1])  # lower half of the face folded up over the upper half
     assert check(np.c_[bad, np.zeros(len(bad))]) is None
+
+
+def _demo_frames(n: int) -> list[np.ndarray]:
+    import av
+
+    from facelight_torch.synth.recording import DEMO_DIR
+
+    with av.open(str(DEMO_DIR / "demo.mp4")) as c:
+        return [f.to_ndarray(format="bgr24") for _, f in zip(range(n), c.decode(video=0))]
+
+
+def test_landmarker_gives_facemesh_process_landmarks() -> None:
+    """FaceLandmarker reads the graph's serialised landmarks itself (no ``process()``, shared read-only
+    pictures): through a video of the bundled recording the landmarks equal, bit for bit, those of mediapipe's
+    own ``FaceMesh.process`` in the same mode and thresholds, read field by field from its protobuf messages."""
+    import cv2
+
+    from facelight_torch.face.landmarks import FaceLandmarker, mediapipe_solution
+
+    frames = _demo_frames(12)
+    ref = []
+    with mediapipe_solution("face_mesh").FaceMesh(static_image_mode=False, max_num_faces=1, refine_landmarks=False,
+                                                  min_detection_confidence=0.2, min_tracking_confidence=0.01) as m:
+        for f in frames:
+            r = m.process(cv2.cvtColor(f, cv2.COLOR_BGR2RGB))
+            ref.append(np.array([(p.x * 640, p.y * 480, p.z * 640) for p in r.multi_face_landmarks[0].landmark],
+                                np.float32))
+    with FaceLandmarker(static_image_mode=False) as lm:
+        got = [lm.detect(f) for f in frames]
+    for g, r in zip(got, ref):
+        np.testing.assert_array_equal(g, r)
+    with FaceLandmarker(static_image_mode=True) as lm:  # no face: None
+        assert lm.detect(np.full((480, 640, 3), 90, np.uint8)) is None
+
+
+def test_landmark_array_reads_any_landmark_list() -> None:
+    """The numpy read of the plain 17-byte records and the protobuf fallback (records with visibility set)."""
+    from mediapipe.framework.formats import landmark_pb2
+
+    from facelight_torch.face.landmarks import NUM_LANDMARKS, _landmark_array
+
+    rng = np.random.default_rng(0)
+    xyz = rng.normal(size=(NUM_LANDMARKS, 3)).astype(np.float32)
+    for vis in (False, True):
+        m = landmark_pb2.NormalizedLandmarkList()
+        for x, y, z in xyz.tolist():
+            p = m.landmark.add(x=x, y=y, z=z)
+            if vis:
+                p.visibility = 0.5
+        np.testing.assert_array_equal(_landmark_array(m.SerializeToString()), xyz)
+
+
+def test_pose_residual_is_the_projected_rms() -> None:
+    """solve_pose's RMS reprojection error (its own projection) equals the RMS of cv2.projectPoints' pixels."""
+    import cv2
+
+    from facelight_torch.face.tracking import CV_FLIP, Camera, rotation_from_euler, solve_pose, tracker_template
+
+    cam = Camera.for_frame(640, 480)
+    tpl = tracker_template()
+    rng = np.random.default_rng(1)
+    for yaw, pitch in [(0, 0), (25, -10), (-35, 15)]:
+        R, t = rotation_from_euler(yaw, pitch), np.array([5.0, -10.0, -520.0])
+        uv = cam.project(tpl @ R.T + t) + rng.normal(scale=1.5, size=(len(tpl), 2))
+        R2, t2, err = solve_pose(uv, tpl, cam)
+        rv, _ = cv2.Rodrigues(CV_FLIP @ R2)
+        proj, _ = cv2.projectPoints(tpl.reshape(-1, 1, 3), rv, CV_FLIP @ t2, cam.K, np.zeros(4))
+        ref = float(np.sqrt(((proj[:, 0] - uv) ** 2).sum(axis=1).mean()))
+        assert abs(err - ref) <= 1e-9 * ref and 1.0 < err < 3.0, (err, ref)

@@ -288,7 +288,7 @@ def test_gamma_lut() -> None:
 
 
 def test_pipelined_loop_matches_sequential(tmp_path) -> None:
-    """Decode + track ahead of the rest on a second thread (the default) give the same outputs, bit for bit, as
+    """Decode (its own thread) + track ahead of the rest on a second thread (the default) give the same outputs, bit for bit, as
     the sequential loop (--no-pipeline, the reference); so does drawing frame n (compositor slot n % 2) before
     frame n - 1 is read back and resolving frame n's MSAA drawing only when frame n + 1 is drawn, which the
     pipelined loop does."""
@@ -314,6 +314,7 @@ def test_pipelined_loop_matches_sequential(tmp_path) -> None:
     assert not q["enabled"] and q["overlap_fraction"] == 0.0 and runs[True][2]["peak_rss_mb"] > 0
     s = runs[True][2]
     assert s["thread_cpu_ms"]["facelight-track"] > 0 and s["thread_cpu_ms"]["main"] > 0
+    assert s["thread_cpu_ms"]["facelight-dec"] > 0  # decoding on its own thread
     assert set(s["stage_cpu_ms"]) == set(s["stage_ms"]) and s["cpu_ms_per_frame"] > 0
     if Path("/proc/thread-self/schedstat").is_file():  # Linux: the front thread's run-queue wait is reported
         assert "facelight-track" in s["thread_runqueue_ms"]
@@ -384,3 +385,69 @@ def test_light_path_filters_the_degree_two_part_as_the_full_light() -> None:
             assert np.allclose(sh_head, want[:, :9] @ D[:9, :9].T, rtol=0, atol=1e-12)
         else:
             assert sh_head is None
+
+
+@pytest.mark.parametrize("kind", ["onnx", "npz", "two-pass"])
+def test_light_path_reencodes_what_the_estimator_reads(kind) -> None:
+    """With a gamma table LightPath re-encodes only the pixels the estimator can read, into a buffer whose other
+    pixels are stale (here: random): the estimates equal, bit for bit, those of the model on the whole frame
+    re-encoded with cv2.LUT, over turning demo frames (with the previous frame's landmark pull removed, and with
+    the model's own two-pass pull, which keeps the wider face box)."""
+    import cv2
+
+    from facelight_torch.apps.video import LightPath, gamma_lut, model_gamma, resolve_model
+    from facelight_torch.face.tracking import HeadTracker
+    from facelight_torch.paths import MODELS_DIR
+
+    model, _, _ = resolve_model(MODELS_DIR / ("default.npz" if kind == "npz" else "default.onnx"))
+    lut = gamma_lut(2.2, model_gamma(model))
+    pull = model.pull if getattr(model, "use_pull", False) else None
+    m = model if kind == "two-pass" else (model.one_pass() if pull is not None else model)
+    lp = LightPath(m, pull, "two-pass" if kind == "two-pass" else "previous", lut=lut)
+    lp._lut_frame = np.random.default_rng(0).integers(0, 256, (480, 640, 3), np.uint8)  # stale elsewhere
+    import av
+
+    with av.open(str(DEMO_DIR / "demo.mp4")) as c, HeadTracker(focal=640.0) as tr:
+        for i, f in zip(range(60), c.decode(video=0)):
+            if i % 6:
+                continue
+            frame = f.to_ndarray(format="bgr24")
+            res = tr.update(frame)
+            lm = res.landmarks
+            if pull is not None and lp.prev_dir is not None and kind != "two-pass":
+                lm = pull.remove(lm, res.rotation.T @ lp.prev_dir)
+            want = m.estimate_image(cv2.LUT(frame, lut), lm)
+            got = lp.estimate(frame, res.landmarks, res.rotation, i / 30.0)
+            assert got.usable and want.usable
+            np.testing.assert_array_equal(got.sh, want.sh)
+            np.testing.assert_array_equal(got.direction, want.direction)
+            assert got.confidence == want.confidence
+            lp.prev_dir = want.direction @ res.rotation.T  # the next frame's pull (camera frame)
+
+
+def test_video_writer_bytes_equal_plain_pyav(tmp_path) -> None:
+    """The writer (I420 by OpenCV, one reused PyAV frame) writes the same file, byte for byte, as PyAV encoding
+    a new frame per picture from the same I420 planes with the same libx264 options."""
+    import io
+
+    import av
+    import cv2
+
+    from facelight_torch.apps.video import VideoWriter
+
+    frames = _decode(DEMO_DIR / "demo.mp4", 20)
+    with VideoWriter(tmp_path / "w.mp4", 640, 480, 30, threaded=True) as w:
+        for f in frames:
+            w.write(f.copy())
+    buf = io.BytesIO()
+    with av.open(buf, mode="w", format="mp4") as o:
+        s = o.add_stream("libx264", rate=30)
+        s.width, s.height, s.pix_fmt = 640, 480, "yuv420p"
+        s.options = {"crf": "23", "preset": "ultrafast"}
+        s.codec_context.thread_count = 1
+        for f in frames:
+            for p in s.encode(av.VideoFrame.from_ndarray(cv2.cvtColor(f, cv2.COLOR_BGR2YUV_I420), format="yuv420p")):
+                o.mux(p)
+        for p in s.encode():
+            o.mux(p)
+    assert (tmp_path / "w.mp4").read_bytes() == buf.getvalue()
