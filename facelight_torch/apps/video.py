@@ -101,6 +101,7 @@ import os
 import sys
 import time
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import Any, Iterator
 
@@ -395,7 +396,7 @@ class VideoWriter:
                 return
             if self._error is None:
                 try:
-                    self._encode(item)
+                    self._encode(*item)
                 except BaseException as e:  # noqa: BLE001 - reported on the caller's thread
                     self._error = e
 
@@ -404,16 +405,19 @@ class VideoWriter:
             e, self._error = self._error, None
             raise FacelightError(f"{self.path}: encoding failed ({str(e)[:200]})") from None
 
-    def write(self, frame_bgr: np.ndarray) -> None:
-        """Encode one (H, W, 3) uint8 BGR frame (queued when threaded)."""
+    def write(self, frame_bgr: np.ndarray, draw=None) -> None:
+        """Encode one (H, W, 3) uint8 BGR frame (queued when threaded); ``draw(frame)``, if given, first draws on
+        it in place (on the encoder's thread when threaded)."""
         self._raise()
         if self._queue is not None:
-            self._queue.put(frame_bgr)
+            self._queue.put((frame_bgr, draw))
             return
-        self._encode(frame_bgr)
+        self._encode(frame_bgr, draw)
 
-    def _encode(self, frame_bgr: np.ndarray) -> None:
+    def _encode(self, frame_bgr: np.ndarray, draw=None) -> None:
         t0 = time.perf_counter()
+        if draw is not None:
+            draw(frame_bgr)
         img = frame_bgr
         if self._pad is not None:
             self._pad[: self.height, : self.width] = img
@@ -709,7 +713,7 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
     lut = gamma_lut(g_cam, g_model)
     comp = asset = None
     if video:
-        from facelight_torch.render.compositor import Compositor, light_inset, load_asset, place_inset
+        from facelight_torch.render.compositor import Compositor, load_asset
 
         asset = load_asset(object_name)
         comp = Compositor(W, H, focal=focal, gamma=None if abs(g_cam - 1.0) < 1e-6 else g_cam, shadow=shadow)
@@ -778,9 +782,10 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
                 usable, sh_cam, sh_f, sh_head = light.filter(est, res.rotation if res is not None else None, float(t))
                 e, ke = time.perf_counter(), time.thread_time_ns()
                 drawn = video and sh_head is not None
-                if drawn:  # queue the GL work; the inset and the JSON line are made while llvmpipe draws
+                if drawn:  # queue the GL work; the JSON line is made while llvmpipe draws
                     comp.submit(res.rotation, res.translation, sh_head, asset)
-                    inset = light_inset(sh_f if sh_f.shape[0] == 3 else np.repeat(sh_f[:1], 3, axis=0), height=48)
+                    # the light inset is drawn by the encoder's thread, just before it encodes the frame
+                    inset = partial(_draw_light_inset, sh_f.copy() if sh_f.shape[0] == 3 else np.repeat(sh_f[:1], 3, 0))
                 e2, ke2 = time.perf_counter(), time.thread_time_ns()
                 rec: dict[str, Any] = {"frame": n, "t": _r(t), "face": res is not None, "usable": usable,
                                        "held": bool(res is not None and not usable and sh_f is not None)}
@@ -810,20 +815,20 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
                     rec["pose"] = None
                 jf.write(json.dumps(rec, allow_nan=False) + "\n")
                 f0, kf0 = time.perf_counter(), time.thread_time_ns()
-                done = []  # frames for the encoder, in order
+                done = []  # (frame, what the encoder's thread draws on it first) for the encoder, in order
                 if pending is not None:  # the previous frame, rasterised while this one was estimated
-                    done.append(_finish(comp, *pending, render_parts))
+                    done.append((_finish(comp, pending[0], render_parts), pending[1]))
                     pending = None
                 if drawn and defer:
                     pending = (frame, inset)
                 else:
-                    done.append(_finish(comp, frame, inset, render_parts) if drawn else frame)
+                    done.append((_finish(comp, frame, render_parts), inset) if drawn else (frame, None))
                 f, kf = time.perf_counter(), time.thread_time_ns()
                 if writer is not None:
-                    for fr in done:
-                        writer.write(fr)
+                    for fr, draw in done:
+                        writer.write(fr, draw)
                 g, kg = time.perf_counter(), time.thread_time_ns()
-                # stages: render = submit + inset + finish, other = the JSON line (made in between)
+                # stages: render = submit + finish, other = the JSON line (made in between)
                 for k, v, u in zip(STAGES[2:], (d - c, e - d, (e2 - e) + (f - f0), g - f, f0 - e2),
                                    (kd - kc, ke - kd, (ke2 - ke) + (kf - kf0), kg - kf, kf0 - ke2)):
                     ms[k].append(1e3 * v)
@@ -833,11 +838,11 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
                     bar.update(1)
             if pending is not None:  # the last frame
                 f0, kf0 = time.perf_counter(), time.thread_time_ns()
-                fr = _finish(comp, *pending, render_parts)
-                pending = None
+                fr = _finish(comp, pending[0], render_parts)
                 f, kf = time.perf_counter(), time.thread_time_ns()
                 if writer is not None:
-                    writer.write(fr)
+                    writer.write(fr, pending[1])
+                pending = None
                 ms["render"][-1] += 1e3 * (f - f0)
                 cpu["render"] += 1e-6 * (kf - kf0)
                 ms["encode"][-1] += 1e3 * (time.perf_counter() - f)
@@ -905,16 +910,22 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
     return summary
 
 
-def _finish(comp, frame: np.ndarray, inset: np.ndarray, render_parts: dict) -> np.ndarray:
+def _finish(comp, frame: np.ndarray, render_parts: dict) -> np.ndarray:
     """Composite the oldest frame queued on ``comp`` into ``frame`` (shadow, object; waits for its drawing),
-    add the light inset, note the render parts' ms; returns the frame for the encoder."""
-    from facelight_torch.render.compositor import place_inset
-
+    note the render parts' ms; returns the frame for the encoder."""
     comp.finish_into(frame)
     for k, v in comp.last_ms.items():
         render_parts.setdefault(k, []).append(v)
-    place_inset(frame, inset)
     return frame
+
+
+def _draw_light_inset(sh: np.ndarray, frame: np.ndarray) -> None:
+    """Draw the light inset (:func:`~facelight_torch.render.compositor.light_inset` of the filtered camera-frame
+    light ``sh`` (3, 9), 48 px high) into the top-right corner of ``frame`` (H, W, 3) uint8, in place: on the
+    encoder's thread, after the object is composited (the inset lies over it, as when drawn last here)."""
+    from facelight_torch.render.compositor import light_inset, place_inset
+
+    place_inset(frame, light_inset(sh, height=48))
 
 
 def _chain(first, rest):
