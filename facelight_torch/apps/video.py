@@ -51,14 +51,17 @@ interrupted run leaves earlier outputs untouched):
   decides the fps on an idle machine; wall time above CPU time is waiting: for the GIL, for llvmpipe's threads, or
   for a core on a loaded machine), ``cpu_ms_per_frame`` (CPU time of every thread of the loop per frame: 2 cores
   give at most ``2000 / cpu_ms_per_frame`` fps), ``thread_cpu_ms`` (that CPU time by thread name per frame: main,
-  facelight-track (decode + track), mediapipe, facelight-enc (the encoder thread: colour conversion and libx264),
-  llvmpipe, ``av:h264:df`` (the decoder's threads); Linux ``/proc``), ``thread_runqueue_ms`` (per thread name and
+  facelight-dec (the pipelined loop's decode thread: reading frames, bgr24 conversion), facelight-track (track;
+  with ``--no-pipeline`` the loop runs it on the main thread), mediapipe, facelight-enc (the encoder thread: the
+  light inset, colour conversion and libx264), llvmpipe, ``av:h264:df`` (FFmpeg's decoder threads); Linux
+  ``/proc``), ``thread_runqueue_ms`` (per thread name and
   frame, the time it was runnable but waited for a core, Linux ``schedstat``: a thread's wall time minus its CPU
   and this is the time it slept, e.g. on the GIL or another thread's result), ``encode_thread_ms`` (the encoder thread's own
   mean time per frame, overlapping the next frames), ``stage_ms_median``, ``startup_s``, ``peak_rss_mb`` (this
   process's peak resident memory),
   ``pipeline`` (``enabled``, ``front`` ("thread" or null), ``queue_size``, the per-frame busy ms of the
-  front (decode + track) and of the back (estimate .. JSON), ``wait_ms_per_frame`` the back spent waiting for the
+  front (the tracker thread: waiting for the decoded frame + track) and of the back (estimate .. JSON),
+  ``wait_ms_per_frame`` the back spent waiting for the
   front, ``overlap_ms_per_frame`` = front + back - wall, ``overlap_fraction`` = that over the shorter side: 0
   sequential, 1 fully hidden), ``shadow`` (bool),
   ``shadow_ms`` / ``shadow_ms_median`` (the object's shadow on the face, part of ``render``;
@@ -67,14 +70,15 @@ interrupted run leaves earlier outputs untouched):
   ``model_path``, ``encoder``, ``input``, ``object``, ``width``, ``height``, ``focal_px``, ``gamma``,
   ``no_face_policy``.
 
-Pipelining (the default; ``--no-pipeline`` runs the stages one after another and is the reference): decode +
-track of the next frames run ahead, at most ``queue_size`` (2) frames, while the main thread estimates, filters,
-renders and hands this one to the encoder thread (the GL context stays on the main thread); decode + track run
-on a second thread of this process (a tracker process with its own GIL, the former ``--front process``, cost
-0.1-1.5 ms more CPU per frame than this thread in interleaved demo runs and a second ~116 MB process, and was
-removed: README, issue 12). Per frame the GL work (the object and
-the shadow layer) is queued and flushed first, the light inset and the JSON line are made while llvmpipe's
-threads rasterise, then both layers are read back and composited. Frames stay in order and the outputs are the
+Pipelining (the default; ``--no-pipeline`` runs the stages one after another and is the reference): decoding
+runs on a thread of its own (``facelight-dec``, :data:`DECODE_AHEAD` frames ahead) and tracking on another
+(``facelight-track``, at most ``queue_size`` (2) frames ahead), while the main thread estimates, filters,
+renders and hands this one to the encoder thread (the GL context stays on the main thread; a tracker process
+with its own GIL, the former ``--front process``, cost 0.1-1.5 ms more CPU per frame than the thread in
+interleaved demo runs and a second ~116 MB process, and was removed: README, issue 12). Per frame the GL work
+(the object and the shadow layer) is queued and flushed first, the JSON line is made while llvmpipe's threads
+rasterise, then both layers are read back and composited; the encoder's thread draws the light inset into the
+frame just before it encodes it. Frames stay in order and the outputs are the
 same bit for bit as the sequential loop (tested). With an ONNX model the loop imports neither torch
 nor kornia (tested in a fresh interpreter).
 
@@ -313,7 +317,9 @@ class VideoWriter:
     BT.601 limited range as FFmpeg's default, 2 x 2 chroma means) instead of PyAV's swscale ``bgr24`` path
     (0.6 ms of swscale per frame; the decoded round trip is also closer to the source: 43.6 against 41.6 dB PSNR
     on the demo), and libx264 runs ``threads`` (default 1) threads: with the default (auto: 2 slice threads
-    here) its threads cost 0.2-0.3 ms more CPU per frame for nothing, the writer already has its own thread.
+    here) its threads cost 0.2-0.3 ms more CPU per frame for nothing, the writer already has its own thread. With
+    one codec thread the I420 planes are copied into one reused PyAV frame (0.01 against 0.09 ms per frame for a
+    new frame from the array, hot; the same bytes: the encoder copies the picture within ``encode()``).
 
     Example:
         >>> with VideoWriter(tmp / "out.mp4", 640, 480, 30) as w:
@@ -572,6 +578,11 @@ class LightPath:
         model: a loaded model (``estimate_image``, ``degree``). pull: its landmark pull or None.
         pull_mode: "previous" (remove the previous frame's light's pull), "two-pass" or "off" (``model`` does the
             rest). filter_settings: :class:`~facelight_torch.light.temporal.FilterSettings` or None.
+        lut: (256,) uint8 camera -> model gamma table (:func:`gamma_lut`) or None: :meth:`estimate` then passes
+            the model a frame re-encoded only where the estimator can read it (:func:`_sampled_region`: the sample
+            points' box grown by the footprint radius and 2 px; the tracked face box grown by half its size for a
+            two-pass pull, whose second landmarks are not known here), the same estimate as the whole frame
+            re-encoded (tested).
 
     Example:
         >>> lp = LightPath(model.one_pass())
