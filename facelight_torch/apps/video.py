@@ -579,10 +579,10 @@ class LightPath:
         pull_mode: "previous" (remove the previous frame's light's pull), "two-pass" or "off" (``model`` does the
             rest). filter_settings: :class:`~facelight_torch.light.temporal.FilterSettings` or None.
         lut: (256,) uint8 camera -> model gamma table (:func:`gamma_lut`) or None: :meth:`estimate` then passes
-            the model a frame re-encoded only where the estimator can read it (:func:`_sampled_region`: the sample
-            points' box grown by the footprint radius and 2 px; the tracked face box grown by half its size for a
-            two-pass pull, whose second landmarks are not known here), the same estimate as the whole frame
-            re-encoded (tested).
+            the model a frame re-encoded only where the estimator can read it (:func:`_sampled_region`: the box of
+            the landmarks whose triangles hold the positions, grown by the largest footprint radius and 2 px; the
+            tracked face box grown by half its size for a two-pass pull, whose second landmarks are not known
+            here), the same estimate as the whole frame re-encoded (tested).
 
     Example:
         >>> lp = LightPath(model.one_pass())
@@ -601,7 +601,11 @@ class LightPath:
         # the camera -> model gamma table (:func:`gamma_lut`) or None; with it :meth:`estimate` re-encodes only the
         # pixels the estimator can read (:func:`_sampled_region`), into a frame buffer of its own
         self.lut, self._lut_frame = lut, None
-        self._reach = _sampling_reach(model)
+        self._reach, self._hull = _sampling_reach(model), None
+        pos = getattr(model, "positions", None)
+        if (self._reach is not None and getattr(pos, "frame", None) == "landmarks"
+                and np.all(np.asarray(pos.barycentric) >= 0)):
+            self._hull = np.unique(pos.triangles)  # the landmarks whose convex hull holds every sample point
         self.filt = LightFilter(filter_settings)
         self.gate = BroadGate.from_settings(self.filt.settings)  # auto: the broad light only once it has persisted
         self.prev_dir = None  # the last filtered light's camera-frame direction (while it has one), for "previous"
@@ -625,12 +629,12 @@ class LightPath:
         if self._lut_frame is None or self._lut_frame.shape != image.shape:
             self._lut_frame = np.empty_like(image)
         H, W = image.shape[:2]
-        if self._reach is None or getattr(self.model, "use_pull", False):
-            # a second pass (two-pass pull) samples at landmarks not known here: the tracked face's box grown
-            # by half its size on every side, which holds them
+        if self._hull is None or getattr(self.model, "use_pull", False):
+            # a second pass (two-pass pull) samples at landmarks not known here (and positions outside the
+            # landmarks' triangles have no hull): the tracked face's box grown by half its size on every side
             rr, cc = _face_region(tracked, H, W)
         else:
-            rr, cc = _sampled_region(self.model.positions.points(landmarks), self._reach, H, W)
+            rr, cc = _sampled_region(np.asarray(landmarks)[self._hull, :2], self._reach, H, W)
         cv2.LUT(image[rr, cc], self.lut, dst=self._lut_frame[rr, cc])
         return self._lut_frame
 
@@ -974,23 +978,26 @@ def _sampling_reach(model) -> float | None:
     return reach if math.isfinite(reach) and reach >= 0 else None
 
 
-def _sampled_region(points: np.ndarray, reach: float, H: int, W: int) -> tuple[slice, slice]:
-    """Rows and columns of every pixel the estimator can read for the sample ``points`` (J, 2): their box grown by
-    the footprint radius ``reach * point_spread(points)`` (the taps) and 2 px (bilinear neighbours, float32
-    rounding of the points), clipped to the image; empty when no point is finite (nothing is read)."""
-    from facelight_torch.face.sampling import point_spread
+def _sampled_region(hull: np.ndarray, reach: float, H: int, W: int) -> tuple[slice, slice]:
+    """Rows and columns of every pixel the estimator can read when its sample points lie in the convex hull of
+    the landmarks ``hull`` (N, 2) (positions in landmark triangles, barycentric weights >= 0), clipped to the
+    image; empty when no landmark is finite (no point is, nothing is read).
 
-    p = np.asarray(points, np.float64)
+    Bound: the points and their centroid lie in the landmarks' box, so their spread (RMS distance to the centroid,
+    :func:`~facelight_torch.face.sampling.point_spread`) is at most the box's diagonal, the footprint radius
+    (``reach`` x spread, :func:`~facelight_torch.face.sampling.footprint_radius`) at most ``reach`` x diagonal;
+    the box grown by that and 2 px (the bilinear neighbours, float32 rounding of the points) holds every tap.
+    """
+    p = np.asarray(hull, np.float64)
     fin = np.isfinite(p).all(axis=1)
     if not fin.all():
         p = p[fin]
     if len(p) == 0:
         return slice(0, 0), slice(0, 0)
-    m = reach * point_spread(p) + 2.0
-    x0, y0 = p.min(axis=0) - m
-    x1, y1 = p.max(axis=0) + m
-    c0, c1 = min(max(int(math.floor(x0)), 0), W), min(max(int(math.ceil(x1)) + 1, 0), W)
-    r0, r1 = min(max(int(math.floor(y0)), 0), H), min(max(int(math.ceil(y1)) + 1, 0), H)
+    lo, hi = p.min(axis=0), p.max(axis=0)
+    m = reach * math.hypot(*(hi - lo)) + 2.0
+    c0, c1 = min(max(int(math.floor(lo[0] - m)), 0), W), min(max(int(math.ceil(hi[0] + m)) + 1, 0), W)
+    r0, r1 = min(max(int(math.floor(lo[1] - m)), 0), H), min(max(int(math.ceil(hi[1] + m)) + 1, 0), H)
     return slice(r0, r1), slice(c0, c1)
 
 
