@@ -450,3 +450,25 @@ def test_separating_planes_two_squares() -> None:
         mesh.delete()
     finally:
         ctx.release()
+
+
+def test_read_back_composites_on_another_thread(comp) -> None:
+    """Two frames queued, both read back on the GL thread, composited later on another thread (as the video
+    loop's encoder thread does): the same pixels as render_into of each frame on its own."""
+    import threading
+
+    from facelight_torch.render.assets import get_asset
+
+    glasses = get_asset("glasses")
+    scenes = [_scene(0), _scene(1)]
+    want = [comp.render_into(f.copy(), R, T_HEAD, _light((0.3, 0.5, 0.8)), glasses) for f, R in scenes]
+    for f, R in scenes:
+        comp.submit(R, T_HEAD, _light((0.3, 0.5, 0.8)), glasses)
+    applies = [comp.read_back(), comp.read_back()]
+    got = [f.copy() for f, _ in scenes]
+    th = threading.Thread(target=lambda: [a(g) for a, g in zip(applies, got)])
+    th.start()
+    th.join()
+    for g, w, (f, _) in zip(got, want, scenes):
+        assert np.array_equal(g, w) and not np.array_equal(g, f)
+    assert comp.read_back()(got[0]) is got[0]  # nothing queued: unchanged

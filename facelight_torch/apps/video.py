@@ -832,12 +832,12 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
                 f0, kf0 = time.perf_counter(), time.thread_time_ns()
                 done = []  # (frame, what the encoder's thread draws on it first) for the encoder, in order
                 if pending is not None:  # the previous frame, rasterised while this one was estimated
-                    done.append((_finish(comp, pending[0], render_parts), pending[1]))
+                    done.append((pending[0], _finish(comp, pending[1], render_parts)))
                     pending = None
                 if drawn and defer:
                     pending = (frame, inset)
                 else:
-                    done.append((_finish(comp, frame, render_parts), inset) if drawn else (frame, None))
+                    done.append((frame, _finish(comp, inset, render_parts)) if drawn else (frame, None))
                 f, kf = time.perf_counter(), time.thread_time_ns()
                 if writer is not None:
                     for fr, draw in done:
@@ -853,10 +853,10 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
                     bar.update(1)
             if pending is not None:  # the last frame
                 f0, kf0 = time.perf_counter(), time.thread_time_ns()
-                fr = _finish(comp, pending[0], render_parts)
+                draw = _finish(comp, pending[1], render_parts)
                 f, kf = time.perf_counter(), time.thread_time_ns()
                 if writer is not None:
-                    writer.write(fr, pending[1])
+                    writer.write(pending[0], draw)
                 pending = None
                 ms["render"][-1] += 1e3 * (f - f0)
                 cpu["render"] += 1e-6 * (kf - kf0)
@@ -870,6 +870,8 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
                 writer.close()  # flushing the encoder's delayed frames is part of encoding
                 ms["encode"].append(1e3 * (time.perf_counter() - tw))
                 cpu["encode"] += 1e-6 * (time.thread_time_ns() - cw)
+            if comp is not None and comp.composite_ms:  # the compositing the encoder's thread did
+                render_parts["composite"] = list(comp.composite_ms)
             cpu_loop = _process_cpu_ms() - cpu0
             # the front's own threads (decode, track) have ended by now: their CPU is the stages' they ran
             own = {getattr(getattr(x, "_thread", None), "native_id", None) for x in (front, decoded)}
@@ -910,6 +912,7 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
                 "shadow_ms_median": _r(float(np.median(render_parts["shadow"])) if render_parts.get("shadow")
                                        else 0.0),
                 "render_parts_ms": {k: _r(float(np.median(v))) for k, v in render_parts.items()},
+                # (composite: the shadow's darkening and the object's compositing, on the encoder's thread)
                 "outputs": ["augmented.mp4", "lighting.jsonl", "summary.json"] if video
                 else ["lighting.jsonl", "summary.json"],
             }
@@ -925,13 +928,20 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
     return summary
 
 
-def _finish(comp, frame: np.ndarray, render_parts: dict) -> np.ndarray:
-    """Composite the oldest frame queued on ``comp`` into ``frame`` (shadow, object; waits for its drawing),
-    note the render parts' ms; returns the frame for the encoder."""
-    comp.finish_into(frame)
+def _finish(comp, inset, render_parts: dict):
+    """Read back the oldest frame queued on ``comp`` (shadow and object layers; waits for its drawing), note the
+    render parts' ms; returns what the encoder's thread draws on the frame before it encodes it: the shadow and
+    the object composited (:meth:`~facelight_torch.render.compositor.Compositor.read_back`), then ``inset``."""
+    apply = comp.read_back()
     for k, v in comp.last_ms.items():
-        render_parts.setdefault(k, []).append(v)
-    return frame
+        if k != "composite":  # measured where it runs (Compositor.composite_ms)
+            render_parts.setdefault(k, []).append(v)
+
+    def draw(frame: np.ndarray) -> None:
+        apply(frame)
+        inset(frame)
+
+    return draw
 
 
 def _draw_light_inset(sh: np.ndarray, frame: np.ndarray) -> None:

@@ -115,6 +115,28 @@ def _as_sh(sh, K: int | None = None) -> np.ndarray:
     return s[:, :K] if K is not None else s
 
 
+def _unchanged(frame_bgr: np.ndarray) -> np.ndarray:
+    return frame_bgr
+
+
+def _composite(frame_bgr: np.ndarray, crop: np.ndarray, rs: slice, cs: slice) -> None:
+    """``frame[rs, cs] = frame * (255 - alpha) / 255 + colour`` in place for a premultiplied RGBA (h, w, 4) uint8
+    ``crop`` (RGB order) over the (H, W, 3) uint8 BGR frame's box (rows ``rs``, columns ``cs``)."""
+    import cv2
+
+    if crop.strides[0] < 0:
+        crop = np.ascontiguousarray(crop)  # the read-back's top-row-first view: a copy row by row
+    alpha = cv2.extractChannel(crop, 3)
+    if alpha.max() > 0:
+        # frame * (255 - alpha) / 255 rounded to nearest (= (x + 127) // 255 for integers x), plus the
+        # premultiplied colour, saturated, written into the frame: each step one cv2 SIMD pass (numpy's
+        # RGB -> BGR channel reversal cost ~7x cv2's)
+        region = frame_bgr[rs, cs]  # a view: cv2 writes into the frame
+        inv = cv2.cvtColor(cv2.bitwise_not(alpha, dst=alpha), cv2.COLOR_GRAY2BGR)
+        cv2.multiply(region, inv, dst=region, scale=1.0 / 255.0)
+        cv2.add(region, cv2.cvtColor(crop, cv2.COLOR_RGBA2BGR), dst=region)
+
+
 def light_to_head(sh, rotation: np.ndarray) -> np.ndarray:
     """Camera-frame light (3, K) -> head-frame light (3, K) for a head -> camera rotation R: ``rotate_sh(sh, R^T)``."""
     return rotate_sh_np(_as_sh(sh), np.asarray(rotation, np.float64).T)
@@ -248,6 +270,7 @@ class Compositor:
         self._pose = np.eye(4)
         self._corners = np.zeros((8, 3))
         self.last_ms: dict[str, float] = {}
+        self.composite_ms: list[float] = []  # ms of each read_back's compositing, wherever it ran
         # two slots (resolve targets of the one multisampled framebuffer, queued state), so that a frame can be
         # queued before the previous one is read
         self._roi_pending: list[tuple | None] = [None, None]  # submit -> finish_into: the object's queued region
@@ -511,37 +534,49 @@ class Compositor:
 
     def finish_into(self, frame_bgr: np.ndarray) -> np.ndarray:
         """Darken ``frame_bgr`` (H, W, 3) uint8 BGR by the shadow and composite the object of the oldest frame
-        queued by :meth:`submit`, in place; returns it."""
+        queued by :meth:`submit`, in place; returns it (:meth:`read_back`, then its compositing function)."""
         self._check_frame(frame_bgr)
+        return self.read_back()(frame_bgr)
+
+    def read_back(self):
+        """Read back both layers of the oldest frame queued by :meth:`submit` (GL: on the thread that owns the
+        context; waits for its drawing) and return the function ``apply(frame_bgr) -> frame_bgr`` that darkens a
+        (H, W, 3) uint8 BGR frame by the shadow and composites the object, in place (OpenCV only, no GL: any
+        thread may call it, e.g. the video loop's encoder thread). Nothing queued: ``apply`` changes nothing.
+
+        ``last_ms`` gets shade, gl, shadow (submit + read back) now and composite (the darkening and the
+        compositing) when ``apply`` runs; ``composite_ms`` collects the latter, one entry per ``apply``."""
         if not self._queue:
-            return frame_bgr
+            return _unchanged
         slot = self._queue.pop(0)
         t0 = time.perf_counter()
         layer, self._shadow_pending[slot] = self._shadow_pending[slot], None
-        if layer is not None:  # darken the face first; the object is composited over its own shadow
+        shade = None
+        if layer is not None:
             self._renderer.make_current()
-            layer.apply_pending(frame_bgr, slot)
+            shade = layer.collect(slot)  # a new array (the upscaled layer) and its frame box
         t1 = time.perf_counter()
-        self.last_ms = ms = self._slot_ms[slot]
-        ms["shadow"] = self._shadow_ms[slot] + 1e3 * (t1 - t0) if layer is not None else 0.0
+        ms = self._slot_ms[slot]
+        self.last_ms = ms = dict(ms, shadow=self._shadow_ms[slot] + 1e3 * (t1 - t0) if layer is not None else 0.0)
         crop, (rs, cs) = self._read_roi(slot)
-        t2 = time.perf_counter()
-        if crop is not None:
-            import cv2
+        if crop is not None and crop.base is not None:  # a view of the reused read-back buffer: keep a copy
+            crop = np.ascontiguousarray(crop) if crop.strides[0] < 0 else crop.copy()
+        ms["gl"] = self._slot_ms[slot].get("gl", 0.0)
+        done = self.composite_ms
 
-            if crop.strides[0] < 0:
-                crop = np.ascontiguousarray(crop)  # the read-back's top-row-first view: a copy row by row
-            alpha = cv2.extractChannel(crop, 3)
-            if alpha.max() > 0:
-                # frame * (255 - alpha) / 255 rounded to nearest (= (x + 127) // 255 for integers x), plus the
-                # premultiplied colour, saturated, written into the frame: each step one cv2 SIMD pass (numpy's
-                # RGB -> BGR channel reversal cost ~7x cv2's)
-                region = frame_bgr[rs, cs]  # a view: cv2 writes into the frame
-                inv = cv2.cvtColor(cv2.bitwise_not(alpha, dst=alpha), cv2.COLOR_GRAY2BGR)
-                cv2.multiply(region, inv, dst=region, scale=1.0 / 255.0)
-                cv2.add(region, cv2.cvtColor(crop, cv2.COLOR_RGBA2BGR), dst=region)
-        ms["composite"] = 1e3 * (time.perf_counter() - t2)
-        return frame_bgr
+        def apply(frame_bgr: np.ndarray) -> np.ndarray:
+            t2 = time.perf_counter()
+            if shade is not None and shade[0] is not None:  # darken the face first; the object goes over it
+                from facelight_torch.render.shadow import darken
+
+                darken(frame_bgr, shade[0], *shade[1])
+            if crop is not None:
+                _composite(frame_bgr, crop, rs, cs)
+            ms["composite"] = 1e3 * (time.perf_counter() - t2)
+            done.append(ms["composite"])
+            return frame_bgr
+
+        return apply
 
     def _check_frame(self, frame_bgr: np.ndarray) -> None:
         if (not isinstance(frame_bgr, np.ndarray) or frame_bgr.dtype != np.uint8 or frame_bgr.ndim != 3

@@ -47,8 +47,8 @@ from facelight_torch.light.core import C1, Y00
 from facelight_torch.light.sh_numpy import clamped_cosine_values
 from facelight_torch.render.assets import Asset
 
-__all__ = ["ShadowTransfer", "shadow_transfer", "receiver_mesh", "decimate_face", "shadow_light", "ShadowLayer",
-           "SHADOW_VERTEX_SHADER", "FADE_MM"]
+__all__ = ["ShadowTransfer", "shadow_transfer", "receiver_mesh", "decimate_face", "shadow_light", "darken",
+           "ShadowLayer", "SHADOW_VERTEX_SHADER", "FADE_MM"]
 
 FADE_MM = 12.0  # the shadow fades out over this distance before the face mask's boundary
 RECEIVER_FACES = 1500  # triangles of the decimated face mask that receives the shadow
@@ -85,6 +85,18 @@ void main() {
     colour = vec4(w * (1.0 - r), 1.0);
 }
 """
+
+
+def darken(frame_bgr: np.ndarray, layer: np.ndarray, rows: slice, cols: slice) -> np.ndarray:
+    """Darken ``frame_bgr`` (H, W, 3) uint8 in place by a layer of :meth:`ShadowLayer.collect` (h, w, 3) uint8
+    BGR (255 = black) over its box: ``frame * (255 - layer) / 255`` rounded to nearest (``layer`` is turned
+    into ``255 - layer`` in place); returns the frame. Needs no GL context."""
+    import cv2
+
+    region = frame_bgr[rows, cols]  # a view: cv2 writes into the frame
+    keep = cv2.bitwise_not(layer, dst=layer)  # 255 - a (255 = unchanged), in place
+    cv2.multiply(region, keep, dst=region, scale=1.0 / 255.0)  # rounds to nearest
+    return frame_bgr
 
 
 def shadow_light(sh: np.ndarray) -> np.ndarray:
@@ -418,11 +430,7 @@ class ShadowLayer:
         (nothing if none); returns it."""
         a, (rs, cs) = self.collect(slot)
         if a is not None:
-            import cv2
-
-            region = frame_bgr[rs, cs]  # a view: cv2 writes into the frame
-            keep = cv2.bitwise_not(a, dst=a)  # 255 - a (255 = unchanged), in place
-            cv2.multiply(region, keep, dst=region, scale=1.0 / 255.0)  # rounds to nearest
+            darken(frame_bgr, a, rs, cs)
         return frame_bgr
 
     def delete(self) -> None:
