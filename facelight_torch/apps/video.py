@@ -51,14 +51,17 @@ interrupted run leaves earlier outputs untouched):
   decides the fps on an idle machine; wall time above CPU time is waiting: for the GIL, for llvmpipe's threads, or
   for a core on a loaded machine), ``cpu_ms_per_frame`` (CPU time of every thread of the loop per frame: 2 cores
   give at most ``2000 / cpu_ms_per_frame`` fps), ``thread_cpu_ms`` (that CPU time by thread name per frame: main,
-  facelight-track (decode + track), mediapipe, facelight-enc (the encoder thread: colour conversion and libx264),
-  llvmpipe, ``av:h264:df`` (the decoder's threads); Linux ``/proc``), ``thread_runqueue_ms`` (per thread name and
+  facelight-dec (the pipelined loop's decode thread: reading frames, bgr24 conversion), facelight-track (track;
+  with ``--no-pipeline`` the loop runs it on the main thread), mediapipe, facelight-enc (the encoder thread: the
+  light inset, colour conversion and libx264), llvmpipe, ``av:h264:df`` (FFmpeg's decoder threads); Linux
+  ``/proc``), ``thread_runqueue_ms`` (per thread name and
   frame, the time it was runnable but waited for a core, Linux ``schedstat``: a thread's wall time minus its CPU
   and this is the time it slept, e.g. on the GIL or another thread's result), ``encode_thread_ms`` (the encoder thread's own
   mean time per frame, overlapping the next frames), ``stage_ms_median``, ``startup_s``, ``peak_rss_mb`` (this
   process's peak resident memory),
   ``pipeline`` (``enabled``, ``front`` ("thread" or null), ``queue_size``, the per-frame busy ms of the
-  front (decode + track) and of the back (estimate .. JSON), ``wait_ms_per_frame`` the back spent waiting for the
+  front (the tracker thread: waiting for the decoded frame + track) and of the back (estimate .. JSON),
+  ``wait_ms_per_frame`` the back spent waiting for the
   front, ``overlap_ms_per_frame`` = front + back - wall, ``overlap_fraction`` = that over the shorter side: 0
   sequential, 1 fully hidden), ``shadow`` (bool),
   ``shadow_ms`` / ``shadow_ms_median`` (the object's shadow on the face, part of ``render``;
@@ -67,14 +70,15 @@ interrupted run leaves earlier outputs untouched):
   ``model_path``, ``encoder``, ``input``, ``object``, ``width``, ``height``, ``focal_px``, ``gamma``,
   ``no_face_policy``.
 
-Pipelining (the default; ``--no-pipeline`` runs the stages one after another and is the reference): decode +
-track of the next frames run ahead, at most ``queue_size`` (2) frames, while the main thread estimates, filters,
-renders and hands this one to the encoder thread (the GL context stays on the main thread); decode + track run
-on a second thread of this process (a tracker process with its own GIL, the former ``--front process``, cost
-0.1-1.5 ms more CPU per frame than this thread in interleaved demo runs and a second ~116 MB process, and was
-removed: README, issue 12). Per frame the GL work (the object and
-the shadow layer) is queued and flushed first, the light inset and the JSON line are made while llvmpipe's
-threads rasterise, then both layers are read back and composited. Frames stay in order and the outputs are the
+Pipelining (the default; ``--no-pipeline`` runs the stages one after another and is the reference): decoding
+runs on a thread of its own (``facelight-dec``, :data:`DECODE_AHEAD` frames ahead) and tracking on another
+(``facelight-track``, at most ``queue_size`` (2) frames ahead), while the main thread estimates, filters,
+renders and hands this one to the encoder thread (the GL context stays on the main thread; a tracker process
+with its own GIL, the former ``--front process``, cost 0.1-1.5 ms more CPU per frame than the thread in
+interleaved demo runs and a second ~116 MB process, and was removed: README, issue 12). Per frame the GL work
+(the object and the shadow layer) is queued and flushed first, the JSON line is made while llvmpipe's threads
+rasterise, then both layers are read back and composited; the encoder's thread draws the light inset into the
+frame just before it encodes it. Frames stay in order and the outputs are the
 same bit for bit as the sequential loop (tested). With an ONNX model the loop imports neither torch
 nor kornia (tested in a fresh interpreter).
 
@@ -101,6 +105,7 @@ import os
 import sys
 import time
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import Any, Iterator
 
@@ -113,6 +118,7 @@ __all__ = ["IMAGE_SUFFIXES", "FrameSource", "open_source", "VideoWriter", "resol
            "run_video", "configure_parser", "main"]
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".pgm", ".ppm", ".tif", ".tiff")
+DECODE_AHEAD = 3  # frames the pipelined loop's decode thread runs ahead of the tracker
 STAGES = ("decode", "track", "estimate", "filter", "render", "encode", "other")
 NO_FACE_POLICY = "face false -> light fields null; unusable estimate with a face -> held filtered light (held: true)"
 
@@ -311,7 +317,9 @@ class VideoWriter:
     BT.601 limited range as FFmpeg's default, 2 x 2 chroma means) instead of PyAV's swscale ``bgr24`` path
     (0.6 ms of swscale per frame; the decoded round trip is also closer to the source: 43.6 against 41.6 dB PSNR
     on the demo), and libx264 runs ``threads`` (default 1) threads: with the default (auto: 2 slice threads
-    here) its threads cost 0.2-0.3 ms more CPU per frame for nothing, the writer already has its own thread.
+    here) its threads cost 0.2-0.3 ms more CPU per frame for nothing, the writer already has its own thread. With
+    one codec thread the I420 planes are copied into one reused PyAV frame (0.01 against 0.09 ms per frame for a
+    new frame from the array, hot; the same bytes: the encoder copies the picture within ``encode()``).
 
     Example:
         >>> with VideoWriter(tmp / "out.mp4", 640, 480, 30) as w:
@@ -363,6 +371,18 @@ class VideoWriter:
         self._pad = None if (self.w2, self.h2) == (self.width, self.height) else np.zeros((self.h2, self.w2, 3),
                                                                                           np.uint8)
         self._yuv = np.empty((self.h2 * 3 // 2, self.w2), np.uint8)  # the yuv420p picture, reused
+        # one PyAV frame reused (its planes filled from _yuv; the encoder copies the picture within encode())
+        # when the codec runs on one thread; else a new frame per picture
+        self._frame = self._planes = None
+        if self._stream is not None and int(threads) == 1:
+            import av
+
+            self._frame = av.VideoFrame(self.w2, self.h2, "yuv420p")
+            h, w = self.h2, self.w2
+            views = [np.frombuffer(p, np.uint8).reshape(-1, p.line_size) for p in self._frame.planes]
+            self._planes = [(views[0][:h, :w], self._yuv[:h]),
+                            (views[1][:h // 2, :w // 2], self._yuv[h:h + h // 4].reshape(h // 2, w // 2)),
+                            (views[2][:h // 2, :w // 2], self._yuv[h + h // 4:].reshape(h // 2, w // 2))]
         self.busy_ms = 0.0
         self._error: BaseException | None = None
         self._queue = self._thread = None
@@ -382,7 +402,7 @@ class VideoWriter:
                 return
             if self._error is None:
                 try:
-                    self._encode(item)
+                    self._encode(*item)
                 except BaseException as e:  # noqa: BLE001 - reported on the caller's thread
                     self._error = e
 
@@ -391,16 +411,19 @@ class VideoWriter:
             e, self._error = self._error, None
             raise FacelightError(f"{self.path}: encoding failed ({str(e)[:200]})") from None
 
-    def write(self, frame_bgr: np.ndarray) -> None:
-        """Encode one (H, W, 3) uint8 BGR frame (queued when threaded)."""
+    def write(self, frame_bgr: np.ndarray, draw=None) -> None:
+        """Encode one (H, W, 3) uint8 BGR frame (queued when threaded); ``draw(frame)``, if given, first draws on
+        it in place (on the encoder's thread when threaded)."""
         self._raise()
         if self._queue is not None:
-            self._queue.put(frame_bgr)
+            self._queue.put((frame_bgr, draw))
             return
-        self._encode(frame_bgr)
+        self._encode(frame_bgr, draw)
 
-    def _encode(self, frame_bgr: np.ndarray) -> None:
+    def _encode(self, frame_bgr: np.ndarray, draw=None) -> None:
         t0 = time.perf_counter()
+        if draw is not None:
+            draw(frame_bgr)
         img = frame_bgr
         if self._pad is not None:
             self._pad[: self.height, : self.width] = img
@@ -414,7 +437,13 @@ class VideoWriter:
             import cv2
 
             yuv = cv2.cvtColor(img, cv2.COLOR_BGR2YUV_I420, dst=self._yuv)  # (3 H / 2, W): Y, then U, V planes
-            fr = av.VideoFrame.from_ndarray(yuv, format="yuv420p")
+            if self._frame is not None:
+                for dst, src in self._planes:
+                    np.copyto(dst, src)
+                fr = self._frame
+                fr.pts = None  # encode() numbers it (it set the last picture's)
+            else:
+                fr = av.VideoFrame.from_ndarray(yuv, format="yuv420p")
             for pkt in self._stream.encode(fr):
                 self._container.mux(pkt)
         self.busy_ms += 1e3 * (time.perf_counter() - t0)
@@ -549,6 +578,11 @@ class LightPath:
         model: a loaded model (``estimate_image``, ``degree``). pull: its landmark pull or None.
         pull_mode: "previous" (remove the previous frame's light's pull), "two-pass" or "off" (``model`` does the
             rest). filter_settings: :class:`~facelight_torch.light.temporal.FilterSettings` or None.
+        lut: (256,) uint8 camera -> model gamma table (:func:`gamma_lut`) or None: :meth:`estimate` then passes
+            the model a frame re-encoded only where the estimator can read it (:func:`_sampled_region`: the box of
+            the landmarks whose triangles hold the positions, grown by the largest footprint radius and 2 px; the
+            tracked face box grown by half its size for a two-pass pull, whose second landmarks are not known
+            here), the same estimate as the whole frame re-encoded (tested).
 
     Example:
         >>> lp = LightPath(model.one_pass())
@@ -558,11 +592,20 @@ class LightPath:
         (True, (3, 9), (3, 9))
     """
 
-    def __init__(self, model, pull=None, pull_mode: str = DEFAULT_PULL, filter_settings=None) -> None:
+    def __init__(self, model, pull=None, pull_mode: str = DEFAULT_PULL, filter_settings=None,
+                 lut: np.ndarray | None = None) -> None:
         from facelight_torch.light.sh_numpy import Degree2Rotation
         from facelight_torch.light.temporal import BroadGate, LightFilter
 
         self.model, self.pull, self.pull_mode = model, pull, pull_mode
+        # the camera -> model gamma table (:func:`gamma_lut`) or None; with it :meth:`estimate` re-encodes only the
+        # pixels the estimator can read (:func:`_sampled_region`), into a frame buffer of its own
+        self.lut, self._lut_frame = lut, None
+        self._reach, self._hull = _sampling_reach(model), None
+        pos = getattr(model, "positions", None)
+        if (self._reach is not None and getattr(pos, "frame", None) == "landmarks"
+                and np.all(np.asarray(pos.barycentric) >= 0)):
+            self._hull = np.unique(pos.triangles)  # the landmarks whose convex hull holds every sample point
         self.filt = LightFilter(filter_settings)
         self.gate = BroadGate.from_settings(self.filt.settings)  # auto: the broad light only once it has persisted
         self.prev_dir = None  # the last filtered light's camera-frame direction (while it has one), for "previous"
@@ -576,7 +619,24 @@ class LightPath:
         lm = landmarks
         if self.pull is not None and self.prev_dir is not None and self.pull_mode == "previous":
             lm = self.pull.remove(lm, rotation.T @ self.prev_dir)  # camera -> head frame: R^T d
-        return self.gate.select(self.model.estimate_image(image, lm, visible=visible), t)
+        img = image if self.lut is None else self._reencode(image, landmarks, lm)
+        return self.gate.select(self.model.estimate_image(img, lm, visible=visible), t)
+
+    def _reencode(self, image: np.ndarray, tracked: np.ndarray, landmarks: np.ndarray) -> np.ndarray:
+        """``image`` through :attr:`lut` where the estimator reads it (the rest of the returned buffer is stale)."""
+        import cv2
+
+        if self._lut_frame is None or self._lut_frame.shape != image.shape:
+            self._lut_frame = np.empty_like(image)
+        H, W = image.shape[:2]
+        if self._hull is None or getattr(self.model, "use_pull", False):
+            # a second pass (two-pass pull) samples at landmarks not known here (and positions outside the
+            # landmarks' triangles have no hull): the tracked face's box grown by half its size on every side
+            rr, cc = _face_region(tracked, H, W)
+        else:
+            rr, cc = _sampled_region(np.asarray(landmarks)[self._hull, :2], self._reach, H, W)
+        cv2.LUT(image[rr, cc], self.lut, dst=self._lut_frame[rr, cc])
+        return self._lut_frame
 
     def filter(self, est, rotation: np.ndarray | None, t: float):
         """(usable, sh_cam (C, 9) this frame's light in the camera frame or None, sh_f (C, 9) the filtered light
@@ -668,7 +728,7 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
     lut = gamma_lut(g_cam, g_model)
     comp = asset = None
     if video:
-        from facelight_torch.render.compositor import Compositor, light_inset, load_asset, place_inset
+        from facelight_torch.render.compositor import Compositor, load_asset
 
         asset = load_asset(object_name)
         comp = Compositor(W, H, focal=focal, gamma=None if abs(g_cam - 1.0) < 1e-6 else g_cam, shadow=shadow)
@@ -687,7 +747,7 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
         model = model.one_pass()
     if landmark_pull == "off":
         pull = None
-    light = LightPath(model, pull, landmark_pull, filter_settings)
+    light = LightPath(model, pull, landmark_pull, filter_settings, lut=lut)
     total = src.count if max_frames is None else (min(src.count, max_frames) if src.count else max_frames)
     bar = None
     if progress:
@@ -702,12 +762,14 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
     # rasterises n - 1 while this thread estimates n; the frames reach the encoder in order, the same pixels
     defer = bool(pipeline)
     pending = None  # (frame, inset) of the frame whose drawing is queued
-    est_frame = np.empty_like(frame0) if lut is not None else None
     try:
         with contextlib.ExitStack() as stack:
             p_json = stack.enter_context(atomic_path(out / "lighting.jsonl"))
             p_sum = stack.enter_context(atomic_path(out / "summary.json"))
-            front = _tracked(_chain(first, src.frames), tracker, src, (H, W), max_frames)
+            decoded = _decoded(_chain(first, src.frames))
+            if pipeline:  # decoding runs ahead on a thread of its own, so the tracker never waits for it
+                decoded = stack.enter_context(_Prefetch(decoded, DECODE_AHEAD, name="facelight-dec"))
+            front = _tracked(iter(decoded), tracker, src, (H, W), max_frames)
             if pipeline:
                 front = stack.enter_context(_Prefetch(front, queue_size))
             writer = None
@@ -719,28 +781,26 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
             t_loop = time.perf_counter()
             startup = t_loop - t_start
             cpu0, threads0, rq0 = _process_cpu_ms(), _thread_cpu_ms(), _thread_runqueue_ms()
-            for t, frame, res, ms_decode, ms_track, cpu_decode, cpu_track in front:
+            ms_front = 0.0
+            for t, frame, res, ms_decode, ms_track, cpu_decode, cpu_track, ms_wait in front:
                 c, kc = time.perf_counter(), time.thread_time_ns()
                 ms["decode"].append(ms_decode)
                 ms["track"].append(ms_track)
+                ms_front += ms_wait + ms_track  # the front's (tracker thread's) busy time
                 cpu["decode"] += cpu_decode
                 cpu["track"] += cpu_track
                 est = None
-                if res is not None:
-                    img = frame
-                    if lut is not None:  # re-encode only the face's region: the estimator samples nothing else
-                        rr, cc = _face_region(res.landmarks, H, W)
-                        cv2.LUT(frame[rr, cc], lut, dst=est_frame[rr, cc])
-                        img = est_frame
+                if res is not None:  # (with a gamma table, LightPath re-encodes the pixels it samples)
                     keep = vis.mask(res.rotation, res.translation, res.landmarks) if vis is not None else None
-                    est = light.estimate(img, res.landmarks, res.rotation, float(t), keep)
+                    est = light.estimate(frame, res.landmarks, res.rotation, float(t), keep)
                 d, kd = time.perf_counter(), time.thread_time_ns()
                 usable, sh_cam, sh_f, sh_head = light.filter(est, res.rotation if res is not None else None, float(t))
                 e, ke = time.perf_counter(), time.thread_time_ns()
                 drawn = video and sh_head is not None
-                if drawn:  # queue the GL work; the inset and the JSON line are made while llvmpipe draws
+                if drawn:  # queue the GL work; the JSON line is made while llvmpipe draws
                     comp.submit(res.rotation, res.translation, sh_head, asset)
-                    inset = light_inset(sh_f if sh_f.shape[0] == 3 else np.repeat(sh_f[:1], 3, axis=0), height=48)
+                    # the light inset is drawn by the encoder's thread, just before it encodes the frame
+                    inset = partial(_draw_light_inset, sh_f.copy() if sh_f.shape[0] == 3 else np.repeat(sh_f[:1], 3, 0))
                 e2, ke2 = time.perf_counter(), time.thread_time_ns()
                 rec: dict[str, Any] = {"frame": n, "t": _r(t), "face": res is not None, "usable": usable,
                                        "held": bool(res is not None and not usable and sh_f is not None)}
@@ -770,20 +830,20 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
                     rec["pose"] = None
                 jf.write(json.dumps(rec, allow_nan=False) + "\n")
                 f0, kf0 = time.perf_counter(), time.thread_time_ns()
-                done = []  # frames for the encoder, in order
+                done = []  # (frame, what the encoder's thread draws on it first) for the encoder, in order
                 if pending is not None:  # the previous frame, rasterised while this one was estimated
-                    done.append(_finish(comp, *pending, render_parts))
+                    done.append((pending[0], _finish(comp, pending[1], render_parts)))
                     pending = None
                 if drawn and defer:
                     pending = (frame, inset)
                 else:
-                    done.append(_finish(comp, frame, inset, render_parts) if drawn else frame)
+                    done.append((frame, _finish(comp, inset, render_parts)) if drawn else (frame, None))
                 f, kf = time.perf_counter(), time.thread_time_ns()
                 if writer is not None:
-                    for fr in done:
-                        writer.write(fr)
+                    for fr, draw in done:
+                        writer.write(fr, draw)
                 g, kg = time.perf_counter(), time.thread_time_ns()
-                # stages: render = submit + inset + finish, other = the JSON line (made in between)
+                # stages: render = submit + finish, other = the JSON line (made in between)
                 for k, v, u in zip(STAGES[2:], (d - c, e - d, (e2 - e) + (f - f0), g - f, f0 - e2),
                                    (kd - kc, ke - kd, (ke2 - ke) + (kf - kf0), kg - kf, kf0 - ke2)):
                     ms[k].append(1e3 * v)
@@ -793,17 +853,16 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
                     bar.update(1)
             if pending is not None:  # the last frame
                 f0, kf0 = time.perf_counter(), time.thread_time_ns()
-                fr = _finish(comp, *pending, render_parts)
-                pending = None
+                draw = _finish(comp, pending[1], render_parts)
                 f, kf = time.perf_counter(), time.thread_time_ns()
                 if writer is not None:
-                    writer.write(fr)
+                    writer.write(pending[0], draw)
+                pending = None
                 ms["render"][-1] += 1e3 * (f - f0)
                 cpu["render"] += 1e-6 * (kf - kf0)
                 ms["encode"][-1] += 1e3 * (time.perf_counter() - f)
                 cpu["encode"] += 1e-6 * (time.thread_time_ns() - kf)
             wall = time.perf_counter() - t_loop
-            ms_front = sum(ms["decode"]) + sum(ms["track"])
             ms_back = sum(sum(ms[k]) for k in STAGES[2:])
             threads1, rq1 = _thread_cpu_ms(), _thread_runqueue_ms()
             if writer is not None:
@@ -811,16 +870,19 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
                 writer.close()  # flushing the encoder's delayed frames is part of encoding
                 ms["encode"].append(1e3 * (time.perf_counter() - tw))
                 cpu["encode"] += 1e-6 * (time.thread_time_ns() - cw)
+            if comp is not None and comp.composite_ms:  # the compositing the encoder's thread did
+                render_parts["composite"] = list(comp.composite_ms)
             cpu_loop = _process_cpu_ms() - cpu0
-            # the front's own thread (decode + track) has ended by now: its CPU is the stages' it ran
-            own = getattr(getattr(front, "_thread", None), "native_id", None)
-            thread_cpu = _thread_cpu_per_frame(threads0, {k: v for k, v in threads1.items() if k != own}, n)
-            runqueue = _thread_runqueue_ms_per_frame(rq0, {k: v for k, v in rq1.items() if k != own}, n)
+            # the front's own threads (decode, track) have ended by now: their CPU is the stages' they ran
+            own = {getattr(getattr(x, "_thread", None), "native_id", None) for x in (front, decoded)}
+            thread_cpu = _thread_cpu_per_frame(threads0, {k: v for k, v in threads1.items() if k not in own}, n)
+            runqueue = _thread_runqueue_ms_per_frame(rq0, {k: v for k, v in rq1.items() if k not in own}, n)
             if pipeline:
-                thread_cpu["facelight-track"] = _r(thread_cpu.get("facelight-track", 0.0)
-                                                   + (cpu["decode"] + cpu["track"]) / max(n, 1))
+                thread_cpu["facelight-track"] = _r(thread_cpu.get("facelight-track", 0.0) + cpu["track"] / max(n, 1))
+                thread_cpu["facelight-dec"] = _r(thread_cpu.get("facelight-dec", 0.0) + cpu["decode"] / max(n, 1))
                 if rq1:
                     runqueue["facelight-track"] = _r(front.runqueue_ms / max(n, 1))
+                    runqueue["facelight-dec"] = _r(decoded.runqueue_ms / max(n, 1))
             summary = {
                 "frames": n, "frames_with_face": n_face, "frames_with_light": n_light,
                 "frames_skipped": len(src.skipped),
@@ -850,6 +912,7 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
                 "shadow_ms_median": _r(float(np.median(render_parts["shadow"])) if render_parts.get("shadow")
                                        else 0.0),
                 "render_parts_ms": {k: _r(float(np.median(v))) for k, v in render_parts.items()},
+                # (composite: the shadow's darkening and the object's compositing, on the encoder's thread)
                 "outputs": ["augmented.mp4", "lighting.jsonl", "summary.json"] if video
                 else ["lighting.jsonl", "summary.json"],
             }
@@ -865,16 +928,29 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
     return summary
 
 
-def _finish(comp, frame: np.ndarray, inset: np.ndarray, render_parts: dict) -> np.ndarray:
-    """Composite the oldest frame queued on ``comp`` into ``frame`` (shadow, object; waits for its drawing),
-    add the light inset, note the render parts' ms; returns the frame for the encoder."""
-    from facelight_torch.render.compositor import place_inset
-
-    comp.finish_into(frame)
+def _finish(comp, inset, render_parts: dict):
+    """Read back the oldest frame queued on ``comp`` (shadow and object layers; waits for its drawing), note the
+    render parts' ms; returns what the encoder's thread draws on the frame before it encodes it: the shadow and
+    the object composited (:meth:`~facelight_torch.render.compositor.Compositor.read_back`), then ``inset``."""
+    apply = comp.read_back()
     for k, v in comp.last_ms.items():
-        render_parts.setdefault(k, []).append(v)
-    place_inset(frame, inset)
-    return frame
+        if k != "composite":  # measured where it runs (Compositor.composite_ms)
+            render_parts.setdefault(k, []).append(v)
+
+    def draw(frame: np.ndarray) -> None:
+        apply(frame)
+        inset(frame)
+
+    return draw
+
+
+def _draw_light_inset(sh: np.ndarray, frame: np.ndarray) -> None:
+    """Draw the light inset (:func:`~facelight_torch.render.compositor.light_inset` of the filtered camera-frame
+    light ``sh`` (3, 9), 48 px high) into the top-right corner of ``frame`` (H, W, 3) uint8, in place: on the
+    encoder's thread, after the object is composited (the inset lies over it, as when drawn last here)."""
+    from facelight_torch.render.compositor import light_inset, place_inset
+
+    place_inset(frame, light_inset(sh, height=48))
 
 
 def _chain(first, rest):
@@ -897,16 +973,67 @@ def _face_region(landmarks: np.ndarray, H: int, W: int) -> tuple[slice, slice]:
     return slice(r0, r1), slice(c0, c1)
 
 
+def _sampling_reach(model) -> float | None:
+    """The model's sampling radius per pixel of :func:`~facelight_torch.face.sampling.point_spread` (``footprint
+    * eye_per_spread``: :func:`~facelight_torch.face.sampling.footprint_radius`), or None when the model does
+    not say (its reads then bounded by :func:`_face_region`)."""
+    meta = getattr(model, "meta", None)
+    fp = getattr(model, "footprint", None)
+    eps = getattr(model, "eye_per_spread", None)
+    if (fp is None or eps is None) and isinstance(meta, dict):
+        fp, eps = meta.get("footprint"), meta.get("eye_per_spread")
+    if fp is None or eps is None or not hasattr(getattr(model, "positions", None), "points"):
+        return None
+    reach = float(fp) * float(eps)
+    return reach if math.isfinite(reach) and reach >= 0 else None
+
+
+def _sampled_region(hull: np.ndarray, reach: float, H: int, W: int) -> tuple[slice, slice]:
+    """Rows and columns of every pixel the estimator can read when its sample points lie in the convex hull of
+    the landmarks ``hull`` (N, 2) (positions in landmark triangles, barycentric weights >= 0), clipped to the
+    image; empty when no landmark is finite (no point is, nothing is read).
+
+    Bound: the points and their centroid lie in the landmarks' box, so their spread (RMS distance to the centroid,
+    :func:`~facelight_torch.face.sampling.point_spread`) is at most the box's diagonal, the footprint radius
+    (``reach`` x spread, :func:`~facelight_torch.face.sampling.footprint_radius`) at most ``reach`` x diagonal;
+    the box grown by that and 2 px (the bilinear neighbours, float32 rounding of the points) holds every tap.
+    """
+    p = np.asarray(hull, np.float64)
+    fin = np.isfinite(p).all(axis=1)
+    if not fin.all():
+        p = p[fin]
+    if len(p) == 0:
+        return slice(0, 0), slice(0, 0)
+    lo, hi = p.min(axis=0), p.max(axis=0)
+    m = reach * math.hypot(*(hi - lo)) + 2.0
+    c0, c1 = min(max(int(math.floor(lo[0] - m)), 0), W), min(max(int(math.ceil(hi[0] + m)) + 1, 0), W)
+    r0, r1 = min(max(int(math.floor(lo[1] - m)), 0), H), min(max(int(math.ceil(hi[1] + m)) + 1, 0), H)
+    return slice(r0, r1), slice(c0, c1)
+
+
+def _decoded(frames):
+    """(t, frame, decode ms, decode CPU ms) per frame of a source's ``frames``, timed on the thread that
+    decodes (the pipelined loop's decode thread, or the loop's front)."""
+    while True:
+        a, ca = time.perf_counter(), time.thread_time_ns()
+        try:
+            t, frame = next(frames)
+        except StopIteration:
+            return
+        yield t, frame, 1e3 * (time.perf_counter() - a), 1e-6 * (time.thread_time_ns() - ca)
+
+
 def _tracked(frames, tracker, src: FrameSource, size: tuple[int, int], max_frames: int | None):
-    """The loop's front: (t, frame, landmarks result or None, decode ms, track ms) per frame, in order.
+    """The loop's front: (t, frame, landmarks result or None, decode ms, track ms, decode CPU ms, track CPU ms,
+    ms waited for the decoded frame) per frame, in order; ``frames`` yields what :func:`_decoded` does.
 
     A frame of another size than the first is skipped and counted (``src.skip``), not fatal.
     """
     n = 0
     while max_frames is None or n < max_frames:
-        a, ca = time.perf_counter(), time.thread_time_ns()
+        a = time.perf_counter()
         try:
-            t, frame = next(frames)
+            t, frame, ms_decode, cpu_decode = next(frames)
         except StopIteration:
             return
         if frame.shape[:2] != size:
@@ -917,7 +1044,7 @@ def _tracked(frames, tracker, src: FrameSource, size: tuple[int, int], max_frame
         res = tracker.update(frame)
         c, cc = time.perf_counter(), time.thread_time_ns()
         n += 1
-        yield t, frame, res, 1e3 * (b - a), 1e3 * (c - b), 1e-6 * (cb - ca), 1e-6 * (cc - cb)
+        yield t, frame, res, ms_decode, 1e3 * (c - b), cpu_decode, 1e-6 * (cc - cb), 1e3 * (b - a)
 
 
 class _Prefetch:
@@ -930,14 +1057,15 @@ class _Prefetch:
 
     _END = object()
 
-    def __init__(self, it, queue_size: int = 2) -> None:
+    def __init__(self, it, queue_size: int = 2, name: str = "facelight-track") -> None:
         import queue
         import threading
 
         self._it = it
+        self._name = name
         self._q = queue.Queue(maxsize=max(1, int(queue_size)))
         self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="facelight-track", daemon=True)
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
         self.wait_ms = 0.0
         self.runqueue_ms = 0.0  # the thread's own time runnable but waiting for a core (Linux schedstat)
 
@@ -953,7 +1081,7 @@ class _Prefetch:
         return False
 
     def _run(self) -> None:
-        _name_thread("facelight-track")
+        _name_thread(self._name)
         s0 = _own_schedstat_ms()
         try:
             for item in self._it:
