@@ -30,3 +30,7 @@ fit:
   runtime_gamma: 1.0              # the model runs on linear images (Yale B); renders are linearised by their own gamma
 estimator:
   solver: single
+  # the refinement grid 4x denser (1.1 deg): adopted by a rule fixed before measuring, on a fresh held-out render
+  # set (seed 300, 2000 renders): paired mean -0.29 deg over 1350 single lights, -0.36 over the 771 Yale-direction
+  # ones (reports/synthetic_only.md round 6); Yale B was not looked at for the decision
+  fine_factor: 64
