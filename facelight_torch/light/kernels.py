@@ -530,6 +530,44 @@ def _load_u64(typingctx, arr, idx):
     return sig, codegen
 
 
+@intrinsic
+def _load_u32(typingctx, arr, idx):
+    """The 4 bytes of a 1-D uint8 array from byte ``idx`` on, as one little-endian uint32 (an unaligned load;
+    the caller keeps ``idx + 4 <= len(arr)``)."""
+    sig = types.uint32(arr, idx)
+
+    def codegen(context, builder, signature, args):
+        ary = context.make_array(signature.args[0])(context, builder, args[0])
+        ptr = builder.gep(ary.data, [args[1]])
+        return builder.load(builder.bitcast(ptr, ir.IntType(32).as_pointer()), align=1)
+
+    return sig, codegen
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _byte(w, k):
+    """Byte ``k`` (0 = lowest) of the uint32 word ``w`` as a float32 value."""
+    return np.float32(np.int32((w >> np.uint32(8 * k)) & np.uint32(255)))
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _tap32(u0, u1, v0, v1, fx, fy, a0, a1, a2):
+    """One footprint tap in float32: the bilinear weights from the fractions (fx, fy), applied to the tap's top
+    row (words ``u0`` = B0 G0 R0 B1, ``u1`` = R0 B1 G1 R1) and bottom row (``v0``, ``v1``); returns the sums
+    (a0, a1, a2) (B, G, R) plus the tap's values."""
+    one = np.float32(1.0)
+    gx = one - fx
+    gy = one - fy
+    w00 = gx * gy
+    w01 = fx * gy
+    w10 = gx * fy
+    w11 = fx * fy
+    a0 += w00 * _byte(u0, 0) + w01 * _byte(u0, 3) + w10 * _byte(v0, 0) + w11 * _byte(v0, 3)
+    a1 += w00 * _byte(u0, 1) + w01 * _byte(u1, 2) + w10 * _byte(v0, 1) + w11 * _byte(v1, 2)
+    a2 += w00 * _byte(u0, 2) + w01 * _byte(u1, 3) + w10 * _byte(v0, 2) + w11 * _byte(v1, 3)
+    return a0, a1, a2
+
+
 @njit(cache=True, nogil=True, fastmath={"reassoc", "nsz", "contract"})
 def _dot(a, b, n):
     """sum_i a[i] b[i] for i < n, reassociated (vectorised partial sums, as a BLAS dot product orders them)."""
@@ -577,6 +615,77 @@ def _dot3(a, X, n, out, k):
     out[1, k] = s0
     out[2, k] = s1
     out[3, k] = s2
+
+
+@njit(cache=True, nogil=True, fastmath={"reassoc", "nsz", "contract"})
+def _dot3x5(A, k0, X, n, out):
+    """:func:`_dot3` for the five rows ``A[k0:k0 + 5]`` in one pass over ``X``: out[1 + c, k0 + r] =
+    sum_i A[k0 + r, i] X[c, i]."""
+    s00 = s01 = s02 = s10 = s11 = s12 = s20 = s21 = s22 = s30 = s31 = s32 = s40 = s41 = s42 = 0.0
+    for i in range(n):
+        x0 = X[0, i]
+        x1 = X[1, i]
+        x2 = X[2, i]
+        t = A[k0, i]
+        s00 += t * x0
+        s01 += t * x1
+        s02 += t * x2
+        t = A[k0 + 1, i]
+        s10 += t * x0
+        s11 += t * x1
+        s12 += t * x2
+        t = A[k0 + 2, i]
+        s20 += t * x0
+        s21 += t * x1
+        s22 += t * x2
+        t = A[k0 + 3, i]
+        s30 += t * x0
+        s31 += t * x1
+        s32 += t * x2
+        t = A[k0 + 4, i]
+        s40 += t * x0
+        s41 += t * x1
+        s42 += t * x2
+    out[1, k0], out[2, k0], out[3, k0] = s00, s01, s02
+    out[1, k0 + 1], out[2, k0 + 1], out[3, k0 + 1] = s10, s11, s12
+    out[1, k0 + 2], out[2, k0 + 2], out[3, k0 + 2] = s20, s21, s22
+    out[1, k0 + 3], out[2, k0 + 3], out[3, k0 + 3] = s30, s31, s32
+    out[1, k0 + 4], out[2, k0 + 4], out[3, k0 + 4] = s40, s41, s42
+
+
+@njit(cache=True, nogil=True)
+def _all_finite2(lm):
+    """True when the first two columns of ``lm`` are finite (a count of comparisons, False for NaN: an integer
+    sum that vectorises, no branch)."""
+    n = 0
+    for i in range(lm.shape[0]):
+        n += (abs(lm[i, 0]) < np.inf) & (abs(lm[i, 1]) < np.inf)
+    return n == lm.shape[0]
+
+
+@njit(cache=True, nogil=True, fastmath={"reassoc", "nsz", "contract"})
+def _points_spread_finite(lm, tri, bary, pts) -> float:
+    """:func:`_points_spread` for finite landmarks (so finite points: no test per point; the sums
+    reassociated)."""
+    J = tri.shape[0]
+    sx = 0.0
+    sy = 0.0
+    sxx = 0.0
+    for j in range(J):
+        i0, i1, i2 = tri[j, 0], tri[j, 1], tri[j, 2]
+        x = bary[j, 0] * np.float64(lm[i0, 0]) + bary[j, 1] * np.float64(lm[i1, 0]) + bary[j, 2] * np.float64(lm[i2, 0])
+        y = bary[j, 0] * np.float64(lm[i0, 1]) + bary[j, 1] * np.float64(lm[i1, 1]) + bary[j, 2] * np.float64(lm[i2, 1])
+        pts[j, 0] = x
+        pts[j, 1] = y
+        sx += x
+        sy += y
+        sxx += x * x + y * y
+    spread = 0.0
+    if J >= 2:
+        mx = sx / J
+        my = sy / J
+        spread = np.sqrt(max(sxx / J - mx * mx - my * my, 0.0))
+    return spread
 
 
 @njit(cache=True, nogil=True)
@@ -816,13 +925,12 @@ def estimate_frame(img, lm, keep, use_keep, cf, ci, dims, wf, wu8, wq):
     for i in range(8):
         res[i] = 0.0
     res[7] = np.nan
-    for i in range(lm.shape[0]):
-        if not (np.isfinite(lm[i, 0]) and np.isfinite(lm[i, 1])):
-            res[0] = _NO_FACE_CODE
-            return _NO_FACE_CODE
+    if not _all_finite2(lm):
+        res[0] = _NO_FACE_CODE
+        return _NO_FACE_CODE
 
-    # ---- points and their spread (as sample_landmarks)
-    spread = _points_spread(lm, tri, bary, pts)
+    # ---- points and their spread (as sample_landmarks; every landmark is finite)
+    spread = _points_spread_finite(lm, tri, bary, pts)
     radius = par[5] * spread
 
     # ---- footprint samples (the arithmetic of _sample_bgr_linear, in passes: the taps' byte offsets and
@@ -830,25 +938,27 @@ def estimate_frame(img, lm, keep, use_keep, cf, ci, dims, wf, wu8, wq):
     # positions)
     H, W, _ = img.shape
     flat = img.reshape(-1)
-    size = flat.shape[0]
     W3 = 3 * W
     inb = wu8[0:J]
-    rows = wq[0:10 * J].reshape((5, 2, J))  # each tap's byte offset, replaced by 8 bytes from its two rows
-    wts = wf[dims[_wWTS]:dims[_wWTS] + 20 * J].reshape((5, 4, J))  # scratch (below: the fractions, then others)
-    spare = wf[dims[_wWTS]:]  # the whole scratch slot (the last one), reused once the tap weights are spent
-    frac = wts.reshape(-1)[:10 * J].reshape((5, 2, J))  # each tap's fx, fy (float32 values)
+    pix = wq[0:20 * J].reshape((5, 4, J))  # each tap's bytes (below)
+    frac = wq[20 * J:30 * J].view(np.float32).reshape((5, 2, J))  # each tap's fx, fy
+    spare = wf[dims[_wWTS]:]  # the scratch slot (the last one)
     cx = lum  # (scratch until the samples are done) the points, or (PIXEL_CENTRE, radius 0) for a point with a
     cy = lv  # tap outside: every tap's offset lies in the image
     rj = lum0
     for j in range(J):
         xj = pts[j, 0]
         yj = pts[j, 1]
-        ok_j = (xj + radius * -1.0 - PIXEL_CENTRE >= 0.0 and yj + radius * -1.0 - PIXEL_CENTRE >= 0.0
-                and xj + radius - PIXEL_CENTRE <= W - 1 and yj + radius - PIXEL_CENTRE <= H - 1)
+        ok_j = ((xj + radius * -1.0 - PIXEL_CENTRE >= 0.0) & (yj + radius * -1.0 - PIXEL_CENTRE >= 0.0)
+                & (xj + radius - PIXEL_CENTRE <= W - 1) & (yj + radius - PIXEL_CENTRE <= H - 1))
         inb[j] = ok_j
         cx[j] = xj if ok_j else PIXEL_CENTRE
         cy[j] = yj if ok_j else PIXEL_CENTRE
         rj[j] = radius if ok_j else 0.0
+    # each tap's fractions and byte offset (vectorised; few arrays per pass, or the loop is not vectorised), then
+    # its 2 x 2 pixels' bytes as four 4-byte words (no branch: x0 <= W - 2 and y0 <= H - 2, so the bytes
+    # p + W3 - 2 .. p + W3 + 5 lie in the image; the caller keeps the image under 2 GB): the top row's
+    # B0 G0 R0 B1 and R0 B1 G1 R1, the same for the bottom
     for t in range(5):
         fxt = _FX[t]
         fyt = _FY[t]
@@ -859,31 +969,30 @@ def estimate_frame(img, lm, keep, use_keep, cf, ci, dims, wf, wu8, wq):
             y0 = min(int(y), H - 2)
             frac[t, 0, j] = np.float32(x - x0)
             frac[t, 1, j] = np.float32(y - y0)
-            rows[t, 0, j] = y0 * W3 + 3 * x0  # the byte offset, replaced by the bytes below
+            pix[t, 0, j] = np.uint32(y0 * W3 + 3 * x0)  # the byte offset, replaced by the bytes below
     for t in range(5):
         for j in range(J):
-            p = np.int64(rows[t, 0, j])
-            q = p + W3
-            if q + 8 <= size:
-                rows[t, 0, j] = _load_u64(flat, p)
-                rows[t, 1, j] = _load_u64(flat, q)
-            else:  # the image's last bytes: one at a time
-                u = np.uint64(0)
-                v = np.uint64(0)
-                for b in range(6):
-                    u |= np.uint64(flat[p + b]) << np.uint64(8 * b)
-                    v |= np.uint64(flat[q + b]) << np.uint64(8 * b)
-                rows[t, 0, j] = u
-                rows[t, 1, j] = v
-    # the weighted sums (float64 sums of float64 weights, the tap order of _sample_bgr_linear)
-    acc = wf[dims[_wACC]:dims[_wACC] + 3 * J].reshape((3, J))  # B, G, R sums
+            p = np.int64(pix[t, 0, j])
+            u = _load_u64(flat, p)  # (p + 8 <= size: the bottom row follows)
+            v = _load_u64(flat, p + W3 - 2) >> np.uint64(16)  # (ends at byte p + W3 + 5)
+            pix[t, 0, j] = np.uint32(u & np.uint64(0xFFFFFFFF))
+            pix[t, 1, j] = np.uint32((u >> np.uint64(16)) & np.uint64(0xFFFFFFFF))
+            pix[t, 2, j] = np.uint32(v & np.uint64(0xFFFFFFFF))
+            pix[t, 3, j] = np.uint32((v >> np.uint64(16)) & np.uint64(0xFFFFFFFF))
+    # the bilinear sums in float32 (the five taps written out: the loop vectorises over the positions)
+    acc = wq[30 * J:33 * J].view(np.float32).reshape((3, J))  # B, G, R sums
     for j in range(J):
-        b0, g0, r0 = 0.0, 0.0, 0.0  # the five taps written out (a loop over them does not vectorise)
-        b0, g0, r0 = _tap_bgr(rows[0, 0, j], rows[0, 1, j], frac[0, 0, j], frac[0, 1, j], b0, g0, r0)
-        b0, g0, r0 = _tap_bgr(rows[1, 0, j], rows[1, 1, j], frac[1, 0, j], frac[1, 1, j], b0, g0, r0)
-        b0, g0, r0 = _tap_bgr(rows[2, 0, j], rows[2, 1, j], frac[2, 0, j], frac[2, 1, j], b0, g0, r0)
-        b0, g0, r0 = _tap_bgr(rows[3, 0, j], rows[3, 1, j], frac[3, 0, j], frac[3, 1, j], b0, g0, r0)
-        b0, g0, r0 = _tap_bgr(rows[4, 0, j], rows[4, 1, j], frac[4, 0, j], frac[4, 1, j], b0, g0, r0)
+        b0, g0, r0 = np.float32(0.0), np.float32(0.0), np.float32(0.0)
+        b0, g0, r0 = _tap32(pix[0, 0, j], pix[0, 1, j], pix[0, 2, j], pix[0, 3, j], frac[0, 0, j], frac[0, 1, j],
+                            b0, g0, r0)
+        b0, g0, r0 = _tap32(pix[1, 0, j], pix[1, 1, j], pix[1, 2, j], pix[1, 3, j], frac[1, 0, j], frac[1, 1, j],
+                            b0, g0, r0)
+        b0, g0, r0 = _tap32(pix[2, 0, j], pix[2, 1, j], pix[2, 2, j], pix[2, 3, j], frac[2, 0, j], frac[2, 1, j],
+                            b0, g0, r0)
+        b0, g0, r0 = _tap32(pix[3, 0, j], pix[3, 1, j], pix[3, 2, j], pix[3, 3, j], frac[3, 0, j], frac[3, 1, j],
+                            b0, g0, r0)
+        b0, g0, r0 = _tap32(pix[4, 0, j], pix[4, 1, j], pix[4, 2, j], pix[4, 3, j], frac[4, 0, j], frac[4, 1, j],
+                            b0, g0, r0)
         acc[0, j] = b0
         acc[1, j] = g0
         acc[2, j] = r0
@@ -943,20 +1052,21 @@ def estimate_frame(img, lm, keep, use_keep, cf, ci, dims, wf, wu8, wq):
     Tt = cf[dims[_oTt]:dims[_oTt] + K * J].reshape((K, J))
     X = wf[dims[_wACC]:dims[_wACC] + 3 * J].reshape((3, J))  # the colour rows (3, J)
     yv = lum0  # (the black test is done) y = W^(1/2) lum / scale, 0 where missing
-    for j in range(J):
-        if out_w[j] > 0:
-            wj = sqrt_p[j] / scale
-            yv[j] = lum[j] * wj
-            X[0, j] = I[j, 0] * wj
-            X[1, j] = I[j, 1] * wj
-            X[2, j] = I[j, 2] * wj
-        else:
-            yv[j] = 0.0
-            X[0, j] = 0.0
-            X[1, j] = 0.0
-            X[2, j] = 0.0
-    for k in range(K):
+    for j in range(J):  # (selects, no branch: the loop vectorises)
+        use = out_w[j] > 0
+        wj = sqrt_p[j] / scale
+        yv[j] = lum[j] * wj if use else 0.0
+        X[0, j] = I[j, 0] * wj if use else 0.0
+        X[1, j] = I[j, 1] * wj if use else 0.0
+        X[2, j] = I[j, 2] * wj if use else 0.0
+    k = 0
+    while k + 5 <= K:  # five rows of T^T per pass over X (15 sums in registers)
+        _dot3x5(Tt, k, X, J, B4)
+        k += 5
+    while k < K:
         _dot3(Tt[k], X, J, B4, k)
+        k += 1
+    for k in range(K):
         b[k] = par[6] * B4[1, k] + par[7] * B4[2, k] + par[8] * B4[3, k]
     c0 = _dot(yv, yv, J)
     n_bad = J - n_valid
@@ -1166,7 +1276,7 @@ class FusedSingle:
         self.wf = pack([(slot, np.zeros(n)) for slot, n in sizes], np.float64)
         self.dims = dims
         self.wu8 = np.zeros(J, np.uint8)
-        self.wq = np.zeros(10 * J, np.uint64)
+        self.wq = np.zeros(33 * J, np.uint32)
         self.no_keep = np.ones(J, np.bool_)
         self.est = est
         self.frame_key = None  # (image shape, landmarks shape, landmarks dtype) of the last accepted frame

@@ -279,7 +279,7 @@ class FaceLightModel:
         if key is not None and f is not None and f.est is est and key == f.frame_key and image.flags.c_contiguous:
             return f
         if not (image.ndim == 3 and image.shape[2] == 3
-                and image.shape[0] >= 2 and image.shape[1] >= 2 and image.flags.c_contiguous
+                and image.shape[0] >= 2 and image.shape[1] >= 2 and image.flags.c_contiguous and image.size < 2**31
                 and isinstance(landmarks, np.ndarray) and landmarks.dtype in (np.float32, np.float64)
                 and landmarks.ndim == 2 and landmarks.shape[0] == 468 and landmarks.shape[1] >= 2):
             return None
