@@ -813,7 +813,7 @@ def _fine_exact(Yf, nb, cnt, G, b, gy):
     return best, fbest, abest, sbest
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, fastmath={"reassoc", "nsz", "contract"})
 def _best_of_rows(Y, GY, n, b, g00):
     """The best of the first ``n`` candidate rows of ``Y`` (n, K) in the metric G, given ``GY = Y G``: the exact
     non-negative 2 x 2 solve (:func:`_solve2`) per row; returns (row, f, a, s), row -1 when none is finite."""
@@ -911,7 +911,7 @@ def estimate_frame(img, lm, keep, use_keep, cf, ci, dims, wf, wu8, wq):
     pts = wf[dims[_wPTS]:dims[_wPTS] + 2 * J].reshape((J, 2))
     lum = wf[dims[_wLUM]:dims[_wLUM] + J]
     lv = wf[dims[_wLV]:dims[_wLV] + J]
-    I = wf[dims[_wI]:dims[_wI] + 3 * J].reshape((J, 3))
+    I = wf[dims[_wI]:dims[_wI] + 3 * J].reshape((3, J))  # the samples, RGB rows
     B4 = wf[dims[_wB4]:dims[_wB4] + 4 * K].reshape((4, K))
     G = wf[dims[_wG]:dims[_wG] + K * K].reshape((K, K))
     A = wf[dims[_wA]:dims[_wA] + K * K].reshape((K, K))
@@ -1000,6 +1000,7 @@ def estimate_frame(img, lm, keep, use_keep, cf, ci, dims, wf, wu8, wq):
     # of estimate_single (no branches)
     sc = np.float32(0.2 / 255.0)
     n_valid = 0
+    n_lit = 0
     for j in range(J):
         use = (inb[j] != 0) & (keep[j] | (not use_keep))
         i0 = np.float64(np.float32(acc[2, j] * sc)) if use else np.nan
@@ -1007,10 +1008,14 @@ def estimate_frame(img, lm, keep, use_keep, cf, ci, dims, wf, wu8, wq):
         i2 = np.float64(np.float32(acc[0, j] * sc)) if use else np.nan
         good = ((i0 < saturation) & (i0 > -0.01) & (i1 < saturation) & (i1 > -0.01) & (i2 < saturation)
                 & (i2 > -0.01))  # False for NaN
-        I[j, 0] = i0
-        I[j, 1] = i1
-        I[j, 2] = i2
-        lum[j] = par[6] * i0 + par[7] * i1 + par[8] * i2
+        I[0, j] = i0
+        I[1, j] = i1
+        I[2, j] = i2
+        lj = par[6] * i0 + par[7] * i1 + par[8] * i2
+        lum[j] = lj
+        l0 = lj if np.isfinite(lj) else 0.0
+        lum0[j] = l0
+        n_lit += 1 if l0 >= black_level else 0
         out_w[j] = 1.0 if good else 0.0
         n_valid += 1 if good else 0
 
@@ -1022,13 +1027,14 @@ def estimate_frame(img, lm, keep, use_keep, cf, ci, dims, wf, wu8, wq):
         res[0] = STATUS_TOO_FEW
         return STATUS_TOO_FEW
     i = 0
-    n_lit = 0
-    for j in range(J):
-        lum0[j] = lum[j] if np.isfinite(lum[j]) else 0.0
-        n_lit += 1 if lum0[j] >= black_level else 0
-        if out_w[j] > 0:
-            lv[i] = lum[j]
-            i += 1
+    n_bad = 0
+    bad = wq[0:J]  # (the taps' words are spent) the missing positions
+    for j in range(J):  # the valid luminances and the missing positions' list (no branch)
+        use = out_w[j] > 0
+        lv[i] = lum[j]
+        i += 1 if use else 0
+        bad[n_bad] = j
+        n_bad += 0 if use else 1
     # np.sort(lum0)[k98] < black level (k98 = int(0.98 (J - 1))): the (J - k98)-th largest value is below it, i.e.
     # fewer than J - k98 values reach it
     if n_lit < dims[_KTOP]:
@@ -1056,9 +1062,9 @@ def estimate_frame(img, lm, keep, use_keep, cf, ci, dims, wf, wu8, wq):
         use = out_w[j] > 0
         wj = sqrt_p[j] / scale
         yv[j] = lum[j] * wj if use else 0.0
-        X[0, j] = I[j, 0] * wj if use else 0.0
-        X[1, j] = I[j, 1] * wj if use else 0.0
-        X[2, j] = I[j, 2] * wj if use else 0.0
+        X[0, j] = I[0, j] * wj if use else 0.0
+        X[1, j] = I[1, j] * wj if use else 0.0
+        X[2, j] = I[2, j] * wj if use else 0.0
     k = 0
     while k + 5 <= K:  # five rows of T^T per pass over X (15 sums in registers)
         _dot3x5(Tt, k, X, J, B4)
@@ -1069,7 +1075,6 @@ def estimate_frame(img, lm, keep, use_keep, cf, ci, dims, wf, wu8, wq):
     for k in range(K):
         b[k] = par[6] * B4[1, k] + par[7] * B4[2, k] + par[8] * B4[3, k]
     c0 = _dot(yv, yv, J)
-    n_bad = J - n_valid
     exact_coarse = True
     if n_bad == 0:
         Gm = G_full
@@ -1079,12 +1084,10 @@ def estimate_frame(img, lm, keep, use_keep, cf, ci, dims, wf, wu8, wq):
         # G = G_full - Tb^T Tb: the missing rows gathered, their Gram matrix as one BLAS product
         scratch = spare  # (the tap weights are spent)
         Tb = scratch[:n_bad * K].reshape((n_bad, K))
-        i = 0
-        for j in range(J):
-            if out_w[j] == 0:
-                for k in range(K):
-                    Tb[i, k] = T[j, k]
-                i += 1
+        for i in range(n_bad):
+            j = bad[i]
+            for k in range(K):
+                Tb[i, k] = T[j, k]
         np.dot(Tb.T, Tb, A)
         for k in range(K):
             for l in range(K):

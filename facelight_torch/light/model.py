@@ -396,9 +396,9 @@ class FaceLightModel:
 
 
 def _fused_samples(fused) -> np.ndarray:
-    """The (J, 3) RGB samples of the last :meth:`~facelight_torch.light.kernels.FusedSingle.run` (a view into its
-    work buffer, NaN where missing; valid until the next run)."""
+    """The (J, 3) RGB samples of the last :meth:`~facelight_torch.light.kernels.FusedSingle.run` (a copy of its
+    work buffer's (3, J) rows, NaN where missing)."""
     from facelight_torch.light.kernels import _wI
 
     o = int(fused.dims[_wI])
-    return fused.wf[o:o + 3 * fused.J].reshape(fused.J, 3)
+    return np.ascontiguousarray(fused.wf[o:o + 3 * fused.J].reshape(3, fused.J).T)
