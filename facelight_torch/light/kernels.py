@@ -551,10 +551,11 @@ def _byte(w, k):
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _tap32(u0, u1, v0, v1, fx, fy, a0, a1, a2):
-    """One footprint tap in float32: the bilinear weights from the fractions (fx, fy), applied to the tap's top
-    row (words ``u0`` = B0 G0 R0 B1, ``u1`` = R0 B1 G1 R1) and bottom row (``v0``, ``v1``); returns the sums
-    (a0, a1, a2) (B, G, R) plus the tap's values."""
+def _tap32(w0, w1, w2, fx, fy, a0, a1, a2):
+    """One footprint tap in float32: the bilinear weights from the fractions (fx, fy), applied to the tap's
+    2 x 2 pixels' 12 bytes in three uint32 words (``w0`` = B0 G0 R0 B1 of the top row, ``w1`` = G1 R1 of the top
+    row then B0 G0 of the bottom, ``w2`` = R0 B1 G1 R1 of the bottom); returns the sums (a0, a1, a2) (B, G, R)
+    plus the tap's values."""
     one = np.float32(1.0)
     gx = one - fx
     gy = one - fy
@@ -562,9 +563,9 @@ def _tap32(u0, u1, v0, v1, fx, fy, a0, a1, a2):
     w01 = fx * gy
     w10 = gx * fy
     w11 = fx * fy
-    a0 += w00 * _byte(u0, 0) + w01 * _byte(u0, 3) + w10 * _byte(v0, 0) + w11 * _byte(v0, 3)
-    a1 += w00 * _byte(u0, 1) + w01 * _byte(u1, 2) + w10 * _byte(v0, 1) + w11 * _byte(v1, 2)
-    a2 += w00 * _byte(u0, 2) + w01 * _byte(u1, 3) + w10 * _byte(v0, 2) + w11 * _byte(v1, 3)
+    a0 += w00 * _byte(w0, 0) + w01 * _byte(w0, 3) + w10 * _byte(w1, 2) + w11 * _byte(w2, 1)
+    a1 += w00 * _byte(w0, 1) + w01 * _byte(w1, 0) + w10 * _byte(w1, 3) + w11 * _byte(w2, 2)
+    a2 += w00 * _byte(w0, 2) + w01 * _byte(w1, 1) + w10 * _byte(w2, 0) + w11 * _byte(w2, 3)
     return a0, a1, a2
 
 
@@ -782,7 +783,7 @@ def _solve_lu(A, b, x):
         x[k] = acc / A[k, k]
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, fastmath={"reassoc", "nsz", "contract"})
 def _score_exact(Y, n, G, b, gy):
     """(f, a, s) of direction row ``n`` of ``Y`` in the metric G (:func:`fine_single`'s terms; ``Y G`` as a row
     product into the scratch ``gy`` (K,))."""
@@ -838,10 +839,18 @@ def _coarse_pre(YT, b, g00, YG0, yGy, inv_det, inv_yy, yb_all):
     K, D = YT.shape
     for d in range(D):
         yb_all[d] = 0.0
-    for k in range(K):
+    k = 0
+    while k + 5 <= K:  # five rows per pass (the same sums in the same order, fewer passes over yb_all)
+        b0, b1, b2, b3, b4 = b[k], b[k + 1], b[k + 2], b[k + 3], b[k + 4]
+        for d in range(D):
+            yb_all[d] = (yb_all[d] + YT[k, d] * b0 + YT[k + 1, d] * b1 + YT[k + 2, d] * b2 + YT[k + 3, d] * b3
+                         + YT[k + 4, d] * b4)
+        k += 5
+    while k < K:
         bk = b[k]
         for d in range(D):
             yb_all[d] += YT[k, d] * bk
+        k += 1
     b0 = b[0]
     a_only = max(b0, 0.0) / max(g00, 1e-300)
     f_a = -a_only * b0
@@ -940,7 +949,7 @@ def estimate_frame(img, lm, keep, use_keep, cf, ci, dims, wf, wu8, wq):
     flat = img.reshape(-1)
     W3 = 3 * W
     inb = wu8[0:J]
-    pix = wq[0:20 * J].reshape((5, 4, J))  # each tap's bytes (below)
+    pix = wq[0:15 * J].reshape((5, 3, J))  # each tap's bytes (below)
     frac = wq[20 * J:30 * J].view(np.float32).reshape((5, 2, J))  # each tap's fx, fy
     spare = wf[dims[_wWTS]:]  # the scratch slot (the last one)
     cx = lum  # (scratch until the samples are done) the points, or (PIXEL_CENTRE, radius 0) for a point with a
@@ -975,23 +984,23 @@ def estimate_frame(img, lm, keep, use_keep, cf, ci, dims, wf, wu8, wq):
             p = np.int64(pix[t, 0, j])
             u = _load_u64(flat, p)  # (p + 8 <= size: the bottom row follows)
             v = _load_u64(flat, p + W3 - 2) >> np.uint64(16)  # (ends at byte p + W3 + 5)
-            pix[t, 0, j] = np.uint32(u & np.uint64(0xFFFFFFFF))
-            pix[t, 1, j] = np.uint32((u >> np.uint64(16)) & np.uint64(0xFFFFFFFF))
-            pix[t, 2, j] = np.uint32(v & np.uint64(0xFFFFFFFF))
-            pix[t, 3, j] = np.uint32((v >> np.uint64(16)) & np.uint64(0xFFFFFFFF))
+            pix[t, 0, j] = np.uint32(u & np.uint64(0xFFFFFFFF))  # B0 G0 R0 B1 (top)
+            pix[t, 1, j] = np.uint32(((u >> np.uint64(32)) & np.uint64(0xFFFF))
+                                     | ((v & np.uint64(0xFFFF)) << np.uint64(16)))  # G1 R1 (top) B0 G0 (bottom)
+            pix[t, 2, j] = np.uint32((v >> np.uint64(16)) & np.uint64(0xFFFFFFFF))  # R0 B1 G1 R1 (bottom)
     # the bilinear sums in float32 (the five taps written out: the loop vectorises over the positions)
     acc = wq[30 * J:33 * J].view(np.float32).reshape((3, J))  # B, G, R sums
     for j in range(J):
         b0, g0, r0 = np.float32(0.0), np.float32(0.0), np.float32(0.0)
-        b0, g0, r0 = _tap32(pix[0, 0, j], pix[0, 1, j], pix[0, 2, j], pix[0, 3, j], frac[0, 0, j], frac[0, 1, j],
+        b0, g0, r0 = _tap32(pix[0, 0, j], pix[0, 1, j], pix[0, 2, j], frac[0, 0, j], frac[0, 1, j],
                             b0, g0, r0)
-        b0, g0, r0 = _tap32(pix[1, 0, j], pix[1, 1, j], pix[1, 2, j], pix[1, 3, j], frac[1, 0, j], frac[1, 1, j],
+        b0, g0, r0 = _tap32(pix[1, 0, j], pix[1, 1, j], pix[1, 2, j], frac[1, 0, j], frac[1, 1, j],
                             b0, g0, r0)
-        b0, g0, r0 = _tap32(pix[2, 0, j], pix[2, 1, j], pix[2, 2, j], pix[2, 3, j], frac[2, 0, j], frac[2, 1, j],
+        b0, g0, r0 = _tap32(pix[2, 0, j], pix[2, 1, j], pix[2, 2, j], frac[2, 0, j], frac[2, 1, j],
                             b0, g0, r0)
-        b0, g0, r0 = _tap32(pix[3, 0, j], pix[3, 1, j], pix[3, 2, j], pix[3, 3, j], frac[3, 0, j], frac[3, 1, j],
+        b0, g0, r0 = _tap32(pix[3, 0, j], pix[3, 1, j], pix[3, 2, j], frac[3, 0, j], frac[3, 1, j],
                             b0, g0, r0)
-        b0, g0, r0 = _tap32(pix[4, 0, j], pix[4, 1, j], pix[4, 2, j], pix[4, 3, j], frac[4, 0, j], frac[4, 1, j],
+        b0, g0, r0 = _tap32(pix[4, 0, j], pix[4, 1, j], pix[4, 2, j], frac[4, 0, j], frac[4, 1, j],
                             b0, g0, r0)
         acc[0, j] = b0
         acc[1, j] = g0
