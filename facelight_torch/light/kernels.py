@@ -1256,6 +1256,15 @@ class FusedSingle:
         nb = np.ascontiguousarray(est.fine_nb, np.int64)
         # the padded neighbour lists repeat their first entries: the search stops at the first repeat
         cnt = np.array([next((i for i in range(1, NB) if r[i] == r[0]), NB) for r in nb], np.int64)
+        # the fine grid's rows in the order of their nearest coarse direction, so that a coarse direction's
+        # candidates lie in a few contiguous runs (its cell and its neighbours') instead of one row per cache-line
+        # group spread over the whole grid (a coarse direction's candidates span a fifth of it in the spiral's
+        # order); the lists keep their order (the same candidates in the same order: the same result)
+        owner = np.concatenate([np.argmax(est.fine_dirs[i:i + 4096] @ est.dirs.T, axis=1) for i in range(0, F, 4096)])
+        perm = np.argsort(owner, kind="stable")  # new row -> fine direction
+        inv = np.empty(F, np.int64)
+        inv[perm] = np.arange(F)
+        nb = inv[nb]
         s = est.settings
         par = np.array([s.saturation, s.black_level, s.min_valid_fraction, s.noise_sigma, est._lam_ref,
                         float(radius_per_spread), *LUMA], np.float64)
@@ -1276,7 +1285,7 @@ class FusedSingle:
         self.cf = pack([(_oT, est.T), (_oTt, est._Tt), (_oSP, est.sqrt_p), (_oG, est._G_full), (_oY, est.Ydirs),
                         (_oYT, est.Ydirs.T), (_oCO, np.stack([est._YG0_full, est._yGy_full, est._inv_det_full,
                                                                est._inv_yy_full])),
-                        (_oYF, est.Yfine), (_oFI, np.stack([est._YG0_fine, est._yGy_fine])),
+                        (_oYF, est.Yfine[perm]), (_oFI, np.stack([est._YG0_fine, est._yGy_fine])[:, perm]),
                         (_oRD, est.ridge_diag), (_oBA, barycentric), (_oPA, par)], np.float64)
         self.ci = pack([(_oTRI, triangles), (_oNB, nb), (_oCNT, cnt)], np.int64)
         # the tap weights' slot is reused once they are spent: the missing rows (n_bad K), the coarse Y G (D K),
