@@ -885,20 +885,22 @@ def _coarse_pre(YT, b, g00, YG0, yGy, inv_det, inv_yy, yb_all):
 
 
 @njit(cache=True, nogil=True)
-def estimate_frame(img, lm, keep, use_keep, cf, ci, dims, wf, wu8, wq):
+def estimate_frame(img, lm, keep, cf, ci, wf, wq):
     """One BGR uint8 frame and its landmarks -> the ``single`` estimate (see the block comment above).
 
     Args:
-        img: (H, W, 3) uint8 C-contiguous, H, W >= 2 (the linear table: the model's gamma is 1).
-        lm: (468, >=2) landmarks, float32 or float64. keep: (J,) bool, used when ``use_keep`` (False positions
-            are missing, as NaN samples).
-        cf, ci, dims: the packed constants (:class:`FusedSingle`). wf, wu8, wq: work arrays.
+        img: (H, W, 3) uint8 C-contiguous, H, W >= 2, under 2 GB (the linear table: the model's gamma is 1).
+        lm: (468, >=2) landmarks, float32 or float64. keep: (J,) bool (False positions are missing, as NaN
+            samples; all True for none).
+        cf, ci: the packed constants (:class:`FusedSingle`; ``ci`` starts with the sizes and offsets). wf, wq:
+            float64 and uint32 work arrays.
 
     Returns:
         the status (:data:`facelight_torch.light.core.STATUS`, or -1 for non-finite landmarks); the results are
         in ``wf``: sh (3, K) rows R, G, B, weights (J,), [status, d_x, d_y, d_z, intensity, ambient, confidence,
         rms], the points (J, 2).
     """
+    dims = ci  # (the sizes and offsets lead the int64 constants)
     J, K, D, F, NB = dims[_J], dims[_K], dims[_D], dims[_F], dims[_NB]
     T = cf[dims[_oT]:dims[_oT] + J * K].reshape((J, K))
     sqrt_p = cf[dims[_oSP]:dims[_oSP] + J]
@@ -948,7 +950,7 @@ def estimate_frame(img, lm, keep, use_keep, cf, ci, dims, wf, wu8, wq):
     H, W, _ = img.shape
     flat = img.reshape(-1)
     W3 = 3 * W
-    inb = wu8[0:J]
+    inb = wq[33 * J:34 * J]  # 1 where the point's taps lie in the image
     pix = wq[0:15 * J].reshape((5, 3, J))  # each tap's bytes (below)
     frac = wq[20 * J:30 * J].view(np.float32).reshape((5, 2, J))  # each tap's fx, fy
     spare = wf[dims[_wWTS]:]  # the scratch slot (the last one)
@@ -1011,7 +1013,7 @@ def estimate_frame(img, lm, keep, use_keep, cf, ci, dims, wf, wu8, wq):
     n_valid = 0
     n_lit = 0
     for j in range(J):
-        use = (inb[j] != 0) & (keep[j] | (not use_keep))
+        use = (inb[j] != 0) & keep[j]
         i0 = np.float64(np.float32(acc[2, j] * sc)) if use else np.nan
         i1 = np.float64(np.float32(acc[1, j] * sc)) if use else np.nan
         i2 = np.float64(np.float32(acc[0, j] * sc)) if use else np.nan
@@ -1273,11 +1275,11 @@ class FusedSingle:
         dims[[_J, _K, _D, _F, _NB]] = J, K, D, F, NB
         dims[_KTOP] = J - int(0.98 * (J - 1))
 
-        def pack(parts, dtype):
+        def pack(parts, dtype, base=0):
             out, off = [], 0
             for slot, a in parts:
                 a = np.ascontiguousarray(a, dtype).reshape(-1)
-                dims[slot] = off
+                dims[slot] = base + off
                 out.append(a)
                 off += a.size
             return np.concatenate(out) if out else np.zeros(0, dtype)
@@ -1287,7 +1289,7 @@ class FusedSingle:
                                                                est._inv_yy_full])),
                         (_oYF, est.Yfine[perm]), (_oFI, np.stack([est._YG0_fine, est._yGy_fine])[:, perm]),
                         (_oRD, est.ridge_diag), (_oBA, barycentric), (_oPA, par)], np.float64)
-        self.ci = pack([(_oTRI, triangles), (_oNB, nb), (_oCNT, cnt)], np.int64)
+        ci = pack([(_oTRI, triangles), (_oNB, nb), (_oCNT, cnt)], np.int64, _NDIMS)  # (after dims, below)
         # the tap weights' slot is reused once they are spent: the missing rows (n_bad K), the coarse Y G (D K),
         # the fine candidates' Y and G Y (2 NB K); so it holds the largest of these, not only the 20 J tap weights
         scratch = max(20 * J, J * K, D * K, 2 * NB * K)
@@ -1295,9 +1297,9 @@ class FusedSingle:
                  (_wI, 3 * J), (_wB4, 4 * K), (_wG, K * K), (_wA, K * K), (_wE, K), (_wYB, D),
                  (_wV1, K), (_wV2, K), (_wV3, K), (_wACC, 3 * J), (_wWTS, scratch)]
         self.wf = pack([(slot, np.zeros(n)) for slot, n in sizes], np.float64)
-        self.dims = dims
-        self.wu8 = np.zeros(J, np.uint8)
-        self.wq = np.zeros(33 * J, np.uint32)
+        self.ci = np.concatenate([dims, ci])  # the sizes and offsets, then the int64 constants: one argument
+        self.dims = dims = self.ci[:_NDIMS]
+        self.wq = np.zeros(34 * J, np.uint32)
         self.no_keep = np.ones(J, np.bool_)
         self.est = est
         self.frame_key = None  # (image shape, landmarks shape, landmarks dtype) of the last accepted frame
@@ -1334,8 +1336,5 @@ class FusedSingle:
     def run(self, image: np.ndarray, landmarks: np.ndarray, keep: np.ndarray | None) -> int:
         """One frame: (H, W, 3) uint8 C-contiguous BGR (H, W >= 2), (468, >=2) float32/float64 landmarks,
         optional (J,) bool positions to use. Returns the status (-1: non-finite landmarks)."""
-        if keep is None:
-            return int(estimate_frame(image, landmarks, self.no_keep, False, self.cf, self.ci, self.dims, self.wf,
-                                      self.wu8, self.wq))
-        return int(estimate_frame(image, landmarks, keep, True, self.cf, self.ci, self.dims, self.wf, self.wu8,
+        return int(estimate_frame(image, landmarks, self.no_keep if keep is None else keep, self.cf, self.ci, self.wf,
                                   self.wq))
