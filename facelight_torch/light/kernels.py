@@ -497,14 +497,27 @@ def sample_landmarks(img, lut, lm, tri, bary, radius_per_spread, out, pts):
 # ---------------------------------------------------------------------------------------------------------------
 # The fused per-frame kernel: landmarks -> points -> footprint samples -> the ``single`` estimate, in one call.
 #
-# It computes what :func:`sample_landmarks` followed by :func:`estimate_single` compute (the same samples bit for
-# bit, the same case analysis, grids and tie rules), written for speed: the sampling in passes (tap fractions
-# and pixel offsets, the pixel bytes, the weighted sums in registers, the validity test) so that most of them
-# vectorise, the right-hand sides of the luminance and the colour rows in one pass over T, the black test as a
-# count, every product as a loop over a contiguous axis, the fine candidates without their padding repeats, the
-# missing rows' Gram matrix from one gathered copy, no allocation (all buffers are
-# slices of preallocated work arrays), and every constant packed into a few flat arrays (a compiled call costs
-# about 0.1 us per array argument). :class:`FusedSingle` owns the packing and the buffers.
+# It computes what :func:`sample_landmarks` followed by :func:`estimate_single` compute (the same case analysis,
+# grids and tie rules; the samples' bilinear sums in float32, so a sample differs from the two-call path's by
+# float32 rounding: ``sh`` within 1e-7 relative, weights and statuses identical), written for speed: the sampling
+# in passes that vectorise (the bounds test; each tap's fractions and byte offset; the 2 x 2 pixels' 12 bytes
+# as three 4-byte words, loaded without a branch; the sums over five taps in float32 from those words, 8 lanes;
+# the validity test with the black count), the valid luminances and the missing positions' list in one
+# branch-free pass, the right-hand sides of the luminance and the colour rows in one pass over T per five of
+# its rows, the coarse grid's Y b five rows per pass, the fine candidates without their padding repeats (the
+# fine grid's rows ordered by their nearest coarse direction, so a candidate list reads a few contiguous runs),
+# the missing rows' Gram matrix from one gathered copy, no allocation (all buffers are slices of preallocated
+# work arrays), and every constant packed into a few flat arrays (a compiled call costs about 0.1 us per array
+# argument; the kernel takes 7). :class:`FusedSingle` owns the packing and the buffers.
+#
+# Where the time goes (issue 12 round 8, h19c; a copy of the kernel returning after each part, A/B interleaved
+# against the previous kernel, the 10th percentile of 600 calls, load 3.5; demo frame: 66 of 800 positions
+# missing, so the downdated metric; the studio frame has all valid), hot us, before -> after: call and landmark
+# test 2.0 -> 1.9; points 3.6 -> 2.5; sampling 17.8 -> 12.9 (bounds 1.7, fractions and offsets 2.9, pixel words
+# 4.4, sums 2.9, validity 1.0); black count and lists 0.8 -> 0.7; median 1.8; T^T X 7.5 -> 4.2; downdate (gather,
+# Gram by BLAS, Cholesky, imputation) 7.4 -> 6.0; coarse 3.6 -> 2.7; fine 4.6 -> 3.9 (BLAS Y G 2.0); colour and
+# confidence 0.6. Whole call: demo 50.2 -> 37.3, studio 38.6 -> 28.3. At fine_factor 64 the fine search of the
+# demo frame is 18 us (310 candidates: the gather 4.2, Y G 10.7 (BLAS, at its float64 peak), the 2x2 solves 3.1).
 
 _NO_FACE_CODE = -1  # the status the fused kernel returns for non-finite landmarks (the caller says "no face")
 
@@ -526,20 +539,6 @@ def _load_u64(typingctx, arr, idx):
         ary = context.make_array(signature.args[0])(context, builder, args[0])
         ptr = builder.gep(ary.data, [args[1]])
         return builder.load(builder.bitcast(ptr, ir.IntType(64).as_pointer()), align=1)
-
-    return sig, codegen
-
-
-@intrinsic
-def _load_u32(typingctx, arr, idx):
-    """The 4 bytes of a 1-D uint8 array from byte ``idx`` on, as one little-endian uint32 (an unaligned load;
-    the caller keeps ``idx + 4 <= len(arr)``)."""
-    sig = types.uint32(arr, idx)
-
-    def codegen(context, builder, signature, args):
-        ary = context.make_array(signature.args[0])(context, builder, args[0])
-        ptr = builder.gep(ary.data, [args[1]])
-        return builder.load(builder.bitcast(ptr, ir.IntType(32).as_pointer()), align=1)
 
     return sig, codegen
 
@@ -576,29 +575,6 @@ def _dot(a, b, n):
     for i in range(n):
         acc += a[i] * b[i]
     return acc
-
-
-@njit(cache=True, nogil=True, inline="always")
-def _tap_bgr(u, v, fx, fy, a0, a1, a2):
-    """One footprint tap: the bilinear weights of _sample_bgr_linear from the fractions (fx, fy: float32 values in
-    float64), applied to the tap's top (``u``) and bottom (``v``) rows of 8 bytes (two BGR pixels each); returns
-    the sums (a0, a1, a2) (B, G, R) plus the tap's values."""
-    w00 = (1.0 - fx) * (1.0 - fy)  # (exact in float64: fx, fy are float32 values)
-    w01 = fx * (1.0 - fy)
-    w10 = (1.0 - fx) * fy
-    w11 = np.float64(np.float32(fx * fy))  # rounded to float32, as _sample_bgr_linear's float32 product
-    m8 = np.uint64(255)
-    a0 += (w00 * np.float64(np.int64(u & m8)) + w01 * np.float64(np.int64((u >> np.uint64(24)) & m8))
-           + w10 * np.float64(np.int64(v & m8)) + w11 * np.float64(np.int64((v >> np.uint64(24)) & m8)))
-    a1 += (w00 * np.float64(np.int64((u >> np.uint64(8)) & m8))
-           + w01 * np.float64(np.int64((u >> np.uint64(32)) & m8))
-           + w10 * np.float64(np.int64((v >> np.uint64(8)) & m8))
-           + w11 * np.float64(np.int64((v >> np.uint64(32)) & m8)))
-    a2 += (w00 * np.float64(np.int64((u >> np.uint64(16)) & m8))
-           + w01 * np.float64(np.int64((u >> np.uint64(40)) & m8))
-           + w10 * np.float64(np.int64((v >> np.uint64(16)) & m8))
-           + w11 * np.float64(np.int64((v >> np.uint64(40)) & m8)))
-    return a0, a1, a2
 
 
 @njit(cache=True, nogil=True, fastmath={"reassoc", "nsz", "contract"})
@@ -1126,15 +1102,15 @@ def estimate_frame(img, lm, keep, cf, ci, wf, wq):
         exact_coarse = False
         Gm = G
     else:
-        for k in range(K):
-            for l in range(K):
-                G[k, l] = 0.0
+        # the valid rows gathered, their Gram matrix as one BLAS product (was a scalar triple loop: ~150 us)
+        Tv = spare[:n_valid * K].reshape((n_valid, K))  # (the taps' scratch is spent)
+        i = 0
         for j in range(J):
             if out_w[j] > 0:
                 for k in range(K):
-                    tk = T[j, k]
-                    for l in range(K):
-                        G[k, l] += tk * T[j, l]
+                    Tv[i, k] = T[j, k]
+                i += 1
+        np.dot(Tv.T, Tv, G)
         # the grid search with this metric
         YG = spare[:D * K].reshape((D, K))  # (the tap weights are spent) Y G in one BLAS product
         np.dot(Ydirs, G, YG)
