@@ -3,8 +3,9 @@ BGR frames) against the two-call compiled path it replaces (``sample_landmarks``
 against the torch estimator (an independent implementation of sampling and solve).
 
 The two-call path is the semantics: the same status and reason, the same per-position weights, ``sh`` within
-1e-6 relative (measured: 1.2e-8 on 900 demo-frame cases and 316 Yale B images), on inputs that reach every
-branch (all valid, a few missing (the imputed coarse search), many missing (the recomputed metric), too few,
+2e-7 relative (the kernel sums the samples' bilinear taps in float32, the two-call path in float64: measured at
+most 4e-8 on these cases and 4.7e-8 on 420 real-frame cases of the demo recording and the studio clip), on
+inputs that reach every branch (all valid, a few missing (the imputed coarse search), many missing (the recomputed metric), too few,
 black, saturated, no face, a visibility mask).
 """
 from __future__ import annotations
@@ -81,7 +82,7 @@ def test_fused_matches_the_two_call_path(name, img, lm, vis):
     b = _two_call(MODEL, img, lm, vis)
     assert (a.usable, a.reason) == (b.usable, b.reason), name
     if b.usable:
-        assert np.abs(a.sh - b.sh).max() <= 1e-6 * np.abs(b.sh).max(), name
+        assert np.abs(a.sh - b.sh).max() <= 2e-7 * np.abs(b.sh).max(), name
         np.testing.assert_allclose(a.direction, b.direction, atol=1e-7)
         assert np.array_equal(a.weights, b.weights), name
         assert a.confidence == pytest.approx(b.confidence, abs=1e-7)
@@ -157,7 +158,10 @@ def test_fused_matches_torch_on_demo_frames():
                 with torch.inference_mode():
                     t = ref(torch.from_numpy(img), torch.from_numpy(MODEL.points(res.landmarks).astype(np.float32)))
                 assert a.usable == (int(t["status"][0]) == 0), i
+                b = _two_call(MODEL, img, res.landmarks)  # the compiled two-call path (float64 tap sums)
+                assert (a.usable, a.reason) == (b.usable, b.reason) and np.array_equal(a.weights, b.weights), i
                 if a.usable:
+                    assert np.abs(a.sh - b.sh).max() <= 2e-7 * np.abs(b.sh).max(), i
                     want = t["sh"].numpy()
                     assert np.abs(a.sh - want).max() <= 1e-4 * np.abs(want).max(), i
                     n += 1
