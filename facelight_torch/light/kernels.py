@@ -861,15 +861,16 @@ def _coarse_pre(YT, b, g00, YG0, yGy, inv_det, inv_yy, yb_all):
 
 
 @njit(cache=True, nogil=True)
-def estimate_frame(img, lm, keep, cf, ci, wf, wq):
+def estimate_frame(img, lm, keep, cf, c32, ci, wf, wq):
     """One BGR uint8 frame and its landmarks -> the ``single`` estimate (see the block comment above).
 
     Args:
         img: (H, W, 3) uint8 C-contiguous, H, W >= 2, under 2 GB (the linear table: the model's gamma is 1).
         lm: (468, >=2) landmarks, float32 or float64. keep: (J,) bool (False positions are missing, as NaN
             samples; all True for none).
-        cf, ci: the packed constants (:class:`FusedSingle`; ``ci`` starts with the sizes and offsets). wf, wq:
-            float64 and uint32 work arrays.
+        cf, c32, ci: the packed constants (:class:`FusedSingle`: float64; T and T^T, whose entries are float32
+            values, as float32 (half the bytes a frame reads; the arithmetic is the same, in float64); int64,
+            starting with the sizes and offsets). wf, wq: float64 and uint32 work arrays.
 
     Returns:
         the status (:data:`facelight_torch.light.core.STATUS`, or -1 for non-finite landmarks); the results are
@@ -878,7 +879,7 @@ def estimate_frame(img, lm, keep, cf, ci, wf, wq):
     """
     dims = ci  # (the sizes and offsets lead the int64 constants)
     J, K, D, F, NB = dims[_J], dims[_K], dims[_D], dims[_F], dims[_NB]
-    T = cf[dims[_oT]:dims[_oT] + J * K].reshape((J, K))
+    T = c32[dims[_oT]:dims[_oT] + J * K].reshape((J, K))  # (float32 values: widened where read)
     sqrt_p = cf[dims[_oSP]:dims[_oSP] + J]
     G_full = cf[dims[_oG]:dims[_oG] + K * K].reshape((K, K))
     Ydirs = cf[dims[_oY]:dims[_oY] + D * K].reshape((D, K))
@@ -1042,7 +1043,7 @@ def estimate_frame(img, lm, keep, cf, ci, wf, wq):
     # where missing), kept in B4[1:4] (B4[1 + c, k] = P[k, c]); the luminance's b = T^T y = P luma (y = X^T luma);
     # c = y^T y. The colour rows are needed at the chosen direction only (below): ybest . P[:, c].
     b = B4[0]
-    Tt = cf[dims[_oTt]:dims[_oTt] + K * J].reshape((K, J))
+    Tt = c32[dims[_oTt]:dims[_oTt] + K * J].reshape((K, J))
     X = wf[dims[_wACC]:dims[_wACC] + 3 * J].reshape((3, J))  # the colour rows (3, J)
     yv = lum0  # (the black test is done) y = W^(1/2) lum / scale, 0 where missing
     for j in range(J):  # (selects, no branch: the loop vectorises)
@@ -1260,7 +1261,10 @@ class FusedSingle:
                 off += a.size
             return np.concatenate(out) if out else np.zeros(0, dtype)
 
-        self.cf = pack([(_oT, est.T), (_oTt, est._Tt), (_oSP, est.sqrt_p), (_oG, est._G_full), (_oY, est.Ydirs),
+        # T and T^T as float32 when that is exact (their entries are float32 values; half the bytes per frame)
+        t32 = np.float32 if np.array_equal(est.T.astype(np.float32).astype(np.float64), est.T) else np.float64
+        self.c32 = pack([(_oT, est.T), (_oTt, est._Tt)], t32)
+        self.cf = pack([(_oSP, est.sqrt_p), (_oG, est._G_full), (_oY, est.Ydirs),
                         (_oYT, est.Ydirs.T), (_oCO, np.stack([est._YG0_full, est._yGy_full, est._inv_det_full,
                                                                est._inv_yy_full])),
                         (_oYF, est.Yfine[perm]), (_oFI, np.stack([est._YG0_fine, est._yGy_fine])[:, perm]),
@@ -1312,5 +1316,5 @@ class FusedSingle:
     def run(self, image: np.ndarray, landmarks: np.ndarray, keep: np.ndarray | None) -> int:
         """One frame: (H, W, 3) uint8 C-contiguous BGR (H, W >= 2), (468, >=2) float32/float64 landmarks,
         optional (J,) bool positions to use. Returns the status (-1: non-finite landmarks)."""
-        return int(estimate_frame(image, landmarks, self.no_keep if keep is None else keep, self.cf, self.ci, self.wf,
-                                  self.wq))
+        return int(estimate_frame(image, landmarks, self.no_keep if keep is None else keep, self.cf, self.c32, self.ci,
+                                  self.wf, self.wq))
