@@ -508,7 +508,8 @@ def sample_landmarks(img, lut, lm, tri, bary, radius_per_spread, out, pts):
 # fine grid's rows ordered by their nearest coarse direction, so a candidate list reads a few contiguous runs),
 # the missing rows' Gram matrix from one gathered copy, no allocation (all buffers are slices of preallocated
 # work arrays), and every constant packed into a few flat arrays (a compiled call costs about 0.1 us per array
-# argument; the kernel takes 7). :class:`FusedSingle` owns the packing and the buffers.
+# argument; the kernel takes 7; T and T^T, whose entries are float32 values, packed as float32: half the bytes,
+# the same float64 arithmetic). :class:`FusedSingle` owns the packing and the buffers.
 #
 # Where the time goes (issue 12 round 8, h19c; a copy of the kernel returning after each part, A/B interleaved
 # against the previous kernel, the 10th percentile of 600 calls, load 3.5; demo frame: 66 of 800 positions
