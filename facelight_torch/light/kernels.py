@@ -497,14 +497,28 @@ def sample_landmarks(img, lut, lm, tri, bary, radius_per_spread, out, pts):
 # ---------------------------------------------------------------------------------------------------------------
 # The fused per-frame kernel: landmarks -> points -> footprint samples -> the ``single`` estimate, in one call.
 #
-# It computes what :func:`sample_landmarks` followed by :func:`estimate_single` compute (the same samples bit for
-# bit, the same case analysis, grids and tie rules), written for speed: the sampling in passes (tap fractions
-# and pixel offsets, the pixel bytes, the weighted sums in registers, the validity test) so that most of them
-# vectorise, the right-hand sides of the luminance and the colour rows in one pass over T, the black test as a
-# count, every product as a loop over a contiguous axis, the fine candidates without their padding repeats, the
-# missing rows' Gram matrix from one gathered copy, no allocation (all buffers are
-# slices of preallocated work arrays), and every constant packed into a few flat arrays (a compiled call costs
-# about 0.1 us per array argument). :class:`FusedSingle` owns the packing and the buffers.
+# It computes what :func:`sample_landmarks` followed by :func:`estimate_single` compute (the same case analysis,
+# grids and tie rules; the samples' bilinear sums in float32, so a sample differs from the two-call path's by
+# float32 rounding: ``sh`` within 1e-7 relative, weights and statuses identical), written for speed: the sampling
+# in passes that vectorise (the bounds test; each tap's fractions and byte offset; the 2 x 2 pixels' 12 bytes
+# as three 4-byte words, loaded without a branch; the sums over five taps in float32 from those words, 8 lanes;
+# the validity test with the black count), the valid luminances and the missing positions' list in one
+# branch-free pass, the right-hand sides of the luminance and the colour rows in one pass over T per five of
+# its rows, the coarse grid's Y b five rows per pass, the fine candidates without their padding repeats (the
+# fine grid's rows ordered by their nearest coarse direction, so a candidate list reads a few contiguous runs),
+# the missing rows' Gram matrix from one gathered copy, no allocation (all buffers are slices of preallocated
+# work arrays), and every constant packed into a few flat arrays (a compiled call costs about 0.1 us per array
+# argument; the kernel takes 7; T and T^T, whose entries are float32 values, packed as float32: half the bytes,
+# the same float64 arithmetic). :class:`FusedSingle` owns the packing and the buffers.
+#
+# Where the time goes (issue 12 round 8, h19c; a copy of the kernel returning after each part, A/B interleaved
+# against the previous kernel, the 10th percentile of 600 calls, load 3.5; demo frame: 66 of 800 positions
+# missing, so the downdated metric; the studio frame has all valid), hot us, before -> after: call and landmark
+# test 2.0 -> 1.9; points 3.6 -> 2.5; sampling 17.8 -> 12.9 (bounds 1.7, fractions and offsets 2.9, pixel words
+# 4.4, sums 2.9, validity 1.0); black count and lists 0.8 -> 0.7; median 1.8; T^T X 7.5 -> 4.2; downdate (gather,
+# Gram by BLAS, Cholesky, imputation) 7.4 -> 6.0; coarse 3.6 -> 2.7; fine 4.6 -> 3.9 (BLAS Y G 2.0); colour and
+# confidence 0.6. Whole call: demo 50.2 -> 37.3, studio 38.6 -> 28.3. At fine_factor 64 the fine search of the
+# demo frame is 18 us (310 candidates: the gather 4.2, Y G 10.7 (BLAS, at its float64 peak), the 2x2 solves 3.1).
 
 _NO_FACE_CODE = -1  # the status the fused kernel returns for non-finite landmarks (the caller says "no face")
 
@@ -530,6 +544,31 @@ def _load_u64(typingctx, arr, idx):
     return sig, codegen
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _byte(w, k):
+    """Byte ``k`` (0 = lowest) of the uint32 word ``w`` as a float32 value."""
+    return np.float32(np.int32((w >> np.uint32(8 * k)) & np.uint32(255)))
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _tap32(w0, w1, w2, fx, fy, a0, a1, a2):
+    """One footprint tap in float32: the bilinear weights from the fractions (fx, fy), applied to the tap's
+    2 x 2 pixels' 12 bytes in three uint32 words (``w0`` = B0 G0 R0 B1 of the top row, ``w1`` = G1 R1 of the top
+    row then B0 G0 of the bottom, ``w2`` = R0 B1 G1 R1 of the bottom); returns the sums (a0, a1, a2) (B, G, R)
+    plus the tap's values."""
+    one = np.float32(1.0)
+    gx = one - fx
+    gy = one - fy
+    w00 = gx * gy
+    w01 = fx * gy
+    w10 = gx * fy
+    w11 = fx * fy
+    a0 += w00 * _byte(w0, 0) + w01 * _byte(w0, 3) + w10 * _byte(w1, 2) + w11 * _byte(w2, 1)
+    a1 += w00 * _byte(w0, 1) + w01 * _byte(w1, 0) + w10 * _byte(w1, 3) + w11 * _byte(w2, 2)
+    a2 += w00 * _byte(w0, 2) + w01 * _byte(w1, 1) + w10 * _byte(w2, 0) + w11 * _byte(w2, 3)
+    return a0, a1, a2
+
+
 @njit(cache=True, nogil=True, fastmath={"reassoc", "nsz", "contract"})
 def _dot(a, b, n):
     """sum_i a[i] b[i] for i < n, reassociated (vectorised partial sums, as a BLAS dot product orders them)."""
@@ -537,29 +576,6 @@ def _dot(a, b, n):
     for i in range(n):
         acc += a[i] * b[i]
     return acc
-
-
-@njit(cache=True, nogil=True, inline="always")
-def _tap_bgr(u, v, fx, fy, a0, a1, a2):
-    """One footprint tap: the bilinear weights of _sample_bgr_linear from the fractions (fx, fy: float32 values in
-    float64), applied to the tap's top (``u``) and bottom (``v``) rows of 8 bytes (two BGR pixels each); returns
-    the sums (a0, a1, a2) (B, G, R) plus the tap's values."""
-    w00 = (1.0 - fx) * (1.0 - fy)  # (exact in float64: fx, fy are float32 values)
-    w01 = fx * (1.0 - fy)
-    w10 = (1.0 - fx) * fy
-    w11 = np.float64(np.float32(fx * fy))  # rounded to float32, as _sample_bgr_linear's float32 product
-    m8 = np.uint64(255)
-    a0 += (w00 * np.float64(np.int64(u & m8)) + w01 * np.float64(np.int64((u >> np.uint64(24)) & m8))
-           + w10 * np.float64(np.int64(v & m8)) + w11 * np.float64(np.int64((v >> np.uint64(24)) & m8)))
-    a1 += (w00 * np.float64(np.int64((u >> np.uint64(8)) & m8))
-           + w01 * np.float64(np.int64((u >> np.uint64(32)) & m8))
-           + w10 * np.float64(np.int64((v >> np.uint64(8)) & m8))
-           + w11 * np.float64(np.int64((v >> np.uint64(32)) & m8)))
-    a2 += (w00 * np.float64(np.int64((u >> np.uint64(16)) & m8))
-           + w01 * np.float64(np.int64((u >> np.uint64(40)) & m8))
-           + w10 * np.float64(np.int64((v >> np.uint64(16)) & m8))
-           + w11 * np.float64(np.int64((v >> np.uint64(40)) & m8)))
-    return a0, a1, a2
 
 
 @njit(cache=True, nogil=True, fastmath={"reassoc", "nsz", "contract"})
@@ -577,6 +593,77 @@ def _dot3(a, X, n, out, k):
     out[1, k] = s0
     out[2, k] = s1
     out[3, k] = s2
+
+
+@njit(cache=True, nogil=True, fastmath={"reassoc", "nsz", "contract"})
+def _dot3x5(A, k0, X, n, out):
+    """:func:`_dot3` for the five rows ``A[k0:k0 + 5]`` in one pass over ``X``: out[1 + c, k0 + r] =
+    sum_i A[k0 + r, i] X[c, i]."""
+    s00 = s01 = s02 = s10 = s11 = s12 = s20 = s21 = s22 = s30 = s31 = s32 = s40 = s41 = s42 = 0.0
+    for i in range(n):
+        x0 = X[0, i]
+        x1 = X[1, i]
+        x2 = X[2, i]
+        t = A[k0, i]
+        s00 += t * x0
+        s01 += t * x1
+        s02 += t * x2
+        t = A[k0 + 1, i]
+        s10 += t * x0
+        s11 += t * x1
+        s12 += t * x2
+        t = A[k0 + 2, i]
+        s20 += t * x0
+        s21 += t * x1
+        s22 += t * x2
+        t = A[k0 + 3, i]
+        s30 += t * x0
+        s31 += t * x1
+        s32 += t * x2
+        t = A[k0 + 4, i]
+        s40 += t * x0
+        s41 += t * x1
+        s42 += t * x2
+    out[1, k0], out[2, k0], out[3, k0] = s00, s01, s02
+    out[1, k0 + 1], out[2, k0 + 1], out[3, k0 + 1] = s10, s11, s12
+    out[1, k0 + 2], out[2, k0 + 2], out[3, k0 + 2] = s20, s21, s22
+    out[1, k0 + 3], out[2, k0 + 3], out[3, k0 + 3] = s30, s31, s32
+    out[1, k0 + 4], out[2, k0 + 4], out[3, k0 + 4] = s40, s41, s42
+
+
+@njit(cache=True, nogil=True)
+def _all_finite2(lm):
+    """True when the first two columns of ``lm`` are finite (a count of comparisons, False for NaN: an integer
+    sum that vectorises, no branch)."""
+    n = 0
+    for i in range(lm.shape[0]):
+        n += (abs(lm[i, 0]) < np.inf) & (abs(lm[i, 1]) < np.inf)
+    return n == lm.shape[0]
+
+
+@njit(cache=True, nogil=True, fastmath={"reassoc", "nsz", "contract"})
+def _points_spread_finite(lm, tri, bary, pts) -> float:
+    """:func:`_points_spread` for finite landmarks (so finite points: no test per point; the sums
+    reassociated)."""
+    J = tri.shape[0]
+    sx = 0.0
+    sy = 0.0
+    sxx = 0.0
+    for j in range(J):
+        i0, i1, i2 = tri[j, 0], tri[j, 1], tri[j, 2]
+        x = bary[j, 0] * np.float64(lm[i0, 0]) + bary[j, 1] * np.float64(lm[i1, 0]) + bary[j, 2] * np.float64(lm[i2, 0])
+        y = bary[j, 0] * np.float64(lm[i0, 1]) + bary[j, 1] * np.float64(lm[i1, 1]) + bary[j, 2] * np.float64(lm[i2, 1])
+        pts[j, 0] = x
+        pts[j, 1] = y
+        sx += x
+        sy += y
+        sxx += x * x + y * y
+    spread = 0.0
+    if J >= 2:
+        mx = sx / J
+        my = sy / J
+        spread = np.sqrt(max(sxx / J - mx * mx - my * my, 0.0))
+    return spread
 
 
 @njit(cache=True, nogil=True)
@@ -673,7 +760,7 @@ def _solve_lu(A, b, x):
         x[k] = acc / A[k, k]
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, fastmath={"reassoc", "nsz", "contract"})
 def _score_exact(Y, n, G, b, gy):
     """(f, a, s) of direction row ``n`` of ``Y`` in the metric G (:func:`fine_single`'s terms; ``Y G`` as a row
     product into the scratch ``gy`` (K,))."""
@@ -704,7 +791,7 @@ def _fine_exact(Yf, nb, cnt, G, b, gy):
     return best, fbest, abest, sbest
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, fastmath={"reassoc", "nsz", "contract"})
 def _best_of_rows(Y, GY, n, b, g00):
     """The best of the first ``n`` candidate rows of ``Y`` (n, K) in the metric G, given ``GY = Y G``: the exact
     non-negative 2 x 2 solve (:func:`_solve2`) per row; returns (row, f, a, s), row -1 when none is finite."""
@@ -729,10 +816,18 @@ def _coarse_pre(YT, b, g00, YG0, yGy, inv_det, inv_yy, yb_all):
     K, D = YT.shape
     for d in range(D):
         yb_all[d] = 0.0
-    for k in range(K):
+    k = 0
+    while k + 5 <= K:  # five rows per pass (the same sums in the same order, fewer passes over yb_all)
+        b0, b1, b2, b3, b4 = b[k], b[k + 1], b[k + 2], b[k + 3], b[k + 4]
+        for d in range(D):
+            yb_all[d] = (yb_all[d] + YT[k, d] * b0 + YT[k + 1, d] * b1 + YT[k + 2, d] * b2 + YT[k + 3, d] * b3
+                         + YT[k + 4, d] * b4)
+        k += 5
+    while k < K:
         bk = b[k]
         for d in range(D):
             yb_all[d] += YT[k, d] * bk
+        k += 1
     b0 = b[0]
     a_only = max(b0, 0.0) / max(g00, 1e-300)
     f_a = -a_only * b0
@@ -767,22 +862,25 @@ def _coarse_pre(YT, b, g00, YG0, yGy, inv_det, inv_yy, yb_all):
 
 
 @njit(cache=True, nogil=True)
-def estimate_frame(img, lm, keep, use_keep, cf, ci, dims, wf, wu8, wq):
+def estimate_frame(img, lm, keep, cf, c32, ci, wf, wq):
     """One BGR uint8 frame and its landmarks -> the ``single`` estimate (see the block comment above).
 
     Args:
-        img: (H, W, 3) uint8 C-contiguous, H, W >= 2 (the linear table: the model's gamma is 1).
-        lm: (468, >=2) landmarks, float32 or float64. keep: (J,) bool, used when ``use_keep`` (False positions
-            are missing, as NaN samples).
-        cf, ci, dims: the packed constants (:class:`FusedSingle`). wf, wu8, wq: work arrays.
+        img: (H, W, 3) uint8 C-contiguous, H, W >= 2, under 2 GB (the linear table: the model's gamma is 1).
+        lm: (468, >=2) landmarks, float32 or float64. keep: (J,) bool (False positions are missing, as NaN
+            samples; all True for none).
+        cf, c32, ci: the packed constants (:class:`FusedSingle`: float64; T and T^T, whose entries are float32
+            values, as float32 (half the bytes a frame reads; the arithmetic is the same, in float64); int64,
+            starting with the sizes and offsets). wf, wq: float64 and uint32 work arrays.
 
     Returns:
         the status (:data:`facelight_torch.light.core.STATUS`, or -1 for non-finite landmarks); the results are
         in ``wf``: sh (3, K) rows R, G, B, weights (J,), [status, d_x, d_y, d_z, intensity, ambient, confidence,
         rms], the points (J, 2).
     """
+    dims = ci  # (the sizes and offsets lead the int64 constants)
     J, K, D, F, NB = dims[_J], dims[_K], dims[_D], dims[_F], dims[_NB]
-    T = cf[dims[_oT]:dims[_oT] + J * K].reshape((J, K))
+    T = c32[dims[_oT]:dims[_oT] + J * K].reshape((J, K))  # (float32 values: widened where read)
     sqrt_p = cf[dims[_oSP]:dims[_oSP] + J]
     G_full = cf[dims[_oG]:dims[_oG] + K * K].reshape((K, K))
     Ydirs = cf[dims[_oY]:dims[_oY] + D * K].reshape((D, K))
@@ -802,7 +900,7 @@ def estimate_frame(img, lm, keep, use_keep, cf, ci, dims, wf, wu8, wq):
     pts = wf[dims[_wPTS]:dims[_wPTS] + 2 * J].reshape((J, 2))
     lum = wf[dims[_wLUM]:dims[_wLUM] + J]
     lv = wf[dims[_wLV]:dims[_wLV] + J]
-    I = wf[dims[_wI]:dims[_wI] + 3 * J].reshape((J, 3))
+    I = wf[dims[_wI]:dims[_wI] + 3 * J].reshape((3, J))  # the samples, RGB rows
     B4 = wf[dims[_wB4]:dims[_wB4] + 4 * K].reshape((4, K))
     G = wf[dims[_wG]:dims[_wG] + K * K].reshape((K, K))
     A = wf[dims[_wA]:dims[_wA] + K * K].reshape((K, K))
@@ -816,13 +914,12 @@ def estimate_frame(img, lm, keep, use_keep, cf, ci, dims, wf, wu8, wq):
     for i in range(8):
         res[i] = 0.0
     res[7] = np.nan
-    for i in range(lm.shape[0]):
-        if not (np.isfinite(lm[i, 0]) and np.isfinite(lm[i, 1])):
-            res[0] = _NO_FACE_CODE
-            return _NO_FACE_CODE
+    if not _all_finite2(lm):
+        res[0] = _NO_FACE_CODE
+        return _NO_FACE_CODE
 
-    # ---- points and their spread (as sample_landmarks)
-    spread = _points_spread(lm, tri, bary, pts)
+    # ---- points and their spread (as sample_landmarks; every landmark is finite)
+    spread = _points_spread_finite(lm, tri, bary, pts)
     radius = par[5] * spread
 
     # ---- footprint samples (the arithmetic of _sample_bgr_linear, in passes: the taps' byte offsets and
@@ -830,25 +927,27 @@ def estimate_frame(img, lm, keep, use_keep, cf, ci, dims, wf, wu8, wq):
     # positions)
     H, W, _ = img.shape
     flat = img.reshape(-1)
-    size = flat.shape[0]
     W3 = 3 * W
-    inb = wu8[0:J]
-    rows = wq[0:10 * J].reshape((5, 2, J))  # each tap's byte offset, replaced by 8 bytes from its two rows
-    wts = wf[dims[_wWTS]:dims[_wWTS] + 20 * J].reshape((5, 4, J))  # scratch (below: the fractions, then others)
-    spare = wf[dims[_wWTS]:]  # the whole scratch slot (the last one), reused once the tap weights are spent
-    frac = wts.reshape(-1)[:10 * J].reshape((5, 2, J))  # each tap's fx, fy (float32 values)
+    inb = wq[33 * J:34 * J]  # 1 where the point's taps lie in the image
+    pix = wq[0:15 * J].reshape((5, 3, J))  # each tap's bytes (below)
+    frac = wq[20 * J:30 * J].view(np.float32).reshape((5, 2, J))  # each tap's fx, fy
+    spare = wf[dims[_wWTS]:]  # the scratch slot (the last one)
     cx = lum  # (scratch until the samples are done) the points, or (PIXEL_CENTRE, radius 0) for a point with a
     cy = lv  # tap outside: every tap's offset lies in the image
     rj = lum0
     for j in range(J):
         xj = pts[j, 0]
         yj = pts[j, 1]
-        ok_j = (xj + radius * -1.0 - PIXEL_CENTRE >= 0.0 and yj + radius * -1.0 - PIXEL_CENTRE >= 0.0
-                and xj + radius - PIXEL_CENTRE <= W - 1 and yj + radius - PIXEL_CENTRE <= H - 1)
+        ok_j = ((xj + radius * -1.0 - PIXEL_CENTRE >= 0.0) & (yj + radius * -1.0 - PIXEL_CENTRE >= 0.0)
+                & (xj + radius - PIXEL_CENTRE <= W - 1) & (yj + radius - PIXEL_CENTRE <= H - 1))
         inb[j] = ok_j
         cx[j] = xj if ok_j else PIXEL_CENTRE
         cy[j] = yj if ok_j else PIXEL_CENTRE
         rj[j] = radius if ok_j else 0.0
+    # each tap's fractions and byte offset (vectorised; few arrays per pass, or the loop is not vectorised), then
+    # its 2 x 2 pixels' bytes as four 4-byte words (no branch: x0 <= W - 2 and y0 <= H - 2, so the bytes
+    # p + W3 - 2 .. p + W3 + 5 lie in the image; the caller keeps the image under 2 GB): the top row's
+    # B0 G0 R0 B1 and R0 B1 G1 R1, the same for the bottom
     for t in range(5):
         fxt = _FX[t]
         fyt = _FY[t]
@@ -859,31 +958,30 @@ def estimate_frame(img, lm, keep, use_keep, cf, ci, dims, wf, wu8, wq):
             y0 = min(int(y), H - 2)
             frac[t, 0, j] = np.float32(x - x0)
             frac[t, 1, j] = np.float32(y - y0)
-            rows[t, 0, j] = y0 * W3 + 3 * x0  # the byte offset, replaced by the bytes below
+            pix[t, 0, j] = np.uint32(y0 * W3 + 3 * x0)  # the byte offset, replaced by the bytes below
     for t in range(5):
         for j in range(J):
-            p = np.int64(rows[t, 0, j])
-            q = p + W3
-            if q + 8 <= size:
-                rows[t, 0, j] = _load_u64(flat, p)
-                rows[t, 1, j] = _load_u64(flat, q)
-            else:  # the image's last bytes: one at a time
-                u = np.uint64(0)
-                v = np.uint64(0)
-                for b in range(6):
-                    u |= np.uint64(flat[p + b]) << np.uint64(8 * b)
-                    v |= np.uint64(flat[q + b]) << np.uint64(8 * b)
-                rows[t, 0, j] = u
-                rows[t, 1, j] = v
-    # the weighted sums (float64 sums of float64 weights, the tap order of _sample_bgr_linear)
-    acc = wf[dims[_wACC]:dims[_wACC] + 3 * J].reshape((3, J))  # B, G, R sums
+            p = np.int64(pix[t, 0, j])
+            u = _load_u64(flat, p)  # (p + 8 <= size: the bottom row follows)
+            v = _load_u64(flat, p + W3 - 2) >> np.uint64(16)  # (ends at byte p + W3 + 5)
+            pix[t, 0, j] = np.uint32(u & np.uint64(0xFFFFFFFF))  # B0 G0 R0 B1 (top)
+            pix[t, 1, j] = np.uint32(((u >> np.uint64(32)) & np.uint64(0xFFFF))
+                                     | ((v & np.uint64(0xFFFF)) << np.uint64(16)))  # G1 R1 (top) B0 G0 (bottom)
+            pix[t, 2, j] = np.uint32((v >> np.uint64(16)) & np.uint64(0xFFFFFFFF))  # R0 B1 G1 R1 (bottom)
+    # the bilinear sums in float32 (the five taps written out: the loop vectorises over the positions)
+    acc = wq[30 * J:33 * J].view(np.float32).reshape((3, J))  # B, G, R sums
     for j in range(J):
-        b0, g0, r0 = 0.0, 0.0, 0.0  # the five taps written out (a loop over them does not vectorise)
-        b0, g0, r0 = _tap_bgr(rows[0, 0, j], rows[0, 1, j], frac[0, 0, j], frac[0, 1, j], b0, g0, r0)
-        b0, g0, r0 = _tap_bgr(rows[1, 0, j], rows[1, 1, j], frac[1, 0, j], frac[1, 1, j], b0, g0, r0)
-        b0, g0, r0 = _tap_bgr(rows[2, 0, j], rows[2, 1, j], frac[2, 0, j], frac[2, 1, j], b0, g0, r0)
-        b0, g0, r0 = _tap_bgr(rows[3, 0, j], rows[3, 1, j], frac[3, 0, j], frac[3, 1, j], b0, g0, r0)
-        b0, g0, r0 = _tap_bgr(rows[4, 0, j], rows[4, 1, j], frac[4, 0, j], frac[4, 1, j], b0, g0, r0)
+        b0, g0, r0 = np.float32(0.0), np.float32(0.0), np.float32(0.0)
+        b0, g0, r0 = _tap32(pix[0, 0, j], pix[0, 1, j], pix[0, 2, j], frac[0, 0, j], frac[0, 1, j],
+                            b0, g0, r0)
+        b0, g0, r0 = _tap32(pix[1, 0, j], pix[1, 1, j], pix[1, 2, j], frac[1, 0, j], frac[1, 1, j],
+                            b0, g0, r0)
+        b0, g0, r0 = _tap32(pix[2, 0, j], pix[2, 1, j], pix[2, 2, j], frac[2, 0, j], frac[2, 1, j],
+                            b0, g0, r0)
+        b0, g0, r0 = _tap32(pix[3, 0, j], pix[3, 1, j], pix[3, 2, j], frac[3, 0, j], frac[3, 1, j],
+                            b0, g0, r0)
+        b0, g0, r0 = _tap32(pix[4, 0, j], pix[4, 1, j], pix[4, 2, j], frac[4, 0, j], frac[4, 1, j],
+                            b0, g0, r0)
         acc[0, j] = b0
         acc[1, j] = g0
         acc[2, j] = r0
@@ -891,17 +989,22 @@ def estimate_frame(img, lm, keep, use_keep, cf, ci, dims, wf, wu8, wq):
     # of estimate_single (no branches)
     sc = np.float32(0.2 / 255.0)
     n_valid = 0
+    n_lit = 0
     for j in range(J):
-        use = (inb[j] != 0) & (keep[j] | (not use_keep))
+        use = (inb[j] != 0) & keep[j]
         i0 = np.float64(np.float32(acc[2, j] * sc)) if use else np.nan
         i1 = np.float64(np.float32(acc[1, j] * sc)) if use else np.nan
         i2 = np.float64(np.float32(acc[0, j] * sc)) if use else np.nan
         good = ((i0 < saturation) & (i0 > -0.01) & (i1 < saturation) & (i1 > -0.01) & (i2 < saturation)
                 & (i2 > -0.01))  # False for NaN
-        I[j, 0] = i0
-        I[j, 1] = i1
-        I[j, 2] = i2
-        lum[j] = par[6] * i0 + par[7] * i1 + par[8] * i2
+        I[0, j] = i0
+        I[1, j] = i1
+        I[2, j] = i2
+        lj = par[6] * i0 + par[7] * i1 + par[8] * i2
+        lum[j] = lj
+        l0 = lj if np.isfinite(lj) else 0.0
+        lum0[j] = l0
+        n_lit += 1 if l0 >= black_level else 0
         out_w[j] = 1.0 if good else 0.0
         n_valid += 1 if good else 0
 
@@ -913,13 +1016,14 @@ def estimate_frame(img, lm, keep, use_keep, cf, ci, dims, wf, wu8, wq):
         res[0] = STATUS_TOO_FEW
         return STATUS_TOO_FEW
     i = 0
-    n_lit = 0
-    for j in range(J):
-        lum0[j] = lum[j] if np.isfinite(lum[j]) else 0.0
-        n_lit += 1 if lum0[j] >= black_level else 0
-        if out_w[j] > 0:
-            lv[i] = lum[j]
-            i += 1
+    n_bad = 0
+    bad = wq[0:J]  # (the taps' words are spent) the missing positions
+    for j in range(J):  # the valid luminances and the missing positions' list (no branch)
+        use = out_w[j] > 0
+        lv[i] = lum[j]
+        i += 1 if use else 0
+        bad[n_bad] = j
+        n_bad += 0 if use else 1
     # np.sort(lum0)[k98] < black level (k98 = int(0.98 (J - 1))): the (J - k98)-th largest value is below it, i.e.
     # fewer than J - k98 values reach it
     if n_lit < dims[_KTOP]:
@@ -940,26 +1044,26 @@ def estimate_frame(img, lm, keep, use_keep, cf, ci, dims, wf, wu8, wq):
     # where missing), kept in B4[1:4] (B4[1 + c, k] = P[k, c]); the luminance's b = T^T y = P luma (y = X^T luma);
     # c = y^T y. The colour rows are needed at the chosen direction only (below): ybest . P[:, c].
     b = B4[0]
-    Tt = cf[dims[_oTt]:dims[_oTt] + K * J].reshape((K, J))
+    Tt = c32[dims[_oTt]:dims[_oTt] + K * J].reshape((K, J))
     X = wf[dims[_wACC]:dims[_wACC] + 3 * J].reshape((3, J))  # the colour rows (3, J)
     yv = lum0  # (the black test is done) y = W^(1/2) lum / scale, 0 where missing
-    for j in range(J):
-        if out_w[j] > 0:
-            wj = sqrt_p[j] / scale
-            yv[j] = lum[j] * wj
-            X[0, j] = I[j, 0] * wj
-            X[1, j] = I[j, 1] * wj
-            X[2, j] = I[j, 2] * wj
-        else:
-            yv[j] = 0.0
-            X[0, j] = 0.0
-            X[1, j] = 0.0
-            X[2, j] = 0.0
-    for k in range(K):
+    for j in range(J):  # (selects, no branch: the loop vectorises)
+        use = out_w[j] > 0
+        wj = sqrt_p[j] / scale
+        yv[j] = lum[j] * wj if use else 0.0
+        X[0, j] = I[0, j] * wj if use else 0.0
+        X[1, j] = I[1, j] * wj if use else 0.0
+        X[2, j] = I[2, j] * wj if use else 0.0
+    k = 0
+    while k + 5 <= K:  # five rows of T^T per pass over X (15 sums in registers)
+        _dot3x5(Tt, k, X, J, B4)
+        k += 5
+    while k < K:
         _dot3(Tt[k], X, J, B4, k)
+        k += 1
+    for k in range(K):
         b[k] = par[6] * B4[1, k] + par[7] * B4[2, k] + par[8] * B4[3, k]
     c0 = _dot(yv, yv, J)
-    n_bad = J - n_valid
     exact_coarse = True
     if n_bad == 0:
         Gm = G_full
@@ -969,12 +1073,10 @@ def estimate_frame(img, lm, keep, use_keep, cf, ci, dims, wf, wu8, wq):
         # G = G_full - Tb^T Tb: the missing rows gathered, their Gram matrix as one BLAS product
         scratch = spare  # (the tap weights are spent)
         Tb = scratch[:n_bad * K].reshape((n_bad, K))
-        i = 0
-        for j in range(J):
-            if out_w[j] == 0:
-                for k in range(K):
-                    Tb[i, k] = T[j, k]
-                i += 1
+        for i in range(n_bad):
+            j = bad[i]
+            for k in range(K):
+                Tb[i, k] = T[j, k]
         np.dot(Tb.T, Tb, A)
         for k in range(K):
             for l in range(K):
@@ -1002,15 +1104,15 @@ def estimate_frame(img, lm, keep, use_keep, cf, ci, dims, wf, wu8, wq):
         exact_coarse = False
         Gm = G
     else:
-        for k in range(K):
-            for l in range(K):
-                G[k, l] = 0.0
+        # the valid rows gathered, their Gram matrix as one BLAS product (was a scalar triple loop: ~150 us)
+        Tv = spare[:n_valid * K].reshape((n_valid, K))  # (the taps' scratch is spent)
+        i = 0
         for j in range(J):
             if out_w[j] > 0:
                 for k in range(K):
-                    tk = T[j, k]
-                    for l in range(K):
-                        G[k, l] += tk * T[j, l]
+                    Tv[i, k] = T[j, k]
+                i += 1
+        np.dot(Tv.T, Tv, G)
         # the grid search with this metric
         YG = spare[:D * K].reshape((D, K))  # (the tap weights are spent) Y G in one BLAS product
         np.dot(Ydirs, G, YG)
@@ -1134,6 +1236,15 @@ class FusedSingle:
         nb = np.ascontiguousarray(est.fine_nb, np.int64)
         # the padded neighbour lists repeat their first entries: the search stops at the first repeat
         cnt = np.array([next((i for i in range(1, NB) if r[i] == r[0]), NB) for r in nb], np.int64)
+        # the fine grid's rows in the order of their nearest coarse direction, so that a coarse direction's
+        # candidates lie in a few contiguous runs (its cell and its neighbours') instead of one row per cache-line
+        # group spread over the whole grid (a coarse direction's candidates span a fifth of it in the spiral's
+        # order); the lists keep their order (the same candidates in the same order: the same result)
+        owner = np.concatenate([np.argmax(est.fine_dirs[i:i + 4096] @ est.dirs.T, axis=1) for i in range(0, F, 4096)])
+        perm = np.argsort(owner, kind="stable")  # new row -> fine direction
+        inv = np.empty(F, np.int64)
+        inv[perm] = np.arange(F)
+        nb = inv[nb]
         s = est.settings
         par = np.array([s.saturation, s.black_level, s.min_valid_fraction, s.noise_sigma, est._lam_ref,
                         float(radius_per_spread), *LUMA], np.float64)
@@ -1142,21 +1253,24 @@ class FusedSingle:
         dims[[_J, _K, _D, _F, _NB]] = J, K, D, F, NB
         dims[_KTOP] = J - int(0.98 * (J - 1))
 
-        def pack(parts, dtype):
+        def pack(parts, dtype, base=0):
             out, off = [], 0
             for slot, a in parts:
                 a = np.ascontiguousarray(a, dtype).reshape(-1)
-                dims[slot] = off
+                dims[slot] = base + off
                 out.append(a)
                 off += a.size
             return np.concatenate(out) if out else np.zeros(0, dtype)
 
-        self.cf = pack([(_oT, est.T), (_oTt, est._Tt), (_oSP, est.sqrt_p), (_oG, est._G_full), (_oY, est.Ydirs),
+        # T and T^T as float32 when that is exact (their entries are float32 values; half the bytes per frame)
+        t32 = np.float32 if np.array_equal(est.T.astype(np.float32).astype(np.float64), est.T) else np.float64
+        self.c32 = pack([(_oT, est.T), (_oTt, est._Tt)], t32)
+        self.cf = pack([(_oSP, est.sqrt_p), (_oG, est._G_full), (_oY, est.Ydirs),
                         (_oYT, est.Ydirs.T), (_oCO, np.stack([est._YG0_full, est._yGy_full, est._inv_det_full,
                                                                est._inv_yy_full])),
-                        (_oYF, est.Yfine), (_oFI, np.stack([est._YG0_fine, est._yGy_fine])),
+                        (_oYF, est.Yfine[perm]), (_oFI, np.stack([est._YG0_fine, est._yGy_fine])[:, perm]),
                         (_oRD, est.ridge_diag), (_oBA, barycentric), (_oPA, par)], np.float64)
-        self.ci = pack([(_oTRI, triangles), (_oNB, nb), (_oCNT, cnt)], np.int64)
+        ci = pack([(_oTRI, triangles), (_oNB, nb), (_oCNT, cnt)], np.int64, _NDIMS)  # (after dims, below)
         # the tap weights' slot is reused once they are spent: the missing rows (n_bad K), the coarse Y G (D K),
         # the fine candidates' Y and G Y (2 NB K); so it holds the largest of these, not only the 20 J tap weights
         scratch = max(20 * J, J * K, D * K, 2 * NB * K)
@@ -1164,9 +1278,9 @@ class FusedSingle:
                  (_wI, 3 * J), (_wB4, 4 * K), (_wG, K * K), (_wA, K * K), (_wE, K), (_wYB, D),
                  (_wV1, K), (_wV2, K), (_wV3, K), (_wACC, 3 * J), (_wWTS, scratch)]
         self.wf = pack([(slot, np.zeros(n)) for slot, n in sizes], np.float64)
-        self.dims = dims
-        self.wu8 = np.zeros(J, np.uint8)
-        self.wq = np.zeros(10 * J, np.uint64)
+        self.ci = np.concatenate([dims, ci])  # the sizes and offsets, then the int64 constants: one argument
+        self.dims = dims = self.ci[:_NDIMS]
+        self.wq = np.zeros(34 * J, np.uint32)
         self.no_keep = np.ones(J, np.bool_)
         self.est = est
         self.frame_key = None  # (image shape, landmarks shape, landmarks dtype) of the last accepted frame
@@ -1203,8 +1317,5 @@ class FusedSingle:
     def run(self, image: np.ndarray, landmarks: np.ndarray, keep: np.ndarray | None) -> int:
         """One frame: (H, W, 3) uint8 C-contiguous BGR (H, W >= 2), (468, >=2) float32/float64 landmarks,
         optional (J,) bool positions to use. Returns the status (-1: non-finite landmarks)."""
-        if keep is None:
-            return int(estimate_frame(image, landmarks, self.no_keep, False, self.cf, self.ci, self.dims, self.wf,
-                                      self.wu8, self.wq))
-        return int(estimate_frame(image, landmarks, keep, True, self.cf, self.ci, self.dims, self.wf, self.wu8,
-                                  self.wq))
+        return int(estimate_frame(image, landmarks, self.no_keep if keep is None else keep, self.cf, self.c32, self.ci,
+                                  self.wf, self.wq))

@@ -279,7 +279,7 @@ class FaceLightModel:
         if key is not None and f is not None and f.est is est and key == f.frame_key and image.flags.c_contiguous:
             return f
         if not (image.ndim == 3 and image.shape[2] == 3
-                and image.shape[0] >= 2 and image.shape[1] >= 2 and image.flags.c_contiguous
+                and image.shape[0] >= 2 and image.shape[1] >= 2 and image.flags.c_contiguous and image.size < 2**31
                 and isinstance(landmarks, np.ndarray) and landmarks.dtype in (np.float32, np.float64)
                 and landmarks.ndim == 2 and landmarks.shape[0] == 468 and landmarks.shape[1] >= 2):
             return None
@@ -396,9 +396,9 @@ class FaceLightModel:
 
 
 def _fused_samples(fused) -> np.ndarray:
-    """The (J, 3) RGB samples of the last :meth:`~facelight_torch.light.kernels.FusedSingle.run` (a view into its
-    work buffer, NaN where missing; valid until the next run)."""
+    """The (J, 3) RGB samples of the last :meth:`~facelight_torch.light.kernels.FusedSingle.run` (a copy of its
+    work buffer's (3, J) rows, NaN where missing)."""
     from facelight_torch.light.kernels import _wI
 
     o = int(fused.dims[_wI])
-    return fused.wf[o:o + 3 * fused.J].reshape(fused.J, 3)
+    return np.ascontiguousarray(fused.wf[o:o + 3 * fused.J].reshape(3, fused.J).T)
