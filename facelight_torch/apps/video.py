@@ -118,7 +118,9 @@ __all__ = ["IMAGE_SUFFIXES", "FrameSource", "open_source", "VideoWriter", "resol
            "run_video", "configure_parser", "main"]
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".pgm", ".ppm", ".tif", ".tiff")
-DECODE_AHEAD = 3  # frames the pipelined loop's decode thread runs ahead of the tracker
+# frames the pipelined loop's decode thread runs ahead of the tracker: 3 cost 2-3 MB of peak RSS on the studio clip
+# (the target is 300) for no fps (lead, interleaved on the idle machine: nose 112-125 fps with 3, 122-134 with 1)
+DECODE_AHEAD = 1
 STAGES = ("decode", "track", "estimate", "filter", "render", "encode", "other")
 NO_FACE_POLICY = "face false -> light fields null; unusable estimate with a face -> held filtered light (held: true)"
 
