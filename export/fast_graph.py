@@ -83,27 +83,90 @@ from facelight_torch.light.core import C1, STATUS_NUMERICAL, STATUS_OK, STATUS_T
 
 __all__ = ["single_graph"]
 
-#: the fine grid's SH table in the graph: float32 (cast to the solve's float64 after the Gather of the 1 + n
-#: candidate rows; 4 bytes a coefficient instead of 8, what makes fine_factor 64 fit: see the module docstring)
-YTAB_DTYPE = np.float32
+#: the candidate directions in the graph: float32 (the PyTorch module's ``dirs_all``), cast to the solve's float64
+#: after the Gather of the 1 + n candidates; their SH rows are computed in the graph (:func:`_sh_factors`)
+DIRS_DTYPE = np.float32
 
 
-def _sh_table(est) -> tuple[np.ndarray, np.ndarray | None]:
-    """The SH rows of the coarse and fine directions (N, K) as the graph stores them, and the column scale that
-    restores them (or None). With :data:`YTAB_DTYPE` float32, band 1 holds the directions' components themselves
-    (float32, as the PyTorch module's ``dirs_all``) and the scale is C1 there: the graph's ``direction`` output is then
-    bit for bit the module's, and the other columns are the SH values rounded to float32."""
-    Y = est.Yall.detach().cpu().numpy().astype(np.float64)
-    if np.dtype(YTAB_DTYPE) == np.float64:
-        return Y, None
-    dirs = est.dirs_all.detach().cpu().numpy().astype(np.float64)
-    if np.abs(Y[:, 1:4] - C1 * dirs[:, [1, 2, 0]]).max() > 1e-6:
-        raise ValueError("the SH table's band 1 is not C1 (y, z, x) of its directions")
-    T = Y.astype(YTAB_DTYPE)
-    T[:, 1:4] = est.dirs_all.detach().cpu().numpy()[:, [1, 2, 0]].astype(YTAB_DTYPE)
-    scale = np.ones((1, Y.shape[1]))
-    scale[0, 1:4] = C1
-    return T, scale
+class _Poly:
+    """A polynomial in x, y, z as {(i, j, k): coefficient} (float64): enough arithmetic to run
+    :func:`~facelight_torch.light.sh_numpy.sh_columns` on symbols and read the basis' coefficients from it."""
+
+    def __init__(self, terms: dict) -> None:
+        self.t = {e: v for e, v in terms.items() if v != 0.0}
+
+    def __add__(self, o):
+        o = o if isinstance(o, _Poly) else _Poly({(0, 0, 0): float(o)})
+        t = dict(self.t)
+        for e, v in o.t.items():
+            t[e] = t.get(e, 0.0) + v
+        return _Poly(t)
+
+    __radd__ = __add__
+
+    def __neg__(self):
+        return _Poly({e: -v for e, v in self.t.items()})
+
+    def __sub__(self, o):
+        return self + (-o if isinstance(o, _Poly) else -float(o))
+
+    def __mul__(self, o):
+        if not isinstance(o, _Poly):
+            return _Poly({e: v * float(o) for e, v in self.t.items()})
+        t: dict = {}
+        for e1, v1 in self.t.items():
+            for e2, v2 in o.t.items():
+                e = (e1[0] + e2[0], e1[1] + e2[1], e1[2] + e2[2])
+                t[e] = t.get(e, 0.0) + v1 * v2
+        return _Poly(t)
+
+    __rmul__ = __mul__
+
+    def __truediv__(self, o):
+        return _Poly({e: v / float(o) for e, v in self.t.items()})
+
+
+def _sh_factors(degree: int) -> tuple[np.ndarray, np.ndarray]:
+    """Every real SH basis function of :func:`~facelight_torch.light.sh_numpy.sh_columns` (the project's one
+    definition, run on symbols) as a product ``A(x, y) B(z)``: returns A ((L + 1)^2, K), the coefficient of
+    ``x^a y^b`` (row ``a (L + 1) + b``) in column k, and B (L + 1, K), that of ``z^c``; so that the rows of
+    directions (n, 3) are ``(X ⊗ Y) A * Z B`` with X, Y, Z the powers 0..L of the components (n, L + 1).
+    Raises ValueError if a column is not such a product."""
+    from facelight_torch.light.sh_numpy import sh_columns
+
+    L = degree
+    x, y, z = (_Poly({e: 1.0}) for e in ((1, 0, 0), (0, 1, 0), (0, 0, 1)))
+    cols = sh_columns(x, y, z, L)
+    A = np.zeros(((L + 1) ** 2, len(cols)))
+    B = np.zeros((L + 1, len(cols)))
+    for k, col in enumerate(cols):
+        C = np.zeros(((L + 1) ** 2, L + 1))
+        for (a, b, cz), v in col.t.items():
+            C[a * (L + 1) + b, cz] = v
+        r0, c0 = np.unravel_index(np.abs(C).argmax(), C.shape)
+        A[:, k] = C[:, c0]
+        B[:, k] = C[r0] / C[r0, c0]
+        if np.abs(np.outer(A[:, k], B[:, k]) - C).max() > 1e-12 * np.abs(C).max():
+            raise ValueError(f"SH basis column {k} is not a product of a polynomial in (x, y) and one in z")
+    return A, B
+
+
+def _sh_rows(g: "_Builder", D, n: int, degree: int, npd):
+    """The SH rows (n, K) in the graph from gathered unit directions D (n, 3) of dtype ``npd``: the powers 0..L
+    of x, y, z (L - 1 Muls, one Concat with ones), the (x, y) monomials as one outer product, two MatMuls against
+    the constant factors of :func:`_sh_factors` and one Mul (10 nodes for L = 4)."""
+    op, c = g.op, g.const
+    L = degree
+    A, B = _sh_factors(L)
+    pw = [c(np.ones((n, 3), npd)), D]
+    for p in range(2, L + 1):
+        pw.append(op("Mul", pw[p // 2], pw[p - p // 2]))  # D^p = D^(p // 2) D^(p - p // 2)
+    Pw = op("Reshape", op("Concat", *pw, axis=1), c(np.array([n, L + 1, 3], np.int64)))  # (n, L + 1, 3)
+    X, Y, Z = op("Split", Pw, c(np.array([1, 1, 1], np.int64)), axis=2, n_out=3)  # (n, L + 1, 1) each
+    XY = op("Reshape", op("Mul", X, op("Transpose", Y, perm=[0, 2, 1])),
+            c(np.array([n, (L + 1) ** 2], np.int64)))  # (n, (L + 1)^2): x^a y^b at a (L + 1) + b
+    Zr = op("Reshape", Z, c(np.array([n, L + 1], np.int64)))
+    return op("Mul", op("MatMul", XY, c(A.astype(npd))), op("MatMul", Zr, c(B.astype(npd))))
 
 
 def _cand_table(est) -> np.ndarray:
@@ -502,12 +565,10 @@ def _general_solve(g: _Builder, est, V: dict, npd, TD, M: dict | None = None):
     ci = op("Reshape", op("Gather", c(_cand_table(est)), best, axis=0), i64(-1))  # (1 + n,)
     if _ci_needs_cast(est):
         ci = op("Cast", ci, to=TP.INT32)
-    table, colscale = _sh_table(est)
-    Yc = op("Gather", c(table), ci, axis=0)  # (1 + n, K)
-    if table.dtype != np.dtype(npd):
-        Yc = op("Cast", Yc, to=TD)
-    if colscale is not None:  # band 1 stored as the unit direction (x, y, z) -> (Y_1, Y_2, Y_3) = C1 (y, z, x)
-        Yc = op("Mul", Yc, c(colscale.astype(npd)))
+    Dc = op("Gather", c(arr("dirs_all").astype(DIRS_DTYPE)), ci, axis=0)  # (1 + n, 3)
+    if np.dtype(DIRS_DTYPE) != np.dtype(npd):
+        Dc = op("Cast", Dc, to=TD)
+    Yc = _sh_rows(g, Dc, est.cand.shape[1], est.degree, npd)  # (1 + n, K); band 1 = C1 (y, z, x) exactly
     YcT = op("Transpose", Yc, perm=[1, 0])
     GYc = op("MatMul", G, YcT)  # (K, 1 + n)
     hc = op("Slice", GYc, i64(0), i64(1), i64(0))  # (1, 1 + n)

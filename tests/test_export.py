@@ -395,18 +395,18 @@ def test_if_layout_variants_match_torch(small_model, monkeypatch, mode):
 
 
 def test_fine_factor_64_graph_is_compact_and_matches_numpy_auto(small_model):
-    """The 4x denser refinement grid (``fine_factor`` 64) in the auto graph: float32 SH rows (band 1 the
-    directions themselves) and uint16 candidate lists keep the bundled model's file near 4 MiB (float64 rows: 9.3),
-    and the graph's estimate is numpy's auto (:class:`LightEstimator`, an independent implementation) on broad,
+    """The 4x denser refinement grid (``fine_factor`` 64) in the auto graph: float32 directions whose SH rows the
+    graph computes (no SH table) and uint16 candidate lists keep the bundled model's file near 1.3 MiB (a float32
+    SH table: 4.0, float64: 9.3), and the graph's estimate is numpy's auto (:class:`LightEstimator`, an independent implementation) on broad,
     check and missing-point frames: sh, rms, confidence, status and the choice."""
     from export.cli import check_auto, check_cases
     from export.wrapper import export_estimator_bytes
 
     full = FaceLightModel.load(default_model_path()).with_settings(solver="auto", fine_factor=64)
     proto = onnx.load_from_string(export_estimator_bytes(full))
-    assert proto.ByteSize() < 4.5 * 2 ** 20
+    assert proto.ByteSize() < 1.5 * 2 ** 20
     big = max(proto.graph.initializer, key=lambda t: int(np.prod(t.dims)))
-    assert big.data_type == onnx.TensorProto.FLOAT and tuple(big.dims) == (512 * 65, full.T.shape[1])
+    assert big.data_type == onnx.TensorProto.FLOAT and tuple(big.dims) == (512 * 65, 3)
     auto = small_model.with_settings(solver="auto", fine_factor=64)
     b = export_estimator_bytes(auto)
     rng = np.random.default_rng(8)
