@@ -405,8 +405,9 @@ def test_fine_factor_64_graph_is_compact_and_matches_numpy_auto(small_model):
     full = FaceLightModel.load(default_model_path()).with_settings(solver="auto", fine_factor=64)
     proto = onnx.load_from_string(export_estimator_bytes(full))
     assert proto.ByteSize() < 1.5 * 2 ** 20
-    big = max(proto.graph.initializer, key=lambda t: int(np.prod(t.dims)))
-    assert big.data_type == onnx.TensorProto.FLOAT and tuple(big.dims) == (512 * 65, 3)
+    tables = {(tuple(t.dims), t.data_type) for t in proto.graph.initializer}
+    assert ((512 * 65, 3), onnx.TensorProto.FLOAT) in tables  # the directions, float32
+    assert not any(len(d) == 2 and d[0] == 512 * 65 and d[1] > 3 for d, _ in tables)  # no per-direction SH rows
     auto = small_model.with_settings(solver="auto", fine_factor=64)
     b = export_estimator_bytes(auto)
     rng = np.random.default_rng(8)
