@@ -83,9 +83,10 @@ from facelight_torch.light.core import C1, STATUS_NUMERICAL, STATUS_OK, STATUS_T
 
 __all__ = ["single_graph"]
 
-#: the candidate directions in the graph: float32 (the PyTorch module's ``dirs_all``), cast to the solve's float64
-#: after the Gather of the 1 + n candidates; their SH rows are computed in the graph (:func:`_sh_factors`)
-DIRS_DTYPE = np.float32
+#: the candidate directions in the graph: float64 (the numpy estimator's own; float32, 400 KB less at fine_factor
+#: 64, put 3e-7 of error on the SH rows against 6e-8 of a float32 SH table); their SH rows are computed in the
+#: graph after the Gather of the 1 + n candidates (:func:`_sh_rows`)
+DIRS_DTYPE = np.float64
 
 
 class _Poly:
@@ -153,20 +154,34 @@ def _sh_factors(degree: int) -> tuple[np.ndarray, np.ndarray]:
 
 def _sh_rows(g: "_Builder", D, n: int, degree: int, npd):
     """The SH rows (n, K) in the graph from gathered unit directions D (n, 3) of dtype ``npd``: the powers 0..L
-    of x, y, z (L - 1 Muls, one Concat with ones), the (x, y) monomials as one outer product, two MatMuls against
-    the constant factors of :func:`_sh_factors` and one Mul (10 nodes for L = 4)."""
+    of x, y, z as one (n, 3 (L + 1)) tensor (L - 1 Muls, one Concat with ones; column ``3 p + axis``), the (x, y)
+    monomials ``x^a y^b`` (a + b <= L) as the product of two column Gathers, two MatMuls against the constant
+    factors of :func:`_sh_factors` and one Mul (10 nodes for L = 4)."""
     op, c = g.op, g.const
     L = degree
     A, B = _sh_factors(L)
     pw = [c(np.ones((n, 3), npd)), D]
     for p in range(2, L + 1):
         pw.append(op("Mul", pw[p // 2], pw[p - p // 2]))  # D^p = D^(p // 2) D^(p - p // 2)
-    Pw = op("Reshape", op("Concat", *pw, axis=1), c(np.array([n, L + 1, 3], np.int64)))  # (n, L + 1, 3)
-    X, Y, Z = op("Split", Pw, c(np.array([1, 1, 1], np.int64)), axis=2, n_out=3)  # (n, L + 1, 1) each
-    XY = op("Reshape", op("Mul", X, op("Transpose", Y, perm=[0, 2, 1])),
-            c(np.array([n, (L + 1) ** 2], np.int64)))  # (n, (L + 1)^2): x^a y^b at a (L + 1) + b
-    Zr = op("Reshape", Z, c(np.array([n, L + 1], np.int64)))
-    return op("Mul", op("MatMul", XY, c(A.astype(npd))), op("MatMul", Zr, c(B.astype(npd))))
+    Pw = op("Concat", *pw, axis=1)  # (n, 3 (L + 1))
+    ab = [(a, b) for a in range(L + 1) for b in range(L + 1 - a)]
+    XY = op("Mul", op("Gather", Pw, c(np.array([3 * a for a, _ in ab], np.int64)), axis=1),
+            op("Gather", Pw, c(np.array([3 * b + 1 for _, b in ab], np.int64)), axis=1))  # (n, #ab)
+    Bp = np.zeros((3 * (L + 1), B.shape[1]))
+    Bp[2::3] = B  # the z powers' rows
+    A_ab = A[[a * (L + 1) + b for a, b in ab]]
+    return op("Mul", op("MatMul", XY, c(A_ab.astype(npd))), op("MatMul", Pw, c(Bp.astype(npd))))
+
+
+def _dirs_table(est) -> np.ndarray:
+    """The coarse and fine directions (D + F, 3) as :data:`DIRS_DTYPE`, read from band 1 of the module's float64
+    SH rows ``Yall`` ((x, y, z) = (Y_3, Y_1, Y_2) / C1; its float32 ``dirs_all`` are these rounded). Raises
+    ValueError if they are not those directions."""
+    Y = est.Yall.detach().cpu().numpy().astype(np.float64)
+    d = Y[:, [3, 1, 2]] / C1
+    if np.abs(d - est.dirs_all.detach().cpu().numpy()).max() > 1e-6 or np.abs(Y[:, 0] - Y00).max() > 1e-12:
+        raise ValueError("the estimator's SH rows are not the real SH basis of its directions dirs_all")
+    return d.astype(DIRS_DTYPE)
 
 
 def _cand_table(est) -> np.ndarray:
@@ -565,7 +580,7 @@ def _general_solve(g: _Builder, est, V: dict, npd, TD, M: dict | None = None):
     ci = op("Reshape", op("Gather", c(_cand_table(est)), best, axis=0), i64(-1))  # (1 + n,)
     if _ci_needs_cast(est):
         ci = op("Cast", ci, to=TP.INT32)
-    Dc = op("Gather", c(arr("dirs_all").astype(DIRS_DTYPE)), ci, axis=0)  # (1 + n, 3)
+    Dc = op("Gather", c(_dirs_table(est)), ci, axis=0)  # (1 + n, 3)
     if np.dtype(DIRS_DTYPE) != np.dtype(npd):
         Dc = op("Cast", Dc, to=TD)
     Yc = _sh_rows(g, Dc, est.cand.shape[1], est.degree, npd)  # (1 + n, K); band 1 = C1 (y, z, x) exactly

@@ -395,8 +395,8 @@ def test_if_layout_variants_match_torch(small_model, monkeypatch, mode):
 
 
 def test_fine_factor_64_graph_is_compact_and_matches_numpy_auto(small_model):
-    """The 4x denser refinement grid (``fine_factor`` 64) in the auto graph: float32 directions whose SH rows the
-    graph computes (no SH table) and uint16 candidate lists keep the bundled model's file near 1.3 MiB (a float32
+    """The 4x denser refinement grid (``fine_factor`` 64) in the auto graph: float64 directions whose SH rows the
+    graph computes (no SH table) and uint16 candidate lists keep the bundled model's file near 1.6 MiB (a float32
     SH table: 4.0, float64: 9.3), and the graph's estimate is numpy's auto (:class:`LightEstimator`, an independent implementation) on broad,
     check and missing-point frames: sh, rms, confidence, status and the choice."""
     from export.cli import check_auto, check_cases
@@ -404,9 +404,9 @@ def test_fine_factor_64_graph_is_compact_and_matches_numpy_auto(small_model):
 
     full = FaceLightModel.load(default_model_path()).with_settings(solver="auto", fine_factor=64)
     proto = onnx.load_from_string(export_estimator_bytes(full))
-    assert proto.ByteSize() < 1.5 * 2 ** 20
+    assert proto.ByteSize() < 1.8 * 2 ** 20
     tables = {(tuple(t.dims), t.data_type) for t in proto.graph.initializer}
-    assert ((512 * 65, 3), onnx.TensorProto.FLOAT) in tables  # the directions, float32
+    assert ((512 * 65, 3), onnx.TensorProto.DOUBLE) in tables  # the directions, float64
     assert not any(len(d) == 2 and d[0] == 512 * 65 and d[1] > 3 for d, _ in tables)  # no per-direction SH rows
     auto = small_model.with_settings(solver="auto", fine_factor=64)
     b = export_estimator_bytes(auto)
