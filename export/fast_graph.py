@@ -173,6 +173,33 @@ def _sh_rows(g: "_Builder", D, n: int, degree: int, npd):
     return op("Mul", op("MatMul", XY, c(A_ab.astype(npd))), op("MatMul", Pw, c(Bp.astype(npd))))
 
 
+#: the largest float32 SH table of the coarse and fine directions the graph stores (:func:`_sh_table`; 870 KB at
+#: ``fine_factor`` 16): above it (3.3 MB at 64) the candidates' SH rows are computed from their directions
+#: (:func:`_sh_rows`), which costs 13-15 us a frame (10 nodes; 3.5-4 % of the ff16 graph's hot call, measured)
+SH_TABLE_MAX_BYTES = 1 << 20
+
+
+def _computes_sh(est) -> bool:
+    """Whether the graph computes the candidates' SH rows (the table would exceed :data:`SH_TABLE_MAX_BYTES`)."""
+    return est.Yall.shape[0] * est.Yall.shape[1] * 4 > SH_TABLE_MAX_BYTES
+
+
+def _sh_table(est) -> tuple[np.ndarray, np.ndarray]:
+    """The SH rows of the coarse and fine directions (N, K) as the graph stores them, and the column scale that
+    restores them: float32, band 1 holds the directions' components themselves (float32, as the PyTorch module's
+    ``dirs_all``) and the scale is C1 there: the graph's ``direction`` output is then
+    bit for bit the module's, and the other columns are the SH values rounded to float32."""
+    Y = est.Yall.detach().cpu().numpy().astype(np.float64)
+    dirs = est.dirs_all.detach().cpu().numpy().astype(np.float64)
+    if np.abs(Y[:, 1:4] - C1 * dirs[:, [1, 2, 0]]).max() > 1e-6:
+        raise ValueError("the SH table's band 1 is not C1 (y, z, x) of its directions")
+    T = Y.astype(np.float32)
+    T[:, 1:4] = est.dirs_all.detach().cpu().numpy()[:, [1, 2, 0]].astype(np.float32)
+    scale = np.ones((1, Y.shape[1]))
+    scale[0, 1:4] = C1
+    return T, scale
+
+
 def _dirs_table(est) -> np.ndarray:
     """The coarse and fine directions (D + F, 3) as :data:`DIRS_DTYPE`, read from band 1 of the module's float64
     SH rows ``Yall`` ((x, y, z) = (Y_3, Y_1, Y_2) / C1; its float32 ``dirs_all`` are these rounded). Raises
@@ -580,10 +607,17 @@ def _general_solve(g: _Builder, est, V: dict, npd, TD, M: dict | None = None):
     ci = op("Reshape", op("Gather", c(_cand_table(est)), best, axis=0), i64(-1))  # (1 + n,)
     if _ci_needs_cast(est):
         ci = op("Cast", ci, to=TP.INT32)
-    Dc = op("Gather", c(_dirs_table(est)), ci, axis=0)  # (1 + n, 3)
-    if np.dtype(DIRS_DTYPE) != np.dtype(npd):
-        Dc = op("Cast", Dc, to=TD)
-    Yc = _sh_rows(g, Dc, est.cand.shape[1], est.degree, npd)  # (1 + n, K); band 1 = C1 (y, z, x) exactly
+    if _computes_sh(est):  # the candidates' SH rows from their directions (no per-direction table)
+        Dc = op("Gather", c(_dirs_table(est)), ci, axis=0)  # (1 + n, 3)
+        if np.dtype(DIRS_DTYPE) != np.dtype(npd):
+            Dc = op("Cast", Dc, to=TD)
+        Yc = _sh_rows(g, Dc, est.cand.shape[1], est.degree, npd)  # (1 + n, K); band 1 = C1 (y, z, x) exactly
+    else:
+        table, colscale = _sh_table(est)
+        Yc = op("Gather", c(table), ci, axis=0)  # (1 + n, K)
+        if table.dtype != np.dtype(npd):
+            Yc = op("Cast", Yc, to=TD)
+        Yc = op("Mul", Yc, c(colscale.astype(npd)))  # band 1 stored as (x, y, z): (Y_1, Y_2, Y_3) = C1 (y, z, x)
     YcT = op("Transpose", Yc, perm=[1, 0])
     GYc = op("MatMul", G, YcT)  # (K, 1 + n)
     hc = op("Slice", GYc, i64(0), i64(1), i64(0))  # (1, 1 + n)

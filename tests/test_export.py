@@ -394,6 +394,24 @@ def test_if_layout_variants_match_torch(small_model, monkeypatch, mode):
     assert all(v <= 1e-4 for v in worst.values())
 
 
+def test_computed_sh_rows_match_torch_at_fine_factor_16(small_model, monkeypatch):
+    """The candidates' SH rows computed in the graph from their directions (what ``fine_factor`` 64 ships; forced
+    here on the default grid, which stores its SH table) pass the export check against PyTorch on frames of both
+    kinds, with the direction bit for bit."""
+    from export import fast_graph
+    from export.cli import check_cases, check_estimator
+    from export.wrapper import export_estimator_bytes
+
+    monkeypatch.setattr(fast_graph, "SH_TABLE_MAX_BYTES", 0)
+    b = export_estimator_bytes(small_model)
+    dims = {tuple(t.dims) for t in onnx.load_from_string(b).graph.initializer}
+    assert not any(len(d) == 2 and d[0] == 512 * 17 and d[1] > 3 for d in dims)  # no per-direction SH rows
+    worst = check_estimator(b, small_model, check_cases(small_model, np.random.default_rng(4), n_random=8, yale=False))
+    assert worst.pop("all_valid") >= 1 and worst.pop("missing") >= 1
+    assert worst["direction"] == 0.0
+    assert all(v <= 1e-4 for v in worst.values())
+
+
 def test_fine_factor_64_graph_is_compact_and_matches_numpy_auto(small_model):
     """The 4x denser refinement grid (``fine_factor`` 64) in the auto graph: float64 directions whose SH rows the
     graph computes (no SH table) and uint16 candidate lists keep the bundled model's file near 1.6 MiB (a float32
