@@ -20,15 +20,23 @@ is one Gather of a packed vector (finiteness test by IsNaN of its sum, cast, zer
 works on the 3 distinct x and 3 distinct y tap coordinates (2, 3, J) and spreads them to the 20 corner-taps
 with two Gathers.
 
-Tables: the SH rows of the 512 coarse and ``fine_factor x 512`` fine directions are float32 (:data:`YTAB_DTYPE`;
-cast to float64 after the Gather of the 1 + n candidate rows), band 1 stored as the directions' own float32
-components (scaled by C1 after the Gather, so the ``direction`` output is bit for bit the module's); the
-candidate lists int32, or uint16 when they would exceed 256 KiB. With the default grid (``fine_factor`` 16) the
-file is 1.6 MB (was 2.9: float64 SH rows and a separate direction table); with ``fine_factor`` 64, 4.2 MB (was
-9.6). Parity held on both bundled models: export check cases, and 1050 video frames (200 studio, 150 demo, each
-also with 15 % of the points NaN and 1.3x brighter) against the module: default model max 5.6e-7 relative on
-``sh``, status and direction identical; the synthetic-only model has one near-tie direction flip in the 1050
-(input 386: 8.6e-2 on ``sh``), the same input and figure with main's float64-table graph, so not from the table.
+Tables: while the SH rows of the 512 coarse and ``fine_factor x 512`` fine directions fit in 1 MiB as float32
+(:data:`SH_TABLE_MAX_BYTES`; the default ``fine_factor`` 16: 870 KB) the graph stores them (cast to float64 after
+the Gather of the 1 + n candidate rows), band 1 as the directions' own float32 components (scaled by C1 after the
+Gather, so the ``direction`` output is bit for bit the module's); above it (``fine_factor`` 64: 3.3 MB) it stores
+the directions (float64, (D + F, 3), 800 KB at 64) and computes the candidates' rows (:func:`_sh_rows`: powers,
+the (x, y) monomials by two column Gathers, two MatMuls against factors ``A(x, y) B(z)`` read from
+:func:`~facelight_torch.light.sh_numpy.sh_columns` run on symbols, one Mul; 10 nodes; band 1 is C1 (y, z, x)
+exactly, so the direction stays bit for bit). The candidate lists are int32, or uint16 when they would exceed
+256 KiB. Files (solver auto): ``fine_factor`` 16 1.54 MiB; 64 1.64 MiB (a float32 table: 4.04; float64 rows: 9.3).
+Computing the rows costs (``export.runtime --compare``, demo input, load 0.6-0.8): +13-15 us hot at 16 (3.5-4 %,
+so the table stays there), +32 us at 64 (473 against 441 us); peak RSS of ``facelight run`` on the studio clip at
+64: 296.5-297.9 MB (the 16 file 296.2-298.6, interleaved). Export check with computed rows: sh 7.9e-8 (16, forced)
+and 9.8e-8 (64) relative, direction identical. Parity with the float32 table held on both bundled models: export
+check cases, and 1050 video frames (200 studio, 150 demo, each also with 15 % of the points NaN and 1.3x brighter)
+against the module: default model max 5.6e-7 relative on ``sh``, status and direction identical; the
+synthetic-only model has one near-tie direction flip in the 1050 (input 386: 8.6e-2 on ``sh``), the same input
+and figure with main's float64-table graph, so not from the table.
 
 The metric's terms (G, ``h = Y G e0``, ``q = diag(Y G Y^T)``, the 2x2 determinants, ``sqrt(rel) / J``) come
 from an ``If`` on "every position valid" (:data:`IF_MODE` ``"metric"``): the all-valid branch has no nodes (its

@@ -415,8 +415,8 @@ def test_computed_sh_rows_match_torch_at_fine_factor_16(small_model, monkeypatch
 def test_fine_factor_64_graph_is_compact_and_matches_numpy_auto(small_model):
     """The 4x denser refinement grid (``fine_factor`` 64) in the auto graph: float64 directions whose SH rows the
     graph computes (no SH table) and uint16 candidate lists keep the bundled model's file near 1.6 MiB (a float32
-    SH table: 4.0, float64: 9.3), and the graph's estimate is numpy's auto (:class:`LightEstimator`, an independent implementation) on broad,
-    check and missing-point frames: sh, rms, confidence, status and the choice."""
+    SH table: 4.0, float64: 9.3), and the graph's estimate is numpy's auto (:class:`LightEstimator`, an independent
+    implementation) on broad, check and missing-point frames: sh, rms, confidence, status and the choice."""
     from export.cli import check_auto, check_cases
     from export.wrapper import export_estimator_bytes
 
