@@ -17,6 +17,9 @@ fit:
   black_level: 0.035
 estimator:
   solver: single
+  # the refinement grid 4x denser (1.1 deg; issue 13 round 6): CV pooled 6.557 -> 6.52 (this recipe re-fitted with
+  # it: 6.53), demo raw frame-to-frame 1.66 -> 1.19 deg; its graph computes the fine rows' SH (1.6 MiB, not 4.0)
+  fine_factor: 64
 refine:
   enabled: true
   steps: 300
