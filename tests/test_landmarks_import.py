@@ -1,6 +1,7 @@
 """The lean MediaPipe import of ``landmarks.mediapipe_solution`` (no matplotlib) gives FaceMesh the same
 landmarks as a plain ``import mediapipe``: the reference is MediaPipe's own package import, in a fresh interpreter
-each (with face_mesh alone registered, FaceMesh silently missed some of these Yale-preset renders)."""
+each (with face_mesh alone registered, FaceMesh silently missed some of these Yale-preset renders), and the
+same protobuf modules registered without the other solutions' code."""
 from __future__ import annotations
 
 import os
@@ -22,6 +23,13 @@ for i, im in enumerate(images):
     if p is not None:
         out[i] = p[:, :2]
 np.save(sys.argv[3], out)
+pb2 = lambda: {m for m in sys.modules if m.startswith("mediapipe") and m.endswith("_pb2")}
+before, code = pb2(), ("urllib.request" in sys.modules, "attr" in sys.modules)
+import importlib
+for name in ("face_detection", "face_mesh", "hands", "holistic", "objectron", "pose", "selfie_segmentation"):
+    importlib.import_module("mediapipe.python.solutions." + name)
+print(" ".join(sorted(pb2() - before)) or "-")  # protobuf modules the solutions' code registers beyond those
+print(*code)
 print("matplotlib" in sys.modules)
 """
 
@@ -45,7 +53,11 @@ def test_lean_mediapipe_import_gives_the_plain_imports_landmarks(sfm_dir, tmp_pa
         res = subprocess.run([sys.executable, "-c", CODE, mode, str(tmp_path / "images.npz"),
                               str(tmp_path / f"{mode}.npy")], capture_output=True, text=True, env=env, timeout=300)
         assert res.returncode == 0, res.stderr[-2000:]
-        got[mode] = (np.load(tmp_path / f"{mode}.npy"), res.stdout.strip().splitlines()[-1])
-    assert got["lean"][1] == "False" and got["plain"][1] == "True"  # the lean import leaves matplotlib out
+        got[mode] = (np.load(tmp_path / f"{mode}.npy"), *res.stdout.strip().splitlines()[-3:])
+    assert got["lean"][3] == "False" and got["plain"][3] == "True"  # the lean import leaves matplotlib out
+    # every protobuf module of the solutions registered before FaceMesh ran (the other solutions' *_pb2), without
+    # those solutions' code (urllib, attr)
+    assert got["lean"][1] == "-" and got["plain"][1] == "-"
+    assert got["lean"][2] == "False False" and got["plain"][2] == "True True"
     assert np.isfinite(got["plain"][0]).all()  # every render has a face
     assert np.array_equal(got["lean"][0], got["plain"][0])

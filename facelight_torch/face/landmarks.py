@@ -48,9 +48,11 @@ def mediapipe_solution(name: str):
     loop never uses). Here the two packages are registered as package modules that have not run their
     ``__init__`` (their ``__path__`` only), and then everything that ``__init__`` would import is imported except
     the two drawing modules (whose own protobuf formats are imported instead) and the Tasks API (0.3-0.6 s; it
-    is imported on first use of ``mediapipe.tasks``): every solution. That matters: the solutions' graphs read
-    calculator options whose protobuf types other solutions' modules register; with face_mesh alone FaceMesh
-    silently misses faces (6 of 128 Yale-preset renders). Anything else asked of the packages later is imported
+    is imported on first use of ``mediapipe.tasks``), and of the solutions face_detection and face_mesh. That the
+    others' protobuf types are registered matters: the solutions' graphs read calculator options whose protobuf
+    types other solutions' modules register; with face_mesh alone FaceMesh silently misses faces (6 of 128
+    Yale-preset renders). So the other solutions' ``*_pb2`` modules are imported, not their code (which
+    brings ``urllib``, ``http``, ``ssl``, ``email`` and ``attr``: 4 MB of resident memory). Anything else asked of the packages later is imported
     on first use (module ``__getattr__``: ``mediapipe.<x>`` runs the real package ``__init__`` then,
     ``mediapipe.solutions.<x>`` imports that solution). When ``mediapipe``
     is already imported the ordinary module is used. ``tests/test_landmarks_import.py`` checks the landmarks equal
@@ -130,9 +132,17 @@ def facemesh_triangles() -> np.ndarray:
 
 
 _MEDIAPIPE_EAGER = tuple(f"mediapipe.python.solutions.{m}" for m in (
-    "face_detection", "face_mesh", "face_mesh_connections", "hands", "hands_connections", "holistic", "objectron",
-    "pose", "selfie_segmentation")) + tuple(f"mediapipe.framework.formats.{m}" for m in (
-        "detection_pb2", "landmark_pb2", "location_data_pb2"))
+    "face_detection", "face_mesh", "face_mesh_connections")) + tuple(f"mediapipe.framework.formats.{m}" for m in (
+        "detection_pb2", "landmark_pb2", "location_data_pb2")) + tuple(f"mediapipe.{m}_pb2" for m in (
+    # the protobuf types the other solutions' modules (hands, holistic, objectron, pose, selfie_segmentation)
+    # register, without those modules (their code, download_utils' urllib / http / ssl / email, attr: 4 MB of
+    # resident memory in the video loop, issue 12): the same descriptor pool (tests/test_landmarks_import.py)
+    "calculators.image.warp_affine_calculator", "calculators.tensor.tensors_to_floats_calculator",
+    "calculators.tensor.tensors_to_segmentation_calculator", "calculators.util.collection_has_min_size_calculator",
+    "calculators.util.detection_label_id_to_text_calculator", "calculators.util.landmark_projection_calculator",
+    "calculators.util.local_file_contents_calculator", "calculators.util.visibility_smoothing_calculator",
+    "framework.tool.switch_container", "modules.holistic_landmark.calculators.roi_tracking_calculator",
+    "modules.objectron.calculators.frame_annotation_to_rect_calculator"))
 
 
 _FACE_MESH_CLASS = None
