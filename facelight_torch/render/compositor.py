@@ -244,7 +244,7 @@ class Compositor:
         self.vw, self.vh = min(int(roi_size), self.width), min(int(roi_size), self.height)
         # the EGL context pyrender's OffscreenRenderer would create, without pyrender; the drawing is raw GL
         self._renderer = EGLContext()
-        from OpenGL import GL
+        from facelight_torch.render import gl as GL
 
         nt = blocks_of(self.K)
         self._prog = link_program(PRT_VERTEX_SHADER.replace("NT", str(nt)), COLOUR_FRAGMENT_SHADER)
@@ -295,7 +295,7 @@ class Compositor:
                     an.shadow.delete()
             self._proxy.delete()
             self._fb.delete()
-            from OpenGL import GL
+            from facelight_torch.render import gl as GL
 
             GL.glDeleteProgram(self._prog)
             GL.glDeleteProgram(self._depth_prog)
@@ -437,7 +437,7 @@ class Compositor:
         mvp, s, rw, rh = self._mvp(R, t, box, self.vw, self.vh)
         pack_light(self._e_sfm, self.K, out=self._light)
         t1 = time.perf_counter()
-        from OpenGL import GL
+        from facelight_torch.render import gl as GL
 
         self._renderer.make_current()
         self._resolve()  # the previous frame's drawing leaves the MSAA framebuffer for its resolve target
@@ -526,7 +526,7 @@ class Compositor:
             layer = self._shadow_for(self._assets[asset.name])
             layer.submit(self._r_sfm, np.asarray(translation, np.float64).reshape(3), self._e_sfm, self.gamma, slot)
             self._shadow_pending[slot] = layer
-        from OpenGL import GL
+        from facelight_torch.render import gl as GL
 
         GL.glFlush()  # start the rasteriser threads now
         self._shadow_ms[slot] = 1e3 * (time.perf_counter() - t0)

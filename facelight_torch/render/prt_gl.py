@@ -270,7 +270,7 @@ def uniform_matrix(loc: int, m: np.ndarray) -> None:
     Example:
         >>> ctx = EGLContext()
         >>> prog = link_program(PRT_VERTEX_SHADER.replace("NT", "3"), COLOUR_FRAGMENT_SHADER)
-        >>> from OpenGL import GL
+        >>> from facelight_torch.render import gl as GL
         >>> GL.glUseProgram(prog)
         >>> loc = GL.glGetUniformLocation(prog, "mvp")
         >>> uniform_matrix(loc, np.arange(16, dtype=np.float32).reshape(4, 4))
@@ -301,7 +301,7 @@ def begin_draw(fb: "Framebuffer", w: int, h: int, program: int, loc: dict, mvp: 
     ``mvp`` (4, 4) float32, ``light`` (NT, 3, 3) float32 (:func:`pack_light`) and ``inv_gamma`` (1 for
     ``gamma`` None). ``loc`` maps those uniform names to their locations. Needs a current GL context.
     """
-    from OpenGL import GL
+    from facelight_torch.render import gl as GL
 
     fb.begin(w, h)
     GL.glEnable(GL.GL_DEPTH_TEST)
@@ -315,7 +315,7 @@ def begin_draw(fb: "Framebuffer", w: int, h: int, program: int, loc: dict, mvp: 
 
 
 def _compile(kind: int, src: str) -> int:
-    from OpenGL import GL
+    from facelight_torch.render import gl as GL
 
     sh = GL.glCreateShader(kind)
     GL.glShaderSource(sh, src)
@@ -329,7 +329,7 @@ def _compile(kind: int, src: str) -> int:
 
 def link_program(vertex_src: str, fragment_src: str) -> int:
     """Compile and link a GLSL program (in the current context); returns its id. Raises :class:`GLError`."""
-    from OpenGL import GL
+    from facelight_torch.render import gl as GL
 
     vs = _compile(GL.GL_VERTEX_SHADER, vertex_src)
     fs = _compile(GL.GL_FRAGMENT_SHADER, fragment_src)
@@ -356,7 +356,7 @@ class Framebuffer:
     """
 
     def __init__(self, width: int, height: int, samples: int = 4) -> None:
-        from OpenGL import GL
+        from facelight_torch.render import gl as GL
 
         self.width, self.height, self.samples = int(width), int(height), int(samples)
         self._rbs = []
@@ -367,7 +367,7 @@ class Framebuffer:
         GL.glBindFramebuffer(GL.GL_FRAMEBUFFER, 0)
 
     def _make(self, samples: int, depth: bool = True) -> int:
-        from OpenGL import GL
+        from facelight_torch.render import gl as GL
 
         fb = int(GL.glGenFramebuffers(1))
         GL.glBindFramebuffer(GL.GL_FRAMEBUFFER, fb)
@@ -391,7 +391,7 @@ class Framebuffer:
         rejected by clipping, before triangle setup: llvmpipe sets up and bins every triangle inside the
         viewport, scissored or not), clear it to (0, 0, 0, 0) and depth 1 (multisampled: the box, scissored;
         else the whole buffer, which llvmpipe clears without drawing)."""
-        from OpenGL import GL
+        from facelight_torch.render import gl as GL
 
         GL.glBindFramebuffer(GL.GL_DRAW_FRAMEBUFFER, self.fb)
         GL.glViewport(0, self.height - h, w, h)
@@ -408,7 +408,7 @@ class Framebuffer:
         while len(self._resolves) <= i:
             if self.samples <= 1:
                 raise InputError("a framebuffer without MSAA has one target (use a second framebuffer)")
-            from OpenGL import GL
+            from facelight_torch.render import gl as GL
 
             self._resolves.append(self._make(0, depth=False))
             GL.glBindFramebuffer(GL.GL_FRAMEBUFFER, 0)
@@ -418,7 +418,7 @@ class Framebuffer:
         """Queue the resolve of the top-left w x h pixels (multisampled -> single-sampled into resolve target
         ``target``; nothing without MSAA) without waiting for it: :meth:`read` with ``resolved=True`` then only
         reads. With two targets, the next frame can be drawn while the previous one waits to be read."""
-        from OpenGL import GL
+        from facelight_torch.render import gl as GL
 
         GL.glDisable(GL.GL_SCISSOR_TEST)
         dst = self._target(target)
@@ -436,7 +436,7 @@ class Framebuffer:
         w x h pixels: (h, w, 4) uint8 RGBA, top row first (a view of a reused buffer, valid until the next
         read; ``flip=False``: the contiguous buffer itself, bottom row first, as GL stores it). Waits for the
         drawing to finish."""
-        from OpenGL import GL
+        from facelight_torch.render import gl as GL
 
         if not resolved:
             self.resolve_box(w, h, target)
@@ -449,7 +449,7 @@ class Framebuffer:
         return buf[::-1] if flip else buf
 
     def delete(self) -> None:
-        from OpenGL import GL
+        from facelight_torch.render import gl as GL
 
         fbs = {self.fb, *self._resolves}
         GL.glDeleteFramebuffers(len(fbs), np.array(sorted(fbs), np.uint32))
@@ -518,7 +518,7 @@ class MeshBuffers:
     """
 
     def __init__(self, attributes: list[tuple[int, np.ndarray]], faces: np.ndarray) -> None:
-        from OpenGL import GL
+        from facelight_torch.render import gl as GL
 
         cols, layout = [], []
         V = None
@@ -553,14 +553,14 @@ class MeshBuffers:
         GL.glBindBuffer(GL.GL_ARRAY_BUFFER, 0)
 
     def draw(self) -> None:
-        from OpenGL import GL
+        from facelight_torch.render import gl as GL
 
         GL.glBindVertexArray(self.vao)
         GL.glDrawElements(GL.GL_TRIANGLES, self.count, GL.GL_UNSIGNED_INT, None)
         GL.glBindVertexArray(0)
 
     def delete(self) -> None:
-        from OpenGL import GL
+        from facelight_torch.render import gl as GL
 
         GL.glDeleteVertexArrays(1, np.array([self.vao], np.uint32))
         GL.glDeleteBuffers(2, np.array([self.vbo, self.ebo], np.uint32))
@@ -738,8 +738,7 @@ class ClusteredMesh:
     def draw(self, selected: np.ndarray) -> None:
         """Draw the triangles of the selected clusters, ``selected`` (k,) bool (:meth:`select`): runs of
         consecutive clusters, one ``glMultiDrawElements``."""
-        from OpenGL.raw.GL.VERSION.GL_1_4 import glMultiDrawElements
-        from OpenGL import GL
+        from facelight_torch.render import gl as GL
 
         sel = np.asarray(selected, bool)
         self.drawn = 0
@@ -757,7 +756,7 @@ class ClusteredMesh:
             if cull:  # a closed surface seen from outside: every ray meets a front face of it first
                 GL.glEnable(GL.GL_CULL_FACE)
                 GL.glCullFace(GL.GL_BACK)
-            glMultiDrawElements(GL.GL_TRIANGLES, counts, GL.GL_UNSIGNED_INT, offsets, n)
+            GL.glMultiDrawElements(GL.GL_TRIANGLES, counts, GL.GL_UNSIGNED_INT, offsets, n)
             if cull:
                 GL.glDisable(GL.GL_CULL_FACE)
         GL.glBindVertexArray(0)

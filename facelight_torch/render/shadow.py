@@ -298,7 +298,7 @@ class ShadowLayer:
 
     def __init__(self, st: ShadowTransfer, width: int, height: int, focal: float, size: int = 128,
                  znear: float = 10.0, zfar: float = 1e4) -> None:
-        from OpenGL import GL
+        from facelight_torch.render import gl as GL
 
         from facelight_torch.render.prt_gl import (COLOUR_FRAGMENT_SHADER, Framebuffer, MeshBuffers, blocks_of,
                                                    link_program, vertex_cache_order)
@@ -367,7 +367,7 @@ class ShadowLayer:
         box = self._box(R, t)
         if box is None:
             return
-        from OpenGL import GL
+        from facelight_torch.render import gl as GL
 
         from facelight_torch.render.prt_gl import begin_draw, box_projection, pack_light, uniform_matrix
 
@@ -434,7 +434,7 @@ class ShadowLayer:
         return frame_bgr
 
     def delete(self) -> None:
-        from OpenGL import GL
+        from facelight_torch.render import gl as GL
 
         if self._mesh is not None:
             self._mesh.delete()
