@@ -14,7 +14,6 @@ Example:
 from __future__ import annotations
 
 import dataclasses
-import difflib
 import os
 import types
 import typing
@@ -22,7 +21,6 @@ from dataclasses import dataclass, fields, is_dataclass
 from pathlib import Path
 from typing import Any, Literal, TypeVar, get_args, get_origin, get_type_hints
 
-import yaml
 from facelight_torch.errors import ConfigError
 from facelight_torch.paths import REPO_DIR
 
@@ -63,6 +61,8 @@ def _convert(tp: Any, value: Any, where: str) -> Any:
     if origin is Literal:
         allowed = get_args(tp)
         if value not in allowed:
+            import difflib
+
             hint = difflib.get_close_matches(str(value), [str(a) for a in allowed], n=1)
             extra = f" (did you mean {hint[0]!r}?)" if hint else ""
             raise ConfigError(f"{where}: {value!r} is not one of {list(allowed)}{extra}")
@@ -118,6 +118,8 @@ def from_dict(cls: type[T], data: Any, where: str = "") -> T:
     names = {f.name: f for f in fields(cls)}
     for key in data:
         if key not in names:
+            import difflib
+
             hint = difflib.get_close_matches(str(key), list(names), n=1)
             extra = f" (did you mean {hint[0]!r}?)" if hint else ""
             loc = f"{where}: " if where else ""
@@ -148,6 +150,8 @@ def load_config(cls: type[T], path: str | os.PathLike) -> T:
         raise ConfigError(f"{p}: config file not found") from None
     except OSError as e:
         raise ConfigError(f"{p}: cannot read config: {e.strerror or e}") from None
+    import yaml  # here, not at the top: the video loop imports this module (shared_dir) but reads no YAML
+
     try:
         data = yaml.safe_load(text)
     except yaml.YAMLError as e:

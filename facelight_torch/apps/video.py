@@ -115,12 +115,16 @@ from facelight_torch.errors import FacelightError, InputError, ModelFileError
 from facelight_torch.paths import DATA_DIR, MODELS_DIR
 
 __all__ = ["IMAGE_SUFFIXES", "FrameSource", "open_source", "VideoWriter", "resolve_model", "gamma_lut",
-           "run_video", "configure_parser", "main"]
+           "run_video", "progress_bar", "configure_parser", "main"]
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".pgm", ".ppm", ".tif", ".tiff")
 # frames the pipelined loop's decode thread runs ahead of the tracker: 3 cost 2-3 MB of peak RSS on the studio clip
 # (the target is 300) for no fps (lead, interleaved on the idle machine: nose 112-125 fps with 3, 122-134 with 1)
 DECODE_AHEAD = 1
+# frames waiting for the pipelined loop's encoder thread (each holds its decoded picture): 2, not the writer's 4
+ENCODE_QUEUE = 2
+# the decoder's own threads: 1 (FFmpeg's AUTO took 3 frame threads here: the same frames and CPU, 1.7 MB more)
+DECODER_THREADS = 1
 STAGES = ("decode", "track", "estimate", "filter", "render", "encode", "other")
 NO_FACE_POLICY = "face false -> light fields null; unusable estimate with a face -> held filtered light (held: true)"
 
@@ -190,7 +194,7 @@ def _open_video(path: Path) -> FrameSource:
         container.close()
         raise InputError(f"{path}: no video stream (not a video file)")
     stream = container.streams.video[0]
-    stream.thread_type = "AUTO"
+    stream.codec_context.thread_count = DECODER_THREADS  # the pipelined loop decodes on a thread of its own
     fps = float(stream.average_rate) if stream.average_rate else 30.0
     count = int(stream.frames) if stream.frames else None
     tb = float(stream.time_base) if stream.time_base else None
@@ -753,9 +757,7 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
     total = src.count if max_frames is None else (min(src.count, max_frames) if src.count else max_frames)
     bar = None
     if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=total, unit="frame", desc="facelight run", file=sys.stderr, dynamic_ncols=True)
+        bar = progress_bar()(total=total, unit="frame", desc="facelight run", file=sys.stderr, dynamic_ncols=True)
     ms = {k: [] for k in STAGES}
     cpu = dict.fromkeys(STAGES, 0.0)  # thread CPU ms per stage, summed, on the thread that runs it
     render_parts: dict[str, list[float]] = {}
@@ -777,7 +779,7 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
             writer = None
             if video:
                 p_mp4 = stack.enter_context(atomic_path(out / "augmented.mp4"))
-                writer = VideoWriter(p_mp4, W, H, src.fps, threaded=True)
+                writer = VideoWriter(p_mp4, W, H, src.fps, threaded=True, queue_size=ENCODE_QUEUE)
                 stack.callback(writer.close)
             jf = stack.enter_context(open(p_json, "w", encoding="utf-8"))
             t_loop = time.perf_counter()
@@ -928,6 +930,47 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
         if comp is not None:
             comp.close()
     return summary
+
+
+def progress_bar():
+    """tqdm's bar class (``tqdm.std.tqdm``), lean: 3.8 MB less resident memory in the video loop (issue 12).
+
+    When nothing has imported tqdm yet, the ``tqdm`` package is registered without running its ``__init__`` (as
+    :func:`facelight_torch.face.landmarks.mediapipe_solution` does for MediaPipe): that ``__init__`` imports
+    ``tqdm.cli`` and ``tqdm.version``, whose ``importlib.metadata.version("tqdm")`` brings email, csv, zipfile and
+    a scan of the installed packages (2.5 MB) for a version string; anything else asked of the package later runs
+    the real ``__init__`` then (module ``__getattr__``). And when no bar has made tqdm's write lock yet, it is a
+    ``threading.RLock`` instead of tqdm's default pair with a ``multiprocessing`` lock (1.3 MB; the loop's one bar
+    is written from one process).
+
+    Example:
+        >>> bar = progress_bar()(total=2, disable=True); bar.update(2); bar.close()
+    """
+    import importlib
+    import importlib.util
+    import threading
+
+    if "tqdm" not in sys.modules:
+        spec = importlib.util.find_spec("tqdm")
+        if spec is None:
+            raise ImportError("tqdm is not installed (pip install tqdm)")
+        top = importlib.util.module_from_spec(spec)
+        ran = []
+
+        def _top_getattr(attr: str):
+            if not ran:  # something else of tqdm: run its real __init__ now
+                ran.append(True)
+                spec.loader.exec_module(top)
+                if attr in top.__dict__:
+                    return top.__dict__[attr]
+            raise AttributeError(f"module 'tqdm' has no attribute {attr!r}")
+
+        top.__getattr__ = _top_getattr
+        sys.modules["tqdm"] = top
+    cls = importlib.import_module("tqdm.std").tqdm
+    if "_lock" not in cls.__dict__:
+        cls.set_lock(threading.RLock())
+    return cls
 
 
 def _finish(comp, inset, render_parts: dict):
