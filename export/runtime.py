@@ -116,7 +116,7 @@ class OnnxLightModel:
             threads: onnxruntime intra-op threads (1 = single-threaded, the real-time setting; 0 = default).
             optimization: graph optimisation level, one of :data:`OPTIMIZATION_LEVELS`.
         """
-        from facelight_torch.light.model import FORMAT_VERSION
+        from facelight_torch.light.core import FORMAT_VERSION  # not light.model: no numpy estimator here
         from facelight_torch.face.positions import SamplePositions
 
         from .interface import ESTIMATOR_INPUTS, ESTIMATOR_OUTPUTS, ONNX_INTERFACE

@@ -345,11 +345,17 @@ def test_onnx_inference_imports_neither_torch_nor_kornia(tmp_path) -> None:
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
     assert "IMPORTED []" in r.stdout, r.stdout
-    # with the geometry cache filled by that run: none of the heavy libraries the loop does not need either
+    # with the geometry cache filled by that run: none of the heavy libraries the loop does not need either, nor
+    # the modules the loop was made lean of (issue 12, resident memory): PyOpenGL's whole API (render/gl.py),
+    # tqdm's package __init__ (importlib.metadata), the other MediaPipe solutions' code, YAML, the numpy estimator
+    unused = ("OpenGL.GL", "tqdm.cli", "importlib.metadata", "multiprocessing", "urllib.request", "attr", "yaml",
+              "mediapipe.python.solutions.pose", "facelight_torch.light.model", "facelight_torch.light.estimator")
     lean = code.replace("{'torch', 'kornia'}", "{'torch', 'kornia', 'matplotlib', 'pyrender', 'trimesh', 'scipy'}")
+    lean += f"print('UNUSED', sorted(set(sys.modules) & set({unused!r})))\n"
     r = subprocess.run([sys.executable, "-c", lean], capture_output=True, text=True, env=env, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
     assert "IMPORTED []" in r.stdout, r.stdout
+    assert "UNUSED []" in r.stdout, r.stdout
 
 
 def test_light_path_filters_the_degree_two_part_as_the_full_light() -> None:

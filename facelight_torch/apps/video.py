@@ -482,7 +482,7 @@ class VideoWriter:
 
 
 def _default_candidates() -> list[Path]:
-    from facelight_torch.light.model import default_model_path
+    from facelight_torch.light.core import default_model_path  # not light.model: no numpy estimator for ONNX
 
     npz = default_model_path()
     return [MODELS_DIR / "default.onnx", DATA_DIR / "default.onnx", npz]

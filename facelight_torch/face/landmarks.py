@@ -52,8 +52,8 @@ def mediapipe_solution(name: str):
     others' protobuf types are registered matters: the solutions' graphs read calculator options whose protobuf
     types other solutions' modules register; with face_mesh alone FaceMesh silently misses faces (6 of 128
     Yale-preset renders). So the other solutions' ``*_pb2`` modules are imported, not their code (which
-    brings ``urllib``, ``http``, ``ssl``, ``email`` and ``attr``: 4 MB of resident memory). Anything else asked of the packages later is imported
-    on first use (module ``__getattr__``: ``mediapipe.<x>`` runs the real package ``__init__`` then,
+    brings ``urllib``, ``http``, ``ssl``, ``email`` and ``attr``: 4 MB of resident memory). Anything else asked
+    of the packages later is imported on first use (module ``__getattr__``: ``mediapipe.<x>`` runs the real package ``__init__`` then,
     ``mediapipe.solutions.<x>`` imports that solution). When ``mediapipe``
     is already imported the ordinary module is used. ``tests/test_landmarks_import.py`` checks the landmarks equal
     those after a plain ``import mediapipe``.

@@ -24,7 +24,10 @@ import numpy as np
 __all__ = ["LUMA", "LUMA_BGR", "Y00", "C1", "luminance", "dominant_direction", "dominant_intensity", "angle_deg",
            "UNIFORM_SH0", "Estimate", "STATUS_OK", "STATUS_TOO_FEW", "STATUS_TOO_DARK", "STATUS_NUMERICAL", "STATUS",
            "NO_FACE", "status_reason", "LightModel", "load_model", "ambient_share", "DIRECTIONLESS_SHARE",
-           "with_directionless_prior"]
+           "with_directionless_prior", "default_model_path", "FORMAT_VERSION"]
+
+#: the model file format (``.npz`` and the ONNX metadata's ``format_version``; :mod:`facelight_torch.light.model`)
+FORMAT_VERSION = 1
 
 #: Rec. 709 luma weights of linear R, G, B (the luminance every module uses), shape (3,)
 LUMA = np.array([0.2126, 0.7152, 0.0722])
@@ -240,17 +243,29 @@ class LightModel(Protocol):
         """The same model without the landmark pull's second pass."""
 
 
+def default_model_path() -> Path:
+    """The bundled default model (``models/default.npz`` in the repository, or inside the package); here, not in
+    :mod:`facelight_torch.light.model` (which re-exports it), so that ``facelight run`` with the ONNX default
+    does not import the numpy estimator to find it."""
+    from facelight_torch.paths import DATA_DIR, MODELS_DIR
+
+    for p in (MODELS_DIR / "default.npz", DATA_DIR / "default.npz"):
+        if p.is_file():
+            return p
+    return MODELS_DIR / "default.npz"
+
+
 def load_model(path: str | Path | None = None) -> LightModel:
     """A model from ``.npz`` (numpy estimator) or ``.onnx`` (onnxruntime); None = the bundled default ``.npz``.
 
     Raises :class:`~facelight_torch.errors.ModelFileError` naming the file when it is missing, corrupted or
     mismatched.
     """
-    from facelight_torch.light.model import FaceLightModel, default_model_path
-
     p = Path(path) if path is not None else default_model_path()
     if p.suffix == ".onnx":
         from export.runtime import OnnxLightModel
 
         return OnnxLightModel.load(p)
+    from facelight_torch.light.model import FaceLightModel
+
     return FaceLightModel.load(p)

@@ -29,26 +29,16 @@ import numpy as np
 from facelight_torch import __version__
 from facelight_torch.atomic import atomic_path
 from facelight_torch.errors import ModelFileError, read_bytes
-from facelight_torch.light.core import LUMA_BGR, NO_FACE, Estimate
+from facelight_torch.light.core import (FORMAT_VERSION, LUMA_BGR, NO_FACE, Estimate,  # noqa: F401 - re-exported
+                                        default_model_path)
 from facelight_torch.light.estimator import EstimatorSettings, LightEstimator
 from facelight_torch.face.landmark_pull import LandmarkPull, estimate_without_pull
 from facelight_torch.face.positions import SamplePositions
 from facelight_torch.face.sampling import (DEFAULT_FOOTPRINT, footprint_radius, point_spread, sample_footprint,
                                            sample_image)
 from facelight_torch.light.sh_numpy import degree_of
-from facelight_torch.paths import DATA_DIR, MODELS_DIR
 
 __all__ = ["FaceLightModel", "FORMAT_VERSION", "default_model_path", "image_to_float", "sample_images"]
-
-FORMAT_VERSION = 1
-
-
-def default_model_path() -> Path:
-    """The bundled default model (``models/default.npz`` in the repository, or inside the package)."""
-    for p in (MODELS_DIR / "default.npz", DATA_DIR / "default.npz"):
-        if p.is_file():
-            return p
-    return MODELS_DIR / "default.npz"
 
 
 def image_to_float(image: np.ndarray, gamma: float = 1.0) -> np.ndarray:
