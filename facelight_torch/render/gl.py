@@ -112,12 +112,13 @@ def _contiguous(a: np.ndarray, what: str) -> np.ndarray:
 
 
 def glBufferData(target: int, size: int, data: np.ndarray, usage: int) -> None:
-    """Upload ``size`` bytes of the C-contiguous array ``data`` to the buffer bound at ``target``."""
+    """Upload ``size`` bytes of the C-contiguous array ``data`` (any shape) to the buffer bound at ``target``."""
     GL_1_5.glBufferData(target, int(size), _contiguous(data, "glBufferData"), usage)
 
 
 def glReadPixels(x: int, y: int, width: int, height: int, format: int, type: int, array: np.ndarray) -> np.ndarray:
-    """Read the box into ``array`` (C-contiguous, large enough; PyOpenGL's ``array=`` form); returns it."""
+    """Read the box into ``array`` (C-contiguous, any shape, at least width x height pixels of ``format``;
+    PyOpenGL's ``array=`` form); returns it."""
     GL_1_0.glReadPixels(x, y, width, height, format, type, _contiguous(array, "glReadPixels"))
     return array
 
