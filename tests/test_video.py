@@ -347,7 +347,7 @@ def test_onnx_inference_imports_neither_torch_nor_kornia(tmp_path) -> None:
     assert "IMPORTED []" in r.stdout, r.stdout
     # with the geometry cache filled by that run: none of the heavy libraries the loop does not need either, nor
     # the modules the loop was made lean of (issue 12, resident memory): PyOpenGL's whole API (render/gl.py),
-    # tqdm's package __init__ (importlib.metadata), the other MediaPipe solutions' code, YAML, the numpy estimator
+    # tqdm with the progress bar off (its package __init__ runs importlib.metadata), the other MediaPipe solutions' code, YAML, the numpy estimator
     unused = ("OpenGL.GL", "tqdm.cli", "importlib.metadata", "multiprocessing", "urllib.request", "attr", "yaml",
               "mediapipe.python.solutions.pose", "facelight_torch.light.model", "facelight_torch.light.estimator")
     lean = code.replace("{'torch', 'kornia'}", "{'torch', 'kornia', 'matplotlib', 'pyrender', 'trimesh', 'scipy'}")

@@ -933,44 +933,20 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
 
 
 def progress_bar():
-    """tqdm's bar class (``tqdm.std.tqdm``), lean: 3.8 MB less resident memory in the video loop (issue 12).
-
-    When nothing has imported tqdm yet, the ``tqdm`` package is registered without running its ``__init__`` (as
-    :func:`facelight_torch.face.landmarks.mediapipe_solution` does for MediaPipe): that ``__init__`` imports
-    ``tqdm.cli`` and ``tqdm.version``, whose ``importlib.metadata.version("tqdm")`` brings email, csv, zipfile and
-    a scan of the installed packages (2.5 MB) for a version string; anything else asked of the package later runs
-    the real ``__init__`` then (module ``__getattr__``). And when no bar has made tqdm's write lock yet, it is a
-    ``threading.RLock`` instead of tqdm's default pair with a ``multiprocessing`` lock (1.3 MB; the loop's one bar
-    is written from one process).
+    """tqdm's bar class (``tqdm.tqdm``) with a ``threading.RLock`` as its write lock (tqdm's documented
+    ``set_lock``) when no bar has made one yet: tqdm's default pairs it with a ``multiprocessing`` lock (1.3 MB of
+    resident memory in the video loop, issue 12), and the loop's one bar is written from one process.
 
     Example:
         >>> bar = progress_bar()(total=2, disable=True); bar.update(2); bar.close()
     """
-    import importlib
-    import importlib.util
     import threading
 
-    if "tqdm" not in sys.modules:
-        spec = importlib.util.find_spec("tqdm")
-        if spec is None:
-            raise ImportError("tqdm is not installed (pip install tqdm)")
-        top = importlib.util.module_from_spec(spec)
-        ran = []
+    from tqdm import tqdm
 
-        def _top_getattr(attr: str):
-            if not ran:  # something else of tqdm: run its real __init__ now
-                ran.append(True)
-                spec.loader.exec_module(top)
-                if attr in top.__dict__:
-                    return top.__dict__[attr]
-            raise AttributeError(f"module 'tqdm' has no attribute {attr!r}")
-
-        top.__getattr__ = _top_getattr
-        sys.modules["tqdm"] = top
-    cls = importlib.import_module("tqdm.std").tqdm
-    if "_lock" not in cls.__dict__:
-        cls.set_lock(threading.RLock())
-    return cls
+    if "_lock" not in tqdm.__dict__:
+        tqdm.set_lock(threading.RLock())
+    return tqdm
 
 
 def _finish(comp, inset, render_parts: dict):
