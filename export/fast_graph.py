@@ -160,25 +160,27 @@ def _sh_factors(degree: int) -> tuple[np.ndarray, np.ndarray]:
     return A, B
 
 
-def _sh_rows(g: "_Builder", D, n: int, degree: int, npd):
-    """The SH rows (n, K) in the graph from gathered unit directions D (n, 3) of dtype ``npd``: the powers 0..L
-    of x, y, z as one (n, 3 (L + 1)) tensor (L - 1 Muls, one Concat with ones; column ``3 p + axis``), the (x, y)
-    monomials ``x^a y^b`` (a + b <= L) as the product of two column Gathers, two MatMuls against the constant
-    factors of :func:`_sh_factors` and one Mul (10 nodes for L = 4)."""
+def _sh_rows(g: "_Builder", DT, n: int, degree: int, npd):
+    """The SH rows transposed (K, n) in the graph from gathered unit directions DT (3, n) of dtype ``npd``: the
+    powers 0..L of x, y, z as one (3 (L + 1), n) tensor (L - 1 Muls, one Concat with ones; row ``3 p + axis``),
+    the (x, y) monomials ``x^a y^b`` (a + b <= L) as the product of two row Gathers, two MatMuls of the constant
+    factors of :func:`_sh_factors` and one Mul (10 nodes for L = 4). Every tensor has the candidates along its last
+    axis: a Gather along axis 1 of the (n, 15) powers cost 15 us a node against 0.7 along axis 0 of (15, n)."""
     op, c = g.op, g.const
     L = degree
     A, B = _sh_factors(L)
-    pw = [c(np.ones((n, 3), npd)), D]
+    pw = [c(np.ones((3, n), npd)), DT]
     for p in range(2, L + 1):
         pw.append(op("Mul", pw[p // 2], pw[p - p // 2]))  # D^p = D^(p // 2) D^(p - p // 2)
-    Pw = op("Concat", *pw, axis=1)  # (n, 3 (L + 1))
+    Pw = op("Concat", *pw, axis=0)  # (3 (L + 1), n)
     ab = [(a, b) for a in range(L + 1) for b in range(L + 1 - a)]
-    XY = op("Mul", op("Gather", Pw, c(np.array([3 * a for a, _ in ab], np.int64)), axis=1),
-            op("Gather", Pw, c(np.array([3 * b + 1 for _, b in ab], np.int64)), axis=1))  # (n, #ab)
+    XY = op("Mul", op("Gather", Pw, c(np.array([3 * a for a, _ in ab], np.int64)), axis=0),
+            op("Gather", Pw, c(np.array([3 * b + 1 for _, b in ab], np.int64)), axis=0))  # (#ab, n)
     Bp = np.zeros((3 * (L + 1), B.shape[1]))
     Bp[2::3] = B  # the z powers' rows
     A_ab = A[[a * (L + 1) + b for a, b in ab]]
-    return op("Mul", op("MatMul", XY, c(A_ab.astype(npd))), op("MatMul", Pw, c(Bp.astype(npd))))
+    return op("Mul", op("MatMul", c(np.ascontiguousarray(A_ab.T).astype(npd)), XY),
+              op("MatMul", c(np.ascontiguousarray(Bp.T).astype(npd)), Pw))
 
 
 #: the largest float32 SH table of the coarse and fine directions the graph stores (:func:`_sh_table`; 870 KB at
@@ -513,7 +515,10 @@ def _pick_fine(g: _Builder, est, B4, Yc, YcT, hc, qc, g00, npd, TD, det=None):
     s0 = op("Gather", s_0, i)  # (1,)
     has = op("Greater", s0, fD(0.0))
     AS = op("Where", has, AS, op("Concat", a_only, c(np.zeros((4, 1), npd)), axis=1))  # no light: ambient only
-    return dict(AS=AS, Y=op("Gather", Yc, i, axis=0), F_i=F_i, has=has, hasD=op("Cast", has, to=TD))
+    # the chosen SH row (1, K): a row of Yc, or (computed rows) a column of YcT (K values, 1 apart: no copy cost)
+    Y = op("Gather", Yc, i, axis=0) if Yc is not None else op("Reshape", op("Gather", YcT, i, axis=1),
+                                                                 i64(1, -1))
+    return dict(AS=AS, Y=Y, F_i=F_i, has=has, hasD=op("Cast", has, to=TD))
 
 
 def _pack(g: _Builder, est, pieces: list, want: list, status, good0, npd, TD, alt=None):
@@ -616,17 +621,18 @@ def _general_solve(g: _Builder, est, V: dict, npd, TD, M: dict | None = None):
     if _ci_needs_cast(est):
         ci = op("Cast", ci, to=TP.INT32)
     if _computes_sh(est):  # the candidates' SH rows from their directions (no per-direction table)
-        Dc = op("Gather", c(_dirs_table(est)), ci, axis=0)  # (1 + n, 3)
+        DcT = op("Transpose", op("Gather", c(_dirs_table(est)), ci, axis=0), perm=[1, 0])  # (3, 1 + n)
         if np.dtype(DIRS_DTYPE) != np.dtype(npd):
-            Dc = op("Cast", Dc, to=TD)
-        Yc = _sh_rows(g, Dc, est.cand.shape[1], est.degree, npd)  # (1 + n, K); band 1 = C1 (y, z, x) exactly
+            DcT = op("Cast", DcT, to=TD)
+        YcT = _sh_rows(g, DcT, est.cand.shape[1], est.degree, npd)  # (K, 1 + n); band 1 = C1 (y, z, x) exactly
+        Yc = None
     else:
         table, colscale = _sh_table(est)
         Yc = op("Gather", c(table), ci, axis=0)  # (1 + n, K)
         if table.dtype != np.dtype(npd):
             Yc = op("Cast", Yc, to=TD)
         Yc = op("Mul", Yc, c(colscale.astype(npd)))  # band 1 stored as (x, y, z): (Y_1, Y_2, Y_3) = C1 (y, z, x)
-    YcT = op("Transpose", Yc, perm=[1, 0])
+        YcT = op("Transpose", Yc, perm=[1, 0])
     GYc = op("MatMul", G, YcT)  # (K, 1 + n)
     hc = op("Slice", GYc, i64(0), i64(1), i64(0))  # (1, 1 + n)
     qc = op("ReduceSum", op("Mul", GYc, YcT), i64(0), keepdims=1)
