@@ -239,6 +239,14 @@ def _ci_needs_cast(est) -> bool:
 #: the solve is shared) or nowhere ("none": the downdate for every frame; ~8 % faster on frames with missing
 #: positions, kept for re-measurement). An If around the whole solve was slower on those frames and was removed
 IF_MODE = "metric"
+#: the same for the ``auto`` graph ("none", shipped; "metric": the If, whose broad step reads G from its outputs:
+#: 30 us slower hot on the demo frame (missing positions), 36 faster on the studio frame (all valid))
+BROAD_IF_MODE = "none"
+#: the broad step inline (True, shipped: every frame runs it, the gate a Where on its outputs) or inside an If on
+#: the gate (False: what ran until h20a, with a nested If around the Newton-Schulz refinement). onnxruntime's If costs
+#: about as much as the 82 nodes of the step (studio frame, gate shut: 425 against 423 us hot) and its branch's
+#: nodes run slower than inline (demo frame, gate open: 541 against 493 us hot)
+BROAD_INLINE = True
 
 
 class _Builder:
@@ -335,7 +343,7 @@ def single_graph(est, opset: int = 17, broad=None):
     choice = None
     if broad is None and IF_MODE == "none":  # no If: the general solve (downdate) for every frame
         W = _general_solve(g, est, V, npd, TD)
-    elif broad is not None:  # auto, broad rule: the general solve for every frame, then the broad light's step
+    elif broad is not None and BROAD_IF_MODE == "none":  # auto: the general solve for every frame, then the broad step
         W = _general_solve(g, est, V, npd, TD)
     else:  # the metric's terms in an If: constants when every position is valid, else the downdate
         vi = onnx.helper.make_tensor_value_info
@@ -758,8 +766,10 @@ def _broad_step(g: _Builder, ref, est, V: dict, npd, TD):
                                    keepdims=1), fD(0.0)))
 
     # ---- then: the broad light, the tests, the replaced outputs (a sub-builder: its own names and constants)
-    b = _Builder(onnx)
-    b._n = 1_000_000
+    inline = BROAD_INLINE
+    b = g if inline else _Builder(onnx)
+    if not inline:
+        b._n = 1_000_000
     bo, bc = b.op, b.const
     bD = lambda v: bc(np.array(v, npd))  # noqa: E731
     b64 = lambda *v: bc(np.array(v, np.int64))  # noqa: E731
@@ -775,8 +785,9 @@ def _broad_step(g: _Builder, ref, est, V: dict, npd, TD):
     # Newton-Schulz X <- X (2 - A X): with R = I - A X0, X_N = X0 (I + R + ... + R^(2^N - 1)), and the block
     # matrix S = [[R, 0], [B X0, I]] has S^(2^N) = [[R^(2^N), 0], [B X_N, I]]: N squarings of one
     # (K + 3, K + 3) matrix give the broad light B X_N and the residual I - A X_N = R^(2^N)
-    ns = _Builder(onnx)
-    ns._n = 3_000_000
+    ns = g if inline else _Builder(onnx)
+    if not inline:
+        ns._n = 3_000_000
     trG = ns.op("ReduceSum", ns.op("Mul", G, ns.const(eye.astype(npd))), keepdims=0)
     negA = ns.op("Sub", ns.op("Mul", trG, ns.const((-np.diag(lam * wd + 1e-12) / K).astype(npd))), G)  # -A
     Xp = np.zeros((K, K + 3), npd)
@@ -789,16 +800,19 @@ def _broad_step(g: _Builder, ref, est, V: dict, npd, TD):
                                                  ns.const(np.array([K, K], np.int64)))), keepdims=0)
     ns_outs = [ns.op("Slice", S, ns.const(np.array([K, 0], np.int64)), ns.const(np.array([K + 3, K], np.int64))),
                ns.op("Less", res, ns.const(np.array(NS_TOL, npd)))]
-    full = _Builder(onnx)
-    full._n = 4_000_000
-    full_init = [onnx.numpy_helper.from_array(np.array(True), "broad_full_conv")]
-    full_outs = [full.op("MatMul", B3, X0n), "broad_full_conv"]  # (3, K): the broad light (A symmetric)
-    vi = onnx.helper.make_tensor_value_info
-    XT, conv = bo("If", bo("Equal", V["n"], bD(float(J))), n_out=2,
-                  then_branch=onnx.helper.make_graph(full.nodes, "broad_full", [], [vi(full_outs[0], TD, None),
-                                                     vi(full_outs[1], TP.BOOL, None)], initializer=full_init),
-                  else_branch=onnx.helper.make_graph(ns.nodes, "broad_missing", [], [vi(ns_outs[0], TD, None),
-                                                     vi(ns_outs[1], TP.BOOL, None)], initializer=ns.inits))
+    if inline:  # the refinement for every frame (all valid: R is rounding noise, X_N = X0 to rounding)
+        XT, conv = ns_outs
+    else:
+        full = _Builder(onnx)
+        full._n = 4_000_000
+        full_init = [onnx.numpy_helper.from_array(np.array(True), "broad_full_conv")]
+        full_outs = [full.op("MatMul", B3, X0n), "broad_full_conv"]  # (3, K): the broad light (A symmetric)
+        vi = onnx.helper.make_tensor_value_info
+        XT, conv = bo("If", bo("Equal", V["n"], bD(float(J))), n_out=2,
+                      then_branch=onnx.helper.make_graph(full.nodes, "broad_full", [], [vi(full_outs[0], TD, None),
+                                                         vi(full_outs[1], TP.BOOL, None)], initializer=full_init),
+                      else_branch=onnx.helper.make_graph(ns.nodes, "broad_missing", [], [vi(ns_outs[0], TD, None),
+                                                         vi(ns_outs[1], TP.BOOL, None)], initializer=ns.inits))
     luma = LUMA.reshape(1, 3).astype(npd)
     # the single (normalised) and the broad light's luminance rows E = LUMA @ sh, their rss E G E^T - 2 b E + c
     E12 = bo("Concat", bo("Mul", bo("MatMul", bc(luma), V["sh"]), V["inv"]), bo("MatMul", bc(luma), XT), axis=0)
@@ -833,6 +847,10 @@ def _broad_step(g: _Builder, ref, est, V: dict, npd, TD):
     if lobes and s.lobe_offset is not None:  # the lobes light's known bias removed
         XT = bo("MatMul", XT, bc(ref.lobe_correction.astype(npd)))  # (LightEstimator._estimate_broad)
     outs = [bo("Mul", XT, V["scl"]), rms2, conf2, switch]  # the broad light (image units), its rms, confidence
+    if inline:  # zeros and False where the gate is shut (the values there may be anything, NaN included)
+        z = c(np.array(0.0, npd))
+        return (op("Where", gate, outs[0], z), op("Where", gate, rms2, z), op("Where", gate, conf2, z),
+                op("And", gate, switch))
     types = [TD, TD, TD, TP.BOOL]
     then_g = onnx.helper.make_graph(b.nodes, "broad_then", [], [vi(o, t, None) for o, t in zip(outs, types)],
                                     initializer=b.inits)
