@@ -1,4 +1,4 @@
-"""The ``single`` estimator's ONNX graph written node by node (220 nodes + an If of 0 / 47; ~570 traced).
+"""The ``single`` estimator's ONNX graph written node by node (230 nodes, an If of 0 / 47 among them; ~570 traced).
 
 :func:`single_graph` builds the per-frame graph of :class:`~facelight_torch.light.fast_single.FastSingleEstimator`
 directly with ``onnx.helper`` from the module's precomputed buffers, so that every node is one the estimate
@@ -24,10 +24,13 @@ Tables: while the SH rows of the 512 coarse and ``fine_factor x 512`` fine direc
 (:data:`SH_TABLE_MAX_BYTES`; the default ``fine_factor`` 16: 870 KB) the graph stores them (cast to float64 after
 the Gather of the 1 + n candidate rows), band 1 as the directions' own float32 components (scaled by C1 after the
 Gather, so the ``direction`` output is bit for bit the module's); above it (``fine_factor`` 64: 3.3 MB) it stores
-the directions (float64, (D + F, 3), 800 KB at 64) and computes the candidates' rows (:func:`_sh_rows`: powers,
-the (x, y) monomials by two column Gathers, two MatMuls against factors ``A(x, y) B(z)`` read from
-:func:`~facelight_torch.light.sh_numpy.sh_columns` run on symbols, one Mul; 10 nodes; band 1 is C1 (y, z, x)
-exactly, so the direction stays bit for bit). The candidate lists are int32, or uint16 when they would exceed
+the directions (float64, (D + F, 3), 800 KB at 64) and computes the candidates' rows transposed (K, 1 + n)
+(:func:`_sh_rows`: powers, the (x, y) monomials by two row Gathers, two MatMuls of factors ``A(x, y) B(z)`` read
+from :func:`~facelight_torch.light.sh_numpy.sh_columns` run on symbols, one Mul; 11 nodes; band 1 is C1 (y, z, x)
+exactly, so the direction stays bit for bit). Until h20a the rows were (1 + n, K) and the monomials two Gathers
+along axis 1 of the (1 + n, 15) powers: onnxruntime copies such a Gather element by element (31 us for the two in
+a micro graph against 1.3 us along axis 0 of (15, 1 + n)); the (K, n) layout took 42 us off the hot call of the
+ff64 ``auto`` graph (558 -> 516 us, ``export.runtime --compare``, load 2.5) with outputs bit for bit the same. The candidate lists are int32, or uint16 when they would exceed
 256 KiB. Files (solver auto): ``fine_factor`` 16 1.54 MiB; 64 1.64 MiB (a float32 table: 4.04; float64 rows: 9.3).
 Computing the rows costs (``export.runtime --compare``, demo input, load 0.6-0.8): +13-15 us hot at 16 (3.5-4 %,
 so the table stays there), +32 us at 64 (473 against 441 us); peak RSS of ``facelight run`` on the studio clip at
@@ -49,16 +52,23 @@ sum and one float64 MatMul take 65-70 us (8 nodes; the gather alone ~35 us), the
 (65 nodes).
 
 With a ``broad`` estimator (solver ``auto``, choice rule ``broad``) the graph adds the rule's step after the single
-light, inside an ``If`` on the single light's ambient share (:func:`_broad_step`: the cached inverse of the
-all-valid ridge metric, refined for frames with missing positions by Newton-Schulz as 12 squarings of one block
-matrix, the two threshold sets as one margin vector); the frames it skips run no node in it (the branch's
-outputs are initializers) and the choice between the two lights is one Where on the packed vector; outputs
+light (:func:`_broad_step`: the cached inverse of the all-valid ridge metric, refined by Newton-Schulz as 12
+squarings of one block matrix, the two threshold sets as one margin vector), inline for every frame since h20a
+(:data:`BROAD_INLINE`; 373 nodes, no If): the gate on the single light's ambient share is a Where on the step's
+outputs, and the choice between the two lights is one Where on the packed vector. Until h20a the step sat in an
+``If`` on the gate with a nested ``If`` skipping the refinement when every position is valid: onnxruntime ran the
+branches' 82 nodes slower than inline (demo frame, gate open: 541 -> 493 us hot) and the skip cost about what the
+step costs inline (studio frame, gate shut: 425 -> 423 us hot; cold within the noise either way); outputs
 ``choice``, ``sh_single`` and ``confidence_single`` (from the same Split). The export check compares it with
 numpy's broad step (``export.cli.check_auto``). On the demo recording the gate passes on about 70 % of the frames
 (ambient share >= 0.2 in 211 of 300 rows of ``facelight demo``'s ``lighting.jsonl``).
 
 Layout choices that matter in onnxruntime 1.32 (measured, ``python -m export.runtime --floors`` and micro
-benchmarks): every vector lies along the last axis; broadcasting a (512, 1) tensor against a scalar cost 6.5 us a
+benchmarks; h20a: each node of the graph timed alone on its real inputs sums to ~290 us of the ~430 us hot call,
+the rest is ~0.35 us of dispatch a node; a cold call adds ~1 us a node and ~70 us for the run itself. float64
+MatMuls here are not the cost: (25, 25) x (25, 512) 14.9 us against 7.6 in float32, (25, 25) x (25, 320) 10.5
+against 6.0, (1, 25) x (25, 512) 6.6 against 3.5, elementwise nodes equal; so a float32 screen of the fine search
+with a float64 re-score of its best candidates would save at most ~7 us and add ~20 nodes; not built): every vector lies along the last axis; broadcasting a (512, 1) tensor against a scalar cost 6.5 us a
 node against 0.4 for (1, 512), (84, 4) against (84, 1) or (1, 4) 1.25 us against 0.5 for (4, 84) against (4, 1);
 mat-vecs are 2-D products (a 1-D MatMul operand was 15x slower); the pixel gather is one GatherElements on the
 flat image (Reshape of the input aliases it: no copy; Gather of 3-byte rows was 2x, of single bytes 5x slower);
@@ -76,7 +86,7 @@ neither the hot nor the cold time beyond the machine's noise; the broad step's r
 Example:
     >>> from facelight_torch.light.fast_single import FastSingleEstimator
     >>> proto = single_graph(FastSingleEstimator.from_model(model))     # an onnx.ModelProto
-    >>> len(proto.graph.node) < 230
+    >>> len(proto.graph.node) < 240
     True
 """
 from __future__ import annotations
