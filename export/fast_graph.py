@@ -52,13 +52,12 @@ sum and one float64 MatMul take 65-70 us (8 nodes; the gather alone ~35 us), the
 (65 nodes).
 
 With a ``broad`` estimator (solver ``auto``, choice rule ``broad``) the graph adds the rule's step after the single
-light (:func:`_broad_step`: the cached inverse of the all-valid ridge metric, refined by Newton-Schulz as 12
-squarings of one block matrix, the two threshold sets as one margin vector), inline for every frame since h20a
-(:data:`BROAD_INLINE`; 373 nodes, no If): the gate on the single light's ambient share is a Where on the step's
-outputs, and the choice between the two lights is one Where on the packed vector. Until h20a the step sat in an
-``If`` on the gate with a nested ``If`` skipping the refinement when every position is valid: onnxruntime ran the
-branches' 82 nodes slower than inline (demo frame, gate open: 541 -> 493 us hot) and the skip cost about what the
-step costs inline (studio frame, gate shut: 425 -> 423 us hot; cold within the noise either way); outputs
+light, inside an ``If`` on the single light's ambient share (:func:`_broad_step`: the cached inverse of the
+all-valid ridge metric, refined for frames with missing positions by Newton-Schulz as 12 squarings of one block
+matrix, the two threshold sets as one margin vector); the frames it skips run no node in it (the branch's
+outputs are initializers) and the choice between the two lights is one Where on the packed vector (the step
+inline for every frame, :data:`BROAD_INLINE`, was measured by h20a: no faster where the step runs, slower where
+the gate skips it); outputs
 ``choice``, ``sh_single`` and ``confidence_single`` (from the same Split). The export check compares it with
 numpy's broad step (``export.cli.check_auto``). On the demo recording the gate passes on about 70 % of the frames
 (ambient share >= 0.2 in 211 of 300 rows of ``facelight demo``'s ``lighting.jsonl``).
@@ -252,11 +251,13 @@ IF_MODE = "metric"
 #: the same for the ``auto`` graph ("none", shipped; "metric": the If, whose broad step reads G from its outputs:
 #: 30 us slower hot on the demo frame (missing positions), 36 faster on the studio frame (all valid))
 BROAD_IF_MODE = "none"
-#: the broad step inline (True, shipped: every frame runs it, the gate a Where on its outputs) or inside an If on
-#: the gate (False: what ran until h20a, with a nested If around the Newton-Schulz refinement). onnxruntime's If costs
-#: about as much as the 82 nodes of the step (studio frame, gate shut: 425 against 423 us hot) and its branch's
-#: nodes run slower than inline (demo frame, gate open: 541 against 493 us hot)
-BROAD_INLINE = True
+#: the broad step inside an If on the gate (False, shipped: the frames it skips run none of its nodes; a nested If
+#: skips the Newton-Schulz refinement when every position is valid) or inline for every frame (True: the gate a
+#: Where on its outputs, no If). Measured (h20a, 40 interleaved batches, CPU us 10th percentile hot / cold, load
+#: 1-3, two runs): demo frame (gate open) inline 465 / 724 and 423 / 715 against 466 / 739 and 431 / 760; studio
+#: frame (gate shut) 454 / 707 and 433 / 795 against 419 / 679 and 420 / 786: a wash on the frames that run the
+#: step, slower on those that skip it (the real clip's), so the If stays
+BROAD_INLINE = False
 
 
 class _Builder:
