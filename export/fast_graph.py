@@ -30,7 +30,9 @@ from :func:`~facelight_torch.light.sh_numpy.sh_columns` run on symbols, one Mul;
 exactly, so the direction stays bit for bit). Until h20a the rows were (1 + n, K) and the monomials two Gathers
 along axis 1 of the (1 + n, 15) powers: onnxruntime copies such a Gather element by element (31 us for the two in
 a micro graph against 1.3 us along axis 0 of (15, 1 + n)); the (K, n) layout took 42 us off the hot call of the
-ff64 ``auto`` graph (558 -> 516 us, ``export.runtime --compare``, load 2.5) with outputs bit for bit the same. The candidate lists are int32, or uint16 when they would exceed
+ff64 ``auto`` graph (558 -> 516 us, ``export.runtime --compare``, load 2.5) with outputs bit for bit the same. The
+stored float32 table stays 8-19 us hot and 30-100 us cold cheaper than these rows (synthetic-only, h20a, load ~3.7)
+at 2.5 MiB more file (the peak-RSS reason for computing them). The candidate lists are int32, or uint16 when they would exceed
 256 KiB. Files (solver auto): ``fine_factor`` 16 1.54 MiB; 64 1.64 MiB (a float32 table: 4.04; float64 rows: 9.3).
 Computing the rows costs (``export.runtime --compare``, demo input, load 0.6-0.8): +13-15 us hot at 16 (3.5-4 %,
 so the table stays there), +32 us at 64 (473 against 441 us); peak RSS of ``facelight run`` on the studio clip at
