@@ -1,4 +1,4 @@
-"""The ``single`` estimator's ONNX graph written node by node (220 nodes + an If of 0 / 47; ~570 traced).
+"""The ``single`` estimator's ONNX graph written node by node (230 nodes, an If of 0 / 47 among them; ~570 traced).
 
 :func:`single_graph` builds the per-frame graph of :class:`~facelight_torch.light.fast_single.FastSingleEstimator`
 directly with ``onnx.helper`` from the module's precomputed buffers, so that every node is one the estimate
@@ -24,10 +24,15 @@ Tables: while the SH rows of the 512 coarse and ``fine_factor x 512`` fine direc
 (:data:`SH_TABLE_MAX_BYTES`; the default ``fine_factor`` 16: 870 KB) the graph stores them (cast to float64 after
 the Gather of the 1 + n candidate rows), band 1 as the directions' own float32 components (scaled by C1 after the
 Gather, so the ``direction`` output is bit for bit the module's); above it (``fine_factor`` 64: 3.3 MB) it stores
-the directions (float64, (D + F, 3), 800 KB at 64) and computes the candidates' rows (:func:`_sh_rows`: powers,
-the (x, y) monomials by two column Gathers, two MatMuls against factors ``A(x, y) B(z)`` read from
-:func:`~facelight_torch.light.sh_numpy.sh_columns` run on symbols, one Mul; 10 nodes; band 1 is C1 (y, z, x)
-exactly, so the direction stays bit for bit). The candidate lists are int32, or uint16 when they would exceed
+the directions (float64, (D + F, 3), 800 KB at 64) and computes the candidates' rows transposed (K, 1 + n)
+(:func:`_sh_rows`: powers, the (x, y) monomials by two row Gathers, two MatMuls of factors ``A(x, y) B(z)`` read
+from :func:`~facelight_torch.light.sh_numpy.sh_columns` run on symbols, one Mul; 11 nodes; band 1 is C1 (y, z, x)
+exactly, so the direction stays bit for bit). Until h20a the rows were (1 + n, K) and the monomials two Gathers
+along axis 1 of the (1 + n, 15) powers: onnxruntime copies such a Gather element by element (31 us for the two in
+a micro graph against 1.3 us along axis 0 of (15, 1 + n)); the (K, n) layout took 42 us off the hot call of the
+ff64 ``auto`` graph (558 -> 516 us, ``export.runtime --compare``, load 2.5) with outputs bit for bit the same. The
+stored float32 table stays 8-19 us hot and 30-100 us cold cheaper than these rows (synthetic-only, h20a, load ~3.7)
+at 2.5 MiB more file (the peak-RSS reason for computing them). The candidate lists are int32, or uint16 when they would exceed
 256 KiB. Files (solver auto): ``fine_factor`` 16 1.54 MiB; 64 1.64 MiB (a float32 table: 4.04; float64 rows: 9.3).
 Computing the rows costs (``export.runtime --compare``, demo input, load 0.6-0.8): +13-15 us hot at 16 (3.5-4 %,
 so the table stays there), +32 us at 64 (473 against 441 us); peak RSS of ``facelight run`` on the studio clip at
@@ -52,13 +57,19 @@ With a ``broad`` estimator (solver ``auto``, choice rule ``broad``) the graph ad
 light, inside an ``If`` on the single light's ambient share (:func:`_broad_step`: the cached inverse of the
 all-valid ridge metric, refined for frames with missing positions by Newton-Schulz as 12 squarings of one block
 matrix, the two threshold sets as one margin vector); the frames it skips run no node in it (the branch's
-outputs are initializers) and the choice between the two lights is one Where on the packed vector; outputs
+outputs are initializers) and the choice between the two lights is one Where on the packed vector (the step
+inline for every frame, :data:`BROAD_INLINE`, was measured by h20a: no faster where the step runs, slower where
+the gate skips it); outputs
 ``choice``, ``sh_single`` and ``confidence_single`` (from the same Split). The export check compares it with
 numpy's broad step (``export.cli.check_auto``). On the demo recording the gate passes on about 70 % of the frames
 (ambient share >= 0.2 in 211 of 300 rows of ``facelight demo``'s ``lighting.jsonl``).
 
 Layout choices that matter in onnxruntime 1.32 (measured, ``python -m export.runtime --floors`` and micro
-benchmarks): every vector lies along the last axis; broadcasting a (512, 1) tensor against a scalar cost 6.5 us a
+benchmarks; h20a: each node of the graph timed alone on its real inputs sums to ~290 us of the ~430 us hot call,
+the rest is ~0.35 us of dispatch a node; a cold call adds ~1 us a node and ~70 us for the run itself. float64
+MatMuls here are not the cost: (25, 25) x (25, 512) 14.9 us against 7.6 in float32, (25, 25) x (25, 320) 10.5
+against 6.0, (1, 25) x (25, 512) 6.6 against 3.5, elementwise nodes equal; so a float32 screen of the fine search
+with a float64 re-score of its best candidates would save at most ~7 us and add ~20 nodes; not built): every vector lies along the last axis; broadcasting a (512, 1) tensor against a scalar cost 6.5 us a
 node against 0.4 for (1, 512), (84, 4) against (84, 1) or (1, 4) 1.25 us against 0.5 for (4, 84) against (4, 1);
 mat-vecs are 2-D products (a 1-D MatMul operand was 15x slower); the pixel gather is one GatherElements on the
 flat image (Reshape of the input aliases it: no copy; Gather of 3-byte rows was 2x, of single bytes 5x slower);
@@ -76,7 +87,7 @@ neither the hot nor the cold time beyond the machine's noise; the broad step's r
 Example:
     >>> from facelight_torch.light.fast_single import FastSingleEstimator
     >>> proto = single_graph(FastSingleEstimator.from_model(model))     # an onnx.ModelProto
-    >>> len(proto.graph.node) < 230
+    >>> len(proto.graph.node) < 240
     True
 """
 from __future__ import annotations
@@ -160,25 +171,27 @@ def _sh_factors(degree: int) -> tuple[np.ndarray, np.ndarray]:
     return A, B
 
 
-def _sh_rows(g: "_Builder", D, n: int, degree: int, npd):
-    """The SH rows (n, K) in the graph from gathered unit directions D (n, 3) of dtype ``npd``: the powers 0..L
-    of x, y, z as one (n, 3 (L + 1)) tensor (L - 1 Muls, one Concat with ones; column ``3 p + axis``), the (x, y)
-    monomials ``x^a y^b`` (a + b <= L) as the product of two column Gathers, two MatMuls against the constant
-    factors of :func:`_sh_factors` and one Mul (10 nodes for L = 4)."""
+def _sh_rows(g: "_Builder", DT, n: int, degree: int, npd):
+    """The SH rows transposed (K, n) in the graph from gathered unit directions DT (3, n) of dtype ``npd``: the
+    powers 0..L of x, y, z as one (3 (L + 1), n) tensor (L - 1 Muls, one Concat with ones; row ``3 p + axis``),
+    the (x, y) monomials ``x^a y^b`` (a + b <= L) as the product of two row Gathers, two MatMuls of the constant
+    factors of :func:`_sh_factors` and one Mul (10 nodes for L = 4). Every tensor has the candidates along its last
+    axis: a Gather along axis 1 of the (n, 15) powers cost 15 us a node against 0.7 along axis 0 of (15, n)."""
     op, c = g.op, g.const
     L = degree
     A, B = _sh_factors(L)
-    pw = [c(np.ones((n, 3), npd)), D]
+    pw = [c(np.ones((3, n), npd)), DT]
     for p in range(2, L + 1):
         pw.append(op("Mul", pw[p // 2], pw[p - p // 2]))  # D^p = D^(p // 2) D^(p - p // 2)
-    Pw = op("Concat", *pw, axis=1)  # (n, 3 (L + 1))
+    Pw = op("Concat", *pw, axis=0)  # (3 (L + 1), n)
     ab = [(a, b) for a in range(L + 1) for b in range(L + 1 - a)]
-    XY = op("Mul", op("Gather", Pw, c(np.array([3 * a for a, _ in ab], np.int64)), axis=1),
-            op("Gather", Pw, c(np.array([3 * b + 1 for _, b in ab], np.int64)), axis=1))  # (n, #ab)
+    XY = op("Mul", op("Gather", Pw, c(np.array([3 * a for a, _ in ab], np.int64)), axis=0),
+            op("Gather", Pw, c(np.array([3 * b + 1 for _, b in ab], np.int64)), axis=0))  # (#ab, n)
     Bp = np.zeros((3 * (L + 1), B.shape[1]))
     Bp[2::3] = B  # the z powers' rows
     A_ab = A[[a * (L + 1) + b for a, b in ab]]
-    return op("Mul", op("MatMul", XY, c(A_ab.astype(npd))), op("MatMul", Pw, c(Bp.astype(npd))))
+    return op("Mul", op("MatMul", c(np.ascontiguousarray(A_ab.T).astype(npd)), XY),
+              op("MatMul", c(np.ascontiguousarray(Bp.T).astype(npd)), Pw))
 
 
 #: the largest float32 SH table of the coarse and fine directions the graph stores (:func:`_sh_table`; 870 KB at
@@ -237,6 +250,16 @@ def _ci_needs_cast(est) -> bool:
 #: the solve is shared) or nowhere ("none": the downdate for every frame; ~8 % faster on frames with missing
 #: positions, kept for re-measurement). An If around the whole solve was slower on those frames and was removed
 IF_MODE = "metric"
+#: the same for the ``auto`` graph ("none", shipped; "metric": the If, whose broad step reads G from its outputs:
+#: 30 us slower hot on the demo frame (missing positions), 36 faster on the studio frame (all valid))
+BROAD_IF_MODE = "none"
+#: the broad step inside an If on the gate (False, shipped: the frames it skips run none of its nodes; a nested If
+#: skips the Newton-Schulz refinement when every position is valid) or inline for every frame (True: the gate a
+#: Where on its outputs, no If). Measured (h20a, 40 interleaved batches, CPU us 10th percentile hot / cold, load
+#: 1-3, two runs): demo frame (gate open) inline 465 / 724 and 423 / 715 against 466 / 739 and 431 / 760; studio
+#: frame (gate shut) 454 / 707 and 433 / 795 against 419 / 679 and 420 / 786: a wash on the frames that run the
+#: step, slower on those that skip it (the real clip's), so the If stays
+BROAD_INLINE = False
 
 
 class _Builder:
@@ -333,7 +356,7 @@ def single_graph(est, opset: int = 17, broad=None):
     choice = None
     if broad is None and IF_MODE == "none":  # no If: the general solve (downdate) for every frame
         W = _general_solve(g, est, V, npd, TD)
-    elif broad is not None:  # auto, broad rule: the general solve for every frame, then the broad light's step
+    elif broad is not None and BROAD_IF_MODE == "none":  # auto: the general solve for every frame, then the broad step
         W = _general_solve(g, est, V, npd, TD)
     else:  # the metric's terms in an If: constants when every position is valid, else the downdate
         vi = onnx.helper.make_tensor_value_info
@@ -513,7 +536,10 @@ def _pick_fine(g: _Builder, est, B4, Yc, YcT, hc, qc, g00, npd, TD, det=None):
     s0 = op("Gather", s_0, i)  # (1,)
     has = op("Greater", s0, fD(0.0))
     AS = op("Where", has, AS, op("Concat", a_only, c(np.zeros((4, 1), npd)), axis=1))  # no light: ambient only
-    return dict(AS=AS, Y=op("Gather", Yc, i, axis=0), F_i=F_i, has=has, hasD=op("Cast", has, to=TD))
+    # the chosen SH row (1, K): a row of Yc, or (computed rows) a column of YcT (K values, 1 apart: no copy cost)
+    Y = op("Gather", Yc, i, axis=0) if Yc is not None else op("Reshape", op("Gather", YcT, i, axis=1),
+                                                                 i64(1, -1))
+    return dict(AS=AS, Y=Y, F_i=F_i, has=has, hasD=op("Cast", has, to=TD))
 
 
 def _pack(g: _Builder, est, pieces: list, want: list, status, good0, npd, TD, alt=None):
@@ -616,17 +642,18 @@ def _general_solve(g: _Builder, est, V: dict, npd, TD, M: dict | None = None):
     if _ci_needs_cast(est):
         ci = op("Cast", ci, to=TP.INT32)
     if _computes_sh(est):  # the candidates' SH rows from their directions (no per-direction table)
-        Dc = op("Gather", c(_dirs_table(est)), ci, axis=0)  # (1 + n, 3)
+        DcT = op("Transpose", op("Gather", c(_dirs_table(est)), ci, axis=0), perm=[1, 0])  # (3, 1 + n)
         if np.dtype(DIRS_DTYPE) != np.dtype(npd):
-            Dc = op("Cast", Dc, to=TD)
-        Yc = _sh_rows(g, Dc, est.cand.shape[1], est.degree, npd)  # (1 + n, K); band 1 = C1 (y, z, x) exactly
+            DcT = op("Cast", DcT, to=TD)
+        YcT = _sh_rows(g, DcT, est.cand.shape[1], est.degree, npd)  # (K, 1 + n); band 1 = C1 (y, z, x) exactly
+        Yc = None
     else:
         table, colscale = _sh_table(est)
         Yc = op("Gather", c(table), ci, axis=0)  # (1 + n, K)
         if table.dtype != np.dtype(npd):
             Yc = op("Cast", Yc, to=TD)
         Yc = op("Mul", Yc, c(colscale.astype(npd)))  # band 1 stored as (x, y, z): (Y_1, Y_2, Y_3) = C1 (y, z, x)
-    YcT = op("Transpose", Yc, perm=[1, 0])
+        YcT = op("Transpose", Yc, perm=[1, 0])
     GYc = op("MatMul", G, YcT)  # (K, 1 + n)
     hc = op("Slice", GYc, i64(0), i64(1), i64(0))  # (1, 1 + n)
     qc = op("ReduceSum", op("Mul", GYc, YcT), i64(0), keepdims=1)
@@ -752,8 +779,10 @@ def _broad_step(g: _Builder, ref, est, V: dict, npd, TD):
                                    keepdims=1), fD(0.0)))
 
     # ---- then: the broad light, the tests, the replaced outputs (a sub-builder: its own names and constants)
-    b = _Builder(onnx)
-    b._n = 1_000_000
+    inline = BROAD_INLINE
+    b = g if inline else _Builder(onnx)
+    if not inline:
+        b._n = 1_000_000
     bo, bc = b.op, b.const
     bD = lambda v: bc(np.array(v, npd))  # noqa: E731
     b64 = lambda *v: bc(np.array(v, np.int64))  # noqa: E731
@@ -769,8 +798,9 @@ def _broad_step(g: _Builder, ref, est, V: dict, npd, TD):
     # Newton-Schulz X <- X (2 - A X): with R = I - A X0, X_N = X0 (I + R + ... + R^(2^N - 1)), and the block
     # matrix S = [[R, 0], [B X0, I]] has S^(2^N) = [[R^(2^N), 0], [B X_N, I]]: N squarings of one
     # (K + 3, K + 3) matrix give the broad light B X_N and the residual I - A X_N = R^(2^N)
-    ns = _Builder(onnx)
-    ns._n = 3_000_000
+    ns = g if inline else _Builder(onnx)
+    if not inline:
+        ns._n = 3_000_000
     trG = ns.op("ReduceSum", ns.op("Mul", G, ns.const(eye.astype(npd))), keepdims=0)
     negA = ns.op("Sub", ns.op("Mul", trG, ns.const((-np.diag(lam * wd + 1e-12) / K).astype(npd))), G)  # -A
     Xp = np.zeros((K, K + 3), npd)
@@ -783,16 +813,19 @@ def _broad_step(g: _Builder, ref, est, V: dict, npd, TD):
                                                  ns.const(np.array([K, K], np.int64)))), keepdims=0)
     ns_outs = [ns.op("Slice", S, ns.const(np.array([K, 0], np.int64)), ns.const(np.array([K + 3, K], np.int64))),
                ns.op("Less", res, ns.const(np.array(NS_TOL, npd)))]
-    full = _Builder(onnx)
-    full._n = 4_000_000
-    full_init = [onnx.numpy_helper.from_array(np.array(True), "broad_full_conv")]
-    full_outs = [full.op("MatMul", B3, X0n), "broad_full_conv"]  # (3, K): the broad light (A symmetric)
-    vi = onnx.helper.make_tensor_value_info
-    XT, conv = bo("If", bo("Equal", V["n"], bD(float(J))), n_out=2,
-                  then_branch=onnx.helper.make_graph(full.nodes, "broad_full", [], [vi(full_outs[0], TD, None),
-                                                     vi(full_outs[1], TP.BOOL, None)], initializer=full_init),
-                  else_branch=onnx.helper.make_graph(ns.nodes, "broad_missing", [], [vi(ns_outs[0], TD, None),
-                                                     vi(ns_outs[1], TP.BOOL, None)], initializer=ns.inits))
+    if inline:  # the refinement for every frame (all valid: R is rounding noise, X_N = X0 to rounding)
+        XT, conv = ns_outs
+    else:
+        full = _Builder(onnx)
+        full._n = 4_000_000
+        full_init = [onnx.numpy_helper.from_array(np.array(True), "broad_full_conv")]
+        full_outs = [full.op("MatMul", B3, X0n), "broad_full_conv"]  # (3, K): the broad light (A symmetric)
+        vi = onnx.helper.make_tensor_value_info
+        XT, conv = bo("If", bo("Equal", V["n"], bD(float(J))), n_out=2,
+                      then_branch=onnx.helper.make_graph(full.nodes, "broad_full", [], [vi(full_outs[0], TD, None),
+                                                         vi(full_outs[1], TP.BOOL, None)], initializer=full_init),
+                      else_branch=onnx.helper.make_graph(ns.nodes, "broad_missing", [], [vi(ns_outs[0], TD, None),
+                                                         vi(ns_outs[1], TP.BOOL, None)], initializer=ns.inits))
     luma = LUMA.reshape(1, 3).astype(npd)
     # the single (normalised) and the broad light's luminance rows E = LUMA @ sh, their rss E G E^T - 2 b E + c
     E12 = bo("Concat", bo("Mul", bo("MatMul", bc(luma), V["sh"]), V["inv"]), bo("MatMul", bc(luma), XT), axis=0)
@@ -827,6 +860,10 @@ def _broad_step(g: _Builder, ref, est, V: dict, npd, TD):
     if lobes and s.lobe_offset is not None:  # the lobes light's known bias removed
         XT = bo("MatMul", XT, bc(ref.lobe_correction.astype(npd)))  # (LightEstimator._estimate_broad)
     outs = [bo("Mul", XT, V["scl"]), rms2, conf2, switch]  # the broad light (image units), its rms, confidence
+    if inline:  # zeros and False where the gate is shut (the values there may be anything, NaN included)
+        z = c(np.array(0.0, npd))
+        return (op("Where", gate, outs[0], z), op("Where", gate, rms2, z), op("Where", gate, conf2, z),
+                op("And", gate, switch))
     types = [TD, TD, TD, TP.BOOL]
     then_g = onnx.helper.make_graph(b.nodes, "broad_then", [], [vi(o, t, None) for o, t in zip(outs, types)],
                                     initializer=b.inits)
