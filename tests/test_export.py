@@ -394,6 +394,27 @@ def test_if_layout_variants_match_torch(small_model, monkeypatch, mode):
     assert all(v <= 1e-4 for v in worst.values())
 
 
+@pytest.mark.parametrize("layout", [{"BROAD_INLINE": True}, {"BROAD_IF_MODE": "metric"}])
+def test_auto_graph_layout_variants_match_numpy_auto(small_model, monkeypatch, layout):
+    """The auto graph's alternative layouts, kept for re-measurement and not shipped (h20a): the broad step inline
+    for every frame (``BROAD_INLINE``, no If on the gate) and the metric's If (``BROAD_IF_MODE = "metric"``) give
+    numpy's auto (:class:`LightEstimator`, an independent implementation) on broad, check and missing-point frames,
+    with switches to the broad light among them."""
+    from export import fast_graph
+    from export.cli import check_auto, check_cases
+    from export.wrapper import export_estimator_bytes
+
+    for k, v in layout.items():
+        monkeypatch.setattr(fast_graph, k, v)
+    auto = small_model.with_settings(solver="auto")
+    b = export_estimator_bytes(auto)
+    n_if = sum(n.op_type == "If" for n in onnx.load_from_string(b).graph.node)
+    assert n_if == (0 if layout.get("BROAD_INLINE") else 2)
+    cases = check_cases(auto, np.random.default_rng(4), n_random=8, yale=False, n_broad=8)
+    worst = check_auto(b, auto, cases)  # raises on > 1e-4 relative, a status or a choice mismatch
+    assert worst["switched"] >= 3
+
+
 def test_computed_sh_rows_match_torch_at_fine_factor_16(small_model, monkeypatch):
     """The candidates' SH rows computed in the graph from their directions (what ``fine_factor`` 64 ships; forced
     here on the default grid, which stores its SH table) pass the export check against PyTorch on frames of both
