@@ -525,9 +525,12 @@ _NO_FACE_CODE = -1  # the status the fused kernel returns for non-finite landmar
 # dims[]: sizes, then offsets into the float64 constants cf, the int64 constants ci and the float64 work wf
 (_J, _K, _D, _F, _NB, _KTOP, _oT, _oTt, _oSP, _oG, _oY, _oYT, _oCO, _oYF, _oFI, _oRD, _oBA, _oPA, _oTRI, _oNB,
  _oCNT, _wSH, _wW, _wRES, _wPTS, _wLUM, _wLV, _wL0, _wI, _wB4, _wG, _wA, _wE, _wYB, _wV1, _wV2,
- _wV3, _wACC, _wWTS, _NDIMS) = range(40)
-# params (cf[_oPA:]): saturation, black level, min valid fraction, noise sigma, lam_ref, radius per spread, luma
-_PAR = 9
+ _wV3, _wACC, _wFLO, _wWTS, _oYF32, _oYD32, _oFB, _NBP, _oDM, _oZ, _NDIMS) = range(47)
+_BLOCK_BYTES = 40 << 20  # the per-coarse-direction float32 candidate blocks up to this size (else gathered)
+# params (cf[_oPA:]): saturation, black level, min valid fraction, noise sigma, lam_ref, radius per spread, luma,
+# the largest norm of a grid direction's SH row (the float32 screen's bound)
+_PAR = 10
+_SCREEN_CAP = 24  # the most exact re-scores after a float32 screen (more: the exact search)
 
 
 @intrinsic
@@ -861,8 +864,207 @@ def _coarse_pre(YT, b, g00, YG0, yGy, inv_det, inv_yy, yb_all):
     return best, fbest, a_only, 0.0
 
 
+_U32 = 2.0 ** -24  # float32's unit roundoff
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _gam(n):
+    """gamma_n = n u / (1 - n u) for float32's unit roundoff u (the bound of an n-term sum of rounded products)."""
+    return n * _U32 / (1.0 - n * _U32)
+
+
+@njit(cache=True, nogil=True, fastmath={"contract"})
+def _screen_sums(DT, cnt, Gp, W3, H, Q, A0, A1, A2):
+    """The float32 screen's sums over the candidate columns ``DT[:, :cnt]`` (K, >= cnt) (each candidate's SH row
+    less a reference row): Q = d^T G d as sum_k d_k (sum_{l >= k} Gp[k, l] d_l) (``Gp``: G's upper triangle, the
+    off-diagonal doubled) and A_c = W3[c] . d for the rows ``W3`` (3, K); every loop runs over the candidates
+    (vectorised), several rows of ``DT`` per pass over a sum (fewer loads and stores of the sums)."""
+    K = DT.shape[0]
+    for i in range(cnt):
+        Q[i] = 0.0
+        A0[i] = 0.0
+        A1[i] = 0.0
+        A2[i] = 0.0
+    l = 0
+    while l + 2 <= K:
+        u0, u1, u2 = W3[0, l], W3[1, l], W3[2, l]
+        v0, v1, v2 = W3[0, l + 1], W3[1, l + 1], W3[2, l + 1]
+        for i in range(cnt):
+            y1 = DT[l, i]
+            y2 = DT[l + 1, i]
+            A0[i] += u0 * y1 + v0 * y2
+            A1[i] += u1 * y1 + v1 * y2
+            A2[i] += u2 * y1 + v2 * y2
+        l += 2
+    while l < K:
+        u0, u1, u2 = W3[0, l], W3[1, l], W3[2, l]
+        for i in range(cnt):
+            A0[i] += u0 * DT[l, i]
+            A1[i] += u1 * DT[l, i]
+            A2[i] += u2 * DT[l, i]
+        l += 1
+    for k in range(K):
+        g = Gp[k, k]
+        for i in range(cnt):
+            H[i] = g * DT[k, i]
+        l = k + 1
+        while l + 4 <= K:
+            g1 = Gp[k, l]
+            g2 = Gp[k, l + 1]
+            g3 = Gp[k, l + 2]
+            g4 = Gp[k, l + 3]
+            for i in range(cnt):
+                H[i] += g1 * DT[l, i] + g2 * DT[l + 1, i] + g3 * DT[l + 2, i] + g4 * DT[l + 3, i]
+            l += 4
+        while l < K:
+            g1 = Gp[k, l]
+            for i in range(cnt):
+                H[i] += g1 * DT[l, i]
+            l += 1
+        for i in range(cnt):
+            Q[i] += DT[k, i] * H[i]
+
+
+_U64 = 2.0 ** -53  # float64's
+
+
+@njit(cache=True, nogil=True, error_model="numpy")  # (divisions without a zero test: they vectorise)
+def _screened_best(DT, yref, dmax, Yex, nb, cnt, ident, G, b, ymax, Gp, W3, sc, flo, gy, Ys, GYs, cap):
+    """The best of the candidate rows ``nb[:cnt]`` of ``Yex`` (n, K) in the metric G (the first minimum of the
+    objective in list order, as :func:`_best_of_rows` finds it from the BLAS product ``Y G``), by a float32 screen
+    and an exact float64 re-score of the candidates the screen cannot exclude.
+
+    Each candidate's row is ``y = yref + d`` with ``d`` its float32 column of ``DT`` (``|d| <= dmax``); the terms
+    of the objective are ``yGy = yref G yref + 2 (G yref) . d + d G d``, ``g0y = G[0] . yref + G[0] . d`` and
+    ``yb = yref . b + b . d``: the parts in ``yref`` exact (float64, once), the parts in ``d`` float32 sums
+    (:func:`_screen_sums`), each within the standard bound of a rounded sum of rounded products (gamma_n of the
+    sum of the terms' sizes, bounded with ``dmax`` and the norms of G, G yref, G[0] and b), plus the float64
+    rounding of the exact score (gamma_n of the terms' sizes with ``|y| <= ymax``). The objective
+    (:func:`_solve2`'s non-negative 2 x 2 minimum) is the minimum over a, s >= 0 of functions affine in
+    (yGy, g0y, yb), non-decreasing in yGy and g0y and non-increasing in yb: its value at (yGy - e_yy, g0y - e_g,
+    yb + e_b) is a lower bound of a candidate's exact objective (-inf where that 2 x 2 matrix is not positive
+    definite), the value of the screen's best at (+e_yy, +e_g, -e_b) an upper bound of the minimum. Only the
+    candidates whose lower bound reaches that upper bound (plus 1e-9 of the scores' size, for the float64
+    evaluation of the 2 x 2 solves) can be the exact search's winner; they are re-scored as the exact search
+    scores them (their rows' ``Y G`` in one BLAS product, :func:`_best_of_rows`), in list order.
+
+    Args:
+        DT: (K, >= cnt) float32, column i = candidate i's row less ``yref`` (K,) float64; dmax: the largest
+            column norm; Yex: (N, K) float64 rows; nb: (>= cnt,) int64 candidate i's row of Yex (ignored when
+            ``ident``: row i); G: (K, K) float64 metric; b: (K,); ymax: the largest row norm. Gp (K, K), W3 (3, K),
+            sc (5, >= cnt) float32 and flo (>= cnt,), gy (K,), Ys, GYs (>= cap, K) float64: scratch.
+        cap: the most re-scores; more survivors (an ill-conditioned frame) return row -2 (the caller searches
+            exactly).
+
+    Returns:
+        (row of Yex, or -1 when none is finite, or -2; f, a, s, the number of candidates re-scored).
+    """
+    K = G.shape[0]
+    qref = 0.0
+    g0ref = 0.0
+    ybref = 0.0
+    rn = 0.0
+    for k in range(K):
+        rk = 0.0
+        for l in range(K):
+            rk += G[k, l] * yref[l]
+        gy[k] = rk
+        qref += yref[k] * rk
+        g0ref += G[0, k] * yref[k]
+        ybref += yref[k] * b[k]
+        rn += rk * rk
+    rn = np.sqrt(rn)
+    for k in range(K):
+        W3[0, k] = np.float32(G[0, k])
+        W3[1, k] = np.float32(b[k])
+        W3[2, k] = np.float32(2.0 * gy[k])
+        for l in range(K):
+            Gp[k, l] = np.float32(G[k, l] * (1.0 if l == k else 2.0)) if l >= k else np.float32(0.0)
+    H, Q, A0, A1, A2 = sc[0], sc[1], sc[2], sc[3], sc[4]
+    _screen_sums(DT, cnt, Gp, W3, H, Q, A0, A1, A2)
+    gF = 0.0
+    for k in range(K):
+        for l in range(K):
+            gF += G[k, l] * G[k, l]
+    gF = np.sqrt(gF)
+    gR = 0.0  # the largest row sum of |G| (>= its largest eigenvalue, as ||G||_F is)
+    for k in range(K):
+        t = 0.0
+        for l in range(K):
+            t += abs(G[k, l])
+        gR = max(gR, t)
+    g2 = min(gF, gR)
+    g0n = 0.0
+    bn = 0.0
+    for k in range(K):
+        g0n += G[0, k] * G[0, k]
+        bn += b[k] * b[k]
+    g0n = np.sqrt(g0n)
+    bn = np.sqrt(bn)
+    # float32: a rounded sum of n products of rounded inputs is within gamma(n + 2) of the sum of the terms'
+    # sizes: A0 (G[0] . d) K terms, <= dmax |G[0]|; A1 (b . d) <= dmax |b|; A2 (2 G yref . d) <= 2 dmax |G yref|;
+    # Q: inner sums (<= K terms) then K products, <= gamma(2 K + 3) dmax^2 g2; the float64 parts and the exact
+    # score's own rounding: gamma64(2 K + 3) ymax^2 g2 and gamma64(K + 2) ymax |G[0]|, |b|
+    e64 = (2 * K + 4) * _U64 * 1.01
+    e_g = _gam(K + 2) * dmax * g0n + e64 * ymax * g0n
+    e_b = _gam(K + 2) * dmax * bn + e64 * ymax * bn
+    e_yy = _gam(2 * K + 3) * dmax * dmax * g2 + _gam(K + 2) * 2.0 * dmax * rn + e64 * ymax * ymax * g2
+    g00 = G[0, 0]
+    b0 = b[0]
+    a_only = max(b0, 0.0) / max(g00, 1e-300)
+    f_a = -a_only * b0
+    q0 = qref - e_yy
+    g0l = g0ref - e_g
+    yb0 = ybref + e_b
+    for i in range(cnt):  # the lower bounds (no branches: the loop vectorises)
+        q = q0 + (np.float64(A2[i]) + np.float64(Q[i]))
+        g0 = g0l + np.float64(A0[i])
+        yb = yb0 + np.float64(A1[i])
+        det = g00 * q - g0 * g0
+        pd = det > 0.0
+        inv = 1.0 / (det if pd else 1.0)
+        a = (q * b0 - g0 * yb) * inv
+        s = (g00 * yb - g0 * b0) * inv
+        yp = max(yb, 0.0)
+        f_s = -(yp * yp) / (q if pd else 1.0)
+        f_b = min(f_s, f_a)
+        f = -(a * b0 + s * yb) if (a >= 0.0) & (s >= 0.0) else f_b
+        flo[i] = f if pd else -np.inf
+    m, fm = -1, np.inf
+    for i in range(cnt):
+        if flo[i] < fm:
+            m, fm = i, flo[i]
+    if m < 0:  # nothing finite
+        return -1, np.inf, 0.0, 0.0, 0
+    qh = qref + np.float64(A2[m]) + np.float64(Q[m]) + e_yy
+    g0h = g0ref + np.float64(A0[m]) + e_g
+    ybh = ybref + np.float64(A1[m]) - e_b
+    if not g00 * qh - g0h * g0h > 0.0:
+        return -2, np.inf, 0.0, 0.0, 0
+    fu, au, su = _solve2(g00, g0h, qh, b0, ybh)
+    bound = fu + 1e-9 * (abs(fu) + abs(au * b0) + abs(su * ybh))
+    n = 0
+    for i in range(cnt):
+        n += 1 if flo[i] <= bound else 0
+    if n > cap:
+        return -2, np.inf, 0.0, 0.0, n
+    n = 0
+    for i in range(cnt):  # the survivors' rows, in list order
+        if flo[i] <= bound:
+            r = i if ident else nb[i]
+            for k in range(K):
+                Ys[n, k] = Yex[r, k]
+            sc[0, n] = r  # (H is spent) the row, exactly (rows < 2^24)
+            n += 1
+    np.dot(Ys[:n], G, GYs[:n])
+    j, f, a, s = _best_of_rows(Ys, GYs, n, b, g00)
+    if j < 0:
+        return -1, np.inf, 0.0, 0.0, n
+    return int(sc[0, j]), f, a, s, n
+
+
 @njit(cache=True, nogil=True)
-def estimate_frame(img, lm, keep, cf, c32, ci, wf, wq):
+def estimate_frame(img, lm, keep, cf, c32, ci, wf, wq, cs):
     """One BGR uint8 frame and its landmarks -> the ``single`` estimate (see the block comment above).
 
     Args:
@@ -871,7 +1073,8 @@ def estimate_frame(img, lm, keep, cf, c32, ci, wf, wq):
             samples; all True for none).
         cf, c32, ci: the packed constants (:class:`FusedSingle`: float64; T and T^T, whose entries are float32
             values, as float32 (half the bytes a frame reads; the arithmetic is the same, in float64); int64,
-            starting with the sizes and offsets). wf, wq: float64 and uint32 work arrays.
+            starting with the sizes and offsets). wf, wq: float64 and uint32 work arrays. cs: float32 constants (the
+            fine and coarse grids' SH rows, for the float32 screen of :func:`_screened_best`).
 
     Returns:
         the status (:data:`facelight_torch.light.core.STATUS`, or -1 for non-finite landmarks); the results are
@@ -910,6 +1113,22 @@ def estimate_frame(img, lm, keep, cf, c32, ci, wf, wq):
     v2 = wf[dims[_wV2]:dims[_wV2] + K]
     v3 = wf[dims[_wV3]:dims[_wV3] + K]
     lum0 = wf[dims[_wL0]:dims[_wL0] + J]
+    flo = wf[dims[_wFLO]:dims[_wFLO] + max(D, NB)]
+    NBP = dims[_NBP]  # the candidate blocks' padded width (0: no blocks, the candidates gathered)
+    blocks = cs[dims[_oFB]:dims[_oFB] + D * K * NBP].reshape((D, K, NBP))
+    YdT32 = cs[dims[_oYD32]:dims[_oYD32] + K * D].reshape((K, D))
+    Yfine32T = cs[dims[_oYF32]:dims[_oYF32] + (K * F if NBP == 0 else 0)]
+    dmax = cf[dims[_oDM]:dims[_oDM] + D]  # the blocks' largest column norms
+    zeroK = cf[dims[_oZ]:dims[_oZ] + K]
+    nm = max(NB, D)  # (the screen's float32 scratch, once the taps are spent)
+    o = J
+    Gp32 = wq[o:o + K * K].view(np.float32).reshape((K, K))
+    o += K * K
+    Wr3 = wq[o:o + 3 * K].view(np.float32).reshape((3, K))
+    o += 3 * K
+    scr = wq[o:o + 5 * nm].view(np.float32).reshape((5, nm))
+    o += 5 * nm
+    YTg = wq[o:o + K * NB].view(np.float32).reshape((K, NB))
     saturation, black_level, min_valid_fraction, noise_sigma, lam_ref = par[0], par[1], par[2], par[3], par[4]
     for i in range(8):
         res[i] = 0.0
@@ -1113,10 +1332,15 @@ def estimate_frame(img, lm, keep, cf, c32, ci, wf, wq):
                     Tv[i, k] = T[j, k]
                 i += 1
         np.dot(Tv.T, Tv, G)
-        # the grid search with this metric
-        YG = spare[:D * K].reshape((D, K))  # (the tap weights are spent) Y G in one BLAS product
-        np.dot(Ydirs, G, YG)
-        best, f, a, s = _best_of_rows(Ydirs, YG, D, b, G[0, 0])
+        # the grid search with this metric: a float32 screen, the survivors scored exactly
+        best, f, a, s, _ = _screened_best(YdT32, zeroK, par[9], Ydirs, fine_nb[0], D, True, G, b, par[9], Gp32, Wr3,
+                                          scr, flo, v2, spare[:_SCREEN_CAP * K].reshape((_SCREEN_CAP, K)),
+                                          spare[_SCREEN_CAP * K:2 * _SCREEN_CAP * K].reshape((_SCREEN_CAP, K)),
+                                          _SCREEN_CAP)
+        if best == -2:  # (the screen excluded too few) the exact search
+            YG = spare[:D * K].reshape((D, K))  # (the tap weights are spent) Y G in one BLAS product
+            np.dot(Ydirs, G, YG)
+            best, f, a, s = _best_of_rows(Ydirs, YG, D, b, G[0, 0])
         Gm = G
     for k in range(K):
         v3[k] = Ydirs[best, k]  # ybest
@@ -1138,15 +1362,32 @@ def estimate_frame(img, lm, keep, cf, c32, ci, wf, wq):
                 if fm < fc:
                     nf, fc, ac, scf = m, fm, am, sm
         else:
-            # the candidates' Y G in one matrix product (BLAS), then the 2x2 solves as _fine_exact does
-            Yc = spare[:cnt * K].reshape((cnt, K))  # (the tap weights are spent)
-            GYc = spare[cnt * K:2 * cnt * K].reshape((cnt, K))
-            for ii in range(cnt):
+            # a float32 screen of the candidates, the ones it cannot exclude scored exactly
+            if NBP > 0:  # the candidates' float32 columns less the coarse direction's row, per coarse direction
+                YTc = blocks[best]
+                yref = Ydirs[best]
+                dm = dmax[best]
+            else:  # the candidates' float32 rows gathered
+                Y32T = Yfine32T.reshape((K, F))
                 for k in range(K):
-                    Yc[ii, k] = Yfine[nb[ii], k]
-            np.dot(Yc, Gm, GYc)
-            ii, fc, ac, scf = _best_of_rows(Yc, GYc, cnt, b, Gm[0, 0])
-            nf = nb[ii] if ii >= 0 else -1
+                    for ii in range(cnt):
+                        YTg[k, ii] = Y32T[k, nb[ii]]
+                YTc = YTg
+                yref = zeroK
+                dm = par[9]
+            nf, fc, ac, scf, _ = _screened_best(YTc, yref, dm, Yfine, nb, cnt, False, Gm, b, par[9], Gp32, Wr3, scr,
+                                                  flo, v2, spare[:_SCREEN_CAP * K].reshape((_SCREEN_CAP, K)),
+                                                  spare[_SCREEN_CAP * K:2 * _SCREEN_CAP * K].reshape((_SCREEN_CAP, K)),
+                                                  _SCREEN_CAP)
+            if nf == -2:  # the exact search: the candidates' Y G in one matrix product (BLAS), the 2x2 solves
+                Yc = spare[:cnt * K].reshape((cnt, K))  # (the tap weights are spent)
+                GYc = spare[cnt * K:2 * cnt * K].reshape((cnt, K))
+                for ii in range(cnt):
+                    for k in range(K):
+                        Yc[ii, k] = Yfine[nb[ii], k]
+                np.dot(Yc, Gm, GYc)
+                ii, fc, ac, scf = _best_of_rows(Yc, GYc, cnt, b, Gm[0, 0])
+                nf = nb[ii] if ii >= 0 else -1
         if fc < f:
             f, a, s = fc, ac, scf
             for k in range(K):
@@ -1246,8 +1487,11 @@ class FusedSingle:
         inv[perm] = np.arange(F)
         nb = inv[nb]
         s = est.settings
+        # the largest SH row norm of a grid direction (sum_k Y_k^2 = K / (4 pi) for every direction; measured,
+        # rounded up: the float32 screen's error bounds use it)
+        ymax = max(np.sqrt((est.Yfine ** 2).sum(1)).max(), np.sqrt((est.Ydirs ** 2).sum(1)).max()) * (1 + 1e-9)
         par = np.array([s.saturation, s.black_level, s.min_valid_fraction, s.noise_sigma, est._lam_ref,
-                        float(radius_per_spread), *LUMA], np.float64)
+                        float(radius_per_spread), *LUMA, ymax], np.float64)
         assert len(par) == _PAR
         dims = np.zeros(_NDIMS, np.int64)
         dims[[_J, _K, _D, _F, _NB]] = J, K, D, F, NB
@@ -1262,6 +1506,23 @@ class FusedSingle:
                 off += a.size
             return np.concatenate(out) if out else np.zeros(0, dtype)
 
+        # the float32 screen's constants: the coarse grid's SH columns (K, D), and each coarse direction's fine
+        # candidates as columns in list order (D, K, NBP: padded to a multiple of 16 by repeating the first), or,
+        # when those blocks would be too big, the fine grid's columns (K, F) to gather them from
+        NBP = -(-NB // 16) * 16
+        Yf = est.Yfine[perm]
+        if D * K * NBP * 4 <= _BLOCK_BYTES:
+            pad = np.concatenate([nb, np.repeat(nb[:, :1], NBP - NB, 1)], 1)
+            dY = (Yf[pad] - est.Ydirs[:, None, :]).astype(np.float32)  # (D, NBP, K) less the coarse row
+            # the largest column norm of each block (of the float32 values, in float64, rounded up)
+            dmax = np.sqrt((dY.astype(np.float64) ** 2).sum(2)).max(1) * (1 + 1e-9)
+            parts = [(_oYF32, np.zeros(0)), (_oYD32, est.Ydirs.T), (_oFB, dY.transpose(0, 2, 1))]
+        else:
+            NBP = 0
+            dmax = np.zeros(D)
+            parts = [(_oYF32, Yf.T), (_oYD32, est.Ydirs.T), (_oFB, np.zeros(0))]
+        dims[_NBP] = NBP
+        self.cs = pack(parts, np.float32)
         # T and T^T as float32 when that is exact (their entries are float32 values; half the bytes per frame)
         t32 = np.float32 if np.array_equal(est.T.astype(np.float32).astype(np.float64), est.T) else np.float64
         self.c32 = pack([(_oT, est.T), (_oTt, est._Tt)], t32)
@@ -1269,18 +1530,20 @@ class FusedSingle:
                         (_oYT, est.Ydirs.T), (_oCO, np.stack([est._YG0_full, est._yGy_full, est._inv_det_full,
                                                                est._inv_yy_full])),
                         (_oYF, est.Yfine[perm]), (_oFI, np.stack([est._YG0_fine, est._yGy_fine])[:, perm]),
-                        (_oRD, est.ridge_diag), (_oBA, barycentric), (_oPA, par)], np.float64)
+                        (_oRD, est.ridge_diag), (_oBA, barycentric), (_oPA, par), (_oDM, dmax),
+                        (_oZ, np.zeros(K))], np.float64)
         ci = pack([(_oTRI, triangles), (_oNB, nb), (_oCNT, cnt)], np.int64, _NDIMS)  # (after dims, below)
         # the tap weights' slot is reused once they are spent: the missing rows (n_bad K), the coarse Y G (D K),
         # the fine candidates' Y and G Y (2 NB K); so it holds the largest of these, not only the 20 J tap weights
-        scratch = max(20 * J, J * K, D * K, 2 * NB * K)
+        scratch = max(20 * J, J * K, D * K, 2 * NB * K, 2 * _SCREEN_CAP * K)
         sizes = [(_wSH, 3 * K), (_wW, J), (_wRES, 8), (_wPTS, 2 * J), (_wLUM, J), (_wLV, J), (_wL0, J),
                  (_wI, 3 * J), (_wB4, 4 * K), (_wG, K * K), (_wA, K * K), (_wE, K), (_wYB, D),
-                 (_wV1, K), (_wV2, K), (_wV3, K), (_wACC, 3 * J), (_wWTS, scratch)]
+                 (_wV1, K), (_wV2, K), (_wV3, K), (_wACC, 3 * J), (_wFLO, max(D, NB)), (_wWTS, scratch)]
         self.wf = pack([(slot, np.zeros(n)) for slot, n in sizes], np.float64)
         self.ci = np.concatenate([dims, ci])  # the sizes and offsets, then the int64 constants: one argument
         self.dims = dims = self.ci[:_NDIMS]
-        self.wq = np.zeros(34 * J, np.uint32)
+        # the taps' words; once spent, the missing positions' list and the float32 screen's scratch
+        self.wq = np.zeros(max(34 * J, J + K * K + 3 * K + 5 * max(NB, D) + K * NB), np.uint32)
         self.no_keep = np.ones(J, np.bool_)
         self.est = est
         self.frame_key = None  # (image shape, landmarks shape, landmarks dtype) of the last accepted frame
@@ -1318,4 +1581,4 @@ class FusedSingle:
         """One frame: (H, W, 3) uint8 C-contiguous BGR (H, W >= 2), (468, >=2) float32/float64 landmarks,
         optional (J,) bool positions to use. Returns the status (-1: non-finite landmarks)."""
         return int(estimate_frame(image, landmarks, self.no_keep if keep is None else keep, self.cf, self.c32, self.ci,
-                                  self.wf, self.wq))
+                                  self.wf, self.wq, self.cs))
