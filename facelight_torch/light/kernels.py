@@ -525,7 +525,7 @@ _NO_FACE_CODE = -1  # the status the fused kernel returns for non-finite landmar
 # dims[]: sizes, then offsets into the float64 constants cf, the int64 constants ci and the float64 work wf
 (_J, _K, _D, _F, _NB, _KTOP, _oT, _oTt, _oSP, _oG, _oY, _oYT, _oCO, _oYF, _oFI, _oRD, _oBA, _oPA, _oTRI, _oNB,
  _oCNT, _wSH, _wW, _wRES, _wPTS, _wLUM, _wLV, _wL0, _wI, _wB4, _wG, _wA, _wE, _wYB, _wV1, _wV2,
- _wV3, _wACC, _wFLO, _wWTS, _oYF32, _oYD32, _oFB, _NBP, _oDM, _oZ, _NDIMS) = range(47)
+ _wV3, _wACC, _wFLO, _wWTS, _oYF32, _oYD32, _oFB, _NBP, _oDM, _oZ, _oFQ, _NDIMS) = range(48)
 _BLOCK_BYTES = 40 << 20  # the per-coarse-direction float32 candidate blocks up to this size (else gathered)
 # params (cf[_oPA:]): saturation, black level, min valid fraction, noise sigma, lam_ref, radius per spread, luma,
 # the largest norm of a grid direction's SH row (the float32 screen's bound)
@@ -1063,6 +1063,98 @@ def _screened_best(DT, yref, dmax, Yex, nb, cnt, ident, G, b, ymax, Gp, W3, sc, 
     return int(sc[0, j]), f, a, s, n
 
 
+@njit(cache=True, nogil=True, fastmath={"contract"})
+def _screen_dot(DT, cnt, w, out):
+    """out[i] = w . DT[:, i] for i < cnt in float32 (four rows of ``DT`` per pass over ``out``; vectorised)."""
+    K = DT.shape[0]
+    for i in range(cnt):
+        out[i] = 0.0
+    l = 0
+    while l + 4 <= K:
+        w1, w2, w3, w4 = w[l], w[l + 1], w[l + 2], w[l + 3]
+        for i in range(cnt):
+            out[i] += w1 * DT[l, i] + w2 * DT[l + 1, i] + w3 * DT[l + 2, i] + w4 * DT[l + 3, i]
+        l += 4
+    while l < K:
+        w1 = w[l]
+        for i in range(cnt):
+            out[i] += w1 * DT[l, i]
+        l += 1
+
+
+@njit(cache=True, nogil=True)
+def _exact_full(Yex, m, b, g00, q, g0):
+    """The all-valid search's score of fine row ``m`` (its ``y . b`` as the sequential sum it is computed as)."""
+    yb = 0.0
+    for k in range(Yex.shape[1]):
+        yb += Yex[m, k] * b[k]
+    return _solve2(g00, g0, q, b[0], yb)
+
+
+@njit(cache=True, nogil=True, error_model="numpy")  # (divisions without a zero test: they vectorise)
+def _screened_best_full(DT, yref, dmax, Yex, nb, cnt, FQ, g00, b, ymax, w32, sc, flo, cap):
+    """:func:`_screened_best` for the all-valid metric, whose per-candidate terms ``g0y`` and ``yGy`` are
+    precomputed (``FQ`` (2, >= cnt): exact, the values the exact search uses): only ``y . b = yref . b + b . d``
+    is screened in float32 (:func:`_screen_dot`), within ``e_b``; the survivors are scored as the exact search
+    scores them (:func:`_exact_full`), in list order. Returns (row of Yex or -1 or -2, f, a, s, number
+    re-scored)."""
+    K = b.shape[0]
+    ybref = 0.0
+    bn = 0.0
+    for k in range(K):
+        ybref += yref[k] * b[k]
+        bn += b[k] * b[k]
+        w32[k] = np.float32(b[k])
+    bn = np.sqrt(bn)
+    A = sc[0]
+    _screen_dot(DT, cnt, w32, A)
+    e_b = _gam(K + 2) * dmax * bn + (2 * K + 4) * _U64 * 1.01 * ymax * bn
+    b0 = b[0]
+    a_only = max(b0, 0.0) / max(g00, 1e-300)
+    f_a = -a_only * b0
+    yb0 = ybref + e_b
+    for i in range(cnt):  # the lower bounds (no branches: the loop vectorises)
+        q = FQ[1, i]
+        g0 = FQ[0, i]
+        yb = yb0 + np.float64(A[i])
+        det = g00 * q - g0 * g0
+        pd = det > 0.0
+        inv = 1.0 / (det if pd else 1.0)
+        a = (q * b0 - g0 * yb) * inv
+        s = (g00 * yb - g0 * b0) * inv
+        yp = max(yb, 0.0)
+        f_s = -(yp * yp) / (q if pd else 1.0)
+        f_b = min(f_s, f_a)
+        f = -(a * b0 + s * yb) if (a >= 0.0) & (s >= 0.0) else f_b
+        flo[i] = f if pd else -np.inf
+    m, fm = -1, np.inf
+    for i in range(cnt):
+        if flo[i] < fm:
+            m, fm = i, flo[i]
+    if m < 0:
+        return -1, np.inf, 0.0, 0.0, 0
+    q = FQ[1, m]
+    g0 = FQ[0, m]
+    if not g00 * q - g0 * g0 > 0.0:
+        return -2, np.inf, 0.0, 0.0, 0
+    ybh = ybref + np.float64(A[m]) - e_b
+    fu, au, su = _solve2(g00, g0, q, b0, ybh)
+    bound = fu + 1e-9 * (abs(fu) + abs(au * b0) + abs(su * ybh))
+    n = 0
+    for i in range(cnt):
+        n += 1 if flo[i] <= bound else 0
+    if n > cap:
+        return -2, np.inf, 0.0, 0.0, n
+    best, fbest, abest, sbest = -1, np.inf, 0.0, 0.0
+    for i in range(cnt):
+        if flo[i] <= bound:
+            r = nb[i]
+            f, a, s = _exact_full(Yex, r, b, g00, FQ[1, i], FQ[0, i])
+            if f < fbest:
+                best, fbest, abest, sbest = r, f, a, s
+    return best, fbest, abest, sbest, n
+
+
 @njit(cache=True, nogil=True)
 def estimate_frame(img, lm, keep, cf, c32, ci, wf, wq, cs):
     """One BGR uint8 frame and its landmarks -> the ``single`` estimate (see the block comment above).
@@ -1120,6 +1212,7 @@ def estimate_frame(img, lm, keep, cf, c32, ci, wf, wq, cs):
     Yfine32T = cs[dims[_oYF32]:dims[_oYF32] + (K * F if NBP == 0 else 0)]
     dmax = cf[dims[_oDM]:dims[_oDM] + D]  # the blocks' largest column norms
     zeroK = cf[dims[_oZ]:dims[_oZ] + K]
+    fq = cf[dims[_oFQ]:dims[_oFQ] + D * 2 * NBP].reshape((D, 2, NBP))  # the blocks' candidates' (YG0, yGy)
     nm = max(NB, D)  # (the screen's float32 scratch, once the taps are spent)
     o = J
     Gp32 = wq[o:o + K * K].view(np.float32).reshape((K, K))
@@ -1349,7 +1442,11 @@ def estimate_frame(img, lm, keep, cf, c32, ci, wf, wq, cs):
     if s > 0 or not exact_coarse:
         nb = fine_nb[best]
         cnt = fine_cnt[best]
-        if n_bad == 0:
+        nf = -2
+        if n_bad == 0 and NBP > 0:  # the float32 screen of y . b, the survivors scored exactly
+            nf, fc, ac, scf, _ = _screened_best_full(blocks[best], Ydirs[best], dmax[best], Yfine, nb, cnt, fq[best],
+                                                     Gm[0, 0], b, par[9], Wr3[0], scr, flo, _SCREEN_CAP)
+        if n_bad == 0 and nf == -2:
             nf, fc, ac, scf = -1, np.inf, 0.0, 0.0
             g00 = Gm[0, 0]
             b0 = b[0]
@@ -1361,7 +1458,7 @@ def estimate_frame(img, lm, keep, cf, c32, ci, wf, wq, cs):
                 fm, am, sm = _solve2(g00, fi[0, m], fi[1, m], b0, yb)
                 if fm < fc:
                     nf, fc, ac, scf = m, fm, am, sm
-        else:
+        elif n_bad > 0:
             # a float32 screen of the candidates, the ones it cannot exclude scored exactly
             if NBP > 0:  # the candidates' float32 columns less the coarse direction's row, per coarse direction
                 YTc = blocks[best]
@@ -1517,9 +1614,11 @@ class FusedSingle:
             # the largest column norm of each block (of the float32 values, in float64, rounded up)
             dmax = np.sqrt((dY.astype(np.float64) ** 2).sum(2)).max(1) * (1 + 1e-9)
             parts = [(_oYF32, np.zeros(0)), (_oYD32, est.Ydirs.T), (_oFB, dY.transpose(0, 2, 1))]
+            fq = np.stack([est._YG0_fine, est._yGy_fine])[:, perm][:, pad].transpose(1, 0, 2)  # (D, 2, NBP)
         else:
             NBP = 0
             dmax = np.zeros(D)
+            fq = np.zeros(0)
             parts = [(_oYF32, Yf.T), (_oYD32, est.Ydirs.T), (_oFB, np.zeros(0))]
         dims[_NBP] = NBP
         self.cs = pack(parts, np.float32)
@@ -1531,7 +1630,7 @@ class FusedSingle:
                                                                est._inv_yy_full])),
                         (_oYF, est.Yfine[perm]), (_oFI, np.stack([est._YG0_fine, est._yGy_fine])[:, perm]),
                         (_oRD, est.ridge_diag), (_oBA, barycentric), (_oPA, par), (_oDM, dmax),
-                        (_oZ, np.zeros(K))], np.float64)
+                        (_oZ, np.zeros(K)), (_oFQ, fq)], np.float64)
         ci = pack([(_oTRI, triangles), (_oNB, nb), (_oCNT, cnt)], np.int64, _NDIMS)  # (after dims, below)
         # the tap weights' slot is reused once they are spent: the missing rows (n_bad K), the coarse Y G (D K),
         # the fine candidates' Y and G Y (2 NB K); so it holds the largest of these, not only the 20 J tap weights
