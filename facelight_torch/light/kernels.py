@@ -814,8 +814,9 @@ def _best_of_rows(Y, GY, n, b, g00):
 
 
 @njit(cache=True, nogil=True)
-def _coarse_pre(YT, b, g00, YG0, yGy, inv_det, inv_yy, yb_all):
-    """:func:`grid_single_pre` with ``Y b`` as K row updates into ``yb_all`` (D,)."""
+def _coarse_pre(YT, b, g00, YG0, yGy, inv_det, inv_yy, yb_all, obj):
+    """:func:`grid_single_pre` with ``Y b`` as K row updates into ``yb_all`` (D,) and the objectives in ``obj``
+    (D,)."""
     K, D = YT.shape
     for d in range(D):
         yb_all[d] = 0.0
@@ -842,17 +843,15 @@ def _coarse_pre(YT, b, g00, YG0, yGy, inv_det, inv_yy, yb_all):
         s_only = max(yb, 0.0) * inv_yy[n]
         f_s = -s_only * yb
         f_b = f_s if f_s <= f_a else f_a
-        yb_all[n] = -(a * b0 + s * yb) if (a >= 0 and s >= 0) else f_b
+        obj[n] = -(a * b0 + s * yb) if (a >= 0 and s >= 0) else f_b
     best, fbest = -1, np.inf
     for n in range(D):  # the first minimum (grid_single_pre's strict <)
-        if yb_all[n] < fbest:
-            best, fbest = n, yb_all[n]
+        if obj[n] < fbest:
+            best, fbest = n, obj[n]
     if best < 0:
         return best, fbest, 0.0, 0.0
-    # the winner's amplitudes, as grid_single_pre computes them
-    yb = 0.0
-    for k in range(K):
-        yb += YT[k, best] * b[k]
+    # the winner's amplitudes, as grid_single_pre computes them (its y . b: the same sum in the same order)
+    yb = yb_all[best]
     g0y = YG0[best]
     a = (yGy[best] * b0 - g0y * yb) * inv_det[best]
     s = (g00 * yb - g0y * b0) * inv_det[best]
@@ -874,7 +873,7 @@ def _gam(n):
 
 
 @njit(cache=True, nogil=True, fastmath={"contract"})
-def _screen_sums(DT, cnt, Gp, W3, H, Q, A0, A1, A2):
+def _screen_sums(DT, cnt, Gp, W3, H, Q, A0, A1, A2, A3):
     """The float32 screen's sums over the candidate columns ``DT[:, :cnt]`` (K, >= cnt) (each candidate's SH row
     less a reference row): Q = d^T G d as sum_k d_k (sum_{l >= k} Gp[k, l] d_l) (``Gp``: G's upper triangle, the
     off-diagonal doubled) and A_c = W3[c] . d for the rows ``W3`` (3, K); every loop runs over the candidates
@@ -903,26 +902,41 @@ def _screen_sums(DT, cnt, Gp, W3, H, Q, A0, A1, A2):
             A1[i] += u1 * DT[l, i]
             A2[i] += u2 * DT[l, i]
         l += 1
-    for k in range(K):
-        g = Gp[k, k]
+    H2 = A3  # (two rows of G per pass: two inner sums, the loads of d shared)
+    k = 0
+    while k + 2 <= K:
+        g11, g12, g22 = Gp[k, k], Gp[k, k + 1], Gp[k + 1, k + 1]
         for i in range(cnt):
-            H[i] = g * DT[k, i]
-        l = k + 1
+            d2 = DT[k + 1, i]
+            H[i] = g11 * DT[k, i] + g12 * d2
+            H2[i] = g22 * d2
+        l = k + 2
         while l + 4 <= K:
-            g1 = Gp[k, l]
-            g2 = Gp[k, l + 1]
-            g3 = Gp[k, l + 2]
-            g4 = Gp[k, l + 3]
+            p1, p2, p3, p4 = Gp[k, l], Gp[k, l + 1], Gp[k, l + 2], Gp[k, l + 3]
+            r1, r2, r3, r4 = Gp[k + 1, l], Gp[k + 1, l + 1], Gp[k + 1, l + 2], Gp[k + 1, l + 3]
             for i in range(cnt):
-                H[i] += g1 * DT[l, i] + g2 * DT[l + 1, i] + g3 * DT[l + 2, i] + g4 * DT[l + 3, i]
+                e1 = DT[l, i]
+                e2 = DT[l + 1, i]
+                e3 = DT[l + 2, i]
+                e4 = DT[l + 3, i]
+                H[i] += p1 * e1 + p2 * e2 + p3 * e3 + p4 * e4
+                H2[i] += r1 * e1 + r2 * e2 + r3 * e3 + r4 * e4
             l += 4
         while l < K:
-            g1 = Gp[k, l]
+            p1 = Gp[k, l]
+            r1 = Gp[k + 1, l]
             for i in range(cnt):
-                H[i] += g1 * DT[l, i]
+                e1 = DT[l, i]
+                H[i] += p1 * e1
+                H2[i] += r1 * e1
             l += 1
         for i in range(cnt):
-            Q[i] += DT[k, i] * H[i]
+            Q[i] += DT[k, i] * H[i] + DT[k + 1, i] * H2[i]
+        k += 2
+    if k < K:  # the last row (K odd)
+        g = Gp[k, k]
+        for i in range(cnt):
+            Q[i] += DT[k, i] * (g * DT[k, i])
 
 
 _U64 = 2.0 ** -53  # float64's
@@ -952,7 +966,7 @@ def _screened_best(DT, yref, dmax, Yex, nb, cnt, ident, G, b, ymax, Gp, W3, sc, 
         DT: (K, >= cnt) float32, column i = candidate i's row less ``yref`` (K,) float64; dmax: the largest
             column norm; Yex: (N, K) float64 rows; nb: (>= cnt,) int64 candidate i's row of Yex (ignored when
             ``ident``: row i); G: (K, K) float64 metric; b: (K,); ymax: the largest row norm. Gp (K, K), W3 (3, K),
-            sc (5, >= cnt) float32 and flo (>= cnt,), gy (K,), Ys, GYs (>= cap, K) float64: scratch.
+            sc (6, >= cnt) float32 and flo (>= cnt,), gy (K,), Ys, GYs (>= cap, K) float64: scratch.
         cap: the most re-scores; more survivors (an ill-conditioned frame) return row -2 (the caller searches
             exactly).
 
@@ -981,7 +995,7 @@ def _screened_best(DT, yref, dmax, Yex, nb, cnt, ident, G, b, ymax, Gp, W3, sc, 
         for l in range(K):
             Gp[k, l] = np.float32(G[k, l] * (1.0 if l == k else 2.0)) if l >= k else np.float32(0.0)
     H, Q, A0, A1, A2 = sc[0], sc[1], sc[2], sc[3], sc[4]
-    _screen_sums(DT, cnt, Gp, W3, H, Q, A0, A1, A2)
+    _screen_sums(DT, cnt, Gp, W3, H, Q, A0, A1, A2, sc[5])
     gF = 0.0
     for k in range(K):
         for l in range(K):
@@ -1219,8 +1233,8 @@ def estimate_frame(img, lm, keep, cf, c32, ci, wf, wq, cs):
     o += K * K
     Wr3 = wq[o:o + 3 * K].view(np.float32).reshape((3, K))
     o += 3 * K
-    scr = wq[o:o + 5 * nm].view(np.float32).reshape((5, nm))
-    o += 5 * nm
+    scr = wq[o:o + 6 * nm].view(np.float32).reshape((6, nm))
+    o += 6 * nm
     YTg = wq[o:o + K * NB].view(np.float32).reshape((K, NB))
     saturation, black_level, min_valid_fraction, noise_sigma, lam_ref = par[0], par[1], par[2], par[3], par[4]
     for i in range(8):
@@ -1379,7 +1393,7 @@ def estimate_frame(img, lm, keep, cf, c32, ci, wf, wq, cs):
     exact_coarse = True
     if n_bad == 0:
         Gm = G_full
-        best, f, a, s = _coarse_pre(YT, b, G_full[0, 0], co[0], co[1], co[2], co[3], yb_all)
+        best, f, a, s = _coarse_pre(YT, b, G_full[0, 0], co[0], co[1], co[2], co[3], yb_all, flo)
     elif n_bad <= J // 8:
         # nearly all valid: the coarse search with the missing rows imputed (one EM step), exact fine search
         # G = G_full - Tb^T Tb: the missing rows gathered, their Gram matrix as one BLAS product
@@ -1412,7 +1426,7 @@ def estimate_frame(img, lm, keep, cf, c32, ci, wf, wq, cs):
             p = _dot(Tb[i], E, K)
             for k in range(K):
                 v1[k] += Tb[i, k] * p
-        best, f, a, s = _coarse_pre(YT, v1, G_full[0, 0], co[0], co[1], co[2], co[3], yb_all)
+        best, f, a, s = _coarse_pre(YT, v1, G_full[0, 0], co[0], co[1], co[2], co[3], yb_all, flo)
         exact_coarse = False
         Gm = G
     else:
@@ -1642,7 +1656,7 @@ class FusedSingle:
         self.ci = np.concatenate([dims, ci])  # the sizes and offsets, then the int64 constants: one argument
         self.dims = dims = self.ci[:_NDIMS]
         # the taps' words; once spent, the missing positions' list and the float32 screen's scratch
-        self.wq = np.zeros(max(34 * J, J + K * K + 3 * K + 5 * max(NB, D) + K * NB), np.uint32)
+        self.wq = np.zeros(max(34 * J, J + K * K + 3 * K + 6 * max(NB, D) + K * NB), np.uint32)
         self.no_keep = np.ones(J, np.bool_)
         self.est = est
         self.frame_key = None  # (image shape, landmarks shape, landmarks dtype) of the last accepted frame
