@@ -525,7 +525,7 @@ _NO_FACE_CODE = -1  # the status the fused kernel returns for non-finite landmar
 # dims[]: sizes, then offsets into the float64 constants cf, the int64 constants ci and the float64 work wf
 (_J, _K, _D, _F, _NB, _KTOP, _oT, _oTt, _oSP, _oG, _oY, _oYT, _oCO, _oYF, _oFI, _oRD, _oBA, _oPA, _oTRI, _oNB,
  _oCNT, _wSH, _wW, _wRES, _wPTS, _wLUM, _wLV, _wL0, _wI, _wB4, _wG, _wA, _wE, _wYB, _wV1, _wV2,
- _wV3, _wACC, _wFLO, _wWTS, _oYF32, _oYD32, _oFB, _NBP, _oDM, _oZ, _oFQ, _NDIMS) = range(48)
+ _wV3, _wACC, _wFLO, _wWTS, _oYF32, _oYD32, _oFB, _NBP, _oDM, _oZ, _oFQ, _K0, _NDIMS) = range(49)
 _BLOCK_BYTES = 40 << 20  # the per-coarse-direction float32 candidate blocks up to this size (else gathered)
 # params (cf[_oPA:]): saturation, black level, min valid fraction, noise sigma, lam_ref, radius per spread, luma,
 # the largest norm of a grid direction's SH row (the float32 screen's bound)
@@ -873,18 +873,19 @@ def _gam(n):
 
 
 @njit(cache=True, nogil=True, fastmath={"contract"})
-def _screen_sums(DT, cnt, Gp, W3, H, Q, A0, A1, A2, A3):
+def _screen_sums(DT, k0, cnt, Gp, W3, H, Q, A0, A1, A2, A3):
     """The float32 screen's sums over the candidate columns ``DT[:, :cnt]`` (K, >= cnt) (each candidate's SH row
     less a reference row): Q = d^T G d as sum_k d_k (sum_{l >= k} Gp[k, l] d_l) (``Gp``: G's upper triangle, the
-    off-diagonal doubled) and A_c = W3[c] . d for the rows ``W3`` (3, K); every loop runs over the candidates
-    (vectorised), several rows of ``DT`` per pass over a sum (fewer loads and stores of the sums)."""
+    off-diagonal doubled) and A_c = W3[c] . d for the rows ``W3`` (3, K); the rows before ``k0`` are zero
+    (skipped); every loop runs over the candidates (vectorised), several rows of ``DT`` per pass over a sum (fewer
+    loads and stores of the sums)."""
     K = DT.shape[0]
     for i in range(cnt):
         Q[i] = 0.0
         A0[i] = 0.0
         A1[i] = 0.0
         A2[i] = 0.0
-    l = 0
+    l = k0
     while l + 2 <= K:
         u0, u1, u2 = W3[0, l], W3[1, l], W3[2, l]
         v0, v1, v2 = W3[0, l + 1], W3[1, l + 1], W3[2, l + 1]
@@ -903,7 +904,7 @@ def _screen_sums(DT, cnt, Gp, W3, H, Q, A0, A1, A2, A3):
             A2[i] += u2 * DT[l, i]
         l += 1
     H2 = A3  # (two rows of G per pass: two inner sums, the loads of d shared)
-    k = 0
+    k = k0
     while k + 2 <= K:
         g11, g12, g22 = Gp[k, k], Gp[k, k + 1], Gp[k + 1, k + 1]
         for i in range(cnt):
@@ -943,7 +944,7 @@ _U64 = 2.0 ** -53  # float64's
 
 
 @njit(cache=True, nogil=True, error_model="numpy")  # (divisions without a zero test: they vectorise)
-def _screened_best(DT, yref, dmax, Yex, nb, cnt, ident, G, b, ymax, Gp, W3, sc, flo, gy, Ys, GYs, cap):
+def _screened_best(DT, yref, dmax, Yex, nb, cnt, ident, G, b, ymax, Gp, W3, sc, flo, gy, Ys, GYs, cap, k0=0):
     """The best of the candidate rows ``nb[:cnt]`` of ``Yex`` (n, K) in the metric G (the first minimum of the
     objective in list order, as :func:`_best_of_rows` finds it from the BLAS product ``Y G``), by a float32 screen
     and an exact float64 re-score of the candidates the screen cannot exclude.
@@ -965,7 +966,8 @@ def _screened_best(DT, yref, dmax, Yex, nb, cnt, ident, G, b, ymax, Gp, W3, sc, 
     Args:
         DT: (K, >= cnt) float32, column i = candidate i's row less ``yref`` (K,) float64; dmax: the largest
             column norm; Yex: (N, K) float64 rows; nb: (>= cnt,) int64 candidate i's row of Yex (ignored when
-            ``ident``: row i); G: (K, K) float64 metric; b: (K,); ymax: the largest row norm. Gp (K, K), W3 (3, K),
+            ``ident``: row i); G: (K, K) float64 metric; b: (K,); ymax: the largest row norm; k0: the rows of
+            ``DT`` before it are zero (the fine blocks' row 0: every direction's Y_00 is the same). Gp (K, K), W3 (3, K),
             sc (6, >= cnt) float32 and flo (>= cnt,), gy (K,), Ys, GYs (>= cap, K) float64: scratch.
         cap: the most re-scores; more survivors (an ill-conditioned frame) return row -2 (the caller searches
             exactly).
@@ -995,7 +997,7 @@ def _screened_best(DT, yref, dmax, Yex, nb, cnt, ident, G, b, ymax, Gp, W3, sc, 
         for l in range(K):
             Gp[k, l] = np.float32(G[k, l] * (1.0 if l == k else 2.0)) if l >= k else np.float32(0.0)
     H, Q, A0, A1, A2 = sc[0], sc[1], sc[2], sc[3], sc[4]
-    _screen_sums(DT, cnt, Gp, W3, H, Q, A0, A1, A2, sc[5])
+    _screen_sums(DT, 0 if ident else k0, cnt, Gp, W3, H, Q, A0, A1, A2, sc[5])
     gF = 0.0
     for k in range(K):
         for l in range(K):
@@ -1078,12 +1080,13 @@ def _screened_best(DT, yref, dmax, Yex, nb, cnt, ident, G, b, ymax, Gp, W3, sc, 
 
 
 @njit(cache=True, nogil=True, fastmath={"contract"})
-def _screen_dot(DT, cnt, w, out):
-    """out[i] = w . DT[:, i] for i < cnt in float32 (four rows of ``DT`` per pass over ``out``; vectorised)."""
+def _screen_dot(DT, k0, cnt, w, out):
+    """out[i] = w . DT[:, i] for i < cnt in float32, the rows before ``k0`` being zero (four rows of ``DT`` per pass
+    over ``out``; vectorised)."""
     K = DT.shape[0]
     for i in range(cnt):
         out[i] = 0.0
-    l = 0
+    l = k0
     while l + 4 <= K:
         w1, w2, w3, w4 = w[l], w[l + 1], w[l + 2], w[l + 3]
         for i in range(cnt):
@@ -1106,7 +1109,7 @@ def _exact_full(Yex, m, b, g00, q, g0):
 
 
 @njit(cache=True, nogil=True, error_model="numpy")  # (divisions without a zero test: they vectorise)
-def _screened_best_full(DT, yref, dmax, Yex, nb, cnt, FQ, g00, b, ymax, w32, sc, flo, cap):
+def _screened_best_full(DT, yref, dmax, Yex, nb, cnt, FQ, g00, b, ymax, w32, sc, flo, cap, k0=0):
     """:func:`_screened_best` for the all-valid metric, whose per-candidate terms ``g0y`` and ``yGy`` are
     precomputed (``FQ`` (2, >= cnt): exact, the values the exact search uses): only ``y . b = yref . b + b . d``
     is screened in float32 (:func:`_screen_dot`), within ``e_b``; the survivors are scored as the exact search
@@ -1121,7 +1124,7 @@ def _screened_best_full(DT, yref, dmax, Yex, nb, cnt, FQ, g00, b, ymax, w32, sc,
         w32[k] = np.float32(b[k])
     bn = np.sqrt(bn)
     A = sc[0]
-    _screen_dot(DT, cnt, w32, A)
+    _screen_dot(DT, k0, cnt, w32, A)
     e_b = _gam(K + 2) * dmax * bn + (2 * K + 4) * _U64 * 1.01 * ymax * bn
     b0 = b[0]
     a_only = max(b0, 0.0) / max(g00, 1e-300)
@@ -1459,7 +1462,7 @@ def estimate_frame(img, lm, keep, cf, c32, ci, wf, wq, cs):
         nf = -2
         if n_bad == 0 and NBP > 0:  # the float32 screen of y . b, the survivors scored exactly
             nf, fc, ac, scf, _ = _screened_best_full(blocks[best], Ydirs[best], dmax[best], Yfine, nb, cnt, fq[best],
-                                                     Gm[0, 0], b, par[9], Wr3[0], scr, flo, _SCREEN_CAP)
+                                                     Gm[0, 0], b, par[9], Wr3[0], scr, flo, _SCREEN_CAP, dims[_K0])
         if n_bad == 0 and nf == -2:
             nf, fc, ac, scf = -1, np.inf, 0.0, 0.0
             g00 = Gm[0, 0]
@@ -1489,7 +1492,7 @@ def estimate_frame(img, lm, keep, cf, c32, ci, wf, wq, cs):
             nf, fc, ac, scf, _ = _screened_best(YTc, yref, dm, Yfine, nb, cnt, False, Gm, b, par[9], Gp32, Wr3, scr,
                                                   flo, v2, spare[:_SCREEN_CAP * K].reshape((_SCREEN_CAP, K)),
                                                   spare[_SCREEN_CAP * K:2 * _SCREEN_CAP * K].reshape((_SCREEN_CAP, K)),
-                                                  _SCREEN_CAP)
+                                                  _SCREEN_CAP, dims[_K0] if NBP > 0 else 0)
             if nf == -2:  # the exact search: the candidates' Y G in one matrix product (BLAS), the 2x2 solves
                 Yc = spare[:cnt * K].reshape((cnt, K))  # (the tap weights are spent)
                 GYc = spare[cnt * K:2 * cnt * K].reshape((cnt, K))
@@ -1629,6 +1632,7 @@ class FusedSingle:
             dmax = np.sqrt((dY.astype(np.float64) ** 2).sum(2)).max(1) * (1 + 1e-9)
             parts = [(_oYF32, np.zeros(0)), (_oYD32, est.Ydirs.T), (_oFB, dY.transpose(0, 2, 1))]
             fq = np.stack([est._YG0_fine, est._yGy_fine])[:, perm][:, pad].transpose(1, 0, 2)  # (D, 2, NBP)
+            dims[_K0] = 1 if not dY[:, :, 0].any() else 0  # row 0 (Y_00, the same for every direction) is zero
         else:
             NBP = 0
             dmax = np.zeros(D)
