@@ -5,8 +5,8 @@ non-negative pair fit of :func:`facelight_torch.light.reference.nonneg_pair` on 
 
 The screen keeps every candidate whose rigorous float32 lower bound reaches the screen's upper bound of the
 minimum and re-scores those exactly, so it must return the exact search's winner, with its objective (to the
-last bits of a BLAS product), on every metric: frames with missing positions, near-ties built on purpose, and flat objectives (many
-survivors: the exact search takes over).
+last bits of a BLAS product), on every metric: frames with missing positions, near-ties built on purpose, and flat
+objectives (many survivors: the exact search takes over).
 """
 from __future__ import annotations
 

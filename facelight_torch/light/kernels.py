@@ -508,8 +508,9 @@ def sample_landmarks(img, lut, lm, tri, bary, radius_per_spread, out, pts):
 # fine grid's rows ordered by their nearest coarse direction, so a candidate list reads a few contiguous runs),
 # the missing rows' Gram matrix from one gathered copy, no allocation (all buffers are slices of preallocated
 # work arrays), and every constant packed into a few flat arrays (a compiled call costs about 0.1 us per array
-# argument; the kernel takes 7; T and T^T, whose entries are float32 values, packed as float32: half the bytes,
-# the same float64 arithmetic). :class:`FusedSingle` owns the packing and the buffers.
+# argument; the kernel takes 9, the float32 screen's constants the ninth; T and T^T, whose entries are float32
+# values, packed as float32: half the bytes, the same float64 arithmetic). :class:`FusedSingle` owns the packing
+# and the buffers.
 #
 # Where the time goes (issue 12 round 8, h19c; a copy of the kernel returning after each part, A/B interleaved
 # against the previous kernel, the 10th percentile of 600 calls, load 3.5; demo frame: 66 of 800 positions
@@ -978,8 +979,8 @@ def _screened_best(DT, yref, dmax, Yex, nb, cnt, ident, G, b, ymax, Gp, W3, sc, 
         DT: (K, >= cnt) float32, column i = candidate i's row less ``yref`` (K,) float64; dmax: the largest
             column norm; Yex: (N, K) float64 rows; nb: (>= cnt,) int64 candidate i's row of Yex (ignored when
             ``ident``: row i); G: (K, K) float64 metric; b: (K,); ymax: the largest row norm; k0: the rows of
-            ``DT`` before it are zero (the fine blocks' row 0: every direction's Y_00 is the same). Gp (K, K), W3 (3, K),
-            sc (6, >= cnt) float32 and flo (>= cnt,), gy (K,), Ys, GYs (>= cap, K) float64: scratch.
+            ``DT`` before it are zero (the fine blocks' row 0: every direction's Y_00 is the same). Gp (K, K),
+            W3 (3, K), sc (6, >= cnt) float32 and flo (>= cnt,), gy (K,), Ys, GYs (>= cap, K) float64: scratch.
         cap: the most re-scores; more survivors (an ill-conditioned frame) return row -2 (the caller searches
             exactly).
 
@@ -1638,19 +1639,29 @@ class FusedSingle:
         Yf = est.Yfine[perm]
         if D * K * NBP * 4 <= _BLOCK_BYTES:
             pad = np.concatenate([nb, np.repeat(nb[:, :1], NBP - NB, 1)], 1)
-            dY = (Yf[pad] - est.Ydirs[:, None, :]).astype(np.float32)  # (D, NBP, K) less the coarse row
-            # the largest column norm of each block (of the float32 values, in float64, rounded up)
-            dmax = np.sqrt((dY.astype(np.float64) ** 2).sum(2)).max(1) * (1 + 1e-9)
-            parts = [(_oYF32, np.zeros(0)), (_oYD32, est.Ydirs.T), (_oFB, dY.transpose(0, 2, 1))]
+            # cs = [the coarse columns (K, D), the blocks (D, K, NBP)], filled in chunks of coarse directions (no
+            # block-sized float64 temporaries)
+            dims[_oYF32], dims[_oYD32], dims[_oFB] = 0, 0, K * D
+            self.cs = np.empty(K * D + D * K * NBP, np.float32)
+            self.cs[:K * D] = est.Ydirs.T.reshape(-1)
+            blocks = self.cs[K * D:].reshape(D, K, NBP)
+            dmax = np.empty(D)
+            k0 = 1
+            for c0 in range(0, D, 32):
+                c1 = min(D, c0 + 32)
+                dY = (Yf[pad[c0:c1]] - est.Ydirs[c0:c1, None, :]).astype(np.float32)  # (c, NBP, K) less the row
+                blocks[c0:c1] = dY.transpose(0, 2, 1)
+                # the largest column norm of each block (of the float32 values, in float64, rounded up)
+                dmax[c0:c1] = np.sqrt((dY.astype(np.float64) ** 2).sum(2)).max(1) * (1 + 1e-9)
+                k0 = k0 if not dY[:, :, 0].any() else 0
+            dims[_K0] = k0  # row 0 (Y_00, the same for every direction) is zero
             fq = np.stack([est._YG0_fine, est._yGy_fine])[:, perm][:, pad].transpose(1, 0, 2)  # (D, 2, NBP)
-            dims[_K0] = 1 if not dY[:, :, 0].any() else 0  # row 0 (Y_00, the same for every direction) is zero
         else:
             NBP = 0
             dmax = np.zeros(D)
             fq = np.zeros(0)
-            parts = [(_oYF32, Yf.T), (_oYD32, est.Ydirs.T), (_oFB, np.zeros(0))]
+            self.cs = pack([(_oYF32, Yf.T), (_oYD32, est.Ydirs.T), (_oFB, np.zeros(0))], np.float32)
         dims[_NBP] = NBP
-        self.cs = pack(parts, np.float32)
         # T and T^T as float32 when that is exact (their entries are float32 values; half the bytes per frame)
         t32 = np.float32 if np.array_equal(est.T.astype(np.float32).astype(np.float64), est.T) else np.float64
         self.c32 = pack([(_oT, est.T), (_oTt, est._Tt)], t32)
