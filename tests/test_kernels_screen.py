@@ -152,3 +152,29 @@ def test_flat_objective_falls_back_to_the_exact_search(grid):
     r, *_ , n = KK._screened_best(g["blocks"][5], g["Ydirs"][5], g["dmax"][5], g["Yfine"], g["nb"][5],
                                   int(g["cnt"][5]), False, G, b, g["ymax"], Gp, W3, sc, flo, gy, Ys, GYs, 24)
     assert r == -2 and n > 24
+
+
+def test_screened_coarse_matches_the_two_call_grid_search(grid):
+    """The coarse search with the all-valid metric's terms (also the imputed search of frames with a few missing
+    positions), screened, against the two-call path's ``grid_single_pre``."""
+    g = grid
+    e = g["e"]
+    rng = np.random.default_rng(3)
+    T = e.T
+    D, K = g["D"], g["K"]
+    Y32T = np.ascontiguousarray(e.Ydirs.T, np.float32)
+    YT = np.ascontiguousarray(e.Ydirs.T)
+    w, A, flo = np.zeros(K, np.float32), np.zeros(D, np.float32), np.zeros(D)
+    for i in range(40):
+        y = e.Ydirs[int(rng.integers(D))]
+        if i % 4 == 3:  # halfway between two coarse directions
+            y = 0.5 * (y + e.Ydirs[int(rng.integers(D))])
+        yv = T @ (rng.uniform(0.1, 2) * np.eye(K)[0] + rng.uniform(0.2, 3) * y) + rng.normal(0, 0.05, len(T))
+        b = T.T @ yv
+        r, f, a, s, n = KK._screened_coarse(Y32T, YT, b, e._G_full[0, 0], e._YG0_full, e._yGy_full, e._inv_det_full,
+                                            e._inv_yy_full, g["ymax"], w, A, flo, 24)
+        want = KK.grid_single_pre(e.Ydirs, b, e._G_full[0, 0], e._YG0_full, e._yGy_full, e._inv_det_full,
+                                  e._inv_yy_full)
+        assert r >= 0 and n < D
+        assert r == want[0]
+        np.testing.assert_allclose([f, a, s], want[1:], rtol=1e-12)

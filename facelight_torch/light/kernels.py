@@ -1184,6 +1184,75 @@ def _screened_best_full(DT, yref, dmax, Yex, nb, cnt, FQ, g00, b, ymax, w32, sc,
     return best, fbest, abest, sbest, n
 
 
+@njit(cache=True, nogil=True, error_model="numpy")  # (divisions without a zero test: they vectorise)
+def _screened_coarse(Y32T, YT, b, g00, YG0, yGy, inv_det, inv_yy, ymax, w32, A, flo, cap):
+    """:func:`_coarse_pre`'s search (the first minimum over the D coarse directions with the all-valid metric's
+    precomputed terms) by a float32 screen of ``Y b`` (``Y32T`` (K, D) float32; :func:`_screened_best_full`'s
+    bound) and an exact re-score of the survivors with :func:`_coarse_pre`'s own arithmetic (``y . b`` summed in
+    row order, the same case analysis), in direction order. ``w32`` (K,), ``A`` (>= D,) float32 and ``flo``
+    (>= D,) scratch. Returns (direction or -2 when more than ``cap`` survive, f, a, s, number re-scored)."""
+    K, D = YT.shape
+    bn = 0.0
+    for k in range(K):
+        bn += b[k] * b[k]
+        w32[k] = np.float32(b[k])
+    bn = np.sqrt(bn)
+    _screen_dot(Y32T, 0, D, w32, A)
+    e_b = _gam(K + 2) * ymax * bn + (2 * K + 4) * _U64 * 1.01 * ymax * bn
+    b0 = b[0]
+    a_only = max(b0, 0.0) / max(g00, 1e-300)
+    f_a = -a_only * b0
+    for i in range(D):  # the lower bounds (no branches: the loop vectorises)
+        q = yGy[i]
+        g0 = YG0[i]
+        yb = np.float64(A[i]) + e_b
+        det = g00 * q - g0 * g0
+        pd = det > 0.0
+        inv = 1.0 / (det if pd else 1.0)
+        a = (q * b0 - g0 * yb) * inv
+        s = (g00 * yb - g0 * b0) * inv
+        yp = max(yb, 0.0)
+        f_s = -(yp * yp) / (q if pd else 1.0)
+        f_b = min(f_s, f_a)
+        f = -(a * b0 + s * yb) if (a >= 0.0) & (s >= 0.0) else f_b
+        flo[i] = f if pd else -np.inf
+    m, fm = -1, np.inf
+    for i in range(D):
+        if flo[i] < fm:
+            m, fm = i, flo[i]
+    if m < 0 or not g00 * yGy[m] - YG0[m] * YG0[m] > 0.0:
+        return -2, np.inf, 0.0, 0.0, 0
+    ybh = np.float64(A[m]) - e_b
+    fu, au, su = _solve2(g00, YG0[m], yGy[m], b0, ybh)
+    bound = fu + 1e-9 * (abs(fu) + abs(au * b0) + abs(su * ybh))
+    n = 0
+    for i in range(D):
+        n += 1 if flo[i] <= bound else 0
+    if n > cap:
+        return -2, np.inf, 0.0, 0.0, n
+    best, fbest, abest, sbest = -1, np.inf, 0.0, 0.0
+    for i in range(D):
+        if flo[i] <= bound:  # _coarse_pre's arithmetic for direction i
+            yb = 0.0
+            for k in range(K):
+                yb += YT[k, i] * b[k]
+            g0y = YG0[i]
+            a = (yGy[i] * b0 - g0y * yb) * inv_det[i]
+            s = (g00 * yb - g0y * b0) * inv_det[i]
+            if a >= 0 and s >= 0:
+                f = -(a * b0 + s * yb)
+            else:
+                s_only = max(yb, 0.0) * inv_yy[i]
+                f_s = -s_only * yb
+                if f_s <= f_a:
+                    f, a, s = f_s, 0.0, s_only
+                else:
+                    f, a, s = f_a, a_only, 0.0
+            if f < fbest:
+                best, fbest, abest, sbest = i, f, a, s
+    return best, fbest, abest, sbest, n
+
+
 @njit(cache=True, nogil=True)
 def estimate_frame(img, lm, keep, cf, c32, ci, wf, wq, cs):
     """One BGR uint8 frame and its landmarks -> the ``single`` estimate (see the block comment above).
@@ -1408,7 +1477,10 @@ def estimate_frame(img, lm, keep, cf, c32, ci, wf, wq, cs):
     exact_coarse = True
     if n_bad == 0:
         Gm = G_full
-        best, f, a, s = _coarse_pre(YT, b, G_full[0, 0], co[0], co[1], co[2], co[3], yb_all, flo)
+        best, f, a, s, _ = _screened_coarse(YdT32, YT, b, G_full[0, 0], co[0], co[1], co[2], co[3], par[9], Wr3[0],
+                                            scr[0], flo, _SCREEN_CAP)
+        if best == -2:
+            best, f, a, s = _coarse_pre(YT, b, G_full[0, 0], co[0], co[1], co[2], co[3], yb_all, flo)
     elif n_bad <= J // 8:
         # nearly all valid: the coarse search with the missing rows imputed (one EM step), exact fine search
         # G = G_full - Tb^T Tb: the missing rows gathered, their Gram matrix as one BLAS product
@@ -1441,7 +1513,10 @@ def estimate_frame(img, lm, keep, cf, c32, ci, wf, wq, cs):
             p = _dot(Tb[i], E, K)
             for k in range(K):
                 v1[k] += Tb[i, k] * p
-        best, f, a, s = _coarse_pre(YT, v1, G_full[0, 0], co[0], co[1], co[2], co[3], yb_all, flo)
+        best, f, a, s, _ = _screened_coarse(YdT32, YT, v1, G_full[0, 0], co[0], co[1], co[2], co[3], par[9], Wr3[0],
+                                            scr[0], flo, _SCREEN_CAP)
+        if best == -2:
+            best, f, a, s = _coarse_pre(YT, v1, G_full[0, 0], co[0], co[1], co[2], co[3], yb_all, flo)
         exact_coarse = False
         Gm = G
     else:
