@@ -522,15 +522,17 @@ def sample_landmarks(img, lut, lm, tri, bary, radius_per_spread, out, pts):
 # demo frame is 18 us (310 candidates: the gather 4.2, Y G 10.7 (BLAS, at its float64 peak), the 2x2 solves 3.1).
 #
 # The direction searches that cannot use the all-valid precomputed terms (the fine search of a frame with missing
-# positions, the coarse search with many missing) and the all-valid fine search's y . b are screened in float32
-# first (issue 12, h20b: :func:`_screened_best`, :func:`_screened_best_full`): rigorous bounds of the float32
+# positions, the coarse search with many missing) and the y . b of the others (the all-valid fine search, the
+# all-valid and imputed coarse search) are screened in float32 first (issue 12, h20b: :func:`_screened_best`,
+# :func:`_screened_best_full`, :func:`_screened_coarse`): rigorous bounds of the float32
 # sums' rounding give every candidate a lower bound of its exact objective and the screen's best an upper bound
 # of the minimum; only the candidates whose lower bound reaches it (1-7 of ~310 on the parity frames at
 # fine_factor 64) are scored exactly, with the exact search's arithmetic, in list order: the same winner by
 # construction. Each coarse direction's fine candidates are stored as float32 columns (their SH rows less the
 # coarse row: smaller values, tighter bounds), contiguous in list order (16 MB at fine_factor 64, 4 MB at 16;
 # above 40 MB they are gathered from the fine grid's columns instead). Fine search of the demo frame at
-# fine_factor 64: 18 -> 8 us (the float32 sums 5, the bounds 1.4, the re-scores 0.3); studio frame 4.1 -> 1.7.
+# fine_factor 64: 18 -> 8 us (the float32 sums 5, the bounds 1.4, the re-scores 0.3); studio frame 4.1 -> 1.7,
+# its coarse search 3.0 -> 2.5.
 
 _NO_FACE_CODE = -1  # the status the fused kernel returns for non-finite landmarks (the caller says "no face")
 
