@@ -529,7 +529,7 @@ def sample_landmarks(img, lut, lm, tri, bary, radius_per_spread, out, pts):
 # of the minimum; only the candidates whose lower bound reaches it (1-7 of ~310 on the parity frames at
 # fine_factor 64) are scored exactly, with the exact search's arithmetic, in list order: the same winner by
 # construction. Each coarse direction's fine candidates are stored as float32 columns (their SH rows less the
-# coarse row: smaller values, tighter bounds), contiguous in list order (16 MB at fine_factor 64, 4 MB at 16;
+# coarse row: smaller values, tighter bounds), contiguous in list order (16 MB at fine_factor 64, 5 MB at 16;
 # above 40 MB they are gathered from the fine grid's columns instead). Fine search of the demo frame at
 # fine_factor 64: 18 -> 8 us (the float32 sums 5, the bounds 1.4, the re-scores 0.3); studio frame 4.1 -> 1.7,
 # its coarse search 3.0 -> 2.5.
