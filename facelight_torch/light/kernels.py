@@ -526,7 +526,7 @@ def sample_landmarks(img, lut, lm, tri, bary, radius_per_spread, out, pts):
 # all-valid and imputed coarse search) are screened in float32 first (issue 12, h20b: :func:`_screened_best`,
 # :func:`_screened_best_full`, :func:`_screened_coarse`): rigorous bounds of the float32
 # sums' rounding give every candidate a lower bound of its exact objective and the screen's best an upper bound
-# of the minimum; only the candidates whose lower bound reaches it (1-7 of ~310 on the parity frames at
+# of the minimum; only the candidates whose lower bound reaches it (1-4 of ~310 on the demo recording's frames at
 # fine_factor 64) are scored exactly, with the exact search's arithmetic, in list order: the same winner by
 # construction. Each coarse direction's fine candidates are stored as float32 columns (their SH rows less the
 # coarse row: smaller values, tighter bounds), contiguous in list order (16 MB at fine_factor 64, 5 MB at 16;
