@@ -234,6 +234,22 @@ def grid_single(Y, YG0, yGy, b, g00):
     return best, fbest, abest, sbest
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _pair_pre(yb, g0y, q, idet, iyy, g00, b0, a_only, f_a):
+    """One direction's 2 x 2 non-negative solve with its all-valid terms precomputed (``g0y`` = G e0 . y, ``q`` =
+    y G y, ``idet`` = 1 / (g00 q - g0y^2), ``iyy`` = 1 / q; ``a_only``, ``f_a`` the ambient-only solve): (f, a, s),
+    :func:`_solve2`'s case analysis and tie rule without a division."""
+    a = (q * b0 - g0y * yb) * idet
+    s = (g00 * yb - g0y * b0) * idet
+    if a >= 0 and s >= 0:
+        return -(a * b0 + s * yb), a, s
+    s_only = max(yb, 0.0) * iyy
+    f_s = -s_only * yb
+    if f_s <= f_a:
+        return f_s, 0.0, s_only
+    return f_a, a_only, 0.0
+
+
 @njit(cache=True, nogil=True)
 def grid_single_pre(Y, b, g00, YG0, yGy, inv_det, inv_yy):
     """:func:`grid_single` for the all-valid metric with its per-direction 2x2 terms precomputed
@@ -245,19 +261,7 @@ def grid_single_pre(Y, b, g00, YG0, yGy, inv_det, inv_yy):
     f_a = -a_only * b0
     best, fbest, abest, sbest = -1, np.inf, 0.0, 0.0
     for n in range(Y.shape[0]):
-        yb = yb_all[n]
-        g0y = YG0[n]
-        a = (yGy[n] * b0 - g0y * yb) * inv_det[n]
-        s = (g00 * yb - g0y * b0) * inv_det[n]
-        if a >= 0 and s >= 0:
-            f = -(a * b0 + s * yb)
-        else:
-            s_only = max(yb, 0.0) * inv_yy[n]
-            f_s = -s_only * yb
-            if f_s <= f_a:
-                f, a, s = f_s, 0.0, s_only
-            else:
-                f, a, s = f_a, a_only, 0.0
+        f, a, s = _pair_pre(yb_all[n], YG0[n], yGy[n], inv_det[n], inv_yy[n], g00, b0, a_only, f_a)
         if f < fbest:
             best, fbest, abest, sbest = n, f, a, s
     return best, fbest, abest, sbest
@@ -865,16 +869,8 @@ def _coarse_pre(YT, b, g00, YG0, yGy, inv_det, inv_yy, yb_all, obj):
     if best < 0:
         return best, fbest, 0.0, 0.0
     # the winner's amplitudes, as grid_single_pre computes them (its y . b: the same sum in the same order)
-    yb = yb_all[best]
-    g0y = YG0[best]
-    a = (yGy[best] * b0 - g0y * yb) * inv_det[best]
-    s = (g00 * yb - g0y * b0) * inv_det[best]
-    if a >= 0 and s >= 0:
-        return best, fbest, a, s
-    s_only = max(yb, 0.0) * inv_yy[best]
-    if -s_only * yb <= f_a:
-        return best, fbest, 0.0, s_only
-    return best, fbest, a_only, 0.0
+    a, s = _pair_pre(yb_all[best], YG0[best], yGy[best], inv_det[best], inv_yy[best], g00, b0, a_only, f_a)[1:]
+    return best, fbest, a, s
 
 
 _U32 = 2.0 ** -24  # float32's unit roundoff
@@ -955,6 +951,47 @@ def _screen_sums(DT, k0, cnt, Gp, W3, H, Q, A0, A1, A2, A3):
 
 
 _U64 = 2.0 ** -53  # float64's
+
+
+@njit(cache=True, nogil=True, inline="always", error_model="numpy")
+def _pair_floor(g00, q, g0, b0, yb, f_a):
+    """The screens' lower bound of one candidate's exact 2 x 2 non-negative objective (:func:`_solve2`'s
+    ``f``): the same objective at its terms' bounds, ``q`` (``y G y``) and ``g0`` (``G e0 . y``) at their lower and
+    ``yb`` (``y . b``) at its upper one (``f`` falls as ``yb`` grows and rises with ``q`` and ``g0`` wherever both
+    amplitudes are >= 0), ``f_a`` the ambient-only objective; -inf where the lowered metric is not positive
+    definite (the candidate survives). Branch-free, so the callers' loops vectorise."""
+    det = g00 * q - g0 * g0
+    pd = det > 0.0
+    inv = 1.0 / (det if pd else 1.0)
+    a = (q * b0 - g0 * yb) * inv
+    s = (g00 * yb - g0 * b0) * inv
+    yp = max(yb, 0.0)
+    f_s = -(yp * yp) / (q if pd else 1.0)
+    f_b = min(f_s, f_a)
+    f = -(a * b0 + s * yb) if (a >= 0.0) & (s >= 0.0) else f_b
+    return f if pd else -np.inf
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _first_min(flo, cnt):
+    """The first index of the smallest of ``flo[:cnt]``, -1 when none is below +inf."""
+    m, fm = -1, np.inf
+    for i in range(cnt):
+        if flo[i] < fm:
+            m, fm = i, flo[i]
+    return m
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _survivors(flo, cnt, fu, ta, ts):
+    """The screens' cut: ``fu`` (the objective at the best lower bound's candidate, its terms at their other
+    bounds: an upper bound of the minimum) with a 1e-9 relative slack for the float64 2 x 2 solve over its terms
+    ``ta`` = a b0 and ``ts`` = s yb, and how many of ``flo[:cnt]`` reach it (the candidates re-scored exactly)."""
+    bound = fu + 1e-9 * (abs(fu) + abs(ta) + abs(ts))
+    n = 0
+    for i in range(cnt):
+        n += 1 if flo[i] <= bound else 0
+    return bound, n
 
 
 @njit(cache=True, nogil=True, error_model="numpy")  # (divisions without a zero test: they vectorise)
@@ -1050,20 +1087,8 @@ def _screened_best(DT, yref, dmax, Yex, nb, cnt, ident, G, b, ymax, Gp, W3, sc, 
         q = q0 + (np.float64(A2[i]) + np.float64(Q[i]))
         g0 = g0l + np.float64(A0[i])
         yb = yb0 + np.float64(A1[i])
-        det = g00 * q - g0 * g0
-        pd = det > 0.0
-        inv = 1.0 / (det if pd else 1.0)
-        a = (q * b0 - g0 * yb) * inv
-        s = (g00 * yb - g0 * b0) * inv
-        yp = max(yb, 0.0)
-        f_s = -(yp * yp) / (q if pd else 1.0)
-        f_b = min(f_s, f_a)
-        f = -(a * b0 + s * yb) if (a >= 0.0) & (s >= 0.0) else f_b
-        flo[i] = f if pd else -np.inf
-    m, fm = -1, np.inf
-    for i in range(cnt):
-        if flo[i] < fm:
-            m, fm = i, flo[i]
+        flo[i] = _pair_floor(g00, q, g0, b0, yb, f_a)
+    m = _first_min(flo, cnt)
     if m < 0:  # nothing finite
         return -1, np.inf, 0.0, 0.0, 0
     qh = qref + np.float64(A2[m]) + np.float64(Q[m]) + e_yy
@@ -1072,10 +1097,7 @@ def _screened_best(DT, yref, dmax, Yex, nb, cnt, ident, G, b, ymax, Gp, W3, sc, 
     if not g00 * qh - g0h * g0h > 0.0:
         return -2, np.inf, 0.0, 0.0, 0
     fu, au, su = _solve2(g00, g0h, qh, b0, ybh)
-    bound = fu + 1e-9 * (abs(fu) + abs(au * b0) + abs(su * ybh))
-    n = 0
-    for i in range(cnt):
-        n += 1 if flo[i] <= bound else 0
+    bound, n = _survivors(flo, cnt, fu, au * b0, su * ybh)
     if n > cap:
         return -2, np.inf, 0.0, 0.0, n
     n = 0
@@ -1148,20 +1170,8 @@ def _screened_best_full(DT, yref, dmax, Yex, nb, cnt, FQ, g00, b, ymax, w32, sc,
         q = FQ[1, i]
         g0 = FQ[0, i]
         yb = yb0 + np.float64(A[i])
-        det = g00 * q - g0 * g0
-        pd = det > 0.0
-        inv = 1.0 / (det if pd else 1.0)
-        a = (q * b0 - g0 * yb) * inv
-        s = (g00 * yb - g0 * b0) * inv
-        yp = max(yb, 0.0)
-        f_s = -(yp * yp) / (q if pd else 1.0)
-        f_b = min(f_s, f_a)
-        f = -(a * b0 + s * yb) if (a >= 0.0) & (s >= 0.0) else f_b
-        flo[i] = f if pd else -np.inf
-    m, fm = -1, np.inf
-    for i in range(cnt):
-        if flo[i] < fm:
-            m, fm = i, flo[i]
+        flo[i] = _pair_floor(g00, q, g0, b0, yb, f_a)
+    m = _first_min(flo, cnt)
     if m < 0:
         return -1, np.inf, 0.0, 0.0, 0
     q = FQ[1, m]
@@ -1170,10 +1180,7 @@ def _screened_best_full(DT, yref, dmax, Yex, nb, cnt, FQ, g00, b, ymax, w32, sc,
         return -2, np.inf, 0.0, 0.0, 0
     ybh = ybref + np.float64(A[m]) - e_b
     fu, au, su = _solve2(g00, g0, q, b0, ybh)
-    bound = fu + 1e-9 * (abs(fu) + abs(au * b0) + abs(su * ybh))
-    n = 0
-    for i in range(cnt):
-        n += 1 if flo[i] <= bound else 0
+    bound, n = _survivors(flo, cnt, fu, au * b0, su * ybh)
     if n > cap:
         return -2, np.inf, 0.0, 0.0, n
     best, fbest, abest, sbest = -1, np.inf, 0.0, 0.0
@@ -1208,28 +1215,13 @@ def _screened_coarse(Y32T, YT, b, g00, YG0, yGy, inv_det, inv_yy, ymax, w32, A, 
         q = yGy[i]
         g0 = YG0[i]
         yb = np.float64(A[i]) + e_b
-        det = g00 * q - g0 * g0
-        pd = det > 0.0
-        inv = 1.0 / (det if pd else 1.0)
-        a = (q * b0 - g0 * yb) * inv
-        s = (g00 * yb - g0 * b0) * inv
-        yp = max(yb, 0.0)
-        f_s = -(yp * yp) / (q if pd else 1.0)
-        f_b = min(f_s, f_a)
-        f = -(a * b0 + s * yb) if (a >= 0.0) & (s >= 0.0) else f_b
-        flo[i] = f if pd else -np.inf
-    m, fm = -1, np.inf
-    for i in range(D):
-        if flo[i] < fm:
-            m, fm = i, flo[i]
+        flo[i] = _pair_floor(g00, q, g0, b0, yb, f_a)
+    m = _first_min(flo, D)
     if m < 0 or not g00 * yGy[m] - YG0[m] * YG0[m] > 0.0:
         return -2, np.inf, 0.0, 0.0, 0
     ybh = np.float64(A[m]) - e_b
     fu, au, su = _solve2(g00, YG0[m], yGy[m], b0, ybh)
-    bound = fu + 1e-9 * (abs(fu) + abs(au * b0) + abs(su * ybh))
-    n = 0
-    for i in range(D):
-        n += 1 if flo[i] <= bound else 0
+    bound, n = _survivors(flo, D, fu, au * b0, su * ybh)
     if n > cap:
         return -2, np.inf, 0.0, 0.0, n
     best, fbest, abest, sbest = -1, np.inf, 0.0, 0.0
@@ -1238,18 +1230,7 @@ def _screened_coarse(Y32T, YT, b, g00, YG0, yGy, inv_det, inv_yy, ymax, w32, A, 
             yb = 0.0
             for k in range(K):
                 yb += YT[k, i] * b[k]
-            g0y = YG0[i]
-            a = (yGy[i] * b0 - g0y * yb) * inv_det[i]
-            s = (g00 * yb - g0y * b0) * inv_det[i]
-            if a >= 0 and s >= 0:
-                f = -(a * b0 + s * yb)
-            else:
-                s_only = max(yb, 0.0) * inv_yy[i]
-                f_s = -s_only * yb
-                if f_s <= f_a:
-                    f, a, s = f_s, 0.0, s_only
-                else:
-                    f, a, s = f_a, a_only, 0.0
+            f, a, s = _pair_pre(yb, YG0[i], yGy[i], inv_det[i], inv_yy[i], g00, b0, a_only, f_a)
             if f < fbest:
                 best, fbest, abest, sbest = i, f, a, s
     return best, fbest, abest, sbest, n
