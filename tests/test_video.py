@@ -457,3 +457,54 @@ def test_video_writer_bytes_equal_plain_pyav(tmp_path) -> None:
         for p in s.encode():
             o.mux(p)
     assert (tmp_path / "w.mp4").read_bytes() == buf.getvalue()
+
+
+def _video_with_bad_packets(path: Path, frames: list[np.ndarray], bad: tuple[int, ...]) -> Path:
+    """An mpeg4 .mp4 of ``frames`` whose packets ``bad`` (stream order) carry random bytes instead of their data:
+    the decoder refuses those, the container stays valid."""
+    import av
+
+    rng = np.random.default_rng(0)
+    with av.open(str(path), "w", format="mp4") as c:
+        st = c.add_stream("mpeg4", rate=30)
+        st.width, st.height, st.pix_fmt = frames[0].shape[1], frames[0].shape[0], "yuv420p"
+        st.codec_context.gop_size = 5
+        packets = [p for f in frames for p in st.encode(av.VideoFrame.from_ndarray(f, format="bgr24"))]
+        packets += list(st.encode())
+        for k, p in enumerate(packets):
+            if k in bad:
+                q = av.Packet(bytes(rng.integers(0, 256, p.size, dtype=np.uint8)))
+                q.pts, q.dts, q.time_base, q.stream = p.pts, p.dts, p.time_base, st
+                p = q
+            c.mux(p)
+    return path
+
+
+def test_video_with_a_bad_packet_skips_and_counts_it(tmp_path, capsys) -> None:
+    """A packet in the middle of a video that the decoder refuses is one bad frame: skipped, warned about (the
+    file named), counted in summary.json and in the printed summary; the frames after it are still processed
+    (before, the stream ended there). Independent reference: the frame count PyAV decodes from the intact file."""
+    from facelight_torch.cli import main
+
+    frames = _decode(DEMO_DIR / "demo.mp4", 20)
+    clip = _video_with_bad_packets(tmp_path / "clip.mp4", frames, bad=(12,))
+    out = tmp_path / "out"
+    assert main(["run", str(clip), "--out", str(out), "--quiet", "--no-video"]) == 0
+    cap = capsys.readouterr()
+    assert "clip.mp4 packet 12" in cap.err and "Traceback" not in cap.err
+    s = json.loads((out / "summary.json").read_text())
+    assert s["frames_skipped"] == 1 and "clip.mp4 packet 12" in s["skipped"][0]["frame"]
+    assert s["frames"] >= 15  # 19 of 20 decode; FFmpeg may drop a frame or two that referenced the bad one
+    assert "1 input frame skipped" in cap.out
+    recs = (out / "lighting.jsonl").read_text().splitlines()
+    assert len(recs) == s["frames"]
+
+
+def test_bad_input_leaves_no_output_folder(tmp_path, capsys) -> None:
+    """`facelight run missing.mp4 --out DIR` fails without creating DIR (a typo should not leave folders behind)."""
+    from facelight_torch.cli import main
+
+    out = tmp_path / "results"
+    assert main(["run", str(tmp_path / "missing.mp4"), "--out", str(out), "--quiet"]) == 2
+    assert "missing.mp4" in capsys.readouterr().err
+    assert not out.exists()

@@ -10,9 +10,10 @@ Inputs: a video file (anything PyAV/FFmpeg decodes), a folder of images (``.png 
 folders, folders where no image can be read and cameras that cannot be opened raise :class:`InputError` naming
 them (exit 2). In a stream one bad frame is not fatal: an image that cannot be read and **a frame whose size
 differs from the first frame's are skipped** (not resized: a resized frame would distort the face and its pose),
-each with a warning on stderr naming it, and counted in ``summary.json`` (``frames_skipped``, ``skipped``). A
-video that ends early (a truncated file, or a decoding error after some frames) keeps the frames decoded before
-the cut and says so (a warning, and ``input_notes`` in ``summary.json``).
+each with a warning on stderr naming it, and counted in ``summary.json`` (``frames_skipped``, ``skipped``); so is a
+video packet the decoder refuses (the frames after it are decoded as FFmpeg can). A video that ends early (a
+truncated file, or a container error after some frames) keeps the frames decoded before the cut and says so (a
+warning, and ``input_notes`` in ``summary.json``).
 
 Outputs in ``--out DIR`` (written under temporary names and renamed only when the run completes, so a failed or
 interrupted run leaves earlier outputs untouched):
@@ -200,10 +201,32 @@ def _open_video(path: Path) -> FrameSource:
     tb = float(stream.time_base) if stream.time_base else None
 
     def gen() -> Iterator[tuple[float, np.ndarray]]:
+        # packet by packet (what container.decode does), so that one packet the decoder refuses is skipped and
+        # counted (src.skip) instead of ending the stream; an error of the container itself (demuxing) ends it
         i = 0
+        bad = 0
+        k = -1  # index of the packet in the stream
         t_first = None
-        try:
-            for frame in container.decode(stream):
+        packets = container.demux(stream)
+        while True:
+            try:
+                packet = next(packets)
+            except StopIteration:
+                break
+            except av.error.FFmpegError as e:
+                if i == 0:
+                    raise InputError(f"{path}: cannot decode the video ({str(e)[:120]})") from None
+                src.note(f"{path}: decoding stopped after {i} frames ({str(e)[:120]}); the frames before are kept")
+                return
+            k += 1
+            try:
+                decoded = packet.decode()
+            except av.error.FFmpegError as e:
+                bad += 1
+                at = f" (t={float(packet.pts * tb):.3f} s)" if packet.pts is not None and tb else ""
+                src.skip(f"{path} packet {k}{at}", f"cannot decode it ({str(e)[:120]})")
+                continue
+            for frame in decoded:
                 t = i / fps
                 if frame.pts is not None and tb:
                     pts = frame.pts * tb
@@ -211,14 +234,11 @@ def _open_video(path: Path) -> FrameSource:
                     t = pts - t_first
                 yield float(t), frame.to_ndarray(format="bgr24")
                 i += 1
-        except av.error.FFmpegError as e:
-            if i == 0:
-                raise InputError(f"{path}: cannot decode the video ({str(e)[:120]})") from None
-            src.note(f"{path}: decoding stopped after {i} frames ({str(e)[:120]}); the frames before are kept")
-            return
         if i == 0:
+            if bad:
+                raise InputError(f"{path}: cannot decode the video (none of its {bad} packets decodes)")
             raise InputError(f"{path}: the video has no frames")
-        if count and i < count:
+        if count and i + bad < count:
             src.note(f"{path}: the video ended after {i} of its {count} frames (truncated file?); "
                      f"the {i} decoded frames are kept")
 
@@ -699,17 +719,13 @@ def run_video(input_path: str | os.PathLike | None, out_dir: str | os.PathLike, 
         raise InputError(f"--max-frames must be >= 1, got {max_frames}")
     if landmark_pull not in PULL_MODES:
         raise InputError(f"landmark_pull must be one of {', '.join(PULL_MODES)}, got {landmark_pull!r}")
-    try:
-        out = ensure_writable_dir(out_dir)
-    except OutputError as e:
-        raise InputError(str(e)) from None
     src = open_source(input_path, camera, fps)
-    try:
-        first = next(src.frames)
-    except StopIteration:
-        src.close()
-        raise InputError(f"{src.name}: no frames") from None
-    try:
+    try:  # the output folder is made once the input gives a frame: a bad input leaves no empty folder behind
+        try:
+            first = next(src.frames)
+        except StopIteration:
+            raise InputError(f"{src.name}: no frames") from None
+        out = ensure_writable_dir(out_dir)
         return _loop(src, first, out, model, object_name, max_frames, video, gamma, focal, progress,
                      filter_settings, t_start, pipeline, queue_size, visibility, shadow, landmark_pull)
     except OutputError as e:
@@ -1281,8 +1297,10 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
 
 def _print_summary(s: dict, out: str | os.PathLike) -> None:
     st = s["stage_ms"]
-    print(f"{s['frames']} frames ({s['frames_with_face']} with a face) from {s['input']}: {s['fps']:.1f} fps end "
-          f"to end; ms/frame " + ", ".join(f"{k} {v:.2f}" for k, v in st.items()))
+    n_skip = s.get("frames_skipped", 0)
+    skipped = f", {n_skip} input frame{'s' * (n_skip != 1)} skipped (summary.json: skipped)" if n_skip else ""
+    print(f"{s['frames']} frames ({s['frames_with_face']} with a face{skipped}) from {s['input']}: {s['fps']:.1f} "
+          f"fps end to end; ms/frame " + ", ".join(f"{k} {v:.2f}" for k, v in st.items()))
     print(f"model {s['model_path']}; encoder {s['encoder'] or 'none (--no-video)'}; outputs in {out}")
 
 
