@@ -48,6 +48,8 @@ def atomic_path(path: str | os.PathLike, suffix: str | None = None) -> Iterator[
     format by extension (OpenCV, matplotlib, PyAV) work.
     """
     target = Path(path)
+    if target.is_dir():
+        raise OutputError(f"{target}: is a folder, give a file name")
     folder = target.parent if str(target.parent) else Path(".")
     ensure_writable_dir(folder)
     sfx = target.suffix if suffix is None else suffix
@@ -62,7 +64,10 @@ def atomic_path(path: str | os.PathLike, suffix: str | None = None) -> Iterator[
     os.chmod(tmp_path, 0o666 & ~umask)  # mkstemp creates 0600; give the final file ordinary permissions
     try:
         yield tmp_path
-        os.replace(tmp_path, target)
+        try:
+            os.replace(tmp_path, target)
+        except OSError as e:  # e.g. the target became a folder meanwhile
+            raise OutputError(f"{target}: cannot write: {e.strerror or e}") from None
     except BaseException:
         with contextlib.suppress(OSError):
             tmp_path.unlink()

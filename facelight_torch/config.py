@@ -154,8 +154,11 @@ def load_config(cls: type[T], path: str | os.PathLike) -> T:
 
     try:
         data = yaml.safe_load(text)
-    except yaml.YAMLError as e:
-        raise ConfigError(f"{p}: not valid YAML: {e}") from None
+    except yaml.YAMLError as e:  # one line: where and what (PyYAML's own message spans several lines)
+        mark = getattr(e, "problem_mark", None)
+        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+        what = " ".join(str(getattr(e, "problem", None) or e).split())
+        raise ConfigError(f"{p}: not valid YAML{where}: {what}") from None
     try:
         return from_dict(cls, data)
     except ConfigError as e:

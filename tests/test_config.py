@@ -87,3 +87,18 @@ def test_bad_yaml_and_missing_file(tmp_path):
         load_config(TrainConfig, f)
     with pytest.raises(ConfigError, match="not found"):
         load_config(TrainConfig, tmp_path / "missing.yaml")
+
+
+def test_bad_yaml_is_one_line_with_the_place(tmp_path):
+    """PyYAML's own message spans several lines (context, caret); the error is one line naming the file, the
+    line and column where the parser stopped (counted by hand for this file: line 3, column 1) and the problem."""
+    f = tmp_path / "c.yaml"
+    f.write_text("name: x\ndata: [1, 2\n")
+    with pytest.raises(ConfigError) as e:
+        load_config(TrainConfig, f)
+    msg = str(e.value)
+    assert "\n" not in msg and str(f) in msg and "line 3, column 1" in msg and "expected ','" in msg
+    f.write_text("name: x\n\tfit: 1\n")
+    with pytest.raises(ConfigError, match=r"line 2, column 1: .*'\\t'") as e:
+        load_config(TrainConfig, f)
+    assert "\n" not in str(e.value)

@@ -108,3 +108,35 @@ def test_convert_cli_errors(tmp_path, capsys) -> None:
     bad.write_text("{not json\n")
     assert main(["convert", str(bad), "--to", "threejs"]) == 2
     assert "line 1" in capsys.readouterr().err
+
+
+def test_convert_out_is_a_folder_is_an_error(tmp_path, capsys) -> None:
+    """`--out` naming an existing folder: a one-line error naming it (was an IsADirectoryError traceback from the
+    final rename), exit 2, and the folder and what it holds are left as they were."""
+    import hashlib
+
+    from facelight_torch.cli import main
+
+    src = tmp_path / "lighting.jsonl"
+    sh = np.zeros((3, 9))
+    sh[:, 0] = 1.0
+    src.write_text(json.dumps({"frame": 0, "t": 0.0, "face": True, "usable": True, "sh": sh.tolist()}) + "\n")
+    folder = tmp_path / "page"
+    folder.mkdir()
+    (folder / "keep.txt").write_text("earlier output\n")
+    before = hashlib.md5((folder / "keep.txt").read_bytes()).hexdigest()
+    assert main(["convert", str(src), "--to", "threejs", "--out", str(folder)]) == 2
+    err = capsys.readouterr().err
+    assert str(folder) in err and "folder" in err and "Traceback" not in err and err.count("\n") == 1
+    assert sorted(p.name for p in folder.iterdir()) == ["keep.txt"]
+    assert hashlib.md5((folder / "keep.txt").read_bytes()).hexdigest() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["lighting.jsonl", "page"]  # no temp file left
+
+
+def test_atomic_path_refuses_a_folder(tmp_path) -> None:
+    from facelight_torch.atomic import OutputError, write_text
+
+    (tmp_path / "d").mkdir()
+    with pytest.raises(OutputError, match="is a folder"):
+        write_text(tmp_path / "d", "x")
+    assert list((tmp_path / "d").iterdir()) == [] and sorted(p.name for p in tmp_path.iterdir()) == ["d"]
