@@ -311,6 +311,9 @@ def export_model(model_path: str | Path | None, out: str | Path, opset: int = 17
     shading_out = Path(shading_out) if shading_out else out.with_name(out.stem + "_shading.onnx")
     if not 11 <= opset <= 21:
         raise FacelightError(f"--opset must be in 11..21, got {opset}")
+    if model_path is not None and Path(model_path).suffix.lower() == ".onnx":
+        raise FacelightError(f"{model_path}: already an ONNX model; --model takes the .npz model to export "
+                             "(e.g. models/default.npz)")
     model = FaceLightModel.load(model_path or default_model_path())
     try:
         est_bytes = export_estimator_bytes(model, opset)

@@ -458,3 +458,16 @@ def test_fine_factor_64_graph_is_compact_and_matches_numpy_auto(small_model):
     worst = check_auto(b, auto, cases)  # raises on > 1e-4 relative, a status or a choice mismatch
     assert worst["switched"] >= 3
     assert all(v <= 1e-4 for k, v in worst.items() if k not in ("switched", "numpy_single_differs"))
+
+
+def test_export_of_an_onnx_model_says_what_to_give(tmp_path, capsys):
+    """`facelight export --model X.onnx`: a one-line error naming the file and asking for the .npz (was: "ONNX
+    models are loaded with export.OnnxLightModel", an internal class name); nothing is written."""
+    from facelight_torch.cli import main
+
+    src = tmp_path / "model.onnx"
+    src.write_bytes(b"not read")
+    assert main(["export", "--model", str(src), "--out", str(tmp_path / "out.onnx"), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert str(src) in err and ".npz" in err and err.count("\n") == 1 and "Traceback" not in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["model.onnx"]

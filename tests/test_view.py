@@ -116,3 +116,48 @@ def test_page_follows_video_and_light(web_engine, fake_run, tmp_path) -> None:
     # the --screenshot path of the command
     state = screenshot(out, tmp_path / "shot.png", at=1.0)
     assert state["frame"] == 10 and (tmp_path / "shot.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.mark.parametrize("name", ["shot.jpg", "shots"])
+def test_screenshot_name_checked_before_the_page_is_built(fake_run, tmp_path, capsys, name) -> None:
+    """`--screenshot` must name a .png file: a folder or another extension is a one-line error naming it before
+    anything is built or a browser started (was: playwright's 'determineScreenshotType' stack tail, after the page
+    folder had been written); an existing folder of that name is left as it was."""
+    target = tmp_path / name
+    if not target.suffix:
+        target.mkdir()
+        (target / "keep.png").write_bytes(b"earlier")
+    assert main(["view", str(fake_run), "--out", str(tmp_path / "v"), "--screenshot", str(target)]) == 2
+    err = capsys.readouterr().err
+    assert str(target) in err and ".png" in err and err.count("\n") == 1 and "Traceback" not in err
+    assert not (tmp_path / "v").exists()
+    if target.is_dir():
+        assert [p.name for p in target.iterdir()] == ["keep.png"] and (target / "keep.png").read_bytes() == b"earlier"
+
+
+def test_page_server_is_quiet_when_the_browser_drops_a_connection(tmp_path) -> None:
+    """A client that resets the connection mid-transfer (a <video> seeking, chromium closing) is not an error:
+    the server does not call handle_error (which prints a ConnectionResetError traceback on stderr)."""
+    import socket
+    import struct
+    import threading
+    import time
+
+    (tmp_path / "big.mp4").write_bytes(b"\0" * (16 << 20))  # larger than the socket buffers: the send blocks
+    server = web.make_server(tmp_path)
+    errors = []
+    server.handle_error = lambda request, address: errors.append(address)
+    thread = threading.Thread(target=server.serve_forever, daemon=True)
+    thread.start()
+    try:
+        for rng in ("", "Range: bytes=100-\r\n"):
+            s = socket.create_connection(server.server_address)
+            s.sendall(f"GET /big.mp4 HTTP/1.1\r\nHost: x\r\n{rng}\r\n".encode())
+            assert s.recv(4096).startswith(b"HTTP/1.0 20")
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))  # close = reset
+            s.close()
+        time.sleep(0.5)
+    finally:
+        server.shutdown()
+        server.server_close()
+    assert errors == []

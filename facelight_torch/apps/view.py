@@ -147,6 +147,7 @@ def screenshot(page_dir: str | os.PathLike, png: str | os.PathLike, at: float = 
     from facelight_torch.render import web
 
     target = Path(png)
+    _check_png(target)
     with atomic_path(target) as tmp_png, web.serve_folder(page_dir) as url:
         page = web.run_pages([{"url": f"{url}index.html?t={at}", "screenshot": str(tmp_png.resolve())}],
                              viewport=viewport)[0]
@@ -154,6 +155,14 @@ def screenshot(page_dir: str | os.PathLike, png: str | os.PathLike, at: float = 
             raise FacelightError(f"{page_dir}: the page did not load in chromium ({page['error']}); "
                                  f"console: {page['console'][-3:]}")
     return page["result"]
+
+
+def _check_png(path: Path) -> None:
+    """The screenshot is a PNG (the browser picks the format by the extension): refuse a folder or another name."""
+    if path.is_dir():
+        raise InputError(f"--screenshot {path}: is a folder, give a file name ending in .png")
+    if path.suffix.lower() != ".png":
+        raise InputError(f"--screenshot {path}: the screenshot is a PNG, give a file name ending in .png")
 
 
 def serve(page_dir: str | os.PathLike, port: int = 0) -> None:
@@ -192,6 +201,8 @@ def main(args: argparse.Namespace) -> int:
     """``facelight view``."""
     if not 0 <= args.port <= 65535:
         raise InputError(f"--port must be 0..65535, got {args.port}")
+    if args.screenshot:
+        _check_png(Path(args.screenshot))  # before the page is built
     out = build_view(args.dir, args.out, args.object, directional=not args.probe_only)
     print(f"wrote {out} (open it through a web server: --serve, or `python -m http.server -d {out}`)")
     if args.screenshot:

@@ -135,6 +135,12 @@ class _Handler(http.server.SimpleHTTPRequestHandler):
     def log_message(self, format: str, *args) -> None:  # noqa: A002 - quiet
         pass
 
+    def handle(self) -> None:
+        try:
+            super().handle()
+        except (ConnectionResetError, BrokenPipeError):
+            pass  # the browser dropped the connection (a <video> seeking, a page closed): not an error to print
+
     def end_headers(self) -> None:
         self.send_header("Cache-Control", "no-store")
         self.send_header("Accept-Ranges", "bytes")
