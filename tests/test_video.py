@@ -508,3 +508,20 @@ def test_bad_input_leaves_no_output_folder(tmp_path, capsys) -> None:
     assert main(["run", str(tmp_path / "missing.mp4"), "--out", str(out), "--quiet"]) == 2
     assert "missing.mp4" in capsys.readouterr().err
     assert not out.exists()
+
+
+@pytest.mark.parametrize("fps", ["0", "-1", "nan"])
+def test_folder_fps_must_be_positive(tmp_path, capsys, fps) -> None:
+    """`--fps` of an image folder: 0 was a ZeroDivisionError traceback, -1 gave negative frame times; both are a
+    one-line error naming the value, exit 2, and no output folder."""
+    import cv2
+
+    from facelight_torch.cli import main
+
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    cv2.imwrite(str(folder / "000.png"), np.full((64, 64, 3), 90, np.uint8))
+    assert main(["run", str(folder), "--out", str(tmp_path / "out"), "--fps", fps, "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert f"--fps must be a positive number, got {float(fps)}" in err and "Traceback" not in err
+    assert not (tmp_path / "out").exists()

@@ -324,6 +324,8 @@ def open_source(input_path: str | os.PathLike | None, camera: int | None = None,
         raise InputError("no input: give a video file, an image folder or --camera N")
     p = Path(input_path)
     if p.is_dir():
+        if not (isinstance(fps, (int, float)) and math.isfinite(fps) and fps > 0):
+            raise InputError(f"--fps must be a positive number, got {fps}")
         return _open_folder(p, fps)
     return _open_video(p)
 
