@@ -356,7 +356,7 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--shading-out", default=None, help="output shading graph (default: <out>_shading.onnx)")
     p.add_argument("--opset", type=int, default=17, help="ONNX opset (default 17)")
     p.add_argument("--no-yale", action="store_true", help="do not use Yale B images in the check")
-    p.add_argument("--quiet", action="store_true")
+    p.add_argument("--quiet", action="store_true", help="print nothing but errors")
 
 
 def main(args: argparse.Namespace) -> int:

@@ -42,7 +42,7 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     name = next((a for a in argv if not a.startswith("-")), None)
     for cmd, (mod, help_) in COMMANDS.items():
-        p = sub.add_parser(cmd, help=help_)
+        p = sub.add_parser(cmd, help=help_, description=help_[:1].upper() + help_[1:] + ".")
         if cmd == name:
             module = importlib.import_module(mod)
             module.configure_parser(p)

@@ -569,14 +569,14 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--J", default="32,64,128,256,512", help="comma-separated numbers of positions")
     p.add_argument("--L", default="1,2,3,4", help="comma-separated SH degrees")
     p.add_argument("--solvers", default=",".join(SOLVER_SET), help=f"comma-separated, of {', '.join(SOLVER_SET)}")
-    p.add_argument("--folds", type=int, default=4)
+    p.add_argument("--folds", type=int, default=4, help="subject-disjoint cross-validation folds (default 4)")
     p.add_argument("--subjects", default=None, help="comma-separated subjects (default all)")
     p.add_argument("--lightscore", type=int, default=30,
                    help="scenes per kind of the independent pyrender set for the whole-light scores (0: skip)")
     p.add_argument("--no-ablation", action="store_true", help="skip the grazing-light ablation")
     p.add_argument("--light-frame", default="head", choices=("head", "camera"),
                    help="frame of the training lights of the J x L x solver table (data.head_pose: tracked = head)")
-    p.add_argument("--quiet", action="store_true")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
 def main(args: argparse.Namespace) -> int:

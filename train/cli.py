@@ -21,7 +21,7 @@ __all__ = ["configure_parser", "main", "train", "load_training_data", "cross_val
 def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", required=True, help="YAML config (see configs/)")
     p.add_argument("--out", required=True, help="output folder")
-    p.add_argument("--quiet", action="store_true")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
 def main(args: argparse.Namespace) -> int:

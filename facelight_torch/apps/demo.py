@@ -110,7 +110,8 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``facelight demo``."""
     parser.add_argument("--out", default="facelight-demo", help="output folder (default ./facelight-demo)")
     parser.add_argument("--model", help="model file (default: the bundled one)")
-    parser.add_argument("--object", default="nose", choices=("nose", "glasses", "cap"))
+    parser.add_argument("--object", default="nose", choices=("nose", "glasses", "cap"),
+                        help="virtual object (default nose)")
     parser.add_argument("--max-frames", type=int, help="stop after N frames")
     parser.add_argument("--no-pipeline", action="store_true", help="the sequential loop (see facelight run)")
     parser.add_argument("--no-shadow", action="store_true", help="no shadow of the object on the face")

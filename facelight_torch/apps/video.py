@@ -1273,7 +1273,8 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("input", nargs="?", help="video file or folder of images (or use --camera N)")
     parser.add_argument("--out", required=True, help="output folder (augmented.mp4, lighting.jsonl, summary.json)")
     parser.add_argument("--model", help="model file (.npz or .onnx; default: models/default.onnx, else .npz)")
-    parser.add_argument("--object", default="nose", choices=("nose", "glasses", "cap"), help="virtual object")
+    parser.add_argument("--object", default="nose", choices=("nose", "glasses", "cap"),
+                        help="virtual object (default nose)")
     parser.add_argument("--camera", type=int, help="read from camera N instead of INPUT")
     parser.add_argument("--max-frames", type=int, help="stop after N frames")
     parser.add_argument("--no-video", action="store_true", help="write only lighting.jsonl and summary.json")
