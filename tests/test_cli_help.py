@@ -23,3 +23,15 @@ def test_every_subcommand_help_says_what_it_does_and_every_option(cmd, capsys) -
     importlib.import_module(COMMANDS[cmd][0]).configure_parser(parser)
     bare = [a.option_strings or a.dest for a in parser._actions if not a.help and a.dest != "help"]
     assert bare == [], f"facelight {cmd}: options without help: {bare}"
+
+
+def test_head_frame_calibration_module_has_a_help() -> None:
+    """`python -m facelight_torch.face.head_frame --help` (a README command) prints its usage and exits 0; it ran
+    the whole calibration (MediaPipe on the yaleB-poses frames) instead."""
+    import os
+    import subprocess
+    import sys
+
+    r = subprocess.run([sys.executable, "-m", "facelight_torch.face.head_frame", "--help"], capture_output=True,
+                       text=True, timeout=120, env={**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)})
+    assert r.returncode == 0 and r.stdout.startswith("usage:") and "P00 frames" not in r.stdout, r.stdout + r.stderr

@@ -174,7 +174,12 @@ def measure_yale_poses(folder=None, verbose: bool = True) -> dict:
 
 
 if __name__ == "__main__":  # pragma: no cover
+    import argparse
     import os
 
+    argparse.ArgumentParser(prog="python -m facelight_torch.face.head_frame",
+                            description="Calibrate the head frame on the real yaleB-poses frames: print the "
+                            "head-frame pose of every P00 frame, P0k vs P00 and the SFM-frame P00 pitch "
+                            "(FRONTAL_PITCH_DEG).").parse_args()
     os.environ.setdefault("GLOG_minloglevel", "2")
     measure_yale_poses()
