@@ -118,6 +118,31 @@ def test_page_follows_video_and_light(web_engine, fake_run, tmp_path) -> None:
     assert state["frame"] == 10 and (tmp_path / "shot.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+def test_screenshot_shows_the_video_frame_only(web_engine, tmp_path) -> None:
+    """`facelight view --screenshot` of a uniform grey clip: the video box holds that grey and nothing else (it
+    had Chromium's loading spinner, a black arc, over the video in most screenshots taken right after the seek).
+    Reference: the grey level written into the clip (PyAV decodes it back within a few levels)."""
+    from PIL import Image
+
+    run = tmp_path / "run"
+    run.mkdir()
+    sh = _light((1.0, 0.2, 0.6))
+    rows = [{"frame": i, "t": i / FPS, "face": True, "usable": True, "held": False, "sh": sh.tolist(),
+             "direction": [1, 0, 0], "intensity": 1.0, "confidence": 0.5, "raw_direction": [1, 0, 0],
+             "pose": {"rotation": np.eye(3).tolist(), "translation": [0, 0, -500]}} for i in range(N)]
+    (run / "lighting.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    with VideoWriter(run / "augmented.mp4", 160, 120, FPS) as w:
+        for _ in range(N):
+            w.write(np.full((120, 160, 3), 120, np.uint8))
+    out = build_view(run, tmp_path / "view")
+    for k, at in enumerate((0.9, 1.7, 2.4)):
+        shot = tmp_path / f"shot{k}.png"
+        screenshot(out, shot, at=at, viewport=(1000, 600))
+        im = np.asarray(Image.open(shot).convert("L")).astype(int)
+        box = im[60:400, 20:490]  # the video pane (x 12-494, y 46-408 at this viewport), inside its rounded edge
+        assert abs(np.median(box) - 120) <= 3 and box.min() >= 110 and box.max() <= 130, (at, box.min(), box.max())
+
+
 @pytest.mark.parametrize("name", ["shot.jpg", "shots"])
 def test_screenshot_name_checked_before_the_page_is_built(fake_run, tmp_path, capsys, name) -> None:
     """`--screenshot` must name a .png file: a folder or another extension is a one-line error naming it before

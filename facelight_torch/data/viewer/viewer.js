@@ -182,6 +182,9 @@ if (q.has('play')) {
   window.facelightResult = { played, videoOk: ok };
   window.facelightDone = true;
 } else if (q.has('t')) {
+  // no native controls in a seek-and-capture page: Chromium draws its loading spinner over the video after a seek
+  // and fades it out on its own clock (still visible 0.6 s after 'seeked' in a screenshot)
+  video.controls = false;
   const ok = await window.facelightVideoReady;
   const state = ok ? await window.facelightSeek(parseFloat(q.get('t'))) : window.facelightState;
   await new Promise((r) => requestAnimationFrame(() => requestAnimationFrame(r))); // let the frame paint
