@@ -1,6 +1,6 @@
 # End-to-end refinement of the RTF layer after the closed-form Yale B fit (train/refine.py).
 # Run: facelight train --config configs/refine-headpose.yaml --out runs/refine-headpose
-# Experiment (subject-disjoint before/after): python -m train.refine --evaluate
+# Experiment (subject-disjoint before/after): python -m train.refine_study --evaluate --config configs/refine-headpose.yaml
 name: yale-refined-headpose
 data:
   source: yale

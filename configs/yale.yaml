@@ -1,5 +1,6 @@
-# The bundled default model: RTFs fitted on all 28 Cropped Yale B subjects (real photographs, single lights).
-# Reproduce: facelight train --config configs/yale.yaml --out runs/yale && cp runs/yale/model.npz models/default.npz
+# The closed-form recipe with camera-frame lights: RTFs fitted on all 28 Cropped Yale B subjects (real photographs,
+# single lights). The bundled default model is configs/refine-headpose.yaml (README, "The bundled models").
+# Run: facelight train --config configs/yale.yaml --out runs/yale (CV printed)
 name: yale-default
 data:
   source: yale            # Cropped Extended Yale B from $FACELIGHT_SHARED/data/CroppedYale
