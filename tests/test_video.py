@@ -525,3 +525,14 @@ def test_folder_fps_must_be_positive(tmp_path, capsys, fps) -> None:
     err = capsys.readouterr().err
     assert f"--fps must be a positive number, got {float(fps)}" in err and "Traceback" not in err
     assert not (tmp_path / "out").exists()
+
+
+def test_missing_camera_is_one_line(tmp_path, capfd) -> None:
+    """`facelight run --camera 9` with no such device: exactly our one error line on stderr (fd level: OpenCV's
+    C++ logger printed a WARN and an ERROR line of its own before it), exit 2, no output folder."""
+    from facelight_torch.cli import main
+
+    assert main(["run", "--camera", "9", "--out", str(tmp_path / "o"), "--quiet"]) == 2
+    err = capfd.readouterr().err
+    assert err.splitlines() == ["facelight run: error: camera 9 cannot be opened (no such device, or it is busy)"]
+    assert not (tmp_path / "o").exists()

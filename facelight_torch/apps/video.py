@@ -285,7 +285,12 @@ def _open_folder(path: Path, fps: float) -> FrameSource:
 def _open_camera(index: int) -> FrameSource:
     import cv2
 
-    cap = cv2.VideoCapture(int(index))
+    level = cv2.getLogLevel()
+    cv2.setLogLevel(0)  # silent while opening: a missing camera is our one-line error, not OpenCV's WARN / ERROR lines
+    try:
+        cap = cv2.VideoCapture(int(index))
+    finally:
+        cv2.setLogLevel(level)
     if not cap.isOpened():
         cap.release()
         raise InputError(f"camera {index} cannot be opened (no such device, or it is busy)")
