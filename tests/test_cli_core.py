@@ -80,3 +80,27 @@ def test_train_config_typo_is_a_clear_error(tmp_path):
     r = run("train", "--config", str(cfg), "--out", str(tmp_path / "o"))
     assert r.returncode == 2 and "'positons'" in r.stderr and "did you mean 'positions'" in r.stderr
     assert "Traceback" not in r.stderr and not (tmp_path / "o").exists()
+
+
+def test_evaluate_video_without_any_light_is_an_error(tmp_path, capsys):
+    """`facelight evaluate video RUN/lighting.jsonl --static` where no frame has a face (a wrong clip): a one-line
+    error naming the file, exit 2 (it printed nothing and exited 0). With frames lit from one fixed direction the
+    spread is 0 deg (by hand: every direction equals the mean)."""
+    import json
+
+    from facelight_torch.cli import main
+
+    rows = [{"frame": i, "t": i / 30, "face": False, "usable": False, "direction": None, "pose": None}
+            for i in range(3)]
+    src = tmp_path / "lighting.jsonl"
+    src.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    assert main(["evaluate", "video", str(src), "--static"]) == 2
+    err = capsys.readouterr().err
+    assert str(src) in err and "3 frames" in err and err.count("\n") == 1 and "Traceback" not in err
+    pose = {"rotation": [[1, 0, 0], [0, 1, 0], [0, 0, 1]], "translation": [0, 0, -500]}
+    rows = [{"frame": i, "t": i / 30, "face": True, "usable": True, "direction": [0.6, 0.0, 0.8], "pose": pose}
+            for i in range(5)]
+    src.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    assert main(["evaluate", "video", str(src), "--static"]) == 0
+    out = capsys.readouterr().out
+    assert "direction: 5 frames; spread 0.00 deg" in out

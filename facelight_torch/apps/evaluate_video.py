@@ -156,7 +156,11 @@ def run(args) -> int:
         run_video(src, out, model=args.model, video=False, gamma=args.gamma, progress=not args.quiet,
                   visibility=args.visibility)
         jsonl = out / "lighting.jsonl"
-    res = static_light_spread(read_lighting(jsonl))
+    rows = read_lighting(jsonl)
+    res = static_light_spread(rows)
+    if "direction" not in res:
+        raise InputError(f"{jsonl}: none of its {len(rows)} frames has a face with a light and a pose: nothing to "
+                         "measure")
     res["input"] = str(src)
     for key in ("direction", "raw_direction", "direction_head"):
         if key in res:
