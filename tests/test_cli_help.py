@@ -35,3 +35,23 @@ def test_head_frame_calibration_module_has_a_help() -> None:
     r = subprocess.run([sys.executable, "-m", "facelight_torch.face.head_frame", "--help"], capture_output=True,
                        text=True, timeout=120, env={**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)})
     assert r.returncode == 0 and r.stdout.startswith("usage:") and "P00 frames" not in r.stdout, r.stdout + r.stderr
+
+
+def test_train_pipeline_errors_are_one_line(tmp_path) -> None:
+    """`python -m train.pipeline --rescore FOLDS --config C` (a README command) with a folder that holds no fold
+    models, or a config with a typo: one error line naming the folder / the key, exit 2, no traceback (it printed
+    the FacelightError's traceback)."""
+    import os
+    import subprocess
+    import sys
+
+    from facelight_torch.paths import REPO_DIR
+
+    bad = tmp_path / "c.yaml"
+    bad.write_text("fit:\n  rigde: 0.1\n")
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}
+    for cfg, needle in ((REPO_DIR / "configs" / "refine-headpose.yaml", str(tmp_path / "none")), (bad, "rigde")):
+        r = subprocess.run([sys.executable, "-m", "train.pipeline", "--rescore", str(tmp_path / "none"), "--config",
+                            str(cfg)], capture_output=True, text=True, timeout=300, env=env)
+        err = r.stderr.strip().splitlines()
+        assert r.returncode == 2 and len(err) == 1 and needle in err[0] and "Traceback" not in r.stderr, r.stderr

@@ -753,7 +753,8 @@ if __name__ == "__main__":
 
     ap = argparse.ArgumentParser(prog="python -m train.pipeline")
     g = ap.add_mutually_exclusive_group(required=True)
-    g.add_argument("--add-directionless-prior", metavar="MODEL", type=Path)
+    g.add_argument("--add-directionless-prior", metavar="MODEL", type=Path,
+                   help="fit the directionless direction on the config's data and write MODEL with it to OUT")
     g.add_argument("--add-landmark-pull", metavar="MODEL", type=Path,
                    help="fit the light's landmark pull on the config's data and write MODEL with it to OUT")
     g.add_argument("--cv-fold", metavar="K", type=int,
@@ -765,24 +766,32 @@ if __name__ == "__main__":
     ap.add_argument("--out", type=Path, help="model file (--add-directionless-prior) or cv JSON (--rescore)")
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="--rescore: estimator settings")
     a = ap.parse_args()
-    if a.add_directionless_prior is not None:
-        if a.out is None:
-            ap.error("--add-directionless-prior needs --out")
-        add_directionless_prior(a.add_directionless_prior, a.config, a.out)
-    elif a.add_landmark_pull is not None:
-        if a.out is None:
-            ap.error("--add-landmark-pull needs --out")
-        add_landmark_pull(a.add_landmark_pull, a.config, a.out)
-    elif a.cv_fold is not None:
-        if a.out is None:
-            ap.error("--cv-fold needs --out (the folder of the fold models)")
-        cfg = load_config(TrainConfig, a.config)
-        lm, observations, person, desc = load_training_data(cfg, progress=True)
-        cv = cross_validate(cfg, lm, observations, person, True, desc.get("cv_persons"), save_dir=a.out,
-                            only=a.cv_fold)
-        print(format_cv(cv))
-    else:
-        cv = rescore_cv(load_config(TrainConfig, a.config), a.rescore, _parse_overrides(a.set))
-        print(format_cv(cv))
-        if a.out is not None:
-            write_json(a.out, cv)
+    import sys
+
+    from facelight_torch.errors import FacelightError
+
+    try:
+        if a.add_directionless_prior is not None:
+            if a.out is None:
+                ap.error("--add-directionless-prior needs --out")
+            add_directionless_prior(a.add_directionless_prior, a.config, a.out)
+        elif a.add_landmark_pull is not None:
+            if a.out is None:
+                ap.error("--add-landmark-pull needs --out")
+            add_landmark_pull(a.add_landmark_pull, a.config, a.out)
+        elif a.cv_fold is not None:
+            if a.out is None:
+                ap.error("--cv-fold needs --out (the folder of the fold models)")
+            cfg = load_config(TrainConfig, a.config)
+            lm, observations, person, desc = load_training_data(cfg, progress=True)
+            cv = cross_validate(cfg, lm, observations, person, True, desc.get("cv_persons"), save_dir=a.out,
+                                only=a.cv_fold)
+            print(format_cv(cv))
+        else:
+            cv = rescore_cv(load_config(TrainConfig, a.config), a.rescore, _parse_overrides(a.set))
+            print(format_cv(cv))
+            if a.out is not None:
+                write_json(a.out, cv)
+    except FacelightError as e:  # an expected failure (bad file, config, folder): one line, no traceback
+        print(f"python -m train.pipeline: error: {e}", file=sys.stderr)
+        sys.exit(2)
