@@ -7,9 +7,13 @@ Example:
 """
 from __future__ import annotations
 
+import contextlib
+import sys
 from pathlib import Path
+from typing import Iterator
 
-__all__ = ["FacelightError", "InputError", "ConfigError", "ModelFileError", "read_bytes", "read_jsonl"]
+__all__ = ["FacelightError", "InputError", "ConfigError", "ModelFileError", "read_bytes", "read_jsonl",
+           "one_line_errors"]
 
 
 class FacelightError(Exception):
@@ -82,3 +86,23 @@ def read_jsonl(path: str | Path, what: str = "JSON-lines file", error: type[Face
     if not rows and not allow_empty:
         raise error(f"{p}: empty {what} (expected one JSON object per line)")
     return rows
+
+
+@contextlib.contextmanager
+def one_line_errors(prog: str) -> Iterator[None]:
+    """For a module's ``python -m`` entry: a :class:`FacelightError` inside is printed as ``PROG: error: MESSAGE``
+    on stderr and the process exits with status 2, no traceback (what the ``facelight`` command does).
+
+    Example:
+        >>> try:
+        ...     with one_line_errors("python -m x"):  # stderr: "python -m x: error: /no/such/file: not found"
+        ...         raise InputError("/no/such/file: not found")
+        ... except SystemExit as e:
+        ...     print("exit status", e.code)
+        exit status 2
+    """
+    try:
+        yield
+    except FacelightError as e:
+        print(f"{prog}: error: {e}", file=sys.stderr)
+        raise SystemExit(2) from None

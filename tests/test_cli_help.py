@@ -55,3 +55,9 @@ def test_train_pipeline_errors_are_one_line(tmp_path) -> None:
                             str(cfg)], capture_output=True, text=True, timeout=300, env=env)
         err = r.stderr.strip().splitlines()
         assert r.returncode == 2 and len(err) == 1 and needle in err[0] and "Traceback" not in r.stderr, r.stderr
+    for mod, args in (("train.broad_offset", ["--model", str(tmp_path / "none.npz"), "--out", str(tmp_path / "o.npz")]),
+                      ("train.refine_study", ["--evaluate", "--config", str(bad)])):
+        r = subprocess.run([sys.executable, "-m", mod, *args], capture_output=True, text=True, timeout=300, env=env)
+        err = r.stderr.strip().splitlines()
+        assert r.returncode == 2 and len(err) == 1 and err[0].startswith(f"python -m {mod}: error: "), r.stderr
+        assert ("none.npz" in err[0] or "rigde" in err[0]) and "Traceback" not in r.stderr, r.stderr

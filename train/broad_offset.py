@@ -139,4 +139,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    from facelight_torch.errors import one_line_errors
+
+    with one_line_errors("python -m train.broad_offset"):
+        raise SystemExit(main())

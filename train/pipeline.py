@@ -766,11 +766,9 @@ if __name__ == "__main__":
     ap.add_argument("--out", type=Path, help="model file (--add-directionless-prior) or cv JSON (--rescore)")
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="--rescore: estimator settings")
     a = ap.parse_args()
-    import sys
+    from facelight_torch.errors import one_line_errors
 
-    from facelight_torch.errors import FacelightError
-
-    try:
+    with one_line_errors("python -m train.pipeline"):  # an expected failure (bad file, config, folder): one line
         if a.add_directionless_prior is not None:
             if a.out is None:
                 ap.error("--add-directionless-prior needs --out")
@@ -792,6 +790,3 @@ if __name__ == "__main__":
             print(format_cv(cv))
             if a.out is not None:
                 write_json(a.out, cv)
-    except FacelightError as e:  # an expected failure (bad file, config, folder): one line, no traceback
-        print(f"python -m train.pipeline: error: {e}", file=sys.stderr)
-        sys.exit(2)

@@ -90,4 +90,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from facelight_torch.errors import one_line_errors
+
+    with one_line_errors("python -m train.refine_study"):
+        sys.exit(main())
