@@ -536,3 +536,42 @@ def test_missing_camera_is_one_line(tmp_path, capfd) -> None:
     err = capfd.readouterr().err
     assert err.splitlines() == ["facelight run: error: camera 9 cannot be opened (no such device, or it is busy)"]
     assert not (tmp_path / "o").exists()
+
+
+def test_camera_dropped_frame_is_skipped_and_counted(tmp_path, monkeypatch, capsys) -> None:
+    """A camera read that gives no frame in the middle of a stream is one dropped frame: skipped, warned about,
+    counted, and the frames after it are processed (the stream used to end there). A fake cv2.VideoCapture plays
+    6 demo frames with a failed read after the third; the camera's own end (failed reads in a row) ends the run
+    with a note. Reference: the 6 frames handed out."""
+    import cv2
+
+    from facelight_torch.apps import video
+
+    frames = _decode(DEMO_DIR / "demo.mp4", 6)
+    script = frames[:3] + [None] + frames[3:]
+
+    class FakeCapture:
+        def __init__(self, index):
+            self.i = 0
+
+        def isOpened(self):
+            return True
+
+        def read(self):
+            f = script[self.i] if self.i < len(script) else None
+            self.i += 1
+            return (f is not None), (None if f is None else f.copy())
+
+        def get(self, prop):
+            return 30.0
+
+        def release(self):
+            pass
+
+    monkeypatch.setattr(cv2, "VideoCapture", FakeCapture)
+    monkeypatch.setattr(video, "CAMERA_MAX_FAILS", 3)
+    s = video.run_video(None, tmp_path / "out", camera=0, video=False, progress=False)
+    err = capsys.readouterr().err
+    assert s["frames"] == 6 and s["frames_skipped"] == 1 and s["skipped"][0]["frame"].startswith("camera 0 frame")
+    assert "skipped camera 0" in err and s["input_notes"] and "stopped delivering" in s["input_notes"][0]
+    assert len((tmp_path / "out" / "lighting.jsonl").read_text().splitlines()) == 6

@@ -11,9 +11,10 @@ folders, folders where no image can be read and cameras that cannot be opened ra
 them (exit 2). In a stream one bad frame is not fatal: an image that cannot be read and **a frame whose size
 differs from the first frame's are skipped** (not resized: a resized frame would distort the face and its pose),
 each with a warning on stderr naming it, and counted in ``summary.json`` (``frames_skipped``, ``skipped``); so is a
-video packet the decoder refuses (the frames after it are decoded as FFmpeg can). A video that ends early (a
-truncated file, or a container error after some frames) keeps the frames decoded before the cut and says so (a
-warning, and ``input_notes`` in ``summary.json``).
+video packet the decoder refuses (the frames after it are decoded as FFmpeg can) and a camera read that gives no
+frame (``CAMERA_MAX_FAILS`` in a row end the stream, with a note). A video that ends early (a truncated file, or a
+container error after some frames) keeps the frames decoded before the cut and says so (a warning, and
+``input_notes`` in ``summary.json``).
 
 Outputs in ``--out DIR`` (written under temporary names and renamed only when the run completes, so a failed or
 interrupted run leaves earlier outputs untouched):
@@ -126,6 +127,8 @@ DECODE_AHEAD = 1
 ENCODE_QUEUE = 2
 # the decoder's own threads: 1 (FFmpeg's AUTO took 3 frame threads here: the same frames and CPU, 1.7 MB more)
 DECODER_THREADS = 1
+# reads in a row without a frame that end a camera stream (fewer are dropped frames: skipped and counted)
+CAMERA_MAX_FAILS = 30
 STAGES = ("decode", "track", "estimate", "filter", "render", "encode", "other")
 NO_FACE_POLICY = "face false -> light fields null; unusable estimate with a face -> held filtered light (held: true)"
 
@@ -303,14 +306,24 @@ def _open_camera(index: int) -> FrameSource:
     def gen() -> Iterator[tuple[float, np.ndarray]]:
         t0 = time.perf_counter()
         yield 0.0, first
+        failed: list[float] = []  # times of the reads that gave no frame since the last frame
         while True:
             ok, img = cap.read()
-            if not ok or img is None:
-                return
-            yield time.perf_counter() - t0, img
+            t = time.perf_counter() - t0
+            if not ok or img is None:  # one dropped frame is skipped; CAMERA_MAX_FAILS in a row end the stream
+                failed.append(t)
+                if len(failed) >= CAMERA_MAX_FAILS:
+                    src.note(f"camera {index} stopped delivering frames ({len(failed)} reads in a row failed)")
+                    return
+                continue
+            for tf in failed:
+                src.skip(f"camera {index} frame at t={tf:.3f} s", "the camera delivered no frame")
+            failed.clear()
+            yield t, img
 
-    return FrameSource(f"camera {index}", "camera", fps if math.isfinite(fps) and fps > 0 else 30.0, None, gen(),
-                       cap.release)
+    src = FrameSource(f"camera {index}", "camera", fps if math.isfinite(fps) and fps > 0 else 30.0, None, gen(),
+                      cap.release)
+    return src
 
 
 def open_source(input_path: str | os.PathLike | None, camera: int | None = None, fps: float = 30.0) -> FrameSource:
