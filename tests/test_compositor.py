@@ -103,6 +103,25 @@ def test_asset_transfer_shadowed_by_head(sfm_dir, cache_env) -> None:
     assert occ[inner, 0].mean() < 0.6 * free[inner, 0].mean()
 
 
+def test_glasses_lens_front_sees_the_sky(sfm_dir, cache_env) -> None:
+    """The front face of each lens is an open surface facing away from the head: every one of its vertices sees at
+    least half the sky its centre sees (ambient transfer, DC term). The lens's edge sat inside the rim tube, so 70
+    of its 98 front vertices had transfer 0 and the lens rendered black but for a bright wedge toward the temple."""
+    from facelight_torch.render.assets import get_asset
+
+    g = get_asset("glasses")
+    T = g.transfer(rays=64)
+    lens = np.all(np.abs(g.albedo - g.albedo[np.argmin(np.linalg.norm(g.vertices - g.anchors["right_lens"], axis=1))])
+                  < 1e-6, axis=1)
+    front = lens & (g.normals[:, 2] > 0.99)
+    assert front.sum() == 98  # two fans of 48 rim vertices and a centre
+    for side in ("right", "left"):
+        c = g.anchors[f"{side}_lens"]
+        mine = front & (np.sign(g.vertices[:, 0]) == np.sign(c[0]))
+        centre = np.argmin(np.where(mine, np.linalg.norm(g.vertices - c, axis=1), np.inf))
+        assert T[mine, 0].min() > 0.5 * T[centre, 0] > 0.3, (side, T[mine, 0].min(), T[centre, 0])
+
+
 # ---------------------------------------------------------------------------------------------------- compositor
 
 

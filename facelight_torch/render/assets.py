@@ -499,7 +499,10 @@ def _build_glasses() -> Asset:
         rim = np.stack([cx + rx * np.cos(t), eye_y + ry * np.sin(t),
                         lens_z - 4.0 * np.clip(sgn * np.cos(t), 0, None) ** 2], axis=1)
         parts.append((_tube(rim, r_tube, 8, closed=True), frame_rgb))
-        parts.append((_disc_slab(c + np.array([0, 0, -0.8]), ex, ey, rx - 0.5, ry - 0.5, 1.0, 48), lens_rgb))
+        # the lens's edge just inside the rim tube: inside the tube (rx - 0.5) its edge vertices saw no sky, so the
+        # lens was black but for a bright wedge at the outer side, where the rim bends back behind it
+        lr = r_tube + 0.2
+        parts.append((_disc_slab(c + np.array([0, 0, -0.8]), ex, ey, rx - lr, ry - lr, 1.0, 48), lens_rgb))
     # bridge: an arc over the nose between the inner rim points
     xb = half_ipd - rx
     tb = np.linspace(-1, 1, 12)
