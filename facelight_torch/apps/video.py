@@ -342,7 +342,11 @@ def open_source(input_path: str | os.PathLike | None, camera: int | None = None,
         raise InputError("no input: give a video file, an image folder or --camera N")
     p = Path(input_path)
     if p.is_dir():
-        if not (isinstance(fps, (int, float)) and math.isfinite(fps) and fps > 0):
+        try:
+            fps_ok = math.isfinite(float(fps)) and float(fps) > 0
+        except (TypeError, ValueError):
+            fps_ok = False
+        if not fps_ok:
             raise InputError(f"--fps must be a positive number, got {fps}")
         return _open_folder(p, fps)
     return _open_video(p)
