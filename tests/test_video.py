@@ -457,3 +457,121 @@ def test_video_writer_bytes_equal_plain_pyav(tmp_path) -> None:
         for p in s.encode():
             o.mux(p)
     assert (tmp_path / "w.mp4").read_bytes() == buf.getvalue()
+
+
+def _video_with_bad_packets(path: Path, frames: list[np.ndarray], bad: tuple[int, ...]) -> Path:
+    """An mpeg4 .mp4 of ``frames`` whose packets ``bad`` (stream order) carry random bytes instead of their data:
+    the decoder refuses those, the container stays valid."""
+    import av
+
+    rng = np.random.default_rng(0)
+    with av.open(str(path), "w", format="mp4") as c:
+        st = c.add_stream("mpeg4", rate=30)
+        st.width, st.height, st.pix_fmt = frames[0].shape[1], frames[0].shape[0], "yuv420p"
+        st.codec_context.gop_size = 5
+        packets = [p for f in frames for p in st.encode(av.VideoFrame.from_ndarray(f, format="bgr24"))]
+        packets += list(st.encode())
+        for k, p in enumerate(packets):
+            if k in bad:
+                q = av.Packet(bytes(rng.integers(0, 256, p.size, dtype=np.uint8)))
+                q.pts, q.dts, q.time_base, q.stream = p.pts, p.dts, p.time_base, st
+                p = q
+            c.mux(p)
+    return path
+
+
+def test_video_with_a_bad_packet_skips_and_counts_it(tmp_path, capsys) -> None:
+    """A packet in the middle of a video that the decoder refuses is one bad frame: skipped, warned about (the
+    file named), counted in summary.json and in the printed summary; the frames after it are still processed
+    (before, the stream ended there). Independent reference: the frame count PyAV decodes from the intact file."""
+    from facelight_torch.cli import main
+
+    frames = _decode(DEMO_DIR / "demo.mp4", 20)
+    clip = _video_with_bad_packets(tmp_path / "clip.mp4", frames, bad=(12,))
+    out = tmp_path / "out"
+    assert main(["run", str(clip), "--out", str(out), "--quiet", "--no-video"]) == 0
+    cap = capsys.readouterr()
+    assert "clip.mp4 packet 12" in cap.err and "Traceback" not in cap.err
+    s = json.loads((out / "summary.json").read_text())
+    assert s["frames_skipped"] == 1 and "clip.mp4 packet 12" in s["skipped"][0]["frame"]
+    assert s["frames"] >= 15  # 19 of 20 decode; FFmpeg may drop a frame or two that referenced the bad one
+    assert "1 input frame skipped" in cap.out
+    recs = (out / "lighting.jsonl").read_text().splitlines()
+    assert len(recs) == s["frames"]
+
+
+def test_bad_input_leaves_no_output_folder(tmp_path, capsys) -> None:
+    """`facelight run missing.mp4 --out DIR` fails without creating DIR (a typo should not leave folders behind)."""
+    from facelight_torch.cli import main
+
+    out = tmp_path / "results"
+    assert main(["run", str(tmp_path / "missing.mp4"), "--out", str(out), "--quiet"]) == 2
+    assert "missing.mp4" in capsys.readouterr().err
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("fps", ["0", "-1", "nan"])
+def test_folder_fps_must_be_positive(tmp_path, capsys, fps) -> None:
+    """`--fps` of an image folder: 0 was a ZeroDivisionError traceback, -1 gave negative frame times; both are a
+    one-line error naming the value, exit 2, and no output folder."""
+    import cv2
+
+    from facelight_torch.cli import main
+
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    cv2.imwrite(str(folder / "000.png"), np.full((64, 64, 3), 90, np.uint8))
+    assert main(["run", str(folder), "--out", str(tmp_path / "out"), "--fps", fps, "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert f"--fps must be a positive number, got {float(fps)}" in err and "Traceback" not in err
+    assert not (tmp_path / "out").exists()
+
+
+def test_missing_camera_is_one_line(tmp_path, capfd) -> None:
+    """`facelight run --camera 9` with no such device: exactly our one error line on stderr (fd level: OpenCV's
+    C++ logger printed a WARN and an ERROR line of its own before it), exit 2, no output folder."""
+    from facelight_torch.cli import main
+
+    assert main(["run", "--camera", "9", "--out", str(tmp_path / "o"), "--quiet"]) == 2
+    err = capfd.readouterr().err
+    assert err.splitlines() == ["facelight run: error: camera 9 cannot be opened (no such device, or it is busy)"]
+    assert not (tmp_path / "o").exists()
+
+
+def test_camera_dropped_frame_is_skipped_and_counted(tmp_path, monkeypatch, capsys) -> None:
+    """A camera read that gives no frame in the middle of a stream is one dropped frame: skipped, warned about,
+    counted, and the frames after it are processed (the stream used to end there). A fake cv2.VideoCapture plays
+    6 demo frames with a failed read after the third; the camera's own end (failed reads in a row) ends the run
+    with a note. Reference: the 6 frames handed out."""
+    import cv2
+
+    from facelight_torch.apps import video
+
+    frames = _decode(DEMO_DIR / "demo.mp4", 6)
+    script = frames[:3] + [None] + frames[3:]
+
+    class FakeCapture:
+        def __init__(self, index):
+            self.i = 0
+
+        def isOpened(self):
+            return True
+
+        def read(self):
+            f = script[self.i] if self.i < len(script) else None
+            self.i += 1
+            return (f is not None), (None if f is None else f.copy())
+
+        def get(self, prop):
+            return 30.0
+
+        def release(self):
+            pass
+
+    monkeypatch.setattr(cv2, "VideoCapture", FakeCapture)
+    monkeypatch.setattr(video, "CAMERA_MAX_FAILS", 3)
+    s = video.run_video(None, tmp_path / "out", camera=0, video=False, progress=False)
+    err = capsys.readouterr().err
+    assert s["frames"] == 6 and s["frames_skipped"] == 1 and s["skipped"][0]["frame"].startswith("camera 0 frame")
+    assert "skipped camera 0" in err and s["input_notes"] and "stopped delivering" in s["input_notes"][0]
+    assert len((tmp_path / "out" / "lighting.jsonl").read_text().splitlines()) == 6

@@ -10,9 +10,11 @@ Inputs: a video file (anything PyAV/FFmpeg decodes), a folder of images (``.png 
 folders, folders where no image can be read and cameras that cannot be opened raise :class:`InputError` naming
 them (exit 2). In a stream one bad frame is not fatal: an image that cannot be read and **a frame whose size
 differs from the first frame's are skipped** (not resized: a resized frame would distort the face and its pose),
-each with a warning on stderr naming it, and counted in ``summary.json`` (``frames_skipped``, ``skipped``). A
-video that ends early (a truncated file, or a decoding error after some frames) keeps the frames decoded before
-the cut and says so (a warning, and ``input_notes`` in ``summary.json``).
+each with a warning on stderr naming it, and counted in ``summary.json`` (``frames_skipped``, ``skipped``); so is a
+video packet the decoder refuses (the frames after it are decoded as FFmpeg can) and a camera read that gives no
+frame (``CAMERA_MAX_FAILS`` in a row end the stream, with a note). A video that ends early (a truncated file, or a
+container error after some frames) keeps the frames decoded before the cut and says so (a warning, and
+``input_notes`` in ``summary.json``).
 
 Outputs in ``--out DIR`` (written under temporary names and renamed only when the run completes, so a failed or
 interrupted run leaves earlier outputs untouched):
@@ -125,6 +127,8 @@ DECODE_AHEAD = 1
 ENCODE_QUEUE = 2
 # the decoder's own threads: 1 (FFmpeg's AUTO took 3 frame threads here: the same frames and CPU, 1.7 MB more)
 DECODER_THREADS = 1
+# reads in a row without a frame that end a camera stream (fewer are dropped frames: skipped and counted)
+CAMERA_MAX_FAILS = 30
 STAGES = ("decode", "track", "estimate", "filter", "render", "encode", "other")
 NO_FACE_POLICY = "face false -> light fields null; unusable estimate with a face -> held filtered light (held: true)"
 
@@ -200,10 +204,32 @@ def _open_video(path: Path) -> FrameSource:
     tb = float(stream.time_base) if stream.time_base else None
 
     def gen() -> Iterator[tuple[float, np.ndarray]]:
+        # packet by packet (what container.decode does), so that one packet the decoder refuses is skipped and
+        # counted (src.skip) instead of ending the stream; an error of the container itself (demuxing) ends it
         i = 0
+        bad = 0
+        k = -1  # index of the packet in the stream
         t_first = None
-        try:
-            for frame in container.decode(stream):
+        packets = container.demux(stream)
+        while True:
+            try:
+                packet = next(packets)
+            except StopIteration:
+                break
+            except av.error.FFmpegError as e:
+                if i == 0:
+                    raise InputError(f"{path}: cannot decode the video ({str(e)[:120]})") from None
+                src.note(f"{path}: decoding stopped after {i} frames ({str(e)[:120]}); the frames before are kept")
+                return
+            k += 1
+            try:
+                decoded = packet.decode()
+            except av.error.FFmpegError as e:
+                bad += 1
+                at = f" (t={float(packet.pts * tb):.3f} s)" if packet.pts is not None and tb else ""
+                src.skip(f"{path} packet {k}{at}", f"cannot decode it ({str(e)[:120]})")
+                continue
+            for frame in decoded:
                 t = i / fps
                 if frame.pts is not None and tb:
                     pts = frame.pts * tb
@@ -211,14 +237,11 @@ def _open_video(path: Path) -> FrameSource:
                     t = pts - t_first
                 yield float(t), frame.to_ndarray(format="bgr24")
                 i += 1
-        except av.error.FFmpegError as e:
-            if i == 0:
-                raise InputError(f"{path}: cannot decode the video ({str(e)[:120]})") from None
-            src.note(f"{path}: decoding stopped after {i} frames ({str(e)[:120]}); the frames before are kept")
-            return
         if i == 0:
+            if bad:
+                raise InputError(f"{path}: cannot decode the video (none of its {bad} packets decodes)")
             raise InputError(f"{path}: the video has no frames")
-        if count and i < count:
+        if count and i + bad < count:
             src.note(f"{path}: the video ended after {i} of its {count} frames (truncated file?); "
                      f"the {i} decoded frames are kept")
 
@@ -265,7 +288,12 @@ def _open_folder(path: Path, fps: float) -> FrameSource:
 def _open_camera(index: int) -> FrameSource:
     import cv2
 
-    cap = cv2.VideoCapture(int(index))
+    level = cv2.getLogLevel()
+    cv2.setLogLevel(0)  # silent while opening: a missing camera is our one-line error, not OpenCV's WARN / ERROR lines
+    try:
+        cap = cv2.VideoCapture(int(index))
+    finally:
+        cv2.setLogLevel(level)
     if not cap.isOpened():
         cap.release()
         raise InputError(f"camera {index} cannot be opened (no such device, or it is busy)")
@@ -278,14 +306,24 @@ def _open_camera(index: int) -> FrameSource:
     def gen() -> Iterator[tuple[float, np.ndarray]]:
         t0 = time.perf_counter()
         yield 0.0, first
+        failed: list[float] = []  # times of the reads that gave no frame since the last frame
         while True:
             ok, img = cap.read()
-            if not ok or img is None:
-                return
-            yield time.perf_counter() - t0, img
+            t = time.perf_counter() - t0
+            if not ok or img is None:  # one dropped frame is skipped; CAMERA_MAX_FAILS in a row end the stream
+                failed.append(t)
+                if len(failed) >= CAMERA_MAX_FAILS:
+                    src.note(f"camera {index} stopped delivering frames ({len(failed)} reads in a row failed)")
+                    return
+                continue
+            for tf in failed:
+                src.skip(f"camera {index} frame at t={tf:.3f} s", "the camera delivered no frame")
+            failed.clear()
+            yield t, img
 
-    return FrameSource(f"camera {index}", "camera", fps if math.isfinite(fps) and fps > 0 else 30.0, None, gen(),
-                       cap.release)
+    src = FrameSource(f"camera {index}", "camera", fps if math.isfinite(fps) and fps > 0 else 30.0, None, gen(),
+                      cap.release)
+    return src
 
 
 def open_source(input_path: str | os.PathLike | None, camera: int | None = None, fps: float = 30.0) -> FrameSource:
@@ -304,6 +342,12 @@ def open_source(input_path: str | os.PathLike | None, camera: int | None = None,
         raise InputError("no input: give a video file, an image folder or --camera N")
     p = Path(input_path)
     if p.is_dir():
+        try:
+            fps_ok = math.isfinite(float(fps)) and float(fps) > 0
+        except (TypeError, ValueError):
+            fps_ok = False
+        if not fps_ok:
+            raise InputError(f"--fps must be a positive number, got {fps}")
         return _open_folder(p, fps)
     return _open_video(p)
 
@@ -699,17 +743,13 @@ def run_video(input_path: str | os.PathLike | None, out_dir: str | os.PathLike, 
         raise InputError(f"--max-frames must be >= 1, got {max_frames}")
     if landmark_pull not in PULL_MODES:
         raise InputError(f"landmark_pull must be one of {', '.join(PULL_MODES)}, got {landmark_pull!r}")
-    try:
-        out = ensure_writable_dir(out_dir)
-    except OutputError as e:
-        raise InputError(str(e)) from None
     src = open_source(input_path, camera, fps)
-    try:
-        first = next(src.frames)
-    except StopIteration:
-        src.close()
-        raise InputError(f"{src.name}: no frames") from None
-    try:
+    try:  # the output folder is made once the input gives a frame: a bad input leaves no empty folder behind
+        try:
+            first = next(src.frames)
+        except StopIteration:
+            raise InputError(f"{src.name}: no frames") from None
+        out = ensure_writable_dir(out_dir)
         return _loop(src, first, out, model, object_name, max_frames, video, gamma, focal, progress,
                      filter_settings, t_start, pipeline, queue_size, visibility, shadow, landmark_pull)
     except OutputError as e:
@@ -1255,7 +1295,8 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("input", nargs="?", help="video file or folder of images (or use --camera N)")
     parser.add_argument("--out", required=True, help="output folder (augmented.mp4, lighting.jsonl, summary.json)")
     parser.add_argument("--model", help="model file (.npz or .onnx; default: models/default.onnx, else .npz)")
-    parser.add_argument("--object", default="nose", choices=("nose", "glasses", "cap"), help="virtual object")
+    parser.add_argument("--object", default="nose", choices=("nose", "glasses", "cap"),
+                        help="virtual object (default nose)")
     parser.add_argument("--camera", type=int, help="read from camera N instead of INPUT")
     parser.add_argument("--max-frames", type=int, help="stop after N frames")
     parser.add_argument("--no-video", action="store_true", help="write only lighting.jsonl and summary.json")
@@ -1281,8 +1322,10 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
 
 def _print_summary(s: dict, out: str | os.PathLike) -> None:
     st = s["stage_ms"]
-    print(f"{s['frames']} frames ({s['frames_with_face']} with a face) from {s['input']}: {s['fps']:.1f} fps end "
-          f"to end; ms/frame " + ", ".join(f"{k} {v:.2f}" for k, v in st.items()))
+    n_skip = s.get("frames_skipped", 0)
+    skipped = f", {n_skip} input frame{'s' * (n_skip != 1)} skipped (summary.json: skipped)" if n_skip else ""
+    print(f"{s['frames']} frames ({s['frames_with_face']} with a face{skipped}) from {s['input']}: {s['fps']:.1f} "
+          f"fps end to end; ms/frame " + ", ".join(f"{k} {v:.2f}" for k, v in st.items()))
     print(f"model {s['model_path']}; encoder {s['encoder'] or 'none (--no-video)'}; outputs in {out}")
 
 
