@@ -32,12 +32,11 @@ from __future__ import annotations
 
 import argparse
 import os
-import sys
 from pathlib import Path
 
 import numpy as np
 
-from facelight_torch.errors import FacelightError, InputError
+from facelight_torch.errors import FacelightError, InputError, one_line_errors
 
 __all__ = ["POSE_METHODS", "best_rotation", "fit_shape_pose", "subject_frames", "pose_frames"]
 
@@ -261,12 +260,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-poses", action="store_true", help="skip the yaleB-poses check")
     a = ap.parse_args(argv)
     os.environ.setdefault("GLOG_minloglevel", "2")
-    try:
+    with one_line_errors("python -m train.subject_frames"):
         r = subject_frames(load_config(TrainConfig, a.config), a.folds, _parse_overrides(a.set))
         poses = None if a.no_poses else pose_frames()
-    except FacelightError as e:
-        print(f"subject_frames: error: {e}", file=sys.stderr)
-        return 2
     print(f"{r['images']} held-out images of {r['subjects']} subjects, camera-frame error with each subject's pose")
     print(f"{'pose':14s} {'mean':>6s} {'median':>7s}   change from tracked, std (yaw, pitch, roll) / corr with oracle")
     for name, m in r["methods"].items():
