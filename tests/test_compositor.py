@@ -122,6 +122,26 @@ def test_glasses_lens_front_sees_the_sky(sfm_dir, cache_env) -> None:
         assert T[mine, 0].min() > 0.5 * T[centre, 0] > 0.3, (side, T[mine, 0].min(), T[centre, 0])
 
 
+def test_cap_crown_edge_sees_the_sky(sfm_dir, cache_env) -> None:
+    """The crown's bottom ring, where it meets the brim, is an open surface: every camera-facing vertex of it sees
+    at least half the sky of the crown's typical front vertex (ambient transfer, DC term; the brim below may block
+    up to about half the hemisphere). The brim's slab held the ring, so its rays started inside the brim: transfer 0
+    and a dark band above the brim."""
+    from facelight_torch.render.assets import CAP_TILT, get_asset
+
+    cap = get_asset("cap")
+    T = cap.transfer(rays=64)
+    v, n = cap.vertices, cap.normals
+    edge = cap.anchors["front_edge"]
+    crown = np.all(np.abs(cap.albedo - cap.albedo[np.argmin(np.linalg.norm(v - edge, axis=1))]) < 1e-6, axis=1)
+    pn = np.array([0.0, 1.0, -CAP_TILT]) / np.hypot(1.0, CAP_TILT)
+    side = crown & (n @ pn > -0.5) & (n[:, 2] > 0.2)  # the dome's outside facing the camera, not its bottom disc
+    ring = side & (np.abs((v - edge) @ pn) < 0.3)
+    assert ring.sum() >= 20
+    typical = np.median(T[side, 0])
+    assert T[ring, 0].min() > 0.5 * typical > 0.3, (T[ring, 0].min(), typical)
+
+
 # ---------------------------------------------------------------------------------------------------- compositor
 
 

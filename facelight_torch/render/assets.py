@@ -560,11 +560,15 @@ def _build_cap() -> Asset:
     droop = math.tan(math.radians(12))
     outer = inner + out_dir * length[:, None] - np.array([0.0, 1.0, 0.0]) * (droop * length)[:, None]
     inner = inner - out_dir * 2.0  # tuck the brim under the crown's edge
-    parts.append((_strip_slab(inner, outer, 3.0, np.array([0.0, 1.0, 0.0]), rings=5), brim_rgb))
+    # its top face 0.5 mm below the crown's bottom ring: a ring inside the slab saw no sky (its rays started in the
+    # brim), so the crown rendered a dark band above the brim, one latitude row tall
+    thick = 3.0
+    below = np.array([0.0, 0.5 * thick + 0.5, 0.0])
+    parts.append((_strip_slab(inner - below, outer - below, thick, np.array([0.0, 1.0, 0.0]), rings=5), brim_rgb))
     # a button on top
     top = c + np.array([0.0, radii[1], 0.0])
     parts.append((_ellipsoid(top, np.array([6.0, 3.0, 6.0]), subdivisions=2), (0.75, 0.1, 0.1)))
-    brim_tip = outer[len(outer) // 2]
+    brim_tip = outer[len(outer) // 2] - below
     anchors = {"brow_mid": a.brow_mid, "front_edge": ring[np.argmax(np.cos(lon))], "brim_tip": brim_tip,
                "top": top}
     return _finish("cap", parts, anchors)
