@@ -151,6 +151,21 @@ def test_bad_inputs_named_without_traceback(tmp_path, capsys) -> None:
     assert "camera 9" in err and "Traceback" not in err
 
 
+def test_bad_model_leaves_no_output_folder(tmp_path, capsys) -> None:
+    """A corrupt model file is named in one error line, and the run makes no (empty) output folder."""
+    from facelight_torch.cli import main
+
+    for name, data in (("bad.onnx", b"junk"), ("bad.npz", b"PK\x03\x04 not a zip")):
+        bad = tmp_path / name
+        bad.write_bytes(data)
+        out = tmp_path / f"out-{name}"
+        assert main(["run", str(DEMO_DIR / "demo.mp4"), "--out", str(out), "--model", str(bad), "--max-frames", "2",
+                     "--quiet"]) == 2
+        err = capsys.readouterr().err
+        assert name in err and "Traceback" not in err, err
+        assert not out.exists()
+
+
 @pytest.mark.parametrize("where", ["tracker", "source"])
 def test_failed_run_keeps_earlier_outputs(tmp_path, capsys, monkeypatch, where) -> None:
     """A run that fails mid-way leaves the earlier summary.json alone and no temp files: the tracker raises on the

@@ -744,13 +744,14 @@ def run_video(input_path: str | os.PathLike | None, out_dir: str | os.PathLike, 
     if landmark_pull not in PULL_MODES:
         raise InputError(f"landmark_pull must be one of {', '.join(PULL_MODES)}, got {landmark_pull!r}")
     src = open_source(input_path, camera, fps)
-    try:  # the output folder is made once the input gives a frame: a bad input leaves no empty folder behind
-        try:
+    try:  # the output folder is made once the input gives a frame and the model loads: a bad input or model
+        try:  # leaves no empty folder behind
             first = next(src.frames)
         except StopIteration:
             raise InputError(f"{src.name}: no frames") from None
+        resolved = resolve_model(model)
         out = ensure_writable_dir(out_dir)
-        return _loop(src, first, out, model, object_name, max_frames, video, gamma, focal, progress,
+        return _loop(src, first, out, resolved, object_name, max_frames, video, gamma, focal, progress,
                      filter_settings, t_start, pipeline, queue_size, visibility, shadow, landmark_pull)
     except OutputError as e:
         raise InputError(str(e)) from None
@@ -758,7 +759,7 @@ def run_video(input_path: str | os.PathLike | None, out_dir: str | os.PathLike, 
         src.close()
 
 
-def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frames, video, gamma, focal, progress,
+def _loop(src: FrameSource, first, out: Path, resolved, object_name, max_frames, video, gamma, focal, progress,
           filter_settings, t_start, pipeline: bool = True, queue_size: int = 2, visibility: bool = False,
           shadow: bool = True, landmark_pull: str = "previous") -> dict:
     import cv2
@@ -768,7 +769,7 @@ def _loop(src: FrameSource, first, out: Path, model_path, object_name, max_frame
 
     t0_frame, frame0 = first
     H, W = frame0.shape[:2]
-    model, mpath, notes = resolve_model(model_path)
+    model, mpath, notes = resolved  # (model, path, notes) of resolve_model
     g_model = model_gamma(model)
     g_cam = g_model if gamma is None else float(gamma)
     lut = gamma_lut(g_cam, g_model)
