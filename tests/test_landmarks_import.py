@@ -61,3 +61,40 @@ def test_lean_mediapipe_import_gives_the_plain_imports_landmarks(sfm_dir, tmp_pa
     assert got["lean"][2] == "False False" and got["plain"][2] == "True True"
     assert np.isfinite(got["plain"][0]).all()  # every render has a face
     assert np.array_equal(got["lean"][0], got["plain"][0])
+
+
+LOG_CODE = """import os, sys
+import numpy as np
+img = np.full((480, 640, 3), 90, np.uint8)
+if sys.argv[1] == "plain":  # the reference: MediaPipe's own FaceMesh and FaceDetection, as MediaPipe runs them
+    import mediapipe as mp
+    with mp.solutions.face_mesh.FaceMesh(static_image_mode=False) as m:
+        m.process(img)
+    with mp.solutions.face_detection.FaceDetection(model_selection=1) as d:
+        d.process(img)
+else:
+    from facelight_torch.face.detector import FaceDetector
+    from facelight_torch.face.landmarks import FaceLandmarker, quiet_native_logs
+    with FaceLandmarker(static_image_mode=False) as lm:
+        lm.detect(img)
+    with FaceDetector() as det:
+        det.detect(img)
+    with quiet_native_logs():
+        os.write(2, b"a line of our own\\n")
+"""
+
+
+def test_mediapipe_start_up_logs_held_back() -> None:
+    """MediaPipe's C++ start-up lines (TFLite's delegate note, absl's pre-init warning, its calculators' ``W0000``
+    lines), which plain MediaPipe prints, do not reach stderr through facelight's FaceLandmarker and FaceDetector;
+    a line of another kind written meanwhile still does."""
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [os.getcwd(), os.environ.get("PYTHONPATH")]))}
+    plain = subprocess.run([sys.executable, "-c", LOG_CODE, "plain"], capture_output=True, text=True, env=env,
+                           timeout=300)
+    ours = subprocess.run([sys.executable, "-c", LOG_CODE, "ours"], capture_output=True, text=True, env=env,
+                          timeout=300)
+    assert plain.returncode == 0 and ours.returncode == 0, plain.stderr + ours.stderr
+    for noise in ("XNNPACK delegate", "absl::InitializeLog", "inference_feedback_manager.cc"):
+        assert noise in plain.stderr, (noise, plain.stderr)  # else the check below would prove nothing
+        assert noise not in ours.stderr, ours.stderr
+    assert "a line of our own" in ours.stderr

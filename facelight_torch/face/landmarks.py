@@ -23,13 +23,16 @@ Example:
 """
 from __future__ import annotations
 
+import contextlib
 import os
+import re
+import threading
 from dataclasses import dataclass
 
 import numpy as np
 
 __all__ = ["FaceLandmarker", "View", "NUM_LANDMARKS", "FACE_OVAL", "to_bgr", "check_image", "CANVAS_MAX_SIDE",
-           "MAX_SIDE", "mediapipe_solution", "facemesh_triangles"]
+           "MAX_SIDE", "mediapipe_solution", "facemesh_triangles", "quiet_native_logs"]
 
 NUM_LANDMARKS = 468
 #: FaceMesh's face-oval landmarks (mediapipe ``FACEMESH_FACE_OVAL``), on the silhouette of the face
@@ -38,6 +41,57 @@ FACE_OVAL = (10, 21, 54, 58, 67, 93, 103, 109, 127, 132, 136, 148, 149, 150, 152
 CANVAS_MAX_SIDE = 320  # images whose longer side is at most this are tight crops: embedded in a grey canvas
 MAX_SIDE = 640  # frames whose longer side is larger are tracked on a copy downscaled to this
 _GREY = 128
+
+
+#: MediaPipe's native start-up log lines (TFLite's delegate note, absl's pre-init warning, glog-style ``W0000 ...
+#: file.cc:N]`` lines of its calculators): written by C++ straight to file descriptor 2, past ``GLOG_minloglevel``
+#: and ``TF_CPP_MIN_LOG_LEVEL``, once per graph when it starts and on its first frame
+NATIVE_LOG_NOISE = re.compile(r"(INFO: Created TensorFlow Lite |WARNING: All log messages before absl::InitializeLog"
+                              r"|[IWE]\d{4} [\d:.]+ +\d+ [\w.]+:\d+\] )")
+_native_redirect = threading.Lock()
+
+
+@contextlib.contextmanager
+def quiet_native_logs(noise: re.Pattern = NATIVE_LOG_NOISE):
+    """Hold back native start-up log lines: while inside, file descriptor 2 goes to a temporary file; on leaving,
+    every line of it that does not match ``noise`` is written to stderr (nothing else is lost, only delayed).
+
+    One redirect at a time: inside another thread's (or a nested) one this does nothing, and where fd 2 cannot be
+    duplicated it does nothing either.
+
+    Example:
+        >>> with quiet_native_logs():
+        ...     _ = os.write(2, b"W0000 00:00:1.5   42 some_calculator.cc:7] held back\\n")
+    """
+    if not _native_redirect.acquire(blocking=False):
+        yield
+        return
+    try:
+        import sys
+        import tempfile
+
+        try:
+            sys.stderr.flush()
+            saved = os.dup(2)
+        except (OSError, ValueError, AttributeError):
+            yield
+            return
+        with tempfile.TemporaryFile() as tmp:
+            os.dup2(tmp.fileno(), 2)
+            try:
+                yield
+            finally:
+                with contextlib.suppress(OSError, ValueError, AttributeError):
+                    sys.stderr.flush()
+                os.dup2(saved, 2)
+                os.close(saved)
+                tmp.seek(0)
+                text = tmp.read().decode("utf-8", "replace")
+                kept = "".join(x for x in text.splitlines(keepends=True) if not noise.match(x))
+                if kept:
+                    os.write(2, kept.encode("utf-8"))
+    finally:
+        _native_redirect.release()
 
 
 def mediapipe_solution(name: str):
@@ -395,13 +449,16 @@ class FaceLandmarker:
     ) -> None:
         os.environ.setdefault("GLOG_minloglevel", "2")
         os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
-        self._mesh = _single_thread_face_mesh()(  # imported lazily and lean: mediapipe_solution
-            static_image_mode=static_image_mode,
-            max_num_faces=1,
-            refine_landmarks=False,
-            min_detection_confidence=min_detection_confidence,
-            min_tracking_confidence=min_tracking_confidence,
-        )
+        with quiet_native_logs():  # the graph's start-up lines (its first frame's in detect)
+            self._mesh = _single_thread_face_mesh()(  # imported lazily and lean: mediapipe_solution
+                static_image_mode=static_image_mode,
+                max_num_faces=1,
+                refine_landmarks=False,
+                min_detection_confidence=min_detection_confidence,
+                min_tracking_confidence=min_tracking_confidence,
+            )
+            self._mesh._graph.wait_until_idle()  # its calculators open (and log) on the graph's threads
+        self._started = False  # has the graph seen a frame (its first one logs from C++)
         self.static_image_mode = bool(static_image_mode)
         self.canvas_max_side = int(canvas_max_side)
         self.max_side = int(max_side)
@@ -454,7 +511,12 @@ class FaceLandmarker:
             rgb.flags.writeable = False  # ours: shared with FaceMesh's graph, not copied
         else:
             rgb = picture  # shared when the caller made it read-only, else copied
-        raw = self._mesh.first_face(rgb)
+        if self._started:
+            raw = self._mesh.first_face(rgb)
+        else:
+            with quiet_native_logs():
+                raw = self._mesh.first_face(rgb)
+            self._started = True
         if raw is None:
             return None
         pts = _landmark_array(raw)
