@@ -101,8 +101,12 @@ class OnnxLightModel:
             arr = np.zeros(shapes.get(o.name, (1,)), types[o.type])
             io.bind_output(o.name, "cpu", 0, arr.dtype, list(arr.shape), arr.ctypes.data)
             self._out[o.name] = arr
+        from facelight_torch.face.positions import PointsBuffer
+
         self._pts = np.zeros((self.num_points, 2), np.float32)
         io.bind_cpu_input("points", self._pts)  # onnxruntime reads the bound arrays' memory at run time
+        # the per-frame points from landmarks, written straight into the bound buffer (this model object's own)
+        self._points_into = PointsBuffer(self.positions, self._pts)
         self._image = None  # the C-contiguous image array bound last (kept alive here)
         self._io = io
 
@@ -210,8 +214,14 @@ class OnnxLightModel:
             raise ValueError(f"points must be ({self.num_points}, 2), got {np.shape(points)}")
         if self._io is None:
             self._bind()
-        io = self._io
         np.copyto(self._pts, points, casting="same_kind")
+        out = self._run_bound(image)
+        return {k: v.copy() for k, v in out.items()} if copy else out
+
+    def _run_bound(self, image: np.ndarray) -> dict[str, np.ndarray]:
+        """One graph run on ``image`` (a checked uint8 (H, W, 3) array) and the points already in the bound
+        buffer; the preallocated outputs."""
+        io = self._io
         if image is not self._image:
             if image.flags.c_contiguous:
                 io.bind_cpu_input("image", image)
@@ -220,7 +230,7 @@ class OnnxLightModel:
                 io.bind_cpu_input("image", np.ascontiguousarray(image))
                 self._image = None
         self.session.run_with_iobinding(io)
-        return {k: v.copy() for k, v in self._out.items()} if copy else self._out
+        return self._out
 
     def _model_name(self, o: dict) -> str:
         """``Estimate.model`` of a run: an ``auto`` graph's ``choice`` output names the light it took (the numpy
@@ -250,26 +260,44 @@ class OnnxLightModel:
         For a grey image ``sh`` is (1, K) (like the numpy model), else (3, K) rows R, G, B. With a landmark pull
         (:attr:`use_pull`), a second pass as :meth:`facelight_torch.light.model.FaceLightModel.estimate_image`.
         """
+        if not self.use_pull:  # one pass (the video loop's call)
+            return self._estimate_once(image, landmarks, visible)
         from facelight_torch.face.landmark_pull import estimate_without_pull
 
-        return estimate_without_pull(self._estimate_once, self.pull if self.use_pull else None, image, landmarks,
-                                     visible)
+        return estimate_without_pull(self._estimate_once, self.pull, image, landmarks, visible)
+
+    def _write_points(self, landmarks: np.ndarray) -> bool:
+        """This frame's points into the bound input buffer; False (nothing written) when a landmark's x or y is not
+        finite. :class:`~facelight_torch.face.positions.PointsBuffer` (:meth:`points`' numbers bit for bit, without
+        its temporaries), or :meth:`points` itself where an instance or subclass replaces it."""
+        if "points" not in self.__dict__ and type(self).points is OnnxLightModel.points:
+            return self._points_into(landmarks)
+        if not np.isfinite(np.asarray(landmarks, np.float64)[:, :2]).all():
+            return False
+        np.copyto(self._pts, self.points(landmarks), casting="same_kind")
+        return True
 
     def _estimate_once(self, image: np.ndarray, landmarks: np.ndarray | None,
                        visible: np.ndarray | None) -> Estimate:
         """One pass of :meth:`estimate_image` (one graph run)."""
         C = 1 if image.ndim == 2 or (image.ndim == 3 and image.shape[2] == 1) else 3
-        K = (self.degree + 1) ** 2
-        if landmarks is None or not np.isfinite(np.asarray(landmarks, np.float64)[:, :2]).all():
-            return Estimate.unusable(C, K, NO_FACE)
-        pts = self.points(landmarks)
+        if landmarks is None:
+            return Estimate.unusable(C, (self.degree + 1) ** 2, NO_FACE)
+        if self._io is None:
+            self._bind()
+        if not self._write_points(landmarks):  # a landmark's x or y is not finite
+            return Estimate.unusable(C, (self.degree + 1) ** 2, NO_FACE)
         if visible is not None:
             keep = np.asarray(visible, bool)
             if keep.shape != (self.num_points,):
                 raise ValueError(f"visible must be ({self.num_points},) bool, got {keep.shape}")
-            pts[~keep] = np.nan
-        o = self.run(image, pts, copy=False)
+            self._pts[~keep] = np.nan
+        if not (isinstance(image, np.ndarray) and image.dtype == np.uint8 and image.ndim == 3 and image.shape[2] == 3):
+            o = self.run(image, self._pts, copy=False)  # grey or bad input: run's conversion and errors
+        else:
+            o = self._run_bound(image)
         status = int(o["status"][0])
+        K = (self.degree + 1) ** 2
         sh = o["sh"].astype(np.float64)
         if C == 1:
             sh = sh[1:2]  # the three rows are equal for a grey image; keep the luminance-like row

@@ -542,7 +542,7 @@ def _r(x: float) -> float:
 
 
 def _finite(a: np.ndarray) -> bool:
-    return bool(np.all(np.isfinite(a)))
+    return bool(np.isfinite(a).all())
 
 
 def _sh9(sh: np.ndarray) -> np.ndarray:
@@ -604,6 +604,8 @@ class LightPath:
         from facelight_torch.light.temporal import BroadGate, LightFilter
 
         self.model, self.pull, self.pull_mode = model, pull, pull_mode
+        # the per-frame removal ("previous"): LandmarkPull.remove with buffers of this light path's own
+        self._remove = pull.removal() if pull is not None and hasattr(pull, "removal") else None
         # the camera -> model gamma table (:func:`gamma_lut`) or None; with it :meth:`estimate` re-encodes only the
         # pixels the estimator can read (:func:`_sampled_region`), into a frame buffer of its own
         self.lut, self._lut_frame = lut, None
@@ -624,7 +626,8 @@ class LightPath:
         """This frame's estimate (head frame), after the gate: landmarks (468, 2), head pose ``rotation`` (3, 3)."""
         lm = landmarks
         if self.pull is not None and self.prev_dir is not None and self.pull_mode == "previous":
-            lm = self.pull.remove(lm, rotation.T @ self.prev_dir)  # camera -> head frame: R^T d
+            remove = self._remove if self._remove is not None else self.pull.remove
+            lm = remove(lm, rotation.T @ self.prev_dir)  # camera -> head frame: R^T d
         img = image if self.lut is None else self._reencode(image, landmarks, lm)
         return self.gate.select(self.model.estimate_image(img, lm, visible=visible), t)
 

@@ -45,7 +45,7 @@ import numpy as np
 
 from facelight_torch.errors import FacelightError, ModelFileError
 
-__all__ = ["LandmarkPull", "PULL_DEGREES", "eye_frame_offsets", "estimate_without_pull"]
+__all__ = ["LandmarkPull", "PullRemoval", "PULL_DEGREES", "eye_frame_offsets", "estimate_without_pull"]
 
 PULL_DEGREES = (1, 2)  # the SH bands of the light direction a pull may use
 N_LANDMARKS = 468
@@ -201,6 +201,10 @@ class LandmarkPull:
         lm[:, :2] -= off @ np.array([[a, b], [-b, a]])  # u ex + v ey, one (468, 2) @ (2, 2) product
         return lm
 
+    def removal(self) -> "PullRemoval":
+        """A :class:`PullRemoval` of this pull: :meth:`remove` with buffers of its own, for one stream."""
+        return PullRemoval(self)
+
     # ---------------------------------------------------------------- model file
     def to_arrays(self) -> dict[str, np.ndarray]:
         """The arrays a model file stores (``pull_coefficients`` (K, 468, 2), ``pull_limit`` (468,), float32)."""
@@ -242,6 +246,83 @@ class LandmarkPull:
             return cls(np.asarray(arrays["pull_coefficients"]), np.asarray(arrays["pull_limit"]))
         except (FacelightError, ValueError, TypeError) as e:
             raise ModelFileError(f"{source}: malformed {e}") from None
+
+
+class PullRemoval:
+    """:meth:`LandmarkPull.remove` for a stream (the video loop's per-frame call): the same numbers bit for bit
+    (the same numpy operations in the same order), written into preallocated buffers of its own instead of
+    about 30 temporaries; the landmarks it returns are its own buffer, overwritten by the next call. One per
+    caller (:meth:`LandmarkPull.removal`): two streams must not share one.
+
+    Args:
+        pull: the :class:`LandmarkPull`.
+
+    Example:
+        >>> from facelight_torch.face.positions import LEFT_EYE
+        >>> C = np.zeros((4, 468, 2)); C[3, 1, 0] = 0.1                       # landmark 1: 0.1 Y_11(d) along x
+        >>> pull = LandmarkPull(C, np.ones(468))
+        >>> lm = np.zeros((468, 2), np.float32); lm[list(LEFT_EYE)] = [10.0, 0.0]
+        >>> rm = pull.removal()
+        >>> bool(np.array_equal(rm(lm, np.array([1.0, 0.0, 0.0])), pull.remove(lm, np.array([1.0, 0.0, 0.0]))))
+        True
+    """
+
+    def __init__(self, pull: LandmarkPull) -> None:
+        from facelight_torch.light.sh_numpy import sh_columns
+
+        self.pull, self._columns = pull, sh_columns
+        K = pull.coefficients.shape[0]
+        self._Y = np.empty(K)
+        self._o = np.empty(N_LANDMARKS * 2)  # the offsets (468, 2) flat, eye-frame units
+        self._o2 = self._o.reshape(N_LANDMARKS, 2)
+        self._sq = np.empty((N_LANDMARKS, 2))
+        self._n2 = np.empty(N_LANDMARKS)
+        self._over = np.empty(N_LANDMARKS, np.bool_)
+        self._M = np.empty((2, 2))  # the eye frame's axes as rows (ex, ey)
+        self._px = np.empty((N_LANDMARKS, 2))  # the offsets in pixels
+        self._out: np.ndarray | None = None
+
+    def __call__(self, landmarks: np.ndarray, direction: np.ndarray) -> np.ndarray:
+        """``pull.remove(landmarks, direction)`` into this object's buffer (468, C): float32 for float32
+        landmarks, else float64 (see :meth:`LandmarkPull.remove`)."""
+        from facelight_torch.face.positions import eye_axis
+
+        pull = self.pull
+        src = np.asarray(landmarks)
+        if src.ndim != 2 or src.shape[0] != N_LANDMARKS or src.shape[1] < 2:
+            raise FacelightError(f"landmark pull: landmarks must be (468, >=2), got {src.shape}")
+        dt = src.dtype if src.dtype in (np.float32, np.float64) else np.dtype(np.float64)
+        out = self._out
+        if out is None or out.shape != src.shape or out.dtype != dt:
+            out = self._out = np.empty(src.shape, dt)
+        # LandmarkPull.offsets
+        d = np.asarray(direction, np.float64)
+        if d.shape != (3,):
+            raise FacelightError(f"landmark pull: direction must be a finite (3,) vector, got {d.shape}")
+        x, y, z = d.tolist()
+        if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
+            raise FacelightError(f"landmark pull: direction must be a finite (3,) vector, got {d.shape}")
+        n = (x * x + y * y + z * z) ** 0.5
+        if n < 1e-9:
+            raise FacelightError("landmark pull: direction is zero")
+        self._Y[:] = self._columns(x / n, y / n, z / n, pull.degree)
+        o = self._o2
+        np.matmul(self._Y, pull._flat, out=self._o)
+        np.multiply(o, o, out=self._sq)
+        np.add.reduce(self._sq, 1, out=self._n2)
+        over = np.greater(self._n2, pull._limit2, out=self._over)
+        if over.any():
+            n2 = self._n2
+            o[over] *= np.sqrt(pull._limit2[over] / n2[over])[:, None]
+        # LandmarkPull.remove: u ex + v ey subtracted, ex = (a, b), ey = (-b, a) of the landmarks as given
+        a, b = eye_axis(src.astype(dt, copy=False))
+        M = self._M
+        M[0, 0], M[0, 1], M[1, 0], M[1, 1] = a, b, -b, a
+        np.matmul(o, M, out=self._px)
+        np.subtract(src[:, :2], self._px, out=out[:, :2])
+        if src.shape[1] > 2:
+            out[:, 2:] = src[:, 2:]
+        return out
 
 
 def estimate_without_pull(estimate_once, pull: "LandmarkPull | None", image: np.ndarray, landmarks,

@@ -26,6 +26,7 @@ from facelight_torch.face.landmarks import FACE_OVAL
 
 __all__ = [
     "SamplePositions",
+    "PointsBuffer",
     "EXCLUDED_LANDMARKS",
     "RIGHT_EYE",
     "LEFT_EYE",
@@ -70,7 +71,9 @@ def eye_axis(landmarks: np.ndarray) -> tuple[float, float]:
     """
     eyes = np.asarray(landmarks)[_EYE_ROWS, :2]
     n = len(RIGHT_EYE)
-    a, b = (eyes[n:].mean(0) - eyes[:n].mean(0)).tolist()
+    # ``mean(0)`` as its sum and one division (numpy's own mean is this, behind a few Python calls)
+    left, right = np.add.reduce(eyes[n:], 0), np.add.reduce(eyes[:n], 0)
+    a, b = (left / n - right / n).tolist()
     return a, b
 
 
@@ -208,3 +211,58 @@ class SamplePositions:
         b01 = np.einsum("nij,nj->ni", T[:, :2], g - T[:, 2])
         bary = np.concatenate([b01, 1 - b01.sum(1, keepdims=True)], axis=1)
         return SamplePositions(simplices[s], bary, g, frame)
+
+
+class PointsBuffer:
+    """:meth:`SamplePositions.points` of one face cast to float32, written into a preallocated (J, 2) array: the
+    per-frame form (about 8 numpy calls on preallocated buffers instead of about 35 that allocate), the same
+    numbers bit for bit (each coordinate ``l0 b0 + l1 b1 + l2 b2`` in float64, summed left to right, then
+    rounded to float32). One per caller: the buffers are its own (``out`` is overwritten by every call).
+
+    Args:
+        positions: the :class:`SamplePositions` (``frame="eyes"`` falls back to :meth:`SamplePositions.points`).
+        out: the (J, 2) float32 array to write (e.g. a buffer bound to onnxruntime), or None (one of its own).
+
+    Example:
+        >>> pos = SamplePositions(np.array([[0, 1, 2]]), np.array([[0.5, 0.25, 0.25]]), np.zeros((1, 2)))
+        >>> pb = PointsBuffer(pos)
+        >>> lm = np.zeros((468, 2), np.float32); lm[1] = [4.0, 8.0]
+        >>> pb(lm), pb.out                                            # (finite?, the (J, 2) points)
+        (True, array([[1., 2.]], dtype=float32))
+    """
+
+    def __init__(self, positions: SamplePositions, out: np.ndarray | None = None) -> None:
+        J = len(positions)
+        if out is None:
+            out = np.zeros((J, 2), np.float32)
+        if out.shape != (J, 2) or out.dtype != np.float32 or not out.flags.c_contiguous:
+            raise ValueError(f"out must be a C-contiguous ({J}, 2) float32 array, got {out.shape} {out.dtype}")
+        self.positions, self.out = positions, out
+        self._lm = np.empty((2, 468))  # the landmarks' x and y rows, float64
+        self._finite = np.empty((2, 468), np.bool_)
+        self._tri = np.ascontiguousarray(positions.triangles.T)  # (3, J)
+        self._bary = np.ascontiguousarray(positions.barycentric.T)  # (3, J)
+        self._g = np.empty((2, 3, J))  # [coordinate, corner, position]: landmark coordinate x weight
+        self._s = np.empty((2, J))
+        self._out_t = out.T  # (2, J) view of out
+
+    def __call__(self, landmarks: np.ndarray) -> bool:
+        """Write the points of ``landmarks`` (468, >=2) px into :attr:`out`; False (``out`` not written) when a
+        landmark's x or y is not finite."""
+        lm = np.asarray(landmarks)
+        if lm.ndim != 2 or lm.shape[0] != 468 or lm.shape[1] < 2:
+            raise ValueError(f"landmarks must be (468, >=2), got {lm.shape}")
+        np.copyto(self._lm, lm[:, :2].T)  # float32 -> float64 is exact
+        np.isfinite(self._lm, out=self._finite)
+        if not self._finite.all():
+            return False
+        if self.positions.frame != "landmarks":
+            np.copyto(self.out, self.positions.points(self._lm.T), casting="same_kind")
+            return True
+        g, s = self._g, self._s
+        np.take(self._lm, self._tri, axis=1, out=g)  # (2, 3, J)
+        np.multiply(g, self._bary, out=g)
+        np.add(g[:, 0], g[:, 1], out=s)
+        np.add(s, g[:, 2], out=s)
+        np.copyto(self._out_t, s, casting="same_kind")  # float64 -> float32: astype's rounding
+        return True

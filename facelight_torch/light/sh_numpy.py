@@ -78,7 +78,7 @@ def sh_columns(x, y, z, degree: int) -> list:
     P: dict = {}
     one = z * 0 + 1
     for m in range(degree + 1):
-        pmm = one * float(np.prod(np.arange(1, 2 * m, 2))) if m > 0 else one
+        pmm = one * float(math.prod(range(1, 2 * m, 2))) if m > 0 else one  # (2m - 1)!!, an exact integer
         P[(m, m)] = pmm
         if m + 1 <= degree:
             P[(m + 1, m)] = z * (2 * m + 1) * pmm
@@ -265,7 +265,12 @@ class Degree2Rotation:
         W = np.einsum("rik,jlc->rcijkl", M.reshape(5, 3, 3), B.reshape(3, 3, 5))  # (r, c, i1, j1, i2, j2)
         self._W = np.ascontiguousarray(W.reshape(25, 81))
         self._aa = np.empty((9, 9))
+        self._aa4 = self._aa.reshape(3, 3, 3, 3)  # [i1, j1, i2, j2] = a[3 i1 + j1] a[3 i2 + j2]
+        self._aa_flat = self._aa.reshape(81)
+        self._b1 = np.empty(9)
+        self._b2 = np.empty(25)
         self._D = np.zeros((9, 9))
+        self._D_flat = self._D.reshape(81)
         self._D[0, 0] = 1.0
         rows = np.arange(4, 9)
         self._band2 = (rows[:, None] * 9 + rows[None, :]).ravel()  # flat indices of the (5, 5) block
@@ -279,12 +284,12 @@ class Degree2Rotation:
         R = np.asarray(R, np.float64)
         if R.shape != (3, 3):
             raise ValueError(f"R must be (3, 3), got {R.shape}")
-        a = R.T.ravel()
-        np.multiply(a[:, None], a[None, :], out=self._aa)
-        D = self._D
-        D.flat[self._band1] = R.flat[self._band1_src]
-        D.flat[self._band2] = self._W @ self._aa.ravel()
-        return D
+        Rt = R.T  # a = R^T flattened; its products a_p a_q, written into the reused (9, 9) array
+        np.multiply.outer(Rt, Rt, out=self._aa4)
+        Df = self._D_flat
+        Df[self._band1] = np.take(R, self._band1_src, out=self._b1)  # R flattened in C order
+        Df[self._band2] = np.matmul(self._W, self._aa_flat, out=self._b2)
+        return self._D
 
 
 def rotate_sh_np(sh: np.ndarray, R: np.ndarray) -> np.ndarray:

@@ -126,6 +126,7 @@ class LightFilter:
         self._t_last: float | None = None  # time of the last state update
         self._t_seen: float | None = None  # time of the last usable frame
         self._out: np.ndarray | None = None
+        self._scratch: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # (z, z - z_f, dz/dt) buffers
 
     @property
     def value(self) -> np.ndarray | None:
@@ -144,7 +145,7 @@ class LightFilter:
             x = np.asarray(sh, np.float64)
             if x.ndim == 1:
                 x = x[None]
-            ok = x.ndim == 2 and x.shape[1] >= 4 and bool(np.all(np.isfinite(x)))
+            ok = x.ndim == 2 and x.shape[1] >= 4 and bool(np.isfinite(x).all())
             s = _scale(x) if ok else 0.0
             ok = ok and s > 1e-9
         if not ok:
@@ -153,11 +154,17 @@ class LightFilter:
             return self.value
         if self._z is not None and self._z.shape != x.shape:
             self.reset()
-        z, logs = x / s, math.log(s)
+        # the per-frame arithmetic below writes into buffers of this filter's own (the state's arrays and three
+        # scratch arrays of the light's shape), in the same order as the expressions in the comments
+        if self._scratch is None or self._scratch[0].shape != x.shape:
+            self._scratch = (np.empty_like(x), np.empty_like(x), np.empty_like(x))
+        z, diff, dz = self._scratch
+        np.divide(x, s, out=z)  # z = x / s
+        logs = math.log(s)
         w = max(float(confidence), st.min_confidence) if confidence < 1 else 1.0
         if self._z is None or self._t_last is None or t <= self._t_last:
             if self._z is None:
-                self._z, self._dz, self._logs, self._dlogs = z, np.zeros_like(z), logs, 0.0
+                self._z, self._dz, self._logs, self._dlogs = z.copy(), np.zeros_like(z), logs, 0.0
                 self._t_last = self._t_seen = float(t)
                 self._out = self._z * math.exp(self._logs)
                 return self.value
@@ -166,20 +173,26 @@ class LightFilter:
             dt = float(t) - self._t_last
         # shape
         a_d = _alpha(st.d_cutoff, dt)
-        dz = (z - self._z) / dt
-        self._dz = self._dz + a_d * w * (dz - self._dz)
+        np.subtract(z, self._z, out=diff)  # z - z_f (used twice: z_f changes only at the end)
+        np.divide(diff, dt, out=dz)  # dz = (z - z_f) / dt
+        np.subtract(dz, self._dz, out=dz)
+        np.multiply(dz, a_d * w, out=dz)
+        np.add(self._dz, dz, out=self._dz)  # dz_f = dz_f + a_d w (dz - dz_f)
         # speed of the dominant direction only (luminance band 1): the other coefficients' noise would
         # otherwise read as motion and open the filter
         speed = _norm(luminance(self._dz)[1:4])
         a = _alpha(st.min_cutoff + st.beta * max(0.0, speed - st.speed_deadband), dt) * w
-        self._z = self._z + a * (z - self._z)
+        np.multiply(diff, a, out=diff)
+        np.add(self._z, diff, out=self._z)  # z_f = z_f + a (z - z_f)
         # scale
         dl = (logs - self._logs) / dt
         self._dlogs += a_d * w * (dl - self._dlogs)
         a_s = _alpha(st.scale_min_cutoff + st.scale_beta * abs(self._dlogs), dt) * w
         self._logs += a_s * (logs - self._logs)
         self._t_last = self._t_seen = float(t)
-        self._out = self._z * math.exp(self._logs)
+        if self._out is None or self._out.shape != self._z.shape:
+            self._out = np.empty_like(self._z)
+        np.multiply(self._z, math.exp(self._logs), out=self._out)  # z_f exp(log s_f)
         return self.value
 
 
