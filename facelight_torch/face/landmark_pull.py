@@ -167,7 +167,7 @@ class LandmarkPull:
     def offsets(self, direction: np.ndarray) -> np.ndarray:
         """The predicted displacement (468, 2) in eye-frame units for a unit light direction (3,) (head frame),
         each landmark's clipped to its ``limit``."""
-        from facelight_torch.light.sh_numpy import sh_columns
+        from facelight_torch.light.sh_numpy import sh_columns_scalar
 
         d = np.asarray(direction, np.float64)
         if d.shape != (3,):
@@ -178,7 +178,7 @@ class LandmarkPull:
         n = (x * x + y * y + z * z) ** 0.5
         if n < 1e-9:
             raise FacelightError("landmark pull: direction is zero")
-        Y = np.array(sh_columns(x / n, y / n, z / n, self.degree))  # (K,) the one SH basis, at one direction
+        Y = np.array(sh_columns_scalar(x / n, y / n, z / n, self.degree))  # (K,) the SH basis at one direction
         o = (Y @ self._flat).reshape(N_LANDMARKS, 2)
         n2 = (o * o).sum(1)  # u^2 + v^2 per landmark
         over = n2 > self._limit2
@@ -268,9 +268,9 @@ class PullRemoval:
     """
 
     def __init__(self, pull: LandmarkPull) -> None:
-        from facelight_torch.light.sh_numpy import sh_columns
+        from facelight_torch.light.sh_numpy import sh_columns_scalar
 
-        self.pull, self._columns = pull, sh_columns
+        self.pull, self._columns = pull, sh_columns_scalar
         K = pull.coefficients.shape[0]
         self._Y = np.empty(K)
         self._o = np.empty(N_LANDMARKS * 2)  # the offsets (468, 2) flat, eye-frame units
@@ -308,10 +308,10 @@ class PullRemoval:
         self._Y[:] = self._columns(x / n, y / n, z / n, pull.degree)
         o = self._o2
         np.matmul(self._Y, pull._flat, out=self._o)
-        np.multiply(o, o, out=self._sq)
-        np.add.reduce(self._sq, 1, out=self._n2)
+        sq = np.multiply(o, o, out=self._sq)
+        np.add(sq[:, 0], sq[:, 1], out=self._n2)  # u^2 + v^2 (= the (o * o).sum(1) of offsets for squares)
         over = np.greater(self._n2, pull._limit2, out=self._over)
-        if over.any():
+        if np.count_nonzero(over):  # (no reduction: the cheapest test right after the graph has run)
             n2 = self._n2
             o[over] *= np.sqrt(pull._limit2[over] / n2[over])[:, None]
         # LandmarkPull.remove: u ex + v ey subtracted, ex = (a, b), ey = (-b, a) of the landmarks as given

@@ -69,11 +69,13 @@ def eye_axis(landmarks: np.ndarray) -> tuple[float, float]:
         >>> eye_axis(lm)
         (10.0, 0.0)
     """
-    eyes = np.asarray(landmarks)[_EYE_ROWS, :2]
+    eyes = np.take(np.asarray(landmarks)[:, :2], _EYE_ROWS, axis=0)  # (32, 2): the right eye's, then the left's
     n = len(RIGHT_EYE)
-    # ``mean(0)`` as its sum and one division (numpy's own mean is this, behind a few Python calls)
-    left, right = np.add.reduce(eyes[n:], 0), np.add.reduce(eyes[:n], 0)
-    a, b = (left / n - right / n).tolist()
+    # each eye's ``mean(0)`` as one sum over a (2, n, 2) view and one division (numpy's mean is this, behind a few
+    # Python calls; the same float32 numbers, tested)
+    c = np.add.reduce(eyes.reshape(2, n, -1), 1)
+    c /= n
+    a, b = (c[1] - c[0]).tolist()
     return a, b
 
 
@@ -253,8 +255,7 @@ class PointsBuffer:
         if lm.ndim != 2 or lm.shape[0] != 468 or lm.shape[1] < 2:
             raise ValueError(f"landmarks must be (468, >=2), got {lm.shape}")
         np.copyto(self._lm, lm[:, :2].T)  # float32 -> float64 is exact
-        np.isfinite(self._lm, out=self._finite)
-        if not self._finite.all():
+        if np.count_nonzero(np.isfinite(self._lm, out=self._finite)) != self._lm.size:
             return False
         if self.positions.frame != "landmarks":
             np.copyto(self.out, self.positions.points(self._lm.T), casting="same_kind")

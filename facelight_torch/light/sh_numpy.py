@@ -22,6 +22,7 @@ from functools import lru_cache
 import numpy as np
 
 __all__ = ["MAX_DEGREE", "num_coeffs", "degree_of", "check_degree", "band_index", "sh_basis_np", "sh_columns",
+           "sh_columns_scalar",
            "clamped_cosine_values", "fibonacci_sphere_np", "latlong_directions_np", "rotation_constants",
            "sh_rotation_np", "Degree2Rotation", "rotate_sh_np"]
 
@@ -105,6 +106,36 @@ def sh_columns(x, y, z, degree: int) -> list:
             cols.append(consts[i] * v)
             i += 1
     return cols
+
+
+def sh_columns_scalar(x: float, y: float, z: float, degree: int) -> list[float]:
+    """:func:`sh_columns` of one direction given as Python floats, for degree 1 or 2 (the landmark pull's; others:
+    :func:`sh_columns`): the same operations in the same order, unrolled (the same floats bit for bit, tested),
+    without the general recurrence's dicts and loops (the per-frame path: about 1 us instead of 10, and 30 right
+    after the estimator's graph has run).
+
+    Example:
+        >>> sh_columns_scalar(0.0, 0.0, 1.0, 1) == sh_columns(0.0, 0.0, 1.0, 1)
+        True
+    """
+    if degree not in (1, 2):
+        return sh_columns(x, y, z, degree)
+    k = _norm_consts(degree)
+    one = z * 0 + 1
+    zero = z * 0
+    p10 = z * 1 * one  # P_l^m / sin^m: P[(1, 0)] = z (2m + 1) P[(0, 0)]
+    p11 = one * 1.0  # P[(1, 1)] = (2m - 1)!! at m = 1
+    c1 = one * x - zero * y  # Re / Im of (x + i y)^m
+    s1 = one * y + zero * x
+    if degree == 1:
+        return [k[0] * one, k[1] * (p11 * s1), k[2] * p10, k[3] * (p11 * c1)]
+    p20 = (3 * z * p10 - 1 * one) / 2
+    p21 = z * 3 * p11
+    p22 = one * 3.0
+    c2 = c1 * x - s1 * y
+    s2 = c1 * y + s1 * x
+    return [k[0] * one, k[1] * (p11 * s1), k[2] * p10, k[3] * (p11 * c1),
+            k[4] * (p22 * s2), k[5] * (p21 * s1), k[6] * p20, k[7] * (p21 * c1), k[8] * (p22 * c2)]
 
 
 def sh_basis_np(dirs: np.ndarray, degree: int) -> np.ndarray:
