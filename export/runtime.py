@@ -296,19 +296,20 @@ class OnnxLightModel:
             o = self.run(image, self._pts, copy=False)  # grey or bad input: run's conversion and errors
         else:
             o = self._run_bound(image)
-        status = int(o["status"][0])
+        status = o["status"].item()
         K = (self.degree + 1) ** 2
         sh = o["sh"].astype(np.float64)
         if C == 1:
             sh = sh[1:2]  # the three rows are equal for a grey image; keep the luminance-like row
         if status != STATUS_OK:
             return Estimate.unusable(C, K, status_reason(status))
-        est = Estimate(sh, o["direction"].astype(np.float64), float(o["intensity"][0]), float(o["ambient"][0]),
-                       float(o["confidence"][0]), True, "", self._model_name(o), float(o["rms"][0]), None)
-        if "sh_single" in o and o["choice"][0]:  # auto took its broad light: the single light beside it
+        # (the one-element outputs as Python floats by ``item()``: float32 values exactly, as ``float(a[0])``)
+        est = Estimate(sh, o["direction"].astype(np.float64), o["intensity"].item(), o["ambient"].item(),
+                       o["confidence"].item(), True, "", self._model_name(o), o["rms"].item(), None)
+        if "sh_single" in o and o["choice"].item():  # auto took its broad light: the single light beside it
             s1 = o["sh_single"].astype(np.float64)
             est.single = Estimate(s1[1:2] if C == 1 else s1, est.direction.copy(), est.intensity, est.ambient,
-                                  float(o["confidence_single"][0]), True, "", "single", float("nan"), None)
+                                  o["confidence_single"].item(), True, "", "single", float("nan"), None)
         # the model's direction for nearly all-ambient estimates (as the numpy estimator reports it)
         return with_directionless_prior(est, self.meta["settings"].get("directionless_direction"))
 
