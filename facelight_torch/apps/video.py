@@ -600,8 +600,10 @@ class LightPath:
 
     def __init__(self, model, pull=None, pull_mode: str = DEFAULT_PULL, filter_settings=None,
                  lut: np.ndarray | None = None) -> None:
-        from facelight_torch.light.sh_numpy import Degree2Rotation
+        from facelight_torch.light.sh_numpy import Degree2Rotation, sh_rotation_np
         from facelight_torch.light.temporal import BroadGate, LightFilter
+
+        self._sh_rotation = sh_rotation_np  # (imported once here, not per frame)
 
         self.model, self.pull, self.pull_mode = model, pull, pull_mode
         # the per-frame removal ("previous"): LandmarkPull.remove with buffers of this light path's own
@@ -651,13 +653,11 @@ class LightPath:
         """(usable, sh_cam (C, 9) this frame's light in the camera frame or None, sh_f (C, 9) the filtered light
         (camera frame) or None, sh_head (3, 9) the filtered light in the head frame for the compositor or None);
         ``rotation`` None: no face this frame. (C, k) with k = 4 for a degree-1 model.)"""
-        from facelight_torch.light.sh_numpy import sh_rotation_np
-
         usable = bool(est is not None and est.usable and _finite(est.sh) and math.isfinite(est.confidence))
         # head -> camera frame: sh @ D = rotate_sh(sh, R); the way back (camera -> head) is D's transpose
         D = None
         if rotation is not None:
-            D = self._rot(rotation) if self._rot is not None else sh_rotation_np(rotation, self.degree)
+            D = self._rot(rotation) if self._rot is not None else self._sh_rotation(rotation, self.degree)
         self.D = D
         sh_cam = est.sh[:, :(self.degree + 1) ** 2] @ D if usable else None
         sh_f = self.filt.update(sh_cam, float(est.confidence) if usable else 0.0, t)

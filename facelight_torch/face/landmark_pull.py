@@ -268,9 +268,10 @@ class PullRemoval:
     """
 
     def __init__(self, pull: LandmarkPull) -> None:
+        from facelight_torch.face.positions import eye_axis
         from facelight_torch.light.sh_numpy import sh_columns_scalar
 
-        self.pull, self._columns = pull, sh_columns_scalar
+        self.pull, self._columns, self._eye_axis = pull, sh_columns_scalar, eye_axis
         K = pull.coefficients.shape[0]
         self._Y = np.empty(K)
         self._o = np.empty(N_LANDMARKS * 2)  # the offsets (468, 2) flat, eye-frame units
@@ -285,8 +286,6 @@ class PullRemoval:
     def __call__(self, landmarks: np.ndarray, direction: np.ndarray) -> np.ndarray:
         """``pull.remove(landmarks, direction)`` into this object's buffer (468, C): float32 for float32
         landmarks, else float64 (see :meth:`LandmarkPull.remove`)."""
-        from facelight_torch.face.positions import eye_axis
-
         pull = self.pull
         src = np.asarray(landmarks)
         if src.ndim != 2 or src.shape[0] != N_LANDMARKS or src.shape[1] < 2:
@@ -315,7 +314,7 @@ class PullRemoval:
             n2 = self._n2
             o[over] *= np.sqrt(pull._limit2[over] / n2[over])[:, None]
         # LandmarkPull.remove: u ex + v ey subtracted, ex = (a, b), ey = (-b, a) of the landmarks as given
-        a, b = eye_axis(src.astype(dt, copy=False))
+        a, b = self._eye_axis(src.astype(dt, copy=False))
         M = self._M
         M[0, 0], M[0, 1], M[1, 0], M[1, 1] = a, b, -b, a
         np.matmul(o, M, out=self._px)
