@@ -252,16 +252,25 @@ class OnnxLightModel:
         """This model (the same session) with one-pass :meth:`estimate_image` (no landmark pull)."""
         return OnnxLightModel(self.session, self.meta, self.positions, self.path)
 
+    #: :meth:`estimate_image` takes ``prepare_image`` (the video loop's LightPath re-encodes around the points)
+    prepares_image = True
+
     def estimate_image(self, image: np.ndarray, landmarks: np.ndarray | None,
-                       visible: np.ndarray | None = None) -> Estimate:
+                       visible: np.ndarray | None = None, prepare_image=None) -> Estimate:
         """Light from one uint8 image (grey or BGR) and its landmarks (None = no face -> unusable), in the head
         frame; ``visible`` (J,) bool drops the other positions (their points are passed as NaN = missing).
 
         For a grey image ``sh`` is (1, K) (like the numpy model), else (3, K) rows R, G, B. With a landmark pull
         (:attr:`use_pull`), a second pass as :meth:`facelight_torch.light.model.FaceLightModel.estimate_image`.
+
+        ``prepare_image`` (one pass only): called as ``prepare_image(points)`` with this frame's (J, 2) float32
+        points (NaN = missing) once they are known, before the graph runs; it returns the image the graph reads
+        instead of ``image`` (same shape; e.g. ``image`` re-encoded only around the points).
         """
         if not self.use_pull:  # one pass (the video loop's call)
-            return self._estimate_once(image, landmarks, visible)
+            return self._estimate_once(image, landmarks, visible, prepare_image)
+        if prepare_image is not None:
+            raise ValueError("prepare_image needs a one-pass model (one_pass()): a second pass has other points")
         from facelight_torch.face.landmark_pull import estimate_without_pull
 
         return estimate_without_pull(self._estimate_once, self.pull, image, landmarks, visible)
@@ -278,7 +287,7 @@ class OnnxLightModel:
         return True
 
     def _estimate_once(self, image: np.ndarray, landmarks: np.ndarray | None,
-                       visible: np.ndarray | None) -> Estimate:
+                       visible: np.ndarray | None, prepare_image=None) -> Estimate:
         """One pass of :meth:`estimate_image` (one graph run)."""
         C = 1 if image.ndim == 2 or (image.ndim == 3 and image.shape[2] == 1) else 3
         if landmarks is None:
@@ -292,6 +301,8 @@ class OnnxLightModel:
             if keep.shape != (self.num_points,):
                 raise ValueError(f"visible must be ({self.num_points},) bool, got {keep.shape}")
             self._pts[~keep] = np.nan
+        if prepare_image is not None:
+            image = prepare_image(self._pts)
         if not (isinstance(image, np.ndarray) and image.dtype == np.uint8 and image.ndim == 3 and image.shape[2] == 3):
             o = self.run(image, self._pts, copy=False)  # grey or bad input: run's conversion and errors
         else:

@@ -367,3 +367,35 @@ def test_two_light_paths_interleaved_equal_each_alone(onnx_model):
                 assert _bits(sh_f) == _bits(want[1]) and _bits(sh_head) == _bits(want[2])
             pulled += lps[k].prev_dir is not None
     assert pulled > 4  # the pull removal ran on most frames
+
+
+def test_light_path_reencodes_around_the_points_as_the_whole_frame(onnx_model):
+    """With a gamma table and the ONNX model, LightPath re-encodes only the box of this frame's points grown by
+    the largest footprint (``_points_region``) into a buffer whose other pixels are stale (random): the estimate
+    equals, bit for bit, the model's on the whole frame re-encoded, also for faces partly outside the frame and
+    with a visibility mask (missing points)."""
+    import cv2
+
+    from facelight_torch.apps.video import LightPath, _points_region, gamma_lut
+
+    from facelight_torch.light.temporal import FilterSettings
+
+    m = onnx_model.one_pass()
+    lut = gamma_lut(2.2, 1.0)
+    lp = LightPath(m, None, lut=lut, filter_settings=FilterSettings(broad_hold_s=0.0, broad_fade_s=0.0))  # no gate
+    assert lp._by_points
+    lp._lut_frame = np.random.default_rng(0).integers(0, 256, (480, 640, 3), np.uint8)
+    rng = np.random.default_rng(11)
+    for i in range(10):
+        img, lm = _demo_face(rng, m)
+        if i % 3 == 2:
+            lm = lm + np.float32(rng.choice([-1, 1]) * rng.uniform(150, 250))  # partly outside the frame
+        vis = rng.random(m.num_points) > 0.3 if i % 2 else None
+        want = m.estimate_image(cv2.LUT(img, lut), lm, visible=vis)
+        got = lp.estimate(img, lm, np.eye(3), i / 30.0, visible=vis)
+        _same(got, want)
+        rr, cc = _points_region(m._pts, lp._reach, 480, 640)
+        assert (rr.stop - rr.start) * (cc.stop - cc.start) < 480 * 640  # a part of the frame
+    assert _points_region(np.full((5, 2), np.nan, np.float32), 0.1, 480, 640) == (slice(0, 0), slice(0, 0))
+    with pytest.raises(ValueError, match="one-pass"):
+        onnx_model.estimate_image(img, lm, prepare_image=lambda p: img)

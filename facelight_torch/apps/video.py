@@ -616,6 +616,14 @@ class LightPath:
         if (self._reach is not None and getattr(pos, "frame", None) == "landmarks"
                 and np.all(np.asarray(pos.barycentric) >= 0)):
             self._hull = np.unique(pos.triangles)  # the landmarks whose convex hull holds every sample point
+        # a model that hands its points over before it runs (OnnxLightModel.estimate_image's prepare_image, one
+        # pass): the re-encoded region is then bounded by the points themselves (_points_region), not the hull
+        self._by_points = (lut is not None and self._reach is not None and getattr(model, "prepares_image", False)
+                           and not getattr(model, "use_pull", False))
+        if lut is not None:
+            import cv2
+
+            self._cv2 = cv2
         self.filt = LightFilter(filter_settings)
         self.gate = BroadGate.from_settings(self.filt.settings)  # auto: the broad light only once it has persisted
         self.prev_dir = None  # the last filtered light's camera-frame direction (while it has one), for "previous"
@@ -630,8 +638,24 @@ class LightPath:
         if self.pull is not None and self.prev_dir is not None and self.pull_mode == "previous":
             remove = self._remove if self._remove is not None else self.pull.remove
             lm = remove(lm, rotation.T @ self.prev_dir)  # camera -> head frame: R^T d
-        img = image if self.lut is None else self._reencode(image, landmarks, lm)
-        return self.gate.select(self.model.estimate_image(img, lm, visible=visible), t)
+        if self.lut is None:
+            est = self.model.estimate_image(image, lm, visible=visible)
+        elif self._by_points:  # re-encoded around this frame's points, once the model has them
+            est = self.model.estimate_image(image, lm, visible=visible,
+                                            prepare_image=lambda points: self._reencode_points(image, points))
+        else:
+            est = self.model.estimate_image(self._reencode(image, landmarks, lm), lm, visible=visible)
+        return self.gate.select(est, t)
+
+    def _reencode_points(self, image: np.ndarray, points: np.ndarray) -> np.ndarray:
+        """``image`` through :attr:`lut` in :func:`_points_region` of this frame's points (J, 2) (the rest of the
+        returned buffer is stale)."""
+        if self._lut_frame is None or self._lut_frame.shape != image.shape:
+            self._lut_frame = np.empty_like(image)
+        rr, cc = _points_region(points, self._reach, image.shape[0], image.shape[1])
+        if rr.stop > rr.start and cc.stop > cc.start:
+            self._cv2.LUT(image[rr, cc], self.lut, dst=self._lut_frame[rr, cc])
+        return self._lut_frame
 
     def _reencode(self, image: np.ndarray, tracked: np.ndarray, landmarks: np.ndarray) -> np.ndarray:
         """``image`` through :attr:`lut` where the estimator reads it (the rest of the returned buffer is stale)."""
@@ -1032,6 +1056,28 @@ def _sampled_region(hull: np.ndarray, reach: float, H: int, W: int) -> tuple[sli
     m = reach * math.hypot(*(hi - lo)) + 2.0
     c0, c1 = min(max(int(math.floor(lo[0] - m)), 0), W), min(max(int(math.ceil(hi[0] + m)) + 1, 0), W)
     r0, r1 = min(max(int(math.floor(lo[1] - m)), 0), H), min(max(int(math.ceil(hi[1] + m)) + 1, 0), H)
+    return slice(r0, r1), slice(c0, c1)
+
+
+def _points_region(points: np.ndarray, reach: float, H: int, W: int) -> tuple[slice, slice]:
+    """Rows and columns of every pixel the estimator can read at its sample ``points`` (J, 2) px (NaN = missing:
+    not read, or read only where its value is masked out), clipped to the image; empty when no point is finite.
+
+    Bound: the footprint radius is ``reach`` x the points' spread (their RMS distance to the centroid,
+    :func:`~facelight_torch.face.sampling.point_spread`), and a spread is at most half the diagonal of the
+    points' box (Popoviciu: a variance is at most a quarter of the squared range, per axis); the box grown by
+    that radius and 2 px (the bilinear neighbours and the centre convention, float32 rounding) holds every tap.
+    Tighter than :func:`_sampled_region` (the landmarks' box and its whole diagonal): about 60 % of its pixels.
+    """
+    lo = np.fmin.reduce(points, axis=0)  # NaN rows ignored
+    hi = np.fmax.reduce(points, axis=0)
+    x0, y0 = lo.tolist()
+    x1, y1 = hi.tolist()
+    if not (math.isfinite(x0) and math.isfinite(y0) and math.isfinite(x1) and math.isfinite(y1)):
+        return slice(0, 0), slice(0, 0)
+    m = reach * 0.5 * math.hypot(x1 - x0, y1 - y0) + 2.0
+    c0, c1 = min(max(int(math.floor(x0 - m)), 0), W), min(max(int(math.ceil(x1 + m)) + 1, 0), W)
+    r0, r1 = min(max(int(math.floor(y0 - m)), 0), H), min(max(int(math.ceil(y1 + m)) + 1, 0), H)
     return slice(r0, r1), slice(c0, c1)
 
 
