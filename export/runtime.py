@@ -403,8 +403,9 @@ def benchmark(onnx_path: str | Path, npz_path: str | Path | None = None, repeats
     with the pull's second pass, as ``facelight evaluate yale --landmarks image``). ``loop_onnx_us`` /
     ``loop_numpy_us``: the video loop's whole per-frame light path (:class:`facelight_torch.apps.video.LightPath`:
     the previous light's pull removed, points, one estimate, the gate, head -> camera frame, the filter, camera ->
-    head frame) with each model, and its parts ``rotation_us`` (the (9, 9) matrix and the two products) and
-    ``filter_us``. ``cold`` > 0: also ``*_cold_us`` / ``*_cold_cpu_us``, the median of ``cold`` calls per round
+    head frame) with each model (``loop_onnx_lut_us``: the ONNX one with a camera gamma 2.2 table, the frame
+    re-encoded where the estimator reads it, as ``facelight run`` does for the studio clip), and its parts
+    ``rotation_us`` (the (9, 9) matrix and the two products) and ``filter_us``. ``cold`` > 0: also ``*_cold_us`` / ``*_cold_cpu_us``, the median of ``cold`` calls per round
     each right after :func:`evict_caches` (the loop's caches; the hot figures time a call right after the same
     call)."""
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
@@ -498,13 +499,19 @@ def compare(onnx_paths: list[str | Path], source: str = "demo", repeats: int = 3
 def _loop_light_fns(onnx_model, npz_model, img: np.ndarray, lm: np.ndarray, R: np.ndarray) -> dict:
     """The video loop's per-frame light path (:class:`facelight_torch.apps.video.LightPath`, pull mode
     "previous" with a fixed previous light) with the ONNX and the numpy model, and two of its parts."""
-    from facelight_torch.apps.video import LightPath
+    from facelight_torch.apps.video import LightPath, gamma_lut, model_gamma
 
     d_cam = R @ np.array([0.3, 0.2, 0.93]) / np.linalg.norm([0.3, 0.2, 0.93])
     out = {}
-    for key, m in (("loop_onnx_us", onnx_model), ("loop_numpy_us", npz_model)):
+    # loop_onnx_lut_us: with the gamma table of a camera gamma 2.2 (facelight run's default --gamma, with the
+    # linear shipped model: the studio clip's run): the frame re-encoded where the estimator reads it
+    lut = gamma_lut(2.2, model_gamma(onnx_model))
+    for key, m, table in (("loop_onnx_us", onnx_model, None), ("loop_numpy_us", npz_model, None),
+                          ("loop_onnx_lut_us", onnx_model, lut)):
+        if key == "loop_onnx_lut_us" and table is None:
+            continue
         pull = m.pull if m.use_pull else None
-        lp = LightPath(m.one_pass() if pull is not None else m, pull)
+        lp = LightPath(m.one_pass() if pull is not None else m, pull, lut=table)
         lp.prev_dir = d_cam
         clock = [0.0]
 
@@ -758,9 +765,11 @@ def main(argv: list[str] | None = None) -> int:
         print("  the video loop's light path per frame (apps.video.LightPath: pull removal, points, estimate, gate, "
               "head -> camera, filter, camera -> head):")
         for k, name in (("loop_onnx_us", "with the .onnx model"), ("loop_numpy_us", "with the .npz model"),
+                        ("loop_onnx_lut_us", ".onnx and a gamma table (camera 2.2: the studio run)"),
                         ("rotation_us", "of it the rotation (9 x 9 matrix, two products)"),
                         ("filter_us", "of it the filter update")):
-            print(f"    {name:48s} {r[k]:8.1f} us ({r[k.replace('_us', '_cpu_us')]:.1f} us CPU)")
+            if k in r:
+                print(f"    {name:48s} {r[k]:8.1f} us ({r[k.replace('_us', '_cpu_us')]:.1f} us CPU)")
     if a.cold:
         print(f"cold (each call right after writing {EVICT_MB} MB, as the video loop's caches are; median of "
               f"{a.rounds} rounds x {a.cold}), CPU us hot -> cold:")

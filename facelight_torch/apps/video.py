@@ -620,6 +620,7 @@ class LightPath:
         # pass): the re-encoded region is then bounded by the points themselves (_points_region), not the hull
         self._by_points = (lut is not None and self._reach is not None and getattr(model, "prepares_image", False)
                            and not getattr(model, "use_pull", False))
+        self._xy = None  # (2, J) float64: the points' x and y rows, for _points_region
         if lut is not None:
             import cv2
 
@@ -652,7 +653,9 @@ class LightPath:
         returned buffer is stale)."""
         if self._lut_frame is None or self._lut_frame.shape != image.shape:
             self._lut_frame = np.empty_like(image)
-        rr, cc = _points_region(points, self._reach, image.shape[0], image.shape[1])
+        if self._xy is None or self._xy.shape[1] != len(points):
+            self._xy = np.empty((2, len(points)))
+        rr, cc = _points_region(points, self._reach, image.shape[0], image.shape[1], self._xy)
         if rr.stop > rr.start and cc.stop > cc.start:
             self._cv2.LUT(image[rr, cc], self.lut, dst=self._lut_frame[rr, cc])
         return self._lut_frame
@@ -1059,7 +1062,8 @@ def _sampled_region(hull: np.ndarray, reach: float, H: int, W: int) -> tuple[sli
     return slice(r0, r1), slice(c0, c1)
 
 
-def _points_region(points: np.ndarray, reach: float, H: int, W: int) -> tuple[slice, slice]:
+def _points_region(points: np.ndarray, reach: float, H: int, W: int, xy: np.ndarray | None = None
+                   ) -> tuple[slice, slice]:
     """Rows and columns of every pixel the estimator can read at its sample ``points`` (J, 2) px (NaN = missing:
     not read, or read only where its value is masked out), clipped to the image; empty when no point is finite.
 
@@ -1068,9 +1072,13 @@ def _points_region(points: np.ndarray, reach: float, H: int, W: int) -> tuple[sl
     points' box (Popoviciu: a variance is at most a quarter of the squared range, per axis); the box grown by
     that radius and 2 px (the bilinear neighbours and the centre convention, float32 rounding) holds every tap.
     Tighter than :func:`_sampled_region` (the landmarks' box and its whole diagonal): about 60 % of its pixels.
+    ``xy``: a (2, J) float64 buffer for the points' x and y rows (the reductions run on contiguous rows: half the
+    time of the (J, 2) columns), or None.
     """
-    lo = np.fmin.reduce(points, axis=0)  # NaN rows ignored
-    hi = np.fmax.reduce(points, axis=0)
+    xy = np.empty((2, len(points))) if xy is None else xy
+    np.copyto(xy, np.asarray(points).T)  # float32 -> float64 is exact: the same box
+    lo = np.fmin.reduce(xy, axis=1)  # NaN (missing points) ignored
+    hi = np.fmax.reduce(xy, axis=1)
     x0, y0 = lo.tolist()
     x1, y1 = hi.tolist()
     if not (math.isfinite(x0) and math.isfinite(y0) and math.isfinite(x1) and math.isfinite(y1)):
