@@ -235,10 +235,9 @@ class OnnxLightModel:
     def _model_name(self, o: dict) -> str:
         """``Estimate.model`` of a run: an ``auto`` graph's ``choice`` output names the light it took (the numpy
         estimator's names: ``single`` or the broad model), else the file's solver."""
-        solver = str(self.meta.get("solver", ""))
         if "choice" not in o:
-            return solver
-        if not o["choice"][0]:
+            return str(self.meta.get("solver", ""))
+        if not o["choice"].item():
             return "single"
         return str(self.meta["settings"].get("choice_broad_model", "lobes"))
 
