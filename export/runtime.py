@@ -404,9 +404,9 @@ def benchmark(onnx_path: str | Path, npz_path: str | Path | None = None, repeats
     the previous light's pull removed, points, one estimate, the gate, head -> camera frame, the filter, camera ->
     head frame) with each model (``loop_onnx_lut_us``: the ONNX one with a camera gamma 2.2 table, the frame
     re-encoded where the estimator reads it, as ``facelight run`` does for the studio clip), and its parts
-    ``rotation_us`` (the (9, 9) matrix and the two products) and ``filter_us``. ``cold`` > 0: also ``*_cold_us`` / ``*_cold_cpu_us``, the median of ``cold`` calls per round
-    each right after :func:`evict_caches` (the loop's caches; the hot figures time a call right after the same
-    call)."""
+    ``rotation_us`` (the (9, 9) matrix and the two products) and ``filter_us``. ``cold`` > 0: also
+    ``*_cold_us`` / ``*_cold_cpu_us``, the median of ``cold`` calls per round each right after
+    :func:`evict_caches` (the loop's caches; the hot figures time a call right after the same call)."""
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     import torch
 
