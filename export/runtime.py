@@ -101,8 +101,12 @@ class OnnxLightModel:
             arr = np.zeros(shapes.get(o.name, (1,)), types[o.type])
             io.bind_output(o.name, "cpu", 0, arr.dtype, list(arr.shape), arr.ctypes.data)
             self._out[o.name] = arr
+        from facelight_torch.face.positions import PointsBuffer
+
         self._pts = np.zeros((self.num_points, 2), np.float32)
         io.bind_cpu_input("points", self._pts)  # onnxruntime reads the bound arrays' memory at run time
+        # the per-frame points from landmarks, written straight into the bound buffer (this model object's own)
+        self._points_into = PointsBuffer(self.positions, self._pts)
         self._image = None  # the C-contiguous image array bound last (kept alive here)
         self._io = io
 
@@ -210,8 +214,14 @@ class OnnxLightModel:
             raise ValueError(f"points must be ({self.num_points}, 2), got {np.shape(points)}")
         if self._io is None:
             self._bind()
-        io = self._io
         np.copyto(self._pts, points, casting="same_kind")
+        out = self._run_bound(image)
+        return {k: v.copy() for k, v in out.items()} if copy else out
+
+    def _run_bound(self, image: np.ndarray) -> dict[str, np.ndarray]:
+        """One graph run on ``image`` (a checked uint8 (H, W, 3) array) and the points already in the bound
+        buffer; the preallocated outputs."""
+        io = self._io
         if image is not self._image:
             if image.flags.c_contiguous:
                 io.bind_cpu_input("image", image)
@@ -220,15 +230,14 @@ class OnnxLightModel:
                 io.bind_cpu_input("image", np.ascontiguousarray(image))
                 self._image = None
         self.session.run_with_iobinding(io)
-        return {k: v.copy() for k, v in self._out.items()} if copy else self._out
+        return self._out
 
     def _model_name(self, o: dict) -> str:
         """``Estimate.model`` of a run: an ``auto`` graph's ``choice`` output names the light it took (the numpy
         estimator's names: ``single`` or the broad model), else the file's solver."""
-        solver = str(self.meta.get("solver", ""))
         if "choice" not in o:
-            return solver
-        if not o["choice"][0]:
+            return str(self.meta.get("solver", ""))
+        if not o["choice"].item():
             return "single"
         return str(self.meta["settings"].get("choice_broad_model", "lobes"))
 
@@ -242,45 +251,75 @@ class OnnxLightModel:
         """This model (the same session) with one-pass :meth:`estimate_image` (no landmark pull)."""
         return OnnxLightModel(self.session, self.meta, self.positions, self.path)
 
+    #: :meth:`estimate_image` takes ``prepare_image`` (the video loop's LightPath re-encodes around the points)
+    prepares_image = True
+
     def estimate_image(self, image: np.ndarray, landmarks: np.ndarray | None,
-                       visible: np.ndarray | None = None) -> Estimate:
+                       visible: np.ndarray | None = None, prepare_image=None) -> Estimate:
         """Light from one uint8 image (grey or BGR) and its landmarks (None = no face -> unusable), in the head
         frame; ``visible`` (J,) bool drops the other positions (their points are passed as NaN = missing).
 
         For a grey image ``sh`` is (1, K) (like the numpy model), else (3, K) rows R, G, B. With a landmark pull
         (:attr:`use_pull`), a second pass as :meth:`facelight_torch.light.model.FaceLightModel.estimate_image`.
+
+        ``prepare_image`` (one pass only): called as ``prepare_image(points)`` with this frame's (J, 2) float32
+        points (NaN = missing) once they are known, before the graph runs; it returns the image the graph reads
+        instead of ``image`` (same shape; e.g. ``image`` re-encoded only around the points).
         """
+        if not self.use_pull:  # one pass (the video loop's call)
+            return self._estimate_once(image, landmarks, visible, prepare_image)
+        if prepare_image is not None:
+            raise ValueError("prepare_image needs a one-pass model (one_pass()): a second pass has other points")
         from facelight_torch.face.landmark_pull import estimate_without_pull
 
-        return estimate_without_pull(self._estimate_once, self.pull if self.use_pull else None, image, landmarks,
-                                     visible)
+        return estimate_without_pull(self._estimate_once, self.pull, image, landmarks, visible)
+
+    def _write_points(self, landmarks: np.ndarray) -> bool:
+        """This frame's points into the bound input buffer; False (nothing written) when a landmark's x or y is not
+        finite. :class:`~facelight_torch.face.positions.PointsBuffer` (:meth:`points`' numbers bit for bit, without
+        its temporaries), or :meth:`points` itself where an instance or subclass replaces it."""
+        if "points" not in self.__dict__ and type(self).points is OnnxLightModel.points:
+            return self._points_into(landmarks)
+        if not np.isfinite(np.asarray(landmarks, np.float64)[:, :2]).all():
+            return False
+        np.copyto(self._pts, self.points(landmarks), casting="same_kind")
+        return True
 
     def _estimate_once(self, image: np.ndarray, landmarks: np.ndarray | None,
-                       visible: np.ndarray | None) -> Estimate:
+                       visible: np.ndarray | None, prepare_image=None) -> Estimate:
         """One pass of :meth:`estimate_image` (one graph run)."""
         C = 1 if image.ndim == 2 or (image.ndim == 3 and image.shape[2] == 1) else 3
-        K = (self.degree + 1) ** 2
-        if landmarks is None or not np.isfinite(np.asarray(landmarks, np.float64)[:, :2]).all():
-            return Estimate.unusable(C, K, NO_FACE)
-        pts = self.points(landmarks)
+        if landmarks is None:
+            return Estimate.unusable(C, (self.degree + 1) ** 2, NO_FACE)
+        if self._io is None:
+            self._bind()
+        if not self._write_points(landmarks):  # a landmark's x or y is not finite
+            return Estimate.unusable(C, (self.degree + 1) ** 2, NO_FACE)
         if visible is not None:
             keep = np.asarray(visible, bool)
             if keep.shape != (self.num_points,):
                 raise ValueError(f"visible must be ({self.num_points},) bool, got {keep.shape}")
-            pts[~keep] = np.nan
-        o = self.run(image, pts, copy=False)
-        status = int(o["status"][0])
+            self._pts[~keep] = np.nan
+        if prepare_image is not None:
+            image = prepare_image(self._pts)
+        if not (isinstance(image, np.ndarray) and image.dtype == np.uint8 and image.ndim == 3 and image.shape[2] == 3):
+            o = self.run(image, self._pts, copy=False)  # grey or bad input: run's conversion and errors
+        else:
+            o = self._run_bound(image)
+        status = o["status"].item()
+        K = (self.degree + 1) ** 2
         sh = o["sh"].astype(np.float64)
         if C == 1:
             sh = sh[1:2]  # the three rows are equal for a grey image; keep the luminance-like row
         if status != STATUS_OK:
             return Estimate.unusable(C, K, status_reason(status))
-        est = Estimate(sh, o["direction"].astype(np.float64), float(o["intensity"][0]), float(o["ambient"][0]),
-                       float(o["confidence"][0]), True, "", self._model_name(o), float(o["rms"][0]), None)
-        if "sh_single" in o and o["choice"][0]:  # auto took its broad light: the single light beside it
+        # (the one-element outputs as Python floats by ``item()``: float32 values exactly, as ``float(a[0])``)
+        est = Estimate(sh, o["direction"].astype(np.float64), o["intensity"].item(), o["ambient"].item(),
+                       o["confidence"].item(), True, "", self._model_name(o), o["rms"].item(), None)
+        if "sh_single" in o and o["choice"].item():  # auto took its broad light: the single light beside it
             s1 = o["sh_single"].astype(np.float64)
             est.single = Estimate(s1[1:2] if C == 1 else s1, est.direction.copy(), est.intensity, est.ambient,
-                                  float(o["confidence_single"][0]), True, "", "single", float("nan"), None)
+                                  o["confidence_single"].item(), True, "", "single", float("nan"), None)
         # the model's direction for nearly all-ambient estimates (as the numpy estimator reports it)
         return with_directionless_prior(est, self.meta["settings"].get("directionless_direction"))
 
@@ -363,10 +402,11 @@ def benchmark(onnx_path: str | Path, npz_path: str | Path | None = None, repeats
     with the pull's second pass, as ``facelight evaluate yale --landmarks image``). ``loop_onnx_us`` /
     ``loop_numpy_us``: the video loop's whole per-frame light path (:class:`facelight_torch.apps.video.LightPath`:
     the previous light's pull removed, points, one estimate, the gate, head -> camera frame, the filter, camera ->
-    head frame) with each model, and its parts ``rotation_us`` (the (9, 9) matrix and the two products) and
-    ``filter_us``. ``cold`` > 0: also ``*_cold_us`` / ``*_cold_cpu_us``, the median of ``cold`` calls per round
-    each right after :func:`evict_caches` (the loop's caches; the hot figures time a call right after the same
-    call)."""
+    head frame) with each model (``loop_onnx_lut_us``: the ONNX one with a camera gamma 2.2 table, the frame
+    re-encoded where the estimator reads it, as ``facelight run`` does for the studio clip), and its parts
+    ``rotation_us`` (the (9, 9) matrix and the two products) and ``filter_us``. ``cold`` > 0: also
+    ``*_cold_us`` / ``*_cold_cpu_us``, the median of ``cold`` calls per round each right after
+    :func:`evict_caches` (the loop's caches; the hot figures time a call right after the same call)."""
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     import torch
 
@@ -458,13 +498,19 @@ def compare(onnx_paths: list[str | Path], source: str = "demo", repeats: int = 3
 def _loop_light_fns(onnx_model, npz_model, img: np.ndarray, lm: np.ndarray, R: np.ndarray) -> dict:
     """The video loop's per-frame light path (:class:`facelight_torch.apps.video.LightPath`, pull mode
     "previous" with a fixed previous light) with the ONNX and the numpy model, and two of its parts."""
-    from facelight_torch.apps.video import LightPath
+    from facelight_torch.apps.video import LightPath, gamma_lut, model_gamma
 
     d_cam = R @ np.array([0.3, 0.2, 0.93]) / np.linalg.norm([0.3, 0.2, 0.93])
     out = {}
-    for key, m in (("loop_onnx_us", onnx_model), ("loop_numpy_us", npz_model)):
+    # loop_onnx_lut_us: with the gamma table of a camera gamma 2.2 (facelight run's default --gamma, with the
+    # linear shipped model: the studio clip's run): the frame re-encoded where the estimator reads it
+    lut = gamma_lut(2.2, model_gamma(onnx_model))
+    for key, m, table in (("loop_onnx_us", onnx_model, None), ("loop_numpy_us", npz_model, None),
+                          ("loop_onnx_lut_us", onnx_model, lut)):
+        if key == "loop_onnx_lut_us" and table is None:
+            continue
         pull = m.pull if m.use_pull else None
-        lp = LightPath(m.one_pass() if pull is not None else m, pull)
+        lp = LightPath(m.one_pass() if pull is not None else m, pull, lut=table)
         lp.prev_dir = d_cam
         clock = [0.0]
 
@@ -718,9 +764,11 @@ def main(argv: list[str] | None = None) -> int:
         print("  the video loop's light path per frame (apps.video.LightPath: pull removal, points, estimate, gate, "
               "head -> camera, filter, camera -> head):")
         for k, name in (("loop_onnx_us", "with the .onnx model"), ("loop_numpy_us", "with the .npz model"),
+                        ("loop_onnx_lut_us", ".onnx and a gamma table (camera 2.2: the studio run)"),
                         ("rotation_us", "of it the rotation (9 x 9 matrix, two products)"),
                         ("filter_us", "of it the filter update")):
-            print(f"    {name:48s} {r[k]:8.1f} us ({r[k.replace('_us', '_cpu_us')]:.1f} us CPU)")
+            if k in r:
+                print(f"    {name:48s} {r[k]:8.1f} us ({r[k.replace('_us', '_cpu_us')]:.1f} us CPU)")
     if a.cold:
         print(f"cold (each call right after writing {EVICT_MB} MB, as the video loop's caches are; median of "
               f"{a.rounds} rounds x {a.cold}), CPU us hot -> cold:")

@@ -586,7 +586,7 @@ def _r(x: float) -> float:
 
 
 def _finite(a: np.ndarray) -> bool:
-    return bool(np.all(np.isfinite(a)))
+    return bool(np.isfinite(a).all())
 
 
 def _sh9(sh: np.ndarray) -> np.ndarray:
@@ -644,10 +644,14 @@ class LightPath:
 
     def __init__(self, model, pull=None, pull_mode: str = DEFAULT_PULL, filter_settings=None,
                  lut: np.ndarray | None = None) -> None:
-        from facelight_torch.light.sh_numpy import Degree2Rotation
+        from facelight_torch.light.sh_numpy import Degree2Rotation, sh_rotation_np
         from facelight_torch.light.temporal import BroadGate, LightFilter
 
+        self._sh_rotation = sh_rotation_np  # (imported once here, not per frame)
+
         self.model, self.pull, self.pull_mode = model, pull, pull_mode
+        # the per-frame removal ("previous"): LandmarkPull.remove with buffers of this light path's own
+        self._remove = pull.removal() if pull is not None and hasattr(pull, "removal") else None
         # the camera -> model gamma table (:func:`gamma_lut`) or None; with it :meth:`estimate` re-encodes only the
         # pixels the estimator can read (:func:`_sampled_region`), into a frame buffer of its own
         self.lut, self._lut_frame = lut, None
@@ -656,6 +660,15 @@ class LightPath:
         if (self._reach is not None and getattr(pos, "frame", None) == "landmarks"
                 and np.all(np.asarray(pos.barycentric) >= 0)):
             self._hull = np.unique(pos.triangles)  # the landmarks whose convex hull holds every sample point
+        # a model that hands its points over before it runs (OnnxLightModel.estimate_image's prepare_image, one
+        # pass): the re-encoded region is then bounded by the points themselves (_points_region), not the hull
+        self._by_points = (lut is not None and self._reach is not None and getattr(model, "prepares_image", False)
+                           and not getattr(model, "use_pull", False))
+        self._xy = None  # (2, J) float64: the points' x and y rows, for _points_region
+        if lut is not None:
+            import cv2
+
+            self._cv2 = cv2
         self.filt = LightFilter(filter_settings)
         self.gate = BroadGate.from_settings(self.filt.settings)  # auto: the broad light only once it has persisted
         self.prev_dir = None  # the last filtered light's camera-frame direction (while it has one), for "previous"
@@ -668,9 +681,28 @@ class LightPath:
         """This frame's estimate (head frame), after the gate: landmarks (468, 2), head pose ``rotation`` (3, 3)."""
         lm = landmarks
         if self.pull is not None and self.prev_dir is not None and self.pull_mode == "previous":
-            lm = self.pull.remove(lm, rotation.T @ self.prev_dir)  # camera -> head frame: R^T d
-        img = image if self.lut is None else self._reencode(image, landmarks, lm)
-        return self.gate.select(self.model.estimate_image(img, lm, visible=visible), t)
+            remove = self._remove if self._remove is not None else self.pull.remove
+            lm = remove(lm, rotation.T @ self.prev_dir)  # camera -> head frame: R^T d
+        if self.lut is None:
+            est = self.model.estimate_image(image, lm, visible=visible)
+        elif self._by_points:  # re-encoded around this frame's points, once the model has them
+            est = self.model.estimate_image(image, lm, visible=visible,
+                                            prepare_image=lambda points: self._reencode_points(image, points))
+        else:
+            est = self.model.estimate_image(self._reencode(image, landmarks, lm), lm, visible=visible)
+        return self.gate.select(est, t)
+
+    def _reencode_points(self, image: np.ndarray, points: np.ndarray) -> np.ndarray:
+        """``image`` through :attr:`lut` in :func:`_points_region` of this frame's points (J, 2) (the rest of the
+        returned buffer is stale)."""
+        if self._lut_frame is None or self._lut_frame.shape != image.shape:
+            self._lut_frame = np.empty_like(image)
+        if self._xy is None or self._xy.shape[1] != len(points):
+            self._xy = np.empty((2, len(points)))
+        rr, cc = _points_region(points, self._reach, image.shape[0], image.shape[1], self._xy)
+        if rr.stop > rr.start and cc.stop > cc.start:
+            self._cv2.LUT(image[rr, cc], self.lut, dst=self._lut_frame[rr, cc])
+        return self._lut_frame
 
     def _reencode(self, image: np.ndarray, tracked: np.ndarray, landmarks: np.ndarray) -> np.ndarray:
         """``image`` through :attr:`lut` where the estimator reads it (the rest of the returned buffer is stale)."""
@@ -692,13 +724,11 @@ class LightPath:
         """(usable, sh_cam (C, 9) this frame's light in the camera frame or None, sh_f (C, 9) the filtered light
         (camera frame) or None, sh_head (3, 9) the filtered light in the head frame for the compositor or None);
         ``rotation`` None: no face this frame. (C, k) with k = 4 for a degree-1 model.)"""
-        from facelight_torch.light.sh_numpy import sh_rotation_np
-
         usable = bool(est is not None and est.usable and _finite(est.sh) and math.isfinite(est.confidence))
         # head -> camera frame: sh @ D = rotate_sh(sh, R); the way back (camera -> head) is D's transpose
         D = None
         if rotation is not None:
-            D = self._rot(rotation) if self._rot is not None else sh_rotation_np(rotation, self.degree)
+            D = self._rot(rotation) if self._rot is not None else self._sh_rotation(rotation, self.degree)
         self.D = D
         sh_cam = est.sh[:, :(self.degree + 1) ** 2] @ D if usable else None
         sh_f = self.filt.update(sh_cam, float(est.confidence) if usable else 0.0, t)
@@ -1070,6 +1100,33 @@ def _sampled_region(hull: np.ndarray, reach: float, H: int, W: int) -> tuple[sli
     m = reach * math.hypot(*(hi - lo)) + 2.0
     c0, c1 = min(max(int(math.floor(lo[0] - m)), 0), W), min(max(int(math.ceil(hi[0] + m)) + 1, 0), W)
     r0, r1 = min(max(int(math.floor(lo[1] - m)), 0), H), min(max(int(math.ceil(hi[1] + m)) + 1, 0), H)
+    return slice(r0, r1), slice(c0, c1)
+
+
+def _points_region(points: np.ndarray, reach: float, H: int, W: int, xy: np.ndarray | None = None
+                   ) -> tuple[slice, slice]:
+    """Rows and columns of every pixel the estimator can read at its sample ``points`` (J, 2) px (NaN = missing:
+    not read, or read only where its value is masked out), clipped to the image; empty when no point is finite.
+
+    Bound: the footprint radius is ``reach`` x the points' spread (their RMS distance to the centroid,
+    :func:`~facelight_torch.face.sampling.point_spread`), and a spread is at most half the diagonal of the
+    points' box (Popoviciu: a variance is at most a quarter of the squared range, per axis); the box grown by
+    that radius and 2 px (the bilinear neighbours and the centre convention, float32 rounding) holds every tap.
+    Tighter than :func:`_sampled_region` (the landmarks' box and its whole diagonal): about 60 % of its pixels.
+    ``xy``: a (2, J) float64 buffer for the points' x and y rows (the reductions run on contiguous rows: half the
+    time of the (J, 2) columns), or None.
+    """
+    xy = np.empty((2, len(points))) if xy is None else xy
+    np.copyto(xy, np.asarray(points).T)  # float32 -> float64 is exact: the same box
+    lo = np.fmin.reduce(xy, axis=1)  # NaN (missing points) ignored
+    hi = np.fmax.reduce(xy, axis=1)
+    x0, y0 = lo.tolist()
+    x1, y1 = hi.tolist()
+    if not (math.isfinite(x0) and math.isfinite(y0) and math.isfinite(x1) and math.isfinite(y1)):
+        return slice(0, 0), slice(0, 0)
+    m = reach * 0.5 * math.hypot(x1 - x0, y1 - y0) + 2.0
+    c0, c1 = min(max(int(math.floor(x0 - m)), 0), W), min(max(int(math.ceil(x1 + m)) + 1, 0), W)
+    r0, r1 = min(max(int(math.floor(y0 - m)), 0), H), min(max(int(math.ceil(y1 + m)) + 1, 0), H)
     return slice(r0, r1), slice(c0, c1)
 
 
