@@ -83,10 +83,34 @@ def _pull(rng, K=9, limit=0.05):
     return LandmarkPull(0.02 * rng.normal(size=(K, 468, 2)), np.full(468, limit) * rng.uniform(0.5, 2.0, 468))
 
 
+def _remove_plain(pull, landmarks, direction):
+    """The pull removal as it was written before its per-frame form (the reference the loop's numbers were
+    checked against, md5 of ``lighting.jsonl``): the recurrence's SH basis, allocating numpy expressions."""
+    from facelight_torch.face.positions import RIGHT_EYE, LEFT_EYE
+    from facelight_torch.light.sh_numpy import sh_columns
+
+    src = np.asarray(landmarks)
+    lm = np.array(src, src.dtype if src.dtype in (np.float32, np.float64) else np.float64, copy=True)
+    d = np.asarray(direction, np.float64)
+    x, y, z = (d / np.sqrt((d * d).sum())).tolist()
+    Y = np.array(sh_columns(x, y, z, pull.degree))
+    o = (Y @ pull.coefficients.reshape(len(Y), -1).astype(np.float64)).reshape(468, 2)
+    n2 = (o * o).sum(1)
+    lim2 = pull.limit.astype(np.float64) ** 2
+    over = n2 > lim2
+    o[over] *= np.sqrt(lim2[over] / n2[over])[:, None]
+    eyes = lm[:, :2]
+    a, b = (eyes[list(LEFT_EYE)].mean(0) - eyes[list(RIGHT_EYE)].mean(0)).tolist()
+    lm[:, :2] -= o @ np.array([[a, b], [-b, a]])
+    return lm
+
+
 @pytest.mark.parametrize("K", [4, 9])
 def test_pull_removal_equals_remove_bit_for_bit(K):
     """Varied faces, directions (incl. ones where the clip to ``limit`` acts, and unnormalised ones), dtypes
-    (float32 stays float32; float64 and int give float64) and extra columns."""
+    (float32 stays float32; float64 and int give float64) and extra columns; against the plain form (to float
+    rounding: its normalisation and the SH recurrence differ in the last bit) and the stream form against
+    :meth:`LandmarkPull.remove` bit for bit."""
     rng = np.random.default_rng(3)
     pull = _pull(rng, K)
     rm = pull.removal()
@@ -100,6 +124,9 @@ def test_pull_removal_equals_remove_bit_for_bit(K):
         got = rm(lm, d)
         assert got.dtype == want.dtype and got.shape == want.shape
         assert _bits(got) == _bits(want), i
+        ref = _remove_plain(pull, lm, d)
+        assert ref.dtype == got.dtype
+        np.testing.assert_allclose(got, ref, rtol=1e-6 if dtype == np.float32 else 1e-12, atol=1e-4)
         o = pull.offsets(d)
         clipped += bool((np.hypot(o[:, 0], o[:, 1]) >= pull.limit * (1 - 1e-9)).any())
     assert clipped > 50  # the clip branch was taken (and matched) on many frames

@@ -166,40 +166,15 @@ class LandmarkPull:
 
     def offsets(self, direction: np.ndarray) -> np.ndarray:
         """The predicted displacement (468, 2) in eye-frame units for a unit light direction (3,) (head frame),
-        each landmark's clipped to its ``limit``."""
-        from facelight_torch.light.sh_numpy import sh_columns_scalar
-
-        d = np.asarray(direction, np.float64)
-        if d.shape != (3,):
-            raise FacelightError(f"landmark pull: direction must be a finite (3,) vector, got {d.shape}")
-        x, y, z = d.tolist()  # the per-frame path: Python floats, a few numpy calls (cheap with cold caches)
-        if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
-            raise FacelightError(f"landmark pull: direction must be a finite (3,) vector, got {d.shape}")
-        n = (x * x + y * y + z * z) ** 0.5
-        if n < 1e-9:
-            raise FacelightError("landmark pull: direction is zero")
-        Y = np.array(sh_columns_scalar(x / n, y / n, z / n, self.degree))  # (K,) the SH basis at one direction
-        o = (Y @ self._flat).reshape(N_LANDMARKS, 2)
-        n2 = (o * o).sum(1)  # u^2 + v^2 per landmark
-        over = n2 > self._limit2
-        if over.any():
-            o[over] *= np.sqrt(self._limit2[over] / n2[over])[:, None]
-        return o
+        each landmark's clipped to its ``limit`` (a new array; :meth:`PullRemoval.offsets` computes it)."""
+        return PullRemoval(self).offsets(direction)
 
     def remove(self, landmarks: np.ndarray, direction: np.ndarray) -> np.ndarray:
         """Landmarks (468, >=2) px minus the predicted pull of the light ``direction`` (3,) (head frame), in the
-        landmarks' own eye frame; a copy of the same float dtype (float32 stays float32: the compiled per-frame
-        path keeps one signature; other dtypes give float64), extra columns (e.g. z) unchanged."""
-        src = np.asarray(landmarks)
-        lm = np.array(src, src.dtype if src.dtype in (np.float32, np.float64) else np.float64, copy=True)
-        if lm.ndim != 2 or lm.shape[0] != N_LANDMARKS or lm.shape[1] < 2:
-            raise FacelightError(f"landmark pull: landmarks must be (468, >=2), got {lm.shape}")
-        off = self.offsets(direction)
-        from facelight_torch.face.positions import eye_axis
-
-        a, b = eye_axis(lm)  # ex = (a, b), ey = (-b, a)
-        lm[:, :2] -= off @ np.array([[a, b], [-b, a]])  # u ex + v ey, one (468, 2) @ (2, 2) product
-        return lm
+        landmarks' own eye frame; a new array of the same float dtype (float32 stays float32: the compiled per-frame
+        path keeps one signature; other dtypes give float64), extra columns (e.g. z) unchanged. The video loop
+        keeps one :meth:`removal` per stream instead (the same numbers, into buffers of its own)."""
+        return PullRemoval(self)(landmarks, direction)
 
     def removal(self) -> "PullRemoval":
         """A :class:`PullRemoval` of this pull: :meth:`remove` with buffers of its own, for one stream."""
@@ -283,10 +258,32 @@ class PullRemoval:
         self._px = np.empty((N_LANDMARKS, 2))  # the offsets in pixels
         self._out: np.ndarray | None = None
 
+    def offsets(self, direction: np.ndarray) -> np.ndarray:
+        """:meth:`LandmarkPull.offsets` of ``direction`` (3,) into this object's buffer (468, 2)."""
+        pull = self.pull
+        d = np.asarray(direction, np.float64)
+        if d.shape != (3,):
+            raise FacelightError(f"landmark pull: direction must be a finite (3,) vector, got {d.shape}")
+        x, y, z = d.tolist()  # Python floats and a few numpy calls on own buffers (cheap with cold caches)
+        if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
+            raise FacelightError(f"landmark pull: direction must be a finite (3,) vector, got {d.shape}")
+        n = (x * x + y * y + z * z) ** 0.5
+        if n < 1e-9:
+            raise FacelightError("landmark pull: direction is zero")
+        self._Y[:] = self._columns(x / n, y / n, z / n, pull.degree)  # the SH basis at one direction
+        o = self._o2
+        np.matmul(self._Y, pull._flat, out=self._o)
+        sq = np.multiply(o, o, out=self._sq)
+        np.add(sq[:, 0], sq[:, 1], out=self._n2)  # u^2 + v^2 per landmark
+        over = np.greater(self._n2, pull._limit2, out=self._over)
+        if np.count_nonzero(over):  # (no reduction: the cheapest test right after the graph has run)
+            n2 = self._n2
+            o[over] *= np.sqrt(pull._limit2[over] / n2[over])[:, None]
+        return o
+
     def __call__(self, landmarks: np.ndarray, direction: np.ndarray) -> np.ndarray:
         """``pull.remove(landmarks, direction)`` into this object's buffer (468, C): float32 for float32
         landmarks, else float64 (see :meth:`LandmarkPull.remove`)."""
-        pull = self.pull
         src = np.asarray(landmarks)
         if src.ndim != 2 or src.shape[0] != N_LANDMARKS or src.shape[1] < 2:
             raise FacelightError(f"landmark pull: landmarks must be (468, >=2), got {src.shape}")
@@ -294,26 +291,8 @@ class PullRemoval:
         out = self._out
         if out is None or out.shape != src.shape or out.dtype != dt:
             out = self._out = np.empty(src.shape, dt)
-        # LandmarkPull.offsets
-        d = np.asarray(direction, np.float64)
-        if d.shape != (3,):
-            raise FacelightError(f"landmark pull: direction must be a finite (3,) vector, got {d.shape}")
-        x, y, z = d.tolist()
-        if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
-            raise FacelightError(f"landmark pull: direction must be a finite (3,) vector, got {d.shape}")
-        n = (x * x + y * y + z * z) ** 0.5
-        if n < 1e-9:
-            raise FacelightError("landmark pull: direction is zero")
-        self._Y[:] = self._columns(x / n, y / n, z / n, pull.degree)
-        o = self._o2
-        np.matmul(self._Y, pull._flat, out=self._o)
-        sq = np.multiply(o, o, out=self._sq)
-        np.add(sq[:, 0], sq[:, 1], out=self._n2)  # u^2 + v^2 (= the (o * o).sum(1) of offsets for squares)
-        over = np.greater(self._n2, pull._limit2, out=self._over)
-        if np.count_nonzero(over):  # (no reduction: the cheapest test right after the graph has run)
-            n2 = self._n2
-            o[over] *= np.sqrt(pull._limit2[over] / n2[over])[:, None]
-        # LandmarkPull.remove: u ex + v ey subtracted, ex = (a, b), ey = (-b, a) of the landmarks as given
+        o = self.offsets(direction)
+        # u ex + v ey subtracted, ex = (a, b), ey = (-b, a) of the landmarks as given
         a, b = self._eye_axis(src.astype(dt, copy=False))
         M = self._M
         M[0, 0], M[0, 1], M[1, 0], M[1, 1] = a, b, -b, a
