@@ -139,7 +139,8 @@ def ambient_share(ambient: float, intensity: float) -> float:
     """
     if not ambient > 0:
         return 0.0 if intensity > 0 else 1.0
-    return float(min(max(1.0 - Y00 * intensity / ambient, 0.0), 1.0))
+    s = 1.0 - Y00 * intensity / ambient  # clipped to [0, 1] (NaN stays NaN); the per-frame path calls this
+    return 0.0 if s < 0.0 else 1.0 if s > 1.0 else float(s)
 
 
 @dataclass

@@ -18,7 +18,9 @@ from __future__ import annotations
 import numpy as np
 from llvmlite import ir
 from numba import njit, types
+from numba.core.imputils import impl_ret_borrowed
 from numba.extending import intrinsic
+from numba.np.arrayobj import populate_array
 from numba.np.arraymath import _median_inner  # np.median's own selection, callable in place
 
 from facelight_torch.camera import PIXEL_CENTRE
@@ -561,6 +563,35 @@ def _load_u64(typingctx, arr, idx):
         ary = context.make_array(signature.args[0])(context, builder, args[0])
         ptr = builder.gep(ary.data, [args[1]])
         return builder.load(builder.bitcast(ptr, ir.IntType(64).as_pointer()), align=1)
+
+    return sig, codegen
+
+
+@intrinsic
+def _view(typingctx, arr, off, shape):
+    """``arr[off:off + prod(shape)].reshape(shape)`` of a 1-D C-contiguous array, as a C-contiguous view built in
+    place: numba's reshape calls a helper per view (about 60 cycles; the fused kernel makes ~30 per frame). No
+    bounds test: the caller's offsets and sizes lie in the array (:class:`FusedSingle` packs them)."""
+    if not (isinstance(arr, types.Array) and arr.ndim == 1 and arr.layout == "C"
+            and isinstance(shape, types.BaseTuple) and all(isinstance(t, types.Integer) for t in shape)):
+        return None
+    rt = arr.copy(ndim=len(shape), layout="C")
+    sig = rt(arr, off, shape)
+
+    def codegen(context, builder, signature, args):
+        aty, oty, sty = signature.args
+        a = context.make_array(aty)(context, builder, args[0])
+        out = context.make_array(rt)(context, builder)
+        intp = context.get_value_type(types.intp)
+        dims = [context.cast(builder, builder.extract_value(args[2], i), sty[i], types.intp) for i in range(len(sty))]
+        item = ir.Constant(intp, context.get_abi_sizeof(context.get_data_type(aty.dtype)))
+        strides = [item]
+        for d in dims[:0:-1]:
+            strides.insert(0, builder.mul(strides[0], d))
+        data = builder.gep(a.data, [context.cast(builder, args[1], oty, types.intp)])
+        populate_array(out, data=data, shape=dims, strides=strides, itemsize=a.itemsize, meminfo=a.meminfo,
+                       parent=a.parent)
+        return impl_ret_borrowed(context, builder, rt, out._getvalue())
 
     return sig, codegen
 
@@ -1256,30 +1287,30 @@ def estimate_frame(img, lm, keep, cf, c32, ci, wf, wq, cs):
     """
     dims = ci  # (the sizes and offsets lead the int64 constants)
     J, K, D, F, NB = dims[_J], dims[_K], dims[_D], dims[_F], dims[_NB]
-    T = c32[dims[_oT]:dims[_oT] + J * K].reshape((J, K))  # (float32 values: widened where read)
+    T = _view(c32, dims[_oT], (J, K))  # (float32 values: widened where read)
     sqrt_p = cf[dims[_oSP]:dims[_oSP] + J]
-    G_full = cf[dims[_oG]:dims[_oG] + K * K].reshape((K, K))
-    Ydirs = cf[dims[_oY]:dims[_oY] + D * K].reshape((D, K))
-    YT = cf[dims[_oYT]:dims[_oYT] + K * D].reshape((K, D))
-    co = cf[dims[_oCO]:dims[_oCO] + 4 * D].reshape((4, D))
-    Yfine = cf[dims[_oYF]:dims[_oYF] + F * K].reshape((F, K))
-    fi = cf[dims[_oFI]:dims[_oFI] + 2 * F].reshape((2, F))
+    G_full = _view(cf, dims[_oG], (K, K))
+    Ydirs = _view(cf, dims[_oY], (D, K))
+    YT = _view(cf, dims[_oYT], (K, D))
+    co = _view(cf, dims[_oCO], (4, D))
+    Yfine = _view(cf, dims[_oYF], (F, K))
+    fi = _view(cf, dims[_oFI], (2, F))
     ridge_diag = cf[dims[_oRD]:dims[_oRD] + K]
-    bary = cf[dims[_oBA]:dims[_oBA] + 3 * J].reshape((J, 3))
+    bary = _view(cf, dims[_oBA], (J, 3))
     par = cf[dims[_oPA]:dims[_oPA] + _PAR]
-    tri = ci[dims[_oTRI]:dims[_oTRI] + 3 * J].reshape((J, 3))
-    fine_nb = ci[dims[_oNB]:dims[_oNB] + D * NB].reshape((D, NB))
+    tri = _view(ci, dims[_oTRI], (J, 3))
+    fine_nb = _view(ci, dims[_oNB], (D, NB))
     fine_cnt = ci[dims[_oCNT]:dims[_oCNT] + D]
-    out_sh = wf[dims[_wSH]:dims[_wSH] + 3 * K].reshape((3, K))
+    out_sh = _view(wf, dims[_wSH], (3, K))
     out_w = wf[dims[_wW]:dims[_wW] + J]
     res = wf[dims[_wRES]:dims[_wRES] + 8]
-    pts = wf[dims[_wPTS]:dims[_wPTS] + 2 * J].reshape((J, 2))
+    pts = _view(wf, dims[_wPTS], (J, 2))
     lum = wf[dims[_wLUM]:dims[_wLUM] + J]
     lv = wf[dims[_wLV]:dims[_wLV] + J]
-    I = wf[dims[_wI]:dims[_wI] + 3 * J].reshape((3, J))  # the samples, RGB rows
-    B4 = wf[dims[_wB4]:dims[_wB4] + 4 * K].reshape((4, K))
-    G = wf[dims[_wG]:dims[_wG] + K * K].reshape((K, K))
-    A = wf[dims[_wA]:dims[_wA] + K * K].reshape((K, K))
+    I = _view(wf, dims[_wI], (3, J))  # the samples, RGB rows
+    B4 = _view(wf, dims[_wB4], (4, K))
+    G = _view(wf, dims[_wG], (K, K))
+    A = _view(wf, dims[_wA], (K, K))
     E = wf[dims[_wE]:dims[_wE] + K]
     yb_all = wf[dims[_wYB]:dims[_wYB] + D]
     v1 = wf[dims[_wV1]:dims[_wV1] + K]
@@ -1288,21 +1319,21 @@ def estimate_frame(img, lm, keep, cf, c32, ci, wf, wq, cs):
     lum0 = wf[dims[_wL0]:dims[_wL0] + J]
     flo = wf[dims[_wFLO]:dims[_wFLO] + max(D, NB)]
     NBP = dims[_NBP]  # the candidate blocks' padded width (0: no blocks, the candidates gathered)
-    blocks = cs[dims[_oFB]:dims[_oFB] + D * K * NBP].reshape((D, K, NBP))
-    YdT32 = cs[dims[_oYD32]:dims[_oYD32] + K * D].reshape((K, D))
-    Yfine32T = cs[dims[_oYF32]:dims[_oYF32] + (K * F if NBP == 0 else 0)]
+    blocks = _view(cs, dims[_oFB], (D, K, NBP))
+    YdT32 = _view(cs, dims[_oYD32], (K, D))
     dmax = cf[dims[_oDM]:dims[_oDM] + D]  # the blocks' largest column norms
     zeroK = cf[dims[_oZ]:dims[_oZ] + K]
-    fq = cf[dims[_oFQ]:dims[_oFQ] + D * 2 * NBP].reshape((D, 2, NBP))  # the blocks' candidates' (YG0, yGy)
+    fq = _view(cf, dims[_oFQ], (D, 2, NBP))  # the blocks' candidates' (YG0, yGy)
     nm = max(NB, D)  # (the screen's float32 scratch, once the taps are spent)
+    wq32 = wq.view(np.float32)
     o = J
-    Gp32 = wq[o:o + K * K].view(np.float32).reshape((K, K))
+    Gp32 = _view(wq32, o, (K, K))
     o += K * K
-    Wr3 = wq[o:o + 3 * K].view(np.float32).reshape((3, K))
+    Wr3 = _view(wq32, o, (3, K))
     o += 3 * K
-    scr = wq[o:o + 6 * nm].view(np.float32).reshape((6, nm))
+    scr = _view(wq32, o, (6, nm))
     o += 6 * nm
-    YTg = wq[o:o + K * NB].view(np.float32).reshape((K, NB))
+    YTg = _view(wq32, o, (K, NB))
     saturation, black_level, min_valid_fraction, noise_sigma, lam_ref = par[0], par[1], par[2], par[3], par[4]
     for i in range(8):
         res[i] = 0.0
@@ -1322,9 +1353,8 @@ def estimate_frame(img, lm, keep, cf, c32, ci, wf, wq, cs):
     flat = img.reshape(-1)
     W3 = 3 * W
     inb = wq[33 * J:34 * J]  # 1 where the point's taps lie in the image
-    pix = wq[0:15 * J].reshape((5, 3, J))  # each tap's bytes (below)
-    frac = wq[20 * J:30 * J].view(np.float32).reshape((5, 2, J))  # each tap's fx, fy
-    spare = wf[dims[_wWTS]:]  # the scratch slot (the last one)
+    pix = _view(wq, 0, (5, 3, J))  # each tap's bytes (below)
+    frac = _view(wq32, 20 * J, (5, 2, J))  # each tap's fx, fy
     cx = lum  # (scratch until the samples are done) the points, or (PIXEL_CENTRE, radius 0) for a point with a
     cy = lv  # tap outside: every tap's offset lies in the image
     rj = lum0
@@ -1362,7 +1392,7 @@ def estimate_frame(img, lm, keep, cf, c32, ci, wf, wq, cs):
                                      | ((v & np.uint64(0xFFFF)) << np.uint64(16)))  # G1 R1 (top) B0 G0 (bottom)
             pix[t, 2, j] = np.uint32((v >> np.uint64(16)) & np.uint64(0xFFFFFFFF))  # R0 B1 G1 R1 (bottom)
     # the bilinear sums in float32 (the five taps written out: the loop vectorises over the positions)
-    acc = wq[30 * J:33 * J].view(np.float32).reshape((3, J))  # B, G, R sums
+    acc = _view(wq32, 30 * J, (3, J))  # B, G, R sums
     for j in range(J):
         b0, g0, r0 = np.float32(0.0), np.float32(0.0), np.float32(0.0)
         b0, g0, r0 = _tap32(pix[0, 0, j], pix[0, 1, j], pix[0, 2, j], frac[0, 0, j], frac[0, 1, j],
@@ -1437,8 +1467,8 @@ def estimate_frame(img, lm, keep, cf, c32, ci, wf, wq, cs):
     # where missing), kept in B4[1:4] (B4[1 + c, k] = P[k, c]); the luminance's b = T^T y = P luma (y = X^T luma);
     # c = y^T y. The colour rows are needed at the chosen direction only (below): ybest . P[:, c].
     b = B4[0]
-    Tt = c32[dims[_oTt]:dims[_oTt] + K * J].reshape((K, J))
-    X = wf[dims[_wACC]:dims[_wACC] + 3 * J].reshape((3, J))  # the colour rows (3, J)
+    Tt = _view(c32, dims[_oTt], (K, J))
+    X = _view(wf, dims[_wACC], (3, J))  # the colour rows (3, J)
     yv = lum0  # (the black test is done) y = W^(1/2) lum / scale, 0 where missing
     for j in range(J):  # (selects, no branch: the loop vectorises)
         use = out_w[j] > 0
@@ -1467,8 +1497,7 @@ def estimate_frame(img, lm, keep, cf, c32, ci, wf, wq, cs):
     elif n_bad <= J // 8:
         # nearly all valid: the coarse search with the missing rows imputed (one EM step), exact fine search
         # G = G_full - Tb^T Tb: the missing rows gathered, their Gram matrix as one BLAS product
-        scratch = spare  # (the tap weights are spent)
-        Tb = scratch[:n_bad * K].reshape((n_bad, K))
+        Tb = _view(wf, dims[_wWTS], (n_bad, K))  # (the scratch slot: the tap weights are spent)
         for i in range(n_bad):
             j = bad[i]
             for k in range(K):
@@ -1504,7 +1533,7 @@ def estimate_frame(img, lm, keep, cf, c32, ci, wf, wq, cs):
         Gm = G
     else:
         # the valid rows gathered, their Gram matrix as one BLAS product (was a scalar triple loop: ~150 us)
-        Tv = spare[:n_valid * K].reshape((n_valid, K))  # (the taps' scratch is spent)
+        Tv = _view(wf, dims[_wWTS], (n_valid, K))  # (the taps' scratch is spent)
         i = 0
         for j in range(J):
             if out_w[j] > 0:
@@ -1514,11 +1543,11 @@ def estimate_frame(img, lm, keep, cf, c32, ci, wf, wq, cs):
         np.dot(Tv.T, Tv, G)
         # the grid search with this metric: a float32 screen, the survivors scored exactly
         best, f, a, s, _ = _screened_best(YdT32, zeroK, par[9], Ydirs, fine_nb[0], D, True, G, b, par[9], Gp32, Wr3,
-                                          scr, flo, v2, spare[:_SCREEN_CAP * K].reshape((_SCREEN_CAP, K)),
-                                          spare[_SCREEN_CAP * K:2 * _SCREEN_CAP * K].reshape((_SCREEN_CAP, K)),
+                                          scr, flo, v2, _view(wf, dims[_wWTS], (_SCREEN_CAP, K)),
+                                          _view(wf, dims[_wWTS] + _SCREEN_CAP * K, (_SCREEN_CAP, K)),
                                           _SCREEN_CAP)
         if best == -2:  # (the screen excluded too few) the exact search
-            YG = spare[:D * K].reshape((D, K))  # (the tap weights are spent) Y G in one BLAS product
+            YG = _view(wf, dims[_wWTS], (D, K))  # (the tap weights are spent) Y G in one BLAS product
             np.dot(Ydirs, G, YG)
             best, f, a, s = _best_of_rows(Ydirs, YG, D, b, G[0, 0])
         Gm = G
@@ -1552,7 +1581,7 @@ def estimate_frame(img, lm, keep, cf, c32, ci, wf, wq, cs):
                 yref = Ydirs[best]
                 dm = dmax[best]
             else:  # the candidates' float32 rows gathered
-                Y32T = Yfine32T.reshape((K, F))
+                Y32T = _view(cs, dims[_oYF32], (K, F))
                 for k in range(K):
                     for ii in range(cnt):
                         YTg[k, ii] = Y32T[k, nb[ii]]
@@ -1560,12 +1589,12 @@ def estimate_frame(img, lm, keep, cf, c32, ci, wf, wq, cs):
                 yref = zeroK
                 dm = par[9]
             nf, fc, ac, scf, _ = _screened_best(YTc, yref, dm, Yfine, nb, cnt, False, Gm, b, par[9], Gp32, Wr3, scr,
-                                                  flo, v2, spare[:_SCREEN_CAP * K].reshape((_SCREEN_CAP, K)),
-                                                  spare[_SCREEN_CAP * K:2 * _SCREEN_CAP * K].reshape((_SCREEN_CAP, K)),
+                                                  flo, v2, _view(wf, dims[_wWTS], (_SCREEN_CAP, K)),
+                                                  _view(wf, dims[_wWTS] + _SCREEN_CAP * K, (_SCREEN_CAP, K)),
                                                   _SCREEN_CAP, dims[_K0] if NBP > 0 else 0)
             if nf == -2:  # the exact search: the candidates' Y G in one matrix product (BLAS), the 2x2 solves
-                Yc = spare[:cnt * K].reshape((cnt, K))  # (the tap weights are spent)
-                GYc = spare[cnt * K:2 * cnt * K].reshape((cnt, K))
+                Yc = _view(wf, dims[_wWTS], (cnt, K))  # (the tap weights are spent)
+                GYc = _view(wf, dims[_wWTS] + cnt * K, (cnt, K))
                 for ii in range(cnt):
                     for k in range(K):
                         Yc[ii, k] = Yfine[nb[ii], k]
@@ -1752,6 +1781,12 @@ class FusedSingle:
         self.points = wf[dims[_wPTS]:dims[_wPTS] + 2 * J].reshape(J, 2)
         assert dims[_wW] == dims[_wSH] + 3 * K and dims[_wRES] == dims[_wW] + J
         self._out = wf[dims[_wSH]:dims[_wRES] + 8]
+        # (the Estimate's parts of a copy of _out)
+        self._s_sh, self._s_w, self._s_dir = slice(0, 3 * K), slice(3 * K, 3 * K + J), slice(3 * K + J + 1, 3 * K + J + 4)
+        self._shape_sh = (3, K)
+        self._args = (self.no_keep, self.cf, self.c32, self.ci, self.wf, self.wq, self.cs)  # estimate_frame's constants
+        self.settings = est.settings
+        self.image_shape = self.lm_shape = self.lm_dtype = None  # (the frame key's parts)
 
     def estimate(self, status: int, prior=None):
         """The :class:`~facelight_torch.light.core.Estimate` of the last :meth:`run` (its arrays copied: ``sh``,
@@ -1759,11 +1794,10 @@ class FusedSingle:
         ``directionless_direction``) applied as :func:`~facelight_torch.light.core.with_directionless_prior`
         does."""
         if status == STATUS_OK:
-            J, K = self.J, self.K
             c = self._out.copy()  # sh (3 K), weights (J), res (8): adjacent in the work buffer
-            r = c[3 * K + J:].tolist()
-            e = Estimate(c[:3 * K].reshape(3, K), c[3 * K + J + 1:3 * K + J + 4], r[4], r[5], r[6], True, "",
-                         "single", r[7], c[3 * K:3 * K + J])
+            r = self.res.tolist()
+            e = Estimate(c[self._s_sh].reshape(self._shape_sh), c[self._s_dir], r[4], r[5], r[6], True, "", "single",
+                         r[7], c[self._s_w])
             if prior is not None and ambient_share(r[5], r[4]) >= DIRECTIONLESS_SHARE:
                 return with_directionless_prior(e, prior)
             return e
@@ -1773,6 +1807,11 @@ class FusedSingle:
         if status == STATUS_TOO_FEW:
             reason += f" ({int(self.weights.sum())} of {self.J})"
         return Estimate.unusable(3, self.K, reason)
+
+    def run_estimate(self, image: np.ndarray, landmarks: np.ndarray):
+        """:meth:`estimate` of :meth:`run` ``(image, landmarks, None)`` with the estimator's directionless prior,
+        for a frame whose checks the caller has made (``FaceLightModel.estimate_image``'s per-frame short cut)."""
+        return self.estimate(estimate_frame(image, landmarks, *self._args), self.settings.directionless_direction)
 
     def run(self, image: np.ndarray, landmarks: np.ndarray, keep: np.ndarray | None) -> int:
         """One frame: (H, W, 3) uint8 C-contiguous BGR (H, W >= 2), (468, >=2) float32/float64 landmarks,

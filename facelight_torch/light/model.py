@@ -38,6 +38,9 @@ from facelight_torch.face.sampling import (DEFAULT_FOOTPRINT, footprint_radius, 
                                            sample_image)
 from facelight_torch.light.sh_numpy import degree_of
 
+_NDARRAY = np.ndarray
+_UINT8 = np.dtype(np.uint8)
+
 __all__ = ["FaceLightModel", "FORMAT_VERSION", "default_model_path", "image_to_float", "sample_images"]
 
 
@@ -143,15 +146,23 @@ class FaceLightModel:
         degree_of(self.T.shape[1])
         self._estimator: LightEstimator | None = None
         self._fused = None  # the compiled per-frame path's constants and buffers (made on first use)
+        # the per-frame short cut (:meth:`estimate_image`): the FusedSingle of the last frame that took the one-pass
+        # fused path; any attribute assignment clears it (__setattr__), so its checks need not be repeated
+        self._fast = None
         self._fused_lock = threading.Lock()
         if not self.eye_per_spread > 0:
             self.eye_per_spread = _eye_per_spread(self.positions)
         if self.pull is not None and not isinstance(self.pull, LandmarkPull):
             raise TypeError(f"pull must be a LandmarkPull or None, got {type(self.pull).__name__}")
 
+    def __setattr__(self, name: str, value) -> None:
+        object.__setattr__(self, name, value)
+        if name != "_fast":  # (settings, gamma, positions, pull, the estimator ...: the short cut's checks redone)
+            object.__setattr__(self, "_fast", None)
+
     def __getstate__(self) -> dict:  # a pickled model (worker processes) leaves its per-process buffers and lock
         d = dict(self.__dict__)
-        d["_fused"], d["_fused_lock"] = None, None
+        d["_fused"], d["_fused_lock"], d["_fast"] = None, None, None
         return d
 
     def __setstate__(self, d: dict) -> None:
@@ -219,6 +230,13 @@ class FaceLightModel:
         A BGR frame with the default solver (``single``, not robust, not polish), landmark positions and a linear camera
         (gamma 1) runs as one compiled call (:class:`facelight_torch.light.kernels.FusedSingle`: sampling and
         solve, no per-call allocation but the returned arrays); anything else samples, then solves."""
+        f = self._fast  # (set by the full path below for a frame it ran as one fused pass, cleared by assignments)
+        if (f is not None and visible is None and type(image) is _NDARRAY and type(landmarks) is _NDARRAY
+                and image.dtype is _UINT8 and image.shape == f.image_shape and landmarks.shape == f.lm_shape
+                and landmarks.dtype is f.lm_dtype and image.flags.c_contiguous):
+            # the same model state and frame layout as that frame's: the checks below would take the same path
+            with self._fused_lock:
+                return f.run_estimate(image, landmarks)
         if not isinstance(image, np.ndarray) or image.dtype != np.uint8:
             raise TypeError(f"image must be a uint8 numpy array, got {getattr(image, 'dtype', type(image).__name__)}")
         return estimate_without_pull(self._estimate_once, self.pull if self.use_pull else None, image, landmarks,
@@ -241,7 +259,10 @@ class FaceLightModel:
                     e = fused.estimate(fused.run(image, landmarks, keep))
                     return est.auto_from_single(_fused_samples(fused), e)
                 # with the directionless prior applied (as with_directionless_prior)
-                return fused.estimate(fused.run(image, landmarks, keep), s.directionless_direction)
+                e = fused.estimate(fused.run(image, landmarks, keep), s.directionless_direction)
+            if fused.frame_key is not None and not self.use_pull:  # the short cut of estimate_image from now on
+                self._fast = fused
+            return e
         C = 1 if image.ndim == 2 or image.shape[-1] == 1 else 3
         if landmarks is None or not np.isfinite(np.asarray(landmarks)[:, :2]).all():
             return Estimate.unusable(C, self.T.shape[1], NO_FACE)
@@ -279,6 +300,7 @@ class FaceLightModel:
             f = self._fused = FusedSingle(est, self.positions.triangles, self.positions.barycentric,
                                           self.footprint * self.eye_per_spread)
         f.frame_key = key
+        f.image_shape, f.lm_shape, f.lm_dtype = key
         return f
 
     def _sample_fast(self, image: np.ndarray, landmarks: np.ndarray) -> np.ndarray:
