@@ -1467,7 +1467,7 @@ def estimate_frame(img, lm, keep, cf, c32, ci, wf, wq, cs):
     # where missing), kept in B4[1:4] (B4[1 + c, k] = P[k, c]); the luminance's b = T^T y = P luma (y = X^T luma);
     # c = y^T y. The colour rows are needed at the chosen direction only (below): ybest . P[:, c].
     b = B4[0]
-    Tt = _view(c32, dims[_oTt], (K, J))
+    Tt = _view(cf, dims[_oTt], (K, J))  # (float64: T^T X without a widening per entry)
     X = _view(wf, dims[_wACC], (3, J))  # the colour rows (3, J)
     yv = lum0  # (the black test is done) y = W^(1/2) lum / scale, 0 where missing
     for j in range(J):  # (selects, no branch: the loop vectorises)
@@ -1751,8 +1751,8 @@ class FusedSingle:
         dims[_NBP] = NBP
         # T and T^T as float32 when that is exact (their entries are float32 values; half the bytes per frame)
         t32 = np.float32 if np.array_equal(est.T.astype(np.float32).astype(np.float64), est.T) else np.float64
-        self.c32 = pack([(_oT, est.T), (_oTt, est._Tt)], t32)
-        self.cf = pack([(_oSP, est.sqrt_p), (_oG, est._G_full), (_oY, est.Ydirs),
+        self.c32 = pack([(_oT, est.T)], t32)
+        self.cf = pack([(_oTt, est._Tt), (_oSP, est.sqrt_p), (_oG, est._G_full), (_oY, est.Ydirs),
                         (_oYT, est.Ydirs.T), (_oCO, np.stack([est._YG0_full, est._yGy_full, est._inv_det_full,
                                                                est._inv_yy_full])),
                         (_oYF, est.Yfine[perm]), (_oFI, np.stack([est._YG0_fine, est._yGy_fine])[:, perm]),
