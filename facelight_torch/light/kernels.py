@@ -19,7 +19,7 @@ import numpy as np
 from llvmlite import ir
 from numba import njit, types
 from numba.core.imputils import impl_ret_borrowed
-from numba.extending import intrinsic
+from numba.extending import intrinsic, overload
 from numba.np.arrayobj import populate_array
 from numba.np.arraymath import _median_inner  # np.median's own selection, callable in place
 
@@ -569,10 +569,10 @@ def _load_u64(typingctx, arr, idx):
 
 @intrinsic
 def _view(typingctx, arr, off, shape):
-    """``arr[off:off + prod(shape)].reshape(shape)`` of a 1-D C-contiguous array, as a C-contiguous view built in
-    place: numba's reshape calls a helper per view (about 60 cycles; the fused kernel makes ~30 per frame). No
-    bounds test: the caller's offsets and sizes lie in the array (:class:`FusedSingle` packs them)."""
-    if not (isinstance(arr, types.Array) and arr.ndim == 1 and arr.layout == "C"
+    """``arr.reshape(-1)[off:off + prod(shape)].reshape(shape)`` of a C-contiguous array, as a C-contiguous view
+    built in place: numba's reshape calls a helper per view (about 60 cycles; the fused kernel makes ~30 per
+    frame). No bounds test: the caller's offsets and sizes lie in the array (:class:`FusedSingle` packs them)."""
+    if not (isinstance(arr, types.Array) and arr.layout == "C"
             and isinstance(shape, types.BaseTuple) and all(isinstance(t, types.Integer) for t in shape)):
         return None
     rt = arr.copy(ndim=len(shape), layout="C")
@@ -681,6 +681,30 @@ def _dot3x5(A, k0, X, n, out):
     out[1, k0 + 2], out[2, k0 + 2], out[3, k0 + 2] = s20, s21, s22
     out[1, k0 + 3], out[2, k0 + 3], out[3, k0 + 3] = s30, s31, s32
     out[1, k0 + 4], out[2, k0 + 4], out[3, k0 + 4] = s40, s41, s42
+
+
+def _finite_xy(lm):
+    """True when the first two columns of (N, >= 2) landmarks ``lm`` are finite (compiled: :func:`_all_finite2`;
+    C-contiguous (N, 2) ones as one flat pass, which vectorises)."""
+    return bool(np.isfinite(lm[:, :2]).all())
+
+
+@overload(_finite_xy, jit_options={"nogil": True})
+def _finite_xy_impl(lm):
+    if isinstance(lm, types.Array) and lm.ndim == 2 and lm.layout == "C":
+        def impl(lm):
+            n2 = 2 * lm.shape[0]
+            if lm.shape[1] != 2:
+                return _all_finite2(lm)
+            flat = _view(lm, 0, (n2,))
+            n = 0
+            for i in range(n2):
+                n += abs(flat[i]) < np.inf
+            return n == n2
+    else:
+        def impl(lm):
+            return _all_finite2(lm)
+    return impl
 
 
 @njit(cache=True, nogil=True)
@@ -1338,7 +1362,7 @@ def estimate_frame(img, lm, keep, cf, c32, ci, wf, wq, cs):
     for i in range(8):
         res[i] = 0.0
     res[7] = np.nan
-    if not _all_finite2(lm):
+    if not _finite_xy(lm):
         res[0] = _NO_FACE_CODE
         return _NO_FACE_CODE
 
