@@ -545,7 +545,7 @@ _NO_FACE_CODE = -1  # the status the fused kernel returns for non-finite landmar
 # dims[]: sizes, then offsets into the float64 constants cf, the int64 constants ci and the float64 work wf
 (_J, _K, _D, _F, _NB, _KTOP, _oT, _oTt, _oSP, _oG, _oY, _oYT, _oCO, _oYF, _oFI, _oRD, _oBA, _oPA, _oTRI, _oNB,
  _oCNT, _wSH, _wW, _wRES, _wPTS, _wLUM, _wLV, _wL0, _wI, _wB4, _wG, _wA, _wE, _wYB, _wV1, _wV2,
- _wV3, _wACC, _wFLO, _wWTS, _oYF32, _oYD32, _oFB, _NBP, _oDM, _oZ, _oFQ, _K0, _NDIMS) = range(49)
+ _wV3, _wACC, _wFLO, _wWTS, _oYF32, _oYD32, _oFB, _NBP, _oDM, _oZ, _oFQ, _K0, _oIF, _NDIMS) = range(50)
 _BLOCK_BYTES = 40 << 20  # the per-coarse-direction float32 candidate blocks up to this size (else gathered)
 # params (cf[_oPA:]): saturation, black level, min valid fraction, noise sigma, lam_ref, radius per spread, luma,
 # the largest norm of a grid direction's SH row (the float32 screen's bound)
@@ -1017,7 +1017,14 @@ def _pair_floor(g00, q, g0, b0, yb, f_a):
     definite (the candidate survives). Branch-free, so the callers' loops vectorise."""
     det = g00 * q - g0 * g0
     pd = det > 0.0
-    inv = 1.0 / (det if pd else 1.0)
+    return _pair_floor_inv(g00, q, g0, b0, yb, f_a, 1.0 / (det if pd else 1.0) if pd else -1.0)
+
+
+@njit(cache=True, nogil=True, inline="always", error_model="numpy")
+def _pair_floor_inv(g00, q, g0, b0, yb, f_a, inv):
+    """:func:`_pair_floor` with the metric's ``1 / (g00 q - g0^2)`` given (``inv``; -1 where that is not positive:
+    a fixed metric's terms, precomputed per direction, save the division)."""
+    pd = inv > 0.0
     a = (q * b0 - g0 * yb) * inv
     s = (g00 * yb - g0 * b0) * inv
     yp = max(yb, 0.0)
@@ -1249,12 +1256,13 @@ def _screened_best_full(DT, yref, dmax, Yex, nb, cnt, FQ, g00, b, ymax, w32, sc,
 
 
 @njit(cache=True, nogil=True, error_model="numpy")  # (divisions without a zero test: they vectorise)
-def _screened_coarse(Y32T, YT, b, g00, YG0, yGy, inv_det, inv_yy, ymax, w32, A, flo, cap):
+def _screened_coarse(Y32T, YT, b, g00, YG0, yGy, inv_det, inv_yy, ymax, w32, A, flo, cap, inv_floor=None):
     """:func:`_coarse_pre`'s search (the first minimum over the D coarse directions with the all-valid metric's
     precomputed terms) by a float32 screen of ``Y b`` (``Y32T`` (K, D) float32; :func:`_screened_best_full`'s
     bound) and an exact re-score of the survivors with :func:`_coarse_pre`'s own arithmetic (``y . b`` summed in
     row order, the same case analysis), in direction order. ``w32`` (K,), ``A`` (>= D,) float32 and ``flo``
-    (>= D,) scratch. Returns (direction or -2 when more than ``cap`` survive, f, a, s, number re-scored)."""
+    (>= D,) scratch; ``inv_floor`` (D,) optional, :func:`_pair_floor_inv`'s ``inv`` of each direction (computed
+    here when None). Returns (direction or -2 when more than ``cap`` survive, f, a, s, number re-scored)."""
     K, D = YT.shape
     bn = 0.0
     for k in range(K):
@@ -1270,7 +1278,10 @@ def _screened_coarse(Y32T, YT, b, g00, YG0, yGy, inv_det, inv_yy, ymax, w32, A, 
         q = yGy[i]
         g0 = YG0[i]
         yb = np.float64(A[i]) + e_b
-        flo[i] = _pair_floor(g00, q, g0, b0, yb, f_a)
+        if inv_floor is None:
+            flo[i] = _pair_floor(g00, q, g0, b0, yb, f_a)
+        else:
+            flo[i] = _pair_floor_inv(g00, q, g0, b0, yb, f_a, inv_floor[i])
     m = _first_min(flo, D)
     if m < 0 or not g00 * yGy[m] - YG0[m] * YG0[m] > 0.0:
         return -2, np.inf, 0.0, 0.0, 0
@@ -1348,6 +1359,7 @@ def estimate_frame(img, lm, keep, cf, c32, ci, wf, wq, cs):
     dmax = cf[dims[_oDM]:dims[_oDM] + D]  # the blocks' largest column norms
     zeroK = cf[dims[_oZ]:dims[_oZ] + K]
     fq = _view(cf, dims[_oFQ], (D, 2, NBP))  # the blocks' candidates' (YG0, yGy)
+    inv_floor = cf[dims[_oIF]:dims[_oIF] + D]  # the coarse screen's 1 / det per direction (all-valid metric)
     nm = max(NB, D)  # (the screen's float32 scratch, once the taps are spent)
     wq32 = wq.view(np.float32)
     o = J
@@ -1515,7 +1527,7 @@ def estimate_frame(img, lm, keep, cf, c32, ci, wf, wq, cs):
     if n_bad == 0:
         Gm = G_full
         best, f, a, s, _ = _screened_coarse(YdT32, YT, b, G_full[0, 0], co[0], co[1], co[2], co[3], par[9], Wr3[0],
-                                            scr[0], flo, _SCREEN_CAP)
+                                            scr[0], flo, _SCREEN_CAP, inv_floor)
         if best == -2:
             best, f, a, s = _coarse_pre(YT, b, G_full[0, 0], co[0], co[1], co[2], co[3], yb_all, flo)
     elif n_bad <= J // 8:
@@ -1550,7 +1562,7 @@ def estimate_frame(img, lm, keep, cf, c32, ci, wf, wq, cs):
             for k in range(K):
                 v1[k] += Tb[i, k] * p
         best, f, a, s, _ = _screened_coarse(YdT32, YT, v1, G_full[0, 0], co[0], co[1], co[2], co[3], par[9], Wr3[0],
-                                            scr[0], flo, _SCREEN_CAP)
+                                            scr[0], flo, _SCREEN_CAP, inv_floor)
         if best == -2:
             best, f, a, s = _coarse_pre(YT, v1, G_full[0, 0], co[0], co[1], co[2], co[3], yb_all, flo)
         exact_coarse = False
@@ -1776,12 +1788,15 @@ class FusedSingle:
         # T and T^T as float32 when that is exact (their entries are float32 values; half the bytes per frame)
         t32 = np.float32 if np.array_equal(est.T.astype(np.float32).astype(np.float64), est.T) else np.float64
         self.c32 = pack([(_oT, est.T)], t32)
+        # the coarse screen's 1 / det of each direction in the all-valid metric (as _pair_floor computes it)
+        det = est._G_full[0, 0] * est._yGy_full - est._YG0_full * est._YG0_full
+        inv_floor = np.where(det > 0.0, 1.0 / np.where(det > 0.0, det, 1.0), -1.0)
         self.cf = pack([(_oTt, est._Tt), (_oSP, est.sqrt_p), (_oG, est._G_full), (_oY, est.Ydirs),
                         (_oYT, est.Ydirs.T), (_oCO, np.stack([est._YG0_full, est._yGy_full, est._inv_det_full,
                                                                est._inv_yy_full])),
                         (_oYF, est.Yfine[perm]), (_oFI, np.stack([est._YG0_fine, est._yGy_fine])[:, perm]),
                         (_oRD, est.ridge_diag), (_oBA, barycentric), (_oPA, par), (_oDM, dmax),
-                        (_oZ, np.zeros(K)), (_oFQ, fq)], np.float64)
+                        (_oZ, np.zeros(K)), (_oFQ, fq), (_oIF, inv_floor)], np.float64)
         ci = pack([(_oTRI, triangles), (_oNB, nb), (_oCNT, cnt)], np.int64, _NDIMS)  # (after dims, below)
         # the tap weights' slot is reused once they are spent: the missing rows (n_bad K), the coarse Y G (D K),
         # the fine candidates' Y and G Y (2 NB K); so it holds the largest of these, not only the 20 J tap weights
