@@ -513,10 +513,9 @@ def sample_landmarks(img, lut, lm, tri, bary, radius_per_spread, out, pts):
 # its rows, the coarse grid's Y b five rows per pass, the fine candidates without their padding repeats (the
 # fine grid's rows ordered by their nearest coarse direction, so a candidate list reads a few contiguous runs),
 # the missing rows' Gram matrix from one gathered copy, no allocation (all buffers are slices of preallocated
-# work arrays), and every constant packed into a few flat arrays (a compiled call costs about 0.1 us per array
-# argument; the kernel takes 9, the float32 screen's constants the ninth; T and T^T, whose entries are float32
-# values, packed as float32: half the bytes, the same float64 arithmetic). :class:`FusedSingle` owns the packing
-# and the buffers.
+# work arrays), every constant packed into one flat buffer and the work arrays into another (a compiled call
+# costs about 0.06 us per array argument: the kernel takes 5), their views built in place (:func:`_view`: no
+# reshape helper per view). :class:`FusedSingle` owns the packing and the buffers.
 #
 # Where the time goes (issue 12 round 8, h19c; a copy of the kernel returning after each part, A/B interleaved
 # against the previous kernel, the 10th percentile of 600 calls, load 3.5; demo frame: 66 of 800 positions
@@ -542,10 +541,12 @@ def sample_landmarks(img, lut, lm, tri, bary, radius_per_spread, out, pts):
 
 _NO_FACE_CODE = -1  # the status the fused kernel returns for non-finite landmarks (the caller says "no face")
 
-# dims[]: sizes, then offsets into the float64 constants cf, the int64 constants ci and the float64 work wf
+# dims[]: sizes, then offsets into the float64 constants cf, the int64 constants ci and the float64 work wf; the
+# _b* entries: where cf, cs start in the one constants buffer and wq in the one work buffer (float64 units)
 (_J, _K, _D, _F, _NB, _KTOP, _oT, _oTt, _oSP, _oG, _oY, _oYT, _oCO, _oYF, _oFI, _oRD, _oBA, _oPA, _oTRI, _oNB,
  _oCNT, _wSH, _wW, _wRES, _wPTS, _wLUM, _wLV, _wL0, _wI, _wB4, _wG, _wA, _wE, _wYB, _wV1, _wV2,
- _wV3, _wACC, _wFLO, _wWTS, _oYF32, _oYD32, _oFB, _NBP, _oDM, _oZ, _oFQ, _K0, _oIF, _NDIMS) = range(50)
+ _wV3, _wACC, _wFLO, _wWTS, _oYF32, _oYD32, _oFB, _NBP, _oDM, _oZ, _oFQ, _K0, _oIF, _bCF, _bCS, _bWQ,
+ _NDIMS) = range(53)
 _BLOCK_BYTES = 40 << 20  # the per-coarse-direction float32 candidate blocks up to this size (else gathered)
 # params (cf[_oPA:]): saturation, black level, min valid fraction, noise sigma, lam_ref, radius per spread, luma,
 # the largest norm of a grid direction's SH row (the float32 screen's bound)
@@ -1303,26 +1304,31 @@ def _screened_coarse(Y32T, YT, b, g00, YG0, yGy, inv_det, inv_yy, ymax, w32, A, 
 
 
 @njit(cache=True, nogil=True)
-def estimate_frame(img, lm, keep, cf, c32, ci, wf, wq, cs):
+def estimate_frame(img, lm, keep, cb, wb):
     """One BGR uint8 frame and its landmarks -> the ``single`` estimate (see the block comment above).
 
     Args:
         img: (H, W, 3) uint8 C-contiguous, H, W >= 2, under 2 GB (the linear table: the model's gamma is 1).
         lm: (468, >=2) landmarks, float32 or float64. keep: (J,) bool (False positions are missing, as NaN
             samples; all True for none).
-        cf, c32, ci: the packed constants (:class:`FusedSingle`: float64; T and T^T, whose entries are float32
-            values, as float32 (half the bytes a frame reads; the arithmetic is the same, in float64); int64,
-            starting with the sizes and offsets). wf, wq: float64 and uint32 work arrays. cs: float32 constants (the
-            fine and coarse grids' SH rows, for the float32 screen of :func:`_screened_best`).
+        cb: the packed constants (:class:`FusedSingle`), one float64 buffer (a compiled call costs about 0.06 us
+            per array argument) holding ``ci`` (int64, starting with the sizes and offsets), ``cf`` (float64) and
+            ``cs`` (float32: the fine and coarse grids' SH rows, for the float32 screens of :func:`_screened_best`).
+        wb: the work buffer, float64 ``wf`` then uint32 ``wq``.
 
     Returns:
         the status (:data:`facelight_torch.light.core.STATUS`, or -1 for non-finite landmarks); the results are
         in ``wf``: sh (3, K) rows R, G, B, weights (J,), [status, d_x, d_y, d_z, intensity, ambient, confidence,
         rms], the points (J, 2).
     """
+    ci = cb.view(np.int64)
     dims = ci  # (the sizes and offsets lead the int64 constants)
+    cf = cb[dims[_bCF]:]
+    cs = cb[dims[_bCS]:].view(np.float32)
+    wf = wb
+    wq = wb[dims[_bWQ]:].view(np.uint32)
     J, K, D, F, NB = dims[_J], dims[_K], dims[_D], dims[_F], dims[_NB]
-    T = _view(c32, dims[_oT], (J, K))  # (float32 values: widened where read)
+    T = _view(cf, dims[_oT], (J, K))
     sqrt_p = cf[dims[_oSP]:dims[_oSP] + J]
     G_full = _view(cf, dims[_oG], (K, K))
     Ydirs = _view(cf, dims[_oY], (D, K))
@@ -1785,13 +1791,10 @@ class FusedSingle:
             fq = np.zeros(0)
             self.cs = pack([(_oYF32, Yf.T), (_oYD32, est.Ydirs.T), (_oFB, np.zeros(0))], np.float32)
         dims[_NBP] = NBP
-        # T and T^T as float32 when that is exact (their entries are float32 values; half the bytes per frame)
-        t32 = np.float32 if np.array_equal(est.T.astype(np.float32).astype(np.float64), est.T) else np.float64
-        self.c32 = pack([(_oT, est.T)], t32)
         # the coarse screen's 1 / det of each direction in the all-valid metric (as _pair_floor computes it)
         det = est._G_full[0, 0] * est._yGy_full - est._YG0_full * est._YG0_full
         inv_floor = np.where(det > 0.0, 1.0 / np.where(det > 0.0, det, 1.0), -1.0)
-        self.cf = pack([(_oTt, est._Tt), (_oSP, est.sqrt_p), (_oG, est._G_full), (_oY, est.Ydirs),
+        self.cf = pack([(_oT, est.T), (_oTt, est._Tt), (_oSP, est.sqrt_p), (_oG, est._G_full), (_oY, est.Ydirs),
                         (_oYT, est.Ydirs.T), (_oCO, np.stack([est._YG0_full, est._yGy_full, est._inv_det_full,
                                                                est._inv_yy_full])),
                         (_oYF, est.Yfine[perm]), (_oFI, np.stack([est._YG0_fine, est._yGy_fine])[:, perm]),
@@ -1804,11 +1807,28 @@ class FusedSingle:
         sizes = [(_wSH, 3 * K), (_wW, J), (_wRES, 8), (_wPTS, 2 * J), (_wLUM, J), (_wLV, J), (_wL0, J),
                  (_wI, 3 * J), (_wB4, 4 * K), (_wG, K * K), (_wA, K * K), (_wE, K), (_wYB, D),
                  (_wV1, K), (_wV2, K), (_wV3, K), (_wACC, 3 * J), (_wFLO, max(D, NB)), (_wWTS, scratch)]
-        self.wf = pack([(slot, np.zeros(n)) for slot, n in sizes], np.float64)
-        self.ci = np.concatenate([dims, ci])  # the sizes and offsets, then the int64 constants: one argument
-        self.dims = dims = self.ci[:_NDIMS]
+        nwf = pack([(slot, np.zeros(n)) for slot, n in sizes], np.float64).size
         # the taps' words; once spent, the missing positions' list and the float32 screen's scratch
-        self.wq = np.zeros(max(34 * J, J + K * K + 3 * K + 6 * max(NB, D) + K * NB), np.uint32)
+        nwq = max(34 * J, J + K * K + 3 * K + 6 * max(NB, D) + K * NB)
+        # one constants buffer (float64 units, each part from a 64-byte boundary): ci (int64), cf, cs; one work
+        # buffer: wf, wq (uint32)
+        up = lambda n: -(-n // 8) * 8  # noqa: E731
+        dims[_bCF] = up(_NDIMS + ci.size)
+        dims[_bCS] = dims[_bCF] + up(self.cf.size)
+        dims[_bWQ] = up(nwf)
+        cb = np.zeros(dims[_bCS] + up(-(-self.cs.size // 2)), np.float64)
+        cb[:_NDIMS + ci.size].view(np.int64)[:] = np.concatenate([dims, ci])
+        cb[dims[_bCF]:dims[_bCF] + self.cf.size] = self.cf
+        cb[dims[_bCS]:].view(np.float32)[:self.cs.size] = self.cs
+        self.cb = cb
+        self.wb = np.zeros(dims[_bWQ] + -(-nwq // 2), np.float64)
+        # the parts as views (the sizes and offsets, then the int64 constants; the work arrays)
+        self.ci = cb[:_NDIMS + ci.size].view(np.int64)
+        self.cf = cb[dims[_bCF]:dims[_bCF] + self.cf.size]
+        self.cs = cb[dims[_bCS]:].view(np.float32)[:self.cs.size]
+        self.dims = dims = self.ci[:_NDIMS]
+        self.wf = self.wb[:nwf]
+        self.wq = self.wb[dims[_bWQ]:].view(np.uint32)[:nwq]
         self.no_keep = np.ones(J, np.bool_)
         self.est = est
         self.frame_key = None  # (image shape, landmarks shape, landmarks dtype) of the last accepted frame
@@ -1823,7 +1843,7 @@ class FusedSingle:
         # (the Estimate's parts of a copy of _out)
         self._s_sh, self._s_w, self._s_dir = slice(0, 3 * K), slice(3 * K, 3 * K + J), slice(3 * K + J + 1, 3 * K + J + 4)
         self._shape_sh = (3, K)
-        self._args = (self.no_keep, self.cf, self.c32, self.ci, self.wf, self.wq, self.cs)  # estimate_frame's constants
+        self._args = (self.no_keep, self.cb, self.wb)  # estimate_frame's arguments after the frame's
         self.settings = est.settings
         self.image_shape = self.lm_shape = self.lm_dtype = None  # (the frame key's parts)
 
@@ -1855,5 +1875,4 @@ class FusedSingle:
     def run(self, image: np.ndarray, landmarks: np.ndarray, keep: np.ndarray | None) -> int:
         """One frame: (H, W, 3) uint8 C-contiguous BGR (H, W >= 2), (468, >=2) float32/float64 landmarks,
         optional (J,) bool positions to use. Returns the status (-1: non-finite landmarks)."""
-        return int(estimate_frame(image, landmarks, self.no_keep if keep is None else keep, self.cf, self.c32, self.ci,
-                                  self.wf, self.wq, self.cs))
+        return int(estimate_frame(image, landmarks, self.no_keep if keep is None else keep, self.cb, self.wb))
