@@ -18,6 +18,7 @@ from __future__ import annotations
 import numpy as np
 from llvmlite import ir
 from numba import njit, types
+from numba.core import cgutils
 from numba.core.imputils import impl_ret_borrowed
 from numba.extending import intrinsic, overload
 from numba.np.arrayobj import populate_array
@@ -593,6 +594,57 @@ def _view(typingctx, arr, off, shape):
         populate_array(out, data=data, shape=dims, strides=strides, itemsize=a.itemsize, meminfo=a.meminfo,
                        parent=a.parent)
         return impl_ret_borrowed(context, builder, rt, out._getvalue())
+
+    return sig, codegen
+
+
+@intrinsic
+def _tap_words8(typingctx, flat, wq, o0, o1, o2, d):
+    """Eight taps' pixel words at once: ``wq[o0 + i]`` (i < 8) holds tap i's byte offset ``p`` into the uint8
+    image ``flat``; the 8 bytes from ``p`` (u) and from ``p + d`` (v, ``d = 3 W - 2``) are gathered and the three
+    words of the fused kernel's scalar loop written to ``wq[o0 + i]``, ``wq[o1 + i]``, ``wq[o2 + i]``: ``u``'s low
+    4 bytes, ``u``'s bytes 4-5 with ``v``'s bytes 2-3, ``v``'s bytes 4-7. The loads are the scalar loop's (the
+    caller keeps them in the image); as one ``llvm.masked.gather`` each (numba's loop over them is not vectorised:
+    LLVM cannot rule out that the image and the work array overlap), 2.4 us less for 4000 taps here."""
+    if not (isinstance(flat, types.Array) and flat.dtype == types.uint8 and flat.layout == "C"
+            and isinstance(wq, types.Array) and wq.dtype == types.uint32 and wq.layout == "C"):
+        return None
+    sig = types.void(flat, wq, o0, o1, o2, d)
+
+    def codegen(context, builder, signature, args):
+        fa = context.make_array(signature.args[0])(context, builder, args[0])
+        wa = context.make_array(signature.args[1])(context, builder, args[1])
+        i1, i32, i64 = ir.IntType(1), ir.IntType(32), ir.IntType(64)
+        v8i32, v8i64 = ir.VectorType(i32, 8), ir.VectorType(i64, 8)
+        pt = ir.PointerType()
+        vpt = ir.VectorType(pt, 8)
+        o0v, o1v, o2v, dv = [context.cast(builder, a, t, types.intp) for a, t in zip(args[2:], signature.args[2:])]
+        wbase = wa.data
+
+        def splat(x):
+            u = builder.insert_element(ir.Constant(v8i64, ir.Undefined), x, ir.Constant(i32, 0))
+            return builder.shuffle_vector(u, ir.Constant(v8i64, ir.Undefined), ir.Constant(v8i32, [0] * 8))
+
+        def c(x):
+            return ir.Constant(v8i64, [x] * 8)
+
+        p = builder.zext(builder.load(builder.bitcast(builder.gep(wbase, [o0v]), v8i32.as_pointer()), align=4), v8i64)
+        addr_u = builder.add(splat(builder.ptrtoint(fa.data, i64)), p)
+        addr_v = builder.add(addr_u, splat(dv))
+        name = "llvm.masked.gather.v8i64.v8p0" if getattr(pt, "is_opaque", True) else "llvm.masked.gather.v8i64.v8p0i64"
+        gather = cgutils.get_or_insert_function(builder.module, ir.FunctionType(v8i64, [vpt, i32, ir.VectorType(i1, 8),
+                                                                                        v8i64]), name)
+        mask = ir.Constant(ir.VectorType(i1, 8), [1] * 8)
+        undef = ir.Constant(v8i64, ir.Undefined)
+        u = builder.call(gather, [builder.inttoptr(addr_u, vpt), ir.Constant(i32, 1), mask, undef])
+        v = builder.lshr(builder.call(gather, [builder.inttoptr(addr_v, vpt), ir.Constant(i32, 1), mask, undef]), c(16))
+        w0 = builder.trunc(u, v8i32)  # B0 G0 R0 B1 (top)
+        w1 = builder.trunc(builder.or_(builder.and_(builder.lshr(u, c(32)), c(0xFFFF)),
+                                       builder.shl(builder.and_(v, c(0xFFFF)), c(16))), v8i32)  # G1 R1, B0 G0
+        w2 = builder.trunc(builder.lshr(v, c(16)), v8i32)  # R0 B1 G1 R1 (bottom)
+        for o, w in ((o0v, w0), (o1v, w1), (o2v, w2)):
+            builder.store(w, builder.bitcast(builder.gep(wbase, [o]), v8i32.as_pointer()), align=4)
+        return context.get_dummy_value()
 
     return sig, codegen
 
@@ -1425,7 +1477,11 @@ def estimate_frame(img, lm, keep, cb, wb):
             frac[t, 1, j] = np.float32(y - y0)
             pix[t, 0, j] = np.uint32(y0 * W3 + 3 * x0)  # the byte offset, replaced by the bytes below
     for t in range(5):
-        for j in range(J):
+        j0 = 0
+        while j0 + 8 <= J:  # eight taps at a time by two gathers (the same words as the loop below)
+            _tap_words8(flat, wq, 3 * t * J + j0, (3 * t + 1) * J + j0, (3 * t + 2) * J + j0, W3 - 2)
+            j0 += 8
+        for j in range(j0, J):
             p = np.int64(pix[t, 0, j])
             u = _load_u64(flat, p)  # (p + 8 <= size: the bottom row follows)
             v = _load_u64(flat, p + W3 - 2) >> np.uint64(16)  # (ends at byte p + W3 + 5)
