@@ -1448,7 +1448,7 @@ def estimate_frame(img, lm, keep, cb, wb):
     W3 = 3 * W
     inb = wq[33 * J:34 * J]  # 1 where the point's taps lie in the image
     pix = _view(wq, 0, (5, 3, J))  # each tap's bytes (below)
-    frac = _view(wq32, 20 * J, (5, 2, J))  # each tap's fx, fy
+    frac = _view(wq32, 20 * J, (6, J))  # the fractions of the taps' three x and three y (below)
     cx = lum  # (scratch until the samples are done) the points, or (PIXEL_CENTRE, radius 0) for a point with a
     cy = lv  # tap outside: every tap's offset lies in the image
     rj = lum0
@@ -1465,17 +1465,33 @@ def estimate_frame(img, lm, keep, cb, wb):
     # its 2 x 2 pixels' bytes as four 4-byte words (no branch: x0 <= W - 2 and y0 <= H - 2, so the bytes
     # p + W3 - 2 .. p + W3 + 5 lie in the image; the caller keeps the image under 2 GB): the top row's
     # B0 G0 R0 B1 and R0 B1 G1 R1, the same for the bottom
-    for t in range(5):
-        fxt = _FX[t]
-        fyt = _FY[t]
-        for j in range(J):
-            x = cx[j] + rj[j] * fxt - PIXEL_CENTRE
-            y = cy[j] + rj[j] * fyt - PIXEL_CENTRE
-            x0 = min(int(x), W - 2)
-            y0 = min(int(y), H - 2)
-            frac[t, 0, j] = np.float32(x - x0)
-            frac[t, 1, j] = np.float32(y - y0)
-            pix[t, 0, j] = np.uint32(y0 * W3 + 3 * x0)  # the byte offset, replaced by the bytes below
+    # the taps lie at three x (_FX[0:3]: 0, +1, -1 radius; taps 3 and 4 share tap 0's) and three y (_FY[0], _FY[3],
+    # _FY[4]; taps 1 and 2 share tap 0's): each x and y, its pixel and fraction computed once per position
+    fxa, fxb, fxc, fya, fyb, fyc = _FX[0], _FX[1], _FX[2], _FY[0], _FY[3], _FY[4]
+    for j in range(J):
+        xa = cx[j] + rj[j] * fxa - PIXEL_CENTRE
+        xb = cx[j] + rj[j] * fxb - PIXEL_CENTRE
+        xc = cx[j] + rj[j] * fxc - PIXEL_CENTRE
+        ya = cy[j] + rj[j] * fya - PIXEL_CENTRE
+        yb = cy[j] + rj[j] * fyb - PIXEL_CENTRE
+        yc = cy[j] + rj[j] * fyc - PIXEL_CENTRE
+        xa0 = min(int(xa), W - 2)
+        xb0 = min(int(xb), W - 2)
+        xc0 = min(int(xc), W - 2)
+        ya0 = min(int(ya), H - 2)
+        yb0 = min(int(yb), H - 2)
+        yc0 = min(int(yc), H - 2)
+        frac[0, j] = np.float32(xa - xa0)
+        frac[1, j] = np.float32(xb - xb0)
+        frac[2, j] = np.float32(xc - xc0)
+        frac[3, j] = np.float32(ya - ya0)
+        frac[4, j] = np.float32(yb - yb0)
+        frac[5, j] = np.float32(yc - yc0)
+        pix[0, 0, j] = np.uint32(ya0 * W3 + 3 * xa0)  # the byte offsets, replaced by the bytes below
+        pix[1, 0, j] = np.uint32(ya0 * W3 + 3 * xb0)
+        pix[2, 0, j] = np.uint32(ya0 * W3 + 3 * xc0)
+        pix[3, 0, j] = np.uint32(yb0 * W3 + 3 * xa0)
+        pix[4, 0, j] = np.uint32(yc0 * W3 + 3 * xa0)
     for t in range(5):
         j0 = 0
         while j0 + 8 <= J:  # eight taps at a time by two gathers (the same words as the loop below)
@@ -1493,15 +1509,15 @@ def estimate_frame(img, lm, keep, cb, wb):
     acc = _view(wq32, 30 * J, (3, J))  # B, G, R sums
     for j in range(J):
         b0, g0, r0 = np.float32(0.0), np.float32(0.0), np.float32(0.0)
-        b0, g0, r0 = _tap32(pix[0, 0, j], pix[0, 1, j], pix[0, 2, j], frac[0, 0, j], frac[0, 1, j],
+        b0, g0, r0 = _tap32(pix[0, 0, j], pix[0, 1, j], pix[0, 2, j], frac[0, j], frac[3, j],
                             b0, g0, r0)
-        b0, g0, r0 = _tap32(pix[1, 0, j], pix[1, 1, j], pix[1, 2, j], frac[1, 0, j], frac[1, 1, j],
+        b0, g0, r0 = _tap32(pix[1, 0, j], pix[1, 1, j], pix[1, 2, j], frac[1, j], frac[3, j],
                             b0, g0, r0)
-        b0, g0, r0 = _tap32(pix[2, 0, j], pix[2, 1, j], pix[2, 2, j], frac[2, 0, j], frac[2, 1, j],
+        b0, g0, r0 = _tap32(pix[2, 0, j], pix[2, 1, j], pix[2, 2, j], frac[2, j], frac[3, j],
                             b0, g0, r0)
-        b0, g0, r0 = _tap32(pix[3, 0, j], pix[3, 1, j], pix[3, 2, j], frac[3, 0, j], frac[3, 1, j],
+        b0, g0, r0 = _tap32(pix[3, 0, j], pix[3, 1, j], pix[3, 2, j], frac[0, j], frac[4, j],
                             b0, g0, r0)
-        b0, g0, r0 = _tap32(pix[4, 0, j], pix[4, 1, j], pix[4, 2, j], frac[4, 0, j], frac[4, 1, j],
+        b0, g0, r0 = _tap32(pix[4, 0, j], pix[4, 1, j], pix[4, 2, j], frac[0, j], frac[5, j],
                             b0, g0, r0)
         acc[0, j] = b0
         acc[1, j] = g0
