@@ -1109,6 +1109,55 @@ def _survivors(flo, cnt, fu, ta, ts):
     return bound, n
 
 
+@njit(cache=True, nogil=True, fastmath={"reassoc", "nsz", "contract"})
+def _screen_setup(G, yref, b, gy, Gp, W3):
+    """:func:`_screened_best`'s per-metric terms: ``gy = G yref``, ``qref = yref . gy``, ``g0ref = G[0] . yref``,
+    ``ybref = yref . b``, ``rn = |gy|``, ``g2 = min(||G||_F, max row sum of |G|)`` (>= G's largest eigenvalue),
+    ``g0n = |G[0]|``, ``bn = |b|``; the screen's float32 weights ``W3`` (G[0], b, 2 gy) and ``Gp`` (G's upper
+    triangle, the off-diagonal doubled). The sums reassociated (they vectorise; they were latency-bound scalar
+    chains): every use is a screen bound or a float32 screen term, whose error bounds (gamma_n) hold for any
+    summation order; the winner is re-scored exactly, so the result does not depend on their last bits."""
+    K = G.shape[0]
+    qref = 0.0
+    g0ref = 0.0
+    ybref = 0.0
+    rn = 0.0
+    for k in range(K):
+        rk = 0.0
+        for l in range(K):
+            rk += G[k, l] * yref[l]
+        gy[k] = rk
+        qref += yref[k] * rk
+        g0ref += G[0, k] * yref[k]
+        ybref += yref[k] * b[k]
+        rn += rk * rk
+    rn = np.sqrt(rn)
+    for k in range(K):
+        W3[0, k] = np.float32(G[0, k])
+        W3[1, k] = np.float32(b[k])
+        W3[2, k] = np.float32(2.0 * gy[k])
+        for l in range(K):
+            Gp[k, l] = np.float32(G[k, l] * (1.0 if l == k else 2.0)) if l >= k else np.float32(0.0)
+    gF = 0.0
+    for k in range(K):
+        for l in range(K):
+            gF += G[k, l] * G[k, l]
+    gF = np.sqrt(gF)
+    gR = 0.0  # the largest row sum of |G| (>= its largest eigenvalue, as ||G||_F is)
+    for k in range(K):
+        t = 0.0
+        for l in range(K):
+            t += abs(G[k, l])
+        gR = max(gR, t)
+    g2 = min(gF, gR)
+    g0n = 0.0
+    bn = 0.0
+    for k in range(K):
+        g0n += G[0, k] * G[0, k]
+        bn += b[k] * b[k]
+    return qref, g0ref, ybref, rn, g2, np.sqrt(g0n), np.sqrt(bn)
+
+
 @njit(cache=True, nogil=True, error_model="numpy")  # (divisions without a zero test: they vectorise)
 def _screened_best(DT, yref, dmax, Yex, nb, cnt, ident, G, b, ymax, Gp, W3, sc, flo, gy, Ys, GYs, cap, k0=0):
     """The best of the candidate rows ``nb[:cnt]`` of ``Yex`` (n, K) in the metric G (the first minimum of the
@@ -1142,47 +1191,9 @@ def _screened_best(DT, yref, dmax, Yex, nb, cnt, ident, G, b, ymax, Gp, W3, sc, 
         (row of Yex, or -1 when none is finite, or -2; f, a, s, the number of candidates re-scored).
     """
     K = G.shape[0]
-    qref = 0.0
-    g0ref = 0.0
-    ybref = 0.0
-    rn = 0.0
-    for k in range(K):
-        rk = 0.0
-        for l in range(K):
-            rk += G[k, l] * yref[l]
-        gy[k] = rk
-        qref += yref[k] * rk
-        g0ref += G[0, k] * yref[k]
-        ybref += yref[k] * b[k]
-        rn += rk * rk
-    rn = np.sqrt(rn)
-    for k in range(K):
-        W3[0, k] = np.float32(G[0, k])
-        W3[1, k] = np.float32(b[k])
-        W3[2, k] = np.float32(2.0 * gy[k])
-        for l in range(K):
-            Gp[k, l] = np.float32(G[k, l] * (1.0 if l == k else 2.0)) if l >= k else np.float32(0.0)
+    qref, g0ref, ybref, rn, g2, g0n, bn = _screen_setup(G, yref, b, gy, Gp, W3)
     H, Q, A0, A1, A2 = sc[0], sc[1], sc[2], sc[3], sc[4]
     _screen_sums(DT, 0 if ident else k0, cnt, Gp, W3, H, Q, A0, A1, A2, sc[5])
-    gF = 0.0
-    for k in range(K):
-        for l in range(K):
-            gF += G[k, l] * G[k, l]
-    gF = np.sqrt(gF)
-    gR = 0.0  # the largest row sum of |G| (>= its largest eigenvalue, as ||G||_F is)
-    for k in range(K):
-        t = 0.0
-        for l in range(K):
-            t += abs(G[k, l])
-        gR = max(gR, t)
-    g2 = min(gF, gR)
-    g0n = 0.0
-    bn = 0.0
-    for k in range(K):
-        g0n += G[0, k] * G[0, k]
-        bn += b[k] * b[k]
-    g0n = np.sqrt(g0n)
-    bn = np.sqrt(bn)
     # float32: a rounded sum of n products of rounded inputs is within gamma(n + 2) of the sum of the terms'
     # sizes: A0 (G[0] . d) K terms, <= dmax |G[0]|; A1 (b . d) <= dmax |b|; A2 (2 G yref . d) <= 2 dmax |G yref|;
     # Q: inner sums (<= K terms) then K products, <= gamma(2 K + 3) dmax^2 g2; the float64 parts and the exact
