@@ -539,6 +539,16 @@ def sample_landmarks(img, lut, lm, tri, bary, radius_per_spread, out, pts):
 # above 40 MB they are gathered from the fine grid's columns instead). Fine search of the demo frame at
 # fine_factor 64: 18 -> 8 us (the float32 sums 5, the bounds 1.4, the re-scores 0.3); studio frame 4.1 -> 1.7,
 # its coarse search 3.0 -> 2.5.
+#
+# Issue 12, h21c (the studio frame, all positions valid; CPU cycles of each part, medians of 3000 calls of a copy
+# of this kernel with a cycle-counter mark between the parts, main's kernel -> now): the views 2234 -> ~800
+# (:func:`_view` instead of numba's reshape helper), the landmark test 944 -> ~360 (one flat pass), the tap
+# fractions and offsets 7200 -> 4500 (each position's three x and three y once), the pixel words 13000 -> 7700
+# (:func:`_tap_words8`: two gathers per eight taps), T^T X ~11000 -> ~10000 (T^T in float64, no widening), the
+# coarse screen ~-500 (its 1 / det precomputed); the demo frame's fine search 21800 -> 18100 (:func:`_screen_setup`).
+# Left (studio): T^T X ~4.3 us, the bilinear sums 3, the words 3.2, the points 2.4 (three gathered landmarks per
+# point, scalar), the coarse search 2.6, the median 1.8, the fine search 1.8, the fractions 1.9. The kernel takes 5
+# array arguments (was 9: ~0.25 us less dispatch). Every output bit is the same as main's kernel's (440 cases).
 
 _NO_FACE_CODE = -1  # the status the fused kernel returns for non-finite landmarks (the caller says "no face")
 
