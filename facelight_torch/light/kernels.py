@@ -626,7 +626,13 @@ def _tap_words8(typingctx, flat, wq, o0, o1, o2, d):
         wa = context.make_array(signature.args[1])(context, builder, args[1])
         i1, i32, i64 = ir.IntType(1), ir.IntType(32), ir.IntType(64)
         v8i32, v8i64 = ir.VectorType(i32, 8), ir.VectorType(i64, 8)
-        pt = ir.PointerType()
+        try:  # an opaque pointer (llvmlite >= 0.44), else a typed one (the intrinsic's name follows)
+            pt = ir.PointerType()
+            opaque = getattr(pt, "is_opaque", False)
+        except TypeError:
+            opaque = False
+        if not opaque:
+            pt = i64.as_pointer()
         vpt = ir.VectorType(pt, 8)
         o0v, o1v, o2v, dv = [context.cast(builder, a, t, types.intp) for a, t in zip(args[2:], signature.args[2:])]
         wbase = wa.data
@@ -641,7 +647,7 @@ def _tap_words8(typingctx, flat, wq, o0, o1, o2, d):
         p = builder.zext(builder.load(builder.bitcast(builder.gep(wbase, [o0v]), v8i32.as_pointer()), align=4), v8i64)
         addr_u = builder.add(splat(builder.ptrtoint(fa.data, i64)), p)
         addr_v = builder.add(addr_u, splat(dv))
-        name = "llvm.masked.gather.v8i64.v8p0" if getattr(pt, "is_opaque", True) else "llvm.masked.gather.v8i64.v8p0i64"
+        name = "llvm.masked.gather.v8i64.v8p0" if opaque else "llvm.masked.gather.v8i64.v8p0i64"
         gather = cgutils.get_or_insert_function(builder.module, ir.FunctionType(v8i64, [vpt, i32, ir.VectorType(i1, 8),
                                                                                         v8i64]), name)
         mask = ir.Constant(ir.VectorType(i1, 8), [1] * 8)
