@@ -7,6 +7,7 @@ import dataclasses
 import math
 
 import numpy as np
+import pytest
 from numba import njit
 
 from facelight_torch.light import kernels as KK
@@ -62,14 +63,19 @@ def test_short_cut_is_cleared_by_assignments():
     assert m._fast is None
 
 
-def test_short_cut_skipped_for_other_frames():
-    """A visibility mask, other landmark dtypes and non-contiguous images take the full path (same results)."""
+def test_short_cut_with_other_frames():
+    """A visibility mask (bool array: the short cut; a list: the full path), other landmark dtypes and
+    non-contiguous images give the full path's results; a wrong mask is still an error."""
     m = FaceLightModel.load(default_model_path()).one_pass()
     img, lm = _shaded(seed=10), _face()
     m.estimate_image(img, lm)
     keep = np.random.default_rng(0).random(m.num_points) > 0.2
     fresh = FaceLightModel.load(default_model_path()).one_pass()
-    _same(m.estimate_image(img, lm, keep), fresh.estimate_image(img, lm, keep))
+    want = fresh.estimate_image(img, lm, keep)
+    _same(m.estimate_image(img, lm, keep), want)
+    _same(m.estimate_image(img, lm, list(keep)), want)
+    with pytest.raises(ValueError, match="visible"):
+        m.estimate_image(img, lm, keep[:10])
     _same(m.estimate_image(img, lm.astype(np.float32)), fresh.estimate_image(img, lm.astype(np.float32)))
     f_img = np.asfortranarray(img)
     _same(m.estimate_image(f_img, lm), fresh.estimate_image(f_img, lm))

@@ -1942,7 +1942,6 @@ class FusedSingle:
         # (the Estimate's parts of a copy of _out)
         self._s_sh, self._s_w, self._s_dir = slice(0, 3 * K), slice(3 * K, 3 * K + J), slice(3 * K + J + 1, 3 * K + J + 4)
         self._shape_sh = (3, K)
-        self._args = (self.no_keep, self.cb, self.wb)  # estimate_frame's arguments after the frame's
         self.settings = est.settings
         self.image_shape = self.lm_shape = self.lm_dtype = None  # (the frame key's parts)
 
@@ -1966,10 +1965,11 @@ class FusedSingle:
             reason += f" ({int(self.weights.sum())} of {self.J})"
         return Estimate.unusable(3, self.K, reason)
 
-    def run_estimate(self, image: np.ndarray, landmarks: np.ndarray):
-        """:meth:`estimate` of :meth:`run` ``(image, landmarks, None)`` with the estimator's directionless prior,
+    def run_estimate(self, image: np.ndarray, landmarks: np.ndarray, keep: np.ndarray | None = None):
+        """:meth:`estimate` of :meth:`run` ``(image, landmarks, keep)`` with the estimator's directionless prior,
         for a frame whose checks the caller has made (``FaceLightModel.estimate_image``'s per-frame short cut)."""
-        return self.estimate(estimate_frame(image, landmarks, *self._args), self.settings.directionless_direction)
+        return self.estimate(estimate_frame(image, landmarks, self.no_keep if keep is None else keep, self.cb, self.wb),
+                             self.settings.directionless_direction)
 
     def run(self, image: np.ndarray, landmarks: np.ndarray, keep: np.ndarray | None) -> int:
         """One frame: (H, W, 3) uint8 C-contiguous BGR (H, W >= 2), (468, >=2) float32/float64 landmarks,

@@ -40,6 +40,7 @@ from facelight_torch.light.sh_numpy import degree_of
 
 _NDARRAY = np.ndarray
 _UINT8 = np.dtype(np.uint8)
+_BOOL = np.dtype(np.bool_)
 
 __all__ = ["FaceLightModel", "FORMAT_VERSION", "default_model_path", "image_to_float", "sample_images"]
 
@@ -231,12 +232,14 @@ class FaceLightModel:
         (gamma 1) runs as one compiled call (:class:`facelight_torch.light.kernels.FusedSingle`: sampling and
         solve, no per-call allocation but the returned arrays); anything else samples, then solves."""
         f = self._fast  # (set by the full path below for a frame it ran as one fused pass, cleared by assignments)
-        if (f is not None and visible is None and type(image) is _NDARRAY and type(landmarks) is _NDARRAY
+        if (f is not None and type(image) is _NDARRAY and type(landmarks) is _NDARRAY
                 and image.dtype is _UINT8 and image.shape == f.image_shape and landmarks.shape == f.lm_shape
-                and landmarks.dtype is f.lm_dtype and image.flags.c_contiguous):
+                and landmarks.dtype is f.lm_dtype and image.flags.c_contiguous
+                and (visible is None or (type(visible) is _NDARRAY and visible.dtype is _BOOL
+                                         and visible.shape == f.weights.shape))):
             # the same model state and frame layout as that frame's: the checks below would take the same path
             with self._fused_lock:
-                return f.run_estimate(image, landmarks)
+                return f.run_estimate(image, landmarks, visible)
         if not isinstance(image, np.ndarray) or image.dtype != np.uint8:
             raise TypeError(f"image must be a uint8 numpy array, got {getattr(image, 'dtype', type(image).__name__)}")
         return estimate_without_pull(self._estimate_once, self.pull if self.use_pull else None, image, landmarks,
