@@ -18,7 +18,10 @@ from __future__ import annotations
 import numpy as np
 from llvmlite import ir
 from numba import njit, types
-from numba.extending import intrinsic
+from numba.core import cgutils
+from numba.core.imputils import impl_ret_borrowed
+from numba.extending import intrinsic, overload
+from numba.np.arrayobj import populate_array
 from numba.np.arraymath import _median_inner  # np.median's own selection, callable in place
 
 from facelight_torch.camera import PIXEL_CENTRE
@@ -511,10 +514,9 @@ def sample_landmarks(img, lut, lm, tri, bary, radius_per_spread, out, pts):
 # its rows, the coarse grid's Y b five rows per pass, the fine candidates without their padding repeats (the
 # fine grid's rows ordered by their nearest coarse direction, so a candidate list reads a few contiguous runs),
 # the missing rows' Gram matrix from one gathered copy, no allocation (all buffers are slices of preallocated
-# work arrays), and every constant packed into a few flat arrays (a compiled call costs about 0.1 us per array
-# argument; the kernel takes 9, the float32 screen's constants the ninth; T and T^T, whose entries are float32
-# values, packed as float32: half the bytes, the same float64 arithmetic). :class:`FusedSingle` owns the packing
-# and the buffers.
+# work arrays), every constant packed into one flat buffer and the work arrays into another (a compiled call
+# costs about 0.06 us per array argument: the kernel takes 5), their views built in place (:func:`_view`: no
+# reshape helper per view). :class:`FusedSingle` owns the packing and the buffers.
 #
 # Where the time goes (issue 12 round 8, h19c; a copy of the kernel returning after each part, A/B interleaved
 # against the previous kernel, the 10th percentile of 600 calls, load 3.5; demo frame: 66 of 800 positions
@@ -537,13 +539,25 @@ def sample_landmarks(img, lut, lm, tri, bary, radius_per_spread, out, pts):
 # above 40 MB they are gathered from the fine grid's columns instead). Fine search of the demo frame at
 # fine_factor 64: 18 -> 8 us (the float32 sums 5, the bounds 1.4, the re-scores 0.3); studio frame 4.1 -> 1.7,
 # its coarse search 3.0 -> 2.5.
+#
+# Issue 12, h21c (the studio frame, all positions valid; CPU cycles of each part, medians of 3000 calls of a copy
+# of this kernel with a cycle-counter mark between the parts, main's kernel -> now): the views 2234 -> ~800
+# (:func:`_view` instead of numba's reshape helper), the landmark test 944 -> ~360 (one flat pass), the tap
+# fractions and offsets 7200 -> 4500 (each position's three x and three y once), the pixel words 13000 -> 7700
+# (:func:`_tap_words8`: two gathers per eight taps), T^T X ~11000 -> ~10000 (T^T in float64, no widening), the
+# coarse screen ~-500 (its 1 / det precomputed); the demo frame's fine search 21800 -> 18100 (:func:`_screen_setup`).
+# Left (studio): T^T X ~4.3 us, the bilinear sums 3, the words 3.2, the points 2.4 (three gathered landmarks per
+# point, scalar), the coarse search 2.6, the median 1.8, the fine search 1.8, the fractions 1.9. The kernel takes 5
+# array arguments (was 9: ~0.25 us less dispatch). Every output bit is the same as main's kernel's (440 cases).
 
 _NO_FACE_CODE = -1  # the status the fused kernel returns for non-finite landmarks (the caller says "no face")
 
-# dims[]: sizes, then offsets into the float64 constants cf, the int64 constants ci and the float64 work wf
+# dims[]: sizes, then offsets into the float64 constants cf, the int64 constants ci and the float64 work wf; the
+# _b* entries: where cf, cs start in the one constants buffer and wq in the one work buffer (float64 units)
 (_J, _K, _D, _F, _NB, _KTOP, _oT, _oTt, _oSP, _oG, _oY, _oYT, _oCO, _oYF, _oFI, _oRD, _oBA, _oPA, _oTRI, _oNB,
  _oCNT, _wSH, _wW, _wRES, _wPTS, _wLUM, _wLV, _wL0, _wI, _wB4, _wG, _wA, _wE, _wYB, _wV1, _wV2,
- _wV3, _wACC, _wFLO, _wWTS, _oYF32, _oYD32, _oFB, _NBP, _oDM, _oZ, _oFQ, _K0, _NDIMS) = range(49)
+ _wV3, _wACC, _wFLO, _wWTS, _oYF32, _oYD32, _oFB, _NBP, _oDM, _oZ, _oFQ, _K0, _oIF, _bCF, _bCS, _bWQ,
+ _NDIMS) = range(53)
 _BLOCK_BYTES = 40 << 20  # the per-coarse-direction float32 candidate blocks up to this size (else gathered)
 # params (cf[_oPA:]): saturation, black level, min valid fraction, noise sigma, lam_ref, radius per spread, luma,
 # the largest norm of a grid direction's SH row (the float32 screen's bound)
@@ -561,6 +575,92 @@ def _load_u64(typingctx, arr, idx):
         ary = context.make_array(signature.args[0])(context, builder, args[0])
         ptr = builder.gep(ary.data, [args[1]])
         return builder.load(builder.bitcast(ptr, ir.IntType(64).as_pointer()), align=1)
+
+    return sig, codegen
+
+
+@intrinsic
+def _view(typingctx, arr, off, shape):
+    """``arr.reshape(-1)[off:off + prod(shape)].reshape(shape)`` of a C-contiguous array, as a C-contiguous view
+    built in place: numba's reshape calls a helper per view (about 60 cycles; the fused kernel makes ~30 per
+    frame). No bounds test: the caller's offsets and sizes lie in the array (:class:`FusedSingle` packs them)."""
+    if not (isinstance(arr, types.Array) and arr.layout == "C"
+            and isinstance(shape, types.BaseTuple) and all(isinstance(t, types.Integer) for t in shape)):
+        return None
+    rt = arr.copy(ndim=len(shape), layout="C")
+    sig = rt(arr, off, shape)
+
+    def codegen(context, builder, signature, args):
+        aty, oty, sty = signature.args
+        a = context.make_array(aty)(context, builder, args[0])
+        out = context.make_array(rt)(context, builder)
+        intp = context.get_value_type(types.intp)
+        dims = [context.cast(builder, builder.extract_value(args[2], i), sty[i], types.intp) for i in range(len(sty))]
+        item = ir.Constant(intp, context.get_abi_sizeof(context.get_data_type(aty.dtype)))
+        strides = [item]
+        for d in dims[:0:-1]:
+            strides.insert(0, builder.mul(strides[0], d))
+        data = builder.gep(a.data, [context.cast(builder, args[1], oty, types.intp)])
+        populate_array(out, data=data, shape=dims, strides=strides, itemsize=a.itemsize, meminfo=a.meminfo,
+                       parent=a.parent)
+        return impl_ret_borrowed(context, builder, rt, out._getvalue())
+
+    return sig, codegen
+
+
+@intrinsic
+def _tap_words8(typingctx, flat, wq, o0, o1, o2, d):
+    """Eight taps' pixel words at once: ``wq[o0 + i]`` (i < 8) holds tap i's byte offset ``p`` into the uint8
+    image ``flat``; the 8 bytes from ``p`` (u) and from ``p + d`` (v, ``d = 3 W - 2``) are gathered and the three
+    words of the fused kernel's scalar loop written to ``wq[o0 + i]``, ``wq[o1 + i]``, ``wq[o2 + i]``: ``u``'s low
+    4 bytes, ``u``'s bytes 4-5 with ``v``'s bytes 2-3, ``v``'s bytes 4-7. The loads are the scalar loop's (the
+    caller keeps them in the image); as one ``llvm.masked.gather`` each (numba's loop over them is not vectorised:
+    LLVM cannot rule out that the image and the work array overlap), 2.4 us less for 4000 taps here."""
+    if not (isinstance(flat, types.Array) and flat.dtype == types.uint8 and flat.layout == "C"
+            and isinstance(wq, types.Array) and wq.dtype == types.uint32 and wq.layout == "C"):
+        return None
+    sig = types.void(flat, wq, o0, o1, o2, d)
+
+    def codegen(context, builder, signature, args):
+        fa = context.make_array(signature.args[0])(context, builder, args[0])
+        wa = context.make_array(signature.args[1])(context, builder, args[1])
+        i1, i32, i64 = ir.IntType(1), ir.IntType(32), ir.IntType(64)
+        v8i32, v8i64 = ir.VectorType(i32, 8), ir.VectorType(i64, 8)
+        try:  # an opaque pointer (llvmlite >= 0.44), else a typed one (the intrinsic's name follows)
+            pt = ir.PointerType()
+            opaque = getattr(pt, "is_opaque", False)
+        except TypeError:
+            opaque = False
+        if not opaque:
+            pt = i64.as_pointer()
+        vpt = ir.VectorType(pt, 8)
+        o0v, o1v, o2v, dv = [context.cast(builder, a, t, types.intp) for a, t in zip(args[2:], signature.args[2:])]
+        wbase = wa.data
+
+        def splat(x):
+            u = builder.insert_element(ir.Constant(v8i64, ir.Undefined), x, ir.Constant(i32, 0))
+            return builder.shuffle_vector(u, ir.Constant(v8i64, ir.Undefined), ir.Constant(v8i32, [0] * 8))
+
+        def c(x):
+            return ir.Constant(v8i64, [x] * 8)
+
+        p = builder.zext(builder.load(builder.bitcast(builder.gep(wbase, [o0v]), v8i32.as_pointer()), align=4), v8i64)
+        addr_u = builder.add(splat(builder.ptrtoint(fa.data, i64)), p)
+        addr_v = builder.add(addr_u, splat(dv))
+        name = "llvm.masked.gather.v8i64.v8p0" if opaque else "llvm.masked.gather.v8i64.v8p0i64"
+        gather = cgutils.get_or_insert_function(builder.module, ir.FunctionType(v8i64, [vpt, i32, ir.VectorType(i1, 8),
+                                                                                        v8i64]), name)
+        mask = ir.Constant(ir.VectorType(i1, 8), [1] * 8)
+        undef = ir.Constant(v8i64, ir.Undefined)
+        u = builder.call(gather, [builder.inttoptr(addr_u, vpt), ir.Constant(i32, 1), mask, undef])
+        v = builder.lshr(builder.call(gather, [builder.inttoptr(addr_v, vpt), ir.Constant(i32, 1), mask, undef]), c(16))
+        w0 = builder.trunc(u, v8i32)  # B0 G0 R0 B1 (top)
+        w1 = builder.trunc(builder.or_(builder.and_(builder.lshr(u, c(32)), c(0xFFFF)),
+                                       builder.shl(builder.and_(v, c(0xFFFF)), c(16))), v8i32)  # G1 R1, B0 G0
+        w2 = builder.trunc(builder.lshr(v, c(16)), v8i32)  # R0 B1 G1 R1 (bottom)
+        for o, w in ((o0v, w0), (o1v, w1), (o2v, w2)):
+            builder.store(w, builder.bitcast(builder.gep(wbase, [o]), v8i32.as_pointer()), align=4)
+        return context.get_dummy_value()
 
     return sig, codegen
 
@@ -650,6 +750,30 @@ def _dot3x5(A, k0, X, n, out):
     out[1, k0 + 2], out[2, k0 + 2], out[3, k0 + 2] = s20, s21, s22
     out[1, k0 + 3], out[2, k0 + 3], out[3, k0 + 3] = s30, s31, s32
     out[1, k0 + 4], out[2, k0 + 4], out[3, k0 + 4] = s40, s41, s42
+
+
+def _finite_xy(lm):
+    """True when the first two columns of (N, >= 2) landmarks ``lm`` are finite (compiled: :func:`_all_finite2`;
+    C-contiguous (N, 2) ones as one flat pass, which vectorises)."""
+    return bool(np.isfinite(lm[:, :2]).all())
+
+
+@overload(_finite_xy, jit_options={"nogil": True})
+def _finite_xy_impl(lm):
+    if isinstance(lm, types.Array) and lm.ndim == 2 and lm.layout == "C":
+        def impl(lm):
+            n2 = 2 * lm.shape[0]
+            if lm.shape[1] != 2:
+                return _all_finite2(lm)
+            flat = _view(lm, 0, (n2,))
+            n = 0
+            for i in range(n2):
+                n += abs(flat[i]) < np.inf
+            return n == n2
+    else:
+        def impl(lm):
+            return _all_finite2(lm)
+    return impl
 
 
 @njit(cache=True, nogil=True)
@@ -962,7 +1086,14 @@ def _pair_floor(g00, q, g0, b0, yb, f_a):
     definite (the candidate survives). Branch-free, so the callers' loops vectorise."""
     det = g00 * q - g0 * g0
     pd = det > 0.0
-    inv = 1.0 / (det if pd else 1.0)
+    return _pair_floor_inv(g00, q, g0, b0, yb, f_a, 1.0 / (det if pd else 1.0) if pd else -1.0)
+
+
+@njit(cache=True, nogil=True, inline="always", error_model="numpy")
+def _pair_floor_inv(g00, q, g0, b0, yb, f_a, inv):
+    """:func:`_pair_floor` with the metric's ``1 / (g00 q - g0^2)`` given (``inv``; -1 where that is not positive:
+    a fixed metric's terms, precomputed per direction, save the division)."""
+    pd = inv > 0.0
     a = (q * b0 - g0 * yb) * inv
     s = (g00 * yb - g0 * b0) * inv
     yp = max(yb, 0.0)
@@ -992,6 +1123,55 @@ def _survivors(flo, cnt, fu, ta, ts):
     for i in range(cnt):
         n += 1 if flo[i] <= bound else 0
     return bound, n
+
+
+@njit(cache=True, nogil=True, fastmath={"reassoc", "nsz", "contract"})
+def _screen_setup(G, yref, b, gy, Gp, W3):
+    """:func:`_screened_best`'s per-metric terms: ``gy = G yref``, ``qref = yref . gy``, ``g0ref = G[0] . yref``,
+    ``ybref = yref . b``, ``rn = |gy|``, ``g2 = min(||G||_F, max row sum of |G|)`` (>= G's largest eigenvalue),
+    ``g0n = |G[0]|``, ``bn = |b|``; the screen's float32 weights ``W3`` (G[0], b, 2 gy) and ``Gp`` (G's upper
+    triangle, the off-diagonal doubled). The sums reassociated (they vectorise; they were latency-bound scalar
+    chains): every use is a screen bound or a float32 screen term, whose error bounds (gamma_n) hold for any
+    summation order; the winner is re-scored exactly, so the result does not depend on their last bits."""
+    K = G.shape[0]
+    qref = 0.0
+    g0ref = 0.0
+    ybref = 0.0
+    rn = 0.0
+    for k in range(K):
+        rk = 0.0
+        for l in range(K):
+            rk += G[k, l] * yref[l]
+        gy[k] = rk
+        qref += yref[k] * rk
+        g0ref += G[0, k] * yref[k]
+        ybref += yref[k] * b[k]
+        rn += rk * rk
+    rn = np.sqrt(rn)
+    for k in range(K):
+        W3[0, k] = np.float32(G[0, k])
+        W3[1, k] = np.float32(b[k])
+        W3[2, k] = np.float32(2.0 * gy[k])
+        for l in range(K):
+            Gp[k, l] = np.float32(G[k, l] * (1.0 if l == k else 2.0)) if l >= k else np.float32(0.0)
+    gF = 0.0
+    for k in range(K):
+        for l in range(K):
+            gF += G[k, l] * G[k, l]
+    gF = np.sqrt(gF)
+    gR = 0.0  # the largest row sum of |G| (>= its largest eigenvalue, as ||G||_F is)
+    for k in range(K):
+        t = 0.0
+        for l in range(K):
+            t += abs(G[k, l])
+        gR = max(gR, t)
+    g2 = min(gF, gR)
+    g0n = 0.0
+    bn = 0.0
+    for k in range(K):
+        g0n += G[0, k] * G[0, k]
+        bn += b[k] * b[k]
+    return qref, g0ref, ybref, rn, g2, np.sqrt(g0n), np.sqrt(bn)
 
 
 @njit(cache=True, nogil=True, error_model="numpy")  # (divisions without a zero test: they vectorise)
@@ -1027,47 +1207,9 @@ def _screened_best(DT, yref, dmax, Yex, nb, cnt, ident, G, b, ymax, Gp, W3, sc, 
         (row of Yex, or -1 when none is finite, or -2; f, a, s, the number of candidates re-scored).
     """
     K = G.shape[0]
-    qref = 0.0
-    g0ref = 0.0
-    ybref = 0.0
-    rn = 0.0
-    for k in range(K):
-        rk = 0.0
-        for l in range(K):
-            rk += G[k, l] * yref[l]
-        gy[k] = rk
-        qref += yref[k] * rk
-        g0ref += G[0, k] * yref[k]
-        ybref += yref[k] * b[k]
-        rn += rk * rk
-    rn = np.sqrt(rn)
-    for k in range(K):
-        W3[0, k] = np.float32(G[0, k])
-        W3[1, k] = np.float32(b[k])
-        W3[2, k] = np.float32(2.0 * gy[k])
-        for l in range(K):
-            Gp[k, l] = np.float32(G[k, l] * (1.0 if l == k else 2.0)) if l >= k else np.float32(0.0)
+    qref, g0ref, ybref, rn, g2, g0n, bn = _screen_setup(G, yref, b, gy, Gp, W3)
     H, Q, A0, A1, A2 = sc[0], sc[1], sc[2], sc[3], sc[4]
     _screen_sums(DT, 0 if ident else k0, cnt, Gp, W3, H, Q, A0, A1, A2, sc[5])
-    gF = 0.0
-    for k in range(K):
-        for l in range(K):
-            gF += G[k, l] * G[k, l]
-    gF = np.sqrt(gF)
-    gR = 0.0  # the largest row sum of |G| (>= its largest eigenvalue, as ||G||_F is)
-    for k in range(K):
-        t = 0.0
-        for l in range(K):
-            t += abs(G[k, l])
-        gR = max(gR, t)
-    g2 = min(gF, gR)
-    g0n = 0.0
-    bn = 0.0
-    for k in range(K):
-        g0n += G[0, k] * G[0, k]
-        bn += b[k] * b[k]
-    g0n = np.sqrt(g0n)
-    bn = np.sqrt(bn)
     # float32: a rounded sum of n products of rounded inputs is within gamma(n + 2) of the sum of the terms'
     # sizes: A0 (G[0] . d) K terms, <= dmax |G[0]|; A1 (b . d) <= dmax |b|; A2 (2 G yref . d) <= 2 dmax |G yref|;
     # Q: inner sums (<= K terms) then K products, <= gamma(2 K + 3) dmax^2 g2; the float64 parts and the exact
@@ -1194,12 +1336,13 @@ def _screened_best_full(DT, yref, dmax, Yex, nb, cnt, FQ, g00, b, ymax, w32, sc,
 
 
 @njit(cache=True, nogil=True, error_model="numpy")  # (divisions without a zero test: they vectorise)
-def _screened_coarse(Y32T, YT, b, g00, YG0, yGy, inv_det, inv_yy, ymax, w32, A, flo, cap):
+def _screened_coarse(Y32T, YT, b, g00, YG0, yGy, inv_det, inv_yy, ymax, w32, A, flo, cap, inv_floor=None):
     """:func:`_coarse_pre`'s search (the first minimum over the D coarse directions with the all-valid metric's
     precomputed terms) by a float32 screen of ``Y b`` (``Y32T`` (K, D) float32; :func:`_screened_best_full`'s
     bound) and an exact re-score of the survivors with :func:`_coarse_pre`'s own arithmetic (``y . b`` summed in
     row order, the same case analysis), in direction order. ``w32`` (K,), ``A`` (>= D,) float32 and ``flo``
-    (>= D,) scratch. Returns (direction or -2 when more than ``cap`` survive, f, a, s, number re-scored)."""
+    (>= D,) scratch; ``inv_floor`` (D,) optional, :func:`_pair_floor_inv`'s ``inv`` of each direction (computed
+    here when None). Returns (direction or -2 when more than ``cap`` survive, f, a, s, number re-scored)."""
     K, D = YT.shape
     bn = 0.0
     for k in range(K):
@@ -1215,7 +1358,10 @@ def _screened_coarse(Y32T, YT, b, g00, YG0, yGy, inv_det, inv_yy, ymax, w32, A, 
         q = yGy[i]
         g0 = YG0[i]
         yb = np.float64(A[i]) + e_b
-        flo[i] = _pair_floor(g00, q, g0, b0, yb, f_a)
+        if inv_floor is None:
+            flo[i] = _pair_floor(g00, q, g0, b0, yb, f_a)
+        else:
+            flo[i] = _pair_floor_inv(g00, q, g0, b0, yb, f_a, inv_floor[i])
     m = _first_min(flo, D)
     if m < 0 or not g00 * yGy[m] - YG0[m] * YG0[m] > 0.0:
         return -2, np.inf, 0.0, 0.0, 0
@@ -1237,49 +1383,54 @@ def _screened_coarse(Y32T, YT, b, g00, YG0, yGy, inv_det, inv_yy, ymax, w32, A, 
 
 
 @njit(cache=True, nogil=True)
-def estimate_frame(img, lm, keep, cf, c32, ci, wf, wq, cs):
+def estimate_frame(img, lm, keep, cb, wb):
     """One BGR uint8 frame and its landmarks -> the ``single`` estimate (see the block comment above).
 
     Args:
         img: (H, W, 3) uint8 C-contiguous, H, W >= 2, under 2 GB (the linear table: the model's gamma is 1).
         lm: (468, >=2) landmarks, float32 or float64. keep: (J,) bool (False positions are missing, as NaN
             samples; all True for none).
-        cf, c32, ci: the packed constants (:class:`FusedSingle`: float64; T and T^T, whose entries are float32
-            values, as float32 (half the bytes a frame reads; the arithmetic is the same, in float64); int64,
-            starting with the sizes and offsets). wf, wq: float64 and uint32 work arrays. cs: float32 constants (the
-            fine and coarse grids' SH rows, for the float32 screen of :func:`_screened_best`).
+        cb: the packed constants (:class:`FusedSingle`), one float64 buffer (a compiled call costs about 0.06 us
+            per array argument) holding ``ci`` (int64, starting with the sizes and offsets), ``cf`` (float64) and
+            ``cs`` (float32: the fine and coarse grids' SH rows, for the float32 screens of :func:`_screened_best`).
+        wb: the work buffer, float64 ``wf`` then uint32 ``wq``.
 
     Returns:
         the status (:data:`facelight_torch.light.core.STATUS`, or -1 for non-finite landmarks); the results are
         in ``wf``: sh (3, K) rows R, G, B, weights (J,), [status, d_x, d_y, d_z, intensity, ambient, confidence,
         rms], the points (J, 2).
     """
+    ci = cb.view(np.int64)
     dims = ci  # (the sizes and offsets lead the int64 constants)
+    cf = cb[dims[_bCF]:]
+    cs = cb[dims[_bCS]:].view(np.float32)
+    wf = wb
+    wq = wb[dims[_bWQ]:].view(np.uint32)
     J, K, D, F, NB = dims[_J], dims[_K], dims[_D], dims[_F], dims[_NB]
-    T = c32[dims[_oT]:dims[_oT] + J * K].reshape((J, K))  # (float32 values: widened where read)
+    T = _view(cf, dims[_oT], (J, K))
     sqrt_p = cf[dims[_oSP]:dims[_oSP] + J]
-    G_full = cf[dims[_oG]:dims[_oG] + K * K].reshape((K, K))
-    Ydirs = cf[dims[_oY]:dims[_oY] + D * K].reshape((D, K))
-    YT = cf[dims[_oYT]:dims[_oYT] + K * D].reshape((K, D))
-    co = cf[dims[_oCO]:dims[_oCO] + 4 * D].reshape((4, D))
-    Yfine = cf[dims[_oYF]:dims[_oYF] + F * K].reshape((F, K))
-    fi = cf[dims[_oFI]:dims[_oFI] + 2 * F].reshape((2, F))
+    G_full = _view(cf, dims[_oG], (K, K))
+    Ydirs = _view(cf, dims[_oY], (D, K))
+    YT = _view(cf, dims[_oYT], (K, D))
+    co = _view(cf, dims[_oCO], (4, D))
+    Yfine = _view(cf, dims[_oYF], (F, K))
+    fi = _view(cf, dims[_oFI], (2, F))
     ridge_diag = cf[dims[_oRD]:dims[_oRD] + K]
-    bary = cf[dims[_oBA]:dims[_oBA] + 3 * J].reshape((J, 3))
+    bary = _view(cf, dims[_oBA], (J, 3))
     par = cf[dims[_oPA]:dims[_oPA] + _PAR]
-    tri = ci[dims[_oTRI]:dims[_oTRI] + 3 * J].reshape((J, 3))
-    fine_nb = ci[dims[_oNB]:dims[_oNB] + D * NB].reshape((D, NB))
+    tri = _view(ci, dims[_oTRI], (J, 3))
+    fine_nb = _view(ci, dims[_oNB], (D, NB))
     fine_cnt = ci[dims[_oCNT]:dims[_oCNT] + D]
-    out_sh = wf[dims[_wSH]:dims[_wSH] + 3 * K].reshape((3, K))
+    out_sh = _view(wf, dims[_wSH], (3, K))
     out_w = wf[dims[_wW]:dims[_wW] + J]
     res = wf[dims[_wRES]:dims[_wRES] + 8]
-    pts = wf[dims[_wPTS]:dims[_wPTS] + 2 * J].reshape((J, 2))
+    pts = _view(wf, dims[_wPTS], (J, 2))
     lum = wf[dims[_wLUM]:dims[_wLUM] + J]
     lv = wf[dims[_wLV]:dims[_wLV] + J]
-    I = wf[dims[_wI]:dims[_wI] + 3 * J].reshape((3, J))  # the samples, RGB rows
-    B4 = wf[dims[_wB4]:dims[_wB4] + 4 * K].reshape((4, K))
-    G = wf[dims[_wG]:dims[_wG] + K * K].reshape((K, K))
-    A = wf[dims[_wA]:dims[_wA] + K * K].reshape((K, K))
+    I = _view(wf, dims[_wI], (3, J))  # the samples, RGB rows
+    B4 = _view(wf, dims[_wB4], (4, K))
+    G = _view(wf, dims[_wG], (K, K))
+    A = _view(wf, dims[_wA], (K, K))
     E = wf[dims[_wE]:dims[_wE] + K]
     yb_all = wf[dims[_wYB]:dims[_wYB] + D]
     v1 = wf[dims[_wV1]:dims[_wV1] + K]
@@ -1288,26 +1439,27 @@ def estimate_frame(img, lm, keep, cf, c32, ci, wf, wq, cs):
     lum0 = wf[dims[_wL0]:dims[_wL0] + J]
     flo = wf[dims[_wFLO]:dims[_wFLO] + max(D, NB)]
     NBP = dims[_NBP]  # the candidate blocks' padded width (0: no blocks, the candidates gathered)
-    blocks = cs[dims[_oFB]:dims[_oFB] + D * K * NBP].reshape((D, K, NBP))
-    YdT32 = cs[dims[_oYD32]:dims[_oYD32] + K * D].reshape((K, D))
-    Yfine32T = cs[dims[_oYF32]:dims[_oYF32] + (K * F if NBP == 0 else 0)]
+    blocks = _view(cs, dims[_oFB], (D, K, NBP))
+    YdT32 = _view(cs, dims[_oYD32], (K, D))
     dmax = cf[dims[_oDM]:dims[_oDM] + D]  # the blocks' largest column norms
     zeroK = cf[dims[_oZ]:dims[_oZ] + K]
-    fq = cf[dims[_oFQ]:dims[_oFQ] + D * 2 * NBP].reshape((D, 2, NBP))  # the blocks' candidates' (YG0, yGy)
+    fq = _view(cf, dims[_oFQ], (D, 2, NBP))  # the blocks' candidates' (YG0, yGy)
+    inv_floor = cf[dims[_oIF]:dims[_oIF] + D]  # the coarse screen's 1 / det per direction (all-valid metric)
     nm = max(NB, D)  # (the screen's float32 scratch, once the taps are spent)
+    wq32 = wq.view(np.float32)
     o = J
-    Gp32 = wq[o:o + K * K].view(np.float32).reshape((K, K))
+    Gp32 = _view(wq32, o, (K, K))
     o += K * K
-    Wr3 = wq[o:o + 3 * K].view(np.float32).reshape((3, K))
+    Wr3 = _view(wq32, o, (3, K))
     o += 3 * K
-    scr = wq[o:o + 6 * nm].view(np.float32).reshape((6, nm))
+    scr = _view(wq32, o, (6, nm))
     o += 6 * nm
-    YTg = wq[o:o + K * NB].view(np.float32).reshape((K, NB))
+    YTg = _view(wq32, o, (K, NB))
     saturation, black_level, min_valid_fraction, noise_sigma, lam_ref = par[0], par[1], par[2], par[3], par[4]
     for i in range(8):
         res[i] = 0.0
     res[7] = np.nan
-    if not _all_finite2(lm):
+    if not _finite_xy(lm):
         res[0] = _NO_FACE_CODE
         return _NO_FACE_CODE
 
@@ -1322,9 +1474,8 @@ def estimate_frame(img, lm, keep, cf, c32, ci, wf, wq, cs):
     flat = img.reshape(-1)
     W3 = 3 * W
     inb = wq[33 * J:34 * J]  # 1 where the point's taps lie in the image
-    pix = wq[0:15 * J].reshape((5, 3, J))  # each tap's bytes (below)
-    frac = wq[20 * J:30 * J].view(np.float32).reshape((5, 2, J))  # each tap's fx, fy
-    spare = wf[dims[_wWTS]:]  # the scratch slot (the last one)
+    pix = _view(wq, 0, (5, 3, J))  # each tap's bytes (below)
+    frac = _view(wq32, 20 * J, (6, J))  # the fractions of the taps' three x and three y (below)
     cx = lum  # (scratch until the samples are done) the points, or (PIXEL_CENTRE, radius 0) for a point with a
     cy = lv  # tap outside: every tap's offset lies in the image
     rj = lum0
@@ -1341,19 +1492,39 @@ def estimate_frame(img, lm, keep, cf, c32, ci, wf, wq, cs):
     # its 2 x 2 pixels' bytes as four 4-byte words (no branch: x0 <= W - 2 and y0 <= H - 2, so the bytes
     # p + W3 - 2 .. p + W3 + 5 lie in the image; the caller keeps the image under 2 GB): the top row's
     # B0 G0 R0 B1 and R0 B1 G1 R1, the same for the bottom
+    # the taps lie at three x (_FX[0:3]: 0, +1, -1 radius; taps 3 and 4 share tap 0's) and three y (_FY[0], _FY[3],
+    # _FY[4]; taps 1 and 2 share tap 0's): each x and y, its pixel and fraction computed once per position
+    fxa, fxb, fxc, fya, fyb, fyc = _FX[0], _FX[1], _FX[2], _FY[0], _FY[3], _FY[4]
+    for j in range(J):
+        xa = cx[j] + rj[j] * fxa - PIXEL_CENTRE
+        xb = cx[j] + rj[j] * fxb - PIXEL_CENTRE
+        xc = cx[j] + rj[j] * fxc - PIXEL_CENTRE
+        ya = cy[j] + rj[j] * fya - PIXEL_CENTRE
+        yb = cy[j] + rj[j] * fyb - PIXEL_CENTRE
+        yc = cy[j] + rj[j] * fyc - PIXEL_CENTRE
+        xa0 = min(int(xa), W - 2)
+        xb0 = min(int(xb), W - 2)
+        xc0 = min(int(xc), W - 2)
+        ya0 = min(int(ya), H - 2)
+        yb0 = min(int(yb), H - 2)
+        yc0 = min(int(yc), H - 2)
+        frac[0, j] = np.float32(xa - xa0)
+        frac[1, j] = np.float32(xb - xb0)
+        frac[2, j] = np.float32(xc - xc0)
+        frac[3, j] = np.float32(ya - ya0)
+        frac[4, j] = np.float32(yb - yb0)
+        frac[5, j] = np.float32(yc - yc0)
+        pix[0, 0, j] = np.uint32(ya0 * W3 + 3 * xa0)  # the byte offsets, replaced by the bytes below
+        pix[1, 0, j] = np.uint32(ya0 * W3 + 3 * xb0)
+        pix[2, 0, j] = np.uint32(ya0 * W3 + 3 * xc0)
+        pix[3, 0, j] = np.uint32(yb0 * W3 + 3 * xa0)
+        pix[4, 0, j] = np.uint32(yc0 * W3 + 3 * xa0)
     for t in range(5):
-        fxt = _FX[t]
-        fyt = _FY[t]
-        for j in range(J):
-            x = cx[j] + rj[j] * fxt - PIXEL_CENTRE
-            y = cy[j] + rj[j] * fyt - PIXEL_CENTRE
-            x0 = min(int(x), W - 2)
-            y0 = min(int(y), H - 2)
-            frac[t, 0, j] = np.float32(x - x0)
-            frac[t, 1, j] = np.float32(y - y0)
-            pix[t, 0, j] = np.uint32(y0 * W3 + 3 * x0)  # the byte offset, replaced by the bytes below
-    for t in range(5):
-        for j in range(J):
+        j0 = 0
+        while j0 + 8 <= J:  # eight taps at a time by two gathers (the same words as the loop below)
+            _tap_words8(flat, wq, 3 * t * J + j0, (3 * t + 1) * J + j0, (3 * t + 2) * J + j0, W3 - 2)
+            j0 += 8
+        for j in range(j0, J):
             p = np.int64(pix[t, 0, j])
             u = _load_u64(flat, p)  # (p + 8 <= size: the bottom row follows)
             v = _load_u64(flat, p + W3 - 2) >> np.uint64(16)  # (ends at byte p + W3 + 5)
@@ -1362,18 +1533,18 @@ def estimate_frame(img, lm, keep, cf, c32, ci, wf, wq, cs):
                                      | ((v & np.uint64(0xFFFF)) << np.uint64(16)))  # G1 R1 (top) B0 G0 (bottom)
             pix[t, 2, j] = np.uint32((v >> np.uint64(16)) & np.uint64(0xFFFFFFFF))  # R0 B1 G1 R1 (bottom)
     # the bilinear sums in float32 (the five taps written out: the loop vectorises over the positions)
-    acc = wq[30 * J:33 * J].view(np.float32).reshape((3, J))  # B, G, R sums
+    acc = _view(wq32, 30 * J, (3, J))  # B, G, R sums
     for j in range(J):
         b0, g0, r0 = np.float32(0.0), np.float32(0.0), np.float32(0.0)
-        b0, g0, r0 = _tap32(pix[0, 0, j], pix[0, 1, j], pix[0, 2, j], frac[0, 0, j], frac[0, 1, j],
+        b0, g0, r0 = _tap32(pix[0, 0, j], pix[0, 1, j], pix[0, 2, j], frac[0, j], frac[3, j],
                             b0, g0, r0)
-        b0, g0, r0 = _tap32(pix[1, 0, j], pix[1, 1, j], pix[1, 2, j], frac[1, 0, j], frac[1, 1, j],
+        b0, g0, r0 = _tap32(pix[1, 0, j], pix[1, 1, j], pix[1, 2, j], frac[1, j], frac[3, j],
                             b0, g0, r0)
-        b0, g0, r0 = _tap32(pix[2, 0, j], pix[2, 1, j], pix[2, 2, j], frac[2, 0, j], frac[2, 1, j],
+        b0, g0, r0 = _tap32(pix[2, 0, j], pix[2, 1, j], pix[2, 2, j], frac[2, j], frac[3, j],
                             b0, g0, r0)
-        b0, g0, r0 = _tap32(pix[3, 0, j], pix[3, 1, j], pix[3, 2, j], frac[3, 0, j], frac[3, 1, j],
+        b0, g0, r0 = _tap32(pix[3, 0, j], pix[3, 1, j], pix[3, 2, j], frac[0, j], frac[4, j],
                             b0, g0, r0)
-        b0, g0, r0 = _tap32(pix[4, 0, j], pix[4, 1, j], pix[4, 2, j], frac[4, 0, j], frac[4, 1, j],
+        b0, g0, r0 = _tap32(pix[4, 0, j], pix[4, 1, j], pix[4, 2, j], frac[0, j], frac[5, j],
                             b0, g0, r0)
         acc[0, j] = b0
         acc[1, j] = g0
@@ -1437,8 +1608,8 @@ def estimate_frame(img, lm, keep, cf, c32, ci, wf, wq, cs):
     # where missing), kept in B4[1:4] (B4[1 + c, k] = P[k, c]); the luminance's b = T^T y = P luma (y = X^T luma);
     # c = y^T y. The colour rows are needed at the chosen direction only (below): ybest . P[:, c].
     b = B4[0]
-    Tt = c32[dims[_oTt]:dims[_oTt] + K * J].reshape((K, J))
-    X = wf[dims[_wACC]:dims[_wACC] + 3 * J].reshape((3, J))  # the colour rows (3, J)
+    Tt = _view(cf, dims[_oTt], (K, J))  # (float64: T^T X without a widening per entry)
+    X = _view(wf, dims[_wACC], (3, J))  # the colour rows (3, J)
     yv = lum0  # (the black test is done) y = W^(1/2) lum / scale, 0 where missing
     for j in range(J):  # (selects, no branch: the loop vectorises)
         use = out_w[j] > 0
@@ -1461,14 +1632,13 @@ def estimate_frame(img, lm, keep, cf, c32, ci, wf, wq, cs):
     if n_bad == 0:
         Gm = G_full
         best, f, a, s, _ = _screened_coarse(YdT32, YT, b, G_full[0, 0], co[0], co[1], co[2], co[3], par[9], Wr3[0],
-                                            scr[0], flo, _SCREEN_CAP)
+                                            scr[0], flo, _SCREEN_CAP, inv_floor)
         if best == -2:
             best, f, a, s = _coarse_pre(YT, b, G_full[0, 0], co[0], co[1], co[2], co[3], yb_all, flo)
     elif n_bad <= J // 8:
         # nearly all valid: the coarse search with the missing rows imputed (one EM step), exact fine search
         # G = G_full - Tb^T Tb: the missing rows gathered, their Gram matrix as one BLAS product
-        scratch = spare  # (the tap weights are spent)
-        Tb = scratch[:n_bad * K].reshape((n_bad, K))
+        Tb = _view(wf, dims[_wWTS], (n_bad, K))  # (the scratch slot: the tap weights are spent)
         for i in range(n_bad):
             j = bad[i]
             for k in range(K):
@@ -1497,14 +1667,14 @@ def estimate_frame(img, lm, keep, cf, c32, ci, wf, wq, cs):
             for k in range(K):
                 v1[k] += Tb[i, k] * p
         best, f, a, s, _ = _screened_coarse(YdT32, YT, v1, G_full[0, 0], co[0], co[1], co[2], co[3], par[9], Wr3[0],
-                                            scr[0], flo, _SCREEN_CAP)
+                                            scr[0], flo, _SCREEN_CAP, inv_floor)
         if best == -2:
             best, f, a, s = _coarse_pre(YT, v1, G_full[0, 0], co[0], co[1], co[2], co[3], yb_all, flo)
         exact_coarse = False
         Gm = G
     else:
         # the valid rows gathered, their Gram matrix as one BLAS product (was a scalar triple loop: ~150 us)
-        Tv = spare[:n_valid * K].reshape((n_valid, K))  # (the taps' scratch is spent)
+        Tv = _view(wf, dims[_wWTS], (n_valid, K))  # (the taps' scratch is spent)
         i = 0
         for j in range(J):
             if out_w[j] > 0:
@@ -1514,11 +1684,11 @@ def estimate_frame(img, lm, keep, cf, c32, ci, wf, wq, cs):
         np.dot(Tv.T, Tv, G)
         # the grid search with this metric: a float32 screen, the survivors scored exactly
         best, f, a, s, _ = _screened_best(YdT32, zeroK, par[9], Ydirs, fine_nb[0], D, True, G, b, par[9], Gp32, Wr3,
-                                          scr, flo, v2, spare[:_SCREEN_CAP * K].reshape((_SCREEN_CAP, K)),
-                                          spare[_SCREEN_CAP * K:2 * _SCREEN_CAP * K].reshape((_SCREEN_CAP, K)),
+                                          scr, flo, v2, _view(wf, dims[_wWTS], (_SCREEN_CAP, K)),
+                                          _view(wf, dims[_wWTS] + _SCREEN_CAP * K, (_SCREEN_CAP, K)),
                                           _SCREEN_CAP)
         if best == -2:  # (the screen excluded too few) the exact search
-            YG = spare[:D * K].reshape((D, K))  # (the tap weights are spent) Y G in one BLAS product
+            YG = _view(wf, dims[_wWTS], (D, K))  # (the tap weights are spent) Y G in one BLAS product
             np.dot(Ydirs, G, YG)
             best, f, a, s = _best_of_rows(Ydirs, YG, D, b, G[0, 0])
         Gm = G
@@ -1552,7 +1722,7 @@ def estimate_frame(img, lm, keep, cf, c32, ci, wf, wq, cs):
                 yref = Ydirs[best]
                 dm = dmax[best]
             else:  # the candidates' float32 rows gathered
-                Y32T = Yfine32T.reshape((K, F))
+                Y32T = _view(cs, dims[_oYF32], (K, F))
                 for k in range(K):
                     for ii in range(cnt):
                         YTg[k, ii] = Y32T[k, nb[ii]]
@@ -1560,12 +1730,12 @@ def estimate_frame(img, lm, keep, cf, c32, ci, wf, wq, cs):
                 yref = zeroK
                 dm = par[9]
             nf, fc, ac, scf, _ = _screened_best(YTc, yref, dm, Yfine, nb, cnt, False, Gm, b, par[9], Gp32, Wr3, scr,
-                                                  flo, v2, spare[:_SCREEN_CAP * K].reshape((_SCREEN_CAP, K)),
-                                                  spare[_SCREEN_CAP * K:2 * _SCREEN_CAP * K].reshape((_SCREEN_CAP, K)),
+                                                  flo, v2, _view(wf, dims[_wWTS], (_SCREEN_CAP, K)),
+                                                  _view(wf, dims[_wWTS] + _SCREEN_CAP * K, (_SCREEN_CAP, K)),
                                                   _SCREEN_CAP, dims[_K0] if NBP > 0 else 0)
             if nf == -2:  # the exact search: the candidates' Y G in one matrix product (BLAS), the 2x2 solves
-                Yc = spare[:cnt * K].reshape((cnt, K))  # (the tap weights are spent)
-                GYc = spare[cnt * K:2 * cnt * K].reshape((cnt, K))
+                Yc = _view(wf, dims[_wWTS], (cnt, K))  # (the tap weights are spent)
+                GYc = _view(wf, dims[_wWTS] + cnt * K, (cnt, K))
                 for ii in range(cnt):
                     for k in range(K):
                         Yc[ii, k] = Yfine[nb[ii], k]
@@ -1720,15 +1890,15 @@ class FusedSingle:
             fq = np.zeros(0)
             self.cs = pack([(_oYF32, Yf.T), (_oYD32, est.Ydirs.T), (_oFB, np.zeros(0))], np.float32)
         dims[_NBP] = NBP
-        # T and T^T as float32 when that is exact (their entries are float32 values; half the bytes per frame)
-        t32 = np.float32 if np.array_equal(est.T.astype(np.float32).astype(np.float64), est.T) else np.float64
-        self.c32 = pack([(_oT, est.T), (_oTt, est._Tt)], t32)
-        self.cf = pack([(_oSP, est.sqrt_p), (_oG, est._G_full), (_oY, est.Ydirs),
+        # the coarse screen's 1 / det of each direction in the all-valid metric (as _pair_floor computes it)
+        det = est._G_full[0, 0] * est._yGy_full - est._YG0_full * est._YG0_full
+        inv_floor = np.where(det > 0.0, 1.0 / np.where(det > 0.0, det, 1.0), -1.0)
+        self.cf = pack([(_oT, est.T), (_oTt, est._Tt), (_oSP, est.sqrt_p), (_oG, est._G_full), (_oY, est.Ydirs),
                         (_oYT, est.Ydirs.T), (_oCO, np.stack([est._YG0_full, est._yGy_full, est._inv_det_full,
                                                                est._inv_yy_full])),
                         (_oYF, est.Yfine[perm]), (_oFI, np.stack([est._YG0_fine, est._yGy_fine])[:, perm]),
                         (_oRD, est.ridge_diag), (_oBA, barycentric), (_oPA, par), (_oDM, dmax),
-                        (_oZ, np.zeros(K)), (_oFQ, fq)], np.float64)
+                        (_oZ, np.zeros(K)), (_oFQ, fq), (_oIF, inv_floor)], np.float64)
         ci = pack([(_oTRI, triangles), (_oNB, nb), (_oCNT, cnt)], np.int64, _NDIMS)  # (after dims, below)
         # the tap weights' slot is reused once they are spent: the missing rows (n_bad K), the coarse Y G (D K),
         # the fine candidates' Y and G Y (2 NB K); so it holds the largest of these, not only the 20 J tap weights
@@ -1736,11 +1906,28 @@ class FusedSingle:
         sizes = [(_wSH, 3 * K), (_wW, J), (_wRES, 8), (_wPTS, 2 * J), (_wLUM, J), (_wLV, J), (_wL0, J),
                  (_wI, 3 * J), (_wB4, 4 * K), (_wG, K * K), (_wA, K * K), (_wE, K), (_wYB, D),
                  (_wV1, K), (_wV2, K), (_wV3, K), (_wACC, 3 * J), (_wFLO, max(D, NB)), (_wWTS, scratch)]
-        self.wf = pack([(slot, np.zeros(n)) for slot, n in sizes], np.float64)
-        self.ci = np.concatenate([dims, ci])  # the sizes and offsets, then the int64 constants: one argument
-        self.dims = dims = self.ci[:_NDIMS]
+        nwf = pack([(slot, np.zeros(n)) for slot, n in sizes], np.float64).size
         # the taps' words; once spent, the missing positions' list and the float32 screen's scratch
-        self.wq = np.zeros(max(34 * J, J + K * K + 3 * K + 6 * max(NB, D) + K * NB), np.uint32)
+        nwq = max(34 * J, J + K * K + 3 * K + 6 * max(NB, D) + K * NB)
+        # one constants buffer (float64 units, each part from a 64-byte boundary): ci (int64), cf, cs; one work
+        # buffer: wf, wq (uint32)
+        up = lambda n: -(-n // 8) * 8  # noqa: E731
+        dims[_bCF] = up(_NDIMS + ci.size)
+        dims[_bCS] = dims[_bCF] + up(self.cf.size)
+        dims[_bWQ] = up(nwf)
+        cb = np.zeros(dims[_bCS] + up(-(-self.cs.size // 2)), np.float64)
+        cb[:_NDIMS + ci.size].view(np.int64)[:] = np.concatenate([dims, ci])
+        cb[dims[_bCF]:dims[_bCF] + self.cf.size] = self.cf
+        cb[dims[_bCS]:].view(np.float32)[:self.cs.size] = self.cs
+        self.cb = cb
+        self.wb = np.zeros(dims[_bWQ] + -(-nwq // 2), np.float64)
+        # the parts as views (the sizes and offsets, then the int64 constants; the work arrays)
+        self.ci = cb[:_NDIMS + ci.size].view(np.int64)
+        self.cf = cb[dims[_bCF]:dims[_bCF] + self.cf.size]
+        self.cs = cb[dims[_bCS]:].view(np.float32)[:self.cs.size]
+        self.dims = dims = self.ci[:_NDIMS]
+        self.wf = self.wb[:nwf]
+        self.wq = self.wb[dims[_bWQ]:].view(np.uint32)[:nwq]
         self.no_keep = np.ones(J, np.bool_)
         self.est = est
         self.frame_key = None  # (image shape, landmarks shape, landmarks dtype) of the last accepted frame
@@ -1752,6 +1939,11 @@ class FusedSingle:
         self.points = wf[dims[_wPTS]:dims[_wPTS] + 2 * J].reshape(J, 2)
         assert dims[_wW] == dims[_wSH] + 3 * K and dims[_wRES] == dims[_wW] + J
         self._out = wf[dims[_wSH]:dims[_wRES] + 8]
+        # (the Estimate's parts of a copy of _out)
+        self._s_sh, self._s_w, self._s_dir = slice(0, 3 * K), slice(3 * K, 3 * K + J), slice(3 * K + J + 1, 3 * K + J + 4)
+        self._shape_sh = (3, K)
+        self.settings = est.settings
+        self.image_shape = self.lm_shape = self.lm_dtype = None  # (the frame key's parts)
 
     def estimate(self, status: int, prior=None):
         """The :class:`~facelight_torch.light.core.Estimate` of the last :meth:`run` (its arrays copied: ``sh``,
@@ -1759,11 +1951,10 @@ class FusedSingle:
         ``directionless_direction``) applied as :func:`~facelight_torch.light.core.with_directionless_prior`
         does."""
         if status == STATUS_OK:
-            J, K = self.J, self.K
             c = self._out.copy()  # sh (3 K), weights (J), res (8): adjacent in the work buffer
-            r = c[3 * K + J:].tolist()
-            e = Estimate(c[:3 * K].reshape(3, K), c[3 * K + J + 1:3 * K + J + 4], r[4], r[5], r[6], True, "",
-                         "single", r[7], c[3 * K:3 * K + J])
+            r = self.res.tolist()
+            e = Estimate(c[self._s_sh].reshape(self._shape_sh), c[self._s_dir], r[4], r[5], r[6], True, "", "single",
+                         r[7], c[self._s_w])
             if prior is not None and ambient_share(r[5], r[4]) >= DIRECTIONLESS_SHARE:
                 return with_directionless_prior(e, prior)
             return e
@@ -1774,8 +1965,13 @@ class FusedSingle:
             reason += f" ({int(self.weights.sum())} of {self.J})"
         return Estimate.unusable(3, self.K, reason)
 
+    def run_estimate(self, image: np.ndarray, landmarks: np.ndarray, keep: np.ndarray | None = None):
+        """:meth:`estimate` of :meth:`run` ``(image, landmarks, keep)`` with the estimator's directionless prior,
+        for a frame whose checks the caller has made (``FaceLightModel.estimate_image``'s per-frame short cut)."""
+        return self.estimate(estimate_frame(image, landmarks, self.no_keep if keep is None else keep, self.cb, self.wb),
+                             self.settings.directionless_direction)
+
     def run(self, image: np.ndarray, landmarks: np.ndarray, keep: np.ndarray | None) -> int:
         """One frame: (H, W, 3) uint8 C-contiguous BGR (H, W >= 2), (468, >=2) float32/float64 landmarks,
         optional (J,) bool positions to use. Returns the status (-1: non-finite landmarks)."""
-        return int(estimate_frame(image, landmarks, self.no_keep if keep is None else keep, self.cf, self.c32, self.ci,
-                                  self.wf, self.wq, self.cs))
+        return int(estimate_frame(image, landmarks, self.no_keep if keep is None else keep, self.cb, self.wb))
