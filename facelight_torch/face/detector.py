@@ -28,13 +28,13 @@ class FaceDetector:
 
     def __init__(self, min_detection_confidence: float = 0.3, max_side: int = 640) -> None:
         os.environ.setdefault("GLOG_minloglevel", "2")
-        from facelight_torch.face.landmarks import mediapipe_solution, quiet_native_logs
+        from facelight_torch.face.landmarks import QuietStart, mediapipe_solution, quiet_native_logs
 
         with quiet_native_logs():
             self._det = mediapipe_solution("face_detection").FaceDetection(
                 model_selection=1, min_detection_confidence=min_detection_confidence)
             self._det._graph.wait_until_idle()  # its calculators open (and log) on the graph's threads
-        self._started = False  # has the graph seen a frame (its first one logs from C++)
+        self._calls = QuietStart()  # the graph's first frame logs from C++
         self.max_side = int(max_side)
 
     def close(self) -> None:
@@ -60,14 +60,7 @@ class FaceDetector:
         h, w = image.shape[:2]
         v = View.for_image(h, w, canvas_max_side=0, max_side=self.max_side)
         rgb = v.render(image) if picture is None else picture
-        if self._started:
-            res = self._det.process(rgb)
-        else:
-            from facelight_torch.face.landmarks import quiet_native_logs
-
-            with quiet_native_logs():
-                res = self._det.process(rgb)
-            self._started = True
+        res = self._calls(self._det.process, rgb)
         if not res.detections:
             return np.zeros((0, 5), np.float32)
         out = []

@@ -32,7 +32,7 @@ from dataclasses import dataclass
 import numpy as np
 
 __all__ = ["FaceLandmarker", "View", "NUM_LANDMARKS", "FACE_OVAL", "to_bgr", "check_image", "CANVAS_MAX_SIDE",
-           "MAX_SIDE", "mediapipe_solution", "facemesh_triangles", "quiet_native_logs"]
+           "MAX_SIDE", "mediapipe_solution", "facemesh_triangles", "quiet_native_logs", "QuietStart"]
 
 NUM_LANDMARKS = 468
 #: FaceMesh's face-oval landmarks (mediapipe ``FACEMESH_FACE_OVAL``), on the silhouette of the face
@@ -92,6 +92,30 @@ def quiet_native_logs(noise: re.Pattern = NATIVE_LOG_NOISE):
                     os.write(2, kept.encode("utf-8"))
     finally:
         _native_redirect.release()
+
+
+class QuietStart:
+    """Calls into a MediaPipe graph, the first one inside :func:`quiet_native_logs` (a graph's first frame logs
+    from C++); one per graph.
+
+    Example:
+        >>> calls = QuietStart()
+        >>> calls(max, 2, 3), calls.started
+        (3, True)
+    """
+
+    __slots__ = ("started",)
+
+    def __init__(self) -> None:
+        self.started = False
+
+    def __call__(self, fn, *args):
+        if self.started:
+            return fn(*args)
+        with quiet_native_logs():
+            out = fn(*args)
+        self.started = True
+        return out
 
 
 def mediapipe_solution(name: str):
@@ -458,7 +482,7 @@ class FaceLandmarker:
                 min_tracking_confidence=min_tracking_confidence,
             )
             self._mesh._graph.wait_until_idle()  # its calculators open (and log) on the graph's threads
-        self._started = False  # has the graph seen a frame (its first one logs from C++)
+        self._calls = QuietStart()  # the graph's first frame logs from C++
         self.static_image_mode = bool(static_image_mode)
         self.canvas_max_side = int(canvas_max_side)
         self.max_side = int(max_side)
@@ -511,12 +535,7 @@ class FaceLandmarker:
             rgb.flags.writeable = False  # ours: shared with FaceMesh's graph, not copied
         else:
             rgb = picture  # shared when the caller made it read-only, else copied
-        if self._started:
-            raw = self._mesh.first_face(rgb)
-        else:
-            with quiet_native_logs():
-                raw = self._mesh.first_face(rgb)
-            self._started = True
+        raw = self._calls(self._mesh.first_face, rgb)
         if raw is None:
             return None
         pts = _landmark_array(raw)
