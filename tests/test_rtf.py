@@ -54,3 +54,16 @@ def test_person_albedo_and_selection():
     frontal = np.array([0.2, 0.4, np.nan, 0.6])
     assert person_albedo(np.zeros((2, 4)), frontal) == pytest.approx(0.4)
     assert np.array_equal(select_positions(np.array([3.0, 1.0, 2.0, 0.5]), 2), [1, 3])
+
+
+def test_bad_shapes_are_named():
+    from facelight_torch.errors import InputError
+    from facelight_torch.light.rtf import position_reliability
+
+    with pytest.raises(InputError, match=r"T must be a \(J, K\) matrix, got shape \(9,\)"):
+        RTFLayer.from_matrix(np.ones(9))
+    T, Y = torch.ones(5, 9, dtype=torch.float64), torch.ones(4, 9)
+    with pytest.raises(InputError, match=r"intensities \(4, 6\)"):
+        position_reliability(T, np.ones((4, 6)), Y)
+    with pytest.raises(InputError, match=r"got T ndarray"):
+        position_reliability(np.ones((5, 9)), np.ones((4, 5)), Y)

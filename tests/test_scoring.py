@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from facelight_torch.errors import InputError
-from facelight_torch.light.scoring import (LightScorer, colour_error_deg, directional_irradiance, relative_rms,
+from facelight_torch.light.scoring import (LightScorer, best_scale, colour_error_deg, directional_irradiance, relative_rms,
                                            sh_irradiance, sphere_normals)
 from facelight_torch.light.sh import sh_basis_np
 
@@ -87,3 +87,10 @@ def test_bad_input_is_a_clear_error():
         directional_irradiance(np.ones((3, 3)), np.ones((2, 3)), np.ones((1, 3)))
     with pytest.raises(InputError, match="sh"):
         LightScorer().score(np.ones((2, 9)), np.ones((1, 3)), np.ones((1, 3)))
+
+
+def test_scale_and_rms_name_mismatched_shapes():
+    with pytest.raises(InputError, match=r"one shape, got \(2,\) and \(3,\)"):
+        best_scale(np.ones(2), np.ones(3))
+    with pytest.raises(InputError, match=r"one shape, got \(4, 3\) and \(3, 4\)"):
+        relative_rms(np.ones((4, 3)), np.ones((3, 4)))

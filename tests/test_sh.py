@@ -174,3 +174,14 @@ def test_degree2_rotation_equals_quadrature_of_the_turned_radiance():
     assert np.allclose(rot(np.eye(3)), np.eye(9), atol=1e-15)
     with pytest.raises(ValueError, match="R must be"):
         rot(np.eye(4))
+
+
+def test_bad_inputs_are_named():
+    from facelight_torch.errors import InputError
+
+    with pytest.raises(InputError, match=r"floating-point tensor \(\.\.\., K\), got list"):
+        sh.irradiance_from_radiance([1.0, 0.0, 0.0, 0.0])
+    with pytest.raises(InputError, match=r"torch.int64"):
+        sh.irradiance_from_radiance(torch.ones(4, dtype=torch.int64))
+    with pytest.raises(InputError, match=r"shape \(\.\.\., 3\), got \(4, 2\)"):
+        sh.direction_to_azel(np.ones((4, 2)))

@@ -223,15 +223,26 @@ def with_directionless_prior(est: Estimate, prior: "np.ndarray | list[float] | N
 
 class LightModel(Protocol):
     """What every loaded model offers (:class:`~facelight_torch.light.model.FaceLightModel` for ``.npz``,
-    :class:`export.runtime.OnnxLightModel` for ``.onnx``)."""
+    :class:`export.runtime.OnnxLightModel` for ``.onnx``).
+
+    Example (``frame`` a uint8 BGR (H, W, 3) video frame, ``landmarks`` its (468, 2) FaceMesh landmarks):
+        >>> m = load_model()                                  # the bundled default .npz
+        >>> m.points(landmarks).shape == (m.num_points, 2)
+        True
+        >>> e = m.estimate_image(frame, landmarks)
+        >>> e.usable, e.sh.shape == (3, (m.degree + 1) ** 2), m.estimate_image(frame, None).reason
+        (True, True, 'no face')
+    """
 
     meta: dict[str, Any]
 
     @property
-    def num_points(self) -> int: ...  # J
+    def num_points(self) -> int:
+        """J, the number of sample positions."""
 
     @property
-    def degree(self) -> int: ...  # L, K = (L + 1) ** 2
+    def degree(self) -> int:
+        """L, the SH degree of the light (K = (L + 1) ** 2 coefficients)."""
 
     def points(self, landmarks: np.ndarray) -> np.ndarray:
         """(468, >=2) pixel landmarks -> (J, 2) pixel sample points."""
@@ -247,7 +258,12 @@ class LightModel(Protocol):
 def default_model_path() -> Path:
     """The bundled default model (``models/default.npz`` in the repository, or inside the package); here, not in
     :mod:`facelight_torch.light.model` (which re-exports it), so that ``facelight run`` with the ONNX default
-    does not import the numpy estimator to find it."""
+    does not import the numpy estimator to find it.
+
+    Example:
+        >>> default_model_path().name
+        'default.npz'
+    """
     from facelight_torch.paths import DATA_DIR, MODELS_DIR
 
     for p in (MODELS_DIR / "default.npz", DATA_DIR / "default.npz"):
@@ -261,6 +277,14 @@ def load_model(path: str | Path | None = None) -> LightModel:
 
     Raises :class:`~facelight_torch.errors.ModelFileError` naming the file when it is missing, corrupted or
     mismatched.
+
+    Example:
+        >>> type(load_model()).__name__, type(load_model(default_model_path().with_suffix(".onnx"))).__name__
+        ('FaceLightModel', 'OnnxLightModel')
+        >>> load_model("/no/such/model.npz")
+        Traceback (most recent call last):
+        ...
+        facelight_torch.errors.ModelFileError: /no/such/model.npz: model file not found
     """
     p = Path(path) if path is not None else default_model_path()
     if p.suffix == ".onnx":

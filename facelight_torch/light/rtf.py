@@ -21,6 +21,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from facelight_torch.errors import InputError
 from facelight_torch.light.sh import degree_of
 
 __all__ = ["fit_rtf", "RTFNormalEquations", "RTFLayer", "position_reliability", "select_positions", "person_albedo"]
@@ -170,9 +171,29 @@ def person_albedo(intensities: np.ndarray, frontal: np.ndarray | None) -> float:
 
 
 def position_reliability(T: Tensor, intensities: Tensor | np.ndarray, lights: Tensor | np.ndarray) -> np.ndarray:
-    """Per-position relative RMS residual of the RTF fit, (J,): lower = the linear model explains it better."""
+    """Per-position relative RMS residual of the RTF fit, (J,) float64: lower = the linear model explains it better.
+
+    Args:
+        T: (J, K) RTFs.
+        intensities: (N, J) observed intensities (NaN = missing).
+        lights: (N, K) each image's light.
+
+    Raises:
+        InputError: shapes that do not fit together (named in the message).
+
+    Example:
+        >>> T, Y = torch.eye(2, 4, dtype=torch.float64), torch.ones(3, 4, dtype=torch.float64)
+        >>> I = (Y @ T.T).numpy(); I[:, 1] *= 1.5                 # position 1 is 1.5 x brighter than T predicts
+        >>> position_reliability(T, I, Y).round(4)
+        array([0.    , 0.3333])
+    """
     I = torch.as_tensor(intensities, dtype=torch.float64)
     Y = torch.as_tensor(lights, dtype=torch.float64)
+    if (not isinstance(T, Tensor) or T.ndim != 2 or I.ndim != 2 or Y.ndim != 2 or I.shape[0] != Y.shape[0]
+            or I.shape[1] != T.shape[0] or Y.shape[1] != T.shape[1]):
+        raise InputError(f"position_reliability needs T (J, K) tensor, intensities (N, J) and lights (N, K), got T "
+                         f"{tuple(T.shape) if isinstance(T, Tensor) else type(T).__name__}, intensities {tuple(I.shape)}, "
+                         f"lights {tuple(Y.shape)}")
     pred = Y @ T.T
     r = (pred - I) ** 2
     ok = torch.isfinite(r)
@@ -206,6 +227,11 @@ class RTFLayer(nn.Module):
 
     Shapes:
         forward(sh (K,)) -> (J,); forward(sh (C, K)) -> (J, C); forward(sh (B, C, K)) -> (B, J, C).
+
+    Example:
+        >>> layer = RTFLayer(5, degree=1)
+        >>> layer(torch.ones(4)).shape, layer(torch.ones(3, 4)).shape, layer(torch.ones(2, 3, 4)).shape
+        (torch.Size([5]), torch.Size([5, 3]), torch.Size([2, 5, 3]))
     """
 
     def __init__(self, num_points: int, degree: int = 2) -> None:
@@ -218,12 +244,21 @@ class RTFLayer(nn.Module):
 
     @property
     def num_points(self) -> int:
+        """J, the number of positions (rows of the (J, K) weight)."""
         return int(self.weight.shape[0])
 
     @staticmethod
     def from_matrix(T: Tensor | np.ndarray) -> "RTFLayer":
-        """A layer holding ``T`` (J, K) (stored as float32)."""
+        """A layer holding ``T`` (J, K) (stored as float32); :class:`~facelight_torch.errors.InputError` unless
+        ``T`` is 2-D with K = (L + 1)^2 columns.
+
+        Example:
+            >>> RTFLayer.from_matrix(np.ones((7, 9)))
+            RTFLayer(num_points=7, degree=2)
+        """
         T = torch.as_tensor(T, dtype=torch.float32)
+        if T.ndim != 2 or T.shape[0] < 1:
+            raise InputError(f"T must be a (J, K) matrix, got shape {tuple(T.shape)}")
         layer = RTFLayer(T.shape[0], degree_of(T.shape[1]))
         with torch.no_grad():
             layer.weight.copy_(T)
@@ -232,14 +267,23 @@ class RTFLayer(nn.Module):
     @torch.no_grad()
     def fit_(self, intensities: Tensor | np.ndarray, lights: Tensor | np.ndarray, ridge: float = 0.0) -> "RTFLayer":
         """Set the weights to the closed-form fit of intensities (N, J) under lights (N, K) (see :func:`fit_rtf`);
-        returns self."""
+        returns self.
+
+        Example:
+            >>> Y = torch.randn(30, 4, dtype=torch.float64)
+            >>> layer = RTFLayer(2, degree=1).fit_(Y @ torch.eye(2, 4, dtype=torch.float64).T, Y)
+            >>> layer.weight.detach().round(decimals=4) + 0.0
+            tensor([[1., 0., 0., 0.],
+                    [0., 1., 0., 0.]])
+        """
         T = fit_rtf(intensities, lights, ridge)
         if T.shape != self.weight.shape:
             raise ValueError(f"fit gives {tuple(T.shape)}, layer holds {tuple(self.weight.shape)}")
         self.weight.copy_(T.to(self.weight.dtype))
         return self
 
-    def forward(self, sh: Tensor) -> Tensor:  # noqa: D102
+    def forward(self, sh: Tensor) -> Tensor:
+        """Intensities ``T E``: light (K,) -> (J,), (C, K) -> (J, C), (B, C, K) -> (B, J, C)."""
         K = self.weight.shape[1]
         if sh.shape[-1] != K:
             raise ValueError(f"light must have {K} SH coefficients in its last dimension, got {tuple(sh.shape)}")
@@ -249,4 +293,5 @@ class RTFLayer(nn.Module):
         return out
 
     def extra_repr(self) -> str:
+        """``num_points=J, degree=L`` in the module's repr."""
         return f"num_points={self.num_points}, degree={self.degree}"

@@ -107,26 +107,36 @@ def sh_irradiance(normals: np.ndarray, sh: np.ndarray) -> np.ndarray:
     return sh_basis_np(n, L) @ (E * A).T
 
 
+def _same_shape(est: np.ndarray, true: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``est`` and ``true`` as arrays (their own dtype), or InputError naming both shapes when they differ."""
+    e, t = np.asarray(est), np.asarray(true)
+    if e.shape != t.shape:
+        raise InputError(f"est and true must have one shape, got {e.shape} and {t.shape}")
+    return e, t
+
+
 def best_scale(est: np.ndarray, true: np.ndarray) -> float:
     """The scale s >= 0 minimising ``||s est - true||`` over arrays of one shape (...) (0 when ``est`` is all
-    zero).
+    zero); :class:`~facelight_torch.errors.InputError` when the shapes differ.
 
     Example:
         >>> best_scale(np.array([1.0, 2.0]), np.array([2.0, 4.0]))
         2.0
     """
+    est, true = _same_shape(est, true)
     den = float(np.sum(est * est))
     return max(float(np.sum(est * true)) / den, 0.0) if den > 0 else 0.0
 
 
 def relative_rms(est: np.ndarray, true: np.ndarray) -> float:
     """``||est - true|| / ||true||`` over all entries of two arrays of one shape (...) (nan when the truth is all
-    zero).
+    zero); :class:`~facelight_torch.errors.InputError` when the shapes differ.
 
     Example:
         >>> relative_rms(np.array([3.0, 0.0]), np.array([0.0, 4.0]))
         1.25
     """
+    est, true = _same_shape(est, true)
     den = float(np.sqrt(np.sum(true * true)))
     return float(np.sqrt(np.sum((est - true) ** 2)) / den) if den > 0 else float("nan")
 
@@ -160,6 +170,13 @@ class LightScorer:
 
     ``score(sh, dirs, rgb)`` returns a dict with ``sphere_rel_rms``, ``colour_deg``, ``scale`` and
     ``{name}_rel_rms`` per object.
+
+    Example:
+        >>> d, rgb = np.array([[0.0, 0.0, 1.0]]), np.ones((1, 3))
+        >>> prt = sh_basis_np(sphere_normals(50), 2) * [math.pi] + [[0.0] * 9]     # (25, 9) any PRT
+        >>> sc = LightScorer(objects={"ball": (prt, sphere_normals(50))})
+        >>> sorted(sc.score(2.0 * sh_basis_np(d, 2), d, rgb))                  # grey estimate (1, 9)
+        ['ball_rel_rms', 'colour_deg', 'scale', 'sphere_rel_rms']
     """
 
     def __init__(self, normals: np.ndarray | None = None,
@@ -176,7 +193,14 @@ class LightScorer:
 
     def score(self, sh: np.ndarray, dirs: np.ndarray, rgb: np.ndarray) -> dict[str, float]:
         """Errors of the estimate ``sh`` (C, K), C = 1 (grey) or 3 (RGB), against lights ``dirs`` (M, 3),
-        ``rgb`` (M, 3)."""
+        ``rgb`` (M, 3); :class:`~facelight_torch.errors.InputError` for other shapes.
+
+        Example:
+            >>> d = np.array([[0.0, 0.6, 0.8]])
+            >>> r = LightScorer().score(0.5 * sh_basis_np(d, 2), d, np.ones((1, 3)))  # right light, half as bright
+            >>> round(r["scale"], 2), bool(r["sphere_rel_rms"] < 0.1)
+            (2.0, True)
+        """
         sh = _check(sh, "sh", 2)
         if sh.shape[0] == 1:
             sh = np.repeat(sh, 3, 0)
@@ -196,7 +220,12 @@ class LightScorer:
 
 
 def summarise(rows: Sequence[dict[str, float]]) -> dict[str, float]:
-    """Mean of every field over scored scenes (nan-aware)."""
+    """Mean of every field over scored scenes (nan-aware).
+
+    Example:
+        >>> summarise([{"colour_deg": 1.0}, {"colour_deg": float("nan")}, {"colour_deg": 3.0}])
+        {'colour_deg': 2.0}
+    """
     if not rows:
         return {}
     keys = rows[0].keys()

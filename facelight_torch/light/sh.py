@@ -18,6 +18,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from facelight_torch.errors import InputError
 from facelight_torch.light.core import C1, LUMA
 from facelight_torch.light.sh_numpy import (MAX_DEGREE, band_index, check_degree, clamped_cosine_values, degree_of,
                                             fibonacci_sphere_np, latlong_directions_np, num_coeffs, rotate_sh_np,
@@ -53,6 +54,15 @@ def band_of_index(degree: int) -> Tensor:
         tensor([0, 1, 1, 1, 2, 2, 2, 2, 2])
     """
     return torch.from_numpy(band_index(degree))
+
+
+def _describe(x: object) -> str:
+    """``tensor (2, 3) torch.int64`` / ``list``: what a wrong argument is, for an error message."""
+    if isinstance(x, Tensor):
+        return f"tensor {tuple(x.shape)} {x.dtype}"
+    if isinstance(x, np.ndarray):
+        return f"ndarray {x.shape} {x.dtype}"
+    return type(x).__name__
 
 
 def _check_dirs(dirs: Tensor) -> None:
@@ -153,10 +163,14 @@ def clamped_cosine_bands(degree: int) -> Tensor:
 def irradiance_from_radiance(sh: Tensor) -> Tensor:
     """Convolve radiance SH (..., K) with the clamped cosine: the irradiance SH (..., K).
 
+    Raises :class:`~facelight_torch.errors.InputError` unless ``sh`` is a floating-point tensor.
+
     Example:
         >>> irradiance_from_radiance(torch.tensor([1.0, 0.0, 1.0, 0.0]))
         tensor([3.1416, 0.0000, 2.0944, 0.0000])
     """
+    if not isinstance(sh, Tensor) or not sh.is_floating_point() or sh.ndim < 1:
+        raise InputError(f"sh must be a floating-point tensor (..., K), got {_describe(sh)}")
     L = degree_of(sh.shape[-1])
     a = clamped_cosine_bands(L).to(sh)
     return sh * a[band_of_index(L)]
@@ -218,6 +232,11 @@ def latlong_directions(height: int, dtype: torch.dtype = torch.float32) -> Tenso
 
     Column = longitude from -180 deg (left) to +180 deg (right), 0 = toward the camera (+z), -90 = image left
     (-x); row = latitude from +90 (top, +y) to -90 (bottom). Pixel centres.
+
+    Example:
+        >>> d = latlong_directions(4)
+        >>> d.shape, d[2, 4]                  # lat -22.5 deg, lon +22.5 deg
+        (torch.Size([4, 8, 3]), tensor([ 0.3536, -0.3827,  0.8536]))
     """
     return torch.from_numpy(latlong_directions_np(height)).to(dtype)
 
@@ -228,6 +247,11 @@ def latlong_image(sh: Tensor, height: int = 64, scale: float | None = None) -> n
     Positive values are drawn in red-yellow, negative lobes in blue (as in the paper's figures).
     ``sh`` is (K,) grey or (3, K) RGB (the luminance is drawn). ``scale`` maps |value| to full colour
     (default: the maximum absolute value).
+
+    Example:
+        >>> img = latlong_image(project_directional(torch.tensor([0.0, 0.0, 1.0]), 2), height=8)
+        >>> img.shape, img.dtype, img[4, 8].tolist()        # light from the camera: the centre is the brightest
+        ((8, 16, 3), dtype('uint8'), [255, 217, 0])
     """
     sh = torch.as_tensor(sh, dtype=torch.float64)
     if sh.ndim == 2:
@@ -254,6 +278,10 @@ def azel_to_direction(azimuth_deg: Tensor | float, elevation_deg: Tensor | float
 
     Positive azimuth = light on the subject's right = the image's left; positive elevation = above:
     ``d = (-sin A cos E, sin E, cos A cos E)``.
+
+    Example:
+        >>> azel_to_direction(90.0, 0.0).round(decimals=6) + 0.0            # from the subject's right: image left
+        tensor([-1.,  0.,  0.], dtype=torch.float64)
     """
     a = torch.deg2rad(torch.as_tensor(azimuth_deg, dtype=torch.float64))
     e = torch.deg2rad(torch.as_tensor(elevation_deg, dtype=torch.float64))
@@ -261,13 +289,16 @@ def azel_to_direction(azimuth_deg: Tensor | float, elevation_deg: Tensor | float
 
 
 def direction_to_azel(d: Tensor) -> tuple[Tensor, Tensor]:
-    """Inverse of :func:`azel_to_direction`: (azimuth, elevation) in degrees, each (...,).
+    """Inverse of :func:`azel_to_direction`: directions (..., 3) (tensor or array) -> (azimuth, elevation) in
+    degrees, each (...,) float64. Raises :class:`~facelight_torch.errors.InputError` unless the last axis is 3.
 
     Example:
         >>> direction_to_azel(azel_to_direction(torch.tensor(30.0), torch.tensor(-20.0)))
         (tensor(30.0000, dtype=torch.float64), tensor(-20., dtype=torch.float64))
     """
     d = torch.as_tensor(d, dtype=torch.float64)
+    if d.ndim < 1 or d.shape[-1] != 3:
+        raise InputError(f"directions must have shape (..., 3), got {tuple(d.shape)}")
     d = d / d.norm(dim=-1, keepdim=True).clamp_min(1e-12)
     el = torch.rad2deg(torch.asin(d[..., 1].clamp(-1, 1)))
     az = torch.rad2deg(torch.atan2(-d[..., 0], d[..., 2]))
@@ -275,15 +306,22 @@ def direction_to_azel(d: Tensor) -> tuple[Tensor, Tensor]:
 
 
 class SHBasis(nn.Module):
-    """Module form of :func:`sh_basis`: (..., 3) directions -> (..., K)."""
+    """Module form of :func:`sh_basis`: (..., 3) directions -> (..., K).
+
+    Example:
+        >>> SHBasis(2)(torch.zeros(5, 3) + torch.tensor([0.0, 0.0, 1.0])).shape
+        torch.Size([5, 9])
+    """
 
     def __init__(self, degree: int = 2) -> None:
         super().__init__()
         check_degree(degree)
         self.degree = degree
 
-    def forward(self, dirs: Tensor) -> Tensor:  # noqa: D102
+    def forward(self, dirs: Tensor) -> Tensor:
+        """:func:`sh_basis` of (..., 3) unit directions: (..., K)."""
         return sh_basis(dirs, self.degree)
 
     def extra_repr(self) -> str:
+        """``degree=L`` in the module's repr."""
         return f"degree={self.degree}"

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import math
 from functools import lru_cache
+from typing import Any
 
 import numpy as np
 
@@ -30,7 +31,15 @@ MAX_DEGREE = 8
 
 
 def check_degree(degree: int) -> None:
-    """Raise TypeError / ValueError unless ``degree`` is an int in 0..:data:`MAX_DEGREE`."""
+    """Raise TypeError / ValueError unless ``degree`` is an int in 0..:data:`MAX_DEGREE`.
+
+    Example:
+        >>> check_degree(2)
+        >>> check_degree(9)
+        Traceback (most recent call last):
+        ...
+        ValueError: SH degree must be in 0..8, got 9
+    """
     if not isinstance(degree, (int, np.integer)) or isinstance(degree, bool):
         raise TypeError(f"SH degree must be an int, got {type(degree).__name__}")
     if degree < 0 or degree > MAX_DEGREE:
@@ -38,13 +47,27 @@ def check_degree(degree: int) -> None:
 
 
 def num_coeffs(degree: int) -> int:
-    """Number of SH coefficients ``(L + 1) ** 2`` up to degree ``L``."""
+    """Number of SH coefficients ``(L + 1) ** 2`` up to degree ``L``.
+
+    Example:
+        >>> num_coeffs(2)
+        9
+    """
     check_degree(degree)
     return (degree + 1) ** 2
 
 
 def degree_of(k: int) -> int:
-    """Degree L such that ``k == (L + 1) ** 2``; raises ValueError otherwise."""
+    """Degree L such that ``k == (L + 1) ** 2``; raises ValueError otherwise.
+
+    Example:
+        >>> degree_of(9)
+        2
+        >>> degree_of(8)
+        Traceback (most recent call last):
+        ...
+        ValueError: 8 is not a number of SH coefficients (must be (L+1)^2: 1, 4, 9, 16, 25, ...)
+    """
     L = int(round(math.sqrt(k))) - 1
     if L < 0 or (L + 1) ** 2 != k:
         raise ValueError(f"{k} is not a number of SH coefficients (must be (L+1)^2: 1, 4, 9, 16, 25, ...)")
@@ -72,9 +95,15 @@ def _norm_consts(degree: int) -> tuple[float, ...]:
     return tuple(out)
 
 
-def sh_columns(x, y, z, degree: int) -> list:
+def sh_columns(x: Any, y: Any, z: Any, degree: int) -> list:
     """The K basis columns, each of the inputs' shape (...), from direction components x, y, z (...) (torch or
-    numpy, by the inputs' type)."""
+    numpy arrays or floats, by the inputs' type); not checked (the callers :func:`sh_basis_np` and
+    :func:`facelight_torch.light.sh.sh_basis` check the directions).
+
+    Example:
+        >>> [round(float(c), 4) for c in sh_columns(np.zeros(2), np.ones(2), np.zeros(2), 1)[1]]   # Y1-1 = c y
+        [0.4886, 0.4886]
+    """
     # Associated Legendre polynomials divided by sin^m (a polynomial in z), no Condon-Shortley phase.
     P: dict = {}
     one = z * 0 + 1
@@ -139,7 +168,13 @@ def sh_columns_scalar(x: float, y: float, z: float, degree: int) -> list[float]:
 
 
 def sh_basis_np(dirs: np.ndarray, degree: int) -> np.ndarray:
-    """The real orthonormal SH basis at unit directions: (..., 3) -> (..., K) float64."""
+    """The real orthonormal SH basis at unit directions: (..., 3) -> (..., K) float64.
+
+    Example:
+        >>> sh_basis_np(np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0]]), 1).round(4)   # +z, +x
+        array([[0.2821, 0.    , 0.4886, 0.    ],
+               [0.2821, 0.    , 0.    , 0.4886]])
+    """
     check_degree(degree)
     d = np.asarray(dirs, np.float64)
     if d.shape[-1] != 3:
@@ -151,6 +186,10 @@ def clamped_cosine_values(degree: int) -> list[float]:
     """Zonal coefficients ``A_l`` of the clamped cosine (Ramamoorthi & Hanrahan 2001), l = 0..L.
 
     A_0 = pi, A_1 = 2 pi / 3, A_2 = pi / 4, A_3 = 0, A_4 = -pi / 24.
+
+    Example:
+        >>> [round(a / math.pi, 4) for a in clamped_cosine_values(4)]
+        [1.0, 0.6667, 0.25, 0.0, -0.0417]
     """
     check_degree(degree)
     out = []
@@ -208,6 +247,10 @@ def rotation_constants(degree: int) -> tuple[tuple[np.ndarray, np.ndarray], ...]
     (``w^(x)l`` the l-fold Kronecker power, (3^l,)); ``M_l`` (2l+1, 3^l) is fitted once on sample directions
     (exact: residual ~1e-14) and ``B_l`` (3^l, 2l+1) = ``(pinv(Y_l(W)) W^(x)l)^T`` on the same samples, so that the
     band's rotation block is ``D_l = M_l (R^T)^(x)l B_l``.
+
+    Example:
+        >>> [(M.shape, B.shape) for M, B in rotation_constants(3)]
+        [((5, 9), (9, 5)), ((7, 27), (27, 7))]
     """
     check_degree(degree)
     w = fibonacci_sphere_np(max(4 * (degree + 1) ** 2, 64))

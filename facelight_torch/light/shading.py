@@ -110,12 +110,19 @@ class SHShading(nn.Module):
         torch.Size([10, 3])
     """
 
-    def forward(self, transfer: Tensor, light: Tensor) -> Tensor:  # noqa: D102
+    def forward(self, transfer: Tensor, light: Tensor) -> Tensor:
+        """:func:`sh_shading`: transfer (N, K) or (B, N, K), light (K,), (C, K) or (B, C, K) -> (N, C) | (B, N, C)."""
         return sh_shading(transfer, light)
 
 
 class SHShadingImage(nn.Module):
-    """Module form of :func:`sh_shading_image`: ``forward(map (H, W, K) | (B, H, W, K), light) -> (B, C, H, W)``."""
+    """Module form of :func:`sh_shading_image`: ``forward(map (H, W, K) | (B, H, W, K), light) -> (B, C, H, W)``.
 
-    def forward(self, transfer_map: Tensor, light: Tensor) -> Tensor:  # noqa: D102
+    Example:
+        >>> SHShadingImage()(torch.ones(2, 4, 5, 9), torch.ones(9)).shape      # grey light: C = 1
+        torch.Size([2, 1, 4, 5])
+    """
+
+    def forward(self, transfer_map: Tensor, light: Tensor) -> Tensor:
+        """:func:`sh_shading_image`: map (H, W, K) or (B, H, W, K), light (K,), (C, K) or (B, C, K) -> (B, C, H, W)."""
         return sh_shading_image(transfer_map, light)
