@@ -235,3 +235,20 @@ def test_nonneg_pair_against_scipy_nnls():
         x, rn = nnls(A, y)
         np.testing.assert_allclose([a[0], s[0]], x, atol=1e-9)
         assert r[0] == pytest.approx(rn ** 2, rel=1e-9, abs=1e-12)
+
+
+def test_bad_shapes_are_named():
+    from facelight_torch.errors import InputError
+    from facelight_torch.light.reference import nonneg_pair
+
+    T = np.ones((30, 9))
+    with pytest.raises(InputError, match=r"T must be \(J, K\) with K >= 4, got \(9,\)"):
+        reference_single(np.ones(9), np.ones(9))
+    with pytest.raises(InputError, match=r"J = 30 and C = 1 or 3, got \(29,\)"):
+        reference_single(T, np.ones(29))
+    with pytest.raises(InputError, match=r"directions must be a count or \(D, 3\), got \(5, 2\)"):
+        reference_single(T, np.ones(30), np.ones((5, 2)))
+    with pytest.raises(InputError, match=r"valid must be \(J,\) = \(30,\), got \(3,\)"):
+        reference_single(T, np.ones(30), 100, valid=np.ones(3, bool))
+    with pytest.raises(InputError, match=r"A1 \(n, D\).*\(3,\), \(3,\), \(3,\)"):
+        nonneg_pair(np.ones(3), np.ones(3), np.ones(3))

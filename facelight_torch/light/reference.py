@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from facelight_torch.errors import InputError
 from facelight_torch.light.core import (LUMA, STATUS, STATUS_TOO_DARK, STATUS_TOO_FEW, Estimate, dominant_direction,
                                         dominant_intensity)
 from facelight_torch.light.sh import degree_of, sh_basis_np
@@ -74,6 +75,8 @@ def nonneg_pair(A0: np.ndarray, A1: np.ndarray, y: np.ndarray) -> tuple[np.ndarr
         >>> float(a[0]), float(s[0]), float(r[0]) < 1e-20
         (1.0, 1.0, True)
     """
+    if A0.ndim != 1 or y.shape != A0.shape or A1.ndim != 2 or len(A1) != len(A0):
+        raise InputError(f"nonneg_pair needs A0 (n,), A1 (n, D), y (n,), got {A0.shape}, {A1.shape}, {y.shape}")
     p00 = float(A0 @ A0)
     p01 = A0 @ A1
     p11 = np.einsum("nd,nd->d", A1, A1)
@@ -123,15 +126,37 @@ def reference_single(T: np.ndarray, intensities: np.ndarray, directions: int | n
 
     Returns:
         :class:`~facelight_torch.light.core.Estimate` (``sh`` (C, K), ``weights`` (J,) 1 = used, 0 = missing).
+
+    Raises:
+        InputError: ``T``, ``intensities``, ``directions``, ``valid`` or ``position_weights`` of the wrong shape.
+
+    Example:
+        >>> T = np.random.default_rng(0).normal(size=(40, 9))
+        >>> reference_single(T, np.full(40, np.nan)).reason                  # nothing observed
+        'too few valid positions (0 of 40)'
+        >>> reference_single(T, np.ones((40, 2)))
+        Traceback (most recent call last):
+        ...
+        facelight_torch.errors.InputError: intensities must be (J,) or (J, C) with J = 40 and C = 1 or 3, got (40, 2)
     """
     T = np.asarray(T, np.float64)
+    if T.ndim != 2 or T.shape[1] < 4:
+        raise InputError(f"T must be (J, K) with K >= 4, got {T.shape}")
     J, K = T.shape
     L = degree_of(K)
     I = np.asarray(intensities, np.float64)
     if I.ndim == 1:
         I = I[:, None]
+    if I.ndim != 2 or I.shape[0] != J or I.shape[1] not in (1, 3):
+        raise InputError(f"intensities must be (J,) or (J, C) with J = {J} and C = 1 or 3, "
+                         f"got {np.shape(intensities)}")
     C = I.shape[1]
     dirs = dense_sphere(directions) if np.isscalar(directions) else np.asarray(directions, np.float64)
+    if dirs.ndim != 2 or dirs.shape[1] != 3:
+        raise InputError(f"directions must be a count or (D, 3), got {dirs.shape}")
+    for name, v in (("valid", valid), ("position_weights", position_weights)):
+        if v is not None and np.shape(v) != (J,):
+            raise InputError(f"{name} must be (J,) = ({J},), got {np.shape(v)}")
 
     # 1. validity and luminance
     with np.errstate(invalid="ignore"):
