@@ -69,3 +69,16 @@ def test_metric_helpers_and_errors() -> None:
         filter_sequence(np.zeros((3, 9)))
     with pytest.raises(InputError, match="unknown sequence"):
         synthetic_sequence("zigzag")
+
+
+def test_measurements_name_bad_shapes():
+    import numpy as np
+    import pytest
+
+    from facelight_torch.errors import InputError
+    from facelight_torch.light.temporal import flicker_deg, lag_frames
+
+    with pytest.raises(InputError, match=r"directions \(N, 3\), got \(5, 2\)"):
+        flicker_deg(np.ones((5, 2)))
+    with pytest.raises(InputError, match=r"target must be one direction \(3,\), got \(2, 3\)"):
+        lag_frames(np.ones((5, 3)), np.ones((2, 3)), 0)

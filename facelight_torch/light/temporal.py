@@ -38,7 +38,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from facelight_torch.errors import ConfigError, InputError
-from facelight_torch.light.core import angle_deg, dominant_direction, luminance
+from facelight_torch.light.core import Estimate, angle_deg, dominant_direction, luminance
 
 __all__ = ["FilterSettings", "LightFilter", "BroadGate", "filter_sequence", "direction_of", "flicker_deg",
            "lag_frames", "synthetic_sequence", "measure", "main"]
@@ -50,6 +50,13 @@ class FilterSettings:
 
     ``min_cutoff`` sets the smoothing of a still light (lower = less flicker, more lag for slow drifts),
     ``beta`` how fast the cutoff grows with the light's speed (higher = less lag on fast moves).
+
+    Example:
+        >>> FilterSettings(min_cutoff=0.5).validate()
+        >>> FilterSettings(min_cutoff=-1.0).validate()
+        Traceback (most recent call last):
+        ...
+        facelight_torch.errors.ConfigError: filter min_cutoff must be > 0 Hz, got -1.0
     """
 
     min_cutoff: float = 0.2
@@ -252,7 +259,7 @@ class BroadGate:
         """The broad light's current weight ``w`` (0 = the single light, 1 = the broad light)."""
         return self._w
 
-    def select(self, est, t: float):
+    def select(self, est: Estimate | None, t: float) -> Estimate | None:
         """The estimate to use for the frame at time ``t`` (seconds): ``est``, its single light ``est.single``, or
         (while crossfading or releasing) a blend of the two."""
         if est is None or not est.usable:
@@ -344,12 +351,13 @@ def flicker_deg(directions: np.ndarray) -> float:
     """Flicker of a direction sequence (N, 3) under a static light: RMS angle (deg) to the mean direction.
 
     (For white jitter this is the frame-to-frame std; rows of zeros are ignored.)
+    :class:`~facelight_torch.errors.InputError` unless ``directions`` is (N, 3).
 
     Example:
         >>> flicker_deg(np.array([[0.0, 0.0, 1.0]] * 3))
         0.0
     """
-    d = np.asarray(directions, np.float64)
+    d = _directions(directions, "directions")
     d = d[np.linalg.norm(d, axis=1) > 0.5]
     if len(d) < 2:
         return float("nan")
@@ -358,10 +366,27 @@ def flicker_deg(directions: np.ndarray) -> float:
     return float(np.sqrt(np.mean(angle_deg(d, m[None]) ** 2)))
 
 
+def _directions(d: np.ndarray, name: str) -> np.ndarray:
+    """``d`` as a float64 (N, 3) array, or InputError naming ``name`` and its shape."""
+    a = np.asarray(d, np.float64)
+    if a.ndim != 2 or a.shape[1] != 3:
+        raise InputError(f"{name} must be a sequence of directions (N, 3), got {a.shape}")
+    return a
+
+
 def lag_frames(directions: np.ndarray, target: np.ndarray, start: int, tol_deg: float = 10.0) -> int:
     """Frames after ``start`` until ``directions`` (N, 3) come within ``tol_deg`` of ``target`` (3,) and stay
-    there for 3 frames; ``N - start`` if never."""
-    e = angle_deg(np.asarray(directions)[start:], np.asarray(target)[None])
+    there for 3 frames; ``N - start`` if never. :class:`~facelight_torch.errors.InputError` for other shapes.
+
+    Example:
+        >>> d = np.array([[1.0, 0.0, 0.0]] * 3 + [[0.0, 0.0, 1.0]] * 4)        # reaches +z at frame 3
+        >>> lag_frames(d, np.array([0.0, 0.0, 1.0]), start=1)
+        2
+    """
+    target = np.asarray(target)
+    if target.shape != (3,):
+        raise InputError(f"target must be one direction (3,), got {target.shape}")
+    e = angle_deg(_directions(directions, "directions")[start:], target[None])
     inside = e <= tol_deg
     for i in range(len(e)):
         if inside[i:i + 3].all():
@@ -386,6 +411,11 @@ def synthetic_sequence(kind: str, frames: int = 150, noise_deg: float = 4.0, see
     T/2), "sweep" (azimuth -60..60 deg over the sequence). Noise: Gaussian on the band-1 direction
     (``noise_deg`` RMS angle), 3 % on the scale, 2 % on the other coefficients, so the raw estimate jitters like
     the estimator's output.
+
+    Example:
+        >>> sh, true = synthetic_sequence("step", frames=10, degree=1)
+        >>> sh.shape, true.shape, bool(flicker_deg(direction_of(sh[:5])) < 10.0)
+        ((10, 3, 4), (10, 3), True)
     """
     from facelight_torch.light.sh import azel_to_direction
 
