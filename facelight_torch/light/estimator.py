@@ -68,7 +68,15 @@ MODELS = ("ambient", "single", "double", "sh1", "sh2", "nonneg")
 
 @dataclass
 class EstimatorSettings:
-    """Numerical settings of :class:`LightEstimator` (stored with a model)."""
+    """Numerical settings of :class:`LightEstimator` (stored with a model).
+
+    Example:
+        >>> EstimatorSettings(solver="auto").validate()
+        >>> EstimatorSettings(solver="magic").validate()
+        Traceback (most recent call last):
+        ...
+        facelight_torch.errors.ConfigError: solver must be one of (...), got 'magic'
+    """
 
     solver: str = "single"
     robust: bool = False
@@ -155,6 +163,7 @@ class EstimatorSettings:
     landmark_pull: bool = True
 
     def validate(self) -> None:
+        """Raise :class:`~facelight_torch.errors.ConfigError` naming the first bad field."""
         if self.solver not in SOLVERS:
             raise ConfigError(f"solver must be one of {SOLVERS}, got {self.solver!r}")
         for name in ("ridge", "noise_sigma", "penalty", "black_level", "min_valid_fraction", "smooth_ridge",
@@ -217,6 +226,16 @@ class LightEstimator:
     Args:
         T: (J, K) RTF matrix (K = (L + 1)^2, L >= 1).
         settings: :class:`EstimatorSettings`; keyword arguments override its fields.
+        position_weights: optional (J,) per-position prior weights >= 0 (inverse noise variance).
+
+    Example (``T`` a model's (J, K) RTFs):
+        >>> est = LightEstimator(T, solver="single", directions=64)
+        >>> (est.J, est.K) == T.shape, est.compiled_auto
+        (True, False)
+        >>> LightEstimator(T[:, :8])
+        Traceback (most recent call last):
+        ...
+        ValueError: 8 is not a number of SH coefficients (must be (L+1)^2: 1, 4, 9, 16, 25, ...)
     """
 
     def __init__(self, T: np.ndarray, settings: EstimatorSettings | None = None,
@@ -615,6 +634,12 @@ class LightEstimator:
 
         Returns:
             :class:`Estimate` (never raises for bad pixel values: NaN/inf are treated as missing).
+
+        Example (``T`` a model's (J, K) RTFs):
+            >>> est = LightEstimator(T, solver="single", directions=64)
+            >>> r = est.estimate(np.full((len(T), 3), np.nan))          # (J, 3) all missing
+            >>> r.usable, r.reason, r.sh.shape == (3, T.shape[1])
+            (False, 'too few valid positions (0 of ...)', True)
         """
         I = np.asarray(intensities, np.float64)
         if I.ndim == 1:
@@ -737,7 +762,12 @@ class LightEstimator:
     @property
     def compiled_auto(self) -> bool:
         """True when ``auto`` runs as the compiled single light plus :meth:`auto_from_single` (the broad and
-        diffuse rules, not robust)."""
+        diffuse rules, not robust).
+
+        Example (``T`` a model's (J, K) RTFs):
+            >>> LightEstimator(T, solver="auto", directions=64).compiled_auto
+            True
+        """
         s = self.settings
         return s.solver == "auto" and s.choice_rule in ("broad", "diffuse") and not s.robust and self.use_kernel
 
@@ -746,7 +776,18 @@ class LightEstimator:
         C = 1 or 3 (NaN = missing; ``r1.weights`` says which positions were used): ``r1`` unless it is partly
         ambient and the broad light passes the rule's tests; with the directionless prior applied.
 
-        The per-frame path calls it after the fused sampling + single-light kernel (``FaceLightModel``)."""
+        The per-frame path calls it after the fused sampling + single-light kernel (``FaceLightModel``); the
+        shapes are not checked here (that path has checked them).
+
+        Example (``T`` a model's (J, K) RTFs):
+            >>> from facelight_torch.light.sh_numpy import sh_basis_np
+            >>> est = LightEstimator(T, solver="auto", directions=64)
+            >>> I = T @ (sh_basis_np(np.array([0.0, 0.0, 1.0]), est.degree) + np.eye(est.K)[0])   # (J,)
+            >>> I = (0.5 * I / np.median(I))[:, None]                                           # (J, 1)
+            >>> r = est.auto_from_single(I, LightEstimator(T, directions=64).estimate(I))
+            >>> r.usable, r.sh.shape == (1, est.K)
+            (True, True)
+        """
         s = self.settings
         if r1.usable and r1.ambient_share >= self._share_threshold():
             r1 = self._estimate_broad(I, r1)
