@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -45,6 +46,9 @@ from facelight_torch.light.estimator import EstimatorSettings, LightEstimator
 from facelight_torch.light.rtf import RTFLayer
 from facelight_torch.face.sampling import DEFAULT_FOOTPRINT, FOOTPRINT
 from facelight_torch.light.sh import degree_of, fibonacci_sphere, optimal_linear_direction, sh_basis
+
+if TYPE_CHECKING:
+    from facelight_torch.light.model import FaceLightModel
 
 __all__ = ["TorchLightEstimator", "STATUS", "solve2_nonneg", "sym3_min_eigenvalue", "gauss_jordan_solve"]
 
@@ -58,7 +62,13 @@ def solve2_nonneg(g00: Tensor, g0y: Tensor, yy: Tensor, b0: Tensor, yb: Tensor
     All inputs broadcast together (e.g. (B, 1) against (B, D)). Returns (f, a, s, a_only) with the broadcast
     shape (``a_only``: the best ambient-only amplitude). Same case analysis as the numpy solver: the interior
     solution if feasible, else the better of ambient-only and directional-only (either may be 0).
-    Differentiable where the chosen case is smooth.
+    Differentiable where the chosen case is smooth. Not checked (the exported graph's inner step).
+
+    Example:
+        >>> one = torch.ones(1, 2, dtype=torch.float64)     # G = [[1, 0], [0, 1]], b = (1, -1) and (1, 2)
+        >>> f, a, s, a_only = solve2_nonneg(one[:, :1], 0 * one, one, one[:, :1], torch.tensor([[-1.0, 2.0]]))
+        >>> a.tolist(), s.tolist(), f.tolist()               # s = -1 is infeasible: ambient only there
+        ([[1.0, 1.0]], [[0.0, 2.0]], [[-1.0, -5.0]])
     """
     det = g00 * yy - g0y * g0y
     det_ok = det > 1e-12 * (g00 * yy)
@@ -137,6 +147,10 @@ def monomials(d: Tensor, degree: int) -> Tensor:
 
     ``sh_basis(d, L) == monomials(d, L) @ C`` for a fixed matrix C (see :func:`monomial_coefficients`): a few
     ops instead of the Legendre recursion, so the graph stays small.
+
+    Example:
+        >>> monomials(torch.tensor([[0.5, 0.0, 2.0]]), 1), monomials(torch.zeros(7, 3), 2).shape
+        (tensor([[1.0000, 0.5000, 0.0000, 2.0000]]), torch.Size([7, 10]))
     """
     m1 = torch.cat([torch.ones_like(d[..., :1]), d], dim=-1)  # (..., 4)
     if degree <= 1:
@@ -150,7 +164,13 @@ def monomials(d: Tensor, degree: int) -> Tensor:
 
 
 def monomial_coefficients(degree: int) -> Tensor:
-    """C (M, K) float64 with ``sh_basis(d, L) = monomials(d, L) @ C`` on the unit sphere (exact to ~1e-14)."""
+    """C (M, K) float64 with ``sh_basis(d, L) = monomials(d, L) @ C`` on the unit sphere (exact to ~1e-14).
+
+    Example:
+        >>> d = torch.tensor([[0.6, 0.0, 0.8]], dtype=torch.float64)
+        >>> bool(torch.allclose(monomials(d, 2) @ monomial_coefficients(2), sh_basis(d, 2)))
+        True
+    """
     if not 1 <= degree <= 4:
         raise ValueError(f"monomial SH evaluation supports degree 1..4, got {degree}")
     d = fibonacci_sphere(4000, torch.float64)
@@ -241,8 +261,13 @@ class TorchLightEstimator(nn.Module):
 
     # ------------------------------------------------------------------ construction
     @staticmethod
-    def from_model(model, dtype: torch.dtype = torch.float32) -> "TorchLightEstimator":
-        """From a :class:`~facelight_torch.light.model.FaceLightModel` (T, settings, gamma, footprint, weights)."""
+    def from_model(model: "FaceLightModel", dtype: torch.dtype = torch.float32) -> "TorchLightEstimator":
+        """From a :class:`~facelight_torch.light.model.FaceLightModel` (T, settings, gamma, footprint, weights).
+
+        Example:
+            >>> TorchLightEstimator.from_model(model).T.shape == model.T.shape      # (J, K)
+            True
+        """
         return TorchLightEstimator(model.T, model.settings, model.position_weights, model.gamma, model.footprint,
                                    model.eye_per_spread, dtype)
 
@@ -257,7 +282,15 @@ class TorchLightEstimator(nn.Module):
 
     # ------------------------------------------------------------------ sampling
     def radius(self, points: Tensor) -> Tensor:
-        """Footprint radius in pixels from the finite points' RMS spread, (1, 1) (0 with fewer than 2 points)."""
+        """Footprint radius in pixels from the points' (J, 2) RMS spread (non-finite points ignored), (1, 1)
+        (0 with fewer than 2 points).
+
+        Example (``model`` a FaceLightModel):
+            >>> est = TorchLightEstimator.from_model(model)
+            >>> p = torch.tensor([[0.0, 0.0], [2.0, 0.0], [float("nan"), 0.0]])    # spread 1 px
+            >>> bool(torch.allclose(est.radius(p), torch.tensor([[est.footprint * est.eye_per_spread]])))
+            True
+        """
         t = points.sum(-1, keepdim=True)
         fin = (t - t) == 0  # (J, 1): False for NaN and infinity
         finf = fin.to(points.dtype)
@@ -364,7 +397,14 @@ class TorchLightEstimator(nn.Module):
         return {"y4": y4, "ok": ok, "n": n, "scale": scale, "status": status.to(torch.int32)}
 
     def fine_basis(self, d: Tensor) -> Tensor:
-        """SH basis (..., K) of unit directions (..., 3) by the monomial matrix (few ops)."""
+        """SH basis (..., K) of unit directions (..., 3) by the monomial matrix (few ops).
+
+        Example (``model`` a FaceLightModel):
+            >>> est = TorchLightEstimator.from_model(model)
+            >>> d = torch.tensor([[0.0, 0.0, 1.0]])
+            >>> bool(torch.allclose(est.fine_basis(d), sh_basis(d, est.degree), atol=1e-6))
+            True
+        """
         return monomials(d, self.degree) @ self.mono_C
 
     def _single(self, G: Tensor, B4: Tensor, c: Tensor, soft_temperature: float = 0.0) -> dict:
@@ -431,6 +471,12 @@ class TorchLightEstimator(nn.Module):
         Returns E (B, K) luminance light, f (B,) objective without c, c (B,), G (B, K, K), B4 (B, R, K),
         Erows (B, R, K) per-row lights, direction (B, 3) (zeros when undefined) and, for single, a, s, Y and
         optionally soft_direction. Differentiable w.r.t. ``self.T`` at the chosen direction.
+
+        Example (``T`` a model's (J, K) RTFs):
+            >>> est = TorchLightEstimator(T, EstimatorSettings(solver="single", directions=64))
+            >>> out = est.solve_normalised(torch.rand(2, len(T), 4), torch.ones(2, len(T)))
+            >>> out["E"].shape == (2, T.shape[1]), out["direction"].shape
+            (True, torch.Size([2, 3]))
         """
         Tw = self._Tw()  # (J, K)
         G = (Tw.T * ok[:, None, :]) @ Tw  # (B, K, K)
@@ -453,6 +499,12 @@ class TorchLightEstimator(nn.Module):
 
         Returns a dict of tensors: ``sh`` (B, C, K) (rows R, G, B), ``direction`` (B, 3), ``intensity`` (B,),
         ``ambient`` (B,), ``confidence`` (B,), ``rms`` (B,), ``status`` (B,) int32, ``weights`` (B, J).
+
+        Example (``T`` a model's (J, K) RTFs):
+            >>> est = TorchLightEstimator(T, EstimatorSettings(solver="single", directions=64))
+            >>> out = est.solve(torch.full((1, len(T), 1), float("nan")))        # (B, J, 1) nothing observed
+            >>> out["status"].tolist(), out["sh"].shape == (1, 1, T.shape[1])
+            ([1], True)
         """
         nrm = self.normalise(I, sample_valid, bgr)
         ok, n, scale, status = nrm["ok"], nrm["n"], nrm["scale"], nrm["status"]
@@ -485,7 +537,14 @@ class TorchLightEstimator(nn.Module):
         }
 
     def forward(self, image: Tensor, points: Tensor) -> dict:
-        """One frame: image (H, W, 3) uint8 BGR, points (J, 2) -> dict (see the class docstring; sh rows R, G, B)."""
+        """One frame: image (H, W, 3) uint8 BGR, points (J, 2) -> dict (see the class docstring; sh rows R, G, B).
+
+        Example (``frame`` a uint8 BGR (H, W, 3) frame, ``landmarks`` its (468, 2) FaceMesh landmarks):
+            >>> est = TorchLightEstimator.from_model(model)
+            >>> out = est(torch.from_numpy(frame), torch.from_numpy(model.points(landmarks)).float())
+            >>> sorted(out), out["status"].dtype
+            (['ambient', 'confidence', 'direction', 'intensity', 'rms', 'sh', 'status'], torch.int32)
+        """
         v, ok = self.sample(image, points)  # (J, 3) BGR
         o = self.solve(v[None], ok[None], bgr=True)
         f32 = torch.float32
