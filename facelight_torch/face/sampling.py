@@ -37,6 +37,12 @@ def sample_bilinear(image: np.ndarray, points: np.ndarray) -> np.ndarray:
     Returns:
         (J,) or (J, C) float32; NaN where a point is non-finite or outside [0.5, W - 0.5] x [0.5, H - 0.5]
         (the pixel centres).
+
+    Example:
+        >>> img = np.arange(12, dtype=np.float32).reshape(2, 3, 2)       # (H, W, C) = (2, 3, 2)
+        >>> sample_bilinear(img, np.array([[1.0, 0.5], [0.2, 0.5]]))     # halfway between pixels 0 and 1; outside
+        array([[ 1.,  2.],
+               [nan, nan]], dtype=float32)
     """
     img = np.asarray(image)
     if img.ndim not in (2, 3):
@@ -88,6 +94,11 @@ def footprint_radius(points: np.ndarray, footprint: float, eye_per_spread: float
     points (J, 2) (``eye_per_spread`` = eye distance / :func:`point_spread`).
 
     Computing it from the points alone lets any client (and the ONNX model) reproduce it from ``points``.
+    Not checked: the per-frame path (the samplers check ``points``).
+
+    Example:
+        >>> footprint_radius(np.array([[0.0, 0.0], [20.0, 0.0]]), DEFAULT_FOOTPRINT, eye_per_spread=2.0)  # spread 10
+        1.2
     """
     return footprint * eye_per_spread * point_spread(points)
 
@@ -102,6 +113,11 @@ def sample_footprint(image: np.ndarray, points: np.ndarray, radius: float) -> np
 
     Returns:
         (J,) or (J, C), the image's dtype; a position is NaN if any of its taps is.
+
+    Example:
+        >>> img = np.zeros((5, 5), np.float32); img[2, 2] = 5.0                  # one bright pixel, centre (2.5, 2.5)
+        >>> sample_footprint(img, np.array([[2.5, 2.5], [0.6, 2.5]]), radius=1.0)   # 1 of 5 taps on it; one outside
+        array([ 1., nan], dtype=float32)
     """
     if radius <= 0:
         return sample_bilinear(image, points)
@@ -126,6 +142,15 @@ def sample_image(image: np.ndarray, points: np.ndarray, radius: float, gamma: fl
     Returns:
         (J,) or (J, 3) float32 (channels in the image's order); NaN where a tap is outside or non-finite.
         Same values as :func:`sample_footprint` on ``image / 255``.
+
+    Example:
+        >>> img = np.full((4, 4, 3), 255, np.uint8); img[..., 0] = 51           # B = 0.2, G = R = 1
+        >>> sample_image(img, np.array([[2.0, 2.0]]), radius=0.5)
+        array([[0.2, 1. , 1. ]], dtype=float32)
+        >>> sample_image(img.astype(np.float32), np.array([[2.0, 2.0]]), radius=0.5)
+        Traceback (most recent call last):
+        ...
+        TypeError: image must be a uint8 numpy array, got float32
     """
     from facelight_torch.light.kernels import sample_u8
 
@@ -170,6 +195,13 @@ def sample_bilinear_torch(image: "Tensor", points: "Tensor") -> tuple["Tensor", 
 
     Returns:
         values (J, C) (zero where invalid) and valid (J,) bool (finite and inside the image).
+
+    Example:
+        >>> import torch
+        >>> img = torch.arange(6.0).reshape(1, 2, 3)                             # (C, H, W)
+        >>> sample_bilinear_torch(img, torch.tensor([[1.0, 0.5], [9.0, 0.5]]))
+        (tensor([[0.5000],
+                [0.0000]]), tensor([ True, False]))
     """
     import torch  # only here: the numpy sampling (and torch-free inference) never imports torch
 
