@@ -30,6 +30,7 @@ Example:
 from __future__ import annotations
 
 import math
+import os
 from functools import lru_cache
 
 import numpy as np
@@ -72,17 +73,39 @@ def _check_rotation(R: np.ndarray, name: str) -> np.ndarray:
 
 
 def head_pose(rotation_sfm: np.ndarray) -> np.ndarray:
-    """SFM-frame pose (3, 3) head -> camera -> head-frame pose ``R_sfm @ HEAD_FROM_SFM^T`` (3, 3)."""
+    """SFM-frame pose (3, 3) head -> camera -> head-frame pose ``R_sfm @ HEAD_FROM_SFM^T`` (3, 3);
+    :class:`~facelight_torch.errors.InputError` unless a finite (3, 3).
+
+    Example:
+        >>> bool(np.allclose(head_pose(HEAD_FROM_SFM), np.eye(3)))       # the SFM mask pitched as a frontal head
+        True
+        >>> head_pose(np.eye(4))
+        Traceback (most recent call last):
+        ...
+        facelight_torch.errors.InputError: rotation_sfm must be a finite (3, 3) rotation, got shape (4, 4)
+    """
     return _check_rotation(rotation_sfm, "rotation_sfm") @ HEAD_FROM_SFM.T
 
 
 def sfm_pose(rotation_head: np.ndarray) -> np.ndarray:
-    """Head-frame pose (3, 3) -> the SFM-frame pose of the same placement ``R_head @ HEAD_FROM_SFM`` (3, 3)."""
+    """Head-frame pose (3, 3) -> the SFM-frame pose of the same placement ``R_head @ HEAD_FROM_SFM`` (3, 3).
+
+    Example:
+        >>> R = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])     # yaw 90 deg
+        >>> bool(np.allclose(head_pose(sfm_pose(R)), R))
+        True
+    """
     return _check_rotation(rotation_head, "rotation_head") @ HEAD_FROM_SFM
 
 
 def head_points(points_sfm: np.ndarray) -> np.ndarray:
-    """SFM-frame points (N, 3) -> head-frame points (N, 3) float64."""
+    """SFM-frame points (N, 3) -> head-frame points (N, 3) float64 (InputError for another shape).
+
+    Example:
+        >>> p = head_points(np.array([[0.0, 0.0, 100.0]]))           # 100 mm out of the SFM face
+        >>> bool(np.allclose(p, HEAD_FROM_SFM @ [0.0, 0.0, 100.0])), round(float(np.linalg.norm(p)), 6)
+        (True, 100.0)
+    """
     p = np.asarray(points_sfm, np.float64)
     if p.ndim != 2 or p.shape[1] != 3:
         raise InputError(f"points must be (N, 3), got {p.shape}")
@@ -115,10 +138,11 @@ def sh_sfm_from_head(sh_head: np.ndarray) -> np.ndarray:
     return s @ _sfm_from_head_matrix(s.shape[-1]).T
 
 
-def measure_yale_poses(folder=None, verbose: bool = True) -> dict:
+def measure_yale_poses(folder: "str | os.PathLike | None" = None, verbose: bool = True) -> dict:
     """Track the real frames of ``yaleB-poses`` (static image mode, default focal) and report, in the head frame,
     the pose of every P00 frame and the rotation P0k vs P00 under the same light; also the SFM-frame P00 pitch
-    from which :data:`FRONTAL_PITCH_DEG` is taken. Returns a dict of the figures."""
+    from which :data:`FRONTAL_PITCH_DEG` is taken. Returns a dict of the figures. (A measurement on
+    ``/work/shared`` data with the face landmarker: ``python -m facelight_torch.face.head_frame``; no example.)"""
     import cv2
 
     from facelight_torch.config import shared_dir

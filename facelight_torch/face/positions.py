@@ -22,6 +22,7 @@ from typing import Literal
 
 import numpy as np
 
+from facelight_torch.errors import InputError
 from facelight_torch.face.landmarks import FACE_OVAL
 
 __all__ = [
@@ -51,7 +52,14 @@ FOREHEAD_V = -0.3  # face-outline landmarks above this (eye-frame v) bound the f
 
 
 def eye_centres(landmarks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Centres of the subject's right eye (image left) and left eye (image right), each (2,) or (..., 2)."""
+    """Centres of the subject's right eye (image left) and left eye (image right) of landmarks (..., 468, >=2),
+    each (2,) or (..., 2). Not checked (:meth:`SamplePositions.points` in the ``eyes`` frame calls it per frame).
+
+    Example:
+        >>> lm = np.zeros((468, 2)); lm[list(LEFT_EYE)] = [10.0, 2.0]
+        >>> eye_centres(lm)
+        (array([0., 0.]), array([10.,  2.]))
+    """
     lm = np.asarray(landmarks)[..., :2]
     return lm[..., _RIGHT_EYE_IDX, :].mean(-2), lm[..., _LEFT_EYE_IDX, :].mean(-2)
 
@@ -88,8 +96,18 @@ def _eye_frame(landmarks: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarra
 
 
 def canonicalise(landmarks: np.ndarray) -> np.ndarray:
-    """Landmarks (..., 468, >=2) in the eye frame: origin between the eyes, unit = eye distance, y down the face."""
-    lm = np.asarray(landmarks, np.float64)[..., :2]
+    """Landmarks (..., 468, >=2) in the eye frame: origin between the eyes, unit = eye distance, y down the face;
+    (..., 468, 2) float64. :class:`~facelight_torch.errors.InputError` for another shape.
+
+    Example:
+        >>> lm = np.zeros((468, 2)); lm[list(LEFT_EYE), 0] = 10.0; lm[0] = [5.0, 10.0]   # eyes 10 px apart
+        >>> canonicalise(lm)[0]                   # landmark 0, one eye distance below the eyes' midpoint
+        array([0., 1.])
+    """
+    lm = np.asarray(landmarks, np.float64)
+    if lm.ndim < 2 or lm.shape[-2] != 468 or lm.shape[-1] < 2:
+        raise InputError(f"landmarks must be (..., 468, >=2), got {lm.shape}")
+    lm = lm[..., :2]
     mid, ex, ey = _eye_frame(lm)
     d = lm - mid[..., None, :]
     n2 = (ex ** 2).sum(-1)[..., None]
@@ -107,6 +125,15 @@ class SamplePositions:
         barycentric: (J, 3) float weights (sum 1).
         eye_uv: (J, 2) the same positions in the canonical eye frame (for ``frame="eyes"``).
         frame: which registration :meth:`points` uses.
+
+    Example:
+        >>> pos = SamplePositions(np.array([[0, 1, 2], [3, 4, 5]]), np.full((2, 3), 1 / 3), np.zeros((2, 2)))
+        >>> len(pos), len(pos.subset(np.array([True, False]))), pos.with_frame("eyes").frame
+        (2, 1, 'eyes')
+        >>> SamplePositions(np.zeros((2, 3)), np.zeros((2, 2)), np.zeros((2, 2)))
+        Traceback (most recent call last):
+        ...
+        facelight_torch.errors.InputError: positions: triangles (2, 3), barycentric (2, 2) and eye_uv (2, 2) must be (J, 3), (J, 3), (J, 2)
     """
 
     triangles: np.ndarray
@@ -120,31 +147,38 @@ class SamplePositions:
         self.eye_uv = np.ascontiguousarray(self.eye_uv, np.float64)
         J = self.triangles.shape[0]
         if self.triangles.shape != (J, 3) or self.barycentric.shape != (J, 3) or self.eye_uv.shape != (J, 2):
-            raise ValueError(
+            raise InputError(
                 f"positions: triangles {self.triangles.shape}, barycentric {self.barycentric.shape} and eye_uv "
                 f"{self.eye_uv.shape} must be (J, 3), (J, 3), (J, 2)"
             )
         if J and (self.triangles.min() < 0 or self.triangles.max() >= 468):
-            raise ValueError("positions: landmark indices must be in 0..467")
+            raise InputError("positions: landmark indices must be in 0..467")
         if self.frame not in ("landmarks", "eyes"):
-            raise ValueError(f"positions: frame must be 'landmarks' or 'eyes', got {self.frame!r}")
+            raise InputError(f"positions: frame must be 'landmarks' or 'eyes', got {self.frame!r}")
 
     def __len__(self) -> int:
         return int(self.triangles.shape[0])
 
     def subset(self, index: np.ndarray) -> "SamplePositions":
-        """The positions at ``index``: (J',) int indices or a (J,) boolean mask."""
+        """The positions at ``index``: (J',) int indices or a (J,) boolean mask (example: the class docstring)."""
         return SamplePositions(self.triangles[index], self.barycentric[index], self.eye_uv[index], self.frame)
 
     def with_frame(self, frame: Literal["landmarks", "eyes"]) -> "SamplePositions":
-        """The same positions registered by another frame."""
+        """The same positions registered by another frame (example: the class docstring)."""
         return SamplePositions(self.triangles, self.barycentric, self.eye_uv, frame)
 
     def points(self, landmarks: np.ndarray) -> np.ndarray:
-        """Pixel positions for one face (468, >=2) -> (J, 2), or a batch (N, 468, >=2) -> (N, J, 2)."""
+        """Pixel positions for one face (468, >=2) -> (J, 2), or a batch (N, 468, >=2) -> (N, J, 2).
+
+        Example:
+            >>> pos = SamplePositions(np.array([[0, 1, 2]]), np.array([[0.5, 0.5, 0.0]]), np.zeros((1, 2)))
+            >>> lm = np.zeros((468, 2)); lm[1] = [4.0, 8.0]
+            >>> pos.points(lm), pos.points(np.stack([lm, 2 * lm])).shape
+            (array([[2., 4.]]), (2, 1, 2))
+        """
         lm = np.asarray(landmarks, np.float64)[..., :2]
         if lm.shape[-2] != 468:
-            raise ValueError(f"landmarks must be (..., 468, 2), got {np.shape(landmarks)}")
+            raise InputError(f"landmarks must be (..., 468, 2), got {np.shape(landmarks)}")
         if self.frame == "eyes":
             mid, ex, ey = _eye_frame(lm)
             u, v = self.eye_uv[:, 0], self.eye_uv[:, 1]
@@ -161,7 +195,15 @@ class SamplePositions:
 
     def to_arrays(self) -> dict[str, np.ndarray]:
         """Arrays for a checkpoint (see :meth:`from_arrays`): ``pos_triangles`` (J, 3) int32, ``pos_barycentric``
-        (J, 3) float32, ``pos_eye_uv`` (J, 2) float32, ``pos_frame`` a 0-d string array."""
+        (J, 3) float32, ``pos_eye_uv`` (J, 2) float32, ``pos_frame`` a 0-d string array.
+
+        Example:
+            >>> pos = SamplePositions(np.array([[0, 1, 2]]), np.array([[0.5, 0.5, 0.0]]), np.zeros((1, 2)))
+            >>> d = pos.to_arrays(); sorted(d), d["pos_triangles"].dtype
+            (['pos_barycentric', 'pos_eye_uv', 'pos_frame', 'pos_triangles'], dtype('int32'))
+            >>> SamplePositions.from_arrays(d).triangles.tolist()
+            [[0, 1, 2]]
+        """
         return {
             "pos_triangles": self.triangles.astype(np.int32),
             "pos_barycentric": self.barycentric.astype(np.float32),
@@ -171,6 +213,7 @@ class SamplePositions:
 
     @staticmethod
     def from_arrays(d: dict) -> "SamplePositions":
+        """The positions of :meth:`to_arrays`'s arrays (e.g. a model file's): (J, 3), (J, 3), (J, 2) and the frame."""
         return SamplePositions(d["pos_triangles"], d["pos_barycentric"], d["pos_eye_uv"], str(d["pos_frame"]))
 
     @staticmethod
@@ -184,12 +227,17 @@ class SamplePositions:
             exclude: landmarks whose triangles are not skin; default: eyes, brows, lips and the face outline
                 below the forehead (the outline's top, the hairline, bounds the forehead, which is kept:
                 including it improved Yale B cross-validation from 8.7 to 8.4 deg mean).
+
+        Example (``landmarks`` a face's (468, 2) landmarks):
+            >>> pos = SamplePositions.dense(canonicalise(landmarks), spacing=0.1)
+            >>> pos.triangles.shape[1], bool(np.allclose(pos.barycentric.sum(1), 1.0)), pos.frame
+            (3, True, 'landmarks')
         """
         from scipy.spatial import Delaunay
 
         c = np.asarray(canonical, np.float64)
         if c.shape != (468, 2):
-            raise ValueError(f"canonical landmarks must be (468, 2), got {c.shape}")
+            raise InputError(f"canonical landmarks must be (468, 2), got {c.shape}")
         if exclude is None:
             exclude = frozenset(i for i in EXCLUDED_LANDMARKS if not (i in _OVAL and c[i, 1] < FOREHEAD_V))
         tri = Delaunay(c)

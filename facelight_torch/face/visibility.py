@@ -26,7 +26,12 @@ from __future__ import annotations
 
 import numpy as np
 
+from typing import TYPE_CHECKING
+
 from facelight_torch.errors import InputError
+
+if TYPE_CHECKING:
+    from facelight_torch.face.positions import SamplePositions
 
 __all__ = ["position_geometry", "facing_cosines", "inside_hull", "PositionVisibility"]
 
@@ -35,7 +40,14 @@ def position_geometry(triangles: np.ndarray, barycentric: np.ndarray, template: 
                       ) -> tuple[np.ndarray, np.ndarray]:
     """Head-frame points (J, 3) and outward unit normals (J, 3) of positions given as landmark triangles (J, 3)
     with barycentric weights (J, 3) on a (468, 3) template. Normals point away from a centre 80 mm behind the
-    template's centroid (the face is a mask whose z axis points out)."""
+    template's centroid (the face is a mask whose z axis points out).
+
+    Example:
+        >>> tpl = np.zeros((468, 3)); tpl[1], tpl[2] = [10.0, 0.0, 0.0], [0.0, 10.0, 0.0]   # a triangle in z = 0
+        >>> p, n = position_geometry(np.array([[0, 1, 2]]), np.array([[0.5, 0.5, 0.0]]), tpl)
+        >>> p, n                                                # its normal points out of the face (+z)
+        (array([[5., 0., 0.]]), array([[0., 0., 1.]]))
+    """
     tri = np.asarray(triangles, np.int64)
     bary = np.asarray(barycentric, np.float64)
     tpl = np.asarray(template, np.float64)
@@ -54,8 +66,15 @@ def position_geometry(triangles: np.ndarray, barycentric: np.ndarray, template: 
 
 def facing_cosines(points: np.ndarray, normals: np.ndarray, rotation: np.ndarray, translation: np.ndarray
                    ) -> np.ndarray:
-    """(J,) cosine between each head-frame normal turned by the pose and the ray from its point to the camera
-    (camera at the origin of the camera frame)."""
+    """(J,) cosine between each head-frame normal (J, 3) at its point (J, 3), both turned by the pose (rotation
+    (3, 3), translation (3,), mm), and the ray from the point to the camera (at the origin of the camera frame).
+    Not checked (the video loop's per-frame visibility calls it; :class:`PositionVisibility` built the arrays).
+
+    Example:
+        >>> pts, nrm = np.zeros((2, 3)), np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])
+        >>> facing_cosines(pts, nrm, np.eye(3), np.array([0.0, 0.0, -500.0]))   # facing the camera; edge-on
+        array([1., 0.])
+    """
     R = np.asarray(rotation, np.float64)
     t = np.asarray(translation, np.float64).reshape(3)
     pc = points @ R.T + t
@@ -64,7 +83,14 @@ def facing_cosines(points: np.ndarray, normals: np.ndarray, rotation: np.ndarray
 
 
 def inside_hull(points_2d: np.ndarray, outline: np.ndarray) -> np.ndarray:
-    """(J,) bool: image points (J, 2) inside the convex hull of ``outline`` (M, 2) pixel points."""
+    """(J,) bool: image points (J, 2) inside the convex hull of ``outline`` (M, 2) pixel points (not checked: the
+    per-frame visibility).
+
+    Example:
+        >>> square = np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 10.0], [0.0, 10.0]])
+        >>> inside_hull(np.array([[5.0, 5.0], [12.0, 5.0]]), square)
+        array([ True, False])
+    """
     import cv2
 
     hull = cv2.convexHull(np.ascontiguousarray(outline, np.float32)).reshape(-1, 2).astype(np.float64)
@@ -85,7 +111,7 @@ class PositionVisibility:
         min_cos, full_cos: facing cosines where the weight is 0 and 1.
     """
 
-    def __init__(self, positions, template: np.ndarray | None = None, min_cos: float = 0.3,
+    def __init__(self, positions: "SamplePositions", template: np.ndarray | None = None, min_cos: float = 0.3,
                  full_cos: float = 0.5) -> None:
         from facelight_torch.face.head_frame import head_points
         from facelight_torch.face.tracking import FACE_OVAL, load_template
@@ -101,7 +127,14 @@ class PositionVisibility:
 
     def weights(self, rotation: np.ndarray, translation: np.ndarray, landmarks: np.ndarray | None = None
                 ) -> np.ndarray:
-        """(J,) float in [0, 1]; with ``landmarks`` (468, >= 2) positions outside the face-oval hull get 0."""
+        """(J,) float in [0, 1] for a head pose (rotation (3, 3), translation (3,) mm); with ``landmarks``
+        (468, >= 2) positions outside the face-oval hull get 0.
+
+        Example (``model`` a FaceLightModel, ``landmarks`` a frontal face's (468, 2) landmarks):
+            >>> w = PositionVisibility(model.positions).weights(np.eye(3), np.array([0.0, 0.0, -540.0]), landmarks)
+            >>> w.shape == (J,), bool(w.min() >= 0.0 and w.max() <= 1.0)
+            (True, True)
+        """
         c = facing_cosines(self.points, self.normals, rotation, translation)
         w = np.clip((c - self.min_cos) / (self.full_cos - self.min_cos), 0.0, 1.0)
         if landmarks is not None:
@@ -114,5 +147,5 @@ class PositionVisibility:
 
     def mask(self, rotation: np.ndarray, translation: np.ndarray, landmarks: np.ndarray | None = None
              ) -> np.ndarray:
-        """(J,) bool: the positions to use (weight > 0)."""
+        """(J,) bool: the positions to use (weight > 0) (example: the module docstring)."""
         return self.weights(rotation, translation, landmarks) > 0.0
