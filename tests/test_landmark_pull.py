@@ -261,3 +261,13 @@ def test_video_loop_modes(tmp_path):
     with pytest.raises(InputError, match="landmark_pull"):
         run_video(clip, tmp_path / "bad", model=with_pull, max_frames=2, video=False, progress=False,
                   landmark_pull="sometimes")
+
+
+def test_eye_frame_helpers_name_bad_shapes():
+    from facelight_torch.errors import InputError
+    from facelight_torch.face.positions import SamplePositions, canonicalise
+
+    with pytest.raises(InputError, match=r"landmarks must be \(\.\.\., 468, >=2\), got \(68, 2\)"):
+        canonicalise(np.zeros((68, 2)))
+    with pytest.raises(InputError, match=r"canonical landmarks must be \(468, 2\), got \(2, 468, 2\)"):
+        SamplePositions.dense(np.zeros((2, 468, 2)))

@@ -40,10 +40,14 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
 from facelight_torch.errors import FacelightError, ModelFileError
+
+if TYPE_CHECKING:
+    from facelight_torch.light.core import Estimate
 
 __all__ = ["LandmarkPull", "PullRemoval", "PULL_DEGREES", "eye_frame_offsets", "estimate_without_pull"]
 
@@ -83,6 +87,16 @@ class LandmarkPull:
             (eye distances; y down the face).
         limit: (468,) float64 the largest displacement (eye distances) of each landmark over the training lights;
             predictions are clipped to it.
+
+    Example:
+        >>> C = np.zeros((4, 468, 2)); C[2, 7, 1] = 0.2                  # landmark 7 moves down with Y_10 = c z
+        >>> pull = LandmarkPull(C, np.full(468, 0.05))
+        >>> pull.degree, pull.offsets(np.array([0.0, 0.0, 1.0]))[7]      # 0.2 c = 0.098, clipped to 0.05
+        (1, array([0.  , 0.05]))
+        >>> LandmarkPull(np.zeros((5, 468, 2)), np.ones(468))
+        Traceback (most recent call last):
+        ...
+        facelight_torch.errors.FacelightError: landmark pull: coefficients must be (K, 468, 2) with K in [4, 9], got (5, 468, 2)
     """
 
     coefficients: np.ndarray
@@ -107,6 +121,7 @@ class LandmarkPull:
 
     @property
     def degree(self) -> int:
+        """The SH degree L of the direction (1 or 2; K = (L + 1)^2 coefficient maps)."""
         return int(round(np.sqrt(self.coefficients.shape[0]))) - 1
 
     @classmethod
@@ -129,6 +144,8 @@ class LandmarkPull:
         Raises:
             FacelightError: bad shapes, a degree not in :data:`PULL_DEGREES`, or fewer usable lights than the
                 fit has coefficients.
+
+        Example: the module docstring (12 lights, one landmark pulled along x).
         """
         from facelight_torch.light.sh_numpy import sh_basis_np
 
@@ -166,29 +183,56 @@ class LandmarkPull:
 
     def offsets(self, direction: np.ndarray) -> np.ndarray:
         """The predicted displacement (468, 2) in eye-frame units for a unit light direction (3,) (head frame),
-        each landmark's clipped to its ``limit`` (a new array; :meth:`PullRemoval.offsets` computes it)."""
+        each landmark's clipped to its ``limit`` (a new array; :meth:`PullRemoval.offsets` computes it).
+        Example: the class docstring.
+        """
         return PullRemoval(self).offsets(direction)
 
     def remove(self, landmarks: np.ndarray, direction: np.ndarray) -> np.ndarray:
         """Landmarks (468, >=2) px minus the predicted pull of the light ``direction`` (3,) (head frame), in the
         landmarks' own eye frame; a new array of the same float dtype (float32 stays float32: the compiled per-frame
         path keeps one signature; other dtypes give float64), extra columns (e.g. z) unchanged. The video loop
-        keeps one :meth:`removal` per stream instead (the same numbers, into buffers of its own)."""
+        keeps one :meth:`removal` per stream instead (the same numbers, into buffers of its own).
+
+        Example:
+            >>> from facelight_torch.face.positions import LEFT_EYE
+            >>> C = np.zeros((4, 468, 2)); C[0, 9, 0] = 0.1 / 0.28209479177387814   # every light: +0.1 along x
+            >>> lm = np.zeros((468, 3), np.float32); lm[list(LEFT_EYE), 0] = 20.0       # eye distance 20 px
+            >>> out = LandmarkPull(C, np.ones(468)).remove(lm, np.array([0.0, 1.0, 0.0]))
+            >>> out.dtype, out.shape, out[9].round(5).tolist()                          # 0.1 x 20 px removed
+            (dtype('float32'), (468, 3), [-2.0, 0.0, 0.0])
+        """
         return PullRemoval(self)(landmarks, direction)
 
     def removal(self) -> "PullRemoval":
-        """A :class:`PullRemoval` of this pull: :meth:`remove` with buffers of its own, for one stream."""
+        """A :class:`PullRemoval` of this pull: :meth:`remove` with buffers of its own, for one stream (example:
+        :class:`PullRemoval`)."""
         return PullRemoval(self)
 
     # ---------------------------------------------------------------- model file
     def to_arrays(self) -> dict[str, np.ndarray]:
-        """The arrays a model file stores (``pull_coefficients`` (K, 468, 2), ``pull_limit`` (468,), float32)."""
+        """The arrays a model file stores (``pull_coefficients`` (K, 468, 2), ``pull_limit`` (468,), float32).
+
+        Example:
+            >>> a = LandmarkPull(np.zeros((9, 468, 2)), np.ones(468)).to_arrays()
+            >>> {k: (v.shape, str(v.dtype)) for k, v in a.items()}
+            {'pull_coefficients': ((9, 468, 2), 'float32'), 'pull_limit': ((468,), 'float32')}
+            >>> LandmarkPull.from_arrays(a).degree, LandmarkPull.from_arrays({})      # a file without a pull: None
+            (2, None)
+        """
         return {"pull_coefficients": self.coefficients.astype(np.float32),
                 "pull_limit": self.limit.astype(np.float32)}
 
     def to_json(self) -> str:
         """The pull as JSON (``{"coefficients": (K, 468, 2), "limit": (468,)}``, the float32 values of
-        :meth:`to_arrays`; the ONNX file's ``landmark_pull`` metadata)."""
+        :meth:`to_arrays`; the ONNX file's ``landmark_pull`` metadata).
+
+        Example:
+            >>> pull = LandmarkPull(np.full((4, 468, 2), 0.01), np.ones(468))
+            >>> back = LandmarkPull.from_json(pull.to_json())
+            >>> bool(np.allclose(back.coefficients, pull.coefficients)), back.limit.shape
+            (True, (468,))
+        """
         import json
 
         a = self.to_arrays()
@@ -197,7 +241,14 @@ class LandmarkPull:
 
     @classmethod
     def from_json(cls, text: str, source: str = "model file") -> "LandmarkPull":
-        """The pull of :meth:`to_json`; raises :class:`ModelFileError` naming ``source`` when it is malformed."""
+        """The pull of :meth:`to_json`; raises :class:`ModelFileError` naming ``source`` when it is malformed.
+
+        Example:
+            >>> LandmarkPull.from_json('{"coefficients": []}', source="m.onnx")
+            Traceback (most recent call last):
+            ...
+            facelight_torch.errors.ModelFileError: m.onnx: malformed landmark pull (KeyError: 'limit')
+        """
         import json
 
         try:
@@ -211,7 +262,8 @@ class LandmarkPull:
     @classmethod
     def from_arrays(cls, arrays: dict, source: str = "model file") -> "LandmarkPull | None":
         """The pull stored in a model file's ``arrays`` (see :meth:`to_arrays`); None when the file has none (older
-        files: no pull). Raises :class:`ModelFileError` naming ``source`` when it is malformed."""
+        files: no pull). Raises :class:`ModelFileError` naming ``source`` when it is malformed. Example:
+        :meth:`to_arrays`."""
         has = [k for k in ("pull_coefficients", "pull_limit") if k in arrays]
         if not has:
             return None
@@ -259,7 +311,8 @@ class PullRemoval:
         self._out: np.ndarray | None = None
 
     def offsets(self, direction: np.ndarray) -> np.ndarray:
-        """:meth:`LandmarkPull.offsets` of ``direction`` (3,) into this object's buffer (468, 2)."""
+        """:meth:`LandmarkPull.offsets` of ``direction`` (3,) into this object's buffer (468, 2) (example: the
+        :class:`LandmarkPull` docstring, which calls it)."""
         pull = self.pull
         d = np.asarray(direction, np.float64)
         if d.shape != (3,):
@@ -303,8 +356,9 @@ class PullRemoval:
         return out
 
 
-def estimate_without_pull(estimate_once, pull: "LandmarkPull | None", image: np.ndarray, landmarks,
-                          visible=None):
+def estimate_without_pull(estimate_once: "Callable[[np.ndarray, np.ndarray, np.ndarray | None], Estimate]",
+                          pull: "LandmarkPull | None", image: np.ndarray, landmarks: np.ndarray,
+                          visible: np.ndarray | None = None) -> "Estimate":
     """The landmark pull's two passes around one-pass estimator ``estimate_once(image, landmarks, visible)``:
     estimate, then (with a ``pull``, for a usable estimate with a direction) estimate again on the landmarks minus
     that light's pull (:meth:`LandmarkPull.remove`); the second estimate, or the first when the second is
