@@ -22,10 +22,14 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from facelight_torch.errors import InputError
+
+if TYPE_CHECKING:
+    import pyrender
 
 __all__ = ["Camera", "rotation_from_euler", "euler_angles", "rotation_angle_deg", "PIXEL_CENTRE",
            "directional_light_pose"]
@@ -41,6 +45,15 @@ class Camera:
     Attributes:
         width, height: image size in pixels; focal: focal length in pixels; cx, cy: principal point (pixel
         coordinates, origin at the image's top-left corner).
+
+    Example:
+        >>> cam = Camera.for_frame(640, 480)
+        >>> cam.focal, (cam.cx, cam.cy), cam.K[0].tolist()
+        (640.0, (320.0, 240.0), [640.0, 0.0, 320.0])
+        >>> cam.project(np.array([[50.0, 25.0, -640.0]]))          # right of and above the axis: x up, y down
+        array([[370., 215.]])
+        >>> cam.ray(np.array([320.0, 240.0]))                       # through the principal point: straight ahead
+        array([ 0., -0., -1.])
     """
 
     width: int
@@ -51,7 +64,16 @@ class Camera:
 
     @staticmethod
     def for_frame(width: int, height: int, focal: float | None = None) -> "Camera":
-        """Camera of a W x H frame, ``focal`` in pixels (default ``max(W, H)``), principal point at the centre."""
+        """Camera of a W x H frame, ``focal`` in pixels (default ``max(W, H)``), principal point at the centre.
+
+        Example:
+            >>> Camera.for_frame(640, 480, focal=800.0).focal
+            800.0
+            >>> Camera.for_frame(0, 480)
+            Traceback (most recent call last):
+            ...
+            facelight_torch.errors.InputError: frame size must be positive, got 0x480
+        """
         if width < 1 or height < 1:
             raise InputError(f"frame size must be positive, got {width}x{height}")
         f = float(max(width, height)) if focal is None else float(focal)
@@ -61,24 +83,38 @@ class Camera:
 
     @property
     def K(self) -> np.ndarray:
-        """(3, 3) OpenCV intrinsic matrix (for OpenCV's y-down, z-forward camera, see ``tracking.CV_FLIP``)."""
+        """(3, 3) OpenCV intrinsic matrix (for OpenCV's y-down, z-forward camera, see ``tracking.CV_FLIP``).
+
+        Example:
+            >>> Camera.for_frame(4, 2).K
+            array([[4., 0., 2.],
+                   [0., 4., 1.],
+                   [0., 0., 1.]])
+        """
         return np.array([[self.focal, 0, self.cx], [0, self.focal, self.cy], [0, 0, 1.0]])
 
     def project(self, points: np.ndarray) -> np.ndarray:
-        """Camera-frame points (..., 3) (z < 0 in front) -> pixel coordinates (..., 2)."""
+        """Camera-frame points (..., 3) (z < 0 in front) -> pixel coordinates (..., 2) (example: the class
+        docstring); :class:`~facelight_torch.errors.InputError` unless the last axis is 3."""
         p = np.asarray(points, np.float64)
+        if p.ndim < 1 or p.shape[-1] != 3:
+            raise InputError(f"points must be camera-frame (..., 3), got shape {p.shape}")
         zf = -p[..., 2]
         return np.stack([self.cx + self.focal * p[..., 0] / zf, self.cy - self.focal * p[..., 1] / zf], axis=-1)
 
     def ray(self, pixels: np.ndarray) -> np.ndarray:
-        """Unit ray directions (..., 3) in the camera frame through pixel coordinates (..., 2)."""
+        """Unit ray directions (..., 3) in the camera frame through pixel coordinates (..., 2) (example: the class
+        docstring); :class:`~facelight_torch.errors.InputError` unless the last axis is 2."""
         px = np.asarray(pixels, np.float64)
+        if px.ndim < 1 or px.shape[-1] != 2:
+            raise InputError(f"pixels must be (..., 2), got shape {px.shape}")
         d = np.stack([(px[..., 0] - self.cx) / self.focal, -(px[..., 1] - self.cy) / self.focal,
                       -np.ones(px.shape[:-1])], axis=-1)
         return d / np.linalg.norm(d, axis=-1, keepdims=True)
 
-    def pyrender_camera(self, znear: float, zfar: float):
-        """The same camera as a ``pyrender.IntrinsicsCamera`` (OpenGL window coordinates share the pixel origin)."""
+    def pyrender_camera(self, znear: float, zfar: float) -> "pyrender.IntrinsicsCamera":
+        """The same camera as a ``pyrender.IntrinsicsCamera`` (OpenGL window coordinates share the pixel origin;
+        no example: it imports pyrender, tested in ``tests/test_conventions.py``)."""
         import pyrender
 
         return pyrender.IntrinsicsCamera(self.focal, self.focal, self.cx, self.cy, znear=znear, zfar=zfar)
@@ -107,6 +143,8 @@ def euler_angles(rotation: np.ndarray) -> np.ndarray:
         array([ 20., -10.,   5.])
     """
     R = np.asarray(rotation, np.float64)
+    if R.shape != (3, 3):
+        raise InputError(f"rotation must be (3, 3), got shape {R.shape}")
     # R = Rz Ry Rx: R[2] = (-sin y, cos y sin p, cos y cos p); R[1, 0] / R[0, 0] = tan r
     yaw = math.asin(float(np.clip(-R[2, 0], -1.0, 1.0)))
     pitch = math.atan2(R[2, 1], R[2, 2])
@@ -125,7 +163,7 @@ def rotation_angle_deg(rotation: np.ndarray) -> float:
     return math.degrees(math.acos(float(np.clip((np.trace(rotation) - 1) / 2, -1, 1))))
 
 
-def directional_light_pose(direction) -> np.ndarray:
+def directional_light_pose(direction: "np.ndarray | list[float]") -> np.ndarray:
     """(4, 4) pose of a pyrender/OpenGL directional light node that lights from ``direction`` (3,): such a light
     shines along its node's -z axis, so the node's z axis is the unit direction toward the light.
 
@@ -135,6 +173,8 @@ def directional_light_pose(direction) -> np.ndarray:
         ([0.0, 0.0, 1.0], True)
     """
     z = np.asarray(direction, np.float64)
+    if z.shape != (3,) or not np.all(np.isfinite(z)) or not np.linalg.norm(z) > 0:
+        raise InputError(f"light direction must be a finite non-zero (3,) vector, got {z.tolist()}")
     z = z / np.linalg.norm(z)
     x = np.cross([0.0, 1.0, 0.0], z)
     x = x / np.linalg.norm(x) if np.linalg.norm(x) > 1e-6 else np.array([1.0, 0.0, 0.0])

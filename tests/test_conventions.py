@@ -100,3 +100,20 @@ def test_compiled_bgr_sampling_matches_the_numpy_footprint():
             ok = ~np.isnan(want).any(1)
             assert ok.sum() > 10 or H == 2
             np.testing.assert_allclose(got[ok], want[ok], atol=2e-6)
+
+
+def test_camera_functions_name_bad_shapes():
+    import pytest
+
+    from facelight_torch.camera import Camera, directional_light_pose, euler_angles
+    from facelight_torch.errors import InputError
+
+    cam = Camera.for_frame(64, 48)
+    with pytest.raises(InputError, match=r"points must be camera-frame \(\.\.\., 3\), got shape \(4, 2\)"):
+        cam.project(np.zeros((4, 2)))
+    with pytest.raises(InputError, match=r"pixels must be \(\.\.\., 2\), got shape \(3,\)"):
+        cam.ray(np.zeros(3))
+    with pytest.raises(InputError, match=r"rotation must be \(3, 3\), got shape \(9,\)"):
+        euler_angles(np.eye(3).ravel())
+    with pytest.raises(InputError, match=r"light direction must be a finite non-zero \(3,\) vector, got \[0.0, 0.0, 0.0\]"):
+        directional_light_pose([0.0, 0.0, 0.0])
