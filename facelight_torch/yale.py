@@ -49,7 +49,18 @@ def yale_direction(azimuth_deg: float, elevation_deg: float) -> np.ndarray:
 
 
 def read_grey(path: str | Path) -> np.ndarray:
-    """Read an image file as uint8 grey (H, W); raises :class:`InputError` naming the file if it is unusable."""
+    """Read an image file as uint8 grey (H, W); raises :class:`InputError` naming the file if it is unusable.
+
+    Example:
+        >>> f = tmp / "tiny.pgm"; _ = f.write_bytes(b"P5 3 2 255 " + bytes(range(6)))
+        >>> read_grey(f)
+        array([[0, 1, 2],
+               [3, 4, 5]], dtype=uint8)
+        >>> _ = f.write_bytes(b"P5 3 2 255 " + bytes(4)); read_grey(f)
+        Traceback (most recent call last):
+        ...
+        facelight_torch.errors.InputError: ...tiny.pgm: truncated PGM (4 of 6 pixel bytes)
+    """
     import cv2
 
     p = Path(path)
@@ -83,6 +94,11 @@ class YaleImage:
         path: the image file; subject: e.g. ``yaleB01``.
         azimuth, elevation: the light's angles in degrees (CONVENTIONS.md, "Yale B angles").
         image: (H, W) uint8 grey (192 x 168 in the cropped set).
+
+    Example:
+        >>> im = YaleImage(Path("yaleB01_P00A+090E+00.pgm"), "yaleB01", 90.0, 0.0, np.zeros((192, 168), np.uint8))
+        >>> im.direction.round(6) + 0.0                       # light on the subject's right = image left (-x)
+        array([-1.,  0.,  0.])
     """
 
     path: Path
@@ -99,7 +115,14 @@ class YaleImage:
 
 @dataclass
 class YaleSet:
-    """Images found and files skipped (path, reason)."""
+    """Images found and files skipped (path, reason).
+
+    Example:
+        >>> img = np.zeros((192, 168), np.uint8)
+        >>> ds = YaleSet(Path("."), [YaleImage(Path("a"), s, 0.0, 0.0, img) for s in ("yaleB02", "yaleB01", "yaleB02")])
+        >>> ds.subjects(), {k: len(v) for k, v in ds.by_subject().items()}, ds.n_found
+        (['yaleB01', 'yaleB02'], {'yaleB02': 2, 'yaleB01': 1}, 3)
+    """
 
     root: Path
     images: list[YaleImage] = field(default_factory=list)
@@ -112,9 +135,11 @@ class YaleSet:
         return len(self.images) + len(self.skipped)
 
     def subjects(self) -> list[str]:
+        """The subjects' names, sorted (example: the class docstring)."""
         return sorted({im.subject for im in self.images})
 
     def by_subject(self) -> dict[str, list[YaleImage]]:
+        """The images of each subject, in the order first seen (example: the class docstring)."""
         out: dict[str, list[YaleImage]] = {}
         for im in self.images:
             out.setdefault(im.subject, []).append(im)
@@ -130,6 +155,12 @@ def load_yale(root: str | Path, subjects: list[str] | None = None) -> YaleSet:
 
     Raises:
         InputError: ``root`` is not a folder, a requested subject is missing, or no labelled image was found.
+
+    Example (with the data: the module docstring):
+        >>> load_yale(tmp / "no-such-folder")
+        Traceback (most recent call last):
+        ...
+        facelight_torch.errors.InputError: ...no-such-folder: Yale B folder not found
     """
     r = Path(root)
     if not r.is_dir():
@@ -226,8 +257,19 @@ def subject_landmarks(ds: YaleSet, per_image: np.ndarray) -> np.ndarray:
     """Per-image landmarks replaced by the median over the same subject's detections, (N, 468, 3).
 
     Yale B images of one subject share the pose (a tracked still head); the median is robust to the odd bad
-    detection under harsh light. Subjects without any detection keep NaN.
+    detection under harsh light. Subjects without any detection keep NaN. ``per_image`` is (N, 468, C) float
+    with N = ``len(ds.images)`` (:class:`InputError` otherwise).
+
+    Example:
+        >>> img = np.zeros((192, 168), np.uint8)
+        >>> ds = YaleSet(Path("."), [YaleImage(Path("a"), "yaleB01", 0.0, 0.0, img)] * 3)
+        >>> lm = np.stack([np.full((468, 3), v) for v in (1.0, 2.0, np.nan)])    # the third: no face found
+        >>> subject_landmarks(ds, lm)[:, 0, 0]
+        array([1.5, 1.5, 1.5])
     """
+    if per_image.ndim != 3 or per_image.shape[0] != len(ds.images) or per_image.shape[1] != 468:
+        raise InputError(f"per-image landmarks must be (N, 468, C) with N = {len(ds.images)} images, got "
+                         f"{per_image.shape}")
     out = np.full_like(per_image, np.nan)
     subj = np.array([im.subject for im in ds.images])
     for s in np.unique(subj):
@@ -274,6 +316,11 @@ def yale_head_rotations(landmarks: np.ndarray, person: np.ndarray, image_size: t
         landmarks: (N, 468, >= 2) pixel landmarks (NaN where none were found).
         person: (N,) subject label of each image.
         image_size: (W, H) of the crops.
+
+    Example (``landmarks`` a frontal face's (468, 2) landmarks in a 640 x 480 frame):
+        >>> R, stats = yale_head_rotations(np.stack([landmarks] * 2), np.array(["a", "a"]), (640, 480))
+        >>> R.shape, bool(np.allclose(R, np.eye(3))), stats["subjects"]      # one subject: the mean pose itself
+        ((2, 3, 3), True, 1)
     """
     from facelight_torch.face.head_frame import head_points
     from facelight_torch.face.tracking import PNP_LANDMARKS, Camera, euler_angles, load_template, solve_pose

@@ -73,3 +73,12 @@ def test_real_yale_subject(yale_dir):
     ds = load_yale(yale_dir, ["yaleB01"])
     assert len(ds.images) >= 60
     assert all(im.image.shape == (192, 168) for im in ds.images)
+
+
+def test_subject_landmarks_names_a_count_mismatch(fake_yale):
+    from facelight_torch.yale import subject_landmarks
+
+    ds = load_yale(fake_yale)
+    n = len(ds.images)
+    with pytest.raises(InputError, match=rf"\(N, 468, C\) with N = {n} images, got \({n + 1}, 468, 3\)"):
+        subject_landmarks(ds, np.zeros((n + 1, 468, 3)))
