@@ -346,3 +346,11 @@ def test_receiver_draw_order_same_picture_fewer_fetches(comp, frame, monkeypatch
     finally:
         old.delete()
     assert box_new == box_old and (a_old > 0).sum() > 100 and np.array_equal(a_new, a_old)
+
+
+def test_decimate_face_names_bad_mesh_shapes() -> None:
+    from facelight_torch.errors import InputError
+    from facelight_torch.render.shadow import decimate_face
+
+    with pytest.raises(InputError, match=r"vertices \(V, 3\) and faces \(F, 3\), got \(4, 2\) and \(1, 3\)"):
+        decimate_face(np.zeros((4, 2)), np.array([[0, 1, 2]]), n_face=4, cache=False)

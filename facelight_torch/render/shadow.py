@@ -90,7 +90,18 @@ void main() {
 def darken(frame_bgr: np.ndarray, layer: np.ndarray, rows: slice, cols: slice) -> np.ndarray:
     """Darken ``frame_bgr`` (H, W, 3) uint8 in place by a layer of :meth:`ShadowLayer.collect` (h, w, 3) uint8
     BGR (255 = black) over its box: ``frame * (255 - layer) / 255`` rounded to nearest (``layer`` is turned
-    into ``255 - layer`` in place); returns the frame. Needs no GL context."""
+    into ``255 - layer`` in place); returns the frame. Needs no GL context. Not checked (the compositor's
+    per-frame step, with the layer it has just read back).
+
+    Example:
+        >>> frame = np.full((4, 6, 3), 200, np.uint8)
+        >>> layer = np.full((2, 3, 3), 255 // 2, np.uint8)               # half black over rows 1-2, cols 2-4
+        >>> darken(frame, layer, slice(1, 3), slice(2, 5))[:, :, 0]
+        array([[200, 200, 200, 200, 200, 200],
+               [200, 200, 100, 100, 100, 200],
+               [200, 200, 100, 100, 100, 200],
+               [200, 200, 200, 200, 200, 200]], dtype=uint8)
+    """
     import cv2
 
     region = frame_bgr[rows, cols]  # a view: cv2 writes into the frame
@@ -120,7 +131,7 @@ def shadow_light(sh: np.ndarray) -> np.ndarray:
 def peak_irradiance(sh: np.ndarray) -> np.ndarray:
     """(3,) upper estimate of the unshadowed irradiance of a light (3, K) over all normals, bands 0 and 1:
     ``pi Y00 E_0 + (2 pi / 3) sqrt(3 / (4 pi)) |E_1|`` (the maximum of the clamped-cosine convolution of those
-    bands).
+    bands). Not checked (:meth:`ShadowLayer.submit` calls it per frame).
 
     Example:
         >>> peak_irradiance(np.array([[np.sqrt(4 * np.pi), 0.0, 0.0, 0.0]] * 3))     # uniform radiance 1: pi
@@ -143,6 +154,8 @@ class ShadowTransfer:
             vertex darkened by the object).
         with_object, without_object: (V, K) float32 PRT of the receiver shadowed by head + object / head only.
         weight: (V,) float32 static fade (0 at the face mask's boundary, 1 inside).
+
+    Example: :func:`shadow_transfer` makes one (the module docstring, with the Surrey Face Model installed).
     """
 
     name: str
@@ -157,7 +170,13 @@ class ShadowTransfer:
 def receiver_mesh() -> tuple[np.ndarray, np.ndarray, int]:
     """The head proxy as shadow receiver: (vertices (V, 3) float32, faces (F, 3) int32, number of face-mask
     vertices (the first ones)). The SFM mean + skull when the SFM is installed, else the bundled coarse proxy
-    (FaceMesh template (468 vertices) on the SFM mean, FaceMesh's tessellation, + skull: ``compositor._coarse_occluder``)."""
+    (FaceMesh template (468 vertices) on the SFM mean, FaceMesh's tessellation, + skull: ``compositor._coarse_occluder``).
+
+    Example:
+        >>> v, f, n_face = receiver_mesh()
+        >>> v.shape[1], f.shape[1], 0 < n_face < len(v), str(v.dtype), str(f.dtype)
+        (3, 3, True, 'float32', 'int32')
+    """
     from facelight_torch.errors import FacelightError
     from facelight_torch.render.assets import head_proxy
 
@@ -180,11 +199,22 @@ def decimate_face(vertices: np.ndarray, faces: np.ndarray, n_face: int, target: 
     mask triangles would cost ~2.5 ms, 1500 cost ~0.6 ms. Without ``fast_simplification`` the mask is returned
     as it is (slower, same picture up to the decimation's ~1 mm). The result is kept in the disk cache
     (:func:`facelight_torch.render.prt.cached_arrays`; ``cache=False`` recomputes), so later runs import
-    neither trimesh nor scipy."""
+    neither trimesh nor scipy. :class:`~facelight_torch.errors.InputError` unless ``vertices`` is (V, 3) and
+    ``faces`` (F, 3).
+
+    Example:
+        >>> v = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0], [5, 5, 5]])     # the last is not the mask's
+        >>> decimate_face(v, np.array([[0, 1, 2], [1, 3, 2], [2, 3, 4]]), n_face=4, cache=False)[1]   # 2 <= target
+        array([[0, 1, 2],
+               [1, 3, 2]], dtype=int32)
+    """
     from facelight_torch.render.prt import cached_arrays, library_version
 
-    v = np.asarray(vertices, np.float64)[:n_face]
+    v = np.asarray(vertices, np.float64)
     f = np.asarray(faces, np.int64)
+    if v.ndim != 2 or v.shape[1] != 3 or f.ndim != 2 or f.shape[1] != 3:
+        raise InputError(f"receiver mesh must be vertices (V, 3) and faces (F, 3), got {v.shape} and {f.shape}")
+    v = v[:n_face]
     f = f[(f < n_face).all(axis=1)]
 
     def build():
@@ -294,6 +324,9 @@ class ShadowLayer:
         width, height, focal: the frame's size and focal length (pixels).
         size: side of the square viewport (pixels) the layer is rendered at before upscaling.
         znear, zfar: clip planes (mm).
+
+    No example: it draws with OpenGL in the compositor's context (tested with a real context in
+    ``tests/test_shadow.py``; :func:`darken` is its frame step, with an example).
     """
 
     def __init__(self, st: ShadowTransfer, width: int, height: int, focal: float, size: int = 128,
@@ -434,6 +467,7 @@ class ShadowLayer:
         return frame_bgr
 
     def delete(self) -> None:
+        """Free the layer's GL objects (mesh buffers, framebuffers, program) in the current context."""
         from facelight_torch.render import gl as GL
 
         if self._mesh is not None:
