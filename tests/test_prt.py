@@ -116,3 +116,17 @@ def test_errors_name_the_value() -> None:
         compute_transfer(s.vertices, s.faces + 1000, cache=False)
     with pytest.raises(InputError, match="occluder 0"):
         compute_transfer(s.vertices, s.faces, occluders=["nope"], cache=False)
+
+
+def test_normals_and_rays_name_bad_shapes():
+    import trimesh
+
+    from facelight_torch.errors import InputError
+    from facelight_torch.render.prt import RayCaster, vertex_normals
+
+    s = trimesh.creation.icosphere(1)
+    with pytest.raises(InputError, match=r"vertices \(V, 3\) and faces \(F, 3\), got \(42, 3\) and \(80, 2\)"):
+        vertex_normals(s.vertices, s.faces[:, :2])
+    rc = RayCaster([(s.vertices, s.faces)])
+    with pytest.raises(InputError, match=r"both be \(N, 3\), got \(2, 3\) and \(3, 3\)"):
+        rc.occluded(np.zeros((2, 3)), np.ones((3, 3)))

@@ -47,7 +47,7 @@ import os
 import time
 import warnings
 from pathlib import Path
-from typing import Iterable, Sequence
+from typing import Callable, Iterable, Sequence
 
 import numpy as np
 
@@ -75,7 +75,12 @@ MeshLike = "trimesh.Trimesh | tuple[np.ndarray, np.ndarray]"
 
 
 def default_cache_dir() -> Path:
-    """``$FACELIGHT_CACHE/prt`` when the variable is set, else ``~/.cache/facelight/prt``."""
+    """``$FACELIGHT_CACHE/prt`` when the variable is set, else ``~/.cache/facelight/prt``.
+
+    Example:
+        >>> default_cache_dir().name
+        'prt'
+    """
     env = os.environ.get("FACELIGHT_CACHE")
     root = Path(env).expanduser() if env else Path.home() / ".cache" / "facelight"
     return root / "prt"
@@ -115,9 +120,15 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
         >>> n = vertex_normals(s.vertices, s.faces)      # (V, 3): on a unit sphere, the positions
         >>> bool(np.allclose(n, s.vertices, atol=0.05))
         True
+        >>> vertex_normals(s.vertices[:, :2], s.faces)
+        Traceback (most recent call last):
+        ...
+        facelight_torch.errors.InputError: vertex_normals needs vertices (V, 3) and faces (F, 3), got (162, 2) and (320, 3)
     """
     v = np.asarray(vertices, np.float64)
     f = np.asarray(faces, np.int64)
+    if v.ndim != 2 or v.shape[1] != 3 or f.ndim != 2 or f.shape[1] != 3:
+        raise InputError(f"vertex_normals needs vertices (V, 3) and faces (F, 3), got {v.shape} and {f.shape}")
     fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])  # length = 2 * area
     n = np.zeros_like(v)
     for j in range(3):
@@ -128,7 +139,15 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
 
 
 def cosine_lattice(n: int) -> np.ndarray:
-    """A rank-1 (Fibonacci) lattice of ``n`` points in the unit square, (n, 2) float64, one per row stratum."""
+    """A rank-1 (Fibonacci) lattice of ``n`` points in the unit square, (n, 2) float64, one per row stratum.
+
+    Example:
+        >>> cosine_lattice(4).round(3)
+        array([[0.125, 0.   ],
+               [0.375, 0.618],
+               [0.625, 0.236],
+               [0.875, 0.854]])
+    """
     if n < 1:
         raise InputError(f"rays must be >= 1, got {n}")
     i = np.arange(n, dtype=np.float64)
@@ -186,7 +205,11 @@ class RayCaster:
             self.backend = "trimesh"
 
     def occluded(self, origins: np.ndarray, directions: np.ndarray) -> np.ndarray:
-        """(N,) bool: does the ray ``origins + t * directions`` (t > 0, unit directions) hit any triangle?"""
+        """(N,) bool: does the ray ``origins + t * directions`` (t > 0, unit directions), both (N, 3), hit any
+        triangle? (Example: the class docstring.) :class:`~facelight_torch.errors.InputError` for other shapes."""
+        if np.ndim(origins) != 2 or np.shape(origins)[1] != 3 or np.shape(directions) != np.shape(origins):
+            raise InputError(f"ray origins and directions must both be (N, 3), got {np.shape(origins)} and "
+                             f"{np.shape(directions)}")
         o = ((np.asarray(origins, np.float64) - self._origin) * self._scale).astype(np.float32)
         d = np.ascontiguousarray(directions, dtype=np.float32)
         if self._scene is not None:
@@ -210,7 +233,7 @@ def _cache_key(v: np.ndarray, f: np.ndarray, n: np.ndarray, occ: list[tuple[np.n
     return h.hexdigest()
 
 
-def cached_arrays(tag: str, key: Sequence, build, cache_dir: str | os.PathLike | None = None
+def cached_arrays(tag: str, key: Sequence, build: Callable[[], Sequence[np.ndarray]], cache_dir: str | os.PathLike | None = None
                   ) -> tuple[np.ndarray, ...]:
     """The arrays ``build()`` returns (any shape and dtype, as a tuple), kept in the disk cache (next to the PRT
     entries) under a hash of ``tag`` and ``key`` (arrays by dtype, shape and bytes; anything else by ``repr``,
@@ -404,7 +427,8 @@ def _segment_sum(acc: np.ndarray, rows: np.ndarray, y: np.ndarray) -> None:
 
 def bench(vertices: int = 10242, rays: int = 256, degree: int = 2, with_head: bool = True) -> float:
     """Time :func:`compute_transfer` (no cache) on an icosphere of ~10k vertices, optionally shadowed by the SFM
-    mean head; prints and returns the seconds."""
+    mean head; prints and returns the seconds (a benchmark command, ``python -m facelight_torch.render.prt
+    --bench``: no example)."""
     import trimesh
 
     sub = max(0, int(round(math.log((vertices - 2) / 10, 4))))
