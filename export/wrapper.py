@@ -49,6 +49,7 @@ from __future__ import annotations
 import io
 import json
 import warnings
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -58,6 +59,10 @@ from facelight_torch import __version__
 from facelight_torch.light.shading import sh_shading
 from facelight_torch.light.fast_single import FastSingleEstimator
 from facelight_torch.light.torch_estimator import TorchLightEstimator
+
+if TYPE_CHECKING:
+    from facelight_torch.light.estimator import EstimatorSettings
+    from facelight_torch.light.model import FaceLightModel
 
 __all__ = ["EstimatorOnnxModel", "ShadingOnnxModel", "export_estimator_bytes", "export_shading_bytes",
            "export_module", "EXPORT_DTYPE",
@@ -70,13 +75,22 @@ from .interface import (DEFAULT_OPSET, ESTIMATOR_INPUTS, ESTIMATOR_OUTPUTS, ONNX
 
 class EstimatorOnnxModel(nn.Module):
     """Fixed-interface wrapper: ``forward(image uint8 (H, W, 3), points float32 (J, 2)) -> 7 tensors``
-    in the order of :data:`ESTIMATOR_OUTPUTS` (see the module docstring)."""
+    in the order of :data:`ESTIMATOR_OUTPUTS` (see the module docstring). Not checked: it is what the ONNX
+    export traces (the exported graph's inputs have fixed ranks and dtypes; onnxruntime names a mismatch).
+
+    Example (``model`` a FaceLightModel with solver ``ls``, which is traced through this wrapper):
+        >>> w = EstimatorOnnxModel(export_module(model.with_settings(solver="ls", polish=False)))
+        >>> out = w(torch.from_numpy(frame), torch.from_numpy(model.points(landmarks)).float())
+        >>> len(out) == len(ESTIMATOR_OUTPUTS), out[0].shape == (3, (model.degree + 1) ** 2), out[4].dtype
+        (True, True, torch.int32)
+    """
 
     def __init__(self, estimator: nn.Module) -> None:
         super().__init__()
         self.estimator = estimator
 
-    def forward(self, image: Tensor, points: Tensor) -> tuple[Tensor, ...]:  # noqa: D102
+    def forward(self, image: Tensor, points: Tensor) -> tuple[Tensor, ...]:
+        """image uint8 (H, W, 3) BGR, points float32 (J, 2) -> the outputs of :data:`ESTIMATOR_OUTPUTS`."""
         o = self.estimator(image, points)
         return tuple(o[k].to(torch.float32) if o[k].is_floating_point() else o[k] for k in ESTIMATOR_OUTPUTS)
 
@@ -87,20 +101,32 @@ class EstimatorOnnxModel(nn.Module):
 EXPORT_DTYPE = torch.float64
 
 
-def broad_auto(settings) -> bool:
+def broad_auto(settings: "EstimatorSettings") -> bool:
     """True for solver ``auto`` with the broad rule as the ONNX graph writes it (not robust, the single light's
-    direction reported): the single light's graph plus the broad step (:func:`export.fast_graph.single_graph`)."""
+    direction reported): the single light's graph plus the broad step (:func:`export.fast_graph.single_graph`).
+
+    Example:
+        >>> from facelight_torch.light.estimator import EstimatorSettings
+        >>> broad_auto(EstimatorSettings(solver="auto")), broad_auto(EstimatorSettings(solver="single"))
+        (True, False)
+    """
     s = settings
     return (s.solver == "auto" and s.choice_rule == "broad" and not s.robust
             and s.choice_broad_direction == "single")
 
 
-def export_module(model) -> nn.Module:
+def export_module(model: "FaceLightModel") -> nn.Module:
     """The torch estimator exactly as it is exported (the reference the export check compares against).
 
     Solver ``single`` (the bundled models): :class:`~facelight_torch.light.fast_single.FastSingleEstimator`, the
     short per-frame graph with the frame-independent terms precomputed; ``ls`` / ``ridge``:
     :class:`~facelight_torch.light.torch_estimator.TorchLightEstimator`.
+
+    Example (``model`` a FaceLightModel):
+        >>> type(export_module(model.with_settings(solver="single", polish=False))).__name__
+        'FastSingleEstimator'
+        >>> type(export_module(model.with_settings(solver="ridge", polish=False))).__name__
+        'TorchLightEstimator'
     """
     if model.settings.solver == "single" and not model.settings.robust:
         return FastSingleEstimator.from_model(model, EXPORT_DTYPE).eval()
@@ -110,14 +136,27 @@ def export_module(model) -> nn.Module:
 
 
 class ShadingOnnxModel(nn.Module):
-    """``forward(transfer (V, K), sh (3, K)) -> rgb (V, 3)`` (see :func:`facelight_torch.light.shading.sh_shading`)."""
+    """``forward(transfer (V, K), sh (3, K)) -> rgb (V, 3)`` (see :func:`facelight_torch.light.shading.sh_shading`,
+    which checks the shapes).
 
-    def forward(self, transfer: Tensor, sh: Tensor) -> Tensor:  # noqa: D102
+    Example:
+        >>> ShadingOnnxModel()(torch.eye(4), torch.arange(12.0).reshape(3, 4))[1]      # vertex 1 = column 1
+        tensor([1., 5., 9.])
+    """
+
+    def forward(self, transfer: Tensor, sh: Tensor) -> Tensor:
+        """transfer (V, K), sh (3, K) -> rgb (V, 3)."""
         return sh_shading(transfer, sh)
 
 
-def model_metadata(model) -> dict[str, str]:
-    """The estimator file's ``metadata_props`` for a :class:`~facelight_torch.light.model.FaceLightModel`."""
+def model_metadata(model: "FaceLightModel") -> dict[str, str]:
+    """The estimator file's ``metadata_props`` for a :class:`~facelight_torch.light.model.FaceLightModel`.
+
+    Example (``model`` a FaceLightModel):
+        >>> md = model_metadata(model)
+        >>> int(md["num_points"]) == model.num_points, json.loads(md["positions"])["frame"]
+        (True, 'landmarks')
+    """
     from dataclasses import asdict
 
     from facelight_torch.light.model import FORMAT_VERSION
@@ -158,8 +197,9 @@ def _to_onnx_bytes(module: nn.Module, args: tuple, input_names, output_names, dy
     return buf.getvalue()
 
 
-def export_estimator_bytes(model, opset: int = DEFAULT_OPSET) -> bytes:
-    """The estimator ONNX graph of a FaceLightModel, with metadata, as bytes (checked by ``onnx.checker``)."""
+def export_estimator_bytes(model: "FaceLightModel", opset: int = DEFAULT_OPSET) -> bytes:
+    """The estimator ONNX graph of a FaceLightModel, with metadata, as bytes (checked by ``onnx.checker``;
+    example: the module docstring)."""
     import onnx
 
     est = export_module(model)
@@ -188,7 +228,8 @@ def export_estimator_bytes(model, opset: int = DEFAULT_OPSET) -> bytes:
 
 
 def export_shading_bytes(degree: int, opset: int = DEFAULT_OPSET) -> bytes:
-    """The shading ONNX graph ``(transfer [V, K], sh [3, K]) -> rgb [V, 3]`` as bytes."""
+    """The shading ONNX graph ``(transfer [V, K], sh [3, K]) -> rgb [V, 3]`` as bytes (example: the module
+    docstring)."""
     import onnx
 
     K = (degree + 1) ** 2
