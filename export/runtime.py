@@ -31,12 +31,17 @@ import os
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, Callable
 
 import numpy as np
 
-from facelight_torch.errors import ModelFileError, read_bytes
+from facelight_torch.errors import InputError, ModelFileError, read_bytes
 from facelight_torch.light.core import NO_FACE, STATUS_OK, Estimate, status_reason, with_directionless_prior
+
+if TYPE_CHECKING:
+    import onnxruntime as ort
+
+    from facelight_torch.face.positions import SamplePositions
 
 __all__ = ["OnnxLightModel", "OPTIMIZATION_LEVELS", "benchmark", "compare", "evict_caches", "floors", "profile",
            "main"]
@@ -78,9 +83,25 @@ class OnnxLightModel:
         path: the file. meta: its metadata (strings parsed: ints, floats, JSON) incl. "name".
         positions: the :class:`~facelight_torch.face.positions.SamplePositions` stored in the metadata.
         session: the onnxruntime session.
+
+    Example (``frame`` a uint8 BGR (H, W, 3) frame, ``landmarks`` its (468, 2) FaceMesh landmarks):
+        >>> from facelight_torch.paths import MODELS_DIR
+        >>> m = OnnxLightModel.load(MODELS_DIR / "default.onnx")
+        >>> pts = m.points(landmarks)                                   # (J, 2) float32
+        >>> pts.shape == (m.num_points, 2), {"sh", "direction", "status"} <= set(m.run(frame, pts))
+        (True, True)
+        >>> m.one_pass().use_pull                                       # no landmark pull's second pass
+        False
+        >>> e = m.estimate_image(frame, landmarks); e.usable, e.sh.shape == (3, (m.degree + 1) ** 2)
+        (True, True)
+        >>> m.run(frame, pts[:10])
+        Traceback (most recent call last):
+        ...
+        facelight_torch.errors.InputError: points must be (J, 2)..., got (10, 2)
     """
 
-    def __init__(self, session, meta: dict[str, Any], positions, path: Path) -> None:
+    def __init__(self, session: "ort.InferenceSession", meta: dict[str, Any], positions: "SamplePositions",
+                 path: Path) -> None:
         self.session = session
         self.meta = meta
         self.positions = positions
@@ -119,6 +140,12 @@ class OnnxLightModel:
             path: the file.
             threads: onnxruntime intra-op threads (1 = single-threaded, the real-time setting; 0 = default).
             optimization: graph optimisation level, one of :data:`OPTIMIZATION_LEVELS`.
+
+        Example:
+            >>> OnnxLightModel.load("/no/such/model.onnx")
+            Traceback (most recent call last):
+            ...
+            facelight_torch.errors.ModelFileError: /no/such/model.onnx: model file not found
         """
         from facelight_torch.light.core import FORMAT_VERSION  # not light.model: no numpy estimator here
         from facelight_torch.face.positions import SamplePositions
@@ -185,15 +212,18 @@ class OnnxLightModel:
     # ---------------------------------------------------------------- properties
     @property
     def num_points(self) -> int:
+        """J, the number of sample positions (the ``points`` input's rows)."""
         return int(self.meta["num_points"])
 
     @property
     def degree(self) -> int:
+        """L, the SH degree of the ``sh`` output ((3, K), K = (L + 1) ** 2)."""
         return int(self.meta["sh_degree"])
 
     # ---------------------------------------------------------------- per frame
     def points(self, landmarks: np.ndarray) -> np.ndarray:
-        """Pixel positions (J, 2) float32 of the samples for one face's landmarks (468, >=2)."""
+        """Pixel positions (J, 2) float32 of the samples for one face's landmarks (468, >=2) (example: the class
+        docstring)."""
         return self.positions.points(landmarks).astype(np.float32)
 
     def run(self, image: np.ndarray, points: np.ndarray, copy: bool = True) -> dict[str, np.ndarray]:
@@ -201,7 +231,7 @@ class OnnxLightModel:
 
         ``copy=False`` returns the preallocated output arrays themselves (overwritten by the next call). The image is
         re-bound only when it is another array than the last call's (the same array changed in place is read as
-        it is at this call: onnxruntime reads bound memory when it runs).
+        it is at this call: onnxruntime reads bound memory when it runs). Example: the class docstring.
         """
         if not isinstance(image, np.ndarray) or image.dtype != np.uint8:
             raise TypeError(f"image must be a uint8 numpy array, got {getattr(image, 'dtype', type(image).__name__)}")
@@ -209,9 +239,9 @@ class OnnxLightModel:
             g = image.reshape(image.shape[0], image.shape[1], 1)
             image = np.repeat(g, 3, axis=2)
         if image.ndim != 3 or image.shape[2] != 3:
-            raise ValueError(f"image must be (H, W) or (H, W, 3), got {image.shape}")
+            raise InputError(f"image must be (H, W) or (H, W, 3), got {image.shape}")
         if np.shape(points) != (self.num_points, 2):
-            raise ValueError(f"points must be ({self.num_points}, 2), got {np.shape(points)}")
+            raise InputError(f"points must be (J, 2) = ({self.num_points}, 2), got {np.shape(points)}")
         if self._io is None:
             self._bind()
         np.copyto(self._pts, points, casting="same_kind")
@@ -244,18 +274,20 @@ class OnnxLightModel:
     @property
     def use_pull(self) -> bool:
         """Whether :meth:`estimate_image` removes the landmark pull (the file has one and its settings'
-        ``landmark_pull`` is on)."""
+        ``landmark_pull`` is on). Example: the class docstring."""
         return self.pull is not None and bool(self.meta["settings"].get("landmark_pull", True))
 
     def one_pass(self) -> "OnnxLightModel":
-        """This model (the same session) with one-pass :meth:`estimate_image` (no landmark pull)."""
+        """This model (the same session) with one-pass :meth:`estimate_image` (no landmark pull); example: the class
+        docstring."""
         return OnnxLightModel(self.session, self.meta, self.positions, self.path)
 
     #: :meth:`estimate_image` takes ``prepare_image`` (the video loop's LightPath re-encodes around the points)
     prepares_image = True
 
     def estimate_image(self, image: np.ndarray, landmarks: np.ndarray | None,
-                       visible: np.ndarray | None = None, prepare_image=None) -> Estimate:
+                       visible: np.ndarray | None = None,
+                       prepare_image: Callable[[np.ndarray], np.ndarray] | None = None) -> Estimate:
         """Light from one uint8 image (grey or BGR) and its landmarks (None = no face -> unusable), in the head
         frame; ``visible`` (J,) bool drops the other positions (their points are passed as NaN = missing).
 
@@ -264,12 +296,13 @@ class OnnxLightModel:
 
         ``prepare_image`` (one pass only): called as ``prepare_image(points)`` with this frame's (J, 2) float32
         points (NaN = missing) once they are known, before the graph runs; it returns the image the graph reads
-        instead of ``image`` (same shape; e.g. ``image`` re-encoded only around the points).
+        instead of ``image`` (same shape; e.g. ``image`` re-encoded only around the points). Example: the class
+        docstring.
         """
         if not self.use_pull:  # one pass (the video loop's call)
             return self._estimate_once(image, landmarks, visible, prepare_image)
         if prepare_image is not None:
-            raise ValueError("prepare_image needs a one-pass model (one_pass()): a second pass has other points")
+            raise InputError("prepare_image needs a one-pass model (one_pass()): a second pass has other points")
         from facelight_torch.face.landmark_pull import estimate_without_pull
 
         return estimate_without_pull(self._estimate_once, self.pull, image, landmarks, visible)
@@ -298,7 +331,7 @@ class OnnxLightModel:
         if visible is not None:
             keep = np.asarray(visible, bool)
             if keep.shape != (self.num_points,):
-                raise ValueError(f"visible must be ({self.num_points},) bool, got {keep.shape}")
+                raise InputError(f"visible must be ({self.num_points},) bool, got {keep.shape}")
             self._pts[~keep] = np.nan
         if prepare_image is not None:
             image = prepare_image(self._pts)

@@ -471,3 +471,20 @@ def test_export_of_an_onnx_model_says_what_to_give(tmp_path, capsys):
     err = capsys.readouterr().err
     assert str(src) in err and ".npz" in err and err.count("\n") == 1 and "Traceback" not in err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["model.onnx"]
+
+
+def test_runtime_names_bad_inputs(small_model, small_onnx, tmp_path):
+    from export.runtime import OnnxLightModel
+    from facelight_torch.errors import InputError
+
+    p = tmp_path / "m.onnx"
+    p.write_bytes(small_onnx)
+    m = OnnxLightModel.load(p, threads=1).one_pass()
+    img = np.zeros((40, 30, 3), np.uint8)
+    J = small_model.num_points
+    with pytest.raises(InputError, match=rf"points must be \(J, 2\) = \({J}, 2\), got \(3, 2\)"):
+        m.run(img, np.zeros((3, 2), np.float32))
+    with pytest.raises(InputError, match=r"image must be \(H, W\) or \(H, W, 3\), got \(40, 30, 4\)"):
+        m.run(np.zeros((40, 30, 4), np.uint8), np.zeros((J, 2), np.float32))
+    with pytest.raises(InputError, match=rf"visible must be \({J},\) bool, got \(2,\)"):
+        m.estimate_image(img, np.zeros((468, 2)), visible=np.ones(2, bool))
