@@ -95,10 +95,18 @@ from __future__ import annotations
 import hashlib
 import math
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 
 from facelight_torch.camera import PIXEL_CENTRE
 from facelight_torch.light.core import C1, STATUS_NUMERICAL, STATUS_OK, STATUS_TOO_DARK, STATUS_TOO_FEW, Y00
+
+if TYPE_CHECKING:
+    import onnx
+
+    from facelight_torch.light.estimator import LightEstimator
+    from facelight_torch.light.fast_single import FastSingleEstimator
 
 __all__ = ["single_graph"]
 
@@ -302,7 +310,8 @@ class _Builder:
         return name
 
 
-def single_graph(est, opset: int = 17, broad=None):
+def single_graph(est: "FastSingleEstimator", opset: int = 17, broad: "LightEstimator | None" = None
+                 ) -> "onnx.ModelProto":
     """The ONNX ModelProto of a :class:`~facelight_torch.light.fast_single.FastSingleEstimator` (inputs ``image``
     uint8 [H, W, 3], ``points`` float32 [J, 2]; outputs as :data:`export.wrapper.ESTIMATOR_OUTPUTS`).
 
@@ -313,7 +322,14 @@ def single_graph(est, opset: int = 17, broad=None):
     ``broad``: a :class:`~facelight_torch.light.estimator.LightEstimator` with solver ``auto`` and choice rule
     ``broad`` (same T, weights and settings as ``est`` but the solver): the graph then adds the broad rule's step
     (:func:`_broad_step`) and outputs ``choice`` int32 [1] (1 = the broad light's ``sh``), ``sh_single`` and
-    ``confidence_single``; the solve is then the general one for every frame (no all-valid branch)."""
+    ``confidence_single``; the solve is then the general one for every frame (no all-valid branch).
+
+    Example (``model`` a FaceLightModel):
+        >>> from export.wrapper import export_module
+        >>> proto = single_graph(export_module(model.with_settings(solver="single", polish=False)))
+        >>> [i.name for i in proto.graph.input], proto.graph.output[0].name
+        (['image', 'points'], 'sh')
+    """
     import onnx
     from onnx import TensorProto as TP
 

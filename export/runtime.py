@@ -705,6 +705,8 @@ def profile(onnx_path: str | Path, runs: int = 1000, source: str = "demo", cold:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """``python -m export.runtime --bench | --floors | --profile | --compare A.onnx B.onnx ...`` (the module
+    docstring): prints the figures; returns the exit status."""
     ap = argparse.ArgumentParser(prog="python -m export.runtime", description=__doc__.splitlines()[0])
     ap.add_argument("--bench", action="store_true", help="print median microseconds per estimate")
     ap.add_argument("--floors", action="store_true", help="print the cost of an empty graph, of each added node "

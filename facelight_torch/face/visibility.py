@@ -109,6 +109,15 @@ class PositionVisibility:
         positions: the model's :class:`~facelight_torch.face.positions.SamplePositions` (landmark frame).
         template: (468, 3) head-frame template (default: the tracker's).
         min_cos, full_cos: facing cosines where the weight is 0 and 1.
+
+    Example (``model`` a FaceLightModel; per frame: the module docstring):
+        >>> vis = PositionVisibility(model.positions)
+        >>> vis.points.shape == vis.normals.shape == (J, 3)           # head-frame points and normals (mm)
+        True
+        >>> PositionVisibility(model.positions, min_cos=0.6)
+        Traceback (most recent call last):
+        ...
+        facelight_torch.errors.InputError: need 0 <= min_cos < full_cos <= 1, got 0.6, 0.5
     """
 
     def __init__(self, positions: "SamplePositions", template: np.ndarray | None = None, min_cos: float = 0.3,
