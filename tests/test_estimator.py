@@ -457,3 +457,22 @@ def test_lobe_offset_removes_a_known_band1_bias():
         EstimatorSettings(lobe_offset=[0.1, 0.2]).validate()
     with pytest.raises(ValueError, match="lobe_offset"):
         EstimatorSettings(lobe_offset=[0.1, float("nan"), 0.0]).validate()
+
+
+def test_input_errors_are_the_projects_and_name_the_value():
+    from facelight_torch.errors import ConfigError, InputError
+    from facelight_torch.face.sampling import sample_bilinear
+    from facelight_torch.light.shading import sh_shading
+    from facelight_torch.light.torch_estimator import TorchLightEstimator
+
+    T = sh_basis_np(fibonacci_sphere(40).double().numpy(), 2)
+    with pytest.raises(InputError, match=r"T must be \(J, K\), got \(9,\)"):
+        LightEstimator(np.ones(9))
+    with pytest.raises(InputError, match=r"J = 40, got \(39,\)"):
+        LightEstimator(T, directions=64).estimate(np.ones(39))
+    with pytest.raises(ConfigError, match=r"supports solvers .* got 'nonneg'"):
+        TorchLightEstimator(T, EstimatorSettings(solver="nonneg"))
+    with pytest.raises(InputError, match=r"points must be \(J, 2\), got \(3, 3\)"):
+        sample_bilinear(np.zeros((4, 4)), np.zeros((3, 3)))
+    with pytest.raises(InputError, match=r"light must have K=9 coefficients .* got shape \(3, 4\)"):
+        sh_shading(torch.zeros(5, 9), torch.zeros(3, 4))

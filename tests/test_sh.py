@@ -185,3 +185,20 @@ def test_bad_inputs_are_named():
         sh.irradiance_from_radiance(torch.ones(4, dtype=torch.int64))
     with pytest.raises(InputError, match=r"shape \(\.\.\., 3\), got \(4, 2\)"):
         sh.direction_to_azel(np.ones((4, 2)))
+
+
+def test_shape_errors_are_the_projects_input_error():
+    """The SH functions' shape and degree errors are InputError (a ValueError, as before), naming the value."""
+    from facelight_torch.errors import InputError
+    from facelight_torch.light.sh_numpy import degree_of, rotate_sh_np, sh_basis_np
+
+    with pytest.raises(InputError, match=r"directions must have shape \(\.\.\., 3\), got \(2, 2\)"):
+        sh.sh_basis(torch.zeros(2, 2), 1)
+    with pytest.raises(InputError, match=r"directions must have shape \(\.\.\., 3\), got \(4,\)"):
+        sh_basis_np(np.zeros(4), 1)
+    with pytest.raises(InputError, match=r"^8 is not a number of SH coefficients"):
+        degree_of(8)
+    with pytest.raises(InputError, match=r"R must be \(3, 3\), got \(2, 2\)"):
+        rotate_sh_np(np.zeros(9), np.eye(2))
+    with pytest.raises(InputError, match=r"sh must be \(K,\) or \(3, K\), got \(2, 3, 9\)"):
+        sh.latlong_image(torch.zeros(2, 3, 9))

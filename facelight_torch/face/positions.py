@@ -286,7 +286,7 @@ class PointsBuffer:
         if out is None:
             out = np.zeros((J, 2), np.float32)
         if out.shape != (J, 2) or out.dtype != np.float32 or not out.flags.c_contiguous:
-            raise ValueError(f"out must be a C-contiguous ({J}, 2) float32 array, got {out.shape} {out.dtype}")
+            raise InputError(f"out must be a C-contiguous ({J}, 2) float32 array, got {out.shape} {out.dtype}")
         self.positions, self.out = positions, out
         self._lm = np.empty((2, 468))  # the landmarks' x and y rows, float64
         self._finite = np.empty((2, 468), np.bool_)
@@ -301,7 +301,7 @@ class PointsBuffer:
         landmark's x or y is not finite."""
         lm = np.asarray(landmarks)
         if lm.ndim != 2 or lm.shape[0] != 468 or lm.shape[1] < 2:
-            raise ValueError(f"landmarks must be (468, >=2), got {lm.shape}")
+            raise InputError(f"landmarks must be (468, >=2), got {lm.shape}")
         np.copyto(self._lm, lm[:, :2].T)  # float32 -> float64 is exact
         if np.count_nonzero(np.isfinite(self._lm, out=self._finite)) != self._lm.size:
             return False

@@ -16,6 +16,7 @@ from __future__ import annotations
 import numpy as np
 
 from facelight_torch.camera import PIXEL_CENTRE
+from facelight_torch.errors import InputError
 
 __all__ = ["sample_bilinear", "sample_footprint", "sample_image", "sample_bilinear_torch", "FOOTPRINT", "point_spread",
            "footprint_radius", "DEFAULT_FOOTPRINT"]
@@ -46,10 +47,10 @@ def sample_bilinear(image: np.ndarray, points: np.ndarray) -> np.ndarray:
     """
     img = np.asarray(image)
     if img.ndim not in (2, 3):
-        raise ValueError(f"image must be (H, W) or (H, W, C), got {img.shape}")
+        raise InputError(f"image must be (H, W) or (H, W, C), got {img.shape}")
     pts = np.asarray(points, np.float64)
     if pts.ndim != 2 or pts.shape[1] != 2:
-        raise ValueError(f"points must be (J, 2), got {pts.shape}")
+        raise InputError(f"points must be (J, 2), got {pts.shape}")
     H, W = img.shape[:2]
     x, y = pts[:, 0] - PIXEL_CENTRE, pts[:, 1] - PIXEL_CENTRE  # pixel-index coordinates: centres at integers
     ok = np.isfinite(x) & np.isfinite(y) & (x >= 0) & (y >= 0) & (x <= W - 1) & (y <= H - 1)
@@ -161,10 +162,10 @@ def sample_image(image: np.ndarray, points: np.ndarray, radius: float, gamma: fl
     elif image.ndim == 3 and image.shape[2] in (1, 3):
         img3 = image
     else:
-        raise ValueError(f"image must be (H, W) or (H, W, 3), got {image.shape}")
+        raise InputError(f"image must be (H, W) or (H, W, 3), got {image.shape}")
     pts = np.asarray(points, np.float64)
     if pts.ndim != 2 or pts.shape[1] != 2:
-        raise ValueError(f"points must be (J, 2), got {pts.shape}")
+        raise InputError(f"points must be (J, 2), got {pts.shape}")
     C = img3.shape[2]
     J = pts.shape[0]
     if out is None or out.shape != (J, C) or out.dtype != np.float32:
@@ -206,9 +207,9 @@ def sample_bilinear_torch(image: "Tensor", points: "Tensor") -> tuple["Tensor", 
     import torch  # only here: the numpy sampling (and torch-free inference) never imports torch
 
     if image.ndim != 3:
-        raise ValueError(f"image must be (C, H, W), got {tuple(image.shape)}")
+        raise InputError(f"image must be (C, H, W), got {tuple(image.shape)}")
     if points.ndim != 2 or points.shape[-1] != 2:
-        raise ValueError(f"points must be (J, 2), got {tuple(points.shape)}")
+        raise InputError(f"points must be (J, 2), got {tuple(points.shape)}")
     C, H, W = image.shape
     x, y = points[:, 0] - PIXEL_CENTRE, points[:, 1] - PIXEL_CENTRE  # pixel-index coordinates
     valid = torch.isfinite(x) & torch.isfinite(y) & (x >= 0) & (y >= 0) & (x <= W - 1) & (y <= H - 1)

@@ -21,6 +21,8 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from facelight_torch.errors import InputError
+
 __all__ = ["LUMA", "LUMA_BGR", "Y00", "C1", "luminance", "dominant_direction", "dominant_intensity", "angle_deg",
            "UNIFORM_SH0", "Estimate", "STATUS_OK", "STATUS_TOO_FEW", "STATUS_TOO_DARK", "STATUS_NUMERICAL", "STATUS",
            "NO_FACE", "status_reason", "LightModel", "load_model", "ambient_share", "DIRECTIONLESS_SHARE",
@@ -87,7 +89,7 @@ def dominant_direction(sh: np.ndarray, eps: float = 1e-12) -> np.ndarray:
     """
     x = np.asarray(sh, np.float64)
     if x.shape[-1] < 4:
-        raise ValueError(f"need at least 4 SH coefficients for a direction, got {x.shape[-1]}")
+        raise InputError(f"need at least 4 SH coefficients for a direction, got {x.shape[-1]}")
     v = np.stack([x[..., 3], x[..., 1], x[..., 2]], axis=-1)
     n = np.sqrt(np.sum(v * v, axis=-1, keepdims=True))
     with np.errstate(invalid="ignore"):
@@ -106,7 +108,7 @@ def dominant_intensity(sh: np.ndarray) -> np.ndarray:
     """
     x = np.asarray(sh, np.float64)
     if x.shape[-1] < 4:
-        raise ValueError(f"need at least 4 SH coefficients, got {x.shape[-1]}")
+        raise InputError(f"need at least 4 SH coefficients, got {x.shape[-1]}")
     return np.sqrt(np.sum(x[..., 1:4] ** 2, axis=-1)) / C1
 
 

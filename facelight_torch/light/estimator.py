@@ -54,7 +54,7 @@ from typing import Optional
 
 import numpy as np
 
-from facelight_torch.errors import ConfigError
+from facelight_torch.errors import ConfigError, InputError
 from facelight_torch.light.core import (C1, LUMA, STATUS, STATUS_NUMERICAL, STATUS_OK, STATUS_TOO_DARK,
                                         STATUS_TOO_FEW, Y00, Estimate, dominant_direction,
                                         with_directionless_prior)
@@ -235,19 +235,19 @@ class LightEstimator:
         >>> LightEstimator(T[:, :8])
         Traceback (most recent call last):
         ...
-        ValueError: 8 is not a number of SH coefficients (must be (L+1)^2: 1, 4, 9, 16, 25, ...)
+        facelight_torch.errors.InputError: 8 is not a number of SH coefficients (must be (L+1)^2: 1, 4, 9, 16, 25, ...)
     """
 
     def __init__(self, T: np.ndarray, settings: EstimatorSettings | None = None,
                  position_weights: np.ndarray | None = None, **overrides) -> None:
         T = np.asarray(T, np.float64)
         if T.ndim != 2:
-            raise ValueError(f"T must be (J, K), got {T.shape}")
+            raise InputError(f"T must be (J, K), got {T.shape}")
         self.degree = degree_of(T.shape[1])
         if self.degree < 1:
-            raise ValueError("T must have at least degree 1 (K >= 4) to estimate a direction")
+            raise InputError("T must have at least degree 1 (K >= 4) to estimate a direction")
         if not np.isfinite(T).all():
-            raise ValueError("T must be finite")
+            raise InputError("T must be finite")
         s = settings or EstimatorSettings()
         if overrides:
             s = EstimatorSettings(**{**s.__dict__, **overrides})
@@ -260,7 +260,7 @@ class LightEstimator:
         else:
             pw = np.asarray(position_weights, np.float64)
             if pw.shape != (self.J,) or not np.isfinite(pw).all() or (pw < 0).any():
-                raise ValueError(f"position_weights must be (J,) = ({self.J},) finite and >= 0")
+                raise InputError(f"position_weights must be (J,) = ({self.J},) finite and >= 0")
             self.sqrt_p = np.sqrt(pw / max(pw.mean(), 1e-300))
         self._unit_weights = bool((self.sqrt_p == 1.0).all())
         self.T_raw = T
@@ -645,7 +645,7 @@ class LightEstimator:
         if I.ndim == 1:
             I = I[:, None]
         if I.ndim != 2 or I.shape[0] != self.J:
-            raise ValueError(f"intensities must be (J,) or (J, C) with J = {self.J}, got {np.shape(intensities)}")
+            raise InputError(f"intensities must be (J,) or (J, C) with J = {self.J}, got {np.shape(intensities)}")
         C = I.shape[1]
         s = self.settings
         if s.solver == "single" and not s.robust and C in (1, 3) and self.use_kernel:

@@ -41,7 +41,7 @@ def fit_rtf(intensities: Tensor | np.ndarray, lights: Tensor | np.ndarray, ridge
         T, (J, K) float64.
 
     Raises:
-        ValueError: wrong shapes, or a position observed in fewer than K images.
+        InputError (a ValueError): wrong shapes, or a position observed in fewer than K images.
 
     Example:
         >>> rng = np.random.default_rng(0)
@@ -53,22 +53,22 @@ def fit_rtf(intensities: Tensor | np.ndarray, lights: Tensor | np.ndarray, ridge
     I = torch.as_tensor(intensities, dtype=torch.float64)
     Y = torch.as_tensor(lights, dtype=torch.float64)
     if I.ndim != 2 or Y.ndim != 2 or I.shape[0] != Y.shape[0]:
-        raise ValueError(f"intensities (N, J) and lights (N, K) must share N, got {tuple(I.shape)} and {tuple(Y.shape)}")
+        raise InputError(f"intensities (N, J) and lights (N, K) must share N, got {tuple(I.shape)} and {tuple(Y.shape)}")
     degree_of(Y.shape[1])
     if not torch.isfinite(Y).all():
-        raise ValueError("lights must be finite")
+        raise InputError("lights must be finite")
     N, J = I.shape
     K = Y.shape[1]
     m = torch.isfinite(I).to(torch.float64)
     if weights is not None:
         w = torch.as_tensor(weights, dtype=torch.float64)
         if w.shape != (N,):
-            raise ValueError(f"weights must be (N,) = ({N},), got {tuple(w.shape)}")
+            raise InputError(f"weights must be (N,) = ({N},), got {tuple(w.shape)}")
         m = m * w[:, None]
     counts = (torch.isfinite(I)).sum(0)
     if int(counts.min()) < K:
         bad = int((counts < K).sum())
-        raise ValueError(f"{bad} positions are observed in fewer than K={K} images; cannot fit their RTFs")
+        raise InputError(f"{bad} positions are observed in fewer than K={K} images; cannot fit their RTFs")
     Iz = torch.nan_to_num(I, nan=0.0)
     G = torch.einsum("nj,nk,nl->jkl", m, Y, Y)  # (J, K, K)
     b = torch.einsum("nj,nk,nj->jk", m, Y, Iz)  # (J, K)
@@ -117,9 +117,9 @@ class RTFNormalEquations:
         Y = np.asarray(lights, np.float64)
         J, K = self.b.shape
         if I.ndim != 2 or Y.ndim != 2 or I.shape[0] != Y.shape[0] or I.shape[1] != J or Y.shape[1] != K:
-            raise ValueError(f"intensities (n, {J}) and lights (n, {K}) must share n, got {I.shape} and {Y.shape}")
+            raise InputError(f"intensities (n, {J}) and lights (n, {K}) must share n, got {I.shape} and {Y.shape}")
         if not np.isfinite(Y).all():
-            raise ValueError("lights must be finite")
+            raise InputError("lights must be finite")
         m = np.isfinite(I)
         Iz = np.where(m, I, 0.0)
         mf = m.astype(np.float64)
@@ -132,14 +132,14 @@ class RTFNormalEquations:
         """T (J', K) float64 of ``positions`` (default all), with :func:`fit_rtf`'s ridge rule.
 
         Raises:
-            ValueError: a position observed in fewer than K images.
+            InputError (a ValueError): a position observed in fewer than K images.
         """
         idx = np.arange(len(self.b)) if positions is None else np.asarray(positions)
         G, b = self.G[idx], self.b[idx]
         K = b.shape[1]
         if len(idx) and self.count[idx].min() < K:
             bad = int((self.count[idx] < K).sum())
-            raise ValueError(f"{bad} positions are observed in fewer than K={K} images; cannot fit their RTFs")
+            raise InputError(f"{bad} positions are observed in fewer than K={K} images; cannot fit their RTFs")
         if ridge > 0:
             scale = np.diagonal(G, axis1=1, axis2=2).mean(-1)
             G = G + ridge * scale[:, None, None] * np.eye(K)
@@ -212,7 +212,7 @@ def select_positions(score: np.ndarray, num: int) -> np.ndarray:
     """
     score = np.asarray(score)
     if num <= 0:
-        raise ValueError(f"number of positions must be positive, got {num}")
+        raise InputError(f"number of positions must be positive, got {num}")
     if num >= len(score):
         return np.arange(len(score))
     return np.sort(np.argsort(score, kind="stable")[:num])
@@ -237,7 +237,7 @@ class RTFLayer(nn.Module):
     def __init__(self, num_points: int, degree: int = 2) -> None:
         super().__init__()
         if num_points <= 0:
-            raise ValueError(f"num_points must be positive, got {num_points}")
+            raise InputError(f"num_points must be positive, got {num_points}")
         self.degree = int(degree)
         K = (self.degree + 1) ** 2
         self.weight = nn.Parameter(torch.zeros(num_points, K))
@@ -278,7 +278,7 @@ class RTFLayer(nn.Module):
         """
         T = fit_rtf(intensities, lights, ridge)
         if T.shape != self.weight.shape:
-            raise ValueError(f"fit gives {tuple(T.shape)}, layer holds {tuple(self.weight.shape)}")
+            raise InputError(f"fit gives {tuple(T.shape)}, layer holds {tuple(self.weight.shape)}")
         self.weight.copy_(T.to(self.weight.dtype))
         return self
 
@@ -286,7 +286,7 @@ class RTFLayer(nn.Module):
         """Intensities ``T E``: light (K,) -> (J,), (C, K) -> (J, C), (B, C, K) -> (B, J, C)."""
         K = self.weight.shape[1]
         if sh.shape[-1] != K:
-            raise ValueError(f"light must have {K} SH coefficients in its last dimension, got {tuple(sh.shape)}")
+            raise InputError(f"light must have {K} SH coefficients in its last dimension, got {tuple(sh.shape)}")
         if sh.ndim == 1:
             return self.weight @ sh
         out = torch.einsum("jk,...ck->...jc", self.weight.to(sh.dtype), sh)

@@ -69,7 +69,7 @@ def _check_dirs(dirs: Tensor) -> None:
     if not isinstance(dirs, Tensor):
         raise TypeError(f"directions must be a torch.Tensor, got {type(dirs).__name__}")
     if dirs.ndim < 1 or dirs.shape[-1] != 3:
-        raise ValueError(f"directions must have shape (..., 3), got {tuple(dirs.shape)}")
+        raise InputError(f"directions must have shape (..., 3), got {tuple(dirs.shape)}")
     if not dirs.is_floating_point():
         raise TypeError(f"directions must be floating point, got {dirs.dtype}")
 
@@ -128,7 +128,7 @@ def optimal_linear_direction(sh: Tensor, eps: float = 1e-12) -> Tensor:
         tensor([0.6000, 0.0000, 0.8000])
     """
     if sh.shape[-1] < 4:
-        raise ValueError(f"need at least 4 SH coefficients for a direction, got {sh.shape[-1]}")
+        raise InputError(f"need at least 4 SH coefficients for a direction, got {sh.shape[-1]}")
     v = torch.stack([sh[..., 3], sh[..., 1], sh[..., 2]], dim=-1)
     n = v.norm(dim=-1, keepdim=True)
     return torch.where(n > eps, v / n.clamp_min(eps), torch.zeros_like(v))
@@ -144,7 +144,7 @@ def sh_intensity(sh: Tensor) -> Tensor:
         tensor(3.)
     """
     if sh.shape[-1] < 4:
-        raise ValueError(f"need at least 4 SH coefficients, got {sh.shape[-1]}")
+        raise InputError(f"need at least 4 SH coefficients, got {sh.shape[-1]}")
     return sh[..., 1:4].norm(dim=-1) / C1
 
 
@@ -197,7 +197,7 @@ def rotate_sh(sh: Tensor, R: Tensor) -> Tensor:
         tensor([1., 0., 0.])
     """
     if not isinstance(R, Tensor) or R.shape[-2:] != (3, 3):
-        raise ValueError(f"R must be a tensor of shape (..., 3, 3), got {getattr(R, 'shape', type(R))}")
+        raise InputError(f"R must be a tensor of shape (..., 3, 3), got {getattr(R, 'shape', type(R))}")
     L = degree_of(sh.shape[-1])
     Rc = R.to(sh.dtype)
     batch = torch.broadcast_shapes(sh.shape[:-1], Rc.shape[:-2])
@@ -256,10 +256,10 @@ def latlong_image(sh: Tensor, height: int = 64, scale: float | None = None) -> n
     sh = torch.as_tensor(sh, dtype=torch.float64)
     if sh.ndim == 2:
         if sh.shape[0] != 3:
-            raise ValueError(f"RGB SH must be (3, K), got {tuple(sh.shape)}")
+            raise InputError(f"RGB SH must be (3, K), got {tuple(sh.shape)}")
         sh = torch.as_tensor(LUMA) @ sh
     if sh.ndim != 1:
-        raise ValueError(f"sh must be (K,) or (3, K), got {tuple(sh.shape)}")
+        raise InputError(f"sh must be (K,) or (3, K), got {tuple(sh.shape)}")
     L = degree_of(sh.shape[0])
     f = (sh_basis(latlong_directions(height, torch.float64), L) @ sh).numpy()
     s = float(np.abs(f).max()) if scale is None else float(scale)

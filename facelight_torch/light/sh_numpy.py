@@ -22,6 +22,8 @@ from typing import Any
 
 import numpy as np
 
+from facelight_torch.errors import InputError
+
 __all__ = ["MAX_DEGREE", "num_coeffs", "degree_of", "check_degree", "band_index", "sh_basis_np", "sh_columns",
            "sh_columns_scalar",
            "clamped_cosine_values", "fibonacci_sphere_np", "latlong_directions_np", "rotation_constants",
@@ -31,19 +33,19 @@ MAX_DEGREE = 8
 
 
 def check_degree(degree: int) -> None:
-    """Raise TypeError / ValueError unless ``degree`` is an int in 0..:data:`MAX_DEGREE`.
+    """Raise TypeError / :class:`~facelight_torch.errors.InputError` unless ``degree`` is an int in 0..:data:`MAX_DEGREE`.
 
     Example:
         >>> check_degree(2)
         >>> check_degree(9)
         Traceback (most recent call last):
         ...
-        ValueError: SH degree must be in 0..8, got 9
+        facelight_torch.errors.InputError: SH degree must be in 0..8, got 9
     """
     if not isinstance(degree, (int, np.integer)) or isinstance(degree, bool):
         raise TypeError(f"SH degree must be an int, got {type(degree).__name__}")
     if degree < 0 or degree > MAX_DEGREE:
-        raise ValueError(f"SH degree must be in 0..{MAX_DEGREE}, got {degree}")
+        raise InputError(f"SH degree must be in 0..{MAX_DEGREE}, got {degree}")
 
 
 def num_coeffs(degree: int) -> int:
@@ -58,7 +60,7 @@ def num_coeffs(degree: int) -> int:
 
 
 def degree_of(k: int) -> int:
-    """Degree L such that ``k == (L + 1) ** 2``; raises ValueError otherwise.
+    """Degree L such that ``k == (L + 1) ** 2``; raises :class:`~facelight_torch.errors.InputError` otherwise.
 
     Example:
         >>> degree_of(9)
@@ -66,11 +68,11 @@ def degree_of(k: int) -> int:
         >>> degree_of(8)
         Traceback (most recent call last):
         ...
-        ValueError: 8 is not a number of SH coefficients (must be (L+1)^2: 1, 4, 9, 16, 25, ...)
+        facelight_torch.errors.InputError: 8 is not a number of SH coefficients (must be (L+1)^2: 1, 4, 9, 16, 25, ...)
     """
     L = int(round(math.sqrt(k))) - 1
     if L < 0 or (L + 1) ** 2 != k:
-        raise ValueError(f"{k} is not a number of SH coefficients (must be (L+1)^2: 1, 4, 9, 16, 25, ...)")
+        raise InputError(f"{k} is not a number of SH coefficients (must be (L+1)^2: 1, 4, 9, 16, 25, ...)")
     return L
 
 
@@ -178,7 +180,7 @@ def sh_basis_np(dirs: np.ndarray, degree: int) -> np.ndarray:
     check_degree(degree)
     d = np.asarray(dirs, np.float64)
     if d.shape[-1] != 3:
-        raise ValueError(f"directions must have shape (..., 3), got {d.shape}")
+        raise InputError(f"directions must have shape (..., 3), got {d.shape}")
     return np.stack(sh_columns(d[..., 0], d[..., 1], d[..., 2], degree), axis=-1)
 
 
@@ -216,7 +218,7 @@ def fibonacci_sphere_np(n: int, hemisphere: bool = False) -> np.ndarray:
         ((10, 3), True)
     """
     if n < 1:
-        raise ValueError(f"n must be positive, got {n}")
+        raise InputError(f"n must be positive, got {n}")
     i = np.arange(n, dtype=np.float64) + 0.5
     z = 1 - i / n if hemisphere else 1 - 2 * i / n
     r = np.sqrt(np.clip(1 - z * z, 0, None))
@@ -232,7 +234,7 @@ def latlong_directions_np(height: int) -> np.ndarray:
         (4, 8, 3)
     """
     if height < 2:
-        raise ValueError(f"height must be >= 2, got {height}")
+        raise InputError(f"height must be >= 2, got {height}")
     lat = (0.5 - (np.arange(height, dtype=np.float64) + 0.5) / height) * math.pi
     lon = ((np.arange(2 * height, dtype=np.float64) + 0.5) / (2 * height) - 0.5) * 2 * math.pi
     la, lo = np.meshgrid(lat, lon, indexing="ij")
@@ -304,7 +306,7 @@ def sh_rotation_np(R: np.ndarray, degree: int) -> np.ndarray:
     """
     R = np.asarray(R, np.float64)
     if R.shape != (3, 3):
-        raise ValueError(f"R must be (3, 3), got {R.shape}")
+        raise InputError(f"R must be (3, 3), got {R.shape}")
     K = num_coeffs(degree)
     D = np.zeros((K, K))
     D[0, 0] = 1.0
@@ -357,7 +359,7 @@ class Degree2Rotation:
         (overwritten by the next call)."""
         R = np.asarray(R, np.float64)
         if R.shape != (3, 3):
-            raise ValueError(f"R must be (3, 3), got {R.shape}")
+            raise InputError(f"R must be (3, 3), got {R.shape}")
         Rt = R.T  # a = R^T flattened; its products a_p a_q, written into the reused (9, 9) array
         np.multiply.outer(Rt, Rt, out=self._aa4)
         Df = self._D_flat
@@ -382,7 +384,7 @@ def rotate_sh_np(sh: np.ndarray, R: np.ndarray) -> np.ndarray:
     sh = np.asarray(sh, np.float64)
     R = np.asarray(R, np.float64)
     if R.shape != (3, 3):
-        raise ValueError(f"R must be (3, 3), got {R.shape}")
+        raise InputError(f"R must be (3, 3), got {R.shape}")
     L = degree_of(sh.shape[-1])
     lead = sh.shape[:-1]
     s = sh.reshape(-1, sh.shape[-1])

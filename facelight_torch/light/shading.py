@@ -19,6 +19,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
+from facelight_torch.errors import InputError
+
 __all__ = ["sh_shading", "sh_shading_image", "SHShading", "SHShadingImage"]
 
 
@@ -34,7 +36,7 @@ def _light_rows(light: Tensor, K: int, batch: int | None) -> Tensor:
     """Light as (C, K) or (B, C, K); grey (K,) becomes (1, K)."""
     _check_tensor(light, "light")
     if light.shape[-1] != K:
-        raise ValueError(f"light must have K={K} coefficients in its last dimension (same as transfer), "
+        raise InputError(f"light must have K={K} coefficients in its last dimension (same as transfer), "
                          f"got shape {tuple(light.shape)}")
     if light.ndim == 1:
         return light[None]
@@ -42,9 +44,9 @@ def _light_rows(light: Tensor, K: int, batch: int | None) -> Tensor:
         return light
     if light.ndim == 3:
         if batch is not None and light.shape[0] not in (1, batch):
-            raise ValueError(f"light batch {light.shape[0]} does not match transfer batch {batch}")
+            raise InputError(f"light batch {light.shape[0]} does not match transfer batch {batch}")
         return light
-    raise ValueError(f"light must be (K,), (C, K) or (B, C, K), got {tuple(light.shape)}")
+    raise InputError(f"light must be (K,), (C, K) or (B, C, K), got {tuple(light.shape)}")
 
 
 def sh_shading(transfer: Tensor, light: Tensor) -> Tensor:
@@ -58,7 +60,7 @@ def sh_shading(transfer: Tensor, light: Tensor) -> Tensor:
         (N, C) for (N, K) transfer with unbatched light; (B, N, C) when either input is batched.
 
     Raises:
-        TypeError: non-tensor or integer inputs. ValueError: mismatched K or batch, wrong ranks.
+        TypeError: non-tensor or integer inputs. InputError (a ValueError): mismatched K or batch, wrong ranks.
 
     Example:
         >>> sh_shading(torch.eye(4), torch.arange(12.).reshape(3, 4))   # row n = light[:, n]
@@ -69,7 +71,7 @@ def sh_shading(transfer: Tensor, light: Tensor) -> Tensor:
     """
     _check_tensor(transfer, "transfer")
     if transfer.ndim not in (2, 3):
-        raise ValueError(f"transfer must be (N, K) or (B, N, K), got {tuple(transfer.shape)}")
+        raise InputError(f"transfer must be (N, K) or (B, N, K), got {tuple(transfer.shape)}")
     K = transfer.shape[-1]
     batch = transfer.shape[0] if transfer.ndim == 3 else None
     E = _light_rows(light, K, batch).to(transfer.dtype)
@@ -95,7 +97,7 @@ def sh_shading_image(transfer_map: Tensor, light: Tensor) -> Tensor:
     if transfer_map.ndim == 3:
         transfer_map = transfer_map[None]
     if transfer_map.ndim != 4:
-        raise ValueError(f"transfer_map must be (H, W, K) or (B, H, W, K), got {tuple(transfer_map.shape)}")
+        raise InputError(f"transfer_map must be (H, W, K) or (B, H, W, K), got {tuple(transfer_map.shape)}")
     B, H, W, K = transfer_map.shape
     E = _light_rows(light, K, B).to(transfer_map.dtype)
     out = sh_shading(transfer_map.reshape(B, H * W, K), E if E.ndim == 3 else E[None])  # (B, HW, C)

@@ -41,6 +41,7 @@ import torch
 from torch import Tensor, nn
 
 from facelight_torch.camera import PIXEL_CENTRE
+from facelight_torch.errors import ConfigError, InputError
 from facelight_torch.light.core import C1, LUMA, STATUS, STATUS_NUMERICAL, STATUS_OK, STATUS_TOO_DARK, STATUS_TOO_FEW
 from facelight_torch.light.estimator import EstimatorSettings, LightEstimator
 from facelight_torch.light.rtf import RTFLayer
@@ -172,7 +173,7 @@ def monomial_coefficients(degree: int) -> Tensor:
         True
     """
     if not 1 <= degree <= 4:
-        raise ValueError(f"monomial SH evaluation supports degree 1..4, got {degree}")
+        raise InputError(f"monomial SH evaluation supports degree 1..4, got {degree}")
     d = fibonacci_sphere(4000, torch.float64)
     C = torch.linalg.lstsq(monomials(d, degree), sh_basis(d, degree), driver="gelsd").solution
     err = float((monomials(d, degree) @ C - sh_basis(d, degree)).abs().max())
@@ -212,17 +213,17 @@ class TorchLightEstimator(nn.Module):
         s = settings or EstimatorSettings()
         s.validate()
         if s.solver not in TORCH_SOLVERS:
-            raise ValueError(f"TorchLightEstimator supports solvers {TORCH_SOLVERS}, got {s.solver!r} "
+            raise ConfigError(f"TorchLightEstimator supports solvers {TORCH_SOLVERS}, got {s.solver!r} "
                              "(use the numpy LightEstimator for the others)")
         if s.robust:
-            raise ValueError("TorchLightEstimator does not implement robust=True (use the numpy LightEstimator)")
+            raise ConfigError("TorchLightEstimator does not implement robust=True (use the numpy LightEstimator)")
         if s.polish:
-            raise ValueError("TorchLightEstimator does not implement polish=True (numpy only: use the numpy "
+            raise ConfigError("TorchLightEstimator does not implement polish=True (numpy only: use the numpy "
                              "LightEstimator, or the model with_settings(polish=False))")
         if not (math.isfinite(gamma) and gamma > 0):
-            raise ValueError(f"gamma must be a finite number > 0, got {gamma!r}")
+            raise ConfigError(f"gamma must be a finite number > 0, got {gamma!r}")
         if T64.ndim != 2 or degree_of(T64.shape[1]) > 4:
-            raise ValueError(f"T must be (J, K) with K = 4, 9, 16 or 25, got {T64.shape}")
+            raise InputError(f"T must be (J, K) with K = 4, 9, 16 or 25, got {T64.shape}")
         ref = LightEstimator(T64, s, position_weights)  # same grids, whitening and reference information
         self.settings = s
         self.solver = s.solver
@@ -315,9 +316,9 @@ class TorchLightEstimator(nn.Module):
             invalid) and valid (J,) bool (point finite and all taps inside the image).
         """
         if image.ndim != 3:
-            raise ValueError(f"image must be (H, W, C), got {tuple(image.shape)}")
+            raise InputError(f"image must be (H, W, C), got {tuple(image.shape)}")
         if points.ndim != 2 or points.shape[-1] != 2:
-            raise ValueError(f"points must be (J, 2), got {tuple(points.shape)}")
+            raise InputError(f"points must be (J, 2), got {tuple(points.shape)}")
         points = points.to(torch.float32)
         C = image.shape[2]
         t = points.sum(-1, keepdim=True)
@@ -362,7 +363,7 @@ class TorchLightEstimator(nn.Module):
         """
         s = self.settings
         if I.ndim != 3 or I.shape[1] != self.J or I.shape[2] not in (1, 3):
-            raise ValueError(f"intensities must be (B, J={self.J}, 1 or 3), got {tuple(I.shape)}")
+            raise InputError(f"intensities must be (B, J={self.J}, 1 or 3), got {tuple(I.shape)}")
         I = I.to(self.cdtype)
         C = I.shape[2]
         t = I.sum(-1)
