@@ -137,8 +137,17 @@ def _composite(frame_bgr: np.ndarray, crop: np.ndarray, rs: slice, cs: slice) ->
         cv2.add(region, cv2.cvtColor(crop, cv2.COLOR_RGBA2BGR), dst=region)
 
 
-def light_to_head(sh, rotation: np.ndarray) -> np.ndarray:
-    """Camera-frame light (3, K) -> head-frame light (3, K) for a head -> camera rotation R: ``rotate_sh(sh, R^T)``."""
+def light_to_head(sh: np.ndarray, rotation: np.ndarray) -> np.ndarray:
+    """Camera-frame light (3, K) (or (K,) grey) -> head-frame light (3, K) for a head -> camera rotation R (3, 3):
+    ``rotate_sh(sh, R^T)``.
+
+    Example:
+        >>> from facelight_torch.camera import rotation_from_euler
+        >>> from facelight_torch.light.sh_numpy import sh_basis_np
+        >>> e = sh_basis_np(np.array([1.0, 0.0, 0.0]), 1)               # a light from camera +x (image right)
+        >>> light_to_head(e, rotation_from_euler(90.0, 0.0))[0].round(4) + 0.0   # head turned to image right
+        array([0.2821, 0.    , 0.4886, 0.    ])
+    """
     return rotate_sh_np(_as_sh(sh), np.asarray(rotation, np.float64).T)
 
 
@@ -848,10 +857,15 @@ def _latlong_bgr(sh: np.ndarray, height: int) -> np.ndarray:
     return cv2.merge(planes)
 
 
-def lit_sphere_image(sh, size: int = 64, albedo: float = 0.8, background: int = 40) -> np.ndarray:
+def lit_sphere_image(sh: np.ndarray, size: int = 64, albedo: float = 0.8, background: int = 40) -> np.ndarray:
     """A diffuse sphere (seen from the camera) lit by a camera-frame light (3, K): BGR uint8 (size, size, 3).
 
     Pixel = albedo * irradiance (same convention as the objects), clipped to [0, 1].
+
+    Example:
+        >>> img = lit_sphere_image(np.array([np.sqrt(4 * np.pi), 0.0, 0.0, 0.0]), size=8)   # uniform radiance 1
+        >>> img.shape, img[4, 4].tolist(), img[0, 0].tolist()     # irradiance pi: clipped white; the background
+        ((8, 8, 3), [255, 255, 255], [40, 40, 40])
     """
     s = _as_sh(sh).astype(np.float32)
     _, Y, flat = _sphere_basis(int(size), degree_of(s.shape[1]))
@@ -863,7 +877,7 @@ def lit_sphere_image(sh, size: int = 64, albedo: float = 0.8, background: int = 
     return img
 
 
-def draw_light_inset(frame_bgr: np.ndarray, sh, height: int = 64, corner: str = "top-right",
+def draw_light_inset(frame_bgr: np.ndarray, sh: np.ndarray, height: int = 64, corner: str = "top-right",
                      margin: int = 8) -> np.ndarray:
     """Draw the light into a corner of the frame (in place, also returned): its latitude-longitude map
     (``sh.latlong_image``, 2H x H) and a lit sphere (H x H) side by side with a 1 px frame.
@@ -873,14 +887,21 @@ def draw_light_inset(frame_bgr: np.ndarray, sh, height: int = 64, corner: str = 
         >>> out.shape
         (480, 640, 3)
     """
-    if corner not in ("top-left", "top-right", "bottom-left", "bottom-right"):
-        raise InputError(f"corner must be top-left, top-right, bottom-left or bottom-right, got {corner!r}")
     return place_inset(frame_bgr, light_inset(sh, height), corner, margin)
 
 
-def light_inset(sh, height: int = 64) -> np.ndarray:
-    """The inset of :func:`draw_light_inset` as a picture: the light's latitude-longitude map (2H x H), a white
-    2-pixel gap and the lit sphere (H x H): (H, 3 H + 2, 3) uint8 BGR."""
+#: the corners :func:`place_inset` (and :func:`draw_light_inset`) can put the light inset in
+INSET_CORNERS = ("top-left", "top-right", "bottom-left", "bottom-right")
+
+
+def light_inset(sh: np.ndarray, height: int = 64) -> np.ndarray:
+    """The inset of :func:`draw_light_inset` as a picture: the light's (3, K) latitude-longitude map (2H x H), a
+    white 2-pixel gap and the lit sphere (H x H): (H, 3 H + 2, 3) uint8 BGR.
+
+    Example:
+        >>> light_inset(sh_rgb, height=16).shape
+        (16, 50, 3)
+    """
     s = _as_sh(sh)
     ll = _latlong_bgr(s, height)
     sp = lit_sphere_image(s, size=height)
@@ -895,9 +916,19 @@ def place_inset(frame_bgr: np.ndarray, inset: np.ndarray, corner: str = "top-rig
     Args:
         frame_bgr: (H, W, 3) uint8 (or (H, W) grey: a BGR copy is written and returned).
         inset: (h, w, 3) uint8 BGR.
+        corner: one of :data:`INSET_CORNERS`.
+
+    Example:
+        >>> out = place_inset(np.zeros((40, 60), np.uint8), np.full((10, 20, 3), 255, np.uint8), "top-left", 2)
+        >>> out.shape, out[1:13, 1:23].min(), out[20:, 30:].max()       # a BGR copy; the inset and its frame
+        ((40, 60, 3), 255, 0)
+        >>> place_inset(out, np.zeros((2, 2, 3), np.uint8), "middle")
+        Traceback (most recent call last):
+        ...
+        facelight_torch.errors.InputError: corner must be top-left, top-right, bottom-left or bottom-right, got 'middle'
     """
-    if corner not in ("top-left", "top-right", "bottom-left", "bottom-right"):
-        raise InputError(f"corner must be top-left, top-right, bottom-left or bottom-right, got {corner!r}")
+    if corner not in INSET_CORNERS:
+        raise InputError(f"corner must be {', '.join(INSET_CORNERS[:-1])} or {INSET_CORNERS[-1]}, got {corner!r}")
     frame = frame_bgr if frame_bgr.ndim == 3 else to_bgr(frame_bgr)
     h, w = inset.shape[:2]
     H, W = frame.shape[:2]
