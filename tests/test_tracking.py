@@ -352,3 +352,11 @@ def test_pose_residual_is_the_projected_rms() -> None:
         proj, _ = cv2.projectPoints(tpl.reshape(-1, 1, 3), rv, CV_FLIP @ t2, cam.K, np.zeros(4))
         ref = float(np.sqrt(((proj[:, 0] - uv) ** 2).sum(axis=1).mean()))
         assert abs(err - ref) <= 1e-9 * ref and 1.0 < err < 3.0, (err, ref)
+
+
+def test_pose_matrix_names_bad_shapes():
+    from facelight_torch.errors import InputError
+    from facelight_torch.face.tracking import pose_matrix
+
+    with pytest.raises(InputError, match=r"rotation \(3, 3\) and translation \(3,\), got \(2, 2\) and \(3,\)"):
+        pose_matrix(np.eye(2), np.zeros(3))

@@ -110,7 +110,16 @@ class TrackResult:
 
 
 def pose_matrix(rotation: np.ndarray, translation: np.ndarray) -> np.ndarray:
-    """(4, 4) homogeneous head -> camera matrix."""
+    """(4, 4) homogeneous head -> camera matrix of a rotation (3, 3) and a translation (3,) (mm);
+    :class:`~facelight_torch.errors.InputError` for other shapes.
+
+    Example:
+        >>> pose_matrix(np.eye(3), np.array([0.0, 0.0, -500.0]))[:, 3]
+        array([   0.,    0., -500.,    1.])
+    """
+    if np.shape(rotation) != (3, 3) or np.size(translation) != 3:
+        raise InputError(f"pose needs rotation (3, 3) and translation (3,), got {np.shape(rotation)} and "
+                         f"{np.shape(translation)}")
     m = np.eye(4)
     m[:3, :3] = rotation
     m[:3, 3] = translation
@@ -142,7 +151,13 @@ def _load_template_cached(path: str, key: str = "points") -> np.ndarray:
 def load_template(path: str | os.PathLike | None = None, key: str = "points") -> np.ndarray:
     """The 468-point FaceMesh template (468, 3) float32 in the SFM frame (mm), read-only: ``key="points"`` the
     tracker's (the canonical face placed on the SFM mean), ``key="mean_face"`` the landmarks ray-cast onto the
-    SFM mean face (the coarse occluder of the compositor)."""
+    SFM mean face (the coarse occluder of the compositor).
+
+    Example:
+        >>> t = load_template()
+        >>> t.shape, t.dtype, t.flags.writeable
+        ((468, 3), dtype('float32'), False)
+    """
     if key not in ("points", "mean_face"):
         raise InputError(f"template key must be 'points' or 'mean_face', got {key!r}")
     return _load_template_cached(str(Path(path) if path is not None else TEMPLATE_PATH), key)
@@ -194,7 +209,13 @@ def fit_canonical_template(mean_face: np.ndarray, canonical: np.ndarray | None =
 
 def tracker_template() -> np.ndarray:
     """(468, 3) float64: the template points :class:`HeadTracker` fits by default (mm, the calibrated head
-    frame: :func:`load_template` turned by :func:`facelight_torch.face.head_frame.head_from_sfm`)."""
+    frame: :func:`load_template` turned by :func:`facelight_torch.face.head_frame.head_from_sfm`).
+
+    Example:
+        >>> from facelight_torch.face.head_frame import HEAD_FROM_SFM
+        >>> bool(np.allclose(tracker_template(), load_template() @ HEAD_FROM_SFM.T))
+        True
+    """
     return np.asarray(load_template(), np.float64) @ head_from_sfm().T
 
 
@@ -358,7 +379,15 @@ def solve_pose(landmarks: np.ndarray, template: np.ndarray, camera: Camera,
 
     Uses ``cv2.SOLVEPNP_SQPNP`` (global, no guess needed) or, with ``guess`` = previous (rotation, translation)
     in facelight's camera frame, ``SOLVEPNP_ITERATIVE`` refined from it (falls back to SQPNP if the result is
-    worse). Returns (rotation (3, 3), translation (3,), RMS reprojection error in pixels).
+    worse). Returns (rotation (3, 3), translation (3,), RMS reprojection error in pixels). Not checked (the
+    tracker's per-frame call, on landmarks it has checked).
+
+    Example:
+        >>> cam, tpl = Camera.for_frame(640, 480), tracker_template()[PNP_LANDMARKS]
+        >>> R0, t0 = rotation_from_euler(20.0, -5.0), np.array([10.0, 0.0, -550.0])
+        >>> R, t, err = solve_pose(cam.project(tpl @ R0.T + t0), tpl, cam)      # exact landmarks of a known pose
+        >>> bool(np.allclose(R, R0, atol=1e-6)), bool(np.allclose(t, t0, atol=1e-3)), err < 1e-6
+        (True, True, True)
     """
     import cv2
 
