@@ -36,7 +36,8 @@ import numpy as np
 from facelight_torch.light.core import LUMA
 
 from facelight_torch.errors import InputError
-from facelight_torch.light.sh import clamped_cosine_bands, degree_of, fibonacci_sphere, sh_basis_np
+from facelight_torch.light.sh import degree_of, fibonacci_sphere, sh_basis_np
+from facelight_torch.light.sh_numpy import band_index, clamped_cosine_values
 
 __all__ = ["directional_irradiance", "sh_irradiance", "relative_rms", "best_scale", "colour_error_deg",
            "LightScorer", "sphere_normals", "summarise"]
@@ -103,7 +104,7 @@ def sh_irradiance(normals: np.ndarray, sh: np.ndarray) -> np.ndarray:
     n = _check(normals, "normals", 2, 3)
     E = _check(sh, "sh", 2)
     L = degree_of(E.shape[1])
-    A = clamped_cosine_bands(L).numpy().astype(np.float64)[[l for l in range(L + 1) for _ in range(2 * l + 1)]]
+    A = np.asarray(clamped_cosine_values(L), np.float64)[band_index(L)]  # A_l of every coefficient's band
     return sh_basis_np(n, L) @ (E * A).T
 
 

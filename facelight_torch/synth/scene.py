@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from facelight_torch.light.core import UNIFORM_SH0
-from facelight_torch.synth.config import SyntheticConfig
+from facelight_torch.synth.config import LightConfig, SyntheticConfig
 from facelight_torch.synth.shading import NUM_SH, clamped_cosine_np, sh_basis_np
 from facelight_torch.synth.skin import LUMA
 
@@ -88,7 +88,13 @@ def _tint(rng: np.random.Generator, amount: float) -> np.ndarray:
 
 
 def lobe_sh(direction: np.ndarray, degree: int = 2) -> np.ndarray:
-    """Radiance SH (K,) of ``max(w . u, 0)`` truncated to ``degree`` (its coefficients are ``A_l Y_lm(u)``)."""
+    """Radiance SH (K,) of ``max(w . u, 0)`` for a unit direction ``u`` (3,), truncated to ``degree`` (its
+    coefficients are ``A_l Y_lm(u)``).
+
+    Example:
+        >>> lobe_sh(np.array([0.0, 0.0, 1.0]), 1).round(4)          # pi Y00, (2 pi / 3) c z
+        array([0.8862, 0.    , 1.0233, 0.    ])
+    """
     return clamped_cosine_np(degree) * sh_basis_np(direction, degree)
 
 
@@ -96,7 +102,12 @@ def lobe_sh(direction: np.ndarray, degree: int = 2) -> np.ndarray:
 def scene_rng(seed: int, kind: int, index: int) -> np.random.Generator:
     """The generator of stream ``kind`` (0 = identity, 1 = image, 2 = the image's full-frame extras: framing,
     textured background, occluders) and item ``index`` of a data set's ``seed``. The extras have their own stream
-    so that configs without them draw exactly what they drew before they existed."""
+    so that configs without them draw exactly what they drew before they existed.
+
+    Example:
+        >>> scene_rng(0, 1, 5).random() == scene_rng(0, 1, 5).random() != scene_rng(0, 2, 5).random()
+        True
+    """
     return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(kind, int(index))))
 
 
@@ -173,10 +184,17 @@ def sample_scene(cfg: SyntheticConfig, index: int, num_expressions: int) -> Scen
     )
 
 
-def environment_sh(rng: np.random.Generator, lc, main: float, coloured: bool) -> np.ndarray:
+def environment_sh(rng: np.random.Generator, lc: "LightConfig", main: float, coloured: bool) -> np.ndarray:
     """An environment-only light (3, NUM_SH): a main broad lobe of irradiance ``main`` (a window, the sky),
     ``lc.environment_lobes_range`` weaker lobes (``lc.secondary_range`` of it) and the ambient part
-    (``lc.ambient_range``), degree-2 SH."""
+    (``lc.ambient_range``), degree-2 SH.
+
+    Example:
+        >>> from facelight_torch.synth.config import LightConfig
+        >>> e = environment_sh(np.random.default_rng(0), LightConfig(), main=1.0, coloured=False)
+        >>> e.shape == (3, NUM_SH), bool(np.allclose(e[0], e[2]))       # grey: the rows are equal
+        (True, True)
+    """
     env = np.zeros((3, NUM_SH))
     c0 = rng.uniform(*lc.ambient_range) * main / np.pi
     lo, hi = lc.environment_lobes_range
