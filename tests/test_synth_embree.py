@@ -125,3 +125,13 @@ def test_trimesh_fallback_gives_the_same_visibility(monkeypatch):
     direct = shadows.ray_visibility(mesh.vertices, mesh.faces, mesh.vertices, N, D)
     monkeypatch.setattr(embree, "available", lambda: False)
     np.testing.assert_array_equal(shadows.ray_visibility(mesh.vertices, mesh.faces, mesh.vertices, N, D), direct)
+
+
+def test_face_model_shape_names_bad_coefficients(sfm_dir):
+    from facelight_torch.errors import InputError
+    from facelight_torch.synth.facemodel import FaceModel
+
+    fm = FaceModel.load(sfm_dir)
+    E = len(fm.blendshapes)
+    with pytest.raises(InputError, match=rf"expression weights must be \(E',\) with E' <= {E}, got \({E + 1},\)"):
+        fm.shape(None, np.zeros(E + 1))

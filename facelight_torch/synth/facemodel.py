@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from facelight_torch.config import shared_dir
-from facelight_torch.errors import FacelightError
+from facelight_torch.errors import FacelightError, InputError
 
 __all__ = ["FaceModel", "FaceModelError", "default_model_dir", "EXPRESSIONS"]
 
@@ -45,7 +45,12 @@ def default_model_dir() -> Path:
 
 @dataclass
 class FaceModel:
-    """Mean shape, PCA basis, expression blendshapes and triangles of the SFM (numpy, float32)."""
+    """Mean shape, PCA basis, expression blendshapes and triangles of the SFM (numpy, float32).
+
+    Example (``fm`` the loaded :meth:`load`, with the Surrey Face Model installed):
+        >>> fm.mean.shape == (fm.num_vertices, 3), fm.basis.shape == (3 * fm.num_vertices, fm.num_shape_components)
+        (True, True)
+    """
 
     mean: np.ndarray  # (V, 3)
     basis: np.ndarray  # (V*3, S) rescaled PCA basis: coefficients ~ N(0, 1)
@@ -57,10 +62,12 @@ class FaceModel:
 
     @property
     def num_vertices(self) -> int:
+        """V, the number of mesh vertices (3448)."""
         return int(self.mean.shape[0])
 
     @property
     def num_shape_components(self) -> int:
+        """S, the number of PCA shape components (columns of ``basis``)."""
         return int(self.basis.shape[1])
 
     @staticmethod
@@ -74,7 +81,22 @@ class FaceModel:
         return _load_cached(str(d.resolve()))
 
     def shape(self, coeffs: np.ndarray | None = None, expression: np.ndarray | None = None) -> np.ndarray:
-        """Vertices (V, 3) for shape coefficients (S,) in units of standard deviations and blendshape weights (E,)."""
+        """Vertices (V, 3) for shape coefficients (S,) in units of standard deviations and blendshape weights (E,)
+        (fewer are the leading ones; :class:`~facelight_torch.errors.InputError` for more, or not 1-D).
+
+        Example (``fm`` the loaded model):
+            >>> bool(np.array_equal(fm.shape(), fm.mean)), fm.shape(np.ones(3), np.ones(2)).shape == fm.mean.shape
+            (True, True)
+            >>> fm.shape(np.ones((2, 3)))
+            Traceback (most recent call last):
+            ...
+            facelight_torch.errors.InputError: shape coefficients must be (S',) with S' <= 63, got (2, 3)
+        """
+        for name, a, n in (("shape coefficients", coeffs, self.num_shape_components),
+                           ("expression weights", expression, len(self.blendshapes))):
+            if a is not None and (np.ndim(a) != 1 or np.shape(a)[0] > n):
+                raise InputError(f"{name} must be ({name[0].upper()}',) with {name[0].upper()}' <= {n}, "
+                                 f"got {np.shape(a)}")
         v = self.mean.reshape(-1).copy()
         if coeffs is not None:
             c = np.asarray(coeffs, np.float32)
@@ -87,7 +109,13 @@ class FaceModel:
 
     def sample(self, rng: np.random.Generator, sigma: float = 1.0, expression_scale: float = 0.0) -> np.ndarray:
         """A random identity's vertices (V, 3) float32 mm: coefficients ~ N(0, sigma^2 * eigenvalues), optional
-        random expression."""
+        random expression.
+
+        Example (``fm`` the loaded model):
+            >>> v = fm.sample(np.random.default_rng(0), expression_scale=0.5)
+            >>> v.shape == (fm.num_vertices, 3), v.dtype
+            (True, dtype('float32'))
+        """
         c = rng.standard_normal(self.num_shape_components).astype(np.float32) * sigma
         e = None
         if expression_scale > 0:
