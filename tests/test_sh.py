@@ -174,3 +174,31 @@ def test_degree2_rotation_equals_quadrature_of_the_turned_radiance():
     assert np.allclose(rot(np.eye(3)), np.eye(9), atol=1e-15)
     with pytest.raises(ValueError, match="R must be"):
         rot(np.eye(4))
+
+
+def test_bad_inputs_are_named():
+    from facelight_torch.errors import InputError
+
+    with pytest.raises(InputError, match=r"floating-point tensor \(\.\.\., K\), got list"):
+        sh.irradiance_from_radiance([1.0, 0.0, 0.0, 0.0])
+    with pytest.raises(InputError, match=r"torch.int64"):
+        sh.irradiance_from_radiance(torch.ones(4, dtype=torch.int64))
+    with pytest.raises(InputError, match=r"shape \(\.\.\., 3\), got \(4, 2\)"):
+        sh.direction_to_azel(np.ones((4, 2)))
+
+
+def test_shape_errors_are_the_projects_input_error():
+    """The SH functions' shape and degree errors are InputError (a ValueError, as before), naming the value."""
+    from facelight_torch.errors import InputError
+    from facelight_torch.light.sh_numpy import degree_of, rotate_sh_np, sh_basis_np
+
+    with pytest.raises(InputError, match=r"directions must have shape \(\.\.\., 3\), got \(2, 2\)"):
+        sh.sh_basis(torch.zeros(2, 2), 1)
+    with pytest.raises(InputError, match=r"directions must have shape \(\.\.\., 3\), got \(4,\)"):
+        sh_basis_np(np.zeros(4), 1)
+    with pytest.raises(InputError, match=r"^8 is not a number of SH coefficients"):
+        degree_of(8)
+    with pytest.raises(InputError, match=r"R must be \(3, 3\), got \(2, 2\)"):
+        rotate_sh_np(np.zeros(9), np.eye(2))
+    with pytest.raises(InputError, match=r"sh must be \(K,\) or \(3, K\), got \(2, 3, 9\)"):
+        sh.latlong_image(torch.zeros(2, 3, 9))

@@ -21,6 +21,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from facelight_torch.errors import InputError
 from facelight_torch.light.sh import degree_of
 
 __all__ = ["fit_rtf", "RTFNormalEquations", "RTFLayer", "position_reliability", "select_positions", "person_albedo"]
@@ -40,7 +41,7 @@ def fit_rtf(intensities: Tensor | np.ndarray, lights: Tensor | np.ndarray, ridge
         T, (J, K) float64.
 
     Raises:
-        ValueError: wrong shapes, or a position observed in fewer than K images.
+        InputError (a ValueError): wrong shapes, or a position observed in fewer than K images.
 
     Example:
         >>> rng = np.random.default_rng(0)
@@ -52,22 +53,22 @@ def fit_rtf(intensities: Tensor | np.ndarray, lights: Tensor | np.ndarray, ridge
     I = torch.as_tensor(intensities, dtype=torch.float64)
     Y = torch.as_tensor(lights, dtype=torch.float64)
     if I.ndim != 2 or Y.ndim != 2 or I.shape[0] != Y.shape[0]:
-        raise ValueError(f"intensities (N, J) and lights (N, K) must share N, got {tuple(I.shape)} and {tuple(Y.shape)}")
+        raise InputError(f"intensities (N, J) and lights (N, K) must share N, got {tuple(I.shape)} and {tuple(Y.shape)}")
     degree_of(Y.shape[1])
     if not torch.isfinite(Y).all():
-        raise ValueError("lights must be finite")
+        raise InputError("lights must be finite")
     N, J = I.shape
     K = Y.shape[1]
     m = torch.isfinite(I).to(torch.float64)
     if weights is not None:
         w = torch.as_tensor(weights, dtype=torch.float64)
         if w.shape != (N,):
-            raise ValueError(f"weights must be (N,) = ({N},), got {tuple(w.shape)}")
+            raise InputError(f"weights must be (N,) = ({N},), got {tuple(w.shape)}")
         m = m * w[:, None]
     counts = (torch.isfinite(I)).sum(0)
     if int(counts.min()) < K:
         bad = int((counts < K).sum())
-        raise ValueError(f"{bad} positions are observed in fewer than K={K} images; cannot fit their RTFs")
+        raise InputError(f"{bad} positions are observed in fewer than K={K} images; cannot fit their RTFs")
     Iz = torch.nan_to_num(I, nan=0.0)
     G = torch.einsum("nj,nk,nl->jkl", m, Y, Y)  # (J, K, K)
     b = torch.einsum("nj,nk,nj->jk", m, Y, Iz)  # (J, K)
@@ -116,9 +117,9 @@ class RTFNormalEquations:
         Y = np.asarray(lights, np.float64)
         J, K = self.b.shape
         if I.ndim != 2 or Y.ndim != 2 or I.shape[0] != Y.shape[0] or I.shape[1] != J or Y.shape[1] != K:
-            raise ValueError(f"intensities (n, {J}) and lights (n, {K}) must share n, got {I.shape} and {Y.shape}")
+            raise InputError(f"intensities (n, {J}) and lights (n, {K}) must share n, got {I.shape} and {Y.shape}")
         if not np.isfinite(Y).all():
-            raise ValueError("lights must be finite")
+            raise InputError("lights must be finite")
         m = np.isfinite(I)
         Iz = np.where(m, I, 0.0)
         mf = m.astype(np.float64)
@@ -131,14 +132,14 @@ class RTFNormalEquations:
         """T (J', K) float64 of ``positions`` (default all), with :func:`fit_rtf`'s ridge rule.
 
         Raises:
-            ValueError: a position observed in fewer than K images.
+            InputError (a ValueError): a position observed in fewer than K images.
         """
         idx = np.arange(len(self.b)) if positions is None else np.asarray(positions)
         G, b = self.G[idx], self.b[idx]
         K = b.shape[1]
         if len(idx) and self.count[idx].min() < K:
             bad = int((self.count[idx] < K).sum())
-            raise ValueError(f"{bad} positions are observed in fewer than K={K} images; cannot fit their RTFs")
+            raise InputError(f"{bad} positions are observed in fewer than K={K} images; cannot fit their RTFs")
         if ridge > 0:
             scale = np.diagonal(G, axis1=1, axis2=2).mean(-1)
             G = G + ridge * scale[:, None, None] * np.eye(K)
@@ -170,9 +171,29 @@ def person_albedo(intensities: np.ndarray, frontal: np.ndarray | None) -> float:
 
 
 def position_reliability(T: Tensor, intensities: Tensor | np.ndarray, lights: Tensor | np.ndarray) -> np.ndarray:
-    """Per-position relative RMS residual of the RTF fit, (J,): lower = the linear model explains it better."""
+    """Per-position relative RMS residual of the RTF fit, (J,) float64: lower = the linear model explains it better.
+
+    Args:
+        T: (J, K) RTFs.
+        intensities: (N, J) observed intensities (NaN = missing).
+        lights: (N, K) each image's light.
+
+    Raises:
+        InputError: shapes that do not fit together (named in the message).
+
+    Example:
+        >>> T, Y = torch.eye(2, 4, dtype=torch.float64), torch.ones(3, 4, dtype=torch.float64)
+        >>> I = (Y @ T.T).numpy(); I[:, 1] *= 1.5                 # position 1 is 1.5 x brighter than T predicts
+        >>> position_reliability(T, I, Y).round(4)
+        array([0.    , 0.3333])
+    """
     I = torch.as_tensor(intensities, dtype=torch.float64)
     Y = torch.as_tensor(lights, dtype=torch.float64)
+    if (not isinstance(T, Tensor) or T.ndim != 2 or I.ndim != 2 or Y.ndim != 2 or I.shape[0] != Y.shape[0]
+            or I.shape[1] != T.shape[0] or Y.shape[1] != T.shape[1]):
+        raise InputError(f"position_reliability needs T (J, K) tensor, intensities (N, J) and lights (N, K), got T "
+                         f"{tuple(T.shape) if isinstance(T, Tensor) else type(T).__name__}, intensities {tuple(I.shape)}, "
+                         f"lights {tuple(Y.shape)}")
     pred = Y @ T.T
     r = (pred - I) ** 2
     ok = torch.isfinite(r)
@@ -191,7 +212,7 @@ def select_positions(score: np.ndarray, num: int) -> np.ndarray:
     """
     score = np.asarray(score)
     if num <= 0:
-        raise ValueError(f"number of positions must be positive, got {num}")
+        raise InputError(f"number of positions must be positive, got {num}")
     if num >= len(score):
         return np.arange(len(score))
     return np.sort(np.argsort(score, kind="stable")[:num])
@@ -206,24 +227,38 @@ class RTFLayer(nn.Module):
 
     Shapes:
         forward(sh (K,)) -> (J,); forward(sh (C, K)) -> (J, C); forward(sh (B, C, K)) -> (B, J, C).
+
+    Example:
+        >>> layer = RTFLayer(5, degree=1)
+        >>> layer(torch.ones(4)).shape, layer(torch.ones(3, 4)).shape, layer(torch.ones(2, 3, 4)).shape
+        (torch.Size([5]), torch.Size([5, 3]), torch.Size([2, 5, 3]))
     """
 
     def __init__(self, num_points: int, degree: int = 2) -> None:
         super().__init__()
         if num_points <= 0:
-            raise ValueError(f"num_points must be positive, got {num_points}")
+            raise InputError(f"num_points must be positive, got {num_points}")
         self.degree = int(degree)
         K = (self.degree + 1) ** 2
         self.weight = nn.Parameter(torch.zeros(num_points, K))
 
     @property
     def num_points(self) -> int:
+        """J, the number of positions (rows of the (J, K) weight)."""
         return int(self.weight.shape[0])
 
     @staticmethod
     def from_matrix(T: Tensor | np.ndarray) -> "RTFLayer":
-        """A layer holding ``T`` (J, K) (stored as float32)."""
+        """A layer holding ``T`` (J, K) (stored as float32); :class:`~facelight_torch.errors.InputError` unless
+        ``T`` is 2-D with K = (L + 1)^2 columns.
+
+        Example:
+            >>> RTFLayer.from_matrix(np.ones((7, 9)))
+            RTFLayer(num_points=7, degree=2)
+        """
         T = torch.as_tensor(T, dtype=torch.float32)
+        if T.ndim != 2 or T.shape[0] < 1:
+            raise InputError(f"T must be a (J, K) matrix, got shape {tuple(T.shape)}")
         layer = RTFLayer(T.shape[0], degree_of(T.shape[1]))
         with torch.no_grad():
             layer.weight.copy_(T)
@@ -232,21 +267,31 @@ class RTFLayer(nn.Module):
     @torch.no_grad()
     def fit_(self, intensities: Tensor | np.ndarray, lights: Tensor | np.ndarray, ridge: float = 0.0) -> "RTFLayer":
         """Set the weights to the closed-form fit of intensities (N, J) under lights (N, K) (see :func:`fit_rtf`);
-        returns self."""
+        returns self.
+
+        Example:
+            >>> Y = torch.randn(30, 4, dtype=torch.float64)
+            >>> layer = RTFLayer(2, degree=1).fit_(Y @ torch.eye(2, 4, dtype=torch.float64).T, Y)
+            >>> layer.weight.detach().round(decimals=4) + 0.0
+            tensor([[1., 0., 0., 0.],
+                    [0., 1., 0., 0.]])
+        """
         T = fit_rtf(intensities, lights, ridge)
         if T.shape != self.weight.shape:
-            raise ValueError(f"fit gives {tuple(T.shape)}, layer holds {tuple(self.weight.shape)}")
+            raise InputError(f"fit gives {tuple(T.shape)}, layer holds {tuple(self.weight.shape)}")
         self.weight.copy_(T.to(self.weight.dtype))
         return self
 
-    def forward(self, sh: Tensor) -> Tensor:  # noqa: D102
+    def forward(self, sh: Tensor) -> Tensor:
+        """Intensities ``T E``: light (K,) -> (J,), (C, K) -> (J, C), (B, C, K) -> (B, J, C)."""
         K = self.weight.shape[1]
         if sh.shape[-1] != K:
-            raise ValueError(f"light must have {K} SH coefficients in its last dimension, got {tuple(sh.shape)}")
+            raise InputError(f"light must have {K} SH coefficients in its last dimension, got {tuple(sh.shape)}")
         if sh.ndim == 1:
             return self.weight @ sh
         out = torch.einsum("jk,...ck->...jc", self.weight.to(sh.dtype), sh)
         return out
 
     def extra_repr(self) -> str:
+        """``num_points=J, degree=L`` in the module's repr."""
         return f"num_points={self.num_points}, degree={self.degree}"

@@ -18,8 +18,11 @@ from __future__ import annotations
 
 import math
 from functools import lru_cache
+from typing import Any
 
 import numpy as np
+
+from facelight_torch.errors import InputError
 
 __all__ = ["MAX_DEGREE", "num_coeffs", "degree_of", "check_degree", "band_index", "sh_basis_np", "sh_columns",
            "sh_columns_scalar",
@@ -30,24 +33,46 @@ MAX_DEGREE = 8
 
 
 def check_degree(degree: int) -> None:
-    """Raise TypeError / ValueError unless ``degree`` is an int in 0..:data:`MAX_DEGREE`."""
+    """Raise TypeError / :class:`~facelight_torch.errors.InputError` unless ``degree`` is an int in 0..:data:`MAX_DEGREE`.
+
+    Example:
+        >>> check_degree(2)
+        >>> check_degree(9)
+        Traceback (most recent call last):
+        ...
+        facelight_torch.errors.InputError: SH degree must be in 0..8, got 9
+    """
     if not isinstance(degree, (int, np.integer)) or isinstance(degree, bool):
         raise TypeError(f"SH degree must be an int, got {type(degree).__name__}")
     if degree < 0 or degree > MAX_DEGREE:
-        raise ValueError(f"SH degree must be in 0..{MAX_DEGREE}, got {degree}")
+        raise InputError(f"SH degree must be in 0..{MAX_DEGREE}, got {degree}")
 
 
 def num_coeffs(degree: int) -> int:
-    """Number of SH coefficients ``(L + 1) ** 2`` up to degree ``L``."""
+    """Number of SH coefficients ``(L + 1) ** 2`` up to degree ``L``.
+
+    Example:
+        >>> num_coeffs(2)
+        9
+    """
     check_degree(degree)
     return (degree + 1) ** 2
 
 
 def degree_of(k: int) -> int:
-    """Degree L such that ``k == (L + 1) ** 2``; raises ValueError otherwise."""
+    """Degree L such that ``k == (L + 1) ** 2``; raises :class:`~facelight_torch.errors.InputError` otherwise.
+
+    Example:
+        >>> degree_of(9)
+        2
+        >>> degree_of(8)
+        Traceback (most recent call last):
+        ...
+        facelight_torch.errors.InputError: 8 is not a number of SH coefficients (must be (L+1)^2: 1, 4, 9, 16, 25, ...)
+    """
     L = int(round(math.sqrt(k))) - 1
     if L < 0 or (L + 1) ** 2 != k:
-        raise ValueError(f"{k} is not a number of SH coefficients (must be (L+1)^2: 1, 4, 9, 16, 25, ...)")
+        raise InputError(f"{k} is not a number of SH coefficients (must be (L+1)^2: 1, 4, 9, 16, 25, ...)")
     return L
 
 
@@ -72,9 +97,15 @@ def _norm_consts(degree: int) -> tuple[float, ...]:
     return tuple(out)
 
 
-def sh_columns(x, y, z, degree: int) -> list:
+def sh_columns(x: Any, y: Any, z: Any, degree: int) -> list:
     """The K basis columns, each of the inputs' shape (...), from direction components x, y, z (...) (torch or
-    numpy, by the inputs' type)."""
+    numpy arrays or floats, by the inputs' type); not checked (the callers :func:`sh_basis_np` and
+    :func:`facelight_torch.light.sh.sh_basis` check the directions).
+
+    Example:
+        >>> [round(float(c), 4) for c in sh_columns(np.zeros(2), np.ones(2), np.zeros(2), 1)[1]]   # Y1-1 = c y
+        [0.4886, 0.4886]
+    """
     # Associated Legendre polynomials divided by sin^m (a polynomial in z), no Condon-Shortley phase.
     P: dict = {}
     one = z * 0 + 1
@@ -139,11 +170,17 @@ def sh_columns_scalar(x: float, y: float, z: float, degree: int) -> list[float]:
 
 
 def sh_basis_np(dirs: np.ndarray, degree: int) -> np.ndarray:
-    """The real orthonormal SH basis at unit directions: (..., 3) -> (..., K) float64."""
+    """The real orthonormal SH basis at unit directions: (..., 3) -> (..., K) float64.
+
+    Example:
+        >>> sh_basis_np(np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0]]), 1).round(4)   # +z, +x
+        array([[0.2821, 0.    , 0.4886, 0.    ],
+               [0.2821, 0.    , 0.    , 0.4886]])
+    """
     check_degree(degree)
     d = np.asarray(dirs, np.float64)
     if d.shape[-1] != 3:
-        raise ValueError(f"directions must have shape (..., 3), got {d.shape}")
+        raise InputError(f"directions must have shape (..., 3), got {d.shape}")
     return np.stack(sh_columns(d[..., 0], d[..., 1], d[..., 2], degree), axis=-1)
 
 
@@ -151,6 +188,10 @@ def clamped_cosine_values(degree: int) -> list[float]:
     """Zonal coefficients ``A_l`` of the clamped cosine (Ramamoorthi & Hanrahan 2001), l = 0..L.
 
     A_0 = pi, A_1 = 2 pi / 3, A_2 = pi / 4, A_3 = 0, A_4 = -pi / 24.
+
+    Example:
+        >>> [round(a / math.pi, 4) for a in clamped_cosine_values(4)]
+        [1.0, 0.6667, 0.25, 0.0, -0.0417]
     """
     check_degree(degree)
     out = []
@@ -177,7 +218,7 @@ def fibonacci_sphere_np(n: int, hemisphere: bool = False) -> np.ndarray:
         ((10, 3), True)
     """
     if n < 1:
-        raise ValueError(f"n must be positive, got {n}")
+        raise InputError(f"n must be positive, got {n}")
     i = np.arange(n, dtype=np.float64) + 0.5
     z = 1 - i / n if hemisphere else 1 - 2 * i / n
     r = np.sqrt(np.clip(1 - z * z, 0, None))
@@ -193,7 +234,7 @@ def latlong_directions_np(height: int) -> np.ndarray:
         (4, 8, 3)
     """
     if height < 2:
-        raise ValueError(f"height must be >= 2, got {height}")
+        raise InputError(f"height must be >= 2, got {height}")
     lat = (0.5 - (np.arange(height, dtype=np.float64) + 0.5) / height) * math.pi
     lon = ((np.arange(2 * height, dtype=np.float64) + 0.5) / (2 * height) - 0.5) * 2 * math.pi
     la, lo = np.meshgrid(lat, lon, indexing="ij")
@@ -208,6 +249,10 @@ def rotation_constants(degree: int) -> tuple[tuple[np.ndarray, np.ndarray], ...]
     (``w^(x)l`` the l-fold Kronecker power, (3^l,)); ``M_l`` (2l+1, 3^l) is fitted once on sample directions
     (exact: residual ~1e-14) and ``B_l`` (3^l, 2l+1) = ``(pinv(Y_l(W)) W^(x)l)^T`` on the same samples, so that the
     band's rotation block is ``D_l = M_l (R^T)^(x)l B_l``.
+
+    Example:
+        >>> [(M.shape, B.shape) for M, B in rotation_constants(3)]
+        [((5, 9), (9, 5)), ((7, 27), (27, 7))]
     """
     check_degree(degree)
     w = fibonacci_sphere_np(max(4 * (degree + 1) ** 2, 64))
@@ -261,7 +306,7 @@ def sh_rotation_np(R: np.ndarray, degree: int) -> np.ndarray:
     """
     R = np.asarray(R, np.float64)
     if R.shape != (3, 3):
-        raise ValueError(f"R must be (3, 3), got {R.shape}")
+        raise InputError(f"R must be (3, 3), got {R.shape}")
     K = num_coeffs(degree)
     D = np.zeros((K, K))
     D[0, 0] = 1.0
@@ -314,7 +359,7 @@ class Degree2Rotation:
         (overwritten by the next call)."""
         R = np.asarray(R, np.float64)
         if R.shape != (3, 3):
-            raise ValueError(f"R must be (3, 3), got {R.shape}")
+            raise InputError(f"R must be (3, 3), got {R.shape}")
         Rt = R.T  # a = R^T flattened; its products a_p a_q, written into the reused (9, 9) array
         np.multiply.outer(Rt, Rt, out=self._aa4)
         Df = self._D_flat
@@ -339,7 +384,7 @@ def rotate_sh_np(sh: np.ndarray, R: np.ndarray) -> np.ndarray:
     sh = np.asarray(sh, np.float64)
     R = np.asarray(R, np.float64)
     if R.shape != (3, 3):
-        raise ValueError(f"R must be (3, 3), got {R.shape}")
+        raise InputError(f"R must be (3, 3), got {R.shape}")
     L = degree_of(sh.shape[-1])
     lead = sh.shape[:-1]
     s = sh.reshape(-1, sh.shape[-1])
