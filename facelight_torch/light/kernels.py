@@ -1105,11 +1105,35 @@ def _pair_floor_inv(g00, q, g0, b0, yb, f_a, inv):
 
 @njit(cache=True, nogil=True, inline="always")
 def _first_min(flo, cnt):
-    """The first index of the smallest of ``flo[:cnt]``, -1 when none is below +inf."""
-    m, fm = -1, np.inf
-    for i in range(cnt):
-        if flo[i] < fm:
-            m, fm = i, flo[i]
+    """The first index of the smallest of ``flo[:cnt]``, -1 when none is below +inf (NaN never chosen). Four
+    interleaved chains (the indices i = c mod 4, each its own first minimum; branch-free), then the smallest value,
+    of equal ones the smallest index: the same index as one scan's strict ``<``, without its serial chain."""
+    m0, m1, m2, m3 = -1, -1, -1, -1
+    f0, f1, f2, f3 = np.inf, np.inf, np.inf, np.inf
+    i = 0
+    while i + 4 <= cnt:
+        x0, x1, x2, x3 = flo[i], flo[i + 1], flo[i + 2], flo[i + 3]
+        c0, c1, c2, c3 = x0 < f0, x1 < f1, x2 < f2, x3 < f3
+        m0 = i if c0 else m0
+        f0 = x0 if c0 else f0
+        m1 = i + 1 if c1 else m1
+        f1 = x1 if c1 else f1
+        m2 = i + 2 if c2 else m2
+        f2 = x2 if c2 else f2
+        m3 = i + 3 if c3 else m3
+        f3 = x3 if c3 else f3
+        i += 4
+    while i < cnt:  # (the tail's indices follow all the chains')
+        if flo[i] < f0:
+            m0, f0 = i, flo[i]
+        i += 1
+    m, fm = m0, f0
+    if m1 >= 0 and (f1 < fm or (f1 == fm and (m < 0 or m1 < m))):
+        m, fm = m1, f1
+    if m2 >= 0 and (f2 < fm or (f2 == fm and (m < 0 or m2 < m))):
+        m, fm = m2, f2
+    if m3 >= 0 and (f3 < fm or (f3 == fm and (m < 0 or m3 < m))):
+        m, fm = m3, f3
     return m
 
 
