@@ -665,6 +665,29 @@ def _tap_words8(typingctx, flat, wq, o0, o1, o2, d):
     return sig, codegen
 
 
+@intrinsic
+def _fma(typingctx, a, b, c):
+    """a b + c rounded once (``llvm.fma``; vectorises)."""
+    sig = types.float64(types.float64, types.float64, types.float64)
+
+    def codegen(context, builder, signature, args):
+        d = ir.DoubleType()
+        fn = builder.module.declare_intrinsic("llvm.fma", [d], ir.FunctionType(d, [d, d, d]))
+        return builder.call(fn, args)
+    return sig, codegen
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _div_rn(a, b, r):
+    """a / b correctly rounded, from ``r`` = 1 / b (correctly rounded): q = a r, then one FMA correction of its
+    residual (Markstein's theorem: r within half an ulp of 1 / b and q within one ulp of a / b give RN(q + (a - b q)
+    r) = RN(a / b), the residual being exact; no overflow or underflow for the caller's a >= 0 and b >= 1e-4). Two
+    FMAs and a product instead of a division, which does not pipeline (tests/test_fused_kernel.py checks it against
+    ``/`` on adversarial operands)."""
+    q = a * r
+    return _fma(_fma(-b, q, a), r, q)
+
+
 @njit(cache=True, nogil=True, inline="always")
 def _byte(w, k):
     """Byte ``k`` (0 = lowest) of the uint32 word ``w`` as a float32 value."""
@@ -1635,13 +1658,19 @@ def estimate_frame(img, lm, keep, cb, wb):
     Tt = _view(cf, dims[_oTt], (K, J))  # (float64: T^T X without a widening per entry)
     X = _view(wf, dims[_wACC], (3, J))  # the colour rows (3, J)
     yv = lum0  # (the black test is done) y = W^(1/2) lum / scale, 0 where missing
-    for j in range(J):  # (selects, no branch: the loop vectorises)
-        use = out_w[j] > 0
-        wj = sqrt_p[j] / scale
-        yv[j] = lum[j] * wj if use else 0.0
-        X[0, j] = I[0, j] * wj if use else 0.0
-        X[1, j] = I[1, j] * wj if use else 0.0
-        X[2, j] = I[2, j] * wj if use else 0.0
+    # (one array stored per loop, selects, no branch: each loop vectorises; storing the four in one loop needs more
+    # run-time overlap checks than LLVM makes, and that loop ran scalar)
+    ws = lv  # (the median is done: scratch) W^(1/2) / scale
+    r_scale = 1.0 / scale
+    for j in range(J):
+        ws[j] = _div_rn(sqrt_p[j], scale, r_scale)  # sqrt_p[j] / scale, the same bits
+    for j in range(J):
+        yv[j] = lum[j] * ws[j] if out_w[j] > 0 else 0.0
+    for c in range(3):
+        Ic = I[c]
+        Xc = X[c]
+        for j in range(J):
+            Xc[j] = Ic[j] * ws[j] if out_w[j] > 0 else 0.0
     k = 0
     while k + 5 <= K:  # five rows of T^T per pass over X (15 sums in registers)
         _dot3x5(Tt, k, X, J, B4)
