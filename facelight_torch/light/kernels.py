@@ -1030,12 +1030,12 @@ def _gam(n):
 
 
 @njit(cache=True, nogil=True, fastmath={"contract"})
-def _screen_sums(DT, k0, cnt, Gp, W3, H, Q, A0, A1, A2, A3):
+def _screen_sums(DT, k0, cnt, Gp, W3, H, Q, A0, A1, A2, A3, H3, H4):
     """The float32 screen's sums over the candidate columns ``DT[:, :cnt]`` (K, >= cnt) (each candidate's SH row
     less a reference row): Q = d^T G d as sum_k d_k (sum_{l >= k} Gp[k, l] d_l) (``Gp``: G's upper triangle, the
     off-diagonal doubled) and A_c = W3[c] . d for the rows ``W3`` (3, K); the rows before ``k0`` are zero
     (skipped); every loop runs over the candidates (vectorised), several rows of ``DT`` per pass over a sum (fewer
-    loads and stores of the sums)."""
+    loads and stores of the sums; four rows of G per pass over the inner sums, in ``H``, ``A3``, ``H3``, ``H4``)."""
     K = DT.shape[0]
     for i in range(cnt):
         Q[i] = 0.0
@@ -1060,18 +1060,26 @@ def _screen_sums(DT, k0, cnt, Gp, W3, H, Q, A0, A1, A2, A3):
             A1[i] += u1 * DT[l, i]
             A2[i] += u2 * DT[l, i]
         l += 1
-    H2 = A3  # (two rows of G per pass: two inner sums, the loads of d shared)
+    H2 = A3  # (four rows of G per pass: four inner sums, each load of d feeding four of them)
     k = k0
-    while k + 2 <= K:
-        g11, g12, g22 = Gp[k, k], Gp[k, k + 1], Gp[k + 1, k + 1]
+    while k + 4 <= K:
+        q00, q01, q02, q03 = Gp[k, k], Gp[k, k + 1], Gp[k, k + 2], Gp[k, k + 3]
+        q11, q12, q13 = Gp[k + 1, k + 1], Gp[k + 1, k + 2], Gp[k + 1, k + 3]
+        q22, q23, q33 = Gp[k + 2, k + 2], Gp[k + 2, k + 3], Gp[k + 3, k + 3]
         for i in range(cnt):
-            d2 = DT[k + 1, i]
-            H[i] = g11 * DT[k, i] + g12 * d2
-            H2[i] = g22 * d2
-        l = k + 2
+            d1 = DT[k + 1, i]
+            d2 = DT[k + 2, i]
+            d3 = DT[k + 3, i]
+            H[i] = q00 * DT[k, i] + q01 * d1 + q02 * d2 + q03 * d3
+            H2[i] = q11 * d1 + q12 * d2 + q13 * d3
+            H3[i] = q22 * d2 + q23 * d3
+            H4[i] = q33 * d3
+        l = k + 4
         while l + 4 <= K:
             p1, p2, p3, p4 = Gp[k, l], Gp[k, l + 1], Gp[k, l + 2], Gp[k, l + 3]
             r1, r2, r3, r4 = Gp[k + 1, l], Gp[k + 1, l + 1], Gp[k + 1, l + 2], Gp[k + 1, l + 3]
+            s1, s2, s3, s4 = Gp[k + 2, l], Gp[k + 2, l + 1], Gp[k + 2, l + 2], Gp[k + 2, l + 3]
+            t1, t2, t3, t4 = Gp[k + 3, l], Gp[k + 3, l + 1], Gp[k + 3, l + 2], Gp[k + 3, l + 3]
             for i in range(cnt):
                 e1 = DT[l, i]
                 e2 = DT[l + 1, i]
@@ -1079,22 +1087,34 @@ def _screen_sums(DT, k0, cnt, Gp, W3, H, Q, A0, A1, A2, A3):
                 e4 = DT[l + 3, i]
                 H[i] += p1 * e1 + p2 * e2 + p3 * e3 + p4 * e4
                 H2[i] += r1 * e1 + r2 * e2 + r3 * e3 + r4 * e4
+                H3[i] += s1 * e1 + s2 * e2 + s3 * e3 + s4 * e4
+                H4[i] += t1 * e1 + t2 * e2 + t3 * e3 + t4 * e4
             l += 4
         while l < K:
-            p1 = Gp[k, l]
-            r1 = Gp[k + 1, l]
+            p1, r1, s1, t1 = Gp[k, l], Gp[k + 1, l], Gp[k + 2, l], Gp[k + 3, l]
             for i in range(cnt):
                 e1 = DT[l, i]
                 H[i] += p1 * e1
                 H2[i] += r1 * e1
+                H3[i] += s1 * e1
+                H4[i] += t1 * e1
             l += 1
         for i in range(cnt):
-            Q[i] += DT[k, i] * H[i] + DT[k + 1, i] * H2[i]
-        k += 2
-    if k < K:  # the last row (K odd)
+            Q[i] += DT[k, i] * H[i] + DT[k + 1, i] * H2[i] + DT[k + 2, i] * H3[i] + DT[k + 3, i] * H4[i]
+        k += 4
+    while k < K:  # the last rows (one at a time)
         g = Gp[k, k]
         for i in range(cnt):
-            Q[i] += DT[k, i] * (g * DT[k, i])
+            H[i] = g * DT[k, i]
+        l = k + 1
+        while l < K:
+            p1 = Gp[k, l]
+            for i in range(cnt):
+                H[i] += p1 * DT[l, i]
+            l += 1
+        for i in range(cnt):
+            Q[i] += DT[k, i] * H[i]
+        k += 1
 
 
 _U64 = 2.0 ** -53  # float64's
@@ -1256,7 +1276,8 @@ def _screened_best(DT, yref, dmax, Yex, nb, cnt, ident, G, b, ymax, Gp, W3, sc, 
     K = G.shape[0]
     qref, g0ref, ybref, rn, g2, g0n, bn = _screen_setup(G, yref, b, gy, Gp, W3)
     H, Q, A0, A1, A2 = sc[0], sc[1], sc[2], sc[3], sc[4]
-    _screen_sums(DT, 0 if ident else k0, cnt, Gp, W3, H, Q, A0, A1, A2, sc[5])
+    f32 = flo.view(np.float32)  # (flo is written after the sums: two more rows of float32 scratch)
+    _screen_sums(DT, 0 if ident else k0, cnt, Gp, W3, H, Q, A0, A1, A2, sc[5], f32[:cnt], f32[cnt:2 * cnt])
     # float32: a rounded sum of n products of rounded inputs is within gamma(n + 2) of the sum of the terms'
     # sizes: A0 (G[0] . d) K terms, <= dmax |G[0]|; A1 (b . d) <= dmax |b|; A2 (2 G yref . d) <= 2 dmax |G yref|;
     # Q: inner sums (<= K terms) then K products, <= gamma(2 K + 3) dmax^2 g2; the float64 parts and the exact
