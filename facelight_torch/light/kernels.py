@@ -713,9 +713,25 @@ def _tap32(w0, w1, w2, fx, fy, a0, a1, a2):
     return a0, a1, a2
 
 
+@intrinsic
+def _llvm_inline(typingctx):
+    """Marks the calling function ``alwaysinline`` for LLVM: its callers get its compiled body (its instructions
+    with their own fast-math flags: the same arithmetic) instead of a call. numba keeps calls between compiled
+    functions otherwise (about 20 cycles each, arrays passed as structs), which dominated a small dot product's
+    cost in a loop (numba's own ``inline="always"`` inlines at its IR level instead, where the callee's code takes
+    the caller's fast-math flags: not the same arithmetic)."""
+    sig = types.void()
+
+    def codegen(context, builder, signature, args):
+        builder.function.attributes.add("alwaysinline")
+        return context.get_dummy_value()
+    return sig, codegen
+
+
 @njit(cache=True, nogil=True, fastmath={"reassoc", "nsz", "contract"})
 def _dot(a, b, n):
     """sum_i a[i] b[i] for i < n, reassociated (vectorised partial sums, as a BLAS dot product orders them)."""
+    _llvm_inline()
     acc = 0.0
     for i in range(n):
         acc += a[i] * b[i]
