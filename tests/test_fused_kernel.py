@@ -257,3 +257,46 @@ def test_fused_small_model_with_many_missing_positions(J):
         if b.usable:
             assert np.abs(a.sh - b.sh).max() <= 1e-6 * np.abs(b.sh).max()
             assert np.array_equal(a.weights, b.weights)
+
+
+def test_first_min_against_numpy():
+    """The screens' first minimum (``_first_min``: four interleaved chains) against numpy: the first index of the
+    smallest value below +inf (NaN ignored), -1 when there is none; ties (the first one wins), -inf, NaN, +inf and
+    every length 0 .. 40 (the chains' tail)."""
+    from facelight_torch.light.kernels import _first_min
+
+    rng = np.random.default_rng(3)
+    for t in range(3000):
+        n = t % 41
+        a = rng.integers(0, 4 if t % 3 else 40, n).astype(np.float64)  # many ties
+        for v in (np.nan, np.inf, -np.inf):
+            a[rng.random(n) < (0.3 if v != -np.inf else 0.03)] = v
+        b = np.where(np.isnan(a), np.inf, a)
+        ref = int(np.argmin(b)) if n and b.min() < np.inf else -1
+        assert _first_min(a, n) == ref, (a, ref)
+
+
+def test_division_by_the_reciprocal_is_correctly_rounded():
+    """The right-hand sides' weights ``sqrt_p / scale`` are computed as ``_div_rn`` (a product by the reciprocal and
+    one FMA correction): against numpy's division, bit for bit, on random operands over many binades and on
+    adversarial ones (mantissas next to 1 and to 2, where the reciprocal's rounding is largest)."""
+    from numba import njit
+
+    from facelight_torch.light.kernels import _div_rn
+
+    @njit(cache=False)
+    def div_all(a, b, out):
+        for i in range(a.shape[0]):
+            out[i] = _div_rn(a[i], b[i], 1.0 / b[i])
+
+    rng = np.random.default_rng(5)
+    n = 200_000
+    near1 = 1 + rng.integers(0, 2 ** 20, n) * 2.0 ** -52
+    near2 = 2 - rng.integers(1, 2 ** 20, n) * 2.0 ** -52
+    bits = lambda e: ((np.uint64(e) << np.uint64(52)) | rng.integers(0, 2 ** 52, n, dtype=np.uint64)).view(np.float64)  # noqa: E731
+    cases = [(rng.random(n) * 2.0 ** rng.integers(-6, 6, n), rng.random(n) * 2.0 ** rng.integers(-13, 4, n) + 1e-4),
+             (near1, near2), (near2, near1), (near2 * 0.75, near1), (bits(1023), bits(1018)), (bits(1020), bits(1023))]
+    for a, b in cases:
+        out = np.empty(n)
+        div_all(a, b, out)
+        np.testing.assert_array_equal(out.view(np.uint64), (a / b).view(np.uint64))
