@@ -1231,29 +1231,24 @@ def _screen_setup(G, yref, b, gy, Gp, W3):
         ybref += yref[k] * b[k]
         rn += rk * rk
     rn = np.sqrt(rn)
-    for k in range(K):
+    gF = 0.0
+    gR = 0.0  # the largest row sum of |G| (>= its largest eigenvalue, as ||G||_F is)
+    g0n = 0.0
+    bn = 0.0
+    for k in range(K):  # (one pass over G)
         W3[0, k] = np.float32(G[0, k])
         W3[1, k] = np.float32(b[k])
         W3[2, k] = np.float32(2.0 * gy[k])
-        for l in range(K):
-            Gp[k, l] = np.float32(G[k, l] * (1.0 if l == k else 2.0)) if l >= k else np.float32(0.0)
-    gF = 0.0
-    for k in range(K):
-        for l in range(K):
-            gF += G[k, l] * G[k, l]
-    gF = np.sqrt(gF)
-    gR = 0.0  # the largest row sum of |G| (>= its largest eigenvalue, as ||G||_F is)
-    for k in range(K):
-        t = 0.0
-        for l in range(K):
-            t += abs(G[k, l])
-        gR = max(gR, t)
-    g2 = min(gF, gR)
-    g0n = 0.0
-    bn = 0.0
-    for k in range(K):
         g0n += G[0, k] * G[0, k]
         bn += b[k] * b[k]
+        t = 0.0
+        for l in range(K):
+            g = G[k, l]
+            gF += g * g
+            t += abs(g)
+            Gp[k, l] = np.float32(g * (1.0 if l == k else 2.0)) if l >= k else np.float32(0.0)
+        gR = max(gR, t)
+    g2 = min(np.sqrt(gF), gR)
     return qref, g0ref, ybref, rn, g2, np.sqrt(g0n), np.sqrt(bn)
 
 
