@@ -1046,12 +1046,12 @@ def _gam(n):
 
 
 @njit(cache=True, nogil=True, fastmath={"contract"})
-def _screen_sums(DT, k0, cnt, Gp, W3, H, Q, A0, A1, A2, A3, H3, H4):
+def _screen_sums(DT, k0, cnt, Gp, W3, H, Q, A0, A1, A2, A3):
     """The float32 screen's sums over the candidate columns ``DT[:, :cnt]`` (K, >= cnt) (each candidate's SH row
     less a reference row): Q = d^T G d as sum_k d_k (sum_{l >= k} Gp[k, l] d_l) (``Gp``: G's upper triangle, the
     off-diagonal doubled) and A_c = W3[c] . d for the rows ``W3`` (3, K); the rows before ``k0`` are zero
     (skipped); every loop runs over the candidates (vectorised), several rows of ``DT`` per pass over a sum (fewer
-    loads and stores of the sums; four rows of G per pass over the inner sums, in ``H``, ``A3``, ``H3``, ``H4``)."""
+    loads and stores of the sums)."""
     K = DT.shape[0]
     for i in range(cnt):
         Q[i] = 0.0
@@ -1076,26 +1076,18 @@ def _screen_sums(DT, k0, cnt, Gp, W3, H, Q, A0, A1, A2, A3, H3, H4):
             A1[i] += u1 * DT[l, i]
             A2[i] += u2 * DT[l, i]
         l += 1
-    H2 = A3  # (four rows of G per pass: four inner sums, each load of d feeding four of them)
+    H2 = A3  # (two rows of G per pass: two inner sums, the loads of d shared)
     k = k0
-    while k + 4 <= K:
-        q00, q01, q02, q03 = Gp[k, k], Gp[k, k + 1], Gp[k, k + 2], Gp[k, k + 3]
-        q11, q12, q13 = Gp[k + 1, k + 1], Gp[k + 1, k + 2], Gp[k + 1, k + 3]
-        q22, q23, q33 = Gp[k + 2, k + 2], Gp[k + 2, k + 3], Gp[k + 3, k + 3]
+    while k + 2 <= K:
+        g11, g12, g22 = Gp[k, k], Gp[k, k + 1], Gp[k + 1, k + 1]
         for i in range(cnt):
-            d1 = DT[k + 1, i]
-            d2 = DT[k + 2, i]
-            d3 = DT[k + 3, i]
-            H[i] = q00 * DT[k, i] + q01 * d1 + q02 * d2 + q03 * d3
-            H2[i] = q11 * d1 + q12 * d2 + q13 * d3
-            H3[i] = q22 * d2 + q23 * d3
-            H4[i] = q33 * d3
-        l = k + 4
+            d2 = DT[k + 1, i]
+            H[i] = g11 * DT[k, i] + g12 * d2
+            H2[i] = g22 * d2
+        l = k + 2
         while l + 4 <= K:
             p1, p2, p3, p4 = Gp[k, l], Gp[k, l + 1], Gp[k, l + 2], Gp[k, l + 3]
             r1, r2, r3, r4 = Gp[k + 1, l], Gp[k + 1, l + 1], Gp[k + 1, l + 2], Gp[k + 1, l + 3]
-            s1, s2, s3, s4 = Gp[k + 2, l], Gp[k + 2, l + 1], Gp[k + 2, l + 2], Gp[k + 2, l + 3]
-            t1, t2, t3, t4 = Gp[k + 3, l], Gp[k + 3, l + 1], Gp[k + 3, l + 2], Gp[k + 3, l + 3]
             for i in range(cnt):
                 e1 = DT[l, i]
                 e2 = DT[l + 1, i]
@@ -1103,34 +1095,22 @@ def _screen_sums(DT, k0, cnt, Gp, W3, H, Q, A0, A1, A2, A3, H3, H4):
                 e4 = DT[l + 3, i]
                 H[i] += p1 * e1 + p2 * e2 + p3 * e3 + p4 * e4
                 H2[i] += r1 * e1 + r2 * e2 + r3 * e3 + r4 * e4
-                H3[i] += s1 * e1 + s2 * e2 + s3 * e3 + s4 * e4
-                H4[i] += t1 * e1 + t2 * e2 + t3 * e3 + t4 * e4
             l += 4
         while l < K:
-            p1, r1, s1, t1 = Gp[k, l], Gp[k + 1, l], Gp[k + 2, l], Gp[k + 3, l]
+            p1 = Gp[k, l]
+            r1 = Gp[k + 1, l]
             for i in range(cnt):
                 e1 = DT[l, i]
                 H[i] += p1 * e1
                 H2[i] += r1 * e1
-                H3[i] += s1 * e1
-                H4[i] += t1 * e1
             l += 1
         for i in range(cnt):
-            Q[i] += DT[k, i] * H[i] + DT[k + 1, i] * H2[i] + DT[k + 2, i] * H3[i] + DT[k + 3, i] * H4[i]
-        k += 4
-    while k < K:  # the last rows (one at a time)
+            Q[i] += DT[k, i] * H[i] + DT[k + 1, i] * H2[i]
+        k += 2
+    if k < K:  # the last row (K odd)
         g = Gp[k, k]
         for i in range(cnt):
-            H[i] = g * DT[k, i]
-        l = k + 1
-        while l < K:
-            p1 = Gp[k, l]
-            for i in range(cnt):
-                H[i] += p1 * DT[l, i]
-            l += 1
-        for i in range(cnt):
-            Q[i] += DT[k, i] * H[i]
-        k += 1
+            Q[i] += DT[k, i] * (g * DT[k, i])
 
 
 _U64 = 2.0 ** -53  # float64's
@@ -1157,6 +1137,20 @@ def _pair_floor_inv(g00, q, g0, b0, yb, f_a, inv):
     s = (g00 * yb - g0 * b0) * inv
     yp = max(yb, 0.0)
     f_s = -(yp * yp) / (q if pd else 1.0)
+    f_b = min(f_s, f_a)
+    f = -(a * b0 + s * yb) if (a >= 0.0) & (s >= 0.0) else f_b
+    return f if pd else -np.inf
+
+
+@njit(cache=True, nogil=True, inline="always", error_model="numpy")
+def _pair_floor_inv2(g00, q, g0, b0, yb, f_a, inv, inv_q):
+    """:func:`_pair_floor_inv` with ``1 / q`` also given (``inv_q``, where ``inv`` > 0: no division at all; the
+    product by the reciprocal is within an ulp of the quotient, far inside the screens' 1e-9 slack)."""
+    pd = inv > 0.0
+    a = (q * b0 - g0 * yb) * inv
+    s = (g00 * yb - g0 * b0) * inv
+    yp = max(yb, 0.0)
+    f_s = -(yp * yp) * inv_q
     f_b = min(f_s, f_a)
     f = -(a * b0 + s * yb) if (a >= 0.0) & (s >= 0.0) else f_b
     return f if pd else -np.inf
@@ -1231,24 +1225,29 @@ def _screen_setup(G, yref, b, gy, Gp, W3):
         ybref += yref[k] * b[k]
         rn += rk * rk
     rn = np.sqrt(rn)
-    gF = 0.0
-    gR = 0.0  # the largest row sum of |G| (>= its largest eigenvalue, as ||G||_F is)
-    g0n = 0.0
-    bn = 0.0
-    for k in range(K):  # (one pass over G)
+    for k in range(K):
         W3[0, k] = np.float32(G[0, k])
         W3[1, k] = np.float32(b[k])
         W3[2, k] = np.float32(2.0 * gy[k])
-        g0n += G[0, k] * G[0, k]
-        bn += b[k] * b[k]
+        for l in range(K):
+            Gp[k, l] = np.float32(G[k, l] * (1.0 if l == k else 2.0)) if l >= k else np.float32(0.0)
+    gF = 0.0
+    for k in range(K):
+        for l in range(K):
+            gF += G[k, l] * G[k, l]
+    gF = np.sqrt(gF)
+    gR = 0.0  # the largest row sum of |G| (>= its largest eigenvalue, as ||G||_F is)
+    for k in range(K):
         t = 0.0
         for l in range(K):
-            g = G[k, l]
-            gF += g * g
-            t += abs(g)
-            Gp[k, l] = np.float32(g * (1.0 if l == k else 2.0)) if l >= k else np.float32(0.0)
+            t += abs(G[k, l])
         gR = max(gR, t)
-    g2 = min(np.sqrt(gF), gR)
+    g2 = min(gF, gR)
+    g0n = 0.0
+    bn = 0.0
+    for k in range(K):
+        g0n += G[0, k] * G[0, k]
+        bn += b[k] * b[k]
     return qref, g0ref, ybref, rn, g2, np.sqrt(g0n), np.sqrt(bn)
 
 
@@ -1287,8 +1286,7 @@ def _screened_best(DT, yref, dmax, Yex, nb, cnt, ident, G, b, ymax, Gp, W3, sc, 
     K = G.shape[0]
     qref, g0ref, ybref, rn, g2, g0n, bn = _screen_setup(G, yref, b, gy, Gp, W3)
     H, Q, A0, A1, A2 = sc[0], sc[1], sc[2], sc[3], sc[4]
-    f32 = flo.view(np.float32)  # (flo is written after the sums: two more rows of float32 scratch)
-    _screen_sums(DT, 0 if ident else k0, cnt, Gp, W3, H, Q, A0, A1, A2, sc[5], f32[:cnt], f32[cnt:2 * cnt])
+    _screen_sums(DT, 0 if ident else k0, cnt, Gp, W3, H, Q, A0, A1, A2, sc[5])
     # float32: a rounded sum of n products of rounded inputs is within gamma(n + 2) of the sum of the terms'
     # sizes: A0 (G[0] . d) K terms, <= dmax |G[0]|; A1 (b . d) <= dmax |b|; A2 (2 G yref . d) <= 2 dmax |G yref|;
     # Q: inner sums (<= K terms) then K products, <= gamma(2 K + 3) dmax^2 g2; the float64 parts and the exact
@@ -1338,12 +1336,19 @@ def _screened_best(DT, yref, dmax, Yex, nb, cnt, ident, G, b, ymax, Gp, W3, sc, 
 
 @njit(cache=True, nogil=True, fastmath={"contract"})
 def _screen_dot(DT, k0, cnt, w, out):
-    """out[i] = w . DT[:, i] for i < cnt in float32, the rows before ``k0`` being zero (four rows of ``DT`` per pass
-    over ``out``; vectorised)."""
+    """out[i] = w . DT[:, i] for i < cnt in float32, the rows before ``k0`` being zero (eight, then four rows of
+    ``DT`` per pass over ``out``; vectorised)."""
     K = DT.shape[0]
     for i in range(cnt):
         out[i] = 0.0
     l = k0
+    while l + 8 <= K:
+        w1, w2, w3, w4 = w[l], w[l + 1], w[l + 2], w[l + 3]
+        w5, w6, w7, w8 = w[l + 4], w[l + 5], w[l + 6], w[l + 7]
+        for i in range(cnt):
+            out[i] += (w1 * DT[l, i] + w2 * DT[l + 1, i] + w3 * DT[l + 2, i] + w4 * DT[l + 3, i]
+                       + w5 * DT[l + 4, i] + w6 * DT[l + 5, i] + w7 * DT[l + 6, i] + w8 * DT[l + 7, i])
+        l += 8
     while l + 4 <= K:
         w1, w2, w3, w4 = w[l], w[l + 1], w[l + 2], w[l + 3]
         for i in range(cnt):
@@ -1415,13 +1420,16 @@ def _screened_best_full(DT, yref, dmax, Yex, nb, cnt, FQ, g00, b, ymax, w32, sc,
 
 
 @njit(cache=True, nogil=True, error_model="numpy")  # (divisions without a zero test: they vectorise)
-def _screened_coarse(Y32T, YT, b, g00, YG0, yGy, inv_det, inv_yy, ymax, w32, A, flo, cap, inv_floor=None):
+def _screened_coarse(Y32T, YT, b, g00, YG0, yGy, inv_det, inv_yy, ymax, w32, A, flo, cap, inv_floor=None,
+                     inv_q=None):
     """:func:`_coarse_pre`'s search (the first minimum over the D coarse directions with the all-valid metric's
     precomputed terms) by a float32 screen of ``Y b`` (``Y32T`` (K, D) float32; :func:`_screened_best_full`'s
     bound) and an exact re-score of the survivors with :func:`_coarse_pre`'s own arithmetic (``y . b`` summed in
     row order, the same case analysis), in direction order. ``w32`` (K,), ``A`` (>= D,) float32 and ``flo``
     (>= D,) scratch; ``inv_floor`` (D,) optional, :func:`_pair_floor_inv`'s ``inv`` of each direction (computed
-    here when None). Returns (direction or -2 when more than ``cap`` survive, f, a, s, number re-scored)."""
+    here when None), and with it ``inv_q`` (D,) optional, ``1 / yGy`` where ``inv_floor`` > 0 (no division per
+    direction: :func:`_pair_floor_inv2`). Returns (direction or -2 when more than ``cap`` survive, f, a, s, number
+    re-scored)."""
     K, D = YT.shape
     bn = 0.0
     for k in range(K):
@@ -1439,8 +1447,10 @@ def _screened_coarse(Y32T, YT, b, g00, YG0, yGy, inv_det, inv_yy, ymax, w32, A, 
         yb = np.float64(A[i]) + e_b
         if inv_floor is None:
             flo[i] = _pair_floor(g00, q, g0, b0, yb, f_a)
-        else:
+        elif inv_q is None:
             flo[i] = _pair_floor_inv(g00, q, g0, b0, yb, f_a, inv_floor[i])
+        else:
+            flo[i] = _pair_floor_inv2(g00, q, g0, b0, yb, f_a, inv_floor[i], inv_q[i])
     m = _first_min(flo, D)
     if m < 0 or not g00 * yGy[m] - YG0[m] * YG0[m] > 0.0:
         return -2, np.inf, 0.0, 0.0, 0
@@ -1524,6 +1534,7 @@ def estimate_frame(img, lm, keep, cb, wb):
     zeroK = cf[dims[_oZ]:dims[_oZ] + K]
     fq = _view(cf, dims[_oFQ], (D, 2, NBP))  # the blocks' candidates' (YG0, yGy)
     inv_floor = cf[dims[_oIF]:dims[_oIF] + D]  # the coarse screen's 1 / det per direction (all-valid metric)
+    inv_q = cf[dims[_oIF] + D:dims[_oIF] + 2 * D]  # and its 1 / yGy where that det > 0
     nm = max(NB, D)  # (the screen's float32 scratch, once the taps are spent)
     wq32 = wq.view(np.float32)
     o = J
@@ -1717,7 +1728,7 @@ def estimate_frame(img, lm, keep, cb, wb):
     if n_bad == 0:
         Gm = G_full
         best, f, a, s, _ = _screened_coarse(YdT32, YT, b, G_full[0, 0], co[0], co[1], co[2], co[3], par[9], Wr3[0],
-                                            scr[0], flo, _SCREEN_CAP, inv_floor)
+                                            scr[0], flo, _SCREEN_CAP, inv_floor, inv_q)
         if best == -2:
             best, f, a, s = _coarse_pre(YT, b, G_full[0, 0], co[0], co[1], co[2], co[3], yb_all, flo)
     elif n_bad <= J // 8:
@@ -1752,7 +1763,7 @@ def estimate_frame(img, lm, keep, cb, wb):
             for k in range(K):
                 v1[k] += Tb[i, k] * p
         best, f, a, s, _ = _screened_coarse(YdT32, YT, v1, G_full[0, 0], co[0], co[1], co[2], co[3], par[9], Wr3[0],
-                                            scr[0], flo, _SCREEN_CAP, inv_floor)
+                                            scr[0], flo, _SCREEN_CAP, inv_floor, inv_q)
         if best == -2:
             best, f, a, s = _coarse_pre(YT, v1, G_full[0, 0], co[0], co[1], co[2], co[3], yb_all, flo)
         exact_coarse = False
@@ -1978,12 +1989,13 @@ class FusedSingle:
         # the coarse screen's 1 / det of each direction in the all-valid metric (as _pair_floor computes it)
         det = est._G_full[0, 0] * est._yGy_full - est._YG0_full * est._YG0_full
         inv_floor = np.where(det > 0.0, 1.0 / np.where(det > 0.0, det, 1.0), -1.0)
+        inv_q = np.where(det > 0.0, 1.0 / np.where(det > 0.0, est._yGy_full, 1.0), 1.0)  # (q > 0 where det > 0)
         self.cf = pack([(_oT, est.T), (_oTt, est._Tt), (_oSP, est.sqrt_p), (_oG, est._G_full), (_oY, est.Ydirs),
                         (_oYT, est.Ydirs.T), (_oCO, np.stack([est._YG0_full, est._yGy_full, est._inv_det_full,
                                                                est._inv_yy_full])),
                         (_oYF, est.Yfine[perm]), (_oFI, np.stack([est._YG0_fine, est._yGy_fine])[:, perm]),
                         (_oRD, est.ridge_diag), (_oBA, barycentric), (_oPA, par), (_oDM, dmax),
-                        (_oZ, np.zeros(K)), (_oFQ, fq), (_oIF, inv_floor)], np.float64)
+                        (_oZ, np.zeros(K)), (_oFQ, fq), (_oIF, np.concatenate([inv_floor, inv_q]))], np.float64)
         ci = pack([(_oTRI, triangles), (_oNB, nb), (_oCNT, cnt)], np.int64, _NDIMS)  # (after dims, below)
         # the tap weights' slot is reused once they are spent: the missing rows (n_bad K), the coarse Y G (D K),
         # the fine candidates' Y and G Y (2 NB K); so it holds the largest of these, not only the 20 J tap weights
