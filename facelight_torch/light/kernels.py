@@ -666,6 +666,43 @@ def _tap_words8(typingctx, flat, wq, o0, o1, o2, d):
 
 
 @intrinsic
+def _split8(typingctx, lum, w, j0, lv, i, bad, nb):
+    """Eight positions of the valid luminances' and the missing positions' lists at once: for j = j0 .. j0 + 7 in
+    order, ``lum[j]`` appended to ``lv`` at ``i`` where ``w[j] > 0``, else ``j`` appended to ``bad`` (uint32) at
+    ``nb``; returns how many were valid. Two ``llvm.masked.compressstore`` (numba's branch-free loop stays scalar:
+    a compaction); the same lists as that loop. The caller keeps ``i + 8``, ``nb + 8`` within the lists."""
+    if not (isinstance(lum, types.Array) and lum.dtype == types.float64 and isinstance(w, types.Array)
+            and w.dtype == types.float64 and isinstance(lv, types.Array) and lv.dtype == types.float64
+            and isinstance(bad, types.Array) and bad.dtype == types.uint32):
+        return None
+    sig = types.int64(lum, w, j0, lv, i, bad, nb)
+
+    def codegen(context, builder, signature, args):
+        la, wa, va, ba = [context.make_array(signature.args[k])(context, builder, args[k]) for k in (0, 1, 3, 5)]
+        j0v, iv, nbv = [context.cast(builder, args[k], signature.args[k], types.intp) for k in (2, 4, 6)]
+        i1, i8, i32, i64, f64 = ir.IntType(1), ir.IntType(8), ir.IntType(32), ir.IntType(64), ir.DoubleType()
+        v8f64, v8i32, v8i1 = ir.VectorType(f64, 8), ir.VectorType(i32, 8), ir.VectorType(i1, 8)
+        lumv = builder.load(builder.bitcast(builder.gep(la.data, [j0v]), v8f64.as_pointer()), align=8)
+        wv = builder.load(builder.bitcast(builder.gep(wa.data, [j0v]), v8f64.as_pointer()), align=8)
+        m = builder.fcmp_ordered(">", wv, ir.Constant(v8f64, [0.0] * 8))
+        pv = builder.gep(va.data, [iv])
+        pb = builder.gep(ba.data, [nbv])
+        cs_f = cgutils.get_or_insert_function(builder.module, ir.FunctionType(ir.VoidType(), [v8f64, pv.type, v8i1]),
+                                              "llvm.masked.compressstore.v8f64")
+        cs_i = cgutils.get_or_insert_function(builder.module, ir.FunctionType(ir.VoidType(), [v8i32, pb.type, v8i1]),
+                                              "llvm.masked.compressstore.v8i32")
+        builder.call(cs_f, [lumv, pv, m])
+        u = builder.insert_element(ir.Constant(v8i32, ir.Undefined), builder.trunc(j0v, i32), ir.Constant(i32, 0))
+        jv = builder.add(builder.shuffle_vector(u, ir.Constant(v8i32, ir.Undefined), ir.Constant(v8i32, [0] * 8)),
+                         ir.Constant(v8i32, list(range(8))))
+        builder.call(cs_i, [jv, pb, builder.not_(m)])
+        pop = cgutils.get_or_insert_function(builder.module, ir.FunctionType(i8, [i8]), "llvm.ctpop.i8")
+        return builder.zext(builder.call(pop, [builder.bitcast(m, i8)]), i64)
+
+    return sig, codegen
+
+
+@intrinsic
 def _fma(typingctx, a, b, c):
     """a b + c rounded once (``llvm.fma``; vectorises)."""
     sig = types.float64(types.float64, types.float64, types.float64)
@@ -1672,7 +1709,13 @@ def estimate_frame(img, lm, keep, cb, wb):
     i = 0
     n_bad = 0
     bad = wq[0:J]  # (the taps' words are spent) the missing positions
-    for j in range(J):  # the valid luminances and the missing positions' list (no branch)
+    j0 = 0
+    while j0 + 8 <= J:  # the valid luminances and the missing positions' list, eight positions at a time
+        c = _split8(lum, out_w, j0, lv, i, bad, n_bad)
+        i += c
+        n_bad += 8 - c
+        j0 += 8
+    for j in range(j0, J):  # (the rest: the same lists, no branch)
         use = out_w[j] > 0
         lv[i] = lum[j]
         i += 1 if use else 0
