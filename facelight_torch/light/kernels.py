@@ -751,6 +751,19 @@ def _tap32(w0, w1, w2, fx, fy, a0, a1, a2):
 
 
 @intrinsic
+def _vector_512(typingctx):
+    """Marks the calling function ``"prefer-vector-width"="512"``: LLVM vectorises its loops with 512-bit vectors on
+    a CPU that has them (it prefers 256 bits on this one). Only for functions whose vectorised loops have
+    independent lanes (no reassociated reduction): their results are the same at any vector width."""
+    sig = types.void()
+
+    def codegen(context, builder, signature, args):
+        set.add(builder.function.attributes, '"prefer-vector-width"="512"')  # (a string attribute llvmlite does not list)
+        return context.get_dummy_value()
+    return sig, codegen
+
+
+@intrinsic
 def _llvm_inline(typingctx):
     """Marks the calling function ``alwaysinline`` for LLVM: its callers get its compiled body (its instructions
     with their own fast-math flags: the same arithmetic) instead of a call. numba keeps calls between compiled
@@ -1089,6 +1102,7 @@ def _screen_sums(DT, k0, cnt, Gp, W3, H, Q, A0, A1, A2, A3):
     off-diagonal doubled) and A_c = W3[c] . d for the rows ``W3`` (3, K); the rows before ``k0`` are zero
     (skipped); every loop runs over the candidates (vectorised), several rows of ``DT`` per pass over a sum (fewer
     loads and stores of the sums)."""
+    _vector_512()
     K = DT.shape[0]
     for i in range(cnt):
         Q[i] = 0.0
@@ -1320,6 +1334,7 @@ def _screened_best(DT, yref, dmax, Yex, nb, cnt, ident, G, b, ymax, Gp, W3, sc, 
     Returns:
         (row of Yex, or -1 when none is finite, or -2; f, a, s, the number of candidates re-scored).
     """
+    _vector_512()
     K = G.shape[0]
     qref, g0ref, ybref, rn, g2, g0n, bn = _screen_setup(G, yref, b, gy, Gp, W3)
     H, Q, A0, A1, A2 = sc[0], sc[1], sc[2], sc[3], sc[4]
@@ -1375,6 +1390,7 @@ def _screened_best(DT, yref, dmax, Yex, nb, cnt, ident, G, b, ymax, Gp, W3, sc, 
 def _screen_dot(DT, k0, cnt, w, out):
     """out[i] = w . DT[:, i] for i < cnt in float32, the rows before ``k0`` being zero (eight, then four rows of
     ``DT`` per pass over ``out``; vectorised)."""
+    _vector_512()
     K = DT.shape[0]
     for i in range(cnt):
         out[i] = 0.0
@@ -1414,6 +1430,7 @@ def _screened_best_full(DT, yref, dmax, Yex, nb, cnt, FQ, g00, b, ymax, w32, sc,
     is screened in float32 (:func:`_screen_dot`), within ``e_b``; the survivors are scored as the exact search
     scores them (:func:`_exact_full`), in list order. Returns (row of Yex or -1 or -2, f, a, s, number
     re-scored)."""
+    _vector_512()
     K = b.shape[0]
     ybref = 0.0
     bn = 0.0
@@ -1467,6 +1484,7 @@ def _screened_coarse(Y32T, YT, b, g00, YG0, yGy, inv_det, inv_yy, ymax, w32, A, 
     here when None), and with it ``inv_q`` (D,) optional, ``1 / yGy`` where ``inv_floor`` > 0 (no division per
     direction: :func:`_pair_floor_inv2`). Returns (direction or -2 when more than ``cap`` survive, f, a, s, number
     re-scored)."""
+    _vector_512()
     K, D = YT.shape
     bn = 0.0
     for k in range(K):
@@ -1526,6 +1544,7 @@ def estimate_frame(img, lm, keep, cb, wb):
         in ``wf``: sh (3, K) rows R, G, B, weights (J,), [status, d_x, d_y, d_z, intensity, ambient, confidence,
         rms], the points (J, 2).
     """
+    _vector_512()
     ci = cb.view(np.int64)
     dims = ci  # (the sizes and offsets lead the int64 constants)
     cf = cb[dims[_bCF]:]
