@@ -754,11 +754,14 @@ def _tap32(w0, w1, w2, fx, fy, a0, a1, a2):
 def _vector_512(typingctx):
     """Marks the calling function ``"prefer-vector-width"="512"``: LLVM vectorises its loops with 512-bit vectors on
     a CPU that has them (it prefers 256 bits on this one). Only for functions whose vectorised loops have
-    independent lanes (no reassociated reduction): their results are the same at any vector width."""
+    independent lanes (no reassociated reduction): their results are the same at any vector width. (Their callees
+    are compiled and vectorised on their own first: :func:`_dot`, inlined into :func:`estimate_frame`, keeps its
+    256-bit partial sums; every output bit was checked against the previous kernel's.)"""
     sig = types.void()
 
     def codegen(context, builder, signature, args):
-        set.add(builder.function.attributes, '"prefer-vector-width"="512"')  # (a string attribute llvmlite does not list)
+        # (a string attribute, which llvmlite's attribute set does not list)
+        set.add(builder.function.attributes, '"prefer-vector-width"="512"')
         return context.get_dummy_value()
     return sig, codegen
 
