@@ -549,6 +549,18 @@ def sample_landmarks(img, lut, lm, tri, bary, radius_per_spread, out, pts):
 # Left (studio): T^T X ~4.3 us, the bilinear sums 3, the words 3.2, the points 2.4 (three gathered landmarks per
 # point, scalar), the coarse search 2.6, the median 1.8, the fine search 1.8, the fractions 1.9. The kernel takes 5
 # array arguments (was 9: ~0.25 us less dispatch). Every output bit is the same as main's kernel's (440 cases).
+#
+# Issue 12, h22a (CPU cycles by rdtsc marks between the parts, 10th percentile of 4200 calls interleaved with the
+# previous kernel, load ~1; demo frame / studio frame): the first minimum of the screens' bounds as four interleaved
+# chains (coarse search 6.1k -> 5.1k); the colour rows' weights in loops of one stored array (the four-store loop
+# ran scalar; W^(1/2) / scale by a Markstein-corrected product, the same bits: 3.3k -> 2.3k); :func:`_dot` inlined
+# by LLVM (:func:`_llvm_inline`: numba called it, ~20 cycles a call; the imputation's 66 dots 3.3k -> 1.4k); the
+# lists of valid luminances and missing positions by compress-stores (:func:`_split8`, 1.8k -> 0.6k); 512-bit
+# vectors where lanes are independent (:func:`_vector_512`: tap fractions 4.7k -> 3.3k, bilinear sums 7.0k -> 5.5k,
+# bounds 1.7k -> 1.4k); whole call 91.7k -> 81.9k / 59.7k -> 54.2k. The missing-position fine screen
+# (:func:`_screened_best`) keeps its arithmetic exactly: its survivors' Y G is one BLAS product whose rows' last
+# bits depend on the number of rows (OpenBLAS), so a screen that lets through a different number of candidates
+# changes the result in the last bit (seen: 3 of 17850 cases with its sums regrouped, 1e-15 relative).
 
 _NO_FACE_CODE = -1  # the status the fused kernel returns for non-finite landmarks (the caller says "no face")
 
