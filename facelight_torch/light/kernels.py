@@ -549,6 +549,18 @@ def sample_landmarks(img, lut, lm, tri, bary, radius_per_spread, out, pts):
 # Left (studio): T^T X ~4.3 us, the bilinear sums 3, the words 3.2, the points 2.4 (three gathered landmarks per
 # point, scalar), the coarse search 2.6, the median 1.8, the fine search 1.8, the fractions 1.9. The kernel takes 5
 # array arguments (was 9: ~0.25 us less dispatch). Every output bit is the same as main's kernel's (440 cases).
+#
+# Issue 12, h22a (CPU cycles by rdtsc marks between the parts, 10th percentile of 4200 calls interleaved with the
+# previous kernel, load ~1; demo frame / studio frame): the first minimum of the screens' bounds as four interleaved
+# chains (coarse search 6.1k -> 5.1k); the colour rows' weights in loops of one stored array (the four-store loop
+# ran scalar; W^(1/2) / scale by a Markstein-corrected product, the same bits: 3.3k -> 2.3k); :func:`_dot` inlined
+# by LLVM (:func:`_llvm_inline`: numba called it, ~20 cycles a call; the imputation's 66 dots 3.3k -> 1.4k); the
+# lists of valid luminances and missing positions by compress-stores (:func:`_split8`, 1.8k -> 0.6k); 512-bit
+# vectors where lanes are independent (:func:`_vector_512`: tap fractions 4.7k -> 3.3k, bilinear sums 7.0k -> 5.5k,
+# bounds 1.7k -> 1.4k); whole call 91.7k -> 81.9k / 59.7k -> 54.2k. The missing-position fine screen
+# (:func:`_screened_best`) keeps its arithmetic exactly: its survivors' Y G is one BLAS product whose rows' last
+# bits depend on the number of rows (OpenBLAS), so a screen that lets through a different number of candidates
+# changes the result in the last bit (seen: 3 of 17850 cases with its sums regrouped, 1e-15 relative).
 
 _NO_FACE_CODE = -1  # the status the fused kernel returns for non-finite landmarks (the caller says "no face")
 
@@ -665,6 +677,66 @@ def _tap_words8(typingctx, flat, wq, o0, o1, o2, d):
     return sig, codegen
 
 
+@intrinsic
+def _split8(typingctx, lum, w, j0, lv, i, bad, nb):
+    """Eight positions of the valid luminances' and the missing positions' lists at once: for j = j0 .. j0 + 7 in
+    order, ``lum[j]`` appended to ``lv`` at ``i`` where ``w[j] > 0``, else ``j`` appended to ``bad`` (uint32) at
+    ``nb``; returns how many were valid. Two ``llvm.masked.compressstore`` (numba's branch-free loop stays scalar:
+    a compaction); the same lists as that loop. The caller keeps ``i + 8``, ``nb + 8`` within the lists."""
+    if not (isinstance(lum, types.Array) and lum.dtype == types.float64 and isinstance(w, types.Array)
+            and w.dtype == types.float64 and isinstance(lv, types.Array) and lv.dtype == types.float64
+            and isinstance(bad, types.Array) and bad.dtype == types.uint32):
+        return None
+    sig = types.int64(lum, w, j0, lv, i, bad, nb)
+
+    def codegen(context, builder, signature, args):
+        la, wa, va, ba = [context.make_array(signature.args[k])(context, builder, args[k]) for k in (0, 1, 3, 5)]
+        j0v, iv, nbv = [context.cast(builder, args[k], signature.args[k], types.intp) for k in (2, 4, 6)]
+        i1, i8, i32, i64, f64 = ir.IntType(1), ir.IntType(8), ir.IntType(32), ir.IntType(64), ir.DoubleType()
+        v8f64, v8i32, v8i1 = ir.VectorType(f64, 8), ir.VectorType(i32, 8), ir.VectorType(i1, 8)
+        lumv = builder.load(builder.bitcast(builder.gep(la.data, [j0v]), v8f64.as_pointer()), align=8)
+        wv = builder.load(builder.bitcast(builder.gep(wa.data, [j0v]), v8f64.as_pointer()), align=8)
+        m = builder.fcmp_ordered(">", wv, ir.Constant(v8f64, [0.0] * 8))
+        pv = builder.gep(va.data, [iv])
+        pb = builder.gep(ba.data, [nbv])
+        cs_f = cgutils.get_or_insert_function(builder.module, ir.FunctionType(ir.VoidType(), [v8f64, pv.type, v8i1]),
+                                              "llvm.masked.compressstore.v8f64")
+        cs_i = cgutils.get_or_insert_function(builder.module, ir.FunctionType(ir.VoidType(), [v8i32, pb.type, v8i1]),
+                                              "llvm.masked.compressstore.v8i32")
+        builder.call(cs_f, [lumv, pv, m])
+        u = builder.insert_element(ir.Constant(v8i32, ir.Undefined), builder.trunc(j0v, i32), ir.Constant(i32, 0))
+        jv = builder.add(builder.shuffle_vector(u, ir.Constant(v8i32, ir.Undefined), ir.Constant(v8i32, [0] * 8)),
+                         ir.Constant(v8i32, list(range(8))))
+        builder.call(cs_i, [jv, pb, builder.not_(m)])
+        pop = cgutils.get_or_insert_function(builder.module, ir.FunctionType(i8, [i8]), "llvm.ctpop.i8")
+        return builder.zext(builder.call(pop, [builder.bitcast(m, i8)]), i64)
+
+    return sig, codegen
+
+
+@intrinsic
+def _fma(typingctx, a, b, c):
+    """a b + c rounded once (``llvm.fma``; vectorises)."""
+    sig = types.float64(types.float64, types.float64, types.float64)
+
+    def codegen(context, builder, signature, args):
+        d = ir.DoubleType()
+        fn = builder.module.declare_intrinsic("llvm.fma", [d], ir.FunctionType(d, [d, d, d]))
+        return builder.call(fn, args)
+    return sig, codegen
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _div_rn(a, b, r):
+    """a / b correctly rounded, from ``r`` = 1 / b (correctly rounded): q = a r, then one FMA correction of its
+    residual (Markstein's theorem: r within half an ulp of 1 / b and q within one ulp of a / b give RN(q + (a - b q)
+    r) = RN(a / b), the residual being exact; no overflow or underflow for the caller's a >= 0 and b >= 1e-4). Two
+    FMAs and a product instead of a division, which does not pipeline (tests/test_fused_kernel.py checks it against
+    ``/`` on adversarial operands)."""
+    q = a * r
+    return _fma(_fma(-b, q, a), r, q)
+
+
 @njit(cache=True, nogil=True, inline="always")
 def _byte(w, k):
     """Byte ``k`` (0 = lowest) of the uint32 word ``w`` as a float32 value."""
@@ -690,9 +762,41 @@ def _tap32(w0, w1, w2, fx, fy, a0, a1, a2):
     return a0, a1, a2
 
 
+@intrinsic
+def _vector_512(typingctx):
+    """Marks the calling function ``"prefer-vector-width"="512"``: LLVM vectorises its loops with 512-bit vectors on
+    a CPU that has them (it prefers 256 bits on this one). Only for functions whose vectorised loops have
+    independent lanes (no reassociated reduction): their results are the same at any vector width. (Their callees
+    are compiled and vectorised on their own first: :func:`_dot`, inlined into :func:`estimate_frame`, keeps its
+    256-bit partial sums; every output bit was checked against the previous kernel's.)"""
+    sig = types.void()
+
+    def codegen(context, builder, signature, args):
+        # (a string attribute, which llvmlite's attribute set does not list)
+        set.add(builder.function.attributes, '"prefer-vector-width"="512"')
+        return context.get_dummy_value()
+    return sig, codegen
+
+
+@intrinsic
+def _llvm_inline(typingctx):
+    """Marks the calling function ``alwaysinline`` for LLVM: its callers get its compiled body (its instructions
+    with their own fast-math flags: the same arithmetic) instead of a call. numba keeps calls between compiled
+    functions otherwise (about 20 cycles each, arrays passed as structs), which dominated a small dot product's
+    cost in a loop (numba's own ``inline="always"`` inlines at its IR level instead, where the callee's code takes
+    the caller's fast-math flags: not the same arithmetic)."""
+    sig = types.void()
+
+    def codegen(context, builder, signature, args):
+        builder.function.attributes.add("alwaysinline")
+        return context.get_dummy_value()
+    return sig, codegen
+
+
 @njit(cache=True, nogil=True, fastmath={"reassoc", "nsz", "contract"})
 def _dot(a, b, n):
     """sum_i a[i] b[i] for i < n, reassociated (vectorised partial sums, as a BLAS dot product orders them)."""
+    _llvm_inline()
     acc = 0.0
     for i in range(n):
         acc += a[i] * b[i]
@@ -1013,6 +1117,7 @@ def _screen_sums(DT, k0, cnt, Gp, W3, H, Q, A0, A1, A2, A3):
     off-diagonal doubled) and A_c = W3[c] . d for the rows ``W3`` (3, K); the rows before ``k0`` are zero
     (skipped); every loop runs over the candidates (vectorised), several rows of ``DT`` per pass over a sum (fewer
     loads and stores of the sums)."""
+    _vector_512()
     K = DT.shape[0]
     for i in range(cnt):
         Q[i] = 0.0
@@ -1103,13 +1208,51 @@ def _pair_floor_inv(g00, q, g0, b0, yb, f_a, inv):
     return f if pd else -np.inf
 
 
+@njit(cache=True, nogil=True, inline="always", error_model="numpy")
+def _pair_floor_inv2(g00, q, g0, b0, yb, f_a, inv, inv_q):
+    """:func:`_pair_floor_inv` with ``1 / q`` also given (``inv_q``, where ``inv`` > 0: no division at all; the
+    product by the reciprocal is within an ulp of the quotient, far inside the screens' 1e-9 slack)."""
+    pd = inv > 0.0
+    a = (q * b0 - g0 * yb) * inv
+    s = (g00 * yb - g0 * b0) * inv
+    yp = max(yb, 0.0)
+    f_s = -(yp * yp) * inv_q
+    f_b = min(f_s, f_a)
+    f = -(a * b0 + s * yb) if (a >= 0.0) & (s >= 0.0) else f_b
+    return f if pd else -np.inf
+
+
 @njit(cache=True, nogil=True, inline="always")
 def _first_min(flo, cnt):
-    """The first index of the smallest of ``flo[:cnt]``, -1 when none is below +inf."""
-    m, fm = -1, np.inf
-    for i in range(cnt):
-        if flo[i] < fm:
-            m, fm = i, flo[i]
+    """The first index of the smallest of ``flo[:cnt]``, -1 when none is below +inf (NaN never chosen). Four
+    interleaved chains (the indices i = c mod 4, each its own first minimum; branch-free), then the smallest value,
+    of equal ones the smallest index: the same index as one scan's strict ``<``, without its serial chain."""
+    m0, m1, m2, m3 = -1, -1, -1, -1
+    f0, f1, f2, f3 = np.inf, np.inf, np.inf, np.inf
+    i = 0
+    while i + 4 <= cnt:
+        x0, x1, x2, x3 = flo[i], flo[i + 1], flo[i + 2], flo[i + 3]
+        c0, c1, c2, c3 = x0 < f0, x1 < f1, x2 < f2, x3 < f3
+        m0 = i if c0 else m0
+        f0 = x0 if c0 else f0
+        m1 = i + 1 if c1 else m1
+        f1 = x1 if c1 else f1
+        m2 = i + 2 if c2 else m2
+        f2 = x2 if c2 else f2
+        m3 = i + 3 if c3 else m3
+        f3 = x3 if c3 else f3
+        i += 4
+    while i < cnt:  # (the tail's indices follow all the chains')
+        if flo[i] < f0:
+            m0, f0 = i, flo[i]
+        i += 1
+    m, fm = m0, f0
+    if m1 >= 0 and (f1 < fm or (f1 == fm and (m < 0 or m1 < m))):
+        m, fm = m1, f1
+    if m2 >= 0 and (f2 < fm or (f2 == fm and (m < 0 or m2 < m))):
+        m, fm = m2, f2
+    if m3 >= 0 and (f3 < fm or (f3 == fm and (m < 0 or m3 < m))):
+        m, fm = m3, f3
     return m
 
 
@@ -1206,6 +1349,7 @@ def _screened_best(DT, yref, dmax, Yex, nb, cnt, ident, G, b, ymax, Gp, W3, sc, 
     Returns:
         (row of Yex, or -1 when none is finite, or -2; f, a, s, the number of candidates re-scored).
     """
+    _vector_512()
     K = G.shape[0]
     qref, g0ref, ybref, rn, g2, g0n, bn = _screen_setup(G, yref, b, gy, Gp, W3)
     H, Q, A0, A1, A2 = sc[0], sc[1], sc[2], sc[3], sc[4]
@@ -1259,12 +1403,20 @@ def _screened_best(DT, yref, dmax, Yex, nb, cnt, ident, G, b, ymax, Gp, W3, sc, 
 
 @njit(cache=True, nogil=True, fastmath={"contract"})
 def _screen_dot(DT, k0, cnt, w, out):
-    """out[i] = w . DT[:, i] for i < cnt in float32, the rows before ``k0`` being zero (four rows of ``DT`` per pass
-    over ``out``; vectorised)."""
+    """out[i] = w . DT[:, i] for i < cnt in float32, the rows before ``k0`` being zero (eight, then four rows of
+    ``DT`` per pass over ``out``; vectorised)."""
+    _vector_512()
     K = DT.shape[0]
     for i in range(cnt):
         out[i] = 0.0
     l = k0
+    while l + 8 <= K:
+        w1, w2, w3, w4 = w[l], w[l + 1], w[l + 2], w[l + 3]
+        w5, w6, w7, w8 = w[l + 4], w[l + 5], w[l + 6], w[l + 7]
+        for i in range(cnt):
+            out[i] += (w1 * DT[l, i] + w2 * DT[l + 1, i] + w3 * DT[l + 2, i] + w4 * DT[l + 3, i]
+                       + w5 * DT[l + 4, i] + w6 * DT[l + 5, i] + w7 * DT[l + 6, i] + w8 * DT[l + 7, i])
+        l += 8
     while l + 4 <= K:
         w1, w2, w3, w4 = w[l], w[l + 1], w[l + 2], w[l + 3]
         for i in range(cnt):
@@ -1293,6 +1445,7 @@ def _screened_best_full(DT, yref, dmax, Yex, nb, cnt, FQ, g00, b, ymax, w32, sc,
     is screened in float32 (:func:`_screen_dot`), within ``e_b``; the survivors are scored as the exact search
     scores them (:func:`_exact_full`), in list order. Returns (row of Yex or -1 or -2, f, a, s, number
     re-scored)."""
+    _vector_512()
     K = b.shape[0]
     ybref = 0.0
     bn = 0.0
@@ -1336,13 +1489,17 @@ def _screened_best_full(DT, yref, dmax, Yex, nb, cnt, FQ, g00, b, ymax, w32, sc,
 
 
 @njit(cache=True, nogil=True, error_model="numpy")  # (divisions without a zero test: they vectorise)
-def _screened_coarse(Y32T, YT, b, g00, YG0, yGy, inv_det, inv_yy, ymax, w32, A, flo, cap, inv_floor=None):
+def _screened_coarse(Y32T, YT, b, g00, YG0, yGy, inv_det, inv_yy, ymax, w32, A, flo, cap, inv_floor=None,
+                     inv_q=None):
     """:func:`_coarse_pre`'s search (the first minimum over the D coarse directions with the all-valid metric's
     precomputed terms) by a float32 screen of ``Y b`` (``Y32T`` (K, D) float32; :func:`_screened_best_full`'s
     bound) and an exact re-score of the survivors with :func:`_coarse_pre`'s own arithmetic (``y . b`` summed in
     row order, the same case analysis), in direction order. ``w32`` (K,), ``A`` (>= D,) float32 and ``flo``
     (>= D,) scratch; ``inv_floor`` (D,) optional, :func:`_pair_floor_inv`'s ``inv`` of each direction (computed
-    here when None). Returns (direction or -2 when more than ``cap`` survive, f, a, s, number re-scored)."""
+    here when None), and with it ``inv_q`` (D,) optional, ``1 / yGy`` where ``inv_floor`` > 0 (no division per
+    direction: :func:`_pair_floor_inv2`). Returns (direction or -2 when more than ``cap`` survive, f, a, s, number
+    re-scored)."""
+    _vector_512()
     K, D = YT.shape
     bn = 0.0
     for k in range(K):
@@ -1360,8 +1517,10 @@ def _screened_coarse(Y32T, YT, b, g00, YG0, yGy, inv_det, inv_yy, ymax, w32, A, 
         yb = np.float64(A[i]) + e_b
         if inv_floor is None:
             flo[i] = _pair_floor(g00, q, g0, b0, yb, f_a)
-        else:
+        elif inv_q is None:
             flo[i] = _pair_floor_inv(g00, q, g0, b0, yb, f_a, inv_floor[i])
+        else:
+            flo[i] = _pair_floor_inv2(g00, q, g0, b0, yb, f_a, inv_floor[i], inv_q[i])
     m = _first_min(flo, D)
     if m < 0 or not g00 * yGy[m] - YG0[m] * YG0[m] > 0.0:
         return -2, np.inf, 0.0, 0.0, 0
@@ -1400,6 +1559,7 @@ def estimate_frame(img, lm, keep, cb, wb):
         in ``wf``: sh (3, K) rows R, G, B, weights (J,), [status, d_x, d_y, d_z, intensity, ambient, confidence,
         rms], the points (J, 2).
     """
+    _vector_512()
     ci = cb.view(np.int64)
     dims = ci  # (the sizes and offsets lead the int64 constants)
     cf = cb[dims[_bCF]:]
@@ -1445,6 +1605,7 @@ def estimate_frame(img, lm, keep, cb, wb):
     zeroK = cf[dims[_oZ]:dims[_oZ] + K]
     fq = _view(cf, dims[_oFQ], (D, 2, NBP))  # the blocks' candidates' (YG0, yGy)
     inv_floor = cf[dims[_oIF]:dims[_oIF] + D]  # the coarse screen's 1 / det per direction (all-valid metric)
+    inv_q = cf[dims[_oIF] + D:dims[_oIF] + 2 * D]  # and its 1 / yGy where that det > 0
     nm = max(NB, D)  # (the screen's float32 scratch, once the taps are spent)
     wq32 = wq.view(np.float32)
     o = J
@@ -1582,7 +1743,13 @@ def estimate_frame(img, lm, keep, cb, wb):
     i = 0
     n_bad = 0
     bad = wq[0:J]  # (the taps' words are spent) the missing positions
-    for j in range(J):  # the valid luminances and the missing positions' list (no branch)
+    j0 = 0
+    while j0 + 8 <= J:  # the valid luminances and the missing positions' list, eight positions at a time
+        c = _split8(lum, out_w, j0, lv, i, bad, n_bad)
+        i += c
+        n_bad += 8 - c
+        j0 += 8
+    for j in range(j0, J):  # (the rest: the same lists, no branch)
         use = out_w[j] > 0
         lv[i] = lum[j]
         i += 1 if use else 0
@@ -1611,13 +1778,19 @@ def estimate_frame(img, lm, keep, cb, wb):
     Tt = _view(cf, dims[_oTt], (K, J))  # (float64: T^T X without a widening per entry)
     X = _view(wf, dims[_wACC], (3, J))  # the colour rows (3, J)
     yv = lum0  # (the black test is done) y = W^(1/2) lum / scale, 0 where missing
-    for j in range(J):  # (selects, no branch: the loop vectorises)
-        use = out_w[j] > 0
-        wj = sqrt_p[j] / scale
-        yv[j] = lum[j] * wj if use else 0.0
-        X[0, j] = I[0, j] * wj if use else 0.0
-        X[1, j] = I[1, j] * wj if use else 0.0
-        X[2, j] = I[2, j] * wj if use else 0.0
+    # (one array stored per loop, selects, no branch: each loop vectorises; storing the four in one loop needs more
+    # run-time overlap checks than LLVM makes, and that loop ran scalar)
+    ws = lv  # (the median is done: scratch) W^(1/2) / scale
+    r_scale = 1.0 / scale
+    for j in range(J):
+        ws[j] = _div_rn(sqrt_p[j], scale, r_scale)  # sqrt_p[j] / scale, the same bits
+    for j in range(J):
+        yv[j] = lum[j] * ws[j] if out_w[j] > 0 else 0.0
+    for c in range(3):
+        Ic = I[c]
+        Xc = X[c]
+        for j in range(J):
+            Xc[j] = Ic[j] * ws[j] if out_w[j] > 0 else 0.0
     k = 0
     while k + 5 <= K:  # five rows of T^T per pass over X (15 sums in registers)
         _dot3x5(Tt, k, X, J, B4)
@@ -1632,7 +1805,7 @@ def estimate_frame(img, lm, keep, cb, wb):
     if n_bad == 0:
         Gm = G_full
         best, f, a, s, _ = _screened_coarse(YdT32, YT, b, G_full[0, 0], co[0], co[1], co[2], co[3], par[9], Wr3[0],
-                                            scr[0], flo, _SCREEN_CAP, inv_floor)
+                                            scr[0], flo, _SCREEN_CAP, inv_floor, inv_q)
         if best == -2:
             best, f, a, s = _coarse_pre(YT, b, G_full[0, 0], co[0], co[1], co[2], co[3], yb_all, flo)
     elif n_bad <= J // 8:
@@ -1667,7 +1840,7 @@ def estimate_frame(img, lm, keep, cb, wb):
             for k in range(K):
                 v1[k] += Tb[i, k] * p
         best, f, a, s, _ = _screened_coarse(YdT32, YT, v1, G_full[0, 0], co[0], co[1], co[2], co[3], par[9], Wr3[0],
-                                            scr[0], flo, _SCREEN_CAP, inv_floor)
+                                            scr[0], flo, _SCREEN_CAP, inv_floor, inv_q)
         if best == -2:
             best, f, a, s = _coarse_pre(YT, v1, G_full[0, 0], co[0], co[1], co[2], co[3], yb_all, flo)
         exact_coarse = False
@@ -1893,12 +2066,13 @@ class FusedSingle:
         # the coarse screen's 1 / det of each direction in the all-valid metric (as _pair_floor computes it)
         det = est._G_full[0, 0] * est._yGy_full - est._YG0_full * est._YG0_full
         inv_floor = np.where(det > 0.0, 1.0 / np.where(det > 0.0, det, 1.0), -1.0)
+        inv_q = np.where(det > 0.0, 1.0 / np.where(det > 0.0, est._yGy_full, 1.0), 1.0)  # (q > 0 where det > 0)
         self.cf = pack([(_oT, est.T), (_oTt, est._Tt), (_oSP, est.sqrt_p), (_oG, est._G_full), (_oY, est.Ydirs),
                         (_oYT, est.Ydirs.T), (_oCO, np.stack([est._YG0_full, est._yGy_full, est._inv_det_full,
                                                                est._inv_yy_full])),
                         (_oYF, est.Yfine[perm]), (_oFI, np.stack([est._YG0_fine, est._yGy_fine])[:, perm]),
                         (_oRD, est.ridge_diag), (_oBA, barycentric), (_oPA, par), (_oDM, dmax),
-                        (_oZ, np.zeros(K)), (_oFQ, fq), (_oIF, inv_floor)], np.float64)
+                        (_oZ, np.zeros(K)), (_oFQ, fq), (_oIF, np.concatenate([inv_floor, inv_q]))], np.float64)
         ci = pack([(_oTRI, triangles), (_oNB, nb), (_oCNT, cnt)], np.int64, _NDIMS)  # (after dims, below)
         # the tap weights' slot is reused once they are spent: the missing rows (n_bad K), the coarse Y G (D K),
         # the fine candidates' Y and G Y (2 NB K); so it holds the largest of these, not only the 20 J tap weights
