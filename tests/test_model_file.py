@@ -38,7 +38,7 @@ def test_bundled_models_search_their_recipes_grid(name, config, onnx_solver):
     """The bundled .npz and .onnx files solve with the estimator settings their recipe's ``facelight train``
     writes: the refinement grid (``fine_factor``) in both files and the config's solver in the .npz; the .onnx has
     the config's solver too, except the bundled ``default.onnx``: the video loop's default, the .npz exported with
-    ``solver: auto`` (README, "Issue 13 item 4, video")."""
+    ``solver: auto`` (reports/history.md, the seventh round: "Issue 13 item 4, video")."""
     from pathlib import Path
 
     from facelight_torch.config import load_config

@@ -77,7 +77,7 @@ runs on a thread of its own (``facelight-dec``, :data:`DECODE_AHEAD` frames ahea
 (``facelight-track``, at most ``queue_size`` (2) frames ahead), while the main thread estimates, filters,
 renders and hands this one to the encoder thread (the GL context stays on the main thread; a tracker process
 with its own GIL, the former ``--front process``, cost 0.1-1.5 ms more CPU per frame than the thread in
-interleaved demo runs and a second ~116 MB process, and was removed: README, issue 12). Per frame the GL work
+interleaved demo runs and a second ~116 MB process, and was removed: reports/history.md, issue 12). Per frame the GL work
 (the object and the shadow layer) is queued and flushed first, the JSON line is made while llvmpipe's threads
 rasterise, then both layers are read back and composited; the encoder's thread draws the light inset into the
 frame just before it encodes it. Frames stay in order and the outputs are the

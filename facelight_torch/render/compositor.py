@@ -28,7 +28,7 @@ Reuse: the GL context, programs, framebuffers and one vertex array per asset are
 buffer is reused.
 
 Measured: ``python -m facelight_torch.render.compositor --bench`` (640 x 480, llvmpipe) and the
-``render_parts_ms`` of ``summary.json``; figures in the README (the pyrender path this replaced spent its time in
+``render_parts_ms`` of ``summary.json``; figures in reports/history.md (the pyrender path this replaced spent its time in
 two draws through pyrender's generic shader, which inverts a 4 x 4 matrix per vertex, and in ~8000 head-proxy
 triangles that llvmpipe sets up even outside the region: ~0.4 us each).
 

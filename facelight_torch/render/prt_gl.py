@@ -463,7 +463,7 @@ def vertex_cache_order(vertices: np.ndarray, faces: np.ndarray, bands: int = 12)
     vertices renumbered in the order the triangles first use them (unused ones dropped).
 
     llvmpipe's draw module shades a vertex again when its index has left its small direct-mapped cache of recent
-    indices (256 entries; measured, see the README), so a mesh whose triangles and vertex numbers jump around
+    indices (256 entries; measured, see reports/history.md), so a mesh whose triangles and vertex numbers jump around
     shades each vertex about twice. The picture is the same (the same triangles; only equal-depth ties between
     overlapping triangles could go the other way).
 

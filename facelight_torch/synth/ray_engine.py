@@ -82,7 +82,7 @@ class _RenderActor:
         return _render_piece(piece, cfg_dict, model_dir)
 
 
-#: Ray's per-node services that a render does not use, off for a local Ray started here (measured in the README:
+#: Ray's per-node services that a render does not use, off for a local Ray started here (measured in reports/history.md:
 #: with them on, an idle local Ray took ~44 ms CPU per second on this machine, the render workers' share of it
 #: included). Environment variables are read by the processes ``ray.init`` starts; set only while it runs.
 LOCAL_RAY_ENV = {"RAY_USAGE_STATS_ENABLED": "0", "RAY_enable_metrics_collection": "0", "RAY_enable_timeline": "0",
