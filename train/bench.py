@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from facelight_torch.face.sampling import DEFAULT_FOOTPRINT
+from facelight_torch.light.sh_numpy import MAX_RTF_DEGREE
 from facelight_torch.atomic import atomic_path, ensure_writable_dir, write_json, write_text
 
 __all__ = ["configure_parser", "main", "run_bench", "model_choice_scenes", "grazing_ablation"]
@@ -79,7 +80,7 @@ def _prepare(data: Path, subjects, folds: int, spacing: float, footprint: float,
     dirs = np.stack([im.direction for im in ds.images])
     if light_frame == "head":
         dirs = np.einsum("nji,nj->ni", _head_rotations(ds, lm), dirs)
-    lights = sh_basis(torch.from_numpy(dirs), 4).numpy()
+    lights = sh_basis(torch.from_numpy(dirs), MAX_RTF_DEGREE).numpy()  # every --L's fit takes its first columns
     frontal = np.array([im.azimuth == 0 and im.elevation == 0 for im in ds.images])
     names = [im.path.name for im in ds.images]
     subs = sorted(np.unique(person))
@@ -289,7 +290,7 @@ def grazing_ablation(ds, lm, prepared, J: int = 800, L: int = 4, progress: bool 
         ang, azs = [], []
         for k, (te, pos, obs) in enumerate(prepared):
             if (frame, k) not in fits:
-                o = Observations(obs.intensities, sh_basis(torch.from_numpy(dirs), 4).numpy(), obs.person,
+                o = Observations(obs.intensities, sh_basis(torch.from_numpy(dirs), L).numpy(), obs.person,
                                  obs.frontal, dirs, obs.names)
                 fits[(frame, k)] = fit_model(o.subset(~te), pos, FitOptions(num_points=J, degree=L))
             m = fits[(frame, k)]
@@ -593,8 +594,8 @@ def main(args: argparse.Namespace) -> int:
         return v
 
     Js, Ls = ints(args.J, "J"), ints(args.L, "L")
-    if any(not 1 <= L <= 4 for L in Ls):
-        raise InputError(f"--L {args.L}: degrees must be 1..4")
+    if any(not 1 <= L <= MAX_RTF_DEGREE for L in Ls):
+        raise InputError(f"--L {args.L}: degrees must be 1..{MAX_RTF_DEGREE}")
     if any(J < 16 for J in Js):
         raise InputError(f"--J {args.J}: at least 16 positions")
     solvers = [s.strip() for s in args.solvers.split(",") if s.strip()]

@@ -23,6 +23,7 @@ from facelight_torch.errors import ConfigError
 from facelight_torch.face.positions import DEFAULT_NUM_POINTS
 from facelight_torch.face.sampling import DEFAULT_FOOTPRINT
 from facelight_torch.light.estimator import EstimatorSettings
+from facelight_torch.light.sh_numpy import MAX_RTF_DEGREE
 
 __all__ = ["TrainConfig", "DataConfig", "PositionsConfig", "FitConfig", "CVConfig", "RefineConfig", "PullConfig"]
 
@@ -112,8 +113,8 @@ class FitConfig:
     def validate(self) -> None:
         if not 0.5 <= self.runtime_gamma <= 4.0:
             raise ConfigError(f"fit.runtime_gamma must be in [0.5, 4], got {self.runtime_gamma}")
-        if not 1 <= self.degree <= 4:
-            raise ConfigError(f"fit.degree must be 1..4, got {self.degree}")
+        if not 1 <= self.degree <= MAX_RTF_DEGREE:  # what the exported estimator evaluates
+            raise ConfigError(f"fit.degree must be 1..{MAX_RTF_DEGREE}, got {self.degree}")
         if self.ridge < 0:
             raise ConfigError(f"fit.ridge must be >= 0, got {self.ridge}")
 

@@ -64,7 +64,7 @@ def _yale_data(cfg: TrainConfig, progress: bool):
 
         R, desc_pose = yale_head_rotations(lm, person)
         dirs = np.einsum("nji,nj->ni", R, dirs)  # head frame: R^T d
-    lights = sh_basis(torch.from_numpy(dirs), 4).numpy()
+    lights = sh_basis(torch.from_numpy(dirs), cfg.fit.degree).numpy()
     frontal = np.array([im.azimuth == 0 and im.elevation == 0 for im in ds.images])
     names = [im.path.name for im in ds.images]
     desc = {"source": "yale", "root": str(root), "subjects": ds.subjects(), "images": len(images),
@@ -548,14 +548,14 @@ class _CvScores:
     """What :func:`cross_validate` and :func:`rescore_cv` collect per fold (Yale B: also every image's own
     landmarks and the light's landmark pull removed) and the statistics they return."""
 
-    def __init__(self, yale: bool, cfg: TrainConfig) -> None:
-        self.yale, self.cfg = yale, cfg
+    def __init__(self, yale: bool, cfg: TrainConfig, per_image: bool = True) -> None:
+        self.yale, self.cfg, self.per_image = yale, cfg, per_image
         self.results, self.image, self.pull, self.rows, self.names = [], [], [], [], []
 
     def add(self, model, test, r: dict, observations, te: np.ndarray, subjects) -> None:
         self.results.append(r)
         self.names.extend(test.names if isinstance(test, Observations) else [])
-        if self.yale:
+        if self.yale and self.per_image:
             ri = evaluate_observations(model, observations(model.positions, per_image=True).subset(te))
             self.image.append(ri)
             self.pull.append(_pull_pass(self.cfg, model, observations, te))
@@ -575,7 +575,7 @@ class _CvScores:
 
 def cross_validate(cfg: TrainConfig, lm, observations, person, progress: bool = True,
                    cv_persons: list[str] | None = None, save_dir: Path | None = None,
-                   only: int | None = None) -> dict:
+                   only: int | None = None, per_image: bool = True) -> dict:
     """Subject-disjoint K-fold CV over landmarks ``lm`` (N, 468, >=2) and ``person`` (N,) labels (see
     :func:`fit_fold`); returns per-fold and pooled angle statistics.
 
@@ -584,7 +584,8 @@ def cross_validate(cfg: TrainConfig, lm, observations, person, progress: bool = 
 
     Yale B: also ``per_image``, the same held-out models evaluated on samples from every image's own landmarks
     (what a tracker gives when the light changes between frames), whatever ``data.landmarks`` is, and both
-    results by |azimuth| (``by_abs_azimuth``).
+    results by |azimuth| (``by_abs_azimuth``); ``per_image=False`` skips that second evaluation (the pooled
+    figures alone, e.g. for :mod:`train.nested_cv`'s inner folds).
 
     ``save_dir``: each fold's model is written there as ``fold_K.npz`` (its test subjects in ``meta["cv_test"]``),
     so that :func:`rescore_cv` can re-run the estimator on them without fitting again. ``only``: fit and score
@@ -594,7 +595,7 @@ def cross_validate(cfg: TrainConfig, lm, observations, person, progress: bool = 
     from tqdm import tqdm
 
     folds = cv_folds(cfg, person, cv_persons)
-    scores = _CvScores(cfg.data.source == "yale", cfg)
+    scores = _CvScores(cfg.data.source == "yale", cfg, per_image)
     todo = range(len(folds)) if only is None else [only]
     for k_fold in tqdm(todo, desc="cv folds", disable=not progress):
         f = folds[k_fold]

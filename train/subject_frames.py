@@ -19,7 +19,9 @@ cameras P01..P04 about 12 deg from the frontal P00, the same light): :func:`pose
 rotation each method reads.
 
 ``python -m train.subject_frames --folds runs/cv-folds-h16f/folds --config configs/refine-headpose.yaml
-[--set fine_factor=64]`` (the saved fold models of ``facelight train``; about 1 min).
+[--set fine_factor=64] [--crop-offsets]`` (the saved fold models of ``facelight train``; about 1 min).
+``--crop-offsets`` adds :func:`crop_offsets`: where each crop sits in its camera's full frame (the subjects whose
+ambient frame is the full 640 x 480 one), against the oracle's turn.
 
 Example:
     >>> from facelight_torch.camera import rotation_from_euler
@@ -38,7 +40,7 @@ import numpy as np
 
 from facelight_torch.errors import FacelightError, InputError, one_line_errors
 
-__all__ = ["POSE_METHODS", "best_rotation", "fit_shape_pose", "subject_frames", "pose_frames"]
+__all__ = ["POSE_METHODS", "best_rotation", "fit_shape_pose", "subject_frames", "crop_offsets", "pose_frames"]
 
 #: Pose methods compared with the tracker's (name -> (template, shape components, prior weight)): "canonical"
 #: is the tracker's PnP (MediaPipe's canonical face placed on the SFM mean); "sfm-mean" PnP on the SFM mean's
@@ -190,6 +192,8 @@ def subject_frames(cfg, fold_dir: Path, overrides: dict | None = None, progress:
     out["methods"]["tracked"] = dict(zip(("mean_deg", "median_deg"), score(tracked)))
     out["methods"]["oracle"] = dict(zip(("mean_deg", "median_deg"), score(oracle)),
                                     change_std_deg=d_oracle.std(0).tolist())
+    out["oracle_change_deg"] = {s: d.tolist() for s, d in zip(subjects, d_oracle)}  # (yaw, pitch, roll) each
+    out["pooled_landmarks"] = {s: lm[np.flatnonzero(person == s)[0], :, :2].tolist() for s in subjects}
     cam = Camera.for_frame(168, 192, YALE_FOCAL_PX)
     cache: dict = {}
     for method in POSE_METHODS:
@@ -203,6 +207,42 @@ def subject_frames(cfg, fold_dir: Path, overrides: dict | None = None, progress:
                 for k in range(3)]
         out["methods"][method] = dict(zip(("mean_deg", "median_deg"), score(rel)), change_std_deg=d.std(0).tolist(),
                                       corr_with_oracle=corr)
+    return out
+
+
+def crop_offsets(pooled: dict, root: Path | None = None) -> dict:
+    """Where each subject's 168 x 192 crop sits in its camera's 640 x 480 frame: the subjects whose
+    ``*_P00_Ambient.pgm`` is the full frame (yaleB11 on; room light only, so tone-mapped before FaceMesh), the
+    similarity without rotation that maps the subject's pooled crop landmarks ``pooled[s]`` (468, 2) onto the
+    frame's. Returns {subject: (scale, crop centre x, y in frame pixels, RMS px of the fit)}; subjects whose frame
+    is a crop, or where no face is found, are left out.
+
+    A crop away from the frame's centre is seen off the camera's axis, so a pose read in the crop (principal
+    point at its centre) is off by about the angle of that offset: this is what the per-subject frame would
+    follow if it were the cropping's."""
+    import cv2
+
+    from facelight_torch.config import shared_dir
+    from facelight_torch.face.finder import FaceFinder
+
+    root = Path(root) if root is not None else shared_dir() / "data" / "CroppedYale"
+    out = {}
+    with FaceFinder(static_image_mode=True) as ff:
+        for s, crop in pooled.items():
+            img = cv2.imread(str(root / s / f"{s}_P00_Ambient.pgm"), cv2.IMREAD_GRAYSCALE)
+            if img is None or img.shape != (480, 640):
+                continue
+            f = img.astype(np.float64)
+            g = np.clip((f / max(1.0, np.percentile(f, 99.5))) ** 0.5 * 255, 0, 255).astype(np.uint8)
+            ff.reset()
+            found = ff.find(g)
+            if found is None:
+                continue
+            full, c = found.landmarks[:, :2].astype(np.float64), np.asarray(crop, np.float64)
+            A = np.concatenate([c.reshape(-1, 1), np.tile(np.eye(2), (len(c), 1))], 1)
+            (a, tx, ty), *_ = np.linalg.lstsq(A, full.reshape(-1), rcond=None)
+            rms = float(np.sqrt(np.mean(((a * c + [tx, ty]) - full) ** 2) * 2))
+            out[s] = (float(a), float(a * 84.0 + tx), float(a * 96.0 + ty), rms)
     return out
 
 
@@ -258,11 +298,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--config", type=Path, required=True, help="that run's training config")
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="estimator settings (as --rescore)")
     ap.add_argument("--no-poses", action="store_true", help="skip the yaleB-poses check")
+    ap.add_argument("--crop-offsets", action="store_true",
+                    help="also: each subject's crop position in its full ambient frame against the oracle's turn")
     a = ap.parse_args(argv)
     os.environ.setdefault("GLOG_minloglevel", "2")
     with one_line_errors("python -m train.subject_frames"):
         r = subject_frames(load_config(TrainConfig, a.config), a.folds, _parse_overrides(a.set))
         poses = None if a.no_poses else pose_frames()
+        crops = crop_offsets(r["pooled_landmarks"]) if a.crop_offsets else None
     print(f"{r['images']} held-out images of {r['subjects']} subjects, camera-frame error with each subject's pose")
     print(f"{'pose':14s} {'mean':>6s} {'median':>7s}   change from tracked, std (yaw, pitch, roll) / corr with oracle")
     for name, m in r["methods"].items():
@@ -272,6 +315,20 @@ def main(argv: list[str] | None = None) -> int:
         if "corr_with_oracle" in m:
             extra += "  corr " + " ".join(f"{v:+.2f}" for v in m["corr_with_oracle"])
         print(f"{name:14s} {m['mean_deg']:6.3f} {m['median_deg']:7.3f} {extra}")
+    if crops:
+        print(f"crop centre in the 640 x 480 frame (from {len(crops)} full ambient frames with a face found) and the "
+              "oracle's turn (yaw, pitch, roll deg):")
+        rows = []
+        for s, (sc, cx, cy, rms) in crops.items():
+            o = r["oracle_change_deg"][s]
+            rows.append([cx, cy, *o])
+            print(f"  {s}  scale {sc:.3f}  centre {cx:6.1f} {cy:6.1f}  (fit {rms:.1f} px)  oracle "
+                  + " ".join(f"{v:+5.2f}" for v in o))
+        if len(rows) >= 3:
+            m = np.array(rows)
+            print("  corr of the crop's x / y offset with the oracle's yaw, pitch, roll: "
+                  + ", ".join(f"{np.corrcoef(m[:, 0], m[:, 2 + k])[0, 1]:+.2f} / {np.corrcoef(m[:, 1], m[:, 2 + k])[0, 1]:+.2f}"
+                              for k in range(3)))
     if poses:
         print("yaleB-poses, P0k vs P00 (deg; the cameras are about 12 deg apart):")
         for name, rel in poses.items():

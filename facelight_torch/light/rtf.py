@@ -116,7 +116,10 @@ class RTFNormalEquations:
         I = np.asarray(intensities, np.float64)
         Y = np.asarray(lights, np.float64)
         J, K = self.b.shape
-        if I.ndim != 2 or Y.ndim != 2 or I.shape[0] != Y.shape[0] or I.shape[1] != J or Y.shape[1] != K:
+        if Y.ndim == 2 and Y.shape[1] != K:
+            raise InputError(f"lights have {Y.shape[1]} SH coefficients, the fit needs {K} (degree {degree_of(K)}): "
+                             "the data's lights must be of the fit's degree")
+        if I.ndim != 2 or Y.ndim != 2 or I.shape[0] != Y.shape[0] or I.shape[1] != J:
             raise InputError(f"intensities (n, {J}) and lights (n, {K}) must share n, got {I.shape} and {Y.shape}")
         if not np.isfinite(Y).all():
             raise InputError("lights must be finite")

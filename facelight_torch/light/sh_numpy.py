@@ -24,12 +24,16 @@ import numpy as np
 
 from facelight_torch.errors import InputError
 
-__all__ = ["MAX_DEGREE", "num_coeffs", "degree_of", "check_degree", "band_index", "sh_basis_np", "sh_columns",
-           "sh_columns_scalar",
+__all__ = ["MAX_DEGREE", "MAX_RTF_DEGREE", "num_coeffs", "degree_of", "check_degree", "band_index", "sh_basis_np",
+           "sh_columns", "sh_columns_scalar",
            "clamped_cosine_values", "fibonacci_sphere_np", "latlong_directions_np", "rotation_constants",
            "sh_rotation_np", "Degree2Rotation", "rotate_sh_np"]
 
 MAX_DEGREE = 8
+#: The largest degree of fitted RTFs (T's columns): what the exportable estimator evaluates
+#: (:func:`facelight_torch.light.torch_estimator.monomials`, products of degree <= 6 fitted to the SH basis to
+#: ~1e-14); ``fit.degree`` in the training config allows the same.
+MAX_RTF_DEGREE = 6
 
 
 def check_degree(degree: int) -> None:

@@ -47,6 +47,7 @@ from facelight_torch.light.estimator import EstimatorSettings, LightEstimator
 from facelight_torch.light.rtf import RTFLayer
 from facelight_torch.face.sampling import DEFAULT_FOOTPRINT, FOOTPRINT
 from facelight_torch.light.sh import degree_of, fibonacci_sphere, optimal_linear_direction, sh_basis
+from facelight_torch.light.sh_numpy import MAX_RTF_DEGREE
 
 if TYPE_CHECKING:
     from facelight_torch.light.model import FaceLightModel
@@ -144,7 +145,8 @@ def _monomial_pairs() -> tuple[list[int], list[int]]:
 
 
 def monomials(d: Tensor, degree: int) -> Tensor:
-    """Products of ``[1, x, y, z]`` spanning all polynomials of degree <= ``degree`` (<= 4): (..., 3) -> (..., M).
+    """Products of ``[1, x, y, z]`` spanning all polynomials of degree <= ``degree`` (<= :data:`MAX_RTF_DEGREE`):
+    (..., 3) -> (..., M), M = 4, 10, 40, 100, 400, 1000 for degree 1..6 (products of the degree-2 set, redundant).
 
     ``sh_basis(d, L) == monomials(d, L) @ C`` for a fixed matrix C (see :func:`monomial_coefficients`): a few
     ops instead of the Legendre recursion, so the graph stays small.
@@ -160,8 +162,7 @@ def monomials(d: Tensor, degree: int) -> Tensor:
     m2 = m1[..., i] * m1[..., j]  # (..., 10): all monomials of degree <= 2
     if degree == 2:
         return m2
-    other = m1 if degree == 3 else m2
-    return (m2[..., :, None] * other[..., None, :]).flatten(-2)
+    return (m2[..., :, None] * monomials(d, degree - 2)[..., None, :]).flatten(-2)
 
 
 def monomial_coefficients(degree: int) -> Tensor:
@@ -172,8 +173,8 @@ def monomial_coefficients(degree: int) -> Tensor:
         >>> bool(torch.allclose(monomials(d, 2) @ monomial_coefficients(2), sh_basis(d, 2)))
         True
     """
-    if not 1 <= degree <= 4:
-        raise InputError(f"monomial SH evaluation supports degree 1..4, got {degree}")
+    if not 1 <= degree <= MAX_RTF_DEGREE:
+        raise InputError(f"monomial SH evaluation supports degree 1..{MAX_RTF_DEGREE}, got {degree}")
     d = fibonacci_sphere(4000, torch.float64)
     C = torch.linalg.lstsq(monomials(d, degree), sh_basis(d, degree), driver="gelsd").solution
     err = float((monomials(d, degree) @ C - sh_basis(d, degree)).abs().max())
@@ -186,7 +187,7 @@ class TorchLightEstimator(nn.Module):
     """Exportable estimator holding T as an :class:`RTFLayer` (``self.rtf.weight``, (J, K)).
 
     Args:
-        T: (J, K) RTF matrix (K = (L + 1)^2, 1 <= L <= 4).
+        T: (J, K) RTF matrix (K = (L + 1)^2, 1 <= L <= :data:`MAX_RTF_DEGREE`).
         settings: the numpy estimator's settings (``solver`` must be single, ls or ridge; ``robust`` False).
         position_weights: optional (J,) prior weights (as in :class:`LightEstimator`).
         gamma: camera gamma applied to the uint8 / 255 values.
@@ -222,8 +223,8 @@ class TorchLightEstimator(nn.Module):
                              "LightEstimator, or the model with_settings(polish=False))")
         if not (math.isfinite(gamma) and gamma > 0):
             raise ConfigError(f"gamma must be a finite number > 0, got {gamma!r}")
-        if T64.ndim != 2 or degree_of(T64.shape[1]) > 4:
-            raise InputError(f"T must be (J, K) with K = 4, 9, 16 or 25, got {T64.shape}")
+        if T64.ndim != 2 or degree_of(T64.shape[1]) > MAX_RTF_DEGREE:
+            raise InputError(f"T must be (J, K) with K = (L + 1)^2, 1 <= L <= {MAX_RTF_DEGREE}, got {T64.shape}")
         ref = LightEstimator(T64, s, position_weights)  # same grids, whitening and reference information
         self.settings = s
         self.solver = s.solver
