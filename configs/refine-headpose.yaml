@@ -12,10 +12,7 @@ positions:
   num_points: 800
   footprint: 0.06
 fit:
-  # RTFs of SH degree 6 (49 coefficients per position; was 4): chosen by a nested CV, an inner 3-fold CV over each
-  # outer fold's training subjects among 4 / 5 / 6 (python -m train.nested_cv --key fit.degree --values 4 5 6),
-  # which picked 6 in all four outer folds; the outer CV of those folds: pooled 6.52 -> 6.27 deg (issue 13 round 8)
-  degree: 6
+  degree: 4
   ridge: 0.001
   black_level: 0.035
 estimator:
