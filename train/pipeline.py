@@ -395,8 +395,11 @@ def _mixed_data(cfg: TrainConfig, progress: bool):
             albedo_y[idx] = a / m if a > 0 and m > 0 else np.nan
         albedo_y[~ok_y] = np.nan
         rep = lambda a: np.repeat(a, w, axis=0)  # noqa: E731  (the Yale rows' weight)
+        if os_.lights.shape[1] < K:
+            raise FacelightError(f"the renders' lights have {os_.lights.shape[1]} SH coefficients, fit.degree "
+                                 f"{cfg.fit.degree} needs {K}: render them again at that degree or lower fit.degree")
         return Observations(np.concatenate([rep(oy.intensities), os_.intensities]),
-                            np.concatenate([rep(oy.lights), os_.lights]), person,
+                            np.concatenate([rep(oy.lights[:, :K]), os_.lights[:, :K]]), person,
                             np.concatenate([rep(oy.frontal), os_.frontal]),
                             np.concatenate([rep(oy.directions), os_.directions]),
                             [n for n in oy.names for _ in range(w)] + list(os_.names),
