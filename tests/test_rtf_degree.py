@@ -86,6 +86,8 @@ def test_nested_cv_names_bad_keys_and_data():
         with_value(TrainConfig(), "fit.degre", 5)
     with pytest.raises(ConfigError, match="SECTION.FIELD"):
         with_value(TrainConfig(), "degree", 5)
+    with pytest.raises(ConfigError, match="folds are made from it"):
+        nested_cv(TrainConfig(), "cv.folds", [3, 4], None)
     cfg = TrainConfig()
     cfg.data.source = "synthetic"
     with pytest.raises(ConfigError, match="Yale B data alone"):

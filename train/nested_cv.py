@@ -59,6 +59,8 @@ def nested_cv(cfg, key: str, values: list, out: Path, inner_folds: int = 3, only
 
     if cfg.data.source != "yale":
         raise ConfigError(f"nested CV needs Yale B data alone (data.source: yale), got {cfg.data.source!r}")
+    if key.startswith("cv.") or key == "data.subjects":
+        raise ConfigError(f"--key {key}: the outer and inner folds are made from it; choose another setting")
     if len(values) < 2:
         raise ConfigError(f"--values: give at least two values of {key}, got {values!r}")
     cfgs = [with_value(cfg, key, v) for v in values]
