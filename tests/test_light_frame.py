@@ -130,10 +130,36 @@ def test_evaluate_poses_command_writes_its_outputs(sfm_dir, tmp_path, monkeypatc
     full = ep.evaluate_poses
     monkeypatch.setattr(ep, "evaluate_poses", lambda model, **kw: full(model, yaws=(0.0,), pitches=(0.0,),
                                                                        lights=((23.0, 17.0),), **kw))
-    args = argparse.Namespace(out=str(tmp_path / "poses"), model=None, identities=1, quiet=True, visibility=False)
+    args = argparse.Namespace(out=str(tmp_path / "poses"), model=None, identities=1, quiet=True, visibility=False,
+                              shadows=False)
     assert ep.run(args) == 0
     res = json.loads((tmp_path / "poses" / "poses.json").read_text())
     assert res["all"]["images"] == 1 and (tmp_path / "poses" / "poses.md").is_file()
+    assert res["shadows"] is False
+
+
+def test_plain_scene_shadows_darken_the_far_side_of_the_nose(sfm_dir) -> None:
+    """``evaluate poses --shadows``: with pyrender's directional shadow map a light from the side leaves a cast
+    shadow (the nose's on the far cheek): pixels turn darker, and none of them lighter than the speckle of the
+    shadow map; without the flag the render is pyrender's shadowless one."""
+    import pyrender
+
+    from facelight_torch.apps.evaluate_poses import PlainScene
+    from facelight_torch.face.head_frame import sfm_pose
+    from facelight_torch.render.compositor import release_offscreen
+    from facelight_torch.synth.facemodel import FaceModel
+
+    fm = FaceModel.load()
+    r = pyrender.OffscreenRenderer(640, 480)
+    try:
+        d = np.array([0.8, 0.1, 0.6]) / np.linalg.norm([0.8, 0.1, 0.6])
+        plain, shadowed = (PlainScene(r, fm.mean, fm.triangles, 640.0, shadows=s).render(
+            sfm_pose(np.eye(3)), np.array([0.0, 0.0, -600.0]), d).astype(int) for s in (False, True))
+    finally:
+        release_offscreen(r)
+    diff = (shadowed - plain).max(axis=2), (shadowed - plain).min(axis=2)
+    assert (diff[1] < -20).sum() > 300  # a cast shadow: hundreds of pixels darker
+    assert (diff[0] > 20).sum() == 0  # a shadow only takes light away
 
 
 def test_lightscore_scores_in_the_camera_frame_of_its_unrotated_sfm_faces() -> None:

@@ -236,6 +236,9 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--static", action="store_true", help="video: the clip's light does not change")
     p.add_argument("--visibility", action="store_true",
                    help="poses / video: drop the positions the pose turns away (facelight_torch.face.visibility)")
+    p.add_argument("--shadows", action="store_true",
+                   help="poses: the plain renders' light casts shadows (pyrender's directional shadow map, with its "
+                   "speckle on lit surfaces; off: pyrender's default, no shadows)")
     p.add_argument("--gamma", type=float, default=2.2, help="video: camera gamma (default 2.2, as facelight run)")
     p.add_argument("--data", default=None, help="the CroppedYale folder (default: $FACELIGHT_SHARED/data/CroppedYale)")
     p.add_argument("--subjects", default=None, help="comma-separated subjects, e.g. yaleB01,yaleB02 (default all)")

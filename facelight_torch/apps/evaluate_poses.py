@@ -15,9 +15,12 @@ bin and by |pitch| bin; beside it the error of the head-frame estimate taken as 
 reported before the light was rotated) and against the head-frame truth; and the head-pose error (angle between
 the tracked and the true head rotation). ``DIR/examples.png`` shows a few renders.
 
+``--shadows``: the light casts shadows (pyrender's directional shadow map, which leaves some speckle on lit
+surfaces); by default pyrender's directional light casts none, so the faces have attached shading only.
+
 Example:
     facelight evaluate poses --out runs/poses            # 7 yaws x 3 pitches x 5 lights x 1 face = 105 images
-    facelight evaluate poses --out runs/poses --identities 3
+    facelight evaluate poses --out runs/poses --identities 3 [--shadows]
 """
 from __future__ import annotations
 
@@ -59,12 +62,14 @@ class PlainScene:
     """
 
     def __init__(self, renderer, vertices: np.ndarray, triangles: np.ndarray, focal: float,
-                 ambient: float = 0.15, intensity: float = 5.0) -> None:
+                 ambient: float = 0.15, intensity: float = 5.0, shadows: bool = False) -> None:
         import pyrender
         import trimesh
 
         W, H = renderer.viewport_width, renderer.viewport_height
         self.renderer = renderer
+        # pyrender's directional light casts no shadow unless asked (its shadow map): ``shadows`` asks
+        self.flags = pyrender.RenderFlags.SHADOWS_DIRECTIONAL if shadows else pyrender.RenderFlags.NONE
         self.scene = pyrender.Scene(bg_color=[0.1, 0.1, 0.1, 1.0], ambient_light=[ambient] * 3)
         self.mesh = self.scene.add(pyrender.Mesh.from_trimesh(trimesh.Trimesh(vertices, triangles, process=False),
                                                               smooth=True))
@@ -78,7 +83,7 @@ class PlainScene:
         pose[:3, :3], pose[:3, 3] = rotation_sfm, translation
         self.scene.set_pose(self.mesh, pose)
         self.scene.set_pose(self.light, directional_light_pose(light_dir))
-        colour, _ = self.renderer.render(self.scene)
+        colour, _ = self.renderer.render(self.scene, flags=self.flags)
         return np.ascontiguousarray(colour[:, :, ::-1])
 
 
@@ -91,7 +96,8 @@ def _angle(a: np.ndarray, b: np.ndarray) -> float:
 
 def evaluate_poses(model, identities: int = 1, yaws=POSE_YAWS, pitches=POSE_PITCHES, lights=POSE_LIGHTS,
                    size: tuple[int, int] = (640, 480), distance: float = 600.0, progress: bool = True,
-                   examples: list | None = None, visibility: bool = False, min_cos: float | None = None) -> dict:
+                   examples: list | None = None, visibility: bool = False, min_cos: float | None = None,
+                   shadows: bool = False) -> dict:
     """Render the grid and estimate; returns ``{"rows": [...], "by_yaw": ..., "by_pitch": ..., ...}``.
 
     ``yaws``, ``pitches``: head angles in degrees; ``lights``: (M, 2) light (azimuth, elevation) in degrees
@@ -144,7 +150,7 @@ def evaluate_poses(model, identities: int = 1, yaws=POSE_YAWS, pitches=POSE_PITC
             d_cam = azel_to_direction(float(az), float(el)).numpy().astype(np.float64)
             t = np.array([0.0, 0.0, -distance])
             if scene is None or scene_id != i:
-                scene, scene_id = PlainScene(renderer, faces[i], fm.triangles, focal), i
+                scene, scene_id = PlainScene(renderer, faces[i], fm.triangles, focal, shadows=shadows), i
             img = scene.render(sfm_pose(R_true), t, d_cam)
             if lut is not None:  # pyrender writes linear ** (1 / 2.2); the model wants its own gamma
                 img = cv2.LUT(img, lut)
@@ -270,8 +276,8 @@ def run(args) -> int:
     model = load_model(args.model)
     ex: list = []
     res = evaluate_poses(model, identities=args.identities, progress=not args.quiet, examples=ex,
-                         visibility=args.visibility)
-    res["visibility"] = args.visibility
+                         visibility=args.visibility, shadows=args.shadows)
+    res["visibility"], res["shadows"] = args.visibility, args.shadows
     res["model_path"] = str(args.model) if args.model else "bundled default"
     text = print_poses(res)
     write_json(out / "poses.json", res)
