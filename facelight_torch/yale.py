@@ -26,14 +26,17 @@ import numpy as np
 from facelight_torch.errors import InputError, read_bytes
 
 __all__ = ["YaleImage", "YaleSet", "load_yale", "read_grey", "yale_direction", "detect_landmarks", "subject_landmarks",
-           "YALE_SIZE", "NAME_RE", "mean_rotation", "yale_head_rotations"]
+           "YALE_SIZE", "NAME_RE", "POSE_NAME_RE", "mean_rotation", "yale_head_rotations"]
 
 YALE_SIZE = (192, 168)  # (H, W)
 # the crops come from 640 x 480 frames of a long lens: f = max(W, H) would be far too short for the PnP check
 YALE_FOCAL_PX = 1000.0
 # changes when the landmark finder changes (part of the landmark cache key)
 LANDMARKS_VERSION = "finder-2"
-NAME_RE = re.compile(r"^(yaleB\d\d)_P00A([+-]\d{3})E([+-]\d{2})\.pgm$")
+# the file names: subject, camera position, light azimuth and elevation (yaleBNN_P00A+050E-20.pgm)
+_NAME = r"^(yaleB\d\d)_{camera}A([+-]\d{{3}})E([+-]\d{{2}})\.pgm$"
+NAME_RE = re.compile(_NAME.format(camera="P00"))  # the frontal camera (Cropped Yale B): subject, azimuth, elevation
+POSE_NAME_RE = re.compile(_NAME.format(camera="(P0\d)"))  # any camera (yaleB-poses): subject, camera, az, el
 _SUBJECT_RE = re.compile(r"^yaleB\d\d$")
 
 

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import os
 from pathlib import Path
 
@@ -90,8 +91,6 @@ def nested_cv(cfg, key: str, values: list, out: Path, inner_folds: int = 3, only
         steps.write(f"outer fold {k}: inner means " + ", ".join(f"{v}: {m:.3f}" for v, m in means.items())
                     + f" -> {key} = {best}")
     steps.close()
-    import json
-
     done = [json.loads((out / f"inner_{k}.json").read_text()) if (out / f"inner_{k}.json").is_file() else None
             for k in range(len(outer))]
     complete = all(d is not None and d["key"] == key for d in done) and all(

@@ -224,6 +224,7 @@ def crop_offsets(pooled: dict, root: Path | None = None) -> dict:
 
     from facelight_torch.config import shared_dir
     from facelight_torch.face.finder import FaceFinder
+    from facelight_torch.yale import YALE_SIZE
 
     root = Path(root) if root is not None else shared_dir() / "data" / "CroppedYale"
     out = {}
@@ -232,6 +233,8 @@ def crop_offsets(pooled: dict, root: Path | None = None) -> dict:
             img = cv2.imread(str(root / s / f"{s}_P00_Ambient.pgm"), cv2.IMREAD_GRAYSCALE)
             if img is None or img.shape != (480, 640):
                 continue
+            # lit by the room alone (face values ~5-15 of 255): the exposure is scaled up before FaceFinder's own
+            # tone-mapped retries, which alone find 7 of the 18 full frames' faces (this: 8)
             f = img.astype(np.float64)
             g = np.clip((f / max(1.0, np.percentile(f, 99.5))) ** 0.5 * 255, 0, 255).astype(np.uint8)
             ff.reset()
@@ -242,7 +245,8 @@ def crop_offsets(pooled: dict, root: Path | None = None) -> dict:
             A = np.concatenate([c.reshape(-1, 1), np.tile(np.eye(2), (len(c), 1))], 1)
             (a, tx, ty), *_ = np.linalg.lstsq(A, full.reshape(-1), rcond=None)
             rms = float(np.sqrt(np.mean(((a * c + [tx, ty]) - full) ** 2) * 2))
-            out[s] = (float(a), float(a * 84.0 + tx), float(a * 96.0 + ty), rms)
+            h, w = YALE_SIZE
+            out[s] = (float(a), float(a * w / 2 + tx), float(a * h / 2 + ty), rms)
     return out
 
 

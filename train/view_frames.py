@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import re
 from pathlib import Path
 
 import numpy as np
@@ -25,8 +24,6 @@ import numpy as np
 from facelight_torch.errors import InputError, one_line_errors
 
 __all__ = ["view_frames", "score_views"]
-
-_NAME = re.compile(r"_(P0\d)A([+-]\d+)E([+-]\d+)")
 
 
 def view_frames(folder: Path | None = None) -> list[tuple[str, int, int, np.ndarray, np.ndarray | None]]:
@@ -36,11 +33,12 @@ def view_frames(folder: Path | None = None) -> list[tuple[str, int, int, np.ndar
 
     from facelight_torch.config import shared_dir
     from facelight_torch.face.finder import FaceFinder
+    from facelight_torch.yale import POSE_NAME_RE
 
     root = Path(folder) if folder is not None else shared_dir() / "data" / "yaleB-poses"
-    files = sorted(f for f in root.glob("*.pgm") if _NAME.search(f.name))
+    files = sorted(f for f in root.glob("*.pgm") if POSE_NAME_RE.match(f.name))
     if not files:
-        raise InputError(f"{root}: no yaleB-poses frames (*_P0kA...E....pgm)")
+        raise InputError(f"{root}: no yaleB-poses frames (yaleBNN_P0kA+aaaE+ee.pgm)")
     out = []
     with FaceFinder(static_image_mode=True) as ff:
         for f in files:
@@ -50,21 +48,17 @@ def view_frames(folder: Path | None = None) -> list[tuple[str, int, int, np.ndar
             img = np.ascontiguousarray(np.repeat(g[:, :, None], 3, axis=2))
             ff.reset()
             found = ff.find(img)
-            m = _NAME.search(f.name)
-            out.append((m.group(1), int(m.group(2)), int(m.group(3)), img,
+            _, cam, az, el = POSE_NAME_RE.match(f.name).groups()
+            out.append((cam, int(az), int(el), img,
                         None if found is None else found.landmarks[:, :2].astype(np.float64)))
     return out
-
-
-def _angle(a: np.ndarray, b: np.ndarray) -> float:
-    c = float(np.dot(a, b) / (np.linalg.norm(a) * np.linalg.norm(b)))
-    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
 
 
 def score_views(model, frames) -> dict:
     """Per frame (camera, azimuth, elevation, angle to the label, angle to the P00 estimate of the same light or
     NaN) for every frame with a face and an estimate with a direction, and the means: {"rows": [...], "p00": deg,
     "off_axis": deg, "off_axis_vs_p00": deg}."""
+    from facelight_torch.light.core import angle_deg
     from facelight_torch.yale import yale_direction
 
     est = {}
@@ -73,12 +67,12 @@ def score_views(model, frames) -> dict:
             continue
         d = model.estimate_image(img, lm).direction
         if np.all(np.isfinite(d)) and np.linalg.norm(d) > 0:  # a flagged estimate (too dark) has no direction
-            est[(cam, A, E)] = d
+            est[(cam, A, E)] = d / np.linalg.norm(d)
     rows = []
     for (cam, A, E), d in sorted(est.items()):
         ref = est.get(("P00", A, E))
-        rows.append((cam, A, E, _angle(d, yale_direction(A, E)),
-                     _angle(d, ref) if ref is not None and cam != "P00" else float("nan")))
+        rows.append((cam, A, E, float(angle_deg(d, yale_direction(A, E))),
+                     float(angle_deg(d, ref)) if ref is not None and cam != "P00" else float("nan")))
     front = [r[3] for r in rows if r[0] == "P00"]
     off = [r for r in rows if r[0] != "P00"]
     pair = [r[4] for r in off if np.isfinite(r[4])]
