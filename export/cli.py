@@ -10,7 +10,9 @@ so a failed check leaves no output and exits non-zero.
 from __future__ import annotations
 
 import argparse
+import json
 import sys
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -298,34 +300,72 @@ def check_shading(onnx_bytes: bytes, degree: int, rng: np.random.Generator, rtol
     return worst
 
 
-def export_model(model_path: str | Path | None, out: str | Path, opset: int = 17, shading_out: str | Path | None = None,
-                 yale: bool = True, seed: int = 0, quiet: bool = False) -> dict:
-    """Export, check, then write both files atomically; returns a summary dict."""
-    from facelight_torch.light.model import FaceLightModel, default_model_path
+def _checked_export(model_path: str | Path, opset: int, yale: bool, seed: int, solver: str | None = None) -> tuple:
+    """(model, estimator bytes, shading bytes, check cases, worst estimator errors, worst shading error) of a
+    ``.npz`` model (with its estimator's ``solver`` replaced when given) whose graphs passed the
+    onnxruntime-vs-PyTorch check (nothing is written)."""
+    from facelight_torch.light.model import FaceLightModel
 
-    from .wrapper import export_estimator_bytes, export_shading_bytes
+    from .wrapper import broad_auto, export_estimator_bytes, export_shading_bytes
 
-    out = Path(out)
-    if out.suffix != ".onnx":
-        raise FacelightError(f"{out}: the output must end in .onnx")
-    shading_out = Path(shading_out) if shading_out else out.with_name(out.stem + "_shading.onnx")
-    if not 11 <= opset <= 21:
-        raise FacelightError(f"--opset must be in 11..21, got {opset}")
-    if model_path is not None and Path(model_path).suffix.lower() == ".onnx":
+    if Path(model_path).suffix.lower() == ".onnx":
         raise FacelightError(f"{model_path}: already an ONNX model; --model takes the .npz model to export "
                              "(e.g. models/default.npz)")
-    model = FaceLightModel.load(model_path or default_model_path())
+    model = FaceLightModel.load(model_path)
+    if solver is not None and solver != model.settings.solver:
+        try:
+            model = model.with_settings(solver=solver)
+        except ValueError as e:
+            raise FacelightError(f"--solver {solver!r}: {e}") from None
     try:
         est_bytes = export_estimator_bytes(model, opset)
         shade_bytes = export_shading_bytes(model.degree, opset)
     except (RuntimeError, ValueError) as e:
         raise FacelightError(f"export failed: {e}") from None
     rng = np.random.default_rng(seed)
-    from .wrapper import broad_auto
-
     cases = check_cases(model, rng, yale=yale, n_broad=8 if broad_auto(model.settings) else 0)
     worst = check_estimator(est_bytes, model, cases)
     worst_sh = check_shading(shade_bytes, model.degree, rng)
+    return model, est_bytes, shade_bytes, cases, worst, worst_sh
+
+
+def _report(model, out: Path, shading_out: Path, est_bytes: bytes, shade_bytes: bytes, cases, worst: dict,
+            worst_sh: float, opset: int) -> None:
+    errs = ", ".join(f"{k} {v:.1e}" for k, v in worst.items()
+                     if k not in ("status", "switched", "numpy_single_differs", "all_valid", "missing"))
+    if "all_valid" in worst:
+        errs += (f" (usable inputs with every position valid {worst['all_valid']}, with missing positions "
+                 f"{worst['missing']}: both branches of the graph's If)")
+    if "switched" in worst:
+        errs += (f" (auto vs numpy's broad step; the broad light on {worst['switched']} inputs, the choice "
+                 f"identical; numpy's own single light would change {worst['numpy_single_differs']})")
+    n_yale = sum(c[0].startswith("yale:") for c in cases)
+    print(f"checked estimator on {len(cases)} inputs ({n_yale} Yale B, synthetic, random, edge "
+          f"cases) vs PyTorch: max relative error {errs}; status identical")
+    print(f"checked shading graph: max relative error {worst_sh:.1e}")
+    print(f"wrote {out} ({len(est_bytes) / 1024:.0f} KiB, J={model.num_points}, L={model.degree}, opset {opset}) "
+          f"and {shading_out} ({len(shade_bytes)} bytes)")
+
+
+def export_model(model_path: str | Path | None, out: str | Path, opset: int = 17, shading_out: str | Path | None = None,
+                 yale: bool = True, seed: int = 0, quiet: bool = False, solver: str | None = None) -> dict:
+    """Export, check, then write both files atomically; returns a summary dict. A view set's manifest
+    (``.json``, :mod:`facelight_torch.light.view_set`) goes to :func:`export_view_set`."""
+    from facelight_torch.light.model import default_model_path
+    from facelight_torch.light.view_set import is_view_set
+
+    out = Path(out)
+    if model_path is not None and is_view_set(model_path):
+        if shading_out is not None:
+            raise FacelightError("--shading-out is for one model; a view set's members get <member>_shading.onnx")
+        return export_view_set(model_path, out, opset, yale, seed, quiet, solver)
+    if out.suffix != ".onnx":
+        raise FacelightError(f"{out}: the output must end in .onnx")
+    shading_out = Path(shading_out) if shading_out else out.with_name(out.stem + "_shading.onnx")
+    if not 11 <= opset <= 21:
+        raise FacelightError(f"--opset must be in 11..21, got {opset}")
+    model, est_bytes, shade_bytes, cases, worst, worst_sh = _checked_export(model_path or default_model_path(),
+                                                                            opset, yale, seed, solver)
     with atomic_path(out) as t1, atomic_path(shading_out) as t2:
         t1.write_bytes(est_bytes)
         t2.write_bytes(shade_bytes)
@@ -334,31 +374,91 @@ def export_model(model_path: str | Path | None, out: str | Path, opset: int = 17
                "yale_cases": sum(c[0].startswith("yale:") for c in cases), "max_rel_error": worst,
                "shading_max_rel_error": worst_sh, "opset": opset}
     if not quiet:
-        errs = ", ".join(f"{k} {v:.1e}" for k, v in worst.items()
-                         if k not in ("status", "switched", "numpy_single_differs", "all_valid", "missing"))
-        if "all_valid" in worst:
-            errs += (f" (usable inputs with every position valid {worst['all_valid']}, with missing positions "
-                     f"{worst['missing']}: both branches of the graph's If)")
-        if "switched" in worst:
-            errs += (f" (auto vs numpy's broad step; the broad light on {worst['switched']} inputs, the choice "
-                     f"identical; numpy's own single light would change {worst['numpy_single_differs']})")
-        print(f"checked estimator on {len(cases)} inputs ({summary['yale_cases']} Yale B, synthetic, random, edge "
-              f"cases) vs PyTorch: max relative error {errs}; status identical")
-        print(f"checked shading graph: max relative error {worst_sh:.1e}")
-        print(f"wrote {out} ({len(est_bytes) / 1024:.0f} KiB, J={model.num_points}, L={model.degree}, opset {opset}) "
-              f"and {shading_out} ({len(shade_bytes)} bytes)")
+        _report(model, out, shading_out, est_bytes, shade_bytes, cases, worst, worst_sh, opset)
     return summary
 
 
+def export_view_set(manifest: str | Path, out: str | Path, opset: int = 17, yale: bool = True, seed: int = 0,
+                    quiet: bool = False, solver: str | None = None) -> dict:
+    """A view set's members exported and checked one by one (:func:`export_model`'s check), then the set
+    itself in onnxruntime against the ``.npz`` set on the demo recording's frame 0 (as is, darker, brighter) at
+    three head poses (near alone, blended, far alone); only when all pass are the members' ``<stem>.onnx`` / ``<stem>_shading.onnx`` (beside
+    ``out``) and the manifest ``out`` (``.json``, the same range, ``.onnx`` members) written, each atomically."""
+    from facelight_torch.camera import rotation_from_euler
+    from facelight_torch.light.view_set import ViewSetModel, is_view_set
+
+    from .runtime import OnnxLightModel, _demo_input
+
+    out = Path(out)
+    if not is_view_set(out):
+        raise FacelightError(f"{out}: a view set's output is a manifest ending in .json (e.g. "
+                             "models/default_views.onnx.json)")
+    if not 11 <= opset <= 21:
+        raise FacelightError(f"--opset must be in 11..21, got {opset}")
+    vs = ViewSetModel.load(manifest)
+    if solver is not None:  # the .npz set the ONNX one is checked against: the same solver
+        vs = ViewSetModel(vs.near.with_settings(solver=solver), vs.far.with_settings(solver=solver), vs.views,
+                          vs.meta, vs.path)
+    doc = json.loads(Path(manifest).read_text())
+    members = {}
+    for role in ("near", "far"):
+        src = Path(manifest).parent / doc[role]
+        members[role] = (src, _checked_export(src, opset, yale, seed, solver))
+    # the whole set in onnxruntime (the members from a temporary folder: nothing is written yet) against the .npz
+    tmp = tempfile.TemporaryDirectory(prefix="facelight-export-")
+    onnx = {}
+    for r, m in members.items():
+        f = Path(tmp.name) / f"{r}.onnx"
+        f.write_bytes(m[1][1])
+        onnx[r] = OnnxLightModel.load(f)
+    vs_onnx = ViewSetModel(onnx["near"], onnx["far"], vs.views)
+    yaws = (0.0, 0.5 * (vs.views.full_deg + vs.views.zero_deg), vs.views.zero_deg + 1.0)
+    worst_set = 0.0
+    frame, lm, _ = _demo_input()
+    inputs = [frame, np.clip(frame * 0.6, 0, 255).astype(np.uint8), np.clip(frame * 1.4, 0, 255).astype(np.uint8)]
+    for img in inputs:
+        for yaw in yaws:
+            R = rotation_from_euler(yaw, 0.0)
+            a, b = vs_onnx.estimate_image(img, lm, rotation=R), vs.estimate_image(img, lm, rotation=R)
+            if a.usable != b.usable:
+                raise FacelightError(f"view set check failed: usable {a.usable} (onnxruntime) vs {b.usable} "
+                                     f"(numpy) at yaw {yaw:.1f}")
+            if a.usable:
+                worst_set = max(worst_set, _rel(a.sh, b.sh))
+    if worst_set > 10 * RTOL:
+        raise FacelightError(f"view set check failed: onnxruntime vs numpy light differs by {worst_set:.1e} relative")
+    written = {}
+    for role, (src, (model, est_bytes, shade_bytes, cases, worst, worst_sh)) in members.items():
+        o = out.parent / (src.stem + ".onnx")
+        so = out.parent / (src.stem + "_shading.onnx")
+        with atomic_path(o) as t1, atomic_path(so) as t2:
+            t1.write_bytes(est_bytes)
+            t2.write_bytes(shade_bytes)
+        written[role] = o
+        if not quiet:
+            _report(model, o, so, est_bytes, shade_bytes, cases, worst, worst_sh, opset)
+    ViewSetModel(onnx["near"], onnx["far"], vs.views, {**vs.meta, "exported_from": str(manifest)}).save(
+        out, written["near"], written["far"])
+    tmp.cleanup()
+    if not quiet:
+        print(f"checked the view set in onnxruntime vs numpy at yaw {', '.join(f'{y:.1f}' for y in yaws)} deg: "
+              f"max relative error {worst_set:.1e}; wrote {out}")
+    return {"out": str(out), "near": str(written["near"]), "far": str(written["far"]), "set_max_rel_error": worst_set}
+
+
 def configure_parser(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--model", default=None, help="the .npz model (default: the bundled models/default.npz)")
-    p.add_argument("--out", required=True, help="output .onnx estimator")
+    p.add_argument("--model", default=None, help="the .npz model (default: the bundled models/default.npz), or a "
+                   "view set's .json manifest (its members exported beside --out)")
+    p.add_argument("--out", required=True, help="output .onnx estimator (a view set: the output manifest, .json)")
     p.add_argument("--shading-out", default=None, help="output shading graph (default: <out>_shading.onnx)")
     p.add_argument("--opset", type=int, default=17, help="ONNX opset (default 17)")
+    p.add_argument("--solver", default=None, help="export with this estimator solver instead of the model's own "
+                   "(e.g. auto: the video loop's; the bundled .onnx files are the .npz models with --solver auto)")
     p.add_argument("--no-yale", action="store_true", help="do not use Yale B images in the check")
     p.add_argument("--quiet", action="store_true", help="print nothing but errors")
 
 
 def main(args: argparse.Namespace) -> int:
-    export_model(args.model, args.out, args.opset, args.shading_out, yale=not args.no_yale, quiet=args.quiet)
+    export_model(args.model, args.out, args.opset, args.shading_out, yale=not args.no_yale, quiet=args.quiet,
+                 solver=args.solver)
     return 0

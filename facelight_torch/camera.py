@@ -31,7 +31,7 @@ from facelight_torch.errors import InputError
 if TYPE_CHECKING:
     import pyrender
 
-__all__ = ["Camera", "rotation_from_euler", "euler_angles", "rotation_angle_deg", "PIXEL_CENTRE",
+__all__ = ["Camera", "rotation_from_euler", "euler_angles", "rotation_angle_deg", "view_angle_deg", "PIXEL_CENTRE",
            "directional_light_pose"]
 
 #: pixel (i, j)'s centre is at pixel coordinates (i + PIXEL_CENTRE, j + PIXEL_CENTRE) (origin: the image's corner)
@@ -161,6 +161,21 @@ def rotation_angle_deg(rotation: np.ndarray) -> float:
         30.0
     """
     return math.degrees(math.acos(float(np.clip((np.trace(rotation) - 1) / 2, -1, 1))))
+
+
+def view_angle_deg(rotation: np.ndarray) -> np.ndarray:
+    """The viewing angle in degrees, in [0, 180], of head poses (..., 3, 3) -> (...,): the angle between the
+    head frame's z axis (out of the face) and the camera's z axis (toward the camera), ``arccos(R[2, 2])``.
+    0 for a frontal face (R = I), whatever its roll; a yaw or pitch alone reads as itself.
+
+    Example:
+        >>> float(np.round(view_angle_deg(rotation_from_euler(20.0, 0.0, 30.0)), 6))
+        20.0
+    """
+    R = np.asarray(rotation, np.float64)
+    if R.shape[-2:] != (3, 3):
+        raise InputError(f"rotation must be (..., 3, 3), got shape {R.shape}")
+    return np.degrees(np.arccos(np.clip(R[..., 2, 2], -1.0, 1.0)))
 
 
 def directional_light_pose(direction: "np.ndarray | list[float]") -> np.ndarray:

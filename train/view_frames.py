@@ -26,13 +26,18 @@ from facelight_torch.errors import InputError, one_line_errors
 __all__ = ["view_frames", "score_views"]
 
 
-def view_frames(folder: Path | None = None) -> list[tuple[str, int, int, np.ndarray, np.ndarray | None]]:
+def view_frames(folder: Path | None = None
+                ) -> list[tuple[str, int, int, np.ndarray, np.ndarray | None, np.ndarray | None]]:
     """The frames of ``folder`` (default ``$FACELIGHT_SHARED/data/yaleB-poses``): a list of (camera "P0k",
-    azimuth, elevation, (480, 640, 3) uint8 BGR image, (468, 2) landmarks or None where no face was found)."""
+    azimuth, elevation, (480, 640, 3) uint8 BGR image, (468, 2) landmarks and (3, 3) head pose, both None where
+    no face was found). The pose is the tracker's (:func:`~facelight_torch.face.tracking.solve_pose` on the
+    tracker template, ``Camera.for_frame(640, 480)``), for a view set (the head pose decides its members' say)."""
     import cv2
 
+    from facelight_torch.camera import Camera
     from facelight_torch.config import shared_dir
     from facelight_torch.face.finder import FaceFinder
+    from facelight_torch.face.tracking import PNP_LANDMARKS, solve_pose, tracker_template
     from facelight_torch.yale import POSE_NAME_RE
 
     root = Path(folder) if folder is not None else shared_dir() / "data" / "yaleB-poses"
@@ -49,8 +54,10 @@ def view_frames(folder: Path | None = None) -> list[tuple[str, int, int, np.ndar
             ff.reset()
             found = ff.find(img)
             _, cam, az, el = POSE_NAME_RE.match(f.name).groups()
-            out.append((cam, int(az), int(el), img,
-                        None if found is None else found.landmarks[:, :2].astype(np.float64)))
+            lm = None if found is None else found.landmarks[:, :2].astype(np.float64)
+            R = None if lm is None else solve_pose(lm[PNP_LANDMARKS], tracker_template()[PNP_LANDMARKS],
+                                                   Camera.for_frame(img.shape[1], img.shape[0]))[0]
+            out.append((cam, int(az), int(el), img, lm, R))
     return out
 
 
@@ -59,13 +66,14 @@ def score_views(model, frames) -> dict:
     NaN) for every frame with a face and an estimate with a direction, and the means: {"rows": [...], "p00": deg,
     "off_axis": deg, "off_axis_vs_p00": deg}."""
     from facelight_torch.light.core import angle_deg
+    from facelight_torch.light.view_set import estimate_at_pose
     from facelight_torch.yale import yale_direction
 
     est = {}
-    for cam, A, E, img, lm in frames:
+    for cam, A, E, img, lm, R in frames:
         if lm is None:
             continue
-        d = model.estimate_image(img, lm).direction
+        d = estimate_at_pose(model, img, lm, R).direction
         if np.all(np.isfinite(d)) and np.linalg.norm(d) > 0:  # a flagged estimate (too dark) has no direction
             est[(cam, A, E)] = d / np.linalg.norm(d)
     rows = []
@@ -83,10 +91,11 @@ def score_views(model, frames) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     """``python -m train.view_frames NAME=MODEL [NAME=MODEL ...]``."""
-    from facelight_torch.light.model import FaceLightModel
+    from facelight_torch.light.core import load_model
 
     ap = argparse.ArgumentParser(prog="python -m train.view_frames", description=__doc__.splitlines()[0])
-    ap.add_argument("models", nargs="+", metavar="NAME=MODEL", help="a name and a .npz model file")
+    ap.add_argument("models", nargs="+", metavar="NAME=MODEL", help="a name and a model file (.npz, .onnx or a "
+                    "view set's .json)")
     a = ap.parse_args(argv)
     os.environ.setdefault("GLOG_minloglevel", "2")
     with one_line_errors("python -m train.view_frames"):
@@ -95,11 +104,12 @@ def main(argv: list[str] | None = None) -> int:
             name, sep, path = item.partition("=")
             if not sep or not name or not path:
                 raise InputError(f"{item!r}: expected NAME=MODEL")
-            pairs.append((name, FaceLightModel.load(path)))
+            pairs.append((name, load_model(path)))
         frames = view_frames()
         for name, model in pairs:
             r = score_views(model, frames)
-            held = "yaleB11 held out" if "yaleB11" in model.meta.get("cv_test", []) else "yaleB11 seen in training"
+            held = ("yaleB11 held out" if "yaleB11" in model.meta.get("cv_test", [])
+                    else "yaleB11 seen in training")
             print(f"{name} ({held}): {len(r['rows'])} frames; angle to the label P00 {r['p00']:.2f}, P01-P04 "
                   f"{r['off_axis']:.2f}; P01-P04 to the P00 estimate of the same light {r['off_axis_vs_p00']:.2f} deg")
             for cam, A, E, to_label, to_p00 in r["rows"]:

@@ -118,6 +118,7 @@ def evaluate_poses(model, identities: int = 1, yaws=POSE_YAWS, pitches=POSE_PITC
     from facelight_torch.face.tracking import HeadTracker, rotation_from_euler
     from facelight_torch.light.sh import azel_to_direction, rotate_sh_np
     from facelight_torch.light.temporal import direction_of
+    from facelight_torch.light.view_set import estimate_at_pose
     from facelight_torch.synth.facemodel import FaceModel
 
     if identities < 1:
@@ -161,7 +162,7 @@ def evaluate_poses(model, identities: int = 1, yaws=POSE_YAWS, pitches=POSE_PITC
                 row["tracked"] = True
                 row["pose_err"] = rotation_angle_deg(res.rotation @ R_true.T)
                 keep = vis.mask(res.rotation, res.translation, res.landmarks) if vis is not None else None
-                est = model.estimate_image(img, res.landmarks, visible=keep)
+                est = estimate_at_pose(model, img, res.landmarks, res.rotation, visible=keep)
                 if est.usable:
                     sh_head = np.asarray(est.sh, np.float64)
                     d_head_est = direction_of(_rgb9(sh_head))

@@ -529,14 +529,18 @@ def _default_candidates() -> list[Path]:
     from facelight_torch.light.core import default_model_path  # not light.model: no numpy estimator for ONNX
 
     npz = default_model_path()
-    return [MODELS_DIR / "default.onnx", DATA_DIR / "default.onnx", npz]
+    # the view set first (light/view_set.py: degree-6 RTFs for near-frontal views, the degree-4 default beyond)
+    return [MODELS_DIR / VIEW_SET_DEFAULT, DATA_DIR / VIEW_SET_DEFAULT, MODELS_DIR / "default.onnx",
+            DATA_DIR / "default.onnx", npz]
 
 
+VIEW_SET_DEFAULT = "default_views.onnx.json"  # the video loop's default model (a view set of ONNX members)
 PULL_MODES = ("previous", "two-pass", "off")  # facelight run --landmark-pull
 DEFAULT_PULL = "previous"
 
 def resolve_model(path: str | os.PathLike | None) -> tuple[Any, Path, list[str]]:
-    """Load ``path``, or the default: ``default.onnx`` if it exists and loads, else ``default.npz``.
+    """Load ``path``, or the default: the view set ``default_views.onnx.json`` if it exists and loads, else
+    ``default.onnx``, else ``default.npz``.
 
     Returns (model, path, notes) where notes say why a default candidate was skipped.
     """
@@ -650,6 +654,7 @@ class LightPath:
         self._sh_rotation = sh_rotation_np  # (imported once here, not per frame)
 
         self.model, self.pull, self.pull_mode = model, pull, pull_mode
+        self._view = bool(getattr(model, "view_dependent", False))  # estimate_image takes the head pose
         # the per-frame removal ("previous"): LandmarkPull.remove with buffers of this light path's own
         self._remove = pull.removal() if pull is not None and hasattr(pull, "removal") else None
         # the camera -> model gamma table (:func:`gamma_lut`) or None; with it :meth:`estimate` re-encodes only the
@@ -683,7 +688,10 @@ class LightPath:
         if self.pull is not None and self.prev_dir is not None and self.pull_mode == "previous":
             remove = self._remove if self._remove is not None else self.pull.remove
             lm = remove(lm, rotation.T @ self.prev_dir)  # camera -> head frame: R^T d
-        if self.lut is None:
+        if self._view:  # a view set (light/view_set.py): its members' say follows the head pose
+            img = image if self.lut is None else self._reencode(image, landmarks, lm)
+            est = self.model.estimate_image(img, lm, visible=visible, rotation=rotation)
+        elif self.lut is None:
             est = self.model.estimate_image(image, lm, visible=visible)
         elif self._by_points:  # re-encoded around this frame's points, once the model has them
             est = self.model.estimate_image(image, lm, visible=visible,
@@ -1352,7 +1360,8 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``facelight run``."""
     parser.add_argument("input", nargs="?", help="video file or folder of images (or use --camera N)")
     parser.add_argument("--out", required=True, help="output folder (augmented.mp4, lighting.jsonl, summary.json)")
-    parser.add_argument("--model", help="model file (.npz or .onnx; default: models/default.onnx, else .npz)")
+    parser.add_argument("--model", help="model file (.npz, .onnx or a view set's .json; default: the view set "
+                        "models/default_views.onnx.json, else models/default.onnx, else .npz)")
     parser.add_argument("--object", default="nose", choices=("nose", "glasses", "cap"),
                         help="virtual object (default nose)")
     parser.add_argument("--camera", type=int, help="read from camera N instead of INPUT")

@@ -275,7 +275,8 @@ def default_model_path() -> Path:
 
 
 def load_model(path: str | Path | None = None) -> LightModel:
-    """A model from ``.npz`` (numpy estimator) or ``.onnx`` (onnxruntime); None = the bundled default ``.npz``.
+    """A model from ``.npz`` (numpy estimator), ``.onnx`` (onnxruntime) or ``.json`` (a view set of two of them,
+    :class:`~facelight_torch.light.view_set.ViewSetModel`); None = the bundled default ``.npz``.
 
     Raises :class:`~facelight_torch.errors.ModelFileError` naming the file when it is missing, corrupted or
     mismatched.
@@ -289,6 +290,10 @@ def load_model(path: str | Path | None = None) -> LightModel:
         facelight_torch.errors.ModelFileError: /no/such/model.npz: model file not found
     """
     p = Path(path) if path is not None else default_model_path()
+    if p.suffix == ".json":
+        from facelight_torch.light.view_set import ViewSetModel
+
+        return ViewSetModel.load(p)
     if p.suffix == ".onnx":
         from export.runtime import OnnxLightModel
 
