@@ -285,3 +285,17 @@ def test_view_set_export_writes_nothing_on_a_bad_output(tmp_path):
     with pytest.raises(FacelightError, match=r"\.json"):
         export_model(MANIFEST, tmp_path / "set.onnx")
     assert not any(tmp_path.iterdir())
+
+
+def test_auto_single_lights_are_blended_too():
+    """auto's single light beside its broad one (the video loop's BroadGate subtracts it from the light): the
+    members' single lights blended, padded like the light."""
+    far_single = _single([0.0, 0.0, 1.0], 1.0, 0.3, 25)
+    far = _single([0.0, 0.3, 1.0], 0.8, 0.5, 25)
+    far.single, far.model = far_single, "smooth"
+    near = _single([0.2, 0.0, 1.0], 1.0, 0.3, 49)
+    for w in (0.0, 0.3, 0.7):
+        e = blend_estimates(near, far, w)
+        assert e.single is not None and e.single.sh.shape == e.sh.shape == (1, 49)
+        v = w * near.direction + (1 - w) * far_single.direction
+        assert angle_deg(e.single.direction, v / np.linalg.norm(v)) < 1e-6

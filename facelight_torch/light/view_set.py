@@ -107,10 +107,11 @@ class ViewRange:
 
 def _pad_estimate(e: Estimate, K: int) -> Estimate:
     """``e`` with its light (C, k) padded to K coefficients with zero bands (``e`` itself when k = K)."""
-    if e.sh.shape[1] == K:
+    if e.sh.shape[1] == K and (e.single is None or e.single.sh.shape[1] == K):
         return e
+    single = None if e.single is None else _pad_estimate(e.single, K)
     return Estimate(_padded(e.sh, K), e.direction, e.intensity, e.ambient, e.confidence, e.usable, e.reason,
-                    e.model, e.rms, e.weights, e.single)
+                    e.model, e.rms, e.weights, single)
 
 
 def _padded(sh: np.ndarray, K: int) -> np.ndarray:
@@ -129,8 +130,9 @@ def blend_estimates(near: Estimate, far: Estimate, w: float, prior: "np.ndarray 
     Both usable: ``sh`` (C, K) blended, the lower degree's padded with zero bands (K the larger), ``ambient`` and
     ``confidence`` blended, ``direction`` and ``intensity`` those of the blended light's luminance (then
     ``prior`` (3,), the directionless direction, where it is nearly all ambient:
-    :func:`~facelight_torch.light.core.with_directionless_prior`); ``model``, ``reason``, ``rms``, ``weights``
-    and ``single`` are the member's with the larger weight. One usable: that one's estimate (its ``sh`` padded).
+    :func:`~facelight_torch.light.core.with_directionless_prior`); ``model``, ``rms`` and ``weights`` are the
+    member's with the larger weight, ``single`` (``auto``'s single light beside its broad one) the blend of the
+    members' single lights (a member without one: its own estimate). One usable: that one's estimate (its ``sh`` padded).
     Neither: the larger weight's. ``w`` 1 or 0: that member's estimate, padded.
 
     Example:
@@ -154,9 +156,12 @@ def blend_estimates(near: Estimate, far: Estimate, w: float, prior: "np.ndarray 
         raise InputError(f"the members' lights have {near.sh.shape[0]} and {far.sh.shape[0]} channels")
     sh = w * _padded(near.sh, K) + (1.0 - w) * _padded(far.sh, K)
     lum = luminance(sh)
+    single = None  # auto's single light beside its broad one (light.temporal.BroadGate): the members' single lights
+    if near.single is not None or far.single is not None:
+        single = blend_estimates(near.single or near, far.single or far, w, prior)
     est = Estimate(sh, dominant_direction(lum), float(dominant_intensity(lum)),
                    w * near.ambient + (1.0 - w) * far.ambient, w * near.confidence + (1.0 - w) * far.confidence,
-                   True, "", main.model, main.rms, main.weights, main.single)
+                   True, "", main.model, main.rms, main.weights, single)
     return with_directionless_prior(est, prior)
 
 
