@@ -12,7 +12,8 @@ prints one estimate's median microseconds (sampling included, one thread) in onn
 studio clip (every position valid: the graph's all-valid branch) instead of the demo frame (66 clipped positions).
 ``--cold`` adds cold rows (each call right after :func:`evict_caches`, as in the video loop) to ``--bench`` and
 a hot / cold node-by-node comparison to ``--profile``.
-``--compare A.onnx B.onnx ...`` times onnxruntime alone for several files on the same input, interleaved round by
+``--views MANIFEST`` times the loop's light path with a view set at three head poses (its near member alone,
+blended, its far member alone). ``--compare A.onnx B.onnx ...`` times onnxruntime alone for several files on the same input, interleaved round by
 round (hot, and cold with ``--cold``; node count and file size beside): the A/B form for a graph change, as the
 machine's timings swing between runs.
 
@@ -44,6 +45,7 @@ if TYPE_CHECKING:
     from facelight_torch.face.positions import SamplePositions
 
 __all__ = ["OnnxLightModel", "OPTIMIZATION_LEVELS", "benchmark", "compare", "evict_caches", "floors", "profile",
+           "view_set_bench",
            "main"]
 
 OPTIMIZATION_LEVELS = ("disable", "basic", "extended", "all")
@@ -528,6 +530,45 @@ def compare(onnx_paths: list[str | Path], source: str = "demo", repeats: int = 3
     return out
 
 
+def view_set_bench(manifest: str | Path, source: str = "demo", repeats: int = 300, rounds: int = 5,
+                   cold: int = 0) -> dict[str, tuple[float, float]]:
+    """The video loop's per-frame light path (:class:`facelight_torch.apps.video.LightPath`, as
+    :func:`benchmark`'s ``loop_onnx_us``) with a view set (``manifest``, :mod:`facelight_torch.light.view_set`)
+    at three head poses: the near member alone, the two blended, the far member alone (yaw 0, the middle of the
+    range, 3 deg past it). Returns {pose: (median wall us, median CPU us)}, and ``*_cold`` rows when ``cold``."""
+    from facelight_torch.apps.video import LightPath
+    from facelight_torch.camera import rotation_from_euler
+    from facelight_torch.light.core import load_model
+
+    vs = load_model(manifest)
+    if not getattr(vs, "view_dependent", False):
+        raise ModelFileError(f"{manifest}: not a view set (a .json manifest of light/view_set.py)")
+    img, lm, _ = _demo_input() if source == "demo" else _bench_inputs(None, source=source)
+    v = vs.views
+    poses = {"near alone": 0.0, "blended": 0.5 * (v.full_deg + v.zero_deg), "far alone": v.zero_deg + 3.0}
+    fns = {}
+    for name, yaw in poses.items():
+        R = rotation_from_euler(yaw, 0.0)
+        pull = vs.pull if vs.use_pull else None
+        lp = LightPath(vs.one_pass() if pull is not None else vs, pull)
+        lp.prev_dir = R @ np.array([0.3, 0.2, 0.93]) / np.linalg.norm([0.3, 0.2, 0.93])
+        clock = [0.0]
+
+        def step(lp=lp, clock=clock, R=R):
+            clock[0] += 1.0 / 30.0
+            return lp.filter(lp.estimate(img, lm, R, clock[0]), R, clock[0])
+
+        fns[name] = step
+    runs: dict[str, list[tuple[float, float]]] = {k: [] for k in fns}
+    runs.update({k + "_cold": [] for k in fns} if cold > 0 else {})
+    for _ in range(max(1, rounds)):
+        for k, fn in fns.items():
+            runs[k].append(_time_cpu(fn, repeats))
+            if cold > 0:
+                runs[k + "_cold"].append(_time_cpu(fn, cold, evict_caches))
+    return {k: (float(np.median([w for w, _ in v_])), float(np.median([c for _, c in v_]))) for k, v_ in runs.items()}
+
+
 def _loop_light_fns(onnx_model, npz_model, img: np.ndarray, lm: np.ndarray, R: np.ndarray) -> dict:
     """The video loop's per-frame light path (:class:`facelight_torch.apps.video.LightPath`, pull mode
     "previous" with a fixed previous light) with the ONNX and the numpy model, and two of its parts."""
@@ -724,9 +765,24 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--input", choices=("demo", "studio", "yale"), default="demo",
                     help="the bundled demo frame (640x480, clipped highlights: missing positions), frame 0 of the "
                     "real studio clip (every position valid) or a Yale B image")
+    ap.add_argument("--views", default=None, metavar="MANIFEST",
+                    help="the video loop's light path with a view set (e.g. models/default_views.onnx.json) at "
+                    "three head poses: the near member alone, blended, the far member alone")
     ap.add_argument("--compare", nargs="+", default=None, metavar="ONNX",
                     help="onnxruntime alone for these estimators, interleaved (hot, and cold with --cold)")
     a = ap.parse_args(argv)
+    if a.views:
+        try:
+            r = view_set_bench(a.views, a.input, a.repeats, a.rounds, a.cold)
+        except ModelFileError as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
+        print(f"the video loop's light path per frame with the view set {a.views}, input {a.input}, 1 thread; "
+              f"median of {a.rounds} interleaved rounds:")
+        for k, (w, c) in r.items():
+            print(f"  {k:16s} {w:8.1f} us ({c:.1f} us CPU)")
+        print(f"  (machine load average {os.getloadavg()[0]:.2f}; the machine is shared, timings vary)")
+        return 0
     if a.compare:
         r = compare(a.compare, a.input, a.repeats, a.rounds, a.cold)
         print(f"onnxruntime, one estimate, 1 thread, IO binding, input {a.input}; median of {a.rounds} interleaved "

@@ -144,6 +144,10 @@ def test_bundled_set_is_degree_6_near_and_the_default_far(bundled):
     np.testing.assert_array_equal(bundled.far.T, FaceLightModel.load(MODELS / "default.npz").T)
     assert 0.0 < bundled.views.full_deg < bundled.views.zero_deg < 15.0
     assert bundled.positions is not None and bundled.pull is not None  # shared by the two members
+    # each member carries its own lobes-light offset (train/broad_offset.py): without one auto's broad light on
+    # environments was 27 % better than single for the degree-6 member instead of 52-60 % (lightscore seed 0)
+    for m in (bundled.near, bundled.far):
+        assert m.settings.lobe_offset is not None and m.settings.directionless_direction is not None
 
 
 def test_members_alone_at_the_ends_and_blended_between(bundled, demo_face):
