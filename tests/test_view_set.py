@@ -303,3 +303,17 @@ def test_auto_single_lights_are_blended_too():
         assert e.single is not None and e.single.sh.shape == e.sh.shape == (1, 49)
         v = w * near.direction + (1 - w) * far_single.direction
         assert angle_deg(e.single.direction, v / np.linalg.norm(v)) < 1e-6
+
+
+def test_the_video_loop_defaults_to_the_onnx_view_set(tmp_path, monkeypatch):
+    from facelight_torch.apps import video
+
+    model, path, notes = video.resolve_model(None)
+    assert path.name == "default_views.onnx.json" and isinstance(model, ViewSetModel) and not notes
+    assert type(model.near).__name__ == "OnnxLightModel" and model.near.degree == 6
+    # a manifest that does not load is skipped with a note naming it, the next default taken
+    bad = tmp_path / "default_views.onnx.json"
+    bad.write_text("{}")
+    monkeypatch.setattr(video, "MODELS_DIR", tmp_path)
+    model, path, notes = video.resolve_model(None)
+    assert path.name != "default_views.onnx.json" and any("default_views.onnx.json" in n for n in notes)
