@@ -10,7 +10,6 @@ so a failed check leaves no output and exits non-zero.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import tempfile
 from pathlib import Path
@@ -382,8 +381,9 @@ def export_view_set(manifest: str | Path, out: str | Path, opset: int = 17, yale
                     quiet: bool = False, solver: str | None = None) -> dict:
     """A view set's members exported and checked one by one (:func:`export_model`'s check), then the set
     itself in onnxruntime against the ``.npz`` set on the demo recording's frame 0 (as is, darker, brighter) at
-    three head poses (near alone, blended, far alone); only when all pass are the members' ``<stem>.onnx`` / ``<stem>_shading.onnx`` (beside
-    ``out``) and the manifest ``out`` (``.json``, the same range, ``.onnx`` members) written, each atomically."""
+    three head poses (near alone, blended, far alone); only when all pass are the members' ``<stem>.onnx`` /
+    ``<stem>_shading.onnx`` (beside ``out``) and the manifest ``out`` (``.json``, the same range, ``.onnx``
+    members) written, each atomically."""
     from facelight_torch.camera import rotation_from_euler
     from facelight_torch.light.view_set import ViewSetModel, is_view_set
 
@@ -398,33 +398,30 @@ def export_view_set(manifest: str | Path, out: str | Path, opset: int = 17, yale
     vs = ViewSetModel.load(manifest)
     if solver is not None:  # the .npz set the ONNX one is checked against: the same solver
         vs = ViewSetModel(vs.near.with_settings(solver=solver), vs.far.with_settings(solver=solver), vs.views,
-                          vs.meta, vs.path)
-    doc = json.loads(Path(manifest).read_text())
-    members = {}
-    for role in ("near", "far"):
-        src = Path(manifest).parent / doc[role]
-        members[role] = (src, _checked_export(src, opset, yale, seed, solver))
+                          vs.meta, vs.path, vs.files)
+    members = {role: (src, _checked_export(src, opset, yale, seed, solver))
+               for role, src in zip(("near", "far"), vs.files)}
     # the whole set in onnxruntime (the members from a temporary folder: nothing is written yet) against the .npz
-    tmp = tempfile.TemporaryDirectory(prefix="facelight-export-")
-    onnx = {}
-    for r, m in members.items():
-        f = Path(tmp.name) / f"{r}.onnx"
-        f.write_bytes(m[1][1])
-        onnx[r] = OnnxLightModel.load(f)
-    vs_onnx = ViewSetModel(onnx["near"], onnx["far"], vs.views)
     yaws = (0.0, 0.5 * (vs.views.full_deg + vs.views.zero_deg), vs.views.zero_deg + 1.0)
     worst_set = 0.0
     frame, lm, _ = _demo_input()
     inputs = [frame, np.clip(frame * 0.6, 0, 255).astype(np.uint8), np.clip(frame * 1.4, 0, 255).astype(np.uint8)]
-    for img in inputs:
-        for yaw in yaws:
-            R = rotation_from_euler(yaw, 0.0)
-            a, b = vs_onnx.estimate_image(img, lm, rotation=R), vs.estimate_image(img, lm, rotation=R)
-            if a.usable != b.usable:
-                raise FacelightError(f"view set check failed: usable {a.usable} (onnxruntime) vs {b.usable} "
-                                     f"(numpy) at yaw {yaw:.1f}")
-            if a.usable:
-                worst_set = max(worst_set, _rel(a.sh, b.sh))
+    with tempfile.TemporaryDirectory(prefix="facelight-export-") as tmp:
+        onnx = {}
+        for r, m in members.items():
+            f = Path(tmp) / f"{r}.onnx"
+            f.write_bytes(m[1][1])
+            onnx[r] = OnnxLightModel.load(f)
+        vs_onnx = ViewSetModel(onnx["near"], onnx["far"], vs.views, {**vs.meta, "exported_from": str(manifest)})
+        for img in inputs:
+            for yaw in yaws:
+                R = rotation_from_euler(yaw, 0.0)
+                a, b = vs_onnx.estimate_image(img, lm, rotation=R), vs.estimate_image(img, lm, rotation=R)
+                if a.usable != b.usable:
+                    raise FacelightError(f"view set check failed: usable {a.usable} (onnxruntime) vs {b.usable} "
+                                         f"(numpy) at yaw {yaw:.1f}")
+                if a.usable:
+                    worst_set = max(worst_set, _rel(a.sh, b.sh))
     if worst_set > 10 * RTOL:
         raise FacelightError(f"view set check failed: onnxruntime vs numpy light differs by {worst_set:.1e} relative")
     written = {}
@@ -437,9 +434,7 @@ def export_view_set(manifest: str | Path, out: str | Path, opset: int = 17, yale
         written[role] = o
         if not quiet:
             _report(model, o, so, est_bytes, shade_bytes, cases, worst, worst_sh, opset)
-    ViewSetModel(onnx["near"], onnx["far"], vs.views, {**vs.meta, "exported_from": str(manifest)}).save(
-        out, written["near"], written["far"])
-    tmp.cleanup()
+    vs_onnx.save(out, written["near"], written["far"])
     if not quiet:
         print(f"checked the view set in onnxruntime vs numpy at yaw {', '.join(f'{y:.1f}' for y in yaws)} deg: "
               f"max relative error {worst_set:.1e}; wrote {out}")

@@ -114,6 +114,7 @@ from typing import Any, Iterator
 import numpy as np
 
 from facelight_torch.errors import FacelightError, InputError, ModelFileError
+from facelight_torch.light.core import model_gamma  # noqa: F401 - re-exported (evaluate_poses, export.runtime)
 from facelight_torch.paths import DATA_DIR, MODELS_DIR
 
 __all__ = ["IMAGE_SUFFIXES", "FrameSource", "open_source", "VideoWriter", "resolve_model", "gamma_lut",
@@ -560,14 +561,6 @@ def resolve_model(path: str | os.PathLike | None) -> tuple[Any, Path, list[str]]
         except Exception as e:  # noqa: BLE001 - fall back to the next default
             notes.append(f"{p.name} skipped: {str(e)[:120]}")
     raise ModelFileError("no default model found (" + ", ".join(str(p) for p in _default_candidates()) + ")")
-
-
-def model_gamma(model: Any) -> float:
-    """The camera gamma a model expects (1 = linear)."""
-    g = getattr(model, "gamma", None)
-    if g is None:
-        g = getattr(model, "meta", {}).get("gamma", 1.0)
-    return float(g)
 
 
 def gamma_lut(camera_gamma: float, model_gamma_: float) -> np.ndarray | None:

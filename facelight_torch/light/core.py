@@ -257,6 +257,19 @@ class LightModel(Protocol):
         """The same model without the landmark pull's second pass."""
 
 
+def model_gamma(model: Any) -> float:
+    """The camera gamma a loaded model expects (1 = linear): its ``gamma``, else its metadata's.
+
+    Example:
+        >>> model_gamma(load_model())
+        1.0
+    """
+    g = getattr(model, "gamma", None)
+    if g is None:
+        g = getattr(model, "meta", {}).get("gamma", 1.0)
+    return float(g)
+
+
 def default_model_path() -> Path:
     """The bundled default model (``models/default.npz`` in the repository, or inside the package); here, not in
     :mod:`facelight_torch.light.model` (which re-exports it), so that ``facelight run`` with the ONNX default

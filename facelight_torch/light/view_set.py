@@ -40,7 +40,7 @@ import numpy as np
 from facelight_torch.atomic import atomic_path
 from facelight_torch.camera import view_angle_deg
 from facelight_torch.errors import InputError, ModelFileError, read_bytes
-from facelight_torch.light.core import (Estimate, dominant_direction, dominant_intensity, luminance,
+from facelight_torch.light.core import (Estimate, dominant_direction, dominant_intensity, luminance, model_gamma,
                                         with_directionless_prior)
 
 __all__ = ["ViewRange", "view_weight", "blend_estimates", "ViewSetModel", "VIEW_SET_FORMAT", "is_view_set",
@@ -132,8 +132,8 @@ def blend_estimates(near: Estimate, far: Estimate, w: float, prior: "np.ndarray 
     ``prior`` (3,), the directionless direction, where it is nearly all ambient:
     :func:`~facelight_torch.light.core.with_directionless_prior`); ``model``, ``rms`` and ``weights`` are the
     member's with the larger weight, ``single`` (``auto``'s single light beside its broad one) the blend of the
-    members' single lights (a member without one: its own estimate). One usable: that one's estimate (its ``sh`` padded).
-    Neither: the larger weight's. ``w`` 1 or 0: that member's estimate, padded.
+    members' single lights (a member without one: its own estimate). One usable: that one's estimate (its
+    ``sh`` padded). Neither: the larger weight's. ``w`` 1 or 0: that member's estimate, padded.
 
     Example:
         >>> from facelight_torch.light.core import C1
@@ -191,6 +191,7 @@ class ViewSetModel:
         views: the :class:`ViewRange`.
         meta: free-form metadata (how the range was made).
         path: the manifest file it was loaded from (None when built in memory).
+        files: the (near, far) member files it was loaded from (None when built in memory).
     """
 
     near: Any
@@ -198,6 +199,7 @@ class ViewSetModel:
     views: ViewRange
     meta: dict[str, Any] = field(default_factory=dict)
     path: Path | None = None
+    files: tuple[Path, Path] | None = None
 
     #: :meth:`estimate_image` reads the head pose (``rotation=``): the video loop passes it
     view_dependent = True
@@ -210,12 +212,16 @@ class ViewSetModel:
             if isinstance(m, ViewSetModel) or not hasattr(m, "estimate_image"):
                 raise TypeError(f"{name} must be a loaded model (FaceLightModel or OnnxLightModel), got "
                                 f"{type(m).__name__}")
-        gn, gf = _gamma(self.near), _gamma(self.far)
+        gn, gf = model_gamma(self.near), model_gamma(self.far)
         if abs(gn - gf) > 1e-9:
             raise InputError(f"the view set's members expect camera gamma {gn} (near) and {gf} (far)")
         self.gamma = gf
         self._K = (self.degree + 1) ** 2
         self._prior, self._prior_near = _prior(self.far), _prior(self.near)
+        # what the members share, found once (the members are not replaced after construction)
+        pn, pf = getattr(self.near, "positions", None), getattr(self.far, "positions", None)
+        self._positions = pf if pn is not None and pf is not None and _same_positions(pn, pf) else None
+        self._pull = _shared_pull(getattr(self.near, "pull", None), getattr(self.far, "pull", None))
 
     # ------------------------------------------------------------- the loaded models' interface
     @property
@@ -229,26 +235,20 @@ class ViewSetModel:
     @property
     def positions(self):
         """The members' sample positions when they share them (None otherwise)."""
-        pn, pf = getattr(self.near, "positions", None), getattr(self.far, "positions", None)
-        return pf if pn is not None and pf is not None and _same_positions(pn, pf) else None
+        return self._positions
 
     @property
     def footprint(self):
-        return getattr(self.far, "footprint", None) if self.positions is not None else None
+        return getattr(self.far, "footprint", None) if self._positions is not None else None
 
     @property
     def eye_per_spread(self):
-        return getattr(self.far, "eye_per_spread", None) if self.positions is not None else None
+        return getattr(self.far, "eye_per_spread", None) if self._positions is not None else None
 
     @property
     def pull(self):
         """The members' landmark pull when they share one (None otherwise: the video loop then runs without)."""
-        pn, pf = getattr(self.near, "pull", None), getattr(self.far, "pull", None)
-        if pn is None or pf is None:
-            return None
-        an, af = pn.to_arrays(), pf.to_arrays()
-        same = an.keys() == af.keys() and all(np.array_equal(an[k], af[k]) for k in an)
-        return pf if same else None
+        return self._pull
 
     @property
     def use_pull(self) -> bool:
@@ -257,7 +257,8 @@ class ViewSetModel:
 
     def one_pass(self) -> "ViewSetModel":
         """Both members without the landmark pull's second pass."""
-        return ViewSetModel(self.near.one_pass(), self.far.one_pass(), self.views, dict(self.meta), self.path)
+        return ViewSetModel(self.near.one_pass(), self.far.one_pass(), self.views, dict(self.meta), self.path,
+                            self.files)
 
     def points(self, landmarks: np.ndarray) -> np.ndarray:
         """(468, >=2) landmarks -> (J, 2) the far member's sample points."""
@@ -343,16 +344,9 @@ class ViewSetModel:
                 raise ModelFileError(f"{p}: member model file {m} not found")
         try:
             return ViewSetModel(load_model(near_p), load_model(far_p), views,
-                                dict(doc.get("meta") or {}), p)
+                                dict(doc.get("meta") or {}), p, (near_p, far_p))
         except (InputError, TypeError) as e:
             raise ModelFileError(f"{p}: {e}") from None
-
-
-def _gamma(model) -> float:
-    g = getattr(model, "gamma", None)
-    if g is None:
-        g = getattr(model, "meta", {}).get("gamma", 1.0)
-    return float(g)
 
 
 def _prior(model):
@@ -362,6 +356,14 @@ def _prior(model):
         return s.directionless_direction
     meta = getattr(model, "meta", None)
     return ((meta or {}).get("settings") or {}).get("directionless_direction") if isinstance(meta, dict) else None
+
+
+def _shared_pull(pn, pf):
+    """``pf`` when both members' landmark pulls are the same arrays, else None."""
+    if pn is None or pf is None:
+        return None
+    an, af = pn.to_arrays(), pf.to_arrays()
+    return pf if an.keys() == af.keys() and all(np.array_equal(an[k], af[k]) for k in an) else None
 
 
 def _same_positions(a, b) -> bool:
