@@ -13,9 +13,9 @@ studio clip (every position valid: the graph's all-valid branch) instead of the 
 ``--cold`` adds cold rows (each call right after :func:`evict_caches`, as in the video loop) to ``--bench`` and
 a hot / cold node-by-node comparison to ``--profile``.
 ``--views MANIFEST`` times the loop's light path with a view set at three head poses (its near member alone,
-blended, its far member alone). ``--compare A.onnx B.onnx ...`` times onnxruntime alone for several files on the same input, interleaved round by
-round (hot, and cold with ``--cold``; node count and file size beside): the A/B form for a graph change, as the
-machine's timings swing between runs.
+blended, its far member alone). ``--compare A.onnx B.onnx ...`` times onnxruntime alone for several files on the
+same input, interleaved round by round (hot, and cold with ``--cold``; node count and file size beside): the A/B
+form for a graph change, as the machine's timings swing between runs.
 
 Example:
     >>> from facelight_torch.paths import MODELS_DIR
@@ -543,7 +543,9 @@ def view_set_bench(manifest: str | Path, source: str = "demo", repeats: int = 30
     vs = load_model(manifest)
     if not getattr(vs, "view_dependent", False):
         raise ModelFileError(f"{manifest}: not a view set (a .json manifest of light/view_set.py)")
-    img, lm, _ = _demo_input() if source == "demo" else _bench_inputs(None, source=source)
+    img, lm, what = _bench_inputs(None, source=source)
+    if lm is None:
+        raise ModelFileError(f"--views needs a face with landmarks; the {source} input gave {what}")
     v = vs.views
     poses = {"near alone": 0.0, "blended": 0.5 * (v.full_deg + v.zero_deg), "far alone": v.zero_deg + 3.0}
     fns = {}

@@ -45,6 +45,7 @@ def view_frames(folder: Path | None = None
     if not files:
         raise InputError(f"{root}: no yaleB-poses frames (yaleBNN_P0kA+aaaE+ee.pgm)")
     out = []
+    tpl = tracker_template()[PNP_LANDMARKS]
     with FaceFinder(static_image_mode=True) as ff:
         for f in files:
             g = cv2.imread(str(f), cv2.IMREAD_GRAYSCALE)
@@ -55,7 +56,7 @@ def view_frames(folder: Path | None = None
             found = ff.find(img)
             _, cam, az, el = POSE_NAME_RE.match(f.name).groups()
             lm = None if found is None else found.landmarks[:, :2].astype(np.float64)
-            R = None if lm is None else solve_pose(lm[PNP_LANDMARKS], tracker_template()[PNP_LANDMARKS],
+            R = None if lm is None else solve_pose(lm[PNP_LANDMARKS], tpl,
                                                    Camera.for_frame(img.shape[1], img.shape[0]))[0]
             out.append((cam, int(az), int(el), img, lm, R))
     return out

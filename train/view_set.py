@@ -73,7 +73,7 @@ def view_set_cv(cfg, near_dir: Path, far_dir: Path, overrides: dict | None = Non
     from tqdm import tqdm
 
     from facelight_torch.light.model import FaceLightModel
-    from facelight_torch.light.view_set import ViewRange, ViewSetModel
+    from facelight_torch.light.view_set import ViewRange, ViewSetModel, estimate_at_pose
 
     from .fit import score_estimates
     from .pipeline import _angle_stats, fit_landmark_pull, load_training_data
@@ -104,8 +104,8 @@ def view_set_cv(cfg, near_dir: Path, far_dir: Path, overrides: dict | None = Non
         weights.update({str(s): rng.weight(views[str(s)]) for s in subj})
         idx = np.flatnonzero(te)
         for key, per_image in (("pooled", False), ("per_image", True)):
-            On = observations(near.positions, per_image=per_image).subset(te)
             Of = observations(far.positions, per_image=per_image).subset(te)
+            On = Of if vs.positions is not None else observations(near.positions, per_image=per_image).subset(te)
             en = [near.estimator.estimate(On.intensities[i]) for i in range(len(idx))]
             ef = [far.estimator.estimate(Of.intensities[i]) for i in range(len(idx))]
             eb = [vs.blend(a, b, wi) for a, b, wi in zip(en, ef, w)]
@@ -121,11 +121,8 @@ def view_set_cv(cfg, near_dir: Path, far_dir: Path, overrides: dict | None = Non
         vs_pull = ViewSetModel(pulled[0], pulled[1], rng)
         ilm = observations.image_landmarks
         for name, model in (("view_set", vs_pull), ("far", pulled[1]), ("near", pulled[0])):
-            res = []
-            for i in idx:
-                lmi = ilm[i] if np.isfinite(ilm[i, :, :2]).all() else None
-                res.append(model.estimate_image(observations.images[i], lmi, rotation=R[i])
-                           if name == "view_set" else model.estimate_image(observations.images[i], lmi))
+            res = [estimate_at_pose(model, observations.images[i],
+                                    ilm[i] if np.isfinite(ilm[i, :, :2]).all() else None, R[i]) for i in idx]
             acc[name]["per_image_pull"].append(score_estimates(res, observations.directions[idx]))
     out = {name: {k: _angle_stats(v, all_names) for k, v in parts.items()} for name, parts in acc.items()}
     return {**out, "folds": folds, "weights": weights}
